@@ -1,0 +1,15 @@
+"""Test set-up shared by the engine and Blender suites.
+
+The repository root is put on sys.path so that the engine imports as the
+plain package ``vblend_addon`` (it never imports bpy). The Blender suite's
+fixtures live in tests/blender/conftest.py.
+"""
+
+import sys
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+RIGS_DIR = REPO_ROOT.parent / "shared" / "rigs"
+
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))

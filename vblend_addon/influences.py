@@ -1,0 +1,102 @@
+"""Per-vertex bone influences in the fixed-K form (libigl's ``W``/``WI``).
+
+Letters used in shapes throughout vblend: V vertices, F faces, B bones,
+K influences per vertex, G vertex groups, P poses, S subsets.
+
+An `Influences` holds, for each vertex, K slots of (bone index, weight),
+sorted by weight descending with ties broken by bone index. Unused slots have
+bone index -1 and weight 0. Weights are exactly what Blender stores: they are
+not normalized here, because Blender's Armature modifier divides by the total
+itself (and leaves a vertex alone when that total is at most 1e-4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InvalidRigError
+
+__all__ = ["Influences", "influences_from_dense", "UNUSED_SLOT"]
+
+UNUSED_SLOT = -1
+
+
+@dataclass(frozen=True, eq=False)
+class Influences:
+    """Bone influences per vertex.
+
+    bone_indices : (V, K) int32, -1 in unused slots
+    weights      : (V, K) float32, 0 in unused slots
+    """
+
+    bone_indices: np.ndarray
+    weights: np.ndarray
+
+    def __post_init__(self) -> None:
+        idx, w = self.bone_indices, self.weights
+        if idx.ndim != 2 or idx.shape != w.shape:
+            raise ValueError(f"Influences need (V, K) arrays of one shape, got {idx.shape} and {w.shape}.")
+        if idx.dtype != np.int32 or w.dtype != np.float32:
+            raise ValueError(f"Influences need int32 indices and float32 weights, got {idx.dtype} and {w.dtype}.")
+
+    @property
+    def vertex_count(self) -> int:
+        return self.bone_indices.shape[0]
+
+    @property
+    def slot_count(self) -> int:
+        return self.bone_indices.shape[1]
+
+    def counts(self) -> np.ndarray:
+        """(V,) int32: the number of non-zero weights of each vertex."""
+        return np.count_nonzero(self.weights, axis=1).astype(np.int32)
+
+    def totals(self) -> np.ndarray:
+        """(V,) float32: each vertex's weight total, summed as Blender does (float32)."""
+        return self.weights.sum(axis=1, dtype=np.float32)
+
+    def to_dense(self, bone_count: int) -> np.ndarray:
+        """(V, B) float32 weights, 0 where a vertex has no influence of a bone."""
+        dense = np.zeros((self.vertex_count, bone_count), np.float32)
+        rows, slots = np.nonzero(self.bone_indices >= 0)
+        dense[rows, self.bone_indices[rows, slots]] = self.weights[rows, slots]
+        return dense
+
+
+def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1) -> Influences:
+    """Pack dense weights into the fixed-K form.
+
+    dense_weights : (V, B) float32, column b is bone b's weight (0 = no influence)
+    min_slots     : K is at least this, even when no vertex has that many weights
+
+    K is the largest number of non-zero weights on any vertex. Slots are sorted
+    by weight descending, ties by bone index ascending.
+    """
+    dense = np.asarray(dense_weights, dtype=np.float32)
+    if dense.ndim != 2:
+        raise ValueError(f"dense weights must be (V, B), got shape {dense.shape}.")
+    vertex_count, bone_count = dense.shape
+    nonzero = dense != 0
+    k = max(int(nonzero.sum(axis=1).max(initial=0)), min_slots)
+    if bone_count == 0:
+        return Influences(np.full((vertex_count, k), UNUSED_SLOT, np.int32), np.zeros((vertex_count, k), np.float32))
+    # Non-zero weights first, by descending weight; a stable sort keeps equal
+    # weights in column order, which is bone index order.
+    primary = np.where(nonzero, -dense, np.inf)
+    order = np.argsort(primary, axis=1, kind="stable")[:, :k]
+    idx = order.astype(np.int32)
+    w = np.take_along_axis(dense, order, axis=1)
+    used = w != 0
+    idx = np.where(used, idx, UNUSED_SLOT).astype(np.int32)
+    w = np.where(used, w, np.float32(0)).astype(np.float32)
+    return Influences(np.ascontiguousarray(idx), np.ascontiguousarray(w))
+
+
+def require_finite_weights(influences: Influences, vertex_names: str = "vertex") -> None:
+    """Raise `InvalidRigError` naming the first vertex whose weights are NaN or infinite."""
+    bad = ~np.isfinite(influences.weights).all(axis=1)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise InvalidRigError(f"{vertex_names} {first} has a non-finite weight ({int(bad.sum())} vertices in all).")
