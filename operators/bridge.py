@@ -1,0 +1,242 @@
+"""The one place where numpy arrays cross into and out of Blender.
+
+Every bulk read or write of mesh, pose and shape-key data goes through here,
+with ``foreach_get``/``foreach_set`` into preallocated buffers of the exact
+dtype Blender stores (float32 for coordinates and weights).
+
+Matrices: Blender's ``foreach_get('matrix')`` yields each 4x4 column by
+column; `read_matrices` returns them row-major, as mathutils prints them.
+
+Vertex groups have no bulk accessor in the Python API (walking
+``vertex.groups`` costs about 1.4 s per 500k vertices). `DeformInputReader`
+reads them through a Geometry Nodes evaluation instead: a temporary object
+sharing the mesh copies each group into a named float attribute, which then
+comes back with one ``foreach_get`` per group.
+"""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+__all__ = [
+    "read_positions",
+    "read_evaluated_positions",
+    "read_matrices",
+    "read_matrix",
+    "DeformInputReader",
+    "write_vertex_groups",
+    "new_mesh",
+    "write_point_attribute",
+    "read_point_attribute",
+]
+
+_TEMP_PREFIX = ".vblend_tmp"
+
+
+def read_positions(mesh: bpy.types.Mesh) -> np.ndarray:
+    """(V, 3) float32: the mesh's stored vertex positions (no shape keys, no modifiers)."""
+    out = np.empty(len(mesh.vertices) * 3, np.float32)
+    if out.size:
+        mesh.attributes["position"].data.foreach_get("vector", out)
+    return out.reshape(-1, 3)
+
+
+def read_evaluated_positions(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+    """(V, 3) float32: the object's positions after its whole modifier stack."""
+    evaluated = obj.evaluated_get(depsgraph)
+    return read_positions(evaluated.data)
+
+
+def read_matrices(collection, attribute: str) -> np.ndarray:
+    """(N, 4, 4) float64, row-major: a matrix property of every item of a bpy collection.
+
+    collection : e.g. ``armature_object.pose.bones`` ('matrix') or
+                 ``armature.bones`` ('matrix_local')
+    """
+    n = len(collection)
+    buf = np.empty(n * 16, np.float32)
+    if n:
+        collection.foreach_get(attribute, buf)
+    return buf.reshape(n, 4, 4).transpose(0, 2, 1).astype(np.float64)
+
+
+def read_matrix(matrix) -> np.ndarray:
+    """(4, 4) float64 from one mathutils.Matrix."""
+    return np.array(matrix, dtype=np.float64)
+
+
+def _weight_reader_node_group(group_names: list[str], prefix: str) -> bpy.types.NodeTree:
+    """A Geometry Nodes tree that copies each named vertex group into a float attribute."""
+    tree = bpy.data.node_groups.new(_TEMP_PREFIX + "_weights", "GeometryNodeTree")
+    tree.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    group_in = tree.nodes.new("NodeGroupInput")
+    group_out = tree.nodes.new("NodeGroupOutput")
+    geometry = group_in.outputs[0]
+    for i, name in enumerate(group_names):
+        read = tree.nodes.new("GeometryNodeInputNamedAttribute")
+        read.data_type = "FLOAT"
+        read.inputs["Name"].default_value = name
+        store = tree.nodes.new("GeometryNodeStoreNamedAttribute")
+        store.data_type = "FLOAT"
+        store.domain = "POINT"
+        store.inputs["Name"].default_value = f"{prefix}{i}"
+        tree.links.new(geometry, store.inputs["Geometry"])
+        tree.links.new(read.outputs["Attribute"], store.inputs["Value"])
+        geometry = store.outputs["Geometry"]
+    tree.links.new(geometry, group_out.inputs[0])
+    return tree
+
+
+class DeformInputReader:
+    """Reads what an Armature modifier receives: coordinates after shape keys, and group weights.
+
+    A temporary object shares the mesh (so shape keys evaluate exactly as
+    Blender evaluates them) and is removed by `close`; use it as a context
+    manager. The mesh itself is never written.
+    """
+
+    def __init__(self, obj: bpy.types.Object, scene: bpy.types.Scene):
+        self._source = obj
+        self._scene = scene
+        self._probe: bpy.types.Object | None = None
+        self._tree: bpy.types.NodeTree | None = None
+
+    def __enter__(self) -> DeformInputReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _ensure_probe(self) -> bpy.types.Object:
+        if self._probe is None:
+            probe = bpy.data.objects.new(_TEMP_PREFIX, self._source.data)
+            # Shape-key evaluation reads these object settings.
+            probe.show_only_shape_key = self._source.show_only_shape_key
+            probe.active_shape_key_index = self._source.active_shape_key_index
+            probe.matrix_world = self._source.matrix_world
+            self._scene.collection.objects.link(probe)
+            self._probe = probe
+        return self._probe
+
+    @property
+    def has_shape_keys(self) -> bool:
+        keys = self._source.data.shape_keys
+        return keys is not None and len(keys.key_blocks) > 0
+
+    def read_weights(self, group_names: list[str]) -> np.ndarray:
+        """(V, G) float32: each named vertex group's weights, 0 where a vertex is not in it."""
+        mesh = self._source.data
+        vertex_count = len(mesh.vertices)
+        weights = np.zeros((len(group_names), vertex_count), np.float32)
+        if not group_names or vertex_count == 0:
+            return weights.T
+        probe = self._ensure_probe()
+        prefix = _TEMP_PREFIX + "_w"
+        self._tree = _weight_reader_node_group(group_names, prefix)
+        modifier = probe.modifiers.new(_TEMP_PREFIX, "NODES")
+        modifier.node_group = self._tree
+        try:
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+            depsgraph.update()
+            evaluated = probe.evaluated_get(depsgraph).data
+            for i in range(len(group_names)):
+                evaluated.attributes[f"{prefix}{i}"].data.foreach_get("value", weights[i])
+        finally:
+            # Later frame reads only need the shape keys, not this tree.
+            probe.modifiers.remove(modifier)
+            bpy.data.node_groups.remove(self._tree)
+            self._tree = None
+        return np.ascontiguousarray(weights.T)
+
+    def read_input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+        """(V, 3) float32: mesh-local coordinates after shape keys, at the depsgraph's frame."""
+        if not self.has_shape_keys:
+            return read_positions(self._source.data)
+        probe = self._ensure_probe()
+        return read_evaluated_positions(probe, depsgraph)
+
+    def close(self) -> None:
+        if self._tree is not None:
+            bpy.data.node_groups.remove(self._tree)
+            self._tree = None
+        if self._probe is not None:
+            bpy.data.objects.remove(self._probe)
+            self._probe = None
+
+
+def new_mesh(name: str, positions: np.ndarray, face_sizes: np.ndarray, corner_verts: np.ndarray) -> bpy.types.Mesh:
+    """A new mesh from arrays.
+
+    positions    : (V, 3) float32
+    face_sizes   : (F,) int32, corners per face
+    corner_verts : (C,) int32, the vertex of each corner, face after face
+    """
+    positions = np.ascontiguousarray(positions, np.float32).reshape(-1, 3)
+    face_sizes = np.ascontiguousarray(face_sizes, np.int32)
+    corner_verts = np.ascontiguousarray(corner_verts, np.int32)
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(positions.shape[0])
+    mesh.loops.add(corner_verts.size)
+    mesh.polygons.add(face_sizes.size)
+    mesh.attributes["position"].data.foreach_set("vector", positions.ravel())
+    mesh.loops.foreach_set("vertex_index", corner_verts)
+    starts = np.zeros(face_sizes.size, np.int32)
+    np.cumsum(face_sizes[:-1], out=starts[1:])
+    mesh.polygons.foreach_set("loop_start", starts)
+    mesh.update(calc_edges=True)
+    mesh.validate()
+    return mesh
+
+
+def write_point_attribute(mesh: bpy.types.Mesh, name: str, values: np.ndarray, data_type: str = "FLOAT"):
+    """Create or replace a POINT attribute. values : (V,) float32 or int32 per data_type."""
+    existing = mesh.attributes.get(name)
+    if existing is not None:
+        mesh.attributes.remove(existing)
+    attribute = mesh.attributes.new(name, data_type, "POINT")
+    dtype = np.int32 if data_type == "INT" else np.float32
+    attribute.data.foreach_set("value", np.ascontiguousarray(values, dtype))
+    return attribute
+
+
+def read_point_attribute(mesh: bpy.types.Mesh, name: str, dtype=np.float32) -> np.ndarray:
+    """(V,) values of a POINT attribute."""
+    out = np.empty(len(mesh.vertices), dtype)
+    mesh.attributes[name].data.foreach_get("value", out)
+    return out
+
+
+def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names: list[str]) -> None:
+    """Replace all of the object's vertex groups with these, in this order.
+
+    weights     : (V, G) float32; a vertex belongs to group g where its weight is non-zero
+    group_names : G names, the new groups in index order
+
+    The Python API can only add one weight value to many vertices per call, so
+    each group goes in as a float attribute turned into a vertex group by
+    Blender's own Convert Attribute operator (it works with shape keys present).
+    Lock flags and the active group survive by name.
+    """
+    mesh = obj.data
+    weights = np.ascontiguousarray(weights, np.float32)
+    if weights.shape != (len(mesh.vertices), len(group_names)):
+        raise ValueError(f"weights must be ({len(mesh.vertices)}, {len(group_names)}), got {weights.shape}.")
+    locked = {g.name for g in obj.vertex_groups if g.lock_weight}
+    active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
+    active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
+    obj.vertex_groups.clear()
+    temp_name = _TEMP_PREFIX + "_group"
+    with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
+        for g, name in enumerate(group_names):
+            attribute = write_point_attribute(mesh, temp_name, weights[:, g])
+            mesh.attributes.active = attribute
+            bpy.ops.geometry.attribute_convert(mode="VERTEX_GROUP")
+            group = obj.vertex_groups[temp_name]
+            group.name = name
+            group.lock_weight = name in locked
+    if active is not None and active in obj.vertex_groups:
+        obj.vertex_groups.active_index = obj.vertex_groups[active].index
+    if active_attribute is not None and active_attribute in mesh.attributes:
+        mesh.attributes.active = mesh.attributes[active_attribute]

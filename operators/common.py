@@ -1,0 +1,75 @@
+"""What every vblend operator shares: error reporting, frame ranges, JSON reports."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import bpy
+
+from ..vblend_addon.errors import OutputPathError, VBlendError
+
+__all__ = ["guarded", "frame_range", "restored_frame", "action_frame_range", "write_json_report"]
+
+
+def guarded(operator: bpy.types.Operator, work) -> set[str]:
+    """Run ``work()``; a VBlendError becomes an ERROR report and {'CANCELLED'}.
+
+    Only vblend's own errors are caught: anything else is a bug and propagates.
+    """
+    try:
+        return work()
+    except VBlendError as error:
+        operator.report({"ERROR"}, str(error))
+        return {"CANCELLED"}
+
+
+def action_frame_range(obj: bpy.types.Object) -> tuple[int, int] | None:
+    """The (start, end) frames of the object's active action, or None."""
+    anim = obj.animation_data if obj is not None else None
+    if anim is None or anim.action is None:
+        return None
+    start, end = anim.action.frame_range
+    return int(round(start)), int(round(end))
+
+
+def frame_range(start: int, end: int, step: int) -> list[int]:
+    """The frames from start to end inclusive; VBlendError for an empty or backwards range."""
+    if step < 1:
+        raise VBlendError(f"Frame step must be at least 1, got {step}.")
+    if end < start:
+        raise VBlendError(f"Frame range is backwards: start {start} is after end {end}.")
+    return list(range(start, end + 1, step))
+
+
+@contextmanager
+def restored_frame(scene: bpy.types.Scene) -> Iterator[None]:
+    """Put the scene's current frame (and subframe) back afterwards, whatever happens."""
+    frame, subframe = scene.frame_current, scene.frame_subframe
+    try:
+        yield
+    finally:
+        scene.frame_set(frame, subframe=subframe)
+
+
+def write_json_report(path: str, payload: dict) -> str:
+    """Write the report to the path the user named; returns the absolute path."""
+    target = bpy.path.abspath(path)
+    directory = os.path.dirname(os.path.abspath(target))
+    if not os.path.isdir(directory):
+        raise OutputPathError(f"Report folder '{directory}' does not exist.")
+    try:
+        with open(target, "w", encoding="utf-8") as handle:
+            json.dump(payload, handle, indent=2, allow_nan=False, default=_json_default)
+            handle.write("\n")
+    except OSError as error:
+        raise OutputPathError(f"Cannot write report '{target}': {error.strerror}.") from error
+    return target
+
+
+def _json_default(value):
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")

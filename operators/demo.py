@@ -1,0 +1,122 @@
+"""Built-in demo rigs: made from code, no files, no network.
+
+`build_tube_rig` makes the D3D tutorial's case (a tube bent by two matrices)
+or a longer chain of bones, with smooth weights spread over neighbouring
+bones and a keyframed bend, so every vblend operator has something real to
+work on.
+"""
+
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+
+from . import bridge
+
+__all__ = ["build_tube_rig", "tube_arrays"]
+
+
+def tube_arrays(rings: int, sides: int, length: float, radius: float):
+    """A capless tube along +Z.
+
+    returns positions (rings*sides, 3) float32, face_sizes (F,) int32, corner_verts (4F,) int32
+    """
+    z = np.linspace(0.0, length, rings, dtype=np.float64)
+    angle = np.linspace(0.0, 2 * math.pi, sides, endpoint=False)
+    ring_z, ring_angle = np.meshgrid(z, angle, indexing="ij")
+    positions = np.stack(
+        [radius * np.cos(ring_angle), radius * np.sin(ring_angle), ring_z], axis=-1
+    ).reshape(-1, 3)
+    r, s = np.meshgrid(np.arange(rings - 1), np.arange(sides), indexing="ij")
+    a = r * sides + s
+    b = r * sides + (s + 1) % sides
+    corners = np.stack([a, b, b + sides, a + sides], axis=-1).reshape(-1)
+    face_sizes = np.full(corners.size // 4, 4, np.int32)
+    return positions.astype(np.float32), face_sizes, corners.astype(np.int32)
+
+
+def chain_weights(z: np.ndarray, bone_count: int, length: float, max_influences: int, falloff: float):
+    """(V, B) float32 smooth weights of each vertex to the bones of a chain along Z.
+
+    z : (V,) float, each vertex's height. Weights fall off with the distance to
+    each bone's segment; each vertex keeps its ``max_influences`` largest,
+    and they sum to 1.
+    """
+    bone_length = length / bone_count
+    starts = np.arange(bone_count) * bone_length
+    # Distance from each vertex height to each bone's [start, end] segment.
+    below = np.clip(starts[None, :] - z[:, None], 0, None)
+    above = np.clip(z[:, None] - (starts[None, :] + bone_length), 0, None)
+    distance = (below + above) / bone_length
+    weights = np.exp(-((distance / falloff) ** 2))
+    if max_influences < bone_count:
+        cut = np.sort(weights, axis=1)[:, -max_influences][:, None]
+        weights = np.where(weights >= cut, weights, 0.0)
+    weights /= weights.sum(axis=1, keepdims=True)
+    return weights.astype(np.float32)
+
+
+def _add_armature(name: str, scene, bone_count: int, length: float) -> bpy.types.Object:
+    """An armature whose bones form a chain along +Z."""
+    data = bpy.data.armatures.new(name)
+    arm = bpy.data.objects.new(name, data)
+    scene.collection.objects.link(arm)
+    bone_length = length / bone_count
+    view_layer = bpy.context.view_layer
+    previous_active = view_layer.objects.active
+    view_layer.objects.active = arm
+    try:
+        bpy.ops.object.mode_set(mode="EDIT")
+        parent = None
+        for i in range(bone_count):
+            bone = data.edit_bones.new(f"Bone.{i:03d}")
+            bone.head = (0.0, 0.0, i * bone_length)
+            bone.tail = (0.0, 0.0, (i + 1) * bone_length)
+            if parent is not None:
+                bone.parent = parent
+                bone.use_connect = True
+            parent = bone
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+        view_layer.objects.active = previous_active
+    return arm
+
+
+def _keyframe_bend(arm: bpy.types.Object, frame_start: int, frame_end: int, bend: float) -> None:
+    """Bend every bone about X and twist it about Z, keyed at three frames."""
+    middle = (frame_start + frame_end) // 2
+    for i, pose_bone in enumerate(arm.pose.bones):
+        pose_bone.rotation_mode = "XYZ"
+        phase = 1.0 + 0.25 * i
+        for frame, amount in ((frame_start, 0.0), (middle, 1.0), (frame_end, -0.6)):
+            pose_bone.rotation_euler = (bend * amount * phase, 0.0, 0.3 * amount)
+            pose_bone.keyframe_insert("rotation_euler", frame=frame)
+
+
+def build_tube_rig(
+    scene,
+    name: str = "Tube",
+    bone_count: int = 2,
+    max_influences: int = 2,
+    rings: int = 24,
+    sides: int = 12,
+    length: float = 4.0,
+    frames: tuple[int, int] = (1, 24),
+    falloff: float = 0.35,
+) -> tuple[bpy.types.Object, bpy.types.Object]:
+    """A tube mesh skinned to a keyframed bone chain; returns (mesh object, armature object)."""
+    positions, face_sizes, corners = tube_arrays(rings, sides, length, 0.3)
+    mesh = bridge.new_mesh(name, positions, face_sizes, corners)
+    obj = bpy.data.objects.new(name, mesh)
+    scene.collection.objects.link(obj)
+    arm = _add_armature(f"{name}Rig", scene, bone_count, length)
+    weights = chain_weights(positions[:, 2].astype(np.float64), bone_count, length, max_influences, falloff)
+    bridge.write_vertex_groups(obj, weights, [b.name for b in arm.data.bones])
+    modifier = obj.modifiers.new("Armature", "ARMATURE")
+    modifier.object = arm
+    obj.parent = arm
+    _keyframe_bend(arm, frames[0], frames[1], 0.6)
+    scene.frame_start, scene.frame_end = frames
+    return obj, arm

@@ -1,0 +1,265 @@
+"""Reading a mesh's armature deformation into engine arrays, with Blender's semantics.
+
+What is read (armature_deform.cc, object_deform / modifier stack):
+- an ARMATURE-type parent's implicit modifier first, then every enabled
+  (show_viewport) Armature modifier in stack order;
+- groups match bones by exact name; groups naming no bone, or a bone with
+  Deform off, are ignored and listed;
+- the modifier's vertex group (Invert applied) and Multi Modifier;
+- Preserve Volume through the engine's dual-quaternion kernel.
+
+What vblend refuses, by name, rather than mismatching silently: other
+modifier types in the stack, Bone Envelopes where they would act, B-Bones
+with more than one segment on a weighted bone, Edit Mode, an Armature
+modifier without an object, NaN, infinite or negative weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose
+from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
+from ..vblend_addon.influences import influences_from_dense
+from . import bridge
+
+__all__ = ["MeshRig", "read_rig", "require_mesh", "require_editable"]
+
+
+@dataclass(frozen=True)
+class _ModifierSource:
+    """Where one ArmatureDeform came from in the scene."""
+
+    label: str
+    armature: bpy.types.Object
+    bone_names: tuple[str, ...]
+
+
+@dataclass(eq=False)
+class MeshRig:
+    """A mesh object's armature deformation, read once, evaluated per frame."""
+
+    obj: bpy.types.Object
+    stack: DeformStack
+    sources: tuple[_ModifierSource, ...]
+    reader: bridge.DeformInputReader
+    group_names: tuple[str, ...]
+    ignored_groups: list[dict] = field(default_factory=list)
+    _rest_inverse: dict = field(default_factory=dict, repr=False)
+
+    def close(self) -> None:
+        self.reader.close()
+
+    def __enter__(self) -> MeshRig:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def armatures(self) -> list[bpy.types.Object]:
+        return [s.armature for s in self.sources]
+
+    def input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+        """(V, 3) float32: the first modifier's input (after shape keys) at the current frame."""
+        return self.reader.read_input_positions(depsgraph)
+
+    def poses(self, depsgraph: bpy.types.Depsgraph) -> list[ModifierPose]:
+        """Each modifier's deform matrices and object transform at the current frame."""
+        mesh_world = bridge.read_matrix(self.obj.evaluated_get(depsgraph).matrix_world)
+        mesh_world_inv = np.linalg.inv(mesh_world)
+        poses = []
+        for source in self.sources:
+            arm_eval = source.armature.evaluated_get(depsgraph)
+            postmat = mesh_world_inv @ bridge.read_matrix(arm_eval.matrix_world)
+            poses.append(ModifierPose(self._deform_matrices(source, arm_eval), postmat))
+        return poses
+
+    def _deform_matrices(self, source: _ModifierSource, arm_eval: bpy.types.Object) -> np.ndarray:
+        """(B, 4, 4) float64: ``pose_bone.matrix @ inverse(bone.matrix_local)`` for the source's bones."""
+        bone_count = len(source.bone_names)
+        if source.armature.data.pose_position == "REST":
+            # An armature in Rest Position deforms nothing.
+            return np.broadcast_to(np.eye(4), (bone_count, 4, 4)).copy()
+        key = source.armature.name_full
+        if key not in self._rest_inverse:
+            bones = source.armature.data.bones
+            rest = bridge.read_matrices(bones, "matrix_local")
+            order = [bones.find(name) for name in source.bone_names]
+            self._rest_inverse[key] = np.linalg.inv(rest[order]) if order else np.zeros((0, 4, 4))
+        pose_bones = arm_eval.pose.bones
+        pose = bridge.read_matrices(pose_bones, "matrix")
+        order = [pose_bones.find(name) for name in source.bone_names]
+        return pose[order] @ self._rest_inverse[key]
+
+    def evaluate(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+        """(V, 3) float32: vblend's deformation of the mesh at the current frame."""
+        return self.stack.evaluate(self.input_positions(depsgraph), self.poses(depsgraph))
+
+
+def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
+    """The object, if it is a mesh outside Edit Mode; else InvalidRigError naming it."""
+    if obj is None:
+        raise InvalidRigError("No active object: select a mesh that an armature deforms.")
+    if obj.type != "MESH":
+        raise InvalidRigError(f"Object '{obj.name}' is a {obj.type.lower()}, not a mesh.")
+    if obj.mode == "EDIT" or obj.data.is_editmode:
+        raise InvalidRigError(f"Mesh '{obj.name}' is in Edit Mode: leave it first so its edits reach the mesh data.")
+    return obj
+
+
+def require_editable(obj: bpy.types.Object) -> None:
+    """Refuse linked (library) data: edits to it would be lost on save."""
+    for datablock in (obj, obj.data):
+        if datablock.library is not None:
+            raise InvalidRigError(
+                f"'{datablock.name}' is linked from library '{datablock.library.filepath}': "
+                "edits would be lost on save; make it local first."
+            )
+
+
+def _armature_sources(obj: bpy.types.Object) -> list[tuple[str, bpy.types.Object, object]]:
+    """(label, armature object, modifier or None) for each armature that deforms the mesh, in stack order."""
+    sources = []
+    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
+        sources.append((f"armature parent '{obj.parent.name}'", obj.parent, None))
+    for mod in obj.modifiers:
+        if not mod.show_viewport:
+            continue
+        if mod.type != "ARMATURE":
+            raise UnsupportedFeatureError(
+                f"Mesh '{obj.name}': modifier '{mod.name}' ({mod.type}) is enabled; vblend reproduces "
+                "Armature modifiers only. Disable it in the viewport to verify the armature deformation."
+            )
+        if mod.object is None:
+            raise InvalidRigError(f"Armature modifier '{mod.name}' on '{obj.name}' has no armature object.")
+        sources.append((f"modifier '{mod.name}'", mod.object, mod))
+    if not sources:
+        raise InvalidRigError(f"Mesh '{obj.name}' has no Armature modifier and no armature parent.")
+    for label, armature, _mod in sources:
+        if armature.mode == "EDIT" or armature.data.is_editmode:
+            raise InvalidRigError(f"Armature '{armature.name}' ({label} of '{obj.name}') is in Edit Mode: leave it first.")
+    return sources
+
+
+def _check_weights(obj: bpy.types.Object, weights: np.ndarray, names: list[str]) -> None:
+    """NaN, infinite or negative weights: InvalidRigError naming the vertex and group."""
+    for problem, bad in (("non-finite", ~np.isfinite(weights)), ("negative", weights < 0)):
+        if bad.any():
+            vertex, column = (int(i) for i in np.argwhere(bad)[0])
+            raise InvalidRigError(
+                f"Mesh '{obj.name}': vertex {vertex} has a {problem} weight ({weights[vertex, column]!r}) "
+                f"in group '{names[column]}' ({int(bad.any(axis=1).sum())} vertices in all)."
+            )
+
+
+def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
+    """Read the mesh's armature deformation. The caller closes the returned rig."""
+    require_mesh(obj)
+    if len(obj.data.vertices) == 0:
+        raise InvalidRigError(f"Mesh '{obj.name}' has no vertices.")
+    sources = _armature_sources(obj)
+    group_names = [g.name for g in obj.vertex_groups]
+    group_index = {name: i for i, name in enumerate(group_names)}
+
+    # Which groups each source uses, and which groups nobody uses.
+    plans = []
+    used_groups: set[int] = set()
+    for label, armature, mod in sources:
+        bones = armature.data.bones
+        use_groups = mod.use_vertex_groups if mod is not None else True
+        deform_groups = []
+        if use_groups:
+            deform_groups = [i for i, name in enumerate(group_names) if name in bones and bones[name].use_deform]
+        mask_group = group_index.get(mod.vertex_group) if mod is not None and mod.vertex_group else None
+        used_groups.update(deform_groups)
+        if mask_group is not None:
+            used_groups.add(mask_group)
+        plans.append((label, armature, mod, deform_groups, mask_group))
+
+    ignored = []
+    for i, name in enumerate(group_names):
+        if i in used_groups:
+            continue
+        bone = None
+        for _label, armature, _mod in sources:
+            bone = armature.data.bones.get(name) or bone
+        reason = f"bone '{name}' has Deform off" if bone is not None else "no bone of that name"
+        ignored.append({"group": name, "reason": reason})
+
+    needed = sorted(used_groups)
+    reader = bridge.DeformInputReader(obj, scene)
+    try:
+        dense = reader.read_weights([group_names[i] for i in needed])
+        _check_weights(obj, dense, [group_names[i] for i in needed])
+        column = {g: c for c, g in enumerate(needed)}
+        modifiers, rig_sources = [], []
+        previous_was_armature = False
+        for label, armature, mod, deform_groups, mask_group in plans:
+            cols = [column[g] for g in deform_groups]
+            influences = influences_from_dense(dense[:, cols] if cols else np.zeros((dense.shape[0], 0), np.float32))
+            bone_names = tuple(group_names[g] for g in deform_groups)
+            _refuse_unsupported(obj, label, armature, mod, influences, bone_names)
+            mask = None
+            if mask_group is not None:
+                mask = dense[:, column[mask_group]].copy()
+                if mod.invert_vertex_group:
+                    mask = (np.float32(1) - mask).astype(np.float32)
+            modifiers.append(
+                ArmatureDeform(
+                    name=label,
+                    armature_name=armature.name,
+                    influences=influences,
+                    bone_names=bone_names,
+                    mask=mask,
+                    preserve_volume=bool(mod.use_deform_preserve_volume) if mod is not None else False,
+                    multi_modifier=bool(mod is not None and mod.use_multi_modifier and previous_was_armature),
+                )
+            )
+            rig_sources.append(_ModifierSource(label, armature, bone_names))
+            previous_was_armature = True
+    except BaseException:
+        reader.close()
+        raise
+    return MeshRig(
+        obj=obj,
+        stack=DeformStack(tuple(modifiers)),
+        sources=tuple(rig_sources),
+        reader=reader,
+        group_names=tuple(group_names),
+        ignored_groups=ignored,
+    )
+
+
+def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> None:
+    """Name the settings whose effect vblend cannot reproduce, where they would act."""
+    bones = armature.data.bones
+    weighted = np.zeros(len(bone_names), bool)
+    used = influences.bone_indices[influences.weights != 0]
+    weighted[np.unique(used)] = True
+    for b in np.flatnonzero(weighted):
+        bone = bones[bone_names[b]]
+        if bone.bbone_segments > 1:
+            raise UnsupportedFeatureError(
+                f"Bone '{bone.name}' of '{armature.name}' has B-Bone Segments = {bone.bbone_segments} "
+                f"and deforms '{obj.name}': vblend does not reproduce B-Bone deformation yet; set its segments to 1."
+            )
+    uses_envelopes = mod.use_bone_envelopes if mod is not None else True
+    if not uses_envelopes:
+        return
+    multiply = [b.name for b in bones if b.use_deform and b.use_envelope_multiply]
+    if multiply:
+        raise UnsupportedFeatureError(
+            f"{label} of '{obj.name}' uses Bone Envelopes and bone '{multiply[0]}' has Envelope Multiply on: "
+            "vblend does not reproduce envelope deformation."
+        )
+    unweighted = np.flatnonzero(influences.counts() == 0)
+    if unweighted.size:
+        raise UnsupportedFeatureError(
+            f"{label} of '{obj.name}' uses Bone Envelopes and vertex {int(unweighted[0])} "
+            f"({unweighted.size} in all) has no deforming weight, so an envelope would move it: "
+            "vblend does not reproduce envelope deformation; turn Bone Envelopes off or weight those vertices."
+        )

@@ -1,0 +1,109 @@
+"""`vblend.verify`: the kernel against Blender's own Armature modifier, frame by frame."""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
+
+from ..vblend_addon.verification import DEFAULT_TOLERANCE, VerifyReport, bounding_diagonal, build_report, frame_error
+from . import bridge
+from .common import action_frame_range, frame_range, guarded, restored_frame, write_json_report
+from .rig import read_rig, require_mesh
+
+__all__ = ["verify_object", "resolve_frames", "VBLEND_OT_verify"]
+
+
+def resolve_frames(obj, scene, use_action_range: bool, start: int, end: int, step: int) -> list[int]:
+    """The frames to check: the deforming armature's action range, or the given range."""
+    if use_action_range:
+        armature = None
+        for mod in obj.modifiers:
+            if mod.type == "ARMATURE" and mod.object is not None:
+                armature = mod.object
+                break
+        if armature is None and obj.parent is not None and obj.parent.type == "ARMATURE":
+            armature = obj.parent
+        found = action_frame_range(armature) if armature is not None else None
+        start, end = found if found else (scene.frame_start, scene.frame_end)
+    return frame_range(start, end, step)
+
+
+def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> VerifyReport:
+    """Compare vblend's deformation of ``obj`` with Blender's at each frame; the scene is left as it was."""
+    require_mesh(obj)
+    rest = bridge.read_positions(obj.data)
+    diagonal = bounding_diagonal(rest)
+    results = []
+    max_abs = float(np.abs(rest).max()) if rest.size else 0.0
+    with restored_frame(scene), read_rig(obj, scene) as rig:
+        for frame in frames:
+            scene.frame_set(frame)
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+            reference = bridge.read_evaluated_positions(obj, depsgraph)
+            ours = rig.evaluate(depsgraph)
+            if reference.shape != ours.shape:
+                raise AssertionError(f"Blender's result has {len(reference)} vertices, vblend's {len(ours)}.")
+            results.append(frame_error(frame, reference, ours, diagonal))
+            finite = reference[np.isfinite(reference)]
+            max_abs = max(max_abs, float(np.abs(finite).max()) if finite.size else 0.0)
+        labels = tuple(m.name for m in rig.stack.modifiers)
+        ignored = rig.ignored_groups
+    return build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs)
+
+
+class VBLEND_OT_verify(bpy.types.Operator):
+    """Check vblend's deformation against Blender's Armature modifier, frame by frame"""
+
+    bl_idname = "vblend.verify"
+    bl_label = "Verify Against Blender"
+    bl_options = {"REGISTER"}
+
+    use_action_range: BoolProperty(
+        name="Action Range", default=True, description="Check the frames of the armature's active action"
+    )
+    frame_start: IntProperty(name="Start", default=1)
+    frame_end: IntProperty(name="End", default=250)
+    frame_step: IntProperty(name="Step", default=1, min=1)
+    tolerance: FloatProperty(
+        name="Tolerance",
+        default=DEFAULT_TOLERANCE,
+        min=0.0,
+        precision=7,
+        description="Allowed error as a fraction of the mesh's bounding-box diagonal",
+    )
+    report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        if obj is None or obj.type != "MESH":
+            cls.poll_message_set("Select a mesh that an armature deforms")
+            return False
+        return True
+
+    def execute(self, context):
+        def work():
+            obj = context.active_object
+            frames = resolve_frames(
+                obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step
+            )
+            report = verify_object(obj, context.scene, frames, self.tolerance)
+            if self.report_path:
+                write_json_report(self.report_path, report.to_dict())
+            self.report({"INFO"} if report.passed else {"WARNING"}, report.summary())
+            _remember(obj, report)
+            return {"FINISHED"}
+
+        return guarded(self, work)
+
+
+def _remember(obj, report: VerifyReport) -> None:
+    """Keep the last result for the panel (runtime only, not saved)."""
+    _LAST_RESULTS[obj.name_full] = report
+
+
+_LAST_RESULTS: dict[str, VerifyReport] = {}
+
+
+classes = (VBLEND_OT_verify,)

@@ -1,0 +1,40 @@
+"""Fixtures for tests that run the installed extension inside real Blender (the bpy module).
+
+The extension is built with Blender's own tool and installed from the zip,
+as users get it. Set VBLEND_TEST_LINKED=1 to link the checkout instead while
+iterating locally; CI always uses the zip.
+"""
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
+import extension  # noqa: E402  (sets BLENDER_USER_RESOURCES before bpy is imported)
+
+import bpy  # noqa: E402
+
+_VBLEND = extension.install(linked=os.environ.get("VBLEND_TEST_LINKED") == "1")
+
+
+@pytest.fixture(scope="session")
+def vb():
+    """The installed add-on module (``bl_ext.<repo>.vblend``)."""
+    return _VBLEND
+
+
+@pytest.fixture(autouse=True)
+def empty_scene():
+    """Each test starts from an empty file; extensions stay enabled."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    yield bpy.context.scene
+
+
+@pytest.fixture
+def rigs_dir():
+    path = Path(__file__).resolve().parents[3] / "shared" / "rigs"
+    if not path.is_dir():
+        pytest.skip(f"real rigs not found at {path}")
+    return path

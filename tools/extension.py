@@ -1,0 +1,85 @@
+"""Build vblend's zip with Blender's own extension tool and install it into a bpy session.
+
+Used by the test suite and the command-line entry point. Import this module
+before anything imports bpy: it points BLENDER_USER_RESOURCES at a private
+temporary folder so nothing touches the user's own Blender settings.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_MODULE = "vblend_local"
+
+_resources = tempfile.mkdtemp(prefix="vblend-user-")
+os.environ.setdefault("BLENDER_USER_RESOURCES", _resources)
+
+
+def extension_tool() -> Path:
+    """Path of blender_ext.py inside the installed bpy wheel (found without importing bpy)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("bpy")
+    if spec is None or spec.origin is None:
+        raise RuntimeError("The bpy module is not installed in this Python.")
+    base = Path(spec.origin).parent
+    matches = sorted(base.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    if not matches:
+        raise RuntimeError(f"blender_ext.py not found under {base}.")
+    return matches[-1]
+
+
+def run_extension_tool(*args: str) -> str:
+    """Run Blender's extension tool; raise with its output when it fails."""
+    result = subprocess.run(
+        [sys.executable, str(extension_tool()), *args], capture_output=True, text=True, check=False
+    )
+    if result.returncode != 0:
+        raise RuntimeError(f"blender_ext.py {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
+    return result.stdout
+
+
+def build_zip(output_dir: Path) -> Path:
+    """Validate the manifest and build the extension zip into output_dir."""
+    output_dir.mkdir(parents=True, exist_ok=True)
+    run_extension_tool("validate", str(REPO_ROOT))
+    run_extension_tool("build", "--source-dir", str(REPO_ROOT), "--output-dir", str(output_dir))
+    zips = sorted(output_dir.glob("vblend-*.zip"))
+    if not zips:
+        raise RuntimeError(f"The build wrote no zip into {output_dir}.")
+    return zips[-1]
+
+
+def install(linked: bool = False):
+    """Install vblend into a temporary user repository and enable it; returns the add-on module.
+
+    linked=False installs the built zip, as a user gets it. linked=True
+    points the repository at a symlink to this checkout (faster to iterate).
+    """
+    import bpy
+
+    repo_dir = Path(tempfile.mkdtemp(prefix="vblend-repo-"))
+    repos = bpy.context.preferences.extensions.repos
+    repo = repos.get(REPO_MODULE) if hasattr(repos, "get") else None
+    if repo is None:
+        repo = repos.new(name=REPO_MODULE, module=REPO_MODULE, custom_directory=str(repo_dir), source="USER")
+    module_name = f"bl_ext.{REPO_MODULE}.vblend"
+    if linked:
+        (Path(repo.custom_directory) / "vblend").symlink_to(REPO_ROOT, target_is_directory=True)
+        bpy.ops.preferences.addon_enable(module=module_name)
+    else:
+        archive = build_zip(Path(tempfile.mkdtemp(prefix="vblend-build-")))
+        result = bpy.ops.extensions.package_install_files(
+            filepath=str(archive), repo=REPO_MODULE, enable_on_install=True
+        )
+        if result != {"FINISHED"}:
+            raise RuntimeError(f"Installing {archive} returned {result}.")
+    if module_name not in bpy.context.preferences.addons:
+        raise RuntimeError(f"{module_name} is not enabled after install.")
+    return importlib.import_module(module_name)

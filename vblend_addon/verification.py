@@ -1,0 +1,150 @@
+"""Comparing vblend's deformation with Blender's, frame by frame.
+
+Errors are Euclidean vertex displacements between Blender's evaluated
+positions and the kernel's. The tolerance is relative to the bounding-box
+diagonal of the undeformed mesh (default 1e-5). Float32 coordinates far from
+the origin cannot agree better than their own spacing, so the allowed error
+also has a floor of `FLOAT32_ULPS` float32 epsilons of the largest coordinate
+(Blender's mesh tests use 60 epsilons); the report states both numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_TOLERANCE",
+    "FLOAT32_ULPS",
+    "FrameError",
+    "VerifyReport",
+    "bounding_diagonal",
+    "frame_error",
+    "allowed_error",
+    "build_report",
+]
+
+DEFAULT_TOLERANCE = 1e-5
+FLOAT32_ULPS = 16
+
+
+def bounding_diagonal(positions: np.ndarray) -> float:
+    """Length of the axis-aligned bounding box's diagonal. positions : (V, 3) float."""
+    if len(positions) == 0:
+        return 0.0
+    p = np.asarray(positions, np.float64)
+    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
+
+
+def allowed_error(diagonal: float, max_abs_coordinate: float, tolerance: float) -> float:
+    """Absolute error allowed: tolerance x diagonal, never below float32's own spacing."""
+    floor = FLOAT32_ULPS * float(np.finfo(np.float32).eps) * max_abs_coordinate
+    return max(tolerance * diagonal, floor)
+
+
+@dataclass(frozen=True)
+class FrameError:
+    """One frame's displacement error between Blender and vblend."""
+
+    frame: int
+    max_error: float
+    mean_error: float
+    rms_error: float
+    worst_vertex: int
+    max_error_relative: float
+
+
+def frame_error(frame: int, reference: np.ndarray, candidate: np.ndarray, diagonal: float) -> FrameError:
+    """reference, candidate : (V, 3) float32 positions of the same vertices."""
+    d = np.linalg.norm(np.asarray(candidate, np.float64) - np.asarray(reference, np.float64), axis=1)
+    if d.size == 0:
+        return FrameError(frame, 0.0, 0.0, 0.0, -1, 0.0)
+    # NaN anywhere is a failure, never a pass: nanargmax would hide it.
+    worst = int(np.argmax(np.where(np.isnan(d), np.inf, d)))
+    max_error = float(d[worst]) if np.isfinite(d[worst]) else float("inf")
+    relative = max_error / diagonal if diagonal > 0 else (0.0 if max_error == 0 else float("inf"))
+    return FrameError(frame, max_error, float(d.mean()), float(np.sqrt(np.mean(d * d))), worst, relative)
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """The result of `vblend.verify`; `to_dict` is the JSON report's schema."""
+
+    object_name: str
+    modifiers: tuple[str, ...]
+    vertex_count: int
+    diagonal: float
+    tolerance: float
+    allowed_error: float
+    frames: tuple[FrameError, ...]
+    ignored_groups: tuple[dict, ...] = field(default_factory=tuple)
+
+    @property
+    def max_error(self) -> float:
+        return max((f.max_error for f in self.frames), default=0.0)
+
+    @property
+    def max_error_relative(self) -> float:
+        return max((f.max_error_relative for f in self.frames), default=0.0)
+
+    @property
+    def worst_frame(self) -> FrameError | None:
+        return max(self.frames, key=lambda f: f.max_error, default=None)
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.frames) and self.max_error <= self.allowed_error
+
+    def to_dict(self) -> dict:
+        worst = self.worst_frame
+        return {
+            "object": self.object_name,
+            "modifiers": list(self.modifiers),
+            "vertex_count": self.vertex_count,
+            "diagonal": self.diagonal,
+            "tolerance": self.tolerance,
+            "allowed_error": self.allowed_error,
+            "max_error": self.max_error,
+            "max_error_relative": self.max_error_relative,
+            "worst_frame": worst.frame if worst else None,
+            "passed": self.passed,
+            "ignored_groups": list(self.ignored_groups),
+            "frames": [asdict(f) for f in self.frames],
+        }
+
+    def summary(self) -> str:
+        verdict = "passed" if self.passed else "FAILED"
+        worst = self.worst_frame
+        where = f" (frame {worst.frame}, vertex {worst.worst_vertex})" if worst else ""
+        return (
+            f"verify {verdict} on '{self.object_name}': {len(self.frames)} frames, max error "
+            f"{self.max_error:.3g}{where} = {self.max_error_relative:.3g} of the diagonal, "
+            f"allowed {self.allowed_error:.3g}"
+        )
+
+
+def build_report(
+    object_name: str,
+    modifiers: tuple[str, ...],
+    rest_positions: np.ndarray,
+    frames: list[FrameError],
+    tolerance: float,
+    ignored_groups: list[dict],
+    max_abs_coordinate: float,
+) -> VerifyReport:
+    """
+    rest_positions     : (V, 3) float32, the undeformed mesh that sets the diagonal
+    max_abs_coordinate : the largest |coordinate| seen in any compared frame
+    """
+    diagonal = bounding_diagonal(rest_positions)
+    return VerifyReport(
+        object_name=object_name,
+        modifiers=tuple(modifiers),
+        vertex_count=int(len(rest_positions)),
+        diagonal=diagonal,
+        tolerance=tolerance,
+        allowed_error=allowed_error(diagonal, max_abs_coordinate, tolerance),
+        frames=tuple(frames),
+        ignored_groups=tuple(ignored_groups),
+    )
