@@ -1,12 +1,17 @@
-"""Everything that touches bpy: scene reading and writing, operators, panels, CLI."""
+"""Everything that touches bpy: scene reading and writing, operators, panels, CLI.
+
+Each module lists its Blender classes in ``classes`` and may define its own
+``register``/``unregister`` for anything else (properties, menus, the CLI).
+"""
 
 from __future__ import annotations
 
 import bpy
 
-from . import demo, verify  # noqa: F401  (demo: rigs built from code)
+from . import bake, cli, demo, export, influences, palette, panels, properties, verify  # noqa: F401
 
-_modules = (verify,)
+# Order matters: properties before the panels that draw them.
+_modules = (properties, verify, influences, palette, bake, export, panels, cli)
 
 _classes = tuple(cls for module in _modules for cls in module.classes)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(_classes)
@@ -14,7 +19,13 @@ _register_classes, _unregister_classes = bpy.utils.register_classes_factory(_cla
 
 def register() -> None:
     _register_classes()
+    for module in _modules:
+        if hasattr(module, "register"):
+            module.register()
 
 
 def unregister() -> None:
+    for module in reversed(_modules):
+        if hasattr(module, "unregister"):
+            module.unregister()
     _unregister_classes()
