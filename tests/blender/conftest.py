@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scene_tools and other test helpers
 import extension  # noqa: E402, I001  (sets BLENDER_USER_RESOURCES before bpy is imported)
 
 import bpy  # noqa: E402

@@ -1,0 +1,633 @@
+"""Capping each vertex at K <= 4 bone influences, Direct3D 8 style.
+
+Letters in shapes: V vertices, B bones, K influences per vertex, P poses.
+Matrix convention (as mathutils): column vectors, a point p maps to ``M @ p``;
+a (P, B, 3, 4) pose stack holds the top three rows of each bone's deform
+matrix in each pose.
+
+Direct3D 8 vertex blending stores K - 1 weights per vertex and derives the last
+one as ``1 - sum`` (D3DFVF_XYZB1..B3). `CappedInfluences` keeps the weights
+normalized, sorted by weight descending (ties by bone index), and exposes that
+explicit/implicit split.
+
+Two methods:
+
+- ``DROP_LOWEST`` keeps the K largest weights and renormalizes, as Blender's
+  glTF exporter and Assimp's LimitBoneWeights do.
+- ``OPTIMAL`` chooses which bones to keep among the vertex's largest
+  ``candidate_count`` weights and refits the kept weights (non-negative,
+  summing to 1) so that the blended position over a pose set stays as close as
+  possible to the full-influence blend. Blender blends
+  ``y_p = sum_i s_i D_pi x`` with ``s = w / total``; a capped weight vector c
+  on the same bones gives the error ``e_p = sum_i c_i (D_pi x - y_p)`` (because
+  ``sum c = 1``), so the squared error over the pose set is ``c^T M c`` with M
+  the Gram matrix of the columns ``D_pi x - y_p``. Every support of at most K
+  candidates is tried with a closed-form equality-constrained solve (batched
+  over vertices); a support whose solution is non-negative is a feasible KKT
+  point, and the best feasible one is the exact optimum of the cardinality-
+  and simplex-constrained least squares. A tiny ridge toward the DROP_LOWEST
+  weights makes the optimum unique when poses do not tell bones apart (a bone
+  that never moves relative to another), so those vertices keep the familiar
+  weights. Finally each vertex keeps the DROP_LOWEST weights if they have a
+  smaller max error over the pose set, so OPTIMAL is never worse per vertex.
+
+A vertex whose weight total is at most 1e-4 is left undeformed by Blender; it
+comes out with no influence at all (every slot unused), and the report counts
+it. A vertex that already has at most K weights summing to 1 within 1e-6 is
+kept bit for bit, which makes capping idempotent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+
+from .errors import InvalidRigError
+from .influences import UNUSED_SLOT, Influences, require_finite_weights
+from .metrics import ErrorAccumulator, ErrorStats, bounding_diagonal
+from .skinning import BLENDER_MIN_CONTRIB, LinearBlendPlan, affine_rows
+
+__all__ = [
+    "CAPPING_METHODS",
+    "QUANTIZE_LEVELS",
+    "MAX_BLEND_MATRICES",
+    "SUM_TOLERANCE",
+    "CappingReport",
+    "CappedInfluences",
+    "cap_influences",
+    "capping_error",
+    "quantize_weights",
+    "sample_bone_rotations",
+    "pack_d3dcolor_indices",
+    "unpack_d3dcolor_indices",
+]
+
+CAPPING_METHODS = ("DROP_LOWEST", "OPTIMAL")
+# Integer total each quantized weight vector sums to exactly.
+QUANTIZE_LEVELS = {"NONE": 0, "UNORM8": 255, "UNORM16": 65535}
+# D3D8 fixed-function blending: D3DTS_WORLD..WORLD3.
+MAX_BLEND_MATRICES = 4
+# A weight vector whose sum is off 1 by more than this is "not normalized".
+SUM_TOLERANCE = 1e-6
+# Refitted weights below this are dropped: they are under float32 resolution
+# next to the vertex's largest weight and only cost an influence slot.
+_MIN_REFIT_WEIGHT = 1e-7
+# Ridge toward the DROP_LOWEST weights, relative to the Gram matrix's mean
+# diagonal: invisible in the error, decisive only where poses are degenerate.
+_RIDGE = 1e-8
+# Budget of float64 elements per chunk of vertices in the OPTIMAL fit.
+_CHUNK_ELEMENTS = 1 << 23
+
+
+@dataclass(frozen=True)
+class CappingReport:
+    """What capping did, for the operator's report and the JSON file.
+
+    vertices_over_cap        : vertices with more than K non-zero weights
+    vertices_changed         : vertices whose stored (bone, weight) pairs differ
+                               from the input (normalizing counts as a change)
+    weights_dropped_total    : number of non-zero weights removed, over vertices
+                               with usable weight
+    weights_dropped_max      : largest normalized weight (share of its vertex's
+                               total) that was removed
+    vertices_not_normalized  : vertices with usable weight whose input sum is
+                               off 1 by more than 1e-6
+    vertices_without_weight  : vertices with total <= 1e-4 (Blender leaves them
+                               undeformed; they come out with no influence)
+    error                    : capped against full blend over the pose set,
+                               None without positions and poses
+    quantization_error       : quantized against unquantized capped blend over
+                               the pose set, None without quantization or poses
+    quantization_weight_error_max : largest |quantized - unquantized| weight
+    """
+
+    method: str
+    max_influences: int
+    quantize: str
+    vertex_count: int
+    pose_count: int
+    vertices_over_cap: int
+    vertices_changed: int
+    weights_dropped_total: int
+    weights_dropped_max: float
+    vertices_not_normalized: int
+    vertices_without_weight: int
+    error: ErrorStats | None = None
+    quantization_error: ErrorStats | None = None
+    quantization_weight_error_max: float = 0.0
+
+    def to_dict(self) -> dict:
+        """Plain JSON-ready values (nested error statistics as dicts or None)."""
+        return {
+            "method": self.method,
+            "max_influences": self.max_influences,
+            "quantize": self.quantize,
+            "vertex_count": self.vertex_count,
+            "pose_count": self.pose_count,
+            "vertices_over_cap": self.vertices_over_cap,
+            "vertices_changed": self.vertices_changed,
+            "weights_dropped_total": self.weights_dropped_total,
+            "weights_dropped_max": self.weights_dropped_max,
+            "vertices_not_normalized": self.vertices_not_normalized,
+            "vertices_without_weight": self.vertices_without_weight,
+            "error": None if self.error is None else self.error.to_dict(),
+            "quantization_error": None if self.quantization_error is None else self.quantization_error.to_dict(),
+            "quantization_weight_error_max": self.quantization_weight_error_max,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class CappedInfluences:
+    """At most K influences per vertex, normalized, in the D3D8 blend layout.
+
+    influences : (V, K) bone indices int32 and weights float32; used slots
+                 first, weight descending, ties by bone index; unused slots
+                 are (-1, 0); used weights are > 0 and sum to 1 within 1e-6
+    report     : what capping did
+    """
+
+    influences: Influences
+    max_influences: int
+    report: CappingReport = field(repr=False)
+
+    def __post_init__(self) -> None:
+        if self.influences.slot_count != self.max_influences:
+            raise ValueError(f"expected {self.max_influences} slots, got {self.influences.slot_count}.")
+
+    @property
+    def bone_indices(self) -> np.ndarray:
+        """(V, K) int32, -1 in unused slots."""
+        return self.influences.bone_indices
+
+    @property
+    def weights(self) -> np.ndarray:
+        """(V, K) float32, the full stored weights (0 in unused slots)."""
+        return self.influences.weights
+
+    @property
+    def has_influence(self) -> np.ndarray:
+        """(V,) bool, False for vertices left without influence (total <= 1e-4)."""
+        return self.influences.bone_indices[:, 0] >= 0
+
+    @property
+    def explicit_weights(self) -> np.ndarray:
+        """(V, K - 1) float32, the weights D3D stores; (V, 0) for K = 1."""
+        return np.ascontiguousarray(self.influences.weights[:, : self.max_influences - 1])
+
+    @property
+    def implicit_weight(self) -> np.ndarray:
+        """(V,) float32, D3D's derived last weight ``1 - sum(explicit)``.
+
+        It equals the stored last weight within 1e-6 (float32 rounding), is 1
+        for K = 1, and is 0 for vertices without influence.
+        """
+        last = np.float32(1) - self.explicit_weights.sum(axis=1, dtype=np.float32)
+        return np.where(self.has_influence, last, np.float32(0)).astype(np.float32)
+
+    def blend_indices(self) -> np.ndarray:
+        """(V, K) int32 indices with every slot valid, for a blend stream.
+
+        Unused slots (weight 0) repeat the vertex's first bone, so the
+        hardware reads a real matrix; vertices without influence get bone 0
+        with all-zero weights, which an exporter must handle (for example with
+        an identity palette entry).
+        """
+        idx = self.influences.bone_indices
+        first = np.where(idx[:, :1] >= 0, idx[:, :1], 0)
+        return np.where(idx >= 0, idx, first).astype(np.int32)
+
+
+def _sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sort each row by weight descending, ties by bone index; zero weights last as (-1, 0).
+
+    bone_indices : (V, K) int
+    weights      : (V, K) float (float32 or float64), >= 0
+    returns      : (V, K) int32 and (V, K) weights of the input dtype
+    """
+    used = weights > 0
+    primary = np.where(used, -weights, np.inf)
+    secondary = np.where(used, bone_indices, np.iinfo(np.int64).max)
+    order = np.lexsort((secondary, primary), axis=-1)
+    w = np.take_along_axis(weights, order, axis=1)
+    idx = np.take_along_axis(bone_indices, order, axis=1)
+    used = w > 0
+    idx = np.where(used, idx, UNUSED_SLOT).astype(np.int32)
+    w = np.where(used, w, 0).astype(weights.dtype)
+    return idx, w
+
+
+def _validate_influences(influences: Influences) -> None:
+    require_finite_weights(influences)
+    w, idx = influences.weights, influences.bone_indices
+    if (w < 0).any():
+        first = int(np.flatnonzero((w < 0).any(axis=1))[0])
+        raise InvalidRigError(f"vertex {first} has a negative weight; vertex group weights must be >= 0.")
+    orphan = (w > 0) & (idx < 0)
+    if orphan.any():
+        first = int(np.flatnonzero(orphan.any(axis=1))[0])
+        raise InvalidRigError(f"vertex {first} has a weight in a slot without a bone index.")
+    # Unused slots get distinct negative keys so only real bones can collide.
+    keys = np.where(w > 0, idx, -1 - np.arange(idx.shape[1], dtype=np.int64))
+    keys = np.sort(keys, axis=1)
+    dup = (np.diff(keys, axis=1) == 0).any(axis=1)
+    if dup.any():
+        first = int(np.flatnonzero(dup)[0])
+        raise InvalidRigError(f"vertex {first} lists one bone in two slots ({int(dup.sum())} vertices in all).")
+
+
+def _pad_slots(idx: np.ndarray, w: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pad or trim (V, k) slots to (V, width) with unused (-1, 0) slots."""
+    k = idx.shape[1]
+    if k >= width:
+        return idx[:, :width], w[:, :width]
+    pad = width - k
+    idx = np.concatenate([idx, np.full((idx.shape[0], pad), UNUSED_SLOT, idx.dtype)], axis=1)
+    w = np.concatenate([w, np.zeros((w.shape[0], pad), w.dtype)], axis=1)
+    return idx, w
+
+
+def quantize_weights(weights: np.ndarray, levels: int) -> np.ndarray:
+    """Integer weights that sum exactly to ``levels`` (largest remainder).
+
+    weights : (V, K) float >= 0; rows summing to 0 stay 0
+    levels  : 255 for UNORM8, 65535 for UNORM16
+    returns : (V, K) int64
+
+    Each row is scaled to sum to ``levels`` and floored; the missing units go
+    to the largest remainders (ties to the earlier slot). Already-quantized
+    weights come back unchanged, because their remainders sit next to 0 or 1.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    total = w.sum(axis=1, keepdims=True)
+    scaled = np.divide(w * levels, total, out=np.zeros_like(w), where=total > 0)
+    floor = np.floor(scaled)
+    remainder = np.where(w > 0, scaled - floor, -1.0)
+    used = (w > 0).sum(axis=1)
+    deficit = np.clip(levels - floor.sum(axis=1).astype(np.int64), 0, used)
+    deficit[total[:, 0] <= 0] = 0
+    slot = np.broadcast_to(np.arange(w.shape[1]), w.shape)
+    order = np.lexsort((slot, -remainder), axis=-1)
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, slot, axis=1)
+    return floor.astype(np.int64) + (rank < deficit[:, None])
+
+
+def _refit_chunk(
+    x: np.ndarray,
+    bones: np.ndarray,
+    share: np.ndarray,
+    candidates: int,
+    max_influences: int,
+    subsets: list[np.ndarray],
+    poses: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """OPTIMAL weights for a chunk of vertices with the same candidate count.
+
+    x          : (C, 3) float64 positions
+    bones      : (C, n) int32 sorted bone indices (weight descending)
+    share      : (C, n) float64 normalized weights (0 in unused slots)
+    candidates : m, the leading slots that may be kept
+    subsets    : per support size f = 1..K, (S_f, f) int candidate indices
+    poses      : (P, B, 3, 4) float64
+    returns    : (C, K) int32 bones and (C, K) float64 weights summing to 1
+    """
+    c_count = x.shape[0]
+    pose_count = poses.shape[0]
+    k = max_influences
+    xh = np.concatenate([x, np.ones((c_count, 1))], axis=1)[None, :, :, None]
+    # 1. Each influence's transformed position and the full blend y.
+    blend = np.zeros((pose_count, c_count, 3))
+    moved = np.empty((candidates, pose_count, c_count, 3))
+    for j in range(bones.shape[1]):
+        if j >= candidates and not (share[:, j] > 0).any():
+            break
+        b = np.where(share[:, j] > 0, bones[:, j], 0)
+        t = (poses[:, b] @ xh)[..., 0]
+        blend += share[None, :, j, None] * t
+        if j < candidates:
+            moved[j] = t
+    # 2. Error columns D x - y and their Gram matrix: error^2 = c^T M c.
+    cols = (moved - blend[None]).transpose(2, 0, 1, 3).reshape(c_count, candidates, pose_count * 3)
+    gram = cols @ cols.transpose(0, 2, 1)
+    drop = np.zeros((c_count, candidates))
+    drop[:, :k] = share[:, :k] / share[:, :k].sum(axis=1, keepdims=True)
+    mu = _RIDGE * np.trace(gram, axis1=1, axis2=2) / candidates
+    mu[~(mu > 0)] = 1.0
+    drop_sq = (drop * drop).sum(axis=1)
+    # 3. Every support of size <= K: closed-form KKT solve of
+    #    min c^T M c + mu |c - drop|^2, sum c = 1; keep the best non-negative one.
+    best_obj = np.full(c_count, np.inf)
+    best_c = np.zeros((c_count, k))
+    best_sub = np.zeros((c_count, k), np.int64)
+    rows = np.arange(c_count)
+    for size, subs in enumerate(subsets, start=1):
+        m_f = gram[:, subs[:, :, None], subs[:, None, :]]
+        q = m_f + mu[:, None, None, None] * np.eye(size)
+        d_f = drop[:, subs]
+        # Two one-column solves: LAPACK through numpy is far slower with two columns.
+        z_one = np.linalg.solve(q, np.ones_like(d_f)[..., None])[..., 0]
+        z_drop = np.linalg.solve(q, (mu[:, None, None] * d_f)[..., None])[..., 0]
+        nu = (1.0 - z_drop.sum(axis=-1)) / z_one.sum(axis=-1)
+        c = z_drop + nu[..., None] * z_one
+        feasible = (c >= -1e-12).all(axis=-1)
+        c = np.clip(c, 0.0, None)
+        c /= c.sum(axis=-1, keepdims=True)
+        quad = np.einsum("csi,csij,csj->cs", c, m_f, c)
+        ridge = ((c - d_f) ** 2).sum(axis=-1) + drop_sq[:, None] - (d_f * d_f).sum(axis=-1)
+        obj = np.where(feasible, quad + mu[:, None] * ridge, np.inf)
+        s = np.argmin(obj, axis=1)
+        better = obj[rows, s] < best_obj
+        best_obj = np.where(better, obj[rows, s], best_obj)
+        best_c[better] = np.pad(c[rows, s], ((0, 0), (0, k - size)))[better]
+        best_sub[better] = np.pad(subs[s], ((0, 0), (0, k - size)))[better]
+    fit = np.zeros((c_count, candidates))
+    # Padding entries add weight 0 to slot 0, so a plain scatter-add is exact.
+    np.add.at(fit, (np.repeat(rows, k), best_sub.ravel()), best_c.ravel())
+    # 4. Never worse than DROP_LOWEST in max error over the pose set.
+    err_fit = np.linalg.norm((cols.transpose(0, 2, 1) @ fit[:, :, None]).reshape(c_count, pose_count, 3), axis=2)
+    err_drop = np.linalg.norm((cols.transpose(0, 2, 1) @ drop[:, :, None]).reshape(c_count, pose_count, 3), axis=2)
+    keep_drop = err_drop.max(axis=1) <= err_fit.max(axis=1)
+    fit[keep_drop] = drop[keep_drop]
+    # 5. The K largest refitted weights (support size is at most K).
+    order = np.argsort(-fit, axis=1, kind="stable")[:, :k]
+    out_w = np.take_along_axis(fit, order, axis=1)
+    out_idx = np.take_along_axis(bones[:, :candidates], order, axis=1)
+    return np.where(out_w > 0, out_idx, UNUSED_SLOT).astype(np.int32), out_w
+
+
+def _refit_optimal(
+    positions: np.ndarray,
+    bones: np.ndarray,
+    share: np.ndarray,
+    counts: np.ndarray,
+    max_influences: int,
+    candidate_count: int,
+    poses: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """OPTIMAL weights for vertices with more than K influences.
+
+    positions : (R, 3) float64
+    bones     : (R, n) int32 sorted bone indices
+    share     : (R, n) float64 normalized weights
+    counts    : (R,) int, non-zero weights per vertex (all > K)
+    poses     : (P, B, 3, 4) float64
+    returns   : (R, K) int32 bones and (R, K) float64 weights
+    """
+    k = max_influences
+    out_idx = np.full((positions.shape[0], k), UNUSED_SLOT, np.int32)
+    out_w = np.zeros((positions.shape[0], k))
+    cand = np.minimum(counts, max(candidate_count, k))
+    for m in np.unique(cand):
+        m = int(m)
+        subsets = [np.array(list(combinations(range(m), f)), np.int64) for f in range(1, k + 1)]
+        per_vertex = max(
+            max(len(s) * (f + 1) * (f + 2) for f, s in enumerate(subsets, start=1)), 3 * m * poses.shape[0]
+        )
+        chunk = int(np.clip(_CHUNK_ELEMENTS // per_vertex, 64, 16384))
+        rows = np.flatnonzero(cand == m)
+        for start in range(0, rows.size, chunk):
+            r = rows[start : start + chunk]
+            n_used = int(counts[r].max())
+            out_idx[r], out_w[r] = _refit_chunk(
+                positions[r], bones[r, :n_used], share[r, :n_used], m, k, subsets, poses
+            )
+    return out_idx, out_w
+
+
+def _pose_stack(pose_matrices: np.ndarray, bone_count_needed: int) -> np.ndarray:
+    poses = affine_rows(pose_matrices)
+    if poses.ndim != 4:
+        raise ValueError(f"pose_matrices must be (P, B, 3, 4) or (P, B, 4, 4), got shape {poses.shape}.")
+    if poses.shape[1] < bone_count_needed:
+        raise InvalidRigError(
+            f"weights use bone {bone_count_needed - 1} but the pose set has only {poses.shape[1]} bones."
+        )
+    if not np.isfinite(poses).all():
+        raise InvalidRigError("the pose set has non-finite matrix entries.")
+    return poses
+
+
+def capping_error(
+    positions: np.ndarray,
+    full_influences: Influences,
+    capped_influences: Influences | CappedInfluences,
+    pose_matrices: np.ndarray,
+    diagonal: float,
+) -> ErrorStats:
+    """Displacement of the capped blend against the full blend over a pose set.
+
+    positions         : (V, 3) float32, the modifier's input coordinates
+    full_influences   : (V, K_in) the original weights (Blender divides by the total)
+    capped_influences : (V, K) the capped weights
+    pose_matrices     : (P, B, 3, 4) or (P, B, 4, 4) float, deform matrices in
+                        the space of ``positions``
+    diagonal          : float, what relative errors divide by
+    """
+    if isinstance(capped_influences, CappedInfluences):
+        capped_influences = capped_influences.influences
+    poses = affine_rows(pose_matrices)
+    bone_count = poses.shape[1]
+    full_plan = LinearBlendPlan(full_influences, bone_count)
+    capped_plan = LinearBlendPlan(capped_influences, bone_count)
+    acc = ErrorAccumulator(full_influences.vertex_count)
+    for pose in poses:
+        acc.add(full_plan.deform(positions, pose), capped_plan.deform(positions, pose))
+    return acc.stats(diagonal)
+
+
+def cap_influences(
+    influences: Influences,
+    max_influences: int,
+    method: str,
+    positions: np.ndarray | None = None,
+    pose_matrices: np.ndarray | None = None,
+    quantize: str = "NONE",
+    candidate_count: int = 8,
+) -> CappedInfluences:
+    """Cap every vertex at ``max_influences`` bones.
+
+    influences      : (V, K_in) bone indices int32 and weights float32 as Blender
+                      stores them (not necessarily normalized)
+    max_influences  : K in 1..4
+    method          : 'DROP_LOWEST' or 'OPTIMAL'
+    positions       : (V, 3) float32 or None, the modifier's input coordinates;
+                      required for OPTIMAL, and with pose_matrices for the
+                      report's error statistics
+    pose_matrices   : (P, B, 3, 4) or (P, B, 4, 4) float or None, deform matrices
+                      per pose per bone in the space of ``positions``
+    quantize        : 'NONE', 'UNORM8' or 'UNORM16'; quantized weights are
+                      stored exactly (integers / 255 or / 65535 in float32)
+    candidate_count : OPTIMAL considers each vertex's this many largest weights
+    """
+    k = int(max_influences)
+    if not 1 <= k <= MAX_BLEND_MATRICES:
+        raise ValueError(f"max_influences must be 1..{MAX_BLEND_MATRICES}, got {max_influences}.")
+    if method not in CAPPING_METHODS:
+        raise ValueError(f"method must be one of {CAPPING_METHODS}, got {method!r}.")
+    if quantize not in QUANTIZE_LEVELS:
+        raise ValueError(f"quantize must be one of {tuple(QUANTIZE_LEVELS)}, got {quantize!r}.")
+    _validate_influences(influences)
+    vertex_count = influences.vertex_count
+    pos = None
+    if positions is not None:
+        pos = np.asarray(positions)
+        if pos.shape != (vertex_count, 3):
+            raise ValueError(f"positions must be ({vertex_count}, 3), got {pos.shape}.")
+    poses = None
+    if pose_matrices is not None:
+        poses = _pose_stack(pose_matrices, int(influences.bone_indices.max(initial=-1)) + 1)
+    if method == "OPTIMAL" and (pos is None or poses is None):
+        raise ValueError("OPTIMAL needs positions and pose_matrices (use sample_bone_rotations without animation).")
+
+    # 1. Canonical input: sorted slots and Blender's normalized shares.
+    idx_in, w_in = _sort_slots(influences.bone_indices, influences.weights)
+    counts = (w_in > 0).sum(axis=1)
+    totals = influences.totals()  # float32, as Blender and skin_linear sum
+    usable = totals > BLENDER_MIN_CONTRIB
+    share = np.zeros(w_in.shape)
+    share[usable] = w_in[usable] / totals[usable, None].astype(np.float64)
+
+    # 2. Target weights in float64: DROP_LOWEST for everyone, then the refit.
+    idx_k, share_k = _pad_slots(idx_in, share, k)
+    kept_total = share_k.sum(axis=1, keepdims=True)
+    target = np.divide(share_k, kept_total, out=np.zeros_like(share_k), where=kept_total > 0)
+    target_idx = idx_k.copy()
+    over = usable & (counts > k)
+    if method == "OPTIMAL" and over.any():
+        rows = np.flatnonzero(over)
+        target_idx[rows], target[rows] = _refit_optimal(
+            pos[rows].astype(np.float64), idx_in[rows], share[rows], counts[rows], k, int(candidate_count), poses
+        )
+        # Refitted dust costs a slot and is below float32 resolution.
+        dust = target[rows] < _MIN_REFIT_WEIGHT
+        target[rows] = np.where(dust, 0.0, target[rows])
+        target[rows] /= target[rows].sum(axis=1, keepdims=True)
+
+    # 3. float32 weights; already-valid vertices are kept bit for bit.
+    w_out = target.astype(np.float32)
+    _, w_in_k = _pad_slots(idx_in, w_in, k)
+    exact = usable & (counts <= k) & (np.abs(totals - np.float32(1)) <= SUM_TOLERANCE)
+    w_out[exact] = w_in_k[exact]
+    w_out[~usable] = 0
+    target_idx[~usable] = UNUSED_SLOT
+    idx_out, w_out = _sort_slots(target_idx, w_out)
+
+    # 4. Quantization: integers summing exactly to the level, stored exactly.
+    levels = QUANTIZE_LEVELS[quantize]
+    unquantized = Influences(idx_out, w_out)
+    quantization_weight_error = 0.0
+    if levels:
+        q = quantize_weights(w_out, levels)
+        w_q = (q / levels).astype(np.float32)
+        quantization_weight_error = float(np.abs(w_q - w_out).max(initial=0.0))
+        idx_out, w_out = _sort_slots(idx_out, w_q)
+    capped = Influences(np.ascontiguousarray(idx_out), np.ascontiguousarray(w_out))
+
+    # 5. Report.
+    width = max(k, idx_in.shape[1])
+    a_idx, a_w = _pad_slots(idx_in, w_in, width)
+    b_idx, b_w = _pad_slots(idx_out, w_out, width)
+    changed = ((a_idx != b_idx) | (a_w != b_w)).any(axis=1)
+    present = (idx_in[:, :, None] == idx_out[:, None, :]).any(axis=2)
+    dropped = (w_in > 0) & ~present & usable[:, None]
+    error = quantization_error = None
+    if pos is not None and poses is not None:
+        diagonal = bounding_diagonal(pos)
+        error = capping_error(pos, influences, capped, poses, diagonal)
+        if levels:
+            quantization_error = capping_error(pos, unquantized, capped, poses, diagonal)
+    report = CappingReport(
+        method=method,
+        max_influences=k,
+        quantize=quantize,
+        vertex_count=vertex_count,
+        pose_count=0 if poses is None else poses.shape[0],
+        vertices_over_cap=int((counts > k).sum()),
+        vertices_changed=int(changed.sum()),
+        weights_dropped_total=int(dropped.sum()),
+        weights_dropped_max=float(share[dropped].max(initial=0.0)),
+        vertices_not_normalized=int((usable & (np.abs(totals - np.float32(1)) > SUM_TOLERANCE)).sum()),
+        vertices_without_weight=int((~usable).sum()),
+        error=error,
+        quantization_error=quantization_error,
+        quantization_weight_error_max=quantization_weight_error,
+    )
+    return CappedInfluences(capped, k, report)
+
+
+def sample_bone_rotations(bone_heads: np.ndarray, count: int, max_angle_radians: float, seed: int) -> np.ndarray:
+    """Random poses for rigs without animation: each bone rotates about its head.
+
+    bone_heads        : (B, 3) float, heads in the space of the mesh positions
+    count             : P, the number of poses
+    max_angle_radians : angles are uniform in [-max, max] about uniform axes
+    seed              : numpy Generator seed; the same seed gives the same poses
+    returns           : (P, B, 3, 4) float64 deform matrices ``[R | h - R h]``
+
+    Bones rotate independently, not down a hierarchy, so this only
+    approximates the space of real poses: it exercises every pair of bones
+    a vertex blends, not the motions an animator would choose.
+    """
+    heads = np.asarray(bone_heads, dtype=np.float64)
+    if heads.ndim != 2 or heads.shape[1] != 3:
+        raise ValueError(f"bone_heads must be (B, 3), got shape {heads.shape}.")
+    if count < 1:
+        raise ValueError(f"count must be at least 1, got {count}.")
+    rng = np.random.default_rng(seed)
+    bone_count = heads.shape[0]
+    axis = rng.normal(size=(count, bone_count, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    angle = rng.uniform(-max_angle_radians, max_angle_radians, size=(count, bone_count))
+    # Rodrigues: R = I + sin(a) K + (1 - cos(a)) K^2, K the axis' cross matrix.
+    cross = np.zeros((count, bone_count, 3, 3))
+    cross[..., 0, 1], cross[..., 0, 2] = -axis[..., 2], axis[..., 1]
+    cross[..., 1, 0], cross[..., 1, 2] = axis[..., 2], -axis[..., 0]
+    cross[..., 2, 0], cross[..., 2, 1] = -axis[..., 1], axis[..., 0]
+    sin, cos = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+    rot = np.eye(3) + sin * cross + (1 - cos) * (cross @ cross)
+    out = np.empty((count, bone_count, 3, 4))
+    out[..., :3] = rot
+    out[..., 3] = heads - (rot @ heads[..., None])[..., 0]
+    return out
+
+
+def pack_d3dcolor_indices(bone_indices: np.ndarray) -> np.ndarray:
+    """Pack up to 4 bone indices per vertex into one 32-bit D3DCOLOR value.
+
+    bone_indices : (V, 4) int in 0..255 (fewer columns are padded with 0);
+                   replace unused slots first, e.g. with
+                   `CappedInfluences.blend_indices`
+    returns      : (V,) uint32, B = index0 (bits 0-7), G = index1 (8-15),
+                   R = index2 (16-23), A = index3 (24-31)
+    """
+    idx = np.asarray(bone_indices)
+    if idx.ndim != 2 or not 1 <= idx.shape[1] <= 4 or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"bone_indices must be (V, 1..4) integers, got shape {idx.shape} and {idx.dtype}.")
+    bad = (idx < 0) | (idx > 255)
+    if bad.any():
+        v = int(np.flatnonzero(bad.any(axis=1))[0])
+        raise InvalidRigError(
+            f"vertex {v} uses bone index {int(idx[v][bad[v]][0])}; a D3DCOLOR packs indices 0..255 only "
+            "(split the mesh into palettes, and fill unused slots with a valid index)."
+        )
+    idx = idx.astype(np.uint32)
+    packed = np.zeros(idx.shape[0], np.uint32)
+    for slot in range(idx.shape[1]):
+        packed |= idx[:, slot] << np.uint32(8 * slot)
+    return packed
+
+
+def unpack_d3dcolor_indices(packed: np.ndarray) -> np.ndarray:
+    """Inverse of `pack_d3dcolor_indices`.
+
+    packed  : (V,) uint32
+    returns : (V, 4) int32, index0..index3 from bytes B, G, R, A
+    """
+    p = np.asarray(packed)
+    if p.ndim != 1 or not np.issubdtype(p.dtype, np.integer):
+        raise ValueError(f"packed must be (V,) integers, got shape {p.shape} and {p.dtype}.")
+    p = p.astype(np.uint32)
+    shifts = np.arange(4, dtype=np.uint32) * np.uint32(8)
+    return ((p[:, None] >> shifts) & np.uint32(0xFF)).astype(np.int32)

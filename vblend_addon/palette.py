@@ -1,0 +1,542 @@
+"""Matrix palettes: split a mesh into subsets (draw calls) whose bones fit the hardware.
+
+A face's bones are the union of the bones with a non-zero weight on its
+vertices. Indexed blending and shader skinning load a palette of at most
+``palette_size`` bone matrices per draw call, so the faces are partitioned
+into subsets, each with its own palette, and the vertices of each subset are
+re-indexed into that palette (D3DX's bone combination table; Assimp's
+SplitByBoneCount). A vertex used by faces of several subsets is exported once
+per subset: those extra copies are what the partition tries to keep few.
+
+Algorithm
+---------
+1. Face bone sets. Gather the bones of each face's corners (one padded row per
+   face, one numpy pass per distinct corner count), sort each row and blank
+   out repeats: each face becomes a sorted row of distinct bone ids.
+2. Unique sets. Faces with the same bone set always travel together, so the
+   packing works on unique rows (found by hashing the rows, verified exactly),
+   not on faces. A real rig has a few hundred to a few thousand unique sets
+   even at millions of faces.
+3. Greedy packing, a Python loop over unique sets and bones, never faces:
+   * a subset is seeded with the unplaced set of most bones (hardest to place
+     later; on a rig such sets sit at joints), ties to the lowest bone ids;
+   * it then grows by the set that adds the fewest new bones, ties to the one
+     sharing the most bones with the palette. Sets share bones when their
+     faces share vertices or lie near the same bones, so the subset grows as
+     one connected region of the skeleton and few vertices sit on its border;
+   * every set whose bones are all in the palette joins for free;
+   * when no set touching the palette fits the remaining room, the largest
+     unplaced set that fits is taken (fewer draw calls before fewer copies);
+   * the subset closes when the palette is full or nothing fits.
+   Each step only revisits the sets that contain a newly added bone.
+4. Export layout. Corners are keyed by (subset, vertex, weight variant); the
+   unique keys are the exported vertices, in subset order, and the key of
+   each corner is its index into them (the index buffer).
+
+Faces that need more bones than the palette raise `PaletteFitError`, unless
+``fit_faces`` is set: such a face then keeps a bone set of exactly
+``palette_size`` bones (first the strongest bone of each of its vertices,
+then the bones of largest summed normalized weight over its vertices), and
+inside that face its vertices' influences are restricted to that set and
+rescaled to their original total (so Blender's "total <= 1e-4 stays put" rule
+is unchanged). Where a vertex's weights then differ between its faces, it is
+exported once per distinct weight set.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InvalidRigError, PaletteFitError
+from .influences import UNUSED_SLOT, Influences
+from .skinning import normalized_blend_weights, skin_linear
+
+__all__ = ["PalettePartition", "partition_palette", "skin_by_subset"]
+
+# Fixed odd multipliers for the row hash; fixed so the output is deterministic.
+_HASH_SEED = 0x5EED_0B0E
+
+
+@dataclass(frozen=True, eq=False)
+class PalettePartition:
+    """Faces split into subsets whose bones fit one palette each.
+
+    palette_size          : the limit the partition was built for
+    face_subset           : (F,) int32, subset of each face
+    palettes              : S arrays (n_s,) int32, global bone id of each palette
+                            slot, ascending
+    remap                 : (S, B) int32, palette slot of global bone b in subset s,
+                            -1 where the bone is not in the palette
+    subset_vertex_starts  : (S + 1,) int64, subset s exports vertices
+                            ``subset_vertex_starts[s]:subset_vertex_starts[s+1]``
+    subset_vertices       : (N,) int32, mesh vertex of each exported vertex
+    corner_subset_vertex  : (C,) int32, exported vertex of each face corner
+                            (the index buffer, in global exported numbering)
+    vertex_influences     : (N, K) global bone ids int32 and weights float32 of
+                            each exported vertex (restricted where faces were fitted)
+    fitted_faces          : (Ff,) int32, faces whose bones were reduced to the palette
+    used_vertex_count     : distinct mesh vertices referenced by any face
+    """
+
+    palette_size: int
+    face_subset: np.ndarray
+    palettes: tuple[np.ndarray, ...]
+    remap: np.ndarray
+    subset_vertex_starts: np.ndarray
+    subset_vertices: np.ndarray
+    corner_subset_vertex: np.ndarray
+    vertex_influences: Influences
+    fitted_faces: np.ndarray
+    used_vertex_count: int
+    _fills: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        s = len(self.palettes)
+        if self.remap.ndim != 2 or self.remap.shape[0] != s or self.remap.dtype != np.int32:
+            raise ValueError(f"remap must be ({s}, B) int32, got {self.remap.shape} {self.remap.dtype}.")
+        if self.face_subset.dtype != np.int32 or self.face_subset.ndim != 1:
+            raise ValueError(f"face_subset must be (F,) int32, got {self.face_subset.shape} {self.face_subset.dtype}.")
+        if self.face_subset.size and not (0 <= self.face_subset.min() and self.face_subset.max() < s):
+            raise ValueError(f"face_subset holds subsets outside 0..{s - 1}.")
+        fills = np.array([p.size for p in self.palettes], np.int64)
+        if fills.size and fills.max() > self.palette_size:
+            raise ValueError(f"a palette holds {int(fills.max())} bones, more than {self.palette_size}.")
+        starts = self.subset_vertex_starts
+        n = self.subset_vertices.shape[0]
+        if starts.shape != (s + 1,) or starts[0] != 0 or starts[-1] != n or np.any(np.diff(starts) < 0):
+            raise ValueError(f"subset_vertex_starts must be ({s + 1},) rising from 0 to {n}.")
+        if self.vertex_influences.vertex_count != n:
+            raise ValueError(f"vertex_influences has {self.vertex_influences.vertex_count} rows for {n} exported vertices.")
+        object.__setattr__(self, "_fills", fills)
+
+    @property
+    def subset_count(self) -> int:
+        """S, the number of draw calls."""
+        return len(self.palettes)
+
+    @property
+    def exported_vertex_count(self) -> int:
+        """N, vertices over all subsets' vertex buffers."""
+        return int(self.subset_vertices.shape[0])
+
+    @property
+    def duplicated_vertices(self) -> int:
+        """Extra vertex copies: exported vertices minus the distinct mesh vertices used."""
+        return self.exported_vertex_count - self.used_vertex_count
+
+    @property
+    def max_fill(self) -> int:
+        """Bones in the fullest palette."""
+        return int(self._fills.max(initial=0))
+
+    @property
+    def mean_fill(self) -> float:
+        """Mean bones per palette."""
+        return float(self._fills.mean()) if self._fills.size else 0.0
+
+    def subset_faces(self, subset: int) -> np.ndarray:
+        """(n,) int64, the faces of one subset, ascending."""
+        return np.flatnonzero(self.face_subset == subset)
+
+    def local_influences(self, subset: int) -> Influences:
+        """Palette-local influences of one subset's exported vertices.
+
+        returns : (n_s, K) int32 indices into ``palettes[subset]`` (-1 unused),
+                  float32 weights; what the vertex buffer of that draw call holds
+        """
+        lo, hi = int(self.subset_vertex_starts[subset]), int(self.subset_vertex_starts[subset + 1])
+        glob = self.vertex_influences.bone_indices[lo:hi]
+        local = np.where(glob >= 0, self.remap[subset][np.maximum(glob, 0)], UNUSED_SLOT).astype(np.int32)
+        return Influences(local, self.vertex_influences.weights[lo:hi])
+
+
+def _validate_faces(face_starts: np.ndarray, corner_verts: np.ndarray, vertex_count: int) -> None:
+    if face_starts.ndim != 1 or face_starts.size == 0:
+        raise InvalidRigError(f"face_starts must be (F + 1,), got shape {face_starts.shape}.")
+    if face_starts[0] != 0 or face_starts[-1] != corner_verts.size:
+        raise InvalidRigError(
+            f"face_starts must run from 0 to the corner count {corner_verts.size}, "
+            f"got {int(face_starts[0])}..{int(face_starts[-1])}."
+        )
+    sizes = np.diff(face_starts)
+    if sizes.size and sizes.min() < 1:
+        raise InvalidRigError(f"face {int(np.argmin(sizes))} has no corners.")
+    if corner_verts.ndim != 1:
+        raise InvalidRigError(f"corner_verts must be (C,), got shape {corner_verts.shape}.")
+    if corner_verts.size and (corner_verts.min() < 0 or corner_verts.max() >= vertex_count):
+        bad = int(np.flatnonzero((corner_verts < 0) | (corner_verts >= vertex_count))[0])
+        raise InvalidRigError(f"corner {bad} names vertex {int(corner_verts[bad])}, outside 0..{vertex_count - 1}.")
+
+
+def _face_bone_rows(
+    face_starts: np.ndarray, corner_verts: np.ndarray, vertex_bones: np.ndarray, sentinel: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each face's distinct bones, sorted, padded with ``sentinel``.
+
+    vertex_bones : (V, K) int32, bone of each slot, ``sentinel`` where the weight is 0
+    returns      : rows (F, M) int32 and counts (F,) int64
+    """
+    face_count = face_starts.size - 1
+    sizes = np.diff(face_starts)
+    k = vertex_bones.shape[1]
+    groups = []
+    width = 1
+    # One vectorized pass per distinct corner count (triangles, quads, ...).
+    for n in np.unique(sizes):
+        faces = np.flatnonzero(sizes == n)
+        corners = face_starts[faces][:, None] + np.arange(n)
+        rows = vertex_bones[corner_verts[corners.ravel()]].reshape(faces.size, int(n) * k)
+        rows.sort(axis=1)
+        rows[:, 1:][rows[:, 1:] == rows[:, :-1]] = sentinel
+        rows.sort(axis=1)
+        width = max(width, int((rows != sentinel).sum(axis=1).max(initial=0)))
+        groups.append((faces, rows))
+    out = np.full((face_count, width), sentinel, np.int32)
+    for faces, rows in groups:
+        w = min(width, rows.shape[1])
+        out[faces, :w] = rows[:, :w]
+    return out, (out != sentinel).sum(axis=1)
+
+
+def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unique rows in lexicographic order and each row's index into them.
+
+    rows    : (F, M) int32
+    returns : unique (U, M) int32, inverse (F,) int64
+    """
+    if rows.shape[0] == 0:
+        return rows[:0], np.zeros(0, np.int64)
+    # A random linear hash finds the groups in one 1-D sort; the exact
+    # comparison below guards against the (unlikely) collision.
+    mult = np.random.default_rng(_HASH_SEED).integers(1, 2**63, rows.shape[1], dtype=np.uint64) | np.uint64(1)
+    with np.errstate(over="ignore"):
+        h = (rows.astype(np.uint64) * mult).sum(axis=1, dtype=np.uint64)
+    _, first, inverse = np.unique(h, return_index=True, return_inverse=True)
+    if not np.array_equal(rows[first][inverse], rows):
+        _, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    unique = rows[first]
+    # Lexicographic order of the sets, so the seed tie-break is by bone ids.
+    order = np.lexsort(unique.T[::-1])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return unique[order], rank[inverse.ravel()]
+
+
+def _pack_sets(set_rows: np.ndarray, set_sizes: np.ndarray, sentinel: int, palette_size: int) -> tuple[np.ndarray, list]:
+    """Greedy packing of unique bone sets into palettes (module docstring, step 3).
+
+    set_rows  : (U, M) int32 sorted bone ids, ``sentinel`` padded
+    set_sizes : (U,) int64, bones in each set, all <= palette_size
+    returns   : subset of each set (U,) int32, and the palettes' bone lists
+    """
+    u = set_rows.shape[0]
+    assigned = np.full(u, -1, np.int32)
+    palettes: list[np.ndarray] = []
+    if u == 0:
+        return assigned, palettes
+    # bone -> sets containing it, as CSR.
+    set_ids, cols = np.nonzero(set_rows != sentinel)
+    bones = set_rows[set_ids, cols]
+    order = np.argsort(bones, kind="stable")
+    sets_by_bone = set_ids[order]
+    bone_starts = np.searchsorted(bones[order], np.arange(sentinel + 1))
+    missing = set_sizes.astype(np.int64).copy()
+    touched = np.zeros(u, bool)
+    # Seeds and fallbacks: by size descending, then lexicographic (index) order.
+    by_size = [np.flatnonzero(set_sizes == n) for n in range(palette_size + 1)]
+    cursor = [0] * (palette_size + 1)
+
+    def largest_unplaced(room: int) -> int:
+        for n in range(room, 0, -1):
+            bucket, c = by_size[n], cursor[n]
+            while c < bucket.size and assigned[bucket[c]] >= 0:
+                c += 1
+            cursor[n] = c
+            if c < bucket.size:
+                return int(bucket[c])
+        return -1
+
+    # Bone-less faces fit anywhere: they join the first subset.
+    empty = set_sizes == 0
+    while True:
+        chosen = largest_unplaced(palette_size)
+        if chosen < 0:
+            break
+        subset = len(palettes)
+        in_palette = np.zeros(sentinel + 1, bool)
+        fill = 0
+        pool = np.zeros(0, np.int64)
+        seen: list[np.ndarray] = []
+        while chosen >= 0:
+            row = set_rows[chosen]
+            new = row[(row != sentinel) & ~in_palette[row]]
+            in_palette[new] = True
+            fill += new.size
+            for b in new:
+                sets_b = sets_by_bone[bone_starts[b] : bone_starts[b + 1]]
+                missing[sets_b] -= 1
+                fresh = sets_b[~touched[sets_b]]
+                touched[fresh] = True
+                seen.append(fresh)
+                pool = np.concatenate((pool, fresh))
+            pool = pool[assigned[pool] < 0]
+            free = missing[pool] == 0
+            assigned[pool[free]] = subset
+            pool = pool[~free]
+            room = palette_size - fill
+            chosen = -1
+            if room == 0:
+                break
+            fits = pool[missing[pool] <= room]
+            if fits.size:
+                # Fewest new bones first, then most bones shared with the palette.
+                score = missing[fits] * (palette_size + 1) - (set_sizes[fits] - missing[fits])
+                chosen = int(fits[np.argmin(score)])
+            else:
+                chosen = largest_unplaced(room)
+        if subset == 0:
+            assigned[empty] = 0
+        palettes.append(np.flatnonzero(in_palette[:sentinel]).astype(np.int32))
+        # Undo this subset's bookkeeping for the sets still unplaced.
+        if seen:
+            done = np.concatenate(seen)
+            missing[done] = set_sizes[done]
+            touched[done] = False
+    if not palettes:
+        # Only bone-less faces: one draw call with an empty palette.
+        assigned[:] = 0
+        palettes.append(np.zeros(0, np.int32))
+    return assigned, palettes
+
+
+def _fit_rows(
+    fit: np.ndarray,
+    face_starts: np.ndarray,
+    corner_verts: np.ndarray,
+    influences: Influences,
+    shares: np.ndarray,
+    sentinel: int,
+    palette_size: int,
+) -> np.ndarray:
+    """Bone sets of exactly ``palette_size`` bones for the faces in ``fit``.
+
+    fit     : (Ff,) int64 face ids
+    shares  : (V, K) float64, normalized blend weight of each slot
+    returns : (Ff, palette_size) int32 sorted bone ids
+    """
+    sizes = np.diff(face_starts)[fit]
+    corner = np.repeat(face_starts[fit], sizes) + (np.arange(sizes.sum()) - np.repeat(np.cumsum(sizes) - sizes, sizes))
+    local_face = np.repeat(np.arange(fit.size), sizes)
+    verts = corner_verts[corner]
+    k = influences.slot_count
+    bone = influences.bone_indices[verts].ravel().astype(np.int64)
+    weight = influences.weights[verts].ravel()
+    share = shares[verts].ravel()
+    entry_face = np.repeat(local_face, k)
+    # Slot 0 holds each vertex's strongest bone (influences are sorted).
+    top = np.tile(np.arange(k) == 0, verts.size)
+    used = (bone >= 0) & (weight != 0)
+    entry_face, bone, share, top = entry_face[used], bone[used], share[used], top[used]
+    key = entry_face * (sentinel + 1) + bone
+    pair, inverse = np.unique(key, return_inverse=True)
+    total = np.bincount(inverse, weights=share, minlength=pair.size)
+    priority = np.bincount(inverse, weights=top, minlength=pair.size) > 0
+    pair_face, pair_bone = pair // (sentinel + 1), pair % (sentinel + 1)
+    forced = np.bincount(pair_face, weights=priority, minlength=fit.size)
+    if forced.max(initial=0) > palette_size:
+        f = int(np.flatnonzero(forced > palette_size)[0])
+        tops = pair_bone[(pair_face == f) & priority]
+        raise PaletteFitError(
+            f"face {int(fit[f])}: its vertices' strongest bones {tuple(int(b) for b in tops)} alone exceed "
+            f"the palette of {palette_size}; triangulate the mesh or use a larger palette."
+        )
+    rank_order = np.lexsort((pair_bone, -total, ~priority, pair_face))
+    face_of = pair_face[rank_order]
+    first = np.searchsorted(face_of, np.arange(fit.size))
+    rank = np.arange(rank_order.size) - first[face_of]
+    keep = rank_order[rank < palette_size]
+    rows = pair_bone[keep].reshape(fit.size, palette_size)
+    return np.sort(rows, axis=1).astype(np.int32)
+
+
+def _restrict_corners(
+    fit: np.ndarray,
+    fit_rows: np.ndarray,
+    face_starts: np.ndarray,
+    corner_verts: np.ndarray,
+    influences: Influences,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Corner influences of fitted faces restricted to their face's bone set.
+
+    returns : corners (n,) int64, bone indices (n, K) int32, weights (n, K) float32,
+              kept-slot bit mask (n,) int64 (0 where nothing was dropped)
+    """
+    sizes = np.diff(face_starts)[fit]
+    corners = np.repeat(face_starts[fit], sizes) + (np.arange(sizes.sum()) - np.repeat(np.cumsum(sizes) - sizes, sizes))
+    rows = np.repeat(fit_rows, sizes, axis=0)
+    verts = corner_verts[corners]
+    idx = influences.bone_indices[verts]
+    w = influences.weights[verts]
+    present = (idx >= 0) & (w != 0)
+    keep = present & (idx[:, :, None] == rows[:, None, :]).any(axis=2)
+    kept_w = np.where(keep, w, np.float32(0))
+    # Rescale to the original total, so Blender's division gives the renormalized blend.
+    total = w.sum(axis=1, dtype=np.float32)
+    kept_total = kept_w.sum(axis=1, dtype=np.float32)
+    scale = np.divide(total, kept_total, out=np.ones_like(total), where=kept_total != 0)
+    kept_w = (kept_w * scale[:, None]).astype(np.float32)
+    order = np.argsort(~keep, axis=1, kind="stable")
+    new_idx = np.where(np.take_along_axis(keep, order, axis=1), np.take_along_axis(idx, order, axis=1), UNUSED_SLOT)
+    new_w = np.take_along_axis(kept_w, order, axis=1)
+    changed = (keep != present).any(axis=1)
+    bits = (keep.astype(np.int64) << np.arange(idx.shape[1], dtype=np.int64)).sum(axis=1)
+    mask = np.where(changed, bits, 0)
+    return corners, new_idx.astype(np.int32), new_w.astype(np.float32), mask
+
+
+def partition_palette(
+    face_starts: np.ndarray,
+    corner_verts: np.ndarray,
+    influences: Influences,
+    palette_size: int,
+    *,
+    bone_count: int | None = None,
+    fit_faces: bool = False,
+    bone_names: Sequence[str] | None = None,
+) -> PalettePartition:
+    """Split the faces into subsets whose bones fit a palette of ``palette_size``.
+
+    face_starts  : (F + 1,) int64, face f's corners are ``face_starts[f]:face_starts[f+1]``
+    corner_verts : (C,) int32, vertex of each face corner
+    influences   : (V, K) bone indices int32 and weights float32; a weight of
+                   exactly 0 does not count as an influence
+    palette_size : bone matrices per draw call (see profiles.effective_palette_size)
+    bone_count   : B, width of ``remap``; defaults to the largest bone index + 1
+    fit_faces    : reduce faces needing more bones than the palette (module
+                   docstring) instead of raising `PaletteFitError`
+    bone_names   : (B,) names used in error messages, else bone indices
+    returns      : `PalettePartition`
+    """
+    face_starts = np.asarray(face_starts, np.int64)
+    corner_verts = np.asarray(corner_verts, np.int32)
+    palette_size = int(palette_size)
+    if palette_size < 1:
+        raise InvalidRigError(f"palette size must be at least 1, got {palette_size}.")
+    _validate_faces(face_starts, corner_verts, influences.vertex_count)
+    idx, w = influences.bone_indices, influences.weights
+    largest = int(idx.max(initial=-1))
+    bones = largest + 1 if bone_count is None else int(bone_count)
+    if largest >= bones:
+        raise InvalidRigError(f"bone index {largest} is out of range for {bones} bones.")
+    if idx.size and idx.min() < UNUSED_SLOT:
+        raise InvalidRigError(f"bone index {int(idx.min())} is negative (only {UNUSED_SLOT} marks an unused slot).")
+    sentinel = bones
+    face_count = face_starts.size - 1
+
+    # 1. Face bone sets.
+    vertex_bones = np.where((idx >= 0) & (w != 0), idx, sentinel).astype(np.int32)
+    rows, counts = _face_bone_rows(face_starts, corner_verts, vertex_bones, sentinel)
+    over = np.flatnonzero(counts > palette_size)
+    fit = np.zeros(0, np.int64)
+    if over.size:
+        if not fit_faces:
+            f = int(over[0])
+            names = [str(b) if bone_names is None else bone_names[b] for b in rows[f, : counts[f]]]
+            raise PaletteFitError(
+                f"face {f} needs {int(counts[f])} bones ({', '.join(names)}) but the palette holds {palette_size}; "
+                f"{over.size} faces exceed it. Enable face fitting or use a larger palette."
+            )
+        fit = over
+        shares = normalized_blend_weights(influences)
+        fitted = _fit_rows(fit, face_starts, corner_verts, influences, shares, sentinel, palette_size)
+        # Every other face has at most palette_size bones: the rows narrow to it.
+        rows = np.ascontiguousarray(rows[:, :palette_size])
+        rows[fit] = fitted
+
+    # 2. Unique sets; 3. packing.
+    set_rows, face_set = _unique_rows(rows)
+    set_sizes = (set_rows != sentinel).sum(axis=1)
+    set_subset, palette_list = _pack_sets(set_rows, set_sizes, sentinel, palette_size)
+    face_subset = set_subset[face_set].astype(np.int32) if face_count else np.zeros(0, np.int32)
+    if face_count == 0:
+        palette_list = []
+    subset_count = len(palette_list)
+    remap = np.full((subset_count, bones), UNUSED_SLOT, np.int32)
+    for s, pal in enumerate(palette_list):
+        remap[s, pal] = np.arange(pal.size, dtype=np.int32)
+
+    # 4. Export layout: one exported vertex per (subset, vertex, weight variant).
+    corner_face = np.repeat(np.arange(face_count), np.diff(face_starts))
+    corner_subset = face_subset[corner_face].astype(np.int64)
+    vertex_count = influences.vertex_count
+    variant = np.zeros(corner_verts.size, np.int64)
+    if fit.size:
+        fit_corners, fit_idx, fit_w, fit_mask = _restrict_corners(fit, rows[fit, :palette_size], face_starts, corner_verts, influences)
+        variant[fit_corners] = fit_mask
+    variant_values, variant_rank = np.unique(variant, return_inverse=True)
+    variants = variant_values.size
+    if subset_count * max(vertex_count, 1) * variants >= 2**62:
+        raise InvalidRigError(f"{subset_count} subsets x {vertex_count} vertices x {variants} weight variants is too large to index.")
+    key = (corner_subset * vertex_count + corner_verts) * variants + variant_rank.ravel()
+    exported, first_corner, corner_exported = np.unique(key, return_index=True, return_inverse=True)
+    subset_vertices = ((exported // variants) % max(vertex_count, 1)).astype(np.int32)
+    exported_subset = exported // variants // max(vertex_count, 1)
+    starts = np.searchsorted(exported_subset, np.arange(subset_count + 1)).astype(np.int64)
+    if fit.size:
+        corner_idx = idx[corner_verts]
+        corner_w = w[corner_verts]
+        corner_idx[fit_corners] = fit_idx
+        corner_w[fit_corners] = fit_w
+        vertex_influences = Influences(
+            np.ascontiguousarray(corner_idx[first_corner]), np.ascontiguousarray(corner_w[first_corner])
+        )
+    else:
+        vertex_influences = Influences(idx[subset_vertices], w[subset_vertices])
+    used = np.zeros(vertex_count, bool)
+    used[corner_verts] = True
+
+    return PalettePartition(
+        palette_size=palette_size,
+        face_subset=face_subset,
+        palettes=tuple(palette_list),
+        remap=remap,
+        subset_vertex_starts=starts,
+        subset_vertices=subset_vertices,
+        corner_subset_vertex=corner_exported.ravel().astype(np.int32),
+        vertex_influences=vertex_influences,
+        fitted_faces=fit.astype(np.int32),
+        used_vertex_count=int(used.sum()),
+    )
+
+
+def skin_by_subset(
+    positions: np.ndarray,
+    influences: Influences,
+    deform_matrices: np.ndarray,
+    partition: PalettePartition,
+) -> np.ndarray:
+    """Skin each subset on its own, with palette-local indices, as the hardware would.
+
+    positions       : (V, 3) float32 rest positions of the mesh vertices
+    influences      : (V, K) the mesh's influences (global bone ids); only its
+                      vertex count is checked, the blend uses the partition's
+                      ``vertex_influences`` (identical unless faces were fitted)
+    deform_matrices : (B, 3, 4) or (B, 4, 4) float, deform matrix of each global bone
+    partition       : from `partition_palette` on the same mesh
+    returns         : (N, 3) float32, each exported vertex's skinned position;
+                      ``result[partition.corner_subset_vertex]`` gives corners
+    """
+    p = np.asarray(positions)
+    if p.shape != (influences.vertex_count, 3):
+        raise ValueError(f"positions must be ({influences.vertex_count}, 3), got {p.shape}.")
+    mats = np.asarray(deform_matrices)
+    out = np.empty((partition.exported_vertex_count, 3), np.float32)
+    for s, pal in enumerate(partition.palettes):
+        lo, hi = int(partition.subset_vertex_starts[s]), int(partition.subset_vertex_starts[s + 1])
+        verts = partition.subset_vertices[lo:hi]
+        # Only this draw call's palette is uploaded: matrices indexed by slot.
+        out[lo:hi] = skin_linear(p[verts], partition.local_influences(s), mats[pal])
+    return out
