@@ -1,3 +1,90 @@
-"""(stub: being written)"""
+"""vblend's settings: one PropertyGroup on the scene, saved with the .blend.
 
-classes = ()
+The settings live on ``bpy.types.Scene.vblend`` (not on each object) because
+they describe the target (hardware profile, influence cap, tolerance) that a
+whole file is prepared for; the panels and the operators' buttons read them.
+"""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty
+
+from ..vblend_addon.profiles import MAX_INDEXED_PALETTE, list_profiles
+from ..vblend_addon.verification import DEFAULT_TOLERANCE
+
+__all__ = ["VBLEND_PG_settings", "settings_of", "METHOD_ITEMS", "QUANTIZE_ITEMS", "PROFILE_ITEMS"]
+
+# (identifier, name, description): the values the influence and palette operators accept.
+METHOD_ITEMS = (
+    ("OPTIMAL", "Optimal", "Refit the kept weights so the capped deformation stays closest to the original"),
+    ("DROP_LOWEST", "Drop Lowest", "Drop the lowest weights and renormalize (what glTF exporters and Assimp do)"),
+)
+QUANTIZE_ITEMS = (
+    ("NONE", "None", "Keep float weights"),
+    ("UNORM8", "8-bit", "Round weights to multiples of 1/255 (D3DCOLOR / UBYTE4N), summing to exactly 1"),
+    ("UNORM16", "16-bit", "Round weights to multiples of 1/65535, summing to exactly 1"),
+)
+PROFILE_ITEMS = tuple((p.id, p.label, p.source) for p in list_profiles())
+
+
+class VBLEND_PG_settings(bpy.types.PropertyGroup):
+    """What the file is prepared for: the hardware profile, the influence cap, the bake range, the tolerance."""
+
+    profile: EnumProperty(
+        name="Profile",
+        items=PROFILE_ITEMS,
+        default="D3D_INDEXED_58",
+        description="Hardware target: how many bone matrices one draw call can use",
+    )
+    palette_size: IntProperty(
+        name="Palette Size",
+        default=58,
+        min=1,
+        max=MAX_INDEXED_PALETTE,
+        description="Bone matrices per draw call for the Custom profile",
+    )
+    fit_faces: BoolProperty(
+        name="Fit Faces",
+        default=False,
+        description="Drop influences of faces that need more bones than the palette holds, instead of refusing",
+    )
+    max_influences: IntProperty(
+        name="Max Influences",
+        default=4,
+        min=1,
+        max=32,
+        description="Bone influences a vertex may keep (Direct3D 8 blends up to 4 matrices)",
+    )
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="OPTIMAL")
+    quantize: EnumProperty(name="Quantize", items=QUANTIZE_ITEMS, default="NONE")
+    use_action_range: BoolProperty(
+        name="Action Range", default=True, description="Use the frames of the armature's active action"
+    )
+    frame_start: IntProperty(name="Start", default=1)
+    frame_end: IntProperty(name="End", default=250)
+    frame_step: IntProperty(name="Step", default=1, min=1)
+    tolerance: FloatProperty(
+        name="Tolerance",
+        default=DEFAULT_TOLERANCE,
+        min=0.0,
+        precision=7,
+        description="Allowed deformation error as a fraction of the mesh's bounding-box diagonal",
+    )
+
+
+def settings_of(scene: bpy.types.Scene) -> VBLEND_PG_settings:
+    """The scene's vblend settings."""
+    return scene.vblend
+
+
+classes = (VBLEND_PG_settings,)
+
+
+def register() -> None:
+    bpy.types.Scene.vblend = PointerProperty(type=VBLEND_PG_settings, name="vblend")
+
+
+def unregister() -> None:
+    if hasattr(bpy.types.Scene, "vblend"):
+        del bpy.types.Scene.vblend

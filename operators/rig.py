@@ -105,7 +105,7 @@ def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
     if obj is None:
         raise InvalidRigError("No active object: select a mesh that an armature deforms.")
     if obj.type != "MESH":
-        raise InvalidRigError(f"Object '{obj.name}' is a {obj.type.lower()}, not a mesh.")
+        raise InvalidRigError(f"Object '{obj.name}' is of type {obj.type}, not a mesh.")
     if obj.mode == "EDIT" or obj.data.is_editmode:
         raise InvalidRigError(f"Mesh '{obj.name}' is in Edit Mode: leave it first so its edits reach the mesh data.")
     return obj

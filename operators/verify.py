@@ -76,8 +76,8 @@ class VBLEND_OT_verify(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        if obj is None or obj.type != "MESH":
+        # A non-mesh passes poll so that execute can say which object it is.
+        if context.active_object is None:
             cls.poll_message_set("Select a mesh that an armature deforms")
             return False
         return True

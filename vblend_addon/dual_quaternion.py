@@ -312,6 +312,10 @@ def skin_dual_quaternion(
             raise ValueError(f"mask must be ({vertex_count},), got {mask.shape}.")
 
     p64 = p.astype(np.float64)
+    # One gathered row per influence: the real part, then the dual part as an
+    # affine function of the pivot (columns for x, y, z and the constant).
+    table = np.concatenate([dq.quat, _pivot_dual_parts(dq).transpose(0, 2, 1).reshape(-1, 16)], axis=1)
+    x, y, z = p64[:, 0:1], p64[:, 1:2], p64[:, 2:3]
     sum_quat = np.zeros((vertex_count, 4), np.float64)
     sum_trans = np.zeros((vertex_count, 4), np.float64)
     contrib = np.zeros(vertex_count, np.float32)
@@ -320,22 +324,16 @@ def skin_dual_quaternion(
         used = (idx[:, k] >= 0) & (w32 != 0)
         if not used.any():
             continue
-        bones = np.where(used, idx[:, k], 0)
-        quat = dq.quat[bones]
-        trans = dq.trans[bones]
-        if dq.has_scale.any():
-            # Fold each bone's scale into its translation at this vertex; for
-            # a bone without scale the identity adds exactly 0.
-            scale = dq.scale[bones]
-            shift = np.einsum("nij,nj->ni", scale[:, :, :3], p64) + scale[:, :, 3] - p64
-            trans = trans + _dual_part_from_left(quat, shift)
+        row = table[np.where(used, idx[:, k], 0)]
+        quat = row[:, 0:4]
+        trans = row[:, 4:8] * x + row[:, 8:12] * y + row[:, 12:16] * z + row[:, 16:20]
         w = np.where(used, w32.astype(np.float64), 0.0)
         # Interpolate the short way round: negate against the running sum.
-        w = np.where(np.einsum("ij,ij->i", quat, sum_quat) < 0, -w, w)
+        w[(quat * sum_quat).sum(axis=1) < 0] *= -1.0
         sum_quat += w[:, None] * quat
         sum_trans += w[:, None] * trans
         # Blender sums in float32, in this order; only used weights count.
-        contrib = np.where(used, contrib + w32, contrib).astype(np.float32)
+        contrib[used] += w32[used]
 
     moved = contrib > BLENDER_MIN_CONTRIB
     if mask is not None:
@@ -352,18 +350,31 @@ def skin_dual_quaternion(
     return out.astype(np.float32)
 
 
-def _dual_part_from_left(quat: np.ndarray, shift: np.ndarray) -> np.ndarray:
-    """0.5 * q * (0, d): the dual-part change that adds ``R d`` to the translation.
+def _pivot_dual_parts(dq: BoneDualQuaternions) -> np.ndarray:
+    """Each bone's dual part at a pivot p, as an affine map of p.
 
-    quat    : (V, 4) float64
-    shift   : (V, 3) float64
-    returns : (V, 4) float64
+    returns : (B, 4, 4) float64 H with ``dual(p) = H @ (p, 1)``:
+              ``trans + 0.5 * q * (0, X p - p)``, X the bone's scale matrix.
+              That adds ``R (X p - p)`` to the bone's translation, so a bone
+              alone maps its pivot exactly to ``D @ p``. For a bone without
+              scale X - I is 0 and H is the constant ``trans``.
     """
-    w, v = quat[:, :1], quat[:, 1:]
-    out = np.empty_like(quat)
-    out[:, 0] = -0.5 * np.einsum("ij,ij->i", v, shift)
-    out[:, 1:] = 0.5 * (shift * w + np.cross(v, shift))
-    return out
+    w, v = dq.quat[:, 0], dq.quat[:, 1:]
+    # left[b] @ d == 0.5 * q_b * (0, d), a (4, 3) matrix per bone.
+    left = np.zeros((dq.bone_count, 4, 3), np.float64)
+    left[:, 0, :] = -0.5 * v
+    left[:, 1:, :] = 0.5 * w[:, None, None] * np.eye(3)
+    left[:, 1, 1] -= 0.5 * v[:, 2]
+    left[:, 1, 2] += 0.5 * v[:, 1]
+    left[:, 2, 0] += 0.5 * v[:, 2]
+    left[:, 2, 2] -= 0.5 * v[:, 0]
+    left[:, 3, 0] -= 0.5 * v[:, 1]
+    left[:, 3, 1] += 0.5 * v[:, 0]
+    shift = dq.scale - np.eye(3, 4)  # (X - I), affine rows
+    h = np.empty((dq.bone_count, 4, 4), np.float64)
+    h[:, :, :3] = left @ shift[:, :, :3]
+    h[:, :, 3] = dq.trans + np.einsum("bij,bj->bi", left, shift[:, :, 3])
+    return h
 
 
 def _apply_dual_quaternion(quat: np.ndarray, trans: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -376,11 +387,30 @@ def _apply_dual_quaternion(quat: np.ndarray, trans: np.ndarray, points: np.ndarr
     Dividing by |q|^2 makes normalize_dq's division by contrib irrelevant
     here, so it is skipped.
     """
-    rot = _quaternion_to_matrix(quat)
-    w, v = quat[:, :1], quat[:, 1:]
-    t0, tv = trans[:, :1], trans[:, 1:]
+    w, qx, qy, qz = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
+    t0, t1, t2, t3 = trans[:, 0], trans[:, 1], trans[:, 2], trans[:, 3]
+    px, py, pz = points[:, 0], points[:, 1], points[:, 2]
+    out = np.empty_like(points)
+    # Rotation by the unnormalized quaternion (|q|^2 times a rotation), plus
     # 2 * vector part of trans * conjugate(quat).
-    translation = 2.0 * (w * tv - t0 * v - np.cross(tv, v))
-    len2 = np.einsum("ij,ij->i", quat, quat)
+    out[:, 0] = (
+        (w * w + qx * qx - qy * qy - qz * qz) * px
+        + 2 * (qx * qy - w * qz) * py
+        + 2 * (qx * qz + w * qy) * pz
+        + 2 * (w * t1 - t0 * qx - t2 * qz + t3 * qy)
+    )
+    out[:, 1] = (
+        2 * (qx * qy + w * qz) * px
+        + (w * w + qy * qy - qx * qx - qz * qz) * py
+        + 2 * (qy * qz - w * qx) * pz
+        + 2 * (w * t2 - t0 * qy - t3 * qx + t1 * qz)
+    )
+    out[:, 2] = (
+        2 * (qx * qz - w * qy) * px
+        + 2 * (qy * qz + w * qx) * py
+        + (w * w + qz * qz - qx * qx - qy * qy) * pz
+        + 2 * (w * t3 - t0 * qz - t1 * qy + t2 * qx)
+    )
+    len2 = (quat * quat).sum(axis=1)
     inv_len2 = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
-    return (np.einsum("nij,nj->ni", rot, points) + translation) * inv_len2[:, None]
+    return out * inv_len2[:, None]

@@ -472,15 +472,19 @@ def partition_palette(
     corner_face = np.repeat(np.arange(face_count), np.diff(face_starts))
     corner_subset = face_subset[corner_face].astype(np.int64)
     vertex_count = influences.vertex_count
-    variant = np.zeros(corner_verts.size, np.int64)
+    # Variant 0: the vertex's own weights; 1.. : one per distinct kept-slot mask.
+    variant_rank = np.zeros(corner_verts.size, np.int64)
+    variants = 1
     if fit.size:
-        fit_corners, fit_idx, fit_w, fit_mask = _restrict_corners(fit, rows[fit, :palette_size], face_starts, corner_verts, influences)
-        variant[fit_corners] = fit_mask
-    variant_values, variant_rank = np.unique(variant, return_inverse=True)
-    variants = variant_values.size
+        fit_corners, fit_idx, fit_w, fit_mask = _restrict_corners(fit, rows[fit], face_starts, corner_verts, influences)
+        # Ranked on the fitted corners only: a sort of millions of equal zeros is slow.
+        masks, mask_rank = np.unique(fit_mask, return_inverse=True)
+        has_zero = masks.size and masks[0] == 0
+        variant_rank[fit_corners] = mask_rank.ravel() + (0 if has_zero else 1)
+        variants = masks.size + (0 if has_zero else 1)
     if subset_count * max(vertex_count, 1) * variants >= 2**62:
         raise InvalidRigError(f"{subset_count} subsets x {vertex_count} vertices x {variants} weight variants is too large to index.")
-    key = (corner_subset * vertex_count + corner_verts) * variants + variant_rank.ravel()
+    key = (corner_subset * vertex_count + corner_verts) * variants + variant_rank
     exported, first_corner, corner_exported = np.unique(key, return_index=True, return_inverse=True)
     subset_vertices = ((exported // variants) % max(vertex_count, 1)).astype(np.int32)
     exported_subset = exported // variants // max(vertex_count, 1)

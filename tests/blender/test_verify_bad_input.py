@@ -1,0 +1,143 @@
+"""Bad input to vblend.verify: a message naming what is wrong, CANCELLED, and nothing changed."""
+
+import bpy
+import pytest
+from scene_tools import make_active, set_raw_weight, snapshot
+
+
+@pytest.fixture
+def tube(vb, empty_scene):
+    return vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
+
+
+def refuse(vb, obj, match: str):
+    """verify must raise with the message, and leave the object exactly as it was."""
+    before = snapshot(vb, obj) if obj is not None and obj.type == "MESH" else None
+    with pytest.raises(RuntimeError, match=match):
+        bpy.ops.vblend.verify()
+    if before is not None:
+        assert snapshot(vb, obj) == before
+
+
+def test_non_mesh_active_object(vb, tube):
+    _, arm = tube
+    make_active(arm)
+    with pytest.raises(RuntimeError, match="Object 'TubeRig' is of type ARMATURE, not a mesh"):
+        bpy.ops.vblend.verify()
+
+
+def test_no_active_object(vb, tube):
+    bpy.context.view_layer.objects.active = None
+    with pytest.raises(RuntimeError, match="Select a mesh"):
+        bpy.ops.vblend.verify()
+
+
+def test_mesh_without_armature(vb, tube):
+    obj, _ = tube
+    obj.modifiers.remove(obj.modifiers[0])
+    obj.parent = None
+    make_active(obj)
+    refuse(vb, obj, "Mesh 'Tube' has no Armature modifier and no armature parent")
+
+
+def test_modifier_without_object(vb, tube):
+    obj, _ = tube
+    obj.modifiers[0].object = None
+    make_active(obj)
+    refuse(vb, obj, "Armature modifier 'Armature' on 'Tube' has no armature object")
+
+
+def test_mesh_in_edit_mode(vb, tube):
+    obj, _ = tube
+    make_active(obj)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        with pytest.raises(RuntimeError, match="Mesh 'Tube' is in Edit Mode"):
+            bpy.ops.vblend.verify()
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_armature_in_edit_mode(vb, tube):
+    obj, arm = tube
+    make_active(arm)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        make_active(obj)
+        with pytest.raises(RuntimeError, match="Armature 'TubeRig' .* is in Edit Mode"):
+            bpy.ops.vblend.verify()
+    finally:
+        make_active(arm)
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+@pytest.mark.parametrize(
+    ("value", "problem"), [(float("nan"), "non-finite"), (-0.5, "negative")]
+)
+def test_bad_weights_name_vertex_and_group(vb, tube, value, problem):
+    obj, _ = tube
+    set_raw_weight(obj, "Bone.001", 57, value)
+    make_active(obj)
+    refuse(vb, obj, rf"Mesh 'Tube': vertex 57 has a {problem} weight .* in group 'Bone.001'")
+
+
+def test_bbones_are_refused_by_name(vb, tube):
+    obj, arm = tube
+    arm.data.bones["Bone.001"].bbone_segments = 4
+    make_active(obj)
+    refuse(vb, obj, "Bone 'Bone.001' of 'TubeRig' has B-Bone Segments = 4")
+
+
+def test_bbones_on_an_unweighted_bone_are_fine(vb, tube, tmp_path):
+    obj, arm = tube
+    group = obj.vertex_groups["Bone.002"]
+    obj.vertex_groups.remove(group)
+    arm.data.bones["Bone.002"].bbone_segments = 4
+    make_active(obj)
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+
+
+def test_envelopes_refused_where_they_act(vb, tube):
+    obj, _ = tube
+    obj.modifiers[0].use_bone_envelopes = True
+    obj.vertex_groups["Bone.000"].remove([0, 1, 2])
+    obj.vertex_groups["Bone.001"].remove([0, 1, 2])
+    make_active(obj)
+    refuse(vb, obj, "modifier 'Armature' of 'Tube' uses Bone Envelopes and vertex 0")
+
+
+def test_envelopes_on_but_every_vertex_weighted_is_fine(vb, tube):
+    obj, _ = tube
+    obj.modifiers[0].use_bone_envelopes = True
+    make_active(obj)
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+
+
+def test_other_modifier_types_are_named(vb, tube):
+    obj, _ = tube
+    obj.modifiers.new("Smooth", "SMOOTH")
+    make_active(obj)
+    refuse(vb, obj, r"modifier 'Smooth' \(SMOOTH\) is enabled")
+
+
+def test_disabled_modifiers_are_skipped(vb, tube):
+    obj, _ = tube
+    obj.modifiers.new("Smooth", "SMOOTH").show_viewport = False
+    make_active(obj)
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+
+
+def test_empty_mesh(vb, empty_scene):
+    obj, arm = vb.operators.demo.build_tube_rig(empty_scene)
+    empty = bpy.data.objects.new("Empty", bpy.data.meshes.new("EmptyMesh"))
+    empty_scene.collection.objects.link(empty)
+    empty.modifiers.new("Armature", "ARMATURE").object = arm
+    make_active(empty)
+    refuse(vb, empty, "Mesh 'Empty' has no vertices")
+
+
+def test_unwritable_report_path(vb, tube, tmp_path):
+    obj, _ = tube
+    make_active(obj)
+    with pytest.raises(RuntimeError, match="does not exist"):
+        bpy.ops.vblend.verify(report_path=str(tmp_path / "missing" / "r.json"))
