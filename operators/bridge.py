@@ -240,3 +240,59 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
         obj.vertex_groups.active_index = obj.vertex_groups[active].index
     if active_attribute is not None and active_attribute in mesh.attributes:
         mesh.attributes.active = mesh.attributes[active_attribute]
+
+
+# Shape keys and keyframes (bake, export) --------------------------------------------------------
+
+
+def read_shape_key_positions(key_block: bpy.types.ShapeKey) -> np.ndarray:
+    """(V, 3) float32: one shape key's stored coordinates."""
+    out = np.empty(len(key_block.points) * 3, np.float32)
+    if out.size:
+        key_block.points.foreach_get("co", out)
+    return out.reshape(-1, 3)
+
+
+def write_shape_key_positions(key_block: bpy.types.ShapeKey, positions: np.ndarray) -> None:
+    """Overwrite one shape key's coordinates. positions : (V, 3) float32, V = the key's point count."""
+    buffer = np.ascontiguousarray(positions, np.float32)
+    if buffer.shape != (len(key_block.points), 3):
+        raise ValueError(f"positions must be ({len(key_block.points)}, 3), got {buffer.shape}.")
+    key_block.points.foreach_set("co", buffer.ravel())
+
+
+_INTERPOLATION = {
+    item.identifier: i for i, item in enumerate(bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items)
+}
+
+
+def write_keyframes(fcurve: bpy.types.FCurve, frames: np.ndarray, values: np.ndarray, interpolation: str) -> None:
+    """Append keyframes to an F-Curve in bulk.
+
+    frames        : (N,) float, ascending
+    values        : (N,) float
+    interpolation : a Keyframe.interpolation identifier, e.g. 'CONSTANT', for every new key
+    """
+    frames = np.asarray(frames, np.float32).ravel()
+    values = np.asarray(values, np.float32).ravel()
+    if frames.shape != values.shape:
+        raise ValueError(f"frames {frames.shape} and values {values.shape} differ in length.")
+    points = fcurve.keyframe_points
+    start = len(points)
+    points.add(frames.size)
+    count = len(points)
+    co = np.empty(count * 2, np.float32)
+    points.foreach_get("co", co)
+    co.reshape(-1, 2)[start:] = np.stack([frames, values], axis=1)
+    points.foreach_set("co", co)
+    modes = np.empty(count, np.int32)
+    points.foreach_get("interpolation", modes)
+    modes[start:] = _INTERPOLATION[interpolation]
+    points.foreach_set("interpolation", modes)
+    # Handles follow the new coordinates.
+    for name in ("handle_left", "handle_right"):
+        handles = np.empty(count * 2, np.float32)
+        points.foreach_get(name, handles)
+        handles.reshape(-1, 2)[start:] = np.stack([frames, values], axis=1)
+        points.foreach_set(name, handles)
+    fcurve.update()

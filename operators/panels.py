@@ -1,3 +1,393 @@
-"""(stub: being written)"""
+"""The artist's panels: Object Data properties of a mesh, and the 3D View sidebar in Weight Paint.
 
-classes = ()
+Both draw the same thing for the active mesh:
+
+* live facts that cost nothing to look up (the deforming armatures, the
+  shape-key count, the last `vblend.verify` result);
+* weight facts (max influences found, vertices over the cap, unnormalized
+  and undeformed vertices), which need every vertex's weights. They are never
+  computed in ``draw()``: `vblend.refresh_facts` reads all groups at once
+  through the bridge (Geometry Nodes) and caches the numbers per object, and
+  the panels show the cache, marked out of date when the vertex count or the
+  groups changed since. Weight edits alone do not mark it: press Refresh;
+* the scene's `VBLEND_PG_settings` and a button for every vblend operator that
+  is registered (the others are simply not drawn).
+
+The same buttons go into the Vertex Group and Shape Key context menus.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+
+from ..vblend_addon.profiles import CUSTOM_ID
+from . import bridge, verify
+from .common import guarded
+from .rig import require_mesh
+
+__all__ = [
+    "MeshFacts",
+    "weight_facts",
+    "compute_facts",
+    "cached_facts",
+    "deforming_armatures",
+    "operator_available",
+    "draw_vblend",
+    "VBLEND_OT_refresh_facts",
+    "VBLEND_PT_mesh_data",
+    "VBLEND_PT_weight_paint",
+]
+
+# |sum - 1| above this counts a weighted vertex as unnormalized.
+NORMALIZED_TOLERANCE = 1e-4
+# Blender's Armature modifier leaves a vertex whose weight total is at most this alone.
+BLENDER_MIN_CONTRIB = 1e-4
+
+
+@dataclass(frozen=True)
+class MeshFacts:
+    """Weight statistics of one mesh object, as of the last Refresh.
+
+    influence_histogram : entry k is the number of vertices with exactly k
+                          non-zero deforming weights (k = 0 .. max found)
+    """
+
+    vertex_count: int
+    group_names: tuple[str, ...]
+    deform_group_count: int
+    influence_histogram: tuple[int, ...]
+    unnormalized: int
+    undeformed: int
+    invalid: int
+
+    @property
+    def max_influences(self) -> int:
+        return len(self.influence_histogram) - 1
+
+    def over_cap(self, cap: int) -> int:
+        """Vertices with more than ``cap`` deforming weights."""
+        return int(sum(self.influence_histogram[cap + 1 :]))
+
+    def is_current(self, obj: bpy.types.Object) -> bool:
+        """False when the vertex count or the vertex groups changed since the facts were taken."""
+        return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
+
+
+def weight_facts(weights: np.ndarray) -> tuple[tuple[int, ...], int, int, int]:
+    """(histogram, unnormalized, undeformed, invalid) of deforming weights.
+
+    weights : (V, G) float32, one column per deforming group, 0 = not in it
+    """
+    weights = np.asarray(weights, np.float32)
+    finite = np.isfinite(weights)
+    invalid_rows = ~finite.all(axis=1) | (weights < 0).any(axis=1)
+    counts = np.count_nonzero(weights, axis=1)
+    histogram = np.bincount(counts, minlength=1) if counts.size else np.zeros(1, np.int64)
+    totals = np.where(finite, weights, 0).sum(axis=1, dtype=np.float32)
+    weighted = counts > 0
+    unnormalized = weighted & (np.abs(totals - 1) > NORMALIZED_TOLERANCE) & ~invalid_rows
+    undeformed = ~(totals > BLENDER_MIN_CONTRIB)
+    return (
+        tuple(int(n) for n in histogram),
+        int(unnormalized.sum()),
+        int(undeformed.sum()),
+        int(invalid_rows.sum()),
+    )
+
+
+def deforming_armatures(obj: bpy.types.Object) -> list[tuple[str, bpy.types.Object | None]]:
+    """(label, armature or None) for the ARMATURE parent and each Armature modifier, in stack order."""
+    found = []
+    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
+        found.append(("parent", obj.parent))
+    for mod in obj.modifiers:
+        if mod.type == "ARMATURE":
+            found.append((mod.name, mod.object))
+    return found
+
+
+def _deform_group_names(obj: bpy.types.Object) -> list[str]:
+    """Groups that name a deforming bone of a deforming armature; every group when no armature deforms the mesh."""
+    names = [g.name for g in obj.vertex_groups]
+    armatures = [arm for _label, arm in deforming_armatures(obj) if arm is not None and arm.type == "ARMATURE"]
+    if not armatures:
+        return names
+    return [n for n in names if any(n in a.data.bones and a.data.bones[n].use_deform for a in armatures)]
+
+
+def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
+    """Read every deforming group's weights at once (bridge) and count."""
+    require_mesh(obj)
+    names = _deform_group_names(obj)
+    with bridge.DeformInputReader(obj, scene) as reader:
+        weights = reader.read_weights(names)
+    histogram, unnormalized, undeformed, invalid = weight_facts(weights)
+    return MeshFacts(
+        vertex_count=len(obj.data.vertices),
+        group_names=tuple(g.name for g in obj.vertex_groups),
+        deform_group_count=len(names),
+        influence_histogram=histogram,
+        unnormalized=unnormalized,
+        undeformed=undeformed,
+        invalid=invalid,
+    )
+
+
+_FACTS: dict[str, MeshFacts] = {}
+
+
+def cached_facts(obj: bpy.types.Object) -> MeshFacts | None:
+    """The facts of the last Refresh of this object, or None."""
+    return _FACTS.get(obj.name_full)
+
+
+class VBLEND_OT_refresh_facts(bpy.types.Operator):
+    """Count influences, unnormalized and undeformed vertices of the active mesh for the vblend panel"""
+
+    bl_idname = "vblend.refresh_facts"
+    bl_label = "Refresh Facts"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        if obj is None or obj.type != "MESH":
+            cls.poll_message_set("Select a mesh")
+            return False
+        if obj.mode == "EDIT":
+            cls.poll_message_set("Leave Edit Mode first")
+            return False
+        return True
+
+    def execute(self, context):
+        def work():
+            obj = context.active_object
+            facts = compute_facts(obj, context.scene)
+            _FACTS[obj.name_full] = facts
+            cap = context.scene.vblend.max_influences
+            self.report(
+                {"INFO"},
+                f"'{obj.name}': {facts.vertex_count} vertices, up to {facts.max_influences} influences, "
+                f"{facts.over_cap(cap)} over the cap of {cap}, {facts.unnormalized} unnormalized, "
+                f"{facts.undeformed} undeformed",
+            )
+            return {"FINISHED"}
+
+        return guarded(self, work)
+
+
+# --- Buttons ---------------------------------------------------------------
+
+# (operator verb, button text, icon, {operator property: settings property}).
+_BUTTONS = {
+    "refresh_facts": ("Refresh", "FILE_REFRESH", {}),
+    "verify": (
+        "Verify",
+        "CHECKMARK",
+        {
+            "use_action_range": "use_action_range",
+            "frame_start": "frame_start",
+            "frame_end": "frame_end",
+            "frame_step": "frame_step",
+            "tolerance": "tolerance",
+        },
+    ),
+    "limit_influences": (
+        "Limit Influences",
+        "MOD_VERTEX_WEIGHT",
+        {"max_influences": "max_influences", "method": "method", "quantize": "quantize"},
+    ),
+    "restore_influences": ("Restore Influences", "LOOP_BACK", {}),
+    "select_over_limit": ("Select Over Limit", "RESTRICT_SELECT_OFF", {"max_influences": "max_influences"}),
+    "build_palette": ("Build Palette", "GROUP_BONE", {"profile": "profile", "fit_faces": "fit_faces"}),
+    "bake_shape_keys": (
+        "Bake Shape Keys",
+        "SHAPEKEY_DATA",
+        {
+            "use_action_range": "use_action_range",
+            "frame_start": "frame_start",
+            "frame_end": "frame_end",
+            "frame_step": "frame_step",
+        },
+    ),
+    "export_frames": ("Export Frames", "EXPORT", {}),
+}
+
+
+def operator_available(verb: str) -> bool:
+    """Whether ``vblend.<verb>`` is registered (other modules may not have landed)."""
+    return hasattr(bpy.types, f"VBLEND_OT_{verb}")
+
+
+def _operator_button(layout, verb: str, settings) -> None:
+    """A button for ``vblend.<verb>`` with the scene's settings filled in; nothing if it is not registered."""
+    if not operator_available(verb):
+        return
+    text, icon, mapping = _BUTTONS[verb]
+    known = getattr(bpy.ops.vblend, verb).get_rna_type().properties.keys()
+    props = layout.operator(f"vblend.{verb}", text=text, icon=icon)
+    values = {op_name: getattr(settings, name) for op_name, name in mapping.items()}
+    if verb == "build_palette":
+        # 0 asks for the profile's own palette; only Custom takes the user's size.
+        values["palette_size"] = settings.palette_size if settings.profile == CUSTOM_ID else 0
+    for op_name, value in values.items():
+        if op_name in known:
+            setattr(props, op_name, value)
+
+
+def _draw_facts(layout, obj, settings) -> None:
+    box = layout.box()
+    armatures = deforming_armatures(obj)
+    if not armatures:
+        box.label(text="No armature deforms this mesh", icon="ERROR")
+    for label, armature in armatures:
+        if armature is None:
+            box.label(text=f"{label}: no armature object", icon="ERROR")
+        else:
+            box.label(text=f"{armature.name} ({label})", icon="ARMATURE_DATA")
+
+    facts = cached_facts(obj)
+    col = box.column(align=True)
+    if facts is None:
+        col.label(text="Weights not counted yet", icon="INFO")
+    else:
+        if not facts.is_current(obj):
+            col.label(text="Out of date: vertices or groups changed", icon="ERROR")
+        cap = settings.max_influences
+        over = facts.over_cap(cap)
+        col.label(text=f"Max influences found: {facts.max_influences}")
+        row = col.row()
+        row.alert = over > 0
+        row.label(text=f"Over the cap of {cap}: {over} of {facts.vertex_count}")
+        row = col.row()
+        row.alert = facts.unnormalized > 0
+        row.label(text=f"Unnormalized: {facts.unnormalized}")
+        if facts.undeformed:
+            col.label(text=f"Undeformed (total weight <= 1e-4): {facts.undeformed}", icon="INFO")
+        if facts.invalid:
+            row = col.row()
+            row.alert = True
+            row.label(text=f"NaN, infinite or negative weights: {facts.invalid}", icon="ERROR")
+    row = box.row(align=True)
+    _operator_button(row, "refresh_facts", settings)
+    _operator_button(row, "select_over_limit", settings)
+
+    keys = obj.data.shape_keys
+    key_count = len(keys.key_blocks) if keys is not None else 0
+    box.label(text=f"Shape keys: {key_count}" if key_count else "No shape keys", icon="SHAPEKEY_DATA")
+
+    result = getattr(verify, "_LAST_RESULTS", {}).get(obj.name_full)
+    if result is None:
+        box.label(text="Not verified yet", icon="QUESTION")
+    else:
+        verdict = "passed" if result.passed else "FAILED"
+        row = box.row()
+        row.alert = not result.passed
+        row.label(
+            text=f"Verify {verdict}: {result.max_error_relative:.3g} of the diagonal",
+            icon="CHECKMARK" if result.passed else "CANCEL",
+        )
+
+
+def _draw_settings(layout, settings) -> None:
+    col = layout.column()
+    col.use_property_split = True
+    col.use_property_decorate = False
+    col.prop(settings, "profile")
+    if settings.profile == CUSTOM_ID:
+        col.prop(settings, "palette_size")
+    col.prop(settings, "fit_faces")
+    col.prop(settings, "max_influences")
+    col.prop(settings, "method")
+    col.prop(settings, "quantize")
+    col.prop(settings, "tolerance")
+    col.prop(settings, "use_action_range")
+    sub = col.column(align=True)
+    sub.enabled = not settings.use_action_range
+    sub.prop(settings, "frame_start")
+    sub.prop(settings, "frame_end")
+    col.prop(settings, "frame_step")
+
+
+def draw_vblend(layout, obj, scene) -> None:
+    """The whole panel for mesh object ``obj``; reads only cached or per-object data."""
+    settings = scene.vblend
+    _draw_facts(layout, obj, settings)
+    _draw_settings(layout, settings)
+    col = layout.column(align=True)
+    for verb in ("verify", "limit_influences", "restore_influences", "build_palette", "bake_shape_keys", "export_frames"):
+        _operator_button(col, verb, settings)
+
+
+class _VBlendPanel:
+    bl_label = "Vertex Blending"
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.object
+        return obj is not None and obj.type == "MESH"
+
+    def draw(self, context):
+        draw_vblend(self.layout, context.object, context.scene)
+
+
+class VBLEND_PT_mesh_data(_VBlendPanel, bpy.types.Panel):
+    """Object Data properties of a mesh, after Vertex Groups and Shape Keys."""
+
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "data"
+
+
+class VBLEND_PT_weight_paint(_VBlendPanel, bpy.types.Panel):
+    """3D View sidebar, tab 'vblend', in Weight Paint mode."""
+
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "vblend"
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode == "PAINT_WEIGHT" and super().poll(context)
+
+
+def draw_vertex_group_menu(self, context) -> None:
+    """Entries in the Vertex Group specials menu (MESH_MT_vertex_group_context_menu)."""
+    settings = context.scene.vblend
+    self.layout.separator()
+    for verb in ("limit_influences", "restore_influences", "select_over_limit", "refresh_facts", "verify"):
+        _operator_button(self.layout, verb, settings)
+
+
+def draw_shape_key_menu(self, context) -> None:
+    """Entries in the Shape Key specials menu (MESH_MT_shape_key_context_menu)."""
+    settings = context.scene.vblend
+    self.layout.separator()
+    for verb in ("bake_shape_keys", "export_frames", "verify"):
+        _operator_button(self.layout, verb, settings)
+
+
+@bpy.app.handlers.persistent
+def _forget_facts(*_args) -> None:
+    """A newly loaded file starts with no cached facts."""
+    _FACTS.clear()
+
+
+classes = (VBLEND_OT_refresh_facts, VBLEND_PT_mesh_data, VBLEND_PT_weight_paint)
+
+
+def register() -> None:
+    bpy.types.MESH_MT_vertex_group_context_menu.append(draw_vertex_group_menu)
+    bpy.types.MESH_MT_shape_key_context_menu.append(draw_shape_key_menu)
+    bpy.app.handlers.load_post.append(_forget_facts)
+
+
+def unregister() -> None:
+    bpy.types.MESH_MT_shape_key_context_menu.remove(draw_shape_key_menu)
+    bpy.types.MESH_MT_vertex_group_context_menu.remove(draw_vertex_group_menu)
+    if _forget_facts in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_forget_facts)
+    _FACTS.clear()

@@ -75,25 +75,25 @@ class MeshRig:
         for source in self.sources:
             arm_eval = source.armature.evaluated_get(depsgraph)
             postmat = mesh_world_inv @ bridge.read_matrix(arm_eval.matrix_world)
-            poses.append(ModifierPose(self._deform_matrices(source, arm_eval), postmat))
+            deform, rest = self._deform_matrices(source, arm_eval)
+            poses.append(ModifierPose(deform, postmat, rest))
         return poses
 
-    def _deform_matrices(self, source: _ModifierSource, arm_eval: bpy.types.Object) -> np.ndarray:
-        """(B, 4, 4) float64: ``pose_bone.matrix @ inverse(bone.matrix_local)`` for the source's bones."""
-        bone_count = len(source.bone_names)
-        if source.armature.data.pose_position == "REST":
-            # An armature in Rest Position deforms nothing.
-            return np.broadcast_to(np.eye(4), (bone_count, 4, 4)).copy()
+    def _deform_matrices(self, source: _ModifierSource, arm_eval: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
+        """(B, 4, 4) float64 each: ``pose_bone.matrix @ inverse(bone.matrix_local)``, and ``bone.matrix_local``."""
         key = source.armature.name_full
         if key not in self._rest_inverse:
             bones = source.armature.data.bones
-            rest = bridge.read_matrices(bones, "matrix_local")
-            order = [bones.find(name) for name in source.bone_names]
-            self._rest_inverse[key] = np.linalg.inv(rest[order]) if order else np.zeros((0, 4, 4))
+            rest = bridge.read_matrices(bones, "matrix_local")[[bones.find(name) for name in source.bone_names]]
+            self._rest_inverse[key] = (rest, np.linalg.inv(rest) if len(rest) else rest)
+        rest, rest_inverse = self._rest_inverse[key]
+        if source.armature.data.pose_position == "REST":
+            # An armature in Rest Position deforms nothing.
+            return np.broadcast_to(np.eye(4), rest.shape).copy(), rest
         pose_bones = arm_eval.pose.bones
         pose = bridge.read_matrices(pose_bones, "matrix")
         order = [pose_bones.find(name) for name in source.bone_names]
-        return pose[order] @ self._rest_inverse[key]
+        return pose[order] @ rest_inverse, rest
 
     def evaluate(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
         """(V, 3) float32: vblend's deformation of the mesh at the current frame."""
@@ -200,7 +200,14 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
         previous_was_armature = False
         for label, armature, mod, deform_groups, mask_group in plans:
             cols = [column[g] for g in deform_groups]
-            influences = influences_from_dense(dense[:, cols] if cols else np.zeros((dense.shape[0], 0), np.float32))
+            preserve_volume = bool(mod.use_deform_preserve_volume) if mod is not None else False
+            # Dual quaternions add in the vertex's group-membership order, which
+            # the API cannot read in bulk; group-index order is what Blender's
+            # own tools and the importers produce when they add group by group.
+            influences = influences_from_dense(
+                dense[:, cols] if cols else np.zeros((dense.shape[0], 0), np.float32),
+                order="COLUMN" if preserve_volume else "WEIGHT",
+            )
             bone_names = tuple(group_names[g] for g in deform_groups)
             _refuse_unsupported(obj, label, armature, mod, influences, bone_names)
             mask = None
@@ -215,7 +222,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
                     influences=influences,
                     bone_names=bone_names,
                     mask=mask,
-                    preserve_volume=bool(mod.use_deform_preserve_volume) if mod is not None else False,
+                    preserve_volume=preserve_volume,
                     multi_modifier=bool(mod is not None and mod.use_multi_modifier and previous_was_armature),
                 )
             )

@@ -61,10 +61,13 @@ class ModifierPose:
 
     deform_matrices : (B, 4, 4) float64, ``pose_bone.matrix @ inverse(bone.matrix_local)``
     postmat         : (4, 4) float64, ``inverse(mesh.matrix_world) @ armature.matrix_world``
+    rest_matrices   : (B, 4, 4) float64 or None, ``bone.matrix_local``; dual
+                      quaternions need it to split off a scaled bone's scale
     """
 
     deform_matrices: np.ndarray
     postmat: np.ndarray
+    rest_matrices: np.ndarray | None = None
 
 
 def _transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -95,7 +98,7 @@ class DeformStack:
         chan = np.asarray(pose.deform_matrices, np.float64)
         if mod.preserve_volume:
             local = _transform_points(premat, positions).astype(np.float32)
-            moved = skin_dual_quaternion(local, mod.influences, chan, mask)
+            moved = skin_dual_quaternion(local, mod.influences, chan, mask, rest_matrices=pose.rest_matrices)
             return _transform_points(postmat, moved).astype(np.float32)
         folded = postmat @ chan @ premat
         return self._linear_plan(index, mask).deform(positions, folded)

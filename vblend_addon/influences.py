@@ -65,14 +65,16 @@ class Influences:
         return dense
 
 
-def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1) -> Influences:
+def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1, order: str = "WEIGHT") -> Influences:
     """Pack dense weights into the fixed-K form.
 
     dense_weights : (V, B) float32, column b is bone b's weight (0 = no influence)
     min_slots     : K is at least this, even when no vertex has that many weights
+    order         : 'WEIGHT' sorts slots by weight descending, ties by bone
+                    index; 'COLUMN' keeps column order (for dual quaternions,
+                    whose sign flips depend on the order weights are added)
 
-    K is the largest number of non-zero weights on any vertex. Slots are sorted
-    by weight descending, ties by bone index ascending.
+    K is the largest number of non-zero weights on any vertex.
     """
     dense = np.asarray(dense_weights, dtype=np.float32)
     if dense.ndim != 2:
@@ -84,10 +86,10 @@ def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1) -> Infl
         return Influences(np.full((vertex_count, k), UNUSED_SLOT, np.int32), np.zeros((vertex_count, k), np.float32))
     # Non-zero weights first, by descending weight; a stable sort keeps equal
     # weights in column order, which is bone index order.
-    primary = np.where(nonzero, -dense, np.inf)
-    order = np.argsort(primary, axis=1, kind="stable")[:, :k]
-    idx = order.astype(np.int32)
-    w = np.take_along_axis(dense, order, axis=1)
+    primary = np.where(nonzero, -dense if order == "WEIGHT" else 0.0, np.inf)
+    slot_order = np.argsort(primary, axis=1, kind="stable")[:, :k]
+    idx = slot_order.astype(np.int32)
+    w = np.take_along_axis(dense, slot_order, axis=1)
     used = w != 0
     idx = np.where(used, idx, UNUSED_SLOT).astype(np.int32)
     w = np.where(used, w, np.float32(0)).astype(np.float32)

@@ -149,12 +149,10 @@ def test_two_modifiers_and_multi_modifier(vb, empty_scene, tmp_path, with_mask):
     # A second armature with its own action, bending the other way.
     _, arm2 = vb.operators.demo.build_tube_rig(empty_scene, name="Other", bone_count=3, max_influences=2)
     for pose_bone in arm2.pose.bones:
-        fcurve_owner = pose_bone
-        fcurve_owner.rotation_euler = (-0.5, 0.2, 0.0)
-        fcurve_owner.keyframe_insert("rotation_euler", frame=12)
+        pose_bone.rotation_euler = (-0.5, 0.2, 0.0)
+        pose_bone.keyframe_insert("rotation_euler", frame=12)
     arm2.location = (0.3, 0.0, 0.0)
-    for bone_a, bone_b in zip(arm.data.bones, arm2.data.bones):
-        bone_b.name = bone_a.name
+    # Both builders name their bones Bone.000, Bone.001, ...: the groups drive both.
     second = obj.modifiers.new("Armature2", "ARMATURE")
     second.object = arm2
     assert_passes(run_verify(obj, tmp_path))
@@ -231,3 +229,14 @@ def test_over_tolerance_is_a_warning_not_a_pass(tube, tmp_path):
     report = json.loads(path.read_text())
     if report["max_error"] > report["allowed_error"]:
         assert report["passed"] is False
+
+
+def test_preserve_volume_with_large_rotations_between_bones(vb, empty_scene, tmp_path):
+    # Neighbouring bones more than 90 degrees apart: Blender's dual-quaternion
+    # sign flips then depend on the order the weights are added.
+    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=5, max_influences=4, falloff=0.9)
+    for i, pose_bone in enumerate(arm.pose.bones):
+        pose_bone.rotation_euler = (1.9 * (-1) ** i, 0.4 * i, 1.2)
+        pose_bone.keyframe_insert("rotation_euler", frame=12)
+    obj.modifiers[0].use_deform_preserve_volume = True
+    assert_passes(run_verify(obj, tmp_path))

@@ -1,0 +1,138 @@
+"""Baked frames as arrays, and the NPZ archive that carries them.
+
+Letters in shapes: N frames, V vertices, B bones, K influences per vertex,
+S palette subsets, P palette slots. Matrix convention (as mathutils): column
+vectors, a point p maps to ``M @ p``; matrices are stored row-major.
+
+NPZ schema (``vblend-frames``, version 1), one array per key, readable with
+``numpy.load(path, allow_pickle=False)``:
+
+Always present
+    schema          () str, ``"vblend-frames/1"``
+    object_name     () str, the mesh object the frames were baked from
+    frames          (N,) int32, the scene frame of each baked frame, ascending
+    positions       (N, V, 3) float32, mesh-local vertex positions at each
+                    frame (Blender's deformation, shape keys and armature)
+    rest_positions  (V, 3) float32, the Basis (reference) shape key
+    bone_names      (B,) str, ``"<armature>/<bone>"`` for every deform bone of
+                    every armature that deforms the mesh, in stack order
+    bone_matrices   (N, B, 4, 4) float32, each bone's skinning matrix in the
+                    mesh's local space at each frame:
+                    ``inv(mesh.matrix_world) @ arm.matrix_world @ pose_bone.matrix
+                    @ inv(bone.matrix_local) @ inv(arm.matrix_world) @ mesh.matrix_world``
+                    (so ``M @ rest`` is where the bone alone would put a vertex)
+
+Optional (written once ``limit_influences`` / the palette builder have run;
+a loader must accept their absence)
+    blend_indices   (V, K) int32, bone index per influence slot (into bone_names)
+    blend_weights   (V, K - 1) float32, the explicit D3D weights; the last is
+                    ``1 - sum``
+    packed_indices  (V,) uint32, the D3DCOLOR-packed indices (index0 in bits 0-7)
+    palette         (S, P) int32, the bones of each palette subset, -1 unused
+    subset_remaps   (S, B) int32, bone -> palette slot per subset, -1 absent
+    face_subsets    (F,) int32, the subset each face belongs to
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import BinaryIO
+
+import numpy as np
+
+__all__ = ["SCHEMA", "OPTIONAL_KEYS", "BakedFrames", "save_frames", "load_frames"]
+
+SCHEMA = "vblend-frames/1"
+
+# Optional arrays: key -> (ndim, dtype kind).
+OPTIONAL_KEYS: dict[str, tuple[int, type]] = {
+    "blend_indices": (2, np.int32),
+    "blend_weights": (2, np.float32),
+    "packed_indices": (1, np.uint32),
+    "palette": (2, np.int32),
+    "subset_remaps": (2, np.int32),
+    "face_subsets": (1, np.int32),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class BakedFrames:
+    """The baked frames of one mesh; see the module docstring for every array."""
+
+    object_name: str
+    frames: np.ndarray
+    positions: np.ndarray
+    rest_positions: np.ndarray
+    bone_names: tuple[str, ...]
+    bone_matrices: np.ndarray
+    optional: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = self.frames.shape[0] if self.frames.ndim == 1 else -1
+        if self.frames.ndim != 1 or self.frames.dtype != np.int32:
+            raise ValueError(f"frames must be (N,) int32, got {self.frames.shape} {self.frames.dtype}.")
+        if np.any(np.diff(self.frames) <= 0):
+            raise ValueError("frames must be strictly ascending.")
+        if self.positions.dtype != np.float32 or self.positions.ndim != 3 or self.positions.shape[0] != n \
+                or self.positions.shape[2] != 3:
+            raise ValueError(f"positions must be ({n}, V, 3) float32, got {self.positions.shape} {self.positions.dtype}.")
+        v = self.positions.shape[1]
+        if self.rest_positions.shape != (v, 3) or self.rest_positions.dtype != np.float32:
+            raise ValueError(f"rest_positions must be ({v}, 3) float32, got {self.rest_positions.shape}.")
+        b = len(self.bone_names)
+        if self.bone_matrices.shape != (n, b, 4, 4) or self.bone_matrices.dtype != np.float32:
+            raise ValueError(f"bone_matrices must be ({n}, {b}, 4, 4) float32, got {self.bone_matrices.shape}.")
+        for key, array in self.optional.items():
+            if key not in OPTIONAL_KEYS:
+                raise ValueError(f"unknown optional array '{key}'; known: {', '.join(OPTIONAL_KEYS)}.")
+            ndim, dtype = OPTIONAL_KEYS[key]
+            if array.ndim != ndim or array.dtype != dtype:
+                raise ValueError(f"{key} must be {ndim}-D {np.dtype(dtype).name}, got {array.shape} {array.dtype}.")
+
+    @property
+    def frame_count(self) -> int:
+        return int(self.frames.shape[0])
+
+    @property
+    def vertex_count(self) -> int:
+        return int(self.positions.shape[1])
+
+
+def save_frames(handle: BinaryIO, baked: BakedFrames) -> None:
+    """Write the archive to an open binary file (the caller chose and opened the path)."""
+    arrays = {
+        "schema": np.array(SCHEMA),
+        "object_name": np.array(baked.object_name),
+        "frames": baked.frames,
+        "positions": baked.positions,
+        "rest_positions": baked.rest_positions,
+        "bone_names": np.array(baked.bone_names, dtype=str) if baked.bone_names else np.zeros(0, "<U1"),
+        "bone_matrices": baked.bone_matrices,
+    }
+    arrays.update(baked.optional)
+    np.savez(handle, **arrays)
+
+
+def load_frames(source) -> BakedFrames:
+    """Read an archive written by `save_frames`; ValueError naming what is missing or wrong.
+
+    source : a path or an open binary file
+    """
+    with np.load(source, allow_pickle=False) as archive:
+        keys = set(archive.files)
+        required = {"schema", "object_name", "frames", "positions", "rest_positions", "bone_names", "bone_matrices"}
+        missing = sorted(required - keys)
+        if missing:
+            raise ValueError(f"not a vblend frames archive: missing {', '.join(missing)}.")
+        schema = str(archive["schema"])
+        if schema != SCHEMA:
+            raise ValueError(f"unsupported schema '{schema}', expected '{SCHEMA}'.")
+        return BakedFrames(
+            object_name=str(archive["object_name"]),
+            frames=archive["frames"],
+            positions=archive["positions"],
+            rest_positions=archive["rest_positions"],
+            bone_names=tuple(str(n) for n in archive["bone_names"]),
+            bone_matrices=archive["bone_matrices"],
+            optional={key: archive[key] for key in OPTIONAL_KEYS if key in keys},
+        )
