@@ -1,0 +1,159 @@
+"""Compare vblend's palette partition with Assimp's SplitByBoneCount.
+
+usage: python bench/assimp_split/run.py [--limits 58,26,12] [--build DIR] [FILE ...]
+
+Compiles split_by_bones.cpp (g++, libassimp-dev) into a build directory
+outside the repository, then for each file and limit runs it under a timeout
+(Assimp loops forever when one face needs more bones than the limit,
+assimp#3037) and partitions the very meshes Assimp loaded (its baseline,
+dumped by the program) with `partition_palette`. Without FILE arguments it
+uses the rigs in ../shared/rigs plus a procedural grid rig written as glTF.
+
+Vertices added = vertices after the split minus vertices before, summed over
+meshes; vblend's is `PalettePartition.duplicated_vertices`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(HERE))
+
+from procedural import grid_rig  # noqa: E402
+
+from vblend_addon.errors import PaletteFitError  # noqa: E402
+from vblend_addon.influences import influences_from_dense  # noqa: E402
+from vblend_addon.palette import partition_palette  # noqa: E402
+
+RIGS = REPO.parent / "shared" / "rigs"
+TIMEOUT_SECONDS = 20
+
+
+def build(build_dir: Path) -> Path:
+    exe = build_dir / "split_by_bones"
+    src = HERE / "split_by_bones.cpp"
+    if not exe.exists() or exe.stat().st_mtime < src.stat().st_mtime:
+        build_dir.mkdir(parents=True, exist_ok=True)
+        subprocess.run(["g++", "-O2", "-std=c++17", "-Wall", "-o", str(exe), str(src), "-lassimp"], check=True)
+    return exe
+
+
+def write_grid_gltf(path: Path, quads: int, bone_grid: int) -> None:
+    """The procedural grid rig as a self-contained glTF (one skinned mesh)."""
+    positions, _, corner_verts, influences, bones = grid_rig(quads, bone_grid)
+    joints = np.maximum(influences.bone_indices, 0).astype(np.uint16)
+    blobs = [positions.tobytes(), corner_verts.astype(np.uint32).tobytes(), joints.tobytes(), influences.weights.tobytes()]
+    offsets = np.cumsum([0] + [len(b) for b in blobs])
+    views = [{"buffer": 0, "byteOffset": int(o), "byteLength": len(b)} for o, b in zip(offsets[:-1], blobs, strict=True)]
+    v = positions.shape[0]
+    accessors = [
+        {"bufferView": 0, "componentType": 5126, "count": v, "type": "VEC3",
+         "min": positions.min(0).tolist(), "max": positions.max(0).tolist()},
+        {"bufferView": 1, "componentType": 5125, "count": int(corner_verts.size), "type": "SCALAR"},
+        {"bufferView": 2, "componentType": 5123, "count": v, "type": "VEC4"},
+        {"bufferView": 3, "componentType": 5126, "count": v, "type": "VEC4"},
+    ]
+    nodes = [{"mesh": 0, "skin": 0}] + [{"name": f"bone{b}"} for b in range(bones)]
+    doc = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": list(range(bones + 1))}],
+        "nodes": nodes,
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "JOINTS_0": 2, "WEIGHTS_0": 3}, "indices": 1}]}],
+        "skins": [{"joints": list(range(1, bones + 1))}],
+        "buffers": [{"byteLength": int(offsets[-1]),
+                     "uri": "data:application/octet-stream;base64," + base64.b64encode(b"".join(blobs)).decode()}],
+        "bufferViews": views,
+        "accessors": accessors,
+    }
+    path.write_text(json.dumps(doc))
+
+
+def run_assimp(exe: Path, path: Path, limit: int, dump: Path) -> dict | None:
+    try:
+        done = subprocess.run([str(exe), str(path), str(limit), "--dump", str(dump)],
+                              capture_output=True, text=True, timeout=TIMEOUT_SECONDS)
+    except subprocess.TimeoutExpired:
+        return None
+    if done.returncode != 0:
+        raise RuntimeError(done.stderr)
+    return json.loads(done.stdout)
+
+
+def run_vblend(dump: Path, limit: int) -> dict:
+    """Partition each mesh of the dump on its own, as Assimp splits each mesh."""
+    meshes = json.loads(dump.read_text())["meshes"]
+    subsets = added = 0
+    seconds = 0.0
+    failure = None
+    for mesh in meshes:
+        if mesh["bone_count"] == 0:
+            subsets += 1  # an unskinned mesh is one draw call for both
+            continue
+        dense = np.zeros((mesh["vertex_count"], mesh["bone_count"]), np.float32)
+        if mesh["weights"]:
+            triples = np.array(mesh["weights"], np.float64)
+            dense[triples[:, 0].astype(int), triples[:, 1].astype(int)] = triples[:, 2]
+        influences = influences_from_dense(dense)
+        face_starts = np.concatenate(([0], np.cumsum(mesh["face_sizes"]))).astype(np.int64)
+        corner_verts = np.array(mesh["corner_verts"], np.int32)
+        start = time.perf_counter()
+        try:
+            part = partition_palette(face_starts, corner_verts, influences, limit, bone_count=mesh["bone_count"])
+        except PaletteFitError as exc:
+            failure = str(exc)
+            continue
+        seconds += time.perf_counter() - start
+        subsets += part.subset_count
+        added += part.duplicated_vertices
+    return {"subsets": subsets, "added": added, "seconds": seconds, "error": failure}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("files", nargs="*", type=Path)
+    parser.add_argument("--limits", default="58,26,12")
+    parser.add_argument("--build", type=Path, default=Path(tempfile.gettempdir()) / "vblend_assimp_build")
+    args = parser.parse_args()
+    exe = build(args.build)
+    files = args.files
+    if not files:
+        files = sorted(p for p in RIGS.glob("*/*") if p.suffix.lower() in {".glb", ".gltf", ".fbx"})
+        grid = args.build / "grid_100x100_64bones.gltf"
+        write_grid_gltf(grid, 100, 8)
+        files.append(grid)
+    limits = [int(x) for x in args.limits.split(",")]
+    header = f"{'file':32} {'limit':>5} | {'assimp subsets':>14} {'added':>7} {'verts':>13} | {'vblend subsets':>14} {'added':>7}"
+    print(header)
+    print("-" * len(header))
+    for path in files:
+        for limit in limits:
+            dump = args.build / f"{path.stem}.{limit}.json"
+            a = run_assimp(exe, path, limit, dump)
+            if a is None:
+                print(f"{path.name:32} {limit:5d} | {'timeout (assimp#3037)':>37} |")
+                continue
+            ours = run_vblend(dump, limit)
+            if ours["error"]:
+                print(f"{path.name:32} {limit:5d} | {a['submeshes']:14d} ... | vblend: {ours['error']}")
+                continue
+            print(
+                f"{path.name:32} {limit:5d} | {a['submeshes']:14d} {a['vertices_after'] - a['vertices_before']:7d} "
+                f"{a['vertices_before']:6d}>{a['vertices_after']:<6d} | {ours['subsets']:14d} {ours['added']:7d}"
+            )
+
+
+if __name__ == "__main__":
+    main()
