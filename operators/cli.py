@@ -1,33 +1,91 @@
-"""vblend's command line: ``blender -b FILE --command vblend VERB [options]``.
+"""vblend's command line, one handler for two entry points.
 
-The same handler runs under the bpy module (no Blender binary) through
-``tools/vblend.py``. Exit codes: 0 passed, 1 verification over tolerance,
-2 bad input or usage. One JSON line per input file goes to stdout when
-``--json -`` is given, or to the file named by ``--json PATH``.
+    blender -b rig.blend --command vblend VERB [options]          # the open file
+    blender -b --command vblend VERB [options] FILE...            # each FILE in turn
+    python tools/vblend.py VERB [options] FILE...                 # bpy module, no Blender binary
+
+Grammar (options come before the files)::
+
+    vblend VERB [--object NAME]... [--json PATH|-] [verb options] [FILE...]
+
+    verify   [--frames START:END[:STEP]] [--tolerance T]
+    limit    [--max-influences N] [--method OPTIMAL|DROP_LOWEST] [--quantize NONE|UNORM8|UNORM16] [--save]
+    palette  [--profile ID] [--palette-size N] [--fit-faces] [--save]
+    bake     [--frames START:END[:STEP]] [--disable-modifier] [--save]
+    export   --output PATH [--format GLB|NPZ] [--overwrite]
+    demo     (builds the demo rigs; takes no files)
+
+FILE may be .blend (opened with Python auto-execution off and without its UI),
+.glb/.gltf or .fbx (imported with Blender's bundled importers into an empty
+file). Without FILE the verb runs on the file already open. ``--object``
+(repeatable) picks meshes; by default every mesh an armature deforms.
+``--save`` writes the .blend back, and nothing is ever written without it;
+it needs a .blend input. ``--output`` may hold ``{stem}`` (the input file's
+name without suffix) and ``{object}`` so that several files or objects get
+their own exports. Negative frames need ``--frames=-10:20``.
+
+Output: one JSON line per input file (``verb``, ``file``, ``exit_code``,
+``passed``, ``objects``: one report per mesh, ``saved``, ``error``), written
+to ``--json PATH`` or, with ``--json -``, to stdout (everything else then goes
+to stderr, Blender's own messages included). Human-readable summaries go to
+stdout otherwise.
+
+Exit codes: 0 passed, 1 verification (or the operator's own check) over
+tolerance, 2 bad input or usage, 3 an internal error (a vblend bug; the
+traceback is in the JSON line). With several files the worst code wins.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
+import tempfile
+import traceback
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 
 import bpy
 
-from ..vblend_addon.errors import VBlendError
+from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
+from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo
+from .panels import is_baked_key, operator_available
 from .verify import resolve_frames, verify_object
 
-__all__ = ["main", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT"]
+__all__ = ["main", "load_input", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL", "INPUT_SUFFIXES"]
 
 EXIT_PASSED = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 3
+
+INPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".fbx")
+
+# The operator behind each verb (verify and demo call their functions directly).
+VERB_OPERATORS = {
+    "limit": "limit_influences",
+    "palette": "build_palette",
+    "bake": "bake_shape_keys",
+    "export": "export_frames",
+}
 
 
 class _UsageError(Exception):
     pass
+
+
+class _Exit(Exception):
+    def __init__(self, status: int):
+        super().__init__(status)
+        self.status = status
+
+
+class _InternalError(Exception):
+    """An operator failed with a Python traceback: a bug, not bad input."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -36,23 +94,87 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         raise _UsageError(f"{self.prog}: {message}")
 
+    def exit(self, status=0, message=None):
+        if message:
+            print(message, file=sys.stderr, end="")
+        raise _Exit(status)
+
+
+def _common(cmd: argparse.ArgumentParser, files: bool = True) -> None:
+    cmd.add_argument(
+        "--object",
+        action="append",
+        metavar="NAME",
+        help="mesh object to process; repeat for several (default: every mesh an armature deforms)",
+    )
+    cmd.add_argument("--json", metavar="PATH", help="write one JSON line per file here ('-' for stdout)")
+    if files:
+        cmd.add_argument(
+            "files",
+            nargs="*",
+            metavar="FILE",
+            help=".blend, .glb, .gltf or .fbx; none: the file already open (blender -b FILE --command vblend ...)",
+        )
+
+
+def _frames_option(cmd: argparse.ArgumentParser) -> None:
+    cmd.add_argument(
+        "--frames", metavar="START:END[:STEP]", help="frame range (default: the armature's action; else the scene's)"
+    )
+
+
+def _save_option(cmd: argparse.ArgumentParser) -> None:
+    cmd.add_argument("--save", action="store_true", help="write the .blend back (never done without this)")
+
 
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="vblend", description="Direct3D-style vertex blending checks and exports.")
-    verbs = parser.add_subparsers(dest="verb", required=True, parser_class=_Parser)
+    parser = _Parser(
+        prog="vblend",
+        description="Direct3D-style vertex blending checks, fixes and exports. Exit codes: 0 passed, "
+        "1 over tolerance, 2 bad input or usage, 3 internal error.",
+    )
+    verbs = parser.add_subparsers(dest="verb", required=True, parser_class=_Parser, metavar="VERB")
 
     demo_cmd = verbs.add_parser("demo", help="build the built-in demo rigs and verify them")
     demo_cmd.add_argument("--json", metavar="PATH", help="write the JSON report lines here ('-' for stdout)")
 
-    verify_cmd = verbs.add_parser("verify", help="compare vblend's deformation with Blender's, frame by frame")
-    verify_cmd.add_argument("--object", help="mesh object to check (default: every mesh an armature deforms)")
-    verify_cmd.add_argument("--frames", metavar="START:END[:STEP]", help="frame range (default: the action's)")
-    verify_cmd.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE, help="fraction of the diagonal")
-    verify_cmd.add_argument("--json", metavar="PATH", help="write the JSON report lines here ('-' for stdout)")
+    cmd = verbs.add_parser("verify", help="compare vblend's deformation with Blender's, frame by frame")
+    _frames_option(cmd)
+    cmd.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE, help="fraction of the diagonal")
+    _common(cmd)
+
+    cmd = verbs.add_parser("limit", help="cap every vertex at N bone influences (vblend.limit_influences)")
+    cmd.add_argument("--max-influences", type=int, default=4, metavar="N", help="influences kept per vertex (4)")
+    cmd.add_argument("--method", choices=("OPTIMAL", "DROP_LOWEST"), default="OPTIMAL")
+    cmd.add_argument("--quantize", choices=("NONE", "UNORM8", "UNORM16"), default="NONE")
+    _save_option(cmd)
+    _common(cmd)
+
+    cmd = verbs.add_parser("palette", help="split meshes into draw calls whose bones fit a palette (vblend.build_palette)")
+    cmd.add_argument("--profile", choices=[p.id for p in list_profiles()], default="D3D_INDEXED_58")
+    cmd.add_argument("--palette-size", type=int, default=0, metavar="N", help="for --profile CUSTOM")
+    cmd.add_argument("--fit-faces", action="store_true", help="reduce faces needing more bones than the palette")
+    _save_option(cmd)
+    _common(cmd)
+
+    cmd = verbs.add_parser("bake", help="bake the armature deformation into shape keys (vblend.bake_shape_keys)")
+    _frames_option(cmd)
+    cmd.add_argument(
+        "--disable-modifier", action="store_true", help="turn the Armature modifiers off after baking (never deletes them)"
+    )
+    _save_option(cmd)
+    _common(cmd)
+
+    cmd = verbs.add_parser("export", help="export the frames of each mesh (vblend.export_frames)")
+    cmd.add_argument("--output", required=True, metavar="PATH", help="file to write; may contain {stem} and {object}")
+    cmd.add_argument("--format", choices=("GLB", "NPZ"), default="GLB")
+    cmd.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    _common(cmd)
     return parser
 
 
 def _parse_frames(text: str | None) -> tuple[bool, int, int, int]:
+    """(use_action_range, start, end, step) from START:END[:STEP]; no text: the action's range."""
     if not text:
         return True, 1, 250, 1
     parts = text.split(":")
@@ -60,6 +182,30 @@ def _parse_frames(text: str | None) -> tuple[bool, int, int, int]:
         raise _UsageError(f"--frames must be START:END or START:END:STEP, got '{text}'")
     start, end = int(parts[0]), int(parts[1])
     return False, start, end, int(parts[2]) if len(parts) == 3 else 1
+
+
+# --- Input files -----------------------------------------------------------
+
+
+def load_input(path: str) -> None:
+    """Make ``path`` the current file: open a .blend (no scripts, no UI) or import a glTF/FBX into an empty file."""
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix not in INPUT_SUFFIXES:
+        raise InvalidRigError(f"Input '{path}': unsupported file type '{suffix}'; vblend reads {', '.join(INPUT_SUFFIXES)}.")
+    if not os.path.isfile(path):
+        raise InvalidRigError(f"Input '{path}' does not exist.")
+    absolute = os.path.abspath(path)
+    try:
+        if suffix == ".blend":
+            bpy.ops.wm.open_mainfile(filepath=absolute, load_ui=False, use_scripts=False)
+        else:
+            bpy.ops.wm.read_homefile(use_empty=True)
+            if suffix == ".fbx":
+                bpy.ops.import_scene.fbx(filepath=absolute)
+            else:
+                bpy.ops.import_scene.gltf(filepath=absolute)
+    except RuntimeError as error:
+        raise InvalidRigError(f"Cannot read '{path}': {_operator_message(error)}") from None
 
 
 def _deformed_meshes(scene) -> list:
@@ -71,56 +217,347 @@ def _deformed_meshes(scene) -> list:
     ]
 
 
-def _emit(lines: list[dict], target: str | None) -> None:
-    text = "".join(json.dumps(line, allow_nan=False) + "\n" for line in lines)
-    if target == "-":
-        sys.stdout.write(text)
-    elif target:
-        with open(target, "w", encoding="utf-8") as handle:
-            handle.write(text)
+def _targets(scene, names: list[str] | None) -> list:
+    if names:
+        targets = []
+        for name in names:
+            obj = scene.objects.get(name)
+            if obj is None:
+                raise InvalidRigError(f"No object named '{name}' in scene '{scene.name}'.")
+            targets.append(obj)
+        return targets
+    targets = _deformed_meshes(scene)
+    if not targets:
+        raise InvalidRigError(f"Scene '{scene.name}' has no mesh deformed by an armature.")
+    return targets
 
 
-def _verify_scene(scene, object_name, frames_text, tolerance) -> list[dict]:
-    use_action, start, end, step = _parse_frames(frames_text)
-    if object_name:
-        obj = scene.objects.get(object_name)
-        if obj is None:
-            raise VBlendError(f"No object named '{object_name}' in scene '{scene.name}'.")
-        targets = [obj]
-    else:
-        targets = _deformed_meshes(scene)
-        if not targets:
-            raise VBlendError(f"Scene '{scene.name}' has no mesh deformed by an armature.")
-    lines = []
-    for obj in targets:
+# --- Running one verb on one object ---------------------------------------
+
+
+def _operator_message(error: RuntimeError) -> str:
+    text = str(error).strip()
+    for prefix in ("Error: ", "Warning: "):
+        if text.startswith(prefix):
+            text = text[len(prefix) :]
+    return text
+
+
+@contextlib.contextmanager
+def _active(obj) -> Iterator[None]:
+    """Make ``obj`` the active, only selected object for an operator; put activity and selection back after."""
+    view_layer = bpy.context.view_layer
+    if obj.name not in view_layer.objects:
+        raise InvalidRigError(f"Object '{obj.name}' is not in view layer '{view_layer.name}' (excluded or hidden collection).")
+    previous = view_layer.objects.active
+    selected = [o for o in view_layer.objects if o.select_get()]
+    for o in selected:
+        o.select_set(False)
+    view_layer.objects.active = obj
+    obj.select_set(True)
+    try:
+        with bpy.context.temp_override(
+            active_object=obj, object=obj, selected_objects=[obj], selected_editable_objects=[obj]
+        ):
+            yield
+    finally:
+        if obj.name_full in bpy.data.objects and obj.name in view_layer.objects:
+            obj.select_set(False)
+        for o in selected:
+            o.select_set(True)
+        view_layer.objects.active = previous
+
+
+def _run_operator(verb: str, obj, options: dict) -> dict:
+    """Run ``vblend.<verb>`` on ``obj`` with the options it knows; returns its JSON report, if it writes one."""
+    operator = getattr(bpy.ops.vblend, verb)
+    known = set(operator.get_rna_type().properties.keys())
+    missing = sorted(set(options) - known)
+    if missing:
+        raise InvalidRigError(f"vblend.{verb} in this vblend build has no option {', '.join(missing)}.")
+    kwargs = dict(options)
+    report: dict = {}
+    with tempfile.TemporaryDirectory(prefix="vblend-cli-") as folder:
+        report_path = os.path.join(folder, "report.json")
+        if "report_path" in known:
+            kwargs["report_path"] = report_path
+        try:
+            with _active(obj):
+                result = operator("EXEC_DEFAULT", **kwargs)
+        except RuntimeError as error:
+            message = _operator_message(error)
+            if message.startswith("Python: Traceback"):
+                raise _InternalError(f"vblend.{verb} failed on '{obj.name}': {message}") from None
+            raise InvalidRigError(message) from None
+        if result != {"FINISHED"}:
+            raise InvalidRigError(f"vblend.{verb} did not finish on '{obj.name}' ({', '.join(sorted(result))}).")
+        if os.path.isfile(report_path):
+            with open(report_path, encoding="utf-8") as handle:
+                report = json.load(handle)
+    return report
+
+
+def _shape_key_count(obj) -> int:
+    keys = obj.data.shape_keys
+    return len(keys.key_blocks) if keys is not None else 0
+
+
+def _output_path(template: str, obj) -> str:
+    stem = os.path.splitext(os.path.basename(bpy.data.filepath))[0] if bpy.data.filepath else "untitled"
+    return bpy.path.abspath(template.replace("{stem}", bpy.path.clean_name(stem)).replace("{object}", bpy.path.clean_name(obj.name)))
+
+
+@dataclass
+class _Run:
+    """One invocation: the parsed arguments and what it has written so far."""
+
+    args: argparse.Namespace
+    outputs: set[str] = field(default_factory=set)
+
+
+def _process_object(run: _Run, obj, scene) -> dict:
+    """One object's report (a dict with ``object`` and ``passed``)."""
+    args = run.args
+    if args.verb == "verify":
+        use_action, start, end, step = _parse_frames(args.frames)
         frames = resolve_frames(obj, scene, use_action, start, end, step)
-        report = verify_object(obj, scene, frames, tolerance)
-        print(report.summary())
-        lines.append({"verb": "verify", "file": bpy.data.filepath, **report.to_dict()})
+        report = verify_object(obj, scene, frames, args.tolerance)
+        _say(report.summary())
+        return report.to_dict()
+
+    verb = VERB_OPERATORS[args.verb]
+    if args.verb == "limit":
+        options = {"max_influences": args.max_influences, "method": args.method, "quantize": args.quantize}
+    elif args.verb == "palette":
+        options = {"profile": args.profile, "palette_size": args.palette_size, "fit_faces": args.fit_faces}
+    elif args.verb == "bake":
+        use_action, start, end, step = _parse_frames(args.frames)
+        options = {
+            "use_action_range": use_action,
+            "frame_start": start,
+            "frame_end": end,
+            "frame_step": step,
+            "disable_modifier": args.disable_modifier,
+        }
+    else:
+        output = _output_path(args.output, obj)
+        if output in run.outputs:
+            raise OutputPathError(
+                f"'{output}' would be written twice in one run: put {{stem}} and/or {{object}} in --output."
+            )
+        options = {"filepath": output, "format": args.format, "overwrite": args.overwrite}
+
+    keys_before = _shape_key_count(obj)
+    report = _run_operator(verb, obj, options)
+    entry = {"object": obj.name, **report}
+    entry.setdefault("passed", True)
+    if args.verb == "bake":
+        keys = obj.data.shape_keys
+        entry.setdefault("shape_keys_before", keys_before)
+        entry.setdefault("shape_keys_after", _shape_key_count(obj))
+        entry.setdefault("baked_frames", sum(is_baked_key(k.name) for k in keys.key_blocks) if keys else 0)
+    if args.verb == "export":
+        run.outputs.add(options["filepath"])
+        entry.setdefault("output", options["filepath"])
+        if os.path.isfile(options["filepath"]):
+            entry.setdefault("bytes", os.path.getsize(options["filepath"]))
+    _say(f"{args.verb} {'done' if entry['passed'] else 'FAILED'} on '{obj.name}'")
+    return entry
+
+
+def _require_savable(args, path: str) -> None:
+    if getattr(args, "save", False) and not path.lower().endswith(".blend"):
+        where = f"'{path}'" if path else "the current file (never saved)"
+        raise InvalidRigError(f"--save writes the .blend back, but {where} is not a .blend file; nothing was changed.")
+
+
+def _process_file(run: _Run, path: str | None) -> dict:
+    """Load ``path`` (None: the open file), run the verb on its meshes, save if asked; one JSON line."""
+    args = run.args
+    line = {"verb": args.verb, "file": path if path is not None else bpy.data.filepath}
+    objects: list[dict] = []
+    try:
+        _require_savable(args, path if path is not None else bpy.data.filepath)
+        if path is not None:
+            load_input(path)
+        scene = bpy.context.scene
+        for obj in _targets(scene, args.object):
+            objects.append(_process_object(run, obj, scene))
+        passed = all(o.get("passed", True) for o in objects)
+        saved = False
+        if getattr(args, "save", False):
+            try:
+                bpy.ops.wm.save_mainfile(filepath=bpy.data.filepath)
+            except RuntimeError as error:
+                raise OutputPathError(f"Cannot save '{bpy.data.filepath}': {_operator_message(error)}") from None
+            saved = True
+        line.update(exit_code=EXIT_PASSED if passed else EXIT_FAILED, passed=passed, saved=saved, error=None)
+    except VBlendError as error:
+        _say(f"vblend: {error}", error=True)
+        line.update(exit_code=EXIT_BAD_INPUT, passed=False, saved=False, error=str(error))
+    except _InternalError as error:
+        _say(f"vblend: internal error: {error}", error=True)
+        line.update(exit_code=EXIT_INTERNAL, passed=False, saved=False, error=str(error))
+    except Exception:  # (the command line is the boundary: one asset's bug must not stop the batch)
+        text = traceback.format_exc()
+        _say(f"vblend: internal error (a bug, please report it):\n{text}", error=True)
+        line.update(exit_code=EXIT_INTERNAL, passed=False, saved=False, error=text)
+    line["objects"] = objects
+    return line
+
+
+# --- Output ----------------------------------------------------------------
+
+_HUMAN = [sys.stdout]
+
+
+def _say(text: str, error: bool = False) -> None:
+    print(text, file=sys.stderr if error else _HUMAN[0], flush=True)
+
+
+@contextlib.contextmanager
+def _stdout_as_stderr() -> Iterator[None]:
+    """Send everything printed to stdout (Python and C code alike) to stderr, so stdout stays JSON only."""
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        fd = None
+    saved = os.dup(fd) if fd is not None else None
+    if saved is not None:
+        sys.stderr.flush()
+        os.dup2(sys.stderr.fileno(), fd)
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        sys.stdout.flush()
+        if saved is not None:
+            os.dup2(saved, fd)
+            os.close(saved)
+
+
+class _JsonLines:
+    """Where JSON lines go: a file the user named, stdout ('-'), or nowhere."""
+
+    def __init__(self, target: str | None):
+        self.target = target
+        self._handle = None
+        if target and target != "-":
+            folder = os.path.dirname(os.path.abspath(target))
+            if not os.path.isdir(folder):
+                raise _UsageError(f"--json: folder '{folder}' does not exist")
+            try:
+                self._handle = open(target, "w", encoding="utf-8")  # closed in close()
+            except OSError as error:
+                raise _UsageError(f"--json: cannot write '{target}': {error.strerror}") from None
+
+    @property
+    def to_stdout(self) -> bool:
+        return self.target == "-"
+
+    def quiet(self):
+        return _stdout_as_stderr() if self.to_stdout else contextlib.nullcontext()
+
+    def write(self, line: dict) -> None:
+        text = json.dumps(line, allow_nan=False, default=_json_default) + "\n"
+        if self.to_stdout:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        elif self._handle is not None:
+            self._handle.write(text)
+            self._handle.flush()
+
+    def close(self) -> None:
+        if self._handle is not None:
+            self._handle.close()
+
+
+def _json_default(value):
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+
+
+def _sanitize(value):
+    """JSON has no inf or NaN: write them as strings, so a failing report still serializes."""
+    if isinstance(value, float) and (value != value or value in (float("inf"), float("-inf"))):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _sanitize(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_sanitize(v) for v in value]
+    return value
+
+
+# --- Entry point -----------------------------------------------------------
+
+
+def _demo_lines() -> list[dict]:
+    lines = []
+    for bones, influences in ((2, 2), (6, 3)):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        scene = bpy.context.scene
+        demo.build_tube_rig(scene, name=f"Tube{bones}", bone_count=bones, max_influences=influences)
+        objects = []
+        for obj in _deformed_meshes(scene):
+            frames = resolve_frames(obj, scene, True, 1, 250, 1)
+            report = verify_object(obj, scene, frames, DEFAULT_TOLERANCE)
+            _say(report.summary())
+            objects.append(report.to_dict())
+        passed = all(o["passed"] for o in objects)
+        lines.append(
+            {
+                "verb": "demo",
+                "file": f"demo:Tube{bones}",
+                "exit_code": EXIT_PASSED if passed else EXIT_FAILED,
+                "passed": passed,
+                "saved": False,
+                "error": None,
+                "objects": objects,
+            }
+        )
     return lines
 
 
 def main(argv: list[str]) -> int:
-    """Run one vblend command; returns the process exit code."""
+    """Run one vblend command over its input files; returns the process exit code."""
     try:
         args = _parser().parse_args(argv)
+        output = _JsonLines(args.json)
+    except _Exit as done:
+        return done.status
     except _UsageError as error:
         print(error, file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.verb in VERB_OPERATORS and not operator_available(VERB_OPERATORS[args.verb]):
+        output.close()
+        print(
+            f"vblend {args.verb}: not available: the operator vblend.{VERB_OPERATORS[args.verb]} "
+            "is not registered in this vblend build.",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    _HUMAN[0] = sys.stderr if output.to_stdout else sys.stdout
+    worst = EXIT_PASSED
+    run = _Run(args)
     try:
         if args.verb == "demo":
-            lines = []
-            for bones, influences in ((2, 2), (6, 3)):
-                bpy.ops.wm.read_homefile(use_empty=True)
-                demo.build_tube_rig(bpy.context.scene, name=f"Tube{bones}", bone_count=bones, max_influences=influences)
-                lines += _verify_scene(bpy.context.scene, None, None, DEFAULT_TOLERANCE)
-        else:
-            lines = _verify_scene(bpy.context.scene, args.object, args.frames, args.tolerance)
-    except VBlendError as error:
-        print(f"vblend: {error}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    _emit(lines, args.json)
-    return EXIT_PASSED if all(line.get("passed", True) for line in lines) else EXIT_FAILED
+            with output.quiet():
+                lines = _demo_lines()
+            for line in lines:
+                output.write(_sanitize(line))
+                worst = max(worst, line["exit_code"])
+            return worst
+        for path in args.files or [None]:
+            with output.quiet():
+                line = _process_file(run, path)
+            output.write(_sanitize(line))
+            worst = max(worst, line["exit_code"])
+        return worst
+    finally:
+        output.close()
+        _HUMAN[0] = sys.stdout
 
 
 def register() -> None:

@@ -1,3 +1,254 @@
-"""(stub: being written)"""
+"""`vblend.export_frames`: the baked frames of a mesh as GLB morph targets or an NPZ archive.
 
-classes = ()
+The frames come from the ``vblend_<frame>`` shape keys that `vblend.bake_shape_keys`
+wrote; nothing is re-evaluated except the bone matrices stored in the NPZ.
+
+- GLB goes through Blender's bundled glTF exporter with only the mesh
+  selected, no skin (the frames are already deformed), every shape key as a
+  morph target and the Key's action as the weights animation. The user's own
+  shape keys are exported too, as Blender's exporter always does.
+- NPZ follows the schema in ``vblend_addon/frames.py``.
+
+Paths: the file the user names and nothing else. Its suffix must match the
+format, its folder must exist, and an existing file is only replaced when
+``overwrite`` is on.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, EnumProperty, StringProperty
+
+from ..vblend_addon.errors import InvalidRigError, OutputPathError
+from ..vblend_addon.frames import BakedFrames, save_frames
+from . import bridge
+from .bake import baked_keys
+from .common import guarded, restored_frame
+from .rig import require_mesh
+
+__all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
+
+FORMATS = {"GLB": ".glb", "NPZ": ".npz"}
+
+
+def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
+    """The absolute target path, or OutputPathError saying why it cannot be written."""
+    if not filepath:
+        raise OutputPathError("No file path given for the export.")
+    target = os.path.abspath(bpy.path.abspath(filepath))
+    suffix = FORMATS[format]
+    if not target.lower().endswith(suffix):
+        raise OutputPathError(f"'{target}' does not end in {suffix}, the suffix of the {format} format.")
+    directory = os.path.dirname(target)
+    if not os.path.isdir(directory):
+        raise OutputPathError(f"Folder '{directory}' does not exist.")
+    if os.path.isdir(target):
+        raise OutputPathError(f"'{target}' is a folder, not a file.")
+    if os.path.exists(target) and not overwrite:
+        raise OutputPathError(f"'{target}' already exists: turn on Overwrite to replace it.")
+    if not os.access(directory, os.W_OK) or (os.path.exists(target) and not os.access(target, os.W_OK)):
+        raise OutputPathError(f"Cannot write '{target}': permission denied.")
+    return target
+
+
+def _require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:
+    require_mesh(obj)
+    keys = baked_keys(obj)
+    if not keys:
+        raise InvalidRigError(f"Mesh '{obj.name}' has no baked frames (vblend_#### shape keys): bake it first.")
+    return keys
+
+
+# NPZ -------------------------------------------------------------------------------------------------
+
+
+def _deforming_armatures(obj: bpy.types.Object) -> list[bpy.types.Object]:
+    """Every armature that deforms (or deformed, before the bake turned it off) the mesh, in stack order."""
+    found = []
+    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
+        found.append(obj.parent)
+    for mod in obj.modifiers:
+        if mod.type == "ARMATURE" and mod.object is not None and mod.object not in found:
+            found.append(mod.object)
+    return found
+
+
+def _bone_matrices(obj: bpy.types.Object, armatures: list[bpy.types.Object], depsgraph) -> np.ndarray:
+    """(B, 4, 4) float64: each deform bone's skinning matrix in the mesh's local space (frames.py)."""
+    mesh_world = bridge.read_matrix(obj.evaluated_get(depsgraph).matrix_world)
+    mesh_world_inv = np.linalg.inv(mesh_world)
+    out = []
+    for armature in armatures:
+        arm_eval = armature.evaluated_get(depsgraph)
+        postmat = mesh_world_inv @ bridge.read_matrix(arm_eval.matrix_world)
+        bones = armature.data.bones
+        deform = np.array([b.use_deform for b in bones], bool)
+        rest = bridge.read_matrices(bones, "matrix_local")[deform]
+        if armature.data.pose_position == "REST":
+            chan = np.broadcast_to(np.eye(4), rest.shape)
+        else:
+            pose_bones = arm_eval.pose.bones
+            order = [pose_bones.find(b.name) for b, d in zip(bones, deform, strict=True) if d]
+            chan = bridge.read_matrices(pose_bones, "matrix")[order] @ np.linalg.inv(rest)
+        out.append(postmat @ chan @ np.linalg.inv(postmat))
+    return np.concatenate(out) if out else np.zeros((0, 4, 4))
+
+
+def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames:
+    """The baked keys as arrays, with each frame's bone matrices; the scene frame is restored."""
+    keys = _require_bake(obj)
+    frames = np.array([f for f, _kb in keys], np.int32)
+    vertex_count = len(obj.data.vertices)
+    positions = np.empty((len(keys), vertex_count, 3), np.float32)
+    for i, (_frame, block) in enumerate(keys):
+        positions[i] = bridge.read_shape_key_positions(block)
+    rest = bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
+    armatures = _deforming_armatures(obj)
+    bone_names = tuple(f"{arm.name}/{b.name}" for arm in armatures for b in arm.data.bones if b.use_deform)
+    matrices = np.empty((len(keys), len(bone_names), 4, 4), np.float32)
+    with restored_frame(scene):
+        for i, frame in enumerate(frames):
+            scene.frame_set(int(frame))
+            matrices[i] = _bone_matrices(obj, armatures, bpy.context.evaluated_depsgraph_get())
+    # HOOK (capped stream, palette): add blend_indices, blend_weights, packed_indices,
+    # palette, subset_remaps, face_subsets to `optional` once they are stored on the mesh.
+    return BakedFrames(
+        object_name=obj.name,
+        frames=frames,
+        positions=positions,
+        rest_positions=rest,
+        bone_names=bone_names,
+        bone_matrices=matrices,
+    )
+
+
+def export_npz(obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool) -> tuple[str, int, int]:
+    """Write the NPZ; returns (path, frames, vertices)."""
+    target = check_output_path(filepath, "NPZ", overwrite)
+    baked = collect_frames(obj, scene)
+    existed = os.path.exists(target)
+    try:
+        # 'x' refuses a file that appeared since the check; np.savez on a handle adds no suffix.
+        with open(target, "wb" if overwrite else "xb") as handle:
+            save_frames(handle, baked)
+    except FileExistsError as error:
+        raise OutputPathError(f"'{target}' already exists: turn on Overwrite to replace it.") from error
+    except OSError as error:
+        if not existed and os.path.exists(target):
+            os.remove(target)
+        raise OutputPathError(f"Cannot write '{target}': {error.strerror}.") from error
+    return target, baked.frame_count, baked.vertex_count
+
+
+# GLB -------------------------------------------------------------------------------------------------
+
+
+@contextmanager
+def _only_selected(context, obj: bpy.types.Object) -> Iterator[None]:
+    """Select just ``obj`` (and make it active); put the selection back afterwards."""
+    view_layer = context.view_layer
+    selected = [o for o in view_layer.objects if o.select_get()]
+    active = view_layer.objects.active
+    try:
+        for o in selected:
+            o.select_set(False)
+        obj.select_set(True)
+        view_layer.objects.active = obj
+        yield
+    finally:
+        obj.select_set(False)
+        for o in selected:
+            o.select_set(True)
+        view_layer.objects.active = active
+
+
+def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -> tuple[str, int, int]:
+    """Write the GLB; returns (path, frames, vertices)."""
+    target = check_output_path(filepath, "GLB", overwrite)
+    keys = _require_bake(obj)
+    if obj.name not in context.view_layer.objects:
+        raise InvalidRigError(f"Mesh '{obj.name}' is not in the current view layer, so the glTF exporter cannot see it.")
+    existed = os.path.exists(target)
+    scene = context.scene
+    with restored_frame(scene), _only_selected(context, obj):
+        try:
+            result = bpy.ops.export_scene.gltf(
+                filepath=target,
+                export_format="GLB",
+                use_selection=True,
+                export_apply=False,  # True would drop the shape keys
+                export_skins=False,  # the frames are already deformed
+                export_morph=True,
+                export_morph_normal=True,
+                export_animations=True,
+                export_morph_animation=True,
+                export_animation_mode="ACTIONS",
+                export_frame_range=False,
+                export_force_sampling=True,
+                export_optimize_animation_size=False,
+                export_sampling_interpolation_fallback="STEP",
+            )
+        except RuntimeError as error:
+            if not existed and os.path.exists(target):
+                os.remove(target)
+            raise OutputPathError(f"Blender's glTF exporter failed on '{target}': {error}") from error
+    if result != {"FINISHED"} or not os.path.exists(target):
+        raise OutputPathError(f"Blender's glTF exporter wrote nothing to '{target}' ({result}).")
+    return target, len(keys), len(obj.data.vertices)
+
+
+class VBLEND_OT_export_frames(bpy.types.Operator):
+    """Export the baked frames (vblend_#### shape keys) as GLB morph targets or an NPZ archive"""
+
+    bl_idname = "vblend.export_frames"
+    bl_label = "Export Baked Frames"
+    bl_options = {"REGISTER"}
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="")
+    format: EnumProperty(
+        name="Format",
+        items=(
+            ("GLB", "glTF Binary (.glb)", "One morph target per baked frame plus the weights animation"),
+            ("NPZ", "NumPy archive (.npz)", "Positions, frame numbers and bone matrices per frame"),
+        ),
+        default="GLB",
+    )
+    overwrite: BoolProperty(name="Overwrite", default=False, description="Replace the file if it exists")
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        if obj is None or obj.type != "MESH":
+            cls.poll_message_set("Select a baked mesh")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        if not self.filepath:
+            context.window_manager.fileselect_add(self)
+            return {"RUNNING_MODAL"}
+        return self.execute(context)
+
+    def execute(self, context):
+        def work():
+            obj = context.active_object
+            if self.format == "GLB":
+                path, frames, vertices = export_glb(context, obj, self.filepath, self.overwrite)
+            else:
+                path, frames, vertices = export_npz(obj, context.scene, self.filepath, self.overwrite)
+            size = os.path.getsize(path)
+            self.report(
+                {"INFO"}, f"Exported {frames} baked frames of '{obj.name}' ({vertices} vertices) to '{path}' "
+                f"({self.format}, {size / 1e6:.2f} MB)."
+            )
+            return {"FINISHED"}
+
+        return guarded(self, work)
+
+
+classes = (VBLEND_OT_export_frames,)

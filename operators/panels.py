@@ -24,7 +24,7 @@ import bpy
 import numpy as np
 
 from ..vblend_addon.profiles import CUSTOM_ID
-from . import bridge, verify
+from . import bake, bridge, verify
 from .common import guarded
 from .rig import require_mesh
 
@@ -35,6 +35,7 @@ __all__ = [
     "cached_facts",
     "deforming_armatures",
     "operator_available",
+    "is_baked_key",
     "draw_vblend",
     "VBLEND_OT_refresh_facts",
     "VBLEND_PT_mesh_data",
@@ -276,8 +277,12 @@ def _draw_facts(layout, obj, settings) -> None:
     _operator_button(row, "select_over_limit", settings)
 
     keys = obj.data.shape_keys
-    key_count = len(keys.key_blocks) if keys is not None else 0
-    box.label(text=f"Shape keys: {key_count}" if key_count else "No shape keys", icon="SHAPEKEY_DATA")
+    names = keys.key_blocks.keys() if keys is not None else []
+    baked = sum(1 for name in names if is_baked_key(name))
+    if not names:
+        box.label(text="No shape keys", icon="SHAPEKEY_DATA")
+    else:
+        box.label(text=f"Shape keys: {len(names)}, baked frames: {baked}", icon="SHAPEKEY_DATA")
 
     result = getattr(verify, "_LAST_RESULTS", {}).get(obj.name_full)
     if result is None:
@@ -290,6 +295,14 @@ def _draw_facts(layout, obj, settings) -> None:
             text=f"Verify {verdict}: {result.max_error_relative:.3g} of the diagonal",
             icon="CHECKMARK" if result.passed else "CANCEL",
         )
+
+
+def is_baked_key(name: str) -> bool:
+    """A ``vblend_<frame>`` key written by vblend.bake_shape_keys."""
+    baked_frame = getattr(bake, "baked_frame", None)
+    if baked_frame is not None:
+        return baked_frame(name) is not None
+    return name.startswith("vblend_")
 
 
 def _draw_settings(layout, settings) -> None:

@@ -1,14 +1,28 @@
 """vblend's command line where only the bpy module is installed (no Blender binary).
 
-    python tools/vblend.py [--file FILE ...] VERB [options]
+    python tools/vblend.py VERB [options] FILE...
 
-does what ``blender -b FILE --command vblend VERB [options]`` does: it builds
-and installs the extension into a private temporary Blender profile, loads
-each file (with Python auto-execution off) and runs the same handler.
+runs the handler that ``blender -b FILE --command vblend VERB [options]`` runs
+(operators/cli.py; its docstring has the whole grammar). This script builds
+the extension with Blender's own tool, installs it into a private temporary
+Blender profile, then hands over the arguments unchanged: the handler loads
+each FILE in turn (.blend with Python auto-execution off, .glb/.gltf/.fbx
+through Blender's importers) and prints or writes one JSON line per file.
+
+Examples::
+
+    python tools/vblend.py verify --json - rigs/hero.blend rigs/robot.glb
+    python tools/vblend.py limit --max-influences 4 --method OPTIMAL --save hero.blend
+    python tools/vblend.py export --output 'out/{stem}_{object}.glb' hero.blend
+    python tools/vblend.py limit --help
+
+Exit codes: 0 passed, 1 over tolerance, 2 bad input or usage, 3 internal error.
+Set VBLEND_LINKED=1 to run the checkout itself instead of the built zip.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -16,9 +30,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import extension  # noqa: E402  (must come before bpy)
 
 
+def installed_vblend():
+    """The vblend add-on module, installed into this bpy session on first use."""
+    import importlib
+
+    import bpy
+
+    name = f"bl_ext.{extension.REPO_MODULE}.vblend"
+    if name in bpy.context.preferences.addons:
+        return importlib.import_module(name)
+    return extension.install(linked=os.environ.get("VBLEND_LINKED") == "1")
+
+
 def main(argv: list[str]) -> int:
-    vblend = extension.install(linked=False)
-    return vblend.operators.cli.main(argv)
+    """Run one vblend command (installing vblend first if needed); returns the exit code."""
+    return installed_vblend().operators.cli.main(argv)
 
 
 if __name__ == "__main__":

@@ -274,6 +274,41 @@ def quantize_weights(weights: np.ndarray, levels: int) -> np.ndarray:
     return floor.astype(np.int64) + (rank < deficit[:, None])
 
 
+def _cholesky_solve(a: list[list[np.ndarray]], rhs: list[list[np.ndarray]]) -> list[list[np.ndarray]]:
+    """Solve many small SPD systems at once, unrolled over the matrix entries.
+
+    a       : f x f nested lists of (...,) float64 arrays, the lower triangle
+              ``a[i][j]`` (i >= j) of each system; the upper triangle is unused
+    rhs     : right-hand sides, each a length-f list of (...,) float64 arrays
+    returns : one length-f solution list per right-hand side
+
+    Each entry op runs over every system in one numpy pass, which beats
+    LAPACK's per-matrix call overhead by far for f <= 4.
+    """
+    f = len(a)
+    low = [[None] * f for _ in range(f)]
+    inv_diag = [None] * f
+    for j in range(f):
+        s = a[j][j] - sum(low[j][p] * low[j][p] for p in range(j)) if j else a[j][j]
+        # The ridge keeps s > 0 in exact arithmetic; the floor guards rounding.
+        inv_diag[j] = 1.0 / np.sqrt(np.maximum(s, 1e-300))
+        for i in range(j + 1, f):
+            t = a[i][j] - sum(low[i][p] * low[j][p] for p in range(j)) if j else a[i][j]
+            low[i][j] = t * inv_diag[j]
+    out = []
+    for b in rhs:
+        y = [None] * f
+        for i in range(f):
+            t = b[i] - sum(low[i][p] * y[p] for p in range(i)) if i else b[i]
+            y[i] = t * inv_diag[i]
+        x = [None] * f
+        for i in reversed(range(f)):
+            t = y[i] - sum(low[p][i] * x[p] for p in range(i + 1, f)) if i < f - 1 else y[i]
+            x[i] = t * inv_diag[i]
+        out.append(x)
+    return out
+
+
 def _refit_chunk(
     x: np.ndarray,
     bones: np.ndarray,
@@ -281,7 +316,7 @@ def _refit_chunk(
     candidates: int,
     max_influences: int,
     subsets: list[np.ndarray],
-    poses: np.ndarray,
+    poses_t: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """OPTIMAL weights for a chunk of vertices with the same candidate count.
 
@@ -290,70 +325,85 @@ def _refit_chunk(
     share      : (C, n) float64 normalized weights (0 in unused slots)
     candidates : m, the leading slots that may be kept
     subsets    : per support size f = 1..K, (S_f, f) int candidate indices
-    poses      : (P, B, 3, 4) float64
+    poses_t    : (P, 3, 4, B) float64, the pose stack with bones last
     returns    : (C, K) int32 bones and (C, K) float64 weights summing to 1
+
+    Arrays keep the vertex axis last so every step is a contiguous pass.
     """
     c_count = x.shape[0]
-    pose_count = poses.shape[0]
+    pose_count = poses_t.shape[0]
     k = max_influences
-    xh = np.concatenate([x, np.ones((c_count, 1))], axis=1)[None, :, :, None]
-    # 1. Each influence's transformed position and the full blend y.
-    blend = np.zeros((pose_count, c_count, 3))
-    moved = np.empty((candidates, pose_count, c_count, 3))
+    m = candidates
+    xt = np.ascontiguousarray(x.T)
+    # 1. Each candidate's transformed position and the full blend y, (P, 3, C).
+    blend = np.zeros((pose_count, 3, c_count))
+    moved = np.empty((m, pose_count, 3, c_count))
     for j in range(bones.shape[1]):
-        if j >= candidates and not (share[:, j] > 0).any():
+        weight = share[:, j]
+        if j >= m and not (weight > 0).any():
             break
-        b = np.where(share[:, j] > 0, bones[:, j], 0)
-        t = (poses[:, b] @ xh)[..., 0]
-        blend += share[None, :, j, None] * t
-        if j < candidates:
+        mats = np.take(poses_t, np.where(weight > 0, bones[:, j], 0), axis=3)
+        t = mats[:, :, 3] + mats[:, :, 0] * xt[0] + mats[:, :, 1] * xt[1] + mats[:, :, 2] * xt[2]
+        blend += weight * t
+        if j < m:
             moved[j] = t
     # 2. Error columns D x - y and their Gram matrix: error^2 = c^T M c.
-    cols = (moved - blend[None]).transpose(2, 0, 1, 3).reshape(c_count, candidates, pose_count * 3)
-    gram = cols @ cols.transpose(0, 2, 1)
-    drop = np.zeros((c_count, candidates))
-    drop[:, :k] = share[:, :k] / share[:, :k].sum(axis=1, keepdims=True)
-    mu = _RIDGE * np.trace(gram, axis1=1, axis2=2) / candidates
+    cols = (moved - blend).reshape(m, pose_count * 3, c_count)
+    gram = np.empty((m, m, c_count))
+    for i in range(m):
+        for j in range(i + 1):
+            gram[i, j] = gram[j, i] = np.einsum("rc,rc->c", cols[i], cols[j])
+    drop = np.zeros((m, c_count))
+    drop[:k] = share[:, :k].T / share[:, :k].sum(axis=1)
+    mu = _RIDGE * np.trace(gram) / m
     mu[~(mu > 0)] = 1.0
-    drop_sq = (drop * drop).sum(axis=1)
+    drop_sq = (drop * drop).sum(axis=0)
     # 3. Every support of size <= K: closed-form KKT solve of
     #    min c^T M c + mu |c - drop|^2, sum c = 1; keep the best non-negative one.
+    #    With Q = M + mu I: c = Q^-1 (mu drop) + nu Q^-1 1, nu from sum c = 1.
     best_obj = np.full(c_count, np.inf)
-    best_c = np.zeros((c_count, k))
-    best_sub = np.zeros((c_count, k), np.int64)
-    rows = np.arange(c_count)
+    best_c = np.zeros((k, c_count))
+    best_sub = np.zeros((k, c_count), np.int64)
+    lanes = np.arange(c_count)
     for size, subs in enumerate(subsets, start=1):
-        m_f = gram[:, subs[:, :, None], subs[:, None, :]]
-        q = m_f + mu[:, None, None, None] * np.eye(size)
-        d_f = drop[:, subs]
-        # Two one-column solves: LAPACK through numpy is far slower with two columns.
-        z_one = np.linalg.solve(q, np.ones_like(d_f)[..., None])[..., 0]
-        z_drop = np.linalg.solve(q, (mu[:, None, None] * d_f)[..., None])[..., 0]
-        nu = (1.0 - z_drop.sum(axis=-1)) / z_one.sum(axis=-1)
-        c = z_drop + nu[..., None] * z_one
-        feasible = (c >= -1e-12).all(axis=-1)
+        a = [[gram[subs[:, i], subs[:, j]] for j in range(size)] for i in range(size)]
+        for i in range(size):
+            a[i][i] = a[i][i] + mu
+        d_f = [drop[subs[:, i]] for i in range(size)]
+        ones = np.ones((subs.shape[0], c_count))
+        z_one, z_drop = _cholesky_solve(a, [[ones] * size, [mu * d for d in d_f]])
+        nu = (1.0 - sum(z_drop)) / sum(z_one)
+        c = np.stack([zd + nu * zo for zd, zo in zip(z_drop, z_one, strict=True)])
+        feasible = (c >= -1e-12).all(axis=0)
         c = np.clip(c, 0.0, None)
-        c /= c.sum(axis=-1, keepdims=True)
-        quad = np.einsum("csi,csij,csj->cs", c, m_f, c)
-        ridge = ((c - d_f) ** 2).sum(axis=-1) + drop_sq[:, None] - (d_f * d_f).sum(axis=-1)
-        obj = np.where(feasible, quad + mu[:, None] * ridge, np.inf)
-        s = np.argmin(obj, axis=1)
-        better = obj[rows, s] < best_obj
-        best_obj = np.where(better, obj[rows, s], best_obj)
-        best_c[better] = np.pad(c[rows, s], ((0, 0), (0, k - size)))[better]
-        best_sub[better] = np.pad(subs[s], ((0, 0), (0, k - size)))[better]
-    fit = np.zeros((c_count, candidates))
+        c /= c.sum(axis=0)
+        # c^T Q c counts mu |c|^2; the ridge term then completes mu |c - drop|^2.
+        quad = sum(a[i][i] * c[i] * c[i] for i in range(size))
+        quad = quad + 2 * sum(a[i][j] * c[i] * c[j] for i in range(size) for j in range(i))
+        d_dot = sum(d * ci for d, ci in zip(d_f, c, strict=True))
+        obj = np.where(feasible, quad + mu * (drop_sq - 2 * d_dot), np.inf)
+        s = np.argmin(obj, axis=0)
+        better = obj[s, lanes] < best_obj
+        best_obj = np.where(better, obj[s, lanes], best_obj)
+        best_c[:size, better] = c[:, s, lanes][:, better]
+        best_c[size:, better] = 0.0
+        best_sub[:size, better] = subs[s].T[:, better]
+        best_sub[size:, better] = 0
+    fit = np.zeros((m, c_count))
     # Padding entries add weight 0 to slot 0, so a plain scatter-add is exact.
-    np.add.at(fit, (np.repeat(rows, k), best_sub.ravel()), best_c.ravel())
+    np.add.at(fit, (best_sub.ravel(), np.tile(lanes, k)), best_c.ravel())
     # 4. Never worse than DROP_LOWEST in max error over the pose set.
-    err_fit = np.linalg.norm((cols.transpose(0, 2, 1) @ fit[:, :, None]).reshape(c_count, pose_count, 3), axis=2)
-    err_drop = np.linalg.norm((cols.transpose(0, 2, 1) @ drop[:, :, None]).reshape(c_count, pose_count, 3), axis=2)
-    keep_drop = err_drop.max(axis=1) <= err_fit.max(axis=1)
-    fit[keep_drop] = drop[keep_drop]
-    # 5. The K largest refitted weights (support size is at most K).
+    def max_error(weights: np.ndarray) -> np.ndarray:
+        e = np.einsum("mrc,mc->rc", cols, weights).reshape(pose_count, 3, c_count)
+        return np.sqrt((e * e).sum(axis=1)).max(axis=0)
+
+    keep_drop = max_error(drop) <= max_error(fit)
+    fit[:, keep_drop] = drop[:, keep_drop]
+    # 5. The K largest refitted weights (the support has at most K).
+    fit = fit.T
     order = np.argsort(-fit, axis=1, kind="stable")[:, :k]
     out_w = np.take_along_axis(fit, order, axis=1)
-    out_idx = np.take_along_axis(bones[:, :candidates], order, axis=1)
+    out_idx = np.take_along_axis(bones[:, :m], order, axis=1)
     return np.where(out_w > 0, out_idx, UNUSED_SLOT).astype(np.int32), out_w
 
 
@@ -376,6 +426,7 @@ def _refit_optimal(
     returns   : (R, K) int32 bones and (R, K) float64 weights
     """
     k = max_influences
+    poses_t = np.ascontiguousarray(poses.transpose(0, 2, 3, 1))
     out_idx = np.full((positions.shape[0], k), UNUSED_SLOT, np.int32)
     out_w = np.zeros((positions.shape[0], k))
     cand = np.minimum(counts, max(candidate_count, k))
@@ -391,7 +442,7 @@ def _refit_optimal(
             r = rows[start : start + chunk]
             n_used = int(counts[r].max())
             out_idx[r], out_w[r] = _refit_chunk(
-                positions[r], bones[r, :n_used], share[r, :n_used], m, k, subsets, poses
+                positions[r], bones[r, :n_used], share[r, :n_used], m, k, subsets, poses_t
             )
     return out_idx, out_w
 

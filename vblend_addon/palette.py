@@ -109,7 +109,9 @@ class PalettePartition:
         if starts.shape != (s + 1,) or starts[0] != 0 or starts[-1] != n or np.any(np.diff(starts) < 0):
             raise ValueError(f"subset_vertex_starts must be ({s + 1},) rising from 0 to {n}.")
         if self.vertex_influences.vertex_count != n:
-            raise ValueError(f"vertex_influences has {self.vertex_influences.vertex_count} rows for {n} exported vertices.")
+            raise ValueError(
+                f"vertex_influences has {self.vertex_influences.vertex_count} rows for {n} exported vertices."
+            )
         object.__setattr__(self, "_fills", fills)
 
     @property
@@ -225,7 +227,9 @@ def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return unique[order], rank[inverse.ravel()]
 
 
-def _pack_sets(set_rows: np.ndarray, set_sizes: np.ndarray, sentinel: int, palette_size: int) -> tuple[np.ndarray, list]:
+def _pack_sets(
+    set_rows: np.ndarray, set_sizes: np.ndarray, sentinel: int, palette_size: int
+) -> tuple[np.ndarray, list]:
     """Greedy packing of unique bone sets into palettes (module docstring, step 3).
 
     set_rows  : (U, M) int32 sorted bone ids, ``sentinel`` padded
@@ -483,7 +487,9 @@ def partition_palette(
         variant_rank[fit_corners] = mask_rank.ravel() + (0 if has_zero else 1)
         variants = masks.size + (0 if has_zero else 1)
     if subset_count * max(vertex_count, 1) * variants >= 2**62:
-        raise InvalidRigError(f"{subset_count} subsets x {vertex_count} vertices x {variants} weight variants is too large to index.")
+        raise InvalidRigError(
+            f"{subset_count} subsets x {vertex_count} vertices x {variants} weight variants is too large to index."
+        )
     key = (corner_subset * vertex_count + corner_verts) * variants + variant_rank
     exported, first_corner, corner_exported = np.unique(key, return_index=True, return_inverse=True)
     subset_vertices = ((exported // variants) % max(vertex_count, 1)).astype(np.int32)

@@ -82,12 +82,16 @@ class HardwareProfile:
             if self.id != CUSTOM_ID:
                 raise ValueError(f"profile {self.id!r}: only {CUSTOM_ID} may leave the palette size open.")
         elif not 1 <= self.palette_size <= MAX_INDEXED_PALETTE:
-            raise ValueError(f"profile {self.id!r}: palette size {self.palette_size} is outside 1..{MAX_INDEXED_PALETTE}.")
+            raise ValueError(
+                f"profile {self.id!r}: palette size {self.palette_size} is outside 1..{MAX_INDEXED_PALETTE}."
+            )
         if self.max_influences < 1:
             raise ValueError(f"profile {self.id!r}: max influences must be at least 1, got {self.max_influences}.")
         if not self.indexed and self.palette_size is not None and self.max_influences > self.palette_size:
             # Non-indexed: a vertex can only use the draw call's matrices.
-            raise ValueError(f"profile {self.id!r}: {self.max_influences} influences exceed the {self.palette_size} matrices.")
+            raise ValueError(
+                f"profile {self.id!r}: {self.max_influences} influences exceed the {self.palette_size} matrices."
+            )
         shader = (self.constant_registers, self.reserved_registers)
         if (shader[0] is None) != (shader[1] is None):
             raise ValueError(f"profile {self.id!r}: give both constant and reserved registers, or neither.")
@@ -104,7 +108,9 @@ def _shader_palette(registers: int) -> int:
     return (registers - SHADER_RESERVED_REGISTERS) // REGISTERS_PER_MATRIX
 
 
-_D3D8_FIXED = "Direct3D 8 fixed-function vertex blending: D3DTS_WORLD..WORLD3, D3DFVF_XYZB1..B5, caps MaxVertexBlendMatrices"
+_D3D8_FIXED = (
+    "Direct3D 8 fixed-function vertex blending: D3DTS_WORLD..WORLD3, D3DFVF_XYZB1..B5, caps MaxVertexBlendMatrices"
+)
 _D3D_INDEXED = (
     "D3DRS_INDEXEDVERTEXBLENDENABLE: palette of MaxVertexBlendMatrixIndex + 1 (at most 256), "
     "halved when normals are blended (DirectX 9 SDK SkinnedMesh sample)"
@@ -220,7 +226,9 @@ def effective_palette_size(profile: HardwareProfile, blend_normals: bool, custom
             raise InvalidRigError(f"palette size {size} is outside 1..{MAX_INDEXED_PALETTE}.")
     else:
         if custom_size is not None:
-            raise InvalidRigError(f"profile {profile.id} has a fixed palette of {profile.palette_size}; use {CUSTOM_ID}.")
+            raise InvalidRigError(
+                f"profile {profile.id} has a fixed palette of {profile.palette_size}; use {CUSTOM_ID}."
+            )
         size = profile.palette_size
     if blend_normals and profile.normals_halve_palette:
         # Fixed-function indexed blending spends a second matrix per bone on normals.

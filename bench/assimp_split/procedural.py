@@ -36,7 +36,9 @@ def grid_rig(quads: int, bone_grid: int, k: int = 4) -> tuple[np.ndarray, np.nda
     ids = nb[..., 0] * bone_grid + nb[..., 1]
     dist = np.linalg.norm(heads[ids] - positions[:, None, :2], axis=2)
     # Clipping repeats border cells: keep each bone's first occurrence only.
-    dist = np.where(np.arange(ids.shape[1])[None] == np.argmax(ids[:, :, None] == ids[:, None, :], axis=2), dist, np.inf)
+    dist = np.where(
+        np.arange(ids.shape[1])[None] == np.argmax(ids[:, :, None] == ids[:, None, :], axis=2), dist, np.inf
+    )
     pick = np.argsort(dist, axis=1, kind="stable")[:, :k]
     bones = np.take_along_axis(ids, pick, axis=1)
     inv = 1.0 / (np.take_along_axis(dist, pick, axis=1) + 1e-3)

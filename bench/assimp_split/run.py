@@ -54,16 +54,33 @@ def write_grid_gltf(path: Path, quads: int, bone_grid: int) -> None:
     """The procedural grid rig as a self-contained glTF (one skinned mesh)."""
     positions, _, corner_verts, influences, bones = grid_rig(quads, bone_grid)
     joints = np.maximum(influences.bone_indices, 0).astype(np.uint16)
-    blobs = [positions.tobytes(), corner_verts.astype(np.uint32).tobytes(), joints.tobytes(), influences.weights.tobytes()]
+    # Assimp's glTF reader needs inverse bind matrices (identity: bones at the origin).
+    bind = np.tile(np.eye(4, dtype=np.float32), (bones, 1, 1))
+    blobs = [
+        positions.tobytes(),
+        corner_verts.astype(np.uint32).tobytes(),
+        joints.tobytes(),
+        influences.weights.tobytes(),
+        bind.tobytes(),
+    ]
     offsets = np.cumsum([0] + [len(b) for b in blobs])
-    views = [{"buffer": 0, "byteOffset": int(o), "byteLength": len(b)} for o, b in zip(offsets[:-1], blobs, strict=True)]
+    views = [
+        {"buffer": 0, "byteOffset": int(o), "byteLength": len(b)} for o, b in zip(offsets[:-1], blobs, strict=True)
+    ]
     v = positions.shape[0]
     accessors = [
-        {"bufferView": 0, "componentType": 5126, "count": v, "type": "VEC3",
-         "min": positions.min(0).tolist(), "max": positions.max(0).tolist()},
+        {
+            "bufferView": 0,
+            "componentType": 5126,
+            "count": v,
+            "type": "VEC3",
+            "min": positions.min(0).tolist(),
+            "max": positions.max(0).tolist(),
+        },
         {"bufferView": 1, "componentType": 5125, "count": int(corner_verts.size), "type": "SCALAR"},
         {"bufferView": 2, "componentType": 5123, "count": v, "type": "VEC4"},
         {"bufferView": 3, "componentType": 5126, "count": v, "type": "VEC4"},
+        {"bufferView": 4, "componentType": 5126, "count": bones, "type": "MAT4"},
     ]
     nodes = [{"mesh": 0, "skin": 0}] + [{"name": f"bone{b}"} for b in range(bones)]
     doc = {
@@ -72,9 +89,13 @@ def write_grid_gltf(path: Path, quads: int, bone_grid: int) -> None:
         "scenes": [{"nodes": list(range(bones + 1))}],
         "nodes": nodes,
         "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "JOINTS_0": 2, "WEIGHTS_0": 3}, "indices": 1}]}],
-        "skins": [{"joints": list(range(1, bones + 1))}],
-        "buffers": [{"byteLength": int(offsets[-1]),
-                     "uri": "data:application/octet-stream;base64," + base64.b64encode(b"".join(blobs)).decode()}],
+        "skins": [{"joints": list(range(1, bones + 1)), "inverseBindMatrices": 4}],
+        "buffers": [
+            {
+                "byteLength": int(offsets[-1]),
+                "uri": "data:application/octet-stream;base64," + base64.b64encode(b"".join(blobs)).decode(),
+            }
+        ],
         "bufferViews": views,
         "accessors": accessors,
     }
@@ -83,12 +104,16 @@ def write_grid_gltf(path: Path, quads: int, bone_grid: int) -> None:
 
 def run_assimp(exe: Path, path: Path, limit: int, dump: Path) -> dict | None:
     try:
-        done = subprocess.run([str(exe), str(path), str(limit), "--dump", str(dump)],
-                              capture_output=True, text=True, timeout=TIMEOUT_SECONDS)
+        done = subprocess.run(
+            [str(exe), str(path), str(limit), "--dump", str(dump)],
+            capture_output=True,
+            text=True,
+            timeout=TIMEOUT_SECONDS,
+        )
     except subprocess.TimeoutExpired:
         return None
     if done.returncode != 0:
-        raise RuntimeError(done.stderr)
+        raise RuntimeError(f"split_by_bones failed ({done.returncode}) on {path}: {done.stderr}")
     return json.loads(done.stdout)
 
 

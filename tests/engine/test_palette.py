@@ -43,7 +43,9 @@ def check_partition(part, face_starts, corner_verts, influences, palette_size, b
     # Export layout: corners point at exported copies of their vertex, in their face's subset.
     corner_face = np.repeat(np.arange(face_count), np.diff(face_starts))
     np.testing.assert_array_equal(part.subset_vertices[part.corner_subset_vertex], corner_verts)
-    exported_subset = np.searchsorted(part.subset_vertex_starts, np.arange(part.exported_vertex_count), side="right") - 1
+    exported_subset = (
+        np.searchsorted(part.subset_vertex_starts, np.arange(part.exported_vertex_count), side="right") - 1
+    )
     np.testing.assert_array_equal(exported_subset[part.corner_subset_vertex], part.face_subset[corner_face])
     for k in range(s):
         local = part.local_influences(k)

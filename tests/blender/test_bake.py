@@ -1,0 +1,341 @@
+"""vblend.bake_shape_keys in real Blender: baked keys against Blender's own deformation, playback, re-bake, faults."""
+
+from __future__ import annotations
+
+import hashlib
+
+import bpy
+import numpy as np
+import pytest
+from bpy_extras import anim_utils
+from scene_tools import import_rig, make_active
+
+TOLERANCE = 1e-5  # of the mesh's bounding-box diagonal
+
+_ATTRIBUTE_LAYOUT = {  # data_type -> (field, width, dtype)
+    "FLOAT": ("value", 1, np.float32),
+    "INT": ("value", 1, np.int32),
+    "INT8": ("value", 1, np.int32),
+    "BOOLEAN": ("value", 1, bool),
+    "FLOAT_VECTOR": ("vector", 3, np.float32),
+    "FLOAT2": ("vector", 2, np.float32),
+    "FLOAT_COLOR": ("color", 4, np.float32),
+    "BYTE_COLOR": ("color", 4, np.float32),
+    "QUATERNION": ("value", 4, np.float32),
+}
+
+
+def _digest(array) -> str:
+    return hashlib.sha256(np.ascontiguousarray(array).tobytes()).hexdigest()
+
+
+def _bulk(collection, name: str, width: int, dtype=np.float32) -> str:
+    buf = np.empty(len(collection) * width, dtype)
+    if buf.size:
+        collection.foreach_get(name, buf)
+    return _digest(buf)
+
+
+def _attribute_state(attribute) -> tuple:
+    layout = _ATTRIBUTE_LAYOUT.get(attribute.data_type)
+    data = _bulk(attribute.data, layout[0], layout[1], layout[2]) if layout else None
+    return (attribute.name, attribute.domain, attribute.data_type, data)
+
+
+def _fcurve_state(fc) -> tuple:
+    points = fc.keyframe_points
+    return (
+        fc.data_path,
+        fc.array_index,
+        fc.mute,
+        _bulk(points, "co", 2),
+        _bulk(points, "handle_left", 2),
+        _bulk(points, "handle_right", 2),
+        _bulk(points, "interpolation", 1, np.int32),
+    )
+
+
+def _driver_state(fc) -> tuple:
+    driver = fc.driver
+    variables = tuple(
+        (v.name, v.type, tuple((t.id.name if t.id else None, t.data_path) for t in v.targets)) for v in driver.variables
+    )
+    return (_fcurve_state(fc), driver.type, driver.expression, variables)
+
+
+def _action_state(action) -> tuple:
+    bags = []
+    for layer in action.layers:
+        for strip in layer.strips:
+            for bag in strip.channelbags:
+                bags.append((layer.name, bag.slot.identifier, tuple(_fcurve_state(fc) for fc in bag.fcurves)))
+    return (action.name, tuple(s.identifier for s in action.slots), tuple(bags))
+
+
+def _anim_state(id_block) -> tuple | None:
+    anim = id_block.animation_data
+    if anim is None:
+        return None
+    return (
+        anim.action.name if anim.action else None,
+        anim.action_slot.identifier if anim.action_slot else None,
+        tuple(_driver_state(fc) for fc in anim.drivers),
+    )
+
+
+def data_snapshot(obj) -> dict:
+    """Shape keys, animation, attributes and modifiers of a mesh object, bit for bit."""
+    mesh = obj.data
+    state = {
+        "frame": (bpy.context.scene.frame_current, bpy.context.scene.frame_subframe),
+        "shape_key_datablocks": sorted(k.name for k in bpy.data.shape_keys),
+        "actions": sorted(_action_state(a) for a in bpy.data.actions),
+        "modifiers": [(m.name, m.type, m.show_viewport, m.show_render) for m in obj.modifiers],
+        "active_shape_key_index": obj.active_shape_key_index,
+        "attributes": sorted(_attribute_state(a) for a in mesh.attributes),
+        "positions": _bulk(mesh.attributes["position"].data, "vector", 3),
+    }
+    keys = mesh.shape_keys
+    if keys is not None:
+        state["key"] = (keys.name, keys.use_relative, _anim_state(keys))
+        state["key_blocks"] = [
+            (
+                b.name, b.value, b.mute, b.relative_key.name, b.slider_min, b.slider_max, b.vertex_group,
+                b.interpolation, b.lock_shape, _bulk(b.points, "co", 3),
+            )
+            for b in keys.key_blocks
+        ]
+    return state
+
+
+def user_part(snapshot: dict) -> dict:
+    """The snapshot without anything that belongs to vblend's bake."""
+    out = dict(snapshot)
+    out["key_blocks"] = [b for b in snapshot.get("key_blocks", []) if not b[0].startswith("vblend_")]
+    name, relative, anim = snapshot["key"]
+    if anim is not None:
+        anim = (anim[0], anim[1], tuple(d for d in anim[2] if "vblend_" not in d[0][0]))
+    out["key"] = (name, relative, anim)
+    out["actions"] = [
+        (a[0], a[1], tuple((layer, slot, tuple(fc for fc in curves if "vblend_" not in fc[0])) for layer, slot, curves in a[2]))
+        for a in snapshot["actions"]
+    ]
+    out.pop("active_shape_key_index")
+    return out
+
+
+def blender_frames(vb, obj, frames) -> dict[int, np.ndarray]:
+    """Blender's own evaluated positions (V, 3) float32 at each frame; the frame is put back."""
+    scene = bpy.context.scene
+    current = scene.frame_current
+    out = {}
+    for frame in frames:
+        scene.frame_set(frame)
+        out[frame] = vb.operators.bridge.read_evaluated_positions(obj, bpy.context.evaluated_depsgraph_get()).copy()
+    scene.frame_set(current)
+    return out
+
+
+def assert_keys_match(vb, obj, reference: dict[int, np.ndarray]) -> None:
+    bake = vb.operators.bake
+    keys = bake.baked_keys(obj)
+    assert [f for f, _ in keys] == sorted(reference)
+    diagonal = vb.vblend_addon.metrics.bounding_diagonal(vb.operators.bridge.read_positions(obj.data))
+    basis = obj.data.shape_keys.reference_key
+    for frame, block in keys:
+        assert block.name == f"vblend_{frame:04d}"
+        assert block.relative_key == basis
+        error = float(np.abs(vb.operators.bridge.read_shape_key_positions(block) - reference[frame]).max())
+        assert error <= TOLERANCE * diagonal, f"frame {frame}: {error} > {TOLERANCE} * {diagonal}"
+
+
+def bake(obj, **options):
+    make_active(obj)
+    return bpy.ops.vblend.bake_shape_keys(**options)
+
+
+@pytest.fixture
+def tube(vb, empty_scene):
+    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=4, max_influences=3)
+    return obj, arm
+
+
+def add_user_keys(obj):
+    """Basis, an animated 'Bulge', a driven 'Pinch' and a static 'Lean' at 0.25."""
+    obj.shape_key_add(name="Basis", from_mix=False)
+    rest = np.empty(len(obj.data.vertices) * 3, np.float32)
+    obj.data.attributes["position"].data.foreach_get("vector", rest)
+    rest = rest.reshape(-1, 3)
+    radial = rest * np.array([1, 1, 0], np.float32)
+    shapes = {
+        "Bulge": rest + 0.3 * radial * np.sin(rest[:, 2:3]),
+        "Pinch": rest - 0.2 * radial,
+        "Lean": rest + np.array([0.2, 0, 0], np.float32) * rest[:, 2:3],
+    }
+    blocks = {}
+    for name, co in shapes.items():
+        block = obj.shape_key_add(name=name, from_mix=False)
+        block.points.foreach_set("co", co.astype(np.float32).ravel())
+        block.value = 0.0
+        blocks[name] = block
+    blocks["Bulge"].value = 0.0
+    blocks["Bulge"].keyframe_insert("value", frame=1)
+    blocks["Bulge"].value = 1.0
+    blocks["Bulge"].keyframe_insert("value", frame=24)
+    driver = blocks["Pinch"].driver_add("value").driver
+    driver.type = "SCRIPTED"
+    driver.expression = "frame / 48"
+    blocks["Lean"].value = 0.25
+    obj.active_shape_key_index = obj.data.shape_keys.key_blocks.find("Pinch")
+    return blocks
+
+
+def test_demo_bake_matches_blender(vb, tube):
+    obj, _arm = tube
+    reference = blender_frames(vb, obj, range(1, 25))
+    bpy.context.scene.frame_set(7)
+    assert bake(obj, frame_start=1, frame_end=24) == {"FINISHED"}
+    assert bpy.context.scene.frame_current == 7
+    names = [b.name for b in obj.data.shape_keys.key_blocks]
+    assert names == ["Basis"] + [f"vblend_{f:04d}" for f in range(1, 25)]
+    assert_keys_match(vb, obj, reference)
+    # Basis is the undeformed mesh, and the modifier stays on unless asked.
+    basis = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
+    np.testing.assert_array_equal(basis, vb.operators.bridge.read_positions(obj.data))
+    assert obj.modifiers["Armature"].show_viewport and obj.modifiers["Armature"].show_render
+
+
+def test_playback_reproduces_the_bake(vb, tube):
+    obj, _arm = tube
+    frames = list(range(2, 23, 3))
+    reference = blender_frames(vb, obj, frames)
+    assert bake(obj, frame_start=2, frame_end=22, frame_step=3, disable_modifier=True) == {"FINISHED"}
+    mod = obj.modifiers["Armature"]
+    assert not mod.show_viewport and not mod.show_render
+    key = obj.data.shape_keys
+    anim = key.animation_data
+    bag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
+    for frame in frames:
+        (fc,) = [c for c in bag.fcurves if c.data_path == f'key_blocks["vblend_{frame:04d}"].value']
+        assert [tuple(p.co) for p in fc.keyframe_points] == [(frame - 3, 0.0), (frame, 1.0), (frame + 3, 0.0)]
+        assert {p.interpolation for p in fc.keyframe_points} == {"CONSTANT"}
+    rest = vb.operators.bridge.read_positions(obj.data)
+    diagonal = vb.vblend_addon.metrics.bounding_diagonal(rest)
+    played = blender_frames(vb, obj, range(-1, 27))
+    for frame, positions in played.items():
+        baked = [f for f in frames if f <= frame < f + 3]
+        expected = reference[baked[0]] if baked else rest
+        assert np.abs(positions - expected).max() <= TOLERANCE * diagonal, f"frame {frame}"
+
+
+REAL_RIGS = [
+    ("khronos_riggedfigure/RiggedFigure.glb", 2),
+    ("quaternius_male_casual_fbx/Male_Casual.fbx", 3),
+]
+
+
+@pytest.mark.parametrize("rig,step", REAL_RIGS, ids=[r[0].split("/")[0] for r in REAL_RIGS])
+def test_real_rigs_match_blender(vb, rigs_dir, rig, step):
+    meshes = import_rig(rigs_dir / rig)
+    assert meshes
+    for obj in meshes:
+        arm = obj.modifiers[0].object
+        start, end = (int(round(x)) for x in arm.animation_data.action.frame_range)
+        frames = list(range(start, end + 1, step))
+        reference = blender_frames(vb, obj, frames)
+        assert bake(obj, use_action_range=True, frame_step=step) == {"FINISHED"}
+        assert_keys_match(vb, obj, reference)
+
+
+def test_user_keys_honoured_and_rebake_keeps_them(vb, tube):
+    obj, _arm = tube
+    add_user_keys(obj)
+    reference = blender_frames(vb, obj, range(1, 25))
+    before = data_snapshot(obj)
+    assert bake(obj, frame_start=1, frame_end=24) == {"FINISHED"}
+    assert_keys_match(vb, obj, reference)  # the armature deformed the shape-key mix
+    first = data_snapshot(obj)
+    assert user_part(first) == user_part(before) | {"modifiers": first["modifiers"], "frame": first["frame"]}
+    assert obj.active_shape_key.name == "Pinch"
+    # The user's keys come first, in their order, then the bake.
+    assert [b.name for b in obj.data.shape_keys.key_blocks][:4] == ["Basis", "Bulge", "Pinch", "Lean"]
+
+    # Re-bake a different range: the earlier bake is replaced, the user's data is not touched.
+    assert bake(obj, frame_start=5, frame_end=15, frame_step=2) == {"FINISHED"}
+    assert user_part(data_snapshot(obj)) == user_part(before)
+    assert_keys_match(vb, obj, {f: reference[f] for f in range(5, 16, 2)})
+    assert obj.active_shape_key.name == "Pinch"
+    anim = obj.data.shape_keys.animation_data
+    bag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
+    paths = sorted(fc.data_path for fc in bag.fcurves)
+    assert paths == sorted(['key_blocks["Bulge"].value'] + [f'key_blocks["vblend_{f:04d}"].value' for f in range(5, 16, 2)])
+    assert [d.data_path for d in anim.drivers] == ['key_blocks["Pinch"].value']
+
+
+def test_rebake_is_idempotent(vb, tube):
+    obj, _arm = tube
+    add_user_keys(obj)
+    assert bake(obj, frame_start=1, frame_end=12) == {"FINISHED"}
+    first = data_snapshot(obj)
+    assert bake(obj, frame_start=1, frame_end=12) == {"FINISHED"}
+    assert data_snapshot(obj) == first
+
+
+class Fault(Exception):
+    pass
+
+
+def _failing_after(original, calls: int):
+    count = {"n": 0}
+
+    def fail(*args, **kwargs):
+        count["n"] += 1
+        if count["n"] > calls:
+            raise Fault("injected write fault")
+        return original(*args, **kwargs)
+
+    return fail
+
+
+@pytest.mark.parametrize("function", ["write_shape_key_positions", "write_keyframes"])
+@pytest.mark.parametrize("scenario", ["fresh", "rebake_with_user_keys"])
+def test_write_fault_changes_nothing(vb, tube, monkeypatch, function, scenario):
+    obj, _arm = tube
+    if scenario != "fresh":
+        add_user_keys(obj)
+        assert bake(obj, frame_start=1, frame_end=24, frame_step=2) == {"FINISHED"}
+    bpy.context.scene.frame_set(4)
+    before = data_snapshot(obj)
+    bridge = vb.operators.bridge
+    monkeypatch.setattr(bridge, function, _failing_after(getattr(bridge, function), 5))
+    with pytest.raises(Fault):
+        vb.operators.bake.bake_shape_keys(obj, bpy.context.scene, list(range(1, 25)), disable_modifier=True)
+    assert data_snapshot(obj) == before
+    # The operator lets the bug through too, after the same rollback.
+    make_active(obj)
+    with pytest.raises(RuntimeError, match="injected write fault"):
+        bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=24)
+    assert data_snapshot(obj) == before
+
+
+def test_bad_requests_change_nothing(vb, tube):
+    obj, _arm = tube
+    before = data_snapshot(obj)
+    make_active(obj)
+    with pytest.raises(RuntimeError, match="Frame range is backwards: start 10 is after end 5"):
+        bpy.ops.vblend.bake_shape_keys(frame_start=10, frame_end=5)
+    obj.shape_key_add(name="Basis", from_mix=False)
+    obj.data.shape_keys.use_relative = False
+    before = data_snapshot(obj)
+    with pytest.raises(RuntimeError, match="absolute shape keys"):
+        bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=5)
+    assert data_snapshot(obj) == before
+
+
+def test_rebake_after_turning_the_modifier_off_names_the_problem(vb, tube):
+    obj, _arm = tube
+    assert bake(obj, frame_start=1, frame_end=4, disable_modifier=True) == {"FINISHED"}
+    before = data_snapshot(obj)
+    with pytest.raises(RuntimeError, match="no Armature modifier"):
+        bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4)
+    assert data_snapshot(obj) == before
