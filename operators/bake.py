@@ -67,7 +67,7 @@ __all__ = [
 ]
 
 BAKED_PREFIX = "vblend_"
-_BAKED_NAME = re.compile(r"^vblend_(-?\d{4,})$")
+_BAKED_NAME = re.compile(r"^vblend_(-?\d+)$")
 _STAGING_PREFIX = ".vblend_staging_"
 
 Progress = Callable[[int], None]
@@ -81,7 +81,11 @@ def baked_key_name(frame: int) -> str:
 def baked_frame(name: str) -> int | None:
     """The frame a baked key's name encodes, or None for any other key."""
     match = _BAKED_NAME.match(name)
-    return int(match.group(1)) if match else None
+    if match is None:
+        return None
+    frame = int(match.group(1))
+    # Only the exact spelling vblend writes (vblend_0001, vblend_-001, vblend_12345).
+    return frame if baked_key_name(frame) == name else None
 
 
 def baked_keys(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:

@@ -29,6 +29,11 @@ __all__ = [
     "new_mesh",
     "write_point_attribute",
     "read_point_attribute",
+    "read_face_corners",
+    "attribute_domain_size",
+    "attribute_supported",
+    "read_attribute",
+    "write_attribute",
 ]
 
 _TEMP_PREFIX = ".vblend_tmp"
@@ -192,6 +197,12 @@ def new_mesh(name: str, positions: np.ndarray, face_sizes: np.ndarray, corner_ve
 
 def write_point_attribute(mesh: bpy.types.Mesh, name: str, values: np.ndarray, data_type: str = "FLOAT"):
     """Create or replace a POINT attribute. values : (V,) float32 or int32 per data_type."""
+    return _set_point_attribute(mesh, name, values, data_type)
+
+
+def _set_point_attribute(mesh, name, values, data_type):
+    # Private twin of write_point_attribute, so a rollback never depends on
+    # the public entry point it may be undoing.
     existing = mesh.attributes.get(name)
     if existing is not None:
         mesh.attributes.remove(existing)
@@ -230,7 +241,7 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
     temp_name = _TEMP_PREFIX + "_group"
     with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
         for g, name in enumerate(group_names):
-            attribute = write_point_attribute(mesh, temp_name, weights[:, g])
+            attribute = _set_point_attribute(mesh, temp_name, weights[:, g], "FLOAT")
             mesh.attributes.active = attribute
             bpy.ops.geometry.attribute_convert(mode="VERTEX_GROUP")
             group = obj.vertex_groups[temp_name]
@@ -296,3 +307,189 @@ def write_keyframes(fcurve: bpy.types.FCurve, frames: np.ndarray, values: np.nda
         handles.reshape(-1, 2)[start:] = np.stack([frames, values], axis=1)
         points.foreach_set(name, handles)
     fcurve.update()
+
+
+def write_point_vectors(mesh: bpy.types.Mesh, name: str, vectors: np.ndarray):
+    """Create or replace a POINT FLOAT_VECTOR attribute. vectors : (V, 3) float32."""
+    remove_attribute(mesh, name)
+    attribute = mesh.attributes.new(name, "FLOAT_VECTOR", "POINT")
+    attribute.data.foreach_set("vector", np.ascontiguousarray(vectors, np.float32).ravel())
+    return attribute
+
+
+def write_point_colors(mesh: bpy.types.Mesh, name: str, colors: np.ndarray):
+    """Create or replace a POINT FLOAT_COLOR attribute and make it the shown color. colors : (V, 4) float32."""
+    remove_attribute(mesh, name)
+    attribute = mesh.color_attributes.new(name, "FLOAT_COLOR", "POINT")
+    attribute.data.foreach_set("color", np.ascontiguousarray(colors, np.float32).ravel())
+    mesh.color_attributes.active_color = attribute
+    return attribute
+
+
+def remove_attribute(mesh: bpy.types.Mesh, name: str) -> None:
+    """Remove an attribute if it exists."""
+    existing = mesh.attributes.get(name)
+    if existing is not None:
+        mesh.attributes.remove(existing)
+
+
+def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
+    """Select exactly the masked vertices (and deselect edges and faces). mask : (V,) bool."""
+    # Selection is stored as boolean attributes; missing ones mean "nothing selected".
+    for name in (".select_edge", ".select_poly"):
+        remove_attribute(mesh, name)
+    selection = mesh.attributes.get(".select_vert") or mesh.attributes.new(".select_vert", "BOOLEAN", "POINT")
+    selection.data.foreach_set("value", np.ascontiguousarray(mask, bool))
+    mesh.update()
+
+
+# Faces and generic attributes (palette) ---------------------------------------------------------
+
+# data_type -> (foreach property, components per element, numpy dtype)
+_ATTRIBUTE_LAYOUT = {
+    "FLOAT": ("value", 1, np.float32),
+    "INT": ("value", 1, np.int32),
+    "BOOLEAN": ("value", 1, bool),
+    "FLOAT2": ("vector", 2, np.float32),
+    "FLOAT_VECTOR": ("vector", 3, np.float32),
+    "FLOAT_COLOR": ("color", 4, np.float32),
+    "BYTE_COLOR": ("color", 4, np.float32),
+}
+
+
+def read_face_corners(mesh: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh's faces as arrays.
+
+    returns : face_starts (F + 1,) int64, face f's corners are
+              ``face_starts[f]:face_starts[f+1]``; corner_verts (C,) int32,
+              the vertex of each corner
+    """
+    face_count = len(mesh.polygons)
+    starts = np.empty(face_count, np.int32)
+    totals = np.empty(face_count, np.int32)
+    if face_count:
+        mesh.polygons.foreach_get("loop_start", starts)
+        mesh.polygons.foreach_get("loop_total", totals)
+    corner_verts = np.empty(len(mesh.loops), np.int32)
+    if corner_verts.size:
+        mesh.loops.foreach_get("vertex_index", corner_verts)
+    face_starts = np.zeros(face_count + 1, np.int64)
+    np.cumsum(totals, out=face_starts[1:])
+    # Blender stores face corners contiguously, in face order (face offsets).
+    if not np.array_equal(face_starts[:-1], starts) or face_starts[-1] != corner_verts.size:
+        raise ValueError(f"mesh '{mesh.name}' has face corners out of face order.")
+    return face_starts, corner_verts
+
+
+def attribute_domain_size(mesh: bpy.types.Mesh, domain: str) -> int:
+    """Elements of a mesh attribute domain ('POINT', 'EDGE', 'FACE', 'CORNER')."""
+    return {"POINT": len(mesh.vertices), "EDGE": len(mesh.edges), "FACE": len(mesh.polygons), "CORNER": len(mesh.loops)}[
+        domain
+    ]
+
+
+def attribute_supported(data_type: str) -> bool:
+    """Whether `read_attribute`/`write_attribute` handle this data type."""
+    return data_type in _ATTRIBUTE_LAYOUT
+
+
+def read_attribute(mesh: bpy.types.Mesh, name: str) -> tuple[str, str, np.ndarray]:
+    """(domain, data_type, values) of a mesh attribute; values (n,) or (n, c) as in `_ATTRIBUTE_LAYOUT`."""
+    attribute = mesh.attributes[name]
+    prop, components, dtype = _ATTRIBUTE_LAYOUT[attribute.data_type]
+    n = attribute_domain_size(mesh, attribute.domain)
+    out = np.empty(n * components, dtype)
+    if out.size:
+        attribute.data.foreach_get(prop, out)
+    return attribute.domain, attribute.data_type, out.reshape(n, components) if components > 1 else out
+
+
+def write_attribute(mesh: bpy.types.Mesh, name: str, domain: str, data_type: str, values: np.ndarray):
+    """Create or replace a mesh attribute of any domain.
+
+    values : (n,) or (n, c), n the domain size, c the components of data_type
+             (4 for colors: linear RGBA floats), dtype as in `_ATTRIBUTE_LAYOUT`
+    """
+    prop, components, dtype = _ATTRIBUTE_LAYOUT[data_type]
+    n = attribute_domain_size(mesh, domain)
+    buffer = np.ascontiguousarray(values, dtype)
+    if buffer.size != n * components:
+        raise ValueError(f"attribute '{name}' needs {n} x {components} values, got shape {buffer.shape}.")
+    existing = mesh.attributes.get(name)
+    if existing is not None:
+        mesh.attributes.remove(existing)
+    attribute = mesh.attributes.new(name, data_type, domain)
+    if buffer.size:
+        attribute.data.foreach_set(prop, buffer.ravel())
+    return attribute
+
+
+_ATTRIBUTE_FIELDS = {
+    "FLOAT": ("value", 1, np.float32),
+    "INT": ("value", 1, np.int32),
+    "BOOLEAN": ("value", 1, bool),
+    "FLOAT_VECTOR": ("vector", 3, np.float32),
+    "FLOAT_COLOR": ("color", 4, np.float32),
+    "BYTE_COLOR": ("color", 4, np.float32),
+    "FLOAT2": ("vector", 2, np.float32),
+}
+
+
+class RollbackOnError:
+    """Put back what a write phase touches if it fails part way.
+
+    obj         : the mesh object
+    group_names : the vertex groups as they are now, rewritten on rollback
+    weights     : (V, G) float32 their weights now (None: groups untouched)
+    attributes  : names of mesh attributes the write may create or replace
+    properties  : mesh custom-property keys the write may set
+
+    Operators compute first and write last; this covers the last step too.
+    """
+
+    def __init__(self, obj, group_names=None, weights=None, attributes=(), properties=()):
+        mesh = obj.data
+        self._obj = obj
+        self._groups = (list(group_names), weights.copy()) if weights is not None else None
+        self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
+        self._attributes = {}
+        for name in attributes:
+            attribute = mesh.attributes.get(name)
+            if attribute is None:
+                self._attributes[name] = None
+                continue
+            field, width, dtype = _ATTRIBUTE_FIELDS[attribute.data_type]
+            values = np.empty(len(attribute.data) * width, dtype)
+            attribute.data.foreach_get(field, values)
+            self._attributes[name] = (attribute.domain, attribute.data_type, field, values)
+        self._active_color = mesh.color_attributes.active_color_name
+        self._properties = {key: (mesh[key] if key in mesh else None) for key in properties}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            self.rollback()
+        return False
+
+    def rollback(self) -> None:
+        mesh = self._obj.data
+        if self._groups is not None:
+            write_vertex_groups(self._obj, self._groups[1], self._groups[0])
+            for group in self._obj.vertex_groups:
+                group.lock_weight = self._locks.get(group.name, False)
+        for name, saved in self._attributes.items():
+            remove_attribute(mesh, name)
+            if saved is not None:
+                domain, data_type, field, values = saved
+                attribute = mesh.attributes.new(name, data_type, domain)
+                attribute.data.foreach_set(field, values)
+        if self._active_color is not None and self._active_color in mesh.color_attributes:
+            mesh.color_attributes.active_color_name = self._active_color
+        for key, value in self._properties.items():
+            if value is None:
+                if key in mesh:
+                    del mesh[key]
+            else:
+                mesh[key] = value

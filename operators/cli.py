@@ -9,7 +9,8 @@ Grammar (options come before the files)::
     vblend VERB [--object NAME]... [--json PATH|-] [verb options] [FILE...]
 
     verify   [--frames START:END[:STEP]] [--tolerance T]
-    limit    [--max-influences N] [--method OPTIMAL|DROP_LOWEST] [--quantize NONE|UNORM8|UNORM16] [--save]
+    limit    [--max-influences N] [--method OPTIMAL|DROP_LOWEST] [--quantize NONE|UNORM8|UNORM16]
+             [--frames START:END[:STEP]] [--compare-methods] [--no-heatmap] [--save]
     palette  [--profile ID] [--palette-size N] [--fit-faces] [--save]
     bake     [--frames START:END[:STEP]] [--disable-modifier] [--save]
     export   --output PATH [--format GLB|NPZ] [--overwrite]
@@ -119,7 +120,11 @@ def _common(cmd: argparse.ArgumentParser, files: bool = True) -> None:
 
 def _frames_option(cmd: argparse.ArgumentParser) -> None:
     cmd.add_argument(
-        "--frames", metavar="START:END[:STEP]", help="frame range (default: the armature's action; else the scene's)"
+        "--frames",
+        type=_frames_arg,
+        default=(True, 1, 250, 1),
+        metavar="START:END[:STEP]",
+        help="frame range (default: the armature's action; else the scene's)",
     )
 
 
@@ -147,6 +152,15 @@ def _parser() -> argparse.ArgumentParser:
     cmd.add_argument("--max-influences", type=int, default=4, metavar="N", help="influences kept per vertex (4)")
     cmd.add_argument("--method", choices=("OPTIMAL", "DROP_LOWEST"), default="OPTIMAL")
     cmd.add_argument("--quantize", choices=("NONE", "UNORM8", "UNORM16"), default="NONE")
+    cmd.add_argument(
+        "--frames",
+        type=_frames_arg,
+        default=(True, 1, 250, 1),
+        metavar="START:END[:STEP]",
+        help="poses the OPTIMAL fit and the error use (default: the armature's action)",
+    )
+    cmd.add_argument("--compare-methods", action="store_true", help="also report the other method's error")
+    cmd.add_argument("--no-heatmap", action="store_true", help="do not write the per-vertex error color attribute")
     _save_option(cmd)
     _common(cmd)
 
@@ -173,15 +187,16 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _parse_frames(text: str | None) -> tuple[bool, int, int, int]:
-    """(use_action_range, start, end, step) from START:END[:STEP]; no text: the action's range."""
-    if not text:
-        return True, 1, 250, 1
+def _frames_arg(text: str) -> tuple[bool, int, int, int]:
+    """(use_action_range, start, end, step) from START:END[:STEP]."""
     parts = text.split(":")
     if len(parts) not in (2, 3) or not all(p.lstrip("-").isdigit() for p in parts):
-        raise _UsageError(f"--frames must be START:END or START:END:STEP, got '{text}'")
+        raise argparse.ArgumentTypeError(f"must be START:END or START:END:STEP, got '{text}'")
     start, end = int(parts[0]), int(parts[1])
-    return False, start, end, int(parts[2]) if len(parts) == 3 else 1
+    step = int(parts[2]) if len(parts) == 3 else 1
+    if step < 1 or end < start:
+        raise argparse.ArgumentTypeError(f"'{text}' is empty: END must not be before START and STEP must be at least 1")
+    return False, start, end, step
 
 
 # --- Input files -----------------------------------------------------------
@@ -275,6 +290,7 @@ def _run_operator(verb: str, obj, options: dict) -> dict:
     missing = sorted(set(options) - known)
     if missing:
         raise InvalidRigError(f"vblend.{verb} in this vblend build has no option {', '.join(missing)}.")
+    _check_ranges(verb, operator.get_rna_type().properties, options)
     kwargs = dict(options)
     report: dict = {}
     with tempfile.TemporaryDirectory(prefix="vblend-cli-") as folder:
@@ -295,6 +311,21 @@ def _run_operator(verb: str, obj, options: dict) -> dict:
             with open(report_path, encoding="utf-8") as handle:
                 report = json.load(handle)
     return report
+
+
+def _check_ranges(verb: str, properties, options: dict) -> None:
+    """bpy.ops would clamp an out-of-range number silently: refuse it instead, naming the range."""
+    for name, value in options.items():
+        prop = properties[name]
+        if prop.type in {"INT", "FLOAT"} and not isinstance(value, bool):
+            if not prop.hard_min <= value <= prop.hard_max:
+                raise InvalidRigError(
+                    f"vblend.{verb}: {name} = {value} is outside {_number(prop.hard_min)}..{_number(prop.hard_max)}."
+                )
+
+
+def _number(value) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def _shape_key_count(obj) -> int:
@@ -319,7 +350,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
     """One object's report (a dict with ``object`` and ``passed``)."""
     args = run.args
     if args.verb == "verify":
-        use_action, start, end, step = _parse_frames(args.frames)
+        use_action, start, end, step = args.frames
         frames = resolve_frames(obj, scene, use_action, start, end, step)
         report = verify_object(obj, scene, frames, args.tolerance)
         _say(report.summary())
@@ -327,11 +358,22 @@ def _process_object(run: _Run, obj, scene) -> dict:
 
     verb = VERB_OPERATORS[args.verb]
     if args.verb == "limit":
-        options = {"max_influences": args.max_influences, "method": args.method, "quantize": args.quantize}
+        use_action, start, end, step = args.frames
+        options = {
+            "max_influences": args.max_influences,
+            "method": args.method,
+            "quantize": args.quantize,
+            "use_action_range": use_action,
+            "frame_start": start,
+            "frame_end": end,
+            "frame_step": step,
+            "compare_methods": args.compare_methods,
+            "write_heatmap": not args.no_heatmap,
+        }
     elif args.verb == "palette":
         options = {"profile": args.profile, "palette_size": args.palette_size, "fit_faces": args.fit_faces}
     elif args.verb == "bake":
-        use_action, start, end, step = _parse_frames(args.frames)
+        use_action, start, end, step = args.frames
         options = {
             "use_action_range": use_action,
             "frame_start": start,
@@ -520,10 +562,16 @@ def _demo_lines() -> list[dict]:
     return lines
 
 
-def main(argv: list[str]) -> int:
-    """Run one vblend command over its input files; returns the process exit code."""
+def main(argv: list[str], *, files_required: bool = False) -> int:
+    """Run one vblend command over its input files; returns the process exit code.
+
+    files_required : refuse to run on the current file (the bpy-module entry
+                     point has no open file, only Blender's startup scene)
+    """
     try:
         args = _parser().parse_args(argv)
+        if files_required and args.verb != "demo" and not args.files:
+            raise _UsageError(f"vblend {args.verb}: give at least one FILE (.blend, .glb, .gltf or .fbx)")
         output = _JsonLines(args.json)
     except _Exit as done:
         return done.status

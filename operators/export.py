@@ -189,6 +189,9 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
                 export_morph_animation=True,
                 export_animation_mode="ACTIONS",
                 export_frame_range=False,
+                # glTF time = frame / fps; the playback key one step before frame 0 or 1
+                # must not slide the whole animation (baked frames below 0 are cropped).
+                export_negative_frame="CROP",
                 export_force_sampling=True,
                 export_optimize_animation_size=False,
                 export_sampling_interpolation_fallback="STEP",

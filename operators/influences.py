@@ -1,3 +1,375 @@
-"""(stub: being written)"""
+"""Influence capping in Blender: `vblend.limit_influences`, `vblend.restore_influences`, `vblend.select_over_limit`.
 
-classes = ()
+Written on the mesh by limit_influences (README: "The capped blend stream"):
+- the vertex groups themselves, capped, so Blender's modifier and every
+  exporter see the capped weights;
+- ``vblend_blend_indices`` (POINT, INT): 4 bone indices packed D3DCOLOR-style
+  (byte 0 = index0 ... byte 3 = index3) into ``mesh["vblend_blend_bones"]``;
+- ``vblend_blend_weights`` (POINT, FLOAT_VECTOR): the K - 1 explicit weights,
+  zero-padded to 3; the last weight is implicit, ``1 - sum``;
+- ``vblend_capping_error`` (POINT, FLOAT_COLOR): the heatmap, when asked;
+- the original weights, once, in hidden attributes ``.vblend_backup_group_k``
+  (INT) and ``.vblend_backup_weight_k`` (FLOAT) with the group names in
+  ``mesh["vblend_backup_groups"]``, for `vblend.restore_influences`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+
+from ..vblend_addon.capping import CappedInfluences, cap_influences, pack_d3dcolor_indices, sample_bone_rotations
+from ..vblend_addon.errors import InvalidRigError
+from ..vblend_addon.influences import Influences, influences_from_dense
+from ..vblend_addon.metrics import ErrorAccumulator, bounding_diagonal
+from ..vblend_addon.skinning import LinearBlendPlan
+from . import bridge
+from .common import action_frame_range, frame_range, guarded, restored_frame, write_json_report
+from .rig import read_rig, require_editable, require_mesh
+
+__all__ = ["plan_capping", "apply_capping", "restore_original_weights", "over_limit_mask"]
+
+BACKUP_GROUPS = "vblend_backup_groups"
+BACKUP_GROUP_ATTR = ".vblend_backup_group_{}"
+BACKUP_WEIGHT_ATTR = ".vblend_backup_weight_{}"
+STREAM_BONES = "vblend_blend_bones"
+STREAM_INDICES = "vblend_blend_indices"
+STREAM_WEIGHTS = "vblend_blend_weights"
+STREAM_MAX_INFLUENCES = "vblend_blend_max_influences"
+HEATMAP = "vblend_capping_error"
+
+METHODS = (
+    ("OPTIMAL", "Optimal", "Choose the bones and refit the weights for the least displacement over the poses"),
+    ("DROP_LOWEST", "Drop Lowest", "Keep the largest weights and renormalize (glTF exporter, Assimp)"),
+)
+QUANTIZE = (
+    ("NONE", "None", "Float weights"),
+    ("UNORM8", "UNORM8", "Bytes that sum exactly to 255"),
+    ("UNORM16", "UNORM16", "16-bit integers that sum exactly to 65535"),
+)
+SAMPLED_POSES = 24
+
+
+@dataclass(eq=False)
+class CappingPlan:
+    """Everything limit_influences will write, computed before anything is written.
+
+    all_weights : (V, G) float32, every vertex group's current weights
+    new_weights : (V, G) float32, the same with the deform groups capped
+    vertex_error: (V,) float64, each vertex's worst displacement over the poses
+    """
+
+    obj: bpy.types.Object
+    group_names: list[str]
+    all_weights: np.ndarray
+    new_weights: np.ndarray
+    capped: CappedInfluences
+    bone_names: tuple[str, ...]
+    vertex_error: np.ndarray
+    pose_source: str
+    report: dict
+
+
+def _pose_set(rig, scene, frames: list[int] | None):
+    """Input positions (V, 3) float32 and mesh-space deform matrices (P, B, 4, 4) float64."""
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    positions = rig.input_positions(depsgraph)
+    if frames:
+        stack = []
+        with restored_frame(scene):
+            for frame in frames:
+                scene.frame_set(frame)
+                pose = rig.poses(bpy.context.evaluated_depsgraph_get())[0]
+                premat = np.linalg.inv(pose.postmat)
+                stack.append(pose.postmat @ pose.deform_matrices @ premat)
+        return positions, np.stack(stack), f"frames {frames[0]}-{frames[-1]} ({len(frames)})"
+    pose = rig.poses(depsgraph)[0]
+    heads = pose.rest_matrices[:, :3, 3]
+    sampled = sample_bone_rotations(heads, SAMPLED_POSES, np.radians(60.0), seed=0)
+    premat = np.linalg.inv(pose.postmat)
+    full = np.zeros(sampled.shape[:2] + (4, 4))
+    full[..., :3, :] = sampled
+    full[..., 3, 3] = 1.0
+    return positions, pose.postmat @ full @ premat, f"{SAMPLED_POSES} sampled rotations up to 60 degrees"
+
+
+def _vertex_errors(positions, full: Influences, capped: Influences, matrices: np.ndarray) -> ErrorAccumulator:
+    """Per-vertex worst displacement of the capped blend against the full one."""
+    bone_count = matrices.shape[1]
+    full_plan = LinearBlendPlan(full, bone_count)
+    capped_plan = LinearBlendPlan(capped, bone_count)
+    errors = ErrorAccumulator(len(positions))
+    for m in matrices:
+        errors.add(full_plan.deform(positions, m), capped_plan.deform(positions, m))
+    return errors
+
+
+def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, frames: list[int] | None) -> CappingPlan:
+    """Compute the capped weights and the report; nothing in the file changes."""
+    require_mesh(obj)
+    require_editable(obj)
+    if not 1 <= max_influences <= 4:
+        raise InvalidRigError(f"Max influences must be 1 to 4, got {max_influences}.")
+    with read_rig(obj, scene) as rig:
+        if len(rig.stack.modifiers) != 1:
+            raise InvalidRigError(
+                f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures: "
+                "vblend caps influences for exactly one."
+            )
+        deform = rig.stack.modifiers[0]
+        group_names = list(rig.group_names)
+        all_weights = rig.reader.read_weights(group_names)
+        positions, matrices = None, None
+        positions, matrices, pose_source = _pose_set(rig, scene, frames)
+    capped = cap_influences(deform.influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
+    errors = _vertex_errors(positions, deform.influences, capped.influences, matrices)
+
+    column = {name: g for g, name in enumerate(group_names)}
+    bone_columns = [column[name] for name in deform.bone_names]
+    new_weights = all_weights.copy()
+    new_weights[:, bone_columns] = capped.influences.to_dense(len(deform.bone_names))
+    report = capped.report.to_dict()
+    report.update(
+        {
+            "object": obj.name,
+            "poses": pose_source,
+            "orphan_groups": rig.ignored_groups,
+            "diagonal": bounding_diagonal(positions),
+        }
+    )
+    return CappingPlan(obj, group_names, all_weights, new_weights, capped, deform.bone_names, errors.vertex_max, pose_source, report)
+
+
+def _write_backup(mesh, group_names: list[str], weights: np.ndarray) -> None:
+    """Keep the original weights once (a second run must not overwrite them)."""
+    if BACKUP_GROUPS in mesh:
+        return
+    sparse = influences_from_dense(weights, order="COLUMN")
+    for k in range(sparse.slot_count):
+        bridge.write_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), sparse.bone_indices[:, k], "INT")
+        bridge.write_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k), sparse.weights[:, k])
+    mesh[BACKUP_GROUPS] = group_names
+
+
+def _write_stream(mesh, plan: CappingPlan) -> list[str]:
+    """The capped blend stream as mesh attributes; returns warnings."""
+    warnings = []
+    k = plan.capped.max_influences
+    explicit = np.zeros((mesh.vertices.__len__(), 3), np.float32)
+    explicit[:, : k - 1] = plan.capped.explicit_weights
+    bridge.write_point_vectors(mesh, STREAM_WEIGHTS, explicit)
+    if len(plan.bone_names) <= 256:
+        indices = np.zeros((len(explicit), 4), np.int32)
+        indices[:, :k] = plan.capped.blend_indices()
+        packed = pack_d3dcolor_indices(indices).view(np.int32)
+        bridge.write_point_attribute(mesh, STREAM_INDICES, packed, "INT")
+    else:
+        warnings.append(
+            f"{len(plan.bone_names)} bones: the packed 8-bit index stream is not written (it needs 16-bit indices)"
+        )
+    mesh[STREAM_BONES] = list(plan.bone_names)
+    mesh[STREAM_MAX_INFLUENCES] = k
+    return warnings
+
+
+def _heat_colors(error: np.ndarray) -> np.ndarray:
+    """(V,) float errors -> (V, 4) float32 linear RGBA, blue (none) to red (worst)."""
+    top = float(error.max()) if error.size else 0.0
+    t = (error / top) if top > 0 else np.zeros_like(error)
+    t = np.clip(t, 0.0, 1.0).astype(np.float32)
+    return np.stack([t, 1.0 - np.abs(2.0 * t - 1.0), 1.0 - t, np.ones_like(t)], axis=1).astype(np.float32)
+
+
+def _backup_attribute_names(slot_count: int) -> list[str]:
+    return [f.format(k) for k in range(slot_count) for f in (BACKUP_GROUP_ATTR, BACKUP_WEIGHT_ATTR)]
+
+
+def apply_capping(plan: CappingPlan, write_heatmap: bool) -> list[str]:
+    """The write phase, rolled back whole if any step fails. Returns warnings.
+
+    The groups are not rewritten when nothing in them would change.
+    """
+    mesh = plan.obj.data
+    warnings = []
+    change_groups = not np.array_equal(plan.new_weights.view(np.uint32), plan.all_weights.view(np.uint32))
+    touched = [STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(plan.all_weights.shape[1] + 1)
+    with bridge.RollbackOnError(
+        plan.obj,
+        plan.group_names,
+        plan.all_weights if change_groups else None,
+        attributes=touched,
+        properties=[BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES],
+    ):
+        if change_groups:
+            _write_backup(mesh, plan.group_names, plan.all_weights)
+            bridge.write_vertex_groups(plan.obj, plan.new_weights, plan.group_names)
+        warnings += _write_stream(mesh, plan)
+        if write_heatmap:
+            bridge.write_point_colors(mesh, HEATMAP, _heat_colors(plan.vertex_error))
+    return warnings
+
+
+def has_backup(mesh) -> bool:
+    return BACKUP_GROUPS in mesh
+
+
+def restore_original_weights(obj) -> int:
+    """Put the original vertex groups back bit for bit; returns the vertex count restored."""
+    require_mesh(obj)
+    require_editable(obj)
+    mesh = obj.data
+    if not has_backup(mesh):
+        raise InvalidRigError(f"Mesh '{obj.name}' has no weights saved by vblend.limit_influences to restore.")
+    names = list(mesh[BACKUP_GROUPS])
+    slots = 0
+    while BACKUP_GROUP_ATTR.format(slots) in mesh.attributes:
+        slots += 1
+    idx = np.stack([bridge.read_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), np.int32) for k in range(slots)], 1)
+    w = np.stack([bridge.read_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k)) for k in range(slots)], 1)
+    dense = Influences(idx.astype(np.int32), w.astype(np.float32)).to_dense(len(names))
+    # Compute done: now write.
+    bridge.write_vertex_groups(obj, dense, names)
+    for k in range(slots):
+        bridge.remove_attribute(mesh, BACKUP_GROUP_ATTR.format(k))
+        bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))
+    for name in (STREAM_INDICES, STREAM_WEIGHTS, HEATMAP):
+        bridge.remove_attribute(mesh, name)
+    for key in (BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES):
+        if key in mesh:
+            del mesh[key]
+    return len(mesh.vertices)
+
+
+def over_limit_mask(obj, scene, max_influences: int) -> np.ndarray:
+    """(V,) bool: vertices with more than max_influences non-zero deform weights."""
+    with read_rig(obj, scene) as rig:
+        counts = np.zeros(len(obj.data.vertices), np.int32)
+        for deform in rig.stack.modifiers:
+            counts = np.maximum(counts, deform.influences.counts())
+    return counts > max_influences
+
+
+def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | None:
+    """The pose-set frames, or None to sample rotations when there is no animation."""
+    if use_action_range:
+        armature = next((m.object for m in obj.modifiers if m.type == "ARMATURE" and m.object), None)
+        if armature is None and obj.parent is not None and obj.parent.type == "ARMATURE":
+            armature = obj.parent
+        found = action_frame_range(armature) if armature is not None else None
+        return frame_range(*found, step) if found else None
+    return frame_range(start, end, step)
+
+
+def _poll_mesh(cls, context) -> bool:
+    obj = context.active_object
+    if obj is None:
+        cls.poll_message_set("Select a mesh that an armature deforms")
+        return False
+    return True
+
+
+class VBLEND_OT_limit_influences(bpy.types.Operator):
+    """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals"""
+
+    bl_idname = "vblend.limit_influences"
+    bl_label = "Limit Influences"
+    bl_options = {"REGISTER", "UNDO"}
+
+    max_influences: IntProperty(name="Max Influences", default=4, min=1, max=4)
+    method: EnumProperty(name="Method", items=METHODS, default="OPTIMAL")
+    quantize: EnumProperty(name="Quantize", items=QUANTIZE, default="NONE")
+    use_action_range: BoolProperty(name="Action Range", default=True, description="Poses from the active action")
+    frame_start: IntProperty(name="Start", default=1)
+    frame_end: IntProperty(name="End", default=250)
+    frame_step: IntProperty(name="Step", default=1, min=1)
+    compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
+    write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
+    report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
+
+    poll = classmethod(_poll_mesh)
+
+    def execute(self, context):
+        def work():
+            obj, scene = context.active_object, context.scene
+            require_mesh(obj)
+            frames = _frames_for(obj, scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step)
+            plan = plan_capping(obj, scene, self.max_influences, self.method, self.quantize, frames)
+            report = dict(plan.report)
+            if self.compare_methods:
+                other = "DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL"
+                alt = plan_capping(obj, scene, self.max_influences, other, self.quantize, frames)
+                report["comparison"] = {self.method: plan.report["error"], other: alt.report["error"]}
+            if self.report_path:
+                write_json_report(self.report_path, report)
+            warnings = apply_capping(plan, self.write_heatmap)
+            error = report["error"] or {}
+            self.report(
+                {"WARNING"} if warnings else {"INFO"},
+                f"'{obj.name}': {report['vertices_over_cap']} vertices over {self.max_influences}, "
+                f"{report['vertices_changed']} changed, {report['weights_dropped_total']} weights dropped; "
+                f"max error {error.get('max_error', 0.0):.3g} over {plan.pose_source}"
+                + ("; " + "; ".join(warnings) if warnings else ""),
+            )
+            return {"FINISHED"}
+
+        return guarded(self, work)
+
+
+class VBLEND_OT_restore_influences(bpy.types.Operator):
+    """Bring back the weights vblend.limit_influences replaced, bit for bit"""
+
+    bl_idname = "vblend.restore_influences"
+    bl_label = "Restore Influences"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        if obj is None or obj.type != "MESH" or not has_backup(obj.data):
+            cls.poll_message_set("The active mesh has no weights saved by Limit Influences")
+            return False
+        return True
+
+    def execute(self, context):
+        def work():
+            count = restore_original_weights(context.active_object)
+            self.report({"INFO"}, f"Restored the original weights of {count} vertices")
+            return {"FINISHED"}
+
+        return guarded(self, work)
+
+
+class VBLEND_OT_select_over_limit(bpy.types.Operator):
+    """Select the vertices with more bone influences than the limit"""
+
+    bl_idname = "vblend.select_over_limit"
+    bl_label = "Select Over Limit"
+    bl_options = {"REGISTER", "UNDO"}
+
+    max_influences: IntProperty(name="Max Influences", default=4, min=1, max=32)
+
+    poll = classmethod(_poll_mesh)
+
+    def execute(self, context):
+        def work():
+            obj = context.active_object
+            was_edit = obj.type == "MESH" and obj.mode == "EDIT"
+            if was_edit:
+                # Selection made in Object Mode carries into Edit Mode.
+                bpy.ops.object.mode_set(mode="OBJECT")
+            try:
+                mask = over_limit_mask(obj, context.scene, self.max_influences)
+                bridge.select_vertices(obj.data, mask)
+            finally:
+                if was_edit:
+                    bpy.ops.object.mode_set(mode="EDIT")
+            self.report({"INFO"}, f"{int(mask.sum())} vertices of '{obj.name}' have more than {self.max_influences} influences")
+            return {"FINISHED"}
+
+        return guarded(self, work)
+
+
+classes = (VBLEND_OT_limit_influences, VBLEND_OT_restore_influences, VBLEND_OT_select_over_limit)

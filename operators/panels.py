@@ -199,7 +199,15 @@ _BUTTONS = {
     "limit_influences": (
         "Limit Influences",
         "MOD_VERTEX_WEIGHT",
-        {"max_influences": "max_influences", "method": "method", "quantize": "quantize"},
+        {
+            "max_influences": "max_influences",
+            "method": "method",
+            "quantize": "quantize",
+            "use_action_range": "use_action_range",
+            "frame_start": "frame_start",
+            "frame_end": "frame_end",
+            "frame_step": "frame_step",
+        },
     ),
     "restore_influences": ("Restore Influences", "LOOP_BACK", {}),
     "select_over_limit": ("Select Over Limit", "RESTRICT_SELECT_OFF", {"max_influences": "max_influences"}),
@@ -228,15 +236,20 @@ def _operator_button(layout, verb: str, settings) -> None:
     if not operator_available(verb):
         return
     text, icon, mapping = _BUTTONS[verb]
-    known = getattr(bpy.ops.vblend, verb).get_rna_type().properties.keys()
+    known = getattr(bpy.ops.vblend, verb).get_rna_type().properties
     props = layout.operator(f"vblend.{verb}", text=text, icon=icon)
     values = {op_name: getattr(settings, name) for op_name, name in mapping.items()}
     if verb == "build_palette":
         # 0 asks for the profile's own palette; only Custom takes the user's size.
         values["palette_size"] = settings.palette_size if settings.profile == CUSTOM_ID else 0
     for op_name, value in values.items():
-        if op_name in known:
-            setattr(props, op_name, value)
+        prop = known.get(op_name)
+        if prop is None:
+            continue
+        if prop.type in {"INT", "FLOAT"} and not isinstance(value, bool):
+            # e.g. Limit Influences caps at 4 while Select Over Limit takes up to 32.
+            value = min(max(value, prop.hard_min), prop.hard_max)
+        setattr(props, op_name, value)
 
 
 def _draw_facts(layout, obj, settings) -> None:

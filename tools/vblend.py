@@ -22,6 +22,7 @@ Set VBLEND_LINKED=1 to run the checkout itself instead of the built zip.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -39,12 +40,34 @@ def installed_vblend():
     name = f"bl_ext.{extension.REPO_MODULE}.vblend"
     if name in bpy.context.preferences.addons:
         return importlib.import_module(name)
-    return extension.install(linked=os.environ.get("VBLEND_LINKED") == "1")
+    with _stdout_to_stderr():
+        return extension.install(linked=os.environ.get("VBLEND_LINKED") == "1")
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """The installer's messages are diagnostics: keep stdout for the JSON lines."""
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        fd = None
+    saved = os.dup(fd) if fd is not None else None
+    if saved is not None:
+        os.dup2(sys.stderr.fileno(), fd)
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        sys.stdout.flush()
+        if saved is not None:
+            os.dup2(saved, fd)
+            os.close(saved)
 
 
 def main(argv: list[str]) -> int:
     """Run one vblend command (installing vblend first if needed); returns the exit code."""
-    return installed_vblend().operators.cli.main(argv)
+    return installed_vblend().operators.cli.main(argv, files_required=True)
 
 
 if __name__ == "__main__":

@@ -78,7 +78,7 @@ _MIN_REFIT_WEIGHT = 1e-7
 # diagonal: invisible in the error, decisive only where poses are degenerate.
 _RIDGE = 1e-8
 # Budget of float64 elements per chunk of vertices in the OPTIMAL fit.
-_CHUNK_ELEMENTS = 1 << 23
+_CHUNK_ELEMENTS = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -316,7 +316,7 @@ def _refit_chunk(
     candidates: int,
     max_influences: int,
     subsets: list[np.ndarray],
-    poses_t: np.ndarray,
+    pose_rows: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """OPTIMAL weights for a chunk of vertices with the same candidate count.
 
@@ -325,30 +325,32 @@ def _refit_chunk(
     share      : (C, n) float64 normalized weights (0 in unused slots)
     candidates : m, the leading slots that may be kept
     subsets    : per support size f = 1..K, (S_f, f) int candidate indices
-    poses_t    : (P, 3, 4, B) float64, the pose stack with bones last
+    pose_rows  : (B, 4, P * 3) float64, each bone's matrix columns over the poses
     returns    : (C, K) int32 bones and (C, K) float64 weights summing to 1
 
-    Arrays keep the vertex axis last so every step is a contiguous pass.
+    Arrays keep the vertex axis last so every later step is a contiguous pass.
     """
     c_count = x.shape[0]
-    pose_count = poses_t.shape[0]
+    pose_count = pose_rows.shape[2] // 3
     k = max_influences
     m = candidates
-    xt = np.ascontiguousarray(x.T)
-    # 1. Each candidate's transformed position and the full blend y, (P, 3, C).
-    blend = np.zeros((pose_count, 3, c_count))
-    moved = np.empty((m, pose_count, 3, c_count))
+    xh = np.concatenate([x, np.ones((c_count, 1))], axis=1)
+    # 1. Each candidate's transformed position and the full blend y, (P*3, C).
+    #    Gathering whole per-bone rows and contracting with einsum is about
+    #    3x faster than gathering matrices along a bones-last axis.
+    blend = np.zeros((pose_count * 3, c_count))
+    moved = np.empty((m, pose_count * 3, c_count))
     for j in range(bones.shape[1]):
         weight = share[:, j]
         if j >= m and not (weight > 0).any():
             break
-        mats = np.take(poses_t, np.where(weight > 0, bones[:, j], 0), axis=3)
-        t = mats[:, :, 3] + mats[:, :, 0] * xt[0] + mats[:, :, 1] * xt[1] + mats[:, :, 2] * xt[2]
+        rows = np.take(pose_rows, np.where(weight > 0, bones[:, j], 0), axis=0)
+        t = np.einsum("cjr,cj->rc", rows, xh)
         blend += weight * t
         if j < m:
             moved[j] = t
     # 2. Error columns D x - y and their Gram matrix: error^2 = c^T M c.
-    cols = (moved - blend).reshape(m, pose_count * 3, c_count)
+    cols = moved - blend
     gram = np.empty((m, m, c_count))
     for i in range(m):
         for j in range(i + 1):
@@ -426,7 +428,7 @@ def _refit_optimal(
     returns   : (R, K) int32 bones and (R, K) float64 weights
     """
     k = max_influences
-    poses_t = np.ascontiguousarray(poses.transpose(0, 2, 3, 1))
+    pose_rows = np.ascontiguousarray(poses.transpose(1, 3, 0, 2).reshape(poses.shape[1], 4, -1))
     out_idx = np.full((positions.shape[0], k), UNUSED_SLOT, np.int32)
     out_w = np.zeros((positions.shape[0], k))
     cand = np.minimum(counts, max(candidate_count, k))
@@ -442,7 +444,7 @@ def _refit_optimal(
             r = rows[start : start + chunk]
             n_used = int(counts[r].max())
             out_idx[r], out_w[r] = _refit_chunk(
-                positions[r], bones[r, :n_used], share[r, :n_used], m, k, subsets, poses_t
+                positions[r], bones[r, :n_used], share[r, :n_used], m, k, subsets, pose_rows
             )
     return out_idx, out_w
 

@@ -44,7 +44,7 @@ __all__ = ["SCHEMA", "OPTIONAL_KEYS", "BakedFrames", "save_frames", "load_frames
 
 SCHEMA = "vblend-frames/1"
 
-# Optional arrays: key -> (ndim, dtype kind).
+# Optional arrays: key -> (ndim, dtype).
 OPTIONAL_KEYS: dict[str, tuple[int, type]] = {
     "blend_indices": (2, np.int32),
     "blend_weights": (2, np.float32),

@@ -324,12 +324,14 @@ def _fit_rows(
     shares: np.ndarray,
     sentinel: int,
     palette_size: int,
+    bone_names: Sequence[str] | None = None,
 ) -> np.ndarray:
     """Bone sets of exactly ``palette_size`` bones for the faces in ``fit``.
 
-    fit     : (Ff,) int64 face ids
-    shares  : (V, K) float64, normalized blend weight of each slot
-    returns : (Ff, palette_size) int32 sorted bone ids
+    fit        : (Ff,) int64 face ids
+    shares     : (V, K) float64, normalized blend weight of each slot
+    bone_names : (B,) names used in the error message, else bone indices
+    returns    : (Ff, palette_size) int32 sorted bone ids
     """
     sizes = np.diff(face_starts)[fit]
     corner = np.repeat(face_starts[fit], sizes) + (np.arange(sizes.sum()) - np.repeat(np.cumsum(sizes) - sizes, sizes))
@@ -353,9 +355,13 @@ def _fit_rows(
     if forced.max(initial=0) > palette_size:
         f = int(np.flatnonzero(forced > palette_size)[0])
         tops = pair_bone[(pair_face == f) & priority]
+        names = [str(int(b)) if bone_names is None else bone_names[b] for b in tops]
+        corners = int(sizes[f])
+        hint = "split it into triangles or use a larger palette" if corners > 3 else "use a larger palette"
         raise PaletteFitError(
-            f"face {int(fit[f])}: its vertices' strongest bones {tuple(int(b) for b in tops)} alone exceed "
-            f"the palette of {palette_size}; triangulate the mesh or use a larger palette."
+            f"face {int(fit[f])} cannot be fitted: its {corners} vertices' strongest bones ({', '.join(names)}) "
+            f"alone exceed the palette of {palette_size}, and fitting never takes a vertex's strongest bone; "
+            f"{hint}."
         )
     rank_order = np.lexsort((pair_bone, -total, ~priority, pair_face))
     face_of = pair_face[rank_order]
@@ -455,7 +461,7 @@ def partition_palette(
             )
         fit = over
         shares = normalized_blend_weights(influences)
-        fitted = _fit_rows(fit, face_starts, corner_verts, influences, shares, sentinel, palette_size)
+        fitted = _fit_rows(fit, face_starts, corner_verts, influences, shares, sentinel, palette_size, bone_names)
         # Every other face has at most palette_size bones: the rows narrow to it.
         rows = np.ascontiguousarray(rows[:, :palette_size])
         rows[fit] = fitted

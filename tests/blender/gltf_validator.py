@@ -70,11 +70,27 @@ _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 
 
 def accessor(document: dict, binary: bytes, index: int) -> np.ndarray:
-    """(count, width) array of one tightly packed accessor."""
+    """(count, width) array of one accessor: tightly packed, zero-initialized or sparse."""
     acc = document["accessors"][index]
-    view = document["bufferViews"][acc["bufferView"]]
     dtype = np.dtype(_COMPONENTS[acc["componentType"]])
     width = _WIDTH[acc["type"]]
-    start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
-    assert view.get("byteStride", dtype.itemsize * width) == dtype.itemsize * width, "strided accessor"
-    return np.frombuffer(binary, dtype, acc["count"] * width, start).reshape(acc["count"], width)
+    count = acc["count"]
+    if "bufferView" in acc:
+        view = document["bufferViews"][acc["bufferView"]]
+        assert view.get("byteStride", dtype.itemsize * width) == dtype.itemsize * width, "strided accessor"
+        start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+        out = np.frombuffer(binary, dtype, count * width, start).reshape(count, width).copy()
+    else:
+        out = np.zeros((count, width), dtype)
+    sparse = acc.get("sparse")
+    if sparse:
+        n = sparse["count"]
+        idx_info, val_info = sparse["indices"], sparse["values"]
+        idx_view = document["bufferViews"][idx_info["bufferView"]]
+        val_view = document["bufferViews"][val_info["bufferView"]]
+        indices = np.frombuffer(
+            binary, _COMPONENTS[idx_info["componentType"]], n, idx_view.get("byteOffset", 0) + idx_info.get("byteOffset", 0)
+        )
+        values = np.frombuffer(binary, dtype, n * width, val_view.get("byteOffset", 0) + val_info.get("byteOffset", 0))
+        out[indices.astype(np.int64)] = values.reshape(n, width)
+    return out

@@ -124,6 +124,11 @@ def user_part(snapshot: dict) -> dict:
     return out
 
 
+def diagonal_of(positions: np.ndarray) -> float:
+    """Bounding-box diagonal of (V, 3) positions."""
+    return float(np.linalg.norm(positions.max(axis=0) - positions.min(axis=0)))
+
+
 def blender_frames(vb, obj, frames) -> dict[int, np.ndarray]:
     """Blender's own evaluated positions (V, 3) float32 at each frame; the frame is put back."""
     scene = bpy.context.scene
@@ -140,7 +145,7 @@ def assert_keys_match(vb, obj, reference: dict[int, np.ndarray]) -> None:
     bake = vb.operators.bake
     keys = bake.baked_keys(obj)
     assert [f for f, _ in keys] == sorted(reference)
-    diagonal = vb.vblend_addon.metrics.bounding_diagonal(vb.operators.bridge.read_positions(obj.data))
+    diagonal = diagonal_of(vb.operators.bridge.read_positions(obj.data))
     basis = obj.data.shape_keys.reference_key
     for frame, block in keys:
         assert block.name == f"vblend_{frame:04d}"
@@ -220,7 +225,7 @@ def test_playback_reproduces_the_bake(vb, tube):
         assert [tuple(p.co) for p in fc.keyframe_points] == [(frame - 3, 0.0), (frame, 1.0), (frame + 3, 0.0)]
         assert {p.interpolation for p in fc.keyframe_points} == {"CONSTANT"}
     rest = vb.operators.bridge.read_positions(obj.data)
-    diagonal = vb.vblend_addon.metrics.bounding_diagonal(rest)
+    diagonal = diagonal_of(rest)
     played = blender_frames(vb, obj, range(-1, 27))
     for frame, positions in played.items():
         baked = [f for f in frames if f <= frame < f + 3]
@@ -339,3 +344,12 @@ def test_rebake_after_turning_the_modifier_off_names_the_problem(vb, tube):
     with pytest.raises(RuntimeError, match="no Armature modifier"):
         bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4)
     assert data_snapshot(obj) == before
+
+
+def test_baked_key_names(vb):
+    bake = vb.operators.bake
+    for frame in (-12, -1, 0, 1, 250, 10000):
+        assert bake.baked_frame(bake.baked_key_name(frame)) == frame
+    assert bake.baked_key_name(1) == "vblend_0001"
+    for other in ("vblend_1", "vblend_0001.001", "Vblend_0001", "vblend_", "vblend_00001", "Basis"):
+        assert bake.baked_frame(other) is None

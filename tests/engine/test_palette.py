@@ -184,8 +184,15 @@ def test_fitting_reduces_big_faces_to_the_palette():
 def test_fitting_refuses_a_face_whose_vertices_disagree_beyond_the_palette():
     # One quad, each corner fully on its own bone: a 2-bone palette would drop a vertex entirely.
     influences = influences_from_dense(np.eye(4, dtype=np.float32))
-    with pytest.raises(PaletteFitError, match=r"face 0: its vertices' strongest bones \(0, 1, 2, 3\)"):
+    with pytest.raises(
+        PaletteFitError,
+        match=r"face 0 cannot be fitted: its 4 vertices' strongest bones \(0, 1, 2, 3\) .* split it into triangles",
+    ):
         partition_palette(np.array([0, 4]), np.arange(4), influences, 2, fit_faces=True)
+    # A triangle cannot be split further: the hint is a larger palette, and the bones are named.
+    tri = influences_from_dense(np.eye(3, dtype=np.float32))
+    with pytest.raises(PaletteFitError, match=r"strongest bones \(a, b, c\) .*; use a larger palette\.$"):
+        partition_palette(np.array([0, 3]), np.arange(3), tri, 2, fit_faces=True, bone_names=["a", "b", "c"])
 
 
 def test_output_is_deterministic():

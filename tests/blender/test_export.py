@@ -1,0 +1,146 @@
+"""vblend.export_frames in real Blender: GLB through the glTF exporter (validated), NPZ round trip, paths."""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+import pytest
+from gltf_validator import accessor, error_messages, read_glb, validate
+from scene_tools import make_active
+
+
+@pytest.fixture
+def baked_tube(vb, empty_scene):
+    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=24, frame_step=2) == {"FINISHED"}
+    return obj, arm
+
+
+def export(obj, path, **options):
+    make_active(obj)
+    return bpy.ops.vblend.export_frames(filepath=str(path), **options)
+
+
+def test_glb_validates_with_one_morph_target_per_frame(vb, baked_tube, tmp_path):
+    obj, _arm = baked_tube
+    frames = [f for f, _ in vb.operators.bake.baked_keys(obj)]
+    selected_before = [o.name for o in bpy.context.view_layer.objects if o.select_get()]
+    path = tmp_path / "tube.glb"
+    assert export(obj, path) == {"FINISHED"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tube.glb"]  # nothing else written
+    assert [o.name for o in bpy.context.view_layer.objects if o.select_get()] == selected_before
+
+    report = validate(path)
+    assert report["issues"]["numErrors"] == 0, error_messages(report)
+
+    document, binary = read_glb(path)
+    (mesh,) = document["meshes"]
+    (primitive,) = mesh["primitives"]
+    assert len(primitive["targets"]) == len(frames)
+    assert "skins" not in document
+    # Morph target i is frame i's delta from Basis. glTF is Y up, (x, y, z) -> (x, z, -y), and the
+    # exporter may split vertices: match each glTF vertex to the Blender vertex at its position.
+    to_gltf = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
+    basis = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
+    by_position = {tuple(p): i for i, p in enumerate(np.round(basis @ to_gltf.T, 4).tolist())}
+    base = accessor(document, binary, primitive["attributes"]["POSITION"])
+    source = np.array([by_position[tuple(p)] for p in np.round(base, 4).tolist()])
+    for i, (_frame, block) in enumerate(vb.operators.bake.baked_keys(obj)):
+        delta = accessor(document, binary, primitive["targets"][i]["POSITION"])
+        expected = (vb.operators.bridge.read_shape_key_positions(block) - basis) @ to_gltf.T
+        np.testing.assert_allclose(delta, expected[source], atol=1e-5)
+
+    # The weights animation plays one target at each baked frame.
+    (animation,) = document["animations"]
+    (channel,) = animation["channels"]
+    assert channel["target"]["path"] == "weights"
+    sampler = animation["samplers"][channel["sampler"]]
+    assert sampler["interpolation"] == "STEP"
+    times = accessor(document, binary, sampler["input"])[:, 0]
+    weights = accessor(document, binary, sampler["output"]).reshape(len(times), len(frames))
+    fps = bpy.context.scene.render.fps / bpy.context.scene.render.fps_base
+    for i, frame in enumerate(frames):
+        row = int(np.argmin(np.abs(times - frame / fps)))
+        assert abs(times[row] - frame / fps) < 1e-4
+        np.testing.assert_array_equal(weights[row], np.eye(len(frames), dtype=np.float32)[i])
+
+
+def test_npz_round_trip(vb, baked_tube, tmp_path):
+    obj, arm = baked_tube
+    frames_module = vb.vblend_addon.frames
+    path = tmp_path / "tube.npz"
+    bpy.context.scene.frame_set(3)
+    assert export(obj, path, format="NPZ") == {"FINISHED"}
+    assert bpy.context.scene.frame_current == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tube.npz"]
+
+    baked = frames_module.load_frames(path)
+    keys = vb.operators.bake.baked_keys(obj)
+    np.testing.assert_array_equal(baked.frames, np.array([f for f, _ in keys], np.int32))
+    assert baked.positions.dtype == np.float32 and baked.positions.shape == (len(keys), len(obj.data.vertices), 3)
+    for i, (_frame, block) in enumerate(keys):
+        np.testing.assert_array_equal(baked.positions[i], vb.operators.bridge.read_shape_key_positions(block))
+    rest = vb.operators.bridge.read_positions(obj.data)
+    np.testing.assert_array_equal(baked.rest_positions, rest)
+    assert baked.bone_names == tuple(f"{arm.name}/{b.name}" for b in arm.data.bones)
+    assert baked.optional == {}
+
+    # The bone matrices reproduce the frames by linear blending of the demo's weights.
+    weights = vb.operators.demo.chain_weights(rest[:, 2].astype(np.float64), 3, 4.0, 3, 0.35)
+    homogeneous = np.concatenate([rest, np.ones((len(rest), 1), np.float32)], axis=1).astype(np.float64)
+    for i in range(baked.frame_count):
+        per_bone = np.einsum("bij,vj->vbi", baked.bone_matrices[i].astype(np.float64), homogeneous)[..., :3]
+        blended = np.einsum("vb,vbi->vi", weights, per_bone)
+        assert np.abs(blended - baked.positions[i]).max() < 1e-5
+
+
+def test_overwrite_is_refused_unless_asked(baked_tube, tmp_path):
+    obj, _arm = baked_tube
+    for fmt, name in (("GLB", "a.glb"), ("NPZ", "a.npz")):
+        path = tmp_path / name
+        path.write_bytes(b"precious")
+        with pytest.raises(RuntimeError, match="already exists: turn on Overwrite"):
+            export(obj, path, format=fmt)
+        assert path.read_bytes() == b"precious"
+        assert export(obj, path, format=fmt, overwrite=True) == {"FINISHED"}
+        assert path.read_bytes() != b"precious"
+
+
+def test_bad_paths_and_missing_bake(vb, baked_tube, tmp_path, empty_scene):
+    obj, _arm = baked_tube
+    with pytest.raises(RuntimeError, match=r"does not end in \.npz"):
+        export(obj, tmp_path / "frames.glb", format="NPZ")
+    with pytest.raises(RuntimeError, match="does not exist"):
+        export(obj, tmp_path / "missing" / "frames.glb")
+    with pytest.raises(RuntimeError, match="is a folder"):
+        (tmp_path / "dir.glb").mkdir()
+        export(obj, tmp_path / "dir.glb", overwrite=True)
+    with pytest.raises(RuntimeError, match="No file path"):
+        export(obj, "")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dir.glb"]
+
+    fresh, _ = vb.operators.demo.build_tube_rig(empty_scene, name="Unbaked")
+    for fmt in ("GLB", "NPZ"):
+        with pytest.raises(RuntimeError, match="'Unbaked' has no baked frames"):
+            export(fresh, tmp_path / f"u.{fmt.lower()}", format=fmt)
+
+
+def test_unwritable_paths(baked_tube, tmp_path):
+    import os
+
+    obj, _arm = baked_tube
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        if not os.access(locked, os.W_OK):
+            with pytest.raises(RuntimeError, match="permission denied"):
+                export(obj, locked / "a.npz", format="NPZ")
+    finally:
+        locked.chmod(0o755)
+    # The operating system refuses the name (also as root): the error says so and nothing is left behind.
+    too_long = tmp_path / ("x" * 300 + ".npz")
+    with pytest.raises(RuntimeError, match="Cannot write .*File name too long"):
+        export(obj, too_long, format="NPZ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["locked"]

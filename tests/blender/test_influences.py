@@ -1,0 +1,175 @@
+"""vblend.limit_influences / restore_influences / select_over_limit against the data Blender stores."""
+
+import json
+
+import bpy
+import numpy as np
+import pytest
+from scene_tools import import_rig, make_active, snapshot
+
+FIVE_PLUS_RIGS = ["quaternius_male_casual_fbx/Male_Casual.fbx"]
+
+
+def group_weights(vb, obj) -> np.ndarray:
+    names = [g.name for g in obj.vertex_groups]
+    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        return reader.read_weights(names)
+
+
+def deform_weights(vb, obj) -> np.ndarray:
+    arm = obj.modifiers[0].object
+    names = [g.name for g in obj.vertex_groups]
+    cols = [i for i, n in enumerate(names) if n in arm.data.bones and arm.data.bones[n].use_deform]
+    return group_weights(vb, obj)[:, cols]
+
+
+def limit(obj, tmp_path, name="limit.json", **options) -> dict:
+    make_active(obj)
+    path = tmp_path / name
+    assert bpy.ops.vblend.limit_influences(report_path=str(path), **options) == {"FINISHED"}
+    return json.loads(path.read_text())
+
+
+def verify(obj, tmp_path) -> dict:
+    make_active(obj)
+    path = tmp_path / "verify.json"
+    assert bpy.ops.vblend.verify(report_path=str(path)) == {"FINISHED"}
+    return json.loads(path.read_text())
+
+
+@pytest.fixture
+def chain(vb, empty_scene):
+    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=8, max_influences=7, falloff=1.2)
+    return obj, arm
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 4])
+@pytest.mark.parametrize("method", ["OPTIMAL", "DROP_LOWEST"])
+def test_caps_hold_in_blenders_groups_and_verify_passes(vb, chain, tmp_path, k, method):
+    obj, _ = chain
+    report = limit(obj, tmp_path, max_influences=k, method=method)
+    w = deform_weights(vb, obj)
+    counts = (w != 0).sum(axis=1)
+    assert counts.max() <= k
+    sums = w.sum(axis=1, dtype=np.float64)
+    assert np.all(np.abs(sums[counts > 0] - 1.0) <= 1e-6)
+    assert report["vertices_over_cap"] > 0
+    assert verify(obj, tmp_path)["passed"]
+
+
+def test_stream_layout_matches_the_groups(vb, chain, tmp_path):
+    obj, _ = chain
+    limit(obj, tmp_path, max_influences=4, method="OPTIMAL")
+    mesh = obj.data
+    bridge = vb.operators.bridge
+    packed = bridge.read_point_attribute(mesh, "vblend_blend_indices", np.int32).view(np.uint32)
+    explicit = np.empty(len(mesh.vertices) * 3, np.float32)
+    mesh.attributes["vblend_blend_weights"].data.foreach_get("vector", explicit)
+    explicit = explicit.reshape(-1, 3)
+    bones = list(mesh["vblend_blend_bones"])
+    assert mesh["vblend_blend_max_influences"] == 4
+    indices = np.stack([(packed >> (8 * i)) & 0xFF for i in range(4)], axis=1)
+    weights4 = np.concatenate([explicit, 1.0 - explicit.sum(axis=1, keepdims=True)], axis=1)
+    # Rebuild dense weights from the stream and compare with Blender's groups.
+    dense = np.zeros((len(mesh.vertices), len(bones)))
+    for slot in range(4):
+        np.add.at(dense, (np.arange(len(dense)), indices[:, slot]), weights4[:, slot])
+    names = [g.name for g in obj.vertex_groups]
+    stored = group_weights(vb, obj)[:, [names.index(b) for b in bones]]
+    assert np.abs(dense - stored).max() <= 2e-6
+
+
+def test_unorm8_weights_are_exact_bytes(vb, chain, tmp_path):
+    obj, _ = chain
+    report = limit(obj, tmp_path, max_influences=4, quantize="UNORM8")
+    w = deform_weights(vb, obj)
+    as_bytes = np.rint(w.astype(np.float64) * 255)
+    assert np.abs(w * 255 - as_bytes).max() < 1e-3
+    assert np.all(as_bytes.sum(axis=1)[(w != 0).any(axis=1)] == 255)
+    assert report["quantization_error"] is not None
+    assert verify(obj, tmp_path)["passed"]
+
+
+def test_restore_is_bit_exact_and_second_run_changes_nothing(vb, chain, tmp_path):
+    obj, _ = chain
+    original = group_weights(vb, obj)
+    names = [g.name for g in obj.vertex_groups]
+    limit(obj, tmp_path, max_influences=3)
+    once = snapshot(vb, obj)
+    limit(obj, tmp_path, max_influences=3)
+    assert snapshot(vb, obj) == once
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert [g.name for g in obj.vertex_groups] == names
+    assert np.array_equal(group_weights(vb, obj).view(np.uint32), original.view(np.uint32))
+    assert "vblend_blend_indices" not in obj.data.attributes
+    assert not any(a.name.startswith(".vblend_backup") for a in obj.data.attributes)
+
+
+def test_restore_without_backup_is_refused(vb, chain):
+    obj, _ = chain
+    make_active(obj)
+    with pytest.raises(RuntimeError, match="no weights saved"):
+        bpy.ops.vblend.restore_influences()
+
+
+@pytest.mark.parametrize("rig", FIVE_PLUS_RIGS)
+def test_optimal_beats_drop_lowest_on_real_rigs(vb, rigs_dir, tmp_path, rig):
+    (obj,) = import_rig(rigs_dir / rig)
+    report = limit(obj, tmp_path, max_influences=4, method="OPTIMAL", compare_methods=True)
+    optimal = report["comparison"]["OPTIMAL"]["max_error"]
+    drop = report["comparison"]["DROP_LOWEST"]["max_error"]
+    assert drop > 0
+    assert optimal <= 0.7 * drop, f"OPTIMAL {optimal} vs DROP_LOWEST {drop}"
+    assert verify(obj, tmp_path)["passed"]
+
+
+def test_select_over_limit(vb, chain):
+    obj, _ = chain
+    make_active(obj)
+    w = deform_weights(vb, obj)
+    expected = (w != 0).sum(axis=1) > 4
+    assert bpy.ops.vblend.select_over_limit(max_influences=4) == {"FINISHED"}
+    selected = np.empty(len(obj.data.vertices), bool)
+    obj.data.vertices.foreach_get("select", selected)
+    assert np.array_equal(selected, expected)
+    assert expected.any()
+
+
+@pytest.mark.parametrize("step", ["write_point_attribute", "write_point_vectors", "write_point_colors"])
+@pytest.mark.parametrize("second_run", [False, True])
+def test_failure_in_write_phase_changes_nothing(vb, chain, tmp_path, monkeypatch, step, second_run):
+    # Fail at the first, a middle and the last write step: groups, attributes and
+    # properties must come back bit-identical, also over an earlier capping.
+    obj, _ = chain
+    if second_run:
+        limit(obj, tmp_path, max_influences=3)
+    before = snapshot(vb, obj)
+    props_before = {k: (list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v) for k, v in obj.data.items()}
+    bridge = vb.operators.bridge
+
+    def explode(*args, **kwargs):
+        raise vb.vblend_addon.errors.VBlendError("injected write failure")
+
+    monkeypatch.setattr(bridge, step, explode)
+    make_active(obj)
+    with pytest.raises(RuntimeError, match="injected write failure"):
+        bpy.ops.vblend.limit_influences(max_influences=2)
+    monkeypatch.undo()
+    after = snapshot(vb, obj)
+    assert after == before
+    props_after = {k: (list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v) for k, v in obj.data.items()}
+    assert props_after == props_before
+
+
+def test_linked_library_data_is_refused(vb, chain, tmp_path):
+    obj, _ = chain
+    path = tmp_path / "lib.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(path), link=True) as (src, dst):
+        dst.objects = ["Tube"]
+    linked = dst.objects[0]
+    bpy.context.scene.collection.objects.link(linked)
+    make_active(linked)
+    with pytest.raises(RuntimeError, match="linked from library"):
+        bpy.ops.vblend.limit_influences()
