@@ -24,7 +24,9 @@ Re-baking
     Keys named ``vblend_<digits>`` and the F-Curves and drivers of those keys
     are replaced; nothing else is touched. While the frames are evaluated the
     earlier baked keys are muted (restored afterwards), so a re-bake sees the
-    same armature input as the first bake.
+    same armature input as the first bake. The mesh's Armature modifiers are
+    also paused in the viewport meanwhile (vblend's kernel does their work),
+    and put back.
 
 Transaction
     All frames are evaluated before anything is written. The write stages the
@@ -176,6 +178,24 @@ def _baked_keys_muted(obj: bpy.types.Object) -> Iterator[None]:
             kb.mute = mute
 
 
+@contextmanager
+def _armature_modifiers_paused(obj: bpy.types.Object) -> Iterator[None]:
+    """Turn the mesh's enabled Armature modifiers off in the viewport while frames are evaluated.
+
+    The rig has already read them; with them off, each frame change evaluates
+    only the armature (about 1 ms instead of 80 ms at 500k vertices), since
+    vblend's kernel computes the deformation. The flags are put back afterwards.
+    """
+    paused = [mod for mod in obj.modifiers if mod.type == "ARMATURE" and mod.show_viewport]
+    try:
+        for mod in paused:
+            mod.show_viewport = False
+        yield
+    finally:
+        for mod in paused:
+            mod.show_viewport = True
+
+
 def _frame_evaluator(rig: MeshRig) -> Callable[[bpy.types.Depsgraph], np.ndarray]:
     """What computes one frame's (V, 3) float32 positions.
 
@@ -198,7 +218,7 @@ def evaluate_frames(
     vertex_count = len(obj.data.vertices)
     positions = np.empty((len(frames), vertex_count, 3), np.float32)
     active_keys = 0
-    with restored_frame(scene), _baked_keys_muted(obj), read_rig(obj, scene) as rig:
+    with restored_frame(scene), _baked_keys_muted(obj), read_rig(obj, scene) as rig, _armature_modifiers_paused(obj):
         evaluate = _frame_evaluator(rig)
         for i, frame in enumerate(frames):
             scene.frame_set(frame)

@@ -10,7 +10,7 @@ Grammar (options come before the files)::
 
     verify   [--frames START:END[:STEP]] [--tolerance T]
     limit    [--max-influences N] [--method OPTIMAL|DROP_LOWEST] [--quantize NONE|UNORM8|UNORM16]
-             [--frames START:END[:STEP]] [--compare-methods] [--no-heatmap] [--save]
+             [--frames START:END[:STEP]] [--tolerance T] [--compare-methods] [--no-heatmap] [--save]
     palette  [--profile ID] [--palette-size N] [--fit-faces] [--save]
     bake     [--frames START:END[:STEP]] [--disable-modifier] [--save]
     export   --output PATH [--format GLB|NPZ] [--overwrite]
@@ -158,6 +158,12 @@ def _parser() -> argparse.ArgumentParser:
         default=(True, 1, 250, 1),
         metavar="START:END[:STEP]",
         help="poses the OPTIMAL fit and the error use (default: the armature's action)",
+    )
+    cmd.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        help="exit 1 when the capping error exceeds this fraction of the diagonal (default: no check)",
     )
     cmd.add_argument("--compare-methods", action="store_true", help="also report the other method's error")
     cmd.add_argument("--no-heatmap", action="store_true", help="do not write the per-vertex error color attribute")
@@ -392,6 +398,10 @@ def _process_object(run: _Run, obj, scene) -> dict:
     keys_before = _shape_key_count(obj)
     report = _run_operator(verb, obj, options)
     entry = {"object": obj.name, **report}
+    if args.verb == "limit" and args.tolerance is not None:
+        error = report.get("error") or {}
+        entry["tolerance"] = args.tolerance
+        entry["passed"] = bool(error) and error.get("max_error_relative", float("inf")) <= args.tolerance
     entry.setdefault("passed", True)
     if args.verb == "bake":
         keys = obj.data.shape_keys

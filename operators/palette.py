@@ -1,3 +1,520 @@
-"""(stub: being written)"""
+"""`vblend.build_palette`: split a mesh into draw calls whose bones fit a hardware palette.
 
-classes = ()
+What is written on the mesh (``obj.data``), replacing any earlier result:
+
+* ``vblend_subset``: FACE-domain INT attribute, the subset (draw call) of each face;
+* ``vblend_palettes``: custom property, one list of bone names per subset, in
+  palette slot order (slot i of subset s is ``vblend_palettes[s][i]``);
+* ``vblend_palette_profile`` (profile id), ``vblend_palette_size`` (matrices
+  per draw call after halving for normals), ``vblend_palette_max_influences``
+  and ``vblend_palette_fit_faces``: custom properties, the settings the
+  palettes were built for (re-running `partition_palette` with them on the
+  same weights gives the same subsets, fitted weights included);
+* with Show Colors, ``vblend_subset_color``: a CORNER-domain BYTE_COLOR
+  attribute, each corner coloured by its face's subset, made the active colour
+  (Blender's viewport shows only POINT and CORNER colours, so a FACE-domain
+  colour would not display). Without Show Colors an earlier one is removed, so
+  colours never show stale subsets.
+
+Influences come from the mesh's one deforming armature (an ARMATURE parent or
+an Armature modifier); a mesh that several armatures deform is refused, since
+a palette indexes one skeleton. A vertex used by a face with more influences
+than the profile blends is refused, naming the vertex and pointing to
+`vblend.limit_influences`; with Fit Faces on a non-indexed profile, fitting
+itself reduces those vertices (inside each face to the face's matrices).
+
+Everything is computed before anything is written; a failure while writing
+puts back the attributes and properties as they were.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+
+from ..vblend_addon.errors import InvalidRigError, PaletteFitError, UnsupportedFeatureError
+from ..vblend_addon.influences import UNUSED_SLOT, Influences
+from ..vblend_addon.palette import PalettePartition, partition_palette
+from ..vblend_addon.profiles import (
+    CUSTOM_ID,
+    HardwareProfile,
+    custom_profile,
+    effective_palette_size,
+    get_profile,
+    list_profiles,
+)
+from ..vblend_addon.skinning import skin_linear
+from ..vblend_addon.verification import bounding_diagonal
+from . import bridge
+from .common import guarded, restored_frame, write_json_report
+from .rig import MeshRig, read_rig, require_editable, require_mesh
+from .verify import resolve_frames
+
+__all__ = [
+    "SUBSET_ATTRIBUTE",
+    "COLOR_ATTRIBUTE",
+    "PALETTES_PROPERTY",
+    "PROFILE_PROPERTY",
+    "SIZE_PROPERTY",
+    "INFLUENCES_PROPERTY",
+    "FIT_FACES_PROPERTY",
+    "PalettePlan",
+    "plan_palette",
+    "apply_palette",
+    "subset_colors",
+    "profile_items",
+    "VBLEND_OT_build_palette",
+]
+
+SUBSET_ATTRIBUTE = "vblend_subset"
+COLOR_ATTRIBUTE = "vblend_subset_color"
+PALETTES_PROPERTY = "vblend_palettes"
+PROFILE_PROPERTY = "vblend_palette_profile"
+SIZE_PROPERTY = "vblend_palette_size"
+INFLUENCES_PROPERTY = "vblend_palette_max_influences"
+FIT_FACES_PROPERTY = "vblend_palette_fit_faces"
+_PROPERTIES = (PALETTES_PROPERTY, PROFILE_PROPERTY, SIZE_PROPERTY, INFLUENCES_PROPERTY, FIT_FACES_PROPERTY)
+
+
+def profile_items() -> tuple[tuple[str, str, str], ...]:
+    """(id, label with its numbers, source) for each profile, in display order."""
+    items = []
+    for p in list_profiles():
+        if p.palette_size is None:
+            numbers = "palette size set by you"
+        else:
+            halved = ", halved with normals" if p.normals_halve_palette else ""
+            numbers = f"{p.palette_size} bones{halved}, {p.max_influences} per vertex"
+        items.append((p.id, f"{p.label} ({numbers})", p.source))
+    return tuple(items)
+
+
+_PROFILE_ITEMS = profile_items()
+
+
+@dataclass(frozen=True, eq=False)
+class PalettePlan:
+    """Everything `vblend.build_palette` writes, computed before writing.
+
+    face_subset : (F,) int32, subset of each face
+    palettes    : S tuples of bone names, slot order
+    colors      : (C, 4) float32 linear RGBA per face corner, or None
+    report      : the JSON report
+    """
+
+    profile: HardwareProfile
+    palette_size: int
+    fit_faces: bool
+    partition: PalettePartition
+    bone_names: tuple[str, ...]
+    face_subset: np.ndarray
+    palettes: tuple[tuple[str, ...], ...]
+    colors: np.ndarray | None
+    report: dict
+
+    def summary(self, object_name: str) -> str:
+        r = self.report
+        fit = r["fitting"]
+        fitted = (
+            f"{fit['fitted_faces']} faces fitted (max error {fit['max_error']:.3g}, "
+            f"{fit['max_error_relative']:.2e} of the diagonal)"
+            if fit["fitted_faces"]
+            else "no face fitted"
+        )
+        return (
+            f"'{object_name}': {r['subset_count']} subsets for {self.profile.id} (palette {self.palette_size}), "
+            f"{r['duplicated_vertices']} vertices duplicated, fill max {r['max_fill']} mean {r['mean_fill']:.1f}, "
+            f"{fitted}"
+        )
+
+
+def resolve_profile(profile_id: str, palette_size: int, max_influences: int) -> HardwareProfile:
+    """The profile, with the user's numbers for CUSTOM (0 = not given)."""
+    profile = get_profile(profile_id)
+    if profile.id == CUSTOM_ID:
+        if palette_size <= 0:
+            raise InvalidRigError(f"Profile {CUSTOM_ID} needs a palette size (1..256).")
+        return custom_profile(palette_size, max_influences or 4)
+    if max_influences and max_influences != profile.max_influences:
+        raise InvalidRigError(
+            f"Profile {profile.id} blends {profile.max_influences} influences per vertex; "
+            f"use {CUSTOM_ID} for {max_influences}."
+        )
+    return profile
+
+
+def _weight_sorted(influences: Influences) -> Influences:
+    """The same influences with slots by weight descending, ties by bone index.
+
+    Preserve Volume rigs are read in group order; fitting keeps each vertex's
+    first slot as its strongest bone, so the slots are sorted here.
+    """
+    idx, w = influences.bone_indices, influences.weights
+    used = w != 0
+    by_bone = np.argsort(np.where(used, idx, np.iinfo(np.int32).max), axis=1, kind="stable")
+    idx, w, used = (np.take_along_axis(a, by_bone, axis=1) for a in (idx, w, used))
+    by_weight = np.argsort(np.where(used, -w, np.inf), axis=1, kind="stable")
+    idx, w, used = (np.take_along_axis(a, by_weight, axis=1) for a in (idx, w, used))
+    return Influences(
+        np.ascontiguousarray(np.where(used, idx, UNUSED_SLOT), np.int32),
+        np.ascontiguousarray(np.where(used, w, np.float32(0)), np.float32),
+    )
+
+
+def _check_vertex_influences(
+    obj, influences: Influences, corner_verts: np.ndarray, bone_names, profile: HardwareProfile, fit_faces: bool
+) -> None:
+    """Refuse drawn vertices with more influences than the profile blends (see the module docstring)."""
+    if fit_faces and not profile.indexed:
+        return
+    counts = influences.counts()
+    drawn = np.zeros(influences.vertex_count, bool)
+    drawn[corner_verts] = True
+    over = np.flatnonzero(drawn & (counts > profile.max_influences))
+    if over.size:
+        v = int(over[0])
+        names = [bone_names[b] for b, x in zip(influences.bone_indices[v], influences.weights[v], strict=True) if x]
+        fit_hint = " (or Fit Faces, which reduces them inside each face)" if not profile.indexed else ""
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': vertex {v} has {int(counts[v])} bone influences ({', '.join(names)}) but "
+            f"profile {profile.id} blends at most {profile.max_influences} per vertex ({over.size} vertices in all); "
+            f"cap them first with Limit Influences (vblend.limit_influences){fit_hint}."
+        )
+
+
+def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition, frames: list[int], scene) -> dict:
+    """Max displacement, over the frames, between the fitted and the unfitted linear blend (the kernel's)."""
+    mod = rig.stack.modifiers[0]
+    exported_original_idx = influences.bone_indices[part.subset_vertices]
+    exported_original_w = influences.weights[part.subset_vertices]
+    changed = np.flatnonzero(
+        (part.vertex_influences.bone_indices != exported_original_idx).any(axis=1)
+        | (part.vertex_influences.weights != exported_original_w).any(axis=1)
+    )
+    result = {
+        "fitted_faces": int(part.fitted_faces.size),
+        "fitted_face_ids": part.fitted_faces[:100].tolist(),
+        "changed_exported_vertices": int(changed.size),
+        "frames": [frames[0], frames[-1]] if frames else [],
+        "max_error": 0.0,
+        "max_error_relative": 0.0,
+        "worst_frame": None,
+        "worst_vertex": None,
+        "blend": "linear (the fixed-function hardware blend), the modifier's vertex group applied",
+    }
+    if changed.size == 0:
+        return result
+    verts = part.subset_vertices[changed]
+    mask = mod.mask[verts] if mod.mask is not None else None
+    before = Influences(exported_original_idx[changed], exported_original_w[changed])
+    after = Influences(part.vertex_influences.bone_indices[changed], part.vertex_influences.weights[changed])
+    worst = (-1.0, None, None)
+    for frame in frames:
+        scene.frame_set(frame)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        positions = rig.input_positions(depsgraph)
+        pose = rig.poses(depsgraph)[0]
+        postmat = np.asarray(pose.postmat, np.float64)
+        folded = postmat @ np.asarray(pose.deform_matrices, np.float64) @ np.linalg.inv(postmat)
+        p = positions[verts]
+        d = np.linalg.norm(
+            skin_linear(p, after, folded, mask).astype(np.float64) - skin_linear(p, before, folded, mask), axis=1
+        )
+        i = int(np.argmax(d))
+        if d[i] > worst[0]:
+            worst = (float(d[i]), frame, int(verts[i]))
+    diagonal = bounding_diagonal(bridge.read_positions(rig.obj.data))
+    result.update(
+        max_error=worst[0],
+        max_error_relative=worst[0] / diagonal if diagonal > 0 else 0.0,
+        worst_frame=worst[1],
+        worst_vertex=worst[2],
+    )
+    return result
+
+
+def subset_colors(face_subset: np.ndarray, face_starts: np.ndarray) -> np.ndarray:
+    """(C, 4) float32 linear RGBA per corner: one hue per subset (golden-ratio steps), flat per face."""
+    subsets = int(face_subset.max(initial=-1)) + 1
+    hue = (np.arange(subsets) * 0.618033988749895) % 1.0
+    # HSV (s = 0.65, v = 0.95) to RGB, vectorized over subsets.
+    k = (np.array([5.0, 3.0, 1.0])[None, :] + hue[:, None] * 6.0) % 6.0
+    rgb = 0.95 - 0.95 * 0.65 * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    palette = np.concatenate([rgb, np.ones((subsets, 1))], axis=1).astype(np.float32)
+    corner_subset = np.repeat(face_subset, np.diff(face_starts))
+    return palette[corner_subset] if subsets else np.zeros((0, 4), np.float32)
+
+
+def plan_palette(
+    obj: bpy.types.Object,
+    scene: bpy.types.Scene,
+    profile: HardwareProfile,
+    blend_normals: bool = False,
+    fit_faces: bool = False,
+    show_colors: bool = False,
+) -> PalettePlan:
+    """Read the mesh, partition its faces, and compute the report; nothing is written."""
+    require_mesh(obj)
+    require_editable(obj)
+    # CUSTOM arrives with the user's size filled in (`resolve_profile`).
+    size = effective_palette_size(profile, blend_normals)
+    frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1)
+    with restored_frame(scene), read_rig(obj, scene) as rig:
+        if len(rig.stack.modifiers) != 1:
+            labels = ", ".join(m.name for m in rig.stack.modifiers)
+            raise UnsupportedFeatureError(
+                f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures ({labels}): "
+                "a palette indexes one skeleton; disable all but one in the viewport."
+            )
+        mod = rig.stack.modifiers[0]
+        bone_names = mod.bone_names
+        influences = _weight_sorted(mod.influences)
+        face_starts, corner_verts = bridge.read_face_corners(obj.data)
+        _check_vertex_influences(obj, influences, corner_verts, bone_names, profile, fit_faces)
+        try:
+            part = partition_palette(
+                face_starts,
+                corner_verts,
+                influences,
+                size,
+                bone_count=len(bone_names),
+                fit_faces=fit_faces,
+                bone_names=bone_names,
+            )
+        except PaletteFitError as error:
+            raise PaletteFitError(f"Mesh '{obj.name}': {error}") from None
+        fitting = _fitting_error(rig, influences, part, frames, scene)
+        modifier_label = mod.name
+        armature_name = mod.armature_name
+    palettes = tuple(tuple(bone_names[b] for b in pal) for pal in part.palettes)
+    face_counts = np.bincount(part.face_subset, minlength=part.subset_count)
+    subsets = []
+    for s, pal in enumerate(part.palettes):
+        subsets.append(
+            {
+                "index": s,
+                "faces": int(face_counts[s]),
+                "vertices": int(part.subset_vertex_starts[s + 1] - part.subset_vertex_starts[s]),
+                "fill": int(pal.size),
+                "palette": list(palettes[s]),
+                "palette_bone_ids": pal.tolist(),
+                "remap": {bone_names[b]: slot for slot, b in enumerate(pal.tolist())},
+            }
+        )
+    report = {
+        "object": obj.name,
+        "mesh": obj.data.name,
+        "modifier": modifier_label,
+        "armature": armature_name,
+        "profile": {
+            "id": profile.id,
+            "label": profile.label,
+            "source": profile.source,
+            "indexed": profile.indexed,
+            "max_influences": profile.max_influences,
+            "normals_halve_palette": profile.normals_halve_palette,
+        },
+        "blend_normals": bool(blend_normals),
+        "palette_size": size,
+        "fit_faces": bool(fit_faces),
+        "bones": list(bone_names),
+        "face_count": int(part.face_subset.size),
+        "vertex_count": influences.vertex_count,
+        "used_vertices": part.used_vertex_count,
+        "exported_vertices": part.exported_vertex_count,
+        "duplicated_vertices": part.duplicated_vertices,
+        "subset_count": part.subset_count,
+        "max_fill": part.max_fill,
+        "mean_fill": part.mean_fill,
+        "subsets": subsets,
+        "fitting": fitting,
+        "written": {
+            "face_attribute": SUBSET_ATTRIBUTE,
+            "palettes_property": PALETTES_PROPERTY,
+            "color_attribute": COLOR_ATTRIBUTE if show_colors else None,
+        },
+    }
+    colors = subset_colors(part.face_subset, face_starts) if show_colors else None
+    return PalettePlan(profile, size, fit_faces, part, tuple(bone_names), part.face_subset, palettes, colors, report)
+
+
+@dataclass
+class _SavedMesh:
+    """What `apply_palette` may change, to put back when a write fails."""
+
+    attributes: dict
+    properties: dict
+    active_attribute: str | None
+    active_color: str | None
+    render_color: str | None
+
+    @classmethod
+    def capture(cls, mesh: bpy.types.Mesh) -> _SavedMesh:
+        attributes = {}
+        for name in (SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE):
+            existing = mesh.attributes.get(name)
+            if existing is None:
+                attributes[name] = None
+                continue
+            if not bridge.attribute_supported(existing.data_type):
+                raise InvalidRigError(
+                    f"Mesh '{mesh.name}' has an attribute '{name}' of type {existing.data_type}; "
+                    "vblend would replace it: rename it first."
+                )
+            attributes[name] = bridge.read_attribute(mesh, name)
+        properties = {}
+        for key in _PROPERTIES:
+            value = mesh.get(key)
+            # ID property groups and arrays come back as views: keep plain copies.
+            for convert in ("to_dict", "to_list"):
+                if hasattr(value, convert):
+                    value = getattr(value, convert)()
+            properties[key] = value
+        active = mesh.attributes.active
+        colors = mesh.color_attributes
+        return cls(
+            attributes,
+            properties,
+            active.name if active is not None else None,
+            colors.active_color_name or None,
+            colors.default_color_name or None,
+        )
+
+    def restore(self, mesh: bpy.types.Mesh) -> None:
+        for name, saved in self.attributes.items():
+            existing = mesh.attributes.get(name)
+            if existing is not None:
+                mesh.attributes.remove(existing)
+            if saved is not None:
+                domain, data_type, values = saved
+                bridge.write_attribute(mesh, name, domain, data_type, values)
+        for key, value in self.properties.items():
+            if value is None:
+                if key in mesh:
+                    del mesh[key]
+            else:
+                mesh[key] = value
+        _set_active_names(mesh, self.active_attribute, self.active_color, self.render_color)
+
+
+def _set_active_names(mesh, active_attribute, active_color, render_color) -> None:
+    if active_attribute is not None and active_attribute in mesh.attributes:
+        mesh.attributes.active = mesh.attributes[active_attribute]
+    colors = mesh.color_attributes
+    if active_color is not None and active_color in colors:
+        colors.active_color_name = active_color
+    if render_color is not None and render_color in colors:
+        colors.default_color_name = render_color
+
+
+def _write(mesh: bpy.types.Mesh, plan: PalettePlan) -> None:
+    """The write phase: attribute, table, colours (see the module docstring)."""
+    saved_active = mesh.attributes.active.name if mesh.attributes.active is not None else None
+    bridge.write_attribute(mesh, SUBSET_ATTRIBUTE, "FACE", "INT", plan.face_subset)
+    mesh[PALETTES_PROPERTY] = [list(p) for p in plan.palettes]
+    mesh[PROFILE_PROPERTY] = plan.profile.id
+    mesh[SIZE_PROPERTY] = plan.palette_size
+    mesh[INFLUENCES_PROPERTY] = plan.profile.max_influences
+    mesh[FIT_FACES_PROPERTY] = plan.fit_faces
+    colors = mesh.color_attributes
+    active_color, render_color = colors.active_color_name or None, colors.default_color_name or None
+    if plan.colors is not None:
+        bridge.write_attribute(mesh, COLOR_ATTRIBUTE, "CORNER", "BYTE_COLOR", plan.colors)
+        active_color = COLOR_ATTRIBUTE
+    else:
+        existing = mesh.attributes.get(COLOR_ATTRIBUTE)
+        if existing is not None:
+            mesh.attributes.remove(existing)
+    _set_active_names(mesh, saved_active, active_color, render_color)
+    mesh.update()
+
+
+def apply_palette(obj: bpy.types.Object, plan: PalettePlan) -> None:
+    """Write the plan on the mesh; on any failure, put back what was there."""
+    mesh = obj.data
+    if len(mesh.polygons) != plan.face_subset.size:
+        raise InvalidRigError(f"Mesh '{obj.name}' changed since the palette was planned.")
+    saved = _SavedMesh.capture(mesh)
+    try:
+        _write(mesh, plan)
+    except BaseException:
+        saved.restore(mesh)
+        raise
+
+
+class VBLEND_OT_build_palette(bpy.types.Operator):
+    """Split the mesh into draw calls whose bones fit the hardware's matrix palette"""
+
+    bl_idname = "vblend.build_palette"
+    bl_label = "Build Matrix Palette"
+    bl_options = {"REGISTER", "UNDO"}
+
+    profile: EnumProperty(
+        name="Profile",
+        items=_PROFILE_ITEMS,
+        default="D3D_INDEXED_58",
+        description="Hardware target: how many bone matrices one draw call can use",
+    )
+    palette_size: IntProperty(
+        name="Palette Size",
+        default=0,
+        min=0,
+        max=256,
+        description="Bone matrices per draw call for the Custom profile (0: the profile's own)",
+    )
+    max_influences: IntProperty(
+        name="Max Influences",
+        default=0,
+        min=0,
+        max=4,
+        description="Influences per vertex for the Custom profile (0: the profile's own, 4 for Custom)",
+    )
+    blend_normals: BoolProperty(
+        name="Blend Normals",
+        default=False,
+        description="Normals are blended too: profiles that need a second matrix per bone get half the palette",
+    )
+    fit_faces: BoolProperty(
+        name="Fit Faces",
+        default=False,
+        description="Reduce the influences inside faces needing more bones than the palette, instead of refusing",
+    )
+    show_colors: BoolProperty(
+        name="Show Colors", default=False, description="Color faces by subset (active color attribute)"
+    )
+    report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
+
+    @classmethod
+    def poll(cls, context):
+        if context.active_object is None:
+            cls.poll_message_set("Select a mesh that an armature deforms")
+            return False
+        return True
+
+    def execute(self, context):
+        def work():
+            obj = context.active_object
+            profile = resolve_profile(self.profile, self.palette_size, self.max_influences)
+            plan = plan_palette(obj, context.scene, profile, self.blend_normals, self.fit_faces, self.show_colors)
+            written = None
+            if self.report_path:
+                # A bad path is refused before the mesh is touched.
+                existed = os.path.exists(bpy.path.abspath(self.report_path))
+                written = write_json_report(self.report_path, plan.report)
+            try:
+                apply_palette(obj, plan)
+            except BaseException:
+                if written is not None and not existed:
+                    os.remove(written)
+                raise
+            self.report({"INFO"}, plan.summary(obj.name))
+            return {"FINISHED"}
+
+        return guarded(self, work)
+
+
+classes = (VBLEND_OT_build_palette,)

@@ -219,6 +219,15 @@ def test_limit_caps_influences_and_saves_only_when_asked(vb, cli, rigs_dir, tmp_
     assert max_influences_in(vb, reopen(blend).objects["BaseHuman"]) <= 4
 
 
+def test_limit_over_tolerance_exits_1(cli, rigs_dir, tmp_path, capsys):
+    require_operator(cli, "limit", tmp_path, capsys, str(rigs_dir / FBX))
+    fbx = str(rigs_dir / FBX)
+    code, lines = run(cli, tmp_path, "limit", "--max-influences", "1", "--method", "DROP_LOWEST", "--tolerance", "1e-9", fbx)
+    assert code == 1 and lines[0]["passed"] is False and lines[0]["objects"][0]["tolerance"] == 1e-9
+    code, lines = run(cli, tmp_path, "limit", "--max-influences", "4", "--tolerance", "0.5", fbx)
+    assert code == 0 and lines[0]["passed"] is True
+
+
 def test_limit_with_a_bad_cap_exits_2(cli, rigs_dir, tmp_path, capsys):
     require_operator(cli, "limit", tmp_path, capsys, str(rigs_dir / SIMPLE))
     code, lines = run(cli, tmp_path, "limit", "--max-influences", "0", str(rigs_dir / SIMPLE))
