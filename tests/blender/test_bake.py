@@ -353,3 +353,30 @@ def test_baked_key_names(vb):
     assert bake.baked_key_name(1) == "vblend_0001"
     for other in ("vblend_1", "vblend_0001.001", "Vblend_0001", "vblend_", "vblend_00001", "Basis"):
         assert bake.baked_frame(other) is None
+
+
+def test_evaluate_fault_restores_frame_mutes_and_modifiers(vb, tube, monkeypatch):
+    obj, _arm = tube
+    add_user_keys(obj)
+    assert bake(obj, frame_start=1, frame_end=6) == {"FINISHED"}
+    bpy.context.scene.frame_set(9)
+    before = data_snapshot(obj)
+    bake_module = vb.operators.bake
+    original = bake_module._frame_evaluator
+
+    def failing(rig):
+        evaluate = original(rig)
+        calls = []
+
+        def run(depsgraph):
+            calls.append(1)
+            if len(calls) == 3:
+                raise Fault("injected evaluate fault")
+            return evaluate(depsgraph)
+
+        return run
+
+    monkeypatch.setattr(bake_module, "_frame_evaluator", failing)
+    with pytest.raises(Fault):
+        bake_module.bake_shape_keys(obj, bpy.context.scene, list(range(1, 10)))
+    assert data_snapshot(obj) == before

@@ -1,0 +1,463 @@
+"""What every benchmark stage shares: the stage registry, interleaved timing,
+memory peaks, the machine header and the results table.
+
+A stage is a function ``run(ctx) -> list[Row]`` registered with `stage`; put
+it in a module under ``bench/stages/`` and `run.py` finds it. Each row
+compares vblend with one competitor measured in the same process, interleaved
+(A B, B A, A B, ...), as the median of several repeats; the table shows the
+ratio vblend / competitor, so lower is better for vblend.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+import tracemalloc
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "Check",
+    "Row",
+    "Stage",
+    "STAGES",
+    "stage",
+    "Context",
+    "Timing",
+    "interleaved",
+    "repeats_for",
+    "traced_peak_bytes",
+    "rss_peak_bytes",
+    "machine_header",
+    "copy_bandwidth",
+    "markdown_table",
+    "format_seconds",
+    "size_label",
+]
+
+
+# ---------------------------------------------------------------- rows
+
+
+@dataclass
+class Check:
+    """One target: ``value <= limit`` (value and limit in the same unit)."""
+
+    name: str
+    value: float
+    limit: float
+
+    @property
+    def met(self) -> bool:
+        return bool(np.isfinite(self.value) and self.value <= self.limit)
+
+    def label(self) -> str:
+        mark = "met" if self.met else "MISSED"
+        return f"{self.name} <= {self.limit:g}: {self.value:.3g} {mark}"
+
+
+@dataclass
+class Row:
+    """One line of the table: vblend against one competitor.
+
+    vblend_s, competitor_s : seconds per unit of work (a frame, a read ...),
+                             medians over interleaved repeats
+    peak_bytes_per_vertex  : {"vblend": ..., "competitor": ...}, extra memory
+                             at the peak of one unit of work, per vertex
+    details                : anything else worth keeping in results.json
+    """
+
+    stage: str
+    case: str
+    vblend_s: float
+    competitor: str
+    competitor_s: float
+    checks: list[Check] = field(default_factory=list)
+    peak_bytes_per_vertex: dict = field(default_factory=dict)
+    notes: str = ""
+    details: dict = field(default_factory=dict)
+
+    @property
+    def ratio(self) -> float:
+        if self.competitor_s > 0:
+            return self.vblend_s / self.competitor_s
+        return math.inf
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["ratio"] = self.ratio
+        d["checks"] = [{**asdict(c), "met": c.met} for c in self.checks]
+        return d
+
+
+# ---------------------------------------------------------------- registry
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    order: int
+    title: str
+    run: Callable
+
+
+STAGES: dict[str, Stage] = {}
+
+
+def stage(name: str, order: int, title: str):
+    """Register ``run(ctx) -> list[Row]`` as a benchmark stage (runs by ``order``)."""
+
+    def register(fn):
+        if name in STAGES:
+            raise ValueError(f"stage {name!r} is registered twice")
+        STAGES[name] = Stage(name, order, title, fn)
+        return fn
+
+    return register
+
+
+@dataclass
+class Context:
+    """Handed to every stage.
+
+    vb        : the installed add-on module (``vb.operators.bridge`` ...)
+    engine    : dict of the add-on's engine modules by short name
+    quick     : the short run (--quick): fewer sizes and repeats
+    bandwidth : bytes per second moved by a large numpy copy (read + write)
+    cache     : free for stages to share built scenes (see stages/kernel.py)
+    """
+
+    vb: object
+    engine: dict
+    quick: bool
+    bandwidth: float
+    seed: int = 0
+    cache: dict = field(default_factory=dict)
+    log: Callable = print
+
+    def bandwidth_bound(self, vertex_count: int, bytes_per_vertex: float = 44.0) -> float:
+        """Seconds to move ``bytes_per_vertex`` for each vertex at this machine's copy bandwidth."""
+        return bytes_per_vertex * vertex_count / self.bandwidth
+
+
+# ---------------------------------------------------------------- timing
+
+
+@dataclass
+class Timing:
+    """Repeated measurements of one side: total seconds and named components."""
+
+    totals: list[float] = field(default_factory=list)
+    parts: dict = field(default_factory=dict)
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.totals) if self.totals else math.nan
+
+    def part(self, name: str) -> float:
+        values = self.parts.get(name)
+        return statistics.median(values) if values else math.nan
+
+    def summary(self) -> dict:
+        return {
+            "median_s": self.median,
+            "samples_s": self.totals,
+            "parts_median_s": {k: statistics.median(v) for k, v in self.parts.items()},
+        }
+
+
+def _timed(fn: Callable) -> tuple[float, dict | None]:
+    start = time.perf_counter()
+    parts = fn()
+    return time.perf_counter() - start, parts if isinstance(parts, dict) else None
+
+
+def interleaved(sides: dict[str, Callable], repeats: int, warmup: int = 1) -> dict[str, Timing]:
+    """Time each side ``repeats`` times, alternating which goes first.
+
+    A side is a callable doing one unit of work; it may return a dict of
+    component seconds (e.g. {"kernel": ...}), kept per repeat. Warm-up calls
+    are not recorded.
+    """
+    names = list(sides)
+    for _ in range(warmup):
+        for name in names:
+            sides[name]()
+    out = {name: Timing() for name in names}
+    for r in range(repeats):
+        order = names if r % 2 == 0 else names[::-1]
+        for name in order:
+            total, parts = _timed(sides[name])
+            out[name].totals.append(total)
+            for key, value in (parts or {}).items():
+                out[name].parts.setdefault(key, []).append(value)
+    return out
+
+
+def repeats_for(seconds_per_call: float, budget: float, low: int, high: int) -> int:
+    """How many repeats fit ``budget`` seconds, clamped to [low, high]."""
+    if not seconds_per_call > 0:
+        return high
+    return int(min(high, max(low, budget // seconds_per_call)))
+
+
+# ---------------------------------------------------------------- memory
+
+
+def traced_peak_bytes(fn: Callable) -> int:
+    """Peak bytes allocated through Python and numpy during ``fn()`` above what was live before.
+
+    Sees numpy arrays and Python objects, not Blender's own C allocations.
+    """
+    was_tracing = tracemalloc.is_tracing()
+    if not was_tracing:
+        tracemalloc.start()
+    try:
+        tracemalloc.reset_peak()
+        before, _ = tracemalloc.get_traced_memory()
+        fn()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        if not was_tracing:
+            tracemalloc.stop()
+    return max(0, peak - before)
+
+
+def _status_kib(field_name: str) -> int:
+    with open("/proc/self/status", encoding="ascii") as status:
+        for line in status:
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1])
+    raise KeyError(field_name)
+
+
+def rss_peak_bytes(fn: Callable) -> int | None:
+    """Peak resident memory during ``fn()`` above the resident size before it (Linux).
+
+    Resets the kernel's high-water mark through /proc/self/clear_refs, so it
+    sees every allocation, Blender's included; memory that an allocator keeps
+    from earlier calls is not counted again. None where unsupported.
+    """
+    try:
+        with open("/proc/self/clear_refs", "w", encoding="ascii") as refs:
+            refs.write("5")
+        before = _status_kib("VmRSS")
+    except OSError:
+        return None
+    fn()
+    return max(0, _status_kib("VmHWM") - before) * 1024
+
+
+# ---------------------------------------------------------------- machine
+
+
+def copy_bandwidth(megabytes: int = 256, repeats: int = 7) -> dict:
+    """This machine's memory bandwidth from a numpy copy of a large array.
+
+    Returns bytes per second counted as STREAM counts Copy (bytes read plus
+    bytes written), and the plain copy rate (bytes copied per second).
+    """
+    n = megabytes * (1 << 20) // 4
+    src = np.ones(n, np.float32)
+    dst = np.empty_like(src)
+    np.copyto(dst, src)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        np.copyto(dst, src)
+        times.append(time.perf_counter() - start)
+    t = statistics.median(times)
+    return {"array_bytes": src.nbytes, "median_s": t, "traffic_bytes_per_s": 2 * src.nbytes / t,
+            "copied_bytes_per_s": src.nbytes / t}
+
+
+def _openblas_info() -> dict:
+    """Thread count and core type of the OpenBLAS that numpy loaded, read through ctypes."""
+    info = {}
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as maps:
+            libs = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and line.strip().endswith(".so")})
+    except OSError:
+        libs = []
+    for lib_path in libs:
+        try:
+            lib = ctypes.CDLL(lib_path)
+        except OSError:
+            continue
+        entry = {"library": lib_path}
+        for symbol, key in (("openblas_get_num_threads", "num_threads"), ("scipy_openblas_get_num_threads", "num_threads")):
+            fn = getattr(lib, symbol, None)
+            if fn is not None:
+                fn.restype = ctypes.c_int
+                entry[key] = fn()
+        for symbol, key in (("openblas_get_config", "config"), ("openblas_get_corename", "core")):
+            fn = getattr(lib, symbol, None)
+            if fn is not None:
+                fn.restype = ctypes.c_char_p
+                entry[key] = fn().decode()
+        info[os.path.basename(lib_path)] = entry
+    return info
+
+
+def _threadpools() -> list | str:
+    try:
+        import threadpoolctl
+    except ImportError:
+        return "threadpoolctl not installed; OpenBLAS read through ctypes instead"
+    return threadpoolctl.threadpool_info()
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _numpy_config() -> dict:
+    try:
+        return np.show_config(mode="dicts")
+    except TypeError:  # numpy < 1.26 has no mode
+        return {}
+
+
+def machine_header(bpy_module, bandwidth: dict) -> dict:
+    """Everything that decides how fast this run could be."""
+    config = _numpy_config()
+    blas = config.get("Build Dependencies", {}).get("blas", {})
+    simd = config.get("SIMD Extensions", {})
+    env = {k: os.environ.get(k) for k in (
+        "OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+        "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS", "BLENDER_USER_RESOURCES")}
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    return {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "platform": platform.platform(),
+        "cpu": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "memory_gib": round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1),
+        "load_average_at_start": load,
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "numpy_blas": {k: blas.get(k) for k in ("name", "version", "openblas configuration")},
+        "numpy_simd_found": simd.get("found"),
+        "openblas_runtime": _openblas_info(),
+        "threadpools": _threadpools(),
+        "bpy": bpy_module.app.version_string,
+        "environment": env,
+        "bandwidth": bandwidth,
+    }
+
+
+def print_header(header: dict, log=print) -> None:
+    bw = header["bandwidth"]
+    log(f"# vblend benchmarks, {header['date']}")
+    log("")
+    log(f"- machine: {header['cpu']}, {header['cpus_usable']} usable of {header['cpu_count']} CPUs, "
+        f"{header['memory_gib']} GiB; load average at start {header['load_average_at_start']}")
+    log(f"- Python {header['python']}, numpy {header['numpy']} "
+        f"(BLAS {header['numpy_blas'].get('name')} {header['numpy_blas'].get('version')}), bpy {header['bpy']}")
+    env = ", ".join(f"{k}={v}" for k, v in header["environment"].items() if k != "BLENDER_USER_RESOURCES")
+    log(f"- thread settings: {env}")
+    for name, entry in header["openblas_runtime"].items() or {}:
+        log(f"- OpenBLAS at run time ({name}): threads={entry.get('num_threads')}, core={entry.get('core')}, "
+            f"config={entry.get('config')}")
+    if isinstance(header["threadpools"], str):
+        log(f"- threadpools: {header['threadpools']}")
+    else:
+        for pool in header["threadpools"]:
+            log(f"- threadpool: {pool.get('internal_api')} {pool.get('version')} threads={pool.get('num_threads')}")
+    log(f"- numpy copy of {bw['array_bytes'] / 2**20:.0f} MiB: {bw['median_s'] * 1e3:.1f} ms, "
+        f"{bw['traffic_bytes_per_s'] / 1e9:.1f} GB/s read+write ({bw['copied_bytes_per_s'] / 1e9:.1f} GB/s copied)")
+
+
+# ---------------------------------------------------------------- table
+
+
+def format_seconds(seconds: float) -> str:
+    if not np.isfinite(seconds):
+        return "n/a"
+    if seconds >= 1:
+        return f"{seconds:.2f} s"
+    if seconds >= 1e-3:
+        return f"{seconds * 1e3:.1f} ms"
+    return f"{seconds * 1e6:.0f} us"
+
+
+def size_label(vertex_count: int) -> str:
+    if vertex_count >= 1_000_000:
+        return f"{vertex_count / 1e6:g}M"
+    if vertex_count >= 1000:
+        return f"{vertex_count / 1e3:g}k"
+    return str(vertex_count)
+
+
+def _peak_label(peak: dict) -> str:
+    def fmt(v):
+        return "n/a" if v is None else f"{v:.0f}"
+
+    if not peak:
+        return ""
+    return f"{fmt(peak.get('vblend'))} / {fmt(peak.get('competitor'))}"
+
+
+def markdown_table(rows: list[Row]) -> str:
+    lines = [
+        "| stage | case | vblend | competitor | competitor time | ratio | targets | peak extra B/vertex (vblend / competitor) | notes |",
+        "|---|---|---:|---|---:|---:|---|---:|---|",
+    ]
+    for row in rows:
+        checks = "; ".join(c.label() for c in row.checks)
+        lines.append(
+            f"| {row.stage} | {row.case} | {format_seconds(row.vblend_s)} | {row.competitor} | "
+            f"{format_seconds(row.competitor_s)} | {row.ratio:.2f}x | {checks} | "
+            f"{_peak_label(row.peak_bytes_per_vertex)} | {row.notes} |"
+        )
+    return "\n".join(lines)
+
+
+def targets_summary(rows: list[Row]) -> list[str]:
+    out = []
+    for row in rows:
+        for check in row.checks:
+            out.append(f"{'met   ' if check.met else 'MISSED'}  {row.stage}: {row.case}: {check.label()}")
+    return out
+
+
+def write_results(path: str, header: dict, rows: list[Row], mode: str, elapsed: float) -> None:
+    payload = {
+        "mode": mode,
+        "elapsed_s": elapsed,
+        "header": header,
+        "rows": [row.to_dict() for row in rows],
+        "table_markdown": markdown_table(rows),
+    }
+    with open(path, "w", encoding="utf-8") as handle:
+        json.dump(payload, handle, indent=2, default=_json_default)
+        handle.write("\n")
+
+
+def _json_default(value):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return str(value)
