@@ -106,4 +106,19 @@ def _remember(obj, report: VerifyReport) -> None:
 _LAST_RESULTS: dict[str, VerifyReport] = {}
 
 
+@bpy.app.handlers.persistent
+def _forget_results(*_args) -> None:
+    # Results belong to the file they were computed in.
+    _LAST_RESULTS.clear()
+
+
+def register() -> None:
+    bpy.app.handlers.load_post.append(_forget_results)
+
+
+def unregister() -> None:
+    if _forget_results in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_forget_results)
+
+
 classes = (VBLEND_OT_verify,)
