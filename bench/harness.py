@@ -71,7 +71,11 @@ class Row:
     vblend_s, competitor_s : seconds per unit of work (a frame, a read ...),
                              medians over interleaved repeats
     peak_bytes_per_vertex  : {"vblend": ..., "competitor": ...}, extra memory
-                             at the peak of one unit of work, per vertex
+                             at the peak of one unit of work, per vertex;
+                             vblend's from tracemalloc (every numpy
+                             allocation), the competitor's from the resident
+                             high-water mark (only what the allocator does
+                             not reuse: often 0), so only vblend's is tabled
     details                : anything else worth keeping in results.json
     """
 
@@ -409,17 +413,13 @@ def size_label(vertex_count: int) -> str:
 
 
 def _peak_label(peak: dict) -> str:
-    def fmt(v):
-        return "n/a" if v is None else f"{v:.0f}"
-
-    if not peak:
-        return ""
-    return f"{fmt(peak.get('vblend'))} / {fmt(peak.get('competitor'))}"
+    value = (peak or {}).get("vblend")
+    return "" if value is None else f"{value:.0f}"
 
 
 def markdown_table(rows: list[Row]) -> str:
     lines = [
-        "| stage | case | vblend | competitor | competitor time | ratio | targets | peak extra B/vertex (vblend / competitor) | notes |",
+        "| stage | case | vblend | competitor | competitor time | ratio | targets | vblend peak extra B/vertex | notes |",
         "|---|---|---:|---|---:|---:|---|---:|---|",
     ]
     for row in rows:
@@ -449,15 +449,22 @@ def write_results(path: str, header: dict, rows: list[Row], mode: str, elapsed: 
         "table_markdown": markdown_table(rows),
     }
     with open(path, "w", encoding="utf-8") as handle:
-        json.dump(payload, handle, indent=2, default=_json_default)
+        json.dump(_plain(payload), handle, indent=2, allow_nan=False)
         handle.write("\n")
 
 
-def _json_default(value):
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
+def _plain(value):
+    """JSON-ready copy: numpy scalars and arrays to Python, NaN and infinities to None."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        return _plain(value.tolist())
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
         return None
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
     return str(value)

@@ -139,6 +139,9 @@ def resolve_profile(profile_id: str, palette_size: int, max_influences: int) -> 
         if palette_size <= 0:
             raise InvalidRigError(f"Profile {CUSTOM_ID} needs a palette size (1..256).")
         return custom_profile(palette_size, max_influences or 4)
+    if palette_size:
+        # Refused by the engine: a fixed profile's palette is the hardware's.
+        effective_palette_size(profile, False, palette_size)
     if max_influences and max_influences != profile.max_influences:
         raise InvalidRigError(
             f"Profile {profile.id} blends {profile.max_influences} influences per vertex; "

@@ -28,8 +28,12 @@ Two methods:
   and simplex-constrained least squares. A tiny ridge toward the DROP_LOWEST
   weights makes the optimum unique when poses do not tell bones apart (a bone
   that never moves relative to another), so those vertices keep the familiar
-  weights. Finally each vertex keeps the DROP_LOWEST weights if they have a
-  smaller max error over the pose set, so OPTIMAL is never worse per vertex.
+  weights, scaled proportionally. The vertices whose max error is near the
+  mesh's largest then get Lawson rounds (pose reweighting toward minimax),
+  since they decide the mesh's max error. Finally each vertex keeps the
+  DROP_LOWEST weights if they have a smaller max error over the pose set, so
+  OPTIMAL is never worse per vertex on that pose set (off it, nothing is
+  promised: a fit on sampled rotations can be worse on real animation).
 
 A vertex whose weight total is at most 1e-4 is left undeformed by Blender; it
 comes out with no influence at all (every slot unused), and the report counts
@@ -77,8 +81,14 @@ _MIN_REFIT_WEIGHT = 1e-7
 # Ridge toward the DROP_LOWEST weights, relative to the Gram matrix's mean
 # diagonal: invisible in the error, decisive only where poses are degenerate.
 _RIDGE = 1e-8
-# Budget of float64 elements per chunk of vertices in the OPTIMAL fit.
+# Budget of float64 elements per chunk of vertices in the OPTIMAL fit; small
+# enough that a chunk's arrays stay in cache.
 _CHUNK_ELEMENTS = 1 << 20
+# Minimax pass: vertices whose max error is at least this share of the
+# largest, at most this many, get this many Lawson rounds.
+_MINIMAX_SHARE = 0.3
+_MINIMAX_VERTICES = 2048
+_MINIMAX_ROUNDS = 24
 
 
 @dataclass(frozen=True)
@@ -309,60 +319,81 @@ def _cholesky_solve(a: list[list[np.ndarray]], rhs: list[list[np.ndarray]]) -> l
     return out
 
 
-def _refit_chunk(
-    x: np.ndarray,
-    bones: np.ndarray,
-    share: np.ndarray,
-    candidates: int,
-    max_influences: int,
-    subsets: list[np.ndarray],
-    pose_rows: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """OPTIMAL weights for a chunk of vertices with the same candidate count.
+def _error_columns(
+    x: np.ndarray, bones: np.ndarray, share: np.ndarray, candidates: int, pose_rows: np.ndarray
+) -> np.ndarray:
+    """Each candidate's deviation from the full blend, ``D_pi x - y_p``.
 
     x          : (C, 3) float64 positions
     bones      : (C, n) int32 sorted bone indices (weight descending)
     share      : (C, n) float64 normalized weights (0 in unused slots)
     candidates : m, the leading slots that may be kept
-    subsets    : per support size f = 1..K, (S_f, f) int candidate indices
     pose_rows  : (B, 4, P * 3) float64, each bone's matrix columns over the poses
-    returns    : (C, K) int32 bones and (C, K) float64 weights summing to 1
+    returns    : (m, P * 3, C) float64; a weight vector c on the candidates
+                 (sum 1) misses the full blend by ``sum_i c_i cols[i]``
 
-    Arrays keep the vertex axis last so every later step is a contiguous pass.
+    The vertex axis comes last so every later step is a contiguous pass.
     """
     c_count = x.shape[0]
-    pose_count = pose_rows.shape[2] // 3
-    k = max_influences
-    m = candidates
     xh = np.concatenate([x, np.ones((c_count, 1))], axis=1)
-    # 1. Each candidate's transformed position and the full blend y, (P*3, C).
-    #    Gathering whole per-bone rows and contracting with einsum is about
-    #    3x faster than gathering matrices along a bones-last axis.
-    blend = np.zeros((pose_count * 3, c_count))
-    moved = np.empty((m, pose_count * 3, c_count))
+    blend = np.zeros((pose_rows.shape[2], c_count))
+    moved = np.empty((candidates, pose_rows.shape[2], c_count))
     for j in range(bones.shape[1]):
         weight = share[:, j]
-        if j >= m and not (weight > 0).any():
+        if j >= candidates and not (weight > 0).any():
             break
+        # Gathering whole per-bone rows and contracting with einsum is about
+        # 3x faster than gathering matrices along a bones-last axis.
         rows = np.take(pose_rows, np.where(weight > 0, bones[:, j], 0), axis=0)
         t = np.einsum("cjr,cj->rc", rows, xh)
         blend += weight * t
-        if j < m:
+        if j < candidates:
             moved[j] = t
-    # 2. Error columns D x - y and their Gram matrix: error^2 = c^T M c.
-    cols = moved - blend
+    moved -= blend
+    return moved
+
+
+def _gram(cols: np.ndarray, row_weights: np.ndarray | None = None) -> np.ndarray:
+    """(m, R, C) columns, optional (R, C) row weights -> (m, m, C) Gram matrices."""
+    m, _, c_count = cols.shape
+    weighted = cols if row_weights is None else cols * row_weights
     gram = np.empty((m, m, c_count))
     for i in range(m):
         for j in range(i + 1):
-            gram[i, j] = gram[j, i] = np.einsum("rc,rc->c", cols[i], cols[j])
-    drop = np.zeros((m, c_count))
-    drop[:k] = share[:, :k].T / share[:, :k].sum(axis=1)
+            gram[i, j] = gram[j, i] = np.einsum("rc,rc->c", weighted[i], cols[j])
+    return gram
+
+
+def _pose_errors(cols: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(m, P * 3, C) columns and (m, C) weights -> (P, C) error distance per pose."""
+    e = np.einsum("mrc,mc->rc", cols, weights)
+    e = e.reshape(-1, 3, e.shape[1])
+    return np.sqrt((e * e).sum(axis=1))
+
+
+def _best_simplex_fit(gram: np.ndarray, drop: np.ndarray, max_influences: int, subsets: list[np.ndarray]) -> np.ndarray:
+    """min c^T M c + sum_i r_i (c_i - drop_i)^2 over c >= 0, sum c = 1, <= K non-zero.
+
+    gram    : (m, m, C) float64 Gram matrices M
+    drop    : (m, C) float64 DROP_LOWEST weights (the ridge's target)
+    subsets : per support size f = 1..K, (S_f, f) int candidate indices
+    returns : (m, C) float64 weights
+
+    Every support is solved in closed form (KKT with only the equality):
+    with Q = M + diag(r), c = Q^-1 (r drop) + nu Q^-1 1, nu from sum c = 1.
+    The strictly convex objective makes the best non-negative solution over
+    all supports the exact constrained optimum. The ridge r_i = mu / drop_i
+    (candidates outside the top K count as the smallest kept weight) makes
+    directions the poses cannot see scale the kept weights proportionally.
+    """
+    m, _, c_count = gram.shape
+    k = max_influences
     mu = _RIDGE * np.trace(gram) / m
     mu[~(mu > 0)] = 1.0
-    drop_sq = (drop * drop).sum(axis=0)
-    # 3. Every support of size <= K: closed-form KKT solve of
-    #    min c^T M c + mu |c - drop|^2, sum c = 1; keep the best non-negative one.
-    #    With Q = M + mu I: c = Q^-1 (mu drop) + nu Q^-1 1, nu from sum c = 1.
+    floor = np.where(drop > 0, drop, np.inf).min(axis=0)
+    ridge = mu / np.maximum(drop, floor)
+    target = ridge * drop
+    ridge_const = (target * drop).sum(axis=0)
     best_obj = np.full(c_count, np.inf)
     best_c = np.zeros((k, c_count))
     best_sub = np.zeros((k, c_count), np.int64)
@@ -370,20 +401,20 @@ def _refit_chunk(
     for size, subs in enumerate(subsets, start=1):
         a = [[gram[subs[:, i], subs[:, j]] for j in range(size)] for i in range(size)]
         for i in range(size):
-            a[i][i] = a[i][i] + mu
-        d_f = [drop[subs[:, i]] for i in range(size)]
+            a[i][i] = a[i][i] + ridge[subs[:, i]]
+        t_f = [target[subs[:, i]] for i in range(size)]
         ones = np.ones((subs.shape[0], c_count))
-        z_one, z_drop = _cholesky_solve(a, [[ones] * size, [mu * d for d in d_f]])
+        z_one, z_drop = _cholesky_solve(a, [[ones] * size, t_f])
         nu = (1.0 - sum(z_drop)) / sum(z_one)
         c = np.stack([zd + nu * zo for zd, zo in zip(z_drop, z_one, strict=True)])
         feasible = (c >= -1e-12).all(axis=0)
         c = np.clip(c, 0.0, None)
         c /= c.sum(axis=0)
-        # c^T Q c counts mu |c|^2; the ridge term then completes mu |c - drop|^2.
+        # c^T Q c holds sum r c^2; the rest completes sum r (c - drop)^2.
         quad = sum(a[i][i] * c[i] * c[i] for i in range(size))
         quad = quad + 2 * sum(a[i][j] * c[i] * c[j] for i in range(size) for j in range(i))
-        d_dot = sum(d * ci for d, ci in zip(d_f, c, strict=True))
-        obj = np.where(feasible, quad + mu * (drop_sq - 2 * d_dot), np.inf)
+        t_dot = sum(t * ci for t, ci in zip(t_f, c, strict=True))
+        obj = np.where(feasible, quad - 2 * t_dot + ridge_const, np.inf)
         s = np.argmin(obj, axis=0)
         better = obj[s, lanes] < best_obj
         best_obj = np.where(better, obj[s, lanes], best_obj)
@@ -394,19 +425,47 @@ def _refit_chunk(
     fit = np.zeros((m, c_count))
     # Padding entries add weight 0 to slot 0, so a plain scatter-add is exact.
     np.add.at(fit, (best_sub.ravel(), np.tile(lanes, k)), best_c.ravel())
-    # 4. Never worse than DROP_LOWEST in max error over the pose set.
-    def max_error(weights: np.ndarray) -> np.ndarray:
-        e = np.einsum("mrc,mc->rc", cols, weights).reshape(pose_count, 3, c_count)
-        return np.sqrt((e * e).sum(axis=1)).max(axis=0)
+    return fit
 
-    keep_drop = max_error(drop) <= max_error(fit)
-    fit[:, keep_drop] = drop[:, keep_drop]
-    # 5. The K largest refitted weights (the support has at most K).
-    fit = fit.T
-    order = np.argsort(-fit, axis=1, kind="stable")[:, :k]
-    out_w = np.take_along_axis(fit, order, axis=1)
-    out_idx = np.take_along_axis(bones[:, :m], order, axis=1)
-    return np.where(out_w > 0, out_idx, UNUSED_SLOT).astype(np.int32), out_w
+
+def _drop_weights(share: np.ndarray, candidates: int, max_influences: int) -> np.ndarray:
+    """(C, n) sorted shares -> (m, C) DROP_LOWEST weights on the candidates."""
+    k = max_influences
+    drop = np.zeros((candidates, share.shape[0]))
+    drop[:k] = share[:, :k].T / share[:, :k].sum(axis=1)
+    return drop
+
+
+def _minimax_fit(
+    cols: np.ndarray, drop: np.ndarray, start: np.ndarray, max_influences: int, subsets: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower the max error over poses with Lawson's reweighting.
+
+    cols  : (m, P * 3, C) error columns
+    drop  : (m, C) DROP_LOWEST weights
+    start : (m, C) weights to beat (their max error is the bar)
+    returns (m, C) weights and (C,) their max error over the poses
+
+    Each round refits with every pose's squared error weighted by u_p, then
+    multiplies u_p by that pose's error, so the worst poses gain weight; the
+    weights with the lowest max error seen are kept.
+    """
+    pose_count = cols.shape[1] // 3
+    best = start.copy()
+    best_err = _pose_errors(cols, best).max(axis=0)
+    u = np.full((pose_count, cols.shape[2]), 1.0 / pose_count)
+    for _ in range(_MINIMAX_ROUNDS):
+        fit = _best_simplex_fit(_gram(cols, np.repeat(u, 3, axis=0)), drop, max_influences, subsets)
+        err = _pose_errors(cols, fit)
+        worst = err.max(axis=0)
+        better = worst < best_err
+        best[:, better] = fit[:, better]
+        best_err = np.where(better, worst, best_err)
+        u = u * err
+        total = u.sum(axis=0)
+        # A vertex fitted exactly has nothing left to reweight.
+        u = np.where(total > 0, u / np.where(total > 0, total, 1.0), 1.0 / pose_count)
+    return best, best_err
 
 
 def _refit_optimal(
@@ -426,27 +485,58 @@ def _refit_optimal(
     counts    : (R,) int, non-zero weights per vertex (all > K)
     poses     : (P, B, 3, 4) float64
     returns   : (R, K) int32 bones and (R, K) float64 weights
+
+    Pass 1 fits every vertex in least squares over the poses. Pass 2 spends
+    Lawson rounds on the vertices near the largest max error, since those
+    decide the mesh's max error. Every vertex then keeps whichever of its
+    fits and its DROP_LOWEST weights has the smallest max error.
     """
     k = max_influences
+    row_count = positions.shape[0]
     pose_rows = np.ascontiguousarray(poses.transpose(1, 3, 0, 2).reshape(poses.shape[1], 4, -1))
-    out_idx = np.full((positions.shape[0], k), UNUSED_SLOT, np.int32)
-    out_w = np.zeros((positions.shape[0], k))
     cand = np.minimum(counts, max(candidate_count, k))
-    for m in np.unique(cand):
-        m = int(m)
+    fits = np.zeros((row_count, int(cand.max(initial=k))))
+    errors = np.zeros(row_count)
+
+    def chunks(rows: np.ndarray, m: int, rounds: int):
         subsets = [np.array(list(combinations(range(m), f)), np.int64) for f in range(1, k + 1)]
         per_vertex = max(
-            max(len(s) * (f + 1) * (f + 2) for f, s in enumerate(subsets, start=1)), 3 * m * poses.shape[0]
+            max(len(s) * (f + 1) * (f + 2) for f, s in enumerate(subsets, start=1)), 6 * m * poses.shape[0]
         )
-        chunk = int(np.clip(_CHUNK_ELEMENTS // per_vertex, 64, 16384))
-        rows = np.flatnonzero(cand == m)
-        for start in range(0, rows.size, chunk):
-            r = rows[start : start + chunk]
+        size = int(np.clip(_CHUNK_ELEMENTS // per_vertex, 64, 16384))
+        for start in range(0, rows.size, size):
+            r = rows[start : start + size]
             n_used = int(counts[r].max())
-            out_idx[r], out_w[r] = _refit_chunk(
-                positions[r], bones[r, :n_used], share[r, :n_used], m, k, subsets, pose_rows
-            )
-    return out_idx, out_w
+            cols = _error_columns(positions[r], bones[r, :n_used], share[r, :n_used], m, pose_rows)
+            yield r, cols, _drop_weights(share[r], m, k), subsets
+
+    for m in np.unique(cand):
+        m = int(m)
+        # 1. Least squares over the pose set, guarded by DROP_LOWEST.
+        for r, cols, drop, subsets in chunks(np.flatnonzero(cand == m), m, 0):
+            fit = _best_simplex_fit(_gram(cols), drop, k, subsets)
+            err_fit = _pose_errors(cols, fit).max(axis=0)
+            err_drop = _pose_errors(cols, drop).max(axis=0)
+            keep_drop = err_drop <= err_fit
+            fit[:, keep_drop] = drop[:, keep_drop]
+            fits[r, :m] = fit.T
+            errors[r] = np.minimum(err_fit, err_drop)
+    # 2. Minimax rounds for the vertices that may set the mesh's max error.
+    if row_count and errors.max() > 0:
+        near = np.flatnonzero(errors >= _MINIMAX_SHARE * errors.max())
+        near = near[np.argsort(-errors[near], kind="stable")[:_MINIMAX_VERTICES]]
+        for m in np.unique(cand[near]):
+            m = int(m)
+            for r, cols, drop, subsets in chunks(np.sort(near[cand[near] == m]), m, _MINIMAX_ROUNDS):
+                fit, err = _minimax_fit(cols, drop, fits[r, :m].T, k, subsets)
+                fits[r, :m] = fit.T
+                errors[r] = err
+    # 3. The K largest weights (every support has at most K).
+    order = np.argsort(-fits, axis=1, kind="stable")[:, :k]
+    out_w = np.take_along_axis(fits, order, axis=1)
+    m_max = fits.shape[1]
+    out_idx = np.take_along_axis(_pad_slots(bones, share, m_max)[0], order, axis=1)
+    return np.where(out_w > 0, out_idx, UNUSED_SLOT).astype(np.int32), out_w
 
 
 def _pose_stack(pose_matrices: np.ndarray, bone_count_needed: int) -> np.ndarray:
@@ -610,18 +700,29 @@ def cap_influences(
     return CappedInfluences(capped, k, report)
 
 
-def sample_bone_rotations(bone_heads: np.ndarray, count: int, max_angle_radians: float, seed: int) -> np.ndarray:
+def sample_bone_rotations(
+    bone_heads: np.ndarray,
+    count: int,
+    max_angle_radians: float,
+    seed: int,
+    bone_parents: np.ndarray | None = None,
+) -> np.ndarray:
     """Random poses for rigs without animation: each bone rotates about its head.
 
     bone_heads        : (B, 3) float, heads in the space of the mesh positions
     count             : P, the number of poses
     max_angle_radians : angles are uniform in [-max, max] about uniform axes
     seed              : numpy Generator seed; the same seed gives the same poses
-    returns           : (P, B, 3, 4) float64 deform matrices ``[R | h - R h]``
+    bone_parents      : (B,) int or None, each bone's parent (-1 for a root);
+                        with it each rotation is local and children follow
+                        their parents, as in an armature
+    returns           : (P, B, 3, 4) float64 deform matrices; without parents
+                        ``[R | h - R h]`` per bone
 
-    Bones rotate independently, not down a hierarchy, so this only
-    approximates the space of real poses: it exercises every pair of bones
-    a vertex blends, not the motions an animator would choose.
+    This only approximates the space of real poses: it exercises the bones a
+    vertex blends, not the motions an animator would choose, so a fit on it
+    can be worse than DROP_LOWEST on the real animation (more so without
+    parents).
     """
     heads = np.asarray(bone_heads, dtype=np.float64)
     if heads.ndim != 2 or heads.shape[1] != 3:
@@ -643,7 +744,24 @@ def sample_bone_rotations(bone_heads: np.ndarray, count: int, max_angle_radians:
     out = np.empty((count, bone_count, 3, 4))
     out[..., :3] = rot
     out[..., 3] = heads - (rot @ heads[..., None])[..., 0]
-    return out
+    if bone_parents is None:
+        return out
+    parents = np.asarray(bone_parents, dtype=np.int64)
+    if parents.shape != (bone_count,) or ((parents < -1) | (parents >= bone_count)).any():
+        raise ValueError(f"bone_parents must be ({bone_count},) ints in -1..{bone_count - 1}.")
+    # Compose parents first: a bone is ready once its parent is.
+    world = out.copy()
+    done = parents < 0
+    while not done.all():
+        ready = np.flatnonzero(~done & done[np.maximum(parents, 0)])
+        if ready.size == 0:
+            raise InvalidRigError("bone_parents contains a cycle.")
+        for b in ready:
+            parent = world[:, parents[b]]
+            world[:, b, :, :3] = parent[..., :3] @ out[:, b, :, :3]
+            world[:, b, :, 3] = (parent[..., :3] @ out[:, b, :, 3, None])[..., 0] + parent[..., 3]
+        done[ready] = True
+    return world
 
 
 def pack_d3dcolor_indices(bone_indices: np.ndarray) -> np.ndarray:

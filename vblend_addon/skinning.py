@@ -21,8 +21,6 @@ per-vertex Python and no (V, K, 3, 4) gather.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .influences import Influences
@@ -67,26 +65,35 @@ def normalized_blend_weights(influences: Influences, mask: np.ndarray | None = N
     return w.astype(np.float64) * scale[:, None]
 
 
-@dataclass(frozen=True, eq=False)
-class _SlotLayout:
-    """One influence slot's vertices, ordered so each bone's run is contiguous.
+# Above this many distinct bone combinations per vertex, grouping stops paying
+# for its per-group Python step and the per-slot gather path is used.
+_MAX_GROUP_FRACTION = 1 / 32
 
-    order        : (n,) int64, vertex ids of the slot's used entries, bone-sorted
-    share        : (n,) float64, normalized weight of each entry
-    bone_starts  : (R + 1,) int64, run boundaries into ``order``
-    bone_ids     : (R,) int64, bone of each run
-    """
 
-    order: np.ndarray
-    share: np.ndarray
-    bone_starts: np.ndarray
-    bone_ids: np.ndarray
+def _combination_keys(bone_indices: np.ndarray) -> np.ndarray:
+    """(V,) uint64 key per row of (V, K) bone indices (B at most 65535); equal rows, equal keys."""
+    k = bone_indices.shape[1]
+    if k <= 4 and int(bone_indices.max(initial=0)) < (1 << 16):
+        keys = np.zeros(bone_indices.shape[0], np.uint64)
+        for slot in range(k):
+            keys |= bone_indices[:, slot].astype(np.uint64) << np.uint64(16 * slot)
+        return keys
+    # Wide rows: rank them exactly.
+    _, inverse = np.unique(bone_indices, axis=0, return_inverse=True)
+    return inverse.astype(np.uint64).ravel()
 
 
 class LinearBlendPlan:
     """Blender-exact linear blending of a fixed set of influences.
 
     Build once per rig (weights and mask fixed), then call `deform` per frame.
+
+    Each vertex's displacement is ``(sum_k s_k (D_k - I)) @ [p, 1]`` with the
+    shares ``s = w * mask / contrib``. Vertices are grouped by their bone
+    combination (D3DX's bone combination table): a group's blended matrices
+    are one (n, K) @ (K, 12) product, then one pass applies all of them.
+    Incoherent weights (too many combinations) gather each slot's matrices
+    instead.
     """
 
     def __init__(self, influences: Influences, bone_count: int, mask: np.ndarray | None = None):
@@ -97,22 +104,29 @@ class LinearBlendPlan:
         """
         self.vertex_count = influences.vertex_count
         self.bone_count = int(bone_count)
-        share = normalized_blend_weights(influences, mask)
         idx = influences.bone_indices
         if idx.size and idx.max(initial=-1) >= self.bone_count:
             raise ValueError(f"bone index {int(idx.max())} is out of range for {self.bone_count} bones.")
-        self._slots: list[_SlotLayout] = []
-        for k in range(influences.slot_count):
-            used = np.flatnonzero((idx[:, k] >= 0) & (share[:, k] != 0))
-            if used.size == 0:
-                continue
-            bones = idx[used, k].astype(np.int64)
-            sort = np.argsort(bones, kind="stable")
-            order = used[sort]
-            bones = bones[sort]
-            run_heads = np.flatnonzero(np.diff(bones)) + 1
-            starts = np.concatenate(([0], run_heads, [bones.size])).astype(np.int64)
-            self._slots.append(_SlotLayout(order, share[order, k], starts, bones[starts[:-1]]))
+        share = normalized_blend_weights(influences, mask)
+        # Slots that move nothing point at the zero row appended to the table.
+        idx = np.where((idx >= 0) & (share != 0), idx, self.bone_count).astype(np.int64)
+        share = np.where(idx < self.bone_count, share, 0.0).astype(np.float32)
+        keys = _combination_keys(idx)
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
+        heads = np.concatenate(([0], np.flatnonzero(np.diff(sorted_keys)) + 1, [self.vertex_count]))
+        if self.vertex_count == 0:
+            heads = heads[:1]
+        self._grouped = len(heads) - 1 <= max(64, self.vertex_count * _MAX_GROUP_FRACTION)
+        if self._grouped:
+            self._order = order
+            # (K, V) so each group's shares are one contiguous (K, n) block.
+            self._share_t = np.ascontiguousarray(share[order].T)
+            self._starts = heads.astype(np.int64)
+            self._group_bones = idx[order[heads[:-1]]]
+        else:
+            self._share_t = np.ascontiguousarray(share.T)
+            self._slot_bones = np.ascontiguousarray(idx.T)
 
     def deform(self, positions: np.ndarray, deform_matrices: np.ndarray) -> np.ndarray:
         """Blend the vertices.
@@ -122,28 +136,42 @@ class LinearBlendPlan:
                           in the same space as ``positions``
         returns         : (V, 3) float32
         """
-        p = np.asarray(positions)
+        p = np.asarray(positions, np.float32)
         if p.shape != (self.vertex_count, 3):
             raise ValueError(f"positions must be ({self.vertex_count}, 3), got {p.shape}.")
         m = affine_rows(deform_matrices)
         if m.shape[0] != self.bone_count:
             raise ValueError(f"expected {self.bone_count} deform matrices, got {m.shape[0]}.")
-        # (D - I): Blender accumulates displacements, not positions.
-        linear = m[:, :, :3] - np.eye(3)
-        translation = m[:, :, 3]
-        p64 = p.astype(np.float64)
-        displacement = np.zeros_like(p64)
-        for slot in self._slots:
-            gathered = p64[slot.order]
-            moved = np.empty_like(gathered)
-            for r, bone in enumerate(slot.bone_ids):
-                s, e = slot.bone_starts[r], slot.bone_starts[r + 1]
-                np.matmul(gathered[s:e], linear[bone].T, out=moved[s:e])
-                moved[s:e] += translation[bone]
-            moved *= slot.share[:, None]
-            # Within one slot a vertex appears once, so fancy-index += is exact.
-            displacement[slot.order] += moved
-        return (p64 + displacement).astype(np.float32)
+        # (D - I) as 12 rows of a (12, B + 1) table: Blender accumulates
+        # displacements, and column B (zero) serves unused slots. Everything
+        # per vertex is planar (12, V) / (3, V): contiguous rows are several
+        # times faster than (V, 3, 4) strides.
+        table = np.zeros((12, self.bone_count + 1), np.float32)
+        table[:, :-1] = (m - np.eye(3, 4)).reshape(-1, 12).T
+        blended = np.empty((12, self.vertex_count), np.float32)
+        if self._grouped:
+            for g in range(len(self._starts) - 1):
+                s, e = self._starts[g], self._starts[g + 1]
+                np.matmul(table[:, self._group_bones[g]], self._share_t[:, s:e], out=blended[:, s:e])
+            planar = np.ascontiguousarray(p[self._order].T)
+        else:
+            np.multiply(table[:, self._slot_bones[0]], self._share_t[0], out=blended)
+            for k in range(1, self._slot_bones.shape[0]):
+                blended += table[:, self._slot_bones[k]] * self._share_t[k]
+            planar = np.ascontiguousarray(p.T)
+        moved = planar.copy()
+        term = np.empty(self.vertex_count, np.float32)
+        for i in range(3):
+            row = moved[i]
+            row += blended[4 * i + 3]
+            for j in range(3):
+                np.multiply(blended[4 * i + j], planar[j], out=term)
+                row += term
+        if not self._grouped:
+            return np.ascontiguousarray(moved.T)
+        out = np.empty((self.vertex_count, 3), np.float32)
+        out[self._order] = moved.T
+        return out
 
 
 def skin_linear(

@@ -197,7 +197,7 @@ def test_vertices_without_weight_get_no_influence():
 weights_rows = hnp.arrays(
     np.float32,
     st.tuples(st.integers(1, 12), st.integers(1, 7)),
-    elements=st.one_of(st.just(0.0), st.floats(0, 1, width=32), st.floats(0, 1e-4, width=32)),
+    elements=st.one_of(st.just(0.0), st.floats(0, 1, width=32), st.floats(0, float(np.float32(1e-4)), width=32)),
 )
 
 
@@ -298,3 +298,16 @@ def test_sample_bone_rotations_rotate_about_heads():
     angle = np.arccos(np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1) / 2, -1, 1))
     assert angle.max() <= 0.5 + 1e-9
     np.testing.assert_array_equal(poses, sample_bone_rotations(heads, 8, 0.5, seed=3))
+
+
+def test_sample_bone_rotations_follow_parents():
+    heads = np.array([[0, 0, 0], [0, 1, 0], [0, 2, 0]], np.float64)
+    parents = np.array([-1, 0, 1])
+    flat = sample_bone_rotations(heads, 4, 0.4, seed=9)
+    chain = sample_bone_rotations(heads, 4, 0.4, seed=9, bone_parents=parents)
+    np.testing.assert_array_equal(chain[:, 0], flat[:, 0])
+    # A child's head moves with its parent's deform, so it lands where the parent sends it.
+    head1 = (chain[:, 1, :, :3] @ heads[1]) + chain[:, 1, :, 3]
+    np.testing.assert_allclose(head1, (chain[:, 0, :, :3] @ heads[1]) + chain[:, 0, :, 3], atol=1e-12)
+    with pytest.raises(InvalidRigError):
+        sample_bone_rotations(heads, 2, 0.4, 0, bone_parents=np.array([2, 0, 1]))

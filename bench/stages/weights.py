@@ -1,0 +1,107 @@
+"""Reading vertex-group weights: the bridge's Geometry Nodes route
+(`DeformInputReader.read_weights`) against walking ``mesh.vertices[i].groups``
+in Python, the only other way the Python API offers.
+
+The Python walk exists only here, to show the ratio. It is measured at 10k
+and 100k vertices and extrapolated linearly to larger meshes (it visits each
+vertex and each of its group entries once, independent of how many groups
+the mesh has); extrapolated numbers are marked as such. The Geometry Nodes
+route is always measured. Meshes have 4 weights per vertex on random bones.
+"""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+from harness import Row, interleaved, size_label, stage, traced_peak_bytes
+
+from stages.kernel import shared_tube, tube_nominal
+
+
+def python_walk(mesh: bpy.types.Mesh, group_count: int) -> np.ndarray:
+    """(V, G) float32 weights by walking every vertex's groups in Python."""
+    rows, cols, values = [], [], []
+    for vertex in mesh.vertices:
+        index = vertex.index
+        for element in vertex.groups:
+            rows.append(index)
+            cols.append(element.group)
+            values.append(element.weight)
+    dense = np.zeros((len(mesh.vertices), group_count), np.float32)
+    dense[rows, cols] = values
+    return dense
+
+
+def _measure(ctx, vertex_count: int, group_count: int, repeats: int, walk: bool) -> dict:
+    tube = shared_tube(ctx, vertex_count, group_count, "incoherent")
+    scene = bpy.context.scene
+    names = [g.name for g in tube.obj.vertex_groups]
+    bridge = ctx.vb.operators.bridge
+
+    def geometry_nodes():
+        with bridge.DeformInputReader(tube.obj, scene) as reader:
+            return reader.read_weights(names)
+
+    sides = {"geometry_nodes": geometry_nodes}
+    if walk:
+        sides["python_walk"] = lambda: python_walk(tube.obj.data, group_count)
+    timing = interleaved(sides, repeats=repeats, warmup=0)
+    result = {
+        "vertex_count": tube.vertex_count,
+        "groups": group_count,
+        "geometry_nodes_s": timing["geometry_nodes"].median,
+        "geometry_nodes_peak": traced_peak_bytes(geometry_nodes) / tube.vertex_count,
+    }
+    if walk:
+        expected = np.zeros((tube.vertex_count, group_count), np.float32)
+        expected[np.arange(tube.vertex_count)[:, None], tube.bone_indices] = tube.weights
+        result["python_walk_s"] = timing["python_walk"].median
+        result["python_walk_peak"] = traced_peak_bytes(lambda: python_walk(tube.obj.data, group_count)) / tube.vertex_count
+        result["agree"] = bool(np.array_equal(geometry_nodes(), expected)
+                               and np.array_equal(python_walk(tube.obj.data, group_count), expected))
+    return result
+
+
+@stage("weights", order=30, title="Reading weights: Geometry Nodes route vs Python walk")
+def run(ctx) -> list[Row]:
+    repeats = 3
+    rows = []
+    small = _measure(ctx, 10_000, 64, repeats, walk=True)
+    walk_per_vertex = {}
+    measured = []
+    for groups in (64, 256):
+        m = _measure(ctx, 100_000, groups, repeats, walk=True)
+        measured.append(m)
+        walk_per_vertex[groups] = m["python_walk_s"] / m["vertex_count"]
+    linearity = (measured[0]["python_walk_s"] / measured[0]["vertex_count"]) / (small["python_walk_s"] / small["vertex_count"])
+    for m in measured:
+        rows.append(_row(m, m["python_walk_s"], "measured", linearity))
+    larger = [(500_000, 64)] if ctx.quick else [(500_000, 64), (500_000, 256), (2_000_000, 64)]
+    for vertex_count, groups in larger:
+        m = _measure(ctx, vertex_count, groups, 1 if vertex_count > 500_000 else repeats, walk=False)
+        rows.append(_row(m, walk_per_vertex[groups] * m["vertex_count"], "extrapolated", linearity))
+    for row in rows:
+        ctx.log(f"    {row.case}: Geometry Nodes {row.vblend_s:.3f} s, Python walk {row.competitor_s:.3f} s "
+                f"({row.details['python_walk']}), ratio {row.ratio:.2f}x")
+    return rows
+
+
+def _row(m: dict, walk_s: float, how: str, linearity: float) -> Row:
+    v, g = m["vertex_count"], m["groups"]
+    notes = f"Python walk {how}"
+    if how == "extrapolated":
+        notes += " linearly from 100k"
+    else:
+        notes += f"; walk per vertex at 100k / at 10k = {linearity:.2f}"
+        if not m.get("agree", True):
+            notes += "; RESULTS DIFFER"
+    return Row(
+        stage="weights",
+        case=f"{size_label(tube_nominal(v))} · 4 weights · {g} groups",
+        vblend_s=m["geometry_nodes_s"],
+        competitor="Python walk of vertex.groups",
+        competitor_s=walk_s,
+        peak_bytes_per_vertex={"vblend": m["geometry_nodes_peak"], "competitor": m.get("python_walk_peak")},
+        notes=notes,
+        details={**m, "python_walk": how, "python_walk_s": walk_s},
+    )
