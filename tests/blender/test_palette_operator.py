@@ -37,7 +37,6 @@ def engine(vb, name):
     return importlib.import_module(f"{vb.__name__}.vblend_addon.{name}")
 
 
-
 def run_palette(obj, tmp_path, **options) -> dict:
     make_active(obj)
     path = tmp_path / f"palette_{obj.name}.json"
@@ -114,7 +113,12 @@ def check_written(vb, obj, report, frame):
         infl = vb.operators.palette._weight_sorted(mod.influences)
         # The engine, run again with the stored settings, gives the stored subsets.
         part = palette_mod.partition_palette(
-            face_starts, corner_verts, infl, size, bone_count=len(names), fit_faces=bool(mesh["vblend_palette_fit_faces"])
+            face_starts,
+            corner_verts,
+            infl,
+            size,
+            bone_count=len(names),
+            fit_faces=bool(mesh["vblend_palette_fit_faces"]),
         )
         np.testing.assert_array_equal(part.face_subset, face_subset)
         assert part.fitted_faces.size == report["fitting"]["fitted_faces"]
@@ -235,9 +239,7 @@ def tube(vb, empty_scene):
 
 
 def test_profiles_are_listed_with_their_numbers():
-    items = {
-        i.identifier: i.name for i in bpy.ops.vblend.build_palette.get_rna_type().properties["profile"].enum_items
-    }
+    items = {i.identifier: i.name for i in bpy.ops.vblend.build_palette.get_rna_type().properties["profile"].enum_items}
     assert set(items) == set(PROFILE_IDS)
     assert "58 bones, halved with normals, 4 per vertex" in items["D3D_INDEXED_58"]
     assert "29 bones" in items["VS_1_1"] and "2 bones" in items["D3D8_NONINDEXED_2"]
@@ -285,8 +287,11 @@ def test_face_over_the_palette_without_fitting_names_face_and_bones(vb, empty_sc
     tube, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
     make_active(tube)
     before = full_state(vb, tube)
-    with pytest.raises(RuntimeError, match=r"Mesh 'Tube': face \d+ needs \d+ bones \((Bone\.\d{3}, )+Bone\.\d{3}\) "
-                       r"but the palette holds 2; \d+ faces exceed it"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"Mesh 'Tube': face \d+ needs \d+ bones \((Bone\.\d{3}, )+Bone\.\d{3}\) "
+        r"but the palette holds 2; \d+ faces exceed it",
+    ):
         bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_2", report_path=str(tmp_path / "r.json"))
     assert full_state(vb, tube) == before
     assert not (tmp_path / "r.json").exists()
@@ -296,9 +301,12 @@ def test_too_many_influences_per_vertex_is_refused(vb, empty_scene, tmp_path):
     obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=6, falloff=2.0)
     make_active(obj)
     before = full_state(vb, obj)
-    with pytest.raises(RuntimeError, match=r"vertex \d+ has [56] bone influences \(Bone.*\) but profile "
-                       r"D3D_INDEXED_58 blends at most 4 per vertex \(\d+ vertices in all\); cap them first with "
-                       r"Limit Influences \(vblend\.limit_influences\)\.$"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"vertex \d+ has [56] bone influences \(Bone.*\) but profile "
+        r"D3D_INDEXED_58 blends at most 4 per vertex \(\d+ vertices in all\); cap them first with "
+        r"Limit Influences \(vblend\.limit_influences\)\.$",
+    ):
         bpy.ops.vblend.build_palette(profile="D3D_INDEXED_58")
     assert full_state(vb, obj) == before
     # Non-indexed with Fit Faces: fitting reduces them inside each face.

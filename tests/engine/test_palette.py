@@ -58,6 +58,13 @@ def check_partition(part, face_starts, corner_verts, influences, palette_size, b
         assert part.duplicated_vertices == len(pairs) - np.unique(corner_verts).size
 
 
+def assert_same_blend(actual, expected):
+    """Equal up to float32 rounding: the kernel's summation order depends on the bone numbering."""
+    expected = np.asarray(expected)
+    scale = max(1.0, float(np.abs(expected).max(initial=0)))
+    np.testing.assert_allclose(actual, expected, rtol=0, atol=8 * float(np.finfo(np.float32).eps) * scale)
+
+
 def random_matrices(rng, bone_count):
     m = np.tile(np.eye(4), (bone_count, 1, 1))
     m[:, :3, :] += rng.normal(0.0, 0.3, (bone_count, 3, 4))
@@ -108,7 +115,7 @@ def test_random_meshes_partition_within_the_palette(mesh, extra):
     positions = rng.normal(size=(influences.vertex_count, 3)).astype(np.float32)
     matrices = random_matrices(rng, bone_count)
     whole = skin_linear(positions, influences, matrices)
-    np.testing.assert_array_equal(skin_by_subset(positions, influences, matrices, part), whole[part.subset_vertices])
+    assert_same_blend(skin_by_subset(positions, influences, matrices, part), whole[part.subset_vertices])
 
 
 @settings(max_examples=150, deadline=None)
@@ -129,14 +136,14 @@ def test_random_meshes_fit_faces(mesh, palette_size):
     # Rescaled to the vertex's original total; every exported vertex keeps a bone if it had one.
     np.testing.assert_allclose(vi.totals(), orig, rtol=1e-5, atol=1e-6)
     assert np.all((vi.counts() > 0) | (influences.counts()[part.subset_vertices] == 0))
-    # Corners of faces that were not fitted skin exactly as the whole mesh.
+    # Corners of faces that were not fitted skin as the whole mesh (to float32 rounding).
     positions = rng.normal(size=(influences.vertex_count, 3)).astype(np.float32)
     matrices = random_matrices(rng, bone_count)
     whole = skin_linear(positions, influences, matrices)
     split = skin_by_subset(positions, influences, matrices, part)
     corner_face = np.repeat(np.arange(face_starts.size - 1), np.diff(face_starts))
     plain = ~np.isin(corner_face, part.fitted_faces)
-    np.testing.assert_array_equal(split[part.corner_subset_vertex[plain]], whole[corner_verts[plain]])
+    assert_same_blend(split[part.corner_subset_vertex[plain]], whole[corner_verts[plain]])
     # Fitted corners use the reduced weights: same as skinning those weights directly.
     reduced = skin_linear(positions[part.subset_vertices], vi, matrices)
     np.testing.assert_allclose(split, reduced, atol=1e-5)
@@ -160,8 +167,8 @@ def test_per_subset_skin_equals_whole_mesh_skin():
     for palette_size in (3, 4, 7, 10, 256):
         part = partition_palette(face_starts, corner_verts, influences, palette_size)
         split = skin_by_subset(positions, influences, matrices, part)
-        np.testing.assert_array_equal(split, whole[part.subset_vertices])
-        np.testing.assert_array_equal(split[part.corner_subset_vertex], whole[corner_verts])
+        assert_same_blend(split, whole[part.subset_vertices])
+        assert_same_blend(split[part.corner_subset_vertex], whole[corner_verts])
 
 
 def test_a_face_too_big_for_the_palette_is_named_with_its_bones():
