@@ -1,0 +1,75 @@
+"""LinearBlendPlan against a direct statement of Blender's per-vertex rule, on both of its paths."""
+
+import numpy as np
+import pytest
+
+from vblend_addon.influences import Influences, influences_from_dense
+from vblend_addon.skinning import LinearBlendPlan, skin_linear
+
+
+def blender_rule(positions, influences, matrices, mask=None):
+    """p + sum_i w_i (D_i p - p) * mask / sum_i w_i, only where sum > 1e-4 (float64, per vertex, vectorized)."""
+    idx, w = influences.bone_indices, influences.weights.astype(np.float64)
+    m = np.concatenate([matrices, np.zeros((1, 3, 4))])  # row -1 -> zeros, weight is 0 there anyway
+    gathered = m[np.where(idx >= 0, idx, len(matrices))]  # (V, K, 3, 4)
+    p = positions.astype(np.float64)
+    moved = np.einsum("vkij,vj->vki", gathered[..., :3], p) + gathered[..., 3]
+    acc = np.einsum("vk,vki->vi", w, moved - p[:, None, :])
+    contrib = influences.weights.sum(axis=1, dtype=np.float32)
+    scale = np.where(contrib > 1e-4, 1.0 / np.where(contrib > 1e-4, contrib, 1), 0.0)
+    if mask is not None:
+        scale = scale * mask
+    return p + acc * scale[:, None]
+
+
+def random_rig(seed, vertices, bones, k, coherent):
+    rng = np.random.default_rng(seed)
+    positions = rng.normal(0, 2, (vertices, 3)).astype(np.float32)
+    if coherent:
+        base = (np.arange(vertices) * bones // vertices)[:, None] + np.arange(k)[None, :]
+        idx = np.minimum(base, bones - 1)
+    else:
+        idx = np.argsort(rng.random((vertices, bones)), axis=1)[:, :k]
+    dense = np.zeros((vertices, bones), np.float32)
+    np.put_along_axis(dense, idx, rng.random((vertices, k)).astype(np.float32) * 1.5, axis=1)
+    dense[:: 11] *= 1e-5  # totals below Blender's 1e-4: not moved
+    matrices = np.tile(np.eye(4)[:3], (bones, 1, 1)) + rng.normal(0, 0.3, (bones, 3, 4))
+    return positions, influences_from_dense(dense), matrices
+
+
+@pytest.mark.parametrize("coherent", [True, False], ids=["grouped", "per_slot"])
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_plan_equals_blenders_rule(coherent, with_mask):
+    positions, influences, matrices = random_rig(3, 6000, 64, 4, coherent)
+    mask = np.random.default_rng(4).random(6000).astype(np.float32) if with_mask else None
+    plan = LinearBlendPlan(influences, 64, mask)
+    assert plan._grouped is coherent  # both code paths are exercised
+    got = plan.deform(positions, matrices)
+    want = blender_rule(positions, influences, matrices, mask)
+    scale = np.abs(want).max()
+    assert np.abs(got - want).max() <= 8 * np.finfo(np.float32).eps * scale
+
+
+def test_undeformed_vertices_are_exactly_unchanged():
+    positions, influences, matrices = random_rig(5, 2000, 16, 3, True)
+    out = skin_linear(positions, influences, matrices)
+    still = influences.totals() <= 1e-4
+    assert still.any()
+    assert np.array_equal(out[still], positions[still])
+
+
+def test_identity_matrices_change_nothing():
+    positions, influences, _ = random_rig(6, 1000, 8, 2, False)
+    identity = np.tile(np.eye(4), (8, 1, 1))
+    assert np.array_equal(skin_linear(positions, influences, identity), positions)
+
+
+def test_shape_errors_name_the_shapes():
+    positions, influences, matrices = random_rig(7, 100, 4, 2, True)
+    plan = LinearBlendPlan(influences, 4)
+    with pytest.raises(ValueError, match=r"positions must be \(100, 3\)"):
+        plan.deform(positions[:50], matrices)
+    with pytest.raises(ValueError, match="expected 4 deform matrices"):
+        plan.deform(positions, matrices[:3])
+    with pytest.raises(ValueError, match="out of range"):
+        LinearBlendPlan(Influences(np.full((3, 1), 9, np.int32), np.ones((3, 1), np.float32)), 4)
