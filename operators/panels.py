@@ -23,7 +23,10 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..vblend_addon.profiles import CUSTOM_ID
+from ..vblend_addon.errors import VBlendError
+from ..vblend_addon.influences import influences_from_dense
+from ..vblend_addon.palette import partition_palette
+from ..vblend_addon.profiles import CUSTOM_ID, effective_palette_size, list_profiles
 from . import bake, bridge, verify
 from .common import guarded
 from .rig import require_mesh
@@ -63,6 +66,8 @@ class MeshFacts:
     unnormalized: int
     undeformed: int
     invalid: int
+    # Profile id -> draw calls for the weights as they are, or why none fit.
+    subsets: tuple[tuple[str, int | str], ...] = ()
 
     @property
     def max_influences(self) -> int:
@@ -126,6 +131,7 @@ def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
     with bridge.DeformInputReader(obj, scene) as reader:
         weights = reader.read_weights(names)
     histogram, unnormalized, undeformed, invalid = weight_facts(weights)
+    subsets = _subsets_per_profile(obj.data, weights) if not invalid else ()
     return MeshFacts(
         vertex_count=len(obj.data.vertices),
         group_names=tuple(g.name for g in obj.vertex_groups),
@@ -134,7 +140,28 @@ def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
         unnormalized=unnormalized,
         undeformed=undeformed,
         invalid=invalid,
+        subsets=subsets,
     )
+
+
+def _subsets_per_profile(mesh, weights: np.ndarray) -> tuple[tuple[str, int | str], ...]:
+    """Draw calls each fixed profile would need for these weights (no face fitting).
+
+    weights : (V, G) float32 deforming weights
+    """
+    face_starts, corner_verts = bridge.read_face_corners(mesh)
+    influences = influences_from_dense(weights)
+    found = []
+    for profile in list_profiles():
+        if profile.id == CUSTOM_ID:
+            continue
+        try:
+            size = effective_palette_size(profile, blend_normals=False)
+            partition = partition_palette(face_starts, corner_verts, influences, size, bone_count=weights.shape[1])
+            found.append((profile.id, int(partition.subset_count)))
+        except VBlendError:
+            found.append((profile.id, "faces need more bones (Fit Faces)"))
+    return tuple(found)
 
 
 _FACTS: dict[str, MeshFacts] = {}
@@ -285,6 +312,9 @@ def _draw_facts(layout, obj, settings) -> None:
             row = col.row()
             row.alert = True
             row.label(text=f"NaN, infinite or negative weights: {facts.invalid}", icon="ERROR")
+        subsets = dict(facts.subsets).get(settings.profile)
+        if subsets is not None:
+            col.label(text=f"Draw calls for {settings.profile}: {subsets}", icon="GROUP_BONE")
     row = box.row(align=True)
     _operator_button(row, "refresh_facts", settings)
     _operator_button(row, "select_over_limit", settings)

@@ -296,3 +296,17 @@ def test_armature_parent_and_modifier_without_object(vb, panels, empty_scene):
     obj.modifiers["Armature"].object = None
     layout = both_panels(panels, obj, empty_scene)
     assert (f"{arm.name} (parent)" in layout.labels()) and ("label", "Armature: no armature object", "ERROR") in layout.calls
+
+
+def test_draw_calls_for_the_chosen_profile(vb, panels, empty_scene):
+    # The panel's subset count must be what build_palette then writes.
+    obj = tube(vb, empty_scene, bone_count=6, max_influences=3)
+    assert bpy.ops.vblend.refresh_facts() == {"FINISHED"}
+    facts = dict(panels.cached_facts(obj).subsets)
+    empty_scene.vblend.profile = "D3D8_NONINDEXED_4"
+    labels = both_panels(panels, obj, empty_scene).labels()
+    assert f"Draw calls for D3D8_NONINDEXED_4: {facts['D3D8_NONINDEXED_4']}" in labels
+    assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4") == {"FINISHED"}
+    written = len(obj.data["vblend_palettes"])
+    assert facts["D3D8_NONINDEXED_4"] == written
+    assert facts["D3D_INDEXED_58"] == 1
