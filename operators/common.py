@@ -8,10 +8,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import bpy
+import numpy as np
 
 from ..vblend_addon.errors import OutputPathError, VBlendError
 
-__all__ = ["guarded", "frame_range", "restored_frame", "action_frame_range", "write_json_report"]
+__all__ = ["heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "action_frame_range", "write_json_report"]
 
 
 def guarded(operator: bpy.types.Operator, work) -> set[str]:
@@ -73,3 +74,22 @@ def _json_default(value):
     if hasattr(value, "tolist"):
         return value.tolist()
     raise TypeError(f"{type(value).__name__} is not JSON serializable")
+
+
+def heat_colors(amount: np.ndarray) -> np.ndarray:
+    """(V,) float, 0 = no error, 1 = worst -> (V, 4) float32 linear RGBA, blue to green to red."""
+    t = np.clip(np.nan_to_num(np.asarray(amount, np.float64), nan=1.0), 0.0, 1.0).astype(np.float32)
+    return np.stack([t, 1.0 - np.abs(2.0 * t - 1.0), 1.0 - t, np.ones_like(t)], axis=1).astype(np.float32)
+
+
+def show_color_attribute(context) -> None:
+    """Make the 3D Views of the current screen show the active color attribute (no-op headless)."""
+    screen = getattr(context, "screen", None)
+    if screen is None:
+        return
+    for area in screen.areas:
+        if area.type != "VIEW_3D":
+            continue
+        for space in area.spaces:
+            if space.type == "VIEW_3D":
+                space.shading.color_type = "VERTEX"  # shown as "Attribute" in the UI

@@ -27,8 +27,16 @@ from ..vblend_addon.influences import Influences, influences_from_dense
 from ..vblend_addon.metrics import ErrorAccumulator, bounding_diagonal
 from ..vblend_addon.skinning import LinearBlendPlan
 from . import bridge
-from .common import action_frame_range, frame_range, guarded, restored_frame, write_json_report
-from .rig import read_rig, require_editable, require_mesh
+from .common import (
+    action_frame_range,
+    frame_range,
+    guarded,
+    heat_colors,
+    restored_frame,
+    show_color_attribute,
+    write_json_report,
+)
+from .rig import read_rig, require_editable, require_mesh, require_one_weighted_armature
 
 __all__ = ["plan_capping", "apply_capping", "restore_original_weights", "over_limit_mask"]
 
@@ -114,12 +122,7 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
     if not 1 <= max_influences <= 4:
         raise InvalidRigError(f"Max influences must be 1 to 4, got {max_influences}.")
     with read_rig(obj, scene) as rig:
-        if len(rig.stack.modifiers) != 1:
-            raise InvalidRigError(
-                f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures: "
-                "vblend caps influences for exactly one."
-            )
-        deform = rig.stack.modifiers[0]
+        deform = require_one_weighted_armature(rig, "cap influences")
         group_names = list(rig.group_names)
         all_weights = rig.reader.read_weights(group_names)
         positions, matrices = None, None
@@ -175,14 +178,6 @@ def _write_stream(mesh, plan: CappingPlan) -> list[str]:
     return warnings
 
 
-def _heat_colors(error: np.ndarray) -> np.ndarray:
-    """(V,) float errors -> (V, 4) float32 linear RGBA, blue (none) to red (worst)."""
-    top = float(error.max()) if error.size else 0.0
-    t = (error / top) if top > 0 else np.zeros_like(error)
-    t = np.clip(t, 0.0, 1.0).astype(np.float32)
-    return np.stack([t, 1.0 - np.abs(2.0 * t - 1.0), 1.0 - t, np.ones_like(t)], axis=1).astype(np.float32)
-
-
 def _backup_attribute_names(slot_count: int) -> list[str]:
     return [f.format(k) for k in range(slot_count) for f in (BACKUP_GROUP_ATTR, BACKUP_WEIGHT_ATTR)]
 
@@ -208,7 +203,8 @@ def apply_capping(plan: CappingPlan, write_heatmap: bool) -> list[str]:
             bridge.write_vertex_groups(plan.obj, plan.new_weights, plan.group_names)
         warnings += _write_stream(mesh, plan)
         if write_heatmap:
-            bridge.write_point_colors(mesh, HEATMAP, _heat_colors(plan.vertex_error))
+            top = float(plan.vertex_error.max(initial=0.0))
+            bridge.write_point_colors(mesh, HEATMAP, heat_colors(plan.vertex_error / top if top > 0 else plan.vertex_error))
     return warnings
 
 
@@ -230,16 +226,26 @@ def restore_original_weights(obj) -> int:
     idx = np.stack([bridge.read_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), np.int32) for k in range(slots)], 1)
     w = np.stack([bridge.read_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k)) for k in range(slots)], 1)
     dense = Influences(idx.astype(np.int32), w.astype(np.float32)).to_dense(len(names))
-    # Compute done: now write.
-    bridge.write_vertex_groups(obj, dense, names)
-    for k in range(slots):
-        bridge.remove_attribute(mesh, BACKUP_GROUP_ATTR.format(k))
-        bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))
-    for name in (STREAM_INDICES, STREAM_WEIGHTS, HEATMAP):
-        bridge.remove_attribute(mesh, name)
-    for key in (BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES):
-        if key in mesh:
-            del mesh[key]
+    current_names = [g.name for g in obj.vertex_groups]
+    with bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        current = reader.read_weights(current_names)
+    # Compute done: now write, and put everything back if any step fails.
+    with bridge.RollbackOnError(
+        obj,
+        current_names,
+        current,
+        attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(slots),
+        properties=[BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES],
+    ):
+        bridge.write_vertex_groups(obj, dense, names)
+        for k in range(slots):
+            bridge.remove_attribute(mesh, BACKUP_GROUP_ATTR.format(k))
+            bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))
+        for name in (STREAM_INDICES, STREAM_WEIGHTS, HEATMAP):
+            bridge.remove_attribute(mesh, name)
+        for key in (BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES):
+            if key in mesh:
+                del mesh[key]
     return len(mesh.vertices)
 
 
@@ -305,6 +311,8 @@ class VBLEND_OT_limit_influences(bpy.types.Operator):
             if self.report_path:
                 write_json_report(self.report_path, report)
             warnings = apply_capping(plan, self.write_heatmap)
+            if self.write_heatmap:
+                show_color_attribute(context)
             error = report["error"] or {}
             self.report(
                 {"WARNING"} if warnings else {"INFO"},
@@ -356,6 +364,9 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
     def execute(self, context):
         def work():
             obj = context.active_object
+            if obj.type == "MESH":
+                # Selection is mesh data: on linked data it would be lost on save.
+                require_editable(obj)
             was_edit = obj.type == "MESH" and obj.mode == "EDIT"
             if was_edit:
                 # Selection made in Object Mode carries into Edit Mode.

@@ -6,9 +6,18 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
 
+from ..vblend_addon.metrics import vertex_distances
 from ..vblend_addon.verification import DEFAULT_TOLERANCE, VerifyReport, bounding_diagonal, build_report, frame_error
 from . import bridge
-from .common import action_frame_range, frame_range, guarded, restored_frame, write_json_report
+from .common import (
+    action_frame_range,
+    frame_range,
+    guarded,
+    heat_colors,
+    restored_frame,
+    show_color_attribute,
+    write_json_report,
+)
 from .rig import read_rig, require_mesh
 
 __all__ = ["verify_object", "resolve_frames", "VBLEND_OT_verify"]
@@ -34,6 +43,7 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
     require_mesh(obj)
     rest = bridge.read_positions(obj.data)
     diagonal = bounding_diagonal(rest)
+    vertex_max = np.zeros(len(rest), np.float64)
     results = []
     max_abs = float(np.abs(rest).max()) if rest.size else 0.0
     with restored_frame(scene), read_rig(obj, scene) as rig:
@@ -45,11 +55,12 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
             if reference.shape != ours.shape:
                 raise AssertionError(f"Blender's result has {len(reference)} vertices, vblend's {len(ours)}.")
             results.append(frame_error(frame, reference, ours, diagonal))
+            np.fmax(vertex_max, vertex_distances(reference, ours), out=vertex_max)
             finite = reference[np.isfinite(reference)]
             max_abs = max(max_abs, float(np.abs(finite).max()) if finite.size else 0.0)
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
-    return build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs)
+    return build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs, vertex_max)
 
 
 class VBLEND_OT_verify(bpy.types.Operator):
@@ -57,7 +68,8 @@ class VBLEND_OT_verify(bpy.types.Operator):
 
     bl_idname = "vblend.verify"
     bl_label = "Verify Against Blender"
-    bl_options = {"REGISTER"}
+    # UNDO: the optional heatmap is the one thing verify writes.
+    bl_options = {"REGISTER", "UNDO"}
 
     use_action_range: BoolProperty(
         name="Action Range", default=True, description="Check the frames of the armature's active action"
@@ -73,6 +85,11 @@ class VBLEND_OT_verify(bpy.types.Operator):
         description="Allowed error as a fraction of the mesh's bounding-box diagonal",
     )
     report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
+    write_heatmap: BoolProperty(
+        name="Error Heatmap",
+        default=False,
+        description=f"Write each vertex's worst error as the color attribute '{HEATMAP}' and show it",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -93,9 +110,22 @@ class VBLEND_OT_verify(bpy.types.Operator):
                 write_json_report(self.report_path, report.to_dict())
             self.report({"INFO"} if report.passed else {"WARNING"}, report.summary())
             _remember(obj, report)
+            if self.write_heatmap:
+                write_heatmap(obj, report.vertex_max_error, report.allowed_error)
+                show_color_attribute(context)
             return {"FINISHED"}
 
         return guarded(self, work)
+
+
+HEATMAP = "vblend_verify_error"
+
+
+def write_heatmap(obj, vertex_error: np.ndarray, allowed: float) -> None:
+    """vertex_error : (V,) float64. Colors run blue (0) to red (the allowed error and above)."""
+    scale = allowed if allowed > 0 else float(vertex_error.max(initial=0.0)) or 1.0
+    with bridge.RollbackOnError(obj, attributes=[HEATMAP]):
+        bridge.write_point_colors(obj.data, HEATMAP, heat_colors(vertex_error / scale))
 
 
 def _remember(obj, report: VerifyReport) -> None:

@@ -79,6 +79,8 @@ class VerifyReport:
     allowed_error: float
     frames: tuple[FrameError, ...]
     ignored_groups: tuple[dict, ...] = field(default_factory=tuple)
+    # (V,) float64, each vertex's worst error over the frames (for the heatmap; not in the JSON).
+    vertex_max_error: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def max_error(self) -> float:
@@ -132,6 +134,7 @@ def build_report(
     tolerance: float,
     ignored_groups: list[dict],
     max_abs_coordinate: float,
+    vertex_max_error: np.ndarray | None = None,
 ) -> VerifyReport:
     """
     rest_positions     : (V, 3) float32, the undeformed mesh that sets the diagonal
@@ -147,4 +150,5 @@ def build_report(
         allowed_error=allowed_error(diagonal, max_abs_coordinate, tolerance),
         frames=tuple(frames),
         ignored_groups=tuple(ignored_groups),
+        vertex_max_error=vertex_max_error,
     )

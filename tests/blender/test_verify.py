@@ -240,3 +240,27 @@ def test_preserve_volume_with_large_rotations_between_bones(vb, empty_scene, tmp
         pose_bone.keyframe_insert("rotation_euler", frame=12)
     obj.modifiers[0].use_deform_preserve_volume = True
     assert_passes(run_verify(obj, tmp_path))
+
+
+def test_error_heatmap_is_written_only_when_asked(vb, tube, tmp_path):
+    obj, _ = tube
+    run_verify(obj, tmp_path)
+    assert "vblend_verify_error" not in obj.data.color_attributes
+    make_active(obj)
+    assert bpy.ops.vblend.verify(write_heatmap=True) == {"FINISHED"}
+    colors = obj.data.color_attributes["vblend_verify_error"]
+    assert obj.data.color_attributes.active_color_name == "vblend_verify_error"
+    rgba = np.empty(len(colors.data) * 4, np.float32)
+    colors.data.foreach_get("color", rgba)
+    rgba = rgba.reshape(-1, 4)
+    assert len(rgba) == len(obj.data.vertices)
+    # A passing rig stays in the blue half: every error is below the allowed one.
+    assert np.all(rgba[:, 0] < 0.5) and np.all(rgba[:, 2] > 0.5)
+    views = [
+        space
+        for area in (bpy.context.screen.areas if bpy.context.screen else [])
+        if area.type == "VIEW_3D"
+        for space in area.spaces
+        if space.type == "VIEW_3D"
+    ]
+    assert all(view.shading.color_type == "VERTEX" for view in views)
