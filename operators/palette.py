@@ -50,8 +50,8 @@ from ..vblend_addon.profiles import (
 from ..vblend_addon.skinning import skin_linear
 from ..vblend_addon.verification import bounding_diagonal
 from . import bridge
-from .common import guarded, restored_frame, write_json_report
-from .rig import MeshRig, read_rig, require_editable, require_mesh
+from .common import guarded, restored_frame, show_color_attribute, write_json_report
+from .rig import MeshRig, read_rig, require_editable, require_mesh, require_one_weighted_armature
 from .verify import resolve_frames
 
 __all__ = [
@@ -273,7 +273,7 @@ def plan_palette(
                 f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures ({labels}): "
                 "a palette indexes one skeleton; disable all but one in the viewport."
             )
-        mod = rig.stack.modifiers[0]
+        mod = require_one_weighted_armature(rig, "split into palettes")
         bone_names = mod.bone_names
         influences = _weight_sorted(mod.influences)
         face_starts, corner_verts = bridge.read_face_corners(obj.data)
@@ -514,6 +514,8 @@ class VBLEND_OT_build_palette(bpy.types.Operator):
                 if written is not None and not existed:
                     os.remove(written)
                 raise
+            if self.show_colors:
+                show_color_attribute(context)
             self.report({"INFO"}, plan.summary(obj.name))
             return {"FINISHED"}
 
