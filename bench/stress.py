@@ -19,9 +19,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tools"))
-import extension  # noqa: E402  (before bpy)
-
 import bpy  # noqa: E402
+import extension  # noqa: E402  (before bpy)
 
 
 def resident_mib() -> float:
