@@ -311,6 +311,10 @@ class VBLEND_OT_limit_influences(bpy.types.Operator):
             if self.report_path:
                 write_json_report(self.report_path, report)
             warnings = apply_capping(plan, self.write_heatmap)
+            if frames is None and self.method == "OPTIMAL":
+                # Measured on the real rigs: a fit to sampled rotations can do
+                # worse than DROP_LOWEST on the animation that comes later.
+                warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
             if self.write_heatmap:
                 show_color_attribute(context)
             error = report["error"] or {}

@@ -173,3 +173,12 @@ def test_linked_library_data_is_refused(vb, chain, tmp_path):
     make_active(linked)
     with pytest.raises(RuntimeError, match="linked from library"):
         bpy.ops.vblend.limit_influences()
+
+
+def test_without_animation_the_pose_set_is_sampled_and_said(vb, chain, tmp_path):
+    obj, arm = chain
+    arm.animation_data_clear()
+    report = limit(obj, tmp_path, max_influences=2)
+    assert report["poses"] == "24 sampled rotations up to 60 degrees"
+    assert report["pose_count"] == 24
+    assert verify(obj, tmp_path)["passed"]
