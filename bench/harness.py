@@ -38,6 +38,7 @@ __all__ = [
     "rss_peak_bytes",
     "machine_header",
     "copy_bandwidth",
+    "parallel_speedup",
     "markdown_table",
     "format_seconds",
     "size_label",
@@ -263,11 +264,12 @@ def rss_peak_bytes(fn: Callable) -> int | None:
 # ---------------------------------------------------------------- machine
 
 
-def copy_bandwidth(megabytes: int = 256, repeats: int = 7) -> dict:
+def copy_bandwidth(megabytes: int = 256, repeats: int = 9) -> dict:
     """This machine's memory bandwidth from a numpy copy of a large array.
 
     Returns bytes per second counted as STREAM counts Copy (bytes read plus
-    bytes written), and the plain copy rate (bytes copied per second).
+    bytes written) for the fastest repeat, the bound being what the machine
+    can do when nobody else is using it, and the plain copy rate.
     """
     n = megabytes * (1 << 20) // 4
     src = np.ones(n, np.float32)
@@ -278,9 +280,40 @@ def copy_bandwidth(megabytes: int = 256, repeats: int = 7) -> dict:
         start = time.perf_counter()
         np.copyto(dst, src)
         times.append(time.perf_counter() - start)
-    t = statistics.median(times)
-    return {"array_bytes": src.nbytes, "median_s": t, "traffic_bytes_per_s": 2 * src.nbytes / t,
-            "copied_bytes_per_s": src.nbytes / t}
+    best = min(times)
+    return {
+        "array_bytes": src.nbytes,
+        "best_s": best,
+        "median_s": statistics.median(times),
+        "traffic_bytes_per_s": 2 * src.nbytes / best,
+        "copied_bytes_per_s": src.nbytes / best,
+    }
+
+
+def parallel_speedup(threads: int = 2) -> float:
+    """How much faster ``threads`` numpy threads finish the same work than one (1 = no free core).
+
+    Both Blender's modifier and numpy code that uses threads need free cores;
+    on a shared machine this says how many there were.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    arrays = [np.random.default_rng(i).random(1 << 20).astype(np.float32) for i in range(threads)]
+
+    def work(x):
+        for _ in range(60):
+            np.multiply(x, x, out=x)
+            np.sqrt(x, out=x)
+
+    start = time.perf_counter()
+    for x in arrays:
+        work(x)
+    serial = time.perf_counter() - start
+    with ThreadPoolExecutor(threads) as pool:
+        start = time.perf_counter()
+        list(pool.map(work, arrays))
+        parallel = time.perf_counter() - start
+    return serial / parallel
 
 
 def _openblas_info() -> dict:
@@ -288,7 +321,9 @@ def _openblas_info() -> dict:
     info = {}
     try:
         with open("/proc/self/maps", encoding="utf-8") as maps:
-            libs = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and line.strip().endswith(".so")})
+            libs = sorted(
+                {line.split()[-1] for line in maps if "openblas" in line.lower() and line.strip().endswith(".so")}
+            )
     except OSError:
         libs = []
     for lib_path in libs:
@@ -297,16 +332,19 @@ def _openblas_info() -> dict:
         except OSError:
             continue
         entry = {"library": lib_path}
-        for symbol, key in (("openblas_get_num_threads", "num_threads"), ("scipy_openblas_get_num_threads", "num_threads")):
-            fn = getattr(lib, symbol, None)
-            if fn is not None:
-                fn.restype = ctypes.c_int
-                entry[key] = fn()
-        for symbol, key in (("openblas_get_config", "config"), ("openblas_get_corename", "core")):
-            fn = getattr(lib, symbol, None)
-            if fn is not None:
-                fn.restype = ctypes.c_char_p
-                entry[key] = fn().decode()
+        # numpy's own OpenBLAS is built with a "64_" symbol suffix (ILP64).
+        for base, key, restype in (
+            ("openblas_get_num_threads", "num_threads", ctypes.c_int),
+            ("openblas_get_config", "config", ctypes.c_char_p),
+            ("openblas_get_corename", "core", ctypes.c_char_p),
+        ):
+            for symbol in (base, base + "64_", "scipy_" + base, "scipy_" + base + "64_"):
+                fn = getattr(lib, symbol, None)
+                if fn is not None:
+                    fn.restype = restype
+                    value = fn()
+                    entry[key] = value.decode() if isinstance(value, bytes) else value
+                    break
         info[os.path.basename(lib_path)] = entry
     return info
 
@@ -337,14 +375,41 @@ def _numpy_config() -> dict:
         return {}
 
 
-def machine_header(bpy_module, bandwidth: dict) -> dict:
+def _git_state() -> dict:
+    """The commit measured, and which tracked files differ from it (read-only git commands)."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def git(*args):
+        try:
+            done = subprocess.run(["git", "-C", root, *args], capture_output=True, text=True, timeout=10, check=False)
+        except (OSError, subprocess.TimeoutExpired):
+            return ""
+        return done.stdout.rstrip("\n")
+
+    # Porcelain lines are "XY path": the first two columns are the status.
+    changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines() if line]
+    return {"commit": git("rev-parse", "--short", "HEAD"), "modified": changed}
+
+
+def machine_header(bpy_module, bandwidth: dict, speedup: float) -> dict:
     """Everything that decides how fast this run could be."""
     config = _numpy_config()
     blas = config.get("Build Dependencies", {}).get("blas", {})
     simd = config.get("SIMD Extensions", {})
-    env = {k: os.environ.get(k) for k in (
-        "OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
-        "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS", "BLENDER_USER_RESOURCES")}
+    env = {
+        k: os.environ.get(k)
+        for k in (
+            "OPENBLAS_CORETYPE",
+            "OPENBLAS_L2_SIZE",
+            "OPENBLAS_NUM_THREADS",
+            "OMP_NUM_THREADS",
+            "MKL_NUM_THREADS",
+            "NUMEXPR_NUM_THREADS",
+            "BLENDER_USER_RESOURCES",
+        )
+    }
     try:
         load = os.getloadavg()
     except OSError:
@@ -366,6 +431,8 @@ def machine_header(bpy_module, bandwidth: dict) -> dict:
         "bpy": bpy_module.app.version_string,
         "environment": env,
         "bandwidth": bandwidth,
+        "parallel_speedup_2_threads": speedup,
+        "git": _git_state(),
     }
 
 
@@ -373,22 +440,41 @@ def print_header(header: dict, log=print) -> None:
     bw = header["bandwidth"]
     log(f"# vblend benchmarks, {header['date']}")
     log("")
-    log(f"- machine: {header['cpu']}, {header['cpus_usable']} usable of {header['cpu_count']} CPUs, "
-        f"{header['memory_gib']} GiB; load average at start {header['load_average_at_start']}")
-    log(f"- Python {header['python']}, numpy {header['numpy']} "
-        f"(BLAS {header['numpy_blas'].get('name')} {header['numpy_blas'].get('version')}), bpy {header['bpy']}")
+    log(
+        f"- machine: {header['cpu']}, {header['cpus_usable']} usable of {header['cpu_count']} CPUs, "
+        f"{header['memory_gib']} GiB; load average at start {header['load_average_at_start']}"
+    )
+    log(
+        f"- Python {header['python']}, numpy {header['numpy']} "
+        f"(BLAS {header['numpy_blas'].get('name')} {header['numpy_blas'].get('version')}), bpy {header['bpy']}"
+    )
+    git = header.get("git", {})
+    engine_changes = [f for f in git.get("modified", []) if not f.startswith("bench/")]
+    log(
+        f"- code: commit {git.get('commit')}"
+        + (f", plus uncommitted changes to {', '.join(engine_changes)}" if engine_changes else "")
+    )
     env = ", ".join(f"{k}={v}" for k, v in header["environment"].items() if k != "BLENDER_USER_RESOURCES")
     log(f"- thread settings: {env}")
     for name, entry in header["openblas_runtime"].items() or {}:
-        log(f"- OpenBLAS at run time ({name}): threads={entry.get('num_threads')}, core={entry.get('core')}, "
-            f"config={entry.get('config')}")
+        log(
+            f"- OpenBLAS at run time ({name}): threads={entry.get('num_threads')}, core={entry.get('core')}, "
+            f"config={entry.get('config')}"
+        )
     if isinstance(header["threadpools"], str):
         log(f"- threadpools: {header['threadpools']}")
     else:
         for pool in header["threadpools"]:
             log(f"- threadpool: {pool.get('internal_api')} {pool.get('version')} threads={pool.get('num_threads')}")
-    log(f"- numpy copy of {bw['array_bytes'] / 2**20:.0f} MiB: {bw['median_s'] * 1e3:.1f} ms, "
-        f"{bw['traffic_bytes_per_s'] / 1e9:.1f} GB/s read+write ({bw['copied_bytes_per_s'] / 1e9:.1f} GB/s copied)")
+    log(
+        f"- numpy copy of {bw['array_bytes'] / 2**20:.0f} MiB: best {bw['best_s'] * 1e3:.1f} ms "
+        f"(median {bw['median_s'] * 1e3:.1f} ms), {bw['traffic_bytes_per_s'] / 1e9:.1f} GB/s read+write "
+        f"({bw['copied_bytes_per_s'] / 1e9:.1f} GB/s copied)"
+    )
+    log(
+        f"- two numpy threads ran {header['parallel_speedup_2_threads']:.2f}x as fast as one "
+        "(2 = both cores free; Blender's modifier is multithreaded, vblend's kernel is not)"
+    )
 
 
 # ---------------------------------------------------------------- table

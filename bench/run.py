@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import gc
 import importlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -65,7 +66,7 @@ def main(argv=None) -> int:
         for name in ("influences", "skinning", "dual_quaternion", "deform_stack")
     }
     bandwidth = harness.copy_bandwidth()
-    header = harness.machine_header(bpy, bandwidth)
+    header = harness.machine_header(bpy, bandwidth, harness.parallel_speedup())
     harness.print_header(header)
     ctx = harness.Context(
         vb=vb,
@@ -75,9 +76,13 @@ def main(argv=None) -> int:
         seed=args.seed,
         log=lambda *a: print(*a, flush=True),
     )
-    print(f"- bandwidth bound (44 bytes per vertex at {ctx.bandwidth / 1e9:.1f} GB/s): "
-          + ", ".join(f"{harness.size_label(v)}: {harness.format_seconds(ctx.bandwidth_bound(v))}"
-                      for v in (10_000, 100_000, 500_000, 2_000_000)))
+    print(
+        f"- bandwidth bound (44 bytes per vertex at {ctx.bandwidth / 1e9:.1f} GB/s): "
+        + ", ".join(
+            f"{harness.size_label(v)}: {harness.format_seconds(ctx.bandwidth_bound(v))}"
+            for v in (10_000, 100_000, 500_000, 2_000_000)
+        )
+    )
     print(f"- mode: {'quick' if args.quick else 'full'}; stages: {', '.join(s.name for s in ordered)}")
     print("", flush=True)
 
@@ -96,7 +101,11 @@ def main(argv=None) -> int:
     print("Targets:")
     for line in harness.targets_summary(rows):
         print(f"- {line}")
-    print(f"\n{len(rows)} rows in {elapsed:.0f} s; results in {args.json}")
+    header["load_average_at_end"] = os.getloadavg()
+    print(
+        f"\n{len(rows)} rows in {elapsed:.0f} s; load average at end {header['load_average_at_end']}; "
+        f"results in {args.json}"
+    )
     harness.write_results(args.json, header, rows, "quick" if args.quick else "full", elapsed)
     return 0
 

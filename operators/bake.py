@@ -28,20 +28,29 @@ Re-baking
     also paused in the viewport meanwhile (vblend's kernel does their work),
     and put back.
 
-Transaction
-    All frames are evaluated before anything is written. The write stages the
-    new keys under temporary names, writes their coordinates and keyframes,
-    and only then removes the earlier bake and renames the staged keys
-    (renaming a key updates its F-Curve paths). A failure while staging undoes
-    what was staged, so shape keys, animation and attributes are left exactly
-    as before.
+Transaction and cancel
+    The bake is a sequence of steps (`BakeJob`): frames are evaluated a chunk
+    at a time (`chunk_frames`: at most 512 MB of positions), then each chunk
+    is staged as new keys under temporary names at value 0 (so they change no
+    later frame). After the last frame the keyframes are written, then the
+    commit removes the earlier bake and renames the staged keys (renaming a
+    key updates its F-Curve paths). An error or a cancel at any step before
+    the commit undoes what was staged and puts frame, mute flags and
+    modifiers back, so shape keys, animation, attributes and modifiers are
+    left exactly as before.
+
+    From the UI the operator runs modal: a timer event takes steps for about
+    50 ms, updates ``window_manager.progress_*``, and Esc cancels (other
+    input waits, so the scene cannot change under the bake). Headless (no
+    window: no events, no timers) and on redo, execute() runs the same steps
+    synchronously.
 """
 
 from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -50,7 +59,7 @@ import numpy as np
 from bpy.props import BoolProperty, IntProperty
 from bpy_extras import anim_utils
 
-from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
+from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge
 from .common import guarded, restored_frame
 from .rig import MeshRig, read_rig, require_editable, require_mesh
@@ -62,8 +71,8 @@ __all__ = [
     "baked_key_name",
     "baked_frame",
     "baked_keys",
-    "evaluate_frames",
-    "write_bake",
+    "chunk_frames",
+    "BakeJob",
     "bake_shape_keys",
     "VBLEND_OT_bake_shape_keys",
 ]
@@ -151,15 +160,18 @@ def _check_bakeable(obj: bpy.types.Object) -> None:
         raise InvalidRigError(f"The shape keys of '{obj.name}' are in NLA tweak mode: leave it before baking.")
 
 
-def _active_user_keys(obj: bpy.types.Object) -> int:
-    """How many non-baked, non-reference keys have a non-zero value now."""
+def _user_keys(obj: bpy.types.Object) -> list[bpy.types.ShapeKey]:
+    """The user's own keys: neither the reference key nor a baked key."""
     key = obj.data.shape_keys
     if key is None:
-        return 0
+        return []
     reference = key.reference_key
-    return sum(
-        1 for kb in key.key_blocks if kb != reference and baked_frame(kb.name) is None and not kb.mute and kb.value != 0
-    )
+    return [kb for kb in key.key_blocks if kb != reference and baked_frame(kb.name) is None]
+
+
+def _count_active(user_keys: list[bpy.types.ShapeKey]) -> int:
+    """How many of these keys have a non-zero value and are not muted now."""
+    return sum(1 for kb in user_keys if not kb.mute and kb.value != 0)
 
 
 # 2. Evaluate ---------------------------------------------------------------------------------------
@@ -196,41 +208,51 @@ def _armature_modifiers_paused(obj: bpy.types.Object) -> Iterator[None]:
             mod.show_viewport = True
 
 
-def _frame_evaluator(rig: MeshRig) -> Callable[[bpy.types.Depsgraph], np.ndarray]:
+def _frame_evaluator(rig: MeshRig, rest: np.ndarray | None) -> Callable[[bpy.types.Depsgraph], np.ndarray]:
     """What computes one frame's (V, 3) float32 positions.
+
+    rest : (V, 3) float32, the mesh's positions when it had no shape keys at
+           the start of the bake: the armature's input is then the same on
+           every frame, read once (the staged keys, all at value 0, do not
+           change it); None to read the shape-key mix at each frame.
 
     HOOK (capped blend stream): once ``vblend.limit_influences`` stores the
     capped stream on the mesh, return an evaluator that blends with it here
     (the bake then shows what the hardware will draw); everything downstream
     takes (V, 3) float32 positions and does not change.
     """
-    return rig.evaluate
+    if rest is None:
+        return rig.evaluate
+    stack = rig.stack
+
+    def evaluate(depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+        return stack.evaluate(rest, rig.poses(depsgraph))
+
+    return evaluate
 
 
-def evaluate_frames(
-    obj: bpy.types.Object, scene: bpy.types.Scene, frames: list[int], progress: Progress | None = None
-) -> tuple[np.ndarray, int]:
-    """Each frame's deformed positions; the scene (frame, mute flags) is left as it was.
-
-    returns positions (N, V, 3) float32 in mesh-local space, and the number of
-    the user's shape keys that were non-zero on some frame.
-    """
-    vertex_count = len(obj.data.vertices)
-    positions = np.empty((len(frames), vertex_count, 3), np.float32)
-    active_keys = 0
-    with restored_frame(scene), _baked_keys_muted(obj), read_rig(obj, scene) as rig, _armature_modifiers_paused(obj):
-        evaluate = _frame_evaluator(rig)
-        for i, frame in enumerate(frames):
-            scene.frame_set(frame)
-            depsgraph = bpy.context.evaluated_depsgraph_get()
-            positions[i] = evaluate(depsgraph)
-            active_keys = max(active_keys, _active_user_keys(obj))
-            if progress is not None:
-                progress(i)
-    if not np.isfinite(positions).all():
-        frame = frames[int(np.flatnonzero(~np.isfinite(positions).all(axis=(1, 2)))[0])]
+def _require_finite(obj: bpy.types.Object, frames: list[int], positions: np.ndarray) -> None:
+    """positions : (N, V, 3) float32 for ``frames``; InvalidRigError naming the first frame that is not finite."""
+    finite = np.isfinite(positions).reshape(len(frames), -1).all(axis=1)
+    if not finite.all():
+        frame = frames[int(np.flatnonzero(~finite)[0])]
         raise InvalidRigError(f"Mesh '{obj.name}': the deformation at frame {frame} is not finite; nothing was baked.")
-    return positions, active_keys
+
+
+# Evaluated frames held in memory before they are staged as keys (bytes): 89
+# frames at 500k vertices, 22 at 2M, so a 2M-vertex, 100-frame bake holds
+# 0.5 GB of positions instead of 2.4 GB on top of the keys themselves. Larger
+# chunks cost less time: once the mesh has shape keys (the first chunk adds
+# Basis), Blender re-evaluates it on every frame change (measured 1.5 -> 8.9
+# ms a frame at 500k vertices), which all frames of the first chunk avoid.
+_CHUNK_BYTES = 512 * 2**20
+
+
+def chunk_frames(vertex_count: int, frame_count: int, requested: int | None = None) -> int:
+    """How many evaluated frames are held before they are written: ``requested``, else by `_CHUNK_BYTES`."""
+    if requested is None:
+        requested = _CHUNK_BYTES // max(1, 12 * vertex_count)
+    return max(1, min(int(requested), frame_count))
 
 
 # 3. Write ------------------------------------------------------------------------------------------
@@ -345,54 +367,97 @@ def _earlier_bake_curves(key: bpy.types.Key, names: list[str]) -> tuple[list, li
     return curves, drivers
 
 
-def write_bake(
+def _stage_key(obj: bpy.types.Object, staging: _Staging, frame: int, positions: np.ndarray) -> bpy.types.ShapeKey:
+    """Add one new key under a temporary name (Basis first if missing), logged for rollback.
+
+    positions : (V, 3) float32, the frame's deformed positions
+    """
+    if obj.data.shape_keys is None:
+        obj.shape_key_add(name="Basis", from_mix=False)
+        staging.added_basis = True
+    reference = obj.data.shape_keys.reference_key
+    block = obj.shape_key_add(name=f"{_STAGING_PREFIX}{frame}", from_mix=False)
+    staging.key_names.append(block.name)
+    block.relative_key = reference
+    block.value = 0.0  # shape_key_add makes keys at 1.0; at 0 it changes no later frame's input
+    bridge.write_shape_key_positions(block, positions)
+    return block
+
+
+def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging) -> list[str]:
+    disabled = []
+    for mod in obj.modifiers:
+        if mod.type == "ARMATURE" and (mod.show_viewport or mod.show_render):
+            staging.modifier_flags.append((mod, mod.show_viewport, mod.show_render))
+            mod.show_viewport = mod.show_render = False
+            disabled.append(f"modifier '{mod.name}'")
+    return disabled
+
+
+def _bake_steps(
     obj: bpy.types.Object,
+    scene: bpy.types.Scene,
     frames: list[int],
-    positions: np.ndarray,
     step: int,
     disable_modifier: bool,
-    progress: Progress | None = None,
-) -> tuple[int, bool, tuple[str, ...]]:
-    """Write the evaluated frames as keys; all or nothing.
+    chunk: int,
+) -> Generator[int, None, BakeResult]:
+    """The bake as a generator: yields the steps done (1 .. 2N) after each frame evaluated and each key staged.
 
-    positions : (N, V, 3) float32, one row per frame in ``frames``
-    returns   : (earlier baked keys replaced, Basis added, modifiers turned off)
+    Frames are evaluated ``chunk`` at a time into a (chunk, V, 3) float32
+    buffer, then staged as keys under temporary names (value 0, so they change
+    no later frame). After the last frame: keyframes, the optional modifier
+    switch-off, then the commit (earlier bake removed, staged keys renamed),
+    which cannot be interrupted. Closing the generator (`BakeJob.cancel`) or
+    any error before the commit undoes every staged change and puts the
+    frame, mute flags and modifiers back: the data is as before the bake.
+    Returns the BakeResult (as StopIteration.value).
     """
-    if positions.shape != (len(frames), len(obj.data.vertices), 3):
-        raise ValueError(f"positions must be ({len(frames)}, {len(obj.data.vertices)}, 3), got {positions.shape}.")
+    mesh = obj.data
+    vertex_count = len(mesh.vertices)
     staging = _Staging(obj)
     active_name = obj.active_shape_key.name if obj.active_shape_key is not None else None
     earlier = [kb.name for _frame, kb in baked_keys(obj)]
+    user_keys = _user_keys(obj)
+    seconds = {"evaluate": 0.0, "write": 0.0}
+    staged: list[tuple[bpy.types.ShapeKey, int]] = []
+    active_keys = 0
+    done = 0
     try:
-        # Stage: Basis, the new keys under temporary names, their keyframes.
-        if obj.data.shape_keys is None:
-            obj.shape_key_add(name="Basis", from_mix=False)
-            staging.added_basis = True
+        started = time.perf_counter()
+        # Without shape keys the armature's input is the stored positions on every frame.
+        rest = bridge.read_positions(mesh) if mesh.shape_keys is None else None
+        with restored_frame(scene), _baked_keys_muted(obj), read_rig(obj, scene) as rig, _armature_modifiers_paused(obj):
+            evaluate = _frame_evaluator(rig, rest)
+            buffer = np.empty((chunk, vertex_count, 3), np.float32)
+            seconds["evaluate"] += time.perf_counter() - started
+            for first in range(0, len(frames), chunk):
+                batch = frames[first : first + chunk]
+                for j, frame in enumerate(batch):
+                    started = time.perf_counter()
+                    scene.frame_set(frame)
+                    buffer[j] = evaluate(bpy.context.evaluated_depsgraph_get())
+                    active_keys = max(active_keys, _count_active(user_keys))
+                    seconds["evaluate"] += time.perf_counter() - started
+                    done += 1
+                    yield done
+                _require_finite(obj, batch, buffer[: len(batch)])
+                for j, frame in enumerate(batch):
+                    started = time.perf_counter()
+                    staged.append((_stage_key(obj, staging, frame, buffer[j]), frame))
+                    seconds["write"] += time.perf_counter() - started
+                    done += 1
+                    yield done
+            del buffer
+        started = time.perf_counter()
         key = obj.data.shape_keys
-        reference = key.reference_key
-        staged = []
-        for i, frame in enumerate(frames):
-            block = obj.shape_key_add(name=f"{_STAGING_PREFIX}{frame}", from_mix=False)
-            staging.key_names.append(block.name)
-            block.relative_key = reference
-            block.value = 0.0
-            bridge.write_shape_key_positions(block, positions[i])
-            staged.append((block, baked_key_name(frame)))
-            if progress is not None:
-                progress(i)
         channelbag = _ensure_channelbag(key, staging)
-        for (block, _name), frame in zip(staged, frames, strict=True):
+        for block, frame in staged:
             fcurve = channelbag.fcurves.new(_value_path(block.name))
             staging.fcurves.append(fcurve)
             bridge.write_keyframes(fcurve, *_playback_keyframes(frame, step), interpolation="CONSTANT")
-        disabled = []
-        if disable_modifier:
-            for mod in obj.modifiers:
-                if mod.type == "ARMATURE" and (mod.show_viewport or mod.show_render):
-                    staging.modifier_flags.append((mod, mod.show_viewport, mod.show_render))
-                    mod.show_viewport = mod.show_render = False
-                    disabled.append(f"modifier '{mod.name}'")
-    except BaseException:
+        disabled = _disable_armature_modifiers(obj, staging) if disable_modifier else []
+    except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()
         raise
 
@@ -404,14 +469,107 @@ def write_bake(
         key.animation_data.drivers.remove(fcurve)
     for name in earlier:
         obj.shape_key_remove(key.key_blocks[name])
-    for block, name in staged:
-        block.name = name
+    for block, frame in staged:
+        block.name = baked_key_name(frame)
     index = key.key_blocks.find(active_name) if active_name is not None else -1
     obj.active_shape_key_index = max(index, 0)
-    return len(earlier), staging.added_basis, tuple(disabled)
+    seconds["write"] += time.perf_counter() - started
+
+    if disable_modifier and obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
+        disabled.append("(the armature parent still deforms: unparent or change its parent type)")
+    return BakeResult(
+        object_name=obj.name,
+        frames=tuple(frames),
+        vertex_count=vertex_count,
+        replaced_keys=len(earlier),
+        added_basis=staging.added_basis,
+        active_user_keys=active_keys,
+        disabled_modifiers=tuple(disabled),
+        evaluate_seconds=seconds["evaluate"],
+        write_seconds=seconds["write"],
+    )
 
 
 # 4. The whole bake ---------------------------------------------------------------------------------
+
+
+class BakeJob:
+    """One bake in small steps, so that a modal operator can run it between UI events and cancel it.
+
+    The checks run here, so a bad request fails before anything starts. Each
+    `step` evaluates one frame or stages one key (the first also reads the
+    rig); `cancel` rolls everything back. The operator's modal() and its
+    synchronous execute() both go through this class.
+
+    total : 2 steps per frame (evaluate, write); done : steps taken so far
+    """
+
+    def __init__(
+        self,
+        obj: bpy.types.Object,
+        scene: bpy.types.Scene,
+        frames: list[int],
+        step: int = 1,
+        disable_modifier: bool = False,
+        chunk: int | None = None,
+    ):
+        _check_bakeable(obj)
+        if not frames:
+            raise InvalidRigError("No frames to bake.")
+        self.obj = obj
+        self.frames = list(frames)
+        self.total = 2 * len(self.frames)
+        self.done = 0
+        self.result: BakeResult | None = None
+        self.cancelled = False
+        self._steps = _bake_steps(
+            obj, scene, self.frames, step, disable_modifier, chunk_frames(len(obj.data.vertices), len(self.frames), chunk)
+        )
+
+    @property
+    def finished(self) -> bool:
+        return self.result is not None
+
+    def step(self) -> bool:
+        """Take one step; True once the bake is committed (`result` is then set).
+
+        An error rolls back before it propagates; the job is then over.
+        """
+        if self.result is not None:
+            return True
+        if self.cancelled:
+            raise RuntimeError("The bake was cancelled.")
+        try:
+            self.done = next(self._steps)
+        except StopIteration as stop:
+            self.result = stop.value
+            self.done = self.total
+            return True
+        return False
+
+    def run_for(self, seconds: float) -> bool:
+        """Take steps for about ``seconds`` (at least one); True once the bake is committed."""
+        deadline = time.perf_counter() + seconds
+        while not self.step():
+            if time.perf_counter() >= deadline:
+                return False
+        return True
+
+    def run(self, progress: Progress | None = None) -> BakeResult:
+        """Step to the end; ``progress(done)`` after each step."""
+        while not self.step():
+            if progress is not None:
+                progress(self.done)
+        return self.result
+
+    def cancel(self) -> None:
+        """Stop and roll back: shape keys, animation, modifiers and frame are as before the bake.
+
+        Nothing happens once the bake is committed.
+        """
+        if self.result is None and not self.cancelled:
+            self.cancelled = True
+            self._steps.close()  # GeneratorExit at the paused step runs every rollback
 
 
 def bake_shape_keys(
@@ -421,50 +579,28 @@ def bake_shape_keys(
     step: int = 1,
     disable_modifier: bool = False,
     window_manager: bpy.types.WindowManager | None = None,
+    chunk: int | None = None,
 ) -> BakeResult:
-    """Evaluate every frame, then write the keys; see the module docstring."""
-    _check_bakeable(obj)
-    if not frames:
-        raise InvalidRigError("No frames to bake.")
-    total = 2 * len(frames)
-    if window_manager is not None:
-        window_manager.progress_begin(0, total)
+    """Evaluate every frame and write the keys, synchronously; see the module docstring.
+
+    chunk : frames evaluated before they are written (None: by memory, `chunk_frames`)
+    """
+    job = BakeJob(obj, scene, frames, step, disable_modifier, chunk)
+    if window_manager is None:
+        return job.run()
+    window_manager.progress_begin(0, job.total)
     try:
-
-        def progress_from(offset: int) -> Progress:
-            def update(i: int) -> None:
-                if window_manager is not None:
-                    window_manager.progress_update(offset + i + 1)
-
-            return update
-
-        started = time.perf_counter()
-        positions, active_keys = evaluate_frames(obj, scene, frames, progress_from(0))
-        evaluated = time.perf_counter()
-        replaced, added_basis, disabled = write_bake(
-            obj, frames, positions, step, disable_modifier, progress_from(len(frames))
-        )
-        written = time.perf_counter()
+        return job.run(window_manager.progress_update)
     finally:
-        if window_manager is not None:
-            window_manager.progress_end()
-    if disable_modifier and obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
-        disabled = (*disabled, "(the armature parent still deforms: unparent or change its parent type)")
-    return BakeResult(
-        object_name=obj.name,
-        frames=tuple(frames),
-        vertex_count=positions.shape[1],
-        replaced_keys=replaced,
-        added_basis=added_basis,
-        active_user_keys=active_keys,
-        disabled_modifiers=disabled,
-        evaluate_seconds=evaluated - started,
-        write_seconds=written - evaluated,
-    )
+        window_manager.progress_end()
+
+
+# Time the modal operator spends on steps per timer event: the UI answers Esc within about this.
+_MODAL_SLICE_SECONDS = 0.05
 
 
 class VBLEND_OT_bake_shape_keys(bpy.types.Operator):
-    """Bake each frame's armature deformation into a shape key, keyed for playback"""
+    """Bake each frame's armature deformation into a shape key, keyed for playback (Esc cancels)"""
 
     bl_idname = "vblend.bake_shape_keys"
     bl_label = "Bake Shape Keys"
@@ -490,19 +626,83 @@ class VBLEND_OT_bake_shape_keys(bpy.types.Operator):
             return False
         return True
 
+    def _job(self, context) -> BakeJob:
+        obj = context.active_object
+        frames = resolve_frames(obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step)
+        return BakeJob(obj, context.scene, frames, self.frame_step, self.disable_modifier)
+
+    def _report_result(self, result: BakeResult) -> set[str]:
+        self.report({"WARNING"} if result.active_user_keys else {"INFO"}, result.summary())
+        return {"FINISHED"}
+
     def execute(self, context):
+        """Synchronous: headless (no window, no timers), redo, and scripts that call the operator."""
+
         def work():
-            obj = context.active_object
-            frames = resolve_frames(
-                obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step
-            )
-            result = bake_shape_keys(
-                obj, context.scene, frames, self.frame_step, self.disable_modifier, context.window_manager
-            )
-            self.report({"WARNING"} if result.active_user_keys else {"INFO"}, result.summary())
-            return {"FINISHED"}
+            job = self._job(context)
+            wm = context.window_manager
+            wm.progress_begin(0, job.total)
+            try:
+                return self._report_result(job.run(wm.progress_update))
+            finally:
+                wm.progress_end()
 
         return guarded(self, work)
+
+    def invoke(self, context, event):
+        """From the UI: a modal bake, a few steps per timer event, with a progress bar; Esc cancels."""
+        if bpy.app.background or context.window is None:  # no events, no timers
+            return self.execute(context)
+        try:
+            self._bake = self._job(context)
+        except VBlendError as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, self._bake.total)
+        self._timer = wm.event_timer_add(0.001, window=context.window)
+        wm.modal_handler_add(self)
+        if context.workspace is not None:
+            context.workspace.status_text_set("Baking shape keys: Esc to cancel")
+        return {"RUNNING_MODAL"}
+
+    def _end_modal(self, context) -> None:
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._end_modal(context)
+            self._bake.cancel()
+            self.report({"INFO"}, "Bake cancelled: shape keys, animation and modifiers are as they were.")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            # The scene must not change under the bake: other input waits.
+            return {"RUNNING_MODAL"}
+        try:
+            finished = self._bake.run_for(_MODAL_SLICE_SECONDS)
+        except VBlendError as error:  # already rolled back
+            self._end_modal(context)
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        except BaseException:
+            self._end_modal(context)
+            raise
+        context.window_manager.progress_update(self._bake.done)
+        if not finished:
+            return {"RUNNING_MODAL"}
+        self._end_modal(context)
+        return self._report_result(self._bake.result)
+
+    def cancel(self, context):
+        """Blender ends the modal itself (file load, window closed): roll back."""
+        self._end_modal(context)
+        self._bake.cancel()
 
 
 classes = (VBLEND_OT_bake_shape_keys,)

@@ -71,6 +71,20 @@ def read_matrix(matrix) -> np.ndarray:
     return np.array(matrix, dtype=np.float64)
 
 
+def read_bbone_joint_matrices(pose_bone: bpy.types.PoseBone, rest: bool) -> np.ndarray:
+    """(n + 1, 4, 4) float64: ``pose_bone.bbone_segment_matrix(a, rest=rest)`` for a = 0..n, row-major.
+
+    n is ``pose_bone.bone.bbone_segments``; read from an evaluated armature's
+    pose (Blender's B-Bone cache lives there). One call per joint: the API has
+    no bulk accessor, and a bone has at most 32 segments.
+    """
+    count = pose_bone.bone.bbone_segments + 1
+    out = np.empty((count, 4, 4), np.float64)
+    for a in range(count):
+        out[a] = np.array(pose_bone.bbone_segment_matrix(a, rest=rest), dtype=np.float64).reshape(4, 4)
+    return out
+
+
 def _weight_reader_node_group(group_names: list[str], prefix: str) -> bpy.types.NodeTree:
     """A Geometry Nodes tree that copies each named vertex group into a float attribute."""
     tree = bpy.data.node_groups.new(_TEMP_PREFIX + "_weights", "GeometryNodeTree")

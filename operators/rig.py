@@ -10,7 +10,7 @@ What is read (armature_deform.cc, object_deform / modifier stack):
 
 What vblend refuses, by name, rather than mismatching silently: other
 modifier types in the stack, Bone Envelopes where they would act, B-Bones
-with more than one segment on a weighted bone, Edit Mode, an Armature
+with Curved mapping on a weighted bone, Edit Mode, an Armature
 modifier without an object, NaN, infinite or negative weights.
 """
 
@@ -21,12 +21,13 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
+from ..vblend_addon.bbone import BBoneRig, bbone_pose
 from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import influences_from_dense
 from . import bridge
 
-__all__ = ["MeshRig", "read_rig", "require_mesh", "require_editable"]
+__all__ = ["MeshRig", "read_rig", "require_mesh", "require_editable", "require_one_weighted_armature"]
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,9 @@ class MeshRig:
             arm_eval = source.armature.evaluated_get(depsgraph)
             postmat = mesh_world_inv @ bridge.read_matrix(arm_eval.matrix_world)
             deform, rest = self._deform_matrices(source, arm_eval)
-            poses.append(ModifierPose(deform, postmat, rest))
+            bbones = self.stack.modifiers[len(poses)].bbones
+            joints = None if bbones is None else _bbone_joints(bbones, source, arm_eval, deform, rest)
+            poses.append(ModifierPose(deform, postmat, rest, joints))
         return poses
 
     def _deform_matrices(self, source: _ModifierSource, arm_eval: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
@@ -210,6 +213,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
             )
             bone_names = tuple(group_names[g] for g in deform_groups)
             _refuse_unsupported(obj, label, armature, mod, influences, bone_names)
+            bbones = _bbone_rig(armature, influences, bone_names)
             mask = None
             if mask_group is not None:
                 mask = dense[:, column[mask_group]].copy()
@@ -224,6 +228,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
                     mask=mask,
                     preserve_volume=preserve_volume,
                     multi_modifier=bool(mod is not None and mod.use_multi_modifier and previous_was_armature),
+                    bbones=bbones,
                 )
             )
             rig_sources.append(_ModifierSource(label, armature, bone_names))
@@ -241,6 +246,32 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     )
 
 
+def _bbone_rig(armature, influences, bone_names) -> BBoneRig | None:
+    """The weighted B-Bones (segments > 1) among ``bone_names``, or None when there are none."""
+    bones = armature.data.bones
+    used = np.unique(influences.bone_indices[influences.weights != 0])
+    picked = [int(b) for b in used if b >= 0 and bones[bone_names[b]].bbone_segments > 1]
+    if not picked:
+        return None
+    rest = np.stack([bridge.read_matrix(bones[bone_names[b]].matrix_local) for b in picked])
+    return BBoneRig(
+        bones=np.array(picked, np.int32),
+        segments=np.array([bones[bone_names[b]].bbone_segments for b in picked], np.int32),
+        lengths=np.array([bones[bone_names[b]].length for b in picked], np.float32),
+        # Blender inverts the float32 arm_mat in float32; float64 then rounding agrees to an ulp.
+        rest_inverse=np.linalg.inv(rest.astype(np.float32).astype(np.float64)).astype(np.float32),
+    )
+
+
+def _bbone_joints(bbones: BBoneRig, source, arm_eval, deform: np.ndarray, rest: np.ndarray):
+    """The B-Bones' joint matrices at the current frame, from Blender's own B-Bone cache."""
+    pose_bones = arm_eval.pose.bones
+    names = [source.bone_names[b] for b in bbones.bones]
+    joint_pose = np.concatenate([bridge.read_bbone_joint_matrices(pose_bones[n], rest=False) for n in names])
+    joint_rest = np.concatenate([bridge.read_bbone_joint_matrices(pose_bones[n], rest=True) for n in names])
+    return bbone_pose(bbones, deform[bbones.bones], rest[bbones.bones], joint_pose, joint_rest)
+
+
 def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> None:
     """Name the settings whose effect vblend cannot reproduce, where they would act."""
     bones = armature.data.bones
@@ -249,10 +280,14 @@ def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> No
     weighted[np.unique(used)] = True
     for b in np.flatnonzero(weighted):
         bone = bones[bone_names[b]]
-        if bone.bbone_segments > 1:
+        mapping = getattr(bone, "bbone_mapping_mode", "STRAIGHT")
+        if bone.bbone_segments > 1 and mapping != "STRAIGHT":
+            # Straight mapping is reproduced (vblend_addon/bbone.py); Curved
+            # mapping's smoothed BSP search over rest-curve planes is not.
             raise UnsupportedFeatureError(
                 f"Bone '{bone.name}' of '{armature.name}' has B-Bone Segments = {bone.bbone_segments} "
-                f"and deforms '{obj.name}': vblend does not reproduce B-Bone deformation yet; set its segments to 1."
+                f"with {mapping.title()} mapping and deforms '{obj.name}': vblend reproduces B-Bones with "
+                "Straight mapping only; set its Vertex Mapping to Straight."
             )
     uses_envelopes = mod.use_bone_envelopes if mod is not None else True
     if not uses_envelopes:
@@ -270,3 +305,44 @@ def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> No
             f"({unweighted.size} in all) has no deforming weight, so an envelope would move it: "
             "vblend does not reproduce envelope deformation; turn Bone Envelopes off or weight those vertices."
         )
+
+
+def require_one_weighted_armature(rig: MeshRig, action: str) -> ArmatureDeform:
+    """The rig's one armature deformation, if some vertex has a weight on one of its deforming bones.
+
+    InvalidRigError, naming the armatures, the groups or the armature, for a
+    mesh that several armatures deform, an armature without bones, or groups
+    that name none of its deforming bones: there is nothing to ``action``.
+    """
+    obj, modifiers = rig.obj, rig.stack.modifiers
+    if len(modifiers) != 1:
+        labels = ", ".join(m.name for m in modifiers)
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' is deformed by {len(modifiers)} armatures ({labels}): vblend can {action} "
+            "for exactly one skeleton; disable all but one in the viewport."
+        )
+    deform, source = modifiers[0], rig.sources[0]
+    if len(source.armature.data.bones) == 0:
+        raise InvalidRigError(
+            f"Armature '{source.armature.name}' ({source.label} of '{obj.name}') has no bones: nothing to {action}."
+        )
+    if not deform.bone_names:
+        ignored = ", ".join(f"'{g['group']}'" for g in rig.ignored_groups[:8]) or "none"
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': no vertex group names a deforming bone of '{source.armature.name}' "
+            f"(groups ignored: {ignored}{', ...' if len(rig.ignored_groups) > 8 else ''}): nothing to {action}."
+        )
+    if not (deform.influences.weights != 0).any():
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': no vertex has a weight in the groups of the deforming bones of "
+            f"'{source.armature.name}': nothing to {action}."
+        )
+    if deform.bbones is not None:
+        # One matrix per bone and weight: a B-Bone blends two of its segments per vertex instead.
+        b = int(deform.bbones.bones[0])
+        raise UnsupportedFeatureError(
+            f"Bone '{deform.bone_names[b]}' of '{source.armature.name}' has B-Bone Segments = "
+            f"{int(deform.bbones.segments[0])} and deforms '{obj.name}': vblend can {action} only for plain "
+            "bones (one matrix per bone); set its segments to 1."
+        )
+    return deform

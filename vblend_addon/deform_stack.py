@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .dual_quaternion import skin_dual_quaternion
+from .bbone import BBoneDeformer, BBonePose, BBoneRig
+from .dual_quaternion import DualQuaternionPlan
 from .influences import Influences
 from .skinning import LinearBlendPlan
 
@@ -37,6 +38,8 @@ class ArmatureDeform:
     influences  : (V, K) indices into ``bone_names``, weights float32 as stored
     bone_names  : the deform bones the influences index, in index order
     mask        : (V,) float32 or None, the modifier's group weight after Invert
+    bbones      : the B-Bones (Straight mapping) among ``bone_names`` that
+                  some vertex uses, or None; their vertices blend per segment
     """
 
     name: str
@@ -46,6 +49,7 @@ class ArmatureDeform:
     mask: np.ndarray | None = None
     preserve_volume: bool = False
     multi_modifier: bool = False
+    bbones: BBoneRig | None = None
 
     def __post_init__(self) -> None:
         if self.mask is not None and self.mask.shape != (self.influences.vertex_count,):
@@ -63,11 +67,13 @@ class ModifierPose:
     postmat         : (4, 4) float64, ``inverse(mesh.matrix_world) @ armature.matrix_world``
     rest_matrices   : (B, 4, 4) float64 or None, ``bone.matrix_local``; dual
                       quaternions need it to split off a scaled bone's scale
+    bbone_pose      : the B-Bones' joint matrices, when the modifier has ``bbones``
     """
 
     deform_matrices: np.ndarray
     postmat: np.ndarray
     rest_matrices: np.ndarray | None = None
+    bbone_pose: BBonePose | None = None
 
 
 def _transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -90,15 +96,33 @@ class DeformStack:
             self._plans[index] = plan
         return plan
 
+    def _dual_quaternion_plan(self, index: int, mask: np.ndarray | None) -> DualQuaternionPlan:
+        key = ("preserve_volume", index)
+        plan = self._plans.get(key)
+        if plan is None:
+            mod = self.modifiers[index]
+            plan = DualQuaternionPlan(mod.influences, len(mod.bone_names), mask)
+            self._plans[key] = plan
+        return plan
+
     def _skin(self, index: int, positions: np.ndarray, pose: ModifierPose, mask: np.ndarray | None) -> np.ndarray:
         """(V, 3) float32 mesh-local in -> (V, 3) float32 mesh-local out."""
         mod = self.modifiers[index]
         postmat = np.asarray(pose.postmat, np.float64)
         premat = np.linalg.inv(postmat)
         chan = np.asarray(pose.deform_matrices, np.float64)
+        if mod.bbones is not None:
+            # Segments are picked from the armature-space input: blend there.
+            deformer = self._plans.get(("bbone", index))
+            if deformer is None:
+                deformer = BBoneDeformer(mod.influences, len(mod.bone_names), mod.bbones, mask, mod.preserve_volume)
+                self._plans[("bbone", index)] = deformer
+            local = _transform_points(premat, positions).astype(np.float32)
+            moved = deformer.deform(local, chan, pose.bbone_pose, pose.rest_matrices)
+            return _transform_points(postmat, moved).astype(np.float32)
         if mod.preserve_volume:
             local = _transform_points(premat, positions).astype(np.float32)
-            moved = skin_dual_quaternion(local, mod.influences, chan, mask, rest_matrices=pose.rest_matrices)
+            moved = self._dual_quaternion_plan(index, mask).deform(local, chan, pose.rest_matrices)
             return _transform_points(postmat, moved).astype(np.float32)
         folded = postmat @ chan @ premat
         return self._linear_plan(index, mask).deform(positions, folded)

@@ -44,6 +44,14 @@ reproduce Blender in every case pass an `Influences` whose slots are in dvert
 order (``mesh.vertices[i].groups`` order) instead: nothing here assumes the
 slots are sorted.
 
+Speed. `DualQuaternionPlan` prepares a rig once and deforms each frame with
+planar float64 arrays in cache-sized chunks (see the class);
+`skin_dual_quaternion` builds one and deforms once. The sign test there takes
+the dot product with the running sum from the bones' Gram matrix; it equals
+the direct product up to float64 rounding, so the two could only disagree
+where that product is within rounding of 0, which Blender's float32 does not
+decide either.
+
 Not covered (the caller's job): B-Bone segments, envelopes and
 ``use_envelope_multiply``, Multi Modifier, and the object transforms (premat
 before, postmat after).
@@ -60,6 +68,7 @@ from .skinning import BLENDER_MIN_CONTRIB
 
 __all__ = [
     "BoneDualQuaternions",
+    "DualQuaternionPlan",
     "bone_dual_quaternions",
     "matrix_to_quaternion",
     "skin_dual_quaternion",
@@ -285,7 +294,7 @@ def skin_dual_quaternion(
     mask: np.ndarray | None = None,
     rest_matrices: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Blender-exact Preserve Volume skinning.
+    """Blender-exact Preserve Volume skinning, one shot.
 
     positions       : (V, 3) float32, in armature space (after premat)
     influences      : (V, K) bone indices int32 (-1 unused) and weights
@@ -297,57 +306,17 @@ def skin_dual_quaternion(
     rest_matrices   : (B, 4, 4) or (B, 3, 4) float or None, ``bone.matrix_local``;
                       required when a deform matrix has scale or shear
     returns         : (V, 3) float32, in armature space (apply postmat after)
+
+    Builds a `DualQuaternionPlan` without grouping (a one-shot call would not
+    earn the sort back) and deforms once; deforming many frames of one rig,
+    build the plan once instead.
     """
     p = np.asarray(positions)
-    vertex_count = influences.vertex_count
-    if p.shape != (vertex_count, 3):
-        raise ValueError(f"positions must be ({vertex_count}, 3), got {p.shape}.")
-    dq = bone_dual_quaternions(deform_matrices, rest_matrices)
-    idx = influences.bone_indices
-    if idx.size and idx.max(initial=-1) >= dq.bone_count:
-        raise ValueError(f"bone index {int(idx.max())} is out of range for {dq.bone_count} bones.")
-    if mask is not None:
-        mask = np.asarray(mask, np.float32)
-        if mask.shape != (vertex_count,):
-            raise ValueError(f"mask must be ({vertex_count},), got {mask.shape}.")
-
-    p64 = p.astype(np.float64)
-    # One gathered row per influence: the real part, then the dual part as an
-    # affine function of the pivot (columns for x, y, z and the constant).
-    table = np.concatenate([dq.quat, _pivot_dual_parts(dq).transpose(0, 2, 1).reshape(-1, 16)], axis=1)
-    x, y, z = p64[:, 0:1], p64[:, 1:2], p64[:, 2:3]
-    sum_quat = np.zeros((vertex_count, 4), np.float64)
-    sum_trans = np.zeros((vertex_count, 4), np.float64)
-    contrib = np.zeros(vertex_count, np.float32)
-    for k in range(influences.slot_count):
-        w32 = influences.weights[:, k]
-        used = (idx[:, k] >= 0) & (w32 != 0)
-        if not used.any():
-            continue
-        row = table[np.where(used, idx[:, k], 0)]
-        quat = row[:, 0:4]
-        trans = row[:, 4:8] * x + row[:, 8:12] * y + row[:, 12:16] * z + row[:, 16:20]
-        w = np.where(used, w32.astype(np.float64), 0.0)
-        # Interpolate the short way round: negate against the running sum.
-        w[(quat * sum_quat).sum(axis=1) < 0] *= -1.0
-        sum_quat += w[:, None] * quat
-        sum_trans += w[:, None] * trans
-        # Blender sums in float32, in this order; only used weights count.
-        contrib[used] += w32[used]
-
-    moved = contrib > BLENDER_MIN_CONTRIB
-    if mask is not None:
-        moved &= mask != 0
-    out = p64.copy()
-    if moved.any():
-        blended = _apply_dual_quaternion(sum_quat[moved], sum_trans[moved], p64[moved])
-        if mask is None:
-            out[moved] = blended
-        else:
-            factor = mask[moved].astype(np.float64)
-            partial = p64[moved] + (blended - p64[moved]) * factor[:, None]
-            out[moved] = np.where((mask[moved] == 1)[:, None], blended, partial)
-    return out.astype(np.float32)
+    if p.shape != (influences.vertex_count, 3):
+        raise ValueError(f"positions must be ({influences.vertex_count}, 3), got {p.shape}.")
+    bone_count = _to_4x4(deform_matrices, "deform_matrices").shape[0]
+    plan = DualQuaternionPlan(influences, bone_count, mask, grouped=False)
+    return plan.deform(p, deform_matrices, rest_matrices)
 
 
 def _pivot_dual_parts(dq: BoneDualQuaternions) -> np.ndarray:
@@ -377,40 +346,295 @@ def _pivot_dual_parts(dq: BoneDualQuaternions) -> np.ndarray:
     return h
 
 
-def _apply_dual_quaternion(quat: np.ndarray, trans: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Blender's mul_v3m3_dq without scale: ``(M p + t) / |q|^2``.
+# Vertices per chunk of the per-frame work: a chunk's float64 temporaries
+# then stay in the L2 cache.
+_CHUNK = 16384
 
-    quat, trans : (N, 4) float64, an unnormalized dual quaternion per point
-    points      : (N, 3) float64
-    returns     : (N, 3) float64; 0 where the real part is 0, as in Blender
+# Runs of vertices with one bone combination are blended with one small
+# matrix product each when they are on average at least this long; shorter,
+# each slot's table columns are gathered instead.
+_MIN_MEAN_RUN = 256
+
+# Bone pairs are found through a (B + 1)^2 table up to this size, else sorted.
+_MAX_PAIR_TABLE = 1 << 24
+
+# Rows of the per-bone table: real part (4), dual part's constant (4), then
+# the dual part's dependence on the pivot (4 x 3, zero for unscaled bones).
+_RIGID_ROWS = 8
+_ALL_ROWS = 20
+
+
+class DualQuaternionPlan:
+    """Blender-exact Preserve Volume skinning of a fixed set of influences.
+
+    Build once per rig (weights and mask fixed), then call `deform` per frame.
+    The result is the module's rule (see the module docstring), in float64
+    inside, slots added in the order the Influences give.
+
+    Built once: the vertices Blender moves (weight total above 1e-4, mask not
+    0), each with its used slots (weight not 0) moved to the front in their
+    original order (unused slots add nothing and flip nothing, so no sum
+    changes), as planar (C, M) bone and weight arrays. The vertices keep the
+    mesh's order: no permutation to gather or scatter. Where consecutive
+    vertices share their bone combination in long runs (meshes are usually
+    stored that way) the plan keeps the runs.
+
+    Per frame:
+    1. Each bone's dual quaternion (B small) as columns of an (r, B + 1)
+       table (r = 8, or 20 when a bone used by a vertex has scale); column B
+       is zero and serves unused slots.
+    2. Sign flips: the dot product of slot k's real part with the running sum
+       is ``sum_j s_j w_j G[b_j, b_k]`` over the earlier slots j, with
+       G = Q^T Q the (B + 1, B + 1) Gram matrix of the bones' real parts. When
+       no pair of bones sharing a vertex has G < 0 and no weight is negative,
+       no dot product can be negative and nothing flips: that is decided per
+       run (or for the whole rig) from G alone, and the per-vertex step runs
+       only for the vertices that need it.
+    3. In chunks of `_CHUNK` vertices, the blend (one (r, c) @ (c, n) product
+       per run, or one gathered (r, n) table per slot) and then the point
+       transform (mul_v3m3_dq) and the mask as planar float64 elementwise work.
+    """
+
+    def __init__(
+        self,
+        influences: Influences,
+        bone_count: int,
+        mask: np.ndarray | None = None,
+        grouped: bool | None = None,
+    ):
+        """
+        influences : (V, K) bone indices int32 (-1 unused) and weights float32,
+                     added in slot order
+        bone_count : B, the number of deform matrices `deform` will receive
+        mask       : (V,) float32 or None, the modifier's vertex-group factor
+        grouped    : blend runs of one bone combination with a matrix product:
+                     None decides from the mean run length (for tests: True
+                     or False forces the choice)
+        """
+        self.vertex_count = influences.vertex_count
+        self.bone_count = int(bone_count)
+        idx = influences.bone_indices
+        if idx.size and idx.max(initial=-1) >= self.bone_count:
+            raise ValueError(f"bone index {int(idx.max())} is out of range for {self.bone_count} bones.")
+        if mask is not None:
+            mask = np.asarray(mask, np.float32)
+            if mask.shape != (self.vertex_count,):
+                raise ValueError(f"mask must be ({self.vertex_count},), got {mask.shape}.")
+        weights = influences.weights
+        used = (idx >= 0) & (weights != 0)
+        # Blender's contrib: float32, in slot order, only used weights.
+        contrib = np.zeros(self.vertex_count, np.float32)
+        for k in range(influences.slot_count):
+            contrib += np.where(used[:, k], weights[:, k], np.float32(0))
+        moved = contrib > BLENDER_MIN_CONTRIB
+        if mask is not None:
+            moved &= mask != 0
+        if moved.all():
+            rows = None  # every vertex: slices instead of gathers
+        else:
+            rows = np.flatnonzero(moved)
+            used, idx, weights = used[rows], idx[rows], weights[rows]
+        count = self.vertex_count if rows is None else rows.size
+
+        # Used slots first, keeping their order; drop slots no vertex uses.
+        bones = np.where(used, idx, self.bone_count).astype(np.intp)
+        w = np.where(used, weights, np.float32(0))
+        if not (used[:, 1:] <= used[:, :-1]).all():
+            front = np.argsort(~used, axis=1, kind="stable")
+            bones = np.take_along_axis(bones, front, axis=1)
+            w = np.take_along_axis(w, front, axis=1)
+        slots = int(used.sum(axis=1).max(initial=0))
+        self._rows = rows  # (M,) intp, the vertices moved; None for all
+        self._count = count
+        self._bones = np.ascontiguousarray(bones[:, :slots].T)  # (C, M) intp, B where unused
+        self._weights = np.ascontiguousarray(w[:, :slots].T, dtype=np.float64)  # (C, M)
+        self._any_negative = bool((w < 0).any())
+        self._pairs = [(j, k) for k in range(slots) for j in range(k)]
+
+        # Runs of one combination, cut at chunk boundaries too.
+        change = np.flatnonzero((self._bones[:, 1:] != self._bones[:, :-1]).any(axis=0)) + 1
+        run_count = change.size + 1
+        self._grouped = bool(slots) and (grouped if grouped is not None else count >= _MIN_MEAN_RUN * run_count)
+        base = self.bone_count + 1
+        if self._grouped:
+            cuts = np.union1d(change, np.arange(0, count, _CHUNK)[1:])
+            starts = np.concatenate(([0], cuts, [count])).astype(np.intp)
+            self._starts = starts  # (R + 1,) segment bounds
+            self._run_bones = np.ascontiguousarray(self._bones[:, starts[:-1]].T)  # (R, C)
+            self._run_slots = (self._run_bones < self.bone_count).sum(axis=1)
+            self._run_negative = np.logical_or.reduceat((self._weights < 0).any(axis=0), starts[:-1])
+            # Segments of each chunk: chunk i holds segments first[i] .. first[i + 1] - 1.
+            self._chunk_first = np.searchsorted(starts[:-1], np.arange(0, count + _CHUNK, _CHUNK))
+            pair_source = self._run_bones.T
+        else:
+            pair_source = self._bones
+        # Bone pairs (j before k) that share a vertex, as flat Gram indices.
+        if base * base <= _MAX_PAIR_TABLE:
+            present = np.zeros(base * base, bool)
+            for j, k in self._pairs:
+                present[pair_source[j] * base + pair_source[k]] = True
+            self._pair_codes = np.flatnonzero(present)
+        else:
+            codes = [pair_source[j] * base + pair_source[k] for j, k in self._pairs]
+            self._pair_codes = np.unique(np.concatenate(codes)) if codes else np.zeros(0, np.intp)
+        self._factor = None
+        if mask is not None:
+            factor = mask if rows is None else mask[rows]
+            if (factor != 1).any():
+                self._factor = factor.astype(np.float64)  # (M,)
+
+    def deform(
+        self,
+        positions: np.ndarray,
+        deform_matrices: np.ndarray,
+        rest_matrices: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Skin the vertices.
+
+        positions       : (V, 3) float32, in armature space (after premat)
+        deform_matrices : (B, 4, 4) or (B, 3, 4) float, chan_mat per bone
+        rest_matrices   : (B, 4, 4) or (B, 3, 4) float or None,
+                          ``bone.matrix_local``; required when a deform matrix
+                          has scale or shear
+        returns         : (V, 3) float32; vertices Blender leaves alone are
+                          copied unchanged
+        """
+        p = np.asarray(positions)
+        if p.shape != (self.vertex_count, 3):
+            raise ValueError(f"positions must be ({self.vertex_count}, 3), got {p.shape}.")
+        dq = bone_dual_quaternions(deform_matrices, rest_matrices)
+        if dq.bone_count != self.bone_count:
+            raise ValueError(f"expected {self.bone_count} deform matrices, got {dq.bone_count}.")
+        planar = np.array(p.T, dtype=np.float32, order="C")  # (3, V), always a copy
+        count = self._count
+        if count == 0 or not self._bones.shape[0]:
+            return np.ascontiguousarray(planar.T)
+
+        table = np.zeros((_ALL_ROWS, self.bone_count + 1), np.float64)
+        h = _pivot_dual_parts(dq)  # (B, 4, 4): dual part = h @ (p, 1)
+        table[0:4, :-1] = dq.quat.T
+        table[4:8, :-1] = h[:, :, 3].T
+        table[8:20, :-1] = h[:, :, :3].reshape(-1, 12).T
+        scaled = dq.has_scale.any() and np.append(dq.has_scale, False)[self._bones].any()
+        table = np.ascontiguousarray(table[: _ALL_ROWS if scaled else _RIGID_ROWS])
+        gram = table[0:4].T @ table[0:4]  # (B + 1, B + 1)
+        signed = self._signed_weights(gram)
+
+        rows, factor = self._rows, self._factor
+        buffer = np.empty((table.shape[0], _CHUNK), np.float64)
+        gathered = np.empty_like(buffer)
+        for chunk, s in enumerate(range(0, count, _CHUNK)):
+            e = min(s + _CHUNK, count)
+            blended = buffer[:, : e - s]
+            if self._grouped:
+                starts, run_bones, run_slots = self._starts, self._run_bones, self._run_slots
+                for g in range(self._chunk_first[chunk], self._chunk_first[chunk + 1]):
+                    a, b, c = starts[g], starts[g + 1], run_slots[g]
+                    np.matmul(table[:, run_bones[g, :c]], signed[:c, a:b], out=blended[:, a - s : b - s])
+            else:
+                term = gathered[:, : e - s]
+                np.take(table, self._bones[0, s:e], axis=1, out=blended)
+                blended *= signed[0, s:e]
+                for k in range(1, self._bones.shape[0]):
+                    np.take(table, self._bones[k, s:e], axis=1, out=term)
+                    term *= signed[k, s:e]
+                    blended += term
+            points = planar[:, s:e] if rows is None else planar[:, rows[s:e]]
+            points = points.astype(np.float64)  # (3, n)
+            moved = _apply_planar(blended, points)
+            if factor is not None:
+                f = factor[s:e]
+                partial = points + (moved - points) * f
+                moved = np.where(f == 1, moved, partial)
+            if rows is None:
+                planar[:, s:e] = moved
+            else:
+                planar[:, rows[s:e]] = moved
+        return np.ascontiguousarray(planar.T)
+
+    def _signed_weights(self, gram: np.ndarray) -> np.ndarray:
+        """The weights with Blender's sign flips applied.
+
+        gram    : (B + 1, B + 1) float64, dot products of the bones' real parts
+        returns : (C, M) float64 (the plan's own array when nothing flips)
+        """
+        weights = self._weights
+        flat = gram.ravel()
+        if not self._pairs or (not self._any_negative and not (flat[self._pair_codes] < 0).any()):
+            return weights
+        base = self.bone_count + 1
+        sel = None
+        if self._grouped:
+            need = self._run_negative.copy()
+            for j, k in self._pairs:
+                need |= flat[self._run_bones[:, j] * base + self._run_bones[:, k]] < 0
+            if not need.all():
+                sel = np.flatnonzero(np.repeat(need, np.diff(self._starts)))
+        bones = self._bones if sel is None else self._bones[:, sel]
+        w = weights if sel is None else weights[:, sel]
+        signed = w.copy()
+        for k in range(1, bones.shape[0]):
+            dot = np.zeros(bones.shape[1], np.float64)
+            for j in range(k):
+                dot += flat[bones[j] * base + bones[k]] * signed[j]
+            np.negative(w[k], out=signed[k], where=dot < 0)
+        if sel is None:
+            return signed
+        out = weights.copy()
+        out[:, sel] = signed
+        return out
+
+
+def _apply_planar(dq: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Blender's mul_v3m3_dq without scale, on planar arrays.
+
+    dq      : (8, n) or (20, n) float64, an unnormalized dual quaternion per
+              point: real part (w, x, y, z), dual part's constant, and (20
+              rows) the dual part's dependence on the point, row 8 + 3 i + j
+              the coefficient of coordinate j in dual component i
+    points  : (3, n) float64
+    returns : (3, n) float64, ``(rotate(q, p) + 2 vec(t q*)) / |q|^2``; 0
+              where the real part is 0, as in Blender
 
     Dividing by |q|^2 makes normalize_dq's division by contrib irrelevant
-    here, so it is skipped.
+    here, so it is skipped. With v the real part's vector part and t the dual
+    part: ``rotate(q, p) + 2 vec(t q*) = p (w^2 - |v|^2)
+    + 2 (v (v.p - t0) + v x (w p + t_v) + w t_v)``.
     """
-    w, qx, qy, qz = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
-    t0, t1, t2, t3 = trans[:, 0], trans[:, 1], trans[:, 2], trans[:, 3]
-    px, py, pz = points[:, 0], points[:, 1], points[:, 2]
-    out = np.empty_like(points)
-    # Rotation by the unnormalized quaternion (|q|^2 times a rotation), plus
-    # 2 * vector part of trans * conjugate(quat).
-    out[:, 0] = (
-        (w * w + qx * qx - qy * qy - qz * qz) * px
-        + 2 * (qx * qy - w * qz) * py
-        + 2 * (qx * qz + w * qy) * pz
-        + 2 * (w * t1 - t0 * qx - t2 * qz + t3 * qy)
-    )
-    out[:, 1] = (
-        2 * (qx * qy + w * qz) * px
-        + (w * w + qy * qy - qx * qx - qz * qz) * py
-        + 2 * (qy * qz - w * qx) * pz
-        + 2 * (w * t2 - t0 * qy - t3 * qx + t1 * qz)
-    )
-    out[:, 2] = (
-        2 * (qx * qz - w * qy) * px
-        + 2 * (qy * qz + w * qx) * py
-        + (w * w + qz * qz - qx * qx - qy * qy) * pz
-        + 2 * (w * t3 - t0 * qz - t1 * qy + t2 * qx)
-    )
-    len2 = (quat * quat).sum(axis=1)
-    inv_len2 = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
-    return out * inv_len2[:, None]
+    w, vx, vy, vz = dq[0], dq[1], dq[2], dq[3]
+    px, py, pz = points
+    t0, t1, t2, t3 = dq[4], dq[5], dq[6], dq[7]
+    if dq.shape[0] == _ALL_ROWS:
+        t0, t1, t2, t3 = (dq[4 + i] + dq[8 + 3 * i] * px + dq[9 + 3 * i] * py + dq[10 + 3 * i] * pz for i in range(4))
+    tmp = np.empty_like(w)
+    ww = w * w
+    vv = vx * vx
+    vv += np.multiply(vy, vy, out=tmp)
+    vv += np.multiply(vz, vz, out=tmp)
+    a = vx * px
+    a += np.multiply(vy, py, out=tmp)
+    a += np.multiply(vz, pz, out=tmp)
+    a -= t0
+    rx = w * px
+    rx += t1
+    ry = w * py
+    ry += t2
+    rz = w * pz
+    rz += t3
+    length = ww + vv
+    half = ww
+    half -= vv
+    half *= 0.5
+    inverse = np.divide(2.0, length, out=np.zeros_like(length), where=length > 0)
+    out = np.empty((3, w.shape[0]), np.float64)
+    for row, (pc, vc, tc, c1, r2, c2, r1) in enumerate(
+        ((px, vx, t1, vy, rz, vz, ry), (py, vy, t2, vz, rx, vx, rz), (pz, vz, t3, vx, ry, vy, rx))
+    ):
+        # (p (w^2 - |v|^2) / 2 + v a + v x r + w t) * 2 / |q|^2
+        o = np.multiply(pc, half, out=out[row])
+        o += np.multiply(vc, a, out=tmp)
+        o += np.multiply(c1, r2, out=tmp)
+        o -= np.multiply(c2, r1, out=tmp)
+        o += np.multiply(w, tc, out=tmp)
+        o *= inverse
+    return out

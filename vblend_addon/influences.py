@@ -86,13 +86,19 @@ def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1, order: 
         return Influences(np.full((vertex_count, k), UNUSED_SLOT, np.int32), np.zeros((vertex_count, k), np.float32))
     # Non-zero weights first, by descending weight; a stable sort keeps equal
     # weights in column order, which is bone index order.
-    primary = np.where(nonzero, -dense if order == "WEIGHT" else 0.0, np.inf)
+    primary = np.where(nonzero, -dense if order == "WEIGHT" else np.float32(0), np.float32(np.inf))
+    # NaN and -inf weights sort last among the weights, never after the zeros (which are cut off).
+    primary = np.where(nonzero & ~(primary < np.inf), np.finfo(np.float32).max, primary)
     slot_order = np.argsort(primary, axis=1, kind="stable")[:, :k]
     idx = slot_order.astype(np.int32)
     w = np.take_along_axis(dense, slot_order, axis=1)
     used = w != 0
     idx = np.where(used, idx, UNUSED_SLOT).astype(np.int32)
     w = np.where(used, w, np.float32(0)).astype(np.float32)
+    if idx.shape[1] < k:  # min_slots wider than the bone count: pad with unused slots
+        pad = k - idx.shape[1]
+        idx = np.pad(idx, ((0, 0), (0, pad)), constant_values=UNUSED_SLOT)
+        w = np.pad(w, ((0, 0), (0, pad)))
     return Influences(np.ascontiguousarray(idx), np.ascontiguousarray(w))
 
 

@@ -9,8 +9,9 @@ vblend's side, one frame: the same pose is set on a twin armature that
 deforms nothing (its evaluation is timed as "pose", and only reported), the
 deform matrices are read from its evaluated pose (``pose.bones`` 'matrix'
 times the inverse rest matrices), and the engine kernel deforms the rest
-positions: ``LinearBlendPlan.deform`` (plan built once, outside the timing)
-or ``skin_dual_quaternion``. The row's time is read matrices + kernel, as the
+positions: ``LinearBlendPlan.deform``, and ``DualQuaternionPlan.deform``
+where the engine has it, else ``skin_dual_quaternion`` (plans are built once,
+outside the timing). The row's time is read matrices + kernel, as the
 issue defines it; "full frame" adds the twin's pose evaluation.
 
 Every case also checks that both sides computed the same thing (largest
@@ -43,9 +44,7 @@ def _cases(sizes, bones, weightings):
 
 
 FULL_CASES = _cases((10_000, 100_000, 500_000, 2_000_000), (64, 256), ("coherent", "incoherent"))
-QUICK_CASES = _cases((10_000, 100_000, 500_000), (64,), ("coherent", "incoherent")) + [
-    (500_000, 256, "coherent")
-]
+QUICK_CASES = _cases((10_000, 100_000, 500_000), (64,), ("coherent", "incoherent")) + [(500_000, 256, "coherent")]
 
 KernelCase = tuple  # (vertex_count, bone_count, weighting)
 
@@ -81,11 +80,17 @@ class _Frames:
         self.influences = engine["influences"].Influences(tube.bone_indices, tube.weights)
         self.plan = None
         self.plan_seconds = 0.0
-        if method == "LBS":
-            start = time.perf_counter()
-            self.plan = engine["skinning"].LinearBlendPlan(self.influences, tube.bone_count)
-            self.plan_seconds = time.perf_counter() - start
         self.skin_dual_quaternion = engine["dual_quaternion"].skin_dual_quaternion
+        # A per-rig plan where the engine has one (built once, outside the timing).
+        dq_plan = getattr(engine["dual_quaternion"], "DualQuaternionPlan", None)
+        self.kernel_name = "LinearBlendPlan.deform" if method == "LBS" else "skin_dual_quaternion"
+        start = time.perf_counter()
+        if method == "LBS":
+            self.plan = engine["skinning"].LinearBlendPlan(self.influences, tube.bone_count)
+        elif dq_plan is not None:
+            self.plan = dq_plan(self.influences, tube.bone_count)
+            self.kernel_name = "DualQuaternionPlan.deform"
+        self.plan_seconds = time.perf_counter() - start
 
     def _set_pose(self, armature, index: int) -> None:
         armature.pose.bones.foreach_set("rotation_quaternion", self.poses[index % len(self.poses)].ravel())
@@ -109,8 +114,10 @@ class _Frames:
         return self.bridge.read_matrices(pose_bones, "matrix") @ self.rest_inverse
 
     def kernel(self, deform_matrices: np.ndarray) -> np.ndarray:
-        if self.plan is not None:
+        if self.method == "LBS":
             return self.plan.deform(self.tube.positions, deform_matrices)
+        if self.plan is not None:
+            return self.plan.deform(self.tube.positions, deform_matrices, self.tube.rest)
         return self.skin_dual_quaternion(
             self.tube.positions, self.influences, deform_matrices, rest_matrices=self.tube.rest
         )
@@ -195,6 +202,7 @@ def _measure_case(ctx, tube, method: str, poses: np.ndarray) -> Row:
             "bandwidth_bound_s": bound,
             "full_frame_ratio": full_ratio,
             "max_abs_difference": error,
+            "kernel": frames.kernel_name,
             "plan_build_s": frames.plan_seconds,
             "vblend_traced_peak_bytes": vblend_traced,
             "vblend_rss_peak_bytes": vblend_rss,
@@ -218,13 +226,17 @@ def run(ctx) -> list[Row]:
     cases = QUICK_CASES if ctx.quick else FULL_CASES
     for vertex_count, bone_count, weighting in cases:
         tube = shared_tube(ctx, vertex_count, bone_count, weighting)
-        ctx.log(f"  kernel: {size_label(vertex_count)} vertices, {bone_count} bones, {weighting} "
-                f"(built in {sum(tube.setup_seconds.values()):.1f} s)")
+        ctx.log(
+            f"  kernel: {size_label(vertex_count)} vertices, {bone_count} bones, {weighting} "
+            f"(built in {sum(tube.setup_seconds.values()):.1f} s)"
+        )
         poses = scenes.random_pose_quaternions(POSE_COUNT, bone_count, np.random.default_rng(ctx.seed + 1))
         for method in METHODS:
             row = _measure_case(ctx, tube, method, poses)
-            ctx.log(f"    {method}: vblend {harness.format_seconds(row.vblend_s)}, Blender "
-                    f"{harness.format_seconds(row.competitor_s)}, ratio {row.ratio:.2f}x; {row.notes}")
+            ctx.log(
+                f"    {method}: vblend {harness.format_seconds(row.vblend_s)}, Blender "
+                f"{harness.format_seconds(row.competitor_s)}, ratio {row.ratio:.2f}x; {row.notes}"
+            )
             rows.append(row)
         tube.modifier.use_deform_preserve_volume = False
     return rows

@@ -58,8 +58,10 @@ def run(ctx) -> list[Row]:
         reports.append(verify_object(tube.obj, scene, frames))
 
     scene.frame_set(0)
-    ctx.log(f"  verify: {frame_count} frames at {size_label(tube_nominal(tube.vertex_count))} vertices, "
-            f"{repeats} repeats each")
+    ctx.log(
+        f"  verify: {frame_count} frames at {size_label(tube_nominal(tube.vertex_count))} vertices, "
+        f"{repeats} repeats each"
+    )
     timing = interleaved({"blender": blender, "vblend": vblend}, repeats=repeats, warmup=0)
 
     start = time.perf_counter()

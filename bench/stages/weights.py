@@ -56,9 +56,13 @@ def _measure(ctx, vertex_count: int, group_count: int, repeats: int, walk: bool)
         expected = np.zeros((tube.vertex_count, group_count), np.float32)
         expected[np.arange(tube.vertex_count)[:, None], tube.bone_indices] = tube.weights
         result["python_walk_s"] = timing["python_walk"].median
-        result["python_walk_peak"] = traced_peak_bytes(lambda: python_walk(tube.obj.data, group_count)) / tube.vertex_count
-        result["agree"] = bool(np.array_equal(geometry_nodes(), expected)
-                               and np.array_equal(python_walk(tube.obj.data, group_count), expected))
+        result["python_walk_peak"] = (
+            traced_peak_bytes(lambda: python_walk(tube.obj.data, group_count)) / tube.vertex_count
+        )
+        result["agree"] = bool(
+            np.array_equal(geometry_nodes(), expected)
+            and np.array_equal(python_walk(tube.obj.data, group_count), expected)
+        )
     return result
 
 
@@ -73,16 +77,29 @@ def run(ctx) -> list[Row]:
         m = _measure(ctx, 100_000, groups, repeats, walk=True)
         measured.append(m)
         walk_per_vertex[groups] = m["python_walk_s"] / m["vertex_count"]
-    linearity = (measured[0]["python_walk_s"] / measured[0]["vertex_count"]) / (small["python_walk_s"] / small["vertex_count"])
+    linearity = (measured[0]["python_walk_s"] / measured[0]["vertex_count"]) / (
+        small["python_walk_s"] / small["vertex_count"]
+    )
     for m in measured:
         rows.append(_row(m, m["python_walk_s"], "measured", linearity))
     larger = [(500_000, 64)] if ctx.quick else [(500_000, 64), (500_000, 256), (2_000_000, 64)]
     for vertex_count, groups in larger:
-        m = _measure(ctx, vertex_count, groups, 1 if vertex_count > 500_000 else repeats, walk=False)
-        rows.append(_row(m, walk_per_vertex[groups] * m["vertex_count"], "extrapolated", linearity))
+        # The full run walks 500k once, to check the extrapolation.
+        walk = not ctx.quick and (vertex_count, groups) == (500_000, 64)
+        m = _measure(ctx, vertex_count, groups, 1 if vertex_count > 500_000 or walk else repeats, walk=walk)
+        predicted = walk_per_vertex[groups] * m["vertex_count"]
+        if walk:
+            row = _row(m, m["python_walk_s"], "measured", linearity)
+            row.notes += f"; extrapolating 100k linearly predicted {predicted:.2f} s"
+            row.details["python_walk_predicted_s"] = predicted
+        else:
+            row = _row(m, predicted, "extrapolated", linearity)
+        rows.append(row)
     for row in rows:
-        ctx.log(f"    {row.case}: Geometry Nodes {row.vblend_s:.3f} s, Python walk {row.competitor_s:.3f} s "
-                f"({row.details['python_walk']}), ratio {row.ratio:.2f}x")
+        ctx.log(
+            f"    {row.case}: Geometry Nodes {row.vblend_s:.3f} s, Python walk {row.competitor_s:.3f} s "
+            f"({row.details['python_walk']}), ratio {row.ratio:.2f}x"
+        )
     return rows
 
 
@@ -91,10 +108,10 @@ def _row(m: dict, walk_s: float, how: str, linearity: float) -> Row:
     notes = f"Python walk {how}"
     if how == "extrapolated":
         notes += " linearly from 100k"
-    else:
-        notes += f"; walk per vertex at 100k / at 10k = {linearity:.2f}"
-        if not m.get("agree", True):
-            notes += "; RESULTS DIFFER"
+    elif v < 200_000:
+        notes += f"; walk time per vertex at 100k / at 10k = {linearity:.2f}"
+    if not m.get("agree", True):
+        notes += "; RESULTS DIFFER"
     return Row(
         stage="weights",
         case=f"{size_label(tube_nominal(v))} · 4 weights · {g} groups",

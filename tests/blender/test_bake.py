@@ -8,7 +8,7 @@ import bpy
 import numpy as np
 import pytest
 from bpy_extras import anim_utils
-from scene_tools import import_rig, make_active
+from scene_tools import import_rig, make_active, snapshot
 
 TOLERANCE = 1e-5  # of the mesh's bounding-box diagonal
 
@@ -302,9 +302,10 @@ def _failing_after(original, calls: int):
     return fail
 
 
+@pytest.mark.parametrize("chunk", [None, 5], ids=["one_chunk", "chunks_of_5"])
 @pytest.mark.parametrize("function", ["write_shape_key_positions", "write_keyframes"])
 @pytest.mark.parametrize("scenario", ["fresh", "rebake_with_user_keys"])
-def test_write_fault_changes_nothing(vb, tube, monkeypatch, function, scenario):
+def test_write_fault_changes_nothing(vb, tube, monkeypatch, function, scenario, chunk):
     obj, _arm = tube
     if scenario != "fresh":
         add_user_keys(obj)
@@ -314,7 +315,9 @@ def test_write_fault_changes_nothing(vb, tube, monkeypatch, function, scenario):
     bridge = vb.operators.bridge
     monkeypatch.setattr(bridge, function, _failing_after(getattr(bridge, function), 5))
     with pytest.raises(Fault):
-        vb.operators.bake.bake_shape_keys(obj, bpy.context.scene, list(range(1, 25)), disable_modifier=True)
+        vb.operators.bake.bake_shape_keys(
+            obj, bpy.context.scene, list(range(1, 25)), disable_modifier=True, chunk=chunk
+        )
     assert data_snapshot(obj) == before
     # The operator lets the bug through too, after the same rollback.
     make_active(obj)
@@ -364,8 +367,8 @@ def test_evaluate_fault_restores_frame_mutes_and_modifiers(vb, tube, monkeypatch
     bake_module = vb.operators.bake
     original = bake_module._frame_evaluator
 
-    def failing(rig):
-        evaluate = original(rig)
+    def failing(rig, rest):
+        evaluate = original(rig, rest)
         calls = []
 
         def run(depsgraph):
@@ -380,3 +383,93 @@ def test_evaluate_fault_restores_frame_mutes_and_modifiers(vb, tube, monkeypatch
     with pytest.raises(Fault):
         bake_module.bake_shape_keys(obj, bpy.context.scene, list(range(1, 10)))
     assert data_snapshot(obj) == before
+
+
+# Cancel (the modal operator's path, stepped headless) and streaming -------------------------------
+
+FRAMES = list(range(1, 13))  # 12 frames in chunks of 4: steps 1-4 evaluate, 5-8 stage, 9-12 evaluate, ...
+
+
+def _cancel_scenario(vb, obj, scenario):
+    if scenario == "rebake_with_user_keys":
+        add_user_keys(obj)
+        assert bake(obj, frame_start=2, frame_end=20, frame_step=3, disable_modifier=False) == {"FINISHED"}
+    bpy.context.scene.frame_set(5, subframe=0.25)
+
+
+@pytest.mark.parametrize("scenario", ["fresh", "rebake_with_user_keys"])
+@pytest.mark.parametrize("steps", [0, 1, 3, 6, 8, 11, 24], ids=lambda n: f"after_{n}_steps")
+def test_cancel_rolls_back_bit_for_bit(vb, tube, scenario, steps):
+    obj, _arm = tube
+    _cancel_scenario(vb, obj, scenario)
+    before, before_scene = data_snapshot(obj), snapshot(vb, obj)
+    job = vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True, chunk=4)
+    assert job.total == 2 * len(FRAMES)
+    for _ in range(steps):
+        assert not job.step()
+    assert job.done == steps
+    blocks = obj.data.shape_keys.key_blocks if obj.data.shape_keys is not None else []
+    staged = [b.name for b in blocks if b.name.startswith(".vblend_staging_")]
+    # Staged keys exist once the first chunk is written (step 5 on): the rollback has work to do.
+    assert len(staged) == {0: 0, 1: 0, 3: 0, 6: 2, 8: 4, 11: 4, 24: 12}[steps]
+    job.cancel()
+    assert not job.finished
+    assert data_snapshot(obj) == before
+    assert snapshot(vb, obj) == before_scene
+    job.cancel()  # a second cancel does nothing
+    with pytest.raises(RuntimeError, match="cancelled"):
+        job.step()
+    assert data_snapshot(obj) == before
+    # The same bake run to the end afterwards still works (Blender's reference without the earlier bake).
+    earlier = [block for _frame, block in vb.operators.bake.baked_keys(obj)]
+    for block in earlier:
+        block.mute = True
+    reference = blender_frames(vb, obj, FRAMES)
+    for block in earlier:
+        block.mute = False
+    vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, chunk=4).run()
+    assert_keys_match(vb, obj, reference)
+
+
+def test_cancel_after_commit_changes_nothing(vb, tube):
+    obj, _arm = tube
+    job = vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, chunk=5)
+    result = job.run()
+    assert job.finished and job.done == job.total and result.frames == tuple(FRAMES)
+    after = data_snapshot(obj)
+    job.cancel()
+    assert data_snapshot(obj) == after
+
+
+@pytest.mark.parametrize("user_keys", [False, True], ids=["no_shape_keys", "user_shape_keys"])
+def test_chunked_bake_equals_one_chunk(vb, tube, user_keys):
+    obj, _arm = tube
+    if user_keys:
+        add_user_keys(obj)
+    reference = blender_frames(vb, obj, range(1, 25))
+    bake_module = vb.operators.bake
+    bake_module.bake_shape_keys(obj, bpy.context.scene, list(range(1, 25)))
+    assert_keys_match(vb, obj, reference)
+    whole = data_snapshot(obj)
+    for chunk in (1, 7):
+        bake_module.bake_shape_keys(obj, bpy.context.scene, list(range(1, 25)), chunk=chunk)
+        assert data_snapshot(obj) == whole, chunk
+
+
+def test_chunk_size_follows_memory(vb):
+    chunk_frames = vb.operators.bake.chunk_frames
+    assert chunk_frames(1_000, 50) == 50
+    assert chunk_frames(2_000_000, 100) == 22  # 512 MB of (V, 3) float32 frames
+    assert chunk_frames(500_000, 50) == 50
+    assert chunk_frames(50_000_000, 100) == 1
+    assert chunk_frames(1_000, 50, requested=4) == 4
+    assert chunk_frames(1_000, 3, requested=4) == 3
+
+
+def test_invoke_without_a_window_runs_synchronously(vb, tube):
+    obj, _arm = tube
+    reference = blender_frames(vb, obj, range(1, 7))
+    make_active(obj)
+    assert bpy.app.background  # no events, no timers: the modal path cannot run
+    assert bpy.ops.vblend.bake_shape_keys("INVOKE_DEFAULT", frame_start=1, frame_end=6) == {"FINISHED"}
+    assert_keys_match(vb, obj, reference)

@@ -6,7 +6,12 @@ numpy only. The comparison with real Blender lives in the Blender suite.
 import numpy as np
 import pytest
 
-from vblend_addon.dual_quaternion import bone_dual_quaternions, matrix_to_quaternion, skin_dual_quaternion
+from vblend_addon.dual_quaternion import (
+    DualQuaternionPlan,
+    bone_dual_quaternions,
+    matrix_to_quaternion,
+    skin_dual_quaternion,
+)
 from vblend_addon.influences import Influences, influences_from_dense
 
 
@@ -279,3 +284,144 @@ def test_rejects_mismatched_shapes():
         skin_dual_quaternion(np.zeros((1, 3), np.float32), single([[1]], [[1.0]]), np.eye(4)[None])
     with pytest.raises(ValueError):
         skin_dual_quaternion(np.zeros((1, 3), np.float32), inf, np.eye(4)[None], np.ones(2, np.float32))
+
+
+# --- DualQuaternionPlan -----------------------------------------------------------
+
+
+def per_slot_reference(p, inf, deform, mask=None, rest=None):
+    """The rule vectorized slot by slot (running 4-d sums, no Gram matrix), float64."""
+    dq = bone_dual_quaternions(deform, rest)
+    p64 = p.astype(np.float64)
+    sum_q = np.zeros((len(p), 4))
+    sum_t = np.zeros((len(p), 4))
+    contrib = np.zeros(len(p), np.float32)
+    for k in range(inf.slot_count):
+        b, w32 = inf.bone_indices[:, k], inf.weights[:, k]
+        used = (b >= 0) & (w32 != 0)
+        bb = np.where(used, b, 0)
+        q = dq.quat[bb]
+        d = np.einsum("nij,nj->ni", dq.scale[bb][:, :, :3], p64) + dq.scale[bb][:, :, 3] - p64
+        t = dq.trans[bb] + 0.5 * np.stack([quat_mul(q[i], np.r_[0.0, d[i]]) for i in range(len(p))])
+        w = np.where(used, w32.astype(np.float64), 0.0)
+        w[(q * sum_q).sum(axis=1) < 0] *= -1
+        sum_q += w[:, None] * q
+        sum_t += w[:, None] * t
+        contrib[used] += w32[used]
+    out = p64.copy()
+    moved = contrib > np.float32(1e-4)
+    if mask is not None:
+        moved &= mask != 0
+    conj = sum_q * [1, -1, -1, -1]
+    for i in np.flatnonzero(moved):
+        r = quat_mul(quat_mul(sum_q[i], np.r_[0.0, p64[i]]), conj[i])[1:] + 2 * quat_mul(sum_t[i], conj[i])[1:]
+        r = r / (sum_q[i] @ sum_q[i])
+        out[i] = r if mask is None or mask[i] == 1 else p64[i] + (r - p64[i]) * mask[i]
+    return out
+
+
+def rig_case(seed, vertex_count=400, bone_count=7, flips=False, ordered=False):
+    """Rigid and scaled bones, negative and zero weights, unused slots in the middle, a mask."""
+    rng = np.random.default_rng(seed)
+    rest, deform = random_rig(rng, bone_count, scaled=True)
+    deform[::2] = random_rig(rng, bone_count, scaled=False)[1][::2]
+    if flips:  # bones about one axis 120 degrees apart: order-dependent flips
+        for b in range(3):
+            deform[b] = rotation((0, 1, 0), 120 * b)
+    inf = random_influences(rng, vertex_count, bone_count, 4)
+    idx, w = inf.bone_indices.copy(), inf.weights.copy()
+    if ordered:  # long runs of one combination, as stored meshes have
+        order = np.lexsort(idx.T[::-1])
+        idx, w = idx[order], w[order]
+    w[::9, 0] = -0.3
+    w[::13, 1] = 0.0
+    idx[::17, 1] = -1
+    w[::17, 1] = 0.0
+    shuffle = rng.permuted(np.tile(np.arange(idx.shape[1]), (vertex_count, 1)), axis=1)
+    idx, w = np.take_along_axis(idx, shuffle, 1), np.take_along_axis(w, shuffle, 1)
+    mask = rng.random(vertex_count).astype(np.float32)
+    mask[::5] = 1.0
+    mask[::11] = 0.0
+    p = rng.uniform(-2, 2, (vertex_count, 3)).astype(np.float32)
+    return p, Influences(idx, w), deform, rest, mask
+
+
+@pytest.mark.parametrize("grouped", [None, False, True])
+@pytest.mark.parametrize("flips", [False, True])
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_plan_equals_the_one_shot_function_and_the_per_slot_rule(grouped, flips, with_mask):
+    p, inf, deform, rest, mask = rig_case(20 + flips, flips=flips, ordered=grouped is not False)
+    mask = mask if with_mask else None
+    plan = DualQuaternionPlan(inf, deform.shape[0], mask, grouped=grouped)
+    if grouped is not None:
+        assert plan._grouped == grouped
+    for frame in range(3):  # one plan, several poses
+        if frame:
+            deform = deform @ rotation((1, frame, 0), 40 * frame)
+        out = plan.deform(p, deform, rest)
+        assert out.dtype == np.float32 and out.shape == p.shape
+        np.testing.assert_array_equal(out, skin_dual_quaternion(p, inf, deform, mask, rest))
+        np.testing.assert_allclose(out, per_slot_reference(p, inf, deform, mask, rest), atol=2e-6)
+
+
+def test_plan_sign_flips_follow_the_slot_order():
+    deform = np.stack([rotation((0, 1, 0), a) for a in (0, 120, 240)] + [np.eye(4)])
+    p = np.tile(np.array([[1.0, 0.3, 0.0]], np.float32), (6, 1))
+    orders = [[0, 1, 2], [0, 2, 1], [1, 2, 0], [2, 0, 1], [1, 0, 2], [2, 1, 0]]
+    weights = np.array([0.2, 0.5, 0.3])
+    inf = single(orders, [weights[o] for o in orders])
+    dq = bone_dual_quaternions(deform)
+    for grouped in (False, True):
+        out = DualQuaternionPlan(inf, 4, grouped=grouped).deform(p, deform)
+        for i, order in enumerate(orders):
+            expected = reference_vertex(p[i].astype(np.float64), order, weights[order], dq)
+            np.testing.assert_allclose(out[i], expected, atol=1e-6)
+        assert np.abs(out[0] - out[1]).max() > 0.1
+
+
+def test_plan_chunks_and_runs_across_chunk_boundaries():
+    # More vertices than one chunk, runs of one combination crossing chunk edges.
+    from vblend_addon import dual_quaternion
+
+    count = dual_quaternion._CHUNK * 2 + 77
+    rng = np.random.default_rng(30)
+    rest, deform = random_rig(rng, 5, scaled=False)
+    deform[3] = rotation((0, 0, 1), 170) @ deform[3]  # some pairs need flips
+    run = np.repeat(np.arange(count // 500 + 1), 500)[:count]
+    idx = np.stack([run % 5, (run + 1) % 5, (run + 3) % 5], axis=1).astype(np.int32)
+    w = rng.uniform(0.1, 1.0, idx.shape).astype(np.float32)
+    inf = Influences(idx, w)
+    p = rng.uniform(-2, 2, (count, 3)).astype(np.float32)
+    grouped = DualQuaternionPlan(inf, 5)
+    assert grouped._grouped
+    gathered = DualQuaternionPlan(inf, 5, grouped=False).deform(p, deform, rest)
+    np.testing.assert_allclose(grouped.deform(p, deform, rest), gathered, atol=1e-6)
+    sample = slice(0, count, 97)
+    expected = per_slot_reference(p[sample], Influences(idx[sample], w[sample]), deform, rest=rest)
+    np.testing.assert_allclose(gathered[sample], expected, atol=2e-6)
+
+
+def test_plan_with_nothing_to_move_and_input_left_untouched():
+    deform = np.stack([rotation((0, 0, 1), 30), np.eye(4)])
+    p = np.arange(6, dtype=np.float32).reshape(2, 3)
+    before = p.copy()
+    still = single([[0, -1], [1, 0]], [[0.0, 0.0], [5e-5, 0.0]])
+    np.testing.assert_array_equal(DualQuaternionPlan(still, 2).deform(p, deform), p)
+    moving = single([[0, -1]], [[1.0, 0.0]])
+    one = p[:1]
+    DualQuaternionPlan(moving, 2).deform(one, deform)
+    DualQuaternionPlan(moving, 2).deform(one, deform)
+    np.testing.assert_array_equal(p, before)
+
+
+def test_plan_rejects_mismatched_shapes():
+    inf = single([[0]], [[1.0]])
+    with pytest.raises(ValueError):
+        DualQuaternionPlan(single([[1]], [[1.0]]), 1)
+    with pytest.raises(ValueError):
+        DualQuaternionPlan(inf, 1, np.ones(2, np.float32))
+    plan = DualQuaternionPlan(inf, 1)
+    with pytest.raises(ValueError):
+        plan.deform(np.zeros((2, 3), np.float32), np.eye(4)[None])
+    with pytest.raises(ValueError):
+        plan.deform(np.zeros((1, 3), np.float32), np.tile(np.eye(4), (2, 1, 1)))

@@ -1,0 +1,579 @@
+"""Bad and tricky input (issue 7) for verify, limit_influences, restore_influences, select_over_limit and
+build_palette: each case gets the exact message or the exact result, and a refusal changes nothing.
+
+Cases already covered elsewhere (test_verify_bad_input.py, test_verify.py, test_influences.py,
+test_palette_operator.py) are not repeated here.
+"""
+
+import ast
+import json
+import re
+import socket
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+from scene_tools import make_active, snapshot
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def build(vb, scene, **options):
+    return vb.operators.demo.build_tube_rig(scene, **options)
+
+
+@pytest.fixture
+def tube(vb, empty_scene):
+    obj, arm = build(vb, empty_scene, bone_count=3, max_influences=2)
+    make_active(obj)
+    return obj, arm
+
+
+def state(vb, obj) -> dict:
+    """snapshot() plus the mesh's custom properties and the values of vblend's attributes."""
+    result = snapshot(vb, obj)
+    mesh = obj.data
+    result["custom"] = {k: (v.to_dict() if hasattr(v, "to_dict") else list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v) for k, v in mesh.items()}
+    bridge = vb.operators.bridge
+    for attribute in mesh.attributes:
+        if attribute.name.startswith((".vblend", "vblend")):
+            domain, data_type, values = bridge.read_attribute(mesh, attribute.name)
+            result[attribute.name] = (domain, data_type, values.tobytes())
+    result["active_color"] = mesh.color_attributes.active_color_name
+    result["active_group"] = obj.vertex_groups.active_index
+    return result
+
+
+def refused(vb, obj, operator, message: str, **options) -> None:
+    """The operator raises exactly this message (Blender prefixes 'Error: ') and changes nothing."""
+    before = state(vb, obj)
+    with pytest.raises(RuntimeError) as caught:
+        operator(**options)
+    assert str(caught.value).strip() == f"Error: {message}"
+    assert state(vb, obj) == before
+
+
+def group_weights(vb, obj) -> np.ndarray:
+    names = [g.name for g in obj.vertex_groups]
+    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        return reader.read_weights(names)
+
+
+def deform_counts(vb, obj, arm) -> np.ndarray:
+    names = [g.name for g in obj.vertex_groups]
+    cols = [i for i, n in enumerate(names) if n in arm.data.bones and arm.data.bones[n].use_deform]
+    return (group_weights(vb, obj)[:, cols] != 0).sum(axis=1)
+
+
+def run_json(operator, path: Path, **options) -> dict:
+    assert operator(report_path=str(path), **options) == {"FINISHED"}
+    return json.loads(path.read_text())
+
+
+def verify_passes(obj, tmp_path, **options) -> dict:
+    make_active(obj)
+    report = run_json(bpy.ops.vblend.verify, tmp_path / "verify.json", **options)
+    assert report["passed"], report
+    return report
+
+
+def selected(obj) -> np.ndarray:
+    out = np.empty(len(obj.data.vertices), bool)
+    obj.data.vertices.foreach_get("select", out)
+    return out
+
+
+def rename_bone(arm, old: str, new: str) -> str:
+    """Rename a bone in Edit Mode (Blender renames the child meshes' groups with it); returns the stored name."""
+    make_active(arm)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        bone = arm.data.edit_bones[old]
+        bone.name = new
+        return bone.name
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+# Bone names at Blender's limit -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("requested", "stored"),
+    [("L" * 70, "L" * 63), ("é" * 40, "é" * 31)],  # 63 bytes of ASCII; 2-byte characters cut at 62 bytes
+    ids=["ascii", "utf8"],
+)
+def test_bone_names_at_blenders_63_byte_limit(vb, tube, tmp_path, requested, stored):
+    obj, arm = tube
+    name = rename_bone(arm, "Bone.001", requested)
+    # Blender cuts bone and group names at 63 bytes, on a character boundary, and keeps them matched.
+    assert name == stored and len(name.encode()) <= 63
+    assert obj.vertex_groups[1].name == stored
+    # A group that differs only past the cut is a different name: ignored, and listed in full.
+    near = stored[:-1] + "X"
+    obj.vertex_groups.new(name=near).add([0], 0.5, "REPLACE")
+    report = verify_passes(obj, tmp_path)
+    assert report["ignored_groups"] == [{"group": near, "reason": "no bone of that name"}]
+
+    limit = run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=1)
+    assert limit["orphan_groups"] == report["ignored_groups"]
+    assert list(obj.data["vblend_blend_bones"]) == ["Bone.000", stored, "Bone.002"]
+    assert list(obj.data["vblend_backup_groups"]) == ["Bone.000", stored, "Bone.002", near]
+    verify_passes(obj, tmp_path)
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert [g.name for g in obj.vertex_groups] == ["Bone.000", stored, "Bone.002", near]
+
+    # Messages carry the whole name.
+    refused(
+        vb,
+        obj,
+        bpy.ops.vblend.build_palette,
+        f"Mesh 'Tube': face 0 needs 2 bones (Bone.000, {stored}) but the palette holds 1; "
+        "276 faces exceed it. Enable face fitting or use a larger palette.",
+        profile="CUSTOM",
+        palette_size=1,
+    )
+    arm.data.bones[stored].bbone_segments = 2
+    arm.data.bones[stored].bbone_mapping_mode = "CURVED"
+    refused(
+        vb,
+        obj,
+        bpy.ops.vblend.verify,
+        f"Bone '{stored}' of 'TubeRig' has B-Bone Segments = 2 with Curved mapping and deforms 'Tube': "
+        "vblend reproduces B-Bones with Straight mapping only; set its Vertex Mapping to Straight.",
+    )
+
+
+# More than 4 and more than 8 influences ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["OPTIMAL", "DROP_LOWEST"])
+def test_more_than_4_and_more_than_8_influences(vb, empty_scene, tmp_path, method):
+    obj, arm = build(vb, empty_scene, bone_count=12, max_influences=12, falloff=3.0)
+    counts = deform_counts(vb, obj, arm)
+    assert counts.max() == 12 and (counts > 8).any()
+    verify_passes(obj, tmp_path)
+    # Select Over Limit counts every influence, not only the 8 OPTIMAL considers.
+    assert bpy.ops.vblend.select_over_limit(max_influences=8) == {"FINISHED"}
+    assert np.array_equal(selected(obj), counts > 8)
+
+    report = run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=4, method=method)
+    assert report["vertices_over_cap"] == int((counts > 4).sum())
+    dropped = int(np.maximum(counts - 4, 0).sum())
+    if method == "DROP_LOWEST":
+        assert report["weights_dropped_total"] == dropped
+    else:
+        assert report["weights_dropped_total"] >= dropped
+    after = deform_counts(vb, obj, arm)
+    assert after.max() <= 4 and after.min() >= 1
+    verify_passes(obj, tmp_path)
+    assert bpy.ops.vblend.select_over_limit(max_influences=4) == {"FINISHED"}
+    assert not selected(obj).any()
+
+
+# More than 256 bones -----------------------------------------------------------------------------
+
+
+def test_more_than_256_bones(vb, empty_scene, tmp_path):
+    # Each read of 257 groups costs seconds (one Geometry Nodes pass per group), so few reads here.
+    obj, arm = build(vb, empty_scene, bone_count=257, max_influences=3, rings=258, sides=3, length=25.7, falloff=0.6)
+    make_active(obj)
+    influences = vb.operators.influences
+    plan = influences.plan_capping(obj, empty_scene, 2, "DROP_LOWEST", "NONE", [1, 24])
+    assert len(plan.bone_names) == 257
+    # The 8-bit packed stream cannot index 257 bones: skipped with a warning, everything else written.
+    assert influences.apply_capping(plan, write_heatmap=True) == [
+        "257 bones: the packed 8-bit index stream is not written (it needs 16-bit indices)"
+    ]
+    mesh = obj.data
+    assert "vblend_blend_indices" not in mesh.attributes
+    assert "vblend_blend_weights" in mesh.attributes and "vblend_capping_error" in mesh.attributes
+    assert len(mesh["vblend_blend_bones"]) == 257 and mesh["vblend_blend_max_influences"] == 2
+
+    report = run_json(bpy.ops.vblend.build_palette, tmp_path / "palette.json", profile="D3D_INDEXED_SOFTWARE_256")
+    assert len(report["bones"]) == 257 and report["palette_size"] == 256
+    assert report["subset_count"] == 2 and report["max_fill"] == 256
+    assert sum(s["faces"] for s in report["subsets"]) == len(mesh.polygons)
+    _, _, subset = vb.operators.bridge.read_attribute(mesh, "vblend_subset")
+    assert np.array_equal(np.bincount(subset), [s["faces"] for s in report["subsets"]])
+    report = verify_passes(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=23)
+    assert report["max_error"] > 0 and len(report["frames"]) == 2
+
+
+# Several armatures, Multi Modifier ---------------------------------------------------------------
+
+
+@pytest.fixture
+def two_armatures(vb, tube, empty_scene):
+    obj, arm = tube
+    _, other = build(vb, empty_scene, name="Other", bone_count=3, max_influences=2)
+    second = obj.modifiers.new("Armature2", "ARMATURE")
+    second.object = other
+    make_active(obj)
+    return obj, arm, second
+
+
+@pytest.mark.parametrize("multi_modifier", [False, True])
+def test_several_armatures_are_refused_by_name(vb, two_armatures, tmp_path, multi_modifier):
+    obj, _, second = two_armatures
+    second.use_multi_modifier = multi_modifier
+    labels = "modifier 'Armature', modifier 'Armature2'"
+    refused(
+        vb,
+        obj,
+        bpy.ops.vblend.limit_influences,
+        f"Mesh 'Tube' is deformed by 2 armatures ({labels}): vblend can cap influences for exactly one "
+        "skeleton; disable all but one in the viewport.",
+    )
+    refused(
+        vb,
+        obj,
+        bpy.ops.vblend.build_palette,
+        f"Mesh 'Tube' is deformed by 2 armatures ({labels}): a palette indexes one skeleton; "
+        "disable all but one in the viewport.",
+    )
+    # Select Over Limit counts each armature's influences: the most any one of them has.
+    assert bpy.ops.vblend.select_over_limit(max_influences=1) == {"FINISHED"}
+    assert selected(obj).all()
+    # Verify reproduces the stack (test_verify covers the numbers).
+    verify_passes(obj, tmp_path)
+    # Disabled in the viewport, the second one does not count.
+    second.show_viewport = False
+    run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=1)
+    verify_passes(obj, tmp_path)
+
+
+def test_armature_parent_and_modifier_deform_twice_and_are_refused(vb, tube, tmp_path):
+    obj, _ = tube
+    obj.parent_type = "ARMATURE"
+    verify_passes(obj, tmp_path)  # Blender deforms twice; vblend reproduces it
+    refused(
+        vb,
+        obj,
+        bpy.ops.vblend.limit_influences,
+        "Mesh 'Tube' is deformed by 2 armatures (armature parent 'TubeRig', modifier 'Armature'): vblend can "
+        "cap influences for exactly one skeleton; disable all but one in the viewport.",
+    )
+
+
+def test_multi_modifier_on_the_only_armature_modifier_is_handled(vb, empty_scene, tmp_path):
+    # With no armature before it, Multi Modifier changes nothing in Blender: capped as usual.
+    obj, arm = build(vb, empty_scene, bone_count=4, max_influences=3)
+    obj.modifiers[0].use_multi_modifier = True
+    verify_passes(obj, tmp_path)
+    report = run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=2)
+    assert report["vertices_over_cap"] > 0
+    assert deform_counts(vb, obj, arm).max() == 2
+    verify_passes(obj, tmp_path)
+
+
+# B-Bones with Curved mapping ---------------------------------------------------------------------
+
+
+def test_bbones_with_curved_mapping_are_refused_by_name(vb, tube, tmp_path):
+    obj, arm = tube
+    bone = arm.data.bones["Bone.001"]
+    bone.bbone_segments = 4
+    bone.bbone_mapping_mode = "CURVED"
+    message = (
+        "Bone 'Bone.001' of 'TubeRig' has B-Bone Segments = 4 with Curved mapping and deforms 'Tube': "
+        "vblend reproduces B-Bones with Straight mapping only; set its Vertex Mapping to Straight."
+    )
+    for operator in (
+        bpy.ops.vblend.verify,
+        bpy.ops.vblend.limit_influences,
+        bpy.ops.vblend.select_over_limit,
+        bpy.ops.vblend.build_palette,
+    ):
+        refused(vb, obj, operator, message)
+    # One segment: the mapping has nothing to map, the bone is a plain bone.
+    bone.bbone_segments = 1
+    verify_passes(obj, tmp_path)
+    run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=1)
+
+
+# A palette smaller than one face's bones ---------------------------------------------------------
+
+
+def test_palette_smaller_than_a_face_names_the_face_and_its_bones(vb, empty_scene, tmp_path):
+    obj, _ = build(vb, empty_scene, bone_count=4, max_influences=3, falloff=0.6)
+    make_active(obj)
+    refused(
+        vb,
+        obj,
+        bpy.ops.vblend.build_palette,
+        "Mesh 'Tube': face 0 needs 3 bones (Bone.000, Bone.001, Bone.002) but the palette holds 2; "
+        "276 faces exceed it. Enable face fitting or use a larger palette.",
+        profile="CUSTOM",
+        palette_size=2,
+        report_path=str(tmp_path / "never.json"),
+    )
+    assert not (tmp_path / "never.json").exists()
+    # Fit Faces instead reduces those faces to the palette, and says what it cost.
+    report = run_json(bpy.ops.vblend.build_palette, tmp_path / "fit.json", profile="CUSTOM", palette_size=2, fit_faces=True)
+    assert report["fitting"]["fitted_faces"] == 276 and report["max_fill"] <= 2
+
+
+# Linked library data -----------------------------------------------------------------------------
+
+
+@pytest.fixture
+def linked(vb, empty_scene, tmp_path):
+    """The tube, capped once (so it has a backup to restore), linked from a library file."""
+    obj, _ = build(vb, empty_scene, bone_count=3, max_influences=3)
+    make_active(obj)
+    assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
+    path = tmp_path / "lib.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(path), link=True) as (_src, dst):
+        dst.objects = ["Tube", "TubeRig"]
+    for obj in dst.objects:
+        bpy.context.scene.collection.objects.link(obj)
+    tube = bpy.data.objects["Tube", str(path)]
+    make_active(tube)
+    return tube, path
+
+
+@pytest.mark.parametrize(
+    "operator",
+    ["limit_influences", "restore_influences", "select_over_limit", "build_palette"],
+)
+def test_linked_data_is_refused_by_every_writing_operator(vb, linked, operator):
+    obj, path = linked
+    assert obj.library is not None and obj.data.library is not None
+    refused(
+        vb,
+        obj,
+        getattr(bpy.ops.vblend, operator),
+        f"'Tube' is linked from library '{path}': edits would be lost on save; make it local first.",
+    )
+
+
+def test_verify_reads_linked_data(vb, linked, tmp_path):
+    obj, _ = linked
+    before = state(vb, obj)
+    verify_passes(obj, tmp_path)
+    assert state(vb, obj) == before
+
+
+# Armature hidden or disabled in the viewport -----------------------------------------------------
+
+
+@pytest.mark.parametrize("how", ["hidden", "disabled_in_viewports", "not_in_the_scene"])
+def test_hidden_armature_still_deforms_and_is_reproduced(vb, tube, tmp_path, how):
+    # Blender evaluates an Armature modifier's object whatever its visibility: so does vblend.
+    obj, arm = tube
+    if how == "hidden":
+        arm.hide_set(True)
+    elif how == "disabled_in_viewports":
+        arm.hide_viewport = True
+    else:
+        obj.parent = None
+        bpy.context.scene.collection.objects.unlink(arm)
+    make_active(obj)
+    report = verify_passes(obj, tmp_path)
+    assert report["max_error"] > 0  # it really moved: frames were compared, not two rest meshes
+    run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=1)
+    verify_passes(obj, tmp_path)
+
+
+# Nothing deforms: an armature without bones, groups that match no bone ----------------------------
+
+
+def _no_bones(vb, obj, arm):
+    empty = bpy.data.objects.new("NoBones", bpy.data.armatures.new("NoBones"))
+    bpy.context.scene.collection.objects.link(empty)
+    obj.modifiers[0].object = empty
+    obj.parent = None
+    return (
+        "Armature 'NoBones' (modifier 'Armature' of 'Tube') has no bones: nothing to {}.",
+        ["Bone.000", "Bone.001", "Bone.002"],
+    )
+
+
+def _no_match(vb, obj, arm):
+    for group in obj.vertex_groups:
+        group.name = "X" + group.name
+    return (
+        "Mesh 'Tube': no vertex group names a deforming bone of 'TubeRig' (groups ignored: "
+        "'XBone.000', 'XBone.001', 'XBone.002'): nothing to {}.",
+        ["XBone.000", "XBone.001", "XBone.002"],
+    )
+
+
+def _no_weight(vb, obj, arm):
+    for group in obj.vertex_groups:
+        group.remove(list(range(len(obj.data.vertices))))
+    return ("Mesh 'Tube': no vertex has a weight in the groups of the deforming bones of 'TubeRig': nothing to {}.", [])
+
+
+@pytest.mark.parametrize("case", [_no_bones, _no_match, _no_weight], ids=["no_bones", "no_group_matches", "no_weights"])
+def test_nothing_deforms(vb, tube, tmp_path, case):
+    obj, arm = tube
+    message, ignored = case(vb, obj, arm)
+    make_active(obj)
+    # Blender moves nothing, and vblend agrees: a pass that lists every ignored group.
+    report = verify_passes(obj, tmp_path)
+    assert report["max_error"] == 0.0
+    assert report["ignored_groups"] == [{"group": g, "reason": "no bone of that name"} for g in ignored]
+    assert bpy.ops.vblend.select_over_limit(max_influences=1) == {"FINISHED"}
+    assert not selected(obj).any()
+    # Writing a blend stream or palettes for no bone would only hide the mistake.
+    refused(vb, obj, bpy.ops.vblend.limit_influences, message.format("cap influences"))
+    refused(vb, obj, bpy.ops.vblend.build_palette, message.format("split into palettes"))
+
+
+# Faults in the write phase -----------------------------------------------------------------------
+
+
+def _fail_once(monkeypatch, module, name, on_call: int, before=None):
+    """Make module.name raise on its on_call-th call (rollbacks then use the real one)."""
+    real = getattr(module, name)
+    calls = {"n": 0}
+
+    def faulty(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == on_call:
+            if before is not None:
+                before(*args, **kwargs)
+            raise MemoryError(f"injected fault in {name}")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, faulty)
+    return calls
+
+
+@pytest.mark.parametrize(
+    ("step", "on_call", "partial"),
+    [
+        ("write_vertex_groups", 1, True),  # groups already cleared when it fails
+        ("remove_attribute", 1, False),  # the first attribute removal
+        ("remove_attribute", 7, False),  # the last: the heatmap
+    ],
+)
+def test_restore_fault_changes_nothing(vb, empty_scene, monkeypatch, step, on_call, partial):
+    obj, _ = build(vb, empty_scene, bone_count=5, max_influences=4)
+    make_active(obj)
+    obj.vertex_groups["Bone.002"].lock_weight = True
+    assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
+    before = state(vb, obj)
+    weights = group_weights(vb, obj)
+    bridge = vb.operators.bridge
+
+    def clear_groups(target, *args, **kwargs):
+        target.vertex_groups.clear()
+
+    calls = _fail_once(monkeypatch, bridge, step, on_call, clear_groups if partial else None)
+    with pytest.raises(RuntimeError, match=f"injected fault in {step}"):
+        bpy.ops.vblend.restore_influences()
+    assert calls["n"] > on_call  # the fault struck, then the rollback wrote back
+    monkeypatch.undo()
+    assert state(vb, obj) == before
+    assert np.array_equal(group_weights(vb, obj).view(np.uint32), weights.view(np.uint32))
+    # And the backup is still whole: restore works afterwards.
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+
+
+@pytest.mark.parametrize("step", ["_set_active_names", "write_attribute"])
+def test_palette_fault_at_the_last_step_changes_nothing(vb, tube, tmp_path, monkeypatch, step):
+    obj, _ = tube
+    assert bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=2, fit_faces=True, show_colors=True) == {
+        "FINISHED"
+    }
+    before = state(vb, obj)
+    module = vb.operators.palette if step == "_set_active_names" else vb.operators.bridge
+    # write_attribute: its second call is the colours, the last attribute written.
+    _fail_once(monkeypatch, module, step, 1 if step == "_set_active_names" else 2)
+    report = tmp_path / "palette.json"
+    with pytest.raises(RuntimeError, match="injected fault"):
+        bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=3, show_colors=True, report_path=str(report))
+    monkeypatch.undo()
+    assert state(vb, obj) == before
+    assert not report.exists()
+
+
+# Security: no network, only the files the user names ---------------------------------------------
+
+NETWORK_MODULES = {
+    "socket", "ssl", "http", "urllib", "urllib3", "requests", "ftplib", "smtplib", "poplib", "imaplib",
+    "telnetlib", "xmlrpc", "webbrowser", "asyncio", "socketserver", "selectors", "aiohttp", "httpx",
+}
+
+
+def _extension_sources() -> list[Path]:
+    files = [REPO / "__init__.py"]
+    for package in ("operators", "vblend_addon"):
+        files += sorted((REPO / package).rglob("*.py"))
+    return files
+
+
+def test_extension_source_imports_no_network_module():
+    offenders = []
+    for path in _extension_sources():
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            elif isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", "")) in (
+                "__import__",
+                "import_module",
+            ):
+                names = [a.value for a in node.args if isinstance(a, ast.Constant) and isinstance(a.value, str)]
+            offenders += [f"{path.relative_to(REPO)}:{node.lineno} {n}" for n in names if n.split(".")[0] in NETWORK_MODULES]
+    assert offenders == []
+    assert len(_extension_sources()) > 10
+
+
+def test_manifest_asks_for_files_permission_only():
+    text = (REPO / "blender_manifest.toml").read_text(encoding="utf-8")
+    section = re.search(r"^\[permissions\]\n(.*?)(?=^\[|\Z)", text, re.M | re.S).group(1)
+    keys = [line.split("=")[0].strip() for line in section.splitlines() if "=" in line]
+    assert keys == ["files"]
+
+
+def test_operators_open_no_connection_and_write_only_the_named_report(vb, tube, tmp_path, monkeypatch):
+    obj, _ = tube
+    attempts = []
+
+    def no_network(*args, **kwargs):
+        attempts.append(args)
+        raise AssertionError("vblend opened a network connection")
+
+    monkeypatch.setattr(socket.socket, "connect", no_network)
+    monkeypatch.setattr(socket.socket, "connect_ex", no_network)
+    monkeypatch.setattr(socket, "create_connection", no_network)
+    monkeypatch.setattr(socket, "getaddrinfo", no_network)
+    workdir = tmp_path / "cwd"
+    reports = tmp_path / "reports"
+    workdir.mkdir()
+    reports.mkdir()
+    (reports / "keep.txt").write_text("the user's own file")
+    monkeypatch.chdir(workdir)
+    listing = {}
+
+    def files(folder):
+        return sorted((p.name, p.stat().st_size if p.name == "keep.txt" else None) for p in folder.iterdir())
+
+    for name, operator, options in [
+        ("verify.json", bpy.ops.vblend.verify, {}),
+        ("limit.json", bpy.ops.vblend.limit_influences, {"max_influences": 1}),
+        ("palette.json", bpy.ops.vblend.build_palette, {}),
+    ]:
+        before = files(reports)
+        assert operator(report_path=str(reports / name), **options) == {"FINISHED"}
+        listing[name] = sorted(set(files(reports)) - set(before))
+        assert listing[name] == [(name, None)], listing
+        json.loads((reports / name).read_text())
+    # Without a report path nothing is written anywhere we can see.
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    assert bpy.ops.vblend.select_over_limit(max_influences=1) == {"FINISHED"}
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert list(workdir.iterdir()) == []
+    assert files(reports) == sorted([("keep.txt", 19), ("limit.json", None), ("palette.json", None), ("verify.json", None)])
+    assert (reports / "keep.txt").read_text() == "the user's own file"
+    assert attempts == []
