@@ -37,6 +37,7 @@ __all__ = [
 ]
 
 _TEMP_PREFIX = ".vblend_tmp"
+_GROUPS_PER_EVALUATION = 32
 
 
 def read_positions(mesh: bpy.types.Mesh) -> np.ndarray:
@@ -153,20 +154,24 @@ class DeformInputReader:
             return weights.T
         probe = self._ensure_probe()
         prefix = _TEMP_PREFIX + "_w"
-        self._tree = _weight_reader_node_group(group_names, prefix)
-        modifier = probe.modifiers.new(_TEMP_PREFIX, "NODES")
-        modifier.node_group = self._tree
-        try:
-            depsgraph = bpy.context.evaluated_depsgraph_get()
-            depsgraph.update()
-            evaluated = probe.evaluated_get(depsgraph).data
-            for i in range(len(group_names)):
-                evaluated.attributes[f"{prefix}{i}"].data.foreach_get("value", weights[i])
-        finally:
-            # Later frame reads only need the shape keys, not this tree.
-            probe.modifiers.remove(modifier)
-            bpy.data.node_groups.remove(self._tree)
-            self._tree = None
+        # A chain of Store nodes costs more than linearly in its length
+        # (measured: 65 groups 0.16 s, 260 groups 3.8 s), so read in batches.
+        for first in range(0, len(group_names), _GROUPS_PER_EVALUATION):
+            batch = group_names[first : first + _GROUPS_PER_EVALUATION]
+            self._tree = _weight_reader_node_group(batch, prefix)
+            modifier = probe.modifiers.new(_TEMP_PREFIX, "NODES")
+            modifier.node_group = self._tree
+            try:
+                depsgraph = bpy.context.evaluated_depsgraph_get()
+                depsgraph.update()
+                evaluated = probe.evaluated_get(depsgraph).data
+                for i in range(len(batch)):
+                    evaluated.attributes[f"{prefix}{i}"].data.foreach_get("value", weights[first + i])
+            finally:
+                # Later frame reads only need the shape keys, not this tree.
+                probe.modifiers.remove(modifier)
+                bpy.data.node_groups.remove(self._tree)
+                self._tree = None
         return np.ascontiguousarray(weights.T)
 
     def read_input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:

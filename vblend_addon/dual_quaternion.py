@@ -521,22 +521,22 @@ class DualQuaternionPlan:
         signed = self._signed_weights(gram)
 
         rows, factor = self._rows, self._factor
-        buffer = np.empty((table.shape[0], _CHUNK), np.float64)
-        gathered = np.empty_like(buffer)
         for chunk, s in enumerate(range(0, count, _CHUNK)):
             e = min(s + _CHUNK, count)
-            blended = buffer[:, : e - s]
+            # Contiguous (r, n) buffers: np.take into them (indices known
+            # valid, so mode="clip") is about twice as fast as into a slice.
+            blended = np.empty((table.shape[0], e - s), np.float64)
             if self._grouped:
                 starts, run_bones, run_slots = self._starts, self._run_bones, self._run_slots
                 for g in range(self._chunk_first[chunk], self._chunk_first[chunk + 1]):
                     a, b, c = starts[g], starts[g + 1], run_slots[g]
                     np.matmul(table[:, run_bones[g, :c]], signed[:c, a:b], out=blended[:, a - s : b - s])
             else:
-                term = gathered[:, : e - s]
-                np.take(table, self._bones[0, s:e], axis=1, out=blended)
+                term = np.empty_like(blended)
+                np.take(table, self._bones[0, s:e], axis=1, out=blended, mode="clip")
                 blended *= signed[0, s:e]
                 for k in range(1, self._bones.shape[0]):
-                    np.take(table, self._bones[k, s:e], axis=1, out=term)
+                    np.take(table, self._bones[k, s:e], axis=1, out=term, mode="clip")
                     term *= signed[k, s:e]
                     blended += term
             points = planar[:, s:e] if rows is None else planar[:, rows[s:e]]
