@@ -42,20 +42,26 @@ def chain_weights(z: np.ndarray, bone_count: int, length: float, max_influences:
 
     z : (V,) float, each vertex's height. Weights fall off with the distance to
     each bone's segment; each vertex keeps its ``max_influences`` largest,
-    and they sum to 1.
+    and they sum to 1. Only a window of neighbouring bones is evaluated, so
+    the temporaries stay (V, window) even for hundreds of bones.
     """
     bone_length = length / bone_count
-    starts = np.arange(bone_count) * bone_length
-    # Distance from each vertex height to each bone's [start, end] segment.
-    below = np.clip(starts[None, :] - z[:, None], 0, None)
-    above = np.clip(z[:, None] - (starts[None, :] + bone_length), 0, None)
-    distance = (below + above) / bone_length
-    weights = np.exp(-((distance / falloff) ** 2))
-    if max_influences < bone_count:
+    window = min(bone_count, max_influences + 2)
+    home = np.clip(np.floor(z / bone_length).astype(np.int64), 0, bone_count - 1)
+    first = np.clip(home - window // 2, 0, bone_count - window)
+    bones = first[:, None] + np.arange(window)[None, :]
+    starts = bones * bone_length
+    # Distance from each vertex height to each candidate bone's [start, end] segment.
+    below = np.clip(starts - z[:, None], 0, None)
+    above = np.clip(z[:, None] - (starts + bone_length), 0, None)
+    weights = np.exp(-((((below + above) / bone_length) / falloff) ** 2))
+    if max_influences < window:
         cut = np.sort(weights, axis=1)[:, -max_influences][:, None]
         weights = np.where(weights >= cut, weights, 0.0)
     weights /= weights.sum(axis=1, keepdims=True)
-    return weights.astype(np.float32)
+    dense = np.zeros((len(z), bone_count), np.float32)
+    np.put_along_axis(dense, bones, weights.astype(np.float32), axis=1)
+    return dense
 
 
 def _add_armature(name: str, scene, bone_count: int, length: float) -> bpy.types.Object:

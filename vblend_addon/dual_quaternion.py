@@ -576,7 +576,7 @@ class DualQuaternionPlan:
         for k in range(1, bones.shape[0]):
             dot = np.zeros(bones.shape[1], np.float64)
             for j in range(k):
-                dot += flat[bones[j] * base + bones[k]] * signed[j]
+                dot += np.take(flat, bones[j] * base + bones[k], mode="clip") * signed[j]
             np.negative(w[k], out=signed[k], where=dot < 0)
         if sel is None:
             return signed
