@@ -124,14 +124,24 @@ class LinearBlendPlan:
             heads = heads[:1]
         self._grouped = len(heads) - 1 <= max(64, self.vertex_count * _MAX_GROUP_FRACTION)
         if self._grouped:
-            self._order = order
+            # Meshes built ring by ring are often sorted already: then no permutation at all.
+            self._identity = bool(np.array_equal(order, np.arange(self.vertex_count)))
+            self._order = order.astype(np.intp)
+            self._inverse = np.empty_like(self._order)
+            self._inverse[self._order] = np.arange(self.vertex_count)
             # (K, V) so each group's shares are one contiguous (K, n) block.
             self._share_t = np.ascontiguousarray(share[order].T)
             self._starts = heads.astype(np.int64)
             self._group_bones = idx[order[heads[:-1]]]
         else:
+            self._identity = True
             self._share_t = np.ascontiguousarray(share.T)
             self._slot_bones = np.ascontiguousarray(idx.T)
+        # Buffers kept across frames: fresh 24 MB temporaries cost page faults each time.
+        self._planar = np.empty((3, self.vertex_count), np.float32)
+        self._moved = np.empty((3, self.vertex_count), np.float32)
+        self._blended = np.empty((12, self.vertex_count), np.float32)
+        self._term = np.empty(self.vertex_count, np.float32)
 
     def deform(self, positions: np.ndarray, deform_matrices: np.ndarray) -> np.ndarray:
         """Blend the vertices.
@@ -153,35 +163,35 @@ class LinearBlendPlan:
         # times faster than (V, 3, 4) strides.
         table = np.zeros((12, self.bone_count + 1), np.float32)
         table[:, :-1] = (m - np.eye(3, 4)).reshape(-1, 12).T
-        blended = np.empty((12, self.vertex_count), np.float32)
+        blended, planar, moved, term = self._blended, self._planar, self._moved, self._term
+        # Planar input: 1-D takes per coordinate are several times faster than row gathers.
+        for j in range(3):
+            if self._identity:
+                planar[j] = p[:, j]
+            else:
+                np.take(p[:, j], self._order, out=planar[j], mode="clip")
         if self._grouped:
             for g in range(len(self._starts) - 1):
                 s, e = self._starts[g], self._starts[g + 1]
                 np.matmul(table[:, self._group_bones[g]], self._share_t[:, s:e], out=blended[:, s:e])
-            planar = np.ascontiguousarray(p[self._order].T)
         else:
-            # Row by row: a take from one 65-float row stays in cache, about
-            # twice as fast as gathering whole (12, V) columns.
+            # Row by row: a take from one short row stays in cache.
             blended[:] = 0
-            gathered = np.empty(self.vertex_count, np.float32)
             for k in range(self._slot_bones.shape[0]):
                 for r in range(12):
-                    np.take(table[r], self._slot_bones[k], out=gathered)
-                    gathered *= self._share_t[k]
-                    blended[r] += gathered
-            planar = np.ascontiguousarray(p.T)
-        moved = planar.copy()
-        term = np.empty(self.vertex_count, np.float32)
+                    np.take(table[r], self._slot_bones[k], out=term, mode="clip")
+                    term *= self._share_t[k]
+                    blended[r] += term
+        np.copyto(moved, planar)
         for i in range(3):
             row = moved[i]
             row += blended[4 * i + 3]
             for j in range(3):
                 np.multiply(blended[4 * i + j], planar[j], out=term)
                 row += term
-        if not self._grouped:
-            return np.ascontiguousarray(moved.T)
         out = np.empty((self.vertex_count, 3), np.float32)
-        out[self._order] = moved.T
+        for i in range(3):
+            out[:, i] = moved[i] if self._identity else np.take(moved[i], self._inverse, mode="clip")
         return out
 
 

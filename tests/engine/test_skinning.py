@@ -39,8 +39,14 @@ def random_rig(seed, vertices, bones, k, coherent):
 
 @pytest.mark.parametrize("coherent", [True, False], ids=["grouped", "per_slot"])
 @pytest.mark.parametrize("with_mask", [False, True])
-def test_plan_equals_blenders_rule(coherent, with_mask):
+@pytest.mark.parametrize("shuffled", [False, True], ids=["mesh_order", "shuffled"])
+def test_plan_equals_blenders_rule(coherent, with_mask, shuffled):
     positions, influences, matrices = random_rig(3, 6000, 64, 4, coherent)
+    if shuffled:
+        # Grouped vertices then need the permutation in and out.
+        perm = np.random.default_rng(9).permutation(6000)
+        positions = positions[perm]
+        influences = Influences(influences.bone_indices[perm], influences.weights[perm])
     mask = np.random.default_rng(4).random(6000).astype(np.float32) if with_mask else None
     plan = LinearBlendPlan(influences, 64, mask)
     assert plan._grouped is coherent  # both code paths are exercised
