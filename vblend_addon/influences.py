@@ -65,23 +65,6 @@ class Influences:
         return dense
 
 
-_ROWS_PER_CHUNK = 1 << 16
-
-
-def _sorted_slots(dense: np.ndarray, nonzero: np.ndarray, k: int, order: str) -> tuple[np.ndarray, np.ndarray]:
-    """(n, k) int32 bone indices and float32 weights of the first k sorted slots of (n, B) rows."""
-    # Non-zero weights first, by descending weight; a stable sort keeps equal
-    # weights in column order, which is bone index order.
-    primary = np.where(nonzero, -dense if order == "WEIGHT" else np.float32(0), np.float32(np.inf))
-    # NaN and -inf weights sort last among the weights, never after the zeros (which are cut off).
-    primary = np.where(nonzero & ~(primary < np.inf), np.finfo(np.float32).max, primary)
-    slot_order = np.argsort(primary, axis=1, kind="stable")[:, :k]
-    w = np.take_along_axis(dense, slot_order, axis=1)
-    used = w != 0
-    idx = np.where(used, slot_order, UNUSED_SLOT).astype(np.int32)
-    return idx, np.where(used, w, np.float32(0)).astype(np.float32)
-
-
 def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1, order: str = "WEIGHT") -> Influences:
     """Pack dense weights into the fixed-K form.
 
@@ -91,28 +74,34 @@ def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1, order: 
                     index; 'COLUMN' keeps column order (for dual quaternions,
                     whose sign flips depend on the order weights are added)
 
-    K is the largest number of non-zero weights on any vertex.
+    K is the largest number of non-zero weights on any vertex. NaN and -inf
+    weights are kept (after the finite ones), so a caller can refuse them.
     """
     dense = np.asarray(dense_weights, dtype=np.float32)
     if dense.ndim != 2:
         raise ValueError(f"dense weights must be (V, B), got shape {dense.shape}.")
-    vertex_count, bone_count = dense.shape
-    nonzero = dense != 0
-    k = max(int(nonzero.sum(axis=1).max(initial=0)), min_slots)
-    if bone_count == 0:
-        return Influences(np.full((vertex_count, k), UNUSED_SLOT, np.int32), np.zeros((vertex_count, k), np.float32))
-    idx = np.empty((vertex_count, min(k, bone_count)), np.int32)
-    w = np.empty(idx.shape, np.float32)
-    # In row chunks: the sort's temporaries are (rows, B), which for 2M
-    # vertices and 256 bones would otherwise be several GB.
-    for start in range(0, vertex_count, _ROWS_PER_CHUNK):
-        rows = slice(start, start + _ROWS_PER_CHUNK)
-        idx[rows], w[rows] = _sorted_slots(dense[rows], nonzero[rows], idx.shape[1], order)
-    if idx.shape[1] < k:  # min_slots wider than the bone count: pad with unused slots
-        pad = k - idx.shape[1]
-        idx = np.pad(idx, ((0, 0), (0, pad)), constant_values=UNUSED_SLOT)
-        w = np.pad(w, ((0, 0), (0, pad)))
-    return Influences(np.ascontiguousarray(idx), np.ascontiguousarray(w))
+    vertex_count = dense.shape[0]
+    # Work on the non-zero entries only: V x K of them, not V x B.
+    rows, cols = np.nonzero(dense)
+    values = dense[rows, cols]
+    counts = np.bincount(rows, minlength=vertex_count)
+    k = max(int(counts.max(initial=0)), min_slots)
+    row_start = np.zeros(vertex_count + 1, np.int64)
+    np.cumsum(counts, out=row_start[1:])
+    slot = np.arange(rows.size, dtype=np.int64) - row_start[rows]
+    idx = np.full((vertex_count, k), UNUSED_SLOT, np.int32)
+    w = np.zeros((vertex_count, k), np.float32)
+    idx[rows, slot] = cols
+    w[rows, slot] = values
+    if order == "WEIGHT" and k > 1:
+        # Sort the small (V, K) rows: weight descending, NaN and -inf after the
+        # finite weights, unused slots last; stable, so ties keep bone order.
+        key = np.where(np.isnan(w) | (w == -np.inf), np.finfo(np.float32).max, -w)
+        key[idx == UNUSED_SLOT] = np.inf
+        by_weight = np.argsort(key, axis=1, kind="stable")
+        idx = np.take_along_axis(idx, by_weight, axis=1)
+        w = np.take_along_axis(w, by_weight, axis=1)
+    return Influences(idx, w)
 
 
 def require_finite_weights(influences: Influences, vertex_names: str = "vertex") -> None:
