@@ -56,12 +56,12 @@ from dataclasses import dataclass
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, IntProperty
+from bpy.props import BoolProperty
 from bpy_extras import anim_utils
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge
-from .common import guarded, restored_frame
+from .common import FrameRangeProperties, guarded, poll_active_object, restored_frame
 from .rig import MeshRig, read_rig, require_editable, require_mesh
 from .verify import resolve_frames
 
@@ -599,7 +599,7 @@ def bake_shape_keys(
 _MODAL_SLICE_SECONDS = 0.05
 
 
-class VBLEND_OT_bake_shape_keys(bpy.types.Operator):
+class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
     """Bake each frame's armature deformation into a shape key, keyed for playback (Esc cancels)"""
 
     bl_idname = "vblend.bake_shape_keys"
@@ -609,22 +609,13 @@ class VBLEND_OT_bake_shape_keys(bpy.types.Operator):
     use_action_range: BoolProperty(
         name="Action Range", default=False, description="Bake the frames of the armature's active action"
     )
-    frame_start: IntProperty(name="Start", default=1)
-    frame_end: IntProperty(name="End", default=250)
-    frame_step: IntProperty(name="Step", default=1, min=1)
     disable_modifier: BoolProperty(
         name="Turn Off Armature",
         default=False,
         description="Turn the Armature modifiers off in viewport and render after baking (never deletes them)",
     )
 
-    @classmethod
-    def poll(cls, context):
-        obj = context.active_object
-        if obj is None or obj.type != "MESH":
-            cls.poll_message_set("Select a mesh that an armature deforms")
-            return False
-        return True
+    poll = classmethod(poll_active_object)
 
     def _job(self, context) -> BakeJob:
         obj = context.active_object

@@ -9,10 +9,30 @@ from contextlib import contextmanager
 
 import bpy
 import numpy as np
+from bpy.props import IntProperty
 
 from ..vblend_addon.errors import OutputPathError, VBlendError
 
-__all__ = ["heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "action_frame_range", "write_json_report"]
+__all__ = ["FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "action_frame_range", "write_json_report"]
+
+
+class FrameRangeProperties:
+    """The explicit frame range shared by the operators (and the settings) that step through frames."""
+
+    frame_start: IntProperty(name="Start", default=1)
+    frame_end: IntProperty(name="End", default=250)
+    frame_step: IntProperty(name="Step", default=1, min=1)
+
+
+def poll_active_object(cls, context) -> bool:
+    """Poll for operators on the active mesh.
+
+    A non-mesh passes, so that execute can name the object and its type.
+    """
+    if context.active_object is None:
+        cls.poll_message_set("Select a mesh that an armature deforms")
+        return False
+    return True
 
 
 def guarded(operator: bpy.types.Operator, work) -> set[str]:

@@ -28,10 +28,12 @@ from ..vblend_addon.metrics import ErrorAccumulator, bounding_diagonal
 from ..vblend_addon.skinning import LinearBlendPlan
 from . import bridge
 from .common import (
+    FrameRangeProperties,
     action_frame_range,
     frame_range,
     guarded,
     heat_colors,
+    poll_active_object,
     restored_frame,
     show_color_attribute,
     write_json_report,
@@ -269,15 +271,7 @@ def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | N
     return frame_range(start, end, step)
 
 
-def _poll_mesh(cls, context) -> bool:
-    obj = context.active_object
-    if obj is None:
-        cls.poll_message_set("Select a mesh that an armature deforms")
-        return False
-    return True
-
-
-class VBLEND_OT_limit_influences(bpy.types.Operator):
+class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
     """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals"""
 
     bl_idname = "vblend.limit_influences"
@@ -288,14 +282,11 @@ class VBLEND_OT_limit_influences(bpy.types.Operator):
     method: EnumProperty(name="Method", items=METHODS, default="OPTIMAL")
     quantize: EnumProperty(name="Quantize", items=QUANTIZE, default="NONE")
     use_action_range: BoolProperty(name="Action Range", default=True, description="Poses from the active action")
-    frame_start: IntProperty(name="Start", default=1)
-    frame_end: IntProperty(name="End", default=250)
-    frame_step: IntProperty(name="Step", default=1, min=1)
     compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
     write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
     report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
 
-    poll = classmethod(_poll_mesh)
+    poll = classmethod(poll_active_object)
 
     def execute(self, context):
         def work():
@@ -363,7 +354,7 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
 
     max_influences: IntProperty(name="Max Influences", default=4, min=1, max=32)
 
-    poll = classmethod(_poll_mesh)
+    poll = classmethod(poll_active_object)
 
     def execute(self, context):
         def work():

@@ -50,7 +50,7 @@ from ..vblend_addon.profiles import (
 from ..vblend_addon.skinning import skin_linear
 from ..vblend_addon.verification import bounding_diagonal
 from . import bridge
-from .common import guarded, restored_frame, show_color_attribute, write_json_report
+from .common import guarded, poll_active_object, restored_frame, show_color_attribute, write_json_report
 from .rig import MeshRig, read_rig, require_editable, require_mesh, require_one_weighted_armature
 from .verify import resolve_frames
 
@@ -491,12 +491,7 @@ class VBLEND_OT_build_palette(bpy.types.Operator):
     )
     report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
 
-    @classmethod
-    def poll(cls, context):
-        if context.active_object is None:
-            cls.poll_message_set("Select a mesh that an armature deforms")
-            return False
-        return True
+    poll = classmethod(poll_active_object)
 
     def execute(self, context):
         def work():

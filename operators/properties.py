@@ -12,6 +12,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, Po
 
 from ..vblend_addon.profiles import MAX_INDEXED_PALETTE, list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
+from .common import FrameRangeProperties
 
 __all__ = ["VBLEND_PG_settings", "settings_of", "METHOD_ITEMS", "QUANTIZE_ITEMS", "PROFILE_ITEMS"]
 
@@ -28,7 +29,7 @@ QUANTIZE_ITEMS = (
 PROFILE_ITEMS = tuple((p.id, p.label, p.source) for p in list_profiles())
 
 
-class VBLEND_PG_settings(bpy.types.PropertyGroup):
+class VBLEND_PG_settings(FrameRangeProperties, bpy.types.PropertyGroup):
     """What the file is prepared for: the hardware profile, the influence cap, the bake range, the tolerance."""
 
     profile: EnumProperty(
@@ -61,9 +62,6 @@ class VBLEND_PG_settings(bpy.types.PropertyGroup):
     use_action_range: BoolProperty(
         name="Action Range", default=True, description="Use the frames of the armature's active action"
     )
-    frame_start: IntProperty(name="Start", default=1)
-    frame_end: IntProperty(name="End", default=250)
-    frame_step: IntProperty(name="Step", default=1, min=1)
     tolerance: FloatProperty(
         name="Tolerance",
         default=DEFAULT_TOLERANCE,

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..vblend_addon.metrics import vertex_distances
 from ..vblend_addon.verification import DEFAULT_TOLERANCE, VerifyReport, bounding_diagonal, build_report, frame_error
 from . import bridge
 from .common import (
+    FrameRangeProperties,
     action_frame_range,
     frame_range,
     guarded,
     heat_colors,
+    poll_active_object,
     restored_frame,
     show_color_attribute,
     write_json_report,
@@ -63,7 +65,7 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
     return build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs, vertex_max)
 
 
-class VBLEND_OT_verify(bpy.types.Operator):
+class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
     """Check vblend's deformation against Blender's Armature modifier, frame by frame"""
 
     bl_idname = "vblend.verify"
@@ -74,9 +76,6 @@ class VBLEND_OT_verify(bpy.types.Operator):
     use_action_range: BoolProperty(
         name="Action Range", default=True, description="Check the frames of the armature's active action"
     )
-    frame_start: IntProperty(name="Start", default=1)
-    frame_end: IntProperty(name="End", default=250)
-    frame_step: IntProperty(name="Step", default=1, min=1)
     tolerance: FloatProperty(
         name="Tolerance",
         default=DEFAULT_TOLERANCE,
@@ -91,13 +90,7 @@ class VBLEND_OT_verify(bpy.types.Operator):
         description=f"Write each vertex's worst error as the color attribute '{HEATMAP}' and show it",
     )
 
-    @classmethod
-    def poll(cls, context):
-        # A non-mesh passes poll so that execute can say which object it is.
-        if context.active_object is None:
-            cls.poll_message_set("Select a mesh that an armature deforms")
-            return False
-        return True
+    poll = classmethod(poll_active_object)
 
     def execute(self, context):
         def work():
