@@ -91,34 +91,6 @@ def random_pose_quaternions(pose_count: int, bone_count: int, rng: np.random.Gen
     return q.astype(np.float32)
 
 
-def _chain_armature(name: str, scene, bone_count: int, length: float) -> bpy.types.Object:
-    """An armature object whose bones form a connected chain along +Z (one Python step per bone)."""
-    data = bpy.data.armatures.new(name)
-    arm = bpy.data.objects.new(name, data)
-    scene.collection.objects.link(arm)
-    view_layer = bpy.context.view_layer
-    previous = view_layer.objects.active
-    view_layer.objects.active = arm
-    bone_length = length / bone_count
-    try:
-        bpy.ops.object.mode_set(mode="EDIT")
-        parent = None
-        for i in range(bone_count):
-            bone = data.edit_bones.new(f"Bone.{i:03d}")
-            bone.head = (0.0, 0.0, i * bone_length)
-            bone.tail = (0.0, 0.0, (i + 1) * bone_length)
-            if parent is not None:
-                bone.parent = parent
-                bone.use_connect = True
-            parent = bone
-    finally:
-        bpy.ops.object.mode_set(mode="OBJECT")
-        view_layer.objects.active = previous
-    for pose_bone in arm.pose.bones:
-        pose_bone.rotation_mode = "QUATERNION"
-    return arm
-
-
 @dataclass(eq=False)
 class SkinnedTube:
     """A benchmark rig: mesh object with one Armature modifier, its armature, and a twin.
@@ -201,7 +173,9 @@ def build_skinned_tube(
         raise ValueError(f"unknown weighting {weighting!r}")
 
     t0 = time.perf_counter()
-    arm = _chain_armature(name + "Rig", scene, bone_count, TUBE_LENGTH)
+    arm = vb.operators.demo.add_chain_armature(name + "Rig", scene, bone_count, TUBE_LENGTH)
+    for pose_bone in arm.pose.bones:
+        pose_bone.rotation_mode = "QUATERNION"
     # The twin needs its own armature data: tagging shared data for the pose
     # update would re-evaluate the mesh that the original deforms.
     twin = arm.copy()

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import bridge
 
-__all__ = ["build_tube_rig", "tube_arrays"]
+__all__ = ["build_tube_rig", "tube_arrays", "chain_weights", "add_chain_armature"]
 
 
 def tube_arrays(rings: int, sides: int, length: float, radius: float):
@@ -64,7 +64,7 @@ def chain_weights(z: np.ndarray, bone_count: int, length: float, max_influences:
     return dense
 
 
-def _add_armature(name: str, scene, bone_count: int, length: float) -> bpy.types.Object:
+def add_chain_armature(name: str, scene, bone_count: int, length: float) -> bpy.types.Object:
     """An armature whose bones form a chain along +Z."""
     data = bpy.data.armatures.new(name)
     arm = bpy.data.objects.new(name, data)
@@ -117,7 +117,7 @@ def build_tube_rig(
     mesh = bridge.new_mesh(name, positions, face_sizes, corners)
     obj = bpy.data.objects.new(name, mesh)
     scene.collection.objects.link(obj)
-    arm = _add_armature(f"{name}Rig", scene, bone_count, length)
+    arm = add_chain_armature(f"{name}Rig", scene, bone_count, length)
     weights = chain_weights(positions[:, 2].astype(np.float64), bone_count, length, max_influences, falloff)
     bridge.write_vertex_groups(obj, weights, [b.name for b in arm.data.bones])
     modifier = obj.modifiers.new("Armature", "ARMATURE")
