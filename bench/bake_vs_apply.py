@@ -63,7 +63,8 @@ def _peak_rss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def _clear_keys(bpy, obj) -> None:
+def clear_keys(bpy, obj) -> None:
+    """Remove every shape key of ``obj`` and the action that keyed them."""
     if obj.data.shape_keys is not None:
         key = obj.data.shape_keys
         action = key.animation_data.action if key.animation_data is not None else None
@@ -85,12 +86,14 @@ def apply_loop(bpy, obj, frames: list[int]) -> float:
 
 
 def vblend_bake(vb, bpy, obj, frames: list[int]):
+    """vblend's route; returns (seconds, BakeResult)."""
     started = time.perf_counter()
     result = vb.operators.bake.bake_shape_keys(obj, bpy.context.scene, frames)
     return time.perf_counter() - started, result
 
 
-def _keys(vb, obj, skip_basis: bool):
+def baked_keys(vb, obj, skip_basis: bool):
+    """(V, 3) float32 positions of each shape key, Basis first unless skipped."""
     bridge = vb.operators.bridge
     blocks = list(obj.data.shape_keys.key_blocks)[1 if skip_basis else 0 :]
     return [bridge.read_shape_key_positions(b) for b in blocks]
@@ -143,16 +146,16 @@ def main(argv=None) -> int:
         print("|---:|---:|---:|---:|")
         print(f"| {vertices} | {len(frames)} | {seconds:.2f} s | {rss_vblend / 2**30:.2f} GiB |")
         return 0
-    ours = _keys(vb, obj, skip_basis=True)
-    _clear_keys(bpy, obj)
+    ours = baked_keys(vb, obj, skip_basis=True)
+    clear_keys(bpy, obj)
 
     apply_seconds = apply_loop(bpy, obj, frames)
     print(f"- apply loop: {apply_seconds:.2f} s ({apply_seconds / len(frames) * 1e3:.0f} ms a frame)", flush=True)
-    theirs = _keys(vb, obj, skip_basis=True)
+    theirs = baked_keys(vb, obj, skip_basis=True)
     error = max(float(np.abs(a - b).max()) for a, b in zip(ours, theirs, strict=True))
     diagonal = float(np.linalg.norm(tube.positions.max(axis=0) - tube.positions.min(axis=0)))
     del ours, theirs
-    _clear_keys(bpy, obj)
+    clear_keys(bpy, obj)
 
     seconds, result = vblend_bake(vb, bpy, obj, frames)
     vblend_times.append(seconds)

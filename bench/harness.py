@@ -503,6 +503,10 @@ def _peak_label(peak: dict) -> str:
     return "" if value is None else f"{value:.0f}"
 
 
+def _ratio_label(ratio: float) -> str:
+    return f"{ratio:.2f}x" if np.isfinite(ratio) else "n/a"
+
+
 def markdown_table(rows: list[Row]) -> str:
     lines = [
         "| stage | case | vblend | competitor | competitor time | ratio | targets | vblend peak extra B/vertex | notes |",
@@ -512,18 +516,68 @@ def markdown_table(rows: list[Row]) -> str:
         checks = "; ".join(c.label() for c in row.checks)
         lines.append(
             f"| {row.stage} | {row.case} | {format_seconds(row.vblend_s)} | {row.competitor} | "
-            f"{format_seconds(row.competitor_s)} | {row.ratio:.2f}x | {checks} | "
+            f"{format_seconds(row.competitor_s)} | {_ratio_label(row.ratio)} | {checks} | "
             f"{_peak_label(row.peak_bytes_per_vertex)} | {row.notes} |"
         )
     return "\n".join(lines)
+
+
+def _margin(check: Check) -> str:
+    """How far a check is from its limit: a factor for positive limits, a difference otherwise."""
+    if not np.isfinite(check.value):
+        return "not measured"
+    if check.limit > 0 and check.value > 0:
+        factor = check.value / check.limit
+        return f"{factor:.2f}x the limit" if not check.met else f"{1 / factor:.2f}x inside the limit"
+    return f"{check.value - check.limit:+g} from the limit"
 
 
 def targets_summary(rows: list[Row]) -> list[str]:
     out = []
     for row in rows:
         for check in row.checks:
-            out.append(f"{'met   ' if check.met else 'MISSED'}  {row.stage}: {row.case}: {check.label()}")
+            out.append(
+                f"{'met   ' if check.met else 'MISSED'}  {row.stage}: {row.case}: {check.label()} ({_margin(check)})"
+            )
     return out
+
+
+def report_markdown(header: dict, rows: list[Row], mode: str, elapsed: float) -> str:
+    """The block for bench/README.md: when, where, which commit, the load, the table and the targets."""
+    git = header.get("git", {})
+    changed = git.get("modified", [])
+    bw = header["bandwidth"]
+    blas = header["numpy_blas"]
+    threads = ", ".join(
+        f"{entry.get('num_threads')} threads" for entry in (header.get("openblas_runtime") or {}).values()
+    )
+    start_load = header.get("load_average_at_start")
+    end_load = header.get("load_average_at_end")
+
+    def load(values):
+        return "n/a" if not values else " / ".join(f"{x:.2f}" for x in values)
+
+    lines = [
+        f"{header['date']}, {mode} run in {elapsed / 60:.1f} minutes.",
+        "",
+        f"- machine: {header['cpu']}, {header['cpus_usable']} usable of {header['cpu_count']} CPUs, "
+        f"{header['memory_gib']} GiB; {header['platform']}",
+        f"- Python {header['python']}, numpy {header['numpy']} (BLAS {blas.get('name')} {blas.get('version')}"
+        + (f", {threads}" if threads else "")
+        + f"), bpy {header['bpy']}",
+        f"- code: commit {git.get('commit')}"
+        + (f", plus uncommitted changes to {', '.join(changed)}" if changed else ", no uncommitted changes"),
+        f"- load average (1 / 5 / 15 min): {load(start_load)} at the start, {load(end_load)} at the end; "
+        f"two numpy threads ran {header['parallel_speedup_2_threads']:.2f}x as fast as one",
+        f"- copy bandwidth {bw['traffic_bytes_per_s'] / 1e9:.1f} GB/s read + write",
+        "",
+        markdown_table(rows),
+        "",
+        "Targets:",
+        "",
+        *[f"- {line}" for line in targets_summary(rows)],
+    ]
+    return "\n".join(lines)
 
 
 def write_results(path: str, header: dict, rows: list[Row], mode: str, elapsed: float) -> None:
@@ -533,6 +587,7 @@ def write_results(path: str, header: dict, rows: list[Row], mode: str, elapsed: 
         "header": header,
         "rows": [row.to_dict() for row in rows],
         "table_markdown": markdown_table(rows),
+        "report_markdown": report_markdown(header, rows, mode, elapsed),
     }
     with open(path, "w", encoding="utf-8") as handle:
         json.dump(_plain(payload), handle, indent=2, allow_nan=False)

@@ -1,12 +1,14 @@
 """vblend benchmarks: every stage against its competitor, in one process, as ratios.
 
-    .venv/bin/python bench/run.py            # full run (about 15 minutes)
+    .venv/bin/python bench/run.py            # full run (about 6 minutes here; must stay under 15)
     .venv/bin/python bench/run.py --quick    # short run (under 3 minutes)
     .venv/bin/python bench/run.py --only kernel,weights --json /tmp/x.json
 
-Prints the machine and thread settings, this machine's copy bandwidth, then a
+Prints the machine and thread settings, this machine's copy bandwidth, then,
+ready for bench/README.md, the date, machine, commit and load average with a
 Markdown table of ratios (vblend time / competitor time, lower is better for
-vblend) and writes bench/results.json. Stages live in bench/stages/.
+vblend) and every target met or missed and by how much; writes
+bench/results.json. Stages live in bench/stages/.
 """
 
 from __future__ import annotations
@@ -95,18 +97,12 @@ def main(argv=None) -> int:
         print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
 
     elapsed = time.perf_counter() - started
-    print("")
-    print(harness.markdown_table(rows))
-    print("")
-    print("Targets:")
-    for line in harness.targets_summary(rows):
-        print(f"- {line}")
     header["load_average_at_end"] = os.getloadavg()
-    print(
-        f"\n{len(rows)} rows in {elapsed:.0f} s; load average at end {header['load_average_at_end']}; "
-        f"results in {args.json}"
-    )
-    harness.write_results(args.json, header, rows, "quick" if args.quick else "full", elapsed)
+    mode = "quick" if args.quick else "full"
+    print("")
+    print(harness.report_markdown(header, rows, mode, elapsed))
+    print(f"\n{len(rows)} rows in {elapsed:.0f} s; results in {args.json}")
+    harness.write_results(args.json, header, rows, mode, elapsed)
     return 0
 
 

@@ -102,13 +102,14 @@ def write_grid_gltf(path: Path, quads: int, bone_grid: int) -> None:
     path.write_text(json.dumps(doc))
 
 
-def run_assimp(exe: Path, path: Path, limit: int, dump: Path) -> dict | None:
+def run_assimp(exe: Path, path: Path, limit: int, dump: Path, timeout: float = TIMEOUT_SECONDS) -> dict | None:
+    """Assimp's split of one file (the program's JSON), or None when it timed out (assimp#3037)."""
     try:
         done = subprocess.run(
             [str(exe), str(path), str(limit), "--dump", str(dump)],
             capture_output=True,
             text=True,
-            timeout=TIMEOUT_SECONDS,
+            timeout=timeout,
         )
     except subprocess.TimeoutExpired:
         return None
@@ -117,9 +118,34 @@ def run_assimp(exe: Path, path: Path, limit: int, dump: Path) -> dict | None:
     return json.loads(done.stdout)
 
 
-def run_vblend(dump: Path, limit: int) -> dict:
-    """Partition each mesh of the dump on its own, as Assimp splits each mesh."""
-    meshes = json.loads(dump.read_text())["meshes"]
+def load_dump(dump: Path) -> list[dict]:
+    """The meshes of a dump as vblend's inputs, one dict per mesh.
+
+    Each has bone_count and, for a skinned mesh, face_starts (F + 1,) int64,
+    corner_verts (C,) int32 and influences (`Influences` from the dense weights).
+    """
+    meshes = []
+    for mesh in json.loads(dump.read_text())["meshes"]:
+        if mesh["bone_count"] == 0:
+            meshes.append({"bone_count": 0})
+            continue
+        dense = np.zeros((mesh["vertex_count"], mesh["bone_count"]), np.float32)
+        if mesh["weights"]:
+            triples = np.array(mesh["weights"], np.float64)
+            dense[triples[:, 0].astype(int), triples[:, 1].astype(int)] = triples[:, 2]
+        meshes.append(
+            {
+                "bone_count": mesh["bone_count"],
+                "influences": influences_from_dense(dense),
+                "face_starts": np.concatenate(([0], np.cumsum(mesh["face_sizes"]))).astype(np.int64),
+                "corner_verts": np.array(mesh["corner_verts"], np.int32),
+            }
+        )
+    return meshes
+
+
+def partition_meshes(meshes: list[dict], limit: int) -> dict:
+    """Partition each mesh on its own, as Assimp splits each mesh; seconds count partition_palette only."""
     subsets = added = 0
     seconds = 0.0
     failure = None
@@ -127,16 +153,11 @@ def run_vblend(dump: Path, limit: int) -> dict:
         if mesh["bone_count"] == 0:
             subsets += 1  # an unskinned mesh is one draw call for both
             continue
-        dense = np.zeros((mesh["vertex_count"], mesh["bone_count"]), np.float32)
-        if mesh["weights"]:
-            triples = np.array(mesh["weights"], np.float64)
-            dense[triples[:, 0].astype(int), triples[:, 1].astype(int)] = triples[:, 2]
-        influences = influences_from_dense(dense)
-        face_starts = np.concatenate(([0], np.cumsum(mesh["face_sizes"]))).astype(np.int64)
-        corner_verts = np.array(mesh["corner_verts"], np.int32)
         start = time.perf_counter()
         try:
-            part = partition_palette(face_starts, corner_verts, influences, limit, bone_count=mesh["bone_count"])
+            part = partition_palette(
+                mesh["face_starts"], mesh["corner_verts"], mesh["influences"], limit, bone_count=mesh["bone_count"]
+            )
         except PaletteFitError as exc:
             failure = str(exc)
             continue
@@ -146,6 +167,21 @@ def run_vblend(dump: Path, limit: int) -> dict:
     return {"subsets": subsets, "added": added, "seconds": seconds, "error": failure}
 
 
+def run_vblend(dump: Path, limit: int) -> dict:
+    """Partition each mesh of the dump on its own, as Assimp splits each mesh."""
+    return partition_meshes(load_dump(dump), limit)
+
+
+def default_files(build_dir: Path) -> list[Path]:
+    """The rigs in ../shared/rigs (those that exist) plus the procedural grid rig written as glTF."""
+    files = sorted(p for p in RIGS.glob("*/*") if p.suffix.lower() in {".glb", ".gltf", ".fbx"})
+    grid = build_dir / "grid_100x100_64bones.gltf"
+    build_dir.mkdir(parents=True, exist_ok=True)
+    write_grid_gltf(grid, 100, 8)
+    files.append(grid)
+    return files
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="*", type=Path)
@@ -153,12 +189,7 @@ def main() -> None:
     parser.add_argument("--build", type=Path, default=Path(tempfile.gettempdir()) / "vblend_assimp_build")
     args = parser.parse_args()
     exe = build(args.build)
-    files = args.files
-    if not files:
-        files = sorted(p for p in RIGS.glob("*/*") if p.suffix.lower() in {".glb", ".gltf", ".fbx"})
-        grid = args.build / "grid_100x100_64bones.gltf"
-        write_grid_gltf(grid, 100, 8)
-        files.append(grid)
+    files = args.files or default_files(args.build)
     limits = [int(x) for x in args.limits.split(",")]
     header = f"{'file':32} {'limit':>5} | {'assimp subsets':>14} {'added':>7} {'verts':>13} | {'vblend subsets':>14} {'added':>7}"
     print(header)

@@ -2,9 +2,11 @@
 //
 // usage: split_by_bones FILE LIMIT [--dump OUT.json]
 //
-// Two imports of FILE: a baseline without the split (Triangulate |
+// Three imports of FILE: a baseline without the split (Triangulate |
 // LimitBoneWeights | JoinIdenticalVertices) for the "before" numbers, then the
-// same flags plus SplitByBoneCount with AI_CONFIG_PP_SBBC_MAX_BONES = LIMIT.
+// same flags plus SplitByBoneCount with AI_CONFIG_PP_SBBC_MAX_BONES = LIMIT; a third
+// import times SplitByBoneCount alone, as a separate post-processing step
+// (split_step_seconds; -1 if that failed).
 // --dump writes the baseline meshes (triangles and per-vertex weights) so that
 // vblend can partition exactly the data Assimp saw.
 #include <assimp/Importer.hpp>
@@ -126,10 +128,22 @@ int main(int argc, char** argv) {
         return 1;
     }
 
+    // The split alone: a third import without it, then SplitByBoneCount as its
+    // own post-processing step. Its output is not re-joined (in ReadFile the
+    // split runs before JoinIdenticalVertices), so only its time is used.
+    Assimp::Importer stepwise;
+    stepwise.SetPropertyInteger(AI_CONFIG_PP_SBBC_MAX_BONES, limit);
+    double split_step_seconds = -1.0;
+    if (stepwise.ReadFile(path, kBaseFlags)) {
+        start = std::chrono::steady_clock::now();
+        if (stepwise.ApplyPostProcessing(aiProcess_SplitByBoneCount)) split_step_seconds = seconds_since(start);
+    }
+
     std::printf("{\n  \"file\": \"%s\",\n  \"limit\": %d,\n", path, limit);
     std::printf("  \"meshes_before\": %u,\n  \"vertices_before\": %u,\n", before->mNumMeshes, total_vertices(before));
     std::printf("  \"submeshes\": %u,\n  \"vertices_after\": %u,\n", after->mNumMeshes, total_vertices(after));
     std::printf("  \"baseline_seconds\": %.6f,\n  \"split_seconds\": %.6f,\n", baseline_seconds, split_seconds);
+    std::printf("  \"split_step_seconds\": %.9f,\n", split_step_seconds);
     print_mesh_list(before, "before");
     std::printf(",\n");
     print_mesh_list(after, "after");
