@@ -150,6 +150,11 @@ def _armature_sources(obj: bpy.types.Object) -> list[tuple[str, bpy.types.Object
 
 def _check_weights(obj: bpy.types.Object, weights: np.ndarray, names: list[str]) -> None:
     """NaN, infinite or negative weights: InvalidRigError naming the vertex and group."""
+    # Cheap common case first: a finite sum and no negative weight mean no
+    # NaN, infinity or negative anywhere; only otherwise look for the culprit.
+    total = float(np.sum(weights, dtype=np.float64))
+    if np.isfinite(total) and bool((weights >= 0).all()):
+        return
     for problem, bad in (("non-finite", ~np.isfinite(weights)), ("negative", weights < 0)):
         if bad.any():
             vertex, column = (int(i) for i in np.argwhere(bad)[0])
@@ -157,6 +162,13 @@ def _check_weights(obj: bpy.types.Object, weights: np.ndarray, names: list[str])
                 f"Mesh '{obj.name}': vertex {vertex} has a {problem} weight ({weights[vertex, column]!r}) "
                 f"in group '{names[column]}' ({int(bad.any(axis=1).sum())} vertices in all)."
             )
+
+
+def _columns(dense: np.ndarray, cols: list[int]) -> np.ndarray:
+    """(V, len(cols)) float32: the chosen columns, without a copy when they are all of them in order."""
+    if cols == list(range(dense.shape[1])):
+        return dense
+    return dense[:, cols] if cols else np.zeros((dense.shape[0], 0), np.float32)
 
 
 def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
@@ -208,7 +220,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
             # the API cannot read in bulk; group-index order is what Blender's
             # own tools and the importers produce when they add group by group.
             influences = influences_from_dense(
-                dense[:, cols] if cols else np.zeros((dense.shape[0], 0), np.float32),
+                _columns(dense, cols),
                 order="COLUMN" if preserve_volume else "WEIGHT",
             )
             bone_names = tuple(group_names[g] for g in deform_groups)
@@ -275,9 +287,8 @@ def _bbone_joints(bbones: BBoneRig, source, arm_eval, deform: np.ndarray, rest: 
 def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> None:
     """Name the settings whose effect vblend cannot reproduce, where they would act."""
     bones = armature.data.bones
-    weighted = np.zeros(len(bone_names), bool)
-    used = influences.bone_indices[influences.weights != 0]
-    weighted[np.unique(used)] = True
+    used = influences.bone_indices[(influences.weights != 0) & (influences.bone_indices >= 0)]
+    weighted = np.bincount(used, minlength=len(bone_names)) > 0
     for b in np.flatnonzero(weighted):
         bone = bones[bone_names[b]]
         mapping = getattr(bone, "bbone_mapping_mode", "STRAIGHT")

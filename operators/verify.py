@@ -6,8 +6,14 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 
-from ..vblend_addon.metrics import vertex_distances
-from ..vblend_addon.verification import DEFAULT_TOLERANCE, VerifyReport, bounding_diagonal, build_report, frame_error
+from ..vblend_addon.verification import (
+    DEFAULT_TOLERANCE,
+    VerifyReport,
+    bounding_diagonal,
+    build_report,
+    displacements,
+    frame_error,
+)
 from . import bridge
 from .common import (
     FrameRangeProperties,
@@ -45,7 +51,7 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
     require_mesh(obj)
     rest = bridge.read_positions(obj.data)
     diagonal = bounding_diagonal(rest)
-    vertex_max = np.zeros(len(rest), np.float64)
+    vertex_max = np.zeros(len(rest), np.float32)
     results = []
     max_abs = float(np.abs(rest).max()) if rest.size else 0.0
     with restored_frame(scene), read_rig(obj, scene) as rig:
@@ -56,13 +62,24 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
             ours = rig.evaluate(depsgraph)
             if reference.shape != ours.shape:
                 raise AssertionError(f"Blender's result has {len(reference)} vertices, vblend's {len(ours)}.")
-            results.append(frame_error(frame, reference, ours, diagonal))
-            np.fmax(vertex_max, vertex_distances(reference, ours), out=vertex_max)
-            finite = reference[np.isfinite(reference)]
-            max_abs = max(max_abs, float(np.abs(finite).max()) if finite.size else 0.0)
+            distances = displacements(reference, ours)
+            results.append(frame_error(frame, reference, ours, diagonal, distances))
+            np.maximum(vertex_max, distances, out=vertex_max)  # NaN stays NaN: shown red
+            max_abs = max(max_abs, _largest_finite(reference))
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
     return build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs, vertex_max)
+
+
+def _largest_finite(positions: np.ndarray) -> float:
+    """Largest |coordinate| of (V, 3) positions, ignoring NaN and infinities."""
+    if positions.size == 0:
+        return 0.0
+    largest = float(np.abs(positions).max())
+    if np.isfinite(largest):
+        return largest
+    finite = positions[np.isfinite(positions)]
+    return float(np.abs(finite).max()) if finite.size else 0.0
 
 
 class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):

@@ -21,6 +21,7 @@ __all__ = [
     "VerifyReport",
     "bounding_diagonal",
     "frame_error",
+    "displacements",
     "allowed_error",
     "build_report",
 ]
@@ -55,16 +56,34 @@ class FrameError:
     max_error_relative: float
 
 
-def frame_error(frame: int, reference: np.ndarray, candidate: np.ndarray, diagonal: float) -> FrameError:
-    """reference, candidate : (V, 3) float32 positions of the same vertices."""
-    d = np.linalg.norm(np.asarray(candidate, np.float64) - np.asarray(reference, np.float64), axis=1)
+def displacements(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray:
+    """(V,) float32 distance of each vertex. reference, candidate : (V, 3) float32.
+
+    Float32 is enough here: the difference of two float32 coordinates is
+    exact to half an ulp, and the errors measured are far above 1e-7 relative.
+    """
+    diff = np.subtract(candidate, reference, dtype=np.float32)
+    return np.sqrt(np.einsum("ij,ij->i", diff, diff))
+
+
+def frame_error(
+    frame: int, reference: np.ndarray, candidate: np.ndarray, diagonal: float, distances: np.ndarray | None = None
+) -> FrameError:
+    """
+    reference, candidate : (V, 3) float32 positions of the same vertices
+    distances            : (V,) float, `displacements` of the two if already computed
+    """
+    d = displacements(reference, candidate) if distances is None else distances
     if d.size == 0:
         return FrameError(frame, 0.0, 0.0, 0.0, -1, 0.0)
-    # NaN anywhere is a failure, never a pass: nanargmax would hide it.
-    worst = int(np.argmax(np.where(np.isnan(d), np.inf, d)))
+    # NaN anywhere is a failure, never a pass: argmax stops at the first NaN
+    # (nanargmax would hide it).
+    worst = int(np.argmax(d))
     max_error = float(d[worst]) if np.isfinite(d[worst]) else float("inf")
     relative = max_error / diagonal if diagonal > 0 else (0.0 if max_error == 0 else float("inf"))
-    return FrameError(frame, max_error, float(d.mean()), float(np.sqrt(np.mean(d * d))), worst, relative)
+    mean = float(d.mean(dtype=np.float64))
+    rms = float(np.sqrt(np.dot(d, d) / d.size))
+    return FrameError(frame, max_error, mean, rms, worst, relative)
 
 
 @dataclass(frozen=True)

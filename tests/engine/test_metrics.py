@@ -78,3 +78,17 @@ def test_empty_mesh_and_shape_errors():
         displacement_error(np.zeros((3, 3)), np.zeros((4, 3)), 1.0)
     with pytest.raises(ValueError):
         displacement_error(np.zeros((3, 3)), np.zeros((3, 3)), -1.0)
+
+
+def test_frame_error_never_passes_nan():
+    from vblend_addon.verification import frame_error
+
+    reference = np.zeros((5, 3), np.float32)
+    candidate = reference.copy()
+    candidate[1, 0] = 0.5
+    candidate[3, 2] = np.nan
+    err = frame_error(7, reference, candidate, diagonal=2.0)
+    assert err.worst_vertex == 3
+    assert err.max_error == float("inf") and err.max_error_relative == float("inf")
+    clean = frame_error(7, reference, reference.copy(), diagonal=2.0)
+    assert (clean.max_error, clean.mean_error, clean.rms_error) == (0.0, 0.0, 0.0)
