@@ -24,11 +24,13 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
+from ..vblend_addon.capping import pack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from . import bridge
 from .bake import baked_keys
 from .common import guarded, restored_frame
+from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_WEIGHTS
 from .rig import require_mesh
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
@@ -115,8 +117,6 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
         for i, frame in enumerate(frames):
             scene.frame_set(int(frame))
             matrices[i] = _bone_matrices(obj, armatures, bpy.context.evaluated_depsgraph_get())
-    # HOOK (capped stream, palette): add blend_indices, blend_weights, packed_indices,
-    # palette, subset_remaps, face_subsets to `optional` once they are stored on the mesh.
     return BakedFrames(
         object_name=obj.name,
         frames=frames,
@@ -124,7 +124,49 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
         rest_positions=rest,
         bone_names=bone_names,
         bone_matrices=matrices,
+        optional=_stream_and_palette(obj.data, armatures, bone_names),
     )
+
+
+def _stream_and_palette(mesh, armatures, bone_names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The capped blend stream and the palette table, when limit_influences / build_palette wrote them.
+
+    Indices are re-expressed in the NPZ's own bone order (``bone_names``).
+    """
+    optional: dict[str, np.ndarray] = {}
+    if len(armatures) != 1:
+        return optional
+    prefix = armatures[0].name + "/"
+    position = {name: i for i, name in enumerate(bone_names)}
+    if STREAM_BONES in mesh and STREAM_WEIGHTS in mesh.attributes and STREAM_INDICES in mesh.attributes:
+        stream_bones = [prefix + name for name in mesh[STREAM_BONES]]
+        if all(name in position for name in stream_bones):
+            k = int(mesh[STREAM_MAX_INFLUENCES])
+            to_npz = np.array([position[name] for name in stream_bones], np.int32)
+            packed = bridge.read_point_attribute(mesh, STREAM_INDICES, np.int32).view(np.uint32)
+            local = np.stack([(packed >> np.uint32(8 * slot)) & np.uint32(0xFF) for slot in range(k)], axis=1)
+            indices = to_npz[local.astype(np.int64)]
+            _domain, _type, explicit = bridge.read_attribute(mesh, STREAM_WEIGHTS)
+            optional["blend_indices"] = indices.astype(np.int32)
+            optional["blend_weights"] = np.ascontiguousarray(explicit[:, : k - 1], np.float32)
+            if len(bone_names) <= 256:
+                padded = np.zeros((len(indices), 4), np.int64)
+                padded[:, :k] = indices
+                optional["packed_indices"] = pack_d3dcolor_indices(padded)
+    if "vblend_palettes" in mesh and "vblend_subset" in mesh.attributes:
+        palettes = [[prefix + name for name in subset] for subset in mesh["vblend_palettes"]]
+        if all(name in position for subset in palettes for name in subset):
+            width = max((len(subset) for subset in palettes), default=0)
+            table = np.full((len(palettes), width), -1, np.int32)
+            remaps = np.full((len(palettes), len(bone_names)), -1, np.int32)
+            for s, subset in enumerate(palettes):  # one step per subset (draw call)
+                slots = [position[name] for name in subset]
+                table[s, : len(slots)] = slots
+                remaps[s, slots] = np.arange(len(slots), dtype=np.int32)
+            optional["palette"] = table
+            optional["subset_remaps"] = remaps
+            optional["face_subsets"] = bridge.read_attribute(mesh, "vblend_subset")[2].astype(np.int32)
+    return optional
 
 
 def export_npz(obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool) -> tuple[str, int, int]:

@@ -144,3 +144,37 @@ def test_unwritable_paths(baked_tube, tmp_path):
     with pytest.raises(RuntimeError, match="Cannot write .*File name too long"):
         export(obj, too_long, format="NPZ")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["locked"]
+
+
+def test_npz_carries_the_capped_stream_and_palette(vb, empty_scene, tmp_path):
+    # After limit_influences and build_palette, the NPZ's stream re-skins every
+    # baked frame from its own bone matrices, and its palette table is the mesh's.
+    obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
+    make_active(obj)
+    assert bpy.ops.vblend.limit_influences(max_influences=3, method="OPTIMAL") == {"FINISHED"}
+    assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4", fit_faces=True) == {"FINISHED"}
+    assert bpy.ops.vblend.bake_shape_keys(use_action_range=True) == {"FINISHED"}
+    path = tmp_path / "stream.npz"
+    export(obj, path, format="NPZ")
+    baked = vb.vblend_addon.frames.load_frames(str(path))
+    opt = baked.optional
+    assert {"blend_indices", "blend_weights", "packed_indices", "palette", "subset_remaps", "face_subsets"} <= set(opt)
+    idx, explicit = opt["blend_indices"], opt["blend_weights"]
+    assert idx.shape == (len(obj.data.vertices), 3) and explicit.shape == (len(obj.data.vertices), 2)
+    weights = np.concatenate([explicit, 1.0 - explicit.sum(axis=1, keepdims=True)], axis=1)
+    for f in range(len(baked.frames)):
+        m = baked.bone_matrices[f].astype(np.float64)[idx]  # (V, 3, 4, 4)
+        p = np.concatenate([baked.rest_positions, np.ones((len(idx), 1), np.float32)], axis=1)
+        moved = np.einsum("vk,vkij,vj->vi", weights, m, p)[:, :3]
+        assert np.abs(moved - baked.positions[f]).max() <= 1e-5 * 4.2
+    unpacked = vb.vblend_addon.capping.unpack_d3dcolor_indices(opt["packed_indices"])
+    assert np.array_equal(unpacked[:, :3], idx)
+    stored = [list(s) for s in obj.data["vblend_palettes"]]
+    names = list(baked.bone_names)
+    for s, subset in enumerate(stored):
+        slots = opt["palette"][s][opt["palette"][s] >= 0]
+        assert [names[i].split("/", 1)[1] for i in slots] == subset
+        assert np.array_equal(opt["subset_remaps"][s][slots], np.arange(len(slots)))
+    faces = np.empty(len(obj.data.polygons), np.int32)
+    obj.data.attributes["vblend_subset"].data.foreach_get("value", faces)
+    assert np.array_equal(opt["face_subsets"], faces)
