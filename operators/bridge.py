@@ -443,15 +443,6 @@ def write_attribute(mesh: bpy.types.Mesh, name: str, domain: str, data_type: str
     return attribute
 
 
-_ATTRIBUTE_FIELDS = {
-    "FLOAT": ("value", 1, np.float32),
-    "INT": ("value", 1, np.int32),
-    "BOOLEAN": ("value", 1, bool),
-    "FLOAT_VECTOR": ("vector", 3, np.float32),
-    "FLOAT_COLOR": ("color", 4, np.float32),
-    "BYTE_COLOR": ("color", 4, np.float32),
-    "FLOAT2": ("vector", 2, np.float32),
-}
 
 
 class RollbackOnError:
@@ -477,7 +468,7 @@ class RollbackOnError:
             if attribute is None:
                 self._attributes[name] = None
                 continue
-            field, width, dtype = _ATTRIBUTE_FIELDS[attribute.data_type]
+            field, width, dtype = _ATTRIBUTE_LAYOUT[attribute.data_type]
             values = np.empty(len(attribute.data) * width, dtype)
             attribute.data.foreach_get(field, values)
             self._attributes[name] = (attribute.domain, attribute.data_type, field, values)
