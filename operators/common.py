@@ -13,7 +13,7 @@ from bpy.props import IntProperty
 
 from ..vblend_addon.errors import OutputPathError, VBlendError
 
-__all__ = ["FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -63,6 +63,22 @@ def frame_range(start: int, end: int, step: int) -> list[int]:
     if end < start:
         raise VBlendError(f"Frame range is backwards: start {start} is after end {end}.")
     return list(range(start, end + 1, step))
+
+
+@contextmanager
+def viewport_disabled(obj: bpy.types.Object, modifier_names) -> Iterator[None]:
+    """Turn these modifiers off in the viewport for the duration, then back on, whatever happens."""
+    turned_off = []
+    try:
+        for name in modifier_names:
+            mod = obj.modifiers[name]
+            if mod.show_viewport:
+                mod.show_viewport = False
+                turned_off.append(mod)
+        yield
+    finally:
+        for mod in turned_off:
+            mod.show_viewport = True
 
 
 @contextmanager

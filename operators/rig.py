@@ -8,8 +8,9 @@ What is read (armature_deform.cc, object_deform / modifier stack):
 - the modifier's vertex group (Invert applied) and Multi Modifier;
 - Preserve Volume through the engine's dual-quaternion kernel.
 
-What vblend refuses, by name, rather than mismatching silently: other
-modifier types in the stack, Bone Envelopes where they would act, B-Bones
+Modifiers after the last Armature modifier are allowed and named (they do
+not change the armature's result). What vblend refuses, by name, rather than
+mismatching silently: other modifier types before or between the armatures, Bone Envelopes where they would act, B-Bones
 with Curved mapping on a weighted bone, Edit Mode, an Armature
 modifier without an object, NaN, infinite or negative weights.
 """
@@ -49,6 +50,8 @@ class MeshRig:
     reader: bridge.DeformInputReader
     group_names: tuple[str, ...]
     ignored_groups: list[dict] = field(default_factory=list)
+    # Enabled modifiers after the last Armature modifier: not part of what vblend computes.
+    trailing_modifiers: tuple[str, ...] = ()
     _rest_inverse: dict = field(default_factory=dict, repr=False)
 
     def close(self) -> None:
@@ -124,18 +127,32 @@ def require_editable(obj: bpy.types.Object) -> None:
             )
 
 
-def _armature_sources(obj: bpy.types.Object) -> list[tuple[str, bpy.types.Object, object]]:
-    """(label, armature object, modifier or None) for each armature that deforms the mesh, in stack order."""
+def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.Object, object]], list[str]]:
+    """Each armature that deforms the mesh, in stack order, and the modifiers that follow the last one.
+
+    returns : [(label, armature object, modifier or None)], [names of enabled
+              non-Armature modifiers after the last Armature modifier]
+
+    A modifier after the armatures (Subdivision Surface, say) does not change
+    what they compute, so it is allowed and named; one before or between them
+    changes their input, which vblend does not reproduce.
+    """
     sources = []
     if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
         sources.append((f"armature parent '{obj.parent.name}'", obj.parent, None))
+    trailing = []
     for mod in obj.modifiers:
         if not mod.show_viewport:
             continue
         if mod.type != "ARMATURE":
+            trailing.append(mod)
+            continue
+        if trailing:
+            first = trailing[0]
             raise UnsupportedFeatureError(
-                f"Mesh '{obj.name}': modifier '{mod.name}' ({mod.type}) is enabled; vblend reproduces "
-                "Armature modifiers only. Disable it in the viewport to verify the armature deformation."
+                f"Mesh '{obj.name}': modifier '{first.name}' ({first.type}) comes before Armature modifier "
+                f"'{mod.name}'; vblend reproduces Armature modifiers only, on the mesh as it is. Move it "
+                "after the Armature modifiers or disable it in the viewport."
             )
         if mod.object is None:
             raise InvalidRigError(f"Armature modifier '{mod.name}' on '{obj.name}' has no armature object.")
@@ -145,7 +162,7 @@ def _armature_sources(obj: bpy.types.Object) -> list[tuple[str, bpy.types.Object
     for label, armature, _mod in sources:
         if armature.mode == "EDIT" or armature.data.is_editmode:
             raise InvalidRigError(f"Armature '{armature.name}' ({label} of '{obj.name}') is in Edit Mode: leave it first.")
-    return sources
+    return sources, [m.name for m in trailing]
 
 
 def _check_weights(obj: bpy.types.Object, weights: np.ndarray, names: list[str]) -> None:
@@ -176,7 +193,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     require_mesh(obj)
     if len(obj.data.vertices) == 0:
         raise InvalidRigError(f"Mesh '{obj.name}' has no vertices.")
-    sources = _armature_sources(obj)
+    sources, trailing_modifiers = _armature_sources(obj)
     group_names = [g.name for g in obj.vertex_groups]
     group_index = {name: i for i, name in enumerate(group_names)}
 
@@ -255,6 +272,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
         reader=reader,
         group_names=tuple(group_names),
         ignored_groups=ignored,
+        trailing_modifiers=tuple(trailing_modifiers),
     )
 
 

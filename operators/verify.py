@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import bpy
 import numpy as np
 from bpy.props import BoolProperty, FloatProperty, StringProperty
@@ -24,6 +26,7 @@ from .common import (
     poll_active_object,
     restored_frame,
     show_color_attribute,
+    viewport_disabled,
     write_json_report,
 )
 from .rig import read_rig, require_mesh
@@ -54,7 +57,7 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
     vertex_max = np.zeros(len(rest), np.float32)
     results = []
     max_abs = float(np.abs(rest).max()) if rest.size else 0.0
-    with restored_frame(scene), read_rig(obj, scene) as rig:
+    with restored_frame(scene), read_rig(obj, scene) as rig, viewport_disabled(obj, rig.trailing_modifiers):
         for frame in frames:
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
@@ -68,7 +71,9 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
             max_abs = max(max_abs, _largest_finite(reference))
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
-    return build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs, vertex_max)
+        after = rig.trailing_modifiers
+    report = build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs, vertex_max)
+    return dataclasses.replace(report, modifiers_not_compared=after)
 
 
 def _largest_finite(positions: np.ndarray) -> float:

@@ -98,7 +98,9 @@ class VerifyReport:
     allowed_error: float
     frames: tuple[FrameError, ...]
     ignored_groups: tuple[dict, ...] = field(default_factory=tuple)
-    # (V,) float64, each vertex's worst error over the frames (for the heatmap; not in the JSON).
+    # Modifiers after the armatures, turned off while comparing (they do not change the armature's result).
+    modifiers_not_compared: tuple[str, ...] = ()
+    # (V,) float32, each vertex's worst error over the frames (for the heatmap; not in the JSON).
     vertex_max_error: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -131,6 +133,7 @@ class VerifyReport:
             "worst_frame": worst.frame if worst else None,
             "passed": self.passed,
             "ignored_groups": list(self.ignored_groups),
+            "modifiers_not_compared": list(self.modifiers_not_compared),
             "frames": [asdict(f) for f in self.frames],
         }
 

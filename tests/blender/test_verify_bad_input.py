@@ -120,7 +120,8 @@ def test_other_modifier_types_are_named(vb, tube):
     obj, _ = tube
     obj.modifiers.new("Smooth", "SMOOTH")
     make_active(obj)
-    refuse(vb, obj, r"modifier 'Smooth' \(SMOOTH\) is enabled")
+    bpy.ops.object.modifier_move_to_index(modifier="Smooth", index=0)
+    refuse(vb, obj, r"modifier 'Smooth' \(SMOOTH\) comes before Armature modifier 'Armature'")
 
 
 def test_disabled_modifiers_are_skipped(vb, tube):
@@ -144,3 +145,20 @@ def test_unwritable_report_path(vb, tube, tmp_path):
     make_active(obj)
     with pytest.raises(RuntimeError, match="does not exist"):
         bpy.ops.vblend.verify(report_path=str(tmp_path / "missing" / "r.json"))
+
+
+def test_modifiers_after_the_armature_are_named_and_left_on(vb, tube, tmp_path):
+    # A Subdivision Surface after the Armature does not change what the
+    # armature computes: verify compares without it and says so.
+    import json
+
+    obj, _ = tube
+    subsurf = obj.modifiers.new("Subdivision", "SUBSURF")
+    make_active(obj)
+    before = snapshot(vb, obj)
+    path = tmp_path / "after.json"
+    assert bpy.ops.vblend.verify(report_path=str(path)) == {"FINISHED"}
+    report = json.loads(path.read_text())
+    assert report["passed"] and report["modifiers_not_compared"] == ["Subdivision"]
+    assert subsurf.show_viewport
+    assert snapshot(vb, obj) == before
