@@ -233,6 +233,9 @@ def _frame_evaluator(rig: MeshRig, rest: np.ndarray | None) -> Callable[[bpy.typ
 
 def _require_finite(obj: bpy.types.Object, frames: list[int], positions: np.ndarray) -> None:
     """positions : (N, V, 3) float32 for ``frames``; InvalidRigError naming the first frame that is not finite."""
+    # A finite sum (one pass, no (N, V, 3) bool array) means every value is finite.
+    if np.isfinite(positions.sum(dtype=np.float64)):
+        return
     finite = np.isfinite(positions).reshape(len(frames), -1).all(axis=1)
     if not finite.all():
         frame = frames[int(np.flatnonzero(~finite)[0])]
