@@ -473,3 +473,15 @@ def test_invoke_without_a_window_runs_synchronously(vb, tube):
     assert bpy.app.background  # no events, no timers: the modal path cannot run
     assert bpy.ops.vblend.bake_shape_keys("INVOKE_DEFAULT", frame_start=1, frame_end=6) == {"FINISHED"}
     assert_keys_match(vb, obj, reference)
+
+
+def test_non_finite_deformation_is_refused_naming_the_frame(vb, empty_scene):
+    obj, _ = vb.operators.demo.build_tube_rig(empty_scene)
+    positions = np.zeros((3, len(obj.data.vertices), 3), np.float32)
+    vb.operators.bake._require_finite(obj, [4, 5, 6], positions)  # finite: silent
+    positions[1, 7, 2] = np.nan
+    with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="deformation at frame 5 is not finite"):
+        vb.operators.bake._require_finite(obj, [4, 5, 6], positions)
+    positions[1, 7, 2] = 3e38  # finite values whose sum overflows still pass
+    positions[2] = 3e38
+    vb.operators.bake._require_finite(obj, [4, 5, 6], positions)
