@@ -13,10 +13,12 @@ so weights are always divided by their total, and a vertex whose total is
 at most 1e-4 (or negative) is not moved. ``mask`` is the modifier's own
 vertex group weight (1 without one).
 
-`LinearBlendPlan` precomputes, once per rig, an order of the vertices for each
-influence slot that makes every bone's vertices contiguous. A frame then costs
-K x B small matrix products over contiguous slices and K scatters, with no
-per-vertex Python and no (V, K, 3, 4) gather.
+`LinearBlendPlan` precomputes, once per rig, the vertices grouped by their bone
+set (D3DX's bone combinations), each group's normalized shares, and working
+buffers. A frame then costs one small (12, K) @ (K, n) matrix product per
+group and one planar pass that applies the blended matrices, with no
+per-vertex Python and no (V, K, 3, 4) gather. Weights too incoherent to group
+take per-slot 1-D gathers from a (12, B + 1) table instead.
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ class LinearBlendPlan:
     Each vertex's displacement is ``(sum_k s_k (D_k - I)) @ [p, 1]`` with the
     shares ``s = w * mask / contrib``. Vertices are grouped by their bone
     combination (D3DX's bone combination table): a group's blended matrices
-    are one (n, K) @ (K, 12) product, then one pass applies all of them.
+    are one (12, K) @ (K, n) product, then one pass applies all of them.
     Incoherent weights (too many combinations) gather each slot's matrices
     instead.
     """
