@@ -38,6 +38,7 @@ from .common import (
     show_color_attribute,
     write_json_report,
 )
+from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
 from .rig import read_rig, require_editable, require_mesh, require_one_weighted_armature
 
 __all__ = ["plan_capping", "apply_capping", "restore_original_weights", "over_limit_mask"]
@@ -51,15 +52,6 @@ STREAM_WEIGHTS = "vblend_blend_weights"
 STREAM_MAX_INFLUENCES = "vblend_blend_max_influences"
 HEATMAP = "vblend_capping_error"
 
-METHODS = (
-    ("OPTIMAL", "Optimal", "Choose the bones and refit the weights for the least displacement over the poses"),
-    ("DROP_LOWEST", "Drop Lowest", "Keep the largest weights and renormalize (glTF exporter, Assimp)"),
-)
-QUANTIZE = (
-    ("NONE", "None", "Float weights"),
-    ("UNORM8", "UNORM8", "Bytes that sum exactly to 255"),
-    ("UNORM16", "UNORM16", "16-bit integers that sum exactly to 65535"),
-)
 SAMPLED_POSES = 24
 
 
@@ -279,8 +271,8 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     max_influences: IntProperty(name="Max Influences", default=4, min=1, max=4)
-    method: EnumProperty(name="Method", items=METHODS, default="OPTIMAL")
-    quantize: EnumProperty(name="Quantize", items=QUANTIZE, default="NONE")
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="OPTIMAL")
+    quantize: EnumProperty(name="Quantize", items=QUANTIZE_ITEMS, default="NONE")
     use_action_range: BoolProperty(name="Action Range", default=True, description="Poses from the active action")
     compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
     write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")

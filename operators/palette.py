@@ -45,12 +45,12 @@ from ..vblend_addon.profiles import (
     custom_profile,
     effective_palette_size,
     get_profile,
-    list_profiles,
 )
 from ..vblend_addon.skinning import skin_linear
 from ..vblend_addon.verification import bounding_diagonal
 from . import bridge
 from .common import guarded, poll_active_object, restored_frame, show_color_attribute, write_json_report
+from .properties import PROFILE_ITEMS
 from .rig import MeshRig, read_rig, require_editable, require_mesh, require_one_weighted_armature
 from .verify import resolve_frames
 
@@ -66,7 +66,6 @@ __all__ = [
     "plan_palette",
     "apply_palette",
     "subset_colors",
-    "profile_items",
     "VBLEND_OT_build_palette",
 ]
 
@@ -80,20 +79,6 @@ FIT_FACES_PROPERTY = "vblend_palette_fit_faces"
 _PROPERTIES = (PALETTES_PROPERTY, PROFILE_PROPERTY, SIZE_PROPERTY, INFLUENCES_PROPERTY, FIT_FACES_PROPERTY)
 
 
-def profile_items() -> tuple[tuple[str, str, str], ...]:
-    """(id, label with its numbers, source) for each profile, in display order."""
-    items = []
-    for p in list_profiles():
-        if p.palette_size is None:
-            numbers = "palette size set by you"
-        else:
-            halved = ", halved with normals" if p.normals_halve_palette else ""
-            numbers = f"{p.palette_size} bones{halved}, {p.max_influences} per vertex"
-        items.append((p.id, f"{p.label} ({numbers})", p.source))
-    return tuple(items)
-
-
-_PROFILE_ITEMS = profile_items()
 
 
 @dataclass(frozen=True, eq=False)
@@ -458,7 +443,7 @@ class VBLEND_OT_build_palette(bpy.types.Operator):
 
     profile: EnumProperty(
         name="Profile",
-        items=_PROFILE_ITEMS,
+        items=PROFILE_ITEMS,
         default="D3D_INDEXED_58",
         description="Hardware target: how many bone matrices one draw call can use",
     )

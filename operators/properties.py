@@ -26,7 +26,22 @@ QUANTIZE_ITEMS = (
     ("UNORM8", "8-bit", "Round weights to multiples of 1/255 (D3DCOLOR / UBYTE4N), summing to exactly 1"),
     ("UNORM16", "16-bit", "Round weights to multiples of 1/65535, summing to exactly 1"),
 )
-PROFILE_ITEMS = tuple((p.id, p.label, p.source) for p in list_profiles())
+
+
+def _profile_items() -> tuple[tuple[str, str, str], ...]:
+    """(id, label with its numbers, source) for each profile, in display order."""
+    items = []
+    for p in list_profiles():
+        if p.palette_size is None:
+            numbers = "palette size set by you"
+        else:
+            halved = ", halved with normals" if p.normals_halve_palette else ""
+            numbers = f"{p.palette_size} bones{halved}, {p.max_influences} per vertex"
+        items.append((p.id, f"{p.label} ({numbers})", p.source))
+    return tuple(items)
+
+
+PROFILE_ITEMS = _profile_items()
 
 
 class VBLEND_PG_settings(FrameRangeProperties, bpy.types.PropertyGroup):
