@@ -29,7 +29,15 @@ Algorithm
      unplaced set that fits is taken (fewer draw calls before fewer copies);
    * the subset closes when the palette is full or nothing fits.
    Each step only revisits the sets that contain a newly added bone.
-4. Export layout. Corners are keyed by (subset, vertex, weight variant); the
+4. Border refinement. The greedy order knows bones, not vertices, so a set
+   may sit in one subset while most of the faces around its vertices sit in
+   another. Each pass visits the sets with a vertex on a subset border and
+   moves a set to a neighbouring subset when that subset's palette can take
+   the set's bones and the move removes more vertex copies than it creates
+   (counted exactly from the vertex-set incidence). Moves only ever lower the
+   copy count, so the passes end; the subset count never grows, and a subset
+   left empty is dropped. Palettes are then the bones their sets still use.
+5. Export layout. Corners are keyed by (subset, vertex, weight variant); the
    unique keys are the exported vertices, in subset order, and the key of
    each corner is its index into them (the index buffer).
 
@@ -316,6 +324,125 @@ def _pack_sets(
     return assigned, palettes
 
 
+# Passes of border refinement; each pass only makes moves that remove copies.
+_REFINE_PASSES = 8
+
+
+def _shared_vertex_sets(
+    face_set: np.ndarray, face_starts: np.ndarray, corner_verts: np.ndarray, set_count: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The (vertex, set) incidence of the vertices that two or more sets touch.
+
+    returns : vertices (E,) int64 ascending and their sets (E,) int64, one
+              pair per distinct (vertex, set); a vertex only one set touches
+              can never be copied, so it is left out
+    """
+    corner_set = np.repeat(face_set, np.diff(face_starts))
+    # A vertex is shared when one of its corners disagrees with the set
+    # scattered last onto it: no sort over all corners.
+    last = np.full(int(corner_verts.max(initial=-1)) + 1, -1, np.int64)
+    last[corner_verts] = corner_set
+    shared = np.zeros(last.size, bool)
+    shared[corner_verts[corner_set != last[corner_verts]]] = True
+    on_shared = shared[corner_verts]
+    pairs = np.unique(corner_verts[on_shared].astype(np.int64) * set_count + corner_set[on_shared])
+    return pairs // set_count, pairs % set_count
+
+
+def _refine_borders(
+    set_rows: np.ndarray,
+    set_sizes: np.ndarray,
+    sentinel: int,
+    palette_size: int,
+    set_subset: np.ndarray,
+    face_set: np.ndarray,
+    face_starts: np.ndarray,
+    corner_verts: np.ndarray,
+) -> tuple[np.ndarray, list]:
+    """Move sets across subset borders where that removes vertex copies (module docstring, step 4).
+
+    set_rows   : (U, M) int32 sorted bone ids, ``sentinel`` padded
+    set_sizes  : (U,) int64, bones in each set
+    set_subset : (U,) int32, the packing's subset of each set (not modified)
+    face_set   : (F,) int64, unique set of each face
+    returns    : subset of each set (U,) int32 and the palettes' bone lists,
+                 empty subsets dropped
+    """
+    set_count = set_rows.shape[0]
+    assigned = set_subset.astype(np.int64)
+    subset_count = int(assigned.max()) + 1
+    vert, vert_set = _shared_vertex_sets(face_set, face_starts, corner_verts, set_count)
+    if vert.size == 0:
+        return set_subset, _palettes_in_use(set_rows, sentinel, assigned, subset_count)[1]
+    # Pair ranges per vertex (pairs are sorted by vertex) and per set.
+    vertex_ids, vertex_first = np.unique(vert, return_index=True)
+    vertex_end = np.append(vertex_first[1:], vert.size)
+    pair_vertex = np.searchsorted(vertex_ids, vert)  # compact vertex index of each pair
+    by_set = np.argsort(vert_set, kind="stable")
+    set_first = np.searchsorted(vert_set[by_set], np.arange(set_count + 1))
+    # How many sets of each subset use each bone; a palette is the bones in use.
+    bone_use = np.zeros((subset_count, sentinel + 1), np.int32)
+    set_ids, cols = np.nonzero(set_rows != sentinel)
+    np.add.at(bone_use, (assigned[set_ids], set_rows[set_ids, cols]), 1)
+    bone_use[:, sentinel] = 0
+    fill = (bone_use[:, :sentinel] > 0).sum(axis=1)
+
+    for _ in range(_REFINE_PASSES):
+        # Sets touching a vertex whose sets lie in more than one subset.
+        pair_subset = assigned[vert_set]
+        low = np.minimum.reduceat(pair_subset, vertex_first)
+        high = np.maximum.reduceat(pair_subset, vertex_first)
+        border = (low != high)[pair_vertex]
+        moved = 0
+        for u in np.unique(vert_set[border]):
+            # Every pair of every shared vertex of u: which subsets sit around it.
+            mine = vertex_ids.searchsorted(vert[by_set[set_first[u] : set_first[u + 1]]])
+            lengths = vertex_end[mine] - vertex_first[mine]
+            around = np.repeat(vertex_first[mine] - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
+            local = np.repeat(np.arange(mine.size), lengths)
+            around_subset = assigned[vert_set[around]]
+            home = assigned[u]
+            at_home = np.bincount(local[around_subset == home], minlength=mine.size)
+            # Vertices whose only set at home is u stop being copied there.
+            freed = int((at_home == 1).sum())
+            if freed == 0:
+                continue
+            row = set_rows[u, : set_sizes[u]]
+            best, best_gain = -1, 0
+            for target in np.unique(around_subset[around_subset != home]):
+                if fill[target] + int((bone_use[target, row] == 0).sum()) > palette_size:
+                    continue
+                present = np.bincount(local[around_subset == target], minlength=mine.size)
+                gain = freed - int((present == 0).sum())
+                if gain > best_gain:
+                    best, best_gain = int(target), gain
+            if best < 0:
+                continue
+            bone_use[home, row] -= 1
+            bone_use[best, row] += 1
+            fill[home] = int((bone_use[home, :sentinel] > 0).sum())
+            fill[best] = int((bone_use[best, :sentinel] > 0).sum())
+            assigned[u] = best
+            moved += 1
+        if moved == 0:
+            break
+    keep, palettes = _palettes_in_use(set_rows, sentinel, assigned, subset_count)
+    renumber = np.cumsum(keep) - 1
+    return renumber[assigned].astype(np.int32), palettes
+
+
+def _palettes_in_use(
+    set_rows: np.ndarray, sentinel: int, assigned: np.ndarray, subset_count: int
+) -> tuple[np.ndarray, list]:
+    """Which subsets still hold a set (S,) bool, and the sorted bones each kept one uses."""
+    keep = np.bincount(assigned, minlength=subset_count) > 0
+    palettes = []
+    for s in np.flatnonzero(keep):
+        rows = set_rows[assigned == s]
+        palettes.append(np.unique(rows[rows != sentinel]).astype(np.int32))
+    return keep, palettes
+
+
 def _fit_rows(
     fit: np.ndarray,
     face_starts: np.ndarray,
@@ -416,6 +543,7 @@ def partition_palette(
     bone_count: int | None = None,
     fit_faces: bool = False,
     bone_names: Sequence[str] | None = None,
+    refine_borders: bool = True,
 ) -> PalettePartition:
     """Split the faces into subsets whose bones fit a palette of ``palette_size``.
 
@@ -428,6 +556,8 @@ def partition_palette(
     fit_faces    : reduce faces needing more bones than the palette (module
                    docstring) instead of raising `PaletteFitError`
     bone_names   : (B,) names used in error messages, else bone indices
+    refine_borders : run step 4 of the module docstring (off: the greedy
+                   packing alone, for comparison)
     returns      : `PalettePartition`
     """
     face_starts = np.asarray(face_starts, np.int64)
@@ -470,6 +600,11 @@ def partition_palette(
     set_rows, face_set = _unique_rows(rows)
     set_sizes = (set_rows != sentinel).sum(axis=1)
     set_subset, palette_list = _pack_sets(set_rows, set_sizes, sentinel, palette_size)
+    # 4. Border refinement.
+    if refine_borders and len(palette_list) > 1:
+        set_subset, palette_list = _refine_borders(
+            set_rows, set_sizes, sentinel, palette_size, set_subset, face_set, face_starts, corner_verts
+        )
     face_subset = set_subset[face_set].astype(np.int32) if face_count else np.zeros(0, np.int32)
     if face_count == 0:
         palette_list = []
@@ -478,7 +613,7 @@ def partition_palette(
     for s, pal in enumerate(palette_list):
         remap[s, pal] = np.arange(pal.size, dtype=np.int32)
 
-    # 4. Export layout: one exported vertex per (subset, vertex, weight variant).
+    # 5. Export layout: one exported vertex per (subset, vertex, weight variant).
     corner_face = np.repeat(np.arange(face_count), np.diff(face_starts))
     corner_subset = face_subset[corner_face].astype(np.int64)
     vertex_count = influences.vertex_count

@@ -10,7 +10,11 @@ dumped by the program) with `partition_palette`. Without FILE arguments it
 uses the rigs in ../shared/rigs plus a procedural grid rig written as glTF.
 
 Vertices added = vertices after the split minus vertices before, summed over
-meshes; vblend's is `PalettePartition.duplicated_vertices`.
+meshes; vblend's is `PalettePartition.duplicated_vertices`. Assimp's are given
+twice: its SplitByBoneCount step alone (`split_step_added`, the step copies
+every face corner of a split mesh, which is what the issue measured: 11k
+vertices into 56k), and its ReadFile with JoinIdenticalVertices, which runs
+after the split and re-welds each submesh (`joined_added`: border copies only).
 """
 
 from __future__ import annotations
@@ -115,7 +119,10 @@ def run_assimp(exe: Path, path: Path, limit: int, dump: Path, timeout: float = T
         return None
     if done.returncode != 0:
         raise RuntimeError(f"split_by_bones failed ({done.returncode}) on {path}: {done.stderr}")
-    return json.loads(done.stdout)
+    result = json.loads(done.stdout)
+    result["joined_added"] = result["vertices_after"] - result["vertices_before"]
+    result["split_step_added"] = result["split_step_vertices_after"] - result["vertices_before"]
+    return result
 
 
 def load_dump(dump: Path) -> list[dict]:
@@ -191,7 +198,10 @@ def main() -> None:
     exe = build(args.build)
     files = args.files or default_files(args.build)
     limits = [int(x) for x in args.limits.split(",")]
-    header = f"{'file':32} {'limit':>5} | {'assimp subsets':>14} {'added':>7} {'verts':>13} | {'vblend subsets':>14} {'added':>7}"
+    header = (
+        f"{'file':32} {'limit':>5} | {'assimp subsets':>14} {'added: step':>11} {'joined':>7} {'verts':>6} "
+        f"| {'vblend subsets':>14} {'added':>7} | {'added / step':>12} {'/ joined':>8}"
+    )
     print(header)
     print("-" * len(header))
     for path in files:
@@ -199,17 +209,25 @@ def main() -> None:
             dump = args.build / f"{path.stem}.{limit}.json"
             a = run_assimp(exe, path, limit, dump)
             if a is None:
-                print(f"{path.name:32} {limit:5d} | {'timeout (assimp#3037)':>37} |")
+                print(f"{path.name:32} {limit:5d} | {'timeout (assimp#3037)':>44} |")
                 continue
             ours = run_vblend(dump, limit)
             if ours["error"]:
                 print(f"{path.name:32} {limit:5d} | {a['submeshes']:14d} ... | vblend: {ours['error']}")
                 continue
             print(
-                f"{path.name:32} {limit:5d} | {a['submeshes']:14d} {a['vertices_after'] - a['vertices_before']:7d} "
-                f"{a['vertices_before']:6d}>{a['vertices_after']:<6d} | {ours['subsets']:14d} {ours['added']:7d}"
+                f"{path.name:32} {limit:5d} | {a['submeshes']:14d} {a['split_step_added']:11d} {a['joined_added']:7d} "
+                f"{a['vertices_before']:6d} | {ours['subsets']:14d} {ours['added']:7d} "
+                f"| {added_ratio(ours['added'], a['split_step_added']):>12} "
+                f"{added_ratio(ours['added'], a['joined_added']):>8}"
             )
 
+
+def added_ratio(ours: int, theirs: int) -> str:
+    """vblend's added vertices over Assimp's, '0/0' when neither adds any."""
+    if theirs == 0:
+        return "0/0" if ours == 0 else "inf"
+    return f"{ours / theirs:.3f}"
 
 if __name__ == "__main__":
     main()

@@ -4,9 +4,13 @@
 //
 // Three imports of FILE: a baseline without the split (Triangulate |
 // LimitBoneWeights | JoinIdenticalVertices) for the "before" numbers, then the
-// same flags plus SplitByBoneCount with AI_CONFIG_PP_SBBC_MAX_BONES = LIMIT; a third
-// import times SplitByBoneCount alone, as a separate post-processing step
-// (split_step_seconds; -1 if that failed).
+// same flags plus SplitByBoneCount with AI_CONFIG_PP_SBBC_MAX_BONES = LIMIT
+// ("vertices_after": in ReadFile the split runs before JoinIdenticalVertices,
+// which re-welds each submesh); a third import applies SplitByBoneCount alone
+// to the welded baseline, as its own post-processing step: its time
+// (split_step_seconds; -1 if that failed) and its output, which is not re-welded
+// ("split_step_vertices_after": the step copies every face corner of a split
+// mesh into a vertex of its own).
 // --dump writes the baseline meshes (triangles and per-vertex weights) so that
 // vblend can partition exactly the data Assimp saw.
 #include <assimp/Importer.hpp>
@@ -134,9 +138,14 @@ int main(int argc, char** argv) {
     Assimp::Importer stepwise;
     stepwise.SetPropertyInteger(AI_CONFIG_PP_SBBC_MAX_BONES, limit);
     double split_step_seconds = -1.0;
+    long split_step_vertices_after = -1;
     if (stepwise.ReadFile(path, kBaseFlags)) {
         start = std::chrono::steady_clock::now();
-        if (stepwise.ApplyPostProcessing(aiProcess_SplitByBoneCount)) split_step_seconds = seconds_since(start);
+        const aiScene* split = stepwise.ApplyPostProcessing(aiProcess_SplitByBoneCount);
+        if (split) {
+            split_step_seconds = seconds_since(start);
+            split_step_vertices_after = total_vertices(split);
+        }
     }
 
     std::printf("{\n  \"file\": \"%s\",\n  \"limit\": %d,\n", path, limit);
@@ -144,6 +153,7 @@ int main(int argc, char** argv) {
     std::printf("  \"submeshes\": %u,\n  \"vertices_after\": %u,\n", after->mNumMeshes, total_vertices(after));
     std::printf("  \"baseline_seconds\": %.6f,\n  \"split_seconds\": %.6f,\n", baseline_seconds, split_seconds);
     std::printf("  \"split_step_seconds\": %.9f,\n", split_step_seconds);
+    std::printf("  \"split_step_vertices_after\": %ld,\n", split_step_vertices_after);
     print_mesh_list(before, "before");
     std::printf(",\n");
     print_mesh_list(after, "after");

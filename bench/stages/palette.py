@@ -11,7 +11,11 @@ Assimp's time is its SplitByBoneCount step alone (a separate
 is also re-joined by JoinIdenticalVertices, which is not counted); vblend's
 is `partition_palette` only. Subsets = draw calls; "added" = vertex
 copies (vblend's `duplicated_vertices`, Assimp's vertices after minus before).
-Check: never more subsets than Assimp, at any limit.
+Assimp's added vertices are given twice: its SplitByBoneCount step alone
+(a vertex per face corner of every split mesh, the issue's measurement) and
+its ReadFile output, re-welded by JoinIdenticalVertices (border copies only).
+Checks, at every limit: never more subsets than Assimp; added vertices at
+most a tenth of the step's; never more than the re-welded output's.
 
 1M-triangle row: `partition_palette` on the 1,002,528-triangle procedural grid
 (256 bones) timed with `assimp_split.speed.time_partition` at palettes 256,
@@ -56,6 +60,13 @@ def _split_cost(result: dict) -> float:
     return step if step >= 0 else result["split_seconds"] - result["baseline_seconds"]
 
 
+def _added_ratio(ours: int, theirs: int) -> float:
+    """vblend's added vertices over Assimp's; 0 when neither adds any, inf when only vblend does."""
+    if theirs == 0:
+        return 0.0 if ours == 0 else math.inf
+    return ours / theirs
+
+
 def _rig_row(ctx, exe: Path, path: Path, repeats: int) -> Row:
     per_limit = []
     vblend_total = assimp_total = 0.0
@@ -93,7 +104,8 @@ def _rig_row(ctx, exe: Path, path: Path, repeats: int) -> Row:
             {
                 "limit": limit,
                 "assimp_subsets": first["submeshes"],
-                "assimp_added": first["vertices_after"] - first["vertices_before"],
+                "assimp_added": first["split_step_added"],
+                "assimp_joined_added": first["joined_added"],
                 "vblend_subsets": ours["subsets"],
                 "vblend_added": ours["added"],
                 "vblend_error": ours["error"],
@@ -103,6 +115,8 @@ def _rig_row(ctx, exe: Path, path: Path, repeats: int) -> Row:
         )
     done = [p for p in per_limit if not p.get("timeout") and not p.get("vblend_error")]
     excess = max((p["vblend_subsets"] - p["assimp_subsets"] for p in done), default=math.nan)
+    added_ratio = max((_added_ratio(p["vblend_added"], p["assimp_added"]) for p in done), default=math.nan)
+    added_excess = max((p["vblend_added"] - p["assimp_joined_added"] for p in done), default=math.nan)
     parts = []
     for p in per_limit:
         if p.get("timeout"):
@@ -112,7 +126,7 @@ def _rig_row(ctx, exe: Path, path: Path, repeats: int) -> Row:
         else:
             parts.append(
                 f"{p['limit']}: {p['vblend_subsets']} vs {p['assimp_subsets']} subsets, "
-                f"+{p['vblend_added']} vs +{p['assimp_added']} vertices"
+                f"+{p['vblend_added']} vs +{p['assimp_added']} vertices (re-welded +{p['assimp_joined_added']})"
             )
     return Row(
         stage="palette",
@@ -120,7 +134,11 @@ def _rig_row(ctx, exe: Path, path: Path, repeats: int) -> Row:
         vblend_s=vblend_total,
         competitor="Assimp SplitByBoneCount",
         competitor_s=assimp_total if assimp_total > 0 else math.nan,
-        checks=[Check("subsets - Assimp's", excess, 0)],
+        checks=[
+            Check("subsets - Assimp's", excess, 0),
+            Check("added / Assimp step's", added_ratio, 0.1),
+            Check("added - Assimp re-welded's", added_excess, 0),
+        ],
         peak_bytes_per_vertex={"vblend": None if peak is None or not vertices else peak / vertices},
         notes="vblend vs Assimp, " + "; ".join(parts) + f"; times summed over the limits; {repeats} repeats",
         details={"file": str(path), "vertices_before": vertices, "limits": per_limit, "repeats": repeats},
@@ -167,9 +185,14 @@ def _big_row(ctx, exe: Path | None, why_not: str | None, repeats: int) -> Row:
             assimp_s = _split_cost(result)
             on_dump = assimp_run.run_vblend(assimp_speed_dump, BIG_LIMIT)
             checks.append(Check("subsets - Assimp's", on_dump["subsets"] - result["submeshes"], 0))
+            checks.append(
+                Check("added / Assimp step's", _added_ratio(on_dump["added"], result["split_step_added"]), 0.1)
+            )
+            checks.append(Check("added - Assimp re-welded's", on_dump["added"] - result["joined_added"], 0))
             assimp_note = (
-                f"Assimp {result['submeshes']} subsets, +{result['vertices_after'] - result['vertices_before']} "
-                f"vertices (vblend on Assimp's import: {on_dump['subsets']}, +{on_dump['added']}); "
+                f"Assimp {result['submeshes']} subsets, +{result['split_step_added']} vertices from the step, "
+                f"+{result['joined_added']} re-welded "
+                f"(vblend on Assimp's import: {on_dump['subsets']}, +{on_dump['added']}); "
                 f"Assimp ReadFile {result['baseline_seconds']:.1f} s without the split, "
                 f"{result['split_seconds']:.1f} s with it; 1 run"
             )

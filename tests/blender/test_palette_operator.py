@@ -412,6 +412,34 @@ def _bench_module():
     return module
 
 
+def assert_beats_assimp(ours: dict, theirs: dict, limit: int) -> None:
+    """Subsets at most Assimp's; added vertices at most a tenth of its SplitByBoneCount step's, and never
+    more than its re-welded output's (ReadFile with JoinIdenticalVertices after the split)."""
+    context = (limit, ours, theirs)
+    assert ours["error"] is None, context
+    assert ours["subsets"] <= theirs["submeshes"], context
+    assert 10 * ours["added"] <= theirs["split_step_added"], context
+    assert ours["added"] <= theirs["joined_added"], context
+
+
+@pytest.mark.parametrize(("quads", "bone_grid"), [(100, 8), (200, 12)])
+def test_procedural_grid_against_assimp(tmp_path, quads, bone_grid):
+    missing = _assimp_available()
+    if missing:
+        pytest.skip(missing)
+    bench = _bench_module()
+    exe = bench.build(tmp_path / "build")
+    path = tmp_path / f"grid_{quads}_{bone_grid}.gltf"
+    bench.write_grid_gltf(path, quads, bone_grid)
+    for limit in (58, 26, 12, 8):
+        dump = tmp_path / f"dump_{limit}.json"
+        theirs = bench.run_assimp(exe, path, limit, dump)
+        assert theirs is not None, f"Assimp timed out at limit {limit}"
+        # The grid has more bones than every limit, so Assimp always splits.
+        assert theirs["split_step_added"] > 0
+        assert_beats_assimp(bench.run_vblend(dump, limit), theirs, limit)
+
+
 @pytest.mark.parametrize("rig", REAL_RIGS)
 def test_never_more_subsets_than_assimp(vb, rigs_dir, tmp_path, rig):
     missing = _assimp_available()
@@ -423,16 +451,14 @@ def test_never_more_subsets_than_assimp(vb, rigs_dir, tmp_path, rig):
     for obj in meshes:
         cap_to_four(vb, obj)
     compared = 0
-    for limit in (58, 26, 12):
+    for limit in (58, 26, 12, 8):
         dump = tmp_path / f"dump_{limit}.json"
         theirs = bench.run_assimp(exe, rigs_dir / rig, limit, dump)
         if theirs is None:
             continue  # Assimp looped (assimp#3037)
         # The very meshes Assimp split, partitioned by the engine.
         ours = bench.run_vblend(dump, limit)
-        assert ours["error"] is None
-        assert ours["subsets"] <= theirs["submeshes"], (limit, ours, theirs)
-        assert ours["added"] <= theirs["vertices_after"] - theirs["vertices_before"], (limit, ours, theirs)
+        assert_beats_assimp(ours, theirs, limit)
         # The operator on Blender's import of the same file, at the same limit.
         op_subsets = sum(
             run_palette(obj, tmp_path, profile="CUSTOM", palette_size=limit)["subset_count"] for obj in meshes

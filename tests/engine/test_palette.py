@@ -1,5 +1,8 @@
 """Matrix palette partition: invariants, per-subset skinning, errors, fitting."""
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -148,6 +151,42 @@ def test_random_meshes_fit_faces(mesh, palette_size):
     reduced = skin_linear(positions[part.subset_vertices], vi, matrices)
     np.testing.assert_allclose(split, reduced, atol=1e-5)
 
+
+
+
+@settings(max_examples=150, deadline=None)
+@given(random_meshes(), st.integers(0, 3))
+def test_border_refinement_never_adds_copies_or_subsets(mesh, extra):
+    face_starts, corner_verts, influences, bone_count, _ = mesh
+    need = max((len(b) for b in face_bones(face_starts, corner_verts, influences)), default=0)
+    palette_size = max(need, 1) + extra
+    args = (face_starts, corner_verts, influences, palette_size)
+    refined = partition_palette(*args, bone_count=bone_count)
+    greedy = partition_palette(*args, bone_count=bone_count, refine_borders=False)
+    check_partition(greedy, face_starts, corner_verts, influences, palette_size, bone_count)
+    assert refined.subset_count <= greedy.subset_count
+    assert refined.duplicated_vertices <= greedy.duplicated_vertices
+
+
+def _procedural_grid_rig():
+    path = Path(__file__).resolve().parents[2] / "bench" / "assimp_split" / "procedural.py"
+    spec = importlib.util.spec_from_file_location("procedural", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.grid_rig
+
+
+@pytest.mark.parametrize("palette_size", [26, 12, 8])
+def test_border_refinement_removes_copies_on_the_procedural_grid(palette_size):
+    # The greedy packing sees bones, not vertices: on the 100 x 100 grid some
+    # sets end up across a border from most of their vertices' faces.
+    _, face_starts, corner_verts, influences, bones = _procedural_grid_rig()(100, 8)
+    args = (face_starts, corner_verts, influences, palette_size)
+    refined = partition_palette(*args, bone_count=bones)
+    greedy = partition_palette(*args, bone_count=bones, refine_borders=False)
+    check_partition(refined, face_starts, corner_verts, influences, palette_size, bones)
+    assert refined.subset_count <= greedy.subset_count
+    assert refined.duplicated_vertices < greedy.duplicated_vertices
 
 def test_chain_splits_into_overlapping_runs_of_bones():
     positions, face_starts, corner_verts, influences, bones = chain_strip()
