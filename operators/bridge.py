@@ -147,11 +147,18 @@ class DeformInputReader:
 
     def read_weights(self, group_names: list[str]) -> np.ndarray:
         """(V, G) float32: each named vertex group's weights, 0 where a vertex is not in it."""
+        return np.ascontiguousarray(self.read_group_weights(group_names).T)
+
+    def read_group_weights(self, group_names: list[str]) -> np.ndarray:
+        """(G, V) float32: row g is group g's weights, 0 where a vertex is not in it.
+
+        Blender's own layout for a read: one contiguous row per group, no transpose.
+        """
         mesh = self._source.data
         vertex_count = len(mesh.vertices)
         weights = np.zeros((len(group_names), vertex_count), np.float32)
         if not group_names or vertex_count == 0:
-            return weights.T
+            return weights
         probe = self._ensure_probe()
         prefix = _TEMP_PREFIX + "_w"
         # A chain of Store nodes costs more than linearly in its length
@@ -172,7 +179,7 @@ class DeformInputReader:
                 probe.modifiers.remove(modifier)
                 bpy.data.node_groups.remove(self._tree)
                 self._tree = None
-        return np.ascontiguousarray(weights.T)
+        return weights
 
     def read_input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
         """(V, 3) float32: mesh-local coordinates after shape keys, at the depsgraph's frame."""

@@ -25,7 +25,7 @@ import numpy as np
 from ..vblend_addon.bbone import BBoneRig, bbone_pose
 from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.influences import influences_from_dense
+from ..vblend_addon.influences import influences_from_group_weights
 from . import bridge
 
 __all__ = ["MeshRig", "read_rig", "require_mesh", "require_editable", "require_one_weighted_armature"]
@@ -165,27 +165,25 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
     return sources, [m.name for m in trailing]
 
 
-def _check_weights(obj: bpy.types.Object, weights: np.ndarray, names: list[str]) -> None:
-    """NaN, infinite or negative weights: InvalidRigError naming the vertex and group."""
+def _check_weights(obj: bpy.types.Object, group_weights: np.ndarray, names: list[str]) -> None:
+    """NaN, infinite or negative weights: InvalidRigError naming the lowest such vertex and its group.
+
+    group_weights : (G, V) float32, row g is group ``names[g]``
+    """
     # Cheap common case first: a finite sum and no negative weight mean no
     # NaN, infinity or negative anywhere; only otherwise look for the culprit.
-    total = float(np.sum(weights, dtype=np.float64))
-    if np.isfinite(total) and bool((weights >= 0).all()):
+    total = float(np.sum(group_weights, dtype=np.float64))
+    if np.isfinite(total) and bool((group_weights >= 0).all()):
         return
-    for problem, bad in (("non-finite", ~np.isfinite(weights)), ("negative", weights < 0)):
-        if bad.any():
-            vertex, column = (int(i) for i in np.argwhere(bad)[0])
+    for problem, bad in (("non-finite", ~np.isfinite(group_weights)), ("negative", group_weights < 0)):
+        bad_vertices = bad.any(axis=0)
+        if bad_vertices.any():
+            vertex = int(np.argmax(bad_vertices))
+            group = int(np.argmax(bad[:, vertex]))
             raise InvalidRigError(
-                f"Mesh '{obj.name}': vertex {vertex} has a {problem} weight ({weights[vertex, column]!r}) "
-                f"in group '{names[column]}' ({int(bad.any(axis=1).sum())} vertices in all)."
+                f"Mesh '{obj.name}': vertex {vertex} has a {problem} weight ({group_weights[group, vertex]!r}) "
+                f"in group '{names[group]}' ({int(bad_vertices.sum())} vertices in all)."
             )
-
-
-def _columns(dense: np.ndarray, cols: list[int]) -> np.ndarray:
-    """(V, len(cols)) float32: the chosen columns, without a copy when they are all of them in order."""
-    if cols == list(range(dense.shape[1])):
-        return dense
-    return dense[:, cols] if cols else np.zeros((dense.shape[0], 0), np.float32)
 
 
 def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
@@ -225,19 +223,19 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     needed = sorted(used_groups)
     reader = bridge.DeformInputReader(obj, scene)
     try:
-        dense = reader.read_weights([group_names[i] for i in needed])
-        _check_weights(obj, dense, [group_names[i] for i in needed])
-        column = {g: c for c, g in enumerate(needed)}
+        group_weights = reader.read_group_weights([group_names[i] for i in needed])
+        _check_weights(obj, group_weights, [group_names[i] for i in needed])
+        row = {g: r for r, g in enumerate(needed)}
         modifiers, rig_sources = [], []
         previous_was_armature = False
         for label, armature, mod, deform_groups, mask_group in plans:
-            cols = [column[g] for g in deform_groups]
             preserve_volume = bool(mod.use_deform_preserve_volume) if mod is not None else False
             # Dual quaternions add in the vertex's group-membership order, which
             # the API cannot read in bulk; group-index order is what Blender's
             # own tools and the importers produce when they add group by group.
-            influences = influences_from_dense(
-                _columns(dense, cols),
+            influences = influences_from_group_weights(
+                group_weights,
+                rows=[row[g] for g in deform_groups],
                 order="COLUMN" if preserve_volume else "WEIGHT",
             )
             bone_names = tuple(group_names[g] for g in deform_groups)
@@ -245,7 +243,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
             bbones = _bbone_rig(armature, influences, bone_names)
             mask = None
             if mask_group is not None:
-                mask = dense[:, column[mask_group]].copy()
+                mask = group_weights[row[mask_group]].copy()
                 if mod.invert_vertex_group:
                     mask = (np.float32(1) - mask).astype(np.float32)
             modifiers.append(

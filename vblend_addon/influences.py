@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import InvalidRigError
 
-__all__ = ["Influences", "influences_from_dense", "UNUSED_SLOT"]
+__all__ = ["Influences", "influences_from_dense", "influences_from_group_weights", "UNUSED_SLOT"]
 
 UNUSED_SLOT = -1
 
@@ -94,15 +94,58 @@ def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1, order: 
     idx[rows, slot] = cols
     w[rows, slot] = values
     if order == "WEIGHT" and k > 1:
-        # Sort the small (V, K) rows: weight descending, NaN and -inf after the
-        # finite weights, unused slots last; stable, so ties keep bone order.
-        key = np.where(np.isnan(w) | (w == -np.inf), np.finfo(np.float32).max, -w)
-        key[idx == UNUSED_SLOT] = np.inf
-        by_weight = np.argsort(key, axis=1, kind="stable")
-        idx = np.take_along_axis(idx, by_weight, axis=1)
-        w = np.take_along_axis(w, by_weight, axis=1)
+        idx, w = _sorted_by_weight(idx, w)
     return Influences(idx, w)
 
+
+def influences_from_group_weights(
+    group_weights: np.ndarray, rows: list[int] | None = None, min_slots: int = 1, order: str = "WEIGHT"
+) -> Influences:
+    """Pack weights stored group by group into the fixed-K form.
+
+    group_weights : (G, V) float32, row g is one vertex group's weight on
+                    every vertex (0 = no influence); what the bridge reads
+    rows          : the rows to pack, in bone order: bone i is row ``rows[i]``
+                    (default: every row)
+    min_slots, order : as for `influences_from_dense`
+
+    Walks the G rows, never the vertices, so no (V, G) transpose is made.
+    """
+    weights = np.asarray(group_weights, dtype=np.float32)
+    if weights.ndim != 2:
+        raise ValueError(f"group weights must be (G, V), got shape {weights.shape}.")
+    rows = list(range(weights.shape[0])) if rows is None else list(rows)
+    vertex_count = weights.shape[1]
+    members = [np.flatnonzero(weights[r]) for r in rows]
+    counts = np.zeros(vertex_count, np.int64)
+    for m in members:
+        counts[m] += 1
+    k = max(int(counts.max(initial=0)), min_slots)
+    idx = np.full(vertex_count * k, UNUSED_SLOT, np.int32)
+    w = np.zeros(vertex_count * k, np.float32)
+    # Each group fills its members' next free slot: column order, as in Blender's lists.
+    filled = np.zeros(vertex_count, np.int64)
+    for bone, (r, m) in enumerate(zip(rows, members, strict=True)):
+        at = m * k + filled[m]
+        idx[at] = bone
+        w[at] = weights[r, m]
+        filled[m] += 1
+    idx, w = idx.reshape(vertex_count, k), w.reshape(vertex_count, k)
+    if order == "WEIGHT" and k > 1:
+        idx, w = _sorted_by_weight(idx, w)
+    return Influences(idx, w)
+
+
+def _sorted_by_weight(idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of (V, K) int32 / float32 slots sorted by weight descending.
+
+    NaN and -inf go after the finite weights and unused slots last; stable,
+    so ties keep bone order.
+    """
+    key = np.where(np.isnan(w) | (w == -np.inf), np.finfo(np.float32).max, -w)
+    key[idx == UNUSED_SLOT] = np.inf
+    by_weight = np.argsort(key, axis=1, kind="stable")
+    return np.take_along_axis(idx, by_weight, axis=1), np.take_along_axis(w, by_weight, axis=1)
 
 def require_finite_weights(influences: Influences, vertex_names: str = "vertex") -> None:
     """Raise `InvalidRigError` naming the first vertex whose weights are NaN or infinite."""

@@ -1,0 +1,42 @@
+"""Packing weights into the fixed-K form, from dense (V, B) and from group rows (G, V)."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vblend_addon.influences import UNUSED_SLOT, influences_from_dense, influences_from_group_weights
+
+
+@st.composite
+def sparse_weights(draw):
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    vertex_count, group_count = draw(st.integers(0, 40)), draw(st.integers(0, 9))
+    dense = rng.random((vertex_count, group_count)).astype(np.float32)
+    dense[rng.random(dense.shape) < draw(st.floats(0.0, 1.0))] = 0
+    # Ties, NaN and -inf: the packers keep them for the caller to refuse.
+    special = rng.random(dense.shape)
+    dense[special < 0.05] = 0.5
+    dense[(special > 0.97) & (special < 0.985)] = np.nan
+    dense[special > 0.985] = -np.inf
+    rows = [int(r) for r in rng.permutation(group_count)[: draw(st.integers(0, group_count))]]
+    return dense, sorted(rows)
+
+
+@settings(max_examples=200, deadline=None)
+@given(sparse_weights(), st.sampled_from(["WEIGHT", "COLUMN"]), st.integers(1, 3))
+def test_group_rows_pack_as_the_dense_columns(weights, order, min_slots):
+    dense, rows = weights
+    expected = influences_from_dense(dense[:, rows], min_slots=min_slots, order=order)
+    got = influences_from_group_weights(np.ascontiguousarray(dense.T), rows=rows, min_slots=min_slots, order=order)
+    np.testing.assert_array_equal(got.bone_indices, expected.bone_indices)
+    np.testing.assert_array_equal(got.weights, expected.weights)  # NaN compares equal here
+
+
+def test_slots_hold_every_non_zero_weight_once():
+    group_weights = np.array([[0.5, 0.0, 1.0], [0.25, 0.75, 0.0], [0.25, 0.25, 0.0]], np.float32)
+    packed = influences_from_group_weights(group_weights, order="COLUMN")
+    np.testing.assert_array_equal(packed.bone_indices, [[0, 1, 2], [1, 2, UNUSED_SLOT], [0, UNUSED_SLOT, UNUSED_SLOT]])
+    np.testing.assert_array_equal(packed.weights, [[0.5, 0.25, 0.25], [0.75, 0.25, 0], [1.0, 0, 0]])
+    by_weight = influences_from_group_weights(group_weights)
+    np.testing.assert_array_equal(by_weight.bone_indices[0], [0, 1, 2])  # ties keep bone order
+    np.testing.assert_array_equal(by_weight.bone_indices[1], [1, 2, UNUSED_SLOT])
