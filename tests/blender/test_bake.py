@@ -210,6 +210,29 @@ def test_demo_bake_matches_blender(vb, tube):
     assert obj.modifiers["Armature"].show_viewport and obj.modifiers["Armature"].show_render
 
 
+
+def test_after_a_bake_the_scene_evaluates_at_the_restored_frame(vb, tube):
+    # The bake puts the frame back without evaluating; the next depsgraph
+    # read must give Blender's evaluation at that frame, keys and modifier on.
+    obj, arm = tube
+    scene = bpy.context.scene
+    expected = blender_frames(vb, obj, [7])[7]
+    scene.frame_set(7)
+    pose_at_7 = [tuple(map(tuple, b.matrix)) for b in arm.evaluated_get(bpy.context.evaluated_depsgraph_get()).pose.bones]
+    assert bake(obj, frame_start=1, frame_end=24) == {"FINISHED"}
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    assert (scene.frame_current, scene.frame_subframe) == (7, 0.0)
+    assert [tuple(map(tuple, b.matrix)) for b in arm.evaluated_get(depsgraph).pose.bones] == pose_at_7
+    # Modifier on and the frame-7 key at 1: the mix of Basis and that key, deformed again by Blender.
+    evaluated = vb.operators.bridge.read_evaluated_positions(obj, depsgraph)
+    baked = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.key_blocks["vblend_0007"])
+    assert obj.data.shape_keys.key_blocks["vblend_0007"].value == 1.0
+    obj.modifiers["Armature"].show_viewport = False
+    unmodified = vb.operators.bridge.read_evaluated_positions(obj, bpy.context.evaluated_depsgraph_get())
+    np.testing.assert_allclose(unmodified, baked, atol=1e-6)
+    np.testing.assert_allclose(baked, expected, atol=TOLERANCE * diagonal_of(expected))
+    assert not np.allclose(evaluated, unmodified)  # the modifier deforms the baked frame once more
+
 def test_playback_reproduces_the_bake(vb, tube):
     obj, _arm = tube
     frames = list(range(2, 23, 3))
