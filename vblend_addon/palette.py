@@ -35,8 +35,10 @@ Algorithm
    moves a set to a neighbouring subset when that subset's palette can take
    the set's bones and the move removes more vertex copies than it creates
    (counted exactly from the vertex-set incidence). Moves only ever lower the
-   copy count, so the passes end; the subset count never grows, and a subset
-   left empty is dropped. Palettes are then the bones their sets still use.
+   copy count; the passes end when none is found, after 8 passes or after
+   20,000 set visits (`_REFINE_VISITS`, which bounds the cost on weights with
+   no spatial order). The subset count never grows, and a subset left empty
+   is dropped. Palettes are then the bones their sets still use.
 5. Export layout. Corners are keyed by (subset, vertex, weight variant); the
    unique keys are the exported vertices, in subset order, and the key of
    each corner is its index into them (the index buffer).
@@ -324,8 +326,12 @@ def _pack_sets(
     return assigned, palettes
 
 
-# Passes of border refinement; each pass only makes moves that remove copies.
+# Border refinement stops after this many passes or set visits, whichever
+# comes first. Painted weights need few: the 1M-triangle grid visits at most
+# 17k sets in all (palette 6, 1247 subsets). Random bones on every vertex make
+# nearly every set a border set; the budget bounds what they cost (about 1 s).
 _REFINE_PASSES = 8
+_REFINE_VISITS = 20_000
 
 
 def _shared_vertex_sets(
@@ -387,6 +393,7 @@ def _refine_borders(
     bone_use[:, sentinel] = 0
     fill = (bone_use[:, :sentinel] > 0).sum(axis=1)
 
+    visits_left = _REFINE_VISITS
     for _ in range(_REFINE_PASSES):
         # Sets touching a vertex whose sets lie in more than one subset.
         pair_subset = assigned[vert_set]
@@ -394,7 +401,9 @@ def _refine_borders(
         high = np.maximum.reduceat(pair_subset, vertex_first)
         border = (low != high)[pair_vertex]
         moved = 0
-        for u in np.unique(vert_set[border]):
+        visits = np.unique(vert_set[border])[:visits_left]
+        visits_left -= visits.size
+        for u in visits:
             # Every pair of every shared vertex of u: which subsets sit around it.
             mine = vertex_ids.searchsorted(vert[by_set[set_first[u] : set_first[u + 1]]])
             lengths = vertex_end[mine] - vertex_first[mine]
@@ -424,7 +433,7 @@ def _refine_borders(
             fill[best] = int((bone_use[best, :sentinel] > 0).sum())
             assigned[u] = best
             moved += 1
-        if moved == 0:
+        if moved == 0 or visits_left == 0:
             break
     keep, palettes = _palettes_in_use(set_rows, sentinel, assigned, subset_count)
     renumber = np.cumsum(keep) - 1
