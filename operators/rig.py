@@ -170,10 +170,10 @@ def _check_weights(obj: bpy.types.Object, group_weights: np.ndarray, names: list
 
     group_weights : (G, V) float32, row g is group ``names[g]``
     """
-    # Cheap common case first: a finite sum and no negative weight mean no
-    # NaN, infinity or negative anywhere; only otherwise look for the culprit.
-    total = float(np.sum(group_weights, dtype=np.float64))
-    if np.isfinite(total) and bool((group_weights >= 0).all()):
+    # Cheap common case first: min >= 0 and max finite mean no NaN (it fails
+    # both comparisons), infinity or negative anywhere; only otherwise look
+    # for the culprit.
+    if group_weights.size == 0 or (group_weights.min() >= 0 and np.isfinite(group_weights.max())):
         return
     for problem, bad in (("non-finite", ~np.isfinite(group_weights)), ("negative", group_weights < 0)):
         bad_vertices = bad.any(axis=0)

@@ -121,7 +121,7 @@ class LinearBlendPlan:
         keys = _combination_keys(idx)
         order = np.argsort(keys, kind="stable")
         sorted_keys = keys[order]
-        heads = np.concatenate(([0], np.flatnonzero(np.diff(sorted_keys)) + 1, [self.vertex_count]))
+        heads = np.concatenate(([0], np.flatnonzero(np.diff(sorted_keys) != 0) + 1, [self.vertex_count]))
         if self.vertex_count == 0:
             heads = heads[:1]
         self._grouped = len(heads) - 1 <= max(64, self.vertex_count * _MAX_GROUP_FRACTION)
