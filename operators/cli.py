@@ -14,7 +14,7 @@ Grammar (options come before the files)::
     palette  [--profile ID] [--palette-size N] [--fit-faces] [--save]
     bake     [--frames START:END[:STEP]] [--disable-modifier] [--save]
     export   --output PATH [--format GLB|NPZ] [--overwrite]
-    demo     (builds the demo rigs; takes no files)
+    demo     [--output DIR]   (builds the demo rigs and runs every verb on them; takes no files)
 
 FILE may be .blend (opened with Python auto-execution off and without its UI),
 .glb/.gltf or .fbx (imported with Blender's bundled importers into an empty
@@ -140,8 +140,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     verbs = parser.add_subparsers(dest="verb", required=True, parser_class=_Parser, metavar="VERB")
 
-    demo_cmd = verbs.add_parser("demo", help="build the built-in demo rigs and verify them")
+    demo_cmd = verbs.add_parser(
+        "demo", help="build the demo rigs and run the whole pipeline on them: verify, limit, palette, bake, export"
+    )
     demo_cmd.add_argument("--json", metavar="PATH", help="write the JSON report lines here ('-' for stdout)")
+    demo_cmd.add_argument(
+        "--output", metavar="DIR", help="folder for the exported GLB and NPZ files (default: a new temporary folder)"
+    )
 
     cmd = verbs.add_parser("verify", help="compare vblend's deformation with Blender's, frame by frame")
     _frames_option(cmd)
@@ -545,30 +550,93 @@ def _sanitize(value):
 # --- Entry point -----------------------------------------------------------
 
 
-def _demo_lines() -> list[dict]:
+# The demo rigs: the D3D tutorial's tube bent by two matrices (2 influences),
+# and a 6-bone chain whose wide falloff gives vertices 5 influences, so that
+# capping to 4 and fitting faces to 4 matrices have real work to do.
+DEMO_RIGS = (("Tube2", 2, 2, 0.35), ("Tube6", 6, 5, 1.0))
+DEMO_PROFILE = "D3D8_NONINDEXED_4"
+
+
+def _demo_steps(obj, scene, folder: str) -> list[dict]:
+    """The pipeline on one demo mesh, each step's report with its ``step`` name and ``passed``."""
+    steps = []
+
+    def verify(label: str) -> None:
+        frames = resolve_frames(obj, scene, True, 1, 250, 1)
+        report = verify_object(obj, scene, frames, DEFAULT_TOLERANCE)
+        _say(f"  {label}: {report.summary()}")
+        steps.append({"step": label, **report.to_dict()})
+
+    def operator(label: str, verb: str, options: dict, summary) -> dict:
+        report = _run_operator(verb, obj, options)
+        _say(f"  {label}: {summary(report)}")
+        steps.append({"step": label, "passed": True, **report})
+        return report
+
+    verify("verify")
+    operator(
+        "limit",
+        "limit_influences",
+        {"max_influences": 4, "method": "OPTIMAL", "use_action_range": True},
+        lambda r: f"{r['vertices_over_cap']} vertices over 4, max error "
+        f"{(r['error'] or {}).get('max_error_relative', 0.0):.2e} of the diagonal",
+    )
+    verify("verify after limit")
+    operator(
+        "palette",
+        "build_palette",
+        {"profile": DEMO_PROFILE, "fit_faces": True},
+        lambda r: f"{r['subset_count']} draw calls of at most {r['palette_size']} matrices, "
+        f"{r['duplicated_vertices']} vertices duplicated, {r['fitting']['fitted_faces']} faces fitted "
+        f"(max error {r['fitting']['max_error_relative']:.2e} of the diagonal)",
+    )
+    operator(
+        "bake",
+        "bake_shape_keys",
+        {"use_action_range": True},
+        lambda r: f"{sum(is_baked_key(k.name) for k in obj.data.shape_keys.key_blocks)} frames baked into shape keys",
+    )
+    for fmt in ("GLB", "NPZ"):
+        path = os.path.join(folder, f"{bpy.path.clean_name(obj.name)}.{fmt.lower()}")
+        operator(
+            f"export {fmt}",
+            "export_frames",
+            {"filepath": path, "format": fmt, "overwrite": True},
+            lambda _r, path=path: f"{path} ({os.path.getsize(path)} bytes)",
+        )
+        steps[-1]["output"] = path
+    return steps
+
+
+def _demo_lines(folder: str | None) -> list[dict]:
+    """One JSON line per demo rig, after running every step on it."""
+    if folder is None:
+        folder = tempfile.mkdtemp(prefix="vblend-demo-")
+    elif not os.path.isdir(folder):
+        raise _UsageError(f"vblend demo: --output folder '{folder}' does not exist")
+    _say(f"vblend demo: exports go to {folder}")
     lines = []
-    for bones, influences in ((2, 2), (6, 3)):
+    for name, bones, influences, falloff in DEMO_RIGS:
         bpy.ops.wm.read_homefile(use_empty=True)
         scene = bpy.context.scene
-        demo.build_tube_rig(scene, name=f"Tube{bones}", bone_count=bones, max_influences=influences)
+        demo.build_tube_rig(scene, name=name, bone_count=bones, max_influences=influences, falloff=falloff)
+        line = {"verb": "demo", "file": f"demo:{name}", "saved": False, "error": None}
         objects = []
-        for obj in _deformed_meshes(scene):
-            frames = resolve_frames(obj, scene, True, 1, 250, 1)
-            report = verify_object(obj, scene, frames, DEFAULT_TOLERANCE)
-            _say(report.summary())
-            objects.append(report.to_dict())
-        passed = all(o["passed"] for o in objects)
-        lines.append(
-            {
-                "verb": "demo",
-                "file": f"demo:Tube{bones}",
-                "exit_code": EXIT_PASSED if passed else EXIT_FAILED,
-                "passed": passed,
-                "saved": False,
-                "error": None,
-                "objects": objects,
-            }
-        )
+        try:
+            for obj in _deformed_meshes(scene):
+                _say(f"'{obj.name}': {bones} bones, up to {influences} influences per vertex")
+                steps = _demo_steps(obj, scene, folder)
+                objects.append({"object": obj.name, "passed": all(s["passed"] for s in steps), "steps": steps})
+            passed = all(o["passed"] for o in objects)
+            line.update(exit_code=EXIT_PASSED if passed else EXIT_FAILED, passed=passed)
+        except VBlendError as error:
+            _say(f"vblend: {error}", error=True)
+            line.update(exit_code=EXIT_BAD_INPUT, passed=False, error=str(error))
+        except _InternalError as error:
+            _say(f"vblend: internal error: {error}", error=True)
+            line.update(exit_code=EXIT_INTERNAL, passed=False, error=str(error))
+        line["objects"] = objects
+        lines.append(line)
     return lines
 
 
@@ -601,8 +669,12 @@ def main(argv: list[str], *, files_required: bool = False) -> int:
     run = _Run(args)
     try:
         if args.verb == "demo":
-            with output.quiet():
-                lines = _demo_lines()
+            try:
+                with output.quiet():
+                    lines = _demo_lines(args.output)
+            except _UsageError as error:
+                print(error, file=sys.stderr)
+                return EXIT_BAD_INPUT
             for line in lines:
                 output.write(_sanitize(line))
                 worst = max(worst, line["exit_code"])

@@ -16,6 +16,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
+from gltf_validator import error_messages, validate
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SIMPLE = "khronos_simpleskin/SimpleSkin.gltf"
@@ -301,11 +302,38 @@ def test_export_refuses_to_write_one_path_twice(cli, rigs_dir, tmp_path, capsys)
 # --- demo and the real entry points ----------------------------------------
 
 
-def test_demo_verb(cli, tmp_path):
-    code, lines = run(cli, tmp_path, "demo")
+def test_demo_runs_the_whole_pipeline(cli, tmp_path):
+    out = tmp_path / "exports"
+    out.mkdir()
+    code, lines = run(cli, tmp_path, "demo", "--output", str(out))
     assert code == 0
     assert [line["file"] for line in lines] == ["demo:Tube2", "demo:Tube6"]
-    assert all(line["passed"] for line in lines)
+    assert all(line["passed"] and line["exit_code"] == 0 for line in lines)
+    for line in lines:
+        (entry,) = line["objects"]
+        steps = {step["step"]: step for step in entry["steps"]}
+        assert list(steps) == ["verify", "limit", "verify after limit", "palette", "bake", "export GLB", "export NPZ"]
+        assert steps["verify"]["passed"] and steps["verify after limit"]["passed"]
+        assert steps["palette"]["profile"]["id"] == "D3D8_NONINDEXED_4"
+        assert all(len(subset["palette"]) <= 4 for subset in steps["palette"]["subsets"])
+        for fmt in ("GLB", "NPZ"):
+            assert Path(steps[f"export {fmt}"]["output"]).parent == out
+    # The 6-bone chain really is capped (5 influences to 4) and fitted to 4 matrices.
+    tube6 = {step["step"]: step for step in lines[1]["objects"][0]["steps"]}
+    assert tube6["limit"]["vertices_over_cap"] > 0
+    assert tube6["palette"]["fitting"]["fitted_faces"] > 0
+    # What a real-time pipeline would load: the validator finds no error in either GLB.
+    for name in ("Tube2", "Tube6"):
+        report = validate(out / f"{name}.glb")
+        assert report["issues"]["numErrors"] == 0, error_messages(report)
+        with np.load(out / f"{name}.npz") as frames:
+            assert frames["positions"].shape[0] == 24
+
+
+def test_demo_output_folder_must_exist(cli, tmp_path, capsys):
+    code, lines = run(cli, tmp_path, "demo", "--output", str(tmp_path / "missing"))
+    assert code == 2 and lines == []
+    assert "does not exist" in capsys.readouterr().err
 
 
 def _entry_module():
