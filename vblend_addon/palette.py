@@ -361,6 +361,7 @@ def _refine_borders(
     sentinel: int,
     palette_size: int,
     set_subset: np.ndarray,
+    palettes: list,
     face_set: np.ndarray,
     face_starts: np.ndarray,
     corner_verts: np.ndarray,
@@ -370,16 +371,17 @@ def _refine_borders(
     set_rows   : (U, M) int32 sorted bone ids, ``sentinel`` padded
     set_sizes  : (U,) int64, bones in each set
     set_subset : (U,) int32, the packing's subset of each set (not modified)
+    palettes   : the packing's palettes, returned as they are when nothing can move
     face_set   : (F,) int64, unique set of each face
     returns    : subset of each set (U,) int32 and the palettes' bone lists,
                  empty subsets dropped
     """
     set_count = set_rows.shape[0]
     assigned = set_subset.astype(np.int64)
-    subset_count = int(assigned.max()) + 1
+    subset_count = len(palettes)
     vert, vert_set = _shared_vertex_sets(face_set, face_starts, corner_verts, set_count)
     if vert.size == 0:
-        return set_subset, _palettes_in_use(set_rows, sentinel, assigned, subset_count)[1]
+        return set_subset, palettes
     # Pair ranges per vertex (pairs are sorted by vertex) and per set.
     vertex_ids, vertex_first = np.unique(vert, return_index=True)
     vertex_end = np.append(vertex_first[1:], vert.size)
@@ -435,21 +437,12 @@ def _refine_borders(
             moved += 1
         if moved == 0 or visits_left == 0:
             break
-    keep, palettes = _palettes_in_use(set_rows, sentinel, assigned, subset_count)
-    renumber = np.cumsum(keep) - 1
-    return renumber[assigned].astype(np.int32), palettes
-
-
-def _palettes_in_use(
-    set_rows: np.ndarray, sentinel: int, assigned: np.ndarray, subset_count: int
-) -> tuple[np.ndarray, list]:
-    """Which subsets still hold a set (S,) bool, and the sorted bones each kept one uses."""
+    # Subsets that still hold a set, renumbered in order; each palette is the bones its sets use.
     keep = np.bincount(assigned, minlength=subset_count) > 0
-    palettes = []
-    for s in np.flatnonzero(keep):
-        rows = set_rows[assigned == s]
-        palettes.append(np.unique(rows[rows != sentinel]).astype(np.int32))
-    return keep, palettes
+    renumber = np.cumsum(keep) - 1
+    in_use = bone_use[:, :sentinel] > 0
+    refined = [np.flatnonzero(in_use[s]).astype(np.int32) for s in np.flatnonzero(keep)]
+    return renumber[assigned].astype(np.int32), refined
 
 
 def _fit_rows(
@@ -612,7 +605,7 @@ def partition_palette(
     # 4. Border refinement.
     if refine_borders and len(palette_list) > 1:
         set_subset, palette_list = _refine_borders(
-            set_rows, set_sizes, sentinel, palette_size, set_subset, face_set, face_starts, corner_verts
+            set_rows, set_sizes, sentinel, palette_size, set_subset, palette_list, face_set, face_starts, corner_verts
         )
     face_subset = set_subset[face_set].astype(np.int32) if face_count else np.zeros(0, np.int32)
     if face_count == 0:
