@@ -47,3 +47,36 @@ def grid_rig(quads: int, bone_grid: int, k: int = 4) -> tuple[np.ndarray, np.nda
     bones = np.take_along_axis(bones, order, axis=1).astype(np.int32)
     weights = np.take_along_axis(weights, order, axis=1)
     return positions, face_starts, corner_verts, Influences(bones, weights), bone_grid * bone_grid
+
+
+def limb_rig(
+    rings: int, sides: int, bone_count: int, k: int = 4
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Influences, int]:
+    """A closed-ring tube along +Z, triangulated, skinned to a chain of bones.
+
+    The shape of the issue's measurement (an 11k-vertex character with 93
+    bones): a long limb-like surface whose weights blend neighbouring bones
+    of a chain, k per vertex, falling off with the distance to each bone's
+    centre. Rings are spaced evenly over the chain's length.
+
+    returns : positions (V, 3) float32, face_starts (F + 1,) int64,
+              corner_verts (C,) int32, influences (V, k), bone count B
+    """
+    z = np.linspace(0.0, 1.0, rings)
+    angle = np.linspace(0.0, 2 * np.pi, sides, endpoint=False)
+    ring_z, ring_angle = np.meshgrid(z, angle, indexing="ij")
+    positions = np.stack([0.05 * np.cos(ring_angle), 0.05 * np.sin(ring_angle), ring_z], axis=-1)
+    positions = positions.reshape(-1, 3).astype(np.float32)
+    r, s = np.meshgrid(np.arange(rings - 1), np.arange(sides), indexing="ij")
+    a = (r * sides + s).ravel()
+    b = (r * sides + (s + 1) % sides).ravel()
+    tris = np.stack([a, b, b + sides, a, b + sides, a + sides], axis=1).reshape(-1, 3)
+    corner_verts = tris.ravel().astype(np.int32)
+    face_starts = np.arange(0, corner_verts.size + 1, 3, dtype=np.int64)
+    # The k bones whose centres are nearest each ring, Gaussian falloff.
+    t = positions[:, 2].astype(np.float64) * bone_count - 0.5
+    first = np.clip(np.floor(t).astype(np.int64) - (k // 2 - 1), 0, bone_count - k)
+    bones = first[:, None] + np.arange(k)[None, :]
+    weights = np.exp(-((np.abs(bones - t[:, None]) / 1.25) ** 2))
+    weights /= weights.sum(axis=1, keepdims=True)
+    return positions, face_starts, corner_verts, Influences(bones.astype(np.int32), weights.astype(np.float32)), bone_count

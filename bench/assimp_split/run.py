@@ -7,7 +7,9 @@ outside the repository, then for each file and limit runs it under a timeout
 (Assimp loops forever when one face needs more bones than the limit,
 assimp#3037) and partitions the very meshes Assimp loaded (its baseline,
 dumped by the program) with `partition_palette`. Without FILE arguments it
-uses the rigs in ../shared/rigs plus a procedural grid rig written as glTF.
+uses the rigs in ../shared/rigs plus two procedural rigs written as glTF: a
+grid over a lattice of 64 bones, and a limb of 11k vertices on a chain of 93
+bones (the shape of the issue's 11k-vertex, 93-bone measurement).
 
 Vertices added = vertices after the split minus vertices before, summed over
 meshes; vblend's is `PalettePartition.duplicated_vertices`. Assimp's are given
@@ -35,13 +37,15 @@ REPO = HERE.parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(HERE))
 
-from procedural import grid_rig  # noqa: E402
+from procedural import grid_rig, limb_rig  # noqa: E402
 
 from vblend_addon.errors import PaletteFitError  # noqa: E402
 from vblend_addon.influences import influences_from_dense  # noqa: E402
 from vblend_addon.palette import partition_palette  # noqa: E402
 
 RIGS = REPO.parent / "shared" / "rigs"
+# The procedural limb: 465 rings of 24 = 11,160 vertices, 93 chain bones.
+LIMB_RINGS, LIMB_SIDES, LIMB_BONES = 465, 24, 93
 TIMEOUT_SECONDS = 20
 
 
@@ -57,6 +61,23 @@ def build(build_dir: Path) -> Path:
 def write_grid_gltf(path: Path, quads: int, bone_grid: int) -> None:
     """The procedural grid rig as a self-contained glTF (one skinned mesh)."""
     positions, _, corner_verts, influences, bones = grid_rig(quads, bone_grid)
+    write_skinned_gltf(path, positions, corner_verts, influences, bones)
+
+
+def write_limb_gltf(path: Path, rings: int, sides: int, bone_count: int) -> None:
+    """The procedural limb rig (`procedural.limb_rig`) as a self-contained glTF."""
+    positions, _, corner_verts, influences, bones = limb_rig(rings, sides, bone_count)
+    write_skinned_gltf(path, positions, corner_verts, influences, bones)
+
+
+def write_skinned_gltf(path: Path, positions, corner_verts, influences, bones: int) -> None:
+    """One skinned triangle mesh as a self-contained glTF.
+
+    positions    : (V, 3) float32
+    corner_verts : (3T,) int32, the triangles' vertices
+    influences   : (V, 4) `Influences`
+    bones        : B, joints at the origin with identity inverse bind matrices
+    """
     joints = np.maximum(influences.bone_indices, 0).astype(np.uint16)
     # Assimp's glTF reader needs inverse bind matrices (identity: bones at the origin).
     bind = np.tile(np.eye(4, dtype=np.float32), (bones, 1, 1))
@@ -180,12 +201,16 @@ def run_vblend(dump: Path, limit: int) -> dict:
 
 
 def default_files(build_dir: Path) -> list[Path]:
-    """The rigs in ../shared/rigs (those that exist) plus the procedural grid rig written as glTF."""
+    """The rigs in ../shared/rigs (those that exist) plus the procedural grid and limb rigs written as glTF."""
     files = sorted(p for p in RIGS.glob("*/*") if p.suffix.lower() in {".glb", ".gltf", ".fbx"})
     grid = build_dir / "grid_100x100_64bones.gltf"
     build_dir.mkdir(parents=True, exist_ok=True)
     write_grid_gltf(grid, 100, 8)
     files.append(grid)
+    # The issue's case: 11k vertices, 93 bones (compared at limit 26 there).
+    limb = build_dir / "limb_11k_93bones.gltf"
+    write_limb_gltf(limb, LIMB_RINGS, LIMB_SIDES, LIMB_BONES)
+    files.append(limb)
     return files
 
 

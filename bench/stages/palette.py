@@ -1,7 +1,8 @@
 """Palette partition against Assimp's SplitByBoneCount, with `bench/assimp_split`.
 
-Rig rows: the rigs in ../shared/rigs (those present) and the procedural
-100x100 grid rig (64 bones), at palette limits 58, 26 and 12. For each file
+Rig rows: the rigs in ../shared/rigs (those present), the procedural
+100x100 grid rig (64 bones) and the procedural limb (11k vertices, 93 chain
+bones), at palette limits 58, 26 and 12. For each file
 and limit, `assimp_split.run.run_assimp` runs the compiled
 split_by_bones.cpp (libassimp-dev) and dumps the meshes Assimp loaded; vblend
 partitions exactly those meshes (`load_dump`, `partition_meshes`). The two are

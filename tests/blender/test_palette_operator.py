@@ -422,20 +422,24 @@ def assert_beats_assimp(ours: dict, theirs: dict, limit: int) -> None:
     assert ours["added"] <= theirs["joined_added"], context
 
 
-@pytest.mark.parametrize(("quads", "bone_grid"), [(100, 8), (200, 12)])
-def test_procedural_grid_against_assimp(tmp_path, quads, bone_grid):
+@pytest.mark.parametrize(
+    ("writer", "shape"),
+    [("write_grid_gltf", (100, 8)), ("write_grid_gltf", (200, 12)), ("write_limb_gltf", (465, 24, 93))],
+    ids=["grid_64_bones", "grid_144_bones", "limb_11k_93_bones"],
+)
+def test_procedural_meshes_against_assimp(tmp_path, writer, shape):
     missing = _assimp_available()
     if missing:
         pytest.skip(missing)
     bench = _bench_module()
     exe = bench.build(tmp_path / "build")
-    path = tmp_path / f"grid_{quads}_{bone_grid}.gltf"
-    bench.write_grid_gltf(path, quads, bone_grid)
+    path = tmp_path / "procedural.gltf"
+    getattr(bench, writer)(path, *shape)
     for limit in (58, 26, 12, 8):
         dump = tmp_path / f"dump_{limit}.json"
         theirs = bench.run_assimp(exe, path, limit, dump)
         assert theirs is not None, f"Assimp timed out at limit {limit}"
-        # The grid has more bones than every limit, so Assimp always splits.
+        # Each mesh has more bones than every limit, so Assimp always splits.
         assert theirs["split_step_added"] > 0
         assert_beats_assimp(bench.run_vblend(dump, limit), theirs, limit)
 
