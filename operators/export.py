@@ -31,7 +31,7 @@ from . import bridge
 from .bake import baked_keys
 from .common import guarded, restored_frame
 from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_WEIGHTS
-from .rig import require_mesh
+from .rig import armature_postmat, require_mesh
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
 
@@ -82,12 +82,10 @@ def _deforming_armatures(obj: bpy.types.Object) -> list[bpy.types.Object]:
 
 def _bone_matrices(obj: bpy.types.Object, armatures: list[bpy.types.Object], depsgraph) -> np.ndarray:
     """(B, 4, 4) float64: each deform bone's skinning matrix in the mesh's local space (frames.py)."""
-    mesh_world = bridge.read_matrix(obj.evaluated_get(depsgraph).matrix_world)
-    mesh_world_inv = np.linalg.inv(mesh_world)
     out = []
     for armature in armatures:
         arm_eval = armature.evaluated_get(depsgraph)
-        postmat = mesh_world_inv @ bridge.read_matrix(arm_eval.matrix_world)
+        postmat = armature_postmat(obj, armature, depsgraph)
         bones = armature.data.bones
         deform = np.array([b.use_deform for b in bones], bool)
         rest = bridge.read_matrices(bones, "matrix_local")[deform]
@@ -213,6 +211,11 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
     """Write the GLB; returns (path, frames, vertices)."""
     target = check_output_path(filepath, "GLB", overwrite)
     keys = _require_bake(obj)
+    if len(obj.data.polygons) == 0:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has no faces: Blender's glTF exporter leaves out a mesh without faces, "
+            "so the GLB would hold no morph targets; export NPZ instead."
+        )
     if obj.name not in context.view_layer.objects:
         raise InvalidRigError(f"Mesh '{obj.name}' is not in the current view layer, so the glTF exporter cannot see it.")
     existed = os.path.exists(target)

@@ -28,7 +28,7 @@ from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import influences_from_group_weights
 from . import bridge
 
-__all__ = ["MeshRig", "read_rig", "require_mesh", "require_editable", "require_one_weighted_armature"]
+__all__ = ["MeshRig", "armature_postmat", "read_rig", "require_mesh", "require_editable", "require_one_weighted_armature"]
 
 
 @dataclass(frozen=True)
@@ -73,12 +73,10 @@ class MeshRig:
 
     def poses(self, depsgraph: bpy.types.Depsgraph) -> list[ModifierPose]:
         """Each modifier's deform matrices and object transform at the current frame."""
-        mesh_world = bridge.read_matrix(self.obj.evaluated_get(depsgraph).matrix_world)
-        mesh_world_inv = np.linalg.inv(mesh_world)
         poses = []
         for source in self.sources:
             arm_eval = source.armature.evaluated_get(depsgraph)
-            postmat = mesh_world_inv @ bridge.read_matrix(arm_eval.matrix_world)
+            postmat = armature_postmat(self.obj, source.armature, depsgraph)
             deform, rest = self._deform_matrices(source, arm_eval)
             bbones = self.stack.modifiers[len(poses)].bbones
             joints = None if bbones is None else _bbone_joints(bbones, source, arm_eval, deform, rest)
@@ -104,6 +102,34 @@ class MeshRig:
     def evaluate(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
         """(V, 3) float32: vblend's deformation of the mesh at the current frame."""
         return self.stack.evaluate(self.input_positions(depsgraph), self.poses(depsgraph))
+
+
+def _invertible_world(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+    """(4, 4) float64 evaluated ``matrix_world``; InvalidRigError when it has a zero scale.
+
+    Blender inverts it anyway and the Armature modifier then gives meaningless
+    coordinates (measured: 1e8 for a zero-scale mesh, a point for a zero-scale
+    armature), which nothing can reproduce or check.
+    """
+    world = bridge.read_matrix(obj.evaluated_get(depsgraph).matrix_world)
+    determinant = np.linalg.det(world[:3, :3])
+    if not np.isfinite(determinant) or determinant == 0.0:
+        scale = ", ".join(f"{s:g}" for s in np.linalg.norm(world[:3, :3], axis=0))
+        raise InvalidRigError(
+            f"Object '{obj.name}' has a zero scale at frame {depsgraph.scene.frame_current} "
+            f"(world scale {scale}): its world matrix cannot be inverted, so the Armature modifier's "
+            "result is meaningless; give it a non-zero scale on every axis."
+        )
+    return world
+
+
+def armature_postmat(mesh: bpy.types.Object, armature: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+    """(4, 4) float64 Blender's postmat, ``inverse(mesh.matrix_world) @ armature.matrix_world``, evaluated.
+
+    InvalidRigError naming the object when either has a zero scale.
+    """
+    mesh_world = _invertible_world(mesh, depsgraph)
+    return np.linalg.inv(mesh_world) @ _invertible_world(armature, depsgraph)
 
 
 def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:

@@ -178,3 +178,25 @@ def test_npz_carries_the_capped_stream_and_palette(vb, empty_scene, tmp_path):
     faces = np.empty(len(obj.data.polygons), np.int32)
     obj.data.attributes["vblend_subset"].data.foreach_get("value", faces)
     assert np.array_equal(opt["face_subsets"], faces)
+
+
+def test_glb_of_a_mesh_without_faces_is_refused(vb, empty_scene, tmp_path):
+    # The glTF exporter silently leaves such a mesh out: the file would hold no morph target.
+    import bmesh
+
+    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    editable = bmesh.new()
+    editable.from_mesh(obj.data)
+    bmesh.ops.delete(editable, geom=list(editable.faces), context="FACES_ONLY")
+    editable.to_mesh(obj.data)
+    editable.free()
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    with pytest.raises(RuntimeError) as caught:
+        export(obj, tmp_path / "points.glb")
+    assert str(caught.value).strip() == (
+        "Error: Mesh 'Tube' has no faces: Blender's glTF exporter leaves out a mesh without faces, "
+        "so the GLB would hold no morph targets; export NPZ instead."
+    )
+    assert not any(tmp_path.iterdir())
+    assert export(obj, tmp_path / "points.npz", format="NPZ") == {"FINISHED"}

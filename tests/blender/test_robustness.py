@@ -379,6 +379,36 @@ def test_hidden_armature_still_deforms_and_is_reproduced(vb, tube, tmp_path, how
     verify_passes(obj, tmp_path)
 
 
+# Zero scale: Blender inverts a singular world matrix into meaningless coordinates --------------------
+
+
+def _zero_scale_message(name: str, frame: int, scale: str) -> str:
+    return (
+        f"Object '{name}' has a zero scale at frame {frame} (world scale {scale}): its world matrix cannot be "
+        "inverted, so the Armature modifier's result is meaningless; give it a non-zero scale on every axis."
+    )
+
+
+@pytest.mark.parametrize("operator", ["verify", "limit_influences", "bake_shape_keys", "build_palette"])
+@pytest.mark.parametrize("which", ["mesh", "armature"])
+def test_zero_scale_is_refused_by_name(vb, tube, operator, which):
+    obj, arm = tube
+    obj.parent = None  # the armature's scale alone, not inherited by the mesh
+    target = obj if which == "mesh" else arm
+    target.scale = (1.0, 0.0, 1.0)
+    options = {"fit_faces": True, "profile": "D3D8_NONINDEXED_2"} if operator == "build_palette" else {}
+    # The first frame evaluated is the action's first.
+    refused(vb, obj, getattr(bpy.ops.vblend, operator), _zero_scale_message(target.name, 1, "1, 0, 1"), **options)
+
+
+def test_a_scale_keyed_to_zero_stops_the_bake_at_that_frame(vb, tube):
+    obj, _arm = tube
+    for frame, value in ((1, 1.0), (12, 0.0), (13, 1.0)):
+        obj.scale = (value, value, value)
+        obj.keyframe_insert("scale", frame=frame)
+    refused(vb, obj, bpy.ops.vblend.bake_shape_keys, _zero_scale_message("Tube", 12, "0, 0, 0"))
+
+
 # Nothing deforms: an armature without bones, groups that match no bone ----------------------------
 
 
