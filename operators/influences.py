@@ -135,9 +135,22 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
             "poses": pose_source,
             "orphan_groups": rig.ignored_groups,
             "diagonal": bounding_diagonal(positions),
+            "locked_groups_changed": _locked_groups_changed(obj, group_names, all_weights, new_weights),
         }
     )
     return CappingPlan(obj, group_names, all_weights, new_weights, capped, deform.bone_names, errors.vertex_max, pose_source, report)
+
+
+def _locked_groups_changed(obj, group_names: list[str], old: np.ndarray, new: np.ndarray) -> list[str]:
+    """Names of locked groups (lock_weight) whose weights capping changes.
+
+    old, new : (V, G) float32 weights, columns in ``group_names`` order
+
+    They are rewritten all the same, as Blender's own Limit Total, Clean and
+    Quantize do (measured in bpy 5.0.1); the operator warns.
+    """
+    locked = [g for g, name in enumerate(group_names) if obj.vertex_groups[name].lock_weight]
+    return [group_names[g] for g in locked if not np.array_equal(old[:, g], new[:, g])]
 
 
 def _write_backup(mesh, group_names: list[str], weights: np.ndarray) -> None:
@@ -294,6 +307,9 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
             if self.report_path:
                 write_json_report(self.report_path, report)
             warnings = apply_capping(plan, self.write_heatmap)
+            if report["locked_groups_changed"]:
+                names = ", ".join(f"'{name}'" for name in report["locked_groups_changed"])
+                warnings.append(f"locked groups rewritten, as Blender's Limit Total does: {names}")
             if frames is None and self.method == "OPTIMAL":
                 # Measured on the real rigs: a fit to sampled rotations can do
                 # worse than DROP_LOWEST on the animation that comes later.

@@ -379,6 +379,30 @@ def test_hidden_armature_still_deforms_and_is_reproduced(vb, tube, tmp_path, how
     verify_passes(obj, tmp_path)
 
 
+# Locked groups --------------------------------------------------------------------------------------
+
+
+def test_locked_groups_are_rewritten_as_blenders_limit_total_does_and_named(vb, tube, empty_scene, tmp_path):
+    obj, _arm = tube
+    twin, _twin_arm = build(vb, empty_scene, name="Twin", bone_count=3, max_influences=2)
+    for mesh in (obj, twin):
+        mesh.vertex_groups["Bone.001"].lock_weight = True
+    locked = [g.name for g in obj.vertex_groups].index("Bone.001")
+    # Blender's own Limit Total ignores the lock: the same weights change there.
+    before = group_weights(vb, twin)
+    make_active(twin)
+    twin.select_set(True)  # the operator acts on selected objects only
+    assert bpy.ops.object.vertex_group_limit_total(limit=1) == {"FINISHED"}
+    assert not np.array_equal(group_weights(vb, twin)[:, locked], before[:, locked])
+
+    make_active(obj)
+    before = group_weights(vb, obj)
+    report = run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=1)
+    assert report["locked_groups_changed"] == ["Bone.001"]
+    assert not np.array_equal(group_weights(vb, obj)[:, locked], before[:, locked])
+    assert obj.vertex_groups["Bone.001"].lock_weight  # the flag itself is kept
+
+
 # Zero scale: Blender inverts a singular world matrix into meaningless coordinates --------------------
 
 
