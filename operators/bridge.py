@@ -16,6 +16,8 @@ comes back with one ``foreach_get`` per group.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import bpy
 import numpy as np
 
@@ -154,17 +156,28 @@ class DeformInputReader:
 
         Blender's own layout for a read: one contiguous row per group, no transpose.
         """
-        mesh = self._source.data
-        vertex_count = len(mesh.vertices)
-        weights = np.zeros((len(group_names), vertex_count), np.float32)
+        weights = np.zeros((len(group_names), len(self._source.data.vertices)), np.float32)
+        for _block in self.group_weight_blocks(group_names, out=weights):
+            pass
+        return weights
+
+    def group_weight_blocks(self, group_names: list[str], out: np.ndarray | None = None) -> Iterator[np.ndarray]:
+        """The groups' weights as consecutive (g, V) float32 blocks of rows, one per Geometry Nodes evaluation.
+
+        out : (G, V) float32 or None; given, the blocks are its row slices
+              (filled in place), else each block is new (the whole (G, V) is
+              never held)
+        """
+        vertex_count = len(self._source.data.vertices)
         if not group_names or vertex_count == 0:
-            return weights
+            return
         probe = self._ensure_probe()
         prefix = _TEMP_PREFIX + "_w"
         # A chain of Store nodes costs more than linearly in its length
         # (measured: 65 groups 0.16 s, 260 groups 3.8 s), so read in batches.
         for first in range(0, len(group_names), _GROUPS_PER_EVALUATION):
             batch = group_names[first : first + _GROUPS_PER_EVALUATION]
+            block = out[first : first + len(batch)] if out is not None else np.empty((len(batch), vertex_count), np.float32)
             self._tree = _weight_reader_node_group(batch, prefix)
             modifier = probe.modifiers.new(_TEMP_PREFIX, "NODES")
             modifier.node_group = self._tree
@@ -173,13 +186,13 @@ class DeformInputReader:
                 depsgraph.update()
                 evaluated = probe.evaluated_get(depsgraph).data
                 for i in range(len(batch)):
-                    evaluated.attributes[f"{prefix}{i}"].data.foreach_get("value", weights[first + i])
+                    evaluated.attributes[f"{prefix}{i}"].data.foreach_get("value", block[i])
             finally:
                 # Later frame reads only need the shape keys, not this tree.
                 probe.modifiers.remove(modifier)
                 bpy.data.node_groups.remove(self._tree)
                 self._tree = None
-        return weights
+            yield block
 
     def read_input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
         """(V, 3) float32: mesh-local coordinates after shape keys, at the depsgraph's frame."""

@@ -27,11 +27,14 @@ from bpy.props import BoolProperty, EnumProperty, StringProperty
 from ..vblend_addon.capping import pack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.frames import BakedFrames, save_frames
+from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge
 from .bake import baked_keys
 from .common import guarded, restored_frame
-from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_WEIGHTS
-from .rig import armature_postmat, require_mesh
+from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_SOURCE, STREAM_WEIGHTS
+from .palette import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
+from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
+from .rig import armature_postmat, deform_group_names, require_mesh
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
 
@@ -122,21 +125,49 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
         rest_positions=rest,
         bone_names=bone_names,
         bone_matrices=matrices,
-        optional=_stream_and_palette(obj.data, armatures, bone_names),
+        optional=_stream_and_palette(obj, scene, armatures, bone_names),
     )
 
 
-def _stream_and_palette(mesh, armatures, bone_names: tuple[str, ...]) -> dict[str, np.ndarray]:
+def current_source(obj: bpy.types.Object, scene: bpy.types.Scene, armature: bpy.types.Object) -> str:
+    """The fingerprint of the mesh's deform weights and faces as they are now (vblend_addon.provenance)."""
+    names = deform_group_names(obj, armature)
+    with bridge.DeformInputReader(obj, scene) as reader:
+        return fingerprint_from_rows(
+            reader.group_weight_blocks(names), names, len(obj.data.vertices), bridge.read_face_corners(obj.data)
+        )
+
+
+def _require_current(obj: bpy.types.Object, stored, current: str, what: str, operator: str, remedy: str) -> None:
+    if stored != current:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': its vertex groups or faces changed after {operator} wrote the {what}, "
+            f"so the NPZ would not match the mesh; {remedy} before exporting."
+        )
+
+
+def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The capped blend stream and the palette table, when limit_influences / build_palette wrote them.
 
     Indices are re-expressed in the NPZ's own bone order (``bone_names``).
+    InvalidRigError when either was written for other weights or faces than
+    the mesh has now.
     """
     optional: dict[str, np.ndarray] = {}
+    mesh = obj.data
     if len(armatures) != 1:
         return optional
     prefix = armatures[0].name + "/"
     position = {name: i for i, name in enumerate(bone_names)}
-    if STREAM_BONES in mesh and STREAM_WEIGHTS in mesh.attributes and STREAM_INDICES in mesh.attributes:
+    has_stream = STREAM_BONES in mesh and STREAM_WEIGHTS in mesh.attributes and STREAM_INDICES in mesh.attributes
+    has_palette = PALETTES_PROPERTY in mesh and SUBSET_ATTRIBUTE in mesh.attributes
+    if has_stream or has_palette:
+        current = current_source(obj, scene, armatures[0])
+    if has_stream:
+        _require_current(
+            obj, mesh.get(STREAM_SOURCE), current, "blend stream", "Limit Influences",
+            "run Limit Influences again (or Restore Influences to remove the stream)",
+        )
         stream_bones = [prefix + name for name in mesh[STREAM_BONES]]
         if all(name in position for name in stream_bones):
             k = int(mesh[STREAM_MAX_INFLUENCES])
@@ -151,8 +182,9 @@ def _stream_and_palette(mesh, armatures, bone_names: tuple[str, ...]) -> dict[st
                 padded = np.zeros((len(indices), 4), np.int64)
                 padded[:, :k] = indices
                 optional["packed_indices"] = pack_d3dcolor_indices(padded)
-    if "vblend_palettes" in mesh and "vblend_subset" in mesh.attributes:
-        palettes = [[prefix + name for name in subset] for subset in mesh["vblend_palettes"]]
+    if has_palette:
+        _require_current(obj, mesh.get(PALETTE_SOURCE), current, "palettes", "Build Palette", "run Build Palette again")
+        palettes = [[prefix + name for name in subset] for subset in mesh[PALETTES_PROPERTY]]
         if all(name in position for subset in palettes for name in subset):
             width = max((len(subset) for subset in palettes), default=0)
             table = np.full((len(palettes), width), -1, np.int32)
@@ -163,7 +195,7 @@ def _stream_and_palette(mesh, armatures, bone_names: tuple[str, ...]) -> dict[st
                 remaps[s, slots] = np.arange(len(slots), dtype=np.int32)
             optional["palette"] = table
             optional["subset_remaps"] = remaps
-            optional["face_subsets"] = bridge.read_attribute(mesh, "vblend_subset")[2].astype(np.int32)
+            optional["face_subsets"] = bridge.read_attribute(mesh, SUBSET_ATTRIBUTE)[2].astype(np.int32)
     return optional
 
 

@@ -25,6 +25,7 @@ from ..vblend_addon.capping import CappedInfluences, cap_influences, pack_d3dcol
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.influences import Influences, influences_from_dense
 from ..vblend_addon.metrics import ErrorAccumulator, bounding_diagonal
+from ..vblend_addon.provenance import fingerprint_from_influences
 from ..vblend_addon.skinning import LinearBlendPlan
 from . import bridge
 from .common import (
@@ -50,6 +51,10 @@ STREAM_BONES = "vblend_blend_bones"
 STREAM_INDICES = "vblend_blend_indices"
 STREAM_WEIGHTS = "vblend_blend_weights"
 STREAM_MAX_INFLUENCES = "vblend_blend_max_influences"
+# Fingerprint of the capped weights and faces the stream describes (vblend_addon.provenance).
+STREAM_SOURCE = "vblend_blend_source"
+# Custom properties limit_influences writes (restore_influences removes them).
+_PROPERTIES = (BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE)
 HEATMAP = "vblend_capping_error"
 
 SAMPLED_POSES = 24
@@ -62,6 +67,7 @@ class CappingPlan:
     all_weights : (V, G) float32, every vertex group's current weights
     new_weights : (V, G) float32, the same with the deform groups capped
     vertex_error: (V,) float64, each vertex's worst displacement over the poses
+    source      : fingerprint of the capped weights and the faces, stored with the stream
     """
 
     obj: bpy.types.Object
@@ -73,6 +79,7 @@ class CappingPlan:
     vertex_error: np.ndarray
     pose_source: str
     report: dict
+    source: str
 
 
 def _pose_set(rig, scene, frames: list[int] | None):
@@ -138,7 +145,10 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
             "locked_groups_changed": _locked_groups_changed(obj, group_names, all_weights, new_weights),
         }
     )
-    return CappingPlan(obj, group_names, all_weights, new_weights, capped, deform.bone_names, errors.vertex_max, pose_source, report)
+    source = fingerprint_from_influences(capped.influences, deform.bone_names, bridge.read_face_corners(obj.data))
+    return CappingPlan(
+        obj, group_names, all_weights, new_weights, capped, deform.bone_names, errors.vertex_max, pose_source, report, source
+    )
 
 
 def _locked_groups_changed(obj, group_names: list[str], old: np.ndarray, new: np.ndarray) -> list[str]:
@@ -182,6 +192,7 @@ def _write_stream(mesh, plan: CappingPlan) -> list[str]:
         )
     mesh[STREAM_BONES] = list(plan.bone_names)
     mesh[STREAM_MAX_INFLUENCES] = k
+    mesh[STREAM_SOURCE] = plan.source
     return warnings
 
 
@@ -203,7 +214,7 @@ def apply_capping(plan: CappingPlan, write_heatmap: bool) -> list[str]:
         plan.group_names,
         plan.all_weights if change_groups else None,
         attributes=touched,
-        properties=[BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES],
+        properties=list(_PROPERTIES),
     ):
         if change_groups:
             _write_backup(mesh, plan.group_names, plan.all_weights)
@@ -242,7 +253,7 @@ def restore_original_weights(obj) -> int:
         current_names,
         current,
         attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(slots),
-        properties=[BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES],
+        properties=list(_PROPERTIES),
     ):
         bridge.write_vertex_groups(obj, dense, names)
         for k in range(slots):
@@ -250,7 +261,7 @@ def restore_original_weights(obj) -> int:
             bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))
         for name in (STREAM_INDICES, STREAM_WEIGHTS, HEATMAP):
             bridge.remove_attribute(mesh, name)
-        for key in (BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES):
+        for key in _PROPERTIES:
             if key in mesh:
                 del mesh[key]
     return len(mesh.vertices)

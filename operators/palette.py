@@ -46,6 +46,7 @@ from ..vblend_addon.profiles import (
     effective_palette_size,
     get_profile,
 )
+from ..vblend_addon.provenance import fingerprint_from_influences
 from ..vblend_addon.skinning import skin_linear
 from ..vblend_addon.verification import bounding_diagonal
 from . import bridge
@@ -76,7 +77,9 @@ PROFILE_PROPERTY = "vblend_palette_profile"
 SIZE_PROPERTY = "vblend_palette_size"
 INFLUENCES_PROPERTY = "vblend_palette_max_influences"
 FIT_FACES_PROPERTY = "vblend_palette_fit_faces"
-_PROPERTIES = (PALETTES_PROPERTY, PROFILE_PROPERTY, SIZE_PROPERTY, INFLUENCES_PROPERTY, FIT_FACES_PROPERTY)
+# Fingerprint of the weights and faces the subsets were built from (vblend_addon.provenance).
+SOURCE_PROPERTY = "vblend_palette_source"
+_PROPERTIES = (PALETTES_PROPERTY, PROFILE_PROPERTY, SIZE_PROPERTY, INFLUENCES_PROPERTY, FIT_FACES_PROPERTY, SOURCE_PROPERTY)
 
 
 
@@ -89,6 +92,7 @@ class PalettePlan:
     palettes    : S tuples of bone names, slot order
     colors      : (C, 4) float32 linear RGBA per face corner, or None
     report      : the JSON report
+    source      : fingerprint of the weights and faces, stored with the table
     """
 
     profile: HardwareProfile
@@ -100,6 +104,7 @@ class PalettePlan:
     palettes: tuple[tuple[str, ...], ...]
     colors: np.ndarray | None
     report: dict
+    source: str
 
     def summary(self, object_name: str) -> str:
         r = self.report
@@ -276,6 +281,7 @@ def plan_palette(
         except PaletteFitError as error:
             raise PaletteFitError(f"Mesh '{obj.name}': {error}") from None
         fitting = _fitting_error(rig, influences, part, frames, scene)
+        source = fingerprint_from_influences(mod.influences, bone_names, (face_starts, corner_verts))
         modifier_label = mod.name
         armature_name = mod.armature_name
     palettes = tuple(tuple(bone_names[b] for b in pal) for pal in part.palettes)
@@ -327,7 +333,7 @@ def plan_palette(
         },
     }
     colors = subset_colors(part.face_subset, face_starts) if show_colors else None
-    return PalettePlan(profile, size, fit_faces, part, tuple(bone_names), part.face_subset, palettes, colors, report)
+    return PalettePlan(profile, size, fit_faces, part, tuple(bone_names), part.face_subset, palettes, colors, report, source)
 
 
 @dataclass
@@ -408,6 +414,7 @@ def _write(mesh: bpy.types.Mesh, plan: PalettePlan) -> None:
     mesh[SIZE_PROPERTY] = plan.palette_size
     mesh[INFLUENCES_PROPERTY] = plan.profile.max_influences
     mesh[FIT_FACES_PROPERTY] = plan.fit_faces
+    mesh[SOURCE_PROPERTY] = plan.source
     colors = mesh.color_attributes
     active_color, render_color = colors.active_color_name or None, colors.default_color_name or None
     if plan.colors is not None:

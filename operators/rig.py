@@ -28,7 +28,7 @@ from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import influences_from_group_weights
 from . import bridge
 
-__all__ = ["MeshRig", "armature_postmat", "read_rig", "require_mesh", "require_editable", "require_one_weighted_armature"]
+__all__ = ["MeshRig", "armature_postmat", "deform_group_names", "read_rig", "require_mesh", "require_editable", "require_one_weighted_armature"]
 
 
 @dataclass(frozen=True)
@@ -212,6 +212,18 @@ def _check_weights(obj: bpy.types.Object, group_weights: np.ndarray, names: list
             )
 
 
+def _deform_group_indices(group_names: list[str], armature: bpy.types.Object) -> list[int]:
+    """Indices of the groups that name a bone of ``armature`` with Deform on, in group order."""
+    bones = armature.data.bones
+    return [i for i, name in enumerate(group_names) if name in bones and bones[name].use_deform]
+
+
+def deform_group_names(obj: bpy.types.Object, armature: bpy.types.Object) -> list[str]:
+    """The mesh's groups that ``armature`` deforms with, in group order (the bone order of `read_rig`)."""
+    group_names = [g.name for g in obj.vertex_groups]
+    return [group_names[i] for i in _deform_group_indices(group_names, armature)]
+
+
 def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     """Read the mesh's armature deformation. The caller closes the returned rig."""
     require_mesh(obj)
@@ -225,11 +237,10 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     plans = []
     used_groups: set[int] = set()
     for label, armature, mod in sources:
-        bones = armature.data.bones
         use_groups = mod.use_vertex_groups if mod is not None else True
         deform_groups = []
         if use_groups:
-            deform_groups = [i for i, name in enumerate(group_names) if name in bones and bones[name].use_deform]
+            deform_groups = _deform_group_indices(group_names, armature)
         mask_group = group_index.get(mod.vertex_group) if mod is not None and mod.vertex_group else None
         used_groups.update(deform_groups)
         if mask_group is not None:

@@ -180,6 +180,52 @@ def test_npz_carries_the_capped_stream_and_palette(vb, empty_scene, tmp_path):
     assert np.array_equal(opt["face_subsets"], faces)
 
 
+def _delete_first_face(obj) -> None:
+    import bmesh
+
+    editable = bmesh.new()
+    editable.from_mesh(obj.data)
+    editable.faces.ensure_lookup_table()
+    bmesh.ops.delete(editable, geom=[editable.faces[0]], context="FACES_ONLY")
+    editable.to_mesh(obj.data)
+    editable.free()
+
+
+def _stale_message(what: str, operator: str, remedy: str) -> str:
+    return (
+        f"Error: Mesh 'Tube': its vertex groups or faces changed after {operator} wrote the {what}, "
+        f"so the NPZ would not match the mesh; {remedy} before exporting."
+    )
+
+
+@pytest.mark.parametrize("change", ["repaint", "delete_face"])
+def test_npz_refuses_a_stream_or_palette_the_mesh_no_longer_matches(vb, empty_scene, tmp_path, change):
+    obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
+    make_active(obj)
+    assert bpy.ops.vblend.limit_influences(max_influences=3, method="OPTIMAL") == {"FINISHED"}
+    assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4", fit_faces=True) == {"FINISHED"}
+    assert bpy.ops.vblend.bake_shape_keys(use_action_range=True) == {"FINISHED"}
+    if change == "repaint":
+        obj.vertex_groups["Bone.002"].add([0], 0.5, "REPLACE")  # an artist's stroke on one vertex
+    else:
+        _delete_first_face(obj)
+    path = tmp_path / "stale.npz"
+    with pytest.raises(RuntimeError) as caught:
+        export(obj, path, format="NPZ")
+    assert str(caught.value).strip() == _stale_message(
+        "blend stream", "Limit Influences", "run Limit Influences again (or Restore Influences to remove the stream)"
+    )
+    assert bpy.ops.vblend.limit_influences(max_influences=3, method="OPTIMAL") == {"FINISHED"}
+    with pytest.raises(RuntimeError) as caught:
+        export(obj, path, format="NPZ")
+    assert str(caught.value).strip() == _stale_message("palettes", "Build Palette", "run Build Palette again")
+    assert not path.exists()
+    assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4", fit_faces=True) == {"FINISHED"}
+    assert export(obj, path, format="NPZ") == {"FINISHED"}
+    # GLB carries neither, so it never needed them current.
+    assert export(obj, tmp_path / "frames.glb") == {"FINISHED"}
+
+
 def test_glb_of_a_mesh_without_faces_is_refused(vb, empty_scene, tmp_path):
     # The glTF exporter silently leaves such a mesh out: the file would hold no morph target.
     import bmesh
