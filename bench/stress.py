@@ -19,8 +19,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tools"))
-import bpy  # noqa: E402
-import extension  # noqa: E402  (before bpy)
+import extension  # noqa: E402  (before bpy: private user resources)
 
 
 def resident_mib() -> float:
@@ -43,6 +42,8 @@ def main() -> int:
     args = parser.parse_args()
 
     vb = extension.install(linked=True)
+    import bpy
+
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     sides = 64
