@@ -17,6 +17,7 @@ comes back with one ``foreach_get`` per group.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from contextlib import contextmanager
 
 import bpy
 import numpy as np
@@ -111,6 +112,49 @@ def _weight_reader_node_group(group_names: list[str], prefix: str) -> bpy.types.
     return tree
 
 
+# Group names that Geometry Nodes' Named Attribute resolves to something else
+# than the vertex group (measured in bpy 5.0.1): Blender's builtin mesh
+# attributes, even where the mesh lacks them (material_index reads 0), any
+# attribute the mesh has under that name on the corner domain (a UV map) or a
+# builtin one, and internal names (a leading '.'), which it cannot read at all.
+_BUILTIN_MESH_ATTRIBUTES = frozenset(
+    {"position", "material_index", "sharp_face", "sharp_edge", ".edge_verts", ".corner_vert", ".corner_edge"}
+)
+
+
+def _shadowed_by_an_attribute(mesh: bpy.types.Mesh, name: str) -> bool:
+    return name.startswith(".") or name in _BUILTIN_MESH_ATTRIBUTES or mesh.attributes.get(name) is not None
+
+
+@contextmanager
+def _readable_group_names(obj: bpy.types.Object, group_names: list[str]) -> Iterator[list[str]]:
+    """The names to read ``group_names`` by in Geometry Nodes.
+
+    A group an attribute shadows gets a temporary unique name for the
+    duration (vertex group names live on the mesh, so the reader's probe sees
+    it) and its own name back afterwards, whatever happens.
+    """
+    mesh = obj.data
+    renamed: list[tuple[str, str]] = []
+    try:
+        readable = []
+        for name in group_names:
+            group = obj.vertex_groups.get(name)
+            if group is None or not _shadowed_by_an_attribute(mesh, name):
+                readable.append(name)
+                continue
+            temp = f"vblend_read_{len(renamed)}"
+            while obj.vertex_groups.get(temp) is not None or mesh.attributes.get(temp) is not None:
+                temp += "_"
+            group.name = temp
+            renamed.append((temp, name))
+            readable.append(temp)
+        yield readable
+    finally:
+        for temp, name in reversed(renamed):
+            obj.vertex_groups[temp].name = name
+
+
 class DeformInputReader:
     """Reads what an Armature modifier receives: coordinates after shape keys, and group weights.
 
@@ -178,20 +222,21 @@ class DeformInputReader:
         for first in range(0, len(group_names), _GROUPS_PER_EVALUATION):
             batch = group_names[first : first + _GROUPS_PER_EVALUATION]
             block = out[first : first + len(batch)] if out is not None else np.empty((len(batch), vertex_count), np.float32)
-            self._tree = _weight_reader_node_group(batch, prefix)
-            modifier = probe.modifiers.new(_TEMP_PREFIX, "NODES")
-            modifier.node_group = self._tree
-            try:
-                depsgraph = bpy.context.evaluated_depsgraph_get()
-                depsgraph.update()
-                evaluated = probe.evaluated_get(depsgraph).data
-                for i in range(len(batch)):
-                    evaluated.attributes[f"{prefix}{i}"].data.foreach_get("value", block[i])
-            finally:
-                # Later frame reads only need the shape keys, not this tree.
-                probe.modifiers.remove(modifier)
-                bpy.data.node_groups.remove(self._tree)
-                self._tree = None
+            with _readable_group_names(self._source, batch) as readable:
+                self._tree = _weight_reader_node_group(readable, prefix)
+                modifier = probe.modifiers.new(_TEMP_PREFIX, "NODES")
+                modifier.node_group = self._tree
+                try:
+                    depsgraph = bpy.context.evaluated_depsgraph_get()
+                    depsgraph.update()
+                    evaluated = probe.evaluated_get(depsgraph).data
+                    for i in range(len(batch)):
+                        evaluated.attributes[f"{prefix}{i}"].data.foreach_get("value", block[i])
+                finally:
+                    # Later frame reads only need the shape keys, not this tree.
+                    probe.modifiers.remove(modifier)
+                    bpy.data.node_groups.remove(self._tree)
+                    self._tree = None
             yield block
 
     def read_input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:

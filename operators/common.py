@@ -11,7 +11,7 @@ import bpy
 import numpy as np
 from bpy.props import IntProperty
 
-from ..vblend_addon.errors import OutputPathError, VBlendError
+from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 
 __all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "action_frame_range", "write_json_report"]
 
@@ -79,6 +79,20 @@ def viewport_disabled(obj: bpy.types.Object, modifier_names) -> Iterator[None]:
     finally:
         for mod in turned_off:
             mod.show_viewport = True
+
+
+def require_free_attribute_names(obj: bpy.types.Object, names, operator: str) -> None:
+    """InvalidRigError when a vertex group has the name of an attribute ``operator`` is about to write.
+
+    A mesh cannot hold an attribute and a vertex group of one name: Blender
+    refuses to create the attribute.
+    """
+    for name in names:
+        if obj.vertex_groups.get(name) is not None:
+            raise InvalidRigError(
+                f"Mesh '{obj.name}' has a vertex group named '{name}', the name of an attribute {operator} "
+                "writes, and Blender cannot hold both: rename the group."
+            )
 
 
 @contextmanager

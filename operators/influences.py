@@ -35,6 +35,7 @@ from .common import (
     guarded,
     heat_colors,
     poll_active_object,
+    require_free_attribute_names,
     restored_frame,
     show_color_attribute,
     write_json_report,
@@ -125,6 +126,8 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
     with read_rig(obj, scene) as rig:
         deform = require_one_weighted_armature(rig, "cap influences")
         group_names = list(rig.group_names)
+        written = [STREAM_WEIGHTS, STREAM_INDICES, HEATMAP] + _backup_attribute_names(len(group_names) + 1)
+        require_free_attribute_names(obj, written, "Limit Influences")
         all_weights = rig.reader.read_weights(group_names)
         positions, matrices = None, None
         positions, matrices, pose_source = _pose_set(rig, scene, frames)

@@ -50,7 +50,14 @@ from ..vblend_addon.provenance import fingerprint_from_influences
 from ..vblend_addon.skinning import skin_linear
 from ..vblend_addon.verification import bounding_diagonal
 from . import bridge
-from .common import guarded, poll_active_object, restored_frame, show_color_attribute, write_json_report
+from .common import (
+    guarded,
+    poll_active_object,
+    require_free_attribute_names,
+    restored_frame,
+    show_color_attribute,
+    write_json_report,
+)
 from .properties import PROFILE_ITEMS
 from .rig import MeshRig, read_rig, require_editable, require_mesh, require_one_weighted_armature
 from .verify import resolve_frames
@@ -264,6 +271,7 @@ def plan_palette(
                 "a palette indexes one skeleton; disable all but one in the viewport."
             )
         mod = require_one_weighted_armature(rig, "split into palettes")
+        require_free_attribute_names(obj, [SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE], "Build Palette")
         bone_names = mod.bone_names
         influences = _weight_sorted(mod.influences)
         face_starts, corner_verts = bridge.read_face_corners(obj.data)

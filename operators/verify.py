@@ -24,6 +24,7 @@ from .common import (
     guarded,
     heat_colors,
     poll_active_object,
+    require_free_attribute_names,
     restored_frame,
     show_color_attribute,
     viewport_disabled,
@@ -121,6 +122,8 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
                 obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step
             )
             report = verify_object(obj, context.scene, frames, self.tolerance)
+            if self.write_heatmap:
+                require_free_attribute_names(obj, [HEATMAP], "Verify")
             if self.report_path:
                 write_json_report(self.report_path, report.to_dict())
             self.report({"INFO"} if report.passed else {"WARNING"}, report.summary())

@@ -379,6 +379,50 @@ def test_hidden_armature_still_deforms_and_is_reproduced(vb, tube, tmp_path, how
     verify_passes(obj, tmp_path)
 
 
+# Group names that are also attribute names -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["position", "material_index", "sharp_face", "UVMap", "Col", ".internal"])
+def test_groups_named_like_mesh_attributes_are_read_as_groups(vb, tube, tmp_path, name):
+    # Geometry Nodes' Named Attribute prefers builtin and corner attributes to a vertex group of
+    # the same name, and cannot read '.' names: the reader must still get the group's weights.
+    obj, arm = tube
+    obj.data.uv_layers.new(name="UVMap")
+    obj.data.color_attributes.new("Col", "FLOAT_COLOR", "CORNER")
+    assert rename_bone(arm, "Bone.001", name) == name
+    assert name in obj.vertex_groups
+    before = state(vb, obj)
+    report = verify_passes(obj, tmp_path, write_heatmap=False)
+    assert report["max_error"] > 0  # frames were compared
+    assert state(vb, obj) == before  # the group's temporary name is gone again
+    run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=1)
+    assert [g.name for g in obj.vertex_groups] == ["Bone.000", name, "Bone.002"]
+    verify_passes(obj, tmp_path)
+
+
+@pytest.mark.parametrize(
+    "operator, name, label",
+    [
+        ("limit_influences", "vblend_blend_weights", "Limit Influences"),
+        ("limit_influences", "vblend_capping_error", "Limit Influences"),
+        ("build_palette", "vblend_subset", "Build Palette"),
+        ("verify", "vblend_verify_error", "Verify"),
+    ],
+)
+def test_a_group_named_like_an_attribute_vblend_writes_is_refused(vb, tube, operator, name, label):
+    obj, arm = tube
+    rename_bone(arm, "Bone.001", name)
+    make_active(obj)
+    refused(
+        vb,
+        obj,
+        getattr(bpy.ops.vblend, operator),
+        f"Mesh 'Tube' has a vertex group named '{name}', the name of an attribute {label} writes, "
+        "and Blender cannot hold both: rename the group.",
+        **({"write_heatmap": True} if operator == "verify" else {}),
+    )
+
+
 # Locked groups --------------------------------------------------------------------------------------
 
 
