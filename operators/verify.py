@@ -8,6 +8,7 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 
+from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.verification import (
     DEFAULT_TOLERANCE,
     VerifyReport,
@@ -50,6 +51,20 @@ def resolve_frames(obj, scene, use_action_range: bool, start: int, end: int, ste
     return frame_range(start, end, step)
 
 
+def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> None:
+    """InvalidRigError when Blender does not evaluate ``obj`` in this view layer: there is no deformation to compare with."""
+    if obj.evaluated_get(depsgraph).is_evaluated:
+        return
+    if obj.name not in bpy.context.view_layer.objects:
+        where = f"is not in view layer '{bpy.context.view_layer.name}' (not in the scene, or its collection is excluded)"
+    else:
+        where = "is disabled in viewports (itself or its collection)"
+    raise InvalidRigError(
+        f"Mesh '{obj.name}' {where}, so Blender does not deform it here and there is nothing to compare with: "
+        "enable it in the view layer to verify."
+    )
+
+
 def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> VerifyReport:
     """Compare vblend's deformation of ``obj`` with Blender's at each frame; the scene is left as it was."""
     require_mesh(obj)
@@ -62,10 +77,14 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
         for frame in frames:
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
+            _require_evaluated(obj, depsgraph)
             reference = bridge.read_evaluated_positions(obj, depsgraph)
             ours = rig.evaluate(depsgraph)
             if reference.shape != ours.shape:
-                raise AssertionError(f"Blender's result has {len(reference)} vertices, vblend's {len(ours)}.")
+                raise InvalidRigError(
+                    f"Mesh '{obj.name}': Blender's result has {len(reference)} vertices and vblend's {len(ours)}: "
+                    "something after the armature changes the topology."
+                )
             distances = displacements(reference, ours)
             results.append(frame_error(frame, reference, ours, diagonal, distances))
             np.maximum(vertex_max, distances, out=vertex_max)  # NaN stays NaN: shown red

@@ -477,6 +477,36 @@ def test_a_scale_keyed_to_zero_stops_the_bake_at_that_frame(vb, tube):
     refused(vb, obj, bpy.ops.vblend.bake_shape_keys, _zero_scale_message("Tube", 12, "0, 0, 0"))
 
 
+@pytest.mark.parametrize("how", ["hidden", "disabled_in_viewports", "excluded_collection", "not_in_the_scene"])
+def test_verify_needs_the_mesh_evaluated_in_the_view_layer(vb, tube, tmp_path, how):
+    # Hidden (the eye) Blender still deforms; disabled or outside the view layer there is nothing to compare with.
+    obj, _arm = tube
+    scene = bpy.context.scene
+    if how == "hidden":
+        obj.hide_set(True)
+        verify_passes(obj, tmp_path)
+        return
+    if how == "disabled_in_viewports":
+        obj.hide_viewport = True
+        where = "is disabled in viewports (itself or its collection)"
+    else:
+        if how == "excluded_collection":
+            collection = bpy.data.collections.new("Excluded")
+            scene.collection.children.link(collection)
+            collection.objects.link(obj)
+            bpy.context.view_layer.layer_collection.children["Excluded"].exclude = True
+        scene.collection.objects.unlink(obj)
+        where = "is not in view layer 'ViewLayer' (not in the scene, or its collection is excluded)"
+    with bpy.context.temp_override(object=obj, active_object=obj):
+        refused(
+            vb,
+            obj,
+            bpy.ops.vblend.verify,
+            f"Mesh 'Tube' {where}, so Blender does not deform it here and there is nothing to compare with: "
+            "enable it in the view layer to verify.",
+        )
+
+
 # Nothing deforms: an armature without bones, groups that match no bone ----------------------------
 
 
