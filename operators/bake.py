@@ -430,7 +430,12 @@ def _bake_steps(
         started = time.perf_counter()
         # Without shape keys the armature's input is the stored positions on every frame.
         rest = bridge.read_positions(mesh) if mesh.shape_keys is None else None
-        with restored_frame(scene), _baked_keys_muted(obj), read_rig(obj, scene) as rig, _armature_modifiers_paused(obj):
+        with (
+            restored_frame(scene) as restore_frame,
+            _baked_keys_muted(obj),
+            read_rig(obj, scene) as rig,
+            _armature_modifiers_paused(obj),
+        ):
             evaluate = _frame_evaluator(rig, rest)
             buffer = np.empty((chunk, vertex_count, 3), np.float32)
             seconds["evaluate"] += time.perf_counter() - started
@@ -444,6 +449,11 @@ def _bake_steps(
                     seconds["evaluate"] += time.perf_counter() - started
                     done += 1
                     yield done
+                if first + chunk >= len(frames):
+                    # Back to the user's frame before this chunk's keys exist: with one
+                    # chunk the frame change then evaluates none of them (0.3-0.6 s at
+                    # 500k vertices and 50 keys); Blender evaluates them on the next redraw.
+                    restore_frame()
                 _require_finite(obj, batch, buffer[: len(batch)])
                 for j, frame in enumerate(batch):
                     started = time.perf_counter()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import bpy
@@ -96,13 +96,27 @@ def require_free_attribute_names(obj: bpy.types.Object, names, operator: str) ->
 
 
 @contextmanager
-def restored_frame(scene: bpy.types.Scene) -> Iterator[None]:
-    """Put the scene's current frame (and subframe) back afterwards, whatever happens."""
+def restored_frame(scene: bpy.types.Scene) -> Iterator[Callable[[], None]]:
+    """Put the scene's current frame (and subframe) back afterwards, whatever happens.
+
+    Yields a function that puts it back early: the bake calls it before it
+    adds its keys, when the frame change is cheap (Blender then evaluates the
+    mesh with the new keys on the next redraw, as after its own apply loop).
+    The exit then changes nothing, unless the frame moved again.
+    """
     frame, subframe = scene.frame_current, scene.frame_subframe
-    try:
-        yield
-    finally:
+    restored = False
+
+    def restore() -> None:
+        nonlocal restored
         scene.frame_set(frame, subframe=subframe)
+        restored = True
+
+    try:
+        yield restore
+    finally:
+        if not restored or (scene.frame_current, scene.frame_subframe) != (frame, subframe):
+            scene.frame_set(frame, subframe=subframe)
 
 
 def write_json_report(path: str, payload: dict) -> str:
