@@ -22,6 +22,8 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
+from ..vblend_addon.errors import InvalidRigError
+
 __all__ = [
     "read_positions",
     "read_evaluated_positions",
@@ -112,11 +114,12 @@ def _weight_reader_node_group(group_names: list[str], prefix: str) -> bpy.types.
     return tree
 
 
-# Group names that Geometry Nodes' Named Attribute resolves to something else
-# than the vertex group (measured in bpy 5.0.1): Blender's builtin mesh
-# attributes, even where the mesh lacks them (material_index reads 0), any
-# attribute the mesh has under that name on the corner domain (a UV map) or a
-# builtin one, and internal names (a leading '.'), which it cannot read at all.
+# Geometry Nodes' Named Attribute resolves some vertex group names to something
+# else (measured in bpy 5.0.1): Blender's builtin mesh attributes, even where the
+# mesh lacks them (material_index then reads 0), corner-domain attributes (a UV
+# map), and internal names with a leading '.', which it cannot read at all. The
+# reader renames every group whose name the mesh also has as an attribute (point,
+# edge and face ones happen to read right, but a rename costs nothing).
 _BUILTIN_MESH_ATTRIBUTES = frozenset(
     {"position", "material_index", "sharp_face", "sharp_edge", ".edge_verts", ".corner_vert", ".corner_edge"}
 )
@@ -143,6 +146,11 @@ def _readable_group_names(obj: bpy.types.Object, group_names: list[str]) -> Iter
             if group is None or not _shadowed_by_an_attribute(mesh, name):
                 readable.append(name)
                 continue
+            if obj.library is not None or mesh.library is not None:
+                raise InvalidRigError(
+                    f"Vertex group '{name}' of '{obj.name}' has the name of a mesh attribute, which Geometry Nodes "
+                    "would read instead, and linked data cannot be renamed for the read: make it local first."
+                )
             temp = f"vblend_read_{len(renamed)}"
             while obj.vertex_groups.get(temp) is not None or mesh.attributes.get(temp) is not None:
                 temp += "_"

@@ -400,6 +400,28 @@ def test_groups_named_like_mesh_attributes_are_read_as_groups(vb, tube, tmp_path
     verify_passes(obj, tmp_path)
 
 
+def test_linked_group_named_like_an_attribute_is_refused_for_the_read(vb, empty_scene, tmp_path):
+    # The reader renames such a group for the read; linked data cannot be renamed.
+    obj, arm = build(vb, empty_scene, bone_count=3, max_influences=2)
+    rename_bone(arm, "Bone.001", "position")
+    path = tmp_path / "lib.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(path), link=True) as (_src, dst):
+        dst.objects = ["Tube", "TubeRig"]
+    for linked_object in dst.objects:
+        bpy.context.scene.collection.objects.link(linked_object)
+    tube = bpy.data.objects["Tube", str(path)]
+    make_active(tube)
+    with pytest.raises(RuntimeError) as caught:  # linked data: nothing could have changed
+        bpy.ops.vblend.verify()
+    assert str(caught.value).strip() == (
+        "Error: Vertex group 'position' of 'Tube' has the name of a mesh attribute, which Geometry Nodes would "
+        "read instead, and linked data cannot be renamed for the read: make it local first."
+    )
+    assert [g.name for g in tube.vertex_groups] == ["Bone.000", "position", "Bone.002"]
+
+
 @pytest.mark.parametrize(
     "operator, name, label",
     [
