@@ -27,8 +27,11 @@ from ..vblend_addon.errors import VBlendError
 from ..vblend_addon.influences import influences_from_dense
 from ..vblend_addon.palette import partition_palette
 from ..vblend_addon.profiles import CUSTOM_ID, effective_palette_size, list_profiles
+from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bake, bridge, verify
 from .common import guarded
+from .influences import STREAM_SOURCE
+from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
 from .rig import require_mesh
 
 __all__ = [
@@ -68,6 +71,9 @@ class MeshFacts:
     invalid: int
     # Profile id -> draw calls for the weights as they are, or why none fit.
     subsets: tuple[tuple[str, int | str], ...] = ()
+    # (what, the operator that wrote it, whether it still matches the weights and faces)
+    # for the blend stream and the palettes on the mesh (vblend_addon.provenance).
+    written: tuple[tuple[str, str, bool], ...] = ()
 
     @property
     def max_influences(self) -> int:
@@ -132,6 +138,7 @@ def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
         weights = reader.read_weights(names)
     histogram, unnormalized, undeformed, invalid = weight_facts(weights)
     subsets = _subsets_per_profile(obj.data, weights) if not invalid else ()
+    written = _written_data_status(obj.data, names, weights)
     return MeshFacts(
         vertex_count=len(obj.data.vertices),
         group_names=tuple(g.name for g in obj.vertex_groups),
@@ -141,7 +148,27 @@ def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
         undeformed=undeformed,
         invalid=invalid,
         subsets=subsets,
+        written=written,
     )
+
+
+def _written_data_status(mesh, names: list[str], weights: np.ndarray) -> tuple[tuple[str, str, bool], ...]:
+    """Whether the blend stream and the palettes on the mesh still match its weights and faces.
+
+    weights : (V, G) float32, the deforming groups ``names``, in group order
+    """
+    stored = [
+        (what, operator, mesh.get(key))
+        for what, operator, key in (
+            ("Blend stream", "Limit Influences", STREAM_SOURCE),
+            ("Palettes", "Build Palette", PALETTE_SOURCE),
+        )
+        if key in mesh
+    ]
+    if not stored:
+        return ()
+    current = fingerprint_from_rows([weights.T], names, len(mesh.vertices), bridge.read_face_corners(mesh))
+    return tuple((what, operator, source == current) for what, operator, source in stored)
 
 
 def _subsets_per_profile(mesh, weights: np.ndarray) -> tuple[tuple[str, int | str], ...]:
@@ -315,6 +342,13 @@ def _draw_facts(layout, obj, settings) -> None:
         subsets = dict(facts.subsets).get(settings.profile)
         if subsets is not None:
             col.label(text=f"Draw calls for {settings.profile}: {subsets}", icon="GROUP_BONE")
+        for what, operator, current in facts.written:
+            row = col.row()
+            row.alert = not current
+            if current:
+                row.label(text=f"{what}: matches the weights and faces", icon="CHECKMARK")
+            else:
+                row.label(text=f"{what}: stale, weights or faces changed since {operator}", icon="ERROR")
     row = box.row(align=True)
     _operator_button(row, "refresh_facts", settings)
     _operator_button(row, "select_over_limit", settings)

@@ -310,3 +310,29 @@ def test_draw_calls_for_the_chosen_profile(vb, panels, empty_scene):
     written = len(obj.data["vblend_palettes"])
     assert facts["D3D8_NONINDEXED_4"] == written
     assert facts["D3D_INDEXED_58"] == 1
+
+
+def test_refresh_tells_whether_the_stream_and_palettes_still_match(vb, panels, empty_scene):
+    obj = tube(vb, empty_scene, bone_count=6, max_influences=5, falloff=1.0)
+    assert bpy.ops.vblend.refresh_facts() == {"FINISHED"}
+    assert not any("Blend stream" in t or "Palettes" in t for t in both_panels(panels, obj, empty_scene).labels())
+    assert bpy.ops.vblend.limit_influences(max_influences=3) == {"FINISHED"}
+    assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4", fit_faces=True) == {"FINISHED"}
+    assert bpy.ops.vblend.refresh_facts() == {"FINISHED"}
+    labels = both_panels(panels, obj, empty_scene).labels()
+    assert "Blend stream: matches the weights and faces" in labels
+    assert "Palettes: matches the weights and faces" in labels
+
+    obj.vertex_groups["Bone.002"].add([0], 0.5, "REPLACE")  # an artist's stroke
+    assert bpy.ops.vblend.refresh_facts() == {"FINISHED"}
+    layout = both_panels(panels, obj, empty_scene)
+    assert "Blend stream: stale, weights or faces changed since Limit Influences" in layout.labels()
+    assert "Palettes: stale, weights or faces changed since Build Palette" in layout.labels()
+    assert ("set", "alert", True) in layout.calls
+
+    # The panel says what the NPZ export will: it refuses exactly what is stale.
+    assert bpy.ops.vblend.limit_influences(max_influences=3) == {"FINISHED"}
+    assert bpy.ops.vblend.refresh_facts() == {"FINISHED"}
+    labels = both_panels(panels, obj, empty_scene).labels()
+    assert "Blend stream: matches the weights and faces" in labels
+    assert "Palettes: stale, weights or faces changed since Build Palette" in labels
