@@ -16,6 +16,7 @@ format, its folder must exist, and an existing file is only replaced when
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -222,11 +223,20 @@ def export_npz(obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, ove
 
 @contextmanager
 def _only_selected(context, obj: bpy.types.Object) -> Iterator[None]:
-    """Select just ``obj`` (and make it active); put the selection back afterwards."""
+    """Select just ``obj`` (and make it active); put the selection back afterwards.
+
+    The glTF exporter silently leaves out an object that is hidden, disabled
+    in viewports or unselectable (measured: a GLB without meshes), so those
+    flags are lifted for the export and put back.
+    """
     view_layer = context.view_layer
     selected = [o for o in view_layer.objects if o.select_get()]
     active = view_layer.objects.active
+    flags = (obj.hide_get(), obj.hide_viewport, obj.hide_select)
     try:
+        obj.hide_viewport = False
+        obj.hide_set(False)
+        obj.hide_select = False
         for o in selected:
             o.select_set(False)
         obj.select_set(True)
@@ -234,9 +244,22 @@ def _only_selected(context, obj: bpy.types.Object) -> Iterator[None]:
         yield
     finally:
         obj.select_set(False)
+        obj.hide_set(flags[0])
+        obj.hide_viewport, obj.hide_select = flags[1], flags[2]
         for o in selected:
             o.select_set(True)
         view_layer.objects.active = active
+
+
+def _morph_target_counts(path: str) -> list[int]:
+    """Morph targets of each mesh primitive in a GLB, from its JSON chunk (glTF 2.0 binary header)."""
+    with open(path, "rb") as handle:
+        header = handle.read(20)
+        if len(header) < 20 or header[:4] != b"glTF":
+            return []
+        length = int.from_bytes(header[12:16], "little")
+        document = json.loads(handle.read(length))
+    return [len(p.get("targets", [])) for mesh in document.get("meshes", []) for p in mesh.get("primitives", [])]
 
 
 def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -> tuple[str, int, int]:
@@ -279,6 +302,12 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
             raise OutputPathError(f"Blender's glTF exporter failed on '{target}': {error}") from error
     if result != {"FINISHED"} or not os.path.exists(target):
         raise OutputPathError(f"Blender's glTF exporter wrote nothing to '{target}' ({result}).")
+    if len(keys) not in _morph_target_counts(target):
+        os.remove(target)
+        raise OutputPathError(
+            f"Blender's glTF exporter left mesh '{obj.name}' or its {len(keys)} baked frames out of '{target}'; "
+            "the file was removed."
+        )
     return target, len(keys), len(obj.data.vertices)
 
 

@@ -246,3 +246,23 @@ def test_glb_of_a_mesh_without_faces_is_refused(vb, empty_scene, tmp_path):
     )
     assert not any(tmp_path.iterdir())
     assert export(obj, tmp_path / "points.npz", format="NPZ") == {"FINISHED"}
+
+
+@pytest.mark.parametrize("how", ["hidden", "disabled_in_viewports", "unselectable"])
+def test_glb_of_a_hidden_or_unselectable_mesh_still_holds_its_frames(vb, baked_tube, tmp_path, how):
+    # The glTF exporter silently writes no mesh for these; the export lifts the flag and puts it back.
+    obj, _arm = baked_tube
+    if how == "hidden":
+        obj.hide_set(True)
+    elif how == "disabled_in_viewports":
+        obj.hide_viewport = True
+    else:
+        obj.hide_select = True
+    flags = (obj.hide_get(), obj.hide_viewport, obj.hide_select)
+    path = tmp_path / "tube.glb"
+    with bpy.context.temp_override(object=obj, active_object=obj):
+        assert bpy.ops.vblend.export_frames(filepath=str(path)) == {"FINISHED"}
+    document, _binary = read_glb(path)
+    (mesh,) = document["meshes"]
+    assert [len(p["targets"]) for p in mesh["primitives"]] == [len(vb.operators.bake.baked_keys(obj))]
+    assert (obj.hide_get(), obj.hide_viewport, obj.hide_select) == flags
