@@ -325,15 +325,20 @@ def linked(vb, empty_scene, tmp_path):
     make_active(obj)
     assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
     path = tmp_path / "lib.blend"
+    return link_tube_from_a_library(path), path
+
+
+def link_tube_from_a_library(path: Path):
+    """Save the file as ``path``, start a new one and link the tube and its rig from it; returns the linked tube."""
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
     with bpy.data.libraries.load(str(path), link=True) as (_src, dst):
         dst.objects = ["Tube", "TubeRig"]
-    for obj in dst.objects:
-        bpy.context.scene.collection.objects.link(obj)
+    for linked_object in dst.objects:
+        bpy.context.scene.collection.objects.link(linked_object)
     tube = bpy.data.objects["Tube", str(path)]
     make_active(tube)
-    return tube, path
+    return tube
 
 
 @pytest.mark.parametrize(
@@ -404,15 +409,7 @@ def test_linked_group_named_like_an_attribute_is_refused_for_the_read(vb, empty_
     # The reader renames such a group for the read; linked data cannot be renamed.
     obj, arm = build(vb, empty_scene, bone_count=3, max_influences=2)
     rename_bone(arm, "Bone.001", "position")
-    path = tmp_path / "lib.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    bpy.ops.wm.read_homefile(use_empty=True)
-    with bpy.data.libraries.load(str(path), link=True) as (_src, dst):
-        dst.objects = ["Tube", "TubeRig"]
-    for linked_object in dst.objects:
-        bpy.context.scene.collection.objects.link(linked_object)
-    tube = bpy.data.objects["Tube", str(path)]
-    make_active(tube)
+    tube = link_tube_from_a_library(tmp_path / "lib.blend")
     with pytest.raises(RuntimeError) as caught:  # linked data: nothing could have changed
         bpy.ops.vblend.verify()
     assert str(caught.value).strip() == (
