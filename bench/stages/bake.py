@@ -6,7 +6,9 @@ Both routes come from `bake_vs_apply.py` (`vblend_bake`, `apply_loop`,
 coherent weights), keyed with a random pose on every frame: 500k vertices and
 50 frames, 100k and 10 frames in --quick. Every shape key is removed before
 each run (not timed), so both start from the same mesh; the runs are
-interleaved. After timing, the last two results are compared key by key.
+interleaved after one untimed warm-up of each (vblend's first bake in a
+process is about 1 s slower: 2.7 s against 1.4-1.9 s measured here), median
+of three. After timing, the last two results are compared key by key.
 
 Peak extra memory: vblend's from tracemalloc over one more bake, the apply
 loop's from the resident high-water mark during its last timed run.
@@ -32,7 +34,7 @@ BONES = 64
 @stage("bake", order=40, title="Bake frames into shape keys vs modifier_apply_as_shapekey loop")
 def run(ctx) -> list[Row]:
     vertex_count, frame_count = (100_000, 10) if ctx.quick else (500_000, 50)
-    repeats = 3 if ctx.quick else 2
+    repeats = 3
     scene = bpy.context.scene
     tube = shared_tube(ctx, vertex_count, BONES, "coherent")
     tube.modifier.use_deform_preserve_volume = False
@@ -67,7 +69,7 @@ def run(ctx) -> list[Row]:
         return {"bake": seconds[0]}
 
     try:
-        timing = interleaved({"vblend": vblend, "apply": apply}, repeats=repeats, warmup=0)
+        timing = interleaved({"vblend": vblend, "apply": apply}, repeats=repeats, warmup=1)
         ours, theirs = last_keys.pop("vblend"), last_keys.pop("apply")
         if len(ours) != len(theirs):
             raise RuntimeError(f"vblend baked {len(ours)} keys, the apply loop {len(theirs)}")
