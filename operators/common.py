@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
 import bpy
@@ -81,7 +81,7 @@ def viewport_disabled(obj: bpy.types.Object, modifier_names) -> Iterator[None]:
             mod.show_viewport = True
 
 
-def require_free_attribute_names(obj: bpy.types.Object, names, operator: str) -> None:
+def require_free_attribute_names(obj: bpy.types.Object, names: Iterable[str], operator: str) -> None:
     """InvalidRigError when a vertex group has the name of an attribute ``operator`` is about to write.
 
     A mesh cannot hold an attribute and a vertex group of one name: Blender

@@ -55,8 +55,9 @@ def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) ->
     """InvalidRigError when Blender does not evaluate ``obj`` in this view layer: there is no deformation to compare with."""
     if obj.evaluated_get(depsgraph).is_evaluated:
         return
-    if obj.name not in bpy.context.view_layer.objects:
-        where = f"is not in view layer '{bpy.context.view_layer.name}' (not in the scene, or its collection is excluded)"
+    view_layer = depsgraph.view_layer
+    if obj.name not in view_layer.objects:
+        where = f"is not in view layer '{view_layer.name}' (not in the scene, or its collection is excluded)"
     else:
         where = "is disabled in viewports (itself or its collection)"
     raise InvalidRigError(
