@@ -56,7 +56,7 @@ def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) ->
     if obj.evaluated_get(depsgraph).is_evaluated:
         return
     view_layer = depsgraph.view_layer
-    if obj.name not in view_layer.objects:
+    if not any(o == obj for o in view_layer.objects):  # by identity: a linked and a local object may share a name
         where = f"is not in view layer '{view_layer.name}' (not in the scene, or its collection is excluded)"
     else:
         where = "is disabled in viewports (itself or its collection)"
