@@ -435,6 +435,30 @@ def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
     mesh.update()
 
 
+def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
+    """Select exactly the masked faces, with their edges and vertices. mask : (F,) bool."""
+    mask = np.ascontiguousarray(mask, bool)
+    face_starts, corner_verts = read_face_corners(mesh)
+    corners = np.repeat(mask, np.diff(face_starts))
+    corner_edges = np.empty(len(mesh.loops), np.int32)
+    if corner_edges.size:
+        mesh.loops.foreach_get("edge_index", corner_edges)
+    layers = (
+        (".select_vert", "POINT", np.zeros(len(mesh.vertices), bool), corner_verts[corners]),
+        (".select_edge", "EDGE", np.zeros(len(mesh.edges), bool), corner_edges[corners]),
+        (".select_poly", "FACE", mask, None),
+    )
+    for name, domain, values, members in layers:
+        if members is not None:
+            values[members] = True
+        # Replaced, not written: bpy 5.0.1 gives meshes built with calc_edges or
+        # from_pydata a '.select_edge' layer typed INT32_2D, and writing edge
+        # selection through it (edges.foreach_set, edge.select) crashes Blender.
+        remove_attribute(mesh, name)
+        mesh.attributes.new(name, "BOOLEAN", domain).data.foreach_set("value", values)
+    mesh.update()
+
+
 # Faces and generic attributes (palette) ---------------------------------------------------------
 
 # data_type -> (foreach property, components per element, numpy dtype)

@@ -38,7 +38,7 @@ from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError, PaletteFitError, UnsupportedFeatureError
 from ..vblend_addon.influences import UNUSED_SLOT, Influences
-from ..vblend_addon.palette import PalettePartition, partition_palette
+from ..vblend_addon.palette import PalettePartition, face_bone_counts, partition_palette
 from ..vblend_addon.profiles import (
     CUSTOM_ID,
     HardwareProfile,
@@ -517,4 +517,70 @@ class VBLEND_OT_build_palette(bpy.types.Operator):
         return guarded(self, work)
 
 
-classes = (VBLEND_OT_build_palette,)
+def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_size: int) -> np.ndarray:
+    """(F,) bool: the faces whose vertices' bones (non-zero weight) are more than ``palette_size``."""
+    with read_rig(obj, scene) as rig:
+        if len(rig.stack.modifiers) != 1:
+            raise UnsupportedFeatureError(
+                f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures: "
+                "a palette indexes one skeleton; disable all but one in the viewport."
+            )
+        influences = rig.stack.modifiers[0].influences
+    face_starts, corner_verts = bridge.read_face_corners(obj.data)
+    return face_bone_counts(face_starts, corner_verts, influences) > palette_size
+
+
+class VBLEND_OT_select_over_palette(bpy.types.Operator):
+    """Select the faces whose vertices use more bones than the profile's palette holds (what Build Palette refuses)"""
+
+    bl_idname = "vblend.select_over_palette"
+    bl_label = "Select Over Palette"
+    bl_options = {"REGISTER", "UNDO"}
+
+    profile: EnumProperty(
+        name="Profile",
+        items=PROFILE_ITEMS,
+        default="D3D8_NONINDEXED_4",
+        description="Hardware target: how many bone matrices one draw call can use",
+    )
+    palette_size: IntProperty(
+        name="Palette Size",
+        default=0,
+        min=0,
+        max=256,
+        description="Bone matrices per draw call for the Custom profile (0: the profile's own)",
+    )
+    blend_normals: BoolProperty(
+        name="Blend Normals",
+        default=False,
+        description="Normals are blended too: profiles that need a second matrix per bone get half the palette",
+    )
+
+    poll = classmethod(poll_active_object)
+
+    def execute(self, context):
+        def work():
+            obj = context.active_object
+            was_edit = obj.type == "MESH" and obj.mode == "EDIT"
+            if obj.type == "MESH":
+                # Selection is mesh data: on linked data it would be lost on save.
+                require_editable(obj)
+            size = effective_palette_size(resolve_profile(self.profile, self.palette_size, 0), self.blend_normals)
+            if was_edit:
+                # Selection made in Object Mode carries into Edit Mode.
+                bpy.ops.object.mode_set(mode="OBJECT")
+            try:
+                mask = over_palette_mask(obj, context.scene, size)
+                bridge.select_faces(obj.data, mask)
+            finally:
+                if was_edit:
+                    bpy.ops.object.mode_set(mode="EDIT")
+            self.report(
+                {"INFO"}, f"{int(mask.sum())} faces of '{obj.name}' need more than {size} bones ({self.profile})"
+            )
+            return {"FINISHED"}
+
+        return guarded(self, work)
+
+
+classes = (VBLEND_OT_build_palette, VBLEND_OT_select_over_palette)

@@ -265,6 +265,7 @@ _BUTTONS = {
     ),
     "restore_influences": ("Restore Influences", "LOOP_BACK", {}),
     "select_over_limit": ("Select Over Limit", "RESTRICT_SELECT_OFF", {"max_influences": "max_influences"}),
+    "select_over_palette": ("Select Over Palette", "FACESEL", {"profile": "profile"}),
     "build_palette": ("Build Palette", "GROUP_BONE", {"profile": "profile", "fit_faces": "fit_faces"}),
     "bake_shape_keys": (
         "Bake Shape Keys",
@@ -293,7 +294,7 @@ def _operator_button(layout, verb: str, settings) -> None:
     known = getattr(bpy.ops.vblend, verb).get_rna_type().properties
     props = layout.operator(f"vblend.{verb}", text=text, icon=icon)
     values = {op_name: getattr(settings, name) for op_name, name in mapping.items()}
-    if verb == "build_palette":
+    if verb in {"build_palette", "select_over_palette"}:
         # 0 asks for the profile's own palette; only Custom takes the user's size.
         values["palette_size"] = settings.palette_size if settings.profile == CUSTOM_ID else 0
     for op_name, value in values.items():
@@ -352,6 +353,7 @@ def _draw_facts(layout, obj, settings) -> None:
     row = box.row(align=True)
     _operator_button(row, "refresh_facts", settings)
     _operator_button(row, "select_over_limit", settings)
+    _operator_button(row, "select_over_palette", settings)
 
     keys = obj.data.shape_keys
     names = keys.key_blocks.keys() if keys is not None else []

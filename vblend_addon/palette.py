@@ -64,7 +64,7 @@ from .errors import InvalidRigError, PaletteFitError
 from .influences import UNUSED_SLOT, Influences
 from .skinning import normalized_blend_weights, skin_linear
 
-__all__ = ["PalettePartition", "partition_palette", "skin_by_subset"]
+__all__ = ["PalettePartition", "face_bone_counts", "partition_palette", "skin_by_subset"]
 
 # Fixed odd multipliers for the row hash; fixed so the output is deterministic.
 _HASH_SEED = 0x5EED_0B0E
@@ -211,6 +211,23 @@ def _face_bone_rows(
         w = min(width, rows.shape[1])
         out[faces, :w] = rows[:, :w]
     return out, (out != sentinel).sum(axis=1)
+
+
+def face_bone_counts(face_starts: np.ndarray, corner_verts: np.ndarray, influences: Influences) -> np.ndarray:
+    """How many distinct bones each face's vertices have a non-zero weight on (what a palette must hold).
+
+    face_starts  : (F + 1,) int64, face f's corners are ``face_starts[f]:face_starts[f+1]``
+    corner_verts : (C,) int32, the vertex of each corner
+    influences   : (V, K) bone indices and weights
+    returns      : (F,) int64
+    """
+    face_starts = np.asarray(face_starts, np.int64)
+    corner_verts = np.asarray(corner_verts, np.int32)
+    _validate_faces(face_starts, corner_verts, influences.vertex_count)
+    idx, w = influences.bone_indices, influences.weights
+    sentinel = int(idx.max(initial=-1)) + 1
+    vertex_bones = np.where((idx >= 0) & (w != 0), idx, sentinel).astype(np.int32)
+    return _face_bone_rows(face_starts, corner_verts, vertex_bones, sentinel)[1]
 
 
 def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -297,6 +297,53 @@ def test_face_over_the_palette_without_fitting_names_face_and_bones(vb, empty_sc
     assert not (tmp_path / "r.json").exists()
 
 
+def _selection(mesh, collection, size) -> np.ndarray:
+    out = np.empty(size, bool)
+    collection.foreach_get("select", out)
+    return out
+
+
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_select_over_palette_selects_the_faces_build_palette_refuses(vb, empty_scene, tmp_path, mode):
+    tube, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
+    make_active(tube)
+    mesh = tube.data
+    # Expected from Blender's own stored groups: a face's bones are its vertices' non-zero groups.
+    names = [g.name for g in tube.vertex_groups]
+    with vb.operators.bridge.DeformInputReader(tube, empty_scene) as reader:
+        weighted = reader.read_weights(names) != 0  # (V, G)
+    corner_verts = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", corner_verts)
+    totals = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_total", totals)
+    face_of_corner = np.repeat(np.arange(len(mesh.polygons)), totals)
+    face_groups = np.zeros((len(mesh.polygons), len(names)), bool)
+    np.logical_or.at(face_groups, face_of_corner, weighted[corner_verts])
+    expected = face_groups.sum(axis=1) > 2
+    assert expected.any() and not expected.all()
+    with pytest.raises(RuntimeError, match=rf"{int(expected.sum())} faces exceed it"):
+        bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_2")
+
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.vblend.select_over_palette(profile="D3D8_NONINDEXED_2") == {"FINISHED"}
+    assert tube.mode == mode
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(_selection(mesh, mesh.polygons, len(mesh.polygons)), expected)
+    vertices = np.zeros(len(mesh.vertices), bool)
+    vertices[corner_verts[np.repeat(expected, totals)]] = True
+    np.testing.assert_array_equal(_selection(mesh, mesh.vertices, len(mesh.vertices)), vertices)
+    corner_edges = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("edge_index", corner_edges)
+    edges = np.zeros(len(mesh.edges), bool)
+    edges[corner_edges[np.repeat(expected, totals)]] = True
+    np.testing.assert_array_equal(_selection(mesh, mesh.edges, len(mesh.edges)), edges)
+    # A palette that holds every face selects none.
+    assert bpy.ops.vblend.select_over_palette(profile="D3D_INDEXED_58") == {"FINISHED"}
+    assert not _selection(mesh, mesh.polygons, len(mesh.polygons)).any()
+
+
 def test_too_many_influences_per_vertex_is_refused(vb, empty_scene, tmp_path):
     obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=6, falloff=2.0)
     make_active(obj)
