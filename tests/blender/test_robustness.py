@@ -343,7 +343,7 @@ def link_tube_from_a_library(path: Path):
 
 @pytest.mark.parametrize(
     "operator",
-    ["limit_influences", "restore_influences", "select_over_limit", "build_palette"],
+    ["limit_influences", "restore_influences", "select_over_limit", "select_over_palette", "build_palette"],
 )
 def test_linked_data_is_refused_by_every_writing_operator(vb, linked, operator):
     obj, path = linked
