@@ -449,12 +449,8 @@ def apply_palette(obj: bpy.types.Object, plan: PalettePlan) -> None:
         raise
 
 
-class VBLEND_OT_build_palette(bpy.types.Operator):
-    """Split the mesh into draw calls whose bones fit the hardware's matrix palette"""
-
-    bl_idname = "vblend.build_palette"
-    bl_label = "Build Matrix Palette"
-    bl_options = {"REGISTER", "UNDO"}
+class PaletteTargetProperties:
+    """The hardware target shared by Build Palette and Select Over Palette."""
 
     profile: EnumProperty(
         name="Profile",
@@ -469,17 +465,26 @@ class VBLEND_OT_build_palette(bpy.types.Operator):
         max=256,
         description="Bone matrices per draw call for the Custom profile (0: the profile's own)",
     )
+    blend_normals: BoolProperty(
+        name="Blend Normals",
+        default=False,
+        description="Normals are blended too: profiles that need a second matrix per bone get half the palette",
+    )
+
+
+class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
+    """Split the mesh into draw calls whose bones fit the hardware's matrix palette"""
+
+    bl_idname = "vblend.build_palette"
+    bl_label = "Build Matrix Palette"
+    bl_options = {"REGISTER", "UNDO"}
+
     max_influences: IntProperty(
         name="Max Influences",
         default=0,
         min=0,
         max=4,
         description="Influences per vertex for the Custom profile (0: the profile's own, 4 for Custom)",
-    )
-    blend_normals: BoolProperty(
-        name="Blend Normals",
-        default=False,
-        description="Normals are blended too: profiles that need a second matrix per bone get half the palette",
     )
     fit_faces: BoolProperty(
         name="Fit Faces",
@@ -530,31 +535,12 @@ def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_siz
     return face_bone_counts(face_starts, corner_verts, influences) > palette_size
 
 
-class VBLEND_OT_select_over_palette(bpy.types.Operator):
+class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator):
     """Select the faces whose vertices use more bones than the profile's palette holds (what Build Palette refuses)"""
 
     bl_idname = "vblend.select_over_palette"
     bl_label = "Select Over Palette"
     bl_options = {"REGISTER", "UNDO"}
-
-    profile: EnumProperty(
-        name="Profile",
-        items=PROFILE_ITEMS,
-        default="D3D8_NONINDEXED_4",
-        description="Hardware target: how many bone matrices one draw call can use",
-    )
-    palette_size: IntProperty(
-        name="Palette Size",
-        default=0,
-        min=0,
-        max=256,
-        description="Bone matrices per draw call for the Custom profile (0: the profile's own)",
-    )
-    blend_normals: BoolProperty(
-        name="Blend Normals",
-        default=False,
-        description="Normals are blended too: profiles that need a second matrix per bone get half the palette",
-    )
 
     poll = classmethod(poll_active_object)
 
