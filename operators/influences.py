@@ -37,6 +37,7 @@ from .common import (
     poll_active_object,
     require_free_attribute_names,
     restored_frame,
+    selecting_in_object_mode,
     show_color_attribute,
     write_json_report,
 )
@@ -384,16 +385,9 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
             if obj.type == "MESH":
                 # Selection is mesh data: on linked data it would be lost on save.
                 require_editable(obj)
-            was_edit = obj.type == "MESH" and obj.mode == "EDIT"
-            if was_edit:
-                # Selection made in Object Mode carries into Edit Mode.
-                bpy.ops.object.mode_set(mode="OBJECT")
-            try:
+            with selecting_in_object_mode(obj):
                 mask = over_limit_mask(obj, context.scene, self.max_influences)
                 bridge.select_vertices(obj.data, mask)
-            finally:
-                if was_edit:
-                    bpy.ops.object.mode_set(mode="EDIT")
             self.report({"INFO"}, f"{int(mask.sum())} vertices of '{obj.name}' have more than {self.max_influences} influences")
             return {"FINISHED"}
 

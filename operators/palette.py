@@ -55,6 +55,7 @@ from .common import (
     poll_active_object,
     require_free_attribute_names,
     restored_frame,
+    selecting_in_object_mode,
     show_color_attribute,
     write_json_report,
 )
@@ -249,6 +250,16 @@ def subset_colors(face_subset: np.ndarray, face_starts: np.ndarray) -> np.ndarra
     return palette[corner_subset] if subsets else np.zeros((0, 4), np.float32)
 
 
+def _require_one_skeleton(obj: bpy.types.Object, rig: MeshRig) -> None:
+    """UnsupportedFeatureError naming the modifiers when more than one armature deforms the mesh."""
+    if len(rig.stack.modifiers) != 1:
+        labels = ", ".join(m.name for m in rig.stack.modifiers)
+        raise UnsupportedFeatureError(
+            f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures ({labels}): "
+            "a palette indexes one skeleton; disable all but one in the viewport."
+        )
+
+
 def plan_palette(
     obj: bpy.types.Object,
     scene: bpy.types.Scene,
@@ -264,12 +275,7 @@ def plan_palette(
     size = effective_palette_size(profile, blend_normals)
     frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1)
     with restored_frame(scene), read_rig(obj, scene) as rig:
-        if len(rig.stack.modifiers) != 1:
-            labels = ", ".join(m.name for m in rig.stack.modifiers)
-            raise UnsupportedFeatureError(
-                f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures ({labels}): "
-                "a palette indexes one skeleton; disable all but one in the viewport."
-            )
+        _require_one_skeleton(obj, rig)
         mod = require_one_weighted_armature(rig, "split into palettes")
         require_free_attribute_names(obj, [SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE], "Build Palette")
         bone_names = mod.bone_names
@@ -525,11 +531,7 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
 def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_size: int) -> np.ndarray:
     """(F,) bool: the faces whose vertices' bones (non-zero weight) are more than ``palette_size``."""
     with read_rig(obj, scene) as rig:
-        if len(rig.stack.modifiers) != 1:
-            raise UnsupportedFeatureError(
-                f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures: "
-                "a palette indexes one skeleton; disable all but one in the viewport."
-            )
+        _require_one_skeleton(obj, rig)
         influences = rig.stack.modifiers[0].influences
     face_starts, corner_verts = bridge.read_face_corners(obj.data)
     return face_bone_counts(face_starts, corner_verts, influences) > palette_size
@@ -547,20 +549,13 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
     def execute(self, context):
         def work():
             obj = context.active_object
-            was_edit = obj.type == "MESH" and obj.mode == "EDIT"
             if obj.type == "MESH":
                 # Selection is mesh data: on linked data it would be lost on save.
                 require_editable(obj)
             size = effective_palette_size(resolve_profile(self.profile, self.palette_size, 0), self.blend_normals)
-            if was_edit:
-                # Selection made in Object Mode carries into Edit Mode.
-                bpy.ops.object.mode_set(mode="OBJECT")
-            try:
+            with selecting_in_object_mode(obj):
                 mask = over_palette_mask(obj, context.scene, size)
                 bridge.select_faces(obj.data, mask)
-            finally:
-                if was_edit:
-                    bpy.ops.object.mode_set(mode="EDIT")
             self.report(
                 {"INFO"}, f"{int(mask.sum())} faces of '{obj.name}' need more than {size} bones ({self.profile})"
             )
