@@ -40,8 +40,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import json
+import logging
+import math
 import os
+import stat
 import sys
 import tempfile
 import traceback
@@ -53,7 +57,7 @@ import bpy
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
-from . import demo
+from . import demo, files
 from .panels import is_baked_key, operator_available
 from .verify import resolve_frames, verify_object
 
@@ -344,9 +348,18 @@ def _shape_key_count(obj) -> int:
     return len(keys.key_blocks) if keys is not None else 0
 
 
-def _output_path(template: str, obj) -> str:
-    stem = os.path.splitext(os.path.basename(bpy.data.filepath))[0] if bpy.data.filepath else "untitled"
+def _output_path(template: str, obj, input_path: str) -> str:
+    """--output with {stem} (the input file's name without suffix, whatever its type) and {object} filled in."""
+    stem = os.path.splitext(os.path.basename(input_path))[0] if input_path else "untitled"
     return bpy.path.abspath(template.replace("{stem}", bpy.path.clean_name(stem)).replace("{object}", bpy.path.clean_name(obj.name)))
+
+
+def _same_file(a: str, b: str) -> bool:
+    """True when the two paths name one file (hard links and symlinks included)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
 
 
 @dataclass
@@ -355,6 +368,8 @@ class _Run:
 
     args: argparse.Namespace
     outputs: set[str] = field(default_factory=set)
+    input_path: str = ""  # the file being processed, for {stem}
+    protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an export target
 
 
 def _process_object(run: _Run, obj, scene) -> dict:
@@ -393,11 +408,14 @@ def _process_object(run: _Run, obj, scene) -> dict:
             "disable_modifier": args.disable_modifier,
         }
     else:
-        output = _output_path(args.output, obj)
+        output = _output_path(args.output, obj, run.input_path)
         if output in run.outputs:
             raise OutputPathError(
                 f"'{output}' would be written twice in one run: put {{stem}} and/or {{object}} in --output."
             )
+        for path in run.protected:
+            if _same_file(output, path):
+                raise OutputPathError(f"--output '{output}' is '{path}', an input or the --json file of this run.")
         options = {"filepath": output, "format": args.format, "overwrite": args.overwrite}
 
     keys_before = _shape_key_count(obj)
@@ -428,25 +446,90 @@ def _require_savable(args, path: str) -> None:
         raise InvalidRigError(f"--save writes the .blend back, but {where} is not a .blend file; nothing was changed.")
 
 
+def _leave_edit_mode() -> list[str]:
+    """Switch every object of a file saved in Edit (or another) mode to Object Mode; their names.
+
+    A shell user cannot leave Edit Mode; the file on disk changes only with --save.
+    """
+    view_layer = bpy.context.view_layer
+    busy = [o for o in bpy.data.objects if o.mode != "OBJECT"]
+    if not busy:
+        return []
+    visible = [o for o in busy if o.name in view_layer.objects]
+    if visible:
+        with bpy.context.temp_override(
+            active_object=visible[0], object=visible[0], selected_objects=visible, selected_editable_objects=visible
+        ):
+            bpy.ops.object.mode_set(mode="OBJECT")
+    still = [o.name for o in busy if o.mode != "OBJECT"]
+    if still:
+        raise InvalidRigError(f"Cannot switch {', '.join(repr(n) for n in still)} to Object Mode.")
+    return [o.name for o in busy]
+
+
+def _check_saved_blend(path: str, expected_objects: set[str]) -> None:
+    """OutputPathError unless ``path`` is a complete .blend that Blender reads back with the scene's objects.
+
+    A truncated .blend lacks its DNA block (written last), so reading it fails.
+    """
+    try:
+        with bpy.data.libraries.load(path) as (data_from, _data_to):
+            found = set(data_from.objects)
+    except (OSError, RuntimeError) as error:
+        raise OutputPathError(f"the saved file does not read back ({error})") from None
+    missing = sorted(expected_objects - found)
+    if missing:
+        raise OutputPathError(f"the saved file lacks object(s) {', '.join(missing[:5])}")
+
+
+def _save_blend(path: str) -> None:
+    """Save the open file over ``path`` atomically: a copy into the same folder, read back, then renamed.
+
+    ``copy=True`` leaves bpy.data.filepath as it was; compression and
+    relative paths follow the file's own settings, as save_mainfile does.
+    Blender's numbered backup (.blend1) is made as save_mainfile would.
+    """
+    expected = {o.name for o in bpy.data.objects if o.library is None}
+
+    def produce(temp: str) -> None:
+        try:
+            bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False)
+        except RuntimeError as error:
+            raise OutputPathError(_operator_message(error)) from None
+
+    def check(temp: str) -> None:
+        _check_saved_blend(temp, expected)
+
+    try:
+        files.write_via(path, produce, suffix=".blend", check=check, overwrite=True, backup=_backup_versions())
+    except OutputPathError as error:
+        raise OutputPathError(f"Cannot save '{path}': {error}; the file on disk is unchanged.") from None
+
+
+def _backup_versions() -> int:
+    return int(getattr(bpy.context.preferences.filepaths, "save_version", 0))
+
+
 def _process_file(run: _Run, path: str | None) -> dict:
     """Load ``path`` (None: the open file), run the verb on its meshes, save if asked; one JSON line."""
     args = run.args
     line = {"verb": args.verb, "file": path if path is not None else bpy.data.filepath}
     objects: list[dict] = []
+    run.input_path = path if path is not None else bpy.data.filepath
     try:
-        _require_savable(args, path if path is not None else bpy.data.filepath)
+        _require_savable(args, run.input_path)
         if path is not None:
             load_input(path)
+        switched = _leave_edit_mode()
+        if switched:
+            _say(f"vblend: switched {', '.join(repr(n) for n in switched)} to Object Mode (the file was saved in another mode)")
         scene = bpy.context.scene
         for obj in _targets(scene, args.object):
             objects.append(_process_object(run, obj, scene))
         passed = all(o.get("passed", True) for o in objects)
         saved = False
         if getattr(args, "save", False):
-            try:
-                bpy.ops.wm.save_mainfile(filepath=bpy.data.filepath)
-            except RuntimeError as error:
-                raise OutputPathError(f"Cannot save '{bpy.data.filepath}': {_operator_message(error)}") from None
+            _save_blend(bpy.data.filepath)
             saved = True
         line.update(exit_code=EXIT_PASSED if passed else EXIT_FAILED, passed=passed, saved=saved, error=None)
     except VBlendError as error:
@@ -466,10 +549,35 @@ def _process_file(run: _Run, path: str | None) -> dict:
 # --- Output ----------------------------------------------------------------
 
 _HUMAN = [sys.stdout]
+# Output failures of this run (a closed pipe, a full disk): each said once on stderr, and the run exits 2.
+_OUTPUT_ERRORS: list[str] = []
+
+
+def _output_failed(message: str) -> None:
+    if message not in _OUTPUT_ERRORS:
+        _OUTPUT_ERRORS.append(message)
+        with contextlib.suppress(OSError, ValueError):
+            print(f"vblend: {message}", file=sys.stderr, flush=True)
+
+
+def _silence_stdout() -> None:
+    """After EPIPE: point stdout at /dev/null, so that later prints and the exit's flush do not fail again."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
 
 
 def _say(text: str, error: bool = False) -> None:
-    print(text, file=sys.stderr if error else _HUMAN[0], flush=True)
+    stream = sys.stderr if error else _HUMAN[0]
+    try:
+        print(text, file=stream, flush=True)
+    except (OSError, ValueError) as failure:
+        if stream is sys.stderr:
+            return  # nowhere left to say anything
+        _output_failed(f"cannot write to stdout: {getattr(failure, 'strerror', None) or failure}; the remaining files still run")
+        if isinstance(failure, BrokenPipeError):
+            _silence_stdout()
 
 
 @contextlib.contextmanager
@@ -488,26 +596,98 @@ def _stdout_as_stderr() -> Iterator[None]:
         with contextlib.redirect_stdout(sys.stderr):
             yield
     finally:
-        sys.stdout.flush()
+        with contextlib.suppress(OSError, ValueError):
+            sys.stdout.flush()
         if saved is not None:
             os.dup2(saved, fd)
             os.close(saved)
 
 
-class _JsonLines:
-    """Where JSON lines go: a file the user named, stdout ('-'), or nowhere."""
+JSON_VERBS = ("verify", "limit", "palette", "bake", "export", "demo")
 
-    def __init__(self, target: str | None):
+
+def is_vblend_json_lines(handle_fd: int) -> bool:
+    """True when the open regular file is empty or every non-blank line is a vblend JSON line.
+
+    A vblend line is a JSON object whose ``verb`` is one of vblend's verbs and
+    that has an ``exit_code``: what this command line writes, and nothing a
+    user would keep in a .blend, an image or a hand-written JSON file.
+    """
+    size = os.fstat(handle_fd).st_size
+    offset = 0
+    pending = b""
+    while offset < size:
+        chunk = os.pread(handle_fd, 1 << 20, offset)
+        if not chunk:
+            break
+        offset += len(chunk)
+        pending += chunk
+        *lines, pending = pending.split(b"\n")
+        if not all(_is_vblend_line(text) for text in lines):
+            return False
+    return _is_vblend_line(pending)
+
+
+def _is_vblend_line(text: bytes) -> bool:
+    if not text.strip():
+        return True
+    try:
+        value = json.loads(text)
+    except ValueError:  # UnicodeDecodeError included
+        return False
+    return isinstance(value, dict) and value.get("verb") in JSON_VERBS and "exit_code" in value
+
+
+class _JsonLines:
+    """Where JSON lines go: a file the user named, stdout ('-'), or nowhere.
+
+    A named file is opened for appending, and only if it is not one of the
+    inputs and is empty, new, or already vblend JSON lines (else a usage
+    error, before any input loads). Each line is appended whole under an
+    exclusive lock, in one write; a failed write is cut back, so concurrent
+    runs sharing one file never interleave and a full disk leaves the earlier
+    lines as they were.
+    """
+
+    def __init__(self, target: str | None, inputs: list[str]):
         self.target = target
-        self._handle = None
+        self._fd: int | None = None
+        self._regular = False
+        self._failed = False
         if target and target != "-":
-            folder = os.path.dirname(os.path.abspath(target))
-            if not os.path.isdir(folder):
-                raise _UsageError(f"--json: folder '{folder}' does not exist")
+            self._fd = self._open(target, inputs)
+
+    @staticmethod
+    def _open(target: str, inputs: list[str]) -> int:
+        if os.path.isdir(target):
+            raise _UsageError(f"--json: '{target}' is a folder")
+        folder = os.path.dirname(os.path.abspath(target))
+        if not os.path.isdir(folder):
+            raise _UsageError(f"--json: folder '{folder}' does not exist")
+        for path in inputs:
+            if path and os.path.exists(path) and _same_file(target, path):
+                raise _UsageError(f"--json: '{target}' is the input file '{path}'; vblend never writes over an input")
+        try:
             try:
-                self._handle = open(target, "w", encoding="utf-8")  # closed in close()
+                fd = os.open(target, os.O_RDWR | os.O_APPEND)
+            except FileNotFoundError:
+                fd = os.open(target, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_EXCL, 0o666)
             except OSError as error:
-                raise _UsageError(f"--json: cannot write '{target}': {error.strerror}") from None
+                if error.errno not in (errno.EACCES, errno.EISDIR, errno.ENXIO, errno.EINVAL):
+                    raise
+                fd = os.open(target, os.O_WRONLY | os.O_APPEND)  # a device or FIFO such as /dev/stdout
+        except OSError as error:
+            raise _UsageError(f"--json: cannot write '{target}': {error.strerror}") from None
+        try:
+            if stat.S_ISREG(os.fstat(fd).st_mode) and not is_vblend_json_lines(fd):
+                raise _UsageError(
+                    f"--json: '{target}' exists and is not a vblend JSON-lines file; refusing to write over it "
+                    "(give a new path, an empty file or an earlier --json output)"
+                )
+        except BaseException:
+            os.close(fd)
+            raise
+        return fd
 
     @property
     def to_stdout(self) -> bool:
@@ -517,33 +697,85 @@ class _JsonLines:
         return _stdout_as_stderr() if self.to_stdout else contextlib.nullcontext()
 
     def write(self, line: dict) -> None:
-        text = json.dumps(line, allow_nan=False, default=_json_default) + "\n"
-        if self.to_stdout:
-            sys.stdout.write(text)
-            sys.stdout.flush()
-        elif self._handle is not None:
-            self._handle.write(text)
-            self._handle.flush()
+        """Write one line; an output failure is said once on stderr (and makes the run exit 2), never raised."""
+        if self._failed:
+            return
+        data = (json.dumps(line, allow_nan=False, default=files.json_default) + "\n").encode("utf-8")
+        try:
+            if self.to_stdout:
+                sys.stdout.flush()
+                _write_all(sys.stdout.fileno(), data)
+            elif self._fd is not None:
+                self._append(data)
+        except OSError as error:
+            where = "stdout" if self.to_stdout else f"'{self.target}'"
+            _output_failed(f"--json: cannot write to {where}: {error.strerror or error}; the remaining files still run")
+            self._failed = True
+            if isinstance(error, BrokenPipeError):
+                _silence_stdout()
+
+    def _append(self, data: bytes) -> None:
+        fd = self._fd
+        regular = stat.S_ISREG(os.fstat(fd).st_mode)
+        if not regular:
+            _write_all(fd, data)
+            return
+        locked = _lock(fd)
+        try:
+            size = os.fstat(fd).st_size
+            try:
+                _write_all(fd, data)
+            except OSError:
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, size)  # no partial line left behind
+                raise
+        finally:
+            if locked:
+                _unlock(fd)
 
     def close(self) -> None:
-        if self._handle is not None:
-            self._handle.close()
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
-def _json_default(value):
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        written = os.write(fd, view)
+        if written <= 0:
+            raise OSError(errno.EIO, "short write")
+        view = view[written:]
+
+
+def _lock(fd: int) -> bool:
+    try:
+        import fcntl
+    except ImportError:  # Windows: O_APPEND alone
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+    except OSError:
+        return False
+    return True
+
+
+def _unlock(fd: int) -> None:
+    import fcntl
+
+    fcntl.flock(fd, fcntl.LOCK_UN)
 
 
 def _sanitize(value):
-    """JSON has no inf or NaN: write them as strings, so a failing report still serializes."""
-    if isinstance(value, float) and (value != value or value in (float("inf"), float("-inf"))):
-        return str(value)
+    """Strict JSON (RFC 8259) has no inf or NaN: they become null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
     if isinstance(value, dict):
         return {k: _sanitize(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_sanitize(v) for v in value]
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):
+        return _sanitize(value.tolist())
     return value
 
 
@@ -650,7 +882,8 @@ def main(argv: list[str], *, files_required: bool = False) -> int:
         args = _parser().parse_args(argv)
         if files_required and args.verb != "demo" and not args.files:
             raise _UsageError(f"vblend {args.verb}: give at least one FILE (.blend, .glb, .gltf or .fbx)")
-        output = _JsonLines(args.json)
+        inputs = list(getattr(args, "files", None) or []) or ([bpy.data.filepath] if bpy.data.filepath else [])
+        output = _JsonLines(args.json, inputs)
     except _Exit as done:
         return done.status
     except _UsageError as error:
@@ -667,6 +900,10 @@ def main(argv: list[str], *, files_required: bool = False) -> int:
     _HUMAN[0] = sys.stderr if output.to_stdout else sys.stdout
     worst = EXIT_PASSED
     run = _Run(args)
+    run.protected = [*inputs] + ([args.json] if args.json and args.json != "-" else [])
+    _OUTPUT_ERRORS.clear()
+    # Blender's importers log to stdout; a closed pipe must not print logging's own tracebacks.
+    raise_logging_errors, logging.raiseExceptions = logging.raiseExceptions, False
     try:
         if args.verb == "demo":
             try:
@@ -678,16 +915,17 @@ def main(argv: list[str], *, files_required: bool = False) -> int:
             for line in lines:
                 output.write(_sanitize(line))
                 worst = max(worst, line["exit_code"])
-            return worst
+            return max(worst, EXIT_BAD_INPUT) if _OUTPUT_ERRORS else worst
         for path in args.files or [None]:
             with output.quiet():
                 line = _process_file(run, path)
             output.write(_sanitize(line))
             worst = max(worst, line["exit_code"])
-        return worst
+        return max(worst, EXIT_BAD_INPUT) if _OUTPUT_ERRORS else worst
     finally:
         output.close()
         _HUMAN[0] = sys.stdout
+        logging.raiseExceptions = raise_logging_errors
 
 
 def register() -> None:

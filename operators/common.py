@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -12,6 +11,7 @@ import numpy as np
 from bpy.props import IntProperty
 
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
+from . import files
 
 __all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
@@ -133,24 +133,20 @@ def restored_frame(scene: bpy.types.Scene) -> Iterator[Callable[[], None]]:
 
 
 def write_json_report(path: str, payload: dict) -> str:
-    """Write the report to the path the user named; returns the absolute path."""
-    target = bpy.path.abspath(path)
-    directory = os.path.dirname(os.path.abspath(target))
+    """Write the report to the path the user named, atomically (operators/files.py); returns the absolute path.
+
+    The path must end in .json (so a typo cannot replace the .blend or an
+    export); an earlier report there is replaced whole or not at all.
+    """
+    target = files.resolve_path(path)
+    if not target.lower().endswith(".json"):
+        raise OutputPathError(f"Report path '{target}' does not end in .json: vblend writes reports only to .json files.")
+    directory = os.path.dirname(target)
     if not os.path.isdir(directory):
         raise OutputPathError(f"Report folder '{directory}' does not exist.")
-    try:
-        with open(target, "w", encoding="utf-8") as handle:
-            json.dump(payload, handle, indent=2, allow_nan=False, default=_json_default)
-            handle.write("\n")
-    except OSError as error:
-        raise OutputPathError(f"Cannot write report '{target}': {error.strerror}.") from error
-    return target
-
-
-def _json_default(value):
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+    if os.path.isdir(target):
+        raise OutputPathError(f"Report path '{target}' is a folder, not a file.")
+    return files.write_json(target, payload)
 
 
 def heat_colors(amount: np.ndarray) -> np.ndarray:

@@ -11,7 +11,10 @@ wrote; nothing is re-evaluated except the bone matrices stored in the NPZ.
 
 Paths: the file the user names and nothing else. Its suffix must match the
 format, its folder must exist, and an existing file is only replaced when
-``overwrite`` is on.
+``overwrite`` is on. Both formats are written to a temporary file in the same
+folder and renamed into place (operators/files.py): a failed or refused export
+leaves the previous file intact, and without ``overwrite`` exactly one of two
+racing exports to one new path wins.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from ..vblend_addon.capping import pack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge
+from . import bridge, files
 from .bake import baked_keys
 from .common import guarded, restored_frame
 from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_SOURCE, STREAM_WEIGHTS
@@ -201,20 +204,12 @@ def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...]) -> d
 
 
 def export_npz(obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool) -> tuple[str, int, int]:
-    """Write the NPZ; returns (path, frames, vertices)."""
+    """Write the NPZ atomically (operators/files.py); returns (path, frames, vertices)."""
     target = check_output_path(filepath, "NPZ", overwrite)
     baked = collect_frames(obj, scene)
-    existed = os.path.exists(target)
-    try:
-        # 'x' refuses a file that appeared since the check; np.savez on a handle adds no suffix.
-        with open(target, "wb" if overwrite else "xb") as handle:
-            save_frames(handle, baked)
-    except FileExistsError as error:
-        raise OutputPathError(f"'{target}' already exists: turn on Overwrite to replace it.") from error
-    except OSError as error:
-        if not existed and os.path.exists(target):
-            os.remove(target)
-        raise OutputPathError(f"Cannot write '{target}': {error.strerror}.") from error
+    # Without overwrite the name is claimed exclusively: of two racing exports one wins.
+    with files.atomic_writer(target, overwrite=overwrite, suffix=".npz") as handle:
+        save_frames(handle, baked)  # np.savez on a handle adds no suffix
     return target, baked.frame_count, baked.vertex_count
 
 
@@ -251,19 +246,74 @@ def _only_selected(context, obj: bpy.types.Object) -> Iterator[None]:
         view_layer.objects.active = active
 
 
-def _morph_target_counts(path: str) -> list[int]:
-    """Morph targets of each mesh primitive in a GLB, from its JSON chunk (glTF 2.0 binary header)."""
+def exported_key_names(obj: bpy.types.Object) -> list[str]:
+    """The shape keys Blender's glTF exporter turns into morph targets, in order.
+
+    Its rule (io_scene_gltf2 blender/com/data_path.py, skip_sk): every key but
+    the first, a muted one, or one relative to itself. So the user's own keys
+    are exported too, as extra targets beside the baked frames.
+    """
+    blocks = obj.data.shape_keys.key_blocks
+    return [k.name for i, k in enumerate(blocks) if i > 0 and not k.mute and k.relative_key != k]
+
+
+def _glb_document(path: str) -> dict:
+    """The JSON chunk of a GLB (glTF 2.0 binary header), or {} when the file is no GLB."""
     with open(path, "rb") as handle:
         header = handle.read(20)
-        if len(header) < 20 or header[:4] != b"glTF":
-            return []
+        if len(header) < 20 or header[:4] != b"glTF" or header[16:20] != b"JSON":
+            return {}
         length = int.from_bytes(header[12:16], "little")
-        document = json.loads(handle.read(length))
-    return [len(p.get("targets", [])) for mesh in document.get("meshes", []) for p in mesh.get("primitives", [])]
+        try:
+            return json.loads(handle.read(length))
+        except ValueError:
+            return {}
+
+
+def _check_glb(path: str, obj: bpy.types.Object, baked_names: list[str], expected: list[str]) -> None:
+    """OutputPathError unless the GLB holds a mesh whose morph targets are ``expected`` (baked ones included)."""
+    document = _glb_document(path)
+    for mesh in document.get("meshes", []):
+        names = (mesh.get("extras") or {}).get("targetNames", [])
+        counts = {len(p.get("targets", [])) for p in mesh.get("primitives", [])}
+        if names == expected and counts == {len(expected)} and set(baked_names) <= set(names):
+            return
+    found = [len(p.get("targets", [])) for mesh in document.get("meshes", []) for p in mesh.get("primitives", [])]
+    raise OutputPathError(
+        f"Blender's glTF exporter left mesh '{obj.name}' or some of its {len(baked_names)} baked frames out "
+        f"(expected {len(expected)} morph targets, {len(expected) - len(baked_names)} of them the mesh's own "
+        f"shape keys; found {found or 'no mesh'}); nothing was written."
+    )
+
+
+def _gltf_export(filepath: str) -> set[str]:
+    """Blender's glTF exporter with vblend's options: the one call of it."""
+    return bpy.ops.export_scene.gltf(
+        filepath=filepath,
+        export_format="GLB",
+        use_selection=True,
+        export_apply=False,  # True would drop the shape keys
+        export_skins=False,  # the frames are already deformed
+        export_morph=True,
+        export_morph_normal=True,
+        export_animations=True,
+        export_morph_animation=True,
+        export_animation_mode="ACTIONS",
+        export_frame_range=False,
+        # glTF time = frame / fps; the playback key one step before frame 0 or 1
+        # must not slide the whole animation (baked frames below 0 are cropped).
+        export_negative_frame="CROP",
+        export_force_sampling=True,
+        export_optimize_animation_size=False,
+        export_sampling_interpolation_fallback="STEP",
+    )
 
 
 def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -> tuple[str, int, int]:
-    """Write the GLB; returns (path, frames, vertices)."""
+    """Write the GLB: exported to a temporary file beside the target, checked, then renamed (operators/files.py).
+
+    A failed export or check leaves the previous file as it was. Returns (path, frames, vertices).
+    """
     target = check_output_path(filepath, "GLB", overwrite)
     keys = _require_bake(obj)
     if len(obj.data.polygons) == 0:
@@ -273,41 +323,28 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
         )
     if obj.name not in context.view_layer.objects:
         raise InvalidRigError(f"Mesh '{obj.name}' is not in the current view layer, so the glTF exporter cannot see it.")
-    existed = os.path.exists(target)
-    scene = context.scene
-    with restored_frame(scene), _only_selected(context, obj):
-        try:
-            result = bpy.ops.export_scene.gltf(
-                filepath=target,
-                export_format="GLB",
-                use_selection=True,
-                export_apply=False,  # True would drop the shape keys
-                export_skins=False,  # the frames are already deformed
-                export_morph=True,
-                export_morph_normal=True,
-                export_animations=True,
-                export_morph_animation=True,
-                export_animation_mode="ACTIONS",
-                export_frame_range=False,
-                # glTF time = frame / fps; the playback key one step before frame 0 or 1
-                # must not slide the whole animation (baked frames below 0 are cropped).
-                export_negative_frame="CROP",
-                export_force_sampling=True,
-                export_optimize_animation_size=False,
-                export_sampling_interpolation_fallback="STEP",
-            )
-        except RuntimeError as error:
-            if not existed and os.path.exists(target):
-                os.remove(target)
-            raise OutputPathError(f"Blender's glTF exporter failed on '{target}': {error}") from error
-    if result != {"FINISHED"} or not os.path.exists(target):
-        raise OutputPathError(f"Blender's glTF exporter wrote nothing to '{target}' ({result}).")
-    if len(keys) not in _morph_target_counts(target):
-        os.remove(target)
-        raise OutputPathError(
-            f"Blender's glTF exporter left mesh '{obj.name}' or its {len(keys)} baked frames out of '{target}'; "
-            "the file was removed."
+    muted = [block.name for _frame, block in keys if block.mute]
+    if muted:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': baked key{'s' if len(muted) > 1 else ''} {', '.join(repr(n) for n in muted[:5])} "
+            "muted; Blender's glTF exporter leaves muted keys out: unmute them before exporting."
         )
+    baked_names = [block.name for _frame, block in keys]
+    expected = exported_key_names(obj)
+    scene = context.scene
+
+    def produce(temp: str) -> None:
+        with restored_frame(scene), _only_selected(context, obj):
+            try:
+                result = _gltf_export(temp)
+            except RuntimeError as error:
+                raise OutputPathError(f"Blender's glTF exporter failed on '{target}': {error}") from error
+        if result != {"FINISHED"}:
+            raise OutputPathError(f"Blender's glTF exporter wrote nothing to '{target}' ({result}).")
+
+    files.write_via(
+        target, produce, suffix=".glb", overwrite=overwrite, check=lambda temp: _check_glb(temp, obj, baked_names, expected)
+    )
     return target, len(keys), len(obj.data.vertices)
 
 

@@ -3,12 +3,18 @@
 Used by the test suite and the command-line entry point. Import this module
 before anything imports bpy: it points BLENDER_USER_RESOURCES at a private
 temporary folder so nothing touches the user's own Blender settings.
+
+Everything this module creates (the Blender profile, the user repository, the
+built zip) lives in one ``vblend-session-*`` folder in the temp folder, removed
+when the process exits, so a batch of runs leaves nothing behind.
 """
 
 from __future__ import annotations
 
+import atexit
 import importlib
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -17,8 +23,18 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 REPO_MODULE = "vblend_local"
 
-_resources = tempfile.mkdtemp(prefix="vblend-user-")
-os.environ.setdefault("BLENDER_USER_RESOURCES", _resources)
+# Registered before bpy is imported, so it runs after bpy's own exit handlers.
+_SESSION = Path(tempfile.mkdtemp(prefix="vblend-session-"))
+atexit.register(shutil.rmtree, _SESSION, ignore_errors=True)
+
+
+def session_folder(prefix: str) -> Path:
+    """A new folder inside this process's session folder (removed at exit)."""
+    return Path(tempfile.mkdtemp(prefix=prefix, dir=_SESSION))
+
+
+if "BLENDER_USER_RESOURCES" not in os.environ:
+    os.environ["BLENDER_USER_RESOURCES"] = str(session_folder("vblend-user-"))
 
 
 def extension_tool() -> Path:
@@ -64,7 +80,7 @@ def install(linked: bool = False):
     """
     import bpy
 
-    repo_dir = Path(tempfile.mkdtemp(prefix="vblend-repo-"))
+    repo_dir = session_folder("vblend-repo-")
     repos = bpy.context.preferences.extensions.repos
     repo = repos.get(REPO_MODULE) if hasattr(repos, "get") else None
     if repo is None:
@@ -74,7 +90,7 @@ def install(linked: bool = False):
         (Path(repo.custom_directory) / "vblend").symlink_to(REPO_ROOT, target_is_directory=True)
         bpy.ops.preferences.addon_enable(module=module_name)
     else:
-        archive = build_zip(Path(tempfile.mkdtemp(prefix="vblend-build-")))
+        archive = build_zip(session_folder("vblend-build-"))
         result = bpy.ops.extensions.package_install_files(
             filepath=str(archive), repo=REPO_MODULE, enable_on_install=True
         )
