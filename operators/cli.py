@@ -476,7 +476,8 @@ def _check_saved_blend(path: str, expected_objects: set[str]) -> None:
         with bpy.data.libraries.load(path) as (data_from, _data_to):
             found = set(data_from.objects)
     except (OSError, RuntimeError) as error:
-        raise OutputPathError(f"the saved file does not read back ({error})") from None
+        reason = str(error).strip().removeprefix("Error: ").strip()
+        raise OutputPathError(f"the saved file does not read back ({reason})") from None
     missing = sorted(expected_objects - found)
     if missing:
         raise OutputPathError(f"the saved file lacks object(s) {', '.join(missing[:5])}")

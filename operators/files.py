@@ -212,6 +212,8 @@ def write_via(
     target = resolve_path(path)
     fd, temp = _new_temp(target, suffix)
     os.close(fd)
+    # The name is ours (random); free it, or Blender's save backs the empty file up as <temp>1.
+    os.unlink(temp)
     try:
         produce(temp)
         if not os.path.isfile(temp) or os.path.getsize(temp) == 0:

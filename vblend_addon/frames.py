@@ -99,7 +99,11 @@ class BakedFrames:
 
 
 def save_frames(handle: BinaryIO, baked: BakedFrames) -> None:
-    """Write the archive to an open binary file (the caller chose and opened the path)."""
+    """Write the archive to an open binary file.
+
+    The caller chose and opened the path; vblend's export hands in a temporary
+    file that replaces the target only once complete (operators/files.py).
+    """
     arrays = {
         "schema": np.array(SCHEMA),
         "object_name": np.array(baked.object_name),
