@@ -26,10 +26,14 @@ name without suffix) and ``{object}`` so that several files or objects get
 their own exports. Negative frames need ``--frames=-10:20``.
 
 Output: one JSON line per input file (``verb``, ``file``, ``exit_code``,
-``passed``, ``objects``: one report per mesh, ``saved``, ``error``), written
-to ``--json PATH`` or, with ``--json -``, to stdout (everything else then goes
-to stderr, Blender's own messages included). Human-readable summaries go to
-stdout otherwise.
+``passed``, ``objects``: one report per mesh, ``saved``, ``error``), strict
+JSON (non-finite numbers are null), appended whole to ``--json PATH`` (never an
+input, and only a new or empty file or earlier vblend JSON lines) or, with
+``--json -``, written to stdout (everything else then goes to stderr, Blender's
+own messages included). Human-readable summaries go to stdout otherwise. An
+output that fails (full disk, closed pipe) is said once on stderr and the run
+exits 2; the remaining files still run. ``--save`` replaces the .blend only
+with a complete copy that reads back (operators/files.py).
 
 Exit codes: 0 passed, 1 verification (or the operator's own check) over
 tolerance, 2 bad input or usage, 3 an internal error (a vblend bug; the
@@ -455,8 +459,10 @@ def _leave_edit_mode() -> list[str]:
     busy = [o for o in bpy.data.objects if o.mode != "OBJECT"]
     if not busy:
         return []
-    visible = [o for o in busy if o.name in view_layer.objects]
-    if visible:
+    for _attempt in range(len(busy)):  # one call per mode in use (Edit of several meshes, Pose, ...)
+        visible = [o for o in busy if o.mode != "OBJECT" and o.name in view_layer.objects]
+        if not visible:
+            break
         with bpy.context.temp_override(
             active_object=visible[0], object=visible[0], selected_objects=visible, selected_editable_objects=visible
         ):

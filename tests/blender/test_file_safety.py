@@ -473,10 +473,14 @@ def test_stem_is_the_input_name_for_glb_inputs_and_an_input_is_never_an_output(v
     assert code == 2 and glb.read_bytes() == before
 
 
-def test_a_blend_saved_in_edit_mode_is_verified(vb, cli, tube, tmp_path, capsys):
-    obj, _arm = tube
+@pytest.mark.parametrize("editing", ["mesh", "armature"])
+def test_a_blend_saved_in_edit_mode_is_verified(vb, cli, tube, tmp_path, capsys, editing):
+    obj, arm = tube
+    edited = obj if editing == "mesh" else arm
+    make_active(edited)
     bpy.ops.object.mode_set(mode="EDIT")
-    assert obj.mode == "EDIT"
+    assert edited.mode == "EDIT"
+    edited_name = edited.name
     blend = tmp_path / "editing.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -485,7 +489,7 @@ def test_a_blend_saved_in_edit_mode_is_verified(vb, cli, tube, tmp_path, capsys)
     assert cli.main(["verify", "--json", str(lines), str(blend)]) == 0
     (line,) = strict_lines(lines)
     assert line["passed"] is True and line["objects"][0]["object"] == "Tube"
-    assert "switched 'Tube' to Object Mode" in capsys.readouterr().out
+    assert f"switched '{edited_name}' to Object Mode" in capsys.readouterr().out
     assert blend.read_bytes() == before  # only --save writes
 
 
