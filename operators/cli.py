@@ -496,6 +496,8 @@ def _save_blend(path: str) -> None:
     relative paths follow the file's own settings, as save_mainfile does.
     Blender's numbered backup (.blend1) is made as save_mainfile would.
     """
+    if os.path.exists(path) and not os.access(path, os.W_OK):
+        raise OutputPathError(f"Cannot save '{path}': the file is read-only; nothing was changed.")
     expected = {o.name for o in bpy.data.objects if o.library is None}
 
     def produce(temp: str) -> None:
@@ -730,6 +732,8 @@ class _JsonLines:
         locked = _lock(fd)
         try:
             size = os.fstat(fd).st_size
+            if size and os.pread(fd, 1, size - 1) != b"\n":
+                data = b"\n" + data  # an earlier line without its newline: keep lines apart
             try:
                 _write_all(fd, data)
             except OSError:

@@ -146,6 +146,8 @@ def write_json_report(path: str, payload: dict) -> str:
         raise OutputPathError(f"Report folder '{directory}' does not exist.")
     if os.path.isdir(target):
         raise OutputPathError(f"Report path '{target}' is a folder, not a file.")
+    if os.path.exists(target) and not os.access(target, os.W_OK):
+        raise OutputPathError(f"Cannot write report '{target}': the file is read-only.")
     return files.write_json(target, payload)
 
 

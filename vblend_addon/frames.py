@@ -35,6 +35,7 @@ a loader must accept their absence)
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass, field
 from typing import BinaryIO
 
@@ -114,7 +115,12 @@ def save_frames(handle: BinaryIO, baked: BakedFrames) -> None:
         "bone_matrices": baked.bone_matrices,
     }
     arrays.update(baked.optional)
-    np.savez(handle, **arrays)
+    # What np.savez writes (stored .npy members, zip64), but with the archive closed on failure too:
+    # np.savez leaves its ZipFile open when a write fails, and its __del__ later prints a traceback.
+    with zipfile.ZipFile(handle, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
+        for key, array in arrays.items():
+            with archive.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
 
 
 def load_frames(source) -> BakedFrames:

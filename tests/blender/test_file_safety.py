@@ -167,6 +167,11 @@ def test_report_path_must_end_in_json_and_never_replaces_the_open_blend(baked, t
     for operator in (bpy.ops.vblend.limit_influences, bpy.ops.vblend.build_palette):
         with pytest.raises(RuntimeError, match="does not end in .json"):
             operator(report_path=str(tmp_path / "report.txt"))
+    link = tmp_path / "report.json"
+    link.symlink_to(blend)  # a .json name that leads to the .blend
+    with pytest.raises(RuntimeError, match=f"Report path '{blend}' does not end in .json"):
+        bpy.ops.vblend.verify(report_path=str(link))
+    link.unlink()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.blend"]
     # A .json path is written (relative to the .blend) and replaced whole on the next run.
     assert bpy.ops.vblend.verify(report_path="//r.json") == {"FINISHED"}
@@ -334,6 +339,10 @@ def test_json_never_replaces_an_input_or_a_foreign_file(vb, cli, empty_scene, tm
     assert cli.main(["verify", "--json", str(lines), str(hero)]) == 0
     assert cli.main(["verify", "--json", str(lines), str(robot), str(hero)]) == 0
     assert [line["file"] for line in strict_lines(lines)] == [str(hero), str(robot), str(hero)]
+    cut = tmp_path / "cut.jsonl"  # an earlier output whose last newline is missing
+    cut.write_text(json.dumps(strict_lines(lines)[0]))
+    assert cli.main(["verify", "--json", str(cut), str(hero)]) == 0
+    assert len(strict_lines(cut)) == 2
     empty = tmp_path / "empty.jsonl"
     empty.write_bytes(b"")
     assert cli.main(["verify", "--json", str(empty), str(hero)]) == 0
