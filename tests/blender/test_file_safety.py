@@ -463,6 +463,7 @@ def test_save_that_cannot_complete_leaves_the_blend_untouched(vb, cli, empty_sce
     assert blend.read_bytes() == before and temp_files(tmp_path) == []
     # Without the limit it saves, replacing the file whole, and keeps Blender's .blend1 backup.
     assert cli.main(["limit", "--max-influences", "2", "--save", str(blend)]) == 0
+    assert bpy.data.filepath == str(blend)  # save_as_mainfile(copy=True) to the temporary file kept the path
     assert (tmp_path / "hero.blend1").read_bytes() == before
     assert blend.read_bytes()[:7] == b"BLENDER"  # saved uncompressed, as the file was
     bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False, use_scripts=False)
