@@ -64,6 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .influences import Influences
+from .parallel import run_chunks
 from .skinning import BLENDER_MIN_CONTRIB
 
 __all__ = [
@@ -521,8 +522,8 @@ class DualQuaternionPlan:
         signed = self._signed_weights(gram)
 
         rows, factor = self._rows, self._factor
-        for chunk, s in enumerate(range(0, count, _CHUNK)):
-            e = min(s + _CHUNK, count)
+
+        def skin_chunk(chunk: int, s: int, e: int) -> None:
             # Contiguous (r, n) buffers: np.take into them (indices known
             # valid, so mode="clip") is about twice as fast as into a slice.
             blended = np.empty((table.shape[0], e - s), np.float64)
@@ -550,6 +551,9 @@ class DualQuaternionPlan:
                 planar[:, s:e] = moved
             else:
                 planar[:, rows[s:e]] = moved
+
+        # Chunks write disjoint columns of planar: safe on every core.
+        run_chunks(skin_chunk, count, _CHUNK)
         return np.ascontiguousarray(planar.T)
 
     def _signed_weights(self, gram: np.ndarray) -> np.ndarray:

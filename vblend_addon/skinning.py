@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from .influences import Influences
+from .parallel import run_chunks
 
 __all__ = [
     "BLENDER_MIN_CONTRIB",
@@ -70,6 +71,10 @@ def normalized_blend_weights(influences: Influences, mask: np.ndarray | None = N
 # Above this many distinct bone combinations per vertex, grouping stops paying
 # for its per-group Python step and the per-slot gather path is used.
 _MAX_GROUP_FRACTION = 1 / 32
+
+# Vertices per chunk: a chunk's (12, n) float32 blend stays in a core's cache,
+# and chunks are large enough that numpy's per-call cost stays small.
+_CHUNK = 16384
 
 
 def _combination_keys(bone_indices: np.ndarray) -> np.ndarray:
@@ -129,29 +134,29 @@ class LinearBlendPlan:
             # Meshes built ring by ring are often sorted already: then no permutation at all.
             self._identity = bool(np.array_equal(order, np.arange(self.vertex_count)))
             self._order = order.astype(np.intp)
-            self._inverse = np.empty_like(self._order)
-            self._inverse[self._order] = np.arange(self.vertex_count)
             # (K, V) so each group's shares are one contiguous (K, n) block.
             self._share_t = np.ascontiguousarray(share[order].T)
-            self._starts = heads.astype(np.int64)
-            self._group_bones = idx[order[heads[:-1]]]
+            # Groups cut at chunk bounds too: chunk c holds segments
+            # _chunk_first[c] .. _chunk_first[c + 1] - 1.
+            cuts = np.union1d(heads[1:-1], np.arange(0, self.vertex_count, _CHUNK)[1:])
+            starts = np.concatenate(([0], cuts, [self.vertex_count])).astype(np.intp)
+            if self.vertex_count == 0:
+                starts = starts[:1]
+            self._starts = starts
+            self._segment_bones = idx[order[starts[:-1]]] if self.vertex_count else idx[:0]
+            self._chunk_first = np.searchsorted(starts[:-1], np.arange(0, self.vertex_count + _CHUNK, _CHUNK))
         else:
             self._identity = True
             self._share_t = np.ascontiguousarray(share.T)
             self._slot_bones = np.ascontiguousarray(idx.T)
-        # Buffers kept across frames: fresh 24 MB temporaries cost page faults each time.
-        self._planar = np.empty((3, self.vertex_count), np.float32)
-        self._moved = np.empty((3, self.vertex_count), np.float32)
-        self._blended = np.empty((12, self.vertex_count), np.float32)
-        self._term = np.empty(self.vertex_count, np.float32)
 
     def deform(self, positions: np.ndarray, deform_matrices: np.ndarray) -> np.ndarray:
-        """Blend the vertices.
+        """Blend the vertices, in chunks of `_CHUNK` on every core (`parallel.run_chunks`).
 
         positions       : (V, 3) float32, the modifier's input coordinates
         deform_matrices : (B, 3, 4) or (B, 4, 4) float, each bone's deform matrix
                           in the same space as ``positions``
-        returns         : (V, 3) float32
+        returns         : (V, 3) float32, identical whatever the thread count
         """
         p = np.asarray(positions, np.float32)
         if p.shape != (self.vertex_count, 3):
@@ -161,39 +166,50 @@ class LinearBlendPlan:
             raise ValueError(f"expected {self.bone_count} deform matrices, got {m.shape[0]}.")
         # (D - I) as 12 rows of a (12, B + 1) table: Blender accumulates
         # displacements, and column B (zero) serves unused slots. Everything
-        # per vertex is planar (12, V) / (3, V): contiguous rows are several
-        # times faster than (V, 3, 4) strides.
+        # per vertex is planar (12, n) / (3, n): contiguous rows are several
+        # times faster than (n, 3, 4) strides, and a chunk's rows stay in cache.
         table = np.zeros((12, self.bone_count + 1), np.float32)
         table[:, :-1] = (m - np.eye(3, 4)).reshape(-1, 12).T
-        blended, planar, moved, term = self._blended, self._planar, self._moved, self._term
-        # Planar input: 1-D takes per coordinate are several times faster than row gathers.
-        for j in range(3):
-            if self._identity:
-                planar[j] = p[:, j]
-            else:
-                np.take(p[:, j], self._order, out=planar[j], mode="clip")
-        if self._grouped:
-            for g in range(len(self._starts) - 1):
-                s, e = self._starts[g], self._starts[g + 1]
-                np.matmul(table[:, self._group_bones[g]], self._share_t[:, s:e], out=blended[:, s:e])
-        else:
-            # Row by row: a take from one short row stays in cache.
-            blended[:] = 0
-            for k in range(self._slot_bones.shape[0]):
-                for r in range(12):
-                    np.take(table[r], self._slot_bones[k], out=term, mode="clip")
-                    term *= self._share_t[k]
-                    blended[r] += term
-        np.copyto(moved, planar)
-        for i in range(3):
-            row = moved[i]
-            row += blended[4 * i + 3]
-            for j in range(3):
-                np.multiply(blended[4 * i + j], planar[j], out=term)
-                row += term
         out = np.empty((self.vertex_count, 3), np.float32)
-        for i in range(3):
-            out[:, i] = moved[i] if self._identity else np.take(moved[i], self._inverse, mode="clip")
+
+        def blend_chunk(chunk: int, s: int, e: int) -> None:
+            n = e - s
+            planar = np.empty((3, n), np.float32)
+            blended = np.empty((12, n), np.float32)
+            term = np.empty(n, np.float32)
+            rows = None if self._identity else self._order[s:e]
+            # Planar input: 1-D takes per coordinate are several times faster than row gathers.
+            for j in range(3):
+                if rows is None:
+                    planar[j] = p[s:e, j]
+                else:
+                    np.take(p[:, j], rows, out=planar[j], mode="clip")
+            if self._grouped:
+                starts, bones = self._starts, self._segment_bones
+                for g in range(self._chunk_first[chunk], self._chunk_first[chunk + 1]):
+                    a, b = starts[g], starts[g + 1]
+                    np.matmul(table[:, bones[g]], self._share_t[:, a:b], out=blended[:, a - s : b - s])
+            else:
+                # Row by row: a take from one short row stays in cache.
+                blended[:] = 0
+                for k in range(self._slot_bones.shape[0]):
+                    slot_bones, slot_share = self._slot_bones[k, s:e], self._share_t[k, s:e]
+                    for r in range(12):
+                        np.take(table[r], slot_bones, out=term, mode="clip")
+                        term *= slot_share
+                        blended[r] += term
+            for i in range(3):
+                row = blended[4 * i + 3]
+                row += planar[i]
+                for j in range(3):
+                    np.multiply(blended[4 * i + j], planar[j], out=term)
+                    row += term
+                if rows is None:
+                    out[s:e, i] = row
+                else:
+                    out[rows, i] = row
+
+        run_chunks(blend_chunk, self.vertex_count, _CHUNK)
         return out
 
 

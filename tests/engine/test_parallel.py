@@ -1,0 +1,95 @@
+"""The kernels on several threads: the same bits as on one, and no thread left behind."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from vblend_addon import parallel
+from vblend_addon.dual_quaternion import DualQuaternionPlan
+from vblend_addon.influences import Influences
+from vblend_addon.skinning import LinearBlendPlan
+
+VERTICES = 70_000  # several chunks, and a short last one
+BONES = 48
+
+
+def _influences(kind: str, rng: np.random.Generator) -> Influences:
+    if kind in ("sorted", "shuffled"):
+        base = (np.arange(VERTICES) * BONES // VERTICES).clip(0, BONES - 4)
+        idx = base[:, None] + np.arange(4)  # long runs of one combination: the grouped paths
+        if kind == "shuffled":
+            idx = idx[rng.permutation(VERTICES)]  # the linear plan permutes
+    else:
+        idx = np.argsort(rng.random((VERTICES, BONES)), axis=1)[:, :4]
+    weights = rng.random((VERTICES, 4)).astype(np.float32)
+    weights[rng.random(VERTICES) < 0.01] = 0  # some vertices Blender leaves alone
+    return Influences(bone_indices=idx.astype(np.int32), weights=weights)
+
+
+def _pose(rng: np.random.Generator) -> np.ndarray:
+    """(B, 4, 4) float64 rigid transforms, some more than 90 degrees apart (sign flips)."""
+    angles = rng.uniform(-3.0, 3.0, BONES)
+    axes = rng.normal(size=(BONES, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    x, y, z = axes.T
+    c, s = np.cos(angles), np.sin(angles)
+    t = 1 - c
+    m = np.tile(np.eye(4), (BONES, 1, 1))
+    m[:, 0, :3] = np.stack([t * x * x + c, t * x * y - s * z, t * x * z + s * y], axis=1)
+    m[:, 1, :3] = np.stack([t * x * y + s * z, t * y * y + c, t * y * z - s * x], axis=1)
+    m[:, 2, :3] = np.stack([t * x * z - s * y, t * y * z + s * x, t * z * z + c], axis=1)
+    m[:, :3, 3] = rng.normal(size=(BONES, 3))
+    return m
+
+
+@pytest.mark.parametrize("kind", ["sorted", "shuffled", "incoherent"])
+@pytest.mark.parametrize("method", ["linear", "dual_quaternion"])
+def test_results_do_not_depend_on_thread_count(monkeypatch, kind, method):
+    rng = np.random.default_rng(7)
+    influences = _influences(kind, rng)
+    positions = rng.normal(size=(VERTICES, 3)).astype(np.float32)
+    pose = _pose(rng)
+    mask = rng.random(VERTICES).astype(np.float32)
+    plan_type = LinearBlendPlan if method == "linear" else DualQuaternionPlan
+    results = []
+    for threads in ("1", "2", "5"):
+        monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
+        plan = plan_type(influences, BONES, mask)
+        results.append(plan.deform(positions, pose))
+    assert parallel.thread_count() == 5
+    for other in results[1:]:
+        np.testing.assert_array_equal(other, results[0])  # bit for bit
+
+
+def test_no_thread_outlives_the_kernel(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "4")
+    rng = np.random.default_rng(1)
+    plan = LinearBlendPlan(_influences("incoherent", rng), BONES)
+    before = {t.ident for t in threading.enumerate()}
+    plan.deform(rng.normal(size=(VERTICES, 3)).astype(np.float32), _pose(rng))
+    assert {t.ident for t in threading.enumerate()} == before
+
+
+def test_a_chunk_error_propagates(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+
+    def work(index, start, end):
+        if index == 2:
+            raise ValueError("chunk 2")
+
+    with pytest.raises(ValueError, match="chunk 2"):
+        parallel.run_chunks(work, 100, 10)
+
+
+@pytest.mark.parametrize(("value", "expected"), [("3", 3), ("0", 1), ("-2", 1), ("many", 1), (" 2 ", 2)])
+def test_thread_count_override(monkeypatch, value, expected):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, value)
+    assert parallel.thread_count() == expected
+
+
+def test_thread_count_defaults_to_the_cores(monkeypatch):
+    import os
+
+    monkeypatch.delenv(parallel.THREADS_VARIABLE, raising=False)
+    assert parallel.thread_count() == max(1, os.cpu_count() or 1)

@@ -1,0 +1,58 @@
+"""Vertex chunks on every core: a thread pool that exists only for one call.
+
+numpy releases the GIL inside its array loops (ufuncs, ``take``, BLAS
+products), so threads running disjoint vertex chunks use the other cores the
+way Blender's Armature modifier does (a parallel range over the vertices).
+
+Results never depend on the thread count: chunk bounds are fixed by the
+kernel (not by how many workers there are), every chunk computes the same
+operations on the same values, and each writes only its own rows.
+
+``VBLEND_THREADS`` (a whole number >= 1) overrides the worker count, which is
+otherwise ``os.cpu_count()``. No thread outlives the call that started it.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+__all__ = ["THREADS_VARIABLE", "thread_count", "run_chunks"]
+
+THREADS_VARIABLE = "VBLEND_THREADS"
+
+
+def thread_count() -> int:
+    """Workers to use: ``VBLEND_THREADS`` when set to a whole number >= 1, else the core count."""
+    text = os.environ.get(THREADS_VARIABLE, "").strip()
+    if text:
+        try:
+            value = int(text)
+        except ValueError:
+            value = 0
+        if value >= 1:
+            return value
+        # A bad value must not crash an operator: fall back to one thread, the safe choice.
+        return 1
+    return max(1, os.cpu_count() or 1)
+
+
+def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int) -> None:
+    """Call ``work(index, start, end)`` for each chunk of ``range(count)``, on up to `thread_count` threads.
+
+    work  : writes the results of items start..end-1 only; exceptions propagate
+    count : number of items (vertices)
+    chunk : items per chunk (> 0), fixed by the caller so results do not
+            depend on the worker count
+    """
+    bounds = [(i, s, min(s + chunk, count)) for i, s in enumerate(range(0, count, chunk))]
+    workers = min(thread_count(), len(bounds))
+    if workers <= 1:
+        for index, start, end in bounds:
+            work(index, start, end)
+        return
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="vblend-kernel") as pool:
+        futures = [pool.submit(work, index, start, end) for index, start, end in bounds]
+        for future in futures:
+            future.result()
