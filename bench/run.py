@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     bpy.ops.wm.read_homefile(use_empty=True)
     engine = {
         name: importlib.import_module(f"{vb.__name__}.vblend_addon.{name}")
-        for name in ("influences", "skinning", "dual_quaternion", "deform_stack")
+        for name in ("influences", "skinning", "dual_quaternion", "deform_stack", "parallel")
     }
     bandwidth = harness.copy_bandwidth()
     header = harness.machine_header(bpy, bandwidth, harness.parallel_speedup())

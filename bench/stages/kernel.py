@@ -21,6 +21,7 @@ frame on each side.
 
 from __future__ import annotations
 
+import os
 import time
 
 import bpy
@@ -32,8 +33,10 @@ from harness import Check, Row, interleaved, repeats_for, rss_peak_bytes, size_l
 __all__ = ["run", "shared_tube", "KernelCase", "FULL_CASES", "QUICK_CASES"]
 
 METHODS = ("LBS", "Preserve Volume")
-TARGET_RATIO = 0.25  # at 500k vertices and 64 bones
+TARGET_RATIO = 0.25  # at 500k vertices and 64 bones, coherent LBS
 TARGET_CASE = (500_000, 64)
+TARGET_PRESERVE_VOLUME = 0.5  # every size and bone count (issue #17)
+TARGET_INCOHERENT = 1.0  # incoherent weights, both methods: never slower than Blender
 TARGET_BOUND_FACTOR = 10.0
 BYTES_PER_VERTEX = 44.0  # positions in and out (24), 4 weights (16), 4 packed indices (4)
 POSE_COUNT = 6
@@ -122,6 +125,19 @@ class _Frames:
             self.tube.positions, self.influences, deform_matrices, rest_matrices=self.tube.rest
         )
 
+    def vblend_one_thread(self) -> dict:
+        """vblend's side with the kernel on one thread (VBLEND_THREADS=1), for the thread speed-up."""
+        variable = self.ctx.engine["parallel"].THREADS_VARIABLE
+        saved = os.environ.get(variable)
+        os.environ[variable] = "1"
+        try:
+            return self.vblend()
+        finally:
+            if saved is None:
+                del os.environ[variable]
+            else:
+                os.environ[variable] = saved
+
     def vblend(self) -> dict:
         t0 = time.perf_counter()
         self._set_pose(self.tube.twin, self.next_vblend)
@@ -153,14 +169,15 @@ def _measure_case(ctx, tube, method: str, poses: np.ndarray) -> Row:
     tube.modifier.use_deform_preserve_volume = method == "Preserve Volume"
     frames = _Frames(ctx, tube, method, poses)
     # One warm-up each, timed, to choose the repeats.
-    probe = interleaved({"blender": frames.blender, "vblend": frames.vblend}, repeats=1, warmup=1)
+    sides = {"blender": frames.blender, "vblend": frames.vblend, "vblend_1_thread": frames.vblend_one_thread}
+    probe = interleaved(sides, repeats=1, warmup=1)
     slowest = max(probe["blender"].median, probe["vblend"].median)
     if ctx.quick:
         repeats = repeats_for(slowest, budget=1.5, low=3, high=9)
     else:
         repeats = repeats_for(slowest, budget=4.0, low=5, high=15)
-    timing = interleaved({"blender": frames.blender, "vblend": frames.vblend}, repeats=repeats, warmup=0)
-    blender, ours = timing["blender"], timing["vblend"]
+    timing = interleaved(sides, repeats=repeats, warmup=0)
+    blender, ours, one_thread = timing["blender"], timing["vblend"], timing["vblend_1_thread"]
 
     error, matrices = frames.agreement()
     vblend_traced = traced_peak_bytes(lambda: frames.kernel(matrices))
@@ -172,11 +189,20 @@ def _measure_case(ctx, tube, method: str, poses: np.ndarray) -> Row:
     bound = ctx.bandwidth_bound(v, BYTES_PER_VERTEX)
     full_ratio = (ours.part("pose") + vblend_s) / blender_s
     checks = []
-    if (tube_nominal(v), b) == TARGET_CASE:
-        checks.append(Check("ratio", vblend_s / blender_s, TARGET_RATIO))
+    ratio = vblend_s / blender_s
+    if (tube_nominal(v), b) == TARGET_CASE and method == "LBS" and tube.weighting == "coherent":
+        checks.append(Check("ratio", ratio, TARGET_RATIO))
+    if method == "Preserve Volume":
+        checks.append(Check("ratio", ratio, TARGET_PRESERVE_VOLUME))
+    if tube.weighting == "incoherent":
+        checks.append(Check("ratio", ratio, TARGET_INCOHERENT))
+    # Below 1: the threads help (only on a quiet machine: on a loaded one they compete for the cores).
+    thread_ratio = ours.part("kernel") / one_thread.part("kernel")
+    threads = ctx.engine["parallel"].thread_count()
     checks.append(Check("x bound", vblend_s / bound, TARGET_BOUND_FACTOR))
     notes = (
         f"{vblend_s / bound:.0f}x bound ({harness.format_seconds(bound)}); full frame {full_ratio:.2f}x; "
+        f"kernel on {threads} threads {thread_ratio:.2f}x its 1-thread time; "
         f"max diff {error:.1e}; {repeats} repeats"
     )
     return Row(
@@ -199,6 +225,9 @@ def _measure_case(ctx, tube, method: str, poses: np.ndarray) -> Row:
             "repeats": repeats,
             "vblend": ours.summary(),
             "blender": blender.summary(),
+            "vblend_1_thread": one_thread.summary(),
+            "threads": threads,
+            "kernel_threads_over_1_thread": thread_ratio,
             "bandwidth_bound_s": bound,
             "full_frame_ratio": full_ratio,
             "max_abs_difference": error,
