@@ -55,6 +55,7 @@ from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo
 from .panels import is_baked_key, operator_available
+from .rig import require_present
 from .verify import resolve_frames, verify_object
 
 __all__ = ["main", "load_input", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL", "INPUT_SUFFIXES"]
@@ -250,10 +251,14 @@ def _targets(scene, names: list[str] | None) -> list:
             obj = scene.objects.get(name)
             if obj is None:
                 raise InvalidRigError(f"No object named '{name}' in scene '{scene.name}'.")
+            require_present(obj)
             targets.append(obj)
         return targets
     targets = _deformed_meshes(scene)
     if not targets:
+        # A linked mesh whose library file is gone is only an Empty placeholder: say so.
+        for obj in scene.objects:
+            require_present(obj)
         raise InvalidRigError(f"Scene '{scene.name}' has no mesh deformed by an armature.")
     return targets
 
@@ -340,7 +345,7 @@ def _number(value) -> str:
 
 
 def _shape_key_count(obj) -> int:
-    keys = obj.data.shape_keys
+    keys = getattr(obj.data, "shape_keys", None)  # a non-mesh --object is refused by the operator
     return len(keys.key_blocks) if keys is not None else 0
 
 

@@ -35,7 +35,7 @@ from .common import guarded, restored_frame
 from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_SOURCE, STREAM_WEIGHTS
 from .palette import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
 from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
-from .rig import armature_postmat, deform_group_names, require_mesh
+from .rig import armature_postmat, deform_group_names, require_armatures_present, require_mesh
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
 
@@ -64,6 +64,7 @@ def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
 
 def _require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:
     require_mesh(obj)
+    require_armatures_present(obj, enabled_only=False)
     keys = baked_keys(obj)
     if not keys:
         raise InvalidRigError(f"Mesh '{obj.name}' has no baked frames (vblend_#### shape keys): bake it first.")

@@ -132,10 +132,55 @@ def armature_postmat(mesh: bpy.types.Object, armature: bpy.types.Object, depsgra
     return np.linalg.inv(mesh_world) @ _invertible_world(armature, depsgraph)
 
 
+def missing_library(datablock) -> bpy.types.Library | None:
+    """The library a linked datablock should come from, when that file could not be read (else None).
+
+    Blender keeps such a datablock as a placeholder: an object becomes an
+    Empty without data, whatever it was.
+    """
+    library = getattr(datablock, "library", None)
+    if library is not None and (library.is_missing or getattr(datablock, "is_missing", False)):
+        return library
+    return None
+
+
+def _missing_library_error(what: str, datablock, library: bpy.types.Library, needed_by: str) -> InvalidRigError:
+    return InvalidRigError(
+        f"{what} '{datablock.name}'{needed_by} is linked from library '{library.filepath}' "
+        f"('{bpy.path.abspath(library.filepath, library=library.library)}'), which is missing: Blender keeps "
+        "only a placeholder without data. Put the library file back (or relink it with File > External Data "
+        "> Find Missing Files, or Relocate in the Outliner's Blender File view) and reopen the file."
+    )
+
+
+def require_present(obj: bpy.types.Object) -> None:
+    """InvalidRigError naming the library file when the object or its data comes from a missing library."""
+    for what, datablock in (("Object", obj), ("Data", obj.data)):
+        library = missing_library(datablock) if datablock is not None else None
+        if library is not None:
+            raise _missing_library_error(what, datablock, library, f" (of '{obj.name}')" if what == "Data" else "")
+
+
+def require_armatures_present(obj: bpy.types.Object, enabled_only: bool) -> None:
+    """InvalidRigError naming the library file when the armature parent or an Armature modifier's object is missing.
+
+    enabled_only : check only the modifiers enabled in the viewport (the ones that deform)
+    """
+    if obj.parent is not None and obj.parent_type == "ARMATURE" and missing_library(obj.parent) is not None:
+        raise _missing_library_error("Armature parent", obj.parent, obj.parent.library, f" of '{obj.name}'")
+    for mod in obj.modifiers:
+        if mod.type != "ARMATURE" or mod.object is None or (enabled_only and not mod.show_viewport):
+            continue
+        if missing_library(mod.object) is not None:
+            label = f" (the object of Armature modifier '{mod.name}' on '{obj.name}')"
+            raise _missing_library_error("Object", mod.object, mod.object.library, label)
+
+
 def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
     """The object, if it is a mesh outside Edit Mode; else InvalidRigError naming it."""
     if obj is None:
         raise InvalidRigError("No active object: select a mesh that an armature deforms.")
+    require_present(obj)
     if obj.type != "MESH":
         raise InvalidRigError(f"Object '{obj.name}' is of type {obj.type}, not a mesh.")
     if obj.mode == "EDIT" or obj.data.is_editmode:
@@ -163,6 +208,7 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
     what they compute, so it is allowed and named; one before or between them
     changes their input, which vblend does not reproduce.
     """
+    require_armatures_present(obj, enabled_only=True)
     sources = []
     if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
         sources.append((f"armature parent '{obj.parent.name}'", obj.parent, None))
@@ -184,11 +230,35 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
             raise InvalidRigError(f"Armature modifier '{mod.name}' on '{obj.name}' has no armature object.")
         sources.append((f"modifier '{mod.name}'", mod.object, mod))
     if not sources:
-        raise InvalidRigError(f"Mesh '{obj.name}' has no Armature modifier and no armature parent.")
+        raise _no_armature_error(obj)
     for label, armature, _mod in sources:
         if armature.mode == "EDIT" or armature.data.is_editmode:
             raise InvalidRigError(f"Armature '{armature.name}' ({label} of '{obj.name}') is in Edit Mode: leave it first.")
     return sources, [m.name for m in trailing]
+
+
+def _no_armature_error(obj: bpy.types.Object) -> InvalidRigError:
+    """No enabled Armature modifier and no armature parent: name the disabled ones and who turned them off."""
+    disabled = [m for m in obj.modifiers if m.type == "ARMATURE"]
+    if not disabled:
+        return InvalidRigError(f"Mesh '{obj.name}' has no Armature modifier and no armature parent.")
+    names = ", ".join(f"'{m.name}'" for m in disabled)
+    plural = len(disabled) > 1
+    text = f"Mesh '{obj.name}': Armature modifier{'s' if plural else ''} {names} {'are' if plural else 'is'} disabled in the viewport"
+    keys = obj.data.shape_keys
+    # The bake's Turn Off Armature switches viewport and render off and leaves vblend_<frame> keys.
+    baked = keys is not None and any(_is_baked_key_name(kb.name) for kb in keys.key_blocks)
+    if baked and all(not m.show_render for m in disabled):
+        text += " (vblend.bake_shape_keys with Turn Off Armature turns it off after baking, and the mesh has baked keys)"
+    return InvalidRigError(
+        text + ", so Blender does not deform the mesh with it: turn it back on (Show in Viewport) to verify, "
+        "cap, split into palettes or bake it."
+    )
+
+
+def _is_baked_key_name(name: str) -> bool:
+    # bake.py's naming (vblend_<frame>); bake imports this module, so the test is repeated here.
+    return name.startswith("vblend_") and name[len("vblend_") :].lstrip("-").isdigit()
 
 
 def _check_weights(obj: bpy.types.Object, group_weights: np.ndarray, names: list[str]) -> None:

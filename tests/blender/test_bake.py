@@ -367,7 +367,7 @@ def test_rebake_after_turning_the_modifier_off_names_the_problem(vb, tube):
     obj, _arm = tube
     assert bake(obj, frame_start=1, frame_end=4, disable_modifier=True) == {"FINISHED"}
     before = data_snapshot(obj)
-    with pytest.raises(RuntimeError, match="no Armature modifier"):
+    with pytest.raises(RuntimeError, match=r"Armature modifier 'Armature' is disabled in the viewport \(vblend.bake"):
         bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4)
     assert data_snapshot(obj) == before
 

@@ -1,0 +1,215 @@
+"""Odd scene states (issue 12): missing libraries, modifiers the bake turned off, meshes shared by several
+objects, reports that must describe what is on the mesh, and what Restore keeps of the user's later edits.
+
+Each case asserts the exact message or the exact data on the mesh; a refusal changes nothing.
+"""
+
+import hashlib
+import json
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+from scene_tools import make_active, snapshot
+
+ALL_OPERATORS = [
+    ("verify", {}),
+    ("limit_influences", {"max_influences": 1}),
+    ("build_palette", {}),
+    ("bake_shape_keys", {"frame_start": 1, "frame_end": 3}),
+    ("select_over_limit", {"max_influences": 1}),
+    ("select_over_palette", {}),
+]
+
+
+def build(vb, scene, **options):
+    return vb.operators.demo.build_tube_rig(scene, **options)
+
+
+@pytest.fixture
+def tube(vb, empty_scene):
+    obj, arm = build(vb, empty_scene, bone_count=3, max_influences=3)
+    make_active(obj)
+    return obj, arm
+
+
+def group_weights(vb, obj, names=None) -> np.ndarray:
+    names = [g.name for g in obj.vertex_groups] if names is None else names
+    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        return reader.read_weights(names)
+
+
+def error_of(operator, **options) -> str:
+    with pytest.raises(RuntimeError) as caught:
+        operator(**options)
+    text = str(caught.value).strip()
+    assert text.startswith("Error: ") and "Traceback" not in text, text
+    return text[len("Error: ") :]
+
+
+def run_cli(vb, tmp_path, *argv) -> tuple[int, list[dict]]:
+    target = tmp_path / "lines.jsonl"
+    if target.exists():
+        target.unlink()
+    verb, *rest = argv
+    code = vb.operators.cli.main([verb, "--json", str(target), *rest])
+    return code, [json.loads(line) for line in target.read_text().splitlines()]
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+# A missing linked library ----------------------------------------------------------------------------
+
+
+def _library_with_the_rig(vb, folder: Path, *, bake_and_cap: bool) -> tuple[Path, Path]:
+    """lib.blend holds the tube and its rig; main.blend links TubeRig and deforms a local copy with it.
+
+    Then lib.blend is deleted: main.blend's TubeRig, and the linked Tube, are placeholders.
+    """
+    bpy.ops.wm.read_homefile(use_empty=True)
+    build(vb, bpy.context.scene, bone_count=3, max_influences=3)
+    library = folder / "lib.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(library))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
+        dst.objects = ["Tube", "TubeRig"]
+    for linked in dst.objects:
+        bpy.context.scene.collection.objects.link(linked)
+    local, local_rig = build(vb, bpy.context.scene, name="Local", bone_count=3, max_influences=3)
+    local.modifiers["Armature"].object = bpy.data.objects["TubeRig", str(library)]
+    local.parent = None
+    bpy.data.objects.remove(local_rig)
+    make_active(local)
+    if bake_and_cap:
+        assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
+        assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3) == {"FINISHED"}
+    main = folder / "main.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(main))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    library.unlink()
+    return main, library
+
+
+def _missing(what: str, name: str, library: Path, needed_by: str = "") -> str:
+    return (
+        f"{what} '{name}'{needed_by} is linked from library '//lib.blend' ('{library}'), which is missing: Blender "
+        "keeps only a placeholder without data. Put the library file back (or relink it with File > External "
+        "Data > Find Missing Files, or Relocate in the Outliner's Blender File view) and reopen the file."
+    )
+
+
+@pytest.mark.parametrize("operator, options", ALL_OPERATORS + [("export_frames", {"format": "NPZ"})])
+def test_a_missing_library_is_named_by_every_operator(vb, tmp_path, operator, options):
+    main, library = _library_with_the_rig(vb, tmp_path, bake_and_cap=True)
+    bpy.ops.wm.open_mainfile(filepath=str(main))
+    assert bpy.data.libraries[0].is_missing
+    if operator == "export_frames":
+        options = dict(options, filepath=str(tmp_path / "out.npz"))
+    local = bpy.data.objects["Local"]
+    make_active(local)
+    before = snapshot(vb, local)
+    needed_by = " (the object of Armature modifier 'Armature' on 'Local')"
+    assert error_of(getattr(bpy.ops.vblend, operator), **options) == _missing("Object", "TubeRig", library, needed_by)
+    assert snapshot(vb, local) == before
+    # The linked mesh itself is a placeholder Empty: named with its library, not "of type EMPTY".
+    placeholder = bpy.data.objects["Tube"]
+    assert placeholder.type == "EMPTY" and placeholder.data is None
+    make_active(placeholder)
+    if operator == "export_frames":  # its poll wants a mesh and says so
+        with pytest.raises(RuntimeError, match="poll.*Select a baked mesh"):
+            bpy.ops.vblend.export_frames(**options)
+    else:
+        assert error_of(getattr(bpy.ops.vblend, operator), **options) == _missing("Object", "Tube", library)
+    assert not (tmp_path / "out.npz").exists()
+
+
+def test_restore_needs_no_armature_and_works_with_the_library_missing(vb, tmp_path):
+    main, _library = _library_with_the_rig(vb, tmp_path, bake_and_cap=True)
+    bpy.ops.wm.open_mainfile(filepath=str(main))
+    local = bpy.data.objects["Local"]
+    make_active(local)
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert "vblend_backup_groups" not in local.data
+
+
+@pytest.mark.parametrize("verb", ["verify", "limit", "palette", "bake", "export"])
+def test_a_missing_library_is_named_by_every_cli_verb(vb, tmp_path, verb):
+    main, library = _library_with_the_rig(vb, tmp_path, bake_and_cap=True)
+    before = file_digest(main)
+    extra = ["--output", str(tmp_path / "out.npz"), "--format", "NPZ"] if verb == "export" else []
+    code, lines = run_cli(vb, tmp_path, verb, *extra, str(main))
+    needed_by = " (the object of Armature modifier 'Armature' on 'Local')"
+    assert code == 2
+    assert lines[0]["error"] == _missing("Object", "TubeRig", library, needed_by)
+    # Asked for the linked mesh by name: its placeholder is named.
+    code, lines = run_cli(vb, tmp_path, verb, "--object", "Tube", *extra, str(main))
+    assert code == 2 and lines[0]["error"] == _missing("Object", "Tube", library)
+    assert file_digest(main) == before
+    assert not (tmp_path / "out.npz").exists()
+
+
+def test_cli_names_a_missing_library_when_it_finds_no_mesh(vb, tmp_path):
+    # Only the linked tube deforms: with its library gone the file has no mesh, only placeholders.
+    bpy.ops.wm.read_homefile(use_empty=True)
+    build(vb, bpy.context.scene, bone_count=3, max_influences=3)
+    library = tmp_path / "lib.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(library))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
+        dst.objects = ["Tube", "TubeRig"]
+    for linked in dst.objects:
+        bpy.context.scene.collection.objects.link(linked)
+    main = tmp_path / "main.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(main))
+    library.unlink()
+    code, lines = run_cli(vb, tmp_path, "verify", str(main))
+    assert code == 2
+    assert lines[0]["error"] in (_missing("Object", "Tube", library), _missing("Object", "TubeRig", library))
+
+
+# Armature modifiers disabled (by the bake, or by the user) ------------------------------------------
+
+
+BAKED_OFF = (
+    "Mesh 'Tube': Armature modifier 'Armature' is disabled in the viewport (vblend.bake_shape_keys with Turn Off "
+    "Armature turns it off after baking, and the mesh has baked keys), so Blender does not deform the mesh with "
+    "it: turn it back on (Show in Viewport) to verify, cap, split into palettes or bake it."
+)
+USER_OFF = (
+    "Mesh 'Tube': Armature modifier 'Armature' is disabled in the viewport, so Blender does not deform the mesh "
+    "with it: turn it back on (Show in Viewport) to verify, cap, split into palettes or bake it."
+)
+
+
+@pytest.mark.parametrize("operator, options", ALL_OPERATORS)
+def test_after_the_bake_turned_the_modifier_off_every_operator_says_so(vb, tube, operator, options):
+    obj, _arm = tube
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4, disable_modifier=True) == {"FINISHED"}
+    before = snapshot(vb, obj)
+    assert error_of(getattr(bpy.ops.vblend, operator), **options) == BAKED_OFF
+    assert snapshot(vb, obj) == before
+    # Turned back on, it works again.
+    obj.modifiers["Armature"].show_viewport = True
+    assert getattr(bpy.ops.vblend, operator)(**options) == {"FINISHED"}
+
+
+@pytest.mark.parametrize("operator, options", ALL_OPERATORS)
+def test_a_modifier_the_user_turned_off_is_named(vb, tube, operator, options):
+    obj, _arm = tube
+    obj.modifiers["Armature"].show_viewport = False
+    before = snapshot(vb, obj)
+    assert error_of(getattr(bpy.ops.vblend, operator), **options) == USER_OFF
+    assert snapshot(vb, obj) == before
+
+
+def test_the_cli_names_the_disabled_modifier(vb, tube, tmp_path):
+    obj, _arm = tube
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4, disable_modifier=True) == {"FINISHED"}
+    path = tmp_path / "baked.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    for verb in ("verify", "limit", "bake"):
+        code, lines = run_cli(vb, tmp_path, verb, str(path))
+        assert (code, lines[0]["error"]) == (2, BAKED_OFF)
