@@ -31,6 +31,7 @@ __all__ = [
     "read_matrix",
     "DeformInputReader",
     "write_vertex_groups",
+    "replace_vertex_groups",
     "new_mesh",
     "write_point_attribute",
     "read_point_attribute",
@@ -344,6 +345,53 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
     if active_attribute is not None and active_attribute in mesh.attributes:
         mesh.attributes.active = mesh.attributes[active_attribute]
 
+
+
+def replace_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names: list[str]) -> None:
+    """Rewrite only these existing vertex groups; every other group is left exactly as it is.
+
+    weights     : (V, G) float32; a vertex belongs to group g where its weight is non-zero
+    group_names : G names of existing groups
+
+    Each group is removed and made again from a float attribute (as in
+    `write_vertex_groups`), then the groups are put back in their order
+    (temporary names sorted by Blender's Sort Vertex Groups, then the real
+    names). Lock flags, the active group and the active attribute are kept.
+    """
+    mesh = obj.data
+    weights = np.ascontiguousarray(weights, np.float32)
+    if weights.shape != (len(mesh.vertices), len(group_names)):
+        raise ValueError(f"weights must be ({len(mesh.vertices)}, {len(group_names)}), got {weights.shape}.")
+    missing = [name for name in group_names if obj.vertex_groups.get(name) is None]
+    if missing:
+        raise ValueError(f"no vertex group {', '.join(missing)} on '{obj.name}'.")
+    if not group_names:
+        return
+    order = [g.name for g in obj.vertex_groups]
+    locked = {g.name: g.lock_weight for g in obj.vertex_groups}
+    active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
+    active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
+    temp_name = _TEMP_PREFIX + "_group"
+    with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
+        for g, name in enumerate(group_names):
+            obj.vertex_groups.remove(obj.vertex_groups[name])
+            attribute = _set_point_attribute(mesh, temp_name, weights[:, g], "FLOAT")
+            mesh.attributes.active = attribute
+            bpy.ops.geometry.attribute_convert(mode="VERTEX_GROUP")
+            group = obj.vertex_groups[temp_name]
+            group.name = name
+            group.lock_weight = locked[name]
+        if [g.name for g in obj.vertex_groups] != order:
+            position = {name: i for i, name in enumerate(order)}
+            for group in obj.vertex_groups:
+                group.name = f"{_TEMP_PREFIX}_sort_{position[group.name]:06d}"
+            bpy.ops.object.vertex_group_sort(sort_type="NAME")
+            for group in obj.vertex_groups:
+                group.name = order[int(group.name.rsplit("_", 1)[1])]
+    if active is not None and active in obj.vertex_groups:
+        obj.vertex_groups.active_index = obj.vertex_groups[active].index
+    if active_attribute is not None and active_attribute in mesh.attributes:
+        mesh.attributes.active = mesh.attributes[active_attribute]
 
 # Shape keys and keyframes (bake, export) --------------------------------------------------------
 

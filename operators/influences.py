@@ -8,14 +8,25 @@ Written on the mesh by limit_influences (README: "The capped blend stream"):
 - ``vblend_blend_weights`` (POINT, FLOAT_VECTOR): the K - 1 explicit weights,
   zero-padded to 3; the last weight is implicit, ``1 - sum``;
 - ``vblend_capping_error`` (POINT, FLOAT_COLOR): the heatmap, when asked;
-- the original weights, once, in hidden attributes ``.vblend_backup_group_k``
-  (INT) and ``.vblend_backup_weight_k`` (FLOAT) with the group names in
-  ``mesh["vblend_backup_groups"]``, for `vblend.restore_influences`.
+- the weights of the groups it changes, as they were before the first Limit
+  that changed them, in hidden attributes ``.vblend_backup_group_k`` (INT) and
+  ``.vblend_backup_weight_k`` (FLOAT) with the group names in
+  ``mesh["vblend_backup_groups"]``, for `vblend.restore_influences`; with
+  them a fingerprint of what Limit wrote into each (``vblend_backup_written``)
+  and the groups edited between two Limits (``vblend_backup_edited``).
+
+Restore puts back only those groups, by name; every other group (added or
+left alone by Limit) stays exactly as it is. A group Limit changed that was
+painted since is put back all the same and named in a warning; one deleted
+since stays deleted (named); one renamed since (found by the fingerprint of
+what Limit wrote, when exactly one other group carries it) is put back under
+its new name. Lock flags, group order and the active group are the user's.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
@@ -42,9 +53,9 @@ from .common import (
     write_json_report,
 )
 from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
-from .rig import read_rig, require_editable, require_mesh, require_one_weighted_armature
+from .rig import other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature
 
-__all__ = ["plan_capping", "apply_capping", "restore_original_weights", "over_limit_mask"]
+__all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 
 BACKUP_GROUPS = "vblend_backup_groups"
 BACKUP_GROUP_ATTR = ".vblend_backup_group_{}"
@@ -55,8 +66,12 @@ STREAM_WEIGHTS = "vblend_blend_weights"
 STREAM_MAX_INFLUENCES = "vblend_blend_max_influences"
 # Fingerprint of the capped weights and faces the stream describes (vblend_addon.provenance).
 STREAM_SOURCE = "vblend_blend_source"
+# Fingerprint of what Limit last wrote into each backed-up group, in BACKUP_GROUPS order.
+BACKUP_WRITTEN = "vblend_backup_written"
+# Backed-up groups found edited when a later Limit ran (Restore warns about them).
+BACKUP_EDITED = "vblend_backup_edited"
 # Custom properties limit_influences writes (restore_influences removes them).
-_PROPERTIES = (BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE)
+_PROPERTIES = (BACKUP_GROUPS, BACKUP_WRITTEN, BACKUP_EDITED, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE)
 HEATMAP = "vblend_capping_error"
 
 SAMPLED_POSES = 24
@@ -70,6 +85,9 @@ class CappingPlan:
     new_weights : (V, G) float32, the same with the deform groups capped
     vertex_error: (V,) float64, each vertex's worst displacement over the poses
     source      : fingerprint of the capped weights and the faces, stored with the stream
+    changed     : names of the groups whose weights capping changes (the only ones rewritten)
+    backup      : the backup to store (None: the groups are not rewritten, the backup stays)
+    shared_with : the other objects that use the mesh (they see the capped weights too)
     """
 
     obj: bpy.types.Object
@@ -82,6 +100,96 @@ class CappingPlan:
     pose_source: str
     report: dict
     source: str
+    changed: list[str] = field(default_factory=list)
+    backup: WeightBackup | None = None
+    shared_with: list[str] = field(default_factory=list)
+
+
+def weight_fingerprint(weights: np.ndarray) -> str:
+    """A short hash of one group's weights. weights : (V,) float32, 0 where a vertex is not in the group."""
+    column = np.ascontiguousarray(weights, np.float32) + np.float32(0)  # -0.0 reads back as 0.0
+    return hashlib.blake2b(column.tobytes(), digest_size=16).hexdigest()
+
+
+@dataclass(eq=False)
+class WeightBackup:
+    """The weights Limit replaced, per group, as stored on the mesh.
+
+    names   : the backed-up groups (their names when Limit changed them)
+    weights : (V, len(names)) float32, each group's weights before the first Limit that changed it
+    written : fingerprint of what the latest Limit wrote into each group, or None
+              for a backup saved before fingerprints existed (every group then, changed or not)
+    edited  : backed-up groups found edited when a later Limit ran
+    """
+
+    names: list[str]
+    weights: np.ndarray
+    written: list[str] | None
+    edited: list[str]
+
+    @classmethod
+    def read(cls, mesh) -> WeightBackup | None:
+        if BACKUP_GROUPS not in mesh:
+            return None
+        names = list(mesh[BACKUP_GROUPS])
+        slots = 0
+        while BACKUP_GROUP_ATTR.format(slots) in mesh.attributes:
+            slots += 1
+        columns = [bridge.read_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), np.int32) for k in range(slots)]
+        values = [bridge.read_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k)) for k in range(slots)]
+        vertex_count = len(mesh.vertices)
+        if slots:
+            dense = Influences(np.stack(columns, 1), np.stack(values, 1).astype(np.float32)).to_dense(len(names))
+        else:
+            dense = np.zeros((vertex_count, len(names)), np.float32)
+        written = list(mesh[BACKUP_WRITTEN]) if BACKUP_WRITTEN in mesh else None
+        edited = list(mesh[BACKUP_EDITED]) if BACKUP_EDITED in mesh else []
+        return cls(names, np.ascontiguousarray(dense, np.float32), written, edited)
+
+    @property
+    def slot_count(self) -> int:
+        return influences_from_dense(self.weights, order="COLUMN").slot_count
+
+    def write(self, mesh, old_slots: int) -> None:
+        sparse = influences_from_dense(self.weights, order="COLUMN")
+        for k in range(sparse.slot_count):
+            bridge.write_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), sparse.bone_indices[:, k], "INT")
+            bridge.write_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k), sparse.weights[:, k])
+        for k in range(sparse.slot_count, old_slots):
+            bridge.remove_attribute(mesh, BACKUP_GROUP_ATTR.format(k))
+            bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))
+        mesh[BACKUP_GROUPS] = self.names
+        mesh[BACKUP_WRITTEN] = self.written or []
+        mesh[BACKUP_EDITED] = self.edited
+
+
+def _merged_backup(mesh, group_names: list[str], old: np.ndarray, new: np.ndarray, changed: list[int]) -> WeightBackup:
+    """The backup after this Limit: earlier entries kept, the groups it changes for the first time added.
+
+    old, new : (V, G) float32 weights before and after this Limit, columns in ``group_names`` order
+    changed  : the columns this Limit changes
+    """
+    stored = WeightBackup.read(mesh)
+    if stored is None:
+        stored = WeightBackup([], np.zeros((len(old), 0), np.float32), [], [])
+    if stored.written is None:
+        # Saved before fingerprints: every group then, whether Limit changed it or not. What
+        # this Limit writes is fingerprinted below; the others' last write is unknown.
+        stored.written = [""] * len(stored.names)
+    column = {name: g for g, name in enumerate(group_names)}
+    names, written, edited = list(stored.names), list(stored.written), list(stored.edited)
+    for b, name in enumerate(names):
+        g = column.get(name)
+        if g is not None and written[b] and weight_fingerprint(old[:, g]) != written[b] and name not in edited:
+            edited.append(name)
+    added = [g for g in changed if group_names[g] not in stored.names]
+    weights = np.concatenate([stored.weights, old[:, added]], axis=1)
+    names += [group_names[g] for g in added]
+    written += [""] * len(added)
+    index = {name: b for b, name in enumerate(names)}
+    for g in changed:
+        written[index[group_names[g]]] = weight_fingerprint(new[:, g])
+    return WeightBackup(names, np.ascontiguousarray(weights, np.float32), written, edited)
 
 
 def _pose_set(rig, scene, frames: list[int] | None):
@@ -150,8 +258,27 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
         }
     )
     source = fingerprint_from_influences(capped.influences, deform.bone_names, bridge.read_face_corners(obj.data))
+    changed = [
+        g for g in range(len(group_names)) if not np.array_equal(all_weights[:, g].view(np.uint32), new_weights[:, g].view(np.uint32))
+    ]
+    backup = _merged_backup(obj.data, group_names, all_weights, new_weights, changed) if changed else None
+    shared_with = other_users(obj)
+    report["groups_changed"] = [group_names[g] for g in changed]
+    report["shared_with"] = shared_with
     return CappingPlan(
-        obj, group_names, all_weights, new_weights, capped, deform.bone_names, errors.vertex_max, pose_source, report, source
+        obj,
+        group_names,
+        all_weights,
+        new_weights,
+        capped,
+        deform.bone_names,
+        errors.vertex_max,
+        pose_source,
+        report,
+        source,
+        [group_names[g] for g in changed],
+        backup,
+        shared_with,
     )
 
 
@@ -165,17 +292,6 @@ def _locked_groups_changed(obj, group_names: list[str], old: np.ndarray, new: np
     """
     locked = [g for g, name in enumerate(group_names) if obj.vertex_groups[name].lock_weight]
     return [group_names[g] for g in locked if not np.array_equal(old[:, g], new[:, g])]
-
-
-def _write_backup(mesh, group_names: list[str], weights: np.ndarray) -> None:
-    """Keep the original weights once (a second run must not overwrite them)."""
-    if BACKUP_GROUPS in mesh:
-        return
-    sparse = influences_from_dense(weights, order="COLUMN")
-    for k in range(sparse.slot_count):
-        bridge.write_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), sparse.bone_indices[:, k], "INT")
-        bridge.write_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k), sparse.weights[:, k])
-    mesh[BACKUP_GROUPS] = group_names
 
 
 def _write_stream(mesh, plan: CappingPlan) -> list[str]:
@@ -200,8 +316,28 @@ def _write_stream(mesh, plan: CappingPlan) -> list[str]:
     return warnings
 
 
+def _stored_slot_count(mesh) -> int:
+    slots = 0
+    while BACKUP_GROUP_ATTR.format(slots) in mesh.attributes:
+        slots += 1
+    return slots
+
+
 def _backup_attribute_names(slot_count: int) -> list[str]:
     return [f.format(k) for k in range(slot_count) for f in (BACKUP_GROUP_ATTR, BACKUP_WEIGHT_ATTR)]
+
+
+def _capping_rollback(plan: CappingPlan) -> bridge.RollbackOnError:
+    """Puts back everything apply_capping may write, if what follows it fails."""
+    old_slots = _stored_slot_count(plan.obj.data)
+    slots = max(old_slots, plan.backup.slot_count if plan.backup is not None else 0)
+    return bridge.RollbackOnError(
+        plan.obj,
+        plan.group_names,
+        plan.all_weights if plan.changed else None,
+        attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(slots),
+        properties=list(_PROPERTIES),
+    )
 
 
 def apply_capping(plan: CappingPlan, write_heatmap: bool) -> list[str]:
@@ -211,18 +347,13 @@ def apply_capping(plan: CappingPlan, write_heatmap: bool) -> list[str]:
     """
     mesh = plan.obj.data
     warnings = []
-    change_groups = not np.array_equal(plan.new_weights.view(np.uint32), plan.all_weights.view(np.uint32))
-    touched = [STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(plan.all_weights.shape[1] + 1)
-    with bridge.RollbackOnError(
-        plan.obj,
-        plan.group_names,
-        plan.all_weights if change_groups else None,
-        attributes=touched,
-        properties=list(_PROPERTIES),
-    ):
+    change_groups = bool(plan.changed)
+    old_slots = _stored_slot_count(mesh)
+    with _capping_rollback(plan):
         if change_groups:
-            _write_backup(mesh, plan.group_names, plan.all_weights)
-            bridge.write_vertex_groups(plan.obj, plan.new_weights, plan.group_names)
+            plan.backup.write(mesh, old_slots)
+            columns = [plan.group_names.index(name) for name in plan.changed]
+            bridge.replace_vertex_groups(plan.obj, plan.new_weights[:, columns], plan.changed)
         warnings += _write_stream(mesh, plan)
         if write_heatmap:
             top = float(plan.vertex_error.max(initial=0.0))
@@ -234,33 +365,129 @@ def has_backup(mesh) -> bool:
     return BACKUP_GROUPS in mesh
 
 
-def restore_original_weights(obj) -> int:
-    """Put the original vertex groups back bit for bit; returns the vertex count restored."""
+@dataclass
+class RestorePlan:
+    """What restore_influences puts back, decided before anything is written.
+
+    weights  : (V, len(targets)) float32, the weights to put back
+    targets  : the groups written, by their current names
+    restored : backup name -> current name of each group put back
+    edited   : groups put back although their weights changed since Limit wrote them (painted over)
+    deleted  : groups Limit changed that were deleted since: they stay deleted
+    kept     : the current groups Restore leaves exactly as they are
+    legacy   : the backup predates fingerprints, so edits since Limit cannot be told apart
+    """
+
+    obj: bpy.types.Object
+    weights: np.ndarray
+    targets: list[str]
+    restored: dict[str, str]
+    edited: list[str]
+    deleted: list[str]
+    kept: list[str]
+    shared_with: list[str]
+    legacy: bool
+    current_names: list[str]
+    current: np.ndarray
+    slots: int
+
+    def report(self) -> dict:
+        return {
+            "object": self.obj.name,
+            "vertices": len(self.obj.data.vertices),
+            "restored_groups": [self.restored[name] for name in self.restored],
+            "renamed_groups": {old: new for old, new in self.restored.items() if old != new},
+            "edited_since_limit": self.edited,
+            "deleted_since_limit": self.deleted,
+            "kept_groups": self.kept,
+            "shared_with": self.shared_with,
+            "edits_detectable": not self.legacy,
+        }
+
+    def warnings(self) -> list[str]:
+        def names(items) -> str:
+            return ", ".join(f"'{n}'" for n in items)
+
+        found = []
+        if self.edited:
+            found.append(f"put back although painted since Limit (those edits are undone): {names(self.edited)}")
+        if self.deleted:
+            found.append(f"deleted since Limit, left deleted: {names(self.deleted)}")
+        renamed = [f"'{old}' as '{new}'" for old, new in self.restored.items() if old != new]
+        if renamed:
+            found.append(f"renamed since Limit, put back under the new name: {', '.join(renamed)}")
+        if self.legacy:
+            found.append("weights saved by an earlier vblend: edits since Limit cannot be detected")
+        if self.shared_with:
+            found.append(f"the mesh is shared: {names(self.shared_with)} change too")
+        return found
+
+
+def plan_restore(obj) -> RestorePlan:
+    """Decide which groups Restore puts back (see the module docstring); nothing is written."""
     require_mesh(obj)
     require_editable(obj)
     mesh = obj.data
-    if not has_backup(mesh):
+    backup = WeightBackup.read(mesh)
+    if backup is None:
         raise InvalidRigError(f"Mesh '{obj.name}' has no weights saved by vblend.limit_influences to restore.")
-    names = list(mesh[BACKUP_GROUPS])
-    slots = 0
-    while BACKUP_GROUP_ATTR.format(slots) in mesh.attributes:
-        slots += 1
-    idx = np.stack([bridge.read_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), np.int32) for k in range(slots)], 1)
-    w = np.stack([bridge.read_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k)) for k in range(slots)], 1)
-    dense = Influences(idx.astype(np.int32), w.astype(np.float32)).to_dense(len(names))
     current_names = [g.name for g in obj.vertex_groups]
     with bridge.DeformInputReader(obj, bpy.context.scene) as reader:
         current = reader.read_weights(current_names)
-    # Compute done: now write, and put everything back if any step fails.
-    with bridge.RollbackOnError(
-        obj,
-        current_names,
-        current,
-        attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(slots),
+    column = {name: g for g, name in enumerate(current_names)}
+    fingerprints = [weight_fingerprint(current[:, g]) for g in range(len(current_names))]
+    written = backup.written or [""] * len(backup.names)
+    empty = weight_fingerprint(np.zeros(len(mesh.vertices), np.float32))
+    restored, edited, deleted, picks = {}, [], [], []
+    for b, name in enumerate(backup.names):
+        target = name if name in column else None
+        if target is None and written[b] and written[b] != empty:
+            # Renamed (a bone rename renames its group): the one other group holding what Limit wrote.
+            carriers = [n for g, n in enumerate(current_names) if fingerprints[g] == written[b] and n not in backup.names]
+            target = carriers[0] if len(carriers) == 1 and carriers[0] not in restored.values() else None
+        if target is None:
+            deleted.append(name)
+            continue
+        g = column[target]
+        if np.array_equal(current[:, g].view(np.uint32), backup.weights[:, b].view(np.uint32)):
+            continue  # already as it was: nothing to write
+        if name in backup.edited or (written[b] and fingerprints[g] != written[b]):
+            edited.append(target)
+        restored[name] = target
+        picks.append(b)
+    targets = list(restored.values())
+    return RestorePlan(
+        obj=obj,
+        weights=np.ascontiguousarray(backup.weights[:, picks], np.float32),
+        targets=targets,
+        restored=restored,
+        edited=edited,
+        deleted=deleted,
+        kept=[n for n in current_names if n not in targets],
+        shared_with=other_users(obj),
+        legacy=backup.written is None or "" in backup.written,
+        current_names=current_names,
+        current=current,
+        slots=_stored_slot_count(mesh),
+    )
+
+
+def _restore_rollback(plan: RestorePlan) -> bridge.RollbackOnError:
+    return bridge.RollbackOnError(
+        plan.obj,
+        plan.current_names,
+        plan.current,
+        attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(plan.slots),
         properties=list(_PROPERTIES),
-    ):
-        bridge.write_vertex_groups(obj, dense, names)
-        for k in range(slots):
+    )
+
+
+def apply_restore(plan: RestorePlan) -> None:
+    """Put the planned groups back and remove what Limit stored; everything is put back if a step fails."""
+    obj, mesh = plan.obj, plan.obj.data
+    with _restore_rollback(plan):
+        bridge.replace_vertex_groups(obj, plan.weights, plan.targets)
+        for k in range(plan.slots):
             bridge.remove_attribute(mesh, BACKUP_GROUP_ATTR.format(k))
             bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))
         for name in (STREAM_INDICES, STREAM_WEIGHTS, HEATMAP):
@@ -268,7 +495,12 @@ def restore_original_weights(obj) -> int:
         for key in _PROPERTIES:
             if key in mesh:
                 del mesh[key]
-    return len(mesh.vertices)
+
+
+def restore_original_weights(obj) -> int:
+    """Put back the groups Limit changed (see the module docstring); returns the vertex count."""
+    apply_restore(plan_restore(obj))
+    return len(obj.data.vertices)
 
 
 def over_limit_mask(obj, scene, max_influences: int) -> np.ndarray:
@@ -319,9 +551,14 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
                 other = "DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL"
                 alt = plan_capping(obj, scene, self.max_influences, other, self.quantize, frames)
                 report["comparison"] = {self.method: plan.report["error"], other: alt.report["error"]}
-            if self.report_path:
-                write_json_report(self.report_path, report)
-            warnings = apply_capping(plan, self.write_heatmap)
+            with _capping_rollback(plan):
+                warnings = apply_capping(plan, self.write_heatmap)
+                if self.report_path:
+                    # Last, once the mesh holds what it describes; a failure puts the mesh back too.
+                    write_json_report(self.report_path, report)
+            if plan.shared_with:
+                names = ", ".join(f"'{name}'" for name in plan.shared_with)
+                warnings.append(f"the mesh is shared: {names} use the same weights and now have them capped too")
             if report["locked_groups_changed"]:
                 names = ", ".join(f"'{name}'" for name in report["locked_groups_changed"])
                 warnings.append(f"locked groups rewritten, as Blender's Limit Total does: {names}")
@@ -359,10 +596,24 @@ class VBLEND_OT_restore_influences(bpy.types.Operator):
             return False
         return True
 
+    report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
+
     def execute(self, context):
         def work():
-            count = restore_original_weights(context.active_object)
-            self.report({"INFO"}, f"Restored the original weights of {count} vertices")
+            obj = context.active_object
+            plan = plan_restore(obj)
+            with _restore_rollback(plan):
+                apply_restore(plan)
+                if self.report_path:
+                    # Last, once the mesh holds what it describes; a failure puts the mesh back too.
+                    write_json_report(self.report_path, plan.report())
+            warnings = plan.warnings()
+            groups = ", ".join(f"'{name}'" for name in plan.targets) or "none (already as they were)"
+            self.report(
+                {"WARNING"} if warnings else {"INFO"},
+                f"'{obj.name}': restored the weights Limit Influences replaced in {groups}; "
+                f"{len(plan.kept)} other groups kept as they are" + ("; " + "; ".join(warnings) if warnings else ""),
+            )
             return {"FINISHED"}
 
         return guarded(self, work)

@@ -29,7 +29,6 @@ puts back the attributes and properties as they were.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import bpy
@@ -60,7 +59,7 @@ from .common import (
     write_json_report,
 )
 from .properties import PROFILE_ITEMS
-from .rig import MeshRig, read_rig, require_editable, require_mesh, require_one_weighted_armature
+from .rig import MeshRig, other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature
 from .verify import resolve_frames
 
 __all__ = [
@@ -340,6 +339,8 @@ def plan_palette(
         "mean_fill": part.mean_fill,
         "subsets": subsets,
         "fitting": fitting,
+        # Linked duplicates: the subsets and table are on the mesh, so these objects have them too.
+        "shared_with": other_users(obj),
         "written": {
             "face_attribute": SUBSET_ATTRIBUTE,
             "palettes_property": PALETTES_PROPERTY,
@@ -509,20 +510,24 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
             obj = context.active_object
             profile = resolve_profile(self.profile, self.palette_size, self.max_influences)
             plan = plan_palette(obj, context.scene, profile, self.blend_normals, self.fit_faces, self.show_colors)
-            written = None
+            saved = _SavedMesh.capture(obj.data)
+            apply_palette(obj, plan)
             if self.report_path:
-                # A bad path is refused before the mesh is touched.
-                existed = os.path.exists(bpy.path.abspath(self.report_path))
-                written = write_json_report(self.report_path, plan.report)
-            try:
-                apply_palette(obj, plan)
-            except BaseException:
-                if written is not None and not existed:
-                    os.remove(written)
-                raise
+                # Last, once the mesh holds what it describes: a failure (a bad path too)
+                # puts the mesh back and leaves any earlier report as it was.
+                try:
+                    write_json_report(self.report_path, plan.report)
+                except BaseException:
+                    saved.restore(obj.data)
+                    raise
             if self.show_colors:
                 show_color_attribute(context)
-            self.report({"INFO"}, plan.summary(obj.name))
+            shared = plan.report["shared_with"]
+            if shared:
+                names = ", ".join(f"'{name}'" for name in shared)
+                self.report({"WARNING"}, f"{plan.summary(obj.name)}; the mesh is shared: {names} get the same subsets")
+            else:
+                self.report({"INFO"}, plan.summary(obj.name))
             return {"FINISHED"}
 
         return guarded(self, work)

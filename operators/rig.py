@@ -176,6 +176,16 @@ def require_armatures_present(obj: bpy.types.Object, enabled_only: bool) -> None
             raise _missing_library_error("Object", mod.object, mod.object.library, label)
 
 
+def other_users(obj: bpy.types.Object) -> list[str]:
+    """Names of the other objects that use ``obj``'s data (linked duplicates), sorted.
+
+    Since Blender 3.0 vertex groups, their weights and lock flags live on the
+    mesh, like shape keys and attributes: whatever vblend writes on one shows
+    on all of them.
+    """
+    return sorted(o.name for o in bpy.data.objects if o.data is not None and o.data == obj.data and o != obj)
+
+
 def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
     """The object, if it is a mesh outside Edit Mode; else InvalidRigError naming it."""
     if obj is None:

@@ -119,7 +119,7 @@ def test_bone_names_at_blenders_63_byte_limit(vb, tube, tmp_path, requested, sto
     limit = run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=1)
     assert limit["orphan_groups"] == report["ignored_groups"]
     assert list(obj.data["vblend_blend_bones"]) == ["Bone.000", stored, "Bone.002"]
-    assert list(obj.data["vblend_backup_groups"]) == ["Bone.000", stored, "Bone.002", near]
+    assert list(obj.data["vblend_backup_groups"]) == ["Bone.000", stored, "Bone.002"]  # the groups Limit changed
     verify_passes(obj, tmp_path)
     assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
     assert [g.name for g in obj.vertex_groups] == ["Bone.000", stored, "Bone.002", near]
@@ -595,7 +595,7 @@ def _fail_once(monkeypatch, module, name, on_call: int, before=None):
 @pytest.mark.parametrize(
     ("step", "on_call", "partial"),
     [
-        ("write_vertex_groups", 1, True),  # groups already cleared when it fails
+        ("replace_vertex_groups", 1, True),  # groups already cleared when it fails
         ("remove_attribute", 1, False),  # the first attribute removal
         ("remove_attribute", 7, False),  # the last: the heatmap
     ],
