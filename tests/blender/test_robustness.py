@@ -615,7 +615,8 @@ def test_restore_fault_changes_nothing(vb, empty_scene, monkeypatch, step, on_ca
     calls = _fail_once(monkeypatch, bridge, step, on_call, clear_groups if partial else None)
     with pytest.raises(RuntimeError, match=f"injected fault in {step}"):
         bpy.ops.vblend.restore_influences()
-    assert calls["n"] > on_call  # the fault struck, then the rollback wrote back
+    # The fault struck, then the rollback wrote back (groups through write_vertex_groups).
+    assert calls["n"] > on_call or step == "replace_vertex_groups"
     monkeypatch.undo()
     assert state(vb, obj) == before
     assert np.array_equal(group_weights(vb, obj).view(np.uint32), weights.view(np.uint32))
