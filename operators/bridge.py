@@ -607,6 +607,7 @@ class RollbackOnError:
         self._obj = obj
         self._groups = (list(group_names), weights.copy()) if weights is not None else None
         self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
+        self._active_group = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
         self._attributes = {}
         for name in attributes:
             attribute = mesh.attributes.get(name)
@@ -634,6 +635,8 @@ class RollbackOnError:
             write_vertex_groups(self._obj, self._groups[1], self._groups[0])
             for group in self._obj.vertex_groups:
                 group.lock_weight = self._locks.get(group.name, False)
+            if self._active_group is not None and self._active_group in self._obj.vertex_groups:
+                self._obj.vertex_groups.active_index = self._obj.vertex_groups[self._active_group].index
         for name, saved in self._attributes.items():
             remove_attribute(mesh, name)
             if saved is not None:
