@@ -10,8 +10,8 @@ from scene_tools import import_rig, make_active, snapshot
 FIVE_PLUS_RIGS = ["quaternius_male_casual_fbx/Male_Casual.fbx"]
 
 
-def group_weights(vb, obj) -> np.ndarray:
-    names = [g.name for g in obj.vertex_groups]
+def group_weights(vb, obj, names=None) -> np.ndarray:
+    names = [g.name for g in obj.vertex_groups] if names is None else names
     with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
         return reader.read_weights(names)
 
@@ -182,3 +182,118 @@ def test_without_animation_the_pose_set_is_sampled_and_said(vb, chain, tmp_path)
     assert report["poses"] == "24 sampled rotations up to 60 degrees"
     assert report["pose_count"] == 24
     assert verify(obj, tmp_path)["passed"]
+
+
+# Restore touches only what Limit changed (issue 12) ------------------------------------------------
+
+
+def restore(tmp_path, capfd) -> tuple[dict, str]:
+    """Run Restore with a report; (the report, the operator's message as Blender printed it)."""
+    capfd.readouterr()
+    path = tmp_path / "restore.json"
+    assert bpy.ops.vblend.restore_influences(report_path=str(path)) == {"FINISHED"}
+    out = capfd.readouterr().out
+    message = next(line for line in out.splitlines() if line.startswith(("Info: ", "Warning: ")) and "restored" in line)
+    return json.loads(path.read_text()), message
+
+
+def memberships(obj, group: str) -> list[tuple[int, float]]:
+    """(vertex, weight) of every member of one group, zero weights included (a small mesh: a loop is fine)."""
+    index = obj.vertex_groups[group].index
+    return [(v.index, g.weight) for v in obj.data.vertices for g in v.groups if g.group == index]
+
+
+def test_restore_keeps_groups_added_after_limit(vb, chain, tmp_path, capfd):
+    obj, _ = chain
+    original = group_weights(vb, obj)
+    names = [g.name for g in obj.vertex_groups]
+    limit(obj, tmp_path, max_influences=2)
+    mask = obj.vertex_groups.new(name="UserMask")
+    mask.add(list(range(0, 40)), 0.25, "REPLACE")
+    mask.add(list(range(40, 50)), 0.0, "REPLACE")  # members with weight 0 are members too
+    mask.lock_weight = True
+    obj.vertex_groups.active_index = mask.index
+    mask_weights = group_weights(vb, obj, ["UserMask"])
+    mask_members = memberships(obj, "UserMask")
+    report, message = restore(tmp_path, capfd)
+    assert [g.name for g in obj.vertex_groups] == names + ["UserMask"]
+    assert obj.vertex_groups.active.name == "UserMask" and obj.vertex_groups["UserMask"].lock_weight
+    assert np.array_equal(group_weights(vb, obj, ["UserMask"]).view(np.uint32), mask_weights.view(np.uint32))
+    assert memberships(obj, "UserMask") == mask_members
+    assert np.array_equal(group_weights(vb, obj, names).view(np.uint32), original.view(np.uint32))
+    assert report["kept_groups"] == ["UserMask"] and report["edited_since_limit"] == []
+    assert message.startswith("Info: ")
+
+
+def test_restore_names_a_group_painted_since_limit_and_still_puts_it_back(vb, chain, tmp_path, capfd):
+    obj, _ = chain
+    original = group_weights(vb, obj)
+    limit(obj, tmp_path, max_influences=2)
+    obj.vertex_groups["Bone.003"].add(list(range(100, 120)), 0.9, "REPLACE")  # painted over
+    report, message = restore(tmp_path, capfd)
+    assert report["edited_since_limit"] == ["Bone.003"]
+    assert "Warning: " in message and "put back although painted since Limit (those edits are undone): 'Bone.003'" in message
+    assert np.array_equal(group_weights(vb, obj).view(np.uint32), original.view(np.uint32))
+
+
+def test_restore_names_a_group_painted_between_two_limits(vb, chain, tmp_path, capfd):
+    obj, _ = chain
+    original = group_weights(vb, obj)
+    limit(obj, tmp_path, max_influences=3)
+    obj.vertex_groups["Bone.002"].add(list(range(100, 120)), 0.9, "REPLACE")
+    limit(obj, tmp_path, max_influences=2)  # rewrites Bone.002 again: the fingerprint alone would not tell
+    report, _message = restore(tmp_path, capfd)
+    assert "Bone.002" in report["edited_since_limit"]
+    assert np.array_equal(group_weights(vb, obj).view(np.uint32), original.view(np.uint32))
+
+
+def test_restore_keeps_lock_flags_order_and_active_group_the_user_set(vb, chain, tmp_path, capfd):
+    obj, _ = chain
+    original = group_weights(vb, obj)
+    names = [g.name for g in obj.vertex_groups]
+    obj.vertex_groups["Bone.001"].lock_weight = True
+    limit(obj, tmp_path, max_influences=2)
+    obj.vertex_groups["Bone.001"].lock_weight = False
+    obj.vertex_groups["Bone.005"].lock_weight = True
+    obj.vertex_groups.active_index = obj.vertex_groups["Bone.004"].index
+    restore(tmp_path, capfd)
+    assert [(g.name, g.lock_weight) for g in obj.vertex_groups] == [(n, n == "Bone.005") for n in names]
+    assert obj.vertex_groups.active.name == "Bone.004"
+    assert np.array_equal(group_weights(vb, obj).view(np.uint32), original.view(np.uint32))
+
+
+def test_restore_leaves_a_group_deleted_since_limit_deleted_and_says_so(vb, chain, tmp_path, capfd):
+    obj, _ = chain
+    names = [g.name for g in obj.vertex_groups]
+    original = group_weights(vb, obj)
+    limit(obj, tmp_path, max_influences=2)
+    obj.vertex_groups.remove(obj.vertex_groups["Bone.006"])
+    report, message = restore(tmp_path, capfd)
+    kept = [n for n in names if n != "Bone.006"]
+    assert [g.name for g in obj.vertex_groups] == kept
+    assert report["deleted_since_limit"] == ["Bone.006"]
+    assert "deleted since Limit, left deleted: 'Bone.006'" in message
+    assert np.array_equal(group_weights(vb, obj, kept).view(np.uint32), original[:, [names.index(n) for n in kept]].view(np.uint32))
+
+
+def test_restore_finds_a_group_renamed_with_its_bone(vb, chain, tmp_path, capfd):
+    obj, arm = chain
+    original = group_weights(vb, obj)
+    limit(obj, tmp_path, max_influences=2)
+    arm.data.bones["Bone.002"].name = "Spine"  # Blender renames the vertex group with the bone
+    assert "Spine" in obj.vertex_groups and "Bone.002" not in obj.vertex_groups
+    report, message = restore(tmp_path, capfd)
+    assert report["renamed_groups"] == {"Bone.002": "Spine"}
+    assert "renamed since Limit, put back under the new name: 'Bone.002' as 'Spine'" in message
+    assert np.array_equal(group_weights(vb, obj).view(np.uint32), original.view(np.uint32))
+
+
+def test_limit_rewrites_only_the_groups_it_changes(vb, chain, tmp_path):
+    obj, _ = chain
+    extra = obj.vertex_groups.new(name="UserMask")
+    extra.add(list(range(0, 10)), 0.0, "REPLACE")
+    members = memberships(obj, "UserMask")
+    report = limit(obj, tmp_path, max_influences=2)
+    assert "UserMask" not in report["groups_changed"] and report["groups_changed"]
+    assert memberships(obj, "UserMask") == members  # zero-weight members would not survive a rewrite
+    assert list(obj.data["vblend_backup_groups"]) == report["groups_changed"]
