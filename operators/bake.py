@@ -62,7 +62,7 @@ from bpy_extras import anim_utils
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge
 from .common import FrameRangeProperties, guarded, poll_active_object, restored_frame
-from .rig import MeshRig, read_rig, require_editable, require_mesh
+from .rig import MeshRig, other_users, read_rig, require_editable, require_mesh
 from .verify import resolve_frames
 
 __all__ = [
@@ -121,6 +121,8 @@ class BakeResult:
     disabled_modifiers: tuple[str, ...]
     evaluate_seconds: float
     write_seconds: float
+    # Linked duplicates: the other objects using the mesh, which now have the baked keys too.
+    shared_with: tuple[str, ...] = ()
 
     def summary(self) -> str:
         text = (
@@ -134,6 +136,9 @@ class BakeResult:
             text += "; added Basis"
         if self.disabled_modifiers:
             text += f"; turned off {', '.join(self.disabled_modifiers)}"
+        if self.shared_with:
+            names = ", ".join(f"'{name}'" for name in self.shared_with)
+            text += f"; the mesh is shared: {names} have the baked keys too (their own modifiers stay on)"
         if self.active_user_keys:
             text += (
                 f"; {self.active_user_keys} of your shape keys are non-zero during the bake: they are part of "
@@ -500,6 +505,7 @@ def _bake_steps(
         disabled_modifiers=tuple(disabled),
         evaluate_seconds=seconds["evaluate"],
         write_seconds=seconds["write"],
+        shared_with=tuple(other_users(obj)),
     )
 
 
@@ -636,7 +642,7 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
         return BakeJob(obj, context.scene, frames, self.frame_step, self.disable_modifier)
 
     def _report_result(self, result: BakeResult) -> set[str]:
-        self.report({"WARNING"} if result.active_user_keys else {"INFO"}, result.summary())
+        self.report({"WARNING"} if result.active_user_keys or result.shared_with else {"INFO"}, result.summary())
         return {"FINISHED"}
 
     def execute(self, context):

@@ -590,6 +590,16 @@ def write_attribute(mesh: bpy.types.Mesh, name: str, domain: str, data_type: str
 
 
 
+def _plain_copy(value):
+    """A custom property's value as plain Python: ID property arrays and groups are views that die with the key."""
+    for convert in ("to_dict", "to_list"):
+        if hasattr(value, convert):
+            return getattr(value, convert)()
+    if isinstance(value, (list, tuple)):
+        return [_plain_copy(v) for v in value]
+    return value
+
+
 class RollbackOnError:
     """Put back what a write phase touches if it fails part way.
 
@@ -619,7 +629,7 @@ class RollbackOnError:
             attribute.data.foreach_get(field, values)
             self._attributes[name] = (attribute.domain, attribute.data_type, field, values)
         self._active_color = mesh.color_attributes.active_color_name
-        self._properties = {key: (mesh[key] if key in mesh else None) for key in properties}
+        self._properties = {key: _plain_copy(mesh[key]) if key in mesh else None for key in properties}
 
     def __enter__(self):
         return self
@@ -635,8 +645,8 @@ class RollbackOnError:
             write_vertex_groups(self._obj, self._groups[1], self._groups[0])
             for group in self._obj.vertex_groups:
                 group.lock_weight = self._locks.get(group.name, False)
-            if self._active_group is not None and self._active_group in self._obj.vertex_groups:
-                self._obj.vertex_groups.active_index = self._obj.vertex_groups[self._active_group].index
+            active = self._obj.vertex_groups.get(self._active_group) if self._active_group is not None else None
+            self._obj.vertex_groups.active_index = active.index if active is not None else -1
         for name, saved in self._attributes.items():
             remove_attribute(mesh, name)
             if saved is not None:

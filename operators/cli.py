@@ -55,7 +55,7 @@ from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo
 from .panels import is_baked_key, operator_available
-from .rig import require_present
+from .rig import other_users, require_present
 from .verify import resolve_frames, verify_object
 
 __all__ = ["main", "load_input", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL", "INPUT_SUFFIXES"]
@@ -418,6 +418,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
         entry.setdefault("shape_keys_before", keys_before)
         entry.setdefault("shape_keys_after", _shape_key_count(obj))
         entry.setdefault("baked_frames", sum(is_baked_key(k.name) for k in keys.key_blocks) if keys else 0)
+        entry.setdefault("shared_with", other_users(obj))  # linked duplicates have the keys too
     if args.verb == "export":
         run.outputs.add(options["filepath"])
         entry.setdefault("output", options["filepath"])

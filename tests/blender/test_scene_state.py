@@ -213,3 +213,180 @@ def test_the_cli_names_the_disabled_modifier(vb, tube, tmp_path):
     for verb in ("verify", "limit", "bake"):
         code, lines = run_cli(vb, tmp_path, verb, str(path))
         assert (code, lines[0]["error"]) == (2, BAKED_OFF)
+
+
+# Linked duplicates: two objects sharing one mesh ----------------------------------------------------
+
+
+def state(vb, obj) -> dict:
+    """snapshot() plus the mesh's custom properties, vblend's attribute values and the active group."""
+    result = snapshot(vb, obj)
+    mesh = obj.data
+    result["custom"] = {
+        k: (v.to_dict() if hasattr(v, "to_dict") else list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v)
+        for k, v in mesh.items()
+    }
+    for attribute in mesh.attributes:
+        if attribute.name.startswith((".vblend", "vblend")):
+            domain, data_type, values = vb.operators.bridge.read_attribute(mesh, attribute.name)
+            result[attribute.name] = (domain, data_type, values.tobytes())
+    result["active_color"] = mesh.color_attributes.active_color_name
+    result["active_group"] = obj.vertex_groups.active_index
+    return result
+
+
+def messages(capfd) -> list[str]:
+    return [line for line in capfd.readouterr().out.splitlines() if line.startswith(("Info: ", "Warning: "))]
+
+
+@pytest.fixture
+def twin(tube, empty_scene):
+    """The tube and a linked duplicate of it (Alt+D): another object on the same mesh."""
+    obj, _arm = tube
+    other = bpy.data.objects.new("Twin", obj.data)
+    empty_scene.collection.objects.link(other)
+    make_active(obj)
+    return obj, other
+
+
+def test_limit_on_a_shared_mesh_warns_and_names_the_other_objects(vb, twin, tmp_path, capfd):
+    obj, other = twin
+    capfd.readouterr()
+    path = tmp_path / "limit.json"
+    assert bpy.ops.vblend.limit_influences(max_influences=1, report_path=str(path)) == {"FINISHED"}
+    report = json.loads(path.read_text())
+    assert report["shared_with"] == ["Twin"]
+    (line,) = [m for m in messages(capfd) if "'Tube'" in m]
+    assert line.startswith("Warning: ")
+    assert "the mesh is shared: 'Twin' use the same weights and now have them capped too" in line
+    assert other.data == obj.data  # not refused: the user may mean it
+
+    path = tmp_path / "restore.json"
+    assert bpy.ops.vblend.restore_influences(report_path=str(path)) == {"FINISHED"}
+    assert json.loads(path.read_text())["shared_with"] == ["Twin"]
+    assert any(m.startswith("Warning: ") and "the mesh is shared: 'Twin' change too" in m for m in messages(capfd))
+
+
+def test_palette_and_bake_on_a_shared_mesh_warn(vb, twin, tmp_path, capfd):
+    obj, _other = twin
+    capfd.readouterr()
+    path = tmp_path / "palette.json"
+    assert bpy.ops.vblend.build_palette(report_path=str(path)) == {"FINISHED"}
+    assert json.loads(path.read_text())["shared_with"] == ["Twin"]
+    assert any(m.startswith("Warning: ") and "the mesh is shared: 'Twin' get the same subsets" in m for m in messages(capfd))
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3) == {"FINISHED"}
+    assert any(
+        m.startswith("Warning: ") and "the mesh is shared: 'Twin' have the baked keys too" in m for m in messages(capfd)
+    )
+
+
+def test_a_mesh_of_its_own_gets_no_shared_warning(vb, tube, tmp_path, capfd):
+    capfd.readouterr()
+    path = tmp_path / "limit.json"
+    assert bpy.ops.vblend.limit_influences(max_influences=2, report_path=str(path)) == {"FINISHED"}
+    assert json.loads(path.read_text())["shared_with"] == []
+    assert not any("shared" in m for m in messages(capfd))
+
+
+def test_cli_bake_lists_the_other_users(vb, twin, tmp_path):
+    path = tmp_path / "twin.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    code, lines = run_cli(vb, tmp_path, "bake", "--object", "Tube", str(path))
+    assert code == 0 and lines[0]["objects"][0]["shared_with"] == ["Twin"]
+
+
+# A report describes what is on the mesh, or is not written ------------------------------------------
+
+EARLIER = b'{"an earlier report": true}\n'
+
+
+def _fail_once(monkeypatch, module, name, on_call: int):
+    """Make module.name raise on its on_call-th call (rollbacks then use the real one)."""
+    real = getattr(module, name)
+    calls = {"n": 0}
+
+    def faulty(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == on_call:
+            raise MemoryError(f"injected fault in {name}")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, faulty)
+    return calls
+
+
+@pytest.mark.parametrize(
+    "module, step, on_call",
+    [
+        ("bridge", "replace_vertex_groups", 1),  # the first write: the capped groups
+        ("bridge", "write_point_colors", 1),  # the last: the heatmap
+    ],
+)
+def test_a_failed_limit_leaves_the_earlier_report_untouched(vb, tube, tmp_path, monkeypatch, module, step, on_call):
+    obj, _arm = tube
+    path = tmp_path / "limit.json"
+    path.write_bytes(EARLIER)
+    before = state(vb, obj)
+    calls = _fail_once(monkeypatch, getattr(vb.operators, module), step, on_call)
+    with pytest.raises(RuntimeError, match=f"injected fault in {step}"):
+        bpy.ops.vblend.limit_influences(max_influences=1, report_path=str(path))
+    assert calls["n"] >= on_call
+    monkeypatch.undo()
+    assert path.read_bytes() == EARLIER
+    assert state(vb, obj) == before
+
+
+@pytest.mark.parametrize(
+    "module, step, on_call",
+    [
+        ("bridge", "write_attribute", 1),  # the first write: the subsets
+        ("palette", "_set_active_names", 1),  # the last
+    ],
+)
+def test_a_failed_palette_leaves_the_earlier_report_untouched(vb, tube, tmp_path, monkeypatch, module, step, on_call):
+    obj, _arm = tube
+    path = tmp_path / "palette.json"
+    assert bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=2, fit_faces=True, report_path=str(path)) == {
+        "FINISHED"
+    }
+    earlier = path.read_bytes()
+    before = state(vb, obj)
+    _fail_once(monkeypatch, getattr(vb.operators, module), step, on_call)
+    with pytest.raises(RuntimeError, match="injected fault"):
+        bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=3, show_colors=True, report_path=str(path))
+    monkeypatch.undo()
+    assert path.read_bytes() == earlier
+    assert state(vb, obj) == before
+
+
+@pytest.mark.parametrize(("step", "on_call"), [("replace_vertex_groups", 1), ("remove_attribute", 7)])
+def test_a_failed_restore_leaves_the_earlier_report_untouched(vb, tube, tmp_path, monkeypatch, step, on_call):
+    obj, _arm = tube
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    path = tmp_path / "restore.json"
+    path.write_bytes(EARLIER)
+    before = state(vb, obj)
+    _fail_once(monkeypatch, vb.operators.bridge, step, on_call)
+    with pytest.raises(RuntimeError, match=f"injected fault in {step}"):
+        bpy.ops.vblend.restore_influences(report_path=str(path))
+    monkeypatch.undo()
+    assert path.read_bytes() == EARLIER
+    assert state(vb, obj) == before
+
+
+@pytest.mark.parametrize(
+    "operator, options",
+    [("limit_influences", {"max_influences": 1}), ("build_palette", {}), ("restore_influences", {})],
+)
+def test_a_report_that_cannot_be_written_puts_the_mesh_back(vb, tube, tmp_path, operator, options):
+    # The report is written last; when it fails (here: its folder is gone) the mesh is put back,
+    # so no operator leaves the mesh changed without the report it was asked for.
+    obj, _arm = tube
+    if operator == "restore_influences":
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    before = state(vb, obj)
+    missing = tmp_path / "gone" / "report.json"
+    with pytest.raises(RuntimeError, match="gone"):
+        getattr(bpy.ops.vblend, operator)(report_path=str(missing), **options)
+    assert state(vb, obj) == before
+    assert not missing.parent.exists()
