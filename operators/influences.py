@@ -70,8 +70,12 @@ STREAM_SOURCE = "vblend_blend_source"
 BACKUP_WRITTEN = "vblend_backup_written"
 # Backed-up groups found edited when a later Limit ran (Restore warns about them).
 BACKUP_EDITED = "vblend_backup_edited"
+# The vertex count when Limit wrote the fingerprints (they only compare on the same vertices).
+BACKUP_VERTICES = "vblend_backup_vertex_count"
 # Custom properties limit_influences writes (restore_influences removes them).
-_PROPERTIES = (BACKUP_GROUPS, BACKUP_WRITTEN, BACKUP_EDITED, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE)
+_PROPERTIES = (
+    BACKUP_GROUPS, BACKUP_WRITTEN, BACKUP_EDITED, BACKUP_VERTICES, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE
+)
 HEATMAP = "vblend_capping_error"
 
 SAMPLED_POSES = 24
@@ -120,12 +124,14 @@ class WeightBackup:
     written : fingerprint of what the latest Limit wrote into each group, or None
               for a backup saved before fingerprints existed (every group then, changed or not)
     edited  : backed-up groups found edited when a later Limit ran
+    vertex_count : the mesh's vertices when the fingerprints were written (None: not stored)
     """
 
     names: list[str]
     weights: np.ndarray
     written: list[str] | None
     edited: list[str]
+    vertex_count: int | None = None
 
     @classmethod
     def read(cls, mesh) -> WeightBackup | None:
@@ -144,7 +150,8 @@ class WeightBackup:
             dense = np.zeros((vertex_count, len(names)), np.float32)
         written = list(mesh[BACKUP_WRITTEN]) if BACKUP_WRITTEN in mesh else None
         edited = list(mesh[BACKUP_EDITED]) if BACKUP_EDITED in mesh else []
-        return cls(names, np.ascontiguousarray(dense, np.float32), written, edited)
+        count = int(mesh[BACKUP_VERTICES]) if BACKUP_VERTICES in mesh else None
+        return cls(names, np.ascontiguousarray(dense, np.float32), written, edited, count)
 
     @property
     def slot_count(self) -> int:
@@ -161,6 +168,7 @@ class WeightBackup:
         mesh[BACKUP_GROUPS] = self.names
         mesh[BACKUP_WRITTEN] = self.written or []
         mesh[BACKUP_EDITED] = self.edited
+        mesh[BACKUP_VERTICES] = len(mesh.vertices)
 
 
 def _merged_backup(mesh, group_names: list[str], old: np.ndarray, new: np.ndarray, changed: list[int]) -> WeightBackup:
@@ -178,10 +186,12 @@ def _merged_backup(mesh, group_names: list[str], old: np.ndarray, new: np.ndarra
         stored.written = [""] * len(stored.names)
     column = {name: g for g, name in enumerate(group_names)}
     names, written, edited = list(stored.names), list(stored.written), list(stored.edited)
+    same_vertices = stored.vertex_count in (None, len(old))
     for b, name in enumerate(names):
         g = column.get(name)
-        if g is not None and written[b] and weight_fingerprint(old[:, g]) != written[b] and name not in edited:
-            edited.append(name)
+        if g is not None and written[b] and name not in edited:
+            if not same_vertices or weight_fingerprint(old[:, g]) != written[b]:
+                edited.append(name)
     added = [g for g in changed if group_names[g] not in stored.names]
     weights = np.concatenate([stored.weights, old[:, added]], axis=1)
     names += [group_names[g] for g in added]
@@ -376,6 +386,8 @@ class RestorePlan:
     deleted  : groups Limit changed that were deleted since: they stay deleted
     kept     : the current groups Restore leaves exactly as they are
     legacy   : the backup predates fingerprints, so edits since Limit cannot be told apart
+    vertices_changed : vertices were added or deleted since Limit: the saved weights of the
+               vertices there now are put back, and edits since cannot be told apart
     """
 
     obj: bpy.types.Object
@@ -390,6 +402,7 @@ class RestorePlan:
     current_names: list[str]
     current: np.ndarray
     slots: int
+    vertices_changed: bool = False
 
     def report(self) -> dict:
         return {
@@ -401,7 +414,8 @@ class RestorePlan:
             "deleted_since_limit": self.deleted,
             "kept_groups": self.kept,
             "shared_with": self.shared_with,
-            "edits_detectable": not self.legacy,
+            "edits_detectable": not (self.legacy or self.vertices_changed),
+            "vertices_changed_since_limit": self.vertices_changed,
         }
 
     def warnings(self) -> list[str]:
@@ -418,6 +432,11 @@ class RestorePlan:
             found.append(f"renamed since Limit, put back under the new name: {', '.join(renamed)}")
         if self.legacy:
             found.append("weights saved by an earlier vblend: edits since Limit cannot be detected")
+        if self.vertices_changed:
+            found.append(
+                "vertices were added or deleted since Limit: the saved weights of the vertices there now are put "
+                "back, and edits since Limit cannot be detected"
+            )
         if self.shared_with:
             found.append(f"the mesh is shared: {names(self.shared_with)} change too")
         return found
@@ -438,6 +457,9 @@ def plan_restore(obj) -> RestorePlan:
     fingerprints = [weight_fingerprint(current[:, g]) for g in range(len(current_names))]
     written = backup.written or [""] * len(backup.names)
     empty = weight_fingerprint(np.zeros(len(mesh.vertices), np.float32))
+    vertices_changed = backup.vertex_count is not None and backup.vertex_count != len(mesh.vertices)
+    if vertices_changed:
+        written = [""] * len(backup.names)  # fingerprints of other vertices: they tell nothing now
     restored, edited, deleted, picks = {}, [], [], []
     for b, name in enumerate(backup.names):
         target = name if name in column else None
@@ -469,6 +491,7 @@ def plan_restore(obj) -> RestorePlan:
         current_names=current_names,
         current=current,
         slots=_stored_slot_count(mesh),
+        vertices_changed=vertices_changed,
     )
 
 

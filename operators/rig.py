@@ -195,6 +195,13 @@ def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
         raise InvalidRigError(f"Object '{obj.name}' is of type {obj.type}, not a mesh.")
     if obj.mode == "EDIT" or obj.data.is_editmode:
         raise InvalidRigError(f"Mesh '{obj.name}' is in Edit Mode: leave it first so its edits reach the mesh data.")
+    if obj.mode == "SCULPT" and obj.use_dynamic_topology_sculpting:
+        # Like Edit Mode the geometry then lives in a BMesh; leaving Sculpt Mode writes it back over
+        # the mesh (measured: capped groups reverted, vblend's attributes and baked keys replaced).
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' is in Sculpt Mode with Dynamic Topology, which keeps its geometry outside the "
+            "mesh data: turn Dyntopo off or leave Sculpt Mode first."
+        )
     return obj
 
 

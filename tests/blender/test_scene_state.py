@@ -390,3 +390,62 @@ def test_a_report_that_cannot_be_written_puts_the_mesh_back(vb, tube, tmp_path, 
         getattr(bpy.ops.vblend, operator)(report_path=str(missing), **options)
     assert state(vb, obj) == before
     assert not missing.parent.exists()
+
+
+# Other odd scene states ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("operator, options", ALL_OPERATORS)
+def test_dynamic_topology_sculpting_is_refused(vb, tube, operator, options):
+    # Measured before the refusal: Limit and the bake ran, and leaving Sculpt Mode wrote the BMesh
+    # back over the mesh: the groups were the originals again, the stream and backup attributes
+    # gone, the baked keys replaced by Basis.
+    obj, _arm = tube
+    assert bpy.ops.object.mode_set(mode="SCULPT") == {"FINISHED"}
+    assert bpy.ops.sculpt.dynamic_topology_toggle() == {"FINISHED"}
+    before = snapshot(vb, obj)
+    assert error_of(getattr(bpy.ops.vblend, operator), **options) == (
+        "Mesh 'Tube' is in Sculpt Mode with Dynamic Topology, which keeps its geometry outside the mesh data: "
+        "turn Dyntopo off or leave Sculpt Mode first."
+    )
+    assert snapshot(vb, obj) == before
+    bpy.ops.sculpt.dynamic_topology_toggle()
+    assert getattr(bpy.ops.vblend, operator)(**options) == {"FINISHED"}  # plain sculpting is fine
+
+
+@pytest.mark.parametrize("how", ["excluded", "hidden"])
+def test_writing_operators_run_on_a_mesh_in_an_excluded_or_hidden_collection(vb, tube, empty_scene, tmp_path, how):
+    obj, _arm = tube
+    original = group_weights(vb, obj)
+    collection = bpy.data.collections.new("Props")
+    empty_scene.collection.children.link(collection)
+    empty_scene.collection.objects.unlink(obj)
+    collection.objects.link(obj)
+    if how == "excluded":
+        bpy.context.view_layer.layer_collection.children["Props"].exclude = True
+    else:
+        collection.hide_viewport = True
+    with bpy.context.temp_override(active_object=obj, object=obj):
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+        assert (np.count_nonzero(group_weights(vb, obj), axis=1) <= 1).all()
+        assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3) == {"FINISHED"}
+        assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert np.array_equal(group_weights(vb, obj).view(np.uint32), original.view(np.uint32))
+    assert [kb.name for kb in obj.data.shape_keys.key_blocks] == ["Basis", "vblend_0001", "vblend_0002", "vblend_0003"]
+
+
+def test_restore_after_vertices_were_deleted_puts_back_the_remaining_ones(vb, tube, tmp_path):
+    import bmesh
+
+    obj, _arm = tube
+    original = group_weights(vb, obj)
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    mesh = bmesh.new()
+    mesh.from_mesh(obj.data)
+    bmesh.ops.delete(mesh, geom=mesh.verts[:12], context="VERTS")
+    mesh.to_mesh(obj.data)
+    mesh.free()
+    path = tmp_path / "restore.json"
+    assert bpy.ops.vblend.restore_influences(report_path=str(path)) == {"FINISHED"}
+    assert np.array_equal(group_weights(vb, obj).view(np.uint32), original[12:].view(np.uint32))
+    assert json.loads(path.read_text())["vertices_changed_since_limit"] is True
