@@ -141,6 +141,12 @@ class WeightBackup:
         slots = 0
         while BACKUP_GROUP_ATTR.format(slots) in mesh.attributes:
             slots += 1
+        if names and slots == 0:
+            # Every backed-up group had a weight before Limit: the attributes were removed behind vblend's back.
+            raise InvalidRigError(
+                f"Mesh '{mesh.name}': the weights Limit Influences saved are gone (the hidden attributes "
+                f"'{BACKUP_GROUP_ATTR.format(0)}' ... are missing): nothing can be restored; Limit's groups are left as they are."
+            )
         columns = [bridge.read_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), np.int32) for k in range(slots)]
         values = [bridge.read_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k)) for k in range(slots)]
         vertex_count = len(mesh.vertices)

@@ -155,10 +155,10 @@ def _missing_library_error(what: str, datablock, library: bpy.types.Library, nee
 
 def require_present(obj: bpy.types.Object) -> None:
     """InvalidRigError naming the library file when the object or its data comes from a missing library."""
-    for what, datablock in (("Object", obj), ("Data", obj.data)):
+    for datablock, needed_by in ((obj, ""), (obj.data, f" (the data of '{obj.name}')")):
         library = missing_library(datablock) if datablock is not None else None
         if library is not None:
-            raise _missing_library_error(what, datablock, library, f" (of '{obj.name}')" if what == "Data" else "")
+            raise _missing_library_error(type(datablock).__name__, datablock, library, needed_by)
 
 
 def require_armatures_present(obj: bpy.types.Object, enabled_only: bool) -> None:
@@ -207,6 +207,7 @@ def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
 
 def require_editable(obj: bpy.types.Object) -> None:
     """Refuse linked (library) data: edits to it would be lost on save."""
+    require_present(obj)  # a missing library says more than "linked"
     for datablock in (obj, obj.data):
         if datablock.library is not None:
             raise InvalidRigError(

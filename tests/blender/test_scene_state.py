@@ -449,3 +449,40 @@ def test_restore_after_vertices_were_deleted_puts_back_the_remaining_ones(vb, tu
     assert bpy.ops.vblend.restore_influences(report_path=str(path)) == {"FINISHED"}
     assert np.array_equal(group_weights(vb, obj).view(np.uint32), original[12:].view(np.uint32))
     assert json.loads(path.read_text())["vertices_changed_since_limit"] is True
+
+
+def test_a_local_object_whose_mesh_is_in_a_missing_library_is_named(vb, tmp_path):
+    bpy.ops.wm.read_homefile(use_empty=True)
+    build(vb, bpy.context.scene, bone_count=3, max_influences=3)
+    library = tmp_path / "lib.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(library))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
+        dst.meshes = ["Tube"]
+    local = bpy.data.objects.new("LocalObj", dst.meshes[0])
+    bpy.context.scene.collection.objects.link(local)
+    rig = bpy.data.objects.new("Rig", bpy.data.armatures.new("Rig"))
+    bpy.context.scene.collection.objects.link(rig)
+    local.modifiers.new("Armature", "ARMATURE").object = rig
+    main = tmp_path / "main.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(main))
+    library.unlink()
+    bpy.ops.wm.open_mainfile(filepath=str(main))
+    make_active(bpy.data.objects["LocalObj"])
+    expected = _missing("Mesh", "Tube", library, " (the data of 'LocalObj')")
+    for operator, options in ALL_OPERATORS:
+        assert error_of(getattr(bpy.ops.vblend, operator), **options) == expected
+
+
+def test_restore_refuses_when_the_saved_weights_are_gone(vb, tube):
+    # Hidden attributes removed behind vblend's back: restoring "nothing" would zero the groups.
+    obj, _arm = tube
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    for name in [a.name for a in obj.data.attributes if a.name.startswith(".vblend_backup")]:
+        obj.data.attributes.remove(obj.data.attributes[name])
+    before = state(vb, obj)
+    assert error_of(bpy.ops.vblend.restore_influences) == (
+        "Mesh 'Tube': the weights Limit Influences saved are gone (the hidden attributes '.vblend_backup_group_0' "
+        "... are missing): nothing can be restored; Limit's groups are left as they are."
+    )
+    assert state(vb, obj) == before
