@@ -12,8 +12,9 @@ Written on the mesh by limit_influences (README: "The capped blend stream"):
   that changed them, in hidden attributes ``.vblend_backup_group_k`` (INT) and
   ``.vblend_backup_weight_k`` (FLOAT) with the group names in
   ``mesh["vblend_backup_groups"]``, for `vblend.restore_influences`; with
-  them a fingerprint of what Limit wrote into each (``vblend_backup_written``)
-  and the groups edited between two Limits (``vblend_backup_edited``).
+  them a fingerprint of what Limit wrote into each (``vblend_backup_written``,
+  for ``vblend_backup_vertex_count`` vertices) and the groups edited between
+  two Limits (``vblend_backup_edited``).
 
 Restore puts back only those groups, by name; every other group (added or
 left alone by Limit) stays exactly as it is. A group Limit changed that was
