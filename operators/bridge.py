@@ -624,6 +624,12 @@ class RollbackOnError:
             if attribute is None:
                 self._attributes[name] = None
                 continue
+            if attribute.data_type not in _ATTRIBUTE_LAYOUT:
+                # Not one vblend wrote (it writes none of these types), and it could not be put back.
+                raise InvalidRigError(
+                    f"Mesh '{mesh.name}' has an attribute '{name}' of type {attribute.data_type}; "
+                    "vblend would replace it: rename it first."
+                )
             field, width, dtype = _ATTRIBUTE_LAYOUT[attribute.data_type]
             values = np.empty(len(attribute.data) * width, dtype)
             attribute.data.foreach_get(field, values)

@@ -227,7 +227,7 @@ def state(vb, obj) -> dict:
         for k, v in mesh.items()
     }
     for attribute in mesh.attributes:
-        if attribute.name.startswith((".vblend", "vblend")):
+        if attribute.name.startswith((".vblend", "vblend")) and vb.operators.bridge.attribute_supported(attribute.data_type):
             domain, data_type, values = vb.operators.bridge.read_attribute(mesh, attribute.name)
             result[attribute.name] = (domain, data_type, values.tobytes())
     result["active_color"] = mesh.color_attributes.active_color_name
@@ -484,5 +484,24 @@ def test_restore_refuses_when_the_saved_weights_are_gone(vb, tube):
     assert error_of(bpy.ops.vblend.restore_influences) == (
         "Mesh 'Tube': the weights Limit Influences saved are gone (the hidden attributes '.vblend_backup_group_0' "
         "... are missing): nothing can be restored; Limit's groups are left as they are."
+    )
+    assert state(vb, obj) == before
+
+
+@pytest.mark.parametrize(
+    "name, data_type, domain, operator, options",
+    [
+        ("vblend_blend_weights", "QUATERNION", "POINT", "limit_influences", {"max_influences": 1}),
+        ("vblend_capping_error", "INT8", "EDGE", "limit_influences", {"max_influences": 1}),
+        ("vblend_verify_error", "STRING", "POINT", "verify", {"write_heatmap": True}),
+    ],
+)
+def test_an_attribute_of_the_users_with_a_name_vblend_writes_is_refused(vb, tube, name, data_type, domain, operator, options):
+    # A type vblend never writes is the user's own; it was a KeyError traceback before.
+    obj, _arm = tube
+    obj.data.attributes.new(name, data_type, domain)
+    before = state(vb, obj)
+    assert error_of(getattr(bpy.ops.vblend, operator), **options) == (
+        f"Mesh 'Tube' has an attribute '{name}' of type {data_type}; vblend would replace it: rename it first."
     )
     assert state(vb, obj) == before
