@@ -104,7 +104,8 @@ def baked_keys(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:
     key = obj.data.shape_keys if obj.type == "MESH" else None
     if key is None:
         return []
-    found = [(baked_frame(kb.name), kb) for kb in key.key_blocks]
+    # The reference key is never a baked frame, whatever its name.
+    found = [(baked_frame(kb.name), kb) for kb in key.key_blocks if kb != key.reference_key]
     return sorted(((f, kb) for f, kb in found if f is not None), key=lambda item: item[0])
 
 
@@ -156,6 +157,12 @@ def _check_bakeable(obj: bpy.types.Object) -> None:
     key = obj.data.shape_keys
     if key is not None and key.library is not None:
         raise InvalidRigError(f"The shape keys of '{obj.name}' are linked from a library: make them local first.")
+    if key is not None and baked_frame(key.reference_key.name) is not None:
+        # A re-bake replaces vblend_<frame> keys: this one is the mesh's rest shape.
+        raise InvalidRigError(
+            f"The reference shape key of '{obj.name}' is named '{key.reference_key.name}', the name vblend gives "
+            "the key it bakes for that frame: rename it (Basis) before baking."
+        )
     if key is not None and not key.use_relative:
         raise UnsupportedFeatureError(
             f"Mesh '{obj.name}' uses absolute shape keys (Relative is off): baked keys are relative to Basis; "

@@ -505,3 +505,17 @@ def test_an_attribute_of_the_users_with_a_name_vblend_writes_is_refused(vb, tube
         f"Mesh 'Tube' has an attribute '{name}' of type {data_type}; vblend would replace it: rename it first."
     )
     assert state(vb, obj) == before
+
+
+def test_a_reference_key_named_like_a_baked_frame_is_refused_not_replaced(vb, tube):
+    # Before: the re-bake removed it as an earlier baked key, and the user's next key became the rest shape.
+    obj, _arm = tube
+    obj.shape_key_add(name="Basis").name = "vblend_0002"
+    obj.shape_key_add(name="Smile")
+    before = state(vb, obj)
+    assert error_of(bpy.ops.vblend.bake_shape_keys, frame_start=1, frame_end=3) == (
+        "The reference shape key of 'Tube' is named 'vblend_0002', the name vblend gives the key it bakes for that "
+        "frame: rename it (Basis) before baking."
+    )
+    assert state(vb, obj) == before
+    assert vb.operators.bake.baked_keys(obj) == []  # nor is it exported as a frame
