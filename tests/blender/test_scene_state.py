@@ -519,3 +519,16 @@ def test_a_reference_key_named_like_a_baked_frame_is_refused_not_replaced(vb, tu
     )
     assert state(vb, obj) == before
     assert vb.operators.bake.baked_keys(obj) == []  # nor is it exported as a frame
+
+
+def test_a_failed_limit_writes_no_report_where_there_was_none(vb, tube, tmp_path, monkeypatch):
+    # Before: the report was written first and said "vertices_changed: 288" about a mesh left unchanged.
+    obj, _arm = tube
+    path = tmp_path / "limit.json"
+    before = state(vb, obj)
+    _fail_once(monkeypatch, vb.operators.bridge, "write_point_colors", 1)
+    with pytest.raises(RuntimeError, match="injected fault in write_point_colors"):
+        bpy.ops.vblend.limit_influences(max_influences=1, report_path=str(path))
+    monkeypatch.undo()
+    assert not path.exists()
+    assert state(vb, obj) == before
