@@ -608,14 +608,19 @@ class RollbackOnError:
     weights     : (V, G) float32 their weights now (None: groups untouched)
     attributes  : names of mesh attributes the write may create or replace
     properties  : mesh custom-property keys the write may set
+    rewritten   : the groups the write may rewrite (None: any); when the
+                  groups are still all there, in order, only these are put back
+                  (`replace_vertex_groups`), so the others keep even their
+                  zero-weight members
 
     Operators compute first and write last; this covers the last step too.
     """
 
-    def __init__(self, obj, group_names=None, weights=None, attributes=(), properties=()):
+    def __init__(self, obj, group_names=None, weights=None, attributes=(), properties=(), rewritten=None):
         mesh = obj.data
         self._obj = obj
         self._groups = (list(group_names), weights.copy()) if weights is not None else None
+        self._rewritten = list(rewritten) if rewritten is not None else None
         self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
         self._active_group = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
         self._attributes = {}
@@ -648,7 +653,12 @@ class RollbackOnError:
     def rollback(self) -> None:
         mesh = self._obj.data
         if self._groups is not None:
-            write_vertex_groups(self._obj, self._groups[1], self._groups[0])
+            names, weights = self._groups
+            if self._rewritten is not None and [g.name for g in self._obj.vertex_groups] == names:
+                columns = [names.index(name) for name in self._rewritten]
+                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten)
+            else:
+                write_vertex_groups(self._obj, weights, names)
             for group in self._obj.vertex_groups:
                 group.lock_weight = self._locks.get(group.name, False)
             active = self._obj.vertex_groups.get(self._active_group) if self._active_group is not None else None

@@ -354,6 +354,7 @@ def _capping_rollback(plan: CappingPlan) -> bridge.RollbackOnError:
         plan.all_weights if plan.changed else None,
         attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(slots),
         properties=list(_PROPERTIES),
+        rewritten=plan.changed,
     )
 
 
@@ -509,6 +510,7 @@ def _restore_rollback(plan: RestorePlan) -> bridge.RollbackOnError:
         plan.current,
         attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(plan.slots),
         properties=list(_PROPERTIES),
+        rewritten=plan.targets,
     )
 
 

@@ -532,3 +532,27 @@ def test_a_failed_limit_writes_no_report_where_there_was_none(vb, tube, tmp_path
     monkeypatch.undo()
     assert not path.exists()
     assert state(vb, obj) == before
+
+
+def _members(obj, group: str) -> list[tuple[int, float]]:
+    index = obj.vertex_groups[group].index
+    return [(v.index, g.weight) for v in obj.data.vertices for g in v.groups if g.group == index]
+
+
+@pytest.mark.parametrize("operator", ["limit_influences", "restore_influences"])
+def test_a_bad_report_path_leaves_the_other_groups_members_alone(vb, tube, tmp_path, operator):
+    # The mesh is put back when the report fails: only the groups vblend rewrote are rewritten back,
+    # so a group of the user's keeps even its members of weight 0.
+    obj, _arm = tube
+    if operator == "restore_influences":
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    mask = obj.vertex_groups.new(name="UserMask")
+    mask.add(list(range(20)), 0.0, "REPLACE")
+    mask.add(list(range(20, 30)), 0.5, "REPLACE")
+    members = _members(obj, "UserMask")
+    before = state(vb, obj)
+    with pytest.raises(RuntimeError, match="gone"):
+        options = {"max_influences": 1} if operator == "limit_influences" else {}
+        getattr(bpy.ops.vblend, operator)(report_path=str(tmp_path / "gone" / "report.json"), **options)
+    assert state(vb, obj) == before
+    assert _members(obj, "UserMask") == members
