@@ -297,3 +297,19 @@ def test_limit_rewrites_only_the_groups_it_changes(vb, chain, tmp_path):
     assert "UserMask" not in report["groups_changed"] and report["groups_changed"]
     assert memberships(obj, "UserMask") == members  # zero-weight members would not survive a rewrite
     assert list(obj.data["vblend_backup_groups"]) == report["groups_changed"]
+
+
+def test_restore_keeps_a_group_order_the_user_changed_since_limit(vb, chain, tmp_path, capfd):
+    obj, _ = chain
+    names = [g.name for g in obj.vertex_groups]
+    original = group_weights(vb, obj, names)
+    limit(obj, tmp_path, max_influences=2)
+    with bpy.context.temp_override(object=obj, active_object=obj):
+        obj.vertex_groups.active_index = obj.vertex_groups["Bone.007"].index
+        assert bpy.ops.object.vertex_group_move(direction="UP") == {"FINISHED"}
+    reordered = [g.name for g in obj.vertex_groups]
+    assert reordered != names
+    restore(tmp_path, capfd)
+    assert [g.name for g in obj.vertex_groups] == reordered
+    assert obj.vertex_groups.active.name == "Bone.007"
+    assert np.array_equal(group_weights(vb, obj, names).view(np.uint32), original.view(np.uint32))
