@@ -31,6 +31,7 @@ __all__ = [
     "read_matrix",
     "DeformInputReader",
     "write_vertex_groups",
+    "replace_vertex_groups",
     "new_mesh",
     "write_point_attribute",
     "read_point_attribute",
@@ -345,6 +346,53 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
         mesh.attributes.active = mesh.attributes[active_attribute]
 
 
+
+def replace_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names: list[str]) -> None:
+    """Rewrite only these existing vertex groups; every other group is left exactly as it is.
+
+    weights     : (V, G) float32; a vertex belongs to group g where its weight is non-zero
+    group_names : G names of existing groups
+
+    Each group is removed and made again from a float attribute (as in
+    `write_vertex_groups`), then the groups are put back in their order
+    (temporary names sorted by Blender's Sort Vertex Groups, then the real
+    names). Lock flags, the active group and the active attribute are kept.
+    """
+    mesh = obj.data
+    weights = np.ascontiguousarray(weights, np.float32)
+    if weights.shape != (len(mesh.vertices), len(group_names)):
+        raise ValueError(f"weights must be ({len(mesh.vertices)}, {len(group_names)}), got {weights.shape}.")
+    missing = [name for name in group_names if obj.vertex_groups.get(name) is None]
+    if missing:
+        raise ValueError(f"no vertex group {', '.join(missing)} on '{obj.name}'.")
+    if not group_names:
+        return
+    order = [g.name for g in obj.vertex_groups]
+    locked = {g.name: g.lock_weight for g in obj.vertex_groups}
+    active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
+    active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
+    temp_name = _TEMP_PREFIX + "_group"
+    with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
+        for g, name in enumerate(group_names):
+            obj.vertex_groups.remove(obj.vertex_groups[name])
+            attribute = _set_point_attribute(mesh, temp_name, weights[:, g], "FLOAT")
+            mesh.attributes.active = attribute
+            bpy.ops.geometry.attribute_convert(mode="VERTEX_GROUP")
+            group = obj.vertex_groups[temp_name]
+            group.name = name
+            group.lock_weight = locked[name]
+        if [g.name for g in obj.vertex_groups] != order:
+            position = {name: i for i, name in enumerate(order)}
+            for group in obj.vertex_groups:
+                group.name = f"{_TEMP_PREFIX}_sort_{position[group.name]:06d}"
+            bpy.ops.object.vertex_group_sort(sort_type="NAME")
+            for group in obj.vertex_groups:
+                group.name = order[int(group.name.rsplit("_", 1)[1])]
+    if active is not None and active in obj.vertex_groups:
+        obj.vertex_groups.active_index = obj.vertex_groups[active].index
+    if active_attribute is not None and active_attribute in mesh.attributes:
+        mesh.attributes.active = mesh.attributes[active_attribute]
+
 # Shape keys and keyframes (bake, export) --------------------------------------------------------
 
 
@@ -542,6 +590,16 @@ def write_attribute(mesh: bpy.types.Mesh, name: str, domain: str, data_type: str
 
 
 
+def _plain_copy(value):
+    """A custom property's value as plain Python: ID property arrays and groups are views that die with the key."""
+    for convert in ("to_dict", "to_list"):
+        if hasattr(value, convert):
+            return getattr(value, convert)()
+    if isinstance(value, (list, tuple)):
+        return [_plain_copy(v) for v in value]
+    return value
+
+
 class RollbackOnError:
     """Put back what a write phase touches if it fails part way.
 
@@ -550,27 +608,39 @@ class RollbackOnError:
     weights     : (V, G) float32 their weights now (None: groups untouched)
     attributes  : names of mesh attributes the write may create or replace
     properties  : mesh custom-property keys the write may set
+    rewritten   : the groups the write may rewrite (None: any); when the
+                  groups are still all there, in order, only these are put back
+                  (`replace_vertex_groups`), so the others keep even their
+                  zero-weight members
 
     Operators compute first and write last; this covers the last step too.
     """
 
-    def __init__(self, obj, group_names=None, weights=None, attributes=(), properties=()):
+    def __init__(self, obj, group_names=None, weights=None, attributes=(), properties=(), rewritten=None):
         mesh = obj.data
         self._obj = obj
         self._groups = (list(group_names), weights.copy()) if weights is not None else None
+        self._rewritten = list(rewritten) if rewritten is not None else None
         self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
+        self._active_group = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
         self._attributes = {}
         for name in attributes:
             attribute = mesh.attributes.get(name)
             if attribute is None:
                 self._attributes[name] = None
                 continue
+            if attribute.data_type not in _ATTRIBUTE_LAYOUT:
+                # Not one vblend wrote (it writes none of these types), and it could not be put back.
+                raise InvalidRigError(
+                    f"Mesh '{mesh.name}' has an attribute '{name}' of type {attribute.data_type}; "
+                    "vblend would replace it: rename it first."
+                )
             field, width, dtype = _ATTRIBUTE_LAYOUT[attribute.data_type]
             values = np.empty(len(attribute.data) * width, dtype)
             attribute.data.foreach_get(field, values)
             self._attributes[name] = (attribute.domain, attribute.data_type, field, values)
         self._active_color = mesh.color_attributes.active_color_name
-        self._properties = {key: (mesh[key] if key in mesh else None) for key in properties}
+        self._properties = {key: _plain_copy(mesh[key]) if key in mesh else None for key in properties}
 
     def __enter__(self):
         return self
@@ -583,9 +653,16 @@ class RollbackOnError:
     def rollback(self) -> None:
         mesh = self._obj.data
         if self._groups is not None:
-            write_vertex_groups(self._obj, self._groups[1], self._groups[0])
+            names, weights = self._groups
+            if self._rewritten is not None and [g.name for g in self._obj.vertex_groups] == names:
+                columns = [names.index(name) for name in self._rewritten]
+                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten)
+            else:
+                write_vertex_groups(self._obj, weights, names)
             for group in self._obj.vertex_groups:
                 group.lock_weight = self._locks.get(group.name, False)
+            active = self._obj.vertex_groups.get(self._active_group) if self._active_group is not None else None
+            self._obj.vertex_groups.active_index = active.index if active is not None else -1
         for name, saved in self._attributes.items():
             remove_attribute(mesh, name)
             if saved is not None:
