@@ -6,7 +6,10 @@ set the statistics run over every (pose, vertex) pair: the max is the worst
 pair, the mean and RMS average over all P x V distances.
 
 Relative values divide by the bounding-box diagonal of the mesh, so that one
-tolerance works for a ring and for a building.
+tolerance works for a ring and for a building. They are undefined (None, with
+the reason in `relative_error_undefined`) when the diagonal is 0 (one vertex,
+or all vertices at one point) or the error is not finite; a pass/fail decision
+then rests on the absolute float32 floor alone (`float32_floor`).
 """
 
 from __future__ import annotations
@@ -17,12 +20,63 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "FLOAT32_ULPS",
+    "ZERO_DIAGONAL",
+    "NOT_FINITE",
+    "float32_floor",
+    "relative_error",
+    "finite_or_none",
+    "error_within_tolerance",
     "ErrorStats",
     "ErrorAccumulator",
     "bounding_diagonal",
     "displacement_error",
     "vertex_distances",
 ]
+
+
+# Float32 coordinates cannot agree more closely than their own spacing, about
+# eps x |coordinate|; a few float32 roundings separate two implementations of
+# one deformation, so errors up to 16 epsilons of the largest coordinate are
+# noise (Blender's own mesh tests allow 60). This floor is absolute: it is all
+# that is left to judge by when the diagonal is 0.
+FLOAT32_ULPS = 16
+
+ZERO_DIAGONAL = "bounding-box diagonal is 0"
+NOT_FINITE = "the error is not finite (NaN or infinite positions)"
+
+
+def float32_floor(max_abs_coordinate: float) -> float:
+    """The smallest error worth reporting for coordinates up to this size: `FLOAT32_ULPS` float32 epsilons of it."""
+    return FLOAT32_ULPS * float(np.finfo(np.float32).eps) * float(max_abs_coordinate)
+
+
+def relative_error(value: float, diagonal: float) -> tuple[float | None, str | None]:
+    """(value / diagonal, None), or (None, the reason) when that is undefined: a zero diagonal or a non-finite value."""
+    if not math.isfinite(value):
+        return None, NOT_FINITE
+    if not math.isfinite(diagonal):
+        return None, "bounding-box diagonal is not finite (NaN or infinite positions)"
+    if not diagonal > 0:
+        return None, ZERO_DIAGONAL
+    return value / diagonal, None
+
+
+def finite_or_none(value: float) -> float | None:
+    """A float for strict JSON (RFC 8259 has no NaN or Infinity): None when not finite."""
+    return float(value) if math.isfinite(value) else None
+
+
+def error_within_tolerance(error: dict | None, tolerance: float) -> bool:
+    """Whether an `ErrorStats.to_dict` error passes ``tolerance`` (a fraction of the diagonal).
+
+    Allowed: tolerance x diagonal, never below the float32 floor, which alone
+    decides on a zero diagonal. No error, or a non-finite one, fails.
+    """
+    if not error or error.get("max_error") is None:
+        return False
+    allowed = max(tolerance * error["diagonal"], float32_floor(error.get("max_abs_coordinate", 0.0)))
+    return error["max_error"] <= allowed
 
 
 def bounding_diagonal(positions: np.ndarray) -> float:
@@ -39,19 +93,15 @@ def bounding_diagonal(positions: np.ndarray) -> float:
     return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
 
 
-def _relative(value: float, diagonal: float) -> float:
-    # A zero diagonal (one point) leaves only "no error" meaningful.
-    if diagonal > 0:
-        return value / diagonal
-    return 0.0 if value == 0 else math.inf
-
-
 @dataclass(frozen=True)
 class ErrorStats:
     """Displacement error statistics, absolute and relative to a diagonal.
 
     worst_vertex and worst_pose locate the max (-1 when there are no vertices);
-    for a single deformation worst_pose is 0.
+    for a single deformation worst_pose is 0. A NaN distance counts as an
+    infinite max error (never a pass). max_abs_coordinate is the largest
+    finite |coordinate| of the reference positions (for `float32_floor`).
+    Relative values are None where undefined (`relative_error_undefined`).
     """
 
     max_error: float
@@ -62,39 +112,43 @@ class ErrorStats:
     diagonal: float
     vertex_count: int
     pose_count: int
+    max_abs_coordinate: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.diagonal >= 0 and math.isfinite(self.diagonal)):
             raise ValueError(f"diagonal must be finite and >= 0, got {self.diagonal}.")
 
     @property
-    def max_error_relative(self) -> float:
-        return _relative(self.max_error, self.diagonal)
+    def max_error_relative(self) -> float | None:
+        return relative_error(self.max_error, self.diagonal)[0]
 
     @property
-    def mean_error_relative(self) -> float:
-        return _relative(self.mean_error, self.diagonal)
+    def mean_error_relative(self) -> float | None:
+        return relative_error(self.mean_error, self.diagonal)[0]
 
     @property
-    def rms_error_relative(self) -> float:
-        return _relative(self.rms_error, self.diagonal)
+    def rms_error_relative(self) -> float | None:
+        return relative_error(self.rms_error, self.diagonal)[0]
+
+    @property
+    def relative_error_undefined(self) -> str | None:
+        """Why the relative values are None, or None when they are defined."""
+        return relative_error(self.max_error, self.diagonal)[1]
 
     def to_dict(self) -> dict:
-        """Plain JSON-ready values; a non-finite number becomes None."""
-
-        def clean(x: float) -> float | None:
-            return x if math.isfinite(x) else None
-
+        """Strict-JSON values: a non-finite number becomes None, and relative_error_undefined says why."""
         return {
-            "max_error": clean(self.max_error),
-            "mean_error": clean(self.mean_error),
-            "rms_error": clean(self.rms_error),
-            "max_error_relative": clean(self.max_error_relative),
-            "mean_error_relative": clean(self.mean_error_relative),
-            "rms_error_relative": clean(self.rms_error_relative),
+            "max_error": finite_or_none(self.max_error),
+            "mean_error": finite_or_none(self.mean_error),
+            "rms_error": finite_or_none(self.rms_error),
+            "max_error_relative": self.max_error_relative,
+            "mean_error_relative": self.mean_error_relative,
+            "rms_error_relative": self.rms_error_relative,
+            "relative_error_undefined": self.relative_error_undefined,
             "worst_vertex": self.worst_vertex,
             "worst_pose": self.worst_pose,
             "diagonal": self.diagonal,
+            "max_abs_coordinate": finite_or_none(self.max_abs_coordinate),
             "vertex_count": self.vertex_count,
             "pose_count": self.pose_count,
         }
@@ -129,6 +183,7 @@ class ErrorAccumulator:
         self._sum_sq = 0.0
         self._max = -1.0
         self._worst = (-1, -1)
+        self._max_abs = 0.0
 
     def add(self, reference: np.ndarray, candidate: np.ndarray) -> None:
         """reference, candidate : (V, 3) float, one pose."""
@@ -136,10 +191,17 @@ class ErrorAccumulator:
         if d.shape != (self.vertex_count,):
             raise ValueError(f"expected {self.vertex_count} vertices, got shape {d.shape}.")
         if d.size:
+            # argmax stops at the first NaN: it becomes an infinite error, never skipped.
             v = int(np.argmax(d))
-            if d[v] > self._max:
-                self._max = float(d[v])
+            worst = float(d[v]) if not math.isnan(d[v]) else math.inf
+            if worst > self._max:
+                self._max = worst
                 self._worst = (v, self._pose_count)
+            largest = float(np.abs(reference).max())
+            if not math.isfinite(largest):
+                finite = np.abs(reference[np.isfinite(reference)])
+                largest = float(finite.max()) if finite.size else 0.0
+            self._max_abs = max(self._max_abs, largest)
             np.maximum(self.vertex_max, d, out=self.vertex_max)
             self._sum += float(d.sum())
             self._sum_sq += float(np.dot(d, d))
@@ -158,6 +220,7 @@ class ErrorAccumulator:
             diagonal=float(diagonal),
             vertex_count=self.vertex_count,
             pose_count=self._pose_count,
+            max_abs_coordinate=self._max_abs,
         )
 
 

@@ -5,14 +5,21 @@ positions and the kernel's. The tolerance is relative to the bounding-box
 diagonal of the undeformed mesh (default 1e-5). Float32 coordinates far from
 the origin cannot agree better than their own spacing, so the allowed error
 also has a floor of `FLOAT32_ULPS` float32 epsilons of the largest coordinate
-(Blender's mesh tests use 60 epsilons); the report states both numbers.
+(Blender's mesh tests use 60 epsilons; `metrics.float32_floor`); the report
+states both numbers. On a zero diagonal (one vertex, or all at one point) the
+relative error is undefined: it is None in the report, with the reason, and
+the floor alone decides.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+
+from .errors import InvalidRigError
+from .metrics import FLOAT32_ULPS, ZERO_DIAGONAL, finite_or_none, float32_floor, relative_error
 
 __all__ = [
     "DEFAULT_TOLERANCE",
@@ -23,11 +30,11 @@ __all__ = [
     "frame_error",
     "displacements",
     "allowed_error",
+    "require_tolerance",
     "build_report",
 ]
 
 DEFAULT_TOLERANCE = 1e-5
-FLOAT32_ULPS = 16
 
 
 def bounding_diagonal(positions: np.ndarray) -> float:
@@ -39,21 +46,45 @@ def bounding_diagonal(positions: np.ndarray) -> float:
 
 
 def allowed_error(diagonal: float, max_abs_coordinate: float, tolerance: float) -> float:
-    """Absolute error allowed: tolerance x diagonal, never below float32's own spacing."""
-    floor = FLOAT32_ULPS * float(np.finfo(np.float32).eps) * max_abs_coordinate
-    return max(tolerance * diagonal, floor)
+    """Absolute error allowed: tolerance x diagonal, never below float32's own spacing (`float32_floor`)."""
+    return max(tolerance * diagonal, float32_floor(max_abs_coordinate))
+
+
+def require_tolerance(tolerance: float, where: str) -> float:
+    """The tolerance, if it is a finite number >= 0; else InvalidRigError naming ``where`` and the value.
+
+    NaN passes a property's ``min=0`` (every comparison with it is false) and
+    would make every check fail; infinity would pass everything.
+    """
+    if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance >= 0):
+        raise InvalidRigError(
+            f"{where}: tolerance = {tolerance!r} is not a finite number >= 0; give the allowed error as a "
+            f"fraction of the bounding-box diagonal (default {DEFAULT_TOLERANCE:g})."
+        )
+    return float(tolerance)
 
 
 @dataclass(frozen=True)
 class FrameError:
-    """One frame's displacement error between Blender and vblend."""
+    """One frame's displacement error between Blender and vblend.
+
+    max_error is infinite where a distance is NaN; max_error_relative is None
+    where undefined (zero diagonal, or a non-finite error).
+    """
 
     frame: int
     max_error: float
     mean_error: float
     rms_error: float
     worst_vertex: int
-    max_error_relative: float
+    max_error_relative: float | None
+
+    def to_dict(self) -> dict:
+        """Strict-JSON values (non-finite numbers as None)."""
+        values = asdict(self)
+        for key in ("max_error", "mean_error", "rms_error"):
+            values[key] = finite_or_none(values[key])
+        return values
 
 
 def displacements(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray:
@@ -80,7 +111,7 @@ def frame_error(
     # (nanargmax would hide it).
     worst = int(np.argmax(d))
     max_error = float(d[worst]) if np.isfinite(d[worst]) else float("inf")
-    relative = max_error / diagonal if diagonal > 0 else (0.0 if max_error == 0 else float("inf"))
+    relative = relative_error(max_error, diagonal)[0]
     mean = float(d.mean(dtype=np.float64))
     rms = float(np.sqrt(np.dot(d, d) / d.size))
     return FrameError(frame, max_error, mean, rms, worst, relative)
@@ -108,8 +139,18 @@ class VerifyReport:
         return max((f.max_error for f in self.frames), default=0.0)
 
     @property
-    def max_error_relative(self) -> float:
-        return max((f.max_error_relative for f in self.frames), default=0.0)
+    def max_error_relative(self) -> float | None:
+        """max_error / diagonal; None where undefined (`relative_error_undefined` says why)."""
+        return relative_error(self.max_error, self.diagonal)[0]
+
+    @property
+    def relative_error_undefined(self) -> str | None:
+        return relative_error(self.max_error, self.diagonal)[1]
+
+    @property
+    def allowed_error_basis(self) -> str:
+        """What set the allowed error: the tolerance, or the float32 floor (always so on a zero diagonal)."""
+        return "tolerance x diagonal" if self.tolerance * self.diagonal >= self.allowed_error else "float32 floor"
 
     @property
     def worst_frame(self) -> FrameError | None:
@@ -125,27 +166,34 @@ class VerifyReport:
             "object": self.object_name,
             "modifiers": list(self.modifiers),
             "vertex_count": self.vertex_count,
-            "diagonal": self.diagonal,
-            "tolerance": self.tolerance,
-            "allowed_error": self.allowed_error,
-            "max_error": self.max_error,
+            "diagonal": finite_or_none(self.diagonal),
+            "tolerance": finite_or_none(self.tolerance),
+            "allowed_error": finite_or_none(self.allowed_error),
+            "allowed_error_basis": self.allowed_error_basis,
+            "max_error": finite_or_none(self.max_error),
             "max_error_relative": self.max_error_relative,
+            "relative_error_undefined": self.relative_error_undefined,
             "worst_frame": worst.frame if worst else None,
             "passed": self.passed,
             "ignored_groups": list(self.ignored_groups),
             "modifiers_not_compared": list(self.modifiers_not_compared),
-            "frames": [asdict(f) for f in self.frames],
+            "frames": [f.to_dict() for f in self.frames],
         }
 
     def summary(self) -> str:
         verdict = "passed" if self.passed else "FAILED"
         worst = self.worst_frame
         where = f" (frame {worst.frame}, vertex {worst.worst_vertex})" if worst else ""
-        return (
-            f"verify {verdict} on '{self.object_name}': {len(self.frames)} frames, max error "
-            f"{self.max_error:.3g}{where} = {self.max_error_relative:.3g} of the diagonal, "
-            f"allowed {self.allowed_error:.3g}"
-        )
+        error = f"{self.max_error:.3g}" if math.isfinite(self.max_error) else "not finite (NaN or infinite positions)"
+        head = f"verify {verdict} on '{self.object_name}': {len(self.frames)} frames, max error {error}{where}"
+        if self.relative_error_undefined == ZERO_DIAGONAL:
+            return (
+                f"{head}; the {ZERO_DIAGONAL} (one vertex, or all at one point), so it is judged against the "
+                f"absolute float32 floor {self.allowed_error:.3g} ({FLOAT32_ULPS} float32 epsilons of the largest "
+                "coordinate)"
+            )
+        relative = "" if self.max_error_relative is None else f" = {self.max_error_relative:.3g} of the diagonal"
+        return f"{head}{relative}, allowed {self.allowed_error:.3g}"
 
 
 def build_report(

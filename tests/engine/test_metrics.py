@@ -6,7 +6,15 @@ import math
 import numpy as np
 import pytest
 
-from vblend_addon.metrics import ErrorAccumulator, bounding_diagonal, displacement_error, vertex_distances
+from vblend_addon.metrics import (
+    FLOAT32_ULPS,
+    ErrorAccumulator,
+    bounding_diagonal,
+    displacement_error,
+    error_within_tolerance,
+    float32_floor,
+    vertex_distances,
+)
 
 
 def test_bounding_diagonal_of_a_box():
@@ -61,14 +69,48 @@ def test_accumulator_matches_stack_and_tracks_vertex_max():
     np.testing.assert_allclose(acc.vertex_max, vertex_distances(ref, cand).max(axis=0))
 
 
-def test_zero_diagonal_and_json():
+def strict_json(payload) -> dict:
+    """Serialize and parse as RFC 8259 JSON: NaN or Infinity anywhere fails."""
+    text = json.dumps(payload, allow_nan=False)
+    return json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+
+
+def test_zero_diagonal_relative_error_is_undefined_with_the_reason():
     s = displacement_error(np.zeros((1, 3)), np.ones((1, 3)), 0.0)
-    assert math.isinf(s.max_error_relative)
-    d = s.to_dict()
-    assert d["max_error_relative"] is None
-    json.dumps(d)
+    assert s.max_error_relative is None and s.relative_error_undefined == "bounding-box diagonal is 0"
+    d = strict_json(s.to_dict())
+    assert d["max_error_relative"] is None and d["relative_error_undefined"] == "bounding-box diagonal is 0"
+    assert d["max_error"] == pytest.approx(math.sqrt(3))
     z = displacement_error(np.zeros((1, 3)), np.zeros((1, 3)), 0.0)
-    assert z.max_error_relative == 0.0
+    assert z.max_error == 0.0 and z.max_error_relative is None  # 0 / 0 is no number either
+    defined = displacement_error(np.zeros((1, 3)), np.ones((1, 3)), 2.0)
+    assert defined.relative_error_undefined is None and strict_json(defined.to_dict())["relative_error_undefined"] is None
+
+
+def test_nan_distance_is_an_infinite_error_never_skipped():
+    reference = np.zeros((2, 4, 3))
+    candidate = reference.copy()
+    candidate[0, 1, 0] = 0.5
+    candidate[1, 2, 2] = np.nan  # argmax stopped here, and NaN > max is false: the old code kept 0.5
+    s = displacement_error(reference, candidate, 1.0)
+    assert s.max_error == math.inf and (s.worst_vertex, s.worst_pose) == (2, 1)
+    d = strict_json(s.to_dict())
+    assert d["max_error"] is None and d["relative_error_undefined"] == "the error is not finite (NaN or infinite positions)"
+    assert not error_within_tolerance(d, 1.0)
+
+
+def test_error_within_tolerance_uses_the_float32_floor_on_a_zero_diagonal():
+    point = np.full((3, 3), 100.0)
+    floor = float32_floor(100.0)
+    assert floor == FLOAT32_ULPS * float(np.finfo(np.float32).eps) * 100.0
+    just_under = displacement_error(point, point + [0.5 * floor, 0, 0], 0.0).to_dict()
+    assert just_under["max_abs_coordinate"] == 100.0
+    assert error_within_tolerance(just_under, 0.0)
+    over = displacement_error(point, point + [2 * floor, 0, 0], 0.0).to_dict()
+    assert not error_within_tolerance(over, 1e6)  # no tolerance helps: 1e6 x 0 is 0
+    scaled = displacement_error(np.zeros((1, 3)), np.full((1, 3), 0.1), 1.0).to_dict()
+    assert error_within_tolerance(scaled, 0.2) and not error_within_tolerance(scaled, 0.1)
+    assert not error_within_tolerance(None, 1.0)
 
 
 def test_empty_mesh_and_shape_errors():
@@ -89,6 +131,6 @@ def test_frame_error_never_passes_nan():
     candidate[3, 2] = np.nan
     err = frame_error(7, reference, candidate, diagonal=2.0)
     assert err.worst_vertex == 3
-    assert err.max_error == float("inf") and err.max_error_relative == float("inf")
+    assert err.max_error == float("inf") and err.max_error_relative is None
     clean = frame_error(7, reference, reference.copy(), diagonal=2.0)
     assert (clean.max_error, clean.mean_error, clean.rms_error) == (0.0, 0.0, 0.0)
