@@ -61,7 +61,7 @@ from bpy_extras import anim_utils
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge
-from .common import FrameRangeProperties, guarded, poll_active_object, restored_frame
+from .common import FrameRangeProperties, guarded, poll_active_object, require_memory, restored_frame
 from .rig import MeshRig, read_rig, require_editable, require_mesh
 from .verify import resolve_frames
 
@@ -529,6 +529,11 @@ class BakeJob:
         _check_bakeable(obj)
         if not frames:
             raise InvalidRigError("No frames to bake.")
+        vertex_count = len(obj.data.vertices)
+        # Each baked frame becomes a shape key of (V, 3) float32 in Blender's memory.
+        require_memory(
+            "Bake Shape Keys", f"{len(frames)} frames of {vertex_count} vertices as shape keys", len(frames) * vertex_count * 12
+        )
         self.obj = obj
         self.frames = list(frames)
         self.total = 2 * len(self.frames)
@@ -632,7 +637,9 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
 
     def _job(self, context) -> BakeJob:
         obj = context.active_object
-        frames = resolve_frames(obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step)
+        frames = resolve_frames(
+            obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step, "Bake Shape Keys"
+        )
         return BakeJob(obj, context.scene, frames, self.frame_step, self.disable_modifier)
 
     def _report_result(self, result: BakeResult) -> set[str]:

@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import sys
 import tempfile
@@ -51,9 +52,11 @@ from dataclasses import dataclass, field
 import bpy
 
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
+from ..vblend_addon.metrics import error_within_tolerance
 from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo
+from .common import MAXFRAME, MINAFRAME
 from .panels import is_baked_key, operator_available
 from .verify import resolve_frames, verify_object
 
@@ -150,7 +153,7 @@ def _parser() -> argparse.ArgumentParser:
 
     cmd = verbs.add_parser("verify", help="compare vblend's deformation with Blender's, frame by frame")
     _frames_option(cmd)
-    cmd.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE, help="fraction of the diagonal")
+    cmd.add_argument("--tolerance", type=_tolerance_arg, default=DEFAULT_TOLERANCE, help="fraction of the diagonal")
     _common(cmd)
 
     cmd = verbs.add_parser("limit", help="cap every vertex at N bone influences (vblend.limit_influences)")
@@ -166,7 +169,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     cmd.add_argument(
         "--tolerance",
-        type=float,
+        type=_tolerance_arg,
         default=None,
         help="exit 1 when the capping error exceeds this fraction of the diagonal (default: no check)",
     )
@@ -199,7 +202,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _frames_arg(text: str) -> tuple[bool, int, int, int]:
-    """(use_action_range, start, end, step) from START:END[:STEP]."""
+    """(use_action_range, start, end, step) from START:END[:STEP], inside Blender's frame limits."""
     parts = text.split(":")
     if len(parts) not in (2, 3) or not all(p.lstrip("-").isdigit() for p in parts):
         raise argparse.ArgumentTypeError(f"must be START:END or START:END:STEP, got '{text}'")
@@ -207,7 +210,22 @@ def _frames_arg(text: str) -> tuple[bool, int, int, int]:
     step = int(parts[2]) if len(parts) == 3 else 1
     if step < 1 or end < start:
         raise argparse.ArgumentTypeError(f"'{text}' is empty: END must not be before START and STEP must be at least 1")
+    if start < MINAFRAME or end > MAXFRAME:
+        raise argparse.ArgumentTypeError(
+            f"'{text}' is outside Blender's frames {MINAFRAME}..{MAXFRAME} (Blender clamps frames beyond them)"
+        )
     return False, start, end, step
+
+
+def _tolerance_arg(text: str) -> float:
+    """A finite fraction >= 0: float() also takes 'nan', 'inf' and negatives."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got '{text}'") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (a fraction of the diagonal), got '{text}'")
+    return value
 
 
 # --- Input files -----------------------------------------------------------
@@ -406,7 +424,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
     if args.verb == "limit" and args.tolerance is not None:
         error = report.get("error") or {}
         entry["tolerance"] = args.tolerance
-        entry["passed"] = bool(error) and error.get("max_error_relative", float("inf")) <= args.tolerance
+        entry["passed"] = error_within_tolerance(error, args.tolerance)
     entry.setdefault("passed", True)
     if args.verb == "bake":
         keys = obj.data.shape_keys

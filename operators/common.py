@@ -13,7 +13,7 @@ from bpy.props import IntProperty
 
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -56,13 +56,53 @@ def action_frame_range(obj: bpy.types.Object) -> tuple[int, int] | None:
     return int(round(start)), int(round(end))
 
 
-def frame_range(start: int, end: int, step: int) -> list[int]:
-    """The frames from start to end inclusive; VBlendError for an empty or backwards range."""
+# Blender's frame limits (DNA_scene_types.h: MINAFRAME, MAXFRAME; the scene's
+# frame_current range): scene.frame_set clamps beyond them, so a frame past
+# MAXFRAME would evaluate as a silent copy of MAXFRAME.
+MINAFRAME = -1048574
+MAXFRAME = 1048574
+
+
+def frame_range(start: int, end: int, step: int, operator: str = "vblend", source: str = "frame range") -> list[int]:
+    """The frames from start to end inclusive; VBlendError for an empty or backwards range, or one past Blender's limits.
+
+    operator : the operator's name for the message; source : where the range
+    came from ('frame range', 'action range', 'scene range'). The limits are
+    checked before the list exists.
+    """
     if step < 1:
         raise VBlendError(f"Frame step must be at least 1, got {step}.")
     if end < start:
         raise VBlendError(f"Frame range is backwards: start {start} is after end {end}.")
+    if start < MINAFRAME:
+        raise VBlendError(
+            f"{operator}: {source} ({start}..{end}) starts at frame {start}, before Blender's first frame {MINAFRAME}; "
+            "Blender clamps frames there, so those frames would all be copies of that one."
+        )
+    if end > MAXFRAME:
+        raise VBlendError(
+            f"{operator}: {source} ({start}..{end}) ends at frame {end}, past Blender's last frame {MAXFRAME}; "
+            "Blender clamps frames there, so those frames would all be copies of that one."
+        )
     return list(range(start, end + 1, step))
+
+
+def require_memory(operator: str, what: str, nbytes: int) -> None:
+    """VBlendError naming ``what`` when it needs more bytes than this machine's physical memory.
+
+    Checked before allocating, so that a huge frame range is refused instead
+    of running the machine out of memory. Where the total is unknown
+    (sysconf missing), nothing is refused.
+    """
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):
+        return
+    if total > 0 and nbytes > total:
+        raise VBlendError(
+            f"{operator}: {what} would need {nbytes / 2**30:.1f} GiB, more than this machine's "
+            f"{total / 2**30:.1f} GiB of memory: give a shorter frame range or a larger step."
+        )
 
 
 @contextmanager

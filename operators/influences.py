@@ -36,6 +36,7 @@ from .common import (
     heat_colors,
     poll_active_object,
     require_free_attribute_names,
+    require_memory,
     restored_frame,
     selecting_in_object_mode,
     show_color_attribute,
@@ -130,7 +131,10 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
         written = [STREAM_WEIGHTS, STREAM_INDICES, HEATMAP] + _backup_attribute_names(len(group_names) + 1)
         require_free_attribute_names(obj, written, "Limit Influences")
         all_weights = rig.reader.read_weights(group_names)
-        positions, matrices = None, None
+        if frames:
+            # The pose set: (P, B, 4, 4) float64, held twice while it is stacked.
+            bones = len(deform.bone_names)
+            require_memory(_LIMIT, f"the pose set of {len(frames)} frames x {bones} bones", 2 * 128 * len(frames) * bones)
         positions, matrices, pose_source = _pose_set(rig, scene, frames)
     capped = cap_influences(deform.influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
     errors = _vertex_errors(positions, deform.influences, capped.influences, matrices)
@@ -280,6 +284,9 @@ def over_limit_mask(obj, scene, max_influences: int) -> np.ndarray:
     return counts > max_influences
 
 
+_LIMIT = "Limit Influences"
+
+
 def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | None:
     """The pose-set frames, or None to sample rotations when there is no animation."""
     if use_action_range:
@@ -287,8 +294,8 @@ def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | N
         if armature is None and obj.parent is not None and obj.parent.type == "ARMATURE":
             armature = obj.parent
         found = action_frame_range(armature) if armature is not None else None
-        return frame_range(*found, step) if found else None
-    return frame_range(start, end, step)
+        return frame_range(*found, step, _LIMIT, f"the action range of '{armature.name}'") if found else None
+    return frame_range(start, end, step, _LIMIT)
 
 
 class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
@@ -332,11 +339,12 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
             if self.write_heatmap:
                 show_color_attribute(context)
             error = report["error"] or {}
+            max_error = error.get("max_error", 0.0)
             self.report(
                 {"WARNING"} if warnings else {"INFO"},
                 f"'{obj.name}': {report['vertices_over_cap']} vertices over {self.max_influences}, "
                 f"{report['vertices_changed']} changed, {report['weights_dropped_total']} weights dropped; "
-                f"max error {error.get('max_error', 0.0):.3g} over {plan.pose_source}"
+                f"max error {'not finite' if max_error is None else f'{max_error:.3g}'} over {plan.pose_source}"
                 + ("; " + "; ".join(warnings) if warnings else ""),
             )
             return {"FINISHED"}

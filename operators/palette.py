@@ -38,6 +38,7 @@ from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError, PaletteFitError, UnsupportedFeatureError
 from ..vblend_addon.influences import UNUSED_SLOT, Influences
+from ..vblend_addon.metrics import finite_or_none, relative_error
 from ..vblend_addon.palette import PalettePartition, face_bone_counts, partition_palette
 from ..vblend_addon.profiles import (
     CUSTOM_ID,
@@ -117,12 +118,17 @@ class PalettePlan:
     def summary(self, object_name: str) -> str:
         r = self.report
         fit = r["fitting"]
-        fitted = (
-            f"{fit['fitted_faces']} faces fitted (max error {fit['max_error']:.3g}, "
-            f"{fit['max_error_relative']:.2e} of the diagonal)"
-            if fit["fitted_faces"]
-            else "no face fitted"
-        )
+        if not fit["fitted_faces"]:
+            fitted = "no face fitted"
+        elif fit["max_error"] is None:
+            fitted = f"{fit['fitted_faces']} faces fitted (max error not finite)"
+        elif fit["max_error_relative"] is None:
+            fitted = f"{fit['fitted_faces']} faces fitted (max error {fit['max_error']:.3g}; {fit['relative_error_undefined']})"
+        else:
+            fitted = (
+                f"{fit['fitted_faces']} faces fitted (max error {fit['max_error']:.3g}, "
+                f"{fit['max_error_relative']:.2e} of the diagonal)"
+            )
         return (
             f"'{object_name}': {r['subset_count']} subsets for {self.profile.id} (palette {self.palette_size}), "
             f"{r['duplicated_vertices']} vertices duplicated, fill max {r['max_fill']} mean {r['mean_fill']:.1f}, "
@@ -203,6 +209,7 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
         "frames": [frames[0], frames[-1]] if frames else [],
         "max_error": 0.0,
         "max_error_relative": 0.0,
+        "relative_error_undefined": None,
         "worst_frame": None,
         "worst_vertex": None,
         "blend": "linear (the fixed-function hardware blend), the modifier's vertex group applied",
@@ -213,7 +220,7 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
     mask = mod.mask[verts] if mod.mask is not None else None
     before = Influences(exported_original_idx[changed], exported_original_w[changed])
     after = Influences(part.vertex_influences.bone_indices[changed], part.vertex_influences.weights[changed])
-    worst = (-1.0, None, None)
+    worst = (0.0, None, None)
     for frame in frames:
         scene.frame_set(frame)
         depsgraph = bpy.context.evaluated_depsgraph_get()
@@ -225,13 +232,16 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
         d = np.linalg.norm(
             skin_linear(p, after, folded, mask).astype(np.float64) - skin_linear(p, before, folded, mask), axis=1
         )
-        i = int(np.argmax(d))
-        if d[i] > worst[0]:
-            worst = (float(d[i]), frame, int(verts[i]))
+        i = int(np.argmax(d))  # the first NaN, if any: an infinite error, never a perfect fit
+        value = float(d[i]) if not np.isnan(d[i]) else float("inf")
+        if worst[1] is None or value > worst[0]:
+            worst = (value, frame, int(verts[i]))
     diagonal = bounding_diagonal(bridge.read_positions(rig.obj.data))
+    relative, undefined = relative_error(worst[0], diagonal)
     result.update(
-        max_error=worst[0],
-        max_error_relative=worst[0] / diagonal if diagonal > 0 else 0.0,
+        max_error=finite_or_none(worst[0]),
+        max_error_relative=relative,
+        relative_error_undefined=undefined,
         worst_frame=worst[1],
         worst_vertex=worst[2],
     )
@@ -273,7 +283,7 @@ def plan_palette(
     require_editable(obj)
     # CUSTOM arrives with the user's size filled in (`resolve_profile`).
     size = effective_palette_size(profile, blend_normals)
-    frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1)
+    frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Build Palette")
     with restored_frame(scene), read_rig(obj, scene) as rig:
         _require_one_skeleton(obj, rig)
         mod = require_one_weighted_armature(rig, "split into palettes")

@@ -32,7 +32,7 @@ from . import bake, bridge, verify
 from .common import guarded
 from .influences import STREAM_SOURCE
 from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
-from .rig import require_mesh
+from .rig import require_finite_positions, require_mesh
 
 __all__ = [
     "MeshFacts",
@@ -133,6 +133,7 @@ def _deform_group_names(obj: bpy.types.Object) -> list[str]:
 def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
     """Read every deforming group's weights at once (bridge) and count."""
     require_mesh(obj)
+    require_finite_positions(obj)
     names = _deform_group_names(obj)
     with bridge.DeformInputReader(obj, scene) as reader:
         weights = reader.read_weights(names)
@@ -371,7 +372,12 @@ def _draw_facts(layout, obj, settings) -> None:
         row = box.row()
         row.alert = not result.passed
         row.label(
-            text=f"Verify {verdict}: {result.max_error_relative:.3g} of the diagonal",
+            text=f"Verify {verdict}: "
+            + (
+                f"{result.max_error_relative:.3g} of the diagonal"
+                if result.max_error_relative is not None
+                else f"max error {result.max_error:.3g} ({result.relative_error_undefined})"
+            ),
             icon="CHECKMARK" if result.passed else "CANCEL",
         )
 

@@ -12,7 +12,8 @@ Modifiers after the last Armature modifier are allowed and named (they do
 not change the armature's result). What vblend refuses, by name, rather than
 mismatching silently: other modifier types before or between the armatures, Bone Envelopes where they would act, B-Bones
 with Curved mapping on a weighted bone, Edit Mode, an Armature
-modifier without an object, NaN, infinite or negative weights.
+modifier without an object, NaN, infinite or negative weights, NaN or
+infinite vertex coordinates (in the mesh or any shape key).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import influences_from_group_weights
 from . import bridge
 
-__all__ = ["MeshRig", "armature_postmat", "deform_group_names", "read_rig", "require_mesh", "require_editable", "require_one_weighted_armature"]
+__all__ = ["MeshRig", "armature_postmat", "deform_group_names", "read_rig", "require_mesh", "require_editable", "require_finite_positions", "require_one_weighted_armature"]
 
 
 @dataclass(frozen=True)
@@ -212,6 +213,41 @@ def _check_weights(obj: bpy.types.Object, group_weights: np.ndarray, names: list
             )
 
 
+def _first_non_finite(positions: np.ndarray) -> tuple[int, int]:
+    """(first vertex, count) of the vertices with a NaN or infinite coordinate, (-1, 0) for none.
+
+    positions : (V, 3) float32
+    """
+    # A finite sum (one pass, no (V, 3) bool array) means every value is finite.
+    with np.errstate(invalid="ignore"):  # inf + -inf is NaN: not finite either way
+        if positions.size == 0 or np.isfinite(positions.sum(dtype=np.float64)):
+            return -1, 0
+    bad = ~np.isfinite(positions).all(axis=1)
+    return (int(np.argmax(bad)), int(bad.sum())) if bad.any() else (-1, 0)
+
+
+def require_finite_positions(obj: bpy.types.Object) -> None:
+    """InvalidRigError naming the mesh, the first vertex and the count when a coordinate is NaN or infinite.
+
+    The mesh's own positions and every shape key's are checked: nothing can
+    deform, compare or bound them (the diagonal and every error would be NaN).
+    """
+    mesh = obj.data
+    sources = [("", bridge.read_positions(mesh))]
+    keys = mesh.shape_keys
+    for block in keys.key_blocks if keys is not None else ():
+        sources.append((f" in shape key '{block.name}'", bridge.read_shape_key_positions(block)))
+    for where, positions in sources:
+        vertex, count = _first_non_finite(positions)
+        if count:
+            coordinate = ", ".join(f"{c:g}" for c in positions[vertex])
+            raise InvalidRigError(
+                f"Mesh '{obj.name}': vertex {vertex} has a non-finite coordinate ({coordinate}){where} "
+                f"({count} vertices in all): NaN or infinite positions cannot be deformed or measured; "
+                "fix or delete those vertices."
+            )
+
+
 def _deform_group_indices(group_names: list[str], armature: bpy.types.Object) -> list[int]:
     """Indices of the groups that name a bone of ``armature`` with Deform on, in group order."""
     bones = armature.data.bones
@@ -229,6 +265,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     require_mesh(obj)
     if len(obj.data.vertices) == 0:
         raise InvalidRigError(f"Mesh '{obj.name}' has no vertices.")
+    require_finite_positions(obj)
     sources, trailing_modifiers = _armature_sources(obj)
     group_names = [g.name for g in obj.vertex_groups]
     group_index = {name: i for i, name in enumerate(group_names)}

@@ -16,6 +16,7 @@ from ..vblend_addon.verification import (
     build_report,
     displacements,
     frame_error,
+    require_tolerance,
 )
 from . import bridge
 from .common import (
@@ -36,8 +37,14 @@ from .rig import read_rig, require_mesh
 __all__ = ["verify_object", "resolve_frames", "VBLEND_OT_verify"]
 
 
-def resolve_frames(obj, scene, use_action_range: bool, start: int, end: int, step: int) -> list[int]:
-    """The frames to check: the deforming armature's action range, or the given range."""
+def resolve_frames(
+    obj, scene, use_action_range: bool, start: int, end: int, step: int, operator: str = "Verify"
+) -> list[int]:
+    """The frames to check: the deforming armature's action range, or the given range.
+
+    operator : named in the refusal of a range past Blender's frame limits
+    """
+    source = "frame range"
     if use_action_range:
         armature = None
         for mod in obj.modifiers:
@@ -48,7 +55,8 @@ def resolve_frames(obj, scene, use_action_range: bool, start: int, end: int, ste
             armature = obj.parent
         found = action_frame_range(armature) if armature is not None else None
         start, end = found if found else (scene.frame_start, scene.frame_end)
-    return frame_range(start, end, step)
+        source = f"the action range of '{armature.name}'" if found else "the scene's frame range"
+    return frame_range(start, end, step, operator, source)
 
 
 def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> None:
@@ -68,6 +76,7 @@ def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) ->
 
 def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> VerifyReport:
     """Compare vblend's deformation of ``obj`` with Blender's at each frame; the scene is left as it was."""
+    tolerance = require_tolerance(tolerance, "Verify")
     require_mesh(obj)
     rest = bridge.read_positions(obj.data)
     diagonal = bounding_diagonal(rest)
