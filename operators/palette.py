@@ -202,14 +202,16 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
         (part.vertex_influences.bone_indices != exported_original_idx).any(axis=1)
         | (part.vertex_influences.weights != exported_original_w).any(axis=1)
     )
+    diagonal = bounding_diagonal(bridge.read_positions(rig.obj.data))
+    relative, undefined = relative_error(0.0, diagonal)
     result = {
         "fitted_faces": int(part.fitted_faces.size),
         "fitted_face_ids": part.fitted_faces[:100].tolist(),
         "changed_exported_vertices": int(changed.size),
         "frames": [frames[0], frames[-1]] if frames else [],
         "max_error": 0.0,
-        "max_error_relative": 0.0,
-        "relative_error_undefined": None,
+        "max_error_relative": relative,
+        "relative_error_undefined": undefined,
         "worst_frame": None,
         "worst_vertex": None,
         "blend": "linear (the fixed-function hardware blend), the modifier's vertex group applied",
@@ -236,7 +238,6 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
         value = float(d[i]) if not np.isnan(d[i]) else float("inf")
         if worst[1] is None or value > worst[0]:
             worst = (value, frame, int(verts[i]))
-    diagonal = bounding_diagonal(bridge.read_positions(rig.obj.data))
     relative, undefined = relative_error(worst[0], diagonal)
     result.update(
         max_error=finite_or_none(worst[0]),

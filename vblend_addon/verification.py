@@ -150,7 +150,8 @@ class VerifyReport:
     @property
     def allowed_error_basis(self) -> str:
         """What set the allowed error: the tolerance, or the float32 floor (always so on a zero diagonal)."""
-        return "tolerance x diagonal" if self.tolerance * self.diagonal >= self.allowed_error else "float32 floor"
+        by_tolerance = self.diagonal > 0 and self.tolerance * self.diagonal >= self.allowed_error
+        return "tolerance x diagonal" if by_tolerance else "float32 floor"
 
     @property
     def worst_frame(self) -> FrameError | None:

@@ -96,6 +96,19 @@ def test_coincident_vertices_limit_report_is_strict_and_names_the_undefined_erro
     assert error["mean_error_relative"] is None and error["rms_error_relative"] is None
 
 
+def test_coincident_vertices_palette_fitting_error_names_the_undefined_relative_error(vb, tube, tmp_path):
+    obj, _arm = tube
+    positions = vb.operators.bridge.read_positions(obj.data)
+    set_positions(vb, obj, np.repeat(positions[100][None], len(positions), axis=0))
+    options = {"profile": "D3D8_NONINDEXED_2", "fit_faces": True}
+    fitting = report_of(bpy.ops.vblend.build_palette, tmp_path / "palette.json", **options)["fitting"]
+    assert fitting["fitted_faces"] > 0 and fitting["max_error"] > 0  # old code: max_error_relative 0.0, a perfect fit
+    assert fitting["max_error_relative"] is None and fitting["relative_error_undefined"] == "bounding-box diagonal is 0"
+    profile = vb.vblend_addon.profiles.get_profile("D3D8_NONINDEXED_2")
+    summary = vb.operators.palette.plan_palette(obj, bpy.context.scene, profile, fit_faces=True).summary("Tube")
+    assert summary.endswith(f"faces fitted (max error {fitting['max_error']:.3g}; bounding-box diagonal is 0)")
+
+
 def _one_point_blend(vb, empty_scene, tmp_path):
     obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
     to_one_point(vb, obj, 5)
@@ -219,7 +232,7 @@ def test_verify_refuses_a_nan_tolerance_by_name(vb, tube):
 
 
 @pytest.mark.parametrize("verb", ["verify", "limit"])
-@pytest.mark.parametrize("value", ["nan", "NaN", "inf", "-inf", "-1", "-1e-9"])
+@pytest.mark.parametrize("value", ["nan", "NaN", "inf", "-inf", "1e400", "-1", "-1e-9"])
 def test_cli_tolerance_must_be_finite_and_not_negative(vb, tmp_path, capsys, verb, value):
     lines = tmp_path / "lines.jsonl"
     missing = tmp_path / "never_loaded.blend"

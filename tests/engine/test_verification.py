@@ -51,6 +51,16 @@ def test_zero_diagonal_is_judged_against_the_float32_floor_and_says_so(vertices)
     strict(failed.to_dict())
 
 
+def test_a_point_at_the_origin_is_judged_by_a_floor_of_0():
+    rest = np.zeros((3, 3), np.float32)
+    same = _report(rest, rest.copy(), rest.copy())
+    assert same.allowed_error == 0.0 and same.passed
+    assert strict(same.to_dict())["allowed_error_basis"] == "float32 floor"
+    moved = rest.copy()
+    moved[2, 0] = np.float32(1e-10)
+    assert not _report(rest, rest.copy(), moved).passed
+
+
 def test_nan_and_infinite_positions_make_a_strict_failing_report():
     rest = np.array([[0, 0, 0], [1, 1, 1], [2, 0, 0]], np.float32)
     candidate = rest.copy()
