@@ -84,6 +84,18 @@ def test_zero_diagonal_verify_report_is_strict_and_judged_by_the_float32_floor(v
     )
 
 
+def test_zero_diagonal_verify_result_draws_in_the_panel(vb, tube):
+    from test_panels import RecordingLayout
+
+    obj, _arm = tube
+    to_one_point(vb, obj, 3)
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    layout = RecordingLayout()
+    vb.operators.panels.draw_vblend(layout, obj, bpy.context.scene)  # old: "Verify passed: inf of the diagonal"
+    result = vb.operators.verify._LAST_RESULTS[obj.name_full]
+    assert f"Verify passed: max error {result.max_error:.3g} (bounding-box diagonal is 0)" in layout.labels()
+
+
 def test_coincident_vertices_limit_report_is_strict_and_names_the_undefined_error(vb, tube, tmp_path):
     obj, _arm = tube
     positions = vb.operators.bridge.read_positions(obj.data)
