@@ -64,23 +64,23 @@ MAXFRAME = 1048574
 
 
 def frame_range(start: int, end: int, step: int, operator: str = "vblend", source: str = "frame range") -> list[int]:
-    """The frames from start to end inclusive; VBlendError for an empty or backwards range, or one past Blender's limits.
+    """The frames from start to end inclusive; VBlendError for an empty or backwards range, InvalidRigError past Blender's limits.
 
     operator : the operator's name for the message; source : where the range
-    came from ('frame range', 'action range', 'scene range'). The limits are
-    checked before the list exists.
+    came from ('frame range', "the action range of 'Rig'", ...). The limits
+    are checked before the list exists.
     """
     if step < 1:
         raise VBlendError(f"Frame step must be at least 1, got {step}.")
     if end < start:
         raise VBlendError(f"Frame range is backwards: start {start} is after end {end}.")
     if start < MINAFRAME:
-        raise VBlendError(
+        raise InvalidRigError(
             f"{operator}: {source} ({start}..{end}) starts at frame {start}, before Blender's first frame {MINAFRAME}; "
             "Blender clamps frames there, so those frames would all be copies of that one."
         )
     if end > MAXFRAME:
-        raise VBlendError(
+        raise InvalidRigError(
             f"{operator}: {source} ({start}..{end}) ends at frame {end}, past Blender's last frame {MAXFRAME}; "
             "Blender clamps frames there, so those frames would all be copies of that one."
         )
@@ -88,7 +88,7 @@ def frame_range(start: int, end: int, step: int, operator: str = "vblend", sourc
 
 
 def require_memory(operator: str, what: str, nbytes: int) -> None:
-    """VBlendError naming ``what`` when it needs more bytes than this machine's physical memory.
+    """InvalidRigError naming ``what`` when it needs more bytes than this machine's physical memory.
 
     Checked before allocating, so that a huge frame range is refused instead
     of running the machine out of memory. Where the total is unknown
@@ -99,7 +99,7 @@ def require_memory(operator: str, what: str, nbytes: int) -> None:
     except (AttributeError, OSError, ValueError):
         return
     if total > 0 and nbytes > total:
-        raise VBlendError(
+        raise InvalidRigError(
             f"{operator}: {what} would need {nbytes / 2**30:.1f} GiB, more than this machine's "
             f"{total / 2**30:.1f} GiB of memory: give a shorter frame range or a larger step."
         )

@@ -61,6 +61,8 @@ _PROPERTIES = (BACKUP_GROUPS, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE
 HEATMAP = "vblend_capping_error"
 
 SAMPLED_POSES = 24
+# The operator's name in messages.
+_LIMIT = "Limit Influences"
 
 
 @dataclass(eq=False)
@@ -282,9 +284,6 @@ def over_limit_mask(obj, scene, max_influences: int) -> np.ndarray:
         for deform in rig.stack.modifiers:
             counts = np.maximum(counts, deform.influences.counts())
     return counts > max_influences
-
-
-_LIMIT = "Limit Influences"
 
 
 def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | None:
