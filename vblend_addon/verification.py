@@ -90,11 +90,13 @@ class FrameError:
 def displacements(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray:
     """(V,) float32 distance of each vertex. reference, candidate : (V, 3) float32.
 
-    Float32 is enough here: the difference of two float32 coordinates is
-    exact to half an ulp, and the errors measured are far above 1e-7 relative.
+    Float32 is enough for the difference: two float32 coordinates differ
+    exactly to half an ulp. The squares are summed in float64: in float32 they
+    overflow past 1.8e19 (an error of 1e20 would read as infinite) and
+    underflow below 1e-19.
     """
     diff = np.subtract(candidate, reference, dtype=np.float32)
-    return np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    return np.sqrt(np.einsum("ij,ij->i", diff, diff, dtype=np.float64)).astype(np.float32)
 
 
 def frame_error(

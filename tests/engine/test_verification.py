@@ -61,6 +61,16 @@ def test_a_point_at_the_origin_is_judged_by_a_floor_of_0():
     assert not _report(rest, rest.copy(), moved).passed
 
 
+def test_huge_finite_coordinates_give_a_finite_error():
+    rest = np.array([[0, 0, 0], [1e30, 1e30, 1e30]], np.float32)
+    candidate = rest.copy()
+    candidate[1] = np.nextafter(rest[1], np.float32(np.inf))  # one ulp off: about 7.6e22 per axis
+    report = _report(rest, rest.copy(), candidate)
+    ulp = float(np.spacing(np.float32(1e30)))
+    assert report.max_error == pytest.approx(ulp * math.sqrt(3), rel=1e-6)  # old: float32 squares overflowed to inf
+    assert report.passed and strict(report.to_dict())["relative_error_undefined"] is None
+
+
 def test_nan_and_infinite_positions_make_a_strict_failing_report():
     rest = np.array([[0, 0, 0], [1, 1, 1], [2, 0, 0]], np.float32)
     candidate = rest.copy()
