@@ -1,0 +1,47 @@
+"""The command line and the write paths against inputs nobody listed in issue #12 (a reviewer's odd inputs).
+
+Each test names the input; the outcome is the one the README's refusal table states.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import bpy
+import pytest
+
+
+def strict_lines(path) -> list[dict]:
+    def refuse(name):
+        raise ValueError(f"not strict JSON: {name}")
+
+    return [json.loads(text, parse_constant=refuse) for text in Path(path).read_text().splitlines()]
+
+
+@pytest.fixture
+def cli(vb):
+    return vb.operators.cli
+
+
+def _saved_tube(vb, path: Path) -> Path:
+    bpy.ops.wm.read_homefile(use_empty=True)
+    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return path
+
+
+def test_a_corrupt_fbx_is_refused_without_the_importers_traceback(vb, cli, rigs_dir, tmp_path, capfd):
+    garbage = tmp_path / "garbage.fbx"
+    garbage.write_bytes(bytes(range(256)) * 4)
+    truncated = tmp_path / "truncated.fbx"
+    truncated.write_bytes((rigs_dir / "quaternius_male_casual_fbx" / "Male_Casual.fbx").read_bytes()[:20000])
+    good = _saved_tube(vb, tmp_path / "good.blend")
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["verify", "--json", str(lines), str(garbage), str(truncated), str(good)]) == 2
+    err = capfd.readouterr().err
+    assert "Traceback" not in err
+    assert f"vblend: Cannot read '{garbage}': Couldn't open file" in err
+    assert f"vblend: Cannot read '{truncated}': Couldn't open file" in err
+    assert [line["exit_code"] for line in strict_lines(lines)] == [2, 2, 0]
