@@ -386,7 +386,8 @@ def _shape_key_count(obj) -> int:
 def _output_path(template: str, obj, input_path: str) -> str:
     """--output with {stem} (the input file's name without suffix, whatever its type) and {object} filled in."""
     stem = os.path.splitext(os.path.basename(input_path))[0] if input_path else "untitled"
-    return bpy.path.abspath(template.replace("{stem}", bpy.path.clean_name(stem)).replace("{object}", bpy.path.clean_name(obj.name)))
+    filled = template.replace("{stem}", bpy.path.clean_name(stem)).replace("{object}", bpy.path.clean_name(obj.name))
+    return files.absolute_path(filled)
 
 
 def _same_file(a: str, b: str) -> bool:

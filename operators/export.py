@@ -49,7 +49,7 @@ def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
     """The absolute target path, or OutputPathError saying why it cannot be written."""
     if not filepath:
         raise OutputPathError("No file path given for the export.")
-    target = os.path.abspath(bpy.path.abspath(filepath))
+    target = files.absolute_path(filepath)
     suffix = FORMATS[format]
     if not target.lower().endswith(suffix):
         raise OutputPathError(f"'{target}' does not end in {suffix}, the suffix of the {format} format.")
@@ -355,7 +355,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator):
     bl_label = "Export Baked Frames"
     bl_options = {"REGISTER"}
 
-    filepath: StringProperty(name="File", subtype="FILE_PATH", default="")
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", options={"PATH_SUPPORTS_BLEND_RELATIVE"})
     format: EnumProperty(
         name="Format",
         items=(

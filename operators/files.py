@@ -34,6 +34,7 @@ import bpy
 from ..vblend_addon.errors import OutputPathError
 
 __all__ = [
+    "absolute_path",
     "resolve_path",
     "atomic_writer",
     "write_bytes",
@@ -47,9 +48,23 @@ __all__ = [
 TEMP_PREFIX = ".vblend-tmp-"
 
 
+def absolute_path(path: str) -> str:
+    """The absolute path of ``path``; ``//`` is the open .blend's folder.
+
+    OutputPathError for ``//`` when the open file was never saved: Blender
+    would silently make it relative to the working folder.
+    """
+    if path.startswith("//") and not bpy.data.filepath:
+        raise OutputPathError(
+            f"'{path}' is relative to the .blend's folder ('//'), but the open file has never been saved: "
+            "give an absolute path or save the file first."
+        )
+    return os.path.abspath(bpy.path.abspath(path))
+
+
 def resolve_path(path: str) -> str:
-    """The absolute path of ``path`` (``//`` is the open .blend's folder), symlinks resolved."""
-    return os.path.realpath(os.path.abspath(bpy.path.abspath(path)))
+    """``absolute_path(path)`` with symlinks resolved."""
+    return os.path.realpath(absolute_path(path))
 
 
 def _reason(error: OSError) -> str:

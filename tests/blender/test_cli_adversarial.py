@@ -45,3 +45,29 @@ def test_a_corrupt_fbx_is_refused_without_the_importers_traceback(vb, cli, rigs_
     assert f"vblend: Cannot read '{garbage}': Couldn't open file" in err
     assert f"vblend: Cannot read '{truncated}': Couldn't open file" in err
     assert [line["exit_code"] for line in strict_lines(lines)] == [2, 2, 0]
+
+
+def test_blend_relative_paths_of_a_never_saved_file_are_refused(vb, cli, empty_scene, rigs_dir, tmp_path, monkeypatch):
+    """``//`` in an unsaved file: Blender would make it relative to the working folder, silently."""
+    monkeypatch.chdir(tmp_path)
+    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    with pytest.raises(RuntimeError, match=r"'//report.json' is relative to the .blend's folder \('//'\), but the open file"):
+        bpy.ops.vblend.verify(report_path="//report.json")
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    for name, fmt in (("//frames.glb", "GLB"), ("//frames.npz", "NPZ")):
+        with pytest.raises(RuntimeError, match="has never been saved"):
+            bpy.ops.vblend.export_frames(filepath=name, format=fmt)
+    # The CLI: a .gltf input is imported into a file that was never saved.
+    rig = str(rigs_dir / "khronos_simpleskin" / "SimpleSkin.gltf")
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["export", "--output", "//{stem}.glb", "--json", str(lines), rig]) == 2
+    assert "'//SimpleSkin.glb' is relative to the .blend's folder" in strict_lines(lines)[0]["error"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lines.jsonl"]
+    # Saved: '//' is the .blend's folder, as in Blender.
+    saved = tmp_path / "saved"
+    saved.mkdir()
+    bpy.ops.wm.save_as_mainfile(filepath=str(saved / "scene.blend"))
+    assert bpy.ops.vblend.verify(report_path="//report.json") == {"FINISHED"}
+    assert (saved / "report.json").is_file()
