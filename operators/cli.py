@@ -708,15 +708,21 @@ class _JsonLines:
         for path in inputs:
             if path and os.path.exists(path) and _same_file(target, path):
                 raise _UsageError(f"--json: '{target}' is the input file '{path}'; vblend never writes over an input")
+        resolved = target
+        if os.path.islink(target) and not os.path.exists(target):
+            # A dangling symlink: create the file it names (O_EXCL on the link itself says "File exists").
+            resolved = os.path.realpath(target)
+            if not os.path.isdir(os.path.dirname(resolved)):
+                raise _UsageError(f"--json: '{target}' links to '{resolved}', whose folder does not exist")
         try:
             try:
-                fd = os.open(target, os.O_RDWR | os.O_APPEND)
+                fd = os.open(resolved, os.O_RDWR | os.O_APPEND)
             except FileNotFoundError:
-                fd = os.open(target, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_EXCL, 0o666)
+                fd = os.open(resolved, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_EXCL, 0o666)
             except OSError as error:
                 if error.errno not in (errno.EACCES, errno.EISDIR, errno.ENXIO, errno.EINVAL):
                     raise
-                fd = os.open(target, os.O_WRONLY | os.O_APPEND)  # a device or FIFO such as /dev/stdout
+                fd = os.open(resolved, os.O_WRONLY | os.O_APPEND)  # a device or FIFO such as /dev/stdout
         except OSError as error:
             raise _UsageError(f"--json: cannot write '{target}': {error.strerror}") from None
         try:

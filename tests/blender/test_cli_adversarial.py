@@ -71,3 +71,18 @@ def test_blend_relative_paths_of_a_never_saved_file_are_refused(vb, cli, empty_s
     bpy.ops.wm.save_as_mainfile(filepath=str(saved / "scene.blend"))
     assert bpy.ops.vblend.verify(report_path="//report.json") == {"FINISHED"}
     assert (saved / "report.json").is_file()
+
+
+def test_json_through_a_dangling_symlink_creates_the_file_it_names(vb, cli, tmp_path, capsys):
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    link = tmp_path / "latest.jsonl"
+    link.symlink_to(tmp_path / "runs" / "today.jsonl")
+    assert cli.main(["verify", "--json", str(link), str(tube)]) == 2
+    assert f"--json: '{link}' links to '{tmp_path / 'runs' / 'today.jsonl'}', whose folder does not exist" in (
+        capsys.readouterr().err
+    )
+    (tmp_path / "runs").mkdir()
+    assert cli.main(["verify", "--json", str(link), str(tube)]) == 0
+    assert cli.main(["verify", "--json", str(link), str(tube)]) == 0
+    assert link.is_symlink()
+    assert [line["exit_code"] for line in strict_lines(tmp_path / "runs" / "today.jsonl")] == [0, 0]
