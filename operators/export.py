@@ -53,6 +53,12 @@ def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
     suffix = FORMATS[format]
     if not target.lower().endswith(suffix):
         raise OutputPathError(f"'{target}' does not end in {suffix}, the suffix of the {format} format.")
+    resolved = os.path.realpath(target)  # what os.replace will replace: a symlink's own file
+    if not resolved.lower().endswith(suffix):
+        raise OutputPathError(
+            f"'{target}' is a symlink to '{resolved}', which does not end in {suffix}: vblend does not write "
+            f"a {format} file over it."
+        )
     directory = os.path.dirname(target)
     if not os.path.isdir(directory):
         raise OutputPathError(f"Folder '{directory}' does not exist.")

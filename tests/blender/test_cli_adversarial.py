@@ -86,3 +86,26 @@ def test_json_through_a_dangling_symlink_creates_the_file_it_names(vb, cli, tmp_
     assert cli.main(["verify", "--json", str(link), str(tube)]) == 0
     assert link.is_symlink()
     assert [line["exit_code"] for line in strict_lines(tmp_path / "runs" / "today.jsonl")] == [0, 0]
+
+
+@pytest.mark.parametrize("fmt", ["GLB", "NPZ"])
+def test_an_export_path_that_is_a_symlink_to_the_open_blend_is_refused(vb, tmp_path, fmt):
+    scene_file = _saved_tube(vb, tmp_path / "scene.blend")
+    bpy.ops.wm.open_mainfile(filepath=str(scene_file))
+    obj = bpy.data.objects["Tube"]
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    before = scene_file.read_bytes()
+    link = tmp_path / f"frames.{fmt.lower()}"
+    link.symlink_to(scene_file)
+    with pytest.raises(RuntimeError, match=rf"'{link}' is a symlink to '{scene_file}', which does not end in"):
+        bpy.ops.vblend.export_frames(filepath=str(link), format=fmt, overwrite=True)
+    assert scene_file.read_bytes() == before and link.is_symlink()
+    # A symlink to a file of the format is followed: the file it names is replaced, the link stays.
+    real = tmp_path / f"real.{fmt.lower()}"
+    real.write_bytes(b"old")
+    link.unlink()
+    link.symlink_to(real)
+    assert bpy.ops.vblend.export_frames(filepath=str(link), format=fmt, overwrite=True) == {"FINISHED"}
+    assert link.is_symlink() and real.read_bytes() != b"old"
