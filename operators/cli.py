@@ -224,6 +224,8 @@ def _frames_arg(text: str) -> tuple[bool, int, int, int]:
 def load_input(path: str) -> None:
     """Make ``path`` the current file: open a .blend (no scripts, no UI) or import a glTF/FBX into an empty file."""
     suffix = os.path.splitext(path)[1].lower()
+    if os.path.isdir(path):
+        raise InvalidRigError(f"Input '{path}' is a folder, not a file; give the files in it.")
     if suffix not in INPUT_SUFFIXES:
         raise InvalidRigError(f"Input '{path}': unsupported file type '{suffix}'; vblend reads {', '.join(INPUT_SUFFIXES)}.")
     if not os.path.isfile(path):

@@ -109,3 +109,16 @@ def test_an_export_path_that_is_a_symlink_to_the_open_blend_is_refused(vb, tmp_p
     link.symlink_to(real)
     assert bpy.ops.vblend.export_frames(filepath=str(link), format=fmt, overwrite=True) == {"FINISHED"}
     assert link.is_symlink() and real.read_bytes() != b"old"
+
+
+def test_a_folder_given_as_an_input_is_named_as_a_folder(vb, cli, tmp_path):
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    plain, suffixed = tmp_path / "rigs", tmp_path / "old.blend"
+    plain.mkdir()
+    suffixed.mkdir()
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["verify", "--json", str(lines), str(plain), str(suffixed), str(tube)]) == 2
+    first, second, third = strict_lines(lines)
+    assert first["error"] == second["error"].replace(str(suffixed), str(plain))
+    assert second["error"] == f"Input '{suffixed}' is a folder, not a file; give the files in it."
+    assert third["exit_code"] == 0
