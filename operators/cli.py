@@ -405,7 +405,7 @@ class _Run:
     """One invocation: the parsed arguments and what it has written so far."""
 
     args: argparse.Namespace
-    outputs: set[str] = field(default_factory=set)
+    outputs: dict[str, str] = field(default_factory=dict)  # export path -> "'object' of 'input'" that wrote it
     input_path: str = ""  # the file being processed, for {stem}
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an export target
 
@@ -449,7 +449,9 @@ def _process_object(run: _Run, obj, scene) -> dict:
         output = _output_path(args.output, obj, run.input_path)
         if output in run.outputs:
             raise OutputPathError(
-                f"'{output}' would be written twice in one run: put {{stem}} and/or {{object}} in --output."
+                f"'{output}' would be written twice in one run (already by {run.outputs[output]}): "
+                "put {stem} and/or {object} in --output (inputs of one name in different folders need "
+                "separate runs)."
             )
         for path in run.protected:
             if _same_file(output, path):
@@ -470,7 +472,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
         entry.setdefault("shape_keys_after", _shape_key_count(obj))
         entry.setdefault("baked_frames", sum(is_baked_key(k.name) for k in keys.key_blocks) if keys else 0)
     if args.verb == "export":
-        run.outputs.add(options["filepath"])
+        run.outputs[options["filepath"]] = f"'{obj.name}' of '{run.input_path}'"
         entry.setdefault("output", options["filepath"])
         if os.path.isfile(options["filepath"]):
             entry.setdefault("bytes", os.path.getsize(options["filepath"]))

@@ -122,3 +122,31 @@ def test_a_folder_given_as_an_input_is_named_as_a_folder(vb, cli, tmp_path):
     assert first["error"] == second["error"].replace(str(suffixed), str(plain))
     assert second["error"] == f"Input '{suffixed}' is a folder, not a file; give the files in it."
     assert third["exit_code"] == 0
+
+
+def _saved_baked_tube(vb, path: Path) -> Path:
+    bpy.ops.wm.read_homefile(use_empty=True)
+    obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return path
+
+
+def test_stem_of_two_inputs_of_one_name_in_different_folders_names_the_first(vb, cli, tmp_path):
+    first = _saved_baked_tube(vb, tmp_path / "a" / "hero.blend")
+    second = _saved_baked_tube(vb, tmp_path / "b" / "hero.blend")
+    out = tmp_path / "out"
+    out.mkdir()
+    lines = tmp_path / "lines.jsonl"
+    argv = ["export", "--overwrite", "--output", str(out / "{stem}.glb"), "--json", str(lines)]
+    assert cli.main([*argv, str(first), str(second)]) == 2
+    done, refused = strict_lines(lines)
+    assert done["exit_code"] == 0 and done["objects"][0]["output"] == str(out / "hero.glb")
+    assert refused["error"].startswith(
+        f"'{out / 'hero.glb'}' would be written twice in one run (already by 'Tube' of '{first}'): "
+    )
+    assert sorted(p.name for p in out.iterdir()) == ["hero.glb"]
