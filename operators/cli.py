@@ -38,6 +38,8 @@ with a complete copy that reads back (operators/files.py).
 Exit codes: 0 passed, 1 verification (or the operator's own check) over
 tolerance, 2 bad input or usage, 3 an internal error (a vblend bug; the
 traceback is in the JSON line). With several files the worst code wins.
+Interrupted (SIGINT, SIGTERM, SIGHUP): 128 + the signal, after the write under
+way has removed its temporary file; the remaining files are not run.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ import json
 import logging
 import math
 import os
+import signal
 import stat
 import sys
 import tempfile
@@ -95,6 +98,51 @@ class _Exit(Exception):
 
 class _InternalError(Exception):
     """An operator failed with a Python traceback: a bug, not bad input."""
+
+
+class _Interrupted(BaseException):
+    """SIGINT (Ctrl-C), SIGTERM or SIGHUP: stop the batch; every write on the way cleans up after itself."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+_SIGNALS_RECEIVED: list[int] = []
+
+
+def _on_signal(signum, _frame) -> None:
+    first = not _SIGNALS_RECEIVED
+    _SIGNALS_RECEIVED.append(signum)
+    if first:  # later ones must not break the clean-up the first one started
+        raise _Interrupted(signum)
+
+
+@contextlib.contextmanager
+def _interruptible() -> Iterator[None]:
+    """Turn SIGINT, SIGTERM and SIGHUP into _Interrupted for the run, so temporary files are removed.
+
+    Without this a SIGTERM (a pipeline's timeout) killed the process in the
+    middle of a write and left the ``.vblend-tmp-*`` file beside the target.
+    """
+    _SIGNALS_RECEIVED.clear()
+    previous = {}
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        number = getattr(signal, name, None)
+        if number is not None:
+            with contextlib.suppress(ValueError, OSError):  # not the main thread: leave signals alone
+                previous[number] = signal.signal(number, _on_signal)
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler if handler is not None else signal.SIG_DFL)
+
+
+def _raise_if_interrupted() -> None:
+    """An operator turns an exception in its execute into a RuntimeError: re-raise a signal that arrived there."""
+    if _SIGNALS_RECEIVED:
+        raise _Interrupted(_SIGNALS_RECEIVED[0])
 
 
 class _Parser(argparse.ArgumentParser):
@@ -353,10 +401,12 @@ def _run_operator(verb: str, obj, options: dict) -> dict:
             with _active(obj):
                 result = operator("EXEC_DEFAULT", **kwargs)
         except RuntimeError as error:
+            _raise_if_interrupted()
             message = _operator_message(error)
             if message.startswith("Python: Traceback"):
                 raise _InternalError(f"vblend.{verb} failed on '{obj.name}': {message}") from None
             raise InvalidRigError(message) from None
+        _raise_if_interrupted()
         if result != {"FINISHED"}:
             raise InvalidRigError(f"vblend.{verb} did not finish on '{obj.name}' ({', '.join(sorted(result))}).")
         if os.path.isfile(report_path):
@@ -970,8 +1020,16 @@ def main(argv: list[str], *, files_required: bool = False) -> int:
                 worst = max(worst, line["exit_code"])
             return max(worst, EXIT_BAD_INPUT) if _OUTPUT_ERRORS else worst
         for path in args.files or [None]:
-            with output.quiet():
-                line = _process_file(run, path)
+            try:
+                with _interruptible(), output.quiet():
+                    line = _process_file(run, path)
+            except _Interrupted as stop:
+                name = signal.Signals(stop.signum).name
+                _say(f"vblend: interrupted by {name}; nothing partial was left, the remaining files were not run", error=True)
+                code = 128 + stop.signum
+                stopped = {"verb": args.verb, "file": run.input_path, "exit_code": code, "passed": False, "saved": False}
+                output.write({**stopped, "error": f"interrupted by {name}", "objects": []})
+                return code
             output.write(_sanitize(line))
             worst = max(worst, line["exit_code"])
         return max(worst, EXIT_BAD_INPUT) if _OUTPUT_ERRORS else worst

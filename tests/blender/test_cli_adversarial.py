@@ -6,6 +6,10 @@ Each test names the input; the outcome is the one the README's refusal table sta
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import bpy
@@ -150,3 +154,47 @@ def test_stem_of_two_inputs_of_one_name_in_different_folders_names_the_first(vb,
         f"'{out / 'hero.glb'}' would be written twice in one run (already by 'Tube' of '{first}'): "
     )
     assert sorted(p.name for p in out.iterdir()) == ["hero.glb"]
+
+
+INTERRUPTED_EXPORT = """
+import os, signal, sys
+sys.path.insert(0, sys.argv[1])
+import vblend
+export = vblend.installed_vblend().operators.export
+signum = getattr(signal, sys.argv[2])
+
+def half_written_then_signalled(filepath):
+    with open(filepath, "wb") as handle:
+        handle.write(b"glTF, half of it")
+    os.kill(os.getpid(), signum)
+    return {"FINISHED"}
+
+export._gltf_export = half_written_then_signalled
+sys.exit(vblend.main(["export", "--overwrite", "--output", sys.argv[3], "--json", "-", *sys.argv[4:]]))
+"""
+
+
+@pytest.mark.parametrize("signal_name", ["SIGTERM", "SIGINT", "SIGHUP"])
+def test_a_signal_during_an_export_removes_the_temporary_file_and_stops_the_batch(vb, tmp_path, signal_name):
+    """A pipeline's timeout (SIGTERM), Ctrl-C, a closed terminal: the previous file stays, no .vblend-tmp-* is left."""
+    first = _saved_baked_tube(vb, tmp_path / "first.blend")
+    second = _saved_baked_tube(vb, tmp_path / "second.blend")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "first.glb").write_bytes(b"the previous export")
+    script = tmp_path / "interrupted.py"
+    script.write_text(INTERRUPTED_EXPORT)
+    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
+    if os.environ.get("VBLEND_TEST_LINKED") == "1":
+        env["VBLEND_LINKED"] = "1"
+    tools = Path(__file__).resolve().parents[2] / "tools"
+    argv = [sys.executable, str(script), str(tools), signal_name, str(out / "{stem}.glb"), str(first), str(second)]
+    run = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False)
+    signum = getattr(signal, signal_name)
+    assert run.returncode == 128 + signum, run.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["first.glb"]
+    assert (out / "first.glb").read_bytes() == b"the previous export"
+    lines = [line for line in run.stdout.splitlines() if line.startswith("{")]
+    assert len(lines) == 1  # second.blend was not run
+    assert json.loads(lines[0])["exit_code"] == 128 + signum
+    assert f"vblend: interrupted by {signal_name}; nothing partial was left" in run.stderr
