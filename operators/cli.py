@@ -749,6 +749,9 @@ class _JsonLines:
         self._fd: int | None = None
         self._regular = False
         self._failed = False
+        if target == "":
+            # Usually an unset shell variable (--json "$OUT"): no JSON at all would pass unnoticed.
+            raise _UsageError("--json: the path is empty (give a file, or '-' for stdout)")
         if target and target != "-":
             self._fd = self._open(target, inputs)
 

@@ -198,3 +198,12 @@ def test_a_signal_during_an_export_removes_the_temporary_file_and_stops_the_batc
     assert len(lines) == 1  # second.blend was not run
     assert json.loads(lines[0])["exit_code"] == 128 + signum
     assert f"vblend: interrupted by {signal_name}; nothing partial was left" in run.stderr
+
+
+def test_an_empty_json_path_is_a_usage_error(vb, cli, tmp_path, capsys):
+    """``--json "$OUT"`` with OUT unset: refused before any input loads, not a run with no JSON."""
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    assert cli.main(["verify", "--json", "", str(tube)]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.strip() == "--json: the path is empty (give a file, or '-' for stdout)"
+    assert "verify passed" not in captured.out
