@@ -598,7 +598,8 @@ def _save_blend(path: str) -> None:
     try:
         files.write_via(path, produce, suffix=".blend", check=check, overwrite=True, backup=_backup_versions())
     except OutputPathError as error:
-        raise OutputPathError(f"Cannot save '{path}': {error}; the file on disk is unchanged.") from None
+        reason = str(error).removeprefix(f"Cannot write '{files.resolve_path(path)}': ").rstrip(".")
+        raise OutputPathError(f"Cannot save '{path}': {reason}; the file on disk is unchanged.") from None
 
 
 def _backup_versions() -> int:

@@ -76,7 +76,10 @@ def _new_temp(target: str, suffix: str) -> tuple[int, str]:
     try:
         return tempfile.mkstemp(dir=folder, prefix=TEMP_PREFIX + os.path.basename(target)[:40] + ".", suffix=suffix)
     except OSError as error:
-        raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.") from error
+        raise OutputPathError(
+            f"Cannot write '{target}': {_reason(error)} (every write goes to a new temporary file in "
+            f"'{folder}' first, and that folder does not allow one)."
+        ) from error
 
 
 def _remove(path: str) -> None:

@@ -5,6 +5,7 @@ Each test names the input; the outcome is the one the README's refusal table sta
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -207,3 +208,30 @@ def test_an_empty_json_path_is_a_usage_error(vb, cli, tmp_path, capsys):
     captured = capsys.readouterr()
     assert captured.err.strip() == "--json: the path is empty (give a file, or '-' for stdout)"
     assert "verify passed" not in captured.out
+
+
+@contextlib.contextmanager
+def immutable(folder: Path):
+    """A folder nobody, root included, can create files in (chattr +i); skip where that is unavailable."""
+    if subprocess.run(["chattr", "+i", str(folder)], capture_output=True, check=False).returncode != 0:
+        pytest.skip("chattr +i is not available here")
+    try:
+        yield
+    finally:
+        subprocess.run(["chattr", "-i", str(folder)], check=False)
+
+
+def test_save_into_a_folder_that_allows_no_new_file_says_why_once(vb, cli, tmp_path):
+    folder = tmp_path / "locked"
+    folder.mkdir()
+    blend = _saved_tube(vb, folder / "hero.blend")
+    before = blend.read_bytes()
+    lines = tmp_path / "lines.jsonl"
+    with immutable(folder):
+        assert cli.main(["limit", "--save", "--json", str(lines), str(blend)]) == 2
+    (line,) = strict_lines(lines)
+    assert line["saved"] is False
+    assert line["error"].startswith(f"Cannot save '{blend}': Operation not permitted (every write goes to a new")
+    assert line["error"].endswith(f"in '{folder}' first, and that folder does not allow one); the file on disk is unchanged.")
+    assert line["error"].count("Cannot") == 1
+    assert blend.read_bytes() == before
