@@ -979,11 +979,13 @@ def _demo_lines(folder: str | None) -> list[dict]:
     return lines
 
 
-def main(argv: list[str], *, files_required: bool = False) -> int:
+def main(argv: list[str], *, files_required: bool = False, stdout_closed: bool = False) -> int:
     """Run one vblend command over its input files; returns the process exit code.
 
     files_required : refuse to run on the current file (the bpy-module entry
                      point has no open file, only Blender's startup scene)
+    stdout_closed  : the process started with stdout closed (now /dev/null):
+                     ``--json -`` then has nowhere to go, an output failure
     """
     try:
         args = _parser().parse_args(argv)
@@ -1009,6 +1011,8 @@ def main(argv: list[str], *, files_required: bool = False) -> int:
     run = _Run(args)
     run.protected = [*inputs] + ([args.json] if args.json and args.json != "-" else [])
     _OUTPUT_ERRORS.clear()
+    if stdout_closed and output.to_stdout:
+        _output_failed("--json -: stdout is closed, so no JSON line can be written; the files still run")
     # Blender's importers log to stdout; a closed pipe must not print logging's own tracebacks.
     raise_logging_errors, logging.raiseExceptions = logging.raiseExceptions, False
     try:

@@ -27,6 +27,33 @@ import os
 import sys
 from pathlib import Path
 
+
+def _reopen_closed_standard_streams() -> set[int]:
+    """Put /dev/null on a closed stdin, stdout or stderr (``>&-``); returns the fds that were closed.
+
+    Done before anything opens a file: the next file opened would take fd 1,
+    and everything Blender prints would land in it (a JSON-lines file, a .blend
+    being saved).
+    """
+    closed = set()
+    for fd in (0, 1, 2):  # ascending, so os.open returns exactly the closed fd
+        try:
+            os.fstat(fd)
+        except OSError:
+            closed.add(fd)
+            null = os.open(os.devnull, os.O_RDWR)
+            if null != fd:
+                os.dup2(null, fd)
+                os.close(null)
+    if 1 in closed or sys.stdout is None:
+        sys.stdout = open(1, "w", closefd=False)  # noqa: SIM115 (lives as long as the process)
+    if 2 in closed or sys.stderr is None:
+        sys.stderr = open(2, "w", closefd=False)  # noqa: SIM115
+    return closed
+
+
+CLOSED_STREAMS = _reopen_closed_standard_streams()
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import extension  # noqa: E402  (must come before bpy)
 
@@ -67,7 +94,7 @@ def _stdout_to_stderr():
 
 def main(argv: list[str]) -> int:
     """Run one vblend command (installing vblend first if needed); returns the exit code."""
-    return installed_vblend().operators.cli.main(argv, files_required=True)
+    return installed_vblend().operators.cli.main(argv, files_required=True, stdout_closed=1 in CLOSED_STREAMS)
 
 
 if __name__ == "__main__":

@@ -235,3 +235,33 @@ def test_save_into_a_folder_that_allows_no_new_file_says_why_once(vb, cli, tmp_p
     assert line["error"].endswith(f"in '{folder}' first, and that folder does not allow one); the file on disk is unchanged.")
     assert line["error"].count("Cannot") == 1
     assert blend.read_bytes() == before
+
+
+def _run_with_closed(stream: str, *argv: str, cwd: Path) -> subprocess.CompletedProcess:
+    """tools/vblend.py with stdout (``>&-``) or stderr (``2>&-``) closed, as a careless shell script runs it."""
+    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
+    if os.environ.get("VBLEND_TEST_LINKED") == "1":
+        env["VBLEND_LINKED"] = "1"
+    tools = Path(__file__).resolve().parents[2] / "tools"
+    closing = {"stdout": ">&-", "stderr": "2>&-"}[stream]
+    command = f'exec "$@" {closing}'
+    return subprocess.run(
+        ["bash", "-c", command, "vblend", sys.executable, str(tools / "vblend.py"), *argv],
+        capture_output=True, text=True, env=env, cwd=cwd, timeout=300, check=False
+    )
+
+
+def test_closed_stdout_or_stderr_neither_crashes_nor_lands_in_an_output_file(vb, tmp_path):
+    """A closed fd 1 is taken by the next file opened: Blender's prints would land in the JSON file."""
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    lines = tmp_path / "lines.jsonl"
+    run = _run_with_closed("stdout", "verify", "--json", str(lines), str(tube), cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert "Traceback" not in run.stderr
+    assert [line["exit_code"] for line in strict_lines(lines)] == [0]
+    run = _run_with_closed("stdout", "verify", "--json", "-", str(tube), cwd=tmp_path)
+    assert run.returncode == 2
+    assert "vblend: --json -: stdout is closed, so no JSON line can be written; the files still run" in run.stderr
+    run = _run_with_closed("stderr", "verify", "--json", "-", str(tube), cwd=tmp_path)
+    assert run.returncode == 0
+    assert [json.loads(text)["exit_code"] for text in run.stdout.splitlines()] == [0]
