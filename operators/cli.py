@@ -51,6 +51,7 @@ import json
 import logging
 import math
 import os
+import re
 import signal
 import stat
 import sys
@@ -433,6 +434,19 @@ def _number(value) -> str:
 def _shape_key_count(obj) -> int:
     keys = obj.data.shape_keys
     return len(keys.key_blocks) if keys is not None else 0
+
+
+OUTPUT_PLACEHOLDERS = ("{stem}", "{object}")
+
+
+def _check_output_template(template: str) -> None:
+    """A usage error for a placeholder --output does not know (``{obj}``, ``{name}``): it would stay in the file name."""
+    unknown = sorted(set(re.findall(r"\{[^{}]*\}", template)) - set(OUTPUT_PLACEHOLDERS))
+    if unknown:
+        raise _UsageError(
+            f"vblend export: --output '{template}' has unknown placeholder(s) {', '.join(unknown)}; "
+            f"it knows {' and '.join(OUTPUT_PLACEHOLDERS)}"
+        )
 
 
 def _output_path(template: str, obj, input_path: str) -> str:
@@ -991,6 +1005,8 @@ def main(argv: list[str], *, files_required: bool = False, stdout_closed: bool =
         args = _parser().parse_args(argv)
         if files_required and args.verb != "demo" and not args.files:
             raise _UsageError(f"vblend {args.verb}: give at least one FILE (.blend, .glb, .gltf or .fbx)")
+        if args.verb == "export":
+            _check_output_template(args.output)
         inputs = list(getattr(args, "files", None) or []) or ([bpy.data.filepath] if bpy.data.filepath else [])
         output = _JsonLines(args.json, inputs)
     except _Exit as done:

@@ -265,3 +265,13 @@ def test_closed_stdout_or_stderr_neither_crashes_nor_lands_in_an_output_file(vb,
     run = _run_with_closed("stderr", "verify", "--json", "-", str(tube), cwd=tmp_path)
     assert run.returncode == 0
     assert [json.loads(text)["exit_code"] for text in run.stdout.splitlines()] == [0]
+
+
+def test_an_unknown_output_placeholder_is_a_usage_error(vb, cli, tmp_path, capsys):
+    baked = _saved_baked_tube(vb, tmp_path / "hero.blend")
+    template = str(tmp_path / "{stem}_{obj}.glb")
+    assert cli.main(["export", "--output", template, str(baked)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"vblend export: --output '{template}' has unknown placeholder(s) {{obj}}; it knows {{stem}} and {{object}}"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hero.blend"]
