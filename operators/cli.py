@@ -954,7 +954,7 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
         operator(
             f"export {fmt}",
             "export_frames",
-            {"filepath": path, "format": fmt, "overwrite": True},
+            {"filepath": path, "format": fmt, "overwrite": False},
             lambda _r, path=path: f"{path} ({os.path.getsize(path)} bytes)",
         )
         steps[-1]["output"] = path
@@ -967,6 +967,15 @@ def _demo_lines(folder: str | None) -> list[dict]:
         folder = tempfile.mkdtemp(prefix="vblend-demo-")
     elif not os.path.isdir(folder):
         raise _UsageError(f"vblend demo: --output folder '{folder}' does not exist")
+    else:
+        # The user's folder: the demo replaces nothing in it (it has no --overwrite).
+        names = [f"{bpy.path.clean_name(name)}.{fmt}" for name, *_rig in DEMO_RIGS for fmt in ("glb", "npz")]
+        existing = [name for name in names if os.path.lexists(os.path.join(folder, name))]
+        if existing:
+            raise _UsageError(
+                f"vblend demo: --output folder '{folder}' already has {', '.join(existing)}; the demo writes "
+                f"{', '.join(names)} and replaces nothing: give a new or empty folder"
+            )
     _say(f"vblend demo: exports go to {folder}")
     lines = []
     for name, bones, influences, falloff in DEMO_RIGS:

@@ -275,3 +275,14 @@ def test_an_unknown_output_placeholder_is_a_usage_error(vb, cli, tmp_path, capsy
         f"vblend export: --output '{template}' has unknown placeholder(s) {{obj}}; it knows {{stem}} and {{object}}"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["hero.blend"]
+
+
+def test_demo_replaces_no_file_in_the_users_output_folder(cli, tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "Tube6.npz").write_bytes(b"the user's own file")
+    assert cli.main(["demo", "--output", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"vblend demo: --output folder '{out}' already has Tube6.npz; the demo writes " in err
+    assert (out / "Tube6.npz").read_bytes() == b"the user's own file"
+    assert sorted(p.name for p in out.iterdir()) == ["Tube6.npz"]
