@@ -24,6 +24,7 @@ import errno
 import json
 import os
 import shutil
+import stat
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -71,7 +72,19 @@ def _reason(error: OSError) -> str:
     return error.strerror or str(error)
 
 
+def _require_regular_or_new(target: str) -> None:
+    """A FIFO, socket or device at the target would be replaced by a plain file (a reader of the FIFO hangs)."""
+    try:
+        mode = os.stat(target).st_mode
+    except OSError:
+        return
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+        raise OutputPathError(f"Cannot write '{target}': it is {kind}; vblend writes only regular files.")
+
+
 def _new_temp(target: str, suffix: str) -> tuple[int, str]:
+    _require_regular_or_new(target)
     folder = os.path.dirname(target)
     try:
         return tempfile.mkstemp(dir=folder, prefix=TEMP_PREFIX + os.path.basename(target)[:40] + ".", suffix=suffix)

@@ -9,6 +9,7 @@ import contextlib
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -286,3 +287,20 @@ def test_demo_replaces_no_file_in_the_users_output_folder(cli, tmp_path, capsys)
     assert f"vblend demo: --output folder '{out}' already has Tube6.npz; the demo writes " in err
     assert (out / "Tube6.npz").read_bytes() == b"the user's own file"
     assert sorted(p.name for p in out.iterdir()) == ["Tube6.npz"]
+
+
+def test_a_report_or_export_path_that_is_a_fifo_is_not_replaced(vb, empty_scene, tmp_path):
+    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    report = tmp_path / "report.json"
+    os.mkfifo(report)
+    with pytest.raises(RuntimeError, match=rf"Cannot write '{report}': it is a FIFO; vblend writes only regular files"):
+        bpy.ops.vblend.verify(report_path=str(report))
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    frames = tmp_path / "frames.npz"
+    os.mkfifo(frames)
+    with pytest.raises(RuntimeError, match=rf"Cannot write '{frames}': it is a FIFO"):
+        bpy.ops.vblend.export_frames(filepath=str(frames), format="NPZ", overwrite=True)
+    assert stat.S_ISFIFO(report.stat().st_mode) and stat.S_ISFIFO(frames.stat().st_mode)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames.npz", "report.json"]
