@@ -94,7 +94,22 @@ def _stdout_to_stderr():
 
 def main(argv: list[str]) -> int:
     """Run one vblend command (installing vblend first if needed); returns the exit code."""
-    return installed_vblend().operators.cli.main(argv, files_required=True, stdout_closed=1 in CLOSED_STREAMS)
+    try:
+        vblend = installed_vblend()
+    except Exception as error:  # (a full temp folder, a failed build: one line, not a traceback and exit 1)
+        print(f"vblend: cannot install vblend into its temporary Blender profile: {_install_failure(error)}", file=sys.stderr)
+        return 2
+    return vblend.operators.cli.main(argv, files_required=True, stdout_closed=1 in CLOSED_STREAMS)
+
+
+def _install_failure(error: Exception) -> str:
+    """The telling part of an install failure: the build tool's FATAL_ERROR line, else the error itself."""
+    if isinstance(error, OSError):
+        where = f" ({error.filename})" if error.filename else ""
+        return f"{error.strerror or error}{where}"
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    fatal = [line for line in lines if line.startswith("FATAL_ERROR")]
+    return (fatal or lines or [type(error).__name__])[-1]
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import resource
 import signal
 import stat
 import subprocess
@@ -304,3 +305,27 @@ def test_a_report_or_export_path_that_is_a_fifo_is_not_replaced(vb, empty_scene,
         bpy.ops.vblend.export_frames(filepath=str(frames), format="NPZ", overwrite=True)
     assert stat.S_ISFIFO(report.stat().st_mode) and stat.S_ISFIFO(frames.stat().st_mode)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frames.npz", "report.json"]
+
+
+def _full_disk_in_child(limit: int):
+    def limit_file_size():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+    return limit_file_size
+
+
+def test_a_full_temp_folder_while_installing_is_one_line_and_exit_2(vb, tmp_path):
+    """The zip build is the first write of a run: a full disk there was a traceback and exit 1 ("over tolerance")."""
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    env = {k: v for k, v in os.environ.items() if k not in ("BLENDER_USER_RESOURCES", "VBLEND_LINKED")}
+    tools = Path(__file__).resolve().parents[2] / "tools"
+    run = subprocess.run(
+        [sys.executable, str(tools / "vblend.py"), "verify", "--json", "-", str(tube)],
+        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False,
+        preexec_fn=_full_disk_in_child(4096),
+    )
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.startswith("vblend: cannot install vblend into its temporary Blender profile: ")
+    assert "File too large" in run.stderr and "Traceback" not in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1
