@@ -823,7 +823,7 @@ class _JsonLines:
         try:
             if self.to_stdout:
                 sys.stdout.flush()
-                _write_all(sys.stdout.fileno(), data)
+                _write_whole(sys.stdout.fileno(), data)
             elif self._fd is not None:
                 self._append(data)
         except OSError as error:
@@ -858,6 +858,24 @@ class _JsonLines:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+def _write_whole(fd: int, data: bytes) -> None:
+    """``_write_all``; on a regular file (stdout redirected to one) a failed write is cut back: no partial line."""
+    try:
+        regular = stat.S_ISREG(os.fstat(fd).st_mode)
+        start = os.lseek(fd, 0, os.SEEK_CUR) if regular else -1
+    except OSError:
+        regular, start = False, -1
+    try:
+        _write_all(fd, data)
+    except OSError:
+        if regular:
+            with contextlib.suppress(OSError):
+                if os.fstat(fd).st_size > start >= 0:
+                    os.ftruncate(fd, start)
+                    os.lseek(fd, start, os.SEEK_SET)
+        raise
 
 
 def _write_all(fd: int, data: bytes) -> None:

@@ -329,3 +329,22 @@ def test_a_full_temp_folder_while_installing_is_one_line_and_exit_2(vb, tmp_path
     assert run.stderr.startswith("vblend: cannot install vblend into its temporary Blender profile: ")
     assert "File too large" in run.stderr and "Traceback" not in run.stderr
     assert len(run.stderr.strip().splitlines()) == 1
+
+
+def test_json_to_stdout_redirected_to_a_file_on_a_full_disk_leaves_no_partial_line(vb, tmp_path):
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
+    env["VBLEND_LINKED"] = "1"  # the zip build would hit the limit first (tested above)
+    tools = Path(__file__).resolve().parents[2] / "tools"
+    redirected = tmp_path / "stdout.jsonl"
+    with open(redirected, "wb") as stdout:  # vblend.py ... --json - > stdout.jsonl
+        run = subprocess.run(
+            [sys.executable, str(tools / "vblend.py"), "verify", "--json", "-", str(tube), str(tube)],
+            stdout=stdout, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path, timeout=300, check=False,
+            preexec_fn=_full_disk_in_child(4096),
+        )
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.count("vblend: --json: cannot write to stdout: File too large") == 1
+    text = redirected.read_text()
+    assert text == "" or text.endswith("\n")  # whole lines only
+    assert len(strict_lines(redirected)) < 2
