@@ -336,7 +336,7 @@ def _deformed_meshes(scene) -> list:
 def _targets(scene, names: list[str] | None) -> list:
     if names:
         targets = []
-        for name in names:
+        for name in dict.fromkeys(names):  # --object A --object A: A once (twice would limit or bake it twice)
             obj = scene.objects.get(name)
             if obj is None:
                 raise InvalidRigError(f"No object named '{name}' in scene '{scene.name}'.")

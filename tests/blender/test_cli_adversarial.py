@@ -348,3 +348,12 @@ def test_json_to_stdout_redirected_to_a_file_on_a_full_disk_leaves_no_partial_li
     text = redirected.read_text()
     assert text == "" or text.endswith("\n")  # whole lines only
     assert len(strict_lines(redirected)) < 2
+
+
+def test_an_object_named_twice_is_processed_once(vb, cli, tmp_path):
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["bake", "--frames", "1:3", "--object", "Tube", "--object", "Tube", "--json", str(lines), str(tube)]) == 0
+    (line,) = strict_lines(lines)
+    assert [entry["object"] for entry in line["objects"]] == ["Tube"]
+    assert line["objects"][0]["baked_frames"] == 3
