@@ -550,6 +550,51 @@ def _require_savable(args, path: str) -> None:
         raise InvalidRigError(f"--save writes the .blend back, but {where} is not a .blend file; nothing was changed.")
 
 
+def blend_file_version(path: str) -> int | None:
+    """The Blender version in a .blend's header (500 for 5.0), read through gzip or zstd; None if unreadable.
+
+    bpy.data.version does not say it (measured: a header of 9.0 read as 5.0).
+    """
+    import gzip
+
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(4)
+            handle.seek(0)
+            if head[:2] == b"\x1f\x8b":
+                data = gzip.GzipFile(fileobj=handle).read(32)
+            elif head == b"\x28\xb5\x2f\xfd":
+                try:
+                    import zstandard
+                except ImportError:
+                    return None
+                data = zstandard.ZstdDecompressor().stream_reader(handle).read(32)
+            else:
+                data = handle.read(32)
+    except (OSError, EOFError, ValueError):
+        return None
+    if not data.startswith(b"BLENDER"):
+        return None
+    marker = data.find(b"v", 7, 20)
+    digits = data[marker + 1 : marker + 5] if marker > 0 else b""
+    digits = digits if digits.isdigit() else digits[:3]
+    return int(digits) if digits.isdigit() else None
+
+
+def _require_not_newer(args, path: str) -> None:
+    """--save of a file from a newer Blender would write it in this version's format: what it cannot read is lost."""
+    if not getattr(args, "save", False):
+        return
+    version = blend_file_version(path)
+    this = bpy.app.version[0] * 100 + bpy.app.version[1]
+    if version is not None and version > this:
+        raise InvalidRigError(
+            f"--save: '{path}' was written by Blender {version // 100}.{version % 100}, newer than this Blender "
+            f"{bpy.app.version[0]}.{bpy.app.version[1]}; saving it here would drop what this version cannot read. "
+            "Nothing was changed: run without --save, or with that Blender."
+        )
+
+
 def _leave_edit_mode() -> list[str]:
     """Switch every object of a file saved in Edit (or another) mode to Object Mode; their names.
 
@@ -630,6 +675,7 @@ def _process_file(run: _Run, path: str | None) -> dict:
         _require_savable(args, run.input_path)
         if path is not None:
             load_input(path)
+        _require_not_newer(args, bpy.data.filepath)
         switched = _leave_edit_mode()
         if switched:
             _say(f"vblend: switched {', '.join(repr(n) for n in switched)} to Object Mode (the file was saved in another mode)")

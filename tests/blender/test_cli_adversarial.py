@@ -357,3 +357,35 @@ def test_an_object_named_twice_is_processed_once(vb, cli, tmp_path):
     (line,) = strict_lines(lines)
     assert [entry["object"] for entry in line["objects"]] == ["Tube"]
     assert line["objects"][0]["baked_frames"] == 3
+
+
+@pytest.mark.parametrize("compression", ["none", "gzip", "zstd"])
+def test_save_refuses_a_blend_written_by_a_newer_blender(vb, cli, tmp_path, compression):
+    """Blender reads it with "expect loss of data!"; --save would write it back in this version's format."""
+    import gzip
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    plain = tmp_path / "plain.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(plain), compress=False)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    data = bytearray(plain.read_bytes())
+    this = f"v{bpy.app.version[0]:02d}{bpy.app.version[1]:02d}".encode()
+    at = data.index(this, 0, 20)
+    data[at : at + 5] = b"v0900"  # the header of a Blender 9.0 file
+    if compression == "gzip":
+        data = gzip.compress(bytes(data))
+    elif compression == "zstd":
+        zstandard = pytest.importorskip("zstandard")
+        data = zstandard.ZstdCompressor().compress(bytes(data))
+    future = tmp_path / "future.blend"
+    future.write_bytes(bytes(data))
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["limit", "--save", "--json", str(lines), str(future)]) == 2
+    (line,) = strict_lines(lines)
+    assert line["saved"] is False and line["objects"] == []
+    assert line["error"].startswith(f"--save: '{future}' was written by Blender 9.0, newer than this Blender")
+    assert future.read_bytes() == bytes(data)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["future.blend", "lines.jsonl", "plain.blend"]
+    # Without --save nothing is written, so the file is read (Blender warns) and checked as usual.
+    assert cli.main(["verify", "--json", str(lines), str(future)]) == 0
