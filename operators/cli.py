@@ -436,6 +436,16 @@ def _shape_key_count(obj) -> int:
     return len(keys.key_blocks) if keys is not None else 0
 
 
+def _check_json_is_no_backup(target: str, inputs: list[str]) -> None:
+    """--save renames each .blend's backup into ``name.blend1``: a --json file there would be replaced, its lines lost."""
+    resolved = os.path.realpath(target)
+    for path in inputs:
+        if path and re.fullmatch(re.escape(os.path.realpath(path)) + r"[0-9]+", resolved):
+            raise _UsageError(
+                f"--json: '{target}' is where --save keeps the backup of '{path}'; give another path"
+            )
+
+
 OUTPUT_PLACEHOLDERS = ("{stem}", "{object}")
 
 
@@ -1080,6 +1090,8 @@ def main(argv: list[str], *, files_required: bool = False, stdout_closed: bool =
             raise _UsageError(f"vblend {args.verb}: give at least one FILE (.blend, .glb, .gltf or .fbx)")
         if args.verb == "export":
             _check_output_template(args.output)
+        if getattr(args, "save", False) and args.json not in (None, "", "-"):
+            _check_json_is_no_backup(args.json, list(args.files or []) or [bpy.data.filepath])
         inputs = list(getattr(args, "files", None) or []) or ([bpy.data.filepath] if bpy.data.filepath else [])
         output = _JsonLines(args.json, inputs)
     except _Exit as done:

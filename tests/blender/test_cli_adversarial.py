@@ -389,3 +389,14 @@ def test_save_refuses_a_blend_written_by_a_newer_blender(vb, cli, tmp_path, comp
     assert sorted(p.name for p in tmp_path.iterdir()) == ["future.blend", "lines.jsonl", "plain.blend"]
     # Without --save nothing is written, so the file is read (Blender warns) and checked as usual.
     assert cli.main(["verify", "--json", str(lines), str(future)]) == 0
+
+
+def test_json_at_the_backup_name_of_a_saved_blend_is_a_usage_error(vb, cli, tmp_path, capsys):
+    """``--json hero.blend1 --save hero.blend``: the backup rename would replace the JSON file, its lines lost."""
+    hero = _saved_tube(vb, tmp_path / "hero.blend")
+    backup = tmp_path / "hero.blend1"
+    assert cli.main(["limit", "--save", "--json", str(backup), str(hero)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"--json: '{backup}' is where --save keeps the backup of '{hero}'; give another path"
+    )
+    assert not backup.exists()
