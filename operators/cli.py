@@ -1128,24 +1128,30 @@ def main(argv: list[str], *, files_required: bool = False, stdout_closed: bool =
                 output.write(_sanitize(line))
                 worst = max(worst, line["exit_code"])
             return max(worst, EXIT_BAD_INPUT) if _OUTPUT_ERRORS else worst
-        for path in args.files or [None]:
-            try:
-                with _interruptible(), output.quiet():
-                    line = _process_file(run, path)
-            except _Interrupted as stop:
-                name = signal.Signals(stop.signum).name
-                _say(f"vblend: interrupted by {name}; nothing partial was left, the remaining files were not run", error=True)
-                code = 128 + stop.signum
-                stopped = {"verb": args.verb, "file": run.input_path, "exit_code": code, "passed": False, "saved": False}
-                output.write({**stopped, "error": f"interrupted by {name}", "objects": []})
-                return code
-            output.write(_sanitize(line))
-            worst = max(worst, line["exit_code"])
+        with _interruptible():  # the whole batch: a signal between two files stops it too
+            for path in args.files or [None]:
+                try:
+                    with output.quiet():
+                        line = _process_file(run, path)
+                    output.write(_sanitize(line))
+                except _Interrupted as stop:
+                    return _stopped(stop, args.verb, run.input_path, output)
+                worst = max(worst, line["exit_code"])
         return max(worst, EXIT_BAD_INPUT) if _OUTPUT_ERRORS else worst
     finally:
         output.close()
         _HUMAN[0] = sys.stdout
         logging.raiseExceptions = raise_logging_errors
+
+
+def _stopped(stop: _Interrupted, verb: str, path: str, output: _JsonLines) -> int:
+    """Say once that a signal stopped the batch, with a JSON line for the file it stopped; 128 + the signal."""
+    name = signal.Signals(stop.signum).name
+    _say(f"vblend: interrupted by {name}; nothing partial was left, the remaining files were not run", error=True)
+    code = 128 + stop.signum
+    line = {"verb": verb, "file": path, "exit_code": code, "passed": False, "saved": False}
+    output.write({**line, "error": f"interrupted by {name}", "objects": []})
+    return code
 
 
 def register() -> None:

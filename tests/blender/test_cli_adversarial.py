@@ -400,3 +400,35 @@ def test_json_at_the_backup_name_of_a_saved_blend_is_a_usage_error(vb, cli, tmp_
         f"--json: '{backup}' is where --save keeps the backup of '{hero}'; give another path"
     )
     assert not backup.exists()
+
+
+BETWEEN_FILES = """
+import os, signal, sys
+sys.path.insert(0, sys.argv[1])
+import vblend
+cli = vblend.installed_vblend().operators.cli
+sanitize = cli._sanitize
+
+def signalled_after_the_first_file(line):
+    os.kill(os.getpid(), signal.SIGTERM)  # after one file ran, before its line is written
+    return sanitize(line)
+
+cli._sanitize = signalled_after_the_first_file
+sys.exit(vblend.main(["verify", "--json", "-", *sys.argv[2:]]))
+"""
+
+
+def test_a_signal_between_two_files_stops_the_batch_too(vb, tmp_path):
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    script = tmp_path / "between.py"
+    script.write_text(BETWEEN_FILES)
+    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
+    env["VBLEND_LINKED"] = "1"
+    tools = Path(__file__).resolve().parents[2] / "tools"
+    run = subprocess.run(
+        [sys.executable, str(script), str(tools), str(tube), str(tube)],
+        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False,
+    )
+    assert run.returncode == 128 + signal.SIGTERM, run.stderr
+    (line,) = [json.loads(text) for text in run.stdout.splitlines()]
+    assert line["error"] == "interrupted by SIGTERM"
