@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -95,11 +96,40 @@ def _stdout_to_stderr():
 def main(argv: list[str]) -> int:
     """Run one vblend command (installing vblend first if needed); returns the exit code."""
     try:
-        vblend = installed_vblend()
+        with _signals_stop():
+            vblend = installed_vblend()
+    except _Stopped as stop:
+        print(f"vblend: interrupted by {signal.Signals(stop.signum).name} while installing; nothing was run", file=sys.stderr)
+        return 128 + stop.signum
     except Exception as error:  # (a full temp folder, a failed build: one line, not a traceback and exit 1)
         print(f"vblend: cannot install vblend into its temporary Blender profile: {_install_failure(error)}", file=sys.stderr)
         return 2
     return vblend.operators.cli.main(argv, files_required=True, stdout_closed=1 in CLOSED_STREAMS)
+
+
+class _Stopped(BaseException):
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _signals_stop():
+    """SIGINT, SIGTERM, SIGHUP during the install end the run normally, so the session folder is removed at exit."""
+
+    def stop(signum, _frame):
+        raise _Stopped(signum)
+
+    previous = {}
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        number = getattr(signal, name, None)
+        if number is not None:
+            previous[number] = signal.signal(number, stop)
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler if handler is not None else signal.SIG_DFL)
 
 
 def _install_failure(error: Exception) -> str:

@@ -432,3 +432,31 @@ def test_a_signal_between_two_files_stops_the_batch_too(vb, tmp_path):
     assert run.returncode == 128 + signal.SIGTERM, run.stderr
     (line,) = [json.loads(text) for text in run.stdout.splitlines()]
     assert line["error"] == "interrupted by SIGTERM"
+
+
+DURING_INSTALL = """
+import os, signal, sys
+sys.path.insert(0, sys.argv[1])
+import vblend
+print(vblend.extension._SESSION, file=sys.stderr, flush=True)
+
+def signalled_while_installing(linked=False):
+    os.kill(os.getpid(), signal.SIGTERM)
+
+vblend.extension.install = signalled_while_installing
+sys.exit(vblend.main(["verify", "--json", "-", "x.blend"]))
+"""
+
+
+def test_a_signal_while_installing_removes_the_session_folder(tmp_path):
+    script = tmp_path / "install.py"
+    script.write_text(DURING_INSTALL)
+    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
+    tools = Path(__file__).resolve().parents[2] / "tools"
+    run = subprocess.run(
+        [sys.executable, str(script), str(tools)], capture_output=True, text=True, env=env, timeout=300, check=False
+    )
+    assert run.returncode == 128 + signal.SIGTERM, run.stderr
+    session, message = run.stderr.strip().splitlines()
+    assert message == "vblend: interrupted by SIGTERM while installing; nothing was run"
+    assert not Path(session).exists()
