@@ -292,6 +292,17 @@ def _check_glb(path: str, obj: bpy.types.Object, baked_names: list[str], expecte
     )
 
 
+def exporter_reason(error: RuntimeError) -> str:
+    """The exporter's own error without its Python traceback (Blender printed that already): its last line."""
+    text = str(error).strip()
+    for prefix in ("Error: ", "Python: "):
+        text = text.removeprefix(prefix)
+    if not text.startswith("Traceback"):
+        return text
+    lines = [line for line in text.splitlines() if line.strip() and not line.startswith(("Location:", " "))]
+    return lines[-1] if len(lines) > 1 else text
+
+
 def _gltf_export(filepath: str) -> set[str]:
     """Blender's glTF exporter with vblend's options: the one call of it."""
     return bpy.ops.export_scene.gltf(
@@ -344,7 +355,10 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
             try:
                 result = _gltf_export(temp)
             except RuntimeError as error:
-                raise OutputPathError(f"Blender's glTF exporter failed on '{target}': {error}") from error
+                raise OutputPathError(
+                    f"Blender's glTF exporter failed on '{target}' ({exporter_reason(error)}); the previous file, "
+                    "if any, is as it was."
+                ) from error
         if result != {"FINISHED"}:
             raise OutputPathError(f"Blender's glTF exporter wrote nothing to '{target}' ({result}).")
 

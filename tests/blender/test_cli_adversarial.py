@@ -460,3 +460,41 @@ def test_a_signal_while_installing_removes_the_session_folder(tmp_path):
     session, message = run.stderr.strip().splitlines()
     assert message == "vblend: interrupted by SIGTERM while installing; nothing was run"
     assert not Path(session).exists()
+
+
+class _FailingExporter(bpy.types.Operator):
+    """Stands in for a glTF exporter with a bug: writes part of the file, then raises."""
+
+    bl_idname = "vblend_test.failing_exporter"
+    bl_label = "Failing exporter"
+    filepath: bpy.props.StringProperty()
+
+    def execute(self, context):
+        with open(self.filepath, "wb") as handle:
+            handle.write(b"glTF, part of it")
+        raise ValueError("the exporter's own bug")
+
+
+@pytest.fixture
+def failing_exporter(vb, monkeypatch):
+    bpy.utils.register_class(_FailingExporter)
+    monkeypatch.setattr(vb.operators.export, "_gltf_export", lambda path: bpy.ops.vblend_test.failing_exporter(filepath=path))
+    yield
+    bpy.utils.unregister_class(_FailingExporter)
+
+
+def test_an_exporter_that_raises_keeps_the_previous_glb_and_says_why_in_one_line(vb, cli, failing_exporter, tmp_path, capfd):
+    baked = _saved_baked_tube(vb, tmp_path / "hero.blend")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "hero.glb").write_bytes(b"the previous export")
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["export", "--overwrite", "--output", str(out / "{stem}.glb"), "--json", str(lines), str(baked)]) == 2
+    (line,) = strict_lines(lines)
+    assert line["error"] == (
+        f"Blender's glTF exporter failed on '{out / 'hero.glb'}' (ValueError: the exporter's own bug); "
+        "the previous file, if any, is as it was."
+    )
+    assert (out / "hero.glb").read_bytes() == b"the previous export"
+    assert sorted(p.name for p in out.iterdir()) == ["hero.glb"]
+    assert "vblend: Blender's glTF exporter failed" in capfd.readouterr().err
