@@ -657,7 +657,9 @@ def _save_blend(path: str) -> None:
 
     def produce(temp: str) -> None:
         try:
-            bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False)
+            # relative_remap=False: the paths stay as written, as Ctrl-S keeps them (the temporary file is
+            # beside the real one, which is not the opened path's folder when that path is a symlink).
+            bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False, relative_remap=False)
         except RuntimeError as error:
             raise OutputPathError(_operator_message(error)) from None
 

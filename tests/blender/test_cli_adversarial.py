@@ -498,3 +498,27 @@ def test_an_exporter_that_raises_keeps_the_previous_glb_and_says_why_in_one_line
     assert (out / "hero.glb").read_bytes() == b"the previous export"
     assert sorted(p.name for p in out.iterdir()) == ["hero.glb"]
     assert "vblend: Blender's glTF exporter failed" in capfd.readouterr().err
+
+
+def test_save_through_a_symlink_in_another_folder_keeps_relative_paths_as_written(vb, cli, tmp_path):
+    """The copy is saved beside the real file; remapping from the link's folder rewrote '//tex/x.png'."""
+    real_folder, link_folder = tmp_path / "real", tmp_path / "links"
+    (real_folder / "tex").mkdir(parents=True)
+    link_folder.mkdir()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    image = bpy.data.images.new("tex", 4, 4)
+    image.filepath_raw = str(real_folder / "tex" / "x.png")
+    image.file_format = "PNG"
+    image.save()
+    image.use_fake_user = True
+    real = real_folder / "hero.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(real), relative_remap=True)
+    assert bpy.data.images["tex"].filepath == "//tex/x.png"
+    link = link_folder / "hero.blend"
+    link.symlink_to(real)
+    assert cli.main(["limit", "--save", "--json", str(tmp_path / "lines.jsonl"), str(link)]) == 0
+    assert link.is_symlink()
+    bpy.ops.wm.open_mainfile(filepath=str(real))
+    assert bpy.data.images["tex"].filepath == "//tex/x.png"
+    assert "vblend_blend_weights" in bpy.data.objects["Tube"].data.attributes  # the save did happen
