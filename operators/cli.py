@@ -583,12 +583,9 @@ def blend_file_version(path: str) -> int | None:
                 data = handle.read(32)
     except (OSError, EOFError, ValueError):
         return None
-    if not data.startswith(b"BLENDER"):
-        return None
-    marker = data.find(b"v", 7, 20)
-    digits = data[marker + 1 : marker + 5] if marker > 0 else b""
-    digits = digits if digits.isdigit() else digits[:3]
-    return int(digits) if digits.isdigit() else None
+    # "BLENDER-v279" (pointer size, endianness, 3 digits) or "BLENDER17-01v0500" (as _blendfile_header reads them).
+    match = re.match(rb"BLENDER(?:[-_][vV]([0-9]{3})|[0-9]{2}-[0-9]{2}[vV]([0-9]{4}))", data)
+    return int(match.group(1) or match.group(2)) if match else None
 
 
 def _require_not_newer(args, path: str) -> None:
