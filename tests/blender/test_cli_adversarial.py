@@ -522,3 +522,13 @@ def test_save_through_a_symlink_in_another_folder_keeps_relative_paths_as_writte
     bpy.ops.wm.open_mainfile(filepath=str(real))
     assert bpy.data.images["tex"].filepath == "//tex/x.png"
     assert "vblend_blend_weights" in bpy.data.objects["Tube"].data.attributes  # the save did happen
+
+
+def test_blend_file_version_reads_both_header_layouts(cli, tmp_path):
+    for header, version in ((b"BLENDER-v279REND", 279), (b"BLENDER_V280REND", 280), (b"BLENDER17-01v0502", 502)):
+        path = tmp_path / "x.blend"
+        path.write_bytes(header + bytes(64))
+        assert cli.blend_file_version(str(path)) == version
+    (tmp_path / "x.blend").write_bytes(b"not a blend file")
+    assert cli.blend_file_version(str(tmp_path / "x.blend")) is None
+    assert cli.blend_file_version(str(tmp_path / "missing.blend")) is None
