@@ -306,9 +306,14 @@ def _stderr_kept_on_success() -> Iterator[None]:
     except (AttributeError, OSError, ValueError):
         yield
         return
+    try:
+        held_file = tempfile.TemporaryFile()
+    except OSError:  # a full temp folder: let the importer print as it would
+        yield
+        return
     sys.stderr.flush()
     saved = os.dup(fd)
-    with tempfile.TemporaryFile() as held:
+    with held_file as held:
         os.dup2(held.fileno(), fd)
         succeeded = False
         try:
