@@ -38,6 +38,8 @@ with a complete copy that reads back (operators/files.py).
 Exit codes: 0 passed, 1 verification (or the operator's own check) over
 tolerance, 2 bad input or usage, 3 an internal error (a vblend bug; the
 traceback is in the JSON line). With several files the worst code wins.
+Interrupted (SIGINT, SIGTERM, SIGHUP): 128 + the signal, after the write under
+way has removed its temporary file; the remaining files are not run.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ import json
 import logging
 import math
 import os
+import re
+import signal
 import stat
 import sys
 import tempfile
@@ -98,6 +102,51 @@ class _Exit(Exception):
 
 class _InternalError(Exception):
     """An operator failed with a Python traceback: a bug, not bad input."""
+
+
+class _Interrupted(BaseException):
+    """SIGINT (Ctrl-C), SIGTERM or SIGHUP: stop the batch; every write on the way cleans up after itself."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+_SIGNALS_RECEIVED: list[int] = []
+
+
+def _on_signal(signum, _frame) -> None:
+    first = not _SIGNALS_RECEIVED
+    _SIGNALS_RECEIVED.append(signum)
+    if first:  # later ones must not break the clean-up the first one started
+        raise _Interrupted(signum)
+
+
+@contextlib.contextmanager
+def _interruptible() -> Iterator[None]:
+    """Turn SIGINT, SIGTERM and SIGHUP into _Interrupted for the run, so temporary files are removed.
+
+    Without this a SIGTERM (a pipeline's timeout) killed the process in the
+    middle of a write and left the ``.vblend-tmp-*`` file beside the target.
+    """
+    _SIGNALS_RECEIVED.clear()
+    previous = {}
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        number = getattr(signal, name, None)
+        if number is not None:
+            with contextlib.suppress(ValueError, OSError):  # not the main thread: leave signals alone
+                previous[number] = signal.signal(number, _on_signal)
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler if handler is not None else signal.SIG_DFL)
+
+
+def _raise_if_interrupted() -> None:
+    """An operator turns an exception in its execute into a RuntimeError: re-raise a signal that arrived there."""
+    if _SIGNALS_RECEIVED:
+        raise _Interrupted(_SIGNALS_RECEIVED[0])
 
 
 class _Parser(argparse.ArgumentParser):
@@ -242,6 +291,8 @@ def _tolerance_arg(text: str) -> float:
 def load_input(path: str) -> None:
     """Make ``path`` the current file: open a .blend (no scripts, no UI) or import a glTF/FBX into an empty file."""
     suffix = os.path.splitext(path)[1].lower()
+    if os.path.isdir(path):
+        raise InvalidRigError(f"Input '{path}' is a folder, not a file; give the files in it.")
     if suffix not in INPUT_SUFFIXES:
         raise InvalidRigError(f"Input '{path}': unsupported file type '{suffix}'; vblend reads {', '.join(INPUT_SUFFIXES)}.")
     if not os.path.isfile(path):
@@ -252,12 +303,48 @@ def load_input(path: str) -> None:
             bpy.ops.wm.open_mainfile(filepath=absolute, load_ui=False, use_scripts=False)
         else:
             bpy.ops.wm.read_homefile(use_empty=True)
-            if suffix == ".fbx":
-                bpy.ops.import_scene.fbx(filepath=absolute)
-            else:
-                bpy.ops.import_scene.gltf(filepath=absolute)
+            with _stderr_kept_on_success():
+                if suffix == ".fbx":
+                    bpy.ops.import_scene.fbx(filepath=absolute)
+                else:
+                    bpy.ops.import_scene.gltf(filepath=absolute)
     except RuntimeError as error:
         raise InvalidRigError(f"Cannot read '{path}': {_operator_message(error)}") from None
+
+
+@contextlib.contextmanager
+def _stderr_kept_on_success() -> Iterator[None]:
+    """Hold back what an importer prints on stderr; pass it on only if the import succeeds.
+
+    Blender's FBX importer prints its own traceback for a corrupt file before
+    failing; the reason is in the error vblend reports, so the traceback is dropped.
+    """
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    try:
+        held_file = tempfile.TemporaryFile()
+    except OSError:  # a full temp folder: let the importer print as it would
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with held_file as held:
+        os.dup2(held.fileno(), fd)
+        succeeded = False
+        try:
+            yield
+            succeeded = True
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, fd)
+            os.close(saved)
+            if succeeded:
+                held.seek(0)
+                with contextlib.suppress(OSError):
+                    _write_all(fd, held.read())
 
 
 def _deformed_meshes(scene) -> list:
@@ -272,7 +359,7 @@ def _deformed_meshes(scene) -> list:
 def _targets(scene, names: list[str] | None) -> list:
     if names:
         targets = []
-        for name in names:
+        for name in dict.fromkeys(names):  # --object A --object A: A once (twice would limit or bake it twice)
             obj = scene.objects.get(name)
             if obj is None:
                 raise InvalidRigError(f"No object named '{name}' in scene '{scene.name}'.")
@@ -342,10 +429,12 @@ def _run_operator(verb: str, obj, options: dict) -> dict:
             with _active(obj):
                 result = operator("EXEC_DEFAULT", **kwargs)
         except RuntimeError as error:
+            _raise_if_interrupted()
             message = _operator_message(error)
             if message.startswith("Python: Traceback"):
                 raise _InternalError(f"vblend.{verb} failed on '{obj.name}': {message}") from None
             raise InvalidRigError(message) from None
+        _raise_if_interrupted()
         if result != {"FINISHED"}:
             raise InvalidRigError(f"vblend.{verb} did not finish on '{obj.name}' ({', '.join(sorted(result))}).")
         if os.path.isfile(report_path):
@@ -374,10 +463,34 @@ def _shape_key_count(obj) -> int:
     return len(keys.key_blocks) if keys is not None else 0
 
 
+def _check_json_is_no_backup(target: str, inputs: list[str]) -> None:
+    """--save renames each .blend's backup into ``name.blend1``: a --json file there would be replaced, its lines lost."""
+    resolved = os.path.realpath(target)
+    for path in inputs:
+        if path and re.fullmatch(re.escape(os.path.realpath(path)) + r"[0-9]+", resolved):
+            raise _UsageError(
+                f"--json: '{target}' is where --save keeps the backup of '{path}'; give another path"
+            )
+
+
+OUTPUT_PLACEHOLDERS = ("{stem}", "{object}")
+
+
+def _check_output_template(template: str) -> None:
+    """A usage error for a placeholder --output does not know (``{obj}``, ``{name}``): it would stay in the file name."""
+    unknown = sorted(set(re.findall(r"\{[^{}]*\}", template)) - set(OUTPUT_PLACEHOLDERS))
+    if unknown:
+        raise _UsageError(
+            f"vblend export: --output '{template}' has unknown placeholder(s) {', '.join(unknown)}; "
+            f"it knows {' and '.join(OUTPUT_PLACEHOLDERS)}"
+        )
+
+
 def _output_path(template: str, obj, input_path: str) -> str:
     """--output with {stem} (the input file's name without suffix, whatever its type) and {object} filled in."""
     stem = os.path.splitext(os.path.basename(input_path))[0] if input_path else "untitled"
-    return bpy.path.abspath(template.replace("{stem}", bpy.path.clean_name(stem)).replace("{object}", bpy.path.clean_name(obj.name)))
+    filled = template.replace("{stem}", bpy.path.clean_name(stem)).replace("{object}", bpy.path.clean_name(obj.name))
+    return files.absolute_path(filled)
 
 
 def _same_file(a: str, b: str) -> bool:
@@ -393,7 +506,7 @@ class _Run:
     """One invocation: the parsed arguments and what it has written so far."""
 
     args: argparse.Namespace
-    outputs: set[str] = field(default_factory=set)
+    outputs: dict[str, str] = field(default_factory=dict)  # export path -> "'object' of 'input'" that wrote it
     input_path: str = ""  # the file being processed, for {stem}
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an export target
 
@@ -437,7 +550,9 @@ def _process_object(run: _Run, obj, scene) -> dict:
         output = _output_path(args.output, obj, run.input_path)
         if output in run.outputs:
             raise OutputPathError(
-                f"'{output}' would be written twice in one run: put {{stem}} and/or {{object}} in --output."
+                f"'{output}' would be written twice in one run (already by {run.outputs[output]}): "
+                "put {stem} and/or {object} in --output (inputs of one name in different folders need "
+                "separate runs)."
             )
         for path in run.protected:
             if _same_file(output, path):
@@ -459,7 +574,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
         entry.setdefault("baked_frames", sum(is_baked_key(k.name) for k in keys.key_blocks) if keys else 0)
         entry.setdefault("shared_with", other_users(obj))  # linked duplicates have the keys too
     if args.verb == "export":
-        run.outputs.add(options["filepath"])
+        run.outputs[options["filepath"]] = f"'{obj.name}' of '{run.input_path}'"
         entry.setdefault("output", options["filepath"])
         if os.path.isfile(options["filepath"]):
             entry.setdefault("bytes", os.path.getsize(options["filepath"]))
@@ -471,6 +586,48 @@ def _require_savable(args, path: str) -> None:
     if getattr(args, "save", False) and not path.lower().endswith(".blend"):
         where = f"'{path}'" if path else "the current file (never saved)"
         raise InvalidRigError(f"--save writes the .blend back, but {where} is not a .blend file; nothing was changed.")
+
+
+def blend_file_version(path: str) -> int | None:
+    """The Blender version in a .blend's header (500 for 5.0), read through gzip or zstd; None if unreadable.
+
+    bpy.data.version does not say it (measured: a header of 9.0 read as 5.0).
+    """
+    import gzip
+
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(4)
+            handle.seek(0)
+            if head[:2] == b"\x1f\x8b":
+                data = gzip.GzipFile(fileobj=handle).read(32)
+            elif head == b"\x28\xb5\x2f\xfd":
+                try:
+                    import zstandard
+                except ImportError:
+                    return None
+                data = zstandard.ZstdDecompressor().stream_reader(handle).read(32)
+            else:
+                data = handle.read(32)
+    except (OSError, EOFError, ValueError):
+        return None
+    # "BLENDER-v279" (pointer size, endianness, 3 digits) or "BLENDER17-01v0500" (as _blendfile_header reads them).
+    match = re.match(rb"BLENDER(?:[-_][vV]([0-9]{3})|[0-9]{2}-[0-9]{2}[vV]([0-9]{4}))", data)
+    return int(match.group(1) or match.group(2)) if match else None
+
+
+def _require_not_newer(args, path: str) -> None:
+    """--save of a file from a newer Blender would write it in this version's format: what it cannot read is lost."""
+    if not getattr(args, "save", False):
+        return
+    version = blend_file_version(path)
+    this = bpy.app.version[0] * 100 + bpy.app.version[1]
+    if version is not None and version > this:
+        raise InvalidRigError(
+            f"--save: '{path}' was written by Blender {version // 100}.{version % 100}, newer than this Blender "
+            f"{bpy.app.version[0]}.{bpy.app.version[1]}; saving it here would drop what this version cannot read. "
+            "Nothing was changed: run without --save, or with that Blender."
+        )
 
 
 def _leave_edit_mode() -> list[str]:
@@ -525,7 +682,9 @@ def _save_blend(path: str) -> None:
 
     def produce(temp: str) -> None:
         try:
-            bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False)
+            # relative_remap=False: the paths stay as written, as Ctrl-S keeps them (the temporary file is
+            # beside the real one, which is not the opened path's folder when that path is a symlink).
+            bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False, relative_remap=False)
         except RuntimeError as error:
             raise OutputPathError(_operator_message(error)) from None
 
@@ -535,7 +694,8 @@ def _save_blend(path: str) -> None:
     try:
         files.write_via(path, produce, suffix=".blend", check=check, overwrite=True, backup=_backup_versions())
     except OutputPathError as error:
-        raise OutputPathError(f"Cannot save '{path}': {error}; the file on disk is unchanged.") from None
+        reason = str(error).removeprefix(f"Cannot write '{files.resolve_path(path)}': ").rstrip(".")
+        raise OutputPathError(f"Cannot save '{path}': {reason}; the file on disk is unchanged.") from None
 
 
 def _backup_versions() -> int:
@@ -552,6 +712,7 @@ def _process_file(run: _Run, path: str | None) -> dict:
         _require_savable(args, run.input_path)
         if path is not None:
             load_input(path)
+        _require_not_newer(args, bpy.data.filepath)
         switched = _leave_edit_mode()
         if switched:
             _say(f"vblend: switched {', '.join(repr(n) for n in switched)} to Object Mode (the file was saved in another mode)")
@@ -686,6 +847,9 @@ class _JsonLines:
         self._fd: int | None = None
         self._regular = False
         self._failed = False
+        if target == "":
+            # Usually an unset shell variable (--json "$OUT"): no JSON at all would pass unnoticed.
+            raise _UsageError("--json: the path is empty (give a file, or '-' for stdout)")
         if target and target != "-":
             self._fd = self._open(target, inputs)
 
@@ -699,15 +863,21 @@ class _JsonLines:
         for path in inputs:
             if path and os.path.exists(path) and _same_file(target, path):
                 raise _UsageError(f"--json: '{target}' is the input file '{path}'; vblend never writes over an input")
+        resolved = target
+        if os.path.islink(target) and not os.path.exists(target):
+            # A dangling symlink: create the file it names (O_EXCL on the link itself says "File exists").
+            resolved = os.path.realpath(target)
+            if not os.path.isdir(os.path.dirname(resolved)):
+                raise _UsageError(f"--json: '{target}' links to '{resolved}', whose folder does not exist")
         try:
             try:
-                fd = os.open(target, os.O_RDWR | os.O_APPEND)
+                fd = os.open(resolved, os.O_RDWR | os.O_APPEND)
             except FileNotFoundError:
-                fd = os.open(target, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_EXCL, 0o666)
+                fd = os.open(resolved, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_EXCL, 0o666)
             except OSError as error:
                 if error.errno not in (errno.EACCES, errno.EISDIR, errno.ENXIO, errno.EINVAL):
                     raise
-                fd = os.open(target, os.O_WRONLY | os.O_APPEND)  # a device or FIFO such as /dev/stdout
+                fd = os.open(resolved, os.O_WRONLY | os.O_APPEND)  # a device or FIFO such as /dev/stdout
         except OSError as error:
             raise _UsageError(f"--json: cannot write '{target}': {error.strerror}") from None
         try:
@@ -736,7 +906,7 @@ class _JsonLines:
         try:
             if self.to_stdout:
                 sys.stdout.flush()
-                _write_all(sys.stdout.fileno(), data)
+                _write_whole(sys.stdout.fileno(), data)
             elif self._fd is not None:
                 self._append(data)
         except OSError as error:
@@ -771,6 +941,24 @@ class _JsonLines:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+def _write_whole(fd: int, data: bytes) -> None:
+    """``_write_all``; on a regular file (stdout redirected to one) a failed write is cut back: no partial line."""
+    try:
+        regular = stat.S_ISREG(os.fstat(fd).st_mode)
+        start = os.lseek(fd, 0, os.SEEK_CUR) if regular else -1
+    except OSError:
+        regular, start = False, -1
+    try:
+        _write_all(fd, data)
+    except OSError:
+        if regular:
+            with contextlib.suppress(OSError):
+                if os.fstat(fd).st_size > start >= 0:
+                    os.ftruncate(fd, start)
+                    os.lseek(fd, start, os.SEEK_SET)
+        raise
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -867,7 +1055,7 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
         operator(
             f"export {fmt}",
             "export_frames",
-            {"filepath": path, "format": fmt, "overwrite": True},
+            {"filepath": path, "format": fmt, "overwrite": False},
             lambda _r, path=path: f"{path} ({os.path.getsize(path)} bytes)",
         )
         steps[-1]["output"] = path
@@ -880,6 +1068,15 @@ def _demo_lines(folder: str | None) -> list[dict]:
         folder = tempfile.mkdtemp(prefix="vblend-demo-")
     elif not os.path.isdir(folder):
         raise _UsageError(f"vblend demo: --output folder '{folder}' does not exist")
+    else:
+        # The user's folder: the demo replaces nothing in it (it has no --overwrite).
+        names = [f"{bpy.path.clean_name(name)}.{fmt}" for name, *_rig in DEMO_RIGS for fmt in ("glb", "npz")]
+        existing = [name for name in names if os.path.lexists(os.path.join(folder, name))]
+        if existing:
+            raise _UsageError(
+                f"vblend demo: --output folder '{folder}' already has {', '.join(existing)}; the demo writes "
+                f"{', '.join(names)} and replaces nothing: give a new or empty folder"
+            )
     _say(f"vblend demo: exports go to {folder}")
     lines = []
     for name, bones, influences, falloff in DEMO_RIGS:
@@ -906,16 +1103,22 @@ def _demo_lines(folder: str | None) -> list[dict]:
     return lines
 
 
-def main(argv: list[str], *, files_required: bool = False) -> int:
+def main(argv: list[str], *, files_required: bool = False, stdout_closed: bool = False) -> int:
     """Run one vblend command over its input files; returns the process exit code.
 
     files_required : refuse to run on the current file (the bpy-module entry
                      point has no open file, only Blender's startup scene)
+    stdout_closed  : the process started with stdout closed (now /dev/null):
+                     ``--json -`` then has nowhere to go, an output failure
     """
     try:
         args = _parser().parse_args(argv)
         if files_required and args.verb != "demo" and not args.files:
             raise _UsageError(f"vblend {args.verb}: give at least one FILE (.blend, .glb, .gltf or .fbx)")
+        if args.verb == "export":
+            _check_output_template(args.output)
+        if getattr(args, "save", False) and args.json not in (None, "", "-"):
+            _check_json_is_no_backup(args.json, list(args.files or []) or [bpy.data.filepath])
         inputs = list(getattr(args, "files", None) or []) or ([bpy.data.filepath] if bpy.data.filepath else [])
         output = _JsonLines(args.json, inputs)
     except _Exit as done:
@@ -936,6 +1139,8 @@ def main(argv: list[str], *, files_required: bool = False) -> int:
     run = _Run(args)
     run.protected = [*inputs] + ([args.json] if args.json and args.json != "-" else [])
     _OUTPUT_ERRORS.clear()
+    if stdout_closed and output.to_stdout:
+        _output_failed("--json -: stdout is closed, so no JSON line can be written; the files still run")
     # Blender's importers log to stdout; a closed pipe must not print logging's own tracebacks.
     raise_logging_errors, logging.raiseExceptions = logging.raiseExceptions, False
     try:
@@ -950,16 +1155,30 @@ def main(argv: list[str], *, files_required: bool = False) -> int:
                 output.write(_sanitize(line))
                 worst = max(worst, line["exit_code"])
             return max(worst, EXIT_BAD_INPUT) if _OUTPUT_ERRORS else worst
-        for path in args.files or [None]:
-            with output.quiet():
-                line = _process_file(run, path)
-            output.write(_sanitize(line))
-            worst = max(worst, line["exit_code"])
+        with _interruptible():  # the whole batch: a signal between two files stops it too
+            for path in args.files or [None]:
+                try:
+                    with output.quiet():
+                        line = _process_file(run, path)
+                    output.write(_sanitize(line))
+                except _Interrupted as stop:
+                    return _stopped(stop, args.verb, run.input_path, output)
+                worst = max(worst, line["exit_code"])
         return max(worst, EXIT_BAD_INPUT) if _OUTPUT_ERRORS else worst
     finally:
         output.close()
         _HUMAN[0] = sys.stdout
         logging.raiseExceptions = raise_logging_errors
+
+
+def _stopped(stop: _Interrupted, verb: str, path: str, output: _JsonLines) -> int:
+    """Say once that a signal stopped the batch, with a JSON line for the file it stopped; 128 + the signal."""
+    name = signal.Signals(stop.signum).name
+    _say(f"vblend: interrupted by {name}; nothing partial was left, the remaining files were not run", error=True)
+    code = 128 + stop.signum
+    line = {"verb": verb, "file": path, "exit_code": code, "passed": False, "saved": False}
+    output.write({**line, "error": f"interrupted by {name}", "objects": []})
+    return code
 
 
 def register() -> None:
