@@ -31,7 +31,7 @@ from .common import (
     viewport_disabled,
     write_json_report,
 )
-from .rig import read_rig, require_mesh
+from .rig import other_users, read_rig, require_mesh
 
 __all__ = ["verify_object", "resolve_frames", "VBLEND_OT_verify"]
 
@@ -144,12 +144,21 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
             report = verify_object(obj, context.scene, frames, self.tolerance)
             if self.write_heatmap:
                 require_free_attribute_names(obj, [HEATMAP], "Verify")
-            if self.report_path:
-                write_json_report(self.report_path, report.to_dict())
-            self.report({"INFO"} if report.passed else {"WARNING"}, report.summary())
+            # The report last, once the mesh holds the heatmap it goes with; a failure of either
+            # puts the heatmap back and leaves an earlier report as it was.
+            with bridge.RollbackOnError(obj, attributes=[HEATMAP] if self.write_heatmap else []):
+                if self.write_heatmap:
+                    write_heatmap(obj, report.vertex_max_error, report.allowed_error)
+                if self.report_path:
+                    write_json_report(self.report_path, report.to_dict())
+            summary = report.summary()
+            shared_with = other_users(obj) if self.write_heatmap else []
+            if shared_with:
+                names = ", ".join(f"'{name}'" for name in shared_with)
+                summary += f"; the mesh is shared: {names} show the heatmap too"
+            self.report({"INFO"} if report.passed and not shared_with else {"WARNING"}, summary)
             _remember(obj, report)
             if self.write_heatmap:
-                write_heatmap(obj, report.vertex_max_error, report.allowed_error)
                 show_color_attribute(context)
             return {"FINISHED"}
 
