@@ -347,11 +347,14 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
 
 
 
-def replace_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names: list[str]) -> None:
+def replace_vertex_groups(
+    obj: bpy.types.Object, weights: np.ndarray, group_names: list[str], order: list[str] | None = None
+) -> None:
     """Rewrite only these existing vertex groups; every other group is left exactly as it is.
 
     weights     : (V, G) float32; a vertex belongs to group g where its weight is non-zero
     group_names : G names of existing groups
+    order       : every group's name in the order wanted afterwards (None: the order now)
 
     Each group is removed and made again from a float attribute (as in
     `write_vertex_groups`), then the groups are put back in their order
@@ -367,7 +370,7 @@ def replace_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_name
         raise ValueError(f"no vertex group {', '.join(missing)} on '{obj.name}'.")
     if not group_names:
         return
-    order = [g.name for g in obj.vertex_groups]
+    order = [g.name for g in obj.vertex_groups] if order is None else list(order)
     locked = {g.name: g.lock_weight for g in obj.vertex_groups}
     active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
     active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
@@ -600,6 +603,34 @@ def _plain_copy(value):
     return value
 
 
+def _repair_partial_replace(obj: bpy.types.Object, names: list[str], rewritten: list[str]) -> bool:
+    """Undo what a `replace_vertex_groups` stopped part way left behind; True if only ``rewritten`` groups differ.
+
+    names : the groups before the write, in order. A stop can leave groups under
+    their sort names, the temporary group or its attribute, and some of
+    ``rewritten`` removed (made again here, empty, to be rewritten): the other
+    groups were never touched, so they keep even their zero-weight members.
+    """
+    sort_prefix = f"{_TEMP_PREFIX}_sort_"
+    for group in list(obj.vertex_groups):
+        if group.name.startswith(sort_prefix):
+            position = int(group.name[len(sort_prefix):])
+            if position >= len(names) or obj.vertex_groups.get(names[position]) is not None:
+                return False
+            group.name = names[position]
+    temporary = obj.vertex_groups.get(_TEMP_PREFIX + "_group")
+    if temporary is not None:
+        obj.vertex_groups.remove(temporary)
+    remove_attribute(obj.data, _TEMP_PREFIX + "_group")
+    present = {g.name for g in obj.vertex_groups}
+    if not present <= set(names) or not set(names) - present <= set(rewritten):
+        return False
+    for name in names:
+        if name not in present:
+            obj.vertex_groups.new(name=name)
+    return True
+
+
 class RollbackOnError:
     """Put back what a write phase touches if it fails part way.
 
@@ -654,9 +685,9 @@ class RollbackOnError:
         mesh = self._obj.data
         if self._groups is not None:
             names, weights = self._groups
-            if self._rewritten is not None and [g.name for g in self._obj.vertex_groups] == names:
+            if self._rewritten is not None and _repair_partial_replace(self._obj, names, self._rewritten):
                 columns = [names.index(name) for name in self._rewritten]
-                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten)
+                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten, order=names)
             else:
                 write_vertex_groups(self._obj, weights, names)
             for group in self._obj.vertex_groups:
