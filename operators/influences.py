@@ -54,7 +54,7 @@ from .common import (
     write_json_report,
 )
 from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
-from .rig import other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature
+from .rig import other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature, selection_report
 
 __all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 
@@ -671,7 +671,8 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
             with selecting_in_object_mode(obj):
                 mask = over_limit_mask(obj, context.scene, self.max_influences)
                 bridge.select_vertices(obj.data, mask)
-            self.report({"INFO"}, f"{int(mask.sum())} vertices of '{obj.name}' have more than {self.max_influences} influences")
+            summary = f"{int(mask.sum())} vertices of '{obj.name}' have more than {self.max_influences} influences"
+            self.report(*selection_report(obj, summary))
             return {"FINISHED"}
 
         return guarded(self, work)

@@ -59,7 +59,15 @@ from .common import (
     write_json_report,
 )
 from .properties import PROFILE_ITEMS
-from .rig import MeshRig, other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature
+from .rig import (
+    MeshRig,
+    other_users,
+    read_rig,
+    require_editable,
+    require_mesh,
+    require_one_weighted_armature,
+    selection_report,
+)
 from .verify import resolve_frames
 
 __all__ = [
@@ -561,9 +569,8 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
             with selecting_in_object_mode(obj):
                 mask = over_palette_mask(obj, context.scene, size)
                 bridge.select_faces(obj.data, mask)
-            self.report(
-                {"INFO"}, f"{int(mask.sum())} faces of '{obj.name}' need more than {size} bones ({self.profile})"
-            )
+            summary = f"{int(mask.sum())} faces of '{obj.name}' need more than {size} bones ({self.profile})"
+            self.report(*selection_report(obj, summary))
             return {"FINISHED"}
 
         return guarded(self, work)

@@ -186,6 +186,15 @@ def other_users(obj: bpy.types.Object) -> list[str]:
     return sorted(o.name for o in bpy.data.objects if o.data is not None and o.data == obj.data and o != obj)
 
 
+def selection_report(obj: bpy.types.Object, summary: str) -> tuple[set[str], str]:
+    """The report of a Select operator: a warning naming the linked duplicates, which share the selection."""
+    shared_with = other_users(obj)
+    if not shared_with:
+        return {"INFO"}, summary
+    names = ", ".join(f"'{name}'" for name in shared_with)
+    return {"WARNING"}, f"{summary}; the mesh is shared: {names} get the same selection"
+
+
 def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
     """The object, if it is a mesh outside Edit Mode; else InvalidRigError naming it."""
     if obj is None:
