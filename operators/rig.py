@@ -203,6 +203,14 @@ def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
     if obj.type != "MESH":
         raise InvalidRigError(f"Object '{obj.name}' is of type {obj.type}, not a mesh.")
     if obj.mode == "EDIT" or obj.data.is_editmode:
+        editing = [o.name for o in bpy.data.objects if o.data == obj.data and o.mode == "EDIT" and o != obj]
+        if obj.mode != "EDIT" and editing:
+            # A linked duplicate is the one in Edit Mode: name it, the user cannot leave a mode obj is not in.
+            names = ", ".join(f"'{name}'" for name in sorted(editing))
+            raise InvalidRigError(
+                f"Mesh '{obj.name}' shares its mesh data with {names}, which is in Edit Mode: "
+                "leave Edit Mode on it first so its edits reach the mesh data."
+            )
         raise InvalidRigError(f"Mesh '{obj.name}' is in Edit Mode: leave it first so its edits reach the mesh data.")
     if obj.mode == "SCULPT" and obj.use_dynamic_topology_sculpting:
         # Like Edit Mode the geometry then lives in a BMesh; leaving Sculpt Mode writes it back over
