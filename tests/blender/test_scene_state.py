@@ -556,3 +556,111 @@ def test_a_bad_report_path_leaves_the_other_groups_members_alone(vb, tube, tmp_p
         getattr(bpy.ops.vblend, operator)(report_path=str(tmp_path / "gone" / "report.json"), **options)
     assert state(vb, obj) == before
     assert _members(obj, "UserMask") == members
+
+
+# Writes on a shared mesh, Edit Mode on a linked duplicate, Verify's report after its heatmap ---------
+
+
+@pytest.mark.parametrize(
+    "operator, options, warning",
+    [
+        ("verify", {"write_heatmap": True}, "the mesh is shared: 'Twin' show the heatmap too"),
+        ("select_over_limit", {"max_influences": 1}, "the mesh is shared: 'Twin' get the same selection"),
+        ("select_over_palette", {}, "the mesh is shared: 'Twin' get the same selection"),
+    ],
+)
+def test_heatmap_and_selection_on_a_shared_mesh_warn(vb, twin, capfd, operator, options, warning):
+    capfd.readouterr()
+    assert getattr(bpy.ops.vblend, operator)(**options) == {"FINISHED"}
+    (line,) = [m for m in messages(capfd) if "'Tube'" in m or "Tube" in m]
+    assert line.startswith("Warning: ") and line.endswith(warning), line
+
+
+def test_verify_without_heatmap_on_a_shared_mesh_writes_nothing_and_does_not_warn(vb, twin, capfd):
+    capfd.readouterr()
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    assert not any("shared" in m for m in messages(capfd))
+
+
+@pytest.mark.parametrize("operator, options", ALL_OPERATORS + [("restore_influences", {})])
+def test_edit_mode_on_a_linked_duplicate_names_the_object_in_edit_mode(vb, twin, operator, options):
+    obj, other = twin
+    if operator == "restore_influences":
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    make_active(other)
+    bpy.ops.object.mode_set(mode="EDIT")
+    make_active(obj)
+    assert (obj.mode, other.mode, obj.data.is_editmode) == ("OBJECT", "EDIT", True)
+    message = error_of(getattr(bpy.ops.vblend, operator), **options)
+    assert message == (
+        "Mesh 'Tube' shares its mesh data with 'Twin', which is in Edit Mode: "
+        "leave Edit Mode on it first so its edits reach the mesh data."
+    ), message
+    assert other.mode == "EDIT"
+
+
+@pytest.mark.parametrize("fail", ["heatmap", "report"])
+def test_verify_writes_its_report_after_the_heatmap(vb, tube, tmp_path, monkeypatch, fail):
+    obj, _arm = tube
+    path = tmp_path / "verify.json"
+    path.write_bytes(EARLIER)
+    before = state(vb, obj)
+    if fail == "heatmap":
+        _fail_once(monkeypatch, vb.operators.bridge, "write_point_colors", 1)
+        with pytest.raises(RuntimeError, match="injected fault in write_point_colors"):
+            bpy.ops.vblend.verify(write_heatmap=True, report_path=str(path))
+        monkeypatch.undo()
+        assert path.read_bytes() == EARLIER
+    else:
+        _fail_once(monkeypatch, vb.operators.files, "write_json", 1)
+        with pytest.raises(RuntimeError, match="injected fault in write_json"):
+            bpy.ops.vblend.verify(write_heatmap=True, report_path=str(path))
+        monkeypatch.undo()
+        assert path.read_bytes() == EARLIER
+    assert state(vb, obj) == before
+    assert vb.operators.verify.HEATMAP not in obj.data.attributes
+    assert bpy.ops.vblend.verify(write_heatmap=True, report_path=str(path)) == {"FINISHED"}
+    assert json.loads(path.read_text())["object"] == "Tube"
+    assert vb.operators.verify.HEATMAP in obj.data.attributes
+
+
+def _fail_on_temporary_group(monkeypatch, vb, on_call: int):
+    """Make replace_vertex_groups stop part way: its on_call-th temporary group attribute fails."""
+    bridge = vb.operators.bridge
+    real = bridge._set_point_attribute
+    calls = {"n": 0}
+
+    def faulty(mesh, name, values, data_type):
+        if name == bridge._TEMP_PREFIX + "_group":
+            calls["n"] += 1
+            if calls["n"] == on_call:
+                raise MemoryError("injected fault in replace_vertex_groups")
+        return real(mesh, name, values, data_type)
+
+    monkeypatch.setattr(bridge, "_set_point_attribute", faulty)
+    return calls
+
+
+@pytest.mark.parametrize("operator", ["limit_influences", "restore_influences"])
+@pytest.mark.parametrize("on_call", [1, 2, 3])
+def test_a_write_that_stops_part_way_is_rolled_back_exactly(vb, tube, monkeypatch, operator, on_call):
+    # Before: a stop inside the group rewrite left the groups out of order, and the rollback
+    # rewrote every group, dropping the zero-weight members of the groups vblend never touched.
+    obj, _arm = tube
+    if operator == "restore_influences":
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    mask = obj.vertex_groups.new(name="UserMask")
+    mask.add(list(range(20)), 0.0, "REPLACE")
+    mask.add(list(range(20, 30)), 0.5, "REPLACE")
+    obj.vertex_groups.active_index = 1
+    members = {g.name: _members(obj, g.name) for g in obj.vertex_groups}
+    before = state(vb, obj)
+    calls = _fail_on_temporary_group(monkeypatch, vb, on_call)
+    options = {"max_influences": 1} if operator == "limit_influences" else {}
+    with pytest.raises(RuntimeError, match="injected fault in replace_vertex_groups"):
+        getattr(bpy.ops.vblend, operator)(**options)
+    assert calls["n"] >= on_call
+    monkeypatch.undo()
+    assert state(vb, obj) == before
+    assert {g.name: _members(obj, g.name) for g in obj.vertex_groups} == members
+    assert not [a.name for a in obj.data.attributes if a.name.startswith(".vblend_tmp")]
