@@ -340,8 +340,9 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
             group = obj.vertex_groups[temp_name]
             group.name = name
             group.lock_weight = name in locked
-    if active is not None and active in obj.vertex_groups:
-        obj.vertex_groups.active_index = obj.vertex_groups[active].index
+    # Converting an attribute makes its group active: put back the user's, or none.
+    found = obj.vertex_groups.get(active) if active is not None else None
+    obj.vertex_groups.active_index = found.index if found is not None else -1
     if active_attribute is not None and active_attribute in mesh.attributes:
         mesh.attributes.active = mesh.attributes[active_attribute]
 
@@ -391,8 +392,9 @@ def replace_vertex_groups(
             bpy.ops.object.vertex_group_sort(sort_type="NAME")
             for group in obj.vertex_groups:
                 group.name = order[int(group.name.rsplit("_", 1)[1])]
-    if active is not None and active in obj.vertex_groups:
-        obj.vertex_groups.active_index = obj.vertex_groups[active].index
+    # Converting an attribute makes its group active: put back the user's, or none.
+    found = obj.vertex_groups.get(active) if active is not None else None
+    obj.vertex_groups.active_index = found.index if found is not None else -1
     if active_attribute is not None and active_attribute in mesh.attributes:
         mesh.attributes.active = mesh.attributes[active_attribute]
 

@@ -664,3 +664,17 @@ def test_a_write_that_stops_part_way_is_rolled_back_exactly(vb, tube, monkeypatc
     assert state(vb, obj) == before
     assert {g.name: _members(obj, g.name) for g in obj.vertex_groups} == members
     assert not [a.name for a in obj.data.attributes if a.name.startswith(".vblend_tmp")]
+
+
+@pytest.mark.parametrize("active", [-1, 2])
+def test_limit_and_restore_keep_the_active_group_or_none(vb, tube, active):
+    # Before: with no active group, Limit left the first rewritten group active (converting an
+    # attribute to a group makes it active) and Restore kept that.
+    obj, _arm = tube
+    obj.vertex_groups.active_index = active
+    assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
+    assert obj.vertex_groups.active_index == active
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    assert obj.vertex_groups.active_index == active
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert obj.vertex_groups.active_index == active
