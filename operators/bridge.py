@@ -478,19 +478,37 @@ def remove_attribute(mesh: bpy.types.Mesh, name: str) -> None:
         mesh.attributes.remove(existing)
 
 
-def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
-    """Select exactly the masked vertices (and deselect edges and faces). mask : (V,) bool."""
+def _hidden(collection, count: int) -> np.ndarray:
+    """(count,) bool: the hidden elements (vertices or faces)."""
+    hidden = np.zeros(count, bool)
+    if count:
+        collection.foreach_get("hide", hidden)
+    return hidden
+
+
+def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
+    """Select exactly the masked vertices that are not hidden (and deselect edges and faces). mask : (V,) bool.
+
+    Returns how many masked vertices are hidden and left unselected: Blender
+    never selects a hidden element, and Edit Mode tools (Delete) would act on it.
+    """
+    hidden = _hidden(mesh.vertices, len(mesh.vertices)) & mask
     # Selection is stored as boolean attributes; missing ones mean "nothing selected".
     for name in (".select_edge", ".select_poly"):
         remove_attribute(mesh, name)
     selection = mesh.attributes.get(".select_vert") or mesh.attributes.new(".select_vert", "BOOLEAN", "POINT")
-    selection.data.foreach_set("value", np.ascontiguousarray(mask, bool))
+    selection.data.foreach_set("value", np.ascontiguousarray(mask & ~hidden, bool))
     mesh.update()
+    return int(hidden.sum())
 
 
-def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
-    """Select exactly the masked faces, with their edges and vertices. mask : (F,) bool."""
-    mask = np.ascontiguousarray(mask, bool)
+def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
+    """Select exactly the masked faces that are not hidden, with their edges and vertices. mask : (F,) bool.
+
+    Returns how many masked faces are hidden and left unselected (as `select_vertices`).
+    """
+    hidden = _hidden(mesh.polygons, len(mesh.polygons)) & mask
+    mask = np.ascontiguousarray(mask & ~hidden, bool)
     face_starts, corner_verts = read_face_corners(mesh)
     corners = np.repeat(mask, np.diff(face_starts))
     corner_edges = np.empty(len(mesh.loops), np.int32)
@@ -510,6 +528,7 @@ def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
         remove_attribute(mesh, name)
         mesh.attributes.new(name, "BOOLEAN", domain).data.foreach_set("value", values)
     mesh.update()
+    return int(hidden.sum())
 
 
 # Faces and generic attributes (palette) ---------------------------------------------------------

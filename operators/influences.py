@@ -670,9 +670,9 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
                 require_editable(obj)
             with selecting_in_object_mode(obj):
                 mask = over_limit_mask(obj, context.scene, self.max_influences)
-                bridge.select_vertices(obj.data, mask)
+                hidden = bridge.select_vertices(obj.data, mask)
             summary = f"{int(mask.sum())} vertices of '{obj.name}' have more than {self.max_influences} influences"
-            self.report(*selection_report(obj, summary))
+            self.report(*selection_report(obj, summary, hidden, "vertices"))
             return {"FINISHED"}
 
         return guarded(self, work)

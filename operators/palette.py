@@ -568,9 +568,9 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
             size = effective_palette_size(resolve_profile(self.profile, self.palette_size, 0), self.blend_normals)
             with selecting_in_object_mode(obj):
                 mask = over_palette_mask(obj, context.scene, size)
-                bridge.select_faces(obj.data, mask)
+                hidden = bridge.select_faces(obj.data, mask)
             summary = f"{int(mask.sum())} faces of '{obj.name}' need more than {size} bones ({self.profile})"
-            self.report(*selection_report(obj, summary))
+            self.report(*selection_report(obj, summary, hidden, "faces"))
             return {"FINISHED"}
 
         return guarded(self, work)

@@ -186,13 +186,19 @@ def other_users(obj: bpy.types.Object) -> list[str]:
     return sorted(o.name for o in bpy.data.objects if o.data is not None and o.data == obj.data and o != obj)
 
 
-def selection_report(obj: bpy.types.Object, summary: str) -> tuple[set[str], str]:
-    """The report of a Select operator: a warning naming the linked duplicates, which share the selection."""
+def selection_report(obj: bpy.types.Object, summary: str, hidden: int = 0, what: str = "vertices") -> tuple[set[str], str]:
+    """The report of a Select operator: a warning naming the linked duplicates, which share the selection,
+    and saying how many of the elements found are hidden (left unselected)."""
+    warnings = []
+    if hidden:
+        warnings.append(f"{hidden} of those {what} are hidden and not selected (Alt+H reveals them)")
     shared_with = other_users(obj)
-    if not shared_with:
+    if shared_with:
+        names = ", ".join(f"'{name}'" for name in shared_with)
+        warnings.append(f"the mesh is shared: {names} get the same selection")
+    if not warnings:
         return {"INFO"}, summary
-    names = ", ".join(f"'{name}'" for name in shared_with)
-    return {"WARNING"}, f"{summary}; the mesh is shared: {names} get the same selection"
+    return {"WARNING"}, "; ".join([summary, *warnings])
 
 
 def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:

@@ -678,3 +678,56 @@ def test_limit_and_restore_keep_the_active_group_or_none(vb, tube, active):
     assert obj.vertex_groups.active_index == active
     assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
     assert obj.vertex_groups.active_index == active
+
+
+def _hide_in_edit_mode(obj, vertices: np.ndarray) -> None:
+    """Hide these vertices (and the edges and faces they touch) as H in Edit Mode does; stays in Edit Mode."""
+    mask = np.zeros(len(obj.data.vertices), bool)
+    mask[vertices] = True
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    obj.data.vertices.foreach_set("select", mask)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.hide(unselected=False)
+
+
+def _flags(collection, name: str) -> np.ndarray:
+    values = np.zeros(len(collection), bool)
+    collection.foreach_get(name, values)
+    return values
+
+
+@pytest.mark.parametrize(
+    "operator, options, elements",
+    [
+        ("select_over_limit", {"max_influences": 1}, "vertices"),
+        ("select_over_palette", {"profile": "CUSTOM", "palette_size": 2}, "faces"),
+    ],
+)
+def test_select_operators_leave_hidden_elements_unselected(vb, tube, capfd, operator, options, elements):
+    # Before: hidden vertices (faces) were selected too, so Delete in Edit Mode removed geometry the user
+    # had hidden and could not see.
+    obj, _arm = tube
+    _hide_in_edit_mode(obj, np.arange(100))
+    capfd.readouterr()
+    assert getattr(bpy.ops.vblend, operator)(**options) == {"FINISHED"}
+    assert obj.mode == "EDIT"
+    bpy.ops.object.mode_set(mode="OBJECT")
+    mesh = obj.data
+    collection = mesh.vertices if elements == "vertices" else mesh.polygons
+    hidden, selected = _flags(collection, "hide"), _flags(collection, "select")
+    assert hidden.any() and selected.any()
+    assert not (hidden & selected).any()
+    assert not (_flags(mesh.vertices, "hide") & _flags(mesh.vertices, "select")).any()
+    if elements == "vertices":
+        found = vb.operators.influences.over_limit_mask(obj, bpy.context.scene, 1)
+    else:
+        found = vb.operators.palette.over_palette_mask(obj, bpy.context.scene, 2)
+    assert (found & hidden).any() and (found & ~hidden).any()
+    assert np.array_equal(selected, found & ~hidden)
+    (line,) = [m for m in messages(capfd) if "Tube" in m]
+    assert line.startswith(f"Warning: {int(found.sum())} {elements} of 'Tube'")
+    assert line.endswith(
+        f"; {int((found & hidden).sum())} of those {elements} are hidden and not selected (Alt+H reveals them)"
+    ), line
