@@ -168,6 +168,15 @@ def _check_bakeable(obj: bpy.types.Object) -> None:
             f"Mesh '{obj.name}' uses absolute shape keys (Relative is off): baked keys are relative to Basis; "
             "turn Relative on to bake."
         )
+    if key is not None and obj.show_only_shape_key:
+        # Pinned, Blender shows the active key alone at full strength whatever the values: the frames
+        # would bake that key in (or leave the user's keys out) while the report counts none active.
+        active = obj.active_shape_key.name if obj.active_shape_key is not None else key.reference_key.name
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has Shape Key Lock on (pin in the Shape Keys panel): Blender then shows only "
+            f"'{active}' at full strength, and the baked frames would hold that instead of the shape-key mix; "
+            "turn the pin off to bake."
+        )
     if key is not None and key.animation_data is not None and key.animation_data.use_tweak_mode:
         raise InvalidRigError(f"The shape keys of '{obj.name}' are in NLA tweak mode: leave it before baking.")
 

@@ -731,3 +731,27 @@ def test_select_operators_leave_hidden_elements_unselected(vb, tube, capfd, oper
     assert line.endswith(
         f"; {int((found & hidden).sum())} of those {elements} are hidden and not selected (Alt+H reveals them)"
     ), line
+
+
+@pytest.mark.parametrize("active_key", ["Smile", "Basis"])
+def test_bake_refuses_a_pinned_shape_key(vb, tube, active_key):
+    # Before: with Shape Key Lock on, the bake silently baked 'Smile' in at full strength (its value 0),
+    # 0.21 units off the frames the unpinned mesh shows, and said no user key was active.
+    obj, _arm = tube
+    obj.shape_key_add(name="Basis")
+    smile = obj.shape_key_add(name="Smile")
+    co = np.empty(len(smile.points) * 3, np.float32)
+    smile.points.foreach_get("co", co)
+    smile.points.foreach_set("co", co + 0.2)
+    smile.value = 0.0 if active_key == "Smile" else 0.5
+    obj.active_shape_key_index = obj.data.shape_keys.key_blocks.find(active_key)
+    obj.show_only_shape_key = True
+    before = state(vb, obj)
+    message = error_of(bpy.ops.vblend.bake_shape_keys, frame_start=1, frame_end=3, use_action_range=False)
+    assert message == (
+        f"Mesh 'Tube' has Shape Key Lock on (pin in the Shape Keys panel): Blender then shows only '{active_key}' "
+        "at full strength, and the baked frames would hold that instead of the shape-key mix; turn the pin off to bake."
+    )
+    assert state(vb, obj) == before
+    obj.show_only_shape_key = False
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3, use_action_range=False) == {"FINISHED"}
