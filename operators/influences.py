@@ -251,6 +251,13 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
         raise InvalidRigError(f"Max influences must be 1 to 4, got {max_influences}.")
     with read_rig(obj, scene) as rig:
         deform = require_one_weighted_armature(rig, "cap influences")
+        armature = rig.armatures[0]
+        if frames and armature.data.pose_position == "REST":
+            # Every frame would be the rest pose: the error measured 0 and OPTIMAL fitted to nothing.
+            raise InvalidRigError(
+                f"Armature '{armature.name}' is in Rest Position, so every frame is the rest pose: Limit Influences "
+                f"measures (and fits) the capped weights of '{obj.name}' on those frames; switch it to Pose Position."
+            )
         group_names = list(rig.group_names)
         written = [STREAM_WEIGHTS, STREAM_INDICES, HEATMAP] + _backup_attribute_names(len(group_names) + 1)
         require_free_attribute_names(obj, written, "Limit Influences")

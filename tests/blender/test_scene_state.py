@@ -755,3 +755,33 @@ def test_bake_refuses_a_pinned_shape_key(vb, tube, active_key):
     assert state(vb, obj) == before
     obj.show_only_shape_key = False
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3, use_action_range=False) == {"FINISHED"}
+
+
+def test_limit_refuses_an_armature_in_rest_position_for_action_poses(vb, tube):
+    # Before: every action frame was the rest pose, so Limit reported "max error 0" for a cap that moves
+    # vertices 0.15 units once posed, and OPTIMAL fitted the weights to no motion at all.
+    obj, arm = tube
+    arm.data.pose_position = "REST"
+    before = state(vb, obj)
+    message = error_of(bpy.ops.vblend.limit_influences, max_influences=1)
+    assert message == (
+        f"Armature '{arm.name}' is in Rest Position, so every frame is the rest pose: Limit Influences measures "
+        "(and fits) the capped weights of 'Tube' on those frames; switch it to Pose Position."
+    )
+    assert state(vb, obj) == before
+    # Without an action Limit samples rotations from the rest heads, not from the pose: that still works.
+    arm.animation_data_clear()
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+
+
+def test_verify_warns_that_an_armature_in_rest_position_deforms_nothing(vb, tube, capfd):
+    obj, arm = tube
+    arm.data.pose_position = "REST"
+    capfd.readouterr()
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    (line,) = [m for m in messages(capfd) if "Tube" in m]
+    assert line.startswith("Warning: verify passed on 'Tube'")
+    assert line.endswith(f"; armature '{arm.name}' is in Rest Position: nothing deforms, only the rest shape was compared")
+    arm.data.pose_position = "POSE"
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    assert [m for m in messages(capfd) if "Tube" in m][0].startswith("Info: ")
