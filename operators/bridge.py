@@ -312,6 +312,41 @@ def read_point_attribute(mesh: bpy.types.Mesh, name: str, dtype=np.float32) -> n
     return out
 
 
+def read_zero_weight_members(obj: bpy.types.Object, group_names: list[str]) -> np.ndarray:
+    """(V, G) bool: the vertices that belong to each group with a weight of exactly 0.
+
+    A weight read cannot tell them from vertices outside the group, so each
+    group is copied and Blender's Levels (offset 1, members only) lifts every
+    member of the copy to 1; one read of groups and copies then tells them
+    apart. The copies are removed; the groups, their order and the active
+    group are left as they were.
+    """
+    mesh = obj.data
+    zero = np.zeros((len(mesh.vertices), len(group_names)), bool)
+    if not group_names or not len(mesh.vertices):
+        return zero
+    active_index = obj.vertex_groups.active_index
+    copies = []
+    try:
+        with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
+            for g, name in enumerate(group_names):
+                obj.vertex_groups.active_index = obj.vertex_groups[name].index
+                bpy.ops.object.vertex_group_copy()
+                copy = obj.vertex_groups.active
+                copy.name = f"{_TEMP_PREFIX}_members_{g:06d}"
+                copy.lock_weight = False
+                copies.append(copy.name)
+                bpy.ops.object.vertex_group_levels(group_select_mode="ACTIVE", offset=1.0, gain=1.0)
+        with DeformInputReader(obj, bpy.context.scene) as reader:
+            weights = reader.read_weights(list(group_names) + copies)
+        zero[:] = (weights[:, len(group_names) :] > 0) & (weights[:, : len(group_names)] == 0)
+    finally:
+        for name in copies:
+            obj.vertex_groups.remove(obj.vertex_groups[name])
+        obj.vertex_groups.active_index = active_index
+    return zero
+
+
 def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names: list[str]) -> None:
     """Replace all of the object's vertex groups with these, in this order.
 
@@ -349,13 +384,20 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
 
 
 def replace_vertex_groups(
-    obj: bpy.types.Object, weights: np.ndarray, group_names: list[str], order: list[str] | None = None
+    obj: bpy.types.Object,
+    weights: np.ndarray,
+    group_names: list[str],
+    order: list[str] | None = None,
+    zero_members: np.ndarray | None = None,
 ) -> None:
     """Rewrite only these existing vertex groups; every other group is left exactly as it is.
 
-    weights     : (V, G) float32; a vertex belongs to group g where its weight is non-zero
-    group_names : G names of existing groups
-    order       : every group's name in the order wanted afterwards (None: the order now)
+    weights      : (V, G) float32; a vertex belongs to group g where its weight is non-zero,
+                   or where it is 0 and ``zero_members`` has it
+    group_names  : G names of existing groups
+    order        : every group's name in the order wanted afterwards (None: the order now)
+    zero_members : (V, G) bool, members to keep at weight 0 (None: those of the groups now,
+                   `read_zero_weight_members`), so a rewrite keeps what it does not change
 
     Each group is removed and made again from a float attribute (as in
     `write_vertex_groups`), then the groups are put back in their order
@@ -371,6 +413,8 @@ def replace_vertex_groups(
         raise ValueError(f"no vertex group {', '.join(missing)} on '{obj.name}'.")
     if not group_names:
         return
+    if zero_members is None:
+        zero_members = read_zero_weight_members(obj, group_names)
     order = [g.name for g in obj.vertex_groups] if order is None else list(order)
     locked = {g.name: g.lock_weight for g in obj.vertex_groups}
     active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
@@ -385,6 +429,9 @@ def replace_vertex_groups(
             group = obj.vertex_groups[temp_name]
             group.name = name
             group.lock_weight = locked[name]
+            kept = np.flatnonzero(zero_members[:, g] & (weights[:, g] == 0))
+            if kept.size:
+                group.add(kept.tolist(), 0.0, "REPLACE")
         if [g.name for g in obj.vertex_groups] != order:
             position = {name: i for i, name in enumerate(order)}
             for group in obj.vertex_groups:
@@ -673,6 +720,9 @@ class RollbackOnError:
         self._obj = obj
         self._groups = (list(group_names), weights.copy()) if weights is not None else None
         self._rewritten = list(rewritten) if rewritten is not None else None
+        self._zero_members = None
+        if self._groups is not None and self._rewritten:
+            self._zero_members = read_zero_weight_members(obj, self._rewritten)
         self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
         self._active_group = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
         self._attributes = {}
@@ -708,7 +758,8 @@ class RollbackOnError:
             names, weights = self._groups
             if self._rewritten is not None and _repair_partial_replace(self._obj, names, self._rewritten):
                 columns = [names.index(name) for name in self._rewritten]
-                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten, order=names)
+                zero_members = self._zero_members if self._zero_members is not None else np.zeros((len(weights), 0), bool)
+                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten, order=names, zero_members=zero_members)
             else:
                 write_vertex_groups(self._obj, weights, names)
             for group in self._obj.vertex_groups:

@@ -652,6 +652,7 @@ def test_a_write_that_stops_part_way_is_rolled_back_exactly(vb, tube, monkeypatc
     mask = obj.vertex_groups.new(name="UserMask")
     mask.add(list(range(20)), 0.0, "REPLACE")
     mask.add(list(range(20, 30)), 0.5, "REPLACE")
+    obj.vertex_groups["Bone.001"].add([0, 1, 2], 0.0, "REPLACE")  # members at 0 of a group vblend rewrites
     obj.vertex_groups.active_index = 1
     members = {g.name: _members(obj, g.name) for g in obj.vertex_groups}
     before = state(vb, obj)
@@ -785,3 +786,23 @@ def test_verify_warns_that_an_armature_in_rest_position_deforms_nothing(vb, tube
     arm.data.pose_position = "POSE"
     assert bpy.ops.vblend.verify() == {"FINISHED"}
     assert [m for m in messages(capfd) if "Tube" in m][0].startswith("Info: ")
+
+
+def test_limit_and_restore_keep_members_of_weight_zero(vb, tube):
+    # Before: each group Limit rewrote lost its members of weight 0 (a weight read cannot tell them from
+    # non-members), and Restore could not bring them back; weights 1e-7 and 1 - 1e-7 came back already.
+    obj, _arm = tube
+    group = obj.vertex_groups["Bone.000"]
+    group.add([0, 1, 2], 0.0, "REPLACE")
+    group.add([3, 4], 1e-7, "REPLACE")
+    group.add([5, 6], 1 - 1e-7, "REPLACE")
+    obj.vertex_groups.new(name="Empty")
+    members = {g.name: _members(obj, g.name) for g in obj.vertex_groups}
+    before = state(vb, obj)
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    assert "Bone.000" in list(obj.data["vblend_backup_groups"])
+    capped = {name: dict(_members(obj, name)) for name in members}
+    assert all(capped["Bone.000"].get(v) == 0.0 for v in (0, 1, 2))  # Limit did not change them: kept
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert {g.name: _members(obj, g.name) for g in obj.vertex_groups} == members
+    assert state(vb, obj) == before
