@@ -312,6 +312,22 @@ def read_point_attribute(mesh: bpy.types.Mesh, name: str, dtype=np.float32) -> n
     return out
 
 
+def require_no_temporary_names(obj: bpy.types.Object) -> None:
+    """InvalidRigError naming a vertex group or attribute of the user's that has the prefix of vblend's temporary ones.
+
+    vblend's group rewrite makes, renames and removes groups and attributes
+    with that prefix: it would take the user's for its own.
+    """
+    taken = [("vertex group", g.name) for g in obj.vertex_groups if g.name.startswith(_TEMP_PREFIX)]
+    taken += [("attribute", a.name) for a in obj.data.attributes if a.name.startswith(_TEMP_PREFIX)]
+    if taken:
+        what, name = taken[0]
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has a {what} named '{name}': vblend uses names starting with '{_TEMP_PREFIX}' "
+            "for its temporary groups and attributes while it rewrites groups; rename it first."
+        )
+
+
 def read_zero_weight_members(obj: bpy.types.Object, group_names: list[str]) -> np.ndarray:
     """(V, G) bool: the vertices that belong to each group with a weight of exactly 0.
 

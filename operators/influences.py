@@ -247,6 +247,7 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
     """Compute the capped weights and the report; nothing in the file changes."""
     require_mesh(obj)
     require_editable(obj)
+    bridge.require_no_temporary_names(obj)
     if not 1 <= max_influences <= 4:
         raise InvalidRigError(f"Max influences must be 1 to 4, got {max_influences}.")
     with read_rig(obj, scene) as rig:
@@ -461,6 +462,7 @@ def plan_restore(obj) -> RestorePlan:
     """Decide which groups Restore puts back (see the module docstring); nothing is written."""
     require_mesh(obj)
     require_editable(obj)
+    bridge.require_no_temporary_names(obj)
     mesh = obj.data
     backup = WeightBackup.read(mesh)
     if backup is None:

@@ -806,3 +806,30 @@ def test_limit_and_restore_keep_members_of_weight_zero(vb, tube):
     assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
     assert {g.name: _members(obj, g.name) for g in obj.vertex_groups} == members
     assert state(vb, obj) == before
+
+
+@pytest.mark.parametrize("what", ["vertex group", "attribute"])
+@pytest.mark.parametrize("operator", ["limit_influences", "restore_influences"])
+def test_a_name_with_vblends_temporary_prefix_is_refused(vb, tube, what, operator):
+    # Before: a group named '.vblend_tmp_group' made Limit fail with an AttributeError traceback
+    # (vblend's temporary group took the user's name), and such an attribute was replaced and removed.
+    obj, _arm = tube
+    if operator == "restore_influences":
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    if what == "vertex group":
+        obj.vertex_groups.new(name=".vblend_tmp_group").add([1, 2], 0.5, "REPLACE")
+    else:
+        obj.data.attributes.new(".vblend_tmp_group", "FLOAT", "POINT").data.foreach_set(
+            "value", np.full(len(obj.data.vertices), 0.25, np.float32)
+        )
+    before = state(vb, obj)
+    message = error_of(getattr(bpy.ops.vblend, operator), **({"max_influences": 1} if operator == "limit_influences" else {}))
+    assert message == (
+        f"Mesh 'Tube' has a {what} named '.vblend_tmp_group': vblend uses names starting with '.vblend_tmp' for its "
+        "temporary groups and attributes while it rewrites groups; rename it first."
+    )
+    assert state(vb, obj) == before
+    if what == "attribute":
+        values = np.empty(len(obj.data.vertices), np.float32)
+        obj.data.attributes[".vblend_tmp_group"].data.foreach_get("value", values)
+        assert (values == 0.25).all()
