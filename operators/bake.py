@@ -177,8 +177,33 @@ def _check_bakeable(obj: bpy.types.Object) -> None:
             f"'{active}' at full strength, and the baked frames would hold that instead of the shape-key mix; "
             "turn the pin off to bake."
         )
+    sharing = _other_players_of_the_action(obj)
+    if sharing:
+        names = ", ".join(f"'{name}'" for name in sharing)
+        raise InvalidRigError(
+            f"The shape keys of '{obj.name}' play action '{key.animation_data.action.name}' together with the "
+            f"shape keys of {names}: the bake writes its playback curves into that action, so they would animate "
+            f"those keys too (and a bake of theirs would leave duplicate curves); give the shape keys of "
+            f"'{obj.name}' an action of their own first."
+        )
     if key is not None and key.animation_data is not None and key.animation_data.use_tweak_mode:
         raise InvalidRigError(f"The shape keys of '{obj.name}' are in NLA tweak mode: leave it before baking.")
+
+
+def _other_players_of_the_action(obj: bpy.types.Object) -> list[str]:
+    """Objects of other meshes whose shape keys play the same action (and slot) as ``obj``'s, sorted."""
+    own_key = obj.data.shape_keys
+    anim = own_key.animation_data if own_key is not None else None
+    if anim is None or anim.action is None:
+        return []
+    slot = getattr(anim, "action_slot", None)
+    sharing = set()
+    for mesh in bpy.data.meshes:
+        key = mesh.shape_keys
+        other = key.animation_data if key is not None and key != own_key else None
+        if other is not None and other.action == anim.action and getattr(other, "action_slot", None) == slot:
+            sharing.add(mesh.name_full)
+    return sorted(o.name for o in bpy.data.objects if o.type == "MESH" and o.data.name_full in sharing)
 
 
 def _user_keys(obj: bpy.types.Object) -> list[bpy.types.ShapeKey]:

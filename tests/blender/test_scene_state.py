@@ -833,3 +833,27 @@ def test_a_name_with_vblends_temporary_prefix_is_refused(vb, tube, what, operato
         values = np.empty(len(obj.data.vertices), np.float32)
         obj.data.attributes[".vblend_tmp_group"].data.foreach_get("value", values)
         assert (values == 0.25).all()
+
+
+def test_bake_refuses_a_shape_key_action_other_meshes_play(vb, tube, empty_scene):
+    # Before: the bake wrote its playback curves into the shared action (they animated the other mesh's
+    # keys of the same names), and a bake of the other mesh left two F-Curves per data path in it.
+    obj, _arm = tube
+    obj.shape_key_add(name="Basis")
+    obj.shape_key_add(name="Smile").keyframe_insert("value", frame=1)
+    other = obj.copy()
+    other.data = obj.data.copy()  # a mesh of its own, with a Key of its own
+    other.name = "Other"
+    empty_scene.collection.objects.link(other)
+    anim, other_anim = obj.data.shape_keys.animation_data, other.data.shape_keys.animation_data
+    other_anim.action, other_anim.action_slot = anim.action, anim.action_slot
+    before = state(vb, obj)
+    message = error_of(bpy.ops.vblend.bake_shape_keys, frame_start=1, frame_end=3, use_action_range=False)
+    assert message == (
+        f"The shape keys of 'Tube' play action '{anim.action.name}' together with the shape keys of 'Other': the "
+        "bake writes its playback curves into that action, so they would animate those keys too (and a bake of "
+        "theirs would leave duplicate curves); give the shape keys of 'Tube' an action of their own first."
+    )
+    assert state(vb, obj) == before
+    anim.action = anim.action.copy()
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3, use_action_range=False) == {"FINISHED"}
