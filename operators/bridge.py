@@ -331,35 +331,30 @@ def require_no_temporary_names(obj: bpy.types.Object) -> None:
 def read_zero_weight_members(obj: bpy.types.Object, group_names: list[str]) -> np.ndarray:
     """(V, G) bool: the vertices that belong to each group with a weight of exactly 0.
 
-    A weight read cannot tell them from vertices outside the group, so each
-    group is copied and Blender's Levels (offset 1, members only) lifts every
-    member of the copy to 1; one read of groups and copies then tells them
-    apart. The copies are removed; the groups, their order and the active
-    group are left as they were.
+    A weight read cannot tell them from vertices outside the group, so on a
+    temporary copy of the mesh Blender's Levels (offset 1, members only) lifts
+    every member of every group to 1; one read of the groups and of the copy's
+    tells them apart. The copy is removed; the mesh itself is never written.
     """
     mesh = obj.data
     zero = np.zeros((len(mesh.vertices), len(group_names)), bool)
     if not group_names or not len(mesh.vertices):
         return zero
-    active_index = obj.vertex_groups.active_index
-    copies = []
+    copy = mesh.copy()
+    probe = bpy.data.objects.new(_TEMP_PREFIX + "_members", copy)
     try:
-        with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
-            for g, name in enumerate(group_names):
-                obj.vertex_groups.active_index = obj.vertex_groups[name].index
-                bpy.ops.object.vertex_group_copy()
-                copy = obj.vertex_groups.active
-                copy.name = f"{_TEMP_PREFIX}_members_{g:06d}"
-                copy.lock_weight = False
-                copies.append(copy.name)
-                bpy.ops.object.vertex_group_levels(group_select_mode="ACTIVE", offset=1.0, gain=1.0)
+        with bpy.context.temp_override(
+            object=probe, active_object=probe, selected_objects=[probe], selected_editable_objects=[probe]
+        ):
+            bpy.ops.object.vertex_group_levels(group_select_mode="ALL", offset=1.0, gain=1.0)
         with DeformInputReader(obj, bpy.context.scene) as reader:
-            weights = reader.read_weights(list(group_names) + copies)
-        zero[:] = (weights[:, len(group_names) :] > 0) & (weights[:, : len(group_names)] == 0)
+            weights = reader.read_weights(list(group_names))
+        with DeformInputReader(probe, bpy.context.scene) as reader:
+            lifted = reader.read_weights(list(group_names))
+        zero[:] = (lifted > 0) & (weights == 0)
     finally:
-        for name in copies:
-            obj.vertex_groups.remove(obj.vertex_groups[name])
-        obj.vertex_groups.active_index = active_index
+        bpy.data.objects.remove(probe)
+        bpy.data.meshes.remove(copy)  # its shape keys go with it
     return zero
 
 
@@ -727,17 +722,21 @@ class RollbackOnError:
                   groups are still all there, in order, only these are put back
                   (`replace_vertex_groups`), so the others keep even their
                   zero-weight members
+    zero_members: (V, len(rewritten)) bool, their members of weight 0 now
+                  (None: read here, `read_zero_weight_members`)
 
     Operators compute first and write last; this covers the last step too.
     """
 
-    def __init__(self, obj, group_names=None, weights=None, attributes=(), properties=(), rewritten=None):
+    def __init__(
+        self, obj, group_names=None, weights=None, attributes=(), properties=(), rewritten=None, zero_members=None
+    ):
         mesh = obj.data
         self._obj = obj
         self._groups = (list(group_names), weights.copy()) if weights is not None else None
         self._rewritten = list(rewritten) if rewritten is not None else None
-        self._zero_members = None
-        if self._groups is not None and self._rewritten:
+        self._zero_members = zero_members
+        if self._zero_members is None and self._groups is not None and self._rewritten:
             self._zero_members = read_zero_weight_members(obj, self._rewritten)
         self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
         self._active_group = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None

@@ -108,6 +108,8 @@ class CappingPlan:
     changed: list[str] = field(default_factory=list)
     backup: WeightBackup | None = None
     shared_with: list[str] = field(default_factory=list)
+    # (V, len(changed)) bool: their members of weight 0 before the write (read once, `zero_members`).
+    changed_zero_members: np.ndarray | None = None
 
 
 def weight_fingerprint(weights: np.ndarray) -> str:
@@ -352,6 +354,17 @@ def _backup_attribute_names(slot_count: int) -> list[str]:
     return [f.format(k) for k in range(slot_count) for f in (BACKUP_GROUP_ATTR, BACKUP_WEIGHT_ATTR)]
 
 
+def zero_members(plan) -> np.ndarray:
+    """(V, len(rewritten)) bool: the members of weight 0 of the groups a plan rewrites, read once, before any write."""
+    if plan.changed_zero_members is None:
+        plan.changed_zero_members = bridge.read_zero_weight_members(plan.obj, list(_rewritten(plan)))
+    return plan.changed_zero_members
+
+
+def _rewritten(plan) -> list[str]:
+    return plan.changed if isinstance(plan, CappingPlan) else plan.targets
+
+
 def _capping_rollback(plan: CappingPlan) -> bridge.RollbackOnError:
     """Puts back everything apply_capping may write, if what follows it fails."""
     old_slots = _stored_slot_count(plan.obj.data)
@@ -363,6 +376,7 @@ def _capping_rollback(plan: CappingPlan) -> bridge.RollbackOnError:
         attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(slots),
         properties=list(_PROPERTIES),
         rewritten=plan.changed,
+        zero_members=zero_members(plan),
     )
 
 
@@ -379,7 +393,9 @@ def apply_capping(plan: CappingPlan, write_heatmap: bool) -> list[str]:
         if change_groups:
             plan.backup.write(mesh, old_slots)
             columns = [plan.group_names.index(name) for name in plan.changed]
-            bridge.replace_vertex_groups(plan.obj, plan.new_weights[:, columns], plan.changed)
+            bridge.replace_vertex_groups(
+                plan.obj, plan.new_weights[:, columns], plan.changed, zero_members=zero_members(plan)
+            )
         warnings += _write_stream(mesh, plan)
         if write_heatmap:
             top = float(plan.vertex_error.max(initial=0.0))
@@ -419,6 +435,8 @@ class RestorePlan:
     current: np.ndarray
     slots: int
     vertices_changed: bool = False
+    # (V, len(targets)) bool: their members of weight 0 before the write (read once, `zero_members`).
+    changed_zero_members: np.ndarray | None = None
 
     def report(self) -> dict:
         return {
@@ -520,6 +538,7 @@ def _restore_rollback(plan: RestorePlan) -> bridge.RollbackOnError:
         attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(plan.slots),
         properties=list(_PROPERTIES),
         rewritten=plan.targets,
+        zero_members=zero_members(plan),
     )
 
 
@@ -527,7 +546,7 @@ def apply_restore(plan: RestorePlan) -> None:
     """Put the planned groups back and remove what Limit stored; everything is put back if a step fails."""
     obj, mesh = plan.obj, plan.obj.data
     with _restore_rollback(plan):
-        bridge.replace_vertex_groups(obj, plan.weights, plan.targets)
+        bridge.replace_vertex_groups(obj, plan.weights, plan.targets, zero_members=zero_members(plan))
         for k in range(plan.slots):
             bridge.remove_attribute(mesh, BACKUP_GROUP_ATTR.format(k))
             bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))
