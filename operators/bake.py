@@ -62,7 +62,7 @@ from bpy_extras import anim_utils
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge
 from .common import FrameRangeProperties, guarded, poll_active_object, restored_frame
-from .rig import MeshRig, other_users, read_rig, require_editable, require_mesh
+from .rig import MeshRig, armatures_in_rest_position, other_users, read_rig, require_editable, require_mesh
 from .verify import resolve_frames
 
 __all__ = [
@@ -124,6 +124,8 @@ class BakeResult:
     write_seconds: float
     # Linked duplicates: the other objects using the mesh, which now have the baked keys too.
     shared_with: tuple[str, ...] = ()
+    # Armatures in Rest Position: every baked frame is the rest shape.
+    resting_armatures: tuple[str, ...] = ()
 
     def summary(self) -> str:
         text = (
@@ -140,6 +142,9 @@ class BakeResult:
         if self.shared_with:
             names = ", ".join(f"'{name}'" for name in self.shared_with)
             text += f"; the mesh is shared: {names} have the baked keys too (their own modifiers stay on)"
+        if self.resting_armatures:
+            names = ", ".join(f"'{name}'" for name in self.resting_armatures)
+            text += f"; armature {names} is in Rest Position: every baked frame is the rest shape"
         if self.active_user_keys:
             text += (
                 f"; {self.active_user_keys} of your shape keys are non-zero during the bake: they are part of "
@@ -471,6 +476,7 @@ def _bake_steps(
     seconds = {"evaluate": 0.0, "write": 0.0}
     staged: list[tuple[bpy.types.ShapeKey, int]] = []
     active_keys = 0
+    resting = tuple(armatures_in_rest_position(obj))  # before disable_modifier turns the modifiers off
     done = 0
     try:
         started = time.perf_counter()
@@ -547,6 +553,7 @@ def _bake_steps(
         evaluate_seconds=seconds["evaluate"],
         write_seconds=seconds["write"],
         shared_with=tuple(other_users(obj)),
+        resting_armatures=resting,
     )
 
 
@@ -683,7 +690,8 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
         return BakeJob(obj, context.scene, frames, self.frame_step, self.disable_modifier)
 
     def _report_result(self, result: BakeResult) -> set[str]:
-        self.report({"WARNING"} if result.active_user_keys or result.shared_with else {"INFO"}, result.summary())
+        warn = result.active_user_keys or result.shared_with or result.resting_armatures
+        self.report({"WARNING"} if warn else {"INFO"}, result.summary())
         return {"FINISHED"}
 
     def execute(self, context):

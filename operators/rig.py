@@ -186,6 +186,14 @@ def other_users(obj: bpy.types.Object) -> list[str]:
     return sorted(o.name for o in bpy.data.objects if o.data is not None and o.data == obj.data and o != obj)
 
 
+def armatures_in_rest_position(obj) -> list[str]:
+    """Names of the armatures deforming ``obj`` (enabled modifiers, or the armature parent) that are in Rest Position."""
+    armatures = [m.object for m in obj.modifiers if m.type == "ARMATURE" and m.show_viewport and m.object is not None]
+    if obj.parent is not None and obj.parent_type == "ARMATURE":
+        armatures.append(obj.parent)
+    return sorted({a.name for a in armatures if a.type == "ARMATURE" and a.data.pose_position == "REST"})
+
+
 def selection_report(obj: bpy.types.Object, summary: str, hidden: int = 0, what: str = "vertices") -> tuple[set[str], str]:
     """The report of a Select operator: a warning naming the linked duplicates, which share the selection,
     and saying how many of the elements found are hidden (left unselected)."""

@@ -31,7 +31,7 @@ from .common import (
     viewport_disabled,
     write_json_report,
 )
-from .rig import other_users, read_rig, require_mesh
+from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh
 
 __all__ = ["verify_object", "resolve_frames", "VBLEND_OT_verify"]
 
@@ -97,14 +97,6 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
     return dataclasses.replace(report, modifiers_not_compared=after)
 
 
-def _armatures_in_rest_position(obj) -> list[str]:
-    """Names of the armatures deforming ``obj`` (enabled modifiers, or the armature parent) that are in Rest Position."""
-    armatures = [m.object for m in obj.modifiers if m.type == "ARMATURE" and m.show_viewport and m.object is not None]
-    if obj.parent is not None and obj.parent_type == "ARMATURE":
-        armatures.append(obj.parent)
-    return sorted({a.name for a in armatures if a.type == "ARMATURE" and a.data.pose_position == "REST"})
-
-
 def _largest_finite(positions: np.ndarray) -> float:
     """Largest |coordinate| of (V, 3) positions, ignoring NaN and infinities."""
     if positions.size == 0:
@@ -160,7 +152,7 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
                 if self.report_path:
                     write_json_report(self.report_path, report.to_dict())
             summary = report.summary()
-            resting = _armatures_in_rest_position(obj)
+            resting = armatures_in_rest_position(obj)
             if resting:
                 names = ", ".join(f"'{name}'" for name in resting)
                 summary += f"; armature {names} is in Rest Position: nothing deforms, only the rest shape was compared"

@@ -857,3 +857,15 @@ def test_bake_refuses_a_shape_key_action_other_meshes_play(vb, tube, empty_scene
     assert state(vb, obj) == before
     anim.action = anim.action.copy()
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3, use_action_range=False) == {"FINISHED"}
+
+
+@pytest.mark.parametrize("disable_modifier", [False, True])
+def test_bake_warns_that_an_armature_in_rest_position_bakes_the_rest_shape(vb, tube, capfd, disable_modifier):
+    obj, arm = tube
+    arm.data.pose_position = "REST"
+    capfd.readouterr()
+    options = {"frame_start": 1, "frame_end": 3, "use_action_range": False, "disable_modifier": disable_modifier}
+    assert bpy.ops.vblend.bake_shape_keys(**options) == {"FINISHED"}
+    (line,) = [m for m in messages(capfd) if "Tube" in m]
+    assert line.startswith("Warning: Baked 3 frames")
+    assert f"; armature '{arm.name}' is in Rest Position: every baked frame is the rest shape" in line, line
