@@ -439,10 +439,10 @@ def replace_vertex_groups(
             bpy.ops.geometry.attribute_convert(mode="VERTEX_GROUP")
             group = obj.vertex_groups[temp_name]
             group.name = name
-            group.lock_weight = locked[name]
             kept = np.flatnonzero(zero_members[:, g] & (weights[:, g] == 0))
             if kept.size:
                 group.add(kept.tolist(), 0.0, "REPLACE")
+            group.lock_weight = locked[name]
         if [g.name for g in obj.vertex_groups] != order:
             position = {name: i for i, name in enumerate(order)}
             for group in obj.vertex_groups:

@@ -796,6 +796,7 @@ def test_limit_and_restore_keep_members_of_weight_zero(vb, tube):
     group.add([0, 1, 2], 0.0, "REPLACE")
     group.add([3, 4], 1e-7, "REPLACE")
     group.add([5, 6], 1 - 1e-7, "REPLACE")
+    group.lock_weight = True  # locked groups are capped too (as Blender's Limit Total does)
     obj.vertex_groups.new(name="Empty")
     members = {g.name: _members(obj, g.name) for g in obj.vertex_groups}
     before = state(vb, obj)
