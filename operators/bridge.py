@@ -312,6 +312,52 @@ def read_point_attribute(mesh: bpy.types.Mesh, name: str, dtype=np.float32) -> n
     return out
 
 
+def require_no_temporary_names(obj: bpy.types.Object) -> None:
+    """InvalidRigError naming a vertex group or attribute of the user's that has the prefix of vblend's temporary ones.
+
+    vblend's group rewrite makes, renames and removes groups and attributes
+    with that prefix: it would take the user's for its own.
+    """
+    taken = [("vertex group", g.name) for g in obj.vertex_groups if g.name.startswith(_TEMP_PREFIX)]
+    taken += [("attribute", a.name) for a in obj.data.attributes if a.name.startswith(_TEMP_PREFIX)]
+    if taken:
+        what, name = taken[0]
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has a {what} named '{name}': vblend uses names starting with '{_TEMP_PREFIX}' "
+            "for its temporary groups and attributes while it rewrites groups; rename it first."
+        )
+
+
+def read_zero_weight_members(obj: bpy.types.Object, group_names: list[str]) -> np.ndarray:
+    """(V, G) bool: the vertices that belong to each group with a weight of exactly 0.
+
+    A weight read cannot tell them from vertices outside the group, so on a
+    temporary copy of the mesh Blender's Levels (offset 1, members only) lifts
+    every member of every group to 1; one read of the groups and of the copy's
+    tells them apart. The copy is removed; the mesh itself is never written.
+    """
+    mesh = obj.data
+    zero = np.zeros((len(mesh.vertices), len(group_names)), bool)
+    if not group_names or not len(mesh.vertices):
+        return zero
+    copy = mesh.copy()
+    probe = bpy.data.objects.new(_TEMP_PREFIX + "_members", copy)
+    try:
+        with bpy.context.temp_override(
+            object=probe, active_object=probe, selected_objects=[probe], selected_editable_objects=[probe]
+        ):
+            bpy.ops.object.vertex_group_levels(group_select_mode="ALL", offset=1.0, gain=1.0)
+        with DeformInputReader(obj, bpy.context.scene) as reader:
+            weights = reader.read_weights(list(group_names))
+        with DeformInputReader(probe, bpy.context.scene) as reader:
+            lifted = reader.read_weights(list(group_names))
+        zero[:] = (lifted > 0) & (weights == 0)
+    finally:
+        bpy.data.objects.remove(probe)
+        bpy.data.meshes.remove(copy)  # its shape keys go with it
+    return zero
+
+
 def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names: list[str]) -> None:
     """Replace all of the object's vertex groups with these, in this order.
 
@@ -340,18 +386,29 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
             group = obj.vertex_groups[temp_name]
             group.name = name
             group.lock_weight = name in locked
-    if active is not None and active in obj.vertex_groups:
-        obj.vertex_groups.active_index = obj.vertex_groups[active].index
+    # Converting an attribute makes its group active: put back the user's, or none.
+    found = obj.vertex_groups.get(active) if active is not None else None
+    obj.vertex_groups.active_index = found.index if found is not None else -1
     if active_attribute is not None and active_attribute in mesh.attributes:
         mesh.attributes.active = mesh.attributes[active_attribute]
 
 
 
-def replace_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names: list[str]) -> None:
+def replace_vertex_groups(
+    obj: bpy.types.Object,
+    weights: np.ndarray,
+    group_names: list[str],
+    order: list[str] | None = None,
+    zero_members: np.ndarray | None = None,
+) -> None:
     """Rewrite only these existing vertex groups; every other group is left exactly as it is.
 
-    weights     : (V, G) float32; a vertex belongs to group g where its weight is non-zero
-    group_names : G names of existing groups
+    weights      : (V, G) float32; a vertex belongs to group g where its weight is non-zero,
+                   or where it is 0 and ``zero_members`` has it
+    group_names  : G names of existing groups
+    order        : every group's name in the order wanted afterwards (None: the order now)
+    zero_members : (V, G) bool, members to keep at weight 0 (None: those of the groups now,
+                   `read_zero_weight_members`), so a rewrite keeps what it does not change
 
     Each group is removed and made again from a float attribute (as in
     `write_vertex_groups`), then the groups are put back in their order
@@ -367,7 +424,9 @@ def replace_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_name
         raise ValueError(f"no vertex group {', '.join(missing)} on '{obj.name}'.")
     if not group_names:
         return
-    order = [g.name for g in obj.vertex_groups]
+    if zero_members is None:
+        zero_members = read_zero_weight_members(obj, group_names)
+    order = [g.name for g in obj.vertex_groups] if order is None else list(order)
     locked = {g.name: g.lock_weight for g in obj.vertex_groups}
     active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
     active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
@@ -380,6 +439,9 @@ def replace_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_name
             bpy.ops.geometry.attribute_convert(mode="VERTEX_GROUP")
             group = obj.vertex_groups[temp_name]
             group.name = name
+            kept = np.flatnonzero(zero_members[:, g] & (weights[:, g] == 0))
+            if kept.size:
+                group.add(kept.tolist(), 0.0, "REPLACE")
             group.lock_weight = locked[name]
         if [g.name for g in obj.vertex_groups] != order:
             position = {name: i for i, name in enumerate(order)}
@@ -388,8 +450,9 @@ def replace_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_name
             bpy.ops.object.vertex_group_sort(sort_type="NAME")
             for group in obj.vertex_groups:
                 group.name = order[int(group.name.rsplit("_", 1)[1])]
-    if active is not None and active in obj.vertex_groups:
-        obj.vertex_groups.active_index = obj.vertex_groups[active].index
+    # Converting an attribute makes its group active: put back the user's, or none.
+    found = obj.vertex_groups.get(active) if active is not None else None
+    obj.vertex_groups.active_index = found.index if found is not None else -1
     if active_attribute is not None and active_attribute in mesh.attributes:
         mesh.attributes.active = mesh.attributes[active_attribute]
 
@@ -473,19 +536,37 @@ def remove_attribute(mesh: bpy.types.Mesh, name: str) -> None:
         mesh.attributes.remove(existing)
 
 
-def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
-    """Select exactly the masked vertices (and deselect edges and faces). mask : (V,) bool."""
+def _hidden(collection, count: int) -> np.ndarray:
+    """(count,) bool: the hidden elements (vertices or faces)."""
+    hidden = np.zeros(count, bool)
+    if count:
+        collection.foreach_get("hide", hidden)
+    return hidden
+
+
+def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
+    """Select exactly the masked vertices that are not hidden (and deselect edges and faces). mask : (V,) bool.
+
+    Returns how many masked vertices are hidden and left unselected: Blender
+    never selects a hidden element, and Edit Mode tools (Delete) would act on it.
+    """
+    hidden = _hidden(mesh.vertices, len(mesh.vertices)) & mask
     # Selection is stored as boolean attributes; missing ones mean "nothing selected".
     for name in (".select_edge", ".select_poly"):
         remove_attribute(mesh, name)
     selection = mesh.attributes.get(".select_vert") or mesh.attributes.new(".select_vert", "BOOLEAN", "POINT")
-    selection.data.foreach_set("value", np.ascontiguousarray(mask, bool))
+    selection.data.foreach_set("value", np.ascontiguousarray(mask & ~hidden, bool))
     mesh.update()
+    return int(hidden.sum())
 
 
-def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
-    """Select exactly the masked faces, with their edges and vertices. mask : (F,) bool."""
-    mask = np.ascontiguousarray(mask, bool)
+def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
+    """Select exactly the masked faces that are not hidden, with their edges and vertices. mask : (F,) bool.
+
+    Returns how many masked faces are hidden and left unselected (as `select_vertices`).
+    """
+    hidden = _hidden(mesh.polygons, len(mesh.polygons)) & mask
+    mask = np.ascontiguousarray(mask & ~hidden, bool)
     face_starts, corner_verts = read_face_corners(mesh)
     corners = np.repeat(mask, np.diff(face_starts))
     corner_edges = np.empty(len(mesh.loops), np.int32)
@@ -505,6 +586,7 @@ def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
         remove_attribute(mesh, name)
         mesh.attributes.new(name, "BOOLEAN", domain).data.foreach_set("value", values)
     mesh.update()
+    return int(hidden.sum())
 
 
 # Faces and generic attributes (palette) ---------------------------------------------------------
@@ -600,6 +682,34 @@ def _plain_copy(value):
     return value
 
 
+def _repair_partial_replace(obj: bpy.types.Object, names: list[str], rewritten: list[str]) -> bool:
+    """Undo what a `replace_vertex_groups` stopped part way left behind; True if only ``rewritten`` groups differ.
+
+    names : the groups before the write, in order. A stop can leave groups under
+    their sort names, the temporary group or its attribute, and some of
+    ``rewritten`` removed (made again here, empty, to be rewritten): the other
+    groups were never touched, so they keep even their zero-weight members.
+    """
+    sort_prefix = f"{_TEMP_PREFIX}_sort_"
+    for group in list(obj.vertex_groups):
+        if group.name.startswith(sort_prefix):
+            position = int(group.name[len(sort_prefix):])
+            if position >= len(names) or obj.vertex_groups.get(names[position]) is not None:
+                return False
+            group.name = names[position]
+    temporary = obj.vertex_groups.get(_TEMP_PREFIX + "_group")
+    if temporary is not None:
+        obj.vertex_groups.remove(temporary)
+    remove_attribute(obj.data, _TEMP_PREFIX + "_group")
+    present = {g.name for g in obj.vertex_groups}
+    if not present <= set(names) or not set(names) - present <= set(rewritten):
+        return False
+    for name in names:
+        if name not in present:
+            obj.vertex_groups.new(name=name)
+    return True
+
+
 class RollbackOnError:
     """Put back what a write phase touches if it fails part way.
 
@@ -612,15 +722,22 @@ class RollbackOnError:
                   groups are still all there, in order, only these are put back
                   (`replace_vertex_groups`), so the others keep even their
                   zero-weight members
+    zero_members: (V, len(rewritten)) bool, their members of weight 0 now
+                  (None: read here, `read_zero_weight_members`)
 
     Operators compute first and write last; this covers the last step too.
     """
 
-    def __init__(self, obj, group_names=None, weights=None, attributes=(), properties=(), rewritten=None):
+    def __init__(
+        self, obj, group_names=None, weights=None, attributes=(), properties=(), rewritten=None, zero_members=None
+    ):
         mesh = obj.data
         self._obj = obj
         self._groups = (list(group_names), weights.copy()) if weights is not None else None
         self._rewritten = list(rewritten) if rewritten is not None else None
+        self._zero_members = zero_members
+        if self._zero_members is None and self._groups is not None and self._rewritten:
+            self._zero_members = read_zero_weight_members(obj, self._rewritten)
         self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
         self._active_group = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
         self._attributes = {}
@@ -654,9 +771,10 @@ class RollbackOnError:
         mesh = self._obj.data
         if self._groups is not None:
             names, weights = self._groups
-            if self._rewritten is not None and [g.name for g in self._obj.vertex_groups] == names:
+            if self._rewritten is not None and _repair_partial_replace(self._obj, names, self._rewritten):
                 columns = [names.index(name) for name in self._rewritten]
-                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten)
+                zero_members = self._zero_members if self._zero_members is not None else np.zeros((len(weights), 0), bool)
+                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten, order=names, zero_members=zero_members)
             else:
                 write_vertex_groups(self._obj, weights, names)
             for group in self._obj.vertex_groups:

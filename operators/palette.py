@@ -60,7 +60,15 @@ from .common import (
     write_json_report,
 )
 from .properties import PROFILE_ITEMS
-from .rig import MeshRig, other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature
+from .rig import (
+    MeshRig,
+    other_users,
+    read_rig,
+    require_editable,
+    require_mesh,
+    require_one_weighted_armature,
+    selection_report,
+)
 from .verify import resolve_frames
 
 __all__ = [
@@ -571,10 +579,9 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
             size = effective_palette_size(resolve_profile(self.profile, self.palette_size, 0), self.blend_normals)
             with selecting_in_object_mode(obj):
                 mask = over_palette_mask(obj, context.scene, size)
-                bridge.select_faces(obj.data, mask)
-            self.report(
-                {"INFO"}, f"{int(mask.sum())} faces of '{obj.name}' need more than {size} bones ({self.profile})"
-            )
+                hidden = bridge.select_faces(obj.data, mask)
+            summary = f"{int(mask.sum())} faces of '{obj.name}' need more than {size} bones ({self.profile})"
+            self.report(*selection_report(obj, summary, hidden, "faces"))
             return {"FINISHED"}
 
         return guarded(self, work)

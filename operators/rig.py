@@ -187,6 +187,29 @@ def other_users(obj: bpy.types.Object) -> list[str]:
     return sorted(o.name for o in bpy.data.objects if o.data is not None and o.data == obj.data and o != obj)
 
 
+def armatures_in_rest_position(obj) -> list[str]:
+    """Names of the armatures deforming ``obj`` (enabled modifiers, or the armature parent) that are in Rest Position."""
+    armatures = [m.object for m in obj.modifiers if m.type == "ARMATURE" and m.show_viewport and m.object is not None]
+    if obj.parent is not None and obj.parent_type == "ARMATURE":
+        armatures.append(obj.parent)
+    return sorted({a.name for a in armatures if a.type == "ARMATURE" and a.data.pose_position == "REST"})
+
+
+def selection_report(obj: bpy.types.Object, summary: str, hidden: int = 0, what: str = "vertices") -> tuple[set[str], str]:
+    """The report of a Select operator: a warning naming the linked duplicates, which share the selection,
+    and saying how many of the elements found are hidden (left unselected)."""
+    warnings = []
+    if hidden:
+        warnings.append(f"{hidden} of those {what} are hidden and not selected (Alt+H reveals them)")
+    shared_with = other_users(obj)
+    if shared_with:
+        names = ", ".join(f"'{name}'" for name in shared_with)
+        warnings.append(f"the mesh is shared: {names} get the same selection")
+    if not warnings:
+        return {"INFO"}, summary
+    return {"WARNING"}, "; ".join([summary, *warnings])
+
+
 def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
     """The object, if it is a mesh outside Edit Mode; else InvalidRigError naming it."""
     if obj is None:
@@ -195,6 +218,14 @@ def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
     if obj.type != "MESH":
         raise InvalidRigError(f"Object '{obj.name}' is of type {obj.type}, not a mesh.")
     if obj.mode == "EDIT" or obj.data.is_editmode:
+        editing = [o.name for o in bpy.data.objects if o.data == obj.data and o.mode == "EDIT" and o != obj]
+        if obj.mode != "EDIT" and editing:
+            # A linked duplicate is the one in Edit Mode: name it, the user cannot leave a mode obj is not in.
+            names = ", ".join(f"'{name}'" for name in sorted(editing))
+            raise InvalidRigError(
+                f"Mesh '{obj.name}' shares its mesh data with {names}, which is in Edit Mode: "
+                "leave Edit Mode on it first so its edits reach the mesh data."
+            )
         raise InvalidRigError(f"Mesh '{obj.name}' is in Edit Mode: leave it first so its edits reach the mesh data.")
     if obj.mode == "SCULPT" and obj.use_dynamic_topology_sculpting:
         # Like Edit Mode the geometry then lives in a BMesh; leaving Sculpt Mode writes it back over
