@@ -57,10 +57,9 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 from bpy.props import BoolProperty
-from bpy_extras import anim_utils
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
-from . import bridge
+from . import bridge, compat
 from .common import FrameRangeProperties, guarded, poll_active_object, restored_frame
 from .rig import MeshRig, read_rig, require_editable, require_mesh
 from .verify import resolve_frames
@@ -277,13 +276,8 @@ class _Staging:
         self.active_index = obj.active_shape_key_index
         self.added_basis = False
         self.key_names: list[str] = []
-        self.fcurves: list[bpy.types.FCurve] = []
-        self.channelbag = None
-        self.created_channelbag = False
-        self.created_layer = None
-        self.created_slot = None
-        self.created_action = None
-        self.created_animation_data = False
+        self.animation = compat.CreatedAnimation()  # the action, slot, ... and F-Curves the bake added
+        self.fcurves_owner = None  # the channelbag (4.4+) or action (4.2, 4.3) the F-Curves went into
         self.modifier_flags: list[tuple[bpy.types.Modifier, bool, bool]] = []
 
     def rollback(self) -> None:
@@ -291,28 +285,8 @@ class _Staging:
         key = obj.data.shape_keys
         for mod, viewport, render in self.modifier_flags:
             mod.show_viewport, mod.show_render = viewport, render
-        if self.channelbag is not None:
-            for fcurve in self.fcurves:
-                self.channelbag.fcurves.remove(fcurve)
-        if key is not None and key.animation_data is not None:
-            anim = key.animation_data
-            action = anim.action
-            if self.created_channelbag and action is not None:
-                for layer in action.layers:
-                    for strip in layer.strips:
-                        if self.channelbag in list(strip.channelbags):
-                            strip.channelbags.remove(self.channelbag)
-            if self.created_layer is not None and action is not None:
-                action.layers.remove(self.created_layer)
-            if self.created_slot is not None and action is not None:
-                anim.action_slot = None
-                action.slots.remove(self.created_slot)
-            if self.created_action is not None:
-                anim.action = None
-                bpy.data.actions.remove(self.created_action)
-            if self.created_animation_data:
-                key.animation_data_clear()
         if key is not None:
+            compat.remove_created_animation(key, self.fcurves_owner, self.animation)
             for name in reversed(self.key_names):
                 obj.shape_key_remove(key.key_blocks[name])
             if self.added_basis:
@@ -320,31 +294,10 @@ class _Staging:
         obj.active_shape_key_index = self.active_index
 
 
-def _ensure_channelbag(key: bpy.types.Key, staging: _Staging):
-    """The F-Curve container of the Key's assigned action slot, created (and logged) where missing."""
-    anim = key.animation_data
-    if anim is None:
-        anim = key.animation_data_create()
-        staging.created_animation_data = True
-    if anim.action is None:
-        action = bpy.data.actions.new(f"{key.name}Action")
-        staging.created_action = action
-        anim.action = action
-    action = anim.action
-    slot = anim.action_slot
-    if slot is None:
-        slot = action.slots.new(id_type="KEY", name=key.name)
-        staging.created_slot = slot
-        anim.action_slot = slot
-    layers_before = len(action.layers)
-    channelbag = anim_utils.action_get_channelbag_for_slot(action, slot)
-    if channelbag is None:
-        channelbag = anim_utils.action_ensure_channelbag_for_slot(action, slot)
-        staging.created_channelbag = True
-        if len(action.layers) > layers_before:
-            staging.created_layer = action.layers[-1]
-    staging.channelbag = channelbag
-    return channelbag
+def _ensure_fcurves_owner(key: bpy.types.Key, staging: _Staging):
+    """What holds the Key's played F-Curves (channelbag or action, `compat`), created (and logged) where missing."""
+    staging.fcurves_owner = compat.ensure_fcurves_owner(key, "KEY", staging.animation)
+    return staging.fcurves_owner
 
 
 def _playback_keyframes(frame: int, step: int) -> tuple[np.ndarray, np.ndarray]:
@@ -356,16 +309,13 @@ def _playback_keyframes(frame: int, step: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _earlier_bake_curves(key: bpy.types.Key, names: list[str]) -> tuple[list, list]:
-    """(F-Curves in the assigned slot, driver F-Curves) that animate the named keys."""
+    """(F-Curves the Key plays: its slot's or, before 4.4, its action's; driver F-Curves) that animate the named keys."""
     prefixes = tuple(_key_paths(name) + "." for name in names)
     anim = key.animation_data
     if anim is None or not prefixes:
         return [], []
-    curves = []
-    if anim.action is not None and anim.action_slot is not None:
-        channelbag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
-        if channelbag is not None:
-            curves = [fc for fc in channelbag.fcurves if fc.data_path.startswith(prefixes)]
+    owner = compat.assigned_fcurves_owner(anim)
+    curves = [] if owner is None else [fc for fc in owner.fcurves if fc.data_path.startswith(prefixes)]
     drivers = [fc for fc in anim.drivers if fc.data_path.startswith(prefixes)]
     return curves, drivers
 
@@ -464,10 +414,10 @@ def _bake_steps(
             del buffer
         started = time.perf_counter()
         key = obj.data.shape_keys
-        channelbag = _ensure_channelbag(key, staging)
+        fcurves_owner = _ensure_fcurves_owner(key, staging)
         for block, frame in staged:
-            fcurve = channelbag.fcurves.new(_value_path(block.name))
-            staging.fcurves.append(fcurve)
+            fcurve = fcurves_owner.fcurves.new(_value_path(block.name))
+            staging.animation.fcurves.append(fcurve)
             bridge.write_keyframes(fcurve, *_playback_keyframes(frame, step), interpolation="CONSTANT")
         disabled = _disable_armature_modifiers(obj, staging) if disable_modifier else []
     except BaseException:  # including GeneratorExit: a cancel
@@ -477,7 +427,7 @@ def _bake_steps(
     # Commit: drop the earlier bake, give the staged keys their names.
     curves, drivers = _earlier_bake_curves(key, earlier)
     for fcurve in curves:
-        channelbag.fcurves.remove(fcurve)
+        fcurves_owner.fcurves.remove(fcurve)
     for fcurve in drivers:
         key.animation_data.drivers.remove(fcurve)
     for name in earlier:

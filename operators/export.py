@@ -29,7 +29,7 @@ from ..vblend_addon.capping import pack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge
+from . import bridge, compat
 from .bake import baked_keys
 from .common import guarded, restored_frame
 from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_SOURCE, STREAM_WEIGHTS
@@ -277,7 +277,7 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
     scene = context.scene
     with restored_frame(scene), _only_selected(context, obj):
         try:
-            result = bpy.ops.export_scene.gltf(
+            result = bpy.ops.export_scene.gltf(**compat.gltf_export_options(  # only options this Blender has
                 filepath=target,
                 export_format="GLB",
                 use_selection=True,
@@ -295,7 +295,7 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
                 export_force_sampling=True,
                 export_optimize_animation_size=False,
                 export_sampling_interpolation_fallback="STEP",
-            )
+            ))
         except RuntimeError as error:
             if not existed and os.path.exists(target):
                 os.remove(target)

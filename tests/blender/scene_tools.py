@@ -77,14 +77,20 @@ def snapshot(vb, obj) -> dict:
             block.points.foreach_get("co", co)
             state["shape_keys"].append((block.name, block.value, block.mute, block.relative_key.name, _digest(co)))
         anim = keys.animation_data
+        action = anim.action if anim is not None else None
         state["shape_key_fcurves"] = (
-            sorted(
-                (fc.data_path, tuple(p.co[:] for p in fc.keyframe_points)) for fc in anim.action.fcurves
-            )
-            if anim is not None and anim.action is not None and hasattr(anim.action, "fcurves")
+            sorted((fc.data_path, tuple(p.co[:] for p in fc.keyframe_points)) for fc in _action_fcurves(action))
+            if action is not None
             else None
         )
     return state
+
+
+def _action_fcurves(action) -> list:
+    """Every F-Curve of an action: in its channelbags (4.4+; 5.0 has no Action.fcurves), else Action.fcurves."""
+    if hasattr(action, "layers"):
+        return [fc for layer in action.layers for strip in layer.strips for bag in strip.channelbags for fc in bag.fcurves]
+    return list(action.fcurves)
 
 
 def import_rig(path) -> list:

@@ -7,7 +7,6 @@ import hashlib
 import bpy
 import numpy as np
 import pytest
-from bpy_extras import anim_utils
 from scene_tools import import_rig, make_active, snapshot
 
 TOLERANCE = 1e-5  # of the mesh's bounding-box diagonal
@@ -64,6 +63,8 @@ def _driver_state(fc) -> tuple:
 
 
 def _action_state(action) -> tuple:
+    if not hasattr(action, "layers"):  # 4.2, 4.3: legacy actions hold the F-Curves themselves
+        return (action.name, (), (("", "", tuple(_fcurve_state(fc) for fc in action.fcurves)),))
     bags = []
     for layer in action.layers:
         for strip in layer.strips:
@@ -78,7 +79,7 @@ def _anim_state(id_block) -> tuple | None:
         return None
     return (
         anim.action.name if anim.action else None,
-        anim.action_slot.identifier if anim.action_slot else None,
+        anim.action_slot.identifier if getattr(anim, "action_slot", None) else None,  # no slots before 4.4
         tuple(_driver_state(fc) for fc in anim.drivers),
     )
 
@@ -242,7 +243,7 @@ def test_playback_reproduces_the_bake(vb, tube):
     assert not mod.show_viewport and not mod.show_render
     key = obj.data.shape_keys
     anim = key.animation_data
-    bag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
+    bag = vb.operators.compat.assigned_fcurves_owner(anim)  # the slot's channelbag, or (4.2, 4.3) the action
     for frame in frames:
         (fc,) = [c for c in bag.fcurves if c.data_path == f'key_blocks["vblend_{frame:04d}"].value']
         assert [tuple(p.co) for p in fc.keyframe_points] == [(frame - 3, 0.0), (frame, 1.0), (frame + 3, 0.0)]
@@ -294,7 +295,7 @@ def test_user_keys_honoured_and_rebake_keeps_them(vb, tube):
     assert_keys_match(vb, obj, {f: reference[f] for f in range(5, 16, 2)})
     assert obj.active_shape_key.name == "Pinch"
     anim = obj.data.shape_keys.animation_data
-    bag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
+    bag = vb.operators.compat.assigned_fcurves_owner(anim)  # the slot's channelbag, or (4.2, 4.3) the action
     paths = sorted(fc.data_path for fc in bag.fcurves)
     assert paths == sorted(['key_blocks["Bulge"].value'] + [f'key_blocks["vblend_{f:04d}"].value' for f in range(5, 16, 2)])
     assert [d.data_path for d in anim.drivers] == ['key_blocks["Pinch"].value']

@@ -1,0 +1,188 @@
+"""Every difference between the Blender versions vblend supports (4.2 LTS to 5.x), in one place.
+
+Each function detects the feature it needs (``hasattr`` on the API, the
+operator's RNA properties), not a version number, and says which versions
+differ and how. The rest of vblend calls these and never checks a version.
+
+Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
+
+- Actions: 4.4 brought layered, slotted actions (``Action.slots``,
+  ``AnimData.action_slot``, channelbags holding the F-Curves); 4.2 and 4.3
+  have only the legacy ``Action.fcurves``, and 5.0 removed it.
+  ``bpy_extras.anim_utils.action_ensure_channelbag_for_slot`` exists from 5.0
+  (4.5 has only ``action_get_channelbag_for_slot``).
+- glTF exporter: ``export_sampling_interpolation_fallback`` does not exist
+  on 4.2 (its exporter then samples with LINEAR interpolation).
+- The rest vblend uses is the same on all of them: Geometry Nodes'
+  ``NodeTree.interface`` (4.0+), Store Named Attribute's single ``Value``
+  socket, B-Bone ``bbone_segment_matrix``/``bbone_mapping_mode``,
+  ``bpy.utils.register_cli_command`` (4.2+) and
+  ``bpy.ops.extensions.package_install_files``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+
+import bpy
+
+__all__ = [
+    "has_slotted_actions",
+    "CreatedAnimation",
+    "assigned_fcurves_owner",
+    "ensure_fcurves_owner",
+    "remove_created_animation",
+    "GltfOptions",
+    "gltf_export_options",
+]
+
+
+def has_slotted_actions() -> bool:
+    """True on 4.4 and later (layered actions with slots); False on 4.2 and 4.3 (legacy ``Action.fcurves``)."""
+    return "action_slot" in bpy.types.AnimData.bl_rna.properties
+
+
+def _channelbag(action: bpy.types.Action, slot) -> object | None:
+    """The first channelbag of ``slot`` in ``action`` (4.4+), or None.
+
+    ``anim_utils.action_get_channelbag_for_slot`` is in 4.5 and 5.x; the loop
+    is what it does, so 4.4 needs nothing else.
+    """
+    for layer in action.layers:
+        for strip in layer.strips:
+            bag = strip.channelbag(slot)
+            if bag is not None:
+                return bag
+    return None
+
+
+def assigned_fcurves_owner(anim: bpy.types.AnimData | None) -> object | None:
+    """What holds the F-Curves the ID's animation plays (its ``.fcurves``), or None where there is none.
+
+    4.4 and later: the channelbag of the assigned action slot (None without a
+    slot or a channelbag). 4.2 and 4.3: the assigned action itself.
+    """
+    if anim is None or anim.action is None:
+        return None
+    if not has_slotted_actions():
+        return anim.action
+    if anim.action_slot is None:
+        return None
+    return _channelbag(anim.action, anim.action_slot)
+
+
+@dataclass
+class CreatedAnimation:
+    """What `ensure_fcurves_owner` created, so that `remove_created_animation` can undo exactly that."""
+
+    animation_data: bool = False
+    action: bpy.types.Action | None = None
+    slot: object | None = None  # ActionSlot, 4.4+
+    layer: object | None = None  # ActionLayer, 4.4+
+    strip: object | None = None  # ActionStrip, 4.4+ (in a layer that existed)
+    channelbag: object | None = None  # ActionChannelbag, 4.4+ (in a strip that existed)
+    fcurves: list = field(default_factory=list)  # added by the caller, removed first
+
+
+def ensure_fcurves_owner(id_block: bpy.types.ID, id_type: str, created: CreatedAnimation) -> object:
+    """What new F-Curves of ``id_block`` go into (``.fcurves.new(path)``), created where missing.
+
+    id_type : the ID's type for a new action slot, e.g. 'KEY'
+    created : filled with everything this made (animation data, action, and on 4.4+ slot, layer, strip, channelbag)
+
+    4.4 and later: the channelbag of the assigned slot in the assigned action
+    (the first layer's first keyframe strip, as Blender's own
+    ``action_ensure_channelbag_for_slot`` of 5.0 makes it). 4.2 and 4.3: the action.
+    """
+    anim = id_block.animation_data
+    if anim is None:
+        anim = id_block.animation_data_create()
+        created.animation_data = True
+    if anim.action is None:
+        action = bpy.data.actions.new(f"{id_block.name}Action")
+        created.action = action
+        anim.action = action
+    action = anim.action
+    if not has_slotted_actions():
+        return action
+    slot = anim.action_slot
+    if slot is None:
+        slot = action.slots.new(id_type=id_type, name=id_block.name)
+        created.slot = slot
+        anim.action_slot = slot
+    bag = _channelbag(action, slot)
+    if bag is not None:
+        return bag
+    if len(action.layers) == 0:
+        created.layer = action.layers.new("Layer")
+    layer = action.layers[0]
+    if len(layer.strips) == 0:
+        strip = layer.strips.new(type="KEYFRAME")
+        if created.layer is None:
+            created.strip = strip
+    strip = layer.strips[0]
+    bag = strip.channelbag(slot, ensure=True)
+    if created.layer is None and created.strip is None:
+        created.channelbag = bag
+    return bag
+
+
+def remove_created_animation(id_block: bpy.types.ID, owner: object | None, created: CreatedAnimation) -> None:
+    """Undo `ensure_fcurves_owner` and the F-Curves added to ``owner`` since: the ID's animation is as before.
+
+    owner : what `ensure_fcurves_owner` returned, or None if it never ran
+    """
+    if owner is not None:
+        for fcurve in created.fcurves:
+            owner.fcurves.remove(fcurve)
+    created.fcurves.clear()
+    anim = id_block.animation_data
+    if anim is None:
+        return
+    action = anim.action
+    if action is not None and has_slotted_actions():
+        if created.channelbag is not None:
+            for layer in action.layers:
+                for strip in layer.strips:
+                    if strip.channelbag(created.channelbag.slot) == created.channelbag:
+                        strip.channelbags.remove(created.channelbag)
+        if created.strip is not None:
+            action.layers[0].strips.remove(created.strip)
+        if created.layer is not None:
+            action.layers.remove(created.layer)
+        if created.slot is not None:
+            anim.action_slot = None
+            action.slots.remove(created.slot)
+    if created.action is not None:
+        anim.action = None
+        bpy.data.actions.remove(created.action)
+    if created.animation_data:
+        id_block.animation_data_clear()
+
+
+class GltfOptions(dict):
+    """Keyword arguments for ``bpy.ops.export_scene.gltf``; ``missing`` names the wanted ones left out."""
+
+    missing: tuple[str, ...] = ()
+
+
+def gltf_export_options(**wanted) -> GltfOptions:
+    """The options of ``wanted`` the installed glTF exporter has; a console warning names the others.
+
+    Blender's glTF exporter gains options between versions, and an unknown
+    keyword makes ``bpy.ops.export_scene.gltf`` raise TypeError. Measured:
+    4.2's exporter has no ``export_sampling_interpolation_fallback`` (4.5 and
+    5.x have it); 4.2 then writes the sampled shape-key weights with the
+    interpolation of their keyframes.
+    """
+    known = bpy.ops.export_scene.gltf.get_rna_type().properties
+    options = GltfOptions((name, value) for name, value in wanted.items() if name in known)
+    options.missing = tuple(name for name in wanted if name not in known)
+    if options.missing:
+        print(
+            f"vblend: WARNING: Blender {bpy.app.version_string}'s glTF exporter has no option "
+            f"{', '.join(options.missing)}; exporting without it.",
+            file=sys.stderr,
+        )
+    return options
