@@ -83,3 +83,18 @@ def install(linked: bool = False):
     if module_name not in bpy.context.preferences.addons:
         raise RuntimeError(f"{module_name} is not enabled after install.")
     return importlib.import_module(module_name)
+
+
+def exit_without_teardown(status: int) -> None:
+    """End the process with ``status`` once everything is written, skipping Python's teardown.
+
+    The bpy 4.2.23 wheel crashes (SIGSEGV, exit 139) while the interpreter
+    shuts down once the glTF exporter's animation modules have been imported,
+    after every test passed or the command finished; the same teardown does
+    nothing vblend needs (its files are complete before they are renamed
+    into place), so it is skipped on every version alike.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(int(status))
+

@@ -20,6 +20,16 @@ import bpy  # noqa: E402
 _VBLEND = extension.install(linked=os.environ.get("VBLEND_TEST_LINKED") == "1")
 
 
+def pytest_sessionfinish(session, exitstatus):
+    session.config.vblend_exit_status = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    # After pytest's own summary: bpy 4.2.23 would crash in the interpreter's teardown (extension.py says why).
+    extension.exit_without_teardown(getattr(config, "vblend_exit_status", 0))
+
+
 @pytest.fixture(scope="session")
 def vb():
     """The installed add-on module (``bl_ext.<repo>.vblend``)."""

@@ -56,7 +56,9 @@ def test_glb_validates_with_one_morph_target_per_frame(vb, baked_tube, tmp_path)
     (channel,) = animation["channels"]
     assert channel["target"]["path"] == "weights"
     sampler = animation["samplers"][channel["sampler"]]
-    assert sampler["interpolation"] == "STEP"
+    # 4.2's exporter lacks export_sampling_interpolation_fallback and samples LINEAR (exact at each frame, below).
+    fallback = vb.operators.compat.gltf_export_options(export_sampling_interpolation_fallback="STEP")
+    assert sampler["interpolation"] == ("STEP" if fallback else "LINEAR")
     times = accessor(document, binary, sampler["input"])[:, 0]
     weights = accessor(document, binary, sampler["output"]).reshape(len(times), len(frames))
     fps = bpy.context.scene.render.fps / bpy.context.scene.render.fps_base

@@ -1,7 +1,9 @@
 """The extension as users get it: Blender's own tool validates and builds it, and it installs."""
 
+import re
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -21,6 +23,16 @@ def test_zip_holds_the_extension_and_nothing_else(tmp_path):
     for excluded in ("tests/", "bench/", "tools/", ".ci/", ".venv/", "README.md", "pyproject.toml", ".git"):
         assert not any(n.startswith(excluded) for n in names), excluded
     assert not any("__pycache__" in n for n in names)
+
+
+def test_zip_declares_the_oldest_tested_blender(tmp_path):
+    # The minimum is the oldest version tools/dev tests (tools/requirements-X.txt), and this Blender meets it.
+    archive = extension.build_zip(tmp_path)
+    manifest = tomllib.loads(zipfile.ZipFile(archive).read("blender_manifest.toml").decode())
+    tested = [p.name for p in (REPO / "tools").glob("requirements-*.txt")]
+    oldest = min(tuple(int(n) for n in re.fullmatch(r"requirements-(\d+)\.(\d+)\.txt", name).groups()) for name in tested)
+    assert manifest["blender_version_min"] == f"{oldest[0]}.{oldest[1]}.0"
+    assert bpy.app.version >= tuple(int(n) for n in manifest["blender_version_min"].split("."))
 
 
 def test_operators_are_registered(vb):
