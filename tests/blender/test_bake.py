@@ -509,3 +509,40 @@ def test_non_finite_deformation_is_refused_naming_the_frame(vb, empty_scene):
     positions[1, 7, 2] = 3e38  # finite values whose sum overflows still pass
     positions[2] = 3e38
     vb.operators.bake._require_finite(obj, [4, 5, 6], positions)
+
+
+def _give_key_an_action(obj, with_slot_and_strip: bool):
+    """Assign the Key an empty user action; with_slot_and_strip adds a slot and an empty keyframe strip (4.4+)."""
+    obj.shape_key_add(name="Basis", from_mix=False)
+    key = obj.data.shape_keys
+    action = bpy.data.actions.new("UserKeyAction")
+    anim = key.animation_data_create()
+    anim.action = action
+    if with_slot_and_strip:
+        anim.action_slot = action.slots.new(id_type="KEY", name=key.name)
+        action.layers.new("UserLayer").strips.new(type="KEYFRAME")
+
+
+@pytest.mark.parametrize("with_slot_and_strip", [False, True], ids=["empty_action", "slot_and_strip_no_channelbag"])
+def test_bake_into_a_users_empty_action(vb, tube, monkeypatch, with_slot_and_strip):
+    # The F-Curves go into the action the Key already plays; a failure leaves it exactly as it was.
+    if with_slot_and_strip and not vb.operators.compat.has_slotted_actions():
+        pytest.skip(f"Blender {bpy.app.version_string} has no action slots or strips (layered actions came in 4.4)")
+    obj, _arm = tube
+    _give_key_an_action(obj, with_slot_and_strip)
+    before = data_snapshot(obj)
+    actions = sorted(a.name for a in bpy.data.actions)
+    bridge = vb.operators.bridge
+    with monkeypatch.context() as patch:
+        patch.setattr(bridge, "write_keyframes", _failing_after(bridge.write_keyframes, 2))
+        with pytest.raises(Fault):
+            vb.operators.bake.bake_shape_keys(obj, bpy.context.scene, list(range(1, 6)))
+    assert data_snapshot(obj) == before
+    assert bake(obj, frame_start=1, frame_end=5) == {"FINISHED"}
+    anim = obj.data.shape_keys.animation_data
+    assert anim.action.name == "UserKeyAction" and sorted(a.name for a in bpy.data.actions) == actions
+    owner = vb.operators.compat.assigned_fcurves_owner(anim)
+    assert sorted(fc.data_path for fc in owner.fcurves) == [f'key_blocks["vblend_{f:04d}"].value' for f in range(1, 6)]
+    if with_slot_and_strip:
+        assert [layer.name for layer in anim.action.layers] == ["UserLayer"]
+        assert len(anim.action.layers[0].strips) == 1
