@@ -218,7 +218,8 @@ def _sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarr
     """
     used = weights > 0
     primary = np.where(used, -weights, np.inf)
-    secondary = np.where(used, bone_indices, np.iinfo(np.int64).max)
+    # The sentinel in the indices' own dtype: numpy 2 refuses an int64 maximum next to int32 indices.
+    secondary = np.where(used, bone_indices, np.iinfo(bone_indices.dtype).max)
     order = np.lexsort((secondary, primary), axis=-1)
     w = np.take_along_axis(weights, order, axis=1)
     idx = np.take_along_axis(bone_indices, order, axis=1)

@@ -22,8 +22,10 @@ def set_raw_weight(obj, group: str, vertex: int, value: float) -> None:
     index = tree.nodes.new("GeometryNodeInputIndex")
     equal = tree.nodes.new("FunctionNodeCompare")
     equal.data_type, equal.operation = "INT", "EQUAL"
-    tree.links.new(index.outputs[0], equal.inputs[2])
-    equal.inputs[3].default_value = vertex
+    # The INT sockets A and B: 4.2 to 5.0 list hidden sockets of every type first, 5.2 only these two.
+    a, b = [socket for socket in equal.inputs if socket.enabled and socket.type == "INT"]
+    tree.links.new(index.outputs[0], a)
+    b.default_value = vertex
     current = tree.nodes.new("GeometryNodeInputNamedAttribute")
     current.data_type = "FLOAT"
     current.inputs["Name"].default_value = group
