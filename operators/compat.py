@@ -13,11 +13,16 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
   (4.5 has only ``action_get_channelbag_for_slot``).
 - glTF exporter: ``export_sampling_interpolation_fallback`` does not exist
   on 4.2 (its exporter then samples with LINEAR interpolation).
+- The bpy 4.2.23 wheel crashes in Python's teardown once the glTF exporter
+  was imported: tools/extension.py's ``exit_without_teardown`` (outside the
+  extension) is how the tests and tools/vblend.py end.
 - The rest vblend uses is the same on all of them: Geometry Nodes'
   ``NodeTree.interface`` (4.0+), Store Named Attribute's single ``Value``
   socket, B-Bone ``bbone_segment_matrix``/``bbone_mapping_mode``,
   ``bpy.utils.register_cli_command`` (4.2+) and
-  ``bpy.ops.extensions.package_install_files``.
+  ``bpy.ops.extensions.package_install_files``. (Geometry Nodes' Compare
+  node lists only its enabled sockets in 5.2, hidden ones of every type
+  before; vblend does not use it, a test helper does.)
 """
 
 from __future__ import annotations
@@ -173,8 +178,8 @@ def gltf_export_options(**wanted) -> GltfOptions:
     Blender's glTF exporter gains options between versions, and an unknown
     keyword makes ``bpy.ops.export_scene.gltf`` raise TypeError. Measured:
     4.2's exporter has no ``export_sampling_interpolation_fallback`` (4.5 and
-    5.x have it); 4.2 then writes the sampled shape-key weights with the
-    interpolation of their keyframes.
+    5.x have it) and always writes sampled shape-key weights as LINEAR
+    (io_scene_gltf2's gltf2_blender_gather_sk_sampler), exact at each frame.
     """
     known = bpy.ops.export_scene.gltf.get_rna_type().properties
     options = GltfOptions((name, value) for name, value in wanted.items() if name in known)
