@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -12,8 +11,9 @@ import numpy as np
 from bpy.props import IntProperty
 
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
+from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -56,13 +56,53 @@ def action_frame_range(obj: bpy.types.Object) -> tuple[int, int] | None:
     return int(round(start)), int(round(end))
 
 
-def frame_range(start: int, end: int, step: int) -> list[int]:
-    """The frames from start to end inclusive; VBlendError for an empty or backwards range."""
+# Blender's frame limits (DNA_scene_types.h: MINAFRAME, MAXFRAME; the scene's
+# frame_current range): scene.frame_set clamps beyond them, so a frame past
+# MAXFRAME would evaluate as a silent copy of MAXFRAME.
+MINAFRAME = -1048574
+MAXFRAME = 1048574
+
+
+def frame_range(start: int, end: int, step: int, operator: str = "vblend", source: str = "frame range") -> list[int]:
+    """The frames from start to end inclusive; VBlendError for an empty or backwards range, InvalidRigError past Blender's limits.
+
+    operator : the operator's name for the message; source : where the range
+    came from ('frame range', "the action range of 'Rig'", ...). The limits
+    are checked before the list exists.
+    """
     if step < 1:
         raise VBlendError(f"Frame step must be at least 1, got {step}.")
     if end < start:
         raise VBlendError(f"Frame range is backwards: start {start} is after end {end}.")
+    if start < MINAFRAME:
+        raise InvalidRigError(
+            f"{operator}: {source} ({start}..{end}) starts at frame {start}, before Blender's first frame {MINAFRAME}; "
+            "Blender clamps frames there, so those frames would all be copies of that one."
+        )
+    if end > MAXFRAME:
+        raise InvalidRigError(
+            f"{operator}: {source} ({start}..{end}) ends at frame {end}, past Blender's last frame {MAXFRAME}; "
+            "Blender clamps frames there, so those frames would all be copies of that one."
+        )
     return list(range(start, end + 1, step))
+
+
+def require_memory(operator: str, what: str, nbytes: int) -> None:
+    """InvalidRigError naming ``what`` when it needs more bytes than this machine's physical memory.
+
+    Checked before allocating, so that a huge frame range is refused instead
+    of running the machine out of memory. Where the total is unknown
+    (sysconf missing), nothing is refused.
+    """
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):
+        return
+    if total > 0 and nbytes > total:
+        raise InvalidRigError(
+            f"{operator}: {what} would need {nbytes / 2**30:.1f} GiB, more than this machine's "
+            f"{total / 2**30:.1f} GiB of memory: give a shorter frame range or a larger step."
+        )
 
 
 @contextmanager
@@ -133,24 +173,22 @@ def restored_frame(scene: bpy.types.Scene) -> Iterator[Callable[[], None]]:
 
 
 def write_json_report(path: str, payload: dict) -> str:
-    """Write the report to the path the user named; returns the absolute path."""
-    target = bpy.path.abspath(path)
-    directory = os.path.dirname(os.path.abspath(target))
+    """Write the report to the path the user named, atomically (operators/files.py); returns the absolute path.
+
+    The path must end in .json (so a typo cannot replace the .blend or an
+    export); an earlier report there is replaced whole or not at all.
+    """
+    target = files.resolve_path(path)
+    if not target.lower().endswith(".json"):
+        raise OutputPathError(f"Report path '{target}' does not end in .json: vblend writes reports only to .json files.")
+    directory = os.path.dirname(target)
     if not os.path.isdir(directory):
         raise OutputPathError(f"Report folder '{directory}' does not exist.")
-    try:
-        with open(target, "w", encoding="utf-8") as handle:
-            json.dump(payload, handle, indent=2, allow_nan=False, default=_json_default)
-            handle.write("\n")
-    except OSError as error:
-        raise OutputPathError(f"Cannot write report '{target}': {error.strerror}.") from error
-    return target
-
-
-def _json_default(value):
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+    if os.path.isdir(target):
+        raise OutputPathError(f"Report path '{target}' is a folder, not a file.")
+    if os.path.exists(target) and not os.access(target, os.W_OK):
+        raise OutputPathError(f"Cannot write report '{target}': the file is read-only.")
+    return files.write_json(target, payload)
 
 
 def heat_colors(amount: np.ndarray) -> np.ndarray:
