@@ -23,6 +23,7 @@ import bpy
 import numpy as np
 
 from ..vblend_addon.errors import InvalidRigError
+from . import compat
 
 __all__ = [
     "read_positions",
@@ -298,7 +299,7 @@ def _set_point_attribute(mesh, name, values, data_type):
     # the public entry point it may be undoing.
     existing = mesh.attributes.get(name)
     if existing is not None:
-        mesh.attributes.remove(existing)
+        compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
     attribute = mesh.attributes.new(name, data_type, "POINT")
     dtype = np.int32 if data_type == "INT" else np.float32
     attribute.data.foreach_set("value", np.ascontiguousarray(values, dtype))
@@ -470,7 +471,7 @@ def remove_attribute(mesh: bpy.types.Mesh, name: str) -> None:
     """Remove an attribute if it exists."""
     existing = mesh.attributes.get(name)
     if existing is not None:
-        mesh.attributes.remove(existing)
+        compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
 
 
 def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> None:
@@ -581,7 +582,7 @@ def write_attribute(mesh: bpy.types.Mesh, name: str, domain: str, data_type: str
         raise ValueError(f"attribute '{name}' needs {n} x {components} values, got shape {buffer.shape}.")
     existing = mesh.attributes.get(name)
     if existing is not None:
-        mesh.attributes.remove(existing)
+        compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
     attribute = mesh.attributes.new(name, data_type, domain)
     if buffer.size:
         attribute.data.foreach_set(prop, buffer.ravel())

@@ -13,6 +13,8 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
   (4.5 has only ``action_get_channelbag_for_slot``).
 - glTF exporter: ``export_sampling_interpolation_fallback`` does not exist
   on 4.2 (its exporter then samples with LINEAR interpolation).
+- Removing a color attribute: up to 5.0 the mesh's active and render color
+  names then name no attribute (''); 5.2 keeps the removed name.
 - The bpy 4.2.23 wheel crashes in Python's teardown once the glTF exporter
   was imported: tools/extension.py's ``exit_without_teardown`` (outside the
   extension) is how the tests and tools/vblend.py end.
@@ -40,6 +42,7 @@ __all__ = [
     "remove_created_animation",
     "GltfOptions",
     "gltf_export_options",
+    "remove_attribute",
 ]
 
 
@@ -191,3 +194,20 @@ def gltf_export_options(**wanted) -> GltfOptions:
             file=sys.stderr,
         )
     return options
+
+
+def remove_attribute(mesh: bpy.types.Mesh, attribute: bpy.types.Attribute) -> None:
+    """Remove a mesh attribute; the active and render color names never name it afterwards.
+
+    4.2 to 5.0 clear ``color_attributes.active_color_name`` and
+    ``default_color_name`` when the attribute they name is removed; 5.2
+    keeps the removed name (measured with bpy 5.2.3), so a removed heatmap
+    would still read as the active color. Both are cleared here where stale.
+    """
+    mesh.attributes.remove(attribute)
+    colors = mesh.color_attributes
+    if colors.active_color_name and colors.active_color_name not in colors:
+        colors.active_color_name = ""
+    if colors.default_color_name and colors.default_color_name not in colors:
+        colors.default_color_name = ""
+

@@ -49,7 +49,7 @@ from ..vblend_addon.profiles import (
 from ..vblend_addon.provenance import fingerprint_from_influences
 from ..vblend_addon.skinning import skin_linear
 from ..vblend_addon.verification import bounding_diagonal
-from . import bridge
+from . import bridge, compat
 from .common import (
     guarded,
     poll_active_object,
@@ -408,7 +408,7 @@ class _SavedMesh:
         for name, saved in self.attributes.items():
             existing = mesh.attributes.get(name)
             if existing is not None:
-                mesh.attributes.remove(existing)
+                compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
             if saved is not None:
                 domain, data_type, values = saved
                 bridge.write_attribute(mesh, name, domain, data_type, values)
@@ -449,7 +449,7 @@ def _write(mesh: bpy.types.Mesh, plan: PalettePlan) -> None:
     else:
         existing = mesh.attributes.get(COLOR_ATTRIBUTE)
         if existing is not None:
-            mesh.attributes.remove(existing)
+            compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
     _set_active_names(mesh, saved_active, active_color, render_color)
     mesh.update()
 

@@ -102,15 +102,22 @@ def install(linked: bool = False):
 
 
 def exit_without_teardown(status: int) -> None:
-    """End the process with ``status`` once everything is written, skipping Python's teardown.
+    """End the process with ``status`` once everything is written, skipping the interpreter's teardown.
 
-    The bpy 4.2.23 wheel crashes (SIGSEGV, exit 139) while the interpreter
-    shuts down once the glTF exporter's animation modules have been imported,
-    after every test passed or the command finished; the same teardown does
-    nothing vblend needs (its files are complete before they are renamed
-    into place), so it is skipped on every version alike.
+    The bpy 4.2.23 wheel crashes (SIGSEGV, exit 139) in the interpreter's
+    final teardown once the glTF exporter's animation modules have been
+    imported, after every test passed or the command finished. What that
+    teardown would clean up is done here instead, on every version alike:
+    Python's exit handlers (this module's session folder among them) and
+    Blender's session temp folder (``bpy.app.tempdir``, a ``blender_*`` folder).
     """
+    bpy = sys.modules.get("bpy")
+    blender_temp = Path(bpy.app.tempdir) if bpy is not None and bpy.app.tempdir else None
+    sys.stdout.flush()
+    sys.stderr.flush()
+    atexit._run_exitfuncs()
+    if blender_temp is not None and blender_temp.name.startswith("blender_"):
+        shutil.rmtree(blender_temp, ignore_errors=True)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(int(status))
-

@@ -31,3 +31,20 @@ def test_fcurves_owner_is_where_keyframe_insert_puts_the_curve(vb):
     owner = vb.operators.compat.assigned_fcurves_owner(obj.data.shape_keys.animation_data)
     assert [fc.data_path for fc in owner.fcurves] == ['key_blocks["Bend"].value']
     assert vb.operators.compat.assigned_fcurves_owner(None) is None
+
+
+def test_a_removed_color_attribute_is_no_longer_the_active_or_render_color(vb):
+    # 5.2 keeps the removed attribute's name as the active and render color; 4.2 to 5.0 clear them.
+    bpy.ops.mesh.primitive_cube_add()
+    mesh = bpy.context.active_object.data
+    colors = mesh.color_attributes
+    kept = colors.new("Kept", "BYTE_COLOR", "CORNER")
+    heat = colors.new("Heat", "BYTE_COLOR", "CORNER")
+    colors.active_color = heat
+    colors.default_color_name = "Heat"
+    vb.operators.compat.remove_attribute(mesh, heat)
+    assert "Heat" not in colors and colors.active_color_name in ("", "Kept")
+    assert colors.default_color_name in ("", "Kept")
+    colors.active_color = kept
+    vb.operators.compat.remove_attribute(mesh, mesh.attributes["Kept"])
+    assert (colors.active_color_name, colors.default_color_name) == ("", "")
