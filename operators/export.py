@@ -32,7 +32,7 @@ from ..vblend_addon.capping import pack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge, files
+from . import bridge, compat, files
 from .bake import baked_keys
 from .common import guarded, restored_frame
 from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_SOURCE, STREAM_WEIGHTS
@@ -306,7 +306,7 @@ def exporter_reason(error: RuntimeError) -> str:
 
 def _gltf_export(filepath: str) -> set[str]:
     """Blender's glTF exporter with vblend's options: the one call of it."""
-    return bpy.ops.export_scene.gltf(
+    return bpy.ops.export_scene.gltf(**compat.gltf_export_options(  # only options this Blender has
         filepath=filepath,
         export_format="GLB",
         use_selection=True,
@@ -324,7 +324,7 @@ def _gltf_export(filepath: str) -> set[str]:
         export_force_sampling=True,
         export_optimize_animation_size=False,
         export_sampling_interpolation_fallback="STEP",
-    )
+    ))
 
 
 def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -> tuple[str, int, int]:

@@ -99,3 +99,25 @@ def install(linked: bool = False):
     if module_name not in bpy.context.preferences.addons:
         raise RuntimeError(f"{module_name} is not enabled after install.")
     return importlib.import_module(module_name)
+
+
+def exit_without_teardown(status: int) -> None:
+    """End the process with ``status`` once everything is written, skipping the interpreter's teardown.
+
+    The bpy 4.2.23 wheel crashes (SIGSEGV, exit 139) in the interpreter's
+    final teardown once the glTF exporter's animation modules have been
+    imported, after every test passed or the command finished. What that
+    teardown would clean up is done here instead, on every version alike:
+    Python's exit handlers (this module's session folder among them) and
+    Blender's session temp folder (``bpy.app.tempdir``, a ``blender_*`` folder).
+    """
+    bpy = sys.modules.get("bpy")
+    blender_temp = Path(bpy.app.tempdir) if bpy is not None and bpy.app.tempdir else None
+    sys.stdout.flush()
+    sys.stderr.flush()
+    atexit._run_exitfuncs()
+    if blender_temp is not None and blender_temp.name.startswith("blender_"):
+        shutil.rmtree(blender_temp, ignore_errors=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(int(status))

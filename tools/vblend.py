@@ -143,4 +143,4 @@ def _install_failure(error: Exception) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    extension.exit_without_teardown(main(sys.argv[1:]))

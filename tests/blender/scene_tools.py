@@ -22,8 +22,10 @@ def set_raw_weight(obj, group: str, vertex: int, value: float) -> None:
     index = tree.nodes.new("GeometryNodeInputIndex")
     equal = tree.nodes.new("FunctionNodeCompare")
     equal.data_type, equal.operation = "INT", "EQUAL"
-    tree.links.new(index.outputs[0], equal.inputs[2])
-    equal.inputs[3].default_value = vertex
+    # The INT sockets A and B: 4.2 to 5.0 list hidden sockets of every type first, 5.2 only these two.
+    a, b = [socket for socket in equal.inputs if socket.enabled and socket.type == "INT"]
+    tree.links.new(index.outputs[0], a)
+    b.default_value = vertex
     current = tree.nodes.new("GeometryNodeInputNamedAttribute")
     current.data_type = "FLOAT"
     current.inputs["Name"].default_value = group
@@ -77,14 +79,20 @@ def snapshot(vb, obj) -> dict:
             block.points.foreach_get("co", co)
             state["shape_keys"].append((block.name, block.value, block.mute, block.relative_key.name, _digest(co)))
         anim = keys.animation_data
+        action = anim.action if anim is not None else None
         state["shape_key_fcurves"] = (
-            sorted(
-                (fc.data_path, tuple(p.co[:] for p in fc.keyframe_points)) for fc in anim.action.fcurves
-            )
-            if anim is not None and anim.action is not None and hasattr(anim.action, "fcurves")
+            sorted((fc.data_path, tuple(p.co[:] for p in fc.keyframe_points)) for fc in _action_fcurves(action))
+            if action is not None
             else None
         )
     return state
+
+
+def _action_fcurves(action) -> list:
+    """Every F-Curve of an action: in its channelbags (4.4+; 5.0 has no Action.fcurves), else Action.fcurves."""
+    if hasattr(action, "layers"):
+        return [fc for layer in action.layers for strip in layer.strips for bag in strip.channelbags for fc in bag.fcurves]
+    return list(action.fcurves)
 
 
 def import_rig(path) -> list:
