@@ -13,6 +13,9 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
   (4.5 has only ``action_get_channelbag_for_slot``).
 - glTF exporter: ``export_sampling_interpolation_fallback`` does not exist
   on 4.2 (its exporter then samples with LINEAR interpolation).
+- File-path properties: ``PATH_SUPPORTS_BLEND_RELATIVE`` exists from 4.5
+  (5.0 warns when a ``//`` value is given to a property without it); 4.2
+  does not know the option, and a property asking for it is not registered.
 - Removing a color attribute: up to 5.0 the mesh's active and render color
   names then name no attribute (''); 5.2 keeps the removed name.
 - The bpy 4.2.23 wheel crashes in Python's teardown once the glTF exporter
@@ -43,6 +46,7 @@ __all__ = [
     "GltfOptions",
     "gltf_export_options",
     "remove_attribute",
+    "path_property_options",
 ]
 
 
@@ -211,3 +215,16 @@ def remove_attribute(mesh: bpy.types.Mesh, attribute: bpy.types.Attribute) -> No
     if colors.default_color_name and colors.default_color_name not in colors:
         colors.default_color_name = ""
 
+
+
+def path_property_options(*options: str) -> set[str]:
+    """``options`` for a StringProperty holding a file path the user may give as ``//`` (blend-relative).
+
+    Adds ``PATH_SUPPORTS_BLEND_RELATIVE`` where this Blender has it (4.5 and
+    later); on 4.2 the option is unknown and would keep the property from
+    registering, and ``//`` paths work without it.
+    """
+    wanted = set(options)
+    if "is_path_supports_blend_relative" in bpy.types.StringProperty.bl_rna.properties:
+        wanted.add("PATH_SUPPORTS_BLEND_RELATIVE")
+    return wanted

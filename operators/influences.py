@@ -39,7 +39,7 @@ from ..vblend_addon.influences import Influences, influences_from_dense
 from ..vblend_addon.metrics import ErrorAccumulator, bounding_diagonal
 from ..vblend_addon.provenance import fingerprint_from_influences
 from ..vblend_addon.skinning import LinearBlendPlan
-from . import bridge
+from . import bridge, compat
 from .common import (
     FrameRangeProperties,
     action_frame_range,
@@ -602,7 +602,9 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
     use_action_range: BoolProperty(name="Action Range", default=True, description="Poses from the active action")
     compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
     write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
-    report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
+    report_path: StringProperty(
+        name="JSON Report", subtype="FILE_PATH", default="", options=compat.path_property_options("SKIP_SAVE")
+    )
 
     poll = classmethod(poll_active_object)
 
@@ -663,7 +665,9 @@ class VBLEND_OT_restore_influences(bpy.types.Operator):
             return False
         return True
 
-    report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
+    report_path: StringProperty(
+        name="JSON Report", subtype="FILE_PATH", default="", options=compat.path_property_options("SKIP_SAVE")
+    )
 
     def execute(self, context):
         def work():

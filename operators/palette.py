@@ -520,7 +520,9 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
     show_colors: BoolProperty(
         name="Show Colors", default=False, description="Color faces by subset (active color attribute)"
     )
-    report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
+    report_path: StringProperty(
+        name="JSON Report", subtype="FILE_PATH", default="", options=compat.path_property_options("SKIP_SAVE")
+    )
 
     poll = classmethod(poll_active_object)
 

@@ -18,7 +18,7 @@ from ..vblend_addon.verification import (
     frame_error,
     require_tolerance,
 )
-from . import bridge
+from . import bridge, compat
 from .common import (
     FrameRangeProperties,
     action_frame_range,
@@ -135,7 +135,9 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
         precision=7,
         description="Allowed error as a fraction of the mesh's bounding-box diagonal",
     )
-    report_path: StringProperty(name="JSON Report", subtype="FILE_PATH", default="")
+    report_path: StringProperty(
+        name="JSON Report", subtype="FILE_PATH", default="", options=compat.path_property_options("SKIP_SAVE")
+    )
     write_heatmap: BoolProperty(
         name="Error Heatmap",
         default=False,

@@ -370,9 +370,15 @@ def test_save_refuses_a_blend_written_by_a_newer_blender(vb, cli, tmp_path, comp
     bpy.ops.wm.save_as_mainfile(filepath=str(plain), compress=False)
     bpy.ops.wm.read_homefile(use_empty=True)
     data = bytearray(plain.read_bytes())
-    this = f"v{bpy.app.version[0]:02d}{bpy.app.version[1]:02d}".encode()
-    at = data.index(this, 0, 20)
-    data[at : at + 5] = b"v0900"  # the header of a Blender 9.0 file
+    major, minor = bpy.app.version[:2]
+    if data.startswith(b"BLENDER-v") or data.startswith(b"BLENDER_v"):
+        # 4.x's 12-byte header: three version digits ("v402")
+        at = data.index(f"v{major}{minor:02d}".encode(), 0, 12)
+        data[at : at + 4] = b"v900"  # the header of a Blender 9.0 file
+    else:
+        # 5.x's header: "BLENDER17-01v0500"
+        at = data.index(f"v{major:02d}{minor:02d}".encode(), 0, 20)
+        data[at : at + 5] = b"v0900"
     if compression == "gzip":
         data = gzip.compress(bytes(data))
     elif compression == "zstd":
