@@ -519,3 +519,12 @@ def test_a_cli_run_leaves_nothing_in_the_temp_folder(rigs_dir, tmp_path):
     assert result.returncode == 0, result.stderr
     assert strict_json(result.stdout)["passed"] is True
     assert sorted(os.listdir(temp)) == []
+
+
+@pytest.mark.parametrize("operator", ["verify", "limit_influences", "restore_influences", "build_palette"])
+def test_report_paths_are_not_carried_over_to_the_next_click(vb, operator):
+    """SKIP_SAVE: a report path typed once in the redo panel is not silently reused by later clicks."""
+    prop = getattr(bpy.ops.vblend, operator).get_rna_type().properties["report_path"]
+    assert prop.is_skip_save
+    if "is_path_supports_blend_relative" in prop.bl_rna.properties:  # 4.5+
+        assert prop.is_path_supports_blend_relative
