@@ -18,7 +18,7 @@ def strict(payload: dict) -> dict:
 
 
 def _report(rest, reference, candidate, tolerance=1e-5):
-    frames = [frame_error(1, reference, candidate, float(np.linalg.norm(np.ptp(rest, axis=0))))]
+    frames = [frame_error(1, reference, candidate, float(np.linalg.norm(np.ptp(np.asarray(rest, np.float64), axis=0))))]
     max_abs = float(np.abs(reference[np.isfinite(reference)]).max(initial=0.0))
     return build_report("Point", ("modifier 'Armature'",), rest, frames, tolerance, [], max_abs)
 
