@@ -115,7 +115,8 @@ def frame_error(
     max_error = float(d[worst]) if np.isfinite(d[worst]) else float("inf")
     relative = relative_error(max_error, diagonal)[0]
     mean = float(d.mean(dtype=np.float64))
-    rms = float(np.sqrt(np.dot(d, d) / d.size))
+    # Squares in float64: float32 ones overflow past about 1.8e19 (coordinates past 1e26).
+    rms = float(np.sqrt(np.einsum("i,i->", d, d, dtype=np.float64) / d.size))
     return FrameError(frame, max_error, mean, rms, worst, relative)
 
 
