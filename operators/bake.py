@@ -61,7 +61,7 @@ from bpy.props import BoolProperty
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge, compat
 from .common import FrameRangeProperties, guarded, poll_active_object, require_memory, restored_frame
-from .rig import MeshRig, other_users, read_rig, require_editable, require_mesh
+from .rig import MeshRig, armatures_in_rest_position, other_users, read_rig, require_editable, require_mesh
 from .verify import resolve_frames
 
 __all__ = [
@@ -123,6 +123,8 @@ class BakeResult:
     write_seconds: float
     # Linked duplicates: the other objects using the mesh, which now have the baked keys too.
     shared_with: tuple[str, ...] = ()
+    # Armatures in Rest Position: every baked frame is the rest shape.
+    resting_armatures: tuple[str, ...] = ()
 
     def summary(self) -> str:
         text = (
@@ -139,6 +141,9 @@ class BakeResult:
         if self.shared_with:
             names = ", ".join(f"'{name}'" for name in self.shared_with)
             text += f"; the mesh is shared: {names} have the baked keys too (their own modifiers stay on)"
+        if self.resting_armatures:
+            names = ", ".join(f"'{name}'" for name in self.resting_armatures)
+            text += f"; armature {names} is in Rest Position: every baked frame is the rest shape"
         if self.active_user_keys:
             text += (
                 f"; {self.active_user_keys} of your shape keys are non-zero during the bake: they are part of "
@@ -167,8 +172,42 @@ def _check_bakeable(obj: bpy.types.Object) -> None:
             f"Mesh '{obj.name}' uses absolute shape keys (Relative is off): baked keys are relative to Basis; "
             "turn Relative on to bake."
         )
+    if key is not None and obj.show_only_shape_key:
+        # Pinned, Blender shows the active key alone at full strength whatever the values: the frames
+        # would bake that key in (or leave the user's keys out) while the report counts none active.
+        active = obj.active_shape_key.name if obj.active_shape_key is not None else key.reference_key.name
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has Shape Key Lock on (pin in the Shape Keys panel): Blender then shows only "
+            f"'{active}' at full strength, and the baked frames would hold that instead of the shape-key mix; "
+            "turn the pin off to bake."
+        )
+    sharing = _other_players_of_the_action(obj)
+    if sharing:
+        names = ", ".join(f"'{name}'" for name in sharing)
+        raise InvalidRigError(
+            f"The shape keys of '{obj.name}' play action '{key.animation_data.action.name}' together with the "
+            f"shape keys of {names}: the bake writes its playback curves into that action, so they would animate "
+            f"those keys too (and a bake of theirs would leave duplicate curves); give the shape keys of "
+            f"'{obj.name}' an action of their own first."
+        )
     if key is not None and key.animation_data is not None and key.animation_data.use_tweak_mode:
         raise InvalidRigError(f"The shape keys of '{obj.name}' are in NLA tweak mode: leave it before baking.")
+
+
+def _other_players_of_the_action(obj: bpy.types.Object) -> list[str]:
+    """Objects of other meshes whose shape keys play the same action (and slot) as ``obj``'s, sorted."""
+    own_key = obj.data.shape_keys
+    anim = own_key.animation_data if own_key is not None else None
+    if anim is None or anim.action is None:
+        return []
+    slot = getattr(anim, "action_slot", None)
+    sharing = set()
+    for mesh in bpy.data.meshes:
+        key = mesh.shape_keys
+        other = key.animation_data if key is not None and key != own_key else None
+        if other is not None and other.action == anim.action and getattr(other, "action_slot", None) == slot:
+            sharing.add(mesh.name_full)
+    return sorted(o.name for o in bpy.data.objects if o.type == "MESH" and o.data.name_full in sharing)
 
 
 def _user_keys(obj: bpy.types.Object) -> list[bpy.types.ShapeKey]:
@@ -387,6 +426,7 @@ def _bake_steps(
     seconds = {"evaluate": 0.0, "write": 0.0}
     staged: list[tuple[bpy.types.ShapeKey, int]] = []
     active_keys = 0
+    resting = tuple(armatures_in_rest_position(obj))  # before disable_modifier turns the modifiers off
     done = 0
     try:
         started = time.perf_counter()
@@ -463,6 +503,7 @@ def _bake_steps(
         evaluate_seconds=seconds["evaluate"],
         write_seconds=seconds["write"],
         shared_with=tuple(other_users(obj)),
+        resting_armatures=resting,
     )
 
 
@@ -606,7 +647,8 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
         return BakeJob(obj, context.scene, frames, self.frame_step, self.disable_modifier)
 
     def _report_result(self, result: BakeResult) -> set[str]:
-        self.report({"WARNING"} if result.active_user_keys or result.shared_with else {"INFO"}, result.summary())
+        warn = result.active_user_keys or result.shared_with or result.resting_armatures
+        self.report({"WARNING"} if warn else {"INFO"}, result.summary())
         return {"FINISHED"}
 
     def execute(self, context):

@@ -49,10 +49,16 @@ def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
     """The absolute target path, or OutputPathError saying why it cannot be written."""
     if not filepath:
         raise OutputPathError("No file path given for the export.")
-    target = os.path.abspath(bpy.path.abspath(filepath))
+    target = files.absolute_path(filepath)
     suffix = FORMATS[format]
     if not target.lower().endswith(suffix):
         raise OutputPathError(f"'{target}' does not end in {suffix}, the suffix of the {format} format.")
+    resolved = os.path.realpath(target)  # what os.replace will replace: a symlink's own file
+    if not resolved.lower().endswith(suffix):
+        raise OutputPathError(
+            f"'{target}' is a symlink to '{resolved}', which does not end in {suffix}: vblend does not write "
+            f"a {format} file over it."
+        )
     directory = os.path.dirname(target)
     if not os.path.isdir(directory):
         raise OutputPathError(f"Folder '{directory}' does not exist.")
@@ -287,6 +293,17 @@ def _check_glb(path: str, obj: bpy.types.Object, baked_names: list[str], expecte
     )
 
 
+def exporter_reason(error: RuntimeError) -> str:
+    """The exporter's own error without its Python traceback (Blender printed that already): its last line."""
+    text = str(error).strip()
+    for prefix in ("Error: ", "Python: "):
+        text = text.removeprefix(prefix)
+    if not text.startswith("Traceback"):
+        return text
+    lines = [line for line in text.splitlines() if line.strip() and not line.startswith(("Location:", " "))]
+    return lines[-1] if len(lines) > 1 else text
+
+
 def _gltf_export(filepath: str) -> set[str]:
     """Blender's glTF exporter with vblend's options: the one call of it."""
     return bpy.ops.export_scene.gltf(**compat.gltf_export_options(  # only options this Blender has
@@ -339,7 +356,10 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
             try:
                 result = _gltf_export(temp)
             except RuntimeError as error:
-                raise OutputPathError(f"Blender's glTF exporter failed on '{target}': {error}") from error
+                raise OutputPathError(
+                    f"Blender's glTF exporter failed on '{target}' ({exporter_reason(error)}); the previous file, "
+                    "if any, is as it was."
+                ) from error
         if result != {"FINISHED"}:
             raise OutputPathError(f"Blender's glTF exporter wrote nothing to '{target}' ({result}).")
 
@@ -356,7 +376,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator):
     bl_label = "Export Baked Frames"
     bl_options = {"REGISTER"}
 
-    filepath: StringProperty(name="File", subtype="FILE_PATH", default="")
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", options={"PATH_SUPPORTS_BLEND_RELATIVE"})
     format: EnumProperty(
         name="Format",
         items=(

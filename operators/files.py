@@ -24,6 +24,7 @@ import errno
 import json
 import os
 import shutil
+import stat
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -34,6 +35,7 @@ import bpy
 from ..vblend_addon.errors import OutputPathError
 
 __all__ = [
+    "absolute_path",
     "resolve_path",
     "atomic_writer",
     "write_bytes",
@@ -47,21 +49,50 @@ __all__ = [
 TEMP_PREFIX = ".vblend-tmp-"
 
 
+def absolute_path(path: str) -> str:
+    """The absolute path of ``path``; ``//`` is the open .blend's folder.
+
+    OutputPathError for ``//`` when the open file was never saved: Blender
+    would silently make it relative to the working folder.
+    """
+    if path.startswith("//") and not bpy.data.filepath:
+        raise OutputPathError(
+            f"'{path}' is relative to the .blend's folder ('//'), but the open file has never been saved: "
+            "give an absolute path or save the file first."
+        )
+    return os.path.abspath(bpy.path.abspath(path))
+
+
 def resolve_path(path: str) -> str:
-    """The absolute path of ``path`` (``//`` is the open .blend's folder), symlinks resolved."""
-    return os.path.realpath(os.path.abspath(bpy.path.abspath(path)))
+    """``absolute_path(path)`` with symlinks resolved."""
+    return os.path.realpath(absolute_path(path))
 
 
 def _reason(error: OSError) -> str:
     return error.strerror or str(error)
 
 
+def _require_regular_or_new(target: str) -> None:
+    """A FIFO, socket or device at the target would be replaced by a plain file (a reader of the FIFO hangs)."""
+    try:
+        mode = os.stat(target).st_mode
+    except OSError:
+        return
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+        raise OutputPathError(f"Cannot write '{target}': it is {kind}; vblend writes only regular files.")
+
+
 def _new_temp(target: str, suffix: str) -> tuple[int, str]:
+    _require_regular_or_new(target)
     folder = os.path.dirname(target)
     try:
         return tempfile.mkstemp(dir=folder, prefix=TEMP_PREFIX + os.path.basename(target)[:40] + ".", suffix=suffix)
     except OSError as error:
-        raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.") from error
+        raise OutputPathError(
+            f"Cannot write '{target}': {_reason(error)} (every write goes to a new temporary file in "
+            f"'{folder}' first, and that folder does not allow one)."
+        ) from error
 
 
 def _remove(path: str) -> None:

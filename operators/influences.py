@@ -55,7 +55,7 @@ from .common import (
     write_json_report,
 )
 from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
-from .rig import other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature
+from .rig import other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature, selection_report
 
 __all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 
@@ -111,6 +111,8 @@ class CappingPlan:
     changed: list[str] = field(default_factory=list)
     backup: WeightBackup | None = None
     shared_with: list[str] = field(default_factory=list)
+    # (V, len(changed)) bool: their members of weight 0 before the write (read once, `zero_members`).
+    changed_zero_members: np.ndarray | None = None
 
 
 def weight_fingerprint(weights: np.ndarray) -> str:
@@ -250,10 +252,18 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
     """Compute the capped weights and the report; nothing in the file changes."""
     require_mesh(obj)
     require_editable(obj)
+    bridge.require_no_temporary_names(obj)
     if not 1 <= max_influences <= 4:
         raise InvalidRigError(f"Max influences must be 1 to 4, got {max_influences}.")
     with read_rig(obj, scene) as rig:
         deform = require_one_weighted_armature(rig, "cap influences")
+        armature = rig.armatures[0]
+        if frames and armature.data.pose_position == "REST":
+            # Every frame would be the rest pose: the error measured 0 and OPTIMAL fitted to nothing.
+            raise InvalidRigError(
+                f"Armature '{armature.name}' is in Rest Position, so every frame is the rest pose: Limit Influences "
+                f"measures (and fits) the capped weights of '{obj.name}' on those frames; switch it to Pose Position."
+            )
         group_names = list(rig.group_names)
         written = [STREAM_WEIGHTS, STREAM_INDICES, HEATMAP] + _backup_attribute_names(len(group_names) + 1)
         require_free_attribute_names(obj, written, "Limit Influences")
@@ -350,6 +360,17 @@ def _backup_attribute_names(slot_count: int) -> list[str]:
     return [f.format(k) for k in range(slot_count) for f in (BACKUP_GROUP_ATTR, BACKUP_WEIGHT_ATTR)]
 
 
+def zero_members(plan) -> np.ndarray:
+    """(V, len(rewritten)) bool: the members of weight 0 of the groups a plan rewrites, read once, before any write."""
+    if plan.changed_zero_members is None:
+        plan.changed_zero_members = bridge.read_zero_weight_members(plan.obj, list(_rewritten(plan)))
+    return plan.changed_zero_members
+
+
+def _rewritten(plan) -> list[str]:
+    return plan.changed if isinstance(plan, CappingPlan) else plan.targets
+
+
 def _capping_rollback(plan: CappingPlan) -> bridge.RollbackOnError:
     """Puts back everything apply_capping may write, if what follows it fails."""
     old_slots = _stored_slot_count(plan.obj.data)
@@ -361,6 +382,7 @@ def _capping_rollback(plan: CappingPlan) -> bridge.RollbackOnError:
         attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(slots),
         properties=list(_PROPERTIES),
         rewritten=plan.changed,
+        zero_members=zero_members(plan),
     )
 
 
@@ -377,7 +399,9 @@ def apply_capping(plan: CappingPlan, write_heatmap: bool) -> list[str]:
         if change_groups:
             plan.backup.write(mesh, old_slots)
             columns = [plan.group_names.index(name) for name in plan.changed]
-            bridge.replace_vertex_groups(plan.obj, plan.new_weights[:, columns], plan.changed)
+            bridge.replace_vertex_groups(
+                plan.obj, plan.new_weights[:, columns], plan.changed, zero_members=zero_members(plan)
+            )
         warnings += _write_stream(mesh, plan)
         if write_heatmap:
             top = float(plan.vertex_error.max(initial=0.0))
@@ -417,6 +441,8 @@ class RestorePlan:
     current: np.ndarray
     slots: int
     vertices_changed: bool = False
+    # (V, len(targets)) bool: their members of weight 0 before the write (read once, `zero_members`).
+    changed_zero_members: np.ndarray | None = None
 
     def report(self) -> dict:
         return {
@@ -460,6 +486,7 @@ def plan_restore(obj) -> RestorePlan:
     """Decide which groups Restore puts back (see the module docstring); nothing is written."""
     require_mesh(obj)
     require_editable(obj)
+    bridge.require_no_temporary_names(obj)
     mesh = obj.data
     backup = WeightBackup.read(mesh)
     if backup is None:
@@ -517,6 +544,7 @@ def _restore_rollback(plan: RestorePlan) -> bridge.RollbackOnError:
         attributes=[STREAM_INDICES, STREAM_WEIGHTS, HEATMAP] + _backup_attribute_names(plan.slots),
         properties=list(_PROPERTIES),
         rewritten=plan.targets,
+        zero_members=zero_members(plan),
     )
 
 
@@ -524,7 +552,7 @@ def apply_restore(plan: RestorePlan) -> None:
     """Put the planned groups back and remove what Limit stored; everything is put back if a step fails."""
     obj, mesh = plan.obj, plan.obj.data
     with _restore_rollback(plan):
-        bridge.replace_vertex_groups(obj, plan.weights, plan.targets)
+        bridge.replace_vertex_groups(obj, plan.weights, plan.targets, zero_members=zero_members(plan))
         for k in range(plan.slots):
             bridge.remove_attribute(mesh, BACKUP_GROUP_ATTR.format(k))
             bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))
@@ -677,8 +705,9 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
                 require_editable(obj)
             with selecting_in_object_mode(obj):
                 mask = over_limit_mask(obj, context.scene, self.max_influences)
-                bridge.select_vertices(obj.data, mask)
-            self.report({"INFO"}, f"{int(mask.sum())} vertices of '{obj.name}' have more than {self.max_influences} influences")
+                hidden = bridge.select_vertices(obj.data, mask)
+            summary = f"{int(mask.sum())} vertices of '{obj.name}' have more than {self.max_influences} influences"
+            self.report(*selection_report(obj, summary, hidden, "vertices"))
             return {"FINISHED"}
 
         return guarded(self, work)

@@ -24,8 +24,36 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 from pathlib import Path
+
+
+def _reopen_closed_standard_streams() -> set[int]:
+    """Put /dev/null on a closed stdin, stdout or stderr (``>&-``); returns the fds that were closed.
+
+    Done before anything opens a file: the next file opened would take fd 1,
+    and everything Blender prints would land in it (a JSON-lines file, a .blend
+    being saved).
+    """
+    closed = set()
+    for fd in (0, 1, 2):  # ascending, so os.open returns exactly the closed fd
+        try:
+            os.fstat(fd)
+        except OSError:
+            closed.add(fd)
+            null = os.open(os.devnull, os.O_RDWR)
+            if null != fd:
+                os.dup2(null, fd)
+                os.close(null)
+    if 1 in closed or sys.stdout is None:
+        sys.stdout = open(1, "w", closefd=False)  # noqa: SIM115 (lives as long as the process)
+    if 2 in closed or sys.stderr is None:
+        sys.stderr = open(2, "w", closefd=False)  # noqa: SIM115
+    return closed
+
+
+CLOSED_STREAMS = _reopen_closed_standard_streams()
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import extension  # noqa: E402  (must come before bpy)
@@ -67,7 +95,51 @@ def _stdout_to_stderr():
 
 def main(argv: list[str]) -> int:
     """Run one vblend command (installing vblend first if needed); returns the exit code."""
-    return installed_vblend().operators.cli.main(argv, files_required=True)
+    try:
+        with _signals_stop():
+            vblend = installed_vblend()
+    except _Stopped as stop:
+        print(f"vblend: interrupted by {signal.Signals(stop.signum).name} while installing; nothing was run", file=sys.stderr)
+        return 128 + stop.signum
+    except Exception as error:  # (a full temp folder, a failed build: one line, not a traceback and exit 1)
+        print(f"vblend: cannot install vblend into its temporary Blender profile: {_install_failure(error)}", file=sys.stderr)
+        return 2
+    return vblend.operators.cli.main(argv, files_required=True, stdout_closed=1 in CLOSED_STREAMS)
+
+
+class _Stopped(BaseException):
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _signals_stop():
+    """SIGINT, SIGTERM, SIGHUP during the install end the run normally, so the session folder is removed at exit."""
+
+    def stop(signum, _frame):
+        raise _Stopped(signum)
+
+    previous = {}
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        number = getattr(signal, name, None)
+        if number is not None:
+            previous[number] = signal.signal(number, stop)
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler if handler is not None else signal.SIG_DFL)
+
+
+def _install_failure(error: Exception) -> str:
+    """The telling part of an install failure: the build tool's FATAL_ERROR line, else the error itself."""
+    if isinstance(error, OSError):
+        where = f" ({error.filename})" if error.filename else ""
+        return f"{error.strerror or error}{where}"
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    fatal = [line for line in lines if line.startswith("FATAL_ERROR")]
+    return (fatal or lines or [type(error).__name__])[-1]
 
 
 if __name__ == "__main__":

@@ -556,3 +556,317 @@ def test_a_bad_report_path_leaves_the_other_groups_members_alone(vb, tube, tmp_p
         getattr(bpy.ops.vblend, operator)(report_path=str(tmp_path / "gone" / "report.json"), **options)
     assert state(vb, obj) == before
     assert _members(obj, "UserMask") == members
+
+
+# Writes on a shared mesh, Edit Mode on a linked duplicate, Verify's report after its heatmap ---------
+
+
+@pytest.mark.parametrize(
+    "operator, options, warning",
+    [
+        ("verify", {"write_heatmap": True}, "the mesh is shared: 'Twin' show the heatmap too"),
+        ("select_over_limit", {"max_influences": 1}, "the mesh is shared: 'Twin' get the same selection"),
+        ("select_over_palette", {}, "the mesh is shared: 'Twin' get the same selection"),
+    ],
+)
+def test_heatmap_and_selection_on_a_shared_mesh_warn(vb, twin, capfd, operator, options, warning):
+    capfd.readouterr()
+    assert getattr(bpy.ops.vblend, operator)(**options) == {"FINISHED"}
+    (line,) = [m for m in messages(capfd) if "'Tube'" in m or "Tube" in m]
+    assert line.startswith("Warning: ") and line.endswith(warning), line
+
+
+def test_verify_without_heatmap_on_a_shared_mesh_writes_nothing_and_does_not_warn(vb, twin, capfd):
+    capfd.readouterr()
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    assert not any("shared" in m for m in messages(capfd))
+
+
+@pytest.mark.parametrize("operator, options", ALL_OPERATORS + [("restore_influences", {})])
+def test_edit_mode_on_a_linked_duplicate_names_the_object_in_edit_mode(vb, twin, operator, options):
+    obj, other = twin
+    if operator == "restore_influences":
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    make_active(other)
+    bpy.ops.object.mode_set(mode="EDIT")
+    make_active(obj)
+    assert (obj.mode, other.mode, obj.data.is_editmode) == ("OBJECT", "EDIT", True)
+    message = error_of(getattr(bpy.ops.vblend, operator), **options)
+    assert message == (
+        "Mesh 'Tube' shares its mesh data with 'Twin', which is in Edit Mode: "
+        "leave Edit Mode on it first so its edits reach the mesh data."
+    ), message
+    assert other.mode == "EDIT"
+
+
+@pytest.mark.parametrize("fail", ["heatmap", "report"])
+def test_verify_writes_its_report_after_the_heatmap(vb, tube, tmp_path, monkeypatch, fail):
+    obj, _arm = tube
+    path = tmp_path / "verify.json"
+    path.write_bytes(EARLIER)
+    before = state(vb, obj)
+    if fail == "heatmap":
+        _fail_once(monkeypatch, vb.operators.bridge, "write_point_colors", 1)
+        with pytest.raises(RuntimeError, match="injected fault in write_point_colors"):
+            bpy.ops.vblend.verify(write_heatmap=True, report_path=str(path))
+        monkeypatch.undo()
+        assert path.read_bytes() == EARLIER
+    else:
+        _fail_once(monkeypatch, vb.operators.files, "write_json", 1)
+        with pytest.raises(RuntimeError, match="injected fault in write_json"):
+            bpy.ops.vblend.verify(write_heatmap=True, report_path=str(path))
+        monkeypatch.undo()
+        assert path.read_bytes() == EARLIER
+    assert state(vb, obj) == before
+    assert vb.operators.verify.HEATMAP not in obj.data.attributes
+    assert bpy.ops.vblend.verify(write_heatmap=True, report_path=str(path)) == {"FINISHED"}
+    assert json.loads(path.read_text())["object"] == "Tube"
+    assert vb.operators.verify.HEATMAP in obj.data.attributes
+
+
+def _fail_on_temporary_group(monkeypatch, vb, on_call: int):
+    """Make replace_vertex_groups stop part way: its on_call-th temporary group attribute fails."""
+    bridge = vb.operators.bridge
+    real = bridge._set_point_attribute
+    calls = {"n": 0}
+
+    def faulty(mesh, name, values, data_type):
+        if name == bridge._TEMP_PREFIX + "_group":
+            calls["n"] += 1
+            if calls["n"] == on_call:
+                raise MemoryError("injected fault in replace_vertex_groups")
+        return real(mesh, name, values, data_type)
+
+    monkeypatch.setattr(bridge, "_set_point_attribute", faulty)
+    return calls
+
+
+@pytest.mark.parametrize("operator", ["limit_influences", "restore_influences"])
+@pytest.mark.parametrize("on_call", [1, 2, 3])
+def test_a_write_that_stops_part_way_is_rolled_back_exactly(vb, tube, monkeypatch, operator, on_call):
+    # Before: a stop inside the group rewrite left the groups out of order, and the rollback
+    # rewrote every group, dropping the zero-weight members of the groups vblend never touched.
+    obj, _arm = tube
+    if operator == "restore_influences":
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    mask = obj.vertex_groups.new(name="UserMask")
+    mask.add(list(range(20)), 0.0, "REPLACE")
+    mask.add(list(range(20, 30)), 0.5, "REPLACE")
+    obj.vertex_groups["Bone.001"].add([0, 1, 2], 0.0, "REPLACE")  # members at 0 of a group vblend rewrites
+    obj.vertex_groups.active_index = 1
+    members = {g.name: _members(obj, g.name) for g in obj.vertex_groups}
+    before = state(vb, obj)
+    calls = _fail_on_temporary_group(monkeypatch, vb, on_call)
+    options = {"max_influences": 1} if operator == "limit_influences" else {}
+    with pytest.raises(RuntimeError, match="injected fault in replace_vertex_groups"):
+        getattr(bpy.ops.vblend, operator)(**options)
+    assert calls["n"] >= on_call
+    monkeypatch.undo()
+    assert state(vb, obj) == before
+    assert {g.name: _members(obj, g.name) for g in obj.vertex_groups} == members
+    assert not [a.name for a in obj.data.attributes if a.name.startswith(".vblend_tmp")]
+
+
+@pytest.mark.parametrize("active", [-1, 2])
+def test_limit_and_restore_keep_the_active_group_or_none(vb, tube, active):
+    # Before: with no active group, Limit left the first rewritten group active (converting an
+    # attribute to a group makes it active) and Restore kept that.
+    obj, _arm = tube
+    obj.vertex_groups.active_index = active
+    assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
+    assert obj.vertex_groups.active_index == active
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    assert obj.vertex_groups.active_index == active
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert obj.vertex_groups.active_index == active
+
+
+def _hide_in_edit_mode(obj, vertices: np.ndarray) -> None:
+    """Hide these vertices (and the edges and faces they touch) as H in Edit Mode does; stays in Edit Mode."""
+    mask = np.zeros(len(obj.data.vertices), bool)
+    mask[vertices] = True
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    obj.data.vertices.foreach_set("select", mask)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.hide(unselected=False)
+
+
+def _flags(collection, name: str) -> np.ndarray:
+    values = np.zeros(len(collection), bool)
+    collection.foreach_get(name, values)
+    return values
+
+
+@pytest.mark.parametrize(
+    "operator, options, elements",
+    [
+        ("select_over_limit", {"max_influences": 1}, "vertices"),
+        ("select_over_palette", {"profile": "CUSTOM", "palette_size": 2}, "faces"),
+    ],
+)
+def test_select_operators_leave_hidden_elements_unselected(vb, tube, capfd, operator, options, elements):
+    # Before: hidden vertices (faces) were selected too, so Delete in Edit Mode removed geometry the user
+    # had hidden and could not see.
+    obj, _arm = tube
+    _hide_in_edit_mode(obj, np.arange(100))
+    capfd.readouterr()
+    assert getattr(bpy.ops.vblend, operator)(**options) == {"FINISHED"}
+    assert obj.mode == "EDIT"
+    bpy.ops.object.mode_set(mode="OBJECT")
+    mesh = obj.data
+    collection = mesh.vertices if elements == "vertices" else mesh.polygons
+    hidden, selected = _flags(collection, "hide"), _flags(collection, "select")
+    assert hidden.any() and selected.any()
+    assert not (hidden & selected).any()
+    assert not (_flags(mesh.vertices, "hide") & _flags(mesh.vertices, "select")).any()
+    if elements == "vertices":
+        found = vb.operators.influences.over_limit_mask(obj, bpy.context.scene, 1)
+    else:
+        found = vb.operators.palette.over_palette_mask(obj, bpy.context.scene, 2)
+    assert (found & hidden).any() and (found & ~hidden).any()
+    assert np.array_equal(selected, found & ~hidden)
+    (line,) = [m for m in messages(capfd) if "Tube" in m]
+    assert line.startswith(f"Warning: {int(found.sum())} {elements} of 'Tube'")
+    assert line.endswith(
+        f"; {int((found & hidden).sum())} of those {elements} are hidden and not selected (Alt+H reveals them)"
+    ), line
+
+
+@pytest.mark.parametrize("active_key", ["Smile", "Basis"])
+def test_bake_refuses_a_pinned_shape_key(vb, tube, active_key):
+    # Before: with Shape Key Lock on, the bake silently baked 'Smile' in at full strength (its value 0),
+    # 0.21 units off the frames the unpinned mesh shows, and said no user key was active.
+    obj, _arm = tube
+    obj.shape_key_add(name="Basis")
+    smile = obj.shape_key_add(name="Smile")
+    co = np.empty(len(smile.points) * 3, np.float32)
+    smile.points.foreach_get("co", co)
+    smile.points.foreach_set("co", co + 0.2)
+    smile.value = 0.0 if active_key == "Smile" else 0.5
+    obj.active_shape_key_index = obj.data.shape_keys.key_blocks.find(active_key)
+    obj.show_only_shape_key = True
+    before = state(vb, obj)
+    message = error_of(bpy.ops.vblend.bake_shape_keys, frame_start=1, frame_end=3, use_action_range=False)
+    assert message == (
+        f"Mesh 'Tube' has Shape Key Lock on (pin in the Shape Keys panel): Blender then shows only '{active_key}' "
+        "at full strength, and the baked frames would hold that instead of the shape-key mix; turn the pin off to bake."
+    )
+    assert state(vb, obj) == before
+    obj.show_only_shape_key = False
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3, use_action_range=False) == {"FINISHED"}
+
+
+def test_limit_refuses_an_armature_in_rest_position_for_action_poses(vb, tube):
+    # Before: every action frame was the rest pose, so Limit reported "max error 0" for a cap that moves
+    # vertices 0.15 units once posed, and OPTIMAL fitted the weights to no motion at all.
+    obj, arm = tube
+    arm.data.pose_position = "REST"
+    before = state(vb, obj)
+    message = error_of(bpy.ops.vblend.limit_influences, max_influences=1)
+    assert message == (
+        f"Armature '{arm.name}' is in Rest Position, so every frame is the rest pose: Limit Influences measures "
+        "(and fits) the capped weights of 'Tube' on those frames; switch it to Pose Position."
+    )
+    assert state(vb, obj) == before
+    # Without an action Limit samples rotations from the rest heads, not from the pose: that still works.
+    arm.animation_data_clear()
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+
+
+def test_verify_warns_that_an_armature_in_rest_position_deforms_nothing(vb, tube, capfd):
+    obj, arm = tube
+    arm.data.pose_position = "REST"
+    capfd.readouterr()
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    (line,) = [m for m in messages(capfd) if "Tube" in m]
+    assert line.startswith("Warning: verify passed on 'Tube'")
+    assert line.endswith(f"; armature '{arm.name}' is in Rest Position: nothing deforms, only the rest shape was compared")
+    arm.data.pose_position = "POSE"
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    assert [m for m in messages(capfd) if "Tube" in m][0].startswith("Info: ")
+
+
+def test_limit_and_restore_keep_members_of_weight_zero(vb, tube):
+    # Before: each group Limit rewrote lost its members of weight 0 (a weight read cannot tell them from
+    # non-members), and Restore could not bring them back; weights 1e-7 and 1 - 1e-7 came back already.
+    obj, _arm = tube
+    group = obj.vertex_groups["Bone.000"]
+    group.add([0, 1, 2], 0.0, "REPLACE")
+    group.add([3, 4], 1e-7, "REPLACE")
+    group.add([5, 6], 1 - 1e-7, "REPLACE")
+    group.lock_weight = True  # locked groups are capped too (as Blender's Limit Total does)
+    obj.vertex_groups.new(name="Empty")
+    members = {g.name: _members(obj, g.name) for g in obj.vertex_groups}
+    before = state(vb, obj)
+    assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    assert "Bone.000" in list(obj.data["vblend_backup_groups"])
+    capped = {name: dict(_members(obj, name)) for name in members}
+    assert all(capped["Bone.000"].get(v) == 0.0 for v in (0, 1, 2))  # Limit did not change them: kept
+    assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
+    assert {g.name: _members(obj, g.name) for g in obj.vertex_groups} == members
+    assert state(vb, obj) == before
+
+
+@pytest.mark.parametrize("what", ["vertex group", "attribute"])
+@pytest.mark.parametrize("operator", ["limit_influences", "restore_influences"])
+def test_a_name_with_vblends_temporary_prefix_is_refused(vb, tube, what, operator):
+    # Before: a group named '.vblend_tmp_group' made Limit fail with an AttributeError traceback
+    # (vblend's temporary group took the user's name), and such an attribute was replaced and removed.
+    obj, _arm = tube
+    if operator == "restore_influences":
+        assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
+    if what == "vertex group":
+        obj.vertex_groups.new(name=".vblend_tmp_group").add([1, 2], 0.5, "REPLACE")
+    else:
+        obj.data.attributes.new(".vblend_tmp_group", "FLOAT", "POINT").data.foreach_set(
+            "value", np.full(len(obj.data.vertices), 0.25, np.float32)
+        )
+    before = state(vb, obj)
+    message = error_of(getattr(bpy.ops.vblend, operator), **({"max_influences": 1} if operator == "limit_influences" else {}))
+    assert message == (
+        f"Mesh 'Tube' has a {what} named '.vblend_tmp_group': vblend uses names starting with '.vblend_tmp' for its "
+        "temporary groups and attributes while it rewrites groups; rename it first."
+    )
+    assert state(vb, obj) == before
+    if what == "attribute":
+        values = np.empty(len(obj.data.vertices), np.float32)
+        obj.data.attributes[".vblend_tmp_group"].data.foreach_get("value", values)
+        assert (values == 0.25).all()
+
+
+def test_bake_refuses_a_shape_key_action_other_meshes_play(vb, tube, empty_scene):
+    # Before: the bake wrote its playback curves into the shared action (they animated the other mesh's
+    # keys of the same names), and a bake of the other mesh left two F-Curves per data path in it.
+    obj, _arm = tube
+    obj.shape_key_add(name="Basis")
+    obj.shape_key_add(name="Smile").keyframe_insert("value", frame=1)
+    other = obj.copy()
+    other.data = obj.data.copy()  # a mesh of its own, with a Key of its own
+    other.name = "Other"
+    empty_scene.collection.objects.link(other)
+    anim, other_anim = obj.data.shape_keys.animation_data, other.data.shape_keys.animation_data
+    other_anim.action, other_anim.action_slot = anim.action, anim.action_slot
+    before = state(vb, obj)
+    message = error_of(bpy.ops.vblend.bake_shape_keys, frame_start=1, frame_end=3, use_action_range=False)
+    assert message == (
+        f"The shape keys of 'Tube' play action '{anim.action.name}' together with the shape keys of 'Other': the "
+        "bake writes its playback curves into that action, so they would animate those keys too (and a bake of "
+        "theirs would leave duplicate curves); give the shape keys of 'Tube' an action of their own first."
+    )
+    assert state(vb, obj) == before
+    anim.action = anim.action.copy()
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3, use_action_range=False) == {"FINISHED"}
+
+
+@pytest.mark.parametrize("disable_modifier", [False, True])
+def test_bake_warns_that_an_armature_in_rest_position_bakes_the_rest_shape(vb, tube, capfd, disable_modifier):
+    obj, arm = tube
+    arm.data.pose_position = "REST"
+    capfd.readouterr()
+    options = {"frame_start": 1, "frame_end": 3, "use_action_range": False, "disable_modifier": disable_modifier}
+    assert bpy.ops.vblend.bake_shape_keys(**options) == {"FINISHED"}
+    (line,) = [m for m in messages(capfd) if "Tube" in m]
+    assert line.startswith("Warning: Baked 3 frames")
+    assert f"; armature '{arm.name}' is in Rest Position: every baked frame is the rest shape" in line, line
