@@ -200,12 +200,12 @@ def _other_players_of_the_action(obj: bpy.types.Object) -> list[str]:
     anim = own_key.animation_data if own_key is not None else None
     if anim is None or anim.action is None:
         return []
-    slot = getattr(anim, "action_slot", None)
+    slot = compat.assigned_slot(anim)
     sharing = set()
     for mesh in bpy.data.meshes:
         key = mesh.shape_keys
         other = key.animation_data if key is not None and key != own_key else None
-        if other is not None and other.action == anim.action and getattr(other, "action_slot", None) == slot:
+        if other is not None and other.action == anim.action and compat.assigned_slot(other) == slot:
             sharing.add(mesh.name_full)
     return sorted(o.name for o in bpy.data.objects if o.type == "MESH" and o.data.name_full in sharing)
 

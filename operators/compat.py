@@ -37,6 +37,7 @@ import bpy
 __all__ = [
     "has_slotted_actions",
     "CreatedAnimation",
+    "assigned_slot",
     "assigned_fcurves_owner",
     "ensure_fcurves_owner",
     "remove_created_animation",
@@ -63,6 +64,11 @@ def _channelbag(action: bpy.types.Action, slot) -> object | None:
             if bag is not None:
                 return bag
     return None
+
+
+def assigned_slot(anim: bpy.types.AnimData) -> object | None:
+    """The action slot the animation data plays (4.4+), or None; 4.2 and 4.3 have no slots (the action is all)."""
+    return anim.action_slot if has_slotted_actions() else None
 
 
 def assigned_fcurves_owner(anim: bpy.types.AnimData | None) -> object | None:

@@ -847,7 +847,9 @@ def test_bake_refuses_a_shape_key_action_other_meshes_play(vb, tube, empty_scene
     other.name = "Other"
     empty_scene.collection.objects.link(other)
     anim, other_anim = obj.data.shape_keys.animation_data, other.data.shape_keys.animation_data
-    other_anim.action, other_anim.action_slot = anim.action, anim.action_slot
+    other_anim.action = anim.action
+    if vb.operators.compat.has_slotted_actions():  # 4.4+: the same slot too
+        other_anim.action_slot = anim.action_slot
     before = state(vb, obj)
     message = error_of(bpy.ops.vblend.bake_shape_keys, frame_start=1, frame_end=3, use_action_range=False)
     assert message == (
