@@ -13,6 +13,8 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
   (4.5 has only ``action_get_channelbag_for_slot``).
 - glTF exporter: ``export_sampling_interpolation_fallback`` does not exist
   on 4.2 (its exporter then samples with LINEAR interpolation).
+- StringProperty option ``PATH_SUPPORTS_BLEND_RELATIVE`` exists from 4.5
+  (4.2 refuses to register a property that names it).
 - Removing a color attribute: up to 5.0 the mesh's active and render color
   names then name no attribute (''); 5.2 keeps the removed name.
 - The bpy 4.2.23 wheel crashes in Python's teardown once the glTF exporter
@@ -44,6 +46,7 @@ __all__ = [
     "GltfOptions",
     "gltf_export_options",
     "remove_attribute",
+    "blend_relative_path_options",
 ]
 
 
@@ -217,3 +220,14 @@ def remove_attribute(mesh: bpy.types.Mesh, attribute: bpy.types.Attribute) -> No
     if colors.default_color_name and colors.default_color_name not in colors:
         colors.default_color_name = ""
 
+
+def blend_relative_path_options() -> set[str]:
+    """A path StringProperty's ``options`` saying it takes ``//`` (blend-relative) paths, where Blender has that.
+
+    ``PATH_SUPPORTS_BLEND_RELATIVE`` exists from 4.5 (it silences the "does not
+    support blend relative" warning); on 4.2 naming it makes the class fail to
+    register.
+    """
+    if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties:
+        return {"PATH_SUPPORTS_BLEND_RELATIVE"}
+    return set()

@@ -376,7 +376,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator):
     bl_label = "Export Baked Frames"
     bl_options = {"REGISTER"}
 
-    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", options={"PATH_SUPPORTS_BLEND_RELATIVE"})
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", options=compat.blend_relative_path_options())  # 4.5+ only
     format: EnumProperty(
         name="Format",
         items=(

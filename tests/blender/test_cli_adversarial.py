@@ -370,9 +370,12 @@ def test_save_refuses_a_blend_written_by_a_newer_blender(vb, cli, tmp_path, comp
     bpy.ops.wm.save_as_mainfile(filepath=str(plain), compress=False)
     bpy.ops.wm.read_homefile(use_empty=True)
     data = bytearray(plain.read_bytes())
-    this = f"v{bpy.app.version[0]:02d}{bpy.app.version[1]:02d}".encode()
-    at = data.index(this, 0, 20)
-    data[at : at + 5] = b"v0900"  # the header of a Blender 9.0 file
+    if data[7:8] in (b"_", b"-"):  # the header before 5.0: BLENDER_v405 (three digits)
+        data[9:12] = b"900"  # a Blender 9.0 file
+    else:
+        this = f"v{bpy.app.version[0]:02d}{bpy.app.version[1]:02d}".encode()
+        at = data.index(this, 0, 20)
+        data[at : at + 5] = b"v0900"  # the header of a Blender 9.0 file
     if compression == "gzip":
         data = gzip.compress(bytes(data))
     elif compression == "zstd":
