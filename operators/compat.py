@@ -13,9 +13,8 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
   (4.5 has only ``action_get_channelbag_for_slot``).
 - glTF exporter: ``export_sampling_interpolation_fallback`` does not exist
   on 4.2 (its exporter then samples with LINEAR interpolation).
-- File-path properties: ``PATH_SUPPORTS_BLEND_RELATIVE`` exists from 4.5
-  (5.0 warns when a ``//`` value is given to a property without it); 4.2
-  does not know the option, and a property asking for it is not registered.
+- StringProperty option ``PATH_SUPPORTS_BLEND_RELATIVE`` exists from 4.5
+  (4.2 refuses to register a property that names it).
 - Removing a color attribute: up to 5.0 the mesh's active and render color
   names then name no attribute (''); 5.2 keeps the removed name.
 - The bpy 4.2.23 wheel crashes in Python's teardown once the glTF exporter
@@ -40,13 +39,14 @@ import bpy
 __all__ = [
     "has_slotted_actions",
     "CreatedAnimation",
+    "assigned_slot",
     "assigned_fcurves_owner",
     "ensure_fcurves_owner",
     "remove_created_animation",
     "GltfOptions",
     "gltf_export_options",
     "remove_attribute",
-    "path_property_options",
+    "blend_relative_path_options",
 ]
 
 
@@ -67,6 +67,11 @@ def _channelbag(action: bpy.types.Action, slot) -> object | None:
             if bag is not None:
                 return bag
     return None
+
+
+def assigned_slot(anim: bpy.types.AnimData) -> object | None:
+    """The action slot the animation data plays (4.4+), or None; 4.2 and 4.3 have no slots (the action is all)."""
+    return anim.action_slot if has_slotted_actions() else None
 
 
 def assigned_fcurves_owner(anim: bpy.types.AnimData | None) -> object | None:
@@ -216,15 +221,13 @@ def remove_attribute(mesh: bpy.types.Mesh, attribute: bpy.types.Attribute) -> No
         colors.default_color_name = ""
 
 
+def blend_relative_path_options() -> set[str]:
+    """A path StringProperty's ``options`` saying it takes ``//`` (blend-relative) paths, where Blender has that.
 
-def path_property_options(*options: str) -> set[str]:
-    """``options`` for a StringProperty holding a file path the user may give as ``//`` (blend-relative).
-
-    Adds ``PATH_SUPPORTS_BLEND_RELATIVE`` where this Blender has it (4.5 and
-    later); on 4.2 the option is unknown and would keep the property from
-    registering, and ``//`` paths work without it.
+    ``PATH_SUPPORTS_BLEND_RELATIVE`` exists from 4.5 (it silences the "does not
+    support blend relative" warning); on 4.2 naming it makes the class fail to
+    register.
     """
-    wanted = set(options)
-    if "is_path_supports_blend_relative" in bpy.types.StringProperty.bl_rna.properties:
-        wanted.add("PATH_SUPPORTS_BLEND_RELATIVE")
-    return wanted
+    if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties:
+        return {"PATH_SUPPORTS_BLEND_RELATIVE"}
+    return set()

@@ -603,7 +603,7 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
     compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
     write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
     report_path: StringProperty(
-        name="JSON Report", subtype="FILE_PATH", default="", options=compat.path_property_options("SKIP_SAVE")
+        name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
 
     poll = classmethod(poll_active_object)
@@ -666,7 +666,7 @@ class VBLEND_OT_restore_influences(bpy.types.Operator):
         return True
 
     report_path: StringProperty(
-        name="JSON Report", subtype="FILE_PATH", default="", options=compat.path_property_options("SKIP_SAVE")
+        name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
 
     def execute(self, context):

@@ -521,7 +521,7 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
         name="Show Colors", default=False, description="Color faces by subset (active color attribute)"
     )
     report_path: StringProperty(
-        name="JSON Report", subtype="FILE_PATH", default="", options=compat.path_property_options("SKIP_SAVE")
+        name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
 
     poll = classmethod(poll_active_object)

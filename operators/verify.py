@@ -136,7 +136,7 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
         description="Allowed error as a fraction of the mesh's bounding-box diagonal",
     )
     report_path: StringProperty(
-        name="JSON Report", subtype="FILE_PATH", default="", options=compat.path_property_options("SKIP_SAVE")
+        name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
     write_heatmap: BoolProperty(
         name="Error Heatmap",
