@@ -173,6 +173,19 @@ def _rotate_backups(target: str, versions: int) -> None:
 
 
 @contextmanager
+def _removed_on_failure(temp: str, target: str) -> Iterator[None]:
+    """Whatever fails inside (Ctrl-C included) removes ``temp``; an OSError becomes OutputPathError naming ``target``."""
+    try:
+        yield
+    except OSError as error:
+        _remove(temp)
+        raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.") from error
+    except BaseException:
+        _remove(temp)
+        raise
+
+
+@contextmanager
 def atomic_writer(path: str, *, overwrite: bool = True, suffix: str = "") -> Iterator[BinaryIO]:
     """An open binary handle on a temporary file that becomes ``path`` when the block ends without error.
 
@@ -181,17 +194,11 @@ def atomic_writer(path: str, *, overwrite: bool = True, suffix: str = "") -> Ite
     """
     target = resolve_path(path)
     fd, temp = _new_temp(target, suffix)
-    try:
+    with _removed_on_failure(temp, target):
         with os.fdopen(fd, "wb") as handle:
             yield handle
             handle.flush()
             os.fsync(handle.fileno())
-    except OSError as error:
-        _remove(temp)
-        raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.") from error
-    except BaseException:
-        _remove(temp)
-        raise
     _commit(temp, target, overwrite)
 
 
@@ -245,7 +252,7 @@ def write_via(
     os.close(fd)
     # The name is ours (random); free it, or Blender's save backs the empty file up as <temp>1.
     os.unlink(temp)
-    try:
+    with _removed_on_failure(temp, target):
         produce(temp)
         if not os.path.isfile(temp) or os.path.getsize(temp) == 0:
             raise OutputPathError(f"Nothing was written for '{target}'.")
@@ -255,11 +262,5 @@ def write_via(
             check(temp)
         if backup > 0 and overwrite and os.path.isfile(target):
             _rotate_backups(target, backup)
-    except OSError as error:
-        _remove(temp)
-        raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.") from error
-    except BaseException:
-        _remove(temp)
-        raise
     _commit(temp, target, overwrite)
     return target
