@@ -1,6 +1,6 @@
 """The command line and the write paths against inputs nobody listed in issue #12 (a reviewer's odd inputs).
 
-Each test names the input; the outcome is the one the README's refusal table states.
+Each test names the input; the outcome is the one docs/refusals.md states.
 """
 
 from __future__ import annotations
