@@ -1,9 +1,9 @@
 """Baking frames into shape keys: `vblend.bake_shape_keys` against Blender's own route.
 
-    .venv/bin/python bench/bake_vs_apply.py                       # 500k vertices, 50 frames
-    .venv/bin/python bench/bake_vs_apply.py --vertices 100000 --frames 20
-    .venv/bin/python bench/bake_vs_apply.py --profile             # where vblend's time goes
-    .venv/bin/python bench/bake_vs_apply.py --vblend-only --vertices 2000000 --frames 100   # peak RSS
+    .venv-5.0/bin/python bench/bake_vs_apply.py                       # 500k vertices, 50 frames
+    .venv-5.0/bin/python bench/bake_vs_apply.py --vertices 100000 --frames 20
+    .venv-5.0/bin/python bench/bake_vs_apply.py --profile             # where vblend's time goes
+    .venv-5.0/bin/python bench/bake_vs_apply.py --vblend-only --vertices 2000000 --frames 100   # peak RSS
 
 Both sides run in this process on the same scene, a tube skinned to a chain
 of 64 bones (4 coherent weights per vertex), its armature keyed with a

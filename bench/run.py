@@ -1,8 +1,8 @@
 """vblend benchmarks: every stage against its competitor, in one process, as ratios.
 
-    .venv/bin/python bench/run.py            # full run (about 6 minutes here; must stay under 15)
-    .venv/bin/python bench/run.py --quick    # short run (under 3 minutes)
-    .venv/bin/python bench/run.py --only kernel,weights --json /tmp/x.json
+    .venv-5.0/bin/python bench/run.py            # full run (about 6 minutes here; must stay under 15)
+    .venv-5.0/bin/python bench/run.py --quick    # short run (under 3 minutes)
+    .venv-5.0/bin/python bench/run.py --only kernel,weights --json /tmp/x.json
 
 Prints the machine and thread settings, this machine's copy bandwidth, then,
 ready for bench/README.md, the date, machine, commit and load average with a

@@ -1,6 +1,6 @@
 """Seeded stress run: a large mesh with many bones through limit, palette, bake and verify.
 
-    .venv/bin/python bench/stress.py [--vertices 2000000] [--bones 256] [--frames 10]
+    .venv-5.0/bin/python bench/stress.py [--vertices 2000000] [--bones 256] [--frames 10]
 
 Not a test: it prints, per stage, the wall time, the process's resident memory
 after the stage and the peak so far (from /proc and getrusage), and writes
