@@ -36,9 +36,8 @@ from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from ..vblend_addon.capping import CappedInfluences, cap_influences, pack_d3dcolor_indices, sample_bone_rotations
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.influences import Influences, influences_from_dense
-from ..vblend_addon.metrics import ErrorAccumulator, bounding_diagonal
+from ..vblend_addon.metrics import bounding_diagonal
 from ..vblend_addon.provenance import fingerprint_from_influences
-from ..vblend_addon.skinning import LinearBlendPlan
 from . import bridge, compat
 from .common import (
     FrameRangeProperties,
@@ -237,19 +236,14 @@ def _pose_set(rig, scene, frames: list[int] | None):
     return positions, pose.postmat @ full @ premat, f"{SAMPLED_POSES} sampled rotations up to 60 degrees"
 
 
-def _vertex_errors(positions, full: Influences, capped: Influences, matrices: np.ndarray) -> ErrorAccumulator:
-    """Per-vertex worst displacement of the capped blend against the full one."""
-    bone_count = matrices.shape[1]
-    full_plan = LinearBlendPlan(full, bone_count)
-    capped_plan = LinearBlendPlan(capped, bone_count)
-    errors = ErrorAccumulator(len(positions))
-    for m in matrices:
-        errors.add(full_plan.deform(positions, m), capped_plan.deform(positions, m))
-    return errors
+def plan_capping(
+    obj, scene, max_influences: int, method: str, quantize: str, frames: list[int] | None, compare_method: str | None = None
+) -> CappingPlan:
+    """Compute the capped weights and the report; nothing in the file changes.
 
-
-def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, frames: list[int] | None) -> CappingPlan:
-    """Compute the capped weights and the report; nothing in the file changes."""
+    compare_method : another capping method whose error the report gives too, under
+                     ``comparison``, capped from the same read of the rig
+    """
     require_mesh(obj)
     require_editable(obj)
     bridge.require_no_temporary_names(obj)
@@ -274,7 +268,6 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
             require_memory(_LIMIT, f"the pose set of {len(frames)} frames x {bones} bones", 2 * 128 * len(frames) * bones)
         positions, matrices, pose_source = _pose_set(rig, scene, frames)
     capped = cap_influences(deform.influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
-    errors = _vertex_errors(positions, deform.influences, capped.influences, matrices)
 
     column = {name: g for g, name in enumerate(group_names)}
     bone_columns = [column[name] for name in deform.bone_names]
@@ -298,6 +291,9 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
     shared_with = other_users(obj)
     report["groups_changed"] = [group_names[g] for g in changed]
     report["shared_with"] = shared_with
+    if compare_method is not None:
+        other = cap_influences(deform.influences, max_influences, compare_method, positions, matrices[:, :, :3, :], quantize)
+        report["comparison"] = {method: report["error"], compare_method: other.report.to_dict()["error"]}
     return CappingPlan(
         obj,
         group_names,
@@ -305,7 +301,7 @@ def plan_capping(obj, scene, max_influences: int, method: str, quantize: str, fr
         new_weights,
         capped,
         deform.bone_names,
-        errors.vertex_max,
+        capped.vertex_error,
         pose_source,
         report,
         source,
@@ -613,12 +609,9 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
             obj, scene = context.active_object, context.scene
             require_mesh(obj)
             frames = _frames_for(obj, scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step)
-            plan = plan_capping(obj, scene, self.max_influences, self.method, self.quantize, frames)
-            report = dict(plan.report)
-            if self.compare_methods:
-                other = "DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL"
-                alt = plan_capping(obj, scene, self.max_influences, other, self.quantize, frames)
-                report["comparison"] = {self.method: plan.report["error"], other: alt.report["error"]}
+            other = ("DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL") if self.compare_methods else None
+            plan = plan_capping(obj, scene, self.max_influences, self.method, self.quantize, frames, other)
+            report = plan.report
             with _capping_rollback(plan):
                 warnings = apply_capping(plan, self.write_heatmap)
                 if self.report_path:

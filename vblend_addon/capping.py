@@ -152,15 +152,19 @@ class CappingReport:
 class CappedInfluences:
     """At most K influences per vertex, normalized, in the D3D8 blend layout.
 
-    influences : (V, K) bone indices int32 and weights float32; used slots
-                 first, weight descending, ties by bone index; unused slots
-                 are (-1, 0); used weights are > 0 and sum to 1 within 1e-6
-    report     : what capping did
+    influences   : (V, K) bone indices int32 and weights float32; used slots
+                   first, weight descending, ties by bone index; unused slots
+                   are (-1, 0); used weights are > 0 and sum to 1 within 1e-6
+    report       : what capping did
+    vertex_error : (V,) float64, each vertex's worst displacement of the capped
+                   blend against the full one over the pose set (the heatmap);
+                   None without positions and poses
     """
 
     influences: Influences
     max_influences: int
     report: CappingReport = field(repr=False)
+    vertex_error: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.influences.slot_count != self.max_influences:
@@ -569,6 +573,16 @@ def capping_error(
                         the space of ``positions``
     diagonal          : float, what relative errors divide by
     """
+    return _capping_errors(positions, full_influences, capped_influences, pose_matrices).stats(diagonal)
+
+
+def _capping_errors(
+    positions: np.ndarray,
+    full_influences: Influences,
+    capped_influences: Influences | CappedInfluences,
+    pose_matrices: np.ndarray,
+) -> ErrorAccumulator:
+    """`capping_error`'s accumulator (arguments as there): the statistics and each vertex's worst distance."""
     if isinstance(capped_influences, CappedInfluences):
         capped_influences = capped_influences.influences
     poses = affine_rows(pose_matrices)
@@ -578,7 +592,7 @@ def capping_error(
     acc = ErrorAccumulator(full_influences.vertex_count)
     for pose in poses:
         acc.add(full_plan.deform(positions, pose), capped_plan.deform(positions, pose))
-    return acc.stats(diagonal)
+    return acc
 
 
 def cap_influences(
@@ -676,10 +690,11 @@ def cap_influences(
     changed = ((a_idx != b_idx) | (a_w != b_w)).any(axis=1)
     present = (idx_in[:, :, None] == idx_out[:, None, :]).any(axis=2)
     dropped = (w_in > 0) & ~present & usable[:, None]
-    error = quantization_error = None
+    error = quantization_error = vertex_error = None
     if pos is not None and poses is not None:
         diagonal = bounding_diagonal(pos)
-        error = capping_error(pos, influences, capped, poses, diagonal)
+        errors = _capping_errors(pos, influences, capped, poses)
+        error, vertex_error = errors.stats(diagonal), errors.vertex_max
         if levels:
             quantization_error = capping_error(pos, unquantized, capped, poses, diagonal)
     report = CappingReport(
@@ -698,7 +713,7 @@ def cap_influences(
         quantization_error=quantization_error,
         quantization_weight_error_max=quantization_weight_error,
     )
-    return CappedInfluences(capped, k, report)
+    return CappedInfluences(capped, k, report, vertex_error)
 
 
 def sample_bone_rotations(

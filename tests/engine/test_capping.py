@@ -221,6 +221,23 @@ def test_random_weights_property(weights, k, quantize):
         np.testing.assert_array_equal(again.bone_indices, capped.bone_indices)
 
 
+def test_vertex_error_is_each_vertexs_worst_distance():
+    pos, inf, poses = random_rig(43, vertex_count=50)
+    capped = cap_influences(inf, 2, "OPTIMAL", pos, poses)
+    share = inf.weights / inf.totals()[:, None]
+    xh = np.concatenate([pos, np.ones((50, 1), np.float32)], axis=1).astype(np.float64)
+    cw = capped.weights.astype(np.float64)
+    worst = np.zeros(50)
+    for pose in poses:
+        full = np.einsum("vk,vkij,vj->vi", share, pose[np.maximum(inf.bone_indices, 0)], xh)
+        cap = np.einsum("vk,vkij,vj->vi", cw, pose[np.maximum(capped.bone_indices, 0)], xh)
+        worst = np.maximum(worst, np.linalg.norm(full - cap, axis=1))
+    assert capped.vertex_error.shape == (50,) and capped.vertex_error.dtype == np.float64
+    np.testing.assert_allclose(capped.vertex_error, worst, rtol=1e-4, atol=1e-6)
+    assert capped.vertex_error.max() == capped.report.error.max_error
+    assert cap_influences(inf, 2, "DROP_LOWEST").vertex_error is None
+
+
 def test_capping_error_matches_direct_blend():
     pos, inf, poses = random_rig(41, vertex_count=50)
     capped = cap_influences(inf, 2, "DROP_LOWEST")
