@@ -28,7 +28,7 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
-from ..vblend_addon.capping import pack_d3dcolor_indices
+from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
@@ -184,8 +184,7 @@ def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...]) -> d
             k = int(mesh[STREAM_MAX_INFLUENCES])
             to_npz = np.array([position[name] for name in stream_bones], np.int32)
             packed = bridge.read_point_attribute(mesh, STREAM_INDICES, np.int32).view(np.uint32)
-            local = np.stack([(packed >> np.uint32(8 * slot)) & np.uint32(0xFF) for slot in range(k)], axis=1)
-            indices = to_npz[local.astype(np.int64)]
+            indices = to_npz[unpack_d3dcolor_indices(packed)[:, :k]]
             _domain, _type, explicit = bridge.read_attribute(mesh, STREAM_WEIGHTS)
             optional["blend_indices"] = indices.astype(np.int32)
             optional["blend_weights"] = np.ascontiguousarray(explicit[:, : k - 1], np.float32)

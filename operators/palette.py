@@ -36,8 +36,8 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError, PaletteFitError, UnsupportedFeatureError
-from ..vblend_addon.influences import UNUSED_SLOT, Influences
-from ..vblend_addon.metrics import finite_or_none, relative_error
+from ..vblend_addon.influences import Influences, sort_slots
+from ..vblend_addon.metrics import bounding_diagonal, finite_or_none, relative_error
 from ..vblend_addon.palette import PalettePartition, face_bone_counts, partition_palette
 from ..vblend_addon.profiles import (
     CUSTOM_ID,
@@ -48,7 +48,6 @@ from ..vblend_addon.profiles import (
 )
 from ..vblend_addon.provenance import fingerprint_from_influences
 from ..vblend_addon.skinning import skin_linear
-from ..vblend_addon.verification import bounding_diagonal
 from . import bridge, compat
 from .common import (
     guarded,
@@ -159,24 +158,6 @@ def resolve_profile(profile_id: str, palette_size: int, max_influences: int) -> 
             f"use {CUSTOM_ID} for {max_influences}."
         )
     return profile
-
-
-def _weight_sorted(influences: Influences) -> Influences:
-    """The same influences with slots by weight descending, ties by bone index.
-
-    Preserve Volume rigs are read in group order; fitting keeps each vertex's
-    first slot as its strongest bone, so the slots are sorted here.
-    """
-    idx, w = influences.bone_indices, influences.weights
-    used = w != 0
-    by_bone = np.argsort(np.where(used, idx, np.iinfo(np.int32).max), axis=1, kind="stable")
-    idx, w, used = (np.take_along_axis(a, by_bone, axis=1) for a in (idx, w, used))
-    by_weight = np.argsort(np.where(used, -w, np.inf), axis=1, kind="stable")
-    idx, w, used = (np.take_along_axis(a, by_weight, axis=1) for a in (idx, w, used))
-    return Influences(
-        np.ascontiguousarray(np.where(used, idx, UNUSED_SLOT), np.int32),
-        np.ascontiguousarray(np.where(used, w, np.float32(0)), np.float32),
-    )
 
 
 def _check_vertex_influences(
@@ -297,7 +278,9 @@ def plan_palette(
         mod = require_one_weighted_armature(rig, "split into palettes")
         require_free_attribute_names(obj, [SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE], "Build Palette")
         bone_names = mod.bone_names
-        influences = _weight_sorted(mod.influences)
+        # Preserve Volume rigs are read in group order; fitting keeps each vertex's
+        # first slot as its strongest bone, so the slots are sorted here.
+        influences = Influences(*sort_slots(mod.influences.bone_indices, mod.influences.weights))
         face_starts, corner_verts = bridge.read_face_corners(obj.data)
         _check_vertex_influences(obj, influences, corner_verts, bone_names, profile, fit_faces)
         try:

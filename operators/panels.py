@@ -28,6 +28,7 @@ from ..vblend_addon.influences import influences_from_dense
 from ..vblend_addon.palette import partition_palette
 from ..vblend_addon.profiles import CUSTOM_ID, effective_palette_size, list_profiles
 from ..vblend_addon.provenance import fingerprint_from_rows
+from ..vblend_addon.skinning import BLENDER_MIN_CONTRIB
 from . import bake, bridge, verify
 from .common import guarded
 from .influences import STREAM_SOURCE
@@ -50,8 +51,6 @@ __all__ = [
 
 # |sum - 1| above this counts a weighted vertex as unnormalized.
 NORMALIZED_TOLERANCE = 1e-4
-# Blender's Armature modifier leaves a vertex whose weight total is at most this alone.
-BLENDER_MIN_CONTRIB = 1e-4
 
 
 @dataclass(frozen=True)

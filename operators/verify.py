@@ -9,10 +9,10 @@ import numpy as np
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError
+from ..vblend_addon.metrics import bounding_diagonal
 from ..vblend_addon.verification import (
     DEFAULT_TOLERANCE,
     VerifyReport,
-    bounding_diagonal,
     build_report,
     displacements,
     frame_error,

@@ -49,7 +49,7 @@ from itertools import combinations
 import numpy as np
 
 from .errors import InvalidRigError
-from .influences import UNUSED_SLOT, Influences, require_finite_weights
+from .influences import UNUSED_SLOT, Influences, require_finite_weights, sort_slots
 from .metrics import ErrorAccumulator, ErrorStats, bounding_diagonal
 from .skinning import BLENDER_MIN_CONTRIB, LinearBlendPlan, affine_rows
 
@@ -211,26 +211,6 @@ class CappedInfluences:
         idx = self.influences.bone_indices
         first = np.where(idx[:, :1] >= 0, idx[:, :1], 0)
         return np.where(idx >= 0, idx, first).astype(np.int32)
-
-
-def _sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sort each row by weight descending, ties by bone index; zero weights last as (-1, 0).
-
-    bone_indices : (V, K) int
-    weights      : (V, K) float (float32 or float64), >= 0
-    returns      : (V, K) int32 and (V, K) weights of the input dtype
-    """
-    used = weights > 0
-    primary = np.where(used, -weights, np.inf)
-    # The sentinel in the indices' own dtype: numpy 2 refuses an int64 maximum next to int32 indices.
-    secondary = np.where(used, bone_indices, np.iinfo(bone_indices.dtype).max)
-    order = np.lexsort((secondary, primary), axis=-1)
-    w = np.take_along_axis(weights, order, axis=1)
-    idx = np.take_along_axis(bone_indices, order, axis=1)
-    used = w > 0
-    idx = np.where(used, idx, UNUSED_SLOT).astype(np.int32)
-    w = np.where(used, w, 0).astype(weights.dtype)
-    return idx, w
 
 
 def _validate_influences(influences: Influences) -> None:
@@ -640,7 +620,7 @@ def cap_influences(
         raise ValueError("OPTIMAL needs positions and pose_matrices (use sample_bone_rotations without animation).")
 
     # 1. Canonical input: sorted slots and Blender's normalized shares.
-    idx_in, w_in = _sort_slots(influences.bone_indices, influences.weights)
+    idx_in, w_in = sort_slots(influences.bone_indices, influences.weights)
     counts = (w_in > 0).sum(axis=1)
     totals = influences.totals()  # float32, as Blender and skin_linear sum
     usable = totals > BLENDER_MIN_CONTRIB
@@ -670,7 +650,7 @@ def cap_influences(
     w_out[exact] = w_in_k[exact]
     w_out[~usable] = 0
     target_idx[~usable] = UNUSED_SLOT
-    idx_out, w_out = _sort_slots(target_idx, w_out)
+    idx_out, w_out = sort_slots(target_idx, w_out)
 
     # 4. Quantization: integers summing exactly to the level, stored exactly.
     levels = QUANTIZE_LEVELS[quantize]
@@ -680,7 +660,7 @@ def cap_influences(
         q = quantize_weights(w_out, levels)
         w_q = (q / levels).astype(np.float32)
         quantization_weight_error = float(np.abs(w_q - w_out).max(initial=0.0))
-        idx_out, w_out = _sort_slots(idx_out, w_q)
+        idx_out, w_out = sort_slots(idx_out, w_q)
     capped = Influences(np.ascontiguousarray(idx_out), np.ascontiguousarray(w_out))
 
     # 5. Report.

@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import InvalidRigError
 
-__all__ = ["Influences", "influences_from_dense", "influences_from_group_weights", "UNUSED_SLOT"]
+__all__ = ["Influences", "influences_from_dense", "influences_from_group_weights", "sort_slots", "UNUSED_SLOT"]
 
 UNUSED_SLOT = -1
 
@@ -95,7 +95,7 @@ def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1, order: 
     idx[rows, slot] = cols
     w[rows, slot] = values
     if order == "WEIGHT" and k > 1:
-        idx, w = _sorted_by_weight(idx, w)
+        idx, w = sort_slots(idx, w)
     return Influences(idx, w)
 
 
@@ -134,20 +134,32 @@ def influences_from_group_weights(
         filled[m] += 1
     idx, w = idx.reshape(vertex_count, k), w.reshape(vertex_count, k)
     if order == "WEIGHT" and k > 1:
-        idx, w = _sorted_by_weight(idx, w)
+        idx, w = sort_slots(idx, w)
     return Influences(idx, w)
 
 
-def _sorted_by_weight(idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of (V, K) int32 / float32 slots sorted by weight descending.
+def sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's slots by weight descending, ties by bone index; unused slots last as (-1, 0).
 
-    NaN and -inf go after the finite weights and unused slots last; stable,
-    so ties keep bone order.
+    bone_indices : (V, K) int, -1 in unused slots
+    weights      : (V, K) float (float32 or float64); a weight of 0 marks an unused slot
+    returns      : (V, K) int32 indices and (V, K) weights of the input dtype
+
+    NaN and -inf weights are kept, after the finite ones (ties by bone index),
+    so a caller can refuse them.
     """
-    key = np.where(np.isnan(w) | (w == -np.inf), np.finfo(np.float32).max, -w)
-    key[idx == UNUSED_SLOT] = np.inf
-    by_weight = np.argsort(key, axis=1, kind="stable")
-    return np.take_along_axis(idx, by_weight, axis=1), np.take_along_axis(w, by_weight, axis=1)
+    used = (weights != 0) & (bone_indices != UNUSED_SLOT)
+    invalid = np.isnan(weights) | (weights == -np.inf)
+    tier = np.where(used, invalid.astype(np.int8), np.int8(2))
+    by_weight = np.where(tier == 0, -weights, 0)
+    # The sentinel in the indices' own dtype: numpy 2 refuses an int64 maximum next to int32 indices.
+    by_bone = np.where(used, bone_indices, np.iinfo(bone_indices.dtype).max)
+    order = np.lexsort((by_bone, by_weight, tier), axis=-1)
+    used = np.take_along_axis(used, order, axis=1)
+    idx = np.where(used, np.take_along_axis(bone_indices, order, axis=1), UNUSED_SLOT).astype(np.int32)
+    w = np.where(used, np.take_along_axis(weights, order, axis=1), 0).astype(weights.dtype)
+    return idx, w
+
 
 def require_finite_weights(influences: Influences, vertex_names: str = "vertex") -> None:
     """Raise `InvalidRigError` naming the first vertex whose weights are NaN or infinite."""

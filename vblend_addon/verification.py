@@ -19,14 +19,13 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .errors import InvalidRigError
-from .metrics import FLOAT32_ULPS, ZERO_DIAGONAL, finite_or_none, float32_floor, relative_error
+from .metrics import FLOAT32_ULPS, ZERO_DIAGONAL, bounding_diagonal, finite_or_none, float32_floor, relative_error
 
 __all__ = [
     "DEFAULT_TOLERANCE",
     "FLOAT32_ULPS",
     "FrameError",
     "VerifyReport",
-    "bounding_diagonal",
     "frame_error",
     "displacements",
     "allowed_error",
@@ -35,14 +34,6 @@ __all__ = [
 ]
 
 DEFAULT_TOLERANCE = 1e-5
-
-
-def bounding_diagonal(positions: np.ndarray) -> float:
-    """Length of the axis-aligned bounding box's diagonal. positions : (V, 3) float."""
-    if len(positions) == 0:
-        return 0.0
-    p = np.asarray(positions, np.float64)
-    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
 
 
 def allowed_error(diagonal: float, max_abs_coordinate: float, tolerance: float) -> float:

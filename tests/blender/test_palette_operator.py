@@ -91,7 +91,7 @@ def folded_matrices(rig, depsgraph) -> np.ndarray:
 def check_written(vb, obj, report, frame):
     """The attribute, the table and the per-subset evaluation, all read back from Blender."""
     bridge = vb.operators.bridge
-    skinning, palette_mod, verification = engine(vb, "skinning"), engine(vb, "palette"), engine(vb, "verification")
+    skinning, palette_mod, metrics = engine(vb, "skinning"), engine(vb, "palette"), engine(vb, "metrics")
     mesh = obj.data
     domain, data_type, face_subset = bridge.read_attribute(mesh, "vblend_subset")
     assert (domain, data_type) == ("FACE", "INT")
@@ -110,7 +110,9 @@ def check_written(vb, obj, report, frame):
     with vb.operators.rig.read_rig(obj, scene) as rig:
         mod = rig.stack.modifiers[0]
         names = list(mod.bone_names)
-        infl = vb.operators.palette._weight_sorted(mod.influences)
+        infl = vb.vblend_addon.influences.Influences(
+            *vb.vblend_addon.influences.sort_slots(mod.influences.bone_indices, mod.influences.weights)
+        )
         # The engine, run again with the stored settings, gives the stored subsets.
         part = palette_mod.partition_palette(
             face_starts,
@@ -140,7 +142,7 @@ def check_written(vb, obj, report, frame):
         mats = folded_matrices(rig, depsgraph)
         whole = rig.evaluate(depsgraph)
         blender = bridge.read_evaluated_positions(obj, depsgraph)
-    diagonal = verification.bounding_diagonal(bridge.read_positions(mesh))
+    diagonal = metrics.bounding_diagonal(bridge.read_positions(mesh))
     tol = 1e-5 * diagonal
     # Per subset with palette-local indices, as the hardware would: the engine's skin_by_subset ...
     by_subset = palette_mod.skin_by_subset(positions, infl, mats, part)

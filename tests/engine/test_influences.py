@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vblend_addon.influences import UNUSED_SLOT, influences_from_dense, influences_from_group_weights
+from vblend_addon.influences import UNUSED_SLOT, influences_from_dense, influences_from_group_weights, sort_slots
 
 
 @st.composite
@@ -40,3 +40,13 @@ def test_slots_hold_every_non_zero_weight_once():
     by_weight = influences_from_group_weights(group_weights)
     np.testing.assert_array_equal(by_weight.bone_indices[0], [0, 1, 2])  # ties keep bone order
     np.testing.assert_array_equal(by_weight.bone_indices[1], [1, 2, UNUSED_SLOT])
+
+
+def test_sort_slots_by_weight_then_bone_with_unused_last():
+    idx = np.array([[5, 2, -1, 7], [3, 1, 4, 0], [2, 9, 6, 8]], np.int32)
+    w = np.array([[0.25, 0.25, 0.0, 0.5], [0.0, np.nan, 0.4, -np.inf], [0.1, 0.0, 0.1, 0.8]], np.float32)
+    sorted_idx, sorted_w = sort_slots(idx, w)
+    np.testing.assert_array_equal(sorted_idx, [[7, 2, 5, -1], [4, 0, 1, -1], [8, 2, 6, -1]])
+    np.testing.assert_array_equal(sorted_w, np.array([[0.5, 0.25, 0.25, 0], [0.4, -np.inf, np.nan, 0], [0.8, 0.1, 0.1, 0]], np.float32))
+    assert sorted_idx.dtype == np.int32 and sorted_w.dtype == np.float32
+    assert sort_slots(idx.astype(np.int64), w.astype(np.float64))[1].dtype == np.float64
