@@ -37,8 +37,16 @@ from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError, PaletteFitError, UnsupportedFeatureError
 from ..vblend_addon.influences import Influences, sort_slots
-from ..vblend_addon.metrics import bounding_diagonal, finite_or_none, relative_error
-from ..vblend_addon.palette import PalettePartition, face_bone_counts, partition_palette
+from ..vblend_addon.metrics import bounding_diagonal
+from ..vblend_addon.palette import (
+    FittingError,
+    FittingErrorMeter,
+    PalettePartition,
+    PaletteReport,
+    face_bone_counts,
+    partition_palette,
+    subset_colors,
+)
 from ..vblend_addon.profiles import (
     CUSTOM_ID,
     HardwareProfile,
@@ -47,7 +55,6 @@ from ..vblend_addon.profiles import (
     get_profile,
 )
 from ..vblend_addon.provenance import fingerprint_from_influences
-from ..vblend_addon.skinning import skin_linear
 from . import bridge, compat
 from .common import (
     guarded,
@@ -81,7 +88,6 @@ __all__ = [
     "PalettePlan",
     "plan_palette",
     "apply_palette",
-    "subset_colors",
     "VBLEND_OT_build_palette",
 ]
 
@@ -181,72 +187,20 @@ def _check_vertex_influences(
         )
 
 
-def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition, frames: list[int], scene) -> dict:
-    """Max displacement, over the frames, between the fitted and the unfitted linear blend (the kernel's)."""
+def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition, frames: list[int], scene) -> FittingError:
+    """Fit Faces' error over the frames (`FittingErrorMeter`): Blender gives each frame's positions and pose."""
     mod = rig.stack.modifiers[0]
-    exported_original_idx = influences.bone_indices[part.subset_vertices]
-    exported_original_w = influences.weights[part.subset_vertices]
-    changed = np.flatnonzero(
-        (part.vertex_influences.bone_indices != exported_original_idx).any(axis=1)
-        | (part.vertex_influences.weights != exported_original_w).any(axis=1)
-    )
-    diagonal = bounding_diagonal(bridge.read_positions(rig.obj.data))
-    relative, undefined = relative_error(0.0, diagonal)
-    result = {
-        "fitted_faces": int(part.fitted_faces.size),
-        "fitted_face_ids": part.fitted_faces[:100].tolist(),
-        "changed_exported_vertices": int(changed.size),
-        "frames": [frames[0], frames[-1]] if frames else [],
-        "max_error": 0.0,
-        "max_error_relative": relative,
-        "relative_error_undefined": undefined,
-        "worst_frame": None,
-        "worst_vertex": None,
-        "blend": "linear (the fixed-function hardware blend), the modifier's vertex group applied",
-    }
-    if changed.size == 0:
-        return result
-    verts = part.subset_vertices[changed]
-    mask = mod.mask[verts] if mod.mask is not None else None
-    before = Influences(exported_original_idx[changed], exported_original_w[changed])
-    after = Influences(part.vertex_influences.bone_indices[changed], part.vertex_influences.weights[changed])
-    worst = (0.0, None, None)
-    for frame in frames:
-        scene.frame_set(frame)
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        positions = rig.input_positions(depsgraph)
-        pose = rig.poses(depsgraph)[0]
-        postmat = np.asarray(pose.postmat, np.float64)
-        folded = postmat @ np.asarray(pose.deform_matrices, np.float64) @ np.linalg.inv(postmat)
-        p = positions[verts]
-        d = np.linalg.norm(
-            skin_linear(p, after, folded, mask).astype(np.float64) - skin_linear(p, before, folded, mask), axis=1
-        )
-        i = int(np.argmax(d))  # the first NaN, if any: an infinite error, never a perfect fit
-        value = float(d[i]) if not np.isnan(d[i]) else float("inf")
-        if worst[1] is None or value > worst[0]:
-            worst = (value, frame, int(verts[i]))
-    relative, undefined = relative_error(worst[0], diagonal)
-    result.update(
-        max_error=finite_or_none(worst[0]),
-        max_error_relative=relative,
-        relative_error_undefined=undefined,
-        worst_frame=worst[1],
-        worst_vertex=worst[2],
-    )
-    return result
-
-
-def subset_colors(face_subset: np.ndarray, face_starts: np.ndarray) -> np.ndarray:
-    """(C, 4) float32 linear RGBA per corner: one hue per subset (golden-ratio steps), flat per face."""
-    subsets = int(face_subset.max(initial=-1)) + 1
-    hue = (np.arange(subsets) * 0.618033988749895) % 1.0
-    # HSV (s = 0.65, v = 0.95) to RGB, vectorized over subsets.
-    k = (np.array([5.0, 3.0, 1.0])[None, :] + hue[:, None] * 6.0) % 6.0
-    rgb = 0.95 - 0.95 * 0.65 * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
-    palette = np.concatenate([rgb, np.ones((subsets, 1))], axis=1).astype(np.float32)
-    corner_subset = np.repeat(face_subset, np.diff(face_starts))
-    return palette[corner_subset] if subsets else np.zeros((0, 4), np.float32)
+    meter = FittingErrorMeter(influences, part, bounding_diagonal(bridge.read_positions(rig.obj.data)))
+    if meter.changed_count:
+        for frame in frames:
+            scene.frame_set(frame)
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+            positions = rig.input_positions(depsgraph)
+            pose = rig.poses(depsgraph)[0]
+            postmat = np.asarray(pose.postmat, np.float64)
+            folded = postmat @ np.asarray(pose.deform_matrices, np.float64) @ np.linalg.inv(postmat)
+            meter.add(frame, positions, folded, mod.mask)
+    return meter.result(frames)
 
 
 def _require_one_skeleton(obj: bpy.types.Object, rig: MeshRig) -> None:
@@ -300,55 +254,26 @@ def plan_palette(
         modifier_label = mod.name
         armature_name = mod.armature_name
     palettes = tuple(tuple(bone_names[b] for b in pal) for pal in part.palettes)
-    face_counts = np.bincount(part.face_subset, minlength=part.subset_count)
-    subsets = []
-    for s, pal in enumerate(part.palettes):
-        subsets.append(
-            {
-                "index": s,
-                "faces": int(face_counts[s]),
-                "vertices": int(part.subset_vertex_starts[s + 1] - part.subset_vertex_starts[s]),
-                "fill": int(pal.size),
-                "palette": list(palettes[s]),
-                "palette_bone_ids": pal.tolist(),
-                "remap": {bone_names[b]: slot for slot, b in enumerate(pal.tolist())},
-            }
-        )
-    report = {
-        "object": obj.name,
-        "mesh": obj.data.name,
-        "modifier": modifier_label,
-        "armature": armature_name,
-        "profile": {
-            "id": profile.id,
-            "label": profile.label,
-            "source": profile.source,
-            "indexed": profile.indexed,
-            "max_influences": profile.max_influences,
-            "normals_halve_palette": profile.normals_halve_palette,
-        },
-        "blend_normals": bool(blend_normals),
-        "palette_size": size,
-        "fit_faces": bool(fit_faces),
-        "bones": list(bone_names),
-        "face_count": int(part.face_subset.size),
-        "vertex_count": influences.vertex_count,
-        "used_vertices": part.used_vertex_count,
-        "exported_vertices": part.exported_vertex_count,
-        "duplicated_vertices": part.duplicated_vertices,
-        "subset_count": part.subset_count,
-        "max_fill": part.max_fill,
-        "mean_fill": part.mean_fill,
-        "subsets": subsets,
-        "fitting": fitting,
-        # Linked duplicates: the subsets and table are on the mesh, so these objects have them too.
-        "shared_with": other_users(obj),
-        "written": {
+    report = PaletteReport(
+        object_name=obj.name,
+        mesh_name=obj.data.name,
+        modifier=modifier_label,
+        armature=armature_name,
+        profile=profile,
+        blend_normals=bool(blend_normals),
+        palette_size=size,
+        fit_faces=bool(fit_faces),
+        bones=tuple(bone_names),
+        partition=part,
+        vertex_count=influences.vertex_count,
+        fitting=fitting,
+        shared_with=tuple(other_users(obj)),
+        written={
             "face_attribute": SUBSET_ATTRIBUTE,
             "palettes_property": PALETTES_PROPERTY,
             "color_attribute": COLOR_ATTRIBUTE if show_colors else None,
         },
-    }
+    ).to_dict()
     colors = subset_colors(part.face_subset, face_starts) if show_colors else None
     return PalettePlan(profile, size, fit_faces, part, tuple(bone_names), part.face_subset, palettes, colors, report, source)
 

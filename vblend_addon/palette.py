@@ -55,6 +55,7 @@ exported once per distinct weight set.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -62,9 +63,20 @@ import numpy as np
 
 from .errors import InvalidRigError, PaletteFitError
 from .influences import UNUSED_SLOT, Influences
+from .metrics import finite_or_none, relative_error
+from .profiles import HardwareProfile
 from .skinning import normalized_blend_weights, skin_linear
 
-__all__ = ["PalettePartition", "face_bone_counts", "partition_palette", "skin_by_subset"]
+__all__ = [
+    "PalettePartition",
+    "face_bone_counts",
+    "partition_palette",
+    "skin_by_subset",
+    "FittingErrorMeter",
+    "FittingError",
+    "PaletteReport",
+    "subset_colors",
+]
 
 # Fixed odd multipliers for the row hash; fixed so the output is deterministic.
 _HASH_SEED = 0x5EED_0B0E
@@ -710,3 +722,208 @@ def skin_by_subset(
         # Only this draw call's palette is uploaded: matrices indexed by slot.
         out[lo:hi] = skin_linear(p[verts], partition.local_influences(s), mats[pal])
     return out
+
+
+class FittingErrorMeter:
+    """Fit Faces' error, frame by frame: the fitted against the unfitted linear blend of the exported vertices.
+
+    influences : (V, K) the mesh's influences, slots by weight (what the partition was built from)
+    partition  : the partition whose ``vertex_influences`` may be fitted
+    diagonal   : float >= 0, what relative errors divide by (the mesh's bounding diagonal)
+
+    Only the exported vertices whose influences fitting changed are blended.
+    Feed each frame with `add`; `result` gives the `FittingError`.
+    """
+
+    def __init__(self, influences: Influences, partition: PalettePartition, diagonal: float):
+        original_idx = influences.bone_indices[partition.subset_vertices]
+        original_w = influences.weights[partition.subset_vertices]
+        fitted = partition.vertex_influences
+        changed = np.flatnonzero(
+            (fitted.bone_indices != original_idx).any(axis=1) | (fitted.weights != original_w).any(axis=1)
+        )
+        self.partition = partition
+        self.diagonal = float(diagonal)
+        self.changed_count = int(changed.size)
+        # (N_changed,) int32: the mesh vertex of each changed exported vertex.
+        self.vertices = partition.subset_vertices[changed]
+        self._before = Influences(original_idx[changed], original_w[changed])
+        self._after = Influences(fitted.bone_indices[changed], fitted.weights[changed])
+        self._worst: tuple[float, int | None, int | None] = (0.0, None, None)
+
+    def add(self, frame: int, positions: np.ndarray, deform_matrices: np.ndarray, mask: np.ndarray | None) -> None:
+        """One frame.
+
+        positions       : (V, 3) float32, the modifier's input coordinates of every mesh vertex
+        deform_matrices : (B, 4, 4) float64, each bone's deform matrix in the space of ``positions``
+        mask            : (V,) float32 or None, the modifier's vertex group weight of every mesh vertex
+        """
+        if self.changed_count == 0:
+            return
+        p = positions[self.vertices]
+        m = mask[self.vertices] if mask is not None else None
+        d = np.linalg.norm(
+            skin_linear(p, self._after, deform_matrices, m).astype(np.float64)
+            - skin_linear(p, self._before, deform_matrices, m),
+            axis=1,
+        )
+        i = int(np.argmax(d))  # the first NaN, if any: an infinite error, never a perfect fit
+        value = float(d[i]) if not np.isnan(d[i]) else math.inf
+        if self._worst[1] is None or value > self._worst[0]:
+            self._worst = (value, int(frame), int(self.vertices[i]))
+
+    def result(self, frames: Sequence[int]) -> FittingError:
+        """frames : the frames fed to `add`, in order (the report gives the first and last)."""
+        value, frame, vertex = self._worst
+        return FittingError(
+            fitted_faces=int(self.partition.fitted_faces.size),
+            fitted_face_ids=tuple(self.partition.fitted_faces[:100].tolist()),
+            changed_exported_vertices=self.changed_count,
+            frames=(int(frames[0]), int(frames[-1])) if len(frames) else (),
+            max_error=value,
+            diagonal=self.diagonal,
+            worst_frame=frame,
+            worst_vertex=vertex,
+        )
+
+
+@dataclass(frozen=True)
+class FittingError:
+    """Fit Faces' displacement error over the frames (`FittingErrorMeter`).
+
+    fitted_face_ids : the first 100 fitted faces
+    frames          : (first, last) frame measured, () without frames
+    max_error       : the worst displacement (inf when a position was NaN); 0 when nothing changed
+    worst_frame, worst_vertex : where the max is, None when nothing changed
+    """
+
+    fitted_faces: int
+    fitted_face_ids: tuple[int, ...]
+    changed_exported_vertices: int
+    frames: tuple[int, ...]
+    max_error: float
+    diagonal: float
+    worst_frame: int | None
+    worst_vertex: int | None
+
+    def to_dict(self) -> dict:
+        """Strict-JSON values: a non-finite error becomes None, and relative_error_undefined says why."""
+        relative, undefined = relative_error(self.max_error, self.diagonal)
+        return {
+            "fitted_faces": self.fitted_faces,
+            "fitted_face_ids": list(self.fitted_face_ids),
+            "changed_exported_vertices": self.changed_exported_vertices,
+            "frames": list(self.frames),
+            "max_error": finite_or_none(self.max_error),
+            "max_error_relative": relative,
+            "relative_error_undefined": undefined,
+            "worst_frame": self.worst_frame,
+            "worst_vertex": self.worst_vertex,
+            "blend": "linear (the fixed-function hardware blend), the modifier's vertex group applied",
+        }
+
+
+# Hue steps of the golden ratio's conjugate (1 / phi): each new subset's hue lands in
+# the largest gap left by the earlier ones, so neighbours in index differ for any count.
+GOLDEN_RATIO_CONJUGATE = 0.618033988749895
+# Saturation and value of every subset colour: light enough to show shading, saturated enough to tell apart.
+SUBSET_SATURATION = 0.65
+SUBSET_VALUE = 0.95
+
+
+def subset_colors(face_subset: np.ndarray, face_starts: np.ndarray) -> np.ndarray:
+    """One colour per subset, flat over each face's corners.
+
+    face_subset : (F,) int, subset of each face
+    face_starts : (F + 1,) int, face f's corners are ``face_starts[f]:face_starts[f + 1]``
+    returns     : (C, 4) float32 linear RGBA per corner; subset s has hue
+                  ``s * GOLDEN_RATIO_CONJUGATE mod 1`` at `SUBSET_SATURATION` and `SUBSET_VALUE`
+    """
+    subsets = int(face_subset.max(initial=-1)) + 1
+    hue = (np.arange(subsets) * GOLDEN_RATIO_CONJUGATE) % 1.0
+    # HSV to RGB, vectorized over subsets.
+    k = (np.array([5.0, 3.0, 1.0])[None, :] + hue[:, None] * 6.0) % 6.0
+    rgb = SUBSET_VALUE - SUBSET_VALUE * SUBSET_SATURATION * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    palette = np.concatenate([rgb, np.ones((subsets, 1))], axis=1).astype(np.float32)
+    corner_subset = np.repeat(face_subset, np.diff(face_starts))
+    return palette[corner_subset] if subsets else np.zeros((0, 4), np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class PaletteReport:
+    """What `vblend.build_palette` found, for its message and the JSON report.
+
+    bones        : the skeleton's bone names, by global bone id
+    vertex_count : the mesh's vertices
+    shared_with  : the other objects using the mesh (linked duplicates): they get the subsets too
+    written      : what the operator writes where (names of the attribute, property and colours)
+    """
+
+    object_name: str
+    mesh_name: str
+    modifier: str
+    armature: str | None
+    profile: HardwareProfile
+    blend_normals: bool
+    palette_size: int
+    fit_faces: bool
+    bones: tuple[str, ...]
+    partition: PalettePartition
+    vertex_count: int
+    fitting: FittingError
+    shared_with: tuple[str, ...]
+    written: dict
+
+    def subsets(self) -> list[dict]:
+        """Per subset: its faces, exported vertices, fill, palette (names and ids) and the bone -> slot remap."""
+        part = self.partition
+        face_counts = np.bincount(part.face_subset, minlength=part.subset_count)
+        found = []
+        for s, pal in enumerate(part.palettes):
+            ids = pal.tolist()
+            found.append(
+                {
+                    "index": s,
+                    "faces": int(face_counts[s]),
+                    "vertices": int(part.subset_vertex_starts[s + 1] - part.subset_vertex_starts[s]),
+                    "fill": int(pal.size),
+                    "palette": [self.bones[b] for b in ids],
+                    "palette_bone_ids": ids,
+                    "remap": {self.bones[b]: slot for slot, b in enumerate(ids)},
+                }
+            )
+        return found
+
+    def to_dict(self) -> dict:
+        """Plain JSON-ready values (strict JSON: no NaN or Infinity)."""
+        part, profile = self.partition, self.profile
+        return {
+            "object": self.object_name,
+            "mesh": self.mesh_name,
+            "modifier": self.modifier,
+            "armature": self.armature,
+            "profile": {
+                "id": profile.id,
+                "label": profile.label,
+                "source": profile.source,
+                "indexed": profile.indexed,
+                "max_influences": profile.max_influences,
+                "normals_halve_palette": profile.normals_halve_palette,
+            },
+            "blend_normals": bool(self.blend_normals),
+            "palette_size": self.palette_size,
+            "fit_faces": bool(self.fit_faces),
+            "bones": list(self.bones),
+            "face_count": int(part.face_subset.size),
+            "vertex_count": self.vertex_count,
+            "used_vertices": part.used_vertex_count,
+            "exported_vertices": part.exported_vertex_count,
+            "duplicated_vertices": part.duplicated_vertices,
+            "subset_count": part.subset_count,
+            "max_fill": part.max_fill,
+            "mean_fill": part.mean_fill,
+            "subsets": self.subsets(),
+            "fitting": self.fitting.to_dict(),
+            "shared_with": list(self.shared_with),
+            "written": dict(self.written),
+        }

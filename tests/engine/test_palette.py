@@ -10,7 +10,9 @@ from hypothesis import strategies as st
 
 from vblend_addon.errors import InvalidRigError, PaletteFitError
 from vblend_addon.influences import influences_from_dense
-from vblend_addon.palette import partition_palette, skin_by_subset
+from vblend_addon.metrics import bounding_diagonal
+from vblend_addon.palette import FittingErrorMeter, PaletteReport, partition_palette, skin_by_subset, subset_colors
+from vblend_addon.profiles import get_profile
 from vblend_addon.skinning import skin_linear
 
 
@@ -277,3 +279,73 @@ def test_invalid_input_is_refused():
         partition_palette(np.array([0, 3]), np.array([0, 1, 5]), influences, 4)
     with pytest.raises(InvalidRigError, match="out of range"):
         partition_palette(np.array([0, 3]), np.arange(3), influences, 4, bone_count=2)
+
+
+def test_fitting_error_is_the_worst_distance_between_fitted_and_unfitted_blends():
+    positions, face_starts, corner_verts, influences, bones = chain_strip()
+    part = partition_palette(face_starts, corner_verts, influences, 2, fit_faces=True)
+    rng = np.random.default_rng(3)
+    frames = {5: random_matrices(rng, bones), 9: random_matrices(rng, bones)}
+    meter = FittingErrorMeter(influences, part, bounding_diagonal(positions))
+    expected = (0.0, None, None)
+    for frame, matrices in frames.items():
+        meter.add(frame, positions, matrices, None)
+        # The obvious way: every exported vertex, fitted against its mesh vertex's full weights.
+        full = skin_linear(positions, influences, matrices)[part.subset_vertices]
+        fitted = skin_linear(positions[part.subset_vertices], part.vertex_influences, matrices)
+        d = np.linalg.norm(fitted.astype(np.float64) - full, axis=1)
+        if d.max() > expected[0]:
+            expected = (float(d.max()), frame, int(part.subset_vertices[np.argmax(d)]))
+    report = meter.result(list(frames)).to_dict()
+    assert report["fitted_faces"] == 16 and report["frames"] == [5, 9]
+    assert report["changed_exported_vertices"] > 0
+    assert report["max_error"] == pytest.approx(expected[0], rel=1e-5)
+    assert (report["worst_frame"], report["worst_vertex"]) == expected[1:]
+    assert report["max_error_relative"] == pytest.approx(expected[0] / bounding_diagonal(positions), rel=1e-5)
+
+
+def test_fitting_error_on_nan_positions_is_not_finite_and_nothing_fitted_is_zero():
+    positions, face_starts, corner_verts, influences, bones = chain_strip()
+    matrices = random_matrices(np.random.default_rng(4), bones)
+    part = partition_palette(face_starts, corner_verts, influences, 2, fit_faces=True)
+    meter = FittingErrorMeter(influences, part, 1.0)
+    meter.add(1, np.full_like(positions, np.nan), matrices, None)
+    report = meter.result([1]).to_dict()
+    assert report["max_error"] is None and report["max_error_relative"] is None
+    assert report["relative_error_undefined"] == "the error is not finite (NaN or infinite positions)"
+    unfitted = partition_palette(face_starts, corner_verts, influences, 8)
+    meter = FittingErrorMeter(influences, unfitted, 1.0)
+    meter.add(1, positions, matrices, None)
+    report = meter.result([1]).to_dict()
+    assert report["max_error"] == 0.0 and report["worst_frame"] is None and report["changed_exported_vertices"] == 0
+
+
+def test_subset_colors_are_flat_per_face_and_distinct_per_subset():
+    face_subset = np.array([0, 1, 2, 1], np.int32)
+    face_starts = np.array([0, 3, 7, 10, 13], np.int64)
+    colors = subset_colors(face_subset, face_starts)
+    assert colors.shape == (13, 4) and colors.dtype == np.float32
+    np.testing.assert_array_equal(colors[:, 3], 1.0)
+    corner_subset = np.repeat(face_subset, np.diff(face_starts))
+    per_subset = [np.unique(colors[corner_subset == s], axis=0) for s in range(3)]
+    assert all(len(c) == 1 for c in per_subset)
+    assert len(np.unique(np.concatenate(per_subset), axis=0)) == 3
+    assert colors.min() >= 0.0 and colors.max() <= 1.0
+    assert subset_colors(np.zeros(0, np.int32), np.zeros(1, np.int64)).shape == (0, 4)
+
+
+def test_palette_report_lists_each_subset_with_its_remap():
+    positions, face_starts, corner_verts, influences, bones = chain_strip()
+    part = partition_palette(face_starts, corner_verts, influences, 4)
+    names = tuple(f"bone{b}" for b in range(bones))
+    meter = FittingErrorMeter(influences, part, bounding_diagonal(positions))
+    report = PaletteReport(
+        "Strip", "StripMesh", "Armature", "Rig", get_profile("D3D8_NONINDEXED_4"), False, 4, False, names, part,
+        influences.vertex_count, meter.result([]), (), {"face_attribute": "vblend_subset"},
+    ).to_dict()
+    assert report["subset_count"] == part.subset_count == len(report["subsets"])
+    assert sum(sub["faces"] for sub in report["subsets"]) == report["face_count"] == face_starts.size - 1
+    for sub, pal in zip(report["subsets"], part.palettes, strict=True):
+        assert sub["palette"] == [names[b] for b in pal]
+        assert sub["remap"] == {name: slot for slot, name in enumerate(sub["palette"])}
+    assert report["profile"]["id"] == "D3D8_NONINDEXED_4" and report["fitting"]["frames"] == []
