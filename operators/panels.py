@@ -23,12 +23,9 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..vblend_addon.errors import VBlendError
-from ..vblend_addon.influences import influences_from_dense
-from ..vblend_addon.palette import partition_palette
-from ..vblend_addon.profiles import CUSTOM_ID, effective_palette_size, list_profiles
+from ..vblend_addon.facts import subsets_per_profile, weight_facts
+from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
-from ..vblend_addon.skinning import BLENDER_MIN_CONTRIB
 from . import bake, bridge, verify
 from .common import guarded
 from .influences import STREAM_SOURCE
@@ -37,7 +34,6 @@ from .rig import require_finite_positions, require_mesh
 
 __all__ = [
     "MeshFacts",
-    "weight_facts",
     "compute_facts",
     "cached_facts",
     "deforming_armatures",
@@ -49,8 +45,6 @@ __all__ = [
     "VBLEND_PT_weight_paint",
 ]
 
-# |sum - 1| above this counts a weighted vertex as unnormalized.
-NORMALIZED_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -87,28 +81,6 @@ class MeshFacts:
         return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
 
 
-def weight_facts(weights: np.ndarray) -> tuple[tuple[int, ...], int, int, int]:
-    """(histogram, unnormalized, undeformed, invalid) of deforming weights.
-
-    weights : (V, G) float32, one column per deforming group, 0 = not in it
-    """
-    weights = np.asarray(weights, np.float32)
-    finite = np.isfinite(weights)
-    invalid_rows = ~finite.all(axis=1) | (weights < 0).any(axis=1)
-    counts = np.count_nonzero(weights, axis=1)
-    histogram = np.bincount(counts, minlength=1) if counts.size else np.zeros(1, np.int64)
-    totals = np.where(finite, weights, 0).sum(axis=1, dtype=np.float32)
-    weighted = counts > 0
-    unnormalized = weighted & (np.abs(totals - 1) > NORMALIZED_TOLERANCE) & ~invalid_rows
-    undeformed = ~(totals > BLENDER_MIN_CONTRIB)
-    return (
-        tuple(int(n) for n in histogram),
-        int(unnormalized.sum()),
-        int(undeformed.sum()),
-        int(invalid_rows.sum()),
-    )
-
-
 def deforming_armatures(obj: bpy.types.Object) -> list[tuple[str, bpy.types.Object | None]]:
     """(label, armature or None) for the ARMATURE parent and each Armature modifier, in stack order."""
     found = []
@@ -137,7 +109,7 @@ def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
     with bridge.DeformInputReader(obj, scene) as reader:
         weights = reader.read_weights(names)
     histogram, unnormalized, undeformed, invalid = weight_facts(weights)
-    subsets = _subsets_per_profile(obj.data, weights) if not invalid else ()
+    subsets = subsets_per_profile(*bridge.read_face_corners(obj.data), weights) if not invalid else ()
     written = _written_data_status(obj.data, names, weights)
     return MeshFacts(
         vertex_count=len(obj.data.vertices),
@@ -169,26 +141,6 @@ def _written_data_status(mesh, names: list[str], weights: np.ndarray) -> tuple[t
         return ()
     current = fingerprint_from_rows([weights.T], names, len(mesh.vertices), bridge.read_face_corners(mesh))
     return tuple((what, operator, source == current) for what, operator, source in stored)
-
-
-def _subsets_per_profile(mesh, weights: np.ndarray) -> tuple[tuple[str, int | str], ...]:
-    """Draw calls each fixed profile would need for these weights (no face fitting).
-
-    weights : (V, G) float32 deforming weights
-    """
-    face_starts, corner_verts = bridge.read_face_corners(mesh)
-    influences = influences_from_dense(weights)
-    found = []
-    for profile in list_profiles():
-        if profile.id == CUSTOM_ID:
-            continue
-        try:
-            size = effective_palette_size(profile, blend_normals=False)
-            partition = partition_palette(face_starts, corner_verts, influences, size, bone_count=weights.shape[1])
-            found.append((profile.id, int(partition.subset_count)))
-        except VBlendError:
-            found.append((profile.id, "faces need more bones (Fit Faces)"))
-    return tuple(found)
 
 
 _FACTS: dict[str, MeshFacts] = {}

@@ -271,24 +271,6 @@ def test_refresh_facts_poll_and_errors(vb, panels, empty_scene):
     assert panels.cached_facts(obj).influence_histogram == (0,)
 
 
-def test_weight_facts_counts(panels):
-    weights = np.array(
-        [
-            [0.5, 0.5, 0.0],  # normalized, 2 influences
-            [0.2, 0.2, 0.2],  # unnormalized, 3
-            [0.0, 0.0, 0.0],  # no weight: undeformed
-            [0.00005, 0.0, 0.0],  # total below 1e-4: undeformed and unnormalized
-            [np.nan, 1.0, 0.0],  # invalid
-            [-0.5, 1.5, 0.0],  # invalid
-        ],
-        np.float32,
-    )
-    histogram, unnormalized, undeformed, invalid = panels.weight_facts(weights)
-    assert histogram == (1, 1, 3, 1)
-    assert (unnormalized, undeformed, invalid) == (2, 2, 2)
-    assert panels.weight_facts(np.zeros((0, 2), np.float32))[0] == (0,)
-
-
 def test_armature_parent_and_modifier_without_object(vb, panels, empty_scene):
     obj = tube(vb, empty_scene)
     arm = obj.modifiers["Armature"].object
