@@ -49,7 +49,7 @@ from itertools import combinations
 import numpy as np
 
 from .errors import InvalidRigError
-from .influences import UNUSED_SLOT, Influences, require_finite_weights
+from .influences import UNUSED_SLOT, Influences, require_finite_weights, sort_slots
 from .metrics import ErrorAccumulator, ErrorStats, bounding_diagonal
 from .skinning import BLENDER_MIN_CONTRIB, LinearBlendPlan, affine_rows
 
@@ -152,15 +152,19 @@ class CappingReport:
 class CappedInfluences:
     """At most K influences per vertex, normalized, in the D3D8 blend layout.
 
-    influences : (V, K) bone indices int32 and weights float32; used slots
-                 first, weight descending, ties by bone index; unused slots
-                 are (-1, 0); used weights are > 0 and sum to 1 within 1e-6
-    report     : what capping did
+    influences   : (V, K) bone indices int32 and weights float32; used slots
+                   first, weight descending, ties by bone index; unused slots
+                   are (-1, 0); used weights are > 0 and sum to 1 within 1e-6
+    report       : what capping did
+    vertex_error : (V,) float64, each vertex's worst displacement of the capped
+                   blend against the full one over the pose set (the heatmap);
+                   None without positions and poses
     """
 
     influences: Influences
     max_influences: int
     report: CappingReport = field(repr=False)
+    vertex_error: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.influences.slot_count != self.max_influences:
@@ -207,26 +211,6 @@ class CappedInfluences:
         idx = self.influences.bone_indices
         first = np.where(idx[:, :1] >= 0, idx[:, :1], 0)
         return np.where(idx >= 0, idx, first).astype(np.int32)
-
-
-def _sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sort each row by weight descending, ties by bone index; zero weights last as (-1, 0).
-
-    bone_indices : (V, K) int
-    weights      : (V, K) float (float32 or float64), >= 0
-    returns      : (V, K) int32 and (V, K) weights of the input dtype
-    """
-    used = weights > 0
-    primary = np.where(used, -weights, np.inf)
-    # The sentinel in the indices' own dtype: numpy 2 refuses an int64 maximum next to int32 indices.
-    secondary = np.where(used, bone_indices, np.iinfo(bone_indices.dtype).max)
-    order = np.lexsort((secondary, primary), axis=-1)
-    w = np.take_along_axis(weights, order, axis=1)
-    idx = np.take_along_axis(bone_indices, order, axis=1)
-    used = w > 0
-    idx = np.where(used, idx, UNUSED_SLOT).astype(np.int32)
-    w = np.where(used, w, 0).astype(weights.dtype)
-    return idx, w
 
 
 def _validate_influences(influences: Influences) -> None:
@@ -569,6 +553,16 @@ def capping_error(
                         the space of ``positions``
     diagonal          : float, what relative errors divide by
     """
+    return _capping_errors(positions, full_influences, capped_influences, pose_matrices).stats(diagonal)
+
+
+def _capping_errors(
+    positions: np.ndarray,
+    full_influences: Influences,
+    capped_influences: Influences | CappedInfluences,
+    pose_matrices: np.ndarray,
+) -> ErrorAccumulator:
+    """`capping_error`'s accumulator (arguments as there): the statistics and each vertex's worst distance."""
     if isinstance(capped_influences, CappedInfluences):
         capped_influences = capped_influences.influences
     poses = affine_rows(pose_matrices)
@@ -578,7 +572,7 @@ def capping_error(
     acc = ErrorAccumulator(full_influences.vertex_count)
     for pose in poses:
         acc.add(full_plan.deform(positions, pose), capped_plan.deform(positions, pose))
-    return acc.stats(diagonal)
+    return acc
 
 
 def cap_influences(
@@ -626,7 +620,7 @@ def cap_influences(
         raise ValueError("OPTIMAL needs positions and pose_matrices (use sample_bone_rotations without animation).")
 
     # 1. Canonical input: sorted slots and Blender's normalized shares.
-    idx_in, w_in = _sort_slots(influences.bone_indices, influences.weights)
+    idx_in, w_in = sort_slots(influences.bone_indices, influences.weights)
     counts = (w_in > 0).sum(axis=1)
     totals = influences.totals()  # float32, as Blender and skin_linear sum
     usable = totals > BLENDER_MIN_CONTRIB
@@ -656,7 +650,7 @@ def cap_influences(
     w_out[exact] = w_in_k[exact]
     w_out[~usable] = 0
     target_idx[~usable] = UNUSED_SLOT
-    idx_out, w_out = _sort_slots(target_idx, w_out)
+    idx_out, w_out = sort_slots(target_idx, w_out)
 
     # 4. Quantization: integers summing exactly to the level, stored exactly.
     levels = QUANTIZE_LEVELS[quantize]
@@ -666,7 +660,7 @@ def cap_influences(
         q = quantize_weights(w_out, levels)
         w_q = (q / levels).astype(np.float32)
         quantization_weight_error = float(np.abs(w_q - w_out).max(initial=0.0))
-        idx_out, w_out = _sort_slots(idx_out, w_q)
+        idx_out, w_out = sort_slots(idx_out, w_q)
     capped = Influences(np.ascontiguousarray(idx_out), np.ascontiguousarray(w_out))
 
     # 5. Report.
@@ -676,10 +670,11 @@ def cap_influences(
     changed = ((a_idx != b_idx) | (a_w != b_w)).any(axis=1)
     present = (idx_in[:, :, None] == idx_out[:, None, :]).any(axis=2)
     dropped = (w_in > 0) & ~present & usable[:, None]
-    error = quantization_error = None
+    error = quantization_error = vertex_error = None
     if pos is not None and poses is not None:
         diagonal = bounding_diagonal(pos)
-        error = capping_error(pos, influences, capped, poses, diagonal)
+        errors = _capping_errors(pos, influences, capped, poses)
+        error, vertex_error = errors.stats(diagonal), errors.vertex_max
         if levels:
             quantization_error = capping_error(pos, unquantized, capped, poses, diagonal)
     report = CappingReport(
@@ -698,7 +693,7 @@ def cap_influences(
         quantization_error=quantization_error,
         quantization_weight_error_max=quantization_weight_error,
     )
-    return CappedInfluences(capped, k, report)
+    return CappedInfluences(capped, k, report, vertex_error)
 
 
 def sample_bone_rotations(
