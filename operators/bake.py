@@ -61,8 +61,16 @@ from bpy.props import BoolProperty
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge, compat
 from .common import FrameRangeProperties, guarded, poll_active_object, require_memory, restored_frame
-from .rig import MeshRig, armatures_in_rest_position, other_users, read_rig, require_editable, require_mesh
-from .verify import resolve_frames
+from .rig import (
+    MeshRig,
+    armatures_in_rest_position,
+    deforming_armatures,
+    other_users,
+    read_rig,
+    require_editable,
+    require_mesh,
+    resolve_frames,
+)
 
 __all__ = [
     "BAKED_PREFIX",
@@ -248,7 +256,7 @@ def _armature_modifiers_paused(obj: bpy.types.Object) -> Iterator[None]:
     only the armature (about 1 ms instead of 80 ms at 500k vertices), since
     vblend's kernel computes the deformation. The flags are put back afterwards.
     """
-    paused = [mod for mod in obj.modifiers if mod.type == "ARMATURE" and mod.show_viewport]
+    paused = [d.modifier for d in deforming_armatures(obj) if d.modifier is not None]
     try:
         for mod in paused:
             mod.show_viewport = False
@@ -390,8 +398,8 @@ def _stage_key(obj: bpy.types.Object, staging: _Staging, frame: int, positions: 
 
 def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging) -> list[str]:
     disabled = []
-    for mod in obj.modifiers:
-        if mod.type == "ARMATURE" and (mod.show_viewport or mod.show_render):
+    for mod in (d.modifier for d in deforming_armatures(obj, include_disabled=True) if d.modifier is not None):
+        if mod.show_viewport or mod.show_render:
             staging.modifier_flags.append((mod, mod.show_viewport, mod.show_render))
             mod.show_viewport = mod.show_render = False
             disabled.append(f"modifier '{mod.name}'")
@@ -490,7 +498,7 @@ def _bake_steps(
     obj.active_shape_key_index = max(index, 0)
     seconds["write"] += time.perf_counter() - started
 
-    if disable_modifier and obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
+    if disable_modifier and any(d.modifier is None for d in deforming_armatures(obj)):
         disabled.append("(the armature parent still deforms: unparent or change its parent type)")
     return BakeResult(
         object_name=obj.name,

@@ -69,8 +69,8 @@ from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo, files
 from .common import MAXFRAME, MINAFRAME
 from .panels import is_baked_key, operator_available
-from .rig import other_users, require_present
-from .verify import resolve_frames, verify_object
+from .rig import deformed_meshes, other_users, require_present, resolve_frames
+from .verify import verify_object
 
 __all__ = ["main", "load_input", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL", "INPUT_SUFFIXES"]
 
@@ -347,15 +347,6 @@ def _stderr_kept_on_success() -> Iterator[None]:
                     _write_all(fd, held.read())
 
 
-def _deformed_meshes(scene) -> list:
-    return [
-        o
-        for o in scene.objects
-        if o.type == "MESH"
-        and (any(m.type == "ARMATURE" for m in o.modifiers) or (o.parent and o.parent_type == "ARMATURE"))
-    ]
-
-
 def _targets(scene, names: list[str] | None) -> list:
     if names:
         targets = []
@@ -366,7 +357,7 @@ def _targets(scene, names: list[str] | None) -> list:
             require_present(obj)
             targets.append(obj)
         return targets
-    targets = _deformed_meshes(scene)
+    targets = deformed_meshes(scene)
     if not targets:
         # A linked mesh whose library file is gone is only an Empty placeholder: say so.
         for obj in scene.objects:
@@ -1086,7 +1077,7 @@ def _demo_lines(folder: str | None) -> list[dict]:
         line = {"verb": "demo", "file": f"demo:{name}", "saved": False, "error": None}
         objects = []
         try:
-            for obj in _deformed_meshes(scene):
+            for obj in deformed_meshes(scene):
                 _say(f"'{obj.name}': {bones} bones, up to {influences} influences per vertex")
                 steps = _demo_steps(obj, scene, folder)
                 objects.append({"object": obj.name, "passed": all(s["passed"] for s in steps), "steps": steps})

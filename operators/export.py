@@ -38,7 +38,7 @@ from .common import guarded, restored_frame
 from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_SOURCE, STREAM_WEIGHTS
 from .palette import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
 from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
-from .rig import armature_postmat, deform_group_names, require_armatures_present, require_mesh
+from .rig import armature_postmat, deform_group_names, deforming_armatures, require_armatures_present, require_mesh
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
 
@@ -83,14 +83,12 @@ def _require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]
 # NPZ -------------------------------------------------------------------------------------------------
 
 
-def _deforming_armatures(obj: bpy.types.Object) -> list[bpy.types.Object]:
-    """Every armature that deforms (or deformed, before the bake turned it off) the mesh, in stack order."""
+def _baked_armatures(obj: bpy.types.Object) -> list[bpy.types.Object]:
+    """Every armature that deforms (or deformed, before the bake turned it off) the mesh, in stack order, once each."""
     found = []
-    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
-        found.append(obj.parent)
-    for mod in obj.modifiers:
-        if mod.type == "ARMATURE" and mod.object is not None and mod.object not in found:
-            found.append(mod.object)
+    for deform in deforming_armatures(obj, include_disabled=True):
+        if deform.armature is not None and deform.armature.type == "ARMATURE" and deform.armature not in found:
+            found.append(deform.armature)
     return found
 
 
@@ -122,7 +120,7 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
     for i, (_frame, block) in enumerate(keys):
         positions[i] = bridge.read_shape_key_positions(block)
     rest = bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
-    armatures = _deforming_armatures(obj)
+    armatures = _baked_armatures(obj)
     bone_names = tuple(f"{arm.name}/{b.name}" for arm in armatures for b in arm.data.bones if b.use_deform)
     matrices = np.empty((len(keys), len(bone_names), 4, 4), np.float32)
     with restored_frame(scene):

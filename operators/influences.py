@@ -42,7 +42,6 @@ from ..vblend_addon.skinning import LinearBlendPlan
 from . import bridge, compat
 from .common import (
     FrameRangeProperties,
-    action_frame_range,
     frame_range,
     guarded,
     heat_colors,
@@ -55,7 +54,15 @@ from .common import (
     write_json_report,
 )
 from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
-from .rig import other_users, read_rig, require_editable, require_mesh, require_one_weighted_armature, selection_report
+from .rig import (
+    action_frames,
+    other_users,
+    read_rig,
+    require_editable,
+    require_mesh,
+    require_one_weighted_armature,
+    selection_report,
+)
 
 __all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 
@@ -581,11 +588,7 @@ def over_limit_mask(obj, scene, max_influences: int) -> np.ndarray:
 def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | None:
     """The pose-set frames, or None to sample rotations when there is no animation."""
     if use_action_range:
-        armature = next((m.object for m in obj.modifiers if m.type == "ARMATURE" and m.object), None)
-        if armature is None and obj.parent is not None and obj.parent.type == "ARMATURE":
-            armature = obj.parent
-        found = action_frame_range(armature) if armature is not None else None
-        return frame_range(*found, step, _LIMIT, f"the action range of '{armature.name}'") if found else None
+        return action_frames(obj, step, _LIMIT)
     return frame_range(start, end, step, _LIMIT)
 
 

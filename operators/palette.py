@@ -35,7 +35,7 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
-from ..vblend_addon.errors import InvalidRigError, PaletteFitError, UnsupportedFeatureError
+from ..vblend_addon.errors import InvalidRigError, PaletteFitError
 from ..vblend_addon.influences import UNUSED_SLOT, Influences
 from ..vblend_addon.metrics import finite_or_none, relative_error
 from ..vblend_addon.palette import PalettePartition, face_bone_counts, partition_palette
@@ -66,10 +66,11 @@ from .rig import (
     read_rig,
     require_editable,
     require_mesh,
+    require_one_skeleton,
     require_one_weighted_armature,
+    resolve_frames,
     selection_report,
 )
-from .verify import resolve_frames
 
 __all__ = [
     "SUBSET_ATTRIBUTE",
@@ -268,14 +269,7 @@ def subset_colors(face_subset: np.ndarray, face_starts: np.ndarray) -> np.ndarra
     return palette[corner_subset] if subsets else np.zeros((0, 4), np.float32)
 
 
-def _require_one_skeleton(obj: bpy.types.Object, rig: MeshRig) -> None:
-    """UnsupportedFeatureError naming the modifiers when more than one armature deforms the mesh."""
-    if len(rig.stack.modifiers) != 1:
-        labels = ", ".join(m.name for m in rig.stack.modifiers)
-        raise UnsupportedFeatureError(
-            f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures ({labels}): "
-            "a palette indexes one skeleton; disable all but one in the viewport."
-        )
+_ONE_SKELETON = "a palette indexes one skeleton"
 
 
 def plan_palette(
@@ -293,8 +287,7 @@ def plan_palette(
     size = effective_palette_size(profile, blend_normals)
     frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Build Palette")
     with restored_frame(scene), read_rig(obj, scene) as rig:
-        _require_one_skeleton(obj, rig)
-        mod = require_one_weighted_armature(rig, "split into palettes")
+        mod = require_one_weighted_armature(rig, "split into palettes", _ONE_SKELETON)
         require_free_attribute_names(obj, [SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE], "Build Palette")
         bone_names = mod.bone_names
         influences = _weight_sorted(mod.influences)
@@ -557,7 +550,7 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
 def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_size: int) -> np.ndarray:
     """(F,) bool: the faces whose vertices' bones (non-zero weight) are more than ``palette_size``."""
     with read_rig(obj, scene) as rig:
-        _require_one_skeleton(obj, rig)
+        require_one_skeleton(rig, _ONE_SKELETON)
         influences = rig.stack.modifiers[0].influences
     face_starts, corner_verts = bridge.read_face_corners(obj.data)
     return face_bone_counts(face_starts, corner_verts, influences) > palette_size

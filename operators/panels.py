@@ -32,14 +32,13 @@ from . import bake, bridge, verify
 from .common import guarded
 from .influences import STREAM_SOURCE
 from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
-from .rig import require_finite_positions, require_mesh
+from .rig import deforming_armatures, require_finite_positions, require_mesh
 
 __all__ = [
     "MeshFacts",
     "weight_facts",
     "compute_facts",
     "cached_facts",
-    "deforming_armatures",
     "operator_available",
     "is_baked_key",
     "draw_vblend",
@@ -110,21 +109,11 @@ def weight_facts(weights: np.ndarray) -> tuple[tuple[int, ...], int, int, int]:
     )
 
 
-def deforming_armatures(obj: bpy.types.Object) -> list[tuple[str, bpy.types.Object | None]]:
-    """(label, armature or None) for the ARMATURE parent and each Armature modifier, in stack order."""
-    found = []
-    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
-        found.append(("parent", obj.parent))
-    for mod in obj.modifiers:
-        if mod.type == "ARMATURE":
-            found.append((mod.name, mod.object))
-    return found
-
-
 def _deform_group_names(obj: bpy.types.Object) -> list[str]:
     """Groups that name a deforming bone of a deforming armature; every group when no armature deforms the mesh."""
     names = [g.name for g in obj.vertex_groups]
-    armatures = [arm for _label, arm in deforming_armatures(obj) if arm is not None and arm.type == "ARMATURE"]
+    deforms = deforming_armatures(obj, include_disabled=True)
+    armatures = [d.armature for d in deforms if d.armature is not None and d.armature.type == "ARMATURE"]
     if not armatures:
         return names
     return [n for n in names if any(n in a.data.bones and a.data.bones[n].use_deform for a in armatures)]
@@ -310,10 +299,10 @@ def _operator_button(layout, verb: str, settings) -> None:
 
 def _draw_facts(layout, obj, settings) -> None:
     box = layout.box()
-    armatures = deforming_armatures(obj)
+    armatures = deforming_armatures(obj, include_disabled=True)
     if not armatures:
         box.label(text="No armature deforms this mesh", icon="ERROR")
-    for label, armature in armatures:
+    for armature, label in ((d.armature, "parent" if d.modifier is None else d.modifier.name) for d in armatures):
         if armature is None:
             box.label(text=f"{label}: no armature object", icon="ERROR")
         else:

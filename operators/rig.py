@@ -28,8 +28,91 @@ from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPos
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import influences_from_group_weights
 from . import bridge
+from .common import action_frame_range, frame_range
 
-__all__ = ["MeshRig", "armature_postmat", "deform_group_names", "read_rig", "require_mesh", "require_editable", "require_finite_positions", "require_one_weighted_armature"]
+__all__ = [
+    "MeshRig",
+    "armature_postmat",
+    "deform_group_names",
+    "deformed_meshes",
+    "deforming_armatures",
+    "read_rig",
+    "require_mesh",
+    "require_editable",
+    "require_finite_positions",
+    "require_one_skeleton",
+    "require_one_weighted_armature",
+    "resolve_frames",
+]
+
+
+@dataclass(frozen=True)
+class DeformingArmature:
+    """One armature that deforms a mesh, and what brings it: the ARMATURE parent or an Armature modifier."""
+
+    armature: bpy.types.Object | None  # None: an Armature modifier without an object
+    modifier: bpy.types.ArmatureModifier | None  # None: the armature parent's implicit modifier
+
+    @property
+    def label(self) -> str:
+        if self.modifier is None:
+            return f"armature parent '{self.armature.name}'"
+        return f"modifier '{self.modifier.name}'"
+
+
+def deforming_armatures(obj: bpy.types.Object, include_disabled: bool = False) -> list[DeformingArmature]:
+    """The armatures deforming ``obj``, in stack order: the ARMATURE-type parent first, then each Armature modifier.
+
+    include_disabled : also the Armature modifiers turned off in the viewport. The
+                       bake's Turn Off Armature leaves them so, and what it baked
+                       still came from them (the NPZ export, the action range, the
+                       panel's facts, finding the deformed meshes); what deforms
+                       now (reading the rig, Rest Position) excludes them.
+
+    A modifier without an object is listed with ``armature`` None; the parent is
+    listed by its parent type alone (a parent from a missing library is an Empty
+    placeholder, and must still be found to be named).
+    """
+    found = []
+    if obj.parent is not None and obj.parent_type == "ARMATURE":
+        found.append(DeformingArmature(obj.parent, None))
+    for mod in obj.modifiers:
+        if mod.type == "ARMATURE" and (include_disabled or mod.show_viewport):
+            found.append(DeformingArmature(mod.object, mod))
+    return found
+
+
+def deformed_meshes(scene: bpy.types.Scene) -> list[bpy.types.Object]:
+    """The scene's meshes that an armature deforms or deformed (Armature modifiers turned off by a bake count)."""
+    return [o for o in scene.objects if o.type == "MESH" and deforming_armatures(o, include_disabled=True)]
+
+
+def _action_armature(obj: bpy.types.Object) -> bpy.types.Object | None:
+    """The first armature (in stack order, disabled modifiers included) whose action gives the frames."""
+    return next((d.armature for d in deforming_armatures(obj, include_disabled=True) if d.armature is not None), None)
+
+
+def resolve_frames(
+    obj, scene, use_action_range: bool, start: int, end: int, step: int, operator: str = "Verify"
+) -> list[int]:
+    """The frames to evaluate: the deforming armature's action range (the scene's without one), or the given range.
+
+    operator : named in the refusal of a range past Blender's frame limits
+    """
+    source = "frame range"
+    if use_action_range:
+        armature = _action_armature(obj)
+        found = action_frame_range(armature) if armature is not None else None
+        start, end = found if found else (scene.frame_start, scene.frame_end)
+        source = f"the action range of '{armature.name}'" if found else "the scene's frame range"
+    return frame_range(start, end, step, operator, source)
+
+
+def action_frames(obj, step: int, operator: str) -> list[int] | None:
+    """The deforming armature's action range, or None when it has no action."""
+    armature = _action_armature(obj)
+    found = action_frame_range(armature) if armature is not None else None
+    return frame_range(*found, step, operator, f"the action range of '{armature.name}'") if found else None
 
 
 @dataclass(frozen=True)
@@ -167,14 +250,13 @@ def require_armatures_present(obj: bpy.types.Object, enabled_only: bool) -> None
 
     enabled_only : check only the modifiers enabled in the viewport (the ones that deform)
     """
-    if obj.parent is not None and obj.parent_type == "ARMATURE" and missing_library(obj.parent) is not None:
-        raise _missing_library_error("Armature parent", obj.parent, obj.parent.library, f" of '{obj.name}'")
-    for mod in obj.modifiers:
-        if mod.type != "ARMATURE" or mod.object is None or (enabled_only and not mod.show_viewport):
+    for deform in deforming_armatures(obj, include_disabled=not enabled_only):
+        if deform.armature is None or missing_library(deform.armature) is None:
             continue
-        if missing_library(mod.object) is not None:
-            label = f" (the object of Armature modifier '{mod.name}' on '{obj.name}')"
-            raise _missing_library_error("Object", mod.object, mod.object.library, label)
+        if deform.modifier is None:
+            raise _missing_library_error("Armature parent", obj.parent, obj.parent.library, f" of '{obj.name}'")
+        label = f" (the object of Armature modifier '{deform.modifier.name}' on '{obj.name}')"
+        raise _missing_library_error("Object", deform.armature, deform.armature.library, label)
 
 
 def other_users(obj: bpy.types.Object) -> list[str]:
@@ -189,9 +271,7 @@ def other_users(obj: bpy.types.Object) -> list[str]:
 
 def armatures_in_rest_position(obj) -> list[str]:
     """Names of the armatures deforming ``obj`` (enabled modifiers, or the armature parent) that are in Rest Position."""
-    armatures = [m.object for m in obj.modifiers if m.type == "ARMATURE" and m.show_viewport and m.object is not None]
-    if obj.parent is not None and obj.parent_type == "ARMATURE":
-        armatures.append(obj.parent)
+    armatures = [d.armature for d in deforming_armatures(obj) if d.armature is not None]
     return sorted({a.name for a in armatures if a.type == "ARMATURE" and a.data.pose_position == "REST"})
 
 
@@ -259,26 +339,23 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
     changes their input, which vblend does not reproduce.
     """
     require_armatures_present(obj, enabled_only=True)
+    stack = list(obj.modifiers)
     sources = []
-    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
-        sources.append((f"armature parent '{obj.parent.name}'", obj.parent, None))
-    trailing = []
-    for mod in obj.modifiers:
-        if not mod.show_viewport:
-            continue
-        if mod.type != "ARMATURE":
-            trailing.append(mod)
-            continue
-        if trailing:
-            first = trailing[0]
-            raise UnsupportedFeatureError(
-                f"Mesh '{obj.name}': modifier '{first.name}' ({first.type}) comes before Armature modifier "
-                f"'{mod.name}'; vblend reproduces Armature modifiers only, on the mesh as it is. Move it "
-                "after the Armature modifiers or disable it in the viewport."
-            )
-        if mod.object is None:
-            raise InvalidRigError(f"Armature modifier '{mod.name}' on '{obj.name}' has no armature object.")
-        sources.append((f"modifier '{mod.name}'", mod.object, mod))
+    for deform in deforming_armatures(obj):
+        mod = deform.modifier
+        if mod is not None:
+            before = [m for m in stack[: stack.index(mod)] if m.show_viewport and m.type != "ARMATURE"]
+            if before:
+                raise UnsupportedFeatureError(
+                    f"Mesh '{obj.name}': modifier '{before[0].name}' ({before[0].type}) comes before Armature modifier "
+                    f"'{mod.name}'; vblend reproduces Armature modifiers only, on the mesh as it is. Move it "
+                    "after the Armature modifiers or disable it in the viewport."
+                )
+            if deform.armature is None:
+                raise InvalidRigError(f"Armature modifier '{mod.name}' on '{obj.name}' has no armature object.")
+        sources.append((deform.label, deform.armature, mod))
+    modifiers = [mod for _label, _arm, mod in sources if mod is not None]
+    trailing = [m for m in stack[stack.index(modifiers[-1]) + 1 if modifiers else 0 :] if m.show_viewport]
     if not sources:
         raise _no_armature_error(obj)
     for label, armature, _mod in sources:
@@ -527,21 +604,34 @@ def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> No
         )
 
 
-def require_one_weighted_armature(rig: MeshRig, action: str) -> ArmatureDeform:
-    """The rig's one armature deformation, if some vertex has a weight on one of its deforming bones.
+def require_one_skeleton(rig: MeshRig, reason: str) -> None:
+    """UnsupportedFeatureError naming the armatures when more than one deforms the mesh.
 
-    InvalidRigError, naming the armatures, the groups or the armature, for a
-    mesh that several armatures deform, an armature without bones, or groups
-    that name none of its deforming bones: there is nothing to ``action``.
+    reason : why one skeleton is needed ("a palette indexes one skeleton")
     """
-    obj, modifiers = rig.obj, rig.stack.modifiers
+    modifiers = rig.stack.modifiers
     if len(modifiers) != 1:
         labels = ", ".join(m.name for m in modifiers)
-        raise InvalidRigError(
-            f"Mesh '{obj.name}' is deformed by {len(modifiers)} armatures ({labels}): vblend can {action} "
-            "for exactly one skeleton; disable all but one in the viewport."
+        raise UnsupportedFeatureError(
+            f"Mesh '{rig.obj.name}' is deformed by {len(modifiers)} armatures ({labels}): {reason}; "
+            "disable all but one in the viewport."
         )
-    deform, source = modifiers[0], rig.sources[0]
+
+
+def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: str | None = None) -> ArmatureDeform:
+    """The rig's one armature deformation, if some vertex has a weight on one of its deforming bones.
+
+    skeleton_reason : the reason named when several armatures deform the mesh
+                      (default: "vblend can <action> for exactly one skeleton")
+
+    UnsupportedFeatureError for a mesh that several armatures deform
+    (require_one_skeleton); InvalidRigError, naming the groups or the armature,
+    for an armature without bones, or groups
+    that name none of its deforming bones: there is nothing to ``action``.
+    """
+    require_one_skeleton(rig, skeleton_reason or f"vblend can {action} for exactly one skeleton")
+    obj = rig.obj
+    deform, source = rig.stack.modifiers[0], rig.sources[0]
     if len(source.armature.data.bones) == 0:
         raise InvalidRigError(
             f"Armature '{source.armature.name}' ({source.label} of '{obj.name}') has no bones: nothing to {action}."

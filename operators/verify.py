@@ -21,8 +21,6 @@ from ..vblend_addon.verification import (
 from . import bridge, compat
 from .common import (
     FrameRangeProperties,
-    action_frame_range,
-    frame_range,
     guarded,
     heat_colors,
     poll_active_object,
@@ -32,31 +30,9 @@ from .common import (
     viewport_disabled,
     write_json_report,
 )
-from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh
+from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh, resolve_frames
 
-__all__ = ["verify_object", "resolve_frames", "VBLEND_OT_verify"]
-
-
-def resolve_frames(
-    obj, scene, use_action_range: bool, start: int, end: int, step: int, operator: str = "Verify"
-) -> list[int]:
-    """The frames to check: the deforming armature's action range, or the given range.
-
-    operator : named in the refusal of a range past Blender's frame limits
-    """
-    source = "frame range"
-    if use_action_range:
-        armature = None
-        for mod in obj.modifiers:
-            if mod.type == "ARMATURE" and mod.object is not None:
-                armature = mod.object
-                break
-        if armature is None and obj.parent is not None and obj.parent.type == "ARMATURE":
-            armature = obj.parent
-        found = action_frame_range(armature) if armature is not None else None
-        start, end = found if found else (scene.frame_start, scene.frame_end)
-        source = f"the action range of '{armature.name}'" if found else "the scene's frame range"
-    return frame_range(start, end, step, operator, source)
+__all__ = ["verify_object", "VBLEND_OT_verify"]
 
 
 def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> None:

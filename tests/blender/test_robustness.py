@@ -244,6 +244,43 @@ def test_several_armatures_are_refused_by_name(vb, two_armatures, tmp_path, mult
     verify_passes(obj, tmp_path)
 
 
+def test_several_armatures_are_one_refusal_of_one_type(vb, two_armatures, empty_scene):
+    """Limit and Build Palette refuse a second skeleton through one check: the same error type."""
+    obj, _, _ = two_armatures
+    errors = vb.vblend_addon.errors
+    with pytest.raises(errors.UnsupportedFeatureError, match="vblend can cap influences for exactly one skeleton"):
+        vb.operators.influences.plan_capping(obj, empty_scene, 1, "OPTIMAL", "NONE", None)
+    with pytest.raises(errors.UnsupportedFeatureError, match="a palette indexes one skeleton"):
+        vb.operators.palette.plan_palette(obj, empty_scene, vb.vblend_addon.profiles.PROFILES[0])
+
+
+def test_deforming_armatures_in_stack_order_with_or_without_disabled_modifiers(vb, two_armatures, empty_scene):
+    obj, arm, second = two_armatures
+    rig = vb.operators.rig
+    obj.parent_type = "ARMATURE"
+    empty = obj.modifiers.new("NoObject", "ARMATURE")
+    second.show_viewport = False
+
+    def listed(include_disabled):
+        return [(d.armature and d.armature.name, d.modifier and d.modifier.name, d.label) for d in rig.deforming_armatures(obj, include_disabled)]
+
+    first = obj.modifiers["Armature"]
+    assert listed(False) == [
+        (arm.name, None, f"armature parent '{arm.name}'"),
+        (first.object.name, "Armature", "modifier 'Armature'"),
+        (None, "NoObject", "modifier 'NoObject'"),
+    ]
+    assert listed(True) == [*listed(False)[:2], (second.object.name, "Armature2", "modifier 'Armature2'"), listed(False)[2]]
+    # A mesh whose only Armature modifier is off (the bake's Turn Off Armature) is still a deformed mesh.
+    obj.parent = None
+    for mod in (first, empty):
+        obj.modifiers.remove(mod)
+    assert rig.deforming_armatures(obj) == []
+    assert obj in rig.deformed_meshes(empty_scene)
+    obj.modifiers.remove(second)
+    assert obj not in rig.deformed_meshes(empty_scene)
+
+
 def test_armature_parent_and_modifier_deform_twice_and_are_refused(vb, tube, tmp_path):
     obj, _ = tube
     obj.parent_type = "ARMATURE"
