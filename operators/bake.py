@@ -48,7 +48,6 @@ Transaction and cancel
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager
@@ -61,6 +60,7 @@ from bpy.props import BoolProperty
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge, compat
 from .common import FrameRangeProperties, guarded, poll_active_object, require_memory, restored_frame
+from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
 from .rig import (
     MeshRig,
     armatures_in_rest_position,
@@ -73,10 +73,7 @@ from .rig import (
 )
 
 __all__ = [
-    "BAKED_PREFIX",
     "BakeResult",
-    "baked_key_name",
-    "baked_frame",
     "baked_keys",
     "chunk_frames",
     "BakeJob",
@@ -84,26 +81,7 @@ __all__ = [
     "VBLEND_OT_bake_shape_keys",
 ]
 
-BAKED_PREFIX = "vblend_"
-_BAKED_NAME = re.compile(r"^vblend_(-?\d+)$")
-_STAGING_PREFIX = ".vblend_staging_"
-
 Progress = Callable[[int], None]
-
-
-def baked_key_name(frame: int) -> str:
-    """``vblend_0001`` for frame 1: the frame zero-padded to 4 digits."""
-    return f"{BAKED_PREFIX}{frame:04d}"
-
-
-def baked_frame(name: str) -> int | None:
-    """The frame a baked key's name encodes, or None for any other key."""
-    match = _BAKED_NAME.match(name)
-    if match is None:
-        return None
-    frame = int(match.group(1))
-    # Only the exact spelling vblend writes (vblend_0001, vblend_-001, vblend_12345).
-    return frame if baked_key_name(frame) == name else None
 
 
 def baked_keys(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:
@@ -385,10 +363,10 @@ def _stage_key(obj: bpy.types.Object, staging: _Staging, frame: int, positions: 
     positions : (V, 3) float32, the frame's deformed positions
     """
     if obj.data.shape_keys is None:
-        obj.shape_key_add(name="Basis", from_mix=False)
+        obj.shape_key_add(name=REFERENCE_KEY, from_mix=False)
         staging.added_basis = True
     reference = obj.data.shape_keys.reference_key
-    block = obj.shape_key_add(name=f"{_STAGING_PREFIX}{frame}", from_mix=False)
+    block = obj.shape_key_add(name=f"{STAGING_PREFIX}{frame}", from_mix=False)
     staging.key_names.append(block.name)
     block.relative_key = reference
     block.value = 0.0  # shape_key_add makes keys at 1.0; at 0 it changes no later frame's input

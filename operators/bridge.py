@@ -24,6 +24,7 @@ import numpy as np
 
 from ..vblend_addon.errors import InvalidRigError
 from . import compat
+from .names import READ_RENAME_PREFIX, TEMP_PREFIX
 
 __all__ = [
     "read_positions",
@@ -43,7 +44,6 @@ __all__ = [
     "write_attribute",
 ]
 
-_TEMP_PREFIX = ".vblend_tmp"
 _GROUPS_PER_EVALUATION = 32
 
 
@@ -95,7 +95,7 @@ def read_bbone_joint_matrices(pose_bone: bpy.types.PoseBone, rest: bool) -> np.n
 
 def _weight_reader_node_group(group_names: list[str], prefix: str) -> bpy.types.NodeTree:
     """A Geometry Nodes tree that copies each named vertex group into a float attribute."""
-    tree = bpy.data.node_groups.new(_TEMP_PREFIX + "_weights", "GeometryNodeTree")
+    tree = bpy.data.node_groups.new(TEMP_PREFIX + "_weights", "GeometryNodeTree")
     tree.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
     tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
     group_in = tree.nodes.new("NodeGroupInput")
@@ -153,7 +153,7 @@ def _readable_group_names(obj: bpy.types.Object, group_names: list[str]) -> Iter
                     f"Vertex group '{name}' of '{obj.name}' has the name of a mesh attribute, which Geometry Nodes "
                     "would read instead, and linked data cannot be renamed for the read: make it local first."
                 )
-            temp = f"vblend_read_{len(renamed)}"
+            temp = f"{READ_RENAME_PREFIX}{len(renamed)}"
             while obj.vertex_groups.get(temp) is not None or mesh.attributes.get(temp) is not None:
                 temp += "_"
             group.name = temp
@@ -187,7 +187,7 @@ class DeformInputReader:
 
     def _ensure_probe(self) -> bpy.types.Object:
         if self._probe is None:
-            probe = bpy.data.objects.new(_TEMP_PREFIX, self._source.data)
+            probe = bpy.data.objects.new(TEMP_PREFIX, self._source.data)
             # Shape-key evaluation reads these object settings.
             probe.show_only_shape_key = self._source.show_only_shape_key
             probe.active_shape_key_index = self._source.active_shape_key_index
@@ -226,7 +226,7 @@ class DeformInputReader:
         if not group_names or vertex_count == 0:
             return
         probe = self._ensure_probe()
-        prefix = _TEMP_PREFIX + "_w"
+        prefix = TEMP_PREFIX + "_w"
         # A chain of Store nodes costs more than linearly in its length
         # (measured: 65 groups 0.16 s, 260 groups 3.8 s), so read in batches.
         for first in range(0, len(group_names), _GROUPS_PER_EVALUATION):
@@ -234,7 +234,7 @@ class DeformInputReader:
             block = out[first : first + len(batch)] if out is not None else np.empty((len(batch), vertex_count), np.float32)
             with _readable_group_names(self._source, batch) as readable:
                 self._tree = _weight_reader_node_group(readable, prefix)
-                modifier = probe.modifiers.new(_TEMP_PREFIX, "NODES")
+                modifier = probe.modifiers.new(TEMP_PREFIX, "NODES")
                 modifier.node_group = self._tree
                 try:
                     depsgraph = bpy.context.evaluated_depsgraph_get()
@@ -319,12 +319,12 @@ def require_no_temporary_names(obj: bpy.types.Object) -> None:
     vblend's group rewrite makes, renames and removes groups and attributes
     with that prefix: it would take the user's for its own.
     """
-    taken = [("vertex group", g.name) for g in obj.vertex_groups if g.name.startswith(_TEMP_PREFIX)]
-    taken += [("attribute", a.name) for a in obj.data.attributes if a.name.startswith(_TEMP_PREFIX)]
+    taken = [("vertex group", g.name) for g in obj.vertex_groups if g.name.startswith(TEMP_PREFIX)]
+    taken += [("attribute", a.name) for a in obj.data.attributes if a.name.startswith(TEMP_PREFIX)]
     if taken:
         what, name = taken[0]
         raise InvalidRigError(
-            f"Mesh '{obj.name}' has a {what} named '{name}': vblend uses names starting with '{_TEMP_PREFIX}' "
+            f"Mesh '{obj.name}' has a {what} named '{name}': vblend uses names starting with '{TEMP_PREFIX}' "
             "for its temporary groups and attributes while it rewrites groups; rename it first."
         )
 
@@ -342,7 +342,7 @@ def read_zero_weight_members(obj: bpy.types.Object, group_names: list[str]) -> n
     if not group_names or not len(mesh.vertices):
         return zero
     copy = mesh.copy()
-    probe = bpy.data.objects.new(_TEMP_PREFIX + "_members", copy)
+    probe = bpy.data.objects.new(TEMP_PREFIX + "_members", copy)
     try:
         with bpy.context.temp_override(
             object=probe, active_object=probe, selected_objects=[probe], selected_editable_objects=[probe]
@@ -378,7 +378,7 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
     active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
     active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
     obj.vertex_groups.clear()
-    temp_name = _TEMP_PREFIX + "_group"
+    temp_name = TEMP_PREFIX + "_group"
     with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
         for g, name in enumerate(group_names):
             attribute = _set_point_attribute(mesh, temp_name, weights[:, g], "FLOAT")
@@ -431,7 +431,7 @@ def replace_vertex_groups(
     locked = {g.name: g.lock_weight for g in obj.vertex_groups}
     active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
     active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
-    temp_name = _TEMP_PREFIX + "_group"
+    temp_name = TEMP_PREFIX + "_group"
     with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
         for g, name in enumerate(group_names):
             obj.vertex_groups.remove(obj.vertex_groups[name])
@@ -447,7 +447,7 @@ def replace_vertex_groups(
         if [g.name for g in obj.vertex_groups] != order:
             position = {name: i for i, name in enumerate(order)}
             for group in obj.vertex_groups:
-                group.name = f"{_TEMP_PREFIX}_sort_{position[group.name]:06d}"
+                group.name = f"{TEMP_PREFIX}_sort_{position[group.name]:06d}"
             bpy.ops.object.vertex_group_sort(sort_type="NAME")
             for group in obj.vertex_groups:
                 group.name = order[int(group.name.rsplit("_", 1)[1])]
@@ -691,17 +691,17 @@ def _repair_partial_replace(obj: bpy.types.Object, names: list[str], rewritten: 
     ``rewritten`` removed (made again here, empty, to be rewritten): the other
     groups were never touched, so they keep even their zero-weight members.
     """
-    sort_prefix = f"{_TEMP_PREFIX}_sort_"
+    sort_prefix = f"{TEMP_PREFIX}_sort_"
     for group in list(obj.vertex_groups):
         if group.name.startswith(sort_prefix):
             position = int(group.name[len(sort_prefix):])
             if position >= len(names) or obj.vertex_groups.get(names[position]) is not None:
                 return False
             group.name = names[position]
-    temporary = obj.vertex_groups.get(_TEMP_PREFIX + "_group")
+    temporary = obj.vertex_groups.get(TEMP_PREFIX + "_group")
     if temporary is not None:
         obj.vertex_groups.remove(temporary)
-    remove_attribute(obj.data, _TEMP_PREFIX + "_group")
+    remove_attribute(obj.data, TEMP_PREFIX + "_group")
     present = {g.name for g in obj.vertex_groups}
     if not present <= set(names) or not set(names) - present <= set(rewritten):
         return False

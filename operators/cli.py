@@ -68,7 +68,8 @@ from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo, files
 from .common import MAXFRAME, MINAFRAME
-from .panels import is_baked_key, operator_available
+from .names import is_baked_key_name
+from .panels import operator_available
 from .rig import deformed_meshes, other_users, require_present, resolve_frames
 from .verify import verify_object
 
@@ -562,7 +563,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
         keys = obj.data.shape_keys
         entry.setdefault("shape_keys_before", keys_before)
         entry.setdefault("shape_keys_after", _shape_key_count(obj))
-        entry.setdefault("baked_frames", sum(is_baked_key(k.name) for k in keys.key_blocks) if keys else 0)
+        entry.setdefault("baked_frames", sum(is_baked_key_name(k.name) for k in keys.key_blocks) if keys else 0)
         entry.setdefault("shared_with", other_users(obj))  # linked duplicates have the keys too
     if args.verb == "export":
         run.outputs[options["filepath"]] = f"'{obj.name}' of '{run.input_path}'"
@@ -1039,7 +1040,7 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
         "bake",
         "bake_shape_keys",
         {"use_action_range": True},
-        lambda r: f"{sum(is_baked_key(k.name) for k in obj.data.shape_keys.key_blocks)} frames baked into shape keys",
+        lambda r: f"{sum(is_baked_key_name(k.name) for k in obj.data.shape_keys.key_blocks)} frames baked into shape keys",
     )
     for fmt in ("GLB", "NPZ"):
         path = os.path.join(folder, f"{bpy.path.clean_name(obj.name)}.{fmt.lower()}")

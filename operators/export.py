@@ -35,9 +35,17 @@ from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, compat, files
 from .bake import baked_keys
 from .common import guarded, restored_frame
-from .influences import STREAM_BONES, STREAM_INDICES, STREAM_MAX_INFLUENCES, STREAM_SOURCE, STREAM_WEIGHTS
-from .palette import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
-from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
+from .names import (
+    BAKED_PREFIX,
+    PALETTE_SOURCE_PROPERTY,
+    PALETTES_PROPERTY,
+    STREAM_BONES,
+    STREAM_INDICES,
+    STREAM_MAX_INFLUENCES,
+    STREAM_SOURCE,
+    STREAM_WEIGHTS,
+    SUBSET_ATTRIBUTE,
+)
 from .rig import armature_postmat, deform_group_names, deforming_armatures, require_armatures_present, require_mesh
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
@@ -76,7 +84,7 @@ def _require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]
     require_armatures_present(obj, enabled_only=False)
     keys = baked_keys(obj)
     if not keys:
-        raise InvalidRigError(f"Mesh '{obj.name}' has no baked frames (vblend_#### shape keys): bake it first.")
+        raise InvalidRigError(f"Mesh '{obj.name}' has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first.")
     return keys
 
 
@@ -192,7 +200,7 @@ def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...]) -> d
                 padded[:, :k] = indices
                 optional["packed_indices"] = pack_d3dcolor_indices(padded)
     if has_palette:
-        _require_current(obj, mesh.get(PALETTE_SOURCE), current, "palettes", "Build Palette", "run Build Palette again")
+        _require_current(obj, mesh.get(PALETTE_SOURCE_PROPERTY), current, "palettes", "Build Palette", "run Build Palette again")
         palettes = [[prefix + name for name in subset] for subset in mesh[PALETTES_PROPERTY]]
         if all(name in position for subset in palettes for name in subset):
             width = max((len(subset) for subset in palettes), default=0)

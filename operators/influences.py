@@ -53,6 +53,21 @@ from .common import (
     show_color_attribute,
     write_json_report,
 )
+from .names import (
+    BACKUP_EDITED,
+    BACKUP_GROUP_ATTR,
+    BACKUP_GROUPS,
+    BACKUP_VERTICES,
+    BACKUP_WEIGHT_ATTR,
+    BACKUP_WRITTEN,
+    STREAM_BONES,
+    STREAM_INDICES,
+    STREAM_MAX_INFLUENCES,
+    STREAM_SOURCE,
+    STREAM_WEIGHTS,
+)
+from .names import CAPPING_HEATMAP as HEATMAP
+from .names import LIMIT_PROPERTIES as _PROPERTIES
 from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
 from .rig import (
     action_frames,
@@ -66,26 +81,6 @@ from .rig import (
 
 __all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 
-BACKUP_GROUPS = "vblend_backup_groups"
-BACKUP_GROUP_ATTR = ".vblend_backup_group_{}"
-BACKUP_WEIGHT_ATTR = ".vblend_backup_weight_{}"
-STREAM_BONES = "vblend_blend_bones"
-STREAM_INDICES = "vblend_blend_indices"
-STREAM_WEIGHTS = "vblend_blend_weights"
-STREAM_MAX_INFLUENCES = "vblend_blend_max_influences"
-# Fingerprint of the capped weights and faces the stream describes (vblend_addon.provenance).
-STREAM_SOURCE = "vblend_blend_source"
-# Fingerprint of what Limit last wrote into each backed-up group, in BACKUP_GROUPS order.
-BACKUP_WRITTEN = "vblend_backup_written"
-# Backed-up groups found edited when a later Limit ran (Restore warns about them).
-BACKUP_EDITED = "vblend_backup_edited"
-# The vertex count when Limit wrote the fingerprints (they only compare on the same vertices).
-BACKUP_VERTICES = "vblend_backup_vertex_count"
-# Custom properties limit_influences writes (restore_influences removes them).
-_PROPERTIES = (
-    BACKUP_GROUPS, BACKUP_WRITTEN, BACKUP_EDITED, BACKUP_VERTICES, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE
-)
-HEATMAP = "vblend_capping_error"
 
 SAMPLED_POSES = 24
 # The operator's name in messages.

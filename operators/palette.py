@@ -59,6 +59,14 @@ from .common import (
     show_color_attribute,
     write_json_report,
 )
+from .names import PALETTE_FIT_FACES_PROPERTY as FIT_FACES_PROPERTY
+from .names import PALETTE_INFLUENCES_PROPERTY as INFLUENCES_PROPERTY
+from .names import PALETTE_PROFILE_PROPERTY as PROFILE_PROPERTY
+from .names import PALETTE_PROPERTIES as _PROPERTIES
+from .names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
+from .names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
+from .names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
+from .names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
 from .properties import PROFILE_ITEMS
 from .rig import (
     MeshRig,
@@ -73,32 +81,12 @@ from .rig import (
 )
 
 __all__ = [
-    "SUBSET_ATTRIBUTE",
-    "COLOR_ATTRIBUTE",
-    "PALETTES_PROPERTY",
-    "PROFILE_PROPERTY",
-    "SIZE_PROPERTY",
-    "INFLUENCES_PROPERTY",
-    "FIT_FACES_PROPERTY",
     "PalettePlan",
     "plan_palette",
     "apply_palette",
     "subset_colors",
     "VBLEND_OT_build_palette",
 ]
-
-SUBSET_ATTRIBUTE = "vblend_subset"
-COLOR_ATTRIBUTE = "vblend_subset_color"
-PALETTES_PROPERTY = "vblend_palettes"
-PROFILE_PROPERTY = "vblend_palette_profile"
-SIZE_PROPERTY = "vblend_palette_size"
-INFLUENCES_PROPERTY = "vblend_palette_max_influences"
-FIT_FACES_PROPERTY = "vblend_palette_fit_faces"
-# Fingerprint of the weights and faces the subsets were built from (vblend_addon.provenance).
-SOURCE_PROPERTY = "vblend_palette_source"
-_PROPERTIES = (PALETTES_PROPERTY, PROFILE_PROPERTY, SIZE_PROPERTY, INFLUENCES_PROPERTY, FIT_FACES_PROPERTY, SOURCE_PROPERTY)
-
-
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,10 +28,9 @@ from ..vblend_addon.influences import influences_from_dense
 from ..vblend_addon.palette import partition_palette
 from ..vblend_addon.profiles import CUSTOM_ID, effective_palette_size, list_profiles
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bake, bridge, verify
+from . import bridge, verify
 from .common import guarded
-from .influences import STREAM_SOURCE
-from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
+from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE, is_baked_key_name
 from .rig import deforming_armatures, require_finite_positions, require_mesh
 
 __all__ = [
@@ -40,7 +39,6 @@ __all__ = [
     "compute_facts",
     "cached_facts",
     "operator_available",
-    "is_baked_key",
     "draw_vblend",
     "VBLEND_OT_refresh_facts",
     "VBLEND_PT_mesh_data",
@@ -151,7 +149,7 @@ def _written_data_status(mesh, names: list[str], weights: np.ndarray) -> tuple[t
         (what, operator, mesh.get(key))
         for what, operator, key in (
             ("Blend stream", "Limit Influences", STREAM_SOURCE),
-            ("Palettes", "Build Palette", PALETTE_SOURCE),
+            ("Palettes", "Build Palette", PALETTE_SOURCE_PROPERTY),
         )
         if key in mesh
     ]
@@ -347,7 +345,7 @@ def _draw_facts(layout, obj, settings) -> None:
 
     keys = obj.data.shape_keys
     names = keys.key_blocks.keys() if keys is not None else []
-    baked = sum(1 for name in names if is_baked_key(name))
+    baked = sum(1 for name in names if is_baked_key_name(name))
     if not names:
         box.label(text="No shape keys", icon="SHAPEKEY_DATA")
     else:
@@ -369,14 +367,6 @@ def _draw_facts(layout, obj, settings) -> None:
             ),
             icon="CHECKMARK" if result.passed else "CANCEL",
         )
-
-
-def is_baked_key(name: str) -> bool:
-    """A ``vblend_<frame>`` key written by vblend.bake_shape_keys."""
-    baked_frame = getattr(bake, "baked_frame", None)
-    if baked_frame is not None:
-        return baked_frame(name) is not None
-    return name.startswith("vblend_")
 
 
 def _draw_settings(layout, settings) -> None:

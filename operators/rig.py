@@ -29,6 +29,7 @@ from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import influences_from_group_weights
 from . import bridge
 from .common import action_frame_range, frame_range
+from .names import is_baked_key_name
 
 __all__ = [
     "MeshRig",
@@ -374,18 +375,13 @@ def _no_armature_error(obj: bpy.types.Object) -> InvalidRigError:
     text = f"Mesh '{obj.name}': Armature modifier{'s' if plural else ''} {names} {'are' if plural else 'is'} disabled in the viewport"
     keys = obj.data.shape_keys
     # The bake's Turn Off Armature switches viewport and render off and leaves vblend_<frame> keys.
-    baked = keys is not None and any(_is_baked_key_name(kb.name) for kb in keys.key_blocks)
+    baked = keys is not None and any(is_baked_key_name(kb.name) for kb in keys.key_blocks)
     if baked and all(not m.show_render for m in disabled):
         text += " (vblend.bake_shape_keys with Turn Off Armature turns it off after baking, and the mesh has baked keys)"
     return InvalidRigError(
         text + ", so Blender does not deform the mesh with it: turn it back on (Show in Viewport) to verify, "
         "cap, split into palettes or bake it."
     )
-
-
-def _is_baked_key_name(name: str) -> bool:
-    # bake.py's naming (vblend_<frame>); bake imports this module, so the test is repeated here.
-    return name.startswith("vblend_") and name[len("vblend_") :].lstrip("-").isdigit()
 
 
 def _check_weights(obj: bpy.types.Object, group_weights: np.ndarray, names: list[str]) -> None:

@@ -30,6 +30,7 @@ from .common import (
     viewport_disabled,
     write_json_report,
 )
+from .names import VERIFY_HEATMAP
 from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh, resolve_frames
 
 __all__ = ["verify_object", "VBLEND_OT_verify"]
@@ -117,7 +118,7 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
     write_heatmap: BoolProperty(
         name="Error Heatmap",
         default=False,
-        description=f"Write each vertex's worst error as the color attribute '{HEATMAP}' and show it",
+        description=f"Write each vertex's worst error as the color attribute '{VERIFY_HEATMAP}' and show it",
     )
 
     poll = classmethod(poll_active_object)
@@ -130,10 +131,10 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
             )
             report = verify_object(obj, context.scene, frames, self.tolerance)
             if self.write_heatmap:
-                require_free_attribute_names(obj, [HEATMAP], "Verify")
+                require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
             # The report last, once the mesh holds the heatmap it goes with; a failure of either
             # puts the heatmap back and leaves an earlier report as it was.
-            with bridge.RollbackOnError(obj, attributes=[HEATMAP] if self.write_heatmap else []):
+            with bridge.RollbackOnError(obj, attributes=[VERIFY_HEATMAP] if self.write_heatmap else []):
                 if self.write_heatmap:
                     write_heatmap(obj, report.vertex_max_error, report.allowed_error)
                 if self.report_path:
@@ -156,14 +157,11 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
         return guarded(self, work)
 
 
-HEATMAP = "vblend_verify_error"
-
-
 def write_heatmap(obj, vertex_error: np.ndarray, allowed: float) -> None:
     """vertex_error : (V,) float64. Colors run blue (0) to red (the allowed error and above)."""
     scale = allowed if allowed > 0 else float(vertex_error.max(initial=0.0)) or 1.0
-    with bridge.RollbackOnError(obj, attributes=[HEATMAP]):
-        bridge.write_point_colors(obj.data, HEATMAP, heat_colors(vertex_error / scale))
+    with bridge.RollbackOnError(obj, attributes=[VERIFY_HEATMAP]):
+        bridge.write_point_colors(obj.data, VERIFY_HEATMAP, heat_colors(vertex_error / scale))
 
 
 def _remember(obj, report: VerifyReport) -> None:

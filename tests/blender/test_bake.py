@@ -374,12 +374,12 @@ def test_rebake_after_turning_the_modifier_off_names_the_problem(vb, tube):
 
 
 def test_baked_key_names(vb):
-    bake = vb.operators.bake
+    names = vb.operators.names
     for frame in (-12, -1, 0, 1, 250, 10000):
-        assert bake.baked_frame(bake.baked_key_name(frame)) == frame
-    assert bake.baked_key_name(1) == "vblend_0001"
+        assert names.baked_frame(names.baked_key_name(frame)) == frame
+    assert names.baked_key_name(1) == "vblend_0001"
     for other in ("vblend_1", "vblend_0001.001", "Vblend_0001", "vblend_", "vblend_00001", "Basis"):
-        assert bake.baked_frame(other) is None
+        assert names.baked_frame(other) is None
 
 
 def test_evaluate_fault_restores_frame_mutes_and_modifiers(vb, tube, monkeypatch):

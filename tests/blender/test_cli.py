@@ -263,7 +263,7 @@ def test_bake_then_export(vb, cli, rigs_dir, tmp_path, capsys):
     entry = lines[0]["objects"][0]
     assert entry["shape_keys_before"] == 0 and entry["baked_frames"] == 5 and lines[0]["saved"] is True
     keys = reopen(blend).objects["Mesh_0"].data.shape_keys
-    assert sum(vb.operators.panels.is_baked_key(k.name) for k in keys.key_blocks) == 5
+    assert sum(vb.operators.names.is_baked_key_name(k.name) for k in keys.key_blocks) == 5
 
     require_operator(cli, "export", tmp_path, capsys, str(blend))
     template = str(tmp_path / "out" / "{stem}_{object}.npz")

@@ -714,6 +714,36 @@ def test_extension_source_imports_no_network_module():
     assert len(_extension_sources()) > 10
 
 
+def _docstrings(tree) -> set[int]:
+    kinds = (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)
+    return {
+        id(node.body[0].value)
+        for node in ast.walk(tree)
+        if isinstance(node, kinds) and node.body and isinstance(node.body[0], ast.Expr)
+        and isinstance(node.body[0].value, ast.Constant)
+    }
+
+
+def test_names_written_on_meshes_are_spelled_only_in_names_py():
+    """operators/names.py owns every name vblend writes on a mesh or object (attributes, properties, keys)."""
+    written = re.compile(r"(^|[^-\w])\.?vblend_|^Basis$")
+    offenders = []
+    for path in sorted((REPO / "operators").glob("*.py")):
+        if path.name == "names.py":
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        docstrings = _docstrings(tree)
+        offenders += [
+            f"{path.name}:{node.lineno} {node.value!r}"
+            for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings
+            and written.search(node.value)
+        ]
+    assert offenders == []
+    names = (REPO / "operators" / "names.py").read_text(encoding="utf-8")
+    assert '"vblend_blend_indices"' in names and '".vblend_tmp"' in names
+
+
 def test_manifest_asks_for_files_permission_only():
     text = (REPO / "blender_manifest.toml").read_text(encoding="utf-8")
     section = re.search(r"^\[permissions\]\n(.*?)(?=^\[|\Z)", text, re.M | re.S).group(1)

@@ -618,10 +618,10 @@ def test_verify_writes_its_report_after_the_heatmap(vb, tube, tmp_path, monkeypa
         monkeypatch.undo()
         assert path.read_bytes() == EARLIER
     assert state(vb, obj) == before
-    assert vb.operators.verify.HEATMAP not in obj.data.attributes
+    assert vb.operators.names.VERIFY_HEATMAP not in obj.data.attributes
     assert bpy.ops.vblend.verify(write_heatmap=True, report_path=str(path)) == {"FINISHED"}
     assert json.loads(path.read_text())["object"] == "Tube"
-    assert vb.operators.verify.HEATMAP in obj.data.attributes
+    assert vb.operators.names.VERIFY_HEATMAP in obj.data.attributes
 
 
 def _fail_on_temporary_group(monkeypatch, vb, on_call: int):
@@ -631,7 +631,7 @@ def _fail_on_temporary_group(monkeypatch, vb, on_call: int):
     calls = {"n": 0}
 
     def faulty(mesh, name, values, data_type):
-        if name == bridge._TEMP_PREFIX + "_group":
+        if name == vb.operators.names.TEMP_PREFIX + "_group":
             calls["n"] += 1
             if calls["n"] == on_call:
                 raise MemoryError("injected fault in replace_vertex_groups")
