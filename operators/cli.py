@@ -68,8 +68,10 @@ from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo, files
 from .common import MAXFRAME, MINAFRAME
+from .export import FORMATS
 from .names import is_baked_key_name
 from .panels import operator_available
+from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
 from .rig import deformed_meshes, other_users, require_present, resolve_frames
 from .verify import verify_object
 
@@ -216,8 +218,8 @@ def _parser() -> argparse.ArgumentParser:
 
     cmd = verbs.add_parser("limit", help="cap every vertex at N bone influences (vblend.limit_influences)")
     cmd.add_argument("--max-influences", type=int, default=4, metavar="N", help="influences kept per vertex (4)")
-    cmd.add_argument("--method", choices=("OPTIMAL", "DROP_LOWEST"), default="OPTIMAL")
-    cmd.add_argument("--quantize", choices=("NONE", "UNORM8", "UNORM16"), default="NONE")
+    cmd.add_argument("--method", choices=[item[0] for item in METHOD_ITEMS], default="OPTIMAL")
+    cmd.add_argument("--quantize", choices=[item[0] for item in QUANTIZE_ITEMS], default="NONE")
     cmd.add_argument(
         "--frames",
         type=_frames_arg,
@@ -253,7 +255,7 @@ def _parser() -> argparse.ArgumentParser:
 
     cmd = verbs.add_parser("export", help="export the frames of each mesh (vblend.export_frames)")
     cmd.add_argument("--output", required=True, metavar="PATH", help="file to write; may contain {stem} and {object}")
-    cmd.add_argument("--format", choices=("GLB", "NPZ"), default="GLB")
+    cmd.add_argument("--format", choices=list(FORMATS), default="GLB")
     cmd.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     _common(cmd)
     return parser
@@ -1042,7 +1044,7 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
         {"use_action_range": True},
         lambda r: f"{sum(is_baked_key_name(k.name) for k in obj.data.shape_keys.key_blocks)} frames baked into shape keys",
     )
-    for fmt in ("GLB", "NPZ"):
+    for fmt in FORMATS:
         path = os.path.join(folder, f"{bpy.path.clean_name(obj.name)}.{fmt.lower()}")
         operator(
             f"export {fmt}",
