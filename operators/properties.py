@@ -14,7 +14,7 @@ from ..vblend_addon.profiles import MAX_INDEXED_PALETTE, list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from .common import FrameRangeProperties
 
-__all__ = ["VBLEND_PG_settings", "settings_of", "METHOD_ITEMS", "QUANTIZE_ITEMS", "PROFILE_ITEMS"]
+__all__ = ["VBLEND_PG_settings", "METHOD_ITEMS", "QUANTIZE_ITEMS", "PROFILE_ITEMS"]
 
 # (identifier, name, description): the values the influence and palette operators accept.
 METHOD_ITEMS = (
@@ -84,11 +84,6 @@ class VBLEND_PG_settings(FrameRangeProperties, bpy.types.PropertyGroup):
         precision=7,
         description="Allowed deformation error as a fraction of the mesh's bounding-box diagonal",
     )
-
-
-def settings_of(scene: bpy.types.Scene) -> VBLEND_PG_settings:
-    """The scene's vblend settings."""
-    return scene.vblend
 
 
 classes = (VBLEND_PG_settings,)

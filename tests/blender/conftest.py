@@ -44,6 +44,18 @@ def empty_scene():
 
 
 @pytest.fixture
+def tube(vb, empty_scene, request):
+    """(mesh, armature): a tube deformed by a chain of bones (demo.build_tube_rig), the mesh active.
+
+    A test module changes the rig with ``TUBE_RIG = {"bone_count": ..., "max_influences": ..., ...}``.
+    """
+    options = getattr(request.module, "TUBE_RIG", {"bone_count": 3, "max_influences": 2})
+    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, **options)
+    bpy.context.view_layer.objects.active = obj
+    return obj, arm
+
+
+@pytest.fixture
 def rigs_dir():
     path = Path(__file__).resolve().parents[3] / "shared" / "rigs"
     if not path.is_dir():

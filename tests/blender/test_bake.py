@@ -160,10 +160,7 @@ def bake(obj, **options):
     return bpy.ops.vblend.bake_shape_keys(**options)
 
 
-@pytest.fixture
-def tube(vb, empty_scene):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=4, max_influences=3)
-    return obj, arm
+TUBE_RIG = {"bone_count": 4, "max_influences": 3}
 
 
 def add_user_keys(obj):

@@ -64,11 +64,7 @@ def cli(vb):
     return vb.operators.cli
 
 
-@pytest.fixture
-def tube(vb, empty_scene):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
-    make_active(obj)
-    return obj, arm
+TUBE_RIG = {"bone_count": 3, "max_influences": 3}
 
 
 @pytest.fixture

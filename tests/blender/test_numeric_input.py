@@ -32,11 +32,7 @@ def refused(vb, obj, operator, message: str, **options) -> None:
     assert snapshot(vb, obj) == before
 
 
-@pytest.fixture
-def tube(vb, empty_scene):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
-    make_active(obj)
-    return obj, arm
+TUBE_RIG = {"bone_count": 3, "max_influences": 2}
 
 
 def set_positions(vb, obj, positions: np.ndarray) -> None:

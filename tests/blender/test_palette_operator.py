@@ -231,11 +231,12 @@ def test_large_procedural_mesh_every_profile(vb, empty_scene, tmp_path):
     assert report["subset_count"] > 1 and report["duplicated_vertices"] > 0
 
 
+TUBE_RIG = {"bone_count": 6, "max_influences": 4, "falloff": 0.6}
+
+
 @pytest.fixture
-def tube(vb, empty_scene):
-    obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=4, falloff=0.6)
-    make_active(obj)
-    return obj
+def tube_mesh(tube):
+    return tube[0]
 
 
 def test_profiles_are_listed_with_their_numbers():
@@ -245,8 +246,8 @@ def test_profiles_are_listed_with_their_numbers():
     assert "29 bones" in items["VS_1_1"] and "2 bones" in items["D3D8_NONINDEXED_2"]
 
 
-def test_report_layout(vb, tube, tmp_path):
-    report = run_palette(tube, tmp_path, profile="CUSTOM", palette_size=3, fit_faces=True, show_colors=True)
+def test_report_layout(vb, tube_mesh, tmp_path):
+    report = run_palette(tube_mesh, tmp_path, profile="CUSTOM", palette_size=3, fit_faces=True, show_colors=True)
     for key in (
         "subset_count",
         "duplicated_vertices",
@@ -263,9 +264,9 @@ def test_report_layout(vb, tube, tmp_path):
     assert set(sub) >= {"palette", "remap", "palette_bone_ids", "faces", "vertices", "fill"}
     assert [report["bones"][b] for b in sub["palette_bone_ids"]] == sub["palette"]
     assert report["fitting"]["fitted_faces"] > 0 and report["fitting"]["max_error"] > 0
-    assert sum(s["faces"] for s in report["subsets"]) == len(tube.data.polygons)
+    assert sum(s["faces"] for s in report["subsets"]) == len(tube_mesh.data.polygons)
     # The colours: one per subset, flat per face, the active colour attribute.
-    mesh = tube.data
+    mesh = tube_mesh.data
     assert mesh.color_attributes.active_color_name == "vblend_subset_color"
     domain, data_type, colors = vb.operators.bridge.read_attribute(mesh, "vblend_subset_color")
     assert (domain, data_type) == ("CORNER", "BYTE_COLOR")
@@ -276,24 +277,24 @@ def test_report_layout(vb, tube, tmp_path):
         assert np.unique(colors[corner_subset == k], axis=0).shape[0] == 1
 
 
-def test_blend_normals_halves_the_indexed_palette(tube, tmp_path):
-    assert run_palette(tube, tmp_path, profile="D3D_INDEXED_58", blend_normals=True)["palette_size"] == 29
-    assert tube.data["vblend_palette_size"] == 29
-    assert run_palette(tube, tmp_path, profile="VS_2_0", blend_normals=True)["palette_size"] == 82
+def test_blend_normals_halves_the_indexed_palette(tube_mesh, tmp_path):
+    assert run_palette(tube_mesh, tmp_path, profile="D3D_INDEXED_58", blend_normals=True)["palette_size"] == 29
+    assert tube_mesh.data["vblend_palette_size"] == 29
+    assert run_palette(tube_mesh, tmp_path, profile="VS_2_0", blend_normals=True)["palette_size"] == 82
 
 
 def test_face_over_the_palette_without_fitting_names_face_and_bones(vb, empty_scene, tmp_path):
     # Two influences per vertex fit the profile; faces across a joint touch three bones.
-    tube, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
-    make_active(tube)
-    before = full_state(vb, tube)
+    tube_mesh, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
+    make_active(tube_mesh)
+    before = full_state(vb, tube_mesh)
     with pytest.raises(
         RuntimeError,
         match=r"Mesh 'Tube': face \d+ needs \d+ bones \((Bone\.\d{3}, )+Bone\.\d{3}\) "
         r"but the palette holds 2; \d+ faces exceed it",
     ):
         bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_2", report_path=str(tmp_path / "r.json"))
-    assert full_state(vb, tube) == before
+    assert full_state(vb, tube_mesh) == before
     assert not (tmp_path / "r.json").exists()
 
 
@@ -305,12 +306,12 @@ def _selection(mesh, collection, size) -> np.ndarray:
 
 @pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
 def test_select_over_palette_selects_the_faces_build_palette_refuses(vb, empty_scene, tmp_path, mode):
-    tube, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
-    make_active(tube)
-    mesh = tube.data
+    tube_mesh, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
+    make_active(tube_mesh)
+    mesh = tube_mesh.data
     # Expected from Blender's own stored groups: a face's bones are its vertices' non-zero groups.
-    names = [g.name for g in tube.vertex_groups]
-    with vb.operators.bridge.DeformInputReader(tube, empty_scene) as reader:
+    names = [g.name for g in tube_mesh.vertex_groups]
+    with vb.operators.bridge.DeformInputReader(tube_mesh, empty_scene) as reader:
         weighted = reader.read_weights(names) != 0  # (V, G)
     corner_verts = np.empty(len(mesh.loops), np.int32)
     mesh.loops.foreach_get("vertex_index", corner_verts)
@@ -327,7 +328,7 @@ def test_select_over_palette_selects_the_faces_build_palette_refuses(vb, empty_s
     if mode == "EDIT":
         bpy.ops.object.mode_set(mode="EDIT")
     assert bpy.ops.vblend.select_over_palette(profile="D3D8_NONINDEXED_2") == {"FINISHED"}
-    assert tube.mode == mode
+    assert tube_mesh.mode == mode
     if mode == "EDIT":
         bpy.ops.object.mode_set(mode="OBJECT")
     np.testing.assert_array_equal(_selection(mesh, mesh.polygons, len(mesh.polygons)), expected)
@@ -369,33 +370,33 @@ def test_too_many_influences_per_vertex_is_refused(vb, empty_scene, tmp_path):
         ({"profile": "VS_1_1", "max_influences": 2}, r"blends 4 influences per vertex; use CUSTOM for 2"),
     ],
 )
-def test_bad_settings_are_refused(vb, tube, options, message):
-    before = full_state(vb, tube)
+def test_bad_settings_are_refused(vb, tube_mesh, options, message):
+    before = full_state(vb, tube_mesh)
     with pytest.raises(RuntimeError, match=message):
         bpy.ops.vblend.build_palette(**options)
-    assert full_state(vb, tube) == before
+    assert full_state(vb, tube_mesh) == before
 
 
-def test_custom_influences(tube, tmp_path):
+def test_custom_influences(tube_mesh, tmp_path):
     with pytest.raises(RuntimeError, match=r"blends at most 2 per vertex"):
         bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=8, max_influences=2)
-    assert run_palette(tube, tmp_path, profile="CUSTOM", palette_size=8)["profile"]["max_influences"] == 4
+    assert run_palette(tube_mesh, tmp_path, profile="CUSTOM", palette_size=8)["profile"]["max_influences"] == 4
 
 
-def test_two_armatures_are_refused(vb, tube):
-    second = tube.modifiers.new("Second", "ARMATURE")
-    second.object = tube.modifiers[0].object
-    before = full_state(vb, tube)
+def test_two_armatures_are_refused(vb, tube_mesh):
+    second = tube_mesh.modifiers.new("Second", "ARMATURE")
+    second.object = tube_mesh.modifiers[0].object
+    before = full_state(vb, tube_mesh)
     with pytest.raises(RuntimeError, match=r"deformed by 2 armatures .* a palette indexes one skeleton"):
         bpy.ops.vblend.build_palette(profile="D3D_INDEXED_58")
-    assert full_state(vb, tube) == before
+    assert full_state(vb, tube_mesh) == before
 
 
-def test_rerun_replaces_attribute_table_and_colors(vb, tube, tmp_path):
-    first = run_palette(tube, tmp_path, profile="CUSTOM", palette_size=3, fit_faces=True, show_colors=True)
+def test_rerun_replaces_attribute_table_and_colors(vb, tube_mesh, tmp_path):
+    first = run_palette(tube_mesh, tmp_path, profile="CUSTOM", palette_size=3, fit_faces=True, show_colors=True)
     assert first["subset_count"] > 1
-    second = run_palette(tube, tmp_path, profile="D3D_INDEXED_58")
-    mesh = tube.data
+    second = run_palette(tube_mesh, tmp_path, profile="D3D_INDEXED_58")
+    mesh = tube_mesh.data
     assert second["subset_count"] == 1
     assert [a.name for a in mesh.attributes].count("vblend_subset") == 1
     _, _, subset = vb.operators.bridge.read_attribute(mesh, "vblend_subset")
@@ -404,13 +405,13 @@ def test_rerun_replaces_attribute_table_and_colors(vb, tube, tmp_path):
     assert not mesh["vblend_palette_fit_faces"]
     # Stale colours are removed rather than left showing the old subsets.
     assert "vblend_subset_color" not in mesh.attributes
-    check_written(vb, tube, second, 12)
+    check_written(vb, tube_mesh, second, 12)
 
 
 @pytest.mark.parametrize("fail_on", ["vblend_subset", "vblend_subset_color"])
-def test_failure_while_writing_changes_nothing(vb, tube, tmp_path, monkeypatch, fail_on):
-    run_palette(tube, tmp_path, profile="CUSTOM", palette_size=3, fit_faces=True, show_colors=True)
-    before = full_state(vb, tube)
+def test_failure_while_writing_changes_nothing(vb, tube_mesh, tmp_path, monkeypatch, fail_on):
+    run_palette(tube_mesh, tmp_path, profile="CUSTOM", palette_size=3, fit_faces=True, show_colors=True)
+    before = full_state(vb, tube_mesh)
     bridge = vb.operators.bridge
     real = bridge.write_attribute
     calls = {"n": 0}
@@ -425,11 +426,11 @@ def test_failure_while_writing_changes_nothing(vb, tube, tmp_path, monkeypatch, 
     with pytest.raises(Exception, match="injected fault"):
         bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=5, show_colors=True)
     assert calls["n"] >= 2  # the fault struck mid-write and the restore wrote back
-    assert full_state(vb, tube) == before
+    assert full_state(vb, tube_mesh) == before
 
 
-def test_fresh_mesh_failure_leaves_no_trace(vb, tube, tmp_path, monkeypatch):
-    before = full_state(vb, tube)
+def test_fresh_mesh_failure_leaves_no_trace(vb, tube_mesh, tmp_path, monkeypatch):
+    before = full_state(vb, tube_mesh)
     report = tmp_path / "fresh.json"
 
     def faulty(*args, **kwargs):
@@ -438,7 +439,7 @@ def test_fresh_mesh_failure_leaves_no_trace(vb, tube, tmp_path, monkeypatch):
     monkeypatch.setattr(vb.operators.bridge, "write_attribute", faulty)
     with pytest.raises(Exception, match="injected fault"):
         bpy.ops.vblend.build_palette(profile="D3D_INDEXED_58", report_path=str(report))
-    assert full_state(vb, tube) == before
+    assert full_state(vb, tube_mesh) == before
     assert not report.exists()
 
 

@@ -27,11 +27,7 @@ def build(vb, scene, **options):
     return vb.operators.demo.build_tube_rig(scene, **options)
 
 
-@pytest.fixture
-def tube(vb, empty_scene):
-    obj, arm = build(vb, empty_scene, bone_count=3, max_influences=3)
-    make_active(obj)
-    return obj, arm
+TUBE_RIG = {"bone_count": 3, "max_influences": 3}
 
 
 def group_weights(vb, obj, names=None) -> np.ndarray:

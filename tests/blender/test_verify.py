@@ -53,10 +53,7 @@ def test_every_action_of_a_real_rig(rigs_dir, tmp_path):
         assert_passes(run_verify(obj, tmp_path, frame_step=3))
 
 
-@pytest.fixture
-def tube(vb, empty_scene):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=4, max_influences=3)
-    return obj, arm
+TUBE_RIG = {"bone_count": 4, "max_influences": 3}
 
 
 def test_demo_rigs(vb, empty_scene, tmp_path):

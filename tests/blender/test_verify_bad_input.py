@@ -4,10 +4,7 @@ import bpy
 import pytest
 from scene_tools import make_active, set_raw_weight, snapshot
 
-
-@pytest.fixture
-def tube(vb, empty_scene):
-    return vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
+TUBE_RIG = {"bone_count": 3, "max_influences": 2}
 
 
 def refuse(vb, obj, match: str):
