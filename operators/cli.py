@@ -68,9 +68,12 @@ from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo, files
 from .common import MAXFRAME, MINAFRAME
-from .panels import is_baked_key, operator_available
-from .rig import other_users, require_present
-from .verify import resolve_frames, verify_object
+from .export import FORMATS
+from .names import is_baked_key_name
+from .panels import operator_available
+from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
+from .rig import deformed_meshes, other_users, require_present, resolve_frames
+from .verify import verify_object
 
 __all__ = ["main", "load_input", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL", "INPUT_SUFFIXES"]
 
@@ -215,8 +218,8 @@ def _parser() -> argparse.ArgumentParser:
 
     cmd = verbs.add_parser("limit", help="cap every vertex at N bone influences (vblend.limit_influences)")
     cmd.add_argument("--max-influences", type=int, default=4, metavar="N", help="influences kept per vertex (4)")
-    cmd.add_argument("--method", choices=("OPTIMAL", "DROP_LOWEST"), default="OPTIMAL")
-    cmd.add_argument("--quantize", choices=("NONE", "UNORM8", "UNORM16"), default="NONE")
+    cmd.add_argument("--method", choices=[item[0] for item in METHOD_ITEMS], default="OPTIMAL")
+    cmd.add_argument("--quantize", choices=[item[0] for item in QUANTIZE_ITEMS], default="NONE")
     cmd.add_argument(
         "--frames",
         type=_frames_arg,
@@ -252,7 +255,7 @@ def _parser() -> argparse.ArgumentParser:
 
     cmd = verbs.add_parser("export", help="export the frames of each mesh (vblend.export_frames)")
     cmd.add_argument("--output", required=True, metavar="PATH", help="file to write; may contain {stem} and {object}")
-    cmd.add_argument("--format", choices=("GLB", "NPZ"), default="GLB")
+    cmd.add_argument("--format", choices=list(FORMATS), default="GLB")
     cmd.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     _common(cmd)
     return parser
@@ -347,15 +350,6 @@ def _stderr_kept_on_success() -> Iterator[None]:
                     _write_all(fd, held.read())
 
 
-def _deformed_meshes(scene) -> list:
-    return [
-        o
-        for o in scene.objects
-        if o.type == "MESH"
-        and (any(m.type == "ARMATURE" for m in o.modifiers) or (o.parent and o.parent_type == "ARMATURE"))
-    ]
-
-
 def _targets(scene, names: list[str] | None) -> list:
     if names:
         targets = []
@@ -366,7 +360,7 @@ def _targets(scene, names: list[str] | None) -> list:
             require_present(obj)
             targets.append(obj)
         return targets
-    targets = _deformed_meshes(scene)
+    targets = deformed_meshes(scene)
     if not targets:
         # A linked mesh whose library file is gone is only an Empty placeholder: say so.
         for obj in scene.objects:
@@ -571,7 +565,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
         keys = obj.data.shape_keys
         entry.setdefault("shape_keys_before", keys_before)
         entry.setdefault("shape_keys_after", _shape_key_count(obj))
-        entry.setdefault("baked_frames", sum(is_baked_key(k.name) for k in keys.key_blocks) if keys else 0)
+        entry.setdefault("baked_frames", sum(is_baked_key_name(k.name) for k in keys.key_blocks) if keys else 0)
         entry.setdefault("shared_with", other_users(obj))  # linked duplicates have the keys too
     if args.verb == "export":
         run.outputs[options["filepath"]] = f"'{obj.name}' of '{run.input_path}'"
@@ -1048,9 +1042,9 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
         "bake",
         "bake_shape_keys",
         {"use_action_range": True},
-        lambda r: f"{sum(is_baked_key(k.name) for k in obj.data.shape_keys.key_blocks)} frames baked into shape keys",
+        lambda r: f"{sum(is_baked_key_name(k.name) for k in obj.data.shape_keys.key_blocks)} frames baked into shape keys",
     )
-    for fmt in ("GLB", "NPZ"):
+    for fmt in FORMATS:
         path = os.path.join(folder, f"{bpy.path.clean_name(obj.name)}.{fmt.lower()}")
         operator(
             f"export {fmt}",
@@ -1086,7 +1080,7 @@ def _demo_lines(folder: str | None) -> list[dict]:
         line = {"verb": "demo", "file": f"demo:{name}", "saved": False, "error": None}
         objects = []
         try:
-            for obj in _deformed_meshes(scene):
+            for obj in deformed_meshes(scene):
                 _say(f"'{obj.name}': {bones} bones, up to {influences} influences per vertex")
                 steps = _demo_steps(obj, scene, folder)
                 objects.append({"object": obj.name, "passed": all(s["passed"] for s in steps), "steps": steps})

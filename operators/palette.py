@@ -35,7 +35,7 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
-from ..vblend_addon.errors import InvalidRigError, PaletteFitError, UnsupportedFeatureError
+from ..vblend_addon.errors import InvalidRigError, PaletteFitError
 from ..vblend_addon.influences import Influences, sort_slots
 from ..vblend_addon.metrics import bounding_diagonal
 from ..vblend_addon.palette import (
@@ -65,6 +65,14 @@ from .common import (
     show_color_attribute,
     write_json_report,
 )
+from .names import PALETTE_FIT_FACES_PROPERTY as FIT_FACES_PROPERTY
+from .names import PALETTE_INFLUENCES_PROPERTY as INFLUENCES_PROPERTY
+from .names import PALETTE_PROFILE_PROPERTY as PROFILE_PROPERTY
+from .names import PALETTE_PROPERTIES as _PROPERTIES
+from .names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
+from .names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
+from .names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
+from .names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
 from .properties import PROFILE_ITEMS
 from .rig import (
     MeshRig,
@@ -72,37 +80,18 @@ from .rig import (
     read_rig,
     require_editable,
     require_mesh,
+    require_one_skeleton,
     require_one_weighted_armature,
+    resolve_frames,
     selection_report,
 )
-from .verify import resolve_frames
 
 __all__ = [
-    "SUBSET_ATTRIBUTE",
-    "COLOR_ATTRIBUTE",
-    "PALETTES_PROPERTY",
-    "PROFILE_PROPERTY",
-    "SIZE_PROPERTY",
-    "INFLUENCES_PROPERTY",
-    "FIT_FACES_PROPERTY",
     "PalettePlan",
     "plan_palette",
     "apply_palette",
     "VBLEND_OT_build_palette",
 ]
-
-SUBSET_ATTRIBUTE = "vblend_subset"
-COLOR_ATTRIBUTE = "vblend_subset_color"
-PALETTES_PROPERTY = "vblend_palettes"
-PROFILE_PROPERTY = "vblend_palette_profile"
-SIZE_PROPERTY = "vblend_palette_size"
-INFLUENCES_PROPERTY = "vblend_palette_max_influences"
-FIT_FACES_PROPERTY = "vblend_palette_fit_faces"
-# Fingerprint of the weights and faces the subsets were built from (vblend_addon.provenance).
-SOURCE_PROPERTY = "vblend_palette_source"
-_PROPERTIES = (PALETTES_PROPERTY, PROFILE_PROPERTY, SIZE_PROPERTY, INFLUENCES_PROPERTY, FIT_FACES_PROPERTY, SOURCE_PROPERTY)
-
-
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,14 +192,7 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
     return meter.result(frames)
 
 
-def _require_one_skeleton(obj: bpy.types.Object, rig: MeshRig) -> None:
-    """UnsupportedFeatureError naming the modifiers when more than one armature deforms the mesh."""
-    if len(rig.stack.modifiers) != 1:
-        labels = ", ".join(m.name for m in rig.stack.modifiers)
-        raise UnsupportedFeatureError(
-            f"Mesh '{obj.name}' is deformed by {len(rig.stack.modifiers)} armatures ({labels}): "
-            "a palette indexes one skeleton; disable all but one in the viewport."
-        )
+_ONE_SKELETON = "a palette indexes one skeleton"
 
 
 def plan_palette(
@@ -228,8 +210,7 @@ def plan_palette(
     size = effective_palette_size(profile, blend_normals)
     frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Build Palette")
     with restored_frame(scene), read_rig(obj, scene) as rig:
-        _require_one_skeleton(obj, rig)
-        mod = require_one_weighted_armature(rig, "split into palettes")
+        mod = require_one_weighted_armature(rig, "split into palettes", _ONE_SKELETON)
         require_free_attribute_names(obj, [SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE], "Build Palette")
         bone_names = mod.bone_names
         # Preserve Volume rigs are read in group order; fitting keeps each vertex's
@@ -465,7 +446,7 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
 def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_size: int) -> np.ndarray:
     """(F,) bool: the faces whose vertices' bones (non-zero weight) are more than ``palette_size``."""
     with read_rig(obj, scene) as rig:
-        _require_one_skeleton(obj, rig)
+        require_one_skeleton(rig, _ONE_SKELETON)
         influences = rig.stack.modifiers[0].influences
     face_starts, corner_verts = bridge.read_face_corners(obj.data)
     return face_bone_counts(face_starts, corner_verts, influences) > palette_size

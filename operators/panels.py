@@ -26,19 +26,16 @@ import numpy as np
 from ..vblend_addon.facts import subsets_per_profile, weight_facts
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bake, bridge, verify
+from . import bridge, verify
 from .common import guarded
-from .influences import STREAM_SOURCE
-from .palette import SOURCE_PROPERTY as PALETTE_SOURCE
-from .rig import require_finite_positions, require_mesh
+from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE, is_baked_key_name
+from .rig import deforming_armatures, require_finite_positions, require_mesh
 
 __all__ = [
     "MeshFacts",
     "compute_facts",
     "cached_facts",
-    "deforming_armatures",
     "operator_available",
-    "is_baked_key",
     "draw_vblend",
     "VBLEND_OT_refresh_facts",
     "VBLEND_PT_mesh_data",
@@ -81,21 +78,13 @@ class MeshFacts:
         return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
 
 
-def deforming_armatures(obj: bpy.types.Object) -> list[tuple[str, bpy.types.Object | None]]:
-    """(label, armature or None) for the ARMATURE parent and each Armature modifier, in stack order."""
-    found = []
-    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
-        found.append(("parent", obj.parent))
-    for mod in obj.modifiers:
-        if mod.type == "ARMATURE":
-            found.append((mod.name, mod.object))
-    return found
 
 
 def _deform_group_names(obj: bpy.types.Object) -> list[str]:
     """Groups that name a deforming bone of a deforming armature; every group when no armature deforms the mesh."""
     names = [g.name for g in obj.vertex_groups]
-    armatures = [arm for _label, arm in deforming_armatures(obj) if arm is not None and arm.type == "ARMATURE"]
+    deforms = deforming_armatures(obj, include_disabled=True)
+    armatures = [d.armature for d in deforms if d.armature is not None and d.armature.type == "ARMATURE"]
     if not armatures:
         return names
     return [n for n in names if any(n in a.data.bones and a.data.bones[n].use_deform for a in armatures)]
@@ -133,7 +122,7 @@ def _written_data_status(mesh, names: list[str], weights: np.ndarray) -> tuple[t
         (what, operator, mesh.get(key))
         for what, operator, key in (
             ("Blend stream", "Limit Influences", STREAM_SOURCE),
-            ("Palettes", "Build Palette", PALETTE_SOURCE),
+            ("Palettes", "Build Palette", PALETTE_SOURCE_PROPERTY),
         )
         if key in mesh
     ]
@@ -261,10 +250,10 @@ def _operator_button(layout, verb: str, settings) -> None:
 
 def _draw_facts(layout, obj, settings) -> None:
     box = layout.box()
-    armatures = deforming_armatures(obj)
+    armatures = deforming_armatures(obj, include_disabled=True)
     if not armatures:
         box.label(text="No armature deforms this mesh", icon="ERROR")
-    for label, armature in armatures:
+    for armature, label in ((d.armature, "parent" if d.modifier is None else d.modifier.name) for d in armatures):
         if armature is None:
             box.label(text=f"{label}: no armature object", icon="ERROR")
         else:
@@ -309,7 +298,7 @@ def _draw_facts(layout, obj, settings) -> None:
 
     keys = obj.data.shape_keys
     names = keys.key_blocks.keys() if keys is not None else []
-    baked = sum(1 for name in names if is_baked_key(name))
+    baked = sum(1 for name in names if is_baked_key_name(name))
     if not names:
         box.label(text="No shape keys", icon="SHAPEKEY_DATA")
     else:
@@ -331,14 +320,6 @@ def _draw_facts(layout, obj, settings) -> None:
             ),
             icon="CHECKMARK" if result.passed else "CANCEL",
         )
-
-
-def is_baked_key(name: str) -> bool:
-    """A ``vblend_<frame>`` key written by vblend.bake_shape_keys."""
-    baked_frame = getattr(bake, "baked_frame", None)
-    if baked_frame is not None:
-        return baked_frame(name) is not None
-    return name.startswith("vblend_")
 
 
 def _draw_settings(layout, settings) -> None:

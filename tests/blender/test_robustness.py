@@ -23,11 +23,7 @@ def build(vb, scene, **options):
     return vb.operators.demo.build_tube_rig(scene, **options)
 
 
-@pytest.fixture
-def tube(vb, empty_scene):
-    obj, arm = build(vb, empty_scene, bone_count=3, max_influences=2)
-    make_active(obj)
-    return obj, arm
+TUBE_RIG = {"bone_count": 3, "max_influences": 2}
 
 
 def state(vb, obj) -> dict:
@@ -242,6 +238,43 @@ def test_several_armatures_are_refused_by_name(vb, two_armatures, tmp_path, mult
     second.show_viewport = False
     run_json(bpy.ops.vblend.limit_influences, tmp_path / "limit.json", max_influences=1)
     verify_passes(obj, tmp_path)
+
+
+def test_several_armatures_are_one_refusal_of_one_type(vb, two_armatures, empty_scene):
+    """Limit and Build Palette refuse a second skeleton through one check: the same error type."""
+    obj, _, _ = two_armatures
+    errors = vb.vblend_addon.errors
+    with pytest.raises(errors.UnsupportedFeatureError, match="vblend can cap influences for exactly one skeleton"):
+        vb.operators.influences.plan_capping(obj, empty_scene, 1, "OPTIMAL", "NONE", None)
+    with pytest.raises(errors.UnsupportedFeatureError, match="a palette indexes one skeleton"):
+        vb.operators.palette.plan_palette(obj, empty_scene, vb.vblend_addon.profiles.PROFILES[0])
+
+
+def test_deforming_armatures_in_stack_order_with_or_without_disabled_modifiers(vb, two_armatures, empty_scene):
+    obj, arm, second = two_armatures
+    rig = vb.operators.rig
+    obj.parent_type = "ARMATURE"
+    empty = obj.modifiers.new("NoObject", "ARMATURE")
+    second.show_viewport = False
+
+    def listed(include_disabled):
+        return [(d.armature and d.armature.name, d.modifier and d.modifier.name, d.label) for d in rig.deforming_armatures(obj, include_disabled)]
+
+    first = obj.modifiers["Armature"]
+    assert listed(False) == [
+        (arm.name, None, f"armature parent '{arm.name}'"),
+        (first.object.name, "Armature", "modifier 'Armature'"),
+        (None, "NoObject", "modifier 'NoObject'"),
+    ]
+    assert listed(True) == [*listed(False)[:2], (second.object.name, "Armature2", "modifier 'Armature2'"), listed(False)[2]]
+    # A mesh whose only Armature modifier is off (the bake's Turn Off Armature) is still a deformed mesh.
+    obj.parent = None
+    for mod in (first, empty):
+        obj.modifiers.remove(mod)
+    assert rig.deforming_armatures(obj) == []
+    assert obj in rig.deformed_meshes(empty_scene)
+    obj.modifiers.remove(second)
+    assert obj not in rig.deformed_meshes(empty_scene)
 
 
 def test_armature_parent_and_modifier_deform_twice_and_are_refused(vb, tube, tmp_path):
@@ -675,6 +708,36 @@ def test_extension_source_imports_no_network_module():
             offenders += [f"{path.relative_to(REPO)}:{node.lineno} {n}" for n in names if n.split(".")[0] in NETWORK_MODULES]
     assert offenders == []
     assert len(_extension_sources()) > 10
+
+
+def _docstrings(tree) -> set[int]:
+    kinds = (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)
+    return {
+        id(node.body[0].value)
+        for node in ast.walk(tree)
+        if isinstance(node, kinds) and node.body and isinstance(node.body[0], ast.Expr)
+        and isinstance(node.body[0].value, ast.Constant)
+    }
+
+
+def test_names_written_on_meshes_are_spelled_only_in_names_py():
+    """operators/names.py owns every name vblend writes on a mesh or object (attributes, properties, keys)."""
+    written = re.compile(r"(^|[^-\w])\.?vblend_|^Basis$")
+    offenders = []
+    for path in sorted((REPO / "operators").glob("*.py")):
+        if path.name == "names.py":
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        docstrings = _docstrings(tree)
+        offenders += [
+            f"{path.name}:{node.lineno} {node.value!r}"
+            for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings
+            and written.search(node.value)
+        ]
+    assert offenders == []
+    names = (REPO / "operators" / "names.py").read_text(encoding="utf-8")
+    assert '"vblend_blend_indices"' in names and '".vblend_tmp"' in names
 
 
 def test_manifest_asks_for_files_permission_only():
