@@ -27,6 +27,7 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper
 
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
@@ -368,14 +369,31 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
     return target, len(keys), len(obj.data.vertices)
 
 
-class VBLEND_OT_export_frames(bpy.types.Operator):
+def _format_changed(self, context) -> None:
+    """Switching the format in the file browser switches the file name's suffix (as the glTF exporter does)."""
+    space = getattr(context, "space_data", None)
+    if not isinstance(space, bpy.types.SpaceFileBrowser) or space.active_operator is None:
+        return
+    if space.active_operator.bl_idname != "VBLEND_OT_export_frames":
+        return
+    name = space.params.filename
+    if name:
+        space.params.filename = bpy.path.ensure_ext(os.path.splitext(name)[0], FORMATS[self.format])
+
+
+class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
     """Export the baked frames (vblend_#### shape keys) as GLB morph targets or an NPZ archive"""
 
     bl_idname = "vblend.export_frames"
-    bl_label = "Export Baked Frames"
+    bl_label = "Export Pre-skinned Frames"
     bl_options = {"REGISTER"}
 
-    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", options=compat.blend_relative_path_options())  # 4.5+ only
+    # ExportHelper's: the browser opens on every invoke, starting from the last
+    # path or the .blend's name, and warns before replacing a file.
+    filepath: StringProperty(
+        name="File Path", subtype="FILE_PATH", maxlen=1024, default="", options=compat.blend_relative_path_options()
+    )
+    filter_glob: StringProperty(default="*.glb;*.npz", options={"HIDDEN"})
     format: EnumProperty(
         name="Format",
         items=(
@@ -383,8 +401,18 @@ class VBLEND_OT_export_frames(bpy.types.Operator):
             ("NPZ", "NumPy archive (.npz)", "Positions, frame numbers and bone matrices per frame"),
         ),
         default="GLB",
+        update=_format_changed,
     )
-    overwrite: BoolProperty(name="Overwrite", default=False, description="Replace the file if it exists")
+    overwrite: BoolProperty(
+        name="Overwrite",
+        default=False,
+        description="Replace the file if it exists (vblend never replaces a file without this)",
+    )
+
+    @property
+    def filename_ext(self) -> str:
+        """The suffix ExportHelper gives the file name: the chosen format's."""
+        return FORMATS[self.format]
 
     @classmethod
     def poll(cls, context):
@@ -393,12 +421,6 @@ class VBLEND_OT_export_frames(bpy.types.Operator):
             cls.poll_message_set("Select a baked mesh")
             return False
         return True
-
-    def invoke(self, context, event):
-        if not self.filepath:
-            context.window_manager.fileselect_add(self)
-            return {"RUNNING_MODAL"}
-        return self.execute(context)
 
     def execute(self, context):
         def work():
@@ -415,6 +437,18 @@ class VBLEND_OT_export_frames(bpy.types.Operator):
             return {"FINISHED"}
 
         return guarded(self, work)
+
+
+def _export_menu_entry(self, context) -> None:
+    self.layout.operator(VBLEND_OT_export_frames.bl_idname, text="Pre-skinned Frames (vblend)")
+
+
+def register() -> None:
+    bpy.types.TOPBAR_MT_file_export.append(_export_menu_entry)
+
+
+def unregister() -> None:
+    bpy.types.TOPBAR_MT_file_export.remove(_export_menu_entry)
 
 
 classes = (VBLEND_OT_export_frames,)
