@@ -38,16 +38,17 @@ def thread_count() -> int:
     return max(1, os.cpu_count() or 1)
 
 
-def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int) -> None:
+def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int, max_threads: int | None = None) -> None:
     """Call ``work(index, start, end)`` for each chunk of ``range(count)``, on up to `thread_count` threads.
 
-    work  : writes the results of items start..end-1 only; exceptions propagate
-    count : number of items (vertices)
-    chunk : items per chunk (> 0), fixed by the caller so results do not
-            depend on the worker count
+    work        : writes the results of items start..end-1 only; exceptions propagate
+    count       : number of items (vertices)
+    chunk       : items per chunk (> 0), fixed by the caller so results do not
+                  depend on the worker count
+    max_threads : a cap below `thread_count` for work measured not to gain from threads
     """
     bounds = [(i, s, min(s + chunk, count)) for i, s in enumerate(range(0, count, chunk))]
-    workers = min(thread_count(), len(bounds))
+    workers = min(thread_count(), len(bounds), max_threads or len(bounds))
     if workers <= 1:
         for index, start, end in bounds:
             work(index, start, end)

@@ -209,7 +209,10 @@ class LinearBlendPlan:
                 else:
                     out[rows, i] = row
 
-        run_chunks(blend_chunk, self.vertex_count, _CHUNK)
+        # Grouped chunks are short BLAS products plus a planar pass: measured slower on two
+        # threads than on one (bench kernel stage, 2026-12-17: 1.1-1.6x the 1-thread time),
+        # while the gathers of incoherent weights gain; so only those use the pool.
+        run_chunks(blend_chunk, self.vertex_count, _CHUNK, max_threads=1 if self._grouped else None)
         return out
 
 

@@ -93,3 +93,13 @@ def test_thread_count_defaults_to_the_cores(monkeypatch):
 
     monkeypatch.delenv(parallel.THREADS_VARIABLE, raising=False)
     assert parallel.thread_count() == max(1, os.cpu_count() or 1)
+
+
+def test_max_threads_one_runs_on_the_calling_thread(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "4")
+    seen = set()
+    parallel.run_chunks(lambda index, start, end: seen.add(threading.get_ident()), 100, 10, max_threads=1)
+    assert seen == {threading.get_ident()}
+    seen.clear()
+    parallel.run_chunks(lambda index, start, end: seen.add(threading.get_ident()), 100, 10)
+    assert threading.get_ident() not in seen and seen  # the pool's workers
