@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import hashlib
+import os
+import sys
+from pathlib import Path
 
 import bpy
 import numpy as np
@@ -109,3 +112,33 @@ def import_rig(path) -> list:
 
 def make_active(obj) -> None:
     bpy.context.view_layer.objects.active = obj
+
+
+def link_tube_from_a_library(path):
+    """Save the file as ``path``, start a new one and link the tube and its rig from it; returns the linked tube."""
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(path), link=True) as (_src, dst):
+        dst.objects = ["Tube", "TubeRig"]
+    for linked_object in dst.objects:
+        bpy.context.scene.collection.objects.link(linked_object)
+    tube = bpy.data.objects["Tube", str(path)]
+    make_active(tube)
+    return tube
+
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def subprocess_env() -> dict:
+    """This environment for a child CLI run: its own Blender profile, and the checkout linked when the tests link it."""
+    env = dict(os.environ)
+    env.pop("BLENDER_USER_RESOURCES", None)
+    if os.environ.get("VBLEND_TEST_LINKED") == "1":
+        env["VBLEND_LINKED"] = "1"
+    return env
+
+
+def vblend_command(*argv) -> list[str]:
+    """The command line under the bpy module (tools/vblend.py) with ``argv``."""
+    return [sys.executable, str(REPO_ROOT / "tools" / "vblend.py"), *argv]

@@ -7,16 +7,15 @@ runs ``tools/vblend.py`` as a subprocess to prove the real entry point.
 import dataclasses
 import importlib.util
 import json
-import os
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import bpy
 import numpy as np
 import pytest
 from gltf_validator import error_messages, validate
+from scene_tools import subprocess_env, vblend_command
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SIMPLE = "khronos_simpleskin/SimpleSkin.gltf"
@@ -352,15 +351,11 @@ def test_tools_entry_point_in_process_reuses_the_installed_extension(vb, rigs_di
 
 
 def test_tools_entry_point_as_a_subprocess(rigs_dir, tmp_path):
-    env = dict(os.environ)
-    env.pop("BLENDER_USER_RESOURCES", None)
-    if os.environ.get("VBLEND_TEST_LINKED") == "1":
-        env["VBLEND_LINKED"] = "1"
     result = subprocess.run(
-        [sys.executable, str(REPO_ROOT / "tools" / "vblend.py"), "verify", "--json", "-", str(rigs_dir / SIMPLE)],
+        vblend_command("verify", "--json", "-", str(rigs_dir / SIMPLE)),
         capture_output=True,
         text=True,
-        env=env,
+        env=subprocess_env(),
         cwd=tmp_path,
         timeout=300,
         check=False,
@@ -369,19 +364,19 @@ def test_tools_entry_point_as_a_subprocess(rigs_dir, tmp_path):
     (line,) = result.stdout.splitlines()
     assert json.loads(line)["objects"][0]["object"] == "Mesh_0"
     usage = subprocess.run(
-        [sys.executable, str(REPO_ROOT / "tools" / "vblend.py"), "verify", "--frames", "x"],
+        vblend_command("verify", "--frames", "x"),
         capture_output=True,
         text=True,
-        env=env,
+        env=subprocess_env(),
         timeout=300,
         check=False,
     )
     assert usage.returncode == 2 and "--frames" in usage.stderr
     no_files = subprocess.run(
-        [sys.executable, str(REPO_ROOT / "tools" / "vblend.py"), "verify"],
+        vblend_command("verify"),
         capture_output=True,
         text=True,
-        env=env,
+        env=subprocess_env(),
         timeout=300,
         check=False,
     )

@@ -14,14 +14,13 @@ import os
 import resource
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import bpy
 import numpy as np
 import pytest
 from gltf_validator import error_messages, read_glb, validate
-from scene_tools import make_active
+from scene_tools import make_active, subprocess_env, vblend_command
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SIMPLE = "khronos_simpleskin/SimpleSkin.gltf"
@@ -77,18 +76,6 @@ def baked(vb, tube):
 def export(obj, path, **options):
     make_active(obj)
     return bpy.ops.vblend.export_frames(filepath=str(path), **options)
-
-
-def subprocess_env() -> dict:
-    env = dict(os.environ)
-    env.pop("BLENDER_USER_RESOURCES", None)
-    if os.environ.get("VBLEND_TEST_LINKED") == "1":
-        env["VBLEND_LINKED"] = "1"
-    return env
-
-
-def vblend_command(*argv) -> list[str]:
-    return [sys.executable, str(REPO_ROOT / "tools" / "vblend.py"), *argv]
 
 
 # --- The safe-write module ---------------------------------------------------------------------

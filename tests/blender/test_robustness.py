@@ -14,7 +14,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-from scene_tools import make_active, snapshot
+from scene_tools import link_tube_from_a_library, make_active, snapshot
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -359,19 +359,6 @@ def linked(vb, empty_scene, tmp_path):
     assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
     path = tmp_path / "lib.blend"
     return link_tube_from_a_library(path), path
-
-
-def link_tube_from_a_library(path: Path):
-    """Save the file as ``path``, start a new one and link the tube and its rig from it; returns the linked tube."""
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    bpy.ops.wm.read_homefile(use_empty=True)
-    with bpy.data.libraries.load(str(path), link=True) as (_src, dst):
-        dst.objects = ["Tube", "TubeRig"]
-    for linked_object in dst.objects:
-        bpy.context.scene.collection.objects.link(linked_object)
-    tube = bpy.data.objects["Tube", str(path)]
-    make_active(tube)
-    return tube
 
 
 @pytest.mark.parametrize(

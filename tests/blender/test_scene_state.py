@@ -11,7 +11,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-from scene_tools import make_active, snapshot
+from scene_tools import link_tube_from_a_library, make_active, snapshot
 
 ALL_OPERATORS = [
     ("verify", {}),
@@ -60,20 +60,21 @@ def file_digest(path: Path) -> str:
 # A missing linked library ----------------------------------------------------------------------------
 
 
+def _link_the_tube_from_a_library(vb, folder: Path) -> Path:
+    """A new file that links Tube and TubeRig from folder/lib.blend (written here); returns lib.blend's path."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    build(vb, bpy.context.scene, bone_count=3, max_influences=3)
+    library = folder / "lib.blend"
+    link_tube_from_a_library(library)
+    return library
+
+
 def _library_with_the_rig(vb, folder: Path, *, bake_and_cap: bool) -> tuple[Path, Path]:
     """lib.blend holds the tube and its rig; main.blend links TubeRig and deforms a local copy with it.
 
     Then lib.blend is deleted: main.blend's TubeRig, and the linked Tube, are placeholders.
     """
-    bpy.ops.wm.read_homefile(use_empty=True)
-    build(vb, bpy.context.scene, bone_count=3, max_influences=3)
-    library = folder / "lib.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(library))
-    bpy.ops.wm.read_homefile(use_empty=True)
-    with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
-        dst.objects = ["Tube", "TubeRig"]
-    for linked in dst.objects:
-        bpy.context.scene.collection.objects.link(linked)
+    library = _link_the_tube_from_a_library(vb, folder)
     local, local_rig = build(vb, bpy.context.scene, name="Local", bone_count=3, max_influences=3)
     local.modifiers["Armature"].object = bpy.data.objects["TubeRig", str(library)]
     local.parent = None
@@ -149,15 +150,7 @@ def test_a_missing_library_is_named_by_every_cli_verb(vb, tmp_path, verb):
 
 def test_cli_names_a_missing_library_when_it_finds_no_mesh(vb, tmp_path):
     # Only the linked tube deforms: with its library gone the file has no mesh, only placeholders.
-    bpy.ops.wm.read_homefile(use_empty=True)
-    build(vb, bpy.context.scene, bone_count=3, max_influences=3)
-    library = tmp_path / "lib.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(library))
-    bpy.ops.wm.read_homefile(use_empty=True)
-    with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
-        dst.objects = ["Tube", "TubeRig"]
-    for linked in dst.objects:
-        bpy.context.scene.collection.objects.link(linked)
+    library = _link_the_tube_from_a_library(vb, tmp_path)
     main = tmp_path / "main.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(main))
     library.unlink()
