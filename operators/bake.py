@@ -71,6 +71,7 @@ from .rig import (
     require_mesh,
     resolve_frames,
 )
+from .transaction import Transaction
 
 __all__ = [
     "BakeResult",
@@ -252,10 +253,9 @@ def _frame_evaluator(rig: MeshRig, rest: np.ndarray | None) -> Callable[[bpy.typ
            every frame, read once (the staged keys, all at value 0, do not
            change it); None to read the shape-key mix at each frame.
 
-    HOOK (capped blend stream): once ``vblend.limit_influences`` stores the
-    capped stream on the mesh, return an evaluator that blends with it here
-    (the bake then shows what the hardware will draw); everything downstream
-    takes (V, 3) float32 positions and does not change.
+    A bake of what the hardware draws would blend the capped stream that
+    ``vblend.limit_influences`` stores here; everything downstream takes
+    (V, 3) float32 positions.
     """
     if rest is None:
         return rig.evaluate
@@ -305,36 +305,23 @@ def _key_paths(name: str) -> str:
     return f'key_blocks["{bpy.utils.escape_identifier(name)}"]'
 
 
-class _Staging:
-    """Everything the write has created so far, to undo it if a later step fails."""
+class _Staging(Transaction):
+    """The bake's transaction: each key, F-Curve and modifier flag the write creates is logged, to undo it if a later step fails."""
 
     def __init__(self, obj: bpy.types.Object):
-        self.obj = obj
-        self.active_index = obj.active_shape_key_index
+        super().__init__(obj)
         self.added_basis = False
-        self.key_names: list[str] = []
         self.animation = compat.CreatedAnimation()  # the action, slot, ... and F-Curves the bake added
         self.fcurves_owner = None  # the channelbag (4.4+) or action (4.2, 4.3) the F-Curves went into
-        self.modifier_flags: list[tuple[bpy.types.Modifier, bool, bool]] = []
-
-    def rollback(self) -> None:
-        obj = self.obj
-        key = obj.data.shape_keys
-        for mod, viewport, render in self.modifier_flags:
-            mod.show_viewport, mod.show_render = viewport, render
-        if key is not None:
-            compat.remove_created_animation(key, self.fcurves_owner, self.animation)
-            for name in reversed(self.key_names):
-                obj.shape_key_remove(key.key_blocks[name])
-            if self.added_basis:
-                obj.shape_key_clear()
-        obj.active_shape_key_index = self.active_index
+        active_index = obj.active_shape_key_index
+        self.undo_with(lambda: setattr(obj, "active_shape_key_index", active_index))
 
 
 def _ensure_fcurves_owner(key: bpy.types.Key, staging: _Staging):
     """What holds the Key's played F-Curves (channelbag or action, `compat`), created (and logged) where missing."""
-    staging.fcurves_owner = compat.ensure_fcurves_owner(key, "KEY", staging.animation)
-    return staging.fcurves_owner
+    staging.fcurves_owner = owner = compat.ensure_fcurves_owner(key, "KEY", staging.animation)
+    staging.undo_with(lambda: compat.remove_created_animation(key, owner, staging.animation))
+    return owner
 
 
 def _playback_keyframes(frame: int, step: int) -> tuple[np.ndarray, np.ndarray]:
@@ -365,20 +352,29 @@ def _stage_key(obj: bpy.types.Object, staging: _Staging, frame: int, positions: 
     if obj.data.shape_keys is None:
         obj.shape_key_add(name=REFERENCE_KEY, from_mix=False)
         staging.added_basis = True
+        staging.undo_with(obj.shape_key_clear)
     reference = obj.data.shape_keys.reference_key
     block = obj.shape_key_add(name=f"{STAGING_PREFIX}{frame}", from_mix=False)
-    staging.key_names.append(block.name)
+    name = block.name
+    staging.undo_with(lambda: obj.shape_key_remove(obj.data.shape_keys.key_blocks[name]))
     block.relative_key = reference
     block.value = 0.0  # shape_key_add makes keys at 1.0; at 0 it changes no later frame's input
     bridge.write_shape_key_positions(block, positions)
     return block
 
 
+def _flags_setter(mod: bpy.types.Modifier, viewport: bool, render: bool) -> Callable[[], None]:
+    def put_back() -> None:
+        mod.show_viewport, mod.show_render = viewport, render
+
+    return put_back
+
+
 def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging) -> list[str]:
     disabled = []
     for mod in (d.modifier for d in deforming_armatures(obj, include_disabled=True) if d.modifier is not None):
         if mod.show_viewport or mod.show_render:
-            staging.modifier_flags.append((mod, mod.show_viewport, mod.show_render))
+            staging.undo_with(_flags_setter(mod, mod.show_viewport, mod.show_render))
             mod.show_viewport = mod.show_render = False
             disabled.append(f"modifier '{mod.name}'")
     return disabled

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..vblend_addon.errors import InvalidRigError
 from . import compat
-from .names import READ_RENAME_PREFIX, TEMP_PREFIX
+from .names import GROUP_REWRITE_NAME, GROUP_SORT_PREFIX, READ_RENAME_PREFIX, TEMP_PREFIX
 
 __all__ = [
     "read_positions",
@@ -378,7 +378,7 @@ def write_vertex_groups(obj: bpy.types.Object, weights: np.ndarray, group_names:
     active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
     active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
     obj.vertex_groups.clear()
-    temp_name = TEMP_PREFIX + "_group"
+    temp_name = GROUP_REWRITE_NAME
     with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
         for g, name in enumerate(group_names):
             attribute = _set_point_attribute(mesh, temp_name, weights[:, g], "FLOAT")
@@ -431,7 +431,7 @@ def replace_vertex_groups(
     locked = {g.name: g.lock_weight for g in obj.vertex_groups}
     active = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
     active_attribute = mesh.attributes.active.name if mesh.attributes.active is not None else None
-    temp_name = TEMP_PREFIX + "_group"
+    temp_name = GROUP_REWRITE_NAME
     with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj], selected_editable_objects=[obj]):
         for g, name in enumerate(group_names):
             obj.vertex_groups.remove(obj.vertex_groups[name])
@@ -447,7 +447,7 @@ def replace_vertex_groups(
         if [g.name for g in obj.vertex_groups] != order:
             position = {name: i for i, name in enumerate(order)}
             for group in obj.vertex_groups:
-                group.name = f"{TEMP_PREFIX}_sort_{position[group.name]:06d}"
+                group.name = f"{GROUP_SORT_PREFIX}{position[group.name]:06d}"
             bpy.ops.object.vertex_group_sort(sort_type="NAME")
             for group in obj.vertex_groups:
                 group.name = order[int(group.name.rsplit("_", 1)[1])]
@@ -537,59 +537,6 @@ def remove_attribute(mesh: bpy.types.Mesh, name: str) -> None:
         compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
 
 
-def _hidden(collection, count: int) -> np.ndarray:
-    """(count,) bool: the hidden elements (vertices or faces)."""
-    hidden = np.zeros(count, bool)
-    if count:
-        collection.foreach_get("hide", hidden)
-    return hidden
-
-
-def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
-    """Select exactly the masked vertices that are not hidden (and deselect edges and faces). mask : (V,) bool.
-
-    Returns how many masked vertices are hidden and left unselected: Blender
-    never selects a hidden element, and Edit Mode tools (Delete) would act on it.
-    """
-    hidden = _hidden(mesh.vertices, len(mesh.vertices)) & mask
-    # Selection is stored as boolean attributes; missing ones mean "nothing selected".
-    for name in (".select_edge", ".select_poly"):
-        remove_attribute(mesh, name)
-    selection = mesh.attributes.get(".select_vert") or mesh.attributes.new(".select_vert", "BOOLEAN", "POINT")
-    selection.data.foreach_set("value", np.ascontiguousarray(mask & ~hidden, bool))
-    mesh.update()
-    return int(hidden.sum())
-
-
-def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
-    """Select exactly the masked faces that are not hidden, with their edges and vertices. mask : (F,) bool.
-
-    Returns how many masked faces are hidden and left unselected (as `select_vertices`).
-    """
-    hidden = _hidden(mesh.polygons, len(mesh.polygons)) & mask
-    mask = np.ascontiguousarray(mask & ~hidden, bool)
-    face_starts, corner_verts = read_face_corners(mesh)
-    corners = np.repeat(mask, np.diff(face_starts))
-    corner_edges = np.empty(len(mesh.loops), np.int32)
-    if corner_edges.size:
-        mesh.loops.foreach_get("edge_index", corner_edges)
-    layers = (
-        (".select_vert", "POINT", np.zeros(len(mesh.vertices), bool), corner_verts[corners]),
-        (".select_edge", "EDGE", np.zeros(len(mesh.edges), bool), corner_edges[corners]),
-        (".select_poly", "FACE", mask, None),
-    )
-    for name, domain, values, members in layers:
-        if members is not None:
-            values[members] = True
-        # Replaced, not written: bpy 5.0.1 gives meshes built with calc_edges or
-        # from_pydata a '.select_edge' layer typed INT32_2D, and writing edge
-        # selection through it (edges.foreach_set, edge.select) crashes Blender.
-        remove_attribute(mesh, name)
-        mesh.attributes.new(name, "BOOLEAN", domain).data.foreach_set("value", values)
-    mesh.update()
-    return int(hidden.sum())
-
-
 # Faces and generic attributes (palette) ---------------------------------------------------------
 
 # data_type -> (foreach property, components per element, numpy dtype)
@@ -669,130 +616,3 @@ def write_attribute(mesh: bpy.types.Mesh, name: str, domain: str, data_type: str
     if buffer.size:
         attribute.data.foreach_set(prop, buffer.ravel())
     return attribute
-
-
-
-
-def _plain_copy(value):
-    """A custom property's value as plain Python: ID property arrays and groups are views that die with the key."""
-    for convert in ("to_dict", "to_list"):
-        if hasattr(value, convert):
-            return getattr(value, convert)()
-    if isinstance(value, (list, tuple)):
-        return [_plain_copy(v) for v in value]
-    return value
-
-
-def _repair_partial_replace(obj: bpy.types.Object, names: list[str], rewritten: list[str]) -> bool:
-    """Undo what a `replace_vertex_groups` stopped part way left behind; True if only ``rewritten`` groups differ.
-
-    names : the groups before the write, in order. A stop can leave groups under
-    their sort names, the temporary group or its attribute, and some of
-    ``rewritten`` removed (made again here, empty, to be rewritten): the other
-    groups were never touched, so they keep even their zero-weight members.
-    """
-    sort_prefix = f"{TEMP_PREFIX}_sort_"
-    for group in list(obj.vertex_groups):
-        if group.name.startswith(sort_prefix):
-            position = int(group.name[len(sort_prefix):])
-            if position >= len(names) or obj.vertex_groups.get(names[position]) is not None:
-                return False
-            group.name = names[position]
-    temporary = obj.vertex_groups.get(TEMP_PREFIX + "_group")
-    if temporary is not None:
-        obj.vertex_groups.remove(temporary)
-    remove_attribute(obj.data, TEMP_PREFIX + "_group")
-    present = {g.name for g in obj.vertex_groups}
-    if not present <= set(names) or not set(names) - present <= set(rewritten):
-        return False
-    for name in names:
-        if name not in present:
-            obj.vertex_groups.new(name=name)
-    return True
-
-
-class RollbackOnError:
-    """Put back what a write phase touches if it fails part way.
-
-    obj         : the mesh object
-    group_names : the vertex groups as they are now, rewritten on rollback
-    weights     : (V, G) float32 their weights now (None: groups untouched)
-    attributes  : names of mesh attributes the write may create or replace
-    properties  : mesh custom-property keys the write may set
-    rewritten   : the groups the write may rewrite (None: any); when the
-                  groups are still all there, in order, only these are put back
-                  (`replace_vertex_groups`), so the others keep even their
-                  zero-weight members
-    zero_members: (V, len(rewritten)) bool, their members of weight 0 now
-                  (None: read here, `read_zero_weight_members`)
-
-    Operators compute first and write last; this covers the last step too.
-    """
-
-    def __init__(
-        self, obj, group_names=None, weights=None, attributes=(), properties=(), rewritten=None, zero_members=None
-    ):
-        mesh = obj.data
-        self._obj = obj
-        self._groups = (list(group_names), weights.copy()) if weights is not None else None
-        self._rewritten = list(rewritten) if rewritten is not None else None
-        self._zero_members = zero_members
-        if self._zero_members is None and self._groups is not None and self._rewritten:
-            self._zero_members = read_zero_weight_members(obj, self._rewritten)
-        self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
-        self._active_group = obj.vertex_groups.active.name if obj.vertex_groups.active is not None else None
-        self._attributes = {}
-        for name in attributes:
-            attribute = mesh.attributes.get(name)
-            if attribute is None:
-                self._attributes[name] = None
-                continue
-            if attribute.data_type not in _ATTRIBUTE_LAYOUT:
-                # Not one vblend wrote (it writes none of these types), and it could not be put back.
-                raise InvalidRigError(
-                    f"Mesh '{mesh.name}' has an attribute '{name}' of type {attribute.data_type}; "
-                    "vblend would replace it: rename it first."
-                )
-            field, width, dtype = _ATTRIBUTE_LAYOUT[attribute.data_type]
-            values = np.empty(len(attribute.data) * width, dtype)
-            attribute.data.foreach_get(field, values)
-            self._attributes[name] = (attribute.domain, attribute.data_type, field, values)
-        self._active_color = mesh.color_attributes.active_color_name
-        self._properties = {key: _plain_copy(mesh[key]) if key in mesh else None for key in properties}
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is not None:
-            self.rollback()
-        return False
-
-    def rollback(self) -> None:
-        mesh = self._obj.data
-        if self._groups is not None:
-            names, weights = self._groups
-            if self._rewritten is not None and _repair_partial_replace(self._obj, names, self._rewritten):
-                columns = [names.index(name) for name in self._rewritten]
-                zero_members = self._zero_members if self._zero_members is not None else np.zeros((len(weights), 0), bool)
-                replace_vertex_groups(self._obj, weights[:, columns], self._rewritten, order=names, zero_members=zero_members)
-            else:
-                write_vertex_groups(self._obj, weights, names)
-            for group in self._obj.vertex_groups:
-                group.lock_weight = self._locks.get(group.name, False)
-            active = self._obj.vertex_groups.get(self._active_group) if self._active_group is not None else None
-            self._obj.vertex_groups.active_index = active.index if active is not None else -1
-        for name, saved in self._attributes.items():
-            remove_attribute(mesh, name)
-            if saved is not None:
-                domain, data_type, field, values = saved
-                attribute = mesh.attributes.new(name, data_type, domain)
-                attribute.data.foreach_set(field, values)
-        if self._active_color is not None and self._active_color in mesh.color_attributes:
-            mesh.color_attributes.active_color_name = self._active_color
-        for key, value in self._properties.items():
-            if value is None:
-                if key in mesh:
-                    del mesh[key]
-            else:
-                mesh[key] = value

@@ -13,7 +13,7 @@ from bpy.props import IntProperty
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -133,19 +133,6 @@ def require_free_attribute_names(obj: bpy.types.Object, names: Iterable[str], op
                 f"Mesh '{obj.name}' has a vertex group named '{name}', the name of an attribute {operator} "
                 "writes, and Blender cannot hold both: rename the group."
             )
-
-
-@contextmanager
-def selecting_in_object_mode(obj: bpy.types.Object) -> Iterator[None]:
-    """Leave Edit Mode for the duration and go back to it: selection written in Object Mode carries into Edit Mode."""
-    was_edit = obj.type == "MESH" and obj.mode == "EDIT"
-    if was_edit:
-        bpy.ops.object.mode_set(mode="OBJECT")
-    try:
-        yield
-    finally:
-        if was_edit:
-            bpy.ops.object.mode_set(mode="EDIT")
 
 
 @contextmanager

@@ -17,6 +17,10 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
   (4.2 refuses to register a property that names it).
 - Removing a color attribute: up to 5.0 the mesh's active and render color
   names then name no attribute (''); 5.2 keeps the removed name.
+- Edge selection: bpy 5.0.1 gives meshes built with ``from_pydata`` or
+  ``update(calc_edges=True)`` a ``.select_edge`` layer typed INT32_2D, and
+  writing edge selection through it (``edges.foreach_set('select')``,
+  ``edge.select``) crashes Blender; 4.2, 4.5 and 5.2 type it BOOLEAN.
 - The bpy 4.2.23 wheel crashes in Python's teardown once the glTF exporter
   was imported: tools/extension.py's ``exit_without_teardown`` (outside the
   extension) is how the tests and tools/vblend.py end.
@@ -46,6 +50,7 @@ __all__ = [
     "GltfOptions",
     "gltf_export_options",
     "remove_attribute",
+    "edge_selection_writable",
     "blend_relative_path_options",
 ]
 
@@ -219,6 +224,19 @@ def remove_attribute(mesh: bpy.types.Mesh, attribute: bpy.types.Attribute) -> No
         colors.active_color_name = ""
     if colors.default_color_name and colors.default_color_name not in colors:
         colors.default_color_name = ""
+
+
+def edge_selection_writable(mesh: bpy.types.Mesh) -> None:
+    """Make ``mesh.edges.foreach_set('select', ...)`` safe: drop a malformed edge-selection layer.
+
+    bpy 5.0.1 types the layer of a mesh built with ``from_pydata`` or
+    ``calc_edges`` INT32_2D, and a write through it crashes Blender. The layer
+    holds no real selection; without it, the write makes a BOOLEAN one, as
+    every other version has from the start.
+    """
+    layer = mesh.attributes.get(".select_edge")
+    if layer is not None and layer.data_type != "BOOLEAN":
+        mesh.attributes.remove(layer)
 
 
 def blend_relative_path_options() -> set[str]:

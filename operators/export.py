@@ -47,7 +47,13 @@ from .names import (
     STREAM_WEIGHTS,
     SUBSET_ATTRIBUTE,
 )
-from .rig import armature_postmat, deform_group_names, deforming_armatures, require_armatures_present, require_mesh
+from .rig import (
+    deform_group_names,
+    deforming_armatures,
+    mesh_space_bone_matrices,
+    require_armatures_present,
+    require_mesh,
+)
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
 
@@ -103,20 +109,10 @@ def _baked_armatures(obj: bpy.types.Object) -> list[bpy.types.Object]:
 
 def _bone_matrices(obj: bpy.types.Object, armatures: list[bpy.types.Object], depsgraph) -> np.ndarray:
     """(B, 4, 4) float64: each deform bone's skinning matrix in the mesh's local space (frames.py)."""
-    out = []
-    for armature in armatures:
-        arm_eval = armature.evaluated_get(depsgraph)
-        postmat = armature_postmat(obj, armature, depsgraph)
-        bones = armature.data.bones
-        deform = np.array([b.use_deform for b in bones], bool)
-        rest = bridge.read_matrices(bones, "matrix_local")[deform]
-        if armature.data.pose_position == "REST":
-            chan = np.broadcast_to(np.eye(4), rest.shape)
-        else:
-            pose_bones = arm_eval.pose.bones
-            order = [pose_bones.find(b.name) for b, d in zip(bones, deform, strict=True) if d]
-            chan = bridge.read_matrices(pose_bones, "matrix")[order] @ np.linalg.inv(rest)
-        out.append(postmat @ chan @ np.linalg.inv(postmat))
+    out = [
+        mesh_space_bone_matrices(obj, armature, [b.name for b in armature.data.bones if b.use_deform], depsgraph)
+        for armature in armatures
+    ]
     return np.concatenate(out) if out else np.zeros((0, 4, 4))
 
 

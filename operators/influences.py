@@ -34,6 +34,7 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..vblend_addon.capping import CappedInfluences, cap_influences, pack_d3dcolor_indices, sample_bone_rotations
+from ..vblend_addon.deform_stack import in_mesh_space
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.influences import Influences, influences_from_dense
 from ..vblend_addon.metrics import bounding_diagonal
@@ -48,7 +49,6 @@ from .common import (
     require_free_attribute_names,
     require_memory,
     restored_frame,
-    selecting_in_object_mode,
     show_color_attribute,
     write_json_report,
 )
@@ -77,6 +77,8 @@ from .rig import (
     require_one_weighted_armature,
     selection_report,
 )
+from .selection import select_found, select_vertices
+from .transaction import Transaction
 
 __all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 
@@ -224,18 +226,15 @@ def _pose_set(rig, scene, frames: list[int] | None):
         with restored_frame(scene):
             for frame in frames:
                 scene.frame_set(frame)
-                pose = rig.poses(bpy.context.evaluated_depsgraph_get())[0]
-                premat = np.linalg.inv(pose.postmat)
-                stack.append(pose.postmat @ pose.deform_matrices @ premat)
+                stack.append(rig.mesh_space_matrices(bpy.context.evaluated_depsgraph_get()))
         return positions, np.stack(stack), f"frames {frames[0]}-{frames[-1]} ({len(frames)})"
     pose = rig.poses(depsgraph)[0]
     heads = pose.rest_matrices[:, :3, 3]
     sampled = sample_bone_rotations(heads, SAMPLED_POSES, np.radians(60.0), seed=0)
-    premat = np.linalg.inv(pose.postmat)
     full = np.zeros(sampled.shape[:2] + (4, 4))
     full[..., :3, :] = sampled
     full[..., 3, 3] = 1.0
-    return positions, pose.postmat @ full @ premat, f"{SAMPLED_POSES} sampled rotations up to 60 degrees"
+    return positions, in_mesh_space(pose.postmat, full), f"{SAMPLED_POSES} sampled rotations up to 60 degrees"
 
 
 def plan_capping(
@@ -369,11 +368,11 @@ def _rewritten(plan) -> list[str]:
     return plan.changed if isinstance(plan, CappingPlan) else plan.targets
 
 
-def _capping_rollback(plan: CappingPlan) -> bridge.RollbackOnError:
+def _capping_rollback(plan: CappingPlan) -> Transaction:
     """Puts back everything apply_capping may write, if what follows it fails."""
     old_slots = _stored_slot_count(plan.obj.data)
     slots = max(old_slots, plan.backup.slot_count if plan.backup is not None else 0)
-    return bridge.RollbackOnError(
+    return Transaction(
         plan.obj,
         plan.group_names,
         plan.all_weights if plan.changed else None,
@@ -534,8 +533,8 @@ def plan_restore(obj) -> RestorePlan:
     )
 
 
-def _restore_rollback(plan: RestorePlan) -> bridge.RollbackOnError:
-    return bridge.RollbackOnError(
+def _restore_rollback(plan: RestorePlan) -> Transaction:
+    return Transaction(
         plan.obj,
         plan.current_names,
         plan.current,
@@ -695,12 +694,9 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
     def execute(self, context):
         def work():
             obj = context.active_object
-            if obj.type == "MESH":
-                # Selection is mesh data: on linked data it would be lost on save.
-                require_editable(obj)
-            with selecting_in_object_mode(obj):
-                mask = over_limit_mask(obj, context.scene, self.max_influences)
-                hidden = bridge.select_vertices(obj.data, mask)
+            mask, hidden = select_found(
+                obj, lambda: over_limit_mask(obj, context.scene, self.max_influences), select_vertices
+            )
             summary = f"{int(mask.sum())} vertices of '{obj.name}' have more than {self.max_influences} influences"
             self.report(*selection_report(obj, summary, hidden, "vertices"))
             return {"FINISHED"}

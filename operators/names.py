@@ -38,6 +38,8 @@ __all__ = [
     "SUBSET_ATTRIBUTE",
     "SUBSET_COLOR_ATTRIBUTE",
     "TEMP_PREFIX",
+    "GROUP_REWRITE_NAME",
+    "GROUP_SORT_PREFIX",
     "VERIFY_HEATMAP",
     "baked_frame",
     "baked_key_name",
@@ -98,6 +100,9 @@ _BAKED_NAME = re.compile(rf"^{BAKED_PREFIX}(-?\d+)$")
 
 # Temporary names while reading (bridge.py): objects, node groups, modifiers, groups and attributes.
 TEMP_PREFIX = ".vblend_tmp"
+# The group (and float attribute) a vertex-group rewrite converts through, and the names it sorts groups by.
+GROUP_REWRITE_NAME = TEMP_PREFIX + "_group"
+GROUP_SORT_PREFIX = TEMP_PREFIX + "_sort_"
 # A vertex group renamed for the read because an attribute has its name.
 READ_RENAME_PREFIX = "vblend_read_"
 

@@ -61,7 +61,6 @@ from .common import (
     poll_active_object,
     require_free_attribute_names,
     restored_frame,
-    selecting_in_object_mode,
     show_color_attribute,
     write_json_report,
 )
@@ -85,6 +84,8 @@ from .rig import (
     resolve_frames,
     selection_report,
 )
+from .selection import select_faces, select_found
+from .transaction import Transaction, set_active_names
 
 __all__ = [
     "PalettePlan",
@@ -184,11 +185,7 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
         for frame in frames:
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
-            positions = rig.input_positions(depsgraph)
-            pose = rig.poses(depsgraph)[0]
-            postmat = np.asarray(pose.postmat, np.float64)
-            folded = postmat @ np.asarray(pose.deform_matrices, np.float64) @ np.linalg.inv(postmat)
-            meter.add(frame, positions, folded, mod.mask)
+            meter.add(frame, rig.input_positions(depsgraph), rig.mesh_space_matrices(depsgraph), mod.mask)
     return meter.result(frames)
 
 
@@ -259,73 +256,9 @@ def plan_palette(
     return PalettePlan(profile, size, fit_faces, part, tuple(bone_names), part.face_subset, palettes, colors, report, source)
 
 
-@dataclass
-class _SavedMesh:
-    """What `apply_palette` may change, to put back when a write fails."""
-
-    attributes: dict
-    properties: dict
-    active_attribute: str | None
-    active_color: str | None
-    render_color: str | None
-
-    @classmethod
-    def capture(cls, mesh: bpy.types.Mesh) -> _SavedMesh:
-        attributes = {}
-        for name in (SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE):
-            existing = mesh.attributes.get(name)
-            if existing is None:
-                attributes[name] = None
-                continue
-            if not bridge.attribute_supported(existing.data_type):
-                raise InvalidRigError(
-                    f"Mesh '{mesh.name}' has an attribute '{name}' of type {existing.data_type}; "
-                    "vblend would replace it: rename it first."
-                )
-            attributes[name] = bridge.read_attribute(mesh, name)
-        properties = {}
-        for key in _PROPERTIES:
-            value = mesh.get(key)
-            # ID property groups and arrays come back as views: keep plain copies.
-            for convert in ("to_dict", "to_list"):
-                if hasattr(value, convert):
-                    value = getattr(value, convert)()
-            properties[key] = value
-        active = mesh.attributes.active
-        colors = mesh.color_attributes
-        return cls(
-            attributes,
-            properties,
-            active.name if active is not None else None,
-            colors.active_color_name or None,
-            colors.default_color_name or None,
-        )
-
-    def restore(self, mesh: bpy.types.Mesh) -> None:
-        for name, saved in self.attributes.items():
-            existing = mesh.attributes.get(name)
-            if existing is not None:
-                compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
-            if saved is not None:
-                domain, data_type, values = saved
-                bridge.write_attribute(mesh, name, domain, data_type, values)
-        for key, value in self.properties.items():
-            if value is None:
-                if key in mesh:
-                    del mesh[key]
-            else:
-                mesh[key] = value
-        _set_active_names(mesh, self.active_attribute, self.active_color, self.render_color)
-
-
-def _set_active_names(mesh, active_attribute, active_color, render_color) -> None:
-    if active_attribute is not None and active_attribute in mesh.attributes:
-        mesh.attributes.active = mesh.attributes[active_attribute]
-    colors = mesh.color_attributes
-    if active_color is not None and active_color in colors:
-        colors.active_color_name = active_color
-    if render_color is not None and render_color in colors:
-        colors.default_color_name = render_color
+def _palette_transaction(obj: bpy.types.Object) -> Transaction:
+    """Puts back everything `apply_palette` may write, if it or what follows it fails."""
+    return Transaction(obj, attributes=[SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE], properties=_PROPERTIES)
 
 
 def _write(mesh: bpy.types.Mesh, plan: PalettePlan) -> None:
@@ -344,10 +277,8 @@ def _write(mesh: bpy.types.Mesh, plan: PalettePlan) -> None:
         bridge.write_attribute(mesh, COLOR_ATTRIBUTE, "CORNER", "BYTE_COLOR", plan.colors)
         active_color = COLOR_ATTRIBUTE
     else:
-        existing = mesh.attributes.get(COLOR_ATTRIBUTE)
-        if existing is not None:
-            compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
-    _set_active_names(mesh, saved_active, active_color, render_color)
+        bridge.remove_attribute(mesh, COLOR_ATTRIBUTE)
+    set_active_names(mesh, saved_active, active_color, render_color)
     mesh.update()
 
 
@@ -356,12 +287,8 @@ def apply_palette(obj: bpy.types.Object, plan: PalettePlan) -> None:
     mesh = obj.data
     if len(mesh.polygons) != plan.face_subset.size:
         raise InvalidRigError(f"Mesh '{obj.name}' changed since the palette was planned.")
-    saved = _SavedMesh.capture(mesh)
-    try:
+    with _palette_transaction(obj):
         _write(mesh, plan)
-    except BaseException:
-        saved.restore(mesh)
-        raise
 
 
 class PaletteTargetProperties:
@@ -420,16 +347,12 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
             obj = context.active_object
             profile = resolve_profile(self.profile, self.palette_size, self.max_influences)
             plan = plan_palette(obj, context.scene, profile, self.blend_normals, self.fit_faces, self.show_colors)
-            saved = _SavedMesh.capture(obj.data)
-            apply_palette(obj, plan)
-            if self.report_path:
-                # Last, once the mesh holds what it describes: a failure (a bad path too)
-                # puts the mesh back and leaves any earlier report as it was.
-                try:
+            # The report last, once the mesh holds what it describes: a failure (a bad path too)
+            # puts the mesh back and leaves any earlier report as it was.
+            with _palette_transaction(obj):
+                apply_palette(obj, plan)
+                if self.report_path:
                     write_json_report(self.report_path, plan.report)
-                except BaseException:
-                    saved.restore(obj.data)
-                    raise
             if self.show_colors:
                 show_color_attribute(context)
             shared = plan.report["shared_with"]
@@ -464,13 +387,8 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
     def execute(self, context):
         def work():
             obj = context.active_object
-            if obj.type == "MESH":
-                # Selection is mesh data: on linked data it would be lost on save.
-                require_editable(obj)
             size = effective_palette_size(resolve_profile(self.profile, self.palette_size, 0), self.blend_normals)
-            with selecting_in_object_mode(obj):
-                mask = over_palette_mask(obj, context.scene, size)
-                hidden = bridge.select_faces(obj.data, mask)
+            mask, hidden = select_found(obj, lambda: over_palette_mask(obj, context.scene, size), select_faces)
             summary = f"{int(mask.sum())} faces of '{obj.name}' need more than {size} bones ({self.profile})"
             self.report(*selection_report(obj, summary, hidden, "faces"))
             return {"FINISHED"}

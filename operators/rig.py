@@ -24,7 +24,7 @@ import bpy
 import numpy as np
 
 from ..vblend_addon.bbone import BBoneRig, bbone_pose
-from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose
+from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose, in_mesh_space
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import influences_from_group_weights
 from . import bridge
@@ -34,6 +34,9 @@ from .names import is_baked_key_name
 __all__ = [
     "MeshRig",
     "armature_postmat",
+    "bone_deform_matrices",
+    "rest_matrices",
+    "mesh_space_bone_matrices",
     "deform_group_names",
     "deformed_meshes",
     "deforming_armatures",
@@ -172,17 +175,14 @@ class MeshRig:
         """(B, 4, 4) float64 each: ``pose_bone.matrix @ inverse(bone.matrix_local)``, and ``bone.matrix_local``."""
         key = source.armature.name_full
         if key not in self._rest_inverse:
-            bones = source.armature.data.bones
-            rest = bridge.read_matrices(bones, "matrix_local")[[bones.find(name) for name in source.bone_names]]
-            self._rest_inverse[key] = (rest, np.linalg.inv(rest) if len(rest) else rest)
+            self._rest_inverse[key] = rest_matrices(source.armature, source.bone_names)
         rest, rest_inverse = self._rest_inverse[key]
-        if source.armature.data.pose_position == "REST":
-            # An armature in Rest Position deforms nothing.
-            return np.broadcast_to(np.eye(4), rest.shape).copy(), rest
-        pose_bones = arm_eval.pose.bones
-        pose = bridge.read_matrices(pose_bones, "matrix")
-        order = [pose_bones.find(name) for name in source.bone_names]
-        return pose[order] @ rest_inverse, rest
+        return bone_deform_matrices(source.armature, arm_eval, source.bone_names, rest_inverse), rest
+
+    def mesh_space_matrices(self, depsgraph: bpy.types.Depsgraph, modifier: int = 0) -> np.ndarray:
+        """(B, 4, 4) float64: one modifier's bone matrices in the mesh's space at the current frame (`mesh_space_bone_matrices`)."""
+        source = self.sources[modifier]
+        return mesh_space_bone_matrices(self.obj, source.armature, source.bone_names, depsgraph)
 
     def evaluate(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
         """(V, 3) float32: vblend's deformation of the mesh at the current frame."""
@@ -215,6 +215,45 @@ def armature_postmat(mesh: bpy.types.Object, armature: bpy.types.Object, depsgra
     """
     mesh_world = _invertible_world(mesh, depsgraph)
     return np.linalg.inv(mesh_world) @ _invertible_world(armature, depsgraph)
+
+
+def rest_matrices(armature: bpy.types.Object, bone_names) -> tuple[np.ndarray, np.ndarray]:
+    """(B, 4, 4) float64 each: the named bones' ``bone.matrix_local`` and its inverse."""
+    bones = armature.data.bones
+    rest = bridge.read_matrices(bones, "matrix_local")[[bones.find(name) for name in bone_names]]
+    return rest, np.linalg.inv(rest) if len(rest) else rest
+
+
+def bone_deform_matrices(
+    armature: bpy.types.Object, evaluated: bpy.types.Object, bone_names, rest_inverse: np.ndarray | None = None
+) -> np.ndarray:
+    """(B, 4, 4) float64: ``pose_bone.matrix @ inverse(bone.matrix_local)`` of the named bones; identity in Rest Position.
+
+    evaluated    : the armature evaluated at the frame (its pose)
+    rest_inverse : (B, 4, 4) float64, the inverse of the bones' ``matrix_local`` if already read (None: read here)
+    """
+    if rest_inverse is None:
+        rest_inverse = rest_matrices(armature, bone_names)[1]
+    if armature.data.pose_position == "REST":
+        # An armature in Rest Position deforms nothing.
+        return np.broadcast_to(np.eye(4), rest_inverse.shape).copy()
+    pose_bones = evaluated.pose.bones
+    pose = bridge.read_matrices(pose_bones, "matrix")
+    return pose[[pose_bones.find(name) for name in bone_names]] @ rest_inverse
+
+
+def mesh_space_bone_matrices(
+    mesh: bpy.types.Object, armature: bpy.types.Object, bone_names, depsgraph: bpy.types.Depsgraph
+) -> np.ndarray:
+    """(B, 4, 4) float64: the named bones' deform matrices in the mesh's local space, at the depsgraph's frame.
+
+    ``postmat @ chan @ inverse(postmat)`` (`deform_stack.in_mesh_space`): what
+    linear blending applies to the mesh-local positions. The one reading of
+    them for the Limit pose set, Fit Faces' error and the NPZ export.
+    """
+    evaluated = armature.evaluated_get(depsgraph)
+    chan = bone_deform_matrices(armature, evaluated, bone_names)
+    return in_mesh_space(armature_postmat(mesh, armature, depsgraph), chan)
 
 
 def missing_library(datablock) -> bpy.types.Library | None:

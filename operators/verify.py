@@ -32,6 +32,7 @@ from .common import (
 )
 from .names import VERIFY_HEATMAP
 from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh, resolve_frames
+from .transaction import Transaction
 
 __all__ = ["verify_object", "VBLEND_OT_verify"]
 
@@ -134,7 +135,7 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
                 require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
             # The report last, once the mesh holds the heatmap it goes with; a failure of either
             # puts the heatmap back and leaves an earlier report as it was.
-            with bridge.RollbackOnError(obj, attributes=[VERIFY_HEATMAP] if self.write_heatmap else []):
+            with Transaction(obj, attributes=[VERIFY_HEATMAP] if self.write_heatmap else []):
                 if self.write_heatmap:
                     write_heatmap(obj, report.vertex_max_error, report.allowed_error)
                 if self.report_path:
@@ -160,7 +161,7 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
 def write_heatmap(obj, vertex_error: np.ndarray, allowed: float) -> None:
     """vertex_error : (V,) float64. Colors run blue (0) to red (the allowed error and above)."""
     scale = allowed if allowed > 0 else float(vertex_error.max(initial=0.0)) or 1.0
-    with bridge.RollbackOnError(obj, attributes=[VERIFY_HEATMAP]):
+    with Transaction(obj, attributes=[VERIFY_HEATMAP]):
         bridge.write_point_colors(obj.data, VERIFY_HEATMAP, heat_colors(vertex_error / scale))
 
 

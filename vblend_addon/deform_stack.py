@@ -28,7 +28,7 @@ from .dual_quaternion import DualQuaternionPlan
 from .influences import Influences
 from .skinning import LinearBlendPlan
 
-__all__ = ["ArmatureDeform", "ModifierPose", "DeformStack"]
+__all__ = ["ArmatureDeform", "ModifierPose", "DeformStack", "in_mesh_space"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,6 +74,18 @@ class ModifierPose:
     postmat: np.ndarray
     rest_matrices: np.ndarray | None = None
     bbone_pose: BBonePose | None = None
+
+
+def in_mesh_space(postmat: np.ndarray, matrices: np.ndarray) -> np.ndarray:
+    """(..., B, 4, 4) float64: ``postmat @ m @ inverse(postmat)`` for each matrix m.
+
+    postmat  : (4, 4) float, ``inverse(mesh.matrix_world) @ armature.matrix_world``
+    matrices : (..., B, 4, 4) float, armature-space deform matrices (chan)
+
+    Linear blending applies the results to mesh-local positions directly.
+    """
+    postmat = np.asarray(postmat, np.float64)
+    return postmat @ np.asarray(matrices, np.float64) @ np.linalg.inv(postmat)
 
 
 def _transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -124,8 +136,7 @@ class DeformStack:
             local = _transform_points(premat, positions).astype(np.float32)
             moved = self._dual_quaternion_plan(index, mask).deform(local, chan, pose.rest_matrices)
             return _transform_points(postmat, moved).astype(np.float32)
-        folded = postmat @ chan @ premat
-        return self._linear_plan(index, mask).deform(positions, folded)
+        return self._linear_plan(index, mask).deform(positions, in_mesh_space(postmat, chan))
 
     def evaluate(self, positions: np.ndarray, poses: list[ModifierPose]) -> np.ndarray:
         """Run the stack on the first modifier's input.

@@ -2,6 +2,7 @@
 
 import json
 
+import bmesh
 import bpy
 import numpy as np
 import pytest
@@ -133,6 +134,88 @@ def test_select_over_limit(vb, chain):
     obj.data.vertices.foreach_get("select", selected)
     assert np.array_equal(selected, expected)
     assert expected.any()
+
+
+def _edit_mode_selection(obj) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices, edges, faces) bool: what Edit Mode shows selected (bmesh), back in Object Mode after."""
+    make_active(obj)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        bm = bmesh.from_edit_mesh(obj.data)
+        picked = [np.array([e.select for e in seq], bool) for seq in (bm.verts, bm.edges, bm.faces)]
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    return tuple(picked)
+
+
+def _one_influence(obj, vertices) -> None:
+    """Leave these vertices in the first vertex group alone, at weight 1."""
+    for group in obj.vertex_groups:
+        group.remove(list(vertices))
+    obj.vertex_groups[0].add(list(vertices), 1.0, "REPLACE")
+
+
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_select_over_limit_is_what_edit_mode_shows(vb, tube, mode):
+    # Selection goes through the public foreach_set('select') on vertices, edges and faces: Edit Mode
+    # and mesh.vertices[i].select agree, and an earlier selection of every face is gone.
+    obj, _ = tube
+    make_active(obj)
+    mesh = obj.data
+    _one_influence(obj, range(50))
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    counts = (deform_weights(vb, obj) != 0).sum(axis=1)
+    cap = int(counts.max()) - 1
+    expected = counts > cap
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.vblend.select_over_limit(max_influences=cap) == {"FINISHED"}
+    assert obj.mode == mode
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    # Object Mode's data, as written, then what Edit Mode shows: the edges and faces whose vertices all are selected.
+    written = [[e.select for e in seq] for seq in (mesh.vertices, mesh.edges, mesh.polygons)]
+    vertices, edges, faces = _edit_mode_selection(obj)
+    assert np.array_equal(vertices, expected) and expected.any() and not expected.all()
+    assert np.array_equal(edges, np.array([expected[list(e.vertices)].all() for e in mesh.edges]))
+    assert np.array_equal(faces, np.array([expected[list(f.vertices)].all() for f in mesh.polygons]))
+    assert edges.any() and faces.any() and not faces.all()
+    assert written == [vertices.tolist(), edges.tolist(), faces.tolist()]
+
+
+def test_select_over_limit_on_a_mesh_made_by_from_pydata(vb, tube):
+    # bpy 5.0.1 types such a mesh's edge selection INT32_2D and crashes on an edge selection write
+    # through it (compat.edge_selection_writable); 4.2 to 5.2 all select the same.
+    obj, arm = tube
+    _one_influence(obj, range(50))
+    source = obj.data
+    corners = np.empty(len(source.loops), np.int32)
+    source.loops.foreach_get("vertex_index", corners)
+    totals = np.empty(len(source.polygons), np.int32)
+    source.polygons.foreach_get("loop_total", totals)
+    faces = np.split(corners, np.cumsum(totals)[:-1])
+    mesh = bpy.data.meshes.new("Pydata")
+    mesh.from_pydata([v.co[:] for v in source.vertices], [], [f.tolist() for f in faces])
+    copy = bpy.data.objects.new("Pydata", mesh)
+    bpy.context.scene.collection.objects.link(copy)
+    for group in obj.vertex_groups:
+        target = copy.vertex_groups.new(name=group.name)
+        for v in source.vertices:
+            for g in v.groups:
+                if g.group == group.index:
+                    target.add([v.index], g.weight, "REPLACE")
+    copy.modifiers.new("Armature", "ARMATURE").object = arm
+    make_active(copy)
+    counts = (deform_weights(vb, copy) != 0).sum(axis=1)
+    expected = counts > int(counts.max()) - 1
+    assert bpy.ops.vblend.select_over_limit(max_influences=int(counts.max()) - 1) == {"FINISHED"}
+    written = [e.select for e in mesh.edges]
+    vertices, edges, _faces = _edit_mode_selection(copy)
+    assert np.array_equal(vertices, expected) and expected.any() and not expected.all()
+    assert np.array_equal(edges, np.array([expected[list(e.vertices)].all() for e in mesh.edges]))
+    assert written == edges.tolist()
 
 
 @pytest.mark.parametrize("step", ["write_point_attribute", "write_point_vectors", "write_point_colors"])

@@ -644,16 +644,16 @@ def test_restore_fault_changes_nothing(vb, empty_scene, monkeypatch, step, on_ca
     assert bpy.ops.vblend.restore_influences() == {"FINISHED"}
 
 
-@pytest.mark.parametrize("step", ["_set_active_names", "write_attribute"])
+@pytest.mark.parametrize("step", ["set_active_names", "write_attribute"])
 def test_palette_fault_at_the_last_step_changes_nothing(vb, tube, tmp_path, monkeypatch, step):
     obj, _ = tube
     assert bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=2, fit_faces=True, show_colors=True) == {
         "FINISHED"
     }
     before = state(vb, obj)
-    module = vb.operators.palette if step == "_set_active_names" else vb.operators.bridge
+    module = vb.operators.palette if step == "set_active_names" else vb.operators.bridge
     # write_attribute: its second call is the colours, the last attribute written.
-    _fail_once(monkeypatch, module, step, 1 if step == "_set_active_names" else 2)
+    _fail_once(monkeypatch, module, step, 1 if step == "set_active_names" else 2)
     report = tmp_path / "palette.json"
     with pytest.raises(RuntimeError, match="injected fault"):
         bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=3, show_colors=True, report_path=str(report))
@@ -725,6 +725,36 @@ def test_names_written_on_meshes_are_spelled_only_in_names_py():
     assert offenders == []
     names = (REPO / "operators" / "names.py").read_text(encoding="utf-8")
     assert '"vblend_blend_indices"' in names and '".vblend_tmp"' in names
+
+
+def test_one_transaction_mechanism_and_public_selection():
+    """operators/transaction.py alone puts back what a failed write changed; selection writes no internal layer."""
+    rollbacks, internal = [], []
+    for path in sorted((REPO / "operators").glob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef) and path.name != "transaction.py":
+                rollbacks += [
+                    f"{path.name}:{f.lineno} {node.name}.{f.name}"
+                    for f in node.body
+                    if isinstance(f, ast.FunctionDef) and f.name in ("rollback", "restore", "capture")
+                ]
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.startswith(".select_"):
+                internal.append(f"{path.name}:{node.lineno} {node.value!r}")
+    assert rollbacks == []
+    # compat.py only drops bpy 5.0.1's malformed edge-selection layer (edge_selection_writable).
+    assert [entry.split(":")[0] for entry in internal] == ["compat.py"]
+
+
+def test_bone_matrices_are_read_in_rig_py_alone():
+    """The Limit pose set, Fit Faces' error and the NPZ export take their bone matrices from rig.py's one helper."""
+    readers = []
+    for path in sorted((REPO / "operators").glob("*.py")):
+        if path.name in ("rig.py", "bridge.py"):
+            continue
+        text = path.read_text(encoding="utf-8")
+        readers += [f"{path.name}: {what}" for what in ("read_matrices(", "postmat @", "pose.deform_matrices") if what in text]
+    assert readers == []
 
 
 def test_manifest_asks_for_files_permission_only():

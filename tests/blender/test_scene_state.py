@@ -329,7 +329,7 @@ def test_a_failed_limit_leaves_the_earlier_report_untouched(vb, tube, tmp_path, 
     "module, step, on_call",
     [
         ("bridge", "write_attribute", 1),  # the first write: the subsets
-        ("palette", "_set_active_names", 1),  # the last
+        ("palette", "set_active_names", 1),  # the last
     ],
 )
 def test_a_failed_palette_leaves_the_earlier_report_untouched(vb, tube, tmp_path, monkeypatch, module, step, on_call):
