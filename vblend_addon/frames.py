@@ -1,7 +1,7 @@
 """Baked frames as arrays, and the NPZ archive that carries them.
 
 Letters in shapes: N frames, V vertices, B bones, K influences per vertex,
-S palette subsets, P palette slots. Matrix convention (as mathutils): column
+S palette subsets, L palette slots. Matrix convention (as mathutils): column
 vectors, a point p maps to ``M @ p``; matrices are stored row-major.
 
 NPZ schema (``vblend-frames``, version 1), one array per key, readable with
@@ -28,7 +28,7 @@ a loader must accept their absence)
     blend_weights   (V, K - 1) float32, the explicit D3D weights; the last is
                     ``1 - sum``
     packed_indices  (V,) uint32, the D3DCOLOR-packed indices (index0 in bits 0-7)
-    palette         (S, P) int32, the bones of each palette subset, -1 unused
+    palette         (S, L) int32, the bones of each palette subset, -1 unused
     subset_remaps   (S, B) int32, bone -> palette slot per subset, -1 absent
     face_subsets    (F,) int32, the subset each face belongs to
 """
@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 from typing import BinaryIO
 
 import numpy as np
+
+from .errors import InvalidRigError, UnsupportedFeatureError
 
 __all__ = ["SCHEMA", "OPTIONAL_KEYS", "BakedFrames", "save_frames", "load_frames"]
 
@@ -124,7 +126,10 @@ def save_frames(handle: BinaryIO, baked: BakedFrames) -> None:
 
 
 def load_frames(source) -> BakedFrames:
-    """Read an archive written by `save_frames`; ValueError naming what is missing or wrong.
+    """Read an archive written by `save_frames`.
+
+    InvalidRigError naming what is missing from a file that is not such an
+    archive; UnsupportedFeatureError for another schema version.
 
     source : a path or an open binary file
     """
@@ -133,10 +138,10 @@ def load_frames(source) -> BakedFrames:
         required = {"schema", "object_name", "frames", "positions", "rest_positions", "bone_names", "bone_matrices"}
         missing = sorted(required - keys)
         if missing:
-            raise ValueError(f"not a vblend frames archive: missing {', '.join(missing)}.")
+            raise InvalidRigError(f"not a vblend frames archive: missing {', '.join(missing)}.")
         schema = str(archive["schema"])
         if schema != SCHEMA:
-            raise ValueError(f"unsupported schema '{schema}', expected '{SCHEMA}'.")
+            raise UnsupportedFeatureError(f"unsupported schema '{schema}', expected '{SCHEMA}'.")
         return BakedFrames(
             object_name=str(archive["object_name"]),
             frames=archive["frames"],

@@ -1,7 +1,7 @@
 """Per-vertex bone influences in the fixed-K form (libigl's ``W``/``WI``).
 
-Letters used in shapes throughout vblend: V vertices, F faces, B bones,
-K influences per vertex, G vertex groups, P poses, S subsets.
+Letters in shapes: V vertices, B bones, K influences per vertex, G vertex
+groups (the table of every letter is in ``vblend_addon/__init__.py``).
 
 An `Influences` holds, for each vertex, K slots of (bone index, weight),
 sorted by weight descending with ties broken by bone index. Unused slots have

@@ -30,6 +30,7 @@ __all__ = [
     "ErrorStats",
     "ErrorAccumulator",
     "bounding_diagonal",
+    "worst_distance",
     "displacement_error",
     "vertex_distances",
 ]
@@ -77,6 +78,16 @@ def error_within_tolerance(error: dict | None, tolerance: float) -> bool:
         return False
     allowed = max(tolerance * error["diagonal"], float32_floor(error.get("max_abs_coordinate", 0.0)))
     return error["max_error"] <= allowed
+
+
+def worst_distance(distances: np.ndarray) -> tuple[int, float]:
+    """(vertex, distance) of the largest of (V,) distances, V > 0; a NaN distance is an infinite one, never skipped.
+
+    argmax stops at the first NaN (nanargmax would hide it).
+    """
+    v = int(np.argmax(distances))
+    worst = float(distances[v])
+    return v, worst if not math.isnan(worst) else math.inf
 
 
 def bounding_diagonal(positions: np.ndarray) -> float:
@@ -191,9 +202,7 @@ class ErrorAccumulator:
         if d.shape != (self.vertex_count,):
             raise ValueError(f"expected {self.vertex_count} vertices, got shape {d.shape}.")
         if d.size:
-            # argmax stops at the first NaN: it becomes an infinite error, never skipped.
-            v = int(np.argmax(d))
-            worst = float(d[v]) if not math.isnan(d[v]) else math.inf
+            v, worst = worst_distance(d)
             if worst > self._max:
                 self._max = worst
                 self._worst = (v, self._pose_count)

@@ -94,12 +94,12 @@ class PalettePartition:
                             -1 where the bone is not in the palette
     subset_vertex_starts  : (S + 1,) int64, subset s exports vertices
                             ``subset_vertex_starts[s]:subset_vertex_starts[s+1]``
-    subset_vertices       : (N,) int32, mesh vertex of each exported vertex
+    subset_vertices       : (E,) int32, mesh vertex of each exported vertex
     corner_subset_vertex  : (C,) int32, exported vertex of each face corner
                             (the index buffer, in global exported numbering)
-    vertex_influences     : (N, K) global bone ids int32 and weights float32 of
+    vertex_influences     : (E, K) global bone ids int32 and weights float32 of
                             each exported vertex (restricted where faces were fitted)
-    fitted_faces          : (Ff,) int32, faces whose bones were reduced to the palette
+    fitted_faces          : (n,) int32, the faces whose bones were reduced to the palette
     used_vertex_count     : distinct mesh vertices referenced by any face
     """
 
@@ -275,40 +275,64 @@ def _pack_sets(
     set_sizes : (U,) int64, bones in each set, all <= palette_size
     returns   : subset of each set (U,) int32, and the palettes' bone lists
     """
-    u = set_rows.shape[0]
-    assigned = np.full(u, -1, np.int32)
+    packer = _Packer(set_rows, set_sizes, sentinel, palette_size)
     palettes: list[np.ndarray] = []
-    if u == 0:
-        return assigned, palettes
-    # bone -> sets containing it, as CSR.
-    set_ids, cols = np.nonzero(set_rows != sentinel)
-    bones = set_rows[set_ids, cols]
-    order = np.argsort(bones, kind="stable")
-    sets_by_bone = set_ids[order]
-    bone_starts = np.searchsorted(bones[order], np.arange(sentinel + 1))
-    missing = set_sizes.astype(np.int64).copy()
-    touched = np.zeros(u, bool)
-    # Seeds and fallbacks: by size descending, then lexicographic (index) order.
-    by_size = [np.flatnonzero(set_sizes == n) for n in range(palette_size + 1)]
-    cursor = [0] * (palette_size + 1)
+    if set_rows.shape[0] == 0:
+        return packer.assigned, palettes
+    # Bone-less faces fit anywhere: they join the first subset.
+    empty = set_sizes == 0
+    while True:
+        seed = packer.largest_unplaced(palette_size)
+        if seed < 0:
+            break
+        palettes.append(packer.fill(len(palettes), seed))
+        if len(palettes) == 1:
+            packer.assigned[empty] = 0
+    if not palettes:
+        # Only bone-less faces: one draw call with an empty palette.
+        packer.assigned[:] = 0
+        palettes.append(np.zeros(0, np.int32))
+    return packer.assigned, palettes
 
-    def largest_unplaced(room: int) -> int:
+
+class _Packer:
+    """The greedy packing's state: which set went where, and how many bones each still misses.
+
+    assigned : (U,) int32, each set's subset (-1: not placed yet)
+    missing  : (U,) int64, the bones of each set not in the palette being filled
+    """
+
+    def __init__(self, set_rows: np.ndarray, set_sizes: np.ndarray, sentinel: int, palette_size: int):
+        u = set_rows.shape[0]
+        self.set_rows, self.set_sizes, self.sentinel, self.palette_size = set_rows, set_sizes, sentinel, palette_size
+        self.assigned = np.full(u, -1, np.int32)
+        # bone -> sets containing it, as CSR.
+        set_ids, cols = np.nonzero(set_rows != sentinel)
+        bones = set_rows[set_ids, cols]
+        order = np.argsort(bones, kind="stable")
+        self.sets_by_bone = set_ids[order]
+        self.bone_starts = np.searchsorted(bones[order], np.arange(sentinel + 1))
+        self.missing = set_sizes.astype(np.int64).copy()
+        self.touched = np.zeros(u, bool)
+        # Seeds and fallbacks: by size descending, then lexicographic (index) order.
+        self.by_size = [np.flatnonzero(set_sizes == n) for n in range(palette_size + 1)]
+        self.cursor = [0] * (palette_size + 1)
+
+    def largest_unplaced(self, room: int) -> int:
+        """The first unplaced set of the largest size up to ``room``, or -1."""
         for n in range(room, 0, -1):
-            bucket, c = by_size[n], cursor[n]
-            while c < bucket.size and assigned[bucket[c]] >= 0:
+            bucket, c = self.by_size[n], self.cursor[n]
+            while c < bucket.size and self.assigned[bucket[c]] >= 0:
                 c += 1
-            cursor[n] = c
+            self.cursor[n] = c
             if c < bucket.size:
                 return int(bucket[c])
         return -1
 
-    # Bone-less faces fit anywhere: they join the first subset.
-    empty = set_sizes == 0
-    while True:
-        chosen = largest_unplaced(palette_size)
-        if chosen < 0:
-            break
-        subset = len(palettes)
+    def fill(self, subset: int, chosen: int) -> np.ndarray:
+        """Fill palette ``subset`` from the seed set ``chosen``; returns its bones (n,) int32, ascending."""
+        set_rows, set_sizes, sentinel, palette_size = self.set_rows, self.set_sizes, self.sentinel, self.palette_size
+        assigned, missing, touched = self.assigned, self.missing, self.touched
         in_palette = np.zeros(sentinel + 1, bool)
         fill = 0
         pool = np.zeros(0, np.int64)
@@ -319,7 +343,7 @@ def _pack_sets(
             in_palette[new] = True
             fill += new.size
             for b in new:
-                sets_b = sets_by_bone[bone_starts[b] : bone_starts[b + 1]]
+                sets_b = self.sets_by_bone[self.bone_starts[b] : self.bone_starts[b + 1]]
                 missing[sets_b] -= 1
                 fresh = sets_b[~touched[sets_b]]
                 touched[fresh] = True
@@ -339,20 +363,13 @@ def _pack_sets(
                 score = missing[fits] * (palette_size + 1) - (set_sizes[fits] - missing[fits])
                 chosen = int(fits[np.argmin(score)])
             else:
-                chosen = largest_unplaced(room)
-        if subset == 0:
-            assigned[empty] = 0
-        palettes.append(np.flatnonzero(in_palette[:sentinel]).astype(np.int32))
+                chosen = self.largest_unplaced(room)
         # Undo this subset's bookkeeping for the sets still unplaced.
         if seen:
             done = np.concatenate(seen)
             missing[done] = set_sizes[done]
             touched[done] = False
-    if not palettes:
-        # Only bone-less faces: one draw call with an empty palette.
-        assigned[:] = 0
-        palettes.append(np.zeros(0, np.int32))
-    return assigned, palettes
+        return np.flatnonzero(in_palette[:sentinel]).astype(np.int32)
 
 
 # Border refinement stops after this many passes or set visits, whichever
@@ -405,73 +422,99 @@ def _refine_borders(
     returns    : subset of each set (U,) int32 and the palettes' bone lists,
                  empty subsets dropped
     """
-    set_count = set_rows.shape[0]
-    assigned = set_subset.astype(np.int64)
-    subset_count = len(palettes)
-    vert, vert_set = _shared_vertex_sets(face_set, face_starts, corner_verts, set_count)
+    vert, vert_set = _shared_vertex_sets(face_set, face_starts, corner_verts, set_rows.shape[0])
     if vert.size == 0:
         return set_subset, palettes
-    # Pair ranges per vertex (pairs are sorted by vertex) and per set.
-    vertex_ids, vertex_first = np.unique(vert, return_index=True)
-    vertex_end = np.append(vertex_first[1:], vert.size)
-    pair_vertex = np.searchsorted(vertex_ids, vert)  # compact vertex index of each pair
-    by_set = np.argsort(vert_set, kind="stable")
-    set_first = np.searchsorted(vert_set[by_set], np.arange(set_count + 1))
-    # How many sets of each subset use each bone; a palette is the bones in use.
-    bone_use = np.zeros((subset_count, sentinel + 1), np.int32)
-    set_ids, cols = np.nonzero(set_rows != sentinel)
-    np.add.at(bone_use, (assigned[set_ids], set_rows[set_ids, cols]), 1)
-    bone_use[:, sentinel] = 0
-    fill = (bone_use[:, :sentinel] > 0).sum(axis=1)
-
+    borders = _Borders(set_rows, set_sizes, sentinel, palette_size, set_subset, len(palettes), vert, vert_set)
     visits_left = _REFINE_VISITS
     for _ in range(_REFINE_PASSES):
-        # Sets touching a vertex whose sets lie in more than one subset.
-        pair_subset = assigned[vert_set]
-        low = np.minimum.reduceat(pair_subset, vertex_first)
-        high = np.maximum.reduceat(pair_subset, vertex_first)
-        border = (low != high)[pair_vertex]
-        moved = 0
-        visits = np.unique(vert_set[border])[:visits_left]
+        visits = borders.border_sets()[:visits_left]
         visits_left -= visits.size
+        moved = 0
         for u in visits:
-            # Every pair of every shared vertex of u: which subsets sit around it.
-            mine = vertex_ids.searchsorted(vert[by_set[set_first[u] : set_first[u + 1]]])
-            lengths = vertex_end[mine] - vertex_first[mine]
-            around = np.repeat(vertex_first[mine] - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
-            local = np.repeat(np.arange(mine.size), lengths)
-            around_subset = assigned[vert_set[around]]
-            home = assigned[u]
-            at_home = np.bincount(local[around_subset == home], minlength=mine.size)
-            # Vertices whose only set at home is u stop being copied there.
-            freed = int((at_home == 1).sum())
-            if freed == 0:
-                continue
-            row = set_rows[u, : set_sizes[u]]
-            best, best_gain = -1, 0
-            for target in np.unique(around_subset[around_subset != home]):
-                if fill[target] + int((bone_use[target, row] == 0).sum()) > palette_size:
-                    continue
-                present = np.bincount(local[around_subset == target], minlength=mine.size)
-                gain = freed - int((present == 0).sum())
-                if gain > best_gain:
-                    best, best_gain = int(target), gain
-            if best < 0:
-                continue
-            bone_use[home, row] -= 1
-            bone_use[best, row] += 1
-            fill[home] = int((bone_use[home, :sentinel] > 0).sum())
-            fill[best] = int((bone_use[best, :sentinel] > 0).sum())
-            assigned[u] = best
-            moved += 1
+            target = borders.best_target(int(u))
+            if target >= 0:
+                borders.move(int(u), target)
+                moved += 1
         if moved == 0 or visits_left == 0:
             break
-    # Subsets that still hold a set, renumbered in order; each palette is the bones its sets use.
-    keep = np.bincount(assigned, minlength=subset_count) > 0
-    renumber = np.cumsum(keep) - 1
-    in_use = bone_use[:, :sentinel] > 0
-    refined = [np.flatnonzero(in_use[s]).astype(np.int32) for s in np.flatnonzero(keep)]
-    return renumber[assigned].astype(np.int32), refined
+    return borders.result()
+
+
+class _Borders:
+    """Border refinement's state: the (vertex, set) pairs of shared vertices, and each subset's bone use.
+
+    vert, vert_set : (N,) int64, the pairs, sorted by vertex
+    assigned       : (U,) int64, each set's subset now
+    bone_use       : (S, B + 1) int32, how many sets of each subset use each bone
+    fill           : (S,) int64, the bones each subset's palette holds
+    """
+
+    def __init__(self, set_rows, set_sizes, sentinel, palette_size, set_subset, subset_count, vert, vert_set):
+        self.set_rows, self.set_sizes, self.sentinel, self.palette_size = set_rows, set_sizes, sentinel, palette_size
+        self.vert, self.vert_set = vert, vert_set
+        self.assigned = set_subset.astype(np.int64)
+        self.subset_count = subset_count
+        # Pair ranges per vertex (pairs are sorted by vertex) and per set.
+        self.vertex_ids, self.vertex_first = np.unique(vert, return_index=True)
+        self.vertex_end = np.append(self.vertex_first[1:], vert.size)
+        self.pair_vertex = np.searchsorted(self.vertex_ids, vert)  # compact vertex index of each pair
+        self.by_set = np.argsort(vert_set, kind="stable")
+        self.set_first = np.searchsorted(vert_set[self.by_set], np.arange(set_rows.shape[0] + 1))
+        # A palette is the bones in use.
+        self.bone_use = np.zeros((subset_count, sentinel + 1), np.int32)
+        set_ids, cols = np.nonzero(set_rows != sentinel)
+        np.add.at(self.bone_use, (self.assigned[set_ids], set_rows[set_ids, cols]), 1)
+        self.bone_use[:, sentinel] = 0
+        self.fill = (self.bone_use[:, :sentinel] > 0).sum(axis=1)
+
+    def border_sets(self) -> np.ndarray:
+        """(n,) int64 ascending: the sets touching a vertex whose sets lie in more than one subset."""
+        pair_subset = self.assigned[self.vert_set]
+        low = np.minimum.reduceat(pair_subset, self.vertex_first)
+        high = np.maximum.reduceat(pair_subset, self.vertex_first)
+        return np.unique(self.vert_set[(low != high)[self.pair_vertex]])
+
+    def best_target(self, u: int) -> int:
+        """The neighbouring subset set ``u`` saves most vertex copies in by moving there (it must fit), or -1."""
+        # Every pair of every shared vertex of u: which subsets sit around it.
+        mine = self.vertex_ids.searchsorted(self.vert[self.by_set[self.set_first[u] : self.set_first[u + 1]]])
+        lengths = self.vertex_end[mine] - self.vertex_first[mine]
+        around = np.repeat(self.vertex_first[mine] - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
+        local = np.repeat(np.arange(mine.size), lengths)
+        around_subset = self.assigned[self.vert_set[around]]
+        home = self.assigned[u]
+        at_home = np.bincount(local[around_subset == home], minlength=mine.size)
+        # Vertices whose only set at home is u stop being copied there.
+        freed = int((at_home == 1).sum())
+        if freed == 0:
+            return -1
+        row = self.set_rows[u, : self.set_sizes[u]]
+        best, best_gain = -1, 0
+        for target in np.unique(around_subset[around_subset != home]):
+            if self.fill[target] + int((self.bone_use[target, row] == 0).sum()) > self.palette_size:
+                continue
+            present = np.bincount(local[around_subset == target], minlength=mine.size)
+            gain = freed - int((present == 0).sum())
+            if gain > best_gain:
+                best, best_gain = int(target), gain
+        return best
+
+    def move(self, u: int, target: int) -> None:
+        home, row, sentinel = self.assigned[u], self.set_rows[u, : self.set_sizes[u]], self.sentinel
+        self.bone_use[home, row] -= 1
+        self.bone_use[target, row] += 1
+        self.fill[home] = int((self.bone_use[home, :sentinel] > 0).sum())
+        self.fill[target] = int((self.bone_use[target, :sentinel] > 0).sum())
+        self.assigned[u] = target
+
+    def result(self) -> tuple[np.ndarray, list]:
+        """Subsets that still hold a set, renumbered in order; each palette is the bones its sets use."""
+        keep = np.bincount(self.assigned, minlength=self.subset_count) > 0
+        renumber = np.cumsum(keep) - 1
+        in_use = self.bone_use[:, : self.sentinel] > 0
+        refined = [np.flatnonzero(in_use[s]).astype(np.int32) for s in np.flatnonzero(keep)]
+        return renumber[self.assigned].astype(np.int32), refined
 
 
 def _fit_rows(
@@ -486,7 +529,7 @@ def _fit_rows(
 ) -> np.ndarray:
     """Bone sets of exactly ``palette_size`` bones for the faces in ``fit``.
 
-    fit        : (Ff,) int64 face ids
+    fit        : (n,) int64 face ids
     shares     : (V, K) float64, normalized blend weight of each slot
     bone_names : (B,) names used in the error message, else bone indices
     returns    : (Ff, palette_size) int32 sorted bone ids
@@ -594,61 +637,132 @@ def partition_palette(
     face_starts = np.asarray(face_starts, np.int64)
     corner_verts = np.asarray(corner_verts, np.int32)
     palette_size = int(palette_size)
+    bones = _checked_bone_count(face_starts, corner_verts, influences, palette_size, bone_count)
+    rows, fit = _face_bone_sets(face_starts, corner_verts, influences, palette_size, bones, fit_faces, bone_names)
+    face_subset, palette_list = _subsets(rows, bones, palette_size, face_starts, corner_verts, refine_borders)
+    remap = np.full((len(palette_list), bones), UNUSED_SLOT, np.int32)
+    for s, pal in enumerate(palette_list):
+        remap[s, pal] = np.arange(pal.size, dtype=np.int32)
+    starts, subset_vertices, corner_exported, vertex_influences = _export_layout(
+        face_starts, corner_verts, influences, face_subset, len(palette_list), rows, fit
+    )
+    used = np.zeros(influences.vertex_count, bool)
+    used[corner_verts] = True
+    return PalettePartition(
+        palette_size=palette_size,
+        face_subset=face_subset,
+        palettes=tuple(palette_list),
+        remap=remap,
+        subset_vertex_starts=starts,
+        subset_vertices=subset_vertices,
+        corner_subset_vertex=corner_exported,
+        vertex_influences=vertex_influences,
+        fitted_faces=fit.astype(np.int32),
+        used_vertex_count=int(used.sum()),
+    )
+
+
+def _checked_bone_count(
+    face_starts: np.ndarray, corner_verts: np.ndarray, influences: Influences, palette_size: int, bone_count: int | None
+) -> int:
+    """B, the bones the influences index (``bone_count``, else the largest index + 1); InvalidRigError for bad input."""
     if palette_size < 1:
         raise InvalidRigError(f"palette size must be at least 1, got {palette_size}.")
     _validate_faces(face_starts, corner_verts, influences.vertex_count)
-    idx, w = influences.bone_indices, influences.weights
+    idx = influences.bone_indices
     largest = int(idx.max(initial=-1))
     bones = largest + 1 if bone_count is None else int(bone_count)
     if largest >= bones:
         raise InvalidRigError(f"bone index {largest} is out of range for {bones} bones.")
     if idx.size and idx.min() < UNUSED_SLOT:
         raise InvalidRigError(f"bone index {int(idx.min())} is negative (only {UNUSED_SLOT} marks an unused slot).")
-    sentinel = bones
-    face_count = face_starts.size - 1
+    return bones
 
-    # 1. Face bone sets.
+
+def _face_bone_sets(
+    face_starts: np.ndarray,
+    corner_verts: np.ndarray,
+    influences: Influences,
+    palette_size: int,
+    bones: int,
+    fit_faces: bool,
+    bone_names: Sequence[str] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1: each face's bone set, fitted where it exceeds the palette.
+
+    returns : rows (F, M) int32, each face's bones ascending, padded with B
+              (M = palette_size once faces were fitted); fit (n,) int64, the
+              fitted faces
+    PaletteFitError naming the first face over the palette without ``fit_faces``.
+    """
+    idx, w = influences.bone_indices, influences.weights
+    sentinel = bones
     vertex_bones = np.where((idx >= 0) & (w != 0), idx, sentinel).astype(np.int32)
     rows, counts = _face_bone_rows(face_starts, corner_verts, vertex_bones, sentinel)
     over = np.flatnonzero(counts > palette_size)
-    fit = np.zeros(0, np.int64)
-    if over.size:
-        if not fit_faces:
-            f = int(over[0])
-            names = [str(b) if bone_names is None else bone_names[b] for b in rows[f, : counts[f]]]
-            raise PaletteFitError(
-                f"face {f} needs {int(counts[f])} bones ({', '.join(names)}) but the palette holds {palette_size}; "
-                f"{over.size} faces exceed it. Enable face fitting or use a larger palette."
-            )
-        fit = over
-        shares = normalized_blend_weights(influences)
-        fitted = _fit_rows(fit, face_starts, corner_verts, influences, shares, sentinel, palette_size, bone_names)
-        # Every other face has at most palette_size bones: the rows narrow to it.
-        rows = np.ascontiguousarray(rows[:, :palette_size])
-        rows[fit] = fitted
+    if not over.size:
+        return rows, np.zeros(0, np.int64)
+    if not fit_faces:
+        f = int(over[0])
+        names = [str(b) if bone_names is None else bone_names[b] for b in rows[f, : counts[f]]]
+        raise PaletteFitError(
+            f"face {f} needs {int(counts[f])} bones ({', '.join(names)}) but the palette holds {palette_size}; "
+            f"{over.size} faces exceed it. Enable face fitting or use a larger palette."
+        )
+    shares = normalized_blend_weights(influences)
+    fitted = _fit_rows(over, face_starts, corner_verts, influences, shares, sentinel, palette_size, bone_names)
+    # Every other face has at most palette_size bones: the rows narrow to it.
+    rows = np.ascontiguousarray(rows[:, :palette_size])
+    rows[over] = fitted
+    return rows, over
 
-    # 2. Unique sets; 3. packing.
+
+def _subsets(
+    rows: np.ndarray,
+    bones: int,
+    palette_size: int,
+    face_starts: np.ndarray,
+    corner_verts: np.ndarray,
+    refine_borders: bool,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Steps 2 to 4: unique bone sets, packed into palettes, borders refined.
+
+    rows    : (F, M) int32 from `_face_bone_sets`
+    returns : face_subset (F,) int32; the S palettes, each (n,) int32 bone ids ascending
+    """
+    if face_starts.size == 1:
+        return np.zeros(0, np.int32), []
+    sentinel = bones
     set_rows, face_set = _unique_rows(rows)
     set_sizes = (set_rows != sentinel).sum(axis=1)
     set_subset, palette_list = _pack_sets(set_rows, set_sizes, sentinel, palette_size)
-    # 4. Border refinement.
     if refine_borders and len(palette_list) > 1:
         set_subset, palette_list = _refine_borders(
             set_rows, set_sizes, sentinel, palette_size, set_subset, palette_list, face_set, face_starts, corner_verts
         )
-    face_subset = set_subset[face_set].astype(np.int32) if face_count else np.zeros(0, np.int32)
-    if face_count == 0:
-        palette_list = []
-    subset_count = len(palette_list)
-    remap = np.full((subset_count, bones), UNUSED_SLOT, np.int32)
-    for s, pal in enumerate(palette_list):
-        remap[s, pal] = np.arange(pal.size, dtype=np.int32)
+    return set_subset[face_set].astype(np.int32), palette_list
 
-    # 5. Export layout: one exported vertex per (subset, vertex, weight variant).
-    corner_face = np.repeat(np.arange(face_count), np.diff(face_starts))
-    corner_subset = face_subset[corner_face].astype(np.int64)
+
+def _export_layout(
+    face_starts: np.ndarray,
+    corner_verts: np.ndarray,
+    influences: Influences,
+    face_subset: np.ndarray,
+    subset_count: int,
+    rows: np.ndarray,
+    fit: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Influences]:
+    """Step 5: one exported vertex per (subset, vertex, weight variant).
+
+    Variant 0 is the vertex's own weights; 1.. one per distinct kept-slot mask
+    of a fitted face's corner.
+    returns : subset_vertex_starts (S + 1,) int64; subset_vertices (E,) int32;
+              corner_subset_vertex (C,) int32; the exported vertices' (E, K) influences
+    """
+    idx, w = influences.bone_indices, influences.weights
+    face_count = face_starts.size - 1
+    corner_subset = face_subset[np.repeat(np.arange(face_count), np.diff(face_starts))].astype(np.int64)
     vertex_count = influences.vertex_count
-    # Variant 0: the vertex's own weights; 1.. : one per distinct kept-slot mask.
     variant_rank = np.zeros(corner_verts.size, np.int64)
     variants = 1
     if fit.size:
@@ -677,21 +791,7 @@ def partition_palette(
         )
     else:
         vertex_influences = Influences(idx[subset_vertices], w[subset_vertices])
-    used = np.zeros(vertex_count, bool)
-    used[corner_verts] = True
-
-    return PalettePartition(
-        palette_size=palette_size,
-        face_subset=face_subset,
-        palettes=tuple(palette_list),
-        remap=remap,
-        subset_vertex_starts=starts,
-        subset_vertices=subset_vertices,
-        corner_subset_vertex=corner_exported.ravel().astype(np.int32),
-        vertex_influences=vertex_influences,
-        fitted_faces=fit.astype(np.int32),
-        used_vertex_count=int(used.sum()),
-    )
+    return starts, subset_vertices, corner_exported.ravel().astype(np.int32), vertex_influences
 
 
 def skin_by_subset(

@@ -19,7 +19,15 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .errors import InvalidRigError
-from .metrics import FLOAT32_ULPS, ZERO_DIAGONAL, bounding_diagonal, finite_or_none, float32_floor, relative_error
+from .metrics import (
+    FLOAT32_ULPS,
+    ZERO_DIAGONAL,
+    bounding_diagonal,
+    finite_or_none,
+    float32_floor,
+    relative_error,
+    worst_distance,
+)
 
 __all__ = [
     "DEFAULT_TOLERANCE",
@@ -100,10 +108,7 @@ def frame_error(
     d = displacements(reference, candidate) if distances is None else distances
     if d.size == 0:
         return FrameError(frame, 0.0, 0.0, 0.0, -1, 0.0)
-    # NaN anywhere is a failure, never a pass: argmax stops at the first NaN
-    # (nanargmax would hide it).
-    worst = int(np.argmax(d))
-    max_error = float(d[worst]) if np.isfinite(d[worst]) else float("inf")
+    worst, max_error = worst_distance(d)  # NaN anywhere is a failure, never a pass
     relative = relative_error(max_error, diagonal)[0]
     mean = float(d.mean(dtype=np.float64))
     # Squares in float64: float32 ones overflow past about 1.8e19 (coordinates past 1e26).

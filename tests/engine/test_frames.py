@@ -5,6 +5,7 @@ import io
 import numpy as np
 import pytest
 
+from vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from vblend_addon.frames import OPTIONAL_KEYS, SCHEMA, BakedFrames, load_frames, save_frames
 
 
@@ -93,7 +94,8 @@ def test_loader_names_what_is_missing_or_foreign():
     buffer = io.BytesIO()
     np.savez(buffer, frames=np.arange(3, dtype=np.int32))
     buffer.seek(0)
-    with pytest.raises(ValueError, match="missing bone_matrices, bone_names, object_name, positions"):
+    # A file the user gives is refused with vblend's errors (VBlendError), not a ValueError.
+    with pytest.raises(InvalidRigError, match="missing bone_matrices, bone_names, object_name, positions"):
         load_frames(buffer)
     buffer = io.BytesIO()
     save_frames(buffer, make_frames())
@@ -104,5 +106,5 @@ def test_loader_names_what_is_missing_or_foreign():
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     buffer.seek(0)
-    with pytest.raises(ValueError, match="unsupported schema 'other/9'"):
+    with pytest.raises(UnsupportedFeatureError, match="unsupported schema 'other/9'"):
         load_frames(buffer)

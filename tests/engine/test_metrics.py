@@ -14,7 +14,9 @@ from vblend_addon.metrics import (
     error_within_tolerance,
     float32_floor,
     vertex_distances,
+    worst_distance,
 )
+from vblend_addon.verification import frame_error
 
 
 def test_bounding_diagonal_of_a_box():
@@ -134,3 +136,16 @@ def test_frame_error_never_passes_nan():
     assert err.max_error == float("inf") and err.max_error_relative is None
     clean = frame_error(7, reference, reference.copy(), diagonal=2.0)
     assert (clean.max_error, clean.mean_error, clean.rms_error) == (0.0, 0.0, 0.0)
+
+
+def test_worst_distance_counts_a_nan_as_infinite_for_verify_and_the_pose_set():
+    # One rule for verify's frames (frame_error) and the pose set (ErrorAccumulator).
+    distances = np.array([0.5, 3.0, np.nan, 1.0], np.float32)
+    assert worst_distance(distances) == (2, math.inf)
+    assert worst_distance(np.array([0.5, 3.0, 1.0])) == (1, 3.0)
+    frame = frame_error(7, np.zeros((4, 3), np.float32), np.zeros((4, 3), np.float32), 1.0, distances)
+    assert (frame.worst_vertex, frame.max_error) == (2, math.inf)
+    accumulator = ErrorAccumulator(4)
+    accumulator.add(np.zeros((4, 3)), np.array([[0.5, 0, 0], [3, 0, 0], [np.nan, 0, 0], [1, 0, 0]]))
+    stats = accumulator.stats(1.0)
+    assert (stats.worst_vertex, stats.max_error) == (2, math.inf)
