@@ -38,6 +38,10 @@ __all__ = [
     "write_point_attribute",
     "read_point_attribute",
     "read_face_corners",
+    "read_flags",
+    "write_flags",
+    "read_edge_vertices",
+    "read_corner_edges",
     "attribute_domain_size",
     "attribute_supported",
     "read_attribute",
@@ -535,6 +539,38 @@ def remove_attribute(mesh: bpy.types.Mesh, name: str) -> None:
     existing = mesh.attributes.get(name)
     if existing is not None:
         compat.remove_attribute(mesh, existing)  # 5.2 would keep its color name
+
+
+# Element flags and topology (selection) ---------------------------------------------------------
+
+
+def read_flags(collection, name: str) -> np.ndarray:
+    """(n,) bool: a boolean property ('select', 'hide') of every vertex, edge or face of a mesh collection."""
+    flags = np.zeros(len(collection), bool)
+    if flags.size:
+        collection.foreach_get(name, flags)
+    return flags
+
+
+def write_flags(collection, name: str, flags: np.ndarray) -> None:
+    """Set a boolean property of every element of a mesh collection. flags : (n,) bool."""
+    collection.foreach_set(name, np.ascontiguousarray(flags, bool))
+
+
+def read_edge_vertices(mesh: bpy.types.Mesh) -> np.ndarray:
+    """(E, 2) int32: the two vertices of each edge."""
+    out = np.empty(len(mesh.edges) * 2, np.int32)
+    if out.size:
+        mesh.edges.foreach_get("vertices", out)
+    return out.reshape(-1, 2)
+
+
+def read_corner_edges(mesh: bpy.types.Mesh) -> np.ndarray:
+    """(C,) int32: the edge of each face corner (the edge from it to the face's next corner)."""
+    out = np.empty(len(mesh.loops), np.int32)
+    if out.size:
+        mesh.loops.foreach_get("edge_index", out)
+    return out
 
 
 # Faces and generic attributes (palette) ---------------------------------------------------------

@@ -1,7 +1,7 @@
 """Selecting what a Select operator found, through Blender's public selection API.
 
 Vertices, edges and faces are written together (``foreach_set('select', ...)``
-on each), so that Edit Mode shows one consistent selection: vertices alone
+on each, through `bridge.write_flags`), so that Edit Mode shows one consistent selection: vertices alone
 with nothing else selected (Select Over Limit), or faces with their edges and
 vertices (Select Over Palette). Hidden elements are never selected: Blender
 never selects them either, and Edit Mode tools (Delete) would act on them.
@@ -21,20 +21,12 @@ from .rig import require_editable
 __all__ = ["select_vertices", "select_faces", "select_found"]
 
 
-def _hidden(collection, count: int) -> np.ndarray:
-    """(count,) bool: the hidden elements (vertices or faces)."""
-    hidden = np.zeros(count, bool)
-    if count:
-        collection.foreach_get("hide", hidden)
-    return hidden
-
-
 def _write_selection(mesh: bpy.types.Mesh, vertices: np.ndarray, edges: np.ndarray, faces: np.ndarray) -> None:
     """vertices (V,), edges (E,), faces (F,) bool: exactly the selected elements."""
     compat.edge_selection_writable(mesh)
-    mesh.vertices.foreach_set("select", np.ascontiguousarray(vertices, bool))
-    mesh.edges.foreach_set("select", np.ascontiguousarray(edges, bool))
-    mesh.polygons.foreach_set("select", np.ascontiguousarray(faces, bool))
+    bridge.write_flags(mesh.vertices, "select", vertices)
+    bridge.write_flags(mesh.edges, "select", edges)
+    bridge.write_flags(mesh.polygons, "select", faces)
     mesh.update()
 
 
@@ -45,17 +37,15 @@ def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
     (vertex select mode) shows them. Returns how many masked vertices are
     hidden and left unselected.
     """
-    hidden = _hidden(mesh.vertices, len(mesh.vertices)) & mask
+    hidden = bridge.read_flags(mesh.vertices, "hide") & mask
     vertices = mask & ~hidden
-    edge_verts = np.empty(len(mesh.edges) * 2, np.int32)
-    if edge_verts.size:
-        mesh.edges.foreach_get("vertices", edge_verts)
-    edges = vertices[edge_verts.reshape(-1, 2)].all(axis=1)
+    edges = vertices[bridge.read_edge_vertices(mesh)].all(axis=1)
     face_starts, corner_verts = bridge.read_face_corners(mesh)
     # A face is selected when none of its corners is unselected.
-    unselected = np.add.reduceat((~vertices[corner_verts]).astype(np.int32), face_starts[:-1]) if corner_verts.size else []
-    faces = np.asarray(unselected, np.int32) == 0
-    _write_selection(mesh, vertices, edges, faces)
+    unselected = np.zeros(len(mesh.polygons), np.int32)
+    if corner_verts.size:
+        unselected = np.add.reduceat((~vertices[corner_verts]).astype(np.int32), face_starts[:-1])
+    _write_selection(mesh, vertices, edges, unselected == 0)
     return int(hidden.sum())
 
 
@@ -64,17 +54,14 @@ def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
 
     Returns how many masked faces are hidden and left unselected.
     """
-    hidden = _hidden(mesh.polygons, len(mesh.polygons)) & mask
+    hidden = bridge.read_flags(mesh.polygons, "hide") & mask
     faces = mask & ~hidden
     face_starts, corner_verts = bridge.read_face_corners(mesh)
     corners = np.repeat(faces, np.diff(face_starts))
-    corner_edges = np.empty(len(mesh.loops), np.int32)
-    if corner_edges.size:
-        mesh.loops.foreach_get("edge_index", corner_edges)
     vertices = np.zeros(len(mesh.vertices), bool)
     vertices[corner_verts[corners]] = True
     edges = np.zeros(len(mesh.edges), bool)
-    edges[corner_edges[corners]] = True
+    edges[bridge.read_corner_edges(mesh)[corners]] = True
     _write_selection(mesh, vertices, edges, faces)
     return int(hidden.sum())
 
