@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import sys
 from pathlib import Path
@@ -108,6 +109,22 @@ def import_rig(path) -> list:
     return [
         o for o in bpy.context.scene.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)
     ]
+
+
+def run_verify(obj, tmp_path, **options) -> dict:
+    """The JSON report of vblend.verify on ``obj``, which must finish."""
+    make_active(obj)
+    path = tmp_path / f"verify_{obj.name}.json"
+    assert bpy.ops.vblend.verify(report_path=str(path), **options) == {"FINISHED"}
+    return json.loads(path.read_text())
+
+
+def assert_passes(report: dict) -> None:
+    """A verify report that compared frames, passed, and stayed within 1e-5 of the diagonal."""
+    assert report["frames"], "no frames were compared"
+    worst = max(report["frames"], key=lambda f: f["max_error"])
+    assert report["passed"], f"frame {worst['frame']} vertex {worst['worst_vertex']}: {worst['max_error']}"
+    assert report["max_error_relative"] <= 1e-5
 
 
 def make_active(obj) -> None:

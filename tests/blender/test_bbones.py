@@ -1,11 +1,10 @@
 """B-Bones (Straight mapping) against Blender's own Armature modifier, frame by frame."""
 
-import json
 
 import bpy
 import numpy as np
 import pytest
-from scene_tools import make_active
+from scene_tools import assert_passes, make_active, run_verify
 
 # Per bone: segments, rest curvature (edit-mode values), then keyed pose values at the 3 key frames.
 SETTINGS = {
@@ -25,20 +24,6 @@ SETTINGS = {
         },
     ),
 }
-
-
-def run_verify(obj, tmp_path, **options) -> dict:
-    make_active(obj)
-    path = tmp_path / f"verify_{obj.name}.json"
-    assert bpy.ops.vblend.verify(report_path=str(path), **options) == {"FINISHED"}
-    return json.loads(path.read_text())
-
-
-def assert_passes(report: dict) -> None:
-    assert report["frames"], "no frames were compared"
-    worst = max(report["frames"], key=lambda f: f["max_error"])
-    assert report["passed"], f"frame {worst['frame']} vertex {worst['worst_vertex']}: {worst['max_error']}"
-    assert report["max_error_relative"] <= 1e-5
 
 
 def make_bbones(arm, settings=SETTINGS, frames=(1, 12, 24)):

@@ -1,4 +1,4 @@
-"""Degenerate and non-finite numbers (issue 12): zero diagonals, NaN or infinite coordinates, NaN tolerances,
+"""Degenerate and non-finite numbers: zero diagonals, NaN or infinite coordinates, NaN tolerances,
 frames past Blender's limits. Every report parses as strict JSON; every refusal names what is wrong and changes nothing.
 """
 

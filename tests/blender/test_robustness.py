@@ -1,4 +1,4 @@
-"""Bad and tricky input (issue 7) for verify, limit_influences, restore_influences, select_over_limit and
+"""Bad and tricky input for verify, limit_influences, restore_influences, select_over_limit and
 build_palette: each case gets the exact message or the exact result, and a refusal changes nothing.
 
 Cases already covered elsewhere (test_verify_bad_input.py, test_verify.py, test_influences.py,

@@ -1,4 +1,4 @@
-"""Odd scene states (issue 12): missing libraries, modifiers the bake turned off, meshes shared by several
+"""Odd scene states: missing libraries, modifiers the bake turned off, meshes shared by several
 objects, reports that must describe what is on the mesh, and what Restore keeps of the user's later edits.
 
 Each case asserts the exact message or the exact data on the mesh; a refusal changes nothing.

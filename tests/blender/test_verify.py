@@ -5,7 +5,7 @@ import json
 import bpy
 import numpy as np
 import pytest
-from scene_tools import import_rig, make_active, set_raw_weight
+from scene_tools import assert_passes, import_rig, make_active, run_verify, set_raw_weight
 
 REAL_RIGS = [
     "khronos_simpleskin/SimpleSkin.gltf",
@@ -13,21 +13,6 @@ REAL_RIGS = [
     "threejs_robotexpressive/RobotExpressive.glb",
     "quaternius_male_casual_fbx/Male_Casual.fbx",
 ]
-
-
-def run_verify(obj, tmp_path, **options) -> dict:
-    make_active(obj)
-    path = tmp_path / f"verify_{obj.name}.json"
-    result = bpy.ops.vblend.verify(report_path=str(path), **options)
-    assert result == {"FINISHED"}
-    return json.loads(path.read_text())
-
-
-def assert_passes(report: dict) -> None:
-    assert report["frames"], "no frames were compared"
-    worst = max(report["frames"], key=lambda f: f["max_error"])
-    assert report["passed"], f"frame {worst['frame']} vertex {worst['worst_vertex']}: {worst['max_error']}"
-    assert report["max_error_relative"] <= 1e-5
 
 
 @pytest.mark.parametrize("rig", REAL_RIGS)

@@ -1,4 +1,4 @@
-"""Property tests (hypothesis) on the engine with hostile input (issue 7).
+"""Property tests (hypothesis) on the engine with hostile input.
 
 Weights with NaN, infinities, negatives, huge values and all-zero rows; degenerate
 matrices (zero scale, huge translation); random palettes. Invariants: a clear
