@@ -300,6 +300,8 @@ class _Packer:
 
     assigned : (U,) int32, each set's subset (-1: not placed yet)
     missing  : (U,) int64, the bones of each set not in the palette being filled
+
+    The arguments are `_pack_sets`'s.
     """
 
     def __init__(self, set_rows: np.ndarray, set_sizes: np.ndarray, sentinel: int, palette_size: int):
@@ -448,6 +450,8 @@ class _Borders:
     assigned       : (U,) int64, each set's subset now
     bone_use       : (S, B + 1) int32, how many sets of each subset use each bone
     fill           : (S,) int64, the bones each subset's palette holds
+
+    The other arguments are `_refine_borders`'s.
     """
 
     def __init__(self, set_rows, set_sizes, sentinel, palette_size, set_subset, subset_count, vert, vert_set):
@@ -756,6 +760,8 @@ def _export_layout(
 
     Variant 0 is the vertex's own weights; 1.. one per distinct kept-slot mask
     of a fitted face's corner.
+    face_subset : (F,) int32, each face's subset; rows : (F, M) int32 and
+    fit : (n,) int64 from `_face_bone_sets`
     returns : subset_vertex_starts (S + 1,) int64; subset_vertices (E,) int32;
               corner_subset_vertex (C,) int32; the exported vertices' (E, K) influences
     """
