@@ -257,7 +257,7 @@ def _frame_evaluator(rig: MeshRig, rest: np.ndarray | None) -> Callable[[bpy.typ
     (the bake then shows what the hardware will draw); everything downstream
     takes (V, 3) float32 positions and does not change.
     """
-    if rest is None:
+    if rest is None or not rig.input_is_stored_positions:  # modifiers before the armature: per frame
         return rig.evaluate
     stack = rig.stack
 
@@ -374,9 +374,11 @@ def _stage_key(obj: bpy.types.Object, staging: _Staging, frame: int, positions: 
     return block
 
 
-def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging) -> list[str]:
+def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging, before: tuple[str, ...] = ()) -> list[str]:
+    """before : the modifiers before the first Armature modifier; the baked keys hold their effect too."""
     disabled = []
-    for mod in (d.modifier for d in deforming_armatures(obj, include_disabled=True) if d.modifier is not None):
+    armatures = [d.modifier for d in deforming_armatures(obj, include_disabled=True) if d.modifier is not None]
+    for mod in [obj.modifiers[name] for name in before] + armatures:
         if mod.show_viewport or mod.show_render:
             staging.modifier_flags.append((mod, mod.show_viewport, mod.show_render))
             mod.show_viewport = mod.show_render = False
@@ -457,7 +459,8 @@ def _bake_steps(
             fcurve = fcurves_owner.fcurves.new(_value_path(block.name))
             staging.animation.fcurves.append(fcurve)
             bridge.write_keyframes(fcurve, *_playback_keyframes(frame, step), interpolation="CONSTANT")
-        disabled = _disable_armature_modifiers(obj, staging) if disable_modifier else []
+        before = rig.modifiers_before.names if rig.modifiers_before is not None else ()
+        disabled = _disable_armature_modifiers(obj, staging, before) if disable_modifier else []
     except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()
         raise

@@ -9,11 +9,14 @@ What is read (armature_deform.cc, object_deform / modifier stack):
 - Preserve Volume through the engine's dual-quaternion kernel.
 
 Modifiers after the last Armature modifier are allowed and named (they do
-not change the armature's result). What vblend refuses, by name, rather than
-mismatching silently: other modifier types before or between the armatures, Bone Envelopes where they would act, B-Bones
-with Curved mapping on a weighted bone, Edit Mode, an Armature
-modifier without an object, NaN, infinite or negative weights, NaN or
-infinite vertex coordinates (in the mesh or any shape key).
+not change the armature's result). Modifiers before the first one that keep
+every vertex give its input, read from Blender's own evaluation per frame
+(`_ModifiersBefore`). What vblend refuses, by name, rather than mismatching
+silently: modifiers before it that change the topology or the weights, a
+modifier between two armatures, Bone Envelopes where they would act, B-Bones
+with Curved mapping on a weighted bone, Edit Mode, an Armature modifier
+without an object, NaN, infinite or negative weights, NaN or infinite vertex
+coordinates (in the mesh or any shape key).
 """
 
 from __future__ import annotations
@@ -137,6 +140,8 @@ class MeshRig:
     ignored_groups: list[dict] = field(default_factory=list)
     # Enabled modifiers after the last Armature modifier: not part of what vblend computes.
     trailing_modifiers: tuple[str, ...] = ()
+    # Enabled modifiers before the first Armature modifier: Blender evaluates them, per frame.
+    modifiers_before: _ModifiersBefore | None = None
     _rest_inverse: dict = field(default_factory=dict, repr=False)
 
     def close(self) -> None:
@@ -153,8 +158,15 @@ class MeshRig:
         return [s.armature for s in self.sources]
 
     def input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
-        """(V, 3) float32: the first modifier's input (after shape keys) at the current frame."""
+        """(V, 3) float32: the first modifier's input (after shape keys and the modifiers before it) now."""
+        if self.modifiers_before is not None:
+            return self.modifiers_before.read(depsgraph)
         return self.reader.read_input_positions(depsgraph)
+
+    @property
+    def input_is_stored_positions(self) -> bool:
+        """Whether the first modifier's input is the mesh's stored positions (no shape keys, no modifier before)."""
+        return self.modifiers_before is None and not self.reader.has_shape_keys
 
     def poses(self, depsgraph: bpy.types.Depsgraph) -> list[ModifierPose]:
         """Each modifier's deform matrices and object transform at the current frame."""
@@ -329,29 +341,79 @@ def require_editable(obj: bpy.types.Object) -> None:
             )
 
 
-def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.Object, object]], list[str]]:
-    """Each armature that deforms the mesh, in stack order, and the modifiers that follow the last one.
+# Modifiers before the Armature modifier whose output it deforms vertex for vertex: they move
+# vertices (or change only normals and UVs) and keep every vertex, in order (Blender's
+# deform-only types). vblend takes their result from Blender's own evaluation.
+_KEEPS_VERTICES = frozenset(
+    {
+        "CAST", "CORRECTIVE_SMOOTH", "CURVE", "DISPLACE", "HOOK", "LAPLACIANDEFORM", "LAPLACIANSMOOTH",
+        "LATTICE", "MESH_CACHE", "MESH_DEFORM", "SHRINKWRAP", "SIMPLE_DEFORM", "SMOOTH", "SURFACE_DEFORM",
+        "WARP", "WAVE", "UV_PROJECT", "UV_WARP", "NORMAL_EDIT", "WEIGHTED_NORMAL",
+    }
+)  # fmt: skip
+# Geometry Nodes may do anything: its vertex count and face corners are checked on every frame.
+_CHECKED_EACH_FRAME = frozenset({"NODES"})
+# These write the vertex weights the Armature modifier reads (vblend reads the stored groups).
+_CHANGES_WEIGHTS = frozenset({"VERTEX_WEIGHT_EDIT", "VERTEX_WEIGHT_MIX", "VERTEX_WEIGHT_PROXIMITY", "DATA_TRANSFER"})
 
-    returns : [(label, armature object, modifier or None)], [names of enabled
-              non-Armature modifiers after the last Armature modifier]
+
+def _refuse_modifier_before(obj, before, armature_mod) -> None:
+    """UnsupportedFeatureError naming the first modifier before ``armature_mod`` whose output vblend cannot take."""
+    for m in before:
+        if m.type in _KEEPS_VERTICES or m.type in _CHECKED_EACH_FRAME:
+            continue
+        where = f"Mesh '{obj.name}': modifier '{m.name}' ({m.type}) comes before Armature modifier '{armature_mod.name}'"
+        if m.type in _CHANGES_WEIGHTS:
+            reason = (
+                "and changes the vertex weights the Armature modifier reads, while vblend reads the stored "
+                "vertex groups: apply it, or move it after the Armature modifier"
+            )
+        else:
+            reason = (
+                "and may add, remove or reorder vertices (Mirror, Subdivision Surface, Decimate and other "
+                "generating modifiers do), so the armature would deform vertices the mesh does not have: vblend "
+                "takes the input of the Armature modifier only from modifiers that move vertices and keep them all "
+                "(Displace, Smooth, Cast, Wave, Hook, Lattice, Mesh Deform, Surface Deform, ..., or Geometry Nodes "
+                "that keeps them): move it after the Armature modifier"
+            )
+        raise UnsupportedFeatureError(f"{where} {reason}, or disable it in the viewport.")
+
+
+def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.Object, object]], list[str], list[str]]:
+    """Each armature that deforms the mesh, in stack order, and the modifiers before the first and after the last.
+
+    returns : [(label, armature object, modifier or None)], [names of the
+              enabled modifiers before the first Armature modifier], [names of
+              enabled non-Armature modifiers after the last Armature modifier]
 
     A modifier after the armatures (Subdivision Surface, say) does not change
-    what they compute, so it is allowed and named; one before or between them
-    changes their input, which vblend does not reproduce.
+    what they compute, so it is allowed and named. Modifiers before the first
+    one that keep the vertices give its input, which Blender evaluates
+    (`_ModifiersBefore`); one between two armatures is refused: the second
+    deforms an output only Blender computes.
     """
     require_armatures_present(obj, enabled_only=True)
     stack = list(obj.modifiers)
     sources = []
+    before: list = []
+    previous = -1  # stack index of the previous Armature modifier
     for deform in deforming_armatures(obj):
         mod = deform.modifier
         if mod is not None:
-            before = [m for m in stack[: stack.index(mod)] if m.show_viewport and m.type != "ARMATURE"]
-            if before:
+            at = stack.index(mod)
+            preceding = [m for m in stack[previous + 1 : at] if m.show_viewport and m.type != "ARMATURE"]
+            previous = at
+            if sources and preceding:
+                first = preceding[0]
                 raise UnsupportedFeatureError(
-                    f"Mesh '{obj.name}': modifier '{before[0].name}' ({before[0].type}) comes before Armature modifier "
-                    f"'{mod.name}'; vblend reproduces Armature modifiers only, on the mesh as it is. Move it "
-                    "after the Armature modifiers or disable it in the viewport."
+                    f"Mesh '{obj.name}': modifier '{first.name}' ({first.type}) comes between {sources[-1][0]} and "
+                    f"Armature modifier '{mod.name}': the second armature deforms an output that only Blender "
+                    "computes from the first one's. Move it before the first or after the last Armature modifier, "
+                    "or disable it in the viewport."
                 )
+            if not sources:
+                _refuse_modifier_before(obj, preceding, mod)
+                before = preceding
             if deform.armature is None:
                 raise InvalidRigError(f"Armature modifier '{mod.name}' on '{obj.name}' has no armature object.")
         sources.append((deform.label, deform.armature, mod))
@@ -362,7 +424,62 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
     for label, armature, _mod in sources:
         if armature.mode == "EDIT" or armature.data.is_editmode:
             raise InvalidRigError(f"Armature '{armature.name}' ({label} of '{obj.name}') is in Edit Mode: leave it first.")
-    return sources, [m.name for m in trailing]
+    return sources, [m.name for m in before], [m.name for m in trailing]
+
+
+class _ModifiersBefore:
+    """The first Armature modifier's input when modifiers come before it: Blender's evaluation of them.
+
+    At each frame the first Armature modifier and every modifier after it are
+    turned off in the viewport, the mesh is evaluated (shape keys, then the
+    modifiers before), and the flags are put back exactly, whatever happens.
+    The evaluated mesh must keep the mesh's vertex count, and with Geometry
+    Nodes among them its face corners too (the same vertices, in order).
+    """
+
+    def __init__(self, obj: bpy.types.Object, names: list[str], first_armature: str):
+        self.obj = obj
+        self.names = tuple(names)
+        stack = [m.name for m in obj.modifiers]
+        self._turned_off = tuple(stack[stack.index(first_armature) :])
+        self._vertex_count = len(obj.data.vertices)
+        checked = any(obj.modifiers[n].type in _CHECKED_EACH_FRAME for n in names)
+        self._corners = bridge.read_face_corners(obj.data)[1] if checked else None
+
+    def read(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+        """(V, 3) float32 mesh-local: the mesh after shape keys and the modifiers before the armature, now."""
+        modifiers = [self.obj.modifiers[n] for n in self._turned_off]
+        shown = [m.show_viewport for m in modifiers]
+        try:
+            for m in modifiers:
+                if m.show_viewport:
+                    m.show_viewport = False
+            depsgraph.update()
+            evaluated = self.obj.evaluated_get(depsgraph).data
+            self._require_same_vertices(evaluated, depsgraph.scene.frame_current)
+            return bridge.read_positions(evaluated)
+        finally:
+            for m, was_shown in zip(modifiers, shown, strict=True):
+                if m.show_viewport != was_shown:
+                    m.show_viewport = was_shown
+
+    def _require_same_vertices(self, evaluated: bpy.types.Mesh, frame: int) -> None:
+        count = len(evaluated.vertices)
+        same = count == self._vertex_count
+        if same and self._corners is not None:
+            corners = np.empty(len(evaluated.loops), np.int32)
+            if corners.size:
+                evaluated.loops.foreach_get("vertex_index", corners)
+            same = np.array_equal(corners, self._corners)
+        if not same:
+            names = ", ".join(f"'{n}'" for n in self.names)
+            raise UnsupportedFeatureError(
+                f"Mesh '{self.obj.name}': the modifiers before the Armature modifier ({names}) give "
+                f"{count} vertices at frame {frame} where the mesh has {self._vertex_count}"
+                f"{'' if count != self._vertex_count else ', connected differently'}: the armature deforms "
+                "vertices the mesh does not have, which vblend cannot read vertex for vertex. Move them after "
+                "the Armature modifier or disable them in the viewport."
+            )
 
 
 def _no_armature_error(obj: bpy.types.Object) -> InvalidRigError:
@@ -452,80 +569,112 @@ def deform_group_names(obj: bpy.types.Object, armature: bpy.types.Object) -> lis
     return [group_names[i] for i in _deform_group_indices(group_names, armature)]
 
 
-def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
-    """Read the mesh's armature deformation. The caller closes the returned rig."""
+@dataclass(frozen=True)
+class _SourcePlan:
+    """What one armature source reads: its deforming groups and its mask group, as group indices."""
+
+    label: str
+    armature: bpy.types.Object
+    modifier: object  # bpy.types.ArmatureModifier, or None for the armature parent
+    deform_groups: list[int]
+    mask_group: int | None
+
+
+def _require_deformable_mesh(obj: bpy.types.Object) -> None:
+    """Phase 1: a mesh outside Edit Mode, with vertices, all of them finite."""
     require_mesh(obj)
     if len(obj.data.vertices) == 0:
         raise InvalidRigError(f"Mesh '{obj.name}' has no vertices.")
     require_finite_positions(obj)
-    sources, trailing_modifiers = _armature_sources(obj)
-    group_names = [g.name for g in obj.vertex_groups]
-    group_index = {name: i for i, name in enumerate(group_names)}
 
-    # Which groups each source uses, and which groups nobody uses.
+
+def _plan_sources(sources, group_names: list[str]) -> tuple[list[_SourcePlan], list[int]]:
+    """Phase 3: which groups each source uses; returns the plans and every used group, sorted."""
+    group_index = {name: i for i, name in enumerate(group_names)}
     plans = []
     used_groups: set[int] = set()
     for label, armature, mod in sources:
         use_groups = mod.use_vertex_groups if mod is not None else True
-        deform_groups = []
-        if use_groups:
-            deform_groups = _deform_group_indices(group_names, armature)
+        deform_groups = _deform_group_indices(group_names, armature) if use_groups else []
         mask_group = group_index.get(mod.vertex_group) if mod is not None and mod.vertex_group else None
         used_groups.update(deform_groups)
         if mask_group is not None:
             used_groups.add(mask_group)
-        plans.append((label, armature, mod, deform_groups, mask_group))
+        plans.append(_SourcePlan(label, armature, mod, deform_groups, mask_group))
+    return plans, sorted(used_groups)
 
+
+def _ignored_groups(sources, group_names: list[str], used: list[int]) -> list[dict]:
+    """The groups no source uses, each with the reason."""
+    used_set = set(used)
     ignored = []
     for i, name in enumerate(group_names):
-        if i in used_groups:
+        if i in used_set:
             continue
         bone = None
         for _label, armature, _mod in sources:
             bone = armature.data.bones.get(name) or bone
         reason = f"bone '{name}' has Deform off" if bone is not None else "no bone of that name"
         ignored.append({"group": name, "reason": reason})
+    return ignored
 
-    needed = sorted(used_groups)
+
+def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dict, group_names, multi: bool) -> ArmatureDeform:
+    """Phase 5: one source's ArmatureDeform from the weights read.
+
+    group_weights : (G', V) float32, the used groups' weights; ``row[g]`` is group g's row
+    """
+    mod = plan.modifier
+    preserve_volume = bool(mod.use_deform_preserve_volume) if mod is not None else False
+    # Dual quaternions add in the vertex's group-membership order, which
+    # the API cannot read in bulk; group-index order is what Blender's
+    # own tools and the importers produce when they add group by group.
+    influences = influences_from_group_weights(
+        group_weights,
+        rows=[row[g] for g in plan.deform_groups],
+        order="COLUMN" if preserve_volume else "WEIGHT",
+    )
+    bone_names = tuple(group_names[g] for g in plan.deform_groups)
+    _refuse_unsupported(obj, plan.label, plan.armature, mod, influences, bone_names)
+    mask = None
+    if plan.mask_group is not None:
+        mask = group_weights[row[plan.mask_group]].copy()
+        if mod.invert_vertex_group:
+            mask = (np.float32(1) - mask).astype(np.float32)
+    return ArmatureDeform(
+        name=plan.label,
+        armature_name=plan.armature.name,
+        influences=influences,
+        bone_names=bone_names,
+        mask=mask,
+        preserve_volume=preserve_volume,
+        multi_modifier=bool(mod is not None and mod.use_multi_modifier and multi),
+        bbones=_bbone_rig(plan.armature, influences, bone_names),
+    )
+
+
+def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
+    """Read the mesh's armature deformation. The caller closes the returned rig.
+
+    Phases: the mesh (1), the armatures and the modifiers around them (2),
+    the groups each uses (3), their weights (4), one ArmatureDeform each (5).
+    """
+    _require_deformable_mesh(obj)
+    sources, before, trailing_modifiers = _armature_sources(obj)
+    group_names = [g.name for g in obj.vertex_groups]
+    plans, needed = _plan_sources(sources, group_names)
+    ignored = _ignored_groups(sources, group_names, needed)
     reader = bridge.DeformInputReader(obj, scene)
     try:
         group_weights = reader.read_group_weights([group_names[i] for i in needed])
         _check_weights(obj, group_weights, [group_names[i] for i in needed])
         row = {g: r for r, g in enumerate(needed)}
-        modifiers, rig_sources = [], []
-        previous_was_armature = False
-        for label, armature, mod, deform_groups, mask_group in plans:
-            preserve_volume = bool(mod.use_deform_preserve_volume) if mod is not None else False
-            # Dual quaternions add in the vertex's group-membership order, which
-            # the API cannot read in bulk; group-index order is what Blender's
-            # own tools and the importers produce when they add group by group.
-            influences = influences_from_group_weights(
-                group_weights,
-                rows=[row[g] for g in deform_groups],
-                order="COLUMN" if preserve_volume else "WEIGHT",
-            )
-            bone_names = tuple(group_names[g] for g in deform_groups)
-            _refuse_unsupported(obj, label, armature, mod, influences, bone_names)
-            bbones = _bbone_rig(armature, influences, bone_names)
-            mask = None
-            if mask_group is not None:
-                mask = group_weights[row[mask_group]].copy()
-                if mod.invert_vertex_group:
-                    mask = (np.float32(1) - mask).astype(np.float32)
-            modifiers.append(
-                ArmatureDeform(
-                    name=label,
-                    armature_name=armature.name,
-                    influences=influences,
-                    bone_names=bone_names,
-                    mask=mask,
-                    preserve_volume=preserve_volume,
-                    multi_modifier=bool(mod is not None and mod.use_multi_modifier and previous_was_armature),
-                    bbones=bbones,
-                )
-            )
-            rig_sources.append(_ModifierSource(label, armature, bone_names))
-            previous_was_armature = True
+        modifiers = [
+            _armature_deform(obj, plan, group_weights, row, group_names, multi=i > 0) for i, plan in enumerate(plans)
+        ]
+        rig_sources = [_ModifierSource(p.label, p.armature, m.bone_names) for p, m in zip(plans, modifiers, strict=True)]
+        first_modifier = next(p.modifier for p in plans if p.modifier is not None) if before else None
+        modifiers_before = _ModifiersBefore(obj, before, first_modifier.name) if before else None
     except BaseException:
         reader.close()
         raise
@@ -537,6 +686,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
         group_names=tuple(group_names),
         ignored_groups=ignored,
         trailing_modifiers=tuple(trailing_modifiers),
+        modifiers_before=modifiers_before,
     )
 
 

@@ -113,12 +113,13 @@ def test_envelopes_on_but_every_vertex_weighted_is_fine(vb, tube):
     assert bpy.ops.vblend.verify() == {"FINISHED"}
 
 
-def test_other_modifier_types_are_named(vb, tube):
+def test_topology_changing_modifiers_before_are_named(vb, tube):
+    # Modifiers that keep the vertices are reproduced (tests/blender/test_modifier_stack.py).
     obj, _ = tube
-    obj.modifiers.new("Smooth", "SMOOTH")
+    obj.modifiers.new("Mirror", "MIRROR")
     make_active(obj)
-    bpy.ops.object.modifier_move_to_index(modifier="Smooth", index=0)
-    refuse(vb, obj, r"modifier 'Smooth' \(SMOOTH\) comes before Armature modifier 'Armature'")
+    bpy.ops.object.modifier_move_to_index(modifier="Mirror", index=0)
+    refuse(vb, obj, r"modifier 'Mirror' \(MIRROR\) comes before Armature modifier 'Armature' and may add")
 
 
 def test_disabled_modifiers_are_skipped(vb, tube):
