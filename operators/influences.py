@@ -571,8 +571,8 @@ def over_limit_mask(obj, scene, max_influences: int) -> np.ndarray:
     """(V,) bool: vertices with more than max_influences non-zero deform weights."""
     with read_rig(obj, scene) as rig:
         counts = np.zeros(len(obj.data.vertices), np.int32)
-        for deform in rig.stack.modifiers:
-            counts = np.maximum(counts, deform.influences.counts())
+        for influences in rig.influences_now(bpy.context.evaluated_depsgraph_get()):  # envelopes at this frame
+            counts = np.maximum(counts, influences.counts())
     return counts > max_influences
 
 

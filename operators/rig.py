@@ -6,15 +6,16 @@ What is read (armature_deform.cc, object_deform / modifier stack):
 - groups match bones by exact name; groups naming no bone, or a bone with
   Deform off, are ignored and listed;
 - the modifier's vertex group (Invert applied) and Multi Modifier;
-- Preserve Volume through the engine's dual-quaternion kernel.
+- Preserve Volume through the engine's dual-quaternion kernel;
+- bone envelopes where they act (`_envelope_rig`): vertices in no deforming
+  group, Envelope Multiply.
 
 Modifiers after the last Armature modifier are allowed and named (they do
 not change the armature's result). Modifiers before the first one that keep
 every vertex give its input, read from Blender's own evaluation per frame
 (`_ModifiersBefore`). What vblend refuses, by name, rather than mismatching
 silently: modifiers before it that change the topology or the weights, a
-modifier between two armatures, Bone Envelopes where they would act, B-Bones
-with Curved mapping on a weighted bone, Edit Mode, an Armature modifier
+modifier between two armatures, B-Bones with Curved mapping on a weighted bone, Edit Mode, an Armature modifier
 without an object, NaN, infinite or negative weights, NaN or infinite vertex
 coordinates (in the mesh or any shape key).
 """
@@ -28,6 +29,7 @@ import numpy as np
 
 from ..vblend_addon.bbone import BBoneRig, bbone_pose
 from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose
+from ..vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import influences_from_group_weights
 from . import bridge
@@ -195,6 +197,21 @@ class MeshRig:
         pose = bridge.read_matrices(pose_bones, "matrix")
         order = [pose_bones.find(name) for name in source.bone_names]
         return pose[order] @ rest_inverse, rest
+
+    def influences_now(self, depsgraph: bpy.types.Depsgraph) -> list:
+        """Each modifier's Influences at the current frame: the group weights, and envelopes where they act."""
+        found = []
+        positions = None
+        for mod, source in zip(self.stack.modifiers, self.sources, strict=True):
+            if mod.envelopes is None:
+                found.append(mod.influences)
+                continue
+            if positions is None:
+                positions = self.input_positions(depsgraph).astype(np.float64)
+            premat = np.linalg.inv(armature_postmat(self.obj, source.armature, depsgraph))
+            local = (positions @ premat[:3, :3].T + premat[:3, 3]).astype(np.float32)
+            found.append(mod.envelopes.influences(mod.influences, local))
+        return found
 
     def evaluate(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
         """(V, 3) float32: vblend's deformation of the mesh at the current frame."""
@@ -635,7 +652,8 @@ def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dic
         order="COLUMN" if preserve_volume else "WEIGHT",
     )
     bone_names = tuple(group_names[g] for g in plan.deform_groups)
-    _refuse_unsupported(obj, plan.label, plan.armature, mod, influences, bone_names)
+    envelopes, bone_names = _envelope_rig(obj, plan, group_weights, row, group_names, influences, bone_names)
+    _refuse_unsupported(obj, plan.label, plan.armature, mod, influences, bone_names, envelopes)
     mask = None
     if plan.mask_group is not None:
         mask = group_weights[row[plan.mask_group]].copy()
@@ -649,8 +667,57 @@ def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dic
         mask=mask,
         preserve_volume=preserve_volume,
         multi_modifier=bool(mod is not None and mod.use_multi_modifier and multi),
-        bbones=_bbone_rig(plan.armature, influences, bone_names),
+        bbones=_bbone_rig(plan.armature, influences, bone_names, envelopes),
+        envelopes=envelopes,
     )
+
+
+def _envelope_rig(obj, plan: _SourcePlan, group_weights, row, group_names, influences, bone_names):
+    """Where envelopes act on this source: (EnvelopeRig or None, the bone names, extended by the
+    deforming bones without a group when envelopes move some vertex).
+
+    Envelopes move a vertex that is in no deforming group, not even with a
+    weight of 0 (Blender counts membership), when Bone Envelopes are on; a
+    weighted bone with Envelope Multiply scales its group weight by its factor.
+    """
+    mod, armature = plan.modifier, plan.armature
+    bones = armature.data.bones
+    uses_envelopes = mod.use_bone_envelopes if mod is not None else True
+    weighted = np.bincount(
+        influences.bone_indices[(influences.weights != 0) & (influences.bone_indices >= 0)], minlength=len(bone_names)
+    )
+    multiply = [b for b, name in enumerate(bone_names) if bones[name].use_envelope_multiply and weighted[b]]
+    by_envelope = np.zeros(influences.vertex_count, bool)
+    if uses_envelopes:
+        member = (influences.weights != 0).any(axis=1)
+        if plan.deform_groups:
+            zero = bridge.read_zero_weight_members(obj, [group_names[g] for g in plan.deform_groups])
+            member |= zero.any(axis=1)
+        by_envelope = ~member
+    if not multiply and not by_envelope.any():
+        return None, bone_names
+    deforming = [pb.name for pb in armature.pose.bones if bones[pb.name].use_deform]
+    if by_envelope.any():
+        bone_names = bone_names + tuple(name for name in deforming if name not in bone_names)
+    index = {name: b for b, name in enumerate(bone_names)}
+    data = [bones[name] for name in bone_names]
+
+    def column(attribute) -> np.ndarray:
+        return np.array([getattr(b, attribute) for b in data], np.float32)
+
+    flags = np.zeros(len(bone_names), bool)
+    flags[multiply] = True
+    envelopes = BoneEnvelopes(
+        heads=np.array([b.head_local for b in data], np.float32).reshape(-1, 3),
+        tails=np.array([b.tail_local for b in data], np.float32).reshape(-1, 3),
+        head_radius=column("head_radius"),
+        tail_radius=column("tail_radius"),
+        distance=column("envelope_distance"),
+        weight=column("envelope_weight"),
+        multiply=flags,
+        order=np.array([index[name] for name in deforming] if by_envelope.any() else [], np.int32),
+    )
+    return EnvelopeRig(envelopes, by_envelope), bone_names
 
 
 def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
@@ -690,11 +757,13 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     )
 
 
-def _bbone_rig(armature, influences, bone_names) -> BBoneRig | None:
-    """The weighted B-Bones (segments > 1) among ``bone_names``, or None when there are none."""
+def _bbone_rig(armature, influences, bone_names, envelopes: EnvelopeRig | None = None) -> BBoneRig | None:
+    """The B-Bones (segments > 1) among ``bone_names`` that weights or envelopes use, or None when there are none."""
     bones = armature.data.bones
-    used = np.unique(influences.bone_indices[influences.weights != 0])
-    picked = [int(b) for b in used if b >= 0 and bones[bone_names[b]].bbone_segments > 1]
+    used = set(np.unique(influences.bone_indices[influences.weights != 0]).tolist())
+    if envelopes is not None:
+        used.update(envelopes.envelopes.order.tolist())
+    picked = [int(b) for b in sorted(used) if b >= 0 and bones[bone_names[b]].bbone_segments > 1]
     if not picked:
         return None
     rest = np.stack([bridge.read_matrix(bones[bone_names[b]].matrix_local) for b in picked])
@@ -716,11 +785,13 @@ def _bbone_joints(bbones: BBoneRig, source, arm_eval, deform: np.ndarray, rest: 
     return bbone_pose(bbones, deform[bbones.bones], rest[bbones.bones], joint_pose, joint_rest)
 
 
-def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> None:
+def _refuse_unsupported(obj, label, armature, mod, influences, bone_names, envelopes=None) -> None:
     """Name the settings whose effect vblend cannot reproduce, where they would act."""
     bones = armature.data.bones
     used = influences.bone_indices[(influences.weights != 0) & (influences.bone_indices >= 0)]
     weighted = np.bincount(used, minlength=len(bone_names)) > 0
+    if envelopes is not None:
+        weighted[envelopes.envelopes.order] = True
     for b in np.flatnonzero(weighted):
         bone = bones[bone_names[b]]
         mapping = getattr(bone, "bbone_mapping_mode", "STRAIGHT")
@@ -732,22 +803,6 @@ def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> No
                 f"with {mapping.title()} mapping and deforms '{obj.name}': vblend reproduces B-Bones with "
                 "Straight mapping only; set its Vertex Mapping to Straight."
             )
-    uses_envelopes = mod.use_bone_envelopes if mod is not None else True
-    if not uses_envelopes:
-        return
-    multiply = [b.name for b in bones if b.use_deform and b.use_envelope_multiply]
-    if multiply:
-        raise UnsupportedFeatureError(
-            f"{label} of '{obj.name}' uses Bone Envelopes and bone '{multiply[0]}' has Envelope Multiply on: "
-            "vblend does not reproduce envelope deformation."
-        )
-    unweighted = np.flatnonzero(influences.counts() == 0)
-    if unweighted.size:
-        raise UnsupportedFeatureError(
-            f"{label} of '{obj.name}' uses Bone Envelopes and vertex {int(unweighted[0])} "
-            f"({unweighted.size} in all) has no deforming weight, so an envelope would move it: "
-            "vblend does not reproduce envelope deformation; turn Bone Envelopes off or weight those vertices."
-        )
 
 
 def require_one_skeleton(rig: MeshRig, reason: str) -> None:
@@ -792,6 +847,22 @@ def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: st
         raise InvalidRigError(
             f"Mesh '{obj.name}': no vertex has a weight in the groups of the deforming bones of "
             f"'{source.armature.name}': nothing to {action}."
+        )
+    if deform.envelopes is not None:
+        # Hardware blends stored weights: an envelope's weight follows the vertex's position.
+        by_envelope = np.flatnonzero(deform.envelopes.by_envelope)
+        if by_envelope.size:
+            raise UnsupportedFeatureError(
+                f"{source.label} of '{obj.name}' uses Bone Envelopes and vertex {int(by_envelope[0])} "
+                f"({by_envelope.size} in all) is in no deforming group, so an envelope moves it: vblend can "
+                f"{action} only for vertex-group weights (hardware has no envelopes); weight those vertices "
+                "or turn Bone Envelopes off."
+            )
+        b = int(np.flatnonzero(deform.envelopes.envelopes.multiply)[0])
+        raise UnsupportedFeatureError(
+            f"Bone '{deform.bone_names[b]}' of '{source.armature.name}' has Envelope Multiply on and deforms "
+            f"'{obj.name}': its weights follow its envelope, and vblend can {action} only for vertex-group "
+            "weights (hardware has no envelopes); turn Envelope Multiply off."
         )
     if deform.bbones is not None:
         # One matrix per bone and weight: a B-Bone blends two of its segments per vertex instead.

@@ -25,6 +25,7 @@ import numpy as np
 
 from .bbone import BBoneDeformer, BBonePose, BBoneRig
 from .dual_quaternion import DualQuaternionPlan
+from .envelope import EnvelopeRig
 from .influences import Influences
 from .skinning import LinearBlendPlan
 
@@ -40,6 +41,9 @@ class ArmatureDeform:
     mask        : (V,) float32 or None, the modifier's group weight after Invert
     bbones      : the B-Bones (Straight mapping) among ``bone_names`` that
                   some vertex uses, or None; their vertices blend per segment
+    envelopes   : where bone envelopes act (vertices in no deforming group,
+                  Envelope Multiply), or None; the weights then follow the
+                  input positions, frame by frame
     """
 
     name: str
@@ -50,6 +54,7 @@ class ArmatureDeform:
     preserve_volume: bool = False
     multi_modifier: bool = False
     bbones: BBoneRig | None = None
+    envelopes: EnvelopeRig | None = None
 
     def __post_init__(self) -> None:
         if self.mask is not None and self.mask.shape != (self.influences.vertex_count,):
@@ -88,44 +93,49 @@ class DeformStack:
     modifiers: tuple[ArmatureDeform, ...]
     _plans: dict = field(default_factory=dict, repr=False)
 
-    def _linear_plan(self, index: int, mask: np.ndarray | None) -> LinearBlendPlan:
-        plan = self._plans.get(index)
-        if plan is None:
-            mod = self.modifiers[index]
-            plan = LinearBlendPlan(mod.influences, len(mod.bone_names), mask)
-            self._plans[index] = plan
-        return plan
-
-    def _dual_quaternion_plan(self, index: int, mask: np.ndarray | None) -> DualQuaternionPlan:
-        key = ("preserve_volume", index)
-        plan = self._plans.get(key)
-        if plan is None:
-            mod = self.modifiers[index]
-            plan = DualQuaternionPlan(mod.influences, len(mod.bone_names), mask)
-            self._plans[key] = plan
+    def _plan(self, key, influences: Influences, build):
+        """The plan ``build(influences)``, kept while the influences stay the same (envelopes change them)."""
+        entry = self._plans.get(key)
+        if entry is not None:
+            kept, plan = entry
+            if kept is influences or (
+                np.array_equal(kept.bone_indices, influences.bone_indices) and np.array_equal(kept.weights, influences.weights)
+            ):
+                return plan
+        plan = build(influences)
+        self._plans[key] = (influences, plan)
         return plan
 
     def _skin(self, index: int, positions: np.ndarray, pose: ModifierPose, mask: np.ndarray | None) -> np.ndarray:
         """(V, 3) float32 mesh-local in -> (V, 3) float32 mesh-local out."""
         mod = self.modifiers[index]
+        bones = len(mod.bone_names)
         postmat = np.asarray(pose.postmat, np.float64)
         premat = np.linalg.inv(postmat)
         chan = np.asarray(pose.deform_matrices, np.float64)
+        influences, local = mod.influences, None
+        if mod.envelopes is not None or mod.bbones is not None or mod.preserve_volume:
+            local = _transform_points(premat, positions).astype(np.float32)
+        if mod.envelopes is not None:
+            # Envelope factors are taken at the armature-space input.
+            influences = mod.envelopes.influences(mod.influences, local)
         if mod.bbones is not None:
             # Segments are picked from the armature-space input: blend there.
-            deformer = self._plans.get(("bbone", index))
-            if deformer is None:
-                deformer = BBoneDeformer(mod.influences, len(mod.bone_names), mod.bbones, mask, mod.preserve_volume)
-                self._plans[("bbone", index)] = deformer
-            local = _transform_points(premat, positions).astype(np.float32)
+            deformer = self._plan(
+                ("bbone", index),
+                influences,
+                lambda inf: BBoneDeformer(inf, bones, mod.bbones, mask, mod.preserve_volume),
+            )
             moved = deformer.deform(local, chan, pose.bbone_pose, pose.rest_matrices)
             return _transform_points(postmat, moved).astype(np.float32)
         if mod.preserve_volume:
-            local = _transform_points(premat, positions).astype(np.float32)
-            moved = self._dual_quaternion_plan(index, mask).deform(local, chan, pose.rest_matrices)
+            plan = self._plan(("preserve_volume", index), influences, lambda inf: DualQuaternionPlan(inf, bones, mask))
+            moved = plan.deform(local, chan, pose.rest_matrices)
             return _transform_points(postmat, moved).astype(np.float32)
         folded = postmat @ chan @ premat
-        return self._linear_plan(index, mask).deform(positions, folded)
+        return self._plan(("linear", index), influences, lambda inf: LinearBlendPlan(inf, bones, mask)).deform(
+            positions, folded
+        )
 
     def evaluate(self, positions: np.ndarray, poses: list[ModifierPose]) -> np.ndarray:
         """Run the stack on the first modifier's input.

@@ -97,13 +97,14 @@ def test_curved_bbones_on_an_unweighted_bone_are_fine(vb, tube, tmp_path):
     assert bpy.ops.vblend.verify() == {"FINISHED"}
 
 
-def test_envelopes_refused_where_they_act(vb, tube):
+def test_envelopes_where_they_act_are_verified(vb, tube):
+    # Reproduced (tests/blender/test_envelopes.py); Limit and Palette refuse them by name.
     obj, _ = tube
     obj.modifiers[0].use_bone_envelopes = True
     obj.vertex_groups["Bone.000"].remove([0, 1, 2])
     obj.vertex_groups["Bone.001"].remove([0, 1, 2])
     make_active(obj)
-    refuse(vb, obj, "modifier 'Armature' of 'Tube' uses Bone Envelopes and vertex 0")
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
 
 
 def test_envelopes_on_but_every_vertex_weighted_is_fine(vb, tube):
