@@ -6,7 +6,8 @@ What is read (armature_deform.cc, object_deform / modifier stack):
 - groups match bones by exact name; groups naming no bone, or a bone with
   Deform off, are ignored and listed;
 - the modifier's vertex group (Invert applied) and Multi Modifier;
-- Preserve Volume through the engine's dual-quaternion kernel;
+- Preserve Volume through the engine's dual-quaternion kernel; B-Bones
+  with Straight or Curved mapping;
 - bone envelopes where they act (`_envelope_rig`): vertices in no deforming
   group, Envelope Multiply.
 
@@ -15,8 +16,8 @@ not change the armature's result). Modifiers before the first one that keep
 every vertex give its input, read from Blender's own evaluation per frame
 (`_ModifiersBefore`). What vblend refuses, by name, rather than mismatching
 silently: modifiers before it that change the topology or the weights, a
-modifier between two armatures, B-Bones with Curved mapping on a weighted bone, Edit Mode, an Armature modifier
-without an object, NaN, infinite or negative weights, NaN or infinite vertex
+modifier between two armatures, Edit Mode, an Armature modifier without an
+object, NaN, infinite or negative weights, NaN or infinite vertex
 coordinates (in the mesh or any shape key).
 """
 
@@ -27,7 +28,7 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
-from ..vblend_addon.bbone import BBoneRig, bbone_pose
+from ..vblend_addon.bbone import BBoneRig, bbone_pose, curved_mapping
 from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose
 from ..vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
@@ -653,7 +654,6 @@ def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dic
     )
     bone_names = tuple(group_names[g] for g in plan.deform_groups)
     envelopes, bone_names = _envelope_rig(obj, plan, group_weights, row, group_names, influences, bone_names)
-    _refuse_unsupported(obj, plan.label, plan.armature, mod, influences, bone_names, envelopes)
     mask = None
     if plan.mask_group is not None:
         mask = group_weights[row[plan.mask_group]].copy()
@@ -767,12 +767,21 @@ def _bbone_rig(armature, influences, bone_names, envelopes: EnvelopeRig | None =
     if not picked:
         return None
     rest = np.stack([bridge.read_matrix(bones[bone_names[b]].matrix_local) for b in picked])
+    segments = np.array([bones[bone_names[b]].bbone_segments for b in picked], np.int32)
+    is_curved = np.array([getattr(bones[bone_names[b]], "bbone_mapping_mode", "STRAIGHT") == "CURVED" for b in picked])
+    curved = None
+    if is_curved.any():
+        # The planes come from the rest curve, which Blender keeps in the evaluated pose's B-Bone cache.
+        pose_bones = armature.evaluated_get(bpy.context.evaluated_depsgraph_get()).pose.bones
+        joint_rest = np.concatenate([bridge.read_bbone_joint_matrices(pose_bones[bone_names[b]], rest=True) for b in picked])
+        curved = curved_mapping(segments, rest, joint_rest, is_curved)
     return BBoneRig(
         bones=np.array(picked, np.int32),
-        segments=np.array([bones[bone_names[b]].bbone_segments for b in picked], np.int32),
+        segments=segments,
         lengths=np.array([bones[bone_names[b]].length for b in picked], np.float32),
         # Blender inverts the float32 arm_mat in float32; float64 then rounding agrees to an ulp.
         rest_inverse=np.linalg.inv(rest.astype(np.float32).astype(np.float64)).astype(np.float32),
+        curved=curved,
     )
 
 
@@ -783,26 +792,6 @@ def _bbone_joints(bbones: BBoneRig, source, arm_eval, deform: np.ndarray, rest: 
     joint_pose = np.concatenate([bridge.read_bbone_joint_matrices(pose_bones[n], rest=False) for n in names])
     joint_rest = np.concatenate([bridge.read_bbone_joint_matrices(pose_bones[n], rest=True) for n in names])
     return bbone_pose(bbones, deform[bbones.bones], rest[bbones.bones], joint_pose, joint_rest)
-
-
-def _refuse_unsupported(obj, label, armature, mod, influences, bone_names, envelopes=None) -> None:
-    """Name the settings whose effect vblend cannot reproduce, where they would act."""
-    bones = armature.data.bones
-    used = influences.bone_indices[(influences.weights != 0) & (influences.bone_indices >= 0)]
-    weighted = np.bincount(used, minlength=len(bone_names)) > 0
-    if envelopes is not None:
-        weighted[envelopes.envelopes.order] = True
-    for b in np.flatnonzero(weighted):
-        bone = bones[bone_names[b]]
-        mapping = getattr(bone, "bbone_mapping_mode", "STRAIGHT")
-        if bone.bbone_segments > 1 and mapping != "STRAIGHT":
-            # Straight mapping is reproduced (vblend_addon/bbone.py); Curved
-            # mapping's smoothed BSP search over rest-curve planes is not.
-            raise UnsupportedFeatureError(
-                f"Bone '{bone.name}' of '{armature.name}' has B-Bone Segments = {bone.bbone_segments} "
-                f"with {mapping.title()} mapping and deforms '{obj.name}': vblend reproduces B-Bones with "
-                "Straight mapping only; set its Vertex Mapping to Straight."
-            )
 
 
 def require_one_skeleton(rig: MeshRig, reason: str) -> None:

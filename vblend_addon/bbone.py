@@ -1,4 +1,4 @@
-"""B-Bone deformation (Straight mapping), as Blender's Armature modifier does it.
+"""B-Bone deformation (Straight and Curved mapping), as Blender's Armature modifier does it.
 
 Matrix convention (as mathutils): column vectors, ``M @ p``; 4x4 float64.
 
@@ -17,6 +17,9 @@ BKE_pchan_bbone_deform_clamp_segment_index), for a bone with n > 1 segments:
   ``y = (inverse(A) @ co).y`` in float32: ``t = clamp(y / length, 0, 1)``,
   ``s = t * n``, ``index = clamp(floor(s), 0, n - 1)``,
   ``blend = clamp(s - index, 0, 1)``.
+- With Curved mapping (armature.cc find_bbone_segment_index_curved) the
+  position along the bone comes instead from planes through the rest curve's
+  joints (`curved_mapping`, `curved_segment_index`), then is clamped the same way.
 - The vertex's weight w on the bone becomes ``w * (1 - blend)`` on joint
   ``index`` and ``w * blend`` on joint ``index + 1``, added in that order (each
   skipped when exactly 0); the vertex's weight total still counts w once.
@@ -46,6 +49,9 @@ from .skinning import BLENDER_MIN_CONTRIB, LinearBlendPlan
 __all__ = [
     "BBoneRig",
     "BBonePose",
+    "CurvedMapping",
+    "curved_mapping",
+    "curved_segment_index",
     "BBoneDeformer",
     "bbone_pose",
     "segment_index",
@@ -63,12 +69,15 @@ class BBoneRig:
     lengths      : (N,) float32, ``bone.length`` (rest length)
     rest_inverse : (N, 4, 4) float32, ``inverse(bone.matrix_local)`` as Blender
                    stores it (float32); only its second row (y) is used
+    curved       : the boundary planes of the B-Bones with Curved mapping, or
+                   None when all have Straight mapping
     """
 
     bones: np.ndarray
     segments: np.ndarray
     lengths: np.ndarray
     rest_inverse: np.ndarray
+    curved: CurvedMapping | None = None
 
     def __post_init__(self) -> None:
         n = self.bones.shape
@@ -183,6 +192,141 @@ def segment_index(
     return index.astype(np.int32), blend
 
 
+@dataclass(frozen=True, eq=False)
+class CurvedMapping:
+    """Curved mapping's boundary planes, one per joint, from the rest curve (fixed).
+
+    is_curved      : (N,) bool, the B-Bones with Curved mapping (the others map Straight)
+    normals        : (J, 3) float32, each joint's plane normal (the rest joint's Y axis, armature space)
+    offsets        : (J,) float32, ``dot(joint point, normal)``
+    arc_reciprocal : (N,) float32, 1 / the rest curve's length (sum of joint distances)
+    depth_scale    : (N, D) float32, the smoothing band's reciprocal width per search depth
+    """
+
+    is_curved: np.ndarray
+    normals: np.ndarray
+    offsets: np.ndarray
+    arc_reciprocal: np.ndarray
+    depth_scale: np.ndarray
+
+
+def curved_mapping(segments: np.ndarray, rest_matrices: np.ndarray, joint_rest: np.ndarray, is_curved: np.ndarray) -> CurvedMapping:
+    """The boundary planes Blender computes for Curved mapping (armature.cc compute_bbone_segment_boundaries).
+
+    segments      : (N,) int, each B-Bone's segment count n
+    rest_matrices : (N, 4, 4) float, ``bone.matrix_local`` (A)
+    joint_rest    : (J, 4, 4) float, ``bbone_segment_matrix(a, rest=True)`` per joint (R_a)
+    is_curved     : (N,) bool
+
+    Joint a's plane passes through ``A @ R_a``'s origin with normal ``A``'s
+    rotation of ``R_a``'s Y axis, normalized. Float32, as Blender stores them.
+    """
+    f32 = np.float32
+    n = np.asarray(segments, np.int64)
+    owner = np.repeat(np.arange(n.size), n + 1)
+    a = np.asarray(rest_matrices, f32)[owner]
+    r = np.asarray(joint_rest, f32)
+    points = (np.einsum("jik,jk->ji", a[:, :3, :3], r[:, :3, 3]) + a[:, :3, 3]).astype(f32)
+    normals = np.einsum("jik,jk->ji", a[:, :3, :3], r[:, :3, 1]).astype(f32)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True).astype(f32)
+    offsets = np.einsum("ji,ji->j", points, normals).astype(f32)
+    starts = np.concatenate(([0], np.cumsum(n + 1)[:-1]))
+    depth = int(np.ceil(np.log2(n.max(initial=2) + 2)))
+    arc_reciprocal = np.zeros(n.size, f32)
+    depth_scale = np.zeros((n.size, depth), f32)
+    for i, (first, count) in enumerate(zip(starts, n, strict=True)):  # per B-Bone, not per vertex
+        joints = points[first : first + count + 1]
+        arc = f32(np.linalg.norm(np.diff(joints, axis=0), axis=1).astype(f32).sum(dtype=f32))
+        arc_reciprocal[i] = f32(1) / arc
+        bsp_depth = int(np.ceil(np.log2(f32(count + 2))))
+        straight = f32(np.linalg.norm(joints[-1] - joints[0]))
+        max_depth_scale = f32(count) * (straight / arc) * f32(0.222)
+        scale = f32(max(max_depth_scale, f32(1)) ** (f32(1) / f32(bsp_depth - 1)))
+        depth_scale[i, 0] = f32(count) / max_depth_scale
+        for level in range(1, bsp_depth):
+            depth_scale[i, level] = depth_scale[i, level - 1] * scale
+    return CurvedMapping(np.asarray(is_curved, bool), normals, offsets, arc_reciprocal, depth_scale)
+
+
+def curved_segment_index(
+    points: np.ndarray, normals: np.ndarray, offsets: np.ndarray, arc_reciprocal: float, depth_scale: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Blender's Curved mapping for the points of one B-Bone of n segments (armature.cc find_bbone_segment_index_curved).
+
+    points       : (M, 3) float32, armature space
+    normals      : (n + 1, 3) float32, offsets (n + 1,) float32: the bone's boundary planes
+    depth_scale  : (D,) float32
+    returns      : index (M,) int32 in [0, n - 1], blend (M,) float32 in [0, 1]
+
+    A binary search over the planes (signed distance ``dot(co, normal) - offset``,
+    two virtual end segments, odd splits biased toward the previous split)
+    finds the segment; the position inside it interpolates the distances to
+    its two planes; then, from the deepest plane checked back to the first,
+    the position is pulled toward the ideal slope near each plane. All points
+    advance together, one search level per step.
+    """
+    f32 = np.float32
+    co = np.asarray(points, f32)
+    m, n = co.shape[0], normals.shape[0] - 1
+    start = np.full(m, -1, np.int64)
+    end = np.full(m, n + 1, np.int64)
+    bias = np.zeros(m, np.int64)
+    dist = np.zeros((m, n + 1), f32)  # signed distance to each plane checked
+    levels = n + 1
+    stack = np.full((m, levels), -1, np.int64)  # the planes checked, in search order
+    top = np.full(m, -1, np.int64)
+    while True:
+        rows = np.flatnonzero(end - start > 1)
+        if rows.size == 0:
+            break
+        mid = (start[rows] + end[rows] + bias[rows]) // 2
+        d = (
+            co[rows, 0] * normals[mid, 0] + co[rows, 1] * normals[mid, 1] + co[rows, 2] * normals[mid, 2]
+        ).astype(f32) - offsets[mid]
+        top[rows] += 1
+        stack[rows, top[rows]] = mid
+        dist[rows, mid] = d
+        below = d < 0
+        end[rows[below]], bias[rows[below]] = mid[below], 1
+        start[rows[~below]], bias[rows[~below]] = mid[~below], 0
+    segment_size = f32(1) / f32(n)
+    head_tail = np.zeros(m, f32)
+    head_tail[start >= n] = 1
+    inner = np.flatnonzero((end > 0) & (start < n))
+    d1 = np.abs(dist[inner, start[inner]])
+    d2 = np.abs(dist[inner, end[inner]])
+    head_tail[inner] = segment_size * (start[inner].astype(f32) + d1 / (d1 + d2))
+    for level in range(int(top.max(initial=-1)), -1, -1):
+        rows = np.flatnonzero(top >= level)
+        plane = stack[rows, level]
+        boundary_pos = plane.astype(f32) * segment_size
+        point_dist = dist[rows, plane] * f32(arc_reciprocal)
+        point_dist_abs = np.abs(point_dist)
+        slope_gap = np.abs(head_tail[rows] - boundary_pos) - point_dist_abs
+        scale = depth_scale[level] if level < depth_scale.shape[0] else f32(0)
+        dist_coeff = f32(1) - point_dist_abs * scale
+        act = (slope_gap > 0) & (dist_coeff > 0)
+        rows, boundary_pos, point_dist, point_dist_abs = rows[act], boundary_pos[act], point_dist[act], point_dist_abs[act]
+        scaled_gap = slope_gap[act] * f32(3)
+        slope_coeff = scaled_gap / (scaled_gap + point_dist_abs)
+        dc = dist_coeff[act]
+        dist_coeff_smooth = dc * dc * f32(8) / (f32(7) * dc + f32(1))
+        fac = (slope_coeff * dist_coeff_smooth).astype(f32)
+        target = boundary_pos + point_dist
+        head_tail[rows] = (fac * target + (f32(1) - fac) * head_tail[rows]).astype(f32)
+    return _clamp_segment(head_tail, n)
+
+
+def _clamp_segment(head_tail: np.ndarray, segments) -> tuple[np.ndarray, np.ndarray]:
+    """BKE_pchan_bbone_deform_clamp_segment_index: (...) float32 head-tail -> index int32, blend float32."""
+    zero, one = np.float32(0), np.float32(1)
+    n = np.asarray(segments)
+    pre_blend = np.clip(head_tail, zero, one) * n.astype(np.float32)
+    index = np.clip(np.floor(pre_blend).astype(np.int32), 0, (n - 1).astype(np.int32))
+    blend = np.clip(pre_blend - index.astype(np.float32), zero, one).astype(np.float32)
+    return index.astype(np.int32), blend
+
+
 def _slot_segments(influences: Influences, rig: BBoneRig, bone_count: int, points: np.ndarray):
     """Per slot: which B-Bone (or -1), its first joint and blend.
 
@@ -200,6 +344,15 @@ def _slot_segments(influences: Influences, rig: BBoneRig, bone_count: int, point
         index[rows, slots], blend[rows, slots] = segment_index(
             points[rows], rig.rest_inverse[b], rig.lengths[b], rig.segments[b]
         )
+        curved = rig.curved
+        for bone in np.flatnonzero(curved.is_curved) if curved is not None else ():
+            hit = np.flatnonzero(b == bone)
+            if hit.size:
+                joints = slice(rig.joint_offsets[bone], rig.joint_offsets[bone + 1])
+                index[rows[hit], slots[hit]], blend[rows[hit], slots[hit]] = curved_segment_index(
+                    points[rows[hit]], curved.normals[joints], curved.offsets[joints],
+                    curved.arc_reciprocal[bone], curved.depth_scale[bone],
+                )  # fmt: skip
     return bbone, index, blend
 
 

@@ -39,7 +39,7 @@ class ArmatureDeform:
     influences  : (V, K) indices into ``bone_names``, weights float32 as stored
     bone_names  : the deform bones the influences index, in index order
     mask        : (V,) float32 or None, the modifier's group weight after Invert
-    bbones      : the B-Bones (Straight mapping) among ``bone_names`` that
+    bbones      : the B-Bones (Straight or Curved mapping) among ``bone_names`` that
                   some vertex uses, or None; their vertices blend per segment
     envelopes   : where bone envelopes act (vertices in no deforming group,
                   Envelope Multiply), or None; the weights then follow the

@@ -190,3 +190,75 @@ def test_capping_and_palettes_refuse_bbones_by_name(vb, bbone_tube):
         bpy.ops.vblend.limit_influences(max_influences=1)
     with pytest.raises(RuntimeError, match="Bone 'Bone.000' of 'TubeRig' has B-Bone Segments = 4 .* only for plain bones"):
         bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_2")
+
+
+# Curved mapping ----------------------------------------------------------------------------------
+
+
+def curve_mapping(arm, names=SETTINGS) -> None:
+    for name in names:
+        arm.data.bones[name].bbone_mapping_mode = "CURVED"
+    arm.data.update_tag()  # edits of data bones through the API do not tag the armature for evaluation
+
+
+def test_curved_segment_index_matches_blender(vb, bbone_tube):
+    """The engine's Curved mapping picks Blender's joint and blend (pose_bone.bbone_segment_index), near and far."""
+    bbone = vb.vblend_addon.bbone
+    obj, arm = bbone_tube
+    curve_mapping(arm)
+    # Strongly curved rest shapes: planes far from the straight split.
+    arm.data.bones["Bone.000"].bbone_curveoutx = 0.5
+    arm.data.bones["Bone.001"].bbone_curveinx = 0.6
+    arm.data.bones["Bone.002"].bbone_curveoutz = -0.5
+    arm.data.update_tag()
+    scene = bpy.context.scene
+    scene.frame_set(12)
+    with vb.operators.rig.read_rig(obj, scene) as rig:
+        rig_bbones = rig.stack.modifiers[0].bbones
+        names = [rig.stack.modifiers[0].bone_names[b] for b in rig_bbones.bones]
+    assert rig_bbones.curved is not None and rig_bbones.curved.is_curved.all()
+    arm_eval = arm.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    rng = np.random.default_rng(11)
+    offsets = rig_bbones.joint_offsets
+    for i, name in enumerate(names):
+        bone = arm.data.bones[name]
+        head, tail = np.array(bone.head_local), np.array(bone.tail_local)
+        t = rng.uniform(-0.4, 1.4, 400)
+        points = (head + t[:, None] * (tail - head) + rng.normal(0, 0.4, (t.size, 3))).astype(np.float32)
+        curved = rig_bbones.curved
+        joints = slice(offsets[i], offsets[i + 1])
+        index, blend = bbone.curved_segment_index(
+            points, curved.normals[joints], curved.offsets[joints], curved.arc_reciprocal[i], curved.depth_scale[i]
+        )
+        theirs = [arm_eval.pose.bones[name].bbone_segment_index(tuple(float(c) for c in p)) for p in points]
+        their_position = np.array([i + b for i, b in theirs])
+        np.testing.assert_allclose(index + blend, their_position, atol=2e-5)
+        # The straight choice differs for many of these points: the test has teeth.
+        straight, straight_blend = bbone.segment_index(
+            points, np.broadcast_to(rig_bbones.rest_inverse[i], (t.size, 4, 4)),
+            np.full(t.size, bone.length, np.float32), np.full(t.size, bone.bbone_segments),
+        )  # fmt: skip
+        assert np.abs(straight + straight_blend - their_position).max() > 0.1
+
+
+@pytest.mark.parametrize("preserve_volume", [False, True], ids=["linear", "preserve_volume"])
+@pytest.mark.parametrize("segments", [2, 4, 7, 16])
+def test_curved_bbones_match_blender_on_every_frame(vb, empty_scene, tmp_path, segments, preserve_volume):
+    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
+    make_bbones(arm, {name: dict(s, segments=segments) for name, s in SETTINGS.items()})
+    curve_mapping(arm, ["Bone.000", "Bone.001"])  # Bone.002 stays Straight: both in one rig
+    arm.data.bones["Bone.001"].bbone_curveinx = 0.4
+    arm.data.update_tag()
+    obj.modifiers[0].use_deform_preserve_volume = preserve_volume
+    assert_passes(run_verify(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=3))
+
+
+def test_bake_with_curved_bbones_matches_blender(vb, bbone_tube):
+    obj, arm = bbone_tube
+    curve_mapping(arm)
+    make_active(obj)
+    bpy.context.scene.frame_set(12)
+    theirs = vb.operators.bridge.read_evaluated_positions(obj, bpy.context.evaluated_depsgraph_get())
+    assert bpy.ops.vblend.bake_shape_keys(use_action_range=False, frame_start=10, frame_end=12) == {"FINISHED"}
+    baked = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.key_blocks["vblend_0012"])
+    assert np.abs(baked - theirs).max() < 1e-5 * 4.2

@@ -131,13 +131,12 @@ def test_bone_names_at_blenders_63_byte_limit(vb, tube, tmp_path, requested, sto
         palette_size=1,
     )
     arm.data.bones[stored].bbone_segments = 2
-    arm.data.bones[stored].bbone_mapping_mode = "CURVED"
     refused(
         vb,
         obj,
-        bpy.ops.vblend.verify,
-        f"Bone '{stored}' of 'TubeRig' has B-Bone Segments = 2 with Curved mapping and deforms 'Tube': "
-        "vblend reproduces B-Bones with Straight mapping only; set its Vertex Mapping to Straight.",
+        bpy.ops.vblend.limit_influences,
+        f"Bone '{stored}' of 'TubeRig' has B-Bone Segments = 2 and deforms 'Tube': vblend can cap influences "
+        "only for plain bones (one matrix per bone); set its segments to 1.",
     )
 
 
@@ -304,22 +303,22 @@ def test_multi_modifier_on_the_only_armature_modifier_is_handled(vb, empty_scene
 # B-Bones with Curved mapping ---------------------------------------------------------------------
 
 
-def test_bbones_with_curved_mapping_are_refused_by_name(vb, tube, tmp_path):
+def test_bbones_with_curved_mapping_are_verified_and_refused_for_hardware_by_name(vb, tube, tmp_path):
+    # Reproduced by verify and bake (tests/blender/test_bbones.py); Limit and Palette need one matrix per bone.
     obj, arm = tube
     bone = arm.data.bones["Bone.001"]
     bone.bbone_segments = 4
     bone.bbone_mapping_mode = "CURVED"
-    message = (
-        "Bone 'Bone.001' of 'TubeRig' has B-Bone Segments = 4 with Curved mapping and deforms 'Tube': "
-        "vblend reproduces B-Bones with Straight mapping only; set its Vertex Mapping to Straight."
-    )
-    for operator in (
-        bpy.ops.vblend.verify,
-        bpy.ops.vblend.limit_influences,
-        bpy.ops.vblend.select_over_limit,
-        bpy.ops.vblend.build_palette,
-    ):
-        refused(vb, obj, operator, message)
+    verify_passes(obj, tmp_path)
+    for operator, action in ((bpy.ops.vblend.limit_influences, "cap influences"), (bpy.ops.vblend.build_palette, "split into palettes")):
+        refused(
+            vb,
+            obj,
+            operator,
+            f"Bone 'Bone.001' of 'TubeRig' has B-Bone Segments = 4 and deforms 'Tube': vblend can {action} "
+            "only for plain bones (one matrix per bone); set its segments to 1.",
+        )
+    assert bpy.ops.vblend.select_over_limit(max_influences=1) == {"FINISHED"}
     # One segment: the mapping has nothing to map, the bone is a plain bone.
     bone.bbone_segments = 1
     verify_passes(obj, tmp_path)

@@ -78,21 +78,13 @@ def test_bad_weights_name_vertex_and_group(vb, tube, value, problem):
     refuse(vb, obj, rf"Mesh 'Tube': vertex 57 has a {problem} weight .* in group 'Bone.001'")
 
 
-def test_curved_bbones_are_refused_by_name(vb, tube):
-    # Straight mapping is reproduced (tests/blender/test_bbones.py); Curved mapping is not.
+def test_curved_bbones_are_verified(vb, tube):
+    # Reproduced (tests/blender/test_bbones.py), on a weighted bone and on an unweighted one.
     obj, arm = tube
-    arm.data.bones["Bone.001"].bbone_segments = 4
-    arm.data.bones["Bone.001"].bbone_mapping_mode = "CURVED"
-    make_active(obj)
-    refuse(vb, obj, "Bone 'Bone.001' of 'TubeRig' has B-Bone Segments = 4 with Curved mapping")
-
-
-def test_curved_bbones_on_an_unweighted_bone_are_fine(vb, tube, tmp_path):
-    obj, arm = tube
-    group = obj.vertex_groups["Bone.002"]
-    obj.vertex_groups.remove(group)
-    arm.data.bones["Bone.002"].bbone_segments = 4
-    arm.data.bones["Bone.002"].bbone_mapping_mode = "CURVED"
+    for name in ("Bone.001", "Bone.002"):
+        arm.data.bones[name].bbone_segments = 4
+        arm.data.bones[name].bbone_mapping_mode = "CURVED"
+    obj.vertex_groups.remove(obj.vertex_groups["Bone.002"])
     make_active(obj)
     assert bpy.ops.vblend.verify() == {"FINISHED"}
 
