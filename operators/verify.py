@@ -61,6 +61,7 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
     results = []
     max_abs = float(np.abs(rest).max()) if rest.size else 0.0
     with restored_frame(scene), read_rig(obj, scene) as rig, viewport_disabled(obj, rig.trailing_modifiers):
+        rig.stack.track_order = True  # Preserve Volume: which vertices the weight order could matter for
         for frame in frames:
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
@@ -79,8 +80,20 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
         after = rig.trailing_modifiers
+        order = tuple(
+            {
+                "modifier": labels[i],
+                "vertices": int(found.sum()),
+                "first_vertices": np.flatnonzero(found)[:_ORDER_VERTICES_LISTED].tolist(),
+            }
+            for i, found in sorted(rig.stack.order_sensitive.items())
+        )
     report = build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs, vertex_max)
-    return dataclasses.replace(report, modifiers_not_compared=after)
+    return dataclasses.replace(report, modifiers_not_compared=after, preserve_volume_order=order)
+
+
+# How many order-sensitive vertices the report lists by number (all are counted).
+_ORDER_VERTICES_LISTED = 100
 
 
 def _largest_finite(positions: np.ndarray) -> float:

@@ -23,8 +23,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .bbone import BBoneDeformer, BBonePose, BBoneRig
-from .dual_quaternion import DualQuaternionPlan
+from .bbone import BBoneDeformer, BBonePose, BBoneRig, virtual_matrices
+from .dq_order import order_sensitive_vertices
+from .dual_quaternion import DualQuaternionPlan, bone_dual_quaternions
 from .envelope import EnvelopeRig
 from .influences import Influences
 from .skinning import LinearBlendPlan
@@ -91,7 +92,18 @@ class DeformStack:
     """The ordered Armature modifiers of one mesh."""
 
     modifiers: tuple[ArmatureDeform, ...]
+    # Set True to collect, per Preserve Volume modifier index, the (V,) bool vertices whose
+    # result could depend on the order of their weights, over every frame evaluated (dq_order).
+    track_order: bool = False
+    order_sensitive: dict = field(default_factory=dict, repr=False)
     _plans: dict = field(default_factory=dict, repr=False)
+
+    def _note_order(self, index: int, influences: Influences, matrices: np.ndarray, rest: np.ndarray | None) -> None:
+        """matrices, rest : (B', 4, 4) the deform and rest matrices ``influences`` index (B' bones or virtual bones)."""
+        quats = bone_dual_quaternions(matrices, rest).quat
+        found = order_sensitive_vertices(influences, quats)
+        seen = self.order_sensitive.get(index)
+        self.order_sensitive[index] = found if seen is None else seen | found
 
     def _plan(self, key, influences: Influences, build):
         """The plan ``build(influences)``, kept while the influences stay the same (envelopes change them)."""
@@ -127,8 +139,13 @@ class DeformStack:
                 lambda inf: BBoneDeformer(inf, bones, mod.bbones, mask, mod.preserve_volume),
             )
             moved = deformer.deform(local, chan, pose.bbone_pose, pose.rest_matrices)
+            if self.track_order and mod.preserve_volume:
+                joints = virtual_matrices(chan, pose.bbone_pose.joint_deform)
+                self._note_order(index, deformer.expanded(local), joints, virtual_matrices(pose.rest_matrices, pose.bbone_pose.joint_rest))
             return _transform_points(postmat, moved).astype(np.float32)
         if mod.preserve_volume:
+            if self.track_order:
+                self._note_order(index, influences, chan, pose.rest_matrices)
             plan = self._plan(("preserve_volume", index), influences, lambda inf: DualQuaternionPlan(inf, bones, mask))
             moved = plan.deform(local, chan, pose.rest_matrices)
             return _transform_points(postmat, moved).astype(np.float32)

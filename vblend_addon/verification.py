@@ -125,6 +125,9 @@ class VerifyReport:
     ignored_groups: tuple[dict, ...] = field(default_factory=tuple)
     # Modifiers after the armatures, turned off while comparing (they do not change the armature's result).
     modifiers_not_compared: tuple[str, ...] = ()
+    # Per Preserve Volume modifier: {"modifier", "vertices" (count), "first_vertices"} of the vertices whose
+    # result could depend on the order they joined their groups (vblend_addon/dq_order.py).
+    preserve_volume_order: tuple[dict, ...] = ()
     # (V,) float32, each vertex's worst error over the frames (for the heatmap; not in the JSON).
     vertex_max_error: np.ndarray | None = field(default=None, repr=False, compare=False)
 
@@ -172,6 +175,7 @@ class VerifyReport:
             "passed": self.passed,
             "ignored_groups": list(self.ignored_groups),
             "modifiers_not_compared": list(self.modifiers_not_compared),
+            "preserve_volume_order": list(self.preserve_volume_order),
             "frames": [f.to_dict() for f in self.frames],
         }
 
@@ -188,7 +192,23 @@ class VerifyReport:
                 "coordinate)"
             )
         relative = "" if self.max_error_relative is None else f" = {self.max_error_relative:.3g} of the diagonal"
-        return f"{head}{relative}, allowed {self.allowed_error:.3g}"
+        return f"{head}{relative}, allowed {self.allowed_error:.3g}{self._order_note()}"
+
+    def _order_note(self) -> str:
+        """Names the vertices a Preserve Volume mismatch could come from, if any."""
+        notes = [
+            f"{entry['vertices']} vertices of {entry['modifier']} (first: "
+            f"{', '.join(str(v) for v in entry['first_vertices'][:5])})"
+            for entry in self.preserve_volume_order
+            if entry["vertices"]
+        ]
+        if not notes:
+            return ""
+        return (
+            "; with Preserve Volume, " + ", ".join(notes) + " blend 3 bones whose quaternions are more than "
+            "90 degrees apart in an odd number of pairs, so Blender's result depends on the order each vertex "
+            "joined its groups, which vblend cannot read in bulk (it adds them in group order)"
+        )
 
 
 def build_report(

@@ -1,0 +1,106 @@
+"""Preserve Volume and the order of a vertex's weights.
+
+Blender adds dual quaternions in the order each vertex joined its groups;
+vblend, which cannot read that order in bulk, adds them in group order. The
+vertices where the order can matter are found and named in verify's report:
+here Blender itself shows that the order changes exactly those vertices.
+"""
+
+import json
+
+import bpy
+import numpy as np
+import pytest
+from scene_tools import make_active
+
+
+def opposed_chain(vb, scene, degrees: float):
+    """6 bones, 3 weights on every vertex; bones 1 and 2 each turn +degrees about X (2 inherits 1's turn).
+
+    A vertex blending bones 0, 1 and 2 (turned 0, 1 and 2 x degrees) has, from 90 degrees on, one pair of
+    them more than 90 degrees apart as quaternions and two pairs not: the order can matter (Blender flips
+    by the running sum, so at 150 degrees it does for a vertex weighted mostly to bones 0 and 1). Further up its
+    bones turn at most two ways, and the order cannot matter.
+    """
+    obj, arm = vb.operators.demo.build_tube_rig(scene, bone_count=6, max_influences=3, falloff=1.5)
+    arm.animation_data_clear()
+    bones = arm.pose.bones
+    for frame, angle in ((1, 0.0), (10, np.radians(degrees))):
+        for name, turn in (("Bone.001", angle), ("Bone.002", angle)):
+            bones[name].rotation_mode = "XYZ"
+            bones[name].rotation_euler = (turn, 0.0, 0.0)
+            bones[name].keyframe_insert("rotation_euler", frame=frame)
+    obj.modifiers[0].use_deform_preserve_volume = True
+    return obj, arm
+
+
+def join_groups_in_reverse(obj) -> None:
+    """Take every vertex out of every group, then add it back last group first: the same weights, another order."""
+    names = [g.name for g in obj.vertex_groups]
+    count = len(obj.data.vertices)
+    weights = np.zeros((count, len(names)), np.float32)
+    for v in obj.data.vertices:  # a test fixture of 300 vertices
+        for g in v.groups:
+            weights[v.index, g.group] = g.weight
+    for group in obj.vertex_groups:
+        group.remove(list(range(count)))
+    for g in reversed(range(len(names))):
+        column = weights[:, g]
+        for value in np.unique(column[column != 0]):
+            obj.vertex_groups[g].add(np.flatnonzero(column == value).tolist(), float(value), "REPLACE")
+    obj.data.update()
+
+
+def blender_positions(vb, obj, frame: int) -> np.ndarray:
+    bpy.context.scene.frame_set(frame)
+    return vb.operators.bridge.read_evaluated_positions(obj, bpy.context.evaluated_depsgraph_get())
+
+
+def order_sensitive(vb, obj, frames) -> np.ndarray:
+    scene = bpy.context.scene
+    with vb.operators.rig.read_rig(obj, scene) as rig:
+        rig.stack.track_order = True
+        for frame in frames:
+            scene.frame_set(frame)
+            rig.evaluate(bpy.context.evaluated_depsgraph_get())
+        return rig.stack.order_sensitive[0]
+
+
+def test_the_order_changes_blenders_result_only_on_the_vertices_named(vb, empty_scene):
+    obj, _ = opposed_chain(vb, empty_scene, 150.0)
+    flagged = order_sensitive(vb, obj, range(1, 11))
+    before = blender_positions(vb, obj, 10)
+    join_groups_in_reverse(obj)
+    after = blender_positions(vb, obj, 10)
+    changed = np.linalg.norm(after - before, axis=1) > 1e-5
+    assert changed.any()  # the order does matter here: the test has teeth
+    assert flagged.sum() < 0.8 * len(flagged)  # and not every vertex is named
+    assert not (changed & ~flagged).any(), np.flatnonzero(changed & ~flagged)[:10]
+
+
+def test_verify_reports_the_vertices_by_name_and_number(vb, empty_scene, tmp_path):
+    obj, _ = opposed_chain(vb, empty_scene, 150.0)
+    make_active(obj)
+    path = tmp_path / "verify.json"
+    bpy.ops.vblend.verify(report_path=str(path), use_action_range=False, frame_start=1, frame_end=10)
+    report = json.loads(path.read_text())
+    (entry,) = report["preserve_volume_order"]
+    flagged = order_sensitive(vb, obj, range(1, 11))
+    assert entry["modifier"] == "modifier 'Armature'"
+    assert entry["vertices"] == int(flagged.sum()) > 0
+    assert entry["first_vertices"] == np.flatnonzero(flagged)[:100].tolist()
+
+
+@pytest.mark.parametrize("degrees", [0.0, 30.0])
+def test_no_vertex_is_named_when_the_bones_stay_close(vb, empty_scene, tmp_path, degrees):
+    obj, _ = opposed_chain(vb, empty_scene, degrees)
+    make_active(obj)
+    path = tmp_path / "verify.json"
+    assert bpy.ops.vblend.verify(report_path=str(path), use_action_range=False, frame_start=1, frame_end=10) == {
+        "FINISHED"
+    }
+    report = json.loads(path.read_text())
+    assert report["passed"] and report["preserve_volume_order"][0]["vertices"] == 0
+    before = blender_positions(vb, obj, 10)
+    join_groups_in_reverse(obj)
+    assert np.abs(blender_positions(vb, obj, 10) - before).max() < 1e-5  # and indeed the order does not matter
