@@ -70,6 +70,7 @@ from .names import LIMIT_PROPERTIES as _PROPERTIES
 from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
 from .rig import (
     action_frames,
+    envelope_weights,
     other_users,
     read_rig,
     require_editable,
@@ -239,12 +240,21 @@ def _pose_set(rig, scene, frames: list[int] | None):
 
 
 def plan_capping(
-    obj, scene, max_influences: int, method: str, quantize: str, frames: list[int] | None, compare_method: str | None = None
+    obj,
+    scene,
+    max_influences: int,
+    method: str,
+    quantize: str,
+    frames: list[int] | None,
+    compare_method: str | None = None,
+    envelopes_as_weights: bool = False,
 ) -> CappingPlan:
     """Compute the capped weights and the report; nothing in the file changes.
 
-    compare_method : another capping method whose error the report gives too, under
-                     ``comparison``, capped from the same read of the rig
+    compare_method       : another capping method whose error the report gives too, under
+                           ``comparison``, capped from the same read of the rig
+    envelopes_as_weights : turn the bone envelopes' influence into weights first
+                           (`rig.envelope_weights`), its error under ``envelope_weights``
     """
     require_mesh(obj)
     require_editable(obj)
@@ -252,7 +262,10 @@ def plan_capping(
     if not 1 <= max_influences <= 4:
         raise InvalidRigError(f"Max influences must be 1 to 4, got {max_influences}.")
     with read_rig(obj, scene) as rig:
-        deform = require_one_weighted_armature(rig, "cap influences")
+        deform = require_one_weighted_armature(rig, "cap influences", envelopes_as_weights=envelopes_as_weights)
+        source_influences, conversion = deform.influences, None
+        if deform.envelopes is not None:
+            source_influences, conversion = envelope_weights(rig, scene, frames)
         armature = rig.armatures[0]
         if frames and armature.data.pose_position == "REST":
             # Every frame would be the rest pose: the error measured 0 and OPTIMAL fitted to nothing.
@@ -269,12 +282,14 @@ def plan_capping(
             bones = len(deform.bone_names)
             require_memory(_LIMIT, f"the pose set of {len(frames)} frames x {bones} bones", 2 * 128 * len(frames) * bones)
         positions, matrices, pose_source = _pose_set(rig, scene, frames)
-    capped = cap_influences(deform.influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
+    capped = cap_influences(source_influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
 
     column = {name: g for g, name in enumerate(group_names)}
-    bone_columns = [column[name] for name in deform.bone_names]
+    # Bones without a group (envelopes only) carry no weight: envelope_weights refuses otherwise.
+    with_group = [b for b, name in enumerate(deform.bone_names) if name in column]
+    bone_columns = [column[deform.bone_names[b]] for b in with_group]
     new_weights = all_weights.copy()
-    new_weights[:, bone_columns] = capped.influences.to_dense(len(deform.bone_names))
+    new_weights[:, bone_columns] = capped.influences.to_dense(len(deform.bone_names))[:, with_group]
     report = capped.report.to_dict()
     report.update(
         {
@@ -285,6 +300,8 @@ def plan_capping(
             "locked_groups_changed": _locked_groups_changed(obj, group_names, all_weights, new_weights),
         }
     )
+    if conversion is not None:
+        report["envelope_weights"] = conversion
     source = fingerprint_from_influences(capped.influences, deform.bone_names, bridge.read_face_corners(obj.data))
     changed = [
         g for g in range(len(group_names)) if not np.array_equal(all_weights[:, g].view(np.uint32), new_weights[:, g].view(np.uint32))
@@ -294,7 +311,7 @@ def plan_capping(
     report["groups_changed"] = [group_names[g] for g in changed]
     report["shared_with"] = shared_with
     if compare_method is not None:
-        other = cap_influences(deform.influences, max_influences, compare_method, positions, matrices[:, :, :3, :], quantize)
+        other = cap_influences(source_influences, max_influences, compare_method, positions, matrices[:, :, :3, :], quantize)
         report["comparison"] = {method: report["error"], compare_method: other.report.to_dict()["error"]}
     return CappingPlan(
         obj,
@@ -596,6 +613,12 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
     use_action_range: BoolProperty(name="Action Range", default=True, description="Poses from the active action")
     compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
     write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
+    use_envelopes_as_weights: BoolProperty(
+        name="Envelopes as Weights",
+        default=False,
+        description="Write the bone envelopes' influence as vertex-group weights first (hardware has no "
+        "envelopes); the report gives the conversion's error",
+    )
     report_path: StringProperty(
         name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
@@ -608,7 +631,9 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
             require_mesh(obj)
             frames = _frames_for(obj, scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step)
             other = ("DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL") if self.compare_methods else None
-            plan = plan_capping(obj, scene, self.max_influences, self.method, self.quantize, frames, other)
+            plan = plan_capping(
+                obj, scene, self.max_influences, self.method, self.quantize, frames, other, self.use_envelopes_as_weights
+            )
             report = plan.report
             with _capping_rollback(plan):
                 warnings = apply_capping(plan, self.write_heatmap)
@@ -625,6 +650,12 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
                 # Measured on the real rigs: a fit to sampled rotations can do
                 # worse than DROP_LOWEST on the animation that comes later.
                 warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
+            conversion = report.get("envelope_weights")
+            if conversion is not None:
+                warnings.append(
+                    f"{conversion['vertices']} vertices moved by envelopes now have weights "
+                    f"(max error {conversion['max_error']:.3g} on {conversion['measured_on']})"
+                )
             if self.write_heatmap:
                 show_color_attribute(context)
             error = report["error"] or {}

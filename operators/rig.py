@@ -23,6 +23,7 @@ coordinates (in the mesh or any shape key).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import bpy
@@ -32,9 +33,9 @@ from ..vblend_addon.bbone import BBoneRig, bbone_pose, curved_mapping
 from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose
 from ..vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.influences import influences_from_group_weights
+from ..vblend_addon.influences import Influences, influences_from_group_weights
 from . import bridge
-from .common import action_frame_range, frame_range
+from .common import action_frame_range, frame_range, restored_frame
 from .names import is_baked_key_name
 
 __all__ = [
@@ -43,6 +44,7 @@ __all__ = [
     "deform_group_names",
     "deformed_meshes",
     "deforming_armatures",
+    "envelope_weights",
     "read_rig",
     "require_mesh",
     "require_editable",
@@ -808,11 +810,15 @@ def require_one_skeleton(rig: MeshRig, reason: str) -> None:
         )
 
 
-def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: str | None = None) -> ArmatureDeform:
+def require_one_weighted_armature(
+    rig: MeshRig, action: str, skeleton_reason: str | None = None, envelopes_as_weights: bool = False
+) -> ArmatureDeform:
     """The rig's one armature deformation, if some vertex has a weight on one of its deforming bones.
 
     skeleton_reason : the reason named when several armatures deform the mesh
                       (default: "vblend can <action> for exactly one skeleton")
+    envelopes_as_weights : accept envelopes where they act (the caller turns
+                      them into weights, `envelope_weights`); else refused
 
     UnsupportedFeatureError for a mesh that several armatures deform
     (require_one_skeleton); InvalidRigError, naming the groups or the armature,
@@ -832,7 +838,8 @@ def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: st
             f"Mesh '{obj.name}': no vertex group names a deforming bone of '{source.armature.name}' "
             f"(groups ignored: {ignored}{', ...' if len(rig.ignored_groups) > 8 else ''}): nothing to {action}."
         )
-    if not (deform.influences.weights != 0).any():
+    by_envelopes = envelopes_as_weights and deform.envelopes is not None and deform.envelopes.by_envelope.any()
+    if not (deform.influences.weights != 0).any() and not by_envelopes:
         raise InvalidRigError(
             f"Mesh '{obj.name}': no vertex has a weight in the groups of the deforming bones of "
             f"'{source.armature.name}': nothing to {action}."
@@ -840,19 +847,22 @@ def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: st
     if deform.envelopes is not None:
         # Hardware blends stored weights: an envelope's weight follows the vertex's position.
         by_envelope = np.flatnonzero(deform.envelopes.by_envelope)
-        if by_envelope.size:
+        if by_envelope.size and not envelopes_as_weights:
             raise UnsupportedFeatureError(
                 f"{source.label} of '{obj.name}' uses Bone Envelopes and vertex {int(by_envelope[0])} "
                 f"({by_envelope.size} in all) is in no deforming group, so an envelope moves it: vblend can "
-                f"{action} only for vertex-group weights (hardware has no envelopes); weight those vertices "
-                "or turn Bone Envelopes off."
+                f"{action} only for vertex-group weights (hardware has no envelopes); turn on Envelopes as "
+                "Weights, weight those vertices or turn Bone Envelopes off."
             )
-        b = int(np.flatnonzero(deform.envelopes.envelopes.multiply)[0])
-        raise UnsupportedFeatureError(
-            f"Bone '{deform.bone_names[b]}' of '{source.armature.name}' has Envelope Multiply on and deforms "
-            f"'{obj.name}': its weights follow its envelope, and vblend can {action} only for vertex-group "
-            "weights (hardware has no envelopes); turn Envelope Multiply off."
-        )
+        multiply = np.flatnonzero(deform.envelopes.envelopes.multiply)
+        b = int(multiply[0]) if multiply.size else -1
+        if b >= 0:
+            raise UnsupportedFeatureError(
+                f"Bone '{deform.bone_names[b]}' of '{source.armature.name}' has Envelope Multiply on and deforms "
+                f"'{obj.name}': its weights follow its envelope, and vblend can {action} only for vertex-group "
+                "weights (hardware has no envelopes; weights written from it would be multiplied again); turn "
+                "Envelope Multiply off."
+            )
     if deform.bbones is not None:
         # One matrix per bone and weight: a B-Bone blends two of its segments per vertex instead.
         b = int(deform.bbones.bones[0])
@@ -862,3 +872,45 @@ def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: st
             "bones (one matrix per bone); set its segments to 1."
         )
     return deform
+
+
+def envelope_weights(rig: MeshRig, scene: bpy.types.Scene, frames: list[int] | None) -> tuple[Influences, dict]:
+    """The one armature's influence, envelopes included, as explicit weights at the current frame, and its report.
+
+    For Limit Influences' Envelopes as Weights (hardware has no envelopes). The
+    weights are taken at the armature's input now; the report's ``max_error``
+    is how far they deform from the envelopes on ``frames`` (0 when the input
+    is the same on every frame, as for a mesh without shape keys or moving
+    objects). InvalidRigError naming the bone when an envelope moves vertices of
+    a bone the mesh has no group for: there is no group to write its weights to.
+    """
+    deform, source, obj = rig.stack.modifiers[0], rig.sources[0], rig.obj
+    explicit = rig.influences_now(bpy.context.evaluated_depsgraph_get())[0]
+    groups = set(rig.group_names)
+    used = np.unique(explicit.bone_indices[explicit.weights != 0])
+    missing = [deform.bone_names[b] for b in used if b >= 0 and deform.bone_names[b] not in groups]
+    if missing:
+        raise InvalidRigError(
+            f"The envelope of bone '{missing[0]}' of '{source.armature.name}' moves vertices of '{obj.name}', "
+            f"which has no vertex group '{missing[0]}' to hold those weights: add an empty vertex group of that "
+            "name first."
+        )
+    fixed = DeformStack((dataclasses.replace(deform, influences=explicit, envelopes=None),))
+    worst = 0.0
+    if frames:
+        with restored_frame(scene):
+            for frame in frames:
+                scene.frame_set(frame)
+                depsgraph = bpy.context.evaluated_depsgraph_get()
+                positions, poses = rig.input_positions(depsgraph), rig.poses(depsgraph)
+                moved = rig.stack.evaluate(positions, poses) - fixed.evaluate(positions, poses)
+                worst = max(worst, float(np.linalg.norm(moved, axis=1).max(initial=0.0)))
+    by_envelope = deform.envelopes.by_envelope
+    bones = np.unique(explicit.bone_indices[by_envelope][explicit.weights[by_envelope] != 0])
+    report = {
+        "vertices": int(by_envelope.sum()),
+        "bones": [deform.bone_names[b] for b in bones if b >= 0],
+        "max_error": worst,
+        "measured_on": f"frames {frames[0]}-{frames[-1]} ({len(frames)})" if frames else "the current frame only",
+    }
+    return explicit, report

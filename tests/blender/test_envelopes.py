@@ -223,3 +223,69 @@ def test_select_over_limit_counts_envelope_influences(vb, tube):
     z = vb.operators.bridge.read_positions(obj.data)[:, 2]
     near_joint = (np.abs(z - 4 / 3) < 0.3) | (np.abs(z - 8 / 3) < 0.3)
     assert selected[near_joint].all() and not selected[np.abs(z - 2.0) > 1.5].any()
+
+
+def test_limit_turns_envelopes_into_weights_when_asked(vb, tube, tmp_path):
+    """Envelopes as Weights: the unweighted vertices get the envelopes' weights; Blender then deforms them the same."""
+    obj, arm = tube
+    obj.modifiers[0].use_bone_envelopes = True
+    shape_envelopes(arm)
+    moved = list(range(14 * 12, 17 * 12))
+    ungroup(obj, moved)
+    before = {frame: blender_positions(vb, obj, frame) for frame in (6, 18)}
+    make_active(obj)
+    path = tmp_path / "limit.json"
+    assert bpy.ops.vblend.limit_influences(
+        max_influences=4, use_envelopes_as_weights=True, report_path=str(path)
+    ) == {"FINISHED"}
+    conversion = json.loads(path.read_text())["envelope_weights"]
+    assert conversion["vertices"] == len(moved) and conversion["bones"] and conversion["max_error"] < 1e-5
+    members = {v.index for v in obj.data.vertices if len(v.groups)}
+    assert set(moved) <= members  # the envelopes no longer act: the weights do
+    diagonal = vb.vblend_addon.metrics.bounding_diagonal(vb.operators.bridge.read_positions(obj.data))
+    for frame, positions in before.items():
+        assert np.abs(blender_positions(vb, obj, frame) - positions).max() <= 1e-5 * diagonal, frame
+    assert_passes(run_verify(obj, tmp_path, **FRAMES))
+
+
+def test_envelopes_as_weights_reports_the_error_of_an_input_that_moves(vb, tube, tmp_path):
+    """A keyed shape key slides the vertices through the envelopes: fixed weights cannot follow, and the report says how far."""
+    obj, arm = tube
+    obj.modifiers[0].use_bone_envelopes = True
+    shape_envelopes(arm)
+    ungroup(obj, range(len(obj.data.vertices)))
+    obj.shape_key_add(name="Basis")
+    slide = obj.shape_key_add(name="Slide")
+    positions = vb.operators.bridge.read_shape_key_positions(slide)
+    positions[:, 2] += 0.5
+    vb.operators.bridge.write_shape_key_positions(slide, positions)
+    for frame, value in ((1, 0.0), (24, 1.0)):
+        slide.value = value
+        slide.keyframe_insert("value", frame=frame)
+    bpy.context.scene.frame_set(1)
+    make_active(obj)
+    path = tmp_path / "limit.json"
+    assert bpy.ops.vblend.limit_influences(max_influences=2, use_envelopes_as_weights=True, report_path=str(path)) == {
+        "FINISHED"
+    }
+    conversion = json.loads(path.read_text())["envelope_weights"]
+    assert conversion["max_error"] > 0.01 and conversion["measured_on"].startswith("frames 1-24")
+
+
+def test_envelopes_as_weights_refuses_a_bone_without_a_group_and_envelope_multiply(vb, tube):
+    obj, arm = tube
+    obj.modifiers[0].use_bone_envelopes = True
+    shape_envelopes(arm, {name: (0.3, 0.3, 0.6, 1.0) for name in ENVELOPES})  # each reaches the tube
+    ungroup(obj, range(len(obj.data.vertices) - 48, len(obj.data.vertices)))
+    make_active(obj)
+    arm.data.bones["Bone.000"].use_envelope_multiply = True
+    before = snapshot(vb, obj)
+    with pytest.raises(RuntimeError, match="Bone 'Bone.000' of 'TubeRig' has Envelope Multiply on"):
+        bpy.ops.vblend.limit_influences(use_envelopes_as_weights=True)
+    arm.data.bones["Bone.000"].use_envelope_multiply = False
+    obj.vertex_groups.remove(obj.vertex_groups["Bone.002"])
+    with pytest.raises(RuntimeError, match="The envelope of bone 'Bone.002' of 'TubeRig' moves vertices of 'Tube', which has no vertex group 'Bone.002'"):
+        bpy.ops.vblend.limit_influences(use_envelopes_as_weights=True)
+    assert snapshot(vb, obj)["modifiers"] == before["modifiers"]
+    obj.vertex_groups.new(name="Bone.002")  # an empty group is enough
+    assert bpy.ops.vblend.limit_influences(use_envelopes_as_weights=True) == {"FINISHED"}
