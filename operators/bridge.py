@@ -16,12 +16,15 @@ comes back with one ``foreach_get`` per group.
 
 from __future__ import annotations
 
+import os
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import bpy
 import numpy as np
 
+from ..vblend_addon import blend_file
 from ..vblend_addon.errors import InvalidRigError
 from . import compat
 from .names import READ_RENAME_PREFIX, TEMP_PREFIX
@@ -796,3 +799,25 @@ class RollbackOnError:
                     del mesh[key]
             else:
                 mesh[key] = value
+
+
+def read_weight_lists(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Each vertex's weight list in Blender's order (the order Preserve Volume adds it in), or None.
+
+    returns : counts (V,) int64, groups (N,) int32 (vertex-group indices),
+              weights (N,) float32, the lists one after another
+
+    The API reads the list only vertex by vertex; a .blend of the mesh alone,
+    written to a temporary folder and removed, holds it whole
+    (`vblend_addon.blend_file`). None for linked data, or a file not laid out
+    as expected.
+    """
+    mesh = obj.data
+    if mesh.library is not None or not obj.vertex_groups:
+        return None
+    with tempfile.TemporaryDirectory(prefix=TEMP_PREFIX) as folder:
+        path = os.path.join(folder, "mesh.blend")
+        bpy.data.libraries.write(path, {mesh}, path_remap="NONE", fake_user=False, compress=False)
+        with open(path, "rb") as file:
+            data = file.read()
+    return blend_file.weight_lists(data, len(mesh.vertices))

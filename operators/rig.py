@@ -646,14 +646,19 @@ def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dic
     """
     mod = plan.modifier
     preserve_volume = bool(mod.use_deform_preserve_volume) if mod is not None else False
-    # Dual quaternions add in the vertex's group-membership order, which
-    # the API cannot read in bulk; group-index order is what Blender's
-    # own tools and the importers produce when they add group by group.
+    # Dual quaternions add in the order each vertex joined its groups: read from
+    # a .blend of the mesh where that order can matter (3 or more weights), else
+    # group order (what Blender's own tools and the importers produce).
     influences = influences_from_group_weights(
         group_weights,
         rows=[row[g] for g in plan.deform_groups],
         order="COLUMN" if preserve_volume else "WEIGHT",
     )
+    weight_order = "GROUP"
+    if preserve_volume and (influences.counts() >= 3).any():
+        joined = _influences_in_join_order(obj, plan.deform_groups, influences, len(group_names))
+        if joined is not None:
+            influences, weight_order = joined, "JOINED"
     bone_names = tuple(group_names[g] for g in plan.deform_groups)
     envelopes, bone_names = _envelope_rig(obj, plan, group_weights, row, group_names, influences, bone_names)
     mask = None
@@ -671,7 +676,38 @@ def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dic
         multi_modifier=bool(mod is not None and mod.use_multi_modifier and multi),
         bbones=_bbone_rig(plan.armature, influences, bone_names, envelopes),
         envelopes=envelopes,
+        weight_order=weight_order,
     )
+
+
+def _influences_in_join_order(obj, deform_groups: list[int], influences: Influences, group_count: int) -> Influences | None:
+    """The influences with each vertex's slots in the order it joined its groups (Blender's), or None.
+
+    influences : (V, K) in group order, from the weights read; the lists read
+                 from the .blend must hold exactly the same weights, else None
+    """
+    lists = bridge.read_weight_lists(obj)
+    if lists is None:
+        return None
+    counts, groups, weights = lists
+    vertex_count = influences.vertex_count
+    bone_of_group = np.full(group_count + 1, -1, np.int64)
+    bone_of_group[deform_groups] = np.arange(len(deform_groups))
+    bone = bone_of_group[np.where((groups >= 0) & (groups < group_count), groups, group_count)]
+    vertex = np.repeat(np.arange(vertex_count), counts)
+    keep = (bone >= 0) & (weights != 0)
+    vertex, bone, weights = vertex[keep], bone[keep], weights[keep]
+    per_vertex = np.bincount(vertex, minlength=vertex_count)
+    k = max(int(per_vertex.max(initial=0)), 1)
+    slot = np.arange(vertex.size) - np.repeat(np.cumsum(per_vertex) - per_vertex, per_vertex)
+    idx = np.full((vertex_count, k), -1, np.int32)
+    w = np.zeros((vertex_count, k), np.float32)
+    idx[vertex, slot], w[vertex, slot] = bone, weights
+    joined = Influences(idx, w)
+    bones = len(deform_groups)
+    if not np.array_equal(joined.to_dense(bones).view(np.uint32), influences.to_dense(bones).view(np.uint32)):
+        return None
+    return joined
 
 
 def _envelope_rig(obj, plan: _SourcePlan, group_weights, row, group_names, influences, bone_names):

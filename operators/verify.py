@@ -85,6 +85,8 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
                 "modifier": labels[i],
                 "vertices": int(found.sum()),
                 "first_vertices": np.flatnonzero(found)[:_ORDER_VERTICES_LISTED].tolist(),
+                # Read from the mesh: these vertices are reproduced in Blender's order.
+                "order_read": rig.stack.modifiers[i].weight_order == "JOINED",
             }
             for i, found in sorted(rig.stack.order_sensitive.items())
         )

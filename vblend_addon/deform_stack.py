@@ -45,6 +45,9 @@ class ArmatureDeform:
     envelopes   : where bone envelopes act (vertices in no deforming group,
                   Envelope Multiply), or None; the weights then follow the
                   input positions, frame by frame
+    weight_order: the order of each vertex's slots, which Preserve Volume adds
+                  in: 'JOINED' (the order it joined its groups, as Blender) or
+                  'GROUP' (group order: Blender's order could not be read)
     """
 
     name: str
@@ -56,6 +59,7 @@ class ArmatureDeform:
     multi_modifier: bool = False
     bbones: BBoneRig | None = None
     envelopes: EnvelopeRig | None = None
+    weight_order: str = "GROUP"
 
     def __post_init__(self) -> None:
         if self.mask is not None and self.mask.shape != (self.influences.vertex_count,):

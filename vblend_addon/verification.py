@@ -125,8 +125,9 @@ class VerifyReport:
     ignored_groups: tuple[dict, ...] = field(default_factory=tuple)
     # Modifiers after the armatures, turned off while comparing (they do not change the armature's result).
     modifiers_not_compared: tuple[str, ...] = ()
-    # Per Preserve Volume modifier: {"modifier", "vertices" (count), "first_vertices"} of the vertices whose
-    # result could depend on the order they joined their groups (vblend_addon/dq_order.py).
+    # Per Preserve Volume modifier: {"modifier", "vertices" (count), "first_vertices", "order_read"} of the
+    # vertices whose result could depend on the order they joined their groups (vblend_addon/dq_order.py);
+    # order_read: that order was read from the mesh, so they are reproduced as Blender adds them.
     preserve_volume_order: tuple[dict, ...] = ()
     # (V,) float32, each vertex's worst error over the frames (for the heatmap; not in the JSON).
     vertex_max_error: np.ndarray | None = field(default=None, repr=False, compare=False)
@@ -200,14 +201,14 @@ class VerifyReport:
             f"{entry['vertices']} vertices of {entry['modifier']} (first: "
             f"{', '.join(str(v) for v in entry['first_vertices'][:5])})"
             for entry in self.preserve_volume_order
-            if entry["vertices"]
+            if entry["vertices"] and not entry.get("order_read")
         ]
         if not notes:
             return ""
         return (
             "; with Preserve Volume, " + ", ".join(notes) + " blend 3 bones whose quaternions are more than "
             "90 degrees apart in an odd number of pairs, so Blender's result depends on the order each vertex "
-            "joined its groups, which vblend cannot read in bulk (it adds them in group order)"
+            "joined its groups, which vblend could not read from the mesh (it added them in group order)"
         )
 
 

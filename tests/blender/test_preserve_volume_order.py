@@ -1,9 +1,10 @@
 """Preserve Volume and the order of a vertex's weights.
 
-Blender adds dual quaternions in the order each vertex joined its groups;
-vblend, which cannot read that order in bulk, adds them in group order. The
-vertices where the order can matter are found and named in verify's report:
-here Blender itself shows that the order changes exactly those vertices.
+Blender adds dual quaternions in the order each vertex joined its groups.
+vblend reads that order from a .blend of the mesh (the API reads it only
+vertex by vertex); where it cannot (linked data), it adds them in group
+order, and verify's report names the vertices where the order can matter.
+Blender itself shows here that the order changes exactly those vertices.
 """
 
 import json
@@ -11,7 +12,7 @@ import json
 import bpy
 import numpy as np
 import pytest
-from scene_tools import make_active
+from scene_tools import link_tube_from_a_library, make_active
 
 
 def opposed_chain(vb, scene, degrees: float):
@@ -78,17 +79,47 @@ def test_the_order_changes_blenders_result_only_on_the_vertices_named(vb, empty_
     assert not (changed & ~flagged).any(), np.flatnonzero(changed & ~flagged)[:10]
 
 
-def test_verify_reports_the_vertices_by_name_and_number(vb, empty_scene, tmp_path):
-    obj, _ = opposed_chain(vb, empty_scene, 150.0)
+def run_verify(obj, tmp_path) -> dict:
     make_active(obj)
     path = tmp_path / "verify.json"
     bpy.ops.vblend.verify(report_path=str(path), use_action_range=False, frame_start=1, frame_end=10)
-    report = json.loads(path.read_text())
+    return json.loads(path.read_text())
+
+
+@pytest.mark.parametrize("reverse", [False, True], ids=["group_order", "joined_in_reverse"])
+def test_verify_reproduces_the_order_each_vertex_joined_its_groups(vb, empty_scene, tmp_path, reverse):
+    obj, _ = opposed_chain(vb, empty_scene, 150.0)
+    if reverse:  # group order would now be wrong by up to 1.4 units on the vertices named
+        join_groups_in_reverse(obj)
+    report = run_verify(obj, tmp_path)
+    assert report["passed"] and report["max_error_relative"] <= 1e-5
     (entry,) = report["preserve_volume_order"]
     flagged = order_sensitive(vb, obj, range(1, 11))
-    assert entry["modifier"] == "modifier 'Armature'"
+    assert entry["modifier"] == "modifier 'Armature'" and entry["order_read"]
     assert entry["vertices"] == int(flagged.sum()) > 0
     assert entry["first_vertices"] == np.flatnonzero(flagged)[:100].tolist()
+
+
+def test_bake_follows_the_order_each_vertex_joined_its_groups(vb, empty_scene):
+    obj, _ = opposed_chain(vb, empty_scene, 150.0)
+    join_groups_in_reverse(obj)
+    theirs = blender_positions(vb, obj, 10)
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(use_action_range=False, frame_start=10, frame_end=10) == {"FINISHED"}
+    baked = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.key_blocks["vblend_0010"])
+    assert np.abs(baked - theirs).max() < 1e-5 * 4.2
+
+
+def test_linked_data_names_the_vertices_the_order_could_matter_for(vb, empty_scene, tmp_path):
+    """A linked mesh cannot be written to a .blend of its own: group order, and the report says where it may differ."""
+    opposed_chain(vb, empty_scene, 150.0)
+    linked = link_tube_from_a_library(tmp_path / "library.blend")
+    report = run_verify(linked, tmp_path)
+    (entry,) = report["preserve_volume_order"]
+    assert not entry["order_read"] and entry["vertices"] > 0
+    summary = vb.operators.verify.verify_object(linked, bpy.context.scene, list(range(1, 11))).summary()
+    assert f"with Preserve Volume, {entry['vertices']} vertices of modifier 'Armature'" in summary
+    assert "could not read from the mesh" in summary
 
 
 @pytest.mark.parametrize("degrees", [0.0, 30.0])
