@@ -289,3 +289,27 @@ def test_envelopes_as_weights_refuses_a_bone_without_a_group_and_envelope_multip
     assert snapshot(vb, obj)["modifiers"] == before["modifiers"]
     obj.vertex_groups.new(name="Bone.002")  # an empty group is enough
     assert bpy.ops.vblend.limit_influences(use_envelopes_as_weights=True) == {"FINISHED"}
+
+
+def test_envelopes_of_an_armature_parent(vb, tube, tmp_path):
+    """The implicit modifier of an ARMATURE parent uses vertex groups and envelopes."""
+    obj, arm = tube
+    obj.modifiers.remove(obj.modifiers[0])
+    obj.parent, obj.parent_type = arm, "ARMATURE"
+    shape_envelopes(arm)
+    ungroup(obj, range(len(obj.data.vertices) - 48, len(obj.data.vertices)))
+    ungroup(obj, range(14 * 12, 17 * 12))
+    assert_passes(run_verify(obj, tmp_path, **FRAMES))
+
+
+def test_envelopes_after_a_modifier_that_moves_the_input(vb, tube, tmp_path):
+    """A Wave before the armature moves the vertices through the envelopes, frame by frame."""
+    obj, arm = tube
+    obj.modifiers[0].use_bone_envelopes = True
+    shape_envelopes(arm, {name: (0.3, 0.3, 0.4, 1.0) for name in ENVELOPES})
+    ungroup(obj, range(len(obj.data.vertices)))
+    wave = obj.modifiers.new("Wave", "WAVE")
+    wave.height, wave.width, wave.speed = 0.3, 0.8, 0.3
+    with bpy.context.temp_override(object=obj, active_object=obj):
+        bpy.ops.object.modifier_move_to_index(modifier="Wave", index=0)
+    assert_passes(run_verify(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=2))

@@ -303,3 +303,28 @@ def test_a_modifier_between_two_armatures_is_refused_by_name(vb, tube):
         bpy.ops.vblend.verify()
     smooth.show_viewport = False
     assert bpy.ops.vblend.verify() == {"FINISHED"}
+
+
+def test_modifiers_before_two_armatures_with_multi_modifier(vb, tube, tmp_path):
+    """The second Armature modifier (Multi Modifier) skins the same input as the first: the Displace's output."""
+    obj, arm = tube
+    _first(obj, _displace(obj))
+    second = obj.modifiers.new("Armature2", "ARMATURE")
+    second.object = arm
+    second.use_multi_modifier = True
+    mask = obj.vertex_groups.new(name="Mix")
+    mask.add(list(range(100, 200)), 0.6, "REPLACE")
+    second.vertex_group = "Mix"
+    second.use_deform_preserve_volume = True
+    assert_passes(run_verify(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=4))
+
+
+def test_modifiers_before_bbones_with_preserve_volume(vb, tube, tmp_path):
+    obj, arm = tube
+    _first(obj, _wave(obj))
+    for name in ("Bone.000", "Bone.001"):
+        arm.data.bones[name].bbone_segments = 5
+    arm.data.bones["Bone.001"].bbone_mapping_mode = "CURVED"
+    arm.data.update_tag()
+    obj.modifiers["Armature"].use_deform_preserve_volume = True
+    assert_passes(run_verify(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=4))
