@@ -202,7 +202,12 @@ class MeshRig:
         return pose[order] @ rest_inverse, rest
 
     def influences_now(self, depsgraph: bpy.types.Depsgraph) -> list:
-        """Each modifier's Influences at the current frame: the group weights, and envelopes where they act."""
+        """Each modifier's Influences at the current frame: the group weights, and envelopes where they act.
+
+        Envelopes are taken at the first modifier's input: exact for one armature
+        (Limit, Palette) and for Multi Modifier; a second armature without it deforms
+        the first one's output, where its envelopes could reach other vertices.
+        """
         found = []
         positions = None
         for mod, source in zip(self.stack.modifiers, self.sources, strict=True):
