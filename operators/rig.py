@@ -665,7 +665,7 @@ def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dic
         if joined is not None:
             influences, weight_order = joined, "JOINED"
     bone_names = tuple(group_names[g] for g in plan.deform_groups)
-    envelopes, bone_names = _envelope_rig(obj, plan, group_weights, row, group_names, influences, bone_names)
+    envelopes, bone_names = _envelope_rig(obj, plan, group_names, influences, bone_names)
     mask = None
     if plan.mask_group is not None:
         mask = group_weights[row[plan.mask_group]].copy()
@@ -715,9 +715,11 @@ def _influences_in_join_order(obj, deform_groups: list[int], influences: Influen
     return joined
 
 
-def _envelope_rig(obj, plan: _SourcePlan, group_weights, row, group_names, influences, bone_names):
+def _envelope_rig(obj, plan: _SourcePlan, group_names, influences: Influences, bone_names: tuple[str, ...]):
     """Where envelopes act on this source: (EnvelopeRig or None, the bone names, extended by the
     deforming bones without a group when envelopes move some vertex).
+
+    influences : (V, K) the group weights over ``bone_names``
 
     Envelopes move a vertex that is in no deforming group, not even with a
     weight of 0 (Blender counts membership), when Bone Envelopes are on; a
