@@ -328,3 +328,42 @@ def test_modifiers_before_bbones_with_preserve_volume(vb, tube, tmp_path):
     arm.data.update_tag()
     obj.modifiers["Armature"].use_deform_preserve_volume = True
     assert_passes(run_verify(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=4))
+
+
+def test_modifiers_before_on_top_of_animated_shape_keys(vb, tube, tmp_path):
+    """Blender applies shape keys first, then the modifiers before the armature: both reach the input."""
+    obj, _ = tube
+    obj.shape_key_add(name="Basis")
+    bulge = obj.shape_key_add(name="Bulge")
+    positions = vb.operators.bridge.read_shape_key_positions(bulge)
+    positions[:, :2] *= 1.3
+    vb.operators.bridge.write_shape_key_positions(bulge, positions)
+    for frame, value in ((1, 0.0), (24, 1.0)):
+        bulge.value = value
+        bulge.keyframe_insert("value", frame=frame)
+    _first(obj, _smooth(obj))
+    assert_passes(run_verify(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=3))
+
+
+def test_geometry_nodes_that_reorder_vertices_are_refused(vb, tube):
+    """Same vertex count, other order (Sort Elements): the face corners tell."""
+    obj, _ = tube
+    tree = bpy.data.node_groups.new("Shuffle", "GeometryNodeTree")
+    tree.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    group_in, group_out = tree.nodes.new("NodeGroupInput"), tree.nodes.new("NodeGroupOutput")
+    sort = tree.nodes.new("GeometryNodeSortElements")
+    position = tree.nodes.new("GeometryNodeInputPosition")
+    separate = tree.nodes.new("ShaderNodeSeparateXYZ")
+    tree.links.new(position.outputs[0], separate.inputs[0])
+    tree.links.new(separate.outputs["X"], sort.inputs["Sort Weight"])
+    tree.links.new(group_in.outputs[0], sort.inputs["Geometry"])
+    tree.links.new(sort.outputs[0], group_out.inputs[0])
+    mod = obj.modifiers.new("Shuffle", "NODES")
+    mod.node_group = tree
+    _first(obj, mod)
+    make_active(obj)
+    before = snapshot(vb, obj)
+    with pytest.raises(RuntimeError, match=r"\('Shuffle'\) give 288 vertices at frame 1 where the mesh has 288, connected differently"):
+        bpy.ops.vblend.verify(use_action_range=False, frame_start=1, frame_end=2)
+    assert snapshot(vb, obj) == before
