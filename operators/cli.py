@@ -10,7 +10,8 @@ Grammar (options come before the files)::
 
     verify   [--frames START:END[:STEP]] [--tolerance T]
     limit    [--max-influences N] [--method OPTIMAL|DROP_LOWEST] [--quantize NONE|UNORM8|UNORM16]
-             [--frames START:END[:STEP]] [--tolerance T] [--compare-methods] [--no-heatmap] [--save]
+             [--frames START:END[:STEP]] [--tolerance T] [--compare-methods] [--no-heatmap]
+             [--envelopes-as-weights] [--save]
     palette  [--profile ID] [--palette-size N] [--fit-faces] [--save]
     bake     [--frames START:END[:STEP]] [--disable-modifier] [--save]
     export   --output PATH [--format GLB|NPZ] [--overwrite]
@@ -235,6 +236,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     cmd.add_argument("--compare-methods", action="store_true", help="also report the other method's error")
     cmd.add_argument("--no-heatmap", action="store_true", help="do not write the per-vertex error color attribute")
+    cmd.add_argument(
+        "--envelopes-as-weights",
+        action="store_true",
+        help="write the bone envelopes' influence as vertex-group weights first (hardware has no envelopes)",
+    )
     _save_option(cmd)
     _common(cmd)
 
@@ -528,6 +534,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
             "frame_step": step,
             "compare_methods": args.compare_methods,
             "write_heatmap": not args.no_heatmap,
+            "use_envelopes_as_weights": args.envelopes_as_weights,
         }
     elif args.verb == "palette":
         options = {"profile": args.profile, "palette_size": args.palette_size, "fit_faces": args.fit_faces}

@@ -313,3 +313,18 @@ def test_envelopes_after_a_modifier_that_moves_the_input(vb, tube, tmp_path):
     with bpy.context.temp_override(object=obj, active_object=obj):
         bpy.ops.object.modifier_move_to_index(modifier="Wave", index=0)
     assert_passes(run_verify(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=2))
+
+
+def test_cli_limit_envelopes_as_weights(vb, tube, tmp_path):
+    obj, arm = tube
+    obj.modifiers[0].use_bone_envelopes = True
+    shape_envelopes(arm)
+    ungroup(obj, range(14 * 12, 17 * 12))
+    target = tmp_path / "lines.jsonl"
+    assert vb.operators.cli.main(["limit", "--json", str(target)]) == 2  # refused by name without the flag
+    assert "turn on Envelopes as Weights" in json.loads(target.read_text().splitlines()[-1])["error"]
+    target.unlink()
+    assert vb.operators.cli.main(["limit", "--json", str(target), "--envelopes-as-weights"]) == 0
+    line = json.loads(target.read_text().splitlines()[-1])
+    (tube_line,) = line["objects"]
+    assert tube_line["envelope_weights"]["vertices"] == 36
