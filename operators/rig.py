@@ -709,10 +709,21 @@ def _influences_in_join_order(obj, deform_groups: list[int], influences: Influen
     w = np.zeros((vertex_count, k), np.float32)
     idx[vertex, slot], w[vertex, slot] = bone, weights
     joined = Influences(idx, w)
-    bones = len(deform_groups)
-    if not np.array_equal(joined.to_dense(bones).view(np.uint32), influences.to_dense(bones).view(np.uint32)):
-        return None
-    return joined
+    return joined if _same_weights(joined, influences) else None
+
+
+def _same_weights(a: Influences, b: Influences) -> bool:
+    """Whether two (V, K) influences hold the same (vertex, bone, weight) entries, bit for bit, in any slot order."""
+
+    def entries(inf: Influences) -> np.ndarray:
+        rows, slots = np.nonzero((inf.weights != 0) & (inf.bone_indices >= 0))
+        bones = inf.bone_indices[rows, slots].astype(np.int64)
+        bits = inf.weights[rows, slots].view(np.uint32).astype(np.int64)
+        order = np.lexsort((bones, rows))
+        return np.stack([rows[order], bones[order], bits[order]])
+
+    first, second = entries(a), entries(b)
+    return first.shape == second.shape and np.array_equal(first, second)
 
 
 def _envelope_rig(obj, plan: _SourcePlan, group_names, influences: Influences, bone_names: tuple[str, ...]):
