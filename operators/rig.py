@@ -380,6 +380,14 @@ _KEEPS_VERTICES = frozenset(
 _CHECKED_EACH_FRAME = frozenset({"NODES"})
 # These write the vertex weights the Armature modifier reads (vblend reads the stored groups).
 _CHANGES_WEIGHTS = frozenset({"VERTEX_WEIGHT_EDIT", "VERTEX_WEIGHT_MIX", "VERTEX_WEIGHT_PROXIMITY", "DATA_TRANSFER"})
+# These generate another mesh: vertices added, removed or merged.
+_CHANGES_TOPOLOGY = frozenset(
+    {
+        "ARRAY", "BEVEL", "BOOLEAN", "BUILD", "DECIMATE", "EDGE_SPLIT", "EXPLODE", "MASK", "MIRROR", "MULTIRES",
+        "OCEAN", "PARTICLE_INSTANCE", "REMESH", "SCREW", "SKIN", "SOLIDIFY", "SUBSURF", "TRIANGULATE",
+        "VOLUME_TO_MESH", "WELD", "WIREFRAME",
+    }
+)  # fmt: skip
 
 
 def _refuse_modifier_before(obj, before, armature_mod) -> None:
@@ -393,13 +401,18 @@ def _refuse_modifier_before(obj, before, armature_mod) -> None:
                 "and changes the vertex weights the Armature modifier reads, while vblend reads the stored "
                 "vertex groups: apply it, or move it after the Armature modifier"
             )
+        elif m.type in _CHANGES_TOPOLOGY:
+            reason = (
+                "and changes the topology (it adds, removes or merges vertices), so the armature deforms "
+                "vertices the mesh does not have, which nothing can reproduce vertex for vertex: move it after "
+                "the Armature modifier"
+            )
         else:
             reason = (
-                "and may add, remove or reorder vertices (Mirror, Subdivision Surface, Decimate and other "
-                "generating modifiers do), so the armature would deform vertices the mesh does not have: vblend "
-                "takes the input of the Armature modifier only from modifiers that move vertices and keep them all "
-                "(Displace, Smooth, Cast, Wave, Hook, Lattice, Mesh Deform, Surface Deform, ..., or Geometry Nodes "
-                "that keeps them): move it after the Armature modifier"
+                "and is not one whose output vblend takes as the armature's input (a simulation or cache, say): "
+                "it takes modifiers that move vertices and keep them all (Displace, Smooth, Cast, Wave, Hook, "
+                "Lattice, Mesh Deform, Surface Deform, ..., or Geometry Nodes that keeps them); move it after "
+                "the Armature modifier"
             )
         raise UnsupportedFeatureError(f"{where} {reason}, or disable it in the viewport.")
 

@@ -245,7 +245,7 @@ def test_topology_changing_modifiers_before_are_refused_by_name(vb, tube, kind, 
     before = snapshot(vb, obj)
     message = (
         rf"Mesh 'Tube': modifier '{mod.name}' \({kind}\) comes before Armature modifier 'Armature' "
-        r"and may add, remove or reorder vertices"
+        r"and changes the topology \(it adds, removes or merges vertices\)"
     )
     for operator in (bpy.ops.vblend.verify, bpy.ops.vblend.bake_shape_keys, bpy.ops.vblend.limit_influences):
         with pytest.raises(RuntimeError, match=message):
@@ -367,3 +367,12 @@ def test_geometry_nodes_that_reorder_vertices_are_refused(vb, tube):
     with pytest.raises(RuntimeError, match=r"\('Shuffle'\) give 288 vertices at frame 1 where the mesh has 288, connected differently"):
         bpy.ops.vblend.verify(use_action_range=False, frame_start=1, frame_end=2)
     assert snapshot(vb, obj) == before
+
+
+def test_a_simulation_before_the_armature_is_refused_by_name(vb, tube):
+    obj, _ = tube
+    cloth = obj.modifiers.new("Cloth", "CLOTH")
+    _first(obj, cloth)
+    make_active(obj)
+    with pytest.raises(RuntimeError, match=r"'Cloth' \(CLOTH\) comes before .* is not one whose output vblend takes"):
+        bpy.ops.vblend.verify()

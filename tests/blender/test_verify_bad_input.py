@@ -112,7 +112,7 @@ def test_topology_changing_modifiers_before_are_named(vb, tube):
     obj.modifiers.new("Mirror", "MIRROR")
     make_active(obj)
     bpy.ops.object.modifier_move_to_index(modifier="Mirror", index=0)
-    refuse(vb, obj, r"modifier 'Mirror' \(MIRROR\) comes before Armature modifier 'Armature' and may add")
+    refuse(vb, obj, r"modifier 'Mirror' \(MIRROR\) comes before Armature modifier 'Armature' and changes the topology")
 
 
 def test_disabled_modifiers_are_skipped(vb, tube):
