@@ -6,29 +6,36 @@ What is read (armature_deform.cc, object_deform / modifier stack):
 - groups match bones by exact name; groups naming no bone, or a bone with
   Deform off, are ignored and listed;
 - the modifier's vertex group (Invert applied) and Multi Modifier;
-- Preserve Volume through the engine's dual-quaternion kernel.
+- Preserve Volume through the engine's dual-quaternion kernel; B-Bones
+  with Straight or Curved mapping;
+- bone envelopes where they act (`_envelope_rig`): vertices in no deforming
+  group, Envelope Multiply.
 
 Modifiers after the last Armature modifier are allowed and named (they do
-not change the armature's result). What vblend refuses, by name, rather than
-mismatching silently: other modifier types before or between the armatures, Bone Envelopes where they would act, B-Bones
-with Curved mapping on a weighted bone, Edit Mode, an Armature
-modifier without an object, NaN, infinite or negative weights, NaN or
-infinite vertex coordinates (in the mesh or any shape key).
+not change the armature's result). Modifiers before the first one that keep
+every vertex give its input, read from Blender's own evaluation per frame
+(`_ModifiersBefore`). What vblend refuses, by name, rather than mismatching
+silently: modifiers before it that change the topology or the weights, a
+modifier between two armatures, Edit Mode, an Armature modifier without an
+object, NaN, infinite or negative weights, NaN or infinite vertex
+coordinates (in the mesh or any shape key).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
 
-from ..vblend_addon.bbone import BBoneRig, bbone_pose
+from ..vblend_addon.bbone import BBoneRig, bbone_pose, curved_mapping
 from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose, in_mesh_space
+from ..vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.influences import influences_from_group_weights
+from ..vblend_addon.influences import Influences, influences_from_group_weights
 from . import bridge
-from .common import action_frame_range, frame_range
+from .common import action_frame_range, frame_range, restored_frame
 from .names import is_baked_key_name
 
 __all__ = [
@@ -40,6 +47,7 @@ __all__ = [
     "deform_group_names",
     "deformed_meshes",
     "deforming_armatures",
+    "envelope_weights",
     "read_rig",
     "require_mesh",
     "require_editable",
@@ -140,6 +148,8 @@ class MeshRig:
     ignored_groups: list[dict] = field(default_factory=list)
     # Enabled modifiers after the last Armature modifier: not part of what vblend computes.
     trailing_modifiers: tuple[str, ...] = ()
+    # Enabled modifiers before the first Armature modifier: Blender evaluates them, per frame.
+    modifiers_before: _ModifiersBefore | None = None
     _rest_inverse: dict = field(default_factory=dict, repr=False)
 
     def close(self) -> None:
@@ -156,8 +166,15 @@ class MeshRig:
         return [s.armature for s in self.sources]
 
     def input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
-        """(V, 3) float32: the first modifier's input (after shape keys) at the current frame."""
+        """(V, 3) float32: the first modifier's input (after shape keys and the modifiers before it) now."""
+        if self.modifiers_before is not None:
+            return self.modifiers_before.read(depsgraph)
         return self.reader.read_input_positions(depsgraph)
+
+    @property
+    def input_is_stored_positions(self) -> bool:
+        """Whether the first modifier's input is the mesh's stored positions (no shape keys, no modifier before)."""
+        return self.modifiers_before is None and not self.reader.has_shape_keys
 
     def poses(self, depsgraph: bpy.types.Depsgraph) -> list[ModifierPose]:
         """Each modifier's deform matrices and object transform at the current frame."""
@@ -183,6 +200,26 @@ class MeshRig:
         """(B, 4, 4) float64: one modifier's bone matrices in the mesh's space at the current frame (`mesh_space_bone_matrices`)."""
         source = self.sources[modifier]
         return mesh_space_bone_matrices(self.obj, source.armature, source.bone_names, depsgraph)
+
+    def influences_now(self, depsgraph: bpy.types.Depsgraph) -> list:
+        """Each modifier's Influences at the current frame: the group weights, and envelopes where they act.
+
+        Envelopes are taken at the first modifier's input: exact for one armature
+        (Limit, Palette) and for Multi Modifier; a second armature without it deforms
+        the first one's output, where its envelopes could reach other vertices.
+        """
+        found = []
+        positions = None
+        for mod, source in zip(self.stack.modifiers, self.sources, strict=True):
+            if mod.envelopes is None:
+                found.append(mod.influences)
+                continue
+            if positions is None:
+                positions = self.input_positions(depsgraph).astype(np.float64)
+            premat = np.linalg.inv(armature_postmat(self.obj, source.armature, depsgraph))
+            local = (positions @ premat[:3, :3].T + premat[:3, 3]).astype(np.float32)
+            found.append(mod.envelopes.influences(mod.influences, local))
+        return found
 
     def evaluate(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
         """(V, 3) float32: vblend's deformation of the mesh at the current frame."""
@@ -368,29 +405,92 @@ def require_editable(obj: bpy.types.Object) -> None:
             )
 
 
-def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.Object, object]], list[str]]:
-    """Each armature that deforms the mesh, in stack order, and the modifiers that follow the last one.
+# Modifiers before the Armature modifier whose output it deforms vertex for vertex: they move
+# vertices (or change only normals and UVs) and keep every vertex, in order (Blender's
+# deform-only types). vblend takes their result from Blender's own evaluation.
+_KEEPS_VERTICES = frozenset(
+    {
+        "CAST", "CORRECTIVE_SMOOTH", "CURVE", "DISPLACE", "HOOK", "LAPLACIANDEFORM", "LAPLACIANSMOOTH",
+        "LATTICE", "MESH_CACHE", "MESH_DEFORM", "SHRINKWRAP", "SIMPLE_DEFORM", "SMOOTH", "SURFACE_DEFORM",
+        "WARP", "WAVE", "UV_PROJECT", "UV_WARP", "NORMAL_EDIT", "WEIGHTED_NORMAL",
+    }
+)  # fmt: skip
+# Geometry Nodes may do anything: its vertex count and face corners are checked on every frame.
+_CHECKED_EACH_FRAME = frozenset({"NODES"})
+# These write the vertex weights the Armature modifier reads (vblend reads the stored groups).
+_CHANGES_WEIGHTS = frozenset({"VERTEX_WEIGHT_EDIT", "VERTEX_WEIGHT_MIX", "VERTEX_WEIGHT_PROXIMITY", "DATA_TRANSFER"})
+# These generate another mesh: vertices added, removed or merged.
+_CHANGES_TOPOLOGY = frozenset(
+    {
+        "ARRAY", "BEVEL", "BOOLEAN", "BUILD", "DECIMATE", "EDGE_SPLIT", "EXPLODE", "MASK", "MIRROR", "MULTIRES",
+        "OCEAN", "PARTICLE_INSTANCE", "REMESH", "SCREW", "SKIN", "SOLIDIFY", "SUBSURF", "TRIANGULATE",
+        "VOLUME_TO_MESH", "WELD", "WIREFRAME",
+    }
+)  # fmt: skip
 
-    returns : [(label, armature object, modifier or None)], [names of enabled
-              non-Armature modifiers after the last Armature modifier]
+
+def _refuse_modifier_before(obj, before, armature_mod) -> None:
+    """UnsupportedFeatureError naming the first modifier before ``armature_mod`` whose output vblend cannot take."""
+    for m in before:
+        if m.type in _KEEPS_VERTICES or m.type in _CHECKED_EACH_FRAME:
+            continue
+        where = f"Mesh '{obj.name}': modifier '{m.name}' ({m.type}) comes before Armature modifier '{armature_mod.name}'"
+        if m.type in _CHANGES_WEIGHTS:
+            reason = (
+                "and changes the vertex weights the Armature modifier reads, while vblend reads the stored "
+                "vertex groups: apply it, or move it after the Armature modifier"
+            )
+        elif m.type in _CHANGES_TOPOLOGY:
+            reason = (
+                "and changes the topology (it adds, removes or merges vertices), so the armature deforms "
+                "vertices the mesh does not have, which nothing can reproduce vertex for vertex: move it after "
+                "the Armature modifier"
+            )
+        else:
+            reason = (
+                "and is not one whose output vblend takes as the armature's input (a simulation or cache, say): "
+                "it takes modifiers that move vertices and keep them all (Displace, Smooth, Cast, Wave, Hook, "
+                "Lattice, Mesh Deform, Surface Deform, ..., or Geometry Nodes that keeps them); move it after "
+                "the Armature modifier"
+            )
+        raise UnsupportedFeatureError(f"{where} {reason}, or disable it in the viewport.")
+
+
+def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.Object, object]], list[str], list[str]]:
+    """Each armature that deforms the mesh, in stack order, and the modifiers before the first and after the last.
+
+    returns : [(label, armature object, modifier or None)], [names of the
+              enabled modifiers before the first Armature modifier], [names of
+              enabled non-Armature modifiers after the last Armature modifier]
 
     A modifier after the armatures (Subdivision Surface, say) does not change
-    what they compute, so it is allowed and named; one before or between them
-    changes their input, which vblend does not reproduce.
+    what they compute, so it is allowed and named. Modifiers before the first
+    one that keep the vertices give its input, which Blender evaluates
+    (`_ModifiersBefore`); one between two armatures is refused: the second
+    deforms an output only Blender computes.
     """
     require_armatures_present(obj, enabled_only=True)
     stack = list(obj.modifiers)
     sources = []
+    before: list = []
+    previous = -1  # stack index of the previous Armature modifier
     for deform in deforming_armatures(obj):
         mod = deform.modifier
         if mod is not None:
-            before = [m for m in stack[: stack.index(mod)] if m.show_viewport and m.type != "ARMATURE"]
-            if before:
+            at = stack.index(mod)
+            preceding = [m for m in stack[previous + 1 : at] if m.show_viewport and m.type != "ARMATURE"]
+            previous = at
+            if sources and preceding:
+                first = preceding[0]
                 raise UnsupportedFeatureError(
-                    f"Mesh '{obj.name}': modifier '{before[0].name}' ({before[0].type}) comes before Armature modifier "
-                    f"'{mod.name}'; vblend reproduces Armature modifiers only, on the mesh as it is. Move it "
-                    "after the Armature modifiers or disable it in the viewport."
+                    f"Mesh '{obj.name}': modifier '{first.name}' ({first.type}) comes between {sources[-1][0]} and "
+                    f"Armature modifier '{mod.name}': the second armature deforms an output that only Blender "
+                    "computes from the first one's. Move it before the first or after the last Armature modifier, "
+                    "or disable it in the viewport."
                 )
+            if not sources:
+                _refuse_modifier_before(obj, preceding, mod)
+                before = preceding
             if deform.armature is None:
                 raise InvalidRigError(f"Armature modifier '{mod.name}' on '{obj.name}' has no armature object.")
         sources.append((deform.label, deform.armature, mod))
@@ -401,7 +501,62 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
     for label, armature, _mod in sources:
         if armature.mode == "EDIT" or armature.data.is_editmode:
             raise InvalidRigError(f"Armature '{armature.name}' ({label} of '{obj.name}') is in Edit Mode: leave it first.")
-    return sources, [m.name for m in trailing]
+    return sources, [m.name for m in before], [m.name for m in trailing]
+
+
+class _ModifiersBefore:
+    """The first Armature modifier's input when modifiers come before it: Blender's evaluation of them.
+
+    At each frame the first Armature modifier and every modifier after it are
+    turned off in the viewport, the mesh is evaluated (shape keys, then the
+    modifiers before), and the flags are put back exactly, whatever happens.
+    The evaluated mesh must keep the mesh's vertex count, and with Geometry
+    Nodes among them its face corners too (the same vertices, in order).
+    """
+
+    def __init__(self, obj: bpy.types.Object, names: list[str], first_armature: str):
+        self.obj = obj
+        self.names = tuple(names)
+        stack = [m.name for m in obj.modifiers]
+        self._turned_off = tuple(stack[stack.index(first_armature) :])
+        self._vertex_count = len(obj.data.vertices)
+        checked = any(obj.modifiers[n].type in _CHECKED_EACH_FRAME for n in names)
+        self._corners = bridge.read_face_corners(obj.data)[1] if checked else None
+
+    def read(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+        """(V, 3) float32 mesh-local: the mesh after shape keys and the modifiers before the armature, now."""
+        modifiers = [self.obj.modifiers[n] for n in self._turned_off]
+        shown = [m.show_viewport for m in modifiers]
+        try:
+            for m in modifiers:
+                if m.show_viewport:
+                    m.show_viewport = False
+            depsgraph.update()
+            evaluated = self.obj.evaluated_get(depsgraph).data
+            self._require_same_vertices(evaluated, depsgraph.scene.frame_current)
+            return bridge.read_positions(evaluated)
+        finally:
+            for m, was_shown in zip(modifiers, shown, strict=True):
+                if m.show_viewport != was_shown:
+                    m.show_viewport = was_shown
+
+    def _require_same_vertices(self, evaluated: bpy.types.Mesh, frame: int) -> None:
+        count = len(evaluated.vertices)
+        same = count == self._vertex_count
+        if same and self._corners is not None:
+            corners = np.empty(len(evaluated.loops), np.int32)
+            if corners.size:
+                evaluated.loops.foreach_get("vertex_index", corners)
+            same = np.array_equal(corners, self._corners)
+        if not same:
+            names = ", ".join(f"'{n}'" for n in self.names)
+            raise UnsupportedFeatureError(
+                f"Mesh '{self.obj.name}': the modifiers before the Armature modifier ({names}) give "
+                f"{count} vertices at frame {frame} where the mesh has {self._vertex_count}"
+                f"{'' if count != self._vertex_count else ', connected differently'}: the armature deforms "
+                "vertices the mesh does not have, which vblend cannot read vertex for vertex. Move them after "
+                "the Armature modifier or disable them in the viewport."
+            )
 
 
 def _no_armature_error(obj: bpy.types.Object) -> InvalidRigError:
@@ -491,80 +646,210 @@ def deform_group_names(obj: bpy.types.Object, armature: bpy.types.Object) -> lis
     return [group_names[i] for i in _deform_group_indices(group_names, armature)]
 
 
-def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
-    """Read the mesh's armature deformation. The caller closes the returned rig."""
+@dataclass(frozen=True)
+class _SourcePlan:
+    """What one armature source reads: its deforming groups and its mask group, as group indices."""
+
+    label: str
+    armature: bpy.types.Object
+    modifier: object  # bpy.types.ArmatureModifier, or None for the armature parent
+    deform_groups: list[int]
+    mask_group: int | None
+
+
+def _require_deformable_mesh(obj: bpy.types.Object) -> None:
+    """Phase 1: a mesh outside Edit Mode, with vertices, all of them finite."""
     require_mesh(obj)
     if len(obj.data.vertices) == 0:
         raise InvalidRigError(f"Mesh '{obj.name}' has no vertices.")
     require_finite_positions(obj)
-    sources, trailing_modifiers = _armature_sources(obj)
-    group_names = [g.name for g in obj.vertex_groups]
-    group_index = {name: i for i, name in enumerate(group_names)}
 
-    # Which groups each source uses, and which groups nobody uses.
+
+def _plan_sources(sources, group_names: list[str]) -> tuple[list[_SourcePlan], list[int]]:
+    """Phase 3: which groups each source uses; returns the plans and every used group, sorted."""
+    group_index = {name: i for i, name in enumerate(group_names)}
     plans = []
     used_groups: set[int] = set()
     for label, armature, mod in sources:
         use_groups = mod.use_vertex_groups if mod is not None else True
-        deform_groups = []
-        if use_groups:
-            deform_groups = _deform_group_indices(group_names, armature)
+        deform_groups = _deform_group_indices(group_names, armature) if use_groups else []
         mask_group = group_index.get(mod.vertex_group) if mod is not None and mod.vertex_group else None
         used_groups.update(deform_groups)
         if mask_group is not None:
             used_groups.add(mask_group)
-        plans.append((label, armature, mod, deform_groups, mask_group))
+        plans.append(_SourcePlan(label, armature, mod, deform_groups, mask_group))
+    return plans, sorted(used_groups)
 
+
+def _ignored_groups(sources, group_names: list[str], used: list[int]) -> list[dict]:
+    """The groups no source uses, each with the reason."""
+    used_set = set(used)
     ignored = []
     for i, name in enumerate(group_names):
-        if i in used_groups:
+        if i in used_set:
             continue
         bone = None
         for _label, armature, _mod in sources:
             bone = armature.data.bones.get(name) or bone
         reason = f"bone '{name}' has Deform off" if bone is not None else "no bone of that name"
         ignored.append({"group": name, "reason": reason})
+    return ignored
 
-    needed = sorted(used_groups)
+
+def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dict, group_names, multi: bool) -> ArmatureDeform:
+    """Phase 5: one source's ArmatureDeform from the weights read.
+
+    group_weights : (G', V) float32, the used groups' weights; ``row[g]`` is group g's row
+    """
+    mod = plan.modifier
+    preserve_volume = bool(mod.use_deform_preserve_volume) if mod is not None else False
+    # Dual quaternions add in the order each vertex joined its groups: read from
+    # a .blend of the mesh where that order can matter (3 or more weights), else
+    # group order (what Blender's own tools and the importers produce).
+    influences = influences_from_group_weights(
+        group_weights,
+        rows=[row[g] for g in plan.deform_groups],
+        order="COLUMN" if preserve_volume else "WEIGHT",
+    )
+    weight_order = "GROUP"
+    if preserve_volume and (influences.counts() >= 3).any():
+        joined = _influences_in_join_order(obj, plan.deform_groups, influences, len(group_names))
+        if joined is not None:
+            influences, weight_order = joined, "JOINED"
+    bone_names = tuple(group_names[g] for g in plan.deform_groups)
+    envelopes, bone_names = _envelope_rig(obj, plan, group_names, influences, bone_names)
+    mask = None
+    if plan.mask_group is not None:
+        mask = group_weights[row[plan.mask_group]].copy()
+        if mod.invert_vertex_group:
+            mask = (np.float32(1) - mask).astype(np.float32)
+    return ArmatureDeform(
+        name=plan.label,
+        armature_name=plan.armature.name,
+        influences=influences,
+        bone_names=bone_names,
+        mask=mask,
+        preserve_volume=preserve_volume,
+        multi_modifier=bool(mod is not None and mod.use_multi_modifier and multi),
+        bbones=_bbone_rig(plan.armature, influences, bone_names, envelopes),
+        envelopes=envelopes,
+        weight_order=weight_order,
+    )
+
+
+def _influences_in_join_order(obj, deform_groups: list[int], influences: Influences, group_count: int) -> Influences | None:
+    """The influences with each vertex's slots in the order it joined its groups (Blender's), or None.
+
+    influences : (V, K) in group order, from the weights read; the lists read
+                 from the .blend must hold exactly the same weights, else None
+    """
+    lists = bridge.read_weight_lists(obj)
+    if lists is None:
+        return None
+    counts, groups, weights = lists
+    vertex_count = influences.vertex_count
+    bone_of_group = np.full(group_count + 1, -1, np.int64)
+    bone_of_group[deform_groups] = np.arange(len(deform_groups))
+    bone = bone_of_group[np.where((groups >= 0) & (groups < group_count), groups, group_count)]
+    vertex = np.repeat(np.arange(vertex_count), counts)
+    keep = (bone >= 0) & (weights != 0)
+    vertex, bone, weights = vertex[keep], bone[keep], weights[keep]
+    per_vertex = np.bincount(vertex, minlength=vertex_count)
+    k = max(int(per_vertex.max(initial=0)), 1)
+    slot = np.arange(vertex.size) - np.repeat(np.cumsum(per_vertex) - per_vertex, per_vertex)
+    idx = np.full((vertex_count, k), -1, np.int32)
+    w = np.zeros((vertex_count, k), np.float32)
+    idx[vertex, slot], w[vertex, slot] = bone, weights
+    joined = Influences(idx, w)
+    return joined if _same_weights(joined, influences) else None
+
+
+def _same_weights(a: Influences, b: Influences) -> bool:
+    """Whether two (V, K) influences hold the same (vertex, bone, weight) entries, bit for bit, in any slot order."""
+
+    def entries(inf: Influences) -> np.ndarray:
+        rows, slots = np.nonzero((inf.weights != 0) & (inf.bone_indices >= 0))
+        bones = inf.bone_indices[rows, slots].astype(np.int64)
+        bits = inf.weights[rows, slots].view(np.uint32).astype(np.int64)
+        order = np.lexsort((bones, rows))
+        return np.stack([rows[order], bones[order], bits[order]])
+
+    first, second = entries(a), entries(b)
+    return first.shape == second.shape and np.array_equal(first, second)
+
+
+def _envelope_rig(obj, plan: _SourcePlan, group_names, influences: Influences, bone_names: tuple[str, ...]):
+    """Where envelopes act on this source: (EnvelopeRig or None, the bone names, extended by the
+    deforming bones without a group when envelopes move some vertex).
+
+    influences : (V, K) the group weights over ``bone_names``
+
+    Envelopes move a vertex that is in no deforming group, not even with a
+    weight of 0 (Blender counts membership), when Bone Envelopes are on; a
+    weighted bone with Envelope Multiply scales its group weight by its factor.
+    """
+    mod, armature = plan.modifier, plan.armature
+    bones = armature.data.bones
+    uses_envelopes = mod.use_bone_envelopes if mod is not None else True
+    weighted = np.bincount(
+        influences.bone_indices[(influences.weights != 0) & (influences.bone_indices >= 0)], minlength=len(bone_names)
+    )
+    multiply = [b for b, name in enumerate(bone_names) if bones[name].use_envelope_multiply and weighted[b]]
+    by_envelope = np.zeros(influences.vertex_count, bool)
+    if uses_envelopes:
+        member = (influences.weights != 0).any(axis=1)
+        if plan.deform_groups:
+            zero = bridge.read_zero_weight_members(obj, [group_names[g] for g in plan.deform_groups])
+            member |= zero.any(axis=1)
+        by_envelope = ~member
+    if not multiply and not by_envelope.any():
+        return None, bone_names
+    deforming = [pb.name for pb in armature.pose.bones if bones[pb.name].use_deform]
+    if by_envelope.any():
+        bone_names = bone_names + tuple(name for name in deforming if name not in bone_names)
+    index = {name: b for b, name in enumerate(bone_names)}
+    data = [bones[name] for name in bone_names]
+
+    def column(attribute) -> np.ndarray:
+        return np.array([getattr(b, attribute) for b in data], np.float32)
+
+    flags = np.zeros(len(bone_names), bool)
+    flags[multiply] = True
+    envelopes = BoneEnvelopes(
+        heads=np.array([b.head_local for b in data], np.float32).reshape(-1, 3),
+        tails=np.array([b.tail_local for b in data], np.float32).reshape(-1, 3),
+        head_radius=column("head_radius"),
+        tail_radius=column("tail_radius"),
+        distance=column("envelope_distance"),
+        weight=column("envelope_weight"),
+        multiply=flags,
+        order=np.array([index[name] for name in deforming] if by_envelope.any() else [], np.int32),
+    )
+    return EnvelopeRig(envelopes, by_envelope), bone_names
+
+
+def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
+    """Read the mesh's armature deformation. The caller closes the returned rig.
+
+    Phases: the mesh (1), the armatures and the modifiers around them (2),
+    the groups each uses (3), their weights (4), one ArmatureDeform each (5).
+    """
+    _require_deformable_mesh(obj)
+    sources, before, trailing_modifiers = _armature_sources(obj)
+    group_names = [g.name for g in obj.vertex_groups]
+    plans, needed = _plan_sources(sources, group_names)
+    ignored = _ignored_groups(sources, group_names, needed)
     reader = bridge.DeformInputReader(obj, scene)
     try:
         group_weights = reader.read_group_weights([group_names[i] for i in needed])
         _check_weights(obj, group_weights, [group_names[i] for i in needed])
         row = {g: r for r, g in enumerate(needed)}
-        modifiers, rig_sources = [], []
-        previous_was_armature = False
-        for label, armature, mod, deform_groups, mask_group in plans:
-            preserve_volume = bool(mod.use_deform_preserve_volume) if mod is not None else False
-            # Dual quaternions add in the vertex's group-membership order, which
-            # the API cannot read in bulk; group-index order is what Blender's
-            # own tools and the importers produce when they add group by group.
-            influences = influences_from_group_weights(
-                group_weights,
-                rows=[row[g] for g in deform_groups],
-                order="COLUMN" if preserve_volume else "WEIGHT",
-            )
-            bone_names = tuple(group_names[g] for g in deform_groups)
-            _refuse_unsupported(obj, label, armature, mod, influences, bone_names)
-            bbones = _bbone_rig(armature, influences, bone_names)
-            mask = None
-            if mask_group is not None:
-                mask = group_weights[row[mask_group]].copy()
-                if mod.invert_vertex_group:
-                    mask = (np.float32(1) - mask).astype(np.float32)
-            modifiers.append(
-                ArmatureDeform(
-                    name=label,
-                    armature_name=armature.name,
-                    influences=influences,
-                    bone_names=bone_names,
-                    mask=mask,
-                    preserve_volume=preserve_volume,
-                    multi_modifier=bool(mod is not None and mod.use_multi_modifier and previous_was_armature),
-                    bbones=bbones,
-                )
-            )
-            rig_sources.append(_ModifierSource(label, armature, bone_names))
-            previous_was_armature = True
+        modifiers = [
+            _armature_deform(obj, plan, group_weights, row, group_names, multi=i > 0) for i, plan in enumerate(plans)
+        ]
+        rig_sources = [_ModifierSource(p.label, p.armature, m.bone_names) for p, m in zip(plans, modifiers, strict=True)]
+        first_modifier = next(p.modifier for p in plans if p.modifier is not None) if before else None
+        modifiers_before = _ModifiersBefore(obj, before, first_modifier.name) if before else None
     except BaseException:
         reader.close()
         raise
@@ -576,23 +861,35 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
         group_names=tuple(group_names),
         ignored_groups=ignored,
         trailing_modifiers=tuple(trailing_modifiers),
+        modifiers_before=modifiers_before,
     )
 
 
-def _bbone_rig(armature, influences, bone_names) -> BBoneRig | None:
-    """The weighted B-Bones (segments > 1) among ``bone_names``, or None when there are none."""
+def _bbone_rig(armature, influences, bone_names, envelopes: EnvelopeRig | None = None) -> BBoneRig | None:
+    """The B-Bones (segments > 1) among ``bone_names`` that weights or envelopes use, or None when there are none."""
     bones = armature.data.bones
-    used = np.unique(influences.bone_indices[influences.weights != 0])
-    picked = [int(b) for b in used if b >= 0 and bones[bone_names[b]].bbone_segments > 1]
+    used = set(np.unique(influences.bone_indices[influences.weights != 0]).tolist())
+    if envelopes is not None:
+        used.update(envelopes.envelopes.order.tolist())
+    picked = [int(b) for b in sorted(used) if b >= 0 and bones[bone_names[b]].bbone_segments > 1]
     if not picked:
         return None
     rest = np.stack([bridge.read_matrix(bones[bone_names[b]].matrix_local) for b in picked])
+    segments = np.array([bones[bone_names[b]].bbone_segments for b in picked], np.int32)
+    is_curved = np.array([getattr(bones[bone_names[b]], "bbone_mapping_mode", "STRAIGHT") == "CURVED" for b in picked])
+    curved = None
+    if is_curved.any():
+        # The planes come from the rest curve, which Blender keeps in the evaluated pose's B-Bone cache.
+        pose_bones = armature.evaluated_get(bpy.context.evaluated_depsgraph_get()).pose.bones
+        joint_rest = np.concatenate([bridge.read_bbone_joint_matrices(pose_bones[bone_names[b]], rest=True) for b in picked])
+        curved = curved_mapping(segments, rest, joint_rest, is_curved)
     return BBoneRig(
         bones=np.array(picked, np.int32),
-        segments=np.array([bones[bone_names[b]].bbone_segments for b in picked], np.int32),
+        segments=segments,
         lengths=np.array([bones[bone_names[b]].length for b in picked], np.float32),
         # Blender inverts the float32 arm_mat in float32; float64 then rounding agrees to an ulp.
         rest_inverse=np.linalg.inv(rest.astype(np.float32).astype(np.float64)).astype(np.float32),
+        curved=curved,
     )
 
 
@@ -603,40 +900,6 @@ def _bbone_joints(bbones: BBoneRig, source, arm_eval, deform: np.ndarray, rest: 
     joint_pose = np.concatenate([bridge.read_bbone_joint_matrices(pose_bones[n], rest=False) for n in names])
     joint_rest = np.concatenate([bridge.read_bbone_joint_matrices(pose_bones[n], rest=True) for n in names])
     return bbone_pose(bbones, deform[bbones.bones], rest[bbones.bones], joint_pose, joint_rest)
-
-
-def _refuse_unsupported(obj, label, armature, mod, influences, bone_names) -> None:
-    """Name the settings whose effect vblend cannot reproduce, where they would act."""
-    bones = armature.data.bones
-    used = influences.bone_indices[(influences.weights != 0) & (influences.bone_indices >= 0)]
-    weighted = np.bincount(used, minlength=len(bone_names)) > 0
-    for b in np.flatnonzero(weighted):
-        bone = bones[bone_names[b]]
-        mapping = getattr(bone, "bbone_mapping_mode", "STRAIGHT")
-        if bone.bbone_segments > 1 and mapping != "STRAIGHT":
-            # Straight mapping is reproduced (vblend_addon/bbone.py); Curved
-            # mapping's smoothed BSP search over rest-curve planes is not.
-            raise UnsupportedFeatureError(
-                f"Bone '{bone.name}' of '{armature.name}' has B-Bone Segments = {bone.bbone_segments} "
-                f"with {mapping.title()} mapping and deforms '{obj.name}': vblend reproduces B-Bones with "
-                "Straight mapping only; set its Vertex Mapping to Straight."
-            )
-    uses_envelopes = mod.use_bone_envelopes if mod is not None else True
-    if not uses_envelopes:
-        return
-    multiply = [b.name for b in bones if b.use_deform and b.use_envelope_multiply]
-    if multiply:
-        raise UnsupportedFeatureError(
-            f"{label} of '{obj.name}' uses Bone Envelopes and bone '{multiply[0]}' has Envelope Multiply on: "
-            "vblend does not reproduce envelope deformation."
-        )
-    unweighted = np.flatnonzero(influences.counts() == 0)
-    if unweighted.size:
-        raise UnsupportedFeatureError(
-            f"{label} of '{obj.name}' uses Bone Envelopes and vertex {int(unweighted[0])} "
-            f"({unweighted.size} in all) has no deforming weight, so an envelope would move it: "
-            "vblend does not reproduce envelope deformation; turn Bone Envelopes off or weight those vertices."
-        )
 
 
 def require_one_skeleton(rig: MeshRig, reason: str) -> None:
@@ -653,11 +916,15 @@ def require_one_skeleton(rig: MeshRig, reason: str) -> None:
         )
 
 
-def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: str | None = None) -> ArmatureDeform:
+def require_one_weighted_armature(
+    rig: MeshRig, action: str, skeleton_reason: str | None = None, envelopes_as_weights: bool = False
+) -> ArmatureDeform:
     """The rig's one armature deformation, if some vertex has a weight on one of its deforming bones.
 
     skeleton_reason : the reason named when several armatures deform the mesh
                       (default: "vblend can <action> for exactly one skeleton")
+    envelopes_as_weights : accept envelopes where they act (the caller turns
+                      them into weights, `envelope_weights`); else refused
 
     UnsupportedFeatureError for a mesh that several armatures deform
     (require_one_skeleton); InvalidRigError, naming the groups or the armature,
@@ -677,11 +944,31 @@ def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: st
             f"Mesh '{obj.name}': no vertex group names a deforming bone of '{source.armature.name}' "
             f"(groups ignored: {ignored}{', ...' if len(rig.ignored_groups) > 8 else ''}): nothing to {action}."
         )
-    if not (deform.influences.weights != 0).any():
+    by_envelopes = envelopes_as_weights and deform.envelopes is not None and deform.envelopes.by_envelope.any()
+    if not (deform.influences.weights != 0).any() and not by_envelopes:
         raise InvalidRigError(
             f"Mesh '{obj.name}': no vertex has a weight in the groups of the deforming bones of "
             f"'{source.armature.name}': nothing to {action}."
         )
+    if deform.envelopes is not None:
+        # Hardware blends stored weights: an envelope's weight follows the vertex's position.
+        by_envelope = np.flatnonzero(deform.envelopes.by_envelope)
+        if by_envelope.size and not envelopes_as_weights:
+            raise UnsupportedFeatureError(
+                f"{source.label} of '{obj.name}' uses Bone Envelopes and vertex {int(by_envelope[0])} "
+                f"({by_envelope.size} in all) is in no deforming group, so an envelope moves it: vblend can "
+                f"{action} only for vertex-group weights (hardware has no envelopes); turn on Envelopes as "
+                "Weights, weight those vertices or turn Bone Envelopes off."
+            )
+        multiply = np.flatnonzero(deform.envelopes.envelopes.multiply)
+        b = int(multiply[0]) if multiply.size else -1
+        if b >= 0:
+            raise UnsupportedFeatureError(
+                f"Bone '{deform.bone_names[b]}' of '{source.armature.name}' has Envelope Multiply on and deforms "
+                f"'{obj.name}': its weights follow its envelope, and vblend can {action} only for vertex-group "
+                "weights (hardware has no envelopes; weights written from it would be multiplied again); turn "
+                "Envelope Multiply off."
+            )
     if deform.bbones is not None:
         # One matrix per bone and weight: a B-Bone blends two of its segments per vertex instead.
         b = int(deform.bbones.bones[0])
@@ -691,3 +978,45 @@ def require_one_weighted_armature(rig: MeshRig, action: str, skeleton_reason: st
             "bones (one matrix per bone); set its segments to 1."
         )
     return deform
+
+
+def envelope_weights(rig: MeshRig, scene: bpy.types.Scene, frames: list[int] | None) -> tuple[Influences, dict]:
+    """The one armature's influence, envelopes included, as explicit weights at the current frame, and its report.
+
+    For Limit Influences' Envelopes as Weights (hardware has no envelopes). The
+    weights are taken at the armature's input now; the report's ``max_error``
+    is how far they deform from the envelopes on ``frames`` (0 when the input
+    is the same on every frame, as for a mesh without shape keys or moving
+    objects). InvalidRigError naming the bone when an envelope moves vertices of
+    a bone the mesh has no group for: there is no group to write its weights to.
+    """
+    deform, source, obj = rig.stack.modifiers[0], rig.sources[0], rig.obj
+    explicit = rig.influences_now(bpy.context.evaluated_depsgraph_get())[0]
+    groups = set(rig.group_names)
+    used = np.unique(explicit.bone_indices[explicit.weights != 0])
+    missing = [deform.bone_names[b] for b in used if b >= 0 and deform.bone_names[b] not in groups]
+    if missing:
+        raise InvalidRigError(
+            f"The envelope of bone '{missing[0]}' of '{source.armature.name}' moves vertices of '{obj.name}', "
+            f"which has no vertex group '{missing[0]}' to hold those weights: add an empty vertex group of that "
+            "name first."
+        )
+    fixed = DeformStack((dataclasses.replace(deform, influences=explicit, envelopes=None),))
+    worst = 0.0
+    if frames:
+        with restored_frame(scene):
+            for frame in frames:
+                scene.frame_set(frame)
+                depsgraph = bpy.context.evaluated_depsgraph_get()
+                positions, poses = rig.input_positions(depsgraph), rig.poses(depsgraph)
+                moved = rig.stack.evaluate(positions, poses) - fixed.evaluate(positions, poses)
+                worst = max(worst, float(np.linalg.norm(moved, axis=1).max(initial=0.0)))
+    by_envelope = deform.envelopes.by_envelope
+    bones = np.unique(explicit.bone_indices[by_envelope][explicit.weights[by_envelope] != 0])
+    report = {
+        "vertices": int(by_envelope.sum()),
+        "bones": [deform.bone_names[b] for b in bones if b >= 0],
+        "max_error": worst,
+        "measured_on": f"frames {frames[0]}-{frames[-1]} ({len(frames)})" if frames else "the current frame only",
+    }
+    return explicit, report

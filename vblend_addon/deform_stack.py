@@ -23,8 +23,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .bbone import BBoneDeformer, BBonePose, BBoneRig
-from .dual_quaternion import DualQuaternionPlan
+from .bbone import BBoneDeformer, BBonePose, BBoneRig, virtual_matrices
+from .dq_order import order_sensitive_vertices
+from .dual_quaternion import DualQuaternionPlan, bone_dual_quaternions
+from .envelope import EnvelopeRig
 from .influences import Influences
 from .skinning import LinearBlendPlan
 
@@ -38,8 +40,14 @@ class ArmatureDeform:
     influences  : (V, K) indices into ``bone_names``, weights float32 as stored
     bone_names  : the deform bones the influences index, in index order
     mask        : (V,) float32 or None, the modifier's group weight after Invert
-    bbones      : the B-Bones (Straight mapping) among ``bone_names`` that
+    bbones      : the B-Bones (Straight or Curved mapping) among ``bone_names`` that
                   some vertex uses, or None; their vertices blend per segment
+    envelopes   : where bone envelopes act (vertices in no deforming group,
+                  Envelope Multiply), or None; the weights then follow the
+                  input positions, frame by frame
+    weight_order: the order of each vertex's slots, which Preserve Volume adds
+                  in: 'JOINED' (the order it joined its groups, as Blender) or
+                  'GROUP' (group order: Blender's order could not be read)
     """
 
     name: str
@@ -50,6 +58,8 @@ class ArmatureDeform:
     preserve_volume: bool = False
     multi_modifier: bool = False
     bbones: BBoneRig | None = None
+    envelopes: EnvelopeRig | None = None
+    weight_order: str = "GROUP"
 
     def __post_init__(self) -> None:
         if self.mask is not None and self.mask.shape != (self.influences.vertex_count,):
@@ -98,45 +108,66 @@ class DeformStack:
     """The ordered Armature modifiers of one mesh."""
 
     modifiers: tuple[ArmatureDeform, ...]
+    # Set True to collect, per Preserve Volume modifier index, the (V,) bool vertices whose
+    # result could depend on the order of their weights, over every frame evaluated (dq_order).
+    track_order: bool = False
+    order_sensitive: dict = field(default_factory=dict, repr=False)
     _plans: dict = field(default_factory=dict, repr=False)
 
-    def _linear_plan(self, index: int, mask: np.ndarray | None) -> LinearBlendPlan:
-        plan = self._plans.get(index)
-        if plan is None:
-            mod = self.modifiers[index]
-            plan = LinearBlendPlan(mod.influences, len(mod.bone_names), mask)
-            self._plans[index] = plan
-        return plan
+    def _note_order(self, index: int, influences: Influences, matrices: np.ndarray, rest: np.ndarray | None) -> None:
+        """matrices, rest : (B', 4, 4) the deform and rest matrices ``influences`` index (B' bones or virtual bones)."""
+        quats = bone_dual_quaternions(matrices, rest).quat
+        found = order_sensitive_vertices(influences, quats)
+        seen = self.order_sensitive.get(index)
+        self.order_sensitive[index] = found if seen is None else seen | found
 
-    def _dual_quaternion_plan(self, index: int, mask: np.ndarray | None) -> DualQuaternionPlan:
-        key = ("preserve_volume", index)
-        plan = self._plans.get(key)
-        if plan is None:
-            mod = self.modifiers[index]
-            plan = DualQuaternionPlan(mod.influences, len(mod.bone_names), mask)
-            self._plans[key] = plan
+    def _plan(self, key, influences: Influences, build):
+        """The plan ``build(influences)``, kept while the influences stay the same (envelopes change them)."""
+        entry = self._plans.get(key)
+        if entry is not None:
+            kept, plan = entry
+            if kept is influences or (
+                np.array_equal(kept.bone_indices, influences.bone_indices) and np.array_equal(kept.weights, influences.weights)
+            ):
+                return plan
+        plan = build(influences)
+        self._plans[key] = (influences, plan)
         return plan
 
     def _skin(self, index: int, positions: np.ndarray, pose: ModifierPose, mask: np.ndarray | None) -> np.ndarray:
         """(V, 3) float32 mesh-local in -> (V, 3) float32 mesh-local out."""
         mod = self.modifiers[index]
+        bones = len(mod.bone_names)
         postmat = np.asarray(pose.postmat, np.float64)
         premat = np.linalg.inv(postmat)
         chan = np.asarray(pose.deform_matrices, np.float64)
+        influences, local = mod.influences, None
+        if mod.envelopes is not None or mod.bbones is not None or mod.preserve_volume:
+            local = _transform_points(premat, positions).astype(np.float32)
+        if mod.envelopes is not None:
+            # Envelope factors are taken at the armature-space input.
+            influences = mod.envelopes.influences(mod.influences, local)
         if mod.bbones is not None:
             # Segments are picked from the armature-space input: blend there.
-            deformer = self._plans.get(("bbone", index))
-            if deformer is None:
-                deformer = BBoneDeformer(mod.influences, len(mod.bone_names), mod.bbones, mask, mod.preserve_volume)
-                self._plans[("bbone", index)] = deformer
-            local = _transform_points(premat, positions).astype(np.float32)
+            deformer = self._plan(
+                ("bbone", index),
+                influences,
+                lambda inf: BBoneDeformer(inf, bones, mod.bbones, mask, mod.preserve_volume),
+            )
             moved = deformer.deform(local, chan, pose.bbone_pose, pose.rest_matrices)
+            if self.track_order and mod.preserve_volume:
+                joints = virtual_matrices(chan, pose.bbone_pose.joint_deform)
+                self._note_order(index, deformer.expanded(local), joints, virtual_matrices(pose.rest_matrices, pose.bbone_pose.joint_rest))
             return _transform_points(postmat, moved).astype(np.float32)
         if mod.preserve_volume:
-            local = _transform_points(premat, positions).astype(np.float32)
-            moved = self._dual_quaternion_plan(index, mask).deform(local, chan, pose.rest_matrices)
+            if self.track_order:
+                self._note_order(index, influences, chan, pose.rest_matrices)
+            plan = self._plan(("preserve_volume", index), influences, lambda inf: DualQuaternionPlan(inf, bones, mask))
+            moved = plan.deform(local, chan, pose.rest_matrices)
             return _transform_points(postmat, moved).astype(np.float32)
-        return self._linear_plan(index, mask).deform(positions, in_mesh_space(postmat, chan))
+        return self._plan(("linear", index), influences, lambda inf: LinearBlendPlan(inf, bones, mask)).deform(
+            positions, in_mesh_space(postmat, chan)
+        )
 
     def evaluate(self, positions: np.ndarray, poses: list[ModifierPose]) -> np.ndarray:
         """Run the stack on the first modifier's input.

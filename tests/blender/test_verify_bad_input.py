@@ -78,32 +78,25 @@ def test_bad_weights_name_vertex_and_group(vb, tube, value, problem):
     refuse(vb, obj, rf"Mesh 'Tube': vertex 57 has a {problem} weight .* in group 'Bone.001'")
 
 
-def test_curved_bbones_are_refused_by_name(vb, tube):
-    # Straight mapping is reproduced (tests/blender/test_bbones.py); Curved mapping is not.
+def test_curved_bbones_are_verified(vb, tube):
+    # Reproduced (tests/blender/test_bbones.py), on a weighted bone and on an unweighted one.
     obj, arm = tube
-    arm.data.bones["Bone.001"].bbone_segments = 4
-    arm.data.bones["Bone.001"].bbone_mapping_mode = "CURVED"
-    make_active(obj)
-    refuse(vb, obj, "Bone 'Bone.001' of 'TubeRig' has B-Bone Segments = 4 with Curved mapping")
-
-
-def test_curved_bbones_on_an_unweighted_bone_are_fine(vb, tube, tmp_path):
-    obj, arm = tube
-    group = obj.vertex_groups["Bone.002"]
-    obj.vertex_groups.remove(group)
-    arm.data.bones["Bone.002"].bbone_segments = 4
-    arm.data.bones["Bone.002"].bbone_mapping_mode = "CURVED"
+    for name in ("Bone.001", "Bone.002"):
+        arm.data.bones[name].bbone_segments = 4
+        arm.data.bones[name].bbone_mapping_mode = "CURVED"
+    obj.vertex_groups.remove(obj.vertex_groups["Bone.002"])
     make_active(obj)
     assert bpy.ops.vblend.verify() == {"FINISHED"}
 
 
-def test_envelopes_refused_where_they_act(vb, tube):
+def test_envelopes_where_they_act_are_verified(vb, tube):
+    # Reproduced (tests/blender/test_envelopes.py); Limit and Palette refuse them by name.
     obj, _ = tube
     obj.modifiers[0].use_bone_envelopes = True
     obj.vertex_groups["Bone.000"].remove([0, 1, 2])
     obj.vertex_groups["Bone.001"].remove([0, 1, 2])
     make_active(obj)
-    refuse(vb, obj, "modifier 'Armature' of 'Tube' uses Bone Envelopes and vertex 0")
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
 
 
 def test_envelopes_on_but_every_vertex_weighted_is_fine(vb, tube):
@@ -113,12 +106,13 @@ def test_envelopes_on_but_every_vertex_weighted_is_fine(vb, tube):
     assert bpy.ops.vblend.verify() == {"FINISHED"}
 
 
-def test_other_modifier_types_are_named(vb, tube):
+def test_topology_changing_modifiers_before_are_named(vb, tube):
+    # Modifiers that keep the vertices are reproduced (tests/blender/test_modifier_stack.py).
     obj, _ = tube
-    obj.modifiers.new("Smooth", "SMOOTH")
+    obj.modifiers.new("Mirror", "MIRROR")
     make_active(obj)
-    bpy.ops.object.modifier_move_to_index(modifier="Smooth", index=0)
-    refuse(vb, obj, r"modifier 'Smooth' \(SMOOTH\) comes before Armature modifier 'Armature'")
+    bpy.ops.object.modifier_move_to_index(modifier="Mirror", index=0)
+    refuse(vb, obj, r"modifier 'Mirror' \(MIRROR\) comes before Armature modifier 'Armature' and changes the topology")
 
 
 def test_disabled_modifiers_are_skipped(vb, tube):
