@@ -59,8 +59,9 @@ from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge, compat
-from .common import FrameRangeProperties, guarded, poll_active_object, require_memory, restored_frame
+from .common import FrameRangeProperties, guarded, require_memory, restored_frame
 from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
+from .polls import mesh_poll
 from .rig import (
     MeshRig,
     armatures_in_rest_position,
@@ -623,7 +624,7 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
         description="Turn the Armature modifiers off in viewport and render after baking (never deletes them)",
     )
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll()
 
     def _job(self, context) -> BakeJob:
         obj = context.active_object

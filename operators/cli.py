@@ -374,6 +374,8 @@ def _targets(scene, names: list[str] | None) -> list:
 
 def _operator_message(error: RuntimeError) -> str:
     text = str(error).strip()
+    # A refusal by the operator's poll ("Operator bpy.ops.vblend.verify.poll() <why>") carries the same message.
+    text = re.sub(r"^Operator bpy\.ops\.[a-z_.]+\.poll\(\) ", "", text)
     for prefix in ("Error: ", "Warning: "):
         if text.startswith(prefix):
             text = text[len(prefix) :]

@@ -13,7 +13,7 @@ from bpy.props import IntProperty
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -22,17 +22,6 @@ class FrameRangeProperties:
     frame_start: IntProperty(name="Start", default=1)
     frame_end: IntProperty(name="End", default=250)
     frame_step: IntProperty(name="Step", default=1, min=1)
-
-
-def poll_active_object(cls, context) -> bool:
-    """Poll for operators on the active mesh.
-
-    A non-mesh passes, so that execute can name the object and its type.
-    """
-    if context.active_object is None:
-        cls.poll_message_set("Select a mesh that an armature deforms")
-        return False
-    return True
 
 
 def guarded(operator: bpy.types.Operator, work) -> set[str]:

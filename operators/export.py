@@ -47,6 +47,7 @@ from .names import (
     STREAM_WEIGHTS,
     SUBSET_ATTRIBUTE,
 )
+from .polls import poll_with_message, refusal
 from .rig import armature_postmat, deform_group_names, deforming_armatures, require_armatures_present, require_mesh
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
@@ -423,10 +424,11 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
     @classmethod
     def poll(cls, context):
         obj = context.active_object
-        if obj is None or obj.type != "MESH":
-            cls.poll_message_set("Select a baked mesh")
-            return False
-        return True
+        # Export reads the baked keys only: linked data and a turned-off armature are fine.
+        message = refusal(obj, armature=False, editable=False)
+        if message is None and obj.type == "MESH" and not baked_keys(obj):
+            message = f"Mesh '{obj.name}' has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first."
+        return poll_with_message(cls, message)
 
     def execute(self, context):
         def work():

@@ -44,7 +44,6 @@ from .common import (
     frame_range,
     guarded,
     heat_colors,
-    poll_active_object,
     require_free_attribute_names,
     require_memory,
     restored_frame,
@@ -67,6 +66,7 @@ from .names import (
 )
 from .names import CAPPING_HEATMAP as HEATMAP
 from .names import LIMIT_PROPERTIES as _PROPERTIES
+from .polls import mesh_poll, poll_with_message, refusal
 from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
 from .rig import (
     action_frames,
@@ -600,7 +600,7 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
         name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll()
 
     def execute(self, context):
         def work():
@@ -651,10 +651,11 @@ class VBLEND_OT_restore_influences(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         obj = context.active_object
-        if obj is None or obj.type != "MESH" or not has_backup(obj.data):
-            cls.poll_message_set("The active mesh has no weights saved by Limit Influences")
-            return False
-        return True
+        # Restore needs no armature: the weights come from the mesh.
+        message = refusal(obj, armature=False)
+        if message is None and not has_backup(obj.data):
+            message = f"Mesh '{obj.name}' has no weights saved by Limit Influences to restore."
+        return poll_with_message(cls, message)
 
     report_path: StringProperty(
         name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
@@ -690,7 +691,7 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
 
     max_influences: IntProperty(name="Max Influences", default=4, min=1, max=32)
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll(edit_mode=True)  # it leaves Edit Mode for the write and goes back
 
     def execute(self, context):
         def work():

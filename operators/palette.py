@@ -58,7 +58,6 @@ from ..vblend_addon.provenance import fingerprint_from_influences
 from . import bridge, compat
 from .common import (
     guarded,
-    poll_active_object,
     require_free_attribute_names,
     restored_frame,
     selecting_in_object_mode,
@@ -73,6 +72,7 @@ from .names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
 from .names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
 from .names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
 from .names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
+from .polls import mesh_poll
 from .properties import PROFILE_ITEMS
 from .rig import (
     MeshRig,
@@ -413,7 +413,7 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
         name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll()
 
     def execute(self, context):
         def work():
@@ -459,7 +459,7 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
     bl_label = "Select Over Palette"
     bl_options = {"REGISTER", "UNDO"}
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll(edit_mode=True)  # it leaves Edit Mode for the write and goes back
 
     def execute(self, context):
         def work():

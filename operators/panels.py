@@ -29,6 +29,7 @@ from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, verify
 from .common import guarded
 from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE, is_baked_key_name
+from .polls import mesh_poll
 from .rig import deforming_armatures, require_finite_positions, require_mesh
 
 __all__ = [
@@ -147,16 +148,8 @@ class VBLEND_OT_refresh_facts(bpy.types.Operator):
     bl_label = "Refresh Facts"
     bl_options = {"REGISTER"}
 
-    @classmethod
-    def poll(cls, context):
-        obj = context.active_object
-        if obj is None or obj.type != "MESH":
-            cls.poll_message_set("Select a mesh")
-            return False
-        if obj.mode == "EDIT":
-            cls.poll_message_set("Leave Edit Mode first")
-            return False
-        return True
+    # Refresh only reads, and counts every group when no armature deforms the mesh.
+    poll = mesh_poll(armature=False, editable=False)
 
     def execute(self, context):
         def work():

@@ -40,6 +40,8 @@ __all__ = [
     "read_rig",
     "require_mesh",
     "require_editable",
+    "require_present",
+    "no_armature_error",
     "require_finite_positions",
     "require_one_skeleton",
     "require_one_weighted_armature",
@@ -319,7 +321,7 @@ def require_mesh(obj: bpy.types.Object | None) -> bpy.types.Object:
 
 
 def require_editable(obj: bpy.types.Object) -> None:
-    """Refuse linked (library) data: edits to it would be lost on save."""
+    """Refuse linked (library) data and overridden mesh data: edits to it would be lost on save or reload."""
     require_present(obj)  # a missing library says more than "linked"
     for datablock in (obj, obj.data):
         if datablock.library is not None:
@@ -327,6 +329,14 @@ def require_editable(obj: bpy.types.Object) -> None:
                 f"'{datablock.name}' is linked from library '{datablock.library.filepath}': "
                 "edits would be lost on save; make it local first."
             )
+    override = obj.data.override_library if obj.data is not None else None
+    if override is not None:
+        # An override stores changed properties only: weights, attributes and shape keys come back from the library.
+        library = override.reference.library.filepath if override.reference is not None and override.reference.library else "?"
+        raise InvalidRigError(
+            f"Mesh '{obj.data.name}' of '{obj.name}' is a library override of '{library}': vblend's edits to it "
+            "would be lost on reload; make it local first."
+        )
 
 
 def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.Object, object]], list[str]]:
@@ -358,14 +368,14 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
     modifiers = [mod for _label, _arm, mod in sources if mod is not None]
     trailing = [m for m in stack[stack.index(modifiers[-1]) + 1 if modifiers else 0 :] if m.show_viewport]
     if not sources:
-        raise _no_armature_error(obj)
+        raise no_armature_error(obj)
     for label, armature, _mod in sources:
         if armature.mode == "EDIT" or armature.data.is_editmode:
             raise InvalidRigError(f"Armature '{armature.name}' ({label} of '{obj.name}') is in Edit Mode: leave it first.")
     return sources, [m.name for m in trailing]
 
 
-def _no_armature_error(obj: bpy.types.Object) -> InvalidRigError:
+def no_armature_error(obj: bpy.types.Object) -> InvalidRigError:
     """No enabled Armature modifier and no armature parent: name the disabled ones and who turned them off."""
     disabled = [m for m in obj.modifiers if m.type == "ARMATURE"]
     if not disabled:

@@ -23,7 +23,6 @@ from .common import (
     FrameRangeProperties,
     guarded,
     heat_colors,
-    poll_active_object,
     require_free_attribute_names,
     restored_frame,
     show_color_attribute,
@@ -31,6 +30,7 @@ from .common import (
     write_json_report,
 )
 from .names import VERIFY_HEATMAP
+from .polls import mesh_poll
 from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh, resolve_frames
 
 __all__ = ["verify_object", "VBLEND_OT_verify"]
@@ -121,7 +121,8 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
         description=f"Write each vertex's worst error as the color attribute '{VERIFY_HEATMAP}' and show it",
     )
 
-    poll = classmethod(poll_active_object)
+    # Verify only reads (its heatmap is refused on linked data by execute): linked rigs can be checked.
+    poll = mesh_poll(editable=False)
 
     def execute(self, context):
         def work():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -142,3 +143,18 @@ def subprocess_env() -> dict:
 def vblend_command(*argv) -> list[str]:
     """The command line under the bpy module (tools/vblend.py) with ``argv``."""
     return [sys.executable, str(REPO_ROOT / "tools" / "vblend.py"), *argv]
+
+
+def refusal_of(error: RuntimeError) -> str:
+    """The message of a refused operator call: an ERROR report ('Error: ...') or its poll's message.
+
+    A poll that refuses (the button is grey, with the message under it) makes
+    bpy.ops raise 'Operator bpy.ops.vblend.<verb>.poll() <message>'.
+    """
+    text = str(error).strip()
+    assert "Traceback" not in text, text
+    poll = re.match(r"Operator bpy\.ops\.vblend\.[a-z_]+\.poll\(\) (.*)", text, re.S)
+    if poll is not None:
+        return poll.group(1)
+    assert text.startswith("Error: "), text
+    return text[len("Error: ") :]

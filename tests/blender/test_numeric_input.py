@@ -10,7 +10,7 @@ import re
 import bpy
 import numpy as np
 import pytest
-from scene_tools import make_active, snapshot
+from scene_tools import make_active, refusal_of, snapshot
 
 
 def strict_json(text: str) -> dict:
@@ -28,7 +28,7 @@ def refused(vb, obj, operator, message: str, **options) -> None:
     before = snapshot(vb, obj)
     with pytest.raises(RuntimeError) as caught:
         operator(**options)
-    assert str(caught.value).strip() == f"Error: {message}"
+    assert refusal_of(caught.value) == message
     assert snapshot(vb, obj) == before
 
 

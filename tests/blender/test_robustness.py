@@ -14,7 +14,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-from scene_tools import link_tube_from_a_library, make_active, snapshot
+from scene_tools import link_tube_from_a_library, make_active, refusal_of, snapshot
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -46,7 +46,7 @@ def refused(vb, obj, operator, message: str, **options) -> None:
     before = state(vb, obj)
     with pytest.raises(RuntimeError) as caught:
         operator(**options)
-    assert str(caught.value).strip() == f"Error: {message}"
+    assert refusal_of(caught.value) == message
     assert state(vb, obj) == before
 
 

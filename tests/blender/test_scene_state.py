@@ -11,7 +11,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-from scene_tools import link_tube_from_a_library, make_active, snapshot
+from scene_tools import link_tube_from_a_library, make_active, refusal_of, snapshot
 
 ALL_OPERATORS = [
     ("verify", {}),
@@ -39,9 +39,7 @@ def group_weights(vb, obj, names=None) -> np.ndarray:
 def error_of(operator, **options) -> str:
     with pytest.raises(RuntimeError) as caught:
         operator(**options)
-    text = str(caught.value).strip()
-    assert text.startswith("Error: ") and "Traceback" not in text, text
-    return text[len("Error: ") :]
+    return refusal_of(caught.value)
 
 
 def run_cli(vb, tmp_path, *argv) -> tuple[int, list[dict]]:
@@ -115,11 +113,8 @@ def test_a_missing_library_is_named_by_every_operator(vb, tmp_path, operator, op
     placeholder = bpy.data.objects["Tube"]
     assert placeholder.type == "EMPTY" and placeholder.data is None
     make_active(placeholder)
-    if operator == "export_frames":  # its poll wants a mesh and says so
-        with pytest.raises(RuntimeError, match="poll.*Select a baked mesh"):
-            bpy.ops.vblend.export_frames(**options)
-    else:
-        assert error_of(getattr(bpy.ops.vblend, operator), **options) == _missing("Object", "Tube", library)
+    # Every poll lets a placeholder through, so that the operator names the missing library in full.
+    assert error_of(getattr(bpy.ops.vblend, operator), **options) == _missing("Object", "Tube", library)
     assert not (tmp_path / "out.npz").exists()
 
 
