@@ -59,7 +59,7 @@ from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
 from . import bridge, compat
-from .common import FrameRangeProperties, guarded, require_memory, restored_frame
+from .common import FrameRangeProperties, guarded, require_memory, restored_frame, uses_action_range
 from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
 from .polls import mesh_poll
 from .rig import (
@@ -616,7 +616,9 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     use_action_range: BoolProperty(
-        name="Action Range", default=False, description="Bake the frames of the armature's active action"
+        name="Action Range",
+        default=True,
+        description="Bake the frames of the armature's active action (a script that gives Start or End gets that range)",
     )
     disable_modifier: BoolProperty(
         name="Turn Off Armature",
@@ -629,7 +631,7 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
     def _job(self, context) -> BakeJob:
         obj = context.active_object
         frames = resolve_frames(
-            obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step, "Bake Shape Keys"
+            obj, context.scene, uses_action_range(self), self.frame_start, self.frame_end, self.frame_step, "Bake Shape Keys"
         )
         return BakeJob(obj, context.scene, frames, self.frame_step, self.disable_modifier)
 

@@ -13,7 +13,7 @@ from bpy.props import IntProperty
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -22,6 +22,21 @@ class FrameRangeProperties:
     frame_start: IntProperty(name="Start", default=1)
     frame_end: IntProperty(name="End", default=250)
     frame_step: IntProperty(name="Step", default=1, min=1)
+
+
+def uses_action_range(operator: bpy.types.Operator) -> bool:
+    """Whether an operator with FrameRangeProperties and ``use_action_range`` takes the action's range.
+
+    Action Range set (a panel button, the redo panel, a script): as set. Not
+    set: a script that gives frame_start or frame_end gets that range, else
+    the action's range applies (the property's default).
+    """
+    props = operator.properties
+    if props.is_property_set("use_action_range"):
+        return operator.use_action_range
+    if props.is_property_set("frame_start") or props.is_property_set("frame_end"):
+        return False
+    return operator.use_action_range
 
 
 def guarded(operator: bpy.types.Operator, work) -> set[str]:

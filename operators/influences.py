@@ -49,8 +49,10 @@ from .common import (
     restored_frame,
     selecting_in_object_mode,
     show_color_attribute,
+    uses_action_range,
     write_json_report,
 )
+from .jobs import ModalJobOperator, StepJob, run_steps
 from .names import (
     BACKUP_EDITED,
     BACKUP_GROUP_ATTR,
@@ -216,7 +218,10 @@ def _merged_backup(mesh, group_names: list[str], old: np.ndarray, new: np.ndarra
 
 
 def _pose_set(rig, scene, frames: list[int] | None):
-    """Input positions (V, 3) float32 and mesh-space deform matrices (P, B, 4, 4) float64."""
+    """Input positions (V, 3) float32 and mesh-space deform matrices (P, B, 4, 4) float64.
+
+    A step generator (operators/jobs.py): yields after each frame read.
+    """
     depsgraph = bpy.context.evaluated_depsgraph_get()
     positions = rig.input_positions(depsgraph)
     if frames:
@@ -227,6 +232,7 @@ def _pose_set(rig, scene, frames: list[int] | None):
                 pose = rig.poses(bpy.context.evaluated_depsgraph_get())[0]
                 premat = np.linalg.inv(pose.postmat)
                 stack.append(pose.postmat @ pose.deform_matrices @ premat)
+                yield
         return positions, np.stack(stack), f"frames {frames[0]}-{frames[-1]} ({len(frames)})"
     pose = rig.poses(depsgraph)[0]
     heads = pose.rest_matrices[:, :3, 3]
@@ -246,6 +252,26 @@ def plan_capping(
     compare_method : another capping method whose error the report gives too, under
                      ``comparison``, capped from the same read of the rig
     """
+    return run_steps(plan_capping_steps(obj, scene, max_influences, method, quantize, frames, compare_method))
+
+
+def capping_step_count(frames: list[int] | None, compare_method: str | None) -> int:
+    """The steps `plan_capping_steps` takes: the rig read, each frame, the capping, the comparison, the report."""
+    return 3 + len(frames or ()) + (compare_method is not None)
+
+
+def capping_job(
+    obj, scene, max_influences: int, method: str, quantize: str, frames: list[int] | None, compare_method: str | None = None
+) -> StepJob:
+    """Limit's planning as a StepJob (what the operator runs, modal or not); its result is the CappingPlan."""
+    steps = plan_capping_steps(obj, scene, max_influences, method, quantize, frames, compare_method)
+    return StepJob(steps, capping_step_count(frames, compare_method))
+
+
+def plan_capping_steps(
+    obj, scene, max_influences: int, method: str, quantize: str, frames: list[int] | None, compare_method: str | None = None
+):
+    """`plan_capping` as steps (operators/jobs.py); returns the CappingPlan. It writes nothing."""
     require_mesh(obj)
     require_editable(obj)
     bridge.require_no_temporary_names(obj)
@@ -264,12 +290,14 @@ def plan_capping(
         written = [STREAM_WEIGHTS, STREAM_INDICES, HEATMAP] + _backup_attribute_names(len(group_names) + 1)
         require_free_attribute_names(obj, written, "Limit Influences")
         all_weights = rig.reader.read_weights(group_names)
+        yield
         if frames:
             # The pose set: (P, B, 4, 4) float64, held twice while it is stacked.
             bones = len(deform.bone_names)
             require_memory(_LIMIT, f"the pose set of {len(frames)} frames x {bones} bones", 2 * 128 * len(frames) * bones)
-        positions, matrices, pose_source = _pose_set(rig, scene, frames)
+        positions, matrices, pose_source = yield from _pose_set(rig, scene, frames)
     capped = cap_influences(deform.influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
+    yield
 
     column = {name: g for g, name in enumerate(group_names)}
     bone_columns = [column[name] for name in deform.bone_names]
@@ -295,6 +323,7 @@ def plan_capping(
     report["shared_with"] = shared_with
     if compare_method is not None:
         other = cap_influences(deform.influences, max_influences, compare_method, positions, matrices[:, :, :3, :], quantize)
+        yield
         report["comparison"] = {method: report["error"], compare_method: other.report.to_dict()["error"]}
     return CappingPlan(
         obj,
@@ -583,17 +612,22 @@ def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | N
     return frame_range(start, end, step, _LIMIT)
 
 
-class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
-    """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals"""
+class VBLEND_OT_limit_influences(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+    """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals (Esc cancels)"""
 
     bl_idname = "vblend.limit_influences"
     bl_label = "Limit Influences"
     bl_options = {"REGISTER", "UNDO"}
+    job_status = "Limiting influences"
 
     max_influences: IntProperty(name="Max Influences", default=4, min=1, max=4)
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default="OPTIMAL")
     quantize: EnumProperty(name="Quantize", items=QUANTIZE_ITEMS, default="NONE")
-    use_action_range: BoolProperty(name="Action Range", default=True, description="Poses from the active action")
+    use_action_range: BoolProperty(
+        name="Action Range",
+        default=True,
+        description="Poses from the active action (a script that gives Start or End gets that range)",
+    )
     compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
     write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
     report_path: StringProperty(
@@ -602,43 +636,47 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
 
     poll = mesh_poll()
 
-    def execute(self, context):
-        def work():
-            obj, scene = context.active_object, context.scene
-            require_mesh(obj)
-            frames = _frames_for(obj, scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step)
-            other = ("DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL") if self.compare_methods else None
-            plan = plan_capping(obj, scene, self.max_influences, self.method, self.quantize, frames, other)
-            report = plan.report
-            with _capping_rollback(plan):
-                warnings = apply_capping(plan, self.write_heatmap)
-                if self.report_path:
-                    # Last, once the mesh holds what it describes; a failure puts the mesh back too.
-                    write_json_report(self.report_path, report)
-            if plan.shared_with:
-                names = ", ".join(f"'{name}'" for name in plan.shared_with)
-                warnings.append(f"the mesh is shared: {names} use the same weights and now have them capped too")
-            if report["locked_groups_changed"]:
-                names = ", ".join(f"'{name}'" for name in report["locked_groups_changed"])
-                warnings.append(f"locked groups rewritten, as Blender's Limit Total does: {names}")
-            if frames is None and self.method == "OPTIMAL":
-                # Measured on the real rigs: a fit to sampled rotations can do
-                # worse than DROP_LOWEST on the animation that comes later.
-                warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
-            if self.write_heatmap:
-                show_color_attribute(context)
-            error = report["error"] or {}
-            max_error = error.get("max_error", 0.0)
-            self.report(
-                {"WARNING"} if warnings else {"INFO"},
-                f"'{obj.name}': {report['vertices_over_cap']} vertices over {self.max_influences}, "
-                f"{report['vertices_changed']} changed, {report['weights_dropped_total']} weights dropped; "
-                f"max error {'not finite' if max_error is None else f'{max_error:.3g}'} over {plan.pose_source}"
-                + ("; " + "; ".join(warnings) if warnings else ""),
-            )
-            return {"FINISHED"}
+    def _other_method(self) -> str | None:
+        return ("DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL") if self.compare_methods else None
 
-        return guarded(self, work)
+    def make_job(self, context) -> StepJob:
+        obj, scene = context.active_object, context.scene
+        require_mesh(obj)
+        frames = _frames_for(obj, scene, uses_action_range(self), self.frame_start, self.frame_end, self.frame_step)
+        self._frames = frames
+        other = self._other_method()
+        return capping_job(obj, scene, self.max_influences, self.method, self.quantize, frames, other)
+
+    def finish(self, context, plan: CappingPlan) -> set[str]:
+        obj, frames = context.active_object, self._frames
+        report = plan.report
+        with _capping_rollback(plan):
+            warnings = apply_capping(plan, self.write_heatmap)
+            if self.report_path:
+                # Last, once the mesh holds what it describes; a failure puts the mesh back too.
+                write_json_report(self.report_path, report)
+        if plan.shared_with:
+            names = ", ".join(f"'{name}'" for name in plan.shared_with)
+            warnings.append(f"the mesh is shared: {names} use the same weights and now have them capped too")
+        if report["locked_groups_changed"]:
+            names = ", ".join(f"'{name}'" for name in report["locked_groups_changed"])
+            warnings.append(f"locked groups rewritten, as Blender's Limit Total does: {names}")
+        if frames is None and self.method == "OPTIMAL":
+            # Measured on the real rigs: a fit to sampled rotations can do
+            # worse than DROP_LOWEST on the animation that comes later.
+            warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
+        if self.write_heatmap:
+            show_color_attribute(context)
+        error = report["error"] or {}
+        max_error = error.get("max_error", 0.0)
+        self.report(
+            {"WARNING"} if warnings else {"INFO"},
+            f"'{obj.name}': {report['vertices_over_cap']} vertices over {self.max_influences}, "
+            f"{report['vertices_changed']} changed, {report['weights_dropped_total']} weights dropped; "
+            f"max error {'not finite' if max_error is None else f'{max_error:.3g}'} over {plan.pose_source}"
+            + ("; " + "; ".join(warnings) if warnings else ""),
+        )
+        return {"FINISHED"}
 
 
 class VBLEND_OT_restore_influences(bpy.types.Operator):

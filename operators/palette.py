@@ -64,6 +64,7 @@ from .common import (
     show_color_attribute,
     write_json_report,
 )
+from .jobs import ModalJobOperator, StepJob, run_steps
 from .names import PALETTE_FIT_FACES_PROPERTY as FIT_FACES_PROPERTY
 from .names import PALETTE_INFLUENCES_PROPERTY as INFLUENCES_PROPERTY
 from .names import PALETTE_PROFILE_PROPERTY as PROFILE_PROPERTY
@@ -177,7 +178,10 @@ def _check_vertex_influences(
 
 
 def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition, frames: list[int], scene) -> FittingError:
-    """Fit Faces' error over the frames (`FittingErrorMeter`): Blender gives each frame's positions and pose."""
+    """Fit Faces' error over the frames (`FittingErrorMeter`): Blender gives each frame's positions and pose.
+
+    A step generator (operators/jobs.py): yields after each frame measured.
+    """
     mod = rig.stack.modifiers[0]
     meter = FittingErrorMeter(influences, part, bounding_diagonal(bridge.read_positions(rig.obj.data)))
     if meter.changed_count:
@@ -189,6 +193,7 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
             postmat = np.asarray(pose.postmat, np.float64)
             folded = postmat @ np.asarray(pose.deform_matrices, np.float64) @ np.linalg.inv(postmat)
             meter.add(frame, positions, folded, mod.mask)
+            yield
     return meter.result(frames)
 
 
@@ -204,11 +209,46 @@ def plan_palette(
     show_colors: bool = False,
 ) -> PalettePlan:
     """Read the mesh, partition its faces, and compute the report; nothing is written."""
+    return run_steps(plan_palette_steps(obj, scene, profile, blend_normals, fit_faces, show_colors))
+
+
+def palette_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> list[int]:
+    """The frames Fit Faces' error is measured on: the action's range, else the scene's."""
+    return resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Build Palette")
+
+
+def palette_job(
+    obj: bpy.types.Object,
+    scene: bpy.types.Scene,
+    profile: HardwareProfile,
+    blend_normals: bool = False,
+    fit_faces: bool = False,
+    show_colors: bool = False,
+) -> StepJob:
+    """Build Palette's planning as a StepJob (what the operator runs, modal or not); its result is the PalettePlan."""
+    require_mesh(obj)
+    steps = plan_palette_steps(obj, scene, profile, blend_normals, fit_faces, show_colors)
+    # The partition, each frame of the fitting error (when Fit Faces changed a face), the report.
+    return StepJob(steps, 2 + len(palette_frames(obj, scene)))
+
+
+def plan_palette_steps(
+    obj: bpy.types.Object,
+    scene: bpy.types.Scene,
+    profile: HardwareProfile,
+    blend_normals: bool = False,
+    fit_faces: bool = False,
+    show_colors: bool = False,
+):
+    """`plan_palette` as steps (operators/jobs.py): the partition, then each frame of the fitting error.
+
+    Returns the PalettePlan; it writes nothing.
+    """
     require_mesh(obj)
     require_editable(obj)
     # CUSTOM arrives with the user's size filled in (`resolve_profile`).
     size = effective_palette_size(profile, blend_normals)
-    frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Build Palette")
+    frames = palette_frames(obj, scene)
     with restored_frame(scene), read_rig(obj, scene) as rig:
         mod = require_one_weighted_armature(rig, "split into palettes", _ONE_SKELETON)
         require_free_attribute_names(obj, [SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE], "Build Palette")
@@ -230,7 +270,8 @@ def plan_palette(
             )
         except PaletteFitError as error:
             raise PaletteFitError(f"Mesh '{obj.name}': {error}") from None
-        fitting = _fitting_error(rig, influences, part, frames, scene)
+        yield
+        fitting = yield from _fitting_error(rig, influences, part, frames, scene)
         source = fingerprint_from_influences(mod.influences, bone_names, (face_starts, corner_verts))
         modifier_label = mod.name
         armature_name = mod.armature_name
@@ -387,12 +428,13 @@ class PaletteTargetProperties:
     )
 
 
-class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
-    """Split the mesh into draw calls whose bones fit the hardware's matrix palette"""
+class VBLEND_OT_build_palette(ModalJobOperator, PaletteTargetProperties, bpy.types.Operator):
+    """Split the mesh into draw calls whose bones fit the hardware's matrix palette (Esc cancels)"""
 
     bl_idname = "vblend.build_palette"
     bl_label = "Build Matrix Palette"
     bl_options = {"REGISTER", "UNDO"}
+    job_status = "Building the matrix palette"
 
     max_influences: IntProperty(
         name="Max Influences",
@@ -415,32 +457,32 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
 
     poll = mesh_poll()
 
-    def execute(self, context):
-        def work():
-            obj = context.active_object
-            profile = resolve_profile(self.profile, self.palette_size, self.max_influences)
-            plan = plan_palette(obj, context.scene, profile, self.blend_normals, self.fit_faces, self.show_colors)
-            saved = _SavedMesh.capture(obj.data)
-            apply_palette(obj, plan)
-            if self.report_path:
-                # Last, once the mesh holds what it describes: a failure (a bad path too)
-                # puts the mesh back and leaves any earlier report as it was.
-                try:
-                    write_json_report(self.report_path, plan.report)
-                except BaseException:
-                    saved.restore(obj.data)
-                    raise
-            if self.show_colors:
-                show_color_attribute(context)
-            shared = plan.report["shared_with"]
-            if shared:
-                names = ", ".join(f"'{name}'" for name in shared)
-                self.report({"WARNING"}, f"{plan.summary(obj.name)}; the mesh is shared: {names} get the same subsets")
-            else:
-                self.report({"INFO"}, plan.summary(obj.name))
-            return {"FINISHED"}
+    def make_job(self, context) -> StepJob:
+        obj = context.active_object
+        profile = resolve_profile(self.profile, self.palette_size, self.max_influences)
+        return palette_job(obj, context.scene, profile, self.blend_normals, self.fit_faces, self.show_colors)
 
-        return guarded(self, work)
+    def finish(self, context, plan: PalettePlan) -> set[str]:
+        obj = context.active_object
+        saved = _SavedMesh.capture(obj.data)
+        apply_palette(obj, plan)
+        if self.report_path:
+            # Last, once the mesh holds what it describes: a failure (a bad path too)
+            # puts the mesh back and leaves any earlier report as it was.
+            try:
+                write_json_report(self.report_path, plan.report)
+            except BaseException:
+                saved.restore(obj.data)
+                raise
+        if self.show_colors:
+            show_color_attribute(context)
+        shared = plan.report["shared_with"]
+        if shared:
+            names = ", ".join(f"'{name}'" for name in shared)
+            self.report({"WARNING"}, f"{plan.summary(obj.name)}; the mesh is shared: {names} get the same subsets")
+        else:
+            self.report({"INFO"}, plan.summary(obj.name))
+        return {"FINISHED"}
 
 
 def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_size: int) -> np.ndarray:

@@ -10,10 +10,16 @@ Both draw the same thing for the active mesh:
   through the bridge (Geometry Nodes) and caches the numbers per object, and
   the panels show the cache, marked out of date when the vertex count or the
   groups changed since. Weight edits alone do not mark it: press Refresh;
-* the scene's `VBLEND_PG_settings` and a button for every vblend operator that
-  is registered (the others are simply not drawn).
+* the scene's `VBLEND_PG_settings`, headed as the scene's (shared by every
+  mesh, saved with the file), and a button for every vblend operator that is
+  registered (the others are simply not drawn).
 
-The same buttons go into the Vertex Group and Shape Key context menus.
+The panel ("Vertex Blending") holds the facts and the frame range; its
+subpanels Influences, Palette, Bake and Export, and Verify hold the rest
+(Palette and Bake and Export start closed). Every operator is also in a menu,
+so that F3 finds it: the Vertex Blending submenu of the 3D View's Object and
+Weights menus, Edit Mode's Select menu for the two Select operators, and the
+Vertex Group and Shape Key context menus.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from ..vblend_addon.facts import subsets_per_profile, weight_facts
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, verify
-from .common import guarded
+from .jobs import ModalJobOperator, StepJob, run_steps
 from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE, is_baked_key_name
 from .polls import mesh_poll
 from .rig import deforming_armatures, require_finite_positions, require_mesh
@@ -41,6 +47,9 @@ __all__ = [
     "VBLEND_OT_refresh_facts",
     "VBLEND_PT_mesh_data",
     "VBLEND_PT_weight_paint",
+    "VBLEND_MT_vertex_blending",
+    "SUBPANELS",
+    "SECTIONS",
 ]
 
 
@@ -93,13 +102,30 @@ def _deform_group_names(obj: bpy.types.Object) -> list[str]:
 
 def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
     """Read every deforming group's weights at once (bridge) and count."""
+    return run_steps(facts_steps(obj, scene))
+
+
+# The steps of `facts_steps`: the weight read, the counts, the draw calls per profile, the written data and the result.
+FACTS_STEPS = 4
+
+
+def facts_job(obj: bpy.types.Object, scene: bpy.types.Scene) -> StepJob:
+    """Refresh as a StepJob (what the operator runs, modal or not); its result is the MeshFacts."""
+    return StepJob(facts_steps(obj, scene), FACTS_STEPS)
+
+
+def facts_steps(obj: bpy.types.Object, scene: bpy.types.Scene):
+    """`compute_facts` as steps (operators/jobs.py); returns the MeshFacts. It writes nothing."""
     require_mesh(obj)
     require_finite_positions(obj)
     names = _deform_group_names(obj)
     with bridge.DeformInputReader(obj, scene) as reader:
         weights = reader.read_weights(names)
+    yield
     histogram, unnormalized, undeformed, invalid = weight_facts(weights)
+    yield
     subsets = subsets_per_profile(*bridge.read_face_corners(obj.data), weights) if not invalid else ()
+    yield
     written = _written_data_status(obj.data, names, weights)
     return MeshFacts(
         vertex_count=len(obj.data.vertices),
@@ -141,31 +167,31 @@ def cached_facts(obj: bpy.types.Object) -> MeshFacts | None:
     return _FACTS.get(obj.name_full)
 
 
-class VBLEND_OT_refresh_facts(bpy.types.Operator):
-    """Count influences, unnormalized and undeformed vertices of the active mesh for the vblend panel"""
+class VBLEND_OT_refresh_facts(ModalJobOperator, bpy.types.Operator):
+    """Count influences, unnormalized and undeformed vertices of the active mesh for the Vertex Blending panel (Esc cancels)"""
 
     bl_idname = "vblend.refresh_facts"
     bl_label = "Refresh Facts"
     bl_options = {"REGISTER"}
+    job_status = "Counting influences"
 
     # Refresh only reads, and counts every group when no armature deforms the mesh.
     poll = mesh_poll(armature=False, editable=False)
 
-    def execute(self, context):
-        def work():
-            obj = context.active_object
-            facts = compute_facts(obj, context.scene)
-            _FACTS[obj.name_full] = facts
-            cap = context.scene.vblend.max_influences
-            self.report(
-                {"INFO"},
-                f"'{obj.name}': {facts.vertex_count} vertices, up to {facts.max_influences} influences, "
-                f"{facts.over_cap(cap)} over the cap of {cap}, {facts.unnormalized} unnormalized, "
-                f"{facts.undeformed} undeformed",
-            )
-            return {"FINISHED"}
+    def make_job(self, context) -> StepJob:
+        return facts_job(context.active_object, context.scene)
 
-        return guarded(self, work)
+    def finish(self, context, facts: MeshFacts) -> set[str]:
+        obj = context.active_object
+        _FACTS[obj.name_full] = facts
+        cap = context.scene.vblend.max_influences
+        self.report(
+            {"INFO"},
+            f"'{obj.name}': {facts.vertex_count} vertices, up to {facts.max_influences} influences, "
+            f"{facts.over_cap(cap)} over the cap of {cap}, {facts.unnormalized} unnormalized, "
+            f"{facts.undeformed} undeformed",
+        )
+        return {"FINISHED"}
 
 
 # --- Buttons ---------------------------------------------------------------
@@ -241,68 +267,134 @@ def _operator_button(layout, verb: str, settings) -> None:
         setattr(props, op_name, value)
 
 
-def _draw_facts(layout, obj, settings) -> None:
-    box = layout.box()
+def _draw_armatures(layout, obj) -> None:
     armatures = deforming_armatures(obj, include_disabled=True)
     if not armatures:
-        box.label(text="No armature deforms this mesh", icon="ERROR")
+        layout.label(text="No armature deforms this mesh", icon="ERROR")
     for armature, label in ((d.armature, "parent" if d.modifier is None else d.modifier.name) for d in armatures):
         if armature is None:
-            box.label(text=f"{label}: no armature object", icon="ERROR")
+            layout.label(text=f"{label}: no armature object", icon="ERROR")
         else:
-            box.label(text=f"{armature.name} ({label})", icon="ARMATURE_DATA")
+            layout.label(text=f"{armature.name} ({label})", icon="ARMATURE_DATA")
 
+
+def _draw_weight_facts(layout, obj, settings) -> None:
+    """The cached counts of the last Refresh (never computed here)."""
     facts = cached_facts(obj)
-    col = box.column(align=True)
+    col = layout.column(align=True)
     if facts is None:
         col.label(text="Weights not counted yet", icon="INFO")
-    else:
-        if not facts.is_current(obj):
-            col.label(text="Out of date: vertices or groups changed", icon="ERROR")
-        cap = settings.max_influences
-        over = facts.over_cap(cap)
-        col.label(text=f"Max influences found: {facts.max_influences}")
+        return
+    if not facts.is_current(obj):
+        col.label(text="Out of date: vertices or groups changed", icon="ERROR")
+    cap = settings.max_influences
+    over = facts.over_cap(cap)
+    col.label(text=f"Max influences found: {facts.max_influences}")
+    row = col.row()
+    row.alert = over > 0
+    row.label(text=f"Over the cap of {cap}: {over} of {facts.vertex_count}")
+    row = col.row()
+    row.alert = facts.unnormalized > 0
+    row.label(text=f"Unnormalized: {facts.unnormalized}")
+    if facts.undeformed:
+        col.label(text=f"Undeformed (total weight <= 1e-4): {facts.undeformed}", icon="INFO")
+    if facts.invalid:
         row = col.row()
-        row.alert = over > 0
-        row.label(text=f"Over the cap of {cap}: {over} of {facts.vertex_count}")
-        row = col.row()
-        row.alert = facts.unnormalized > 0
-        row.label(text=f"Unnormalized: {facts.unnormalized}")
-        if facts.undeformed:
-            col.label(text=f"Undeformed (total weight <= 1e-4): {facts.undeformed}", icon="INFO")
-        if facts.invalid:
-            row = col.row()
-            row.alert = True
-            row.label(text=f"NaN, infinite or negative weights: {facts.invalid}", icon="ERROR")
-        subsets = dict(facts.subsets).get(settings.profile)
-        if subsets is not None:
-            col.label(text=f"Draw calls for {settings.profile}: {subsets}", icon="GROUP_BONE")
-        for what, operator, current in facts.written:
-            row = col.row()
-            row.alert = not current
-            if current:
-                row.label(text=f"{what}: matches the weights and faces", icon="CHECKMARK")
-            else:
-                row.label(text=f"{what}: stale, weights or faces changed since {operator}", icon="ERROR")
-    row = box.row(align=True)
-    _operator_button(row, "refresh_facts", settings)
-    _operator_button(row, "select_over_limit", settings)
-    _operator_button(row, "select_over_palette", settings)
+        row.alert = True
+        row.label(text=f"NaN, infinite or negative weights: {facts.invalid}", icon="ERROR")
 
+
+def _draw_written(layout, obj, what: str) -> None:
+    """Whether the blend stream or the palettes on the mesh still match, as of the last Refresh."""
+    facts = cached_facts(obj)
+    for name, operator, current in facts.written if facts is not None else ():
+        if name != what:
+            continue
+        row = layout.row()
+        row.alert = not current
+        if current:
+            row.label(text=f"{name}: matches the weights and faces", icon="CHECKMARK")
+        else:
+            row.label(text=f"{name}: stale, weights or faces changed since {operator}", icon="ERROR")
+
+
+def _scene_settings(layout, scene):
+    """A column for settings of the scene (shared by every mesh, saved with the file), headed as such."""
+    col = layout.column()
+    col.use_property_split = True
+    col.use_property_decorate = False
+    col.label(text=f"Scene '{scene.name}' settings", icon="SCENE_DATA")
+    return col
+
+
+def draw_main(layout, obj, scene) -> None:
+    """The top of the panel: who deforms the mesh, the weight counts, the frame range (a scene setting)."""
+    settings = scene.vblend
+    box = layout.box()
+    _draw_armatures(box, obj)
+    _draw_weight_facts(box, obj, settings)
+    _operator_button(box.row(), "refresh_facts", settings)
+    col = _scene_settings(layout, scene)
+    col.prop(settings, "use_action_range")
+    sub = col.column(align=True)
+    sub.enabled = not settings.use_action_range
+    sub.prop(settings, "frame_start")
+    sub.prop(settings, "frame_end")
+    col.prop(settings, "frame_step")
+
+
+def draw_influences(layout, obj, scene) -> None:
+    settings = scene.vblend
+    col = _scene_settings(layout, scene)
+    col.prop(settings, "max_influences")
+    col.prop(settings, "method")
+    col.prop(settings, "quantize")
+    _draw_written(layout, obj, "Blend stream")
+    col = layout.column(align=True)
+    for verb in ("limit_influences", "restore_influences", "select_over_limit"):
+        _operator_button(col, verb, settings)
+
+
+def draw_palette(layout, obj, scene) -> None:
+    settings = scene.vblend
+    col = _scene_settings(layout, scene)
+    col.prop(settings, "profile")
+    if settings.profile == CUSTOM_ID:
+        col.prop(settings, "palette_size")
+    col.prop(settings, "fit_faces")
+    facts = cached_facts(obj)
+    subsets = dict(facts.subsets).get(settings.profile) if facts is not None else None
+    if subsets is not None:
+        layout.label(text=f"Draw calls for {settings.profile}: {subsets}", icon="GROUP_BONE")
+    _draw_written(layout, obj, "Palettes")
+    col = layout.column(align=True)
+    for verb in ("build_palette", "select_over_palette"):
+        _operator_button(col, verb, settings)
+
+
+def draw_bake_and_export(layout, obj, scene) -> None:
     keys = obj.data.shape_keys
     names = keys.key_blocks.keys() if keys is not None else []
     baked = sum(1 for name in names if is_baked_key_name(name))
     if not names:
-        box.label(text="No shape keys", icon="SHAPEKEY_DATA")
+        layout.label(text="No shape keys", icon="SHAPEKEY_DATA")
     else:
-        box.label(text=f"Shape keys: {len(names)}, baked frames: {baked}", icon="SHAPEKEY_DATA")
+        layout.label(text=f"Shape keys: {len(names)}, baked frames: {baked}", icon="SHAPEKEY_DATA")
+    col = layout.column(align=True)
+    for verb in ("bake_shape_keys", "export_frames"):
+        _operator_button(col, verb, scene.vblend)
 
+
+def draw_verify(layout, obj, scene) -> None:
+    settings = scene.vblend
+    col = _scene_settings(layout, scene)
+    col.prop(settings, "tolerance")
     result = getattr(verify, "_LAST_RESULTS", {}).get(obj.name_full)
     if result is None:
-        box.label(text="Not verified yet", icon="QUESTION")
+        layout.label(text="Not verified yet", icon="QUESTION")
     else:
         verdict = "passed" if result.passed else "FAILED"
-        row = box.row()
+        row = layout.row()
         row.alert = not result.passed
         row.label(
             text=f"Verify {verdict}: "
@@ -313,36 +405,23 @@ def _draw_facts(layout, obj, settings) -> None:
             ),
             icon="CHECKMARK" if result.passed else "CANCEL",
         )
+    _operator_button(layout, "verify", settings)
 
 
-def _draw_settings(layout, settings) -> None:
-    col = layout.column()
-    col.use_property_split = True
-    col.use_property_decorate = False
-    col.prop(settings, "profile")
-    if settings.profile == CUSTOM_ID:
-        col.prop(settings, "palette_size")
-    col.prop(settings, "fit_faces")
-    col.prop(settings, "max_influences")
-    col.prop(settings, "method")
-    col.prop(settings, "quantize")
-    col.prop(settings, "tolerance")
-    col.prop(settings, "use_action_range")
-    sub = col.column(align=True)
-    sub.enabled = not settings.use_action_range
-    sub.prop(settings, "frame_start")
-    sub.prop(settings, "frame_end")
-    col.prop(settings, "frame_step")
+# (subpanel id, label, draw function, closed by default): the less used ones start closed.
+SECTIONS = (
+    ("influences", "Influences", draw_influences, False),
+    ("palette", "Palette", draw_palette, True),
+    ("bake_export", "Bake and Export", draw_bake_and_export, True),
+    ("verify", "Verify", draw_verify, False),
+)
 
 
 def draw_vblend(layout, obj, scene) -> None:
-    """The whole panel for mesh object ``obj``; reads only cached or per-object data."""
-    settings = scene.vblend
-    _draw_facts(layout, obj, settings)
-    _draw_settings(layout, settings)
-    col = layout.column(align=True)
-    for verb in ("verify", "limit_influences", "restore_influences", "build_palette", "bake_shape_keys", "export_frames"):
-        _operator_button(col, verb, settings)
+    """The whole panel with every subpanel open, for mesh object ``obj``; reads only cached or per-object data."""
+    draw_main(layout, obj, scene)
+    for _key, _label, draw, _closed in SECTIONS:
+        draw(layout, obj, scene)
 
 
 class _VBlendPanel:
@@ -354,7 +433,7 @@ class _VBlendPanel:
         return obj is not None and obj.type == "MESH"
 
     def draw(self, context):
-        draw_vblend(self.layout, context.object, context.scene)
+        draw_main(self.layout, context.object, context.scene)
 
 
 class VBLEND_PT_mesh_data(_VBlendPanel, bpy.types.Panel):
@@ -377,6 +456,81 @@ class VBLEND_PT_weight_paint(_VBlendPanel, bpy.types.Panel):
         return context.mode == "PAINT_WEIGHT" and super().poll(context)
 
 
+def _section_draw(draw):
+    """A Panel.draw(self, context) for a section's draw function (Blender checks the argument count)."""
+
+    def panel_draw(self, context):
+        draw(self.layout, context.object, context.scene)
+
+    return panel_draw
+
+
+def _subpanels(parent: type) -> tuple[type, ...]:
+    """The SECTIONS as subpanels of ``parent`` (each parent needs its own classes)."""
+    made = []
+    for key, label, draw, closed in SECTIONS:
+        attributes = {
+            "bl_label": label,
+            "bl_parent_id": parent.__name__,
+            "bl_space_type": parent.bl_space_type,
+            "bl_region_type": parent.bl_region_type,
+            "bl_options": {"DEFAULT_CLOSED"} if closed else set(),
+            "poll": parent.poll,  # bound to the parent: the subpanel shows where the panel does
+            "draw": _section_draw(draw),
+            "__doc__": f"The {label} part of the Vertex Blending panel.",
+        }
+        for name in ("bl_context", "bl_category"):
+            if hasattr(parent, name):
+                attributes[name] = getattr(parent, name)
+        made.append(type(f"{parent.__name__}_{key}", (bpy.types.Panel,), attributes))
+    return tuple(made)
+
+
+SUBPANELS = {parent: _subpanels(parent) for parent in (VBLEND_PT_mesh_data, VBLEND_PT_weight_paint)}
+
+
+# --- Menus: F3 finds an operator through a menu entry --------------------------------------------------
+
+# Every vblend operator, in the order of the work.
+MENU_VERBS = (
+    "refresh_facts",
+    "limit_influences",
+    "restore_influences",
+    "select_over_limit",
+    "build_palette",
+    "select_over_palette",
+    "bake_shape_keys",
+    "export_frames",
+    "verify",
+)
+
+
+class VBLEND_MT_vertex_blending(bpy.types.Menu):
+    """Every vblend operator (Object and Weights menus), so that F3 finds each one"""
+
+    bl_idname = "VBLEND_MT_vertex_blending"
+    bl_label = "Vertex Blending"
+
+    def draw(self, context):
+        settings = context.scene.vblend
+        for verb in MENU_VERBS:
+            _operator_button(self.layout, verb, settings)
+
+
+def draw_vertex_blending_menu(self, context) -> None:
+    """The Vertex Blending submenu in the 3D View's Object menu (Object Mode) and Weights menu (Weight Paint)."""
+    self.layout.separator()
+    self.layout.menu(VBLEND_MT_vertex_blending.bl_idname)
+
+
+def draw_select_menu(self, context) -> None:
+    """Select Over Limit and Select Over Palette in Edit Mode's Select menu."""
+    settings = context.scene.vblend
+    self.layout.separator()
+    for verb in ("select_over_limit", "select_over_palette"):
+        _operator_button(self.layout, verb, settings)
+
+
 def draw_vertex_group_menu(self, context) -> None:
     """Entries in the Vertex Group specials menu (MESH_MT_vertex_group_context_menu)."""
     settings = context.scene.vblend
@@ -393,24 +547,40 @@ def draw_shape_key_menu(self, context) -> None:
         _operator_button(self.layout, verb, settings)
 
 
+# (menu, entry): where vblend adds itself.
+MENU_ENTRIES = (
+    ("VIEW3D_MT_object", draw_vertex_blending_menu),
+    ("VIEW3D_MT_paint_weight", draw_vertex_blending_menu),
+    ("VIEW3D_MT_select_edit_mesh", draw_select_menu),
+    ("MESH_MT_vertex_group_context_menu", draw_vertex_group_menu),
+    ("MESH_MT_shape_key_context_menu", draw_shape_key_menu),
+)
+
+
 @bpy.app.handlers.persistent
 def _forget_facts(*_args) -> None:
     """A newly loaded file starts with no cached facts."""
     _FACTS.clear()
 
 
-classes = (VBLEND_OT_refresh_facts, VBLEND_PT_mesh_data, VBLEND_PT_weight_paint)
+classes = (
+    VBLEND_OT_refresh_facts,
+    VBLEND_MT_vertex_blending,
+    VBLEND_PT_mesh_data,
+    VBLEND_PT_weight_paint,
+    *(sub for subs in SUBPANELS.values() for sub in subs),
+)
 
 
 def register() -> None:
-    bpy.types.MESH_MT_vertex_group_context_menu.append(draw_vertex_group_menu)
-    bpy.types.MESH_MT_shape_key_context_menu.append(draw_shape_key_menu)
+    for menu, entry in MENU_ENTRIES:
+        getattr(bpy.types, menu).append(entry)
     bpy.app.handlers.load_post.append(_forget_facts)
 
 
 def unregister() -> None:
-    bpy.types.MESH_MT_shape_key_context_menu.remove(draw_shape_key_menu)
-    bpy.types.MESH_MT_vertex_group_context_menu.remove(draw_vertex_group_menu)
+    for menu, entry in reversed(MENU_ENTRIES):
+        getattr(bpy.types, menu).remove(entry)
     if _forget_facts in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_forget_facts)
     _FACTS.clear()

@@ -21,19 +21,20 @@ from ..vblend_addon.verification import (
 from . import bridge, compat
 from .common import (
     FrameRangeProperties,
-    guarded,
     heat_colors,
     require_free_attribute_names,
     restored_frame,
     show_color_attribute,
+    uses_action_range,
     viewport_disabled,
     write_json_report,
 )
+from .jobs import ModalJobOperator, StepJob, run_steps
 from .names import VERIFY_HEATMAP
 from .polls import mesh_poll
 from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh, resolve_frames
 
-__all__ = ["verify_object", "VBLEND_OT_verify"]
+__all__ = ["verify_object", "verify_job", "verify_steps", "VBLEND_OT_verify"]
 
 
 def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> None:
@@ -53,6 +54,19 @@ def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) ->
 
 def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> VerifyReport:
     """Compare vblend's deformation of ``obj`` with Blender's at each frame; the scene is left as it was."""
+    return run_steps(verify_steps(obj, scene, frames, tolerance))
+
+
+def verify_job(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> StepJob:
+    """Verify as a StepJob: one step per frame, then the report (what the operator runs, modal or not)."""
+    return StepJob(verify_steps(obj, scene, frames, tolerance), len(frames) + 1)
+
+
+def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE):
+    """`verify_object` as steps (operators/jobs.py): yields after each frame compared, returns the VerifyReport.
+
+    It writes nothing: closing it puts the frame and the paused modifiers back.
+    """
     tolerance = require_tolerance(tolerance, "Verify")
     require_mesh(obj)
     rest = bridge.read_positions(obj.data)
@@ -76,6 +90,7 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
             results.append(frame_error(frame, reference, ours, diagonal, distances))
             np.maximum(vertex_max, distances, out=vertex_max)  # NaN stays NaN: shown red
             max_abs = max(max_abs, _largest_finite(reference))
+            yield
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
         after = rig.trailing_modifiers
@@ -94,16 +109,19 @@ def _largest_finite(positions: np.ndarray) -> float:
     return float(np.abs(finite).max()) if finite.size else 0.0
 
 
-class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
-    """Check vblend's deformation against Blender's Armature modifier, frame by frame"""
+class VBLEND_OT_verify(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+    """Check vblend's deformation against Blender's Armature modifier, frame by frame (Esc cancels)"""
 
     bl_idname = "vblend.verify"
     bl_label = "Verify Against Blender"
     # UNDO: the optional heatmap is the one thing verify writes.
     bl_options = {"REGISTER", "UNDO"}
+    job_status = "Verifying against Blender"
 
     use_action_range: BoolProperty(
-        name="Action Range", default=True, description="Check the frames of the armature's active action"
+        name="Action Range",
+        default=True,
+        description="Check the frames of the armature's active action (a script that gives Start or End gets that range)",
     )
     tolerance: FloatProperty(
         name="Tolerance",
@@ -124,38 +142,36 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
     # Verify only reads (its heatmap is refused on linked data by execute): linked rigs can be checked.
     poll = mesh_poll(editable=False)
 
-    def execute(self, context):
-        def work():
-            obj = context.active_object
-            frames = resolve_frames(
-                obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step
-            )
-            report = verify_object(obj, context.scene, frames, self.tolerance)
-            if self.write_heatmap:
-                require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
-            # The report last, once the mesh holds the heatmap it goes with; a failure of either
-            # puts the heatmap back and leaves an earlier report as it was.
-            with bridge.RollbackOnError(obj, attributes=[VERIFY_HEATMAP] if self.write_heatmap else []):
-                if self.write_heatmap:
-                    write_heatmap(obj, report.vertex_max_error, report.allowed_error)
-                if self.report_path:
-                    write_json_report(self.report_path, report.to_dict())
-            summary = report.summary()
-            resting = armatures_in_rest_position(obj)
-            if resting:
-                names = ", ".join(f"'{name}'" for name in resting)
-                summary += f"; armature {names} is in Rest Position: nothing deforms, only the rest shape was compared"
-            shared_with = other_users(obj) if self.write_heatmap else []
-            if shared_with:
-                names = ", ".join(f"'{name}'" for name in shared_with)
-                summary += f"; the mesh is shared: {names} show the heatmap too"
-            self.report({"INFO"} if report.passed and not shared_with and not resting else {"WARNING"}, summary)
-            _remember(obj, report)
-            if self.write_heatmap:
-                show_color_attribute(context)
-            return {"FINISHED"}
+    def make_job(self, context) -> StepJob:
+        obj = context.active_object
+        frames = resolve_frames(obj, context.scene, uses_action_range(self), self.frame_start, self.frame_end, self.frame_step)
+        return verify_job(obj, context.scene, frames, self.tolerance)
 
-        return guarded(self, work)
+    def finish(self, context, report: VerifyReport) -> set[str]:
+        obj = context.active_object
+        if self.write_heatmap:
+            require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
+        # The report last, once the mesh holds the heatmap it goes with; a failure of either
+        # puts the heatmap back and leaves an earlier report as it was.
+        with bridge.RollbackOnError(obj, attributes=[VERIFY_HEATMAP] if self.write_heatmap else []):
+            if self.write_heatmap:
+                write_heatmap(obj, report.vertex_max_error, report.allowed_error)
+            if self.report_path:
+                write_json_report(self.report_path, report.to_dict())
+        summary = report.summary()
+        resting = armatures_in_rest_position(obj)
+        if resting:
+            names = ", ".join(f"'{name}'" for name in resting)
+            summary += f"; armature {names} is in Rest Position: nothing deforms, only the rest shape was compared"
+        shared_with = other_users(obj) if self.write_heatmap else []
+        if shared_with:
+            names = ", ".join(f"'{name}'" for name in shared_with)
+            summary += f"; the mesh is shared: {names} show the heatmap too"
+        self.report({"INFO"} if report.passed and not shared_with and not resting else {"WARNING"}, summary)
+        _remember(obj, report)
+        if self.write_heatmap:
+            show_color_attribute(context)
+        return {"FINISHED"}
 
 
 def write_heatmap(obj, vertex_error: np.ndarray, allowed: float) -> None:

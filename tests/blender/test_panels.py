@@ -5,6 +5,7 @@ which checks each call as Blender's UILayout would: properties and operators
 must exist, icons must be real, only real layout attributes may be set.
 """
 
+import sys
 from types import SimpleNamespace
 
 import bpy
@@ -56,6 +57,10 @@ class RecordingLayout:
     def split(self, **kwargs):
         return self._sub("split", **kwargs)
 
+    def menu(self, idname, **kwargs):
+        assert hasattr(bpy.types, idname), f"menu {idname} is not registered"
+        self.calls.append(("menu", idname))
+
     def separator(self, **kwargs):
         self.calls.append(("separator", kwargs))
 
@@ -89,10 +94,14 @@ def panels(vb):
 
 
 def draw(panel_class, obj, scene, mode="OBJECT") -> RecordingLayout:
+    """The panel and every subpanel of it, as if all were open."""
     layout = RecordingLayout()
     context = SimpleNamespace(object=obj, active_object=obj, scene=scene, mode=mode)
     assert panel_class.poll(context)
     panel_class.draw(SimpleNamespace(layout=layout), context)
+    for subpanel in sys.modules[panel_class.__module__].SUBPANELS[panel_class]:
+        assert subpanel.poll(context)
+        subpanel.draw(SimpleNamespace(layout=layout), context)
     return layout
 
 
@@ -318,3 +327,61 @@ def test_refresh_tells_whether_the_stream_and_palettes_still_match(vb, panels, e
     labels = both_panels(panels, obj, empty_scene).labels()
     assert "Blend stream: matches the weights and faces" in labels
     assert "Palettes: stale, weights or faces changed since Build Palette" in labels
+
+
+# Subpanels, scene settings, menus -----------------------------------------------------------------
+
+
+def test_the_panel_has_its_subpanels_with_the_less_used_ones_closed(vb, panels):
+    for parent in (panels.VBLEND_PT_mesh_data, panels.VBLEND_PT_weight_paint):
+        assert parent.bl_label == "Vertex Blending"
+        subpanels = panels.SUBPANELS[parent]
+        assert [s.bl_label for s in subpanels] == ["Influences", "Palette", "Bake and Export", "Verify"]
+        closed = {s.bl_label for s in subpanels if "DEFAULT_CLOSED" in s.bl_options}
+        assert closed == {"Palette", "Bake and Export"}
+        for subpanel in subpanels:
+            registered = getattr(bpy.types, subpanel.__name__)  # registered with Blender
+            assert registered.bl_parent_id == parent.__name__
+            assert (registered.bl_space_type, registered.bl_region_type) == (parent.bl_space_type, parent.bl_region_type)
+
+
+@pytest.mark.parametrize(
+    ("section", "settings"),
+    [
+        ("main", ["use_action_range", "frame_start", "frame_end", "frame_step"]),
+        ("influences", ["max_influences", "method", "quantize"]),
+        ("palette", ["profile", "fit_faces"]),
+        ("verify", ["tolerance"]),
+    ],
+)
+def test_scene_settings_are_headed_as_the_scene_s(vb, panels, empty_scene, section, settings):
+    obj = tube(vb, empty_scene)
+    layout = RecordingLayout()
+    getattr(panels, f"draw_{section}")(layout, obj, empty_scene)
+    heading = ("label", f"Scene '{empty_scene.name}' settings", "SCENE_DATA")
+    assert heading in layout.calls
+    props = [c[1] for c in layout.calls if c[0] == "prop"]
+    assert props == settings
+    assert layout.calls.index(heading) < layout.calls.index(("prop", settings[0]))
+
+
+def _menu_operators(draw_function, scene) -> set[str]:
+    layout = RecordingLayout()
+    draw_function(SimpleNamespace(layout=layout), SimpleNamespace(scene=scene))
+    return set(layout.operators())
+
+
+def test_every_operator_is_in_a_menu_so_f3_finds_it(vb, panels, empty_scene):
+    tube(vb, empty_scene)
+    every = {f"vblend.{name[len('VBLEND_OT_'):]}" for name in dir(bpy.types) if name.startswith("VBLEND_OT_")}
+    assert {"vblend.build_palette", "vblend.select_over_palette"} <= every
+    submenu = _menu_operators(panels.VBLEND_MT_vertex_blending.draw, empty_scene)
+    assert submenu == every
+    for menu in ("VIEW3D_MT_object", "VIEW3D_MT_paint_weight"):
+        assert panels.draw_vertex_blending_menu in getattr(bpy.types, menu)._dyn_ui_initialize()
+    layout = RecordingLayout()
+    panels.draw_vertex_blending_menu(SimpleNamespace(layout=layout), None)
+    assert ("menu", "VBLEND_MT_vertex_blending") in layout.calls
+    assert bpy.types.VBLEND_MT_vertex_blending.bl_label == "Vertex Blending"
+    assert panels.draw_select_menu in bpy.types.VIEW3D_MT_select_edit_mesh._dyn_ui_initialize()
+    assert _menu_operators(panels.draw_select_menu, empty_scene) == {"vblend.select_over_limit", "vblend.select_over_palette"}

@@ -1,0 +1,183 @@
+"""Long operations in steps: a progress bar and Esc from the UI, synchronous headless and from Python.
+
+An operation is written as a generator that yields after each step (the
+value is ignored: the job counts the yields) and returns its result (``StopIteration.value``). Every
+change it makes to the scene while it runs (the current frame, modifiers
+paused in the viewport) sits in ``with`` blocks or ``try/finally`` inside the
+generator, and it writes nothing else before its last step: closing the
+generator (`StepJob.cancel`) unwinds them, so a cancelled operation leaves
+the file exactly as it was.
+
+`ModalJobOperator` runs a StepJob as the bake does (operators/bake.py):
+from the UI a timer event takes steps for about 50 ms and updates
+``window_manager.progress_*`` and the status bar, Esc cancels, other input
+waits; headless (no window: no events, no timers), on redo and from Python,
+``execute`` runs the same steps synchronously.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Generator
+
+import bpy
+
+from ..vblend_addon.errors import VBlendError
+from .common import guarded
+
+__all__ = ["StepJob", "run_steps", "ModalJobOperator"]
+
+Steps = Generator[None, None, object]
+
+# Time the modal operator spends on steps per timer event: the UI answers Esc within about this.
+MODAL_SLICE_SECONDS = 0.05
+
+
+class StepJob:
+    """One operation in steps (see the module docstring).
+
+    total : the steps the operation will take (the progress bar's end)
+    done  : the steps taken so far
+    """
+
+    def __init__(self, steps: Steps, total: int, result_of: Callable[[object], object] | None = None):
+        self.total = max(1, int(total))
+        self.done = 0
+        self.result = None
+        self.finished = False
+        self.cancelled = False
+        self._steps = steps
+        self._result_of = result_of
+
+    def step(self) -> bool:
+        """Take one step; True once the operation has returned (`result` is then set).
+
+        An error unwinds the generator before it propagates; the job is then over.
+        """
+        if self.finished:
+            return True
+        if self.cancelled:
+            raise RuntimeError("The operation was cancelled.")
+        try:
+            next(self._steps)
+            self.done = min(self.done + 1, self.total)
+        except StopIteration as stop:
+            self.result = stop.value if self._result_of is None else self._result_of(stop.value)
+            self.finished = True
+            self.done = self.total
+            return True
+        return False
+
+    def run_for(self, seconds: float) -> bool:
+        """Take steps for about ``seconds`` (at least one); True once finished."""
+        deadline = time.perf_counter() + seconds
+        while not self.step():
+            if time.perf_counter() >= deadline:
+                return False
+        return True
+
+    def run(self, progress: Callable[[int], None] | None = None):
+        """Step to the end; ``progress(done)`` after each step. Returns the result."""
+        while not self.step():
+            if progress is not None:
+                progress(self.done)
+        return self.result
+
+    def cancel(self) -> None:
+        """Stop and unwind: the scene is as before the job. Nothing happens once it has finished."""
+        if not self.finished and not self.cancelled:
+            self.cancelled = True
+            self._steps.close()  # GeneratorExit at the paused step runs every `finally`
+
+
+def run_steps(steps: Steps):
+    """The result of a step generator run to its end, synchronously."""
+    return StepJob(steps, 1).run()
+
+
+class ModalJobOperator:
+    """Mixin for an operator whose work is a StepJob: modal with progress from the UI, synchronous otherwise.
+
+    The operator defines ``make_job(context) -> StepJob`` (checks run there,
+    raising VBlendError before anything starts), ``finish(context, result) ->
+    set[str]`` (the write phase and the report) and ``job_status`` (the status
+    bar text while it runs).
+    """
+
+    job_status = "Working"
+
+    def make_job(self, context) -> StepJob:
+        raise NotImplementedError
+
+    def finish(self, context, result) -> set[str]:
+        raise NotImplementedError
+
+    def execute(self, context):
+        """Synchronous: headless (no window, no timers), redo, and scripts that call the operator."""
+
+        def work():
+            job = self.make_job(context)
+            wm = context.window_manager
+            wm.progress_begin(0, job.total)
+            try:
+                result = job.run(wm.progress_update)
+            finally:
+                wm.progress_end()
+            return self.finish(context, result)
+
+        return guarded(self, work)
+
+    def invoke(self, context, event):
+        """From the UI: a few steps per timer event, with a progress bar; Esc cancels."""
+        if bpy.app.background or context.window is None:  # no events, no timers
+            return self.execute(context)
+        try:
+            self._job = self.make_job(context)
+        except VBlendError as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, self._job.total)
+        self._timer = wm.event_timer_add(0.001, window=context.window)
+        wm.modal_handler_add(self)
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"{self.job_status}: Esc to cancel")
+        return {"RUNNING_MODAL"}
+
+    def _end_modal(self, context) -> None:
+        wm = context.window_manager
+        if getattr(self, "_timer", None) is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._end_modal(context)
+            self._job.cancel()
+            self.report({"INFO"}, f"{self.bl_label} cancelled: nothing was changed.")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            # The scene must not change under the job: other input waits.
+            return {"RUNNING_MODAL"}
+        try:
+            finished = self._job.run_for(MODAL_SLICE_SECONDS)
+        except VBlendError as error:  # already unwound
+            self._end_modal(context)
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        except BaseException:
+            self._end_modal(context)
+            raise
+        context.window_manager.progress_update(self._job.done)
+        if not finished:
+            return {"RUNNING_MODAL"}
+        self._end_modal(context)
+        return guarded(self, lambda: self.finish(context, self._job.result))
+
+    def cancel(self, context):
+        """Blender ends the modal itself (file load, window closed): unwind."""
+        self._end_modal(context)
+        self._job.cancel()

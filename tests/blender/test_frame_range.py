@@ -1,0 +1,74 @@
+"""An explicitly set frame range is the range used; the action's range applies when no range is given.
+
+The tube's action runs from frame 1 to 24 (demo.build_tube_rig), the scene
+from 1 to 24 as well, so a range of 5-6 can only come from the call.
+"""
+
+import json
+
+import bpy
+import pytest
+
+TUBE_RIG = {"bone_count": 3, "max_influences": 3}
+ACTION = list(range(1, 25))
+
+
+def verified_frames(tmp_path, **options) -> list[int]:
+    path = tmp_path / "verify.json"
+    assert bpy.ops.vblend.verify(report_path=str(path), **options) == {"FINISHED"}
+    return [f["frame"] for f in json.loads(path.read_text())["frames"]]
+
+
+def limit_poses(tmp_path, **options) -> str:
+    path = tmp_path / "limit.json"
+    assert bpy.ops.vblend.limit_influences(max_influences=2, report_path=str(path), **options) == {"FINISHED"}
+    return json.loads(path.read_text())["poses"]
+
+
+def baked_frames(vb, obj, **options) -> list[int]:
+    assert bpy.ops.vblend.bake_shape_keys(**options) == {"FINISHED"}
+    return [frame for frame, _key in vb.operators.bake.baked_keys(obj)]
+
+
+@pytest.mark.parametrize(
+    ("options", "frames"),
+    [
+        ({}, ACTION),
+        ({"frame_start": 5, "frame_end": 6}, [5, 6]),
+        ({"frame_start": 20}, [20, 21, 22, 23, 24, *range(25, 251)]),  # End keeps its default, 250
+        ({"frame_end": 3}, [1, 2, 3]),
+        ({"frame_step": 8}, [1, 9, 17]),  # a step alone keeps the action's range
+        ({"frame_start": 5, "frame_end": 6, "use_action_range": True}, ACTION),  # set, the switch wins
+        ({"use_action_range": False}, list(range(1, 251))),
+    ],
+    ids=["nothing", "start_and_end", "start", "end", "step", "action_range_set", "action_range_off"],
+)
+def test_verify_uses_the_range_it_is_given(vb, tube, tmp_path, options, frames):
+    assert verified_frames(tmp_path, **options) == frames
+
+
+@pytest.mark.parametrize(
+    ("options", "poses"),
+    [
+        ({}, "frames 1-24 (24)"),
+        ({"frame_start": 5, "frame_end": 6}, "frames 5-6 (2)"),
+        ({"frame_start": 5, "frame_end": 6, "use_action_range": True}, "frames 1-24 (24)"),
+    ],
+    ids=["nothing", "start_and_end", "action_range_set"],
+)
+def test_limit_influences_uses_the_range_it_is_given(vb, tube, tmp_path, options, poses):
+    assert limit_poses(tmp_path, **options) == poses
+
+
+@pytest.mark.parametrize(
+    ("options", "frames"),
+    [
+        ({}, ACTION),
+        ({"frame_start": 5, "frame_end": 6}, [5, 6]),
+        ({"frame_start": 5, "frame_end": 6, "use_action_range": True}, ACTION),
+    ],
+    ids=["nothing", "start_and_end", "action_range_set"],
+)
+def test_bake_uses_the_range_it_is_given(vb, tube, options, frames):
+    assert baked_frames(vb, tube[0], **options) == frames
+

@@ -1,0 +1,149 @@
+"""Progress and Esc on every long operation: Verify, Limit Influences, Build Palette and the panel's Refresh.
+
+Each operator runs a StepJob (operators/jobs.py), modal from the UI (a few
+steps per timer event, Esc cancels) and synchronous headless. Headless there
+are no events, so these tests drive the job object the operator's modal()
+steps, as the bake's test does: after any number of steps, a cancel leaves
+the saved file bit-identical to one saved before, and a job run to its end
+gives what the synchronous call gives.
+"""
+
+import hashlib
+import json
+
+import bpy
+import pytest
+from scene_tools import make_active, snapshot
+
+TUBE_RIG = {"bone_count": 4, "max_influences": 4}
+FRAMES = list(range(1, 9))
+
+
+def saved_bytes(tmp_path, name: str) -> str:
+    """The sha256 of the open file saved uncompressed as a copy (the session's file stays as it was)."""
+    path = tmp_path / f"{name}.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, compress=False)
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def jobs(vb, obj, scene):
+    """verb -> a function making the job the operator runs, on the tube."""
+    palette = vb.operators.palette
+    return {
+        "verify": lambda: vb.operators.verify.verify_job(obj, scene, FRAMES),
+        "limit_influences": lambda: vb.operators.influences.capping_job(
+            obj, scene, 2, "OPTIMAL", "NONE", FRAMES, "DROP_LOWEST"
+        ),
+        "build_palette": lambda: palette.palette_job(
+            obj, scene, palette.resolve_profile("CUSTOM", 3, 4), fit_faces=True, show_colors=True
+        ),
+        "refresh_facts": lambda: vb.operators.panels.facts_job(obj, scene),
+    }
+
+
+def result_dict(verb, result):
+    """What a job's result says, comparable between two runs (times aside)."""
+    if verb == "verify":
+        return result.to_dict()
+    if verb in ("limit_influences", "build_palette"):
+        return json.loads(json.dumps(result.report))
+    return result
+
+
+VERBS = ["verify", "limit_influences", "build_palette", "refresh_facts"]
+
+
+@pytest.fixture
+def rig(vb, tube):
+    obj, _arm = tube
+    make_active(obj)
+    scene = bpy.context.scene
+    scene.frame_set(7, subframe=0.25)
+    return obj, scene
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_the_job_steps_to_its_total_and_gives_what_the_synchronous_call_gives(vb, rig, verb):
+    obj, scene = rig
+    job = jobs(vb, obj, scene)[verb]()
+    seen = []
+    result = job.run(seen.append)
+    assert job.finished and job.done == job.total
+    assert seen == list(range(1, job.total))  # the bar moves one step at a time to the end, never past it
+    synchronous = {
+        "verify": lambda: vb.operators.verify.verify_object(obj, scene, FRAMES),
+        "limit_influences": lambda: vb.operators.influences.plan_capping(
+            obj, scene, 2, "OPTIMAL", "NONE", FRAMES, "DROP_LOWEST"
+        ),
+        "build_palette": lambda: vb.operators.palette.plan_palette(
+            obj, scene, vb.operators.palette.resolve_profile("CUSTOM", 3, 4), fit_faces=True, show_colors=True
+        ),
+        "refresh_facts": lambda: vb.operators.panels.compute_facts(obj, scene),
+    }[verb]()
+    assert result_dict(verb, result) == result_dict(verb, synchronous)
+
+
+@pytest.mark.parametrize("verb", VERBS)
+@pytest.mark.parametrize("where", ["before_the_first_step", "after_one_step", "midway", "before_the_last_step"])
+def test_cancel_leaves_the_file_bit_identical(vb, rig, tmp_path, verb, where):
+    obj, scene = rig
+    before, before_file = snapshot(vb, obj), saved_bytes(tmp_path, "before")
+    job = jobs(vb, obj, scene)[verb]()
+    steps = {"before_the_first_step": 0, "after_one_step": 1, "midway": job.total // 2, "before_the_last_step": job.total - 1}
+    for _ in range(steps[where]):
+        assert not job.step()
+    assert job.done == steps[where]
+    job.cancel()
+    assert not job.finished and job.cancelled
+    assert (scene.frame_current, scene.frame_subframe) == (7, 0.25)
+    assert snapshot(vb, obj) == before
+    assert saved_bytes(tmp_path, "after") == before_file
+    job.cancel()  # a second cancel does nothing
+    with pytest.raises(RuntimeError, match="cancelled"):
+        job.step()
+    # The operator still works afterwards.
+    assert getattr(bpy.ops.vblend, verb)() == {"FINISHED"}
+
+
+def test_verify_steps_frame_by_frame(vb, rig):
+    # One step per frame: Esc is answered between two frames, whatever the mesh's size.
+    obj, scene = rig
+    job = vb.operators.verify.verify_job(obj, scene, FRAMES)
+    assert job.total == len(FRAMES) + 1  # and the report
+    for k in range(1, len(FRAMES) + 1):
+        assert not job.step() and job.done == k
+    assert job.step() and job.result.passed
+
+
+def test_an_error_during_the_job_unwinds_it(vb, rig, tmp_path, monkeypatch):
+    obj, scene = rig
+    before, before_file = snapshot(vb, obj), saved_bytes(tmp_path, "before")
+    job = vb.operators.verify.verify_job(obj, scene, FRAMES)
+    assert not job.step()
+
+    class Fault(Exception):
+        pass
+
+    def failing(*_args, **_kwargs):
+        raise Fault("injected")
+
+    monkeypatch.setattr(vb.operators.bridge, "read_evaluated_positions", failing)
+    with pytest.raises(Fault):
+        job.step()
+    monkeypatch.undo()
+    assert (scene.frame_current, scene.frame_subframe) == (7, 0.25)
+    assert snapshot(vb, obj) == before and saved_bytes(tmp_path, "after") == before_file
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_invoke_without_a_window_runs_synchronously(vb, rig, verb):
+    assert bpy.app.background  # no events, no timers: the modal path cannot run
+    assert getattr(bpy.ops.vblend, verb)("INVOKE_DEFAULT") == {"FINISHED"}
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_every_long_operator_has_the_modal_path(vb, verb):
+    cls = getattr(bpy.types, f"VBLEND_OT_{verb}")
+    assert issubclass(cls, vb.operators.jobs.ModalJobOperator)
+    for method in ("invoke", "modal", "cancel", "execute"):
+        assert getattr(cls, method) is getattr(vb.operators.jobs.ModalJobOperator, method)
