@@ -14,7 +14,7 @@ Grammar (options come before the files)::
     palette  [--profile ID] [--palette-size N] [--fit-faces] [--save]
     bake     [--frames START:END[:STEP]] [--disable-modifier] [--save]
     export   --output PATH [--format GLB|NPZ] [--overwrite]
-    demo     [--output DIR]   (builds the demo rigs and runs every verb on them; takes no files)
+    demo     [--output DIR] [--render DIR]   (builds the demo rigs and runs every verb on them; takes no files)
 
 FILE may be .blend (opened with Python auto-execution off and without its UI),
 .glb/.gltf or .fbx (imported with Blender's bundled importers into an empty
@@ -209,6 +209,9 @@ def _parser() -> argparse.ArgumentParser:
     demo_cmd.add_argument("--json", metavar="PATH", help="write the JSON report lines here ('-' for stdout)")
     demo_cmd.add_argument(
         "--output", metavar="DIR", help="folder for the exported GLB and NPZ files (default: a new temporary folder)"
+    )
+    demo_cmd.add_argument(
+        "--render", metavar="DIR", help="also render each rig's capping-error heatmap and palette subsets as PNGs here"
     )
 
     cmd = verbs.add_parser("verify", help="compare vblend's deformation with Blender's, frame by frame")
@@ -1058,8 +1061,14 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
     return steps
 
 
-def _demo_lines(folder: str | None) -> list[dict]:
-    """One JSON line per demo rig, after running every step on it."""
+def _demo_lines(folder: str | None, pictures: str | None = None) -> list[dict]:
+    """One JSON line per demo rig, after running every step on it (and rendering its pictures into ``pictures``)."""
+    if pictures is not None:
+        if not os.path.isdir(pictures):
+            raise _UsageError(f"vblend demo: --render folder '{pictures}' does not exist")
+        existing = [p for name, *_rig in DEMO_RIGS for p in demo.picture_paths(pictures, name) if os.path.lexists(p)]
+        if existing:
+            raise _UsageError(f"vblend demo: --render: {', '.join(existing)} already exist; the demo replaces nothing")
     if folder is None:
         folder = tempfile.mkdtemp(prefix="vblend-demo-")
     elif not os.path.isdir(folder):
@@ -1086,6 +1095,9 @@ def _demo_lines(folder: str | None) -> list[dict]:
                 _say(f"'{obj.name}': {bones} bones, up to {influences} influences per vertex")
                 steps = _demo_steps(obj, scene, folder)
                 objects.append({"object": obj.name, "passed": all(s["passed"] for s in steps), "steps": steps})
+                if pictures is not None:
+                    objects[-1]["pictures"] = demo.render_pictures(obj, scene, pictures)
+                    _say(f"  pictures: {', '.join(objects[-1]['pictures'])}")
             passed = all(o["passed"] for o in objects)
             line.update(exit_code=EXIT_PASSED if passed else EXIT_FAILED, passed=passed)
         except VBlendError as error:
@@ -1143,7 +1155,7 @@ def main(argv: list[str], *, files_required: bool = False, stdout_closed: bool =
         if args.verb == "demo":
             try:
                 with output.quiet():
-                    lines = _demo_lines(args.output)
+                    lines = _demo_lines(args.output, args.render)
             except _UsageError as error:
                 print(error, file=sys.stderr)
                 return EXIT_BAD_INPUT

@@ -1,5 +1,8 @@
 """Built-in demo rigs: made from code, no files, no network.
 
+`render_pictures` renders a demo mesh's capping-error heatmap and palette
+subsets (``vblend demo --render DIR``, the README's pictures).
+
 `build_tube_rig` makes the D3D tutorial's case (a tube bent by two matrices)
 or a longer chain of bones, with smooth weights spread over neighbouring
 bones and a keyframed bend, so every vblend operator has something real to
@@ -9,13 +12,19 @@ work on.
 from __future__ import annotations
 
 import math
+import os
 
 import bpy
 import numpy as np
 
-from . import bridge
+from ..vblend_addon.errors import InvalidRigError, OutputPathError
+from ..vblend_addon.palette import subset_colors
+from . import bridge, files
+from .common import restored_frame
+from .names import CAPPING_HEATMAP, PICTURE_DATABLOCK, SUBSET_ATTRIBUTE, SUBSET_COLOR_ATTRIBUTE
+from .rig import require_mesh, resolve_frames
 
-__all__ = ["build_tube_rig", "tube_arrays", "chain_weights", "add_chain_armature"]
+__all__ = ["build_tube_rig", "tube_arrays", "chain_weights", "add_chain_armature", "render_pictures", "picture_paths"]
 
 
 def tube_arrays(rings: int, sides: int, length: float, radius: float):
@@ -126,3 +135,165 @@ def build_tube_rig(
     _keyframe_bend(arm, frames[0], frames[1], 0.6)
     scene.frame_start, scene.frame_end = frames
     return obj, arm
+
+
+# --- Pictures (vblend demo --render DIR) -------------------------------------------------------------
+
+# Square: the demo tubes curl at the middle of their action.
+PICTURE_SIZE = (480, 480)
+# Where the camera looks from, relative to the mesh's centre: the bend (about X) is seen side on.
+_VIEW_DIRECTION = np.array([1.0, -0.35, 0.3])
+_BACKGROUND = (0.06, 0.06, 0.07)
+# The pictures of one mesh: (file name suffix, the colour attribute shown).
+PICTURES = (("capping_error", CAPPING_HEATMAP), ("palette", SUBSET_COLOR_ATTRIBUTE))
+
+
+def picture_paths(folder: str, name: str) -> list[str]:
+    """The PNG files `render_pictures` writes for a mesh object named ``name``."""
+    stem = bpy.path.clean_name(name)
+    return [os.path.join(folder, f"{stem}_{suffix}.png") for suffix, _attribute in PICTURES]
+
+
+def _picture_colors(obj: bpy.types.Object, attribute: str) -> tuple[str, str, np.ndarray]:
+    """(domain, data_type, values) of the colours a picture shows, read from what Limit and Build Palette wrote."""
+    mesh = obj.data
+    if attribute == SUBSET_COLOR_ATTRIBUTE and attribute not in mesh.attributes:
+        if SUBSET_ATTRIBUTE not in mesh.attributes:
+            raise InvalidRigError(f"Mesh '{obj.name}' has no palette subsets ('{SUBSET_ATTRIBUTE}'): run Build Palette first.")
+        face_starts, _corners = bridge.read_face_corners(mesh)
+        _domain, _type, face_subset = bridge.read_attribute(mesh, SUBSET_ATTRIBUTE)
+        return "CORNER", "BYTE_COLOR", subset_colors(face_subset, face_starts)
+    if attribute not in mesh.attributes:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has no capping-error heatmap ('{attribute}'): run Limit Influences with Error Heatmap first."
+        )
+    return bridge.read_attribute(mesh, attribute)
+
+
+def _deformed_positions(obj: bpy.types.Object, scene: bpy.types.Scene, frame: int) -> np.ndarray:
+    """(V, 3) float32 world-space positions of the mesh as Blender deforms it at ``frame`` (the scene's frame is kept).
+
+    When a modifier after the armature changes the vertex count, the rest shape.
+    """
+    with restored_frame(scene):
+        scene.frame_set(frame)
+        local = bridge.read_evaluated_positions(obj, bpy.context.evaluated_depsgraph_get())
+    if len(local) != len(obj.data.vertices):
+        local = bridge.read_positions(obj.data)
+    matrix = np.asarray(obj.matrix_world, np.float64)
+    return (local.astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]).astype(np.float32)
+
+
+def _framing(world: np.ndarray):
+    """(camera location, rotation, orthographic scale) that frame (V, 3) world positions in the picture."""
+    from mathutils import Matrix, Vector
+
+    world = world.astype(np.float64)
+    centre = (world.min(axis=0) + world.max(axis=0)) / 2
+    direction = _VIEW_DIRECTION / np.linalg.norm(_VIEW_DIRECTION)
+    extent = float(np.linalg.norm(world.max(axis=0) - world.min(axis=0))) or 1.0
+    location = Vector(centre + direction * extent * 2)
+    rotation = (Vector(centre) - location).to_track_quat("-Z", "Y").to_euler()
+    # The mesh's extent across and up the picture, in camera space.
+    to_camera = np.asarray(Matrix.LocRotScale(location, rotation, None).inverted(), np.float64)
+    seen = world @ to_camera[:3, :3].T
+    width, height = np.ptp(seen[:, 0]), np.ptp(seen[:, 1])
+    # An orthographic camera's scale spans the picture's longer side.
+    aspect = PICTURE_SIZE[0] / PICTURE_SIZE[1]
+    return location, rotation, 1.15 * (max(width, height * aspect) if aspect >= 1 else max(height, width / aspect))
+
+
+def _emission_material(attribute: str) -> bpy.types.Material:
+    """For Cycles: the colour attribute as emitted light, so the picture shows the colours themselves."""
+    material = bpy.data.materials.new(PICTURE_DATABLOCK)
+    if material.node_tree is None:  # 5.0 gives every new material its node tree
+        material.use_nodes = True
+    nodes = material.node_tree.nodes
+    nodes.clear()
+    colour = nodes.new("ShaderNodeVertexColor")
+    colour.layer_name = attribute
+    emission = nodes.new("ShaderNodeEmission")
+    output = nodes.new("ShaderNodeOutputMaterial")
+    material.node_tree.links.new(colour.outputs["Color"], emission.inputs["Color"])
+    material.node_tree.links.new(emission.outputs["Emission"], output.inputs["Surface"])
+    return material
+
+
+def render_pictures(
+    obj: bpy.types.Object, scene: bpy.types.Scene, folder: str, engine: str = "BLENDER_WORKBENCH"
+) -> list[str]:
+    """Render PNGs of ``obj`` at the middle of its action: its capping-error heatmap and its palette subsets.
+
+    Blender's own renderer on the CPU, headless: Workbench with flat light (the
+    colours as they are), or Cycles on the CPU with 4 samples (an emission
+    shader). What is rendered is a plain mesh of the frame's deformed shape
+    with the colours, in a scene of its own, all removed afterwards: the file
+    is as before. Each PNG is written atomically and never over an existing
+    file (OutputPathError, before anything is rendered). Returns the paths.
+    """
+    require_mesh(obj)
+    if not os.path.isdir(folder):
+        raise OutputPathError(f"Picture folder '{folder}' does not exist.")
+    existing = [path for path in picture_paths(folder, obj.name) if os.path.lexists(path)]
+    if existing:
+        raise OutputPathError(f"'{existing[0]}' already exists: vblend renders no picture over a file.")
+    frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Render")
+    world = _deformed_positions(obj, scene, frames[len(frames) // 2])
+    location, rotation, ortho_scale = _framing(world)
+    colours = [(suffix, attribute, _picture_colors(obj, attribute)) for suffix, attribute in PICTURES]
+    face_starts, corner_verts = bridge.read_face_corners(obj.data)
+    created: list = []  # (bpy.data collection, datablock) to remove afterwards
+    images = set(bpy.data.images)
+    try:
+        stage = bpy.data.scenes.new(PICTURE_DATABLOCK)
+        created.append((bpy.data.scenes, stage))
+        # The frame's shape as a plain mesh: nothing to evaluate, the user's mesh untouched.
+        shape = bridge.new_mesh(PICTURE_DATABLOCK, world, np.diff(face_starts), corner_verts)
+        created.append((bpy.data.meshes, shape))
+        copy = bpy.data.objects.new(PICTURE_DATABLOCK, shape)
+        created.append((bpy.data.objects, copy))
+        stage.collection.objects.link(copy)
+        camera = bpy.data.objects.new(PICTURE_DATABLOCK, bpy.data.cameras.new(PICTURE_DATABLOCK))
+        created += [(bpy.data.objects, camera), (bpy.data.cameras, camera.data)]
+        camera.data.type = "ORTHO"
+        camera.data.ortho_scale = ortho_scale
+        camera.location, camera.rotation_euler = location, rotation
+        stage.collection.objects.link(camera)
+        stage.camera = camera
+        stage.world = bpy.data.worlds.new(PICTURE_DATABLOCK)
+        created.append((bpy.data.worlds, stage.world))
+        stage.world.color = _BACKGROUND
+        render = stage.render
+        render.engine = engine
+        render.resolution_x, render.resolution_y = PICTURE_SIZE
+        render.resolution_percentage = 100
+        render.image_settings.file_format = "PNG"
+        render.use_file_extension = False
+        if engine == "CYCLES":
+            stage.cycles.device = "CPU"
+            stage.cycles.samples = 4
+        else:
+            stage.display.shading.light = "FLAT"
+            stage.display.shading.color_type = "VERTEX"  # "Attribute" in the UI
+        paths = []
+        for (_suffix, attribute, (domain, data_type, values)), path in zip(colours, picture_paths(folder, obj.name), strict=True):
+            bridge.write_attribute(shape, attribute, domain, data_type, values)
+            shape.color_attributes.active_color_name = attribute
+            if engine == "CYCLES":
+                material = _emission_material(attribute)
+                created.append((bpy.data.materials, material))
+                shape.materials.clear()
+                shape.materials.append(material)
+
+            def produce(temp: str, stage=stage) -> None:
+                stage.render.filepath = temp
+                bpy.ops.render.render(write_still=True, scene=stage.name)
+
+            paths.append(files.write_via(path, produce, suffix=".png", overwrite=False))
+        return paths
+    finally:
+        # Objects first, so that no datablock is removed while an object still uses it.
+        for collection, datablock in sorted(created, key=lambda item: item[0] != bpy.data.objects):
+            collection.remove(datablock)
+        for image in [i for i in bpy.data.images if i not in images and i.type == "RENDER_RESULT"]:
+            bpy.data.images.remove(image)  # the render's "Render Result", if this made it

@@ -21,6 +21,7 @@ __all__ = [
     "CAPPING_HEATMAP",
     "LIMIT_PROPERTIES",
     "PALETTES_PROPERTY",
+    "PICTURE_DATABLOCK",
     "PALETTE_FIT_FACES_PROPERTY",
     "PALETTE_INFLUENCES_PROPERTY",
     "PALETTE_PROFILE_PROPERTY",
@@ -98,6 +99,8 @@ _BAKED_NAME = re.compile(rf"^{BAKED_PREFIX}(-?\d+)$")
 
 # Temporary names while reading (bridge.py): objects, node groups, modifiers, groups and attributes.
 TEMP_PREFIX = ".vblend_tmp"
+# The scene, mesh copy, camera, world and material `demo.render_pictures` makes and removes again.
+PICTURE_DATABLOCK = ".vblend_picture"
 # A vertex group renamed for the read because an attribute has its name.
 READ_RENAME_PREFIX = "vblend_read_"
 
