@@ -139,7 +139,7 @@ def build_tube_rig(
 
 # --- Pictures (vblend demo --render DIR) -------------------------------------------------------------
 
-# Square: the demo tubes curl at the middle of their action.
+# Square: the demo tubes bend a third into their action.
 PICTURE_SIZE = (480, 480)
 # Where the camera looks from, relative to the mesh's centre: the bend (about X) is seen side on.
 _VIEW_DIRECTION = np.array([1.0, -0.35, 0.3])
@@ -222,7 +222,7 @@ def _emission_material(attribute: str) -> bpy.types.Material:
 def render_pictures(
     obj: bpy.types.Object, scene: bpy.types.Scene, folder: str, engine: str = "BLENDER_WORKBENCH"
 ) -> list[str]:
-    """Render PNGs of ``obj`` at the middle of its action: its capping-error heatmap and its palette subsets.
+    """Render PNGs of ``obj`` a third into its action: its capping-error heatmap and its palette subsets.
 
     Blender's own renderer on the CPU, headless: Workbench with flat light (the
     colours as they are), or Cycles on the CPU with 4 samples (an emission
@@ -238,7 +238,7 @@ def render_pictures(
     if existing:
         raise OutputPathError(f"'{existing[0]}' already exists: vblend renders no picture over a file.")
     frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Render")
-    world = _deformed_positions(obj, scene, frames[len(frames) // 2])
+    world = _deformed_positions(obj, scene, frames[len(frames) // 3])
     location, rotation, ortho_scale = _framing(world)
     colours = [(suffix, attribute, _picture_colors(obj, attribute)) for suffix, attribute in PICTURES]
     face_starts, corner_verts = bridge.read_face_corners(obj.data)
@@ -268,6 +268,7 @@ def render_pictures(
         render.resolution_x, render.resolution_y = PICTURE_SIZE
         render.resolution_percentage = 100
         render.image_settings.file_format = "PNG"
+        render.image_settings.compression = 90
         render.use_file_extension = False
         if engine == "CYCLES":
             stage.cycles.device = "CPU"
