@@ -32,3 +32,17 @@ def test_the_file_name_suffix_follows_the_format(vb, fmt, suffix):
 def test_file_export_menu_lists_pre_skinned_frames(vb):
     entry = vb.operators.export._export_menu_entry
     assert entry in bpy.types.TOPBAR_MT_file_export._dyn_ui_initialize()
+
+
+@pytest.mark.parametrize("last_path", ["", "/somewhere/last.glb"])
+def test_invoke_opens_the_file_browser_even_when_a_path_is_set(vb, last_path):
+    # Headless there is no window: the window manager is a stand-in that records what invoke asks of it.
+    # A path restored from the last export must not make a click re-export to it without asking.
+    cls = vb.operators.export.VBLEND_OT_export_frames
+    browsers = []
+    operator = type("Invoked", (), {"filepath": last_path, "format": "GLB", "filename_ext": ".glb"})()
+    context = type("Context", (), {"window_manager": type("WM", (), {"fileselect_add": staticmethod(browsers.append)})(),
+                                   "blend_data": bpy.data})()
+    assert cls.invoke(operator, context, None) == {"RUNNING_MODAL"}
+    assert browsers == [operator]
+    assert operator.filepath == (last_path or "Untitled.glb")  # an unsaved file: ExportHelper names it so
