@@ -52,7 +52,7 @@ from .common import (
     uses_action_range,
     write_json_report,
 )
-from .jobs import ModalJobOperator, StepJob, run_steps
+from .jobs import ModalJobOperator, Offload, StepJob, run_steps
 from .names import (
     BACKUP_EDITED,
     BACKUP_GROUP_ATTR,
@@ -296,8 +296,10 @@ def plan_capping_steps(
             bones = len(deform.bone_names)
             require_memory(_LIMIT, f"the pose set of {len(frames)} frames x {bones} bones", 2 * 128 * len(frames) * bones)
         positions, matrices, pose_source = yield from _pose_set(rig, scene, frames)
-    capped = cap_influences(deform.influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
-    yield
+    # The engine alone (OPTIMAL: seconds on big meshes): on a worker thread in the modal path.
+    capped = yield Offload(
+        lambda: cap_influences(deform.influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
+    )
 
     column = {name: g for g, name in enumerate(group_names)}
     bone_columns = [column[name] for name in deform.bone_names]
@@ -322,8 +324,9 @@ def plan_capping_steps(
     report["groups_changed"] = [group_names[g] for g in changed]
     report["shared_with"] = shared_with
     if compare_method is not None:
-        other = cap_influences(deform.influences, max_influences, compare_method, positions, matrices[:, :, :3, :], quantize)
-        yield
+        other = yield Offload(
+            lambda: cap_influences(deform.influences, max_influences, compare_method, positions, matrices[:, :, :3, :], quantize)
+        )
         report["comparison"] = {method: report["error"], compare_method: other.report.to_dict()["error"]}
     return CappingPlan(
         obj,

@@ -1,7 +1,8 @@
 """Long operations in steps: a progress bar and Esc from the UI, synchronous headless and from Python.
 
-An operation is written as a generator that yields after each step (the
-value is ignored: the job counts the yields) and returns its result (``StopIteration.value``). Every
+An operation is written as a generator that yields after each step (None,
+or an `Offload` of engine work whose result it receives; the job counts the
+yields) and returns its result (``StopIteration.value``). Every
 change it makes to the scene while it runs (the current frame, modifiers
 paused in the viewport) sits in ``with`` blocks or ``try/finally`` inside the
 generator, and it writes nothing else before its last step: closing the
@@ -17,6 +18,7 @@ waits; headless (no window: no events, no timers), on redo and from Python,
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Generator
 
@@ -25,19 +27,47 @@ import bpy
 from ..vblend_addon.errors import VBlendError
 from .common import guarded
 
-__all__ = ["StepJob", "run_steps", "ModalJobOperator"]
+__all__ = ["Offload", "StepJob", "run_steps", "ModalJobOperator"]
 
-Steps = Generator[None, None, object]
+Steps = Generator["Offload | None", object, object]
 
 # Time the modal operator spends on steps per timer event: the UI answers Esc within about this.
 MODAL_SLICE_SECONDS = 0.05
 
 
+class Offload:
+    """Yielded by a step generator: work that touches no Blender data (the engine's numpy), whose result it receives.
+
+    In the modal path it runs on a worker thread (numpy releases the GIL), so
+    the UI keeps answering, Esc included, during a long capping or partition;
+    otherwise it runs in place. A cancel while it runs unwinds the generator
+    at once; the worker's result, when it comes, is dropped.
+    """
+
+    def __init__(self, work: Callable[[], object]):
+        self.work = work
+
+
+class _Worker(threading.Thread):
+    def __init__(self, work: Callable[[], object]):
+        super().__init__(name="vblend-step", daemon=True)
+        self._work = work
+        self.result = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.result = self._work()
+        except BaseException as error:  # handed to the generator on the main thread
+            self.error = error
+
+
 class StepJob:
     """One operation in steps (see the module docstring).
 
-    total : the steps the operation will take (the progress bar's end)
-    done  : the steps taken so far
+    total    : the steps the operation will take (the progress bar's end)
+    done     : the steps taken so far
+    threaded : run `Offload` work on a worker thread (the modal path sets it)
     """
 
     def __init__(self, steps: Steps, total: int, result_of: Callable[[object], object] | None = None):
@@ -46,39 +76,66 @@ class StepJob:
         self.result = None
         self.finished = False
         self.cancelled = False
+        self.threaded = False
         self._steps = steps
         self._result_of = result_of
+        self._worker: _Worker | None = None
+
+    @property
+    def waiting(self) -> bool:
+        """True while offloaded work runs on the worker thread."""
+        return self._worker is not None and self._worker.is_alive()
 
     def step(self) -> bool:
         """Take one step; True once the operation has returned (`result` is then set).
 
-        An error unwinds the generator before it propagates; the job is then over.
+        While offloaded work runs (threaded), returns False at once. An error
+        unwinds the generator before it propagates; the job is then over.
         """
         if self.finished:
             return True
         if self.cancelled:
             raise RuntimeError("The operation was cancelled.")
+        if self._worker is not None:
+            if self._worker.is_alive():
+                return False
+            worker, self._worker = self._worker, None
+            if worker.error is not None:
+                return self._resume(error=worker.error)
+            return self._resume(worker.result)
+        return self._resume(None)
+
+    def _resume(self, value=None, error: BaseException | None = None) -> bool:
         try:
-            next(self._steps)
-            self.done = min(self.done + 1, self.total)
+            yielded = self._steps.throw(error) if error is not None else self._steps.send(value)
         except StopIteration as stop:
             self.result = stop.value if self._result_of is None else self._result_of(stop.value)
             self.finished = True
             self.done = self.total
             return True
+        if isinstance(yielded, Offload):
+            # Its result goes to the generator on the next step, as any step's would.
+            self._worker = _Worker(yielded.work)
+            if self.threaded:
+                self._worker.start()
+            else:
+                self._worker.run()  # in place, on this thread
+        self.done = min(self.done + 1, self.total)
         return False
 
     def run_for(self, seconds: float) -> bool:
-        """Take steps for about ``seconds`` (at least one); True once finished."""
+        """Take steps for about ``seconds`` (at least one); True once finished. Returns early while work is offloaded."""
         deadline = time.perf_counter() + seconds
         while not self.step():
-            if time.perf_counter() >= deadline:
+            if self.waiting or time.perf_counter() >= deadline:
                 return False
         return True
 
     def run(self, progress: Callable[[int], None] | None = None):
         """Step to the end; ``progress(done)`` after each step. Returns the result."""
         while not self.step():
+            if self.waiting:
+                self._worker.join()
             if progress is not None:
                 progress(self.done)
         return self.result
@@ -87,6 +144,7 @@ class StepJob:
         """Stop and unwind: the scene is as before the job. Nothing happens once it has finished."""
         if not self.finished and not self.cancelled:
             self.cancelled = True
+            self._worker = None  # a running worker finishes on its own; its result is dropped
             self._steps.close()  # GeneratorExit at the paused step runs every `finally`
 
 
@@ -136,6 +194,7 @@ class ModalJobOperator:
         except VBlendError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
+        self._job.threaded = True  # engine work on a worker thread: the UI answers meanwhile
         wm = context.window_manager
         wm.progress_begin(0, self._job.total)
         self._timer = wm.event_timer_add(0.001, window=context.window)

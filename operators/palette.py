@@ -64,7 +64,7 @@ from .common import (
     show_color_attribute,
     write_json_report,
 )
-from .jobs import ModalJobOperator, StepJob, run_steps
+from .jobs import ModalJobOperator, Offload, StepJob, run_steps
 from .names import PALETTE_FIT_FACES_PROPERTY as FIT_FACES_PROPERTY
 from .names import PALETTE_INFLUENCES_PROPERTY as INFLUENCES_PROPERTY
 from .names import PALETTE_PROFILE_PROPERTY as PROFILE_PROPERTY
@@ -259,18 +259,20 @@ def plan_palette_steps(
         face_starts, corner_verts = bridge.read_face_corners(obj.data)
         _check_vertex_influences(obj, influences, corner_verts, bone_names, profile, fit_faces)
         try:
-            part = partition_palette(
-                face_starts,
-                corner_verts,
-                influences,
-                size,
-                bone_count=len(bone_names),
-                fit_faces=fit_faces,
-                bone_names=bone_names,
+            # The engine alone: on a worker thread in the modal path.
+            part = yield Offload(
+                lambda: partition_palette(
+                    face_starts,
+                    corner_verts,
+                    influences,
+                    size,
+                    bone_count=len(bone_names),
+                    fit_faces=fit_faces,
+                    bone_names=bone_names,
+                )
             )
         except PaletteFitError as error:
             raise PaletteFitError(f"Mesh '{obj.name}': {error}") from None
-        yield
         fitting = yield from _fitting_error(rig, influences, part, frames, scene)
         source = fingerprint_from_influences(mod.influences, bone_names, (face_starts, corner_verts))
         modifier_label = mod.name

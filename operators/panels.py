@@ -33,7 +33,7 @@ from ..vblend_addon.facts import subsets_per_profile, weight_facts
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, verify
-from .jobs import ModalJobOperator, StepJob, run_steps
+from .jobs import ModalJobOperator, Offload, StepJob, run_steps
 from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE, is_baked_key_name
 from .polls import mesh_poll
 from .rig import deforming_armatures, require_finite_positions, require_mesh
@@ -124,8 +124,9 @@ def facts_steps(obj: bpy.types.Object, scene: bpy.types.Scene):
     yield
     histogram, unnormalized, undeformed, invalid = weight_facts(weights)
     yield
-    subsets = subsets_per_profile(*bridge.read_face_corners(obj.data), weights) if not invalid else ()
-    yield
+    faces = bridge.read_face_corners(obj.data)
+    # The engine alone: on a worker thread in the modal path.
+    subsets = (yield Offload(lambda: subsets_per_profile(*faces, weights))) if not invalid else ()
     written = _written_data_status(obj.data, names, weights)
     return MeshFacts(
         vertex_count=len(obj.data.vertices),

@@ -147,3 +147,56 @@ def test_every_long_operator_has_the_modal_path(vb, verb):
     assert issubclass(cls, vb.operators.jobs.ModalJobOperator)
     for method in ("invoke", "modal", "cancel", "execute"):
         assert getattr(cls, method) is getattr(vb.operators.jobs.ModalJobOperator, method)
+
+
+# The modal path runs the engine's long work (capping, partition, draw-call counts) on a worker thread.
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_threaded_the_job_gives_the_same_result(vb, rig, verb):
+    obj, scene = rig
+    synchronous = jobs(vb, obj, scene)[verb]().run()
+    job = jobs(vb, obj, scene)[verb]()
+    job.threaded = True
+    waited = False
+    while not job.step():
+        while job.waiting:  # the UI's timer events come back meanwhile
+            waited = True
+            job._worker.join(0.001)
+    assert waited == (verb != "verify")  # verify has no engine-only step: it compares Blender's frames
+    assert result_dict(verb, job.result) == result_dict(verb, synchronous)
+
+
+@pytest.mark.parametrize(
+    ("verb", "module", "engine_function"),
+    [
+        ("limit_influences", "influences", "cap_influences"),
+        ("build_palette", "palette", "partition_palette"),
+        ("refresh_facts", "panels", "subsets_per_profile"),
+    ],
+)
+def test_esc_while_the_worker_runs_unwinds_at_once(vb, rig, tmp_path, monkeypatch, verb, module, engine_function):
+    import threading
+
+    obj, scene = rig
+    before, before_file = snapshot(vb, obj), saved_bytes(tmp_path, "before")
+    release = threading.Event()
+    original = getattr(getattr(vb.operators, module), engine_function)
+
+    def held(*args, **kwargs):
+        release.wait()
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(getattr(vb.operators, module), engine_function, held)
+    job = jobs(vb, obj, scene)[verb]()
+    job.threaded = True
+    while not job.waiting:
+        assert not job.step()
+    worker = job._worker
+    job.cancel()  # Esc: the scene is put back now, without waiting for the worker
+    assert (scene.frame_current, scene.frame_subframe) == (7, 0.25)
+    release.set()
+    worker.join()
+    assert snapshot(vb, obj) == before and saved_bytes(tmp_path, "after") == before_file
+    with pytest.raises(RuntimeError, match="cancelled"):
+        job.step()
