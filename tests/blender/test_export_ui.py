@@ -45,4 +45,5 @@ def test_invoke_opens_the_file_browser_even_when_a_path_is_set(vb, last_path):
                                    "blend_data": bpy.data})()
     assert cls.invoke(operator, context, None) == {"RUNNING_MODAL"}
     assert browsers == [operator]
-    assert operator.filepath == (last_path or "Untitled.glb")  # an unsaved file: ExportHelper names it so
+    # An unsaved file: ExportHelper names it Untitled (4.5+; 4.2 writes untitled).
+    assert operator.filepath == last_path if last_path else operator.filepath.lower() == "untitled.glb"

@@ -19,11 +19,23 @@ TUBE_RIG = {"bone_count": 4, "max_influences": 4}
 FRAMES = list(range(1, 9))
 
 
-def saved_bytes(tmp_path, name: str) -> str:
-    """The sha256 of the open file saved uncompressed as a copy (the session's file stays as it was)."""
-    path = tmp_path / f"{name}.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, compress=False)
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def saved_bytes(tmp_path, name: str) -> str | None:
+    """The sha256 of the open file saved uncompressed as a copy (the session's file stays as it was).
+
+    None where two saves of one state differ: Blender 4.2 writes memory
+    addresses into the file (5.0 does not); there `snapshot` alone compares.
+    """
+    digests = set()
+    for attempt in (1, 2):
+        path = tmp_path / f"{name}{attempt}.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, compress=False)
+        digests.add(hashlib.sha256(path.read_bytes()).hexdigest())
+    return digests.pop() if len(digests) == 1 else None
+
+
+def assert_same_file(tmp_path, before: str | None) -> None:
+    if before is not None:
+        assert saved_bytes(tmp_path, "after") == before
 
 
 def jobs(vb, obj, scene):
@@ -97,7 +109,7 @@ def test_cancel_leaves_the_file_bit_identical(vb, rig, tmp_path, verb, where):
     assert not job.finished and job.cancelled
     assert (scene.frame_current, scene.frame_subframe) == (7, 0.25)
     assert snapshot(vb, obj) == before
-    assert saved_bytes(tmp_path, "after") == before_file
+    assert_same_file(tmp_path, before_file)
     job.cancel()  # a second cancel does nothing
     with pytest.raises(RuntimeError, match="cancelled"):
         job.step()
@@ -132,7 +144,8 @@ def test_an_error_during_the_job_unwinds_it(vb, rig, tmp_path, monkeypatch):
         job.step()
     monkeypatch.undo()
     assert (scene.frame_current, scene.frame_subframe) == (7, 0.25)
-    assert snapshot(vb, obj) == before and saved_bytes(tmp_path, "after") == before_file
+    assert snapshot(vb, obj) == before
+    assert_same_file(tmp_path, before_file)
 
 
 @pytest.mark.parametrize("verb", VERBS)
@@ -158,12 +171,14 @@ def test_threaded_the_job_gives_the_same_result(vb, rig, verb):
     synchronous = jobs(vb, obj, scene)[verb]().run()
     job = jobs(vb, obj, scene)[verb]()
     job.threaded = True
-    waited = False
+    threads = set()
     while not job.step():
+        if job._worker is not None:
+            threads.add(job._worker.ident)  # started, on a thread of its own
         while job.waiting:  # the UI's timer events come back meanwhile
-            waited = True
             job._worker.join(0.001)
-    assert waited == (verb != "verify")  # verify has no engine-only step: it compares Blender's frames
+    assert None not in threads
+    assert bool(threads) == (verb != "verify")  # verify has no engine-only step: it compares Blender's frames
     assert result_dict(verb, job.result) == result_dict(verb, synchronous)
 
 
@@ -197,6 +212,7 @@ def test_esc_while_the_worker_runs_unwinds_at_once(vb, rig, tmp_path, monkeypatc
     assert (scene.frame_current, scene.frame_subframe) == (7, 0.25)
     release.set()
     worker.join()
-    assert snapshot(vb, obj) == before and saved_bytes(tmp_path, "after") == before_file
+    assert snapshot(vb, obj) == before
+    assert_same_file(tmp_path, before_file)
     with pytest.raises(RuntimeError, match="cancelled"):
         job.step()
