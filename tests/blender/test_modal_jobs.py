@@ -20,17 +20,22 @@ FRAMES = list(range(1, 9))
 
 
 def saved_bytes(tmp_path, name: str) -> str | None:
-    """The sha256 of the open file saved uncompressed as a copy (the session's file stays as it was).
+    """The sha256 of the open file saved uncompressed as a copy, twice (the session's file stays as it was).
 
-    None where two saves of one state differ: Blender 4.2 writes memory
-    addresses into the file (5.0 does not); there `snapshot` alone compares.
+    None before Blender 5.0, where `snapshot` alone compares: 4.2 and 4.5 write
+    memory addresses into the file (on 4.2 two saves of one state differ, on
+    4.5 an array Blender re-allocated while reading changes them; measured),
+    5.0 writes the same bytes for the same data.
     """
+    if bpy.app.version < (5, 0):
+        return None
     digests = set()
     for attempt in (1, 2):
         path = tmp_path / f"{name}{attempt}.blend"
         bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, compress=False)
         digests.add(hashlib.sha256(path.read_bytes()).hexdigest())
-    return digests.pop() if len(digests) == 1 else None
+    assert len(digests) == 1, "two saves of one state differ"
+    return digests.pop()
 
 
 def assert_same_file(tmp_path, before: str | None) -> None:
