@@ -13,7 +13,7 @@ from bpy.props import IntProperty
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -24,15 +24,19 @@ class FrameRangeProperties:
     frame_step: IntProperty(name="Step", default=1, min=1)
 
 
-def poll_active_object(cls, context) -> bool:
-    """Poll for operators on the active mesh.
+def uses_action_range(operator: bpy.types.Operator) -> bool:
+    """Whether an operator with FrameRangeProperties and ``use_action_range`` takes the action's range.
 
-    A non-mesh passes, so that execute can name the object and its type.
+    Action Range set (a panel button, the redo panel, a script): as set. Not
+    set: a script that gives frame_start or frame_end gets that range, else
+    the action's range applies (the property's default).
     """
-    if context.active_object is None:
-        cls.poll_message_set("Select a mesh that an armature deforms")
+    props = operator.properties
+    if props.is_property_set("use_action_range"):
+        return operator.use_action_range
+    if props.is_property_set("frame_start") or props.is_property_set("frame_end"):
         return False
-    return True
+    return operator.use_action_range
 
 
 def guarded(operator: bpy.types.Operator, work) -> set[str]:

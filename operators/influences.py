@@ -45,13 +45,14 @@ from .common import (
     frame_range,
     guarded,
     heat_colors,
-    poll_active_object,
     require_free_attribute_names,
     require_memory,
     restored_frame,
     show_color_attribute,
+    uses_action_range,
     write_json_report,
 )
+from .jobs import ModalJobOperator, Offload, StepJob, run_steps
 from .names import (
     BACKUP_EDITED,
     BACKUP_GROUP_ATTR,
@@ -67,6 +68,7 @@ from .names import (
 )
 from .names import CAPPING_HEATMAP as HEATMAP
 from .names import LIMIT_PROPERTIES as _PROPERTIES
+from .polls import mesh_poll, poll_with_message, refusal
 from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
 from .rig import (
     action_frames,
@@ -219,7 +221,10 @@ def _merged_backup(mesh, group_names: list[str], old: np.ndarray, new: np.ndarra
 
 
 def _pose_set(rig, scene, frames: list[int] | None):
-    """Input positions (V, 3) float32 and mesh-space deform matrices (P, B, 4, 4) float64."""
+    """Input positions (V, 3) float32 and mesh-space deform matrices (P, B, 4, 4) float64.
+
+    A step generator (operators/jobs.py): yields after each frame read.
+    """
     depsgraph = bpy.context.evaluated_depsgraph_get()
     positions = rig.input_positions(depsgraph)
     if frames:
@@ -228,6 +233,7 @@ def _pose_set(rig, scene, frames: list[int] | None):
             for frame in frames:
                 scene.frame_set(frame)
                 stack.append(rig.mesh_space_matrices(bpy.context.evaluated_depsgraph_get()))
+                yield
         return positions, np.stack(stack), f"frames {frames[0]}-{frames[-1]} ({len(frames)})"
     pose = rig.poses(depsgraph)[0]
     heads = pose.rest_matrices[:, :3, 3]
@@ -255,6 +261,42 @@ def plan_capping(
     envelopes_as_weights : turn the bone envelopes' influence into weights first
                            (`rig.envelope_weights`), its error under ``envelope_weights``
     """
+    return run_steps(
+        plan_capping_steps(obj, scene, max_influences, method, quantize, frames, compare_method, envelopes_as_weights)
+    )
+
+
+def capping_step_count(frames: list[int] | None, compare_method: str | None) -> int:
+    """The steps `plan_capping_steps` takes: the rig read, each frame, the capping, the comparison, the report."""
+    return 3 + len(frames or ()) + (compare_method is not None)
+
+
+def capping_job(
+    obj,
+    scene,
+    max_influences: int,
+    method: str,
+    quantize: str,
+    frames: list[int] | None,
+    compare_method: str | None = None,
+    envelopes_as_weights: bool = False,
+) -> StepJob:
+    """Limit's planning as a StepJob (what the operator runs, modal or not); its result is the CappingPlan."""
+    steps = plan_capping_steps(obj, scene, max_influences, method, quantize, frames, compare_method, envelopes_as_weights)
+    return StepJob(steps, capping_step_count(frames, compare_method))
+
+
+def plan_capping_steps(
+    obj,
+    scene,
+    max_influences: int,
+    method: str,
+    quantize: str,
+    frames: list[int] | None,
+    compare_method: str | None = None,
+    envelopes_as_weights: bool = False,
+):
+    """`plan_capping` as steps (operators/jobs.py); returns the CappingPlan. It writes nothing."""
     require_mesh(obj)
     require_editable(obj)
     bridge.require_no_temporary_names(obj)
@@ -276,12 +318,16 @@ def plan_capping(
         written = [STREAM_WEIGHTS, STREAM_INDICES, HEATMAP] + _backup_attribute_names(len(group_names) + 1)
         require_free_attribute_names(obj, written, "Limit Influences")
         all_weights = rig.reader.read_weights(group_names)
+        yield
         if frames:
             # The pose set: (P, B, 4, 4) float64, held twice while it is stacked.
             bones = len(deform.bone_names)
             require_memory(_LIMIT, f"the pose set of {len(frames)} frames x {bones} bones", 2 * 128 * len(frames) * bones)
-        positions, matrices, pose_source = _pose_set(rig, scene, frames)
-    capped = cap_influences(source_influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
+        positions, matrices, pose_source = yield from _pose_set(rig, scene, frames)
+    # The engine alone (OPTIMAL: seconds on big meshes): on a worker thread in the modal path.
+    capped = yield Offload(
+        lambda: cap_influences(source_influences, max_influences, method, positions, matrices[:, :, :3, :], quantize)
+    )
 
     column = {name: g for g, name in enumerate(group_names)}
     # Bones without a group (envelopes only) carry no weight: envelope_weights refuses otherwise.
@@ -310,7 +356,9 @@ def plan_capping(
     report["groups_changed"] = [group_names[g] for g in changed]
     report["shared_with"] = shared_with
     if compare_method is not None:
-        other = cap_influences(source_influences, max_influences, compare_method, positions, matrices[:, :, :3, :], quantize)
+        other = yield Offload(
+            lambda: cap_influences(source_influences, max_influences, compare_method, positions, matrices[:, :, :3, :], quantize)
+        )
         report["comparison"] = {method: report["error"], compare_method: other.report.to_dict()["error"]}
     return CappingPlan(
         obj,
@@ -599,17 +647,22 @@ def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | N
     return frame_range(start, end, step, _LIMIT)
 
 
-class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
-    """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals"""
+class VBLEND_OT_limit_influences(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+    """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals (Esc cancels)"""
 
     bl_idname = "vblend.limit_influences"
     bl_label = "Limit Influences"
     bl_options = {"REGISTER", "UNDO"}
+    job_status = "Limiting influences"
 
     max_influences: IntProperty(name="Max Influences", default=4, min=1, max=4)
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default="OPTIMAL")
     quantize: EnumProperty(name="Quantize", items=QUANTIZE_ITEMS, default="NONE")
-    use_action_range: BoolProperty(name="Action Range", default=True, description="Poses from the active action")
+    use_action_range: BoolProperty(
+        name="Action Range",
+        default=True,
+        description="Poses from the active action (a script that gives Start or End gets that range)",
+    )
     compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
     write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
     use_envelopes_as_weights: BoolProperty(
@@ -622,53 +675,57 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
         name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll()
 
-    def execute(self, context):
-        def work():
-            obj, scene = context.active_object, context.scene
-            require_mesh(obj)
-            frames = _frames_for(obj, scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step)
-            other = ("DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL") if self.compare_methods else None
-            plan = plan_capping(
-                obj, scene, self.max_influences, self.method, self.quantize, frames, other, self.use_envelopes_as_weights
-            )
-            report = plan.report
-            with _capping_rollback(plan):
-                warnings = apply_capping(plan, self.write_heatmap)
-                if self.report_path:
-                    # Last, once the mesh holds what it describes; a failure puts the mesh back too.
-                    write_json_report(self.report_path, report)
-            if plan.shared_with:
-                names = ", ".join(f"'{name}'" for name in plan.shared_with)
-                warnings.append(f"the mesh is shared: {names} use the same weights and now have them capped too")
-            if report["locked_groups_changed"]:
-                names = ", ".join(f"'{name}'" for name in report["locked_groups_changed"])
-                warnings.append(f"locked groups rewritten, as Blender's Limit Total does: {names}")
-            if frames is None and self.method == "OPTIMAL":
-                # Measured on the real rigs: a fit to sampled rotations can do
-                # worse than DROP_LOWEST on the animation that comes later.
-                warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
-            conversion = report.get("envelope_weights")
-            if conversion is not None:
-                warnings.append(
-                    f"{conversion['vertices']} vertices moved by envelopes now have weights "
-                    f"(max error {conversion['max_error']:.3g} on {conversion['measured_on']})"
-                )
-            if self.write_heatmap:
-                show_color_attribute(context)
-            error = report["error"] or {}
-            max_error = error.get("max_error", 0.0)
-            self.report(
-                {"WARNING"} if warnings else {"INFO"},
-                f"'{obj.name}': {report['vertices_over_cap']} vertices over {self.max_influences}, "
-                f"{report['vertices_changed']} changed, {report['weights_dropped_total']} weights dropped; "
-                f"max error {'not finite' if max_error is None else f'{max_error:.3g}'} over {plan.pose_source}"
-                + ("; " + "; ".join(warnings) if warnings else ""),
-            )
-            return {"FINISHED"}
+    def _other_method(self) -> str | None:
+        return ("DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL") if self.compare_methods else None
 
-        return guarded(self, work)
+    def make_job(self, context) -> StepJob:
+        obj, scene = context.active_object, context.scene
+        require_mesh(obj)
+        frames = _frames_for(obj, scene, uses_action_range(self), self.frame_start, self.frame_end, self.frame_step)
+        self._frames = frames
+        other = self._other_method()
+        return capping_job(
+            obj, scene, self.max_influences, self.method, self.quantize, frames, other, self.use_envelopes_as_weights
+        )
+
+    def finish(self, context, plan: CappingPlan) -> set[str]:
+        obj, frames = context.active_object, self._frames
+        report = plan.report
+        with _capping_rollback(plan):
+            warnings = apply_capping(plan, self.write_heatmap)
+            if self.report_path:
+                # Last, once the mesh holds what it describes; a failure puts the mesh back too.
+                write_json_report(self.report_path, report)
+        if plan.shared_with:
+            names = ", ".join(f"'{name}'" for name in plan.shared_with)
+            warnings.append(f"the mesh is shared: {names} use the same weights and now have them capped too")
+        if report["locked_groups_changed"]:
+            names = ", ".join(f"'{name}'" for name in report["locked_groups_changed"])
+            warnings.append(f"locked groups rewritten, as Blender's Limit Total does: {names}")
+        if frames is None and self.method == "OPTIMAL":
+            # Measured on the real rigs: a fit to sampled rotations can do
+            # worse than DROP_LOWEST on the animation that comes later.
+            warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
+        conversion = report.get("envelope_weights")
+        if conversion is not None:
+            warnings.append(
+                f"{conversion['vertices']} vertices moved by envelopes now have weights "
+                f"(max error {conversion['max_error']:.3g} on {conversion['measured_on']})"
+            )
+        if self.write_heatmap:
+            show_color_attribute(context)
+        error = report["error"] or {}
+        max_error = error.get("max_error", 0.0)
+        self.report(
+            {"WARNING"} if warnings else {"INFO"},
+            f"'{obj.name}': {report['vertices_over_cap']} vertices over {self.max_influences}, "
+            f"{report['vertices_changed']} changed, {report['weights_dropped_total']} weights dropped; "
+            f"max error {'not finite' if max_error is None else f'{max_error:.3g}'} over {plan.pose_source}"
+            + ("; " + "; ".join(warnings) if warnings else ""),
+        )
+        return {"FINISHED"}
 
 
 class VBLEND_OT_restore_influences(bpy.types.Operator):
@@ -681,10 +738,11 @@ class VBLEND_OT_restore_influences(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         obj = context.active_object
-        if obj is None or obj.type != "MESH" or not has_backup(obj.data):
-            cls.poll_message_set("The active mesh has no weights saved by Limit Influences")
-            return False
-        return True
+        # Restore needs no armature: the weights come from the mesh.
+        message = refusal(obj, armature=False)
+        if message is None and not has_backup(obj.data):
+            message = f"Mesh '{obj.name}' has no weights saved by Limit Influences to restore."
+        return poll_with_message(cls, message)
 
     report_path: StringProperty(
         name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
@@ -720,7 +778,7 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
 
     max_influences: IntProperty(name="Max Influences", default=4, min=1, max=32)
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll(edit_mode=True)  # it leaves Edit Mode for the write and goes back
 
     def execute(self, context):
         def work():

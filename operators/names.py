@@ -21,6 +21,7 @@ __all__ = [
     "CAPPING_HEATMAP",
     "LIMIT_PROPERTIES",
     "PALETTES_PROPERTY",
+    "PICTURE_DATABLOCK",
     "PALETTE_FIT_FACES_PROPERTY",
     "PALETTE_INFLUENCES_PROPERTY",
     "PALETTE_PROFILE_PROPERTY",
@@ -103,6 +104,8 @@ TEMP_PREFIX = ".vblend_tmp"
 # The group (and float attribute) a vertex-group rewrite converts through, and the names it sorts groups by.
 GROUP_REWRITE_NAME = TEMP_PREFIX + "_group"
 GROUP_SORT_PREFIX = TEMP_PREFIX + "_sort_"
+# The scene, mesh copy, camera, world and material `demo.render_pictures` makes and removes again.
+PICTURE_DATABLOCK = ".vblend_picture"
 # A vertex group renamed for the read because an attribute has its name.
 READ_RENAME_PREFIX = "vblend_read_"
 

@@ -58,12 +58,12 @@ from ..vblend_addon.provenance import fingerprint_from_influences
 from . import bridge, compat
 from .common import (
     guarded,
-    poll_active_object,
     require_free_attribute_names,
     restored_frame,
     show_color_attribute,
     write_json_report,
 )
+from .jobs import ModalJobOperator, Offload, StepJob, run_steps
 from .names import PALETTE_FIT_FACES_PROPERTY as FIT_FACES_PROPERTY
 from .names import PALETTE_INFLUENCES_PROPERTY as INFLUENCES_PROPERTY
 from .names import PALETTE_PROFILE_PROPERTY as PROFILE_PROPERTY
@@ -72,6 +72,7 @@ from .names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
 from .names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
 from .names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
 from .names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
+from .polls import mesh_poll
 from .properties import PROFILE_ITEMS
 from .rig import (
     MeshRig,
@@ -178,7 +179,10 @@ def _check_vertex_influences(
 
 
 def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition, frames: list[int], scene) -> FittingError:
-    """Fit Faces' error over the frames (`FittingErrorMeter`): Blender gives each frame's positions and pose."""
+    """Fit Faces' error over the frames (`FittingErrorMeter`): Blender gives each frame's positions and pose.
+
+    A step generator (operators/jobs.py): yields after each frame measured.
+    """
     mod = rig.stack.modifiers[0]
     meter = FittingErrorMeter(influences, part, bounding_diagonal(bridge.read_positions(rig.obj.data)))
     if meter.changed_count:
@@ -186,6 +190,7 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
             meter.add(frame, rig.input_positions(depsgraph), rig.mesh_space_matrices(depsgraph), mod.mask)
+            yield
     return meter.result(frames)
 
 
@@ -201,11 +206,46 @@ def plan_palette(
     show_colors: bool = False,
 ) -> PalettePlan:
     """Read the mesh, partition its faces, and compute the report; nothing is written."""
+    return run_steps(plan_palette_steps(obj, scene, profile, blend_normals, fit_faces, show_colors))
+
+
+def palette_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> list[int]:
+    """The frames Fit Faces' error is measured on: the action's range, else the scene's."""
+    return resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Build Palette")
+
+
+def palette_job(
+    obj: bpy.types.Object,
+    scene: bpy.types.Scene,
+    profile: HardwareProfile,
+    blend_normals: bool = False,
+    fit_faces: bool = False,
+    show_colors: bool = False,
+) -> StepJob:
+    """Build Palette's planning as a StepJob (what the operator runs, modal or not); its result is the PalettePlan."""
+    require_mesh(obj)
+    steps = plan_palette_steps(obj, scene, profile, blend_normals, fit_faces, show_colors)
+    # The partition, each frame of the fitting error (when Fit Faces changed a face), the report.
+    return StepJob(steps, 2 + len(palette_frames(obj, scene)))
+
+
+def plan_palette_steps(
+    obj: bpy.types.Object,
+    scene: bpy.types.Scene,
+    profile: HardwareProfile,
+    blend_normals: bool = False,
+    fit_faces: bool = False,
+    show_colors: bool = False,
+):
+    """`plan_palette` as steps (operators/jobs.py): the partition, then each frame of the fitting error.
+
+    Returns the PalettePlan; it writes nothing.
+    """
     require_mesh(obj)
     require_editable(obj)
     # CUSTOM arrives with the user's size filled in (`resolve_profile`).
     size = effective_palette_size(profile, blend_normals)
-    frames = resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Build Palette")
+    frames = palette_frames(obj, scene)
     with restored_frame(scene), read_rig(obj, scene) as rig:
         mod = require_one_weighted_armature(rig, "split into palettes", _ONE_SKELETON)
         require_free_attribute_names(obj, [SUBSET_ATTRIBUTE, COLOR_ATTRIBUTE], "Build Palette")
@@ -216,18 +256,21 @@ def plan_palette(
         face_starts, corner_verts = bridge.read_face_corners(obj.data)
         _check_vertex_influences(obj, influences, corner_verts, bone_names, profile, fit_faces)
         try:
-            part = partition_palette(
-                face_starts,
-                corner_verts,
-                influences,
-                size,
-                bone_count=len(bone_names),
-                fit_faces=fit_faces,
-                bone_names=bone_names,
+            # The engine alone: on a worker thread in the modal path.
+            part = yield Offload(
+                lambda: partition_palette(
+                    face_starts,
+                    corner_verts,
+                    influences,
+                    size,
+                    bone_count=len(bone_names),
+                    fit_faces=fit_faces,
+                    bone_names=bone_names,
+                )
             )
         except PaletteFitError as error:
             raise PaletteFitError(f"Mesh '{obj.name}': {error}") from None
-        fitting = _fitting_error(rig, influences, part, frames, scene)
+        fitting = yield from _fitting_error(rig, influences, part, frames, scene)
         source = fingerprint_from_influences(mod.influences, bone_names, (face_starts, corner_verts))
         modifier_label = mod.name
         armature_name = mod.armature_name
@@ -314,12 +357,13 @@ class PaletteTargetProperties:
     )
 
 
-class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
-    """Split the mesh into draw calls whose bones fit the hardware's matrix palette"""
+class VBLEND_OT_build_palette(ModalJobOperator, PaletteTargetProperties, bpy.types.Operator):
+    """Split the mesh into draw calls whose bones fit the hardware's matrix palette (Esc cancels)"""
 
     bl_idname = "vblend.build_palette"
     bl_label = "Build Matrix Palette"
     bl_options = {"REGISTER", "UNDO"}
+    job_status = "Building the matrix palette"
 
     max_influences: IntProperty(
         name="Max Influences",
@@ -340,30 +384,30 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
         name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll()
 
-    def execute(self, context):
-        def work():
-            obj = context.active_object
-            profile = resolve_profile(self.profile, self.palette_size, self.max_influences)
-            plan = plan_palette(obj, context.scene, profile, self.blend_normals, self.fit_faces, self.show_colors)
-            # The report last, once the mesh holds what it describes: a failure (a bad path too)
-            # puts the mesh back and leaves any earlier report as it was.
-            with _palette_transaction(obj):
-                apply_palette(obj, plan)
-                if self.report_path:
-                    write_json_report(self.report_path, plan.report)
-            if self.show_colors:
-                show_color_attribute(context)
-            shared = plan.report["shared_with"]
-            if shared:
-                names = ", ".join(f"'{name}'" for name in shared)
-                self.report({"WARNING"}, f"{plan.summary(obj.name)}; the mesh is shared: {names} get the same subsets")
-            else:
-                self.report({"INFO"}, plan.summary(obj.name))
-            return {"FINISHED"}
+    def make_job(self, context) -> StepJob:
+        obj = context.active_object
+        profile = resolve_profile(self.profile, self.palette_size, self.max_influences)
+        return palette_job(obj, context.scene, profile, self.blend_normals, self.fit_faces, self.show_colors)
 
-        return guarded(self, work)
+    def finish(self, context, plan: PalettePlan) -> set[str]:
+        obj = context.active_object
+        # The report last, once the mesh holds what it describes: a failure (a bad path too)
+        # puts the mesh back and leaves any earlier report as it was.
+        with _palette_transaction(obj):
+            apply_palette(obj, plan)
+            if self.report_path:
+                write_json_report(self.report_path, plan.report)
+        if self.show_colors:
+            show_color_attribute(context)
+        shared = plan.report["shared_with"]
+        if shared:
+            names = ", ".join(f"'{name}'" for name in shared)
+            self.report({"WARNING"}, f"{plan.summary(obj.name)}; the mesh is shared: {names} get the same subsets")
+        else:
+            self.report({"INFO"}, plan.summary(obj.name))
+        return {"FINISHED"}
 
 
 def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_size: int) -> np.ndarray:
@@ -382,7 +426,7 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
     bl_label = "Select Over Palette"
     bl_options = {"REGISTER", "UNDO"}
 
-    poll = classmethod(poll_active_object)
+    poll = mesh_poll(edit_mode=True)  # it leaves Edit Mode for the write and goes back
 
     def execute(self, context):
         def work():
