@@ -67,7 +67,7 @@ from ..vblend_addon.metrics import error_within_tolerance
 from ..vblend_addon.profiles import list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo, files
-from .common import MAXFRAME, MINAFRAME
+from .common import MAXFRAME, MINAFRAME, stamped_report
 from .export import FORMATS
 from .names import is_baked_key_name
 from .panels import operator_available
@@ -513,7 +513,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
         frames = resolve_frames(obj, scene, use_action, start, end, step)
         report = verify_object(obj, scene, frames, args.tolerance)
         _say(report.summary())
-        return report.to_dict()
+        return stamped_report("verify", report.to_dict())
 
     verb = VERB_OPERATORS[args.verb]
     if args.verb == "limit":
@@ -573,6 +573,8 @@ def _process_object(run: _Run, obj, scene) -> dict:
         if os.path.isfile(options["filepath"]):
             entry.setdefault("bytes", os.path.getsize(options["filepath"]))
     _say(f"{args.verb} {'done' if entry['passed'] else 'FAILED'} on '{obj.name}'")
+    if args.verb in ("bake", "export"):
+        entry = stamped_report(args.verb, entry)  # their reports exist only here; limit's and palette's come stamped
     return entry
 
 

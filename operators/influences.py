@@ -614,7 +614,7 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
                 warnings = apply_capping(plan, self.write_heatmap)
                 if self.report_path:
                     # Last, once the mesh holds what it describes; a failure puts the mesh back too.
-                    write_json_report(self.report_path, report)
+                    write_json_report(self.report_path, report, "limit")
             if plan.shared_with:
                 names = ", ".join(f"'{name}'" for name in plan.shared_with)
                 warnings.append(f"the mesh is shared: {names} use the same weights and now have them capped too")
@@ -668,7 +668,7 @@ class VBLEND_OT_restore_influences(bpy.types.Operator):
                 apply_restore(plan)
                 if self.report_path:
                     # Last, once the mesh holds what it describes; a failure puts the mesh back too.
-                    write_json_report(self.report_path, plan.report())
+                    write_json_report(self.report_path, plan.report(), "restore")
             warnings = plan.warnings()
             groups = ", ".join(f"'{name}'" for name in plan.targets) or "none (already as they were)"
             self.report(

@@ -426,7 +426,7 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
                 # Last, once the mesh holds what it describes: a failure (a bad path too)
                 # puts the mesh back and leaves any earlier report as it was.
                 try:
-                    write_json_report(self.report_path, plan.report)
+                    write_json_report(self.report_path, plan.report, "palette")
                 except BaseException:
                     saved.restore(obj.data)
                     raise

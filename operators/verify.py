@@ -138,7 +138,7 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
                 if self.write_heatmap:
                     write_heatmap(obj, report.vertex_max_error, report.allowed_error)
                 if self.report_path:
-                    write_json_report(self.report_path, report.to_dict())
+                    write_json_report(self.report_path, report.to_dict(), "verify")
             summary = report.summary()
             resting = armatures_in_rest_position(obj)
             if resting:

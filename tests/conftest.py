@@ -2,7 +2,8 @@
 
 The repository root is put on sys.path so that the engine imports as the
 plain package ``vblend_addon`` (it never imports bpy). The Blender suite's
-fixtures live in tests/blender/conftest.py.
+fixtures live in tests/blender/conftest.py. Every report the tests write is
+checked against its schema at the end of the run (tests/report_schemas.py).
 """
 
 import sys
@@ -13,3 +14,6 @@ RIGS_DIR = REPO_ROOT.parent / "shared" / "rigs"
 
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from report_schemas import every_report_validated  # noqa: E402, F401  (an autouse session fixture)
