@@ -29,7 +29,10 @@ class ReportSchemaError(AssertionError):
 
 @functools.cache
 def _validator(name: str):
-    import jsonschema
+    try:
+        import jsonschema
+    except ImportError:
+        raise ReportSchemaError("jsonschema is not installed: tools/dev test installs the dev pins (tools/requirements.txt)") from None
 
     path = SCHEMA_DIR / f"{name}.schema.json"
     if not path.is_file():
