@@ -4,20 +4,32 @@ Used by the test suite and the command-line entry point. Import this module
 before anything imports bpy: it points BLENDER_USER_RESOURCES at a private
 temporary folder so nothing touches the user's own Blender settings.
 
-Everything this module creates (the Blender profile, the user repository, the
-built zip) lives in one ``vblend-session-*`` folder in the temp folder, removed
-when the process exits, so a batch of runs leaves nothing behind.
+Everything a session creates (the Blender profile, the user repository) lives
+in one ``vblend-session-*`` folder in the temp folder, removed when the process
+exits. ``install(cached=True)`` (the command line) keeps the built zip and the
+installed extension in a cache folder (``VBLEND_CACHE_DIR``, else
+``$XDG_CACHE_HOME/vblend`` or ``~/.cache/vblend``), one entry per hash of the
+extension's sources (the files the zip holds) and the bpy version, so a run on
+unchanged sources neither builds nor installs. An entry is built in a
+temporary folder and renamed into place whole: concurrent runs see a complete
+entry or none, and the one that loses the race uses the winner's.
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
+import fnmatch
+import hashlib
 import importlib
+import importlib.metadata
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
+import tomllib
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -72,11 +84,13 @@ def build_zip(output_dir: Path) -> Path:
     return zips[-1]
 
 
-def install(linked: bool = False):
+def install(linked: bool = False, cached: bool = False):
     """Install vblend into a temporary user repository and enable it; returns the add-on module.
 
     linked=False installs the built zip, as a user gets it. linked=True
     points the repository at a symlink to this checkout (faster to iterate).
+    cached=True takes the extension from the cache entry of the current
+    sources (`cached_extension`, built and installed from the zip on a miss).
     """
     import bpy
 
@@ -86,8 +100,9 @@ def install(linked: bool = False):
     if repo is None:
         repo = repos.new(name=REPO_MODULE, module=REPO_MODULE, custom_directory=str(repo_dir), source="USER")
     module_name = f"bl_ext.{REPO_MODULE}.vblend"
-    if linked:
-        (Path(repo.custom_directory) / "vblend").symlink_to(REPO_ROOT, target_is_directory=True)
+    if linked or cached:
+        source = cached_extension() if cached and not linked else REPO_ROOT
+        (Path(repo.custom_directory) / "vblend").symlink_to(source, target_is_directory=True)
         bpy.ops.preferences.addon_enable(module=module_name)
     else:
         archive = build_zip(session_folder("vblend-build-"))
@@ -99,6 +114,165 @@ def install(linked: bool = False):
     if module_name not in bpy.context.preferences.addons:
         raise RuntimeError(f"{module_name} is not enabled after install.")
     return importlib.import_module(module_name)
+
+
+# --- The cache of built and installed extensions -------------------------
+
+# Raised when an entry's layout changes, so old entries are never read as new ones.
+CACHE_LAYOUT = 1
+# Entries unused this long are removed when a new one is made.
+CACHE_UNUSED_DAYS = 14
+_DEFAULT_EXCLUDES = ["__pycache__/", ".*", "/*.zip", "*.blend[1-9]"]
+
+
+def cache_root() -> Path:
+    """Where the cache entries live: VBLEND_CACHE_DIR, else $XDG_CACHE_HOME/vblend or ~/.cache/vblend."""
+    if os.environ.get("VBLEND_CACHE_DIR"):
+        return Path(os.environ["VBLEND_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "vblend"
+
+
+def manifest() -> dict:
+    with open(REPO_ROOT / "blender_manifest.toml", "rb") as handle:
+        return tomllib.load(handle)
+
+
+def bpy_version() -> str:
+    """The installed bpy wheel's version, from its metadata (bpy is not imported)."""
+    try:
+        return importlib.metadata.version("bpy")
+    except importlib.metadata.PackageNotFoundError:
+        raise RuntimeError("The bpy module is not installed in this Python.") from None
+
+
+def _excluded(parts: tuple[str, ...], is_dir: bool, patterns: list[str]) -> bool:
+    """Whether the path (its components from the extension root) matches a ``paths_exclude_pattern``.
+
+    The manifest's patterns are gitignore-like: a leading ``/`` anchors at the
+    root, a trailing ``/`` matches folders only, anything else matches a name
+    at any depth.
+    """
+    for pattern in patterns:
+        anchored, folder_only = pattern.startswith("/"), pattern.endswith("/")
+        core = pattern.strip("/")
+        if folder_only and not is_dir:
+            continue
+        if "/" in core or anchored:
+            if fnmatch.fnmatchcase("/".join(parts), core):
+                return True
+        elif fnmatch.fnmatchcase(parts[-1], core):
+            return True
+    return False
+
+
+def source_files() -> list[Path]:
+    """The files the extension zip holds, relative to the root, sorted (the manifest's exclude patterns applied)."""
+    patterns = manifest().get("build", {}).get("paths_exclude_pattern", _DEFAULT_EXCLUDES)
+    found = []
+    for folder, dirs, names in os.walk(REPO_ROOT):
+        base = Path(folder).relative_to(REPO_ROOT).parts
+        dirs[:] = sorted(d for d in dirs if not _excluded((*base, d), True, patterns))
+        found += [Path(*base, n) for n in names if not _excluded((*base, n), False, patterns)]
+    return sorted(found)
+
+
+def source_key() -> str:
+    """SHA-256 of the extension's files (names and bytes), the bpy version and the cache layout."""
+    digest = hashlib.sha256(f"vblend cache {CACHE_LAYOUT} bpy {bpy_version()}\n".encode())
+    for relative in source_files():
+        data = (REPO_ROOT / relative).read_bytes()
+        digest.update(f"{relative.as_posix()}\0{len(data)}\0".encode())
+        digest.update(data)
+    return digest.hexdigest()
+
+
+def cache_entry() -> Path:
+    """The cache folder for the current sources (it may not exist yet)."""
+    return cache_root() / source_key()
+
+
+def cached_extension() -> Path:
+    """The installed extension folder of the current sources, built and installed from the zip into the cache on a miss."""
+    entry = cache_entry()
+    installed = entry / "repo" / "vblend"
+    if not installed.is_dir():
+        _fill_cache_entry(entry)
+    os.utime(entry)  # last use, for pruning
+    return installed
+
+
+def _fill_cache_entry(entry: Path) -> None:
+    """Build the zip and install it into a temporary folder, then rename that to ``entry`` (atomic; a loser uses the winner's)."""
+    import bpy
+
+    entry.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".tmp-{entry.name[:12]}-", dir=entry.parent))
+    module = f"vblend_cache_{os.getpid()}"
+    repos = bpy.context.preferences.extensions.repos
+    repo = None
+    try:
+        archive = build_zip(staging / "zip")
+        (staging / "repo").mkdir()
+        repo = repos.new(name=module, module=module, custom_directory=str(staging / "repo"), source="USER")
+        result = bpy.ops.extensions.package_install_files(filepath=str(archive), repo=module, enable_on_install=False)
+        if result != {"FINISHED"} or not (staging / "repo" / "vblend" / "blender_manifest.toml").is_file():
+            raise RuntimeError(f"Installing {archive} into the cache returned {result}.")
+        repos.remove(repo)
+        repo = None
+        try:
+            os.rename(staging, entry)  # a folder appears whole; fails when another run made it first
+        except OSError:
+            if not (entry / "repo" / "vblend").is_dir():
+                raise
+    finally:
+        if repo is not None:
+            repos.remove(repo)
+        shutil.rmtree(staging, ignore_errors=True)
+    _prune_cache(entry)
+
+
+def _prune_cache(keep: Path) -> None:
+    """Remove entries (and their texts) unused for CACHE_UNUSED_DAYS, and temporary folders older than a day (a run that died)."""
+    now = time.time()
+    for path in keep.parent.iterdir():
+        try:
+            age = now - path.stat().st_mtime
+        except OSError:
+            continue
+        stale_entry = len(path.name.split(".")[0]) == 64 and age > CACHE_UNUSED_DAYS * 86400  # entries and their texts
+        stale_staging = path.name.startswith(".tmp-") and age > 86400
+        if path != keep and (stale_entry or stale_staging):
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                with contextlib.suppress(OSError):
+                    path.unlink()
+
+
+def cached_text(name: str) -> str | None:
+    """A text stored with `store_text` for the current sources, or None."""
+    try:
+        return (cache_root() / f"{source_key()}.{name}").read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def store_text(name: str, text: str) -> None:
+    """Keep ``text`` under ``name`` for the current sources (atomically: temporary file, then os.replace)."""
+    target = cache_root() / f"{source_key()}.{name}"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, temporary = tempfile.mkstemp(prefix=".tmp-", dir=target.parent)
+    try:
+        with os.fdopen(descriptor, "w", encoding="utf-8") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(temporary)
+        raise
 
 
 def exit_without_teardown(status: int) -> None:

@@ -18,12 +18,23 @@ Examples::
 
 Exit codes: 0 passed, 1 over tolerance, 2 bad input or usage, 3 internal error.
 Set VBLEND_LINKED=1 to run the checkout itself instead of the built zip.
+
+Start-up: the built zip and the installed extension are cached per hash of
+the extension's sources (tools/extension.py, ``VBLEND_CACHE_DIR``), so only
+the first run after a change builds and installs. ``--version`` and a
+``--help`` seen before (its text is cached with the sources' hash) are
+answered without importing bpy; a first ``--help`` runs the checkout linked,
+building nothing.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import io
+import json
 import os
+import shutil
 import signal
 import sys
 from pathlib import Path
@@ -59,8 +70,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import extension  # noqa: E402  (must come before bpy)
 
 
-def installed_vblend():
-    """The vblend add-on module, installed into this bpy session on first use."""
+def installed_vblend(linked: bool = False):
+    """The vblend add-on module, installed into this bpy session on first use (from the cache, or linked)."""
     import importlib
 
     import bpy
@@ -69,7 +80,52 @@ def installed_vblend():
     if name in bpy.context.preferences.addons:
         return importlib.import_module(name)
     with _stdout_to_stderr():
-        return extension.install(linked=os.environ.get("VBLEND_LINKED") == "1")
+        return extension.install(linked=linked or os.environ.get("VBLEND_LINKED") == "1", cached=True)
+
+
+def version_line() -> str:
+    """What --version prints: vblend's version (the manifest) and Blender's (the bpy wheel's metadata)."""
+    return f"vblend {extension.manifest()['version']} (Blender {extension.bpy_version()})"
+
+
+def _is_help_request(argv: list[str]) -> bool:
+    """-h or --help as an option of its own (before ``--``): argparse prints help and stops there."""
+    words = argv[: argv.index("--")] if "--" in argv else argv
+    return any(word in ("-h", "--help") for word in words)
+
+
+def _help_text_name(argv: list[str]) -> str:
+    """The cache name of this help request's text (argparse wraps to the terminal's width)."""
+    key = json.dumps([argv, shutil.get_terminal_size().columns])
+    return hashlib.sha256(key.encode("utf-8", "surrogateescape")).hexdigest()[:24] + ".help"
+
+
+def _answer_without_blender(argv: list[str]) -> int | None:
+    """Exit code of --version, or of a --help whose text is cached; None when the handler must run."""
+    if argv[:1] == ["--version"]:
+        print(version_line())
+        return 0
+    if _is_help_request(argv):
+        text = extension.cached_text(_help_text_name(argv))
+        if text is not None:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+            return 0
+    return None
+
+
+def _help_from_handler(vblend, argv: list[str]) -> int:
+    """Run a help request through the handler, keeping its text for the next time when it succeeds."""
+    captured = io.StringIO()
+    with contextlib.redirect_stdout(captured):
+        status = vblend.operators.cli.main(argv, files_required=True, stdout_closed=1 in CLOSED_STREAMS)
+    text = captured.getvalue()
+    sys.stdout.write(text)
+    sys.stdout.flush()
+    if status == 0 and text:
+        with contextlib.suppress(OSError):  # a read-only cache only costs the next run its speed
+            extension.store_text(_help_text_name(argv), text)
+    return status
 
 
 @contextlib.contextmanager
@@ -95,15 +151,21 @@ def _stdout_to_stderr():
 
 def main(argv: list[str]) -> int:
     """Run one vblend command (installing vblend first if needed); returns the exit code."""
+    answered = _answer_without_blender(argv)
+    if answered is not None:
+        return answered
+    help_request = _is_help_request(argv)
     try:
         with _signals_stop():
-            vblend = installed_vblend()
+            vblend = installed_vblend(linked=help_request)  # help needs no build: the checkout is the same sources
     except _Stopped as stop:
         print(f"vblend: interrupted by {signal.Signals(stop.signum).name} while installing; nothing was run", file=sys.stderr)
         return 128 + stop.signum
     except Exception as error:  # (a full temp folder, a failed build: one line, not a traceback and exit 1)
         print(f"vblend: cannot install vblend into its temporary Blender profile: {_install_failure(error)}", file=sys.stderr)
         return 2
+    if help_request:
+        return _help_from_handler(vblend, argv)
     return vblend.operators.cli.main(argv, files_required=True, stdout_closed=1 in CLOSED_STREAMS)
 
 
