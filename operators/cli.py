@@ -65,9 +65,10 @@ import bpy
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from ..vblend_addon.metrics import error_within_tolerance
 from ..vblend_addon.profiles import list_profiles
+from ..vblend_addon.reports import stamped_report
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo, files
-from .common import MAXFRAME, MINAFRAME, stamped_report
+from .common import MAXFRAME, MINAFRAME
 from .export import FORMATS
 from .names import is_baked_key_name
 from .panels import operator_available

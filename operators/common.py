@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import functools
 import os
-import tomllib
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
@@ -13,9 +11,10 @@ import numpy as np
 from bpy.props import IntProperty
 
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
+from ..vblend_addon.reports import stamped_report
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report", "REPORT_SCHEMAS", "stamped_report", "vblend_version"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "poll_active_object", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "selecting_in_object_mode", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -174,30 +173,8 @@ def restored_frame(scene: bpy.types.Scene) -> Iterator[Callable[[], None]]:
             scene.frame_set(frame, subframe=subframe)
 
 
-# Each report's schema major version (docs/schemas/<name>.schema.json, docs/reports.md):
-# raised when a field is removed or changes meaning, so a pipeline can refuse what it cannot read.
-REPORT_SCHEMAS = {"verify": 1, "limit": 1, "restore": 1, "palette": 1, "bake": 1, "export": 1}
-
-_MANIFEST = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "blender_manifest.toml")
-
-
-@functools.cache
-def vblend_version() -> str:
-    """vblend's version, from the extension's blender_manifest.toml (read once)."""
-    with open(_MANIFEST, "rb") as handle:
-        return str(tomllib.load(handle)["version"])
-
-
-def stamped_report(name: str, payload: dict) -> dict:
-    """``payload`` with ``schema`` ("vblend.<name>/<major>") and ``vblend_version`` first.
-
-    name : a key of REPORT_SCHEMAS (KeyError otherwise: a report without a schema is a bug).
-    """
-    return {"schema": f"vblend.{name}/{REPORT_SCHEMAS[name]}", "vblend_version": vblend_version(), **payload}
-
-
 def write_json_report(path: str, payload: dict, name: str) -> str:
-    """Write report ``name`` (stamped with its schema) to the path the user named, atomically; returns the absolute path.
+    """Write report ``name`` (stamped with its schema: vblend_addon/reports.py) to the path the user named, atomically; returns the absolute path.
 
     The path must end in .json (so a typo cannot replace the .blend or an
     export); an earlier report there is replaced whole or not at all

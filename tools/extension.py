@@ -18,6 +18,7 @@ entry or none, and the one that loses the race uses the winner's.
 from __future__ import annotations
 
 import atexit
+import compileall
 import contextlib
 import fnmatch
 import hashlib
@@ -220,6 +221,9 @@ def _fill_cache_entry(entry: Path) -> None:
             raise RuntimeError(f"Installing {archive} into the cache returned {result}.")
         repos.remove(repo)
         repo = None
+        # Blender turns bytecode writing off, so without this every run compiled every module again.
+        if not compileall.compile_dir(str(staging / "repo" / "vblend"), quiet=1):
+            raise RuntimeError("Compiling the installed extension in the cache failed.")
         try:
             os.rename(staging, entry)  # a folder appears whole; fails when another run made it first
         except OSError:

@@ -443,7 +443,7 @@ sys.path.insert(0, sys.argv[1])
 import vblend
 print(vblend.extension._SESSION, file=sys.stderr, flush=True)
 
-def signalled_while_installing(linked=False):
+def signalled_while_installing(linked=False, **_options):
     os.kill(os.getpid(), signal.SIGTERM)
 
 vblend.extension.install = signalled_while_installing

@@ -20,10 +20,10 @@ def manifest_version() -> str:
 
 
 def test_every_report_name_has_its_schema_file(vb):
-    for name, major in vb.operators.common.REPORT_SCHEMAS.items():
+    for name, major in vb.vblend_addon.reports.REPORT_SCHEMAS.items():
         schema = json.loads((SCHEMA_DIR / f"{name}.schema.json").read_text())
         assert schema["properties"]["schema"]["const"] == f"vblend.{name}/{major}"
-    assert vb.operators.common.vblend_version() == manifest_version()
+    assert vb.vblend_addon.reports.vblend_version() == manifest_version()
 
 
 def test_operator_reports_carry_their_schema_and_validate(vb, tube, tmp_path):
