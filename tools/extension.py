@@ -101,8 +101,8 @@ def install(linked: bool = False, cached: bool = False):
     if repo is None:
         repo = repos.new(name=REPO_MODULE, module=REPO_MODULE, custom_directory=str(repo_dir), source="USER")
     module_name = f"bl_ext.{REPO_MODULE}.vblend"
-    if linked or cached:
-        source = cached_extension() if cached and not linked else REPO_ROOT
+    source = REPO_ROOT if linked else _usable_cache_entry() if cached else None
+    if source is not None:
         (Path(repo.custom_directory) / "vblend").symlink_to(source, target_is_directory=True)
         bpy.ops.preferences.addon_enable(module=module_name)
     else:
@@ -203,6 +203,20 @@ def cached_extension() -> Path:
     return installed
 
 
+def _usable_cache_entry() -> Path | None:
+    """`cached_extension`, or None (said on stderr) when the cache folder cannot be written: then this run installs its own."""
+    try:
+        return cached_extension()
+    except OSError as error:
+        where = f" ({error.filename})" if error.filename else ""
+        print(
+            f"vblend: cannot use the extension cache in '{cache_root()}': {error.strerror or error}{where}; "
+            "building the extension for this run only (set VBLEND_CACHE_DIR to a writable folder)",
+            file=sys.stderr,
+        )
+        return None
+
+
 def _fill_cache_entry(entry: Path) -> None:
     """Build the zip and install it into a temporary folder, then rename that to ``entry`` (atomic; a loser uses the winner's)."""
     import bpy
@@ -258,7 +272,7 @@ def cached_text(name: str) -> str | None:
     """A text stored with `store_text` for the current sources, or None."""
     try:
         return (cache_root() / f"{source_key()}.{name}").read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError):
+    except (OSError, UnicodeDecodeError, RuntimeError):  # RuntimeError: no bpy, so no key
         return None
 
 

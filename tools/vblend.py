@@ -103,7 +103,11 @@ def _help_text_name(argv: list[str]) -> str:
 def _answer_without_blender(argv: list[str]) -> int | None:
     """Exit code of --version, or of a --help whose text is cached; None when the handler must run."""
     if argv[:1] == ["--version"]:
-        print(version_line())
+        try:
+            print(version_line())
+        except (OSError, RuntimeError, KeyError, ValueError) as error:  # no bpy wheel, an unreadable manifest
+            print(f"vblend: cannot tell the versions: {error}", file=sys.stderr)
+            return 2
         return 0
     if _is_help_request(argv):
         text = extension.cached_text(_help_text_name(argv))

@@ -137,3 +137,13 @@ def test_help_builds_nothing_and_is_answered_without_bpy_the_next_time(checkout,
     assert cached.stdout == first.stdout
     mark(copy, "changed")  # another help for other sources: the cached text is not used
     assert run(copy, cache, *argv, COLUMNS="100", PYTHONPATH=str(no_bpy)).returncode != 0
+
+
+def test_an_unusable_cache_folder_costs_speed_not_the_run(checkout):
+    copy, _cache, blend = checkout
+    not_a_folder = copy / "a-file"
+    not_a_folder.write_text("")
+    result = run(copy, not_a_folder / "cache", "verify", "--json", "-", str(blend))
+    assert result.returncode == 0, result.stderr
+    assert "cannot use the extension cache" in result.stderr and "building the extension for this run only" in result.stderr
+    assert '"passed": true' in result.stdout
