@@ -5,6 +5,7 @@ so a change to the copy is a change of sources, and no test shares a cache.
 """
 
 import importlib.metadata
+import json
 import os
 import shutil
 import subprocess
@@ -18,6 +19,9 @@ import extension
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests"))
+from report_schemas import validate_report  # noqa: E402
+
 MARKER = "vblend-startup-test-marker"
 
 
@@ -146,4 +150,7 @@ def test_an_unusable_cache_folder_costs_speed_not_the_run(checkout):
     result = run(copy, not_a_folder / "cache", "verify", "--json", "-", str(blend))
     assert result.returncode == 0, result.stderr
     assert "cannot use the extension cache" in result.stderr and "building the extension for this run only" in result.stderr
-    assert '"passed": true' in result.stdout
+    (line,) = [json.loads(text) for text in result.stdout.splitlines()]
+    assert line["passed"] is True
+    for entry in line["objects"]:
+        validate_report(entry)
