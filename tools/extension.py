@@ -199,7 +199,8 @@ def cached_extension() -> Path:
     installed = entry / "repo" / "vblend"
     if not installed.is_dir():
         _fill_cache_entry(entry)
-    os.utime(entry)  # last use, for pruning
+    with contextlib.suppress(OSError):  # a read-only cache is still a cache
+        os.utime(entry)  # last use, for pruning
     return installed
 
 
