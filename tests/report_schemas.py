@@ -71,6 +71,12 @@ def _reports_in(document) -> list:
     return found
 
 
+def validate_reports_in(document) -> None:
+    """`validate_report` on every report in a parsed document (itself if stamped, a CLI line's stamped ``objects``)."""
+    for report in _reports_in(document):
+        validate_report(report)
+
+
 def _documents(path: Path) -> list:
     """The JSON documents of a .json file (one) or a JSON-lines file (one per line); [] for anything else."""
     try:

@@ -20,6 +20,7 @@ import bpy
 import numpy as np
 import pytest
 from gltf_validator import error_messages, read_glb, validate
+from report_schemas import validate_reports_in
 from scene_tools import make_active, subprocess_env, vblend_command
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -34,7 +35,9 @@ def strict_json(text: str):
     def refuse(name):
         raise ValueError(f"not strict JSON: {name}")
 
-    return json.loads(text, parse_constant=refuse)
+    document = json.loads(text, parse_constant=refuse)
+    validate_reports_in(document)  # and every report in it matches its schema
+    return document
 
 
 def strict_lines(path) -> list[dict]:

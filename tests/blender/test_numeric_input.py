@@ -10,12 +10,15 @@ import re
 import bpy
 import numpy as np
 import pytest
+from report_schemas import validate_reports_in
 from scene_tools import make_active, snapshot
 
 
 def strict_json(text: str) -> dict:
-    """RFC 8259: NaN, Infinity and -Infinity are refused."""
-    return json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    """RFC 8259: NaN, Infinity and -Infinity are refused; every report in it matches its schema."""
+    document = json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    validate_reports_in(document)
+    return document
 
 
 def report_of(operator, path, **options) -> dict:
