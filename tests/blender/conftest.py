@@ -18,6 +18,8 @@ import extension  # noqa: E402, I001  (sets BLENDER_USER_RESOURCES before bpy is
 import bpy  # noqa: E402
 
 _VBLEND = extension.install(linked=os.environ.get("VBLEND_TEST_LINKED") == "1")
+# The CLI runs of this session share one extension cache (the first builds it), never the user's.
+os.environ["VBLEND_CACHE_DIR"] = str(extension.session_folder("vblend-cache-"))
 
 
 def pytest_sessionfinish(session, exitstatus):

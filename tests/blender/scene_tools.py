@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import os
 import sys
@@ -131,19 +130,10 @@ def link_tube_from_a_library(path):
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
-@functools.cache
-def _extension_cache() -> str:
-    """One extension cache for this session's CLI runs (tools/extension.py): the first builds, the others reuse it."""
-    import extension
-
-    return str(extension.session_folder("vblend-cache-"))
-
-
 def subprocess_env() -> dict:
-    """This environment for a child CLI run: its own Blender profile, the session's extension cache, and the checkout linked when the tests link it."""
+    """This environment for a child CLI run: its own Blender profile, and the checkout linked when the tests link it."""
     env = dict(os.environ)
     env.pop("BLENDER_USER_RESOURCES", None)
-    env["VBLEND_CACHE_DIR"] = _extension_cache()
     if os.environ.get("VBLEND_TEST_LINKED") == "1":
         env["VBLEND_LINKED"] = "1"
     return env

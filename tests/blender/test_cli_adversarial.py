@@ -319,6 +319,7 @@ def test_a_full_temp_folder_while_installing_is_one_line_and_exit_2(vb, tmp_path
     """The zip build is the first write of a run: a full disk there was a traceback and exit 1 ("over tolerance")."""
     tube = _saved_tube(vb, tmp_path / "tube.blend")
     env = {k: v for k, v in os.environ.items() if k not in ("BLENDER_USER_RESOURCES", "VBLEND_LINKED")}
+    env["VBLEND_CACHE_DIR"] = str(tmp_path / "cache")  # empty: the run builds (a cached extension writes nothing)
     tools = Path(__file__).resolve().parents[2] / "tools"
     run = subprocess.run(
         [sys.executable, str(tools / "vblend.py"), "verify", "--json", "-", str(tube)],
