@@ -4,7 +4,7 @@
 field ("vblend.limit/1" -> docs/schemas/limit.schema.json, whose ``schema``
 const pins the major version). ``invalid_reports_under(folder)`` finds every
 report in a folder tree (``*.json`` files and JSON-lines files, and the
-per-object entries of the CLI's lines) and returns what fails; the autouse
+reports nested in them, as in the CLI's lines) and returns what fails; the autouse
 session fixture ``every_report_validated`` (registered by tests/conftest.py)
 runs it over pytest's base temp folder at the end of the run, so every report
 the suite writes is checked.
@@ -61,18 +61,21 @@ def validate_report(obj) -> None:
 
 
 def _reports_in(document) -> list:
-    """The vblend reports in one parsed JSON document: itself, and the ``objects`` entries of a CLI line."""
-    if not isinstance(document, dict):
-        return []
-    found = [document] if isinstance(document.get("schema"), str) and document["schema"].startswith("vblend.") else []
-    for entry in document.get("objects") or []:
-        if isinstance(entry, dict) and isinstance(entry.get("schema"), str) and entry["schema"].startswith("vblend."):
-            found.append(entry)
+    """Every vblend report in a parsed JSON document, at any depth (a CLI line and the reports in its objects and steps)."""
+    found, pending = [], [document]
+    while pending:
+        node = pending.pop()
+        if isinstance(node, dict):
+            if isinstance(node.get("schema"), str) and node["schema"].startswith("vblend."):
+                found.append(node)
+            pending.extend(node.values())
+        elif isinstance(node, list):
+            pending.extend(node)
     return found
 
 
 def validate_reports_in(document) -> None:
-    """`validate_report` on every report in a parsed document (itself if stamped, a CLI line's stamped ``objects``)."""
+    """`validate_report` on every report in a parsed document, at any depth."""
     for report in _reports_in(document):
         validate_report(report)
 
