@@ -1021,7 +1021,9 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
     def operator(label: str, verb: str, options: dict, summary) -> dict:
         report = _run_operator(verb, obj, options)
         _say(f"  {label}: {summary(report)}")
-        steps.append({"step": label, "passed": True, **report})
+        # A step is the report plus its label, so not the report its schema describes: unstamped.
+        unstamped = {k: v for k, v in report.items() if k not in ("schema", "vblend_version")}
+        steps.append({"step": label, "passed": True, **unstamped})
         return report
 
     verify("verify")
