@@ -65,7 +65,7 @@ import bpy
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from ..vblend_addon.metrics import error_within_tolerance
 from ..vblend_addon.profiles import list_profiles
-from ..vblend_addon.reports import stamped_report
+from ..vblend_addon.reports import stamped_report, unstamped
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo, files
 from .common import MAXFRAME, MINAFRAME
@@ -1022,8 +1022,7 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
         report = _run_operator(verb, obj, options)
         _say(f"  {label}: {summary(report)}")
         # A step is the report plus its label, so not the report its schema describes: unstamped.
-        unstamped = {k: v for k, v in report.items() if k not in ("schema", "vblend_version")}
-        steps.append({"step": label, "passed": True, **unstamped})
+        steps.append({"step": label, "passed": True, **unstamped(report)})
         return report
 
     verify("verify")

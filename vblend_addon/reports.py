@@ -13,10 +13,13 @@ import functools
 import tomllib
 from pathlib import Path
 
-__all__ = ["REPORT_SCHEMAS", "schema_name", "stamped_report", "vblend_version"]
+__all__ = ["REPORT_SCHEMAS", "STAMP_FIELDS", "schema_name", "stamped_report", "unstamped", "vblend_version"]
 
 # Each report's schema major version.
 REPORT_SCHEMAS = {"verify": 1, "limit": 1, "restore": 1, "palette": 1, "bake": 1, "export": 1}
+
+# The fields stamped_report puts first.
+STAMP_FIELDS = ("schema", "vblend_version")
 
 _MANIFEST = Path(__file__).resolve().parent.parent / "blender_manifest.toml"
 
@@ -36,3 +39,8 @@ def schema_name(name: str) -> str:
 def stamped_report(name: str, payload: dict) -> dict:
     """``payload`` with ``schema`` and ``vblend_version`` first (a stamp already in it is replaced)."""
     return {"schema": schema_name(name), "vblend_version": vblend_version(), **payload}
+
+
+def unstamped(report: dict) -> dict:
+    """``report`` without its stamp, for a dict that holds a report plus fields its schema does not know."""
+    return {key: value for key, value in report.items() if key not in STAMP_FIELDS}
