@@ -66,6 +66,7 @@ import bpy
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from ..vblend_addon.metrics import error_within_tolerance
 from ..vblend_addon.profiles import list_profiles
+from ..vblend_addon.reports import stamped_report, unstamped
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from . import demo, files
 from .common import MAXFRAME, MINAFRAME
@@ -524,7 +525,7 @@ def _process_object(run: _Run, obj, scene) -> dict:
         frames = resolve_frames(obj, scene, use_action, start, end, step)
         report = verify_object(obj, scene, frames, args.tolerance)
         _say(report.summary())
-        return report.to_dict()
+        return stamped_report("verify", report.to_dict())
 
     verb = VERB_OPERATORS[args.verb]
     if args.verb == "limit":
@@ -585,6 +586,8 @@ def _process_object(run: _Run, obj, scene) -> dict:
         if os.path.isfile(options["filepath"]):
             entry.setdefault("bytes", os.path.getsize(options["filepath"]))
     _say(f"{args.verb} {'done' if entry['passed'] else 'FAILED'} on '{obj.name}'")
+    if args.verb in ("bake", "export"):
+        entry = stamped_report(args.verb, entry)  # their reports exist only here; limit's and palette's come stamped
     return entry
 
 
@@ -1030,7 +1033,8 @@ def _demo_steps(obj, scene, folder: str) -> list[dict]:
     def operator(label: str, verb: str, options: dict, summary) -> dict:
         report = _run_operator(verb, obj, options)
         _say(f"  {label}: {summary(report)}")
-        steps.append({"step": label, "passed": True, **report})
+        # A step is the report plus its label, so not the report its schema describes: unstamped.
+        steps.append({"step": label, "passed": True, **unstamped(report)})
         return report
 
     verify("verify")

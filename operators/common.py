@@ -11,6 +11,7 @@ import numpy as np
 from bpy.props import IntProperty
 
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
+from ..vblend_addon.reports import stamped_report
 from . import files
 
 __all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report"]
@@ -163,12 +164,14 @@ def restored_frame(scene: bpy.types.Scene) -> Iterator[Callable[[], None]]:
             scene.frame_set(frame, subframe=subframe)
 
 
-def write_json_report(path: str, payload: dict) -> str:
-    """Write the report to the path the user named, atomically (operators/files.py); returns the absolute path.
+def write_json_report(path: str, payload: dict, name: str) -> str:
+    """Write report ``name`` (stamped with its schema: vblend_addon/reports.py) to the path the user named, atomically; returns the absolute path.
 
     The path must end in .json (so a typo cannot replace the .blend or an
-    export); an earlier report there is replaced whole or not at all.
+    export); an earlier report there is replaced whole or not at all
+    (operators/files.py).
     """
+    document = stamped_report(name, payload)
     target = files.resolve_path(path)
     if not target.lower().endswith(".json"):
         raise OutputPathError(f"Report path '{target}' does not end in .json: vblend writes reports only to .json files.")
@@ -179,7 +182,7 @@ def write_json_report(path: str, payload: dict) -> str:
         raise OutputPathError(f"Report path '{target}' is a folder, not a file.")
     if os.path.exists(target) and not os.access(target, os.W_OK):
         raise OutputPathError(f"Cannot write report '{target}': the file is read-only.")
-    return files.write_json(target, payload)
+    return files.write_json(target, document)
 
 
 def heat_colors(amount: np.ndarray) -> np.ndarray:

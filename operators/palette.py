@@ -398,7 +398,7 @@ class VBLEND_OT_build_palette(ModalJobOperator, PaletteTargetProperties, bpy.typ
         with _palette_transaction(obj):
             apply_palette(obj, plan)
             if self.report_path:
-                write_json_report(self.report_path, plan.report)
+                write_json_report(self.report_path, plan.report, "palette")
         if self.show_colors:
             show_color_attribute(context)
         shared = plan.report["shared_with"]
