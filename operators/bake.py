@@ -58,9 +58,9 @@ import numpy as np
 from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
-from . import bridge, compat
+from . import bridge, compat, verbs
 from .common import FrameRangeProperties, guarded, poll_active_object, require_memory, restored_frame
-from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
+from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name, is_baked_key_name
 from .rig import (
     MeshRig,
     armatures_in_rest_position,
@@ -603,6 +603,46 @@ def bake_shape_keys(
         window_manager.progress_end()
 
 
+@dataclass(frozen=True)
+class BakePlan:
+    """A bake that passed its checks and has not started; ``shape_keys_before`` for the report."""
+
+    job: BakeJob
+    shape_keys_before: int
+
+
+def _shape_key_count(obj: bpy.types.Object) -> int:
+    keys = obj.data.shape_keys
+    return len(keys.key_blocks) if keys is not None else 0
+
+
+def plan_bake(obj: bpy.types.Object, scene: bpy.types.Scene, values) -> BakePlan:
+    """Check the bake (values: use_action_range, frame_start/end/step, disable_modifier); nothing changes yet."""
+    frames = resolve_frames(
+        obj, scene, values.use_action_range, values.frame_start, values.frame_end, values.frame_step, "Bake Shape Keys"
+    )
+    job = BakeJob(obj, scene, frames, values.frame_step, values.disable_modifier)
+    return BakePlan(job, _shape_key_count(obj))
+
+
+def apply_bake(plan: BakePlan, progress: Progress | None = None) -> dict:
+    """Run the bake to the end (rolled back whole on failure); the report dict."""
+    obj = plan.job.obj
+    result = plan.job.run(progress)
+    keys = obj.data.shape_keys
+    return {
+        "shape_keys_before": plan.shape_keys_before,
+        "shape_keys_after": _shape_key_count(obj),
+        "baked_frames": sum(is_baked_key_name(k.name) for k in keys.key_blocks) if keys else 0,
+        "frames": list(result.frames),
+        "replaced_keys": result.replaced_keys,
+        "active_user_keys": result.active_user_keys,
+        "disabled_modifiers": list(result.disabled_modifiers),
+        "shared_with": list(result.shared_with),  # linked duplicates have the keys too
+        "resting_armatures": list(result.resting_armatures),
+    }
+
+
 # Time the modal operator spends on steps per timer event: the UI answers Esc within about this.
 _MODAL_SLICE_SECONDS = 0.05
 
@@ -626,11 +666,7 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
     poll = classmethod(poll_active_object)
 
     def _job(self, context) -> BakeJob:
-        obj = context.active_object
-        frames = resolve_frames(
-            obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step, "Bake Shape Keys"
-        )
-        return BakeJob(obj, context.scene, frames, self.frame_step, self.disable_modifier)
+        return plan_bake(context.active_object, context.scene, self).job
 
     def _report_result(self, result: BakeResult) -> set[str]:
         warn = result.active_user_keys or result.shared_with or result.resting_armatures
@@ -641,13 +677,14 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
         """Synchronous: headless (no window, no timers), redo, and scripts that call the operator."""
 
         def work():
-            job = self._job(context)
+            plan = plan_bake(context.active_object, context.scene, self)
             wm = context.window_manager
-            wm.progress_begin(0, job.total)
+            wm.progress_begin(0, plan.job.total)
             try:
-                return self._report_result(job.run(wm.progress_update))
+                apply_bake(plan, wm.progress_update)
             finally:
                 wm.progress_end()
+            return self._report_result(plan.job.result)
 
         return guarded(self, work)
 
@@ -706,5 +743,26 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
         self._end_modal(context)
         self._bake.cancel()
 
+
+verbs.declare(
+    verbs.Verb(
+        "bake_shape_keys",
+        "Bake Shape Keys",
+        "SHAPEKEY_DATA",
+        settings=dict(verbs.FRAME_SETTINGS),
+        menus={"panel": 50, "shape_key": 10},
+        cli="bake",
+        help="bake the armature deformation into shape keys (vblend.bake_shape_keys)",
+        options=(
+            verbs.frames_option("frames to bake (default: the armature's action; else the scene's)"),
+            verbs.switch_option(
+                "--disable-modifier", "turn the Armature modifiers off after baking (never deletes them)"
+            ),
+        ),
+        plan=plan_bake,
+        apply=apply_bake,
+        summary=lambda plan, report: plan.job.result.summary(),
+    )
+)
 
 classes = (VBLEND_OT_bake_shape_keys,)

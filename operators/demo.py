@@ -9,6 +9,7 @@ work on.
 from __future__ import annotations
 
 import math
+import os
 
 import bpy
 import numpy as np
@@ -126,3 +127,97 @@ def build_tube_rig(
     _keyframe_bend(arm, frames[0], frames[1], 0.6)
     scene.frame_start, scene.frame_end = frames
     return obj, arm
+
+
+# --- The demo pipeline (vblend demo) ---------------------------------------------------------------
+
+# The demo rigs: the D3D tutorial's tube bent by two matrices (2 influences),
+# and a 6-bone chain whose wide falloff gives vertices 5 influences, so that
+# capping to 4 and fitting faces to 4 matrices have real work to do.
+DEMO_RIGS = (("Tube2", 2, 2, 0.35), ("Tube6", 6, 5, 1.0))
+DEMO_PROFILE = "D3D8_NONINDEXED_4"
+# Each step: (label, verb idname, the values it runs with, its summary); the export's path is filled in per rig.
+_EXPORT_FORMATS = ("GLB", "NPZ")
+
+
+def demo_export_names() -> list[str]:
+    """The files the demo writes into its folder."""
+    return [f"{bpy.path.clean_name(name)}.{fmt.lower()}" for name, *_rig in DEMO_RIGS for fmt in _EXPORT_FORMATS]
+
+
+def _demo_steps(obj, scene, folder: str, say) -> list[dict]:
+    """The pipeline on one demo mesh through the verbs' plan/apply; each step's report with ``step`` and ``passed``."""
+    from . import verbs
+
+    steps = []
+
+    def run(label: str, idname: str, summary, **given) -> dict:
+        verb = verbs.VERBS[idname]
+        values = verbs.operator_values(verb, **given)
+        plan = verb.plan(obj, scene, values)
+        report = verb.apply(plan)
+        passed = verb.passed(report, values)["passed"] if verb.passed else True
+        say(f"  {label}: {summary(plan, report)}")
+        steps.append({"step": label, **report, "passed": passed})
+        return report
+
+    def verified(plan, _report) -> str:
+        return plan.report.summary()
+
+    run("verify", "verify", verified)
+    run(
+        "limit",
+        "limit_influences",
+        lambda _p, r: f"{r['vertices_over_cap']} vertices over 4, max error "
+        f"{(r['error'] or {}).get('max_error_relative', 0.0):.2e} of the diagonal",
+        max_influences=4,
+        method="OPTIMAL",
+    )
+    run("verify after limit", "verify", verified)
+    run(
+        "palette",
+        "build_palette",
+        lambda _p, r: f"{r['subset_count']} draw calls of at most {r['palette_size']} matrices, "
+        f"{r['duplicated_vertices']} vertices duplicated, {r['fitting']['fitted_faces']} faces fitted "
+        f"(max error {r['fitting']['max_error_relative']:.2e} of the diagonal)",
+        profile=DEMO_PROFILE,
+        fit_faces=True,
+    )
+    run("bake", "bake_shape_keys", lambda _p, r: f"{r['baked_frames']} frames baked into shape keys")
+    for fmt in _EXPORT_FORMATS:
+        path = os.path.join(folder, f"{bpy.path.clean_name(obj.name)}.{fmt.lower()}")
+        run(
+            f"export {fmt}",
+            "export_frames",
+            lambda _p, r: f"{r['output']} ({r['bytes']} bytes)",
+            filepath=path,
+            format=fmt,
+            overwrite=False,
+        )
+    return steps
+
+
+def demo_lines(folder: str, say) -> list[dict]:
+    """One entry per demo rig after running every step on it: (name, [mesh name, steps], error or None).
+
+    say : ``say(text, error=False)`` prints a human line. A VBlendError of
+    a step ends that rig; the error is returned for its line.
+    """
+    from ..vblend_addon.errors import VBlendError
+    from .rig import deformed_meshes
+
+    results = []
+    for name, bones, influences, falloff in DEMO_RIGS:
+        bpy.ops.wm.read_homefile(use_empty=True)
+        scene = bpy.context.scene
+        build_tube_rig(scene, name=name, bone_count=bones, max_influences=influences, falloff=falloff)
+        objects, error = [], None
+        try:
+            for obj in deformed_meshes(scene):
+                say(f"'{obj.name}': {bones} bones, up to {influences} influences per vertex")
+                objects.append((obj.name, _demo_steps(obj, scene, folder, say)))
+        except VBlendError as failure:
+            say(f"vblend: {failure}", error=True)
+            error = str(failure)
+        results.append((name, objects, error))
+    return results

@@ -23,6 +23,7 @@ import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
@@ -33,7 +34,7 @@ from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indice
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge, compat, files
+from . import bridge, compat, files, verbs
 from .bake import baked_keys
 from .common import guarded, restored_frame
 from .names import (
@@ -431,18 +432,44 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
     def execute(self, context):
         def work():
             obj = context.active_object
-            if self.format == "GLB":
-                path, frames, vertices = export_glb(context, obj, self.filepath, self.overwrite)
-            else:
-                path, frames, vertices = export_npz(obj, context.scene, self.filepath, self.overwrite)
-            size = os.path.getsize(path)
-            self.report(
-                {"INFO"}, f"Exported {frames} baked frames of '{obj.name}' ({vertices} vertices) to '{path}' "
-                f"({self.format}, {size / 1e6:.2f} MB)."
-            )
+            report = apply_export(plan_export(obj, context.scene, self))
+            self.report({"INFO"}, _summary(obj, report))
             return {"FINISHED"}
 
         return guarded(self, work)
+
+
+@dataclass(frozen=True)
+class ExportPlan:
+    """One export that passed the path checks: the object, the absolute target, the format, overwrite."""
+
+    obj: bpy.types.Object
+    scene: bpy.types.Scene
+    filepath: str
+    format: str
+    overwrite: bool
+
+
+def plan_export(obj, scene, values) -> ExportPlan:
+    """Check the target (values: filepath, format, overwrite); the frames are checked by the export itself."""
+    target = check_output_path(values.filepath, values.format, values.overwrite)
+    return ExportPlan(obj, scene, target, values.format, bool(values.overwrite))
+
+
+def apply_export(plan: ExportPlan) -> dict:
+    """Write the file atomically; the report dict (output, format, bytes, frames, vertices)."""
+    if plan.format == "GLB":
+        path, frames, vertices = export_glb(bpy.context, plan.obj, plan.filepath, plan.overwrite)
+    else:
+        path, frames, vertices = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite)
+    return {"output": path, "format": plan.format, "bytes": os.path.getsize(path), "frames": frames, "vertices": vertices}
+
+
+def _summary(obj, report: dict) -> str:
+    return (
+        f"Exported {report['frames']} baked frames of '{obj.name}' ({report['vertices']} vertices) to "
+        f"'{report['output']}' ({report['format']}, {report['bytes'] / 1e6:.2f} MB)."
+    )
 
 
 def _export_menu_entry(self, context) -> None:
@@ -456,5 +483,37 @@ def register() -> None:
 def unregister() -> None:
     bpy.types.TOPBAR_MT_file_export.remove(_export_menu_entry)
 
+
+verbs.declare(
+    verbs.Verb(
+        "export_frames",
+        "Export Frames",
+        "EXPORT",
+        menus={"panel": 60, "shape_key": 20},
+        cli="export",
+        help="export the baked frames of each mesh (vblend.export_frames)",
+        options=(
+            verbs.Option(
+                "--output",
+                "file to write, repeat for several; may contain {stem} (the input's name) and {object}; "
+                "the format follows the suffix (.glb, .npz) unless --format says it",
+                {"action": "append", "metavar": "PATH"},
+                None,
+                lambda _v: {},
+            ),
+            verbs.Option(
+                "--format",
+                "the export format (default: from each --output's suffix)",
+                {"choices": list(FORMATS)},
+                None,
+                lambda _v: {},
+            ),
+            verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),
+        ),
+        plan=plan_export,
+        apply=apply_export,
+        summary=lambda plan, report: _summary(plan.obj, report),
+    )
+)
 
 classes = (VBLEND_OT_export_frames,)

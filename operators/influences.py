@@ -36,9 +36,9 @@ from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from ..vblend_addon.capping import CappedInfluences, cap_influences, pack_d3dcolor_indices, sample_bone_rotations
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.influences import Influences, influences_from_dense
-from ..vblend_addon.metrics import bounding_diagonal
+from ..vblend_addon.metrics import bounding_diagonal, error_within_tolerance
 from ..vblend_addon.provenance import fingerprint_from_influences
-from . import bridge, compat
+from . import bridge, compat, verbs
 from .common import (
     FrameRangeProperties,
     frame_range,
@@ -67,7 +67,7 @@ from .names import (
 )
 from .names import CAPPING_HEATMAP as HEATMAP
 from .names import LIMIT_PROPERTIES as _PROPERTIES
-from .properties import METHOD_ITEMS, QUANTIZE_ITEMS
+from .properties import MAX_INFLUENCES, METHOD, QUANTIZE
 from .rig import (
     action_frames,
     other_users,
@@ -583,6 +583,52 @@ def _frames_for(obj, scene, use_action_range, start, end, step) -> list[int] | N
     return frame_range(start, end, step, _LIMIT)
 
 
+@dataclass(eq=False)
+class LimitPlan:
+    """What `apply_limit` writes: the capping plan and how the operator was asked to run.
+
+    warnings : filled by `apply_limit`, for the operator's report
+    """
+
+    capping: CappingPlan
+    frames: list[int] | None
+    method: str
+    write_heatmap: bool
+    report_path: str
+    warnings: list[str] = field(default_factory=list)
+
+
+def plan_limit(obj, scene, values) -> LimitPlan:
+    """Cap the weights in memory (values: the operator's properties, or the command line's namespace)."""
+    require_mesh(obj)
+    frames = _frames_for(obj, scene, values.use_action_range, values.frame_start, values.frame_end, values.frame_step)
+    other = ("DROP_LOWEST" if values.method == "OPTIMAL" else "OPTIMAL") if values.compare_methods else None
+    plan = plan_capping(obj, scene, values.max_influences, values.method, values.quantize, frames, other)
+    return LimitPlan(plan, frames, values.method, bool(values.write_heatmap), getattr(values, "report_path", "") or "")
+
+
+def apply_limit(limit: LimitPlan) -> dict:
+    """Write the capped weights, the stream, the heatmap and the JSON report, all or nothing; the report dict."""
+    plan, report = limit.capping, limit.capping.report
+    with _capping_rollback(plan):
+        warnings = apply_capping(plan, limit.write_heatmap)
+        if limit.report_path:
+            # Last, once the mesh holds what it describes; a failure puts the mesh back too.
+            write_json_report(limit.report_path, report)
+    if plan.shared_with:
+        names = ", ".join(f"'{name}'" for name in plan.shared_with)
+        warnings.append(f"the mesh is shared: {names} use the same weights and now have them capped too")
+    if report["locked_groups_changed"]:
+        names = ", ".join(f"'{name}'" for name in report["locked_groups_changed"])
+        warnings.append(f"locked groups rewritten, as Blender's Limit Total does: {names}")
+    if limit.frames is None and limit.method == "OPTIMAL":
+        # Measured on the real rigs: a fit to sampled rotations can do
+        # worse than DROP_LOWEST on the animation that comes later.
+        warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
+    limit.warnings = warnings
+    return report
+
+
 class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
     """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals"""
 
@@ -590,9 +636,9 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
     bl_label = "Limit Influences"
     bl_options = {"REGISTER", "UNDO"}
 
-    max_influences: IntProperty(name="Max Influences", default=4, min=1, max=4)
-    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="OPTIMAL")
-    quantize: EnumProperty(name="Quantize", items=QUANTIZE_ITEMS, default="NONE")
+    max_influences: IntProperty(**MAX_INFLUENCES)
+    method: EnumProperty(**METHOD)
+    quantize: EnumProperty(**QUANTIZE)
     use_action_range: BoolProperty(name="Action Range", default=True, description="Poses from the active action")
     compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
     write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
@@ -604,27 +650,10 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
 
     def execute(self, context):
         def work():
-            obj, scene = context.active_object, context.scene
-            require_mesh(obj)
-            frames = _frames_for(obj, scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step)
-            other = ("DROP_LOWEST" if self.method == "OPTIMAL" else "OPTIMAL") if self.compare_methods else None
-            plan = plan_capping(obj, scene, self.max_influences, self.method, self.quantize, frames, other)
-            report = plan.report
-            with _capping_rollback(plan):
-                warnings = apply_capping(plan, self.write_heatmap)
-                if self.report_path:
-                    # Last, once the mesh holds what it describes; a failure puts the mesh back too.
-                    write_json_report(self.report_path, report)
-            if plan.shared_with:
-                names = ", ".join(f"'{name}'" for name in plan.shared_with)
-                warnings.append(f"the mesh is shared: {names} use the same weights and now have them capped too")
-            if report["locked_groups_changed"]:
-                names = ", ".join(f"'{name}'" for name in report["locked_groups_changed"])
-                warnings.append(f"locked groups rewritten, as Blender's Limit Total does: {names}")
-            if frames is None and self.method == "OPTIMAL":
-                # Measured on the real rigs: a fit to sampled rotations can do
-                # worse than DROP_LOWEST on the animation that comes later.
-                warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
+            obj = context.active_object
+            limit = plan_limit(obj, context.scene, self)
+            report = apply_limit(limit)
+            warnings = limit.warnings
             if self.write_heatmap:
                 show_color_attribute(context)
             error = report["error"] or {}
@@ -633,7 +662,7 @@ class VBLEND_OT_limit_influences(FrameRangeProperties, bpy.types.Operator):
                 {"WARNING"} if warnings else {"INFO"},
                 f"'{obj.name}': {report['vertices_over_cap']} vertices over {self.max_influences}, "
                 f"{report['vertices_changed']} changed, {report['weights_dropped_total']} weights dropped; "
-                f"max error {'not finite' if max_error is None else f'{max_error:.3g}'} over {plan.pose_source}"
+                f"max error {'not finite' if max_error is None else f'{max_error:.3g}'} over {limit.capping.pose_source}"
                 + ("; " + "; ".join(warnings) if warnings else ""),
             )
             return {"FINISHED"}
@@ -707,5 +736,58 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
 
         return guarded(self, work)
 
+
+def _within_tolerance(report: dict, values) -> dict:
+    """limit --tolerance T: the capping error against T (no --tolerance: passed)."""
+    if getattr(values, "tolerance", None) is None:
+        return {"passed": True}
+    return {"tolerance": values.tolerance, "passed": error_within_tolerance(report.get("error") or {}, values.tolerance)}
+
+
+verbs.declare(
+    verbs.Verb(
+        "limit_influences",
+        "Limit Influences",
+        "MOD_VERTEX_WEIGHT",
+        settings={"max_influences": "max_influences", "method": "method", "quantize": "quantize", **verbs.FRAME_SETTINGS},
+        menus={"panel": 20, "vertex_group": 10},
+        cli="limit",
+        help="cap every vertex at N bone influences (vblend.limit_influences)",
+        options=(
+            verbs.int_option("--max-influences", MAX_INFLUENCES, "bone influences kept per vertex"),
+            verbs.enum_option("--method", METHOD, "how the kept weights are chosen: " + "; ".join(
+                f"{item[0]}: {item[2]}" for item in METHOD["items"]
+            )),
+            verbs.enum_option("--quantize", QUANTIZE, "round the kept weights: " + "; ".join(
+                f"{item[0]}: {item[2]}" for item in QUANTIZE["items"]
+            )),
+            verbs.frames_option("poses the OPTIMAL fit and the error use (default: the armature's action)"),
+            verbs.Option(
+                "--tolerance",
+                "exit 1 when the capping error exceeds this fraction of the diagonal (default: no check)",
+                {"type": verbs.fraction_value, "metavar": "T"},
+                None,
+                lambda _v: {},
+            ),
+            verbs.switch_option("--compare-methods", "also report the other method's error"),
+            verbs.switch_option(
+                "--no-heatmap", "do not write the per-vertex error color attribute", prop="write_heatmap", invert=True
+            ),
+        ),
+        plan=plan_limit,
+        apply=apply_limit,
+        passed=_within_tolerance,
+    )
+)
+verbs.declare(verbs.Verb("restore_influences", "Restore Influences", "LOOP_BACK", menus={"panel": 30, "vertex_group": 20}))
+verbs.declare(
+    verbs.Verb(
+        "select_over_limit",
+        "Select Over Limit",
+        "RESTRICT_SELECT_OFF",
+        settings={"max_influences": "max_influences"},
+        menus={"facts": 20, "vertex_group": 30},
+    )
+)
 
 classes = (VBLEND_OT_limit_influences, VBLEND_OT_restore_influences, VBLEND_OT_select_over_limit)

@@ -55,7 +55,7 @@ from ..vblend_addon.profiles import (
     get_profile,
 )
 from ..vblend_addon.provenance import fingerprint_from_influences
-from . import bridge, compat
+from . import bridge, compat, verbs
 from .common import (
     guarded,
     poll_active_object,
@@ -73,7 +73,7 @@ from .names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
 from .names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
 from .names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
 from .names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
-from .properties import PROFILE_ITEMS
+from .properties import FIT_FACES, PROFILE
 from .rig import (
     MeshRig,
     other_users,
@@ -364,22 +364,20 @@ def apply_palette(obj: bpy.types.Object, plan: PalettePlan) -> None:
         raise
 
 
+PALETTE_SIZE = {
+    "name": "Palette Size",
+    "default": 0,
+    "min": 0,
+    "max": 256,
+    "description": "Bone matrices per draw call for the Custom profile (0: the profile's own)",
+}
+
+
 class PaletteTargetProperties:
     """The hardware target shared by Build Palette and Select Over Palette."""
 
-    profile: EnumProperty(
-        name="Profile",
-        items=PROFILE_ITEMS,
-        default="D3D_INDEXED_58",
-        description="Hardware target: how many bone matrices one draw call can use",
-    )
-    palette_size: IntProperty(
-        name="Palette Size",
-        default=0,
-        min=0,
-        max=256,
-        description="Bone matrices per draw call for the Custom profile (0: the profile's own)",
-    )
+    profile: EnumProperty(**PROFILE)
+    palette_size: IntProperty(**PALETTE_SIZE)
     blend_normals: BoolProperty(
         name="Blend Normals",
         default=False,
@@ -401,11 +399,7 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
         max=4,
         description="Influences per vertex for the Custom profile (0: the profile's own, 4 for Custom)",
     )
-    fit_faces: BoolProperty(
-        name="Fit Faces",
-        default=False,
-        description="Reduce the influences inside faces needing more bones than the palette, instead of refusing",
-    )
+    fit_faces: BoolProperty(**FIT_FACES)
     show_colors: BoolProperty(
         name="Show Colors", default=False, description="Color faces by subset (active color attribute)"
     )
@@ -418,29 +412,51 @@ class VBLEND_OT_build_palette(PaletteTargetProperties, bpy.types.Operator):
     def execute(self, context):
         def work():
             obj = context.active_object
-            profile = resolve_profile(self.profile, self.palette_size, self.max_influences)
-            plan = plan_palette(obj, context.scene, profile, self.blend_normals, self.fit_faces, self.show_colors)
-            saved = _SavedMesh.capture(obj.data)
-            apply_palette(obj, plan)
-            if self.report_path:
-                # Last, once the mesh holds what it describes: a failure (a bad path too)
-                # puts the mesh back and leaves any earlier report as it was.
-                try:
-                    write_json_report(self.report_path, plan.report)
-                except BaseException:
-                    saved.restore(obj.data)
-                    raise
+            plan = plan_build_palette(obj, context.scene, self)
+            apply_build_palette(plan)
             if self.show_colors:
                 show_color_attribute(context)
-            shared = plan.report["shared_with"]
+            shared = plan.palette.report["shared_with"]
             if shared:
                 names = ", ".join(f"'{name}'" for name in shared)
-                self.report({"WARNING"}, f"{plan.summary(obj.name)}; the mesh is shared: {names} get the same subsets")
+                self.report({"WARNING"}, f"{plan.palette.summary(obj.name)}; the mesh is shared: {names} get the same subsets")
             else:
-                self.report({"INFO"}, plan.summary(obj.name))
+                self.report({"INFO"}, plan.palette.summary(obj.name))
             return {"FINISHED"}
 
         return guarded(self, work)
+
+
+@dataclass(frozen=True)
+class BuildPalettePlan:
+    """What `apply_build_palette` writes: the palette plan, on which object, and the JSON report's path."""
+
+    obj: bpy.types.Object
+    palette: PalettePlan
+    report_path: str
+
+
+def plan_build_palette(obj, scene, values) -> BuildPalettePlan:
+    """Partition the faces in memory (values: the operator's properties, or the command line's namespace)."""
+    profile = resolve_profile(values.profile, values.palette_size, values.max_influences)
+    plan = plan_palette(obj, scene, profile, values.blend_normals, values.fit_faces, values.show_colors)
+    return BuildPalettePlan(obj, plan, getattr(values, "report_path", "") or "")
+
+
+def apply_build_palette(plan: BuildPalettePlan) -> dict:
+    """Write the subsets and palettes, then the JSON report (a failure puts the mesh back); the report dict."""
+    obj = plan.obj
+    saved = _SavedMesh.capture(obj.data)
+    apply_palette(obj, plan.palette)
+    if plan.report_path:
+        # Last, once the mesh holds what it describes: a failure (a bad path too)
+        # puts the mesh back and leaves any earlier report as it was.
+        try:
+            write_json_report(plan.report_path, plan.palette.report)
+        except BaseException:
+            saved.restore(obj.data)
+            raise
+    return plan.palette.report
 
 
 def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_size: int) -> np.ndarray:
@@ -477,5 +493,32 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
 
         return guarded(self, work)
 
+
+verbs.declare(
+    verbs.Verb(
+        "build_palette",
+        "Build Palette",
+        "GROUP_BONE",
+        settings={"profile": "profile", "fit_faces": "fit_faces"},
+        menus={"panel": 40},
+        cli="palette",
+        help="split meshes into draw calls whose bones fit a palette (vblend.build_palette)",
+        options=(
+            verbs.enum_option("--profile", PROFILE, "hardware target: how many bone matrices one draw call can use"),
+            verbs.int_option(
+                "--palette-size",
+                PALETTE_SIZE,
+                "bone matrices per draw call for --profile CUSTOM (0: the profile's own)",
+            ),
+            verbs.switch_option("--fit-faces", "reduce faces needing more bones than the palette, instead of refusing"),
+            verbs.switch_option("--blend-normals", "normals are blended too: some profiles then get half the palette"),
+        ),
+        plan=plan_build_palette,
+        apply=apply_build_palette,
+    )
+)
+verbs.declare(
+    verbs.Verb("select_over_palette", "Select Over Palette", "FACESEL", settings={"profile": "profile"}, menus={"facts": 30})
+)
 
 classes = (VBLEND_OT_build_palette, VBLEND_OT_select_over_palette)

@@ -26,10 +26,11 @@ import numpy as np
 from ..vblend_addon.facts import subsets_per_profile, weight_facts
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge, verify
+from . import bridge, verbs, verify
 from .common import guarded
 from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE, is_baked_key_name
 from .rig import deforming_armatures, require_finite_positions, require_mesh
+from .verbs import operator_available
 
 __all__ = [
     "MeshFacts",
@@ -177,54 +178,8 @@ class VBLEND_OT_refresh_facts(bpy.types.Operator):
 
 # --- Buttons ---------------------------------------------------------------
 
-# (operator verb, button text, icon, {operator property: settings property}).
-_BUTTONS = {
-    "refresh_facts": ("Refresh", "FILE_REFRESH", {}),
-    "verify": (
-        "Verify",
-        "CHECKMARK",
-        {
-            "use_action_range": "use_action_range",
-            "frame_start": "frame_start",
-            "frame_end": "frame_end",
-            "frame_step": "frame_step",
-            "tolerance": "tolerance",
-        },
-    ),
-    "limit_influences": (
-        "Limit Influences",
-        "MOD_VERTEX_WEIGHT",
-        {
-            "max_influences": "max_influences",
-            "method": "method",
-            "quantize": "quantize",
-            "use_action_range": "use_action_range",
-            "frame_start": "frame_start",
-            "frame_end": "frame_end",
-            "frame_step": "frame_step",
-        },
-    ),
-    "restore_influences": ("Restore Influences", "LOOP_BACK", {}),
-    "select_over_limit": ("Select Over Limit", "RESTRICT_SELECT_OFF", {"max_influences": "max_influences"}),
-    "select_over_palette": ("Select Over Palette", "FACESEL", {"profile": "profile"}),
-    "build_palette": ("Build Palette", "GROUP_BONE", {"profile": "profile", "fit_faces": "fit_faces"}),
-    "bake_shape_keys": (
-        "Bake Shape Keys",
-        "SHAPEKEY_DATA",
-        {
-            "use_action_range": "use_action_range",
-            "frame_start": "frame_start",
-            "frame_end": "frame_end",
-            "frame_step": "frame_step",
-        },
-    ),
-    "export_frames": ("Export Frames", "EXPORT", {}),
-}
-
-
-def operator_available(verb: str) -> bool:
-    """Whether ``vblend.<verb>`` is registered (other modules may not have landed)."""
-    return hasattr(bpy.types, f"VBLEND_OT_{verb}")
+# (button text, icon, {operator property: settings property}) per operator, from the verb registry.
+_BUTTONS = verbs.BUTTONS
 
 
 def _operator_button(layout, verb: str, settings) -> None:
@@ -242,9 +197,6 @@ def _operator_button(layout, verb: str, settings) -> None:
         prop = known.get(op_name)
         if prop is None:
             continue
-        if prop.type in {"INT", "FLOAT"} and not isinstance(value, bool):
-            # e.g. Limit Influences caps at 4 while Select Over Limit takes up to 32.
-            value = min(max(value, prop.hard_min), prop.hard_max)
         setattr(props, op_name, value)
 
 
@@ -292,9 +244,8 @@ def _draw_facts(layout, obj, settings) -> None:
             else:
                 row.label(text=f"{what}: stale, weights or faces changed since {operator}", icon="ERROR")
     row = box.row(align=True)
-    _operator_button(row, "refresh_facts", settings)
-    _operator_button(row, "select_over_limit", settings)
-    _operator_button(row, "select_over_palette", settings)
+    for verb in verbs.menu_entries("facts"):
+        _operator_button(row, verb, settings)
 
     keys = obj.data.shape_keys
     names = keys.key_blocks.keys() if keys is not None else []
@@ -348,7 +299,7 @@ def draw_vblend(layout, obj, scene) -> None:
     _draw_facts(layout, obj, settings)
     _draw_settings(layout, settings)
     col = layout.column(align=True)
-    for verb in ("verify", "limit_influences", "restore_influences", "build_palette", "bake_shape_keys", "export_frames"):
+    for verb in verbs.menu_entries("panel"):
         _operator_button(col, verb, settings)
 
 
@@ -388,7 +339,7 @@ def draw_vertex_group_menu(self, context) -> None:
     """Entries in the Vertex Group specials menu (MESH_MT_vertex_group_context_menu)."""
     settings = context.scene.vblend
     self.layout.separator()
-    for verb in ("limit_influences", "restore_influences", "select_over_limit", "refresh_facts", "verify"):
+    for verb in verbs.menu_entries("vertex_group"):
         _operator_button(self.layout, verb, settings)
 
 
@@ -396,7 +347,7 @@ def draw_shape_key_menu(self, context) -> None:
     """Entries in the Shape Key specials menu (MESH_MT_shape_key_context_menu)."""
     settings = context.scene.vblend
     self.layout.separator()
-    for verb in ("bake_shape_keys", "export_frames", "verify"):
+    for verb in verbs.menu_entries("shape_key"):
         _operator_button(self.layout, verb, settings)
 
 
@@ -405,6 +356,8 @@ def _forget_facts(*_args) -> None:
     """A newly loaded file starts with no cached facts."""
     _FACTS.clear()
 
+
+verbs.declare(verbs.Verb("refresh_facts", "Refresh", "FILE_REFRESH", menus={"facts": 10, "vertex_group": 40}))
 
 classes = (VBLEND_OT_refresh_facts, VBLEND_PT_mesh_data, VBLEND_PT_weight_paint)
 

@@ -14,7 +14,18 @@ from ..vblend_addon.profiles import MAX_INDEXED_PALETTE, list_profiles
 from ..vblend_addon.verification import DEFAULT_TOLERANCE
 from .common import FrameRangeProperties
 
-__all__ = ["VBLEND_PG_settings", "METHOD_ITEMS", "QUANTIZE_ITEMS", "PROFILE_ITEMS"]
+__all__ = [
+    "VBLEND_PG_settings",
+    "METHOD_ITEMS",
+    "QUANTIZE_ITEMS",
+    "PROFILE_ITEMS",
+    "MAX_INFLUENCES",
+    "METHOD",
+    "QUANTIZE",
+    "PROFILE",
+    "FIT_FACES",
+    "TOLERANCE",
+]
 
 # (identifier, name, description): the values the influence and palette operators accept.
 METHOD_ITEMS = (
@@ -43,16 +54,42 @@ def _profile_items() -> tuple[tuple[str, str, str], ...]:
 
 PROFILE_ITEMS = _profile_items()
 
+# One definition of each value the settings, the operators and the command line
+# share: keyword arguments of the bpy property (the CLI checks its ranges and
+# choices from the same dicts, before any file loads).
+MAX_INFLUENCES = {
+    "name": "Max Influences",
+    "default": 4,
+    "min": 1,
+    "max": 4,
+    "description": "Bone influences a vertex may keep (Direct3D 8 blends up to 4 matrices)",
+}
+METHOD = {"name": "Method", "items": METHOD_ITEMS, "default": "OPTIMAL"}
+QUANTIZE = {"name": "Quantize", "items": QUANTIZE_ITEMS, "default": "NONE"}
+PROFILE = {
+    "name": "Profile",
+    "items": PROFILE_ITEMS,
+    "default": "D3D_INDEXED_58",
+    "description": "Hardware target: how many bone matrices one draw call can use",
+}
+FIT_FACES = {
+    "name": "Fit Faces",
+    "default": False,
+    "description": "Reduce the influences inside faces needing more bones than the palette, instead of refusing",
+}
+TOLERANCE = {
+    "name": "Tolerance",
+    "default": DEFAULT_TOLERANCE,
+    "min": 0.0,
+    "precision": 7,
+    "description": "Allowed deformation error as a fraction of the mesh's bounding-box diagonal",
+}
+
 
 class VBLEND_PG_settings(FrameRangeProperties, bpy.types.PropertyGroup):
     """What the file is prepared for: the hardware profile, the influence cap, the bake range, the tolerance."""
 
-    profile: EnumProperty(
-        name="Profile",
-        items=PROFILE_ITEMS,
-        default="D3D_INDEXED_58",
-        description="Hardware target: how many bone matrices one draw call can use",
-    )
+    profile: EnumProperty(**PROFILE)
     palette_size: IntProperty(
         name="Palette Size",
         default=58,
@@ -60,30 +97,14 @@ class VBLEND_PG_settings(FrameRangeProperties, bpy.types.PropertyGroup):
         max=MAX_INDEXED_PALETTE,
         description="Bone matrices per draw call for the Custom profile",
     )
-    fit_faces: BoolProperty(
-        name="Fit Faces",
-        default=False,
-        description="Drop influences of faces that need more bones than the palette holds, instead of refusing",
-    )
-    max_influences: IntProperty(
-        name="Max Influences",
-        default=4,
-        min=1,
-        max=32,
-        description="Bone influences a vertex may keep (Direct3D 8 blends up to 4 matrices)",
-    )
-    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="OPTIMAL")
-    quantize: EnumProperty(name="Quantize", items=QUANTIZE_ITEMS, default="NONE")
+    fit_faces: BoolProperty(**FIT_FACES)
+    max_influences: IntProperty(**MAX_INFLUENCES)
+    method: EnumProperty(**METHOD)
+    quantize: EnumProperty(**QUANTIZE)
     use_action_range: BoolProperty(
         name="Action Range", default=True, description="Use the frames of the armature's active action"
     )
-    tolerance: FloatProperty(
-        name="Tolerance",
-        default=DEFAULT_TOLERANCE,
-        min=0.0,
-        precision=7,
-        description="Allowed deformation error as a fraction of the mesh's bounding-box diagonal",
-    )
+    tolerance: FloatProperty(**TOLERANCE)
 
 
 classes = (VBLEND_PG_settings,)

@@ -18,7 +18,7 @@ from ..vblend_addon.verification import (
     frame_error,
     require_tolerance,
 )
-from . import bridge, compat
+from . import bridge, compat, verbs
 from .common import (
     FrameRangeProperties,
     guarded,
@@ -31,9 +31,10 @@ from .common import (
     write_json_report,
 )
 from .names import VERIFY_HEATMAP
+from .properties import TOLERANCE
 from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh, resolve_frames
 
-__all__ = ["verify_object", "VBLEND_OT_verify"]
+__all__ = ["verify_object", "plan_verify", "apply_verify", "VerifyPlan", "VBLEND_OT_verify"]
 
 
 def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> None:
@@ -105,13 +106,7 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
     use_action_range: BoolProperty(
         name="Action Range", default=True, description="Check the frames of the armature's active action"
     )
-    tolerance: FloatProperty(
-        name="Tolerance",
-        default=DEFAULT_TOLERANCE,
-        min=0.0,
-        precision=7,
-        description="Allowed error as a fraction of the mesh's bounding-box diagonal",
-    )
+    tolerance: FloatProperty(**TOLERANCE)
     report_path: StringProperty(
         name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
     )
@@ -126,19 +121,9 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
     def execute(self, context):
         def work():
             obj = context.active_object
-            frames = resolve_frames(
-                obj, context.scene, self.use_action_range, self.frame_start, self.frame_end, self.frame_step
-            )
-            report = verify_object(obj, context.scene, frames, self.tolerance)
-            if self.write_heatmap:
-                require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
-            # The report last, once the mesh holds the heatmap it goes with; a failure of either
-            # puts the heatmap back and leaves an earlier report as it was.
-            with bridge.RollbackOnError(obj, attributes=[VERIFY_HEATMAP] if self.write_heatmap else []):
-                if self.write_heatmap:
-                    write_heatmap(obj, report.vertex_max_error, report.allowed_error)
-                if self.report_path:
-                    write_json_report(self.report_path, report.to_dict())
+            plan = plan_verify(obj, context.scene, self)
+            apply_verify(plan)
+            report = plan.report
             summary = report.summary()
             resting = armatures_in_rest_position(obj)
             if resting:
@@ -149,12 +134,45 @@ class VBLEND_OT_verify(FrameRangeProperties, bpy.types.Operator):
                 names = ", ".join(f"'{name}'" for name in shared_with)
                 summary += f"; the mesh is shared: {names} show the heatmap too"
             self.report({"INFO"} if report.passed and not shared_with and not resting else {"WARNING"}, summary)
-            _remember(obj, report)
             if self.write_heatmap:
                 show_color_attribute(context)
             return {"FINISHED"}
 
         return guarded(self, work)
+
+
+@dataclasses.dataclass(frozen=True)
+class VerifyPlan:
+    """What `apply_verify` writes: the comparison, and whether to show it as a heatmap or a JSON report."""
+
+    obj: bpy.types.Object
+    report: VerifyReport
+    write_heatmap: bool
+    report_path: str
+
+
+def plan_verify(obj, scene, values) -> VerifyPlan:
+    """Compare every frame (values: use_action_range, frame_start/end/step, tolerance, write_heatmap, report_path)."""
+    frames = resolve_frames(obj, scene, values.use_action_range, values.frame_start, values.frame_end, values.frame_step)
+    report = verify_object(obj, scene, frames, values.tolerance)
+    write = bool(getattr(values, "write_heatmap", False))
+    if write:
+        require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
+    return VerifyPlan(obj, report, write, getattr(values, "report_path", "") or "")
+
+
+def apply_verify(plan: VerifyPlan) -> dict:
+    """Write the heatmap, then the JSON report (a failure of either puts the heatmap back); the report dict."""
+    obj, report = plan.obj, plan.report
+    # The report last, once the mesh holds the heatmap it goes with; a failure of either
+    # puts the heatmap back and leaves an earlier report as it was.
+    with bridge.RollbackOnError(obj, attributes=[VERIFY_HEATMAP] if plan.write_heatmap else []):
+        if plan.write_heatmap:
+            write_heatmap(obj, report.vertex_max_error, report.allowed_error)
+        if plan.report_path:
+            write_json_report(plan.report_path, report.to_dict())
+    _remember(obj, report)
+    return report.to_dict()
 
 
 def write_heatmap(obj, vertex_error: np.ndarray, allowed: float) -> None:
@@ -186,5 +204,30 @@ def unregister() -> None:
     if _forget_results in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_forget_results)
 
+
+verbs.declare(
+    verbs.Verb(
+        "verify",
+        "Verify",
+        "CHECKMARK",
+        settings={**verbs.FRAME_SETTINGS, "tolerance": "tolerance"},
+        menus={"panel": 10, "vertex_group": 50, "shape_key": 30},
+        cli="verify",
+        help="compare vblend's deformation with Blender's, frame by frame",
+        options=(
+            verbs.frames_option("frames to compare (default: the armature's action; else the scene's)"),
+            verbs.Option(
+                "--tolerance",
+                "allowed error, a fraction of the mesh's bounding-box diagonal; over it the file exits 1",
+                {"type": verbs.fraction_value, "metavar": "T"},
+                DEFAULT_TOLERANCE,
+            ),
+        ),
+        plan=plan_verify,
+        apply=apply_verify,
+        passed=lambda report, _values: {"passed": bool(report["passed"])},
+        summary=lambda plan, _report: plan.report.summary(),
+    )
+)
 
 classes = (VBLEND_OT_verify,)

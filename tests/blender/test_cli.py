@@ -14,6 +14,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
+from cli_lines import read_lines, validate_cli_line
 from gltf_validator import error_messages, validate
 from scene_tools import subprocess_env, vblend_command
 
@@ -36,8 +37,7 @@ def run(cli, tmp_path, *argv, json_name="lines.jsonl"):
         target.unlink()
     verb, *rest = argv
     code = cli.main([verb, "--json", str(target), *rest])
-    lines = [json.loads(text) for text in target.read_text().splitlines()] if target.exists() else []
-    return code, lines
+    return code, read_lines(target)  # each line checked against docs/schemas/cli-line.schema.json
 
 
 def as_blend(rigs_dir, rig, tmp_path, name=None) -> Path:
@@ -65,7 +65,7 @@ def max_influences_in(vb, obj) -> int:
 
 def require_operator(cli, verb, tmp_path, capsys, *argv):
     """Skip (after checking the 'not available' path) when the verb's operator has not landed yet."""
-    operator = cli.VERB_OPERATORS[verb]
+    operator = cli.verbs.cli_verbs()[verb].idname
     if not hasattr(bpy.types, f"VBLEND_OT_{operator}"):
         code, lines = run(cli, tmp_path, verb, *argv)
         assert code == 2 and lines == []
@@ -99,13 +99,13 @@ def test_verify_runs_on_the_open_file_like_blender_b(cli, rigs_dir, tmp_path):
     assert [f["frame"] for f in line["objects"][0]["frames"]] == [10, 15, 20]
 
 
-def test_verify_over_tolerance_exits_1_and_worst_code_wins(cli, rigs_dir, tmp_path, monkeypatch):
-    real = cli.verify_object
+def test_verify_over_tolerance_exits_1_and_worst_code_wins(vb, cli, rigs_dir, tmp_path, monkeypatch):
+    real = vb.operators.verify.verify_object
 
     def strict(*args, **kwargs):
         return dataclasses.replace(real(*args, **kwargs), allowed_error=0.0)
 
-    monkeypatch.setattr(cli, "verify_object", strict)
+    monkeypatch.setattr(vb.operators.verify, "verify_object", strict)
     code, lines = run(cli, tmp_path, "verify", str(rigs_dir / SIMPLE))
     assert code == 1
     assert lines[0]["exit_code"] == 1 and lines[0]["passed"] is False and lines[0]["error"] is None
@@ -121,7 +121,7 @@ def test_json_to_stdout_is_json_only(cli, rigs_dir, capfd):
     assert code == 0
     lines = out.splitlines()
     assert len(lines) == 2
-    assert [json.loads(text)["passed"] for text in lines] == [True, True]
+    assert [validate_cli_line(json.loads(text))["passed"] for text in lines] == [True, True]
     # The importers' chatter and vblend's summaries went to stderr.
     assert "verify passed" in err
 
@@ -186,8 +186,10 @@ def test_unknown_object_and_no_deformed_mesh_exit_2(cli, rigs_dir, tmp_path):
     assert code == 2 and "no mesh deformed by an armature" in lines[0]["error"]
 
 
-def test_a_verb_whose_operator_is_not_registered_exits_2(cli, rigs_dir, tmp_path, monkeypatch, capsys):
-    monkeypatch.setitem(cli.VERB_OPERATORS, "bake", "bake_with_a_missing_operator")
+def test_a_verb_whose_operator_is_not_registered_exits_2(vb, cli, rigs_dir, tmp_path, monkeypatch, capsys):
+    registry = vb.operators.verbs.VERBS
+    missing = dataclasses.replace(registry["bake_shape_keys"], idname="bake_with_a_missing_operator")
+    monkeypatch.setitem(registry, "bake_shape_keys", missing)
     code, lines = run(cli, tmp_path, "bake", str(rigs_dir / SIMPLE))
     assert code == 2 and lines == []
     err = capsys.readouterr().err
@@ -228,11 +230,15 @@ def test_limit_over_tolerance_exits_1(cli, rigs_dir, tmp_path, capsys):
     assert code == 0 and lines[0]["passed"] is True
 
 
-def test_limit_with_a_bad_cap_exits_2(cli, rigs_dir, tmp_path, capsys):
+def test_limit_with_a_bad_cap_is_a_usage_error_before_any_file_loads(cli, rigs_dir, tmp_path, capsys):
+    """The range comes from the property the operator and the settings share (properties.MAX_INFLUENCES)."""
     require_operator(cli, "limit", tmp_path, capsys, str(rigs_dir / SIMPLE))
-    code, lines = run(cli, tmp_path, "limit", "--max-influences", "0", str(rigs_dir / SIMPLE))
-    assert code == 2
-    assert re.fullmatch(r"vblend\.limit_influences: max_influences = 0 is outside 1\.\.\d+\.", lines[0]["error"])
+    for cap in ("0", "8"):
+        code, lines = run(cli, tmp_path, "limit", "--max-influences", cap, str(rigs_dir / SIMPLE))
+        assert code == 2 and lines == []
+        err = capsys.readouterr().err
+        assert err.startswith("usage: vblend limit")
+        assert re.search(rf"--max-influences: {cap} is outside 1\.\.4 \(", err), err
 
 
 def test_palette_reports_subsets(cli, rigs_dir, tmp_path, capsys):

@@ -17,13 +17,15 @@ from pathlib import Path
 
 import bpy
 import pytest
+from cli_lines import validate_cli_line
 
 
 def strict_lines(path) -> list[dict]:
     def refuse(name):
         raise ValueError(f"not strict JSON: {name}")
 
-    return [json.loads(text, parse_constant=refuse) for text in Path(path).read_text().splitlines()]
+    lines = [json.loads(text, parse_constant=refuse) for text in Path(path).read_text().splitlines()]
+    return [validate_cli_line(line) for line in lines]
 
 
 @pytest.fixture
@@ -127,7 +129,8 @@ def test_a_folder_given_as_an_input_is_named_as_a_folder(vb, cli, tmp_path):
     assert cli.main(["verify", "--json", str(lines), str(plain), str(suffixed), str(tube)]) == 2
     first, second, third = strict_lines(lines)
     assert first["error"] == second["error"].replace(str(suffixed), str(plain))
-    assert second["error"] == f"Input '{suffixed}' is a folder, not a file; give the files in it."
+    # A folder is an input now (its supported files); one without any says so.
+    assert second["error"] == f"Input '{suffixed}' is a folder with no .blend, .glb, .gltf, .fbx file in it."
     assert third["exit_code"] == 0
 
 
@@ -273,8 +276,10 @@ def test_an_unknown_output_placeholder_is_a_usage_error(vb, cli, tmp_path, capsy
     baked = _saved_baked_tube(vb, tmp_path / "hero.blend")
     template = str(tmp_path / "{stem}_{obj}.glb")
     assert cli.main(["export", "--output", template, str(baked)]) == 2
-    assert capsys.readouterr().err.strip() == (
-        f"vblend export: --output '{template}' has unknown placeholder(s) {{obj}}; it knows {{stem}} and {{object}}"
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("usage: vblend export")  # usage errors show the usage line
+    assert err.splitlines()[-1] == (
+        f"vblend export: error: --output '{template}' has unknown placeholder(s) {{obj}}; it knows {{stem}} and {{object}}"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["hero.blend"]
 

@@ -439,7 +439,7 @@ def test_save_that_cannot_complete_leaves_the_blend_untouched(vb, cli, empty_sce
     out, err = capfd.readouterr()
     assert code == 2
     # (under capfd Blender's C log can land on the captured stdout; the real stdout is JSON only)
-    (line,) = [strict_json(text) for text in out.splitlines() if text.startswith('{"verb"')]
+    (line,) = [strict_json(text) for text in out.splitlines() if text.startswith('{"schema"')]
     assert line["saved"] is False
     assert line["error"].startswith(f"Cannot save '{blend}': ") and "the file on disk is unchanged" in line["error"]
     assert "Traceback" not in err

@@ -167,11 +167,13 @@ def test_mesh_with_armature_before_and_after_refresh(vb, panels, empty_scene):
     # The buttons carry the scene's settings, within each operator's range.
     assert layout.operators()["vblend.verify"]["tolerance"] == pytest.approx(empty_scene.vblend.tolerance)
     empty_scene.vblend.max_influences = 8
+    # One definition (properties.MAX_INFLUENCES): the setting holds only what Limit Influences takes.
+    assert empty_scene.vblend.max_influences == 4
     buttons = both_panels(panels, obj, empty_scene).operators()
     for verb in ("limit_influences", "select_over_limit"):
         if f"vblend.{verb}" in buttons:
             hard_max = getattr(bpy.ops.vblend, verb).get_rna_type().properties["max_influences"].hard_max
-            expected = min(8, hard_max)
+            expected = min(empty_scene.vblend.max_influences, hard_max)
             assert buttons[f"vblend.{verb}"]["max_influences"] == expected
     empty_scene.vblend.max_influences = 2
 

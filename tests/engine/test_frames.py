@@ -1,6 +1,7 @@
 """The NPZ frames archive: round trip, optional arrays, validation."""
 
 import io
+import zipfile
 
 import numpy as np
 import pytest
@@ -106,3 +107,13 @@ def test_loader_names_what_is_missing_or_foreign():
     buffer.seek(0)
     with pytest.raises(ValueError, match="unsupported schema 'other/9'"):
         load_frames(buffer)
+
+
+def test_the_same_frames_give_the_same_bytes():
+    """--jobs 2 must write the NPZ --jobs 1 writes: no write time in the archive (zipfile.open gives members 1980-01-01)."""
+    first, second = io.BytesIO(), io.BytesIO()
+    save_frames(first, make_frames())
+    save_frames(second, make_frames())
+    assert first.getvalue() == second.getvalue()
+    with zipfile.ZipFile(io.BytesIO(first.getvalue())) as archive:
+        assert {info.date_time for info in archive.infolist()} == {(1980, 1, 1, 0, 0, 0)}

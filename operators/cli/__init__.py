@@ -1,0 +1,340 @@
+"""vblend's command line, one handler for two entry points.
+
+    blender -b rig.blend --command vblend VERB[,VERB...] [options]      # the open file
+    blender -b --command vblend VERB[,VERB...] [options] FILE...        # each FILE in turn
+    python tools/vblend.py VERB[,VERB...] [options] FILE...             # bpy module, no Blender binary
+
+The verbs and their options come from the verb registry (operators/verbs.py;
+``vblend VERB --help`` lists them with their defaults). Verbs joined by commas
+run in order on each file, each on the state the previous one left:
+
+    vblend limit,palette,bake,export --max-influences 4 --profile D3D_INDEXED_58 --frames 1:48 \\
+        --output 'out/{stem}_{object}.glb' --output 'out/{stem}_{object}.npz' assets/
+
+FILE may be .blend (opened with Python auto-execution off and without its UI),
+.glb/.gltf or .fbx (imported with Blender's bundled importers into an empty
+file), a folder (its supported files, sorted) or a glob. Without FILE the
+verbs run on the file already open. ``--object`` (repeatable) picks meshes; by
+default every mesh an armature deforms. Options may come after the files.
+``--save`` writes a .blend input back; ``--save-as PATH`` (``{stem}``) writes
+the result as a new .blend for any input, never over an input. Nothing is
+written without them. ``--output`` may hold ``{stem}`` and ``{object}``.
+Negative frames need ``--frames=-10:20``. ``--jobs N`` runs the files in N
+worker processes; the lines are the same as with one.
+
+Output: one JSON line per input file (schema ``vblend.cli-line/2``,
+docs/schemas/cli-line.schema.json: ``verb``, ``file``, ``exit_code``,
+``passed``, ``steps``: one entry per verb with its reports per mesh,
+``objects``, ``saved``, ``saved_as``, ``error``), strict JSON (non-finite
+numbers are null), appended whole to ``--json PATH`` (never an input, and only
+a new or empty file or earlier vblend JSON lines) or, with ``--json -``,
+written to stdout (everything else then goes to stderr, Blender's own messages
+included). vblend's own summaries go to stdout otherwise, and Blender's
+messages to stderr. A last line sums the batch up (files passed, failed, time).
+An output that fails (full disk, closed pipe) is said once on stderr and the
+run exits 2; the remaining files still run.
+
+Exit codes: 0 passed, 1 verification (or the operator's own check) over
+tolerance, 2 bad input or usage, 3 an internal error (a vblend bug; the
+traceback is in the JSON line). With several files the worst code wins.
+Interrupted (SIGINT, SIGTERM, SIGHUP): 128 + the signal, after the write under
+way has removed its temporary file; the remaining files are not run.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import signal
+import sys
+import tempfile
+import time
+
+import bpy
+
+from .. import demo, verbs
+from . import jobs
+from .grammar import DEMO, Request, parse, vblend_version
+from .inputs import INPUT_SUFFIXES, blend_file_version, expand_inputs, load_input
+from .output import (
+    OUTPUT_ERRORS,
+    Exit,
+    Interrupted,
+    JsonLines,
+    UsageError,
+    human_output,
+    interruptible,
+    is_vblend_json_lines,
+    output_failed,
+    quiet,
+    say,
+)
+from .output import sanitize as _sanitize
+from .runner import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_INTERNAL,
+    EXIT_PASSED,
+    LINE_SCHEMA,
+    Run,
+    new_line,
+    process_file,
+    stopped_line,
+)
+
+__all__ = [
+    "main",
+    "load_input",
+    "blend_file_version",
+    "is_vblend_json_lines",
+    "EXIT_PASSED",
+    "EXIT_FAILED",
+    "EXIT_BAD_INPUT",
+    "EXIT_INTERNAL",
+    "INPUT_SUFFIXES",
+    "LINE_SCHEMA",
+]
+
+
+def _check_json_is_no_backup(target: str, inputs: list[str]) -> None:
+    """--save renames each .blend's backup into ``name.blend1``: a --json file there would be replaced, its lines lost."""
+    resolved = os.path.realpath(target)
+    for path in inputs:
+        if path and re.fullmatch(re.escape(os.path.realpath(path)) + r"[0-9]+", resolved):
+            raise UsageError(f"--json: '{target}' is where --save keeps the backup of '{path}'; give another path")
+
+
+def _default_worker_command() -> list[str] | None:
+    """How to start a worker under the Blender binary (``blender -b --command vblend``); None under the bpy module."""
+    binary = bpy.app.binary_path
+    if binary and os.path.basename(binary).lower().startswith("blender"):
+        return [binary, "-b", "--command", "vblend"]
+    return None
+
+
+def _summary(counts: dict, started: float) -> str:
+    return (
+        f"vblend: {counts['files']} file{'s' if counts['files'] != 1 else ''}: {counts['passed']} passed, "
+        f"{counts['files'] - counts['passed']} failed, in {time.perf_counter() - started:.1f} s"
+    )
+
+
+def main(
+    argv: list[str],
+    *,
+    files_required: bool = False,
+    stdout_closed: bool = False,
+    worker_command: list[str] | None = None,
+    worker_env: dict | None = None,
+) -> int:
+    """Run one vblend command over its input files; returns the process exit code.
+
+    files_required : refuse to run on the current file (the bpy-module entry
+                     point has no open file, only Blender's startup scene)
+    stdout_closed  : the process started with stdout closed (now /dev/null):
+                     ``--json -`` then has nowhere to go, an output failure
+    worker_command : the command that starts this command line again, for
+                     --jobs (tools/vblend.py passes itself)
+    worker_env     : environment changes for the workers (None values remove a variable)
+    """
+    try:
+        request = parse(argv)
+        args = request.args
+        if request.chain and files_required and not args.files and not args.worker:
+            raise UsageError(f"vblend {request.name}: give at least one FILE (.blend, .glb, .gltf or .fbx, a folder or a glob)")
+        file_args = list(getattr(args, "files", None) or [])
+        if getattr(args, "save", False) and args.json not in (None, "", "-"):
+            _check_json_is_no_backup(args.json, file_args or [bpy.data.filepath])
+        inputs = file_args or ([bpy.data.filepath] if bpy.data.filepath else [])
+        if request.chain and args.jobs > 1 and not args.worker:
+            worker_command = worker_command or _default_worker_command()
+            if worker_command is None:
+                raise UsageError(f"vblend {request.name}: --jobs needs tools/vblend.py or the Blender binary to start workers")
+        output = JsonLines(args.json, inputs)
+    except Exit as done:
+        return done.status
+    except UsageError as error:
+        print(error, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    missing = [verb for verb in request.chain if not verbs.operator_available(verb.idname)]
+    if missing:
+        output.close()
+        print(
+            f"vblend {request.name}: not available: the operator vblend.{missing[0].idname} "
+            "is not registered in this vblend build.",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    OUTPUT_ERRORS.clear()
+    if stdout_closed and output.to_stdout:
+        output_failed("--json -: stdout is closed, so no JSON line can be written; the files still run")
+    # Blender's importers log to stdout; a closed pipe must not print logging's own tracebacks.
+    raise_logging_errors, logging.raiseExceptions = logging.raiseExceptions, False
+    try:
+        with human_output(to_stderr=output.to_stdout):
+            if not request.chain:
+                worst = _run_demo(args, output)
+            elif args.worker:
+                worst = _run_worker(request, output)
+            else:
+                worst = _run_batch(request, argv, output, inputs, worker_command, worker_env or {})
+        return max(worst, EXIT_BAD_INPUT) if OUTPUT_ERRORS else worst
+    finally:
+        output.close()
+        logging.raiseExceptions = raise_logging_errors
+
+
+def _new_run(request: Request, inputs: list[str]) -> Run:
+    run = Run(request)
+    json_target = request.args.json
+    protected = os.environ.get("VBLEND_PROTECTED", "")
+    run.protected = [*inputs] + ([json_target] if json_target and json_target != "-" else [])
+    run.protected += [path for path in protected.split(os.pathsep) if path]
+    return run
+
+
+def _run_batch(request: Request, argv: list[str], output: JsonLines, inputs: list[str], worker_command, worker_env) -> int:
+    args = request.args
+    paths: list[str | None] = expand_inputs(list(args.files)) if args.files else [None]
+    run = _new_run(request, [*inputs, *(p for p in paths if p)])
+    counts = {"files": 0, "passed": 0}
+    started = time.perf_counter()
+    worst = EXIT_PASSED
+
+    def record(line: dict) -> None:
+        nonlocal worst
+        output.write(_sanitize(line))
+        worst = max(worst, line["exit_code"])
+        counts["files"] += 1
+        counts["passed"] += bool(line["passed"])
+
+    with interruptible():  # the whole batch: a signal between two files stops it too
+        try:
+            if args.jobs > 1 and len(paths) > 1:
+                _run_jobs(run, argv, paths, worker_command, worker_env, record)
+            else:
+                for path in paths:
+                    with quiet():
+                        line = process_file(run, path)
+                    record(line)
+        except Interrupted as stop:
+            return _stopped(stop, run, output)
+    say(_summary(counts, started))
+    return worst
+
+
+def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worker_env, record) -> None:
+    protected = os.pathsep.join(p for p in run.protected if p)
+    env = {**worker_env, "VBLEND_PROTECTED": protected}
+    command = [*worker_command, *jobs.worker_argv(argv, list(run.args.files))]
+
+    def failed_line(path: str, reason: str) -> dict:
+        line = new_line(run, path)
+        line.update(exit_code=EXIT_INTERNAL, passed=False, saved=False, saved_as=None, error=reason, objects=[])
+        line["steps"] = [
+            {"verb": v.cli, "status": "not run", "exit_code": None, "objects": [], "error": None, "reason": reason}
+            for v in run.request.chain
+        ]
+        return line
+
+    def finished(path: str, line: dict, seconds: float) -> None:
+        verdict = "passed" if line.get("passed") else f"FAILED (exit {line.get('exit_code')})"
+        print(f"vblend: {path}: {verdict} in {seconds:.1f} s", file=sys.stderr, flush=True)
+
+    jobs.run_in_workers(command, env, paths, run.args.jobs, failed_line, lambda _i, line: record(line), finished)
+
+
+def _run_worker(request: Request, output: JsonLines) -> int:
+    """--worker: one input path per stdin line, one JSON line per path on stdout, until stdin ends."""
+    run = _new_run(request, [])
+    worst = EXIT_PASSED
+    with interruptible():
+        try:
+            for text in sys.stdin:
+                path = text.rstrip("\n")
+                if not path:
+                    continue
+                run.protected.append(path)
+                with quiet():
+                    line = process_file(run, path)
+                output.write(_sanitize(line))
+                worst = max(worst, line["exit_code"])
+        except Interrupted as stop:
+            return _stopped(stop, run, output)
+    return worst
+
+
+def _run_demo(args, output: JsonLines) -> int:
+    """vblend demo: the demo rigs through the whole pipeline; one line per rig."""
+    folder = args.output
+    if folder is None:
+        folder = tempfile.mkdtemp(prefix="vblend-demo-")
+    elif not os.path.isdir(folder):
+        print(f"vblend demo: --output folder '{folder}' does not exist", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    else:
+        # The user's folder: the demo replaces nothing in it (it has no --overwrite).
+        names = demo.demo_export_names()
+        existing = [name for name in names if os.path.lexists(os.path.join(folder, name))]
+        if existing:
+            print(
+                f"vblend demo: --output folder '{folder}' already has {', '.join(existing)}; the demo writes "
+                f"{', '.join(names)} and replaces nothing: give a new or empty folder",
+                file=sys.stderr,
+            )
+            return EXIT_BAD_INPUT
+    say(f"vblend demo: exports go to {folder}")
+    with quiet():
+        results = demo.demo_lines(folder, say)
+    worst = EXIT_PASSED
+    for name, objects, error in results:
+        entries = [{"object": mesh, "passed": all(s["passed"] for s in steps), "steps": steps} for mesh, steps in objects]
+        passed = error is None and all(entry["passed"] for entry in entries)
+        code = EXIT_BAD_INPUT if error is not None else (EXIT_PASSED if passed else EXIT_FAILED)
+        line = {"schema": LINE_SCHEMA, "vblend_version": vblend_version(), "verb": DEMO, "file": f"demo:{name}"}
+        line.update(exit_code=code, passed=passed, saved=False, saved_as=None, error=error, objects=entries)
+        line["steps"] = _demo_steps_by_verb(entries)
+        output.write(_sanitize(line))
+        worst = max(worst, code)
+    return worst
+
+
+def _demo_steps_by_verb(entries: list[dict]) -> list[dict]:
+    """The demo's steps as a chain's: one entry per step, with each mesh's report."""
+    steps: dict[str, dict] = {}
+    for entry in entries:
+        for step in entry["steps"]:
+            label = step["step"]
+            merged = steps.setdefault(label, {"verb": label, "status": "passed", "exit_code": 0, "objects": [], "error": None})
+            report = {key: value for key, value in step.items() if key != "step"}
+            merged["objects"].append({"object": entry["object"], **report})
+            if not step["passed"]:
+                merged.update(status="failed", exit_code=EXIT_FAILED)
+    return list(steps.values())
+
+
+def _stopped(stop: Interrupted, run: Run, output: JsonLines) -> int:
+    """Say once that a signal stopped the batch, with a JSON line for the file it stopped; 128 + the signal."""
+    name = signal.Signals(stop.signum).name
+    say(f"vblend: interrupted by {name}; nothing partial was left, the remaining files were not run", error=True)
+    code = 128 + stop.signum
+    output.write(stopped_line(run, name, code))
+    return code
+
+
+def register() -> None:
+    if hasattr(bpy.utils, "register_cli_command"):
+        global _cli_handle
+        _cli_handle = bpy.utils.register_cli_command("vblend", main)
+
+
+def unregister() -> None:
+    global _cli_handle
+    if _cli_handle is not None:
+        bpy.utils.unregister_cli_command(_cli_handle)
+        _cli_handle = None
+
+
+_cli_handle = None
+classes = ()

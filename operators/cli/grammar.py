@@ -1,0 +1,275 @@
+"""The command line's grammar, derived from the verb registry (operators/verbs.py).
+
+    vblend VERB[,VERB...] [options] FILE...     options and files in any order
+    vblend demo [--output DIR] [--json PATH]
+    vblend --version | --help | VERB --help
+
+Each verb's options come from its declaration, so a new verb or option
+appears here without an edit. Every option value is checked while parsing,
+before any file loads; a usage error prints the usage line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from dataclasses import dataclass
+
+from ...vblend_addon.errors import VBlendError
+from .. import verbs
+from ..export import FORMATS
+from .output import Exit, UsageError
+
+__all__ = ["Request", "parse", "vblend_version", "OUTPUT_PLACEHOLDERS", "SAVE_AS_PLACEHOLDERS", "DEMO"]
+
+DEMO = "demo"
+OUTPUT_PLACEHOLDERS = ("{stem}", "{object}")
+SAVE_AS_PLACEHOLDERS = ("{stem}",)
+# The verbs that change the scene: --save writes their result back.
+CHANGING = ("limit", "palette", "bake")
+
+
+def vblend_version() -> str:
+    """vblend's version, from blender_manifest.toml (read once)."""
+    if not _VERSION:
+        import os
+        import tomllib
+
+        manifest = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(__file__))), "blender_manifest.toml")
+        try:
+            with open(manifest, "rb") as handle:
+                _VERSION.append(str(tomllib.load(handle)["version"]))
+        except (OSError, KeyError, ValueError):
+            _VERSION.append("unknown")
+    return _VERSION[0]
+
+
+_VERSION: list[str] = []
+
+
+def _version_text() -> str:
+    import bpy
+
+    return f"vblend {vblend_version()} (Blender {bpy.app.version_string})"
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every default shown, except where the help already says it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "(default" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises instead of exiting, so Blender keeps control of the exit code."""
+
+    def __init__(self, **kwargs):
+        kwargs.setdefault("formatter_class", _Formatter)
+        super().__init__(**kwargs)
+
+    def error(self, message):
+        raise UsageError(f"{self.format_usage().rstrip()}\n{self.prog}: error: {message}")
+
+    def exit(self, status=0, message=None):
+        if message:
+            print(message, file=sys.stderr, end="")
+        raise Exit(status)
+
+
+@dataclass
+class Request:
+    """A parsed command line: the verbs in order (empty for demo), and argparse's namespace."""
+
+    chain: list[verbs.Verb]
+    args: argparse.Namespace
+
+    @property
+    def name(self) -> str:
+        return ",".join(v.cli for v in self.chain) if self.chain else DEMO
+
+    def values(self, verb: verbs.Verb) -> argparse.Namespace:
+        """The values for ``verb``'s plan: its operator's defaults, then the options given or defaulted."""
+        given = {}
+        for option in verb.options:
+            value = getattr(self.args, option.dest, None)
+            value = option.default if value is None else value
+            given[option.dest] = value
+            given.update(option.properties(value))
+        return verbs.operator_values(verb, **given)
+
+
+def _top_parser() -> _Parser:
+    known = verbs.cli_verbs()
+    lines = [f"  {name:<8} {verb.help}" for name, verb in known.items()]
+    lines.append(f"  {DEMO:<8} build the demo rigs and run the whole pipeline on them")
+    parser = _Parser(
+        prog="vblend",
+        usage="vblend VERB[,VERB...] [options] FILE...",
+        description="Direct3D-style vertex blending checks, fixes and exports. Verbs joined by commas run in "
+        "order on each file. Exit codes: 0 passed, 1 over tolerance, 2 bad input or usage, 3 internal error.",
+        epilog="verbs:\n" + "\n".join(lines) + "\n\n'vblend VERB --help' lists a verb's options.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=_version_text(), help="print vblend's and Blender's versions")
+    return parser
+
+
+def _merged_options(chain: list[verbs.Verb]) -> dict[str, list[tuple[verbs.Verb, verbs.Option]]]:
+    """flag -> the (verb, option) pairs that declare it, in chain order (a flag shared by verbs is given once)."""
+    merged: dict[str, list[tuple[verbs.Verb, verbs.Option]]] = {}
+    for verb in chain:
+        for option in verb.options:
+            pairs = merged.setdefault(option.flag, [])
+            if all(v is not verb for v, _o in pairs):
+                pairs.append((verb, option))
+    return merged
+
+
+def _default_text(value) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def _add_verb_options(parser: _Parser, chain: list[verbs.Verb]) -> None:
+    for flag, pairs in _merged_options(chain).items():
+        kwargs = dict(pairs[0][1].argparse)
+        if len(pairs) == 1:
+            option = pairs[0][1]
+            text = option.help
+            if "(default" not in text and option.default not in (None, False):
+                text += f" (default: {_default_text(option.default)})"
+        else:
+            # One flag, several verbs: each says what it does with it.
+            text = "; ".join(f"{verb.cli}: {option.help}" for verb, option in pairs)
+        kwargs["help"] = text.replace("%", "%%")
+        # None: not given, so each verb takes its own default.
+        parser.add_argument(flag, default=None, **kwargs)
+
+
+def _chain_parser(name: str, chain: list[verbs.Verb]) -> _Parser:
+    parser = _Parser(
+        prog=f"vblend {name}",
+        description=" then ".join(verb.help for verb in chain) + ". Options and files may come in any order.",
+    )
+    _add_verb_options(parser, chain)
+    common = parser.add_argument_group("every verb")
+    common.add_argument(
+        "--object",
+        action="append",
+        metavar="NAME",
+        help="mesh object to process; repeat for several (default: every mesh an armature deforms)",
+    )
+    common.add_argument("--json", metavar="PATH", help="append one JSON line per file here ('-' for stdout)")
+    if any(verb.cli in CHANGING for verb in chain):
+        common.add_argument("--save", action="store_true", help="write a .blend input back (never done without this)")
+    common.add_argument(
+        "--save-as",
+        metavar="PATH",
+        help="write the resulting scene as a new .blend for any input; may contain {stem}; never over an input",
+    )
+    if not any(option.flag == "--overwrite" for verb in chain for option in verb.options):
+        common.add_argument("--overwrite", action="store_true", help="replace an existing --save-as file")
+    common.add_argument("--jobs", type=_jobs_value, default=1, metavar="N", help="files run in N worker processes")
+    common.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # read FILEs from stdin (--jobs)
+    common.add_argument(
+        "files",
+        nargs="*",
+        metavar="FILE",
+        help=".blend, .glb, .gltf, .fbx, a folder or a glob; none: the file already open (blender -b FILE --command vblend ...)",
+    )
+    return parser
+
+
+def _demo_parser() -> _Parser:
+    parser = _Parser(prog=f"vblend {DEMO}", description="Build the demo rigs and run verify, limit, palette, bake and export on them.")
+    parser.add_argument("--json", metavar="PATH", help="append the JSON report lines here ('-' for stdout)")
+    parser.add_argument(
+        "--output", metavar="DIR", help="folder for the exported GLB and NPZ files (default: a new temporary folder)"
+    )
+    return parser
+
+
+def _jobs_value(text: str) -> int:
+    try:
+        jobs = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got '{text}'") from None
+    if jobs < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {jobs}")
+    return jobs
+
+
+def _check_template(parser: _Parser, flag: str, template: str, known: tuple[str, ...]) -> None:
+    """A usage error for a placeholder the option does not know (``{obj}``, ``{name}``): it would stay in the file name."""
+    unknown = sorted(set(re.findall(r"\{[^{}]*\}", template)) - set(known))
+    if unknown:
+        parser.error(
+            f"{flag} '{template}' has unknown placeholder(s) {', '.join(unknown)}; it knows {' and '.join(known)}"
+        )
+
+
+def output_format(template: str, given: str | None) -> str:
+    """The export format of one --output: --format, else the suffix's."""
+    if given:
+        return given
+    suffix = "." + template.rsplit(".", 1)[-1].lower() if "." in template else ""
+    for name, ext in FORMATS.items():
+        if suffix == ext:
+            return name
+    return "GLB"
+
+
+def _check_values(parser: _Parser, chain: list[verbs.Verb], args: argparse.Namespace) -> None:
+    """What argparse cannot check alone, before any file loads."""
+    names = [verb.cli for verb in chain]
+    if "export" in names:
+        if not args.output:
+            parser.error("the export needs --output PATH (a file; it may contain {stem} and {object})")
+        for template in args.output:
+            _check_template(parser, "--output", template, OUTPUT_PLACEHOLDERS)
+            fmt = output_format(template, args.format)
+            if not template.lower().endswith(FORMATS[fmt]):
+                parser.error(f"--output '{template}' does not end in {FORMATS[fmt]}, the suffix of {fmt}")
+        if len(set(args.output)) != len(args.output):
+            parser.error("--output: the same path is given twice")
+    if args.save_as is not None:
+        _check_template(parser, "--save-as", args.save_as, SAVE_AS_PLACEHOLDERS)
+        if not args.save_as.lower().endswith(".blend"):
+            parser.error(f"--save-as '{args.save_as}' does not end in .blend")
+    if getattr(args, "save", False) and args.save_as is not None:
+        parser.error("--save and --save-as: give one (--save writes the input back, --save-as a new file)")
+
+
+def parse(argv: list[str]) -> Request:
+    """The request ``argv`` makes; UsageError (with the usage line) or Exit (--help, --version)."""
+    if not argv or argv[0].startswith("-"):
+        top = _top_parser()
+        top.parse_args(argv)  # --help and --version exit here
+        top.error("give a VERB (verify, limit, palette, bake, export, demo), or several joined by commas")
+    name, rest = argv[0], argv[1:]
+    if name == DEMO:
+        parser = _demo_parser()
+        return Request([], parser.parse_args(rest))
+    known = verbs.cli_verbs()
+    parts = name.split(",")
+    unknown = [part for part in parts if part not in known]
+    if unknown:
+        choices = ", ".join([*known, DEMO])
+        if DEMO in parts:
+            _top_parser().error(f"'{DEMO}' runs alone: it takes no other verbs and no files")
+        _top_parser().error(f"unknown verb {', '.join(repr(u) for u in unknown)} (choose from {choices})")
+    chain = [known[part] for part in parts]
+    parser = _chain_parser(",".join(parts), chain)
+    try:
+        args = parser.parse_intermixed_args(rest)
+    except VBlendError as error:  # a type function that names the setting
+        parser.error(str(error))
+    _check_values(parser, chain, args)
+    return Request(chain, args)

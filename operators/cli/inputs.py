@@ -1,0 +1,263 @@
+"""Input files for the command line: what a FILE argument may be, how it loads, and saving the result.
+
+FILE may be .blend (opened with Python auto-execution off and without its UI),
+.glb/.gltf or .fbx (imported with Blender's bundled importers into an empty
+file), or a folder or glob (its supported files, sorted).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import os
+import re
+import sys
+import tempfile
+from collections.abc import Iterator
+
+import bpy
+
+from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
+from .. import files
+from ..rig import deformed_meshes, require_present
+from .output import _write_all
+
+__all__ = [
+    "INPUT_SUFFIXES",
+    "load_input",
+    "expand_inputs",
+    "targets",
+    "blend_file_version",
+    "require_not_newer",
+    "leave_edit_mode",
+    "save_blend",
+    "operator_message",
+]
+
+INPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".fbx")
+
+
+def expand_inputs(arguments: list[str]) -> list[str]:
+    """The files the FILE arguments name: a folder gives its supported files, a glob its matches, sorted.
+
+    A file is kept as given (a missing or unsupported one is refused when it
+    loads, with its own JSON line); a folder or glob that matches nothing
+    supported is kept as given too, so it gets a line saying so.
+    """
+    expanded: list[str] = []
+    for argument in arguments:
+        if os.path.isdir(argument):
+            found = sorted(
+                os.path.join(argument, name)
+                for name in os.listdir(argument)
+                if name.lower().endswith(INPUT_SUFFIXES) and os.path.isfile(os.path.join(argument, name))
+            )
+        elif glob.has_magic(argument) and not os.path.exists(argument):
+            found = sorted(path for path in glob.glob(argument) if path.lower().endswith(INPUT_SUFFIXES) and os.path.isfile(path))
+        else:
+            expanded.append(argument)
+            continue
+        expanded.extend(found or [argument])
+    return expanded
+
+
+def load_input(path: str) -> None:
+    """Make ``path`` the current file: open a .blend (no scripts, no UI) or import a glTF/FBX into an empty file."""
+    suffix = os.path.splitext(path)[1].lower()
+    if os.path.isdir(path):
+        raise InvalidRigError(f"Input '{path}' is a folder with no {', '.join(INPUT_SUFFIXES)} file in it.")
+    if suffix not in INPUT_SUFFIXES:
+        raise UnsupportedFeatureError(f"Input '{path}': unsupported file type '{suffix}'; vblend reads {', '.join(INPUT_SUFFIXES)}.")
+    if not os.path.isfile(path):
+        raise InvalidRigError(f"Input '{path}' does not exist.")
+    absolute = os.path.abspath(path)
+    try:
+        if suffix == ".blend":
+            bpy.ops.wm.open_mainfile(filepath=absolute, load_ui=False, use_scripts=False)
+        else:
+            bpy.ops.wm.read_homefile(use_empty=True)
+            with _stderr_kept_on_success():
+                if suffix == ".fbx":
+                    bpy.ops.import_scene.fbx(filepath=absolute)
+                else:
+                    bpy.ops.import_scene.gltf(filepath=absolute)
+    except RuntimeError as error:
+        raise InvalidRigError(f"Cannot read '{path}': {operator_message(error)}") from None
+
+
+@contextlib.contextmanager
+def _stderr_kept_on_success() -> Iterator[None]:
+    """Hold back what an importer prints on stderr; pass it on only if the import succeeds.
+
+    Blender's FBX importer prints its own traceback for a corrupt file before
+    failing; the reason is in the error vblend reports, so the traceback is dropped.
+    """
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    try:
+        held_file = tempfile.TemporaryFile()
+    except OSError:  # a full temp folder: let the importer print as it would
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with held_file as held:
+        os.dup2(held.fileno(), fd)
+        succeeded = False
+        try:
+            yield
+            succeeded = True
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, fd)
+            os.close(saved)
+            if succeeded:
+                held.seek(0)
+                with contextlib.suppress(OSError):
+                    _write_all(fd, held.read())
+
+
+def targets(scene, names: list[str] | None) -> list:
+    if names:
+        targets = []
+        for name in dict.fromkeys(names):  # --object A --object A: A once (twice would limit or bake it twice)
+            obj = scene.objects.get(name)
+            if obj is None:
+                raise InvalidRigError(f"No object named '{name}' in scene '{scene.name}'.")
+            require_present(obj)
+            targets.append(obj)
+        return targets
+    targets = deformed_meshes(scene)
+    if not targets:
+        # A linked mesh whose library file is gone is only an Empty placeholder: say so.
+        for obj in scene.objects:
+            require_present(obj)
+        raise InvalidRigError(f"Scene '{scene.name}' has no mesh deformed by an armature.")
+    return targets
+
+
+def operator_message(error: RuntimeError) -> str:
+    text = str(error).strip()
+    for prefix in ("Error: ", "Warning: "):
+        if text.startswith(prefix):
+            text = text[len(prefix) :]
+    return text
+
+
+def blend_file_version(path: str) -> int | None:
+    """The Blender version in a .blend's header (500 for 5.0), read through gzip or zstd; None if unreadable.
+
+    bpy.data.version does not say it (measured: a header of 9.0 read as 5.0).
+    """
+    import gzip
+
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(4)
+            handle.seek(0)
+            if head[:2] == b"\x1f\x8b":
+                data = gzip.GzipFile(fileobj=handle).read(32)
+            elif head == b"\x28\xb5\x2f\xfd":
+                try:
+                    import zstandard
+                except ImportError:
+                    return None
+                data = zstandard.ZstdDecompressor().stream_reader(handle).read(32)
+            else:
+                data = handle.read(32)
+    except (OSError, EOFError, ValueError):
+        return None
+    # "BLENDER-v279" (pointer size, endianness, 3 digits) or "BLENDER17-01v0500" (as _blendfile_header reads them).
+    match = re.match(rb"BLENDER(?:[-_][vV]([0-9]{3})|[0-9]{2}-[0-9]{2}[vV]([0-9]{4}))", data)
+    return int(match.group(1) or match.group(2)) if match else None
+
+
+def require_not_newer(path: str) -> None:
+    """--save of a file from a newer Blender would write it in this version's format: what it cannot read is lost."""
+    version = blend_file_version(path)
+    this = bpy.app.version[0] * 100 + bpy.app.version[1]
+    if version is not None and version > this:
+        raise InvalidRigError(
+            f"--save: '{path}' was written by Blender {version // 100}.{version % 100}, newer than this Blender "
+            f"{bpy.app.version[0]}.{bpy.app.version[1]}; saving it here would drop what this version cannot read. "
+            "Nothing was changed: run without --save, or with that Blender."
+        )
+
+
+def leave_edit_mode() -> list[str]:
+    """Switch every object of a file saved in Edit (or another) mode to Object Mode; their names.
+
+    A shell user cannot leave Edit Mode; the file on disk changes only with --save.
+    """
+    view_layer = bpy.context.view_layer
+    busy = [o for o in bpy.data.objects if o.mode != "OBJECT"]
+    if not busy:
+        return []
+    for _attempt in range(len(busy)):  # one call per mode in use (Edit of several meshes, Pose, ...)
+        visible = [o for o in busy if o.mode != "OBJECT" and o.name in view_layer.objects]
+        if not visible:
+            break
+        with bpy.context.temp_override(
+            active_object=visible[0], object=visible[0], selected_objects=visible, selected_editable_objects=visible
+        ):
+            bpy.ops.object.mode_set(mode="OBJECT")
+    still = [o.name for o in busy if o.mode != "OBJECT"]
+    if still:
+        raise InvalidRigError(f"Cannot switch {', '.join(repr(n) for n in still)} to Object Mode.")
+    return [o.name for o in busy]
+
+
+def check_saved_blend(path: str, expected_objects: set[str]) -> None:
+    """OutputPathError unless ``path`` is a complete .blend that Blender reads back with the scene's objects.
+
+    A truncated .blend lacks its DNA block (written last), so reading it fails.
+    """
+    try:
+        with bpy.data.libraries.load(path) as (data_from, _data_to):
+            found = set(data_from.objects)
+    except (OSError, RuntimeError) as error:
+        reason = str(error).strip().removeprefix("Error: ").strip()
+        raise OutputPathError(f"the saved file does not read back ({reason})") from None
+    missing = sorted(expected_objects - found)
+    if missing:
+        raise OutputPathError(f"the saved file lacks object(s) {', '.join(missing[:5])}")
+
+
+def save_blend(path: str, overwrite: bool = True, backup: bool = True) -> None:
+    """Save the open file to ``path`` atomically: a copy into the same folder, read back, then renamed.
+
+    ``copy=True`` leaves bpy.data.filepath as it was; compression and
+    relative paths follow the file's own settings, as save_mainfile does.
+    With ``backup`` Blender's numbered backup (.blend1) is made as
+    save_mainfile would (--save); without ``overwrite`` an existing file is
+    refused and of two racing writers one wins (--save-as).
+    """
+    if os.path.exists(path) and not os.access(path, os.W_OK):
+        raise OutputPathError(f"Cannot save '{path}': the file is read-only; nothing was changed.")
+    expected = {o.name for o in bpy.data.objects if o.library is None}
+
+    def produce(temp: str) -> None:
+        try:
+            # relative_remap=False: the paths stay as written, as Ctrl-S keeps them (the temporary file is
+            # beside the real one, which is not the opened path's folder when that path is a symlink).
+            bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False, relative_remap=False)
+        except RuntimeError as error:
+            raise OutputPathError(operator_message(error)) from None
+
+    def check(temp: str) -> None:
+        check_saved_blend(temp, expected)
+
+    try:
+        files.write_via(
+            path, produce, suffix=".blend", check=check, overwrite=overwrite, backup=backup_versions() if backup else 0
+        )
+    except OutputPathError as error:
+        reason = str(error).removeprefix(f"Cannot write '{files.resolve_path(path)}': ").rstrip(".")
+        raise OutputPathError(f"Cannot save '{path}': {reason}; the file on disk is unchanged.") from None
+
+
+def backup_versions() -> int:
+    return int(getattr(bpy.context.preferences.filepaths, "save_version", 0))

@@ -1,0 +1,253 @@
+"""Running a request on one file: load it, run each verb of the chain on its meshes, save; one JSON line.
+
+Each verb runs through the plan/apply pair its operator module declared
+(operators/verbs.py), the same functions the operator's ``execute`` calls.
+A step that fails stops the file's chain; the steps after it are listed as
+not run, with why. The exit code of a file is its worst step's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import time
+import traceback
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import bpy
+
+from ...vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
+from .. import files, verbs
+from . import inputs
+from .grammar import Request, output_format, vblend_version
+from .output import Interrupted, raise_if_interrupted, same_file, say
+
+__all__ = ["Run", "process_file", "LINE_SCHEMA", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL"]
+
+EXIT_PASSED = 0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 3
+
+# docs/schemas/cli-line.schema.json
+LINE_SCHEMA = "vblend.cli-line/2"
+
+
+@dataclass
+class Run:
+    """One invocation: the request and what it has written so far."""
+
+    request: Request
+    outputs: dict[str, str] = field(default_factory=dict)  # path written -> "'object' of 'input'" (or the input) that wrote it
+    input_path: str = ""  # the file being processed, for {stem}
+    protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an output
+
+    @property
+    def args(self) -> argparse.Namespace:
+        return self.request.args
+
+
+def new_line(run: Run, path: str) -> dict:
+    return {"schema": LINE_SCHEMA, "vblend_version": vblend_version(), "verb": run.request.name, "file": path}
+
+
+@contextlib.contextmanager
+def _active(obj) -> Iterator[None]:
+    """Make ``obj`` the active, only selected object, as for its operator; put activity and selection back after."""
+    view_layer = bpy.context.view_layer
+    if obj.name not in view_layer.objects:
+        raise InvalidRigError(f"Object '{obj.name}' is not in view layer '{view_layer.name}' (excluded or hidden collection).")
+    previous = view_layer.objects.active
+    selected = [o for o in view_layer.objects if o.select_get()]
+    for o in selected:
+        o.select_set(False)
+    view_layer.objects.active = obj
+    obj.select_set(True)
+    try:
+        with bpy.context.temp_override(
+            active_object=obj, object=obj, selected_objects=[obj], selected_editable_objects=[obj]
+        ):
+            yield
+    finally:
+        if obj.name_full in bpy.data.objects and obj.name in view_layer.objects:
+            obj.select_set(False)
+        for o in selected:
+            o.select_set(True)
+        view_layer.objects.active = previous
+
+
+def _stem(input_path: str) -> str:
+    stem = os.path.splitext(os.path.basename(input_path))[0] if input_path else "untitled"
+    return bpy.path.clean_name(stem)
+
+
+def _claim(run: Run, path: str, flag: str, by: str) -> None:
+    """OutputPathError when ``path`` is an input, the --json file, or already written in this run."""
+    if path in run.outputs:
+        raise OutputPathError(
+            f"'{path}' would be written twice in one run (already by {run.outputs[path]}): "
+            + (
+                "put {stem} and/or {object} in --output (inputs of one name in different folders need separate runs)."
+                if flag == "--output"
+                else "put {stem} in --save-as (inputs of one name in different folders need separate runs)."
+            )
+        )
+    for protected in run.protected:
+        if protected and same_file(path, protected):
+            raise OutputPathError(f"{flag} '{path}' is '{protected}', an input or the --json file of this run.")
+    run.outputs[path] = by
+
+
+def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> list[argparse.Namespace]:
+    """The runs of ``verb`` on ``obj``: one, or for the export one per --output (its path and format filled in)."""
+    if verb.cli != "export":
+        return [values]
+    variants = []
+    for template in run.args.output:
+        filled = template.replace("{stem}", _stem(run.input_path)).replace("{object}", bpy.path.clean_name(obj.name))
+        path = files.absolute_path(filled)
+        _claim(run, path, "--output", f"'{obj.name}' of '{run.input_path}'")
+        variants.append(argparse.Namespace(**{**vars(values), "filepath": path, "format": output_format(template, run.args.format)}))
+    return variants
+
+
+def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:
+    """One verb on every target mesh: the step's entry (``verb``, ``status``, ``exit_code``, ``objects``, ``error``)."""
+    started = time.perf_counter()
+    entries: list[dict] = []
+    step = {"verb": verb.cli, "status": "passed", "exit_code": EXIT_PASSED, "objects": entries, "error": None}
+    try:
+        values = run.request.values(verb)
+        for obj in objects:
+            for variant in _variants(run, verb, values, obj):
+                with _active(obj):
+                    plan = verb.plan(obj, scene, variant)
+                    report = verb.apply(plan)
+                entry = {"object": obj.name, **report}
+                entry.update(verb.passed(report, variant) if verb.passed else {"passed": True})
+                entries.append(entry)
+                say(verb.summary(plan, report) if verb.summary else f"{verb.cli} done on '{obj.name}'")
+        if not all(entry["passed"] for entry in entries):
+            step.update(status="failed", exit_code=EXIT_FAILED)
+    except VBlendError as error:
+        raise_if_interrupted()
+        say(f"vblend: {error}", error=True)
+        step.update(status="error", exit_code=EXIT_BAD_INPUT, error=str(error))
+    except Exception:  # (the command line is the boundary: one asset's bug must not stop the batch)
+        raise_if_interrupted()
+        text = traceback.format_exc()
+        say(f"vblend: internal error (a bug, please report it):\n{text}", error=True)
+        step.update(status="error", exit_code=EXIT_INTERNAL, error=text)
+    step["seconds"] = round(time.perf_counter() - started, 3)
+    return step
+
+
+def _not_run(verb: verbs.Verb, reason: str) -> dict:
+    return {"verb": verb.cli, "status": "not run", "exit_code": None, "objects": [], "error": None, "reason": reason}
+
+
+def _require_savable(run: Run, path: str) -> None:
+    if getattr(run.args, "save", False) and not path.lower().endswith(".blend"):
+        where = f"'{path}'" if path else "the current file (never saved)"
+        raise InvalidRigError(
+            f"--save writes the .blend back, but {where} is not a .blend file; nothing was changed "
+            "(--save-as writes a new .blend for any input)."
+        )
+
+
+def _load(run: Run, path: str | None) -> list:
+    """Load the file and find the meshes to work on."""
+    _require_savable(run, run.input_path)
+    if path is not None:
+        inputs.load_input(path)
+    if getattr(run.args, "save", False):
+        inputs.require_not_newer(bpy.data.filepath)
+    switched = inputs.leave_edit_mode()
+    if switched:
+        say(f"vblend: switched {', '.join(repr(n) for n in switched)} to Object Mode (the file was saved in another mode)")
+    return inputs.targets(bpy.context.scene, run.args.object)
+
+
+def _save(run: Run, line: dict) -> None:
+    """--save (the .blend input back) or --save-as (a new .blend, never over an input)."""
+    if getattr(run.args, "save", False):
+        inputs.save_blend(bpy.data.filepath)
+        line["saved"] = True
+    if run.args.save_as is not None:
+        path = files.absolute_path(run.args.save_as.replace("{stem}", _stem(run.input_path)))
+        _claim(run, path, "--save-as", f"'{run.input_path}'")
+        inputs.save_blend(path, overwrite=bool(run.args.overwrite), backup=False)
+        line["saved_as"] = path
+        say(f"saved '{path}'")
+
+
+def _objects_summary(steps: list[dict]) -> list[dict]:
+    """A chain's ``objects``: each mesh with whether every step that ran passed on it."""
+    passed: dict[str, bool] = {}
+    for step in steps:
+        for entry in step["objects"]:
+            passed[entry["object"]] = passed.get(entry["object"], True) and bool(entry["passed"])
+        if step["status"] == "error":
+            for name in passed:
+                passed[name] = False
+    return [{"object": name, "passed": ok} for name, ok in passed.items()]
+
+
+def process_file(run: Run, path: str | None) -> dict:
+    """Load ``path`` (None: the open file), run the chain on its meshes, save if asked; one JSON line."""
+    started = time.perf_counter()
+    run.input_path = path if path is not None else bpy.data.filepath
+    line = new_line(run, run.input_path)
+    line.update(exit_code=EXIT_PASSED, passed=True, saved=False, saved_as=None, error=None)
+    chain = run.request.chain
+    steps: list[dict] = []
+    try:
+        objects = _load(run, path)
+    except VBlendError as error:
+        raise_if_interrupted()
+        say(f"vblend: {error}", error=True)
+        line.update(exit_code=EXIT_BAD_INPUT, error=str(error))
+        steps = [_not_run(verb, f"the file was not processed: {error}") for verb in chain]
+    except Exception:  # (the command line is the boundary)
+        raise_if_interrupted()
+        text = traceback.format_exc()
+        say(f"vblend: internal error (a bug, please report it):\n{text}", error=True)
+        line.update(exit_code=EXIT_INTERNAL, error=text)
+        steps = [_not_run(verb, "the file was not processed: internal error") for verb in chain]
+    else:
+        scene = bpy.context.scene
+        for index, verb in enumerate(chain):
+            step = _run_step(run, verb, objects, scene)
+            steps.append(step)
+            if step["exit_code"] != EXIT_PASSED:
+                why = f"'{verb.cli}' {'failed' if step['status'] == 'failed' else 'stopped with an error'} on this file"
+                steps += [_not_run(later, why) for later in chain[index + 1 :]]
+                break
+        codes = [step["exit_code"] for step in steps if step["exit_code"] is not None]
+        line["exit_code"] = max(codes, default=EXIT_PASSED)
+        line["error"] = next((step["error"] for step in steps if step["error"]), None)
+        if line["exit_code"] < EXIT_BAD_INPUT:  # nothing is saved after an error
+            try:
+                _save(run, line)
+            except VBlendError as error:
+                raise_if_interrupted()
+                say(f"vblend: {error}", error=True)
+                line.update(exit_code=EXIT_BAD_INPUT, error=str(error))
+    line["passed"] = line["exit_code"] == EXIT_PASSED
+    line["objects"] = steps[0]["objects"] if len(chain) == 1 else _objects_summary(steps)
+    line["steps"] = steps
+    line["seconds"] = round(time.perf_counter() - started, 3)
+    return line
+
+
+def stopped_line(run: Run, signum_name: str, code: int) -> dict:
+    """The JSON line for the file a signal stopped."""
+    line = new_line(run, run.input_path)
+    line.update(exit_code=code, passed=False, saved=False, saved_as=None, error=f"interrupted by {signum_name}")
+    line.update(objects=[], steps=[_not_run(verb, f"interrupted by {signum_name}") for verb in run.request.chain])
+    return line
+
+
+__all__ += ["stopped_line", "new_line", "Interrupted"]

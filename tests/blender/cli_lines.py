@@ -1,0 +1,89 @@
+"""The command line's JSON lines checked against docs/schemas/cli-line.schema.json.
+
+jsonschema (Draft 2020-12) when it is installed; otherwise a small validator
+of the keywords that schema uses (type, const, enum, pattern, minimum,
+required, properties, additionalProperties, items, $ref to $defs), so the
+check never silently passes.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+SCHEMA_PATH = Path(__file__).resolve().parents[2] / "docs" / "schemas" / "cli-line.schema.json"
+SCHEMA = json.loads(SCHEMA_PATH.read_text())
+
+_TYPES = {
+    "object": dict,
+    "array": list,
+    "string": str,
+    "boolean": bool,
+    "null": type(None),
+}
+
+
+def _is_type(value, name: str) -> bool:
+    if name == "integer":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if name == "number":
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, _TYPES[name])
+
+
+def _errors(value, schema: dict, where: str) -> list[str]:
+    if "$ref" in schema:
+        name = schema["$ref"].removeprefix("#/$defs/")
+        return _errors(value, SCHEMA["$defs"][name], where)
+    problems = []
+    types = schema.get("type")
+    if types is not None:
+        names = [types] if isinstance(types, str) else types
+        if not any(_is_type(value, name) for name in names):
+            return [f"{where}: {value!r} is not of type {types}"]
+    if "const" in schema and value != schema["const"]:
+        problems.append(f"{where}: {value!r} is not {schema['const']!r}")
+    if "enum" in schema and value not in schema["enum"]:
+        problems.append(f"{where}: {value!r} is not one of {schema['enum']}")
+    if "pattern" in schema and isinstance(value, str) and not re.search(schema["pattern"], value):
+        problems.append(f"{where}: {value!r} does not match {schema['pattern']}")
+    if "minimum" in schema and _is_type(value, "number") and value < schema["minimum"]:
+        problems.append(f"{where}: {value!r} is below {schema['minimum']}")
+    if isinstance(value, dict):
+        for key in schema.get("required", []):
+            if key not in value:
+                problems.append(f"{where}: '{key}' is required")
+        properties = schema.get("properties", {})
+        for key, item in value.items():
+            if key in properties:
+                problems += _errors(item, properties[key], f"{where}.{key}")
+            elif schema.get("additionalProperties") is False:
+                problems.append(f"{where}: additional property '{key}'")
+    if isinstance(value, list) and "items" in schema:
+        for index, item in enumerate(value):
+            problems += _errors(item, schema["items"], f"{where}[{index}]")
+    return problems
+
+
+def cli_line_errors(line: dict) -> list[str]:
+    """What is wrong with ``line`` against the schema (empty: valid)."""
+    try:
+        import jsonschema
+    except ImportError:
+        return _errors(line, SCHEMA, "line")
+    validator = jsonschema.Draft202012Validator(SCHEMA)
+    return [f"line.{'.'.join(map(str, e.absolute_path))}: {e.message}" for e in validator.iter_errors(line)]
+
+
+def validate_cli_line(line: dict) -> dict:
+    """``line`` if it is a valid vblend.cli-line/2 line; AssertionError naming every problem otherwise."""
+    problems = cli_line_errors(line)
+    assert not problems, "\n".join(problems)
+    return line
+
+
+def read_lines(path) -> list[dict]:
+    """The JSON lines of a --json file, each validated."""
+    text = Path(path).read_text() if Path(path).exists() else ""
+    return [validate_cli_line(json.loads(row)) for row in text.splitlines() if row.strip()]
