@@ -3,7 +3,7 @@
     python tools/vblend.py VERB [options] FILE...
 
 runs the handler that ``blender -b FILE --command vblend VERB [options]`` runs
-(operators/cli.py; its docstring has the whole grammar). This script builds
+(operators/cli/; its docstring has the whole grammar). This script builds
 the extension with Blender's own tool, installs it into a private temporary
 Blender profile, then hands over the arguments unchanged: the handler loads
 each FILE in turn (.blend with Python auto-execution off, .glb/.gltf/.fbx
@@ -14,6 +14,7 @@ Examples::
     python tools/vblend.py verify --json - rigs/hero.blend rigs/robot.glb
     python tools/vblend.py limit --max-influences 4 --method OPTIMAL --save hero.blend
     python tools/vblend.py export --output 'out/{stem}_{object}.glb' hero.blend
+    python tools/vblend.py limit,palette,bake,export --output 'out/{stem}_{object}.glb' --save-as 'out/{stem}.blend' assets/
     python tools/vblend.py limit --help
 
 Exit codes: 0 passed, 1 over tolerance, 2 bad input or usage, 3 internal error.
@@ -104,7 +105,14 @@ def main(argv: list[str]) -> int:
     except Exception as error:  # (a full temp folder, a failed build: one line, not a traceback and exit 1)
         print(f"vblend: cannot install vblend into its temporary Blender profile: {_install_failure(error)}", file=sys.stderr)
         return 2
-    return vblend.operators.cli.main(argv, files_required=True, stdout_closed=1 in CLOSED_STREAMS)
+    return vblend.operators.cli.main(
+        argv,
+        files_required=True,
+        stdout_closed=1 in CLOSED_STREAMS,
+        # --jobs: each worker is this script again, with its own private Blender profile.
+        worker_command=[sys.executable, str(Path(__file__).resolve())],
+        worker_env={"BLENDER_USER_RESOURCES": None},
+    )
 
 
 class _Stopped(BaseException):
