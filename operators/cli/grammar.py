@@ -69,6 +69,8 @@ class _Parser(argparse.ArgumentParser):
 
     def __init__(self, **kwargs):
         kwargs.setdefault("formatter_class", _Formatter)
+        # No abbreviations: --save must not be taken for --save-as, nor a typo for another option.
+        kwargs.setdefault("allow_abbrev", False)
         super().__init__(**kwargs)
 
     def error(self, message):

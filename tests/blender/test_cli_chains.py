@@ -1,0 +1,402 @@
+"""Verb chains, --save-as, batches of folders and globs, and the grammar as people expect it (issue 15).
+
+Also the verb registry the grammar, the panel and the operators share (issue 14).
+Every JSON line parsed here is checked against docs/schemas/cli-line.schema.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import subprocess
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+from cli_lines import cli_line_errors, read_lines, validate_cli_line
+from gltf_validator import error_messages, validate
+from scene_tools import subprocess_env, vblend_command
+
+SIMPLE = "khronos_simpleskin/SimpleSkin.gltf"
+FIGURE = "khronos_riggedfigure/RiggedFigure.glb"
+
+
+@pytest.fixture
+def cli(vb):
+    return vb.operators.cli
+
+
+def run(cli, tmp_path, *argv):
+    """(exit code, validated JSON lines) of one command, with --json into tmp_path."""
+    target = tmp_path / "lines.jsonl"
+    if target.exists():
+        target.unlink()
+    code = cli.main([*argv, "--json", str(target)])
+    return code, read_lines(target)
+
+
+def saved_tube(vb, path: Path, **rig) -> Path:
+    bpy.ops.wm.read_homefile(use_empty=True)
+    vb.operators.demo.build_tube_rig(bpy.context.scene, **({"bone_count": 3, "max_influences": 3} | rig))
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return path
+
+
+def baked_keys(vb, blend: Path, name: str) -> int:
+    bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False, use_scripts=False)
+    keys = bpy.data.objects[name].data.shape_keys
+    return sum(vb.operators.names.is_baked_key_name(k.name) for k in keys.key_blocks) if keys else 0
+
+
+# --- Chains --------------------------------------------------------------------------------------
+
+
+def test_a_chain_runs_each_verb_on_the_state_the_previous_left(vb, cli, rigs_dir, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    gltf = rigs_dir / SIMPLE
+    before = gltf.read_bytes()
+    # Options after the files work too.
+    code, lines = run(
+        cli, tmp_path, "limit,palette,bake,export", str(gltf), "--frames", "1:9:2", "--max-influences", "2",
+        "--output", str(out / "{stem}_{object}.glb"), "--output", str(out / "{stem}_{object}.npz"),
+        "--save-as", str(out / "{stem}.blend"),
+    )
+    assert code == 0, lines
+    (line,) = lines
+    assert line["verb"] == "limit,palette,bake,export" and line["passed"] is True
+    assert [step["verb"] for step in line["steps"]] == ["limit", "palette", "bake", "export"]
+    assert all(step["status"] == "passed" and step["exit_code"] == 0 for step in line["steps"])
+    limit, palette, bake, export = line["steps"]
+    assert limit["objects"][0]["max_influences"] == 2
+    # The palette saw the capped weights: at most 2 bones per vertex.
+    assert palette["objects"][0]["profile"]["id"] == "D3D_INDEXED_58"
+    assert bake["objects"][0]["baked_frames"] == 5
+    assert sorted(Path(e["output"]).name for e in export["objects"]) == ["SimpleSkin_Mesh_0.glb", "SimpleSkin_Mesh_0.npz"]
+    report = validate(out / "SimpleSkin_Mesh_0.glb")
+    assert report["issues"]["numErrors"] == 0, error_messages(report)
+    with np.load(out / "SimpleSkin_Mesh_0.npz") as frames:
+        assert list(frames["frames"]) == [1, 3, 5, 7, 9]
+    # --save-as wrote the scene the chain left (a .gltf input), and the input is as it was.
+    assert line["saved_as"] == str(out / "SimpleSkin.blend") and line["saved"] is False
+    assert baked_keys(vb, out / "SimpleSkin.blend", "Mesh_0") == 5
+    assert gltf.read_bytes() == before
+
+
+def test_a_failing_step_stops_that_files_chain_and_the_other_files_run(vb, cli, tmp_path):
+    tube = saved_tube(vb, tmp_path / "tube.blend")
+    missing = tmp_path / "missing.blend"
+    argv = ["limit,bake", "--max-influences", "1", "--method", "DROP_LOWEST", "--tolerance", "1e-12", "--frames", "1:3"]
+    code, lines = run(cli, tmp_path, *argv, str(missing), str(tube))
+    assert code == 2  # the worst code wins: the missing file's
+    first, second = lines
+    assert first["exit_code"] == 2 and "does not exist" in first["error"]
+    assert [(s["verb"], s["status"]) for s in first["steps"]] == [("limit", "not run"), ("bake", "not run")]
+    assert all("does not exist" in s["reason"] for s in first["steps"])
+    # Over the tolerance: limit fails (exit 1), the bake is not run, and says why.
+    assert second["exit_code"] == 1 and second["passed"] is False and second["error"] is None
+    limit, bake = second["steps"]
+    assert limit["status"] == "failed" and limit["objects"][0]["tolerance"] == 1e-12
+    assert bake == {"verb": "bake", "status": "not run", "exit_code": None, "objects": [], "error": None,
+                    "reason": "'limit' failed on this file"}
+
+
+def test_an_error_in_a_step_leaves_the_earlier_steps_reports_and_saves_nothing(vb, cli, tmp_path):
+    tube = saved_tube(vb, tmp_path / "tube.blend")
+    before = tube.read_bytes()
+    # Custom palette of 1 matrix: faces need more, and without --fit-faces the palette refuses.
+    code, lines = run(
+        cli, tmp_path, "bake,palette,export", "--frames", "1:2", "--profile", "CUSTOM", "--palette-size", "1",
+        "--output", str(tmp_path / "{stem}.npz"), "--save", str(tube),
+    )
+    assert code == 2
+    (line,) = lines
+    bake, palette, export = line["steps"]
+    assert bake["status"] == "passed" and bake["objects"][0]["baked_frames"] == 2
+    assert palette["status"] == "error" and palette["error"] == line["error"] and "Tube" in palette["error"]
+    assert export["status"] == "not run" and export["reason"] == "'palette' stopped with an error on this file"
+    assert line["saved"] is False and tube.read_bytes() == before
+    assert not (tmp_path / "tube.npz").exists()
+
+
+# --- --save-as -----------------------------------------------------------------------------------
+
+
+def test_save_as_never_writes_over_an_input_or_an_existing_file(vb, cli, tmp_path):
+    tube = saved_tube(vb, tmp_path / "tube.blend")
+    before = tube.read_bytes()
+    code, lines = run(cli, tmp_path, "bake", "--frames", "1:2", "--save-as", str(tmp_path / "{stem}.blend"), str(tube))
+    assert code == 2 and "an input" in lines[0]["error"] and lines[0]["saved_as"] is None
+    assert tube.read_bytes() == before
+    made = tmp_path / "made.blend"
+    made.write_bytes(b"the user's file")
+    code, lines = run(cli, tmp_path, "bake", "--frames", "1:2", "--save-as", str(made), str(tube))
+    assert code == 2 and "already exists" in lines[0]["error"] and made.read_bytes() == b"the user's file"
+    code, lines = run(cli, tmp_path, "bake", "--frames", "1:2", "--save-as", str(made), "--overwrite", str(tube))
+    assert code == 0 and lines[0]["saved_as"] == str(made)
+    assert baked_keys(vb, made, "Tube") == 2
+    assert [p.name for p in tmp_path.iterdir() if ".vblend-tmp" in p.name] == []
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["bake", "--save-as", "out.glb"], "does not end in .blend"),
+        (["bake", "--save-as", "{object}.blend"], "unknown placeholder(s) {object}"),
+        (["bake", "--save", "--save-as", "x.blend"], "give one"),
+        (["verify", "--save"], "unrecognized arguments: --save"),
+        (["bake,export"], "the export needs --output"),
+        (["export", "--output", "a.npz", "--format", "GLB"], "does not end in .glb"),
+        (["export", "--output", "a.glb", "--output", "a.glb"], "the same path is given twice"),
+        (["verify", "--jobs", "0"], "must be at least 1"),
+        (["verify,frobnicate"], "unknown verb 'frobnicate'"),
+        (["verify,demo"], "'demo' runs alone"),
+        (["limit", "--max-influences", "8"], "8 is outside 1..4"),
+        (["palette", "--palette-size", "300"], "300 is outside 0..256"),
+        (["bake", "--frames", "5:1"], "END must not be before START"),
+    ],
+    ids=lambda value: " ".join(value) if isinstance(value, list) else None,
+)
+def test_option_values_are_usage_errors_before_any_file_loads(cli, tmp_path, capsys, argv, message):
+    missing = tmp_path / "missing.blend"
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main([*argv, "--json", str(lines), str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: vblend") and message in err, err
+    assert not lines.exists() or lines.read_text() == ""  # no file was loaded, so no line
+
+
+# --- Batches -------------------------------------------------------------------------------------
+
+
+def test_folders_and_globs_give_their_supported_files_sorted(vb, cli, tmp_path):
+    folder = tmp_path / "assets"
+    folder.mkdir()
+    for name in ("b.blend", "a.blend"):
+        saved_tube(vb, folder / name)
+    (folder / "notes.txt").write_text("not an asset")
+    (folder / "sub").mkdir()
+    code, lines = run(cli, tmp_path, "verify", str(folder))
+    assert code == 0
+    assert [line["file"] for line in lines] == [str(folder / "a.blend"), str(folder / "b.blend")]
+    code, lines = run(cli, tmp_path, "verify", str(folder / "b*.blend"), str(tmp_path / "none-*.glb"))
+    assert code == 2
+    assert [line["file"] for line in lines] == [str(folder / "b.blend"), str(tmp_path / "none-*.glb")]
+    assert "does not exist" in lines[1]["error"]
+
+
+def test_a_batch_ends_with_a_summary_line(vb, cli, tmp_path, capsys):
+    tube = saved_tube(vb, tmp_path / "tube.blend")
+    assert cli.main(["verify", str(tube), str(tmp_path / "missing.blend")]) == 2
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert re.fullmatch(r"vblend: 2 files: 1 passed, 1 failed, in \d+\.\d s", last), last
+
+
+# --- The grammar ---------------------------------------------------------------------------------
+
+
+def _option_help(text: str) -> dict[str, str]:
+    """--flag -> its help text, from argparse's help output."""
+    helps: dict[str, str] = {}
+    current = None
+    for row in text.splitlines():
+        match = re.match(r"^  (-\S+)(?:[ ,][^ ].*?)?(?:\s{2,}(.*))?$", row)
+        if match and match.group(1).startswith("--"):
+            current = match.group(1)
+            helps[current] = match.group(2) or ""
+        elif current and row.startswith(" " * 10):
+            helps[current] += " " + row.strip()
+        elif not row.strip():
+            current = None
+    return helps
+
+
+@pytest.mark.parametrize("verb", ["verify", "limit", "palette", "bake", "export", "limit,palette,bake,export"])
+def test_help_gives_every_option_a_help_text_and_its_default(vb, cli, verb, capsys):
+    assert cli.main([verb, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: vblend {verb}")
+    helps = _option_help(out)
+    names = {v.cli: v for v in vb.operators.verbs.cli_verbs().values()}
+    declared = {option.flag for part in verb.split(",") for option in names[part].options}
+    assert declared | {"--object", "--json", "--save-as", "--jobs"} <= set(helps)
+    assert all(text.strip() for text in helps.values()), helps
+    if "limit" in verb:
+        assert "(default: 4)" in helps["--max-influences"] and "(default: OPTIMAL)" in helps["--method"]
+    assert "(default: 1)" in helps["--jobs"]
+
+
+def test_version_names_vblend_and_blender(vb, cli, capsys):
+    assert cli.main(["--version"]) == 0
+    out = capsys.readouterr().out.strip()
+    manifest = (Path(vb.__file__).parent / "blender_manifest.toml").read_text()
+    version = re.search(r'^version = "([^"]+)"', manifest, re.M).group(1)
+    assert out == f"vblend {version} (Blender {bpy.app.version_string})"
+
+
+def test_top_level_help_lists_every_verb_of_the_registry(vb, cli, capsys):
+    assert cli.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in [*vb.operators.verbs.cli_verbs(), "demo"]:
+        assert re.search(rf"^  {name} ", out, re.M), name
+    assert cli.main([]) == 2
+    assert capsys.readouterr().err.startswith("usage: vblend VERB[,VERB...]")
+
+
+def test_without_json_blenders_messages_stay_off_stdout(rigs_dir, tmp_path):
+    """Importer and glTF exporter logs and Blender's Info: lines go to stderr; stdout has vblend's own lines."""
+    argv = ["bake,export", "--frames", "1:3", "--output", str(tmp_path / "{stem}.glb"), str(rigs_dir / SIMPLE)]
+    result = subprocess.run(
+        vblend_command(*argv), capture_output=True, text=True, env=subprocess_env(), cwd=tmp_path, timeout=300, check=False
+    )
+    assert result.returncode == 0, result.stderr
+    out = result.stdout.splitlines()
+    assert out[0].startswith("Baked 3 frames") and out[1].startswith("Exported 3 baked frames")
+    assert re.fullmatch(r"vblend: 1 file: 1 passed, 0 failed, in \d+\.\d s", out[-1])
+    assert len(out) == 3, out
+    assert "INFO" in result.stderr  # the importer's log went there
+
+
+# --- The registry --------------------------------------------------------------------------------
+
+
+def test_a_verb_declared_in_the_registry_gets_its_grammar_and_button(vb, cli, monkeypatch, capsys):
+    verbs = vb.operators.verbs
+    bake = verbs.VERBS["bake_shape_keys"]
+    extra = verbs.switch_option("--extra-thing", "a new option, only declared")
+    monkeypatch.setitem(
+        verbs.VERBS, "bake_shape_keys",
+        dataclasses.replace(bake, cli="rebake", options=(*bake.options, extra), menus={**bake.menus, "facts": 99}),
+    )
+    assert cli.main(["rebake", "--help"]) == 0
+    assert "--extra-thing" in capsys.readouterr().out
+    assert verbs.menu_entries("facts")[-1] == "bake_shape_keys"
+    assert verbs.BUTTONS["bake_shape_keys"] == (bake.label, bake.icon, bake.settings)
+
+
+def test_operators_and_the_command_line_call_the_same_plan_and_apply(vb, cli, tmp_path, monkeypatch):
+    influences = vb.operators.influences
+    calls = []
+    real = influences.apply_limit
+
+    def recorded(plan):
+        calls.append(plan.capping.obj.name)
+        return real(plan)
+
+    monkeypatch.setattr(influences, "apply_limit", recorded)  # the operator's execute looks it up here
+    monkeypatch.setitem(
+        vb.operators.verbs.VERBS, "limit_influences",
+        dataclasses.replace(vb.operators.verbs.VERBS["limit_influences"], apply=recorded),
+    )
+    tube = saved_tube(vb, tmp_path / "tube.blend")
+    assert cli.main(["limit", "--max-influences", "2", str(tube)]) == 0
+    bpy.ops.wm.open_mainfile(filepath=str(tube), load_ui=False, use_scripts=False)
+    bpy.context.view_layer.objects.active = bpy.data.objects["Tube"]
+    assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
+    assert calls == ["Tube", "Tube"]
+
+
+def test_the_command_line_does_not_import_the_panels():
+    root = Path(__file__).resolve().parents[2] / "operators" / "cli"
+    for path in root.glob("*.py"):
+        assert not re.search(r"^from \.\.panels|^from \.\. import .*\bpanels\b", path.read_text(), re.M), path
+
+
+def test_the_line_schema_refuses_what_it_should(vb, cli, tmp_path):
+    tube = saved_tube(vb, tmp_path / "tube.blend")
+    _code, (line,) = run(cli, tmp_path, "verify", str(tube))
+    assert cli_line_errors(line) == []
+    assert cli_line_errors({**line, "surprise": 1})
+    assert cli_line_errors({**line, "schema": "vblend.cli-line/1"})
+    assert cli_line_errors({**line, "steps": [{**line["steps"][0], "status": "fine"}]})
+    broken = dict(line)
+    del broken["vblend_version"]
+    assert cli_line_errors(broken)
+
+
+# --- Done when: the whole pipeline on every rig, and --jobs 2 as --jobs 1 --------------------------
+
+
+def _without_times(value):
+    """The line with every time (``seconds``, ``*_seconds``) removed: what must match between runs."""
+    if isinstance(value, dict):
+        return {k: _without_times(v) for k, v in value.items() if k != "seconds" and not k.endswith("_seconds")}
+    if isinstance(value, list):
+        return [_without_times(v) for v in value]
+    return value
+
+
+def _demo_blends(vb, folder: Path) -> list[Path]:
+    """The built-in demo rigs, each saved as a .blend."""
+    paths = []
+    for name, bones, influences, falloff in vb.operators.demo.DEMO_RIGS:
+        bpy.ops.wm.read_homefile(use_empty=True)
+        vb.operators.demo.build_tube_rig(
+            bpy.context.scene, name=name, bone_count=bones, max_influences=influences, falloff=falloff
+        )
+        path = folder / f"{name}.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(path))
+        paths.append(path)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return paths
+
+
+PIPELINE = ["verify,limit,palette,bake,export", "--frames", "1:12", "--fit-faces"]
+
+
+def _pipeline_argv(out: Path) -> list[str]:
+    return [
+        *PIPELINE,
+        "--output", str(out / "{stem}_{object}.glb"), "--output", str(out / "{stem}_{object}.npz"),
+        "--save-as", str(out / "{stem}.blend"),
+    ]
+
+
+def test_one_command_runs_the_whole_pipeline_on_every_rig_and_jobs_2_gives_the_same(vb, cli, rigs_dir, tmp_path):
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    demo_blends = _demo_blends(vb, inputs)
+    rigs = sorted(p for p in rigs_dir.rglob("*") if p.suffix.lower() in (".blend", ".glb", ".gltf", ".fbx"))
+    assert rigs, f"no rigs in {rigs_dir}"
+    files = [str(p) for p in (*rigs, *demo_blends)]
+
+    one = tmp_path / "one"
+    one.mkdir()
+    code, lines = run(cli, tmp_path, *_pipeline_argv(one), *files)
+    assert code == 0, [(line["file"], line["error"]) for line in lines if line["exit_code"]]
+    assert [line["file"] for line in lines] == files
+    for line in lines:
+        assert [step["verb"] for step in line["steps"]] == ["verify", "limit", "palette", "bake", "export"]
+        stem = Path(line["file"]).stem
+        assert Path(line["saved_as"]) == one / f"{stem}.blend" and (one / f"{stem}.blend").is_file()
+        exported = [entry["output"] for entry in line["steps"][-1]["objects"]]
+        assert {Path(p).suffix for p in exported} == {".glb", ".npz"}
+        for path in exported:
+            if path.endswith(".glb"):
+                report = validate(path)
+                assert report["issues"]["numErrors"] == 0, (path, error_messages(report))
+            else:
+                with np.load(path) as frames:
+                    assert frames["positions"].shape[0] == 12
+
+    # The same command in two worker processes: the same lines (times aside, paths in the other folder), same NPZ bytes.
+    two = tmp_path / "two"
+    two.mkdir()
+    result = subprocess.run(
+        vblend_command(*_pipeline_argv(two), "--jobs", "2", "--json", "-", *files),
+        capture_output=True, text=True, env=subprocess_env(), cwd=tmp_path, timeout=1200, check=False,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    parallel = [validate_cli_line(json.loads(text)) for text in result.stdout.splitlines()]
+    expected = json.loads(json.dumps(_without_times(lines)).replace(str(one), str(two)))
+    assert _without_times(parallel) == expected
+    # One progress line per file on stderr, with its time.
+    progress = [row for row in result.stderr.splitlines() if re.fullmatch(r"vblend: .+: passed in \d+\.\d s", row)]
+    assert len(progress) == len(files)
+    npz = sorted(p.name for p in one.glob("*.npz"))
+    assert npz and npz == sorted(p.name for p in two.glob("*.npz"))
+    for name in npz:
+        assert (one / name).read_bytes() == (two / name).read_bytes(), name
