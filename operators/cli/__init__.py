@@ -212,16 +212,44 @@ def _run_batch(request: Request, argv: list[str], output: JsonLines, inputs: lis
     with interruptible():  # the whole batch: a signal between two files stops it too
         try:
             if args.jobs > 1 and len(paths) > 1:
+                try:
+                    _check_jobs_outputs(args, paths)
+                except UsageError as error:
+                    print(error, file=sys.stderr)
+                    return EXIT_BAD_INPUT
                 _run_jobs(run, argv, paths, worker_command, worker_env, record)
             else:
                 for path in paths:
                     with quiet():
                         line = process_file(run, path)
                     record(line)
+                    _progress(line["file"], line, line["seconds"])
         except Interrupted as stop:
             return _stopped(stop, run, output)
     say(_summary(counts, started))
     return worst
+
+
+def _check_jobs_outputs(args, paths: list[str]) -> None:
+    """Workers cannot see each other's files: with --jobs every output must hold {stem} and the stems must differ.
+
+    (With one process the second writer of a path is refused by name; two
+    workers would race for it instead.)
+    """
+    templates = [*(getattr(args, "output", None) or []), *([args.save_as] if args.save_as else [])]
+    for template in templates:
+        if "{stem}" not in template:
+            raise UsageError(f"--jobs {args.jobs}: '{template}' has no {{stem}}, so several files would write it")
+    if templates:
+        stems: dict[str, str] = {}
+        for path in paths:
+            stem = bpy.path.clean_name(os.path.splitext(os.path.basename(path))[0])
+            if stem in stems:
+                raise UsageError(
+                    f"--jobs {args.jobs}: '{stems[stem]}' and '{path}' have one name, so they would write the same "
+                    "files; run them in separate runs"
+                )
+            stems[stem] = path
 
 
 def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worker_env, record) -> None:
@@ -238,11 +266,13 @@ def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worke
         ]
         return line
 
-    def finished(path: str, line: dict, seconds: float) -> None:
-        verdict = "passed" if line.get("passed") else f"FAILED (exit {line.get('exit_code')})"
-        print(f"vblend: {path}: {verdict} in {seconds:.1f} s", file=sys.stderr, flush=True)
+    jobs.run_in_workers(command, env, paths, run.args.jobs, failed_line, lambda _i, line: record(line), _progress)
 
-    jobs.run_in_workers(command, env, paths, run.args.jobs, failed_line, lambda _i, line: record(line), finished)
+
+def _progress(path: str, line: dict, seconds: float) -> None:
+    """One human line per file as it finishes, with its time (on stderr with --json -)."""
+    verdict = "passed" if line.get("passed") else f"FAILED (exit {line.get('exit_code')})"
+    say(f"vblend: {path}: {verdict} in {seconds:.1f} s")
 
 
 def _run_worker(request: Request, output: JsonLines) -> int:

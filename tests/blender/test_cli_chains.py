@@ -10,6 +10,7 @@ import dataclasses
 import json
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 import bpy
@@ -255,8 +256,9 @@ def test_without_json_blenders_messages_stay_off_stdout(rigs_dir, tmp_path):
     assert result.returncode == 0, result.stderr
     out = result.stdout.splitlines()
     assert out[0].startswith("Baked 3 frames") and out[1].startswith("Exported 3 baked frames")
+    assert re.fullmatch(rf"vblend: {re.escape(str(rigs_dir / SIMPLE))}: passed in \d+\.\d s", out[2])
     assert re.fullmatch(r"vblend: 1 file: 1 passed, 0 failed, in \d+\.\d s", out[-1])
-    assert len(out) == 3, out
+    assert len(out) == 4, out
     assert "INFO" in result.stderr  # the importer's log went there
 
 
@@ -400,3 +402,30 @@ def test_one_command_runs_the_whole_pipeline_on_every_rig_and_jobs_2_gives_the_s
     assert npz and npz == sorted(p.name for p in two.glob("*.npz"))
     for name in npz:
         assert (one / name).read_bytes() == (two / name).read_bytes(), name
+
+
+def test_jobs_refuses_outputs_that_two_workers_would_race_for(vb, cli, tmp_path, capsys):
+    first, second = tmp_path / "a" / "hero.blend", tmp_path / "b" / "hero.blend"
+    for path in (first, second):
+        path.parent.mkdir()
+        saved_tube(vb, path)
+    never = ["/nonexistent/worker"]  # refused before any worker starts
+    argv = ["bake,export", "--frames", "1:2", "--jobs", "2"]
+    assert cli.main([*argv, "--output", str(tmp_path / "all.glb"), str(first), str(second)], worker_command=never) == 2
+    assert "has no {stem}" in capsys.readouterr().err
+    assert cli.main([*argv, "--output", str(tmp_path / "{stem}.glb"), str(first), str(second)], worker_command=never) == 2
+    assert "have one name" in capsys.readouterr().err
+    assert cli.main(["verify", "--jobs", "2", str(first), str(second)]) == 2  # in-process: no worker command
+    assert "--jobs needs" in capsys.readouterr().err
+    assert list(tmp_path.glob("*.glb")) == []
+
+
+def test_a_worker_that_dies_gives_its_files_a_line_each(vb, cli, tmp_path):
+    files = [str(saved_tube(vb, tmp_path / f"{name}.blend")) for name in ("a", "b", "c")]
+    quits = [sys.executable, "-c", "import sys; sys.stdin.readline()"]  # reads one path, answers nothing
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["verify", "--jobs", "2", "--json", str(lines), *files], worker_command=quits) == 3
+    parsed = read_lines(lines)
+    assert [line["file"] for line in parsed] == files
+    assert all(line["exit_code"] == 3 and line["steps"][0]["status"] == "not run" for line in parsed)
+    assert "worker process ended" in parsed[0]["error"]
