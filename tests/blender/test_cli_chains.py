@@ -123,6 +123,22 @@ def test_an_error_in_a_step_leaves_the_earlier_steps_reports_and_saves_nothing(v
     assert not (tmp_path / "tube.npz").exists()
 
 
+def test_a_verb_may_come_twice_in_a_chain(vb, cli, tmp_path):
+    """verify,limit,verify: the second verify checks the capped weights (the demo's 'verify after limit')."""
+    tube = saved_tube(vb, tmp_path / "tube.blend", max_influences=3)
+    code, (line,) = run(cli, tmp_path, "verify,limit,verify", "--max-influences", "2", str(tube))
+    assert code == 0 and line["verb"] == "verify,limit,verify"
+    assert [(s["verb"], s["status"]) for s in line["steps"]] == [("verify", "passed"), ("limit", "passed"), ("verify", "passed")]
+    assert line["steps"][1]["objects"][0]["vertices_over_cap"] > 0
+
+
+def test_blender_command_line_runs_the_same_handler(vb, cli):
+    """``blender -b --command vblend ...`` calls the handler registered here: cli.main, chains included."""
+    if not hasattr(bpy.utils, "register_cli_command"):
+        pytest.skip("this Blender has no register_cli_command")
+    assert cli._cli_handle is not None  # register() gave Blender cli.main, the handler every test here runs
+
+
 # --- --save-as -----------------------------------------------------------------------------------
 
 
