@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import bpy
 
-from . import bake, cli, demo, export, influences, palette, panels, properties, verify  # noqa: F401
+from . import bake, cli, demo, export, influences, palette, panels, properties, verbs, verify  # noqa: F401
 
-# Order matters: properties before the panels that draw them.
-_modules = (properties, verify, influences, palette, bake, export, panels, cli)
+# Order matters: properties before the panels and menus that draw them.
+_modules = (properties, verify, influences, palette, bake, export, verbs, panels, cli)
 
 _classes = tuple(cls for module in _modules for cls in module.classes)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(_classes)

@@ -494,12 +494,17 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
         return guarded(self, work)
 
 
+def _palette_size_setting(settings) -> int:
+    """0 asks for the profile's own palette; only Custom takes the user's size."""
+    return settings.palette_size if settings.profile == CUSTOM_ID else 0
+
+
 verbs.declare(
     verbs.Verb(
         "build_palette",
         "Build Palette",
         "GROUP_BONE",
-        settings={"profile": "profile", "fit_faces": "fit_faces"},
+        settings={"profile": "profile", "fit_faces": "fit_faces", "palette_size": _palette_size_setting},
         menus={"panel": 40},
         cli="palette",
         help="split meshes into draw calls whose bones fit a palette (vblend.build_palette)",
@@ -518,7 +523,13 @@ verbs.declare(
     )
 )
 verbs.declare(
-    verbs.Verb("select_over_palette", "Select Over Palette", "FACESEL", settings={"profile": "profile"}, menus={"facts": 30})
+    verbs.Verb(
+        "select_over_palette",
+        "Select Over Palette",
+        "FACESEL",
+        settings={"profile": "profile", "palette_size": _palette_size_setting},
+        menus={"facts": 30},
+    )
 )
 
 classes = (VBLEND_OT_build_palette, VBLEND_OT_select_over_palette)

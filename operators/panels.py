@@ -184,20 +184,7 @@ _BUTTONS = verbs.BUTTONS
 
 def _operator_button(layout, verb: str, settings) -> None:
     """A button for ``vblend.<verb>`` with the scene's settings filled in; nothing if it is not registered."""
-    if not operator_available(verb):
-        return
-    text, icon, mapping = _BUTTONS[verb]
-    known = getattr(bpy.ops.vblend, verb).get_rna_type().properties
-    props = layout.operator(f"vblend.{verb}", text=text, icon=icon)
-    values = {op_name: getattr(settings, name) for op_name, name in mapping.items()}
-    if verb in {"build_palette", "select_over_palette"}:
-        # 0 asks for the profile's own palette; only Custom takes the user's size.
-        values["palette_size"] = settings.palette_size if settings.profile == CUSTOM_ID else 0
-    for op_name, value in values.items():
-        prop = known.get(op_name)
-        if prop is None:
-            continue
-        setattr(props, op_name, value)
+    verbs.operator_button(layout, verb, settings)
 
 
 def _draw_facts(layout, obj, settings) -> None:

@@ -36,6 +36,8 @@ __all__ = [
     "menu_entries",
     "operator_available",
     "operator_values",
+    "operator_button",
+    "VBLEND_MT_operators",
     "int_option",
     "enum_option",
     "switch_option",
@@ -76,7 +78,7 @@ class Verb:
     """One operator as the panel, the menus and the command line see it.
 
     idname   : the operator's name after ``vblend.`` ("limit_influences")
-    settings : {operator property: scene settings property} filled in on its button
+    settings : {operator property: scene settings property, or ``f(settings) -> value``} filled in on its button
     menus    : {menu: position}; menus are "panel", "facts", "vertex_group", "shape_key"
     cli      : the command-line verb ("limit"), or None for a UI-only operator
     passed   : ``passed(report, values) -> dict`` with ``passed`` (and what it judged by) for the command
@@ -159,6 +161,47 @@ def menu_entries(menu: str) -> list[str]:
     """The idnames of the verbs in ``menu``, in their declared positions."""
     entries = [(verb.menus[menu], verb.idname) for verb in VERBS.values() if menu in verb.menus]
     return [idname for _position, idname in sorted(entries)]
+
+
+def operator_button(layout, idname: str, settings) -> None:
+    """A button for ``vblend.<idname>`` with the scene's settings filled in; nothing if it is not registered."""
+    if not operator_available(idname):
+        return
+    text, icon, mapping = BUTTONS[idname]
+    known = getattr(bpy.ops.vblend, idname).get_rna_type().properties
+    props = layout.operator(f"vblend.{idname}", text=text, icon=icon)
+    for op_name, source in mapping.items():
+        if known.get(op_name) is not None:
+            setattr(props, op_name, source(settings) if callable(source) else getattr(settings, source))
+
+
+class VBLEND_MT_operators(bpy.types.Menu):
+    """Every vblend operator, in the Object menu of the 3D View, so that F3 (menu search) finds them all."""
+
+    bl_idname = "VBLEND_MT_operators"
+    bl_label = "Vertex Blending"
+
+    def draw(self, context):
+        order = menu_entries("panel")
+        order += [idname for idname in menu_entries("facts") if idname not in order]
+        order += [idname for idname in VERBS if idname not in order]
+        for idname in order:
+            operator_button(self.layout, idname, context.scene.vblend)
+
+
+def _object_menu_entry(self, _context) -> None:
+    self.layout.menu(VBLEND_MT_operators.bl_idname)
+
+
+classes = (VBLEND_MT_operators,)
+
+
+def register() -> None:
+    bpy.types.VIEW3D_MT_object.append(_object_menu_entry)
+
+
+def unregister() -> None:
+    bpy.types.VIEW3D_MT_object.remove(_object_menu_entry)
 
 
 # --- Option builders: each reads its range, choices and default from the property dict --------------

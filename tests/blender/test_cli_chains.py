@@ -12,6 +12,7 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import bpy
 import numpy as np
@@ -293,6 +294,27 @@ def test_a_verb_declared_in_the_registry_gets_its_grammar_and_button(vb, cli, mo
     assert "--extra-thing" in capsys.readouterr().out
     assert verbs.menu_entries("facts")[-1] == "bake_shape_keys"
     assert verbs.BUTTONS["bake_shape_keys"] == (bake.label, bake.icon, bake.settings)
+
+
+def test_every_registered_verb_is_in_the_object_menu_for_f3(vb, empty_scene):
+    """F3 searches the menus: the Object menu's 'Vertex Blending' lists every verb of the registry."""
+    verbs = vb.operators.verbs
+    assert verbs._object_menu_entry in bpy.types.VIEW3D_MT_object._dyn_ui_initialize()
+
+    class Layout:
+        def __init__(self):
+            self.buttons = {}
+
+        def operator(self, idname, text="", icon="NONE"):
+            self.buttons[idname] = (text, icon, SimpleNamespace())
+            return self.buttons[idname][2]
+
+    layout = Layout()
+    verbs.VBLEND_MT_operators.draw(SimpleNamespace(layout=layout), SimpleNamespace(scene=empty_scene))
+    registered = [idname for idname in verbs.VERBS if verbs.operator_available(idname)]
+    assert sorted(layout.buttons) == sorted(f"vblend.{idname}" for idname in registered)
+    assert layout.buttons["vblend.limit_influences"][:2] == ("Limit Influences", "MOD_VERTEX_WEIGHT")
+    assert layout.buttons["vblend.limit_influences"][2].max_influences == empty_scene.vblend.max_influences
 
 
 def test_operators_and_the_command_line_call_the_same_plan_and_apply(vb, cli, tmp_path, monkeypatch):
