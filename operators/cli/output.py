@@ -20,7 +20,7 @@ import stat
 import sys
 from collections.abc import Iterator
 
-from .. import files
+from .. import files, verbs
 
 __all__ = [
     "UsageError",
@@ -200,7 +200,9 @@ def _stdout_as_stderr() -> Iterator[None]:
             os.close(saved)
 
 
-JSON_VERBS = ("verify", "limit", "palette", "bake", "export", "demo")
+def _json_verbs() -> set[str]:
+    """The verbs a vblend JSON line may name: the registry's, and demo."""
+    return {*verbs.cli_verbs(), "demo"}
 
 
 def is_vblend_json_lines(handle_fd: int) -> bool:
@@ -236,7 +238,8 @@ def _is_vblend_line(text: bytes) -> bool:
         return False
     verb = value.get("verb")
     # A chain ("limit,palette,bake") is a vblend line too.
-    return isinstance(verb, str) and bool(verb) and all(part in JSON_VERBS for part in verb.split(","))
+    known = _json_verbs()
+    return isinstance(verb, str) and bool(verb) and all(part in known for part in verb.split(","))
 
 
 class JsonLines:
