@@ -25,14 +25,16 @@ class FrameRangeProperties:
     frame_step: IntProperty(name="Step", default=1, min=1)
 
 
-def uses_action_range(operator: bpy.types.Operator) -> bool:
+def uses_action_range(operator) -> bool:
     """Whether an operator with FrameRangeProperties and ``use_action_range`` takes the action's range.
 
     Action Range set (a panel button, the redo panel, a script): as set. Not
     set: a script that gives frame_start or frame_end gets that range, else
     the action's range applies (the property's default).
     """
-    props = operator.properties
+    props = getattr(operator, "properties", None)
+    if props is None:  # the command line's values: --frames sets use_action_range itself
+        return operator.use_action_range
     if props.is_property_set("use_action_range"):
         return operator.use_action_range
     if props.is_property_set("frame_start") or props.is_property_set("frame_end"):

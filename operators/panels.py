@@ -32,11 +32,12 @@ import numpy as np
 from ..vblend_addon.facts import subsets_per_profile, weight_facts
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge, verify
+from . import bridge, verbs, verify
 from .jobs import ModalJobOperator, Offload, StepJob, run_steps
 from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE, is_baked_key_name
 from .polls import mesh_poll
 from .rig import deforming_armatures, require_finite_positions, require_mesh
+from .verbs import operator_available
 
 __all__ = [
     "MeshFacts",
@@ -197,75 +198,13 @@ class VBLEND_OT_refresh_facts(ModalJobOperator, bpy.types.Operator):
 
 # --- Buttons ---------------------------------------------------------------
 
-# (operator verb, button text, icon, {operator property: settings property}).
-_BUTTONS = {
-    "refresh_facts": ("Refresh", "FILE_REFRESH", {}),
-    "verify": (
-        "Verify",
-        "CHECKMARK",
-        {
-            "use_action_range": "use_action_range",
-            "frame_start": "frame_start",
-            "frame_end": "frame_end",
-            "frame_step": "frame_step",
-            "tolerance": "tolerance",
-        },
-    ),
-    "limit_influences": (
-        "Limit Influences",
-        "MOD_VERTEX_WEIGHT",
-        {
-            "max_influences": "max_influences",
-            "method": "method",
-            "quantize": "quantize",
-            "use_action_range": "use_action_range",
-            "frame_start": "frame_start",
-            "frame_end": "frame_end",
-            "frame_step": "frame_step",
-        },
-    ),
-    "restore_influences": ("Restore Influences", "LOOP_BACK", {}),
-    "select_over_limit": ("Select Over Limit", "RESTRICT_SELECT_OFF", {"max_influences": "max_influences"}),
-    "select_over_palette": ("Select Over Palette", "FACESEL", {"profile": "profile"}),
-    "build_palette": ("Build Palette", "GROUP_BONE", {"profile": "profile", "fit_faces": "fit_faces"}),
-    "bake_shape_keys": (
-        "Bake Shape Keys",
-        "SHAPEKEY_DATA",
-        {
-            "use_action_range": "use_action_range",
-            "frame_start": "frame_start",
-            "frame_end": "frame_end",
-            "frame_step": "frame_step",
-        },
-    ),
-    "export_frames": ("Export Frames", "EXPORT", {}),
-}
-
-
-def operator_available(verb: str) -> bool:
-    """Whether ``vblend.<verb>`` is registered (other modules may not have landed)."""
-    return hasattr(bpy.types, f"VBLEND_OT_{verb}")
+# (button text, icon, {operator property: settings property}) per operator, from the verb registry.
+_BUTTONS = verbs.BUTTONS
 
 
 def _operator_button(layout, verb: str, settings) -> None:
     """A button for ``vblend.<verb>`` with the scene's settings filled in; nothing if it is not registered."""
-    if not operator_available(verb):
-        return
-    text, icon, mapping = _BUTTONS[verb]
-    known = getattr(bpy.ops.vblend, verb).get_rna_type().properties
-    props = layout.operator(f"vblend.{verb}", text=text, icon=icon)
-    values = {op_name: getattr(settings, name) for op_name, name in mapping.items()}
-    if verb in {"build_palette", "select_over_palette"}:
-        # 0 asks for the profile's own palette; only Custom takes the user's size.
-        values["palette_size"] = settings.palette_size if settings.profile == CUSTOM_ID else 0
-    for op_name, value in values.items():
-        prop = known.get(op_name)
-        if prop is None:
-            continue
-        if prop.type in {"INT", "FLOAT"} and not isinstance(value, bool):
-            # e.g. Limit Influences caps at 4 while Select Over Limit takes up to 32.
-            value = min(max(value, prop.hard_min), prop.hard_max)
-        setattr(props, op_name, value)
+    verbs.operator_button(layout, verb, settings)
 
 
 def _draw_armatures(layout, obj) -> None:
@@ -492,18 +431,6 @@ SUBPANELS = {parent: _subpanels(parent) for parent in (VBLEND_PT_mesh_data, VBLE
 
 # --- Menus: F3 finds an operator through a menu entry --------------------------------------------------
 
-# Every vblend operator, in the order of the work.
-MENU_VERBS = (
-    "refresh_facts",
-    "limit_influences",
-    "restore_influences",
-    "select_over_limit",
-    "build_palette",
-    "select_over_palette",
-    "bake_shape_keys",
-    "export_frames",
-    "verify",
-)
 
 
 class VBLEND_MT_vertex_blending(bpy.types.Menu):
@@ -514,7 +441,7 @@ class VBLEND_MT_vertex_blending(bpy.types.Menu):
 
     def draw(self, context):
         settings = context.scene.vblend
-        for verb in MENU_VERBS:
+        for verb in verbs.menu_order():
             _operator_button(self.layout, verb, settings)
 
 
@@ -536,7 +463,7 @@ def draw_vertex_group_menu(self, context) -> None:
     """Entries in the Vertex Group specials menu (MESH_MT_vertex_group_context_menu)."""
     settings = context.scene.vblend
     self.layout.separator()
-    for verb in ("limit_influences", "restore_influences", "select_over_limit", "refresh_facts", "verify"):
+    for verb in verbs.menu_entries("vertex_group"):
         _operator_button(self.layout, verb, settings)
 
 
@@ -544,7 +471,7 @@ def draw_shape_key_menu(self, context) -> None:
     """Entries in the Shape Key specials menu (MESH_MT_shape_key_context_menu)."""
     settings = context.scene.vblend
     self.layout.separator()
-    for verb in ("bake_shape_keys", "export_frames", "verify"):
+    for verb in verbs.menu_entries("shape_key"):
         _operator_button(self.layout, verb, settings)
 
 
@@ -563,6 +490,8 @@ def _forget_facts(*_args) -> None:
     """A newly loaded file starts with no cached facts."""
     _FACTS.clear()
 
+
+verbs.declare(verbs.Verb("refresh_facts", "Refresh", "FILE_REFRESH", menus={"facts": 10, "vertex_group": 40}))
 
 classes = (
     VBLEND_OT_refresh_facts,
