@@ -9,19 +9,28 @@ column; `read_matrices` returns them row-major, as mathutils prints them.
 
 Vertex groups have no bulk accessor in the Python API (walking
 ``vertex.groups`` costs about 1.4 s per 500k vertices). `DeformInputReader`
-reads them through a Geometry Nodes evaluation instead: a temporary object
-sharing the mesh copies each group into a named float attribute, which then
-comes back with one ``foreach_get`` per group.
+writes the mesh alone to a temporary .blend file (``bpy.data.libraries.write``)
+and parses its deform weights with numpy (`vblend_addon.blend_file`): one pass
+per weight, whatever the number of groups (measured at 500k vertices, 4
+weights each: about 0.3 s at 64 or 256 groups, against 0.56 s and 2.4 s for
+the Geometry Nodes route). Where that route does not apply (linked or
+edit-mode meshes, a file laid out otherwise) it falls back to a Geometry Nodes
+evaluation: a temporary object sharing the mesh copies each group into a
+named float attribute, which then comes back with one ``foreach_get`` per group.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import bpy
 import numpy as np
 
+from ..vblend_addon.blend_file import BlendFileLayoutError, DeformWeights, read_deform_weights
 from ..vblend_addon.errors import InvalidRigError
 from . import compat
 from .names import READ_RENAME_PREFIX, TEMP_PREFIX
@@ -165,6 +174,53 @@ def _readable_group_names(obj: bpy.types.Object, group_names: list[str]) -> Iter
             obj.vertex_groups[temp].name = name
 
 
+def read_weights_from_blend_file(obj: bpy.types.Object) -> DeformWeights | None:
+    """Every vertex-group weight of the mesh, from a temporary .blend file holding only the mesh.
+
+    None where the route does not apply: a linked or overridden mesh (it would
+    be written as a reference), edit mode (the edit mesh is not written), or a
+    file not laid out as expected. The file lives in a new temporary folder,
+    removed before returning; the mesh and the scene are not changed.
+    """
+    mesh = obj.data
+    if mesh.library is not None or mesh.override_library is not None or mesh.is_editmode:
+        return None
+    folder = tempfile.mkdtemp(prefix=TEMP_PREFIX + "_weights_")
+    try:
+        path = os.path.join(folder, "mesh.blend")
+        bpy.data.libraries.write(path, {mesh}, path_remap="NONE", fake_user=False, compress=False)
+        data = np.fromfile(path, np.uint8)
+    except (OSError, RuntimeError):
+        return None
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    try:
+        weights = read_deform_weights(data, len(mesh.vertices))
+    except BlendFileLayoutError:
+        return None
+    if weights.groups.size and int(weights.groups.max()) >= len(obj.vertex_groups):
+        return None  # an index past the groups: Blender ignores it, but this read would need to say so
+    return weights
+
+
+def _scatter_weights(found: DeformWeights, group_rows: np.ndarray, out: np.ndarray, by_group: bool) -> bool:
+    """Write each weight of a wanted group into ``out``; False when a vertex lists a group twice.
+
+    group_rows : (groups,) int64, the row (or column) of ``out`` for each
+                 vertex-group index, -1 for a group not wanted
+    out        : (G, V) float32 when ``by_group``, else (V, G), zeros
+    """
+    rows = group_rows[found.groups]
+    keep = rows >= 0
+    rows = rows[keep]
+    vertices = found.vertices()[keep]
+    values = found.weights[keep]
+    at = (rows, vertices) if by_group else (vertices, rows)
+    out[at] = values
+    # Blender reads the first of duplicate entries; a duplicate is the only way a value can be overwritten.
+    return bool((out[at].view(np.uint32) == values.view(np.uint32)).all())
+
+
 class DeformInputReader:
     """Reads what an Armature modifier receives: coordinates after shape keys, and group weights.
 
@@ -178,6 +234,8 @@ class DeformInputReader:
         self._scene = scene
         self._probe: bpy.types.Object | None = None
         self._tree: bpy.types.NodeTree | None = None
+        self._file_weights: DeformWeights | None = None
+        self._file_read = False
 
     def __enter__(self) -> DeformInputReader:
         return self
@@ -201,8 +259,40 @@ class DeformInputReader:
         keys = self._source.data.shape_keys
         return keys is not None and len(keys.key_blocks) > 0
 
+    def _weights_from_file(self) -> DeformWeights | None:
+        """The mesh's weights through `read_weights_from_blend_file`, read once per reader."""
+        if not self._file_read:
+            self._file_read = True
+            self._file_weights = read_weights_from_blend_file(self._source)
+        return self._file_weights
+
+    def _group_rows(self, group_names: list[str]) -> np.ndarray | None:
+        """(groups,) int64: each vertex-group index's position in ``group_names`` (-1: not wanted); None on repeats."""
+        rows = np.full(len(self._source.vertex_groups), -1, np.int64)
+        for position, name in enumerate(group_names):
+            group = self._source.vertex_groups.get(name)
+            if group is not None:
+                if rows[group.index] >= 0:
+                    return None
+                rows[group.index] = position
+        return rows
+
+    def _scattered(self, group_names: list[str], by_group: bool) -> np.ndarray | None:
+        """The weights laid out (G, V) or (V, G) from the file route; None where it does not apply."""
+        found = self._weights_from_file() if group_names else None
+        rows = self._group_rows(group_names) if found is not None else None
+        if rows is None:
+            return None
+        vertex_count = len(self._source.data.vertices)
+        shape = (len(group_names), vertex_count) if by_group else (vertex_count, len(group_names))
+        out = np.zeros(shape, np.float32)
+        return out if _scatter_weights(found, rows, out, by_group) else None
+
     def read_weights(self, group_names: list[str]) -> np.ndarray:
         """(V, G) float32: each named vertex group's weights, 0 where a vertex is not in it."""
+        weights = self._scattered(group_names, by_group=False)
+        if weights is not None:
+            return weights
         return np.ascontiguousarray(self.read_group_weights(group_names).T)
 
     def read_group_weights(self, group_names: list[str]) -> np.ndarray:
@@ -210,8 +300,11 @@ class DeformInputReader:
 
         Blender's own layout for a read: one contiguous row per group, no transpose.
         """
+        weights = self._scattered(group_names, by_group=True)
+        if weights is not None:
+            return weights
         weights = np.zeros((len(group_names), len(self._source.data.vertices)), np.float32)
-        for _block in self.group_weight_blocks(group_names, out=weights):
+        for _block in self._node_weight_blocks(group_names, out=weights):
             pass
         return weights
 
@@ -222,6 +315,28 @@ class DeformInputReader:
               (filled in place), else each block is new (the whole (G, V) is
               never held)
         """
+        vertex_count = len(self._source.data.vertices)
+        if not group_names or vertex_count == 0:
+            return
+        found = self._weights_from_file()
+        rows = self._group_rows(group_names) if found is not None else None
+        first = 0
+        if rows is not None:
+            for first in range(0, len(group_names), _GROUPS_PER_EVALUATION):
+                count = min(_GROUPS_PER_EVALUATION, len(group_names) - first)
+                block = out[first : first + count] if out is not None else np.zeros((count, vertex_count), np.float32)
+                block[:] = 0
+                batch_rows = np.where((rows >= first) & (rows < first + count), rows - first, -1)
+                if not _scatter_weights(found, batch_rows, block, by_group=True):
+                    break  # a vertex lists a group twice: Geometry Nodes reads these groups as Blender does
+                yield block
+            else:
+                return
+        rest = out[first:] if out is not None else None
+        yield from self._node_weight_blocks(group_names[first:], rest)
+
+    def _node_weight_blocks(self, group_names: list[str], out: np.ndarray | None = None) -> Iterator[np.ndarray]:
+        """`group_weight_blocks` through Geometry Nodes: one evaluation per `_GROUPS_PER_EVALUATION` groups."""
         vertex_count = len(self._source.data.vertices)
         if not group_names or vertex_count == 0:
             return

@@ -1,0 +1,143 @@
+"""The bridge's weight read (issue 17): the .blend-file route against Blender's own ``vertex.groups``.
+
+Every case compares `DeformInputReader` (all three layouts it returns) with a
+Python walk of ``mesh.vertices[i].groups``, which is what Blender itself
+reports, on meshes whose group lists are deliberately untidy.
+"""
+
+import os
+import tempfile
+
+import bpy
+import numpy as np
+import pytest
+from scene_tools import link_tube_from_a_library
+
+
+def _walk(obj, names):
+    """(V, G) float32 from Blender's own per-vertex lists: the reference."""
+    index = {obj.vertex_groups[n].index: c for c, n in enumerate(names) if n in obj.vertex_groups}
+    out = np.zeros((len(obj.data.vertices), len(names)), np.float32)
+    for v in obj.data.vertices:
+        for g in v.groups:
+            if g.group in index:
+                out[v.index, index[g.group]] = g.weight
+    return out
+
+
+def _grid_object(scene, name="grid", size=24):
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=size, y_subdivisions=size)
+    obj = bpy.context.active_object
+    obj.name = name
+    return obj
+
+
+def _untidy_groups(obj, group_count=40, seed=5):
+    """Groups added in a shuffled order, members in random order, some weights 0, some vertices in none."""
+    rng = np.random.default_rng(seed)
+    vertex_count = len(obj.data.vertices)
+    groups = [obj.vertex_groups.new(name=f"g{i:02d}") for i in range(group_count)]
+    obj.vertex_groups.new(name="empty")  # a group with no members
+    obj.vertex_groups.new(name="position")  # shadowed by a builtin attribute in Geometry Nodes
+    for g in rng.permutation(group_count):
+        members = rng.choice(vertex_count, size=vertex_count // 6, replace=False)
+        for v in members:
+            weight = 0.0 if rng.random() < 0.1 else float(rng.random())
+            groups[g].add([int(v)], weight, "REPLACE")
+    obj.vertex_groups["position"].add([0, 3, 5], 0.75, "REPLACE")
+    # Vertex 1 in no group at all.
+    for group in obj.vertex_groups:
+        group.remove([1])
+
+
+def _read_all(vb, obj, names):
+    bridge = vb.operators.bridge
+    with bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        dense = reader.read_weights(names)
+        by_group = reader.read_group_weights(names)
+        blocks = np.concatenate(list(reader.group_weight_blocks(names)), axis=0)
+    return dense, by_group, blocks
+
+
+def test_file_route_reads_what_blender_lists(vb, empty_scene):
+    obj = _grid_object(empty_scene)
+    _untidy_groups(obj)
+    # Asked in another order than the mesh's, plus a name no group has.
+    names = [g.name for g in obj.vertex_groups][::-1] + ["missing"]
+    found = vb.operators.bridge.read_weights_from_blend_file(obj)
+    assert found is not None, "the .blend route must apply to a plain local mesh"
+    assert found.vertex_count == len(obj.data.vertices)
+    # Per weight, in Blender's own dvert order, zero weights included.
+    for v in (0, 2, 7, len(obj.data.vertices) - 1):
+        lo, hi = int(found.counts[:v].sum()), int(found.counts[: v + 1].sum())
+        listed = [(g.group, g.weight) for g in obj.data.vertices[v].groups]
+        assert list(zip(found.groups[lo:hi].tolist(), found.weights[lo:hi].tolist(), strict=True)) == listed
+    assert found.counts[1] == 0
+    expected = _walk(obj, names)
+    dense, by_group, blocks = _read_all(vb, obj, names)
+    np.testing.assert_array_equal(dense, expected)
+    np.testing.assert_array_equal(by_group, expected.T)
+    np.testing.assert_array_equal(blocks, expected.T)
+    assert dense.dtype == by_group.dtype == np.float32 and dense.flags.c_contiguous and by_group.flags.c_contiguous
+
+
+def test_file_route_with_shape_keys_and_many_groups(vb, empty_scene):
+    """More groups than one block of the fallback (32), and shape keys on the mesh: same values."""
+    obj = _grid_object(empty_scene, size=16)
+    _untidy_groups(obj, group_count=70, seed=9)
+    obj.shape_key_add(name="Basis")
+    obj.shape_key_add(name="Key 1").data[0].co.z += 1.0
+    names = [g.name for g in obj.vertex_groups]
+    assert vb.operators.bridge.read_weights_from_blend_file(obj) is not None
+    dense, by_group, blocks = _read_all(vb, obj, names)
+    expected = _walk(obj, names)
+    np.testing.assert_array_equal(dense, expected)
+    np.testing.assert_array_equal(by_group, expected.T)
+    np.testing.assert_array_equal(blocks, expected.T)
+
+
+def test_file_route_leaves_no_file_and_changes_nothing(vb, empty_scene):
+    obj = _grid_object(empty_scene, size=8)
+    _untidy_groups(obj, group_count=5)
+    before_files = set(os.listdir(tempfile.gettempdir()))
+    before_ids = {(type(i).__name__, i.name) for c in (bpy.data.meshes, bpy.data.objects, bpy.data.libraries) for i in c}
+    assert vb.operators.bridge.read_weights_from_blend_file(obj) is not None
+    assert set(os.listdir(tempfile.gettempdir())) == before_files
+    assert {(type(i).__name__, i.name) for c in (bpy.data.meshes, bpy.data.objects, bpy.data.libraries) for i in c} == before_ids
+    assert not bpy.data.is_dirty or bpy.data.filepath == ""
+
+
+def test_edit_mode_is_not_read_from_a_file(vb, empty_scene):
+    """The edit mesh is not what a file write holds: the file route declines (the reader falls back)."""
+    obj = _grid_object(empty_scene, size=6)
+    _untidy_groups(obj, group_count=4)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        assert vb.operators.bridge.read_weights_from_blend_file(obj) is None
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert vb.operators.bridge.read_weights_from_blend_file(obj) is not None
+
+
+def test_linked_mesh_is_not_read_from_a_file(vb, tube, tmp_path):
+    """A linked mesh would be written as a reference: the file route declines and Geometry Nodes reads it."""
+    obj = link_tube_from_a_library(tmp_path / "library.blend")
+    assert obj.data.library is not None
+    assert vb.operators.bridge.read_weights_from_blend_file(obj) is None
+    names = [g.name for g in obj.vertex_groups]
+    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        np.testing.assert_array_equal(reader.read_weights(names), _walk(obj, names))
+
+
+@pytest.mark.parametrize("vertex_count", [1])
+def test_single_vertex_and_no_groups(vb, empty_scene, vertex_count):
+    mesh = bpy.data.meshes.new("one")
+    mesh.from_pydata([(0.0, 0.0, 0.0)], [], [])
+    obj = bpy.data.objects.new("one", mesh)
+    empty_scene.collection.objects.link(obj)
+    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        assert reader.read_weights([]).shape == (vertex_count, 0)
+    group = obj.vertex_groups.new(name="a")
+    group.add([0], 0.5, "REPLACE")
+    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        np.testing.assert_array_equal(reader.read_weights(["a"]), [[0.5]])
