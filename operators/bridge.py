@@ -368,8 +368,11 @@ class DeformInputReader:
         """(V, 3) float32: mesh-local coordinates after shape keys, at the depsgraph's frame."""
         if not self.has_shape_keys:
             return read_positions(self._source.data)
-        probe = self._ensure_probe()
-        return read_evaluated_positions(probe, depsgraph)
+        if self._probe is None:
+            # A probe linked just now is not in the depsgraph yet: evaluate it before reading.
+            self._ensure_probe()
+            depsgraph.update()
+        return read_evaluated_positions(self._probe, depsgraph)
 
     def close(self) -> None:
         if self._tree is not None:
