@@ -48,6 +48,7 @@ Transaction and cancel
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager
@@ -58,6 +59,7 @@ import numpy as np
 from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
+from ..vblend_addon.parallel import thread_count
 from . import bridge, compat
 from .common import FrameRangeProperties, guarded, poll_active_object, require_memory, restored_frame
 from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
@@ -244,29 +246,6 @@ def _armature_modifiers_paused(obj: bpy.types.Object) -> Iterator[None]:
             mod.show_viewport = True
 
 
-def _frame_evaluator(rig: MeshRig, rest: np.ndarray | None) -> Callable[[bpy.types.Depsgraph], np.ndarray]:
-    """What computes one frame's (V, 3) float32 positions.
-
-    rest : (V, 3) float32, the mesh's positions when it had no shape keys at
-           the start of the bake: the armature's input is then the same on
-           every frame, read once (the staged keys, all at value 0, do not
-           change it); None to read the shape-key mix at each frame.
-
-    HOOK (capped blend stream): once ``vblend.limit_influences`` stores the
-    capped stream on the mesh, return an evaluator that blends with it here
-    (the bake then shows what the hardware will draw); everything downstream
-    takes (V, 3) float32 positions and does not change.
-    """
-    if rest is None:
-        return rig.evaluate
-    stack = rig.stack
-
-    def evaluate(depsgraph: bpy.types.Depsgraph) -> np.ndarray:
-        return stack.evaluate(rest, rig.poses(depsgraph))
-
-    return evaluate
-
-
 def _require_finite(obj: bpy.types.Object, frames: list[int], positions: np.ndarray) -> None:
     """positions : (N, V, 3) float32 for ``frames``; InvalidRigError naming the first frame that is not finite."""
     # A finite sum (one pass, no (N, V, 3) bool array) means every value is finite.
@@ -384,6 +363,132 @@ def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging) -> lis
     return disabled
 
 
+class _FramePipeline:
+    """Evaluates frames with vblend's kernel for frame f running while Blender sets frame f + 1.
+
+    ``scene.frame_set`` releases the GIL while Blender evaluates the
+    depsgraph, and numpy releases it inside its array loops, so the two
+    overlap on two cores. Each `step` starts one worker thread and joins it
+    before returning, so no thread outlives a step (a modal bake pauses
+    between steps). ``VBLEND_THREADS=1`` runs the kernel inline instead.
+
+    buffer : (chunk, V, 3) float32, frame j of the current chunk goes to row j
+    """
+
+    def __init__(self, scene: bpy.types.Scene, read_frame, deform, buffer: np.ndarray):
+        self._scene = scene
+        self._read_frame = read_frame  # depsgraph -> the kernel's inputs (Blender data, main thread only)
+        self._deform = deform  # inputs -> (V, 3) float32 (numpy only: safe on a worker)
+        self._buffer = buffer
+        self._pending: tuple[int, object] | None = None  # (row, inputs) read but not deformed yet
+        self._overlap = thread_count() > 1
+
+    def _finish(self, row: int, inputs, failure: list) -> None:
+        try:
+            self._buffer[row] = self._deform(inputs)
+        except BaseException as error:  # re-raised on the main thread
+            failure.append(error)
+
+    def step(self, row: int, frame: int) -> None:
+        """Set ``frame`` (its result goes to ``buffer[row]``) while the previous frame is deformed."""
+        failure: list = []
+        worker = None
+        if self._pending is not None:
+            if self._overlap:
+                worker = threading.Thread(target=self._finish, args=(*self._pending, failure), name="vblend-bake")
+                worker.start()
+            else:
+                self._finish(*self._pending, failure)
+        try:
+            self._scene.frame_set(frame)
+            inputs = self._read_frame(bpy.context.evaluated_depsgraph_get())
+        finally:
+            if worker is not None:
+                worker.join()
+        if failure:
+            raise failure[0]
+        self._pending = (row, inputs)
+
+    def flush(self) -> None:
+        """Deform the last frame read: ``buffer`` is then complete."""
+        if self._pending is not None:
+            failure: list = []
+            self._finish(*self._pending, failure)
+            self._pending = None
+            if failure:
+                raise failure[0]
+
+
+def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
+    """(read, deform): what one frame needs from Blender, and the kernel that turns it into (V, 3) float32.
+
+    rest : (V, 3) float32, the mesh's positions when it had no shape keys at
+           the start of the bake: the armature's input is then the same on
+           every frame, read once (the staged keys, all at value 0, do not
+           change it); None to read the shape-key mix at each frame.
+
+    ``read(depsgraph)`` runs on the main thread (Blender data), ``deform(inputs)``
+    on a worker (numpy only).
+
+    HOOK (capped blend stream): once ``vblend.limit_influences`` stores the
+    capped stream on the mesh, return a deform that blends with it here (the
+    bake then shows what the hardware will draw); everything downstream takes
+    (V, 3) float32 positions and does not change.
+    """
+    stack = rig.stack
+
+    def read(depsgraph: bpy.types.Depsgraph):
+        positions = rest if rest is not None else rig.input_positions(depsgraph)
+        return positions, rig.poses(depsgraph)
+
+    def deform(inputs) -> np.ndarray:
+        return stack.evaluate(*inputs)
+
+    return read, deform
+
+
+def _evaluate_chunk(pipeline: _FramePipeline, batch: list[int], user_keys, counters: dict) -> Iterator[None]:
+    """Evaluate ``batch`` into the pipeline's buffer, yielding after each frame.
+
+    counters : 'evaluate' seconds and 'active_keys' (the most user keys active on a frame), updated
+    """
+    for j, frame in enumerate(batch):
+        started = time.perf_counter()
+        pipeline.step(j, frame)
+        counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
+        if j == len(batch) - 1:
+            pipeline.flush()
+        counters["evaluate"] += time.perf_counter() - started
+        yield
+
+
+def _write_playback(staging: _Staging, staged: list[tuple[bpy.types.ShapeKey, int]], step: int):
+    """Each staged key's value F-Curve (0, 1, 0 around its frame); returns the F-Curves' owner."""
+    key = staging.obj.data.shape_keys
+    fcurves_owner = _ensure_fcurves_owner(key, staging)
+    for block, frame in staged:
+        fcurve = fcurves_owner.fcurves.new(_value_path(block.name))
+        staging.animation.fcurves.append(fcurve)
+        bridge.write_keyframes(fcurve, *_playback_keyframes(frame, step), interpolation="CONSTANT")
+    return fcurves_owner
+
+
+def _commit(obj: bpy.types.Object, fcurves_owner, earlier: list[str], staged, active_name: str | None) -> None:
+    """Drop the earlier bake (keys, F-Curves, drivers), give the staged keys their names; cannot be undone."""
+    key = obj.data.shape_keys
+    curves, drivers = _earlier_bake_curves(key, earlier)
+    for fcurve in curves:
+        fcurves_owner.fcurves.remove(fcurve)
+    for fcurve in drivers:
+        key.animation_data.drivers.remove(fcurve)
+    for name in earlier:
+        obj.shape_key_remove(key.key_blocks[name])
+    for block, frame in staged:
+        block.name = baked_key_name(frame)
+    index = key.key_blocks.find(active_name) if active_name is not None else -1
+    obj.active_shape_key_index = max(index, 0)
+
+
 def _bake_steps(
     obj: bpy.types.Object,
     scene: bpy.types.Scene,
@@ -394,14 +499,15 @@ def _bake_steps(
 ) -> Generator[int, None, BakeResult]:
     """The bake as a generator: yields the steps done (1 .. 2N) after each frame evaluated and each key staged.
 
-    Frames are evaluated ``chunk`` at a time into a (chunk, V, 3) float32
-    buffer, then staged as keys under temporary names (value 0, so they change
-    no later frame). After the last frame: keyframes, the optional modifier
-    switch-off, then the commit (earlier bake removed, staged keys renamed),
-    which cannot be interrupted. Closing the generator (`BakeJob.cancel`) or
-    any error before the commit undoes every staged change and puts the
-    frame, mute flags and modifiers back: the data is as before the bake.
-    Returns the BakeResult (as StopIteration.value).
+    Phases: frames are evaluated ``chunk`` at a time into a (chunk, V, 3)
+    float32 buffer (`_evaluate_chunk`, Blender and the kernel overlapping),
+    then staged as keys under temporary names (value 0, so they change no
+    later frame). After the last frame: keyframes (`_write_playback`), the
+    optional modifier switch-off, then `_commit` (earlier bake removed, staged
+    keys renamed), which cannot be interrupted. Closing the generator
+    (`BakeJob.cancel`) or any error before the commit undoes every staged
+    change and puts the frame, mute flags and modifiers back: the data is as
+    before the bake. Returns the BakeResult (as StopIteration.value).
     """
     mesh = obj.data
     vertex_count = len(mesh.vertices)
@@ -409,9 +515,8 @@ def _bake_steps(
     active_name = obj.active_shape_key.name if obj.active_shape_key is not None else None
     earlier = [kb.name for _frame, kb in baked_keys(obj)]
     user_keys = _user_keys(obj)
-    seconds = {"evaluate": 0.0, "write": 0.0}
+    counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0}
     staged: list[tuple[bpy.types.ShapeKey, int]] = []
-    active_keys = 0
     resting = tuple(armatures_in_rest_position(obj))  # before disable_modifier turns the modifiers off
     done = 0
     try:
@@ -424,17 +529,12 @@ def _bake_steps(
             read_rig(obj, scene) as rig,
             _armature_modifiers_paused(obj),
         ):
-            evaluate = _frame_evaluator(rig, rest)
             buffer = np.empty((chunk, vertex_count, 3), np.float32)
-            seconds["evaluate"] += time.perf_counter() - started
+            pipeline = _FramePipeline(scene, *_frame_inputs(rig, rest), buffer)
+            counters["evaluate"] += time.perf_counter() - started
             for first in range(0, len(frames), chunk):
                 batch = frames[first : first + chunk]
-                for j, frame in enumerate(batch):
-                    started = time.perf_counter()
-                    scene.frame_set(frame)
-                    buffer[j] = evaluate(bpy.context.evaluated_depsgraph_get())
-                    active_keys = max(active_keys, _count_active(user_keys))
-                    seconds["evaluate"] += time.perf_counter() - started
+                for _ in _evaluate_chunk(pipeline, batch, user_keys, counters):
                     done += 1
                     yield done
                 if first + chunk >= len(frames):
@@ -446,35 +546,19 @@ def _bake_steps(
                 for j, frame in enumerate(batch):
                     started = time.perf_counter()
                     staged.append((_stage_key(obj, staging, frame, buffer[j]), frame))
-                    seconds["write"] += time.perf_counter() - started
+                    counters["write"] += time.perf_counter() - started
                     done += 1
                     yield done
-            del buffer
+            del buffer, pipeline
         started = time.perf_counter()
-        key = obj.data.shape_keys
-        fcurves_owner = _ensure_fcurves_owner(key, staging)
-        for block, frame in staged:
-            fcurve = fcurves_owner.fcurves.new(_value_path(block.name))
-            staging.animation.fcurves.append(fcurve)
-            bridge.write_keyframes(fcurve, *_playback_keyframes(frame, step), interpolation="CONSTANT")
+        fcurves_owner = _write_playback(staging, staged, step)
         disabled = _disable_armature_modifiers(obj, staging) if disable_modifier else []
     except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()
         raise
 
-    # Commit: drop the earlier bake, give the staged keys their names.
-    curves, drivers = _earlier_bake_curves(key, earlier)
-    for fcurve in curves:
-        fcurves_owner.fcurves.remove(fcurve)
-    for fcurve in drivers:
-        key.animation_data.drivers.remove(fcurve)
-    for name in earlier:
-        obj.shape_key_remove(key.key_blocks[name])
-    for block, frame in staged:
-        block.name = baked_key_name(frame)
-    index = key.key_blocks.find(active_name) if active_name is not None else -1
-    obj.active_shape_key_index = max(index, 0)
-    seconds["write"] += time.perf_counter() - started
+    _commit(obj, fcurves_owner, earlier, staged, active_name)
+    counters["write"] += time.perf_counter() - started
 
     if disable_modifier and any(d.modifier is None for d in deforming_armatures(obj)):
         disabled.append("(the armature parent still deforms: unparent or change its parent type)")
@@ -484,10 +568,10 @@ def _bake_steps(
         vertex_count=vertex_count,
         replaced_keys=len(earlier),
         added_basis=staging.added_basis,
-        active_user_keys=active_keys,
+        active_user_keys=counters["active_keys"],
         disabled_modifiers=tuple(disabled),
-        evaluate_seconds=seconds["evaluate"],
-        write_seconds=seconds["write"],
+        evaluate_seconds=counters["evaluate"],
+        write_seconds=counters["write"],
         shared_with=tuple(other_users(obj)),
         resting_armatures=resting,
     )

@@ -386,21 +386,21 @@ def test_evaluate_fault_restores_frame_mutes_and_modifiers(vb, tube, monkeypatch
     bpy.context.scene.frame_set(9)
     before = data_snapshot(obj)
     bake_module = vb.operators.bake
-    original = bake_module._frame_evaluator
+    original = bake_module._frame_inputs
 
     def failing(rig, rest):
-        evaluate = original(rig, rest)
+        read, deform = original(rig, rest)
         calls = []
 
-        def run(depsgraph):
+        def run(inputs):  # the kernel, on the pipeline's worker thread: the fault must reach the caller
             calls.append(1)
             if len(calls) == 3:
                 raise Fault("injected evaluate fault")
-            return evaluate(depsgraph)
+            return deform(inputs)
 
-        return run
+        return read, run
 
-    monkeypatch.setattr(bake_module, "_frame_evaluator", failing)
+    monkeypatch.setattr(bake_module, "_frame_inputs", failing)
     with pytest.raises(Fault):
         bake_module.bake_shape_keys(obj, bpy.context.scene, list(range(1, 10)))
     assert data_snapshot(obj) == before
