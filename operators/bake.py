@@ -48,7 +48,6 @@ Transaction and cancel
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager
@@ -59,7 +58,7 @@ import numpy as np
 from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
-from ..vblend_addon.parallel import thread_count
+from ..vblend_addon.parallel import Overlap
 from . import bridge, compat
 from .common import FrameRangeProperties, guarded, poll_active_object, require_memory, restored_frame
 from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
@@ -363,62 +362,6 @@ def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging) -> lis
     return disabled
 
 
-class _FramePipeline:
-    """Evaluates frames with vblend's kernel for frame f running while Blender sets frame f + 1.
-
-    ``scene.frame_set`` releases the GIL while Blender evaluates the
-    depsgraph, and numpy releases it inside its array loops, so the two
-    overlap on two cores. Each `step` starts one worker thread and joins it
-    before returning, so no thread outlives a step (a modal bake pauses
-    between steps). ``VBLEND_THREADS=1`` runs the kernel inline instead.
-
-    buffer : (chunk, V, 3) float32, frame j of the current chunk goes to row j
-    """
-
-    def __init__(self, scene: bpy.types.Scene, read_frame, deform, buffer: np.ndarray):
-        self._scene = scene
-        self._read_frame = read_frame  # depsgraph -> the kernel's inputs (Blender data, main thread only)
-        self._deform = deform  # inputs -> (V, 3) float32 (numpy only: safe on a worker)
-        self._buffer = buffer
-        self._pending: tuple[int, object] | None = None  # (row, inputs) read but not deformed yet
-        self._overlap = thread_count() > 1
-
-    def _finish(self, row: int, inputs, failure: list) -> None:
-        try:
-            self._buffer[row] = self._deform(inputs)
-        except BaseException as error:  # re-raised on the main thread
-            failure.append(error)
-
-    def step(self, row: int, frame: int) -> None:
-        """Set ``frame`` (its result goes to ``buffer[row]``) while the previous frame is deformed."""
-        failure: list = []
-        worker = None
-        if self._pending is not None:
-            if self._overlap:
-                worker = threading.Thread(target=self._finish, args=(*self._pending, failure), name="vblend-bake")
-                worker.start()
-            else:
-                self._finish(*self._pending, failure)
-        try:
-            self._scene.frame_set(frame)
-            inputs = self._read_frame(bpy.context.evaluated_depsgraph_get())
-        finally:
-            if worker is not None:
-                worker.join()
-        if failure:
-            raise failure[0]
-        self._pending = (row, inputs)
-
-    def flush(self) -> None:
-        """Deform the last frame read: ``buffer`` is then complete."""
-        if self._pending is not None:
-            failure: list = []
-            self._finish(*self._pending, failure)
-            self._pending = None
-            if failure:
-                raise failure[0]
-
-
 def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
     """(read, deform): what one frame needs from Blender, and the kernel that turns it into (V, 3) float32.
 
@@ -447,14 +390,32 @@ def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
     return read, deform
 
 
-def _evaluate_chunk(pipeline: _FramePipeline, batch: list[int], user_keys, counters: dict) -> Iterator[None]:
-    """Evaluate ``batch`` into the pipeline's buffer, yielding after each frame.
+def _evaluate_chunk(
+    scene: bpy.types.Scene, frame_inputs, buffer: np.ndarray, batch: list[int], user_keys, counters: dict
+) -> Iterator[None]:
+    """Evaluate ``batch`` into ``buffer[:len(batch)]``, yielding after each frame.
 
-    counters : 'evaluate' seconds and 'active_keys' (the most user keys active on a frame), updated
+    frame_inputs : `_frame_inputs`' (read, deform)
+    buffer       : (chunk, V, 3) float32
+    counters     : 'evaluate' seconds and 'active_keys' (the most user keys active on a frame), updated
+
+    The kernel of frame j runs on a worker while Blender sets frame j + 1
+    (`parallel.Overlap`); nothing runs between the yields.
     """
+    read, deform = frame_inputs
+
+    def finish(item) -> None:
+        row, inputs = item
+        buffer[row] = deform(inputs)
+
+    def read_frame(row: int, frame: int):
+        scene.frame_set(frame)
+        return row, read(bpy.context.evaluated_depsgraph_get())
+
+    pipeline = Overlap(finish)
     for j, frame in enumerate(batch):
         started = time.perf_counter()
-        pipeline.step(j, frame)
+        pipeline.step(lambda j=j, frame=frame: read_frame(j, frame))
         counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
         if j == len(batch) - 1:
             pipeline.flush()
@@ -500,7 +461,7 @@ def _bake_steps(
     """The bake as a generator: yields the steps done (1 .. 2N) after each frame evaluated and each key staged.
 
     Phases: frames are evaluated ``chunk`` at a time into a (chunk, V, 3)
-    float32 buffer (`_evaluate_chunk`, Blender and the kernel overlapping),
+    float32 buffer (`_evaluate_chunk`: Blender and the kernel overlap),
     then staged as keys under temporary names (value 0, so they change no
     later frame). After the last frame: keyframes (`_write_playback`), the
     optional modifier switch-off, then `_commit` (earlier bake removed, staged
@@ -530,11 +491,11 @@ def _bake_steps(
             _armature_modifiers_paused(obj),
         ):
             buffer = np.empty((chunk, vertex_count, 3), np.float32)
-            pipeline = _FramePipeline(scene, *_frame_inputs(rig, rest), buffer)
+            frame_inputs = _frame_inputs(rig, rest)
             counters["evaluate"] += time.perf_counter() - started
             for first in range(0, len(frames), chunk):
                 batch = frames[first : first + chunk]
-                for _ in _evaluate_chunk(pipeline, batch, user_keys, counters):
+                for _ in _evaluate_chunk(scene, frame_inputs, buffer, batch, user_keys, counters):
                     done += 1
                     yield done
                 if first + chunk >= len(frames):
@@ -549,7 +510,7 @@ def _bake_steps(
                     counters["write"] += time.perf_counter() - started
                     done += 1
                     yield done
-            del buffer, pipeline
+            del buffer
         started = time.perf_counter()
         fcurves_owner = _write_playback(staging, staged, step)
         disabled = _disable_armature_modifiers(obj, staging) if disable_modifier else []

@@ -10,6 +10,7 @@ from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.metrics import bounding_diagonal
+from ..vblend_addon.parallel import Overlap
 from ..vblend_addon.verification import (
     DEFAULT_TOLERANCE,
     VerifyReport,
@@ -52,21 +53,31 @@ def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) ->
 
 
 def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> VerifyReport:
-    """Compare vblend's deformation of ``obj`` with Blender's at each frame; the scene is left as it was."""
+    """Compare vblend's deformation of ``obj`` with Blender's at each frame; the scene is left as it was.
+
+    Frame by frame: Blender sets frame f + 1 (its Armature modifier) while
+    vblend's kernel and the comparison of frame f run on a worker
+    (`parallel.Overlap`); frames are compared in order.
+    """
     tolerance = require_tolerance(tolerance, "Verify")
     require_mesh(obj)
     rest = bridge.read_positions(obj.data)
     diagonal = bounding_diagonal(rest)
     vertex_max = np.zeros(len(rest), np.float32)
     results = []
-    max_abs = float(np.abs(rest).max()) if rest.size else 0.0
+    largest = [float(np.abs(rest).max()) if rest.size else 0.0]
     with restored_frame(scene), read_rig(obj, scene) as rig, viewport_disabled(obj, rig.trailing_modifiers):
-        for frame in frames:
+
+        def read_frame(frame: int):
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
             _require_evaluated(obj, depsgraph)
             reference = bridge.read_evaluated_positions(obj, depsgraph)
-            ours = rig.evaluate(depsgraph)
+            return frame, reference, rig.input_positions(depsgraph), rig.poses(depsgraph)
+
+        def compare(item) -> None:
+            frame, reference, positions, poses = item
+            ours = rig.stack.evaluate(positions, poses)
             if reference.shape != ours.shape:
                 raise InvalidRigError(
                     f"Mesh '{obj.name}': Blender's result has {len(reference)} vertices and vblend's {len(ours)}: "
@@ -75,11 +86,16 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
             distances = displacements(reference, ours)
             results.append(frame_error(frame, reference, ours, diagonal, distances))
             np.maximum(vertex_max, distances, out=vertex_max)  # NaN stays NaN: shown red
-            max_abs = max(max_abs, _largest_finite(reference))
+            largest[0] = max(largest[0], _largest_finite(reference))
+
+        pipeline = Overlap(compare)
+        for frame in frames:
+            pipeline.step(lambda frame=frame: read_frame(frame))
+        pipeline.flush()
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
         after = rig.trailing_modifiers
-    report = build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs, vertex_max)
+    report = build_report(obj.name, labels, rest, results, tolerance, ignored, largest[0], vertex_max)
     return dataclasses.replace(report, modifiers_not_compared=after)
 
 

@@ -15,10 +15,11 @@ otherwise ``os.cpu_count()``. No thread outlives the call that started it.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["THREADS_VARIABLE", "thread_count", "run_chunks"]
+__all__ = ["THREADS_VARIABLE", "thread_count", "run_chunks", "Overlap"]
 
 THREADS_VARIABLE = "VBLEND_THREADS"
 
@@ -57,3 +58,57 @@ def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int, ma
         futures = [pool.submit(work, index, start, end) for index, start, end in bounds]
         for future in futures:
             future.result()
+
+
+class Overlap:
+    """A two-stage pipeline: ``finish(item)`` of item i on a worker while the caller reads item i + 1.
+
+    For frame loops: reading a frame is Blender's part (``frame_set``, which
+    releases the GIL while the depsgraph evaluates, then the reads), finishing
+    it is numpy's (the kernel, the comparison), which may not touch Blender.
+    Each `step` starts at most one thread and joins it before returning, so
+    no thread outlives a step; items are finished one at a time, in order.
+    With one thread (`thread_count`) everything runs inline, in the same
+    order. An exception in ``finish`` is raised by the `step` (or `flush`)
+    that joined it.
+    """
+
+    def __init__(self, finish: Callable[[object], None]):
+        self._finish = finish
+        self._pending: list = []  # at most one item read but not finished
+        self._threaded = thread_count() > 1
+
+    def _run(self, item, failure: list) -> None:
+        try:
+            self._finish(item)
+        except BaseException as error:  # handed to the caller's thread
+            failure.append(error)
+
+    def step(self, read: Callable[[], object]) -> None:
+        """Finish the pending item (on a worker) while ``read()`` runs here; its result is pending next."""
+        failure: list = []
+        worker = None
+        if self._pending:
+            item = self._pending.pop()
+            if self._threaded:
+                worker = threading.Thread(target=self._run, args=(item, failure), name="vblend-overlap")
+                worker.start()
+            else:
+                self._run(item, failure)
+        try:
+            if not failure:
+                self._pending.append(read())
+        finally:
+            if worker is not None:
+                worker.join()
+        if failure:
+            self._pending.clear()
+            raise failure[0]
+
+    def flush(self) -> None:
+        """Finish the pending item here."""
+        if self._pending:
+            failure: list = []
+            self._run(self._pending.pop(), failure)
+            if failure:
+                raise failure[0]

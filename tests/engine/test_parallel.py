@@ -103,3 +103,71 @@ def test_max_threads_one_runs_on_the_calling_thread(monkeypatch):
     seen.clear()
     parallel.run_chunks(lambda index, start, end: seen.add(threading.get_ident()), 100, 10)
     assert threading.get_ident() not in seen and seen  # the pool's workers
+
+
+# Overlap: the frame loops' two-stage pipeline (bake, verify) ---------------------------------------
+
+
+@pytest.mark.parametrize("threads", ["1", "2"])
+def test_overlap_finishes_every_item_in_order_with_no_thread_left(monkeypatch, threads):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
+    before = {t.ident for t in threading.enumerate()}
+    log = []
+    finished = []
+    seen_threads = set()
+
+    def finish(item):
+        seen_threads.add(threading.get_ident())
+        finished.append(item)
+
+    pipeline = parallel.Overlap(finish)
+    for i in range(6):
+        pipeline.step(lambda i=i: log.append(("read", i)) or i)
+        # Between steps nothing runs: no thread is alive and item i - 1 is done.
+        assert {t.ident for t in threading.enumerate()} == before
+        assert finished == list(range(i))
+    pipeline.flush()
+    assert finished == list(range(6))
+    assert log == [("read", i) for i in range(6)]
+    # With two threads items 0..4 were finished on workers (the last by flush, here); with one, all here.
+    if threads == "1":
+        assert seen_threads == {threading.get_ident()}
+    else:
+        assert len(seen_threads - {threading.get_ident()}) >= 1
+
+
+@pytest.mark.parametrize("threads", ["1", "2"])
+def test_overlap_raises_a_finish_error_and_reads_nothing_after(monkeypatch, threads):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
+    before = {t.ident for t in threading.enumerate()}
+    reads = []
+
+    def finish(item):
+        if item == 2:
+            raise ValueError("item 2")
+
+    pipeline = parallel.Overlap(finish)
+    with pytest.raises(ValueError, match="item 2"):
+        for i in range(6):
+            pipeline.step(lambda i=i: reads.append(i) or i)
+    # Item 2 failed in the step that read item 3 (threads) or before it (inline); never later.
+    assert reads[-1] <= 3
+    assert {t.ident for t in threading.enumerate()} == before
+
+
+def test_overlap_gives_the_same_bits_as_the_plain_loop(monkeypatch):
+    """A kernel finished through Overlap on two threads equals it run in a plain loop."""
+    rng = np.random.default_rng(3)
+    influences = _influences("sorted", rng)
+    positions = rng.normal(size=(VERTICES, 3)).astype(np.float32)
+    poses = [_pose(rng) for _ in range(4)]
+    plan = LinearBlendPlan(influences, BONES)
+    plain = [plan.deform(positions, pose) for pose in poses]
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    out = {}
+    pipeline = parallel.Overlap(lambda item: out.__setitem__(item, plan.deform(positions, poses[item])))
+    for i in range(len(poses)):
+        pipeline.step(lambda i=i: i)
+    pipeline.flush()
+    for i, expected in enumerate(plain):
+        np.testing.assert_array_equal(out[i], expected)
