@@ -51,6 +51,7 @@ import numpy as np
 from .errors import InvalidRigError
 from .influences import UNUSED_SLOT, Influences, require_finite_weights, sort_slots
 from .metrics import ErrorAccumulator, ErrorStats, bounding_diagonal
+from .parallel import run_chunks
 from .skinning import BLENDER_MIN_CONTRIB, LinearBlendPlan, affine_rows
 
 __all__ = [
@@ -483,22 +484,29 @@ def _refit_optimal(
     fits = np.zeros((row_count, int(cand.max(initial=k))))
     errors = np.zeros(row_count)
 
-    def chunks(rows: np.ndarray, m: int, rounds: int):
+    def plan(m: int) -> tuple[list[np.ndarray], int]:
+        """The supports of each size among m candidates, and the vertices per chunk (cache-sized)."""
         subsets = [np.array(list(combinations(range(m), f)), np.int64) for f in range(1, k + 1)]
         per_vertex = max(
             max(len(s) * (f + 1) * (f + 2) for f, s in enumerate(subsets, start=1)), 6 * m * poses.shape[0]
         )
-        size = int(np.clip(_CHUNK_ELEMENTS // per_vertex, 64, 16384))
-        for start in range(0, rows.size, size):
-            r = rows[start : start + size]
-            n_used = int(counts[r].max())
-            cols = _error_columns(positions[r], bones[r, :n_used], share[r, :n_used], m, pose_rows)
-            yield r, cols, _drop_weights(share[r], m, k), subsets
+        return subsets, int(np.clip(_CHUNK_ELEMENTS // per_vertex, 64, 16384))
+
+    def columns(r: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+        n_used = int(counts[r].max())
+        cols = _error_columns(positions[r], bones[r, :n_used], share[r, :n_used], m, pose_rows)
+        return cols, _drop_weights(share[r], m, k)
 
     for m in np.unique(cand):
         m = int(m)
-        # 1. Least squares over the pose set, guarded by DROP_LOWEST.
-        for r, cols, drop, subsets in chunks(np.flatnonzero(cand == m), m, 0):
+        # 1. Least squares over the pose set, guarded by DROP_LOWEST; chunks (fixed by m,
+        # not by the thread count) on every core, each writing only its own rows.
+        rows_m = np.flatnonzero(cand == m)
+        subsets, size = plan(m)
+
+        def least_squares(_index: int, start: int, end: int, rows_m=rows_m, m=m, subsets=subsets) -> None:
+            r = rows_m[start:end]
+            cols, drop = columns(r, m)
             fit = _best_simplex_fit(_gram(cols), drop, k, subsets)
             err_fit = _pose_errors(cols, fit).max(axis=0)
             err_drop = _pose_errors(cols, drop).max(axis=0)
@@ -506,13 +514,19 @@ def _refit_optimal(
             fit[:, keep_drop] = drop[:, keep_drop]
             fits[r, :m] = fit.T
             errors[r] = np.minimum(err_fit, err_drop)
+
+        run_chunks(least_squares, rows_m.size, size)
     # 2. Minimax rounds for the vertices that may set the mesh's max error.
     if row_count and errors.max() > 0:
         near = np.flatnonzero(errors >= _MINIMAX_SHARE * errors.max())
         near = near[np.argsort(-errors[near], kind="stable")[:_MINIMAX_VERTICES]]
         for m in np.unique(cand[near]):
             m = int(m)
-            for r, cols, drop, subsets in chunks(np.sort(near[cand[near] == m]), m, _MINIMAX_ROUNDS):
+            rows_m = np.sort(near[cand[near] == m])
+            subsets, size = plan(m)
+            for start in range(0, rows_m.size, size):
+                r = rows_m[start : start + size]
+                cols, drop = columns(r, m)
                 fit, err = _minimax_fit(cols, drop, fits[r, :m].T, k, subsets)
                 fits[r, :m] = fit.T
                 errors[r] = err

@@ -328,3 +328,19 @@ def test_sample_bone_rotations_follow_parents():
     np.testing.assert_allclose(head1, (chain[:, 0, :, :3] @ heads[1]) + chain[:, 0, :, 3], atol=1e-12)
     with pytest.raises(InvalidRigError):
         sample_bone_rotations(heads, 2, 0.4, 0, bone_parents=np.array([2, 0, 1]))
+
+
+def test_optimal_same_bits_on_any_thread_count(monkeypatch):
+    """The least-squares pass runs its chunks on the pool: the result must not depend on the thread count."""
+    from vblend_addon import parallel
+
+    pos, inf, poses = random_rig(11, vertex_count=6000)  # many chunks of every candidate count
+    results = []
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
+        results.append(cap_influences(inf, 4, "OPTIMAL", pos, poses))
+    for other in results[1:]:
+        np.testing.assert_array_equal(other.bone_indices, results[0].bone_indices)
+        np.testing.assert_array_equal(other.weights, results[0].weights)
+        np.testing.assert_array_equal(other.vertex_error, results[0].vertex_error)
+        assert other.report == results[0].report
