@@ -589,6 +589,153 @@ def _capping_errors(
     return acc
 
 
+def _checked_inputs(
+    influences: Influences,
+    k: int,
+    method: str,
+    quantize: str,
+    positions: np.ndarray | None,
+    pose_matrices: np.ndarray | None,
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Phase 0: refuse bad arguments; returns the positions (V, 3) and the pose stack (P, B, 3, 4), or None each."""
+    if not 1 <= k <= MAX_BLEND_MATRICES:
+        raise ValueError(f"max_influences must be 1..{MAX_BLEND_MATRICES}, got {k}.")
+    if method not in CAPPING_METHODS:
+        raise ValueError(f"method must be one of {CAPPING_METHODS}, got {method!r}.")
+    if quantize not in QUANTIZE_LEVELS:
+        raise ValueError(f"quantize must be one of {tuple(QUANTIZE_LEVELS)}, got {quantize!r}.")
+    _validate_influences(influences)
+    pos = None
+    if positions is not None:
+        pos = np.asarray(positions)
+        if pos.shape != (influences.vertex_count, 3):
+            raise ValueError(f"positions must be ({influences.vertex_count}, 3), got {pos.shape}.")
+    poses = None
+    if pose_matrices is not None:
+        poses = _pose_stack(pose_matrices, int(influences.bone_indices.max(initial=-1)) + 1)
+    if method == "OPTIMAL" and (pos is None or poses is None):
+        raise ValueError("OPTIMAL needs positions and pose_matrices (use sample_bone_rotations without animation).")
+    return pos, poses
+
+
+@dataclass(frozen=True)
+class _Canonical:
+    """Phase 1: sorted slots and Blender's normalized shares.
+
+    idx, w  : (V, K_in) int32 / float32, slots by weight descending
+    counts  : (V,) int, non-zero weights
+    totals  : (V,) float32, weight totals as Blender sums them
+    usable  : (V,) bool, total above Blender's 1e-4
+    share   : (V, K_in) float64, w / total (0 where not usable)
+    """
+
+    idx: np.ndarray
+    w: np.ndarray
+    counts: np.ndarray
+    totals: np.ndarray
+    usable: np.ndarray
+    share: np.ndarray
+
+
+def _canonical(influences: Influences) -> _Canonical:
+    idx_in, w_in = sort_slots(influences.bone_indices, influences.weights)
+    totals = influences.totals()  # float32, as Blender and skin_linear sum
+    usable = totals > BLENDER_MIN_CONTRIB
+    share = np.zeros(w_in.shape)
+    share[usable] = w_in[usable] / totals[usable, None].astype(np.float64)
+    return _Canonical(idx_in, w_in, (w_in > 0).sum(axis=1), totals, usable, share)
+
+
+def _target_weights(
+    c: _Canonical, k: int, method: str, pos, poses, candidate_count: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Phase 2: (V, k) int32 bones and float64 weights: DROP_LOWEST for everyone, then OPTIMAL's refit."""
+    idx_k, share_k = _pad_slots(c.idx, c.share, k)
+    kept_total = share_k.sum(axis=1, keepdims=True)
+    target = np.divide(share_k, kept_total, out=np.zeros_like(share_k), where=kept_total > 0)
+    target_idx = idx_k.copy()
+    over = c.usable & (c.counts > k)
+    if method == "OPTIMAL" and over.any():
+        rows = np.flatnonzero(over)
+        target_idx[rows], target[rows] = _refit_optimal(
+            pos[rows].astype(np.float64), c.idx[rows], c.share[rows], c.counts[rows], k, int(candidate_count), poses
+        )
+        # Refitted dust costs a slot and is below float32 resolution.
+        dust = target[rows] < _MIN_REFIT_WEIGHT
+        target[rows] = np.where(dust, 0.0, target[rows])
+        target[rows] /= target[rows].sum(axis=1, keepdims=True)
+    return target_idx, target
+
+
+def _stored_weights(c: _Canonical, k: int, target_idx: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Phase 3: float32 weights, sorted; already-valid vertices keep their weights bit for bit."""
+    w_out = target.astype(np.float32)
+    _, w_in_k = _pad_slots(c.idx, c.w, k)
+    exact = c.usable & (c.counts <= k) & (np.abs(c.totals - np.float32(1)) <= SUM_TOLERANCE)
+    w_out[exact] = w_in_k[exact]
+    w_out[~c.usable] = 0
+    target_idx = np.where(c.usable[:, None], target_idx, UNUSED_SLOT)
+    return sort_slots(target_idx, w_out)
+
+
+def _quantized(idx_out: np.ndarray, w_out: np.ndarray, quantize: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """Phase 4: integers summing exactly to the level, stored exactly; returns bones, weights, largest change."""
+    levels = QUANTIZE_LEVELS[quantize]
+    if not levels:
+        return idx_out, w_out, 0.0
+    q = quantize_weights(w_out, levels)
+    w_q = (q / levels).astype(np.float32)
+    change = float(np.abs(w_q - w_out).max(initial=0.0))
+    idx_q, w_q = sort_slots(idx_out, w_q)
+    return idx_q, w_q, change
+
+
+def _report(
+    c: _Canonical,
+    influences: Influences,
+    capped: Influences,
+    unquantized: Influences,
+    k: int,
+    method: str,
+    quantize: str,
+    pos,
+    poses,
+    quantization_weight_error: float,
+) -> tuple[CappingReport, np.ndarray | None]:
+    """Phase 5: the report and each vertex's worst error over the pose set (None without poses)."""
+    idx_out, w_out = capped.bone_indices, capped.weights
+    width = max(k, c.idx.shape[1])
+    a_idx, a_w = _pad_slots(c.idx, c.w, width)
+    b_idx, b_w = _pad_slots(idx_out, w_out, width)
+    changed = ((a_idx != b_idx) | (a_w != b_w)).any(axis=1)
+    present = (c.idx[:, :, None] == idx_out[:, None, :]).any(axis=2)
+    dropped = (c.w > 0) & ~present & c.usable[:, None]
+    error = quantization_error = vertex_error = None
+    if pos is not None and poses is not None:
+        diagonal = bounding_diagonal(pos)
+        errors = _capping_errors(pos, influences, capped, poses)
+        error, vertex_error = errors.stats(diagonal), errors.vertex_max
+        if QUANTIZE_LEVELS[quantize]:
+            quantization_error = capping_error(pos, unquantized, capped, poses, diagonal)
+    report = CappingReport(
+        method=method,
+        max_influences=k,
+        quantize=quantize,
+        vertex_count=influences.vertex_count,
+        pose_count=0 if poses is None else poses.shape[0],
+        vertices_over_cap=int((c.counts > k).sum()),
+        vertices_changed=int(changed.sum()),
+        weights_dropped_total=int(dropped.sum()),
+        weights_dropped_max=float(c.share[dropped].max(initial=0.0)),
+        vertices_not_normalized=int((c.usable & (np.abs(c.totals - np.float32(1)) > SUM_TOLERANCE)).sum()),
+        vertices_without_weight=int((~c.usable).sum()),
+        error=error,
+        quantization_error=quantization_error,
+        quantization_weight_error_max=quantization_weight_error,
+    )
+    return report, vertex_error
+
+
 def cap_influences(
     influences: Influences,
     max_influences: int,
@@ -612,100 +759,21 @@ def cap_influences(
     quantize        : 'NONE', 'UNORM8' or 'UNORM16'; quantized weights are
                       stored exactly (integers / 255 or / 65535 in float32)
     candidate_count : OPTIMAL considers each vertex's this many largest weights
+
+    Phases: check the arguments, canonical slots and shares, the target
+    weights (DROP_LOWEST, then OPTIMAL's refit), float32 storage, quantization,
+    the report.
     """
     k = int(max_influences)
-    if not 1 <= k <= MAX_BLEND_MATRICES:
-        raise ValueError(f"max_influences must be 1..{MAX_BLEND_MATRICES}, got {max_influences}.")
-    if method not in CAPPING_METHODS:
-        raise ValueError(f"method must be one of {CAPPING_METHODS}, got {method!r}.")
-    if quantize not in QUANTIZE_LEVELS:
-        raise ValueError(f"quantize must be one of {tuple(QUANTIZE_LEVELS)}, got {quantize!r}.")
-    _validate_influences(influences)
-    vertex_count = influences.vertex_count
-    pos = None
-    if positions is not None:
-        pos = np.asarray(positions)
-        if pos.shape != (vertex_count, 3):
-            raise ValueError(f"positions must be ({vertex_count}, 3), got {pos.shape}.")
-    poses = None
-    if pose_matrices is not None:
-        poses = _pose_stack(pose_matrices, int(influences.bone_indices.max(initial=-1)) + 1)
-    if method == "OPTIMAL" and (pos is None or poses is None):
-        raise ValueError("OPTIMAL needs positions and pose_matrices (use sample_bone_rotations without animation).")
-
-    # 1. Canonical input: sorted slots and Blender's normalized shares.
-    idx_in, w_in = sort_slots(influences.bone_indices, influences.weights)
-    counts = (w_in > 0).sum(axis=1)
-    totals = influences.totals()  # float32, as Blender and skin_linear sum
-    usable = totals > BLENDER_MIN_CONTRIB
-    share = np.zeros(w_in.shape)
-    share[usable] = w_in[usable] / totals[usable, None].astype(np.float64)
-
-    # 2. Target weights in float64: DROP_LOWEST for everyone, then the refit.
-    idx_k, share_k = _pad_slots(idx_in, share, k)
-    kept_total = share_k.sum(axis=1, keepdims=True)
-    target = np.divide(share_k, kept_total, out=np.zeros_like(share_k), where=kept_total > 0)
-    target_idx = idx_k.copy()
-    over = usable & (counts > k)
-    if method == "OPTIMAL" and over.any():
-        rows = np.flatnonzero(over)
-        target_idx[rows], target[rows] = _refit_optimal(
-            pos[rows].astype(np.float64), idx_in[rows], share[rows], counts[rows], k, int(candidate_count), poses
-        )
-        # Refitted dust costs a slot and is below float32 resolution.
-        dust = target[rows] < _MIN_REFIT_WEIGHT
-        target[rows] = np.where(dust, 0.0, target[rows])
-        target[rows] /= target[rows].sum(axis=1, keepdims=True)
-
-    # 3. float32 weights; already-valid vertices are kept bit for bit.
-    w_out = target.astype(np.float32)
-    _, w_in_k = _pad_slots(idx_in, w_in, k)
-    exact = usable & (counts <= k) & (np.abs(totals - np.float32(1)) <= SUM_TOLERANCE)
-    w_out[exact] = w_in_k[exact]
-    w_out[~usable] = 0
-    target_idx[~usable] = UNUSED_SLOT
-    idx_out, w_out = sort_slots(target_idx, w_out)
-
-    # 4. Quantization: integers summing exactly to the level, stored exactly.
-    levels = QUANTIZE_LEVELS[quantize]
+    pos, poses = _checked_inputs(influences, k, method, quantize, positions, pose_matrices)
+    canonical = _canonical(influences)
+    target_idx, target = _target_weights(canonical, k, method, pos, poses, candidate_count)
+    idx_out, w_out = _stored_weights(canonical, k, target_idx, target)
     unquantized = Influences(idx_out, w_out)
-    quantization_weight_error = 0.0
-    if levels:
-        q = quantize_weights(w_out, levels)
-        w_q = (q / levels).astype(np.float32)
-        quantization_weight_error = float(np.abs(w_q - w_out).max(initial=0.0))
-        idx_out, w_out = sort_slots(idx_out, w_q)
+    idx_out, w_out, quantization_weight_error = _quantized(idx_out, w_out, quantize)
     capped = Influences(np.ascontiguousarray(idx_out), np.ascontiguousarray(w_out))
-
-    # 5. Report.
-    width = max(k, idx_in.shape[1])
-    a_idx, a_w = _pad_slots(idx_in, w_in, width)
-    b_idx, b_w = _pad_slots(idx_out, w_out, width)
-    changed = ((a_idx != b_idx) | (a_w != b_w)).any(axis=1)
-    present = (idx_in[:, :, None] == idx_out[:, None, :]).any(axis=2)
-    dropped = (w_in > 0) & ~present & usable[:, None]
-    error = quantization_error = vertex_error = None
-    if pos is not None and poses is not None:
-        diagonal = bounding_diagonal(pos)
-        errors = _capping_errors(pos, influences, capped, poses)
-        error, vertex_error = errors.stats(diagonal), errors.vertex_max
-        if levels:
-            quantization_error = capping_error(pos, unquantized, capped, poses, diagonal)
-    report = CappingReport(
-        method=method,
-        max_influences=k,
-        quantize=quantize,
-        vertex_count=vertex_count,
-        pose_count=0 if poses is None else poses.shape[0],
-        vertices_over_cap=int((counts > k).sum()),
-        vertices_changed=int(changed.sum()),
-        weights_dropped_total=int(dropped.sum()),
-        weights_dropped_max=float(share[dropped].max(initial=0.0)),
-        vertices_not_normalized=int((usable & (np.abs(totals - np.float32(1)) > SUM_TOLERANCE)).sum()),
-        vertices_without_weight=int((~usable).sum()),
-        error=error,
-        quantization_error=quantization_error,
-        quantization_weight_error_max=quantization_weight_error,
+    report, vertex_error = _report(
+        canonical, influences, capped, unquantized, k, method, quantize, pos, poses, quantization_weight_error
     )
     return CappedInfluences(capped, k, report, vertex_error)
 
