@@ -414,13 +414,36 @@ class DualQuaternionPlan:
         """
         self.vertex_count = influences.vertex_count
         self.bone_count = int(bone_count)
+        mask = self._checked_mask(influences, mask)
+        rows, used, idx, weights = self._moved_vertices(influences, mask)
+        self._slots_in_front(used, idx, weights)
+        self._runs(grouped)
+        self._bone_pairs()
+        self._factor = None
+        if mask is not None:
+            factor = mask if rows is None else mask[rows]
+            if (factor != 1).any():
+                self._factor = factor.astype(np.float64)  # (M,)
+
+    def _checked_mask(self, influences: Influences, mask: np.ndarray | None) -> np.ndarray | None:
+        """Phase 0: bone indices in range; the mask as (V,) float32 or None."""
         idx = influences.bone_indices
         if idx.size and idx.max(initial=-1) >= self.bone_count:
             raise ValueError(f"bone index {int(idx.max())} is out of range for {self.bone_count} bones.")
-        if mask is not None:
-            mask = np.asarray(mask, np.float32)
-            if mask.shape != (self.vertex_count,):
-                raise ValueError(f"mask must be ({self.vertex_count},), got {mask.shape}.")
+        if mask is None:
+            return None
+        mask = np.asarray(mask, np.float32)
+        if mask.shape != (self.vertex_count,):
+            raise ValueError(f"mask must be ({self.vertex_count},), got {mask.shape}.")
+        return mask
+
+    def _moved_vertices(self, influences: Influences, mask: np.ndarray | None):
+        """Phase 1: the vertices Blender moves (float32 contrib above 1e-4, mask not 0).
+
+        returns : rows ((M,) intp, or None for every vertex), and their used
+                  (M, K) bool, bone indices (M, K) and weights (M, K) float32
+        """
+        idx = influences.bone_indices
         weights = influences.weights
         used = (idx >= 0) & (weights != 0)
         # Blender's contrib: float32, in slot order, only used weights.
@@ -435,9 +458,12 @@ class DualQuaternionPlan:
         else:
             rows = np.flatnonzero(moved)
             used, idx, weights = used[rows], idx[rows], weights[rows]
-        count = self.vertex_count if rows is None else rows.size
+        self._rows = rows  # (M,) intp, the vertices moved; None for all
+        self._count = self.vertex_count if rows is None else rows.size
+        return rows, used, idx, weights
 
-        # Used slots first, keeping their order; drop slots no vertex uses.
+    def _slots_in_front(self, used: np.ndarray, idx: np.ndarray, weights: np.ndarray) -> None:
+        """Phase 2: used slots first, keeping their order; slots no vertex uses dropped; planar (C, M) arrays."""
         bones = np.where(used, idx, self.bone_count).astype(np.intp)
         w = np.where(used, weights, np.float32(0))
         if not (used[:, 1:] <= used[:, :-1]).all():
@@ -445,31 +471,32 @@ class DualQuaternionPlan:
             bones = np.take_along_axis(bones, front, axis=1)
             w = np.take_along_axis(w, front, axis=1)
         slots = int(used.sum(axis=1).max(initial=0))
-        self._rows = rows  # (M,) intp, the vertices moved; None for all
-        self._count = count
         self._bones = np.ascontiguousarray(bones[:, :slots].T)  # (C, M) intp, B where unused
         self._weights = np.ascontiguousarray(w[:, :slots].T, dtype=np.float64)  # (C, M)
         self._any_negative = bool((w < 0).any())
         self._pairs = [(j, k) for k in range(slots) for j in range(k)]
 
-        # Runs of one combination, cut at chunk boundaries too.
+    def _runs(self, grouped: bool | None) -> None:
+        """Phase 3: runs of one bone combination, cut at chunk bounds, when they are long enough to pay."""
+        count, slots = self._count, self._bones.shape[0]
         change = np.flatnonzero((self._bones[:, 1:] != self._bones[:, :-1]).any(axis=0)) + 1
         run_count = change.size + 1
         self._grouped = bool(slots) and (grouped if grouped is not None else count >= _MIN_MEAN_RUN * run_count)
+        if not self._grouped:
+            return
+        cuts = np.union1d(change, np.arange(0, count, _CHUNK)[1:])
+        starts = np.concatenate(([0], cuts, [count])).astype(np.intp)
+        self._starts = starts  # (R + 1,) segment bounds
+        self._run_bones = np.ascontiguousarray(self._bones[:, starts[:-1]].T)  # (R, C)
+        self._run_slots = (self._run_bones < self.bone_count).sum(axis=1)
+        self._run_negative = np.logical_or.reduceat((self._weights < 0).any(axis=0), starts[:-1])
+        # Segments of each chunk: chunk i holds segments first[i] .. first[i + 1] - 1.
+        self._chunk_first = np.searchsorted(starts[:-1], np.arange(0, count + _CHUNK, _CHUNK))
+
+    def _bone_pairs(self) -> None:
+        """Phase 4: the bone pairs (j before k) that share a vertex, as flat Gram indices (the sign test's)."""
         base = self.bone_count + 1
-        if self._grouped:
-            cuts = np.union1d(change, np.arange(0, count, _CHUNK)[1:])
-            starts = np.concatenate(([0], cuts, [count])).astype(np.intp)
-            self._starts = starts  # (R + 1,) segment bounds
-            self._run_bones = np.ascontiguousarray(self._bones[:, starts[:-1]].T)  # (R, C)
-            self._run_slots = (self._run_bones < self.bone_count).sum(axis=1)
-            self._run_negative = np.logical_or.reduceat((self._weights < 0).any(axis=0), starts[:-1])
-            # Segments of each chunk: chunk i holds segments first[i] .. first[i + 1] - 1.
-            self._chunk_first = np.searchsorted(starts[:-1], np.arange(0, count + _CHUNK, _CHUNK))
-            pair_source = self._run_bones.T
-        else:
-            pair_source = self._bones
-        # Bone pairs (j before k) that share a vertex, as flat Gram indices.
+        pair_source = self._run_bones.T if self._grouped else self._bones
         if base * base <= _MAX_PAIR_TABLE:
             present = np.zeros(base * base, bool)
             for j, k in self._pairs:
@@ -478,11 +505,6 @@ class DualQuaternionPlan:
         else:
             codes = [pair_source[j] * base + pair_source[k] for j, k in self._pairs]
             self._pair_codes = np.unique(np.concatenate(codes)) if codes else np.zeros(0, np.intp)
-        self._factor = None
-        if mask is not None:
-            factor = mask if rows is None else mask[rows]
-            if (factor != 1).any():
-                self._factor = factor.astype(np.float64)  # (M,)
 
     def deform(
         self,
