@@ -528,10 +528,13 @@ class DualQuaternionPlan:
         dq = bone_dual_quaternions(deform_matrices, rest_matrices)
         if dq.bone_count != self.bone_count:
             raise ValueError(f"expected {self.bone_count} deform matrices, got {dq.bone_count}.")
-        planar = np.array(p.T, dtype=np.float32, order="C")  # (3, V), always a copy
+        p = np.asarray(p, np.float32)
         count = self._count
+        # Vertices Blender leaves alone keep their input; the moved ones are written per chunk.
+        out = np.empty((self.vertex_count, 3), np.float32) if self._rows is None else p.copy()
         if count == 0 or not self._bones.shape[0]:
-            return np.ascontiguousarray(planar.T)
+            out[:] = p
+            return out
 
         table = np.zeros((_ALL_ROWS, self.bone_count + 1), np.float64)
         h = _pivot_dual_parts(dq)  # (B, 4, 4): dual part = h @ (p, 1)
@@ -562,21 +565,24 @@ class DualQuaternionPlan:
                     np.take(table, self._bones[k, s:e], axis=1, out=term, mode="clip")
                     term *= signed[k, s:e]
                     blended += term
-            points = planar[:, s:e] if rows is None else planar[:, rows[s:e]]
-            points = points.astype(np.float64)  # (3, n)
+            # Planar float64 points straight from the (V, 3) input: 1-D strided copies, no (3, V) transpose.
+            points = np.empty((3, e - s), np.float64)
+            for j in range(3):
+                points[j] = p[s:e, j] if rows is None else p[rows[s:e], j]
             moved = _apply_planar(blended, points)
             if factor is not None:
                 f = factor[s:e]
                 partial = points + (moved - points) * f
                 moved = np.where(f == 1, moved, partial)
-            if rows is None:
-                planar[:, s:e] = moved
-            else:
-                planar[:, rows[s:e]] = moved
+            for j in range(3):
+                if rows is None:
+                    out[s:e, j] = moved[j]
+                else:
+                    out[rows[s:e], j] = moved[j]
 
-        # Chunks write disjoint columns of planar: safe on every core.
+        # Chunks write disjoint rows of out: safe on every core.
         run_chunks(skin_chunk, count, _CHUNK)
-        return np.ascontiguousarray(planar.T)
+        return out
 
     def _signed_weights(self, gram: np.ndarray) -> np.ndarray:
         """The weights with Blender's sign flips applied.
