@@ -407,6 +407,7 @@ def machine_header(bpy_module, bandwidth: dict, speedup: float) -> dict:
             "OMP_NUM_THREADS",
             "MKL_NUM_THREADS",
             "NUMEXPR_NUM_THREADS",
+            "VBLEND_THREADS",
             "BLENDER_USER_RESOURCES",
         )
     }
@@ -473,8 +474,13 @@ def print_header(header: dict, log=print) -> None:
     )
     log(
         f"- two numpy threads ran {header['parallel_speedup_2_threads']:.2f}x as fast as one "
-        "(2 = both cores free; Blender's modifier is multithreaded, vblend's kernel is not)"
+        "(2 = both cores free; others' load on a shared machine lowers it)"
     )
+    if header.get("vblend_threads") is not None:
+        log(
+            f"- vblend threads: {header['vblend_threads']} (parallel.thread_count: VBLEND_THREADS, else os.cpu_count() "
+            f"= {header['cpu_count']})"
+        )
 
 
 # ---------------------------------------------------------------- table

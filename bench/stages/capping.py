@@ -39,6 +39,7 @@ INFLUENCES_IN = 6
 CAP = 4
 POSES = 24
 MAX_ANGLE = 0.35
+TARGET_OPTIMAL_S = 4.0
 
 
 def numpy_drop_lowest(bone_indices: np.ndarray, weights: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -97,7 +98,9 @@ def run(ctx) -> list[Row]:
             vblend_s=opt_s,
             competitor="cap_influences DROP_LOWEST (same report)",
             competitor_s=dl_posed_s,
-            checks=[Check("max err / DROP_LOWEST's", opt_err.max_error / dl_err.max_error, 1.0)],
+            checks=[Check("max err / DROP_LOWEST's", opt_err.max_error / dl_err.max_error, 1.0)]
+            # Issue 17: at most 4 s at 500k (the full run's size).
+            + ([] if ctx.quick else [Check("OPTIMAL s", opt_s, TARGET_OPTIMAL_S)]),
             peak_bytes_per_vertex={"vblend": optimal_peak / v, "competitor": None},
             notes=(
                 f"OPTIMAL {_error_text(opt_err)}; DROP_LOWEST {_error_text(dl_err)}; "

@@ -5,7 +5,7 @@ The rig is the kernel stage's 500k-vertex tube with 64 bones (coherent
 weights), keyed with a random pose every 10 frames. Blender's side, per frame:
 ``scene.frame_set(f)`` and the evaluated positions read back through the
 position attribute. vblend's side is the whole verify: reading the rig once
-(weights through Geometry Nodes, the linear-blend plan) and then, per frame,
+(weights through the bridge, the linear-blend plan) and then, per frame,
 Blender's evaluation, vblend's own evaluation and the comparison. Both sides
 end by returning to frame 0, as verify restores the frame.
 """
@@ -21,7 +21,7 @@ from harness import Check, Row, interleaved, size_label, stage, traced_peak_byte
 
 from stages.kernel import shared_tube, tube_nominal
 
-TARGET_RATIO = 2.0
+TARGET_RATIO = 1.5  # issue 17: verify at most 1.5x Blender's own evaluation
 VERTICES = 500_000
 BONES = 64
 KEY_EVERY = 10

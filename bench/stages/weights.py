@@ -1,19 +1,21 @@
-"""Reading vertex-group weights: the bridge's Geometry Nodes route
-(`DeformInputReader.read_weights`) against walking ``mesh.vertices[i].groups``
-in Python, the only other way the Python API offers.
+"""Reading vertex-group weights: the bridge's read (`DeformInputReader.read_weights`:
+the mesh written alone to a temporary .blend and its deform weights parsed
+with numpy, Geometry Nodes where that does not apply) against walking
+``mesh.vertices[i].groups`` in Python, the only other way the Python API offers.
 
 The Python walk exists only here, to show the ratio. It is measured at 10k
 and 100k vertices and extrapolated linearly to larger meshes (it visits each
 vertex and each of its group entries once, independent of how many groups
-the mesh has); extrapolated numbers are marked as such. The Geometry Nodes
-route is always measured. Meshes have 4 weights per vertex on random bones.
+the mesh has); extrapolated numbers are marked as such. The bridge's read
+is always measured. Targets (issue 17): never slower than the walk, at most
+0.5x at 256 groups. Meshes have 4 weights per vertex on random bones.
 """
 
 from __future__ import annotations
 
 import bpy
 import numpy as np
-from harness import Row, interleaved, size_label, stage, traced_peak_bytes
+from harness import Check, Row, interleaved, size_label, stage, traced_peak_bytes
 
 from stages.kernel import shared_tube, tube_nominal
 
@@ -38,19 +40,19 @@ def _measure(ctx, vertex_count: int, group_count: int, repeats: int, walk: bool)
     names = [g.name for g in tube.obj.vertex_groups]
     bridge = ctx.vb.operators.bridge
 
-    def geometry_nodes():
+    def bridge_read():
         with bridge.DeformInputReader(tube.obj, scene) as reader:
             return reader.read_weights(names)
 
-    sides = {"geometry_nodes": geometry_nodes}
+    sides = {"bridge": bridge_read}
     if walk:
         sides["python_walk"] = lambda: python_walk(tube.obj.data, group_count)
     timing = interleaved(sides, repeats=repeats, warmup=0)
     result = {
         "vertex_count": tube.vertex_count,
         "groups": group_count,
-        "geometry_nodes_s": timing["geometry_nodes"].median,
-        "geometry_nodes_peak": traced_peak_bytes(geometry_nodes) / tube.vertex_count,
+        "bridge_s": timing["bridge"].median,
+        "bridge_peak": traced_peak_bytes(bridge_read) / tube.vertex_count,
     }
     if walk:
         expected = np.zeros((tube.vertex_count, group_count), np.float32)
@@ -60,13 +62,13 @@ def _measure(ctx, vertex_count: int, group_count: int, repeats: int, walk: bool)
             traced_peak_bytes(lambda: python_walk(tube.obj.data, group_count)) / tube.vertex_count
         )
         result["agree"] = bool(
-            np.array_equal(geometry_nodes(), expected)
+            np.array_equal(bridge_read(), expected)
             and np.array_equal(python_walk(tube.obj.data, group_count), expected)
         )
     return result
 
 
-@stage("weights", order=30, title="Reading weights: Geometry Nodes route vs Python walk")
+@stage("weights", order=30, title="Reading weights: the bridge (.blend file route) vs Python walk")
 def run(ctx) -> list[Row]:
     repeats = 3
     rows = []
@@ -97,7 +99,7 @@ def run(ctx) -> list[Row]:
         rows.append(row)
     for row in rows:
         ctx.log(
-            f"    {row.case}: Geometry Nodes {row.vblend_s:.3f} s, Python walk {row.competitor_s:.3f} s "
+            f"    {row.case}: bridge read {row.vblend_s:.3f} s, Python walk {row.competitor_s:.3f} s "
             f"({row.details['python_walk']}), ratio {row.ratio:.2f}x"
         )
     return rows
@@ -112,13 +114,16 @@ def _row(m: dict, walk_s: float, how: str, linearity: float) -> Row:
         notes += f"; walk time per vertex at 100k / at 10k = {linearity:.2f}"
     if not m.get("agree", True):
         notes += "; RESULTS DIFFER"
+    ratio = m["bridge_s"] / walk_s
+    checks = [Check("ratio", ratio, 1.0)] + ([Check("ratio", ratio, 0.5)] if g >= 256 else [])
     return Row(
         stage="weights",
+        checks=checks,
         case=f"{size_label(tube_nominal(v))} · 4 weights · {g} groups",
-        vblend_s=m["geometry_nodes_s"],
+        vblend_s=m["bridge_s"],
         competitor="Python walk of vertex.groups",
         competitor_s=walk_s,
-        peak_bytes_per_vertex={"vblend": m["geometry_nodes_peak"], "competitor": m.get("python_walk_peak")},
+        peak_bytes_per_vertex={"vblend": m["bridge_peak"], "competitor": m.get("python_walk_peak")},
         notes=notes,
         details={**m, "python_walk": how, "python_walk_s": walk_s},
     )
