@@ -236,6 +236,7 @@ class DeformInputReader:
         self._tree: bpy.types.NodeTree | None = None
         self._file_weights: DeformWeights | None = None
         self._file_read = False
+        self._stored_positions: np.ndarray | None = None
 
     def __enter__(self) -> DeformInputReader:
         return self
@@ -365,9 +366,16 @@ class DeformInputReader:
             yield block
 
     def read_input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
-        """(V, 3) float32: mesh-local coordinates after shape keys, at the depsgraph's frame."""
+        """(V, 3) float32: mesh-local coordinates after shape keys, at the depsgraph's frame.
+
+        Without shape keys: the stored positions, read once per reader and read-only.
+        """
         if not self.has_shape_keys:
-            return read_positions(self._source.data)
+            # The same on every frame: read once, shared read-only.
+            if self._stored_positions is None:
+                self._stored_positions = read_positions(self._source.data)
+                self._stored_positions.flags.writeable = False
+            return self._stored_positions
         if self._probe is None:
             # A probe linked just now is not in the depsgraph yet: evaluate it before reading.
             self._ensure_probe()
