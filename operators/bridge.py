@@ -189,15 +189,16 @@ def read_weights_from_blend_file(obj: bpy.types.Object) -> DeformWeights | None:
     try:
         path = os.path.join(folder, "mesh.blend")
         bpy.data.libraries.write(path, {mesh}, path_remap="NONE", fake_user=False, compress=False)
-        data = np.fromfile(path, np.uint8)
-    except (OSError, RuntimeError):
+        # Mapped, not read: only the pages parsed are loaded (shape keys, also in the file, are skipped).
+        data = np.memmap(path, np.uint8, mode="r")
+        try:
+            weights = read_deform_weights(data, len(mesh.vertices))
+        finally:
+            del data
+    except (OSError, RuntimeError, ValueError, BlendFileLayoutError):
         return None
     finally:
         shutil.rmtree(folder, ignore_errors=True)
-    try:
-        weights = read_deform_weights(data, len(mesh.vertices))
-    except BlendFileLayoutError:
-        return None
     if weights.groups.size and int(weights.groups.max()) >= len(obj.vertex_groups):
         return None  # an index past the groups: Blender ignores it, but this read would need to say so
     return weights
