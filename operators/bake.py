@@ -384,8 +384,9 @@ def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
         positions = rest if rest is not None else rig.input_positions(depsgraph)
         return positions, rig.poses(depsgraph)
 
-    def deform(inputs) -> np.ndarray:
-        return stack.evaluate(*inputs)
+    def deform(inputs, out: np.ndarray) -> np.ndarray:
+        """Writes the frame's (V, 3) float32 positions into ``out``."""
+        return stack.evaluate(*inputs, out=out)
 
     return read, deform
 
@@ -406,7 +407,7 @@ def _evaluate_chunk(
 
     def finish(item) -> None:
         row, inputs = item
-        buffer[row] = deform(inputs)
+        deform(inputs, buffer[row])
 
     def read_frame(row: int, frame: int):
         scene.frame_set(frame)

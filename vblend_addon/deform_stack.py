@@ -105,9 +105,14 @@ class DeformStack:
             self._plans[key] = plan
         return plan
 
-    def _skin(self, index: int, positions: np.ndarray, pose: ModifierPose, mask: np.ndarray | None) -> np.ndarray:
-        """(V, 3) float32 mesh-local in -> (V, 3) float32 mesh-local out."""
+    def _skin(
+        self, index: int, positions: np.ndarray, pose: ModifierPose, mask: np.ndarray | None, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(V, 3) float32 mesh-local in -> (V, 3) float32 mesh-local out (written into ``out`` when given)."""
         mod = self.modifiers[index]
+        if out is not None and (mod.bbones is not None or mod.preserve_volume):
+            out[:] = self._skin(index, positions, pose, mask)
+            return out
         postmat = np.asarray(pose.postmat, np.float64)
         premat = np.linalg.inv(postmat)
         chan = np.asarray(pose.deform_matrices, np.float64)
@@ -125,17 +130,28 @@ class DeformStack:
             moved = self._dual_quaternion_plan(index, mask).deform(local, chan, pose.rest_matrices)
             return _transform_points(postmat, moved).astype(np.float32)
         folded = postmat @ chan @ premat
-        return self._linear_plan(index, mask).deform(positions, folded)
+        return self._linear_plan(index, mask).deform(positions, folded, out=out)
 
-    def evaluate(self, positions: np.ndarray, poses: list[ModifierPose]) -> np.ndarray:
+    def evaluate(self, positions: np.ndarray, poses: list[ModifierPose], out: np.ndarray | None = None) -> np.ndarray:
         """Run the stack on the first modifier's input.
 
         positions : (V, 3) float32, mesh-local coordinates after shape keys
         poses     : one ModifierPose per modifier, in stack order
-        returns   : (V, 3) float32
+        out       : (V, 3) float32 or None, where to write the result (a frame loop's buffer)
+        returns   : (V, 3) float32 (``out`` when given)
         """
         if len(poses) != len(self.modifiers):
             raise ValueError(f"expected {len(self.modifiers)} modifier poses, got {len(poses)}.")
+        if out is not None and len(self.modifiers) == 1:
+            # One modifier, the common rig: a linear kernel writes straight into out.
+            return self._skin(0, np.asarray(positions, np.float32), poses[0], self.modifiers[0].mask, out=out)
+        result = self._evaluate(positions, poses)
+        if out is None:
+            return result
+        out[:] = result
+        return out
+
+    def _evaluate(self, positions: np.ndarray, poses: list[ModifierPose]) -> np.ndarray:
         current = np.asarray(positions, np.float32)
         run_input = current
         for i, (mod, pose) in enumerate(zip(self.modifiers, poses, strict=True)):

@@ -150,13 +150,15 @@ class LinearBlendPlan:
             self._share_t = np.ascontiguousarray(share.T)
             self._slot_bones = np.ascontiguousarray(idx.T)
 
-    def deform(self, positions: np.ndarray, deform_matrices: np.ndarray) -> np.ndarray:
+    def deform(self, positions: np.ndarray, deform_matrices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Blend the vertices, in chunks of `_CHUNK` on every core (`parallel.run_chunks`).
 
         positions       : (V, 3) float32, the modifier's input coordinates
         deform_matrices : (B, 3, 4) or (B, 4, 4) float, each bone's deform matrix
                           in the same space as ``positions``
-        returns         : (V, 3) float32, identical whatever the thread count
+        out             : (V, 3) float32 or None, where to write (a frame loop's
+                          own buffer: no new array per frame); not ``positions``
+        returns         : (V, 3) float32 (``out`` when given), identical whatever the thread count
         """
         p = np.asarray(positions, np.float32)
         if p.shape != (self.vertex_count, 3):
@@ -170,7 +172,10 @@ class LinearBlendPlan:
         # times faster than (n, 3, 4) strides, and a chunk's rows stay in cache.
         table = np.zeros((12, self.bone_count + 1), np.float32)
         table[:, :-1] = (m - np.eye(3, 4)).reshape(-1, 12).T
-        out = np.empty((self.vertex_count, 3), np.float32)
+        if out is None:
+            out = np.empty((self.vertex_count, 3), np.float32)
+        elif out.shape != (self.vertex_count, 3) or out.dtype != np.float32 or np.shares_memory(out, p):
+            raise ValueError(f"out must be a separate ({self.vertex_count}, 3) float32 array.")
 
         def blend_chunk(chunk: int, s: int, e: int) -> None:
             n = e - s

@@ -392,11 +392,11 @@ def test_evaluate_fault_restores_frame_mutes_and_modifiers(vb, tube, monkeypatch
         read, deform = original(rig, rest)
         calls = []
 
-        def run(inputs):  # the kernel, on the pipeline's worker thread: the fault must reach the caller
+        def run(inputs, out):  # the kernel, on the pipeline's worker thread: the fault must reach the caller
             calls.append(1)
             if len(calls) == 3:
                 raise Fault("injected evaluate fault")
-            return deform(inputs)
+            return deform(inputs, out)
 
         return read, run
 

@@ -79,3 +79,24 @@ def test_shape_errors_name_the_shapes():
         plan.deform(positions, matrices[:3])
     with pytest.raises(ValueError, match="out of range"):
         LinearBlendPlan(Influences(np.full((3, 1), 9, np.int32), np.ones((3, 1), np.float32)), 4)
+
+
+def test_deform_into_a_buffer_gives_the_same_bits_and_refuses_the_input():
+    """A frame loop's buffer (bake): out= writes the same result, and never over the positions."""
+    rng = np.random.default_rng(4)
+    v, b = 20_000, 9
+    idx = np.sort(rng.integers(0, b, (v, 3)), axis=1).astype(np.int32)
+    w = rng.random((v, 3)).astype(np.float32)
+    plan = LinearBlendPlan(Influences(idx, w), b)
+    p = rng.normal(size=(v, 3)).astype(np.float32)
+    m = np.tile(np.eye(4), (b, 1, 1))
+    m[:, :3, :] += rng.normal(scale=0.1, size=(b, 3, 4))
+    buffer = np.full((2, v, 3), np.nan, np.float32)
+    row = buffer[1]
+    assert plan.deform(p, m, out=row) is row
+    np.testing.assert_array_equal(buffer[1], plan.deform(p, m))
+    assert np.isnan(buffer[0]).all()
+    with pytest.raises(ValueError, match="separate"):
+        plan.deform(p, m, out=p)
+    with pytest.raises(ValueError, match="separate"):
+        plan.deform(p, m, out=np.empty((v, 3), np.float64))
