@@ -103,7 +103,8 @@ def _largest_finite(positions: np.ndarray) -> float:
     """Largest |coordinate| of (V, 3) positions, ignoring NaN and infinities."""
     if positions.size == 0:
         return 0.0
-    largest = float(np.abs(positions).max())
+    # Two reductions, no (V, 3) |x| array per frame; NaN or infinity falls through to the filter.
+    largest = max(float(positions.max()), -float(positions.min()))
     if np.isfinite(largest):
         return largest
     finite = positions[np.isfinite(positions)]
