@@ -225,9 +225,11 @@ def _scatter_weights(found: DeformWeights, group_rows: np.ndarray, out: np.ndarr
 class DeformInputReader:
     """Reads what an Armature modifier receives: coordinates after shape keys, and group weights.
 
-    A temporary object shares the mesh (so shape keys evaluate exactly as
-    Blender evaluates them) and is removed by `close`; use it as a context
-    manager. The mesh itself is never written.
+    Weights come from `read_weights_from_blend_file` (read once per reader),
+    else from Geometry Nodes. A temporary object shares the mesh (so shape
+    keys evaluate exactly as Blender evaluates them; made only when needed)
+    and is removed by `close`; use it as a context manager. The mesh itself
+    is never written.
     """
 
     def __init__(self, obj: bpy.types.Object, scene: bpy.types.Scene):
@@ -311,7 +313,7 @@ class DeformInputReader:
         return weights
 
     def group_weight_blocks(self, group_names: list[str], out: np.ndarray | None = None) -> Iterator[np.ndarray]:
-        """The groups' weights as consecutive (g, V) float32 blocks of rows, one per Geometry Nodes evaluation.
+        """The groups' weights as consecutive (g, V) float32 blocks of at most `_GROUPS_PER_EVALUATION` rows.
 
         out : (G, V) float32 or None; given, the blocks are its row slices
               (filled in place), else each block is new (the whole (G, V) is

@@ -14,6 +14,7 @@ otherwise ``os.cpu_count()``. No thread outlives the call that started it.
 
 from __future__ import annotations
 
+import gc
 import os
 import threading
 from collections.abc import Callable
@@ -70,7 +71,9 @@ class Overlap:
     no thread outlives a step; items are finished one at a time, in order.
     With one thread (`thread_count`) everything runs inline, in the same
     order. An exception in ``finish`` is raised by the `step` (or `flush`)
-    that joined it.
+    that joined it. Python's cyclic garbage collector is off while the two
+    run together (and back on after), so the worker never frees objects that
+    wrap Blender data while Blender's code runs on the caller's thread.
     """
 
     def __init__(self, finish: Callable[[object], None]):
@@ -88,9 +91,13 @@ class Overlap:
         """Finish the pending item (on a worker) while ``read()`` runs here; its result is pending next."""
         failure: list = []
         worker = None
+        collecting = gc.isenabled()
         if self._pending:
             item = self._pending.pop()
             if self._threaded:
+                # No cyclic collection while both run: it could free Blender's Python objects on the
+                # worker while Blender's own code runs here with the GIL released.
+                gc.disable()
                 worker = threading.Thread(target=self._run, args=(item, failure), name="vblend-overlap")
                 worker.start()
             else:
@@ -101,6 +108,8 @@ class Overlap:
         finally:
             if worker is not None:
                 worker.join()
+                if collecting:
+                    gc.enable()
         if failure:
             self._pending.clear()
             raise failure[0]

@@ -171,3 +171,27 @@ def test_overlap_gives_the_same_bits_as_the_plain_loop(monkeypatch):
     pipeline.flush()
     for i, expected in enumerate(plain):
         np.testing.assert_array_equal(out[i], expected)
+
+
+def test_overlap_keeps_the_collector_off_only_while_both_run(monkeypatch):
+    import gc
+
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    seen = []
+    pipeline = parallel.Overlap(lambda item: seen.append(("finish", gc.isenabled())))
+    assert gc.isenabled()
+    for i in range(3):
+        pipeline.step(lambda i=i: seen.append(("read", gc.isenabled())) or i)
+        assert gc.isenabled()
+    pipeline.flush()
+    # The first read has nothing to overlap with; every later read and finish ran with collection off.
+    assert seen[0] == ("read", True)
+    overlapped = [enabled for what, enabled in seen[1:-1]]
+    assert overlapped and not any(overlapped)
+    gc.disable()
+    try:
+        pipeline.step(lambda: 0)
+        pipeline.step(lambda: 1)
+        assert not gc.isenabled()  # a caller's own setting is kept
+    finally:
+        gc.enable()
