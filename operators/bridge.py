@@ -207,26 +207,35 @@ def read_weights_from_blend_file(obj: bpy.types.Object) -> DeformWeights | None:
 def _scatter_weights(found: DeformWeights, group_rows: np.ndarray, out: np.ndarray, by_group: bool) -> bool:
     """Write each weight of a wanted group into ``out``; False when a vertex lists a group twice.
 
-    group_rows : (groups,) int64, the row (or column) of ``out`` for each
+    group_rows : (groups,) int32, the row (or column) of ``out`` for each
                  vertex-group index, -1 for a group not wanted
-    out        : (G, V) float32 when ``by_group``, else (V, G), zeros
+    out        : (G, V) float32 when ``by_group``, else (V, G), zeros, C-contiguous
     """
     rows = group_rows[found.groups]
+    vertices = found.vertices()
+    values = found.weights
     keep = rows >= 0
-    rows = rows[keep]
-    vertices = found.vertices()[keep]
-    values = found.weights[keep]
-    at = (rows, vertices) if by_group else (vertices, rows)
-    out[at] = values
+    if not keep.all():
+        rows, vertices, values = rows[keep], vertices[keep], values[keep]
+    del keep
+    # One int64 flat index: a tuple index would convert both arrays to intp.
+    if by_group:
+        flat = np.multiply(rows, out.shape[1], dtype=np.int64)
+        flat += vertices
+    else:
+        flat = np.multiply(vertices, out.shape[1], dtype=np.int64)
+        flat += rows
+    del rows, vertices
+    target = out.reshape(-1)
+    target[flat] = values
     # Blender reads the first of duplicate entries; a duplicate is the only way a value can be overwritten.
-    return bool((out[at].view(np.uint32) == values.view(np.uint32)).all())
+    return bool((target[flat].view(np.uint32) == values.view(np.uint32)).all())
 
 
 class DeformInputReader:
     """Reads what an Armature modifier receives: coordinates after shape keys, and group weights.
 
-    Weights come from `read_weights_from_blend_file` (read once per reader),
-    else from Geometry Nodes. A temporary object shares the mesh (so shape
+    Weights come from `read_weights_from_blend_file`, else from Geometry Nodes. A temporary object shares the mesh (so shape
     keys evaluate exactly as Blender evaluates them; made only when needed)
     and is removed by `close`; use it as a context manager. The mesh itself
     is never written.
@@ -237,8 +246,7 @@ class DeformInputReader:
         self._scene = scene
         self._probe: bpy.types.Object | None = None
         self._tree: bpy.types.NodeTree | None = None
-        self._file_weights: DeformWeights | None = None
-        self._file_read = False
+        self._file_declined = False
         self._stored_positions: np.ndarray | None = None
 
     def __enter__(self) -> DeformInputReader:
@@ -264,15 +272,20 @@ class DeformInputReader:
         return keys is not None and len(keys.key_blocks) > 0
 
     def _weights_from_file(self) -> DeformWeights | None:
-        """The mesh's weights through `read_weights_from_blend_file`, read once per reader."""
-        if not self._file_read:
-            self._file_read = True
-            self._file_weights = read_weights_from_blend_file(self._source)
-        return self._file_weights
+        """The mesh's weights through `read_weights_from_blend_file`; None once that route has not applied.
+
+        Read anew by each call, not kept: holding them would add 40 bytes a
+        vertex to every operator's peak for the rare second read.
+        """
+        if self._file_declined:
+            return None
+        found = read_weights_from_blend_file(self._source)
+        self._file_declined = found is None
+        return found
 
     def _group_rows(self, group_names: list[str]) -> np.ndarray | None:
-        """(groups,) int64: each vertex-group index's position in ``group_names`` (-1: not wanted); None on repeats."""
-        rows = np.full(len(self._source.vertex_groups), -1, np.int64)
+        """(groups,) int32: each vertex-group index's position in ``group_names`` (-1: not wanted); None on repeats."""
+        rows = np.full(len(self._source.vertex_groups), -1, np.int32)
         for position, name in enumerate(group_names):
             group = self._source.vertex_groups.get(name)
             if group is not None:
@@ -328,11 +341,13 @@ class DeformInputReader:
         if rows is not None:
             for first in range(0, len(group_names), _GROUPS_PER_EVALUATION):
                 count = min(_GROUPS_PER_EVALUATION, len(group_names) - first)
-                block = out[first : first + count] if out is not None else np.zeros((count, vertex_count), np.float32)
-                block[:] = 0
+                block = np.zeros((count, vertex_count), np.float32)  # contiguous, for the flat scatter
                 batch_rows = np.where((rows >= first) & (rows < first + count), rows - first, -1)
                 if not _scatter_weights(found, batch_rows, block, by_group=True):
                     break  # a vertex lists a group twice: Geometry Nodes reads these groups as Blender does
+                if out is not None:
+                    out[first : first + count] = block
+                    block = out[first : first + count]
                 yield block
             else:
                 return

@@ -27,6 +27,9 @@ import numpy as np
 __all__ = ["BlendFileLayoutError", "DeformWeights", "read_deform_weights"]
 
 
+_DATA = np.uint64(int.from_bytes(b"DATA", "little"))
+
+
 class BlendFileLayoutError(ValueError):
     """The file is not laid out as this reader expects (not a user error: take another route)."""
 
@@ -36,7 +39,7 @@ class DeformWeights:
     """Every weight of a mesh, vertex by vertex in dvert order.
 
     counts  : (V,) int64, the weights each vertex has (``totweight``)
-    groups  : (N,) int64, each weight's vertex-group index (``def_nr``), N = counts.sum()
+    groups  : (N,) int32, each weight's vertex-group index (``def_nr``), N = counts.sum()
     weights : (N,) float32
     """
 
@@ -49,8 +52,8 @@ class DeformWeights:
         return self.counts.shape[0]
 
     def vertices(self) -> np.ndarray:
-        """(N,) int64: each weight's vertex."""
-        return np.repeat(np.arange(self.vertex_count), self.counts)
+        """(N,) int32: each weight's vertex."""
+        return np.repeat(np.arange(self.vertex_count, dtype=np.int32), self.counts)
 
 
 @dataclass(frozen=True)
@@ -177,7 +180,7 @@ def read_deform_weights(data: np.ndarray, vertex_count: int) -> DeformWeights:
     while True:
         code, sdna_index, _old, length, count = _header(data, at, layout)
         if code == b"ENDB":
-            return DeformWeights(np.zeros(vertex_count, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+            return DeformWeights(np.zeros(vertex_count, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32))
         if code == b"DATA" and sdna_index == dvert_index and count == vertex_count:
             break
         at += layout.header_size + length
@@ -203,16 +206,18 @@ def read_deform_weights(data: np.ndarray, vertex_count: int) -> DeformWeights:
         raise BlendFileLayoutError("the weight blocks run past the end of the file")
     # A view, aligned or not: no copy of the weights.
     words = np.frombuffer(data, "<u8", word_count, first)
-    listed = np.flatnonzero(written)
-    _check_weight_blocks(words, starts[listed], pointers[listed], counts[listed], weight_index, layout)
+    listed = starts[written]
+    _check_weight_blocks(words, listed, pointers[written], counts[written], weight_index, layout)
 
     counts = np.where(written, counts, 0)
-    total = int(counts.sum())
-    # Word of weight j of vertex v: its block's first weight word + j.
-    offset = np.repeat(starts + header_words - (np.cumsum(counts) - counts), counts)
-    pairs = words[offset + np.arange(total)]
-    groups = (pairs & np.uint64(0xFFFFFFFF)).astype(np.int64)
-    weights = (pairs >> np.uint64(32)).astype(np.uint32).view(np.float32)
+    # Every word that is not a block header is one weight, in vertex order: (def_nr, weight) as two uint32.
+    is_weight = np.ones(word_count, bool)
+    for c in range(header_words):
+        is_weight[listed + c] = False
+    pairs = words[is_weight].view(np.uint32).reshape(-1, 2)
+    del is_weight
+    groups = pairs[:, 0].astype(np.int32)
+    weights = pairs[:, 1].view(np.float32).copy()
     return DeformWeights(counts, groups, weights)
 
 
@@ -224,20 +229,24 @@ def _check_weight_blocks(words, starts, pointers, counts, weight_index, layout) 
     """
     if not starts.size:
         return
-    head = words[starts[:, None] + np.arange(layout.header_size // 8)]  # (n, 3 or 4) uint64
-    low, high = head & np.uint64(0xFFFFFFFF), head >> np.uint64(32)
-    code = low[:, 0]
-    old = head[:, 1]
+    # One header word at a time: a few bytes per vertex, not a (n, 4) table.
+    ok = np.ones(starts.size, bool)
+
+    def field(word: int, part: str | None) -> np.ndarray:
+        values = words[starts + word]
+        if part == "low":
+            return values & np.uint64(0xFFFFFFFF)
+        if part == "high":
+            return values >> np.uint64(32)
+        return values
+
+    expected_count = counts.astype(np.uint64)
     if layout.large:  # code, SDNAnr | old | len | nr
-        sdna, length, count = high[:, 0], head[:, 2], head[:, 3]
+        checks = [((0, "low"), _DATA), ((0, "high"), weight_index), ((2, None), 8 * expected_count), ((3, None), expected_count)]
     else:  # code, len | old | SDNAnr, nr
-        length, sdna, count = high[:, 0], low[:, 2], high[:, 2]
-    ok = (
-        (code == np.frombuffer(b"DATA", "<u4")[0])
-        & (sdna == weight_index)
-        & (old == pointers)
-        & (count == counts.astype(np.uint64))
-        & (length == 8 * counts.astype(np.uint64))
-    )
+        checks = [((0, "low"), _DATA), ((0, "high"), 8 * expected_count), ((2, "low"), weight_index), ((2, "high"), expected_count)]
+    checks.append(((1, None), pointers))
+    for (word, part), expected in checks:
+        ok &= field(word, part) == expected
     if not ok.all():
         raise BlendFileLayoutError(f"weight block {int(np.argmin(ok))} is not where its vertex says")
