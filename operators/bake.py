@@ -58,6 +58,7 @@ import numpy as np
 from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
+from ..vblend_addon.parallel import Overlap
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, guarded, require_memory, restored_frame, uses_action_range
 from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name, is_baked_key_name
@@ -246,28 +247,6 @@ def _armature_modifiers_paused(obj: bpy.types.Object) -> Iterator[None]:
             mod.show_viewport = True
 
 
-def _frame_evaluator(rig: MeshRig, rest: np.ndarray | None) -> Callable[[bpy.types.Depsgraph], np.ndarray]:
-    """What computes one frame's (V, 3) float32 positions.
-
-    rest : (V, 3) float32, the mesh's positions when it had no shape keys at
-           the start of the bake: the armature's input is then the same on
-           every frame, read once (the staged keys, all at value 0, do not
-           change it); None to read the shape-key mix at each frame.
-
-    A bake of what the hardware draws would blend the capped stream that
-    ``vblend.limit_influences`` stores here; everything downstream takes
-    (V, 3) float32 positions.
-    """
-    if rest is None or not rig.input_is_stored_positions:  # modifiers before the armature: per frame
-        return rig.evaluate
-    stack = rig.stack
-
-    def evaluate(depsgraph: bpy.types.Depsgraph) -> np.ndarray:
-        return stack.evaluate(rest, rig.poses(depsgraph))
-
-    return evaluate
-
-
 def _require_finite(obj: bpy.types.Object, frames: list[int], positions: np.ndarray) -> None:
     """positions : (N, V, 3) float32 for ``frames``; InvalidRigError naming the first frame that is not finite."""
     # A finite sum (one pass, no (N, V, 3) bool array) means every value is finite.
@@ -383,6 +362,98 @@ def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging, before
     return disabled
 
 
+def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
+    """(read, deform): what one frame needs from Blender, and the kernel that turns it into (V, 3) float32.
+
+    rest : (V, 3) float32, the mesh's positions when it had no shape keys at
+           the start of the bake: the armature's input is then the same on
+           every frame, read once (the staged keys, all at value 0, do not
+           change it); None to read the shape-key mix at each frame. Modifiers
+           before the armature make the input change per frame: rest is unused.
+
+    ``read(depsgraph)`` runs on the main thread (Blender data), ``deform(inputs)``
+    on a worker (numpy only).
+
+    HOOK (capped blend stream): once ``vblend.limit_influences`` stores the
+    capped stream on the mesh, return a deform that blends with it here (the
+    bake then shows what the hardware will draw); everything downstream takes
+    (V, 3) float32 positions and does not change.
+    """
+    stack = rig.stack
+    if not rig.input_is_stored_positions:  # modifiers before the armature: per frame
+        rest = None
+
+    def read(depsgraph: bpy.types.Depsgraph):
+        positions = rest if rest is not None else rig.input_positions(depsgraph)
+        return positions, rig.poses(depsgraph)
+
+    def deform(inputs, out: np.ndarray) -> np.ndarray:
+        """Writes the frame's (V, 3) float32 positions into ``out``."""
+        return stack.evaluate(*inputs, out=out)
+
+    return read, deform
+
+
+def _evaluate_chunk(
+    scene: bpy.types.Scene, frame_inputs, buffer: np.ndarray, batch: list[int], user_keys, counters: dict
+) -> Iterator[None]:
+    """Evaluate ``batch`` into ``buffer[:len(batch)]``, yielding after each frame.
+
+    frame_inputs : `_frame_inputs`' (read, deform)
+    buffer       : (chunk, V, 3) float32
+    counters     : 'evaluate' seconds and 'active_keys' (the most user keys active on a frame), updated
+
+    The kernel of frame j runs on a worker while Blender sets frame j + 1
+    (`parallel.Overlap`); nothing runs between the yields.
+    """
+    read, deform = frame_inputs
+
+    def finish(item) -> None:
+        row, inputs = item
+        deform(inputs, buffer[row])
+
+    def read_frame(row: int, frame: int):
+        scene.frame_set(frame)
+        return row, read(bpy.context.evaluated_depsgraph_get())
+
+    pipeline = Overlap(finish)
+    for j, frame in enumerate(batch):
+        started = time.perf_counter()
+        pipeline.step(lambda j=j, frame=frame: read_frame(j, frame))
+        counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
+        if j == len(batch) - 1:
+            pipeline.flush()
+        counters["evaluate"] += time.perf_counter() - started
+        yield
+
+
+def _write_playback(obj: bpy.types.Object, staging: _Staging, staged: list[tuple[bpy.types.ShapeKey, int]], step: int):
+    """Each staged key's value F-Curve (0, 1, 0 around its frame); returns the F-Curves' owner."""
+    key = obj.data.shape_keys
+    fcurves_owner = _ensure_fcurves_owner(key, staging)
+    for block, frame in staged:
+        fcurve = fcurves_owner.fcurves.new(_value_path(block.name))
+        staging.animation.fcurves.append(fcurve)
+        bridge.write_keyframes(fcurve, *_playback_keyframes(frame, step), interpolation="CONSTANT")
+    return fcurves_owner
+
+
+def _commit(obj: bpy.types.Object, fcurves_owner, earlier: list[str], staged, active_name: str | None) -> None:
+    """Drop the earlier bake (keys, F-Curves, drivers), give the staged keys their names; cannot be undone."""
+    key = obj.data.shape_keys
+    curves, drivers = _earlier_bake_curves(key, earlier)
+    for fcurve in curves:
+        fcurves_owner.fcurves.remove(fcurve)
+    for fcurve in drivers:
+        key.animation_data.drivers.remove(fcurve)
+    for name in earlier:
+        obj.shape_key_remove(key.key_blocks[name])
+    for block, frame in staged:
+        block.name = baked_key_name(frame)
+    index = key.key_blocks.find(active_name) if active_name is not None else -1
+    obj.active_shape_key_index = max(index, 0)
+
+
 def _bake_steps(
     obj: bpy.types.Object,
     scene: bpy.types.Scene,
@@ -393,14 +464,15 @@ def _bake_steps(
 ) -> Generator[int, None, BakeResult]:
     """The bake as a generator: yields the steps done (1 .. 2N) after each frame evaluated and each key staged.
 
-    Frames are evaluated ``chunk`` at a time into a (chunk, V, 3) float32
-    buffer, then staged as keys under temporary names (value 0, so they change
-    no later frame). After the last frame: keyframes, the optional modifier
-    switch-off, then the commit (earlier bake removed, staged keys renamed),
-    which cannot be interrupted. Closing the generator (`BakeJob.cancel`) or
-    any error before the commit undoes every staged change and puts the
-    frame, mute flags and modifiers back: the data is as before the bake.
-    Returns the BakeResult (as StopIteration.value).
+    Phases: frames are evaluated ``chunk`` at a time into a (chunk, V, 3)
+    float32 buffer (`_evaluate_chunk`: Blender and the kernel overlap),
+    then staged as keys under temporary names (value 0, so they change no
+    later frame). After the last frame: keyframes (`_write_playback`), the
+    optional modifier switch-off, then `_commit` (earlier bake removed, staged
+    keys renamed), which cannot be interrupted. Closing the generator
+    (`BakeJob.cancel`) or any error before the commit undoes every staged
+    change and puts the frame, mute flags and modifiers back: the data is as
+    before the bake. Returns the BakeResult (as StopIteration.value).
     """
     mesh = obj.data
     vertex_count = len(mesh.vertices)
@@ -408,9 +480,8 @@ def _bake_steps(
     active_name = obj.active_shape_key.name if obj.active_shape_key is not None else None
     earlier = [kb.name for _frame, kb in baked_keys(obj)]
     user_keys = _user_keys(obj)
-    seconds = {"evaluate": 0.0, "write": 0.0}
+    counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0}
     staged: list[tuple[bpy.types.ShapeKey, int]] = []
-    active_keys = 0
     resting = tuple(armatures_in_rest_position(obj))  # before disable_modifier turns the modifiers off
     done = 0
     try:
@@ -423,17 +494,12 @@ def _bake_steps(
             read_rig(obj, scene) as rig,
             _armature_modifiers_paused(obj),
         ):
-            evaluate = _frame_evaluator(rig, rest)
             buffer = np.empty((chunk, vertex_count, 3), np.float32)
-            seconds["evaluate"] += time.perf_counter() - started
+            frame_inputs = _frame_inputs(rig, rest)
+            counters["evaluate"] += time.perf_counter() - started
             for first in range(0, len(frames), chunk):
                 batch = frames[first : first + chunk]
-                for j, frame in enumerate(batch):
-                    started = time.perf_counter()
-                    scene.frame_set(frame)
-                    buffer[j] = evaluate(bpy.context.evaluated_depsgraph_get())
-                    active_keys = max(active_keys, _count_active(user_keys))
-                    seconds["evaluate"] += time.perf_counter() - started
+                for _ in _evaluate_chunk(scene, frame_inputs, buffer, batch, user_keys, counters):
                     done += 1
                     yield done
                 if first + chunk >= len(frames):
@@ -445,36 +511,20 @@ def _bake_steps(
                 for j, frame in enumerate(batch):
                     started = time.perf_counter()
                     staged.append((_stage_key(obj, staging, frame, buffer[j]), frame))
-                    seconds["write"] += time.perf_counter() - started
+                    counters["write"] += time.perf_counter() - started
                     done += 1
                     yield done
             del buffer
         started = time.perf_counter()
-        key = obj.data.shape_keys
-        fcurves_owner = _ensure_fcurves_owner(key, staging)
-        for block, frame in staged:
-            fcurve = fcurves_owner.fcurves.new(_value_path(block.name))
-            staging.animation.fcurves.append(fcurve)
-            bridge.write_keyframes(fcurve, *_playback_keyframes(frame, step), interpolation="CONSTANT")
+        fcurves_owner = _write_playback(obj, staging, staged, step)
         before = rig.modifiers_before.names if rig.modifiers_before is not None else ()
         disabled = _disable_armature_modifiers(obj, staging, before) if disable_modifier else []
     except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()
         raise
 
-    # Commit: drop the earlier bake, give the staged keys their names.
-    curves, drivers = _earlier_bake_curves(key, earlier)
-    for fcurve in curves:
-        fcurves_owner.fcurves.remove(fcurve)
-    for fcurve in drivers:
-        key.animation_data.drivers.remove(fcurve)
-    for name in earlier:
-        obj.shape_key_remove(key.key_blocks[name])
-    for block, frame in staged:
-        block.name = baked_key_name(frame)
-    index = key.key_blocks.find(active_name) if active_name is not None else -1
-    obj.active_shape_key_index = max(index, 0)
-    seconds["write"] += time.perf_counter() - started
+    _commit(obj, fcurves_owner, earlier, staged, active_name)
+    counters["write"] += time.perf_counter() - started
 
     if disable_modifier and any(d.modifier is None for d in deforming_armatures(obj)):
         disabled.append("(the armature parent still deforms: unparent or change its parent type)")
@@ -484,10 +534,10 @@ def _bake_steps(
         vertex_count=vertex_count,
         replaced_keys=len(earlier),
         added_basis=staging.added_basis,
-        active_user_keys=active_keys,
+        active_user_keys=counters["active_keys"],
         disabled_modifiers=tuple(disabled),
-        evaluate_seconds=seconds["evaluate"],
-        write_seconds=seconds["write"],
+        evaluate_seconds=counters["evaluate"],
+        write_seconds=counters["write"],
         shared_with=tuple(other_users(obj)),
         resting_armatures=resting,
     )

@@ -9,14 +9,20 @@ column; `read_matrices` returns them row-major, as mathutils prints them.
 
 Vertex groups have no bulk accessor in the Python API (walking
 ``vertex.groups`` costs about 1.4 s per 500k vertices). `DeformInputReader`
-reads them through a Geometry Nodes evaluation instead: a temporary object
-sharing the mesh copies each group into a named float attribute, which then
-comes back with one ``foreach_get`` per group.
+writes the mesh alone to a temporary .blend file (``bpy.data.libraries.write``)
+and parses its deform weights with numpy (`vblend_addon.blend_file`): one pass
+per weight, whatever the number of groups (measured at 500k vertices, 4
+weights each: about 0.3 s at 64 or 256 groups, against 0.56 s and 2.4 s for
+the Geometry Nodes route). Where that route does not apply (linked or
+edit-mode meshes, a file laid out otherwise) it falls back to a Geometry Nodes
+evaluation: a temporary object sharing the mesh copies each group into a
+named float attribute, which then comes back with one ``foreach_get`` per group.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,7 +30,7 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
-from ..vblend_addon import blend_file
+from ..vblend_addon.blend_file import BlendFileLayoutError, DeformWeights, read_deform_weights
 from ..vblend_addon.errors import InvalidRigError
 from . import compat
 from .names import GROUP_REWRITE_NAME, GROUP_SORT_PREFIX, READ_RENAME_PREFIX, TEMP_PREFIX
@@ -172,12 +178,71 @@ def _readable_group_names(obj: bpy.types.Object, group_names: list[str]) -> Iter
             obj.vertex_groups[temp].name = name
 
 
+def read_weights_from_blend_file(obj: bpy.types.Object) -> DeformWeights | None:
+    """Every vertex-group weight of the mesh, from a temporary .blend file holding only the mesh.
+
+    None where the route does not apply: a linked or overridden mesh (it would
+    be written as a reference), edit mode (the edit mesh is not written), or a
+    file not laid out as expected. The file lives in a new temporary folder,
+    removed before returning; the mesh and the scene are not changed.
+    """
+    mesh = obj.data
+    if mesh.library is not None or mesh.override_library is not None or mesh.is_editmode:
+        return None
+    folder = tempfile.mkdtemp(prefix=TEMP_PREFIX + "_weights_")
+    try:
+        path = os.path.join(folder, "mesh.blend")
+        bpy.data.libraries.write(path, {mesh}, path_remap="NONE", fake_user=False, compress=False)
+        # Mapped, not read: only the pages parsed are loaded (shape keys, also in the file, are skipped).
+        data = np.memmap(path, np.uint8, mode="r")
+        try:
+            weights = read_deform_weights(data, len(mesh.vertices))
+        finally:
+            del data
+    except (OSError, RuntimeError, ValueError, BlendFileLayoutError):
+        return None
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    if weights.groups.size and int(weights.groups.max()) >= len(obj.vertex_groups):
+        return None  # an index past the groups: Blender ignores it, but this read would need to say so
+    return weights
+
+
+def _scatter_weights(found: DeformWeights, group_rows: np.ndarray, out: np.ndarray, by_group: bool) -> bool:
+    """Write each weight of a wanted group into ``out``; False when a vertex lists a group twice.
+
+    group_rows : (groups,) int32, the row (or column) of ``out`` for each
+                 vertex-group index, -1 for a group not wanted
+    out        : (G, V) float32 when ``by_group``, else (V, G), zeros, C-contiguous
+    """
+    rows = group_rows[found.groups]
+    vertices = found.vertices()
+    values = found.weights
+    keep = rows >= 0
+    if not keep.all():
+        rows, vertices, values = rows[keep], vertices[keep], values[keep]
+    del keep
+    # One int64 flat index: a tuple index would convert both arrays to intp.
+    if by_group:
+        flat = np.multiply(rows, out.shape[1], dtype=np.int64)
+        flat += vertices
+    else:
+        flat = np.multiply(vertices, out.shape[1], dtype=np.int64)
+        flat += rows
+    del rows, vertices
+    target = out.reshape(-1)
+    target[flat] = values
+    # Blender reads the first of duplicate entries; a duplicate is the only way a value can be overwritten.
+    return bool((target[flat].view(np.uint32) == values.view(np.uint32)).all())
+
+
 class DeformInputReader:
     """Reads what an Armature modifier receives: coordinates after shape keys, and group weights.
 
-    A temporary object shares the mesh (so shape keys evaluate exactly as
-    Blender evaluates them) and is removed by `close`; use it as a context
-    manager. The mesh itself is never written.
+    Weights come from `read_weights_from_blend_file`, else from Geometry Nodes. A temporary object shares the mesh (so shape
+    keys evaluate exactly as Blender evaluates them; made only when needed)
+    and is removed by `close`; use it as a context manager. The mesh itself
+    is never written.
     """
 
     def __init__(self, obj: bpy.types.Object, scene: bpy.types.Scene):
@@ -185,6 +250,8 @@ class DeformInputReader:
         self._scene = scene
         self._probe: bpy.types.Object | None = None
         self._tree: bpy.types.NodeTree | None = None
+        self._file_declined = False
+        self._stored_positions: np.ndarray | None = None
 
     def __enter__(self) -> DeformInputReader:
         return self
@@ -208,8 +275,45 @@ class DeformInputReader:
         keys = self._source.data.shape_keys
         return keys is not None and len(keys.key_blocks) > 0
 
+    def _weights_from_file(self) -> DeformWeights | None:
+        """The mesh's weights through `read_weights_from_blend_file`; None once that route has not applied.
+
+        Read anew by each call, not kept: holding them would add 40 bytes a
+        vertex to every operator's peak for the rare second read.
+        """
+        if self._file_declined:
+            return None
+        found = read_weights_from_blend_file(self._source)
+        self._file_declined = found is None
+        return found
+
+    def _group_rows(self, group_names: list[str]) -> np.ndarray | None:
+        """(groups,) int32: each vertex-group index's position in ``group_names`` (-1: not wanted); None on repeats."""
+        rows = np.full(len(self._source.vertex_groups), -1, np.int32)
+        for position, name in enumerate(group_names):
+            group = self._source.vertex_groups.get(name)
+            if group is not None:
+                if rows[group.index] >= 0:
+                    return None
+                rows[group.index] = position
+        return rows
+
+    def _scattered(self, group_names: list[str], by_group: bool) -> np.ndarray | None:
+        """The weights laid out (G, V) or (V, G) from the file route; None where it does not apply."""
+        found = self._weights_from_file() if group_names else None
+        rows = self._group_rows(group_names) if found is not None else None
+        if rows is None:
+            return None
+        vertex_count = len(self._source.data.vertices)
+        shape = (len(group_names), vertex_count) if by_group else (vertex_count, len(group_names))
+        out = np.zeros(shape, np.float32)
+        return out if _scatter_weights(found, rows, out, by_group) else None
+
     def read_weights(self, group_names: list[str]) -> np.ndarray:
         """(V, G) float32: each named vertex group's weights, 0 where a vertex is not in it."""
+        weights = self._scattered(group_names, by_group=False)
+        if weights is not None:
+            return weights
         return np.ascontiguousarray(self.read_group_weights(group_names).T)
 
     def read_group_weights(self, group_names: list[str]) -> np.ndarray:
@@ -217,18 +321,45 @@ class DeformInputReader:
 
         Blender's own layout for a read: one contiguous row per group, no transpose.
         """
+        weights = self._scattered(group_names, by_group=True)
+        if weights is not None:
+            return weights
         weights = np.zeros((len(group_names), len(self._source.data.vertices)), np.float32)
-        for _block in self.group_weight_blocks(group_names, out=weights):
+        for _block in self._node_weight_blocks(group_names, out=weights):
             pass
         return weights
 
     def group_weight_blocks(self, group_names: list[str], out: np.ndarray | None = None) -> Iterator[np.ndarray]:
-        """The groups' weights as consecutive (g, V) float32 blocks of rows, one per Geometry Nodes evaluation.
+        """The groups' weights as consecutive (g, V) float32 blocks of at most `_GROUPS_PER_EVALUATION` rows.
 
         out : (G, V) float32 or None; given, the blocks are its row slices
               (filled in place), else each block is new (the whole (G, V) is
               never held)
         """
+        vertex_count = len(self._source.data.vertices)
+        if not group_names or vertex_count == 0:
+            return
+        found = self._weights_from_file()
+        rows = self._group_rows(group_names) if found is not None else None
+        first = 0
+        if rows is not None:
+            for first in range(0, len(group_names), _GROUPS_PER_EVALUATION):
+                count = min(_GROUPS_PER_EVALUATION, len(group_names) - first)
+                block = np.zeros((count, vertex_count), np.float32)  # contiguous, for the flat scatter
+                batch_rows = np.where((rows >= first) & (rows < first + count), rows - first, -1)
+                if not _scatter_weights(found, batch_rows, block, by_group=True):
+                    break  # a vertex lists a group twice: Geometry Nodes reads these groups as Blender does
+                if out is not None:
+                    out[first : first + count] = block
+                    block = out[first : first + count]
+                yield block
+            else:
+                return
+        rest = out[first:] if out is not None else None
+        yield from self._node_weight_blocks(group_names[first:], rest)
+
+    def _node_weight_blocks(self, group_names: list[str], out: np.ndarray | None = None) -> Iterator[np.ndarray]:
+        """`group_weight_blocks` through Geometry Nodes: one evaluation per `_GROUPS_PER_EVALUATION` groups."""
         vertex_count = len(self._source.data.vertices)
         if not group_names or vertex_count == 0:
             return
@@ -257,11 +388,21 @@ class DeformInputReader:
             yield block
 
     def read_input_positions(self, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
-        """(V, 3) float32: mesh-local coordinates after shape keys, at the depsgraph's frame."""
+        """(V, 3) float32: mesh-local coordinates after shape keys, at the depsgraph's frame.
+
+        Without shape keys: the stored positions, read once per reader and read-only.
+        """
         if not self.has_shape_keys:
-            return read_positions(self._source.data)
-        probe = self._ensure_probe()
-        return read_evaluated_positions(probe, depsgraph)
+            # The same on every frame: read once, shared read-only.
+            if self._stored_positions is None:
+                self._stored_positions = read_positions(self._source.data)
+                self._stored_positions.flags.writeable = False
+            return self._stored_positions
+        if self._probe is None:
+            # A probe linked just now is not in the depsgraph yet: evaluate it before reading.
+            self._ensure_probe()
+            depsgraph.update()
+        return read_evaluated_positions(self._probe, depsgraph)
 
     def close(self) -> None:
         if self._tree is not None:
@@ -657,23 +798,12 @@ def write_attribute(mesh: bpy.types.Mesh, name: str, domain: str, data_type: str
     return attribute
 
 
-def read_weight_lists(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def read_weight_lists(obj: bpy.types.Object) -> DeformWeights | None:
     """Each vertex's weight list in Blender's order (the order Preserve Volume adds it in), or None.
 
-    returns : counts (V,) int64, groups (N,) int32 (vertex-group indices),
-              weights (N,) float32, the lists one after another
-
-    The API reads the list only vertex by vertex; a .blend of the mesh alone,
-    written to a temporary folder and removed, holds it whole
-    (`vblend_addon.blend_file`). None for linked data, or a file not laid out
-    as expected.
+    The lists come from `read_weights_from_blend_file`, which keeps each
+    vertex's own order (dvert order); None where that route does not apply.
     """
-    mesh = obj.data
-    if mesh.library is not None or not obj.vertex_groups:
+    if not obj.vertex_groups:
         return None
-    with tempfile.TemporaryDirectory(prefix=TEMP_PREFIX) as folder:
-        path = os.path.join(folder, "mesh.blend")
-        bpy.data.libraries.write(path, {mesh}, path_remap="NONE", fake_user=False, compress=False)
-        with open(path, "rb") as file:
-            data = file.read()
-    return blend_file.weight_lists(data, len(mesh.vertices))
+    return read_weights_from_blend_file(obj)

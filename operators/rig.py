@@ -756,7 +756,7 @@ def _influences_in_join_order(obj, deform_groups: list[int], influences: Influen
     lists = bridge.read_weight_lists(obj)
     if lists is None:
         return None
-    counts, groups, weights = lists
+    counts, groups, weights = lists.counts, lists.groups, lists.weights
     vertex_count = influences.vertex_count
     bone_of_group = np.full(group_count + 1, -1, np.int64)
     bone_of_group[deform_groups] = np.arange(len(deform_groups))

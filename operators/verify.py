@@ -10,6 +10,7 @@ from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.metrics import bounding_diagonal
+from ..vblend_addon.parallel import Overlap
 from ..vblend_addon.verification import (
     DEFAULT_TOLERANCE,
     VerifyReport,
@@ -65,9 +66,13 @@ def verify_job(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERAN
 
 
 def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE):
-    """`verify_object` as steps (operators/jobs.py): yields after each frame compared, returns the VerifyReport.
+    """`verify_object` as steps (operators/jobs.py): yields after each frame read, returns the VerifyReport.
 
-    It writes nothing: closing it puts the frame and the paused modifiers back.
+    Frame by frame: Blender sets frame f + 1 (its Armature modifier) while
+    vblend's kernel and the comparison of frame f run on a worker
+    (`parallel.Overlap`, which joins its worker before each step returns, so
+    no thread runs across a yield); frames are compared in order. It writes
+    nothing: closing it puts the frame and the paused modifiers back.
     """
     tolerance = require_tolerance(tolerance, "Verify")
     require_mesh(obj)
@@ -75,15 +80,20 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
     diagonal = bounding_diagonal(rest)
     vertex_max = np.zeros(len(rest), np.float32)
     results = []
-    max_abs = float(np.abs(rest).max()) if rest.size else 0.0
+    largest = [float(np.abs(rest).max()) if rest.size else 0.0]
     with restored_frame(scene), read_rig(obj, scene) as rig, viewport_disabled(obj, rig.trailing_modifiers):
         rig.stack.track_order = True  # Preserve Volume: which vertices the weight order could matter for
-        for frame in frames:
+
+        def read_frame(frame: int):
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
             _require_evaluated(obj, depsgraph)
             reference = bridge.read_evaluated_positions(obj, depsgraph)
-            ours = rig.evaluate(depsgraph)
+            return frame, reference, rig.input_positions(depsgraph), rig.poses(depsgraph)
+
+        def compare(item) -> None:
+            frame, reference, positions, poses = item
+            ours = rig.stack.evaluate(positions, poses)
             if reference.shape != ours.shape:
                 raise InvalidRigError(
                     f"Mesh '{obj.name}': Blender's result has {len(reference)} vertices and vblend's {len(ours)}: "
@@ -92,8 +102,13 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
             distances = displacements(reference, ours)
             results.append(frame_error(frame, reference, ours, diagonal, distances))
             np.maximum(vertex_max, distances, out=vertex_max)  # NaN stays NaN: shown red
-            max_abs = max(max_abs, _largest_finite(reference))
+            largest[0] = max(largest[0], _largest_finite(reference))
+
+        pipeline = Overlap(compare)
+        for frame in frames:
+            pipeline.step(lambda frame=frame: read_frame(frame))
             yield
+        pipeline.flush()
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
         after = rig.trailing_modifiers
@@ -107,7 +122,7 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
             }
             for i, found in sorted(rig.stack.order_sensitive.items())
         )
-    report = build_report(obj.name, labels, rest, results, tolerance, ignored, max_abs, vertex_max)
+    report = build_report(obj.name, labels, rest, results, tolerance, ignored, largest[0], vertex_max)
     return dataclasses.replace(report, modifiers_not_compared=after, preserve_volume_order=order)
 
 
@@ -119,7 +134,8 @@ def _largest_finite(positions: np.ndarray) -> float:
     """Largest |coordinate| of (V, 3) positions, ignoring NaN and infinities."""
     if positions.size == 0:
         return 0.0
-    largest = float(np.abs(positions).max())
+    # Two reductions, no (V, 3) |x| array per frame; NaN or infinity falls through to the filter.
+    largest = max(float(positions.max()), -float(positions.min()))
     if np.isfinite(largest):
         return largest
     finite = positions[np.isfinite(positions)]

@@ -1,151 +1,252 @@
-"""Each vertex's weight list in Blender's own order, from the bytes of a .blend file.
+"""Vertex-group weights from a .blend file Blender wrote, parsed with numpy.
 
-Blender adds a vertex's dual quaternions (Preserve Volume) in the order of its
-weight list (``MDeformVert.dw``), the order the vertex joined its groups. The
-Python API reads that list only vertex by vertex; a .blend file of the mesh
-holds it whole: the mesh's ``MDeformVert`` array (dw pointer, totweight,
-flag), then one ``MDeformWeight`` block (def_nr, weight) per vertex with
-weights, in vertex order (BKE_defvert_blend_write).
+Blender's Python API has no bulk accessor for vertex-group weights. A .blend
+file holding one mesh (``bpy.data.libraries.write``) has them as Blender
+keeps them in memory: one ``MDeformVert`` array (each vertex's pointer to its
+``MDeformWeight`` list and its count, ``totweight``), then each vertex's list
+as its own block, in vertex order (BKE_defvert_blend_write). Each weight is
+``(def_nr, weight)``: the index of the vertex group on the mesh and the
+weight, in the vertex's own order (dvert order). Reading them costs one pass
+per weight, whatever the number of groups.
 
-`weight_lists` finds those blocks (file header, block headers, the SDNA's
-struct indices and sizes) and gathers every entry with numpy: the blocks'
-offsets follow from the totweights, and every block header is checked against
-the pointer and length it must have. Anything unexpected returns None (the
-caller then says what it cannot reproduce), never a guess.
-
-Both header forms are read: ``BLENDER-v402`` (12 bytes, 24-byte block
-headers: code, len, old, SDNAnr, nr) and ``BLENDER17-01v0500`` (17 bytes,
-32-byte headers: code, SDNAnr, old, len, nr). Little-endian, 64-bit pointers.
+Struct layouts come from the file's own SDNA (its DNA1 block), block headers
+from the file header: the legacy 12-byte header with 24-byte headers
+(``SmallBHead8``, up to Blender 4.x) and the 17-byte one with 32-byte headers
+(``LargeBHead8``, 5.0 on); 4-byte pointers and big-endian files are refused.
+Every weight block is checked against its vertex (block code, struct, count,
+and the address the vertex points at): anything unexpected raises
+`BlendFileLayoutError`, so the caller can take another route.
 """
 
 from __future__ import annotations
 
-import struct
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["weight_lists"]
-
-_SMALL = np.dtype([("code", "S4"), ("len", "<i4"), ("old", "<u8"), ("sdna", "<i4"), ("nr", "<i4")])
-_LARGE = np.dtype([("code", "S4"), ("sdna", "<i4"), ("old", "<u8"), ("len", "<i8"), ("nr", "<i8")])
-_DEFORM_VERT = np.dtype([("dw", "<u8"), ("totweight", "<i4"), ("flag", "<i4")])
-_DEFORM_WEIGHT = np.dtype([("def_nr", "<u4"), ("weight", "<f4")])
+__all__ = ["BlendFileLayoutError", "DeformWeights", "read_deform_weights"]
 
 
-def _layout(data: bytes) -> tuple[int, np.dtype] | None:
-    """(header length, block header dtype) for a little-endian 64-bit file, else None."""
-    if data[:7] != b"BLENDER":
-        return None
-    if data[7:12] == b"17-01" and data[12:13] == b"v":
-        return 17, _LARGE
-    if data[7:9] == b"-v":
-        return 12, _SMALL
-    return None
+_DATA = np.uint64(int.from_bytes(b"DATA", "little"))
 
 
-def _struct_indices(data: bytes, header: np.dtype, names: tuple[str, ...]) -> dict[str, tuple[int, int]] | None:
-    """{struct name: (SDNA index, size)} from the file's DNA1 block, for ``names``."""
-    at = data.rfind(b"DNA1")
-    if at < 0:
-        return None
-    payload = at + header.itemsize
-    if data[payload : payload + 8] != b"SDNANAME":
-        return None
-    pos = payload + 8
-
-    def align(p: int) -> int:  # to 4 bytes from the start of the SDNA, not of the file
-        return payload + ((p - payload + 3) & ~3)
-
-    def strings(p: int) -> tuple[list[bytes], int]:
-        (count,) = struct.unpack_from("<i", data, p)
-        p += 4
-        found = []
-        for _ in range(count):  # the SDNA's names and types, not vertices
-            end = data.index(b"\0", p)
-            found.append(data[p:end])
-            p = end + 1
-        return found, align(p)
-
-    _names, pos = strings(pos)
-    if data[pos : pos + 4] != b"TYPE":
-        return None
-    types, pos = strings(pos + 4)
-    if data[pos : pos + 4] != b"TLEN":
-        return None
-    lengths = np.frombuffer(data, "<i2", len(types), pos + 4)
-    pos = align(pos + 4 + 2 * len(types))
-    if data[pos : pos + 4] != b"STRC":
-        return None
-    (count,) = struct.unpack_from("<i", data, pos + 4)
-    pos += 8
-    wanted = {name.encode(): name for name in names}
-    found = {}
-    for index in range(count):
-        type_index, fields = struct.unpack_from("<hh", data, pos)
-        name = wanted.get(types[type_index])
-        if name is not None:
-            found[name] = (index, int(lengths[type_index]))
-        pos += 4 + 4 * fields
-    return found if len(found) == len(names) else None
+class BlendFileLayoutError(ValueError):
+    """The file is not laid out as this reader expects (not a user error: take another route)."""
 
 
-def weight_lists(data: bytes, vertex_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Each vertex's weight list, in Blender's order, from a .blend holding one mesh of ``vertex_count`` vertices.
+@dataclass(frozen=True)
+class DeformWeights:
+    """Every weight of a mesh, vertex by vertex in dvert order.
 
-    returns : counts (V,) int64, the length of each vertex's list; groups (N,)
-              int32 and weights (N,) float32, the lists one after another
-              (vertex 0's first); None when the file is not laid out as expected
+    counts  : (V,) int64, the weights each vertex has (``totweight``)
+    groups  : (N,) int32, each weight's vertex-group index (``def_nr``), N = counts.sum()
+    weights : (N,) float32
     """
-    layout = _layout(data)
-    if layout is None:
-        return None
-    offset, header = layout
-    structs = _struct_indices(data, header, ("MDeformVert", "MDeformWeight"))
-    if structs is None or structs["MDeformVert"][1] != 16 or structs["MDeformWeight"][1] != 8:
-        return None
-    vert_index, weight_index = structs["MDeformVert"][0], structs["MDeformWeight"][0]
-    size = header.itemsize
-    # The few blocks before the deform verts (the mesh, its other arrays): walked one by one.
-    while offset + size <= len(data):
-        block = np.frombuffer(data, header, 1, offset)[0]
-        if block["code"] == b"ENDB":
-            return None
-        if block["code"] == b"DATA" and block["sdna"] == vert_index and block["nr"] == vertex_count:
-            break
-        offset += size + int(block["len"])
+
+    counts: np.ndarray
+    groups: np.ndarray
+    weights: np.ndarray
+
+    @property
+    def vertex_count(self) -> int:
+        return self.counts.shape[0]
+
+    def vertices(self) -> np.ndarray:
+        """(N,) int32: each weight's vertex."""
+        return np.repeat(np.arange(self.vertex_count, dtype=np.int32), self.counts)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    header_size: int
+    large: bool  # LargeBHead8: code, SDNAnr, old, len (int64), nr (int64)
+
+
+def _layout(data: np.ndarray) -> tuple[_Layout, int]:
+    """(block header layout, offset of the first block) from the file header."""
+    head = bytes(data[:17])
+    if not head.startswith(b"BLENDER"):
+        raise BlendFileLayoutError("not an uncompressed .blend file")
+    if head[7:8] in (b"-", b"_"):
+        if head[7:8] != b"-" or head[8:9] != b"v":
+            raise BlendFileLayoutError("only little-endian files with 8-byte pointers are read")
+        return _Layout(24, False), 12
+    if head[7:9] == b"17" and head[9:12] == b"-01" and head[12:13] == b"v":
+        return _Layout(32, True), 17
+    raise BlendFileLayoutError(f"unknown file header {head!r}")
+
+
+def _header(data: np.ndarray, at: int, layout: _Layout) -> tuple[bytes, int, int, int, int]:
+    """(code, SDNA index, old address, length, count) of the block header at ``at``."""
+    raw = data[at : at + layout.header_size]
+    if raw.size < layout.header_size:
+        raise BlendFileLayoutError("the file ends inside a block header")
+    code = bytes(raw[:4])
+    if layout.large:
+        sdna, = raw[4:8].view("<i4")
+        old, = raw[8:16].view("<u8")
+        length, count = raw[16:32].view("<i8")
     else:
-        return None
-    if int(block["len"]) != 16 * vertex_count:
-        return None
-    verts = np.frombuffer(data, _DEFORM_VERT, vertex_count, offset + size)
-    after = offset + size + 16 * vertex_count
-    raw = np.frombuffer(data, np.uint8)
-    for has in ((verts["dw"] != 0) & (verts["totweight"] > 0), verts["dw"] != 0):
-        counts = np.where(has, verts["totweight"], 0).astype(np.int64)
-        written = counts[has]
-        if written.size == 0:
-            return counts, np.zeros(0, np.int32), np.zeros(0, np.float32)
-        blocks = size + 8 * written
-        end = after + int(blocks.sum())
-        if end > len(data):
+        length, = raw[4:8].view("<i4")
+        old, = raw[8:16].view("<u8")
+        sdna, count = raw[16:24].view("<i4")
+    return code, int(sdna), int(old), int(length), int(count)
+
+
+def _sdna(data: np.ndarray, layout: _Layout) -> dict[str, tuple[int, int, dict[str, int]]]:
+    """struct name -> (SDNA index, size, field name -> byte offset), from the DNA1 block."""
+    # The DNA1 block is written last but one: look in the file's tail first.
+    tail = min(data.size, 1 << 23)
+    raw = data[-tail:].tobytes()
+    start = raw.rfind(b"SDNANAME")
+    if start < 0 and tail < data.size:
+        raw = data.tobytes()
+        start = raw.rfind(b"SDNANAME")
+    if start < layout.header_size or raw[start - layout.header_size : start - layout.header_size + 4] != b"DNA1":
+        raise BlendFileLayoutError("no DNA1 block")
+    at = start + 4
+
+    def align(offset: int) -> int:
+        # Padding in the SDNA is relative to its start, not to the file's.
+        return start + ((offset - start + 3) & ~3)
+
+    def table(tag: bytes) -> list[str]:
+        nonlocal at
+        at = align(at)
+        if raw[at : at + 4] != tag:
+            raise BlendFileLayoutError(f"DNA1 block without {tag!r}")
+        count = int.from_bytes(raw[at + 4 : at + 8], "little")
+        at += 8
+        items = []
+        for _ in range(count):
+            end = raw.index(b"\0", at)
+            items.append(raw[at:end].decode("latin-1"))
+            at = end + 1
+        return items
+
+    names, types = table(b"NAME"), table(b"TYPE")
+    at = align(at)
+    if raw[at : at + 4] != b"TLEN":
+        raise BlendFileLayoutError("DNA1 block without TLEN")
+    lengths = np.frombuffer(raw, "<i2", len(types), at + 4)
+    at = align(at + 4 + 2 * len(types))
+    if raw[at : at + 4] != b"STRC":
+        raise BlendFileLayoutError("DNA1 block without STRC")
+    struct_count = int.from_bytes(raw[at + 4 : at + 8], "little")
+    at += 8
+    wanted = {"MDeformVert", "MDeformWeight"}
+    found = {}
+    for index in range(struct_count):
+        type_index, field_count = np.frombuffer(raw, "<i2", 2, at)
+        fields = np.frombuffer(raw, "<i2", 2 * int(field_count), at + 4).reshape(-1, 2)
+        at += 4 + 4 * int(field_count)
+        name = types[type_index]
+        if name not in wanted:
             continue
-        # Header bytes and payload bytes of the run of blocks, told apart by a running sum
-        # (one byte per byte of the run, never a (blocks, bytes) index array).
-        starts = np.concatenate(([0], np.cumsum(blocks)[:-1]))
-        edges = np.zeros(end - after + 1, np.int8)
-        edges[starts] = 1
-        np.subtract.at(edges, starts + size, 1)
-        is_header = np.cumsum(edges[:-1], dtype=np.int8).astype(bool)
-        run = raw[after:end]
-        heads = run[is_header].view(header)
-        if not (
-            (heads["code"] == b"DATA").all()
-            and (heads["old"] == verts["dw"][has]).all()
-            and (heads["len"] == 8 * written).all()
-            and (heads["nr"] == written).all()
-            and (heads["sdna"] == weight_index).all()
-        ):
-            continue
-        entries = run[~is_header].view(_DEFORM_WEIGHT)
-        return counts, entries["def_nr"].astype(np.int32), entries["weight"].astype(np.float32)
-    return None
+        offsets, offset = {}, 0
+        for field_type, field_name in fields:
+            text = names[field_name]
+            size = 8 if text.startswith(("*", "(*")) else int(lengths[field_type])
+            for dim in text.split("[")[1:]:
+                size *= int(dim.rstrip("]"))
+            offsets[text.split("[")[0].lstrip("*")] = offset
+            offset += size
+        found[name] = (index, int(lengths[type_index]), offsets)
+    if set(found) != wanted:
+        raise BlendFileLayoutError("the SDNA has no MDeformVert or MDeformWeight")
+    return found
+
+
+def read_deform_weights(data: np.ndarray, vertex_count: int) -> DeformWeights:
+    """Every vertex-group weight of the one mesh in a .blend file.
+
+    data         : (bytes,) uint8, the whole uncompressed file
+    vertex_count : V, the mesh's vertex count (finds its MDeformVert array)
+    returns      : DeformWeights; all counts 0 when the mesh has no weights
+
+    Raises BlendFileLayoutError when the file is not as expected.
+    """
+    data = np.asarray(data, np.uint8)
+    layout, at = _layout(data)
+    sdna = _sdna(data, layout)
+    dvert_index, dvert_size, dvert_fields = sdna["MDeformVert"]
+    weight_index, weight_size, weight_fields = sdna["MDeformWeight"]
+    if weight_size != 8 or weight_fields != {"def_nr": 0, "weight": 4}:
+        raise BlendFileLayoutError(f"unexpected MDeformWeight layout {weight_fields} ({weight_size} bytes)")
+    if "dw" not in dvert_fields or "totweight" not in dvert_fields:
+        raise BlendFileLayoutError(f"unexpected MDeformVert layout {dvert_fields}")
+
+    # The few blocks before the dvert array are walked one by one.
+    while True:
+        code, sdna_index, _old, length, count = _header(data, at, layout)
+        if code == b"ENDB":
+            return DeformWeights(np.zeros(vertex_count, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32))
+        if code == b"DATA" and sdna_index == dvert_index and count == vertex_count:
+            break
+        at += layout.header_size + length
+    body = at + layout.header_size
+    if length != dvert_size * vertex_count or body + length > data.size:
+        raise BlendFileLayoutError("the MDeformVert block has an unexpected length")
+    dverts = data[body : body + length].reshape(vertex_count, dvert_size)
+    pointers = dverts[:, dvert_fields["dw"] : dvert_fields["dw"] + 8].copy().view("<u8").ravel()
+    counts = dverts[:, dvert_fields["totweight"] : dvert_fields["totweight"] + 4].copy().view("<i4").ravel()
+    counts = counts.astype(np.int64)
+    if (counts < 0).any():
+        raise BlendFileLayoutError("a negative totweight")
+
+    # Then one block per vertex with weights, in vertex order, back to back:
+    # headers are 24 or 32 bytes and weights 8, so the run is 8-byte words.
+    written = (pointers != 0) & (counts > 0)
+    header_words = layout.header_size // 8
+    block_words = np.where(written, header_words + counts, 0)
+    starts = np.cumsum(block_words) - block_words  # each vertex's header, in words after the dvert array
+    word_count = int(block_words.sum())
+    first = body + length
+    if first + 8 * word_count > data.size:
+        raise BlendFileLayoutError("the weight blocks run past the end of the file")
+    # A view, aligned or not: no copy of the weights.
+    words = np.frombuffer(data, "<u8", word_count, first)
+    listed = starts[written]
+    _check_weight_blocks(words, listed, pointers[written], counts[written], weight_index, layout)
+
+    counts = np.where(written, counts, 0)
+    # Every word that is not a block header is one weight, in vertex order: (def_nr, weight) as two uint32.
+    is_weight = np.ones(word_count, bool)
+    for c in range(header_words):
+        is_weight[listed + c] = False
+    pairs = words[is_weight].view(np.uint32).reshape(-1, 2)
+    del is_weight
+    groups = pairs[:, 0].astype(np.int32)
+    weights = pairs[:, 1].view(np.float32).copy()
+    return DeformWeights(counts, groups, weights)
+
+
+def _check_weight_blocks(words, starts, pointers, counts, weight_index, layout) -> None:
+    """Every expected weight block header is there: DATA, MDeformWeight, the count and the address.
+
+    words  : (W,) uint64, the blocks after the dvert array
+    starts : (n,) int64, each listed vertex's header word
+    """
+    if not starts.size:
+        return
+    # One header word at a time: a few bytes per vertex, not a (n, 4) table.
+    ok = np.ones(starts.size, bool)
+
+    def field(word: int, part: str | None) -> np.ndarray:
+        values = words[starts + word]
+        if part == "low":
+            return values & np.uint64(0xFFFFFFFF)
+        if part == "high":
+            return values >> np.uint64(32)
+        return values
+
+    expected_count = counts.astype(np.uint64)
+    if layout.large:  # code, SDNAnr | old | len | nr
+        checks = [((0, "low"), _DATA), ((0, "high"), weight_index), ((2, None), 8 * expected_count), ((3, None), expected_count)]
+    else:  # code, len | old | SDNAnr, nr
+        checks = [((0, "low"), _DATA), ((0, "high"), 8 * expected_count), ((2, "low"), weight_index), ((2, "high"), expected_count)]
+    checks.append(((1, None), pointers))
+    for (word, part), expected in checks:
+        ok &= field(word, part) == expected
+    if not ok.all():
+        raise BlendFileLayoutError(f"weight block {int(np.argmin(ok))} is not where its vertex says")
