@@ -100,12 +100,13 @@ def test_verify_runs_on_the_open_file_like_blender_b(cli, rigs_dir, tmp_path):
 
 
 def test_verify_over_tolerance_exits_1_and_worst_code_wins(vb, cli, rigs_dir, tmp_path, monkeypatch):
-    real = vb.operators.verify.verify_object
+    real = vb.operators.verify.verify_steps
 
     def strict(*args, **kwargs):
-        return dataclasses.replace(real(*args, **kwargs), allowed_error=0.0)
+        report = yield from real(*args, **kwargs)
+        return dataclasses.replace(report, allowed_error=0.0)
 
-    monkeypatch.setattr(vb.operators.verify, "verify_object", strict)
+    monkeypatch.setattr(vb.operators.verify, "verify_steps", strict)
     code, lines = run(cli, tmp_path, "verify", str(rigs_dir / SIMPLE))
     assert code == 1
     assert lines[0]["exit_code"] == 1 and lines[0]["passed"] is False and lines[0]["error"] is None
