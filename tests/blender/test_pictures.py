@@ -92,7 +92,7 @@ def test_demo_render_writes_every_rig_s_pictures(vb, tmp_path):
     code = vb.operators.cli.main(["demo", "--render", str(pictures), "--output", str(exports), "--json", str(lines)])
     assert code == 0
     written = [p for line in map(json.loads, lines.read_text().splitlines()) for o in line["objects"] for p in o["pictures"]]
-    rigs = [name for name, *_rig in vb.operators.cli.DEMO_RIGS]
+    rigs = [name for name, *_rig in vb.operators.demo.DEMO_RIGS]
     assert sorted(written) == sorted(str(pictures / f"{r}_{kind}.png") for r in rigs for kind in ("capping_error", "palette"))
     for path in written:
         assert_not_blank(vb, path, min_colours=2)
