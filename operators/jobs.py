@@ -25,6 +25,7 @@ from collections.abc import Callable, Generator
 import bpy
 
 from ..vblend_addon.errors import VBlendError
+from ..vblend_addon.parallel import stoppable
 from .common import guarded
 
 __all__ = ["Offload", "StepJob", "run_steps", "ModalJobOperator"]
@@ -40,8 +41,10 @@ class Offload:
 
     In the modal path it runs on a worker thread (numpy releases the GIL), so
     the UI keeps answering, Esc included, during a long capping or partition;
-    otherwise it runs in place. A cancel while it runs unwinds the generator
-    at once; the worker's result, when it comes, is dropped.
+    otherwise it runs in place. A cancel while it runs asks the work to stop
+    (`parallel.stoppable`: the engine's chunked loops check it before each
+    chunk), waits for the worker to end, then unwinds the generator: no
+    thread is left running once the operator has returned.
     """
 
     def __init__(self, work: Callable[[], object]):
@@ -54,10 +57,12 @@ class _Worker(threading.Thread):
         self._work = work
         self.result = None
         self.error: BaseException | None = None
+        self.stop = threading.Event()  # set by a cancel: the work stops at its next chunk
 
     def run(self) -> None:
         try:
-            self.result = self._work()
+            with stoppable(self.stop):
+                self.result = self._work()
         except BaseException as error:  # handed to the generator on the main thread
             self.error = error
 
@@ -144,7 +149,10 @@ class StepJob:
         """Stop and unwind: the scene is as before the job. Nothing happens once it has finished."""
         if not self.finished and not self.cancelled:
             self.cancelled = True
-            self._worker = None  # a running worker finishes on its own; its result is dropped
+            worker, self._worker = self._worker, None
+            if worker is not None and worker.is_alive():
+                worker.stop.set()
+                worker.join()  # within a chunk's time: its result (or Stopped) is dropped
             self._steps.close()  # GeneratorExit at the paused step runs every `finally`
 
 

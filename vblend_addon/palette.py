@@ -64,6 +64,7 @@ import numpy as np
 from .errors import InvalidRigError, PaletteFitError
 from .influences import UNUSED_SLOT, Influences
 from .metrics import finite_or_none, relative_error
+from .parallel import stop_point
 from .profiles import HardwareProfile
 from .skinning import normalized_blend_weights, skin_linear
 
@@ -282,6 +283,7 @@ def _pack_sets(
     # Bone-less faces fit anywhere: they join the first subset.
     empty = set_sizes == 0
     while True:
+        stop_point()  # one subset per turn: a cancel from the UI stops here
         seed = packer.largest_unplaced(palette_size)
         if seed < 0:
             break
@@ -430,6 +432,7 @@ def _refine_borders(
     borders = _Borders(set_rows, set_sizes, sentinel, palette_size, set_subset, len(palettes), vert, vert_set)
     visits_left = _REFINE_VISITS
     for _ in range(_REFINE_PASSES):
+        stop_point()
         visits = borders.border_sets()[:visits_left]
         visits_left -= visits.size
         moved = 0

@@ -10,19 +10,40 @@ operations on the same values, and each writes only its own rows.
 
 ``VBLEND_THREADS`` (a whole number >= 1) overrides the worker count, which is
 otherwise ``os.cpu_count()``. No thread outlives the call that started it.
+
+Long engine work can be stopped from outside (the UI's Esc): inside
+`stoppable(event)`, `run_chunks` checks the event before each chunk and
+raises `Stopped`, so the caller can join its worker within a chunk's time
+instead of leaving it to run on.
 """
 
 from __future__ import annotations
 
+import contextvars
 import gc
 import os
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
-__all__ = ["THREADS_VARIABLE", "thread_count", "run_chunks", "Overlap"]
+__all__ = [
+    "THREADS_VARIABLE",
+    "OVERLAP_VARIABLE",
+    "thread_count",
+    "overlap_enabled",
+    "run_chunks",
+    "Overlap",
+    "Stopped",
+    "stoppable",
+    "stop_point",
+]
 
 THREADS_VARIABLE = "VBLEND_THREADS"
+# Overlapping numpy with Blender's frame_set is opt-in: with it on, a full test run on
+# bpy 5.0.1 once crashed (SIGSEGV) inside frame_set while a worker ran numpy.linalg.inv
+# (tests/blender/test_cli_chains.py, 2026-12-17); the cause is not found yet.
+OVERLAP_VARIABLE = "VBLEND_OVERLAP_FRAMES"
 
 
 def thread_count() -> int:
@@ -40,6 +61,36 @@ def thread_count() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+class Stopped(Exception):
+    """Raised by `stop_point` once the event given to `stoppable` is set: the work was asked to stop."""
+
+
+# The event of the innermost `stoppable` on this thread (a context variable: each worker thread has its own).
+_STOP: contextvars.ContextVar[threading.Event | None] = contextvars.ContextVar("vblend_stop", default=None)
+
+
+@contextmanager
+def stoppable(event: threading.Event) -> Iterator[None]:
+    """Within this block, `stop_point` (and so each chunk of `run_chunks`) raises `Stopped` once ``event`` is set."""
+    token = _STOP.set(event)
+    try:
+        yield
+    finally:
+        _STOP.reset(token)
+
+
+def stop_point() -> None:
+    """Raise `Stopped` if the work running here was asked to stop; free otherwise."""
+    event = _STOP.get()
+    if event is not None and event.is_set():
+        raise Stopped()
+
+
+def overlap_enabled() -> bool:
+    """Whether `Overlap` may use a worker: ``VBLEND_OVERLAP_FRAMES=1`` and more than one thread."""
+    return os.environ.get(OVERLAP_VARIABLE, "").strip() == "1" and thread_count() > 1
+
+
 def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int, max_threads: int | None = None) -> None:
     """Call ``work(index, start, end)`` for each chunk of ``range(count)``, on up to `thread_count` threads.
 
@@ -51,12 +102,19 @@ def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int, ma
     """
     bounds = [(i, s, min(s + chunk, count)) for i, s in enumerate(range(0, count, chunk))]
     workers = min(thread_count(), len(bounds), max_threads or len(bounds))
+    stop = _STOP.get()  # read here: the pool's threads do not see this thread's context
+
+    def run(index: int, start: int, end: int) -> None:
+        if stop is not None and stop.is_set():
+            raise Stopped()
+        work(index, start, end)
+
     if workers <= 1:
         for index, start, end in bounds:
-            work(index, start, end)
+            run(index, start, end)
         return
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="vblend-kernel") as pool:
-        futures = [pool.submit(work, index, start, end) for index, start, end in bounds]
+        futures = [pool.submit(run, index, start, end) for index, start, end in bounds]
         for future in futures:
             future.result()
 
@@ -69,7 +127,7 @@ class Overlap:
     it is numpy's (the kernel, the comparison), which may not touch Blender.
     Each `step` starts at most one thread and joins it before returning, so
     no thread outlives a step; items are finished one at a time, in order.
-    With one thread (`thread_count`) everything runs inline, in the same
+    Without `overlap_enabled` (the default) everything runs inline, in the same
     order. An exception in ``finish`` is raised by the `step` (or `flush`)
     that joined it. Python's cyclic garbage collector is off while the two
     run together (and back on after), so the worker never frees objects that
@@ -79,7 +137,7 @@ class Overlap:
     def __init__(self, finish: Callable[[object], None]):
         self._finish = finish
         self._pending: list = []  # at most one item read but not finished
-        self._threaded = thread_count() > 1
+        self._threaded = overlap_enabled()
 
     def _run(self, item, failure: list) -> None:
         try:

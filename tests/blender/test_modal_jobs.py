@@ -195,7 +195,7 @@ def test_threaded_the_job_gives_the_same_result(vb, rig, verb):
         ("refresh_facts", "panels", "subsets_per_profile"),
     ],
 )
-def test_esc_while_the_worker_runs_unwinds_at_once(vb, rig, tmp_path, monkeypatch, verb, module, engine_function):
+def test_esc_while_the_worker_runs_stops_it_and_unwinds(vb, rig, tmp_path, monkeypatch, verb, module, engine_function):
     import threading
 
     obj, scene = rig
@@ -204,7 +204,9 @@ def test_esc_while_the_worker_runs_unwinds_at_once(vb, rig, tmp_path, monkeypatc
     original = getattr(getattr(vb.operators, module), engine_function)
 
     def held(*args, **kwargs):
-        release.wait()
+        # Long engine work: it checks for a stop between chunks, as run_chunks and the partition do.
+        while not release.wait(0.005):
+            vb.vblend_addon.parallel.stop_point()
         return original(*args, **kwargs)
 
     monkeypatch.setattr(getattr(vb.operators, module), engine_function, held)
@@ -213,10 +215,10 @@ def test_esc_while_the_worker_runs_unwinds_at_once(vb, rig, tmp_path, monkeypatc
     while not job.waiting:
         assert not job.step()
     worker = job._worker
-    job.cancel()  # Esc: the scene is put back now, without waiting for the worker
+    job.cancel()  # Esc: the work stops at its next check, the worker ends, then the scene is put back
+    assert not worker.is_alive()  # no thread left running once the operator has returned
+    assert not release.is_set()  # it stopped, it was not let through
     assert (scene.frame_current, scene.frame_subframe) == (7, 0.25)
-    release.set()
-    worker.join()
     assert snapshot(vb, obj) == before
     assert_same_file(tmp_path, before_file)
     with pytest.raises(RuntimeError, match="cancelled"):

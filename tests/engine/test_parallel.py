@@ -108,6 +108,22 @@ def test_max_threads_one_runs_on_the_calling_thread(monkeypatch):
 # Overlap: the frame loops' two-stage pipeline (bake, verify) ---------------------------------------
 
 
+@pytest.fixture(autouse=True)
+def overlap_on(monkeypatch):
+    """Overlap is opt-in (parallel.OVERLAP_VARIABLE): these tests turn it on, and the thread count decides."""
+    monkeypatch.setenv(parallel.OVERLAP_VARIABLE, "1")
+
+
+def test_overlap_is_off_unless_asked_for(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    monkeypatch.delenv(parallel.OVERLAP_VARIABLE)
+    assert not parallel.overlap_enabled()
+    monkeypatch.setenv(parallel.OVERLAP_VARIABLE, "1")
+    assert parallel.overlap_enabled()
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "1")
+    assert not parallel.overlap_enabled()
+
+
 @pytest.mark.parametrize("threads", ["1", "2"])
 def test_overlap_finishes_every_item_in_order_with_no_thread_left(monkeypatch, threads):
     monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
@@ -195,3 +211,34 @@ def test_overlap_keeps_the_collector_off_only_while_both_run(monkeypatch):
         assert not gc.isenabled()  # a caller's own setting is kept
     finally:
         gc.enable()
+
+
+@pytest.mark.parametrize("threads", ["1", "2"])
+def test_a_set_stop_event_stops_run_chunks_before_its_next_chunk(monkeypatch, threads):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
+    stop = threading.Event()
+    ran = []
+
+    def work(index, start, end):
+        ran.append(index)
+        if index == 2:
+            stop.set()
+
+    with parallel.stoppable(stop), pytest.raises(parallel.Stopped):
+        parallel.run_chunks(work, 1000, 10)
+    # Chunks already started finish; no chunk starts after the stop (100 in all).
+    assert ran[:3] == [0, 1, 2] if threads == "1" else 2 in ran
+    assert len(ran) == 3 if threads == "1" else len(ran) < 100
+
+
+def test_stop_points_are_free_outside_stoppable_and_after_it():
+    stop = threading.Event()
+    stop.set()
+    parallel.stop_point()  # no stoppable block: nothing to stop
+    with parallel.stoppable(stop), pytest.raises(parallel.Stopped):
+        parallel.stop_point()
+    parallel.stop_point()  # the block has ended
+    ran = []
+    with parallel.stoppable(threading.Event()):
+        parallel.run_chunks(lambda i, s, e: ran.append(i), 30, 10)
+    assert sorted(ran) == [0, 1, 2]
