@@ -196,7 +196,7 @@ def read_weights_from_blend_file(obj: bpy.types.Object) -> DeformWeights | None:
         # Mapped, not read: only the pages parsed are loaded (shape keys, also in the file, are skipped).
         data = np.memmap(path, np.uint8, mode="r")
         try:
-            weights = read_deform_weights(data, len(mesh.vertices))
+            weights = read_deform_weights(data, len(mesh.vertices), mesh.name)
         finally:
             del data
     except (OSError, RuntimeError, ValueError, BlendFileLayoutError):

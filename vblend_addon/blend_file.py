@@ -134,7 +134,7 @@ def _sdna(data: np.ndarray, layout: _Layout) -> dict[str, tuple[int, int, dict[s
         raise BlendFileLayoutError("DNA1 block without STRC")
     struct_count = int.from_bytes(raw[at + 4 : at + 8], "little")
     at += 8
-    wanted = {"MDeformVert", "MDeformWeight"}
+    wanted = {"MDeformVert", "MDeformWeight", "ID", "Mesh"}
     found = {}
     for index in range(struct_count):
         type_index, field_count = np.frombuffer(raw, "<i2", 2, at)
@@ -153,15 +153,19 @@ def _sdna(data: np.ndarray, layout: _Layout) -> dict[str, tuple[int, int, dict[s
             offset += size
         found[name] = (index, int(lengths[type_index]), offsets)
     if set(found) != wanted:
-        raise BlendFileLayoutError("the SDNA has no MDeformVert or MDeformWeight")
+        raise BlendFileLayoutError("the SDNA has no MDeformVert, MDeformWeight, ID or Mesh")
     return found
 
 
-def read_deform_weights(data: np.ndarray, vertex_count: int) -> DeformWeights:
-    """Every vertex-group weight of the one mesh in a .blend file.
+def read_deform_weights(data: np.ndarray, vertex_count: int, mesh_name: str) -> DeformWeights:
+    """Every vertex-group weight of the mesh ``mesh_name`` in a .blend file.
 
     data         : (bytes,) uint8, the whole uncompressed file
     vertex_count : V, the mesh's vertex count (finds its MDeformVert array)
+    mesh_name    : the mesh's name: the file also holds what the mesh uses
+                   (a texture-space mesh, a driver's object and its mesh), so
+                   only the MDeformVert array among the mesh's own blocks
+                   (after its ID block, before the next ID) is read
     returns      : DeformWeights; all counts 0 when the mesh has no weights
 
     Raises BlendFileLayoutError when the file is not as expected.
@@ -175,13 +179,27 @@ def read_deform_weights(data: np.ndarray, vertex_count: int) -> DeformWeights:
         raise BlendFileLayoutError(f"unexpected MDeformWeight layout {weight_fields} ({weight_size} bytes)")
     if "dw" not in dvert_fields or "totweight" not in dvert_fields:
         raise BlendFileLayoutError(f"unexpected MDeformVert layout {dvert_fields}")
+    mesh_index, _mesh_size, mesh_fields = sdna["Mesh"]
+    if mesh_fields.get("id") != 0 or "name" not in sdna["ID"][2]:
+        raise BlendFileLayoutError("unexpected Mesh or ID layout")
+    name_at = sdna["ID"][2]["name"]
+    wanted_name = b"ME" + mesh_name.encode("utf-8")
 
     # The few blocks before the dvert array are walked one by one.
+    in_mesh = found_mesh = False
     while True:
         code, sdna_index, _old, length, count = _header(data, at, layout)
         if code == b"ENDB":
+            if not found_mesh:
+                raise BlendFileLayoutError(f"no mesh {mesh_name!r} in the file")
             return DeformWeights(np.zeros(vertex_count, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32))
-        if code == b"DATA" and sdna_index == dvert_index and count == vertex_count:
+        if code != b"DATA":  # an ID block: the mesh's own blocks follow it, up to the next ID block
+            in_mesh = False
+            if sdna_index == mesh_index and length > name_at:
+                body = at + layout.header_size
+                name = bytes(data[body + name_at : body + min(length, name_at + 1024)]).split(b"\0", 1)[0]
+                in_mesh = found_mesh = name == wanted_name
+        elif in_mesh and sdna_index == dvert_index and count == vertex_count:
             break
         at += layout.header_size + length
     body = at + layout.header_size

@@ -146,3 +146,36 @@ def test_single_vertex_and_no_groups(vb, empty_scene, vertex_count):
     group.add([0], 0.5, "REPLACE")
     with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
         np.testing.assert_array_equal(reader.read_weights(["a"]), [[0.5]])
+
+
+def _decoy_by_texture_space(target, decoy):
+    target.data.texco_mesh = decoy.data
+
+
+def _decoy_by_shape_key_driver(target, decoy):
+    target.shape_key_add(name="Basis")
+    key = target.shape_key_add(name="Key 1")
+    fcurve = key.driver_add("value")
+    variable = fcurve.driver.variables.new()
+    variable.targets[0].id = decoy
+    variable.targets[0].data_path = "location.x"
+    fcurve.driver.expression = variable.name
+
+
+@pytest.mark.parametrize("link", [_decoy_by_texture_space, _decoy_by_shape_key_driver])
+def test_file_route_reads_the_mesh_not_another_the_file_holds(vb, empty_scene, link):
+    """The write also holds what the mesh uses (a texture-space mesh, a driver's object and its mesh):
+    another mesh with as many vertices and weights of its own, written first (its name sorts first), is not read."""
+    target = _grid_object(empty_scene, name="Z target", size=10)
+    target.data.name = "Z target"
+    target.vertex_groups.new(name="a").add([1, 2, 3], 0.25, "REPLACE")
+    decoy = _grid_object(empty_scene, name="A decoy", size=10)
+    decoy.data.name = "A decoy"
+    decoy.vertex_groups.new(name="a").add(list(range(40)), 0.875, "REPLACE")
+    link(target, decoy)
+    found = vb.operators.bridge.read_weights_from_blend_file(target)
+    assert found is not None
+    assert found.counts.tolist() == [1 if v in (1, 2, 3) else 0 for v in range(len(target.data.vertices))]
+    dense, by_group, blocks = _read_all(vb, target, ["a"])
+    np.testing.assert_array_equal(dense, _walk(target, ["a"]))
+    np.testing.assert_array_equal(blocks, _walk(target, ["a"]).T)
