@@ -189,7 +189,10 @@ def read_weights_from_blend_file(obj: bpy.types.Object) -> DeformWeights | None:
     mesh = obj.data
     if mesh.library is not None or mesh.override_library is not None or mesh.is_editmode:
         return None
-    folder = tempfile.mkdtemp(prefix=TEMP_PREFIX + "_weights_")
+    try:
+        folder = tempfile.mkdtemp(prefix=TEMP_PREFIX + "_weights_")
+    except OSError:
+        return None  # no usable temporary folder (removed, read-only, full): Geometry Nodes reads the weights
     try:
         path = os.path.join(folder, "mesh.blend")
         bpy.data.libraries.write(path, {mesh}, path_remap="NONE", fake_user=False, compress=False)

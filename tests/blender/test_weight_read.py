@@ -96,19 +96,14 @@ def test_file_route_with_shape_keys_and_many_groups(vb, empty_scene):
     np.testing.assert_array_equal(blocks, expected.T)
 
 
-def test_file_route_leaves_no_file_and_changes_nothing(vb, empty_scene):
+def test_file_route_leaves_no_file_and_changes_nothing(vb, empty_scene, tmp_path, monkeypatch):
     obj = _grid_object(empty_scene, size=8)
     _untidy_groups(obj, group_count=5)
-    # Other processes use the temporary folder too: look only at vblend's names.
-    prefix = vb.operators.names.TEMP_PREFIX + "_weights_"
-
-    def ours():
-        return {name for name in os.listdir(tempfile.gettempdir()) if name.startswith(prefix)}
-
-    before_files = ours()
+    # A temporary folder of its own: other vblend processes (a parallel test run) use the shared one with the same names.
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     before_ids = {(type(i).__name__, i.name) for c in (bpy.data.meshes, bpy.data.objects, bpy.data.libraries) for i in c}
     assert vb.operators.bridge.read_weights_from_blend_file(obj) is not None
-    assert ours() == before_files
+    assert os.listdir(tmp_path) == []
     assert {(type(i).__name__, i.name) for c in (bpy.data.meshes, bpy.data.objects, bpy.data.libraries) for i in c} == before_ids
 
 
@@ -179,3 +174,19 @@ def test_file_route_reads_the_mesh_not_another_the_file_holds(vb, empty_scene, l
     dense, by_group, blocks = _read_all(vb, target, ["a"])
     np.testing.assert_array_equal(dense, _walk(target, ["a"]))
     np.testing.assert_array_equal(blocks, _walk(target, ["a"]).T)
+
+
+@pytest.mark.parametrize("folder", ["removed", "not a folder"])
+def test_an_unusable_temporary_folder_falls_back_to_geometry_nodes(vb, empty_scene, tmp_path, monkeypatch, folder):
+    """The temporary folder gone (cleaned away mid-session) or not a folder: the file route declines, the read does not fail."""
+    obj = _grid_object(empty_scene, size=8)
+    _untidy_groups(obj, group_count=5)
+    target = tmp_path / folder
+    if folder == "not a folder":
+        target.write_text("")
+    monkeypatch.setattr(tempfile, "tempdir", str(target))
+    assert vb.operators.bridge.read_weights_from_blend_file(obj) is None
+    names = [g.name for g in obj.vertex_groups]
+    dense, by_group, blocks = _read_all(vb, obj, names)
+    np.testing.assert_array_equal(dense, _walk(obj, names))
+    np.testing.assert_array_equal(blocks, _walk(obj, names).T)
