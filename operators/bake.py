@@ -412,9 +412,13 @@ def _evaluate_chunk(
         row, inputs = item
         deform(inputs, buffer[row])
 
+    # Taken once, before any worker runs: frame_set evaluates this same depsgraph, and
+    # evaluated_depsgraph_get() must not run beside the Overlap worker (`parallel.OVERLAP_VARIABLE`).
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+
     def read_frame(row: int, frame: int):
         scene.frame_set(frame)
-        return row, read(bpy.context.evaluated_depsgraph_get())
+        return row, read(depsgraph)
 
     pipeline = Overlap(finish)
     for j, frame in enumerate(batch):

@@ -83,10 +83,12 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
     largest = [float(np.abs(rest).max()) if rest.size else 0.0]
     with restored_frame(scene), read_rig(obj, scene) as rig, viewport_disabled(obj, rig.trailing_modifiers):
         rig.stack.track_order = True  # Preserve Volume: which vertices the weight order could matter for
+        # Taken once, before any worker runs: frame_set evaluates this same depsgraph, and
+        # evaluated_depsgraph_get() must not run beside the Overlap worker (`parallel.OVERLAP_VARIABLE`).
+        depsgraph = bpy.context.evaluated_depsgraph_get()
 
         def read_frame(frame: int):
             scene.frame_set(frame)
-            depsgraph = bpy.context.evaluated_depsgraph_get()
             _require_evaluated(obj, depsgraph)
             reference = bridge.read_evaluated_positions(obj, depsgraph)
             return frame, reference, rig.input_positions(depsgraph), rig.poses(depsgraph)

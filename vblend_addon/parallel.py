@@ -40,9 +40,16 @@ __all__ = [
 ]
 
 THREADS_VARIABLE = "VBLEND_THREADS"
-# Overlapping numpy with Blender's frame_set is opt-in: with it on, a full test run on
-# bpy 5.0.1 once crashed (SIGSEGV) inside frame_set while a worker ran numpy.linalg.inv
-# (tests/blender/test_cli_chains.py, 2026-12-17); the cause is not found yet.
+# Overlapping numpy with Blender's frame_set is opt-in: with it on, the CLI chain crashed
+# (SIGSEGV) while a worker ran numpy (tests/blender/test_cli_chains.py, 2026-12-17). Cause
+# (PYTHONMALLOC=debug and gdb: "Python memory allocator called without holding the GIL" in
+# BPY_context_member_get <- CTX_data_ensure_evaluated_depsgraph <- evaluated_depsgraph_get):
+# evaluated_depsgraph_get() releases the GIL, then inside temp_override (the CLI's) reads
+# the override dict; Blender takes the GIL only if PyC_IsInterpreterActive() is false, and
+# that asks whether *any* thread holds it (CPython 3.11), so while the worker holds the GIL
+# Blender allocates Python objects without it. The frame loops take their depsgraph before
+# the loop, so the caller's `read` must not call evaluated_depsgraph_get() (or any bpy call
+# that releases the GIL and reads the context) while a worker runs.
 OVERLAP_VARIABLE = "VBLEND_OVERLAP_FRAMES"
 
 
