@@ -5,6 +5,9 @@ it reads one input path per line on stdin and answers with that file's JSON
 line on stdout, so every file runs in a fresh scene exactly as with
 ``--jobs 1``. The parent writes the lines in input order (the same lines as
 ``--jobs 1``, times aside) and reports each file on stderr as it finishes.
+A worker's stderr (Blender's and the importers' logs) comes through the
+parent line by line: Blender writes a log line in several pieces, and a
+progress line written meanwhile would land inside it.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ import queue
 import subprocess
 import threading
 import time
+
+from .output import write_stderr_line
 
 __all__ = ["worker_argv", "run_in_workers"]
 
@@ -41,13 +46,31 @@ def worker_argv(argv: list[str], file_arguments: list[str]) -> list[str]:
     return [argv[0], *kept, "--worker", "--json", "-"]
 
 
+def _relay_lines(stream) -> None:
+    """Copy a worker's stderr to ours, one whole line at a time, until it closes."""
+    for line in iter(stream.readline, ""):
+        write_stderr_line(line)
+    stream.close()
+
+
 def _worker_loop(command: list[str], env: dict, tasks: queue.Queue, results: queue.Queue) -> None:
     """Feed paths to one worker process until the tasks run out; each answer goes to ``results``."""
     try:
-        process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True, bufsize=1)
+        process = subprocess.Popen(
+            command,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            env=env,
+            text=True,
+            errors="replace",
+            bufsize=1,
+        )
     except OSError as error:
         results.put(("dead", None, f"cannot start a worker ({error.strerror or error})"))
         return
+    relay = threading.Thread(target=_relay_lines, args=(process.stderr,), name="vblend-worker-stderr", daemon=True)
+    relay.start()
     results.put(("started", process, None))
     try:
         while True:
@@ -73,6 +96,7 @@ def _worker_loop(command: list[str], env: dict, tasks: queue.Queue, results: que
             except OSError:
                 pass
         process.wait()
+        relay.join()  # the pipe closes with the process: every line it wrote is out
         results.put(("done", process, None))
 
 

@@ -18,11 +18,13 @@ import os
 import signal
 import stat
 import sys
+import threading
 from collections.abc import Iterator
 
 from .. import files, verbs
 
 __all__ = [
+    "write_stderr_line",
     "UsageError",
     "Exit",
     "Interrupted",
@@ -165,10 +167,25 @@ def quiet():
     return _stdout_as_stderr()
 
 
+# Whole lines on stderr: --jobs' relays of the workers' logs and our own lines take turns.
+_LINE_LOCK = threading.Lock()
+
+
+def write_stderr_line(text: str) -> None:
+    """Write one whole line to stderr, never inside another's."""
+    with _LINE_LOCK:
+        try:
+            sys.stderr.write(text if text.endswith("\n") else text + "\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass  # a closed stderr must not stop the batch
+
+
 def say(text: str, error: bool = False) -> None:
     stream = sys.stderr if error else _HUMAN[0]
     try:
-        print(text, file=stream, flush=True)
+        with _LINE_LOCK:
+            print(text, file=stream, flush=True)
     except (OSError, ValueError) as failure:
         if stream is sys.stderr:
             return  # nowhere left to say anything
