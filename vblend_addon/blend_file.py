@@ -1,8 +1,9 @@
 """Vertex-group weights from a .blend file Blender wrote, parsed with numpy.
 
 Blender's Python API has no bulk accessor for vertex-group weights. A .blend
-file holding one mesh (``bpy.data.libraries.write``) has them as Blender
-keeps them in memory: one ``MDeformVert`` array (each vertex's pointer to its
+file written for one mesh (``bpy.data.libraries.write``; it also holds what
+the mesh uses, other meshes included, so the mesh is found by name) has them
+as Blender keeps them in memory: one ``MDeformVert`` array (each vertex's pointer to its
 ``MDeformWeight`` list and its count, ``totweight``), then each vertex's list
 as its own block, in vertex order (BKE_defvert_blend_write). Each weight is
 ``(def_nr, weight)``: the index of the vertex group on the mesh and the
