@@ -94,8 +94,10 @@ def displacements(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray:
     overflow past 1.8e19 (an error of 1e20 would read as infinite) and
     underflow below 1e-19.
     """
-    diff = np.subtract(candidate, reference, dtype=np.float32)
-    return np.sqrt(np.einsum("ij,ij->i", diff, diff, dtype=np.float64)).astype(np.float32)
+    diff = np.subtract(candidate, reference, dtype=np.float32).astype(np.float64)  # exact: a float32 is a float64
+    # einsum on float64 operands: with dtype=float64 on float32 ones it casts per element, 3x slower (500k: 20 ms).
+    squares = np.einsum("ij,ij->i", diff, diff)
+    return np.sqrt(squares, out=squares).astype(np.float32)
 
 
 def frame_error(
