@@ -209,6 +209,10 @@ def _run_batch(request: Request, argv: list[str], output: JsonLines, inputs: lis
         counts["files"] += 1
         counts["passed"] += bool(line["passed"])
 
+    missing = _missing_output_folder(args)
+    if missing:
+        print(missing, file=sys.stderr)
+        return EXIT_BAD_INPUT
     with interruptible():  # the whole batch: a signal between two files stops it too
         try:
             if args.jobs > 1 and len(paths) > 1:
@@ -228,6 +232,24 @@ def _run_batch(request: Request, argv: list[str], output: JsonLines, inputs: lis
             return _stopped(stop, run, output)
     say(_summary(counts, started))
     return worst
+
+
+def _missing_output_folder(args) -> str | None:
+    """Why an --output or --save-as folder cannot be written, before any file runs (None when all exist).
+
+    Only folders known now: one with a placeholder or relative to the .blend
+    ('//') is checked per file, when it is written.
+    """
+    for flag, template in [
+        *(("--output", t) for t in (getattr(args, "output", None) or [])),
+        *([("--save-as", args.save_as)] if getattr(args, "save_as", None) else []),
+    ]:
+        if template.startswith("//"):
+            continue
+        folder = os.path.dirname(os.path.abspath(template))
+        if "{" not in folder and not os.path.isdir(folder):
+            return f"{flag} '{template}': the folder '{folder}' does not exist; no file was run."
+    return None
 
 
 def _check_jobs_outputs(args, paths: list[str]) -> None:

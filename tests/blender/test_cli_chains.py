@@ -88,6 +88,18 @@ def test_a_chain_runs_each_verb_on_the_state_the_previous_left(vb, cli, rigs_dir
     assert gltf.read_bytes() == before
 
 
+@pytest.mark.parametrize("flag", ["--output", "--save-as"])
+def test_a_missing_output_folder_is_refused_before_any_file_runs(vb, cli, tmp_path, capsys, flag):
+    tube = saved_tube(vb, tmp_path / "tube.blend")
+    before = tube.read_bytes()
+    target = tmp_path / "nowhere" / ("{stem}.npz" if flag == "--output" else "{stem}.blend")
+    code, lines = run(cli, tmp_path, "limit,bake,export", "--frames", "1:3", flag, str(target), str(tube),
+                      *(["--output", str(tmp_path / "{stem}.npz")] if flag == "--save-as" else []))
+    assert code == 2 and lines == []
+    assert f"{flag} '{target}': the folder '{tmp_path / 'nowhere'}' does not exist; no file was run." in capsys.readouterr().err
+    assert tube.read_bytes() == before and not (tmp_path / "tube.npz").exists()
+
+
 def test_a_failing_step_stops_that_files_chain_and_the_other_files_run(vb, cli, tmp_path):
     tube = saved_tube(vb, tmp_path / "tube.blend")
     missing = tmp_path / "missing.blend"
