@@ -209,9 +209,9 @@ def _run_batch(request: Request, argv: list[str], output: JsonLines, inputs: lis
         counts["files"] += 1
         counts["passed"] += bool(line["passed"])
 
-    missing = _missing_output_folder(args)
-    if missing:
-        print(missing, file=sys.stderr)
+    refusal = _missing_output_folder(args) or _shared_output(args, paths)
+    if refusal:
+        print(refusal, file=sys.stderr)
         return EXIT_BAD_INPUT
     with interruptible():  # the whole batch: a signal between two files stops it too
         try:
@@ -249,6 +249,23 @@ def _missing_output_folder(args) -> str | None:
         folder = os.path.dirname(os.path.abspath(template))
         if "{" not in folder and not os.path.isdir(folder):
             return f"{flag} '{template}': the folder '{folder}' does not exist; no file was run."
+    return None
+
+
+def _shared_output(args, paths: list) -> str | None:
+    """Why several files would write one path (a template with no placeholder), before any file runs."""
+    files = [p for p in paths if p]
+    if len(files) < 2:
+        return None
+    templates = [*(("--output", t) for t in (getattr(args, "output", None) or []))]
+    if getattr(args, "save_as", None):
+        templates.append(("--save-as", args.save_as))
+    for flag, template in templates:
+        if "{stem}" not in template and "{object}" not in template:
+            return (
+                f"{flag} '{template}' has no {{stem}}, so the {len(files)} files would all write it; "
+                "no file was run."
+            )
     return None
 
 

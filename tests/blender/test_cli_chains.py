@@ -100,6 +100,17 @@ def test_a_missing_output_folder_is_refused_before_any_file_runs(vb, cli, tmp_pa
     assert tube.read_bytes() == before and not (tmp_path / "tube.npz").exists()
 
 
+@pytest.mark.parametrize("flag", ["--output", "--save-as"])
+def test_one_output_path_for_several_files_is_refused_before_any_file_runs(vb, cli, tmp_path, capsys, flag):
+    tubes = [saved_tube(vb, tmp_path / f"tube{i}.blend") for i in (1, 2)]
+    target = tmp_path / ("frames.npz" if flag == "--output" else "scene.blend")
+    extra = ["--output", str(tmp_path / "{stem}.npz")] if flag == "--save-as" else []
+    code, lines = run(cli, tmp_path, "bake,export", "--frames", "1:3", flag, str(target), *extra, *map(str, tubes))
+    assert code == 2 and lines == []
+    assert f"{flag} '{target}' has no {{stem}}, so the 2 files would all write it; no file was run." in capsys.readouterr().err
+    assert not target.exists() and not list(tmp_path.glob("tube*.npz"))
+
+
 def test_a_failing_step_stops_that_files_chain_and_the_other_files_run(vb, cli, tmp_path):
     tube = saved_tube(vb, tmp_path / "tube.blend")
     missing = tmp_path / "missing.blend"
