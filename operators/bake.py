@@ -57,10 +57,11 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty
 
-from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError, VBlendError
+from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.parallel import Overlap
 from . import bridge, compat, verbs
-from .common import FrameRangeProperties, guarded, require_memory, restored_frame, uses_action_range
+from .common import FrameRangeProperties, require_memory, restored_frame, uses_action_range
+from .jobs import ModalJobOperator, StepJob
 from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name, is_baked_key_name
 from .polls import mesh_poll
 from .rig import (
@@ -465,8 +466,8 @@ def _bake_steps(
     step: int,
     disable_modifier: bool,
     chunk: int,
-) -> Generator[int, None, BakeResult]:
-    """The bake as a generator: yields the steps done (1 .. 2N) after each frame evaluated and each key staged.
+) -> Generator[None, None, BakeResult]:
+    """The bake as a generator: yields after each frame evaluated and each key staged (2N yields).
 
     Phases: frames are evaluated ``chunk`` at a time into a (chunk, V, 3)
     float32 buffer (`_evaluate_chunk`: Blender and the kernel overlap),
@@ -487,7 +488,6 @@ def _bake_steps(
     counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0}
     staged: list[tuple[bpy.types.ShapeKey, int]] = []
     resting = tuple(armatures_in_rest_position(obj))  # before disable_modifier turns the modifiers off
-    done = 0
     try:
         started = time.perf_counter()
         # Without shape keys the armature's input is the stored positions on every frame.
@@ -503,9 +503,7 @@ def _bake_steps(
             counters["evaluate"] += time.perf_counter() - started
             for first in range(0, len(frames), chunk):
                 batch = frames[first : first + chunk]
-                for _ in _evaluate_chunk(scene, frame_inputs, buffer, batch, user_keys, counters):
-                    done += 1
-                    yield done
+                yield from _evaluate_chunk(scene, frame_inputs, buffer, batch, user_keys, counters)
                 if first + chunk >= len(frames):
                     # Back to the user's frame before this chunk's keys exist: with one
                     # chunk the frame change then evaluates none of them (0.3-0.6 s at
@@ -516,8 +514,7 @@ def _bake_steps(
                     started = time.perf_counter()
                     staged.append((_stage_key(obj, staging, frame, buffer[j]), frame))
                     counters["write"] += time.perf_counter() - started
-                    done += 1
-                    yield done
+                    yield
             del buffer
         started = time.perf_counter()
         fcurves_owner = _write_playback(obj, staging, staged, step)
@@ -550,8 +547,8 @@ def _bake_steps(
 # 4. The whole bake ---------------------------------------------------------------------------------
 
 
-class BakeJob:
-    """One bake in small steps, so that a modal operator can run it between UI events and cancel it.
+class BakeJob(StepJob):
+    """One bake in small steps (a StepJob), so that a modal operator can run it between UI events and cancel it.
 
     The checks run here, so a bad request fails before anything starts. Each
     `step` evaluates one frame or stages one key (the first also reads the
@@ -580,58 +577,8 @@ class BakeJob:
         )
         self.obj = obj
         self.frames = list(frames)
-        self.total = 2 * len(self.frames)
-        self.done = 0
-        self.result: BakeResult | None = None
-        self.cancelled = False
-        self._steps = _bake_steps(
-            obj, scene, self.frames, step, disable_modifier, chunk_frames(len(obj.data.vertices), len(self.frames), chunk)
-        )
-
-    @property
-    def finished(self) -> bool:
-        return self.result is not None
-
-    def step(self) -> bool:
-        """Take one step; True once the bake is committed (`result` is then set).
-
-        An error rolls back before it propagates; the job is then over.
-        """
-        if self.result is not None:
-            return True
-        if self.cancelled:
-            raise RuntimeError("The bake was cancelled.")
-        try:
-            self.done = next(self._steps)
-        except StopIteration as stop:
-            self.result = stop.value
-            self.done = self.total
-            return True
-        return False
-
-    def run_for(self, seconds: float) -> bool:
-        """Take steps for about ``seconds`` (at least one); True once the bake is committed."""
-        deadline = time.perf_counter() + seconds
-        while not self.step():
-            if time.perf_counter() >= deadline:
-                return False
-        return True
-
-    def run(self, progress: Progress | None = None) -> BakeResult:
-        """Step to the end; ``progress(done)`` after each step."""
-        while not self.step():
-            if progress is not None:
-                progress(self.done)
-        return self.result
-
-    def cancel(self) -> None:
-        """Stop and roll back: shape keys, animation, modifiers and frame are as before the bake.
-
-        Nothing happens once the bake is committed.
-        """
-        if self.result is None and not self.cancelled:
-            self.cancelled = True
-            self._steps.close()  # GeneratorExit at the paused step runs every rollback
+        steps = _bake_steps(obj, scene, self.frames, step, disable_modifier, chunk_frames(vertex_count, len(self.frames), chunk))
+        super().__init__(steps, 2 * len(self.frames))
 
 
 def bake_shape_keys(
@@ -697,16 +644,14 @@ def apply_bake(plan: BakePlan, progress: Progress | None = None) -> dict:
     }
 
 
-# Time the modal operator spends on steps per timer event: the UI answers Esc within about this.
-_MODAL_SLICE_SECONDS = 0.05
-
-
-class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
+class VBLEND_OT_bake_shape_keys(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
     """Bake each frame's armature deformation into a shape key, keyed for playback (Esc cancels)"""
 
     bl_idname = "vblend.bake_shape_keys"
     bl_label = "Bake Shape Keys"
     bl_options = {"REGISTER", "UNDO"}
+    job_status = "Baking shape keys"
+    job_cancelled = "Bake cancelled: shape keys, animation and modifiers are as they were."
 
     use_action_range: BoolProperty(
         name="Action Range",
@@ -721,83 +666,13 @@ class VBLEND_OT_bake_shape_keys(FrameRangeProperties, bpy.types.Operator):
 
     poll = mesh_poll()
 
-    def _job(self, context) -> BakeJob:
+    def make_job(self, context) -> BakeJob:
         return plan_bake(context.active_object, context.scene, self).job
 
-    def _report_result(self, result: BakeResult) -> set[str]:
+    def finish(self, context, result: BakeResult) -> set[str]:
         warn = result.active_user_keys or result.shared_with or result.resting_armatures
         self.report({"WARNING"} if warn else {"INFO"}, result.summary())
         return {"FINISHED"}
-
-    def execute(self, context):
-        """Synchronous: headless (no window, no timers), redo, and scripts that call the operator."""
-
-        def work():
-            plan = plan_bake(context.active_object, context.scene, self)
-            wm = context.window_manager
-            wm.progress_begin(0, plan.job.total)
-            try:
-                apply_bake(plan, wm.progress_update)
-            finally:
-                wm.progress_end()
-            return self._report_result(plan.job.result)
-
-        return guarded(self, work)
-
-    def invoke(self, context, event):
-        """From the UI: a modal bake, a few steps per timer event, with a progress bar; Esc cancels."""
-        if bpy.app.background or context.window is None:  # no events, no timers
-            return self.execute(context)
-        try:
-            self._bake = self._job(context)
-        except VBlendError as error:
-            self.report({"ERROR"}, str(error))
-            return {"CANCELLED"}
-        wm = context.window_manager
-        wm.progress_begin(0, self._bake.total)
-        self._timer = wm.event_timer_add(0.001, window=context.window)
-        wm.modal_handler_add(self)
-        if context.workspace is not None:
-            context.workspace.status_text_set("Baking shape keys: Esc to cancel")
-        return {"RUNNING_MODAL"}
-
-    def _end_modal(self, context) -> None:
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
-
-    def modal(self, context, event):
-        if event.type == "ESC":
-            self._end_modal(context)
-            self._bake.cancel()
-            self.report({"INFO"}, "Bake cancelled: shape keys, animation and modifiers are as they were.")
-            return {"CANCELLED"}
-        if event.type != "TIMER":
-            # The scene must not change under the bake: other input waits.
-            return {"RUNNING_MODAL"}
-        try:
-            finished = self._bake.run_for(_MODAL_SLICE_SECONDS)
-        except VBlendError as error:  # already rolled back
-            self._end_modal(context)
-            self.report({"ERROR"}, str(error))
-            return {"CANCELLED"}
-        except BaseException:
-            self._end_modal(context)
-            raise
-        context.window_manager.progress_update(self._bake.done)
-        if not finished:
-            return {"RUNNING_MODAL"}
-        self._end_modal(context)
-        return self._report_result(self._bake.result)
-
-    def cancel(self, context):
-        """Blender ends the modal itself (file load, window closed): roll back."""
-        self._end_modal(context)
-        self._bake.cancel()
 
 
 verbs.declare(

@@ -9,7 +9,7 @@ generator, and it writes nothing else before its last step: closing the
 generator (`StepJob.cancel`) unwinds them, so a cancelled operation leaves
 the file exactly as it was.
 
-`ModalJobOperator` runs a StepJob as the bake does (operators/bake.py):
+`ModalJobOperator` runs a StepJob (the bake's `BakeJob` is one):
 from the UI a timer event takes steps for about 50 ms and updates
 ``window_manager.progress_*`` and the status bar, Esc cancels, other input
 waits; headless (no window: no events, no timers), on redo and from Python,
@@ -171,6 +171,7 @@ class ModalJobOperator:
     """
 
     job_status = "Working"
+    job_cancelled = ""  # what Esc reports; empty: "<label> cancelled: nothing was changed."
 
     def make_job(self, context) -> StepJob:
         raise NotImplementedError
@@ -224,7 +225,7 @@ class ModalJobOperator:
         if event.type == "ESC":
             self._end_modal(context)
             self._job.cancel()
-            self.report({"INFO"}, f"{self.bl_label} cancelled: nothing was changed.")
+            self.report({"INFO"}, self.job_cancelled or f"{self.bl_label} cancelled: nothing was changed.")
             return {"CANCELLED"}
         if event.type != "TIMER":
             # The scene must not change under the job: other input waits.
