@@ -12,7 +12,7 @@ import json
 import bpy
 import numpy as np
 import pytest
-from scene_tools import make_active, snapshot
+from scene_tools import assert_passes, make_active, run_verify, snapshot
 
 TUBE_RIG = {"bone_count": 3, "max_influences": 2}
 
@@ -36,20 +36,6 @@ def ungroup(obj, vertices) -> None:
     for group in obj.vertex_groups:
         group.remove(list(vertices))
     obj.data.update()  # a group edit through the API does not tag the mesh for evaluation
-
-
-def run_verify(obj, tmp_path, **options) -> dict:
-    make_active(obj)
-    path = tmp_path / f"verify_{obj.name}.json"
-    assert bpy.ops.vblend.verify(report_path=str(path), **options) == {"FINISHED"}
-    return json.loads(path.read_text())
-
-
-def assert_passes(report: dict) -> None:
-    assert report["frames"], "no frames were compared"
-    worst = max(report["frames"], key=lambda f: f["max_error"])
-    assert report["passed"], f"frame {worst['frame']} vertex {worst['worst_vertex']}: {worst['max_error']}"
-    assert report["max_error_relative"] <= 1e-5
 
 
 def blender_positions(vb, obj, frame: int) -> np.ndarray:

@@ -7,12 +7,11 @@ the case tests nothing). Modifiers that change the topology are refused by
 name, and the viewport flags come back exactly, also on an error.
 """
 
-import json
 
 import bpy
 import numpy as np
 import pytest
-from scene_tools import make_active, snapshot
+from scene_tools import assert_passes, make_active, run_verify, snapshot
 
 TUBE_RIG = {"bone_count": 3, "max_influences": 2}
 
@@ -153,20 +152,6 @@ KEEPING = {
     "surface_deform": _surface_deform,
     "geometry_nodes": _geometry_nodes,
 }
-
-
-def run_verify(obj, tmp_path, **options) -> dict:
-    make_active(obj)
-    path = tmp_path / f"verify_{obj.name}.json"
-    assert bpy.ops.vblend.verify(report_path=str(path), **options) == {"FINISHED"}
-    return json.loads(path.read_text())
-
-
-def assert_passes(report: dict) -> None:
-    assert report["frames"], "no frames were compared"
-    worst = max(report["frames"], key=lambda f: f["max_error"])
-    assert report["passed"], f"frame {worst['frame']} vertex {worst['worst_vertex']}: {worst['max_error']}"
-    assert report["max_error_relative"] <= 1e-5
 
 
 def _input_moved(vb, obj, frame: int) -> float:
