@@ -234,16 +234,21 @@ def _run_batch(request: Request, argv: list[str], output: JsonLines, inputs: lis
     return worst
 
 
+def _output_templates(args) -> list[tuple[str, str]]:
+    """(flag, template) of every --output and the --save-as."""
+    found = [("--output", t) for t in (getattr(args, "output", None) or [])]
+    if getattr(args, "save_as", None):
+        found.append(("--save-as", args.save_as))
+    return found
+
+
 def _missing_output_folder(args) -> str | None:
     """Why an --output or --save-as folder cannot be written, before any file runs (None when all exist).
 
     Only folders known now: one with a placeholder or relative to the .blend
     ('//') is checked per file, when it is written.
     """
-    for flag, template in [
-        *(("--output", t) for t in (getattr(args, "output", None) or [])),
-        *([("--save-as", args.save_as)] if getattr(args, "save_as", None) else []),
-    ]:
+    for flag, template in _output_templates(args):
         if template.startswith("//"):
             continue
         folder = os.path.dirname(os.path.abspath(template))
@@ -257,10 +262,7 @@ def _shared_output(args, paths: list) -> str | None:
     files = [p for p in paths if p]
     if len(files) < 2:
         return None
-    templates = [*(("--output", t) for t in (getattr(args, "output", None) or []))]
-    if getattr(args, "save_as", None):
-        templates.append(("--save-as", args.save_as))
-    for flag, template in templates:
+    for flag, template in _output_templates(args):
         if "{stem}" not in template and "{object}" not in template:
             return (
                 f"{flag} '{template}' has no {{stem}}, so the {len(files)} files would all write it; "
@@ -275,7 +277,7 @@ def _check_jobs_outputs(args, paths: list[str]) -> None:
     (With one process the second writer of a path is refused by name; two
     workers would race for it instead.)
     """
-    templates = [*(getattr(args, "output", None) or []), *([args.save_as] if args.save_as else [])]
+    templates = [template for _flag, template in _output_templates(args)]
     for template in templates:
         if "{stem}" not in template:
             raise UsageError(f"--jobs {args.jobs}: '{template}' has no {{stem}}, so several files would write it")
