@@ -19,6 +19,12 @@ buffers. A frame then costs one small (12, K) @ (K, n) matrix product per
 group and one planar pass that applies the blended matrices, with no
 per-vertex Python and no (V, K, 3, 4) gather. Weights too incoherent to group
 take per-slot 1-D gathers from a (12, B + 1) table instead.
+
+Several frames of the same input (`deform_frames`: the bake, verify, the
+capping error pass) blend `FRAME_BLOCK` at a time: a vertex's 4K + 4 products
+``s_k * (p, 1)`` do not depend on the frame, so one (3F, 4K + 4) @ (4K + 4, n)
+product per group gives every frame of the block (about 3x faster a frame at
+500k vertices than frame by frame).
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ __all__ = [
     "BLENDER_MIN_CONTRIB",
     "normalized_blend_weights",
     "LinearBlendPlan",
+    "FRAME_BLOCK",
     "skin_linear",
     "affine_rows",
 ]
@@ -75,6 +82,10 @@ _MAX_GROUP_FRACTION = 1 / 32
 # Vertices per chunk: a chunk's (12, n) float32 blend stays in a core's cache,
 # and chunks are large enough that numpy's per-call cost stays small.
 _CHUNK = 16384
+
+# Frames blended by one matrix product on grouped weights: (n, 4K + 4) @ (4K + 4, 3F)
+# runs near BLAS's speed from F = 8 (500k vertices: 1.3 ms a frame against 5.6 ms at F = 1).
+FRAME_BLOCK = 8
 
 
 def _combination_keys(bone_indices: np.ndarray) -> np.ndarray:
@@ -151,7 +162,7 @@ class LinearBlendPlan:
             self._slot_bones = np.ascontiguousarray(idx.T)
 
     def deform(self, positions: np.ndarray, deform_matrices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Blend the vertices, in chunks of `_CHUNK` on every core (`parallel.run_chunks`).
+        """Blend the vertices for one pose, in chunks of `_CHUNK` on every core (`parallel.run_chunks`).
 
         positions       : (V, 3) float32, the modifier's input coordinates
         deform_matrices : (B, 3, 4) or (B, 4, 4) float, each bone's deform matrix
@@ -160,22 +171,121 @@ class LinearBlendPlan:
                           own buffer: no new array per frame); not ``positions``
         returns         : (V, 3) float32 (``out`` when given), identical whatever the thread count
         """
+        m = affine_rows(deform_matrices)
+        if m.ndim != 3 or m.shape[0] != self.bone_count:
+            raise ValueError(f"expected {self.bone_count} deform matrices, got {np.shape(deform_matrices)[:-2]}.")
+        frames = self.deform_frames(positions, m[None], out=None if out is None else self._frame_view(out))
+        return frames[0] if out is None else out
+
+    def deform_frames(self, positions: np.ndarray, deform_matrices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Blend the vertices for F poses of the same input (bake, verify, capping's error pass).
+
+        positions       : (V, 3) float32, the modifier's input coordinates, the same on every frame
+        deform_matrices : (F, B, 3, 4) or (F, B, 4, 4) float, each frame's deform matrices
+        out             : (F, V, 3) float32 or None, where to write; not ``positions``
+        returns         : (F, V, 3) float32 (``out`` when given). Whatever the thread
+                          count, the same bits; against `deform` of each frame, the
+                          same within float32 rounding (grouped weights blend
+                          `FRAME_BLOCK` frames per matrix product)
+        """
         p = np.asarray(positions, np.float32)
         if p.shape != (self.vertex_count, 3):
             raise ValueError(f"positions must be ({self.vertex_count}, 3), got {p.shape}.")
         m = affine_rows(deform_matrices)
-        if m.shape[0] != self.bone_count:
-            raise ValueError(f"expected {self.bone_count} deform matrices, got {m.shape[0]}.")
-        # (D - I) as 12 rows of a (12, B + 1) table: Blender accumulates
-        # displacements, and column B (zero) serves unused slots. Everything
-        # per vertex is planar (12, n) / (3, n): contiguous rows are several
-        # times faster than (n, 3, 4) strides, and a chunk's rows stay in cache.
-        table = np.zeros((12, self.bone_count + 1), np.float32)
-        table[:, :-1] = (m - np.eye(3, 4)).reshape(-1, 12).T
+        if m.ndim != 4 or m.shape[1] != self.bone_count:
+            raise ValueError(f"expected (F, {self.bone_count}) deform matrices, got {np.shape(deform_matrices)[:-2]}.")
+        frames = m.shape[0]
         if out is None:
-            out = np.empty((self.vertex_count, 3), np.float32)
-        elif out.shape != (self.vertex_count, 3) or out.dtype != np.float32 or np.shares_memory(out, p):
+            out = np.empty((frames, self.vertex_count, 3), np.float32)
+        elif out.shape != (frames, self.vertex_count, 3) or out.dtype != np.float32 or np.shares_memory(out, p):
+            raise ValueError(f"out must be a separate ({frames}, {self.vertex_count}, 3) float32 array.")
+        # (D - I) per frame and bone, float32: Blender accumulates displacements.
+        # Bone B (zero) serves unused slots.
+        table = np.zeros((frames, self.bone_count + 1, 3, 4), np.float32)
+        table[:, :-1] = m - np.eye(3, 4)
+        for first in range(0, frames, FRAME_BLOCK if self._grouped else 1):
+            last = min(first + FRAME_BLOCK, frames) if self._grouped else first + 1
+            if last - first > 1:
+                self._blend_grouped(p, table[first:last], out[first:last])
+            else:
+                # One frame: a product per combination is slower than one elementwise pass.
+                self._blend_frame(p, table[first], out[first])
+        return out
+
+    def _frame_view(self, out: np.ndarray) -> np.ndarray:
+        """A (V, 3) float32 ``out`` as (1, V, 3); refuses anything else by name."""
+        if out.shape != (self.vertex_count, 3) or out.dtype != np.float32:
             raise ValueError(f"out must be a separate ({self.vertex_count}, 3) float32 array.")
+        return out[None]
+
+    def _blend_grouped(self, p: np.ndarray, table: np.ndarray, out: np.ndarray) -> None:
+        """Frames of one block, a matrix product per bone combination.
+
+        p     : (V, 3) float32
+        table : (F, B + 1, 3, 4) float32, ``D - I`` per frame and bone
+        out   : (F, V, 3) float32
+
+        A vertex's position in frame f, coordinate i, is ``A_f[i] @ z``: z is
+        its 4K + 4 products (per slot k ``s_k * (p, 1)``, then ``(p, 0)``) and
+        A_f the bone combination's ``(D_k - I)`` rows side by side, then the
+        identity. z does not depend on the frame, so one (3F, 4K + 4) @
+        (4K + 4, n) product per run of one combination blends every frame of
+        the block: BLAS's speed instead of a dozen elementwise passes a frame.
+        Planar (rows of n) throughout: contiguous rows, and 1-D strided writes
+        into (V, 3) are several times faster than (n, 3) block copies.
+        """
+        frames, slots = table.shape[0], self._share_t.shape[0]
+        width = 4 * (slots + 1)
+        copy_p = np.tile(np.eye(3, 4, dtype=np.float32), (frames, 1))  # (3F, 4): adds p to every frame
+        starts, segment_bones = self._starts, self._segment_bones
+
+        def blend_chunk(chunk: int, s: int, e: int) -> None:
+            n = e - s
+            first, last = self._chunk_first[chunk], self._chunk_first[chunk + 1]
+            # (S, 3F, 4K + 4): row 3f + i, column 4k + j is (D_f - I)[i, j] of slot k's bone.
+            products = np.empty((last - first, 3 * frames, slots + 1, 4), np.float32)
+            gathered = table[:, segment_bones[first:last]]  # (F, S, K, 3, 4)
+            products[:, :, :slots] = gathered.transpose(1, 0, 3, 2, 4).reshape(last - first, 3 * frames, slots, 4)
+            products[:, :, slots] = copy_p
+            products = products.reshape(last - first, 3 * frames, width)
+            rows = None if self._identity else self._order[s:e]
+            planar = np.empty((3, n), np.float32)
+            for j in range(3):
+                if rows is None:
+                    planar[j] = p[s:e, j]
+                else:
+                    np.take(p[:, j], rows, out=planar[j], mode="clip")
+            z = np.empty((slots + 1, 4, n), np.float32)
+            shares = self._share_t[:, s:e]  # (K, n)
+            np.multiply(shares[:, None, :], planar[None, :, :], out=z[:slots, :3])
+            z[:slots, 3] = shares
+            z[slots, :3] = planar
+            z[slots, 3] = 0
+            z = z.reshape(width, n)
+            blended = np.empty((3 * frames, n), np.float32)
+            for g in range(first, last):
+                a, b = starts[g] - s, starts[g + 1] - s
+                np.matmul(products[g - first], z[:, a:b], out=blended[:, a:b])
+            for f in range(frames):
+                for i in range(3):
+                    if rows is None:
+                        out[f, s:e, i] = blended[3 * f + i]
+                    else:
+                        out[f, rows, i] = blended[3 * f + i]
+
+        # The products are large enough for BLAS's own threads (numpy's OpenBLAS, OPENBLAS_NUM_THREADS);
+        # two chunks at once on top of them measured 5-15% slower (500k, 8 frames, 2026-12-17).
+        run_chunks(blend_chunk, self.vertex_count, _CHUNK, max_threads=1)
+
+    def _blend_frame(self, p: np.ndarray, table: np.ndarray, out: np.ndarray) -> None:
+        """One frame: per chunk the blended (12, n) matrices, then one planar pass applies them.
+
+        p     : (V, 3) float32
+        table : (B + 1, 3, 4) float32, ``D - I`` per bone
+        out   : (V, 3) float32
+        """
+        # 12 planar rows: contiguous rows are several times faster than (n, 3, 4) strides.
+        rows12 = np.ascontiguousarray(table.reshape(-1, 12).T)  # (12, B + 1)
 
         def blend_chunk(chunk: int, s: int, e: int) -> None:
             n = e - s
@@ -193,14 +303,14 @@ class LinearBlendPlan:
                 starts, bones = self._starts, self._segment_bones
                 for g in range(self._chunk_first[chunk], self._chunk_first[chunk + 1]):
                     a, b = starts[g], starts[g + 1]
-                    np.matmul(table[:, bones[g]], self._share_t[:, a:b], out=blended[:, a - s : b - s])
+                    np.matmul(rows12[:, bones[g]], self._share_t[:, a:b], out=blended[:, a - s : b - s])
             else:
                 # Row by row: a take from one short row stays in cache.
                 blended[:] = 0
                 for k in range(self._slot_bones.shape[0]):
                     slot_bones, slot_share = self._slot_bones[k, s:e], self._share_t[k, s:e]
                     for r in range(12):
-                        np.take(table[r], slot_bones, out=term, mode="clip")
+                        np.take(rows12[r], slot_bones, out=term, mode="clip")
                         term *= slot_share
                         blended[r] += term
             for i in range(3):
@@ -218,7 +328,6 @@ class LinearBlendPlan:
         # threads than on one (bench kernel stage, 2026-12-17: 1.1-1.6x the 1-thread time),
         # while the gathers of incoherent weights gain; so only those use the pool.
         run_chunks(blend_chunk, self.vertex_count, _CHUNK, max_threads=1 if self._grouped else None)
-        return out
 
 
 def skin_linear(

@@ -62,6 +62,20 @@ def test_results_do_not_depend_on_thread_count(monkeypatch, kind, method):
         np.testing.assert_array_equal(other, results[0])  # bit for bit
 
 
+@pytest.mark.parametrize("kind", ["sorted", "shuffled", "incoherent"])
+def test_frame_blocks_do_not_depend_on_thread_count(monkeypatch, kind):
+    rng = np.random.default_rng(8)
+    influences = _influences(kind, rng)
+    positions = rng.normal(size=(VERTICES, 3)).astype(np.float32)
+    poses = np.stack([_pose(rng) for _ in range(10)])
+    results = []
+    for threads in ("1", "2", "5"):
+        monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
+        results.append(LinearBlendPlan(influences, BONES).deform_frames(positions, poses))
+    for other in results[1:]:
+        np.testing.assert_array_equal(other, results[0])  # bit for bit
+
+
 def test_no_thread_outlives_the_kernel(monkeypatch):
     monkeypatch.setenv(parallel.THREADS_VARIABLE, "4")
     rng = np.random.default_rng(1)

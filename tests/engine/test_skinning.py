@@ -100,3 +100,44 @@ def test_deform_into_a_buffer_gives_the_same_bits_and_refuses_the_input():
         plan.deform(p, m, out=p)
     with pytest.raises(ValueError, match="separate"):
         plan.deform(p, m, out=np.empty((v, 3), np.float64))
+
+
+@pytest.mark.parametrize("coherent", [True, False], ids=["grouped", "per_slot"])
+@pytest.mark.parametrize("shuffled", [False, True], ids=["mesh_order", "shuffled"])
+@pytest.mark.parametrize("frames", [2, 8, 11])
+def test_frames_equal_blenders_rule_frame_by_frame(coherent, shuffled, frames):
+    """deform_frames (FRAME_BLOCK frames per product; 11 leaves a block of 3) against the rule, each frame."""
+    positions, influences, _ = random_rig(8, 6000, 64, 4, coherent)
+    if shuffled:
+        perm = np.random.default_rng(2).permutation(6000)
+        positions = positions[perm]
+        influences = Influences(influences.bone_indices[perm], influences.weights[perm])
+    rng = np.random.default_rng(frames)
+    poses = np.tile(np.eye(4)[:3], (frames, 64, 1, 1)) + rng.normal(0, 0.3, (frames, 64, 3, 4))
+    mask = np.random.default_rng(5).random(6000).astype(np.float32)
+    plan = LinearBlendPlan(influences, 64, mask)
+    got = plan.deform_frames(positions, poses)
+    assert got.shape == (frames, 6000, 3) and got.dtype == np.float32
+    for f in range(frames):
+        want = blender_rule(positions, influences, poses[f], mask)
+        assert np.abs(got[f] - want).max() <= 8 * np.finfo(np.float32).eps * np.abs(want).max()
+        # Frame by frame, the same result within float32 rounding (identical on the per-slot path).
+        single = plan.deform(positions, poses[f])
+        if coherent:
+            assert np.abs(got[f] - single).max() <= 8 * np.finfo(np.float32).eps * np.abs(want).max()
+        else:
+            np.testing.assert_array_equal(got[f], single)
+
+
+def test_frames_leave_unmoved_vertices_exactly_and_refuse_bad_shapes():
+    positions, influences, matrices = random_rig(5, 2000, 16, 3, True)
+    plan = LinearBlendPlan(influences, 16)
+    still = influences.weights.sum(axis=1, dtype=np.float32) <= 1e-4
+    assert still.any()
+    got = plan.deform_frames(positions, np.stack([matrices, matrices * 1.1]))
+    for frame in got:
+        np.testing.assert_array_equal(frame[still], positions[still])
+    with pytest.raises(ValueError, match=r"expected \(F, 16\) deform matrices"):
+        plan.deform_frames(positions, matrices)
+    with pytest.raises(ValueError, match="separate"):
+        plan.deform_frames(positions, matrices[None], out=np.empty((2, 2000, 3), np.float32))
