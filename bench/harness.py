@@ -481,8 +481,6 @@ def print_header(header: dict, log=print) -> None:
             f"- vblend threads: {header['vblend_threads']} (parallel.thread_count: VBLEND_THREADS, else os.cpu_count() "
             f"= {header['cpu_count']})"
         )
-    if header.get("vblend_overlap_frames") is not None:
-        log(f"- frame loops overlap Blender's frame_set with numpy (VBLEND_OVERLAP_FRAMES=1): {header['vblend_overlap_frames']}")
 
 
 # ---------------------------------------------------------------- table

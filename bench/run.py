@@ -70,7 +70,6 @@ def main(argv=None) -> int:
     bandwidth = harness.copy_bandwidth()
     header = harness.machine_header(bpy, bandwidth, harness.parallel_speedup())
     header["vblend_threads"] = engine["parallel"].thread_count()
-    header["vblend_overlap_frames"] = engine["parallel"].overlap_enabled()
     harness.print_header(header)
     ctx = harness.Context(
         vb=vb,

@@ -58,7 +58,7 @@ import numpy as np
 from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.parallel import Overlap
+from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, require_memory, restored_frame, uses_action_range
 from .jobs import ModalJobOperator, StepJob
@@ -364,7 +364,7 @@ def _disable_armature_modifiers(obj: bpy.types.Object, staging: _Staging, before
 
 
 def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
-    """(read, deform): what one frame needs from Blender, and the kernel that turns it into (V, 3) float32.
+    """(read, deform): what one frame needs from Blender, and the kernel that turns frames of it into (V, 3) float32.
 
     rest : (V, 3) float32, the mesh's positions when it had no shape keys at
            the start of the bake: the armature's input is then the same on
@@ -372,8 +372,8 @@ def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
            change it); None to read the shape-key mix at each frame. Modifiers
            before the armature make the input change per frame: rest is unused.
 
-    ``read(depsgraph)`` runs on the main thread (Blender data), ``deform(inputs)``
-    on a worker (numpy only).
+    ``read(depsgraph)`` reads one frame's inputs from Blender;
+    ``deform(block, buffer)`` blends a block of frames read one after another.
 
     HOOK (capped blend stream): once ``vblend.limit_influences`` stores the
     capped stream on the mesh, return a deform that blends with it here (the
@@ -388,9 +388,15 @@ def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
         positions = rest if rest is not None else rig.input_positions(depsgraph)
         return positions, rig.poses(depsgraph)
 
-    def deform(inputs, out: np.ndarray) -> np.ndarray:
-        """Writes the frame's (V, 3) float32 positions into ``out``."""
-        return stack.evaluate(*inputs, out=out)
+    def deform(block: list, buffer: np.ndarray) -> None:
+        """block : [(row, (positions, poses))] for consecutive rows; writes buffer[row] of each, (V, 3) float32."""
+        first, (positions, _) = block[0]
+        if all(inputs[0] is positions for _, inputs in block):
+            # One input for every frame (the stored positions): the frames blend together.
+            stack.evaluate_frames(positions, [poses for _, (_, poses) in block], out=buffer[first : first + len(block)])
+        else:
+            for row, inputs in block:
+                stack.evaluate(*inputs, out=buffer[row])
 
     return read, deform
 
@@ -404,30 +410,20 @@ def _evaluate_chunk(
     buffer       : (chunk, V, 3) float32
     counters     : 'evaluate' seconds and 'active_keys' (the most user keys active on a frame), updated
 
-    The kernel of frame j runs on a worker while Blender sets frame j + 1
-    (`parallel.Overlap`); nothing runs between the yields.
+    Frames are read one by one and blended `FRAME_BLOCK` at a time (one
+    matrix product for a block: `LinearBlendPlan.deform_frames`).
     """
     read, deform = frame_inputs
-
-    def finish(item) -> None:
-        row, inputs = item
-        deform(inputs, buffer[row])
-
-    # Taken once, before any worker runs: frame_set evaluates this same depsgraph, and
-    # evaluated_depsgraph_get() must not run beside the Overlap worker (`parallel.OVERLAP_VARIABLE`).
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-
-    def read_frame(row: int, frame: int):
-        scene.frame_set(frame)
-        return row, read(depsgraph)
-
-    pipeline = Overlap(finish)
+    depsgraph = bpy.context.evaluated_depsgraph_get()  # frame_set evaluates this same depsgraph
+    block = []
     for j, frame in enumerate(batch):
         started = time.perf_counter()
-        pipeline.step(lambda j=j, frame=frame: read_frame(j, frame))
+        scene.frame_set(frame)
+        block.append((j, read(depsgraph)))
         counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
-        if j == len(batch) - 1:
-            pipeline.flush()
+        if len(block) == FRAME_BLOCK or j == len(batch) - 1:
+            deform(block, buffer)
+            block = []
         counters["evaluate"] += time.perf_counter() - started
         yield
 
@@ -470,7 +466,7 @@ def _bake_steps(
     """The bake as a generator: yields after each frame evaluated and each key staged (2N yields).
 
     Phases: frames are evaluated ``chunk`` at a time into a (chunk, V, 3)
-    float32 buffer (`_evaluate_chunk`: Blender and the kernel overlap),
+    float32 buffer (`_evaluate_chunk`: `FRAME_BLOCK` frames per kernel call),
     then staged as keys under temporary names (value 0, so they change no
     later frame). After the last frame: keyframes (`_write_playback`), the
     optional modifier switch-off, then `_commit` (earlier bake removed, staged

@@ -10,7 +10,7 @@ from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.metrics import bounding_diagonal
-from ..vblend_addon.parallel import Overlap
+from ..vblend_addon.skinning import FRAME_BLOCK
 from ..vblend_addon.verification import (
     DEFAULT_TOLERANCE,
     VerifyReport,
@@ -68,11 +68,11 @@ def verify_job(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERAN
 def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE):
     """`verify_object` as steps (operators/jobs.py): yields after each frame read, returns the VerifyReport.
 
-    Frame by frame: Blender sets frame f + 1 (its Armature modifier) while
-    vblend's kernel and the comparison of frame f run on a worker
-    (`parallel.Overlap`, which joins its worker before each step returns, so
-    no thread runs across a yield); frames are compared in order. It writes
-    nothing: closing it puts the frame and the paused modifiers back.
+    Frame by frame, Blender sets the frame (its Armature modifier) and the
+    result is read; every `FRAME_BLOCK` frames vblend evaluates the block
+    (one kernel call: `DeformStack.evaluate_frames`) and compares it, in
+    frame order. It writes nothing: closing it puts the frame and the paused
+    modifiers back.
     """
     tolerance = require_tolerance(tolerance, "Verify")
     require_mesh(obj)
@@ -83,34 +83,46 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
     largest = [float(np.abs(rest).max()) if rest.size else 0.0]
     with restored_frame(scene), read_rig(obj, scene) as rig, viewport_disabled(obj, rig.trailing_modifiers):
         rig.stack.track_order = True  # Preserve Volume: which vertices the weight order could matter for
-        # Taken once, before any worker runs: frame_set evaluates this same depsgraph, and
-        # evaluated_depsgraph_get() must not run beside the Overlap worker (`parallel.OVERLAP_VARIABLE`).
-        depsgraph = bpy.context.evaluated_depsgraph_get()
+        depsgraph = bpy.context.evaluated_depsgraph_get()  # frame_set evaluates this same depsgraph
+        # No shape keys and nothing before the armature: the input is the stored positions on every frame.
+        fixed_input = rest if rig.input_is_stored_positions else None
+        ours_block = None  # (FRAME_BLOCK, V, 3) float32, reused by every block
 
         def read_frame(frame: int):
             scene.frame_set(frame)
             _require_evaluated(obj, depsgraph)
             reference = bridge.read_evaluated_positions(obj, depsgraph)
-            return frame, reference, rig.input_positions(depsgraph), rig.poses(depsgraph)
+            positions = fixed_input if fixed_input is not None else rig.input_positions(depsgraph)
+            return frame, reference, positions, rig.poses(depsgraph)
 
-        def compare(item) -> None:
-            frame, reference, positions, poses = item
-            ours = rig.stack.evaluate(positions, poses)
-            if reference.shape != ours.shape:
-                raise InvalidRigError(
-                    f"Mesh '{obj.name}': Blender's result has {len(reference)} vertices and vblend's {len(ours)}: "
-                    "something after the armature changes the topology."
-                )
-            distances = displacements(reference, ours)
-            results.append(frame_error(frame, reference, ours, diagonal, distances))
-            np.maximum(vertex_max, distances, out=vertex_max)  # NaN stays NaN: shown red
-            largest[0] = max(largest[0], _largest_finite(reference))
+        def compare(block: list) -> None:
+            nonlocal ours_block
+            positions = block[0][2]
+            if all(item[2] is positions for item in block):
+                if ours_block is None:
+                    ours_block = np.empty((FRAME_BLOCK, len(positions), 3), np.float32)
+                evaluated = rig.stack.evaluate_frames(positions, [item[3] for item in block], out=ours_block[: len(block)])
+            else:
+                evaluated = [rig.stack.evaluate(item[2], item[3]) for item in block]
+            for (frame, reference, _, _), ours in zip(block, evaluated, strict=True):
+                if reference.shape != ours.shape:
+                    raise InvalidRigError(
+                        f"Mesh '{obj.name}': Blender's result has {len(reference)} vertices and vblend's "
+                        f"{len(ours)}: something after the armature changes the topology."
+                    )
+                distances = displacements(reference, ours)
+                results.append(frame_error(frame, reference, ours, diagonal, distances))
+                np.maximum(vertex_max, distances, out=vertex_max)  # NaN stays NaN: shown red
+                largest[0] = max(largest[0], _largest_finite(reference))
 
-        pipeline = Overlap(compare)
-        for frame in frames:
-            pipeline.step(lambda frame=frame: read_frame(frame))
+        # Frames are read one by one and compared FRAME_BLOCK at a time (one kernel call a block).
+        block = []
+        for i, frame in enumerate(frames):
+            block.append(read_frame(frame))
+            if len(block) == FRAME_BLOCK or i == len(frames) - 1:
+                compare(block)
+                block = []
             yield
-        pipeline.flush()
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
         after = rig.trailing_modifiers

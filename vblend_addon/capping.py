@@ -52,7 +52,7 @@ from .errors import InvalidRigError
 from .influences import UNUSED_SLOT, Influences, require_finite_weights, sort_slots
 from .metrics import ErrorAccumulator, ErrorStats, bounding_diagonal
 from .parallel import run_chunks
-from .skinning import BLENDER_MIN_CONTRIB, LinearBlendPlan, affine_rows
+from .skinning import BLENDER_MIN_CONTRIB, FRAME_BLOCK, LinearBlendPlan, affine_rows
 
 __all__ = [
     "CAPPING_METHODS",
@@ -584,8 +584,10 @@ def _capping_errors(
     full_plan = LinearBlendPlan(full_influences, bone_count)
     capped_plan = LinearBlendPlan(capped_influences, bone_count)
     acc = ErrorAccumulator(full_influences.vertex_count)
-    for pose in poses:
-        acc.add(full_plan.deform(positions, pose), capped_plan.deform(positions, pose))
+    for first in range(0, len(poses), FRAME_BLOCK):
+        block = poses[first : first + FRAME_BLOCK]
+        for full, capped in zip(full_plan.deform_frames(positions, block), capped_plan.deform_frames(positions, block), strict=True):
+            acc.add(full, capped)
     return acc
 
 

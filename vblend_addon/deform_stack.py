@@ -193,6 +193,39 @@ class DeformStack:
         out[:] = result
         return out
 
+    def evaluate_frames(
+        self, positions: np.ndarray, frame_poses: list[list[ModifierPose]], out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """`evaluate` of several frames on the same input.
+
+        positions   : (V, 3) float32, the first modifier's input, the same on every frame
+        frame_poses : per frame, its ModifierPose per modifier
+        out         : (F, V, 3) float32 or None
+        returns     : (F, V, 3) float32 (``out`` when given)
+
+        One linear modifier without envelopes or B-Bones (the common rig)
+        blends the frames together (`LinearBlendPlan.deform_frames`); any
+        other stack goes frame by frame.
+        """
+        p = np.asarray(positions, np.float32)
+        if out is None:
+            out = np.empty((len(frame_poses), p.shape[0], 3), np.float32)
+        if len(self.modifiers) == 1 and self._plain_linear(self.modifiers[0]):
+            mod = self.modifiers[0]
+            plan = self._plan(("linear", 0), mod.influences, lambda inf: LinearBlendPlan(inf, len(mod.bone_names), mod.mask))
+            if len(frame_poses) and any(len(poses) != 1 for poses in frame_poses):
+                raise ValueError("expected 1 modifier pose per frame.")
+            matrices = np.stack([in_mesh_space(poses[0].postmat, poses[0].deform_matrices) for poses in frame_poses])
+            return plan.deform_frames(p, matrices.reshape(len(frame_poses), len(mod.bone_names), 4, 4), out=out)
+        for frame, poses in enumerate(frame_poses):
+            self.evaluate(p, poses, out=out[frame])
+        return out
+
+    @staticmethod
+    def _plain_linear(mod: ArmatureDeform) -> bool:
+        """Whether the modifier's weights are fixed and blended linearly (so frames can blend together)."""
+        return mod.envelopes is None and mod.bbones is None and not mod.preserve_volume
+
     def _evaluate(self, positions: np.ndarray, poses: list[ModifierPose]) -> np.ndarray:
         current = np.asarray(positions, np.float32)
         run_input = current

@@ -172,8 +172,10 @@ class LinearBlendPlan:
         returns         : (V, 3) float32 (``out`` when given), identical whatever the thread count
         """
         m = affine_rows(deform_matrices)
-        if m.ndim != 3 or m.shape[0] != self.bone_count:
-            raise ValueError(f"expected {self.bone_count} deform matrices, got {np.shape(deform_matrices)[:-2]}.")
+        if m.ndim != 3:
+            raise ValueError(f"deform_matrices must be (B, 4, 4) or (B, 3, 4), got {m.shape}.")
+        if m.shape[0] != self.bone_count:
+            raise ValueError(f"expected {self.bone_count} deform matrices, got {m.shape[0]}.")
         frames = self.deform_frames(positions, m[None], out=None if out is None else self._frame_view(out))
         return frames[0] if out is None else out
 

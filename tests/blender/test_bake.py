@@ -392,11 +392,11 @@ def test_evaluate_fault_restores_frame_mutes_and_modifiers(vb, tube, monkeypatch
         read, deform = original(rig, rest)
         calls = []
 
-        def run(inputs, out):  # the kernel, on the pipeline's worker thread: the fault must reach the caller
+        def run(block, buffer):  # the kernel of a block of frames (9 frames: 2 blocks): the second one fails
             calls.append(1)
-            if len(calls) == 3:
+            if len(calls) == 2:
                 raise Fault("injected evaluate fault")
-            return deform(inputs, out)
+            return deform(block, buffer)
 
         return read, run
 
@@ -471,10 +471,34 @@ def test_chunked_bake_equals_one_chunk(vb, tube, user_keys):
     bake_module = vb.operators.bake
     bake_module.bake_shape_keys(obj, bpy.context.scene, list(range(1, 25)))
     assert_keys_match(vb, obj, reference)
-    whole = data_snapshot(obj)
+    whole, whole_points = data_snapshot(obj), key_points(obj)
     for chunk in (1, 7):
         bake_module.bake_shape_keys(obj, bpy.context.scene, list(range(1, 25)), chunk=chunk)
-        assert data_snapshot(obj) == whole, chunk
+        # Everything but the coordinates bit for bit; those blend FRAME_BLOCK frames per product,
+        # so other chunks group other frames: the same within float32 rounding.
+        assert without_key_points(data_snapshot(obj)) == without_key_points(whole), chunk
+        points = key_points(obj)
+        assert points.keys() == whole_points.keys()
+        for name, co in points.items():
+            scale = float(np.abs(whole_points[name]).max())
+            np.testing.assert_allclose(co, whole_points[name], rtol=0, atol=8 * np.finfo(np.float32).eps * scale)
+
+
+def key_points(obj) -> dict:
+    """Each shape key's (V, 3) float32 coordinates, by name."""
+    out = {}
+    for block in obj.data.shape_keys.key_blocks:
+        co = np.empty(len(block.points) * 3, np.float32)
+        block.points.foreach_get("co", co)
+        out[block.name] = co.reshape(-1, 3)
+    return out
+
+
+def without_key_points(snapshot: dict) -> dict:
+    """A data_snapshot without the shape keys' coordinates (the last field of each key block)."""
+    out = dict(snapshot)
+    out["key_blocks"] = [block[:-1] for block in snapshot.get("key_blocks", [])]
+    return out
 
 
 def test_chunk_size_follows_memory(vb):

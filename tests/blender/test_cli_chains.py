@@ -495,24 +495,24 @@ def test_a_worker_that_dies_gives_its_files_a_line_each(vb, cli, tmp_path):
 ROBOT = "threejs_robotexpressive/RobotExpressive.glb"
 
 
-def test_overlapped_frame_loops_neither_crash_nor_change_the_lines(rigs_dir, tmp_path):
-    """VBLEND_OVERLAP_FRAMES=1 (a worker finishes frame f while Blender sets f + 1) gives the lines the inline loop gives.
+def test_kernel_threads_in_the_cli_neither_crash_nor_change_the_lines(rigs_dir, tmp_path):
+    """VBLEND_THREADS=2 gives the lines VBLEND_THREADS=1 gives, with no allocation outside the GIL.
 
-    It used to crash (SIGSEGV, 5 runs in 6 on this rig): ``evaluated_depsgraph_get()`` inside the CLI's
-    ``temp_override`` reads the override dict without the GIL whenever another thread holds it (Blender asks
-    PyC_IsInterpreterActive, which answers for any thread). PYTHONMALLOC=debug turns every such allocation into
-    an abort ("Python memory allocator called without holding the GIL"), so the race shows at once.
+    A thread running beside Blender's own code once crashed the CLI (SIGSEGV): ``evaluated_depsgraph_get()``
+    inside the CLI's ``temp_override`` reads the override dict without the GIL whenever another thread holds
+    it (Blender asks PyC_IsInterpreterActive, which answers for any thread). PYTHONMALLOC=debug turns every
+    such allocation into an abort ("Python memory allocator called without holding the GIL").
     """
     lines = {}
-    for overlap in ("", "1", "1", "1"):
+    for threads in ("1", "2", "2"):
         target = tmp_path / "lines.jsonl"
         target.unlink(missing_ok=True)
-        env = subprocess_env() | {"VBLEND_OVERLAP_FRAMES": overlap, "VBLEND_THREADS": "2", "PYTHONMALLOC": "debug"}
+        env = subprocess_env() | {"VBLEND_THREADS": threads, "PYTHONMALLOC": "debug"}
         result = subprocess.run(
             vblend_command("verify,bake", str(rigs_dir / ROBOT), "--json", str(target)),
             capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False,
         )
         assert "without holding the GIL" not in result.stderr, result.stderr[-3000:]
         assert result.returncode == 0, result.stderr[-3000:]
-        lines.setdefault(overlap, []).append(_without_times(read_lines(target)))
-    assert all(found == lines[""][0] for found in lines["1"])
+        lines.setdefault(threads, []).append(_without_times(read_lines(target)))
+    assert all(found == lines["1"][0] for found in lines["2"])
