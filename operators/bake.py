@@ -250,8 +250,9 @@ def _armature_modifiers_paused(obj: bpy.types.Object) -> Iterator[None]:
 
 def _require_finite(obj: bpy.types.Object, frames: list[int], positions: np.ndarray) -> None:
     """positions : (N, V, 3) float32 for ``frames``; InvalidRigError naming the first frame that is not finite."""
-    # A finite sum (one pass, no (N, V, 3) bool array) means every value is finite.
-    if np.isfinite(positions.sum(dtype=np.float64)):
+    # A finite sum (one float32 pass, no (N, V, 3) bool array) means every value is finite;
+    # a sum that overflows only sends finite positions to the exact check below.
+    if np.isfinite(positions.sum()):
         return
     finite = np.isfinite(positions).reshape(len(frames), -1).all(axis=1)
     if not finite.all():

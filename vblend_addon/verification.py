@@ -89,15 +89,23 @@ class FrameError:
 def displacements(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray:
     """(V,) float32 distance of each vertex. reference, candidate : (V, 3) float32.
 
-    Float32 is enough for the difference: two float32 coordinates differ
-    exactly to half an ulp. The squares are summed in float64: in float32 they
-    overflow past 1.8e19 (an error of 1e20 would read as infinite) and
-    underflow below 1e-19.
+    Float32 throughout (verify's per-frame cost: 2 ms instead of 6 at 500k):
+    two float32 coordinates differ exactly to half an ulp, and the squares sum
+    to within an ulp of the float64 sum. A square overflows float32 past a
+    distance of 1.8e19; those rows (infinite where the difference is finite)
+    are summed again in float64, so an error of 1e20 reads as 1e20. Distances
+    below about 1e-19 (squares under float32's range) lose digits or read as
+    0, far below any tolerance.
     """
-    diff = np.subtract(candidate, reference, dtype=np.float32).astype(np.float64)  # exact: a float32 is a float64
-    # einsum on float64 operands: with dtype=float64 on float32 ones it casts per element, 3x slower (500k: 20 ms).
+    diff = np.subtract(candidate, reference, dtype=np.float32)
     squares = np.einsum("ij,ij->i", diff, diff)
-    return np.sqrt(squares, out=squares).astype(np.float32)
+    distances = np.sqrt(squares, out=squares)
+    if distances.size and not np.isfinite(distances.max()):  # NaN, infinity or an overflowed square somewhere
+        overflowed = np.flatnonzero(np.isinf(distances) & np.isfinite(diff).all(axis=1))
+        if overflowed.size:
+            wide = diff[overflowed].astype(np.float64)
+            distances[overflowed] = np.sqrt(np.einsum("ij,ij->i", wide, wide))  # past 3.4e38 still infinite
+    return distances
 
 
 def frame_error(
