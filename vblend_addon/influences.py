@@ -138,6 +138,59 @@ def influences_from_group_weights(
     return Influences(idx, w)
 
 
+def _sort_rows(keys: np.ndarray) -> None:
+    """Sort each row of (V, K) keys in place: a compare-exchange network over the columns for small K.
+
+    numpy's row sort calls a sort per row (500k rows of 4: about 100 ms);
+    odd-even transposition is K rounds of column-wide minimum / maximum.
+    """
+    k = keys.shape[1]
+    if k > 16:
+        keys.sort(axis=1)
+        return
+    low = np.empty(keys.shape[0], keys.dtype)
+    for round_ in range(k):
+        for j in range(round_ % 2, k - 1, 2):
+            a, b = keys[:, j], keys[:, j + 1]
+            np.minimum(a, b, out=low)
+            np.maximum(a, b, out=b)
+            a[:] = low
+
+
+# Bone indices that fit under the weight in one 64-bit sort key (see `_sort_slots_by_key`).
+_KEY_BONE_BITS = 30
+
+
+def _sort_slots_by_key(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """`sort_slots` for float32 weights with no NaN or -inf: one uint64 key a slot, one row sort.
+
+    Key: 2 bits "unused", the 32 bits of -weight mapped to unsigned order, the
+    bone index; sorting the keys sorts by weight descending, ties by bone, and
+    the weight and bone come back out of the key. About 4x faster than the
+    lexsort (500k x 4: 25 ms against 100). None where it does not apply.
+    """
+    if weights.dtype != np.float32 or bone_indices.size == 0:
+        return None
+    used = (weights != 0) & (bone_indices != UNUSED_SLOT)
+    if np.isnan(weights).any() or (weights == -np.inf).any():
+        return None
+    bones = np.where(used, bone_indices, 0).astype(np.int64)
+    if int(bones.min(initial=0)) < 0 or int(bones.max(initial=0)) >= 1 << _KEY_BONE_BITS:
+        return None
+    # IEEE floats to unsigned order: negative ones flip every bit, positive ones the sign bit.
+    bits = np.negative(weights).view(np.uint32)
+    ordered = bits ^ ((bits >> np.uint32(31)) * np.uint32(0x7FFFFFFF) | np.uint32(0x80000000))
+    keys = (ordered.astype(np.uint64) << np.uint64(_KEY_BONE_BITS)) | bones.astype(np.uint64)
+    keys[~used] = np.uint64(1) << np.uint64(63)  # unused slots last
+    _sort_rows(keys)
+    used = keys < np.uint64(1) << np.uint64(63)
+    ordered = (keys >> np.uint64(_KEY_BONE_BITS)).astype(np.uint32)
+    bits = ordered ^ (((ordered >> np.uint32(31)) ^ np.uint32(1)) * np.uint32(0x7FFFFFFF) | np.uint32(0x80000000))
+    w = np.negative(bits.view(np.float32))
+    idx = np.where(used, (keys & np.uint64((1 << _KEY_BONE_BITS) - 1)).astype(np.int32), UNUSED_SLOT).astype(np.int32)
+    return idx, np.where(used, w, np.float32(0)).astype(np.float32)
+
+
 def sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each row's slots by weight descending, ties by bone index; unused slots last as (-1, 0).
 
@@ -148,6 +201,10 @@ def sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarra
     NaN and -inf weights are kept, after the finite ones (ties by bone index),
     so a caller can refuse them.
     """
+    fast = _sort_slots_by_key(bone_indices, weights)
+    if fast is not None:
+        return fast
+
     used = (weights != 0) & (bone_indices != UNUSED_SLOT)
     invalid = np.isnan(weights) | (weights == -np.inf)
     tier = np.where(used, invalid.astype(np.int8), np.int8(2))

@@ -1,6 +1,7 @@
 """Packing weights into the fixed-K form, from dense (V, B) and from group rows (G, V)."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -50,3 +51,21 @@ def test_sort_slots_by_weight_then_bone_with_unused_last():
     np.testing.assert_array_equal(sorted_w, np.array([[0.5, 0.25, 0.25, 0], [0.4, -np.inf, np.nan, 0], [0.8, 0.1, 0.1, 0]], np.float32))
     assert sorted_idx.dtype == np.int32 and sorted_w.dtype == np.float32
     assert sort_slots(idx.astype(np.int64), w.astype(np.float64))[1].dtype == np.float64
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_keyed_row_sort_equals_the_lexsort_bit_for_bit(monkeypatch, seed):
+    """sort_slots' fast path (one uint64 key a slot) against its general lexsort, on ties, signs, infinities, unused slots."""
+    import vblend_addon.influences as influences
+
+    rng = np.random.default_rng(seed)
+    v, k = int(rng.integers(1, 400)), int(rng.integers(1, 19))  # 17 and 18 columns take numpy's row sort
+    idx = rng.integers(-1, 60, (v, k)).astype(np.int32)
+    special = np.array([0, 0.5, 0.25, 1, -0.5, np.inf, 1e-40, -0.0, 3e38, -3e38], np.float32)
+    w = np.where(rng.random((v, k)) < 0.5, rng.random((v, k)), rng.choice(special, (v, k))).astype(np.float32)
+    fast = sort_slots(idx, w)
+    monkeypatch.setattr(influences, "_sort_slots_by_key", lambda *_: None)
+    general = sort_slots(idx, w)
+    np.testing.assert_array_equal(fast[0], general[0])
+    np.testing.assert_array_equal(fast[1].view(np.uint32), general[1].view(np.uint32))
+    assert fast[0].dtype == np.int32 and fast[1].dtype == np.float32
