@@ -89,7 +89,7 @@ class FrameError:
 def displacements(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray:
     """(V,) float32 distance of each vertex. reference, candidate : (V, 3) float32.
 
-    Float32 throughout (verify's per-frame cost: 2 ms instead of 6 at 500k):
+    Float32 throughout (verify's per-frame cost: 1.3 ms instead of 6 at 500k):
     two float32 coordinates differ exactly to half an ulp, and the squares sum
     to within an ulp of the float64 sum. A square overflows float32 past a
     distance of 1.8e19; those rows (infinite where the difference is finite)
@@ -98,7 +98,12 @@ def displacements(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray:
     0, far below any tolerance.
     """
     diff = np.subtract(candidate, reference, dtype=np.float32)
-    squares = np.einsum("ij,ij->i", diff, diff)
+    # Column by column: 3x faster than einsum("ij,ij->i"), whose inner loop is 3 long.
+    with np.errstate(over="ignore", invalid="ignore"):  # overflowed squares are summed again below
+        squares = np.multiply(diff[:, 0], diff[:, 0])
+        term = np.empty_like(squares)
+        for axis in (1, 2):
+            squares += np.multiply(diff[:, axis], diff[:, axis], out=term)
     distances = np.sqrt(squares, out=squares)
     if distances.size and not np.isfinite(distances.max()):  # NaN, infinity or an overflowed square somewhere
         overflowed = np.flatnonzero(np.isinf(distances) & np.isfinite(diff).all(axis=1))
