@@ -252,8 +252,9 @@ def _require_finite(obj: bpy.types.Object, frames: list[int], positions: np.ndar
     """positions : (N, V, 3) float32 for ``frames``; InvalidRigError naming the first frame that is not finite."""
     # A finite sum (one float32 pass, no (N, V, 3) bool array) means every value is finite;
     # a sum that overflows only sends finite positions to the exact check below.
-    if np.isfinite(positions.sum()):
-        return
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(positions.sum()):
+            return
     finite = np.isfinite(positions).reshape(len(frames), -1).all(axis=1)
     if not finite.all():
         frame = frames[int(np.flatnonzero(~finite)[0])]

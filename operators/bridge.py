@@ -26,6 +26,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
@@ -41,6 +42,7 @@ __all__ = [
     "read_matrices",
     "read_matrix",
     "DeformInputReader",
+    "GroupWeightEntries",
     "write_vertex_groups",
     "replace_vertex_groups",
     "new_mesh",
@@ -239,6 +241,29 @@ def _scatter_weights(found: DeformWeights, group_rows: np.ndarray, out: np.ndarr
     return bool((target[flat].view(np.uint32) == values.view(np.uint32)).all())
 
 
+@dataclass(frozen=True, eq=False)
+class GroupWeightEntries:
+    """Some groups' stored weights, entry by entry, each vertex's in the order Blender lists them.
+
+    vertex_count : V
+    vertices     : (N,) int32, each entry's vertex, ascending
+    rows         : (N,) int32, each entry's group as its position in the names asked for
+    weights      : (N,) float32; 0 for a member with weight 0 (a dense read shows no member)
+    """
+
+    vertex_count: int
+    vertices: np.ndarray
+    rows: np.ndarray
+    weights: np.ndarray
+
+    def row(self, row: int) -> np.ndarray:
+        """(V,) float32: one group's weights, 0 where a vertex is not in it."""
+        out = np.zeros(self.vertex_count, np.float32)
+        at = self.rows == row
+        out[self.vertices[at]] = self.weights[at]
+        return out
+
+
 class DeformInputReader:
     """Reads what an Armature modifier receives: coordinates after shape keys, and group weights.
 
@@ -311,6 +336,29 @@ class DeformInputReader:
         shape = (len(group_names), vertex_count) if by_group else (vertex_count, len(group_names))
         out = np.zeros(shape, np.float32)
         return out if _scatter_weights(found, rows, out, by_group) else None
+
+    def read_weight_entries(self, group_names: list[str]) -> GroupWeightEntries | None:
+        """The named groups' weights as entries (`GroupWeightEntries`), from the file route; None where it does not apply.
+
+        Costs per weight: no (G, V) array. None, as for the dense reads'
+        fallback, when a vertex lists a group twice.
+        """
+        found = self._weights_from_file() if group_names else None
+        rows = self._group_rows(group_names) if found is not None else None
+        if rows is None:
+            return None
+        entry_rows = rows[found.groups]
+        keep = entry_rows >= 0
+        vertices = found.vertices()[keep]
+        entry_rows = entry_rows[keep]
+        weights = found.weights[keep]
+        # A group listed twice in one vertex: the same (vertex, row) key twice. Keys come sorted by
+        # vertex and nearly by row within one, so the stable sort is close to linear.
+        keys = vertices.astype(np.int64) * len(group_names) + entry_rows
+        keys = np.sort(keys, kind="stable")
+        if keys.size > 1 and not (np.diff(keys) != 0).all():
+            return None
+        return GroupWeightEntries(len(self._source.data.vertices), vertices, entry_rows.astype(np.int32), weights)
 
     def read_weights(self, group_names: list[str]) -> np.ndarray:
         """(V, G) float32: each named vertex group's weights, 0 where a vertex is not in it."""

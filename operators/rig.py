@@ -33,7 +33,7 @@ from ..vblend_addon.bbone import BBoneRig, bbone_pose, curved_mapping
 from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose, in_mesh_space
 from ..vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.influences import Influences, influences_from_group_weights
+from ..vblend_addon.influences import Influences, influences_from_entries, influences_from_group_weights
 from . import bridge
 from .common import action_frame_range, frame_range, restored_frame
 from .names import is_baked_key_name
@@ -588,25 +588,77 @@ def no_armature_error(obj: bpy.types.Object) -> InvalidRigError:
     )
 
 
-def _check_weights(obj: bpy.types.Object, group_weights: np.ndarray, names: list[str]) -> None:
-    """NaN, infinite or negative weights: InvalidRigError naming the lowest such vertex and its group.
+@dataclass(frozen=True, eq=False)
+class _GroupWeights:
+    """The used groups' weights as read: entry by entry from the .blend route, else a (G', V) array.
 
-    group_weights : (G, V) float32, row g is group ``names[g]``
+    names   : the groups, in row order
+    entries : `bridge.GroupWeightEntries` (costs per weight), or None
+    dense   : (G', V) float32 (Geometry Nodes' read), when there are no entries
     """
-    # Cheap common case first: min >= 0 and max finite mean no NaN (it fails
-    # both comparisons), infinity or negative anywhere; only otherwise look
-    # for the culprit.
-    if group_weights.size == 0 or (group_weights.min() >= 0 and np.isfinite(group_weights.max())):
-        return
-    for problem, bad in (("non-finite", ~np.isfinite(group_weights)), ("negative", group_weights < 0)):
-        bad_vertices = bad.any(axis=0)
-        if bad_vertices.any():
-            vertex = int(np.argmax(bad_vertices))
-            group = int(np.argmax(bad[:, vertex]))
+
+    obj: bpy.types.Object
+    names: list[str]
+    entries: bridge.GroupWeightEntries | None
+    dense: np.ndarray | None
+
+    @classmethod
+    def read(cls, obj: bpy.types.Object, reader: bridge.DeformInputReader, names: list[str]) -> _GroupWeights:
+        entries = reader.read_weight_entries(names)
+        if entries is not None:
+            return cls(obj, names, entries, None)
+        return cls(obj, names, None, reader.read_group_weights(names))
+
+    def check(self) -> None:
+        """NaN, infinite or negative weights: InvalidRigError naming the lowest such vertex and its group."""
+        values = self.dense if self.entries is None else self.entries.weights
+        # Cheap common case first: min >= 0 and max finite mean no NaN (it fails
+        # both comparisons), infinity or negative anywhere; only otherwise look
+        # for the culprit.
+        if values.size == 0 or (values.min() >= 0 and np.isfinite(values.max())):
+            return
+        for problem, bad in (("non-finite", ~np.isfinite(values)), ("negative", values < 0)):
+            if not bad.any():
+                continue
+            if self.entries is None:
+                bad_vertices = np.flatnonzero(bad.any(axis=0))
+                vertex = int(bad_vertices[0])
+                group = int(np.argmax(bad[:, vertex]))
+                value = values[group, vertex]
+            else:
+                bad_vertices = np.unique(self.entries.vertices[bad])
+                vertex = int(bad_vertices[0])
+                at = np.flatnonzero(bad & (self.entries.vertices == vertex))
+                first = at[np.argmin(self.entries.rows[at])]
+                group, value = int(self.entries.rows[first]), values[first]
             raise InvalidRigError(
-                f"Mesh '{obj.name}': vertex {vertex} has a {problem} weight ({group_weights[group, vertex]!r}) "
-                f"in group '{names[group]}' ({int(bad_vertices.sum())} vertices in all)."
+                f"Mesh '{self.obj.name}': vertex {vertex} has a {problem} weight ({value!r}) "
+                f"in group '{self.names[group]}' ({bad_vertices.size} vertices in all)."
             )
+
+    def influences(self, rows: list[int], order: str) -> Influences:
+        """Bone i is group row ``rows[i]``; order: 'WEIGHT', 'COLUMN' (bone order) or, from entries only, 'LISTED'."""
+        if self.entries is None:
+            return influences_from_group_weights(self.dense, rows=rows, order=order)
+        bone_of_row = np.full(len(self.names), -1, np.int32)
+        bone_of_row[rows] = np.arange(len(rows), dtype=np.int32)
+        e = self.entries
+        return influences_from_entries(e.vertex_count, e.vertices, bone_of_row[e.rows], e.weights, order=order)
+
+    def row(self, row: int) -> np.ndarray:
+        """(V,) float32: group row ``row``'s weights, 0 where a vertex is not in it."""
+        return self.dense[row].copy() if self.entries is None else self.entries.row(row)
+
+    def zero_weight_members(self, rows: list[int]) -> np.ndarray | None:
+        """(V,) bool: in one of the groups ``rows`` with a weight of exactly 0; None when a dense read cannot tell."""
+        if self.entries is None:
+            return None
+        e = self.entries
+        wanted = np.zeros(len(self.names), bool)
+        wanted[rows] = True
+        member = np.zeros(e.vertex_count, bool)
+        member[e.vertices[wanted[e.rows] & (e.weights == 0)]] = True
+        return member
 
 
 def _first_non_finite(positions: np.ndarray) -> tuple[int, int]:
@@ -706,31 +758,31 @@ def _ignored_groups(sources, group_names: list[str], used: list[int]) -> list[di
     return ignored
 
 
-def _armature_deform(obj, plan: _SourcePlan, group_weights: np.ndarray, row: dict, group_names, multi: bool) -> ArmatureDeform:
+def _armature_deform(obj, plan: _SourcePlan, weights: _GroupWeights, row: dict, group_names, multi: bool) -> ArmatureDeform:
     """Phase 5: one source's ArmatureDeform from the weights read.
 
-    group_weights : (G', V) float32, the used groups' weights; ``row[g]`` is group g's row
+    weights : the used groups' weights; ``row[g]`` is group g's row
     """
     mod = plan.modifier
     preserve_volume = bool(mod.use_deform_preserve_volume) if mod is not None else False
-    # Dual quaternions add in the order each vertex joined its groups: read from
-    # a .blend of the mesh where that order can matter (3 or more weights), else
-    # group order (what Blender's own tools and the importers produce).
-    influences = influences_from_group_weights(
-        group_weights,
-        rows=[row[g] for g in plan.deform_groups],
-        order="COLUMN" if preserve_volume else "WEIGHT",
-    )
+    rows = [row[g] for g in plan.deform_groups]
+    # Dual quaternions add in the order each vertex joined its groups: that order
+    # (the .blend's lists) where it can matter (3 or more weights), else group
+    # order (what Blender's own tools and the importers produce).
+    influences = weights.influences(rows, order="COLUMN" if preserve_volume else "WEIGHT")
     weight_order = "GROUP"
     if preserve_volume and (influences.counts() >= 3).any():
-        joined = _influences_in_join_order(obj, plan.deform_groups, influences, len(group_names))
-        if joined is not None:
-            influences, weight_order = joined, "JOINED"
+        if weights.entries is not None:
+            influences, weight_order = weights.influences(rows, order="LISTED"), "JOINED"
+        else:
+            joined = _influences_in_join_order(obj, plan.deform_groups, influences, len(group_names))
+            if joined is not None:
+                influences, weight_order = joined, "JOINED"
     bone_names = tuple(group_names[g] for g in plan.deform_groups)
-    envelopes, bone_names = _envelope_rig(obj, plan, group_names, influences, bone_names)
+    envelopes, bone_names = _envelope_rig(obj, plan, group_names, influences, bone_names, weights.zero_weight_members(rows))
     mask = None
     if plan.mask_group is not None:
-        mask = group_weights[row[plan.mask_group]].copy()
+        mask = weights.row(row[plan.mask_group])
         if mod.invert_vertex_group:
             mask = (np.float32(1) - mask).astype(np.float32)
     return ArmatureDeform(
@@ -788,11 +840,14 @@ def _same_weights(a: Influences, b: Influences) -> bool:
     return first.shape == second.shape and np.array_equal(first, second)
 
 
-def _envelope_rig(obj, plan: _SourcePlan, group_names, influences: Influences, bone_names: tuple[str, ...]):
+def _envelope_rig(
+    obj, plan: _SourcePlan, group_names, influences: Influences, bone_names: tuple[str, ...], zero_members=None
+):
     """Where envelopes act on this source: (EnvelopeRig or None, the bone names, extended by the
     deforming bones without a group when envelopes move some vertex).
 
-    influences : (V, K) the group weights over ``bone_names``
+    influences   : (V, K) the group weights over ``bone_names``
+    zero_members : (V,) bool, members of a deforming group with weight 0, or None to read them
 
     Envelopes move a vertex that is in no deforming group, not even with a
     weight of 0 (Blender counts membership), when Bone Envelopes are on; a
@@ -808,7 +863,9 @@ def _envelope_rig(obj, plan: _SourcePlan, group_names, influences: Influences, b
     by_envelope = np.zeros(influences.vertex_count, bool)
     if uses_envelopes:
         member = (influences.weights != 0).any(axis=1)
-        if plan.deform_groups:
+        if zero_members is not None:
+            member |= zero_members
+        elif plan.deform_groups:
             zero = bridge.read_zero_weight_members(obj, [group_names[g] for g in plan.deform_groups])
             member |= zero.any(axis=1)
         by_envelope = ~member
@@ -851,12 +908,10 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     ignored = _ignored_groups(sources, group_names, needed)
     reader = bridge.DeformInputReader(obj, scene)
     try:
-        group_weights = reader.read_group_weights([group_names[i] for i in needed])
-        _check_weights(obj, group_weights, [group_names[i] for i in needed])
+        weights = _GroupWeights.read(obj, reader, [group_names[i] for i in needed])
+        weights.check()
         row = {g: r for r, g in enumerate(needed)}
-        modifiers = [
-            _armature_deform(obj, plan, group_weights, row, group_names, multi=i > 0) for i, plan in enumerate(plans)
-        ]
+        modifiers = [_armature_deform(obj, plan, weights, row, group_names, multi=i > 0) for i, plan in enumerate(plans)]
         rig_sources = [_ModifierSource(p.label, p.armature, m.bone_names) for p, m in zip(plans, modifiers, strict=True)]
         first_modifier = next(p.modifier for p in plans if p.modifier is not None) if before else None
         modifiers_before = _ModifiersBefore(obj, before, first_modifier.name) if before else None
@@ -878,7 +933,8 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
 def _bbone_rig(armature, influences, bone_names, envelopes: EnvelopeRig | None = None) -> BBoneRig | None:
     """The B-Bones (segments > 1) among ``bone_names`` that weights or envelopes use, or None when there are none."""
     bones = armature.data.bones
-    used = set(np.unique(influences.bone_indices[influences.weights != 0]).tolist())
+    weighted = influences.bone_indices[(influences.weights != 0) & (influences.bone_indices >= 0)]
+    used = set(np.flatnonzero(np.bincount(weighted, minlength=len(bone_names))).tolist())  # bincount: no sort
     if envelopes is not None:
         used.update(envelopes.envelopes.order.tolist())
     picked = [int(b) for b in sorted(used) if b >= 0 and bones[bone_names[b]].bbone_segments > 1]

@@ -18,7 +18,14 @@ import numpy as np
 
 from .errors import InvalidRigError
 
-__all__ = ["Influences", "influences_from_dense", "influences_from_group_weights", "sort_slots", "UNUSED_SLOT"]
+__all__ = [
+    "Influences",
+    "influences_from_dense",
+    "influences_from_entries",
+    "influences_from_group_weights",
+    "sort_slots",
+    "UNUSED_SLOT",
+]
 
 UNUSED_SLOT = -1
 
@@ -94,6 +101,55 @@ def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1, order: 
     w = np.zeros((vertex_count, k), np.float32)
     idx[rows, slot] = cols
     w[rows, slot] = values
+    if order == "WEIGHT" and k > 1:
+        idx, w = sort_slots(idx, w)
+    return Influences(idx, w)
+
+
+def influences_from_entries(
+    vertex_count: int,
+    vertices: np.ndarray,
+    bones: np.ndarray,
+    weights: np.ndarray,
+    min_slots: int = 1,
+    order: str = "WEIGHT",
+) -> Influences:
+    """Pack weights listed entry by entry (a .blend's per-vertex lists) into the fixed-K form.
+
+    vertices : (N,) int, each entry's vertex, ascending (each vertex's entries together)
+    bones    : (N,) int, each entry's bone; -1 for an entry to leave out
+    weights  : (N,) float32; entries of weight 0 are left out (as dense 0s are)
+    order    : 'WEIGHT' and 'COLUMN' as for `influences_from_dense` (COLUMN:
+               by bone); 'LISTED' keeps each vertex's entries in the order given
+               (Blender's: the order Preserve Volume adds them in)
+
+    Costs per entry, never per vertex and bone.
+    """
+    vertices = np.asarray(vertices)
+    bones = np.asarray(bones)
+    weights = np.asarray(weights, np.float32)
+    keep = (bones >= 0) & (weights != 0)
+    if not keep.all():
+        vertices, bones, weights = vertices[keep], bones[keep], weights[keep]
+    bones = bones.astype(np.int32, copy=False)
+    if order == "COLUMN" and bones.size:
+        # Entries come grouped by vertex, nearly in bone order: a stable sort is close to linear here.
+        by_bone = np.argsort(vertices.astype(np.int64) * (int(bones.max()) + 1) + bones, kind="stable")
+        vertices, bones, weights = vertices[by_bone], bones[by_bone], weights[by_bone]
+    counts = np.bincount(vertices, minlength=vertex_count) if vertices.size else np.zeros(vertex_count, np.int64)
+    k = max(int(counts.max(initial=0)), min_slots)
+    if vertices.size == vertex_count * k:
+        # Every vertex has k entries (a capped rig): the lists are the table.
+        idx, w = bones.reshape(vertex_count, k).copy(), weights.reshape(vertex_count, k).copy()
+    else:
+        # Entry j of a vertex whose list starts at s goes to slot j - s: one flat index per entry.
+        starts = np.cumsum(counts) - counts
+        flat = np.repeat(np.arange(vertex_count, dtype=np.int64) * k - starts, counts)
+        flat += np.arange(vertices.size, dtype=np.int64)
+        idx = np.full(vertex_count * k, UNUSED_SLOT, np.int32)
+        w = np.zeros(vertex_count * k, np.float32)
+        idx[flat], w[flat] = bones, weights
+        idx, w = idx.reshape(vertex_count, k), w.reshape(vertex_count, k)
     if order == "WEIGHT" and k > 1:
         idx, w = sort_slots(idx, w)
     return Influences(idx, w)

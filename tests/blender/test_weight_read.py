@@ -190,3 +190,49 @@ def test_an_unusable_temporary_folder_falls_back_to_geometry_nodes(vb, empty_sce
     dense, by_group, blocks = _read_all(vb, obj, names)
     np.testing.assert_array_equal(dense, _walk(obj, names))
     np.testing.assert_array_equal(blocks, _walk(obj, names).T)
+
+
+def test_the_rig_reads_the_same_from_weight_entries_as_from_dense_weights(vb, empty_scene, monkeypatch):
+    """read_rig's per-weight route (the .blend's entries) against its dense route, on an untidy rig.
+
+    Untidy: join orders unlike group order (Preserve Volume adds in join order), members with weight 0
+    and vertices in no group (Bone Envelopes count membership), a bone with Deform off, an inverted
+    mask group. Both routes must give the same influences, join order, mask and envelope vertices.
+    """
+    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=4)
+    rng = np.random.default_rng(3)
+    vertex_count = len(obj.data.vertices)
+    groups = list(obj.vertex_groups)
+    for v in rng.choice(vertex_count, 40, replace=False).tolist():
+        member = [g for g in groups if any(e.group == g.index for e in obj.data.vertices[v].groups)]
+        if member:  # leave and re-join: now last in this vertex's list
+            weight = member[0].weight(v)
+            member[0].remove([v])
+            member[0].add([v], weight, "REPLACE")
+    groups[2].add(rng.choice(vertex_count, 30, replace=False).tolist(), 0.0, "ADD")  # zero-weight members
+    for group in groups:
+        group.remove(list(range(15)))  # in no group: envelopes move them
+    groups[2].add(list(range(10, 15)), 0.0, "REPLACE")  # only a weight of 0: members, envelopes leave them
+    mask = obj.vertex_groups.new(name="mask")
+    for v in range(0, vertex_count, 3):
+        mask.add([v], float(rng.random()), "REPLACE")
+    arm.data.bones[groups[4].name].use_deform = False
+    mod = obj.modifiers["Armature"]
+    mod.vertex_group, mod.invert_vertex_group = "mask", True
+    mod.use_bone_envelopes, mod.use_deform_preserve_volume = True, True
+
+    def read():
+        with vb.operators.rig.read_rig(obj, empty_scene) as rig:
+            return rig.stack.modifiers[0], rig.ignored_groups
+
+    (by_entry, ignored), reader = read(), vb.operators.bridge.DeformInputReader
+    monkeypatch.setattr(reader, "read_weight_entries", lambda self, names: None)
+    dense, dense_ignored = read()
+    assert by_entry.weight_order == dense.weight_order == "JOINED"
+    assert by_entry.bone_names == dense.bone_names and ignored == dense_ignored
+    np.testing.assert_array_equal(by_entry.influences.bone_indices, dense.influences.bone_indices)
+    np.testing.assert_array_equal(by_entry.influences.weights, dense.influences.weights)
+    np.testing.assert_array_equal(by_entry.mask, dense.mask)
+    assert by_entry.envelopes is not None and dense.envelopes is not None
+    np.testing.assert_array_equal(by_entry.envelopes.by_envelope, dense.envelopes.by_envelope)
+    assert by_entry.envelopes.by_envelope[:10].all() and not by_entry.envelopes.by_envelope[10:15].any()

@@ -5,7 +5,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vblend_addon.influences import UNUSED_SLOT, influences_from_dense, influences_from_group_weights, sort_slots
+from vblend_addon.influences import (
+    UNUSED_SLOT,
+    influences_from_dense,
+    influences_from_entries,
+    influences_from_group_weights,
+    sort_slots,
+)
 
 
 @st.composite
@@ -69,3 +75,45 @@ def test_the_keyed_row_sort_equals_the_lexsort_bit_for_bit(monkeypatch, seed):
     np.testing.assert_array_equal(fast[0], general[0])
     np.testing.assert_array_equal(fast[1].view(np.uint32), general[1].view(np.uint32))
     assert fast[0].dtype == np.int32 and fast[1].dtype == np.float32
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_entries_pack_as_the_dense_weights(seed):
+    """influences_from_entries (a .blend's per-vertex lists) against influences_from_dense of the same weights.
+
+    Entries come shuffled within each vertex, with left-out ones mixed in (bone -1, weight 0).
+    """
+    rng = np.random.default_rng(seed)
+    v, b = int(rng.integers(1, 60)), int(rng.integers(1, 9))
+    dense = np.where(rng.random((v, b)) < 0.4, rng.random((v, b)), 0).astype(np.float32)
+    if seed % 5 == 0:
+        dense[: v // 2] = 0  # vertices with no weight
+    rows, cols = np.nonzero(dense != 0)
+    extra = rng.integers(0, v, 6)
+    vertices = np.concatenate([rows, extra])
+    bones = np.concatenate([cols, np.where(rng.random(6) < 0.5, -1, rng.integers(0, b, 6))])
+    weights = np.concatenate([dense[rows, cols], np.where(bones[-6:] < 0, 0.7, 0)]).astype(np.float32)
+    listed = np.lexsort((rng.random(vertices.size), vertices))
+    vertices, bones, weights = vertices[listed], bones[listed], weights[listed]
+    for order in ("WEIGHT", "COLUMN"):
+        got, want = influences_from_entries(v, vertices, bones, weights, order=order), influences_from_dense(dense, order=order)
+        np.testing.assert_array_equal(got.bone_indices, want.bone_indices)
+        np.testing.assert_array_equal(got.weights, want.weights)
+    # LISTED keeps each vertex's order: the same entries, slot by slot as given.
+    kept = (bones >= 0) & (weights != 0)
+    got = influences_from_entries(v, vertices, bones, weights, order="LISTED")
+    for vertex in range(v):
+        mine = kept & (vertices == vertex)
+        n = int(mine.sum())
+        np.testing.assert_array_equal(got.bone_indices[vertex, :n], bones[mine])
+        assert (got.bone_indices[vertex, n:] == UNUSED_SLOT).all()
+
+
+def test_entries_of_a_capped_rig_are_the_table():
+    """Every vertex with exactly K entries takes the reshape shortcut: the same table as the general path."""
+    vertices = np.repeat(np.arange(5), 3)
+    bones = np.tile([2, 0, 1], 5)
+    weights = np.linspace(0.1, 0.9, 15).astype(np.float32)
+    got = influences_from_entries(5, vertices, bones, weights, order="LISTED")
+    np.testing.assert_array_equal(got.bone_indices, bones.reshape(5, 3))
+    np.testing.assert_array_equal(got.weights, weights.reshape(5, 3))
