@@ -58,6 +58,7 @@ import numpy as np
 from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
+from ..vblend_addon.parallel import blas_threads
 from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, require_memory, restored_frame, uses_action_range
@@ -420,12 +421,14 @@ def _evaluate_chunk(
     block = []
     for j, frame in enumerate(batch):
         started = time.perf_counter()
-        scene.frame_set(frame)
-        block.append((j, read(depsgraph)))
-        counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
-        if len(block) == FRAME_BLOCK or j == len(batch) - 1:
-            deform(block, buffer)
-            block = []
+        # BLAS on one thread: its idle workers would spin on the cores frame_set evaluates on.
+        with blas_threads(1):
+            scene.frame_set(frame)
+            block.append((j, read(depsgraph)))
+            counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
+            if len(block) == FRAME_BLOCK or j == len(batch) - 1:
+                deform(block, buffer)
+                block = []
         counters["evaluate"] += time.perf_counter() - started
         yield
 

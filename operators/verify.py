@@ -10,6 +10,7 @@ from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.metrics import bounding_diagonal
+from ..vblend_addon.parallel import blas_threads
 from ..vblend_addon.skinning import FRAME_BLOCK
 from ..vblend_addon.verification import (
     DEFAULT_TOLERANCE,
@@ -116,12 +117,15 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
                 largest[0] = max(largest[0], _largest_finite(reference))
 
         # Frames are read one by one and compared FRAME_BLOCK at a time (one kernel call a block).
+        # BLAS on one thread within each step: its idle workers would spin on the cores the
+        # next frame_set evaluates on (`parallel.blas_threads`).
         block = []
         for i, frame in enumerate(frames):
-            block.append(read_frame(frame))
-            if len(block) == FRAME_BLOCK or i == len(frames) - 1:
-                compare(block)
-                block = []
+            with blas_threads(1):
+                block.append(read_frame(frame))
+                if len(block) == FRAME_BLOCK or i == len(frames) - 1:
+                    compare(block)
+                    block = []
             yield
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups

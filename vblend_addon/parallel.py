@@ -20,6 +20,8 @@ instead of leaving it to run on.
 from __future__ import annotations
 
 import contextvars
+import ctypes
+import functools
 import os
 import threading
 from collections.abc import Callable, Iterator
@@ -33,6 +35,7 @@ __all__ = [
     "Stopped",
     "stoppable",
     "stop_point",
+    "blas_threads",
 ]
 
 THREADS_VARIABLE = "VBLEND_THREADS"
@@ -104,3 +107,63 @@ def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int, ma
         futures = [pool.submit(run, index, start, end) for index, start, end in bounds]
         for future in futures:
             future.result()
+
+
+# numpy's OpenBLAS names its functions with a suffix (ILP64 builds) or a prefix (scipy-openblas, numpy 2).
+_BLAS_NAMES = ("openblas", "scipy_openblas")
+_BLAS_SUFFIXES = ("64_", "")
+
+
+@functools.lru_cache(maxsize=1)
+def _openblas_thread_functions() -> tuple:
+    """((get, set), ...) ctypes functions of each OpenBLAS loaded in this process; () where none is found."""
+    import numpy  # noqa: F401  (loads its BLAS: only then is it in the maps)
+
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and ".so" in line})
+    except OSError:
+        return ()
+    found = []
+    for path in paths:
+        try:
+            library = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_NAMES:
+            for suffix in _BLAS_SUFFIXES:
+                get = getattr(library, f"{name}_get_num_threads{suffix}", None)
+                put = getattr(library, f"{name}_set_num_threads{suffix}", None)
+                if get is not None and put is not None:
+                    get.restype, put.argtypes = ctypes.c_int, [ctypes.c_int]
+                    found.append((get, put))
+                    break
+            else:
+                continue
+            break
+    return tuple(found)
+
+
+@contextmanager
+def blas_threads(count: int) -> Iterator[None]:
+    """numpy's OpenBLAS on at most ``count`` threads inside the block; its own count again after.
+
+    For the steps between Blender's frame evaluations (verify, the bake):
+    OpenBLAS's woken workers spin for a while after each call and take the
+    cores Blender's own threads evaluate on. Measured at 500k vertices (bpy
+    5.0.1, 2 cores): the next ``frame_set`` 5 ms slower after one
+    ``np.linalg.inv`` of a 4x4, 7 ms after a (24, 20) @ (20, 16384) product;
+    on one thread no worker wakes. A no-op where numpy's BLAS is not an
+    OpenBLAS this process maps (found through /proc/self/maps).
+    """
+    saved = []
+    for get, put in _openblas_thread_functions():
+        before = get()
+        if before > count:
+            put(count)
+            saved.append((put, before))
+    try:
+        yield
+    finally:
+        for put, before in saved:
+            put(before)

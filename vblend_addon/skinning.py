@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from .influences import Influences
-from .parallel import run_chunks
+from .parallel import blas_threads, run_chunks
 
 __all__ = [
     "BLENDER_MIN_CONTRIB",
@@ -275,9 +275,11 @@ class LinearBlendPlan:
                     else:
                         out[f, rows, i] = blended[3 * f + i]
 
-        # The products are large enough for BLAS's own threads (numpy's OpenBLAS, OPENBLAS_NUM_THREADS);
-        # two chunks at once on top of them measured 5-15% slower (500k, 8 frames, 2026-12-17).
-        run_chunks(blend_chunk, self.vertex_count, _CHUNK, max_threads=1)
+        # Chunks on every core, each product on one BLAS thread: 2.4 ms a frame at 500k against
+        # 2.7 with BLAS's own two threads and one chunk at a time (8 frames, 2026-12-17), and no
+        # BLAS worker left spinning on the cores Blender evaluates on next (`parallel.blas_threads`).
+        with blas_threads(1):
+            run_chunks(blend_chunk, self.vertex_count, _CHUNK)
 
     def _blend_frame(self, p: np.ndarray, table: np.ndarray, out: np.ndarray) -> None:
         """One frame: per chunk the blended (12, n) matrices, then one planar pass applies them.

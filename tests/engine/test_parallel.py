@@ -148,3 +148,24 @@ def test_stop_points_are_free_outside_stoppable_and_after_it():
     with parallel.stoppable(threading.Event()):
         parallel.run_chunks(lambda i, s, e: ran.append(i), 30, 10)
     assert sorted(ran) == [0, 1, 2]
+
+
+def test_blas_threads_sets_numpys_openblas_for_the_block_and_puts_it_back():
+    functions = parallel._openblas_thread_functions()
+    if not functions:
+        pytest.skip("numpy's BLAS is not an OpenBLAS found in /proc/self/maps here")
+    get = functions[0][0]
+    before = get()
+    with pytest.raises(ValueError), parallel.blas_threads(1):
+        assert get() == 1
+        np.ones((64, 64)) @ np.ones((64, 64))  # BLAS still works on one thread
+        raise ValueError("unwinds")
+    assert get() == before
+    with parallel.blas_threads(before + 3):  # never raises the count
+        assert get() == before
+
+
+def test_blas_threads_is_a_no_op_without_openblas(monkeypatch):
+    monkeypatch.setattr(parallel, "_openblas_thread_functions", lambda: ())
+    with parallel.blas_threads(1):
+        pass
