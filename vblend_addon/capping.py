@@ -84,7 +84,7 @@ _MIN_REFIT_WEIGHT = 1e-7
 _RIDGE = 1e-8
 # Budget of float64 elements per chunk of vertices in the OPTIMAL fit; small
 # enough that a chunk's arrays stay in cache.
-_CHUNK_ELEMENTS = 1 << 20
+_CHUNK_ELEMENTS = 1 << 22
 # Minimax pass: vertices whose max error is at least this share of the
 # largest, at most this many, get this many Lawson rounds.
 _MINIMAX_SHARE = 0.3

@@ -89,14 +89,16 @@ FRAME_BLOCK = 8
 
 
 def _combination_keys(bone_indices: np.ndarray) -> np.ndarray:
-    """(V,) uint64 key per row of (V, K) bone indices (B at most 65535); equal rows, equal keys."""
+    """(V,) uint64 key per row of (V, K) bone indices (>= 0); equal rows, equal keys."""
     k = bone_indices.shape[1]
-    if k <= 4 and int(bone_indices.max(initial=0)) < (1 << 16):
+    bits = max(int(bone_indices.max(initial=0)).bit_length(), 1)
+    if k * bits <= 64:
+        # Packed: each slot's index in its own bits (6 slots of 65 bones: 42 bits).
         keys = np.zeros(bone_indices.shape[0], np.uint64)
         for slot in range(k):
-            keys |= bone_indices[:, slot].astype(np.uint64) << np.uint64(16 * slot)
+            keys |= bone_indices[:, slot].astype(np.uint64) << np.uint64(bits * slot)
         return keys
-    # Wide rows: rank them exactly.
+    # Too wide to pack: rank the rows exactly (a sort of the rows: about 0.5 s at 500k x 6).
     _, inverse = np.unique(bone_indices, axis=0, return_inverse=True)
     return inverse.astype(np.uint64).ravel()
 
