@@ -82,8 +82,9 @@ _MIN_REFIT_WEIGHT = 1e-7
 # Ridge toward the DROP_LOWEST weights, relative to the Gram matrix's mean
 # diagonal: invisible in the error, decisive only where poses are degenerate.
 _RIDGE = 1e-8
-# Budget of float64 elements per chunk of vertices in the OPTIMAL fit; small
-# enough that a chunk's arrays stay in cache.
+# Budget of float64 elements per chunk of vertices in the OPTIMAL fit: large
+# enough that numpy's passes, not its calls, dominate (4x the earlier 1 << 20:
+# threads 1.8x instead of 1.25x at 500k, 2026-12-17), small enough for memory.
 _CHUNK_ELEMENTS = 1 << 22
 # Minimax pass: vertices whose max error is at least this share of the
 # largest, at most this many, get this many Lawson rounds.

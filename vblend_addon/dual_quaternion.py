@@ -119,8 +119,8 @@ def matrix_to_quaternion(matrices: np.ndarray) -> np.ndarray:
     where Blender's sign flip sees a dot product of exactly 0.
     """
     m = np.array(np.asarray(matrices, np.float64)[..., :3, :3])
-    m /= np.maximum(np.linalg.norm(m, axis=-2, keepdims=True), 1e-35)
-    det = np.linalg.det(m)
+    m /= np.maximum(np.sqrt(np.einsum("nij,nij->nj", m, m))[:, None, :], 1e-35)
+    det = _det3(m)
     m[~np.isfinite(det)] = np.eye(3)
     m[det < 0] *= -1.0
     m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
@@ -128,28 +128,38 @@ def matrix_to_quaternion(matrices: np.ndarray) -> np.ndarray:
     kx, ky, kz = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
     sxy, sxz, syz = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
 
-    # Pick the largest of |w|, |x|, |y|, |z| to divide by (Mike Day's branches).
-    use_x = (m22 < 0) & (m00 > m11)
-    use_y = (m22 < 0) & ~(m00 > m11)
-    use_z = (m22 >= 0) & (m00 < -m11)
-    trace = np.select(
-        [use_x, use_y, use_z],
-        [1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22],
-        1 + m00 + m11 + m22,
-    )
+    # Divide by the largest of |w|, |x|, |y|, |z| (Mike Day's branches): 0 w, 1 x, 2 y, 3 z.
+    branch = np.where(m22 < 0, np.where(m00 > m11, 1, 2), np.where(m00 < -m11, 3, 0))
+    lanes = np.arange(m.shape[0])
+    trace = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22])[branch, lanes]
     s = 2.0 * np.sqrt(np.maximum(trace, 0.0))
     # A negative skew part would give w < 0: flip s so w >= 0.
-    skew = np.select([use_x, use_y, use_z], [kx, ky, kz], 1.0)
+    skew = np.stack([np.ones_like(kx), kx, ky, kz])[branch, lanes]
     s = np.where(skew < 0, -s, s)
     inv = np.divide(1.0, s, out=np.zeros_like(s), where=s != 0)
-    big = 0.25 * s
-    q = np.empty((m.shape[0], 4), np.float64)
-    q[:, 0] = np.select([use_x, use_y, use_z], [kx * inv, ky * inv, kz * inv], big)
-    q[:, 1] = np.select([use_x, use_y, use_z], [big, sxy * inv, sxz * inv], kx * inv)
-    q[:, 2] = np.select([use_x, use_y, use_z], [sxy * inv, big, syz * inv], ky * inv)
-    q[:, 3] = np.select([use_x, use_y, use_z], [sxz * inv, syz * inv, big], kz * inv)
-    norm = np.linalg.norm(q, axis=1, keepdims=True)
+    # Per branch, the other three components' numerators (w, x, y, z order; the branch's own is 0s / 4).
+    zero = np.zeros_like(kx)
+    numerators = np.stack(
+        [
+            np.stack([zero, kx, ky, kz], axis=1),
+            np.stack([kx, zero, sxy, sxz], axis=1),
+            np.stack([ky, sxy, zero, syz], axis=1),
+            np.stack([kz, sxz, syz, zero], axis=1),
+        ]
+    )[branch, lanes]
+    q = numerators * inv[:, None]
+    q[lanes, branch] = 0.25 * s
+    norm = np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
     return np.divide(q, norm, out=np.tile([1.0, 0.0, 0.0, 0.0], (q.shape[0], 1)), where=norm > 0)
+
+
+def _det3(m: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) float64 -> (N,) determinants, by cofactors (no LAPACK call: its BLAS workers would wake)."""
+    return (
+        m[:, 0, 0] * (m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1])
+        - m[:, 0, 1] * (m[:, 1, 0] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 0])
+        + m[:, 0, 2] * (m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0])
+    )
 
 
 def _quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -258,9 +268,9 @@ def bone_dual_quaternions(deform_matrices: np.ndarray, rest_matrices: np.ndarray
     off_diagonal = np.abs(gram - np.eye(3)) > _ORTHONORMAL_EPSILON
     not_orthonormal = off_diagonal.any(axis=(1, 2))
     pose = mat if base is None else mat @ base
-    col_len = np.linalg.norm(pose[:, :3, :3], axis=1)
+    col_len = np.sqrt(np.einsum("nij,nij->nj", pose[:, :3, :3], pose[:, :3, :3]))
     scaled = ((col_len - 1.0) ** 2).sum(axis=1) > _SCALE_EPSILON_SQUARED
-    has_scale = not_orthonormal | (np.linalg.det(mat) < 0) | scaled
+    has_scale = not_orthonormal | (_det3(lin) < 0) | scaled
 
     rigid = mat.copy()
     scale = np.tile(np.eye(4), (bone_count, 1, 1))

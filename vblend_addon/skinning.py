@@ -18,7 +18,7 @@ set (D3DX's bone combinations), each group's normalized shares, and working
 buffers. A frame then costs one small (12, K) @ (K, n) matrix product per
 group and one planar pass that applies the blended matrices, with no
 per-vertex Python and no (V, K, 3, 4) gather. Weights too incoherent to group
-take per-slot 1-D gathers from a (12, B + 1) table instead.
+gather each slot's 12 rows from a (12, B + 1) table instead.
 
 Several frames of the same input (`deform_frames`: the bake, verify, the
 capping error pass) blend `FRAME_BLOCK` at a time: a vertex's 4K + 4 products
@@ -83,8 +83,8 @@ _MAX_GROUP_FRACTION = 1 / 32
 # and chunks are large enough that numpy's per-call cost stays small.
 _CHUNK = 16384
 
-# Frames blended by one matrix product on grouped weights: (n, 4K + 4) @ (4K + 4, 3F)
-# runs near BLAS's speed from F = 8 (500k vertices: 1.3 ms a frame against 5.6 ms at F = 1).
+# Frames blended by one matrix product on grouped weights: (3F, 4K + 4) @ (4K + 4, n)
+# nears BLAS's speed from F = 8 (the product alone, 500k vertices: 1.2 ms a frame, 4.3 at F = 1).
 FRAME_BLOCK = 8
 
 
