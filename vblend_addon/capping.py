@@ -51,7 +51,7 @@ import numpy as np
 from .errors import InvalidRigError
 from .influences import UNUSED_SLOT, Influences, require_finite_weights, sort_slots
 from .metrics import ErrorAccumulator, ErrorStats, bounding_diagonal
-from .parallel import run_chunks
+from .parallel import blas_threads, run_chunks
 from .skinning import BLENDER_MIN_CONTRIB, FRAME_BLOCK, LinearBlendPlan, affine_rows
 
 __all__ = [
@@ -86,6 +86,8 @@ _RIDGE = 1e-8
 # enough that numpy's passes, not its calls, dominate (4x the earlier 1 << 20:
 # threads 1.8x instead of 1.25x at 500k, 2026-12-17), small enough for memory.
 _CHUNK_ELEMENTS = 1 << 22
+# Error columns by one product per bone when a slot's bones average at least this many vertices.
+_VERTICES_PER_BONE_PRODUCT = 64
 # Minimax pass: vertices whose max error is at least this share of the
 # largest, at most this many, get this many Lawson rounds.
 _MINIMAX_SHARE = 0.3
@@ -323,19 +325,35 @@ def _error_columns(
     """
     c_count = x.shape[0]
     xh = np.concatenate([x, np.ones((c_count, 1))], axis=1)
-    blend = np.zeros((pose_rows.shape[2], c_count))
-    moved = np.empty((candidates, pose_rows.shape[2], c_count))
+    rows_out = pose_rows.shape[2]
+    blend = np.zeros((rows_out, c_count))
+    moved = np.empty((candidates, rows_out, c_count))
+    spare = np.empty((rows_out, c_count))
+    xh_t = np.ascontiguousarray(xh.T)  # (4, C)
     for j in range(bones.shape[1]):
         weight = share[:, j]
         if j >= candidates and not (weight > 0).any():
             break
-        # Gathering whole per-bone rows and contracting with einsum is about
-        # 3x faster than gathering matrices along a bones-last axis.
-        rows = np.take(pose_rows, np.where(weight > 0, bones[:, j], 0), axis=0)
-        t = np.einsum("cjr,cj->rc", rows, xh)
-        blend += weight * t
-        if j < candidates:
-            moved[j] = t
+        t = moved[j] if j < candidates else spare
+        slot_bones = np.where(weight > 0, bones[:, j], 0)
+        present = np.flatnonzero(np.bincount(slot_bones, minlength=pose_rows.shape[0]))
+        if present.size * _VERTICES_PER_BONE_PRODUCT <= c_count:
+            # Few bones in this slot (coherent weights): one (P * 3, 4) @ (4, n) product per bone,
+            # straight into place where the bone's vertices are consecutive (a mesh stored in order).
+            for bone in present:
+                at = np.flatnonzero(slot_bones == bone)
+                first, last = int(at[0]), int(at[-1]) + 1
+                if last - first == at.size:
+                    np.matmul(pose_rows[bone].T, xh_t[:, first:last], out=t[:, first:last])
+                else:
+                    t[:, at] = pose_rows[bone].T @ xh_t[:, at]
+        else:
+            # Gathering whole per-bone rows and contracting with einsum is about
+            # 3x faster than gathering matrices along a bones-last axis.
+            gathered = np.take(pose_rows, slot_bones, axis=0)
+            np.einsum("cjr,cj->rc", gathered, xh, out=t)
+        np.multiply(t, weight, out=spare)
+        blend += spare
     moved -= blend
     return moved
 
@@ -516,7 +534,8 @@ def _refit_optimal(
             fits[r, :m] = fit.T
             errors[r] = np.minimum(err_fit, err_drop)
 
-        run_chunks(least_squares, rows_m.size, size)
+        with blas_threads(1):  # the chunks run on every core; BLAS's own workers would only contend
+            run_chunks(least_squares, rows_m.size, size)
     # 2. Minimax rounds for the vertices that may set the mesh's max error.
     if row_count and errors.max() > 0:
         near = np.flatnonzero(errors >= _MINIMAX_SHARE * errors.max())

@@ -175,8 +175,12 @@ def vertex_distances(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray
     c = np.asarray(candidate)
     if r.shape != c.shape or r.ndim < 2 or r.shape[-1] != 3:
         raise ValueError(f"reference and candidate must be (..., V, 3) of one shape, got {r.shape} and {c.shape}.")
-    diff = c.astype(np.float64) - r.astype(np.float64)
-    return np.sqrt(np.einsum("...i,...i->...", diff, diff))
+    diff = np.subtract(c, r, dtype=np.float64)
+    # Coordinate by coordinate: einsum over a last axis of 3 spends its time in 3-long inner loops.
+    squares = diff[..., 0] * diff[..., 0]
+    squares += diff[..., 1] * diff[..., 1]
+    squares += diff[..., 2] * diff[..., 2]
+    return np.sqrt(squares, out=squares)
 
 
 class ErrorAccumulator:
