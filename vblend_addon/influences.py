@@ -24,6 +24,7 @@ __all__ = [
     "influences_from_entries",
     "influences_from_group_weights",
     "sort_slots",
+    "sort_rows",
     "UNUSED_SLOT",
 ]
 
@@ -194,7 +195,7 @@ def influences_from_group_weights(
     return Influences(idx, w)
 
 
-def _sort_rows(keys: np.ndarray) -> None:
+def sort_rows(keys: np.ndarray) -> None:
     """Sort each row of (V, K) keys in place: a compare-exchange network over the columns for small K.
 
     numpy's row sort calls a sort per row (500k rows of 4: about 100 ms);
@@ -238,7 +239,7 @@ def _sort_slots_by_key(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[n
     ordered = bits ^ ((bits >> np.uint32(31)) * np.uint32(0x7FFFFFFF) | np.uint32(0x80000000))
     keys = (ordered.astype(np.uint64) << np.uint64(_KEY_BONE_BITS)) | bones.astype(np.uint64)
     keys[~used] = np.uint64(1) << np.uint64(63)  # unused slots last
-    _sort_rows(keys)
+    sort_rows(keys)
     used = keys < np.uint64(1) << np.uint64(63)
     ordered = (keys >> np.uint64(_KEY_BONE_BITS)).astype(np.uint32)
     bits = ordered ^ (((ordered >> np.uint32(31)) ^ np.uint32(1)) * np.uint32(0x7FFFFFFF) | np.uint32(0x80000000))
