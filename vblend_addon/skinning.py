@@ -79,9 +79,10 @@ def normalized_blend_weights(influences: Influences, mask: np.ndarray | None = N
 # for its per-group Python step and the per-slot gather path is used.
 _MAX_GROUP_FRACTION = 1 / 32
 
-# Vertices per chunk: a chunk's (12, n) float32 blend stays in a core's cache,
-# and chunks are large enough that numpy's per-call cost stays small.
-_CHUNK = 16384
+# Vertices per chunk: numpy's per-call cost stays small next to each pass, and a
+# chunk's rows stay in the last-level cache. 32768 measured 6-8% faster than 16384
+# on one frame at 500k (2026-12-17, AMD EPYC), 65536 slower again.
+_CHUNK = 32768
 
 # Frames blended by one matrix product on grouped weights: (3F, 4K + 4) @ (4K + 4, n)
 # nears BLAS's speed from F = 8 (the product alone, 500k vertices: 1.2 ms a frame, 4.3 at F = 1).
