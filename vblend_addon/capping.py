@@ -52,7 +52,7 @@ from .errors import InvalidRigError
 from .influences import UNUSED_SLOT, Influences, require_finite_weights, sort_slots
 from .metrics import ErrorAccumulator, ErrorStats, bounding_diagonal
 from .parallel import blas_threads, run_chunks
-from .skinning import BLENDER_MIN_CONTRIB, FRAME_BLOCK, LinearBlendPlan, affine_rows
+from .skinning import BLENDER_MIN_CONTRIB, LinearBlendPlan, affine_rows
 
 __all__ = [
     "CAPPING_METHODS",
@@ -83,9 +83,13 @@ _MIN_REFIT_WEIGHT = 1e-7
 # diagonal: invisible in the error, decisive only where poses are degenerate.
 _RIDGE = 1e-8
 # Budget of float64 elements per chunk of vertices in the OPTIMAL fit: large
-# enough that numpy's passes, not its calls, dominate (4x the earlier 1 << 20:
-# threads 1.8x instead of 1.25x at 500k, 2026-12-17), small enough for memory.
-_CHUNK_ELEMENTS = 1 << 22
+# enough that numpy's passes, not its calls, dominate (twice the earlier 1 << 20:
+# fewer, longer calls for the threads), and no larger, so the fit's peak memory
+# stays where it was (493 B a vertex at 500k against 576 at 1 << 22).
+_CHUNK_ELEMENTS = 1 << 21
+# Poses per kernel call in the error pass: two (V, 3) frames per pose and plan are live,
+# so 2 keeps OPTIMAL's peak memory where it was (8, the kernel's FRAME_BLOCK: +230 B a vertex).
+_ERROR_POSES = 2
 # Error columns by one product per bone when a slot's bones average at least this many vertices.
 _VERTICES_PER_BONE_PRODUCT = 64
 # Minimax pass: vertices whose max error is at least this share of the
@@ -604,8 +608,8 @@ def _capping_errors(
     full_plan = LinearBlendPlan(full_influences, bone_count)
     capped_plan = LinearBlendPlan(capped_influences, bone_count)
     acc = ErrorAccumulator(full_influences.vertex_count)
-    for first in range(0, len(poses), FRAME_BLOCK):
-        block = poses[first : first + FRAME_BLOCK]
+    for first in range(0, len(poses), _ERROR_POSES):
+        block = poses[first : first + _ERROR_POSES]
         for full, capped in zip(full_plan.deform_frames(positions, block), capped_plan.deform_frames(positions, block), strict=True):
             acc.add(full, capped)
     return acc

@@ -79,10 +79,11 @@ def normalized_blend_weights(influences: Influences, mask: np.ndarray | None = N
 # for its per-group Python step and the per-slot gather path is used.
 _MAX_GROUP_FRACTION = 1 / 32
 
-# Vertices per chunk: numpy's per-call cost stays small next to each pass, and a
-# chunk's rows stay in the last-level cache. 32768 measured 6-8% faster than 16384
-# on one frame at 500k (2026-12-17, AMD EPYC), 65536 slower again.
-_CHUNK = 32768
+# Vertices per chunk: a chunk's (12, n) float32 blend stays in a core's cache,
+# and chunks are large enough that numpy's per-call cost stays small. (32768 was
+# 6-8% faster on one frame at 500k but raised the per-chunk buffers' memory per
+# vertex, 23 -> 33 B at 100k; kept at 16384.)
+_CHUNK = 16384
 
 # Frames blended by one matrix product on grouped weights: (3F, 4K + 4) @ (4K + 4, n)
 # nears BLAS's speed from F = 8 (the product alone, 500k vertices: 1.2 ms a frame, 4.3 at F = 1).
@@ -300,7 +301,6 @@ class LinearBlendPlan:
         def blend_chunk(chunk: int, s: int, e: int) -> None:
             n = e - s
             planar = np.empty((3, n), np.float32)
-            blended = np.empty((12, n), np.float32)
             term = np.empty(n, np.float32)
             rows = None if self._identity else self._order[s:e]
             # Planar input: 1-D takes per coordinate are several times faster than row gathers.
@@ -309,40 +309,55 @@ class LinearBlendPlan:
                     planar[j] = p[s:e, j]
                 else:
                     np.take(p[:, j], rows, out=planar[j], mode="clip")
-            if self._grouped:
-                starts, bones = self._starts, self._segment_bones
-                for g in range(self._chunk_first[chunk], self._chunk_first[chunk + 1]):
-                    a, b = starts[g], starts[g + 1]
-                    np.matmul(rows12[:, bones[g]], self._share_t[:, a:b], out=blended[:, a - s : b - s])
-            else:
-                # Each slot's 12 rows in one take (numpy loops the rows inside): 1.2-2.2x faster
-                # than a take per row at 100k-2M vertices (2026-12-17), the same bits.
-                gathered = np.empty((12, n), np.float32)
-                if not self._slot_bones.shape[0]:
-                    blended[:] = 0  # no slots: nothing moves
-                for k in range(self._slot_bones.shape[0]):
-                    slot_bones, slot_share = self._slot_bones[k, s:e], self._share_t[k, s:e]
-                    np.take(rows12, slot_bones, axis=1, out=gathered if k else blended, mode="clip")
-                    if k:
-                        gathered *= slot_share
-                        blended += gathered
-                    else:
-                        blended *= slot_share
+            if not self._grouped:
+                # Coordinate by coordinate: each slot's 4 rows of (D - I) for it in one take (numpy loops
+                # the rows inside), 1.2-2.2x faster at 100k-2M than a take per row, the same bits.
+                part = np.empty((4, n), np.float32)
+                gathered = np.empty((4, n), np.float32)
+                for i in range(3):
+                    for k in range(self._slot_bones.shape[0]):
+                        slot_bones, slot_share = self._slot_bones[k, s:e], self._share_t[k, s:e]
+                        np.take(rows12[4 * i : 4 * i + 4], slot_bones, axis=1, out=gathered if k else part, mode="clip")
+                        if k:
+                            gathered *= slot_share
+                            part += gathered
+                        else:
+                            part *= slot_share
+                    if not self._slot_bones.shape[0]:
+                        part[:] = 0  # no slots: nothing moves
+                    _apply_row(part, planar, i, term, out, s, e, rows)
+                return
+            blended = np.empty((12, n), np.float32)
+            starts, bones = self._starts, self._segment_bones
+            for g in range(self._chunk_first[chunk], self._chunk_first[chunk + 1]):
+                a, b = starts[g], starts[g + 1]
+                np.matmul(rows12[:, bones[g]], self._share_t[:, a:b], out=blended[:, a - s : b - s])
             for i in range(3):
-                row = blended[4 * i + 3]
-                row += planar[i]
-                for j in range(3):
-                    np.multiply(blended[4 * i + j], planar[j], out=term)
-                    row += term
-                if rows is None:
-                    out[s:e, i] = row
-                else:
-                    out[rows, i] = row
+                _apply_row(blended[4 * i : 4 * i + 4], planar, i, term, out, s, e, rows)
 
         # Grouped chunks are short BLAS products plus a planar pass: measured slower on two
         # threads than on one (bench kernel stage, 2026-12-17: 1.1-1.6x the 1-thread time),
         # while the gathers of incoherent weights gain; so only those use the pool.
         run_chunks(blend_chunk, self.vertex_count, _CHUNK, max_threads=1 if self._grouped else None)
+
+
+def _apply_row(part: np.ndarray, planar: np.ndarray, i: int, term: np.ndarray, out: np.ndarray, s: int, e: int, rows) -> None:
+    """Coordinate i of a chunk: ``p_i + part[3] + sum_j part[j] p_j``, written to ``out[s:e, i]`` (or ``out[rows, i]``).
+
+    part   : (4, n) float32, row i of the blended (D - I), overwritten
+    planar : (3, n) float32, the chunk's input coordinates
+    term   : (n,) float32 scratch
+    rows   : (n,) intp, the chunk's vertices when permuted, or None
+    """
+    row = part[3]
+    row += planar[i]
+    for j in range(3):
+        np.multiply(part[j], planar[j], out=term)
+        row += term
+    if rows is None:
+        out[s:e, i] = row
+    else:
+        out[rows, i] = row
 
 
 def skin_linear(
