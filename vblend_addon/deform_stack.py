@@ -210,10 +210,10 @@ class DeformStack:
         p = np.asarray(positions, np.float32)
         if out is None:
             out = np.empty((len(frame_poses), p.shape[0], 3), np.float32)
-        if len(self.modifiers) == 1 and self._plain_linear(self.modifiers[0]):
+        if len(self.modifiers) == 1 and self._plain_linear(self.modifiers[0]) and frame_poses:
             mod = self.modifiers[0]
             plan = self._plan(("linear", 0), mod.influences, lambda inf: LinearBlendPlan(inf, len(mod.bone_names), mod.mask))
-            if len(frame_poses) and any(len(poses) != 1 for poses in frame_poses):
+            if any(len(poses) != 1 for poses in frame_poses):
                 raise ValueError("expected 1 modifier pose per frame.")
             matrices = np.stack([in_mesh_space(poses[0].postmat, poses[0].deform_matrices) for poses in frame_poses])
             return plan.deform_frames(p, matrices.reshape(len(frame_poses), len(mod.bone_names), 4, 4), out=out)

@@ -114,6 +114,20 @@ _BLAS_NAMES = ("openblas", "scipy_openblas")
 _BLAS_SUFFIXES = ("64_", "")
 
 
+def _openblas_paths(maps_lines) -> list[str]:
+    """The OpenBLAS libraries among /proc/self/maps lines, sorted and each once.
+
+    A line is ``address perms offset device inode path``: the path is the
+    sixth field and may hold spaces (an install folder named "My Programs").
+    """
+    found = set()
+    for line in maps_lines:
+        fields = line.rstrip("\n").split(maxsplit=5)
+        if len(fields) == 6 and "openblas" in fields[5].lower() and ".so" in fields[5]:
+            found.add(fields[5])
+    return sorted(found)
+
+
 @functools.lru_cache(maxsize=1)
 def _openblas_thread_functions() -> tuple:
     """((get, set), ...) ctypes functions of each OpenBLAS loaded in this process; () where none is found."""
@@ -121,7 +135,7 @@ def _openblas_thread_functions() -> tuple:
 
     try:
         with open("/proc/self/maps", encoding="utf-8") as maps:
-            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and ".so" in line})
+            paths = _openblas_paths(maps)
     except OSError:
         return ()
     found = []

@@ -68,7 +68,8 @@ def run(ctx) -> list[Row]:
     with read_rig(tube.obj, scene):
         pass
     setup_s = time.perf_counter() - start
-    peak = traced_peak_bytes(lambda: verify_object(tube.obj, scene, frames[:3]))
+    # Two blocks of FRAME_BLOCK frames: verify holds a block of Blender's and its own results.
+    peak = traced_peak_bytes(lambda: verify_object(tube.obj, scene, frames[:16]))
 
     tube.armature.animation_data_clear()
     scene.frame_set(0)

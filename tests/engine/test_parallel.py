@@ -169,3 +169,17 @@ def test_blas_threads_is_a_no_op_without_openblas(monkeypatch):
     monkeypatch.setattr(parallel, "_openblas_thread_functions", lambda: ())
     with parallel.blas_threads(1):
         pass
+
+
+def test_openblas_paths_keep_spaces_and_skip_other_lines():
+    maps = [
+        "7f0000000000-7f0000001000 r-xp 00000000 fd:01 123 /opt/My Programs/numpy.libs/libopenblas64_p-r0.so\n",
+        "7f0000001000-7f0000002000 r--p 00001000 fd:01 123 /opt/My Programs/numpy.libs/libopenblas64_p-r0.so\n",
+        "7f0000002000-7f0000003000 rw-p 00000000 00:00 0 \n",
+        "7f0000003000-7f0000004000 r-xp 00000000 fd:01 9 /usr/lib/libc.so.6\n",
+        "7f0000004000-7f0000005000 r-xp 00000000 fd:01 7 /tmp/libscipy_openblas64_-abc.so\n",
+    ]
+    assert parallel._openblas_paths(maps) == [
+        "/opt/My Programs/numpy.libs/libopenblas64_p-r0.so",
+        "/tmp/libscipy_openblas64_-abc.so",
+    ]
