@@ -231,21 +231,32 @@ def _sort_slots_by_key(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[n
     used = (weights != 0) & (bone_indices != UNUSED_SLOT)
     if np.isnan(weights).any() or (weights == -np.inf).any():
         return None
-    bones = np.where(used, bone_indices, 0).astype(np.int64)
+    bones = np.where(used, bone_indices, 0)
     if int(bones.min(initial=0)) < 0 or int(bones.max(initial=0)) >= 1 << _KEY_BONE_BITS:
         return None
+    # In place where it can be: the keys' temporaries must not outgrow the lexsort's (capping's peak memory).
     # IEEE floats to unsigned order: negative ones flip every bit, positive ones the sign bit.
     bits = np.negative(weights).view(np.uint32)
-    ordered = bits ^ ((bits >> np.uint32(31)) * np.uint32(0x7FFFFFFF) | np.uint32(0x80000000))
-    keys = (ordered.astype(np.uint64) << np.uint64(_KEY_BONE_BITS)) | bones.astype(np.uint64)
+    bits ^= (bits >> np.uint32(31)) * np.uint32(0x7FFFFFFF) | np.uint32(0x80000000)
+    keys = bits.astype(np.uint64)
+    del bits
+    keys <<= np.uint64(_KEY_BONE_BITS)
+    keys |= bones.astype(np.uint32)
+    del bones
     keys[~used] = np.uint64(1) << np.uint64(63)  # unused slots last
     sort_rows(keys)
     used = keys < np.uint64(1) << np.uint64(63)
-    ordered = (keys >> np.uint64(_KEY_BONE_BITS)).astype(np.uint32)
-    bits = ordered ^ (((ordered >> np.uint32(31)) ^ np.uint32(1)) * np.uint32(0x7FFFFFFF) | np.uint32(0x80000000))
+    idx = keys.astype(np.uint32)  # the low 32 bits
+    idx &= np.uint32((1 << _KEY_BONE_BITS) - 1)
+    idx = idx.view(np.int32)
+    idx[~used] = UNUSED_SLOT
+    keys >>= np.uint64(_KEY_BONE_BITS)
+    bits = keys.astype(np.uint32)
+    del keys
+    bits ^= ((bits >> np.uint32(31)) ^ np.uint32(1)) * np.uint32(0x7FFFFFFF) | np.uint32(0x80000000)
     w = np.negative(bits.view(np.float32))
-    idx = np.where(used, (keys & np.uint64((1 << _KEY_BONE_BITS) - 1)).astype(np.int32), UNUSED_SLOT).astype(np.int32)
-    return idx, np.where(used, w, np.float32(0)).astype(np.float32)
+    w[~used] = 0
+    return idx, w
 
 
 def sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
