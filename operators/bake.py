@@ -393,13 +393,10 @@ def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
 
     def deform(block: list, buffer: np.ndarray) -> None:
         """block : [(row, (positions, poses))] for consecutive rows; writes buffer[row] of each, (V, 3) float32."""
-        first, (positions, _) = block[0]
-        if all(inputs[0] is positions for _, inputs in block):
-            # One input for every frame (the stored positions): the frames blend together.
-            stack.evaluate_frames(positions, [poses for _, (_, poses) in block], out=buffer[first : first + len(block)])
-        else:
-            for row, inputs in block:
-                stack.evaluate(*inputs, out=buffer[row])
+        first = block[0][0]
+        # Frames that share one input array (the stored positions) blend together.
+        positions = [inputs[0] for _, inputs in block]
+        stack.evaluate_frames(positions, [inputs[1] for _, inputs in block], out=buffer[first : first + len(block)])
 
     return read, deform
 

@@ -98,13 +98,10 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
 
         def compare(block: list) -> None:
             nonlocal ours_block
-            positions = block[0][2]
-            if all(item[2] is positions for item in block):
-                if ours_block is None:
-                    ours_block = np.empty((FRAME_BLOCK, len(positions), 3), np.float32)
-                evaluated = rig.stack.evaluate_frames(positions, [item[3] for item in block], out=ours_block[: len(block)])
-            else:
-                evaluated = [rig.stack.evaluate(item[2], item[3]) for item in block]
+            if ours_block is None:
+                ours_block = np.empty((FRAME_BLOCK, len(rest), 3), np.float32)
+            positions = [item[2] for item in block]  # frames sharing one array blend together
+            evaluated = rig.stack.evaluate_frames(positions, [item[3] for item in block], out=ours_block[: len(block)])
             for (frame, reference, _, _), ours in zip(block, evaluated, strict=True):
                 if reference.shape != ours.shape:
                     raise InvalidRigError(

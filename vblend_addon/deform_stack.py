@@ -194,30 +194,37 @@ class DeformStack:
         return out
 
     def evaluate_frames(
-        self, positions: np.ndarray, frame_poses: list[list[ModifierPose]], out: np.ndarray | None = None
+        self, positions: np.ndarray | list[np.ndarray], frame_poses: list[list[ModifierPose]], out: np.ndarray | None = None
     ) -> np.ndarray:
-        """`evaluate` of several frames on the same input.
+        """`evaluate` of several frames.
 
-        positions   : (V, 3) float32, the first modifier's input, the same on every frame
+        positions   : (V, 3) float32, the first modifier's input on every frame, or
+                      a list of one such array per frame
         frame_poses : per frame, its ModifierPose per modifier
         out         : (F, V, 3) float32 or None
         returns     : (F, V, 3) float32 (``out`` when given)
 
-        One linear modifier without envelopes or B-Bones (the common rig)
-        blends the frames together (`LinearBlendPlan.deform_frames`); any
-        other stack goes frame by frame.
+        When every frame has the same input (one array, or the same array
+        object each frame) and the stack is one linear modifier without
+        envelopes or B-Bones (the common rig), the frames blend together
+        (`LinearBlendPlan.deform_frames`); otherwise frame by frame.
         """
-        p = np.asarray(positions, np.float32)
+        inputs = positions if isinstance(positions, list) else [positions] * len(frame_poses)
+        if len(inputs) != len(frame_poses):
+            raise ValueError(f"expected {len(frame_poses)} input arrays, got {len(inputs)}.")
         if out is None:
-            out = np.empty((len(frame_poses), p.shape[0], 3), np.float32)
-        if len(self.modifiers) == 1 and self._plain_linear(self.modifiers[0]) and frame_poses:
+            vertex_count = len(inputs[0]) if inputs else (0 if isinstance(positions, list) else len(positions))
+            out = np.empty((len(frame_poses), vertex_count, 3), np.float32)
+        shared = inputs and all(p is inputs[0] for p in inputs)
+        if shared and len(self.modifiers) == 1 and self._plain_linear(self.modifiers[0]):
             mod = self.modifiers[0]
             plan = self._plan(("linear", 0), mod.influences, lambda inf: LinearBlendPlan(inf, len(mod.bone_names), mod.mask))
             if any(len(poses) != 1 for poses in frame_poses):
                 raise ValueError("expected 1 modifier pose per frame.")
             matrices = np.stack([in_mesh_space(poses[0].postmat, poses[0].deform_matrices) for poses in frame_poses])
+            p = np.asarray(inputs[0], np.float32)
             return plan.deform_frames(p, matrices.reshape(len(frame_poses), len(mod.bone_names), 4, 4), out=out)
-        for frame, poses in enumerate(frame_poses):
+        for frame, (p, poses) in enumerate(zip(inputs, frame_poses, strict=True)):
             self.evaluate(p, poses, out=out[frame])
         return out
 

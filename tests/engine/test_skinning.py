@@ -37,6 +37,12 @@ def random_rig(seed, vertices, bones, k, coherent):
     return positions, influences_from_dense(dense), matrices
 
 
+def shuffled_rig(positions, influences, seed):
+    """The same rig with its vertices in a random order (vertex i moved to a seeded permutation's place)."""
+    perm = np.random.default_rng(seed).permutation(len(positions))
+    return positions[perm], Influences(influences.bone_indices[perm], influences.weights[perm])
+
+
 @pytest.mark.parametrize("coherent", [True, False], ids=["grouped", "per_slot"])
 @pytest.mark.parametrize("with_mask", [False, True])
 @pytest.mark.parametrize("shuffled", [False, True], ids=["mesh_order", "shuffled"])
@@ -44,9 +50,7 @@ def test_plan_equals_blenders_rule(coherent, with_mask, shuffled):
     positions, influences, matrices = random_rig(3, 6000, 64, 4, coherent)
     if shuffled:
         # Grouped vertices then need the permutation in and out.
-        perm = np.random.default_rng(9).permutation(6000)
-        positions = positions[perm]
-        influences = Influences(influences.bone_indices[perm], influences.weights[perm])
+        positions, influences = shuffled_rig(positions, influences, seed=9)
     mask = np.random.default_rng(4).random(6000).astype(np.float32) if with_mask else None
     plan = LinearBlendPlan(influences, 64, mask)
     assert plan._grouped is coherent  # both code paths are exercised
@@ -109,9 +113,7 @@ def test_frames_equal_blenders_rule_frame_by_frame(coherent, shuffled, frames):
     """deform_frames (FRAME_BLOCK frames per product; 11 leaves a block of 3) against the rule, each frame."""
     positions, influences, _ = random_rig(8, 6000, 64, 4, coherent)
     if shuffled:
-        perm = np.random.default_rng(2).permutation(6000)
-        positions = positions[perm]
-        influences = Influences(influences.bone_indices[perm], influences.weights[perm])
+        positions, influences = shuffled_rig(positions, influences, seed=2)
     rng = np.random.default_rng(frames)
     poses = np.tile(np.eye(4)[:3], (frames, 64, 1, 1)) + rng.normal(0, 0.3, (frames, 64, 3, 4))
     mask = np.random.default_rng(5).random(6000).astype(np.float32)
@@ -141,3 +143,25 @@ def test_frames_leave_unmoved_vertices_exactly_and_refuse_bad_shapes():
         plan.deform_frames(positions, matrices)
     with pytest.raises(ValueError, match="separate"):
         plan.deform_frames(positions, matrices[None], out=np.empty((2, 2000, 3), np.float32))
+
+
+def test_a_stack_blends_frames_of_one_input_together_and_others_frame_by_frame():
+    """DeformStack.evaluate_frames: one shared input array takes the frame block; per-frame arrays go one by one."""
+    from vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose
+
+    positions, influences, _ = random_rig(6, 3000, 16, 3, True)
+    rng = np.random.default_rng(1)
+    poses = [
+        [ModifierPose(np.concatenate([np.eye(4)[:3] + rng.normal(0, 0.2, (3, 4)), [[0, 0, 0, 1]]])[None].repeat(16, 0), np.eye(4))]
+        for _ in range(3)
+    ]
+    stack = DeformStack((ArmatureDeform("Armature", "Rig", influences, tuple(f"b{i}" for i in range(16))),))
+    one_by_one = np.stack([stack.evaluate(positions, frame) for frame in poses])
+    moved = [positions + np.float32(f) for f in range(3)]  # three different inputs
+    np.testing.assert_array_equal(
+        stack.evaluate_frames(moved, poses), np.stack([stack.evaluate(p, frame) for p, frame in zip(moved, poses, strict=True)])
+    )
+    shared = stack.evaluate_frames([positions] * 3, poses)
+    np.testing.assert_array_equal(shared, stack.evaluate_frames(positions, poses))
+    np.testing.assert_allclose(shared, one_by_one, rtol=0, atol=8 * np.finfo(np.float32).eps * np.abs(one_by_one).max())
+    assert stack.evaluate_frames([], []).shape == (0, 0, 3)
