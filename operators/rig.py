@@ -814,15 +814,7 @@ def _influences_in_join_order(obj, deform_groups: list[int], influences: Influen
     bone_of_group[deform_groups] = np.arange(len(deform_groups))
     bone = bone_of_group[np.where((groups >= 0) & (groups < group_count), groups, group_count)]
     vertex = np.repeat(np.arange(vertex_count), counts)
-    keep = (bone >= 0) & (weights != 0)
-    vertex, bone, weights = vertex[keep], bone[keep], weights[keep]
-    per_vertex = np.bincount(vertex, minlength=vertex_count)
-    k = max(int(per_vertex.max(initial=0)), 1)
-    slot = np.arange(vertex.size) - np.repeat(np.cumsum(per_vertex) - per_vertex, per_vertex)
-    idx = np.full((vertex_count, k), -1, np.int32)
-    w = np.zeros((vertex_count, k), np.float32)
-    idx[vertex, slot], w[vertex, slot] = bone, weights
-    joined = Influences(idx, w)
+    joined = influences_from_entries(vertex_count, vertex, bone, weights, order="LISTED")
     return joined if _same_weights(joined, influences) else None
 
 
