@@ -64,7 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .influences import Influences
-from .parallel import run_chunks
+from .parallel import Scratch, blas_threads, run_chunks
 from .skinning import BLENDER_MIN_CONTRIB
 
 __all__ = [
@@ -78,6 +78,7 @@ __all__ = [
 # Blender's thresholds in mat4_to_dquat and is_orthonormal_m3.
 _SCALE_EPSILON_SQUARED = 1e-4**2
 _ORTHONORMAL_EPSILON = 1e-5
+_DIAGONAL = np.arange(3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,38 +120,59 @@ def matrix_to_quaternion(matrices: np.ndarray) -> np.ndarray:
     where Blender's sign flip sees a dot product of exactly 0.
     """
     m = np.array(np.asarray(matrices, np.float64)[..., :3, :3])
+    n = m.shape[0]
     m /= np.maximum(np.sqrt(np.einsum("nij,nij->nj", m, m))[:, None, :], 1e-35)
     det = _det3(m)
-    m[~np.isfinite(det)] = np.eye(3)
+    finite = np.isfinite(det)
+    if not finite.all():
+        m[~finite] = np.eye(3)
     m[det < 0] *= -1.0
-    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
-    # Skew parts (w-carrying) and symmetric parts of the matrix.
-    kx, ky, kz = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
-    sxy, sxz, syz = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
-
+    m9 = m.reshape(n, 9)
+    m00, m11, m22 = m9[:, 0], m9[:, 4], m9[:, 8]
     # Divide by the largest of |w|, |x|, |y|, |z| (Mike Day's branches): 0 w, 1 x, 2 y, 3 z.
     branch = np.where(m22 < 0, np.where(m00 > m11, 1, 2), np.where(m00 < -m11, 3, 0))
-    lanes = np.arange(m.shape[0])
+    lanes = np.arange(n)
     trace = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22])[branch, lanes]
+    # The branch's other three numerators (its own is 0 here and set to s / 4 below).
+    q = (m9 @ _BRANCH_NUMERATORS).reshape(n, 4, 4)[lanes, branch]
     s = 2.0 * np.sqrt(np.maximum(trace, 0.0))
-    # A negative skew part would give w < 0: flip s so w >= 0.
-    skew = np.stack([np.ones_like(kx), kx, ky, kz])[branch, lanes]
-    s = np.where(skew < 0, -s, s)
-    inv = np.divide(1.0, s, out=np.zeros_like(s), where=s != 0)
-    # Per branch, the other three components' numerators (w, x, y, z order; the branch's own is 0s / 4).
-    zero = np.zeros_like(kx)
-    numerators = np.stack(
-        [
-            np.stack([zero, kx, ky, kz], axis=1),
-            np.stack([kx, zero, sxy, sxz], axis=1),
-            np.stack([ky, sxy, zero, syz], axis=1),
-            np.stack([kz, sxz, syz, zero], axis=1),
-        ]
-    )[branch, lanes]
-    q = numerators * inv[:, None]
+    # A negative w numerator would give w < 0: flip s so w >= 0 (branch w's own is 0: never flips).
+    np.negative(s, out=s, where=q[:, 0] < 0)
+    # Plain divisions where nothing is 0 (every rotation: the branch's trace is its largest, >= 1).
+    q *= (1.0 / s if s.all() else np.divide(1.0, s, out=np.zeros_like(s), where=s != 0))[:, None]
     q[lanes, branch] = 0.25 * s
     norm = np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
-    return np.divide(q, norm, out=np.tile([1.0, 0.0, 0.0, 0.0], (q.shape[0], 1)), where=norm > 0)
+    if norm.all():
+        q /= norm
+        return q
+    return np.divide(q, norm, out=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), where=norm > 0)
+
+
+def _branch_numerators() -> np.ndarray:
+    """mat3_normalized_to_quat's numerators as a linear map of a 3x3 matrix's 9 entries (3 row + column).
+
+    returns : (9, 16) float64, column 4 branch + c the numerator of component
+              c (w, x, y, z) in branch (w, x, y, z): the skew parts m21 - m12,
+              m02 - m20, m10 - m01 and the symmetric parts m01 + m10, m02 +
+              m20, m12 + m21 (each exact: one sum of two entries, the rest 0)
+    """
+    skew = {1: ((7, 1), (5, -1)), 2: ((2, 1), (6, -1)), 3: ((3, 1), (1, -1))}  # x, y, z
+    symmetric = {(1, 2): (1, 3), (1, 3): (2, 6), (2, 3): (5, 7)}
+    numerators = np.zeros((9, 16))
+    for branch in range(4):
+        for component in range(4):
+            if component == branch:
+                continue
+            pair = tuple(sorted((branch, component)))
+            if 0 in pair:
+                for entry, sign in skew[pair[1]]:
+                    numerators[entry, 4 * branch + component] = sign
+            else:
+                numerators[list(symmetric[pair]), 4 * branch + component] = 1.0
+    return numerators
+
+
+_BRANCH_NUMERATORS = _branch_numerators()
 
 
 def _det3(m: np.ndarray) -> np.ndarray:
@@ -219,10 +241,15 @@ def _dual_part(quat: np.ndarray, translation: np.ndarray) -> np.ndarray:
     translation : (N, 3) float64
     returns     : (N, 4) float64
     """
-    w, v = quat[:, :1], quat[:, 1:]
+    w, x, y, z = quat.T
+    tx, ty, tz = translation.T
     out = np.empty_like(quat)
-    out[:, 0] = -0.5 * np.einsum("ij,ij->i", translation, v)
-    out[:, 1:] = 0.5 * (translation * w + np.cross(translation, v))
+    out[:, 0] = -0.5 * (tx * x + ty * y + tz * z)
+    # 0.5 * (t w + t x v), the cross product written out as np.cross computes it (which cost
+    # more than the rest together).
+    out[:, 1] = 0.5 * (tx * w + (ty * z - tz * y))
+    out[:, 2] = 0.5 * (ty * w + (tz * x - tx * z))
+    out[:, 3] = 0.5 * (tz * w + (tx * y - ty * x))
     return out
 
 
@@ -264,16 +291,19 @@ def bone_dual_quaternions(deform_matrices: np.ndarray, rest_matrices: np.ndarray
     # P = D @ A must have unit columns. A bone's rest matrix is rigid, so
     # without A the column lengths of D stand in for those of P.
     lin = mat[:, :3, :3]
-    gram = np.einsum("nji,njk->nik", lin, lin)  # column dot products
-    off_diagonal = np.abs(gram - np.eye(3)) > _ORTHONORMAL_EPSILON
-    not_orthonormal = off_diagonal.any(axis=(1, 2))
+    gram = lin.transpose(0, 2, 1) @ lin  # column dot products
+    gram -= np.eye(3)
+    # any(), not max(): a NaN entry must not hide another entry's deviation.
+    not_orthonormal = (np.abs(gram, out=gram) > _ORTHONORMAL_EPSILON).reshape(bone_count, 9).any(axis=1)
     pose = mat if base is None else mat @ base
     col_len = np.sqrt(np.einsum("nij,nij->nj", pose[:, :3, :3], pose[:, :3, :3]))
-    scaled = ((col_len - 1.0) ** 2).sum(axis=1) > _SCALE_EPSILON_SQUARED
+    col_len -= 1.0
+    scaled = np.einsum("nj,nj->n", col_len, col_len) > _SCALE_EPSILON_SQUARED
     has_scale = not_orthonormal | (_det3(lin) < 0) | scaled
 
-    rigid = mat.copy()
-    scale = np.tile(np.eye(4), (bone_count, 1, 1))
+    rigid = mat
+    scale = np.zeros((bone_count, 3, 4), np.float64)
+    scale[:, _DIAGONAL, _DIAGONAL] = 1.0
     split = np.flatnonzero(has_scale)
     if split.size:
         if base is None:
@@ -289,13 +319,14 @@ def bone_dual_quaternions(deform_matrices: np.ndarray, rest_matrices: np.ndarray
         base_rot[:, :3, 3] = p[:, :3, 3]
         base_rot[:, 3, 3] = 1.0
         base_inv = _affine_inverse(base[split])
+        rigid = mat.copy()
         rigid[split] = base_rot @ base_inv
         remainder = _affine_inverse(base_rot) @ p
-        scale[split] = base[split] @ remainder @ base_inv
+        scale[split] = (base[split] @ remainder @ base_inv)[:, :3, :]
 
     quat = matrix_to_quaternion(rigid)
     trans = _dual_part(quat, rigid[:, :3, 3])
-    return BoneDualQuaternions(quat, trans, np.ascontiguousarray(scale[:, :3, :]), has_scale)
+    return BoneDualQuaternions(quat, trans, scale, has_scale)
 
 
 def skin_dual_quaternion(
@@ -369,9 +400,13 @@ _MIN_MEAN_RUN = 256
 # Bone pairs are found through a (B + 1)^2 table up to this size, else sorted.
 _MAX_PAIR_TABLE = 1 << 24
 
+# Runs whose (r, C) tables a grouped chunk gathers at once.
+_RUN_TABLES = 256
+
 # Rows of the per-bone table: real part (4), dual part's constant (4), then
 # the dual part's dependence on the pivot (4 x 3, zero for unscaled bones).
 _RIGID_ROWS = 8
+
 _ALL_ROWS = 20
 
 
@@ -430,10 +465,18 @@ class DualQuaternionPlan:
         self._runs(grouped)
         self._bone_pairs()
         self._factor = None
+        self._scratch = Scratch()
         if mask is not None:
             factor = mask if rows is None else mask[rows]
             if (factor != 1).any():
                 self._factor = factor.astype(np.float64)  # (M,)
+
+    @property
+    def scratch_bytes(self) -> int:
+        """Memory the plan keeps between frames for its chunks' buffers: per worker, float64 rows
+        of a chunk (blend 2r + points and result 6, and C + 3 for per-chunk sign flips; r = 8 or
+        20 rows of the bone table, C slots). The bench adds it to each frame's peak."""
+        return self._scratch.nbytes
 
     def _checked_mask(self, influences: Influences, mask: np.ndarray | None) -> np.ndarray | None:
         """Phase 0: bone indices in range; the mask as (V,) float32 or None."""
@@ -483,6 +526,7 @@ class DualQuaternionPlan:
         slots = int(used.sum(axis=1).max(initial=0))
         self._bones = np.ascontiguousarray(bones[:, :slots].T)  # (C, M) intp, B where unused
         self._weights = np.ascontiguousarray(w[:, :slots].T, dtype=np.float64)  # (C, M)
+        self._bone_used = np.bincount(bones[:, :slots].ravel(), minlength=self.bone_count + 1)[:-1] > 0  # (B,)
         self._any_negative = bool((w < 0).any())
         self._pairs = [(j, k) for k in range(slots) for j in range(k)]
 
@@ -521,6 +565,7 @@ class DualQuaternionPlan:
         positions: np.ndarray,
         deform_matrices: np.ndarray,
         rest_matrices: np.ndarray | None = None,
+        out: np.ndarray | None = None,
     ) -> np.ndarray:
         """Skin the vertices.
 
@@ -529,9 +574,18 @@ class DualQuaternionPlan:
         rest_matrices   : (B, 4, 4) or (B, 3, 4) float or None,
                           ``bone.matrix_local``; required when a deform matrix
                           has scale or shear
+        out             : (V, 3) float32 or None, written and returned (not
+                          ``positions`` itself); None allocates it
         returns         : (V, 3) float32; vertices Blender leaves alone are
                           copied unchanged
         """
+        # BLAS on one thread for the whole frame: the chunks run on every core already, and even
+        # the (B + 1, 4) @ (4, B + 1) Gram product woke OpenBLAS's workers from 256 bones up.
+        with blas_threads(1):
+            return self._deform(positions, deform_matrices, rest_matrices, out)
+
+    def _deform(self, positions, deform_matrices, rest_matrices, out) -> np.ndarray:
+        """`deform`'s work, BLAS on one thread."""
         p = np.asarray(positions)
         if p.shape != (self.vertex_count, 3):
             raise ValueError(f"positions must be ({self.vertex_count}, 3), got {p.shape}.")
@@ -540,78 +594,114 @@ class DualQuaternionPlan:
             raise ValueError(f"expected {self.bone_count} deform matrices, got {dq.bone_count}.")
         p = np.asarray(p, np.float32)
         count = self._count
+        if out is None:
+            out = np.empty((self.vertex_count, 3), np.float32)
+        elif (
+            not isinstance(out, np.ndarray)
+            or out.shape != (self.vertex_count, 3)
+            or out.dtype != np.float32
+            or np.shares_memory(out, p)
+        ):
+            raise ValueError(f"out must be a separate ({self.vertex_count}, 3) float32 array.")
         # Vertices Blender leaves alone keep their input; the moved ones are written per chunk.
-        out = np.empty((self.vertex_count, 3), np.float32) if self._rows is None else p.copy()
-        if count == 0 or not self._bones.shape[0]:
+        if self._rows is not None or count == 0 or not self._bones.shape[0]:
             out[:] = p
+        if count == 0 or not self._bones.shape[0]:
             return out
 
-        table = np.zeros((_ALL_ROWS, self.bone_count + 1), np.float64)
-        h = _pivot_dual_parts(dq)  # (B, 4, 4): dual part = h @ (p, 1)
+        scaled = bool((dq.has_scale & self._bone_used).any())
+        table = np.zeros((_ALL_ROWS if scaled else _RIGID_ROWS, self.bone_count + 1), np.float64)
         table[0:4, :-1] = dq.quat.T
-        table[4:8, :-1] = h[:, :, 3].T
-        table[8:20, :-1] = h[:, :, :3].reshape(-1, 12).T
-        scaled = dq.has_scale.any() and np.append(dq.has_scale, False)[self._bones].any()
-        table = np.ascontiguousarray(table[: _ALL_ROWS if scaled else _RIGID_ROWS])
-        gram = table[0:4].T @ table[0:4]  # (B + 1, B + 1)
-        signed = self._signed_weights(gram)
+        if scaled:
+            h = _pivot_dual_parts(dq)  # (B, 4, 4): dual part = h @ (p, 1)
+            table[4:8, :-1] = h[:, :, 3].T
+            table[8:20, :-1] = h[:, :, :3].reshape(-1, 12).T
+        else:
+            table[4:8, :-1] = dq.trans.T
+        real = np.zeros((self.bone_count + 1, 4), np.float64)
+        real[:-1] = dq.quat
+        signed, flat = self._signed_weights(real @ real.T)  # the Gram matrix in float64: it decides the flips
 
-        rows, factor = self._rows, self._factor
-
-        def skin_chunk(chunk: int, s: int, e: int) -> None:
-            # Contiguous (r, n) buffers: np.take into them (indices known
-            # valid, so mode="clip") is about twice as fast as into a slice.
-            blended = np.empty((table.shape[0], e - s), np.float64)
-            if self._grouped:
-                starts, run_bones, run_slots = self._starts, self._run_bones, self._run_slots
-                for g in range(self._chunk_first[chunk], self._chunk_first[chunk + 1]):
-                    a, b, c = starts[g], starts[g + 1], run_slots[g]
-                    np.matmul(table[:, run_bones[g, :c]], signed[:c, a:b], out=blended[:, a - s : b - s])
-            else:
-                term = np.empty_like(blended)
-                np.take(table, self._bones[0, s:e], axis=1, out=blended, mode="clip")
-                blended *= signed[0, s:e]
-                for k in range(1, self._bones.shape[0]):
-                    np.take(table, self._bones[k, s:e], axis=1, out=term, mode="clip")
-                    term *= signed[k, s:e]
-                    blended += term
-            # Planar float64 points straight from the (V, 3) input: 1-D strided copies, no (3, V) transpose.
-            points = np.empty((3, e - s), np.float64)
-            for j in range(3):
-                points[j] = p[s:e, j] if rows is None else p[rows[s:e], j]
-            moved = _apply_planar(blended, points)
-            if factor is not None:
-                f = factor[s:e]
-                partial = points + (moved - points) * f
-                moved = np.where(f == 1, moved, partial)
-            for j in range(3):
-                if rows is None:
-                    out[s:e, j] = moved[j]
-                else:
-                    out[rows[s:e], j] = moved[j]
-
-        # Chunks write disjoint rows of out: safe on every core.
-        run_chunks(skin_chunk, count, _CHUNK)
+        with self._scratch.borrowed() as scratch:
+            # Chunks write disjoint rows of out: safe on every core.
+            run_chunks(lambda chunk, s, e: self._skin_chunk(chunk, s, e, p, table, signed, flat, out, scratch), count, _CHUNK)
         return out
 
-    def _signed_weights(self, gram: np.ndarray) -> np.ndarray:
-        """The weights with Blender's sign flips applied.
+    def _skin_chunk(self, chunk, s, e, p, table, signed, flat, out, scratch) -> None:
+        """Vertices s..e-1 of the moved ones: blend, apply, mask, write to out.
+
+        p      : (V, 3) float32 input positions
+        table  : (r, B + 1) float64, the bones' dual quaternion rows (`deform`)
+        signed : (C, M) float64, the weights with Blender's sign flips (see `_signed_weights`)
+        flat   : the flattened Gram matrix when this chunk applies the flips itself, else None
+        out    : (V, 3) float32
+        scratch: the plan's `parallel.Scratch` for this call
+        """
+        rows, factor, n = self._rows, self._factor, e - s
+        # Contiguous (r, n) buffers: np.take into them (indices known
+        # valid, so mode="clip") is about twice as fast as into a slice.
+        blended = scratch.array("blended", (table.shape[0], n), np.float64)
+        if self._grouped:
+            starts, run_slots = self._starts, self._run_slots
+            first, last = self._chunk_first[chunk], self._chunk_first[chunk + 1]
+            # The runs' (r, C) tables gathered _RUN_TABLES runs at a time, not one gather per run
+            # (7-11% of a frame at 100k / 256 bones), and at most _RUN_TABLES tables held.
+            for batch in range(first, last, _RUN_TABLES):
+                run_tables = np.take(table, self._run_bones[batch : min(batch + _RUN_TABLES, last)], axis=1)
+                for g in range(batch, min(batch + _RUN_TABLES, last)):
+                    a, b, c = starts[g], starts[g + 1], run_slots[g]
+                    np.matmul(run_tables[:, g - batch, :c], signed[:c, a:b], out=blended[:, a - s : b - s])
+        else:
+            term = scratch.array("term", blended.shape, np.float64)
+            weights = signed[:, s:e] if flat is None else self._chunk_signs(flat, s, e, scratch)
+            np.take(table, self._bones[0, s:e], axis=1, out=blended, mode="clip")
+            blended *= weights[0]
+            for k in range(1, self._bones.shape[0]):
+                np.take(table, self._bones[k, s:e], axis=1, out=term, mode="clip")
+                term *= weights[k]
+                blended += term
+        # Planar float64 points straight from the (V, 3) input: 1-D strided copies, no (3, V) transpose.
+        points = scratch.array("points", (3, n), np.float64)
+        for j in range(3):
+            points[j] = p[s:e, j] if rows is None else p[rows[s:e], j]
+        # The blend's second buffer ("term": spent once blended is complete) serves as the point
+        # transform's scratch, and its first 3 rows as the mask's after that.
+        work = scratch.array("term", blended.shape, np.float64)
+        moved = _apply_planar(blended, points, scratch.array("moved", (3, n), np.float64), work)
+        if factor is not None:
+            f = factor[s:e]
+            partial = work[:3]
+            np.subtract(moved, points, out=partial)
+            partial *= f
+            partial += points
+            np.copyto(moved, partial, where=f != 1)  # a factor of 1 keeps the moved bits exactly
+        for j in range(3):
+            if rows is None:
+                out[s:e, j] = moved[j]
+            else:
+                out[rows[s:e], j] = moved[j]
+
+    def _signed_weights(self, gram: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The weights with Blender's sign flips applied, or what each chunk needs to apply them.
 
         gram    : (B + 1, B + 1) float64, dot products of the bones' real parts
-        returns : (C, M) float64 (the plan's own array when nothing flips)
+        returns : the (C, M) float64 weights to blend (the plan's own array
+                  when nothing flips), and None; or, for a plan that gathers
+                  (not grouped) and may flip, the plan's weights and the
+                  flattened Gram matrix, for `_chunk_signs` per chunk (on
+                  every core, in cache, without a (C, M) copy)
         """
         weights = self._weights
         flat = gram.ravel()
         if not self._pairs or (not self._any_negative and not (flat[self._pair_codes] < 0).any()):
-            return weights
+            return weights, None
+        if not self._grouped:
+            return weights, flat
         base = self.bone_count + 1
-        sel = None
-        if self._grouped:
-            need = self._run_negative.copy()
-            for j, k in self._pairs:
-                need |= flat[self._run_bones[:, j] * base + self._run_bones[:, k]] < 0
-            if not need.all():
-                sel = np.flatnonzero(np.repeat(need, np.diff(self._starts)))
+        need = self._run_negative.copy()
+        for j, k in self._pairs:
+            need |= flat[self._run_bones[:, j] * base + self._run_bones[:, k]] < 0
+        sel = None if need.all() else np.flatnonzero(np.repeat(need, np.diff(self._starts)))
         bones = self._bones if sel is None else self._bones[:, sel]
         w = weights if sel is None else weights[:, sel]
         signed = w.copy()
@@ -621,13 +711,37 @@ class DualQuaternionPlan:
                 dot += np.take(flat, bones[j] * base + bones[k], mode="clip") * signed[j]
             np.negative(w[k], out=signed[k], where=dot < 0)
         if sel is None:
-            return signed
+            return signed, None
         out = weights.copy()
         out[:, sel] = signed
-        return out
+        return out, None
+
+    def _chunk_signs(self, flat: np.ndarray, s: int, e: int, scratch: Scratch) -> np.ndarray:
+        """Moved vertices s..e-1's weights with the sign flips, the same arithmetic as `_signed_weights`.
+
+        flat    : ((B + 1)^2,) float64, the flattened Gram matrix
+        returns : (C, e - s) float64, a scratch array
+        """
+        bones, w = self._bones[:, s:e], self._weights[:, s:e]
+        base = self.bone_count + 1
+        signed = scratch.array("signed", w.shape, np.float64)
+        signed[:] = w
+        dot = scratch.array("dot", (e - s,), np.float64)
+        term = scratch.array("dot_term", (e - s,), np.float64)
+        code = scratch.array("pair_code", (e - s,), np.intp)
+        for k in range(1, bones.shape[0]):
+            dot[:] = 0.0
+            for j in range(k):
+                np.multiply(bones[j], base, out=code)
+                code += bones[k]
+                np.take(flat, code, out=term, mode="clip")
+                term *= signed[j]
+                dot += term
+            np.negative(w[k], out=signed[k], where=dot < 0)
+        return signed
 
 
-def _apply_planar(dq: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _apply_planar(dq: np.ndarray, points: np.ndarray, out: np.ndarray, work: np.ndarray) -> np.ndarray:
     """Blender's mul_v3m3_dq without scale, on planar arrays.
 
     dq      : (8, n) or (20, n) float64, an unnormalized dual quaternion per
@@ -635,8 +749,9 @@ def _apply_planar(dq: np.ndarray, points: np.ndarray) -> np.ndarray:
               rows) the dual part's dependence on the point, row 8 + 3 i + j
               the coefficient of coordinate j in dual component i
     points  : (3, n) float64
-    returns : (3, n) float64, ``(rotate(q, p) + 2 vec(t q*)) / |q|^2``; 0
-              where the real part is 0, as in Blender
+    out     : (3, n) float64, written and returned: ``(rotate(q, p) + 2 vec(t q*)) / |q|^2``;
+              0 where the real part is 0, as in Blender
+    work    : (8, n) float64 scratch, (12, n) for 20-row dq; nothing else is allocated
 
     Dividing by |q|^2 makes normalize_dq's division by contrib irrelevant
     here, so it is skipped. With v the real part's vector part and t the dual
@@ -645,30 +760,30 @@ def _apply_planar(dq: np.ndarray, points: np.ndarray) -> np.ndarray:
     """
     w, vx, vy, vz = dq[0], dq[1], dq[2], dq[3]
     px, py, pz = points
+    tmp, vv, a, rx, ry, rz, half, inverse = work[:8]
     t0, t1, t2, t3 = dq[4], dq[5], dq[6], dq[7]
     if dq.shape[0] == _ALL_ROWS:
-        t0, t1, t2, t3 = (dq[4 + i] + dq[8 + 3 * i] * px + dq[9 + 3 * i] * py + dq[10 + 3 * i] * pz for i in range(4))
-    tmp = np.empty_like(w)
-    ww = w * w
-    vv = vx * vx
+        t0, t1, t2, t3 = work[8:12]
+        for i, t in enumerate(work[8:12]):
+            np.multiply(dq[8 + 3 * i], px, out=t)
+            t += dq[4 + i]
+            t += np.multiply(dq[9 + 3 * i], py, out=tmp)
+            t += np.multiply(dq[10 + 3 * i], pz, out=tmp)
+    np.multiply(w, w, out=half)
+    np.multiply(vx, vx, out=vv)
     vv += np.multiply(vy, vy, out=tmp)
     vv += np.multiply(vz, vz, out=tmp)
-    a = vx * px
+    np.multiply(vx, px, out=a)
     a += np.multiply(vy, py, out=tmp)
     a += np.multiply(vz, pz, out=tmp)
     a -= t0
-    rx = w * px
-    rx += t1
-    ry = w * py
-    ry += t2
-    rz = w * pz
-    rz += t3
-    length = ww + vv
-    half = ww
+    for r, pc, tc in ((rx, px, t1), (ry, py, t2), (rz, pz, t3)):
+        np.multiply(w, pc, out=r)
+        r += tc
+    np.add(half, vv, out=inverse)  # |q|^2, then 2 / |q|^2 in place (0 stays 0)
     half -= vv
     half *= 0.5
-    inverse = np.divide(2.0, length, out=np.zeros_like(length), where=length > 0)
-    out = np.empty((3, w.shape[0]), np.float64)
+    np.divide(2.0, inverse, out=inverse, where=inverse > 0)
     for row, (pc, vc, tc, c1, r2, c2, r1) in enumerate(
         ((px, vx, t1, vy, rz, vz, ry), (py, vy, t2, vz, rx, vx, rz), (pz, vz, t3, vx, ry, vy, rx))
     ):

@@ -1,4 +1,4 @@
-"""Vertex chunks on every core: a thread pool that exists only for one call.
+"""Vertex chunks on every core: threads that exist only for one call.
 
 numpy releases the GIL inside its array loops (ufuncs, ``take``, BLAS
 products), so threads running disjoint vertex chunks use the other cores the
@@ -10,6 +10,12 @@ operations on the same values, and each writes only its own rows.
 
 ``VBLEND_THREADS`` (a whole number >= 1) overrides the worker count, which is
 otherwise ``os.cpu_count()``. No thread outlives the call that started it.
+Threads gain only where a chunk's numpy calls are long: each call takes the
+GIL between its loops, so at 10k vertices two threads ran slower than one
+(2026-12-18), and the kernels keep small meshes in one chunk.
+
+`Scratch` keeps a kernel's chunk buffers from one call to the next, one set
+per worker (see there for why).
 
 Long engine work can be stopped from outside (the UI's Esc): inside
 `stoppable(event)`, `run_chunks` checks the event before each chunk and
@@ -25,8 +31,9 @@ import functools
 import os
 import threading
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+
+import numpy as np
 
 __all__ = [
     "THREADS_VARIABLE",
@@ -36,6 +43,8 @@ __all__ = [
     "stoppable",
     "stop_point",
     "blas_threads",
+    "worker_index",
+    "Scratch",
 ]
 
 THREADS_VARIABLE = "VBLEND_THREADS"
@@ -53,6 +62,12 @@ def thread_count() -> int:
             return value
         # A bad value must not crash an operator: fall back to one thread, the safe choice.
         return 1
+    return _cores()
+
+
+@functools.lru_cache(maxsize=1)
+def _cores() -> int:
+    """``os.cpu_count()``, read once: each call reads /sys (25 us here, twice a kernel frame)."""
     return max(1, os.cpu_count() or 1)
 
 
@@ -89,10 +104,18 @@ def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int, ma
     chunk       : items per chunk (> 0), fixed by the caller so results do not
                   depend on the worker count
     max_threads : a cap below `thread_count` for work measured not to gain from threads
+
+    The calling thread takes chunks too (as worker 0, see `worker_index`), and
+    helper threads started for this call (workers 1..) take the others in
+    order; all are joined before it returns. Starting and joining one plain
+    thread costs about 0.13 ms here against 0.22 ms for a two-worker
+    ThreadPoolExecutor (2026-12-18), which matters for 10k-vertex meshes.
     """
     bounds = [(i, s, min(s + chunk, count)) for i, s in enumerate(range(0, count, chunk))]
     workers = min(thread_count(), len(bounds), max_threads or len(bounds))
-    stop = _STOP.get()  # read here: the pool's threads do not see this thread's context
+    if getattr(_WORKER, "index", None) is not None:
+        workers = 1  # nested in a worker: run here, keeping this thread's worker index (the cores are busy)
+    stop = _STOP.get()  # read here: the helper threads do not see this thread's context
 
     def run(index: int, start: int, end: int) -> None:
         if stop is not None and stop.is_set():
@@ -103,10 +126,112 @@ def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int, ma
         for index, start, end in bounds:
             run(index, start, end)
         return
-    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="vblend-kernel") as pool:
-        futures = [pool.submit(run, index, start, end) for index, start, end in bounds]
-        for future in futures:
-            future.result()
+    lock = threading.Lock()
+    pending = iter(bounds)
+    failures: list[BaseException] = []
+
+    def drain(worker: int) -> None:
+        _WORKER.index = worker
+        while True:
+            with lock:
+                item = None if failures else next(pending, None)
+            if item is None:
+                return
+            try:
+                run(*item)
+            except BaseException as error:  # handed to the calling thread, which raises it
+                with lock:
+                    failures.append(error)
+                return
+
+    helpers: list[threading.Thread] = []
+    caller = getattr(_WORKER, "index", None)
+    try:
+        for worker in range(1, workers):
+            helper = threading.Thread(target=drain, args=(worker,), name=f"vblend-kernel-{worker}", daemon=True)
+            try:
+                helper.start()
+            except RuntimeError:  # the system gives no more threads: the running workers take the chunks
+                break
+            helpers.append(helper)
+        drain(0)
+    finally:
+        if caller is None:
+            _WORKER.__dict__.pop("index", None)
+        else:
+            _WORKER.index = caller
+        with lock:
+            if not failures:
+                pending = iter(())  # the caller was interrupted: no helper starts another chunk
+        for helper in helpers:
+            helper.join()
+    if failures:
+        raise failures[0]
+
+
+# Which of run_chunks' workers this thread is (see `worker_index`).
+_WORKER = threading.local()
+
+
+def worker_index() -> int:
+    """The worker of `run_chunks` running here: 0 on the calling thread (and outside run_chunks), 1.. on its helpers."""
+    return getattr(_WORKER, "index", 0)
+
+
+class Scratch:
+    """Work arrays a kernel keeps from one call to the next, one set per `run_chunks` worker.
+
+    Why: a chunk's buffers of a few hundred kB, allocated afresh per call, are
+    page-faulted in again whenever malloc has handed the memory back to the
+    system in between (glibc trims the top of its heap past a threshold that
+    moves with the sizes seen). Measured at 10k vertices, Preserve Volume
+    (2026-12-18, this 2-core VM): 213 page faults a frame, about 3 us each,
+    and the blend step 0.69 ms instead of 0.31 with kept buffers.
+
+    A kernel takes its set with `borrowed` for one call; a second call on the
+    same plan at the same time (another thread) gets a throwaway set instead,
+    so calls never share arrays. Arrays are kept at the largest size asked
+    for, which the kernels bound by their chunk size.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._arrays: dict[tuple[int, str], object] = {}
+
+    @contextmanager
+    def borrowed(self) -> Iterator[Scratch]:
+        """This set for the block, or a fresh one when another call holds it.
+
+        Sets of workers beyond the current `thread_count` are dropped first, so
+        a lower ``VBLEND_THREADS`` frees the memory a higher one took.
+        """
+        if not self._lock.acquire(blocking=False):
+            yield Scratch()
+            return
+        try:
+            workers = thread_count()
+            for key in [key for key in self._arrays if key[0] >= workers]:
+                del self._arrays[key]
+            yield self
+        finally:
+            self._lock.release()
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays kept (every worker's)."""
+        return sum(kept.nbytes for kept in list(self._arrays.values()))
+
+    def array(self, name: str, shape: tuple[int, ...], dtype):
+        """An uninitialized C-contiguous array of ``shape`` and ``dtype`` for this worker, kept between calls."""
+        key = (worker_index(), name)
+        size = 1
+        for extent in shape:
+            size *= extent
+        kept = self._arrays.get(key)
+        if kept is None or kept.dtype != dtype or kept.size < size:
+            kept = np.empty(max(size, 1), dtype)
+            self._arrays[key] = kept
+        return kept[:size].reshape(shape)
 
 
 # numpy's OpenBLAS names its functions with a suffix (ILP64 builds) or a prefix (scipy-openblas, numpy 2).
@@ -131,8 +256,6 @@ def _openblas_paths(maps_lines) -> list[str]:
 @functools.lru_cache(maxsize=1)
 def _openblas_thread_functions() -> tuple:
     """((get, set), ...) ctypes functions of each OpenBLAS loaded in this process; () where none is found."""
-    import numpy  # noqa: F401  (loads its BLAS: only then is it in the maps)
-
     try:
         with open("/proc/self/maps", encoding="utf-8") as maps:
             paths = _openblas_paths(maps)

@@ -84,6 +84,8 @@ _MAX_GROUP_FRACTION = 1 / 32
 # 6-8% faster on one frame at 500k but raised the per-chunk buffers' memory per
 # vertex, 23 -> 33 B at 100k; kept at 16384.)
 _CHUNK = 16384
+# Grouped single-frame chunks use every core from this many chunks up (see `_blend_frame`).
+_GROUPED_THREADS_FROM = 16
 
 # Frames blended by one matrix product on grouped weights: (3F, 4K + 4) @ (4K + 4, n)
 # nears BLAS's speed from F = 8 (the product alone, 500k vertices: 1.2 ms a frame, 4.3 at F = 1).
@@ -335,10 +337,13 @@ class LinearBlendPlan:
             for i in range(3):
                 _apply_row(blended[4 * i : 4 * i + 4], planar, i, term, out, s, e, rows)
 
-        # Grouped chunks are short BLAS products plus a planar pass: measured slower on two
-        # threads than on one (bench kernel stage, 2026-12-17: 1.1-1.6x the 1-thread time),
-        # while the gathers of incoherent weights gain; so only those use the pool.
-        run_chunks(blend_chunk, self.vertex_count, _CHUNK, max_threads=1 if self._grouped else None)
+        # BLAS on one thread (its own workers competed with the chunks'). Grouped chunks (short
+        # products and a planar pass) gain from a second core only on large meshes: at 500k / 64
+        # coherent 7.0 ms against 10.6 on one thread, at 100k 2.4 against 2.4 (2026-12-18), and
+        # each worker holds a chunk's buffers; so below `_GROUPED_THREADS_FROM` chunks, one thread.
+        threads = None if not self._grouped or self.vertex_count >= _GROUPED_THREADS_FROM * _CHUNK else 1
+        with blas_threads(1):
+            run_chunks(blend_chunk, self.vertex_count, _CHUNK, max_threads=threads)
 
 
 def _apply_row(part: np.ndarray, planar: np.ndarray, i: int, term: np.ndarray, out: np.ndarray, s: int, e: int, rows) -> None:

@@ -180,7 +180,8 @@ def _measure_case(ctx, tube, method: str, poses: np.ndarray) -> Row:
     blender, ours, one_thread = timing["blender"], timing["vblend"], timing["vblend_1_thread"]
 
     error, matrices = frames.agreement()
-    vblend_traced = traced_peak_bytes(lambda: frames.kernel(matrices))
+    # A plan's buffers kept between frames are live during every frame: counted with its peak.
+    vblend_traced = traced_peak_bytes(lambda: frames.kernel(matrices)) + getattr(frames.plan, "scratch_bytes", 0)
     vblend_rss = rss_peak_bytes(lambda: frames.kernel(matrices))
     blender_rss = rss_peak_bytes(frames.blender)
 

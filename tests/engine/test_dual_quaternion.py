@@ -425,3 +425,16 @@ def test_plan_rejects_mismatched_shapes():
         plan.deform(np.zeros((2, 3), np.float32), np.eye(4)[None])
     with pytest.raises(ValueError):
         plan.deform(np.zeros((1, 3), np.float32), np.tile(np.eye(4), (2, 1, 1)))
+
+
+def test_plan_writes_into_a_given_out_and_refuses_a_bad_one():
+    p, inf, deform, rest, mask = rig_case(30, flips=True, ordered=False)
+    plan = DualQuaternionPlan(inf, deform.shape[0], mask)
+    expected = plan.deform(p, deform, rest)
+    out = np.full(p.shape, np.nan, np.float32)  # vertices left alone must get their input too
+    assert plan.deform(p, deform, rest, out=out) is out
+    np.testing.assert_array_equal(out, expected)
+    np.testing.assert_array_equal(plan.deform(p, deform, rest, out=out), expected)  # kept buffers: same bits
+    for bad in (p, p[1:], np.empty((p.shape[0], 3), np.float64), np.empty((p.shape[0] + 1, 3), np.float32), [[0.0] * 3]):
+        with pytest.raises(ValueError, match="out must be"):
+            plan.deform(p, deform, rest, out=bad)

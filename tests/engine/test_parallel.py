@@ -1,6 +1,7 @@
 """The kernels on several threads: the same bits as on one, and no thread left behind."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -115,8 +116,13 @@ def test_max_threads_one_runs_on_the_calling_thread(monkeypatch):
     parallel.run_chunks(lambda index, start, end: seen.add(threading.get_ident()), 100, 10, max_threads=1)
     assert seen == {threading.get_ident()}
     seen.clear()
-    parallel.run_chunks(lambda index, start, end: seen.add(threading.get_ident()), 100, 10)
-    assert threading.get_ident() not in seen and seen  # the pool's workers
+
+    def slow(index, start, end):
+        seen.add(threading.get_ident())
+        time.sleep(0.005)  # long enough for every helper to take a chunk
+
+    parallel.run_chunks(slow, 100, 10)
+    assert len(seen) > 1  # the calling thread and the helpers started for the call
 
 
 @pytest.mark.parametrize("threads", ["1", "2"])
@@ -183,3 +189,114 @@ def test_openblas_paths_keep_spaces_and_skip_other_lines():
         "/opt/My Programs/numpy.libs/libopenblas64_p-r0.so",
         "/tmp/libscipy_openblas64_-abc.so",
     ]
+
+
+@pytest.mark.parametrize("kind", ["sorted", "shuffled"])
+def test_grouped_linear_chunks_on_every_core_give_the_same_bits(monkeypatch, kind):
+    # Large meshes run grouped single-frame chunks on every core; force that path at this size.
+    from vblend_addon import skinning
+
+    monkeypatch.setattr(skinning, "_GROUPED_THREADS_FROM", 0)
+    rng = np.random.default_rng(9)
+    influences = _influences(kind, rng)
+    positions = rng.normal(size=(VERTICES, 3)).astype(np.float32)
+    pose = _pose(rng)
+    results = []
+    for threads in ("1", "2", "5"):
+        monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
+        plan = LinearBlendPlan(influences, BONES)
+        assert plan._grouped
+        results.append(plan.deform(positions, pose))
+    for other in results[1:]:
+        np.testing.assert_array_equal(other, results[0])
+
+
+def test_each_worker_knows_its_index_and_the_caller_is_worker_0(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "3")
+    seen = {}
+
+    def work(index, start, end):
+        seen.setdefault(threading.get_ident(), set()).add(parallel.worker_index())
+        time.sleep(0.002)
+
+    parallel.run_chunks(work, 60, 2)
+    assert all(len(indices) == 1 for indices in seen.values())  # one index per thread
+    assert seen[threading.get_ident()] == {0}
+    assert {i for indices in seen.values() for i in indices} <= {0, 1, 2}
+    assert parallel.worker_index() == 0  # and 0 again outside
+
+
+def test_a_helper_error_stops_the_others_and_reaches_the_caller(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    ran = []
+    before = {t.ident for t in threading.enumerate()}
+
+    def work(index, start, end):
+        ran.append(index)
+        time.sleep(0.001)
+        if parallel.worker_index() == 1:
+            raise KeyError("helper")
+
+    with pytest.raises(KeyError, match="helper"):
+        parallel.run_chunks(work, 10_000, 1)
+    assert len(ran) < 100  # nobody took many chunks after the failure
+    assert {t.ident for t in threading.enumerate()} == before
+
+
+def test_scratch_keeps_each_workers_arrays_between_calls_and_never_shares_a_busy_set(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    scratch = parallel.Scratch()
+    with scratch.borrowed() as mine:
+        assert mine is scratch
+        first = mine.array("rows", (3, 100), np.float64)
+        with scratch.borrowed() as other:  # the set is busy: a throwaway one
+            assert other is not scratch
+            assert not np.shares_memory(other.array("rows", (3, 100), np.float64), first)
+    with scratch.borrowed() as again:
+        kept = again.array("rows", (2, 50), np.float64)  # smaller: the same memory
+        assert np.shares_memory(kept, first) and kept.flags.c_contiguous and kept.shape == (2, 50)
+        assert again.array("rows", (3, 100), np.float32).dtype == np.float32  # another dtype: new
+    seen = {}
+
+    def work(index, start, end):
+        seen[parallel.worker_index()] = scratch.array("chunk", (end - start,), np.float64)
+        time.sleep(0.002)
+
+    parallel.run_chunks(work, 40, 10)
+    assert len(seen) == 2 and not np.shares_memory(seen[0], seen[1])  # per worker
+    assert scratch.nbytes == sum(a.nbytes for a in scratch._arrays.values())
+
+
+def test_a_helper_that_cannot_start_leaves_the_chunks_to_the_others(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "3")
+    start = threading.Thread.start
+    started = []
+
+    def second_fails(thread):
+        if thread.name.startswith("vblend-kernel"):
+            started.append(thread.name)
+            if len(started) == 2:
+                raise RuntimeError("can't start new thread")
+        start(thread)
+
+    monkeypatch.setattr(threading.Thread, "start", second_fails)
+    done = []
+    before = {t.ident for t in threading.enumerate()}
+    parallel.run_chunks(lambda index, s, e: (time.sleep(0.001), done.append(index)), 40, 1)
+    assert sorted(done) == list(range(40))
+    assert {t.ident for t in threading.enumerate()} == before
+
+
+def test_run_chunks_nested_in_a_worker_runs_there_with_that_workers_index(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    inner = {}
+
+    def outer(index, start, end):
+        me = (threading.get_ident(), parallel.worker_index())
+        seen = set()
+        parallel.run_chunks(lambda i, s, e: seen.add((threading.get_ident(), parallel.worker_index())), 10, 1)
+        inner[index] = (me, seen)
+        time.sleep(0.002)
+
+    parallel.run_chunks(outer, 8, 1)
+    assert all(seen == {me} for me, seen in inner.values())
