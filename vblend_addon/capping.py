@@ -277,37 +277,58 @@ def quantize_weights(weights: np.ndarray, levels: int) -> np.ndarray:
     return floor.astype(np.int64) + (rank < deficit[:, None])
 
 
-def _cholesky_solve(a: list[list[np.ndarray]], rhs: list[list[np.ndarray]]) -> list[list[np.ndarray]]:
+def _cholesky_solve(a: list[list[np.ndarray]], rhs: list[list]) -> list[np.ndarray]:
     """Solve many small SPD systems at once, unrolled over the matrix entries.
 
-    a       : f x f nested lists of (...,) float64 arrays, the lower triangle
+    a       : f x f nested lists of (S, C) float64 arrays, the lower triangle
               ``a[i][j]`` (i >= j) of each system; the upper triangle is unused
-    rhs     : right-hand sides, each a length-f list of (...,) float64 arrays
-    returns : one length-f solution list per right-hand side
+    rhs     : right-hand sides, each a length-f list of (S, C) float64 arrays
+              or floats (a constant right-hand side)
+    returns : one (f, S, C) float64 solution a right-hand side
 
     Each entry op runs over every system in one numpy pass, which beats
-    LAPACK's per-matrix call overhead by far for f <= 4.
+    LAPACK's per-matrix call overhead by far for f <= 4. Sums of products
+    accumulate in place in preallocated arrays, in Python's ``sum`` order
+    (the same values): fresh temporaries of a few hundred kB each cost page
+    faults (OPTIMAL at 500k: 32k faults and 0.9 s of system time before).
     """
     f = len(a)
-    low = [[None] * f for _ in range(f)]
-    inv_diag = [None] * f
+    shape = a[0][0].shape
+    low = np.empty((f, f) + shape)  # entries i > j used
+    inv_diag = np.empty((f,) + shape)
+    acc = np.empty(shape)
+    tmp = np.empty(shape)
+
+    def minus_products(first, pairs, out) -> None:
+        """out = first - sum(x * y for x, y in pairs), the sum accumulated first."""
+        if not pairs:
+            np.copyto(out, first)
+            return
+        np.multiply(pairs[0][0], pairs[0][1], out=acc)
+        for x, y in pairs[1:]:
+            np.add(acc, np.multiply(x, y, out=tmp), out=acc)
+        np.subtract(first, acc, out=out)
+
     for j in range(f):
-        s = a[j][j] - sum(low[j][p] * low[j][p] for p in range(j)) if j else a[j][j]
+        s = inv_diag[j]
+        minus_products(a[j][j], [(low[j, p], low[j, p]) for p in range(j)], s)
         # The ridge keeps s > 0 in exact arithmetic; the floor guards rounding.
-        inv_diag[j] = 1.0 / np.sqrt(np.maximum(s, 1e-300))
+        np.maximum(s, 1e-300, out=s)
+        np.sqrt(s, out=s)
+        np.divide(1.0, s, out=s)
         for i in range(j + 1, f):
-            t = a[i][j] - sum(low[i][p] * low[j][p] for p in range(j)) if j else a[i][j]
-            low[i][j] = t * inv_diag[j]
+            minus_products(a[i][j], [(low[i, p], low[j, p]) for p in range(j)], low[i, j])
+            low[i, j] *= inv_diag[j]
     out = []
     for b in rhs:
-        y = [None] * f
+        y = np.empty((f,) + shape)
         for i in range(f):
-            t = b[i] - sum(low[i][p] * y[p] for p in range(i)) if i else b[i]
-            y[i] = t * inv_diag[i]
-        x = [None] * f
+            minus_products(b[i], [(low[i, p], y[p]) for p in range(i)], y[i])
+            y[i] *= inv_diag[i]
+        x = np.empty((f,) + shape)
         for i in reversed(range(f)):
-            t = y[i] - sum(low[p][i] * x[p] for p in range(i + 1, f)) if i < f - 1 else y[i]
-            x[i] = t * inv_diag[i]
+            minus_products(y[i], [(low[p, i], x[p]) for p in range(i + 1, f)], x[i])
+            x[i] *= inv_diag[i]
         out.append(x)
     return out
 
@@ -408,22 +429,46 @@ def _best_simplex_fit(gram: np.ndarray, drop: np.ndarray, max_influences: int, s
     best_sub = np.zeros((k, c_count), np.int64)
     lanes = np.arange(c_count)
     for size, subs in enumerate(subsets, start=1):
-        a = [[gram[subs[:, i], subs[:, j]] for j in range(size)] for i in range(size)]
+        # The lower triangle only: the solve and the objective read no other entry.
+        a = [[gram[subs[:, i], subs[:, j]] if j <= i else None for j in range(size)] for i in range(size)]
         for i in range(size):
-            a[i][i] = a[i][i] + ridge[subs[:, i]]
+            a[i][i] += ridge[subs[:, i]]
         t_f = [target[subs[:, i]] for i in range(size)]
-        ones = np.ones((subs.shape[0], c_count))
-        z_one, z_drop = _cholesky_solve(a, [[ones] * size, t_f])
-        nu = (1.0 - sum(z_drop)) / sum(z_one)
-        c = np.stack([zd + nu * zo for zd, zo in zip(z_drop, z_one, strict=True)])
+        z_one, z_drop = _cholesky_solve(a, [[1.0] * size, t_f])
+        # nu = (1 - sum(z_drop)) / sum(z_one), each sum in order, in place.
+        nu = _row_sum(z_drop)
+        np.subtract(1.0, nu, out=nu)
+        nu /= _row_sum(z_one)
+        c = z_one  # (size, S, C): c_i = z_drop_i + nu z_one_i
+        c *= nu
+        c += z_drop
         feasible = (c >= -1e-12).all(axis=0)
-        c = np.clip(c, 0.0, None)
+        np.clip(c, 0.0, None, out=c)
         c /= c.sum(axis=0)
         # c^T Q c holds sum r c^2; the rest completes sum r (c - drop)^2.
-        quad = sum(a[i][i] * c[i] * c[i] for i in range(size))
-        quad = quad + 2 * sum(a[i][j] * c[i] * c[j] for i in range(size) for j in range(i))
-        t_dot = sum(t * ci for t, ci in zip(t_f, c, strict=True))
-        obj = np.where(feasible, quad - 2 * t_dot + ridge_const, np.inf)
+        tmp = z_drop[0]  # z_drop is spent: its planes are scratch now
+        quad = np.multiply(a[0][0], c[0])
+        quad *= c[0]
+        for i in range(1, size):
+            np.multiply(a[i][i], c[i], out=tmp)
+            tmp *= c[i]
+            quad += tmp
+        if size > 1:
+            cross = np.multiply(a[1][0], c[1])
+            cross *= c[0]
+            for row, col in [(i, j) for i in range(size) for j in range(i)][1:]:
+                np.multiply(a[row][col], c[row], out=tmp)
+                tmp *= c[col]
+                cross += tmp
+            cross *= 2
+            quad += cross
+        t_dot = np.multiply(t_f[0], c[0])
+        for t, ci in zip(t_f[1:], c[1:], strict=True):
+            t_dot += np.multiply(t, ci, out=tmp)
+        t_dot *= 2
+        quad -= t_dot
+        quad += ridge_const
+        obj = np.where(feasible, quad, np.inf)
         s = np.argmin(obj, axis=0)
         better = obj[s, lanes] < best_obj
         best_obj = np.where(better, obj[s, lanes], best_obj)
@@ -435,6 +480,14 @@ def _best_simplex_fit(gram: np.ndarray, drop: np.ndarray, max_influences: int, s
     # Padding entries add weight 0 to slot 0, so a plain scatter-add is exact.
     np.add.at(fit, (best_sub.ravel(), np.tile(lanes, k)), best_c.ravel())
     return fit
+
+
+def _row_sum(planes: np.ndarray) -> np.ndarray:
+    """(f, ...) -> (...) float64: ``sum(planes)`` in Python's order, into one new array."""
+    total = planes[0].copy()
+    for plane in planes[1:]:
+        total += plane
+    return total
 
 
 def _drop_weights(share: np.ndarray, candidates: int, max_influences: int) -> np.ndarray:
