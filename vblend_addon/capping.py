@@ -289,8 +289,8 @@ def _cholesky_solve(a: list[list[np.ndarray]], rhs: list[list]) -> list[np.ndarr
     Each entry op runs over every system in one numpy pass, which beats
     LAPACK's per-matrix call overhead by far for f <= 4. Sums of products
     accumulate in place in preallocated arrays, in Python's ``sum`` order
-    (the same values): fresh temporaries of a few hundred kB each cost page
-    faults (OPTIMAL at 500k: 32k faults and 0.9 s of system time before).
+    (the same values), instead of a new array per product and per addition
+    (with the objective's sums, 7% of an OPTIMAL run at 500k).
     """
     f = len(a)
     shape = a[0][0].shape
@@ -304,10 +304,7 @@ def _cholesky_solve(a: list[list[np.ndarray]], rhs: list[list]) -> list[np.ndarr
         if not pairs:
             np.copyto(out, first)
             return
-        np.multiply(pairs[0][0], pairs[0][1], out=acc)
-        for x, y in pairs[1:]:
-            np.add(acc, np.multiply(x, y, out=tmp), out=acc)
-        np.subtract(first, acc, out=out)
+        np.subtract(first, _sum_of_products(pairs, acc, tmp), out=out)
 
     for j in range(f):
         s = inv_diag[j]
@@ -447,24 +444,14 @@ def _best_simplex_fit(gram: np.ndarray, drop: np.ndarray, max_influences: int, s
         c /= c.sum(axis=0)
         # c^T Q c holds sum r c^2; the rest completes sum r (c - drop)^2.
         tmp = z_drop[0]  # z_drop is spent: its planes are scratch now
-        quad = np.multiply(a[0][0], c[0])
-        quad *= c[0]
-        for i in range(1, size):
-            np.multiply(a[i][i], c[i], out=tmp)
-            tmp *= c[i]
-            quad += tmp
+        plane = c.shape[1:]
+        quad = _sum_of_products([(a[i][i], c[i], c[i]) for i in range(size)], np.empty(plane), tmp)
         if size > 1:
-            cross = np.multiply(a[1][0], c[1])
-            cross *= c[0]
-            for row, col in [(i, j) for i in range(size) for j in range(i)][1:]:
-                np.multiply(a[row][col], c[row], out=tmp)
-                tmp *= c[col]
-                cross += tmp
+            cross = [(a[i][j], c[i], c[j]) for i in range(size) for j in range(i)]
+            cross = _sum_of_products(cross, np.empty(plane), tmp)
             cross *= 2
             quad += cross
-        t_dot = np.multiply(t_f[0], c[0])
-        for t, ci in zip(t_f[1:], c[1:], strict=True):
-            t_dot += np.multiply(t, ci, out=tmp)
+        t_dot = _sum_of_products(list(zip(t_f, c, strict=True)), np.empty(plane), tmp)
         t_dot *= 2
         quad -= t_dot
         quad += ridge_const
@@ -480,6 +467,20 @@ def _best_simplex_fit(gram: np.ndarray, drop: np.ndarray, max_influences: int, s
     # Padding entries add weight 0 to slot 0, so a plain scatter-add is exact.
     np.add.at(fit, (best_sub.ravel(), np.tile(lanes, k)), best_c.ravel())
     return fit
+
+
+def _sum_of_products(terms: list[tuple], out: np.ndarray, tmp: np.ndarray) -> np.ndarray:
+    """``sum(x0 * x1 * ... for each term)`` into ``out``: the factors multiplied left to right, the
+    terms added in order, as Python's ``sum`` gives it (up to the sign of a zero), with ``tmp``
+    (same shape) the only scratch. Returns ``out``."""
+    for index, (first, second, *more) in enumerate(terms):
+        target = out if index == 0 else tmp
+        np.multiply(first, second, out=target)
+        for factor in more:
+            target *= factor
+        if index:
+            out += tmp
+    return out
 
 
 def _row_sum(planes: np.ndarray) -> np.ndarray:

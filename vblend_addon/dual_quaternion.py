@@ -406,7 +406,6 @@ _RUN_TABLES = 256
 # Rows of the per-bone table: real part (4), dual part's constant (4), then
 # the dual part's dependence on the pivot (4 x 3, zero for unscaled bones).
 _RIGID_ROWS = 8
-
 _ALL_ROWS = 20
 
 
@@ -704,12 +703,9 @@ class DualQuaternionPlan:
         sel = None if need.all() else np.flatnonzero(np.repeat(need, np.diff(self._starts)))
         bones = self._bones if sel is None else self._bones[:, sel]
         w = weights if sel is None else weights[:, sel]
-        signed = w.copy()
-        for k in range(1, bones.shape[0]):
-            dot = np.zeros(bones.shape[1], np.float64)
-            for j in range(k):
-                dot += np.take(flat, bones[j] * base + bones[k], mode="clip") * signed[j]
-            np.negative(w[k], out=signed[k], where=dot < 0)
+        count = bones.shape[1]
+        signed = np.empty_like(w)
+        _apply_sign_flips(flat, base, bones, w, signed, np.empty(count), np.empty(count), np.empty(count, np.intp))
         if sel is None:
             return signed, None
         out = weights.copy()
@@ -717,28 +713,46 @@ class DualQuaternionPlan:
         return out, None
 
     def _chunk_signs(self, flat: np.ndarray, s: int, e: int, scratch: Scratch) -> np.ndarray:
-        """Moved vertices s..e-1's weights with the sign flips, the same arithmetic as `_signed_weights`.
+        """Moved vertices s..e-1's weights with the sign flips (`_apply_sign_flips`, as `_signed_weights`).
 
         flat    : ((B + 1)^2,) float64, the flattened Gram matrix
         returns : (C, e - s) float64, a scratch array
         """
-        bones, w = self._bones[:, s:e], self._weights[:, s:e]
-        base = self.bone_count + 1
+        w = self._weights[:, s:e]
         signed = scratch.array("signed", w.shape, np.float64)
-        signed[:] = w
-        dot = scratch.array("dot", (e - s,), np.float64)
-        term = scratch.array("dot_term", (e - s,), np.float64)
-        code = scratch.array("pair_code", (e - s,), np.intp)
-        for k in range(1, bones.shape[0]):
-            dot[:] = 0.0
-            for j in range(k):
-                np.multiply(bones[j], base, out=code)
-                code += bones[k]
-                np.take(flat, code, out=term, mode="clip")
-                term *= signed[j]
-                dot += term
-            np.negative(w[k], out=signed[k], where=dot < 0)
+        _apply_sign_flips(
+            flat,
+            self.bone_count + 1,
+            self._bones[:, s:e],
+            w,
+            signed,
+            scratch.array("dot", (e - s,), np.float64),
+            scratch.array("dot_term", (e - s,), np.float64),
+            scratch.array("pair_code", (e - s,), np.intp),
+        )
         return signed
+
+
+def _apply_sign_flips(flat, base, bones, weights, signed, dot, term, code) -> None:
+    """Blender's sign flips in slot order: slot k's weight is negated where its bone's real part has a
+    negative dot product with the sum of the earlier (signed) slots, ``sum_j s_j w_j G[b_j, b_k]``.
+
+    flat      : ((B + 1)^2,) float64, the flattened Gram matrix G; base = B + 1
+    bones     : (C, n) intp, B where a slot is unused
+    weights   : (C, n) float64
+    signed    : (C, n) float64, written: the weights with the flips
+    dot, term : (n,) float64 scratch; code : (n,) intp scratch
+    """
+    signed[:] = weights
+    for k in range(1, bones.shape[0]):
+        dot[:] = 0.0
+        for j in range(k):
+            np.multiply(bones[j], base, out=code)
+            code += bones[k]
+            np.take(flat, code, out=term, mode="clip")
+            term *= signed[j]
+            dot += term
+        np.negative(weights[k], out=signed[k], where=dot < 0)
 
 
 def _apply_planar(dq: np.ndarray, points: np.ndarray, out: np.ndarray, work: np.ndarray) -> np.ndarray:
