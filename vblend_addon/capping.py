@@ -592,8 +592,7 @@ def _refit_optimal(
             fits[r, :m] = fit.T
             errors[r] = np.minimum(err_fit, err_drop)
 
-        with blas_threads(1):  # the chunks run on every core; BLAS's own workers would only contend
-            run_chunks(least_squares, rows_m.size, size)
+        run_chunks(least_squares, rows_m.size, size)  # BLAS is on one thread (cap_influences)
     # 2. Minimax rounds for the vertices that may set the mesh's max error.
     if row_count and errors.max() > 0:
         near = np.flatnonzero(errors >= _MINIMAX_SHARE * errors.max())
@@ -662,10 +661,15 @@ def _capping_errors(
     full_plan = LinearBlendPlan(full_influences, bone_count)
     capped_plan = LinearBlendPlan(capped_influences, bone_count)
     acc = ErrorAccumulator(full_influences.vertex_count)
+    # Both blends write into buffers kept for the whole pass (fresh ones per block are faulted in anew).
+    frames = (min(_ERROR_POSES, len(poses)), full_influences.vertex_count, 3)
+    full_out, capped_out = np.empty(frames, np.float32), np.empty(frames, np.float32)
     for first in range(0, len(poses), _ERROR_POSES):
         block = poses[first : first + _ERROR_POSES]
-        for full, capped in zip(full_plan.deform_frames(positions, block), capped_plan.deform_frames(positions, block), strict=True):
-            acc.add(full, capped)
+        full = full_plan.deform_frames(positions, block, out=full_out[: len(block)])
+        capped = capped_plan.deform_frames(positions, block, out=capped_out[: len(block)])
+        for f in range(len(block)):
+            acc.add(full[f], capped[f])
     return acc
 
 
@@ -844,7 +848,15 @@ def cap_influences(
     weights (DROP_LOWEST, then OPTIMAL's refit), float32 storage, quantization,
     the report.
     """
-    k = int(max_influences)
+    # BLAS on one thread throughout: the heavy phases run their chunks on every core already, and
+    # a multi-threaded call anywhere (the minimax rounds, a plan's build) leaves OpenBLAS's
+    # workers spinning in sched_yield on the cores those chunks need.
+    with blas_threads(1):
+        return _cap_influences(influences, int(max_influences), method, positions, pose_matrices, quantize, candidate_count)
+
+
+def _cap_influences(influences, k, method, positions, pose_matrices, quantize, candidate_count) -> CappedInfluences:
+    """`cap_influences`' phases (its arguments; k = max_influences), BLAS on one thread."""
     pos, poses = _checked_inputs(influences, k, method, quantize, positions, pose_matrices)
     canonical = _canonical(influences)
     target_idx, target = _target_weights(canonical, k, method, pos, poses, candidate_count)

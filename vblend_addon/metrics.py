@@ -175,11 +175,18 @@ def vertex_distances(reference: np.ndarray, candidate: np.ndarray) -> np.ndarray
     c = np.asarray(candidate)
     if r.shape != c.shape or r.ndim < 2 or r.shape[-1] != 3:
         raise ValueError(f"reference and candidate must be (..., V, 3) of one shape, got {r.shape} and {c.shape}.")
-    diff = np.subtract(c, r, dtype=np.float64)
+    diff = np.empty(r.shape, np.float64)
+    squares = np.empty(r.shape[:-1], np.float64)
+    return _distances_into(r, c, diff, squares, np.empty_like(squares))
+
+
+def _distances_into(r: np.ndarray, c: np.ndarray, diff: np.ndarray, squares: np.ndarray, term: np.ndarray) -> np.ndarray:
+    """`vertex_distances` into given buffers (r, c and diff (..., V, 3); squares, returned, and term (..., V) float64)."""
+    np.subtract(c, r, out=diff, dtype=np.float64)
     # Coordinate by coordinate: einsum over a last axis of 3 spends its time in 3-long inner loops.
-    squares = diff[..., 0] * diff[..., 0]
-    squares += diff[..., 1] * diff[..., 1]
-    squares += diff[..., 2] * diff[..., 2]
+    np.multiply(diff[..., 0], diff[..., 0], out=squares)
+    squares += np.multiply(diff[..., 1], diff[..., 1], out=term)
+    squares += np.multiply(diff[..., 2], diff[..., 2], out=term)
     return np.sqrt(squares, out=squares)
 
 
@@ -193,6 +200,9 @@ class ErrorAccumulator:
     def __init__(self, vertex_count: int):
         self.vertex_count = int(vertex_count)
         self.vertex_max = np.zeros(self.vertex_count, np.float64)
+        # One pose's buffers, kept between poses: fresh (V, 3) float64 arrays per pose were
+        # faulted in (zeroed by the kernel) every time, a third of a 500k error pass's time.
+        self._buffers: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._pose_count = 0
         self._sum = 0.0
         self._sum_sq = 0.0
@@ -202,15 +212,19 @@ class ErrorAccumulator:
 
     def add(self, reference: np.ndarray, candidate: np.ndarray) -> None:
         """reference, candidate : (V, 3) float, one pose."""
-        d = vertex_distances(reference, candidate)
-        if d.shape != (self.vertex_count,):
-            raise ValueError(f"expected {self.vertex_count} vertices, got shape {d.shape}.")
+        r, c = np.asarray(reference), np.asarray(candidate)
+        if r.shape != (self.vertex_count, 3) or c.shape != r.shape:
+            raise ValueError(f"expected ({self.vertex_count}, 3) poses, got shapes {r.shape} and {c.shape}.")
+        if self._buffers is None:
+            self._buffers = (np.empty((self.vertex_count, 3)), np.empty(self.vertex_count), np.empty(self.vertex_count))
+        d = _distances_into(r, c, *self._buffers)
         if d.size:
             v, worst = worst_distance(d)
             if worst > self._max:
                 self._max = worst
                 self._worst = (v, self._pose_count)
-            largest = float(np.abs(reference).max())
+            # max |x| as max(|max x|, |min x|): no (V, 3) temporary; a NaN or inf takes the slow path.
+            largest = max(abs(float(r.max())), abs(float(r.min())))
             if not math.isfinite(largest):
                 finite = np.abs(reference[np.isfinite(reference)])
                 largest = float(finite.max()) if finite.size else 0.0

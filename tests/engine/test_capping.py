@@ -344,3 +344,29 @@ def test_optimal_same_bits_on_any_thread_count(monkeypatch):
         np.testing.assert_array_equal(other.weights, results[0].weights)
         np.testing.assert_array_equal(other.vertex_error, results[0].vertex_error)
         assert other.report == results[0].report
+
+
+def test_capping_runs_blas_on_one_thread_and_puts_its_count_back(monkeypatch):
+    """OpenBLAS on one thread for the whole call (its spinning workers took the chunks' cores), restored after."""
+    from vblend_addon import capping, parallel
+
+    functions = parallel._openblas_thread_functions()
+    if not functions:
+        pytest.skip("numpy's BLAS here is not an OpenBLAS this process maps")
+    get = functions[0][0]
+    before = get()
+    seen = []
+    real = capping._best_simplex_fit
+
+    def spy(*args):
+        seen.append(get())
+        return real(*args)
+
+    monkeypatch.setattr(capping, "_best_simplex_fit", spy)
+    pos, inf, poses = random_rig(3, vertex_count=400)
+    cap_influences(inf, 4, "OPTIMAL", pos, poses)
+    assert seen and set(seen) == {1}
+    assert get() == before
+    with pytest.raises(ValueError):
+        cap_influences(inf, 9, "OPTIMAL", pos, poses)  # refused inside the block
+    assert get() == before

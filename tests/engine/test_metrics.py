@@ -149,3 +149,35 @@ def test_worst_distance_counts_a_nan_as_infinite_for_verify_and_the_pose_set():
     accumulator.add(np.zeros((4, 3)), np.array([[0.5, 0, 0], [3, 0, 0], [np.nan, 0, 0], [1, 0, 0]]))
     stats = accumulator.stats(1.0)
     assert (stats.worst_vertex, stats.max_error) == (2, math.inf)
+
+
+def test_accumulator_keeps_its_buffers_between_poses_and_matches_a_fresh_computation():
+    # The kept buffers must not carry one pose into the next: each pose is checked alone.
+    rng = np.random.default_rng(7)
+    ref = rng.normal(size=(6, 50, 3)).astype(np.float32)
+    cand = ref + rng.normal(scale=0.01, size=ref.shape).astype(np.float32)
+    acc = ErrorAccumulator(50)
+    for p in range(6):
+        acc.add(ref[p], cand[p])
+        buffers = acc._buffers
+        np.testing.assert_array_equal(acc.vertex_max, vertex_distances(ref[: p + 1], cand[: p + 1]).max(axis=0))
+    assert acc._buffers is buffers  # the same arrays every pose
+    stats = acc.stats(1.0)
+    assert stats.max_abs_coordinate == float(np.abs(ref).max())
+    assert stats.max_error == float(vertex_distances(ref, cand).max())
+
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_accumulator_largest_coordinate_skips_non_finite_values(bad):
+    ref = np.array([[1.0, -7.0, 2.0], [bad, 0.0, 3.0]])
+    acc = ErrorAccumulator(2)
+    acc.add(ref, np.zeros_like(ref))
+    assert acc.stats(1.0).max_abs_coordinate == 7.0
+
+
+def test_accumulator_names_the_shapes_it_refuses():
+    acc = ErrorAccumulator(3)
+    with pytest.raises(ValueError, match=r"expected \(3, 3\) poses, got shapes \(4, 3\) and \(4, 3\)"):
+        acc.add(np.zeros((4, 3)), np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="got shapes"):
+        acc.add(np.zeros((3, 3)), np.zeros((3, 2)))
