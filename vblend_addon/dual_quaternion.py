@@ -78,7 +78,8 @@ __all__ = [
 # Blender's thresholds in mat4_to_dquat and is_orthonormal_m3.
 _SCALE_EPSILON_SQUARED = 1e-4**2
 _ORTHONORMAL_EPSILON = 1e-5
-_DIAGONAL = np.arange(3)
+_IDENTITY3 = np.eye(3)
+_IDENTITY_ROWS = np.eye(3, 4)
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,13 +127,19 @@ def matrix_to_quaternion(matrices: np.ndarray) -> np.ndarray:
     finite = np.isfinite(det)
     if not finite.all():
         m[~finite] = np.eye(3)
-    m[det < 0] *= -1.0
+    negative = det < 0
+    if negative.any():
+        m[negative] *= -1.0
     m9 = m.reshape(n, 9)
     m00, m11, m22 = m9[:, 0], m9[:, 4], m9[:, 8]
     # Divide by the largest of |w|, |x|, |y|, |z| (Mike Day's branches): 0 w, 1 x, 2 y, 3 z.
     branch = np.where(m22 < 0, np.where(m00 > m11, 1, 2), np.where(m00 < -m11, 3, 0))
     lanes = np.arange(n)
-    trace = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22])[branch, lanes]
+    # The branch's trace, 1 + m00 + m11 + m22 with the branch's signs: x - y is x + (-y) exactly.
+    signs = _TRACE_SIGNS[branch]
+    trace = 1 + signs[:, 0] * m00
+    trace += signs[:, 1] * m11
+    trace += signs[:, 2] * m22
     # The branch's other three numerators (its own is 0 here and set to s / 4 below).
     q = (m9 @ _BRANCH_NUMERATORS).reshape(n, 4, 4)[lanes, branch]
     s = 2.0 * np.sqrt(np.maximum(trace, 0.0))
@@ -173,15 +180,30 @@ def _branch_numerators() -> np.ndarray:
 
 
 _BRANCH_NUMERATORS = _branch_numerators()
+# Signs of m00, m11, m22 in each branch's trace (w, x, y, z).
+_TRACE_SIGNS = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
 
 
 def _det3(m: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) float64 -> (N,) determinants, by cofactors (no LAPACK call: its BLAS workers would wake)."""
-    return (
-        m[:, 0, 0] * (m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1])
-        - m[:, 0, 1] * (m[:, 1, 0] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 0])
-        + m[:, 0, 2] * (m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0])
-    )
+    """(N, 3, 3) float64 -> (N,) determinants, by cofactors (no LAPACK call: its BLAS workers would wake).
+
+    ``m00 (m11 m22 - m12 m21) - m01 (m10 m22 - m12 m20) + m02 (m10 m21 - m11 m20)``, each
+    element in that order; the three cofactors as (N, 3) arrays: 9 numpy calls, not 32 (for
+    a rig's few bones, the calls are the cost).
+    """
+    m9 = m.reshape(-1, 9)
+    factors = np.take(m9, _COFACTOR_ENTRIES, axis=1).reshape(-1, 4, 3)
+    cofactors = factors[:, 0] * factors[:, 1]
+    cofactors -= factors[:, 2] * factors[:, 3]
+    terms = m9[:, :3] * cofactors
+    det = terms[:, 0] - terms[:, 1]
+    det += terms[:, 2]
+    return det
+
+
+# Cofactor k of the first row is m[1, a] m[2, b] - m[1, b] m[2, a], (a, b) = (1, 2), (0, 2), (0, 1):
+# its four factors' flat indices (3 row + column), each factor for the three cofactors at once.
+_COFACTOR_ENTRIES = np.array([[4, 3, 3], [8, 8, 7], [5, 5, 4], [7, 6, 6]]).ravel()
 
 
 def _quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -241,23 +263,34 @@ def _dual_part(quat: np.ndarray, translation: np.ndarray) -> np.ndarray:
     translation : (N, 3) float64
     returns     : (N, 4) float64
     """
-    w, x, y, z = quat.T
-    tx, ty, tz = translation.T
+    v = quat[:, 1:]
     out = np.empty_like(quat)
-    out[:, 0] = -0.5 * (tx * x + ty * y + tz * z)
+    dot = translation * v
+    real = dot[:, 0] + dot[:, 1]
+    real += dot[:, 2]
+    np.multiply(real, -0.5, out=out[:, 0])
     # 0.5 * (t w + t x v), the cross product written out as np.cross computes it (which cost
-    # more than the rest together).
-    out[:, 1] = 0.5 * (tx * w + (ty * z - tz * y))
-    out[:, 2] = 0.5 * (ty * w + (tz * x - tx * z))
-    out[:, 3] = 0.5 * (tz * w + (tx * y - ty * x))
+    # more than the rest together), its three components at once.
+    cross = translation[:, _NEXT] * v[:, _AFTER_NEXT]
+    cross -= translation[:, _AFTER_NEXT] * v[:, _NEXT]
+    vector = translation * quat[:, :1]
+    vector += cross
+    np.multiply(vector, 0.5, out=out[:, 1:])
     return out
 
 
+# Component i of a x b is a[_NEXT[i]] b[_AFTER_NEXT[i]] - a[_AFTER_NEXT[i]] b[_NEXT[i]].
+_NEXT = np.array([1, 2, 0])
+_AFTER_NEXT = np.array([2, 0, 1])
+
+
 def _to_4x4(matrices: np.ndarray, name: str) -> np.ndarray:
-    """(B, 3, 4) or (B, 4, 4) float -> (B, 4, 4) float64 with a 0 0 0 1 last row."""
+    """(B, 3, 4) float -> (B, 4, 4) float64 with a 0 0 0 1 last row; (B, 4, 4) as float64 (maybe the input itself: read only)."""
     m = np.asarray(matrices, dtype=np.float64)
     if m.ndim != 3 or m.shape[1:] not in ((3, 4), (4, 4)):
         raise ValueError(f"{name} must be (B, 4, 4) or (B, 3, 4), got shape {m.shape}.")
+    if m.shape[1] == 4:
+        return m  # already what the copy below would be; callers only read it
     out = np.zeros((m.shape[0], 4, 4), np.float64)
     out[:, :3, :] = m[:, :3, :]
     out[:, 3, 3] = 1.0
@@ -292,7 +325,7 @@ def bone_dual_quaternions(deform_matrices: np.ndarray, rest_matrices: np.ndarray
     # without A the column lengths of D stand in for those of P.
     lin = mat[:, :3, :3]
     gram = lin.transpose(0, 2, 1) @ lin  # column dot products
-    gram -= np.eye(3)
+    gram -= _IDENTITY3
     # any(), not max(): a NaN entry must not hide another entry's deviation.
     not_orthonormal = (np.abs(gram, out=gram) > _ORTHONORMAL_EPSILON).reshape(bone_count, 9).any(axis=1)
     pose = mat if base is None else mat @ base
@@ -302,10 +335,10 @@ def bone_dual_quaternions(deform_matrices: np.ndarray, rest_matrices: np.ndarray
     has_scale = not_orthonormal | (_det3(lin) < 0) | scaled
 
     rigid = mat
-    scale = np.zeros((bone_count, 3, 4), np.float64)
-    scale[:, _DIAGONAL, _DIAGONAL] = 1.0
-    split = np.flatnonzero(has_scale)
-    if split.size:
+    scale = np.empty((bone_count, 3, 4), np.float64)
+    scale[:] = _IDENTITY_ROWS
+    if has_scale.any():
+        split = np.flatnonzero(has_scale)
         if base is None:
             raise ValueError(
                 f"{split.size} deform matrices carry scale or shear (first: bone {int(split[0])}); "
@@ -771,41 +804,44 @@ def _apply_planar(dq: np.ndarray, points: np.ndarray, out: np.ndarray, work: np.
     here, so it is skipped. With v the real part's vector part and t the dual
     part: ``rotate(q, p) + 2 vec(t q*) = p (w^2 - |v|^2)
     + 2 (v (v.p - t0) + v x (w p + t_v) + w t_v)``.
+
+    The three coordinates go through one (3, n) call where the formula allows (32 calls, not
+    52: at 10k vertices a call's overhead is a third of its time); each element still sees the
+    same operations in the same order as coordinate by coordinate, so the same bits.
     """
-    w, vx, vy, vz = dq[0], dq[1], dq[2], dq[3]
-    px, py, pz = points
-    tmp, vv, a, rx, ry, rz, half, inverse = work[:8]
-    t0, t1, t2, t3 = dq[4], dq[5], dq[6], dq[7]
+    w, v = dq[0], dq[1:4]
+    t0, t_v = dq[4], dq[5:8]
+    tmp, half, inverse, a = work[0:3], work[3], work[4], work[5]
     if dq.shape[0] == _ALL_ROWS:
-        t0, t1, t2, t3 = work[8:12]
-        for i, t in enumerate(work[8:12]):
-            np.multiply(dq[8 + 3 * i], px, out=t)
-            t += dq[4 + i]
-            t += np.multiply(dq[9 + 3 * i], py, out=tmp)
-            t += np.multiply(dq[10 + 3 * i], pz, out=tmp)
+        # The dual part at each point: t_i = c_i0 px + t_i + c_i1 py + c_i2 pz.
+        dual, term = work[8:12], work[0:4]
+        coefficients = dq[8:20].reshape(4, 3, -1)
+        np.multiply(coefficients[:, 0], points[0], out=dual)
+        dual += dq[4:8]
+        dual += np.multiply(coefficients[:, 1], points[1], out=term)
+        dual += np.multiply(coefficients[:, 2], points[2], out=term)
+        t0, t_v = dual[0], dual[1:4]
     np.multiply(w, w, out=half)
-    np.multiply(vx, vx, out=vv)
-    vv += np.multiply(vy, vy, out=tmp)
-    vv += np.multiply(vz, vz, out=tmp)
-    np.multiply(vx, px, out=a)
-    a += np.multiply(vy, py, out=tmp)
-    a += np.multiply(vz, pz, out=tmp)
-    a -= t0
-    for r, pc, tc in ((rx, px, t1), (ry, py, t2), (rz, pz, t3)):
-        np.multiply(w, pc, out=r)
-        r += tc
-    np.add(half, vv, out=inverse)  # |q|^2, then 2 / |q|^2 in place (0 stays 0)
+    np.multiply(v, v, out=tmp)  # |v|^2 = x^2 + y^2 + z^2, then |q|^2 and (w^2 - |v|^2) / 2
+    vv = np.add(tmp[0], tmp[1], out=a)
+    vv += tmp[2]
+    np.add(half, vv, out=inverse)
     half -= vv
     half *= 0.5
-    np.divide(2.0, inverse, out=inverse, where=inverse > 0)
-    for row, (pc, vc, tc, c1, r2, c2, r1) in enumerate(
-        ((px, vx, t1, vy, rz, vz, ry), (py, vy, t2, vz, rx, vx, rz), (pz, vz, t3, vx, ry, vy, rx))
-    ):
-        # (p (w^2 - |v|^2) / 2 + v a + v x r + w t) * 2 / |q|^2
-        o = np.multiply(pc, half, out=out[row])
-        o += np.multiply(vc, a, out=tmp)
-        o += np.multiply(c1, r2, out=tmp)
-        o -= np.multiply(c2, r1, out=tmp)
-        o += np.multiply(w, tc, out=tmp)
-        o *= inverse
+    np.divide(2.0, inverse, out=inverse, where=inverse > 0)  # 2 / |q|^2 (0 stays 0)
+    np.multiply(v, points, out=tmp)  # a = v.p - t0
+    np.add(tmp[0], tmp[1], out=a)
+    a += tmp[2]
+    a -= t0
+    # (p (w^2 - |v|^2) / 2 + v a + v x r + w t) * 2 / |q|^2, with r = w p + t_v
+    np.multiply(points, half, out=out)
+    out += np.multiply(v, a, out=tmp)
+    r = np.multiply(points, w, out=tmp)
+    r += t_v
+    cross = a  # spent: the cross product's scratch row
+    for o, (c1, r2, c2, r1) in zip(out, ((1, 2, 2, 1), (2, 0, 0, 2), (0, 1, 1, 0)), strict=True):
+        o += np.multiply(v[c1], r[r2], out=cross)
+        o -= np.multiply(v[c2], r[r1], out=cross)
+    out += np.multiply(t_v, w, out=tmp)
+    out *= inverse
     return out
