@@ -58,7 +58,7 @@ import numpy as np
 from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.parallel import blas_threads
+from ..vblend_addon.parallel import Background, blas_threads
 from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, require_memory, restored_frame, uses_action_range
@@ -402,30 +402,40 @@ def _frame_inputs(rig: MeshRig, rest: np.ndarray | None):
 
 
 def _evaluate_chunk(
-    scene: bpy.types.Scene, frame_inputs, buffer: np.ndarray, batch: list[int], user_keys, counters: dict
+    scene: bpy.types.Scene,
+    frame_inputs,
+    buffer: np.ndarray,
+    batch: list[int],
+    user_keys,
+    counters: dict,
+    background: Background,
 ) -> Iterator[None]:
     """Evaluate ``batch`` into ``buffer[:len(batch)]``, yielding after each frame.
 
     frame_inputs : `_frame_inputs`' (read, deform)
     buffer       : (chunk, V, 3) float32
     counters     : 'evaluate' seconds and 'active_keys' (the most user keys active on a frame), updated
+    background   : runs each block's blend while the next frames are set (the
+                   caller holds ``blas_threads(1)`` around it)
 
     Frames are read one by one and blended `FRAME_BLOCK` at a time (one
-    matrix product for a block: `LinearBlendPlan.deform_frames`).
+    matrix product for a block: `LinearBlendPlan.deform_frames`), each block
+    on the background thread while Blender sets the next frames; the chunk's
+    last block is waited for before returning, so ``buffer`` is complete.
     """
     read, deform = frame_inputs
     depsgraph = bpy.context.evaluated_depsgraph_get()  # frame_set evaluates this same depsgraph
     block = []
     for j, frame in enumerate(batch):
         started = time.perf_counter()
-        # BLAS on one thread: its idle workers would spin on the cores frame_set evaluates on.
-        with blas_threads(1):
-            scene.frame_set(frame)
-            block.append((j, read(depsgraph)))
-            counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
-            if len(block) == FRAME_BLOCK or j == len(batch) - 1:
-                deform(block, buffer)
-                block = []
+        scene.frame_set(frame)
+        block.append((j, read(depsgraph)))
+        counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
+        if len(block) == FRAME_BLOCK or j == len(batch) - 1:
+            background.run(deform, block, buffer)  # waits for the block before: blocks write disjoint rows
+            block = []
+        if j == len(batch) - 1:
+            background.wait()
         counters["evaluate"] += time.perf_counter() - started
         yield
 
@@ -495,13 +505,17 @@ def _bake_steps(
             _baked_keys_muted(obj),
             read_rig(obj, scene) as rig,
             _armature_modifiers_paused(obj),
+            # BLAS on one thread for the whole loop: its idle workers would spin on the cores
+            # frame_set evaluates on, and the background blend must not change its count meanwhile.
+            blas_threads(1),
+            Background() as background,
         ):
             buffer = np.empty((chunk, vertex_count, 3), np.float32)
             frame_inputs = _frame_inputs(rig, rest)
             counters["evaluate"] += time.perf_counter() - started
             for first in range(0, len(frames), chunk):
                 batch = frames[first : first + chunk]
-                yield from _evaluate_chunk(scene, frame_inputs, buffer, batch, user_keys, counters)
+                yield from _evaluate_chunk(scene, frame_inputs, buffer, batch, user_keys, counters, background)
                 if first + chunk >= len(frames):
                     # Back to the user's frame before this chunk's keys exist: with one
                     # chunk the frame change then evaluates none of them (0.3-0.6 s at

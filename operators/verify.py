@@ -10,7 +10,7 @@ from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.metrics import bounding_diagonal
-from ..vblend_addon.parallel import blas_threads
+from ..vblend_addon.parallel import Background, blas_threads
 from ..vblend_addon.skinning import FRAME_BLOCK
 from ..vblend_addon.verification import (
     DEFAULT_TOLERANCE,
@@ -113,17 +113,20 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
                 np.maximum(vertex_max, distances, out=vertex_max)  # NaN stays NaN: shown red
                 largest[0] = max(largest[0], _largest_finite(reference))
 
-        # Frames are read one by one and compared FRAME_BLOCK at a time (one kernel call a block).
-        # BLAS on one thread within each step: its idle workers would spin on the cores the
-        # next frame_set evaluates on (`parallel.blas_threads`).
+        # Frames are read one by one and compared FRAME_BLOCK at a time (one kernel call a block),
+        # each block on a background thread while Blender evaluates the next frames (`Background`;
+        # it waits for one block before starting the next, so `ours_block` is never shared).
+        # BLAS on one thread for the whole loop: its idle workers would spin on the cores the
+        # next frame_set evaluates on (`parallel.blas_threads`), and a background job must not
+        # change its thread count while this thread does.
         block = []
-        for i, frame in enumerate(frames):
-            with blas_threads(1):
+        with blas_threads(1), Background() as background:
+            for i, frame in enumerate(frames):
                 block.append(read_frame(frame))
                 if len(block) == FRAME_BLOCK or i == len(frames) - 1:
-                    compare(block)
+                    background.run(compare, block)
                     block = []
-            yield
+                yield
         labels = tuple(m.name for m in rig.stack.modifiers)
         ignored = rig.ignored_groups
         after = rig.trailing_modifiers

@@ -15,7 +15,8 @@ GIL between its loops, so at 10k vertices two threads ran slower than one
 (2026-12-18), and the kernels keep small meshes in one chunk.
 
 `Scratch` keeps a kernel's chunk buffers from one call to the next, one set
-per worker (see there for why).
+per worker (see there for why). `Background` runs a frame loop's kernel work
+while Blender evaluates the next frames.
 
 Long engine work can be stopped from outside (the UI's Esc): inside
 `stoppable(event)`, `run_chunks` checks the event before each chunk and
@@ -45,6 +46,7 @@ __all__ = [
     "blas_threads",
     "worker_index",
     "Scratch",
+    "Background",
 ]
 
 THREADS_VARIABLE = "VBLEND_THREADS"
@@ -167,6 +169,82 @@ def run_chunks(work: Callable[[int, int, int], None], count: int, chunk: int, ma
             helper.join()
     if failures:
         raise failures[0]
+
+
+class Background:
+    """One job at a time on a thread of its own, while the calling thread goes on with Blender.
+
+    For frame loops: Blender's frame evaluation (``scene.frame_set``) releases
+    the GIL and does not keep both cores busy, so the kernel for the frames
+    read so far can run meanwhile. Measured at 500k vertices (bpy 5.0.1, this
+    2-core VM, 2026-12-23): 167 ms of numpy work on a second thread during 40
+    ``frame_set`` calls of 30.6 ms each slowed them to 33.0 ms, and both were
+    done in 1.32 s against 1.49 s one after the other.
+
+    ``run(job, *args)`` first waits for the job before (so jobs never overlap
+    each other and may share buffers), then starts this one; `wait` waits for
+    it. A job's exception is raised by the next `run` or `wait`, or on leaving
+    the ``with`` block, which always waits: no thread outlives the block. When
+    the block itself raises (a cancel closing a generator, an error), the
+    running job is still waited for and its own error dropped. With one thread
+    (`thread_count` 1, e.g. ``VBLEND_THREADS=1``) jobs run in the caller, at once.
+    A `stoppable` event in force where a job is started is in force in it too.
+
+    Use it where the caller holds ``blas_threads(1)`` for the whole loop: two
+    threads changing OpenBLAS's thread count at once would race.
+    """
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+        self._failure: BaseException | None = None
+
+    def __enter__(self) -> Background:
+        return self
+
+    def __exit__(self, kind, error, traceback) -> None:
+        if kind is None:
+            self.wait()
+            return
+        self._join()
+        self._failure = None
+
+    def run(self, job: Callable[..., None], *args) -> None:
+        """Wait for the job before (raising its error), then start ``job(*args)``."""
+        self.wait()
+        stop = _STOP.get()
+        if thread_count() <= 1:
+            job(*args)
+            return
+
+        def target() -> None:
+            try:
+                if stop is None:
+                    job(*args)
+                else:
+                    with stoppable(stop):
+                        job(*args)
+            except BaseException as failure:  # handed to the calling thread, which raises it
+                self._failure = failure
+
+        thread = threading.Thread(target=target, name="vblend-background", daemon=True)
+        try:
+            thread.start()
+        except RuntimeError:  # the system gives no more threads: run it here
+            job(*args)
+            return
+        self._thread = thread
+
+    def wait(self) -> None:
+        """Wait for the running job, if any; raise its exception."""
+        self._join()
+        failure, self._failure = self._failure, None
+        if failure is not None:
+            raise failure
+
+    def _join(self) -> None:
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join()
 
 
 # Which of run_chunks' workers this thread is (see `worker_index`).

@@ -276,6 +276,28 @@ def test_matches_a_per_vertex_statement_of_the_rule(seed):
     np.testing.assert_allclose(out, expected, atol=2e-6)
 
 
+@pytest.mark.parametrize("scaled", [False, True])
+def test_bone_and_plan_leave_the_callers_matrices_untouched(scaled):
+    # (B, 4, 4) float64 matrices are used in place, not copied: nothing may write into them.
+    rng = np.random.default_rng(23)
+    rest, deform = random_rig(rng, 6, scaled)
+    deform[2, :3, :3] *= -1.0  # a mirrored bone takes the split too
+    kept_rest, kept_deform = rest.copy(), deform.copy()
+    dq = bone_dual_quaternions(deform, rest)
+    assert dq.has_scale.any()
+    positions = rng.uniform(-1, 1, (50, 3)).astype(np.float32)
+    influences = random_influences(rng, 50, 6, 4)
+    DualQuaternionPlan(influences, 6).deform(positions, deform, rest)
+    skin_dual_quaternion(positions, influences, deform, rest_matrices=rest)
+    np.testing.assert_array_equal(deform, kept_deform)
+    np.testing.assert_array_equal(rest, kept_rest)
+    # Writing into the results does not reach the inputs either.
+    dq.quat[:] = 0
+    dq.trans[:] = 0
+    dq.scale[:] = 0
+    np.testing.assert_array_equal(deform, kept_deform)
+
+
 def test_rejects_mismatched_shapes():
     inf = single([[0]], [[1.0]])
     with pytest.raises(ValueError):

@@ -300,3 +300,115 @@ def test_run_chunks_nested_in_a_worker_runs_there_with_that_workers_index(monkey
 
     parallel.run_chunks(outer, 8, 1)
     assert all(seen == {me} for me, seen in inner.values())
+
+
+# --- Background: a frame loop's kernel work beside Blender's frame evaluation ---
+
+
+def test_background_runs_one_job_at_a_time_in_order_beside_the_caller(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    log = []
+    release = threading.Event()
+
+    def job(name, wait):
+        if wait:
+            assert release.wait(5)
+        log.append((name, threading.current_thread().name))
+
+    before = {t.ident for t in threading.enumerate()}
+    with parallel.Background() as background:
+        background.run(job, "first", True)
+        log.append(("caller", threading.current_thread().name))  # goes on while the job waits
+        release.set()
+        background.run(job, "second", False)  # waits for the first before starting
+    assert [entry[0] for entry in log] == ["caller", "first", "second"]
+    assert log[1][1] == log[2][1] == "vblend-background"
+    assert {t.ident for t in threading.enumerate()} == before  # waited for on leaving the block
+
+
+def test_background_raises_a_jobs_error_at_the_next_run_wait_or_exit(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+
+    def fail(message):
+        raise ValueError(message)
+
+    ran = []
+    with parallel.Background() as background:
+        background.run(fail, "block 1")
+        with pytest.raises(ValueError, match="block 1"):
+            background.run(ran.append, "never")
+        assert ran == []  # the failed job's successor did not start
+        background.run(fail, "block 2")
+        with pytest.raises(ValueError, match="block 2"):
+            background.wait()
+        background.wait()  # reported once
+    with pytest.raises(ValueError, match="block 3"), parallel.Background() as background:
+        background.run(fail, "block 3")
+
+
+def test_background_waits_and_drops_the_jobs_error_when_the_block_raises(monkeypatch):
+    # A cancel (GeneratorExit at a frame loop's yield) or an error in the loop wins over the job's own.
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    finished = []
+
+    def slow_failure():
+        time.sleep(0.05)
+        finished.append(True)
+        raise ValueError("job")
+
+    before = {t.ident for t in threading.enumerate()}
+    with pytest.raises(KeyError), parallel.Background() as background:
+        background.run(slow_failure)
+        raise KeyError("loop")
+    assert finished == [True]
+    assert {t.ident for t in threading.enumerate()} == before
+
+    def frames(background):
+        with background:
+            background.run(slow_failure)
+            yield
+
+    steps = frames(parallel.Background())
+    next(steps)
+    steps.close()  # GeneratorExit at the yield: the job is joined, its error dropped
+    assert finished == [True, True]
+
+
+def test_background_on_one_thread_runs_each_job_in_the_caller_at_once(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "1")
+    names = []
+    with parallel.Background() as background:
+        background.run(lambda: names.append(threading.current_thread().name))
+        assert names == [threading.current_thread().name]
+        with pytest.raises(ValueError, match="now"):
+            background.run(lambda: (_ for _ in ()).throw(ValueError("now")))
+
+
+def test_background_jobs_see_the_callers_stop_event_and_may_use_run_chunks(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    event = threading.Event()
+    chunks = []
+
+    def job():
+        parallel.run_chunks(lambda index, s, e: chunks.append(index), 8, 2)
+        event.set()
+        parallel.stop_point()
+
+    with parallel.stoppable(event), parallel.Background() as background:
+        background.run(job)
+        with pytest.raises(parallel.Stopped):
+            background.wait()
+    assert sorted(chunks) == [0, 1, 2, 3]
+
+
+def test_background_job_that_cannot_start_a_thread_runs_in_the_caller(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+
+    def refuse(thread):
+        raise RuntimeError("can't start new thread")
+
+    monkeypatch.setattr(threading.Thread, "start", refuse)
+    names = []
+    with parallel.Background() as background:
+        background.run(lambda: names.append(threading.current_thread().name))
+    assert names == [threading.current_thread().name]
