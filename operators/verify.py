@@ -88,6 +88,7 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
         # No shape keys and nothing before the armature: the input is the stored positions on every frame.
         fixed_input = rest if rig.input_is_stored_positions else None
         ours_block = None  # (FRAME_BLOCK, V, 3) float32, reused by every block
+        mesh_name = obj.name  # read here: `compare` runs on the background thread, which reads no bpy data
 
         def read_frame(frame: int):
             scene.frame_set(frame)
@@ -105,7 +106,7 @@ def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLER
             for (frame, reference, _, _), ours in zip(block, evaluated, strict=True):
                 if reference.shape != ours.shape:
                     raise InvalidRigError(
-                        f"Mesh '{obj.name}': Blender's result has {len(reference)} vertices and vblend's "
+                        f"Mesh '{mesh_name}': Blender's result has {len(reference)} vertices and vblend's "
                         f"{len(ours)}: something after the armature changes the topology."
                     )
                 distances = displacements(reference, ours)

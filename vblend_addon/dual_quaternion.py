@@ -268,14 +268,14 @@ def _dual_part(quat: np.ndarray, translation: np.ndarray) -> np.ndarray:
     dot = translation * v
     real = dot[:, 0] + dot[:, 1]
     real += dot[:, 2]
-    np.multiply(real, -0.5, out=out[:, 0])
+    np.multiply(-0.5, real, out=out[:, 0])
     # 0.5 * (t w + t x v), the cross product written out as np.cross computes it (which cost
     # more than the rest together), its three components at once.
     cross = translation[:, _NEXT] * v[:, _AFTER_NEXT]
     cross -= translation[:, _AFTER_NEXT] * v[:, _NEXT]
     vector = translation * quat[:, :1]
     vector += cross
-    np.multiply(vector, 0.5, out=out[:, 1:])
+    np.multiply(0.5, vector, out=out[:, 1:])
     return out
 
 
@@ -290,7 +290,9 @@ def _to_4x4(matrices: np.ndarray, name: str) -> np.ndarray:
     if m.ndim != 3 or m.shape[1:] not in ((3, 4), (4, 4)):
         raise ValueError(f"{name} must be (B, 4, 4) or (B, 3, 4), got shape {m.shape}.")
     if m.shape[1] == 4:
-        return m  # already what the copy below would be; callers only read it
+        # Already what the copy below would be (callers only read it); another layout is copied,
+        # since matrix products' bits depend on it.
+        return m if m.flags.c_contiguous else np.ascontiguousarray(m)
     out = np.zeros((m.shape[0], 4, 4), np.float64)
     out[:, :3, :] = m[:, :3, :]
     out[:, 3, 3] = 1.0
@@ -807,7 +809,7 @@ def _apply_planar(dq: np.ndarray, points: np.ndarray, out: np.ndarray, work: np.
 
     The three coordinates go through one (3, n) call where the formula allows (32 calls, not
     52: at 10k vertices a call's overhead is a third of its time); each element still sees the
-    same operations in the same order as coordinate by coordinate, so the same bits.
+    same operations, operands in the same order, as coordinate by coordinate: the same bits.
     """
     w, v = dq[0], dq[1:4]
     t0, t_v = dq[4], dq[5:8]
@@ -836,12 +838,12 @@ def _apply_planar(dq: np.ndarray, points: np.ndarray, out: np.ndarray, work: np.
     # (p (w^2 - |v|^2) / 2 + v a + v x r + w t) * 2 / |q|^2, with r = w p + t_v
     np.multiply(points, half, out=out)
     out += np.multiply(v, a, out=tmp)
-    r = np.multiply(points, w, out=tmp)
+    r = np.multiply(w, points, out=tmp)
     r += t_v
     cross = a  # spent: the cross product's scratch row
     for o, (c1, r2, c2, r1) in zip(out, ((1, 2, 2, 1), (2, 0, 0, 2), (0, 1, 1, 0)), strict=True):
         o += np.multiply(v[c1], r[r2], out=cross)
         o -= np.multiply(v[c2], r[r1], out=cross)
-    out += np.multiply(t_v, w, out=tmp)
+    out += np.multiply(w, t_v, out=tmp)
     out *= inverse
     return out

@@ -231,7 +231,8 @@ class ErrorAccumulator:
             self._max_abs = max(self._max_abs, largest)
             np.maximum(self.vertex_max, d, out=self.vertex_max)
             self._sum += float(d.sum())
-            self._sum_sq += float(np.dot(d, d))
+            # Not np.dot: OpenBLAS splits long dots over its threads, and the bits with them.
+            self._sum_sq += float(np.einsum("i,i->", d, d))
         self._pose_count += 1
 
     def stats(self, diagonal: float) -> ErrorStats:

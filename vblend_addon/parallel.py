@@ -9,7 +9,8 @@ kernel (not by how many workers there are), every chunk computes the same
 operations on the same values, and each writes only its own rows.
 
 ``VBLEND_THREADS`` (a whole number >= 1) overrides the worker count, which is
-otherwise ``os.cpu_count()``. No thread outlives the call that started it.
+otherwise ``os.cpu_count()``. No thread outlives the call (`run_chunks`) or the
+``with`` block (`Background`) that started it.
 Threads gain only where a chunk's numpy calls are long: each call takes the
 GIL between its loops, so at 10k vertices two threads ran slower than one
 (2026-12-18), and the kernels keep small meshes in one chunk.
@@ -185,10 +186,13 @@ class Background:
     each other and may share buffers), then starts this one; `wait` waits for
     it. A job's exception is raised by the next `run` or `wait`, or on leaving
     the ``with`` block, which always waits: no thread outlives the block. When
-    the block itself raises (a cancel closing a generator, an error), the
-    running job is still waited for and its own error dropped. With one thread
-    (`thread_count` 1, e.g. ``VBLEND_THREADS=1``) jobs run in the caller, at once.
-    A `stoppable` event in force where a job is started is in force in it too.
+    the block itself raises, the running job is still waited for; an error of
+    the job's own (an ``Exception``) then replaces an ordinary error of the
+    block, since the job's work came first in frame order (as on one thread),
+    while a cancel closing a generator, an interrupt or an exit keeps its own.
+    With one thread (`thread_count` 1, e.g. ``VBLEND_THREADS=1``) jobs run in
+    the caller, at once. A `stoppable` event in force where a job is started is
+    in force in it too. A job must not call `run` or `wait` itself (refused).
 
     Use it where the caller holds ``blas_threads(1)`` for the whole loop: two
     threads changing OpenBLAS's thread count at once would race.
@@ -206,10 +210,16 @@ class Background:
             self.wait()
             return
         self._join()
-        self._failure = None
+        failure, self._failure = self._failure, None
+        # The job started before the block's error: an ordinary error of its own came first (the
+        # frame it failed on is earlier), so it is the one raised, as on one thread. A cancel, an
+        # interrupt or an exit keeps its own exception.
+        if isinstance(failure, Exception) and issubclass(kind, Exception):
+            raise failure
 
     def run(self, job: Callable[..., None], *args) -> None:
-        """Wait for the job before (raising its error), then start ``job(*args)``."""
+        """Wait for the job before (raising its error), then start ``job(*args)``; not from inside a job."""
+        self._refuse_own_thread("run")
         self.wait()
         stop = _STOP.get()
         if thread_count() <= 1:
@@ -227,24 +237,31 @@ class Background:
                 self._failure = failure
 
         thread = threading.Thread(target=target, name="vblend-background", daemon=True)
+        self._thread = thread  # before it starts: the job must see its own thread here (`run` refuses)
         try:
             thread.start()
         except RuntimeError:  # the system gives no more threads: run it here
+            self._thread = None
             job(*args)
-            return
-        self._thread = thread
 
     def wait(self) -> None:
-        """Wait for the running job, if any; raise its exception."""
+        """Wait for the running job, if any; raise its exception. Not from inside a job."""
+        self._refuse_own_thread("wait")
         self._join()
         failure, self._failure = self._failure, None
         if failure is not None:
             raise failure
 
     def _join(self) -> None:
-        thread, self._thread = self._thread, None
+        # Forgotten only once joined: an interrupt (Ctrl+C) during join() leaves it for __exit__.
+        thread = self._thread
         if thread is not None:
             thread.join()
+            self._thread = None
+
+    def _refuse_own_thread(self, what: str) -> None:
+        if self._thread is not None and threading.current_thread() is self._thread:
+            raise RuntimeError(f"Background.{what} was called from its own job: it would wait for itself.")
 
 
 # Which of run_chunks' workers this thread is (see `worker_index`).

@@ -298,6 +298,25 @@ def test_bone_and_plan_leave_the_callers_matrices_untouched(scaled):
     np.testing.assert_array_equal(deform, kept_deform)
 
 
+@pytest.mark.parametrize("layout", ["fortran", "strided"])
+def test_bone_dual_quaternions_same_bits_in_any_memory_layout(layout):
+    # Matrix products' bits follow their operands' layout: other layouts are copied to C order first.
+    rng = np.random.default_rng(31)
+    rest, deform = random_rig(rng, 8, scaled=True)
+
+    def relaid(m):
+        if layout == "fortran":
+            return np.asfortranarray(m)
+        wide = np.zeros((m.shape[0], 4, 8))
+        wide[:, :, ::2] = m
+        return wide[:, :, ::2]
+
+    expected = bone_dual_quaternions(deform, rest)
+    got = bone_dual_quaternions(relaid(deform), relaid(rest))
+    for name in ("quat", "trans", "scale", "has_scale"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(expected, name))
+
+
 def test_rejects_mismatched_shapes():
     inf = single([[0]], [[1.0]])
     with pytest.raises(ValueError):

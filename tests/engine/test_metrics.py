@@ -181,3 +181,21 @@ def test_accumulator_names_the_shapes_it_refuses():
         acc.add(np.zeros((4, 3)), np.zeros((4, 3)))
     with pytest.raises(ValueError, match="got shapes"):
         acc.add(np.zeros((3, 3)), np.zeros((3, 2)))
+
+
+def test_accumulator_statistics_do_not_depend_on_blas_threads():
+    # A sum of squares through np.dot is split over OpenBLAS's threads from about 20k values,
+    # and its last bits with it; the statistics must be the same on any BLAS thread count.
+    from vblend_addon.parallel import blas_threads
+
+    rng = np.random.default_rng(3)
+    ref = rng.normal(size=(2, 60000, 3))
+    cand = ref + rng.normal(scale=1e-3, size=ref.shape)
+    stats = []
+    for threads in (1, 64):
+        with blas_threads(threads):
+            acc = ErrorAccumulator(60000)
+            for p in range(2):
+                acc.add(ref[p], cand[p])
+            stats.append(acc.stats(1.0))
+    assert stats[0] == stats[1]

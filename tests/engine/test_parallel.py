@@ -346,8 +346,31 @@ def test_background_raises_a_jobs_error_at_the_next_run_wait_or_exit(monkeypatch
         background.run(fail, "block 3")
 
 
-def test_background_waits_and_drops_the_jobs_error_when_the_block_raises(monkeypatch):
-    # A cancel (GeneratorExit at a frame loop's yield) or an error in the loop wins over the job's own.
+@pytest.mark.parametrize("threads", ["1", "2"])
+def test_background_reports_the_earlier_error_whatever_the_thread_count(monkeypatch, threads):
+    # The job (block k's compare) started before the loop failed (reading a frame of block k + 1):
+    # its error is the one raised, as when the job ran in the caller.
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, threads)
+    finished = []
+
+    def slow_failure():
+        time.sleep(0.05)
+        finished.append(True)
+        raise ValueError("block k")
+
+    before = {t.ident for t in threading.enumerate()}
+    with pytest.raises(ValueError, match="block k"), parallel.Background() as background:
+        background.run(slow_failure)
+        raise KeyError("frame of block k + 1")
+    assert finished == [True]
+    assert {t.ident for t in threading.enumerate()} == before
+    with pytest.raises(KeyError), parallel.Background() as background:  # a job that succeeded
+        background.run(finished.append, True)
+        raise KeyError("loop")
+
+
+def test_background_waits_and_drops_the_jobs_error_when_the_block_is_cancelled(monkeypatch):
+    # A cancel (GeneratorExit at a frame loop's yield) or an interrupt wins over the job's own error.
     monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
     finished = []
 
@@ -357,9 +380,9 @@ def test_background_waits_and_drops_the_jobs_error_when_the_block_raises(monkeyp
         raise ValueError("job")
 
     before = {t.ident for t in threading.enumerate()}
-    with pytest.raises(KeyError), parallel.Background() as background:
+    with pytest.raises(KeyboardInterrupt), parallel.Background() as background:
         background.run(slow_failure)
-        raise KeyError("loop")
+        raise KeyboardInterrupt
     assert finished == [True]
     assert {t.ident for t in threading.enumerate()} == before
 
@@ -412,3 +435,48 @@ def test_background_job_that_cannot_start_a_thread_runs_in_the_caller(monkeypatc
     with parallel.Background() as background:
         background.run(lambda: names.append(threading.current_thread().name))
     assert names == [threading.current_thread().name]
+
+
+def test_background_keeps_its_thread_when_an_interrupt_stops_the_wait(monkeypatch):
+    # Ctrl+C inside join(): the thread must still be joined on leaving the block, not forgotten.
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    release = threading.Event()
+    done = []
+    real_join = threading.Thread.join
+    interrupted = []
+
+    def join_once_interrupted(thread, timeout=None):
+        if thread.name == "vblend-background" and not interrupted:
+            interrupted.append(True)
+            release.set()
+            raise KeyboardInterrupt
+        return real_join(thread, timeout)
+
+    def job():
+        assert release.wait(5)
+        time.sleep(0.05)
+        done.append("job")
+
+    monkeypatch.setattr(threading.Thread, "join", join_once_interrupted)
+    before = {t.ident for t in threading.enumerate()}
+    with pytest.raises(KeyboardInterrupt), parallel.Background() as background:
+        background.run(job)
+        background.wait()
+    assert done == ["job"]  # finished before the block was left
+    assert {t.ident for t in threading.enumerate()} == before
+
+
+def test_background_refuses_run_and_wait_from_its_own_job(monkeypatch):
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    with parallel.Background() as background:
+
+        def nested():
+            background.run(lambda: None)
+
+        background.run(nested)
+        with pytest.raises(RuntimeError, match="from its own job"):
+            background.wait()
+        background.run(background.wait)
+        with pytest.raises(RuntimeError, match="from its own job"):
+            background.wait()
+    assert all(t.name != "vblend-background" for t in threading.enumerate())
