@@ -516,3 +516,39 @@ def test_kernel_threads_in_the_cli_neither_crash_nor_change_the_lines(rigs_dir, 
         assert result.returncode == 0, result.stderr[-3000:]
         lines.setdefault(threads, []).append(_without_times(read_lines(target)))
     assert all(found == lines["1"][0] for found in lines["2"])
+
+
+def test_frame_work_beside_blender_neither_crashes_nor_changes_the_lines(vb, empty_scene, tmp_path):
+    """Verify and bake blend each block of frames on a background thread while Blender sets the next
+    frames (`parallel.Background`); here on a mesh big enough that they overlap (96k vertices, 20 frames),
+    with a shape key and a modifier before the armature, so every frame read evaluates the depsgraph
+    again (``depsgraph.update()``) beside the thread. Under PYTHONMALLOC=debug a Python allocation
+    without the GIL aborts the run; the lines must be those of the run without the thread.
+    """
+    obj, _arm = vb.operators.demo.build_tube_rig(
+        empty_scene, bone_count=8, max_influences=4, rings=400, sides=240, frames=(1, 20)
+    )
+    obj.shape_key_add(name="Basis", from_mix=False)
+    raised = obj.shape_key_add(name="Raised", from_mix=False)
+    raised.value = 0.5
+    positions = np.empty(len(raised.points) * 3, np.float32)
+    raised.points.foreach_get("co", positions)
+    raised.points.foreach_set("co", positions + 0.01)
+    before = obj.modifiers.new("Before", "DISPLACE")  # keeps the topology; runs before the armature
+    before.strength = 0.02
+    obj.modifiers.move(len(obj.modifiers) - 1, 0)
+    assert [m.type for m in obj.modifiers] == ["DISPLACE", "ARMATURE"]
+    path = tmp_path / "tube.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
+    lines = {}
+    for threads in ("1", "2"):
+        target = tmp_path / f"lines_{threads}.jsonl"
+        env = subprocess_env() | {"VBLEND_THREADS": threads, "PYTHONMALLOC": "debug"}
+        result = subprocess.run(
+            vblend_command("verify,bake,verify", str(path), "--json", str(target)),
+            capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600, check=False,
+        )
+        assert "without holding the GIL" not in result.stderr, result.stderr[-3000:]
+        assert result.returncode == 0, result.stderr[-3000:]
+        lines[threads] = _without_times(read_lines(target))
+    assert lines["2"] == lines["1"]
