@@ -226,7 +226,7 @@ class ErrorAccumulator:
             # max |x| as max(|max x|, |min x|): no (V, 3) temporary; a NaN or inf takes the slow path.
             largest = max(abs(float(r.max())), abs(float(r.min())))
             if not math.isfinite(largest):
-                finite = np.abs(reference[np.isfinite(reference)])
+                finite = np.abs(r[np.isfinite(r)])
                 largest = float(finite.max()) if finite.size else 0.0
             self._max_abs = max(self._max_abs, largest)
             np.maximum(self.vertex_max, d, out=self.vertex_max)

@@ -199,3 +199,9 @@ def test_accumulator_statistics_do_not_depend_on_blas_threads():
                 acc.add(ref[p], cand[p])
             stats.append(acc.stats(1.0))
     assert stats[0] == stats[1]
+
+
+def test_accumulator_takes_nested_lists_with_non_finite_values():
+    acc = ErrorAccumulator(2)
+    acc.add([[1.0, np.inf, 0.0], [-3.0, 0.0, 0.0]], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    assert acc.stats(1.0).max_abs_coordinate == 3.0
