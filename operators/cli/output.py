@@ -233,7 +233,8 @@ def is_vblend_json_lines(handle_fd: int) -> bool:
     offset = 0
     pending = b""
     while offset < size:
-        chunk = os.pread(handle_fd, 1 << 20, offset)
+        # Up to the size read first: bytes appended since are not checked half-read.
+        chunk = os.pread(handle_fd, min(1 << 20, size - offset), offset)
         if not chunk:
             break
         offset += len(chunk)
@@ -242,6 +243,17 @@ def is_vblend_json_lines(handle_fd: int) -> bool:
         if not all(_is_vblend_line(text) for text in lines):
             return False
     return _is_vblend_line(pending)
+
+
+def _is_vblend_json_lines_locked(fd: int) -> bool:
+    """``is_vblend_json_lines`` under a shared lock: another run appends under an exclusive one,
+    so a line it is writing is never read half-written (that read as "not vblend JSON lines")."""
+    locked = _lock(fd, shared=True)
+    try:
+        return is_vblend_json_lines(fd)
+    finally:
+        if locked:
+            _unlock(fd)
 
 
 def _is_vblend_line(text: bytes) -> bool:
@@ -263,8 +275,8 @@ class JsonLines:
     """Where JSON lines go: a file the user named, stdout ('-'), or nowhere.
 
     A named file is opened for appending, and only if it is not one of the
-    inputs and is empty, new, or already vblend JSON lines (else a usage
-    error, before any input loads). Each line is appended whole under an
+    inputs and is empty, new, or already vblend JSON lines (read under a
+    shared lock; else a usage error, before any input loads). Each line is appended whole under an
     exclusive lock, in one write; a failed write is cut back, so concurrent
     runs sharing one file never interleave and a full disk leaves the earlier
     lines as they were.
@@ -312,7 +324,7 @@ class JsonLines:
         except OSError as error:
             raise UsageError(f"--json: cannot write '{target}': {error.strerror}") from None
         try:
-            if stat.S_ISREG(os.fstat(fd).st_mode) and not is_vblend_json_lines(fd):
+            if stat.S_ISREG(os.fstat(fd).st_mode) and not _is_vblend_json_lines_locked(fd):
                 raise UsageError(
                     f"--json: '{target}' exists and is not a vblend JSON-lines file; refusing to write over it "
                     "(give a new path, an empty file or an earlier --json output)"
@@ -398,13 +410,13 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[written:]
 
 
-def _lock(fd: int) -> bool:
+def _lock(fd: int, *, shared: bool = False) -> bool:
     try:
         import fcntl
     except ImportError:  # Windows: O_APPEND alone
         return False
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
     except OSError:
         return False
     return True

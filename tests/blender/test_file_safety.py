@@ -9,11 +9,13 @@ in subprocesses.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import resource
 import signal
 import subprocess
+import threading
 from pathlib import Path
 
 import bpy
@@ -399,6 +401,39 @@ def test_concurrent_runs_on_one_json_file_write_whole_lines(rigs_dir, tmp_path):
         assert process.wait(timeout=600) == 0, err
     written = strict_lines(lines)
     assert len(written) == 12 and all(line["passed"] for line in written)
+
+
+def test_a_line_another_run_is_writing_is_not_read_half_written(vb, tmp_path):
+    """The check that a --json file is vblend's waits for the other run's line (CI saw it refuse mid-line)."""
+    output = vb.operators.cli.output
+    lines = tmp_path / "shared.jsonl"
+    whole = json.dumps({"verb": "verify", "exit_code": 0, "passed": True}) + "\n"
+    lines.write_text(whole)
+    outcome = {}
+
+    def open_it():
+        try:
+            outcome["lines"] = output.JsonLines(str(lines), inputs=[])
+        except Exception as error:  # noqa: BLE001  (the test reports it)
+            outcome["error"] = error
+
+    writer = os.open(lines, os.O_WRONLY | os.O_APPEND)
+    try:
+        fcntl.flock(writer, fcntl.LOCK_EX)  # what JsonLines._append holds while it writes a line
+        os.write(writer, whole[:20].encode())
+        opener = threading.Thread(target=open_it)
+        opener.start()
+        opener.join(0.5)
+        assert opener.is_alive(), f"read the half-written line: {outcome}"
+        os.write(writer, whole[20:].encode())
+        fcntl.flock(writer, fcntl.LOCK_UN)
+        opener.join(60)
+    finally:
+        os.close(writer)
+    assert "error" not in outcome, outcome["error"]
+    outcome["lines"].write({"verb": "verify", "exit_code": 0, "passed": True})
+    outcome["lines"].close()
+    assert strict_lines(lines) == [json.loads(whole)] * 3
 
 
 # --- The command line: exports, --save, {stem}, Edit Mode, temp folders -------------------------
