@@ -117,12 +117,16 @@ def test_max_threads_one_runs_on_the_calling_thread(monkeypatch):
     assert seen == {threading.get_ident()}
     seen.clear()
 
-    def slow(index, start, end):
-        seen.add(threading.get_ident())
-        time.sleep(0.005)  # long enough for every helper to take a chunk
+    meet = threading.Barrier(2, timeout=60)  # each worker's first chunk waits for the other: no timing
 
-    parallel.run_chunks(slow, 100, 10)
-    assert len(seen) > 1  # the calling thread and the helpers started for the call
+    def both(index, start, end):
+        if threading.get_ident() not in seen:
+            seen.add(threading.get_ident())
+            meet.wait()
+
+    monkeypatch.setenv(parallel.THREADS_VARIABLE, "2")
+    parallel.run_chunks(both, 100, 10)
+    assert len(seen) == 2  # the calling thread and the helper started for the call
 
 
 @pytest.mark.parametrize("threads", ["1", "2"])
@@ -231,15 +235,23 @@ def test_a_helper_error_stops_the_others_and_reaches_the_caller(monkeypatch):
     ran = []
     before = {t.ident for t in threading.enumerate()}
 
+    failed = threading.Event()
+    after = []
+
     def work(index, start, end):
+        if failed.is_set():
+            after.append(index)
         ran.append(index)
         time.sleep(0.001)
         if parallel.worker_index() == 1:
+            failed.set()
             raise KeyError("helper")
 
     with pytest.raises(KeyError, match="helper"):
         parallel.run_chunks(work, 10_000, 1)
-    assert len(ran) < 100  # nobody took many chunks after the failure
+    # Counted from the failure, not from the start: a late helper thread does not matter. The caller
+    # may take a chunk or two while the failing helper waits for the GIL to report; never many.
+    assert len(ran) < 10_000 and len(after) < 50
     assert {t.ident for t in threading.enumerate()} == before
 
 
@@ -257,10 +269,13 @@ def test_scratch_keeps_each_workers_arrays_between_calls_and_never_shares_a_busy
         assert np.shares_memory(kept, first) and kept.flags.c_contiguous and kept.shape == (2, 50)
         assert again.array("rows", (3, 100), np.float32).dtype == np.float32  # another dtype: new
     seen = {}
+    meet = threading.Barrier(2, timeout=60)  # each worker's first chunk waits for the other: no timing
 
     def work(index, start, end):
+        first = parallel.worker_index() not in seen
         seen[parallel.worker_index()] = scratch.array("chunk", (end - start,), np.float64)
-        time.sleep(0.002)
+        if first:
+            meet.wait()
 
     parallel.run_chunks(work, 40, 10)
     assert len(seen) == 2 and not np.shares_memory(seen[0], seen[1])  # per worker
