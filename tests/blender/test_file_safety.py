@@ -370,15 +370,16 @@ def test_sanitize_writes_non_finite_numbers_as_null(cli):
 
 def test_a_closed_pipe_exits_2_with_one_line_and_no_traceback(rigs_dir, tmp_path):
     rig = str(rigs_dir / SIMPLE)
-    for argv in (["verify", "--json", "-", rig, rig], ["verify", rig, rig]):
+    for argv in (["verify", "--json", "-", *[rig] * 4], ["verify", *[rig] * 4]):
         producer = subprocess.Popen(
             vblend_command(*argv), stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=subprocess_env(), cwd=tmp_path
         )
-        head = subprocess.run(["head", "-c", "10"], stdin=producer.stdout, capture_output=True, check=False, timeout=300)
-        producer.stdout.close()
+        head = subprocess.Popen(["head", "-c", "10"], stdin=producer.stdout, stdout=subprocess.PIPE)
+        producer.stdout.close()  # head alone reads now: the pipe breaks as soon as head exits
+        head_out, _ = head.communicate(timeout=300)
         err = producer.stderr.read().decode()
         assert producer.wait(timeout=300) == 2, err
-        assert len(head.stdout) == 10
+        assert len(head_out) == 10
         assert "Traceback" not in err
         assert err.count("Broken pipe; the remaining files still run") == 1, err
 
@@ -401,6 +402,24 @@ def test_concurrent_runs_on_one_json_file_write_whole_lines(rigs_dir, tmp_path):
         assert process.wait(timeout=600) == 0, err
     written = strict_lines(lines)
     assert len(written) == 12 and all(line["passed"] for line in written)
+
+
+def test_a_new_files_mode_reads_the_umask_without_setting_it(vb, tmp_path, monkeypatch):
+    """os.umask(0) would change the mask for every thread (a background job's) for a moment."""
+    files = vb.operators.files
+    real_umask = os.umask
+    previous = real_umask(0o027)
+    try:
+        with monkeypatch.context() as patch:
+
+            def refuse(mask):
+                raise AssertionError("os.umask called: it sets the mask for every thread")
+
+            patch.setattr(os, "umask", refuse)
+            written = files.write_text(str(tmp_path / "new.json"), "{}")
+            assert os.stat(written).st_mode & 0o777 == 0o640
+    finally:
+        real_umask(previous)
 
 
 def test_a_line_another_run_is_writing_is_not_read_half_written(vb, tmp_path):
