@@ -97,9 +97,10 @@ def test_concurrent_first_runs_leave_one_complete_entry(checkout):
         subprocess.Popen(command(copy, "verify", str(blend)), env=environment(cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         for _ in range(2)
     ]
-    results = [(p.wait(timeout=300), *p.communicate()) for p in runs]
-    for status, _out, err in results:
-        assert status == 0, err
+    # communicate before the status: a child filling a pipe would block a bare wait().
+    results = [(p, *p.communicate(timeout=300)) for p in runs]
+    for process, _out, err in results:
+        assert process.returncode == 0, err
     (entry,) = entries(cache)
     assert not [p.name for p in cache.iterdir() if p.name.startswith(".tmp-")]
     archive = zipfile.ZipFile(next((entry / "zip").glob("*.zip")))
