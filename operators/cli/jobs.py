@@ -167,6 +167,8 @@ def run_in_workers(
             line, _seconds = finished.pop(next_index, (failed_line(paths[next_index], "the worker process ended"), 0.0))
             on_line(next_index, line)
             next_index += 1
+        for thread in threads:
+            thread.join()  # each said "done" or "dead" as its last act: no thread outlives the call
     except BaseException:
         for process in processes:
             if process.poll() is None:

@@ -11,6 +11,8 @@ import json
 import re
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -463,6 +465,29 @@ def test_one_command_runs_the_whole_pipeline_on_every_rig_and_jobs_2_gives_the_s
     assert npz and npz == sorted(p.name for p in two.glob("*.npz"))
     for name in npz:
         assert (one / name).read_bytes() == (two / name).read_bytes(), name
+
+
+def test_jobs_workers_threads_are_joined_before_it_returns(vb, monkeypatch):
+    """--jobs: every line in input order, and none of the feeding threads left running after."""
+    jobs = vb.operators.cli.jobs
+    feed = jobs._worker_loop
+
+    def slow_to_end(*args):
+        feed(*args)
+        time.sleep(0.2)  # a thread that has said "done" but not yet ended
+
+    monkeypatch.setattr(jobs, "_worker_loop", slow_to_end)
+    # A stand-in worker process speaking the --worker protocol: a path a line in, a JSON line out.
+    worker = [sys.executable, "-c", "import json, sys\nfor p in sys.stdin: print(json.dumps({'file': p.strip()}), flush=True)"]
+    paths = [f"file{i}.blend" for i in range(7)]
+    before = set(threading.enumerate())
+    lines = []
+    jobs.run_in_workers(
+        worker, {}, paths, 3, lambda path, reason: {"file": path, "error": reason},
+        lambda index, line: lines.append((index, line["file"])), lambda path, line, seconds: None,
+    )
+    assert lines == list(enumerate(paths))
+    assert set(threading.enumerate()) == before
 
 
 def test_jobs_refuses_outputs_that_two_workers_would_race_for(vb, cli, tmp_path, capsys):
