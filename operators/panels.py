@@ -241,7 +241,7 @@ def _draw_weight_facts(layout, obj, settings) -> None:
     if facts.invalid:
         row = col.row()
         row.alert = True
-        row.label(text=f"NaN, infinite or negative weights: {facts.invalid}", icon="ERROR")
+        row.label(text=f"NaN, infinite, negative or huge weights: {facts.invalid}", icon="ERROR")
 
 
 def _draw_written(layout, obj, what: str) -> None:

@@ -17,7 +17,7 @@ every vertex give its input, read from Blender's own evaluation per frame
 (`_ModifiersBefore`). What vblend refuses, by name, rather than mismatching
 silently: modifiers before it that change the topology or the weights, a
 modifier between two armatures, Edit Mode, an Armature modifier without an
-object, NaN, infinite or negative weights, NaN or infinite vertex
+object, NaN, infinite, negative or huge (above 1e32) weights, NaN or infinite vertex
 coordinates (in the mesh or any shape key).
 """
 
@@ -33,7 +33,7 @@ from ..vblend_addon.bbone import BBoneRig, bbone_pose, curved_mapping
 from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose, in_mesh_space
 from ..vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.influences import Influences, influences_from_entries, influences_from_group_weights
+from ..vblend_addon.influences import MAX_WEIGHT, Influences, influences_from_entries, influences_from_group_weights
 from . import bridge
 from .common import action_frame_range, frame_range, restored_frame
 from .names import is_baked_key_name
@@ -610,14 +610,16 @@ class _GroupWeights:
         return cls(obj, names, None, reader.read_group_weights(names))
 
     def check(self) -> None:
-        """NaN, infinite or negative weights: InvalidRigError naming the lowest such vertex and its group."""
+        """NaN, infinite, negative or too large weights: InvalidRigError naming the lowest such vertex and its group."""
         values = self.dense if self.entries is None else self.entries.weights
-        # Cheap common case first: min >= 0 and max finite mean no NaN (it fails
-        # both comparisons), infinity or negative anywhere; only otherwise look
-        # for the culprit.
-        if values.size == 0 or (values.min() >= 0 and np.isfinite(values.max())):
+        # Cheap common case first: min >= 0 and max <= MAX_WEIGHT mean no NaN (it
+        # fails both comparisons), infinity, negative or huge weight anywhere; only
+        # otherwise look for the culprit.
+        if values.size == 0 or (values.min() >= 0 and values.max() <= MAX_WEIGHT):
             return
-        for problem, bad in (("non-finite", ~np.isfinite(values)), ("negative", values < 0)):
+        nonfinite = ~np.isfinite(values)
+        huge = ~nonfinite & (values > MAX_WEIGHT)
+        for problem, bad in (("non-finite", nonfinite), ("negative", values < 0), ("too large", huge)):
             if not bad.any():
                 continue
             if self.entries is None:
@@ -631,9 +633,11 @@ class _GroupWeights:
                 at = np.flatnonzero(bad & (self.entries.vertices == vertex))
                 first = at[np.argmin(self.entries.rows[at])]
                 group, value = int(self.entries.rows[first]), values[first]
+            why = f" (above {MAX_WEIGHT:.0e}: Blender's float32 blend overflows near 3.4e38)" if problem == "too large" else ""
             raise InvalidRigError(
-                f"Mesh '{self.obj.name}': vertex {vertex} has a {problem} weight ({value!r}) "
-                f"in group '{self.names[group]}' ({bad_vertices.size} vertices in all)."
+                # float32's 7 digits, the same text on every numpy (numpy 2's repr says "np.float32(...)").
+                f"Mesh '{self.obj.name}': vertex {vertex} has a {problem} weight ({float(value):.7g}) "
+                f"in group '{self.names[group]}'{why} ({bad_vertices.size} vertices in all)."
             )
 
     def influences(self, rows: list[int], order: str) -> Influences:

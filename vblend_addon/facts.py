@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import VBlendError
-from .influences import influences_from_dense
+from .influences import MAX_WEIGHT, influences_from_dense
 from .palette import partition_palette
 from .profiles import CUSTOM_ID, effective_palette_size, list_profiles
 from .skinning import BLENDER_MIN_CONTRIB
@@ -28,11 +28,12 @@ def weight_facts(weights: np.ndarray) -> tuple[tuple[int, ...], int, int, int]:
     returns : histogram[k] = vertices with exactly k non-zero weights (k = 0 .. max found);
               the counts of weighted vertices whose total is off 1 by more than
               `NORMALIZED_TOLERANCE`, of vertices Blender leaves undeformed (total at most
-              `BLENDER_MIN_CONTRIB`), and of vertices with a NaN, infinite or negative weight
+              `BLENDER_MIN_CONTRIB`), and of vertices with a NaN, infinite, negative or
+              too large (above `MAX_WEIGHT`) weight
     """
     weights = np.asarray(weights, np.float32)
     finite = np.isfinite(weights)
-    invalid_rows = ~finite.all(axis=1) | (weights < 0).any(axis=1)
+    invalid_rows = ~finite.all(axis=1) | (weights < 0).any(axis=1) | (weights > MAX_WEIGHT).any(axis=1)
     counts = np.count_nonzero(weights, axis=1)
     histogram = np.bincount(counts, minlength=1) if counts.size else np.zeros(1, np.int64)
     totals = np.where(finite, weights, 0).sum(axis=1, dtype=np.float32)

@@ -26,9 +26,16 @@ __all__ = [
     "sort_slots",
     "sort_rows",
     "UNUSED_SLOT",
+    "MAX_WEIGHT",
 ]
 
 UNUSED_SLOT = -1
+
+# The largest weight vblend takes. Blender's Armature modifier sums the weights and
+# multiplies each by its bone's displacement in float32, which overflows near 3.4e38
+# (a weight of 3.4e38 gives NaN positions; two of 3e38 an infinite total): far above any
+# weight an artist paints, and far below where that arithmetic breaks.
+MAX_WEIGHT = np.float32(1e32)
 
 
 @dataclass(frozen=True, eq=False)
@@ -287,8 +294,15 @@ def sort_slots(bone_indices: np.ndarray, weights: np.ndarray) -> tuple[np.ndarra
 
 
 def require_finite_weights(influences: Influences, vertex_names: str = "vertex") -> None:
-    """Raise `InvalidRigError` naming the first vertex whose weights are NaN or infinite."""
+    """Raise `InvalidRigError` naming the first vertex whose weights are NaN, infinite or above `MAX_WEIGHT`."""
     bad = ~np.isfinite(influences.weights).all(axis=1)
     if bad.any():
         first = int(np.flatnonzero(bad)[0])
         raise InvalidRigError(f"{vertex_names} {first} has a non-finite weight ({int(bad.sum())} vertices in all).")
+    huge = (influences.weights > MAX_WEIGHT).any(axis=1)
+    if huge.any():
+        first = int(np.flatnonzero(huge)[0])
+        raise InvalidRigError(
+            f"{vertex_names} {first} has a weight above {MAX_WEIGHT:.0e} ({int(huge.sum())} vertices in all): "
+            "Blender's float32 blend overflows near 3.4e38."
+        )

@@ -131,6 +131,8 @@ class LinearBlendPlan:
         idx = influences.bone_indices
         if idx.size and idx.max(initial=-1) >= self.bone_count:
             raise ValueError(f"bone index {int(idx.max())} is out of range for {self.bone_count} bones.")
+        if mask is not None and np.shape(mask) != (self.vertex_count,):
+            raise ValueError(f"mask must be ({self.vertex_count},), got {np.shape(mask)}.")
         share = normalized_blend_weights(influences, mask)
         # Slots that move nothing point at the zero row appended to the table.
         idx = np.where((idx >= 0) & (share != 0), idx, self.bone_count).astype(np.int64)

@@ -14,7 +14,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-from scene_tools import link_tube_from_a_library, make_active, refusal_of, snapshot
+from scene_tools import link_tube_from_a_library, make_active, refusal_of, set_raw_weight, snapshot
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -589,6 +589,28 @@ def test_nothing_deforms(vb, tube, tmp_path, case):
     # Writing a blend stream or palettes for no bone would only hide the mistake.
     refused(vb, obj, bpy.ops.vblend.limit_influences, message.format("cap influences"))
     refused(vb, obj, bpy.ops.vblend.build_palette, message.format("split into palettes"))
+
+
+@pytest.mark.parametrize(
+    ("weights", "vertex", "group"),
+    [({"Bone.002": 3.4e38}, 28, "Bone.002"), ({"Bone.001": 3e38, "Bone.002": 3e38}, 27, "Bone.001")],
+    ids=["near_float_max", "total_overflows"],
+)
+def test_huge_weights_are_refused_by_every_operator(vb, tube, weights, vertex, group):
+    # Blender's own modifier gives NaN there (float32 weight x displacement, or an infinite total);
+    # vblend once baked a finite shape Blender never shows, and capping dropped the vertex's weights.
+    obj, _ = tube
+    for name, value in weights.items():
+        set_raw_weight(obj, name, vertex, value)
+    make_active(obj)
+    message = (
+        f"Mesh 'Tube': vertex {vertex} has a too large weight ({weights[group]:.7g}) in group '{group}' (above 1e+32: "
+        "Blender's float32 blend overflows near 3.4e38) (1 vertices in all)."
+    )
+    refused(vb, obj, bpy.ops.vblend.verify, message)
+    refused(vb, obj, bpy.ops.vblend.limit_influences, message, max_influences=1)
+    refused(vb, obj, bpy.ops.vblend.build_palette, message)
+    refused(vb, obj, bpy.ops.vblend.bake_shape_keys, message, frame_start=1, frame_end=4)
 
 
 # Faults in the write phase -----------------------------------------------------------------------

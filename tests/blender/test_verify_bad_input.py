@@ -69,13 +69,14 @@ def test_armature_in_edit_mode(vb, tube):
 
 
 @pytest.mark.parametrize(
-    ("value", "problem"), [(float("nan"), "non-finite"), (-0.5, "negative")]
+    ("value", "problem"), [(float("nan"), "non-finite"), (-0.5, "negative"), (3.4e38, "too large")]
 )
 def test_bad_weights_name_vertex_and_group(vb, tube, value, problem):
     obj, _ = tube
     set_raw_weight(obj, "Bone.001", 57, value)
     make_active(obj)
-    refuse(vb, obj, rf"Mesh 'Tube': vertex 57 has a {problem} weight .* in group 'Bone.001'")
+    shown = {"non-finite": "nan", "negative": "-0.5", "too large": "3.4e\\+38"}[problem]
+    refuse(vb, obj, rf"Mesh 'Tube': vertex 57 has a {problem} weight \({shown}\) in group 'Bone.001'")
 
 
 def test_curved_bbones_are_verified(vb, tube):

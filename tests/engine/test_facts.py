@@ -17,12 +17,14 @@ def test_weight_facts_counts():
             [0.00005, 0.0, 0.0],  # total below 1e-4: undeformed and unnormalized
             [np.nan, 1.0, 0.0],  # invalid
             [-0.5, 1.5, 0.0],  # invalid
+            [3.4e38, 0.0, 0.0],  # invalid: above MAX_WEIGHT (Blender's float32 blend overflows)
+            [1e30, 0.0, 0.0],  # large but usable: unnormalized
         ],
         np.float32,
     )
     histogram, unnormalized, undeformed, invalid = weight_facts(weights)
-    assert histogram == (1, 1, 3, 1)
-    assert (unnormalized, undeformed, invalid) == (2, 2, 2)
+    assert histogram == (1, 3, 3, 1)
+    assert (unnormalized, undeformed, invalid) == (3, 2, 3)
     assert weight_facts(np.zeros((0, 2), np.float32))[0] == (0,)
 
 

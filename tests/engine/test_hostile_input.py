@@ -7,6 +7,8 @@ finite input; caps and sums hold; every face in exactly one subset; the per-subs
 blend equals the whole-mesh one.
 """
 
+import re
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -153,6 +155,37 @@ def test_linear_blend_refuses_mismatched_input():
 
 
 # cap_influences ------------------------------------------------------------------------------------
+
+
+def test_cap_influences_refuses_counts_that_are_not_integers():
+    inf = influences_from_dense(np.full((3, 4), 0.25, np.float32))
+    for options, message in (
+        ({"max_influences": 2.7}, "max_influences must be an integer, got 2.7."),
+        ({"max_influences": True}, "max_influences must be an integer, got True."),
+        ({"max_influences": 2, "candidate_count": 4.0}, "candidate_count must be an integer, got 4.0."),
+        ({"max_influences": 2, "candidate_count": 0}, "candidate_count must be at least 1, got 0."),
+    ):
+        with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+            cap_influences(inf, method="DROP_LOWEST", **options)
+    assert cap_influences(inf, np.int64(2), "DROP_LOWEST").influences.slot_count == 2  # numpy integers are fine
+
+
+def test_linear_plan_refuses_a_mask_of_the_wrong_shape():
+    inf = influences_from_dense(np.full((3, 2), 0.5, np.float32))
+    with pytest.raises(ValueError, match=r"^mask must be \(3,\), got \(4,\)\.$"):
+        LinearBlendPlan(inf, 2, np.ones(4, np.float32))
+
+
+@pytest.mark.parametrize("method", ["DROP_LOWEST", "OPTIMAL"])
+@pytest.mark.parametrize("huge", [[3.4e38], [3e38, 3e38]], ids=["near_float_max", "total_overflows"])
+def test_cap_influences_refuses_weights_blenders_float32_blend_overflows_on(method, huge):
+    # Two weights of 3e38 once made an infinite total: the vertex came back with no weight at all.
+    dense = np.full((5, 4), 0.25, np.float32)
+    dense[3, : len(huge)] = huge
+    positions = np.random.default_rng(1).normal(size=(5, 3)).astype(np.float32)
+    poses = sample_bone_rotations(np.random.default_rng(2).normal(size=(4, 3)), 4, 0.8, seed=3)
+    with pytest.raises(InvalidRigError, match=r"^vertex 3 has a weight above 1e\+32 \(1 vertices in all\): "):
+        cap_influences(influences_from_dense(dense), 2, method, positions, poses)
 
 
 @FAST
