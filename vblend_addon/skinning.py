@@ -60,12 +60,13 @@ def affine_rows(matrices: np.ndarray) -> np.ndarray:
 def normalized_blend_weights(influences: Influences, mask: np.ndarray | None = None) -> np.ndarray:
     """Each slot's share of the displacement, as Blender applies it.
 
-    influences : weights (V, K) float32
+    influences : bone indices (V, K) int32 (-1: no bone) and weights (V, K) float32
     mask       : (V,) float32 or None, the modifier's vertex-group factor
     returns    : (V, K) float64, ``w * mask / contrib``; all 0 for a vertex
                  Blender leaves alone (contrib <= 1e-4)
     """
-    w = influences.weights
+    # A slot without a bone adds nothing, not even to the total: Blender skips a group without a bone.
+    w = np.where(influences.bone_indices >= 0, influences.weights, np.float32(0))
     contrib = w.sum(axis=1, dtype=np.float32)  # float32, as Blender sums
     moved = contrib > BLENDER_MIN_CONTRIB
     scale = np.zeros(w.shape[0], np.float64)

@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from vblend_addon.capping import cap_influences, sample_bone_rotations
+from vblend_addon.dual_quaternion import DualQuaternionPlan
 from vblend_addon.errors import InvalidRigError
 from vblend_addon.influences import Influences, influences_from_dense
 from vblend_addon.palette import partition_palette, skin_by_subset
@@ -168,6 +169,18 @@ def test_cap_influences_refuses_counts_that_are_not_integers():
         with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
             cap_influences(inf, method="DROP_LOWEST", **options)
     assert cap_influences(inf, np.int64(2), "DROP_LOWEST").influences.slot_count == 2  # numpy integers are fine
+
+
+def test_a_weight_in_a_slot_without_a_bone_counts_for_nothing_on_both_methods():
+    # Blender skips a vertex group without a bone, in the sum too: 0.3 on bone 0 moves the vertex fully.
+    inf = Influences(np.array([[-1, 0]], np.int32), np.array([[0.7, 0.3]], np.float32))
+    p = np.array([[1.0, 2.0, 3.0]], np.float32)
+    m = np.eye(4)[None].copy()
+    m[0, :3, 3] = (0.5, 0.0, 0.0)
+    alone = Influences(np.array([[0]], np.int32), np.array([[0.3]], np.float32))
+    np.testing.assert_array_equal(LinearBlendPlan(inf, 1).deform(p, m), LinearBlendPlan(alone, 1).deform(p, m))
+    np.testing.assert_allclose(LinearBlendPlan(inf, 1).deform(p, m), [[1.5, 2.0, 3.0]])
+    np.testing.assert_allclose(DualQuaternionPlan(inf, 1).deform(p, m), [[1.5, 2.0, 3.0]], atol=1e-6)
 
 
 def test_linear_plan_refuses_a_mask_of_the_wrong_shape():
