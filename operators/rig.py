@@ -257,10 +257,28 @@ def armature_postmat(mesh: bpy.types.Object, armature: bpy.types.Object, depsgra
 
 
 def rest_matrices(armature: bpy.types.Object, bone_names) -> tuple[np.ndarray, np.ndarray]:
-    """(B, 4, 4) float64 each: the named bones' ``bone.matrix_local`` and its inverse."""
+    """(B, 4, 4) float64 each: the named bones' ``bone.matrix_local`` and its inverse.
+
+    InvalidRigError naming the first bone whose rest matrix is not finite or cannot be
+    inverted (an importer's NaN or singular inverse bind matrix): Blender's modifier then
+    gives NaN or meaningless coordinates, which nothing can reproduce or check.
+    """
     bones = armature.data.bones
     rest = bridge.read_matrices(bones, "matrix_local")[[bones.find(name) for name in bone_names]]
-    return rest, np.linalg.inv(rest) if len(rest) else rest
+    if not len(rest):
+        return rest, rest
+    finite = np.isfinite(rest).all(axis=(1, 2))
+    invertible = finite.copy()
+    invertible[finite] = np.abs(np.linalg.det(rest[finite, :3, :3])) > 1e-12  # a bone's is a rotation: 1
+    if not invertible.all():
+        bad = ~invertible
+        first = int(np.flatnonzero(bad)[0])
+        what = "is not finite" if not finite[first] else "cannot be inverted (a zero scale)"
+        raise InvalidRigError(
+            f"Armature '{armature.name}': bone '{bone_names[first]}' has a rest matrix (matrix_local) that {what} "
+            f"({int(bad.sum())} bones in all); Blender's modifier gives meaningless coordinates for its vertices."
+        )
+    return rest, np.linalg.inv(rest)
 
 
 def bone_deform_matrices(

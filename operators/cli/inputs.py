@@ -140,10 +140,21 @@ def targets(scene, names: list[str] | None) -> list:
 
 
 def operator_message(error: RuntimeError) -> str:
+    """A Blender operator's error as one line: without Blender's 'Error: ' prefix and, when an
+    operator written in Python failed (an importer's own bug), its exception's line, not the traceback."""
     text = str(error).strip()
     for prefix in ("Error: ", "Warning: "):
         if text.startswith(prefix):
             text = text[len(prefix) :]
+    if "Traceback (most recent call last)" in text:
+        # "Python: Traceback ...", indented frames, "IndexError: ...", then "Location: .../ops.py:109".
+        said = [
+            line.strip()
+            for line in text.splitlines()
+            if line.strip() and not line[:1].isspace() and not line.startswith(("Location:", "Python: Traceback", "Traceback"))
+        ]
+        if said:
+            text = said[-1]
     return text
 
 

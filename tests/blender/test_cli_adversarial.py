@@ -5,12 +5,14 @@ Each test names the input; the outcome is the one docs/refusals.md states.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import json
 import os
 import resource
 import signal
 import stat
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +20,7 @@ from pathlib import Path
 import bpy
 import pytest
 from cli_lines import validate_cli_line
+from scene_tools import import_rig, refusal_of
 
 
 def strict_lines(path) -> list[dict]:
@@ -54,6 +57,51 @@ def test_a_corrupt_fbx_is_refused_without_the_importers_traceback(vb, cli, rigs_
     assert f"vblend: Cannot read '{garbage}': Couldn't open file" in err
     assert f"vblend: Cannot read '{truncated}': Couldn't open file" in err
     assert [line["exit_code"] for line in strict_lines(lines)] == [2, 2, 0]
+
+
+def _simpleskin_with(rigs_dir, path: Path, accessor_of, index: int, fmt: str, values) -> Path:
+    """A copy of SimpleSkin.gltf (embedded buffers) with one element of an accessor rewritten: an importer's bad input."""
+    gltf = json.loads((rigs_dir / "khronos_simpleskin" / "SimpleSkin.gltf").read_text())
+    accessor = gltf["accessors"][accessor_of(gltf)]
+    view = gltf["bufferViews"][accessor["bufferView"]]
+    buffer = gltf["buffers"][view["buffer"]]
+    head, data = buffer["uri"].split(",", 1)
+    data = bytearray(base64.b64decode(data))
+    at = view.get("byteOffset", 0) + accessor.get("byteOffset", 0) + index * struct.calcsize(fmt)
+    struct.pack_into(fmt, data, at, *values)
+    buffer["uri"] = f"{head},{base64.b64encode(bytes(data)).decode()}"
+    path.write_text(json.dumps(gltf))
+    return path
+
+
+def test_a_bone_with_a_nan_rest_matrix_and_an_importers_own_error_are_one_line_each(vb, cli, rigs_dir, tmp_path, capfd):
+    nan_bind = _simpleskin_with(
+        rigs_dir, tmp_path / "nan_bind.gltf", lambda g: g["skins"][0]["inverseBindMatrices"], 1, "<16f", [float("nan")] * 16
+    )
+    joints = lambda g: g["meshes"][0]["primitives"][0]["attributes"]["JOINTS_0"]  # noqa: E731
+    bad_joint = _simpleskin_with(rigs_dir, tmp_path / "bad_joint.gltf", joints, 0, "<4H", [0, 7, 0, 0])
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["verify", "--json", str(lines), str(nan_bind), str(bad_joint)]) == 2
+    err = capfd.readouterr().err
+    assert "Traceback" not in err
+    nan_line = (
+        "vblend: Armature 'Armature': bone 'Node_2' has a rest matrix (matrix_local) that is not finite "
+        "(1 bones in all); Blender's modifier gives meaningless coordinates for its vertices."
+    )
+    assert nan_line in err.splitlines()
+    # The glTF importer's IndexError, as its own line: not its traceback.
+    assert f"vblend: Cannot read '{bad_joint}': IndexError: index 7 is out of bounds for axis 0 with size 2" in err.splitlines()
+    written = strict_lines(lines)
+    assert [line["exit_code"] for line in written] == [2, 2]
+    assert all("\n" not in line["error"] for line in written)
+    # The operators refuse the bone by name too (it was numpy's LinAlgError and its traceback).
+    bpy.ops.wm.read_homefile(use_empty=True)
+    (mesh,) = import_rig(nan_bind)
+    bpy.context.view_layer.objects.active = mesh
+    for operator in (bpy.ops.vblend.verify, bpy.ops.vblend.limit_influences):
+        with pytest.raises(RuntimeError) as caught:
+            operator()
+        assert refusal_of(caught.value) == nan_line.removeprefix("vblend: ")
 
 
 def test_blend_relative_paths_of_a_never_saved_file_are_refused(vb, cli, empty_scene, rigs_dir, tmp_path, monkeypatch):
