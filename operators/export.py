@@ -118,6 +118,28 @@ def _bone_matrices(obj: bpy.types.Object, armatures: list[bpy.types.Object], dep
     return np.concatenate(out) if out else np.zeros((0, 4, 4))
 
 
+@contextmanager
+def _baked_key_curves_muted(obj: bpy.types.Object, blocks: list[bpy.types.ShapeKey]) -> Iterator[None]:
+    """The baked keys' own value F-Curves muted while `collect_frames` sets frames, unmuted after.
+
+    A frame change evaluates every one of them (the bake keys each key's value), so reading
+    N frames' bone matrices cost N x N curve evaluations: 9 ms a frame at 500 keys, 1000
+    frames in 52 s (RiggedFigure, 2026-12-23). Only the bones are read there, and no bone
+    depends on a baked key's value.
+    """
+    key = obj.data.shape_keys
+    owner = compat.assigned_fcurves_owner(key.animation_data) if key is not None and key.animation_data else None
+    paths = {f'key_blocks["{bpy.utils.escape_identifier(block.name)}"].value' for block in blocks}
+    muted = [] if owner is None else [fc for fc in owner.fcurves if fc.data_path in paths and not fc.mute]
+    try:
+        for fcurve in muted:
+            fcurve.mute = True
+        yield
+    finally:
+        for fcurve in muted:
+            fcurve.mute = False
+
+
 def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames:
     """The baked keys as arrays, with each frame's bone matrices; the scene frame is restored."""
     keys = _require_bake(obj)
@@ -130,7 +152,7 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
     armatures = _baked_armatures(obj)
     bone_names = tuple(f"{arm.name}/{b.name}" for arm in armatures for b in arm.data.bones if b.use_deform)
     matrices = np.empty((len(keys), len(bone_names), 4, 4), np.float32)
-    with restored_frame(scene):
+    with restored_frame(scene), _baked_key_curves_muted(obj, [block for _frame, block in keys]):
         for i, frame in enumerate(frames):
             scene.frame_set(int(frame))
             matrices[i] = _bone_matrices(obj, armatures, bpy.context.evaluated_depsgraph_get())

@@ -73,8 +73,14 @@ def test_npz_round_trip(vb, baked_tube, tmp_path):
     frames_module = vb.vblend_addon.frames
     path = tmp_path / "tube.npz"
     bpy.context.scene.frame_set(3)
+    # The keys' value curves are muted while the frames' bones are read (fast), then put back as they were.
+    curves = vb.operators.compat.assigned_fcurves_owner(obj.data.shape_keys.animation_data).fcurves
+    curves[1].mute = True  # the user's own
+    mutes = [fc.mute for fc in curves]
+    assert len(mutes) == 12 and mutes.count(True) == 1
     assert export(obj, path, format="NPZ") == {"FINISHED"}
     assert bpy.context.scene.frame_current == 3
+    assert [fc.mute for fc in curves] == mutes
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tube.npz"]
 
     baked = frames_module.load_frames(path)
