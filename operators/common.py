@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import sys
+import tempfile
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 
 import bpy
 import numpy as np
@@ -140,6 +142,42 @@ def require_free_attribute_names(obj: bpy.types.Object, names: Iterable[str], op
                 f"Mesh '{obj.name}' has a vertex group named '{name}', the name of an attribute {operator} "
                 "writes, and Blender cannot hold both: rename the group."
             )
+
+
+@contextmanager
+def stderr_kept_on_success() -> Iterator[None]:
+    """Hold back what a Blender importer or exporter prints on stderr; pass it on only if it succeeds.
+
+    Blender's FBX importer prints its own traceback for a corrupt file, and the glTF exporter
+    its traceback on a full disk or an interrupt, before failing; the reason is in the error
+    vblend reports, so the traceback is dropped.
+    """
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    try:
+        held_file = tempfile.TemporaryFile()
+    except OSError:  # a full temp folder: let it print as it would
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with held_file as held:
+        os.dup2(held.fileno(), fd)
+        succeeded = False
+        try:
+            yield
+            succeeded = True
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, fd)
+            os.close(saved)
+            if succeeded:
+                held.seek(0)
+                with suppress(OSError):
+                    files.write_all(fd, held.read())
 
 
 @contextmanager

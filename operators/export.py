@@ -36,7 +36,7 @@ from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, compat, files, verbs
 from .bake import baked_keys
-from .common import guarded, restored_frame
+from .common import guarded, restored_frame, stderr_kept_on_success
 from .names import (
     BAKED_PREFIX,
     PALETTE_SOURCE_PROPERTY,
@@ -380,7 +380,8 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
     def produce(temp: str) -> None:
         with restored_frame(scene), _only_selected(context, obj):
             try:
-                result = _gltf_export(temp)
+                with stderr_kept_on_success():
+                    result = _gltf_export(temp)
             except RuntimeError as error:
                 raise OutputPathError(
                     f"Blender's glTF exporter failed on '{target}' ({exporter_reason(error)}); the previous file, "

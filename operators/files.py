@@ -102,6 +102,16 @@ def _remove(path: str) -> None:
         pass
 
 
+def write_all(fd: int, data: bytes) -> None:
+    """Write every byte to ``fd`` (os.write may take fewer); OSError on a failure."""
+    view = memoryview(data)
+    while view:
+        written = os.write(fd, view)
+        if written <= 0:
+            raise OSError(errno.EIO, "short write")
+        view = view[written:]
+
+
 def _file_mode(target: str) -> int:
     """The mode a plain ``open(target, 'w')`` would give: the existing file's, else 0o666 less the umask."""
     try:

@@ -7,20 +7,16 @@ file), or a folder or glob (its supported files, sorted).
 
 from __future__ import annotations
 
-import contextlib
 import glob
 import os
 import re
-import sys
-import tempfile
-from collections.abc import Iterator
 
 import bpy
 
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from .. import files
+from ..common import stderr_kept_on_success
 from ..rig import deformed_meshes, require_present
-from .output import _write_all
 
 __all__ = [
     "INPUT_SUFFIXES",
@@ -76,48 +72,13 @@ def load_input(path: str) -> None:
             bpy.ops.wm.open_mainfile(filepath=absolute, load_ui=False, use_scripts=False)
         else:
             bpy.ops.wm.read_homefile(use_empty=True)
-            with _stderr_kept_on_success():
+            with stderr_kept_on_success():
                 if suffix == ".fbx":
                     bpy.ops.import_scene.fbx(filepath=absolute)
                 else:
                     bpy.ops.import_scene.gltf(filepath=absolute)
     except RuntimeError as error:
         raise InvalidRigError(f"Cannot read '{path}': {operator_message(error)}") from None
-
-
-@contextlib.contextmanager
-def _stderr_kept_on_success() -> Iterator[None]:
-    """Hold back what an importer prints on stderr; pass it on only if the import succeeds.
-
-    Blender's FBX importer prints its own traceback for a corrupt file before
-    failing; the reason is in the error vblend reports, so the traceback is dropped.
-    """
-    try:
-        fd = sys.stderr.fileno()
-    except (AttributeError, OSError, ValueError):
-        yield
-        return
-    try:
-        held_file = tempfile.TemporaryFile()
-    except OSError:  # a full temp folder: let the importer print as it would
-        yield
-        return
-    sys.stderr.flush()
-    saved = os.dup(fd)
-    with held_file as held:
-        os.dup2(held.fileno(), fd)
-        succeeded = False
-        try:
-            yield
-            succeeded = True
-        finally:
-            sys.stderr.flush()
-            os.dup2(saved, fd)
-            os.close(saved)
-            if succeeded:
-                held.seek(0)
-                with contextlib.suppress(OSError):
-                    _write_all(fd, held.read())
 
 
 def targets(scene, names: list[str] | None) -> list:

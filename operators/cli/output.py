@@ -360,7 +360,7 @@ class JsonLines:
         fd = self._fd
         regular = stat.S_ISREG(os.fstat(fd).st_mode)
         if not regular:
-            _write_all(fd, data)
+            files.write_all(fd, data)
             return
         locked = _lock(fd)
         try:
@@ -368,7 +368,7 @@ class JsonLines:
             if size and os.pread(fd, 1, size - 1) != b"\n":
                 data = b"\n" + data  # an earlier line without its newline: keep lines apart
             try:
-                _write_all(fd, data)
+                files.write_all(fd, data)
             except OSError:
                 with contextlib.suppress(OSError):
                     os.ftruncate(fd, size)  # no partial line left behind
@@ -384,14 +384,14 @@ class JsonLines:
 
 
 def _write_whole(fd: int, data: bytes) -> None:
-    """``_write_all``; on a regular file (stdout redirected to one) a failed write is cut back: no partial line."""
+    """``files.write_all``; on a regular file (stdout redirected to one) a failed write is cut back: no partial line."""
     try:
         regular = stat.S_ISREG(os.fstat(fd).st_mode)
         start = os.lseek(fd, 0, os.SEEK_CUR) if regular else -1
     except OSError:
         regular, start = False, -1
     try:
-        _write_all(fd, data)
+        files.write_all(fd, data)
     except OSError:
         if regular:
             with contextlib.suppress(OSError):
@@ -399,15 +399,6 @@ def _write_whole(fd: int, data: bytes) -> None:
                     os.ftruncate(fd, start)
                     os.lseek(fd, start, os.SEEK_SET)
         raise
-
-
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        written = os.write(fd, view)
-        if written <= 0:
-            raise OSError(errno.EIO, "short write")
-        view = view[written:]
 
 
 def _lock(fd: int, *, shared: bool = False) -> bool:

@@ -170,14 +170,16 @@ def test_report_path_must_end_in_json_and_never_replaces_the_open_blend(baked, t
 
 
 @pytest.mark.parametrize("fmt", ["NPZ", "GLB"])
-def test_export_over_a_good_file_survives_a_full_disk(baked, tmp_path, fmt):
+def test_export_over_a_good_file_survives_a_full_disk(baked, tmp_path, fmt, capfd):
     obj, _arm = baked
     path = tmp_path / f"frames.{fmt.lower()}"
     assert export(obj, path, format=fmt) == {"FINISHED"}
     previous = path.read_bytes()
+    capfd.readouterr()
     with disk_full_after(len(previous) // 2), pytest.raises(RuntimeError, match="File too large|Cannot write"):
         export(obj, path, format=fmt, overwrite=True)
     assert path.read_bytes() == previous and temp_files(tmp_path) == []
+    assert "Traceback" not in capfd.readouterr().err  # the glTF exporter's own is held back, and dropped
 
 
 @pytest.mark.parametrize("fmt", ["NPZ", "GLB"])
