@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 
@@ -224,7 +225,8 @@ def switch_option(flag: str, help: str, prop: str | None = None, invert: bool = 
 def frames_value(text: str) -> tuple[bool, int, int, int]:
     """(use_action_range, start, end, step) from START:END[:STEP], inside Blender's frame limits."""
     parts = text.split(":")
-    if len(parts) not in (2, 3) or not all(p.lstrip("-").isdigit() for p in parts):
+    # ASCII digits only: str.isdigit() takes '²', which int() then refuses.
+    if len(parts) not in (2, 3) or not all(re.fullmatch(r"-?[0-9]+", p) for p in parts):
         raise argparse.ArgumentTypeError(f"must be START:END or START:END:STEP, got '{text}'")
     start, end = int(parts[0]), int(parts[1])
     step = int(parts[2]) if len(parts) == 3 else 1

@@ -65,6 +65,8 @@ def load_input(path: str) -> None:
     if suffix not in INPUT_SUFFIXES:
         raise UnsupportedFeatureError(f"Input '{path}': unsupported file type '{suffix}'; vblend reads {', '.join(INPUT_SUFFIXES)}.")
     if not os.path.isfile(path):
+        if os.path.exists(path):  # a FIFO, socket or device: Blender reads files
+            raise InvalidRigError(f"Input '{path}' is not a regular file.")
         raise InvalidRigError(f"Input '{path}' does not exist.")
     absolute = os.path.abspath(path)
     try:

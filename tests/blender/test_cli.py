@@ -7,6 +7,7 @@ runs ``tools/vblend.py`` as a subprocess to prove the real entry point.
 import dataclasses
 import importlib.util
 import json
+import os
 import re
 import subprocess
 from pathlib import Path
@@ -154,6 +155,16 @@ def test_json_to_stdout_is_json_only(cli, rigs_dir, capfd):
 def test_usage_errors_exit_2(cli, argv, capsys):
     assert cli.main(argv) == 2
     assert capsys.readouterr().err.strip()
+
+
+def test_frames_of_other_digits_and_a_fifo_input_are_said_plainly(cli, tmp_path, capsys):
+    # '²' passes str.isdigit(): argparse then said "invalid frames_value value", a function's name.
+    assert cli.main(["verify", "--frames", "\u00b2:5", "x.blend"]) == 2
+    assert "--frames: must be START:END or START:END:STEP, got '\u00b2:5'" in capsys.readouterr().err
+    fifo = tmp_path / "pipe.glb"
+    os.mkfifo(fifo)
+    assert cli.main(["verify", str(fifo)]) == 2
+    assert f"Input '{fifo}' is not a regular file." in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("verb", ["verify", "limit", "palette", "bake", "export", "demo"])
