@@ -475,6 +475,11 @@ class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator)
         return guarded(self, work)
 
 
+def _check_profile_options(values) -> None:
+    """--profile and --palette-size alone (CUSTOM needs a size, a fixed profile takes none), before any file loads."""
+    resolve_profile(values.profile, values.palette_size, 0)
+
+
 def _palette_size_setting(settings) -> int:
     """0 asks for the profile's own palette; only Custom takes the user's size."""
     return settings.palette_size if settings.profile == CUSTOM_ID else 0
@@ -501,6 +506,7 @@ verbs.declare(
         ),
         plan=plan_build_palette,
         apply=apply_build_palette,
+        check=_check_profile_options,
     )
 )
 verbs.declare(

@@ -85,6 +85,8 @@ class Verb:
     passed   : ``passed(report, values) -> dict`` with ``passed`` (and what it judged by) for the command
                line's exit code (None: passed)
     summary  : ``summary(plan, report) -> str``, the command line's line for one object (None: a generic one)
+    check    : ``check(values)``, raising VBlendError for option values wrong on any file: the command
+               line calls it before any file loads (None: nothing to check)
     """
 
     idname: str
@@ -99,6 +101,7 @@ class Verb:
     apply: Callable | None = None
     passed: Callable | None = None
     summary: Callable | None = None
+    check: Callable | None = None
 
     def defaults(self) -> dict:
         """The operator properties every option sets when it is not given."""

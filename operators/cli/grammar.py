@@ -233,6 +233,13 @@ def _check_values(parser: _Parser, chain: list[verbs.Verb], args: argparse.Names
             parser.error(f"--save-as '{args.save_as}' does not end in .blend")
     if getattr(args, "save", False) and args.save_as is not None:
         parser.error("--save and --save-as: give one (--save writes the input back, --save-as a new file)")
+    request = Request(chain, args)
+    for verb in chain:
+        if verb.check is not None:
+            try:
+                verb.check(request.values(verb))
+            except VBlendError as error:
+                parser.error(str(error))
 
 
 def parse(argv: list[str]) -> Request:

@@ -199,6 +199,8 @@ def test_save_as_never_writes_over_an_input_or_an_existing_file(vb, cli, tmp_pat
         (["verify,demo"], "'demo' runs alone"),
         (["limit", "--max-influences", "8"], "8 is outside 1..4"),
         (["palette", "--palette-size", "300"], "300 is outside 0..256"),
+        (["palette", "--profile", "CUSTOM"], "Profile CUSTOM needs a palette size (1..256)."),
+        (["limit,palette", "--palette-size", "5"], "profile D3D_INDEXED_58 has a fixed palette of 58; use CUSTOM."),
         (["bake", "--frames", "5:1"], "END must not be before START"),
     ],
     ids=lambda value: " ".join(value) if isinstance(value, list) else None,
