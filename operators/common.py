@@ -144,6 +144,22 @@ def require_free_attribute_names(obj: bpy.types.Object, names: Iterable[str], op
             )
 
 
+def traceback_error_line(text: str) -> str:
+    """A Python traceback in a Blender operator's error as its exception's own line; other text as it is.
+
+    An operator written in Python that fails (an importer's or exporter's own bug, a full disk)
+    reports "Python: Traceback ...", indented frames, "IndexError: ...", "Location: .../ops.py:109".
+    """
+    if "Traceback (most recent call last)" not in text:
+        return text
+    said = [
+        line.strip()
+        for line in text.splitlines()
+        if line.strip() and not line[:1].isspace() and not line.startswith(("Location:", "Python: Traceback", "Traceback"))
+    ]
+    return said[-1] if said else text
+
+
 @contextmanager
 def stderr_kept_on_success() -> Iterator[None]:
     """Hold back what a Blender importer or exporter prints on stderr; pass it on only if it succeeds.

@@ -36,7 +36,7 @@ from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, compat, files, verbs
 from .bake import baked_keys
-from .common import guarded, restored_frame, stderr_kept_on_success
+from .common import guarded, restored_frame, stderr_kept_on_success, traceback_error_line
 from .names import (
     BAKED_PREFIX,
     PALETTE_SOURCE_PROPERTY,
@@ -324,10 +324,7 @@ def exporter_reason(error: RuntimeError) -> str:
     text = str(error).strip()
     for prefix in ("Error: ", "Python: "):
         text = text.removeprefix(prefix)
-    if not text.startswith("Traceback"):
-        return text
-    lines = [line for line in text.splitlines() if line.strip() and not line.startswith(("Location:", " "))]
-    return lines[-1] if len(lines) > 1 else text
+    return traceback_error_line(text)
 
 
 def _gltf_export(filepath: str) -> set[str]:

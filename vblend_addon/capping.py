@@ -848,15 +848,15 @@ def cap_influences(
     weights (DROP_LOWEST, then OPTIMAL's refit), float32 storage, quantization,
     the report.
     """
-    # BLAS on one thread throughout: the heavy phases run their chunks on every core already, and
-    # a multi-threaded call anywhere (the minimax rounds, a plan's build) leaves OpenBLAS's
-    # workers spinning in sched_yield on the cores those chunks need.
     for name, value in (("max_influences", max_influences), ("candidate_count", candidate_count)):
         # int() would take 2.7 as 2 and True as 1: a caller's mistake, said by name.
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise ValueError(f"{name} must be an integer, got {value!r}.")
     if candidate_count < 1:
         raise ValueError(f"candidate_count must be at least 1, got {candidate_count}.")
+    # BLAS on one thread throughout: the heavy phases run their chunks on every core already, and
+    # a multi-threaded call anywhere (the minimax rounds, a plan's build) leaves OpenBLAS's
+    # workers spinning in sched_yield on the cores those chunks need.
     with blas_threads(1):
         return _cap_influences(influences, int(max_influences), method, positions, pose_matrices, quantize, int(candidate_count))
 

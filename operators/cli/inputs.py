@@ -15,7 +15,7 @@ import bpy
 
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from .. import files
-from ..common import stderr_kept_on_success
+from ..common import stderr_kept_on_success, traceback_error_line
 from ..rig import deformed_meshes, require_present
 
 __all__ = [
@@ -109,16 +109,7 @@ def operator_message(error: RuntimeError) -> str:
     for prefix in ("Error: ", "Warning: "):
         if text.startswith(prefix):
             text = text[len(prefix) :]
-    if "Traceback (most recent call last)" in text:
-        # "Python: Traceback ...", indented frames, "IndexError: ...", then "Location: .../ops.py:109".
-        said = [
-            line.strip()
-            for line in text.splitlines()
-            if line.strip() and not line[:1].isspace() and not line.startswith(("Location:", "Python: Traceback", "Traceback"))
-        ]
-        if said:
-            text = said[-1]
-    return text
+    return traceback_error_line(text)
 
 
 def blend_file_version(path: str) -> int | None:
