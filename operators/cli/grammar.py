@@ -1,6 +1,6 @@
 """The command line's grammar, derived from the verb registry (operators/verbs.py).
 
-    vblend VERB[,VERB...] [options] FILE...     options and files in any order
+    vblend VERB[,VERB...] [options] FILE...     options and files in any order; after -- only files
     vblend demo [--output DIR] [--render DIR] [--json PATH]
     vblend --version | --help | VERB --help
 
@@ -262,9 +262,12 @@ def parse(argv: list[str]) -> Request:
         _top_parser().error(f"unknown verb {', '.join(repr(u) for u in unknown)} (choose from {choices})")
     chain = [known[part] for part in parts]
     parser = _chain_parser(",".join(parts), chain)
+    # Everything after "--" is a FILE, even "-x.blend" (argparse's own "--" fails there when it comes first).
+    options, after = (rest[: rest.index("--")], rest[rest.index("--") + 1 :]) if "--" in rest else (rest, [])
     try:
-        args = parser.parse_intermixed_args(rest)
+        args = parser.parse_intermixed_args(options)
     except VBlendError as error:  # a type function that names the setting
         parser.error(str(error))
+    args.files = [*args.files, *after]
     _check_values(parser, chain, args)
     return Request(chain, args)

@@ -27,8 +27,12 @@ __all__ = ["worker_argv", "run_in_workers"]
 def worker_argv(argv: list[str], file_arguments: list[str]) -> list[str]:
     """``argv`` without its FILEs, --jobs and --json, plus ``--worker --json -``."""
     rest = list(argv[1:])
-    kept: list[str] = []
     files = list(file_arguments)
+    if "--" in rest:
+        # What follows "--" is FILEs only, the last of file_arguments.
+        after = len(rest) - rest.index("--") - 1
+        rest, files = rest[: rest.index("--")], files[: len(files) - after]
+    kept: list[str] = []
     skip = False
     for token in rest:
         if skip:

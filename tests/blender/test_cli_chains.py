@@ -233,6 +233,23 @@ def test_folders_and_globs_give_their_supported_files_sorted(vb, cli, tmp_path):
     assert "does not exist" in lines[1]["error"]
 
 
+def test_after_a_double_dash_every_word_is_a_file(vb, cli, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name in ("-draft.blend", "--object.blend", "plain.blend"):
+        saved_tube(vb, tmp_path / name)
+    lines = tmp_path / "lines.jsonl"
+    # "--" first (argparse alone refuses "-draft.blend" there), then in the middle.
+    for argv in (["--", "-draft.blend", "--object.blend"], ["plain.blend", "--", "-draft.blend", "--object.blend"]):
+        lines.unlink(missing_ok=True)
+        assert cli.main(["verify", "--json", str(lines), *argv]) == 0
+        files = [Path(line["file"]).name for line in read_lines(lines)]
+        assert files == [name for name in argv if name != "--"]
+    # The workers of --jobs get their files on stdin: nothing after "--" stays in their command line.
+    argv = ["verify", "--object", "Body", "plain.blend", "--jobs", "2", "--", "--json", "-x.blend"]
+    kept = vb.operators.cli.jobs.worker_argv(argv, ["plain.blend", "--json", "-x.blend"])
+    assert kept == ["verify", "--object", "Body", "--worker", "--json", "-"]
+
+
 def test_a_batch_ends_with_a_summary_line(vb, cli, tmp_path, capsys):
     tube = saved_tube(vb, tmp_path / "tube.blend")
     assert cli.main(["verify", str(tube), str(tmp_path / "missing.blend")]) == 2
