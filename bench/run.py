@@ -67,6 +67,10 @@ def main(argv=None) -> int:
         name: importlib.import_module(f"{vb.__name__}.vblend_addon.{name}")
         for name in ("influences", "skinning", "dual_quaternion", "deform_stack", "parallel")
     }
+    problem = engine["parallel"].thread_setting_problem()
+    if problem:
+        print(f"bench: {problem}", file=sys.stderr)
+        return 2
     bandwidth = harness.copy_bandwidth()
     header = harness.machine_header(bpy, bandwidth, harness.parallel_speedup())
     header["vblend_threads"] = engine["parallel"].thread_count()

@@ -40,6 +40,7 @@ import numpy as np
 __all__ = [
     "THREADS_VARIABLE",
     "thread_count",
+    "thread_setting_problem",
     "run_chunks",
     "Stopped",
     "stoppable",
@@ -57,15 +58,27 @@ def thread_count() -> int:
     """Workers to use: ``VBLEND_THREADS`` when set to a whole number >= 1, else the core count."""
     text = os.environ.get(THREADS_VARIABLE, "").strip()
     if text:
-        try:
-            value = int(text)
-        except ValueError:
-            value = 0
-        if value >= 1:
-            return value
-        # A bad value must not crash an operator: fall back to one thread, the safe choice.
-        return 1
+        value = _threads_value(text)
+        # A bad value must not crash an operator mid-frame: one thread, the safe choice. The command
+        # line refuses it up front (`thread_setting_problem`).
+        return value if value is not None else 1
     return _cores()
+
+
+def thread_setting_problem() -> str | None:
+    """What is wrong with ``VBLEND_THREADS`` as set, naming it; None when it is unset or a whole number >= 1."""
+    text = os.environ.get(THREADS_VARIABLE, "").strip()
+    if not text or _threads_value(text) is not None:
+        return None
+    return f"{THREADS_VARIABLE}={text!r} is not a whole number of threads (1 or more); unset it to use every core"
+
+
+def _threads_value(text: str) -> int | None:
+    """``text`` as a thread count: ASCII digits only ("٣" and "1_0" are not counts), at least 1; else None."""
+    if not (text.isascii() and text.isdigit()):
+        return None
+    value = int(text)
+    return value if value >= 1 else None
 
 
 @functools.lru_cache(maxsize=1)

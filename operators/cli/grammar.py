@@ -16,6 +16,7 @@ import re
 import sys
 from dataclasses import dataclass
 
+from ...vblend_addon import parallel
 from ...vblend_addon.errors import VBlendError
 from ...vblend_addon.reports import vblend_version
 from .. import verbs
@@ -249,6 +250,9 @@ def parse(argv: list[str]) -> Request:
         top.parse_args(argv)  # --help and --version exit here
         top.error("give a VERB (verify, limit, palette, bake, export, demo), or several joined by commas")
     name, rest = argv[0], argv[1:]
+    problem = parallel.thread_setting_problem()
+    if problem:
+        _top_parser().error(problem)
     if name == DEMO:
         parser = _demo_parser()
         return Request([], parser.parse_args(rest))

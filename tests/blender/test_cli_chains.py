@@ -214,6 +214,17 @@ def test_option_values_are_usage_errors_before_any_file_loads(cli, tmp_path, cap
     assert not lines.exists() or lines.read_text() == ""  # no file was loaded, so no line
 
 
+@pytest.mark.parametrize("value", ["two", "0", "1.5"])
+def test_a_bad_thread_count_is_a_usage_error_naming_the_variable(cli, tmp_path, capsys, monkeypatch, value):
+    monkeypatch.setenv("VBLEND_THREADS", value)
+    lines = tmp_path / "lines.jsonl"
+    for argv in (["verify", str(tmp_path / "missing.blend")], ["demo"]):
+        assert cli.main([*argv, "--json", str(lines)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("usage: vblend") and f"VBLEND_THREADS='{value}' is not a whole number" in err, err
+        assert not lines.exists()
+
+
 # --- Batches -------------------------------------------------------------------------------------
 
 

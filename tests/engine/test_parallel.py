@@ -1,5 +1,6 @@
 """The kernels on several threads: the same bits as on one, and no thread left behind."""
 
+import os
 import threading
 import time
 
@@ -97,15 +98,22 @@ def test_a_chunk_error_propagates(monkeypatch):
         parallel.run_chunks(work, 100, 10)
 
 
-@pytest.mark.parametrize(("value", "expected"), [("3", 3), ("0", 1), ("-2", 1), ("many", 1), (" 2 ", 2)])
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [("3", 3), ("0", 1), ("-2", 1), ("many", 1), (" 2 ", 2), ("1.5", 1), ("+2", 1), ("1_0", 1), ("\u0663", 1), ("", None)],
+)
 def test_thread_count_override(monkeypatch, value, expected):
     monkeypatch.setenv(parallel.THREADS_VARIABLE, value)
-    assert parallel.thread_count() == expected
+    assert parallel.thread_count() == (expected or max(1, os.cpu_count() or 1))
+    # Every value the count falls back on is one the command line refuses, by name.
+    problem = parallel.thread_setting_problem()
+    if expected == 1 and value.strip() != "1":
+        assert problem is not None and parallel.THREADS_VARIABLE in problem and repr(value.strip()) in problem
+    else:
+        assert problem is None
 
 
 def test_thread_count_defaults_to_the_cores(monkeypatch):
-    import os
-
     monkeypatch.delenv(parallel.THREADS_VARIABLE, raising=False)
     assert parallel.thread_count() == max(1, os.cpu_count() or 1)
 
