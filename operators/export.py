@@ -55,6 +55,7 @@ from .rig import (
     mesh_space_bone_matrices,
     require_armatures_present,
     require_mesh,
+    rest_matrices,
 )
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
@@ -109,13 +110,22 @@ def _baked_armatures(obj: bpy.types.Object) -> list[bpy.types.Object]:
     return found
 
 
-def _bone_matrices(obj: bpy.types.Object, armatures: list[bpy.types.Object], depsgraph) -> np.ndarray:
-    """(B, 4, 4) float64: each deform bone's skinning matrix in the mesh's local space (frames.py)."""
-    out = [
-        mesh_space_bone_matrices(obj, armature, [b.name for b in armature.data.bones if b.use_deform], depsgraph)
-        for armature in armatures
-    ]
+def _bone_matrices(obj: bpy.types.Object, rigs: list[tuple[bpy.types.Object, list[str], np.ndarray]], depsgraph) -> np.ndarray:
+    """(B, 4, 4) float64: each deform bone's skinning matrix in the mesh's local space (frames.py).
+
+    rigs : per armature, its deform bones' names and their rest matrices' inverse (`_deform_bones`)
+    """
+    out = [mesh_space_bone_matrices(obj, armature, names, depsgraph, inverse) for armature, names, inverse in rigs]
     return np.concatenate(out) if out else np.zeros((0, 4, 4))
+
+
+def _deform_bones(armatures: list[bpy.types.Object]) -> list[tuple[bpy.types.Object, list[str], np.ndarray]]:
+    """Per armature its deform bones' names and the inverse of their ``matrix_local``: read once, not every frame."""
+    rigs = []
+    for armature in armatures:
+        names = [b.name for b in armature.data.bones if b.use_deform]
+        rigs.append((armature, names, rest_matrices(armature, names)[1]))
+    return rigs
 
 
 @contextmanager
@@ -150,12 +160,13 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
         positions[i] = bridge.read_shape_key_positions(block)
     rest = bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
     armatures = _baked_armatures(obj)
-    bone_names = tuple(f"{arm.name}/{b.name}" for arm in armatures for b in arm.data.bones if b.use_deform)
+    rigs = _deform_bones(armatures)
+    bone_names = tuple(f"{arm.name}/{name}" for arm, names, _inverse in rigs for name in names)
     matrices = np.empty((len(keys), len(bone_names), 4, 4), np.float32)
     with restored_frame(scene), _baked_key_curves_muted(obj, [block for _frame, block in keys]):
         for i, frame in enumerate(frames):
             scene.frame_set(int(frame))
-            matrices[i] = _bone_matrices(obj, armatures, bpy.context.evaluated_depsgraph_get())
+            matrices[i] = _bone_matrices(obj, rigs, bpy.context.evaluated_depsgraph_get())
     return BakedFrames(
         object_name=obj.name,
         frames=frames,

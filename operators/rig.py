@@ -192,16 +192,20 @@ class MeshRig:
 
     def _deform_matrices(self, source: _ModifierSource, arm_eval: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
         """(B, 4, 4) float64 each: ``pose_bone.matrix @ inverse(bone.matrix_local)``, and ``bone.matrix_local``."""
+        rest, rest_inverse = self._rest(source)
+        return bone_deform_matrices(source.armature, arm_eval, source.bone_names, rest_inverse), rest
+
+    def _rest(self, source: _ModifierSource) -> tuple[np.ndarray, np.ndarray]:
+        """`rest_matrices` of a modifier's bones, read once per reader (each frame loop asks every frame)."""
         key = source.armature.name_full
         if key not in self._rest_inverse:
             self._rest_inverse[key] = rest_matrices(source.armature, source.bone_names)
-        rest, rest_inverse = self._rest_inverse[key]
-        return bone_deform_matrices(source.armature, arm_eval, source.bone_names, rest_inverse), rest
+        return self._rest_inverse[key]
 
     def mesh_space_matrices(self, depsgraph: bpy.types.Depsgraph, modifier: int = 0) -> np.ndarray:
         """(B, 4, 4) float64: one modifier's bone matrices in the mesh's space at the current frame (`mesh_space_bone_matrices`)."""
         source = self.sources[modifier]
-        return mesh_space_bone_matrices(self.obj, source.armature, source.bone_names, depsgraph)
+        return mesh_space_bone_matrices(self.obj, source.armature, source.bone_names, depsgraph, self._rest(source)[1])
 
     def influences_now(self, depsgraph: bpy.types.Depsgraph) -> list:
         """Each modifier's Influences at the current frame: the group weights, and envelopes where they act.
@@ -300,16 +304,22 @@ def bone_deform_matrices(
 
 
 def mesh_space_bone_matrices(
-    mesh: bpy.types.Object, armature: bpy.types.Object, bone_names, depsgraph: bpy.types.Depsgraph
+    mesh: bpy.types.Object,
+    armature: bpy.types.Object,
+    bone_names,
+    depsgraph: bpy.types.Depsgraph,
+    rest_inverse: np.ndarray | None = None,
 ) -> np.ndarray:
     """(B, 4, 4) float64: the named bones' deform matrices in the mesh's local space, at the depsgraph's frame.
 
     ``postmat @ chan @ inverse(postmat)`` (`deform_stack.in_mesh_space`): what
     linear blending applies to the mesh-local positions. The one reading of
     them for the Limit pose set, Fit Faces' error and the NPZ export.
+
+    rest_inverse : (B, 4, 4) float64, `rest_matrices`' inverse when a frame loop read it once (None: read here)
     """
     evaluated = armature.evaluated_get(depsgraph)
-    chan = bone_deform_matrices(armature, evaluated, bone_names)
+    chan = bone_deform_matrices(armature, evaluated, bone_names, rest_inverse)
     return in_mesh_space(armature_postmat(mesh, armature, depsgraph), chan)
 
 
