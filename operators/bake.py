@@ -590,7 +590,7 @@ class BakeJob(StepJob):
         self.obj = obj
         self.frames = list(frames)
         steps = _bake_steps(obj, scene, self.frames, step, disable_modifier, chunk_frames(vertex_count, len(self.frames), chunk))
-        super().__init__(steps, 2 * len(self.frames))
+        super().__init__(steps, 2 * len(self.frames), label=f"Bake Shape Keys '{obj.name}'")
 
 
 def bake_shape_keys(

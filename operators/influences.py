@@ -283,7 +283,7 @@ def capping_job(
 ) -> StepJob:
     """Limit's planning as a StepJob (what the operator runs, modal or not); its result is the CappingPlan."""
     steps = plan_capping_steps(obj, scene, max_influences, method, quantize, frames, compare_method, envelopes_as_weights)
-    return StepJob(steps, capping_step_count(frames, compare_method))
+    return StepJob(steps, capping_step_count(frames, compare_method), label=f"Limit Influences '{obj.name}'")
 
 
 def plan_capping_steps(
@@ -677,7 +677,7 @@ def plan_limit_job(obj, scene, values) -> StepJob:
     def limit_plan(plan: CappingPlan) -> LimitPlan:
         return LimitPlan(plan, frames, values.method, bool(values.write_heatmap), report_path)
 
-    return StepJob(steps, capping_step_count(frames, other), limit_plan)
+    return StepJob(steps, capping_step_count(frames, other), limit_plan, label=f"Limit Influences '{obj.name}'")
 
 
 def plan_limit(obj, scene, values) -> LimitPlan:

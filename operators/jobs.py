@@ -18,6 +18,7 @@ waits; headless (no window: no events, no timers), on redo and from Python,
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections.abc import Callable, Generator
@@ -34,6 +35,10 @@ Steps = Generator["Offload | None", object, object]
 
 # Time the modal operator spends on steps per timer event: the UI answers Esc within about this.
 MODAL_SLICE_SECONDS = 0.05
+
+# Headless (blender -b, the command line) Blender's progress bar shows nothing: a job running longer
+# than this says how far it is on stderr, again each time this much more has passed.
+HEADLESS_PROGRESS_SECONDS = 10.0
 
 
 class Offload:
@@ -73,10 +78,12 @@ class StepJob:
     total    : the steps the operation will take (the progress bar's end)
     done     : the steps taken so far
     threaded : run `Offload` work on a worker thread (the modal path sets it)
+    label    : what the job is, for the headless progress line ("Verify 'Body'")
     """
 
-    def __init__(self, steps: Steps, total: int, result_of: Callable[[object], object] | None = None):
+    def __init__(self, steps: Steps, total: int, result_of: Callable[[object], object] | None = None, label: str = ""):
         self.total = max(1, int(total))
+        self.label = label
         self.done = 0
         self.result = None
         self.finished = False
@@ -137,13 +144,30 @@ class StepJob:
         return True
 
     def run(self, progress: Callable[[int], None] | None = None):
-        """Step to the end; ``progress(done)`` after each step. Returns the result."""
+        """Step to the end; ``progress(done)`` after each step. Returns the result.
+
+        Headless, a long run also writes a progress line to stderr every `HEADLESS_PROGRESS_SECONDS`.
+        """
+        started = time.monotonic()
+        said = started
         while not self.step():
             if self.waiting:
                 self._worker.join()
             if progress is not None:
                 progress(self.done)
+            if bpy.app.background and time.monotonic() - said >= HEADLESS_PROGRESS_SECONDS:
+                said = time.monotonic()
+                self._say_progress(said - started)
         return self.result
+
+    def _say_progress(self, seconds: float) -> None:
+        what = f"{self.label}: " if self.label else ""
+        line = f"vblend: {what}{self.done} of {self.total} steps ({100 * self.done // self.total}%), {seconds:.0f} s\n"
+        try:
+            sys.stderr.write(line)
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass  # a closed stderr must not stop the job
 
     def cancel(self) -> None:
         """Stop and unwind: the scene is as before the job. Nothing happens once it has finished."""

@@ -230,7 +230,7 @@ def palette_job(
     require_mesh(obj)
     steps = plan_palette_steps(obj, scene, profile, blend_normals, fit_faces, show_colors)
     # The partition, each frame of the fitting error (when Fit Faces changed a face), the report.
-    return StepJob(steps, 2 + len(palette_frames(obj, scene)), result_of)
+    return StepJob(steps, 2 + len(palette_frames(obj, scene)), result_of, label=f"Build Palette '{obj.name}'")
 
 
 def plan_palette_steps(

@@ -112,7 +112,7 @@ FACTS_STEPS = 4
 
 def facts_job(obj: bpy.types.Object, scene: bpy.types.Scene) -> StepJob:
     """Refresh as a StepJob (what the operator runs, modal or not); its result is the MeshFacts."""
-    return StepJob(facts_steps(obj, scene), FACTS_STEPS)
+    return StepJob(facts_steps(obj, scene), FACTS_STEPS, label=f"Refresh '{obj.name}'")
 
 
 def facts_steps(obj: bpy.types.Object, scene: bpy.types.Scene):

@@ -63,7 +63,7 @@ def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLE
 
 def verify_job(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> StepJob:
     """Verify as a StepJob: one step per frame, then the report (what the operator runs, modal or not)."""
-    return StepJob(verify_steps(obj, scene, frames, tolerance), len(frames) + 1)
+    return StepJob(verify_steps(obj, scene, frames, tolerance), len(frames) + 1, label=f"Verify '{obj.name}'")
 
 
 def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE):
@@ -227,7 +227,7 @@ def plan_verify_job(obj, scene, values) -> StepJob:
              (the operator, or the command line's namespace)
     """
     frames = resolve_frames(obj, scene, uses_action_range(values), values.frame_start, values.frame_end, values.frame_step)
-    return StepJob(_plan_steps(obj, scene, frames, values), len(frames) + 1)
+    return StepJob(_plan_steps(obj, scene, frames, values), len(frames) + 1, label=f"Verify '{obj.name}'")
 
 
 def _plan_steps(obj, scene, frames: list[int], values):

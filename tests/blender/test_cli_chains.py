@@ -261,6 +261,17 @@ def test_after_a_double_dash_every_word_is_a_file(vb, cli, tmp_path, monkeypatch
     assert kept == ["verify", "--object", "Body", "--worker", "--json", "-"]
 
 
+def test_a_long_step_says_how_far_it_is_on_stderr(vb, cli, tmp_path, capsys, monkeypatch):
+    # A pipeline's log shows a long bake or verify moving (every 10 s; here every step).
+    tube = saved_tube(vb, tmp_path / "tube.blend")
+    monkeypatch.setattr(vb.operators.jobs, "HEADLESS_PROGRESS_SECONDS", 0.0)
+    assert cli.main(["verify,bake", "--frames", "1:6", str(tube)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    for label in ("Verify", "Bake Shape Keys"):
+        said = [line for line in err if line.startswith(f"vblend: {label} '")]
+        assert said and all(re.search(r"': \d+ of \d+ steps \(\d+%\), \d+ s$", line) for line in said), err
+
+
 def test_a_batch_ends_with_a_summary_line(vb, cli, tmp_path, capsys):
     tube = saved_tube(vb, tmp_path / "tube.blend")
     assert cli.main(["verify", str(tube), str(tmp_path / "missing.blend")]) == 2

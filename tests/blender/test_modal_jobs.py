@@ -10,6 +10,7 @@ gives what the synchronous call gives.
 
 import hashlib
 import json
+import re
 
 import bpy
 import pytest
@@ -120,6 +121,26 @@ def test_cancel_leaves_the_file_bit_identical(vb, rig, tmp_path, verb, where):
         job.step()
     # The operator still works afterwards.
     assert getattr(bpy.ops.vblend, verb)() == {"FINISHED"}
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_headless_a_long_job_says_how_far_it_is_on_stderr(vb, rig, verb, monkeypatch, capsys):
+    # blender -b shows no progress bar: past HEADLESS_PROGRESS_SECONDS (here 0) each step says how far it is.
+    obj, scene = rig
+    label = {"verify": "Verify", "limit_influences": "Limit Influences", "build_palette": "Build Palette"}.get(verb, "Refresh")
+    job = jobs(vb, obj, scene)[verb]()
+    monkeypatch.setattr(vb.operators.jobs, "HEADLESS_PROGRESS_SECONDS", 0.0)
+    job.run()
+    lines = capsys.readouterr().err.splitlines()
+    pattern = re.escape(f"vblend: {label} '{obj.name}': ") + r"(\d+) of (\d+) steps \((\d+)%\), \d+ s"
+    said = [re.fullmatch(pattern, line) for line in lines]
+    assert said and all(said), lines
+    assert [int(m.group(1)) for m in said] == list(range(1, job.total))
+    assert {int(m.group(2)) for m in said} == {job.total}
+    # Within the interval (the default 10 s) nothing is said.
+    monkeypatch.setattr(vb.operators.jobs, "HEADLESS_PROGRESS_SECONDS", 3600.0)
+    jobs(vb, obj, scene)[verb]().run()
+    assert capsys.readouterr().err == ""
 
 
 def test_verify_steps_frame_by_frame(vb, rig):
