@@ -48,6 +48,7 @@ __all__ = [
     "new_mesh",
     "write_point_attribute",
     "read_point_attribute",
+    "read_corner_vertices",
     "read_face_corners",
     "read_flags",
     "write_flags",
@@ -782,6 +783,14 @@ _ATTRIBUTE_LAYOUT = {
 }
 
 
+def read_corner_vertices(mesh: bpy.types.Mesh) -> np.ndarray:
+    """(C,) int32: the vertex of each face corner (``mesh.loops[c].vertex_index``)."""
+    corner_verts = np.empty(len(mesh.loops), np.int32)
+    if corner_verts.size:
+        mesh.loops.foreach_get("vertex_index", corner_verts)
+    return corner_verts
+
+
 def read_face_corners(mesh: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:
     """The mesh's faces as arrays.
 
@@ -795,9 +804,7 @@ def read_face_corners(mesh: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:
     if face_count:
         mesh.polygons.foreach_get("loop_start", starts)
         mesh.polygons.foreach_get("loop_total", totals)
-    corner_verts = np.empty(len(mesh.loops), np.int32)
-    if corner_verts.size:
-        mesh.loops.foreach_get("vertex_index", corner_verts)
+    corner_verts = read_corner_vertices(mesh)
     face_starts = np.zeros(face_count + 1, np.int64)
     np.cumsum(totals, out=face_starts[1:])
     # Blender stores face corners contiguously, in face order (face offsets).

@@ -582,10 +582,7 @@ class _ModifiersBefore:
         count = len(evaluated.vertices)
         same = count == self._vertex_count
         if same and self._corners is not None:
-            corners = np.empty(len(evaluated.loops), np.int32)
-            if corners.size:
-                evaluated.loops.foreach_get("vertex_index", corners)
-            same = np.array_equal(corners, self._corners)
+            same = np.array_equal(bridge.read_corner_vertices(evaluated), self._corners)
         if not same:
             names = ", ".join(f"'{n}'" for n in self.names)
             raise UnsupportedFeatureError(
