@@ -57,6 +57,7 @@ from .names import (
     BACKUP_EDITED,
     BACKUP_GROUP_ATTR,
     BACKUP_GROUPS,
+    BACKUP_PROPERTIES,
     BACKUP_VERTICES,
     BACKUP_WEIGHT_ATTR,
     BACKUP_WRITTEN,
@@ -147,9 +148,14 @@ class WeightBackup:
 
     @classmethod
     def read(cls, mesh) -> WeightBackup | None:
+        """The backup stored on ``mesh``, or None; InvalidRigError naming a bookkeeping property found damaged.
+
+        The properties show (and can be edited) in Mesh > Custom Properties: each is checked for
+        its type and its agreement with the others before anything reads it.
+        """
         if BACKUP_GROUPS not in mesh:
             return None
-        names = list(mesh[BACKUP_GROUPS])
+        names = _stored_names(mesh, BACKUP_GROUPS)
         slots = 0
         while BACKUP_GROUP_ATTR.format(slots) in mesh.attributes:
             slots += 1
@@ -159,17 +165,32 @@ class WeightBackup:
                 f"Mesh '{mesh.name}': the weights Limit Influences saved are gone (the hidden attributes "
                 f"'{BACKUP_GROUP_ATTR.format(0)}' ... are missing): nothing can be restored; Limit's groups are left as they are."
             )
+        for k in range(slots):
+            for template, data_type in ((BACKUP_GROUP_ATTR, "INT"), (BACKUP_WEIGHT_ATTR, "FLOAT")):
+                attribute = mesh.attributes.get(template.format(k))
+                if attribute is None or (attribute.domain, attribute.data_type) != ("POINT", data_type):
+                    raise _damaged(mesh, template.format(k), f"it should be a {data_type} attribute on the points", "hidden attribute")
         columns = [bridge.read_point_attribute(mesh, BACKUP_GROUP_ATTR.format(k), np.int32) for k in range(slots)]
         values = [bridge.read_point_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k)) for k in range(slots)]
         vertex_count = len(mesh.vertices)
         if slots:
-            dense = Influences(np.stack(columns, 1), np.stack(values, 1).astype(np.float32)).to_dense(len(names))
+            bones = np.stack(columns, 1)
+            if bones.size and (bones.min() < -1 or bones.max() >= len(names)):
+                raise _damaged(mesh, BACKUP_GROUPS, f"it lists {len(names)} groups, and the saved weights name group {int(bones.max())}")
+            dense = Influences(bones, np.stack(values, 1).astype(np.float32)).to_dense(len(names))
         else:
             dense = np.zeros((vertex_count, len(names)), np.float32)
-        written = list(mesh[BACKUP_WRITTEN]) if BACKUP_WRITTEN in mesh else None
-        edited = list(mesh[BACKUP_EDITED]) if BACKUP_EDITED in mesh else []
-        count = int(mesh[BACKUP_VERTICES]) if BACKUP_VERTICES in mesh else None
-        return cls(names, np.ascontiguousarray(dense, np.float32), written, edited, count)
+        written = _stored_names(mesh, BACKUP_WRITTEN) if BACKUP_WRITTEN in mesh else None
+        if written is not None and len(written) not in (0, len(names)):
+            raise _damaged(mesh, BACKUP_WRITTEN, f"it has {len(written)} entries for {len(names)} groups")
+        edited = _stored_names(mesh, BACKUP_EDITED) if BACKUP_EDITED in mesh else []
+        if set(edited) - set(names):
+            raise _damaged(mesh, BACKUP_EDITED, f"it names '{sorted(set(edited) - set(names))[0]}', a group the backup lacks")
+        count = mesh.get(BACKUP_VERTICES)
+        if count is not None and (not isinstance(count, int) or isinstance(count, bool) or count < 0):
+            raise _damaged(mesh, BACKUP_VERTICES, "it should be a vertex count")
+        # An empty fingerprint list is how a backup without fingerprints is written (`write`).
+        return cls(names, np.ascontiguousarray(dense, np.float32), written or None, edited, count)
 
     @property
     def slot_count(self) -> int:
@@ -187,6 +208,23 @@ class WeightBackup:
         mesh[BACKUP_WRITTEN] = self.written or []
         mesh[BACKUP_EDITED] = self.edited
         mesh[BACKUP_VERTICES] = len(mesh.vertices)
+
+
+def _stored_names(mesh, key: str) -> list[str]:
+    """A list-of-strings custom property Limit keeps on the mesh; InvalidRigError when it is anything else."""
+    value = mesh[key]
+    items = value.to_list() if hasattr(value, "to_list") else value
+    if isinstance(items, (str, bytes)) or not isinstance(items, (list, tuple)) or not all(isinstance(i, str) for i in items):
+        raise _damaged(mesh, key, "it should be a list of group names")
+    return list(items)
+
+
+def _damaged(mesh, key: str, what: str, kind: str = "custom property") -> InvalidRigError:
+    return InvalidRigError(
+        f"Mesh '{mesh.name}': the {kind} '{key}' that Limit Influences keeps for Restore is damaged ({what}); "
+        f"undo its edit, or delete the custom properties {', '.join(BACKUP_PROPERTIES)} to start afresh "
+        "(the weights Limit replaced are then lost)."
+    )
 
 
 def _merged_backup(mesh, group_names: list[str], old: np.ndarray, new: np.ndarray, changed: list[int]) -> WeightBackup:

@@ -65,10 +65,10 @@ BACKUP_WRITTEN = "vblend_backup_written"
 BACKUP_EDITED = "vblend_backup_edited"
 # The vertex count when Limit wrote the fingerprints (they only compare on the same vertices).
 BACKUP_VERTICES = "vblend_backup_vertex_count"
+# The backup's custom properties (without BACKUP_GROUPS the hidden attributes are unused).
+BACKUP_PROPERTIES = (BACKUP_GROUPS, BACKUP_WRITTEN, BACKUP_EDITED, BACKUP_VERTICES)
 # Custom properties limit_influences writes (restore_influences removes them).
-LIMIT_PROPERTIES = (
-    BACKUP_GROUPS, BACKUP_WRITTEN, BACKUP_EDITED, BACKUP_VERTICES, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE
-)
+LIMIT_PROPERTIES = (*BACKUP_PROPERTIES, STREAM_BONES, STREAM_MAX_INFLUENCES, STREAM_SOURCE)
 
 # Build Palette (palette.py).
 SUBSET_ATTRIBUTE = "vblend_subset"  # FACE INT: the subset (draw call) of each face

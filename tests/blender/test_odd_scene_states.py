@@ -472,6 +472,41 @@ def test_restore_refuses_when_the_saved_weights_are_gone(vb, tube):
     assert state(vb, obj) == before
 
 
+def _retype_attribute(mesh, name: str) -> None:
+    mesh.attributes.remove(mesh.attributes[name])
+    mesh.attributes.new(name, "FLOAT_VECTOR", "POINT")
+
+
+@pytest.mark.parametrize(
+    "key, damage, what",
+    [
+        ("vblend_backup_groups", "garbage", "it should be a list of group names"),
+        ("vblend_backup_groups", ["Nope"], "it lists 1 groups, and the saved weights name group"),
+        ("vblend_backup_groups", [1, 2], "it should be a list of group names"),
+        ("vblend_backup_written", 3, "it should be a list of group names"),
+        ("vblend_backup_written", ["x"], "it has 1 entries for"),
+        ("vblend_backup_edited", ["NotAGroup"], "it names 'NotAGroup', a group the backup lacks"),
+        ("vblend_backup_vertex_count", "x", "it should be a vertex count"),
+        ("vblend_backup_vertex_count", -4, "it should be a vertex count"),
+        (".vblend_backup_weight_0", _retype_attribute, "it should be a FLOAT attribute on the points"),
+    ],
+)
+def test_damaged_backup_bookkeeping_is_refused_by_name(vb, tube, key, damage, what):
+    # These show in Mesh > Custom Properties, so a user can edit them: a traceback before.
+    obj, _arm = tube
+    assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
+    if callable(damage):
+        damage(obj.data, key)
+    else:
+        obj.data[key] = damage
+    before = state(vb, obj)
+    for operator, options in (("restore_influences", {}), ("limit_influences", {"max_influences": 1})):
+        message = error_of(getattr(bpy.ops.vblend, operator), **options)
+        kind = "hidden attribute" if key.startswith(".") else "custom property"
+        assert message.startswith(f"Mesh 'Tube': the {kind} '{key}' that Limit Influences keeps") and what in message
+        assert state(vb, obj) == before
+
+
 @pytest.mark.parametrize(
     "name, data_type, domain, operator, options",
     [
