@@ -61,7 +61,7 @@ from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.parallel import Background, blas_threads
 from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
-from .common import FrameRangeProperties, require_memory, restored_frame, uses_action_range
+from .common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
 from .jobs import ModalJobOperator, StepJob
 from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name, is_baked_key_name
 from .polls import mesh_poll
@@ -580,6 +580,7 @@ class BakeJob(StepJob):
         chunk: int | None = None,
     ):
         _check_bakeable(obj)
+        require_no_time_remapping(scene, "Bake Shape Keys")
         if not frames:
             raise InvalidRigError("No frames to bake.")
         vertex_count = len(obj.data.vertices)

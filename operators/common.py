@@ -12,7 +12,7 @@ import bpy
 import numpy as np
 from bpy.props import IntProperty
 
-from ..vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
+from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError, VBlendError
 from ..vblend_addon.reports import stamped_report
 from . import files
 
@@ -94,6 +94,21 @@ def frame_range(start: int, end: int, step: int, operator: str = "vblend", sourc
             "Blender clamps frames there, so those frames would all be copies of that one."
         )
     return list(range(start, end + 1, step))
+
+
+def require_no_time_remapping(scene: bpy.types.Scene, operator: str) -> None:
+    """UnsupportedFeatureError naming the scene's Time Stretching when it is on.
+
+    Blender then evaluates frame f's animation at ``f * old / new``, the baked keys' own value
+    F-Curves included: a key baked at frame f would play back at another frame than its pose's.
+    """
+    old, new = scene.render.frame_map_old, scene.render.frame_map_new
+    if old != new:
+        raise UnsupportedFeatureError(
+            f"Scene '{scene.name}' uses Time Stretching (Output Properties > Frame Range: Old {old}, New {new}): "
+            f"Blender evaluates frame f's animation at f x {old} / {new}, the baked keys' own values included, so "
+            f"the keys would play back at other frames than their poses'; {operator} needs Old and New equal."
+        )
 
 
 def require_memory(operator: str, what: str, nbytes: int) -> None:

@@ -36,7 +36,7 @@ from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, compat, files, verbs
 from .bake import baked_keys
-from .common import guarded, restored_frame, stderr_kept_on_success, traceback_error_line
+from .common import guarded, require_no_time_remapping, restored_frame, stderr_kept_on_success, traceback_error_line
 from .names import (
     BAKED_PREFIX,
     PALETTE_SOURCE_PROPERTY,
@@ -153,6 +153,7 @@ def _baked_key_curves_muted(obj: bpy.types.Object, blocks: list[bpy.types.ShapeK
 def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames:
     """The baked keys as arrays, with each frame's bone matrices; the scene frame is restored."""
     keys = _require_bake(obj)
+    require_no_time_remapping(scene, "Export Frames")
     frames = np.array([f for f, _kb in keys], np.int32)
     vertex_count = len(obj.data.vertices)
     positions = np.empty((len(keys), vertex_count, 3), np.float32)
@@ -368,6 +369,7 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
     """
     target = check_output_path(filepath, "GLB", overwrite)
     keys = _require_bake(obj)
+    require_no_time_remapping(context.scene, "Export Frames")
     if len(obj.data.polygons) == 0:
         raise InvalidRigError(
             f"Mesh '{obj.name}' has no faces: Blender's glTF exporter leaves out a mesh without faces, "

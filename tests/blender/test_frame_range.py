@@ -8,6 +8,7 @@ import json
 
 import bpy
 import pytest
+from scene_tools import refusal_of, snapshot
 
 TUBE_RIG = {"bone_count": 3, "max_influences": 3}
 ACTION = list(range(1, 25))
@@ -72,3 +73,30 @@ def test_limit_influences_uses_the_range_it_is_given(vb, tube, tmp_path, options
 def test_bake_uses_the_range_it_is_given(vb, tube, options, frames):
     assert baked_frames(vb, tube[0], **options) == frames
 
+
+
+def test_time_stretching_is_refused_by_the_bake_and_the_export(vb, tube, tmp_path):
+    obj, _arm = tube
+    scene = bpy.context.scene
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=12) == {"FINISHED"}
+    # Blender's own behaviour, the refusal's reason: frame f evaluates the keys' value curves at f x Old / New.
+    key = obj.data.shape_keys.key_blocks["vblend_0006"]
+    scene.render.frame_map_old, scene.render.frame_map_new = 100, 50
+    scene.frame_set(6)
+    assert key.value == 0.0 and obj.data.shape_keys.key_blocks["vblend_0012"].value == 1.0
+    before = snapshot(vb, obj)
+    expected = (
+        f"Scene '{scene.name}' uses Time Stretching (Output Properties > Frame Range: Old 100, New 50): Blender "
+        "evaluates frame f's animation at f x 100 / 50, the baked keys' own values included, so the keys would "
+        "play back at other frames than their poses'; {} needs Old and New equal."
+    )
+    for operator, options, label in (
+        (bpy.ops.vblend.bake_shape_keys, {}, "Bake Shape Keys"),
+        (bpy.ops.vblend.export_frames, {"filepath": str(tmp_path / "f.npz"), "format": "NPZ"}, "Export Frames"),
+        (bpy.ops.vblend.export_frames, {"filepath": str(tmp_path / "f.glb"), "format": "GLB"}, "Export Frames"),
+    ):
+        with pytest.raises(RuntimeError) as refused:
+            operator(**options)
+        assert refusal_of(refused.value) == expected.format(label)
+        assert snapshot(vb, obj) == before
+    assert not list(tmp_path.iterdir())
