@@ -35,7 +35,7 @@ from .jobs import ModalJobOperator, StepJob, run_steps
 from .names import VERIFY_HEATMAP
 from .polls import mesh_poll
 from .properties import TOLERANCE
-from .rig import armatures_in_rest_position, other_users, read_rig, require_mesh, resolve_frames
+from .rig import armatures_in_rest_position, other_users, read_rig, require_editable, require_mesh, resolve_frames
 from .transaction import Transaction
 
 __all__ = ["verify_object", "verify_steps", "plan_verify", "plan_verify_job", "apply_verify", "VerifyPlan", "VBLEND_OT_verify"]
@@ -185,7 +185,7 @@ class VBLEND_OT_verify(ModalJobOperator, FrameRangeProperties, bpy.types.Operato
         description=f"Write each vertex's worst error as the color attribute '{VERIFY_HEATMAP}' and show it",
     )
 
-    # Verify only reads (its heatmap is refused on linked data by execute): linked rigs can be checked.
+    # Verify only reads (its heatmap is refused on linked data by `_plan_steps`): linked rigs can be checked.
     poll = mesh_poll(editable=False)
 
     def make_job(self, context) -> StepJob:
@@ -231,8 +231,10 @@ def plan_verify_job(obj, scene, values) -> StepJob:
 
 
 def _plan_steps(obj, scene, frames: list[int], values):
-    report = yield from verify_steps(obj, scene, frames, values.tolerance)
     write = bool(getattr(values, "write_heatmap", False))
+    if write:
+        require_editable(obj)  # the heatmap is an attribute of the mesh: lost on save when linked
+    report = yield from verify_steps(obj, scene, frames, values.tolerance)
     if write:
         require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
     return VerifyPlan(obj, report, write, getattr(values, "report_path", "") or "")

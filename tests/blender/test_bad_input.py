@@ -424,6 +424,20 @@ def test_groups_named_like_mesh_attributes_are_read_as_groups(vb, tube, tmp_path
     verify_passes(obj, tmp_path)
 
 
+def test_verify_checks_linked_data_but_refuses_its_heatmap(vb, linked):
+    # The heatmap is an attribute written into the mesh: on linked data it would be lost on save.
+    obj, path = linked
+    assert bpy.ops.vblend.verify() == {"FINISHED"}
+    refused(
+        vb,
+        obj,
+        bpy.ops.vblend.verify,
+        f"'Tube' is linked from library '{path}': edits would be lost on save; make it local first.",
+        write_heatmap=True,
+    )
+    assert "vblend_verify_error" not in obj.data.attributes
+
+
 def test_linked_group_named_like_an_attribute_is_refused_for_the_read(vb, empty_scene, tmp_path):
     # The reader renames such a group for the read; linked data cannot be renamed.
     obj, arm = build(vb, empty_scene, bone_count=3, max_influences=2)
