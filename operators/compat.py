@@ -45,6 +45,7 @@ __all__ = [
     "CreatedAnimation",
     "assigned_slot",
     "assigned_fcurves_owner",
+    "animated_data_paths",
     "ensure_fcurves_owner",
     "remove_created_animation",
     "GltfOptions",
@@ -92,6 +93,27 @@ def assigned_fcurves_owner(anim: bpy.types.AnimData | None) -> object | None:
     if anim.action_slot is None:
         return None
     return _channelbag(anim.action, anim.action_slot)
+
+
+def animated_data_paths(id_block: bpy.types.ID) -> set[str]:
+    """The data paths of ``id_block`` that change over time: its assigned action's F-Curves, its NLA strips' and its drivers."""
+    anim = getattr(id_block, "animation_data", None)
+    if anim is None:
+        return set()
+    owners = [assigned_fcurves_owner(anim)]
+    for track in anim.nla_tracks:
+        if track.mute:
+            continue
+        for strip in track.strips:
+            if strip.action is None or strip.mute:
+                continue
+            if not has_slotted_actions():
+                owners.append(strip.action)
+            elif strip.action_slot is not None:
+                owners.append(_channelbag(strip.action, strip.action_slot))
+    paths = {fcurve.data_path for owner in owners if owner is not None for fcurve in owner.fcurves if not fcurve.mute}
+    paths.update(fcurve.data_path for fcurve in anim.drivers if not fcurve.mute)
+    return paths
 
 
 @dataclass

@@ -73,6 +73,7 @@ from .polls import mesh_poll, poll_with_message, refusal
 from .properties import MAX_INFLUENCES, METHOD, QUANTIZE
 from .rig import (
     action_frames,
+    deforming_armatures,
     envelope_weights,
     other_users,
     read_rig,
@@ -324,6 +325,35 @@ def capping_job(
     return StepJob(steps, capping_step_count(frames, compare_method), label=f"Limit Influences '{obj.name}'")
 
 
+def _not_in_stream(obj, deform) -> list[dict]:
+    """What the armature does in Blender that a Direct3D blend stream cannot hold (the report's ``not_in_stream``).
+
+    The stream, and the error Limit measures, are linear blending of the capped weights, which is
+    what D3D's vertex blending computes; where Blender does more, the stream moves vertices otherwise.
+    """
+    source = deforming_armatures(obj)[0]
+    found = []
+    if deform.preserve_volume:
+        found.append(
+            {
+                "source": source.label,
+                "setting": "use_deform_preserve_volume",
+                "effect": "Blender blends dual quaternions here; the stream and this error are linear blending",
+            }
+        )
+    if deform.mask is not None:
+        found.append(
+            {
+                "source": source.label,
+                "setting": "vertex_group",
+                "group": source.modifier.vertex_group,
+                "effect": "Blender scales each vertex's deformation by this group's weight; the stream has no "
+                "per-vertex factor and moves those vertices fully, and this error is measured without it",
+            }
+        )
+    return found
+
+
 def plan_capping_steps(
     obj,
     scene,
@@ -385,6 +415,7 @@ def plan_capping_steps(
     )
     if conversion is not None:
         report["envelope_weights"] = conversion
+    report["not_in_stream"] = _not_in_stream(obj, deform)
     source = fingerprint_from_influences(capped.influences, deform.bone_names, bridge.read_face_corners(obj.data))
     changed = [
         g for g in range(len(group_names)) if not np.array_equal(all_weights[:, g].view(np.uint32), new_weights[:, g].view(np.uint32))
@@ -741,6 +772,9 @@ def apply_limit(limit: LimitPlan) -> dict:
         # Measured on the real rigs: a fit to sampled rotations can do
         # worse than DROP_LOWEST on the animation that comes later.
         warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
+    for item in report["not_in_stream"]:
+        setting = "Preserve Volume" if item["setting"] == "use_deform_preserve_volume" else f"vertex group '{item['group']}'"
+        warnings.append(f"the blend stream leaves out {setting} of {item['source']}: {item['effect']}")
     conversion = report.get("envelope_weights")
     if conversion is not None:
         warnings.append(

@@ -24,6 +24,7 @@ coordinates (in the mesh or any shape key).
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 
 import bpy
@@ -34,7 +35,7 @@ from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPos
 from ..vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.influences import MAX_WEIGHT, Influences, influences_from_entries, influences_from_group_weights
-from . import bridge
+from . import bridge, compat
 from .common import action_frame_range, frame_range, restored_frame
 from .names import is_baked_key_name
 
@@ -536,10 +537,51 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
     trailing = [m for m in stack[stack.index(modifiers[-1]) + 1 if modifiers else 0 :] if m.show_viewport]
     if not sources:
         raise no_armature_error(obj)
+    _require_deform_settings_not_animated(obj, [armature for _label, armature, _mod in sources])
     for label, armature, _mod in sources:
         if armature.mode == "EDIT" or armature.data.is_editmode:
             raise InvalidRigError(f"Armature '{armature.name}' ({label} of '{obj.name}') is in Edit Mode: leave it first.")
     return sources, [m.name for m in before], [m.name for m in trailing]
+
+
+# Bone (edit-bone data) settings the Armature modifier reads, beside every bbone_* one.
+_BONE_DEFORM_SETTINGS = ("use_deform", "envelope_distance", "envelope_weight", "head_radius", "tail_radius", "use_envelope_multiply")
+
+
+def _require_deform_settings_not_animated(obj: bpy.types.Object, armatures: list[bpy.types.Object]) -> None:
+    """UnsupportedFeatureError naming a keyed or driven setting that vblend reads once but Blender every frame.
+
+    That is any setting of an Armature modifier (enabled or not: its visibility may be keyed on), the
+    viewport visibility of any other modifier (before the armature: whether its output is the input;
+    after: vblend turns those off to read the armature's result, and the animation would turn them
+    back on), and a bone's deform settings. Settings Blender's own evaluation takes care of (pose,
+    constraints, the other settings of the other modifiers) are fine.
+    """
+    paths = compat.animated_data_paths(obj)
+    stack = list(obj.modifiers)
+    last = max((i for i, m in enumerate(stack) if m.type == "ARMATURE"), default=-1)
+    for at, m in enumerate(stack):
+        prefix = f'modifiers["{bpy.utils.escape_identifier(m.name)}"].'
+        for path in sorted(p for p in paths if p.startswith(prefix)):
+            setting = path.removeprefix(prefix)
+            if m.type == "ARMATURE" or setting == "show_viewport":
+                where = "before" if at < last else "after"
+                what = f"Armature modifier '{m.name}'" if m.type == "ARMATURE" else f"modifier '{m.name}' {where} the Armature modifier"
+                raise UnsupportedFeatureError(
+                    f"Mesh '{obj.name}': {what} has '{setting}' animated (keyed or driven): vblend reads it once, "
+                    "while Blender applies each frame's value, so frames where it changes would not match. Remove "
+                    "that animation to use vblend."
+                )
+    for armature in dict.fromkeys(armatures):
+        for path in sorted(compat.animated_data_paths(armature.data)):
+            match = re.fullmatch(r'bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)', path)
+            if match and (match.group(2) in _BONE_DEFORM_SETTINGS or match.group(2).startswith("bbone_")):
+                bone = match.group(1).replace('\\"', '"').replace("\\\\", "\\")
+                raise UnsupportedFeatureError(
+                    f"Armature '{armature.name}': bone '{bone}' has '{match.group(2)}' animated (keyed or driven): "
+                    "vblend reads the bones' deform settings once, while Blender applies each frame's value, so "
+                    "frames where it changes would not match. Remove that animation to use vblend."
+                )
 
 
 class _ModifiersBefore:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import bpy
 import numpy as np
 import pytest
@@ -186,6 +188,43 @@ def test_npz_carries_the_capped_stream_and_palette(vb, empty_scene, tmp_path):
     faces = np.empty(len(obj.data.polygons), np.int32)
     obj.data.attributes["vblend_subset"].data.foreach_get("value", faces)
     assert np.array_equal(opt["face_subsets"], faces)
+
+
+def _half_mask(obj) -> None:
+    group = obj.vertex_groups.new(name="Half")
+    group.add(range(len(obj.data.vertices)), 0.5, "REPLACE")
+    obj.modifiers["Armature"].vertex_group = "Half"
+
+
+def _preserve_volume(obj) -> None:
+    obj.modifiers["Armature"].use_deform_preserve_volume = True
+
+
+@pytest.mark.parametrize(
+    "setting, make, named",
+    [("vertex_group", _half_mask, "vertex group 'Half'"), ("use_deform_preserve_volume", _preserve_volume, "Preserve Volume")],
+)
+def test_limit_names_what_the_stream_cannot_hold_and_the_stream_really_differs(vb, empty_scene, tmp_path, capfd, setting, make, named):
+    obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
+    make(obj)
+    make_active(obj)
+    report_path = tmp_path / "limit.json"
+    assert bpy.ops.vblend.limit_influences(max_influences=3, report_path=str(report_path)) == {"FINISHED"}
+    report = json.loads(report_path.read_text())
+    assert [item["setting"] for item in report["not_in_stream"]] == [setting]
+    assert f"the blend stream leaves out {named} of modifier 'Armature'" in capfd.readouterr().out
+    # The premise: Blender's own frames are not what the stream gives.
+    assert bpy.ops.vblend.bake_shape_keys(use_action_range=True) == {"FINISHED"}
+    export(obj, tmp_path / "stream.npz", format="NPZ")
+    baked = vb.vblend_addon.frames.load_frames(str(tmp_path / "stream.npz"))
+    idx, explicit = baked.optional["blend_indices"], baked.optional["blend_weights"]
+    weights = np.concatenate([explicit, 1.0 - explicit.sum(axis=1, keepdims=True)], axis=1)
+    p = np.concatenate([baked.rest_positions, np.ones((len(idx), 1), np.float32)], axis=1)
+    worst = max(
+        np.abs(np.einsum("vk,vkij,vj->vi", weights, baked.bone_matrices[f].astype(np.float64)[idx], p)[:, :3] - baked.positions[f]).max()
+        for f in range(len(baked.frames))
+    )
+    assert worst > 1e-3
 
 
 def _delete_first_face(obj) -> None:

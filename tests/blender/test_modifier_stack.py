@@ -361,3 +361,96 @@ def test_a_simulation_before_the_armature_is_refused_by_name(vb, tube):
     make_active(obj)
     with pytest.raises(RuntimeError, match=r"'Cloth' \(CLOTH\) comes before .* is not one whose output vblend takes"):
         bpy.ops.vblend.verify()
+
+
+# --- Settings that change over time ---------------------------------------------------------------
+
+
+def _key(datablock, setting: str, first, second) -> None:
+    """``setting`` keyed at ``first`` on frame 1 and ``second`` on frame 12."""
+    for frame, value in ((1, first), (12, second)):
+        setattr(datablock, setting, value)
+        datablock.keyframe_insert(setting, frame=frame)
+    setattr(datablock, setting, first)
+
+
+def _armature_setting(obj, arm):
+    _key(obj.modifiers["Armature"], "use_deform_preserve_volume", False, True)
+    return "Armature modifier 'Armature' has 'use_deform_preserve_volume'"
+
+
+def _armature_visibility_driven(obj, arm):
+    driver = obj.modifiers["Armature"].driver_add("show_viewport").driver
+    driver.expression = "frame < 12"
+    return "Armature modifier 'Armature' has 'show_viewport'"
+
+
+def _disabled_armature_keyed_on(obj, arm):
+    second = obj.modifiers.new("Later", "ARMATURE")
+    second.object = arm
+    second.use_multi_modifier = True
+    _key(second, "show_viewport", False, True)
+    return "Armature modifier 'Later' has 'show_viewport'"
+
+
+def _modifier_before_keyed_on(obj, arm):
+    mod = _displace(obj)
+    _first(obj, mod)
+    _key(mod, "show_viewport", False, True)
+    return "modifier 'Displace' before the Armature modifier has 'show_viewport'"
+
+
+def _bone_deform(obj, arm):
+    _key(arm.data.bones["Bone.001"], "use_deform", True, False)
+    return "Armature 'TubeRig': bone 'Bone.001' has 'use_deform'"
+
+
+def _bone_segments(obj, arm):
+    _key(arm.data.bones["Bone.001"], "bbone_segments", 1, 4)
+    return "Armature 'TubeRig': bone 'Bone.001' has 'bbone_segments'"
+
+
+def _modifier_after_keyed_off(obj, arm):
+    _key(obj.modifiers.new("Subdivision", "SUBSURF"), "show_viewport", True, False)
+    return "modifier 'Subdivision' after the Armature modifier has 'show_viewport'"
+
+
+@pytest.mark.parametrize(
+    "animate",
+    [
+        _armature_setting,
+        _armature_visibility_driven,
+        _disabled_armature_keyed_on,
+        _modifier_before_keyed_on,
+        _modifier_after_keyed_off,
+        _bone_deform,
+        _bone_segments,
+    ],
+)
+def test_deform_settings_that_change_over_time_are_refused_by_name(vb, tube, animate):
+    # Read once, applied by Blender frame by frame: verify failed without naming them, the bake mismatched silently.
+    obj, arm = tube
+    make_active(obj)
+    expected = animate(obj, arm)
+    before = snapshot(vb, obj)
+    for operator, options in (
+        (bpy.ops.vblend.verify, {}),
+        (bpy.ops.vblend.bake_shape_keys, {}),
+        (bpy.ops.vblend.limit_influences, {"max_influences": 1}),
+    ):
+        with pytest.raises(RuntimeError) as refused:
+            operator(**options)
+        message = str(refused.value)
+        assert expected in message and "animated (keyed or driven)" in message, message
+        assert snapshot(vb, obj) == before
+
+
+def test_settings_blender_evaluates_may_change_over_time(vb, tube, tmp_path):
+    # A modifier before the armature with a keyed strength, one after with keyed levels: Blender's own evaluation.
+    obj, _arm = tube
+    before = _displace(obj)
+    _first(obj, before)
+    _key(before, "strength", 0.1, 0.6)
+    _key(obj.modifiers.new("Subdivision", "SUBSURF"), "levels", 1, 2)
+    assert_passes(run_verify(obj, tmp_path))
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=12) == {"FINISHED"}
