@@ -63,7 +63,7 @@ from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
 from .jobs import ModalJobOperator, StepJob
-from .names import REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name, is_baked_key_name
+from .names import BAKED_KEYS_PROPERTY, REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name, is_baked_key_name
 from .polls import mesh_poll
 from .rig import (
     MeshRig,
@@ -94,9 +94,26 @@ def baked_keys(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:
     key = obj.data.shape_keys if obj.type == "MESH" else None
     if key is None:
         return []
-    # The reference key is never a baked frame, whatever its name.
-    found = [(baked_frame(kb.name), kb) for kb in key.key_blocks if kb != key.reference_key]
+    # The reference key is never a baked frame, whatever its name; nor is a user's key named like one.
+    foreign = _foreign_baked_names(key)
+    found = [(baked_frame(kb.name), kb) for kb in key.key_blocks if kb != key.reference_key and kb.name not in foreign]
     return sorted(((f, kb) for f, kb in found if f is not None), key=lambda item: item[0])
+
+
+def _foreign_baked_names(key: bpy.types.Key) -> set[str]:
+    """Keys with a baked frame's name (``vblend_0003``) that vblend did not bake: the user's own.
+
+    The latest bake stores its keys' names on the Key. For a file baked before that record, a key
+    counts as vblend's when something animates its value: every bake keys its keys for playback.
+    """
+    named = {kb.name for kb in key.key_blocks if kb != key.reference_key and baked_frame(kb.name) is not None}
+    if not named:
+        return set()
+    record = key.get(BAKED_KEYS_PROPERTY)
+    if record is not None and not isinstance(record, str):
+        return named - {str(name) for name in record}
+    animated = compat.animated_data_paths(key)
+    return {name for name in named if f"{_key_paths(name)}.value" not in animated}
 
 
 @dataclass(frozen=True)
@@ -157,6 +174,13 @@ def _check_bakeable(obj: bpy.types.Object) -> None:
         raise InvalidRigError(
             f"The reference shape key of '{obj.name}' is named '{key.reference_key.name}', the name vblend gives "
             "the key it bakes for that frame: rename it (Basis) before baking."
+        )
+    foreign = sorted(_foreign_baked_names(key)) if key is not None else []
+    if foreign:
+        raise InvalidRigError(
+            f"Shape key '{foreign[0]}' of '{obj.name}' has the name vblend gives a baked frame, but vblend did not "
+            f"bake it ({len(foreign)} such key{'s' if len(foreign) > 1 else ''}): a bake replaces only its own keys, "
+            "so rename it before baking."
         )
     if key is not None and not key.use_relative:
         raise UnsupportedFeatureError(
@@ -463,6 +487,7 @@ def _commit(obj: bpy.types.Object, fcurves_owner, earlier: list[str], staged, ac
         obj.shape_key_remove(key.key_blocks[name])
     for block, frame in staged:
         block.name = baked_key_name(frame)
+    key[BAKED_KEYS_PROPERTY] = [baked_key_name(frame) for _block, frame in staged]
     index = key.key_blocks.find(active_name) if active_name is not None else -1
     obj.active_shape_key_index = max(index, 0)
 

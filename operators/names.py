@@ -97,6 +97,8 @@ VERIFY_HEATMAP = "vblend_verify_error"
 BAKED_PREFIX = "vblend_"
 REFERENCE_KEY = "Basis"  # the reference key the bake adds to a mesh without shape keys (Blender's own name)
 STAGING_PREFIX = ".vblend_staging_"
+# Custom property of the mesh's Key: the names of the keys the latest bake wrote (the others are the user's).
+BAKED_KEYS_PROPERTY = "vblend_baked_keys"
 _BAKED_NAME = re.compile(rf"^{BAKED_PREFIX}(-?\d+)$")
 
 # Temporary names while reading (bridge.py): objects, node groups, modifiers, groups and attributes.

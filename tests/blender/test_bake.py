@@ -298,6 +298,36 @@ def test_user_keys_honoured_and_rebake_keeps_them(vb, tube):
     assert [d.data_path for d in anim.drivers] == ['key_blocks["Pinch"].value']
 
 
+@pytest.mark.parametrize("when", ["before_any_bake", "after_a_bake", "in_a_file_baked_before_the_record"])
+def test_a_users_key_named_like_a_baked_frame_is_never_replaced(vb, tube, when):
+    # The bake replaces the keys it baked; a key of the user's with such a name was deleted and
+    # reported as "replaced 1 earlier baked keys" (found by a review helper).
+    obj, _arm = tube
+    if when != "before_any_bake":
+        assert bake(obj, frame_start=1, frame_end=4) == {"FINISHED"}
+        assert vb.operators.bake.baked_keys(obj)
+    if when == "in_a_file_baked_before_the_record":
+        del obj.data.shape_keys["vblend_baked_keys"]  # its keys count as baked: their values are keyed
+        assert [f for f, _kb in vb.operators.bake.baked_keys(obj)] == [1, 2, 3, 4]
+    if obj.data.shape_keys is None:
+        obj.shape_key_add(name="Basis", from_mix=False)
+    own = obj.shape_key_add(name="vblend_0003" if when == "before_any_bake" else "vblend_0030", from_mix=False)
+    own.data[0].co.z += 0.1
+    moved = own.data[0].co.z
+    before = data_snapshot(obj)
+    with pytest.raises(RuntimeError) as refused:
+        bake(obj, frame_start=1, frame_end=40)
+    assert str(refused.value).strip() == (
+        f"Error: Shape key '{own.name}' of 'Tube' has the name vblend gives a baked frame, but vblend did not bake "
+        "it (1 such key): a bake replaces only its own keys, so rename it before baking."
+    )
+    assert data_snapshot(obj) == before
+    assert own.name not in [kb.name for _f, kb in vb.operators.bake.baked_keys(obj)]  # nor is it exported as a frame
+    own.name = "Mine"
+    assert bake(obj, frame_start=1, frame_end=4) == {"FINISHED"}
+    assert obj.data.shape_keys.key_blocks["Mine"].data[0].co.z == moved
+
+
 def test_rebake_is_idempotent(vb, tube):
     obj, _arm = tube
     add_user_keys(obj)
