@@ -63,7 +63,7 @@ from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
 from .jobs import ModalJobOperator, StepJob
-from .names import BAKED_KEYS_PROPERTY, REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name, is_baked_key_name
+from .names import BAKED_KEYS_PROPERTY, REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
 from .polls import mesh_poll
 from .rig import (
     MeshRig,
@@ -668,11 +668,10 @@ def apply_bake(plan: BakePlan, progress: Progress | None = None) -> dict:
     """Run the bake to the end (rolled back whole on failure); the report dict."""
     obj = plan.job.obj
     result = plan.job.run(progress)
-    keys = obj.data.shape_keys
     return {
         "shape_keys_before": plan.shape_keys_before,
         "shape_keys_after": _shape_key_count(obj),
-        "baked_frames": sum(is_baked_key_name(k.name) for k in keys.key_blocks) if keys else 0,
+        "baked_frames": len(baked_keys(obj)),
         "frames": list(result.frames),
         "replaced_keys": result.replaced_keys,
         "active_user_keys": result.active_user_keys,

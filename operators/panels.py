@@ -32,9 +32,9 @@ import numpy as np
 from ..vblend_addon.facts import subsets_per_profile, weight_facts
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge, verbs, verify
+from . import bake, bridge, verbs, verify
 from .jobs import ModalJobOperator, Offload, StepJob, run_steps
-from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE, is_baked_key_name
+from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE
 from .polls import mesh_poll
 from .rig import deforming_armatures, require_finite_positions, require_mesh
 from .verbs import operator_available
@@ -315,7 +315,7 @@ def draw_palette(layout, obj, scene) -> None:
 def draw_bake_and_export(layout, obj, scene) -> None:
     keys = obj.data.shape_keys
     names = keys.key_blocks.keys() if keys is not None else []
-    baked = sum(1 for name in names if is_baked_key_name(name))
+    baked = len(bake.baked_keys(obj))
     if not names:
         layout.label(text="No shape keys", icon="SHAPEKEY_DATA")
     else:
