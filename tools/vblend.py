@@ -161,14 +161,14 @@ def main(argv: list[str]) -> int:
         return answered
     help_request = _is_help_request(argv)
     try:
-        with _signals_stop():
+        with _signals_noted() as stopped:
             vblend = installed_vblend(linked=help_request)  # help needs no build: the checkout is the same sources
-    except _Stopped as stop:
-        print(f"vblend: interrupted by {signal.Signals(stop.signum).name} while installing; nothing was run", file=sys.stderr)
-        return 128 + stop.signum
     except Exception as error:  # (a full temp folder, a failed build: one line, not a traceback and exit 1)
         print(f"vblend: cannot install vblend into its temporary Blender profile: {_install_failure(error)}", file=sys.stderr)
         return 2
+    if stopped:
+        print(f"vblend: interrupted by {signal.Signals(stopped[0]).name} while installing; nothing was run", file=sys.stderr)
+        return 128 + stopped[0]
     if help_request:
         return _help_from_handler(vblend, argv)
     return vblend.operators.cli.main(
@@ -181,26 +181,27 @@ def main(argv: list[str]) -> int:
     )
 
 
-class _Stopped(BaseException):
-    def __init__(self, signum: int):
-        super().__init__(signum)
-        self.signum = signum
-
-
 @contextlib.contextmanager
-def _signals_stop():
-    """SIGINT, SIGTERM, SIGHUP during the install end the run normally, so the session folder is removed at exit."""
+def _signals_noted():
+    """SIGINT, SIGTERM and SIGHUP during the install are noted (the list yielded), and the run stops after it.
 
-    def stop(signum, _frame):
-        raise _Stopped(signum)
+    Raising from the handler instead would land inside ``import bpy`` or an add-on's register(),
+    which catch it and go on half-registered: the run then finished (a --save written, exit 0) or
+    crashed. Noted, the install completes and the caller exits 128 + signal, the session folder
+    removed as on any exit.
+    """
+    stopped: list[int] = []
+
+    def note(signum, _frame):
+        stopped.append(signum)
 
     previous = {}
     for name in ("SIGINT", "SIGTERM", "SIGHUP"):
         number = getattr(signal, name, None)
         if number is not None:
-            previous[number] = signal.signal(number, stop)
+            previous[number] = signal.signal(number, note)
     try:
-        yield
+        yield stopped
     finally:
         for number, handler in previous.items():
             signal.signal(number, handler if handler is not None else signal.SIG_DFL)

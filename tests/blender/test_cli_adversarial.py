@@ -519,6 +519,43 @@ def test_a_signal_while_installing_removes_the_session_folder(tmp_path):
     assert not Path(session).exists()
 
 
+INSIDE_REGISTER = """
+import os, signal, sys, time
+sys.path.insert(0, sys.argv[1])
+import vblend
+real_install = vblend.extension.install
+
+def a_signal_inside_register(linked=False, **options):
+    try:  # as Blender's add-on register() code: it catches whatever it meets and goes on
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.2)
+    except BaseException:
+        print("swallowed by register()", file=sys.stderr)
+    return real_install(linked=True, **options)
+
+vblend.extension.install = a_signal_inside_register
+sys.exit(vblend.main(["limit", "--max-influences", "1", "--save", sys.argv[2]]))
+"""
+
+
+def test_a_signal_inside_blenders_start_up_still_stops_the_run_before_anything_is_written(vb, tmp_path):
+    # A pipeline's SIGTERM in the first second used to be raised inside import bpy or an add-on's
+    # register(), which swallowed it: the run went on and --save wrote the file (exit 0), or crashed.
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    before = tube.read_bytes()
+    script = tmp_path / "register.py"
+    script.write_text(INSIDE_REGISTER)
+    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
+    tools = Path(__file__).resolve().parents[2] / "tools"
+    run = subprocess.run(
+        [sys.executable, str(script), str(tools), str(tube)], capture_output=True, text=True, env=env, timeout=300, check=False
+    )
+    assert run.returncode == 128 + signal.SIGTERM, run.stderr
+    assert run.stderr.strip().splitlines()[-1] == "vblend: interrupted by SIGTERM while installing; nothing was run"
+    assert "swallowed" not in run.stderr
+    assert tube.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["register.py", "tube.blend"]
+
+
 class _FailingExporter(bpy.types.Operator):
     """Stands in for a glTF exporter with a bug: writes part of the file, then raises."""
 
