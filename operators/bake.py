@@ -363,8 +363,14 @@ def _stage_key(obj: bpy.types.Object, staging: _Staging, frame: int, positions: 
         staging.undo_with(obj.shape_key_clear)
     reference = obj.data.shape_keys.reference_key
     block = obj.shape_key_add(name=f"{STAGING_PREFIX}{frame}", from_mix=False)
-    name = block.name
-    staging.undo_with(lambda: obj.shape_key_remove(obj.data.shape_keys.key_blocks[name]))
+
+    def remove_staged() -> None:
+        # By reference, not by name (a lookup per key: a Ctrl-C's rollback of 4000 keys took 0.45 s
+        # against 0.16); and not at all when the bake added the Basis, whose undo clears every key at once.
+        if not staging.added_basis:
+            obj.shape_key_remove(block)
+
+    staging.undo_with(remove_staged)
     block.relative_key = reference
     block.value = 0.0  # shape_key_add makes keys at 1.0; at 0 it changes no later frame's input
     bridge.write_shape_key_positions(block, positions)

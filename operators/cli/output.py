@@ -65,11 +65,23 @@ class Interrupted(BaseException):
 _SIGNALS_RECEIVED: list[int] = []
 
 
+# Signals after which the run ends at once, clean-up or not: a user pressing Ctrl-C again and again.
+FORCE_EXIT_SIGNALS = 3
+
+
 def _on_signal(signum, _frame) -> None:
     first = not _SIGNALS_RECEIVED
     _SIGNALS_RECEIVED.append(signum)
     if first:  # later ones must not break the clean-up the first one started
         raise Interrupted(signum)
+    if len(_SIGNALS_RECEIVED) >= FORCE_EXIT_SIGNALS:
+        # A long roll-back (thousands of staged shape keys) must not hold a user who insists. Inputs
+        # are only ever replaced by an atomic rename, so none is half-written; a temporary file may stay.
+        write_stderr_line(
+            f"vblend: {signal.Signals(signum).name} again: exiting now without finishing the clean-up "
+            "(a .vblend-tmp-* file may be left beside an output; every input is as it was or fully written)"
+        )
+        os._exit(128 + signum)
 
 
 @contextlib.contextmanager

@@ -15,6 +15,7 @@ import stat
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import bpy
@@ -517,6 +518,57 @@ def test_a_signal_while_installing_removes_the_session_folder(tmp_path):
     session, message = run.stderr.strip().splitlines()
     assert message == "vblend: interrupted by SIGTERM while installing; nothing was run"
     assert not Path(session).exists()
+
+
+SLOW_ROLLBACK = """
+import os, signal, sys, time
+sys.path.insert(0, sys.argv[1])
+import vblend
+bake = vblend.installed_vblend().operators.bake
+rollback, stage = bake._Staging.rollback, bake._stage_key
+
+def slow_rollback(self):  # as a roll-back of 100k staged shape keys
+    print("rolling back", file=sys.stderr, flush=True)
+    time.sleep(120)
+    rollback(self)
+
+def stage_then_signal(*args):
+    block = stage(*args)
+    os.kill(os.getpid(), signal.SIGTERM)
+    return block
+
+bake._Staging.rollback, bake._stage_key = slow_rollback, stage_then_signal
+sys.exit(vblend.main(["bake", "--frames", "1:5", sys.argv[2]]))
+"""
+
+
+def test_a_third_signal_ends_a_long_clean_up_at_once(vb, tmp_path):
+    # Ctrl-C during a bake of 200k frames waited minutes for the roll-back, and later signals were ignored.
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    before = tube.read_bytes()
+    script = tmp_path / "rollback.py"
+    script.write_text(SLOW_ROLLBACK)
+    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
+    env["VBLEND_LINKED"] = "1"
+    tools = Path(__file__).resolve().parents[2] / "tools"
+    child = subprocess.Popen(
+        [sys.executable, str(script), str(tools), str(tube)], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env
+    )
+    try:
+        for line in child.stderr:
+            if line.strip() == "rolling back":
+                break
+        child.send_signal(signal.SIGTERM)  # the second: still cleaning up
+        time.sleep(0.5)
+        assert child.poll() is None
+        child.send_signal(signal.SIGTERM)  # the third: now
+        assert child.wait(timeout=30) == 128 + signal.SIGTERM
+        assert "vblend: SIGTERM again: exiting now without finishing the clean-up" in child.stderr.read()
+    finally:
+        child.kill()
+        child.wait()
+        child.stderr.close()
+    assert tube.read_bytes() == before
 
 
 INSIDE_REGISTER = """
