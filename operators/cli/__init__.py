@@ -151,6 +151,15 @@ def main(
             worker_command = worker_command or _default_worker_command()
             if worker_command is None:
                 raise UsageError(f"vblend {request.name}: --jobs needs tools/vblend.py or the Blender binary to start workers")
+        paths: list[str | None] = [None]
+        if request.chain and not args.worker:
+            # Refused before the --json file is opened (created): a usage error leaves no file behind.
+            paths = expand_inputs(list(args.files)) if args.files else [None]
+            refusal = _missing_output_folder(args) or _shared_output(args, paths)
+            if refusal:
+                raise UsageError(refusal)
+            if args.jobs > 1 and len(paths) > 1:
+                _check_jobs_outputs(args, paths)
         output = JsonLines(args.json, inputs)
     except Exit as done:
         return done.status
@@ -178,7 +187,7 @@ def main(
             elif args.worker:
                 worst = _run_worker(request, output)
             else:
-                worst = _run_batch(request, argv, output, inputs, worker_command, worker_env or {})
+                worst = _run_batch(request, argv, output, inputs, paths, worker_command, worker_env or {})
         return max(worst, EXIT_BAD_INPUT) if OUTPUT_ERRORS else worst
     finally:
         output.close()
@@ -194,9 +203,11 @@ def _new_run(request: Request, inputs: list[str]) -> Run:
     return run
 
 
-def _run_batch(request: Request, argv: list[str], output: JsonLines, inputs: list[str], worker_command, worker_env) -> int:
+def _run_batch(
+    request: Request, argv: list[str], output: JsonLines, inputs: list[str], paths: list[str | None], worker_command, worker_env
+) -> int:
+    """paths : the expanded FILEs (None: the open file), their outputs checked already (`main`)."""
     args = request.args
-    paths: list[str | None] = expand_inputs(list(args.files)) if args.files else [None]
     run = _new_run(request, [*inputs, *(p for p in paths if p)])
     counts = {"files": 0, "passed": 0}
     started = time.perf_counter()
@@ -209,18 +220,9 @@ def _run_batch(request: Request, argv: list[str], output: JsonLines, inputs: lis
         counts["files"] += 1
         counts["passed"] += bool(line["passed"])
 
-    refusal = _missing_output_folder(args) or _shared_output(args, paths)
-    if refusal:
-        print(refusal, file=sys.stderr)
-        return EXIT_BAD_INPUT
     with interruptible():  # the whole batch: a signal between two files stops it too
         try:
             if args.jobs > 1 and len(paths) > 1:
-                try:
-                    _check_jobs_outputs(args, paths)
-                except UsageError as error:
-                    print(error, file=sys.stderr)
-                    return EXIT_BAD_INPUT
                 _run_jobs(run, argv, paths, worker_command, worker_env, record)
             else:
                 for path in paths:

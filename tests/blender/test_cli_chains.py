@@ -98,6 +98,7 @@ def test_a_missing_output_folder_is_refused_before_any_file_runs(vb, cli, tmp_pa
     code, lines = run(cli, tmp_path, "limit,bake,export", "--frames", "1:3", flag, str(target), str(tube),
                       *(["--output", str(tmp_path / "{stem}.npz")] if flag == "--save-as" else []))
     assert code == 2 and lines == []
+    assert not (tmp_path / "lines.jsonl").exists()  # a usage error creates no --json file
     assert f"{flag} '{target}': the folder '{tmp_path / 'nowhere'}' does not exist; no file was run." in capsys.readouterr().err
     assert tube.read_bytes() == before and not (tmp_path / "tube.npz").exists()
 
@@ -538,8 +539,10 @@ def test_jobs_refuses_outputs_that_two_workers_would_race_for(vb, cli, tmp_path,
         saved_tube(vb, path)
     never = ["/nonexistent/worker"]  # refused before any worker starts
     argv = ["bake,export", "--frames", "1:2", "--jobs", "2"]
-    assert cli.main([*argv, "--output", str(tmp_path / "all.glb"), str(first), str(second)], worker_command=never) == 2
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main([*argv, "--json", str(lines), "--output", str(tmp_path / "all.glb"), str(first), str(second)], worker_command=never) == 2
     assert "has no {stem}" in capsys.readouterr().err
+    assert not lines.exists()
     assert cli.main([*argv, "--output", str(tmp_path / "{stem}.glb"), str(first), str(second)], worker_command=never) == 2
     assert "have one name" in capsys.readouterr().err
     assert cli.main(["verify", "--jobs", "2", str(first), str(second)]) == 2  # in-process: no worker command
