@@ -229,6 +229,7 @@ def _run_batch(
                     with quiet():
                         line = process_file(run, path)
                     record(line)
+                    run.input_path = ""  # its line is written: a signal now stops no file
                     _progress(line["file"], line, line["seconds"])
         except Interrupted as stop:
             return _stopped(stop, run, output)
@@ -309,7 +310,13 @@ def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worke
         ]
         return line
 
-    jobs.run_in_workers(command, env, paths, run.args.jobs, failed_line, lambda _i, line: record(line), _progress)
+    def interrupted_line(path: str, error: BaseException) -> dict | None:
+        if not isinstance(error, Interrupted):
+            return None
+        name = signal.Signals(error.signum).name
+        return stopped_line(run, name, 128 + error.signum, path)
+
+    jobs.run_in_workers(command, env, paths, run.args.jobs, failed_line, lambda _i, line: record(line), _progress, interrupted_line)
 
 
 def _progress(path: str, line: dict, seconds: float) -> None:
@@ -332,6 +339,7 @@ def _run_worker(request: Request, output: JsonLines) -> int:
                 with quiet():
                     line = process_file(run, path)
                 output.write(_sanitize(line))
+                run.input_path = ""
                 worst = max(worst, line["exit_code"])
         except Interrupted as stop:
             return _stopped(stop, run, output)
@@ -405,7 +413,8 @@ def _stopped(stop: Interrupted, run: Run, output: JsonLines) -> int:
     name = signal.Signals(stop.signum).name
     say(f"vblend: interrupted by {name}; nothing partial was left, the remaining files were not run", error=True)
     code = 128 + stop.signum
-    output.write(stopped_line(run, name, code))
+    if run.input_path:  # else no file was under way (between two files, or --jobs: its workers' files have lines)
+        output.write(stopped_line(run, name, code))
     return code
 
 

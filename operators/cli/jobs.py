@@ -82,6 +82,7 @@ def _worker_loop(command: list[str], env: dict, tasks: queue.Queue, results: que
                 index, path = tasks.get_nowait()
             except queue.Empty:
                 break
+            results.put(("begun", index, None))
             started = time.perf_counter()
             try:
                 process.stdin.write(path + "\n")
@@ -105,14 +106,18 @@ def _worker_loop(command: list[str], env: dict, tasks: queue.Queue, results: que
 
 
 def run_in_workers(
-    command: list[str], env_changes: dict, paths: list[str], jobs: int, failed_line, on_line, on_finish
+    command: list[str], env_changes: dict, paths: list[str], jobs: int, failed_line, on_line, on_finish, stopped_line
 ) -> None:
     """Run ``paths`` in ``jobs`` workers; ``on_line(index, line dict)`` in input order as lines complete.
 
     on_finish(path, line, seconds) : as each file finishes, in the order they do.
 
     failed_line(path, reason) -> dict : the line of a file whose worker died.
-    The worker processes are ended (by their own pids) if the parent is interrupted.
+    stopped_line(path, error) -> dict | None : the line of a file a worker was running when
+    ``error`` (an interruption: a signal) stopped the parent; None for none.
+    Stopped, the parent still writes, in input order, the lines of the files that had finished
+    (those held back for an earlier file too) and a stopped line for each file under way, then
+    ends the worker processes (by their own pids) and re-raises.
     """
     env = dict(os.environ)
     for name, value in env_changes.items():
@@ -130,32 +135,41 @@ def run_in_workers(
         thread.start()
     processes = []
     finished: dict[int, tuple[dict, float]] = {}
+    begun: set[int] = set()
     next_index = 0
     running = count
+
+    def take(index, payload, extra) -> None:
+        """One report of a worker thread: a process started, a file begun or answered, a worker gone."""
+        nonlocal running
+        if index == "started":
+            processes.append(payload)
+            return
+        if index == "begun":
+            begun.add(payload)
+            return
+        if index in ("done", "dead"):
+            running -= 1
+            if index == "dead" and not running:
+                while True:  # no worker could start: every file left gets a line saying so
+                    try:
+                        left, path = tasks.get_nowait()
+                    except queue.Empty:
+                        break
+                    finished[left] = (failed_line(path, extra), 0.0)
+            return
+        if payload is None:
+            finished[index] = (failed_line(paths[index], extra), 0.0)
+        else:
+            try:
+                finished[index] = (json.loads(payload), extra)
+            except ValueError:
+                finished[index] = (failed_line(paths[index], f"the worker wrote no JSON line: {payload[:200]!r}"), extra)
+        on_finish(paths[index], finished[index][0], finished[index][1])
+
     try:
         while running:
-            index, payload, extra = results.get()
-            if index == "started":
-                processes.append(payload)
-                continue
-            if index in ("done", "dead"):
-                running -= 1
-                if index == "dead" and not running:
-                    while True:  # no worker could start: every file left gets a line saying so
-                        try:
-                            left, path = tasks.get_nowait()
-                        except queue.Empty:
-                            break
-                        finished[left] = (failed_line(path, extra), 0.0)
-                continue
-            if payload is None:
-                finished[index] = (failed_line(paths[index], extra), 0.0)
-            else:
-                try:
-                    finished[index] = (json.loads(payload), extra)
-                except ValueError:
-                    finished[index] = (failed_line(paths[index], f"the worker wrote no JSON line: {payload[:200]!r}"), extra)
-            on_finish(paths[index], finished[index][0], finished[index][1])
+            take(*results.get())
             while next_index in finished:
                 line, _seconds = finished.pop(next_index)
                 on_line(next_index, line)
@@ -173,8 +187,22 @@ def run_in_workers(
             next_index += 1
         for thread in threads:
             thread.join()  # each said "done" or "dead" as its last act: no thread outlives the call
-    except BaseException:
+    except BaseException as error:
+        try:
+            while True:  # what the threads reported before the interruption was read
+                take(*results.get_nowait())
+        except queue.Empty:
+            pass
         for process in processes:
             if process.poll() is None:
                 process.terminate()
+        for thread in threads:
+            thread.join()  # their processes end on the terminate (a worker's own clean-up first)
+        for index in range(next_index, len(paths)):
+            if index in finished:
+                line = finished[index][0]
+            else:
+                line = stopped_line(paths[index], error) if index in begun else None
+            if line is not None:
+                on_line(index, line)
         raise

@@ -243,9 +243,9 @@ def process_file(run: Run, path: str | None) -> dict:
     return line
 
 
-def stopped_line(run: Run, signum_name: str, code: int) -> dict:
-    """The JSON line for the file a signal stopped."""
-    line = new_line(run, run.input_path)
+def stopped_line(run: Run, signum_name: str, code: int, path: str | None = None) -> dict:
+    """The JSON line for the file a signal stopped: ``path``, or the one this process runs (``run.input_path``)."""
+    line = new_line(run, run.input_path if path is None else path)
     line.update(exit_code=code, passed=False, saved=False, saved_as=None, error=f"interrupted by {signum_name}")
     line.update(objects=[], steps=[_not_run(verb, f"interrupted by {signum_name}") for verb in run.request.chain])
     return line

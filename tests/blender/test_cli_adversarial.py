@@ -492,6 +492,25 @@ def test_a_signal_between_two_files_stops_the_batch_too(vb, tmp_path):
     assert line["error"] == "interrupted by SIGTERM"
 
 
+def test_a_signal_after_a_files_line_gives_no_second_line_for_it(vb, cli, tmp_path, monkeypatch):
+    # Between two files nothing is under way: the stopped line named the finished file again.
+    tube = _saved_tube(vb, tmp_path / "tube.blend")
+    other = _saved_tube(vb, tmp_path / "other.blend")
+    process_file, calls = cli.process_file, []
+
+    def signalled_before_the_second_file(run, path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise cli.output.Interrupted(signal.SIGTERM)
+        return process_file(run, path)
+
+    monkeypatch.setattr(cli, "process_file", signalled_before_the_second_file)
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["verify", "--json", str(lines), str(tube), str(other)]) == 128 + signal.SIGTERM
+    written = [json.loads(text) for text in lines.read_text().splitlines()]
+    assert [(line["file"], line["exit_code"]) for line in written] == [(str(tube), 0)]
+
+
 DURING_INSTALL = """
 import os, signal, sys
 sys.path.insert(0, sys.argv[1])

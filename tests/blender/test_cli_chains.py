@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -526,9 +527,46 @@ def test_jobs_workers_threads_are_joined_before_it_returns(vb, monkeypatch):
     lines = []
     jobs.run_in_workers(
         worker, {}, paths, 3, lambda path, reason: {"file": path, "error": reason},
-        lambda index, line: lines.append((index, line["file"])), lambda path, line, seconds: None,
+        lambda index, line: lines.append((index, line["file"])), lambda path, line, seconds: None, lambda path, error: None,
     )
     assert lines == list(enumerate(paths))
+    assert set(threading.enumerate()) == before
+
+
+def test_jobs_stopped_by_a_signal_write_the_finished_lines_and_one_for_each_file_under_way(vb):
+    # The parent wrote one line with "file": "" and lost the lines it held for an earlier file (found by a review helper).
+    jobs, output = vb.operators.cli.jobs, vb.operators.cli.output
+    worker = [
+        sys.executable, "-c",
+        "import json, sys, time\nfor p in sys.stdin:\n    time.sleep(60 if 'slow' in p else 0)\n"
+        "    print(json.dumps({'file': p.strip()}), flush=True)",
+    ]
+    paths = ["slow0", "fast1", "slow2", "slow3"]  # two workers: slow0 | fast1 then slow2; slow3 never starts
+    lines = []
+
+    def interrupt(_signum, _frame):
+        raise output.Interrupted(signal.SIGTERM)
+
+    before = set(threading.enumerate())
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 2.0)
+    started = time.perf_counter()
+    try:
+        with pytest.raises(output.Interrupted):
+            jobs.run_in_workers(
+                worker, {}, paths, 2, lambda path, reason: {"file": path, "error": reason},
+                lambda index, line: lines.append((index, line)), lambda path, line, seconds: None,
+                lambda path, error: {"file": path, "error": f"stopped by {error.signum}"},
+            )
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert lines == [
+        (0, {"file": "slow0", "error": f"stopped by {signal.SIGTERM}"}),
+        (1, {"file": "fast1"}),
+        (2, {"file": "slow2", "error": f"stopped by {signal.SIGTERM}"}),
+    ]
+    assert time.perf_counter() - started < 30  # the workers were ended, not waited for
     assert set(threading.enumerate()) == before
 
 
