@@ -83,7 +83,7 @@ def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
     if os.path.isdir(target):
         raise OutputPathError(f"'{target}' is a folder, not a file.")
     if os.path.exists(target) and not overwrite:
-        raise OutputPathError(f"'{target}' already exists: turn on Overwrite to replace it.")
+        raise OutputPathError(f"'{target}' already exists: turn on Overwrite (--overwrite on the command line) to replace it.")
     if not os.access(directory, os.W_OK) or (os.path.exists(target) and not os.access(target, os.W_OK)):
         raise OutputPathError(f"Cannot write '{target}': permission denied.")
     return target

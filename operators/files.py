@@ -159,7 +159,7 @@ def _commit(temp: str, target: str, overwrite: bool) -> None:
         else:
             _link_exclusive(temp, target)
     except FileExistsError as error:
-        raise OutputPathError(f"'{target}' already exists: turn on Overwrite to replace it.") from error
+        raise OutputPathError(f"'{target}' already exists: turn on Overwrite (--overwrite on the command line) to replace it.") from error
     except OSError as error:
         raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.") from error
     finally:

@@ -68,6 +68,9 @@ def load_input(path: str) -> None:
         if os.path.exists(path):  # a FIFO, socket or device: Blender reads files
             raise InvalidRigError(f"Input '{path}' is not a regular file.")
         raise InvalidRigError(f"Input '{path}' does not exist.")
+    if os.path.getsize(path) == 0:
+        # Blender's own messages for it mislead ("ASCII FBX files are not supported").
+        raise InvalidRigError(f"Input '{path}' is empty (0 bytes).")
     absolute = os.path.abspath(path)
     try:
         if suffix == ".blend":

@@ -165,6 +165,10 @@ def test_frames_of_other_digits_and_a_fifo_input_are_said_plainly(cli, tmp_path,
     os.mkfifo(fifo)
     assert cli.main(["verify", str(fifo)]) == 2
     assert f"Input '{fifo}' is not a regular file." in capsys.readouterr().err
+    for name in ("empty.fbx", "empty.glb", "empty.blend"):  # Blender said "ASCII FBX files are not supported"
+        (tmp_path / name).write_bytes(b"")
+        assert cli.main(["verify", str(tmp_path / name)]) == 2
+        assert f"Input '{tmp_path / name}' is empty (0 bytes)." in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("verb", ["verify", "limit", "palette", "bake", "export", "demo"])

@@ -180,6 +180,7 @@ def test_save_as_never_writes_over_an_input_or_an_existing_file(vb, cli, tmp_pat
     made.write_bytes(b"the user's file")
     code, lines = run(cli, tmp_path, "bake", "--frames", "1:2", "--save-as", str(made), str(tube))
     assert code == 2 and "already exists" in lines[0]["error"] and made.read_bytes() == b"the user's file"
+    assert "--overwrite" in lines[0]["error"]
     code, lines = run(cli, tmp_path, "bake", "--frames", "1:2", "--save-as", str(made), "--overwrite", str(tube))
     assert code == 0 and lines[0]["saved_as"] == str(made)
     assert baked_keys(vb, made, "Tube") == 2
