@@ -109,11 +109,20 @@ def _foreign_baked_names(key: bpy.types.Key) -> set[str]:
     named = {kb.name for kb in key.key_blocks if kb != key.reference_key and baked_frame(kb.name) is not None}
     if not named:
         return set()
-    record = key.get(BAKED_KEYS_PROPERTY)
-    if record is not None and not isinstance(record, str):
-        return named - {str(name) for name in record}
+    record = _baked_record(key)
+    if record is not None:
+        return named - set(record)
     animated = compat.animated_data_paths(key)
     return {name for name in named if f"{_key_paths(name)}.value" not in animated}
+
+
+def _baked_record(key: bpy.types.Key) -> list[str] | None:
+    """The latest bake's key names as stored on the Key; None when absent or not a list of names (edited by hand)."""
+    value = key.get(BAKED_KEYS_PROPERTY)
+    items = value.to_list() if hasattr(value, "to_list") else value
+    if isinstance(items, (list, tuple)) and all(isinstance(name, str) for name in items):
+        return list(items)
+    return None
 
 
 @dataclass(frozen=True)
@@ -175,12 +184,18 @@ def _check_bakeable(obj: bpy.types.Object) -> None:
             f"The reference shape key of '{obj.name}' is named '{key.reference_key.name}', the name vblend gives "
             "the key it bakes for that frame: rename it (Basis) before baking."
         )
+    if key is not None and BAKED_KEYS_PROPERTY in key and _baked_record(key) is None:
+        raise InvalidRigError(
+            f"The shape keys of '{obj.name}' have a custom property '{BAKED_KEYS_PROPERTY}' that is not a list of key "
+            "names: it records which keys the last bake wrote, so that a bake replaces only those. Undo its edit, "
+            "or delete it (keys whose value is keyed then count as baked)."
+        )
     foreign = sorted(_foreign_baked_names(key)) if key is not None else []
     if foreign:
         raise InvalidRigError(
-            f"Shape key '{foreign[0]}' of '{obj.name}' has the name vblend gives a baked frame, but vblend did not "
-            f"bake it ({len(foreign)} such key{'s' if len(foreign) > 1 else ''}): a bake replaces only its own keys, "
-            "so rename it before baking."
+            f"Shape key '{foreign[0]}' of '{obj.name}' has the name vblend gives a baked frame, but is not one of the "
+            f"keys vblend's last bake wrote ({len(foreign)} such key{'s' if len(foreign) > 1 else ''}): a bake replaces "
+            "only its own keys, so rename or delete it before baking."
         )
     if key is not None and not key.use_relative:
         raise UnsupportedFeatureError(

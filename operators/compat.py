@@ -101,16 +101,21 @@ def animated_data_paths(id_block: bpy.types.ID) -> set[str]:
     if anim is None:
         return set()
     owners = [assigned_fcurves_owner(anim)]
-    for track in anim.nla_tracks:
-        if track.mute:
+    tracks = list(anim.nla_tracks) if anim.use_nla else []
+    if any(track.is_solo for track in tracks):
+        tracks = [track for track in tracks if track.is_solo]  # Blender evaluates the solo track alone
+    strips = [strip for track in tracks if not track.mute for strip in track.strips]
+    while strips:
+        strip = strips.pop()
+        if strip.mute:
             continue
-        for strip in track.strips:
-            if strip.action is None or strip.mute:
-                continue
-            if not has_slotted_actions():
-                owners.append(strip.action)
-            elif strip.action_slot is not None:
-                owners.append(_channelbag(strip.action, strip.action_slot))
+        strips.extend(strip.strips)  # a meta strip's own
+        if strip.action is None:
+            continue
+        if not has_slotted_actions():
+            owners.append(strip.action)
+        elif strip.action_slot is not None:
+            owners.append(_channelbag(strip.action, strip.action_slot))
     paths = {fcurve.data_path for owner in owners if owner is not None for fcurve in owner.fcurves if not fcurve.mute}
     paths.update(fcurve.data_path for fcurve in anim.drivers if not fcurve.mute)
     return paths

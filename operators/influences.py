@@ -176,12 +176,13 @@ class WeightBackup:
         vertex_count = len(mesh.vertices)
         if slots:
             bones = np.stack(columns, 1)
-            if bones.size and (bones.min() < -1 or bones.max() >= len(names)):
-                raise _damaged(mesh, BACKUP_GROUPS, f"it lists {len(names)} groups, and the saved weights name group {int(bones.max())}")
+            wrong = bones[(bones < -1) | (bones >= len(names))]
+            if wrong.size:
+                raise _damaged(mesh, BACKUP_GROUPS, f"it lists {len(names)} groups, and the saved weights name group {int(wrong[0])}")
             dense = Influences(bones, np.stack(values, 1).astype(np.float32)).to_dense(len(names))
         else:
             dense = np.zeros((vertex_count, len(names)), np.float32)
-        written = _stored_names(mesh, BACKUP_WRITTEN) if BACKUP_WRITTEN in mesh else None
+        written = _stored_names(mesh, BACKUP_WRITTEN, "fingerprints") if BACKUP_WRITTEN in mesh else None
         if written is not None and len(written) not in (0, len(names)):
             raise _damaged(mesh, BACKUP_WRITTEN, f"it has {len(written)} entries for {len(names)} groups")
         edited = _stored_names(mesh, BACKUP_EDITED) if BACKUP_EDITED in mesh else []
@@ -211,12 +212,12 @@ class WeightBackup:
         mesh[BACKUP_VERTICES] = len(mesh.vertices)
 
 
-def _stored_names(mesh, key: str) -> list[str]:
+def _stored_names(mesh, key: str, what: str = "group names") -> list[str]:
     """A list-of-strings custom property Limit keeps on the mesh; InvalidRigError when it is anything else."""
     value = mesh[key]
     items = value.to_list() if hasattr(value, "to_list") else value
     if isinstance(items, (str, bytes)) or not isinstance(items, (list, tuple)) or not all(isinstance(i, str) for i in items):
-        raise _damaged(mesh, key, "it should be a list of group names")
+        raise _damaged(mesh, key, f"it should be a list of {what}")
     return list(items)
 
 

@@ -544,8 +544,11 @@ def _armature_sources(obj: bpy.types.Object) -> tuple[list[tuple[str, bpy.types.
     return sources, [m.name for m in before], [m.name for m in trailing]
 
 
-# Bone (edit-bone data) settings the Armature modifier reads, beside every bbone_* one.
+# Bone (edit-bone data) settings the Armature modifier reads, beside every bbone_* one but the display sizes.
 _BONE_DEFORM_SETTINGS = ("use_deform", "envelope_distance", "envelope_weight", "head_radius", "tail_radius", "use_envelope_multiply")
+_BONE_DISPLAY_SETTINGS = ("bbone_x", "bbone_z")
+# Modifier settings the viewport evaluation vblend compares with does not read.
+_MODIFIER_UI_SETTINGS = ("show_render", "show_expanded", "show_in_editmode", "show_on_cage", "show_cage")
 
 
 def _require_deform_settings_not_animated(obj: bpy.types.Object, armatures: list[bpy.types.Object]) -> None:
@@ -564,7 +567,7 @@ def _require_deform_settings_not_animated(obj: bpy.types.Object, armatures: list
         prefix = f'modifiers["{bpy.utils.escape_identifier(m.name)}"].'
         for path in sorted(p for p in paths if p.startswith(prefix)):
             setting = path.removeprefix(prefix)
-            if m.type == "ARMATURE" or setting == "show_viewport":
+            if (m.type == "ARMATURE" and setting not in _MODIFIER_UI_SETTINGS) or setting == "show_viewport":
                 where = "before" if at < last else "after"
                 what = f"Armature modifier '{m.name}'" if m.type == "ARMATURE" else f"modifier '{m.name}' {where} the Armature modifier"
                 raise UnsupportedFeatureError(
@@ -573,12 +576,20 @@ def _require_deform_settings_not_animated(obj: bpy.types.Object, armatures: list
                     "that animation to use vblend."
                 )
     for armature in dict.fromkeys(armatures):
-        for path in sorted(compat.animated_data_paths(armature.data)):
+        paths = compat.animated_data_paths(armature.data)
+        if "pose_position" in paths:
+            raise UnsupportedFeatureError(
+                f"Armature '{armature.name}' has 'pose_position' (Pose or Rest Position) animated (keyed or driven): "
+                "vblend reads it once, while Blender applies each frame's value, so frames where it changes would "
+                "not match. Remove that animation to use vblend."
+            )
+        for path in sorted(paths):
             match = re.fullmatch(r'bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)', path)
-            if match and (match.group(2) in _BONE_DEFORM_SETTINGS or match.group(2).startswith("bbone_")):
+            setting = match.group(2) if match else ""
+            if setting in _BONE_DEFORM_SETTINGS or (setting.startswith("bbone_") and setting not in _BONE_DISPLAY_SETTINGS):
                 bone = match.group(1).replace('\\"', '"').replace("\\\\", "\\")
                 raise UnsupportedFeatureError(
-                    f"Armature '{armature.name}': bone '{bone}' has '{match.group(2)}' animated (keyed or driven): "
+                    f"Armature '{armature.name}': bone '{bone}' has '{setting}' animated (keyed or driven): "
                     "vblend reads the bones' deform settings once, while Blender applies each frame's value, so "
                     "frames where it changes would not match. Remove that animation to use vblend."
                 )

@@ -229,7 +229,7 @@ def _run_batch(
                     with quiet():
                         line = process_file(run, path)
                     record(line)
-                    run.input_path = ""  # its line is written: a signal now stops no file
+                    run.under_way = False  # its line is written: a signal now stops no file
                     _progress(line["file"], line, line["seconds"])
         except Interrupted as stop:
             return _stopped(stop, run, output)
@@ -339,7 +339,7 @@ def _run_worker(request: Request, output: JsonLines) -> int:
                 with quiet():
                     line = process_file(run, path)
                 output.write(_sanitize(line))
-                run.input_path = ""
+                run.under_way = False
                 worst = max(worst, line["exit_code"])
         except Interrupted as stop:
             return _stopped(stop, run, output)
@@ -413,7 +413,7 @@ def _stopped(stop: Interrupted, run: Run, output: JsonLines) -> int:
     name = signal.Signals(stop.signum).name
     say(f"vblend: interrupted by {name}; nothing partial was left, the remaining files were not run", error=True)
     code = 128 + stop.signum
-    if run.input_path:  # else no file was under way (between two files, or --jobs: its workers' files have lines)
+    if run.under_way:  # else no file was (between two files, or --jobs: its workers' files have lines)
         output.write(stopped_line(run, name, code))
     return code
 

@@ -42,7 +42,8 @@ class Run:
 
     request: Request
     outputs: dict[str, str] = field(default_factory=dict)  # path written -> "'object' of 'input'" (or the input) that wrote it
-    input_path: str = ""  # the file being processed, for {stem}
+    input_path: str = ""  # the file being processed, for {stem} ("" for an unsaved open file)
+    under_way: bool = False  # a file is being processed and its line is not written yet
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an output
 
     @property
@@ -200,6 +201,7 @@ def process_file(run: Run, path: str | None) -> dict:
     """Load ``path`` (None: the open file), run the chain on its meshes, save if asked; one JSON line."""
     started = time.perf_counter()
     run.input_path = path if path is not None else bpy.data.filepath
+    run.under_way = True  # until the caller has written its line
     line = new_line(run, run.input_path)
     line.update(exit_code=EXIT_PASSED, passed=True, saved=False, saved_as=None, error=None)
     chain = run.request.chain

@@ -318,14 +318,31 @@ def test_a_users_key_named_like_a_baked_frame_is_never_replaced(vb, tube, when):
     with pytest.raises(RuntimeError) as refused:
         bake(obj, frame_start=1, frame_end=40)
     assert str(refused.value).strip() == (
-        f"Error: Shape key '{own.name}' of 'Tube' has the name vblend gives a baked frame, but vblend did not bake "
-        "it (1 such key): a bake replaces only its own keys, so rename it before baking."
+        f"Error: Shape key '{own.name}' of 'Tube' has the name vblend gives a baked frame, but is not one of the keys "
+        "vblend's last bake wrote (1 such key): a bake replaces only its own keys, so rename or delete it before baking."
     )
     assert data_snapshot(obj) == before
     assert own.name not in [kb.name for _f, kb in vb.operators.bake.baked_keys(obj)]  # nor is it exported as a frame
     own.name = "Mine"
     assert bake(obj, frame_start=1, frame_end=4) == {"FINISHED"}
     assert obj.data.shape_keys.key_blocks["Mine"].data[0].co.z == moved
+
+
+@pytest.mark.parametrize("damage", [5, "vblend_0001", [1, 2]])
+def test_a_damaged_record_of_the_baked_keys_is_refused_by_name(vb, tube, damage):
+    # A custom property of the Key, editable in the UI: a Python traceback before (found by a review helper).
+    obj, _arm = tube
+    assert bake(obj, frame_start=1, frame_end=4) == {"FINISHED"}
+    obj.data.shape_keys["vblend_baked_keys"] = damage
+    before = data_snapshot(obj)
+    with pytest.raises(RuntimeError) as refused:
+        bake(obj, frame_start=1, frame_end=4)
+    assert str(refused.value).strip().startswith(
+        "Error: The shape keys of 'Tube' have a custom property 'vblend_baked_keys' that is not a list of key names"
+    )
+    assert data_snapshot(obj) == before
+    # Read elsewhere (the panel, export), a damaged record falls back on the keyed values: the 4 keys.
+    assert [f for f, _kb in vb.operators.bake.baked_keys(obj)] == [1, 2, 3, 4]
 
 
 def test_rebake_is_idempotent(vb, tube):

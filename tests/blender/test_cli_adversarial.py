@@ -511,6 +511,22 @@ def test_a_signal_after_a_files_line_gives_no_second_line_for_it(vb, cli, tmp_pa
     assert [(line["file"], line["exit_code"]) for line in written] == [(str(tube), 0)]
 
 
+def test_a_signal_on_the_unsaved_open_file_gives_its_stopped_line(vb, cli, tmp_path, monkeypatch):
+    # blender -b --command vblend on a scene never saved: the file name is "", and no line was written.
+    bpy.ops.wm.read_homefile(use_empty=True)
+    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    assert bpy.data.filepath == ""
+
+    def signalled(*_args):
+        raise cli.output.Interrupted(signal.SIGINT)
+
+    monkeypatch.setattr(cli.runner, "_run_step", signalled)
+    lines = tmp_path / "lines.jsonl"
+    assert cli.main(["verify", "--json", str(lines)]) == 128 + signal.SIGINT
+    (line,) = [json.loads(text) for text in lines.read_text().splitlines()]
+    assert (line["file"], line["error"]) == ("", "interrupted by SIGINT")
+
+
 DURING_INSTALL = """
 import os, signal, sys
 sys.path.insert(0, sys.argv[1])

@@ -410,6 +410,11 @@ def _bone_segments(obj, arm):
     return "Armature 'TubeRig': bone 'Bone.001' has 'bbone_segments'"
 
 
+def _pose_position_driven(obj, arm):
+    arm.data.driver_add("pose_position").driver.expression = "frame > 12"
+    return "Armature 'TubeRig' has 'pose_position' (Pose or Rest Position)"
+
+
 def _modifier_after_keyed_off(obj, arm):
     _key(obj.modifiers.new("Subdivision", "SUBSURF"), "show_viewport", True, False)
     return "modifier 'Subdivision' after the Armature modifier has 'show_viewport'"
@@ -425,6 +430,7 @@ def _modifier_after_keyed_off(obj, arm):
         _modifier_after_keyed_off,
         _bone_deform,
         _bone_segments,
+        _pose_position_driven,
     ],
 )
 def test_deform_settings_that_change_over_time_are_refused_by_name(vb, tube, animate):
@@ -452,5 +458,18 @@ def test_settings_blender_evaluates_may_change_over_time(vb, tube, tmp_path):
     _first(obj, before)
     _key(before, "strength", 0.1, 0.6)
     _key(obj.modifiers.new("Subdivision", "SUBSURF"), "levels", 1, 2)
+    # Settings the viewport evaluation does not read: render visibility, B-Bone display size.
+    obj.modifiers["Armature"].driver_add("show_render").driver.expression = "frame > 12"
+    _key(_arm.data.bones["Bone.001"], "bbone_x", 0.1, 0.3)
+    # An armature setting keyed in an NLA strip of a track Blender does not play (the NLA is off).
+    _key(obj.modifiers["Armature"], "use_deform_preserve_volume", False, True)
+    anim = obj.animation_data
+    track = anim.nla_tracks.new()
+    track.strips.new("Later", 1, anim.action)
+    anim.action = None
+    anim.use_nla = False
     assert_passes(run_verify(obj, tmp_path))
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=12) == {"FINISHED"}
+    anim.use_nla = True  # played now: refused
+    with pytest.raises(RuntimeError, match="Armature modifier 'Armature' has 'use_deform_preserve_volume' animated"):
+        run_verify(obj, tmp_path)

@@ -472,6 +472,10 @@ def test_restore_refuses_when_the_saved_weights_are_gone(vb, tube):
     assert state(vb, obj) == before
 
 
+def _set_group_index(mesh, index: int) -> None:
+    mesh.attributes[".vblend_backup_group_0"].data[0].value = index
+
+
 def _retype_attribute(mesh, name: str) -> None:
     mesh.attributes.remove(mesh.attributes[name])
     mesh.attributes.new(name, "FLOAT_VECTOR", "POINT")
@@ -483,12 +487,13 @@ def _retype_attribute(mesh, name: str) -> None:
         ("vblend_backup_groups", "garbage", "it should be a list of group names"),
         ("vblend_backup_groups", ["Nope"], "it lists 1 groups, and the saved weights name group"),
         ("vblend_backup_groups", [1, 2], "it should be a list of group names"),
-        ("vblend_backup_written", 3, "it should be a list of group names"),
+        ("vblend_backup_written", 3, "it should be a list of fingerprints"),
         ("vblend_backup_written", ["x"], "it has 1 entries for"),
         ("vblend_backup_edited", ["NotAGroup"], "it names 'NotAGroup', a group the backup lacks"),
         ("vblend_backup_vertex_count", "x", "it should be a vertex count"),
         ("vblend_backup_vertex_count", -4, "it should be a vertex count"),
         (".vblend_backup_weight_0", _retype_attribute, "it should be a FLOAT attribute on the points"),
+        ("vblend_backup_groups", lambda mesh, key: _set_group_index(mesh, -5), "the saved weights name group -5"),
     ],
 )
 def test_damaged_backup_bookkeeping_is_refused_by_name(vb, tube, key, damage, what):
