@@ -460,6 +460,16 @@ def test_json_at_the_backup_name_of_a_saved_blend_is_a_usage_error(vb, cli, tmp_
     assert not backup.exists()
 
 
+def _child_script(tmp_path, name: str, text: str, linked: bool = False) -> tuple[Path, dict, Path]:
+    """A Python script for a child process, written to tmp_path; its environment (its own Blender profile) and tools/."""
+    script = tmp_path / name
+    script.write_text(text)
+    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
+    if linked:
+        env["VBLEND_LINKED"] = "1"
+    return script, env, Path(__file__).resolve().parents[2] / "tools"
+
+
 BETWEEN_FILES = """
 import os, signal, sys
 sys.path.insert(0, sys.argv[1])
@@ -478,11 +488,7 @@ sys.exit(vblend.main(["verify", "--json", "-", *sys.argv[2:]]))
 
 def test_a_signal_between_two_files_stops_the_batch_too(vb, tmp_path):
     tube = _saved_tube(vb, tmp_path / "tube.blend")
-    script = tmp_path / "between.py"
-    script.write_text(BETWEEN_FILES)
-    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
-    env["VBLEND_LINKED"] = "1"
-    tools = Path(__file__).resolve().parents[2] / "tools"
+    script, env, tools = _child_script(tmp_path, "between.py", BETWEEN_FILES, linked=True)
     run = subprocess.run(
         [sys.executable, str(script), str(tools), str(tube), str(tube)],
         capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False,
@@ -542,10 +548,7 @@ sys.exit(vblend.main(["verify", "--json", "-", "x.blend"]))
 
 
 def test_a_signal_while_installing_removes_the_session_folder(tmp_path):
-    script = tmp_path / "install.py"
-    script.write_text(DURING_INSTALL)
-    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
-    tools = Path(__file__).resolve().parents[2] / "tools"
+    script, env, tools = _child_script(tmp_path, "install.py", DURING_INSTALL)
     run = subprocess.run(
         [sys.executable, str(script), str(tools)], capture_output=True, text=True, env=env, timeout=300, check=False
     )
@@ -581,11 +584,7 @@ def test_a_third_signal_ends_a_long_clean_up_at_once(vb, tmp_path):
     # Ctrl-C during a bake of 200k frames waited minutes for the roll-back, and later signals were ignored.
     tube = _saved_tube(vb, tmp_path / "tube.blend")
     before = tube.read_bytes()
-    script = tmp_path / "rollback.py"
-    script.write_text(SLOW_ROLLBACK)
-    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
-    env["VBLEND_LINKED"] = "1"
-    tools = Path(__file__).resolve().parents[2] / "tools"
+    script, env, tools = _child_script(tmp_path, "rollback.py", SLOW_ROLLBACK, linked=True)
     child = subprocess.Popen(
         [sys.executable, str(script), str(tools), str(tube)], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env
     )
@@ -630,10 +629,7 @@ def test_a_signal_inside_blenders_start_up_still_stops_the_run_before_anything_i
     # register(), which swallowed it: the run went on and --save wrote the file (exit 0), or crashed.
     tube = _saved_tube(vb, tmp_path / "tube.blend")
     before = tube.read_bytes()
-    script = tmp_path / "register.py"
-    script.write_text(INSIDE_REGISTER)
-    env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
-    tools = Path(__file__).resolve().parents[2] / "tools"
+    script, env, tools = _child_script(tmp_path, "register.py", INSIDE_REGISTER)
     run = subprocess.run(
         [sys.executable, str(script), str(tools), str(tube)], capture_output=True, text=True, env=env, timeout=300, check=False
     )
