@@ -637,7 +637,9 @@ class _ModifiersBefore:
         if same and self._corners is not None:
             same = np.array_equal(bridge.read_corner_vertices(evaluated), self._corners)
         if not same:
-            names = ", ".join(f"'{n}'" for n in self.names)
+            # Only Geometry Nodes can change the vertices (the rest before it were checked by type): name those.
+            suspects = [n for n in self.names if self.obj.modifiers[n].type in _CHECKED_EACH_FRAME] or self.names
+            names = ", ".join(f"'{n}'" for n in suspects)
             raise UnsupportedFeatureError(
                 f"Mesh '{self.obj.name}': the modifiers before the Armature modifier ({names}) give "
                 f"{count} vertices at frame {frame} where the mesh has {self._vertex_count}"

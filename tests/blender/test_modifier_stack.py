@@ -267,6 +267,7 @@ def test_geometry_nodes_that_delete_vertices_on_a_frame_are_refused_and_flags_re
     mod = obj.modifiers.new("Vanish", "NODES")
     mod.node_group = tree
     _first(obj, mod)
+    _first(obj, _smooth(obj))  # before it too, but keeps every vertex: not named
     obj.modifiers.new("Subdivision", "SUBSURF").show_viewport = False  # after the armature, off: stays off
     make_active(obj)
     before = snapshot(vb, obj)
