@@ -133,21 +133,38 @@ def load_frames(source) -> BakedFrames:
 
     source : a path or an open binary file
     """
-    with np.load(source, allow_pickle=False) as archive:
+    try:
+        archive = np.load(source, allow_pickle=False)
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as error:  # truncated, a text file, a lone .npy
+        raise InvalidRigError(f"not a readable vblend frames archive: {error}") from error
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise InvalidRigError("not a vblend frames archive: a single .npy array, not an .npz archive.")
+    with archive:
         keys = set(archive.files)
         required = {"schema", "object_name", "frames", "positions", "rest_positions", "bone_names", "bone_matrices"}
         missing = sorted(required - keys)
         if missing:
             raise InvalidRigError(f"not a vblend frames archive: missing {', '.join(missing)}.")
-        schema = str(archive["schema"])
+
+        def member(key: str) -> np.ndarray:
+            try:
+                return archive[key]
+            except (OSError, EOFError, ValueError, zipfile.BadZipFile) as error:  # a damaged or pickled member
+                raise InvalidRigError(f"vblend frames archive: member '{key}' cannot be read: {error}") from error
+
+        schema = str(member("schema"))
         if schema != SCHEMA:
             raise UnsupportedFeatureError(f"unsupported schema '{schema}', expected '{SCHEMA}'.")
-        return BakedFrames(
-            object_name=str(archive["object_name"]),
-            frames=archive["frames"],
-            positions=archive["positions"],
-            rest_positions=archive["rest_positions"],
-            bone_names=tuple(str(n) for n in archive["bone_names"]),
-            bone_matrices=archive["bone_matrices"],
-            optional={key: archive[key] for key in OPTIONAL_KEYS if key in keys},
-        )
+        names = member("bone_names")
+        try:
+            return BakedFrames(
+                object_name=str(member("object_name")),
+                frames=member("frames"),
+                positions=member("positions"),
+                rest_positions=member("rest_positions"),
+                bone_names=tuple(str(n) for n in np.atleast_1d(names)),
+                bone_matrices=member("bone_matrices"),
+                optional={key: member(key) for key in OPTIONAL_KEYS if key in keys},
+            )
+        except ValueError as error:  # BakedFrames' own checks of shapes and dtypes
+            raise InvalidRigError(f"vblend frames archive: {error}") from error

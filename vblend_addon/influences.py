@@ -23,6 +23,7 @@ __all__ = [
     "influences_from_dense",
     "influences_from_entries",
     "influences_from_group_weights",
+    "slot_sums",
     "sort_slots",
     "sort_rows",
     "UNUSED_SLOT",
@@ -69,8 +70,8 @@ class Influences:
         return np.count_nonzero(self.weights, axis=1).astype(np.int32)
 
     def totals(self) -> np.ndarray:
-        """(V,) float32: each vertex's weight total, summed as Blender does (float32)."""
-        return self.weights.sum(axis=1, dtype=np.float32)
+        """(V,) float32: each vertex's weight total, summed as Blender does (`slot_sums`)."""
+        return slot_sums(self.weights)
 
     def to_dense(self, bone_count: int) -> np.ndarray:
         """(V, B) float32 weights, 0 where a vertex has no influence of a bone."""
@@ -78,6 +79,19 @@ class Influences:
         rows, slots = np.nonzero(self.bone_indices >= 0)
         dense[rows, self.bone_indices[rows, slots]] = self.weights[rows, slots]
         return dense
+
+
+def slot_sums(weights: np.ndarray) -> np.ndarray:
+    """(V, K) float32 -> (V,) float32 row sums, slot by slot in float32, as Blender adds a vertex's weights.
+
+    Not ``sum(axis=1)``: numpy sums a contiguous row of 8 or more pairwise and a strided one in
+    order, so the bits would depend on the array's memory layout (and differ from Blender's).
+    """
+    w = np.asarray(weights, np.float32)
+    total = np.zeros(w.shape[0], np.float32)
+    for k in range(w.shape[1]):
+        total += w[:, k]
+    return total
 
 
 def influences_from_dense(dense_weights: np.ndarray, min_slots: int = 1, order: str = "WEIGHT") -> Influences:

@@ -60,7 +60,7 @@ def relative_error(value: float, diagonal: float) -> tuple[float | None, str | N
         return None, "bounding-box diagonal is not finite (NaN or infinite positions)"
     if not diagonal > 0:
         return None, ZERO_DIAGONAL
-    return value / diagonal, None
+    return float(value / diagonal), None  # a Python float: numpy 2 keeps np.float32 / np.float32 a numpy scalar
 
 
 def finite_or_none(value: float) -> float | None:

@@ -62,7 +62,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InvalidRigError, PaletteFitError
-from .influences import UNUSED_SLOT, Influences
+from .influences import UNUSED_SLOT, Influences, slot_sums
 from .metrics import finite_or_none, relative_error
 from .parallel import stop_point
 from .profiles import HardwareProfile
@@ -602,8 +602,8 @@ def _restrict_corners(
     keep = present & (idx[:, :, None] == rows[:, None, :]).any(axis=2)
     kept_w = np.where(keep, w, np.float32(0))
     # Rescale to the original total, so Blender's division gives the renormalized blend.
-    total = w.sum(axis=1, dtype=np.float32)
-    kept_total = kept_w.sum(axis=1, dtype=np.float32)
+    total = slot_sums(w)
+    kept_total = slot_sums(kept_w)
     scale = np.divide(total, kept_total, out=np.ones_like(total), where=kept_total != 0)
     kept_w = (kept_w * scale[:, None]).astype(np.float32)
     order = np.argsort(~keep, axis=1, kind="stable")

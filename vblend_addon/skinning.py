@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .influences import Influences, sort_rows
+from .influences import Influences, slot_sums, sort_rows
 from .parallel import blas_threads, run_chunks
 
 __all__ = [
@@ -67,7 +67,7 @@ def normalized_blend_weights(influences: Influences, mask: np.ndarray | None = N
     """
     # A slot without a bone adds nothing, not even to the total: Blender skips a group without a bone.
     w = np.where(influences.bone_indices >= 0, influences.weights, np.float32(0))
-    contrib = w.sum(axis=1, dtype=np.float32)  # float32, as Blender sums
+    contrib = slot_sums(w)  # float32, in slot order, as Blender sums
     moved = contrib > BLENDER_MIN_CONTRIB
     scale = np.zeros(w.shape[0], np.float64)
     scale[moved] = 1.0 / contrib[moved].astype(np.float64)

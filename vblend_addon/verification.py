@@ -55,9 +55,11 @@ def require_tolerance(tolerance: float, where: str) -> float:
     NaN passes a property's ``min=0`` (every comparison with it is false) and
     would make every check fail; infinity would pass everything.
     """
-    if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance >= 0):
+    number = isinstance(tolerance, (int, float, np.integer, np.floating))  # np.float32(1e-5) is a number too
+    if not (number and math.isfinite(tolerance) and tolerance >= 0):
+        shown = tolerance.item() if isinstance(tolerance, np.generic) else tolerance  # numpy 2 prints np.float32(nan)
         raise InvalidRigError(
-            f"{where}: tolerance = {tolerance!r} is not a finite number >= 0; give the allowed error as a "
+            f"{where}: tolerance = {shown!r} is not a finite number >= 0; give the allowed error as a "
             f"fraction of the bounding-box diagonal (default {DEFAULT_TOLERANCE:g})."
         )
     return float(tolerance)

@@ -111,6 +111,41 @@ def test_loader_names_what_is_missing_or_foreign():
         load_frames(buffer)
 
 
+def _archive_bytes(**changes) -> bytes:
+    buffer = io.BytesIO()
+    save_frames(buffer, make_frames())
+    buffer.seek(0)
+    with np.load(buffer) as archive:
+        arrays = dict(archive)
+    arrays.update(changes)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        (lambda: _archive_bytes()[:200], "not a readable vblend frames archive"),
+        (lambda: b"just some text\n", "not a readable vblend frames archive"),
+        (lambda: _npy_bytes(), "a single .npy array, not an .npz archive"),
+        (lambda: _archive_bytes(object_name=np.array([None], dtype=object)), "member 'object_name' cannot be read"),
+        (lambda: _archive_bytes(frames=np.arange(7, dtype=np.int32)), "vblend frames archive: "),
+    ],
+    ids=["truncated", "text", "npy", "pickled_member", "wrong_frame_count"],
+)
+def test_a_damaged_archive_is_refused_by_the_loader_with_vblends_error(data, message):
+    # Such files gave EOFError, BadZipFile, numpy's pickle message without the key, or a TypeError (found by a review helper).
+    with pytest.raises(InvalidRigError, match=message):
+        load_frames(io.BytesIO(data()))
+
+
+def _npy_bytes() -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, np.arange(3))
+    return buffer.getvalue()
+
+
 def test_the_same_frames_give_the_same_bytes():
     """--jobs 2 must write the NPZ --jobs 1 writes: no write time in the archive (zipfile.open gives members 1980-01-01)."""
     first, second = io.BytesIO(), io.BytesIO()

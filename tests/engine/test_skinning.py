@@ -165,3 +165,25 @@ def test_a_stack_blends_frames_of_one_input_together_and_others_frame_by_frame()
     np.testing.assert_array_equal(shared, stack.evaluate_frames(positions, poses))
     np.testing.assert_allclose(shared, one_by_one, rtol=0, atol=8 * np.finfo(np.float32).eps * np.abs(one_by_one).max())
     assert stack.evaluate_frames([], []).shape == (0, 0, 3)
+
+
+def test_weight_totals_do_not_depend_on_the_arrays_memory_layout():
+    # numpy sums a contiguous row of 8 or more pairwise and a strided one in order: the shares (and so
+    # the deformed bits) of 10-influence vertices depended on C or Fortran order (found by a review helper).
+    rng = np.random.default_rng(3)
+    vertices, slots, bones = 3000, 10, 12
+    idx = np.stack([rng.permutation(bones)[:slots] for _ in range(vertices)]).astype(np.int32)
+    w = rng.random((vertices, slots), dtype=np.float32)
+    positions = rng.normal(size=(vertices, 3)).astype(np.float32)
+    matrices = np.tile(np.eye(4), (bones, 1, 1))
+    matrices[:, :3, :] += rng.normal(0, 0.1, (bones, 3, 4))
+    in_c = Influences(idx, w)
+    in_fortran = Influences(np.asfortranarray(idx), np.asfortranarray(w))
+    sequential = np.zeros(vertices, np.float32)
+    for k in range(slots):
+        sequential += w[:, k]  # Blender: contrib += weight, one influence after the other
+    assert np.array_equal(in_c.totals().view(np.uint32), sequential.view(np.uint32))
+    assert np.array_equal(in_fortran.totals().view(np.uint32), sequential.view(np.uint32))
+    a = LinearBlendPlan(in_c, bones).deform(positions, matrices)
+    b = LinearBlendPlan(in_fortran, bones).deform(positions, matrices)
+    assert np.array_equal(a.view(np.uint32), b.view(np.uint32))

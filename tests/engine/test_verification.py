@@ -108,5 +108,22 @@ def test_tolerance_must_be_a_finite_number_at_least_0(tolerance):
     )
 
 
+@pytest.mark.parametrize("tolerance", [np.float32(1e-5), np.float64(0.0), np.int64(0)])
+def test_numpy_numbers_are_tolerances_too(tolerance):
+    # Refused before with the self-contradicting "1e-05 is not a finite number >= 0" (found by a review helper).
+    assert require_tolerance(tolerance, "x") == float(tolerance) and type(require_tolerance(tolerance, "x")) is float
+    with pytest.raises(InvalidRigError, match=r"tolerance = nan is not a finite number"):
+        require_tolerance(np.float32("nan"), "x")
+
+
+def test_a_numpy_diagonal_gives_a_json_report():
+    # numpy 2 keeps np.float32 / np.float32 a numpy scalar, which json cannot write (found by a review helper).
+    reference = np.zeros((4, 3), np.float32)
+    candidate = reference + np.float32(1e-3)
+    error = frame_error(1, reference, candidate, np.float32(2.0))
+    assert type(error.max_error_relative) is float
+    json.dumps(error.to_dict(), allow_nan=False)
+
+
 def test_tolerance_zero_and_positive_are_kept():
     assert require_tolerance(0.0, "x") == 0.0 and require_tolerance(1e-3, "x") == 1e-3 and require_tolerance(1, "x") == 1.0
