@@ -138,6 +138,7 @@ def run_in_workers(
     begun: set[int] = set()
     next_index = 0
     running = count
+    stopping = False  # once interrupted, a worker that dies was ended by the parent: its file gets a stopped line
 
     def take(index, payload, extra) -> None:
         """One report of a worker thread: a process started, a file begun or answered, a worker gone."""
@@ -159,6 +160,8 @@ def run_in_workers(
                     finished[left] = (failed_line(path, extra), 0.0)
             return
         if payload is None:
+            if stopping:
+                return
             finished[index] = (failed_line(paths[index], extra), 0.0)
         else:
             try:
@@ -188,16 +191,30 @@ def run_in_workers(
         for thread in threads:
             thread.join()  # each said "done" or "dead" as its last act: no thread outlives the call
     except BaseException as error:
+        stopping = True
+        while True:  # no worker takes another file
+            try:
+                tasks.get_nowait()
+            except queue.Empty:
+                break
+        for thread in threads:
+            while thread.is_alive():
+                # What the threads reported meanwhile (a worker that started late among it), and
+                # every worker process ended: each thread then ends with its process.
+                try:
+                    while True:
+                        take(*results.get_nowait())
+                except queue.Empty:
+                    pass
+                for process in processes:
+                    if process.poll() is None:
+                        process.terminate()
+                thread.join(0.1)
         try:
-            while True:  # what the threads reported before the interruption was read
+            while True:  # the threads' last reports
                 take(*results.get_nowait())
         except queue.Empty:
             pass
-        for process in processes:
-            if process.poll() is None:
-                process.terminate()
-        for thread in threads:
-            thread.join()  # their processes end on the terminate (a worker's own clean-up first)
         for index in range(next_index, len(paths)):
             if index in finished:
                 line = finished[index][0]
