@@ -162,6 +162,11 @@ def _chain_parser(name: str, chain: list[verbs.Verb]) -> _Parser:
     )
     if not any(option.flag == "--overwrite" for verb in chain for option in verb.options):
         common.add_argument("--overwrite", action="store_true", help="replace an existing --save-as file")
+    common.add_argument(
+        "--allow-outside-uris",
+        action="store_true",
+        help="import a .gltf/.glb whose images or buffers name files outside its folder (refused otherwise)",
+    )
     common.add_argument("--jobs", type=_jobs_value, default=1, metavar="N", help="files run in N worker processes")
     common.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # read FILEs from stdin (--jobs)
     common.add_argument(

@@ -8,8 +8,11 @@ file), or a folder or glob (its supported files, sorted).
 from __future__ import annotations
 
 import glob
+import json
 import os
 import re
+import struct
+import urllib.parse
 
 import bpy
 
@@ -21,6 +24,7 @@ from ..rig import deformed_meshes, require_present
 __all__ = [
     "INPUT_SUFFIXES",
     "load_input",
+    "require_uris_inside",
     "expand_inputs",
     "targets",
     "blend_file_version",
@@ -57,8 +61,11 @@ def expand_inputs(arguments: list[str]) -> list[str]:
     return expanded
 
 
-def load_input(path: str) -> None:
-    """Make ``path`` the current file: open a .blend (no scripts, no UI) or import a glTF/FBX into an empty file."""
+def load_input(path: str, allow_outside_uris: bool = False) -> None:
+    """Make ``path`` the current file: open a .blend (no scripts, no UI) or import a glTF/FBX into an empty file.
+
+    allow_outside_uris : import a glTF whose images or buffers name files outside its folder (`require_uris_inside`)
+    """
     suffix = os.path.splitext(path)[1].lower()
     if os.path.isdir(path):
         raise InvalidRigError(f"Input '{path}' is a folder with no {', '.join(INPUT_SUFFIXES)} file in it.")
@@ -81,9 +88,88 @@ def load_input(path: str) -> None:
                 if suffix == ".fbx":
                     bpy.ops.import_scene.fbx(filepath=absolute)
                 else:
+                    if not allow_outside_uris:
+                        require_uris_inside(path)
                     bpy.ops.import_scene.gltf(filepath=absolute)
     except RuntimeError as error:
         raise InvalidRigError(f"Cannot read '{path}': {operator_message(error)}") from None
+
+
+# A URI scheme (RFC 3986): "file:", "http:", and a Windows drive letter ("C:") reads as one too.
+_SCHEME = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*:")
+
+
+def gltf_json(path: str) -> dict | None:
+    """The JSON of a .gltf, or of a .glb's first (JSON) chunk; None when it does not parse (the importer then says why)."""
+    try:
+        with open(path, "rb") as handle:
+            content = handle.read()
+    except OSError:
+        return None
+    if content[:4] == b"glTF":
+        if len(content) < 20:
+            return None
+        length, kind = struct.unpack_from("<I4s", content, 12)
+        if kind != b"JSON":
+            return None
+        content = content[20 : 20 + length]
+    try:
+        # json.loads of bytes takes UTF-8 with or without a BOM (and UTF-16/32): at least what the importer takes.
+        found = json.loads(content)
+    except (ValueError, RecursionError):
+        return None
+    return found if isinstance(found, dict) else None
+
+
+def _outside_reason(uri: str, folder: str) -> str | None:
+    """Why the importer would read ``uri`` (an image's or buffer's) from outside ``folder``; None if it stays inside.
+
+    The importer (io_scene_gltf2 io/com/path.py ``uri_to_path``) turns backslashes into '/', percent-decodes once,
+    normalizes and joins with the file's folder: an absolute path, or '..' beyond the folder, leaves it. The raw
+    and the decoded text are both checked, and a symlink inside the folder that points out of it leaves it too.
+    """
+    if uri.startswith("data:"):
+        return None
+    decoded = urllib.parse.unquote(uri)
+    for text in (uri, decoded):
+        if "\\" in text:
+            return "it has a backslash (a Windows folder separator)"
+        if "\x00" in text:
+            return "it has a NUL character"
+        if _SCHEME.match(text):
+            return f"it starts with a scheme or drive letter ('{_SCHEME.match(text).group(0)}'), not a relative path"
+        if text.startswith("/"):
+            return "it is an absolute path"
+    inside = os.path.realpath(folder)
+    target = os.path.realpath(os.path.join(inside, os.path.normpath(decoded)))
+    if os.path.commonpath([inside, target]) != inside:
+        return f"it resolves to '{target}', outside the file's folder '{inside}'"
+    return None
+
+
+def require_uris_inside(path: str) -> None:
+    """InvalidRigError naming the first image or buffer URI of a glTF that leaves its folder.
+
+    An untrusted .gltf could name a private file (an absolute path, '..', 'file:'), and the importer would read
+    its bytes into the scene, where --save-as packs them into the output. data: URIs are fine.
+    """
+    document = gltf_json(path)
+    if document is None:
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    for kind in ("images", "buffers"):
+        entries = document.get(kind)
+        for index, entry in enumerate(entries if isinstance(entries, list) else []):
+            uri = entry.get("uri") if isinstance(entry, dict) else None
+            if not isinstance(uri, str):
+                continue
+            reason = _outside_reason(uri, folder)
+            if reason is not None:
+                raise InvalidRigError(
+                    f"Input '{path}': {kind[:-1]} {index} has URI '{uri}', which leaves the file's folder ({reason}); "
+                    "an untrusted glTF could read a private file into the output this way, so nothing was imported. "
+                    "Move the file into the glTF's folder, or pass --allow-outside-uris if you trust this file."
+                )
 
 
 def targets(scene, names: list[str] | None) -> list:

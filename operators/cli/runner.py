@@ -163,7 +163,7 @@ def _load(run: Run, path: str | None) -> list:
     """Load the file and find the meshes to work on."""
     _require_savable(run, run.input_path)
     if path is not None:
-        inputs.load_input(path)
+        inputs.load_input(path, allow_outside_uris=bool(getattr(run.args, "allow_outside_uris", False)))
     if getattr(run.args, "save", False):
         inputs.require_not_newer(bpy.data.filepath)
     switched = inputs.leave_edit_mode()
