@@ -62,7 +62,7 @@ from ..vblend_addon.parallel import Background, blas_threads
 from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
-from .jobs import ModalJobOperator, StepJob
+from .jobs import Heartbeat, ModalJobOperator, StepJob
 from .names import BAKED_KEYS_PROPERTY, REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
 from .polls import mesh_poll
 from .rig import (
@@ -336,6 +336,8 @@ class _Staging(Transaction):
         self.added_basis = False
         self.animation = compat.CreatedAnimation()  # the action, slot, ... and F-Curves the bake added
         self.fcurves_owner = None  # the channelbag (4.4+) or action (4.2, 4.3) the F-Curves went into
+        self.staged_keys = 0  # keys staged, and of them removed again by a roll-back (its progress)
+        self.unstaged_keys = 0
         active_index = obj.active_shape_key_index
         self.undo_with(lambda: setattr(obj, "active_shape_key_index", active_index))
 
@@ -367,10 +369,13 @@ def _earlier_bake_curves(key: bpy.types.Key, names: list[str]) -> tuple[list, li
     return curves, drivers
 
 
-def _stage_key(obj: bpy.types.Object, staging: _Staging, frame: int, positions: np.ndarray) -> bpy.types.ShapeKey:
+def _stage_key(
+    obj: bpy.types.Object, staging: _Staging, frame: int, positions: np.ndarray, heartbeat: Heartbeat
+) -> bpy.types.ShapeKey:
     """Add one new key under a temporary name (Basis first if missing), logged for rollback.
 
     positions : (V, 3) float32, the frame's deformed positions
+    heartbeat : beaten by the roll-back as it removes the key (thousands of keys take a while)
     """
     if obj.data.shape_keys is None:
         obj.shape_key_add(name=REFERENCE_KEY, from_mix=False)
@@ -384,8 +389,11 @@ def _stage_key(obj: bpy.types.Object, staging: _Staging, frame: int, positions: 
         # against 0.16); and not at all when the bake added the Basis, whose undo clears every key at once.
         if not staging.added_basis:
             obj.shape_key_remove(block)
+            staging.unstaged_keys += 1
+            heartbeat.beat("rolling back: staged keys removed", staging.unstaged_keys, staging.staged_keys)
 
     staging.undo_with(remove_staged)
+    staging.staged_keys += 1
     block.relative_key = reference
     block.value = 0.0  # shape_key_add makes keys at 1.0; at 0 it changes no later frame's input
     bridge.write_shape_key_positions(block, positions)
@@ -485,28 +493,40 @@ def _evaluate_chunk(
         yield
 
 
-def _write_playback(obj: bpy.types.Object, staging: _Staging, staged: list[tuple[bpy.types.ShapeKey, int]], step: int):
+def _write_playback(
+    obj: bpy.types.Object, staging: _Staging, staged: list[tuple[bpy.types.ShapeKey, int]], step: int, heartbeat: Heartbeat
+):
     """Each staged key's value F-Curve (0, 1, 0 around its frame); returns the F-Curves' owner."""
     key = obj.data.shape_keys
     fcurves_owner = _ensure_fcurves_owner(key, staging)
-    for block, frame in staged:
+    for done, (block, frame) in enumerate(staged):
+        heartbeat.beat("playback keyframes written", done, len(staged))
         fcurve = fcurves_owner.fcurves.new(_value_path(block.name))
         staging.animation.fcurves.append(fcurve)
         bridge.write_keyframes(fcurve, *_playback_keyframes(frame, step), interpolation="CONSTANT")
     return fcurves_owner
 
 
-def _commit(obj: bpy.types.Object, fcurves_owner, earlier: list[str], staged, active_name: str | None) -> None:
-    """Drop the earlier bake (keys, F-Curves, drivers), give the staged keys their names; cannot be undone."""
+def _commit(
+    obj: bpy.types.Object, fcurves_owner, earlier: list[str], staged, active_name: str | None, heartbeat: Heartbeat
+) -> None:
+    """Drop the earlier bake (keys, F-Curves, drivers), give the staged keys their names; cannot be undone.
+
+    It does not yield (a cancel must not stop it half way), so it beats the heartbeat: each removal
+    and rename costs time in proportion to the keys there are (20000 keys: about 30 s of renames).
+    """
     key = obj.data.shape_keys
     curves, drivers = _earlier_bake_curves(key, earlier)
-    for fcurve in curves:
+    for done, fcurve in enumerate(curves):
+        heartbeat.beat("committing: earlier F-Curves removed", done, len(curves))
         fcurves_owner.fcurves.remove(fcurve)
     for fcurve in drivers:
         key.animation_data.drivers.remove(fcurve)
-    for name in earlier:
+    for done, name in enumerate(earlier):
+        heartbeat.beat("committing: earlier baked keys removed", done, len(earlier))
         obj.shape_key_remove(key.key_blocks[name])
-    for block, frame in staged:
+    for done, (block, frame) in enumerate(staged):
+        heartbeat.beat("committing: baked keys renamed", done, len(staged))
         block.name = baked_key_name(frame)
     key[BAKED_KEYS_PROPERTY] = [baked_key_name(frame) for _block, frame in staged]
     index = key.key_blocks.find(active_name) if active_name is not None else -1
@@ -520,6 +540,7 @@ def _bake_steps(
     step: int,
     disable_modifier: bool,
     chunk: int,
+    heartbeat: Heartbeat,
 ) -> Generator[None, None, BakeResult]:
     """The bake as a generator: yields after each frame evaluated and each key staged (2N yields).
 
@@ -570,19 +591,19 @@ def _bake_steps(
                 _require_finite(obj, batch, buffer[: len(batch)])
                 for j, frame in enumerate(batch):
                     started = time.perf_counter()
-                    staged.append((_stage_key(obj, staging, frame, buffer[j]), frame))
+                    staged.append((_stage_key(obj, staging, frame, buffer[j], heartbeat), frame))
                     counters["write"] += time.perf_counter() - started
                     yield
             del buffer
         started = time.perf_counter()
-        fcurves_owner = _write_playback(obj, staging, staged, step)
+        fcurves_owner = _write_playback(obj, staging, staged, step, heartbeat)
         before = rig.modifiers_before.names if rig.modifiers_before is not None else ()
         disabled = _disable_armature_modifiers(obj, staging, before) if disable_modifier else []
     except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()
         raise
 
-    _commit(obj, fcurves_owner, earlier, staged, active_name)
+    _commit(obj, fcurves_owner, earlier, staged, active_name, heartbeat)
     counters["write"] += time.perf_counter() - started
 
     if disable_modifier and any(d.modifier is None for d in deforming_armatures(obj)):
@@ -636,8 +657,10 @@ class BakeJob(StepJob):
         )
         self.obj = obj
         self.frames = list(frames)
-        steps = _bake_steps(obj, scene, self.frames, step, disable_modifier, chunk_frames(vertex_count, len(self.frames), chunk))
-        super().__init__(steps, 2 * len(self.frames), label=f"Bake Shape Keys '{obj.name}'")
+        heartbeat = Heartbeat(f"Bake Shape Keys '{obj.name}'")
+        chunk = chunk_frames(vertex_count, len(self.frames), chunk)
+        steps = _bake_steps(obj, scene, self.frames, step, disable_modifier, chunk, heartbeat)
+        super().__init__(steps, 2 * len(self.frames), label=heartbeat.label, heartbeat=heartbeat)
 
 
 def bake_shape_keys(

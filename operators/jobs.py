@@ -29,7 +29,7 @@ from ..vblend_addon.errors import VBlendError
 from ..vblend_addon.parallel import stoppable
 from .common import guarded
 
-__all__ = ["Offload", "StepJob", "run_steps", "ModalJobOperator"]
+__all__ = ["Offload", "Heartbeat", "StepJob", "run_steps", "ModalJobOperator"]
 
 Steps = Generator["Offload | None", object, object]
 
@@ -72,6 +72,46 @@ class _Worker(threading.Thread):
             self.error = error
 
 
+class Heartbeat:
+    """Headless, says how far a job is on stderr, at most once every `HEADLESS_PROGRESS_SECONDS`.
+
+    `StepJob.run` beats after each step; a step that is long by itself and must
+    not yield (the bake's commit, which cannot stop half way, its keyframes and
+    its roll-back, thousands of keys each) beats inside its loop with what it is
+    doing: ``beat("renaming the baked keys", 500, 20000)``. Checking the clock
+    is all a beat costs when nothing is due.
+    """
+
+    def __init__(self, label: str = ""):
+        self.label = label
+        self.job: StepJob | None = None  # its done / total go in the line
+        self._started: float | None = None  # None: not running headless through run(), beats say nothing
+        self._said = 0.0
+
+    def start(self) -> None:
+        if bpy.app.background:
+            self._started = self._said = time.monotonic()
+
+    def stop(self) -> None:
+        self._started = None
+
+    def beat(self, phase: str = "", done: int = 0, total: int = 0) -> None:
+        """A progress line if one is due; ``phase`` (with ``done`` of ``total``) says what the step is doing."""
+        if self._started is None or time.monotonic() - self._said < HEADLESS_PROGRESS_SECONDS:
+            return
+        self._said = time.monotonic()
+        what = f"{self.label}: " if self.label else ""
+        steps = f"{self.job.done} of {self.job.total} steps ({100 * self.job.done // self.job.total}%), " if self.job else ""
+        line = f"vblend: {what}{steps}{self._said - self._started:.0f} s"
+        if phase:
+            line += f"; {phase}" + (f": {done} of {total}" if total else "")
+        try:
+            sys.stderr.write(line + "\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass  # a closed stderr must not stop the job
+
+
 class StepJob:
     """One operation in steps (see the module docstring).
 
@@ -79,11 +119,21 @@ class StepJob:
     done     : the steps taken so far
     threaded : run `Offload` work on a worker thread (the modal path sets it)
     label    : what the job is, for the headless progress line ("Verify 'Body'")
+    heartbeat: the `Heartbeat` its steps beat inside long loops (made here when not given)
     """
 
-    def __init__(self, steps: Steps, total: int, result_of: Callable[[object], object] | None = None, label: str = ""):
+    def __init__(
+        self,
+        steps: Steps,
+        total: int,
+        result_of: Callable[[object], object] | None = None,
+        label: str = "",
+        heartbeat: Heartbeat | None = None,
+    ):
         self.total = max(1, int(total))
         self.label = label
+        self.heartbeat = heartbeat if heartbeat is not None else Heartbeat(label)
+        self.heartbeat.job = self
         self.done = 0
         self.result = None
         self.finished = False
@@ -148,26 +198,17 @@ class StepJob:
 
         Headless, a long run also writes a progress line to stderr every `HEADLESS_PROGRESS_SECONDS`.
         """
-        started = time.monotonic()
-        said = started
-        while not self.step():
-            if self.waiting:
-                self._worker.join()
-            if progress is not None:
-                progress(self.done)
-            if bpy.app.background and time.monotonic() - said >= HEADLESS_PROGRESS_SECONDS:
-                said = time.monotonic()
-                self._say_progress(said - started)
-        return self.result
-
-    def _say_progress(self, seconds: float) -> None:
-        what = f"{self.label}: " if self.label else ""
-        line = f"vblend: {what}{self.done} of {self.total} steps ({100 * self.done // self.total}%), {seconds:.0f} s\n"
+        self.heartbeat.start()
         try:
-            sys.stderr.write(line)
-            sys.stderr.flush()
-        except (OSError, ValueError):
-            pass  # a closed stderr must not stop the job
+            while not self.step():
+                if self.waiting:
+                    self._worker.join()
+                if progress is not None:
+                    progress(self.done)
+                self.heartbeat.beat()
+        finally:
+            self.heartbeat.stop()
+        return self.result
 
     def cancel(self) -> None:
         """Stop and unwind: the scene is as before the job. Nothing happens once it has finished."""

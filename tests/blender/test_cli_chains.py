@@ -272,7 +272,7 @@ def test_a_long_step_says_how_far_it_is_on_stderr(vb, cli, tmp_path, capsys, mon
     err = capsys.readouterr().err.splitlines()
     for label in ("Verify", "Bake Shape Keys"):
         said = [line for line in err if line.startswith(f"vblend: {label} '")]
-        assert said and all(re.search(r"': \d+ of \d+ steps \(\d+%\), \d+ s$", line) for line in said), err
+        assert said and all(re.search(r"': \d+ of \d+ steps \(\d+%\), \d+ s(; .+)?$", line) for line in said), err
 
 
 def test_a_batch_ends_with_a_summary_line(vb, cli, tmp_path, capsys):
