@@ -73,6 +73,7 @@ from .rig import (
     read_rig,
     require_editable,
     require_mesh,
+    require_render_as_viewport,
     resolve_frames,
 )
 from .transaction import Transaction
@@ -647,6 +648,8 @@ class BakeJob(StepJob):
         chunk: int | None = None,
     ):
         _check_bakeable(obj)
+        if disable_modifier:  # the render after the bake must show what it showed before
+            require_render_as_viewport(obj)
         require_no_time_remapping(scene, "Bake Shape Keys")
         if not frames:
             raise InvalidRigError("No frames to bake.")

@@ -57,6 +57,7 @@ __all__ = [
     "require_finite_positions",
     "require_one_skeleton",
     "require_one_weighted_armature",
+    "require_render_as_viewport",
     "resolve_frames",
 ]
 
@@ -647,6 +648,32 @@ class _ModifiersBefore:
                 "vertices the mesh does not have, which vblend cannot read vertex for vertex. Move them after "
                 "the Armature modifier or disable them in the viewport."
             )
+
+
+def require_render_as_viewport(obj: bpy.types.Object) -> None:
+    """UnsupportedFeatureError naming a modifier, up to the last Armature modifier, shown in only one of viewport and render.
+
+    For the bake's Turn Off Armature: the baked keys hold what the viewport
+    shows, and the bake then turns the Armature modifiers and the modifiers
+    before them off in both. A modifier before the armature shown in the
+    render only would then act on the baked frames, after the armature (a
+    render-only Displace moved the render 3.1% of the diagonal); one shown in
+    the viewport only would be baked in, and the render would show it where
+    it did not. An Armature modifier shown in one of them only is the same.
+    """
+    stack = list(obj.modifiers)
+    last = max((i for i, m in enumerate(stack) if m.type == "ARMATURE"), default=-1)
+    for m in stack[: last + 1]:
+        if m.show_viewport == m.show_render:
+            continue
+        shown, hidden = ("render", "viewport") if m.show_render else ("viewport", "render")
+        what = f"Armature modifier '{m.name}'" if m.type == "ARMATURE" else f"modifier '{m.name}' ({m.type}), before the Armature modifier,"
+        raise UnsupportedFeatureError(
+            f"Mesh '{obj.name}': {what} is shown in the {shown} but not in the {hidden}. The bake holds what the "
+            "viewport shows, and Turn Off Armature then turns the armature and the modifiers before it off in both, "
+            "so the render would no longer show what it showed before the bake. Show it in both or in neither "
+            "(Show in Viewport, Show in Renders), or bake without Turn Off Armature."
+        )
 
 
 def no_armature_error(obj: bpy.types.Object) -> InvalidRigError:

@@ -13,10 +13,15 @@
 
 from __future__ import annotations
 
+import json
 import re
+import subprocess
 
 import bpy
+import numpy as np
 import pytest
+from cli_lines import validate_cli_line
+from scene_tools import subprocess_env, vblend_command
 
 FRAMES = list(range(1, 25))
 
@@ -93,3 +98,117 @@ def test_the_command_lines_bake_says_how_far_its_commit_is(vb, tube, tmp_path, m
     lines = _progress_lines(capsys.readouterr().err.splitlines(), name)
     phases = {re.sub(r"^(committing|rolling back): |: \d+ of \d+$", "", line.split("; ", 1)[1]) for line in lines if "; " in line}
     assert {"playback keyframes written", "baked keys renamed"} <= phases, lines
+
+
+# --- 13. the render after a bake with Turn Off Armature ------------------------------------------
+
+
+def render_positions(obj, frame: int) -> np.ndarray:
+    """(V, 3) float32: the evaluated mesh as the render sees it at ``frame`` (each modifier's Show in Renders).
+
+    Headless bpy evaluates the viewport depsgraph only, so each modifier's viewport flag is set to its
+    render flag for the read, then put back.
+    """
+    saved = [(m, m.show_viewport) for m in obj.modifiers]
+    try:
+        for m in obj.modifiers:
+            m.show_viewport = m.show_render
+        bpy.context.scene.frame_set(frame)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        depsgraph.update()
+        mesh = obj.evaluated_get(depsgraph).data
+        positions = np.empty(len(mesh.vertices) * 3, np.float32)
+        mesh.vertices.foreach_get("co", positions)
+        return positions.reshape(-1, 3)
+    finally:
+        for m, shown in saved:
+            m.show_viewport = shown
+
+
+def displace_first(obj, viewport: bool, render: bool):
+    """A Displace modifier (no texture: along the normals) at the top of the stack, before the armature."""
+    mod = obj.modifiers.new("Displace", "DISPLACE")
+    mod.strength = 0.4
+    mod.show_viewport, mod.show_render = viewport, render
+    obj.modifiers.move(len(obj.modifiers) - 1, 0)
+    return mod
+
+
+def stack_state(obj) -> list:
+    keys = obj.data.shape_keys
+    return [[(m.name, m.show_viewport, m.show_render) for m in obj.modifiers], keys.key_blocks.keys() if keys else []]
+
+
+@pytest.mark.parametrize(
+    ("where", "viewport", "render", "shown"),
+    [
+        ("before", False, True, "render but not in the viewport"),
+        ("before", True, False, "viewport but not in the render"),
+        ("armature", True, False, "viewport but not in the render"),
+    ],
+    ids=["render-only Displace", "viewport-only Displace", "viewport-only Armature"],
+)
+def test_turn_off_armature_refuses_a_stack_the_render_shows_otherwise(vb, tube, where, viewport, render, shown):
+    obj, _arm = tube
+    if where == "before":
+        name = displace_first(obj, viewport, render).name
+        what = f"modifier '{name}' (DISPLACE), before the Armature modifier,"
+    else:
+        mod = next(m for m in obj.modifiers if m.type == "ARMATURE")
+        mod.show_viewport, mod.show_render = viewport, render
+        what = f"Armature modifier '{mod.name}'"
+    before = stack_state(obj)
+    render_before = render_positions(obj, 7)
+    with pytest.raises(vb.vblend_addon.errors.UnsupportedFeatureError) as refused:
+        vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True)
+    assert f"Mesh '{obj.name}': {what} is shown in the {shown}." in str(refused.value)
+    assert stack_state(obj) == before
+    # The operator refuses the same way (CANCELLED, nothing written).
+    with pytest.raises(RuntimeError, match=re.escape(what)):
+        bpy.ops.vblend.bake_shape_keys(use_action_range=False, frame_start=1, frame_end=24, disable_modifier=True)
+    assert stack_state(obj) == before
+    np.testing.assert_array_equal(render_positions(obj, 7), render_before)
+    # Without Turn Off Armature nothing is switched off, and the bake runs.
+    vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES).run()
+
+
+def test_turn_off_armature_keeps_what_the_render_shows(vb, tube):
+    """The point of the refusal: where it bakes, the render after the bake equals Blender's render before."""
+    obj, _arm = tube
+    displace_first(obj, True, True)
+    obj.modifiers.new("Subdivision", "SUBSURF").show_viewport = False  # after the armature: it acts on both sides
+    before = {frame: render_positions(obj, frame) for frame in (1, 9, 17, 24)}
+    vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True).run()
+    for frame, positions in before.items():
+        np.testing.assert_allclose(render_positions(obj, frame), positions, atol=2e-5, err_msg=f"frame {frame}")
+
+
+def _saved_displaced_tube(vb, path, viewport: bool, render: bool):
+    bpy.ops.wm.read_homefile(use_empty=True)
+    obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=2)
+    displace_first(obj, viewport, render)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return obj.name
+
+
+def test_the_command_line_refuses_it_with_one_process_and_with_jobs(vb, tmp_path):
+    render_only = tmp_path / "render_only.blend"
+    name = _saved_displaced_tube(vb, render_only, False, True)
+    viewport_only = tmp_path / "viewport_only.blend"
+    _saved_displaced_tube(vb, viewport_only, True, False)
+    plain = tmp_path / "plain.blend"
+    _saved_displaced_tube(vb, plain, True, True)
+    results = {}
+    for jobs in ("1", "2"):
+        argv = ["bake", "--frames", "1:4", "--disable-modifier", "--jobs", jobs, "--json", "-", str(render_only), str(viewport_only), str(plain)]
+        result = subprocess.run(
+            vblend_command(*argv), capture_output=True, text=True, env=subprocess_env(), cwd=tmp_path, timeout=600, check=False
+        )
+        assert result.returncode == 2, result.stderr[-3000:]
+        lines = [validate_cli_line(json.loads(text)) for text in result.stdout.splitlines()]
+        results[jobs] = [(line["file"], line["exit_code"], line["error"]) for line in lines]
+    assert results["1"] == results["2"]
+    (_, code_r, error_r), (_, code_v, error_v), (_, code_p, error_p) = results["1"]
+    assert (code_r, code_v, code_p) == (2, 2, 0)
+    assert f"Mesh '{name}': modifier 'Displace' (DISPLACE), before the Armature modifier, is shown in the render but not in the viewport" in error_r
+    assert "is shown in the viewport but not in the render" in error_v and error_p is None
