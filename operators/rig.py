@@ -48,6 +48,8 @@ __all__ = [
     "deform_group_names",
     "deformed_meshes",
     "deforming_armatures",
+    "driver_label",
+    "drivers_not_run",
     "envelope_weights",
     "read_rig",
     "require_mesh",
@@ -674,6 +676,53 @@ def require_render_as_viewport(obj: bpy.types.Object) -> None:
             "so the render would no longer show what it showed before the bake. Show it in both or in neither "
             "(Show in Viewport, Show in Renders), or bake without Turn Off Armature."
         )
+
+
+def drivers_not_run() -> list[dict]:
+    """The Python drivers of the open file whose last evaluation failed, each as a dict for the CLI's line.
+
+    returns : [{"owner": "Object 'Rig'", "data_path": 'pose.bones["Bone.001"].rotation_euler',
+               "index": 0, "expression": "bend(var)"}] in bpy.data order
+
+    A scripted expression that Blender's own simple-expression evaluator
+    cannot take runs in Python; with scripts off (auto-run disabled, as the
+    command line opens files) Blender runs only a restricted set, and a name
+    the file's own script registers in ``bpy.app.driver_namespace`` (a Rigify
+    rig's) is refused: the driven value keeps its last value and Blender
+    marks the driver invalid (``is_valid``; it clears the mark when the
+    driver runs again). Only "Error in PyDriver" on stderr said so.
+    """
+    bpy.context.evaluated_depsgraph_get()  # evaluated, so each driver's is_valid is this file's
+    found = []
+    for collection in _ANIMATABLE_DATA:
+        for datablock in getattr(bpy.data, collection, ()):
+            animation = getattr(datablock, "animation_data", None)
+            if animation is None:
+                continue
+            for fcurve in animation.drivers:
+                driver = fcurve.driver
+                if driver.type == "SCRIPTED" and not driver.is_simple_expression and not driver.is_valid:
+                    found.append(
+                        {
+                            "owner": f"{datablock.bl_rna.name} '{datablock.name_full}'",
+                            "data_path": fcurve.data_path,
+                            "index": fcurve.array_index,
+                            "expression": driver.expression,
+                        }
+                    )
+    return found
+
+
+# The bpy.data collections whose datablocks can hold drivers that change what a deformed mesh shows.
+_ANIMATABLE_DATA = (
+    "objects", "armatures", "meshes", "shape_keys", "lattices", "curves", "node_groups", "textures",
+    "scenes", "materials", "cameras", "lights", "worlds", "collections",
+)  # fmt: skip
+
+
+def driver_label(driver: dict) -> str:
+    """One driver of `drivers_not_run` as people read it: owner, data path with its index, expression."""
+    return f"{driver['owner']} {driver['data_path']}[{driver['index']}] = '{driver['expression']}'"
 
 
 def no_armature_error(obj: bpy.types.Object) -> InvalidRigError:

@@ -167,6 +167,12 @@ def _chain_parser(name: str, chain: list[verbs.Verb]) -> _Parser:
         action="store_true",
         help="import a .gltf/.glb whose images or buffers name files outside its folder (refused otherwise)",
     )
+    common.add_argument(
+        "--enable-autoexec",
+        action="store_true",
+        help="open .blend files with their scripts on (Python drivers, registered text blocks), as blender -y does; "
+        "only for files you trust",
+    )
     common.add_argument("--jobs", type=_jobs_value, default=1, metavar="N", help="files run in N worker processes")
     common.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # read FILEs from stdin (--jobs)
     common.add_argument(

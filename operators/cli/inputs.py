@@ -19,12 +19,13 @@ import bpy
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from .. import files
 from ..common import stderr_kept_on_success, traceback_error_line
-from ..rig import deformed_meshes, require_present
+from ..rig import deformed_meshes, driver_label, require_present
 
 __all__ = [
     "INPUT_SUFFIXES",
     "load_input",
     "require_uris_inside",
+    "require_drivers_ran",
     "expand_inputs",
     "targets",
     "blend_file_version",
@@ -61,10 +62,11 @@ def expand_inputs(arguments: list[str]) -> list[str]:
     return expanded
 
 
-def load_input(path: str, allow_outside_uris: bool = False) -> None:
+def load_input(path: str, allow_outside_uris: bool = False, enable_autoexec: bool = False) -> None:
     """Make ``path`` the current file: open a .blend (no scripts, no UI) or import a glTF/FBX into an empty file.
 
     allow_outside_uris : import a glTF whose images or buffers name files outside its folder (`require_uris_inside`)
+    enable_autoexec    : open a .blend with its scripts on (registered text blocks, Python drivers), as ``blender -y``
     """
     suffix = os.path.splitext(path)[1].lower()
     if os.path.isdir(path):
@@ -81,7 +83,7 @@ def load_input(path: str, allow_outside_uris: bool = False) -> None:
     absolute = os.path.abspath(path)
     try:
         if suffix == ".blend":
-            bpy.ops.wm.open_mainfile(filepath=absolute, load_ui=False, use_scripts=False)
+            bpy.ops.wm.open_mainfile(filepath=absolute, load_ui=False, use_scripts=enable_autoexec)
         else:
             bpy.ops.wm.read_homefile(use_empty=True)
             with stderr_kept_on_success():
@@ -170,6 +172,38 @@ def require_uris_inside(path: str) -> None:
                     "an untrusted glTF could read a private file into the output this way, so nothing was imported. "
                     "Move the file into the glTF's folder, or pass --allow-outside-uris if you trust this file."
                 )
+
+
+def require_drivers_ran(drivers: list[dict], path: str | None, enable_autoexec: bool) -> str | None:
+    """InvalidRigError naming the Python drivers that could not run because scripts were off; else a warning or None.
+
+    drivers : `rig.drivers_not_run` of the file just loaded (``path``; None: the file Blender opened)
+
+    Verify would pass such a rig (Blender and vblend both see the stuck pose),
+    but the pose is not the one the artist made, so every verb refuses it.
+    vblend cannot tell which poses a driver reaches (through constraints,
+    other objects), so any such driver of the file counts. With the file's
+    scripts on (--enable-autoexec, or ``blender -y`` for the open file) a
+    driver whose Python still fails is Blender's own result: named, not refused.
+    """
+    if not drivers:
+        return None
+    names = "; ".join(driver_label(d) for d in drivers[:5]) + (f"; and {len(drivers) - 5} more" if len(drivers) > 5 else "")
+    count = f"{len(drivers)} Python driver{'s' if len(drivers) > 1 else ''}"
+    where = f"'{path}'" if path is not None else "the open file"
+    scripts_on = enable_autoexec if path is not None else not bpy.app.autoexec_fail
+    if scripts_on:
+        return f"{where}: {count} failed in Blender's own evaluation (Error in PyDriver), so the poses they drive keep their last value: {names}"
+    how = (
+        "pass --enable-autoexec to run the file's scripts, if you trust it (they run with your permissions)"
+        if path is not None
+        else "start Blender with -y (--enable-autoexec) to run the file's scripts, if you trust it"
+    )
+    raise InvalidRigError(
+        f"{where}: {count} could not run, because the file's scripts are off (auto-run disabled): {names}. "
+        f"What they drive keeps its last value, so the pose is not the one the artist made; nothing was run on "
+        f"this file: {how}."
+    )
 
 
 def targets(scene, names: list[str] | None) -> list:

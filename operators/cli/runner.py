@@ -21,6 +21,7 @@ import bpy
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from ...vblend_addon.reports import stamped_report
 from .. import files, verbs
+from ..rig import drivers_not_run
 from . import inputs
 from .grammar import Request, output_format, vblend_version
 from .output import Interrupted, raise_if_interrupted, same_file, say
@@ -45,6 +46,7 @@ class Run:
     input_path: str = ""  # the file being processed, for {stem} ("" for an unsaved open file)
     under_way: bool = False  # a file is being processed and its line is not written yet
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an output
+    drivers_not_run: list[dict] = field(default_factory=list)  # this file's Python drivers that failed (rig.drivers_not_run)
 
     @property
     def args(self) -> argparse.Namespace:
@@ -162,8 +164,14 @@ def _require_savable(run: Run, path: str) -> None:
 def _load(run: Run, path: str | None) -> list:
     """Load the file and find the meshes to work on."""
     _require_savable(run, run.input_path)
+    run.drivers_not_run = []
+    enable_autoexec = bool(getattr(run.args, "enable_autoexec", False))
     if path is not None:
-        inputs.load_input(path, allow_outside_uris=bool(getattr(run.args, "allow_outside_uris", False)))
+        inputs.load_input(path, allow_outside_uris=bool(getattr(run.args, "allow_outside_uris", False)), enable_autoexec=enable_autoexec)
+    run.drivers_not_run = drivers_not_run()
+    warning = inputs.require_drivers_ran(run.drivers_not_run, path, enable_autoexec)
+    if warning:
+        say(f"vblend: warning: {warning}", error=True)
     if getattr(run.args, "save", False):
         inputs.require_not_newer(bpy.data.filepath)
     switched = inputs.leave_edit_mode()
@@ -239,6 +247,8 @@ def process_file(run: Run, path: str | None) -> dict:
                 say(f"vblend: {error}", error=True)
                 line.update(exit_code=EXIT_BAD_INPUT, error=str(error))
     line["passed"] = line["exit_code"] == EXIT_PASSED
+    if run.drivers_not_run:
+        line["drivers_not_run"] = run.drivers_not_run
     line["objects"] = steps[0]["objects"] if len(chain) == 1 else _objects_summary(steps)
     line["steps"] = steps
     line["seconds"] = round(time.perf_counter() - started, 3)

@@ -212,3 +212,111 @@ def test_the_command_line_refuses_it_with_one_process_and_with_jobs(vb, tmp_path
     assert (code_r, code_v, code_p) == (2, 2, 0)
     assert f"Mesh '{name}': modifier 'Displace' (DISPLACE), before the Armature modifier, is shown in the render but not in the viewport" in error_r
     assert "is shown in the viewport but not in the render" in error_v and error_p is None
+
+
+# --- 14. Python drivers that cannot run ----------------------------------------------------------
+
+BEND = "vb_bend(f / 10)"
+
+
+def saved_pydriver_tube(vb, path, registered: bool = True, expression: str = BEND):
+    """A tube whose middle bone's X rotation is driven by a function its own text block registers (Rigify's way).
+
+    Returns (mesh name, armature name). With ``registered`` False the text block does not register it (a broken rig).
+    """
+    bpy.ops.wm.read_homefile(use_empty=True)
+    obj, arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=2)
+    text = bpy.data.texts.new("rig_ui.py")
+    text.write("import bpy\n\ndef vb_bend(x):\n    return 0.5 * x + 0.2\n\n")
+    if registered:
+        text.write("bpy.app.driver_namespace['vb_bend'] = vb_bend\n")
+    text.use_module = True  # run when the file loads, if scripts are allowed
+    bone = arm.pose.bones[1]
+    bone.rotation_mode = "XYZ"
+    driver = bone.driver_add("rotation_euler", 0).driver
+    driver.type = "SCRIPTED"
+    variable = driver.variables.new()
+    variable.name, variable.type = "f", "SINGLE_PROP"
+    variable.targets[0].id_type = "SCENE"
+    variable.targets[0].id = bpy.context.scene
+    variable.targets[0].data_path = "frame_current"
+    driver.expression = expression
+    # A simple expression (Blender's own evaluator) and a safe one (restricted Python) run with scripts off.
+    arm.pose.bones[2].driver_add("location", 1).driver.expression = "0.1 * 2"
+    arm.pose.bones[2].driver_add("rotation_euler", 2).driver.expression = "max([frame, 2]) * 0.01"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    names = obj.name, arm.name
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return names
+
+
+def test_a_driver_that_cannot_run_is_named_and_refused(vb, tmp_path, capsys):
+    blend = tmp_path / "pydriver.blend"
+    mesh, arm = saved_pydriver_tube(vb, blend)
+    lines = tmp_path / "lines.jsonl"
+    assert vb.operators.cli.main(["verify", "--frames", "1:5", "--json", str(lines), str(blend)]) == 2
+    [line] = [validate_cli_line(json.loads(row)) for row in lines.read_text().splitlines()]
+    expected = {"owner": f"Object '{arm}'", "data_path": 'pose.bones["Bone.001"].rotation_euler', "index": 0, "expression": BEND}
+    assert line["drivers_not_run"] == [expected]  # the simple and the restricted one ran
+    assert line["passed"] is False and line["exit_code"] == 2
+    label = f"""Object '{arm}' pose.bones["Bone.001"].rotation_euler[0] = '{BEND}'"""
+    assert f"'{blend}': 1 Python driver could not run, because the file's scripts are off" in line["error"]
+    assert label in line["error"] and "--enable-autoexec" in line["error"]
+    assert label in capsys.readouterr().err
+    assert [step["status"] for step in line["steps"]] == ["not run"]
+
+
+def test_enable_autoexec_runs_the_files_scripts_and_the_pose_is_the_artists(vb, tmp_path, capsys):
+    blend = tmp_path / "pydriver.blend"
+    mesh, arm = saved_pydriver_tube(vb, blend)
+    lines = tmp_path / "lines.jsonl"
+    assert vb.operators.cli.main(["verify", "--frames", "1:5", "--enable-autoexec", "--json", str(lines), str(blend)]) == 0
+    [line] = [validate_cli_line(json.loads(row)) for row in lines.read_text().splitlines()]
+    assert line["passed"] and "drivers_not_run" not in line
+    # The bone moved as the file's function says (what the artist's Blender shows), not stuck at its rest value.
+    bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False, use_scripts=True)
+    bpy.context.scene.frame_set(5)
+    assert bpy.data.objects[arm].pose.bones[1].rotation_euler[0] == pytest.approx(0.5 * 0.5 + 0.2)
+    bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False, use_scripts=False)
+    bpy.context.scene.frame_set(5)
+    assert bpy.data.objects[arm].pose.bones[1].rotation_euler[0] != pytest.approx(0.5 * 0.5 + 0.2)
+
+
+def test_with_scripts_on_a_driver_whose_python_fails_is_named_but_not_refused(vb, tmp_path, capsys):
+    """Blender's own evaluation fails too, with the file's scripts run: that is the file as its artist sees it."""
+    blend = tmp_path / "broken.blend"
+    mesh, arm = saved_pydriver_tube(vb, blend, registered=False)
+    lines = tmp_path / "lines.jsonl"
+    assert vb.operators.cli.main(["verify", "--frames", "1:5", "--enable-autoexec", "--json", str(lines), str(blend)]) == 0
+    [line] = [validate_cli_line(json.loads(row)) for row in lines.read_text().splitlines()]
+    assert [d["expression"] for d in line["drivers_not_run"]] == [BEND] and line["passed"]
+    assert "vblend: warning: " in capsys.readouterr().err
+
+
+def test_every_verb_refuses_it_with_one_process_and_with_jobs(vb, tmp_path):
+    first = tmp_path / "a.blend"
+    _mesh, arm = saved_pydriver_tube(vb, first)
+    second = tmp_path / "b.blend"
+    saved_pydriver_tube(vb, second)
+    plain = tmp_path / "plain.blend"
+    _saved_displaced_tube(vb, plain, True, True)
+    results = {}
+    for jobs in ("1", "2"):
+        argv = ["limit,bake", "--frames", "1:4", "--jobs", jobs, "--json", "-", str(first), str(second), str(plain)]
+        result = subprocess.run(
+            vblend_command(*argv), capture_output=True, text=True, env=subprocess_env(), cwd=tmp_path, timeout=600, check=False
+        )
+        assert result.returncode == 2, result.stderr[-3000:]
+        lines = [validate_cli_line(json.loads(text)) for text in result.stdout.splitlines()]
+        results[jobs] = [(line["file"], line["exit_code"], line["error"], line.get("drivers_not_run")) for line in lines]
+        assert result.stderr.count("could not run, because the file's scripts are off") == 2
+    assert results["1"] == results["2"]
+    assert [code for _file, code, _error, _drivers in results["1"]] == [2, 2, 0]
+    assert results["1"][0][3] == [{"owner": f"Object '{arm}'", "data_path": 'pose.bones["Bone.001"].rotation_euler', "index": 0, "expression": BEND}]
+    # With the option both processes run the scripts and pass.
+    for jobs in ("1", "2"):
+        argv = ["verify", "--frames", "1:4", "--enable-autoexec", "--jobs", jobs, "--json", "-", str(first), str(second)]
+        result = subprocess.run(
+            vblend_command(*argv), capture_output=True, text=True, env=subprocess_env(), cwd=tmp_path, timeout=600, check=False
+        )
+        assert result.returncode == 0, result.stderr[-3000:]
