@@ -81,6 +81,8 @@ def load_input(path: str, allow_outside_uris: bool = False, enable_autoexec: boo
         # Blender's own messages for it mislead ("ASCII FBX files are not supported").
         raise InvalidRigError(f"Input '{path}' is empty (0 bytes).")
     absolute = os.path.abspath(path)
+    if suffix in (".gltf", ".glb") and not allow_outside_uris:
+        require_uris_inside(path)  # before the importer opens anything
     try:
         if suffix == ".blend":
             bpy.ops.wm.open_mainfile(filepath=absolute, load_ui=False, use_scripts=enable_autoexec)
@@ -90,8 +92,6 @@ def load_input(path: str, allow_outside_uris: bool = False, enable_autoexec: boo
                 if suffix == ".fbx":
                     bpy.ops.import_scene.fbx(filepath=absolute)
                 else:
-                    if not allow_outside_uris:
-                        require_uris_inside(path)
                     bpy.ops.import_scene.gltf(filepath=absolute)
     except RuntimeError as error:
         raise InvalidRigError(f"Cannot read '{path}': {operator_message(error)}") from None

@@ -98,7 +98,7 @@ def test_an_image_uri_leaving_the_folder_is_refused_by_name(vb, cli, rigs_dir, l
         cli.inputs.load_input(str(gltf))
     message = str(refused.value)
     assert f"Input '{gltf}'" in message and f"image 0 has URI '{uri}'" in message and "--allow-outside-uris" in message
-    # Nothing was imported (the importer never ran): the empty scene of the refusal, no image.
+    # Nothing was imported (the importer never ran): no image.
     assert not any(image.filepath for image in bpy.data.images)
 
 

@@ -320,3 +320,15 @@ def test_every_verb_refuses_it_with_one_process_and_with_jobs(vb, tmp_path):
             vblend_command(*argv), capture_output=True, text=True, env=subprocess_env(), cwd=tmp_path, timeout=600, check=False
         )
         assert result.returncode == 0, result.stderr[-3000:]
+
+
+def test_the_open_file_is_refused_when_blender_opened_it_with_scripts_off(vb, tmp_path, capsys):
+    """``blender -b rig.blend --command vblend verify``: the open file; without -y its scripts were off."""
+    blend = tmp_path / "pydriver.blend"
+    saved_pydriver_tube(vb, blend)
+    bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False, use_scripts=False)
+    assert vb.operators.cli.main(["verify", "--frames", "1:3"]) == 2
+    err = capsys.readouterr().err
+    assert "the open file: 1 Python driver could not run" in err and "start Blender with -y" in err
+    bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False, use_scripts=True)  # blender -y
+    assert vb.operators.cli.main(["verify", "--frames", "1:3"]) == 0
