@@ -156,26 +156,87 @@ def require_not_newer(path: str) -> None:
 
 
 def leave_edit_mode() -> list[str]:
-    """Switch every object of a file saved in Edit (or another) mode to Object Mode; their names.
+    """Switch every object of a file saved in Edit, Pose, Sculpt or a paint mode to Object Mode; their names.
 
-    A shell user cannot leave Edit Mode; the file on disk changes only with --save.
+    A shell user cannot leave a mode; the file on disk changes only with --save.
+    ``mode_set`` leaves the view layer's active object whatever a context
+    override names (bpy 5.0.1 left an armature in Pose Mode under
+    ``temp_override(active_object=...)``), so each object is made active in
+    turn; one call leaves every object sharing its mode (Edit Mode of several
+    meshes, Pose Mode of several armatures). The active object, the selection
+    and Disable in Viewports are put back afterwards.
+
+    Pose Mode is left as it is on an object that this view layer does not hold
+    (an excluded collection, another scene) or that cannot be edited (linked
+    data): it changes nothing vblend reads, Blender deforms with the pose in
+    either mode. Blender itself keeps no other mode on such objects when it
+    opens a file.
     """
     view_layer = bpy.context.view_layer
     busy = [o for o in bpy.data.objects if o.mode != "OBJECT"]
     if not busy:
         return []
-    for _attempt in range(len(busy)):  # one call per mode in use (Edit of several meshes, Pose, ...)
-        visible = [o for o in busy if o.mode != "OBJECT" and o.name in view_layer.objects]
-        if not visible:
-            break
-        with bpy.context.temp_override(
-            active_object=visible[0], object=visible[0], selected_objects=visible, selected_editable_objects=visible
-        ):
-            bpy.ops.object.mode_set(mode="OBJECT")
-    still = [o.name for o in busy if o.mode != "OBJECT"]
-    if still:
-        raise InvalidRigError(f"Cannot switch {', '.join(repr(n) for n in still)} to Object Mode.")
-    return [o.name for o in busy]
+    active = view_layer.objects.active
+    selected = {o.as_pointer(): o.select_get() for o in view_layer.objects}
+    switched = []
+    try:
+        for obj in busy:
+            if obj.mode == "OBJECT":  # left with an earlier one (several meshes in Edit Mode)
+                switched.append(obj.name)
+            else:
+                if _leave_mode(obj, view_layer):
+                    switched.append(obj.name)
+    finally:
+        view_layer.objects.active = active
+        for obj in view_layer.objects:
+            if obj.select_get() != selected.get(obj.as_pointer(), False):
+                obj.select_set(selected.get(obj.as_pointer(), False))
+    return switched
+
+
+def _leave_mode(obj: bpy.types.Object, view_layer: bpy.types.ViewLayer) -> bool:
+    """Switch ``obj`` (and the objects sharing its mode) to Object Mode; False for a Pose Mode it keeps.
+
+    InvalidRigError naming the object and its mode when that mode cannot be left here.
+    """
+    mode = obj.mode
+    if obj.as_pointer() not in {o.as_pointer() for o in view_layer.objects}:
+        if mode == "POSE":
+            return False
+        raise InvalidRigError(
+            f"Object '{obj.name}' is in {_MODE_NAMES.get(mode, mode)} outside view layer '{view_layer.name}' "
+            "(an excluded collection or another scene), where vblend cannot leave it: open the file in Blender "
+            "and switch it to Object Mode."
+        )
+    disabled = obj.hide_viewport  # mode_set refuses an object disabled in viewports ("Cannot edit hidden object")
+    try:
+        obj.hide_viewport = False
+        view_layer.objects.active = obj
+        if not bpy.ops.object.mode_set.poll():
+            if mode == "POSE":  # linked data: Pose Mode is all it can be in
+                return False
+            raise InvalidRigError(
+                f"Object '{obj.name}' is in {_MODE_NAMES.get(mode, mode)} and Blender cannot switch it to Object Mode "
+                "(linked or non-editable data): open the file in Blender and switch it."
+            )
+        bpy.ops.object.mode_set(mode="OBJECT")
+    finally:
+        obj.hide_viewport = disabled
+    if obj.mode != "OBJECT":
+        raise InvalidRigError(f"Cannot switch '{obj.name}' from {_MODE_NAMES.get(mode, mode)} to Object Mode.")
+    return True
+
+
+# Object.mode as Blender's mode menu names it.
+_MODE_NAMES = {
+    "EDIT": "Edit Mode",
+    "POSE": "Pose Mode",
+    "SCULPT": "Sculpt Mode",
+    "VERTEX_PAINT": "Vertex Paint",
+    "WEIGHT_PAINT": "Weight Paint",
+    "TEXTURE_PAINT": "Texture Paint",
+    "PARTICLE_EDIT": "Particle Edit",
+}
 
 
 def check_saved_blend(path: str, expected_objects: set[str]) -> None:
