@@ -401,3 +401,15 @@ def test_the_operators_refuse_an_armature_in_edit_mode_naming_it(vb, saved):
         for operator in (bpy.ops.vblend.verify, bpy.ops.vblend.limit_influences, bpy.ops.vblend.build_palette):
             with pytest.raises(RuntimeError, match="Armature 'TubeRig' .* is in Edit Mode: leave it first"):
                 operator()
+
+
+def test_a_mode_outside_the_view_layer_that_is_not_pose_mode_is_refused_naming_it(vb):
+    """Blender opens no file so (it resets such objects), but a script can leave one: excluded while in Edit Mode."""
+    edit_several_meshes(vb, None)
+    _unused, layer = _collection("Others", bpy.data.objects["Second"])
+    layer.exclude = True
+    make_active(bpy.data.objects["First"])
+    assert bpy.data.objects["Second"].mode == "EDIT"
+    with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="Object 'Second' is in Edit Mode outside view layer"):
+        vb.operators.cli.inputs.leave_edit_mode()
+    assert bpy.context.view_layer.objects.active.name == "First"
