@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
@@ -16,7 +17,7 @@ from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedF
 from ..vblend_addon.reports import stamped_report
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "report", "ui_message", "short_path", "MESSAGE_BYTES", "PATH_BYTES", "NAME_BYTES", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report"]
 
 
 class FrameRangeProperties:
@@ -52,8 +53,116 @@ def guarded(operator: bpy.types.Operator, work) -> set[str]:
     try:
         return work()
     except VBlendError as error:
-        operator.report({"ERROR"}, str(error))
+        report(operator, {"ERROR"}, str(error))
         return {"CANCELLED"}
+
+
+# --- Messages in Blender's UI ---------------------------------------------------------------------
+# bpy.ops keeps 200 bytes of a poll message ("Operator bpy.ops.%.200s.poll() %.200s" in
+# bpy_operator.cc, 4.2 to 5.0), cutting mid-character too, and the status bar shows a report on
+# one line: a long path would push out what to do. The command line's messages keep their paths.
+
+MESSAGE_BYTES = 199  # what a poll message may take (UTF-8)
+PATH_BYTES = 60  # what a path shortened to fit a message keeps at least (UTF-8)
+_ELLIPSIS = "..."
+NAME_BYTES = 40  # what a name shortened to fit a poll message keeps at least (UTF-8)
+_ELLIPSIS_BYTES = 3
+# A quoted name or path in a message (vblend quotes every one it gives): the quote opens after a
+# space or '(' and closes before a space or punctuation, so "Outliner's" opens none.
+_QUOTED = re.compile(r"(?<![^\s(])'([^'\n]+)'(?=[\s:;,.)]|$)")
+
+
+def _utf8_len(text: str) -> int:
+    return len(text.encode("utf-8"))
+
+
+def _start_within(text: str, budget: int) -> str:
+    """The longest start of ``text`` of at most ``budget`` UTF-8 bytes, cut between characters."""
+    return text.encode("utf-8")[: max(budget, 0)].decode("utf-8", errors="ignore")
+
+
+def _end_within(text: str, budget: int) -> str:
+    """The longest end of ``text`` of at most ``budget`` UTF-8 bytes, cut between characters."""
+    encoded = text.encode("utf-8")
+    return encoded[len(encoded) - max(min(budget, len(encoded)), 0) :].decode("utf-8", errors="ignore")
+
+
+def _middle_cut(text: str, budget: int) -> str:
+    """``text`` in at most ``budget`` UTF-8 bytes: its start, '...', its end (a file name keeps its extension)."""
+    if _utf8_len(text) <= budget:
+        return text
+    room = budget - _ELLIPSIS_BYTES
+    end = _end_within(text, room // 2)
+    return _start_within(text, room - _utf8_len(end)) + _ELLIPSIS + end
+
+
+def short_path(path: str, budget: int = PATH_BYTES) -> str:
+    """``path`` in at most ``budget`` UTF-8 bytes: its first folders, '...' and its file name.
+
+    '/studio/projects/.../rig_v012.blend'; as it is when it fits. Cut between
+    characters, measured in bytes (a non-ASCII name takes 2 to 4 bytes a
+    character). A file name too long by itself keeps its start and its end.
+    """
+    if _utf8_len(path) <= budget:
+        return path
+    cut = max(path.rfind("/"), path.rfind("\\"))
+    if cut < 0:
+        return _middle_cut(path, budget)
+    head, separator, name = path[:cut], path[cut], path[cut + 1 :]
+    tail = f"{_ELLIPSIS}{separator}"
+    room = budget - _utf8_len(tail) - _utf8_len(name)
+    if room < 0:  # the name alone does not fit: keep the path's root and the name's ends
+        root = head[: head.find(separator) + 1] if separator in head else ""
+        return root + tail + _middle_cut(name, budget - _utf8_len(root + tail))
+    start = _start_within(head, room)  # never all of head: the path would fit
+    return start[: start.rfind(separator) + 1] + tail + name  # whole folders, ending in the separator
+
+
+def _is_path(quoted: str) -> bool:
+    return "/" in quoted or "\\" in quoted
+
+
+def _shorten_longest(text: str, paths: bool, floor: int) -> str | None:
+    """``text`` with its longest quoted path (or name) over ``floor`` bytes shortened as far as it needs; None if none."""
+    found = [m for m in _QUOTED.finditer(text) if _is_path(m.group(1)) == paths and _utf8_len(m.group(1)) > floor]
+    if not found:
+        return None
+    longest = max(found, key=lambda m: _utf8_len(m.group(1)))
+    quoted = longest.group(1)
+    budget = max(floor, _utf8_len(quoted) - (_utf8_len(text) - MESSAGE_BYTES))
+    shorter = short_path(quoted, budget) if paths else _middle_cut(quoted, budget)
+    if _utf8_len(shorter) >= _utf8_len(quoted):
+        return None
+    return text[: longest.start(1)] + shorter + text[longest.end(1) :]
+
+
+def ui_message(text: str, cut: bool = False) -> str:
+    """``text`` as Blender's UI shows it: in MESSAGE_BYTES, its longest paths shortened first (`short_path`).
+
+    A text that fits is as it is. Paths are shortened, longest first, only
+    as far as needed and to no less than PATH_BYTES. cut : a poll message
+    still too long has its longest names shortened in the middle too (to no
+    less than NAME_BYTES), and is at last cut at MESSAGE_BYTES between
+    characters, ending '...'. Messages put what to do before the names and
+    paths, so what is cut is detail.
+    """
+    for paths, floor in ((True, PATH_BYTES), (False, NAME_BYTES)) if cut else ((True, PATH_BYTES),):
+        while _utf8_len(text) > MESSAGE_BYTES:
+            shorter = _shorten_longest(text, paths, floor)
+            if shorter is None:
+                break
+            text = shorter
+    if cut and _utf8_len(text) > MESSAGE_BYTES:
+        text = _start_within(text, MESSAGE_BYTES - _ELLIPSIS_BYTES) + _ELLIPSIS
+    return text
+
+
+def report(operator: bpy.types.Operator, level: set[str], message: str) -> None:
+    """``operator.report`` with a long message's paths shortened (`ui_message`): the status bar shows one line.
+
+    Not cut: the Info editor shows a report whole.
+    """
+    operator.report(level, ui_message(message))
 
 
 def action_frame_range(obj: bpy.types.Object) -> tuple[int, int] | None:

@@ -36,7 +36,14 @@ from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, compat, files, verbs
 from .bake import baked_keys
-from .common import guarded, require_no_time_remapping, restored_frame, stderr_kept_on_success, traceback_error_line
+from .common import (
+    guarded,
+    require_no_time_remapping,
+    restored_frame,
+    stderr_kept_on_success,
+    traceback_error_line,
+    ui_message,
+)
 from .names import (
     BAKED_PREFIX,
     PALETTE_SOURCE_PROPERTY,
@@ -464,7 +471,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         def work():
             obj = context.active_object
             report = apply_export(plan_export(obj, context.scene, self))
-            self.report({"INFO"}, _summary(obj, report))
+            self.report({"INFO"}, ui_message(_summary(obj, report)))
             return {"FINISHED"}
 
         return guarded(self, work)

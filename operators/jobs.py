@@ -27,7 +27,7 @@ import bpy
 
 from ..vblend_addon.errors import VBlendError
 from ..vblend_addon.parallel import stoppable
-from .common import guarded
+from .common import guarded, report
 
 __all__ = ["Offload", "StepJob", "run_steps", "ModalJobOperator"]
 
@@ -225,7 +225,7 @@ class ModalJobOperator:
         try:
             self._job = self.make_job(context)
         except VBlendError as error:
-            self.report({"ERROR"}, str(error))
+            report(self, {"ERROR"}, str(error))
             return {"CANCELLED"}
         self._job.threaded = True  # engine work on a worker thread: the UI answers meanwhile
         wm = context.window_manager
@@ -258,7 +258,7 @@ class ModalJobOperator:
             finished = self._job.run_for(MODAL_SLICE_SECONDS)
         except VBlendError as error:  # already unwound
             self._end_modal(context)
-            self.report({"ERROR"}, str(error))
+            report(self, {"ERROR"}, str(error))
             return {"CANCELLED"}
         except BaseException:
             self._end_modal(context)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import bpy
 
 from ..vblend_addon.errors import InvalidRigError, VBlendError
+from .common import ui_message
 from .rig import deforming_armatures, no_armature_error, require_editable, require_mesh, require_present
 
 __all__ = ["refusal", "poll_with_message", "mesh_poll"]
@@ -26,7 +27,7 @@ def refusal(
     edit_mode : the operator works on a mesh in Edit Mode (the selection operators)
 
     What takes a longer explanation than a tooltip holds (bpy.ops cuts a poll
-    message at 200 characters) passes here and is refused by the operator on
+    message at 200 bytes) passes here and is refused by the operator on
     the click, in full: a missing library, Armature modifiers turned off.
     """
     if obj is None:
@@ -50,10 +51,13 @@ def refusal(
 
 
 def poll_with_message(cls, message: str | None) -> bool:
-    """False with ``message`` shown under the grey button; True when there is none."""
+    """False with ``message`` shown under the grey button; True when there is none.
+
+    The message's paths are shortened and it fits the 199 bytes bpy.ops keeps (`common.ui_message`).
+    """
     if message is None:
         return True
-    cls.poll_message_set(message)
+    cls.poll_message_set(ui_message(message, cut=True))
     return False
 
 

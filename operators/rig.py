@@ -337,11 +337,12 @@ def missing_library(datablock) -> bpy.types.Library | None:
 
 
 def _missing_library_error(what: str, datablock, library: bpy.types.Library, needed_by: str) -> InvalidRigError:
+    # What to do first: Blender's status bar shows one line of it (paths last, common.ui_message shortens them).
     return InvalidRigError(
-        f"{what} '{datablock.name}'{needed_by} is linked from library '{library.filepath}' "
-        f"('{bpy.path.abspath(library.filepath, library=library.library)}'), which is missing: Blender keeps "
-        "only a placeholder without data. Put the library file back (or relink it with File > External Data "
-        "> Find Missing Files, or Relocate in the Outliner's Blender File view) and reopen the file."
+        f"Put back the library file of {what.lower()} '{datablock.name}'{needed_by} (or relink it with File > "
+        "External Data > Find Missing Files, or Relocate in the Outliner's Blender File view) and reopen the file: "
+        f"Blender keeps only a placeholder without data for it. It is linked from library '{library.filepath}' "
+        f"('{bpy.path.abspath(library.filepath, library=library.library)}'), which is missing."
     )
 
 
@@ -430,17 +431,18 @@ def require_editable(obj: bpy.types.Object) -> None:
     require_present(obj)  # a missing library says more than "linked"
     for datablock in (obj, obj.data):
         if datablock.library is not None:
+            # What to do before the path: bpy.ops keeps 200 bytes of a poll message (common.ui_message).
             raise InvalidRigError(
-                f"'{datablock.name}' is linked from library '{datablock.library.filepath}': "
-                "edits would be lost on save; make it local first."
+                f"Make '{datablock.name}' local first: it is linked from '{datablock.library.filepath}', "
+                "so edits would be lost on save."
             )
     override = obj.data.override_library if obj.data is not None else None
     if override is not None:
         # An override stores changed properties only: weights, attributes and shape keys come back from the library.
         library = override.reference.library.filepath if override.reference is not None and override.reference.library else "?"
         raise InvalidRigError(
-            f"Mesh '{obj.data.name}' of '{obj.name}' is a library override of '{library}': vblend's edits to it "
-            "would be lost on reload; make it local first."
+            f"Make mesh '{obj.data.name}' of '{obj.name}' local first: it is a library override of '{library}', "
+            "so vblend's edits to it would be lost on reload."
         )
 
 

@@ -371,7 +371,7 @@ def test_linked_data_is_refused_by_every_writing_operator(vb, linked, operator):
         vb,
         obj,
         getattr(bpy.ops.vblend, operator),
-        f"'Tube' is linked from library '{path}': edits would be lost on save; make it local first.",
+        f"Make 'Tube' local first: it is linked from '{path}', so edits would be lost on save.",
     )
 
 
@@ -432,7 +432,7 @@ def test_verify_checks_linked_data_but_refuses_its_heatmap(vb, linked):
         vb,
         obj,
         bpy.ops.vblend.verify,
-        f"'Tube' is linked from library '{path}': edits would be lost on save; make it local first.",
+        f"Make 'Tube' local first: it is linked from '{path}', so edits would be lost on save.",
         write_heatmap=True,
     )
     assert "vblend_verify_error" not in obj.data.attributes

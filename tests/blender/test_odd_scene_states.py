@@ -90,9 +90,9 @@ def _library_with_the_rig(vb, folder: Path, *, bake_and_cap: bool) -> tuple[Path
 
 def _missing(what: str, name: str, library: Path, needed_by: str = "") -> str:
     return (
-        f"{what} '{name}'{needed_by} is linked from library '//lib.blend' ('{library}'), which is missing: Blender "
-        "keeps only a placeholder without data. Put the library file back (or relink it with File > External "
-        "Data > Find Missing Files, or Relocate in the Outliner's Blender File view) and reopen the file."
+        f"Put back the library file of {what.lower()} '{name}'{needed_by} (or relink it with File > External Data > "
+        "Find Missing Files, or Relocate in the Outliner's Blender File view) and reopen the file: Blender keeps only "
+        f"a placeholder without data for it. It is linked from library '//lib.blend' ('{library}'), which is missing."
     )
 
 
@@ -107,14 +107,15 @@ def test_a_missing_library_is_named_by_every_operator(vb, tmp_path, operator, op
     make_active(local)
     before = snapshot(vb, local)
     needed_by = " (the object of Armature modifier 'Armature' on 'Local')"
-    assert error_of(getattr(bpy.ops.vblend, operator), **options) == _missing("Object", "TubeRig", library, needed_by)
+    shown = vb.operators.common.ui_message  # the UI's report: its long library path shortened (issue 27)
+    assert error_of(getattr(bpy.ops.vblend, operator), **options) == shown(_missing("Object", "TubeRig", library, needed_by))
     assert snapshot(vb, local) == before
     # The linked mesh itself is a placeholder Empty: named with its library, not "of type EMPTY".
     placeholder = bpy.data.objects["Tube"]
     assert placeholder.type == "EMPTY" and placeholder.data is None
     make_active(placeholder)
     # Every poll lets a placeholder through, so that the operator names the missing library in full.
-    assert error_of(getattr(bpy.ops.vblend, operator), **options) == _missing("Object", "Tube", library)
+    assert error_of(getattr(bpy.ops.vblend, operator), **options) == shown(_missing("Object", "Tube", library))
     assert not (tmp_path / "out.npz").exists()
 
 
@@ -453,7 +454,7 @@ def test_a_local_object_whose_mesh_is_in_a_missing_library_is_named(vb, tmp_path
     library.unlink()
     bpy.ops.wm.open_mainfile(filepath=str(main))
     make_active(bpy.data.objects["LocalObj"])
-    expected = _missing("Mesh", "Tube", library, " (the data of 'LocalObj')")
+    expected = vb.operators.common.ui_message(_missing("Mesh", "Tube", library, " (the data of 'LocalObj')"))
     for operator, options in ALL_OPERATORS:
         assert error_of(getattr(bpy.ops.vblend, operator), **options) == expected
 

@@ -105,7 +105,7 @@ def test_linked_library_data(vb, tube, tmp_path, verb):
     assert linked.library is not None and bpy.context.active_object == linked
     message = poll_refusal(verb)
     if verb in WRITERS:
-        assert message == f"'Tube' is linked from library '{path}': edits would be lost on save; make it local first."
+        assert message == f"Make 'Tube' local first: it is linked from '{path}', so edits would be lost on save."
     else:
         assert message is None  # verify, export and refresh only read
 
@@ -133,8 +133,8 @@ def test_a_library_override_of_the_mesh(vb, tube, tmp_path, verb):
     message = poll_refusal(verb)
     if verb in WRITERS:
         assert message == (
-            f"Mesh 'Tube' of 'Tube' is a library override of '{path}': vblend's edits to it "
-            "would be lost on reload; make it local first."
+            f"Make mesh 'Tube' of 'Tube' local first: it is a library override of '{path}', "
+            "so vblend's edits to it would be lost on reload."
         )
     else:
         assert message is None
