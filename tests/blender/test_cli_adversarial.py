@@ -157,8 +157,10 @@ def test_an_export_path_that_is_a_symlink_to_the_open_blend_is_refused(vb, tmp_p
     before = scene_file.read_bytes()
     link = tmp_path / f"frames.{fmt.lower()}"
     link.symlink_to(scene_file)
-    with pytest.raises(RuntimeError, match=rf"'{link}' is a symlink to '{scene_file}', which does not end in"):
+    refusal = f"'{link}' is a symlink to '{scene_file}', which does not end in .{fmt.lower()}: vblend does not write a {fmt} file over it."
+    with pytest.raises(RuntimeError) as caught:
         bpy.ops.vblend.export_frames(filepath=str(link), format=fmt, overwrite=True)
+    assert str(caught.value).strip() == "Error: " + vb.operators.common.ui_message(refusal)  # long paths shortened in the UI
     assert scene_file.read_bytes() == before and link.is_symlink()
     # A symlink to a file of the format is followed: the file it names is replaced, the link stays.
     real = tmp_path / f"real.{fmt.lower()}"

@@ -105,7 +105,8 @@ def test_linked_library_data(vb, tube, tmp_path, verb):
     assert linked.library is not None and bpy.context.active_object == linked
     message = poll_refusal(verb)
     if verb in WRITERS:
-        assert message == f"Make 'Tube' local first: it is linked from '{path}', so edits would be lost on save."
+        shown = vb.operators.common.ui_message  # a long temporary folder would be shortened
+        assert message == shown(f"Make 'Tube' local first: it is linked from '{path}', so edits would be lost on save.", cut=True)
     else:
         assert message is None  # verify, export and refresh only read
 
@@ -132,9 +133,10 @@ def test_a_library_override_of_the_mesh(vb, tube, tmp_path, verb):
     make_active(overridden)
     message = poll_refusal(verb)
     if verb in WRITERS:
-        assert message == (
+        assert message == vb.operators.common.ui_message(
             f"Make mesh 'Tube' of 'Tube' local first: it is a library override of '{path}', "
-            "so vblend's edits to it would be lost on reload."
+            "so vblend's edits to it would be lost on reload.",
+            cut=True,
         )
     else:
         assert message is None
