@@ -208,9 +208,11 @@ def _leave_mode(obj: bpy.types.Object, view_layer: bpy.types.ViewLayer) -> bool:
             "(an excluded collection or another scene), where vblend cannot leave it: open the file in Blender "
             "and switch it to Object Mode."
         )
-    disabled = obj.hide_viewport  # mode_set refuses an object disabled in viewports ("Cannot edit hidden object")
+    # mode_set refuses an object disabled in viewports ("Cannot edit hidden object"); linked ones stay as they are.
+    reveal = obj.hide_viewport and obj.library is None
     try:
-        obj.hide_viewport = False
+        if reveal:
+            obj.hide_viewport = False
         view_layer.objects.active = obj
         if not bpy.ops.object.mode_set.poll():
             if mode == "POSE":  # linked data: Pose Mode is all it can be in
@@ -221,7 +223,8 @@ def _leave_mode(obj: bpy.types.Object, view_layer: bpy.types.ViewLayer) -> bool:
             )
         bpy.ops.object.mode_set(mode="OBJECT")
     finally:
-        obj.hide_viewport = disabled
+        if reveal:
+            obj.hide_viewport = True
     if obj.mode != "OBJECT":
         raise InvalidRigError(f"Cannot switch '{obj.name}' from {_MODE_NAMES.get(mode, mode)} to Object Mode.")
     return True

@@ -254,7 +254,7 @@ def test_linked_library_data_is_refused(vb, chain, tmp_path):
     linked = dst.objects[0]
     bpy.context.scene.collection.objects.link(linked)
     make_active(linked)
-    with pytest.raises(RuntimeError, match="linked from library"):
+    with pytest.raises(RuntimeError, match="local first: it is linked from"):
         bpy.ops.vblend.limit_influences()
 
 
