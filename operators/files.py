@@ -1,8 +1,9 @@
 """Every file vblend writes goes through here: atomic, never a partial file, never over a file not asked for.
 
-A write goes to a temporary file in the target's own folder (so the final
-rename stays on one file system), is flushed and fsync'ed, and only then takes
-the target's name:
+A write goes to a temporary file in a private folder (mkdtemp, mode 700) made
+in the target's own folder (so the final rename stays on one file system), is
+flushed and fsync'ed, checked with lstat to be a plain file this user wrote,
+and only then takes the target's name:
 
 - ``overwrite=True``: ``os.replace`` -- readers see the old file or the new
   one, never half of one;
@@ -10,21 +11,30 @@ the target's name:
   exists, so of two writers racing for one new path exactly one wins and the
   other gets OutputPathError "already exists".
 
-Whatever fails (a full disk, EFBIG under a file-size limit, a check of the
-finished file, an exception in the producer) removes the temporary file and
-leaves the previous target untouched. A symlinked target is resolved first,
-so the file it points to is replaced and the link stays.
+Nobody else can put a link in the private folder, so a shared output folder
+(a group-writable team share) cannot redirect a write to a file outside it;
+no temporary name is ever freed and used again. Whatever fails (a full disk,
+EFBIG under a file-size limit, a check of the finished file, an exception in
+the producer, Ctrl-C) removes the private folder and leaves the previous
+target untouched. A folder that lets files be created but not renamed or
+removed (append-only, chattr +a) is refused before anything is written. A
+symlinked target is resolved first, so the file it points to is replaced and
+the link stays.
 
 No bulk Blender data here; bpy is used only for ``//`` (blend-relative) paths.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
+import secrets
 import shutil
 import stat
+import struct
+import sys
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -83,23 +93,198 @@ def _require_regular_or_new(target: str) -> None:
         raise OutputPathError(f"Cannot write '{target}': it is {kind}; vblend writes only regular files.")
 
 
-def _new_temp(target: str, suffix: str) -> tuple[int, str]:
-    _require_regular_or_new(target)
+def _temp_prefix(target: str) -> str:
+    return TEMP_PREFIX + os.path.basename(target)[:40] + "."
+
+
+# The name a file has in its private folder while it is produced ("<name>@" is Blender's during a save).
+_STAGED = TEMP_PREFIX + "new"
+
+_APPEND_ONLY = 0x20  # FS_APPEND_FL (linux/fs.h), chattr +a
+
+
+def _folder_flags(folder: str) -> int:
+    """The folder's inode flags (chattr, FS_IOC_GETFLAGS); 0 where the system cannot say."""
+    if not sys.platform.startswith("linux"):
+        return 0
+    import array
+    import fcntl
+
+    request = (2 << 30) | (struct.calcsize("l") << 16) | (ord("f") << 8) | 1  # _IOR('f', 1, long)
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return 0
+    try:
+        flags = array.array("i", [0])  # the kernel writes an int
+        fcntl.ioctl(fd, request, flags)
+        return flags[0]
+    except OSError:
+        return 0
+    finally:
+        os.close(fd)
+
+
+def require_replaceable(target: str) -> None:
+    """OutputPathError when the target's folder is append-only (chattr +a), before anything is written there.
+
+    Such a folder lets files be created but never renamed or removed: the
+    temporary file every write starts with could neither become the target nor
+    be cleaned up.
+    """
     folder = os.path.dirname(target)
-    try:
-        return tempfile.mkstemp(dir=folder, prefix=TEMP_PREFIX + os.path.basename(target)[:40] + ".", suffix=suffix)
-    except OSError as error:
+    if _folder_flags(folder) & _APPEND_ONLY:
         raise OutputPathError(
-            f"Cannot write '{target}': {_reason(error)} (every write goes to a new temporary file in "
-            f"'{folder}' first, and that folder does not allow one)."
-        ) from error
+            f"Cannot write '{target}': its folder '{folder}' is append-only (chattr +a), so no file there can be "
+            "renamed or removed, and every write goes to a temporary file in that folder first, then is renamed "
+            "into place; nothing was written."
+        )
 
 
-def _remove(path: str) -> None:
+class _Private:
+    """A folder only this user may enter (mkdtemp: mode 700), made in the target's folder, where a file is produced.
+
+    Nobody else can put a link in it. On Linux it is reached through its
+    descriptor (``/proc/self/fd/N``), so renaming it away and putting another
+    folder in its place changes nothing; elsewhere that is checked instead.
+    Whatever it holds is checked with lstat before it takes the target's name.
+    """
+
+    def __init__(self, target: str):
+        self.target = target
+        folder = os.path.dirname(target)
+        try:
+            self.path = tempfile.mkdtemp(dir=folder, prefix=_temp_prefix(target))
+        except OSError as error:
+            raise OutputPathError(
+                f"Cannot write '{target}': {_reason(error)} (every write goes to a new temporary file in "
+                f"'{folder}' first, and that folder does not allow one)."
+            ) from error
+        made = os.lstat(self.path)
+        self.identity = (made.st_dev, made.st_ino)
+        self.fd: int | None = None
+        self.base = self.path
+        try:
+            self.fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_NOFOLLOW", 0))
+        except OSError:  # Windows opens no folder
+            return
+        by_descriptor = f"/proc/self/fd/{self.fd}"
+        if os.path.isdir(by_descriptor) and _identity(os.stat(by_descriptor)) == self.identity:
+            self.base = by_descriptor
+
+    def file(self, name: str) -> str:
+        """The path of ``name`` in the folder (the one a producer is given)."""
+        return os.path.join(self.base, name)
+
+    def finished(self, name: str) -> None:
+        """OutputPathError unless ``name`` is a plain file this user wrote (no link, no second name); fsync'ed, its mode set."""
+        if self.base == self.path and _identity(os.lstat(self.path)) != self.identity:
+            raise OutputPathError(f"Cannot write '{self.target}': its temporary folder was replaced while writing; nothing was written.")
+        path = self.file(name)
+        try:
+            found = os.lstat(path)
+        except FileNotFoundError:
+            raise OutputPathError(f"Nothing was written for '{self.target}'.") from None
+        if not _own_plain_file(found):
+            raise OutputPathError(
+                f"Cannot write '{self.target}': its temporary file is not a plain file vblend wrote (a link, or "
+                "another user's); nothing was written."
+            )
+        if found.st_size == 0:
+            raise OutputPathError(f"Nothing was written for '{self.target}'.")
+        fd = os.open(path, os.O_RDWR | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0))
+        try:
+            if _identity(os.fstat(fd)) != _identity(found):
+                raise OutputPathError(f"Cannot write '{self.target}': its temporary file changed while it was checked.")
+            if hasattr(os, "fchmod"):
+                os.fchmod(fd, _file_mode(self.target))
+            else:
+                os.chmod(path, _file_mode(self.target))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+    def commit(self, name: str, overwrite: bool) -> None:
+        """Give the finished file the target's name (see the module docstring)."""
+        path = self.file(name)
+        try:
+            if overwrite:
+                os.replace(path, self.target)
+            else:
+                _link_exclusive(path, self.target)
+        except FileExistsError as error:
+            raise OutputPathError(
+                f"'{self.target}' already exists: turn on Overwrite (--overwrite on the command line) to replace it."
+            ) from error
+        except OSError as error:
+            raise OutputPathError(f"Cannot write '{self.target}': {_reason(error)}.") from error
+        _fsync_folder(os.path.dirname(self.target))
+
+    def remove(self) -> list[str]:
+        """Remove the folder and what it holds; the paths that could not be removed."""
+        left = []
+        try:
+            names = os.listdir(self.base)
+        except OSError:
+            names = []
+        for name in names:
+            try:
+                os.unlink(self.file(name))
+            except FileNotFoundError:
+                pass
+            except OSError:
+                left.append(os.path.join(self.path, name))
+        where = self.path
+        if self.fd is not None:
+            if self.base != self.path:
+                with contextlib.suppress(OSError):
+                    where = os.readlink(self.base)  # where it is now, if someone renamed it
+            os.close(self.fd)
+            self.fd = None
+        try:
+            if _identity(os.lstat(where)) == self.identity:
+                os.rmdir(where)
+        except FileNotFoundError:
+            pass
+        except OSError:
+            left.append(where)
+        return left
+
+
+def _identity(status: os.stat_result) -> tuple[int, int]:
+    return status.st_dev, status.st_ino
+
+
+def _own_plain_file(status: os.stat_result) -> bool:
+    """A regular file (not a link, a FIFO ...) of this user with one name (not a hard link to someone's file)."""
+    uid = getattr(os, "geteuid", None)
+    return stat.S_ISREG(status.st_mode) and status.st_nlink == 1 and (uid is None or status.st_uid == uid())
+
+
+@contextmanager
+def _staged(target: str) -> Iterator[_Private]:
+    """A private folder for one write, removed however the block ends (Ctrl-C included); an OSError becomes
+    OutputPathError naming ``target``, and a failure says what could not be removed."""
+    private = _Private(target)
     try:
-        os.unlink(path)
-    except FileNotFoundError:
-        pass
+        yield private
+    except OSError as error:
+        raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.{_remains(private.remove())}") from error
+    except OutputPathError as error:
+        left = private.remove()
+        if left:
+            raise OutputPathError(f"{error}{_remains(left)}") from error
+        raise
+    except BaseException:
+        private.remove()
+        raise
+    private.remove()
+
+
+def _remains(left: list[str]) -> str:
+    if not left:
+        return ""
+    return f" A temporary file remains, which its folder would not let vblend remove: {', '.join(repr(p) for p in left)}."
 
 
 def write_all(fd: int, data: bytes) -> None:
@@ -150,23 +335,6 @@ def _fsync_folder(folder: str) -> None:
         os.close(fd)
 
 
-def _commit(temp: str, target: str, overwrite: bool) -> None:
-    """Give the finished temporary file the target's name (see the module docstring); removes ``temp``."""
-    try:
-        os.chmod(temp, _file_mode(target))
-        if overwrite:
-            os.replace(temp, target)
-        else:
-            _link_exclusive(temp, target)
-    except FileExistsError as error:
-        raise OutputPathError(f"'{target}' already exists: turn on Overwrite (--overwrite on the command line) to replace it.") from error
-    except OSError as error:
-        raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.") from error
-    finally:
-        _remove(temp)
-    _fsync_folder(os.path.dirname(target))
-
-
 def _link_exclusive(temp: str, target: str) -> None:
     try:
         os.link(temp, target)
@@ -178,35 +346,21 @@ def _link_exclusive(temp: str, target: str) -> None:
         os.replace(temp, target)
 
 
-def _rotate_backups(target: str, versions: int) -> None:
-    """``target`` -> ``target1`` (``target1`` -> ``target2`` ...), leaving ``target`` itself in place."""
+def _rotate_backups(private: _Private, versions: int) -> None:
+    """``target`` -> ``target1`` (``target1`` -> ``target2`` ...), leaving ``target`` itself in place.
+
+    The copy that becomes ``target1`` is made in the private folder, where nobody can put a link first.
+    """
+    target = private.target
     for i in range(versions - 1, 0, -1):
         if os.path.exists(f"{target}{i}"):
             os.replace(f"{target}{i}", f"{target}{i + 1}")
-    fd, copy = _new_temp(target + "1", "")
-    os.close(fd)
+    copy = private.file(_STAGED + ".backup")
     try:
-        os.unlink(copy)
-        try:
-            os.link(target, copy)
-        except OSError:
-            shutil.copy2(target, copy)
-        os.replace(copy, target + "1")
-    finally:
-        _remove(copy)
-
-
-@contextmanager
-def _removed_on_failure(temp: str, target: str) -> Iterator[None]:
-    """Whatever fails inside (Ctrl-C included) removes ``temp``; an OSError becomes OutputPathError naming ``target``."""
-    try:
-        yield
-    except OSError as error:
-        _remove(temp)
-        raise OutputPathError(f"Cannot write '{target}': {_reason(error)}.") from error
-    except BaseException:
-        _remove(temp)
-        raise
+        os.link(target, copy)
+    except OSError:
+        shutil.copy2(target, copy)
+    os.replace(copy, target + "1")
 
 
 @contextmanager
@@ -217,13 +371,17 @@ def atomic_writer(path: str, *, overwrite: bool = True, suffix: str = "") -> Ite
     already exists; any failure inside the block removes the temporary file.
     """
     target = resolve_path(path)
-    fd, temp = _new_temp(target, suffix)
-    with _removed_on_failure(temp, target):
-        with os.fdopen(fd, "wb") as handle:
+    _require_regular_or_new(target)
+    require_replaceable(target)
+    with _staged(target) as private:
+        name = _STAGED + suffix
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+        with os.fdopen(os.open(private.file(name), flags, 0o600), "wb") as handle:
             yield handle
             handle.flush()
             os.fsync(handle.fileno())
-    _commit(temp, target, overwrite)
+        private.finished(name)
+        private.commit(name, overwrite)
 
 
 def write_bytes(path: str, data: bytes, *, overwrite: bool = True) -> str:
@@ -262,29 +420,56 @@ def write_via(
     overwrite: bool = True,
     check: Callable[[str], None] | None = None,
     backup: int = 0,
+    in_target_folder: bool = False,
 ) -> str:
     """Let ``produce(temp_path)`` write a file (Blender's exporters, save_as_mainfile), then commit it.
 
-    ``temp_path`` is in the target's folder and ends in ``suffix`` (exporters
-    that add their own suffix then add none). ``check(temp_path)`` may raise to
-    refuse the finished file. ``backup`` > 0 keeps that many numbered earlier
-    versions (``name1`` newest), as Blender's save does with .blend1, .blend2.
-    Returns the absolute target path.
+    ``temp_path`` is in a private folder made in the target's folder (nobody
+    else can put a link where the producer writes) and ends in ``suffix``
+    (exporters that add their own suffix then add none). With
+    ``in_target_folder`` it is a new random name in the target's folder itself,
+    created by nobody before the producer (for a .blend saved with Blender's
+    relative remap, which rebases ``//`` paths on the folder of the name it is
+    given); the file is moved into the private folder as soon as it is written.
+    ``check(temp_path)`` may raise to refuse the finished file. ``backup`` > 0
+    keeps that many numbered earlier versions (``name1`` newest), as Blender's
+    save does with .blend1, .blend2. Returns the absolute target path.
     """
     target = resolve_path(path)
-    fd, temp = _new_temp(target, suffix)
-    os.close(fd)
-    # The name is ours (random); free it, or Blender's save backs the empty file up as <temp>1.
-    os.unlink(temp)
-    with _removed_on_failure(temp, target):
-        produce(temp)
-        if not os.path.isfile(temp) or os.path.getsize(temp) == 0:
-            raise OutputPathError(f"Nothing was written for '{target}'.")
-        with open(temp, "rb+") as handle:
-            os.fsync(handle.fileno())
+    _require_regular_or_new(target)
+    require_replaceable(target)
+    with _staged(target) as private:
+        name = _STAGED + suffix
+        if in_target_folder:
+            _produce_beside(private, produce, name, suffix)
+        else:
+            produce(private.file(name))
+        private.finished(name)
         if check is not None:
-            check(temp)
+            check(private.file(name))
         if backup > 0 and overwrite and os.path.isfile(target):
-            _rotate_backups(target, backup)
-    _commit(temp, target, overwrite)
+            _rotate_backups(private, backup)
+        private.commit(name, overwrite)
     return target
+
+
+def _produce_beside(private: _Private, produce: Callable[[str], None], name: str, suffix: str) -> None:
+    """``produce`` at a random name in the target's folder that nobody could know before it wrote there, then
+    that file moved into the private folder as ``name`` (only a plain file this user wrote is moved)."""
+    beside = os.path.join(os.path.dirname(private.target), _temp_prefix(private.target) + secrets.token_hex(16) + suffix)
+    try:
+        produce(beside)
+        try:
+            found = os.lstat(beside)
+        except FileNotFoundError:
+            return  # finished() says nothing was written
+        if not _own_plain_file(found):
+            raise OutputPathError(
+                f"Cannot write '{private.target}': its temporary file is not a plain file vblend wrote (a link, or "
+                "another user's); nothing was written."
+            )
+        os.rename(beside, private.file(name))
+    finally:
+        for leftover in (beside, beside + "@"):  # "@": Blender's save writes that name first
+            with contextlib.suppress(OSError):
+                os.unlink(leftover)

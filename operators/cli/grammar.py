@@ -155,10 +155,20 @@ def _chain_parser(name: str, chain: list[verbs.Verb]) -> _Parser:
     common.add_argument("--json", metavar="PATH", help="append one JSON line per file here ('-' for stdout)")
     if any(verb.cli in CHANGING for verb in chain):
         common.add_argument("--save", action="store_true", help="write a .blend input back (never done without this)")
+        common.add_argument(
+            "--upgrade-file",
+            action="store_true",
+            help="with --save: rewrite a .blend from an older Blender in this version's format (refused without it)",
+        )
     common.add_argument(
         "--save-as",
         metavar="PATH",
         help="write the resulting scene as a new .blend for any input; may contain {stem}; never over an input",
+    )
+    common.add_argument(
+        "--save-failed",
+        action="store_true",
+        help="--save or --save-as even when a step fails its check (exit 1); without it nothing is written then",
     )
     if not any(option.flag == "--overwrite" for verb in chain for option in verb.options):
         common.add_argument("--overwrite", action="store_true", help="replace an existing --save-as file")
@@ -234,6 +244,10 @@ def _check_values(parser: _Parser, chain: list[verbs.Verb], args: argparse.Names
             parser.error(f"--save-as '{args.save_as}' does not end in .blend")
     if getattr(args, "save", False) and args.save_as is not None:
         parser.error("--save and --save-as: give one (--save writes the input back, --save-as a new file)")
+    if getattr(args, "upgrade_file", False) and not args.save:
+        parser.error("--upgrade-file goes with --save (--save-as writes a new file and leaves the input as it is)")
+    if args.save_failed and not (getattr(args, "save", False) or args.save_as is not None):
+        parser.error("--save-failed goes with --save or --save-as")
     request = Request(chain, args)
     for verb in chain:
         if verb.check is not None:

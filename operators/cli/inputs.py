@@ -24,7 +24,8 @@ __all__ = [
     "expand_inputs",
     "targets",
     "blend_file_version",
-    "require_not_newer",
+    "require_save_version",
+    "require_save_folder",
     "leave_edit_mode",
     "save_blend",
     "operator_message",
@@ -143,16 +144,34 @@ def blend_file_version(path: str) -> int | None:
     return int(match.group(1) or match.group(2)) if match else None
 
 
-def require_not_newer(path: str) -> None:
-    """--save of a file from a newer Blender would write it in this version's format: what it cannot read is lost."""
+def require_save_version(path: str, upgrade: bool = False) -> None:
+    """--save writes the file in this version's format: refused for a file from a newer Blender (what this one
+    cannot read is lost) and, unless ``upgrade`` (--upgrade-file), from an older one (it may no longer read it)."""
     version = blend_file_version(path)
     this = bpy.app.version[0] * 100 + bpy.app.version[1]
+    this_text = f"{bpy.app.version[0]}.{bpy.app.version[1]}"
     if version is not None and version > this:
         raise InvalidRigError(
             f"--save: '{path}' was written by Blender {version // 100}.{version % 100}, newer than this Blender "
-            f"{bpy.app.version[0]}.{bpy.app.version[1]}; saving it here would drop what this version cannot read. "
+            f"{this_text}; saving it here would drop what this version cannot read. "
             "Nothing was changed: run without --save, or with that Blender."
         )
+    if version is not None and version < this and not upgrade:
+        raise InvalidRigError(
+            f"--save: '{path}' was written by Blender {version // 100}.{version % 100}, older than this Blender "
+            f"{this_text}; saving it here would rewrite it in Blender {this_text}'s format, which Blender "
+            f"{version // 100}.{version % 100} may not read. Nothing was changed: run without --save, with "
+            f"--save-as (a new file), or with --upgrade-file to rewrite it in {this_text}'s format."
+        )
+
+
+def require_save_folder(path: str) -> None:
+    """--save of ``path``: refused before anything runs when its folder lets no file be renamed or removed."""
+    try:
+        files.require_replaceable(files.resolve_path(path))
+    except OutputPathError as error:
+        reason = str(error).removeprefix(f"Cannot write '{files.resolve_path(path)}': ").removesuffix("; nothing was written.")
+        raise OutputPathError(f"Cannot save '{path}': {reason}; nothing was changed.") from None
 
 
 def leave_edit_mode() -> list[str]:
@@ -194,14 +213,16 @@ def check_saved_blend(path: str, expected_objects: set[str]) -> None:
         raise OutputPathError(f"the saved file lacks object(s) {', '.join(missing[:5])}")
 
 
-def save_blend(path: str, overwrite: bool = True, backup: bool = True) -> None:
-    """Save the open file to ``path`` atomically: a copy into the same folder, read back, then renamed.
+def save_blend(path: str, overwrite: bool = True, backup: bool = True, remap_relative: bool = False) -> None:
+    """Save the open file to ``path`` atomically: a copy written aside (operators/files.py), read back, then renamed.
 
-    ``copy=True`` leaves bpy.data.filepath as it was; compression and
-    relative paths follow the file's own settings, as save_mainfile does.
-    With ``backup`` Blender's numbered backup (.blend1) is made as
-    save_mainfile would (--save); without ``overwrite`` an existing file is
-    refused and of two racing writers one wins (--save-as).
+    ``copy=True`` leaves bpy.data.filepath as it was; compression follows the
+    file's own setting, as save_mainfile does. With ``backup`` Blender's
+    numbered backup (.blend1) is made as save_mainfile would (--save); without
+    ``overwrite`` an existing file is refused and of two racing writers one
+    wins (--save-as). ``remap_relative`` (--save-as) rebases the ``//`` paths
+    on the new file's folder, as Blender's Save As does; otherwise they stay as
+    written, as Ctrl-S keeps them.
     """
     if os.path.exists(path) and not os.access(path, os.W_OK):
         raise OutputPathError(f"Cannot save '{path}': the file is read-only; nothing was changed.")
@@ -209,9 +230,10 @@ def save_blend(path: str, overwrite: bool = True, backup: bool = True) -> None:
 
     def produce(temp: str) -> None:
         try:
-            # relative_remap=False: the paths stay as written, as Ctrl-S keeps them (the temporary file is
-            # beside the real one, which is not the opened path's folder when that path is a symlink).
-            bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False, relative_remap=False)
+            # Blender rebases // paths on the folder of the name it writes to: with remap_relative that name is
+            # in the target's own folder (files.write_via's in_target_folder); without it the paths stay as
+            # written (the temporary file is in a private folder, and the opened path may be a symlink).
+            bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False, relative_remap=remap_relative)
         except RuntimeError as error:
             raise OutputPathError(operator_message(error)) from None
 
@@ -220,7 +242,13 @@ def save_blend(path: str, overwrite: bool = True, backup: bool = True) -> None:
 
     try:
         files.write_via(
-            path, produce, suffix=".blend", check=check, overwrite=overwrite, backup=backup_versions() if backup else 0
+            path,
+            produce,
+            suffix=".blend",
+            check=check,
+            overwrite=overwrite,
+            backup=backup_versions() if backup else 0,
+            in_target_folder=remap_relative,
         )
     except OutputPathError as error:
         reason = str(error).removeprefix(f"Cannot write '{files.resolve_path(path)}': ").rstrip(".")

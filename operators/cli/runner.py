@@ -165,7 +165,8 @@ def _load(run: Run, path: str | None) -> list:
     if path is not None:
         inputs.load_input(path)
     if getattr(run.args, "save", False):
-        inputs.require_not_newer(bpy.data.filepath)
+        inputs.require_save_version(bpy.data.filepath, upgrade=getattr(run.args, "upgrade_file", False))
+        inputs.require_save_folder(bpy.data.filepath)
     switched = inputs.leave_edit_mode()
     if switched:
         say(f"vblend: switched {', '.join(repr(n) for n in switched)} to Object Mode (the file was saved in another mode)")
@@ -180,9 +181,25 @@ def _save(run: Run, line: dict) -> None:
     if run.args.save_as is not None:
         path = files.absolute_path(run.args.save_as.replace("{stem}", _stem(run.input_path)))
         _claim(run, path, "--save-as", f"'{run.input_path}'")
-        inputs.save_blend(path, overwrite=bool(run.args.overwrite), backup=False)
+        inputs.save_blend(path, overwrite=bool(run.args.overwrite), backup=False, remap_relative=True)
         line["saved_as"] = path
         say(f"saved '{path}'")
+
+
+def _why_not_saved(run: Run, steps: list[dict], exit_code: int) -> str | None:
+    """Why --save or --save-as must not write this file (None: save, or nothing asked).
+
+    A step that failed its check (exit 1) writes nothing back, unless --save-failed
+    asks for it; nothing is saved after an error (exit 2, 3).
+    """
+    if not (getattr(run.args, "save", False) or run.args.save_as is not None) or exit_code == EXIT_PASSED:
+        return None
+    if exit_code == EXIT_FAILED:
+        if getattr(run.args, "save_failed", False):
+            return None
+        failed = next((step["verb"] for step in steps if step["status"] == "failed"), "a step")
+        return f"'{failed}' failed its check on this file, and nothing is written back then (--save-failed saves anyway)"
+    return "nothing is saved after an error"
 
 
 def _objects_summary(steps: list[dict]) -> list[dict]:
@@ -231,7 +248,11 @@ def process_file(run: Run, path: str | None) -> dict:
         codes = [step["exit_code"] for step in steps if step["exit_code"] is not None]
         line["exit_code"] = max(codes, default=EXIT_PASSED)
         line["error"] = next((step["error"] for step in steps if step["error"]), None)
-        if line["exit_code"] < EXIT_BAD_INPUT:  # nothing is saved after an error
+        held_back = _why_not_saved(run, steps, line["exit_code"])
+        if held_back is not None:
+            line["not_saved"] = held_back
+            say(f"vblend: '{run.input_path}' not saved: {held_back}", error=True)
+        else:
             try:
                 _save(run, line)
             except VBlendError as error:
