@@ -162,6 +162,8 @@ class _Private:
             ) from error
         made = os.lstat(self.path)
         self.identity = (made.st_dev, made.st_ino)
+        # The owner this file system gives what this process creates (a share may map every file to one user).
+        self.owner = made.st_uid
         self.fd: int | None = None
         self.base = self.path
         try:
@@ -185,7 +187,7 @@ class _Private:
             found = os.lstat(path)
         except FileNotFoundError:
             raise OutputPathError(f"Nothing was written for '{self.target}'.") from None
-        if not _own_plain_file(found):
+        if not _own_plain_file(found, self.owner):
             raise OutputPathError(
                 f"Cannot write '{self.target}': its temporary file is not a plain file vblend wrote (a link, or "
                 "another user's); nothing was written."
@@ -255,10 +257,10 @@ def _identity(status: os.stat_result) -> tuple[int, int]:
     return status.st_dev, status.st_ino
 
 
-def _own_plain_file(status: os.stat_result) -> bool:
-    """A regular file (not a link, a FIFO ...) of this user with one name (not a hard link to someone's file)."""
-    uid = getattr(os, "geteuid", None)
-    return stat.S_ISREG(status.st_mode) and status.st_nlink == 1 and (uid is None or status.st_uid == uid())
+def _own_plain_file(status: os.stat_result, owner: int) -> bool:
+    """A regular file (not a link, a FIFO ...) of ``owner`` (the private folder's) with one name (not a hard
+    link to someone's file)."""
+    return stat.S_ISREG(status.st_mode) and status.st_nlink == 1 and status.st_uid == owner
 
 
 @contextmanager
@@ -463,7 +465,7 @@ def _produce_beside(private: _Private, produce: Callable[[str], None], name: str
             found = os.lstat(beside)
         except FileNotFoundError:
             return  # finished() says nothing was written
-        if not _own_plain_file(found):
+        if not _own_plain_file(found, private.owner):
             raise OutputPathError(
                 f"Cannot write '{private.target}': its temporary file is not a plain file vblend wrote (a link, or "
                 "another user's); nothing was written."

@@ -186,13 +186,17 @@ def _save(run: Run, line: dict) -> None:
         say(f"saved '{path}'")
 
 
+def _save_asked(run: Run) -> bool:
+    return bool(getattr(run.args, "save", False) or run.args.save_as is not None)
+
+
 def _why_not_saved(run: Run, steps: list[dict], exit_code: int) -> str | None:
     """Why --save or --save-as must not write this file (None: save, or nothing asked).
 
     A step that failed its check (exit 1) writes nothing back, unless --save-failed
     asks for it; nothing is saved after an error (exit 2, 3).
     """
-    if not (getattr(run.args, "save", False) or run.args.save_as is not None) or exit_code == EXIT_PASSED:
+    if not _save_asked(run) or exit_code == EXIT_PASSED:
         return None
     if exit_code == EXIT_FAILED:
         if getattr(run.args, "save_failed", False):
@@ -251,7 +255,8 @@ def process_file(run: Run, path: str | None) -> dict:
         held_back = _why_not_saved(run, steps, line["exit_code"])
         if held_back is not None:
             line["not_saved"] = held_back
-            say(f"vblend: '{run.input_path}' not saved: {held_back}", error=True)
+            if line["exit_code"] == EXIT_FAILED:  # an error was said already
+                say(f"vblend: '{run.input_path}' not saved: {held_back}", error=True)
         else:
             try:
                 _save(run, line)
@@ -259,6 +264,8 @@ def process_file(run: Run, path: str | None) -> dict:
                 raise_if_interrupted()
                 say(f"vblend: {error}", error=True)
                 line.update(exit_code=EXIT_BAD_INPUT, error=str(error))
+    if _save_asked(run) and not line["saved"] and line["saved_as"] is None:
+        line.setdefault("not_saved", "nothing is saved after an error")
     line["passed"] = line["exit_code"] == EXIT_PASSED
     line["objects"] = steps[0]["objects"] if len(chain) == 1 else _objects_summary(steps)
     line["steps"] = steps

@@ -194,7 +194,10 @@ def test_a_file_swapped_for_a_link_after_save_as_wrote_it_is_refused(vb, cli, at
     hero = _saved_tube(vb, share.parent / "hero.blend")
     code, (line,) = _in_process(cli, share.parent, "limit", "--save-as", str(share / "{stem}.blend"), str(hero))
     assert code == 2 and line["saved_as"] is None
-    assert "its temporary file is not a plain file vblend wrote" in line["error"]
+    assert line["error"] == (
+        f"Cannot save '{share / 'hero.blend'}': its temporary file is not a plain file vblend wrote (a link, or "
+        "another user's); nothing was written; the file on disk is unchanged."
+    )
     _victim_untouched(victim)
     assert not (share / "hero.blend").exists() and not (share / "hero.blend").is_symlink()
     _no_leftover_of_ours(attacker)
@@ -225,6 +228,20 @@ def test_files_never_frees_a_temporary_name_nor_writes_outside_its_private_folde
     with pytest.raises(vb.vblend_addon.errors.OutputPathError, match="not a plain file vblend wrote"):
         files.write_via(str(target), links)
     assert target.read_bytes() == b"produced" and victim.read_bytes() == b"victim" and _ours(tmp_path) == []
+
+
+def test_a_temporary_file_swapped_for_a_link_while_a_report_is_written_changes_nothing_outside(vb, attacked):
+    """atomic_writer (reports, NPZ): the file is created in the private folder, and its mode is set and it is
+    renamed there, so swapping the temporary file or its folder for links neither chmods nor replaces the victim."""
+    share, victim, attacker = attacked
+    target = share / "report.json"
+    with vb.operators.files.atomic_writer(str(target)) as handle:
+        attacker.before(str(target))
+        handle.write(b"{}")
+        attacker.after()
+    _victim_untouched(victim)
+    assert not target.is_symlink() and target.read_bytes() == b"{}"
+    _no_leftover_of_ours(attacker)
 
 
 # --- 18. An append-only folder -------------------------------------------------------------------
