@@ -255,7 +255,7 @@ def process_file(run: Run, path: str | None) -> dict:
         held_back = _why_not_saved(run, steps, line["exit_code"])
         if held_back is not None:
             line["not_saved"] = held_back
-            if line["exit_code"] == EXIT_FAILED:  # an error was said already
+            if line["exit_code"] == EXIT_FAILED:  # (an error has been said on stderr already)
                 say(f"vblend: '{run.input_path}' not saved: {held_back}", error=True)
         else:
             try:
