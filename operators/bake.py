@@ -48,6 +48,7 @@ Transaction and cancel
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager
@@ -59,15 +60,28 @@ from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.parallel import Background, blas_threads
+from ..vblend_addon.provenance import fingerprint_from_rows
 from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
 from .jobs import ModalJobOperator, StepJob
-from .names import BAKED_KEYS_PROPERTY, REFERENCE_KEY, STAGING_PREFIX, baked_frame, baked_key_name
+from .names import (
+    BAKED_ARMATURES_PROPERTY,
+    BAKED_BASIS_PROPERTY,
+    BAKED_KEYS_PROPERTY,
+    BAKED_MOVED_BY_PROPERTY,
+    BAKED_REST_ATTRIBUTE,
+    BAKED_WEIGHTS_PROPERTY,
+    REFERENCE_KEY,
+    STAGING_PREFIX,
+    baked_frame,
+    baked_key_name,
+)
 from .polls import mesh_poll
 from .rig import (
     MeshRig,
     armatures_in_rest_position,
+    deform_group_names,
     deforming_armatures,
     other_users,
     read_rig,
@@ -78,7 +92,11 @@ from .rig import (
 from .transaction import Transaction
 
 __all__ = [
+    "BakeRecord",
     "BakeResult",
+    "basis_fingerprint",
+    "stored_record",
+    "weights_fingerprint",
     "baked_keys",
     "chunk_frames",
     "BakeJob",
@@ -123,6 +141,78 @@ def _baked_record(key: bpy.types.Key) -> list[str] | None:
     if isinstance(items, (list, tuple)) and all(isinstance(name, str) for name in items):
         return list(items)
     return None
+
+
+@dataclass(frozen=True, eq=False)
+class BakeRecord:
+    """What the latest bake's frames were deformed from, stored on the Key at the commit (names.BAKED_*).
+
+    The export compares it with the mesh as it is then: frames baked before Limit Influences
+    rewrote the weights (or before the Basis was edited) no longer match the stream beside them.
+
+    armatures : the ``name_full`` of each armature that deformed the frames, in stack order, once each
+    weights   : per armature, `weights_fingerprint` at the bake
+    basis     : `basis_fingerprint` of the Basis at the bake
+    moved_by  : what moved the vertices before the armature on some baked frame: modifiers before
+                it, the user's active shape keys ("modifier 'Displace'", "shape key 'Smile'")
+    rest      : (V, 3) float32, the armature's input when something moved it and it was the same
+                on every baked frame (stored as `BAKED_REST_ATTRIBUTE`); None otherwise
+    """
+
+    armatures: tuple[str, ...]
+    weights: tuple[str, ...]
+    basis: str
+    moved_by: tuple[str, ...] = ()
+    rest: np.ndarray | None = None
+
+
+def weights_fingerprint(obj: bpy.types.Object, reader: bridge.DeformInputReader, armature: bpy.types.Object) -> str:
+    """The fingerprint of the groups ``armature`` deforms ``obj`` with and of its faces (vblend_addon.provenance).
+
+    The same value Limit Influences and Build Palette store beside what they write, for the same weights.
+    """
+    names = deform_group_names(obj, armature)
+    return fingerprint_from_rows(
+        reader.group_weight_blocks(names), names, len(obj.data.vertices), bridge.read_face_corners(obj.data)
+    )
+
+
+def basis_fingerprint(positions: np.ndarray) -> str:
+    """positions : (V, 3) float32, the Basis; SHA-256 of its bits."""
+    return hashlib.sha256(np.ascontiguousarray(positions, np.float32).tobytes()).hexdigest()
+
+
+def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
+    """The latest bake's record (without ``rest``, which stays an attribute); None for a bake made before records."""
+    key = obj.data.shape_keys
+    if key is None or BAKED_WEIGHTS_PROPERTY not in key:
+        return None
+
+    def names(prop: str) -> tuple[str, ...]:
+        value = key.get(prop, [])
+        items = value.to_list() if hasattr(value, "to_list") else value
+        return tuple(str(item) for item in items) if isinstance(items, (list, tuple)) else ()
+
+    return BakeRecord(
+        names(BAKED_ARMATURES_PROPERTY), names(BAKED_WEIGHTS_PROPERTY), str(key.get(BAKED_BASIS_PROPERTY, "")),
+        names(BAKED_MOVED_BY_PROPERTY),
+    )
+
+
+class _InputWatch:
+    """Whether the armature's input was the same on every baked frame; the first frame's is kept."""
+
+    def __init__(self) -> None:
+        self.first: np.ndarray | None = None
+        self.varies = False
+        self._seen: np.ndarray | None = None  # the first frame's array: the stored positions come back as it
+
+    def see(self, positions: np.ndarray) -> None:
+        """positions : (V, 3) float32, one frame's input"""
+        if self.first is None:
+            self.first, self._seen = np.array(positions, np.float32), positions
+        elif not self.varies and positions is not self._seen and not np.array_equal(positions, self.first):
+            self.varies = True
 
 
 @dataclass(frozen=True)
@@ -459,7 +549,9 @@ def _evaluate_chunk(
 
     frame_inputs : `_frame_inputs`' (read, deform)
     buffer       : (chunk, V, 3) float32
-    counters     : 'evaluate' seconds and 'active_keys' (the most user keys active on a frame), updated
+    counters     : 'evaluate' seconds, 'active_keys' (the most user keys active on a frame) and
+                   'active_names' (a set: the user keys active on some frame), updated; 'input'
+                   (an `_InputWatch`) is shown each frame's armature input
     background   : runs each block's blend while the next frames are set (the
                    caller holds ``blas_threads(1)`` around it)
 
@@ -475,7 +567,9 @@ def _evaluate_chunk(
         started = time.perf_counter()
         scene.frame_set(frame)
         block.append((j, read(depsgraph)))
+        counters["input"].see(block[-1][1][0])
         counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
+        counters["active_names"].update(kb.name for kb in user_keys if not kb.mute and kb.value != 0)
         if len(block) == FRAME_BLOCK or j == len(batch) - 1:
             background.run(deform, block, buffer)  # waits for the block before: blocks write disjoint rows
             block = []
@@ -496,8 +590,8 @@ def _write_playback(obj: bpy.types.Object, staging: _Staging, staged: list[tuple
     return fcurves_owner
 
 
-def _commit(obj: bpy.types.Object, fcurves_owner, earlier: list[str], staged, active_name: str | None) -> None:
-    """Drop the earlier bake (keys, F-Curves, drivers), give the staged keys their names; cannot be undone."""
+def _commit(obj: bpy.types.Object, fcurves_owner, earlier: list[str], staged, active_name: str | None, record: BakeRecord) -> None:
+    """Drop the earlier bake (keys, F-Curves, drivers), give the staged keys their names, store the record; cannot be undone."""
     key = obj.data.shape_keys
     curves, drivers = _earlier_bake_curves(key, earlier)
     for fcurve in curves:
@@ -509,6 +603,14 @@ def _commit(obj: bpy.types.Object, fcurves_owner, earlier: list[str], staged, ac
     for block, frame in staged:
         block.name = baked_key_name(frame)
     key[BAKED_KEYS_PROPERTY] = [baked_key_name(frame) for _block, frame in staged]
+    key[BAKED_ARMATURES_PROPERTY] = list(record.armatures)
+    key[BAKED_WEIGHTS_PROPERTY] = list(record.weights)
+    key[BAKED_BASIS_PROPERTY] = record.basis
+    key[BAKED_MOVED_BY_PROPERTY] = list(record.moved_by)
+    if record.rest is not None:
+        bridge.write_attribute(obj.data, BAKED_REST_ATTRIBUTE, "POINT", "FLOAT_VECTOR", record.rest)
+    else:
+        bridge.remove_attribute(obj.data, BAKED_REST_ATTRIBUTE)
     index = key.key_blocks.find(active_name) if active_name is not None else -1
     obj.active_shape_key_index = max(index, 0)
 
@@ -539,7 +641,8 @@ def _bake_steps(
     active_name = obj.active_shape_key.name if obj.active_shape_key is not None else None
     earlier = [kb.name for _frame, kb in baked_keys(obj)]
     user_keys = _user_keys(obj)
-    counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0}
+    watch = _InputWatch()
+    counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0, "active_names": set(), "input": watch}
     staged: list[tuple[bpy.types.ShapeKey, int]] = []
     resting = tuple(armatures_in_rest_position(obj))  # before disable_modifier turns the modifiers off
     try:
@@ -558,6 +661,9 @@ def _bake_steps(
         ):
             buffer = np.empty((chunk, vertex_count, 3), np.float32)
             frame_inputs = _frame_inputs(rig, rest)
+            armatures = list(dict.fromkeys(rig.armatures))
+            weights = tuple(weights_fingerprint(obj, rig.reader, armature) for armature in armatures)
+            basis = rest if rest is not None else bridge.read_shape_key_positions(mesh.shape_keys.reference_key)
             counters["evaluate"] += time.perf_counter() - started
             for first in range(0, len(frames), chunk):
                 batch = frames[first : first + chunk]
@@ -578,11 +684,21 @@ def _bake_steps(
         fcurves_owner = _write_playback(obj, staging, staged, step)
         before = rig.modifiers_before.names if rig.modifiers_before is not None else ()
         disabled = _disable_armature_modifiers(obj, staging, before) if disable_modifier else []
+        moved_by = tuple(f"modifier '{name}'" for name in before) + tuple(
+            f"shape key '{kb.name}'" for kb in user_keys if kb.name in counters["active_names"]
+        )
+        record = BakeRecord(
+            armatures=tuple(armature.name_full for armature in armatures),
+            weights=weights,
+            basis=basis_fingerprint(basis),
+            moved_by=moved_by,
+            rest=watch.first if moved_by and not watch.varies else None,
+        )
     except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()
         raise
 
-    _commit(obj, fcurves_owner, earlier, staged, active_name)
+    _commit(obj, fcurves_owner, earlier, staged, active_name, record)
     counters["write"] += time.perf_counter() - started
 
     if disable_modifier and any(d.modifier is None for d in deforming_armatures(obj)):

@@ -31,14 +31,14 @@ from bpy.props import BoolProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
-from ..vblend_addon.errors import InvalidRigError, OutputPathError
+from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
-from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, compat, files, verbs
-from .bake import baked_keys
+from .bake import BakeRecord, baked_keys, basis_fingerprint, stored_record, weights_fingerprint
 from .common import guarded, require_no_time_remapping, restored_frame, stderr_kept_on_success, traceback_error_line
 from .names import (
     BAKED_PREFIX,
+    BAKED_REST_ATTRIBUTE,
     PALETTE_SOURCE_PROPERTY,
     PALETTES_PROPERTY,
     STREAM_BONES,
@@ -50,12 +50,12 @@ from .names import (
 )
 from .polls import poll_with_message, refusal
 from .rig import (
-    deform_group_names,
     deforming_armatures,
     mesh_space_bone_matrices,
     require_armatures_present,
     require_mesh,
     rest_matrices,
+    topology_modifiers_after_armature,
 )
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
@@ -95,19 +95,113 @@ def _require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]
     keys = baked_keys(obj)
     if not keys:
         raise InvalidRigError(f"Mesh '{obj.name}' has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first.")
+    _require_shown_vertices(obj)
     return keys
+
+
+def _require_shown_vertices(obj: bpy.types.Object) -> None:
+    """UnsupportedFeatureError naming a modifier after the armature that gives Blender's mesh other vertices.
+
+    Both formats hold the mesh's own vertices, as the baked keys do (the glTF exporter applies no
+    modifier: ``export_apply`` would drop the shape keys); a Mirror after the armature shows twice
+    as many in Blender, and the file would silently hold half the model.
+    """
+    found = topology_modifiers_after_armature(obj)
+    if not found:
+        # Geometry Nodes (or any type not known to keep or change the vertices) decide at evaluation.
+        evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+        if len(evaluated.vertices) != len(obj.data.vertices):
+            stack = list(obj.modifiers)
+            last = max((i for i, m in enumerate(stack) if m.type == "ARMATURE"), default=-1)
+            found = [m for m in stack[last + 1 :] if m.show_viewport] or [m for m in stack if m.show_viewport]
+    if found:
+        names = ", ".join(f"'{m.name}' ({m.type})" for m in found)
+        count = len(obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices)
+        raise UnsupportedFeatureError(
+            f"Mesh '{obj.name}': modifier{'s' if len(found) > 1 else ''} {names} after the Armature modifier "
+            f"change{'' if len(found) > 1 else 's'} the vertices Blender shows ({count} where the mesh and its baked "
+            f"frames have {len(obj.data.vertices)}), and the export holds the mesh's own vertices: apply "
+            f"{'them' if len(found) > 1 else 'it'} before baking (Ctrl+A, then bake again), or turn "
+            f"{'them' if len(found) > 1 else 'it'} off in the viewport if the exported model should not have "
+            f"{'them' if len(found) > 1 else 'it'}."
+        )
 
 
 # NPZ -------------------------------------------------------------------------------------------------
 
 
-def _baked_armatures(obj: bpy.types.Object) -> list[bpy.types.Object]:
-    """Every armature that deforms (or deformed, before the bake turned it off) the mesh, in stack order, once each."""
-    found = []
+def _baked_armatures(obj: bpy.types.Object, record: BakeRecord | None) -> list[bpy.types.Object]:
+    """The armatures that deformed the baked frames, in stack order, once each.
+
+    The bake's record names them: an Armature modifier turned off before the bake (a second
+    armature kept for later, say) deformed nothing, while Turn Off Armature turned off the ones
+    that did. A bake made before records: the armatures that deform now, else (Turn Off Armature)
+    every one the stack names.
+    """
+    candidates = []
     for deform in deforming_armatures(obj, include_disabled=True):
-        if deform.armature is not None and deform.armature.type == "ARMATURE" and deform.armature not in found:
-            found.append(deform.armature)
-    return found
+        if deform.armature is not None and deform.armature.type == "ARMATURE" and deform.armature not in candidates:
+            candidates.append(deform.armature)
+    if record is not None:
+        by_name = {armature.name_full: armature for armature in candidates}
+        missing = [name for name in record.armatures if name not in by_name]
+        if missing:
+            raise InvalidRigError(
+                f"Mesh '{obj.name}': armature '{missing[0]}', which deformed its baked frames, no longer deforms it "
+                "(renamed, removed or its modifier deleted), so the NPZ's bones would not be the frames' bones: "
+                "bake again before exporting."
+            )
+        return [by_name[name] for name in record.armatures]
+    deforming = [d.armature for d in deforming_armatures(obj) if d.armature is not None]
+    return [armature for armature in candidates if armature in deforming] or candidates
+
+
+def _require_frames_current(obj: bpy.types.Object, scene, record: BakeRecord, armatures: list[bpy.types.Object]) -> None:
+    """InvalidRigError when the weights or the Basis the frames were deformed from have changed since the bake.
+
+    The NPZ puts the mesh's current blend stream and Basis beside the frames; frames baked before
+    Limit Influences rewrote the weights re-skin far from their own positions (0.76 units on a
+    probe) while the stream looks valid.
+    """
+    with bridge.DeformInputReader(obj, scene) as reader:
+        changed = [
+            armature.name for armature, stored in zip(armatures, record.weights, strict=True)
+            if weights_fingerprint(obj, reader, armature) != stored
+        ]
+    if changed:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': its vertex groups or faces (for armature '{changed[0]}') changed after the bake, "
+            "so the baked frames were deformed with other weights than the NPZ would carry (Limit Influences "
+            "rewrites them): rebake after Limit (Bake Shape Keys again) before exporting."
+        )
+    basis = bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
+    if record.basis and basis_fingerprint(basis) != record.basis:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': its Basis shape key changed after the bake, so the baked frames were deformed "
+            "from another rest shape than the NPZ would carry: bake again before exporting."
+        )
+
+
+def _rest_and_provenance(obj: bpy.types.Object, record: BakeRecord | None, armatures) -> tuple[np.ndarray, dict]:
+    """rest_positions (V, 3) float32 and the NPZ's provenance members (frames.PROVENANCE_KEYS).
+
+    The rest is the armature's input the frames were skinned from: the Basis, or, when modifiers
+    before the armature or the user's shape keys moved it the same way on every baked frame, that
+    moved shape (the bake stored it). When they moved it differently per frame no single rest
+    reproduces the frames: the Basis, and ``rest_varies_by`` names what moved it.
+    """
+    mesh = obj.data
+    rest = bridge.read_shape_key_positions(mesh.shape_keys.reference_key)
+    provenance: dict[str, np.ndarray] = {}
+    if record is None:
+        return rest, provenance
+    provenance["frames_source"] = np.array(record.weights, dtype=str) if record.weights else np.zeros(0, "<U1")
+    if record.moved_by:
+        stored = BAKED_REST_ATTRIBUTE in mesh.attributes
+        if stored:
+            rest = np.ascontiguousarray(bridge.read_attribute(mesh, BAKED_REST_ATTRIBUTE)[2], np.float32).reshape(-1, 3)
+        provenance["rest_moved_by" if stored else "rest_varies_by"] = np.array(record.moved_by, dtype=str)
+    return rest, provenance
 
 
 def _bone_matrices(obj: bpy.types.Object, rigs: list[tuple[bpy.types.Object, list[str], np.ndarray]], depsgraph) -> np.ndarray:
@@ -159,10 +253,15 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
     positions = np.empty((len(keys), vertex_count, 3), np.float32)
     for i, (_frame, block) in enumerate(keys):
         positions[i] = bridge.read_shape_key_positions(block)
-    rest = bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
-    armatures = _baked_armatures(obj)
+    record = stored_record(obj)
+    armatures = _baked_armatures(obj, record)
+    rest, provenance = _rest_and_provenance(obj, record, armatures)
     rigs = _deform_bones(armatures)
     bone_names = tuple(f"{arm.name}/{name}" for arm, names, _inverse in rigs for name in names)
+    # The stream and palettes first: after a repaint, Limit and Build Palette come before the rebake.
+    optional = _stream_and_palette(obj, scene, armatures, bone_names, provenance)
+    if record is not None:
+        _require_frames_current(obj, scene, record, armatures)
     matrices = np.empty((len(keys), len(bone_names), 4, 4), np.float32)
     with restored_frame(scene), _baked_key_curves_muted(obj, [block for _frame, block in keys]):
         for i, frame in enumerate(frames):
@@ -175,17 +274,15 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
         rest_positions=rest,
         bone_names=bone_names,
         bone_matrices=matrices,
-        optional=_stream_and_palette(obj, scene, armatures, bone_names),
+        optional=optional,
+        provenance=provenance,
     )
 
 
 def current_source(obj: bpy.types.Object, scene: bpy.types.Scene, armature: bpy.types.Object) -> str:
     """The fingerprint of the mesh's deform weights and faces as they are now (vblend_addon.provenance)."""
-    names = deform_group_names(obj, armature)
     with bridge.DeformInputReader(obj, scene) as reader:
-        return fingerprint_from_rows(
-            reader.group_weight_blocks(names), names, len(obj.data.vertices), bridge.read_face_corners(obj.data)
-        )
+        return weights_fingerprint(obj, reader, armature)
 
 
 def _require_current(obj: bpy.types.Object, stored, current: str, what: str, operator: str, remedy: str) -> None:
@@ -196,21 +293,31 @@ def _require_current(obj: bpy.types.Object, stored, current: str, what: str, ope
         )
 
 
-def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...]) -> dict[str, np.ndarray]:
+def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...], provenance: dict) -> dict[str, np.ndarray]:
     """The capped blend stream and the palette table, when limit_influences / build_palette wrote them.
 
     Indices are re-expressed in the NPZ's own bone order (``bone_names``).
     InvalidRigError when either was written for other weights or faces than
-    the mesh has now.
+    the mesh has now, or when more than one armature deformed the frames (a
+    stream and palettes are for one skeleton). ``provenance`` gets the stream's
+    fingerprint (``stream_source``).
     """
     optional: dict[str, np.ndarray] = {}
     mesh = obj.data
+    has_stream = STREAM_BONES in mesh and STREAM_WEIGHTS in mesh.attributes and STREAM_INDICES in mesh.attributes
+    has_palette = PALETTES_PROPERTY in mesh and SUBSET_ATTRIBUTE in mesh.attributes
     if len(armatures) != 1:
+        if has_stream or has_palette:
+            names = ", ".join(f"'{armature.name}'" for armature in armatures)
+            raise InvalidRigError(
+                f"Mesh '{obj.name}': {len(armatures)} armatures ({names}) deformed its baked frames, while its "
+                f"{'blend stream' if has_stream else 'palettes'} describe one skeleton, so the NPZ cannot carry "
+                "them: turn off all Armature modifiers but one in the viewport, then bake and export again "
+                "(or Restore Influences to remove the stream)."
+            )
         return optional
     prefix = armatures[0].name + "/"
     position = {name: i for i, name in enumerate(bone_names)}
-    has_stream = STREAM_BONES in mesh and STREAM_WEIGHTS in mesh.attributes and STREAM_INDICES in mesh.attributes
-    has_palette = PALETTES_PROPERTY in mesh and SUBSET_ATTRIBUTE in mesh.attributes
     if has_stream or has_palette:
         current = current_source(obj, scene, armatures[0])
     if has_stream:
@@ -227,6 +334,7 @@ def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...]) -> d
             _domain, _type, explicit = bridge.read_attribute(mesh, STREAM_WEIGHTS)
             optional["blend_indices"] = indices.astype(np.int32)
             optional["blend_weights"] = np.ascontiguousarray(explicit[:, : k - 1], np.float32)
+            provenance["stream_source"] = np.array(current)
             if len(bone_names) <= 256:
                 padded = np.zeros((len(indices), 4), np.int64)
                 padded[:, :k] = indices
@@ -377,6 +485,16 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
         )
     if obj.name not in context.view_layer.objects:
         raise InvalidRigError(f"Mesh '{obj.name}' is not in the current view layer, so the glTF exporter cannot see it.")
+    negative = [frame for frame, _block in keys if frame < 0]
+    if negative:
+        # Refused, not shifted: a GLB whose times are not frame / fps would silently retime the frames.
+        raise UnsupportedFeatureError(
+            f"Mesh '{obj.name}': baked frame{'s' if len(negative) > 1 else ''} {negative[0]}"
+            f"{f' to {negative[-1]}' if len(negative) > 1 else ''} come{'' if len(negative) > 1 else 's'} before "
+            "frame 0, where glTF animation time cannot go: Blender's glTF exporter crops them, so their morph "
+            "targets would be in the GLB but never play. Bake frames 0 and later (move the action's keys), or "
+            "export NPZ, which keeps negative frames."
+        )
     muted = [block.name for _frame, block in keys if block.mute]
     if muted:
         raise InvalidRigError(

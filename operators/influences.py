@@ -66,6 +66,7 @@ from .names import (
     STREAM_MAX_INFLUENCES,
     STREAM_SOURCE,
     STREAM_WEIGHTS,
+    is_baked_key_name,
 )
 from .names import CAPPING_HEATMAP as HEATMAP
 from .names import LIMIT_PROPERTIES as _PROPERTIES
@@ -326,14 +327,50 @@ def capping_job(
     return StepJob(steps, capping_step_count(frames, compare_method), label=f"Limit Influences '{obj.name}'")
 
 
-def _not_in_stream(obj, deform) -> list[dict]:
+def _moved_before_armature(obj, rig) -> list[dict]:
+    """``not_in_stream`` entries for what moves the vertices before the armature: modifiers, the user's shape keys.
+
+    The stream is weights; skinned from the Basis (the mesh's rest) it misses these. Active
+    keys are those not muted and not at 0 now, or whose value is animated.
+    """
+    found = [
+        {
+            "source": f"modifier '{name}'",
+            "setting": "modifier_before_armature",
+            "effect": "moves the vertices before the Armature modifier: the stream skinned from the Basis misses "
+            "it; an NPZ export carries the moved shape as rest_positions only when it is the same on every "
+            "baked frame (rest_moved_by), else names it (rest_varies_by)",
+        }
+        for name in (rig.modifiers_before.names if rig.modifiers_before is not None else ())
+    ]
+    key = obj.data.shape_keys
+    animated = compat.animated_data_paths(key) if key is not None else set()
+    for block in key.key_blocks if key is not None else ():
+        if block == key.reference_key or is_baked_key_name(block.name) or block.mute:
+            continue
+        if block.value != 0 or f'key_blocks["{bpy.utils.escape_identifier(block.name)}"].value' in animated:
+            found.append(
+                {
+                    "source": f"shape key '{block.name}'",
+                    "setting": "shape_key",
+                    "effect": "moves the vertices before the Armature modifier (value not 0, or animated): the "
+                    "stream skinned from the Basis misses it; an NPZ export carries the moved shape as "
+                    "rest_positions only when it is the same on every baked frame (rest_moved_by), else "
+                    "names it (rest_varies_by)",
+                }
+            )
+    return found
+
+
+def _not_in_stream(obj, deform, rig) -> list[dict]:
     """What the armature does in Blender that a Direct3D blend stream cannot hold (the report's ``not_in_stream``).
 
     The stream, and the error Limit measures, are linear blending of the capped weights, which is
     what D3D's vertex blending computes; where Blender does more, the stream moves vertices otherwise.
+    What moves the vertices before the armature comes first (`_moved_before_armature`).
     """
     source = deforming_armatures(obj)[0]
-    found = []
+    found = _moved_before_armature(obj, rig)
     if deform.preserve_volume:
         found.append(
             {
@@ -416,7 +453,7 @@ def plan_capping_steps(
     )
     if conversion is not None:
         report["envelope_weights"] = conversion
-    report["not_in_stream"] = _not_in_stream(obj, deform)
+    report["not_in_stream"] = _not_in_stream(obj, deform, rig)
     source = fingerprint_from_influences(capped.influences, deform.bone_names, bridge.read_face_corners(obj.data))
     changed = [
         g for g in range(len(group_names)) if not np.array_equal(all_weights[:, g].view(np.uint32), new_weights[:, g].view(np.uint32))
@@ -774,6 +811,9 @@ def apply_limit(limit: LimitPlan) -> dict:
         # worse than DROP_LOWEST on the animation that comes later.
         warnings.append("no action: OPTIMAL fitted to sampled rotations, not to real poses")
     for item in report["not_in_stream"]:
+        if item["setting"] in ("modifier_before_armature", "shape_key"):
+            warnings.append(f"the blend stream leaves out {item['source']}, which {item['effect']}")
+            continue
         setting = "Preserve Volume" if item["setting"] == "use_deform_preserve_volume" else f"vertex group '{item['group']}'"
         warnings.append(f"the blend stream leaves out {setting} of {item['source']}: {item['effect']}")
     conversion = report.get("envelope_weights")

@@ -17,7 +17,13 @@ __all__ = [
     "BACKUP_VERTICES",
     "BACKUP_WEIGHT_ATTR",
     "BACKUP_WRITTEN",
+    "BAKED_ARMATURES_PROPERTY",
+    "BAKED_BASIS_PROPERTY",
+    "BAKED_MOVED_BY_PROPERTY",
     "BAKED_PREFIX",
+    "BAKED_RECORD_PROPERTIES",
+    "BAKED_REST_ATTRIBUTE",
+    "BAKED_WEIGHTS_PROPERTY",
     "CAPPING_HEATMAP",
     "LIMIT_PROPERTIES",
     "PALETTES_PROPERTY",
@@ -99,6 +105,15 @@ REFERENCE_KEY = "Basis"  # the reference key the bake adds to a mesh without sha
 STAGING_PREFIX = ".vblend_staging_"
 # Custom property of the mesh's Key: the names of the keys the latest bake wrote (the others are the user's).
 BAKED_KEYS_PROPERTY = "vblend_baked_keys"
+# Custom properties of the Key: what the latest bake's frames were deformed from (bake.py's BakeRecord),
+# so that the export can refuse frames the mesh no longer matches (a Limit after the bake).
+BAKED_ARMATURES_PROPERTY = "vblend_baked_armatures"  # the armatures that deformed the frames, in stack order
+BAKED_WEIGHTS_PROPERTY = "vblend_baked_weights"  # per armature, the fingerprint of its weights and the faces
+BAKED_BASIS_PROPERTY = "vblend_baked_basis"  # SHA-256 of the Basis positions
+BAKED_MOVED_BY_PROPERTY = "vblend_baked_moved_by"  # what moved vertices before the armature ("modifier 'X'")
+# POINT FLOAT_VECTOR: the armature's input when the bake found it the same on every frame and something moved it.
+BAKED_REST_ATTRIBUTE = ".vblend_baked_rest"
+BAKED_RECORD_PROPERTIES = (BAKED_ARMATURES_PROPERTY, BAKED_WEIGHTS_PROPERTY, BAKED_BASIS_PROPERTY, BAKED_MOVED_BY_PROPERTY)
 _BAKED_NAME = re.compile(rf"^{BAKED_PREFIX}(-?\d+)$")
 
 # Temporary names while reading (bridge.py): objects, node groups, modifiers, groups and attributes.

@@ -58,6 +58,7 @@ __all__ = [
     "require_one_skeleton",
     "require_one_weighted_armature",
     "resolve_frames",
+    "topology_modifiers_after_armature",
 ]
 
 
@@ -466,6 +467,17 @@ _CHANGES_TOPOLOGY = frozenset(
         "VOLUME_TO_MESH", "WELD", "WIREFRAME",
     }
 )  # fmt: skip
+
+
+def topology_modifiers_after_armature(obj: bpy.types.Object) -> list[bpy.types.Modifier]:
+    """The modifiers shown in the viewport after the last Armature modifier (any, turned off or not; all of the
+    stack when only an armature parent deforms) whose type adds, removes or merges vertices.
+
+    What Blender shows then has other vertices than the mesh the baked keys belong to (export.py).
+    """
+    stack = list(obj.modifiers)
+    last = max((i for i, m in enumerate(stack) if m.type == "ARMATURE"), default=-1)
+    return [m for m in stack[last + 1 :] if m.show_viewport and m.type in _CHANGES_TOPOLOGY]
 
 
 def _refuse_modifier_before(obj, before, armature_mod) -> None:

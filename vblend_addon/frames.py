@@ -13,7 +13,11 @@ Always present
     frames          (N,) int32, the scene frame of each baked frame, ascending
     positions       (N, V, 3) float32, mesh-local vertex positions at each
                     frame (Blender's deformation, shape keys and armature)
-    rest_positions  (V, 3) float32, the Basis (reference) shape key
+    rest_positions  (V, 3) float32, the armature's input the frames were
+                    skinned from: the Basis (reference) shape key, or, when
+                    modifiers before the armature or the user's shape keys
+                    moved it the same way on every baked frame, that moved
+                    shape (``rest_moved_by`` then names what moved it)
     bone_names      (B,) str, ``"<armature>/<bone>"`` for every deform bone of
                     every armature that deforms the mesh, in stack order
     bone_matrices   (N, B, 4, 4) float32, each bone's skinning matrix in the
@@ -31,6 +35,22 @@ a loader must accept their absence)
     palette         (S, L) int32, the bones of each palette subset, -1 unused
     subset_remaps   (S, B) int32, bone -> palette slot per subset, -1 absent
     face_subsets    (F,) int32, the subset each face belongs to
+
+Provenance (written by exports of bakes that recorded it; a loader must accept
+their absence)
+    frames_source   (A,) str, per armature that deformed the frames, the
+                    fingerprint of the weights and faces they were baked from
+                    (vblend_addon/provenance.py)
+    stream_source   () str, with the blend stream: the fingerprint of the
+                    weights and faces it was capped to; with one armature it
+                    equals ``frames_source[0]``, else the frames were baked
+                    from other weights and `load_frames` refuses the archive
+    rest_moved_by   (M,) str, what moved the vertices before the armature, the
+                    same on every frame (``"modifier 'Displace'"``, ``"shape
+                    key 'Smile'"``): ``rest_positions`` is the moved shape
+    rest_varies_by  (M,) str, the same, but moving them differently per frame:
+                    no single rest reproduces the frames, ``rest_positions``
+                    is the Basis
 """
 
 from __future__ import annotations
@@ -43,7 +63,7 @@ import numpy as np
 
 from .errors import InvalidRigError, UnsupportedFeatureError
 
-__all__ = ["SCHEMA", "OPTIONAL_KEYS", "BakedFrames", "save_frames", "load_frames"]
+__all__ = ["SCHEMA", "OPTIONAL_KEYS", "PROVENANCE_KEYS", "BakedFrames", "save_frames", "load_frames"]
 
 SCHEMA = "vblend-frames/1"
 
@@ -56,6 +76,8 @@ OPTIONAL_KEYS: dict[str, tuple[int, type]] = {
     "subset_remaps": (2, np.int32),
     "face_subsets": (1, np.int32),
 }
+# Provenance arrays, all str: key -> ndim.
+PROVENANCE_KEYS: dict[str, int] = {"frames_source": 1, "stream_source": 0, "rest_moved_by": 1, "rest_varies_by": 1}
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,6 +91,7 @@ class BakedFrames:
     bone_names: tuple[str, ...]
     bone_matrices: np.ndarray
     optional: dict[str, np.ndarray] = field(default_factory=dict)
+    provenance: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = self.frames.shape[0] if self.frames.ndim == 1 else -1
@@ -91,6 +114,19 @@ class BakedFrames:
             ndim, dtype = OPTIONAL_KEYS[key]
             if array.ndim != ndim or array.dtype != dtype:
                 raise ValueError(f"{key} must be {ndim}-D {np.dtype(dtype).name}, got {array.shape} {array.dtype}.")
+        for key, array in self.provenance.items():
+            if key not in PROVENANCE_KEYS:
+                raise ValueError(f"unknown provenance array '{key}'; known: {', '.join(PROVENANCE_KEYS)}.")
+            if array.ndim != PROVENANCE_KEYS[key] or array.dtype.kind != "U":
+                raise ValueError(f"{key} must be {PROVENANCE_KEYS[key]}-D str, got {array.shape} {array.dtype}.")
+        sources = self.provenance.get("frames_source")
+        stream = self.provenance.get("stream_source")
+        if stream is not None and "blend_indices" in self.optional and sources is not None and sources.size == 1 \
+                and str(stream) != str(sources[0]):
+            raise ValueError(
+                "its blend stream was capped from other weights than its frames were baked from (stream_source "
+                "differs from frames_source): the frames are stale; rebake after Limit and export again."
+            )
 
     @property
     def frame_count(self) -> int:
@@ -117,6 +153,7 @@ def save_frames(handle: BinaryIO, baked: BakedFrames) -> None:
         "bone_matrices": baked.bone_matrices,
     }
     arrays.update(baked.optional)
+    arrays.update(baked.provenance)
     # What np.savez writes (stored .npy members, zip64), but with the archive closed on failure too:
     # np.savez leaves its ZipFile open when a write fails, and its __del__ later prints a traceback.
     with zipfile.ZipFile(handle, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
@@ -165,6 +202,7 @@ def load_frames(source) -> BakedFrames:
                 bone_names=tuple(str(n) for n in np.atleast_1d(names)),
                 bone_matrices=member("bone_matrices"),
                 optional={key: member(key) for key in OPTIONAL_KEYS if key in keys},
+                provenance={key: member(key) for key in PROVENANCE_KEYS if key in keys},
             )
         except ValueError as error:  # BakedFrames' own checks of shapes and dtypes
             raise InvalidRigError(f"vblend frames archive: {error}") from error

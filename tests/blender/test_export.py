@@ -268,6 +268,11 @@ def test_npz_refuses_a_stream_or_palette_the_mesh_no_longer_matches(vb, empty_sc
     assert str(caught.value).strip() == _stale_message("palettes", "Build Palette", "run Build Palette again")
     assert not path.exists()
     assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4", fit_faces=True) == {"FINISHED"}
+    # The frames were baked from the weights before the change (issue 26, item 8).
+    with pytest.raises(RuntimeError, match="rebake after Limit"):
+        export(obj, path, format="NPZ")
+    assert not path.exists()
+    assert bpy.ops.vblend.bake_shape_keys(use_action_range=True) == {"FINISHED"}
     assert export(obj, path, format="NPZ") == {"FINISHED"}
     # GLB carries neither, so it never needed them current.
     assert export(obj, tmp_path / "frames.glb") == {"FINISHED"}
