@@ -156,18 +156,16 @@ def _baked_armatures(obj: bpy.types.Object, record: BakeRecord | None) -> list[b
     return [armature for armature in candidates if armature in deforming] or candidates
 
 
-def _require_frames_current(obj: bpy.types.Object, scene, record: BakeRecord, armatures: list[bpy.types.Object]) -> None:
+def _require_frames_current(obj: bpy.types.Object, record: BakeRecord, armatures: list[bpy.types.Object], current) -> None:
     """InvalidRigError when the weights or the Basis the frames were deformed from have changed since the bake.
 
     The NPZ puts the mesh's current blend stream and Basis beside the frames; frames baked before
     Limit Influences rewrote the weights re-skin far from their own positions (0.76 units on a
     probe) while the stream looks valid.
+
+    current : armature -> its `weights_fingerprint` now (`_CurrentSources`)
     """
-    with bridge.DeformInputReader(obj, scene) as reader:
-        changed = [
-            armature.name for armature, stored in zip(armatures, record.weights, strict=True)
-            if weights_fingerprint(obj, reader, armature) != stored
-        ]
+    changed = [armature.name for armature, stored in zip(armatures, record.weights, strict=True) if current(armature) != stored]
     if changed:
         raise InvalidRigError(
             f"Mesh '{obj.name}': its vertex groups or faces (for armature '{changed[0]}') changed after the bake, "
@@ -259,9 +257,10 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
     rigs = _deform_bones(armatures)
     bone_names = tuple(f"{arm.name}/{name}" for arm, names, _inverse in rigs for name in names)
     # The stream and palettes first: after a repaint, Limit and Build Palette come before the rebake.
-    optional = _stream_and_palette(obj, scene, armatures, bone_names, provenance)
+    current = _CurrentSources(obj, scene)
+    optional = _stream_and_palette(obj, armatures, bone_names, provenance, current)
     if record is not None:
-        _require_frames_current(obj, scene, record, armatures)
+        _require_frames_current(obj, record, armatures, current)
     matrices = np.empty((len(keys), len(bone_names), 4, 4), np.float32)
     with restored_frame(scene), _baked_key_curves_muted(obj, [block for _frame, block in keys]):
         for i, frame in enumerate(frames):
@@ -279,10 +278,17 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
     )
 
 
-def current_source(obj: bpy.types.Object, scene: bpy.types.Scene, armature: bpy.types.Object) -> str:
-    """The fingerprint of the mesh's deform weights and faces as they are now (vblend_addon.provenance)."""
-    with bridge.DeformInputReader(obj, scene) as reader:
-        return weights_fingerprint(obj, reader, armature)
+class _CurrentSources:
+    """Each armature's `weights_fingerprint` as the mesh is now, computed once (a weight read each: 0.4 s at 500k vertices)."""
+
+    def __init__(self, obj: bpy.types.Object, scene: bpy.types.Scene):
+        self._obj, self._scene, self._found = obj, scene, {}
+
+    def __call__(self, armature: bpy.types.Object) -> str:
+        if armature.name_full not in self._found:
+            with bridge.DeformInputReader(self._obj, self._scene) as reader:
+                self._found[armature.name_full] = weights_fingerprint(self._obj, reader, armature)
+        return self._found[armature.name_full]
 
 
 def _require_current(obj: bpy.types.Object, stored, current: str, what: str, operator: str, remedy: str) -> None:
@@ -293,14 +299,14 @@ def _require_current(obj: bpy.types.Object, stored, current: str, what: str, ope
         )
 
 
-def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...], provenance: dict) -> dict[str, np.ndarray]:
+def _stream_and_palette(obj, armatures, bone_names: tuple[str, ...], provenance: dict, current_sources) -> dict[str, np.ndarray]:
     """The capped blend stream and the palette table, when limit_influences / build_palette wrote them.
 
     Indices are re-expressed in the NPZ's own bone order (``bone_names``).
     InvalidRigError when either was written for other weights or faces than
     the mesh has now, or when more than one armature deformed the frames (a
     stream and palettes are for one skeleton). ``provenance`` gets the stream's
-    fingerprint (``stream_source``).
+    fingerprint (``stream_source``). current_sources : as `_require_frames_current`'s ``current``
     """
     optional: dict[str, np.ndarray] = {}
     mesh = obj.data
@@ -319,7 +325,7 @@ def _stream_and_palette(obj, scene, armatures, bone_names: tuple[str, ...], prov
     prefix = armatures[0].name + "/"
     position = {name: i for i, name in enumerate(bone_names)}
     if has_stream or has_palette:
-        current = current_source(obj, scene, armatures[0])
+        current = current_sources(armatures[0])
     if has_stream:
         _require_current(
             obj, mesh.get(STREAM_SOURCE), current, "blend stream", "Limit Influences",
