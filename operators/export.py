@@ -362,14 +362,19 @@ def _stream_and_palette(obj, armatures, bone_names: tuple[str, ...], provenance:
     return optional
 
 
-def export_npz(obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool) -> tuple[str, int, int]:
-    """Write the NPZ atomically (operators/files.py); returns (path, frames, vertices)."""
+def export_npz(obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool) -> tuple[str, int, int, dict]:
+    """Write the NPZ atomically (operators/files.py); returns (path, frames, vertices, rest).
+
+    rest : ``rest_moved_by`` and ``rest_varies_by``, the NPZ's lists of what moved the armature's
+           input (empty when nothing did), for the report
+    """
     target = check_output_path(filepath, "NPZ", overwrite)
     baked = collect_frames(obj, scene)
     # Without overwrite the name is claimed exclusively: of two racing exports one wins.
     with files.atomic_writer(target, overwrite=overwrite, suffix=".npz") as handle:
         save_frames(handle, baked)  # np.savez on a handle adds no suffix
-    return target, baked.frame_count, baked.vertex_count
+    rest = {key: [str(name) for name in baked.provenance.get(key, ())] for key in ("rest_moved_by", "rest_varies_by")}
+    return target, baked.frame_count, baked.vertex_count, rest
 
 
 # GLB -------------------------------------------------------------------------------------------------
@@ -588,7 +593,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         def work():
             obj = context.active_object
             report = apply_export(plan_export(obj, context.scene, self))
-            self.report({"INFO"}, _summary(obj, report))
+            self.report({"WARNING"} if report.get("rest_varies_by") else {"INFO"}, _summary(obj, report))
             return {"FINISHED"}
 
         return guarded(self, work)
@@ -613,18 +618,28 @@ def plan_export(obj, scene, values) -> ExportPlan:
 
 def apply_export(plan: ExportPlan) -> dict:
     """Write the file atomically; the report dict (output, format, bytes, frames, vertices)."""
+    rest = {}
     if plan.format == "GLB":
         path, frames, vertices = export_glb(bpy.context, plan.obj, plan.filepath, plan.overwrite)
     else:
-        path, frames, vertices = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite)
-    return {"output": path, "format": plan.format, "bytes": os.path.getsize(path), "frames": frames, "vertices": vertices}
+        path, frames, vertices, rest = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite)
+    report = {"output": path, "format": plan.format, "bytes": os.path.getsize(path), "frames": frames, "vertices": vertices}
+    return report | rest
 
 
 def _summary(obj, report: dict) -> str:
-    return (
+    text = (
         f"Exported {report['frames']} baked frames of '{obj.name}' ({report['vertices']} vertices) to "
-        f"'{report['output']}' ({report['format']}, {report['bytes'] / 1e6:.2f} MB)."
+        f"'{report['output']}' ({report['format']}, {report['bytes'] / 1e6:.2f} MB)"
     )
+    if report.get("rest_moved_by"):
+        text += f"; rest_positions is the armature's input as {', '.join(report['rest_moved_by'])} moved it"
+    if report.get("rest_varies_by"):
+        text += (
+            f"; {', '.join(report['rest_varies_by'])} moved the armature's input differently per frame, so no "
+            "single rest reproduces the frames: rest_positions is the Basis"
+        )
+    return text + "."
 
 
 def _export_menu_entry(self, context) -> None:

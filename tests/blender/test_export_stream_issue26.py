@@ -192,6 +192,15 @@ def test_npz_names_what_moves_the_armature_input_differently_per_frame(vb, empty
     assert "rest_moved_by" not in baked.provenance
     basis = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
     np.testing.assert_array_equal(baked.rest_positions, basis)
+    # The command line's export entry names it too.
+    blend = tmp_path / "varies.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    lines = tmp_path / "lines.jsonl"
+    code = vb.operators.cli.main(["export", "--output", str(tmp_path / "{stem}_cli.npz"), "--json", str(lines), str(blend)])
+    assert code == 0
+    (line,) = read_lines(lines)
+    (entry,) = line["steps"][0]["objects"]
+    assert entry["rest_varies_by"] == ["shape key 'Smile'"] and entry["rest_moved_by"] == []
 
 
 # --- 10. a second Armature modifier, turned off -----------------------------------------------------
