@@ -28,6 +28,16 @@ Re-baking
     also paused in the viewport meanwhile (vblend's kernel does their work),
     and put back.
 
+What the frames came from
+    The commit stores on the Key a `BakeRecord`: the armatures that deformed
+    the frames, a fingerprint of each one's weights and the faces (the one
+    Limit and Build Palette store), a SHA-256 of the Basis, and what moved the
+    vertices before the armature (modifiers before it, the user's active
+    keys); when that moved input was the same on every frame it is kept as
+    the hidden attribute ``.vblend_baked_rest``. The NPZ export refuses frames
+    the mesh no longer matches (a Limit after the bake) and takes its rest
+    and its armatures from the record.
+
 Transaction and cancel
     The bake is a sequence of steps (`BakeJob`): frames are evaluated a chunk
     at a time (`chunk_frames`: at most 512 MB of positions), then each chunk
