@@ -203,10 +203,17 @@ def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
         items = value.to_list() if hasattr(value, "to_list") else value
         return tuple(str(item) for item in items) if isinstance(items, (list, tuple)) else ()
 
-    return BakeRecord(
+    record = BakeRecord(
         names(BAKED_ARMATURES_PROPERTY), names(BAKED_WEIGHTS_PROPERTY), str(key.get(BAKED_BASIS_PROPERTY, "")),
         names(BAKED_MOVED_BY_PROPERTY),
     )
+    if not record.armatures or len(record.armatures) != len(record.weights):
+        raise InvalidRigError(
+            f"The shape keys of '{obj.name}' have custom properties '{BAKED_ARMATURES_PROPERTY}' and "
+            f"'{BAKED_WEIGHTS_PROPERTY}' that do not name one fingerprint per armature (edited by hand): they "
+            "record what the baked frames were deformed from; bake again to write them anew."
+        )
+    return record
 
 
 class _InputWatch:

@@ -280,3 +280,16 @@ def test_glb_of_negative_frames_is_refused_and_every_exported_target_plays(vb, e
     make_active(obj)
     assert bpy.ops.vblend.export_frames(filepath=str(path), format="GLB") == {"FINISHED"}
     assert _played_targets(path) == list(range(11))
+
+
+def test_a_bake_record_edited_by_hand_is_refused_by_name(vb, empty_scene, tmp_path):
+    obj, _arm = _tube(vb, empty_scene)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    obj.data.shape_keys["vblend_baked_weights"] = ["a", "b"]
+    path = tmp_path / "edited.npz"
+    with pytest.raises(RuntimeError) as caught:
+        bpy.ops.vblend.export_frames(filepath=str(path), format="NPZ")
+    assert "'vblend_baked_weights'" in refusal_of(caught.value) and "bake again" in refusal_of(caught.value)
+    assert not path.exists()
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    assert bpy.ops.vblend.export_frames(filepath=str(path), format="NPZ") == {"FINISHED"}
