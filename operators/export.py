@@ -180,7 +180,7 @@ def _require_frames_current(obj: bpy.types.Object, record: BakeRecord, armatures
         )
 
 
-def _rest_and_provenance(obj: bpy.types.Object, record: BakeRecord | None, armatures) -> tuple[np.ndarray, dict]:
+def _rest_and_provenance(obj: bpy.types.Object, record: BakeRecord | None) -> tuple[np.ndarray, dict]:
     """rest_positions (V, 3) float32 and the NPZ's provenance members (frames.PROVENANCE_KEYS).
 
     The rest is the armature's input the frames were skinned from: the Basis, or, when modifiers
@@ -253,7 +253,7 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
         positions[i] = bridge.read_shape_key_positions(block)
     record = stored_record(obj)
     armatures = _baked_armatures(obj, record)
-    rest, provenance = _rest_and_provenance(obj, record, armatures)
+    rest, provenance = _rest_and_provenance(obj, record)
     rigs = _deform_bones(armatures)
     bone_names = tuple(f"{arm.name}/{name}" for arm, names, _inverse in rigs for name in names)
     # The stream and palettes first: after a repaint, Limit and Build Palette come before the rebake.
