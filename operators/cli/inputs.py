@@ -12,7 +12,6 @@ import json
 import os
 import re
 import struct
-import urllib.parse
 
 import bpy
 
@@ -124,6 +123,19 @@ def gltf_json(path: str) -> dict | None:
     return found if isinstance(found, dict) else None
 
 
+_PERCENT_ESCAPE = re.compile(rb"%([0-9A-Fa-f]{2})")
+
+
+def _percent_decoded(uri: str) -> str:
+    """``uri`` with its %XX escapes decoded once as UTF-8 (bad bytes become U+FFFD), as urllib.parse.unquote does.
+
+    Written here because the extension imports no urllib module at all (tests/blender/test_bad_input.py
+    checks that it imports no network module).
+    """
+    raw = _PERCENT_ESCAPE.sub(lambda match: bytes([int(match.group(1), 16)]), uri.encode("utf-8", "surrogatepass"))
+    return raw.decode("utf-8", "replace")
+
+
 def _outside_reason(uri: str, folder: str) -> str | None:
     """Why the importer would read ``uri`` (an image's or buffer's) from outside ``folder``; None if it stays inside.
 
@@ -133,7 +145,7 @@ def _outside_reason(uri: str, folder: str) -> str | None:
     """
     if uri.startswith("data:"):
         return None
-    decoded = urllib.parse.unquote(uri)
+    decoded = _percent_decoded(uri)
     for text in (uri, decoded):
         if "\\" in text:
             return "it has a backslash (a Windows folder separator)"
