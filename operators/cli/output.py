@@ -321,6 +321,8 @@ class JsonLines:
             resolved = os.path.realpath(target)
             if not os.path.isdir(os.path.dirname(resolved)):
                 raise UsageError(f"--json: '{target}' links to '{resolved}', whose folder does not exist")
+        if _is_fifo(resolved):
+            return _open_fifo(target, resolved)
         try:
             try:
                 fd = os.open(resolved, os.O_RDWR | os.O_APPEND)
@@ -365,7 +367,7 @@ class JsonLines:
             where = "stdout" if self.to_stdout else f"'{self.target}'"
             output_failed(f"--json: cannot write to {where}: {error.strerror or error}; the remaining files still run")
             self._failed = True
-            if isinstance(error, BrokenPipeError):
+            if isinstance(error, BrokenPipeError) and self.to_stdout:  # a FIFO's reader leaving is no reason to silence stdout
                 _silence_stdout()
 
     def _append(self, data: bytes) -> None:
@@ -393,6 +395,32 @@ class JsonLines:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+def _is_fifo(path: str) -> bool:
+    try:
+        return stat.S_ISFIFO(os.stat(path).st_mode)
+    except (OSError, ValueError):
+        return False
+
+
+def _open_fifo(target: str, resolved: str) -> int:
+    """A FIFO (or /dev/stdout on a pipe) write-only, so a reader that leaves gives EPIPE.
+
+    Opened read-write, vblend was a reader itself: it never got EPIPE and, once
+    the pipe's buffer was full, blocked forever. O_NONBLOCK makes an open with
+    no reader fail (ENXIO) instead of waiting for one; the writes then block as usual.
+    """
+    try:
+        fd = os.open(resolved, os.O_WRONLY | os.O_APPEND | os.O_NONBLOCK)
+    except OSError as error:
+        if error.errno == errno.ENXIO:
+            raise UsageError(
+                f"--json: '{target}' is a FIFO (named pipe) that no process is reading; start its reader first"
+            ) from None
+        raise UsageError(f"--json: cannot write '{target}': {error.strerror}") from None
+    os.set_blocking(fd, True)
+    return fd
 
 
 def _write_whole(fd: int, data: bytes) -> None:
