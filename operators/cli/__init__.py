@@ -43,6 +43,7 @@ way has removed its temporary file; the remaining files are not run.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import re
@@ -144,7 +145,7 @@ def main(
         if request.chain and files_required and not args.files and not args.worker:
             raise UsageError(f"vblend {request.name}: give at least one FILE (.blend, .glb, .gltf or .fbx, a folder or a glob)")
         file_args = list(getattr(args, "files", None) or [])
-        if getattr(args, "save", False) and args.json not in (None, "", "-"):
+        if getattr(args, "save", False) and args.json not in (None, "", "-") and not args.worker:
             _check_json_is_no_backup(args.json, file_args or [bpy.data.filepath])
         inputs = file_args or ([bpy.data.filepath] if bpy.data.filepath else [])
         if request.chain and args.jobs > 1 and not args.worker:
@@ -155,12 +156,12 @@ def main(
         if request.chain and not args.worker:
             # Refused before the --json file is opened (created): a usage error leaves no file behind.
             paths = expand_inputs(list(args.files)) if args.files else [None]
-            refusal = _missing_output_folder(args) or _shared_output(args, paths)
+            refusal = _named_twice(paths) or _missing_output_folder(args) or _shared_output(args, paths)
             if refusal:
                 raise UsageError(refusal)
-            if args.jobs > 1 and len(paths) > 1:
-                _check_jobs_outputs(args, paths)
-        output = JsonLines(args.json, inputs)
+        # A worker's lines go to its parent (jobs.WorkerChannel), never to the --json the parent writes.
+        worker = bool(getattr(args, "worker", False))  # (demo has no --worker)
+        output = JsonLines(None if worker else args.json, inputs)
     except Exit as done:
         return done.status
     except UsageError as error:
@@ -181,11 +182,11 @@ def main(
     # Blender's importers log to stdout; a closed pipe must not print logging's own tracebacks.
     raise_logging_errors, logging.raiseExceptions = logging.raiseExceptions, False
     try:
-        with human_output(to_stderr=output.to_stdout):
+        with human_output(to_stderr=output.to_stdout or worker):
             if not request.chain:
                 worst = _run_demo(args, output)
             elif args.worker:
-                worst = _run_worker(request, output)
+                worst = _run_worker(request)
             else:
                 worst = _run_batch(request, argv, output, inputs, paths, worker_command, worker_env or {})
         return max(worst, EXIT_BAD_INPUT) if OUTPUT_ERRORS else worst
@@ -197,9 +198,7 @@ def main(
 def _new_run(request: Request, inputs: list[str]) -> Run:
     run = Run(request)
     json_target = request.args.json
-    protected = os.environ.get("VBLEND_PROTECTED", "")
     run.protected = [*inputs] + ([json_target] if json_target and json_target != "-" else [])
-    run.protected += [path for path in protected.split(os.pathsep) if path]
     return run
 
 
@@ -232,7 +231,7 @@ def _run_batch(
                     run.under_way = False  # its line is written: a signal now stops no file
                     _progress(line["file"], line, line["seconds"])
         except Interrupted as stop:
-            return _stopped(stop, run, output)
+            return _stopped(stop, run, output.write)
     say(_summary(counts, started))
     return worst
 
@@ -260,6 +259,30 @@ def _missing_output_folder(args) -> str | None:
     return None
 
 
+def _named_twice(paths: list) -> str | None:
+    """Why the batch would run one file twice (``a.blend a.blend``, a symlink or hard link to it, ``x/../a.blend``,
+    a folder and a file in it): its second --save would replace the backup of the first. None when every file is one.
+
+    An existing file is known by its device and inode (through symlinks), a missing one by its real path.
+    """
+    seen: dict[tuple, str] = {}
+    for path in paths:
+        if not path:
+            continue
+        try:
+            status = os.stat(path)
+            key: tuple = ("inode", status.st_dev, status.st_ino)
+        except (OSError, ValueError):
+            key = ("path", os.path.realpath(path))
+        if key in seen:
+            return (
+                f"'{seen[key]}' and '{path}' are the same file, named twice; give each file once "
+                "(it would be run, and with --save saved, twice). No file was run."
+            )
+        seen[key] = path
+    return None
+
+
 def _shared_output(args, paths: list) -> str | None:
     """Why several files would write one path (a template with no placeholder), before any file runs."""
     files = [p for p in paths if p]
@@ -274,32 +297,10 @@ def _shared_output(args, paths: list) -> str | None:
     return None
 
 
-def _check_jobs_outputs(args, paths: list[str]) -> None:
-    """Workers cannot see each other's files: with --jobs every output must hold {stem} and the stems must differ.
-
-    (With one process the second writer of a path is refused by name; two
-    workers would race for it instead.)
-    """
-    templates = [template for _flag, template in _output_templates(args)]
-    for template in templates:
-        if "{stem}" not in template:
-            raise UsageError(f"--jobs {args.jobs}: '{template}' has no {{stem}}, so several files would write it")
-    if templates:
-        stems: dict[str, str] = {}
-        for path in paths:
-            stem = bpy.path.clean_name(os.path.splitext(os.path.basename(path))[0])
-            if stem in stems:
-                raise UsageError(
-                    f"--jobs {args.jobs}: '{stems[stem]}' and '{path}' have one name, so they would write the same "
-                    "files; run them in separate runs"
-                )
-            stems[stem] = path
-
-
 def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worker_env, record) -> None:
-    protected = os.pathsep.join(p for p in run.protected if p)
-    env = {**worker_env, "VBLEND_PROTECTED": protected}
-    command = [*worker_command, *jobs.worker_argv(argv, list(run.args.files))]
+    """The files in worker processes (operators/cli/jobs.py): the inputs and the --json file go to
+    each worker in the protocol, and every output path through the parent, in input order."""
+    command = [*worker_command, *jobs.worker_argv(argv)]
 
     def failed_line(path: str, reason: str) -> dict:
         line = new_line(run, path)
@@ -316,7 +317,10 @@ def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worke
         name = signal.Signals(error.signum).name
         return stopped_line(run, name, 128 + error.signum, path)
 
-    jobs.run_in_workers(command, env, paths, run.args.jobs, failed_line, lambda _i, line: record(line), _progress, interrupted_line)
+    jobs.run_in_workers(
+        command, worker_env, paths, run.args.jobs, failed_line, lambda _i, line: record(line), _progress, interrupted_line,
+        protected=[p for p in run.protected if p],
+    )
 
 
 def _progress(path: str, line: dict, seconds: float) -> None:
@@ -325,24 +329,31 @@ def _progress(path: str, line: dict, seconds: float) -> None:
     say(f"vblend: {path}: {verdict} in {seconds:.1f} s")
 
 
-def _run_worker(request: Request, output: JsonLines) -> int:
-    """--worker: one input path per stdin line, one JSON line per path on stdout, until stdin ends."""
+def _run_worker(request: Request) -> int:
+    """--worker: the files its parent hands over (jobs.py's protocol), one JSON line each, until stdin ends.
+
+    The FILEs, --jobs and --json of its command line are the parent's: the
+    parent sends the files, and each output path is claimed through it.
+    """
+    channel = jobs.WorkerChannel()
     run = _new_run(request, [])
+    run.reserve = channel.reserve
     worst = EXIT_PASSED
     with interruptible():
         try:
-            for text in sys.stdin:
-                path = text.rstrip("\n")
-                if not path:
+            for message in channel.requests():
+                if "protected" in message:
+                    run.protected += [path for path in message["protected"] if path]
                     continue
+                path = message["file"]
                 run.protected.append(path)
                 with quiet():
                     line = process_file(run, path)
-                output.write(_sanitize(line))
+                channel.send({"line": _sanitize(line)})
                 run.under_way = False
                 worst = max(worst, line["exit_code"])
         except Interrupted as stop:
-            return _stopped(stop, run, output)
+            return _stopped(stop, run, lambda line: channel.send({"line": _sanitize(line)}))
     return worst
 
 
@@ -408,13 +419,14 @@ def _demo_steps_by_verb(entries: list[dict]) -> list[dict]:
     return list(steps.values())
 
 
-def _stopped(stop: Interrupted, run: Run, output: JsonLines) -> int:
+def _stopped(stop: Interrupted, run: Run, write) -> int:
     """Say once that a signal stopped the batch, with a JSON line for the file it stopped; 128 + the signal."""
     name = signal.Signals(stop.signum).name
     say(f"vblend: interrupted by {name}; nothing partial was left, the remaining files were not run", error=True)
     code = 128 + stop.signum
     if run.under_way:  # else no file was (between two files, or --jobs: its workers' files have lines)
-        output.write(stopped_line(run, name, code))
+        with contextlib.suppress(OSError):  # a worker whose parent is gone
+            write(stopped_line(run, name, code))
     return code
 
 

@@ -1,13 +1,27 @@
 """--jobs N: the files of a batch in N worker processes.
 
-Each worker is the same command line in worker mode (``--worker --json -``):
-it reads one input path per line on stdin and answers with that file's JSON
-line on stdout, so every file runs in a fresh scene exactly as with
-``--jobs 1``. The parent writes the lines in input order (the same lines as
-``--jobs 1``, times aside) and reports each file on stderr as it finishes.
-A worker's stderr (Blender's and the importers' logs) comes through the
-parent line by line: Blender writes a log line in several pieces, and a
-progress line written meanwhile would land inside it.
+Each worker is the same command line with ``--worker`` put right after the
+verb (argv as given otherwise: in worker mode its FILEs, ``--jobs`` and
+``--json`` are ignored), so every file runs in a fresh scene exactly as with
+``--jobs 1``. The parent and a worker speak JSON lines (ASCII, so no path
+can break the framing: a newline or a ':' in a name is escaped):
+
+    parent -> worker (stdin)      {"protected": [PATH, ...]}   once: the inputs and the --json file
+                                  {"file": PATH}               run this file
+                                  {"taken_by": BY | null}      the answer to a claim
+    worker -> parent (its stdout) {"claim": PATH, "by": BY}    the file is about to write PATH
+                                  {"line": LINE}               the file's JSON line
+
+The worker keeps its real stdout for these messages only (everything else
+printed goes to stderr). The parent answers a claim of the i-th file only
+when every earlier file has its line: the paths they wrote are then all
+known, so a path written twice is refused in the very file, and with the very
+message ("already by ..."), that one process refuses. The parent writes the
+lines in input order (the same lines as ``--jobs 1``, times aside) and reports
+each file on stderr as it finishes. A worker's stderr (Blender's and the
+importers' logs) comes through the parent line by line: Blender writes a log
+line in several pieces, and a progress line written meanwhile would land
+inside it.
 """
 
 from __future__ import annotations
@@ -16,38 +30,62 @@ import json
 import os
 import queue
 import subprocess
+import sys
 import threading
 import time
+from collections.abc import Iterator
 
+from .. import files
 from .output import write_stderr_line
 
-__all__ = ["worker_argv", "run_in_workers"]
+__all__ = ["worker_argv", "run_in_workers", "WorkerChannel"]
+
+WORKER_FLAG = "--worker"
 
 
-def worker_argv(argv: list[str], file_arguments: list[str]) -> list[str]:
-    """``argv`` without its FILEs, --jobs and --json, plus ``--worker --json -``."""
-    rest = list(argv[1:])
-    files = list(file_arguments)
-    if "--" in rest:
-        # What follows "--" is FILEs only, the last of file_arguments.
-        after = len(rest) - rest.index("--") - 1
-        rest, files = rest[: rest.index("--")], files[: len(files) - after]
-    kept: list[str] = []
-    skip = False
-    for token in rest:
-        if skip:
-            skip = False
-            continue
-        if token in ("--jobs", "--json"):
-            skip = True
-            continue
-        if token.startswith(("--jobs=", "--json=")):
-            continue
-        if token in files:
-            files.remove(token)
-            continue
-        kept.append(token)
-    return [argv[0], *kept, "--worker", "--json", "-"]
+def worker_argv(argv: list[str]) -> list[str]:
+    """The worker's command line: ``argv`` as given, with ``--worker`` right after the verb.
+
+    Nothing is taken out by matching words (a FILE named like an option's
+    value, ``--object Body Body/``, stayed and was removed in turn): in worker
+    mode the FILEs, ``--jobs`` and ``--json`` are parsed and ignored, and
+    right after the verb ``--worker`` can be nobody's value nor a FILE.
+    """
+    return [argv[0], WORKER_FLAG, *argv[1:]]
+
+
+def _encode(message: dict) -> str:
+    """One protocol line: ASCII JSON (a path's newline, ':' or undecodable byte is escaped), newline-ended."""
+    return json.dumps(message, allow_nan=False, default=files.json_default) + "\n"
+
+
+class WorkerChannel:
+    """The worker's end: requests from stdin, claims and lines on the real stdout (kept for them alone)."""
+
+    def __init__(self) -> None:
+        sys.stdout.flush()
+        self._out = os.fdopen(os.dup(1), "w", encoding="ascii", buffering=1)
+        # Whatever else is printed (Blender's C code, an importer) goes to stderr, never into the protocol.
+        os.dup2(2, 1)
+        self._in = sys.stdin
+
+    def requests(self) -> Iterator[dict]:
+        """Each request of the parent, until it closes stdin."""
+        for text in iter(self._in.readline, ""):
+            if text.strip():
+                yield json.loads(text)
+
+    def send(self, message: dict) -> None:
+        self._out.write(_encode(message))
+        self._out.flush()
+
+    def reserve(self, path: str, by: str) -> str | None:
+        """Ask the parent for ``path``: None when it is this file's now, else who wrote it already."""
+        self.send({"claim": path, "by": by})
+        text = self._in.readline()
+        if not text:
+            raise EOFError("the parent closed the worker's input")
+        return json.loads(text)["taken_by"]
 
 
 def _relay_lines(stream) -> None:
@@ -57,8 +95,16 @@ def _relay_lines(stream) -> None:
     stream.close()
 
 
-def _worker_loop(command: list[str], env: dict, tasks: queue.Queue, results: queue.Queue) -> None:
-    """Feed paths to one worker process until the tasks run out; each answer goes to ``results``."""
+_STOP = object()  # the answer to a claim once the parent is stopping: the worker is ended, not answered
+
+
+def _worker_loop(command: list[str], env: dict, protected: list[str], tasks: queue.Queue, results: queue.Queue) -> None:
+    """Feed paths to one worker process until the tasks run out; each report goes to ``results``.
+
+    Reports, (kind, index, payload): ("started", None, process), ("begun", index, None),
+    ("claim", index, (path, by, reply queue)), ("line", index, (line, seconds)), ("failed", index, reason),
+    ("dead", None, reason) for a worker that could not start, ("done", None, process).
+    """
     try:
         process = subprocess.Popen(
             command,
@@ -66,7 +112,7 @@ def _worker_loop(command: list[str], env: dict, tasks: queue.Queue, results: que
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             env=env,
-            text=True,
+            encoding="utf-8",
             errors="replace",
             bufsize=1,
         )
@@ -75,25 +121,26 @@ def _worker_loop(command: list[str], env: dict, tasks: queue.Queue, results: que
         return
     relay = threading.Thread(target=_relay_lines, args=(process.stderr,), name="vblend-worker-stderr", daemon=True)
     relay.start()
-    results.put(("started", process, None))
+    results.put(("started", None, process))
+
+    def send(message: dict) -> bool:
+        try:
+            process.stdin.write(_encode(message))
+            process.stdin.flush()
+        except OSError:
+            return False
+        return True
+
     try:
-        while True:
+        alive = send({"protected": protected})  # a worker that died at once leaves its files to the others
+        while alive:
             try:
                 index, path = tasks.get_nowait()
             except queue.Empty:
                 break
             results.put(("begun", index, None))
             started = time.perf_counter()
-            try:
-                process.stdin.write(path + "\n")
-                process.stdin.flush()
-                answer = process.stdout.readline()
-            except OSError:
-                answer = ""
-            if not answer:
-                results.put((index, None, f"the worker process ended (exit {process.poll()}) while running '{path}'"))
-                break
-            results.put((index, answer, time.perf_counter() - started))
+            alive = _run_one(process, send, index, path, started, results)
     finally:
         if process.stdin:
             try:
@@ -102,15 +149,56 @@ def _worker_loop(command: list[str], env: dict, tasks: queue.Queue, results: que
                 pass
         process.wait()
         relay.join()  # the pipe closes with the process: every line it wrote is out
-        results.put(("done", process, None))
+        results.put(("done", None, process))
+
+
+def _run_one(process, send, index: int, path: str, started: float, results: queue.Queue) -> bool:
+    """One file in the worker: its claims answered through the parent, then its line; False when the worker is gone."""
+    if not send({"file": path}):
+        answer = ""
+    else:
+        while True:
+            try:
+                answer = process.stdout.readline()
+            except OSError:
+                answer = ""
+            try:
+                message = json.loads(answer) if answer else None
+            except ValueError:
+                message = None
+            if isinstance(message, dict) and "claim" in message:
+                reply: queue.Queue = queue.Queue()
+                results.put(("claim", index, (message["claim"], message["by"], reply)))
+                taken_by = reply.get()
+                if taken_by is _STOP or not send({"taken_by": taken_by}):
+                    return False
+                continue
+            break
+    if not answer:
+        results.put(("failed", index, f"the worker process ended (exit {process.poll()}) while running '{path}'"))
+        return False
+    if isinstance(message, dict) and isinstance(message.get("line"), dict):
+        results.put(("line", index, (message["line"], time.perf_counter() - started)))
+    else:
+        results.put(("failed", index, f"the worker wrote no JSON line: {answer[:200]!r}"))
+    return True
 
 
 def run_in_workers(
-    command: list[str], env_changes: dict, paths: list[str], jobs: int, failed_line, on_line, on_finish, stopped_line
+    command: list[str],
+    env_changes: dict,
+    paths: list[str],
+    jobs: int,
+    failed_line,
+    on_line,
+    on_finish,
+    stopped_line,
+    protected: list[str] = (),
 ) -> None:
     """Run ``paths`` in ``jobs`` workers; ``on_line(index, line dict)`` in input order as lines complete.
 
     on_finish(path, line, seconds) : as each file finishes, in the order they do.
+    protected : the paths no output may be (the inputs, the --json file), handed to each worker.
 
     failed_line(path, reason) -> dict : the line of a file whose worker died.
     stopped_line(path, error) -> dict | None : the line of a file a worker was running when
@@ -130,44 +218,62 @@ def run_in_workers(
         tasks.put(item)
     results: queue.Queue = queue.Queue()
     count = max(1, min(jobs, len(paths)))
-    threads = [threading.Thread(target=_worker_loop, args=(command, env, tasks, results), daemon=True) for _ in range(count)]
+    protected = list(protected)
+    threads = [
+        threading.Thread(target=_worker_loop, args=(command, env, protected, tasks, results), daemon=True)
+        for _ in range(count)
+    ]
     for thread in threads:
         thread.start()
     processes = []
     finished: dict[int, tuple[dict, float]] = {}
     begun: set[int] = set()
+    written: dict[str, str] = {}  # every output path claimed so far -> who claimed it (the --jobs 1 run's ``outputs``)
+    claims: list[tuple[int, str, str, queue.Queue]] = []  # claims waiting for every earlier file's line
     next_index = 0
     running = count
     stopping = False  # once interrupted, a worker that dies was ended by the parent: its file gets a stopped line
 
-    def take(index, payload, extra) -> None:
-        """One report of a worker thread: a process started, a file begun or answered, a worker gone."""
+    def answer_claims() -> None:
+        """Answer the claims of the first file without a line: every earlier file's paths are known."""
+        for claim in [c for c in claims if stopping or c[0] == next_index]:
+            claims.remove(claim)
+            _index, path, by, reply = claim
+            if stopping:
+                reply.put(_STOP)
+                continue
+            reply.put(written.get(path))
+            written.setdefault(path, by)
+
+    def take(kind, index, payload) -> None:
+        """One report of a worker thread: a process started, a file begun, claimed or answered, a worker gone."""
         nonlocal running
-        if index == "started":
+        if kind == "started":
             processes.append(payload)
             return
-        if index == "begun":
-            begun.add(payload)
+        if kind == "begun":
+            begun.add(index)
             return
-        if index in ("done", "dead"):
+        if kind == "claim":
+            path, by, reply = payload
+            claims.append((index, path, by, reply))
+            return
+        if kind in ("done", "dead"):
             running -= 1
-            if index == "dead" and not running:
+            if kind == "dead" and not running:
                 while True:  # no worker could start: every file left gets a line saying so
                     try:
                         left, path = tasks.get_nowait()
                     except queue.Empty:
                         break
-                    finished[left] = (failed_line(path, extra), 0.0)
+                    finished[left] = (failed_line(path, payload), 0.0)
             return
-        if payload is None:
+        if kind == "failed":
             if stopping:
                 return
-            finished[index] = (failed_line(paths[index], extra), 0.0)
+            finished[index] = (failed_line(paths[index], payload), 0.0)
         else:
-            try:
-                finished[index] = (json.loads(payload), extra)
-            except ValueError:
-                finished[index] = (failed_line(paths[index], f"the worker wrote no JSON line: {payload[:200]!r}"), extra)
+            finished[index] = payload
         on_finish(paths[index], finished[index][0], finished[index][1])
 
     try:
@@ -177,6 +283,7 @@ def run_in_workers(
                 line, _seconds = finished.pop(next_index)
                 on_line(next_index, line)
                 next_index += 1
+            answer_claims()
         # Workers that died left files never handed out: run nothing, say so.
         while True:
             try:
@@ -206,6 +313,7 @@ def run_in_workers(
                         take(*results.get_nowait())
                 except queue.Empty:
                     pass
+                answer_claims()  # a thread waiting for an answer is told to stop
                 for process in processes:
                     if process.poll() is None:
                         process.terminate()

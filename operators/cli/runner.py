@@ -11,9 +11,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import bpy
@@ -45,6 +46,8 @@ class Run:
     input_path: str = ""  # the file being processed, for {stem} ("" for an unsaved open file)
     under_way: bool = False  # a file is being processed and its line is not written yet
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an output
+    # --jobs worker: asks the parent for a path (who wrote it in an earlier file, or None: it is this file's now)
+    reserve: Callable[[str, str], str | None] | None = None
 
     @property
     def args(self) -> argparse.Namespace:
@@ -86,19 +89,30 @@ def _stem(input_path: str) -> str:
 
 
 def _claim(run: Run, path: str, flag: str, by: str) -> None:
-    """OutputPathError when ``path`` is an input, the --json file, or already written in this run."""
-    if path in run.outputs:
-        raise OutputPathError(
-            f"'{path}' would be written twice in one run (already by {run.outputs[path]}): "
+    """OutputPathError when ``path`` is an input, the --json file, or already written in this run.
+
+    Under --jobs the worker asks its parent last (``run.reserve``), which
+    knows what every earlier file of the batch wrote: the same refusal as one process.
+    """
+
+    def written_twice(earlier: str) -> OutputPathError:
+        return OutputPathError(
+            f"'{path}' would be written twice in one run (already by {earlier}): "
             + (
                 "put {stem} and/or {object} in --output (inputs of one name in different folders need separate runs)."
                 if flag == "--output"
                 else "put {stem} in --save-as (inputs of one name in different folders need separate runs)."
             )
         )
+
+    if path in run.outputs:
+        raise written_twice(run.outputs[path])
     for protected in run.protected:
         if protected and same_file(path, protected):
             raise OutputPathError(f"{flag} '{path}' is '{protected}', an input or the --json file of this run.")
+    earlier = run.reserve(path, by) if run.reserve is not None else None
+    if earlier is not None:
+        raise written_twice(earlier)
     run.outputs[path] = by
 
 
@@ -137,6 +151,11 @@ def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:
         raise_if_interrupted()
         say(f"vblend: {error}", error=True)
         step.update(status="error", exit_code=EXIT_BAD_INPUT, error=str(error))
+    except UnicodeDecodeError as error:  # a bone, group or other name Blender cannot hand to Python
+        raise_if_interrupted()
+        message = NOT_UTF8.format(error=error)
+        say(f"vblend: {message}", error=True)
+        step.update(status="error", exit_code=EXIT_BAD_INPUT, error=message)
     except Exception:  # (the command line is the boundary: one asset's bug must not stop the batch)
         raise_if_interrupted()
         text = traceback.format_exc()
@@ -159,11 +178,40 @@ def _require_savable(run: Run, path: str) -> None:
         )
 
 
+def _shown_name(obj) -> str:
+    """An object's name as Blender's text of it shows it (each byte that is not UTF-8 as U+FFFD).
+
+    ``obj.name`` raises UnicodeDecodeError for such a name (and ``repr(obj)`` crashed Blender 5.0);
+    ``str(obj)`` is '<bpy_struct, Object("\ufffd\ufffdod") at 0x...>'.
+    """
+    match = re.search(r'\("(.*)"\) at 0x', str(obj), re.S)
+    return match.group(1) if match else f"with session uid {obj.session_uid}"
+
+
+def _require_utf8_object_names(scene) -> None:
+    """InvalidRigError naming (with U+FFFD) an object whose name is not UTF-8: nothing can name it in a report."""
+    for obj in scene.objects:
+        try:
+            obj.name  # noqa: B018 (reading it is the check)
+        except UnicodeDecodeError:
+            raise InvalidRigError(
+                f"Object '{_shown_name(obj)}' has a name that is not valid UTF-8 (each bad byte shown as \ufffd); "
+                "vblend cannot name it in its reports or outputs: rename it in Blender. Nothing was changed."
+            ) from None
+
+
+NOT_UTF8 = (
+    "A name in this file is not valid UTF-8 ({error}); vblend cannot name it in its reports or outputs: "
+    "rename it in Blender."
+)
+
+
 def _load(run: Run, path: str | None) -> list:
     """Load the file and find the meshes to work on."""
     _require_savable(run, run.input_path)
     if path is not None:
         inputs.load_input(path)
+    _require_utf8_object_names(bpy.context.scene)
     if getattr(run.args, "save", False):
         inputs.require_not_newer(bpy.data.filepath)
     switched = inputs.leave_edit_mode()
@@ -213,6 +261,12 @@ def process_file(run: Run, path: str | None) -> dict:
         say(f"vblend: {error}", error=True)
         line.update(exit_code=EXIT_BAD_INPUT, error=str(error))
         steps = [_not_run(verb, f"the file was not processed: {error}") for verb in chain]
+    except UnicodeDecodeError as error:
+        raise_if_interrupted()
+        message = NOT_UTF8.format(error=error)
+        say(f"vblend: {message}", error=True)
+        line.update(exit_code=EXIT_BAD_INPUT, error=message)
+        steps = [_not_run(verb, f"the file was not processed: {message}") for verb in chain]
     except Exception:  # (the command line is the boundary)
         raise_if_interrupted()
         text = traceback.format_exc()

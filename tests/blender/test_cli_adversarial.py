@@ -388,13 +388,14 @@ def test_a_full_temp_folder_while_installing_is_one_line_and_exit_2(vb, tmp_path
 
 def test_json_to_stdout_redirected_to_a_file_on_a_full_disk_leaves_no_partial_line(vb, tmp_path):
     tube = _saved_tube(vb, tmp_path / "tube.blend")
+    other = _saved_tube(vb, tmp_path / "other.blend")  # one file named twice is refused (issue 26)
     env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
     env["VBLEND_LINKED"] = "1"  # the zip build would hit the limit first (tested above)
     tools = Path(__file__).resolve().parents[2] / "tools"
     redirected = tmp_path / "stdout.jsonl"
     with open(redirected, "wb") as stdout:  # vblend.py ... --json - > stdout.jsonl
         run = subprocess.run(
-            [sys.executable, str(tools / "vblend.py"), "verify", "--json", "-", str(tube), str(tube)],
+            [sys.executable, str(tools / "vblend.py"), "verify", "--json", "-", str(tube), str(other)],
             stdout=stdout, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path, timeout=300, check=False,
             preexec_fn=_full_disk_in_child(4096),
         )
@@ -488,9 +489,10 @@ sys.exit(vblend.main(["verify", "--json", "-", *sys.argv[2:]]))
 
 def test_a_signal_between_two_files_stops_the_batch_too(vb, tmp_path):
     tube = _saved_tube(vb, tmp_path / "tube.blend")
+    other = _saved_tube(vb, tmp_path / "other.blend")
     script, env, tools = _child_script(tmp_path, "between.py", BETWEEN_FILES, linked=True)
     run = subprocess.run(
-        [sys.executable, str(script), str(tools), str(tube), str(tube)],
+        [sys.executable, str(script), str(tools), str(tube), str(other)],
         capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False,
     )
     assert run.returncode == 128 + signal.SIGTERM, run.stderr

@@ -258,10 +258,11 @@ def test_after_a_double_dash_every_word_is_a_file(vb, cli, tmp_path, monkeypatch
         assert cli.main(["verify", "--json", str(lines), *argv]) == 0
         files = [Path(line["file"]).name for line in read_lines(lines)]
         assert files == [name for name in argv if name != "--"]
-    # The workers of --jobs get their files on stdin: nothing after "--" stays in their command line.
+    # The workers of --jobs get their files from the parent: their command line is the user's, --worker after the verb
+    # (in worker mode its FILEs are ignored), so nothing after "--" is taken for an option.
     argv = ["verify", "--object", "Body", "plain.blend", "--jobs", "2", "--", "--json", "-x.blend"]
-    kept = vb.operators.cli.jobs.worker_argv(argv, ["plain.blend", "--json", "-x.blend"])
-    assert kept == ["verify", "--object", "Body", "--worker", "--json", "-"]
+    kept = vb.operators.cli.jobs.worker_argv(argv)
+    assert kept == ["verify", "--worker", "--object", "Body", "plain.blend", "--jobs", "2", "--", "--json", "-x.blend"]
 
 
 def test_a_long_step_says_how_far_it_is_on_stderr(vb, cli, tmp_path, capsys, monkeypatch):
@@ -511,6 +512,17 @@ def test_one_command_runs_the_whole_pipeline_on_every_rig_and_jobs_2_gives_the_s
         assert (one / name).read_bytes() == (two / name).read_bytes(), name
 
 
+# A stand-in --worker (operators/cli/jobs.py's protocol): {"file": PATH} in, {"line": {"file": PATH}} out.
+STAND_IN_WORKER = """import json, sys, time
+for text in sys.stdin:
+    path = json.loads(text).get("file")
+    if path is None:
+        continue
+    time.sleep({delay})
+    print(json.dumps({{"line": {{"file": path}}}}), flush=True)
+"""
+
+
 def test_jobs_workers_threads_are_joined_before_it_returns(vb, monkeypatch):
     """--jobs: every line in input order, and none of the feeding threads left running after."""
     jobs = vb.operators.cli.jobs
@@ -521,8 +533,8 @@ def test_jobs_workers_threads_are_joined_before_it_returns(vb, monkeypatch):
         time.sleep(0.2)  # a thread that has said "done" but not yet ended
 
     monkeypatch.setattr(jobs, "_worker_loop", slow_to_end)
-    # A stand-in worker process speaking the --worker protocol: a path a line in, a JSON line out.
-    worker = [sys.executable, "-c", "import json, sys\nfor p in sys.stdin: print(json.dumps({'file': p.strip()}), flush=True)"]
+    # A stand-in worker process speaking the --worker protocol (JSON lines): a file request in, its line out.
+    worker = [sys.executable, "-c", STAND_IN_WORKER.format(delay="0")]
     paths = [f"file{i}.blend" for i in range(7)]
     before = set(threading.enumerate())
     lines = []
@@ -537,11 +549,7 @@ def test_jobs_workers_threads_are_joined_before_it_returns(vb, monkeypatch):
 def test_jobs_stopped_by_a_signal_write_the_finished_lines_and_one_for_each_file_under_way(vb):
     # The parent wrote one line with "file": "" and lost the lines it held for an earlier file (found by a review helper).
     jobs, output = vb.operators.cli.jobs, vb.operators.cli.output
-    worker = [
-        sys.executable, "-c",
-        "import json, sys, time\nfor p in sys.stdin:\n    time.sleep(60 if 'slow' in p else 0)\n"
-        "    print(json.dumps({'file': p.strip()}), flush=True)",
-    ]
+    worker = [sys.executable, "-c", STAND_IN_WORKER.format(delay="60 if 'slow' in path else 0")]
     paths = ["slow0", "fast1", "slow2", "slow3"]  # two workers: slow0 | fast1 then slow2; slow3 never starts
     lines = []
 
@@ -571,7 +579,7 @@ def test_jobs_stopped_by_a_signal_write_the_finished_lines_and_one_for_each_file
     assert set(threading.enumerate()) == before
 
 
-def test_jobs_refuses_outputs_that_two_workers_would_race_for(vb, cli, tmp_path, capsys):
+def test_jobs_refuses_an_output_every_file_would_write(vb, cli, tmp_path, capsys):
     first, second = tmp_path / "a" / "hero.blend", tmp_path / "b" / "hero.blend"
     for path in (first, second):
         path.parent.mkdir()
@@ -582,8 +590,8 @@ def test_jobs_refuses_outputs_that_two_workers_would_race_for(vb, cli, tmp_path,
     assert cli.main([*argv, "--json", str(lines), "--output", str(tmp_path / "all.glb"), str(first), str(second)], worker_command=never) == 2
     assert "has no {stem}" in capsys.readouterr().err
     assert not lines.exists()
-    assert cli.main([*argv, "--output", str(tmp_path / "{stem}.glb"), str(first), str(second)], worker_command=never) == 2
-    assert "have one name" in capsys.readouterr().err
+    # Inputs of one name: no longer refused before the run (issue 26): the workers claim each path through the
+    # parent, and the second file gets the refusal one process gives (tests/blender/test_cli_jobs_parity.py).
     assert cli.main(["verify", "--jobs", "2", str(first), str(second)]) == 2  # in-process: no worker command
     assert "--jobs needs" in capsys.readouterr().err
     assert list(tmp_path.glob("*.glb")) == []

@@ -356,8 +356,9 @@ def test_json_lines_survive_a_full_disk(vb, cli, empty_scene, tmp_path, capsys):
 
 def test_json_to_dev_full_and_to_a_folder_exit_2_with_one_line(vb, cli, empty_scene, tmp_path, capsys):
     hero = _saved_tube(vb, empty_scene, tmp_path / "hero.blend")
+    other = _saved_tube(vb, bpy.context.scene, tmp_path / "other.blend")  # one file named twice is refused (issue 26)
     if os.path.exists("/dev/full"):
-        assert cli.main(["verify", "--json", "/dev/full", str(hero), str(hero)]) == 2
+        assert cli.main(["verify", "--json", "/dev/full", str(hero), str(other)]) == 2
         err = capsys.readouterr().err
         assert err.count("cannot write to '/dev/full': No space left on device") == 1 and "Traceback" not in err
     assert cli.main(["verify", "--json", str(tmp_path), str(hero)]) == 2
@@ -370,9 +371,21 @@ def test_sanitize_writes_non_finite_numbers_as_null(cli):
     json.dumps(cli._sanitize(value), allow_nan=False)
 
 
-def test_a_closed_pipe_exits_2_with_one_line_and_no_traceback(rigs_dir, tmp_path):
-    rig = str(rigs_dir / SIMPLE)
-    for argv in (["verify", "--json", "-", *[rig] * 4], ["verify", *[rig] * 4]):
+def _tubes(vb, folder: Path, count: int) -> list[str]:
+    """``count`` tube rigs, each its own file (one file named twice is refused, issue 26)."""
+    paths = []
+    for index in range(count):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+        paths.append(str(folder / f"tube{index}.blend"))
+        bpy.ops.wm.save_as_mainfile(filepath=paths[-1])
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return paths
+
+
+def test_a_closed_pipe_exits_2_with_one_line_and_no_traceback(vb, tmp_path):
+    rigs = _tubes(vb, tmp_path, 4)
+    for argv in (["verify", "--json", "-", *rigs], ["verify", *rigs]):
         producer = subprocess.Popen(
             vblend_command(*argv), stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=subprocess_env(), cwd=tmp_path
         )
@@ -386,12 +399,12 @@ def test_a_closed_pipe_exits_2_with_one_line_and_no_traceback(rigs_dir, tmp_path
         assert err.count("Broken pipe; the remaining files still run") == 1, err
 
 
-def test_concurrent_runs_on_one_json_file_write_whole_lines(rigs_dir, tmp_path):
-    rig = str(rigs_dir / SIMPLE)
+def test_concurrent_runs_on_one_json_file_write_whole_lines(vb, tmp_path):
+    rigs = _tubes(vb, tmp_path, 6)
     lines = tmp_path / "shared.jsonl"
     runs = [
         subprocess.Popen(
-            vblend_command("verify", "--json", str(lines), *[rig] * 6),
+            vblend_command("verify", "--json", str(lines), *rigs),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             env=subprocess_env(),
