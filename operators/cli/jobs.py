@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import signal
 import subprocess
 import sys
 import threading
@@ -36,7 +37,7 @@ import time
 from collections.abc import Iterator
 
 from .. import files
-from .output import write_stderr_line
+from .output import Interrupted, write_stderr_line
 
 __all__ = ["worker_argv", "run_in_workers", "WorkerChannel"]
 
@@ -83,8 +84,8 @@ class WorkerChannel:
         """Ask the parent for ``path``: None when it is this file's now, else who wrote it already."""
         self.send({"claim": path, "by": by})
         text = self._in.readline()
-        if not text:
-            raise EOFError("the parent closed the worker's input")
+        if not text:  # the parent closes it unanswered only when a signal stops it: this worker stops too
+            raise Interrupted(signal.SIGTERM)
         return json.loads(text)["taken_by"]
 
 
@@ -234,12 +235,15 @@ def run_in_workers(
     running = count
     stopping = False  # once interrupted, a worker that dies was ended by the parent: its file gets a stopped line
 
+    unanswered: set[int] = set()  # files stopped waiting for a claim: whatever their worker says, they were stopped
+
     def answer_claims() -> None:
         """Answer the claims of the first file without a line: every earlier file's paths are known."""
         for claim in [c for c in claims if stopping or c[0] == next_index]:
             claims.remove(claim)
-            _index, path, by, reply = claim
+            index, path, by, reply = claim
             if stopping:
+                unanswered.add(index)
                 reply.put(_STOP)
                 continue
             reply.put(written.get(path))
@@ -267,6 +271,8 @@ def run_in_workers(
                     except queue.Empty:
                         break
                     finished[left] = (failed_line(path, payload), 0.0)
+            return
+        if index in unanswered:
             return
         if kind == "failed":
             if stopping:

@@ -11,7 +11,9 @@ import json
 import os
 import select
 import shutil
+import signal
 import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -352,3 +354,69 @@ def test_a_fifo_whose_reader_leaves_with_jobs_2_exits_2(vb, tmp_path):
     assert result.stderr.count(f"--json: cannot write to '{fifo}': Broken pipe") == 1, result.stderr[-3000:]
     assert "Traceback" not in result.stderr
     assert json.loads(got[0])["file"] == files[0]
+
+
+# --- The parent's answers to claims, with stand-in workers speaking the protocol -----------------
+
+# For each {"file": PATH}: sleep (SLOW seconds if 'slow' is in PATH), claim 'out.npz', then answer the line
+# {"file": PATH, "taken_by": ...}; at the end of its input (an unanswered claim), a line saying so, as the
+# real worker's stopped line.
+CLAIMING_WORKER = """import json, sys, time
+for text in sys.stdin:
+    path = json.loads(text).get("file")
+    if path is None:
+        continue
+    time.sleep({slow} if "slow" in path else 0)
+    print(json.dumps({{"claim": "out.npz", "by": path}}), flush=True)
+    answer = sys.stdin.readline()
+    if not answer:
+        print(json.dumps({{"line": {{"file": path, "error": "no answer"}}}}), flush=True)
+        sys.exit(0)
+    print(json.dumps({{"line": {{"file": path, "taken_by": json.loads(answer)["taken_by"]}}}}), flush=True)
+"""
+
+
+def _failed(path, reason):
+    return {"file": path, "error": reason}
+
+
+def test_a_claim_is_answered_in_input_order_whichever_worker_asks_first(cli):
+    # fast1 asks for out.npz first, but slow0 comes first in the batch: slow0 gets it, as with one process.
+    worker = [sys.executable, "-c", CLAIMING_WORKER.format(slow="1")]
+    paths = ["slow0", "fast1", "fast2"]
+    lines = []
+    cli.jobs.run_in_workers(
+        worker, {}, paths, 2, _failed, lambda index, line: lines.append(line), lambda *_: None, lambda *_: None
+    )
+    assert lines == [
+        {"file": "slow0", "taken_by": None},
+        {"file": "fast1", "taken_by": "slow0"},
+        {"file": "fast2", "taken_by": "slow0"},
+    ]
+
+
+def test_a_signal_while_a_worker_waits_for_its_claim_stops_it_too(cli):
+    # fast1 waits for slow0's line to learn whether out.npz is free; a signal then must neither hang nor
+    # leave fast1 without its stopped line.
+    worker = [sys.executable, "-c", CLAIMING_WORKER.format(slow="60")]
+    paths = ["slow0", "fast1", "slow2"]
+    lines = []
+
+    def interrupt(_signum, _frame):
+        raise cli.output.Interrupted(signal.SIGTERM)
+
+    before = set(threading.enumerate())
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 2.0)
+    try:
+        with pytest.raises(cli.output.Interrupted):
+            cli.jobs.run_in_workers(
+                worker, {}, paths, 2, _failed, lambda index, line: lines.append((index, line)), lambda *_: None,
+                lambda path, error: {"file": path, "error": f"stopped by {error.signum}"},
+            )
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    stopped = f"stopped by {signal.SIGTERM}"
+    assert lines == [(0, {"file": "slow0", "error": stopped}), (1, {"file": "fast1", "error": stopped})]
+    assert set(threading.enumerate()) == before
