@@ -167,6 +167,10 @@ def _run_one(process, send, index: int, path: str, started: float, results: queu
                 message = json.loads(answer) if answer else None
             except ValueError:
                 message = None
+            if answer and not (isinstance(message, dict) and ("claim" in message or "line" in message)):
+                # Printed before the worker kept its stdout for the protocol (Blender's banner under the binary).
+                write_stderr_line(answer)
+                continue
             if isinstance(message, dict) and "claim" in message:
                 reply: queue.Queue = queue.Queue()
                 results.put(("claim", index, (message["claim"], message["by"], reply)))
@@ -178,7 +182,7 @@ def _run_one(process, send, index: int, path: str, started: float, results: queu
     if not answer:
         results.put(("failed", index, f"the worker process ended (exit {process.poll()}) while running '{path}'"))
         return False
-    if isinstance(message, dict) and isinstance(message.get("line"), dict):
+    if isinstance(message.get("line"), dict):
         results.put(("line", index, (message["line"], time.perf_counter() - started)))
     else:
         results.put(("failed", index, f"the worker wrote no JSON line: {answer[:200]!r}"))

@@ -42,7 +42,7 @@ class Run:
     """One invocation: the request and what it has written so far."""
 
     request: Request
-    outputs: dict[str, str] = field(default_factory=dict)  # path written -> "'object' of 'input'" (or the input) that wrote it
+    outputs: dict[str, str] = field(default_factory=dict)  # real path written -> "'object' of 'input'" (or the input) that wrote it
     input_path: str = ""  # the file being processed, for {stem} ("" for an unsaved open file)
     under_way: bool = False  # a file is being processed and its line is not written yet
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an output
@@ -105,15 +105,16 @@ def _claim(run: Run, path: str, flag: str, by: str) -> None:
             )
         )
 
-    if path in run.outputs:
-        raise written_twice(run.outputs[path])
+    key = os.path.realpath(path)  # out/x.npz and link-to-out/x.npz are one file
+    if key in run.outputs:
+        raise written_twice(run.outputs[key])
     for protected in run.protected:
         if protected and same_file(path, protected):
             raise OutputPathError(f"{flag} '{path}' is '{protected}', an input or the --json file of this run.")
-    earlier = run.reserve(path, by) if run.reserve is not None else None
+    earlier = run.reserve(key, by) if run.reserve is not None else None
     if earlier is not None:
         raise written_twice(earlier)
-    run.outputs[path] = by
+    run.outputs[key] = by
 
 
 def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> list[argparse.Namespace]:

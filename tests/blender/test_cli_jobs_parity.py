@@ -186,6 +186,26 @@ def test_inputs_of_one_name_in_two_folders_get_the_refusals_of_one_process(vb, t
     assert lines[0]["saved_as"] == str(out / "hero.blend") and lines[1]["saved_as"] is None
 
 
+def test_one_output_file_through_a_symlinked_folder_is_refused_the_second_time(vb, tmp_path):
+    # out/a.npz and link/a.npz (link -> out) are one file: the second export replaced the first unnoticed.
+    first = saved_tube(vb, tmp_path / "in" / "a.blend")
+    out = tmp_path / "out"
+    out.mkdir()
+    os.symlink("out", tmp_path / "link")
+
+    def clean():
+        for made in out.iterdir():
+            made.unlink()
+
+    one, _two = one_and_two(
+        tmp_path, "bake,export", "--frames", "1:2", "--output", "out/{stem}.npz", "--output", "link/{stem}.npz",
+        "--overwrite", str(first), str(saved_tube(vb, tmp_path / "in" / "b.blend")), before_each=clean,
+    )
+    code, lines, _err = one
+    assert code == 2 and [line["exit_code"] for line in lines] == [2, 2]
+    assert lines[0]["error"].startswith(f"'{tmp_path / 'link' / 'a.npz'}' would be written twice in one run")
+
+
 # --- 5. One file named twice ---------------------------------------------------------------------
 
 
