@@ -179,26 +179,55 @@ def _require_savable(run: Run, path: str) -> None:
         )
 
 
-def _shown_name(obj) -> str:
-    """An object's name as Blender's text of it shows it (each byte that is not UTF-8 as U+FFFD).
+def _shown_name(block) -> tuple[str, str]:
+    """A data-block's type and name as Blender's text of it shows them (each byte that is not UTF-8 as U+FFFD).
 
-    ``obj.name`` raises UnicodeDecodeError for such a name (and ``repr(obj)`` crashed Blender 5.0);
-    ``str(obj)`` is '<bpy_struct, Object("\ufffd\ufffdod") at 0x...>'.
+    ``block.name`` raises UnicodeDecodeError for such a name (and ``repr(block)`` crashed Blender 5.0);
+    ``str(block)`` is '<bpy_struct, Object("\ufffd\ufffdod") at 0x...>'.
     """
-    match = re.search(r'\("(.*)"\) at 0x', str(obj), re.S)
-    return match.group(1) if match else f"with session uid {obj.session_uid}"
+    match = re.search(r'<bpy_struct, (\w+)\("(.*)"\) at 0x', str(block), re.S)
+    if match is None:
+        return type(block).__name__, "(its name cannot be shown)"
+    return match.group(1), match.group(2)
 
 
-def _require_utf8_object_names(scene) -> None:
-    """InvalidRigError naming (with U+FFFD) an object whose name is not UTF-8: nothing can name it in a report."""
-    for obj in scene.objects:
-        try:
-            obj.name  # noqa: B018 (reading it is the check)
-        except UnicodeDecodeError:
-            raise InvalidRigError(
-                f"Object '{_shown_name(obj)}' has a name that is not valid UTF-8 (each bad byte shown as \ufffd); "
-                "vblend cannot name it in its reports or outputs: rename it in Blender. Nothing was changed."
-            ) from None
+def _require_utf8_names() -> None:
+    """InvalidRigError naming (with U+FFFD) the first data-block of the file whose name is not UTF-8.
+
+    Nothing could name it in a report, and Blender's own Python (the glTF
+    exporter, reading a saved file back) fails on it part way.
+    """
+    for attribute in dir(bpy.data):
+        collection = getattr(bpy.data, attribute, None)
+        if not isinstance(collection, bpy.types.bpy_prop_collection):
+            continue
+        for block in collection:
+            if not isinstance(block, bpy.types.ID):
+                break
+            try:
+                owner = block.name
+            except UnicodeDecodeError:
+                _refuse_not_utf8(block, "")
+            # The names inside it that vblend reads: bones, vertex groups, modifiers, shape keys.
+            parts = [
+                *(getattr(block, "bones", None) or ()),
+                *(getattr(block, "vertex_groups", None) or ()),
+                *(getattr(block, "modifiers", None) or ()),
+                *(getattr(block, "key_blocks", None) or ()),
+            ]
+            for part in parts:
+                try:
+                    part.name  # noqa: B018 (reading it is the check)
+                except UnicodeDecodeError:
+                    _refuse_not_utf8(part, f" of {_shown_name(block)[0]} '{owner}'")
+
+
+def _refuse_not_utf8(thing, where: str) -> None:
+    kind, shown = _shown_name(thing)
+    raise InvalidRigError(
+        f"{kind} '{shown}'{where} has a name that is not valid UTF-8 (each bad byte shown as \ufffd); "
+        "vblend cannot name it in its reports or outputs: rename it in Blender. Nothing was changed."
+    )
 
 
 NOT_UTF8 = (
@@ -212,7 +241,7 @@ def _load(run: Run, path: str | None) -> list:
     _require_savable(run, run.input_path)
     if path is not None:
         inputs.load_input(path)
-    _require_utf8_object_names(bpy.context.scene)
+    _require_utf8_names()
     if getattr(run.args, "save", False):
         inputs.require_not_newer(bpy.data.filepath)
     switched = inputs.leave_edit_mode()

@@ -295,14 +295,34 @@ def test_an_object_name_that_is_not_utf8_is_named_and_the_batch_goes_on(vb, tmp_
         assert lines[1]["exit_code"] == 0
 
 
-def test_a_bone_name_that_is_not_utf8_is_a_bad_input_not_a_bug(vb, tmp_path):
-    path = saved_tube(vb, tmp_path / "bone.blend", compress=False)
+@pytest.mark.parametrize(
+    ("patch", "named"),
+    [
+        ((b"Bone.001\0", b"\xffone.001\0"), "Bone '\ufffdone.001' of Armature 'TubeRig'"),
+        ((b"METube\0", b"ME\xffube\0"), "Mesh '\ufffdube'"),  # read back by --save-as, and by the glTF exporter
+    ],
+)
+def test_a_bone_or_mesh_name_that_is_not_utf8_is_named_before_anything_runs(vb, tmp_path, patch, named):
+    path = saved_tube(vb, tmp_path / "odd.blend", compress=False)
     data = path.read_bytes()
-    path.write_bytes(data.replace(b"Bone.001\0", b"\xffone.001\0"))
-    one, _two = one_and_two(tmp_path, "verify", str(path), str(saved_tube(vb, tmp_path / "good.blend")))
+    assert patch[0] in data
+    path.write_bytes(data.replace(*patch))
+    good = saved_tube(vb, tmp_path / "good.blend")
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def clean():
+        for made in out.iterdir():
+            made.unlink()
+
+    one, _two = one_and_two(
+        tmp_path, "limit", "--max-influences", "2", "--save-as", str(out / "{stem}.blend"), str(path), str(good),
+        before_each=clean,
+    )
     code, lines, _err = one
     assert code == 2 and [line["exit_code"] for line in lines] == [2, 0]
-    assert "not valid UTF-8" in lines[0]["error"]
+    assert lines[0]["error"].startswith(f"{named} has a name that is not valid UTF-8"), lines[0]["error"]
+    assert sorted(p.name for p in out.iterdir()) == ["good.blend"]
 
 
 # --- 20. --json into a FIFO ----------------------------------------------------------------------
