@@ -20,7 +20,8 @@ default every mesh an armature deforms. Options may come after the files.
 the result as a new .blend for any input, never over an input. Nothing is
 written without them. ``--output`` may hold ``{stem}`` and ``{object}``.
 Negative frames need ``--frames=-10:20``. ``--jobs N`` runs the files in N
-worker processes; the lines are the same as with one.
+worker processes; the lines and refusals are the same as with one. A file
+named twice (a symlink, a hard link, ``x/../a.blend``) is a usage error.
 
 Output: one JSON line per input file (schema ``vblend.cli-line/2``,
 docs/schemas/cli-line.schema.json: ``verb``, ``file``, ``exit_code``,

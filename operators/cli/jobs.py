@@ -173,7 +173,7 @@ def _run_one(process, send, index: int, path: str, started: float, results: queu
                 continue
             if isinstance(message, dict) and "claim" in message:
                 reply: queue.Queue = queue.Queue()
-                results.put(("claim", index, (message["claim"], message["by"], reply)))
+                results.put(("claim", index, (message["claim"], str(message.get("by")), reply)))
                 taken_by = reply.get()
                 if taken_by is _STOP or not send({"taken_by": taken_by}):
                     return False
