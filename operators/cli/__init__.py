@@ -327,7 +327,8 @@ def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worke
 def _progress(path: str, line: dict, seconds: float) -> None:
     """One human line per file as it finishes, with its time (on stderr with --json -)."""
     verdict = "passed" if line.get("passed") else f"FAILED (exit {line.get('exit_code')})"
-    say(f"vblend: {path}: {verdict} in {seconds:.1f} s")
+    shown = path if path.isprintable() else repr(path)[1:-1]  # 'x\nvictim.blend' must not read as two files
+    say(f"vblend: {shown}: {verdict} in {seconds:.1f} s")
 
 
 def _run_worker(request: Request) -> int:

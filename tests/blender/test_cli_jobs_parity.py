@@ -98,8 +98,9 @@ def test_a_newline_in_an_input_name_loads_that_file_and_no_other(vb, tmp_path):
         saved_tube(vb, folder / "plain.blend")
 
     one, two = one_and_two(tmp_path, "limit", "--max-influences", "2", "--save", "in", before_each=inputs)
-    for code, lines, _err in (one, two):
+    for code, lines, err in (one, two):
         assert code == 0
+        assert "vblend: in/x\\nvictim.blend: passed in" in err  # the human line names it on one line too
         assert [line["file"] for line in lines] == [str(Path("in") / "plain.blend"), str(Path("in") / odd.name)]
         assert [line["objects"][0]["object"] for line in lines] == ["Tube", "Odd"]
         assert all(line["saved"] for line in lines)
