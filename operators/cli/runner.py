@@ -11,9 +11,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import bpy
@@ -42,11 +43,13 @@ class Run:
     """One invocation: the request and what it has written so far."""
 
     request: Request
-    outputs: dict[str, str] = field(default_factory=dict)  # path written -> "'object' of 'input'" (or the input) that wrote it
+    outputs: dict[str, str] = field(default_factory=dict)  # real path written -> "'object' of 'input'" (or the input) that wrote it
     input_path: str = ""  # the file being processed, for {stem} ("" for an unsaved open file)
     under_way: bool = False  # a file is being processed and its line is not written yet
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an output
     drivers_not_run: list[dict] = field(default_factory=list)  # this file's Python drivers that failed (rig.drivers_not_run)
+    # --jobs worker: asks the parent for a path (who wrote it in an earlier file, or None: it is this file's now)
+    reserve: Callable[[str, str], str | None] | None = None
 
     @property
     def args(self) -> argparse.Namespace:
@@ -88,20 +91,32 @@ def _stem(input_path: str) -> str:
 
 
 def _claim(run: Run, path: str, flag: str, by: str) -> None:
-    """OutputPathError when ``path`` is an input, the --json file, or already written in this run."""
-    if path in run.outputs:
-        raise OutputPathError(
-            f"'{path}' would be written twice in one run (already by {run.outputs[path]}): "
+    """OutputPathError when ``path`` is an input, the --json file, or already written in this run.
+
+    Under --jobs the worker asks its parent last (``run.reserve``), which
+    knows what every earlier file of the batch wrote: the same refusal as one process.
+    """
+
+    def written_twice(earlier: str) -> OutputPathError:
+        return OutputPathError(
+            f"'{path}' would be written twice in one run (already by {earlier}): "
             + (
                 "put {stem} and/or {object} in --output (inputs of one name in different folders need separate runs)."
                 if flag == "--output"
                 else "put {stem} in --save-as (inputs of one name in different folders need separate runs)."
             )
         )
+
+    key = os.path.realpath(path)  # out/x.npz and link-to-out/x.npz are one file
+    if key in run.outputs:
+        raise written_twice(run.outputs[key])
     for protected in run.protected:
         if protected and same_file(path, protected):
             raise OutputPathError(f"{flag} '{path}' is '{protected}', an input or the --json file of this run.")
-    run.outputs[path] = by
+    earlier = run.reserve(key, by) if run.reserve is not None else None
+    if earlier is not None:
+        raise written_twice(earlier)
+    run.outputs[key] = by
 
 
 def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> list[argparse.Namespace]:
@@ -139,6 +154,11 @@ def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:
         raise_if_interrupted()
         say(f"vblend: {error}", error=True)
         step.update(status="error", exit_code=EXIT_BAD_INPUT, error=str(error))
+    except UnicodeDecodeError as error:  # a bone, group or other name Blender cannot hand to Python
+        raise_if_interrupted()
+        message = NOT_UTF8.format(error=error)
+        say(f"vblend: {message}", error=True)
+        step.update(status="error", exit_code=EXIT_BAD_INPUT, error=message)
     except Exception:  # (the command line is the boundary: one asset's bug must not stop the batch)
         raise_if_interrupted()
         text = traceback.format_exc()
@@ -161,6 +181,63 @@ def _require_savable(run: Run, path: str) -> None:
         )
 
 
+def _shown_name(block) -> tuple[str, str]:
+    """A data-block's type and name as Blender's text of it shows them (each byte that is not UTF-8 as U+FFFD).
+
+    ``block.name`` raises UnicodeDecodeError for such a name (and ``repr(block)`` crashed Blender 5.0);
+    ``str(block)`` is '<bpy_struct, Object("\ufffd\ufffdod") at 0x...>'.
+    """
+    match = re.search(r'<bpy_struct, (\w+)\("(.*)"\) at 0x', str(block), re.S)
+    if match is None:
+        return type(block).__name__, "(its name cannot be shown)"
+    return match.group(1), match.group(2)
+
+
+def _require_utf8_names() -> None:
+    """InvalidRigError naming (with U+FFFD) the first data-block of the file whose name is not UTF-8.
+
+    Nothing could name it in a report, and Blender's own Python (the glTF
+    exporter, reading a saved file back) fails on it part way.
+    """
+    for attribute in dir(bpy.data):
+        collection = getattr(bpy.data, attribute, None)
+        if not isinstance(collection, bpy.types.bpy_prop_collection):
+            continue
+        for block in collection:
+            if not isinstance(block, bpy.types.ID):
+                break
+            try:
+                owner = block.name
+            except UnicodeDecodeError:
+                _refuse_not_utf8(block, "")
+            # The names inside it that vblend reads: bones, vertex groups, modifiers, shape keys.
+            parts = [
+                *(getattr(block, "bones", None) or ()),
+                *(getattr(block, "vertex_groups", None) or ()),
+                *(getattr(block, "modifiers", None) or ()),
+                *(getattr(block, "key_blocks", None) or ()),
+            ]
+            for part in parts:
+                try:
+                    part.name  # noqa: B018 (reading it is the check)
+                except UnicodeDecodeError:
+                    _refuse_not_utf8(part, f" of {_shown_name(block)[0]} '{owner}'")
+
+
+def _refuse_not_utf8(thing, where: str) -> None:
+    kind, shown = _shown_name(thing)
+    raise InvalidRigError(
+        f"{kind} '{shown}'{where} has a name that is not valid UTF-8 (each bad byte shown as \ufffd); "
+        "vblend cannot name it in its reports or outputs: rename it in Blender. Nothing was changed."
+    )
+
+
+NOT_UTF8 = (
+    "A name in this file is not valid UTF-8 ({error}); vblend cannot name it in its reports or outputs: "
+    "rename it in Blender."
+)
+
+
 def _load(run: Run, path: str | None) -> list:
     """Load the file and find the meshes to work on."""
     _require_savable(run, run.input_path)
@@ -168,6 +245,7 @@ def _load(run: Run, path: str | None) -> list:
     enable_autoexec = bool(getattr(run.args, "enable_autoexec", False))
     if path is not None:
         inputs.load_input(path, allow_outside_uris=bool(getattr(run.args, "allow_outside_uris", False)), enable_autoexec=enable_autoexec)
+    _require_utf8_names()
     run.drivers_not_run = drivers_not_run()
     warning = inputs.require_drivers_ran(run.drivers_not_run, path, enable_autoexec)
     if warning:
@@ -242,6 +320,12 @@ def process_file(run: Run, path: str | None) -> dict:
         say(f"vblend: {error}", error=True)
         line.update(exit_code=EXIT_BAD_INPUT, error=str(error))
         steps = [_not_run(verb, f"the file was not processed: {error}") for verb in chain]
+    except UnicodeDecodeError as error:
+        raise_if_interrupted()
+        message = NOT_UTF8.format(error=error)
+        say(f"vblend: {message}", error=True)
+        line.update(exit_code=EXIT_BAD_INPUT, error=message)
+        steps = [_not_run(verb, f"the file was not processed: {message}") for verb in chain]
     except Exception:  # (the command line is the boundary)
         raise_if_interrupted()
         text = traceback.format_exc()
