@@ -378,22 +378,36 @@ def test_a_fifo_whose_reader_leaves_is_said_once_and_exits_2(vb, cli, tmp_path, 
     assert err.count(f"--json: cannot write to '{fifo}': Broken pipe; the remaining files still run") == 1, err
 
 
-def test_a_fifo_whose_reader_leaves_with_jobs_2_exits_2(vb, tmp_path):
+def test_a_fifo_whose_reader_leaves_with_jobs_2_exits_2(vb, cli, tmp_path, capsys, monkeypatch):
+    # The parent writes the lines: the second waits until the reader has the first and is gone (a pipe's
+    # buffer would otherwise take every line before the reader leaves, and no write would fail).
     fifo = tmp_path / "lines.fifo"
     os.mkfifo(fifo)
-    files = [str(saved_tube(vb, tmp_path / f"{name}.blend")) for name in ("a", "b", "c", "d", "e", "f")]
+    files = [str(saved_tube(vb, tmp_path / f"{name}.blend")) for name in ("a", "b", "c", "d")]
     reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
     got: list = []
     thread = threading.Thread(target=_read_one_line_then_leave, args=(reader, got))
+    write, written = cli.output.JsonLines.write, []
+
+    def after_the_reader_left(self, line):
+        written.append(line)
+        if len(written) == 2:
+            thread.join(timeout=300)
+        return write(self, line)
+
+    monkeypatch.setattr(cli.output.JsonLines, "write", after_the_reader_left)
     thread.start()
-    result = subprocess.run(
-        vblend_command("verify", "--jobs", "2", "--json", str(fifo), *files),
-        capture_output=True, text=True, env=subprocess_env(), cwd=tmp_path, timeout=900, check=False,
+    env = {name: value for name, value in subprocess_env().items() if os.environ.get(name) != value}
+    code = cli.main(
+        ["verify", "--jobs", "2", "--json", str(fifo), *files],
+        worker_command=vblend_command(),
+        worker_env={**env, "BLENDER_USER_RESOURCES": None},
     )
-    thread.join(timeout=60)
-    assert result.returncode == 2, result.stderr[-3000:]
-    assert result.stderr.count(f"--json: cannot write to '{fifo}': Broken pipe") == 1, result.stderr[-3000:]
-    assert "Traceback" not in result.stderr
+    assert code == 2
+    assert not thread.is_alive()
+    err = capsys.readouterr().err
+    assert err.count(f"--json: cannot write to '{fifo}': Broken pipe") == 1, err[-3000:]
+    assert "Traceback" not in err
     assert json.loads(got[0])["file"] == files[0]
 
 

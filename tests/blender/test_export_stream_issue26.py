@@ -213,6 +213,7 @@ def test_npz_carries_the_stream_with_a_second_armature_modifier_turned_off(vb, e
     spare = obj.modifiers.new("Spare", "ARMATURE")
     spare.object = other
     spare.show_viewport = False
+    spare.show_render = False  # in the render too: Turn Off Armature refuses a modifier shown in only one of them
     frames = list(range(1, 25, 4))
     assert bpy.ops.vblend.limit_influences(max_influences=3, method="OPTIMAL") == {"FINISHED"}
     assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4", fit_faces=True) == {"FINISHED"}
