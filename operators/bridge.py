@@ -52,6 +52,8 @@ __all__ = [
     "read_face_corners",
     "read_flags",
     "write_flags",
+    "write_selection",
+    "read_hidden",
     "read_edge_vertices",
     "read_corner_edges",
     "attribute_domain_size",
@@ -749,8 +751,48 @@ def read_flags(collection, name: str) -> np.ndarray:
 
 
 def write_flags(collection, name: str, flags: np.ndarray) -> None:
-    """Set a boolean property of every element of a mesh collection. flags : (n,) bool."""
+    """Set a boolean property of every element of a mesh collection. flags : (n,) bool.
+
+    Slow for 'select' (one RNA call per element: seconds at 300k); `write_selection` is the fast route.
+    """
     collection.foreach_set(name, np.ascontiguousarray(flags, bool))
+
+
+# domain -> the mesh collection of its elements, for the per-element fallback.
+_FLAG_COLLECTIONS = {"POINT": "vertices", "EDGE": "edges", "FACE": "polygons"}
+
+
+def write_selection(mesh: bpy.types.Mesh, domain: str, flags: np.ndarray) -> None:
+    """Select exactly the flagged elements of ``domain`` ('POINT', 'EDGE', 'FACE'). flags : (n,) bool.
+
+    Through the domain's BOOLEAN selection attribute (one memory copy), made
+    where missing; through ``foreach_set('select')`` where the attribute API
+    refuses (`compat.selection_attribute`). Object Mode data: Edit Mode reads
+    it when it is entered.
+    """
+    collection = getattr(mesh, _FLAG_COLLECTIONS[domain])
+    flags = np.ascontiguousarray(flags, bool)
+    layer = compat.selection_attribute(mesh, domain, len(collection))
+    if layer is None:
+        compat.edge_selection_writable(mesh)
+        write_flags(collection, "select", flags)
+    elif flags.size:
+        layer.data.foreach_set("value", flags)
+
+
+def read_hidden(mesh: bpy.types.Mesh, domain: str) -> np.ndarray:
+    """(n,) bool: which elements of ``domain`` ('POINT', 'EDGE', 'FACE') are hidden.
+
+    From the BOOLEAN hide attribute (absent: nothing hidden); ``foreach_get('hide')`` where it is malformed.
+    """
+    collection = getattr(mesh, _FLAG_COLLECTIONS[domain])
+    readable, layer = compat.hidden_attribute(mesh, domain, len(collection))
+    if not readable:
+        return read_flags(collection, "hide")
+    hidden = np.zeros(len(collection), bool)
+    if layer is not None and hidden.size:
+        layer.data.foreach_get("value", hidden)
+    return hidden
 
 
 def read_edge_vertices(mesh: bpy.types.Mesh) -> np.ndarray:

@@ -21,6 +21,18 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
   ``update(calc_edges=True)`` a ``.select_edge`` layer typed INT32_2D, and
   writing edge selection through it (``edges.foreach_set('select')``,
   ``edge.select``) crashes Blender; 4.2, 4.5 and 5.2 type it BOOLEAN.
+  Any selection layer of another type or domain (a file or script can make
+  one with ``attributes.new``) crashes ``foreach_set('select')`` the same
+  way (measured on 5.0.1 for ``.select_vert`` INT and on the FACE domain,
+  ``.select_poly`` FLOAT).
+- Selection and hiding are BOOLEAN attributes ``.select_vert``,
+  ``.select_edge``, ``.select_poly``, ``.hide_vert``, ``.hide_poly`` on every
+  supported version (since 3.4/4.0); an absent one means nothing selected or
+  hidden. Writing the selection through them is about 10^4 times faster than
+  ``foreach_set('select')`` (5.0.1, 300k vertices with 256 vertex groups:
+  1.6 s for the vertices alone); `selection_attribute` creates a missing one,
+  and says None where the attribute API refuses (measured on 5.0.1 only: it
+  takes the leading dot there), so the caller falls back to ``foreach_set``.
 - The bpy 4.2.23 wheel crashes in Python's teardown once the glTF exporter
   was imported: tools/extension.py's ``exit_without_teardown`` (outside the
   extension) is how the tests and tools/vblend.py end.
@@ -52,6 +64,8 @@ __all__ = [
     "gltf_export_options",
     "remove_attribute",
     "edge_selection_writable",
+    "selection_attribute",
+    "hidden_attribute",
     "blend_relative_path_options",
 ]
 
@@ -264,6 +278,55 @@ def edge_selection_writable(mesh: bpy.types.Mesh) -> None:
     layer = mesh.attributes.get(".select_edge")
     if layer is not None and layer.data_type != "BOOLEAN":
         mesh.attributes.remove(layer)
+
+
+# domain -> the BOOLEAN attribute Blender keeps that domain's selection in, and its hiding in.
+_SELECTION_NAMES = {"POINT": ".select_vert", "EDGE": ".select_edge", "FACE": ".select_poly"}
+_HIDDEN_NAMES = {"POINT": ".hide_vert", "EDGE": ".hide_edge", "FACE": ".hide_poly"}
+
+
+def _is_flag_layer(layer, domain: str, size: int) -> bool:
+    return layer.data_type == "BOOLEAN" and layer.domain == domain and len(layer.data) == size
+
+
+def selection_attribute(mesh: bpy.types.Mesh, domain: str, size: int) -> bpy.types.Attribute | None:
+    """The BOOLEAN attribute holding the selection of ``domain`` ('POINT', 'EDGE', 'FACE'), made where missing.
+
+    size : the domain's element count (the attribute's length is checked against it)
+
+    A layer of that name with another type or domain holds no selection
+    Blender reads, and would crash ``foreach_set('select')``: it is removed.
+    None where the attribute API refuses the internal name or gives something
+    else (untested outside 5.0.1): the caller then writes through
+    ``foreach_set('select')``, which makes the layer itself.
+    """
+    name = _SELECTION_NAMES[domain]
+    layer = mesh.attributes.get(name)
+    if layer is not None and not _is_flag_layer(layer, domain, size):
+        mesh.attributes.remove(layer)
+        layer = None
+    if layer is None:
+        try:
+            layer = mesh.attributes.new(name, "BOOLEAN", domain)
+        except (RuntimeError, TypeError, ValueError):
+            return None
+    if layer is None or layer.name != name or not _is_flag_layer(layer, domain, size):
+        return None
+    return layer
+
+
+def hidden_attribute(mesh: bpy.types.Mesh, domain: str, size: int) -> tuple[bool, bpy.types.Attribute | None]:
+    """(readable, attribute): the BOOLEAN attribute holding what ``domain`` hides, or None where nothing is hidden.
+
+    readable is False when a layer of that name has another type or domain
+    (Blender ignores it): the caller then asks ``foreach_get('hide')``.
+    """
+    layer = mesh.attributes.get(_HIDDEN_NAMES[domain])
+    if layer is None:
+        return True, None
+    if not _is_flag_layer(layer, domain, size):
+        return False, None
+    return True, layer
 
 
 def blend_relative_path_options() -> set[str]:

@@ -1,7 +1,9 @@
-"""Selecting what a Select operator found, through Blender's public selection API.
+"""Selecting what a Select operator found, in Blender's selection attributes.
 
-Vertices, edges and faces are written together (``foreach_set('select', ...)``
-on each, through `bridge.write_flags`), so that Edit Mode shows one consistent selection: vertices alone
+Vertices, edges and faces are written together (`bridge.write_selection` on
+each domain: the ``.select_vert``/``.select_edge``/``.select_poly`` BOOLEAN
+attributes, which ``vertex.select`` and Edit Mode read; ``foreach_set('select')``
+took seconds at 300k vertices), so that Edit Mode shows one consistent selection: vertices alone
 with nothing else selected (Select Over Limit), or faces with their edges and
 vertices (Select Over Palette). Hidden elements are never selected: Blender
 never selects them either, and Edit Mode tools (Delete) would act on them.
@@ -15,7 +17,7 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
-from . import bridge, compat
+from . import bridge
 from .rig import require_editable
 
 __all__ = ["select_vertices", "select_faces", "select_found"]
@@ -23,10 +25,9 @@ __all__ = ["select_vertices", "select_faces", "select_found"]
 
 def _write_selection(mesh: bpy.types.Mesh, vertices: np.ndarray, edges: np.ndarray, faces: np.ndarray) -> None:
     """vertices (V,), edges (E,), faces (F,) bool: exactly the selected elements."""
-    compat.edge_selection_writable(mesh)
-    bridge.write_flags(mesh.vertices, "select", vertices)
-    bridge.write_flags(mesh.edges, "select", edges)
-    bridge.write_flags(mesh.polygons, "select", faces)
+    bridge.write_selection(mesh, "POINT", vertices)
+    bridge.write_selection(mesh, "EDGE", edges)
+    bridge.write_selection(mesh, "FACE", faces)
     mesh.update()
 
 
@@ -37,7 +38,7 @@ def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
     (vertex select mode) shows them. Returns how many masked vertices are
     hidden and left unselected.
     """
-    hidden = bridge.read_flags(mesh.vertices, "hide") & mask
+    hidden = bridge.read_hidden(mesh, "POINT") & mask
     vertices = mask & ~hidden
     edges = vertices[bridge.read_edge_vertices(mesh)].all(axis=1)
     face_starts, corner_verts = bridge.read_face_corners(mesh)
@@ -54,7 +55,7 @@ def select_faces(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
 
     Returns how many masked faces are hidden and left unselected.
     """
-    hidden = bridge.read_flags(mesh.polygons, "hide") & mask
+    hidden = bridge.read_hidden(mesh, "FACE") & mask
     faces = mask & ~hidden
     face_starts, corner_verts = bridge.read_face_corners(mesh)
     corners = np.repeat(faces, np.diff(face_starts))

@@ -763,7 +763,7 @@ def test_names_written_on_meshes_are_spelled_only_in_names_py():
 
 
 def test_one_transaction_mechanism_and_public_selection():
-    """operators/transaction.py alone puts back what a failed write changed; selection writes no internal layer."""
+    """operators/transaction.py alone puts back what a failed write changed; only compat.py names the selection layers."""
     rollbacks, internal = [], []
     for path in sorted((REPO / "operators").glob("*.py")):
         tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
@@ -777,8 +777,8 @@ def test_one_transaction_mechanism_and_public_selection():
             if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.startswith(".select_"):
                 internal.append(f"{path.name}:{node.lineno} {node.value!r}")
     assert rollbacks == []
-    # compat.py only drops bpy 5.0.1's malformed edge-selection layer (edge_selection_writable).
-    assert [entry.split(":")[0] for entry in internal] == ["compat.py"]
+    # compat.py alone names the .select_* attributes the selection is written through (issue 27).
+    assert internal and {entry.split(":")[0] for entry in internal} == {"compat.py"}
 
 
 def test_bone_matrices_are_read_in_rig_py_alone():

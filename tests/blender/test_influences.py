@@ -157,7 +157,7 @@ def _one_influence(obj, vertices) -> None:
 
 @pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
 def test_select_over_limit_is_what_edit_mode_shows(vb, tube, mode):
-    # Selection goes through the public foreach_set('select') on vertices, edges and faces: Edit Mode
+    # Selection goes through Blender's selection attributes on vertices, edges and faces: Edit Mode
     # and mesh.vertices[i].select agree, and an earlier selection of every face is gone.
     obj, _ = tube
     make_active(obj)
