@@ -4,12 +4,21 @@ Both draw the same thing for the active mesh:
 
 * live facts that cost nothing to look up (the deforming armatures, the
   shape-key count, the last `vblend.verify` result);
-* weight facts (max influences found, vertices over the cap, unnormalized
+* weight counts (max influences found, vertices over the cap, unnormalized
   and undeformed vertices), which need every vertex's weights. They are never
-  computed in ``draw()``: `vblend.refresh_facts` reads all groups at once
-  through the bridge (Geometry Nodes) and caches the numbers per object, and
-  the panels show the cache, marked out of date when the vertex count or the
-  groups changed since. Weight edits alone do not mark it: press Refresh;
+  computed in ``draw()``. Live: after every depsgraph update that changed the
+  active mesh's geometry (a stroke, Normalize, Limit Total, a vblend write)
+  and after undo and redo, a handler recounts it (`LiveCounts`: the weights
+  through the bridge's .blend file route, counted by the engine), up to
+  `LIVE_COUNT_MAX_VERTICES` vertices, where counting stays a few milliseconds
+  beside the stroke's own update (bench/stages/live_counts.py); above that, in
+  Edit Mode or where the file route does not apply, the panel says so and
+  shows the last Refresh. The handler writes nothing to the scene (a Python
+  dict, no undo step, the file stays clean);
+* Refresh's facts (`vblend.refresh_facts`: every group at once through the
+  bridge, cached per object, marked out of date when the vertex count or the
+  groups changed since), which also hold the expensive ones: the draw calls
+  per profile and whether the blend stream and palettes still match;
 * the scene's `VBLEND_PG_settings`, headed as the scene's (shared by every
   mesh, saved with the file), and a button for every vblend operator that is
   registered (the others are simply not drawn).
@@ -24,12 +33,14 @@ Vertex Group and Shape Key context menus.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import bpy
 import numpy as np
 
-from ..vblend_addon.facts import subsets_per_profile, weight_facts
+from ..vblend_addon.errors import VBlendError
+from ..vblend_addon.facts import subsets_per_profile, weight_facts, weight_facts_from_entries
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bake, bridge, verbs, verify
@@ -43,6 +54,11 @@ __all__ = [
     "MeshFacts",
     "compute_facts",
     "cached_facts",
+    "LIVE_COUNT_MAX_VERTICES",
+    "LiveCounts",
+    "count_live",
+    "live_counts",
+    "shown_weight_counts",
     "operator_available",
     "draw_vblend",
     "VBLEND_OT_refresh_facts",
@@ -169,6 +185,132 @@ def cached_facts(obj: bpy.types.Object) -> MeshFacts | None:
     return _FACTS.get(obj.name_full)
 
 
+# --- Live counts: recounted by a handler after each weight change, no Refresh ----------------------
+
+# Above this many vertices the handler does not count: the panel shows Refresh's facts and says why.
+# Measured (bench/stages/live_counts.py, 2 cores, bpy 5.0.1): the count is mostly the bridge's
+# weight read (the mesh written to a temporary .blend and parsed).
+LIVE_COUNT_MAX_VERTICES = 100_000
+
+
+@dataclass(frozen=True)
+class LiveCounts:
+    """The weight counts of one mesh object as of its last weight change (`count_live`).
+
+    influence_histogram : entry k is the number of vertices with exactly k non-zero deforming weights
+    seconds             : what counting took (the handler's cost per update)
+    """
+
+    vertex_count: int
+    group_names: tuple[str, ...]
+    influence_histogram: tuple[int, ...]
+    unnormalized: int
+    undeformed: int
+    invalid: int
+    seconds: float
+
+    @property
+    def max_influences(self) -> int:
+        return len(self.influence_histogram) - 1
+
+    def over_cap(self, cap: int) -> int:
+        """Vertices with more than ``cap`` deforming weights."""
+        return int(sum(self.influence_histogram[cap + 1 :]))
+
+    def is_current(self, obj: bpy.types.Object) -> bool:
+        return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
+
+
+# Object name_full -> its live counts, or the sentence saying why there are none. Never saved.
+_LIVE: dict[str, LiveCounts | str] = {}
+
+
+def count_live(obj: bpy.types.Object, scene: bpy.types.Scene) -> LiveCounts | str:
+    """The mesh's weight counts, or why the panel has no live counts for it. Writes nothing.
+
+    Only the .blend file route reads the weights here: the Geometry Nodes
+    fallback adds an object to the scene, which a handler must not do.
+    """
+    vertex_count = len(obj.data.vertices)
+    if vertex_count > LIVE_COUNT_MAX_VERTICES:
+        return f"Live counts off above {LIVE_COUNT_MAX_VERTICES} vertices: press Refresh"
+    if obj.mode == "EDIT" or obj.data.is_editmode:
+        return "Live counts off in Edit Mode: press Refresh"
+    started = time.perf_counter()
+    names = _deform_group_names(obj)
+    with bridge.DeformInputReader(obj, scene) as reader:
+        entries = reader.read_weight_entries(names) if names else None
+    if entries is None and names:
+        return "Live counts off for this mesh (linked, or weights Blender lists twice): press Refresh"
+    vertices = entries.vertices if entries is not None else np.zeros(0, np.int32)
+    weights = entries.weights if entries is not None else np.zeros(0, np.float32)
+    histogram, unnormalized, undeformed, invalid = weight_facts_from_entries(vertex_count, vertices, weights)
+    return LiveCounts(
+        vertex_count=vertex_count,
+        group_names=tuple(g.name for g in obj.vertex_groups),
+        influence_histogram=histogram,
+        unnormalized=unnormalized,
+        undeformed=undeformed,
+        invalid=invalid,
+        seconds=time.perf_counter() - started,
+    )
+
+
+def live_counts(obj: bpy.types.Object) -> LiveCounts | str | None:
+    """The handler's last counts of this object, the reason it has none, or None before its first count."""
+    return _LIVE.get(obj.name_full)
+
+
+def shown_weight_counts(obj: bpy.types.Object) -> tuple[LiveCounts | MeshFacts | None, str | None]:
+    """(the counts the panel shows, why they are not live): the live counts while current, else Refresh's facts."""
+    live = live_counts(obj)
+    if isinstance(live, LiveCounts) and live.is_current(obj):
+        return live, None
+    return cached_facts(obj), live if isinstance(live, str) else None
+
+
+def _recount(obj: bpy.types.Object | None, scene: bpy.types.Scene) -> None:
+    """Count the active mesh into `_LIVE`; a failure becomes the panel's sentence, never a traceback in a handler."""
+    if obj is None or obj.type != "MESH":
+        return
+    try:
+        _LIVE[obj.name_full] = count_live(obj, scene)
+    except (VBlendError, RuntimeError, ValueError, OSError) as error:
+        _LIVE[obj.name_full] = f"Live counts failed ({error}): press Refresh"
+    _redraw_panels()
+
+
+def _redraw_panels() -> None:
+    """Tag the areas that show the panel (Properties, 3D View) for redraw; none headless."""
+    manager = bpy.context.window_manager
+    for window in manager.windows if manager is not None else ():
+        for area in window.screen.areas if window.screen is not None else ():
+            if area.type in ("PROPERTIES", "VIEW_3D"):
+                area.tag_redraw()
+
+
+@bpy.app.handlers.persistent
+def _recount_after_depsgraph_update(scene, depsgraph) -> None:
+    """After an update that changed the active mesh's geometry (weights among it), or its first: recount it."""
+    obj = depsgraph.view_layer.objects.active
+    if obj is None or obj.type != "MESH":
+        return
+    changed = obj.name_full not in _LIVE or any(
+        update.is_updated_geometry and update.id.original == obj.data for update in depsgraph.updates
+    )
+    if changed:
+        _recount(obj, depsgraph.scene)
+
+
+@bpy.app.handlers.persistent
+def _recount_after_undo(*_args) -> None:
+    """Undo and redo reload the data (the IDs may be new): recount the active mesh."""
+    _LIVE.clear()
+    view_layer = bpy.context.view_layer
+    if view_layer is not None:
+        _recount(view_layer.objects.active, bpy.context.scene)
+
+
 class VBLEND_OT_refresh_facts(ModalJobOperator, bpy.types.Operator):
     """Count influences, unnormalized and undeformed vertices of the active mesh for the Vertex Blending panel (Esc cancels)"""
 
@@ -219,13 +361,17 @@ def _draw_armatures(layout, obj) -> None:
 
 
 def _draw_weight_facts(layout, obj, settings) -> None:
-    """The cached counts of the last Refresh (never computed here)."""
-    facts = cached_facts(obj)
+    """The live counts, else those of the last Refresh (never computed here)."""
+    facts, not_live = shown_weight_counts(obj)
     col = layout.column(align=True)
+    if not_live is not None:
+        col.label(text=not_live, icon="INFO")
     if facts is None:
         col.label(text="Weights not counted yet", icon="INFO")
         return
-    if not facts.is_current(obj):
+    if isinstance(facts, LiveCounts):
+        col.label(text="Live counts (no Refresh needed)", icon="CHECKMARK")
+    elif not facts.is_current(obj):
         col.label(text="Out of date: vertices or groups changed", icon="ERROR")
     cap = settings.max_influences
     over = facts.over_cap(cap)
@@ -487,8 +633,18 @@ MENU_ENTRIES = (
 
 @bpy.app.handlers.persistent
 def _forget_facts(*_args) -> None:
-    """A newly loaded file starts with no cached facts."""
+    """A newly loaded file starts with no cached facts or live counts."""
     _FACTS.clear()
+    _LIVE.clear()
+
+
+# (handler list, handler): registered and removed with the extension; persistent across file loads.
+HANDLERS = (
+    ("load_post", _forget_facts),
+    ("depsgraph_update_post", _recount_after_depsgraph_update),
+    ("undo_post", _recount_after_undo),
+    ("redo_post", _recount_after_undo),
+)
 
 
 verbs.declare(verbs.Verb("refresh_facts", "Refresh", "FILE_REFRESH", menus={"facts": 10, "vertex_group": 40}))
@@ -505,12 +661,18 @@ classes = (
 def register() -> None:
     for menu, entry in MENU_ENTRIES:
         getattr(bpy.types, menu).append(entry)
-    bpy.app.handlers.load_post.append(_forget_facts)
+    for name, handler in HANDLERS:
+        handlers = getattr(bpy.app.handlers, name)
+        if handler not in handlers:
+            handlers.append(handler)
 
 
 def unregister() -> None:
     for menu, entry in reversed(MENU_ENTRIES):
         getattr(bpy.types, menu).remove(entry)
-    if _forget_facts in bpy.app.handlers.load_post:
-        bpy.app.handlers.load_post.remove(_forget_facts)
+    for name, handler in HANDLERS:
+        handlers = getattr(bpy.app.handlers, name)
+        while handler in handlers:
+            handlers.remove(handler)
     _FACTS.clear()
+    _LIVE.clear()

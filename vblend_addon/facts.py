@@ -13,7 +13,7 @@ from .palette import partition_palette
 from .profiles import CUSTOM_ID, effective_palette_size, list_profiles
 from .skinning import BLENDER_MIN_CONTRIB
 
-__all__ = ["NORMALIZED_TOLERANCE", "TOO_BIG_FACES", "weight_facts", "subsets_per_profile"]
+__all__ = ["NORMALIZED_TOLERANCE", "TOO_BIG_FACES", "weight_facts", "weight_facts_from_entries", "subsets_per_profile"]
 
 # |sum - 1| above this counts a weighted vertex as unnormalized.
 NORMALIZED_TOLERANCE = 1e-4
@@ -46,6 +46,27 @@ def weight_facts(weights: np.ndarray) -> tuple[tuple[int, ...], int, int, int]:
         int(undeformed.sum()),
         int(invalid_rows.sum()),
     )
+
+
+def weight_facts_from_entries(
+    vertex_count: int, vertices: np.ndarray, weights: np.ndarray
+) -> tuple[tuple[int, ...], int, int, int]:
+    """`weight_facts` from each vertex's stored weights alone (no (V, G) array: the panel's live counts).
+
+    vertex_count : V
+    vertices     : (N,) int32, each stored weight's vertex, ascending (a vertex's weights in Blender's order)
+    weights      : (N,) float32, the deforming groups' weights; 0 for a member with weight 0
+    returns      : as `weight_facts` of the dense weights; a vertex's total is summed in its stored order
+    """
+    vertices = np.asarray(vertices, np.int64)
+    per_vertex = np.bincount(vertices, minlength=vertex_count) if vertices.size else np.zeros(vertex_count, np.int64)
+    slots = int(per_vertex.max()) if per_vertex.size else 0
+    # (V, K): each vertex's weights in its first slots, zeros after (zeros count as no weight).
+    compact = np.zeros((vertex_count, max(slots, 1)), np.float32)
+    if vertices.size:
+        starts = np.concatenate(([0], np.cumsum(per_vertex)[:-1]))
+        compact[vertices, np.arange(vertices.size) - starts[vertices]] = weights
+    return weight_facts(compact)
 
 
 def subsets_per_profile(
