@@ -795,20 +795,26 @@ def read_hidden(mesh: bpy.types.Mesh, domain: str) -> np.ndarray:
     return hidden
 
 
+def _read_topology(mesh: bpy.types.Mesh, what: str, collection, prop: str, per_element: int) -> np.ndarray:
+    """(n * per_element,) int32 from the internal topology attribute, else from the element API (``prop``)."""
+    out = np.empty(len(collection) * per_element, np.int32)
+    if out.size:
+        layer = compat.topology_attribute(mesh, what, len(collection))
+        if layer is not None:
+            layer.data.foreach_get("value", out)
+        else:
+            collection.foreach_get(prop, out)
+    return out
+
+
 def read_edge_vertices(mesh: bpy.types.Mesh) -> np.ndarray:
     """(E, 2) int32: the two vertices of each edge."""
-    out = np.empty(len(mesh.edges) * 2, np.int32)
-    if out.size:
-        mesh.edges.foreach_get("vertices", out)
-    return out.reshape(-1, 2)
+    return _read_topology(mesh, "edge_verts", mesh.edges, "vertices", 2).reshape(-1, 2)
 
 
 def read_corner_edges(mesh: bpy.types.Mesh) -> np.ndarray:
     """(C,) int32: the edge of each face corner (the edge from it to the face's next corner)."""
-    out = np.empty(len(mesh.loops), np.int32)
-    if out.size:
-        mesh.loops.foreach_get("edge_index", out)
-    return out
+    return _read_topology(mesh, "corner_edge", mesh.loops, "edge_index", 1)
 
 
 # Faces and generic attributes (palette) ---------------------------------------------------------
@@ -827,10 +833,7 @@ _ATTRIBUTE_LAYOUT = {
 
 def read_corner_vertices(mesh: bpy.types.Mesh) -> np.ndarray:
     """(C,) int32: the vertex of each face corner (``mesh.loops[c].vertex_index``)."""
-    corner_verts = np.empty(len(mesh.loops), np.int32)
-    if corner_verts.size:
-        mesh.loops.foreach_get("vertex_index", corner_verts)
-    return corner_verts
+    return _read_topology(mesh, "corner_vert", mesh.loops, "vertex_index", 1)
 
 
 def read_face_corners(mesh: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:

@@ -33,6 +33,8 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
   1.6 s for the vertices alone); `selection_attribute` creates a missing one,
   and says None where the attribute API refuses (measured on 5.0.1 only: it
   takes the leading dot there), so the caller falls back to ``foreach_set``.
+  Topology too: ``.corner_vert``, ``.corner_edge`` (INT, CORNER) and
+  ``.edge_verts`` (INT32_2D, EDGE), read by `topology_attribute`.
 - The bpy 4.2.23 wheel crashes in Python's teardown once the glTF exporter
   was imported: tools/extension.py's ``exit_without_teardown`` (outside the
   extension) is how the tests and tools/vblend.py end.
@@ -66,6 +68,7 @@ __all__ = [
     "edge_selection_writable",
     "selection_attribute",
     "hidden_attribute",
+    "topology_attribute",
     "blend_relative_path_options",
 ]
 
@@ -327,6 +330,30 @@ def hidden_attribute(mesh: bpy.types.Mesh, domain: str, size: int) -> tuple[bool
     if not _is_flag_layer(layer, domain, size):
         return False, None
     return True, layer
+
+
+# Topology as internal attributes (since 3.6/4.0): (name, domain, data type) per what vblend reads.
+_TOPOLOGY_LAYERS = {
+    "corner_vert": (".corner_vert", "CORNER", "INT"),
+    "corner_edge": (".corner_edge", "CORNER", "INT"),
+    "edge_verts": (".edge_verts", "EDGE", "INT32_2D"),
+}
+
+
+def topology_attribute(mesh: bpy.types.Mesh, what: str, size: int) -> bpy.types.Attribute | None:
+    """The internal attribute holding ``what`` ('corner_vert', 'corner_edge', 'edge_verts'), or None.
+
+    size : the domain's element count
+
+    Reading it is a memory copy (0.2 ms for 1.2M corners in bpy 5.0.1, against
+    110 ms for ``loops.foreach_get('vertex_index')``). None where the mesh
+    does not hold it as expected (the caller then asks the element API).
+    """
+    name, domain, data_type = _TOPOLOGY_LAYERS[what]
+    layer = mesh.attributes.get(name)
+    if layer is None or layer.domain != domain or layer.data_type != data_type or len(layer.data) != size:
+        return None
+    return layer
 
 
 def blend_relative_path_options() -> set[str]:

@@ -225,15 +225,18 @@ class LiveCounts:
 _LIVE: dict[str, LiveCounts | str] = {}
 
 
-def count_live(obj: bpy.types.Object, scene: bpy.types.Scene) -> LiveCounts | str:
+def count_live(obj: bpy.types.Object, scene: bpy.types.Scene, max_vertices: int | None = None) -> LiveCounts | str:
     """The mesh's weight counts, or why the panel has no live counts for it. Writes nothing.
+
+    max_vertices : the size above which it does not count (None: `LIVE_COUNT_MAX_VERTICES`; the bench lifts it)
 
     Only the .blend file route reads the weights here: the Geometry Nodes
     fallback adds an object to the scene, which a handler must not do.
     """
     vertex_count = len(obj.data.vertices)
-    if vertex_count > LIVE_COUNT_MAX_VERTICES:
-        return f"Live counts off above {LIVE_COUNT_MAX_VERTICES} vertices: press Refresh"
+    limit = LIVE_COUNT_MAX_VERTICES if max_vertices is None else max_vertices
+    if vertex_count > limit:
+        return f"Live counts off above {limit} vertices: press Refresh"
     if obj.mode == "EDIT" or obj.data.is_editmode:
         return "Live counts off in Edit Mode: press Refresh"
     started = time.perf_counter()
@@ -241,7 +244,7 @@ def count_live(obj: bpy.types.Object, scene: bpy.types.Scene) -> LiveCounts | st
     with bridge.DeformInputReader(obj, scene) as reader:
         entries = reader.read_weight_entries(names) if names else None
     if entries is None and names:
-        return "Live counts off for this mesh (linked, or weights Blender lists twice): press Refresh"
+        return "Live counts off for this mesh (linked, no temporary folder, or a group listed twice): press Refresh"
     vertices = entries.vertices if entries is not None else np.zeros(0, np.int32)
     weights = entries.weights if entries is not None else np.zeros(0, np.float32)
     histogram, unnormalized, undeformed, invalid = weight_facts_from_entries(vertex_count, vertices, weights)
