@@ -9,12 +9,13 @@ Both draw the same thing for the active mesh:
   computed in ``draw()``. Live: after every depsgraph update that changed the
   active mesh's geometry (a stroke, Normalize, Limit Total, a vblend write)
   and after undo and redo, a handler recounts it (`LiveCounts`: the weights
-  through the bridge's .blend file route, counted by the engine), up to
-  `LIVE_COUNT_MAX_VERTICES` vertices, where counting stays a few milliseconds
-  beside the stroke's own update (bench/stages/live_counts.py); above that, in
-  Edit Mode or where the file route does not apply, the panel says so and
-  shows the last Refresh. The handler writes nothing to the scene (a Python
-  dict, no undo step, the file stays clean);
+  through the bridge's .blend file route, counted by the engine); with a UI
+  the count waits until the weights have settled for `SETTLE_SECONDS` (a
+  timer), so a stroke is counted once, after it. Up to
+  `LIVE_COUNT_MAX_VERTICES` vertices, where a count stays within about 30 ms
+  (bench/stages/live_counts.py); above that, in Edit Mode or where the file
+  route does not apply, the panel says so and shows the last Refresh. The
+  handler writes nothing to the scene (a Python dict, no undo step);
 * Refresh's facts (`vblend.refresh_facts`: every group at once through the
   bridge, cached per object, marked out of date when the vertex count or the
   groups changed since), which also hold the expensive ones: the draw calls
@@ -190,7 +191,7 @@ def cached_facts(obj: bpy.types.Object) -> MeshFacts | None:
 # Above this many vertices the handler does not count: the panel shows Refresh's facts and says why.
 # Measured (bench/stages/live_counts.py, 2 cores, bpy 5.0.1): the count is mostly the bridge's
 # weight read (the mesh written to a temporary .blend and parsed).
-LIVE_COUNT_MAX_VERTICES = 100_000
+LIVE_COUNT_MAX_VERTICES = 20_000
 
 
 @dataclass(frozen=True)
@@ -292,6 +293,47 @@ def _redraw_panels() -> None:
                 area.tag_redraw()
 
 
+# With a UI, a count waits until the weights have not changed for this long: a stroke's many
+# updates are counted once, after it, and never slow it down. Headless (no event loop, no
+# timers, no strokes) each update is counted at once.
+SETTLE_SECONDS = 0.2
+# Objects (name_full) waiting for their count, with their (scene, view layer) names; the time of the last change.
+_PENDING: dict[str, tuple[str, str]] = {}
+_last_change = 0.0
+
+
+def _recount_soon(
+    obj: bpy.types.Object, scene: bpy.types.Scene, view_layer: bpy.types.ViewLayer, defer: bool | None = None
+) -> None:
+    """Count now headless; with a UI (``defer``), once no weight has changed for `SETTLE_SECONDS` (a timer)."""
+    global _last_change
+    if defer is None:
+        defer = not bpy.app.background
+    if not defer:
+        _recount(obj, scene)
+        return
+    _PENDING[obj.name_full] = (scene.name, view_layer.name)
+    _last_change = time.monotonic()
+    if not bpy.app.timers.is_registered(_count_settled):
+        bpy.app.timers.register(_count_settled, first_interval=SETTLE_SECONDS)
+
+
+def _count_settled() -> float | None:
+    """The timer: count the waiting objects once the weights settled; else come back when they may have."""
+    wait = SETTLE_SECONDS - (time.monotonic() - _last_change)
+    if wait > 0:
+        return wait
+    pending = dict(_PENDING)
+    _PENDING.clear()
+    for name, (scene_name, layer_name) in pending.items():
+        scene = bpy.data.scenes.get(scene_name)
+        view_layer = scene.view_layers.get(layer_name) if scene is not None else None
+        found = [o for o in view_layer.objects if o.name_full == name] if view_layer is not None else []
+        if found:
+            _recount(found[0], scene)
+    return None
+
+
 @bpy.app.handlers.persistent
 def _recount_after_depsgraph_update(scene, depsgraph) -> None:
     """After an update that changed the active mesh's geometry (weights among it), or its first: recount it."""
@@ -302,16 +344,18 @@ def _recount_after_depsgraph_update(scene, depsgraph) -> None:
         update.is_updated_geometry and update.id.original == obj.data for update in depsgraph.updates
     )
     if changed:
-        _recount(obj, depsgraph.scene)
+        _recount_soon(obj, depsgraph.scene, depsgraph.view_layer)
 
 
 @bpy.app.handlers.persistent
 def _recount_after_undo(*_args) -> None:
     """Undo and redo reload the data (the IDs may be new): recount the active mesh."""
     _LIVE.clear()
+    _PENDING.clear()
     view_layer = bpy.context.view_layer
-    if view_layer is not None:
-        _recount(view_layer.objects.active, bpy.context.scene)
+    obj = view_layer.objects.active if view_layer is not None else None
+    if obj is not None and obj.type == "MESH":
+        _recount_soon(obj, bpy.context.scene, view_layer)
 
 
 class VBLEND_OT_refresh_facts(ModalJobOperator, bpy.types.Operator):
@@ -639,6 +683,7 @@ def _forget_facts(*_args) -> None:
     """A newly loaded file starts with no cached facts or live counts."""
     _FACTS.clear()
     _LIVE.clear()
+    _PENDING.clear()
 
 
 # (handler list, handler): registered and removed with the extension; persistent across file loads.
@@ -677,5 +722,8 @@ def unregister() -> None:
         handlers = getattr(bpy.app.handlers, name)
         while handler in handlers:
             handlers.remove(handler)
+    if bpy.app.timers.is_registered(_count_settled):
+        bpy.app.timers.unregister(_count_settled)
     _FACTS.clear()
     _LIVE.clear()
+    _PENDING.clear()

@@ -216,3 +216,24 @@ def test_disabling_the_extension_removes_its_handlers(vb, tmp_path):
     found = json.loads(run.stdout.splitlines()[-1])
     assert found["disabled"] == []
     assert found["enabled"] == found["again"] and len(found["enabled"]) == 4
+
+
+def test_with_a_ui_a_stroke_is_counted_once_after_it_settles(vb, panels, empty_scene, monkeypatch):
+    # Headless no timer fires: the timer's function is called here as Blender's event loop would.
+    obj = _tube(vb, empty_scene, bone_count=3, max_influences=2)
+    bpy.context.view_layer.update()
+    before = _live(panels, obj)
+    third = next(g for g in obj.vertex_groups if _weights(obj)[0, g.index] == 0)
+    try:
+        for step in range(3):  # three steps of a stroke, each an update the handler sees
+            third.add([step], 0.25, "ADD")
+            panels._recount_soon(obj, empty_scene, bpy.context.view_layer, defer=True)
+        assert bpy.app.timers.is_registered(panels._count_settled)
+        assert _live(panels, obj) == before  # nothing counted during the stroke
+        assert panels._count_settled() > 0  # the weights changed just now: it comes back later
+        monkeypatch.setattr(panels, "_last_change", panels._last_change - panels.SETTLE_SECONDS)
+        assert panels._count_settled() is None
+        assert _live(panels, obj).over_cap(2) == 3 and panels._PENDING == {}
+    finally:
+        if bpy.app.timers.is_registered(panels._count_settled):
+            bpy.app.timers.unregister(panels._count_settled)
