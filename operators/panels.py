@@ -189,9 +189,11 @@ def cached_facts(obj: bpy.types.Object) -> MeshFacts | None:
 # --- Live counts: recounted by a handler after each weight change, no Refresh ----------------------
 
 # Above this many vertices the handler does not count: the panel shows Refresh's facts and says why.
-# Measured (bench/stages/live_counts.py, 2 cores, bpy 5.0.1): the count is mostly the bridge's
-# weight read (the mesh written to a temporary .blend and parsed).
-LIVE_COUNT_MAX_VERTICES = 20_000
+# Measured (bench/stages/live_counts.py, 2 shared cores, bpy 5.0.1, 64 groups): a count takes 6, 10.5,
+# 29 and 100 ms at 10k, 30k, 100k and 300k vertices, 2.5 to 3 times what these took with other
+# processes writing to the same disk (the count is mostly the bridge's weight read: the mesh written
+# to a temporary .blend and parsed). 50k keeps the one count after a stroke near 30 ms on a busy machine.
+LIVE_COUNT_MAX_VERTICES = 50_000
 
 
 @dataclass(frozen=True)
