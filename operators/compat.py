@@ -28,9 +28,9 @@ Measured with the PyPI wheels bpy 4.2.23, 4.5.18, 5.0.1 and 5.2.3:
 - Selection and hiding are BOOLEAN attributes ``.select_vert``,
   ``.select_edge``, ``.select_poly``, ``.hide_vert``, ``.hide_poly`` on every
   supported version (since 3.4/4.0); an absent one means nothing selected or
-  hidden. Writing the selection through them is about 10^4 times faster than
-  ``foreach_set('select')`` (5.0.1, 300k vertices with 256 vertex groups:
-  1.6 s for the vertices alone); `selection_attribute` creates a missing one,
+  hidden. Writing the selection through them is a memory copy (5.0.1, 300k
+  vertices with 256 vertex groups: microseconds, against 1.6 s for
+  ``vertices.foreach_set('select')`` alone); `selection_attribute` creates a missing one,
   and says None where the attribute API refuses (measured on 5.0.1 only: it
   takes the leading dot there), so the caller falls back to ``foreach_set``.
   Topology too: ``.corner_vert``, ``.corner_edge`` (INT, CORNER) and

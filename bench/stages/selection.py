@@ -6,7 +6,7 @@ through Blender's ``.select_vert``/``.select_edge``/``.select_poly`` attributes.
 The competitor is the baseline the issue names: walking ``mesh.vertices[i].groups``
 in Python (only the weight read, `stages.weights.python_walk`). Targets: at most
 0.5x the walk and at most 0.5 s. The old write (``foreach_set('select')`` on
-vertices, edges and faces, 5.4 s in the issue) is timed once for the notes.
+vertices, edges and faces, 5.4 s in the issue) is timed once for the notes (not in --quick).
 Both rows check that the selection is the walk's answer.
 """
 
@@ -82,12 +82,13 @@ def run(ctx) -> list[Row]:
     for label, operator, setting, selection, expected in cases:
         t = interleaved({"vblend": operator, "walk": walk}, repeats=repeats)
         agree = bool(np.array_equal(selection(), expected))
-        old_write = _old_write_seconds(ctx, mesh)
+        old_write = None if ctx.quick else _old_write_seconds(ctx, mesh)  # 6 to 15 s: the full run only
         vblend_s, walk_s = t["vblend"].median, t["walk"].median
-        notes = (
-            f"{int(expected.sum())} of {expected.size} selected; the old foreach_set('select') write alone "
-            f"{old_write:.2f} s" + ("" if agree else "; SELECTION DIFFERS FROM THE WALK'S")
-        )
+        notes = f"{int(expected.sum())} of {expected.size} selected"
+        if old_write is not None:
+            notes += f"; the old foreach_set('select') write alone {old_write:.2f} s"
+        if not agree:
+            notes += "; SELECTION DIFFERS FROM THE WALK'S"
         ctx.log(f"    {label}: {vblend_s:.3f} s, Python walk {walk_s:.3f} s, ratio {vblend_s / walk_s:.2f}x; {notes}")
         rows.append(
             Row(
