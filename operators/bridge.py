@@ -800,11 +800,18 @@ def _read_topology(mesh: bpy.types.Mesh, what: str, collection, prop: str, per_e
     out = np.empty(len(collection) * per_element, np.int32)
     if out.size:
         layer = compat.topology_attribute(mesh, what, len(collection))
-        if layer is not None:
-            layer.data.foreach_get("value", out)
-        else:
+        if layer is None or not _read_attribute_values(layer, out):
             collection.foreach_get(prop, out)
     return out
+
+
+def _read_attribute_values(layer: bpy.types.Attribute, out: np.ndarray) -> bool:
+    """``layer.data.foreach_get('value', out)``; False where the attribute refuses it (measured on 5.0.1 only)."""
+    try:
+        layer.data.foreach_get("value", out)
+    except (TypeError, RuntimeError, AttributeError):
+        return False
+    return True
 
 
 def read_edge_vertices(mesh: bpy.types.Mesh) -> np.ndarray:

@@ -111,6 +111,8 @@ def test_undo_is_counted(vb, panels, empty_scene):
     # Headless, undo needs the window and its screen in the context (bpy 5.0.1).
     window = bpy.context.window_manager.windows[0]
     with bpy.context.temp_override(window=window, screen=window.screen):
+        if not bpy.ops.ed.undo.poll():
+            pytest.skip(f"no undo headless in Blender {bpy.app.version_string}")
         assert bpy.ops.ed.undo() == {"FINISHED"}
     obj = bpy.data.objects[name]  # undo reloads the data
     undone = _live(panels, obj)

@@ -171,7 +171,11 @@ mesh = obj.data
 layer = mesh.attributes.get(name)
 if layer is not None:
     mesh.attributes.remove(layer)
-mesh.attributes.new(name, data_type, domain)
+try:
+    mesh.attributes.new(name, data_type, domain)
+except RuntimeError as error:  # a Blender that refuses the internal name: no file can carry such a layer then
+    print(json.dumps({"refused": str(error)}))
+    sys.exit(0)
 print("made", [(a.name, a.domain, a.data_type) for a in mesh.attributes if a.name.startswith(".select")], file=sys.stderr)
 getattr(bpy.ops.vblend, verb)(**options)
 out = {"layers": sorted([a.name, a.domain, a.data_type] for a in mesh.attributes if a.name.startswith(".select"))}
@@ -203,6 +207,8 @@ def test_a_malformed_selection_layer_is_replaced_not_a_crash(vb, empty_scene, tm
     )
     assert run.returncode == 0, f"exit {run.returncode}: {run.stderr[-2000:]}"
     found = json.loads(run.stdout.splitlines()[-1])
+    if "refused" in found:
+        pytest.skip(f"Blender {bpy.app.version_string} does not make {name} as {data_type}: {found['refused']}")
     assert found["layers"] == [[".select_edge", "EDGE", "BOOLEAN"], [".select_poly", "FACE", "BOOLEAN"],
                                [".select_vert", "POINT", "BOOLEAN"]]
     _assert_same(found, _expected_selection(vb, _tube(vb, empty_scene), case))
