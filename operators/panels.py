@@ -281,8 +281,9 @@ def _recount(obj: bpy.types.Object | None, scene: bpy.types.Scene) -> None:
         return
     try:
         _LIVE[obj.name_full] = count_live(obj, scene)
-    except (VBlendError, RuntimeError, ValueError, OSError) as error:
-        _LIVE[obj.name_full] = f"Live counts failed ({error}): press Refresh"
+    except Exception as error:  # noqa: BLE001 (a handler's traceback would repeat on every update: say it in the panel)
+        reason = str(error) if isinstance(error, VBlendError) else f"{type(error).__name__}: {error}"
+        _LIVE[obj.name_full] = f"Live counts failed ({reason}): press Refresh"
     _redraw_panels()
 
 

@@ -14,7 +14,7 @@ import sys
 import bpy
 import numpy as np
 import pytest
-from scene_tools import REPO_ROOT, make_active, subprocess_env
+from scene_tools import REPO_ROOT, link_tube_from_a_library, make_active, subprocess_env
 from test_panels import both_panels
 
 
@@ -239,3 +239,15 @@ def test_with_a_ui_a_stroke_is_counted_once_after_it_settles(vb, panels, empty_s
     finally:
         if bpy.app.timers.is_registered(panels._count_settled):
             bpy.app.timers.unregister(panels._count_settled)
+
+
+def test_a_linked_mesh_says_why_it_has_no_live_counts(vb, panels, empty_scene, tmp_path):
+    # The .blend route does not read linked data, and the Geometry Nodes one would add an object to the scene.
+    _tube(vb, empty_scene, bone_count=3, max_influences=2)
+    linked = link_tube_from_a_library(tmp_path / "library.blend")
+    objects = set(bpy.data.objects.keys())
+    bpy.context.view_layer.update()
+    counts, not_live = panels.shown_weight_counts(linked)
+    assert counts is None and not_live.startswith("Live counts off for this mesh (linked")
+    assert set(bpy.data.objects.keys()) == objects
+    assert not_live in both_panels(panels, linked, bpy.context.scene).labels()
