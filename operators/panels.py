@@ -224,8 +224,9 @@ class LiveCounts:
         return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
 
 
-# Object name_full -> its live counts, or the sentence saying why there are none. Never saved.
+# Object name_full -> its live counts, or the sentence saying why there are none; and its mesh's name_full. Never saved.
 _LIVE: dict[str, LiveCounts | str] = {}
+_LIVE_MESHES: dict[str, str] = {}
 
 
 def count_live(obj: bpy.types.Object, scene: bpy.types.Scene, max_vertices: int | None = None) -> LiveCounts | str:
@@ -279,6 +280,7 @@ def _recount(obj: bpy.types.Object | None, scene: bpy.types.Scene) -> None:
     """Count the active mesh into `_LIVE`; a failure becomes the panel's sentence, never a traceback in a handler."""
     if obj is None or obj.type != "MESH":
         return
+    _LIVE_MESHES[obj.name_full] = obj.data.name_full
     try:
         _LIVE[obj.name_full] = count_live(obj, scene)
     except Exception as error:  # noqa: BLE001 (a handler's traceback would repeat on every update: say it in the panel)
@@ -340,13 +342,19 @@ def _count_settled() -> float | None:
 @bpy.app.handlers.persistent
 def _recount_after_depsgraph_update(scene, depsgraph) -> None:
     """After an update that changed the active mesh's geometry (weights among it), or its first: recount it."""
+    updated = {
+        update.id.original.name_full
+        for update in depsgraph.updates
+        if update.is_updated_geometry and isinstance(update.id, bpy.types.Mesh)
+    }
     obj = depsgraph.view_layer.objects.active
-    if obj is None or obj.type != "MESH":
-        return
-    changed = obj.name_full not in _LIVE or any(
-        update.is_updated_geometry and update.id.original == obj.data for update in depsgraph.updates
-    )
-    if changed:
+    active = obj.name_full if obj is not None and obj.type == "MESH" else None
+    # Another object's mesh changed (a script, an operator on every selected object): its counts are
+    # stale, and it is counted again when it becomes the active one.
+    for name in [name for name, mesh in _LIVE_MESHES.items() if mesh in updated and name != active]:
+        _LIVE.pop(name, None)
+        _LIVE_MESHES.pop(name, None)
+    if active is not None and (active not in _LIVE or obj.data.name_full in updated):
         _recount_soon(obj, depsgraph.scene, depsgraph.view_layer)
 
 
@@ -354,6 +362,7 @@ def _recount_after_depsgraph_update(scene, depsgraph) -> None:
 def _recount_after_undo(*_args) -> None:
     """Undo and redo reload the data (the IDs may be new): recount the active mesh."""
     _LIVE.clear()
+    _LIVE_MESHES.clear()
     _PENDING.clear()
     view_layer = bpy.context.view_layer
     obj = view_layer.objects.active if view_layer is not None else None
@@ -686,6 +695,7 @@ def _forget_facts(*_args) -> None:
     """A newly loaded file starts with no cached facts or live counts."""
     _FACTS.clear()
     _LIVE.clear()
+    _LIVE_MESHES.clear()
     _PENDING.clear()
 
 
@@ -729,4 +739,5 @@ def unregister() -> None:
         bpy.app.timers.unregister(_count_settled)
     _FACTS.clear()
     _LIVE.clear()
+    _LIVE_MESHES.clear()
     _PENDING.clear()

@@ -251,3 +251,19 @@ def test_a_linked_mesh_says_why_it_has_no_live_counts(vb, panels, empty_scene, t
     assert counts is None and not_live.startswith("Live counts off for this mesh (linked")
     assert set(bpy.data.objects.keys()) == objects
     assert not_live in both_panels(panels, linked, bpy.context.scene).labels()
+
+
+def test_a_change_to_another_mesh_is_not_shown_stale(vb, panels, empty_scene):
+    first = _tube(vb, empty_scene, name="First", bone_count=3, max_influences=2)
+    bpy.context.view_layer.update()
+    second = _tube(vb, empty_scene, name="Second", bone_count=3, max_influences=2)
+    bpy.context.view_layer.update()
+    assert _live(panels, first).max_influences == _live(panels, second).max_influences == 2
+    # The first mesh changes while the second is active (as Limit Total on every selected object does).
+    next(g for g in first.vertex_groups if _weights(first)[0, g.index] == 0).add([0], 0.5, "ADD")
+    bpy.context.view_layer.update()
+    counts, _not_live = panels.shown_weight_counts(first)
+    assert counts is None  # not the stale live counts
+    make_active(first)
+    bpy.context.view_layer.update()
+    assert _live(panels, first).max_influences == 3
