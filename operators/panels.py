@@ -72,8 +72,28 @@ __all__ = [
 
 
 
+class _WeightCounts:
+    """What Refresh's facts and the live counts share: the counts read from the influence histogram."""
+
+    vertex_count: int
+    group_names: tuple[str, ...]
+    influence_histogram: tuple[int, ...]
+
+    @property
+    def max_influences(self) -> int:
+        return len(self.influence_histogram) - 1
+
+    def over_cap(self, cap: int) -> int:
+        """Vertices with more than ``cap`` deforming weights."""
+        return int(sum(self.influence_histogram[cap + 1 :]))
+
+    def is_current(self, obj: bpy.types.Object) -> bool:
+        """False when the vertex count or the vertex groups changed since the counts were taken."""
+        return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
+
+
 @dataclass(frozen=True)
-class MeshFacts:
+class MeshFacts(_WeightCounts):
     """Weight statistics of one mesh object, as of the last Refresh.
 
     influence_histogram : entry k is the number of vertices with exactly k
@@ -92,20 +112,6 @@ class MeshFacts:
     # (what, the operator that wrote it, whether it still matches the weights and faces)
     # for the blend stream and the palettes on the mesh (vblend_addon.provenance).
     written: tuple[tuple[str, str, bool], ...] = ()
-
-    @property
-    def max_influences(self) -> int:
-        return len(self.influence_histogram) - 1
-
-    def over_cap(self, cap: int) -> int:
-        """Vertices with more than ``cap`` deforming weights."""
-        return int(sum(self.influence_histogram[cap + 1 :]))
-
-    def is_current(self, obj: bpy.types.Object) -> bool:
-        """False when the vertex count or the vertex groups changed since the facts were taken."""
-        return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
-
-
 
 
 def _deform_group_names(obj: bpy.types.Object) -> list[str]:
@@ -190,18 +196,18 @@ def cached_facts(obj: bpy.types.Object) -> MeshFacts | None:
 
 # Above this many vertices the handler does not count: the panel shows Refresh's facts and says why.
 # Measured (bench/stages/live_counts.py, 2 shared cores, bpy 5.0.1, 64 groups): a count takes 6, 10.5,
-# 29 and 100 ms at 10k, 30k, 100k and 300k vertices, 2.5 to 3 times what these took with other
-# processes writing to the same disk (the count is mostly the bridge's weight read: the mesh written
-# to a temporary .blend and parsed). 50k keeps the one count after a stroke near 30 ms on a busy machine.
+# 29 and 100 ms at 10k, 30k, 100k and 300k vertices, and 2.5 to 3 times that while other processes
+# wrote to the same disk (the count is mostly the bridge's weight read: the mesh written to a
+# temporary .blend and parsed). 50k keeps the one count after a stroke near 30 ms on a busy machine.
 LIVE_COUNT_MAX_VERTICES = 50_000
 
 
 @dataclass(frozen=True)
-class LiveCounts:
+class LiveCounts(_WeightCounts):
     """The weight counts of one mesh object as of its last weight change (`count_live`).
 
     influence_histogram : entry k is the number of vertices with exactly k non-zero deforming weights
-    seconds             : what counting took (the handler's cost per update)
+    seconds             : what counting took
     """
 
     vertex_count: int
@@ -211,17 +217,6 @@ class LiveCounts:
     undeformed: int
     invalid: int
     seconds: float
-
-    @property
-    def max_influences(self) -> int:
-        return len(self.influence_histogram) - 1
-
-    def over_cap(self, cap: int) -> int:
-        """Vertices with more than ``cap`` deforming weights."""
-        return int(sum(self.influence_histogram[cap + 1 :]))
-
-    def is_current(self, obj: bpy.types.Object) -> bool:
-        return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
 
 
 # Object name_full -> its live counts, or the sentence saying why there are none; and its mesh's name_full. Never saved.
