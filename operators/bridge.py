@@ -773,11 +773,10 @@ def write_selection(mesh: bpy.types.Mesh, domain: str, flags: np.ndarray) -> Non
     collection = getattr(mesh, _FLAG_COLLECTIONS[domain])
     flags = np.ascontiguousarray(flags, bool)
     layer = compat.selection_attribute(mesh, domain, len(collection))
-    if layer is None:
-        compat.edge_selection_writable(mesh)
-        write_flags(collection, "select", flags)
-    elif flags.size:
-        layer.data.foreach_set("value", flags)
+    if layer is not None and (not flags.size or _write_attribute_values(layer, flags)):
+        return
+    compat.edge_selection_writable(mesh)
+    write_flags(collection, "select", flags)
 
 
 def read_hidden(mesh: bpy.types.Mesh, domain: str) -> np.ndarray:
@@ -803,6 +802,15 @@ def _read_topology(mesh: bpy.types.Mesh, what: str, collection, prop: str, per_e
         if layer is None or not _read_attribute_values(layer, out):
             collection.foreach_get(prop, out)
     return out
+
+
+def _write_attribute_values(layer: bpy.types.Attribute, values: np.ndarray) -> bool:
+    """``layer.data.foreach_set('value', values)``; False where the attribute refuses it (measured on 5.0.1 only)."""
+    try:
+        layer.data.foreach_set("value", values)
+    except (TypeError, RuntimeError, AttributeError):
+        return False
+    return True
 
 
 def _read_attribute_values(layer: bpy.types.Attribute, out: np.ndarray) -> bool:
