@@ -52,6 +52,8 @@ __all__ = [
     "read_face_corners",
     "read_flags",
     "write_flags",
+    "write_selection",
+    "read_hidden",
     "read_edge_vertices",
     "read_corner_edges",
     "attribute_domain_size",
@@ -749,24 +751,85 @@ def read_flags(collection, name: str) -> np.ndarray:
 
 
 def write_flags(collection, name: str, flags: np.ndarray) -> None:
-    """Set a boolean property of every element of a mesh collection. flags : (n,) bool."""
+    """Set a boolean property of every element of a mesh collection. flags : (n,) bool.
+
+    Slow for 'select' (one RNA call per element: seconds at 300k); `write_selection` is the fast route.
+    """
     collection.foreach_set(name, np.ascontiguousarray(flags, bool))
+
+
+# domain -> the mesh collection of its elements, for the per-element fallback.
+_FLAG_COLLECTIONS = {"POINT": "vertices", "EDGE": "edges", "FACE": "polygons"}
+
+
+def write_selection(mesh: bpy.types.Mesh, domain: str, flags: np.ndarray) -> None:
+    """Select exactly the flagged elements of ``domain`` ('POINT', 'EDGE', 'FACE'). flags : (n,) bool.
+
+    Through the domain's BOOLEAN selection attribute (one memory copy), made
+    where missing; through ``foreach_set('select')`` where the attribute API
+    refuses (`compat.selection_attribute`). Object Mode data: Edit Mode reads
+    it when it is entered.
+    """
+    collection = getattr(mesh, _FLAG_COLLECTIONS[domain])
+    flags = np.ascontiguousarray(flags, bool)
+    layer = compat.selection_attribute(mesh, domain, len(collection))
+    if layer is not None and (not flags.size or _write_attribute_values(layer, flags)):
+        return
+    compat.edge_selection_writable(mesh)
+    write_flags(collection, "select", flags)
+
+
+def read_hidden(mesh: bpy.types.Mesh, domain: str) -> np.ndarray:
+    """(n,) bool: which elements of ``domain`` ('POINT', 'EDGE', 'FACE') are hidden.
+
+    From the BOOLEAN hide attribute (absent: nothing hidden); ``foreach_get('hide')`` where it is malformed.
+    """
+    collection = getattr(mesh, _FLAG_COLLECTIONS[domain])
+    readable, layer = compat.hidden_attribute(mesh, domain, len(collection))
+    if not readable:
+        return read_flags(collection, "hide")
+    hidden = np.zeros(len(collection), bool)
+    if layer is not None and hidden.size:
+        layer.data.foreach_get("value", hidden)
+    return hidden
+
+
+def _read_topology(mesh: bpy.types.Mesh, what: str, collection, prop: str, per_element: int) -> np.ndarray:
+    """(n * per_element,) int32 from the internal topology attribute, else from the element API (``prop``)."""
+    out = np.empty(len(collection) * per_element, np.int32)
+    if out.size:
+        layer = compat.topology_attribute(mesh, what, len(collection))
+        if layer is None or not _read_attribute_values(layer, out):
+            collection.foreach_get(prop, out)
+    return out
+
+
+def _write_attribute_values(layer: bpy.types.Attribute, values: np.ndarray) -> bool:
+    """``layer.data.foreach_set('value', values)``; False where the attribute refuses it (measured on 5.0.1 only)."""
+    try:
+        layer.data.foreach_set("value", values)
+    except (TypeError, RuntimeError, AttributeError):
+        return False
+    return True
+
+
+def _read_attribute_values(layer: bpy.types.Attribute, out: np.ndarray) -> bool:
+    """``layer.data.foreach_get('value', out)``; False where the attribute refuses it (measured on 5.0.1 only)."""
+    try:
+        layer.data.foreach_get("value", out)
+    except (TypeError, RuntimeError, AttributeError):
+        return False
+    return True
 
 
 def read_edge_vertices(mesh: bpy.types.Mesh) -> np.ndarray:
     """(E, 2) int32: the two vertices of each edge."""
-    out = np.empty(len(mesh.edges) * 2, np.int32)
-    if out.size:
-        mesh.edges.foreach_get("vertices", out)
-    return out.reshape(-1, 2)
+    return _read_topology(mesh, "edge_verts", mesh.edges, "vertices", 2).reshape(-1, 2)
 
 
 def read_corner_edges(mesh: bpy.types.Mesh) -> np.ndarray:
     """(C,) int32: the edge of each face corner (the edge from it to the face's next corner)."""
-    out = np.empty(len(mesh.loops), np.int32)
-    if out.size:
-        mesh.loops.foreach_get("edge_index", out)
-    return out
+    return _read_topology(mesh, "corner_edge", mesh.loops, "edge_index", 1)
 
 
 # Faces and generic attributes (palette) ---------------------------------------------------------
@@ -785,10 +848,7 @@ _ATTRIBUTE_LAYOUT = {
 
 def read_corner_vertices(mesh: bpy.types.Mesh) -> np.ndarray:
     """(C,) int32: the vertex of each face corner (``mesh.loops[c].vertex_index``)."""
-    corner_verts = np.empty(len(mesh.loops), np.int32)
-    if corner_verts.size:
-        mesh.loops.foreach_get("vertex_index", corner_verts)
-    return corner_verts
+    return _read_topology(mesh, "corner_vert", mesh.loops, "vertex_index", 1)
 
 
 def read_face_corners(mesh: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:

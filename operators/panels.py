@@ -4,12 +4,22 @@ Both draw the same thing for the active mesh:
 
 * live facts that cost nothing to look up (the deforming armatures, the
   shape-key count, the last `vblend.verify` result);
-* weight facts (max influences found, vertices over the cap, unnormalized
+* weight counts (max influences found, vertices over the cap, unnormalized
   and undeformed vertices), which need every vertex's weights. They are never
-  computed in ``draw()``: `vblend.refresh_facts` reads all groups at once
-  through the bridge (Geometry Nodes) and caches the numbers per object, and
-  the panels show the cache, marked out of date when the vertex count or the
-  groups changed since. Weight edits alone do not mark it: press Refresh;
+  computed in ``draw()``. Live: after every depsgraph update that changed the
+  active mesh's geometry (a stroke, Normalize, Limit Total, a vblend write)
+  and after undo and redo, a handler recounts it (`LiveCounts`: the weights
+  through the bridge's .blend file route, counted by the engine); with a UI
+  the count waits until the weights have settled for `SETTLE_SECONDS` (a
+  timer), so a stroke is counted once, after it. Up to
+  `LIVE_COUNT_MAX_VERTICES` vertices, where a count stays within about 30 ms
+  (bench/stages/live_counts.py); above that, in Edit Mode or where the file
+  route does not apply, the panel says so and shows the last Refresh. The
+  handler writes nothing to the scene (a Python dict, no undo step);
+* Refresh's facts (`vblend.refresh_facts`: every group at once through the
+  bridge, cached per object, marked out of date when the vertex count or the
+  groups changed since), which also hold the expensive ones: the draw calls
+  per profile and whether the blend stream and palettes still match;
 * the scene's `VBLEND_PG_settings`, headed as the scene's (shared by every
   mesh, saved with the file), and a button for every vblend operator that is
   registered (the others are simply not drawn).
@@ -24,12 +34,14 @@ Vertex Group and Shape Key context menus.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import bpy
 import numpy as np
 
-from ..vblend_addon.facts import subsets_per_profile, weight_facts
+from ..vblend_addon.errors import VBlendError
+from ..vblend_addon.facts import subsets_per_profile, weight_facts, weight_facts_from_entries
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bake, bridge, verbs, verify
@@ -43,6 +55,11 @@ __all__ = [
     "MeshFacts",
     "compute_facts",
     "cached_facts",
+    "LIVE_COUNT_MAX_VERTICES",
+    "LiveCounts",
+    "count_live",
+    "live_counts",
+    "shown_weight_counts",
     "operator_available",
     "draw_vblend",
     "VBLEND_OT_refresh_facts",
@@ -55,8 +72,28 @@ __all__ = [
 
 
 
+class _WeightCounts:
+    """What Refresh's facts and the live counts share: the counts read from the influence histogram."""
+
+    vertex_count: int
+    group_names: tuple[str, ...]
+    influence_histogram: tuple[int, ...]
+
+    @property
+    def max_influences(self) -> int:
+        return len(self.influence_histogram) - 1
+
+    def over_cap(self, cap: int) -> int:
+        """Vertices with more than ``cap`` deforming weights."""
+        return int(sum(self.influence_histogram[cap + 1 :]))
+
+    def is_current(self, obj: bpy.types.Object) -> bool:
+        """False when the vertex count or the vertex groups changed since the counts were taken."""
+        return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
+
+
 @dataclass(frozen=True)
-class MeshFacts:
+class MeshFacts(_WeightCounts):
     """Weight statistics of one mesh object, as of the last Refresh.
 
     influence_histogram : entry k is the number of vertices with exactly k
@@ -75,20 +112,6 @@ class MeshFacts:
     # (what, the operator that wrote it, whether it still matches the weights and faces)
     # for the blend stream and the palettes on the mesh (vblend_addon.provenance).
     written: tuple[tuple[str, str, bool], ...] = ()
-
-    @property
-    def max_influences(self) -> int:
-        return len(self.influence_histogram) - 1
-
-    def over_cap(self, cap: int) -> int:
-        """Vertices with more than ``cap`` deforming weights."""
-        return int(sum(self.influence_histogram[cap + 1 :]))
-
-    def is_current(self, obj: bpy.types.Object) -> bool:
-        """False when the vertex count or the vertex groups changed since the facts were taken."""
-        return len(obj.data.vertices) == self.vertex_count and tuple(g.name for g in obj.vertex_groups) == self.group_names
-
-
 
 
 def _deform_group_names(obj: bpy.types.Object) -> list[str]:
@@ -169,6 +192,179 @@ def cached_facts(obj: bpy.types.Object) -> MeshFacts | None:
     return _FACTS.get(obj.name_full)
 
 
+# --- Live counts: recounted by a handler after each weight change, no Refresh ----------------------
+
+# Above this many vertices the handler does not count: the panel shows Refresh's facts and says why.
+# Measured (bench/stages/live_counts.py, 2 shared cores, bpy 5.0.1, 64 groups): a count takes 6, 10.5,
+# 29 and 100 ms at 10k, 30k, 100k and 300k vertices, and 2.5 to 3 times that while other processes
+# wrote to the same disk (the count is mostly the bridge's weight read: the mesh written to a
+# temporary .blend and parsed). 50k keeps the one count after a stroke near 30 ms on a busy machine.
+LIVE_COUNT_MAX_VERTICES = 50_000
+
+
+@dataclass(frozen=True)
+class LiveCounts(_WeightCounts):
+    """The weight counts of one mesh object as of its last weight change (`count_live`).
+
+    influence_histogram : entry k is the number of vertices with exactly k non-zero deforming weights
+    seconds             : what counting took
+    """
+
+    vertex_count: int
+    group_names: tuple[str, ...]
+    influence_histogram: tuple[int, ...]
+    unnormalized: int
+    undeformed: int
+    invalid: int
+    seconds: float
+
+
+# Object name_full -> its live counts, or the sentence saying why there are none; and its mesh's name_full. Never saved.
+_LIVE: dict[str, LiveCounts | str] = {}
+_LIVE_MESHES: dict[str, str] = {}
+
+
+def count_live(obj: bpy.types.Object, scene: bpy.types.Scene, max_vertices: int | None = None) -> LiveCounts | str:
+    """The mesh's weight counts, or why the panel has no live counts for it. Writes nothing.
+
+    max_vertices : the size above which it does not count (None: `LIVE_COUNT_MAX_VERTICES`; the bench lifts it)
+
+    Only the .blend file route reads the weights here: the Geometry Nodes
+    fallback adds an object to the scene, which a handler must not do.
+    """
+    vertex_count = len(obj.data.vertices)
+    limit = LIVE_COUNT_MAX_VERTICES if max_vertices is None else max_vertices
+    if vertex_count > limit:
+        return f"Live counts off above {limit} vertices: press Refresh"
+    if obj.mode == "EDIT" or obj.data.is_editmode:
+        return "Live counts off in Edit Mode: press Refresh"
+    started = time.perf_counter()
+    names = _deform_group_names(obj)
+    with bridge.DeformInputReader(obj, scene) as reader:
+        entries = reader.read_weight_entries(names) if names else None
+    if entries is None and names:
+        return "Live counts off for this mesh (linked, no temporary folder, or a group listed twice): press Refresh"
+    vertices = entries.vertices if entries is not None else np.zeros(0, np.int32)
+    weights = entries.weights if entries is not None else np.zeros(0, np.float32)
+    histogram, unnormalized, undeformed, invalid = weight_facts_from_entries(vertex_count, vertices, weights)
+    return LiveCounts(
+        vertex_count=vertex_count,
+        group_names=tuple(g.name for g in obj.vertex_groups),
+        influence_histogram=histogram,
+        unnormalized=unnormalized,
+        undeformed=undeformed,
+        invalid=invalid,
+        seconds=time.perf_counter() - started,
+    )
+
+
+def live_counts(obj: bpy.types.Object) -> LiveCounts | str | None:
+    """The handler's last counts of this object, the reason it has none, or None before its first count."""
+    return _LIVE.get(obj.name_full)
+
+
+def shown_weight_counts(obj: bpy.types.Object) -> tuple[LiveCounts | MeshFacts | None, str | None]:
+    """(the counts the panel shows, why they are not live): the live counts while current, else Refresh's facts."""
+    live = live_counts(obj)
+    if isinstance(live, LiveCounts) and live.is_current(obj):
+        return live, None
+    return cached_facts(obj), live if isinstance(live, str) else None
+
+
+def _recount(obj: bpy.types.Object | None, scene: bpy.types.Scene) -> None:
+    """Count the active mesh into `_LIVE`; a failure becomes the panel's sentence, never a traceback in a handler."""
+    if obj is None or obj.type != "MESH":
+        return
+    _LIVE_MESHES[obj.name_full] = obj.data.name_full
+    try:
+        _LIVE[obj.name_full] = count_live(obj, scene)
+    except Exception as error:  # noqa: BLE001 (a handler's traceback would repeat on every update: say it in the panel)
+        reason = str(error) if isinstance(error, VBlendError) else f"{type(error).__name__}: {error}"
+        _LIVE[obj.name_full] = f"Live counts failed ({reason}): press Refresh"
+    _redraw_panels()
+
+
+def _redraw_panels() -> None:
+    """Tag the areas that show the panel (Properties, 3D View) for redraw; none headless."""
+    manager = bpy.context.window_manager
+    for window in manager.windows if manager is not None else ():
+        for area in window.screen.areas if window.screen is not None else ():
+            if area.type in ("PROPERTIES", "VIEW_3D"):
+                area.tag_redraw()
+
+
+# With a UI, a count waits until the weights have not changed for this long: a stroke's many
+# updates are counted once, after it, and never slow it down. Headless (no event loop, no
+# timers, no strokes) each update is counted at once.
+SETTLE_SECONDS = 0.2
+# Objects (name_full) waiting for their count, with their (scene, view layer) names; the time of the last change.
+_PENDING: dict[str, tuple[str, str]] = {}
+_last_change = 0.0
+
+
+def _recount_soon(
+    obj: bpy.types.Object, scene: bpy.types.Scene, view_layer: bpy.types.ViewLayer, defer: bool | None = None
+) -> None:
+    """Count now headless; with a UI (``defer``), once no weight has changed for `SETTLE_SECONDS` (a timer)."""
+    global _last_change
+    if defer is None:
+        defer = not bpy.app.background
+    if not defer:
+        _recount(obj, scene)
+        return
+    _PENDING[obj.name_full] = (scene.name, view_layer.name)
+    _last_change = time.monotonic()
+    if not bpy.app.timers.is_registered(_count_settled):
+        bpy.app.timers.register(_count_settled, first_interval=SETTLE_SECONDS)
+
+
+def _count_settled() -> float | None:
+    """The timer: count the waiting objects once the weights settled; else come back when they may have."""
+    wait = SETTLE_SECONDS - (time.monotonic() - _last_change)
+    if wait > 0:
+        return wait
+    pending = dict(_PENDING)
+    _PENDING.clear()
+    for name, (scene_name, layer_name) in pending.items():
+        scene = bpy.data.scenes.get(scene_name)
+        view_layer = scene.view_layers.get(layer_name) if scene is not None else None
+        found = [o for o in view_layer.objects if o.name_full == name] if view_layer is not None else []
+        if found:
+            _recount(found[0], scene)
+    return None
+
+
+@bpy.app.handlers.persistent
+def _recount_after_depsgraph_update(scene, depsgraph) -> None:
+    """After an update that changed the active mesh's geometry (weights among it), or its first: recount it."""
+    updated = {
+        update.id.original.name_full
+        for update in depsgraph.updates
+        if update.is_updated_geometry and isinstance(update.id, bpy.types.Mesh)
+    }
+    obj = depsgraph.view_layer.objects.active
+    active = obj.name_full if obj is not None and obj.type == "MESH" else None
+    # Another object's mesh changed (a script, an operator on every selected object): its counts are
+    # stale, and it is counted again when it becomes the active one.
+    for name in [name for name, mesh in _LIVE_MESHES.items() if mesh in updated and name != active]:
+        _LIVE.pop(name, None)
+        _LIVE_MESHES.pop(name, None)
+    if active is not None and (active not in _LIVE or obj.data.name_full in updated):
+        _recount_soon(obj, depsgraph.scene, depsgraph.view_layer)
+
+
+@bpy.app.handlers.persistent
+def _recount_after_undo(*_args) -> None:
+    """Undo and redo reload the data (the IDs may be new): recount the active mesh."""
+    _LIVE.clear()
+    _LIVE_MESHES.clear()
+    _PENDING.clear()
+    view_layer = bpy.context.view_layer
+    obj = view_layer.objects.active if view_layer is not None else None
+    if obj is not None and obj.type == "MESH":
+        _recount_soon(obj, bpy.context.scene, view_layer)
+
+
 class VBLEND_OT_refresh_facts(ModalJobOperator, bpy.types.Operator):
     """Count influences, unnormalized and undeformed vertices of the active mesh for the Vertex Blending panel (Esc cancels)"""
 
@@ -219,13 +415,17 @@ def _draw_armatures(layout, obj) -> None:
 
 
 def _draw_weight_facts(layout, obj, settings) -> None:
-    """The cached counts of the last Refresh (never computed here)."""
-    facts = cached_facts(obj)
+    """The live counts, else those of the last Refresh (never computed here)."""
+    facts, not_live = shown_weight_counts(obj)
     col = layout.column(align=True)
+    if not_live is not None:
+        col.label(text=not_live, icon="INFO")
     if facts is None:
         col.label(text="Weights not counted yet", icon="INFO")
         return
-    if not facts.is_current(obj):
+    if isinstance(facts, LiveCounts):
+        col.label(text="Live counts (no Refresh needed)", icon="CHECKMARK")
+    elif not facts.is_current(obj):
         col.label(text="Out of date: vertices or groups changed", icon="ERROR")
     cap = settings.max_influences
     over = facts.over_cap(cap)
@@ -487,8 +687,20 @@ MENU_ENTRIES = (
 
 @bpy.app.handlers.persistent
 def _forget_facts(*_args) -> None:
-    """A newly loaded file starts with no cached facts."""
+    """A newly loaded file starts with no cached facts or live counts."""
     _FACTS.clear()
+    _LIVE.clear()
+    _LIVE_MESHES.clear()
+    _PENDING.clear()
+
+
+# (handler list, handler): registered and removed with the extension; persistent across file loads.
+HANDLERS = (
+    ("load_post", _forget_facts),
+    ("depsgraph_update_post", _recount_after_depsgraph_update),
+    ("undo_post", _recount_after_undo),
+    ("redo_post", _recount_after_undo),
+)
 
 
 verbs.declare(verbs.Verb("refresh_facts", "Refresh", "FILE_REFRESH", menus={"facts": 10, "vertex_group": 40}))
@@ -505,12 +717,22 @@ classes = (
 def register() -> None:
     for menu, entry in MENU_ENTRIES:
         getattr(bpy.types, menu).append(entry)
-    bpy.app.handlers.load_post.append(_forget_facts)
+    for name, handler in HANDLERS:
+        handlers = getattr(bpy.app.handlers, name)
+        if handler not in handlers:
+            handlers.append(handler)
 
 
 def unregister() -> None:
     for menu, entry in reversed(MENU_ENTRIES):
         getattr(bpy.types, menu).remove(entry)
-    if _forget_facts in bpy.app.handlers.load_post:
-        bpy.app.handlers.load_post.remove(_forget_facts)
+    for name, handler in HANDLERS:
+        handlers = getattr(bpy.app.handlers, name)
+        while handler in handlers:
+            handlers.remove(handler)
+    if bpy.app.timers.is_registered(_count_settled):
+        bpy.app.timers.unregister(_count_settled)
     _FACTS.clear()
+    _LIVE.clear()
+    _LIVE_MESHES.clear()
+    _PENDING.clear()
