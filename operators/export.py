@@ -34,9 +34,10 @@ from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indice
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge, compat, files, verbs
+from . import bridge, compat, export_skinned, files, verbs
 from .bake import baked_keys
 from .common import guarded, require_no_time_remapping, restored_frame, stderr_kept_on_success, traceback_error_line
+from .export_skinned import has_stream
 from .names import (
     BAKED_PREFIX,
     PALETTE_SOURCE_PROPERTY,
@@ -49,6 +50,7 @@ from .names import (
     SUBSET_ATTRIBUTE,
 )
 from .polls import poll_with_message, refusal
+from .properties import QUANTIZE
 from .rig import (
     deform_group_names,
     deforming_armatures,
@@ -60,7 +62,8 @@ from .rig import (
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
 
-FORMATS = {"GLB": ".glb", "NPZ": ".npz"}
+# SKINNED: operators/export_skinned.py (a skinned glTF split by palette; no bake needed).
+FORMATS = {"GLB": ".glb", "NPZ": ".npz", "SKINNED": ".glb"}
 
 
 def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
@@ -436,9 +439,17 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         items=(
             ("GLB", "glTF Binary (.glb)", "One morph target per baked frame plus the weights animation"),
             ("NPZ", "NumPy archive (.npz)", "Positions, frame numbers and bone matrices per frame"),
+            (
+                "SKINNED",
+                "Skinned glTF (.glb)",
+                "A glTF skin per palette subset (draw call) with Limit Influences' capped weights; needs no bake",
+            ),
         ),
         default="GLB",
         update=_format_changed,
+    )
+    quantize: EnumProperty(
+        **QUANTIZE, description="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)"
     )
     overwrite: BoolProperty(
         name="Overwrite",
@@ -456,8 +467,11 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         obj = context.active_object
         # Export reads the baked keys only: linked data and a turned-off armature are fine.
         message = refusal(obj, armature=False, editable=False)
-        if message is None and obj.type == "MESH" and not baked_keys(obj):
-            message = f"Mesh '{obj.name}' has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first."
+        if message is None and obj.type == "MESH" and not baked_keys(obj) and not has_stream(obj.data):
+            message = (
+                f"Mesh '{obj.name}' has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first "
+                "(or Limit Influences, for the SKINNED format)."
+            )
         return poll_with_message(cls, message)
 
     def execute(self, context):
@@ -479,16 +493,20 @@ class ExportPlan:
     filepath: str
     format: str
     overwrite: bool
+    quantize: str = "NONE"
 
 
 def plan_export(obj, scene, values) -> ExportPlan:
     """Check the target (values: filepath, format, overwrite); the frames are checked by the export itself."""
     target = check_output_path(values.filepath, values.format, values.overwrite)
-    return ExportPlan(obj, scene, target, values.format, bool(values.overwrite))
+    return ExportPlan(obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"))
 
 
 def apply_export(plan: ExportPlan) -> dict:
     """Write the file atomically; the report dict (output, format, bytes, frames, vertices)."""
+    if plan.format == export_skinned.SKINNED:
+        fields = export_skinned.export_skinned(bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.quantize)
+        return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
     if plan.format == "GLB":
         path, frames, vertices = export_glb(bpy.context, plan.obj, plan.filepath, plan.overwrite)
     else:
@@ -497,6 +515,8 @@ def apply_export(plan: ExportPlan) -> dict:
 
 
 def _summary(obj, report: dict) -> str:
+    if report["format"] == export_skinned.SKINNED:
+        return export_skinned.summary(obj, report)
     return (
         f"Exported {report['frames']} baked frames of '{obj.name}' ({report['vertices']} vertices) to "
         f"'{report['output']}' ({report['format']}, {report['bytes'] / 1e6:.2f} MB)."
@@ -505,6 +525,7 @@ def _summary(obj, report: dict) -> str:
 
 def _export_menu_entry(self, context) -> None:
     self.layout.operator(VBLEND_OT_export_frames.bl_idname, text="Pre-skinned Frames (vblend)")
+    self.layout.operator(VBLEND_OT_export_frames.bl_idname, text="Skinned glTF by Palette (vblend)").format = "SKINNED"
 
 
 def register() -> None:
@@ -520,6 +541,7 @@ verbs.declare(
         "export_frames",
         "Export Frames",
         "EXPORT",
+        settings={"quantize": "quantize"},
         menus={"panel": 60, "shape_key": 20},
         cli="export",
         help="export the baked frames of each mesh (vblend.export_frames)",
@@ -527,7 +549,7 @@ verbs.declare(
             verbs.Option(
                 "--output",
                 "file to write, repeat for several; may contain {stem} (the input's name) and {object}; "
-                "the format follows the suffix (.glb, .npz) unless --format says it",
+                "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED writes .glb too)",
                 {"action": "append", "metavar": "PATH"},
                 None,
                 lambda _v: {},
@@ -538,6 +560,9 @@ verbs.declare(
                 {"choices": list(FORMATS)},
                 None,
                 lambda _v: {},
+            ),
+            verbs.enum_option(
+                "--quantize", QUANTIZE, "SKINNED: the WEIGHTS_0 encoding, which must be the blend stream's own"
             ),
             verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),
         ),

@@ -1,0 +1,432 @@
+"""The SKINNED export format (issue 29) in real Blender.
+
+Each export is checked three ways: the Khronos glTF-Validator, the file's own
+numbers (skins, JOINTS_0, WEIGHTS_0 read by the tests' GLB reader), and
+Blender's bundled glTF importer as an independent reader: the imported parts,
+evaluated by Blender, must deform as Blender deforms the capped mesh.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import bpy
+import numpy as np
+import pytest
+from gltf_validator import accessor, error_messages, read_glb, validate
+from report_schemas import validate_report
+from scene_tools import import_rig, make_active, refusal_of
+
+# Diagnostics the issue rules out about the stream: any severity.
+_STREAM_CODES = ("JOINTS", "WEIGHTS", "SKIN")
+_UNORM = {"UNORM8": (5121, 255), "UNORM16": (5123, 65535)}
+
+
+def limit(obj, quantize="UNORM8", **options):
+    make_active(obj)
+    assert bpy.ops.vblend.limit_influences(max_influences=4, quantize=quantize, **options) == {"FINISHED"}
+
+
+def palette(obj, profile, fit_faces=False, palette_size=0):
+    make_active(obj)
+    assert bpy.ops.vblend.build_palette(profile=profile, palette_size=palette_size, fit_faces=fit_faces) == {"FINISHED"}
+
+
+def export_skinned(vb, obj, path, quantize="UNORM8", overwrite=False) -> dict:
+    """The export through the verb's plan/apply (what the operator and the CLI run); its report, schema-checked."""
+    values = SimpleNamespace(filepath=str(path), format="SKINNED", overwrite=overwrite, quantize=quantize)
+    export = vb.operators.export
+    report = export.apply_export(export.plan_export(obj, bpy.context.scene, values))
+    validate_report(vb.vblend_addon.reports.stamped_report("export", {"object": obj.name, "passed": True, **report}))
+    return report
+
+
+def tube(vb, scene, bones=6, influences=5, name="Tube"):
+    obj, arm = vb.operators.demo.build_tube_rig(scene, name=name, bone_count=bones, max_influences=influences, falloff=1.0)
+    return obj, arm
+
+
+def world_positions(obj, frames) -> dict[int, np.ndarray]:
+    """Blender's deformation of ``obj`` at each frame, world space, (V, 3) float64."""
+    out = {}
+    scene = bpy.context.scene
+    for frame in frames:
+        scene.frame_set(frame)
+        evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        co = np.array([v.co for v in evaluated.data.vertices], np.float64)
+        m = np.array(evaluated.matrix_world)
+        out[frame] = co @ m[:3, :3].T + m[:3, 3]
+    return out
+
+
+def stream_pairs(vb, obj) -> list[dict[str, int]]:
+    """Each vertex's capped stream as {bone name: weight in 1/255}, the implicit last weight made explicit."""
+    mesh = obj.data
+    names = list(mesh["vblend_blend_bones"])
+    k = int(mesh["vblend_blend_max_influences"])
+    packed = vb.operators.bridge.read_point_attribute(mesh, "vblend_blend_indices", np.int32).view(np.uint32)
+    indices = vb.vblend_addon.capping.unpack_d3dcolor_indices(packed)[:, :k]
+    explicit = np.rint(vb.operators.bridge.read_attribute(mesh, "vblend_blend_weights")[2][:, : k - 1] * 255).astype(int)
+    weights = np.concatenate([explicit, 255 - explicit.sum(axis=1, keepdims=True)], axis=1)
+    return [{names[i]: int(w) for i, w in zip(row, wrow, strict=True) if w} for row, wrow in zip(indices, weights, strict=True)]
+
+
+def check_file(vb, obj, path, report, palette_size, quantize="UNORM8", exact_stream=True) -> None:
+    """What the issue's Done-when asks of one SKINNED file, except the re-import (`check_reimport`)."""
+    validated = validate(path)
+    assert validated["issues"]["numErrors"] == 0, error_messages(validated)
+    about_stream = [m for m in validated["issues"]["messages"] if any(c in m["code"] for c in _STREAM_CODES)]
+    assert about_stream == []
+    document, binary = read_glb(path)
+    skins = document["skins"]
+    assert report["draw_calls"] == len(skins) == len([n for n in document["nodes"] if "skin" in n])
+    assert report["joints_per_skin"] == [len(s["joints"]) for s in skins]
+    assert max(report["joints_per_skin"]) <= palette_size
+    joint_sets = {tuple(sorted(s["joints"])) for s in skins}
+    all_joints = set().union(*joint_sets)
+    assert all(document["nodes"][j].get("name") for j in all_joints)  # the same joint nodes, shared
+    pairs = stream_pairs(vb, obj) if exact_stream else None
+    written = 0
+    for node in (n for n in document["nodes"] if "skin" in n):
+        joints = skins[node["skin"]]["joints"]
+        for prim in document["meshes"][node["mesh"]]["primitives"]:
+            attributes = prim["attributes"]
+            assert "JOINTS_1" not in attributes and "WEIGHTS_1" not in attributes
+            assert document["accessors"][attributes["JOINTS_0"]]["componentType"] == 5121
+            slots = accessor(document, binary, attributes["JOINTS_0"]).astype(int)
+            weights_acc = document["accessors"][attributes["WEIGHTS_0"]]
+            weights = accessor(document, binary, attributes["WEIGHTS_0"])
+            vertices = np.rint(accessor(document, binary, attributes["_VBLEND_VERTEX"])[:, 0]).astype(int)
+            written += len(vertices)
+            if quantize in _UNORM:
+                component, levels = _UNORM[quantize]
+                assert weights_acc["componentType"] == component and weights_acc["normalized"] is True
+                assert (weights.astype(np.int64).sum(axis=1) == levels).all()
+            else:
+                assert weights_acc["componentType"] == 5126
+                np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=4e-7)
+            if pairs is not None:
+                for v, srow, wrow in zip(vertices, slots, weights, strict=True):
+                    got = {document["nodes"][joints[s]]["name"]: int(w) for s, w in zip(srow, wrow, strict=True) if w}
+                    assert got == pairs[v], f"vertex {v}"
+    assert written == report["vertices"]
+    check = report["check"]
+    assert check["max_error_relative"] <= check["tolerance"]
+    assert check["tolerance"] == pytest.approx(1e-5 + (check["fitting_error_relative"] or 0.0))
+
+
+def four_frames(frames: tuple[int, int]) -> list[int]:
+    """Four frames spread over the range, avoiding its first (often the rest pose)."""
+    first, last = frames
+    return sorted({int(round(first + (last - first) * t)) for t in (0.2, 0.45, 0.7, 0.95)})
+
+
+def _play(id_block, action) -> None:
+    """Make ``action`` the active one of ``id_block`` (its slot for that block on 4.4+), muting the importer's NLA tracks."""
+    anim = id_block.animation_data or id_block.animation_data_create()
+    # The slot the importer's own NLA strip plays (4.4+), else the one named after the block.
+    strip_slots = [getattr(s, "action_slot", None) for t in anim.nla_tracks for s in t.strips if s.action == action]
+    for track in anim.nla_tracks:
+        track.mute = True
+    anim.action = action
+    if getattr(action, "slots", None) is not None:
+        prefix = "KE" if isinstance(id_block, bpy.types.Key) else "OB"
+        named = [s for s in action.slots if s.identifier == prefix + id_block.name]
+        anim.action_slot = (strip_slots + named + [anim.action_slot])[0]
+
+
+def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
+    """Import the GLB with Blender's importer; its parts, evaluated, match Blender's deformation of ``obj``.
+
+    Returns the worst error relative to the rest mesh's diagonal; the imported objects are removed again.
+    """
+    reference = world_positions(obj, frames)
+    m = np.array(obj.matrix_world)
+    rest = np.array([v.co for v in obj.data.vertices], np.float64) @ m[:3, :3].T + m[:3, 3]
+    diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0)))
+    before = set(bpy.data.objects)
+    actions = set(bpy.data.actions)
+    scene = bpy.context.scene
+    saved_range = (scene.frame_start, scene.frame_end)
+    assert bpy.ops.import_scene.gltf(filepath=str(path)) == {"FINISHED"}
+    scene.frame_start, scene.frame_end = saved_range
+    imported = set(bpy.data.objects) - before
+    parts = [o for o in imported if o.type == "MESH" and "_VBLEND_VERTEX" in o.data.attributes]
+    assert parts
+    # The importer makes one action per glTF animation (named after it, Blender adds .001), and plays
+    # the first; play the ones named after the original's armature and shape-key actions.
+    new_actions = sorted(set(bpy.data.actions) - actions, key=lambda a: a.name)
+
+    def imported_action(original):
+        anim = getattr(original, "animation_data", None)
+        if anim is None or anim.action is None:
+            return None
+        return next(a for a in new_actions if a.name.split(".")[0] == anim.action.name.split(".")[0])
+
+    arm_action = imported_action(next(o for o in before if o.type == "ARMATURE" and o in [m.object for m in obj.modifiers if m.type == "ARMATURE"] + [obj.parent]))
+    for armature in (o for o in imported if o.type == "ARMATURE"):
+        if arm_action is not None:
+            _play(armature, arm_action)
+    key_action = imported_action(obj.data.shape_keys)
+    for part in parts:
+        if key_action is not None and part.data.shape_keys is not None:
+            _play(part.data.shape_keys, key_action)
+    worst = 0.0
+    for frame in frames:
+        scene.frame_set(frame)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        for part in parts:
+            evaluated = part.evaluated_get(depsgraph)
+            co = np.array([v.co for v in evaluated.data.vertices], np.float64)
+            pm = np.array(evaluated.matrix_world)
+            world = co @ pm[:3, :3].T + pm[:3, 3]
+            ids = np.array([d.value for d in part.data.attributes["_VBLEND_VERTEX"].data]).round().astype(int)
+            error = float(np.linalg.norm(world - reference[frame][ids], axis=1).max())
+            worst = max(worst, error / diagonal)
+    for o in imported:
+        bpy.data.objects.remove(o)
+    assert worst <= tolerance, f"Blender's importer reads the file {worst:.3g} of the diagonal away"
+    return worst
+
+
+# The demo tube ----------------------------------------------------------------------------------------------
+
+
+def test_palette_split_carries_the_stream_exactly(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    path = tmp_path / "tube.glb"
+    objects, meshes = len(bpy.data.objects), len(bpy.data.meshes)
+    report = export_skinned(vb, obj, path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tube.glb"]
+    assert (len(bpy.data.objects), len(bpy.data.meshes)) == (objects, meshes)  # the exporter's copy is gone
+    assert report["draw_calls"] == 2 and report["palette"] is True and report["fitted_faces"] == 0
+    # The palette's own count of duplicated vertices.
+    assert report["duplicated_vertices"] == 14
+    check_file(vb, obj, path, report, 5)
+    check_reimport(obj, path, four_frames((1, 24)))
+
+
+def test_without_palette_one_draw_call_with_every_deform_bone(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    path = tmp_path / "tube.glb"
+    report = export_skinned(vb, obj, path)
+    assert report["draw_calls"] == 1 and report["palette"] is False and report["duplicated_vertices"] == 0
+    document, _binary = read_glb(path)
+    (skin,) = document["skins"]
+    assert [document["nodes"][j]["name"] for j in skin["joints"]] == [b.name for b in arm.data.bones if b.use_deform]
+    check_file(vb, obj, path, report, len(arm.data.bones))
+    check_reimport(obj, path, four_frames((1, 24)))
+
+
+@pytest.mark.parametrize("quantize", ["NONE", "UNORM16"])
+def test_other_weight_encodings(vb, empty_scene, tmp_path, quantize):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj, quantize=quantize)
+    palette(obj, "CUSTOM", palette_size=5)
+    path = tmp_path / "tube.glb"
+    report = export_skinned(vb, obj, path, quantize=quantize)
+    assert report["quantize"] == quantize
+    check_file(vb, obj, path, report, 5, quantize=quantize, exact_stream=False)
+    check_reimport(obj, path, four_frames((1, 24)))
+
+
+def test_fit_faces_writes_each_subsets_fitted_weights(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj)
+    palette(obj, "D3D8_NONINDEXED_4", fit_faces=True)
+    path = tmp_path / "tube.glb"
+    report = export_skinned(vb, obj, path)
+    assert report["fitted_faces"] > 0
+    check = report["check"]
+    assert check["fitting_error_relative"] > 0
+    check_file(vb, obj, path, report, 4, exact_stream=False)
+    # Blender's importer reads what vblend measured: within the fitting error of the written weights.
+    check_reimport(obj, path, four_frames((1, 24)), tolerance=check["tolerance"])
+
+
+def test_shape_keys_stay_morph_targets_on_every_part(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    obj.shape_key_add(name="Basis")
+    bulge = obj.shape_key_add(name="Bulge")
+    co = np.array([v.co for v in obj.data.vertices])
+    bulge.points.foreach_set("co", (co * np.array([1.3, 1.3, 1.0])).astype(np.float32).ravel())
+    bulge.value = 0.0
+    bulge.keyframe_insert("value", frame=1)
+    bulge.value = 1.0
+    bulge.keyframe_insert("value", frame=24)
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    # A bake leaves its vblend_#### keys: the SKINNED file leaves them out.
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3) == {"FINISHED"}
+    obj.modifiers["Armature"].show_viewport = True  # the bake may turn it off; the skin needs it on
+    path = tmp_path / "tube.glb"
+    report = export_skinned(vb, obj, path)
+    assert report["draw_calls"] == 2
+    document, _binary = read_glb(path)
+    for node in (n for n in document["nodes"] if "skin" in n):
+        mesh = document["meshes"][node["mesh"]]
+        assert mesh["extras"]["targetNames"] == ["Bulge"]
+        assert all(len(p["targets"]) == 1 for p in mesh["primitives"])
+    check_file(vb, obj, path, report, 5)
+    # Blender's deformation of the capped mesh: without the baked keys (the armature is still on).
+    for block in obj.data.shape_keys.key_blocks:
+        block.mute = block.name.startswith("vblend_")
+    check_reimport(obj, path, four_frames((1, 24)))
+
+
+def test_over_tolerance_nothing_is_written(vb, empty_scene, tmp_path):
+    """An unweighted vertex: Blender leaves it in place, a glTF skin moves every vertex."""
+    obj, _arm = tube(vb, empty_scene)
+    for group in obj.vertex_groups:
+        group.remove([0])
+    limit(obj)
+    path = tmp_path / "tube.glb"
+    with pytest.raises(RuntimeError) as error:
+        bpy.ops.vblend.export_frames(filepath=str(path), format="SKINNED", quantize="UNORM8")
+    message = refusal_of(error.value)
+    assert "vertex 0 at frame" in message and "nothing was written" in message
+    assert list(tmp_path.iterdir()) == []
+
+
+# Refusals ---------------------------------------------------------------------------------------------------
+
+
+def _refused(obj, path) -> str:
+    make_active(obj)
+    with pytest.raises(RuntimeError) as error:
+        bpy.ops.vblend.export_frames(filepath=str(path), format="SKINNED", quantize="UNORM8")
+    assert not path.exists()
+    return refusal_of(error.value)
+
+
+def test_refuses_without_limit(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    # The button is grey, saying what the format needs; the verb (the command line's route) refuses too.
+    assert "or Limit Influences, for the SKINNED format" in _refused(obj, tmp_path / "t.glb")
+    with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="run Limit Influences first"):
+        export_skinned(vb, obj, tmp_path / "t.glb")
+    assert not (tmp_path / "t.glb").exists()
+
+
+def test_refuses_preserve_volume(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj)
+    obj.modifiers["Armature"].use_deform_preserve_volume = True
+    message = _refused(obj, tmp_path / "t.glb")
+    assert "use_deform_preserve_volume" in message and "pre-skinned GLB" in message
+
+
+def test_refuses_the_modifiers_vertex_group(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj)
+    mask = obj.vertex_groups.new(name="mask")
+    mask.add(list(range(len(obj.data.vertices))), 0.5, "REPLACE")
+    obj.modifiers["Armature"].vertex_group = "mask"
+    message = _refused(obj, tmp_path / "t.glb")
+    assert "(vertex_group)" in message and "pre-skinned GLB" in message
+
+
+def test_refuses_curved_bbones(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    arm.data.bones[1].bbone_segments = 4
+    arm.data.bones[1].bbone_mapping_mode = "CURVED"
+    message = _refused(obj, tmp_path / "t.glb")
+    assert "B-Bone Segments" in message and "pre-skinned GLB" in message
+
+
+def test_refuses_envelopes(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    for group in obj.vertex_groups:
+        group.remove([0])
+    obj.modifiers["Armature"].use_bone_envelopes = True
+    message = _refused(obj, tmp_path / "t.glb")
+    assert "Bone Envelopes" in message and "pre-skinned GLB" in message
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_refuses_other_modifiers(vb, empty_scene, tmp_path, where):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj)
+    displace = obj.modifiers.new("Displace", "DISPLACE")
+    if where == "before":
+        make_active(obj)
+        bpy.ops.object.modifier_move_to_index(modifier="Displace", index=0)
+    message = _refused(obj, tmp_path / "t.glb")
+    assert f"'{displace.name}' come {where} the armature" in message and "pre-skinned GLB" in message
+
+
+def test_refuses_a_stale_stream_and_palette(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    group = obj.vertex_groups[0]
+    group.add([5], 0.25, "REPLACE")
+    message = _refused(obj, tmp_path / "t.glb")
+    assert "after Limit Influences wrote the blend stream" in message
+    limit(obj)  # a new stream: now the palette is the stale one
+    message = _refused(obj, tmp_path / "t.glb")
+    assert "after Build Palette wrote the palettes" in message
+
+
+def test_refuses_weights_not_at_the_asked_levels(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj, quantize="NONE")
+    message = _refused(obj, tmp_path / "t.glb")
+    assert "not multiples of 1/255" in message and "Quantize UNORM8" in message
+
+
+def test_never_over_an_existing_file_unless_asked(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj)
+    path = tmp_path / "t.glb"
+    path.write_bytes(b"mine")
+    make_active(obj)
+    with pytest.raises(RuntimeError) as error:
+        bpy.ops.vblend.export_frames(filepath=str(path), format="SKINNED", quantize="UNORM8")
+    assert "already exists" in refusal_of(error.value)
+    assert path.read_bytes() == b"mine"
+    assert bpy.ops.vblend.export_frames(filepath=str(path), format="SKINNED", quantize="UNORM8", overwrite=True) == {"FINISHED"}
+    assert path.read_bytes()[:4] == b"glTF"
+
+
+def test_poll_allows_a_limited_mesh_without_bake(vb, empty_scene):
+    obj, _arm = tube(vb, empty_scene)
+    make_active(obj)
+    assert not bpy.ops.vblend.export_frames.poll()
+    limit(obj)
+    assert bpy.ops.vblend.export_frames.poll()
+
+
+# Real rigs --------------------------------------------------------------------------------------------------
+
+
+_RIGS = (
+    "khronos_simpleskin/SimpleSkin.gltf",
+    "khronos_riggedfigure/RiggedFigure.glb",
+    "threejs_robotexpressive/RobotExpressive.glb",
+    "quaternius_male_casual_fbx/Male_Casual.fbx",
+)
+_PROFILES = (("GLES2_WEBGL1", 39, False), ("CUSTOM", 58, False), ("D3D8_NONINDEXED_4", 4, True))
+
+
+@pytest.mark.parametrize("rig", _RIGS)
+def test_real_rigs_at_three_palettes(vb, empty_scene, tmp_path, rigs_dir, rig):
+    meshes = import_rig(rigs_dir / rig)
+    assert meshes
+    checked = 0
+    for obj in meshes:
+        limit(obj)
+        frames = vb.operators.rig.action_frames(obj, 1, "test") or [bpy.context.scene.frame_current]
+        for profile, size, fit in _PROFILES:
+            palette(obj, profile, fit_faces=fit, palette_size=size if profile == "CUSTOM" else 0)
+            path = tmp_path / f"{bpy.path.clean_name(obj.name)}_{size}.glb"
+            report = export_skinned(vb, obj, path)
+            check_file(vb, obj, path, report, size, exact_stream=not fit)
+            check_reimport(obj, path, four_frames((frames[0], frames[-1])), tolerance=report["check"]["tolerance"])
+            checked += 1
+    assert checked == 3 * len(meshes)
