@@ -369,6 +369,37 @@ def _only_these_selected(context, objects: list[bpy.types.Object]) -> Iterator[N
         view_layer.objects.active = active
 
 
+_TRANSFORM = ("rotation_mode", "location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle", "scale")
+
+
+@contextmanager
+def _pose_kept(armature: bpy.types.Object) -> Iterator[None]:
+    """The armature's transform, action (and slot) and every pose bone's transform put back after the exporter.
+
+    The exporter assigns each action in turn while it samples ACTIONS, and was measured leaving
+    the armature's own transform changed by another action's channels (tests: a second export
+    after importing one); one loop over the bones, no vertex work.
+    """
+    def saved(owner) -> list:
+        return [(name, tuple(value) if hasattr(value, "__len__") and not isinstance(value, str) else value)
+                for name in _TRANSFORM for value in [getattr(owner, name)]]
+
+    anim = armature.animation_data
+    action = (anim.action, getattr(anim, "action_slot", None)) if anim is not None else None
+    kept = [(armature, saved(armature))] + [(bone, saved(bone)) for bone in armature.pose.bones]
+    try:
+        yield
+    finally:
+        if anim is not None and armature.animation_data is not None:
+            if armature.animation_data.action != action[0]:
+                armature.animation_data.action = action[0]
+            if action[1] is not None and armature.animation_data.action_slot != action[1]:
+                armature.animation_data.action_slot = action[1]
+        for owner, values in kept:
+            for name, value in values:
+                setattr(owner, name, value)
+
+
 def _gltf_export_skinned(filepath: str) -> set[str]:
     """Blender's glTF exporter for the SKINNED format: skins, morph targets, each action as node TRS."""
     return bpy.ops.export_scene.gltf(**compat.gltf_export_options(
@@ -389,6 +420,9 @@ def _gltf_export_skinned(filepath: str) -> set[str]:
         export_optimize_animation_size=False,
         export_negative_frame="CROP",
         export_yup=True,
+        # Bones an action does not key keep their pose in Blender: the exporter must not reset them
+        # to rest before it samples each action (it samples every bone).
+        export_reset_pose_bones=False,
     ))
 
 
@@ -532,7 +566,7 @@ def export_skinned(context, obj, target: str, overwrite: bool, quantize: str) ->
 
         def produce(temp: str) -> None:
             with restored_frame(scene), _temporary_copy(obj, scene, source.face_subset) as copy:
-                with _only_these_selected(context, [copy, source.armature]):
+                with _only_these_selected(context, [copy, source.armature]), _pose_kept(source.armature):
                     try:
                         with stderr_kept_on_success():
                             result = _gltf_export_skinned(temp)

@@ -146,6 +146,8 @@ def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0)))
     before = set(bpy.data.objects)
     actions = set(bpy.data.actions)
+    collections = ("objects", "meshes", "armatures", "actions", "materials", "images", "collections", "shape_keys")
+    datablocks = {name: set(getattr(bpy.data, name)) for name in collections}
     scene = bpy.context.scene
     saved_range = (scene.frame_start, scene.frame_end)
     assert bpy.ops.import_scene.gltf(filepath=str(path)) == {"FINISHED"}
@@ -183,8 +185,8 @@ def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
             ids = np.array([d.value for d in part.data.attributes["_VBLEND_VERTEX"].data]).round().astype(int)
             error = float(np.linalg.norm(world - reference[frame][ids], axis=1).max())
             worst = max(worst, error / diagonal)
-    for o in imported:
-        bpy.data.objects.remove(o)
+    # Everything the importer made goes again: a later export must see the scene as it was.
+    bpy.data.batch_remove([d for name in collections for d in set(getattr(bpy.data, name)) - datablocks[name]])
     assert worst <= tolerance, f"Blender's importer reads the file {worst:.3g} of the diagonal away"
     return worst
 
