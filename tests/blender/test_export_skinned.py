@@ -293,6 +293,34 @@ def test_over_tolerance_nothing_is_written(vb, empty_scene, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_every_action_is_an_animation_and_the_rig_is_left_as_it_was(vb, empty_scene, tmp_path):
+    """The exporter assigns each action in turn; the armature's transform, action and pose come back."""
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    played = arm.animation_data.action
+    # Another action, for the armature object and one bone, and a pose on a bone the actions do not key.
+    arm.animation_data.action = bpy.data.actions.new("Other")
+    arm.location = (0.5, 0.0, 0.0)
+    arm.keyframe_insert("location", frame=1)
+    arm.pose.bones[-1].location = (0.0, 0.3, 0.0)
+    arm.pose.bones[-1].keyframe_insert("location", frame=1)
+    arm.animation_data.action = played
+    arm.location = (0.0, 0.0, 0.0)
+    arm.pose.bones[-1].location = (0.0, 0.0, 0.0)
+    # (Bones the action does not key, posed: RobotExpressive's hands, test_real_rigs_at_three_palettes.)
+    pose = [tuple(b.matrix_basis.col[3]) + tuple(b.scale) for b in arm.pose.bones]
+    path = tmp_path / "tube.glb"
+    report = export_skinned(vb, obj, path)
+    assert tuple(arm.location) == (0.0, 0.0, 0.0) and arm.animation_data.action == played
+    assert [tuple(b.matrix_basis.col[3]) + tuple(b.scale) for b in arm.pose.bones] == pose
+    document, _binary = read_glb(path)
+    assert {a["name"] for a in document["animations"]} >= {played.name, "Other"}
+    assert report["check"]["animations"] == [played.name]
+    assert report["check"]["max_error_relative"] <= 1e-5
+    # (No re-import here: Blender's importer leaves the armature where the last imported animation put
+    # it, and "Other" moves the armature object itself.)
+
+
 # Refusals ---------------------------------------------------------------------------------------------------
 
 
@@ -432,3 +460,75 @@ def test_real_rigs_at_three_palettes(vb, empty_scene, tmp_path, rigs_dir, rig):
             check_reimport(obj, path, four_frames((frames[0], frames[-1])), tolerance=report["check"]["tolerance"])
             checked += 1
     assert checked == 3 * len(meshes)
+
+
+# The command line ---------------------------------------------------------------------------------------------
+
+
+def _without_times(value):
+    if isinstance(value, dict):
+        return {k: _without_times(v) for k, v in value.items() if k != "seconds" and not k.endswith("_seconds")}
+    if isinstance(value, list):
+        return [_without_times(v) for v in value]
+    return value
+
+
+def _cli_inputs(vb, folder) -> list[str]:
+    """Two demo tubes and one with Preserve Volume (refused by the SKINNED export), each saved as a .blend."""
+    paths = []
+    for name, preserve in (("Tube2", False), ("Tube6", False), ("Volume", True)):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        obj, _arm = tube(vb, bpy.context.scene, name=name)
+        obj.modifiers["Armature"].use_deform_preserve_volume = preserve
+        path = folder / f"{name}.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(path))
+        paths.append(str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return paths
+
+
+def test_cli_chain_and_jobs_2_give_the_same_lines(vb, tmp_path):
+    import json
+    import subprocess
+
+    from cli_lines import read_lines, validate_cli_line
+    from scene_tools import subprocess_env, vblend_command
+
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    files = _cli_inputs(vb, inputs)
+
+    def argv(out):
+        return [
+            "limit,palette,export", "--quantize", "UNORM8", "--profile", "GLES2_WEBGL1", "--format", "SKINNED",
+            "--output", str(out / "{stem}_{object}.glb"),
+        ]
+
+    one = tmp_path / "one"
+    one.mkdir()
+    target = tmp_path / "lines.jsonl"
+    code = vb.operators.cli.main([*argv(one), "--json", str(target), *files])
+    lines = read_lines(target)
+    assert code == 2  # one file refused
+    assert [line["exit_code"] for line in lines] == [0, 0, 2]
+    assert "use_deform_preserve_volume" in lines[2]["error"] and "pre-skinned GLB" in lines[2]["error"]
+    assert sorted(p.name for p in one.iterdir()) == ["Tube2_Tube2.glb", "Tube6_Tube6.glb"]
+    for line in lines[:2]:
+        (entry,) = line["steps"][-1]["objects"]
+        assert entry["format"] == "SKINNED" and entry["quantize"] == "UNORM8"
+        assert max(entry["joints_per_skin"]) <= 39
+        validated = validate(entry["output"])
+        assert validated["issues"]["numErrors"] == 0, error_messages(validated)
+
+    two = tmp_path / "two"
+    two.mkdir()
+    result = subprocess.run(
+        vblend_command(*argv(two), "--jobs", "2", "--json", "-", *files),
+        capture_output=True, text=True, env=subprocess_env(), cwd=tmp_path, timeout=600, check=False,
+    )
+    assert result.returncode == 2, result.stderr[-3000:]
+    parallel = [validate_cli_line(json.loads(text)) for text in result.stdout.splitlines()]
+    expected = json.loads(json.dumps(_without_times(lines)).replace(str(one), str(two)))
+    assert _without_times(parallel) == expected
+    for name in ("Tube2_Tube2.glb", "Tube6_Tube6.glb"):
+        assert (one / name).read_bytes() == (two / name).read_bytes(), name
