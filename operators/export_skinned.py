@@ -478,6 +478,21 @@ def _baked_keys_muted(obj: bpy.types.Object) -> Iterator[None]:
             block.mute = False
 
 
+@contextmanager
+def _rest_pose_without_action(armature: bpy.types.Object) -> Iterator[None]:
+    """An armature without an assigned action is compared in Rest Position: no animation plays, and the
+    file's joint nodes hold the rest pose (Blender's exporter writes the armature at rest)."""
+    anim = armature.animation_data
+    switch = (anim is None or anim.action is None) and armature.data.pose_position != "REST"
+    try:
+        if switch:
+            armature.data.pose_position = "REST"
+        yield
+    finally:
+        if switch:
+            armature.data.pose_position = "POSE"
+
+
 def _animation_names(obj, armature) -> list[str]:
     """The glTF animations that play at the scene's frames: the armature's action and the shape keys' action."""
     names = []
@@ -505,7 +520,7 @@ def check_skinned(path: str, source: SkinnedSource, scene, rig: MeshRig) -> Chec
     diagonal = bounding_diagonal(rest)
     worst = (0.0, None, None)
     mask = rig.stack.modifiers[0].mask
-    with restored_frame(scene), _baked_keys_muted(obj):
+    with restored_frame(scene), _baked_keys_muted(obj), _rest_pose_without_action(source.armature):
         for frame in source.frames:
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()

@@ -169,6 +169,10 @@ def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
     for armature in (o for o in imported if o.type == "ARMATURE"):
         if arm_action is not None:
             _play(armature, arm_action)
+        else:  # no action assigned: the joint nodes' own pose
+            armature.animation_data_clear()
+            for bone in armature.pose.bones:
+                bone.location, bone.rotation_quaternion, bone.scale = (0, 0, 0), (1, 0, 0, 0), (1, 1, 1)
     key_action = imported_action(obj.data.shape_keys)
     for part in parts:
         if key_action is not None and part.data.shape_keys is not None:
@@ -319,6 +323,52 @@ def test_every_action_is_an_animation_and_the_rig_is_left_as_it_was(vb, empty_sc
     assert report["check"]["max_error_relative"] <= 1e-5
     # (No re-import here: Blender's importer leaves the armature where the last imported animation put
     # it, and "Other" moves the armature object itself.)
+
+
+def test_transforms_materials_hidden_objects_and_no_leftovers(vb, empty_scene, tmp_path):
+    """A mesh that is not parented and has its own transform, an armature moved and scaled, two materials,
+    both objects hidden: the file deforms as Blender does, and the scene keeps nothing of the export."""
+    obj, arm = tube(vb, empty_scene)
+    obj.parent = None
+    obj.location, obj.rotation_euler, obj.scale = (1.0, -2.0, 0.5), (0.3, 0.0, 0.7), (1.5, 1.5, 1.5)
+    arm.location, arm.scale = (0.0, 3.0, 0.0), (2.0, 2.0, 2.0)
+    for name in ("Red", "Blue"):
+        obj.data.materials.append(bpy.data.materials.new(name))
+    material_index = (np.arange(len(obj.data.polygons)) % 2).astype(np.int32)
+    obj.data.polygons.foreach_set("material_index", material_index)
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    obj.hide_set(True)
+    arm.hide_viewport = True
+    counts = {name: len(getattr(bpy.data, name)) for name in ("objects", "meshes", "shape_keys", "actions", "materials")}
+    path = tmp_path / "tube.glb"
+    report = export_skinned(vb, obj, path)
+    assert {name: len(getattr(bpy.data, name)) for name in counts} == counts
+    assert obj.hide_get() and arm.hide_viewport
+    document, _binary = read_glb(path)
+    assert all(len(document["meshes"][n["mesh"]]["primitives"]) == 2 for n in document["nodes"] if "skin" in n)
+    check_file(vb, obj, path, report, 5)
+    obj.hide_set(False)
+    arm.hide_viewport = False
+    check_reimport(obj, path, four_frames((1, 24)))
+
+
+def test_an_armature_without_action_is_checked_in_its_rest_pose(vb, empty_scene, tmp_path):
+    """No action assigned: the file's joint nodes hold the rest pose, so that is what is compared."""
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    arm.animation_data.action = None
+    arm.pose.bones[1].rotation_mode = "XYZ"
+    arm.pose.bones[1].rotation_euler = (0.6, 0.0, 0.2)
+    empty_scene.frame_set(7)
+    path = tmp_path / "still.glb"
+    report = export_skinned(vb, obj, path)
+    assert report["check"]["frames"] == [7, 7] and report["check"]["animations"] == []
+    assert report["check"]["max_error_relative"] <= 1e-5
+    assert arm.data.pose_position == "POSE" and empty_scene.frame_current == 7
+    # (The file still holds the unassigned action as an animation: the exporter writes every action.)
+    arm.data.pose_position = "REST"
+    check_reimport(obj, path, [7])
 
 
 # Refusals ---------------------------------------------------------------------------------------------------
