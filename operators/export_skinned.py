@@ -308,6 +308,12 @@ def read_skinned_source(obj, scene, rig: MeshRig, quantize: str) -> SkinnedSourc
         calls = _one_draw_call(obj, deform.bone_names, indices, encoded)
         face_subset, fitted_faces, meter = np.zeros(len(mesh.polygons), np.int32), 0, None
     frames = action_frames(obj, 1, "Export Frames") or [scene.frame_current]
+    if frames[0] < 0:
+        # glTF time starts at 0, and Blender's exporter crops (or slides) what comes before.
+        raise InvalidRigError(
+            f"The action of '{armature.name}' starts at frame {frames[0]}: a glTF animation starts at time 0 "
+            "(frame 0), so frames before it would be lost; move the action's keys to frame 0 or later."
+        )
     return SkinnedSource(obj, armature, calls, face_subset, frames, quantize, has_palette, fitted_faces, meter)
 
 
@@ -571,6 +577,14 @@ def export_skinned(context, obj, target: str, overwrite: bool, quantize: str) ->
         raise InvalidRigError(f"Mesh '{obj.name}' has no faces: a glTF skinned mesh draws triangles.")
     if obj.name not in context.view_layer.objects:
         raise InvalidRigError(f"Mesh '{obj.name}' is not in the current view layer, so the glTF exporter cannot see it.")
+    if scene.render.fps_base != 1.0:
+        # Measured in io_scene_gltf2 (5.0): its samplers time frame f at f / (fps * fps_base), not Blender's
+        # f * fps_base / fps, so the file would play at another speed than Blender's timeline.
+        raise InvalidRigError(
+            f"Scene '{scene.name}' has a frame rate Base of {scene.render.fps_base:g} (Output Properties > Frame "
+            "Rate): Blender's glTF exporter times frames by fps x Base, not fps / Base, so the animation would "
+            "play at another speed; set Base to 1 (and FPS to the rate) before exporting SKINNED."
+        )
     outcome: dict = {}
     with read_rig(obj, scene) as rig:
         source = read_skinned_source(obj, scene, rig, quantize)

@@ -460,6 +460,22 @@ def test_refuses_weights_not_at_the_asked_levels(vb, empty_scene, tmp_path):
     assert "not multiples of 1/255" in message and "Quantize UNORM8" in message
 
 
+def test_refuses_frames_before_0_and_a_frame_rate_base(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    empty_scene.render.fps_base = 1.001
+    message = _refused(obj, tmp_path / "t.glb")
+    assert "frame rate Base of 1.001" in message
+    empty_scene.render.fps_base = 1.0
+    for fcurve in vb.operators.compat.assigned_fcurves_owner(arm.animation_data).fcurves:
+        for key in fcurve.keyframe_points:
+            key.co.x -= 10
+            key.handle_left.x -= 10
+            key.handle_right.x -= 10
+    message = _refused(obj, tmp_path / "t.glb")
+    assert f"The action of '{arm.name}' starts at frame -9" in message
+
+
 def test_never_over_an_existing_file_unless_asked(vb, empty_scene, tmp_path):
     obj, _arm = tube(vb, empty_scene)
     limit(obj)
