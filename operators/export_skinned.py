@@ -307,6 +307,11 @@ def read_skinned_source(obj, scene, rig: MeshRig, quantize: str) -> SkinnedSourc
     else:
         calls = _one_draw_call(obj, deform.bone_names, indices, encoded)
         face_subset, fitted_faces, meter = np.zeros(len(mesh.polygons), np.int32), 0, None
+    if armature.data.pose_position == "REST":
+        raise InvalidRigError(
+            f"Armature '{armature.name}' is in Rest Position, so Blender deforms '{obj.name}' by nothing while the "
+            "glTF file plays its actions: switch it to Pose Position before exporting SKINNED."
+        )
     frames = action_frames(obj, 1, "Export Frames") or [scene.frame_current]
     if frames[0] < 0:
         # glTF time starts at 0, and Blender's exporter crops (or slides) what comes before.

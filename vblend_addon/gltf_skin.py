@@ -671,7 +671,9 @@ class SkinnedGlb:
             p = base
             if targets is not None:
                 p = base + np.tensordot(self._morph_weights(node, t, targets.shape[0]), targets, axes=1)
-            skin = world[joints] @ bind  # (L, 4, 4)
-            blended = np.einsum("gk,gkij->gij", weights, skin[slots])  # (G, 4, 4)
-            out.append(np.einsum("gij,gj->gi", blended[:, :3, :3], p) + blended[:, :3, 3])
+            skin = (world[joints] @ bind)[:, :3, :]  # (L, 3, 4): the joint matrices' affine rows
+            blended = np.zeros((len(p), 3, 4))
+            for k in range(slots.shape[1]):  # one pass per influence slot: (G, 3, 4), not (G, 4, 4, 4)
+                blended += weights[:, k, None, None] * skin[slots[:, k]]
+            out.append(np.einsum("gij,gj->gi", blended[:, :, :3], p) + blended[:, :, 3])
         return np.concatenate(out) if out else np.zeros((0, 3))

@@ -476,6 +476,13 @@ def test_refuses_frames_before_0_and_a_frame_rate_base(vb, empty_scene, tmp_path
     assert f"The action of '{arm.name}' starts at frame -9" in message
 
 
+def test_refuses_an_armature_in_rest_position(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    arm.data.pose_position = "REST"
+    assert "is in Rest Position" in _refused(obj, tmp_path / "t.glb")
+
+
 def test_never_over_an_existing_file_unless_asked(vb, empty_scene, tmp_path):
     obj, _arm = tube(vb, empty_scene)
     limit(obj)
