@@ -220,7 +220,7 @@ def _one_draw_call(obj, bone_names, indices, encoded) -> DrawCalls:
     )
 
 
-def _palette_draw_calls(obj, rig: MeshRig, indices, weights, encoded, quantize):
+def _palette_draw_calls(obj, rig: MeshRig, indices, encoded, quantize):
     """With Build Palette: its subsets, re-partitioned from the same weights and compared with what it stored.
 
     Returns the DrawCalls, the face subsets, the fitted face count and the fitting meter (or None).
@@ -303,7 +303,7 @@ def read_skinned_source(obj, scene, rig: MeshRig, quantize: str) -> SkinnedSourc
     has_palette = PALETTES_PROPERTY in mesh and PALETTE_SUBSET_ATTRIBUTE in mesh.attributes
     if has_palette:
         _require_current(obj, mesh.get(PALETTE_SOURCE_PROPERTY), current, "palettes", "Build Palette")
-        calls, face_subset, fitted_faces, meter = _palette_draw_calls(obj, rig, indices, weights, encoded, quantize)
+        calls, face_subset, fitted_faces, meter = _palette_draw_calls(obj, rig, indices, encoded, quantize)
     else:
         calls = _one_draw_call(obj, deform.bone_names, indices, encoded)
         face_subset, fitted_faces, meter = np.zeros(len(mesh.polygons), np.int32), 0, None

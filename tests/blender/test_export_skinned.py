@@ -269,7 +269,10 @@ def test_shape_keys_stay_morph_targets_on_every_part(vb, empty_scene, tmp_path):
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3) == {"FINISHED"}
     obj.modifiers["Armature"].show_viewport = True  # the bake may turn it off; the skin needs it on
     path = tmp_path / "tube.glb"
+    keys = len(bpy.data.shape_keys)
     report = export_skinned(vb, obj, path)
+    assert len(bpy.data.shape_keys) == keys  # the copy's Key went with it
+    assert [k.name for k in obj.data.shape_keys.key_blocks][:2] == ["Basis", "Bulge"]
     assert report["draw_calls"] == 2
     document, _binary = read_glb(path)
     for node in (n for n in document["nodes"] if "skin" in n):
