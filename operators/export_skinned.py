@@ -55,6 +55,7 @@ from ..vblend_addon.gltf_skin import (
 from ..vblend_addon.influences import Influences, sort_slots
 from ..vblend_addon.metrics import bounding_diagonal, finite_or_none, relative_error
 from ..vblend_addon.palette import FittingErrorMeter, partition_palette
+from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bridge, compat, files
 from .common import require_no_time_remapping, restored_frame, stderr_kept_on_success
 from .names import (
@@ -71,7 +72,7 @@ from .names import (
     is_baked_key_name,
 )
 from .names import SUBSET_ATTRIBUTE as PALETTE_SUBSET_ATTRIBUTE
-from .rig import MeshRig, action_frames, read_rig, require_mesh, require_one_weighted_armature
+from .rig import MeshRig, action_frames, deform_group_names, read_rig, require_mesh, require_one_weighted_armature
 
 __all__ = ["SKINNED", "TOLERANCE", "export_skinned", "has_stream", "summary"]
 
@@ -133,6 +134,18 @@ def _refuse_beyond_linear(obj, rig: MeshRig) -> None:
         raise UnsupportedFeatureError(
             f"Mesh '{obj.name}': modifier{'s' if len(rig.trailing_modifiers) > 1 else ''} {names} come after the "
             f"armature: Blender's glTF exporter leaves them out of a skinned mesh (apply them first){_INSTEAD}."
+        )
+
+
+def _weights_fingerprint(obj, scene, armature) -> str:
+    """The fingerprint Limit Influences and Build Palette store, of the deform groups and faces as they are now.
+
+    The NPZ export computes the same (vblend_addon.provenance): rows of the groups ``armature`` deforms with.
+    """
+    names = deform_group_names(obj, armature)
+    with bridge.DeformInputReader(obj, scene) as reader:
+        return fingerprint_from_rows(
+            reader.group_weight_blocks(names), names, len(obj.data.vertices), bridge.read_face_corners(obj.data)
         )
 
 
@@ -294,9 +307,7 @@ def read_skinned_source(obj, scene, rig: MeshRig, quantize: str) -> SkinnedSourc
     if len(mesh.vertices) >= MAX_VERTEX_ID:
         raise InvalidRigError(f"Mesh '{obj.name}' has {len(mesh.vertices)} vertices; the SKINNED format holds fewer than {MAX_VERTEX_ID}.")
     armature = rig.armatures[0]
-    from .export import current_source  # export.py dispatches here: imported late
-
-    current = current_source(obj, scene, armature)
+    current = _weights_fingerprint(obj, scene, armature)
     _require_current(obj, mesh.get(STREAM_SOURCE), current, "blend stream", "Limit Influences")
     indices, weights, k = _stream_rows(obj, deform.bone_names)
     encoded = _require_levels(obj, weights, k, quantize)
