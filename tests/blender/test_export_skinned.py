@@ -121,18 +121,22 @@ def four_frames(frames: tuple[int, int]) -> list[int]:
     return sorted({int(round(first + (last - first) * t)) for t in (0.2, 0.45, 0.7, 0.95)})
 
 
-def _play(id_block, action) -> None:
-    """Make ``action`` the active one of ``id_block`` (its slot for that block on 4.4+), muting the importer's NLA tracks."""
-    anim = id_block.animation_data or id_block.animation_data_create()
-    # The slot the importer's own NLA strip plays (4.4+), else the one named after the block.
-    strip_slots = [getattr(s, "action_slot", None) for t in anim.nla_tracks for s in t.strips if s.action == action]
+def _play(id_block, name: str) -> None:
+    """Play the imported glTF animation ``name`` on ``id_block`` alone.
+
+    Blender's importer puts each animation on an NLA track named after it (its action is named
+    after it too in 5.0, ``<animation>_<object>`` in 4.2); that strip's action (and slot, 4.4+)
+    becomes the active one, the tracks are muted.
+    """
+    anim = id_block.animation_data
+    strips = [s for t in anim.nla_tracks if t.name.split(".")[0] == name.split(".")[0] for s in t.strips]
+    assert strips, f"no imported animation '{name}' on {id_block.name}"
     for track in anim.nla_tracks:
         track.mute = True
-    anim.action = action
-    if getattr(action, "slots", None) is not None:
-        prefix = "KE" if isinstance(id_block, bpy.types.Key) else "OB"
-        named = [s for s in action.slots if s.identifier == prefix + id_block.name]
-        anim.action_slot = (strip_slots + named + [anim.action_slot])[0]
+    anim.action = strips[0].action
+    slot = getattr(strips[0], "action_slot", None)
+    if slot is not None:
+        anim.action_slot = slot
 
 
 def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
@@ -145,7 +149,6 @@ def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
     rest = np.array([v.co for v in obj.data.vertices], np.float64) @ m[:3, :3].T + m[:3, 3]
     diagonal = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0)))
     before = set(bpy.data.objects)
-    actions = set(bpy.data.actions)
     collections = ("objects", "meshes", "armatures", "actions", "materials", "images", "collections", "shape_keys")
     datablocks = {name: set(getattr(bpy.data, name)) for name in collections}
     scene = bpy.context.scene
@@ -155,17 +158,14 @@ def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
     imported = set(bpy.data.objects) - before
     parts = [o for o in imported if o.type == "MESH" and "_VBLEND_VERTEX" in o.data.attributes]
     assert parts
-    # The importer makes one action per glTF animation (named after it, Blender adds .001), and plays
-    # the first; play the ones named after the original's armature and shape-key actions.
-    new_actions = sorted(set(bpy.data.actions) - actions, key=lambda a: a.name)
-
-    def imported_action(original):
+    # The importer makes one action per glTF animation and plays the first; play the ones named after
+    # the original's armature and shape-key actions.
+    def action_name(original):
         anim = getattr(original, "animation_data", None)
-        if anim is None or anim.action is None:
-            return None
-        return next(a for a in new_actions if a.name.split(".")[0] == anim.action.name.split(".")[0])
+        return None if anim is None or anim.action is None else anim.action.name
 
-    arm_action = imported_action(next(o for o in before if o.type == "ARMATURE" and o in [m.object for m in obj.modifiers if m.type == "ARMATURE"] + [obj.parent]))
+    armatures = [m.object for m in obj.modifiers if m.type == "ARMATURE"] + [obj.parent]
+    arm_action = action_name(next(o for o in before if o.type == "ARMATURE" and o in armatures))
     for armature in (o for o in imported if o.type == "ARMATURE"):
         if arm_action is not None:
             _play(armature, arm_action)
@@ -173,7 +173,7 @@ def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
             armature.animation_data_clear()
             for bone in armature.pose.bones:
                 bone.location, bone.rotation_quaternion, bone.scale = (0, 0, 0), (1, 0, 0, 0), (1, 1, 1)
-    key_action = imported_action(obj.data.shape_keys)
+    key_action = action_name(obj.data.shape_keys)
     for part in parts:
         if key_action is not None and part.data.shape_keys is not None:
             _play(part.data.shape_keys, key_action)
