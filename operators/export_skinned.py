@@ -515,13 +515,40 @@ def _rest_pose_without_action(armature: bpy.types.Object) -> Iterator[None]:
             armature.data.pose_position = "POSE"
 
 
-def _animation_names(obj, armature) -> list[str]:
-    """The glTF animations that play at the scene's frames: the armature's action and the shape keys' action."""
+def _exported_animation_name(owner) -> str | None:
+    """The glTF animation Blender's exporter makes of ``owner``'s active action, or None without one.
+
+    Its rule (io_scene_gltf2, ACTIONS mode; 4.2 to 5.0): an action that is also the one unmuted strip
+    of an NLA track is named after the track (what Blender's glTF importer leaves: track 'Anim_0',
+    action 'Anim_0_Armature' in 4.2), else after the action.
+    """
+    anim = getattr(owner, "animation_data", None)
+    if anim is None or anim.action is None:
+        return None
+    for track in anim.nla_tracks:
+        strips = [strip for strip in track.strips if strip.action is not None and not strip.mute]
+        if len(strips) == 1 and strips[0].action == anim.action:
+            return track.name
+    return anim.action.name
+
+
+def _animation_names(obj, armature, found: list[str]) -> list[str]:
+    """The glTF animations that play at the scene's frames: the armature's action's and the shape keys' action's.
+
+    found : the animations the file has; OutputPathError when one is missing (the check would compare
+            Blender's animation with a still file).
+    """
     names = []
     for owner in (armature, obj.data.shape_keys):
-        anim = getattr(owner, "animation_data", None)
-        if anim is not None and anim.action is not None:
-            names.append(anim.action.name)
+        name = _exported_animation_name(owner)
+        if name is None:
+            continue
+        if name not in found:
+            raise OutputPathError(
+                f"Blender's glTF exporter wrote no animation '{name}' for the action of '{owner.name}' (it wrote "
+                f"{found}); nothing was written."
+            )
+        names.append(name)
     return names
 
 
@@ -534,7 +561,7 @@ def check_skinned(path: str, source: SkinnedSource, scene, rig: MeshRig) -> Chec
     obj = source.obj
     with open(path, "rb") as handle:
         glb = SkinnedGlb(read_glb(handle.read(), f"'{path}'"))
-    names = [n for n in _animation_names(obj, source.armature) if n in glb.animation_names()]
+    names = _animation_names(obj, source.armature, glb.animation_names())
     glb.use_animations(names)
     fps = scene.render.fps / scene.render.fps_base
     world = np.array(obj.matrix_world, np.float64)

@@ -139,9 +139,11 @@ def _play(id_block, name: str) -> None:
         anim.action_slot = slot
 
 
-def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
+def check_reimport(obj, path, frames, tolerance=1e-5, animations=None) -> float:
     """Import the GLB with Blender's importer; its parts, evaluated, match Blender's deformation of ``obj``.
 
+    animations : the glTF animations to play (the export report's ``check.animations``: the armature's,
+                 then the shape keys'); default: named after the original's actions
     Returns the worst error relative to the rest mesh's diagonal; the imported objects are removed again.
     """
     reference = world_positions(obj, frames)
@@ -166,6 +168,10 @@ def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
 
     armatures = [m.object for m in obj.modifiers if m.type == "ARMATURE"] + [obj.parent]
     arm_action = action_name(next(o for o in before if o.type == "ARMATURE" and o in armatures))
+    key_action = action_name(obj.data.shape_keys)
+    if animations is not None:
+        arm_action = animations[0] if arm_action is not None else None
+        key_action = animations[-1] if key_action is not None else None
     for armature in (o for o in imported if o.type == "ARMATURE"):
         if arm_action is not None:
             _play(armature, arm_action)
@@ -173,7 +179,6 @@ def check_reimport(obj, path, frames, tolerance=1e-5) -> float:
             armature.animation_data_clear()
             for bone in armature.pose.bones:
                 bone.location, bone.rotation_quaternion, bone.scale = (0, 0, 0), (1, 0, 0, 0), (1, 1, 1)
-    key_action = action_name(obj.data.shape_keys)
     for part in parts:
         if key_action is not None and part.data.shape_keys is not None:
             _play(part.data.shape_keys, key_action)
@@ -533,7 +538,8 @@ def test_real_rigs_at_three_palettes(vb, empty_scene, tmp_path, rigs_dir, rig):
             path = tmp_path / f"{bpy.path.clean_name(obj.name)}_{size}.glb"
             report = export_skinned(vb, obj, path)
             check_file(vb, obj, path, report, size, exact_stream=not fit)
-            check_reimport(obj, path, four_frames((frames[0], frames[-1])), tolerance=report["check"]["tolerance"])
+            check = report["check"]
+            check_reimport(obj, path, four_frames((frames[0], frames[-1])), check["tolerance"], check["animations"])
             checked += 1
     assert checked == 3 * len(meshes)
 
