@@ -515,21 +515,22 @@ def _rest_pose_without_action(armature: bpy.types.Object) -> Iterator[None]:
             armature.data.pose_position = "POSE"
 
 
-def _exported_animation_name(owner) -> str | None:
-    """The glTF animation Blender's exporter makes of ``owner``'s active action, or None without one.
+def _exported_animation_names(owner) -> list[str]:
+    """The names Blender's glTF exporter may give ``owner``'s active action's animation, likeliest first; [] without one.
 
-    Its rule (io_scene_gltf2, ACTIONS mode; 4.2 to 5.0): an action that is also the one unmuted strip
-    of an NLA track is named after the track (what Blender's glTF importer leaves: track 'Anim_0',
-    action 'Anim_0_Armature' in 4.2), else after the action.
+    ACTIONS mode names it after the action (5.0, measured); 4.2's names an action that is also the one
+    unmuted strip of an NLA track after the track (io_scene_gltf2 gather_action: what Blender's glTF
+    importer leaves, track 'Anim_0' holding action 'Anim_0_Armature').
     """
     anim = getattr(owner, "animation_data", None)
     if anim is None or anim.action is None:
-        return None
+        return []
+    names = [anim.action.name]
     for track in anim.nla_tracks:
         strips = [strip for strip in track.strips if strip.action is not None and not strip.mute]
-        if len(strips) == 1 and strips[0].action == anim.action:
-            return track.name
-    return anim.action.name
+        if len(strips) == 1 and strips[0].action == anim.action and track.name not in names:
+            names.append(track.name)
+    return names
 
 
 def _animation_names(obj, armature, found: list[str]) -> list[str]:
@@ -540,15 +541,16 @@ def _animation_names(obj, armature, found: list[str]) -> list[str]:
     """
     names = []
     for owner in (armature, obj.data.shape_keys):
-        name = _exported_animation_name(owner)
-        if name is None:
+        candidates = _exported_animation_names(owner)
+        if not candidates:
             continue
-        if name not in found:
+        present = [name for name in candidates if name in found]
+        if not present:
             raise OutputPathError(
-                f"Blender's glTF exporter wrote no animation '{name}' for the action of '{owner.name}' (it wrote "
-                f"{found}); nothing was written."
+                f"Blender's glTF exporter wrote no animation '{candidates[0]}' for the action of '{owner.name}' "
+                f"(it wrote {found}); nothing was written."
             )
-        names.append(name)
+        names.append(present[0])
     return names
 
 

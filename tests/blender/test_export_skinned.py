@@ -379,6 +379,23 @@ def test_an_armature_without_action_is_checked_in_its_rest_pose(vb, empty_scene,
     check_reimport(obj, path, [7])
 
 
+def test_an_action_on_an_nla_track_too(vb, empty_scene, tmp_path):
+    """An action that is also an NLA track's one strip: 5.0's exporter names the animation after the action,
+    4.2's after the track (what its glTF importer leaves: the real-rig test on 4.2); the check plays it."""
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    track = arm.animation_data.nla_tracks.new()
+    track.name = "Walk"
+    track.strips.new("Walk", 1, arm.animation_data.action)
+    track.mute = True
+    path = tmp_path / "tube.glb"
+    report = export_skinned(vb, obj, path)
+    document, _binary = read_glb(path)
+    (animation,) = document["animations"]
+    assert animation["name"] in (arm.animation_data.action.name, "Walk")
+    assert report["check"]["animations"] == [animation["name"]] and report["check"]["max_error_relative"] <= 1e-5
+
+
 # Refusals ---------------------------------------------------------------------------------------------------
 
 
