@@ -203,6 +203,22 @@ def _require_levels(obj, weights: np.ndarray, k: int, quantize: str) -> np.ndarr
     return encoded
 
 
+def _four_slots(bones: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(E, 4) int64 bones and (E, 4) float64 weights: each row's weighted slots, strongest first.
+
+    bones, weights : (E, K) as read (K may exceed 4 where a vertex is also in groups with weight 0)
+    """
+    order = np.argsort(-weights, axis=1, kind="stable")
+    bones = np.take_along_axis(bones, order, axis=1).astype(np.int64)
+    weights = np.take_along_axis(weights, order, axis=1).astype(np.float64)
+    if weights.shape[1] > 4 and (weights[:, 4:] != 0).any():
+        raise AssertionError("a fitted vertex has more than 4 influences")
+    out_bones, out_weights = np.zeros((len(bones), 4), np.int64), np.zeros((len(bones), 4))
+    k = min(4, weights.shape[1])
+    out_bones[:, :k], out_weights[:, :k] = bones[:, :k], weights[:, :k]
+    return out_bones, out_weights
+
+
 def _slots(remap_rows: np.ndarray, bones: np.ndarray, encoded: np.ndarray) -> np.ndarray:
     """(E, 4) uint8 subset-local slots; 0 where the weight is 0 (glTF's rule for unused influences)."""
     slots = np.take_along_axis(remap_rows, bones, axis=1)
@@ -270,16 +286,17 @@ def _palette_draw_calls(obj, rig: MeshRig, indices, encoded, quantize):
     meter = None
     if changed.any():
         # Fitted copies: the subset's own weights, at the stream's levels.
-        k = fitted.bone_indices.shape[1]
-        fitted_bones = np.zeros((int(changed.sum()), 4), np.int64)
-        fitted_bones[:, :k] = fitted.bone_indices[changed]
-        fitted_encoded = encode_weights(fitted.weights[changed].astype(np.float64), quantize)
+        fitted_bones, fitted_w = _four_slots(fitted.bone_indices[changed], fitted.weights[changed])
+        fitted_encoded = encode_weights(fitted_w, quantize)
         row_bones[changed], row_encoded[changed] = fitted_bones, fitted_encoded
         # What the file carries, for Fit Faces' error: the partition with the written weights.
+        # Each written weight goes back to its bone's column (the meter compares column by column).
         levels = QUANTIZE_LEVELS[quantize] or 1
+        columns = fitted.bone_indices[changed]
+        same_bone = (columns[:, :, None] == fitted_bones[:, None, :]) & (fitted.weights[changed][:, :, None] > 0)
         written_w = fitted.weights.copy()
-        written_w[changed] = (fitted_encoded[:, :k] / levels).astype(np.float32)
-        written = dataclasses.replace(part, vertex_influences=Influences(fitted.bone_indices, written_w))
+        written_w[changed] = (same_bone * (fitted_encoded / levels)[:, None, :]).sum(axis=2)
+        written = dataclasses.replace(part, vertex_influences=Influences(fitted.bone_indices, written_w.astype(np.float32)))
         meter = FittingErrorMeter(influences, written, bounding_diagonal(bridge.read_positions(mesh)))
     calls = DrawCalls(
         palettes=palettes,

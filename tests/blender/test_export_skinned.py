@@ -258,6 +258,18 @@ def test_fit_faces_writes_each_subsets_fitted_weights(vb, empty_scene, tmp_path)
     check_reimport(obj, path, four_frames((1, 24)), tolerance=check["tolerance"])
 
 
+def test_fit_faces_on_a_rig_of_three_influences(vb, empty_scene, tmp_path):
+    """Three weights per vertex at most (the influences' width is 3, not 4), fitted into palettes of 2."""
+    obj, _arm = tube(vb, empty_scene, influences=3)
+    limit(obj)
+    palette(obj, "D3D8_NONINDEXED_2", fit_faces=True)
+    path = tmp_path / "tube.glb"
+    report = export_skinned(vb, obj, path)
+    assert report["fitted_faces"] > 0 and max(report["joints_per_skin"]) <= 2
+    check_file(vb, obj, path, report, 2, exact_stream=False)
+    check_reimport(obj, path, four_frames((1, 24)), tolerance=report["check"]["tolerance"])
+
+
 def test_shape_keys_stay_morph_targets_on_every_part(vb, empty_scene, tmp_path):
     obj, _arm = tube(vb, empty_scene)
     obj.shape_key_add(name="Basis")
