@@ -381,6 +381,24 @@ def _temporary_copy(obj: bpy.types.Object, scene: bpy.types.Scene, face_subset: 
                 bpy.data.batch_remove([key])
 
 
+def _disabled_collections(obj: bpy.types.Object, scene: bpy.types.Scene) -> list[str]:
+    """The collections holding ``obj`` (or holding those) that are disabled in viewports (the exporter skips them).
+
+    Measured: an armature there gave a file without a skinned mesh; hidden in the view layer it is exported.
+    """
+    parents = {}
+    for collection in (scene.collection, *scene.collection.children_recursive):
+        for child in collection.children:
+            parents.setdefault(child, collection)
+    found = []
+    for collection in obj.users_collection:
+        while collection is not None:
+            if collection.hide_viewport and collection.name not in found:
+                found.append(collection.name)
+            collection = parents.get(collection)
+    return found
+
+
 @contextmanager
 def _only_these_selected(context, objects: list[bpy.types.Object]) -> Iterator[None]:
     """Select just ``objects``, visible and selectable (the exporter skips others); put everything back afterwards."""
@@ -397,6 +415,14 @@ def _only_these_selected(context, objects: list[bpy.types.Object]) -> Iterator[N
             o.hide_select = False
             o.select_set(True)
         view_layer.objects.active = objects[0]
+        for o in objects:
+            disabled = _disabled_collections(o, context.scene)
+            if disabled:
+                raise InvalidRigError(
+                    f"Object '{o.name}' is in a collection that is disabled in viewports "
+                    f"({', '.join(repr(name) for name in disabled)}), and Blender's glTF exporter leaves it out: "
+                    "enable the collection in viewports before exporting SKINNED."
+                )
         yield
     finally:
         for o, hidden, hide_viewport, hide_select in flags:

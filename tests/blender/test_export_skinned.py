@@ -520,6 +520,24 @@ def test_refuses_an_armature_in_rest_position(vb, empty_scene, tmp_path):
     assert "is in Rest Position" in _refused(obj, tmp_path / "t.glb")
 
 
+def test_refuses_an_armature_in_a_collection_disabled_in_viewports(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    rigs = bpy.data.collections.new("Rigs")
+    empty_scene.collection.children.link(rigs)
+    rigs.objects.link(arm)
+    empty_scene.collection.objects.unlink(arm)
+    rigs.hide_viewport = True
+    objects = len(bpy.data.objects)
+    message = _refused(obj, tmp_path / "t.glb")
+    assert f"Object '{arm.name}' is in a collection that is disabled in viewports ('Rigs')" in message
+    assert len(bpy.data.objects) == objects and list(tmp_path.iterdir()) == []
+    # Hidden in the view layer (the eye, not the screen): the exporter takes it.
+    rigs.hide_viewport = False
+    bpy.context.view_layer.layer_collection.children["Rigs"].hide_viewport = True
+    assert export_skinned(vb, obj, tmp_path / "t.glb")["check"]["max_error_relative"] <= 1e-5
+
+
 def test_never_over_an_existing_file_unless_asked(vb, empty_scene, tmp_path):
     obj, _arm = tube(vb, empty_scene)
     limit(obj)
