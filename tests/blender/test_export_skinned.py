@@ -75,6 +75,7 @@ def check_file(vb, obj, path, report, palette_size, quantize="UNORM8", exact_str
     """What the issue's Done-when asks of one SKINNED file, except the re-import (`check_reimport`)."""
     validated = validate(path)
     assert validated["issues"]["numErrors"] == 0, error_messages(validated)
+    assert validated["issues"]["numWarnings"] == 0, validated["issues"]["messages"]
     about_stream = [m for m in validated["issues"]["messages"] if any(c in m["code"] for c in _STREAM_CODES)]
     assert about_stream == []
     document, binary = read_glb(path)
