@@ -157,24 +157,27 @@ def _require_current(obj, stored, current: str, what: str, operator: str) -> Non
         )
 
 
-def _stream_rows(obj, bone_names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, int]:
-    """The capped stream: (V, 4) int64 indices into ``bone_names``, (V, 4) float64 weights (the last made explicit), K."""
+def _stream_rows(obj, deform) -> tuple[np.ndarray, np.ndarray, int]:
+    """The capped stream: (V, 4) int64 indices into ``deform.bone_names``, (V, 4) float64 weights (the last made explicit), K.
+
+    Over 256 bones Limit writes no packed 8-bit indices; the capped vertex groups (the same weights,
+    the fingerprint says) give each vertex's bones then, strongest first.
+    """
     mesh = obj.data
+    bone_names = deform.bone_names
     stream_bones = [str(name) for name in mesh[STREAM_BONES]]
-    if STREAM_INDICES not in mesh.attributes:
-        raise InvalidRigError(
-            f"Mesh '{obj.name}': its blend stream has no 8-bit indices ({len(stream_bones)} bones, more than 256): "
-            "run Build Palette so each draw call indexes at most 256 bones, then Limit Influences again."
-        )
     missing = [name for name in stream_bones if name not in bone_names]
     if missing:
         raise InvalidRigError(
             f"Mesh '{obj.name}': its blend stream names bone '{missing[0]}', which no longer deforms it; "
             "run Limit Influences again."
         )
+    k = int(mesh[STREAM_MAX_INFLUENCES])
+    if STREAM_INDICES not in mesh.attributes:
+        indices, weights = _four_slots(deform.influences.bone_indices, deform.influences.weights)
+        return indices, weights, k
     position = {name: i for i, name in enumerate(bone_names)}
     to_bones = np.array([position[name] for name in stream_bones], np.int64)
-    k = int(mesh[STREAM_MAX_INFLUENCES])
     packed = bridge.read_point_attribute(mesh, STREAM_INDICES, np.int32).view(np.uint32)
     indices = np.zeros((len(packed), 4), np.int64)
     indices[:, :k] = to_bones[unpack_d3dcolor_indices(packed)[:, :k]]
@@ -326,7 +329,7 @@ def read_skinned_source(obj, scene, rig: MeshRig, quantize: str) -> SkinnedSourc
     armature = rig.armatures[0]
     current = _weights_fingerprint(obj, scene, armature)
     _require_current(obj, mesh.get(STREAM_SOURCE), current, "blend stream", "Limit Influences")
-    indices, weights, k = _stream_rows(obj, deform.bone_names)
+    indices, weights, k = _stream_rows(obj, deform)
     encoded = _require_levels(obj, weights, k, quantize)
     has_palette = PALETTES_PROPERTY in mesh and PALETTE_SUBSET_ATTRIBUTE in mesh.attributes
     if has_palette:

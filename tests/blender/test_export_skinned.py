@@ -271,6 +271,20 @@ def test_fit_faces_on_a_rig_of_three_influences(vb, empty_scene, tmp_path):
     check_reimport(obj, path, four_frames((1, 24)), tolerance=report["check"]["tolerance"])
 
 
+def test_more_than_256_bones_split_by_the_palette(vb, empty_scene, tmp_path):
+    """Limit writes no 8-bit indices over 256 bones: the capped groups give the bones; one draw call is refused."""
+    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=300, max_influences=5, rings=60, falloff=1.0)
+    limit(obj)
+    assert "vblend_blend_indices" not in obj.data.attributes
+    with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="300 deform bones, more than the 256"):
+        export_skinned(vb, obj, tmp_path / "one.glb")
+    palette(obj, "GLES2_WEBGL1")
+    path = tmp_path / "split.glb"
+    report = export_skinned(vb, obj, path)
+    assert report["draw_calls"] > 1 and max(report["joints_per_skin"]) <= 39
+    check_file(vb, obj, path, report, 39, exact_stream=False)
+
+
 def test_shape_keys_stay_morph_targets_on_every_part(vb, empty_scene, tmp_path):
     obj, _arm = tube(vb, empty_scene)
     obj.shape_key_add(name="Basis")
