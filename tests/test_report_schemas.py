@@ -1,4 +1,8 @@
-"""The schema check of every report the tests write (tests/report_schemas.py) can fail a run, and passes a good one."""
+"""The schema check of every report the tests write (tests/report_schemas.py) can fail a run, and passes a good one.
+
+It needs jsonschema (a pin of the test harness), so it sits beside report_schemas.py and not in
+tests/engine, which runs with numpy, pytest and hypothesis alone.
+"""
 
 import json
 import subprocess
@@ -9,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-TESTS_DIR = Path(__file__).resolve().parents[1]
+TESTS_DIR = Path(__file__).resolve().parent
 sys.path.insert(0, str(TESTS_DIR))
 from report_schemas import ReportSchemaError, schema_names, validate_report  # noqa: E402
 
