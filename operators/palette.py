@@ -45,14 +45,14 @@ from ..vblend_addon.palette import (
     PaletteReport,
     face_bone_counts,
     partition_palette,
+    require_drawn_influences_fit,
     subset_colors,
 )
 from ..vblend_addon.profiles import (
     CUSTOM_ID,
     HardwareProfile,
-    custom_profile,
     effective_palette_size,
-    get_profile,
+    resolve_profile,
 )
 from ..vblend_addon.provenance import fingerprint_from_influences
 from . import bridge, compat, verbs
@@ -139,45 +139,6 @@ class PalettePlan:
         )
 
 
-def resolve_profile(profile_id: str, palette_size: int, max_influences: int) -> HardwareProfile:
-    """The profile, with the user's numbers for CUSTOM (0 = not given)."""
-    profile = get_profile(profile_id)
-    if profile.id == CUSTOM_ID:
-        if palette_size <= 0:
-            raise InvalidRigError(f"Profile {CUSTOM_ID} needs a palette size (1..256).")
-        return custom_profile(palette_size, max_influences or 4)
-    if palette_size:
-        # Refused by the engine: a fixed profile's palette is the hardware's.
-        effective_palette_size(profile, False, palette_size)
-    if max_influences and max_influences != profile.max_influences:
-        raise InvalidRigError(
-            f"Profile {profile.id} blends {profile.max_influences} influences per vertex; "
-            f"use {CUSTOM_ID} for {max_influences}."
-        )
-    return profile
-
-
-def _check_vertex_influences(
-    obj, influences: Influences, corner_verts: np.ndarray, bone_names, profile: HardwareProfile, fit_faces: bool
-) -> None:
-    """Refuse drawn vertices with more influences than the profile blends (see the module docstring)."""
-    if fit_faces and not profile.indexed:
-        return
-    counts = influences.counts()
-    drawn = np.zeros(influences.vertex_count, bool)
-    drawn[corner_verts] = True
-    over = np.flatnonzero(drawn & (counts > profile.max_influences))
-    if over.size:
-        v = int(over[0])
-        names = [bone_names[b] for b, x in zip(influences.bone_indices[v], influences.weights[v], strict=True) if x]
-        fit_hint = " (or Fit Faces, which reduces them inside each face)" if not profile.indexed else ""
-        raise InvalidRigError(
-            f"Mesh '{obj.name}': vertex {v} has {int(counts[v])} bone influences ({', '.join(names)}) but "
-            f"profile {profile.id} blends at most {profile.max_influences} per vertex ({over.size} vertices in all); "
-            f"cap them first with Limit Influences (vblend.limit_influences){fit_hint}."
-        )
-
-
 def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition, frames: list[int], scene) -> FittingError:
     """Fit Faces' error over the frames (`FittingErrorMeter`): Blender gives each frame's positions and pose.
 
@@ -258,7 +219,7 @@ def plan_palette_steps(
         # first slot as its strongest bone, so the slots are sorted here.
         influences = Influences(*sort_slots(mod.influences.bone_indices, mod.influences.weights))
         face_starts, corner_verts = bridge.read_face_corners(obj.data)
-        _check_vertex_influences(obj, influences, corner_verts, bone_names, profile, fit_faces)
+        require_drawn_influences_fit(obj.name, influences, corner_verts, bone_names, profile, fit_faces)
         try:
             # The engine alone: on a worker thread in the modal path.
             part = yield Offload(

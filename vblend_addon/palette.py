@@ -71,6 +71,7 @@ from .skinning import normalized_blend_weights, skin_linear
 __all__ = [
     "PalettePartition",
     "face_bone_counts",
+    "require_drawn_influences_fit",
     "partition_palette",
     "skin_by_subset",
     "FittingErrorMeter",
@@ -241,6 +242,40 @@ def face_bone_counts(face_starts: np.ndarray, corner_verts: np.ndarray, influenc
     sentinel = int(idx.max(initial=-1)) + 1
     vertex_bones = np.where((idx >= 0) & (w != 0), idx, sentinel).astype(np.int32)
     return _face_bone_rows(face_starts, corner_verts, vertex_bones, sentinel)[1]
+
+
+def require_drawn_influences_fit(
+    mesh_name: str,
+    influences: Influences,
+    corner_verts: np.ndarray,
+    bone_names: Sequence[str],
+    profile: HardwareProfile,
+    fit_faces: bool,
+) -> None:
+    """InvalidRigError naming the first vertex a face uses with more influences than ``profile`` blends.
+
+    Vertices no face uses are not drawn, so they are not counted. With ``fit_faces`` on a
+    non-indexed profile nothing is refused: fitting reduces those vertices inside each face.
+
+    influences   : (V, K) bone indices and weights
+    corner_verts : (C,) int, the vertex of each corner
+    bone_names   : each bone index's name, for the message
+    """
+    if fit_faces and not profile.indexed:
+        return
+    counts = influences.counts()
+    drawn = np.zeros(influences.vertex_count, bool)
+    drawn[corner_verts] = True
+    over = np.flatnonzero(drawn & (counts > profile.max_influences))
+    if over.size:
+        v = int(over[0])
+        names = [bone_names[b] for b, x in zip(influences.bone_indices[v], influences.weights[v], strict=True) if x]
+        fit_hint = " (or Fit Faces, which reduces them inside each face)" if not profile.indexed else ""
+        raise InvalidRigError(
+            f"Mesh '{mesh_name}': vertex {v} has {int(counts[v])} bone influences ({', '.join(names)}) but "
+            f"profile {profile.id} blends at most {profile.max_influences} per vertex ({over.size} vertices in all); "
+            f"cap them first with Limit Influences (vblend.limit_influences){fit_hint}."
+        )
 
 
 def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

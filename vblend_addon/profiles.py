@@ -37,6 +37,7 @@ __all__ = [
     "get_profile",
     "effective_palette_size",
     "custom_profile",
+    "resolve_profile",
 ]
 
 CUSTOM_ID = "CUSTOM"
@@ -234,3 +235,25 @@ def effective_palette_size(profile: HardwareProfile, blend_normals: bool, custom
         # Fixed-function indexed blending spends a second matrix per bone on normals.
         size = max(size // 2, 1)
     return size
+
+
+def resolve_profile(profile_id: str, palette_size: int, max_influences: int) -> HardwareProfile:
+    """The profile the user's settings name, with the user's numbers for CUSTOM (0 = not given).
+
+    palette_size   : required for CUSTOM (1..256); refused for a fixed profile, whose palette is the hardware's
+    max_influences : CUSTOM's influences per vertex (4 when 0); for a fixed profile, refused unless its own
+    """
+    profile = get_profile(profile_id)
+    if profile.id == CUSTOM_ID:
+        if palette_size <= 0:
+            raise InvalidRigError(f"Profile {CUSTOM_ID} needs a palette size (1..256).")
+        return custom_profile(palette_size, max_influences or 4)
+    if palette_size:
+        # Refused by `effective_palette_size`: a fixed profile's palette is the hardware's.
+        effective_palette_size(profile, False, palette_size)
+    if max_influences and max_influences != profile.max_influences:
+        raise InvalidRigError(
+            f"Profile {profile.id} blends {profile.max_influences} influences per vertex; "
+            f"use {CUSTOM_ID} for {max_influences}."
+        )
+    return profile
