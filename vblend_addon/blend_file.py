@@ -17,15 +17,18 @@ from the file header: the legacy 12-byte header with 24-byte headers
 Every weight block is checked against its vertex (block code, struct, count,
 and the address the vertex points at): anything unexpected raises
 `BlendFileLayoutError`, so the caller can take another route.
+`read_blend_header` reads the file header alone (also what the command line
+reads a file's Blender version with).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BlendFileLayoutError", "DeformWeights", "read_deform_weights"]
+__all__ = ["BlendFileLayoutError", "BlendHeader", "DeformWeights", "read_blend_header", "read_deform_weights"]
 
 
 _DATA = np.uint64(int.from_bytes(b"DATA", "little"))
@@ -58,6 +61,42 @@ class DeformWeights:
 
 
 @dataclass(frozen=True)
+class BlendHeader:
+    """What the first bytes of an uncompressed .blend file say.
+
+    Two forms: the legacy 12 bytes ``BLENDER-v279`` (pointer size ``-`` 8 or ``_`` 4, endianness
+    ``v`` little or ``V`` big, 3 version digits; block headers SmallBHead8 or BHead4), and from
+    5.0 ``BLENDER17-01v0500`` (the header's size, ``-`` for 8-byte pointers, the block header
+    format, endianness, 4 version digits; 17 with format 01 is LargeBHead8).
+    """
+
+    size: int  # bytes before the first block: 12 for the legacy form, else the number it gives (17)
+    block_format: int | None  # None for the legacy form, else its number (1: LargeBHead8)
+    pointer_size: int  # 4 or 8
+    little_endian: bool
+    version: int  # Blender's major * 100 + minor: 279, 500
+
+
+# The two forms of the file header (BlendHeader says what each part means).
+_LEGACY_HEADER = re.compile(rb"BLENDER([-_])([vV])([0-9]{3})")
+_HEADER = re.compile(rb"BLENDER([0-9]{2})-([0-9]{2})([vV])([0-9]{4})")
+
+
+def read_blend_header(head: bytes) -> BlendHeader:
+    """The file header at the start of ``head`` (17 bytes are enough); BlendFileLayoutError if there is none."""
+    head = bytes(head[:17])
+    if match := _LEGACY_HEADER.match(head):
+        pointer, endian, version = match.groups()
+        return BlendHeader(12, None, 8 if pointer == b"-" else 4, endian == b"v", int(version))
+    if match := _HEADER.match(head):
+        size, block_format, endian, version = match.groups()
+        return BlendHeader(int(size), int(block_format), 8, endian == b"v", int(version))
+    if not head.startswith(b"BLENDER"):
+        raise BlendFileLayoutError("not an uncompressed .blend file")
+    raise BlendFileLayoutError(f"unknown file header {head!r}")
+
+
+@dataclass(frozen=True)
 class _Layout:
     header_size: int
     large: bool  # LargeBHead8: code, SDNAnr, old, len (int64), nr (int64)
@@ -65,16 +104,14 @@ class _Layout:
 
 def _layout(data: np.ndarray) -> tuple[_Layout, int]:
     """(block header layout, offset of the first block) from the file header."""
-    head = bytes(data[:17])
-    if not head.startswith(b"BLENDER"):
-        raise BlendFileLayoutError("not an uncompressed .blend file")
-    if head[7:8] in (b"-", b"_"):
-        if head[7:8] != b"-" or head[8:9] != b"v":
-            raise BlendFileLayoutError("only little-endian files with 8-byte pointers are read")
-        return _Layout(24, False), 12
-    if head[7:9] == b"17" and head[9:12] == b"-01" and head[12:13] == b"v":
-        return _Layout(32, True), 17
-    raise BlendFileLayoutError(f"unknown file header {head!r}")
+    header = read_blend_header(bytes(data[:17]))
+    if header.pointer_size != 8 or not header.little_endian:
+        raise BlendFileLayoutError("only little-endian files with 8-byte pointers are read")
+    if header.block_format is None:
+        return _Layout(24, False), header.size
+    if (header.size, header.block_format) == (17, 1):
+        return _Layout(32, True), header.size
+    raise BlendFileLayoutError(f"unknown file header {bytes(data[:17])!r}")
 
 
 def _header(data: np.ndarray, at: int, layout: _Layout) -> tuple[bytes, int, int, int, int]:

@@ -15,6 +15,7 @@ import struct
 
 import bpy
 
+from ...vblend_addon.blend_file import BlendFileLayoutError, read_blend_header
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from .. import files
 from ..common import stderr_kept_on_success, traceback_error_line
@@ -271,9 +272,10 @@ def blend_file_version(path: str) -> int | None:
                 data = handle.read(32)
     except (OSError, EOFError, ValueError):
         return None
-    # "BLENDER-v279" (pointer size, endianness, 3 digits) or "BLENDER17-01v0500" (as _blendfile_header reads them).
-    match = re.match(rb"BLENDER(?:[-_][vV]([0-9]{3})|[0-9]{2}-[0-9]{2}[vV]([0-9]{4}))", data)
-    return int(match.group(1) or match.group(2)) if match else None
+    try:
+        return read_blend_header(data).version
+    except BlendFileLayoutError:
+        return None
 
 
 def require_save_version(path: str, upgrade: bool = False) -> None:
