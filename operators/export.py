@@ -27,9 +27,10 @@ from dataclasses import dataclass
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
+from ..vblend_addon.budgets import PrimitiveCounts, morph_budget, require_max_targets
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
@@ -71,6 +72,16 @@ __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "expo
 
 # SKINNED: operators/export_skinned.py (a skinned glTF split by palette; no bake needed).
 FORMATS = {"GLB": ".glb", "NPZ": ".npz", "SKINNED": ".glb"}
+
+# The operator's Max Targets and the CLI's --max-targets (GLB): refuse instead of warning (vblend_addon/budgets.py).
+MAX_TARGETS = {
+    "name": "Max Targets",
+    "description": "GLB: refuse to write a file with more morph targets than this (0: no maximum; the report warns "
+    "past the engine limits either way)",
+    "default": 0,
+    "min": 0,
+    "max": 1_000_000,
+}
 
 
 def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
@@ -460,6 +471,21 @@ def _check_glb(path: str, obj: bpy.types.Object, baked_names: list[str], expecte
     )
 
 
+def glb_budget(path: str) -> dict:
+    """The morph-target budget of the GLB at ``path`` (vblend_addon/budgets.py), from its JSON chunk's own counts."""
+    document = _glb_document(path)
+    accessors = document.get("accessors", [])
+    counts = []
+    for m, mesh in enumerate(document.get("meshes", [])):
+        for p, primitive in enumerate(mesh.get("primitives", [])):
+            targets = primitive.get("targets", [])
+            position = primitive.get("attributes", {}).get("POSITION")
+            vertices = accessors[position]["count"] if position is not None else 0
+            attributes = tuple(sorted(set().union(*targets))) if targets else ()
+            counts.append(PrimitiveCounts(m, p, vertices, len(targets), attributes))
+    return morph_budget(counts)
+
+
 def exporter_reason(error: RuntimeError) -> str:
     """The exporter's own error without its Python traceback (Blender printed that already): its last line."""
     text = str(error).strip()
@@ -491,10 +517,13 @@ def _gltf_export(filepath: str) -> set[str]:
     ))
 
 
-def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -> tuple[str, int, int]:
+def export_glb(
+    context, obj: bpy.types.Object, filepath: str, overwrite: bool, max_targets: int = 0
+) -> tuple[str, int, int]:
     """Write the GLB: exported to a temporary file beside the target, checked, then renamed (operators/files.py).
 
-    A failed export or check leaves the previous file as it was. Returns (path, frames, vertices).
+    A failed export or check leaves the previous file as it was; more morph targets than
+    ``max_targets`` (0: no maximum) are refused before the exporter runs. Returns (path, frames, vertices).
     """
     target = check_output_path(filepath, "GLB", overwrite)
     keys = _require_bake(obj)
@@ -524,6 +553,7 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
         )
     baked_names = [block.name for _frame, block in keys]
     expected = exported_key_names(obj)
+    require_max_targets(obj.name, len(expected), max_targets)
     scene = context.scene
 
     def produce(temp: str) -> None:
@@ -587,6 +617,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
     quantize: EnumProperty(
         **QUANTIZE, description="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)"
     )
+    max_targets: IntProperty(**MAX_TARGETS)
     overwrite: BoolProperty(
         name="Overwrite",
         default=False,
@@ -614,7 +645,8 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         def work():
             obj = context.active_object
             report = apply_export(plan_export(obj, context.scene, self))
-            self.report({"WARNING"} if report.get("rest_varies_by") else {"INFO"}, ui_message(_summary(obj, report)))
+            warned = report.get("rest_varies_by") or report.get("warnings")
+            self.report({"WARNING"} if warned else {"INFO"}, ui_message(_summary(obj, report)))
             return {"FINISHED"}
 
         return guarded(self, work)
@@ -630,12 +662,16 @@ class ExportPlan:
     format: str
     overwrite: bool
     quantize: str = "NONE"
+    max_targets: int = 0
 
 
 def plan_export(obj, scene, values) -> ExportPlan:
     """Check the target (values: filepath, format, overwrite); the frames are checked by the export itself."""
     target = check_output_path(values.filepath, values.format, values.overwrite)
-    return ExportPlan(obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"))
+    return ExportPlan(
+        obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"),
+        int(getattr(values, "max_targets", 0)),
+    )
 
 
 def apply_export(plan: ExportPlan) -> dict:
@@ -645,7 +681,11 @@ def apply_export(plan: ExportPlan) -> dict:
         return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
     rest = {}
     if plan.format == "GLB":
-        path, frames, vertices = export_glb(bpy.context, plan.obj, plan.filepath, plan.overwrite)
+        path, frames, vertices = export_glb(bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.max_targets)
+        budget = glb_budget(path)
+        rest = {"budget": {k: v for k, v in budget.items() if k != "warnings"}}
+        if budget["warnings"]:
+            rest["warnings"] = budget["warnings"]
     else:
         path, frames, vertices, rest = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite)
     report = {"output": path, "format": plan.format, "bytes": os.path.getsize(path), "frames": frames, "vertices": vertices}
@@ -666,6 +706,11 @@ def _summary(obj, report: dict) -> str:
             f"; {', '.join(report['rest_varies_by'])} moved the armature's input differently per frame, so no "
             "single rest reproduces the frames: rest_positions is the Basis"
         )
+    if "budget" in report:
+        budget = report["budget"]
+        text += f"; {budget['morph_targets']} morph targets, about {budget['gpu_bytes'] / 1e6:.1f} MB of GPU memory in three.js"
+    if report.get("warnings"):
+        text += "; over engine limits: " + ", ".join(w.split(":", 1)[0] for w in report["warnings"])
     return text + "."
 
 
@@ -710,6 +755,8 @@ verbs.declare(
             verbs.enum_option(
                 "--quantize", QUANTIZE, "SKINNED: the WEIGHTS_0 encoding, which must be the blend stream's own"
             ),
+            verbs.int_option("--max-targets", MAX_TARGETS, "GLB: refuse (nothing written) a file with more than N morph "
+                             "targets instead of warning (0: no maximum)"),
             verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),
         ),
         plan=plan_export,

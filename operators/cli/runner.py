@@ -148,6 +148,8 @@ def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:
                 entry.update(verb.passed(report, variant) if verb.passed else {"passed": True})
                 entries.append(entry)
                 say(verb.summary(plan, report) if verb.summary else f"{verb.cli} done on '{obj.name}'")
+                for warning in report.get("warnings", ()):  # engine limits the export breaks (vblend_addon/budgets.py)
+                    say(f"vblend: warning: '{obj.name}': {warning}", error=True)
         if not all(entry["passed"] for entry in entries):
             step.update(status="failed", exit_code=EXIT_FAILED)
     except VBlendError as error:

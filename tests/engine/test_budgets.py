@@ -1,0 +1,70 @@
+"""vblend_addon/budgets.py: the morph-target budget of a GLB and the engine limits, on plain counts."""
+
+from __future__ import annotations
+
+import pytest
+
+from vblend_addon.budgets import LIMITS, PrimitiveCounts, morph_budget, require_max_targets
+from vblend_addon.errors import InvalidRigError
+
+BOTH = ("NORMAL", "POSITION")
+
+
+def broken(budget: dict) -> list[str]:
+    return [limit["name"] for limit in budget["limits"] if not limit["passed"]]
+
+
+@pytest.mark.parametrize(
+    ("targets", "attributes", "expected"),
+    [
+        (8, ("POSITION",), []),
+        (9, ("POSITION",), ["gltf_morphed_attributes"]),
+        (4, BOTH, []),
+        (5, BOTH, ["gltf_morphed_attributes"]),
+        (241, BOTH, ["gltf_morphed_attributes"]),
+        (242, BOTH, ["gltf_morphed_attributes", "threejs_mobile_targets"]),
+        (256, BOTH, ["gltf_morphed_attributes", "threejs_mobile_targets"]),
+        (257, BOTH, ["gltf_morphed_attributes", "threejs_mobile_targets", "gles3_array_layers"]),
+    ],
+)
+def test_each_limit_breaks_exactly_past_its_maximum(targets, attributes, expected):
+    budget = morph_budget([PrimitiveCounts(0, 0, 10, targets, attributes)])
+    assert broken(budget) == expected
+    assert [w.split(":", 1)[0] for w in budget["warnings"]] == expected
+
+
+def test_bytes_and_gpu_memory_follow_the_reference_numbers():
+    # The issue's character: 34,159 vertices, 838 targets of POSITION only -> 458 MB in three.js (16 B per texel).
+    budget = morph_budget([PrimitiveCounts(0, 0, 34159, 838, ("POSITION",))])
+    assert budget["gpu_bytes"] == 34159 * 838 * 16
+    assert round(budget["gpu_bytes"] / 1e6) == 458
+    assert budget["morph_bytes"] == 34159 * 838 * 12
+    two = morph_budget([PrimitiveCounts(0, 0, 100, 3, BOTH), PrimitiveCounts(0, 1, 50, 3, BOTH)])
+    assert two["gpu_bytes"] == (100 + 50) * 3 * 2 * 16
+    assert two["morph_targets"] == 3
+    assert [row["morphed_attributes"] for row in two["primitives"]] == [6, 6]
+
+
+def test_the_warning_names_the_limit_the_value_and_its_source():
+    (warning,) = morph_budget([PrimitiveCounts(0, 0, 1, 242, ("POSITION",))])["warnings"][1:]
+    assert warning.startswith("threejs_mobile_targets: 242 targets on one primitive, over 241")
+    assert "three.js #24545" in warning
+
+
+def test_limits_are_data_with_sources():
+    assert {limit.name: limit.maximum for limit in LIMITS} == {
+        "gltf_morphed_attributes": 8, "threejs_mobile_targets": 241, "gles3_array_layers": 256,
+    }
+    assert all(limit.source for limit in LIMITS)
+
+
+def test_no_mesh_breaks_nothing():
+    budget = morph_budget([])
+    assert budget["morph_targets"] == 0 and budget["warnings"] == [] and all(limit["passed"] for limit in budget["limits"])
+
+
+def test_max_targets_refuses_past_the_maximum_only():
+    require_max_targets("Tube", 10, 10)
+    require_max_targets("Tube", 10_000, 0)  # 0: no maximum
+    with pytest.raises(InvalidRigError, match=r"'Tube'.*11 morph targets, more than --max-targets 10"):
+        require_max_targets("Tube", 11, 10)
