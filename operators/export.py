@@ -30,7 +30,7 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from ..vblend_addon.budgets import PrimitiveCounts, morph_budget, require_max_targets
+from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, require_max_targets
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
@@ -78,6 +78,15 @@ MAX_TARGETS = {
     "name": "Max Targets",
     "description": "GLB: refuse to write a file with more morph targets than this (0: no maximum; the report warns "
     "past the engine limits either way)",
+    "default": 0,
+    "min": 0,
+    "max": 1_000_000,
+}
+# The CLI's --clip-frames (GLB): at most N baked frames per file, each file playing its own from time 0.
+CLIP_FRAMES = {
+    "name": "Clip Frames",
+    "description": "GLB: write the baked frames as files of at most N frames each, {clip} in --output numbering them "
+    "(0: one file)",
     "default": 0,
     "min": 0,
     "max": 1_000_000,
@@ -494,8 +503,11 @@ def exporter_reason(error: RuntimeError) -> str:
     return traceback_error_line(text)
 
 
-def _gltf_export(filepath: str) -> set[str]:
-    """Blender's glTF exporter with vblend's options: the one call of it."""
+def _gltf_export(filepath: str, clip: bool = False) -> set[str]:
+    """Blender's glTF exporter with vblend's options: the one call of it.
+
+    clip: only the scene's frame range (`_only_clip` sets it), slid to start at time 0.
+    """
     return bpy.ops.export_scene.gltf(**compat.gltf_export_options(  # only options this Blender has
         filepath=filepath,
         export_format="GLB",
@@ -507,7 +519,8 @@ def _gltf_export(filepath: str) -> set[str]:
         export_animations=True,
         export_morph_animation=True,
         export_animation_mode="ACTIONS",
-        export_frame_range=False,
+        export_frame_range=clip,
+        export_anim_slide_to_zero=clip,
         # glTF time = frame / fps; the playback key one step before frame 0 or 1
         # must not slide the whole animation (baked frames below 0 are cropped).
         export_negative_frame="CROP",
@@ -517,16 +530,48 @@ def _gltf_export(filepath: str) -> set[str]:
     ))
 
 
+@contextmanager
+def _only_clip(scene: bpy.types.Scene, outside: list[bpy.types.ShapeKey], clip: tuple[int, int] | None) -> Iterator[None]:
+    """For a clip's export: the baked keys ``outside`` it muted (the exporter leaves muted keys out) and the
+    scene's frame range set to the clip (the exporter samples only that range); both put back after."""
+    if clip is None:
+        yield
+        return
+    muted = [block.mute for block in outside]
+    frame_range = (scene.frame_start, scene.frame_end)
+    try:
+        for block in outside:
+            block.mute = True
+        scene.frame_start, scene.frame_end = clip  # (start first: the clip is within Blender's limits)
+        yield
+    finally:
+        scene.frame_start, scene.frame_end = frame_range
+        for block, was in zip(outside, muted, strict=True):
+            block.mute = was
+
+
+def glb_clips(obj: bpy.types.Object, clip_frames: int) -> list[tuple[int, int]]:
+    """The first and last Blender frame of each GLB file ``--clip-frames`` makes of ``obj``'s baked frames."""
+    return clip_ranges([frame for frame, _block in baked_keys(obj)], clip_frames)
+
+
 def export_glb(
-    context, obj: bpy.types.Object, filepath: str, overwrite: bool, max_targets: int = 0
+    context,
+    obj: bpy.types.Object,
+    filepath: str,
+    overwrite: bool,
+    max_targets: int = 0,
+    clip: tuple[int, int] | None = None,
 ) -> tuple[str, int, int]:
     """Write the GLB: exported to a temporary file beside the target, checked, then renamed (operators/files.py).
 
     A failed export or check leaves the previous file as it was; more morph targets than
-    ``max_targets`` (0: no maximum) are refused before the exporter runs. Returns (path, frames, vertices).
+    ``max_targets`` (0: no maximum) are refused before the exporter runs. ``clip`` (first, last):
+    only the baked frames in it, played from time 0. Returns (path, frames, vertices).
     """
     target = check_output_path(filepath, "GLB", overwrite)
     keys = _require_bake(obj)
+    outside = [] if clip is None else [block for frame, block in keys if not clip[0] <= frame <= clip[1]]
     require_no_time_remapping(context.scene, "Export Frames")
     if len(obj.data.polygons) == 0:
         raise InvalidRigError(
@@ -551,16 +596,17 @@ def export_glb(
             f"Mesh '{obj.name}': baked key{'s' if len(muted) > 1 else ''} {', '.join(repr(n) for n in muted[:5])} "
             "muted; Blender's glTF exporter leaves muted keys out: unmute them before exporting."
         )
-    baked_names = [block.name for _frame, block in keys]
-    expected = exported_key_names(obj)
+    left_out = {block.name for block in outside}
+    baked_names = [block.name for _frame, block in keys if block.name not in left_out]
+    expected = [name for name in exported_key_names(obj) if name not in left_out]
     require_max_targets(obj.name, len(expected), max_targets)
     scene = context.scene
 
     def produce(temp: str) -> None:
-        with restored_frame(scene), _only_selected(context, obj):
+        with restored_frame(scene), _only_selected(context, obj), _only_clip(scene, outside, clip):
             try:
                 with stderr_kept_on_success():
-                    result = _gltf_export(temp)
+                    result = _gltf_export(temp, clip is not None)
             except RuntimeError as error:
                 raise OutputPathError(
                     f"Blender's glTF exporter failed on '{target}' ({exporter_reason(error)}); the previous file, "
@@ -572,7 +618,7 @@ def export_glb(
     files.write_via(
         target, produce, suffix=".glb", overwrite=overwrite, check=lambda temp: _check_glb(temp, obj, baked_names, expected)
     )
-    return target, len(keys), len(obj.data.vertices)
+    return target, len(baked_names), len(obj.data.vertices)
 
 
 def _format_changed(self, context) -> None:
@@ -663,6 +709,8 @@ class ExportPlan:
     overwrite: bool
     quantize: str = "NONE"
     max_targets: int = 0
+    clip: tuple[int, int] | None = None  # --clip-frames: this file's first and last Blender frame
+    clip_number: int = 0  # 1, 2, ... in frame order (0: not clipped)
 
 
 def plan_export(obj, scene, values) -> ExportPlan:
@@ -670,7 +718,7 @@ def plan_export(obj, scene, values) -> ExportPlan:
     target = check_output_path(values.filepath, values.format, values.overwrite)
     return ExportPlan(
         obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"),
-        int(getattr(values, "max_targets", 0)),
+        int(getattr(values, "max_targets", 0)), getattr(values, "clip", None), int(getattr(values, "clip_number", 0)),
     )
 
 
@@ -681,9 +729,14 @@ def apply_export(plan: ExportPlan) -> dict:
         return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
     rest = {}
     if plan.format == "GLB":
-        path, frames, vertices = export_glb(bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.max_targets)
+        path, frames, vertices = export_glb(
+            bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.max_targets, plan.clip
+        )
         budget = glb_budget(path)
         rest = {"budget": {k: v for k, v in budget.items() if k != "warnings"}}
+        if plan.clip is not None:
+            held = [frame for frame, _block in baked_keys(plan.obj) if plan.clip[0] <= frame <= plan.clip[1]]
+            rest["clip"] = {"number": plan.clip_number, "frames": held, "first_frame": plan.clip[0]}
         if budget["warnings"]:
             rest["warnings"] = budget["warnings"]
     else:
@@ -699,6 +752,9 @@ def _summary(obj, report: dict) -> str:
         f"Exported {report['frames']} baked frames of '{obj.name}' ({report['vertices']} vertices) to "
         f"'{report['output']}' ({report['format']}, {report['bytes'] / 1e6:.2f} MB)"
     )
+    if report.get("clip"):
+        clip = report["clip"]
+        text += f", clip {clip['number']}: frames {clip['frames'][0]} to {clip['frames'][-1]} played from time 0"
     if report.get("rest_moved_by"):
         text += f"; rest_positions is the armature's input as {', '.join(report['rest_moved_by'])} moved it"
     if report.get("rest_varies_by"):
@@ -757,6 +813,8 @@ verbs.declare(
             ),
             verbs.int_option("--max-targets", MAX_TARGETS, "GLB: refuse (nothing written) a file with more than N morph "
                              "targets instead of warning (0: no maximum)"),
+            verbs.int_option("--clip-frames", CLIP_FRAMES, "GLB: write at most N baked frames per file, each playing its "
+                             "own from time 0; {clip} in --output (1, 2, ...) is required when more than one file results"),
             verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),
         ),
         plan=plan_export,

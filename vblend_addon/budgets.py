@@ -27,6 +27,7 @@ from .errors import InvalidRigError
 
 __all__ = [
     "LIMITS",
+    "clip_ranges",
     "FILE_BYTES_PER_VALUE",
     "GPU_BYTES_PER_VALUE",
     "Limit",
@@ -120,7 +121,7 @@ def morph_budget(primitives: list[PrimitiveCounts]) -> dict:
         if not passed:
             warnings.append(
                 f"{limit.name}: {value} {limit.measure.replace('_', ' ')} on one primitive, over {limit.maximum} "
-                f"({limit.what}; {limit.source}): bake fewer frames (a larger frame step or a shorter range)"
+                f"({limit.what}; {limit.source}): split the frames with --clip-frames, or bake fewer"
             )
     return {
         "primitives": rows,
@@ -137,6 +138,17 @@ def require_max_targets(name: str, targets: int, max_targets: int) -> None:
     if max_targets and targets > max_targets:
         raise InvalidRigError(
             f"Mesh '{name}': the GLB would hold {targets} morph targets, more than --max-targets {max_targets} "
-            "(Max Targets); nothing was written. Bake fewer frames (a larger frame step or a shorter range), or raise "
-            "the maximum."
+            "(Max Targets); nothing was written. Split the frames into files of at most that many with --clip-frames, "
+            "bake fewer frames, or raise the maximum."
         )
+
+
+def clip_ranges(frames: list[int], clip_frames: int) -> list[tuple[int, int]]:
+    """Each clip's first and last Blender frame: the baked ``frames`` in order, at most ``clip_frames`` per clip.
+
+    0: one clip of every frame. A clip holds the baked frames from its first to its last, so
+    files made from consecutive ranges hold every baked frame once.
+    """
+    frames = sorted(frames)
+    size = clip_frames or max(len(frames), 1)
+    return [(chunk[0], chunk[-1]) for chunk in (frames[i : i + size] for i in range(0, len(frames), size))]

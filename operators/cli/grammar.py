@@ -243,8 +243,10 @@ def _check_values(parser: _Parser, chain: list[verbs.Verb], args: argparse.Names
         if not args.output:
             parser.error("the export needs --output PATH (a file; it may contain {stem} and {object})")
         for template in args.output:
-            _check_template(parser, "--output", template, OUTPUT_PLACEHOLDERS)
             fmt = output_format(template, args.format)
+            # {clip} numbers the files --clip-frames makes of a GLB's baked frames (operators/cli/runner.py).
+            clipped = bool(getattr(args, "clip_frames", 0)) and fmt == "GLB"
+            _check_template(parser, "--output", template, OUTPUT_PLACEHOLDERS + (("{clip}",) if clipped else ()))
             if not template.lower().endswith(FORMATS[fmt]):
                 parser.error(f"--output '{template}' does not end in {FORMATS[fmt]}, the suffix of {fmt}")
         if len(set(args.output)) != len(args.output):

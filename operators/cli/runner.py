@@ -126,10 +126,37 @@ def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> li
     variants = []
     for template in run.args.output:
         filled = template.replace("{stem}", _stem(run.input_path)).replace("{object}", bpy.path.clean_name(obj.name))
-        path = files.absolute_path(filled)
-        _claim(run, path, "--output", f"'{obj.name}' of '{run.input_path}'")
-        variants.append(argparse.Namespace(**{**vars(values), "filepath": path, "format": output_format(template, run.args.format)}))
+        format = output_format(template, run.args.format)
+        for clip, number, name in _clips(values, format, filled, obj):
+            path = files.absolute_path(name)
+            _claim(run, path, "--output", f"'{obj.name}' of '{run.input_path}'")
+            variants.append(argparse.Namespace(
+                **{**vars(values), "filepath": path, "format": format, "clip": clip, "clip_number": number}
+            ))
     return variants
+
+
+def _clips(values: argparse.Namespace, format: str, filled: str, obj) -> list[tuple[tuple[int, int] | None, int, str]]:
+    """(clip, its number, its path) per file one --output makes: --clip-frames splits a GLB's baked frames.
+
+    OutputPathError when several files would result and the template has no {clip} (the grammar allows
+    {clip} only with --clip-frames and a GLB output).
+    """
+    from ..export import glb_clips  # (operators/export.py imports nothing of the CLI)
+
+    clip_frames = getattr(values, "clip_frames", 0)
+    if not clip_frames or format != "GLB":
+        return [(None, 0, filled)]
+    clips = glb_clips(obj, clip_frames)
+    if not clips:
+        return [(None, 0, filled)]  # (no baked frames: the export refuses, naming the mesh)
+    if len(clips) > 1 and "{clip}" not in filled:
+        raise OutputPathError(
+            f"--clip-frames {clip_frames} splits the baked frames of mesh '{obj.name}' into {len(clips)} files, "
+            f"but --output '{filled}' has no {{clip}} to number them: put {{clip}} in it (1, 2, ...); nothing was written."
+        )
+    width = len(str(len(clips)))
+    return [(clip, n, filled.replace("{clip}", f"{n:0{width}d}")) for n, clip in enumerate(clips, start=1)]
 
 
 def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:

@@ -14,9 +14,10 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import bpy
+import numpy as np
 import pytest
 from cli_lines import validate_cli_line
-from gltf_validator import read_glb
+from gltf_validator import accessor, read_glb
 from report_schemas import validate_report
 from scene_tools import make_active, refusal_of, subprocess_env, vblend_command
 
@@ -102,6 +103,7 @@ def test_the_operator_warns_and_max_targets_refuses_with_nothing_written(vb, emp
 def saved_tube(vb, path: Path, name: str) -> None:
     bpy.ops.wm.read_homefile(use_empty=True)
     vb.operators.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=2, rings=4, sides=4, frames=(1, 24))
+    bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = 24, 1.0
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -142,3 +144,85 @@ def test_cli_warns_on_stderr_and_max_targets_refuses(vb, tmp_path, jobs):
         assert f"Mesh '{name}': the GLB would hold 6 morph targets, more than --max-targets 5" in step["error"]
         assert step["error"] in stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.glb", "b.glb"]  # no *_max.glb
+
+
+def animation_rows(document, binary) -> tuple[list[float], list[list[float]]]:
+    """The weights animation of a GLB: (times, weights per time)."""
+    (animation,) = document["animations"]
+    (channel,) = animation["channels"]
+    sampler = animation["samplers"][channel["sampler"]]
+    times = accessor(document, binary, sampler["input"])[:, 0]
+    return times, accessor(document, binary, sampler["output"]).reshape(len(times), -1)
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_clip_frames_writes_files_that_hold_every_frame_each_from_time_zero(vb, tmp_path, jobs):
+    saved_tube(vb, tmp_path / "in" / "a.blend", "A")
+    saved_tube(vb, tmp_path / "in" / "b.blend", "B")
+    out = tmp_path / "out"
+    out.mkdir()
+    code, _lines, stderr = vblend(tmp_path, "bake,export", "--frames", "1:10", "--output", "out/{stem}.glb", "in")
+    assert code == 0, stderr[-3000:]  # the whole clip in one file: the reference
+    code, lines, stderr = vblend(
+        tmp_path, "bake,export", "--frames", "1:10", "--clip-frames", "4", "--output", "out/{stem}_{clip}.glb",
+        "--jobs", jobs, "in",
+    )
+    assert code == 0, stderr[-3000:]
+    fps = 24  # saved_tube's scene
+    for line, stem in zip(lines, "ab", strict=True):
+        clips = line["steps"][1]["objects"]
+        for entry in clips:
+            validate_report(entry)
+        assert [Path(e["output"]).name for e in clips] == [f"{stem}_1.glb", f"{stem}_2.glb", f"{stem}_3.glb"]
+        assert [e["clip"]["frames"] for e in clips] == [[1, 2, 3, 4], [5, 6, 7, 8], [9, 10]]
+        assert [e["clip"]["number"] for e in clips] == [1, 2, 3]
+        full_document, full_binary = read_glb(out / f"{stem}.glb")
+        (full,) = full_document["meshes"]
+        full_targets = dict(zip(full["extras"]["targetNames"], full["primitives"][0]["targets"], strict=True))
+        for entry in clips:
+            frames = entry["clip"]["frames"]
+            assert entry["frames"] == len(frames) and entry["clip"]["first_frame"] == frames[0]
+            assert entry["budget"]["morph_targets"] == len(frames)
+            document, binary = read_glb(Path(entry["output"]))
+            (mesh,) = document["meshes"]
+            names = mesh["extras"]["targetNames"]
+            assert names == [f"vblend_{frame:04d}" for frame in frames]
+            # Each target is the whole export's target of that frame (itself tested against the baked key).
+            for name, target in zip(names, mesh["primitives"][0]["targets"], strict=True):
+                np.testing.assert_array_equal(
+                    accessor(document, binary, target["POSITION"]), accessor(full_document, full_binary, full_targets[name]["POSITION"])
+                )
+            # Its animation starts at time 0 and plays its frames there, one target each.
+            times, weights = animation_rows(document, binary)
+            assert times[0] == 0
+            for i, frame in enumerate(frames):
+                row = int(np.argmin(np.abs(times - (frame - frames[0]) / fps)))
+                assert abs(times[row] - (frame - frames[0]) / fps) < 1e-4
+                np.testing.assert_array_equal(weights[row], np.eye(len(frames), dtype=np.float32)[i])
+            assert times[-1] == pytest.approx((frames[-1] - frames[0]) / fps, abs=1e-4)
+
+    # Several files and no {clip} to number them: refused, nothing written (the same under --jobs 2).
+    before = sorted(p.name for p in out.iterdir())
+    code, lines, stderr = vblend(
+        tmp_path, "bake,export", "--frames", "1:10", "--clip-frames", "4", "--output", "out/{stem}_x.glb", "--jobs", jobs, "in"
+    )
+    assert code == 2
+    for line, name in zip(lines, "AB", strict=True):
+        error = line["steps"][1]["error"]
+        assert f"--clip-frames 4 splits the baked frames of mesh '{name}' into 3 files" in error and "{clip}" in error
+    assert sorted(p.name for p in out.iterdir()) == before
+
+
+def test_a_clip_export_puts_the_scene_range_and_the_keys_mutes_back(vb, empty_scene, tmp_path):
+    obj = small_tube(vb, empty_scene, 10)
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 24
+    blocks = obj.data.shape_keys.key_blocks
+    blocks["vblend_0009"].mute = False
+    report = export_glb(vb, obj, tmp_path / "clip.glb", clip=(5, 8), clip_number=2)
+    assert report["clip"] == {"number": 2, "frames": [5, 6, 7, 8], "first_frame": 5}
+    assert report["frames"] == 4 and report["budget"]["morph_targets"] == 4
+    assert (scene.frame_start, scene.frame_end) == (1, 24)
+    assert not any(block.mute for block in blocks)
+    document, _binary = read_glb(tmp_path / "clip.glb")
+    assert document["meshes"][0]["extras"]["targetNames"] == ["vblend_0005", "vblend_0006", "vblend_0007", "vblend_0008"]

@@ -68,3 +68,13 @@ def test_max_targets_refuses_past_the_maximum_only():
     require_max_targets("Tube", 10_000, 0)  # 0: no maximum
     with pytest.raises(InvalidRigError, match=r"'Tube'.*11 morph targets, more than --max-targets 10"):
         require_max_targets("Tube", 11, 10)
+
+
+def test_clip_ranges_hold_every_frame_once_in_order():
+    from vblend_addon.budgets import clip_ranges
+
+    assert clip_ranges(list(range(1, 11)), 4) == [(1, 4), (5, 8), (9, 10)]
+    assert clip_ranges([0, 2, 4, 6], 2) == [(0, 2), (4, 6)]  # a frame step: ranges of the baked frames
+    assert clip_ranges([3, 1, 2], 0) == [(1, 3)]  # 0: one clip
+    assert clip_ranges([1, 2], 5) == [(1, 2)]
+    assert clip_ranges([], 4) == []
