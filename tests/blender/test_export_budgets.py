@@ -17,7 +17,7 @@ import bpy
 import numpy as np
 import pytest
 from cli_lines import validate_cli_line
-from gltf_validator import accessor, read_glb
+from gltf_validator import accessor, error_messages, read_glb, validate
 from report_schemas import validate_report
 from scene_tools import make_active, refusal_of, subprocess_env, vblend_command
 
@@ -183,6 +183,8 @@ def test_clip_frames_writes_files_that_hold_every_frame_each_from_time_zero(vb, 
             frames = entry["clip"]["frames"]
             assert entry["frames"] == len(frames) and entry["clip"]["first_frame"] == frames[0]
             assert entry["budget"]["morph_targets"] == len(frames)
+            checked = validate(Path(entry["output"]))
+            assert checked["issues"]["numErrors"] == 0, error_messages(checked)
             document, binary = read_glb(Path(entry["output"]))
             (mesh,) = document["meshes"]
             names = mesh["extras"]["targetNames"]
@@ -226,3 +228,20 @@ def test_a_clip_export_puts_the_scene_range_and_the_keys_mutes_back(vb, empty_sc
     assert not any(block.mute for block in blocks)
     document, _binary = read_glb(tmp_path / "clip.glb")
     assert document["meshes"][0]["extras"]["targetNames"] == ["vblend_0005", "vblend_0006", "vblend_0007", "vblend_0008"]
+
+
+def test_a_clip_from_frame_0_plays_from_time_0_too(vb, empty_scene, tmp_path):
+    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(0, 24))
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=0, frame_end=5, frame_step=1) == {"FINISHED"}
+    for clip, frames in (((0, 2), [0, 1, 2]), ((3, 5), [3, 4, 5])):
+        path = tmp_path / f"clip{clip[0]}.glb"
+        report = export_glb(vb, obj, path, clip=clip, clip_number=1)
+        assert report["clip"]["frames"] == frames
+        document, binary = read_glb(path)
+        times, weights = animation_rows(document, binary)
+        fps = empty_scene.render.fps / empty_scene.render.fps_base
+        assert times[0] == 0 and times[-1] == pytest.approx(2 / fps, abs=1e-4)
+        for i in range(3):
+            row = int(np.argmin(np.abs(times - i / fps)))
+            np.testing.assert_array_equal(weights[row], np.eye(3, dtype=np.float32)[i])
