@@ -87,11 +87,14 @@ def test_budget_matches_the_glb_and_warns_exactly_past_each_limit(vb, empty_scen
         assert "warnings" not in report
 
 
-def test_the_operator_warns_and_max_targets_refuses_with_nothing_written(vb, empty_scene, tmp_path):
+def test_the_operator_warns_and_max_targets_refuses_with_nothing_written(vb, empty_scene, tmp_path, capfd):
     obj = small_tube(vb, empty_scene, 12)
     path = tmp_path / "tube.glb"
     make_active(obj)
+    capfd.readouterr()
     assert bpy.ops.vblend.export_frames(filepath=str(path), max_targets=12) == {"FINISHED"}  # at the maximum: written
+    (line,) = [m for m in capfd.readouterr().out.splitlines() if m.startswith(("Info: ", "Warning: "))]
+    assert line.startswith("Warning: ") and "over engine limits: gltf_morphed_attributes" in line, line
     path.unlink()
     with pytest.raises(RuntimeError) as refused:
         bpy.ops.vblend.export_frames(filepath=str(path), max_targets=11)
