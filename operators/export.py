@@ -30,7 +30,7 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, require_max_targets
+from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, require_max_targets, weighted_at_once
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
@@ -481,9 +481,11 @@ def _check_glb(path: str, obj: bpy.types.Object, baked_names: list[str], expecte
 
 
 def glb_budget(path: str) -> dict:
-    """The morph-target budget of the GLB at ``path`` (vblend_addon/budgets.py), from its JSON chunk's own counts."""
+    """The morph-target budget of the GLB at ``path`` (vblend_addon/budgets.py), from its JSON chunk's own counts
+    and its weights animations (how many targets are weighted at once)."""
     document = _glb_document(path)
     accessors = document.get("accessors", [])
+    active = _targets_weighted_at_once(path, document)
     counts = []
     for m, mesh in enumerate(document.get("meshes", [])):
         for p, primitive in enumerate(mesh.get("primitives", [])):
@@ -491,8 +493,45 @@ def glb_budget(path: str) -> dict:
             position = primitive.get("attributes", {}).get("POSITION")
             vertices = accessors[position]["count"] if position is not None else 0
             attributes = tuple(sorted(set().union(*targets))) if targets else ()
-            counts.append(PrimitiveCounts(m, p, vertices, len(targets), attributes))
+            counts.append(PrimitiveCounts(m, p, vertices, len(targets), attributes, active.get(m)))
     return morph_budget(counts)
+
+
+_GLTF_FLOAT = 5126  # accessor componentType FLOAT
+
+
+def _targets_weighted_at_once(path: str, document: dict) -> dict[int, int]:
+    """Per glTF mesh, the most targets its weights animations (or, unanimated, its default weights) weight at once.
+
+    The sampler outputs are read from the GLB's BIN chunk alone (a few floats per frame and target), not the file.
+    """
+    meshes = document.get("meshes", [])
+    found: dict[int, int] = {
+        m: int(np.count_nonzero(mesh.get("weights", []))) for m, mesh in enumerate(meshes) if mesh.get("weights")
+    }
+    with open(path, "rb") as handle:
+        json_length = int.from_bytes(handle.read(16)[12:16], "little")
+    binary_start = 12 + 8 + json_length + 8  # the GLB header, the JSON chunk, the BIN chunk's header
+    nodes = document.get("nodes", [])
+    for animation in document.get("animations", []):
+        for channel in animation.get("channels", []):
+            target = channel.get("target", {})
+            node = target.get("node")
+            if target.get("path") != "weights" or node is None or "mesh" not in nodes[node]:
+                continue
+            mesh = nodes[node]["mesh"]
+            count = len(meshes[mesh]["primitives"][0].get("targets", []))
+            sampler = animation["samplers"][channel["sampler"]]
+            accessor = document["accessors"][sampler["output"]]
+            view = document["bufferViews"][accessor.get("bufferView", -1)] if "bufferView" in accessor else {}
+            if accessor.get("componentType") != _GLTF_FLOAT or view.get("buffer", 0) != 0 or "byteStride" in view:
+                weighted = count  # not the exporter's plain float weights: count every target
+            else:
+                offset = binary_start + view.get("byteOffset", 0) + accessor.get("byteOffset", 0)
+                weights = np.fromfile(path, "<f4", accessor["count"], offset=offset)
+                weighted = weighted_at_once(weights, sampler.get("interpolation", "LINEAR"), count)
+            found[mesh] = max(found.get(mesh, 0), weighted)
+    return found
 
 
 def exporter_reason(error: RuntimeError) -> str:

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from .errors import InvalidRigError
 
 __all__ = [
@@ -34,6 +36,7 @@ __all__ = [
     "PrimitiveCounts",
     "morph_budget",
     "require_max_targets",
+    "weighted_at_once",
 ]
 
 FILE_BYTES_PER_VALUE = 12  # one FLOAT VEC3 per vertex per target per morphed attribute (glTF accessor)
@@ -44,7 +47,7 @@ GPU_BYTES_PER_VALUE = 16  # three.js's morph texture: one float RGBA texel per v
 class Limit:
     """An engine limit: ``measure`` of one primitive may be at most ``maximum``.
 
-    measure : "morphed_attributes" (targets x attributes per target) or "targets"
+    measure : "active_morphed_attributes" (targets weighted at once x attributes per target) or "targets"
     """
 
     name: str
@@ -58,9 +61,9 @@ LIMITS = (
     Limit(
         "gltf_morphed_attributes",
         8,
-        "morphed_attributes",
+        "active_morphed_attributes",
         "glTF guarantees 8 morphed attributes (8 targets with POSITION, 4 with POSITION and NORMAL); a client at that "
-        "minimum may use only the 8 most significant targets by weight",
+        "minimum uses only the 8 most significant targets by weight, so what counts is the targets weighted at once",
         "glTF 2.0 specification, Morph Targets (implementation note)",
     ),
     Limit(
@@ -89,6 +92,8 @@ class PrimitiveCounts:
     vertices: int
     targets: int
     attributes: tuple[str, ...]  # per target, e.g. ("NORMAL", "POSITION")
+    # The most targets with a non-zero weight at one time (weighted_at_once); None: not known, all of them.
+    active_targets: int | None = None
 
 
 def morph_budget(primitives: list[PrimitiveCounts]) -> dict:
@@ -100,6 +105,7 @@ def morph_budget(primitives: list[PrimitiveCounts]) -> dict:
     rows = []
     for p in primitives:
         values = p.vertices * p.targets * len(p.attributes)  # vertex-target-attribute triples
+        active = p.targets if p.active_targets is None else min(p.active_targets, p.targets)
         rows.append({
             "mesh": p.mesh,
             "primitive": p.primitive,
@@ -107,6 +113,8 @@ def morph_budget(primitives: list[PrimitiveCounts]) -> dict:
             "targets": p.targets,
             "attributes": sorted(p.attributes),
             "morphed_attributes": p.targets * len(p.attributes),
+            "active_targets": active,
+            "active_morphed_attributes": active * len(p.attributes),
             "morph_bytes": values * FILE_BYTES_PER_VALUE,
             "gpu_bytes": values * GPU_BYTES_PER_VALUE,
         })
@@ -120,7 +128,7 @@ def morph_budget(primitives: list[PrimitiveCounts]) -> dict:
         })
         if not passed:
             warnings.append(
-                f"{limit.name}: {value} {limit.measure.replace('_', ' ')} on one primitive, over {limit.maximum} "
+                f"{limit.name}: {value} {_MEASURE_WORDS[limit.measure]} on one primitive, over {limit.maximum} "
                 f"({limit.what}; {limit.source}): split the frames with --clip-frames, or bake fewer"
             )
     return {
@@ -131,6 +139,28 @@ def morph_budget(primitives: list[PrimitiveCounts]) -> dict:
         "limits": limits,
         "warnings": warnings,
     }
+
+
+_MEASURE_WORDS = {"active_morphed_attributes": "morphed attributes weighted at once", "targets": "targets"}
+
+
+def weighted_at_once(weights: np.ndarray, interpolation: str, targets: int) -> int:
+    """The most morph targets a weights animation gives a non-zero weight at one time.
+
+    weights       : (K, T) float, the sampler's output: each key's T target weights
+                    (CUBICSPLINE: in-tangent, value, out-tangent per key, (3K, T))
+    interpolation : "STEP" (each key holds until the next), "LINEAR" (two neighbouring keys blend), "CUBICSPLINE"
+    targets       : T, the primitive's target count
+    """
+    weights = np.asarray(weights, np.float64).reshape(-1, targets) if targets else np.zeros((0, 0))
+    if interpolation == "CUBICSPLINE":
+        weights = weights[1::3]
+    weighted = weights != 0
+    if weighted.shape[0] == 0:
+        return 0
+    if interpolation != "STEP" and weighted.shape[0] > 1:
+        weighted = weighted[1:] | weighted[:-1]  # between two keys both may count
+    return int(weighted.sum(axis=1).max())
 
 
 def require_max_targets(name: str, targets: int, max_targets: int) -> None:

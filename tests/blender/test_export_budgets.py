@@ -43,16 +43,17 @@ def broken(report: dict) -> list[str]:
     return [limit["name"] for limit in report["budget"]["limits"] if not limit["passed"]]
 
 
-# With POSITION and NORMAL per target (the exporter's export_morph_normal), glTF's 8 morphed attributes are 4 targets.
+# With POSITION and NORMAL per target (the exporter's export_morph_normal), glTF's 8 morphed attributes are 4 targets
+# weighted at once; the baked-frame animation weights one frame at a time (two between LINEAR keys), so it passes.
 @pytest.mark.parametrize(
     ("frames", "expected"),
     [
         (4, []),
-        (5, ["gltf_morphed_attributes"]),
-        (241, ["gltf_morphed_attributes"]),
-        (242, ["gltf_morphed_attributes", "threejs_mobile_targets"]),
-        (256, ["gltf_morphed_attributes", "threejs_mobile_targets"]),
-        (257, ["gltf_morphed_attributes", "threejs_mobile_targets", "gles3_array_layers"]),
+        (5, []),
+        (241, []),
+        (242, ["threejs_mobile_targets"]),
+        (256, ["threejs_mobile_targets"]),
+        (257, ["threejs_mobile_targets", "gles3_array_layers"]),
     ],
 )
 def test_budget_matches_the_glb_and_warns_exactly_past_each_limit(vb, empty_scene, tmp_path, frames, expected):
@@ -80,6 +81,15 @@ def test_budget_matches_the_glb_and_warns_exactly_past_each_limit(vb, empty_scen
         )
         assert target_bytes == row["morph_bytes"]
     assert budget["morph_targets"] == frames
+    # The targets weighted at once, from the file's weights animation read here.
+    times, weights = animation_rows(document, _binary)
+    (sampler,) = document["animations"][0]["samplers"]
+    weighted = weights != 0
+    if sampler["interpolation"] != "STEP":
+        weighted = weighted[1:] | weighted[:-1]
+    (row,) = budget["primitives"]
+    assert row["active_targets"] == int(weighted.sum(axis=1).max()) <= 2
+    assert row["active_morphed_attributes"] == 2 * row["active_targets"]
 
     assert broken(report) == expected
     assert [warning.split(":", 1)[0] for warning in report.get("warnings", [])] == expected
@@ -88,18 +98,18 @@ def test_budget_matches_the_glb_and_warns_exactly_past_each_limit(vb, empty_scen
 
 
 def test_the_operator_warns_and_max_targets_refuses_with_nothing_written(vb, empty_scene, tmp_path, capfd):
-    obj = small_tube(vb, empty_scene, 12)
+    obj = small_tube(vb, empty_scene, 242)
     path = tmp_path / "tube.glb"
     make_active(obj)
     capfd.readouterr()
-    assert bpy.ops.vblend.export_frames(filepath=str(path), max_targets=12) == {"FINISHED"}  # at the maximum: written
+    assert bpy.ops.vblend.export_frames(filepath=str(path), max_targets=242) == {"FINISHED"}  # at the maximum: written
     (line,) = [m for m in capfd.readouterr().out.splitlines() if m.startswith(("Info: ", "Warning: "))]
-    assert line.startswith("Warning: ") and "over engine limits: gltf_morphed_attributes" in line, line
+    assert line.startswith("Warning: ") and "over engine limits: threejs_mobile_targets" in line, line
     path.unlink()
     with pytest.raises(RuntimeError) as refused:
-        bpy.ops.vblend.export_frames(filepath=str(path), max_targets=11)
+        bpy.ops.vblend.export_frames(filepath=str(path), max_targets=241)
     message = refusal_of(refused.value)
-    assert "12 morph targets, more than --max-targets 11" in message and "'Tube'" in message
+    assert "242 morph targets, more than --max-targets 241" in message and "'Tube'" in message
     assert list(tmp_path.iterdir()) == []
 
 
@@ -128,14 +138,14 @@ def test_cli_warns_on_stderr_and_max_targets_refuses(vb, tmp_path, jobs):
     saved_tube(vb, tmp_path / "in" / "b.blend", "B")
     (tmp_path / "out").mkdir()
 
-    code, lines, stderr = vblend(tmp_path, "bake,export", "--frames", "1:6", "--output", "out/{stem}.glb", "--jobs", jobs, "in")
+    code, lines, stderr = vblend(tmp_path, "bake,export", "--frames", "0:241", "--output", "out/{stem}.glb", "--jobs", jobs, "in")
     assert code == 0, stderr[-3000:]
     for line, name in zip(lines, "AB", strict=True):
         (entry,) = line["steps"][1]["objects"]
         validate_report(entry)
-        assert entry["warnings"][0].startswith("gltf_morphed_attributes: 12 morphed attributes on one primitive, over 8")
-        assert f"vblend: warning: '{name}': gltf_morphed_attributes: 12 morphed attributes" in stderr
-        assert entry["budget"]["morph_targets"] == 6
+        assert entry["warnings"][0].startswith("threejs_mobile_targets: 242 targets on one primitive, over 241")
+        assert f"vblend: warning: '{name}': threejs_mobile_targets: 242 targets on one primitive" in stderr
+        assert entry["budget"]["morph_targets"] == 242
 
     code, lines, stderr = vblend(
         tmp_path, "bake,export", "--frames", "1:6", "--output", "out/{stem}_max.glb", "--max-targets", "5", "--jobs", jobs, "in"

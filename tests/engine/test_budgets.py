@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
-from vblend_addon.budgets import LIMITS, PrimitiveCounts, morph_budget, require_max_targets
+from vblend_addon.budgets import LIMITS, PrimitiveCounts, morph_budget, require_max_targets, weighted_at_once
 from vblend_addon.errors import InvalidRigError
 
 BOTH = ("NORMAL", "POSITION")
@@ -15,22 +16,51 @@ def broken(budget: dict) -> list[str]:
 
 
 @pytest.mark.parametrize(
-    ("targets", "attributes", "expected"),
+    ("targets", "attributes", "active", "expected"),
     [
-        (8, ("POSITION",), []),
-        (9, ("POSITION",), ["gltf_morphed_attributes"]),
-        (4, BOTH, []),
-        (5, BOTH, ["gltf_morphed_attributes"]),
-        (241, BOTH, ["gltf_morphed_attributes"]),
-        (242, BOTH, ["gltf_morphed_attributes", "threejs_mobile_targets"]),
-        (256, BOTH, ["gltf_morphed_attributes", "threejs_mobile_targets"]),
-        (257, BOTH, ["gltf_morphed_attributes", "threejs_mobile_targets", "gles3_array_layers"]),
+        (8, ("POSITION",), None, []),
+        (9, ("POSITION",), None, ["gltf_morphed_attributes"]),
+        (4, BOTH, None, []),
+        (5, BOTH, None, ["gltf_morphed_attributes"]),
+        (5, BOTH, 4, []),
+        (5, BOTH, 5, ["gltf_morphed_attributes"]),
+        (241, BOTH, 2, []),
+        (242, BOTH, 2, ["threejs_mobile_targets"]),
+        (256, BOTH, 1, ["threejs_mobile_targets"]),
+        (257, BOTH, 1, ["threejs_mobile_targets", "gles3_array_layers"]),
+        (257, BOTH, None, ["gltf_morphed_attributes", "threejs_mobile_targets", "gles3_array_layers"]),
     ],
 )
-def test_each_limit_breaks_exactly_past_its_maximum(targets, attributes, expected):
-    budget = morph_budget([PrimitiveCounts(0, 0, 10, targets, attributes)])
+def test_each_limit_breaks_exactly_past_its_maximum(targets, attributes, active, expected):
+    budget = morph_budget([PrimitiveCounts(0, 0, 10, targets, attributes, active)])
     assert broken(budget) == expected
     assert [w.split(":", 1)[0] for w in budget["warnings"]] == expected
+
+
+def test_glTFs_guarantee_counts_the_targets_weighted_at_once():
+    (row,) = morph_budget([PrimitiveCounts(0, 0, 10, 6, BOTH, 2)])["primitives"]
+    assert (row["morphed_attributes"], row["active_targets"], row["active_morphed_attributes"]) == (12, 2, 4)
+    (warning,) = morph_budget([PrimitiveCounts(0, 0, 10, 6, BOTH, 5)])["warnings"]
+    assert warning.startswith("gltf_morphed_attributes: 10 morphed attributes weighted at once on one primitive, over 8")
+
+
+@pytest.mark.parametrize(
+    ("interpolation", "expected"),
+    [("STEP", 1), ("LINEAR", 2), ("CUBICSPLINE", 2)],
+)
+def test_weighted_at_once_of_one_frame_per_key(interpolation, expected):
+    keys = np.eye(5, dtype=np.float32)  # key k weights target k alone: vblend's baked-frame animation
+    if interpolation == "CUBICSPLINE":
+        tangents = np.full_like(keys, 3.0)  # tangents are not weights
+        keys = np.stack([tangents, keys, tangents], axis=1).reshape(-1, 5)
+    assert weighted_at_once(keys.ravel(), interpolation, 5) == expected
+
+
+def test_weighted_at_once_counts_every_target_a_key_weights():
+    keys = np.array([[0.5, 0.5, 0.0, 0.0], [0.0, 0.2, 0.3, 0.5]], np.float32)
+    assert weighted_at_once(keys, "STEP", 4) == 3
+    assert weighted_at_once(keys, "LINEAR", 4) == 4
+    assert weighted_at_once(np.zeros(0, np.float32), "STEP", 4) == 0
 
 
 def test_bytes_and_gpu_memory_follow_the_reference_numbers():
