@@ -40,13 +40,15 @@ def select_vertices(mesh: bpy.types.Mesh, mask: np.ndarray) -> int:
     """
     hidden = bridge.read_hidden(mesh, "POINT") & mask
     vertices = mask & ~hidden
-    edges = vertices[bridge.read_edge_vertices(mesh)].all(axis=1)
+    # A face hidden in face select mode keeps its vertices (and edges) shown when they are shared:
+    # all of them selected, Edit Mode still leaves the hidden face (edge) unselected.
+    edges = vertices[bridge.read_edge_vertices(mesh)].all(axis=1) & ~bridge.read_hidden(mesh, "EDGE")
     face_starts, corner_verts = bridge.read_face_corners(mesh)
     # A face is selected when none of its corners is unselected.
     unselected = np.zeros(len(mesh.polygons), np.int32)
     if corner_verts.size:
         unselected = np.add.reduceat((~vertices[corner_verts]).astype(np.int32), face_starts[:-1])
-    _write_selection(mesh, vertices, edges, unselected == 0)
+    _write_selection(mesh, vertices, edges, (unselected == 0) & ~bridge.read_hidden(mesh, "FACE"))
     return int(hidden.sum())
 
 

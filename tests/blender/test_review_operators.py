@@ -1,0 +1,61 @@
+"""Review R2 of the operators (issues 26 and 27): what an adversarial rerun found, each against Blender's own behaviour."""
+
+from __future__ import annotations
+
+import bmesh
+import bpy
+import numpy as np
+from scene_tools import make_active
+
+
+def _tube(vb, scene, name="Tube", **rig):
+    obj, arm = vb.operators.demo.build_tube_rig(scene, name=name, **({"bone_count": 6, "max_influences": 3, "falloff": 1.0} | rig))
+    make_active(obj)
+    return obj, arm
+
+
+def _selection(mesh) -> dict[str, np.ndarray]:
+    """Each domain's selection as Blender's element API reads it."""
+    out = {}
+    for key, collection in (("vertices", mesh.vertices), ("edges", mesh.edges), ("faces", mesh.polygons)):
+        flags = np.zeros(len(collection), bool)
+        collection.foreach_get("select", flags)
+        out[key] = flags
+    return out
+
+
+def _hide_one_face(obj, face: int) -> None:
+    """Hide one face in Edit Mode's face select mode, as an artist does (H): its shared vertices stay shown."""
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_mode(type="FACE")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    edit = bmesh.from_edit_mesh(obj.data)
+    edit.faces.ensure_lookup_table()
+    edit.faces[face].select = True
+    bmesh.update_edit_mesh(obj.data)
+    bpy.ops.mesh.hide(unselected=False)
+    bpy.ops.mesh.select_mode(type="VERT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_select_over_limit_leaves_a_hidden_face_with_shown_vertices_unselected(vb, empty_scene):
+    obj, _arm = _tube(vb, empty_scene)
+    _hide_one_face(obj, 30)
+    hidden_faces = np.zeros(len(obj.data.polygons), bool)
+    obj.data.polygons.foreach_get("hide", hidden_faces)
+    hidden_vertices = np.zeros(len(obj.data.vertices), bool)
+    obj.data.vertices.foreach_get("hide", hidden_vertices)
+    assert hidden_faces.sum() == 1 and not hidden_vertices.any()  # the probe's setup: one face hidden alone
+    # Every vertex has 3 influences: over a limit of 1, all selected, so every shown face would be.
+    assert bpy.ops.vblend.select_over_limit(max_influences=1) == {"FINISHED"}
+    selected = _selection(obj.data)
+    assert selected["vertices"].all()
+    assert not (selected["faces"] & hidden_faces).any(), "a hidden face was selected"
+    assert selected["faces"][~hidden_faces].all()
+    # What Blender itself selects from those vertices: Edit Mode's flush never selects a hidden face.
+    bpy.ops.object.mode_set(mode="EDIT")
+    edit = bmesh.from_edit_mesh(obj.data)
+    edit.select_flush_mode()
+    shown = np.array([f.select for f in edit.faces])
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert np.array_equal(shown, selected["faces"])
