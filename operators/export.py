@@ -123,11 +123,18 @@ def _require_shown_vertices(obj: bpy.types.Object) -> None:
             found = [m for m in stack[last + 1 :] if m.show_viewport] or [m for m in stack if m.show_viewport]
     if found:
         names = ", ".join(f"'{m.name}' ({m.type})" for m in found)
-        count = len(obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices)
+        evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+        count = len(evaluated.vertices)
+        # A Triangulate (or a Subdivision at level 0) keeps the vertex count: say what it changes, or may.
+        shown = (
+            f"the vertices Blender shows ({count} where the mesh and its baked frames have {len(obj.data.vertices)})"
+            if count != len(obj.data.vertices)
+            else f"the faces Blender shows, or may (a type that adds, removes or merges vertices or faces: {count} "
+            f"vertices and {len(evaluated.polygons)} faces shown, the mesh has {len(obj.data.polygons)} faces)"
+        )
         raise UnsupportedFeatureError(
             f"Mesh '{obj.name}': modifier{'s' if len(found) > 1 else ''} {names} after the Armature modifier "
-            f"change{'' if len(found) > 1 else 's'} the vertices Blender shows ({count} where the mesh and its baked "
-            f"frames have {len(obj.data.vertices)}), and the export holds the mesh's own vertices: apply "
+            f"change{'' if len(found) > 1 else 's'} {shown}, and the export holds the mesh's own vertices and faces: apply "
             f"{'them' if len(found) > 1 else 'it'} before baking (Ctrl+A, then bake again), or turn "
             f"{'them' if len(found) > 1 else 'it'} off in the viewport if the exported model should not have "
             f"{'them' if len(found) > 1 else 'it'}."

@@ -5,7 +5,8 @@ from __future__ import annotations
 import bmesh
 import bpy
 import numpy as np
-from scene_tools import make_active
+import pytest
+from scene_tools import make_active, refusal_of
 
 
 def _tube(vb, scene, name="Tube", **rig):
@@ -59,3 +60,21 @@ def test_select_over_limit_leaves_a_hidden_face_with_shown_vertices_unselected(v
     shown = np.array([f.select for f in edit.faces])
     bpy.ops.object.mode_set(mode="OBJECT")
     assert np.array_equal(shown, selected["faces"])
+
+
+def test_export_refusal_of_a_triangulate_after_the_armature_says_what_it_changes(vb, empty_scene, tmp_path):
+    """It keeps the vertex count: the refusal said '288 where the mesh and its baked frames have 288'."""
+    obj, _arm = _tube(vb, empty_scene)
+    obj.modifiers.new("Triangulate", "TRIANGULATE")
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+    assert len(evaluated.vertices) == len(obj.data.vertices) and len(evaluated.polygons) == 2 * len(obj.data.polygons)
+    for fmt in ("GLB", "NPZ"):
+        path = tmp_path / f"t.{fmt.lower()}"
+        with pytest.raises(RuntimeError) as caught:
+            bpy.ops.vblend.export_frames(filepath=str(path), format=fmt)
+        message = refusal_of(caught.value)
+        assert "'Triangulate' (TRIANGULATE)" in message, message
+        assert f"{len(obj.data.vertices)} where the mesh" not in message, message
+        assert f"{len(evaluated.polygons)} faces shown, the mesh has {len(obj.data.polygons)} faces" in message, message
+        assert not path.exists()
