@@ -266,9 +266,14 @@ def live_counts(obj: bpy.types.Object) -> LiveCounts | str | None:
 def shown_weight_counts(obj: bpy.types.Object) -> tuple[LiveCounts | MeshFacts | None, str | None]:
     """(the counts the panel shows, why they are not live): the live counts while current, else Refresh's facts."""
     live = live_counts(obj)
-    if isinstance(live, LiveCounts) and live.is_current(obj):
+    if _current(live, obj):
         return live, None
     return cached_facts(obj), live if isinstance(live, str) else None
+
+
+def _current(live: LiveCounts | str | None, obj: bpy.types.Object) -> bool:
+    """Whether ``live`` counts this object's mesh as it is: its mesh (not a deleted object's of the same name), groups, size."""
+    return isinstance(live, LiveCounts) and live.is_current(obj) and _LIVE_MESHES.get(obj.name_full) == obj.data.name_full
 
 
 def _recount(obj: bpy.types.Object | None, scene: bpy.types.Scene) -> None:
@@ -349,7 +354,9 @@ def _recount_after_depsgraph_update(scene, depsgraph) -> None:
     for name in [name for name, mesh in _LIVE_MESHES.items() if mesh in updated and name != active]:
         _LIVE.pop(name, None)
         _LIVE_MESHES.pop(name, None)
-    if active is not None and (active not in _LIVE or obj.data.name_full in updated):
+    # A deleted group tags the object, not its mesh; an object renamed to a deleted one's name was never counted.
+    stale = isinstance(_LIVE.get(active), LiveCounts) and not _current(_LIVE[active], obj)
+    if active is not None and (active not in _LIVE or obj.data.name_full in updated or stale):
         _recount_soon(obj, depsgraph.scene, depsgraph.view_layer)
 
 

@@ -78,3 +78,40 @@ def test_export_refusal_of_a_triangulate_after_the_armature_says_what_it_changes
         assert f"{len(obj.data.vertices)} where the mesh" not in message, message
         assert f"{len(evaluated.polygons)} faces shown, the mesh has {len(obj.data.polygons)} faces" in message, message
         assert not path.exists()
+
+
+def _live_counts(vb, obj):
+    panels = vb.operators.panels
+    counts, not_live = panels.shown_weight_counts(obj)
+    assert not_live is None and isinstance(counts, panels.LiveCounts), (counts, not_live)
+    return counts
+
+
+def test_live_counts_follow_a_deleted_vertex_group(vb, empty_scene):
+    """Deleting a group changes the weights: the panel recounts (it showed nothing until the next stroke)."""
+    obj, _arm = _tube(vb, empty_scene, bone_count=3, max_influences=2)
+    bpy.context.view_layer.update()
+    assert _live_counts(vb, obj).max_influences == 2
+    obj.vertex_groups.remove(obj.vertex_groups[1])
+    bpy.context.view_layer.update()
+    counts = _live_counts(vb, obj)
+    assert counts.group_names == tuple(g.name for g in obj.vertex_groups)
+    assert bpy.ops.vblend.refresh_facts() == {"FINISHED"}
+    facts = vb.operators.panels.cached_facts(obj)
+    assert (counts.influence_histogram, counts.unnormalized) == (facts.influence_histogram, facts.unnormalized)
+
+
+def test_live_counts_of_a_deleted_object_are_not_shown_for_another_given_its_name(vb, empty_scene):
+    obj, arm = _tube(vb, empty_scene, bone_count=3, max_influences=2)
+    other, _other_arm = _tube(vb, empty_scene, name="Other", bone_count=3, max_influences=2)
+    for group in other.vertex_groups:
+        group.name = obj.vertex_groups[group.index].name  # the same group names: only the weights tell them apart
+    other.vertex_groups[0].add(list(range(len(other.data.vertices))), 0.5, "REPLACE")  # 3 influences on each vertex
+    make_active(obj)
+    bpy.context.view_layer.update()
+    assert _live_counts(vb, obj).max_influences == 2
+    bpy.data.objects.remove(obj)
+    other.name = "Tube"
+    make_active(other)
+    bpy.context.view_layer.update()
+    assert _live_counts(vb, other).max_influences == 3
