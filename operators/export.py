@@ -43,6 +43,7 @@ from .common import (
     traceback_error_line,
     ui_message,
 )
+from .jobs import beating_while
 from .names import (
     BAKED_PREFIX,
     BAKED_REST_ATTRIBUTE,
@@ -533,7 +534,7 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
     def produce(temp: str) -> None:
         with restored_frame(scene), _only_selected(context, obj):
             try:
-                with stderr_kept_on_success():
+                with stderr_kept_on_success(), beating_while(f"Export Frames '{obj.name}'", "Blender's glTF exporter"):
                     result = _gltf_export(temp)
             except RuntimeError as error:
                 raise OutputPathError(

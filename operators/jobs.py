@@ -21,7 +21,8 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Iterator
+from contextlib import contextmanager
 
 import bpy
 
@@ -29,7 +30,7 @@ from ..vblend_addon.errors import VBlendError
 from ..vblend_addon.parallel import stoppable
 from .common import guarded, report
 
-__all__ = ["Offload", "Heartbeat", "StepJob", "run_steps", "ModalJobOperator"]
+__all__ = ["Offload", "Heartbeat", "beating_while", "StepJob", "run_steps", "ModalJobOperator"]
 
 Steps = Generator["Offload | None", object, object]
 
@@ -110,6 +111,33 @@ class Heartbeat:
             sys.stderr.flush()
         except (OSError, ValueError):
             pass  # a closed stderr must not stop the job
+
+
+@contextmanager
+def beating_while(label: str, phase: str) -> Iterator[None]:
+    """Headless, a progress line every `HEADLESS_PROGRESS_SECONDS` from a thread while a call that cannot beat runs.
+
+    For Blender's own long calls, which vblend cannot step into: the glTF exporter took over
+    10 minutes, silent, on 3000 baked frames (1.6 s on 300). It is Python, so the thread gets the GIL.
+    """
+    if not bpy.app.background:
+        yield
+        return
+    heartbeat = Heartbeat(label)
+    heartbeat.start()
+    finished = threading.Event()
+
+    def beat() -> None:
+        while not finished.wait(HEADLESS_PROGRESS_SECONDS):
+            heartbeat.beat(phase)
+
+    thread = threading.Thread(target=beat, name="vblend-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        finished.set()
+        thread.join()
 
 
 class StepJob:

@@ -115,3 +115,17 @@ def test_live_counts_of_a_deleted_object_are_not_shown_for_another_given_its_nam
     make_active(other)
     bpy.context.view_layer.update()
     assert _live_counts(vb, other).max_influences == 3
+
+
+def test_a_long_glb_export_says_how_far_it_is_headless(vb, empty_scene, tmp_path, capfd, monkeypatch):
+    """Blender's glTF exporter, which vblend cannot step into, took over 10 minutes on 3000 baked frames, silent.
+
+    The progress interval is lowered from 10 s so that a short export shows it.
+    """
+    obj, _arm = _tube(vb, empty_scene, bone_count=3, max_influences=2, rings=4, sides=4)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=200) == {"FINISHED"}
+    monkeypatch.setattr(vb.operators.jobs, "HEADLESS_PROGRESS_SECONDS", 0.02)
+    capfd.readouterr()
+    assert bpy.ops.vblend.export_frames(filepath=str(tmp_path / "a.glb"), format="GLB") == {"FINISHED"}
+    lines = [line for line in capfd.readouterr().err.splitlines() if line.startswith("vblend: ")]
+    assert any(line.startswith("vblend: Export Frames 'Tube': ") and "; Blender's glTF exporter" in line for line in lines), lines
