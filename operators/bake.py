@@ -78,6 +78,7 @@ from .jobs import Heartbeat, ModalJobOperator, StepJob
 from .names import (
     BAKED_ARMATURES_PROPERTY,
     BAKED_BASIS_PROPERTY,
+    BAKED_BONES_PROPERTY,
     BAKED_KEYS_PROPERTY,
     BAKED_MOVED_BY_PROPERTY,
     BAKED_REST_ATTRIBUTE,
@@ -93,12 +94,14 @@ from .rig import (
     armatures_in_rest_position,
     deform_group_names,
     deforming_armatures,
+    mesh_space_bone_matrices,
     other_users,
     read_rig,
     require_editable,
     require_mesh,
     require_render_as_viewport,
     resolve_frames,
+    rest_matrices,
 )
 from .transaction import Transaction
 
@@ -106,6 +109,8 @@ __all__ = [
     "BakeRecord",
     "BakeResult",
     "basis_fingerprint",
+    "bones_fingerprint",
+    "frame_bones_digest",
     "stored_record",
     "weights_fingerprint",
     "baked_keys",
@@ -168,6 +173,8 @@ class BakeRecord:
                 it, the user's active shape keys ("modifier 'Displace'", "shape key 'Smile'")
     rest      : (V, 3) float32, the armature's input when something moved it and it was the same
                 on every baked frame (stored as `BAKED_REST_ATTRIBUTE`); None otherwise
+    bones     : `bones_fingerprint` of the deform bones' matrices on the baked frames (the NPZ's
+                bone_matrices); "" in a record made before it
     """
 
     armatures: tuple[str, ...]
@@ -175,6 +182,7 @@ class BakeRecord:
     basis: str
     moved_by: tuple[str, ...] = ()
     rest: np.ndarray | None = None
+    bones: str = ""
 
 
 def weights_fingerprint(obj: bpy.types.Object, reader: bridge.DeformInputReader, armature: bpy.types.Object) -> str:
@@ -193,6 +201,30 @@ def basis_fingerprint(positions: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(positions, np.float32).tobytes()).hexdigest()
 
 
+def frame_bones_digest(matrices: np.ndarray) -> bytes:
+    """matrices : (B, 4, 4), one frame's deform bone matrices in the mesh's space; SHA-256 of them as float32 (the NPZ's type)."""
+    return hashlib.sha256(np.ascontiguousarray(matrices, np.float32).tobytes()).digest()
+
+
+def bones_fingerprint(digests: dict[int, bytes]) -> str:
+    """digests : frame -> `frame_bones_digest`; one SHA-256 over the frames in ascending order, as the export reads them."""
+    return hashlib.sha256(b"".join(digests[frame] for frame in sorted(digests))).hexdigest()
+
+
+def _frame_bones(obj: bpy.types.Object, armatures: list[bpy.types.Object]) -> Callable[[bpy.types.Depsgraph], np.ndarray]:
+    """The bones one frame's NPZ export reads: each armature's deform bones in the mesh's space, (B, 4, 4) float64."""
+    rigs = []
+    for armature in armatures:
+        names = [b.name for b in armature.data.bones if b.use_deform]
+        rigs.append((armature, names, rest_matrices(armature, names)[1]))
+
+    def read(depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+        out = [mesh_space_bone_matrices(obj, armature, names, depsgraph, inverse) for armature, names, inverse in rigs]
+        return np.concatenate(out) if out else np.zeros((0, 4, 4))
+
+    return read
+
+
 def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
     """The latest bake's record (without ``rest``, which stays an attribute); None for a bake made before records."""
     key = obj.data.shape_keys
@@ -206,7 +238,7 @@ def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
 
     record = BakeRecord(
         names(BAKED_ARMATURES_PROPERTY), names(BAKED_WEIGHTS_PROPERTY), str(key.get(BAKED_BASIS_PROPERTY, "")),
-        names(BAKED_MOVED_BY_PROPERTY),
+        names(BAKED_MOVED_BY_PROPERTY), bones=str(key.get(BAKED_BONES_PROPERTY, "")),
     )
     if not record.armatures or len(record.armatures) != len(record.weights):
         raise InvalidRigError(
@@ -594,6 +626,7 @@ def _evaluate_chunk(
         scene.frame_set(frame)
         block.append((j, read(depsgraph)))
         counters["input"].see(block[-1][1][0])
+        counters["bones"][frame] = frame_bones_digest(counters["frame_bones"](depsgraph))
         counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
         counters["active_names"].update(kb.name for kb in user_keys if not kb.mute and kb.value != 0)
         if len(block) == FRAME_BLOCK or j == len(batch) - 1:
@@ -651,6 +684,7 @@ def _commit(
     key[BAKED_WEIGHTS_PROPERTY] = list(record.weights)
     key[BAKED_BASIS_PROPERTY] = record.basis
     key[BAKED_MOVED_BY_PROPERTY] = list(record.moved_by)
+    key[BAKED_BONES_PROPERTY] = record.bones
     if record.rest is not None:
         bridge.write_attribute(obj.data, BAKED_REST_ATTRIBUTE, "POINT", "FLOAT_VECTOR", record.rest)
     else:
@@ -687,7 +721,7 @@ def _bake_steps(
     earlier = [kb.name for _frame, kb in baked_keys(obj)]
     user_keys = _user_keys(obj)
     watch = _InputWatch()
-    counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0, "active_names": set(), "input": watch}
+    counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0, "active_names": set(), "input": watch, "bones": {}}
     staged: list[tuple[bpy.types.ShapeKey, int]] = []
     resting = tuple(armatures_in_rest_position(obj))  # before disable_modifier turns the modifiers off
     try:
@@ -708,6 +742,7 @@ def _bake_steps(
             frame_inputs = _frame_inputs(rig, rest)
             armatures = list(dict.fromkeys(rig.armatures))
             weights = tuple(weights_fingerprint(obj, rig.reader, armature) for armature in armatures)
+            counters["frame_bones"] = _frame_bones(obj, armatures)  # the NPZ's bones: a pose changed later is seen
             basis = rest if rest is not None else bridge.read_shape_key_positions(mesh.shape_keys.reference_key)
             counters["evaluate"] += time.perf_counter() - started
             for first in range(0, len(frames), chunk):
@@ -738,6 +773,7 @@ def _bake_steps(
             basis=basis_fingerprint(basis),
             moved_by=moved_by,
             rest=watch.first if moved_by and not watch.varies else None,
+            bones=bones_fingerprint(counters["bones"]),
         )
     except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()

@@ -34,7 +34,15 @@ from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indice
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from . import bridge, compat, files, verbs
-from .bake import BakeRecord, baked_keys, basis_fingerprint, stored_record, weights_fingerprint
+from .bake import (
+    BakeRecord,
+    baked_keys,
+    basis_fingerprint,
+    bones_fingerprint,
+    frame_bones_digest,
+    stored_record,
+    weights_fingerprint,
+)
 from .common import (
     guarded,
     require_no_time_remapping,
@@ -195,6 +203,22 @@ def _require_frames_current(obj: bpy.types.Object, record: BakeRecord, armatures
         )
 
 
+def _require_bones_current(obj: bpy.types.Object, record: BakeRecord, frames: np.ndarray, matrices: np.ndarray) -> None:
+    """InvalidRigError when the bones on the baked frames are not those the frames were deformed with.
+
+    The NPZ's bone_matrices are read at the export; after a change to the pose (the action's keys,
+    a constraint) or the rest (Edit Mode) they re-skinned 0.52 units off the baked positions.
+
+    frames : (N,) int32; matrices : (N, B, 4, 4) float32, as the NPZ holds them
+    """
+    if bones_fingerprint({int(f): frame_bones_digest(m) for f, m in zip(frames, matrices, strict=True)}) != record.bones:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': the bones of armature '{record.armatures[0]}' on the baked frames are not the ones "
+            "the frames were deformed with (the pose, its action or the rest changed after the bake), so the NPZ's "
+            "bone matrices would not describe its frames: bake again before exporting."
+        )
+
+
 def _rest_and_provenance(obj: bpy.types.Object, record: BakeRecord | None) -> tuple[np.ndarray, dict]:
     """rest_positions (V, 3) float32 and the NPZ's provenance members (frames.PROVENANCE_KEYS).
 
@@ -281,6 +305,8 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
         for i, frame in enumerate(frames):
             scene.frame_set(int(frame))
             matrices[i] = _bone_matrices(obj, rigs, bpy.context.evaluated_depsgraph_get())
+    if record is not None and record.bones:
+        _require_bones_current(obj, record, frames, matrices)
     return BakedFrames(
         object_name=obj.name,
         frames=frames,

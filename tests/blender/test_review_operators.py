@@ -129,3 +129,32 @@ def test_a_long_glb_export_says_how_far_it_is_headless(vb, empty_scene, tmp_path
     assert bpy.ops.vblend.export_frames(filepath=str(tmp_path / "a.glb"), format="GLB") == {"FINISHED"}
     lines = [line for line in capfd.readouterr().err.splitlines() if line.startswith("vblend: ")]
     assert any(line.startswith("vblend: Export Frames 'Tube': ") and "; Blender's glTF exporter" in line for line in lines), lines
+
+
+def test_npz_of_frames_baked_before_the_pose_changed_is_refused_until_rebaked(vb, empty_scene, tmp_path):
+    """The bake record held the weights and the Basis, not the bones: a pose keyed after the bake gave an NPZ
+    whose bone matrices re-skinned its own stream 0.52 units off its frames, exported without a word."""
+    obj, arm = _tube(vb, empty_scene, bone_count=4, max_influences=2)
+    assert bpy.ops.vblend.limit_influences(max_influences=2, method="DROP_LOWEST") == {"FINISHED"}
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=24, frame_step=4) == {"FINISHED"}
+    bone = arm.pose.bones[1]
+    bone.rotation_mode = "XYZ"
+    bone.rotation_euler = (0.9, 0.0, 0.0)
+    bone.keyframe_insert("rotation_euler", frame=10)
+    make_active(obj)
+    path = tmp_path / "stale_pose.npz"
+    with pytest.raises(RuntimeError) as caught:
+        bpy.ops.vblend.export_frames(filepath=str(path), format="NPZ")
+    message = refusal_of(caught.value)
+    assert "Mesh 'Tube'" in message and "'TubeRig'" in message and "bake again" in message, message
+    assert not path.exists()
+    # Rebaked with that pose, the stream and the NPZ's bones re-skin to its frames, which are Blender's.
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=24, frame_step=4) == {"FINISHED"}
+    assert bpy.ops.vblend.export_frames(filepath=str(path), format="NPZ") == {"FINISHED"}
+    baked = vb.vblend_addon.frames.load_frames(str(path))
+    idx, explicit = baked.optional["blend_indices"], baked.optional["blend_weights"]
+    weights = np.concatenate([explicit, 1.0 - explicit.sum(axis=1, keepdims=True)], axis=1).astype(np.float64)
+    rest = np.concatenate([baked.rest_positions, np.ones((len(idx), 1))], axis=1)
+    for f in range(baked.frame_count):
+        skinned = np.einsum("vk,vkij,vj->vi", weights, baked.bone_matrices[f].astype(np.float64)[idx], rest)[:, :3]
+        assert np.abs(skinned - baked.positions[f]).max() < 1e-5
