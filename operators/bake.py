@@ -62,7 +62,7 @@ import hashlib
 import time
 from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
@@ -109,7 +109,6 @@ __all__ = [
     "BakeRecord",
     "BakeResult",
     "basis_fingerprint",
-    "bones_fingerprint",
     "frame_bones_digest",
     "stored_record",
     "weights_fingerprint",
@@ -173,8 +172,9 @@ class BakeRecord:
                 it, the user's active shape keys ("modifier 'Displace'", "shape key 'Smile'")
     rest      : (V, 3) float32, the armature's input when something moved it and it was the same
                 on every baked frame (stored as `BAKED_REST_ATTRIBUTE`); None otherwise
-    bones     : `bones_fingerprint` of the deform bones' matrices on the baked frames (the NPZ's
-                bone_matrices); "" in a record made before it
+    bones     : frame -> `frame_bones_digest` of the deform bones' matrices on that baked frame (the
+                NPZ's bone_matrices), per frame so that baked keys deleted by hand leave the others
+                checkable; empty in a record made before it (or edited by hand)
     """
 
     armatures: tuple[str, ...]
@@ -182,7 +182,7 @@ class BakeRecord:
     basis: str
     moved_by: tuple[str, ...] = ()
     rest: np.ndarray | None = None
-    bones: str = ""
+    bones: dict[int, tuple[int, int]] = field(default_factory=dict)
 
 
 def weights_fingerprint(obj: bpy.types.Object, reader: bridge.DeformInputReader, armature: bpy.types.Object) -> str:
@@ -201,14 +201,15 @@ def basis_fingerprint(positions: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(positions, np.float32).tobytes()).hexdigest()
 
 
-def frame_bones_digest(matrices: np.ndarray) -> bytes:
-    """matrices : (B, 4, 4), one frame's deform bone matrices in the mesh's space; SHA-256 of them as float32 (the NPZ's type)."""
-    return hashlib.sha256(np.ascontiguousarray(matrices, np.float32).tobytes()).digest()
+def frame_bones_digest(matrices: np.ndarray) -> tuple[int, int]:
+    """matrices : (B, 4, 4), one frame's deform bone matrices in the mesh's space.
 
-
-def bones_fingerprint(digests: dict[int, bytes]) -> str:
-    """digests : frame -> `frame_bones_digest`; one SHA-256 over the frames in ascending order, as the export reads them."""
-    return hashlib.sha256(b"".join(digests[frame] for frame in sorted(digests))).hexdigest()
+    The first 8 bytes of the SHA-256 of them as float32 (the NPZ's type), as two int32: what a
+    custom property's int array holds (8 bytes a frame: 160 KB at 20000 frames).
+    """
+    digest = hashlib.sha256(np.ascontiguousarray(matrices, np.float32).tobytes()).digest()
+    low, high = np.frombuffer(digest[:8], "<i4")
+    return int(low), int(high)
 
 
 def _frame_bones(obj: bpy.types.Object, armatures: list[bpy.types.Object]) -> Callable[[bpy.types.Depsgraph], np.ndarray]:
@@ -238,7 +239,7 @@ def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
 
     record = BakeRecord(
         names(BAKED_ARMATURES_PROPERTY), names(BAKED_WEIGHTS_PROPERTY), str(key.get(BAKED_BASIS_PROPERTY, "")),
-        names(BAKED_MOVED_BY_PROPERTY), bones=str(key.get(BAKED_BONES_PROPERTY, "")),
+        names(BAKED_MOVED_BY_PROPERTY), bones=_stored_bones(key),
     )
     if not record.armatures or len(record.armatures) != len(record.weights):
         raise InvalidRigError(
@@ -247,6 +248,17 @@ def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
             "record what the baked frames were deformed from; bake again to write them anew."
         )
     return record
+
+
+def _stored_bones(key: bpy.types.Key) -> dict[int, tuple[int, int]]:
+    """The record's frame -> `frame_bones_digest`: two ints per key the bake wrote, in its order; {} when absent or edited."""
+    value = key.get(BAKED_BONES_PROPERTY)
+    ints = value.to_list() if hasattr(value, "to_list") else value
+    keys = _baked_record(key)
+    frames = [baked_frame(name) for name in keys] if keys is not None else []
+    if not isinstance(ints, list) or len(ints) != 2 * len(frames) or None in frames or not all(isinstance(i, int) for i in ints):
+        return {}
+    return {frame: (ints[2 * i], ints[2 * i + 1]) for i, frame in enumerate(frames)}
 
 
 class _InputWatch:
@@ -684,7 +696,7 @@ def _commit(
     key[BAKED_WEIGHTS_PROPERTY] = list(record.weights)
     key[BAKED_BASIS_PROPERTY] = record.basis
     key[BAKED_MOVED_BY_PROPERTY] = list(record.moved_by)
-    key[BAKED_BONES_PROPERTY] = record.bones
+    key[BAKED_BONES_PROPERTY] = [i for _block, frame in staged for i in record.bones[frame]]
     if record.rest is not None:
         bridge.write_attribute(obj.data, BAKED_REST_ATTRIBUTE, "POINT", "FLOAT_VECTOR", record.rest)
     else:
@@ -773,7 +785,7 @@ def _bake_steps(
             basis=basis_fingerprint(basis),
             moved_by=moved_by,
             rest=watch.first if moved_by and not watch.varies else None,
-            bones=bones_fingerprint(counters["bones"]),
+            bones=counters["bones"],
         )
     except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()

@@ -38,7 +38,6 @@ from .bake import (
     BakeRecord,
     baked_keys,
     basis_fingerprint,
-    bones_fingerprint,
     frame_bones_digest,
     stored_record,
     weights_fingerprint,
@@ -211,11 +210,14 @@ def _require_bones_current(obj: bpy.types.Object, record: BakeRecord, frames: np
 
     frames : (N,) int32; matrices : (N, B, 4, 4) float32, as the NPZ holds them
     """
-    if bones_fingerprint({int(f): frame_bones_digest(m) for f, m in zip(frames, matrices, strict=True)}) != record.bones:
+    current = {int(f): frame_bones_digest(m) for f, m in zip(frames, matrices, strict=True)}
+    changed = [frame for frame, digest in current.items() if record.bones.get(frame, digest) != digest]
+    if changed:
         raise InvalidRigError(
-            f"Mesh '{obj.name}': the bones of armature '{record.armatures[0]}' on the baked frames are not the ones "
-            "the frames were deformed with (the pose, its action or the rest changed after the bake), so the NPZ's "
-            "bone matrices would not describe its frames: bake again before exporting."
+            f"Mesh '{obj.name}': the bones of armature '{record.armatures[0]}' on baked frame {changed[0]} "
+            f"({len(changed)} of {len(frames)} frames) are not the ones the frames were deformed with (the pose, its "
+            "action or the rest changed after the bake), so the NPZ's bone matrices would not describe its frames: "
+            "bake again before exporting."
         )
 
 

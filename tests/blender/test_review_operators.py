@@ -158,3 +158,13 @@ def test_npz_of_frames_baked_before_the_pose_changed_is_refused_until_rebaked(vb
     for f in range(baked.frame_count):
         skinned = np.einsum("vk,vkij,vj->vi", weights, baked.bone_matrices[f].astype(np.float64)[idx], rest)[:, :3]
         assert np.abs(skinned - baked.positions[f]).max() < 1e-5
+
+
+def test_npz_of_a_bake_with_a_baked_key_deleted_by_hand_still_exports(vb, empty_scene, tmp_path):
+    """The bones are recorded per frame: the frames left are checked, and pass."""
+    obj, _arm = _tube(vb, empty_scene, bone_count=4, max_influences=2)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=8) == {"FINISHED"}
+    obj.shape_key_remove(obj.data.shape_keys.key_blocks["vblend_0004"])
+    path = tmp_path / "seven.npz"
+    assert bpy.ops.vblend.export_frames(filepath=str(path), format="NPZ") == {"FINISHED"}
+    assert list(vb.vblend_addon.frames.load_frames(str(path)).frames) == [1, 2, 3, 5, 6, 7, 8]
