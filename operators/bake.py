@@ -82,6 +82,7 @@ from .names import (
     BAKED_KEYS_PROPERTY,
     BAKED_MOVED_BY_PROPERTY,
     BAKED_REST_ATTRIBUTE,
+    BAKED_VERTICES_PROPERTY,
     BAKED_WEIGHTS_PROPERTY,
     REFERENCE_KEY,
     STAGING_PREFIX,
@@ -697,6 +698,7 @@ def _commit(
     key[BAKED_BASIS_PROPERTY] = record.basis
     key[BAKED_MOVED_BY_PROPERTY] = list(record.moved_by)
     key[BAKED_BONES_PROPERTY] = [i for _block, frame in staged for i in record.bones[frame]]
+    key[BAKED_VERTICES_PROPERTY] = len(obj.data.vertices)
     if record.rest is not None:
         bridge.write_attribute(obj.data, BAKED_REST_ATTRIBUTE, "POINT", "FLOAT_VECTOR", record.rest)
     else:

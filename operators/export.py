@@ -54,6 +54,7 @@ from .jobs import beating_while
 from .names import (
     BAKED_PREFIX,
     BAKED_REST_ATTRIBUTE,
+    BAKED_VERTICES_PROPERTY,
     PALETTE_SOURCE_PROPERTY,
     PALETTES_PROPERTY,
     STREAM_BONES,
@@ -110,8 +111,26 @@ def _require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]
     keys = baked_keys(obj)
     if not keys:
         raise InvalidRigError(f"Mesh '{obj.name}' has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first.")
+    _require_no_vertices_added(obj)
     _require_shown_vertices(obj)
     return keys
+
+
+def _require_no_vertices_added(obj: bpy.types.Object) -> None:
+    """InvalidRigError when the mesh has more vertices than at the bake (a mesh joined in, geometry added).
+
+    Blender gives a new vertex its Basis position in every key: the frames would hold it still
+    while Blender deforms it (a joined mesh's half stood still in the GLB). Vertices deleted
+    leave every key without them: the frames of the others stay right.
+    """
+    baked = obj.data.shape_keys.get(BAKED_VERTICES_PROPERTY)
+    count = len(obj.data.vertices)
+    if isinstance(baked, int) and count > baked:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has {count} vertices, {count - baked} more than when its frames were baked (a mesh "
+            "joined in, or geometry added, after the bake): they would stand still at their rest position on every "
+            "baked frame while Blender deforms them; bake again before exporting."
+        )
 
 
 def _require_shown_vertices(obj: bpy.types.Object) -> None:

@@ -20,6 +20,7 @@ __all__ = [
     "BAKED_ARMATURES_PROPERTY",
     "BAKED_BASIS_PROPERTY",
     "BAKED_BONES_PROPERTY",
+    "BAKED_VERTICES_PROPERTY",
     "BAKED_MOVED_BY_PROPERTY",
     "BAKED_PREFIX",
     "BAKED_RECORD_PROPERTIES",
@@ -112,11 +113,13 @@ BAKED_ARMATURES_PROPERTY = "vblend_baked_armatures"  # the armatures that deform
 BAKED_WEIGHTS_PROPERTY = "vblend_baked_weights"  # per armature, the fingerprint of its weights and the faces
 BAKED_BASIS_PROPERTY = "vblend_baked_basis"  # SHA-256 of the Basis positions
 BAKED_MOVED_BY_PROPERTY = "vblend_baked_moved_by"  # what moved vertices before the armature ("modifier 'X'")
+BAKED_VERTICES_PROPERTY = "vblend_baked_vertices"  # the mesh's vertex count at the bake
 BAKED_BONES_PROPERTY = "vblend_baked_bones"  # SHA-256 of the deform bones' matrices on each baked frame
 # POINT FLOAT_VECTOR: the armature's input when the bake found it the same on every frame and something moved it.
 BAKED_REST_ATTRIBUTE = ".vblend_baked_rest"
 BAKED_RECORD_PROPERTIES = (
     BAKED_ARMATURES_PROPERTY, BAKED_WEIGHTS_PROPERTY, BAKED_BASIS_PROPERTY, BAKED_MOVED_BY_PROPERTY, BAKED_BONES_PROPERTY,
+    BAKED_VERTICES_PROPERTY,
 )  # fmt: skip
 _BAKED_NAME = re.compile(rf"^{BAKED_PREFIX}(-?\d+)$")
 

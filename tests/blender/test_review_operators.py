@@ -168,3 +168,36 @@ def test_npz_of_a_bake_with_a_baked_key_deleted_by_hand_still_exports(vb, empty_
     path = tmp_path / "seven.npz"
     assert bpy.ops.vblend.export_frames(filepath=str(path), format="NPZ") == {"FINISHED"}
     assert list(vb.vblend_addon.frames.load_frames(str(path)).frames) == [1, 2, 3, 5, 6, 7, 8]
+
+
+def test_export_of_a_bake_that_another_mesh_was_joined_into_is_refused(vb, empty_scene, tmp_path):
+    """The joined vertices have their Basis position in every baked key: the GLB held them still while Blender
+    deforms them, and the NPZ refusal blamed Limit Influences."""
+    obj, _arm = _tube(vb, empty_scene, bone_count=3, max_influences=2)
+    other, _other_arm = _tube(vb, empty_scene, name="Other", bone_count=3, max_influences=2)
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    baked_count = len(obj.data.vertices)
+    for each in bpy.context.view_layer.objects:
+        each.select_set(each in (obj, other))
+    assert bpy.ops.object.join() == {"FINISHED"}
+    assert len(obj.data.vertices) == 2 * baked_count
+    for fmt in ("GLB", "NPZ"):
+        path = tmp_path / f"joined.{fmt.lower()}"
+        with pytest.raises(RuntimeError) as caught:
+            bpy.ops.vblend.export_frames(filepath=str(path), format=fmt)
+        message = refusal_of(caught.value)
+        assert f"Mesh 'Tube' has {2 * baked_count} vertices, {baked_count} more than when its frames were baked" in message
+        assert not path.exists()
+
+
+def test_export_of_a_bake_with_vertices_deleted_after_it_still_exports_the_glb(vb, empty_scene, tmp_path):
+    obj, _arm = _tube(vb, empty_scene, bone_count=3, max_influences=2)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
+    edit = bmesh.new()
+    edit.from_mesh(obj.data)
+    edit.verts.ensure_lookup_table()
+    bmesh.ops.delete(edit, geom=[edit.verts[0]], context="VERTS")
+    edit.to_mesh(obj.data)
+    edit.free()
+    assert bpy.ops.vblend.export_frames(filepath=str(tmp_path / "fewer.glb"), format="GLB") == {"FINISHED"}
