@@ -581,7 +581,8 @@ def export_glb(context, obj: bpy.types.Object, filepath: str, overwrite: bool) -
     def produce(temp: str) -> None:
         with restored_frame(scene), _only_selected(context, obj):
             try:
-                with stderr_kept_on_success(), beating_while(f"Export Frames '{obj.name}'", "Blender's glTF exporter"):
+                # The heartbeat first: it writes to stderr as it is before the exporter's output is held back.
+                with beating_while(f"Export Frames '{obj.name}'", "Blender's glTF exporter"), stderr_kept_on_success():
                     result = _gltf_export(temp)
             except RuntimeError as error:
                 raise OutputPathError(

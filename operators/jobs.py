@@ -18,6 +18,7 @@ waits; headless (no window: no events, no timers), on redo and from Python,
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -88,6 +89,7 @@ class Heartbeat:
         self.job: StepJob | None = None  # its done / total go in the line
         self._started: float | None = None  # None: not running headless through run(), beats say nothing
         self._said = 0.0
+        self.out = None  # where lines go: None for sys.stderr
 
     def start(self) -> None:
         if bpy.app.background:
@@ -106,9 +108,10 @@ class Heartbeat:
         line = f"vblend: {what}{steps}{self._said - self._started:.0f} s"
         if phase:
             line += f"; {phase}" + (f": {done} of {total}" if total else "")
+        out = self.out if self.out is not None else sys.stderr
         try:
-            sys.stderr.write(line + "\n")
-            sys.stderr.flush()
+            out.write(line + "\n")
+            out.flush()
         except (OSError, ValueError):
             pass  # a closed stderr must not stop the job
 
@@ -119,11 +122,17 @@ def beating_while(label: str, phase: str) -> Iterator[None]:
 
     For Blender's own long calls, which vblend cannot step into: the glTF exporter took over
     10 minutes, silent, on 3000 baked frames (1.6 s on 300). It is Python, so the thread gets the GIL.
+    The lines go to stderr as it is on entry (a copy of its descriptor): `common.stderr_kept_on_success`,
+    entered inside, holds back what the exporter prints until it returns.
     """
     if not bpy.app.background:
         yield
         return
     heartbeat = Heartbeat(label)
+    try:
+        heartbeat.out = os.fdopen(os.dup(sys.stderr.fileno()), "w", encoding="utf-8", errors="replace")
+    except (AttributeError, OSError, ValueError):
+        heartbeat.out = None  # no descriptor (a replaced sys.stderr): write to it as it is
     heartbeat.start()
     finished = threading.Event()
 
@@ -138,6 +147,8 @@ def beating_while(label: str, phase: str) -> Iterator[None]:
     finally:
         finished.set()
         thread.join()
+        if heartbeat.out is not None:
+            heartbeat.out.close()
 
 
 class StepJob:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import sys
+
 import bmesh
 import bpy
 import numpy as np
@@ -117,18 +120,47 @@ def test_live_counts_of_a_deleted_object_are_not_shown_for_another_given_its_nam
     assert _live_counts(vb, other).max_influences == 3
 
 
-def test_a_long_glb_export_says_how_far_it_is_headless(vb, empty_scene, tmp_path, capfd, monkeypatch):
+def test_a_long_glb_export_says_how_far_it_is_headless(vb, empty_scene, tmp_path, monkeypatch):
     """Blender's glTF exporter, which vblend cannot step into, took over 10 minutes on 3000 baked frames, silent.
 
-    The progress interval is lowered from 10 s so that a short export shows it.
+    The line must reach stderr while the exporter runs, not when it returns (vblend holds back what
+    the exporter prints until then): stderr is a file here, read from a frame-change handler that the
+    exporter's sampling runs. The progress interval is lowered from 10 s so that a short export shows it.
     """
     obj, _arm = _tube(vb, empty_scene, bone_count=3, max_influences=2, rings=4, sides=4)
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=200) == {"FINISHED"}
     monkeypatch.setattr(vb.operators.jobs, "HEADLESS_PROGRESS_SECONDS", 0.02)
-    capfd.readouterr()
-    assert bpy.ops.vblend.export_frames(filepath=str(tmp_path / "a.glb"), format="GLB") == {"FINISHED"}
-    lines = [line for line in capfd.readouterr().err.splitlines() if line.startswith("vblend: ")]
-    assert any(line.startswith("vblend: Export Frames 'Tube': ") and "; Blender's glTF exporter" in line for line in lines), lines
+    export = vb.operators.export
+    exporter, inside = export._gltf_export, []
+
+    def exporting(filepath):
+        inside.append(True)
+        try:
+            return exporter(filepath)
+        finally:
+            inside.clear()
+
+    monkeypatch.setattr(export, "_gltf_export", exporting)
+    log = tmp_path / "stderr.txt"
+    during: list[str] = []
+
+    def read_stderr(*_args):
+        if inside:  # the exporter's own frame changes
+            during.extend(line for line in log.read_text().splitlines() if line.startswith("vblend: "))
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(log, "w") as stderr_file:
+        os.dup2(stderr_file.fileno(), 2)
+        bpy.app.handlers.frame_change_post.append(read_stderr)
+        try:
+            assert bpy.ops.vblend.export_frames(filepath=str(tmp_path / "a.glb"), format="GLB") == {"FINISHED"}
+        finally:
+            bpy.app.handlers.frame_change_post.remove(read_stderr)
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+    assert any(line.startswith("vblend: Export Frames 'Tube': ") and "; Blender's glTF exporter" in line for line in during), during
 
 
 def test_npz_of_frames_baked_before_the_pose_changed_is_refused_until_rebaked(vb, empty_scene, tmp_path):
