@@ -62,7 +62,7 @@ import hashlib
 import time
 from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
@@ -78,9 +78,11 @@ from .jobs import Heartbeat, ModalJobOperator, StepJob
 from .names import (
     BAKED_ARMATURES_PROPERTY,
     BAKED_BASIS_PROPERTY,
+    BAKED_BONES_PROPERTY,
     BAKED_KEYS_PROPERTY,
     BAKED_MOVED_BY_PROPERTY,
     BAKED_REST_ATTRIBUTE,
+    BAKED_VERTICES_PROPERTY,
     BAKED_WEIGHTS_PROPERTY,
     REFERENCE_KEY,
     STAGING_PREFIX,
@@ -93,12 +95,14 @@ from .rig import (
     armatures_in_rest_position,
     deform_group_names,
     deforming_armatures,
+    mesh_space_bone_matrices,
     other_users,
     read_rig,
     require_editable,
     require_mesh,
     require_render_as_viewport,
     resolve_frames,
+    rest_matrices,
 )
 from .transaction import Transaction
 
@@ -106,6 +110,7 @@ __all__ = [
     "BakeRecord",
     "BakeResult",
     "basis_fingerprint",
+    "frame_bones_digest",
     "stored_record",
     "weights_fingerprint",
     "baked_keys",
@@ -168,6 +173,9 @@ class BakeRecord:
                 it, the user's active shape keys ("modifier 'Displace'", "shape key 'Smile'")
     rest      : (V, 3) float32, the armature's input when something moved it and it was the same
                 on every baked frame (stored as `BAKED_REST_ATTRIBUTE`); None otherwise
+    bones     : frame -> `frame_bones_digest` of the deform bones' matrices on that baked frame (the
+                NPZ's bone_matrices), per frame so that baked keys deleted by hand leave the others
+                checkable; empty in a record made before it (or edited by hand)
     """
 
     armatures: tuple[str, ...]
@@ -175,6 +183,7 @@ class BakeRecord:
     basis: str
     moved_by: tuple[str, ...] = ()
     rest: np.ndarray | None = None
+    bones: dict[int, tuple[int, int]] = field(default_factory=dict)
 
 
 def weights_fingerprint(obj: bpy.types.Object, reader: bridge.DeformInputReader, armature: bpy.types.Object) -> str:
@@ -193,6 +202,31 @@ def basis_fingerprint(positions: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(positions, np.float32).tobytes()).hexdigest()
 
 
+def frame_bones_digest(matrices: np.ndarray) -> tuple[int, int]:
+    """matrices : (B, 4, 4), one frame's deform bone matrices in the mesh's space.
+
+    The first 8 bytes of the SHA-256 of them as float32 (the NPZ's type), as two int32: what a
+    custom property's int array holds (8 bytes a frame: 160 KB at 20000 frames).
+    """
+    digest = hashlib.sha256(np.ascontiguousarray(matrices, np.float32).tobytes()).digest()
+    low, high = np.frombuffer(digest[:8], "<i4")
+    return int(low), int(high)
+
+
+def _frame_bones(obj: bpy.types.Object, armatures: list[bpy.types.Object]) -> Callable[[bpy.types.Depsgraph], np.ndarray]:
+    """The bones one frame's NPZ export reads: each armature's deform bones in the mesh's space, (B, 4, 4) float64."""
+    rigs = []
+    for armature in armatures:
+        names = [b.name for b in armature.data.bones if b.use_deform]
+        rigs.append((armature, names, rest_matrices(armature, names)[1]))
+
+    def read(depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+        out = [mesh_space_bone_matrices(obj, armature, names, depsgraph, inverse) for armature, names, inverse in rigs]
+        return np.concatenate(out) if out else np.zeros((0, 4, 4))
+
+    return read
+
+
 def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
     """The latest bake's record (without ``rest``, which stays an attribute); None for a bake made before records."""
     key = obj.data.shape_keys
@@ -206,7 +240,7 @@ def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
 
     record = BakeRecord(
         names(BAKED_ARMATURES_PROPERTY), names(BAKED_WEIGHTS_PROPERTY), str(key.get(BAKED_BASIS_PROPERTY, "")),
-        names(BAKED_MOVED_BY_PROPERTY),
+        names(BAKED_MOVED_BY_PROPERTY), bones=_stored_bones(key),
     )
     if not record.armatures or len(record.armatures) != len(record.weights):
         raise InvalidRigError(
@@ -215,6 +249,17 @@ def stored_record(obj: bpy.types.Object) -> BakeRecord | None:
             "record what the baked frames were deformed from; bake again to write them anew."
         )
     return record
+
+
+def _stored_bones(key: bpy.types.Key) -> dict[int, tuple[int, int]]:
+    """The record's frame -> `frame_bones_digest`: two ints per key the bake wrote, in its order; {} when absent or edited."""
+    value = key.get(BAKED_BONES_PROPERTY)
+    ints = value.to_list() if hasattr(value, "to_list") else value
+    keys = _baked_record(key)
+    frames = [baked_frame(name) for name in keys] if keys is not None else []
+    if not isinstance(ints, list) or len(ints) != 2 * len(frames) or None in frames or not all(isinstance(i, int) for i in ints):
+        return {}
+    return {frame: (ints[2 * i], ints[2 * i + 1]) for i, frame in enumerate(frames)}
 
 
 class _InputWatch:
@@ -594,6 +639,7 @@ def _evaluate_chunk(
         scene.frame_set(frame)
         block.append((j, read(depsgraph)))
         counters["input"].see(block[-1][1][0])
+        counters["bones"][frame] = frame_bones_digest(counters["frame_bones"](depsgraph))
         counters["active_keys"] = max(counters["active_keys"], _count_active(user_keys))
         counters["active_names"].update(kb.name for kb in user_keys if not kb.mute and kb.value != 0)
         if len(block) == FRAME_BLOCK or j == len(batch) - 1:
@@ -651,6 +697,8 @@ def _commit(
     key[BAKED_WEIGHTS_PROPERTY] = list(record.weights)
     key[BAKED_BASIS_PROPERTY] = record.basis
     key[BAKED_MOVED_BY_PROPERTY] = list(record.moved_by)
+    key[BAKED_BONES_PROPERTY] = [i for _block, frame in staged for i in record.bones[frame]]
+    key[BAKED_VERTICES_PROPERTY] = len(obj.data.vertices)
     if record.rest is not None:
         bridge.write_attribute(obj.data, BAKED_REST_ATTRIBUTE, "POINT", "FLOAT_VECTOR", record.rest)
     else:
@@ -687,7 +735,7 @@ def _bake_steps(
     earlier = [kb.name for _frame, kb in baked_keys(obj)]
     user_keys = _user_keys(obj)
     watch = _InputWatch()
-    counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0, "active_names": set(), "input": watch}
+    counters = {"evaluate": 0.0, "write": 0.0, "active_keys": 0, "active_names": set(), "input": watch, "bones": {}}
     staged: list[tuple[bpy.types.ShapeKey, int]] = []
     resting = tuple(armatures_in_rest_position(obj))  # before disable_modifier turns the modifiers off
     try:
@@ -708,6 +756,7 @@ def _bake_steps(
             frame_inputs = _frame_inputs(rig, rest)
             armatures = list(dict.fromkeys(rig.armatures))
             weights = tuple(weights_fingerprint(obj, rig.reader, armature) for armature in armatures)
+            counters["frame_bones"] = _frame_bones(obj, armatures)  # the NPZ's bones: a pose changed later is seen
             basis = rest if rest is not None else bridge.read_shape_key_positions(mesh.shape_keys.reference_key)
             counters["evaluate"] += time.perf_counter() - started
             for first in range(0, len(frames), chunk):
@@ -738,6 +787,7 @@ def _bake_steps(
             basis=basis_fingerprint(basis),
             moved_by=moved_by,
             rest=watch.first if moved_by and not watch.varies else None,
+            bones=counters["bones"],
         )
     except BaseException:  # including GeneratorExit: a cancel
         staging.rollback()

@@ -35,7 +35,14 @@ from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indice
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
 from . import bridge, compat, export_skinned, files, verbs
-from .bake import BakeRecord, baked_keys, basis_fingerprint, stored_record, weights_fingerprint
+from .bake import (
+    BakeRecord,
+    baked_keys,
+    basis_fingerprint,
+    frame_bones_digest,
+    stored_record,
+    weights_fingerprint,
+)
 from .common import (
     guarded,
     require_no_time_remapping,
@@ -45,9 +52,11 @@ from .common import (
     ui_message,
 )
 from .export_skinned import has_stream
+from .jobs import beating_while
 from .names import (
     BAKED_PREFIX,
     BAKED_REST_ATTRIBUTE,
+    BAKED_VERTICES_PROPERTY,
     PALETTE_SOURCE_PROPERTY,
     PALETTES_PROPERTY,
     STREAM_BONES,
@@ -125,8 +134,26 @@ def _require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]
     keys = baked_keys(obj)
     if not keys:
         raise InvalidRigError(f"Mesh '{obj.name}' has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first.")
+    _require_no_vertices_added(obj)
     _require_shown_vertices(obj)
     return keys
+
+
+def _require_no_vertices_added(obj: bpy.types.Object) -> None:
+    """InvalidRigError when the mesh has more vertices than at the bake (a mesh joined in, geometry added).
+
+    Blender gives a new vertex its Basis position in every key: the frames would hold it still
+    while Blender deforms it (a joined mesh's half stood still in the GLB). Vertices deleted
+    leave every key without them: the frames of the others stay right.
+    """
+    baked = obj.data.shape_keys.get(BAKED_VERTICES_PROPERTY)
+    count = len(obj.data.vertices)
+    if isinstance(baked, int) and count > baked:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has {count} vertices, {count - baked} more than when its frames were baked (a mesh "
+            "joined in, or geometry added, after the bake): they would stand still at their rest position on every "
+            "baked frame while Blender deforms them; bake again before exporting."
+        )
 
 
 def _require_shown_vertices(obj: bpy.types.Object) -> None:
@@ -146,11 +173,18 @@ def _require_shown_vertices(obj: bpy.types.Object) -> None:
             found = [m for m in stack[last + 1 :] if m.show_viewport] or [m for m in stack if m.show_viewport]
     if found:
         names = ", ".join(f"'{m.name}' ({m.type})" for m in found)
-        count = len(obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices)
+        evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+        count = len(evaluated.vertices)
+        # A Triangulate (or a Subdivision at level 0) keeps the vertex count: say what it changes, or may.
+        shown = (
+            f"the vertices Blender shows ({count} where the mesh and its baked frames have {len(obj.data.vertices)})"
+            if count != len(obj.data.vertices)
+            else f"the faces Blender shows, or may (a type that adds, removes or merges vertices or faces: {count} "
+            f"vertices and {len(evaluated.polygons)} faces shown, the mesh has {len(obj.data.polygons)} faces)"
+        )
         raise UnsupportedFeatureError(
             f"Mesh '{obj.name}': modifier{'s' if len(found) > 1 else ''} {names} after the Armature modifier "
-            f"change{'' if len(found) > 1 else 's'} the vertices Blender shows ({count} where the mesh and its baked "
-            f"frames have {len(obj.data.vertices)}), and the export holds the mesh's own vertices: apply "
+            f"change{'' if len(found) > 1 else 's'} {shown}, and the export holds the mesh's own vertices and faces: apply "
             f"{'them' if len(found) > 1 else 'it'} before baking (Ctrl+A, then bake again), or turn "
             f"{'them' if len(found) > 1 else 'it'} off in the viewport if the exported model should not have "
             f"{'them' if len(found) > 1 else 'it'}."
@@ -207,6 +241,25 @@ def _require_frames_current(obj: bpy.types.Object, record: BakeRecord, armatures
         raise InvalidRigError(
             f"Mesh '{obj.name}': its Basis shape key changed after the bake, so the baked frames were deformed "
             "from another rest shape than the NPZ would carry: bake again before exporting."
+        )
+
+
+def _require_bones_current(obj: bpy.types.Object, record: BakeRecord, frames: np.ndarray, matrices: np.ndarray) -> None:
+    """InvalidRigError when the bones on the baked frames are not those the frames were deformed with.
+
+    The NPZ's bone_matrices are read at the export; after a change to the pose (the action's keys,
+    a constraint) or the rest (Edit Mode) they re-skinned 0.52 units off the baked positions.
+
+    frames : (N,) int32; matrices : (N, B, 4, 4) float32, as the NPZ holds them
+    """
+    current = {int(f): frame_bones_digest(m) for f, m in zip(frames, matrices, strict=True)}
+    changed = [frame for frame, digest in current.items() if record.bones.get(frame, digest) != digest]
+    if changed:
+        raise InvalidRigError(
+            f"Mesh '{obj.name}': the bones of armature '{record.armatures[0]}' on baked frame {changed[0]} "
+            f"({len(changed)} of {len(frames)} frames) are not the ones the frames were deformed with (the pose, its "
+            "action or the rest changed after the bake), so the NPZ's bone matrices would not describe its frames: "
+            "bake again before exporting."
         )
 
 
@@ -296,6 +349,8 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
         for i, frame in enumerate(frames):
             scene.frame_set(int(frame))
             matrices[i] = _bone_matrices(obj, rigs, bpy.context.evaluated_depsgraph_get())
+    if record is not None and record.bones:
+        _require_bones_current(obj, record, frames, matrices)
     return BakedFrames(
         object_name=obj.name,
         frames=frames,
@@ -644,7 +699,8 @@ def export_glb(
     def produce(temp: str) -> None:
         with restored_frame(scene), _only_selected(context, obj), _only_clip(scene, outside, clip):
             try:
-                with stderr_kept_on_success():
+                # The heartbeat first: it writes to stderr as it is before the exporter's output is held back.
+                with beating_while(f"Export Frames '{obj.name}'", "Blender's glTF exporter"), stderr_kept_on_success():
                     result = _gltf_export(temp, clip is not None)
             except RuntimeError as error:
                 raise OutputPathError(
