@@ -34,7 +34,9 @@ Vertex Group and Shape Key context menus.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import bpy
@@ -56,6 +58,7 @@ __all__ = [
     "compute_facts",
     "cached_facts",
     "LIVE_COUNT_MAX_VERTICES",
+    "live_counts_paused",
     "LiveCounts",
     "count_live",
     "live_counts",
@@ -339,9 +342,26 @@ def _count_settled() -> float | None:
     return None
 
 
+# Live counts serve the panel; a command-line run has none to show them in (live_counts_paused).
+_paused = 0
+
+
+@contextlib.contextmanager
+def live_counts_paused() -> Iterator[None]:
+    """No live count while the block runs (the CLI: every depsgraph update of a verb would read the weights again)."""
+    global _paused
+    _paused += 1
+    try:
+        yield
+    finally:
+        _paused -= 1
+
+
 @bpy.app.handlers.persistent
 def _recount_after_depsgraph_update(scene, depsgraph) -> None:
     """After an update that changed the active mesh's geometry (weights among it), or its first: recount it."""
+    if _paused:
+        return
     updated = {
         update.id.original.name_full
         for update in depsgraph.updates
@@ -366,6 +386,8 @@ def _recount_after_undo(*_args) -> None:
     _LIVE.clear()
     _LIVE_MESHES.clear()
     _PENDING.clear()
+    if _paused:
+        return
     view_layer = bpy.context.view_layer
     obj = view_layer.objects.active if view_layer is not None else None
     if obj is not None and obj.type == "MESH":

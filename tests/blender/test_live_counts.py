@@ -267,3 +267,21 @@ def test_a_change_to_another_mesh_is_not_shown_stale(vb, panels, empty_scene):
     make_active(first)
     bpy.context.view_layer.update()
     assert _live(panels, first).max_influences == 3
+
+
+def test_a_command_line_run_counts_nothing_live(vb, panels, empty_scene, tmp_path, monkeypatch):
+    # The CLI has no panel to show live counts in: each verb's depsgraph updates re-read the weights for nothing.
+    name = _tube(vb, empty_scene, bone_count=3, max_influences=3).name
+    path = tmp_path / "tube.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    counted = []
+    recount = panels._recount
+    monkeypatch.setattr(panels, "_recount", lambda *args: counted.append(args[0].name) or recount(*args))
+    assert vb.operators.cli.main(["limit", "--max-influences", "2", "--save-as", str(tmp_path / "out.blend"), str(path)]) == 0
+    assert counted == []
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    obj = bpy.data.objects[name]
+    make_active(obj)
+    obj.vertex_groups[0].add([0], 0.5, "REPLACE")
+    bpy.context.view_layer.update()
+    assert counted == [obj.name]  # outside a command-line run the panel counts again
