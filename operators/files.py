@@ -165,14 +165,28 @@ class _Private:
         # The owner this file system gives what this process creates (a share may map every file to one user).
         self.owner = made.st_uid
         self.fd: int | None = None
+        # The target's folder held open: the file takes its name there even if that folder is renamed away and a
+        # link (to an input's folder) put at its name meanwhile.
+        self.folder_fd: int | None = None
         self.base = self.path
         try:
             self.fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_NOFOLLOW", 0))
+            folder_fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
         except OSError:  # Windows opens no folder
             return
+        if _identity(os.lstat(os.path.basename(self.path), dir_fd=folder_fd)) == self.identity:
+            self.folder_fd = folder_fd  # (the folder opened is the one the private folder was made in)
+        else:
+            os.close(folder_fd)
         by_descriptor = f"/proc/self/fd/{self.fd}"
         if os.path.isdir(by_descriptor) and _identity(os.stat(by_descriptor)) == self.identity:
             self.base = by_descriptor
+
+    def in_folder(self, name: str) -> dict:
+        """``name`` (a name in the target's folder, or ``self.target``'s) as os functions' path and dir_fd arguments."""
+        if self.folder_fd is None:
+            return {"path": os.path.join(os.path.dirname(self.target), os.path.basename(name))}
+        return {"path": os.path.basename(name), "dir_fd": self.folder_fd}
 
     def file(self, name: str) -> str:
         """The path of ``name`` in the folder (the one a producer is given)."""
@@ -206,21 +220,34 @@ class _Private:
         finally:
             os.close(fd)
 
+    def _move(self, source: str, source_dir_fd: int | None, name: str, *, link: bool = False) -> None:
+        """os.replace (or, with ``link``, os.link) of ``source`` to ``name`` in the target's folder (through its descriptor)."""
+        into = self.in_folder(name)
+        dir_fds = {"src_dir_fd": source_dir_fd, "dst_dir_fd": into.get("dir_fd")}
+        if link:
+            os.link(source, into["path"], **dir_fds)
+        else:
+            os.replace(source, into["path"], **dir_fds)
+
     def commit(self, name: str, overwrite: bool) -> None:
         """Give the finished file the target's name (see the module docstring)."""
         path = self.file(name)
         try:
             if overwrite:
-                os.replace(path, self.target)
+                self._move(path, None, self.target)
             else:
-                _link_exclusive(path, self.target)
+                _link_exclusive(self, path)
         except FileExistsError as error:
             raise OutputPathError(
                 f"'{self.target}' already exists: turn on Overwrite (--overwrite on the command line) to replace it."
             ) from error
         except OSError as error:
             raise OutputPathError(f"Cannot write '{self.target}': {_reason(error)}.") from error
-        _fsync_folder(os.path.dirname(self.target))
+        if self.folder_fd is not None:
+            with contextlib.suppress(OSError):
+                os.fsync(self.folder_fd)
+        else:
+            _fsync_folder(os.path.dirname(self.target))
 
     def remove(self) -> list[str]:
         """Remove the folder and what it holds; the paths that could not be removed."""
@@ -243,6 +270,9 @@ class _Private:
                     where = os.readlink(self.base)  # where it is now, if someone renamed it
             os.close(self.fd)
             self.fd = None
+        if self.folder_fd is not None:
+            os.close(self.folder_fd)
+            self.folder_fd = None
         try:
             if _identity(os.lstat(where)) == self.identity:
                 os.rmdir(where)
@@ -337,32 +367,53 @@ def _fsync_folder(folder: str) -> None:
         os.close(fd)
 
 
-def _link_exclusive(temp: str, target: str) -> None:
+def _link_exclusive(private: _Private, temp: str) -> None:
     try:
-        os.link(temp, target)
+        private._move(temp, None, private.target, link=True)
     except OSError as error:
         if error.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK, errno.EXDEV):
             raise
         # No hard links here (FAT, some network shares): claim the name exclusively, then fill it.
-        os.close(os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
-        os.replace(temp, target)
+        into = private.in_folder(private.target)
+        os.close(os.open(into["path"], os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600, dir_fd=into.get("dir_fd")))
+        private._move(temp, None, private.target)
+
+
+_BACKUP = _STAGED + ".backup"
+
+
+def _keep_previous(private: _Private) -> None:
+    """The target as it is now, linked (else copied) into the private folder: what becomes ``target1``.
+
+    Made there, where nobody can put a link first; it takes its name only once the new file has (_rotate_backups).
+    """
+    copy = private.file(_BACKUP)
+    current = private.in_folder(private.target)
+    try:
+        os.link(current["path"], copy, src_dir_fd=current.get("dir_fd"))
+    except OSError:
+        shutil.copy2(private.target, copy)
 
 
 def _rotate_backups(private: _Private, versions: int) -> None:
-    """``target`` -> ``target1`` (``target1`` -> ``target2`` ...), leaving ``target`` itself in place.
+    """``target1`` -> ``target2`` ..., then the previous target (`_keep_previous`) -> ``target1``.
 
-    The copy that becomes ``target1`` is made in the private folder, where nobody can put a link first.
+    Run only after the new file has the target's name: a write that fails leaves every backup as it was.
     """
-    target = private.target
+    base = os.path.basename(private.target)
     for i in range(versions - 1, 0, -1):
-        if os.path.exists(f"{target}{i}"):
-            os.replace(f"{target}{i}", f"{target}{i + 1}")
-    copy = private.file(_STAGED + ".backup")
+        older = private.in_folder(f"{base}{i}")
+        if _exists_at(older):
+            private._move(older["path"], older.get("dir_fd"), f"{base}{i + 1}")
+    private._move(private.file(_BACKUP), None, f"{base}1")
+
+
+def _exists_at(where: dict) -> bool:
     try:
-        os.link(target, copy)
-    except OSError:
-        shutil.copy2(target, copy)
-    os.replace(copy, target + "1")
+        os.lstat(where["path"], dir_fd=where.get("dir_fd"))
+    except FileNotFoundError:
+        return False
+    return True
 
 
 @contextmanager
@@ -449,9 +500,12 @@ def write_via(
         private.finished(name)
         if check is not None:
             check(private.file(name))
-        if backup > 0 and overwrite and os.path.isfile(target):
-            _rotate_backups(private, backup)
+        keep = backup > 0 and overwrite and os.path.isfile(target)
+        if keep:
+            _keep_previous(private)
         private.commit(name, overwrite)
+        if keep:
+            _rotate_backups(private, backup)
     return target
 
 

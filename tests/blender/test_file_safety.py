@@ -94,7 +94,7 @@ def test_atomic_write_keeps_the_previous_file_on_a_full_disk_and_a_failed_rename
         files.write_bytes(str(target), b"x" * 4096)
     assert target.read_bytes() == b"previous" and temp_files(tmp_path) == []
 
-    def failing_replace(src, dst):
+    def failing_replace(src, dst, **_dir_fds):  # (files renames through the folder's descriptor)
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(files.os, "replace", failing_replace)

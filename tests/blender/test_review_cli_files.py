@@ -1,0 +1,123 @@
+"""Review R1 of the command line and file safety (issue 26 items 1-7, 15-20, issue 27 item 1): what an
+adversarial rerun found beyond the issue's probes, each case run against real Blender.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import bpy
+import pytest
+from cli_lines import validate_cli_line
+from scene_tools import subprocess_env, vblend_command
+
+
+@pytest.fixture
+def cli(vb):
+    return vb.operators.cli
+
+
+def _saved_tube(vb, path: Path, name: str = "Tube") -> Path:
+    bpy.ops.wm.read_homefile(use_empty=True)
+    vb.operators.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=3)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=False)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return path
+
+
+def _vblend(cwd: Path, *argv: str) -> tuple[int, list[dict], str]:
+    """(exit code, JSON lines, stderr) of one command line run in ``cwd`` with --json -."""
+    run = subprocess.run(
+        vblend_command(*argv, "--json", "-"), capture_output=True, env=subprocess_env(), cwd=cwd, timeout=600, check=False
+    )
+    stderr = run.stderr.decode("utf-8", "replace")
+    assert "Traceback" not in stderr, stderr[-3000:]
+    lines = [validate_cli_line(json.loads(row)) for row in run.stdout.decode("utf-8").splitlines() if row.strip()]
+    return run.returncode, lines, stderr
+
+
+def _ours(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith(".vblend-tmp-"))
+
+
+# --- A failed final rename leaves the backups as they were ----------------------------------------
+
+
+def test_a_save_whose_final_rename_fails_keeps_the_earlier_backup(vb, tmp_path, monkeypatch):
+    """--save's .blend1 was made (the older backup replaced) before the new file took the name; when that rename
+    failed (EBUSY: the target a mount point; EPERM), the file was 'unchanged' but its earlier backup was gone."""
+    files = vb.operators.files
+    target = tmp_path / "hero.blend"
+    target.write_bytes(b"current")
+    (tmp_path / "hero.blend1").write_bytes(b"older backup")
+    real_replace = os.replace
+
+    def busy_target(src, dst, **kwargs):
+        if os.path.basename(os.fspath(dst)) == target.name:  # (a path, or a name in the folder's descriptor)
+            raise OSError(errno.EBUSY, os.strerror(errno.EBUSY), str(dst))
+        return real_replace(src, dst, **kwargs)
+
+    monkeypatch.setattr(os, "replace", busy_target)
+    with pytest.raises(vb.vblend_addon.errors.OutputPathError, match="busy"):
+        files.write_via(str(target), lambda temp: Path(temp).write_bytes(b"new"), backup=1)
+    monkeypatch.undo()
+    assert target.read_bytes() == b"current"
+    assert (tmp_path / "hero.blend1").read_bytes() == b"older backup"
+    assert _ours(tmp_path) == []
+    # And when the rename works, the backup is the file it replaced.
+    files.write_via(str(target), lambda temp: Path(temp).write_bytes(b"new"), backup=1)
+    assert target.read_bytes() == b"new" and (tmp_path / "hero.blend1").read_bytes() == b"current"
+    assert _ours(tmp_path) == []
+
+
+def _bind_mount(source: Path, onto: Path) -> bool:
+    return subprocess.run(["mount", "--bind", str(source), str(onto)], capture_output=True, check=False).returncode == 0
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_save_over_a_mount_point_is_refused_and_keeps_the_earlier_backup(vb, tmp_path, jobs):
+    hero = _saved_tube(vb, tmp_path / "hero.blend")
+    other = _saved_tube(vb, tmp_path / "other.blend")
+    backup = tmp_path / "hero.blend1"
+    backup.write_bytes(b"older backup")
+    if not _bind_mount(other, hero):
+        pytest.skip("cannot bind-mount here (needs root)")
+    try:
+        code, lines, _stderr = _vblend(tmp_path, "limit", "--max-influences", "2", "--save", "hero.blend", "--jobs", jobs)
+    finally:
+        subprocess.run(["umount", str(hero)], check=True)
+    assert code == 2 and lines[0]["saved"] is False and "busy" in lines[0]["error"]
+    assert backup.read_bytes() == b"older backup"
+    assert _ours(tmp_path) == []
+
+
+# --- The target's folder swapped for a link while the file is produced ---------------------------
+
+
+def test_a_folder_swapped_for_a_link_mid_write_does_not_redirect_the_file(vb, tmp_path):
+    """The output folder renamed away and a link to another folder (an input's) put at its name while the
+    exporter writes: the file goes where the folder went, never through the link."""
+    files = vb.operators.files
+    out = tmp_path / "out"
+    out.mkdir()
+    elsewhere = tmp_path / "inputs"
+    elsewhere.mkdir()
+    (elsewhere / "hero.glb").write_bytes(b"an input")
+    moved = tmp_path / "out.moved"
+
+    def produce(temp):
+        Path(temp).write_bytes(b"new")
+        os.rename(out, moved)
+        os.symlink(elsewhere, out)
+
+    try:
+        files.write_via(str(out / "hero.glb"), produce)
+    except vb.vblend_addon.errors.OutputPathError:
+        pass  # refusing is fine too
+    assert (elsewhere / "hero.glb").read_bytes() == b"an input"
+    assert _ours(elsewhere) == [] and _ours(moved) == []
