@@ -107,7 +107,7 @@ def _claim(run: Run, path: str, flag: str, by: str) -> None:
             )
         )
 
-    key = os.path.realpath(path)  # out/x.npz and link-to-out/x.npz are one file
+    key = _output_key(path)
     if key in run.outputs:
         raise written_twice(run.outputs[key])
     for protected in run.protected:
@@ -117,6 +117,18 @@ def _claim(run: Run, path: str, flag: str, by: str) -> None:
     if earlier is not None:
         raise written_twice(earlier)
     run.outputs[key] = by
+
+
+def _output_key(path: str) -> str:
+    """What names the file ``path`` will be, whatever the way to it: out/x.npz, link-to-out/x.npz and
+    bind-mount-of-out/x.npz are one file (its folder's device and inode, and its name); the real path for a
+    folder that does not exist yet."""
+    real = os.path.realpath(path)
+    try:
+        folder = os.stat(os.path.dirname(real))
+    except OSError:
+        return real
+    return f"{folder.st_dev}:{folder.st_ino}/{os.path.basename(real)}"
 
 
 def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> list[argparse.Namespace]:

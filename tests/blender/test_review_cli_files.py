@@ -121,3 +121,28 @@ def test_a_folder_swapped_for_a_link_mid_write_does_not_redirect_the_file(vb, tm
         pass  # refusing is fine too
     assert (elsewhere / "hero.glb").read_bytes() == b"an input"
     assert _ours(elsewhere) == [] and _ours(moved) == []
+
+
+# --- One output folder by two paths that are not links ------------------------------------------
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_one_output_through_a_bind_mounted_folder_is_refused_the_second_time(vb, tmp_path, jobs):
+    """out2 a bind mount of out: out/a.npz and out2/a.npz are one file (the real paths differ), so the second
+    write replaced the first, both reported as exported."""
+    _saved_tube(vb, tmp_path / "a.blend")
+    _saved_tube(vb, tmp_path / "b.blend")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out2").mkdir()
+    if not _bind_mount(tmp_path / "out", tmp_path / "out2"):
+        pytest.skip("cannot bind-mount here (needs root)")
+    try:
+        code, lines, _stderr = _vblend(
+            tmp_path, "bake,export", "--frames", "1:2", "--format", "NPZ", "--output", "out/{stem}.npz",
+            "--output", "out2/{stem}.npz", "--overwrite", "a.blend", "b.blend", "--jobs", jobs,
+        )
+    finally:
+        subprocess.run(["umount", str(tmp_path / "out2")], check=True)
+    assert code == 2
+    assert [line["exit_code"] for line in lines] == [2, 2]
+    assert all("would be written twice" in line["error"] for line in lines), lines
