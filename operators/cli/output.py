@@ -15,6 +15,7 @@ import errno
 import json
 import math
 import os
+import re
 import signal
 import stat
 import sys
@@ -459,12 +460,19 @@ def _unlock(fd: int) -> None:
     fcntl.flock(fd, fcntl.LOCK_UN)
 
 
+# A lone surrogate: how Python holds a byte of a file name that is not UTF-8 ('bad\xff.blend' is 'bad\udcff.blend').
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
 def sanitize(value):
-    """Strict JSON (RFC 8259) has no inf or NaN: they become null."""
+    """Strict JSON (RFC 8259) has no inf or NaN: they become null. A lone surrogate (a byte of a name that is not
+    UTF-8) becomes U+FFFD, as Blender shows such names: JSON's '\\udcff' is no character, and strict readers refuse it."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
+    if isinstance(value, str):
+        return _SURROGATE.sub("\ufffd", value)
     if isinstance(value, dict):
-        return {k: sanitize(v) for k, v in value.items()}
+        return {sanitize(k): sanitize(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [sanitize(v) for v in value]
     if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):

@@ -146,3 +146,35 @@ def test_one_output_through_a_bind_mounted_folder_is_refused_the_second_time(vb,
     assert code == 2
     assert [line["exit_code"] for line in lines] == [2, 2]
     assert all("would be written twice" in line["error"] for line in lines), lines
+
+
+# --- Names of files that are not UTF-8, with a carriage return or U+2028, in the JSON lines ----------------
+
+
+def _strict_text_lines(data: bytes) -> list[dict]:
+    """JSON lines read strictly: UTF-8, and no lone surrogate ('\\udcff' is no character; strict readers refuse it)."""
+    lines = [json.loads(row) for row in data.decode("utf-8").splitlines() if row.strip()]
+    json.dumps(lines, ensure_ascii=False).encode("utf-8")  # UnicodeEncodeError on a lone surrogate
+    return [validate_cli_line(line) for line in lines]
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_input_names_not_utf8_or_with_line_separators_give_strict_lines(vb, tmp_path, jobs):
+    folder = tmp_path / "in"
+    source = _saved_tube(vb, tmp_path / "source.blend")
+    names = [b"bad\xff.blend", b"cr\r.blend", "ls\u2028x.blend".encode(), b"L" * 200 + b".blend"]
+    folder.mkdir()
+    for name in names:
+        Path(os.fsdecode(bytes(folder)) + "/" + os.fsdecode(name)).write_bytes(source.read_bytes())
+    run = subprocess.run(
+        vblend_command("limit", "--max-influences", "2", "--save", "in", "--jobs", jobs, "--json", "-"),
+        capture_output=True, env=subprocess_env(), cwd=tmp_path, timeout=600, check=False,
+    )
+    assert run.returncode == 0, run.stderr.decode("utf-8", "replace")[-2000:]
+    lines = _strict_text_lines(run.stdout)
+    assert sorted(line["file"] for line in lines) == sorted(
+        "in/" + name.decode("utf-8", "replace") for name in names
+    )
+    assert all(line["saved"] for line in lines)
+    for name in names:  # each file was saved under its own name (its backup beside it), no other
+        assert os.path.exists(bytes(folder) + b"/" + name + b"1")
