@@ -222,12 +222,15 @@ def _require_utf8_names() -> None:
                 owner = block.name
             except UnicodeDecodeError:
                 _refuse_not_utf8(block, "")
-            # The names inside it that vblend reads: bones, vertex groups, modifiers, shape keys.
+            # The names inside it that vblend or the glTF exporter reads: bones, vertex groups, modifiers, shape
+            # keys, a mesh's attributes and UV maps (a UV map's failed Limit after the bake had run, unnamed).
             parts = [
                 *(getattr(block, "bones", None) or ()),
                 *(getattr(block, "vertex_groups", None) or ()),
                 *(getattr(block, "modifiers", None) or ()),
                 *(getattr(block, "key_blocks", None) or ()),
+                *(getattr(block, "attributes", None) or ()),
+                *(getattr(block, "uv_layers", None) or ()),
             ]
             for part in parts:
                 try:

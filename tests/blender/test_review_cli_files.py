@@ -178,3 +178,51 @@ def test_input_names_not_utf8_or_with_line_separators_give_strict_lines(vb, tmp_
     assert all(line["saved"] for line in lines)
     for name in names:  # each file was saved under its own name (its backup beside it), no other
         assert os.path.exists(bytes(folder) + b"/" + name + b"1")
+
+
+# --- A UV map or attribute name that is not UTF-8 -------------------------------------------------
+
+
+def _patched_tube(vb, path: Path, add, marker: bytes) -> Path:
+    """A tube saved with ``add(mesh)`` run, then ``marker``'s last two bytes patched to b'\\xff\\xfe' in the file."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    add(obj.data)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=False)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    data = path.read_bytes()
+    assert marker in data
+    path.write_bytes(data.replace(marker, marker[:-2] + b"\xff\xfe"))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("add", "named"),
+    [
+        (lambda mesh: mesh.uv_layers.new(name="UVMapXQ"), "Float2Attribute 'UVMap\ufffd\ufffd' of Mesh"),
+        (lambda mesh: mesh.attributes.new("AttrXQ", "FLOAT", "POINT"), "FloatAttribute 'Attr\ufffd\ufffd' of Mesh"),
+    ],
+    ids=["uv_map", "attribute"],
+)
+def test_a_uv_map_or_attribute_name_that_is_not_utf8_is_named_before_anything_runs(vb, tmp_path, add, named):
+    """Such a name made Limit fail after the bake had run, with 'A name in this file is not valid UTF-8' and
+    nothing to say which; it is named, with its mesh, before any verb runs, as an object's or a bone's is."""
+    marker = b"UVMapXQ" if "UVMap" in named else b"AttrXQ"
+    _patched_tube(vb, tmp_path / "odd.blend", add, marker)
+    _saved_tube(vb, tmp_path / "good.blend")
+    out = tmp_path / "out"
+    out.mkdir()
+    runs = []
+    for jobs in ("1", "2"):
+        for made in out.iterdir():
+            made.unlink()
+        code, lines, stderr = _vblend(
+            tmp_path, "bake,limit,export", "--frames", "1:2", "--max-influences", "2", "--output", "out/{stem}.glb",
+            "--save-as", "out/{stem}.blend", "odd.blend", "good.blend", "--jobs", jobs,
+        )
+        assert code == 2 and [line["exit_code"] for line in lines] == [2, 0], stderr[-2000:]
+        assert lines[0]["error"].startswith(f"{named} 'Tube' has a name that is not valid UTF-8"), lines[0]["error"]
+        assert all(step["status"] == "not run" for step in lines[0]["steps"])
+        assert sorted(p.name for p in out.iterdir()) == ["good.blend", "good.glb"]
+        runs.append([line["error"] for line in lines])
+    assert runs[0] == runs[1]
