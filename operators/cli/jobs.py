@@ -175,7 +175,12 @@ def _run_one(process, send, index: int, path: str, started: float, results: queu
                 reply: queue.Queue = queue.Queue()
                 results.put(("claim", index, (message["claim"], str(message.get("by")), reply)))
                 taken_by = reply.get()
-                if taken_by is _STOP or not send({"taken_by": taken_by}):
+                if taken_by is _STOP:
+                    return False
+                if not send({"taken_by": taken_by}):
+                    # It died waiting for the answer: its file needs a line, or every later file's claim waits for it.
+                    process.wait()
+                    results.put(("failed", index, f"the worker process ended (exit {process.returncode}) while running '{path}'"))
                     return False
                 continue
             break

@@ -8,6 +8,7 @@ import errno
 import json
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import bpy
@@ -226,3 +227,47 @@ def test_a_uv_map_or_attribute_name_that_is_not_utf8_is_named_before_anything_ru
         assert sorted(p.name for p in out.iterdir()) == ["good.blend", "good.glb"]
         runs.append([line["error"] for line in lines])
     assert runs[0] == runs[1]
+
+
+# --- A worker that dies while its claim waits for an earlier file ---------------------------------
+
+# For each {"file": PATH}: 'slow' sleeps a second, then claims; 'dies' claims and exits at once, unanswered;
+# the others claim and answer their line with what the claim said.
+DYING_WORKER = """import json, os, sys, time
+for text in sys.stdin:
+    path = json.loads(text).get("file")
+    if path is None:
+        continue
+    if "slow" in path:
+        time.sleep(1)
+    print(json.dumps({"claim": path + ".npz", "by": path}), flush=True)
+    if "dies" in path:
+        os._exit(9)
+    answer = sys.stdin.readline()
+    print(json.dumps({"line": {"file": path, "taken_by": json.loads(answer)["taken_by"]}}), flush=True)
+"""
+
+
+def test_a_worker_that_dies_holding_a_claim_fails_its_file_and_the_batch_goes_on(cli):
+    """The parent answered the dead worker's claim (once the earlier file had its line), the answer could not be
+    sent, and that file never got a line: every later file's claim waited for it, and the batch hung."""
+    import threading
+
+    worker = [sys.executable, "-c", DYING_WORKER]
+    paths = ["slow0", "dies1", "after2", "after3"]
+    lines = []
+
+    def run():
+        cli.jobs.run_in_workers(
+            worker, {}, paths, 2, lambda path, reason: {"file": path, "error": reason},
+            lambda index, line: lines.append(line), lambda *_: None, lambda *_: None,
+        )
+
+    batch = threading.Thread(target=run, daemon=True)
+    batch.start()
+    batch.join(120)  # (a guard: the batch takes about a second; before the fix it never ended)
+    assert not batch.is_alive(), "the batch hung"
+    assert [line["file"] for line in lines] == paths
+    assert lines[0] == {"file": "slow0", "taken_by": None}
+    assert "worker process ended" in lines[1]["error"]
+    assert lines[2:] == [{"file": "after2", "taken_by": None}, {"file": "after3", "taken_by": None}]
