@@ -650,7 +650,14 @@ def replace_vertex_groups(
             position = {name: i for i, name in enumerate(order)}
             for group in obj.vertex_groups:
                 group.name = f"{GROUP_SORT_PREFIX}{position[group.name]:06d}"
-            bpy.ops.object.vertex_group_sort(sort_type="NAME")
+            # Sort polls for an object not disabled in viewports (a CLI batch limits every deformed mesh).
+            disabled = obj.hide_viewport and obj.library is None
+            try:
+                obj.hide_viewport = False if disabled else obj.hide_viewport
+                bpy.ops.object.vertex_group_sort(sort_type="NAME")
+            finally:
+                if disabled:
+                    obj.hide_viewport = True
             for group in obj.vertex_groups:
                 group.name = order[int(group.name.rsplit("_", 1)[1])]
     # Converting an attribute makes its group active: put back the user's, or none.

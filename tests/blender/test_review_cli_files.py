@@ -271,3 +271,45 @@ def test_a_worker_that_dies_holding_a_claim_fails_its_file_and_the_batch_goes_on
     assert lines[0] == {"file": "slow0", "taken_by": None}
     assert "worker process ended" in lines[1]["error"]
     assert lines[2:] == [{"file": "after2", "taken_by": None}, {"file": "after3", "taken_by": None}]
+
+
+# --- Limit on a mesh disabled in viewports ---------------------------------------------------------
+
+
+def _max_influences(obj) -> int:
+    return max(sum(1 for g in v.groups if g.weight > 0) for v in obj.data.vertices)
+
+
+@pytest.mark.parametrize("hidden_by", ["object", "collection"])
+def test_limit_of_a_mesh_disabled_in_viewports_rewrites_its_groups(vb, tmp_path, hidden_by):
+    """A batch limits every deformed mesh; one disabled in viewports (its monitor icon, or its collection's) ended
+    in exit 3: Sort Vertex Groups refused it mid-rewrite, and the rollback failed the same way."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    obj.vertex_groups.new(name="Extra")  # last, and not rewritten: the rewritten groups must be sorted back before it
+    order, name = [g.name for g in obj.vertex_groups], obj.name
+    assert _max_influences(obj) == 3
+    if hidden_by == "object":
+        obj.hide_viewport = True
+    else:
+        collection = bpy.data.collections.new("Hidden")
+        bpy.context.scene.collection.children.link(collection)
+        for owner in obj.users_collection:
+            owner.objects.unlink(obj)
+        collection.objects.link(obj)
+        collection.hide_viewport = True
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "hidden.blend"))
+    _saved_tube(vb, tmp_path / "other.blend")
+    for jobs in ("1", "2"):
+        out = tmp_path / f"out{jobs}"
+        out.mkdir()
+        code, lines, stderr = _vblend(
+            tmp_path, "limit", "--max-influences", "2", "--save-as", f"{out.name}/{{stem}}.blend", "hidden.blend",
+            "other.blend", "--jobs", jobs,
+        )
+        assert code == 0 and [line["exit_code"] for line in lines] == [0, 0], stderr[-3000:]
+        bpy.ops.wm.open_mainfile(filepath=str(out / "hidden.blend"))
+        saved = bpy.data.objects[name]
+        assert _max_influences(saved) == 2
+        assert [g.name for g in saved.vertex_groups] == order
+        assert saved.hide_viewport == (hidden_by == "object")
