@@ -32,6 +32,7 @@ import json
 import os
 import secrets
 import shutil
+import signal
 import stat
 import struct
 import sys
@@ -503,10 +504,26 @@ def write_via(
         keep = backup > 0 and overwrite and os.path.isfile(target)
         if keep:
             _keep_previous(private)
-        private.commit(name, overwrite)
-        if keep:
-            _rotate_backups(private, backup)
+        with _signals_held() if keep else contextlib.nullcontext():
+            private.commit(name, overwrite)
+            if keep:
+                _rotate_backups(private, backup)
     return target
+
+
+@contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT, SIGTERM and SIGHUP wait until the block ends, then arrive: the new file taking the target's name
+    and the previous one becoming ``target1`` are one step (else Ctrl-C between them removed the previous one
+    with the private folder)."""
+    if not hasattr(signal, "pthread_sigmask"):  # Windows
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM, signal.SIGHUP})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _produce_beside(private: _Private, produce: Callable[[str], None], name: str, suffix: str) -> None:

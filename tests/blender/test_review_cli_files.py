@@ -313,3 +313,26 @@ def test_limit_of_a_mesh_disabled_in_viewports_rewrites_its_groups(vb, tmp_path,
         assert _max_influences(saved) == 2
         assert [g.name for g in saved.vertex_groups] == order
         assert saved.hide_viewport == (hidden_by == "object")
+
+
+def test_ctrl_c_between_the_new_file_and_its_backup_keeps_the_previous_version(vb, tmp_path, monkeypatch):
+    """--save's previous file becomes .blend1 after the new one took the name; a SIGINT between the two
+    renames removed it with the private folder (the file then had neither the previous version nor its backup)."""
+    import signal
+
+    files = vb.operators.files
+    target = tmp_path / "hero.blend"
+    target.write_bytes(b"previous")
+    (tmp_path / "hero.blend1").write_bytes(b"older")
+    real_rotate = files._rotate_backups
+
+    def interrupted_rotate(private, versions):
+        os.kill(os.getpid(), signal.SIGINT)  # arrives at once, unless held
+        real_rotate(private, versions)
+
+    monkeypatch.setattr(files, "_rotate_backups", interrupted_rotate)
+    with pytest.raises(KeyboardInterrupt):
+        files.write_via(str(target), lambda temp: Path(temp).write_bytes(b"new"), backup=1)
+    assert target.read_bytes() == b"new"
+    assert (tmp_path / "hero.blend1").read_bytes() == b"previous"
+    assert _ours(tmp_path) == []
