@@ -495,7 +495,11 @@ def write_via(
     with _staged(target) as private:
         name = _STAGED + suffix
         if in_target_folder:
-            _produce_beside(private, produce, name, suffix)
+            # The folder as the user named it (through a symlinked folder): Blender rebases // paths on it, and
+            # reopens them from it. A target that is itself a link elsewhere: its real folder.
+            given = os.path.dirname(absolute_path(path))
+            folder = given if os.path.realpath(given) == os.path.dirname(target) else os.path.dirname(target)
+            _produce_beside(private, produce, name, suffix, folder)
         else:
             produce(private.file(name))
         private.finished(name)
@@ -526,10 +530,10 @@ def _signals_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
-def _produce_beside(private: _Private, produce: Callable[[str], None], name: str, suffix: str) -> None:
-    """``produce`` at a random name in the target's folder that nobody could know before it wrote there, then
+def _produce_beside(private: _Private, produce: Callable[[str], None], name: str, suffix: str, folder: str) -> None:
+    """``produce`` at a random name in the target's ``folder`` that nobody could know before it wrote there, then
     that file moved into the private folder as ``name`` (only a plain file this user wrote is moved)."""
-    beside = os.path.join(os.path.dirname(private.target), _temp_prefix(private.target) + secrets.token_hex(16) + suffix)
+    beside = os.path.join(folder, _temp_prefix(private.target) + secrets.token_hex(16) + suffix)
     try:
         produce(beside)
         try:

@@ -336,3 +336,35 @@ def test_ctrl_c_between_the_new_file_and_its_backup_keeps_the_previous_version(v
     assert target.read_bytes() == b"new"
     assert (tmp_path / "hero.blend1").read_bytes() == b"previous"
     assert _ours(tmp_path) == []
+
+
+# --- --save-as into a folder reached through a symlink keeps linked data --------------------------
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_save_as_through_a_symlinked_folder_remaps_paths_for_the_path_given(vb, tmp_path, jobs):
+    """out -> deep/er/out: Blender rebases // paths on the folder of the path it is given, and reopening
+    out/a.blend resolves them from out/; they were rebased on the link's target, so the library was missing."""
+    from test_file_safety_issue26 import _blend_with_linked_data
+
+    src = tmp_path / "src"
+    src.mkdir()
+    source = _blend_with_linked_data(vb, src, "a")
+    real = tmp_path / "deep" / "er" / f"out{jobs}"
+    real.mkdir(parents=True)
+    out = tmp_path / f"out{jobs}"
+    out.symlink_to(real, target_is_directory=True)
+    _blend_with_linked_data(vb, src, "b")
+    code, lines, stderr = _vblend(
+        tmp_path, "limit", "--save-as", f"{out.name}/{{stem}}.blend", str(source), str(src / "b.blend"), "--jobs", jobs
+    )
+    assert code == 0, stderr[-2000:]
+    assert [line["saved_as"] for line in lines] == [str(out / "a.blend"), str(out / "b.blend")]
+    # Blender reads the library back from out/ as it would after its own Save As there (its paths are lexical:
+    # out/../src, not deep/er/src, so os.path.exists says nothing here).
+    bpy.ops.wm.open_mainfile(filepath=str(out / "a.blend"), load_ui=False, use_scripts=False)
+    assert [(lib.filepath, lib.is_missing) for lib in bpy.data.libraries] == [("//../src/lib.blend", False)]
+    assert bpy.data.objects["LibCube"].data is not None
+    assert [image.filepath for image in bpy.data.images] == ["//../src/tex.png"]
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert _ours(real) == []
