@@ -283,6 +283,8 @@ def run_in_workers(
             return
         if index in unanswered:
             return
+        if stopping and kind == "line" and str(payload[0].get("error") or "").startswith("interrupted by"):
+            return  # the worker's stopped line names the SIGTERM the parent ended it with; the parent's names its own
         if kind == "failed":
             if stopping:
                 return

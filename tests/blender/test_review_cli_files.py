@@ -368,3 +368,49 @@ def test_save_as_through_a_symlinked_folder_remaps_paths_for_the_path_given(vb, 
     assert [image.filepath for image in bpy.data.images] == ["//../src/tex.png"]
     bpy.ops.wm.read_homefile(use_empty=True)
     assert _ours(real) == []
+
+
+# --- The signal a --jobs batch was stopped by names its files' lines -------------------------------
+
+# For each {"file": PATH}: sleeps; on SIGTERM (the parent ending it) writes the stopped line a real worker writes.
+TERMINATED_WORKER = """import json, signal, sys, time
+path = None
+def stopped(signum, frame):
+    print(json.dumps({"line": {"file": path, "error": "interrupted by SIGTERM"}}), flush=True)
+    sys.exit(128 + signum)
+signal.signal(signal.SIGTERM, stopped)
+for text in sys.stdin:
+    path = json.loads(text).get("file")
+    if path is not None:
+        time.sleep(60)
+"""
+
+
+def test_a_batch_stopped_by_ctrl_c_names_sigint_in_every_stopped_line(cli):
+    """Ctrl-C (SIGINT) to the parent: it ends its workers with SIGTERM, and a worker's own stopped line said
+    'interrupted by SIGTERM', exit 143, beside the parent's 'SIGINT', 130, for a file waiting for its claim;
+    one process says SIGINT. The parent's signal names each file under way."""
+    import signal
+    import threading
+
+    worker = [sys.executable, "-c", TERMINATED_WORKER]
+    lines = []
+
+    def interrupt(_signum, _frame):
+        raise cli.output.Interrupted(signal.SIGINT)
+
+    before = set(threading.enumerate())
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 1.5)  # (both workers have their file by then: they start in well under)
+    try:
+        with pytest.raises(cli.output.Interrupted):
+            cli.jobs.run_in_workers(
+                worker, {}, ["f0", "f1"], 2, lambda path, reason: {"file": path, "error": reason},
+                lambda index, line: lines.append(line), lambda *_: None,
+                lambda path, error: {"file": path, "error": f"interrupted by {signal.Signals(error.signum).name}"},
+            )
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert lines == [{"file": "f0", "error": "interrupted by SIGINT"}, {"file": "f1", "error": "interrupted by SIGINT"}]
+    assert set(threading.enumerate()) == before
