@@ -431,7 +431,7 @@ def save_blend(path: str, overwrite: bool = True, backup: bool = True, remap_rel
             # written (the temporary file is in a private folder, and the opened path may be a symlink).
             bpy.ops.wm.save_as_mainfile(filepath=temp, copy=True, check_existing=False, relative_remap=remap_relative)
         except RuntimeError as error:
-            raise OutputPathError(operator_message(error)) from None
+            raise OutputPathError(operator_message(error) + _room_left(os.path.dirname(temp))) from None
 
     def check(temp: str) -> None:
         check_saved_blend(temp, expected)
@@ -449,6 +449,31 @@ def save_blend(path: str, overwrite: bool = True, backup: bool = True, remap_rel
     except OutputPathError as error:
         reason = str(error).removeprefix(f"Cannot write '{files.resolve_path(path)}': ").rstrip(".")
         raise OutputPathError(f"Cannot save '{path}': {reason}; the file on disk is unchanged.") from None
+
+
+def _room_left(folder: str) -> str:
+    """What may have cut a save short, as facts: little space left in ``folder``, a file-size limit.
+
+    Blender's own message for a full disk or EFBIG names another error ("No such file or directory", measured
+    with bpy 5.0.1), so the facts are added to it; nothing when neither applies.
+    """
+    facts = []
+    try:
+        status = os.statvfs(folder)
+        free = status.f_bavail * status.f_frsize
+        if free < 64 * 2**20:
+            facts.append(f"its file system has {free / 2**20:.2f} MB free")
+    except (OSError, AttributeError):  # (Windows has no statvfs)
+        pass
+    try:
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY:
+            facts.append(f"this process may write files of at most {limit} bytes (ulimit -f)")
+    except (ImportError, OSError, ValueError):
+        pass
+    return f" ({'; '.join(facts)})" if facts else ""
 
 
 def backup_versions() -> int:

@@ -414,3 +414,29 @@ def test_a_batch_stopped_by_ctrl_c_names_sigint_in_every_stopped_line(cli):
         signal.signal(signal.SIGALRM, previous)
     assert lines == [{"file": "f0", "error": "interrupted by SIGINT"}, {"file": "f1", "error": "interrupted by SIGINT"}]
     assert set(threading.enumerate()) == before
+
+
+# --- A save cut short by a file-size limit says so ---------------------------------------------------
+
+
+def test_a_save_cut_short_by_a_file_size_limit_says_so(vb, tmp_path):
+    """Blender's message for EFBIG (and a full disk) is 'No such file or directory' (bpy 5.0.1): the limit is
+    added to it, as a fact. The file on disk is unchanged."""
+    import resource
+
+    hero = _saved_tube(vb, tmp_path / "hero.blend")
+    before = hero.read_bytes()
+    assert _vblend(tmp_path, "verify", "hero.blend")[0] == 0  # (the extension cache is built before the limit)
+    limit = len(before) // 2
+
+    def limited():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+    run = subprocess.run(
+        vblend_command("limit", "--max-influences", "2", "--save", "hero.blend", "--json", "-"), capture_output=True,
+        env=subprocess_env(), cwd=tmp_path, timeout=600, check=False, preexec_fn=limited,
+    )
+    line = validate_cli_line(json.loads(run.stdout.decode("utf-8").splitlines()[0]))
+    assert run.returncode == 2 and line["saved"] is False
+    assert f"this process may write files of at most {limit} bytes (ulimit -f)" in line["error"], line["error"]
+    assert hero.read_bytes() == before and _ours(tmp_path) == []
