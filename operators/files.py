@@ -170,18 +170,34 @@ class _Private:
         # link (to an input's folder) put at its name meanwhile.
         self.folder_fd: int | None = None
         self.base = self.path
+        self._open_folder(folder)
         try:
             self.fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_NOFOLLOW", 0))
-            folder_fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
         except OSError:  # Windows opens no folder
             return
-        if _identity(os.lstat(os.path.basename(self.path), dir_fd=folder_fd)) == self.identity:
-            self.folder_fd = folder_fd  # (the folder opened is the one the private folder was made in)
-        else:
-            os.close(folder_fd)
         by_descriptor = f"/proc/self/fd/{self.fd}"
         if os.path.isdir(by_descriptor) and _identity(os.stat(by_descriptor)) == self.identity:
             self.base = by_descriptor
+
+    def _open_folder(self, folder: str) -> None:
+        """``self.folder_fd``: the target's folder, if it opens (not on Windows, nor a folder one may not read)
+        and is the one the private folder was made in."""
+        for mode in (os.O_RDONLY, getattr(os, "O_PATH", None)):  # O_PATH: a folder one may enter but not list
+            try:
+                folder_fd = os.open(folder, mode | getattr(os, "O_DIRECTORY", 0)) if mode is not None else None
+                break
+            except OSError:
+                folder_fd = None
+        if folder_fd is None:
+            return
+        try:
+            same = _identity(os.lstat(os.path.basename(self.path), dir_fd=folder_fd)) == self.identity
+        except (OSError, NotImplementedError):
+            same = False
+        if same:
+            self.folder_fd = folder_fd
+        else:
+            os.close(folder_fd)
 
     def in_folder(self, name: str) -> dict:
         """``name`` (a name in the target's folder, or ``self.target``'s) as os functions' path and dir_fd arguments."""
