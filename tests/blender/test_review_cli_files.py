@@ -382,26 +382,28 @@ signal.signal(signal.SIGTERM, stopped)
 for text in sys.stdin:
     path = json.loads(text).get("file")
     if path is not None:
+        open(sys.argv[1] + "/" + path, "w").close()  # it has its file
         time.sleep(60)
 """
 
 
-def test_a_batch_stopped_by_ctrl_c_names_sigint_in_every_stopped_line(cli):
+def test_a_batch_stopped_by_ctrl_c_names_sigint_in_every_stopped_line(cli, tmp_path):
     """Ctrl-C (SIGINT) to the parent: it ends its workers with SIGTERM, and a worker's own stopped line said
     'interrupted by SIGTERM', exit 143, beside the parent's 'SIGINT', 130, for a file waiting for its claim;
     one process says SIGINT. The parent's signal names each file under way."""
     import signal
     import threading
 
-    worker = [sys.executable, "-c", TERMINATED_WORKER]
+    worker = [sys.executable, "-c", TERMINATED_WORKER, str(tmp_path)]
     lines = []
 
     def interrupt(_signum, _frame):
-        raise cli.output.Interrupted(signal.SIGINT)
+        if (tmp_path / "f0").exists() and (tmp_path / "f1").exists():  # Ctrl-C once both workers have their file
+            raise cli.output.Interrupted(signal.SIGINT)
 
     before = set(threading.enumerate())
     previous = signal.signal(signal.SIGALRM, interrupt)
-    signal.setitimer(signal.ITIMER_REAL, 1.5)  # (both workers have their file by then: they start in well under)
+    signal.setitimer(signal.ITIMER_REAL, 0.2, 0.2)
     try:
         with pytest.raises(cli.output.Interrupted):
             cli.jobs.run_in_workers(
