@@ -19,7 +19,11 @@ the producer, Ctrl-C) removes the private folder and leaves the previous
 target untouched. A folder that lets files be created but not renamed or
 removed (append-only, chattr +a) is refused before anything is written. A
 symlinked target is resolved first, so the file it points to is replaced and
-the link stays.
+the link stays. The target's folder is held open from the start, and the
+final rename goes through that descriptor: a link put at the folder's name
+meanwhile redirects nothing. A backup (``name1``) takes its name only after
+the new file has, with Ctrl-C held for those few renames, so a write that
+fails leaves every backup as it was.
 
 No bulk Blender data here; bpy is used only for ``//`` (blend-relative) paths.
 """
