@@ -220,7 +220,7 @@ import vblend
 export = vblend.installed_vblend().operators.export
 signum = getattr(signal, sys.argv[2])
 
-def half_written_then_signalled(filepath):
+def half_written_then_signalled(filepath, clip=False):
     with open(filepath, "wb") as handle:
         handle.write(b"glTF, half of it")
     os.kill(os.getpid(), signum)
@@ -659,7 +659,7 @@ class _FailingExporter(bpy.types.Operator):
 @pytest.fixture
 def failing_exporter(vb, monkeypatch):
     bpy.utils.register_class(_FailingExporter)
-    monkeypatch.setattr(vb.operators.export, "_gltf_export", lambda path: bpy.ops.vblend_test.failing_exporter(filepath=path))
+    monkeypatch.setattr(vb.operators.export, "_gltf_export", lambda path, clip=False: bpy.ops.vblend_test.failing_exporter(filepath=path))
     yield
     bpy.utils.unregister_class(_FailingExporter)
 

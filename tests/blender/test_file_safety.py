@@ -191,9 +191,9 @@ def test_a_file_appearing_during_the_export_wins_over_it(vb, baked, tmp_path, mo
     if fmt == "GLB":
         real = export_module._gltf_export
 
-        def racing(temp):
+        def racing(temp, clip=False):
             path.write_bytes(b"the other writer")
-            return real(temp)
+            return real(temp, clip)
 
         monkeypatch.setattr(export_module, "_gltf_export", racing)
     else:

@@ -133,10 +133,10 @@ def test_a_long_glb_export_says_how_far_it_is_headless(vb, empty_scene, tmp_path
     export = vb.operators.export
     exporter, inside = export._gltf_export, []
 
-    def exporting(filepath):
+    def exporting(filepath, clip=False):
         inside.append(True)
         try:
-            return exporter(filepath)
+            return exporter(filepath, clip)
         finally:
             inside.clear()
 
