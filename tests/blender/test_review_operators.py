@@ -150,17 +150,20 @@ def test_a_long_glb_export_says_how_far_it_is_headless(vb, empty_scene, tmp_path
 
     sys.stderr.flush()
     saved = os.dup(2)
+    saved_stderr = sys.stderr  # pytest's capture: another file than descriptor 2
     with open(log, "w") as stderr_file:
         os.dup2(stderr_file.fileno(), 2)
+        sys.stderr = stderr_file  # as in a CLI run, sys.stderr is descriptor 2's file
         bpy.app.handlers.frame_change_post.append(read_stderr)
         try:
             assert bpy.ops.vblend.export_frames(filepath=str(tmp_path / "a.glb"), format="GLB") == {"FINISHED"}
         finally:
             bpy.app.handlers.frame_change_post.remove(read_stderr)
             sys.stderr.flush()
+            sys.stderr = saved_stderr
             os.dup2(saved, 2)
             os.close(saved)
-    assert any(line.startswith("vblend: Export Frames 'Tube': ") and "; Blender's glTF exporter" in line for line in during), during
+    assert any(line.startswith("vblend: Export Frames 'Tube': ") and "; Blender's glTF exporter" in line for line in during), (during, log.read_text()[-2000:])
 
 
 def test_npz_of_frames_baked_before_the_pose_changed_is_refused_until_rebaked(vb, empty_scene, tmp_path):
