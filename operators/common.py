@@ -17,7 +17,7 @@ from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedF
 from ..vblend_addon.reports import stamped_report
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "report", "ui_message", "short_path", "MESSAGE_BYTES", "PATH_BYTES", "NAME_BYTES", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "report", "ui_message", "short_path", "MESSAGE_BYTES", "PATH_BYTES", "NAME_BYTES", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report", "command_line_run", "in_command_line_run"]
 
 
 class FrameRangeProperties:
@@ -382,3 +382,22 @@ def show_color_attribute(context) -> None:
         for space in area.spaces:
             if space.type == "VIEW_3D":
                 space.shading.color_type = "VERTEX"  # shown as "Attribute" in the UI
+
+
+# A command-line run has no panel: what only serves one (the live weight counts) stays off meanwhile.
+_command_line_runs = 0
+
+
+@contextmanager
+def command_line_run() -> Iterator[None]:
+    """The CLI's run of a command (cli.main): `in_command_line_run` is true inside."""
+    global _command_line_runs
+    _command_line_runs += 1
+    try:
+        yield
+    finally:
+        _command_line_runs -= 1
+
+
+def in_command_line_run() -> bool:
+    return _command_line_runs > 0

@@ -34,9 +34,7 @@ Vertex Group and Shape Key context menus.
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import bpy
@@ -47,6 +45,7 @@ from ..vblend_addon.facts import subsets_per_profile, weight_facts, weight_facts
 from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bake, bridge, verbs, verify
+from .common import in_command_line_run
 from .jobs import ModalJobOperator, Offload, StepJob, run_steps
 from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE
 from .polls import mesh_poll
@@ -58,7 +57,6 @@ __all__ = [
     "compute_facts",
     "cached_facts",
     "LIVE_COUNT_MAX_VERTICES",
-    "live_counts_paused",
     "LiveCounts",
     "count_live",
     "live_counts",
@@ -342,25 +340,10 @@ def _count_settled() -> float | None:
     return None
 
 
-# Live counts serve the panel; a command-line run has none to show them in (live_counts_paused).
-_paused = 0
-
-
-@contextlib.contextmanager
-def live_counts_paused() -> Iterator[None]:
-    """No live count while the block runs (the CLI: every depsgraph update of a verb would read the weights again)."""
-    global _paused
-    _paused += 1
-    try:
-        yield
-    finally:
-        _paused -= 1
-
-
 @bpy.app.handlers.persistent
 def _recount_after_depsgraph_update(scene, depsgraph) -> None:
     """After an update that changed the active mesh's geometry (weights among it), or its first: recount it."""
-    if _paused:
+    if in_command_line_run():  # no panel there to show them
         return
     updated = {
         update.id.original.name_full
@@ -386,7 +369,7 @@ def _recount_after_undo(*_args) -> None:
     _LIVE.clear()
     _LIVE_MESHES.clear()
     _PENDING.clear()
-    if _paused:
+    if in_command_line_run():  # no panel there to show them
         return
     view_layer = bpy.context.view_layer
     obj = view_layer.objects.active if view_layer is not None else None

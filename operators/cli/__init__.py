@@ -56,7 +56,7 @@ import time
 import bpy
 
 from .. import demo, verbs
-from ..panels import live_counts_paused
+from ..common import command_line_run
 from . import jobs
 from .grammar import DEMO, Request, parse, vblend_version
 from .inputs import INPUT_SUFFIXES, blend_file_version, expand_inputs, load_input
@@ -184,7 +184,7 @@ def main(
     # Blender's importers log to stdout; a closed pipe must not print logging's own tracebacks.
     raise_logging_errors, logging.raiseExceptions = logging.raiseExceptions, False
     try:
-        with human_output(to_stderr=output.to_stdout or worker), live_counts_paused():
+        with human_output(to_stderr=output.to_stdout or worker), command_line_run():
             if not request.chain:
                 worst = _run_demo(args, output)
             elif args.worker:
