@@ -327,6 +327,13 @@ def read_skinned_source(obj, scene, rig: MeshRig, quantize: str) -> SkinnedSourc
     if len(mesh.vertices) >= MAX_VERTEX_ID:
         raise InvalidRigError(f"Mesh '{obj.name}' has {len(mesh.vertices)} vertices; the SKINNED format holds fewer than {MAX_VERTEX_ID}.")
     armature = rig.armatures[0]
+    if obj.parent is not None and obj.parent_type == "BONE":
+        # Measured (5.0): Blender's glTF exporter writes a bone's child as a plain mesh under that joint, unskinned.
+        raise UnsupportedFeatureError(
+            f"Mesh '{obj.name}' is parented to bone '{obj.parent_bone}' of '{obj.parent.name}' (Parent Type Bone): "
+            "Blender's glTF exporter writes it as an unskinned child of that joint; parent it to the armature "
+            f"object (Parent Type Object or Armature) or to nothing before exporting SKINNED{_INSTEAD}."
+        )
     current = _weights_fingerprint(obj, scene, armature)
     _require_current(obj, mesh.get(STREAM_SOURCE), current, "blend stream", "Limit Influences")
     indices, weights, k = _stream_rows(obj, deform)

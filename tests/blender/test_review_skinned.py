@@ -1,0 +1,232 @@
+"""Review R3 of the SKINNED export (issue 29): the cases its own tests did not list."""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+import pytest
+from gltf_validator import read_glb
+from test_export_skinned import check_file, check_reimport, export_skinned, four_frames, limit, palette, tube
+
+
+def _counts():
+    names = ("objects", "meshes", "shape_keys", "actions", "materials", "armatures")
+    return {name: len(getattr(bpy.data, name)) for name in names}
+
+
+def test_two_meshes_on_one_armature_each_exported(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    other = obj.copy()
+    other.data = obj.data.copy()
+    other.name = "Other"
+    empty_scene.collection.objects.link(other)
+    limit(obj)
+    limit(other)
+    counts = _counts()
+    action = arm.animation_data.action
+    for o in (obj, other):
+        path = tmp_path / f"{o.name}.glb"
+        report = export_skinned(vb, o, path)
+        assert report["draw_calls"] == 1
+        check_file(vb, o, path, report, 6)
+    assert _counts() == counts and arm.animation_data.action == action
+
+
+def test_loose_vertices_no_uvs_limit_one_influence(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    mesh = obj.data
+    mesh.vertices.add(2)  # loose: no face uses them
+    for group in obj.vertex_groups:
+        group.add([len(mesh.vertices) - 2, len(mesh.vertices) - 1], 0.5, "REPLACE")
+    while mesh.uv_layers:
+        mesh.uv_layers.remove(mesh.uv_layers[0])
+
+    make_active = __import__("scene_tools").make_active
+    make_active(obj)
+    assert bpy.ops.vblend.limit_influences(max_influences=1, quantize="UNORM8") == {"FINISHED"}
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    check_file(vb, obj, path, report, 6)
+    check_reimport(obj, path, four_frames((1, 24)))
+    palette(obj, "CUSTOM", palette_size=256)
+    report = export_skinned(vb, obj, path, overwrite=True)
+    assert report["draw_calls"] == 1
+    check_file(vb, obj, path, report, 256)
+
+
+
+def test_unorm8_stream_exported_as_unorm16(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path, quantize="UNORM16")
+    check_file(vb, obj, path, report, 5, quantize="UNORM16", exact_stream=False)
+
+
+def test_armature_parented_to_a_moved_empty_with_scaled_bones_and_non_deform(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    empty = bpy.data.objects.new("Root", None)
+    empty_scene.collection.objects.link(empty)
+    empty.location, empty.rotation_euler, empty.scale = (1, 2, 3), (0.2, 0.4, 0.1), (2, 2, 2)
+    arm.parent = empty
+    arm.pose.bones[0].scale = (1.5, 1.5, 1.5)
+    make_active = __import__("scene_tools").make_active
+    make_active(arm)
+    bpy.ops.object.mode_set(mode="EDIT")
+    extra = arm.data.edit_bones.new("Helper")
+    extra.head, extra.tail, extra.use_deform = (0, 0, 0), (0, 0.5, 0), False
+    bpy.ops.object.mode_set(mode="OBJECT")
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    counts = _counts()
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    assert _counts() == counts
+    check_file(vb, obj, path, report, 5)
+    check_reimport(obj, path, four_frames((1, 24)))
+
+
+def test_user_shape_keys_with_baked_and_several_materials(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    obj.shape_key_add(name="Basis")
+    bulge = obj.shape_key_add(name="Bulge")
+    co = np.array([v.co for v in obj.data.vertices])
+    bulge.points.foreach_set("co", (co * np.array([1.3, 1.3, 1.0])).astype(np.float32).ravel())
+    bulge.value = 0.0
+    bulge.keyframe_insert("value", frame=1)
+    bulge.value = 1.0
+    bulge.keyframe_insert("value", frame=24)
+    for name in ("Red", "Blue", "Green"):
+        obj.data.materials.append(bpy.data.materials.new(name))
+    obj.data.polygons.foreach_set("material_index", (np.arange(len(obj.data.polygons)) % 3).astype(np.int32))
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3) == {"FINISHED"}
+    obj.modifiers["Armature"].show_viewport = True
+    counts = _counts()
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    assert _counts() == counts
+    check_file(vb, obj, path, report, 5)
+    for block in obj.data.shape_keys.key_blocks:
+        block.mute = block.name.startswith("vblend_")
+    check_reimport(obj, path, four_frames((1, 24)))
+
+
+def test_a_failed_check_leaves_the_scene_as_it_was(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    for group in obj.vertex_groups:
+        group.remove([0])
+    limit(obj)
+    empty_scene.frame_set(5)
+    counts = _counts()
+    action = arm.animation_data.action
+    selected = [o.name for o in bpy.context.view_layer.objects if o.select_get()]
+    active = bpy.context.view_layer.objects.active
+    with pytest.raises(vb.vblend_addon.errors.OutputPathError, match="nothing was written"):
+        export_skinned(vb, obj, tmp_path / "t.glb")
+    assert _counts() == counts and list(tmp_path.iterdir()) == []
+    assert arm.animation_data.action == action and empty_scene.frame_current == 5
+    assert [o.name for o in bpy.context.view_layer.objects if o.select_get()] == selected
+    assert bpy.context.view_layer.objects.active == active
+    assert not any(o.name.startswith(vb.operators.names.TEMP_PREFIX) for o in bpy.data.objects)
+
+
+def test_an_action_starting_at_frame_0(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    for fcurve in vb.operators.compat.assigned_fcurves_owner(arm.animation_data).fcurves:
+        for key in fcurve.keyframe_points:
+            key.co.x -= 1
+            key.handle_left.x -= 1
+            key.handle_right.x -= 1
+    empty_scene.frame_start = 0
+    limit(obj)
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    assert report["check"]["frames"][0] == 0
+    check_file(vb, obj, path, report, 6)
+    check_reimport(obj, path, [0, 5, 12, 23])
+
+
+def test_a_user_underscore_attribute_and_a_disabled_trailing_modifier(vb, empty_scene, tmp_path):
+    obj, _arm = tube(vb, empty_scene)
+    vb.operators.bridge.write_attribute(obj.data, "_MINE", "POINT", "FLOAT", np.arange(len(obj.data.vertices), dtype=np.float32))
+    modifier = obj.modifiers.new("Sub", "SUBSURF")
+    modifier.show_viewport = modifier.show_render = False
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    check_file(vb, obj, path, report, 5)
+    document, _binary = read_glb(path)
+    for node in (n for n in document["nodes"] if "skin" in n):
+        for prim in document["meshes"][node["mesh"]]["primitives"]:
+            assert "_MINE" in prim["attributes"]
+
+
+def test_sheared_bone_hierarchy(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    arm.pose.bones[1].scale = (1.0, 1.8, 0.6)
+    arm.pose.bones[2].rotation_mode = "XYZ"
+    arm.pose.bones[2].rotation_euler = (0.0, 0.0, 0.7)
+    limit(obj)
+    path = tmp_path / "t.glb"
+    try:
+        report = export_skinned(vb, obj, path)
+    except vb.vblend_addon.errors.VBlendError as error:
+        pytest.fail(f"refused: {error}")
+    check_file(vb, obj, path, report, 6)
+
+
+def test_armature_object_animated_in_its_action(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    arm.location = (0, 0, 0)
+    arm.keyframe_insert("location", frame=1)
+    arm.location = (1, 0.5, 0)
+    arm.keyframe_insert("location", frame=24)
+    limit(obj)
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    check_file(vb, obj, path, report, 6)
+
+
+def test_mesh_object_animated_itself(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    obj.parent = None
+    obj.location = (0, 0, 0)
+    obj.keyframe_insert("location", frame=1)
+    obj.location = (2, 0, 0)
+    obj.keyframe_insert("location", frame=24)
+    limit(obj)
+    path = tmp_path / "t.glb"
+    try:
+        report = export_skinned(vb, obj, path)
+    except vb.vblend_addon.errors.VBlendError as error:
+        pytest.fail(f"refused: {error}")
+    check_file(vb, obj, path, report, 6)
+
+
+def test_refuses_a_mesh_parented_to_a_bone(vb, empty_scene, tmp_path):
+    """Blender's exporter writes a bone's child unskinned: refused by name before it runs, nothing written."""
+    obj, arm = tube(vb, empty_scene)
+    limit(obj)
+    obj.parent_type = "BONE"
+    obj.parent_bone = arm.data.bones[0].name
+    counts = _counts()
+    with pytest.raises(vb.vblend_addon.errors.UnsupportedFeatureError, match="parented to bone 'Bone.000'.*Parent Type Bone"):
+        export_skinned(vb, obj, tmp_path / "t.glb")
+    assert list(tmp_path.iterdir()) == [] and _counts() == counts
+    obj.parent_type = "OBJECT"
+    check_file(vb, obj, tmp_path / "t.glb", export_skinned(vb, obj, tmp_path / "t.glb"), 6)
+
+
+def test_negative_scale_mesh(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    obj.parent = None
+    obj.scale = (-1, 1, 1)
+    limit(obj)
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    check_file(vb, obj, path, report, 6)
+    check_reimport(obj, path, four_frames((1, 24)))
