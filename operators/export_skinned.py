@@ -624,11 +624,21 @@ def check_skinned(path: str, source: SkinnedSource, scene, rig: MeshRig) -> Chec
     diagonal = bounding_diagonal(rest)
     worst = (0.0, None, None)
     mask = rig.stack.modifiers[0].mask
+    relative_first = None
     with restored_frame(scene), _baked_keys_muted(obj), _rest_pose_without_action(source.armature):
         for frame in source.frames:
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
             matrix = np.array(obj.evaluated_get(depsgraph).matrix_world, np.float64)
+            relative = np.linalg.solve(np.array(source.armature.evaluated_get(depsgraph).matrix_world, np.float64), matrix)
+            relative_first = relative if relative_first is None else relative_first
+            if not np.allclose(relative, relative_first, rtol=0.0, atol=1e-6 * max(1.0, np.abs(relative_first).max())):
+                # glTF ignores a skinned mesh node's transform: only the joints move it.
+                raise UnsupportedFeatureError(
+                    f"Mesh '{obj.name}' moves against its armature '{source.armature.name}' (frame {frame} differs "
+                    f"from frame {source.frames[0]}: its own or its parents' animation, constraints or drivers): a "
+                    f"glTF skin ignores the mesh's transform, only the joints move it; nothing was written{_INSTEAD}."
+                )
             blender = bridge.read_evaluated_positions(obj, depsgraph).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
             ours = glb.positions_at(frame / fps) @ _Y_UP_TO_Z_UP.T
             distance = np.linalg.norm(ours - blender[glb.vertex_ids], axis=1)

@@ -191,7 +191,9 @@ def test_armature_object_animated_in_its_action(vb, empty_scene, tmp_path):
     check_file(vb, obj, path, report, 6)
 
 
-def test_mesh_object_animated_itself(vb, empty_scene, tmp_path):
+def test_refuses_a_mesh_moving_against_its_armature(vb, empty_scene, tmp_path):
+    """glTF ignores a skinned mesh node's transform: a mesh animated on its own is refused by name, not by a
+    vertex's distance; nothing written."""
     obj, arm = tube(vb, empty_scene)
     obj.parent = None
     obj.location = (0, 0, 0)
@@ -199,12 +201,19 @@ def test_mesh_object_animated_itself(vb, empty_scene, tmp_path):
     obj.location = (2, 0, 0)
     obj.keyframe_insert("location", frame=24)
     limit(obj)
+    counts = _counts()
+    with pytest.raises(vb.vblend_addon.errors.UnsupportedFeatureError, match="Mesh 'Tube' moves against its armature 'TubeRig'"):
+        export_skinned(vb, obj, tmp_path / "t.glb")
+    assert list(tmp_path.iterdir()) == [] and _counts() == counts
+    # Moving with the armature (parented, the armature object animated) is what a skin carries.
+    obj.animation_data_clear()
+    obj.parent = arm
+    arm.location = (0, 0, 0)
+    arm.keyframe_insert("location", frame=1)
+    arm.location = (1, 0.5, 0)
+    arm.keyframe_insert("location", frame=24)
     path = tmp_path / "t.glb"
-    try:
-        report = export_skinned(vb, obj, path)
-    except vb.vblend_addon.errors.VBlendError as error:
-        pytest.fail(f"refused: {error}")
-    check_file(vb, obj, path, report, 6)
+    check_file(vb, obj, path, export_skinned(vb, obj, path), 6)
 
 
 def test_refuses_a_mesh_parented_to_a_bone(vb, empty_scene, tmp_path):
