@@ -167,9 +167,13 @@ def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:
     try:
         values = run.request.values(verb)
         for obj in objects:
-            for variant in _variants(run, verb, values, obj):
+            variants = _variants(run, verb, values, obj)
+            with _active(obj):
+                # Every file's plan (the target's refusals: exists, permission) before the first is written,
+                # so a refused second clip or --output leaves no first file behind.
+                plans = [verb.plan(obj, scene, variant) for variant in variants]
+            for variant, plan in zip(variants, plans, strict=True):
                 with _active(obj):
-                    plan = verb.plan(obj, scene, variant)
                     report = verb.apply(plan)
                 entry = stamped_report(verb.cli, {"object": obj.name, **report})
                 entry.update(verb.passed(report, variant) if verb.passed else {"passed": True})

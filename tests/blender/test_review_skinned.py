@@ -239,3 +239,97 @@ def test_negative_scale_mesh(vb, empty_scene, tmp_path):
     report = export_skinned(vb, obj, path)
     check_file(vb, obj, path, report, 6)
     check_reimport(obj, path, four_frames((1, 24)))
+
+
+# Clips and budgets (issue 30) -------------------------------------------------------------------------------
+
+
+def _glb(vb, obj, path, **options):
+    from test_export_budgets import export_glb
+
+    return export_glb(vb, obj, path, **options)
+
+
+def _weights_rows(path):
+    from test_export_budgets import animation_rows
+
+    return animation_rows(*read_glb(path))
+
+
+def test_a_clip_of_one_frame(vb, empty_scene, tmp_path):
+    from test_export_budgets import small_tube
+
+    obj = small_tube(vb, empty_scene, 6)
+    path = tmp_path / "one.glb"
+    report = _glb(vb, obj, path, clip=(5, 5), clip_number=5)
+    assert report["clip"]["frames"] == [5] and report["budget"]["morph_targets"] == 1
+    times, weights = _weights_rows(path)
+    assert times[0] == 0 and (weights == 1).all()
+
+
+def test_clips_of_frames_baked_at_a_step(vb, empty_scene, tmp_path):
+    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(1, 24))
+    from scene_tools import make_active
+
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=10, frame_step=3) == {"FINISHED"}
+    assert vb.operators.export.glb_clips(obj, 2) == [(1, 4), (7, 10)]
+    fps = empty_scene.render.fps / empty_scene.render.fps_base
+    for clip in ((1, 4), (7, 10)):
+        path = tmp_path / f"c{clip[0]}.glb"
+        report = _glb(vb, obj, path, clip=clip, clip_number=1)
+        assert report["clip"]["frames"] == list(clip)
+        times, weights = _weights_rows(path)
+        assert times[0] == 0 and times[-1] == pytest.approx(3 / fps, abs=1e-4)
+        np.testing.assert_array_equal(weights[0], [1, 0])
+        np.testing.assert_array_equal(weights[-1], [0, 1])
+
+
+def test_budget_with_the_users_own_shape_keys(vb, empty_scene, tmp_path):
+    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(1, 24))
+    obj.shape_key_add(name="Basis")
+    for name in ("A", "B", "C"):
+        key = obj.shape_key_add(name=name)
+        key.value = 0.5
+    from scene_tools import make_active
+
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=5, frame_step=1) == {"FINISHED"}
+    path = tmp_path / "t.glb"
+    report = _glb(vb, obj, path)
+    (row,) = report["budget"]["primitives"]
+    document, _binary = read_glb(path)
+    names = document["meshes"][0]["extras"]["targetNames"]
+    assert row["targets"] == len(names) == 8
+    weights = np.array(document["meshes"][0].get("weights", [0] * 8))
+    times, animated = _weights_rows(path)
+    (animation,) = document["animations"]
+    interpolation = animation["samplers"][0].get("interpolation", "LINEAR")
+    between = 0 if interpolation == "STEP" else 1  # LINEAR: two neighbouring keys blend
+    worst = int(max(((animated[i] != 0) | (animated[max(i - between, 0)] != 0)).sum() for i in range(len(times))))
+    assert worst == 4 if interpolation == "STEP" else 5
+    assert row["active_targets"] == worst, (names, weights, animated)
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_cli_a_second_clip_in_the_way(vb, tmp_path, jobs):
+    """A file in the way of clip 2 (read-only, no --overwrite): refused before clip 1 is written."""
+    import os
+
+    from test_export_budgets import saved_tube, vblend
+
+    saved_tube(vb, tmp_path / "in" / "a.blend", "A")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a_2.glb").write_bytes(b"mine")
+    os.chmod(out / "a_2.glb", 0o444)
+    code, lines, stderr = vblend(
+        tmp_path, "bake,export", "--frames", "1:10", "--clip-frames", "4", "--output", "out/{stem}_{clip}.glb",
+        "--jobs", jobs, "in",
+    )
+    assert code == 2
+    ((line,),) = [lines]
+    assert line["steps"][1]["error"].endswith("a_2.glb' already exists: turn on Overwrite (--overwrite on the command line) to replace it.")
+    assert line["steps"][1]["objects"] == []
+    assert (out / "a_2.glb").read_bytes() == b"mine"
+    assert sorted(p.name for p in out.iterdir()) == ["a_2.glb"], "a refused export writes nothing"
