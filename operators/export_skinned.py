@@ -593,7 +593,13 @@ def _animation_names(obj, armature, found: list[str]) -> list[str]:
             Blender's animation with a still file).
     """
     names = []
-    for owner in (armature, obj.data.shape_keys):
+    key = obj.data.shape_keys
+    # The file's morph targets are the user's own keys (the copy drops the baked ones): with none, the shape
+    # keys' action (a bake's, keying only vblend_#### keys) has nothing in the file to play.
+    user_keys = key is not None and any(
+        block != key.reference_key and not is_baked_key_name(block.name) for block in key.key_blocks
+    )
+    for owner in (armature, key if user_keys else None):
         candidates = _exported_animation_names(owner)
         if not candidates:
             continue

@@ -5,7 +5,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 import pytest
-from gltf_validator import read_glb
+from gltf_validator import read_glb, validate
 from test_export_skinned import check_file, check_reimport, export_skinned, four_frames, limit, palette, tube
 
 
@@ -333,3 +333,91 @@ def test_cli_a_second_clip_in_the_way(vb, tmp_path, jobs):
     assert line["steps"][1]["objects"] == []
     assert (out / "a_2.glb").read_bytes() == b"mine"
     assert sorted(p.name for p in out.iterdir()) == ["a_2.glb"], "a refused export writes nothing"
+
+
+def _scene_digest(obj, arm) -> str:
+    """A hash of what the SKINNED export must leave as it was: the mesh's data, groups, keys, the rig's pose."""
+    import hashlib
+
+    h = hashlib.sha256()
+    mesh = obj.data
+    h.update(np.array([v.co for v in mesh.vertices], np.float32).tobytes())
+    for v in mesh.vertices:
+        h.update(repr([(g.group, round(g.weight, 7)) for g in v.groups]).encode())
+    h.update(repr(sorted((a.name, a.domain, a.data_type) for a in mesh.attributes)).encode())
+    h.update(repr(sorted((k, repr(mesh[k])) for k in mesh.keys())).encode())
+    if mesh.shape_keys is not None:
+        h.update(repr([(b.name, b.mute, b.value) for b in mesh.shape_keys.key_blocks]).encode())
+    h.update(repr([(o.name, tuple(o.matrix_world.col[3]), o.hide_get(), o.select_get()) for o in bpy.data.objects]).encode())
+    h.update(repr([(b.name, [tuple(r) for r in b.matrix_basis]) for b in arm.pose.bones]).encode())
+    h.update(repr((arm.animation_data.action.name, bpy.context.scene.frame_current, arm.data.pose_position)).encode())
+    h.update(repr(sorted(bpy.data.actions.keys()) + sorted(bpy.data.meshes.keys()) + sorted(bpy.data.objects.keys())).encode())
+    return h.hexdigest()
+
+
+def test_the_export_leaves_the_file_as_it_was(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    obj.shape_key_add(name="Basis")
+    obj.shape_key_add(name="Bulge").value = 0.0
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3) == {"FINISHED"}
+    obj.modifiers["Armature"].show_viewport = True
+    empty_scene.frame_set(9)
+    saved = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(saved))
+    obj, arm = bpy.data.objects[obj.name], bpy.data.objects[arm.name]
+    before = _scene_digest(obj, arm)
+    export_skinned(vb, obj, tmp_path / "t.glb")
+    assert _scene_digest(obj, arm) == before
+    with pytest.raises(vb.vblend_addon.errors.OutputPathError):
+        export_skinned(vb, obj, tmp_path / "t.glb")  # exists: refused
+    assert _scene_digest(obj, arm) == before
+
+
+def test_cli_two_meshes_on_one_armature_in_one_file(vb, tmp_path):
+    from test_export_budgets import vblend
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    obj, arm = tube(vb, scene)
+    other = obj.copy()
+    other.data = obj.data.copy()
+    other.name = "Other"
+    scene.collection.objects.link(other)
+    (tmp_path / "in").mkdir()
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "in" / "two.blend"))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    (tmp_path / "out").mkdir()
+    code, lines, stderr = vblend(
+        tmp_path, "limit,palette,export", "--quantize", "UNORM8", "--profile", "CUSTOM", "--palette-size", "5",
+        "--format", "SKINNED", "--output", "out/{stem}_{object}.glb", "in/two.blend",
+    )
+    assert code == 0, stderr[-3000:]
+    entries = lines[0]["steps"][-1]["objects"]
+    assert sorted(e["object"] for e in entries) == ["Other", "Tube"]
+    for entry in entries:
+        assert entry["check"]["max_error_relative"] <= 1e-5
+        validated = validate(entry["output"])
+        assert validated["issues"]["numErrors"] == 0
+
+
+def test_a_baked_mesh_without_shape_keys_of_its_own(vb, empty_scene, tmp_path):
+    """A bake (for the GLB format) keys its vblend_#### keys in the shape keys' action; the SKINNED file leaves
+    those keys out, so it has no morph targets and no animation for that action: nothing is missing."""
+    obj, _arm = tube(vb, empty_scene)
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=3) == {"FINISHED"}
+    obj.modifiers["Armature"].show_viewport = True
+    assert obj.data.shape_keys.animation_data.action is not None
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    assert len(report["check"]["animations"]) == 1
+    check_file(vb, obj, path, report, 5)
+    document, _binary = read_glb(path)
+    assert all("targets" not in p for m in document["meshes"] for p in m["primitives"])
+    for block in obj.data.shape_keys.key_blocks:
+        block.mute = block.name.startswith("vblend_")
+    obj.data.shape_keys.animation_data.action = None  # (the imported parts have no shape keys to play it on)
+    check_reimport(obj, path, four_frames((1, 24)))
