@@ -421,3 +421,29 @@ def test_a_baked_mesh_without_shape_keys_of_its_own(vb, empty_scene, tmp_path):
         block.mute = block.name.startswith("vblend_")
     obj.data.shape_keys.animation_data.action = None  # (the imported parts have no shape keys to play it on)
     check_reimport(obj, path, four_frames((1, 24)))
+
+
+def test_bones_not_inheriting_rotation_or_scale(vb, empty_scene, tmp_path):
+    obj, arm = tube(vb, empty_scene)
+    arm.data.bones[2].use_inherit_rotation = False
+    arm.data.bones[3].inherit_scale = "NONE"
+    arm.pose.bones[1].scale = (1.3, 1.3, 1.3)
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    check_file(vb, obj, path, report, 5)
+    check_reimport(obj, path, four_frames((1, 24)))
+
+
+def test_a_mirrored_armature(vb, empty_scene, tmp_path):
+    """Scale -1 on the armature object: vblend's check (glTF's rule) matches Blender. (Not re-imported: Blender's
+    glTF importer reads a negative scale wrongly, 1.41 of the diagonal away, for Blender's own unsplit export of
+    this rig too, measured in 5.0; glTF-Blender-IO #257, #1305.)"""
+    obj, arm = tube(vb, empty_scene)
+    arm.scale = (-1.0, 1.0, 1.0)
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path)
+    check_file(vb, obj, path, report, 5)
