@@ -447,3 +447,39 @@ def test_a_mirrored_armature(vb, empty_scene, tmp_path):
     path = tmp_path / "t.glb"
     report = export_skinned(vb, obj, path)
     check_file(vb, obj, path, report, 5)
+
+
+def test_a_disabled_armature_modifier_before_the_one_that_deforms(vb, empty_scene, tmp_path):
+    """The exporter must skin to the enabled modifier's armature, not an old rig's disabled modifier first in the stack."""
+    from scene_tools import make_active
+
+    obj, _arm = tube(vb, empty_scene)
+    _old, old_arm = tube(vb, empty_scene, name="Old")
+    old = obj.modifiers.new("OldRig", "ARMATURE")
+    old.object = old_arm
+    old.show_viewport = old.show_render = False
+    make_active(obj)
+    bpy.ops.object.modifier_move_to_index(modifier="OldRig", index=0)
+    limit(obj)
+    path = tmp_path / "t.glb"
+    check_file(vb, obj, path, export_skinned(vb, obj, path), 6)
+
+
+@pytest.mark.parametrize("quantize", ["UNORM16", "NONE"])
+def test_fit_faces_with_shape_keys_and_materials(vb, empty_scene, tmp_path, quantize):
+    obj, _arm = tube(vb, empty_scene)
+    obj.shape_key_add(name="Basis")
+    bulge = obj.shape_key_add(name="Bulge")
+    co = np.array([v.co for v in obj.data.vertices])
+    bulge.points.foreach_set("co", (co * np.array([1.2, 1.2, 1.0])).astype(np.float32).ravel())
+    bulge.value = 0.7
+    for name in ("Red", "Blue"):
+        obj.data.materials.append(bpy.data.materials.new(name))
+    obj.data.polygons.foreach_set("material_index", (np.arange(len(obj.data.polygons)) % 2).astype(np.int32))
+    limit(obj, quantize=quantize)
+    palette(obj, "D3D8_NONINDEXED_4", fit_faces=True)
+    path = tmp_path / "t.glb"
+    report = export_skinned(vb, obj, path, quantize=quantize)
+    assert report["fitted_faces"] > 0
+    check_file(vb, obj, path, report, 4, quantize=quantize, exact_stream=False)
+    check_reimport(obj, path, four_frames((1, 24)), tolerance=report["check"]["tolerance"])
