@@ -483,3 +483,36 @@ def test_fit_faces_with_shape_keys_and_materials(vb, empty_scene, tmp_path, quan
     assert report["fitted_faces"] > 0
     check_file(vb, obj, path, report, 4, quantize=quantize, exact_stream=False)
     check_reimport(obj, path, four_frames((1, 24)), tolerance=report["check"]["tolerance"])
+
+
+@pytest.mark.parametrize("failure", ["exporter_raises", "interrupted_after_the_exporter"])
+def test_a_failure_or_ctrl_c_inside_the_export_leaves_nothing(vb, empty_scene, tmp_path, monkeypatch, failure):
+    """No temporary copy, action, selection change or half file is left when the exporter fails or Ctrl-C
+    arrives right after it (vblend's seam replaced, Blender's exporter real)."""
+    skinned = vb.operators.export_skinned
+    real = skinned._gltf_export_skinned
+
+    def failing(filepath):
+        if failure == "exporter_raises":
+            with open(filepath, "wb") as handle:
+                handle.write(b"glTF, part of it")
+            raise RuntimeError("Error: Python: ValueError: the exporter's own bug")
+        real(filepath)
+        raise KeyboardInterrupt
+
+    obj, arm = tube(vb, empty_scene)
+    obj.shape_key_add(name="Basis")
+    obj.shape_key_add(name="Bulge")
+    limit(obj)
+    palette(obj, "CUSTOM", palette_size=5)
+    empty_scene.frame_set(7)
+    target = tmp_path / "t.glb"
+    target.write_bytes(b"the previous export")
+    before = _scene_digest(obj, arm)
+    counts = _counts()
+    monkeypatch.setattr(skinned, "_gltf_export_skinned", failing)
+    expected = vb.vblend_addon.errors.OutputPathError if failure == "exporter_raises" else KeyboardInterrupt
+    with pytest.raises(expected):
+        export_skinned(vb, obj, target, overwrite=True)
+    assert _counts() == counts and _scene_digest(obj, arm) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.glb"] and target.read_bytes() == b"the previous export"
