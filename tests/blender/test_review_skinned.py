@@ -516,3 +516,34 @@ def test_a_failure_or_ctrl_c_inside_the_export_leaves_nothing(vb, empty_scene, t
         export_skinned(vb, obj, target, overwrite=True)
     assert _counts() == counts and _scene_digest(obj, arm) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.glb"] and target.read_bytes() == b"the previous export"
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_cli_clip_frames_1_and_larger_than_the_frames_and_an_npz_in_the_way(vb, tmp_path, jobs):
+    from test_export_budgets import saved_tube, vblend
+
+    saved_tube(vb, tmp_path / "in" / "a.blend", "A")
+    out = tmp_path / "out"
+    out.mkdir()
+    code, lines, stderr = vblend(
+        tmp_path, "bake,export", "--frames", "1:3", "--clip-frames", "1", "--output", "out/one_{clip}.glb",
+        "--output", "out/big_{clip}.glb", "--jobs", jobs, "in",
+    )
+    assert code == 0, stderr[-3000:]
+    entries = lines[0]["steps"][1]["objects"]
+    assert [e["clip"]["frames"] for e in entries] == [[1], [2], [3], [1], [2], [3]]
+    code, lines, stderr = vblend(
+        tmp_path, "bake,export", "--frames", "1:3", "--clip-frames", "50", "--output", "out/all_{clip}.glb", "--jobs", jobs, "in",
+    )
+    assert code == 0, stderr[-3000:]
+    (entry,) = lines[0]["steps"][1]["objects"]
+    assert entry["clip"]["frames"] == [1, 2, 3] and entry["output"].endswith("all_1.glb")
+    # An NPZ output in the way: refused before any clip of the GLB output is written.
+    (out / "x.npz").write_bytes(b"mine")
+    before = sorted(p.name for p in out.iterdir())
+    code, lines, stderr = vblend(
+        tmp_path, "bake,export", "--frames", "1:3", "--clip-frames", "2", "--output", "out/x_{clip}.glb",
+        "--output", "out/x.npz", "--jobs", jobs, "in",
+    )
+    assert code == 2 and "x.npz' already exists" in lines[0]["steps"][1]["error"]
+    assert sorted(p.name for p in out.iterdir()) == before
