@@ -642,8 +642,9 @@ def check_skinned(path: str, source: SkinnedSource, scene, rig: MeshRig) -> Chec
                 # glTF ignores a skinned mesh node's transform: only the joints move it.
                 raise UnsupportedFeatureError(
                     f"Mesh '{obj.name}' moves against its armature '{source.armature.name}' (frame {frame} differs "
-                    f"from frame {source.frames[0]}: its own or its parents' animation, constraints or drivers): a "
-                    f"glTF skin ignores the mesh's transform, only the joints move it; nothing was written{_INSTEAD}."
+                    f"from frame {source.frames[0]}: animation, constraints or drivers of the mesh, the armature "
+                    "object or their parents): a glTF skin ignores the mesh's transform, only the joints move it; "
+                    f"parent the mesh to the armature object so it moves with it. Nothing was written{_INSTEAD}."
                 )
             blender = bridge.read_evaluated_positions(obj, depsgraph).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
             ours = glb.positions_at(frame / fps) @ _Y_UP_TO_Z_UP.T

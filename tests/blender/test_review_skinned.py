@@ -205,13 +205,17 @@ def test_refuses_a_mesh_moving_against_its_armature(vb, empty_scene, tmp_path):
     with pytest.raises(vb.vblend_addon.errors.UnsupportedFeatureError, match="Mesh 'Tube' moves against its armature 'TubeRig'"):
         export_skinned(vb, obj, tmp_path / "t.glb")
     assert list(tmp_path.iterdir()) == [] and _counts() == counts
-    # Moving with the armature (parented, the armature object animated) is what a skin carries.
+    # The armature object animated, the mesh not parented to it: refused too (the old code: a vertex 1.1 off).
     obj.animation_data_clear()
-    obj.parent = arm
+    obj.location = (0, 0, 0)
     arm.location = (0, 0, 0)
     arm.keyframe_insert("location", frame=1)
     arm.location = (1, 0.5, 0)
     arm.keyframe_insert("location", frame=24)
+    with pytest.raises(vb.vblend_addon.errors.UnsupportedFeatureError, match="parent the mesh to the armature object"):
+        export_skinned(vb, obj, tmp_path / "t.glb")
+    # Moving with the armature (parented) is what a skin carries.
+    obj.parent = arm
     path = tmp_path / "t.glb"
     check_file(vb, obj, path, export_skinned(vb, obj, path), 6)
 
