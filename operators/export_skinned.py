@@ -327,6 +327,13 @@ def read_skinned_source(obj, scene, rig: MeshRig, quantize: str) -> SkinnedSourc
     if len(mesh.vertices) >= MAX_VERTEX_ID:
         raise InvalidRigError(f"Mesh '{obj.name}' has {len(mesh.vertices)} vertices; the SKINNED format holds fewer than {MAX_VERTEX_ID}.")
     armature = rig.armatures[0]
+    if obj.parent is not None and obj.parent_type == "BONE":
+        # Measured (5.0): Blender's glTF exporter writes a bone's child as a plain mesh under that joint, unskinned.
+        raise UnsupportedFeatureError(
+            f"Mesh '{obj.name}' is parented to bone '{obj.parent_bone}' of '{obj.parent.name}' (Parent Type Bone): "
+            "Blender's glTF exporter writes it as an unskinned child of that joint; parent it to the armature "
+            f"object (Parent Type Object or Armature) or to nothing before exporting SKINNED{_INSTEAD}."
+        )
     current = _weights_fingerprint(obj, scene, armature)
     _require_current(obj, mesh.get(STREAM_SOURCE), current, "blend stream", "Limit Influences")
     indices, weights, k = _stream_rows(obj, deform)
@@ -586,7 +593,13 @@ def _animation_names(obj, armature, found: list[str]) -> list[str]:
             Blender's animation with a still file).
     """
     names = []
-    for owner in (armature, obj.data.shape_keys):
+    key = obj.data.shape_keys
+    # The file's morph targets are the user's own keys (the copy drops the baked ones): with none, the shape
+    # keys' action (a bake's, keying only vblend_#### keys) has nothing in the file to play.
+    user_keys = key is not None and any(
+        block != key.reference_key and not is_baked_key_name(block.name) for block in key.key_blocks
+    )
+    for owner in (armature, key if user_keys else None):
         candidates = _exported_animation_names(owner)
         if not candidates:
             continue
@@ -617,11 +630,22 @@ def check_skinned(path: str, source: SkinnedSource, scene, rig: MeshRig) -> Chec
     diagonal = bounding_diagonal(rest)
     worst = (0.0, None, None)
     mask = rig.stack.modifiers[0].mask
+    relative_first = None
     with restored_frame(scene), _baked_keys_muted(obj), _rest_pose_without_action(source.armature):
         for frame in source.frames:
             scene.frame_set(frame)
             depsgraph = bpy.context.evaluated_depsgraph_get()
             matrix = np.array(obj.evaluated_get(depsgraph).matrix_world, np.float64)
+            relative = np.linalg.solve(np.array(source.armature.evaluated_get(depsgraph).matrix_world, np.float64), matrix)
+            relative_first = relative if relative_first is None else relative_first
+            if not np.allclose(relative, relative_first, rtol=0.0, atol=1e-6 * max(1.0, np.abs(relative_first).max())):
+                # glTF ignores a skinned mesh node's transform: only the joints move it.
+                raise UnsupportedFeatureError(
+                    f"Mesh '{obj.name}' moves against its armature '{source.armature.name}' (frame {frame} differs "
+                    f"from frame {source.frames[0]}: animation, constraints or drivers of the mesh, the armature "
+                    "object or their parents): a glTF skin ignores the mesh's transform, only the joints move it; "
+                    f"parent the mesh to the armature object so it moves with it. Nothing was written{_INSTEAD}."
+                )
             blender = bridge.read_evaluated_positions(obj, depsgraph).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
             ours = glb.positions_at(frame / fps) @ _Y_UP_TO_Z_UP.T
             distance = np.linalg.norm(ours - blender[glb.vertex_ids], axis=1)
