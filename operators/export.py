@@ -701,8 +701,7 @@ def export_glb(
             try:
                 # The heartbeat first: it writes to stderr as it is before the exporter's output is held back.
                 with beating_while(f"Export Frames '{obj.name}'", "Blender's glTF exporter"), stderr_kept_on_success():
-                    # (Unclipped, the one-argument call: the seam the file-safety and signal tests replace.)
-                    result = _gltf_export(temp) if clip is None else _gltf_export(temp, True)
+                    result = _gltf_export(temp, clip is not None)
             except RuntimeError as error:
                 raise OutputPathError(
                     f"Blender's glTF exporter failed on '{target}' ({exporter_reason(error)}); the previous file, "
