@@ -18,6 +18,8 @@ _register_classes, _unregister_classes = bpy.utils.register_classes_factory(_cla
 
 
 def register() -> None:
+    # Each verb's options become its operator's properties (operators/options.py), before registering.
+    verbs.add_option_properties(_classes)
     _register_classes()
     for module in _modules:
         if hasattr(module, "register"):

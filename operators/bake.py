@@ -66,14 +66,13 @@ from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty
 
 from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ..vblend_addon.parallel import Background, blas_threads
 from ..vblend_addon.provenance import fingerprint_from_rows
 from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
-from .common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
+from .common import require_memory, require_no_time_remapping, restored_frame, uses_action_range
 from .jobs import Heartbeat, ModalJobOperator, StepJob
 from .names import (
     BAKED_ARMATURES_PROPERTY,
@@ -89,6 +88,7 @@ from .names import (
     baked_frame,
     baked_key_name,
 )
+from .options import FRAMES, Option
 from .polls import mesh_poll
 from .rig import (
     MeshRig,
@@ -884,6 +884,7 @@ class BakePlan:
 
     job: BakeJob
     shape_keys_before: int
+    settings: dict = field(default_factory=dict)  # the report's echo of the options
 
 
 def _shape_key_count(obj: bpy.types.Object) -> int:
@@ -897,7 +898,7 @@ def plan_bake(obj: bpy.types.Object, scene: bpy.types.Scene, values) -> BakePlan
         obj, scene, uses_action_range(values), values.frame_start, values.frame_end, values.frame_step, "Bake Shape Keys"
     )
     job = BakeJob(obj, scene, frames, values.frame_step, values.disable_modifier)
-    return BakePlan(job, _shape_key_count(obj))
+    return BakePlan(job, _shape_key_count(obj), verbs.settings_echo("bake_shape_keys", values))
 
 
 def apply_bake(plan: BakePlan, progress: Progress | None = None) -> dict:
@@ -914,10 +915,11 @@ def apply_bake(plan: BakePlan, progress: Progress | None = None) -> dict:
         "disabled_modifiers": list(result.disabled_modifiers),
         "shared_with": list(result.shared_with),  # linked duplicates have the keys too
         "resting_armatures": list(result.resting_armatures),
+        "settings": plan.settings,
     }
 
 
-class VBLEND_OT_bake_shape_keys(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+class VBLEND_OT_bake_shape_keys(ModalJobOperator, bpy.types.Operator):
     """Bake each frame's armature deformation into a shape key, keyed for playback (Esc cancels)"""
 
     bl_idname = "vblend.bake_shape_keys"
@@ -925,17 +927,7 @@ class VBLEND_OT_bake_shape_keys(ModalJobOperator, FrameRangeProperties, bpy.type
     bl_options = {"REGISTER", "UNDO"}
     job_status = "Baking shape keys"
     job_cancelled = "Bake cancelled: shape keys, animation and modifiers are as they were."
-
-    use_action_range: BoolProperty(
-        name="Action Range",
-        default=True,
-        description="Bake the frames of the armature's active action (a script that gives Start or End gets that range)",
-    )
-    disable_modifier: BoolProperty(
-        name="Turn Off Armature",
-        default=False,
-        description="Turn the Armature modifiers off in viewport and render after baking (never deletes them)",
-    )
+    # Its properties come from the verb's options (below; `verbs.add_option_properties`).
 
     poll = mesh_poll()
 
@@ -958,9 +950,14 @@ verbs.declare(
         cli="bake",
         help="bake the armature deformation into shape keys (vblend.bake_shape_keys)",
         options=(
-            verbs.frames_option("frames to bake (default: the armature's action; else the scene's)"),
-            verbs.switch_option(
-                "--disable-modifier", "turn the Armature modifiers off after baking (never deletes them)"
+            FRAMES.variant(cli_help="frames to bake (default: the armature's action; else the scene's)"),
+            Option(
+                "disable_modifier",
+                "bool",
+                "Turn Off Armature",
+                "Turn the Armature modifiers off in viewport and render after baking (never deletes them)",
+                default=False,
+                cli_help="turn the Armature modifiers off after baking (never deletes them)",
             ),
         ),
         plan=plan_bake,

@@ -11,25 +11,16 @@ from contextlib import contextmanager, suppress
 
 import bpy
 import numpy as np
-from bpy.props import IntProperty
 
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError, VBlendError
 from ..vblend_addon.reports import stamped_report
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "report", "ui_message", "short_path", "MESSAGE_BYTES", "PATH_BYTES", "NAME_BYTES", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report", "command_line_run", "in_command_line_run"]
-
-
-class FrameRangeProperties:
-    """The explicit frame range shared by the operators (and the settings) that step through frames."""
-
-    frame_start: IntProperty(name="Start", default=1)
-    frame_end: IntProperty(name="End", default=250)
-    frame_step: IntProperty(name="Step", default=1, min=1)
+__all__ = ["viewport_disabled", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "report", "ui_message", "short_path", "MESSAGE_BYTES", "PATH_BYTES", "NAME_BYTES", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report", "command_line_run", "in_command_line_run"]
 
 
 def uses_action_range(operator) -> bool:
-    """Whether an operator with FrameRangeProperties and ``use_action_range`` takes the action's range.
+    """Whether an operator with a frames option (`options.FRAMES`: ``use_action_range``, ``frame_*``) takes the action's range.
 
     Action Range set (a panel button, the redo panel, a script): as set. Not
     set: a script that gives frame_start or frame_end gets that range, else

@@ -23,11 +23,11 @@ import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
 from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, require_max_targets, weighted_at_once
@@ -66,8 +66,8 @@ from .names import (
     STREAM_WEIGHTS,
     SUBSET_ATTRIBUTE,
 )
+from .options import QUANTIZE, Option
 from .polls import poll_with_message, refusal
-from .properties import QUANTIZE
 from .rig import (
     deforming_armatures,
     mesh_space_bone_matrices,
@@ -83,23 +83,33 @@ __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "expo
 FORMATS = {"GLB": ".glb", "NPZ": ".npz", "SKINNED": ".glb"}
 
 # The operator's Max Targets and the CLI's --max-targets (GLB): refuse instead of warning (vblend_addon/budgets.py).
-MAX_TARGETS = {
-    "name": "Max Targets",
-    "description": "GLB: refuse to write a file with more morph targets than this (0: no maximum; the report warns "
+MAX_TARGETS = Option(
+    "max_targets",
+    "int",
+    "Max Targets",
+    "GLB: refuse to write a file with more morph targets than this (0: no maximum; the report warns "
     "past the engine limits either way)",
-    "default": 0,
-    "min": 0,
-    "max": 1_000_000,
-}
+    default=0,
+    min=0,
+    max=1_000_000,
+    units="morph targets per file",
+    cli_help="GLB: refuse (nothing written) a file with more than N morph targets instead of warning (0: no maximum)",
+)
 # The CLI's --clip-frames (GLB): at most N baked frames per file, each file playing its own from time 0.
-CLIP_FRAMES = {
-    "name": "Clip Frames",
-    "description": "GLB: write the baked frames as files of at most N frames each, {clip} in --output numbering them "
+CLIP_FRAMES = Option(
+    "clip_frames",
+    "int",
+    "Clip Frames",
+    "GLB: write the baked frames as files of at most N frames each, {clip} in --output numbering them "
     "(0: one file)",
-    "default": 0,
-    "min": 0,
-    "max": 1_000_000,
-}
+    default=0,
+    min=0,
+    max=1_000_000,
+    units="baked frames per file",
+    prop=False,  # the command line's: it runs one export per clip (operators/cli/runner.py)
+    cli_help="GLB: write at most N baked frames per file, each playing its own from time 0; {clip} in --output "
+    "(1, 2, ...) is required when more than one file results",
+)
 
 
 def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
@@ -755,15 +765,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         default="GLB",
         update=_format_changed,
     )
-    quantize: EnumProperty(
-        **QUANTIZE, description="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)"
-    )
-    max_targets: IntProperty(**MAX_TARGETS)
-    overwrite: BoolProperty(
-        name="Overwrite",
-        default=False,
-        description="Replace the file if it exists (vblend never replaces a file without this)",
-    )
+    # quantize, max_targets, overwrite: from the verb's options (below; `verbs.add_option_properties`).
 
     @property
     def filename_ext(self) -> str:
@@ -806,6 +808,7 @@ class ExportPlan:
     max_targets: int = 0
     clip: tuple[int, int] | None = None  # --clip-frames: this file's first and last Blender frame
     clip_number: int = 0  # 1, 2, ... in frame order (0: not clipped)
+    settings: dict = field(default_factory=dict)  # the report's echo of the options
 
 
 def plan_export(obj, scene, values) -> ExportPlan:
@@ -814,6 +817,7 @@ def plan_export(obj, scene, values) -> ExportPlan:
     return ExportPlan(
         obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"),
         int(getattr(values, "max_targets", 0)), getattr(values, "clip", None), int(getattr(values, "clip_number", 0)),
+        verbs.settings_echo("export_frames", values),
     )
 
 
@@ -821,7 +825,10 @@ def apply_export(plan: ExportPlan) -> dict:
     """Write the file atomically; the report dict (output, format, bytes, frames, vertices)."""
     if plan.format == export_skinned.SKINNED:
         fields = export_skinned.export_skinned(bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.quantize)
-        return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
+        return {
+            "output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields,
+            "settings": plan.settings,
+        }
     rest = {}
     if plan.format == "GLB":
         path, frames, vertices = export_glb(
@@ -837,7 +844,7 @@ def apply_export(plan: ExportPlan) -> dict:
     else:
         path, frames, vertices, rest = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite)
     report = {"output": path, "format": plan.format, "bytes": os.path.getsize(path), "frames": frames, "vertices": vertices}
-    return report | rest
+    return report | rest | {"settings": plan.settings}
 
 
 def _summary(obj, report: dict) -> str:
@@ -888,29 +895,41 @@ verbs.declare(
         cli="export",
         help="export the baked frames of each mesh (vblend.export_frames)",
         options=(
-            verbs.Option(
-                "--output",
+            # The command line's: the operator's file browser gives filepath and format.
+            Option(
+                "output",
+                "path",
+                "Output",
                 "file to write, repeat for several; may contain {stem} (the input's name) and {object}; "
                 "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED writes .glb too)",
-                {"action": "append", "metavar": "PATH"},
-                None,
-                lambda _v: {},
+                repeat=True,
+                prop=False,
+                echo_in_report=False,  # the report's own "output"
             ),
-            verbs.Option(
-                "--format",
+            Option(
+                "format",
+                "enum",
+                "Format",
                 "the export format (default: from each --output's suffix)",
-                {"choices": list(FORMATS)},
-                None,
-                lambda _v: {},
+                items=tuple((name, name, "") for name in FORMATS),
+                prop=False,
+                echo_in_report=False,  # the report's own "format"
             ),
-            verbs.enum_option(
-                "--quantize", QUANTIZE, "SKINNED: the WEIGHTS_0 encoding, which must be the blend stream's own"
+            QUANTIZE.variant(
+                help="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)",
+                cli_help="SKINNED: the WEIGHTS_0 encoding, which must be the blend stream's own",
+                list_items=False,
             ),
-            verbs.int_option("--max-targets", MAX_TARGETS, "GLB: refuse (nothing written) a file with more than N morph "
-                             "targets instead of warning (0: no maximum)"),
-            verbs.int_option("--clip-frames", CLIP_FRAMES, "GLB: write at most N baked frames per file, each playing its "
-                             "own from time 0; {clip} in --output (1, 2, ...) is required when more than one file results"),
-            verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),
+            MAX_TARGETS,
+            CLIP_FRAMES,
+            Option(
+                "overwrite",
+                "bool",
+                "Overwrite",
+                "Replace the file if it exists (vblend never replaces a file without this)",
+                default=False,
+                cli_help="replace an existing output file (and an existing --save-as file)",
+            ),
         ),
         plan=plan_export,
         apply=apply_export,

@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..vblend_addon.capping import CappedInfluences, cap_influences, pack_d3dcolor_indices, sample_bone_rotations
 from ..vblend_addon.deform_stack import in_mesh_space
@@ -41,7 +40,6 @@ from ..vblend_addon.metrics import bounding_diagonal, error_within_tolerance
 from ..vblend_addon.provenance import fingerprint_from_influences
 from . import bridge, compat, verbs
 from .common import (
-    FrameRangeProperties,
     frame_range,
     guarded,
     heat_colors,
@@ -70,8 +68,8 @@ from .names import (
 )
 from .names import CAPPING_HEATMAP as HEATMAP
 from .names import LIMIT_PROPERTIES as _PROPERTIES
+from .options import FRAMES, MAX_COUNTED_INFLUENCES, MAX_INFLUENCES, METHOD, QUANTIZE, REPORT_PATH, TOLERANCE, Option
 from .polls import mesh_poll, poll_with_message, refusal
-from .properties import MAX_INFLUENCES, METHOD, QUANTIZE
 from .rig import (
     action_frames,
     deforming_armatures,
@@ -406,8 +404,7 @@ def plan_capping_steps(
     require_mesh(obj)
     require_editable(obj)
     bridge.require_no_temporary_names(obj)
-    if not 1 <= max_influences <= 4:
-        raise InvalidRigError(f"Max influences must be 1 to 4, got {max_influences}.")
+    MAX_INFLUENCES.validate(max_influences)  # the one range check, for a Python caller too (bpy clamps the operator's)
     with read_rig(obj, scene) as rig:
         deform = require_one_weighted_armature(rig, "cap influences", envelopes_as_weights=envelopes_as_weights)
         source_influences, conversion = deform.influences, None
@@ -767,6 +764,7 @@ class LimitPlan:
     write_heatmap: bool
     report_path: str
     warnings: list[str] = field(default_factory=list)
+    settings: dict = field(default_factory=dict)  # the report's echo of the options
 
 
 def plan_limit_job(obj, scene, values) -> StepJob:
@@ -782,7 +780,8 @@ def plan_limit_job(obj, scene, values) -> StepJob:
     report_path = getattr(values, "report_path", "") or ""
 
     def limit_plan(plan: CappingPlan) -> LimitPlan:
-        return LimitPlan(plan, frames, values.method, bool(values.write_heatmap), report_path)
+        settings = verbs.settings_echo("limit_influences", values)
+        return LimitPlan(plan, frames, values.method, bool(values.write_heatmap), report_path, settings=settings)
 
     return StepJob(steps, capping_step_count(frames, other), limit_plan, label=f"Limit Influences '{obj.name}'")
 
@@ -795,6 +794,7 @@ def plan_limit(obj, scene, values) -> LimitPlan:
 def apply_limit(limit: LimitPlan) -> dict:
     """Write the capped weights, the stream, the heatmap and the JSON report, all or nothing; the report dict."""
     plan, report = limit.capping, limit.capping.report
+    report["settings"] = limit.settings
     with _capping_rollback(plan):
         warnings = apply_capping(plan, limit.write_heatmap)
         if limit.report_path:
@@ -826,33 +826,14 @@ def apply_limit(limit: LimitPlan) -> dict:
     return report
 
 
-class VBLEND_OT_limit_influences(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+class VBLEND_OT_limit_influences(ModalJobOperator, bpy.types.Operator):
     """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals (Esc cancels)"""
 
     bl_idname = "vblend.limit_influences"
     bl_label = "Limit Influences"
     bl_options = {"REGISTER", "UNDO"}
     job_status = "Limiting influences"
-
-    max_influences: IntProperty(**MAX_INFLUENCES)
-    method: EnumProperty(**METHOD)
-    quantize: EnumProperty(**QUANTIZE)
-    use_action_range: BoolProperty(
-        name="Action Range",
-        default=True,
-        description="Poses from the active action (a script that gives Start or End gets that range)",
-    )
-    compare_methods: BoolProperty(name="Compare Methods", default=False, description="Also report the other method's error")
-    write_heatmap: BoolProperty(name="Error Heatmap", default=True, description="Write the per-vertex error as a color attribute")
-    use_envelopes_as_weights: BoolProperty(
-        name="Envelopes as Weights",
-        default=False,
-        description="Write the bone envelopes' influence as vertex-group weights first (hardware has no "
-        "envelopes); the report gives the conversion's error",
-    )
-    report_path: StringProperty(
-        name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
-    )
+    # Its properties come from the verb's options (below; `verbs.add_option_properties`).
 
     poll = mesh_poll()
 
@@ -893,9 +874,7 @@ class VBLEND_OT_restore_influences(bpy.types.Operator):
             message = f"Mesh '{obj.name}' has no weights saved by Limit Influences to restore."
         return poll_with_message(cls, message)
 
-    report_path: StringProperty(
-        name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
-    )
+    # report_path: from the verb's options (below).
 
     def execute(self, context):
         def work():
@@ -924,8 +903,7 @@ class VBLEND_OT_select_over_limit(bpy.types.Operator):
     bl_idname = "vblend.select_over_limit"
     bl_label = "Select Over Limit"
     bl_options = {"REGISTER", "UNDO"}
-
-    max_influences: IntProperty(name="Max Influences", default=4, min=1, max=32)
+    # max_influences: from the verb's options (below), counting up to MAX_COUNTED_INFLUENCES.
 
     poll = mesh_poll(edit_mode=True)  # it leaves Edit Mode for the write and goes back
 
@@ -959,37 +937,54 @@ verbs.declare(
         cli="limit",
         help="cap every vertex at N bone influences (vblend.limit_influences)",
         options=(
-            verbs.int_option("--max-influences", MAX_INFLUENCES, "bone influences kept per vertex"),
-            verbs.enum_option("--method", METHOD, "how the kept weights are chosen: " + "; ".join(
-                f"{item[0]}: {item[2]}" for item in METHOD["items"]
-            )),
-            verbs.enum_option("--quantize", QUANTIZE, "round the kept weights: " + "; ".join(
-                f"{item[0]}: {item[2]}" for item in QUANTIZE["items"]
-            )),
-            verbs.frames_option("poses the OPTIMAL fit and the error use (default: the armature's action)"),
-            verbs.Option(
-                "--tolerance",
-                "exit 1 when the capping error exceeds this fraction of the diagonal (default: no check)",
-                {"type": verbs.fraction_value, "metavar": "T"},
-                None,
-                lambda _v: {},
+            MAX_INFLUENCES.variant(cli_help="bone influences kept per vertex"),
+            METHOD,
+            QUANTIZE,
+            FRAMES.variant(cli_help="poses the OPTIMAL fit and the error use (default: the armature's action)"),
+            # The command line's own check of the capping error; the operator has no such property.
+            TOLERANCE.variant(
+                default=None,
+                prop=False,
+                cli_help="exit 1 when the capping error exceeds this fraction of the diagonal (default: no check)",
             ),
-            verbs.switch_option("--compare-methods", "also report the other method's error"),
-            verbs.switch_option(
-                "--no-heatmap", "do not write the per-vertex error color attribute", prop="write_heatmap", invert=True
+            Option(
+                "compare_methods",
+                "bool",
+                "Compare Methods",
+                "Also report the other method's error",
+                default=False,
             ),
-            verbs.switch_option(
-                "--envelopes-as-weights",
-                "write the bone envelopes' influence as vertex-group weights first (hardware has no envelopes)",
-                prop="use_envelopes_as_weights",
+            Option(
+                "write_heatmap",
+                "bool",
+                "Error Heatmap",
+                "Write the per-vertex error as a color attribute",
+                default=True,
+                flag="--no-heatmap",
+                cli_help="do not write the per-vertex error color attribute",
             ),
+            Option(
+                "use_envelopes_as_weights",
+                "bool",
+                "Envelopes as Weights",
+                "Write the bone envelopes' influence as vertex-group weights first (hardware has no "
+                "envelopes); the report gives the conversion's error",
+                default=False,
+                flag="--envelopes-as-weights",
+                cli_help="write the bone envelopes' influence as vertex-group weights first (hardware has no envelopes)",
+            ),
+            REPORT_PATH,
         ),
         plan=plan_limit,
         apply=apply_limit,
         passed=_within_tolerance,
     )
 )
-verbs.declare(verbs.Verb("restore_influences", "Restore Influences", "LOOP_BACK", menus={"panel": 30, "vertex_group": 20}))
+verbs.declare(
+    verbs.Verb(
+        "restore_influences", "Restore Influences", "LOOP_BACK", menus={"panel": 30, "vertex_group": 20}, options=(REPORT_PATH,)
+    )
+)
 verbs.declare(
     verbs.Verb(
         "select_over_limit",
@@ -997,6 +992,12 @@ verbs.declare(
         "RESTRICT_SELECT_OFF",
         settings={"max_influences": "max_influences"},
         menus={"facts": 20, "vertex_group": 30},
+        # A count to find, not a cap to keep: any count a mesh may have.
+        options=(
+            MAX_INFLUENCES.variant(
+                max=MAX_COUNTED_INFLUENCES, help="Select the vertices with more bone influences than this"
+            ),
+        ),
     )
 )
 

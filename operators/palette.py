@@ -29,11 +29,10 @@ puts back the attributes and properties as they were.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError, PaletteFitError
 from ..vblend_addon.influences import Influences, sort_slots
@@ -55,7 +54,7 @@ from ..vblend_addon.profiles import (
     resolve_profile,
 )
 from ..vblend_addon.provenance import fingerprint_from_influences
-from . import bridge, compat, verbs
+from . import bridge, verbs
 from .common import (
     guarded,
     require_free_attribute_names,
@@ -72,8 +71,8 @@ from .names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
 from .names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
 from .names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
 from .names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
+from .options import FIT_FACES, MAX_INFLUENCES, PALETTE_SIZE, PROFILE, PROFILES_OWN, REPORT_PATH, Option
 from .polls import mesh_poll
-from .properties import FIT_FACES, PROFILE
 from .rig import (
     MeshRig,
     other_users,
@@ -299,49 +298,32 @@ def apply_palette(obj: bpy.types.Object, plan: PalettePlan) -> None:
         _write(mesh, plan)
 
 
-PALETTE_SIZE = {
-    "name": "Palette Size",
-    "default": 0,
-    "min": 0,
-    "max": 256,
-    "description": "Bone matrices per draw call for the Custom profile (0: the profile's own)",
-}
-
-
-class PaletteTargetProperties:
-    """The hardware target shared by Build Palette and Select Over Palette."""
-
-    profile: EnumProperty(**PROFILE)
-    palette_size: IntProperty(**PALETTE_SIZE)
-    blend_normals: BoolProperty(
-        name="Blend Normals",
+# The hardware target shared by Build Palette and Select Over Palette (their options, below).
+PALETTE_TARGET = (
+    PROFILE.variant(cli_help="hardware target: how many bone matrices one draw call can use"),
+    # The operators take 0, the profile's own; the settings hold Custom's size (`_palette_size_setting`).
+    PALETTE_SIZE.variant(
+        unset=PROFILES_OWN, default=0, cli_help="bone matrices per draw call for --profile CUSTOM (0: the profile's own)"
+    ),
+    Option(
+        "blend_normals",
+        "bool",
+        "Blend Normals",
+        "Normals are blended too: profiles that need a second matrix per bone get half the palette",
         default=False,
-        description="Normals are blended too: profiles that need a second matrix per bone get half the palette",
-    )
+        cli_help="normals are blended too: some profiles then get half the palette",
+    ),
+)
 
 
-class VBLEND_OT_build_palette(ModalJobOperator, PaletteTargetProperties, bpy.types.Operator):
+class VBLEND_OT_build_palette(ModalJobOperator, bpy.types.Operator):
     """Split the mesh into draw calls whose bones fit the hardware's matrix palette (Esc cancels)"""
 
     bl_idname = "vblend.build_palette"
     bl_label = "Build Matrix Palette"
     bl_options = {"REGISTER", "UNDO"}
     job_status = "Building the matrix palette"
-
-    max_influences: IntProperty(
-        name="Max Influences",
-        default=0,
-        min=0,
-        max=4,
-        description="Influences per vertex for the Custom profile (0: the profile's own, 4 for Custom)",
-    )
-    fit_faces: BoolProperty(**FIT_FACES)
-    show_colors: BoolProperty(
-        name="Show Colors", default=False, description="Color faces by subset (active color attribute)"
-    )
-    report_path: StringProperty(
-        name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
-    )
+    # Its properties come from the verb's options (below; `verbs.add_option_properties`).
 
     poll = mesh_poll()
 
@@ -369,6 +351,7 @@ class BuildPalettePlan:
     obj: bpy.types.Object
     palette: PalettePlan
     report_path: str
+    settings: dict = field(default_factory=dict)  # the report's echo of the options
 
 
 def plan_build_palette_job(obj, scene, values) -> StepJob:
@@ -378,6 +361,7 @@ def plan_build_palette_job(obj, scene, values) -> StepJob:
     """
     profile = resolve_profile(values.profile, values.palette_size, values.max_influences)
     report_path = getattr(values, "report_path", "") or ""
+    settings = verbs.settings_echo("build_palette", values)
     return palette_job(
         obj,
         scene,
@@ -385,7 +369,7 @@ def plan_build_palette_job(obj, scene, values) -> StepJob:
         values.blend_normals,
         values.fit_faces,
         values.show_colors,
-        lambda palette: BuildPalettePlan(obj, palette, report_path),
+        lambda palette: BuildPalettePlan(obj, palette, report_path, settings),
     )
 
 
@@ -399,11 +383,12 @@ def apply_build_palette(plan: BuildPalettePlan) -> dict:
     obj = plan.obj
     # The report last, once the mesh holds what it describes: a failure (a bad path too)
     # puts the mesh back and leaves any earlier report as it was.
+    report = plan.palette.report | {"settings": plan.settings}
     with _palette_transaction(obj):
         apply_palette(obj, plan.palette)
         if plan.report_path:
-            write_json_report(plan.report_path, plan.palette.report, "palette")
-    return plan.palette.report
+            write_json_report(plan.report_path, report, "palette")
+    return report
 
 
 def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_size: int) -> np.ndarray:
@@ -415,7 +400,7 @@ def over_palette_mask(obj: bpy.types.Object, scene: bpy.types.Scene, palette_siz
     return face_bone_counts(face_starts, corner_verts, influences) > palette_size
 
 
-class VBLEND_OT_select_over_palette(PaletteTargetProperties, bpy.types.Operator):
+class VBLEND_OT_select_over_palette(bpy.types.Operator):
     """Select the faces whose vertices use more bones than the profile's palette holds (what Build Palette refuses)"""
 
     bl_idname = "vblend.select_over_palette"
@@ -456,14 +441,25 @@ verbs.declare(
         cli="palette",
         help="split meshes into draw calls whose bones fit a palette (vblend.build_palette)",
         options=(
-            verbs.enum_option("--profile", PROFILE, "hardware target: how many bone matrices one draw call can use"),
-            verbs.int_option(
-                "--palette-size",
-                PALETTE_SIZE,
-                "bone matrices per draw call for --profile CUSTOM (0: the profile's own)",
+            *PALETTE_TARGET[:2],
+            FIT_FACES.variant(cli_help="reduce faces needing more bones than the palette, instead of refusing"),
+            PALETTE_TARGET[2],
+            # For scripts: the Custom profile's influences per vertex (the panel and the CLI give the profile's own).
+            MAX_INFLUENCES.variant(
+                unset=PROFILES_OWN,
+                default=0,
+                flag=None,
+                help="Influences per vertex for the Custom profile (0: the profile's own, 4 for Custom)",
             ),
-            verbs.switch_option("--fit-faces", "reduce faces needing more bones than the palette, instead of refusing"),
-            verbs.switch_option("--blend-normals", "normals are blended too: some profiles then get half the palette"),
+            Option(
+                "show_colors",
+                "bool",
+                "Show Colors",
+                "Color faces by subset (active color attribute)",
+                default=False,
+                flag=None,
+            ),
+            REPORT_PATH,
         ),
         plan=plan_build_palette,
         apply=apply_build_palette,
@@ -477,6 +473,7 @@ verbs.declare(
         "FACESEL",
         settings={"profile": "profile", "palette_size": _palette_size_setting},
         menus={"facts": 30},
+        options=PALETTE_TARGET,
     )
 )
 

@@ -2,8 +2,9 @@
 
 A `Verb` says what the operator is called everywhere: its idname, its button
 (label, icon, the scene settings that fill it in), the menus it appears in,
-and, for the verbs the command line knows, the CLI name, the options (from the
-same property dicts as the operator, `operators/properties.py`) and the
+its options (each declared once, `operators/options.py`: the operator's
+properties, the CLI flags and the report's ``settings`` are made from them),
+and, for the verbs the command line knows, the CLI name and the
 plan/apply pair that the operator's ``execute`` and the command line both call:
 
     plan(obj, scene, values) -> plan     checks and computes; changes nothing
@@ -18,14 +19,13 @@ here; nothing else lists the verbs.
 from __future__ import annotations
 
 import argparse
-import math
-import re
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 import bpy
 
-from .common import MAXFRAME, MINAFRAME
+from . import options as _options
+from .options import Option
 
 __all__ = [
     "Option",
@@ -39,39 +39,10 @@ __all__ = [
     "operator_values",
     "operator_button",
     "menu_order",
-    "int_option",
-    "enum_option",
-    "switch_option",
-    "frames_option",
-    "fraction_value",
+    "add_option_properties",
+    "settings_echo",
     "FRAME_SETTINGS",
 ]
-
-
-@dataclass(frozen=True)
-class Option:
-    """One command-line option of a verb.
-
-    flag     : "--max-influences"
-    help     : the help text (the default is added by the grammar)
-    argparse : keyword arguments for ``add_argument`` besides the default (type, choices, action, metavar)
-    default  : the value when the option is not given
-    props    : the operator properties the value sets: ``props(value) -> {name: value}``
-               (None: the option sets the one property named by the flag)
-    """
-
-    flag: str
-    help: str
-    argparse: dict = field(default_factory=dict)
-    default: object = None
-    props: Callable[[object], dict] | None = None
-
-    @property
-    def dest(self) -> str:
-        return self.flag.removeprefix("--").replace("-", "_")
-
-    def properties(self, value) -> dict:
-        return self.props(value) if self.props is not None else {self.dest: value}
 
 
 @dataclass(frozen=True)
@@ -82,6 +53,8 @@ class Verb:
     settings : {operator property: scene settings property, or ``f(settings) -> value``} filled in on its button
     menus    : {menu: position}; menus are "panel", "facts", "vertex_group", "shape_key"
     cli      : the command-line verb ("limit"), or None for a UI-only operator
+    options  : the verb's settings (`operators/options.py`), each declared once: the operator's properties
+               (`add_option_properties`), its CLI flags (those with one) and its report's ``settings``
     passed   : ``passed(report, values) -> dict`` with ``passed`` (and what it judged by) for the command
                line's exit code (None: passed)
     summary  : ``summary(plan, report) -> str``, the command line's line for one object (None: a generic one)
@@ -107,7 +80,7 @@ class Verb:
         """The operator properties every option sets when it is not given."""
         values: dict = {}
         for option in self.options:
-            values.update(option.properties(option.default))
+            values.update(option.properties(option.cli_default))
         return values
 
 
@@ -179,6 +152,21 @@ def operator_button(layout, idname: str, settings) -> None:
             setattr(props, op_name, source(settings) if callable(source) else getattr(settings, source))
 
 
+def add_option_properties(classes: Iterable[type]) -> None:
+    """Give each operator class of a declared verb the bpy properties of its options (before registering it)."""
+    for cls in classes:
+        idname = getattr(cls, "bl_idname", "")
+        verb = VERBS.get(idname.removeprefix("vblend.")) if idname.startswith("vblend.") else None
+        if verb is not None and issubclass(cls, bpy.types.Operator):
+            _options.add_properties(cls, verb.options)
+
+
+def settings_echo(idname: str, values) -> dict:
+    """The ``settings`` object of a report: the verb's options as ``values`` (operator or CLI namespace) hold them."""
+    verb = VERBS.get(idname)
+    return _options.echo(verb.options, values) if verb is not None else {}
+
+
 def menu_order() -> list[str]:
     """Every verb's idname for the Vertex Blending menu (F3 finds them there): the panel's order, then the rest."""
     order = menu_entries("panel")
@@ -187,80 +175,6 @@ def menu_order() -> list[str]:
 
 
 classes = ()
-
-
-# --- Option builders: each reads its range, choices and default from the property dict --------------
-
-
-def _number(value) -> str:
-    return f"{value:g}" if isinstance(value, float) else str(value)
-
-
-def int_option(flag: str, spec: dict, help: str, prop: str | None = None) -> Option:
-    """An integer option checked against the property's min..max (bpy would clamp silently)."""
-    low, high = spec.get("min"), spec.get("max")
-
-    def value(text: str) -> int:
-        try:
-            number = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a whole number, got '{text}'") from None
-        if (low is not None and number < low) or (high is not None and number > high):
-            why = f" ({spec['description']})" if "description" in spec else ""
-            raise argparse.ArgumentTypeError(f"{number} is outside {_number(low)}..{_number(high)}{why}")
-        return number
-
-    props = (lambda v: {prop: v}) if prop else None
-    return Option(flag, help, {"type": value, "metavar": "N"}, spec["default"], props)
-
-
-def enum_option(flag: str, spec: dict, help: str) -> Option:
-    """A choice among the property's enum items."""
-    return Option(flag, help, {"choices": [item[0] for item in spec["items"]]}, spec["default"])
-
-
-def switch_option(flag: str, help: str, prop: str | None = None, invert: bool = False) -> Option:
-    """An on/off flag; ``invert``: the flag turns the property off (--no-heatmap)."""
-    props = (lambda v: {prop: (not v) if invert else v}) if prop else None
-    return Option(flag, help, {"action": "store_true"}, False, props)
-
-
-def frames_value(text: str) -> tuple[bool, int, int, int]:
-    """(use_action_range, start, end, step) from START:END[:STEP], inside Blender's frame limits."""
-    parts = text.split(":")
-    # ASCII digits only: str.isdigit() takes '²', which int() then refuses.
-    if len(parts) not in (2, 3) or not all(re.fullmatch(r"-?[0-9]+", p) for p in parts):
-        raise argparse.ArgumentTypeError(f"must be START:END or START:END:STEP, got '{text}'")
-    start, end = int(parts[0]), int(parts[1])
-    step = int(parts[2]) if len(parts) == 3 else 1
-    if step < 1 or end < start:
-        raise argparse.ArgumentTypeError(f"'{text}' is empty: END must not be before START and STEP must be at least 1")
-    if start < MINAFRAME or end > MAXFRAME:
-        raise argparse.ArgumentTypeError(
-            f"'{text}' is outside Blender's frames {MINAFRAME}..{MAXFRAME} (Blender clamps frames beyond them)"
-        )
-    return False, start, end, step
-
-
-def _frame_props(value) -> dict:
-    use_action, start, end, step = value if value is not None else (True, 1, 250, 1)
-    return {"use_action_range": use_action, "frame_start": start, "frame_end": end, "frame_step": step}
-
-
-def frames_option(help: str) -> Option:
-    """--frames START:END[:STEP]; not given: the armature's action range."""
-    return Option("--frames", help, {"type": frames_value, "metavar": "START:END[:STEP]"}, None, _frame_props)
-
-
-def fraction_value(text: str) -> float:
-    """A finite fraction >= 0: float() also takes 'nan', 'inf' and negatives."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got '{text}'") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (a fraction of the diagonal), got '{text}'")
-    return value
 
 
 # The frame range as the buttons take it from the scene settings.

@@ -6,7 +6,6 @@ import dataclasses
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from ..vblend_addon.errors import InvalidRigError
 from ..vblend_addon.metrics import bounding_diagonal
@@ -20,9 +19,8 @@ from ..vblend_addon.verification import (
     frame_error,
     require_tolerance,
 )
-from . import bridge, compat, verbs
+from . import bridge, verbs
 from .common import (
-    FrameRangeProperties,
     heat_colors,
     require_free_attribute_names,
     restored_frame,
@@ -33,8 +31,8 @@ from .common import (
 )
 from .jobs import ModalJobOperator, StepJob, run_steps
 from .names import VERIFY_HEATMAP
+from .options import FRAMES, REPORT_PATH, TOLERANCE, Option
 from .polls import mesh_poll
-from .properties import TOLERANCE
 from .rig import armatures_in_rest_position, other_users, read_rig, require_editable, require_mesh, resolve_frames
 from .transaction import Transaction
 
@@ -161,7 +159,7 @@ def _largest_finite(positions: np.ndarray) -> float:
     return float(np.abs(finite).max()) if finite.size else 0.0
 
 
-class VBLEND_OT_verify(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+class VBLEND_OT_verify(ModalJobOperator, bpy.types.Operator):
     """Check vblend's deformation against Blender's Armature modifier, frame by frame (Esc cancels)"""
 
     bl_idname = "vblend.verify"
@@ -169,21 +167,7 @@ class VBLEND_OT_verify(ModalJobOperator, FrameRangeProperties, bpy.types.Operato
     # UNDO: the optional heatmap is the one thing verify writes.
     bl_options = {"REGISTER", "UNDO"}
     job_status = "Verifying against Blender"
-
-    use_action_range: BoolProperty(
-        name="Action Range",
-        default=True,
-        description="Check the frames of the armature's active action (a script that gives Start or End gets that range)",
-    )
-    tolerance: FloatProperty(**TOLERANCE)
-    report_path: StringProperty(
-        name="JSON Report", subtype="FILE_PATH", default="", options={"SKIP_SAVE"} | compat.blend_relative_path_options()
-    )
-    write_heatmap: BoolProperty(
-        name="Error Heatmap",
-        default=False,
-        description=f"Write each vertex's worst error as the color attribute '{VERIFY_HEATMAP}' and show it",
-    )
+    # Its properties come from the verb's options (below; `verbs.add_option_properties`).
 
     # Verify only reads (its heatmap is refused on linked data by `_plan_steps`): linked rigs can be checked.
     poll = mesh_poll(editable=False)
@@ -218,6 +202,7 @@ class VerifyPlan:
     report: VerifyReport
     write_heatmap: bool
     report_path: str
+    settings: dict = dataclasses.field(default_factory=dict)  # the report's echo of the options
 
 
 def plan_verify_job(obj, scene, values) -> StepJob:
@@ -237,7 +222,7 @@ def _plan_steps(obj, scene, frames: list[int], values):
     report = yield from verify_steps(obj, scene, frames, values.tolerance)
     if write:
         require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
-    return VerifyPlan(obj, report, write, getattr(values, "report_path", "") or "")
+    return VerifyPlan(obj, report, write, getattr(values, "report_path", "") or "", verbs.settings_echo("verify", values))
 
 
 def plan_verify(obj, scene, values) -> VerifyPlan:
@@ -254,9 +239,9 @@ def apply_verify(plan: VerifyPlan) -> dict:
         if plan.write_heatmap:
             write_heatmap(obj, report.vertex_max_error, report.allowed_error)
         if plan.report_path:
-            write_json_report(plan.report_path, report.to_dict(), "verify")
+            write_json_report(plan.report_path, report.to_dict() | {"settings": plan.settings}, "verify")
     _remember(obj, report)
-    return report.to_dict()
+    return report.to_dict() | {"settings": plan.settings}
 
 
 def write_heatmap(obj, vertex_error: np.ndarray, allowed: float) -> None:
@@ -299,12 +284,18 @@ verbs.declare(
         cli="verify",
         help="compare vblend's deformation with Blender's, frame by frame",
         options=(
-            verbs.frames_option("frames to compare (default: the armature's action; else the scene's)"),
-            verbs.Option(
-                "--tolerance",
-                "allowed error, a fraction of the mesh's bounding-box diagonal; over it the file exits 1",
-                {"type": verbs.fraction_value, "metavar": "T"},
-                DEFAULT_TOLERANCE,
+            FRAMES.variant(cli_help="frames to compare (default: the armature's action; else the scene's)"),
+            TOLERANCE.variant(
+                cli_help="allowed error, a fraction of the mesh's bounding-box diagonal; over it the file exits 1"
+            ),
+            REPORT_PATH,
+            Option(
+                "write_heatmap",
+                "bool",
+                "Error Heatmap",
+                f"Write each vertex's worst error as the color attribute '{VERIFY_HEATMAP}' and show it",
+                default=False,
+                flag=None,
             ),
         ),
         plan=plan_verify,

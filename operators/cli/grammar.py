@@ -81,8 +81,8 @@ class Request:
         """The values for ``verb``'s plan: its operator's defaults, then the options given or defaulted."""
         given = {}
         for option in verb.options:
-            value = getattr(self.args, option.dest, None)
-            value = option.default if value is None else value
+            value = getattr(self.args, option.dest, None) if option.flag else None
+            value = option.cli_default if value is None else value
             given[option.dest] = value
             given.update(option.properties(value))
         return verbs.operator_values(verb, **given)
@@ -109,6 +109,8 @@ def _merged_options(chain: list[verbs.Verb]) -> dict[str, list[tuple[verbs.Verb,
     merged: dict[str, list[tuple[verbs.Verb, verbs.Option]]] = {}
     for verb in chain:
         for option in verb.options:
+            if option.flag is None:  # an operator-only setting (report_path: the CLI has --json)
+                continue
             pairs = merged.setdefault(option.flag, [])
             if all(v is not verb for v, _o in pairs):
                 pairs.append((verb, option))
@@ -128,12 +130,12 @@ def _add_verb_options(parser: _Parser, chain: list[verbs.Verb]) -> None:
         kwargs = dict(pairs[0][1].argparse)
         if len(pairs) == 1:
             option = pairs[0][1]
-            text = option.help
-            if "(default" not in text and option.default not in (None, False):
-                text += f" (default: {_default_text(option.default)})"
+            text = option.cli_text
+            if "(default" not in text and option.cli_default not in (None, False):
+                text += f" (default: {_default_text(option.cli_default)})"
         else:
             # One flag, several verbs: each says what it does with it.
-            text = "; ".join(f"{verb.cli}: {option.help}" for verb, option in pairs)
+            text = "; ".join(f"{verb.cli}: {option.cli_text}" for verb, option in pairs)
         kwargs["help"] = text.replace("%", "%%")
         # None: not given, so each verb takes its own default.
         parser.add_argument(flag, default=None, **kwargs)

@@ -309,7 +309,8 @@ def test_help_gives_every_option_a_help_text_and_its_default(vb, cli, verb, caps
     assert out.startswith(f"usage: vblend {verb}")
     helps = _option_help(out)
     names = {v.cli: v for v in vb.operators.verbs.cli_verbs().values()}
-    declared = {option.flag for part in verb.split(",") for option in names[part].options}
+    # (an option without a flag is the operator's alone: report_path, show_colors)
+    declared = {option.flag for part in verb.split(",") for option in names[part].options if option.flag}
     assert declared | {"--object", "--json", "--save-as", "--jobs"} <= set(helps)
     assert all(text.strip() for text in helps.values()), helps
     if "limit" in verb:
@@ -355,7 +356,7 @@ def test_without_json_blenders_messages_stay_off_stdout(rigs_dir, tmp_path):
 def test_a_verb_declared_in_the_registry_gets_its_grammar_and_button(vb, cli, monkeypatch, capsys):
     verbs = vb.operators.verbs
     bake = verbs.VERBS["bake_shape_keys"]
-    extra = verbs.switch_option("--extra-thing", "a new option, only declared")
+    extra = vb.operators.options.Option("extra_thing", "bool", "Extra Thing", "a new option, only declared")
     monkeypatch.setitem(
         verbs.VERBS, "bake_shape_keys",
         dataclasses.replace(bake, cli="rebake", options=(*bake.options, extra), menus={**bake.menus, "facts": 99}),
