@@ -319,7 +319,7 @@ class Option:
                 "end": int(values.frame_end),
                 "step": int(values.frame_step),
             }
-        value = getattr(values, self.name, self.default)
+        value = self.validate(getattr(values, self.name, self.default))
         if isinstance(value, float):
             return value if math.isfinite(value) else None
         return value
@@ -362,7 +362,8 @@ def add_properties(cls, options: Iterable[Option]) -> None:
 
 
 def echo(options: Iterable[Option], values) -> dict:
-    """The report's ``settings``: each option's value as the verb ran with it (JSON types)."""
+    """The report's ``settings``: each option's value as the verb ran with it (JSON types), each checked by
+    its declaration (a script's namespace passed to a plan has not been through bpy's clamping or argparse)."""
     return {option.name: option.echo(values) for option in options if option.echo_in_report}
 
 

@@ -54,7 +54,7 @@ def throwaway(vb, monkeypatch):
     seen = []
 
     def plan(obj, scene, values):
-        wobble.validate(values.wobble)  # what a verb's plan may do with a value from Python
+        # The settings echo checks each value by its declaration (a script's namespace skips bpy and argparse).
         return SimpleNamespace(obj=obj, settings=verbs.settings_echo("throwaway_wobble", values))
 
     def apply(plan):
@@ -79,7 +79,7 @@ def throwaway(vb, monkeypatch):
     verbs.add_option_properties([VBLEND_OT_throwaway_wobble])
     bpy.utils.register_class(VBLEND_OT_throwaway_wobble)
     try:
-        yield SimpleNamespace(option=wobble, seen=seen)
+        yield SimpleNamespace(option=wobble, verb=verb, seen=seen)
     finally:
         bpy.utils.unregister_class(VBLEND_OT_throwaway_wobble)
 
@@ -121,6 +121,15 @@ def test_a_throwaway_option_is_echoed_in_the_report(vb, throwaway, tmp_path):
 
     assert settings("--wobble", "6") == [{"wobble": 6}]
     assert settings() == [{"wobble": 3}], "not given: the declared default"
+
+
+def test_a_plan_given_a_value_out_of_range_from_python_refuses_it(vb, throwaway, tube):
+    """A script's namespace skips bpy's clamping and argparse: the plan meets the same check."""
+    verbs, obj = vb.operators.verbs, tube[0]
+    values = verbs.operator_values(throwaway.verb, wobble=9)
+    with pytest.raises(vb.operators.options.OptionValueError, match=r"^Wobble \(wobble\): 9 is outside 1\.\.7 \("):
+        throwaway.verb.plan(obj, bpy.context.scene, values)
+    assert throwaway.seen == []
 
 
 def test_the_declarations_check_names_the_setting_and_its_range(vb):
