@@ -247,7 +247,7 @@ def test_limit_over_tolerance_exits_1(cli, rigs_dir, tmp_path, capsys):
 
 
 def test_limit_with_a_bad_cap_is_a_usage_error_before_any_file_loads(cli, rigs_dir, tmp_path, capsys):
-    """The range comes from the property the operator and the settings share (properties.MAX_INFLUENCES)."""
+    """The range comes from the one declaration the operator and the settings share (options.MAX_INFLUENCES)."""
     require_operator(cli, "limit", tmp_path, capsys, str(rigs_dir / SIMPLE))
     for cap in ("0", "8"):
         code, lines = run(cli, tmp_path, "limit", "--max-influences", cap, str(rigs_dir / SIMPLE))
