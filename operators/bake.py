@@ -74,7 +74,7 @@ from ..vblend_addon.provenance import fingerprint_from_rows
 from ..vblend_addon.skinning import FRAME_BLOCK
 from . import bridge, compat, verbs
 from .common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
-from .jobs import Heartbeat, ModalJobOperator, StepJob
+from .jobs import Heartbeat, StepJob
 from .names import (
     BAKED_ARMATURES_PROPERTY,
     BAKED_BASIS_PROPERTY,
@@ -835,6 +835,7 @@ class BakeJob(StepJob):
         step: int = 1,
         disable_modifier: bool = False,
         chunk: int | None = None,
+        result_of=None,
     ):
         _check_bakeable(obj)
         if disable_modifier:  # the render after the bake must show what it showed before
@@ -852,7 +853,7 @@ class BakeJob(StepJob):
         heartbeat = Heartbeat(f"Bake Shape Keys '{obj.name}'")
         chunk = chunk_frames(vertex_count, len(self.frames), chunk)
         steps = _bake_steps(obj, scene, self.frames, step, disable_modifier, chunk, heartbeat)
-        super().__init__(steps, 2 * len(self.frames), label=heartbeat.label, heartbeat=heartbeat)
+        super().__init__(steps, 2 * len(self.frames), result_of, label=heartbeat.label, heartbeat=heartbeat)
 
 
 def bake_shape_keys(
@@ -880,9 +881,10 @@ def bake_shape_keys(
 
 @dataclass(frozen=True)
 class BakePlan:
-    """A bake that passed its checks and has not started; ``shape_keys_before`` for the report."""
+    """A bake that has run: its result, and ``shape_keys_before`` (counted before it started) for the report."""
 
-    job: BakeJob
+    obj: bpy.types.Object
+    result: BakeResult
     shape_keys_before: int
 
 
@@ -891,19 +893,26 @@ def _shape_key_count(obj: bpy.types.Object) -> int:
     return len(keys.key_blocks) if keys is not None else 0
 
 
-def plan_bake(obj: bpy.types.Object, scene: bpy.types.Scene, values) -> BakePlan:
-    """Check the bake (values: use_action_range, frame_start/end/step, disable_modifier); nothing changes yet."""
+def plan_bake(obj: bpy.types.Object, scene: bpy.types.Scene, values) -> BakeJob:
+    """The bake as its StepJob (the verb's entry point; values: use_action_range, frame_start/end/step,
+    disable_modifier). The checks run here, before anything changes.
+
+    Unlike the other verbs' plans, the bake's steps write: they stage the keys in a transaction and
+    commit them at the last step (the module docstring), so that the long evaluation has progress and
+    Esc, and a cancel or an error puts everything back. Its result is the BakePlan; `apply_bake` reports.
+    """
     frames = resolve_frames(
         obj, scene, uses_action_range(values), values.frame_start, values.frame_end, values.frame_step, "Bake Shape Keys"
     )
-    job = BakeJob(obj, scene, frames, values.frame_step, values.disable_modifier)
-    return BakePlan(job, _shape_key_count(obj))
+    before = _shape_key_count(obj)
+    return BakeJob(
+        obj, scene, frames, values.frame_step, values.disable_modifier, result_of=lambda result: BakePlan(obj, result, before)
+    )
 
 
-def apply_bake(plan: BakePlan, progress: Progress | None = None) -> dict:
-    """Run the bake to the end (rolled back whole on failure); the report dict."""
-    obj = plan.job.obj
-    result = plan.job.run(progress)
+def apply_bake(plan: BakePlan) -> dict:
+    """The bake's report dict (the keys were committed by its job)."""
+    obj, result = plan.obj, plan.result
     return {
         "shape_keys_before": plan.shape_keys_before,
         "shape_keys_after": _shape_key_count(obj),
@@ -917,7 +926,7 @@ def apply_bake(plan: BakePlan, progress: Progress | None = None) -> dict:
     }
 
 
-class VBLEND_OT_bake_shape_keys(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+class VBLEND_OT_bake_shape_keys(verbs.VerbJobOperator, FrameRangeProperties, bpy.types.Operator):
     """Bake each frame's armature deformation into a shape key, keyed for playback (Esc cancels)"""
 
     bl_idname = "vblend.bake_shape_keys"
@@ -939,10 +948,8 @@ class VBLEND_OT_bake_shape_keys(ModalJobOperator, FrameRangeProperties, bpy.type
 
     poll = mesh_poll()
 
-    def make_job(self, context) -> BakeJob:
-        return plan_bake(context.active_object, context.scene, self).job
-
-    def finish(self, context, result: BakeResult) -> set[str]:
+    def reported(self, context, plan: BakePlan, _report: dict) -> set[str]:
+        result = plan.result
         warn = result.active_user_keys or result.shared_with or result.resting_armatures
         self.report({"WARNING"} if warn else {"INFO"}, result.summary())
         return {"FINISHED"}
@@ -965,7 +972,8 @@ verbs.declare(
         ),
         plan=plan_bake,
         apply=apply_bake,
-        summary=lambda plan, report: plan.job.result.summary(),
+        summary=lambda plan, report: plan.result.summary(),
+        changes_file=True,
     )
 )
 

@@ -307,72 +307,57 @@ def render_pictures(
 # capping to 4 and fitting faces to 4 matrices have real work to do.
 DEMO_RIGS = (("Tube2", 2, 2, 0.35), ("Tube6", 6, 5, 1.0))
 DEMO_PROFILE = "D3D8_NONINDEXED_4"
-# Each step: (label, verb idname, the values it runs with, its summary); the export's path is filled in per rig.
-_EXPORT_FORMATS = ("GLB", "NPZ")
+# The chain the demo runs on each rig: (label, verb idname, the values it runs with); each export's path is
+# filled in per rig. Run by the command line's runner, one verb on one mesh at a time (`Command`'s ``io.run_verb``).
+DEMO_CHAIN = (
+    ("verify", "verify", {}),
+    ("limit", "limit_influences", {"max_influences": 4, "method": "OPTIMAL"}),
+    ("verify after limit", "verify", {}),
+    ("palette", "build_palette", {"profile": DEMO_PROFILE, "fit_faces": True}),
+    ("bake", "bake_shape_keys", {}),
+)
+# The formats the demo exports each rig to, after the chain (one file each, named after the rig).
+DEMO_FORMATS = ("GLB", "NPZ")
+
+
+def _export_path(folder: str, name: str, fmt: str) -> str:
+    from . import formats
+
+    return os.path.join(folder, bpy.path.clean_name(name) + formats.get(fmt).suffix)
 
 
 def demo_export_names() -> list[str]:
     """The files the demo writes into its folder."""
-    return [f"{bpy.path.clean_name(name)}.{fmt.lower()}" for name, *_rig in DEMO_RIGS for fmt in _EXPORT_FORMATS]
+    return [os.path.basename(_export_path("", name, fmt)) for name, *_rig in DEMO_RIGS for fmt in DEMO_FORMATS]
 
 
-def _demo_steps(obj, scene, folder: str, say) -> list[dict]:
-    """The pipeline on one demo mesh through the verbs' plan/apply; each step's report with ``step`` and ``passed``."""
+_ENTRY_ONLY = ("object", "schema", "vblend_version")
+
+
+def _demo_steps(obj, scene, folder: str, run_verb) -> list[dict]:
+    """The pipeline on one demo mesh, each verb through the runner (``run_verb``); each step's entry with ``step``."""
     from . import verbs
 
     steps = []
-
-    def run(label: str, idname: str, summary, **given) -> dict:
+    chain = [*DEMO_CHAIN]
+    chain += [
+        (f"export {fmt}", "export_frames", {"filepath": _export_path(folder, obj.name, fmt), "format": fmt, "overwrite": False})
+        for fmt in DEMO_FORMATS
+    ]
+    for label, idname, given in chain:
         verb = verbs.VERBS[idname]
-        values = verbs.operator_values(verb, **given)
-        plan = verb.plan(obj, scene, values)
-        report = verb.apply(plan)
-        passed = verb.passed(report, values)["passed"] if verb.passed else True
-        say(f"  {label}: {summary(plan, report)}")
-        steps.append({"step": label, **report, "passed": passed})
-        return report
-
-    def verified(plan, _report) -> str:
-        return plan.report.summary()
-
-    run("verify", "verify", verified)
-    run(
-        "limit",
-        "limit_influences",
-        lambda _p, r: f"{r['vertices_over_cap']} vertices over 4, max error "
-        f"{(r['error'] or {}).get('max_error_relative', 0.0):.2e} of the diagonal",
-        max_influences=4,
-        method="OPTIMAL",
-    )
-    run("verify after limit", "verify", verified)
-    run(
-        "palette",
-        "build_palette",
-        lambda _p, r: f"{r['subset_count']} draw calls of at most {r['palette_size']} matrices, "
-        f"{r['duplicated_vertices']} vertices duplicated, {r['fitting']['fitted_faces']} faces fitted "
-        f"(max error {r['fitting']['max_error_relative']:.2e} of the diagonal)",
-        profile=DEMO_PROFILE,
-        fit_faces=True,
-    )
-    run("bake", "bake_shape_keys", lambda _p, r: f"{r['baked_frames']} frames baked into shape keys")
-    for fmt in _EXPORT_FORMATS:
-        path = os.path.join(folder, f"{bpy.path.clean_name(obj.name)}.{fmt.lower()}")
-        run(
-            f"export {fmt}",
-            "export_frames",
-            lambda _p, r: f"{r['output']} ({r['bytes']} bytes)",
-            filepath=path,
-            format=fmt,
-            overwrite=False,
-        )
+        entry = run_verb(verb, obj, scene, verbs.operator_values(verb, **given))
+        # The report with its step's label in place of the object (the rig's entry names it) and of the stamp.
+        steps.append({"step": label, **{key: value for key, value in entry.items() if key not in _ENTRY_ONLY}})
     return steps
 
 
-def demo_lines(folder: str, say, pictures: str | None = None) -> list[dict]:
+def demo_lines(folder: str, say, run_verb, pictures: str | None = None) -> list[dict]:
     """One entry per demo rig after running every step on it: (name, [(mesh name, steps, PNG paths)], error or None).
 
     say      : ``say(text, error=False)`` prints a human line. A VBlendError of
                a step ends that rig; the error is returned for its line.
+    run_verb : ``run_verb(verb, obj, scene, values) -> entry``, the command line's runner for one verb on one mesh
     pictures : a folder for each mesh's pictures (`render_pictures`), or None
                (no pictures; the paths are then None)
     """
@@ -388,7 +373,7 @@ def demo_lines(folder: str, say, pictures: str | None = None) -> list[dict]:
         try:
             for obj in deformed_meshes(scene):
                 say(f"'{obj.name}': {bones} bones, up to {influences} influences per vertex")
-                steps = _demo_steps(obj, scene, folder, say)
+                steps = _demo_steps(obj, scene, folder, run_verb)
                 rendered = None
                 if pictures is not None:
                     rendered = render_pictures(obj, scene, pictures)
@@ -399,3 +384,95 @@ def demo_lines(folder: str, say, pictures: str | None = None) -> list[dict]:
             error = str(failure)
         results.append((name, objects, error))
     return results
+
+
+# --- vblend demo: the command (operators/verbs.py `Command`) ----------------------------------------
+
+_EXIT_PASSED, _EXIT_FAILED, _EXIT_BAD_INPUT = 0, 1, 2
+
+
+def _arguments(parser) -> None:
+    parser.add_argument("--json", metavar="PATH", help="append the JSON report lines here ('-' for stdout)")
+    parser.add_argument(
+        "--output", metavar="DIR", help="folder for the exported GLB and NPZ files (default: a new temporary folder)"
+    )
+    parser.add_argument(
+        "--render", metavar="DIR", help="also render each rig's capping-error heatmap and palette subsets as PNGs here"
+    )
+
+
+def _refused(text: str) -> int:
+    import sys
+
+    print(f"vblend demo: {text}", file=sys.stderr)
+    return _EXIT_BAD_INPUT
+
+
+def run_demo(args, io) -> int:
+    """vblend demo: the demo rigs through the whole pipeline; one JSON line per rig. ``io``: see `verbs.Command`."""
+    import tempfile
+
+    folder = args.output
+    if folder is None:
+        folder = tempfile.mkdtemp(prefix="vblend-demo-")
+    elif not os.path.isdir(folder):
+        return _refused(f"--output folder '{folder}' does not exist")
+    else:
+        # The user's folder: the demo replaces nothing in it (it has no --overwrite).
+        names = demo_export_names()
+        existing = [name for name in names if os.path.lexists(os.path.join(folder, name))]
+        if existing:
+            return _refused(
+                f"--output folder '{folder}' already has {', '.join(existing)}; the demo writes "
+                f"{', '.join(names)} and replaces nothing: give a new or empty folder"
+            )
+    pictures = args.render
+    if pictures is not None:
+        if not os.path.isdir(pictures):
+            return _refused(f"--render folder '{pictures}' does not exist")
+        existing = [p for name, *_rig in DEMO_RIGS for p in picture_paths(pictures, name) if os.path.lexists(p)]
+        if existing:
+            return _refused(f"--render: {', '.join(existing)} already exist; the demo replaces nothing")
+    io.say(f"vblend demo: exports go to {folder}")
+    with io.quiet():
+        results = demo_lines(folder, io.say, io.run_verb, pictures)
+    worst = _EXIT_PASSED
+    for name, objects, error in results:
+        entries = []
+        for mesh, steps, rendered in objects:
+            entries.append({"object": mesh, "passed": all(s["passed"] for s in steps), "steps": steps})
+            if rendered is not None:
+                entries[-1]["pictures"] = rendered
+        passed = error is None and all(entry["passed"] for entry in entries)
+        code = _EXIT_BAD_INPUT if error is not None else (_EXIT_PASSED if passed else _EXIT_FAILED)
+        line = io.new_line(f"demo:{name}")
+        line.update(exit_code=code, passed=passed, saved=False, saved_as=None, error=error, objects=entries)
+        line["steps"] = _steps_by_label(entries)
+        io.write(line)
+        worst = max(worst, code)
+    return worst
+
+
+def _steps_by_label(entries: list[dict]) -> list[dict]:
+    """The demo's steps as a chain's: one entry per step, with each mesh's report."""
+    steps: dict[str, dict] = {}
+    for entry in entries:
+        for step in entry["steps"]:
+            label = step["step"]
+            merged = steps.setdefault(label, {"verb": label, "status": "passed", "exit_code": 0, "objects": [], "error": None})
+            report = {key: value for key, value in step.items() if key != "step"}
+            merged["objects"].append({"object": entry["object"], **report})
+            if not step["passed"]:
+                merged.update(status="failed", exit_code=_EXIT_FAILED)
+    return list(steps.values())
+
+
+def _declare() -> None:
+    from . import verbs
+
+    verbs.declare_command(
+        verbs.Command("demo", "build the demo rigs and run the whole pipeline on them", _arguments, run_demo)
+    )
+
+
+_declare()

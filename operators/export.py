@@ -19,9 +19,10 @@ racing exports to one new path wins.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -34,7 +35,7 @@ from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, r
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
-from . import bridge, compat, export_skinned, files, verbs
+from . import bridge, compat, files, formats, verbs
 from .bake import (
     BakeRecord,
     baked_keys,
@@ -51,8 +52,7 @@ from .common import (
     traceback_error_line,
     ui_message,
 )
-from .export_skinned import has_stream
-from .jobs import beating_while
+from .jobs import StepJob, beating_while, finished_job
 from .names import (
     BAKED_PREFIX,
     BAKED_REST_ATTRIBUTE,
@@ -77,10 +77,32 @@ from .rig import (
     topology_modifiers_after_armature,
 )
 
-__all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
+__all__ = [
+    "FORMATS",
+    "check_output_path",
+    "collect_frames",
+    "export_glb",
+    "export_npz",
+    "plan_export",
+    "apply_export",
+    "VBLEND_OT_export_frames",
+]
 
-# SKINNED: operators/export_skinned.py (a skinned glTF split by palette; no bake needed).
-FORMATS = {"GLB": ".glb", "NPZ": ".npz", "SKINNED": ".glb"}
+
+class _Suffixes(Mapping):
+    """format name -> the suffix it writes, read from the format registry (operators/formats) when asked."""
+
+    def __getitem__(self, name: str) -> str:
+        return formats.get(name).suffix
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(formats.names())
+
+    def __len__(self) -> int:
+        return len(formats.names())
+
+
+FORMATS = _Suffixes()
 
 # The operator's Max Targets and the CLI's --max-targets (GLB): refuse instead of warning (vblend_addon/budgets.py).
 MAX_TARGETS = {
@@ -107,11 +129,12 @@ def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
     if not filepath:
         raise OutputPathError("No file path given for the export.")
     target = files.absolute_path(filepath)
-    suffix = FORMATS[format]
-    if not target.lower().endswith(suffix):
+    fmt = formats.get(format)
+    suffix = formats.suffix_text(fmt)
+    if not fmt.accepts(target):
         raise OutputPathError(f"'{target}' does not end in {suffix}, the suffix of the {format} format.")
     resolved = os.path.realpath(target)  # what os.replace will replace: a symlink's own file
-    if not resolved.lower().endswith(suffix):
+    if not fmt.accepts(resolved):
         raise OutputPathError(
             f"'{target}' is a symlink to '{resolved}', which does not end in {suffix}: vblend does not write "
             f"a {format} file over it."
@@ -725,7 +748,7 @@ def _format_changed(self, context) -> None:
         return
     name = space.params.filename
     if name:
-        space.params.filename = bpy.path.ensure_ext(os.path.splitext(name)[0], FORMATS[self.format])
+        space.params.filename = bpy.path.ensure_ext(os.path.splitext(name)[0], formats.get(self.format).suffix)
 
 
 class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
@@ -741,20 +764,9 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         name="File Path", subtype="FILE_PATH", maxlen=1024, default="", options=compat.blend_relative_path_options()
     )
     filter_glob: StringProperty(default="*.glb;*.npz", options={"HIDDEN"})
-    format: EnumProperty(
-        name="Format",
-        items=(
-            ("GLB", "glTF Binary (.glb)", "One morph target per baked frame plus the weights animation"),
-            ("NPZ", "NumPy archive (.npz)", "Positions, frame numbers and bone matrices per frame"),
-            (
-                "SKINNED",
-                "Skinned glTF (.glb)",
-                "A glTF skin per palette subset (draw call) with Limit Influences' capped weights; needs no bake",
-            ),
-        ),
-        default="GLB",
-        update=_format_changed,
-    )
+    # The formats of the registry (operators/formats), a dynamic enum so that a format registered later
+    # is a choice too; a dynamic enum's default is an item number: 0, the first format (GLB).
+    format: EnumProperty(name="Format", items=formats.enum_items, default=0, update=_format_changed)
     quantize: EnumProperty(
         **QUANTIZE, description="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)"
     )
@@ -768,24 +780,26 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
     @property
     def filename_ext(self) -> str:
         """The suffix ExportHelper gives the file name: the chosen format's."""
-        return FORMATS[self.format]
+        return formats.get(self.format).suffix
+
+    def invoke(self, context, event):
+        self.filter_glob = formats.filter_glob()  # every registered format's files show in the browser
+        return ExportHelper.invoke(self, context, event)
 
     @classmethod
     def poll(cls, context):
         obj = context.active_object
         # Export reads the baked keys only: linked data and a turned-off armature are fine.
         message = refusal(obj, armature=False, editable=False)
-        if message is None and obj.type == "MESH" and not baked_keys(obj) and not has_stream(obj.data):
-            message = (
-                f"Mesh '{obj.name}' has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first "
-                "(or Limit Influences, for the SKINNED format)."
-            )
+        if message is None and obj.type == "MESH":
+            missing = formats.missing_prerequisites(obj)  # none: some format has what it needs
+            message = f"Mesh '{obj.name}' {missing}." if missing else None
         return poll_with_message(cls, message)
 
     def execute(self, context):
         def work():
             obj = context.active_object
-            report = apply_export(plan_export(obj, context.scene, self))
+            _plan, report = verbs.VERBS["export_frames"].run(obj, context.scene, self)
             warned = report.get("rest_varies_by") or report.get("warnings")
             self.report({"WARNING"} if warned else {"INFO"}, ui_message(_summary(obj, report)))
             return {"FINISHED"}
@@ -806,43 +820,42 @@ class ExportPlan:
     max_targets: int = 0
     clip: tuple[int, int] | None = None  # --clip-frames: this file's first and last Blender frame
     clip_number: int = 0  # 1, 2, ... in frame order (0: not clipped)
+    values: object = None  # the operator or the command line's namespace: the format's own settings
 
 
-def plan_export(obj, scene, values) -> ExportPlan:
-    """Check the target (values: filepath, format, overwrite); the frames are checked by the export itself."""
+def plan_export(obj, scene, values) -> StepJob:
+    """Check the target (values: filepath, format, overwrite); the format's writer checks what it reads.
+
+    One step (nothing long to compute before the write): its result is the ExportPlan.
+    """
     target = check_output_path(values.filepath, values.format, values.overwrite)
-    return ExportPlan(
+    plan = ExportPlan(
         obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"),
         int(getattr(values, "max_targets", 0)), getattr(values, "clip", None), int(getattr(values, "clip_number", 0)),
+        values,
     )
+    return finished_job(plan, label=f"Export Frames '{obj.name}'")
 
 
 def apply_export(plan: ExportPlan) -> dict:
-    """Write the file atomically; the report dict (output, format, bytes, frames, vertices)."""
-    if plan.format == export_skinned.SKINNED:
-        fields = export_skinned.export_skinned(bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.quantize)
-        return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
-    rest = {}
-    if plan.format == "GLB":
-        path, frames, vertices = export_glb(
-            bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.max_targets, plan.clip
-        )
-        budget = glb_budget(path)
-        rest = {"budget": {k: v for k, v in budget.items() if k != "warnings"}}
-        if plan.clip is not None:
-            held = [frame for frame, _block in baked_keys(plan.obj) if plan.clip[0] <= frame <= plan.clip[1]]
-            rest["clip"] = {"number": plan.clip_number, "frames": held, "first_frame": plan.clip[0]}
-        if budget["warnings"]:
-            rest["warnings"] = budget["warnings"]
-    else:
-        path, frames, vertices, rest = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite)
-    report = {"output": path, "format": plan.format, "bytes": os.path.getsize(path), "frames": frames, "vertices": vertices}
-    return report | rest
+    """Write the file through its format's writer (operators/formats); the report dict (output, format,
+    bytes, then the format's own fields)."""
+    target = formats.ExportTarget(
+        plan.obj, plan.scene, bpy.context, plan.filepath, plan.overwrite, plan.values, plan.clip, plan.clip_number
+    )
+    fields = formats.get(plan.format).write(target)
+    return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
 
 
 def _summary(obj, report: dict) -> str:
-    if report["format"] == export_skinned.SKINNED:
-        return export_skinned.summary(obj, report)
+    fmt = formats.get(report["format"])
+    if fmt.summary is not None:
+        return fmt.summary(obj, report)
+    return f"Exported '{obj.name}' to '{report['output']}' ({report['format']}, {report['bytes'] / 1e6:.2f} MB)."
+
+
+def frames_summary(obj, report: dict) -> str:
+    """The summary of an export of baked frames (GLB, NPZ): frames, vertices, file, and what the report adds."""
     text = (
         f"Exported {report['frames']} baked frames of '{obj.name}' ({report['vertices']} vertices) to "
         f"'{report['output']}' ({report['format']}, {report['bytes'] / 1e6:.2f} MB)"
@@ -865,9 +878,54 @@ def _summary(obj, report: dict) -> str:
     return text + "."
 
 
+# The placeholders --output knows; {clip} also when the format writes parts (GLB's --clip-frames).
+OUTPUT_PLACEHOLDERS = ("{stem}", "{object}")
+
+
+def _check_outputs(values) -> None:
+    """--output and --format before any file loads: a path each, of its format's suffix, known placeholders."""
+    if not values.output:
+        raise OutputPathError("the export needs --output PATH (a file; it may contain {stem} and {object})")
+    for template in values.output:
+        fmt = formats.for_output(template, values.format)
+        # {clip} numbers the files a format writes in parts (`_outputs`).
+        parted = fmt.split_asked(values)
+        verbs.check_template("--output", template, OUTPUT_PLACEHOLDERS + (("{clip}",) if parted else ()))
+        if not fmt.accepts(template):
+            raise OutputPathError(
+                f"--output '{template}' does not end in {formats.suffix_text(fmt)}, the suffix of {fmt.name}"
+            )
+    if len(set(values.output)) != len(values.output):
+        raise OutputPathError("--output: the same path is given twice")
+
+
+def _outputs(values, obj, stem: str) -> Iterator[argparse.Namespace]:
+    """The export's runs on ``obj``: one per file each --output makes (its path, format and part filled in).
+
+    OutputPathError when a format's parts would make several files and the template has no {clip}.
+    """
+    for template in values.output:
+        filled = template.replace("{stem}", stem).replace("{object}", bpy.path.clean_name(obj.name))
+        fmt = formats.for_output(template, values.format)
+        parts = fmt.parts(obj, values) if fmt.parts is not None else []
+        if len(parts) > 1 and "{clip}" not in filled:
+            raise OutputPathError(
+                f"--clip-frames {values.clip_frames} splits the baked frames of mesh '{obj.name}' into {len(parts)} "
+                f"files, but --output '{filled}' has no {{clip}} to number them: put {{clip}} in it (1, 2, ...); "
+                "nothing was written."
+            )
+        width = len(str(len(parts)))
+        numbered = [(part, n, filled.replace("{clip}", f"{n:0{width}d}")) for n, part in enumerate(parts, start=1)]
+        for part, number, name in numbered or [(None, 0, filled)]:
+            given = {"filepath": files.absolute_path(name), "format": fmt.name, "clip": part, "clip_number": number}
+            yield argparse.Namespace(**{**vars(values), **given})
+
+
 def _export_menu_entry(self, context) -> None:
-    self.layout.operator(VBLEND_OT_export_frames.bl_idname, text="Pre-skinned Frames (vblend)")
-    self.layout.operator(VBLEND_OT_export_frames.bl_idname, text="Skinned glTF by Palette (vblend)").format = "SKINNED"
+    for text, format in formats.menu_entries():
+        props = self.layout.operator(VBLEND_OT_export_frames.bl_idname, text=text)
+        if format is not None:
+            props.format = format
 
 
 def register() -> None:
@@ -899,7 +957,7 @@ verbs.declare(
             verbs.Option(
                 "--format",
                 "the export format (default: from each --output's suffix)",
-                {"choices": list(FORMATS)},
+                {"choices": FORMATS},  # the registry's, when the command line is parsed
                 None,
                 lambda _v: {},
             ),
@@ -915,6 +973,8 @@ verbs.declare(
         plan=plan_export,
         apply=apply_export,
         summary=lambda plan, report: _summary(plan.obj, report),
+        check=_check_outputs,
+        outputs=_outputs,
     )
 )
 

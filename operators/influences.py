@@ -52,7 +52,7 @@ from .common import (
     uses_action_range,
     write_json_report,
 )
-from .jobs import ModalJobOperator, Offload, StepJob, run_steps
+from .jobs import Offload, StepJob
 from .names import (
     BACKUP_EDITED,
     BACKUP_GROUP_ATTR,
@@ -86,7 +86,7 @@ from .rig import (
 from .selection import select_found, select_vertices
 from .transaction import Transaction
 
-__all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
+__all__ = ["capping_steps", "plan_limit", "apply_limit", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 
 
 SAMPLED_POSES = 24
@@ -285,46 +285,9 @@ def _pose_set(rig, scene, frames: list[int] | None):
     return positions, in_mesh_space(pose.postmat, full), f"{SAMPLED_POSES} sampled rotations up to 60 degrees"
 
 
-def plan_capping(
-    obj,
-    scene,
-    max_influences: int,
-    method: str,
-    quantize: str,
-    frames: list[int] | None,
-    compare_method: str | None = None,
-    envelopes_as_weights: bool = False,
-) -> CappingPlan:
-    """Compute the capped weights and the report; nothing in the file changes.
-
-    compare_method       : another capping method whose error the report gives too, under
-                           ``comparison``, capped from the same read of the rig
-    envelopes_as_weights : turn the bone envelopes' influence into weights first
-                           (`rig.envelope_weights`), its error under ``envelope_weights``
-    """
-    return run_steps(
-        plan_capping_steps(obj, scene, max_influences, method, quantize, frames, compare_method, envelopes_as_weights)
-    )
-
-
 def capping_step_count(frames: list[int] | None, compare_method: str | None) -> int:
-    """The steps `plan_capping_steps` takes: the rig read, each frame, the capping, the comparison, the report."""
+    """The steps `capping_steps` takes: the rig read, each frame, the capping, the comparison, the report."""
     return 3 + len(frames or ()) + (compare_method is not None)
-
-
-def capping_job(
-    obj,
-    scene,
-    max_influences: int,
-    method: str,
-    quantize: str,
-    frames: list[int] | None,
-    compare_method: str | None = None,
-    envelopes_as_weights: bool = False,
-) -> StepJob:
-    """Limit's planning as a StepJob (what the operator runs, modal or not); its result is the CappingPlan."""
-    steps = plan_capping_steps(obj, scene, max_influences, method, quantize, frames, compare_method, envelopes_as_weights)
-    return StepJob(steps, capping_step_count(frames, compare_method), label=f"Limit Influences '{obj.name}'")
 
 
 def _moved_before_armature(obj, rig) -> list[dict]:
@@ -392,7 +355,7 @@ def _not_in_stream(obj, deform, rig) -> list[dict]:
     return found
 
 
-def plan_capping_steps(
+def capping_steps(
     obj,
     scene,
     max_influences: int,
@@ -402,7 +365,12 @@ def plan_capping_steps(
     compare_method: str | None = None,
     envelopes_as_weights: bool = False,
 ):
-    """`plan_capping` as steps (operators/jobs.py); returns the CappingPlan. It writes nothing."""
+    """Compute the capped weights and the report, as steps (operators/jobs.py); returns the CappingPlan.
+
+    It writes nothing. compare_method: another capping method whose error the report gives too,
+    under ``comparison``, capped from the same read of the rig; envelopes_as_weights: turn the bone
+    envelopes' influence into weights first (`rig.envelope_weights`), its error under ``envelope_weights``.
+    """
     require_mesh(obj)
     require_editable(obj)
     bridge.require_no_temporary_names(obj)
@@ -769,8 +737,8 @@ class LimitPlan:
     warnings: list[str] = field(default_factory=list)
 
 
-def plan_limit_job(obj, scene, values) -> StepJob:
-    """Limit's planning as a StepJob (what the operator runs, modal or not); its result is a LimitPlan.
+def plan_limit(obj, scene, values) -> StepJob:
+    """Limit's plan as a StepJob (the verb's entry point); its result is a LimitPlan.
 
     values : the operator's properties, or the command line's namespace
     """
@@ -778,18 +746,13 @@ def plan_limit_job(obj, scene, values) -> StepJob:
     frames = _frames_for(obj, scene, uses_action_range(values), values.frame_start, values.frame_end, values.frame_step)
     other = ("DROP_LOWEST" if values.method == "OPTIMAL" else "OPTIMAL") if values.compare_methods else None
     envelopes = bool(getattr(values, "use_envelopes_as_weights", False))
-    steps = plan_capping_steps(obj, scene, values.max_influences, values.method, values.quantize, frames, other, envelopes)
+    steps = capping_steps(obj, scene, values.max_influences, values.method, values.quantize, frames, other, envelopes)
     report_path = getattr(values, "report_path", "") or ""
 
     def limit_plan(plan: CappingPlan) -> LimitPlan:
         return LimitPlan(plan, frames, values.method, bool(values.write_heatmap), report_path)
 
     return StepJob(steps, capping_step_count(frames, other), limit_plan, label=f"Limit Influences '{obj.name}'")
-
-
-def plan_limit(obj, scene, values) -> LimitPlan:
-    """Cap the weights in memory; nothing in the file changes (`plan_limit_job`, run at once)."""
-    return plan_limit_job(obj, scene, values).run()
 
 
 def apply_limit(limit: LimitPlan) -> dict:
@@ -826,7 +789,7 @@ def apply_limit(limit: LimitPlan) -> dict:
     return report
 
 
-class VBLEND_OT_limit_influences(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+class VBLEND_OT_limit_influences(verbs.VerbJobOperator, FrameRangeProperties, bpy.types.Operator):
     """Cap every vertex at 1 to 4 bone influences (D3D vertex blending), keeping the originals (Esc cancels)"""
 
     bl_idname = "vblend.limit_influences"
@@ -856,12 +819,8 @@ class VBLEND_OT_limit_influences(ModalJobOperator, FrameRangeProperties, bpy.typ
 
     poll = mesh_poll()
 
-    def make_job(self, context) -> StepJob:
-        return plan_limit_job(context.active_object, context.scene, self)
-
-    def finish(self, context, limit: LimitPlan) -> set[str]:
+    def reported(self, context, limit: LimitPlan, report: dict) -> set[str]:
         obj = context.active_object
-        report = apply_limit(limit)
         warnings = limit.warnings
         if self.write_heatmap:
             show_color_attribute(context)
@@ -987,6 +946,7 @@ verbs.declare(
         plan=plan_limit,
         apply=apply_limit,
         passed=_within_tolerance,
+        changes_file=True,
     )
 )
 verbs.declare(verbs.Verb("restore_influences", "Restore Influences", "LOOP_BACK", menus={"panel": 30, "vertex_group": 20}))

@@ -31,7 +31,7 @@ from ..vblend_addon.errors import VBlendError
 from ..vblend_addon.parallel import stoppable
 from .common import guarded, report
 
-__all__ = ["Offload", "Heartbeat", "beating_while", "StepJob", "run_steps", "ModalJobOperator"]
+__all__ = ["Offload", "Heartbeat", "beating_while", "StepJob", "run_steps", "finished_job", "ModalJobOperator"]
 
 Steps = Generator["Offload | None", object, object]
 
@@ -263,6 +263,16 @@ class StepJob:
 def run_steps(steps: Steps):
     """The result of a step generator run to its end, synchronously."""
     return StepJob(steps, 1).run()
+
+
+def finished_job(result, label: str = "") -> StepJob:
+    """A StepJob of one step whose result is ``result``: the plan of a verb that computes nothing long."""
+
+    def steps():
+        return result
+        yield  # (a generator: its one step returns the result)
+
+    return StepJob(steps(), 1, label=label)
 
 
 class ModalJobOperator:

@@ -63,7 +63,7 @@ from .common import (
     show_color_attribute,
     write_json_report,
 )
-from .jobs import ModalJobOperator, Offload, StepJob, run_steps
+from .jobs import Offload, StepJob
 from .names import PALETTE_FIT_FACES_PROPERTY as FIT_FACES_PROPERTY
 from .names import PALETTE_INFLUENCES_PROPERTY as INFLUENCES_PROPERTY
 from .names import PALETTE_PROFILE_PROPERTY as PROFILE_PROPERTY
@@ -90,7 +90,9 @@ from .transaction import Transaction, set_active_names
 
 __all__ = [
     "PalettePlan",
-    "plan_palette",
+    "palette_steps",
+    "plan_build_palette",
+    "apply_build_palette",
     "apply_palette",
     "VBLEND_OT_build_palette",
 ]
@@ -158,43 +160,12 @@ def _fitting_error(rig: MeshRig, influences: Influences, part: PalettePartition,
 _ONE_SKELETON = "a palette indexes one skeleton"
 
 
-def plan_palette(
-    obj: bpy.types.Object,
-    scene: bpy.types.Scene,
-    profile: HardwareProfile,
-    blend_normals: bool = False,
-    fit_faces: bool = False,
-    show_colors: bool = False,
-) -> PalettePlan:
-    """Read the mesh, partition its faces, and compute the report; nothing is written."""
-    return run_steps(plan_palette_steps(obj, scene, profile, blend_normals, fit_faces, show_colors))
-
-
 def palette_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> list[int]:
     """The frames Fit Faces' error is measured on: the action's range, else the scene's."""
     return resolve_frames(obj, scene, True, scene.frame_start, scene.frame_end, 1, "Build Palette")
 
 
-def palette_job(
-    obj: bpy.types.Object,
-    scene: bpy.types.Scene,
-    profile: HardwareProfile,
-    blend_normals: bool = False,
-    fit_faces: bool = False,
-    show_colors: bool = False,
-    result_of=None,
-) -> StepJob:
-    """Build Palette's planning as a StepJob (what the operator runs, modal or not).
-
-    Its result is the PalettePlan, or ``result_of(plan)``.
-    """
-    require_mesh(obj)
-    steps = plan_palette_steps(obj, scene, profile, blend_normals, fit_faces, show_colors)
-    # The partition, each frame of the fitting error (when Fit Faces changed a face), the report.
-    return StepJob(steps, 2 + len(palette_frames(obj, scene)), result_of, label=f"Build Palette '{obj.name}'")
-
-
-def plan_palette_steps(
+def palette_steps(
     obj: bpy.types.Object,
     scene: bpy.types.Scene,
     profile: HardwareProfile,
@@ -202,9 +173,9 @@ def plan_palette_steps(
     fit_faces: bool = False,
     show_colors: bool = False,
 ):
-    """`plan_palette` as steps (operators/jobs.py): the partition, then each frame of the fitting error.
-
-    Returns the PalettePlan; it writes nothing.
+    """Read the mesh, partition its faces and compute the report, as steps (operators/jobs.py): the
+    partition, then each frame of the fitting error (when Fit Faces changed a face). Returns the
+    PalettePlan; it writes nothing.
     """
     require_mesh(obj)
     require_editable(obj)
@@ -320,7 +291,7 @@ class PaletteTargetProperties:
     )
 
 
-class VBLEND_OT_build_palette(ModalJobOperator, PaletteTargetProperties, bpy.types.Operator):
+class VBLEND_OT_build_palette(verbs.VerbJobOperator, PaletteTargetProperties, bpy.types.Operator):
     """Split the mesh into draw calls whose bones fit the hardware's matrix palette (Esc cancels)"""
 
     bl_idname = "vblend.build_palette"
@@ -345,12 +316,8 @@ class VBLEND_OT_build_palette(ModalJobOperator, PaletteTargetProperties, bpy.typ
 
     poll = mesh_poll()
 
-    def make_job(self, context) -> StepJob:
-        return plan_build_palette_job(context.active_object, context.scene, self)
-
-    def finish(self, context, plan: BuildPalettePlan) -> set[str]:
+    def reported(self, context, plan: BuildPalettePlan, _report: dict) -> set[str]:
         obj = context.active_object
-        apply_build_palette(plan)
         if self.show_colors:
             show_color_attribute(context)
         shared = plan.palette.report["shared_with"]
@@ -371,27 +338,22 @@ class BuildPalettePlan:
     report_path: str
 
 
-def plan_build_palette_job(obj, scene, values) -> StepJob:
-    """Build Palette's planning as a StepJob (what the operator runs, modal or not); its result is a BuildPalettePlan.
+def plan_build_palette(obj, scene, values) -> StepJob:
+    """Build Palette's plan as a StepJob (the verb's entry point); its result is a BuildPalettePlan.
 
     values : the operator's properties, or the command line's namespace
     """
     profile = resolve_profile(values.profile, values.palette_size, values.max_influences)
     report_path = getattr(values, "report_path", "") or ""
-    return palette_job(
-        obj,
-        scene,
-        profile,
-        values.blend_normals,
-        values.fit_faces,
-        values.show_colors,
+    require_mesh(obj)
+    steps = palette_steps(obj, scene, profile, values.blend_normals, values.fit_faces, values.show_colors)
+    # The partition, each frame of the fitting error (when Fit Faces changed a face), the report.
+    return StepJob(
+        steps,
+        2 + len(palette_frames(obj, scene)),
         lambda palette: BuildPalettePlan(obj, palette, report_path),
+        label=f"Build Palette '{obj.name}'",
     )
-
-
-def plan_build_palette(obj, scene, values) -> BuildPalettePlan:
-    """Partition the faces in memory; nothing in the file changes (`plan_build_palette_job`, run at once)."""
-    return plan_build_palette_job(obj, scene, values).run()
 
 
 def apply_build_palette(plan: BuildPalettePlan) -> dict:
@@ -468,6 +430,7 @@ verbs.declare(
         plan=plan_build_palette,
         apply=apply_build_palette,
         check=_check_profile_options,
+        changes_file=True,
     )
 )
 verbs.declare(

@@ -3,16 +3,22 @@
 A `Verb` says what the operator is called everywhere: its idname, its button
 (label, icon, the scene settings that fill it in), the menus it appears in,
 and, for the verbs the command line knows, the CLI name, the options (from the
-same property dicts as the operator, `operators/properties.py`) and the
-plan/apply pair that the operator's ``execute`` and the command line both call:
+same property dicts as the operator, `operators/properties.py`) and its one
+entry point, the plan/apply pair that the operator (its execute and its modal
+job), the command line's runner and the demo all call through `Verb.job` and
+`Verb.run`:
 
-    plan(obj, scene, values) -> plan     checks and computes; changes nothing
-    apply(plan) -> dict                  writes to the scene; the report
+    plan(obj, scene, values) -> StepJob  checks and computes in steps (progress, Esc); its result is the plan
+    apply(plan) -> dict                  writes to the scene or a file; the report
 
 ``values`` has the operator's property names as attributes (the operator
-itself, or the namespace the command line builds). The panel's buttons
-(`BUTTONS`), its menus (`menu_entries`) and the CLI grammar are read from
-here; nothing else lists the verbs.
+itself, or the namespace the command line builds). What the command line
+needs to know about a verb is a property of it: ``changes_file`` (``--save``
+is offered) and ``outputs`` (one run per file it writes, the export's
+``--output``). The panel's buttons (`BUTTONS`), its menus (`menu_entries`),
+the CLI grammar and the demo are read from here; nothing else lists the verbs.
+Commands of the command line that are not a verb (the demo) are declared
+here too (`Command`), so the CLI imports no verb module.
 """
 
 from __future__ import annotations
@@ -25,13 +31,21 @@ from dataclasses import dataclass, field
 
 import bpy
 
+from ..vblend_addon.errors import OutputPathError
 from .common import MAXFRAME, MINAFRAME
+from .jobs import ModalJobOperator
 
 __all__ = [
     "Option",
     "Verb",
+    "VerbJobOperator",
+    "Command",
     "declare",
+    "declare_command",
     "VERBS",
+    "COMMANDS",
+    "pipeline_order",
+    "check_template",
     "cli_verbs",
     "BUTTONS",
     "menu_entries",
@@ -87,6 +101,13 @@ class Verb:
     summary  : ``summary(plan, report) -> str``, the command line's line for one object (None: a generic one)
     check    : ``check(values)``, raising VBlendError for option values wrong on any file: the command
                line calls it before any file loads (None: nothing to check)
+    plan     : ``plan(obj, scene, values) -> StepJob``: the checks and the computing in steps (progress and
+               Esc in the UI); it writes nothing the job's cancel does not put back. Its result is the plan.
+    apply    : ``apply(plan) -> dict``: the writes; the report
+    changes_file : the verb changes the scene, so ``--save`` and ``--upgrade-file`` are offered
+    outputs  : ``outputs(values, obj, stem) -> Iterator[values]``: one set of values per file the verb writes
+               for ``obj`` (each with its absolute ``filepath``, which the command line claims: no path twice,
+               never an input); None: one run with ``values``. ``stem`` fills ``{stem}``.
     """
 
     idname: str
@@ -102,6 +123,29 @@ class Verb:
     passed: Callable | None = None
     summary: Callable | None = None
     check: Callable | None = None
+    changes_file: bool = False
+    outputs: Callable | None = None
+
+    def job(self, obj, scene, values):
+        """The StepJob of the plan (what the operator runs, modal or not); its result is the plan."""
+        return self.plan(obj, scene, values)
+
+    def planned(self, obj, scene, values):
+        """The plan, computed at once (the job run to its end, synchronously)."""
+        return self.job(obj, scene, values).run()
+
+    def run(self, obj, scene, values) -> tuple[object, dict]:
+        """Plan, then apply, synchronously: (the plan, the report)."""
+        plan = self.planned(obj, scene, values)
+        return plan, self.apply(plan)
+
+    def verdict(self, report: dict, values) -> dict:
+        """``passed`` (and what it judged by) for the command line's exit code."""
+        return self.passed(report, values) if self.passed is not None else {"passed": True}
+
+    def summary_line(self, obj, plan, report: dict) -> str:
+        """The human line for one object."""
+        return self.summary(plan, report) if self.summary is not None else f"{self.cli} done on '{obj.name}'"
 
     def defaults(self) -> dict:
         """The operator properties every option sets when it is not given."""
@@ -121,11 +165,76 @@ def declare(verb: Verb) -> Verb:
     return verb
 
 
+# The order the command line lists its verbs in (a verb not here comes after, by name).
+pipeline_order = ("verify", "limit", "palette", "bake", "export")
+
+
 def cli_verbs() -> dict[str, Verb]:
     """CLI name -> Verb for the verbs the command line knows, in the order of the pipeline."""
-    order = ("verify", "limit", "palette", "bake", "export")
+    order = pipeline_order
     known = {v.cli: v for v in VERBS.values() if v.cli}
     return {name: known[name] for name in sorted(known, key=lambda n: (order.index(n) if n in order else len(order), n))}
+
+
+@dataclass(frozen=True)
+class Command:
+    """A command of the command line that is not a verb (``vblend demo``): it runs alone, on no file.
+
+    name      : the word on the command line
+    help      : its line in ``vblend --help``
+    arguments : ``arguments(parser)`` adds its options to its argparse parser
+    run       : ``run(args, io) -> exit code``; ``io`` is what the command line gives it: ``io.say(text,
+                error=False)``, ``io.write(line)`` (a JSON line), ``io.new_line(file)`` (a line's common
+                fields), ``io.run_verb(verb, obj, scene, values) -> entry`` (the runner's own route for one
+                verb on one mesh), ``io.quiet()`` (Blender's messages held back)
+    """
+
+    name: str
+    help: str
+    arguments: Callable
+    run: Callable
+
+
+# name -> Command, in declaration order.
+COMMANDS: dict[str, Command] = {}
+
+
+def declare_command(command: Command) -> Command:
+    """Add ``command`` to the command line (called once, by the module that defines it)."""
+    COMMANDS[command.name] = command
+    return command
+
+
+def check_template(flag: str, template: str, known: tuple[str, ...]) -> None:
+    """OutputPathError for a placeholder the option does not know (``{obj}``, ``{name}``): it would stay in the file name."""
+    unknown = sorted(set(re.findall(r"\{[^{}]*\}", template)) - set(known))
+    if unknown:
+        raise OutputPathError(
+            f"{flag} '{template}' has unknown placeholder(s) {', '.join(unknown)}; it knows {' and '.join(known)}"
+        )
+
+
+class VerbJobOperator(ModalJobOperator):
+    """The operator of a verb whose plan is long: it runs the verb's plan and apply from the registry.
+
+    Modal from the UI (progress, Esc) and synchronous otherwise (`jobs.ModalJobOperator`): its job is
+    `Verb.job` on the active object with the operator's properties as the values, and its finish
+    `Verb.apply`, then ``reported(context, plan, report) -> set[str]``, the operator's own message.
+    """
+
+    def _verb(self) -> Verb:
+        # "vblend.verify" on the class, "VBLEND_OT_verify" on the instance Blender made.
+        name = self.bl_idname
+        return VERBS[name.split(".", 1)[1] if "." in name else name.split("_OT_", 1)[1]]
+
+    def make_job(self, context):
+        return self._verb().job(context.active_object, context.scene, self)
+
+    def finish(self, context, plan) -> set[str]:
+        return self.reported(context, plan, self._verb().apply(plan))
+
+    def reported(self, context, plan, report: dict) -> set[str]:
+        raise NotImplementedError
 
 
 def operator_values(verb: Verb, **given) -> argparse.Namespace:

@@ -31,14 +31,14 @@ from .common import (
     viewport_disabled,
     write_json_report,
 )
-from .jobs import ModalJobOperator, StepJob, run_steps
+from .jobs import StepJob, run_steps
 from .names import VERIFY_HEATMAP
 from .polls import mesh_poll
 from .properties import TOLERANCE
 from .rig import armatures_in_rest_position, other_users, read_rig, require_editable, require_mesh, resolve_frames
 from .transaction import Transaction
 
-__all__ = ["verify_object", "verify_steps", "plan_verify", "plan_verify_job", "apply_verify", "VerifyPlan", "VBLEND_OT_verify"]
+__all__ = ["verify_object", "verify_steps", "plan_verify", "apply_verify", "VerifyPlan", "VBLEND_OT_verify"]
 
 
 def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> None:
@@ -59,11 +59,6 @@ def _require_evaluated(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) ->
 def verify_object(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> VerifyReport:
     """Compare vblend's deformation of ``obj`` with Blender's at each frame; the scene is left as it was."""
     return run_steps(verify_steps(obj, scene, frames, tolerance))
-
-
-def verify_job(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE) -> StepJob:
-    """Verify as a StepJob: one step per frame, then the report (what the operator runs, modal or not)."""
-    return StepJob(verify_steps(obj, scene, frames, tolerance), len(frames) + 1, label=f"Verify '{obj.name}'")
 
 
 def verify_steps(obj, scene, frames: list[int], tolerance: float = DEFAULT_TOLERANCE):
@@ -161,7 +156,7 @@ def _largest_finite(positions: np.ndarray) -> float:
     return float(np.abs(finite).max()) if finite.size else 0.0
 
 
-class VBLEND_OT_verify(ModalJobOperator, FrameRangeProperties, bpy.types.Operator):
+class VBLEND_OT_verify(verbs.VerbJobOperator, FrameRangeProperties, bpy.types.Operator):
     """Check vblend's deformation against Blender's Armature modifier, frame by frame (Esc cancels)"""
 
     bl_idname = "vblend.verify"
@@ -188,12 +183,8 @@ class VBLEND_OT_verify(ModalJobOperator, FrameRangeProperties, bpy.types.Operato
     # Verify only reads (its heatmap is refused on linked data by `_plan_steps`): linked rigs can be checked.
     poll = mesh_poll(editable=False)
 
-    def make_job(self, context) -> StepJob:
-        return plan_verify_job(context.active_object, context.scene, self)
-
-    def finish(self, context, plan: VerifyPlan) -> set[str]:
+    def reported(self, context, plan: VerifyPlan, _report: dict) -> set[str]:
         obj = context.active_object
-        apply_verify(plan)
         report = plan.report
         summary = report.summary()
         resting = armatures_in_rest_position(obj)
@@ -220,8 +211,8 @@ class VerifyPlan:
     report_path: str
 
 
-def plan_verify_job(obj, scene, values) -> StepJob:
-    """Verify's planning as a StepJob, one step per frame (what the operator runs, modal or not): a VerifyPlan.
+def plan_verify(obj, scene, values) -> StepJob:
+    """Verify's plan as a StepJob, one step per frame (the verb's entry point): its result is a VerifyPlan.
 
     values : use_action_range, frame_start/end/step, tolerance, write_heatmap, report_path
              (the operator, or the command line's namespace)
@@ -238,11 +229,6 @@ def _plan_steps(obj, scene, frames: list[int], values):
     if write:
         require_free_attribute_names(obj, [VERIFY_HEATMAP], "Verify")
     return VerifyPlan(obj, report, write, getattr(values, "report_path", "") or "")
-
-
-def plan_verify(obj, scene, values) -> VerifyPlan:
-    """Compare every frame; changes nothing (`plan_verify_job`, run at once)."""
-    return plan_verify_job(obj, scene, values).run()
 
 
 def apply_verify(plan: VerifyPlan) -> dict:

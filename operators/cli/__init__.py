@@ -50,15 +50,14 @@ import os
 import re
 import signal
 import sys
-import tempfile
 import time
 
 import bpy
 
-from .. import demo, verbs
+from .. import verbs
 from ..common import command_line_run
 from . import jobs
-from .grammar import DEMO, Request, parse, vblend_version
+from .grammar import Request, parse
 from .inputs import INPUT_SUFFIXES, blend_file_version, expand_inputs, load_input
 from .output import (
     OUTPUT_ERRORS,
@@ -83,6 +82,7 @@ from .runner import (
     Run,
     new_line,
     process_file,
+    run_variants,
     stopped_line,
 )
 
@@ -162,7 +162,7 @@ def main(
             if refusal:
                 raise UsageError(refusal)
         # A worker's lines go to its parent (jobs.WorkerChannel), never to the --json the parent writes.
-        worker = bool(getattr(args, "worker", False))  # (demo has no --worker)
+        worker = bool(getattr(args, "worker", False))  # (a command has no --worker)
         output = JsonLines(None if worker else args.json, inputs)
     except Exit as done:
         return done.status
@@ -186,7 +186,7 @@ def main(
     try:
         with human_output(to_stderr=output.to_stdout or worker), command_line_run():
             if not request.chain:
-                worst = _run_demo(args, output)
+                worst = request.command.run(args, _CommandIO(request, output))
             elif args.worker:
                 worst = _run_worker(request)
             else:
@@ -360,66 +360,24 @@ def _run_worker(request: Request) -> int:
     return worst
 
 
-def _run_demo(args, output: JsonLines) -> int:
-    """vblend demo: the demo rigs through the whole pipeline; one line per rig."""
-    folder = args.output
-    if folder is None:
-        folder = tempfile.mkdtemp(prefix="vblend-demo-")
-    elif not os.path.isdir(folder):
-        print(f"vblend demo: --output folder '{folder}' does not exist", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    else:
-        # The user's folder: the demo replaces nothing in it (it has no --overwrite).
-        names = demo.demo_export_names()
-        existing = [name for name in names if os.path.lexists(os.path.join(folder, name))]
-        if existing:
-            print(
-                f"vblend demo: --output folder '{folder}' already has {', '.join(existing)}; the demo writes "
-                f"{', '.join(names)} and replaces nothing: give a new or empty folder",
-                file=sys.stderr,
-            )
-            return EXIT_BAD_INPUT
-    pictures = args.render
-    if pictures is not None:
-        if not os.path.isdir(pictures):
-            print(f"vblend demo: --render folder '{pictures}' does not exist", file=sys.stderr)
-            return EXIT_BAD_INPUT
-        existing = [p for name, *_rig in demo.DEMO_RIGS for p in demo.picture_paths(pictures, name) if os.path.lexists(p)]
-        if existing:
-            print(f"vblend demo: --render: {', '.join(existing)} already exist; the demo replaces nothing", file=sys.stderr)
-            return EXIT_BAD_INPUT
-    say(f"vblend demo: exports go to {folder}")
-    with quiet():
-        results = demo.demo_lines(folder, say, pictures)
-    worst = EXIT_PASSED
-    for name, objects, error in results:
-        entries = []
-        for mesh, steps, rendered in objects:
-            entries.append({"object": mesh, "passed": all(s["passed"] for s in steps), "steps": steps})
-            if rendered is not None:
-                entries[-1]["pictures"] = rendered
-        passed = error is None and all(entry["passed"] for entry in entries)
-        code = EXIT_BAD_INPUT if error is not None else (EXIT_PASSED if passed else EXIT_FAILED)
-        line = {"schema": LINE_SCHEMA, "vblend_version": vblend_version(), "verb": DEMO, "file": f"demo:{name}"}
-        line.update(exit_code=code, passed=passed, saved=False, saved_as=None, error=error, objects=entries)
-        line["steps"] = _demo_steps_by_verb(entries)
-        output.write(_sanitize(line))
-        worst = max(worst, code)
-    return worst
+class _CommandIO:
+    """What a command of the registry (`verbs.Command`, the demo) gets from the command line: its lines,
+    its JSON lines and the runner's route for one verb on one mesh."""
 
+    def __init__(self, request: Request, output: JsonLines):
+        self._request, self._output = request, output
+        self.say = say
+        self.quiet = quiet
 
-def _demo_steps_by_verb(entries: list[dict]) -> list[dict]:
-    """The demo's steps as a chain's: one entry per step, with each mesh's report."""
-    steps: dict[str, dict] = {}
-    for entry in entries:
-        for step in entry["steps"]:
-            label = step["step"]
-            merged = steps.setdefault(label, {"verb": label, "status": "passed", "exit_code": 0, "objects": [], "error": None})
-            report = {key: value for key, value in step.items() if key != "step"}
-            merged["objects"].append({"object": entry["object"], **report})
-            if not step["passed"]:
-                merged.update(status="failed", exit_code=EXIT_FAILED)
-    return list(steps.values())
+    def write(self, line: dict) -> None:
+        self._output.write(_sanitize(line))
+
+    def new_line(self, file: str) -> dict:
+        return new_line(Run(self._request), file)
+
+    def run_verb(self, verb: verbs.Verb, obj, scene, values) -> dict:
+        (entry,) = run_variants(verb, obj, scene, [values])
+        return entry
 
 
 def _stopped(stop: Interrupted, run: Run, write) -> int:

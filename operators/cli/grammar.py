@@ -1,18 +1,17 @@
 """The command line's grammar, derived from the verb registry (operators/verbs.py).
 
     vblend VERB[,VERB...] [options] FILE...     options and files in any order; after -- only files
-    vblend demo [--output DIR] [--render DIR] [--json PATH]
+    vblend COMMAND [options]                    a command of the registry that is not a verb (the demo)
     vblend --version | --help | VERB --help
 
 Each verb's options come from its declaration, so a new verb or option
-appears here without an edit. Every option value is checked while parsing,
+appears here without an edit; no verb is named here. Every option value is checked while parsing,
 before any file loads; a usage error prints the usage line and exits 2.
 """
 
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 from dataclasses import dataclass
 
@@ -20,16 +19,11 @@ from ...vblend_addon import parallel
 from ...vblend_addon.errors import VBlendError
 from ...vblend_addon.reports import vblend_version
 from .. import verbs
-from ..export import FORMATS
 from .output import Exit, UsageError
 
-__all__ = ["Request", "parse", "vblend_version", "OUTPUT_PLACEHOLDERS", "SAVE_AS_PLACEHOLDERS", "DEMO"]
+__all__ = ["Request", "parse", "vblend_version", "SAVE_AS_PLACEHOLDERS"]
 
-DEMO = "demo"
-OUTPUT_PLACEHOLDERS = ("{stem}", "{object}")
 SAVE_AS_PLACEHOLDERS = ("{stem}",)
-# The verbs that change the scene: --save writes their result back.
-CHANGING = ("limit", "palette", "bake")
 
 
 def _version_text() -> str:
@@ -68,14 +62,15 @@ class _Parser(argparse.ArgumentParser):
 
 @dataclass
 class Request:
-    """A parsed command line: the verbs in order (empty for demo), and argparse's namespace."""
+    """A parsed command line: the verbs in order (empty for a command), and argparse's namespace."""
 
     chain: list[verbs.Verb]
     args: argparse.Namespace
+    command: verbs.Command | None = None
 
     @property
     def name(self) -> str:
-        return ",".join(v.cli for v in self.chain) if self.chain else DEMO
+        return ",".join(v.cli for v in self.chain) if self.chain else self.command.name
 
     def values(self, verb: verbs.Verb) -> argparse.Namespace:
         """The values for ``verb``'s plan: its operator's defaults, then the options given or defaulted."""
@@ -91,7 +86,7 @@ class Request:
 def _top_parser() -> _Parser:
     known = verbs.cli_verbs()
     lines = [f"  {name:<8} {verb.help}" for name, verb in known.items()]
-    lines.append(f"  {DEMO:<8} build the demo rigs and run the whole pipeline on them")
+    lines += [f"  {name:<8} {command.help}" for name, command in verbs.COMMANDS.items()]
     parser = _Parser(
         prog="vblend",
         usage="vblend VERB[,VERB...] [options] FILE...",
@@ -153,7 +148,7 @@ def _chain_parser(name: str, chain: list[verbs.Verb]) -> _Parser:
         help="mesh object to process; repeat for several (default: every mesh an armature deforms)",
     )
     common.add_argument("--json", metavar="PATH", help="append one JSON line per file here ('-' for stdout)")
-    if any(verb.cli in CHANGING for verb in chain):
+    if any(verb.changes_file for verb in chain):
         common.add_argument("--save", action="store_true", help="write a .blend input back (never done without this)")
         common.add_argument(
             "--upgrade-file",
@@ -194,15 +189,9 @@ def _chain_parser(name: str, chain: list[verbs.Verb]) -> _Parser:
     return parser
 
 
-def _demo_parser() -> _Parser:
-    parser = _Parser(prog=f"vblend {DEMO}", description="Build the demo rigs and run verify, limit, palette, bake and export on them.")
-    parser.add_argument("--json", metavar="PATH", help="append the JSON report lines here ('-' for stdout)")
-    parser.add_argument(
-        "--output", metavar="DIR", help="folder for the exported GLB and NPZ files (default: a new temporary folder)"
-    )
-    parser.add_argument(
-        "--render", metavar="DIR", help="also render each rig's capping-error heatmap and palette subsets as PNGs here"
-    )
+def _command_parser(command: verbs.Command) -> _Parser:
+    parser = _Parser(prog=f"vblend {command.name}", description=command.help[:1].upper() + command.help[1:] + ".")
+    command.arguments(parser)
     return parser
 
 
@@ -216,43 +205,20 @@ def _jobs_value(text: str) -> int:
     return jobs
 
 
-def _check_template(parser: _Parser, flag: str, template: str, known: tuple[str, ...]) -> None:
-    """A usage error for a placeholder the option does not know (``{obj}``, ``{name}``): it would stay in the file name."""
-    unknown = sorted(set(re.findall(r"\{[^{}]*\}", template)) - set(known))
-    if unknown:
-        parser.error(
-            f"{flag} '{template}' has unknown placeholder(s) {', '.join(unknown)}; it knows {' and '.join(known)}"
-        )
-
-
-def output_format(template: str, given: str | None) -> str:
-    """The export format of one --output: --format, else the suffix's."""
-    if given:
-        return given
-    suffix = "." + template.rsplit(".", 1)[-1].lower() if "." in template else ""
-    for name, ext in FORMATS.items():
-        if suffix == ext:
-            return name
-    return "GLB"
-
-
 def _check_values(parser: _Parser, chain: list[verbs.Verb], args: argparse.Namespace) -> None:
-    """What argparse cannot check alone, before any file loads."""
-    names = [verb.cli for verb in chain]
-    if "export" in names:
-        if not args.output:
-            parser.error("the export needs --output PATH (a file; it may contain {stem} and {object})")
-        for template in args.output:
-            fmt = output_format(template, args.format)
-            # {clip} numbers the files --clip-frames makes of a GLB's baked frames (operators/cli/runner.py).
-            clipped = bool(getattr(args, "clip_frames", 0)) and fmt == "GLB"
-            _check_template(parser, "--output", template, OUTPUT_PLACEHOLDERS + (("{clip}",) if clipped else ()))
-            if not template.lower().endswith(FORMATS[fmt]):
-                parser.error(f"--output '{template}' does not end in {FORMATS[fmt]}, the suffix of {fmt}")
-        if len(set(args.output)) != len(args.output):
-            parser.error("--output: the same path is given twice")
+    """What argparse cannot check alone, before any file loads: each verb's own check, then the saving."""
+    request = Request(chain, args)
+    for verb in chain:
+        if verb.check is not None:
+            try:
+                verb.check(request.values(verb))
+            except VBlendError as error:
+                parser.error(str(error))
     if args.save_as is not None:
-        _check_template(parser, "--save-as", args.save_as, SAVE_AS_PLACEHOLDERS)
+        try:
+            verbs.check_template("--save-as", args.save_as, SAVE_AS_PLACEHOLDERS)
+        except VBlendError as error:
+            parser.error(str(error))
         if not args.save_as.lower().endswith(".blend"):
             parser.error(f"--save-as '{args.save_as}' does not end in .blend")
     if getattr(args, "save", False) and args.save_as is not None:
@@ -261,13 +227,6 @@ def _check_values(parser: _Parser, chain: list[verbs.Verb], args: argparse.Names
         parser.error("--upgrade-file goes with --save (--save-as writes a new file and leaves the input as it is)")
     if args.save_failed and not (getattr(args, "save", False) or args.save_as is not None):
         parser.error("--save-failed goes with --save or --save-as")
-    request = Request(chain, args)
-    for verb in chain:
-        if verb.check is not None:
-            try:
-                verb.check(request.values(verb))
-            except VBlendError as error:
-                parser.error(str(error))
 
 
 def parse(argv: list[str]) -> Request:
@@ -275,21 +234,23 @@ def parse(argv: list[str]) -> Request:
     if not argv or argv[0].startswith("-"):
         top = _top_parser()
         top.parse_args(argv)  # --help and --version exit here
-        top.error("give a VERB (verify, limit, palette, bake, export, demo), or several joined by commas")
+        words = ", ".join([*verbs.cli_verbs(), *verbs.COMMANDS])
+        top.error(f"give a VERB ({words}), or several joined by commas")
     name, rest = argv[0], argv[1:]
     problem = parallel.thread_setting_problem()
     if problem:
         _top_parser().error(problem)
-    if name == DEMO:
-        parser = _demo_parser()
-        return Request([], parser.parse_args(rest))
+    if name in verbs.COMMANDS:
+        command = verbs.COMMANDS[name]
+        return Request([], _command_parser(command).parse_args(rest), command)
     known = verbs.cli_verbs()
     parts = name.split(",")
     unknown = [part for part in parts if part not in known]
     if unknown:
-        choices = ", ".join([*known, DEMO])
-        if DEMO in parts:
-            _top_parser().error(f"'{DEMO}' runs alone: it takes no other verbs and no files")
+        choices = ", ".join([*known, *verbs.COMMANDS])
+        alone = next((part for part in parts if part in verbs.COMMANDS), None)
+        if alone is not None:
+            _top_parser().error(f"'{alone}' runs alone: it takes no other verbs and no files")
         _top_parser().error(f"unknown verb {', '.join(repr(u) for u in unknown)} (choose from {choices})")
     chain = [known[part] for part in parts]
     parser = _chain_parser(",".join(parts), chain)

@@ -231,8 +231,8 @@ def _stdout_as_stderr() -> Iterator[None]:
 
 
 def _json_verbs() -> set[str]:
-    """The verbs a vblend JSON line may name: the registry's, and demo."""
-    return {*verbs.cli_verbs(), "demo"}
+    """The verbs a vblend JSON line may name: the registry's verbs and commands (the demo)."""
+    return {*verbs.cli_verbs(), *verbs.COMMANDS}
 
 
 def is_vblend_json_lines(handle_fd: int) -> bool:

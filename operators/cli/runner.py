@@ -1,7 +1,9 @@
 """Running a request on one file: load it, run each verb of the chain on its meshes, save; one JSON line.
 
 Each verb runs through the plan/apply pair its operator module declared
-(operators/verbs.py), the same functions the operator's ``execute`` calls.
+(operators/verbs.py), the same functions the operator's ``execute`` calls;
+what a verb writes besides the scene (its ``outputs``) and whether it changes
+the file are properties of the verb: no verb is named here.
 A step that fails stops the file's chain; the steps after it are listed as
 not run, with why. The exit code of a file is its worst step's.
 """
@@ -24,10 +26,10 @@ from ...vblend_addon.reports import stamped_report
 from .. import files, verbs
 from ..rig import drivers_not_run
 from . import inputs
-from .grammar import Request, output_format, vblend_version
+from .grammar import Request, vblend_version
 from .output import Interrupted, raise_if_interrupted, same_file, say
 
-__all__ = ["Run", "process_file", "LINE_SCHEMA", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL"]
+__all__ = ["Run", "process_file", "run_variants", "LINE_SCHEMA", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL"]
 
 EXIT_PASSED = 0
 EXIT_FAILED = 1
@@ -132,43 +134,35 @@ def _output_key(path: str) -> str:
 
 
 def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> list[argparse.Namespace]:
-    """The runs of ``verb`` on ``obj``: one, or for the export one per --output (its path and format filled in)."""
-    if verb.cli != "export":
+    """The runs of ``verb`` on ``obj``: one, or one per file the verb writes (its ``outputs``), each path claimed."""
+    if verb.outputs is None:
         return [values]
     variants = []
-    for template in run.args.output:
-        filled = template.replace("{stem}", _stem(run.input_path)).replace("{object}", bpy.path.clean_name(obj.name))
-        format = output_format(template, run.args.format)
-        for clip, number, name in _clips(values, format, filled, obj):
-            path = files.absolute_path(name)
-            _claim(run, path, "--output", f"'{obj.name}' of '{run.input_path}'")
-            variants.append(argparse.Namespace(
-                **{**vars(values), "filepath": path, "format": format, "clip": clip, "clip_number": number}
-            ))
+    for variant in verb.outputs(values, obj, _stem(run.input_path)):
+        _claim(run, variant.filepath, "--output", f"'{obj.name}' of '{run.input_path}'")
+        variants.append(variant)
     return variants
 
 
-def _clips(values: argparse.Namespace, format: str, filled: str, obj) -> list[tuple[tuple[int, int] | None, int, str]]:
-    """(clip, its number, its path) per file one --output makes: --clip-frames splits a GLB's baked frames.
+def run_variants(verb: verbs.Verb, obj, scene, variants: list[argparse.Namespace]) -> list[dict]:
+    """``verb`` on ``obj`` once per set of values: each run's report entry (stamped, with ``passed``).
 
-    OutputPathError when several files would result and the template has no {clip} (the grammar allows
-    {clip} only with --clip-frames and a GLB output).
+    Every run's plan (the target's refusals: exists, permission) before the first is applied, so a refused
+    second file leaves no first file behind. Says each summary, and the report's warnings on stderr.
     """
-    from ..export import glb_clips  # (operators/export.py imports nothing of the CLI)
-
-    clip_frames = getattr(values, "clip_frames", 0)
-    if not clip_frames or format != "GLB":
-        return [(None, 0, filled)]
-    clips = glb_clips(obj, clip_frames)
-    if not clips:
-        return [(None, 0, filled)]  # (no baked frames: the export refuses, naming the mesh)
-    if len(clips) > 1 and "{clip}" not in filled:
-        raise OutputPathError(
-            f"--clip-frames {clip_frames} splits the baked frames of mesh '{obj.name}' into {len(clips)} files, "
-            f"but --output '{filled}' has no {{clip}} to number them: put {{clip}} in it (1, 2, ...); nothing was written."
-        )
-    width = len(str(len(clips)))
-    return [(clip, n, filled.replace("{clip}", f"{n:0{width}d}")) for n, clip in enumerate(clips, start=1)]
+    entries = []
+    with _active(obj):
+        plans = [verb.planned(obj, scene, variant) for variant in variants]
+    for variant, plan in zip(variants, plans, strict=True):
+        with _active(obj):
+            report = verb.apply(plan)
+        entry = stamped_report(verb.cli, {"object": obj.name, **report})
+        entry.update(verb.verdict(report, variant))
+        entries.append(entry)
+        say(verb.summary_line(obj, plan, report))
+        for warning in report.get("warnings", ()):  # engine limits the export breaks (vblend_addon/budgets.py)
+            say(f"vblend: warning: '{obj.name}': {warning}", error=True)
+    return entries
 
 
 def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:
@@ -179,20 +173,7 @@ def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:
     try:
         values = run.request.values(verb)
         for obj in objects:
-            variants = _variants(run, verb, values, obj)
-            with _active(obj):
-                # Every file's plan (the target's refusals: exists, permission) before the first is written,
-                # so a refused second clip or --output leaves no first file behind.
-                plans = [verb.plan(obj, scene, variant) for variant in variants]
-            for variant, plan in zip(variants, plans, strict=True):
-                with _active(obj):
-                    report = verb.apply(plan)
-                entry = stamped_report(verb.cli, {"object": obj.name, **report})
-                entry.update(verb.passed(report, variant) if verb.passed else {"passed": True})
-                entries.append(entry)
-                say(verb.summary(plan, report) if verb.summary else f"{verb.cli} done on '{obj.name}'")
-                for warning in report.get("warnings", ()):  # engine limits the export breaks (vblend_addon/budgets.py)
-                    say(f"vblend: warning: '{obj.name}': {warning}", error=True)
+            entries += run_variants(verb, obj, scene, _variants(run, verb, values, obj))
         if not all(entry["passed"] for entry in entries):
             step.update(status="failed", exit_code=EXIT_FAILED)
     except VBlendError as error:

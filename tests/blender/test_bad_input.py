@@ -175,7 +175,7 @@ def test_more_than_256_bones(vb, empty_scene, tmp_path):
     obj, arm = build(vb, empty_scene, bone_count=257, max_influences=3, rings=258, sides=3, length=25.7, falloff=0.6)
     make_active(obj)
     influences = vb.operators.influences
-    plan = influences.plan_capping(obj, empty_scene, 2, "DROP_LOWEST", "NONE", [1, 24])
+    plan = vb.operators.jobs.run_steps(influences.capping_steps(obj, empty_scene, 2, "DROP_LOWEST", "NONE", [1, 24]))
     assert len(plan.bone_names) == 257
     # The 8-bit packed stream cannot index 257 bones: skipped with a warning, everything else written.
     assert influences.apply_capping(plan, write_heatmap=True) == [
@@ -244,9 +244,9 @@ def test_several_armatures_are_one_refusal_of_one_type(vb, two_armatures, empty_
     obj, _, _ = two_armatures
     errors = vb.vblend_addon.errors
     with pytest.raises(errors.UnsupportedFeatureError, match="vblend can cap influences for exactly one skeleton"):
-        vb.operators.influences.plan_capping(obj, empty_scene, 1, "OPTIMAL", "NONE", None)
+        vb.operators.jobs.run_steps(vb.operators.influences.capping_steps(obj, empty_scene, 1, "OPTIMAL", "NONE", None))
     with pytest.raises(errors.UnsupportedFeatureError, match="a palette indexes one skeleton"):
-        vb.operators.palette.plan_palette(obj, empty_scene, vb.vblend_addon.profiles.PROFILES[0])
+        vb.operators.jobs.run_steps(vb.operators.palette.palette_steps(obj, empty_scene, vb.vblend_addon.profiles.PROFILES[0]))
 
 
 def test_deforming_armatures_in_stack_order_with_or_without_disabled_modifiers(vb, two_armatures, empty_scene):

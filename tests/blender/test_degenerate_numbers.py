@@ -116,7 +116,8 @@ def test_coincident_vertices_palette_fitting_error_names_the_undefined_relative_
     assert fitting["fitted_faces"] > 0 and fitting["max_error"] > 0  # old code: max_error_relative 0.0, a perfect fit
     assert fitting["max_error_relative"] is None and fitting["relative_error_undefined"] == "bounding-box diagonal is 0"
     profile = vb.vblend_addon.profiles.get_profile("D3D8_NONINDEXED_2")
-    summary = vb.operators.palette.plan_palette(obj, bpy.context.scene, profile, fit_faces=True).summary("Tube")
+    steps = vb.operators.palette.palette_steps(obj, bpy.context.scene, profile, fit_faces=True)
+    summary = vb.operators.jobs.run_steps(steps).summary("Tube")
     assert summary.endswith(f"faces fitted (max error {fitting['max_error']:.3g}; bounding-box diagonal is 0)")
 
 
@@ -216,7 +217,7 @@ def test_fitting_error_is_never_minus_one_nor_a_perfect_fit_on_nan_positions(vb,
 
     monkeypatch.setattr(rig_module.MeshRig, "input_positions", nan_input)
     profile = vb.vblend_addon.profiles.get_profile("D3D8_NONINDEXED_2")
-    plan = vb.operators.palette.plan_palette(obj, bpy.context.scene, profile, fit_faces=True)
+    plan = vb.operators.jobs.run_steps(vb.operators.palette.palette_steps(obj, bpy.context.scene, profile, fit_faces=True))
     fitting = strict_json(json.dumps(plan.report, allow_nan=False))["fitting"]
     assert fitting["fitted_faces"] > 0
     assert fitting["max_error"] is None and fitting["max_error_relative"] is None  # old code: -1.0 and 0.0

@@ -44,27 +44,40 @@ def assert_same_file(tmp_path, before: str | None) -> None:
         assert saved_bytes(tmp_path, "after") == before
 
 
+# The values each verb's job runs with: what the operator's properties would be.
+FRAME_VALUES = {"use_action_range": False, "frame_start": FRAMES[0], "frame_end": FRAMES[-1], "frame_step": 1}
+VALUES = {
+    "verify": FRAME_VALUES,
+    "limit_influences": {**FRAME_VALUES, "max_influences": 2, "method": "OPTIMAL", "quantize": "NONE", "compare_methods": True},
+    "build_palette": {"profile": "CUSTOM", "palette_size": 3, "max_influences": 4, "fit_faces": True, "show_colors": True},
+}
+
+
+def verb_job(vb, obj, scene, verb):
+    """The job the operator runs: the verb's, from the registry (operators/verbs.py)."""
+    verbs = vb.operators.verbs
+    entry = verbs.VERBS[verb]
+    return entry.job(obj, scene, verbs.operator_values(entry, **VALUES[verb]))
+
+
 def jobs(vb, obj, scene):
     """verb -> a function making the job the operator runs, on the tube."""
-    palette = vb.operators.palette
     return {
-        "verify": lambda: vb.operators.verify.verify_job(obj, scene, FRAMES),
-        "limit_influences": lambda: vb.operators.influences.capping_job(
-            obj, scene, 2, "OPTIMAL", "NONE", FRAMES, "DROP_LOWEST"
-        ),
-        "build_palette": lambda: palette.palette_job(
-            obj, scene, palette.resolve_profile("CUSTOM", 3, 4), fit_faces=True, show_colors=True
-        ),
+        "verify": lambda: verb_job(vb, obj, scene, "verify"),
+        "limit_influences": lambda: verb_job(vb, obj, scene, "limit_influences"),
+        "build_palette": lambda: verb_job(vb, obj, scene, "build_palette"),
         "refresh_facts": lambda: vb.operators.panels.facts_job(obj, scene),
     }
 
 
 def result_dict(verb, result):
-    """What a job's result says, comparable between two runs (times aside)."""
+    """What a job's result says, comparable between two runs (times aside): the plan's report, or the report."""
     if verb == "verify":
-        return result.to_dict()
-    if verb in ("limit_influences", "build_palette"):
-        return json.loads(json.dumps(result.report))
+        return getattr(result, "report", result).to_dict()
+    if verb == "limit_influences":
+        return json.loads(json.dumps(getattr(result, "capping", result).report))
+    if verb == "build_palette":
+        return json.loads(json.dumps(getattr(result, "palette", result).report))
     return result
 
 
@@ -88,14 +101,15 @@ def test_the_job_steps_to_its_total_and_gives_what_the_synchronous_call_gives(vb
     result = job.run(seen.append)
     assert job.finished and job.done == job.total
     assert seen == list(range(1, job.total))  # the bar moves one step at a time to the end, never past it
+    run_steps = vb.operators.jobs.run_steps
     synchronous = {
         "verify": lambda: vb.operators.verify.verify_object(obj, scene, FRAMES),
-        "limit_influences": lambda: vb.operators.influences.plan_capping(
+        "limit_influences": lambda: run_steps(vb.operators.influences.capping_steps(
             obj, scene, 2, "OPTIMAL", "NONE", FRAMES, "DROP_LOWEST"
-        ),
-        "build_palette": lambda: vb.operators.palette.plan_palette(
+        )),
+        "build_palette": lambda: run_steps(vb.operators.palette.palette_steps(
             obj, scene, vb.operators.palette.resolve_profile("CUSTOM", 3, 4), fit_faces=True, show_colors=True
-        ),
+        )),
         "refresh_facts": lambda: vb.operators.panels.compute_facts(obj, scene),
     }[verb]()
     assert result_dict(verb, result) == result_dict(verb, synchronous)
@@ -146,17 +160,17 @@ def test_headless_a_long_job_says_how_far_it_is_on_stderr(vb, rig, verb, monkeyp
 def test_verify_steps_frame_by_frame(vb, rig):
     # One step per frame: Esc is answered between two frames, whatever the mesh's size.
     obj, scene = rig
-    job = vb.operators.verify.verify_job(obj, scene, FRAMES)
+    job = verb_job(vb, obj, scene, "verify")
     assert job.total == len(FRAMES) + 1  # and the report
     for k in range(1, len(FRAMES) + 1):
         assert not job.step() and job.done == k
-    assert job.step() and job.result.passed
+    assert job.step() and job.result.report.passed
 
 
 def test_an_error_during_the_job_unwinds_it(vb, rig, tmp_path, monkeypatch):
     obj, scene = rig
     before, before_file = snapshot(vb, obj), saved_bytes(tmp_path, "before")
-    job = vb.operators.verify.verify_job(obj, scene, FRAMES)
+    job = verb_job(vb, obj, scene, "verify")
     assert not job.step()
 
     class Fault(Exception):

@@ -1,0 +1,51 @@
+"""GLB: the baked frames as glTF morph targets, the Key's action as the weights animation (operators/export.py)."""
+
+from __future__ import annotations
+
+from . import ExportFormat, ExportTarget
+
+
+def write(target: ExportTarget) -> dict:
+    from .. import export  # (export.py dispatches to the formats: imported when one writes)
+
+    values = target.values
+    path, frames, vertices = export.export_glb(
+        target.context, target.obj, target.filepath, target.overwrite, int(getattr(values, "max_targets", 0)), target.part
+    )
+    budget = export.glb_budget(path)
+    fields = {"frames": frames, "vertices": vertices, "budget": {k: v for k, v in budget.items() if k != "warnings"}}
+    if target.part is not None:
+        first, last = target.part
+        held = [frame for frame, _block in export.baked_keys(target.obj) if first <= frame <= last]
+        fields["clip"] = {"number": target.part_number, "frames": held, "first_frame": first}
+    if budget["warnings"]:
+        fields["warnings"] = budget["warnings"]
+    return fields
+
+
+def parts(obj, values) -> list[tuple[int, int]]:
+    """--clip-frames N: the first and last Blender frame of each file (empty: one file)."""
+    from .. import export
+
+    clip_frames = int(getattr(values, "clip_frames", 0) or 0)
+    return export.glb_clips(obj, clip_frames) if clip_frames else []
+
+
+def summary(obj, report: dict) -> str:
+    from .. import export
+
+    return export.frames_summary(obj, report)
+
+
+FORMAT = ExportFormat(
+    name="GLB",
+    label="glTF Binary (.glb)",
+    description="One morph target per baked frame plus the weights animation",
+    suffixes=(".glb",),
+    write=write,
+    needs=("bake",),
+    menu="Pre-skinned Frames (vblend)",
+    summary=summary,
+    parts=parts,
+    splits=lambda values: bool(getattr(values, "clip_frames", 0)),
+)

@@ -1,0 +1,29 @@
+"""NPZ: the baked frames, their bone matrices and the blend stream as a NumPy archive (vblend_addon/frames.py)."""
+
+from __future__ import annotations
+
+from . import ExportFormat, ExportTarget
+
+
+def write(target: ExportTarget) -> dict:
+    from .. import export  # (export.py dispatches to the formats: imported when one writes)
+
+    _path, frames, vertices, rest = export.export_npz(target.obj, target.scene, target.filepath, target.overwrite)
+    return {"frames": frames, "vertices": vertices, **rest}
+
+
+def summary(obj, report: dict) -> str:
+    from .. import export
+
+    return export.frames_summary(obj, report)
+
+
+FORMAT = ExportFormat(
+    name="NPZ",
+    label="NumPy archive (.npz)",
+    description="Positions, frame numbers and bone matrices per frame",
+    suffixes=(".npz",),
+    write=write,
+    needs=("bake",),
+    summary=summary,
+)
