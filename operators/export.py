@@ -52,7 +52,7 @@ from .common import (
     traceback_error_line,
     ui_message,
 )
-from .jobs import StepJob, beating_while, finished_job
+from .jobs import StepJob, beating_while
 from .names import (
     BAKED_PREFIX,
     BAKED_REST_ATTRIBUTE,
@@ -751,6 +751,12 @@ def _format_changed(self, context) -> None:
         space.params.filename = bpy.path.ensure_ext(os.path.splitext(name)[0], formats.get(self.format).suffix)
 
 
+def _format_property():
+    """The Format enum: the registry's formats, the first (GLB) by default."""
+    items = formats.enum_items()
+    return EnumProperty(name="Format", items=items, default=items[0][0], update=_format_changed)
+
+
 class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
     """Export the baked frames (vblend_#### shape keys) as GLB morph targets or an NPZ archive"""
 
@@ -764,9 +770,9 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         name="File Path", subtype="FILE_PATH", maxlen=1024, default="", options=compat.blend_relative_path_options()
     )
     filter_glob: StringProperty(default="*.glb;*.npz", options={"HIDDEN"})
-    # The formats of the registry (operators/formats), a dynamic enum so that a format registered later
-    # is a choice too; a dynamic enum's default is an item number: 0, the first format (GLB).
-    format: EnumProperty(name="Format", items=formats.enum_items, default=0, update=_format_changed)
+    # The formats of the registry (operators/formats); a format registered later registers the
+    # operator again with it (`_refresh_formats`).
+    format: _format_property()
     quantize: EnumProperty(
         **QUANTIZE, description="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)"
     )
@@ -834,7 +840,7 @@ def plan_export(obj, scene, values) -> StepJob:
         int(getattr(values, "max_targets", 0)), getattr(values, "clip", None), int(getattr(values, "clip_number", 0)),
         values,
     )
-    return finished_job(plan, label=f"Export Frames '{obj.name}'")
+    return StepJob.of_result(plan, label=f"Export Frames '{obj.name}'")
 
 
 def apply_export(plan: ExportPlan) -> dict:
@@ -926,6 +932,17 @@ def _export_menu_entry(self, context) -> None:
         props = self.layout.operator(VBLEND_OT_export_frames.bl_idname, text=text)
         if format is not None:
             props.format = format
+
+
+def _refresh_formats() -> None:
+    """A format was added or removed: register the operator again, its Format enum holding the registry's formats."""
+    VBLEND_OT_export_frames.__annotations__["format"] = _format_property()
+    if getattr(VBLEND_OT_export_frames, "is_registered", False):
+        bpy.utils.unregister_class(VBLEND_OT_export_frames)
+        bpy.utils.register_class(VBLEND_OT_export_frames)
+
+
+formats.LISTENERS.append(_refresh_formats)
 
 
 def register() -> None:

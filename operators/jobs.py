@@ -31,7 +31,7 @@ from ..vblend_addon.errors import VBlendError
 from ..vblend_addon.parallel import stoppable
 from .common import guarded, report
 
-__all__ = ["Offload", "Heartbeat", "beating_while", "StepJob", "run_steps", "finished_job", "ModalJobOperator"]
+__all__ = ["Offload", "Heartbeat", "beating_while", "StepJob", "run_steps", "ModalJobOperator"]
 
 Steps = Generator["Offload | None", object, object]
 
@@ -249,6 +249,16 @@ class StepJob:
             self.heartbeat.stop()
         return self.result
 
+    @classmethod
+    def of_result(cls, result, label: str = "") -> StepJob:
+        """A job of one step whose result is ``result``: the plan of a verb that computes nothing long."""
+
+        def steps():
+            return result
+            yield  # (a generator: its one step returns the result)
+
+        return cls(steps(), 1, label=label)
+
     def cancel(self) -> None:
         """Stop and unwind: the scene is as before the job. Nothing happens once it has finished."""
         if not self.finished and not self.cancelled:
@@ -263,16 +273,6 @@ class StepJob:
 def run_steps(steps: Steps):
     """The result of a step generator run to its end, synchronously."""
     return StepJob(steps, 1).run()
-
-
-def finished_job(result, label: str = "") -> StepJob:
-    """A StepJob of one step whose result is ``result``: the plan of a verb that computes nothing long."""
-
-    def steps():
-        return result
-        yield  # (a generator: its one step returns the result)
-
-    return StepJob(steps(), 1, label=label)
 
 
 class ModalJobOperator:

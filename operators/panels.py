@@ -46,7 +46,7 @@ from ..vblend_addon.profiles import CUSTOM_ID
 from ..vblend_addon.provenance import fingerprint_from_rows
 from . import bake, bridge, verbs, verify
 from .common import in_command_line_run
-from .jobs import ModalJobOperator, Offload, StepJob, run_steps
+from .jobs import Offload, StepJob, run_steps
 from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE
 from .polls import mesh_poll
 from .rig import deforming_armatures, require_finite_positions, require_mesh
@@ -134,9 +134,23 @@ def compute_facts(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshFacts:
 FACTS_STEPS = 4
 
 
-def facts_job(obj: bpy.types.Object, scene: bpy.types.Scene) -> StepJob:
-    """Refresh as a StepJob (what the operator runs, modal or not); its result is the MeshFacts."""
-    return StepJob(facts_steps(obj, scene), FACTS_STEPS, label=f"Refresh '{obj.name}'")
+@dataclass(frozen=True, eq=False)
+class FactsPlan:
+    """What Refresh keeps for the panel: the mesh and its facts."""
+
+    obj: bpy.types.Object
+    facts: MeshFacts
+
+
+def plan_facts(obj: bpy.types.Object, scene: bpy.types.Scene, _values=None) -> StepJob:
+    """Refresh's plan as a StepJob (the verb's entry point); its result is the FactsPlan."""
+    return StepJob(facts_steps(obj, scene), FACTS_STEPS, lambda facts: FactsPlan(obj, facts), label=f"Refresh '{obj.name}'")
+
+
+def apply_facts(plan: FactsPlan) -> dict:
+    """Keep the facts for the panel (runtime only, nothing written); what was counted."""
+    _FACTS[plan.obj.name_full] = plan.facts
+    return {"object": plan.obj.name, "vertices": plan.facts.vertex_count, "max_influences": plan.facts.max_influences}
 
 
 def facts_steps(obj: bpy.types.Object, scene: bpy.types.Scene):
@@ -377,7 +391,7 @@ def _recount_after_undo(*_args) -> None:
         _recount_soon(obj, bpy.context.scene, view_layer)
 
 
-class VBLEND_OT_refresh_facts(ModalJobOperator, bpy.types.Operator):
+class VBLEND_OT_refresh_facts(verbs.VerbJobOperator, bpy.types.Operator):
     """Count influences, unnormalized and undeformed vertices of the active mesh for the Vertex Blending panel (Esc cancels)"""
 
     bl_idname = "vblend.refresh_facts"
@@ -388,12 +402,8 @@ class VBLEND_OT_refresh_facts(ModalJobOperator, bpy.types.Operator):
     # Refresh only reads, and counts every group when no armature deforms the mesh.
     poll = mesh_poll(armature=False, editable=False)
 
-    def make_job(self, context) -> StepJob:
-        return facts_job(context.active_object, context.scene)
-
-    def finish(self, context, facts: MeshFacts) -> set[str]:
-        obj = context.active_object
-        _FACTS[obj.name_full] = facts
+    def reported(self, context, plan: FactsPlan, _report: dict) -> set[str]:
+        obj, facts = plan.obj, plan.facts
         cap = context.scene.vblend.max_influences
         self.report(
             {"INFO"},
@@ -715,7 +725,11 @@ HANDLERS = (
 )
 
 
-verbs.declare(verbs.Verb("refresh_facts", "Refresh", "FILE_REFRESH", menus={"facts": 10, "vertex_group": 40}))
+verbs.declare(
+    verbs.Verb(
+        "refresh_facts", "Refresh", "FILE_REFRESH", menus={"facts": 10, "vertex_group": 40}, plan=plan_facts, apply=apply_facts
+    )
+)
 
 classes = (
     VBLEND_OT_refresh_facts,

@@ -4,7 +4,7 @@ and its draw calls and duplicated vertices against Assimp's SplitByBoneCount at 
 Each mesh is imported (the rigs in ../shared/rigs, and the procedural limb of
 `assimp_split/`: 11k vertices, 93 bones) and capped with Limit Influences
 (UNORM8) once. Per palette size P, Build Palette (Custom, P) runs untimed; then
-vblend's SKINNED export (`export.apply_export`: Blender's exporter on a copy,
+vblend's SKINNED export (the export verb's plan and apply: Blender's exporter on a copy,
 the split into draw calls, the read-back check at every frame of the action)
 and `bpy.ops.export_scene.gltf` of the mesh and its armature with skins on (one
 draw call, no check) are timed interleaved, median of 3. The ratio is the
@@ -64,7 +64,7 @@ def _rig_row(ctx, exe, path: Path, folder: Path, repeats: int) -> Row | None:
     meshes = _import(path)
     if not meshes:
         return None
-    export = ctx.vb.operators.export
+    verbs = ctx.vb.operators.verbs
     per_limit = []
     vblend_total = blender_total = 0.0
     for obj in meshes:
@@ -82,7 +82,7 @@ def _rig_row(ctx, exe, path: Path, folder: Path, repeats: int) -> Row | None:
                 values = SimpleNamespace(
                     filepath=str(folder / f"{i}_{limit}_skinned.glb"), format="SKINNED", overwrite=True, quantize="UNORM8"
                 )
-                reports.append(export.apply_export(export.plan_export(obj, bpy.context.scene, values)))
+                reports.append(verbs.VERBS["export_frames"].run(obj, bpy.context.scene, values)[1])
 
         def blender(limit=limit):
             for i, obj in enumerate(meshes):

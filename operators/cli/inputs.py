@@ -470,9 +470,9 @@ def _room_left(folder: str) -> str:
     try:
         import resource
 
-        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-        if limit != resource.RLIM_INFINITY:
-            facts.append(f"this process may write files of at most {limit} bytes (ulimit -f)")
+        largest = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if largest != resource.RLIM_INFINITY:
+            facts.append(f"this process may write files of at most {largest} bytes (ulimit -f)")
     except (ImportError, OSError, ValueError):
         pass
     return f" ({'; '.join(facts)})" if facts else ""

@@ -3,7 +3,8 @@
 Each format is one module of this package that defines ``FORMAT``, an `ExportFormat`; `BUILT_IN`
 below lists the modules, one line per format, in the order the Format menu, ``--format``'s
 choices and File > Export show them. Everything else reads this registry: the operator's Format
-enum (`enum_items`, a dynamic enum), the file browser's filter and suffix, the CLI's ``--format``
+enum (`enum_items`; the operator is registered again when a format is added or removed, see
+`LISTENERS`), the file browser's filter and suffix, the CLI's ``--format``
 choices and the format a ``--output`` suffix picks (`for_output`), the File > Export menu
 (`menu_entries`), the export's poll (`missing_prerequisites`), the plan/apply dispatch and the
 summary (operators/export.py), and the demo. A format from outside the package (a test, another
@@ -161,20 +162,26 @@ PREREQUISITES = {
 
 _FORMATS: dict[str, ExportFormat] = {}
 _loaded = False
-# The Format enum's items, rebuilt when a format is added or removed: Blender keeps pointers to the
-# strings a dynamic enum's callback returns, so Python must keep them alive (bpy.props.EnumProperty).
-_ENUM_ITEMS: list[tuple[str, str, str, int]] = []
 # Each name's enum number, fixed once given: a removed format leaves a gap, never another format's number.
 _NUMBERS: dict[str, int] = {}
+# Called after a format is added or removed: the export operator registers itself again with the new
+# Format items (operators/export.py). A static enum, not a dynamic one (an ``items`` callback): Blender
+# calls a callback only with a context, so without one (the command line reading the operator's defaults,
+# ``bl_rna.properties['format'].enum_items``) the enum had no items and Blender printed a warning to stdout.
+LISTENERS: list[Callable[[], None]] = []
+
+
+_loaded_all = False  # the built-in formats are in: a later change tells the LISTENERS
 
 
 def _load_built_in() -> None:
-    global _loaded
+    global _loaded, _loaded_all
     if _loaded:
         return
     _loaded = True
     for module in BUILT_IN:
         register(importlib.import_module(f".{module}", __name__).FORMAT)
+    _loaded_all = True
 
 
 def register(fmt: ExportFormat) -> ExportFormat:
@@ -191,18 +198,20 @@ def register(fmt: ExportFormat) -> ExportFormat:
         raise ValueError(f"export format '{fmt.name}': unknown prerequisite(s) {unknown} (known: {list(PREREQUISITES)})")
     _FORMATS[fmt.name] = fmt
     _NUMBERS.setdefault(fmt.name, max(_NUMBERS.values(), default=-1) + 1)
-    _rebuild_enum_items()
+    if _loaded_all:
+        _changed()
     return fmt
 
 
 def unregister(name: str) -> None:
     """Remove the format ``name`` (a test's throwaway format)."""
-    _FORMATS.pop(name, None)
-    _rebuild_enum_items()
+    if _FORMATS.pop(name, None) is not None:
+        _changed()
 
 
-def _rebuild_enum_items() -> None:
-    _ENUM_ITEMS[:] = [(f.name, f.label, f.description, _NUMBERS[f.name]) for f in _FORMATS.values()]
+def _changed() -> None:
+    for listener in LISTENERS:
+        listener()
 
 
 def registered() -> dict[str, ExportFormat]:
@@ -221,10 +230,9 @@ def get(name: str) -> ExportFormat:
     return _FORMATS[name]
 
 
-def enum_items(_self=None, _context=None) -> list[tuple[str, str, str, int]]:
-    """The Format enum's items (its ``items`` callback): the same list object, kept alive here."""
-    _load_built_in()
-    return _ENUM_ITEMS
+def enum_items() -> tuple[tuple[str, str, str, int], ...]:
+    """The Format enum's items: (name, label, description, number) per format, in the menu's order."""
+    return tuple((f.name, f.label, f.description, _NUMBERS[f.name]) for f in registered().values())
 
 
 def for_output(template: str, given: str | None) -> ExportFormat:

@@ -33,8 +33,7 @@ def small_tube(vb, scene, frames: int, name: str = "Tube"):
 def export_glb(vb, obj, path, **options) -> dict:
     """The export through the verb's plan/apply (what the operator and the CLI run); its report, schema-checked."""
     values = SimpleNamespace(filepath=str(path), format="GLB", overwrite=False, **options)
-    export = vb.operators.export
-    report = export.apply_export(export.plan_export(obj, bpy.context.scene, values))
+    _plan, report = vb.operators.verbs.VERBS["export_frames"].run(obj, bpy.context.scene, values)
     validate_report(vb.vblend_addon.reports.stamped_report("export", {"object": obj.name, "passed": True, **report}))
     return report
 

@@ -35,8 +35,7 @@ def palette(obj, profile, fit_faces=False, palette_size=0):
 def export_skinned(vb, obj, path, quantize="UNORM8", overwrite=False) -> dict:
     """The export through the verb's plan/apply (what the operator and the CLI run); its report, schema-checked."""
     values = SimpleNamespace(filepath=str(path), format="SKINNED", overwrite=overwrite, quantize=quantize)
-    export = vb.operators.export
-    report = export.apply_export(export.plan_export(obj, bpy.context.scene, values))
+    _plan, report = vb.operators.verbs.VERBS["export_frames"].run(obj, bpy.context.scene, values)
     validate_report(vb.vblend_addon.reports.stamped_report("export", {"object": obj.name, "passed": True, **report}))
     return report
 

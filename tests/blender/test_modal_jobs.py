@@ -50,6 +50,7 @@ VALUES = {
     "verify": FRAME_VALUES,
     "limit_influences": {**FRAME_VALUES, "max_influences": 2, "method": "OPTIMAL", "quantize": "NONE", "compare_methods": True},
     "build_palette": {"profile": "CUSTOM", "palette_size": 3, "max_influences": 4, "fit_faces": True, "show_colors": True},
+    "refresh_facts": {},
 }
 
 
@@ -66,7 +67,7 @@ def jobs(vb, obj, scene):
         "verify": lambda: verb_job(vb, obj, scene, "verify"),
         "limit_influences": lambda: verb_job(vb, obj, scene, "limit_influences"),
         "build_palette": lambda: verb_job(vb, obj, scene, "build_palette"),
-        "refresh_facts": lambda: vb.operators.panels.facts_job(obj, scene),
+        "refresh_facts": lambda: verb_job(vb, obj, scene, "refresh_facts"),
     }
 
 
@@ -78,7 +79,7 @@ def result_dict(verb, result):
         return json.loads(json.dumps(getattr(result, "capping", result).report))
     if verb == "build_palette":
         return json.loads(json.dumps(getattr(result, "palette", result).report))
-    return result
+    return getattr(result, "facts", result)
 
 
 VERBS = ["verify", "limit_influences", "build_palette", "refresh_facts"]
