@@ -163,7 +163,7 @@ def main(
                 raise UsageError(refusal)
         # A worker's lines go to its parent (jobs.WorkerChannel), never to the --json the parent writes.
         worker = bool(getattr(args, "worker", False))  # (a command has no --worker)
-        output = JsonLines(None if worker else args.json, inputs)
+        output = JsonLines(None if worker else getattr(args, "json", None), inputs)
     except Exit as done:
         return done.status
     except UsageError as error:
