@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import bake, cli, demo, export, formats, influences, palette, panels, properties, verbs, verify  # noqa: F401
+from . import bake, cli, demo, export, influences, palette, panels, properties, verbs, verify  # noqa: F401
 
 # Order matters: properties before the panels and menus that draw them.
 _modules = (properties, verify, influences, palette, bake, export, verbs, panels, cli)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from . import ExportFormat, ExportTarget
+from .glb import summary  # the summary of the baked frames, GLB's and NPZ's alike
 
 
 def write(target: ExportTarget) -> dict:
@@ -10,12 +11,6 @@ def write(target: ExportTarget) -> dict:
 
     _path, frames, vertices, rest = export.export_npz(target.obj, target.scene, target.filepath, target.overwrite)
     return {"frames": frames, "vertices": vertices, **rest}
-
-
-def summary(obj, report: dict) -> str:
-    from .. import export
-
-    return export.frames_summary(obj, report)
 
 
 FORMAT = ExportFormat(
