@@ -19,6 +19,7 @@ import numpy as np
 
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.palette import subset_colors
+from ..vblend_addon.reports import unstamped
 from . import bridge, files
 from .common import restored_frame
 from .names import CAPPING_HEATMAP, PICTURE_DATABLOCK, SUBSET_ATTRIBUTE, SUBSET_COLOR_ATTRIBUTE
@@ -331,9 +332,6 @@ def demo_export_names() -> list[str]:
     return [os.path.basename(_export_path("", name, fmt)) for name, *_rig in DEMO_RIGS for fmt in DEMO_FORMATS]
 
 
-_ENTRY_ONLY = ("object", "schema", "vblend_version")
-
-
 def _demo_steps(obj, scene, folder: str, run_verb) -> list[dict]:
     """The pipeline on one demo mesh, each verb through the runner (``run_verb``); each step's entry with ``step``."""
     from . import verbs
@@ -348,7 +346,7 @@ def _demo_steps(obj, scene, folder: str, run_verb) -> list[dict]:
         verb = verbs.VERBS[idname]
         entry = run_verb(verb, obj, scene, verbs.operator_values(verb, **given))
         # The report with its step's label in place of the object (the rig's entry names it) and of the stamp.
-        steps.append({"step": label, **{key: value for key, value in entry.items() if key not in _ENTRY_ONLY}})
+        steps.append({"step": label, **{key: value for key, value in unstamped(entry).items() if key != "object"}})
     return steps
 
 

@@ -53,6 +53,8 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from ..names import BAKED_PREFIX, PALETTES_PROPERTY
+
 __all__ = [
     "ExportFormat",
     "ExportTarget",
@@ -131,7 +133,7 @@ class Prerequisite:
     """What a format needs on the mesh: ``present(obj) -> bool``, and the poll's words when it is missing."""
 
     present: Callable[[object], bool]
-    missing: str  # "has no baked frames (vblend_#### shape keys): bake it first"
+    missing: str  # "has no baked frames (<prefix>#### shape keys): bake it first"
     remedy: str  # "bake it first", said for a format after the first's
 
 
@@ -148,14 +150,12 @@ def _stream(obj) -> bool:
 
 
 def _palette(obj) -> bool:
-    from ..names import PALETTES_PROPERTY
-
     return PALETTES_PROPERTY in obj.data
 
 
 # name -> what it checks; a format's ``needs`` names these.
 PREREQUISITES = {
-    "bake": Prerequisite(_baked, "has no baked frames (vblend_#### shape keys): bake it first", "bake it first"),
+    "bake": Prerequisite(_baked, f"has no baked frames ({BAKED_PREFIX}#### shape keys): bake it first", "bake it first"),
     "limit": Prerequisite(_stream, "has no blend stream: run Limit Influences first", "Limit Influences"),
     "palette": Prerequisite(_palette, "has no palettes: run Build Palette first", "Build Palette"),
 }
