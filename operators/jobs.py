@@ -249,6 +249,16 @@ class StepJob:
             self.heartbeat.stop()
         return self.result
 
+    @classmethod
+    def of_result(cls, result, label: str = "") -> StepJob:
+        """A job of one step whose result is ``result``: the plan of a verb that computes nothing long."""
+
+        def steps():
+            return result
+            yield  # (a generator: its one step returns the result)
+
+        return cls(steps(), 1, label=label)
+
     def cancel(self) -> None:
         """Stop and unwind: the scene is as before the job. Nothing happens once it has finished."""
         if not self.finished and not self.cancelled:

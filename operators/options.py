@@ -27,7 +27,7 @@ import dataclasses
 import inspect
 import math
 import re
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
@@ -92,7 +92,8 @@ class Option:
     min, max : the accepted range (int, float); None: unbounded
     unset    : (value, meaning) accepted besides min..max, asking for the value elsewhere
                ((0, "the profile's own")); None: no such value
-    items    : enum items (identifier, name, description)
+    items    : enum items (identifier, name, description), or a function returning them (a registry's,
+               read each time: the export's formats)
     units    : what the number counts ("bone influences per vertex"), for the docs
     flag     : the CLI flag; "" (the default): "--" and the name with dashes; None: not on the command line
     cli_help : the CLI's help where it says more or less than the tooltip
@@ -112,7 +113,7 @@ class Option:
     min: int | float | None = None
     max: int | float | None = None
     unset: tuple[object, str] | None = None
-    items: tuple = ()
+    items: tuple | Callable[[], tuple] = ()
     units: str = ""
     flag: str | None = ""
     cli_help: str | None = None
@@ -128,6 +129,11 @@ class Option:
             raise ValueError(f"option {self.name!r}: kind {self.kind!r} is not one of {KINDS}")
         if self.flag == "":
             object.__setattr__(self, "flag", "--" + self.name.replace("_", "-"))
+
+    @property
+    def enum_items(self) -> tuple:
+        """The enum's items now (``items`` itself, or what its function returns)."""
+        return tuple(self.items()) if callable(self.items) else self.items
 
     def variant(self, **changes) -> Option:
         """The same setting as one verb uses it: its own help, default or flag (the range stays this one's)."""
@@ -150,7 +156,7 @@ class Option:
         # The CLI's help starts in lower case, as argparse's own lines do.
         text = self.cli_help if self.cli_help is not None else self.help[:1].lower() + self.help[1:]
         if self.list_items:
-            text += ": " + "; ".join(f"{item[0]}: {item[2]}" for item in self.items)
+            text += ": " + "; ".join(f"{item[0]}: {item[2]}" for item in self.enum_items)
         return text
 
     @property
@@ -162,7 +168,7 @@ class Option:
         if self.repeat:
             kwargs["action"] = "append"
         if self.kind == "enum":
-            kwargs["choices"] = [item[0] for item in self.items]
+            kwargs["choices"] = [item[0] for item in self.enum_items]
             return kwargs
         kwargs["type"] = self.parse
         kwargs["metavar"] = {"int": "N", "float": "T", "frames": "START:END[:STEP]"}.get(self.kind, "PATH")
@@ -244,7 +250,7 @@ class Option:
                 raise OptionValueError(self, f"must be a finite number{low}{units}, got '{shown}'")
             self._check_range(value, shown)
         elif self.kind == "enum":
-            known = [item[0] for item in self.items]
+            known = [item[0] for item in self.enum_items]
             if value not in known:
                 raise OptionValueError(self, f"{value!r} is not one of {', '.join(known)}")
         elif self.kind == "bool" and not isinstance(value, bool):
@@ -290,7 +296,7 @@ class Option:
             maker = IntProperty if self.kind == "int" else FloatProperty
             return {self.name: maker(**common, default=self.default, **bounds, **self.bpy)}
         if self.kind == "enum":
-            return {self.name: EnumProperty(**common, items=self.items, default=self.default, **self.bpy)}
+            return {self.name: EnumProperty(**common, items=self.enum_items, default=self.default, **self.bpy)}
         if self.kind == "bool":
             return {self.name: BoolProperty(**common, default=bool(self.default), **self.bpy)}
         extra = dict(self.bpy)

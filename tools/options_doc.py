@@ -48,7 +48,7 @@ def _default(option) -> str:
 
 def _range(option) -> str:
     if option.kind == "enum":
-        return ", ".join(f"`{item[0]}`" for item in option.items)
+        return ", ".join(f"`{item[0]}`" for item in option.enum_items)
     if option.kind == "frames":
         return "START:END[:STEP] in Blender's frame limits"
     text = option.range_text
@@ -118,7 +118,7 @@ def _option_schema(option) -> dict:
             "additionalProperties": False,
         }
     if option.kind == "enum":
-        values = [item[0] for item in option.items] + ([None] if nullable else [])
+        values = [item[0] for item in option.enum_items] + ([None] if nullable else [])
         return {"enum": values, "description": description}
     kind = {"int": "integer", "float": "number", "bool": "boolean"}.get(option.kind, "string")
     schema: dict = {"type": [kind, "null"] if nullable else kind, "description": description}
