@@ -14,7 +14,7 @@ CLI's dest), kind, label, help, default, range and units. From it come
 
 The range is checked in one place, `Option.validate`: the CLI's type
 function, and the operators and the engine boundary where bpy's clamping does
-not reach (a Python caller of `plan_capping`).
+not reach (a Python caller of `influences.capping_steps`).
 
 This module sits below the verbs and the UI: the verbs take their shared
 declarations from here and the settings read them, so no verb imports the UI.

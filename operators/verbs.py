@@ -25,6 +25,7 @@ here too (`Command`), so the CLI imports no verb module.
 from __future__ import annotations
 
 import argparse
+import re
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 

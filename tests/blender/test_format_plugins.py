@@ -101,6 +101,8 @@ def test_a_format_from_one_module_exports_from_python(vb, plugin, tube, tmp_path
     export = verbs.VERBS["export_frames"]
     second = tmp_path / "second.vbtxt"
     _plan, report = export.run(obj, bpy.context.scene, verbs.operator_values(export, filepath=str(second), format="VBTXT"))
+    settings = report.pop("settings")  # the export verb's options as given (operators/options.py)
+    assert settings["overwrite"] is False
     assert report == {"output": str(second), "format": "VBTXT", "bytes": second.stat().st_size, "vertices": count}
     assert vb.operators.export._summary(obj, report) == (
         f"Exported 'Tube' to '{second}' (VBTXT, {second.stat().st_size / 1e6:.2f} MB)."

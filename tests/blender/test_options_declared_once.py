@@ -55,7 +55,9 @@ def throwaway(vb, monkeypatch):
 
     def plan(obj, scene, values):
         # The settings echo checks each value by its declaration (a script's namespace skips bpy and argparse).
-        return SimpleNamespace(obj=obj, settings=verbs.settings_echo("throwaway_wobble", values))
+        # A verb's plan is a StepJob whose result is the plan (operators/verbs.py).
+        planned = SimpleNamespace(obj=obj, settings=verbs.settings_echo("throwaway_wobble", values))
+        return vb.operators.jobs.StepJob.of_result(planned)
 
     def apply(plan):
         seen.append(plan.settings)
@@ -66,7 +68,7 @@ def throwaway(vb, monkeypatch):
         bl_label = "Throwaway Wobble"
 
         def execute(self, context):
-            apply(plan(context.active_object, context.scene, self))
+            apply(plan(context.active_object, context.scene, self).run())
             return {"FINISHED"}
 
     verb = verbs.Verb(
@@ -231,10 +233,11 @@ def test_the_ranges_users_see(vb, empty_scene):
 
 
 def test_the_engine_boundary_uses_the_same_check(vb, tube):
-    """A Python caller past bpy's clamping (plan_capping) meets the declaration's check, naming the setting."""
+    """A Python caller past bpy's clamping (capping_steps) meets the declaration's check, naming the setting."""
     obj, _arm = tube
+    steps = vb.operators.influences.capping_steps(obj, bpy.context.scene, 9, "DROP_LOWEST", "NONE", None)
     with pytest.raises(vb.operators.options.OptionValueError, match=r"max_influences\): 9 is outside 1\.\.4"):
-        vb.operators.influences.plan_capping(obj, bpy.context.scene, 9, "DROP_LOWEST", "NONE", None)
+        vb.operators.jobs.run_steps(steps)
 
 
 # --- The report's settings, on the real verbs -------------------------------------------------------
