@@ -12,7 +12,7 @@ random pose on every frame:
 - apply loop, Blender's route: for each frame, ``scene.frame_set(frame)``,
   ``active_shape_key_index = 0`` (the operator deforms the active key), then
   ``object.modifier_apply_as_shapekey(modifier='Armature', keep_modifier=True)``;
-- vblend: ``operators.bake.bake_shape_keys`` over the same frames (reads the
+- vblend: ``operators.verbs.bake.bake_shape_keys`` over the same frames (reads the
   weights, evaluates every frame, writes Basis plus one key per frame with
   playback keyframes).
 
@@ -88,7 +88,7 @@ def apply_loop(bpy, obj, frames: list[int]) -> float:
 def vblend_bake(vb, bpy, obj, frames: list[int]):
     """vblend's route; returns (seconds, BakeResult)."""
     started = time.perf_counter()
-    result = vb.operators.bake.bake_shape_keys(obj, bpy.context.scene, frames)
+    result = vb.operators.verbs.bake.bake_shape_keys(obj, bpy.context.scene, frames)
     return time.perf_counter() - started, result
 
 

@@ -143,7 +143,7 @@ def _tube_geometry(vb, vertex_count: int):
     if vertex_count not in _GEOMETRY_CACHE:
         _GEOMETRY_CACHE.clear()  # keep one size at a time
         rings, sides = tube_shape(vertex_count)
-        _GEOMETRY_CACHE[vertex_count] = vb.operators.demo.tube_arrays(rings, sides, TUBE_LENGTH, TUBE_RADIUS)
+        _GEOMETRY_CACHE[vertex_count] = vb.operators.verbs.demo.tube_arrays(rings, sides, TUBE_LENGTH, TUBE_RADIUS)
     return _GEOMETRY_CACHE[vertex_count]
 
 
@@ -173,7 +173,7 @@ def build_skinned_tube(
         raise ValueError(f"unknown weighting {weighting!r}")
 
     t0 = time.perf_counter()
-    arm = vb.operators.demo.add_chain_armature(name + "Rig", scene, bone_count, TUBE_LENGTH)
+    arm = vb.operators.verbs.demo.add_chain_armature(name + "Rig", scene, bone_count, TUBE_LENGTH)
     for pose_bone in arm.pose.bones:
         pose_bone.rotation_mode = "QUATERNION"
     # The twin needs its own armature data: tagging shared data for the pose

@@ -42,7 +42,7 @@ def _small_blend(folder: Path, env: dict) -> Path:
         "import sys; sys.path.insert(0, sys.argv[1]); import extension, bpy\n"
         "vb = extension.install(linked=True)\n"
         "bpy.ops.wm.read_homefile(use_empty=True)\n"
-        "vb.operators.demo.build_tube_rig(bpy.context.scene)\n"
+        "vb.operators.verbs.demo.build_tube_rig(bpy.context.scene)\n"
         "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2])\n"
         "extension.exit_without_teardown(0)\n"
     )

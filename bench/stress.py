@@ -4,7 +4,7 @@
 
 Not a test: it prints, per stage, the wall time, the process's resident memory
 after the stage and the peak so far (from /proc and getrusage), and writes
-bench/stress.json. The mesh is the demo tube (operators/demo.py) scaled up,
+bench/stress.json. The mesh is the demo tube (operators/verbs/demo.py) scaled up,
 with 6 influences per vertex so that capping has work to do.
 """
 
@@ -70,7 +70,7 @@ def main() -> int:
     built = {}
 
     def build():
-        built["obj"], _arm = vb.operators.demo.build_tube_rig(
+        built["obj"], _arm = vb.operators.verbs.demo.build_tube_rig(
             scene, name="Stress", bone_count=args.bones, max_influences=6, rings=rings, sides=sides,
             length=40.0, frames=(1, args.frames), falloff=0.6,
         )

@@ -1,4 +1,10 @@
-"""Everything that touches bpy: scene reading and writing, operators, panels, CLI.
+"""Everything that touches bpy, in layers (each imports only the ones below it; tests/blender/test_layers.py):
+
+- ``cli/``: the command line;
+- ``ui/``: the scene settings, the panel, its subpanels and menus;
+- ``verbs/``: one module per verb (its operators, plan and apply) and the registry;
+- ``scene/``: reading a rig from the scene, and the refusals;
+- the kit at this level: bridge, files, compat, names, transaction, jobs, common, results.
 
 Each module lists its Blender classes in ``classes`` and may define its own
 ``register``/``unregister`` for anything else (properties, menus, the CLI).
@@ -8,10 +14,12 @@ from __future__ import annotations
 
 import bpy
 
-from . import bake, cli, demo, export, influences, palette, panels, properties, verbs, verify  # noqa: F401
+from . import cli
+from .ui import panels, properties
+from .verbs import bake, export, influences, palette, registry, verify
 
 # Order matters: properties before the panels and menus that draw them.
-_modules = (properties, verify, influences, palette, bake, export, verbs, panels, cli)
+_modules = (properties, verify, influences, palette, bake, export, registry, panels, cli)
 
 _classes = tuple(cls for module in _modules for cls in module.classes)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(_classes)

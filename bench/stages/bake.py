@@ -1,4 +1,4 @@
-"""Bake frames into shape keys: `operators.bake.bake_shape_keys` against
+"""Bake frames into shape keys: `operators.verbs.bake.bake_shape_keys` against
 Blender's ``modifier_apply_as_shapekey(keep_modifier=True)`` frame by frame.
 
 Both routes come from `bake_vs_apply.py` (`vblend_bake`, `apply_loop`,

@@ -29,7 +29,7 @@ BUDGET_S = 0.030
 
 @stage("live_counts", order=37, title="Live weight counts per update vs Blender's own update after a weight change")
 def run(ctx) -> list[Row]:
-    panels = ctx.vb.operators.panels
+    panels = ctx.vb.operators.ui.panels
     handlers = bpy.app.handlers.depsgraph_update_post
     ours = panels._recount_after_depsgraph_update
     registered = ours in handlers

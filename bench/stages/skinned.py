@@ -64,7 +64,7 @@ def _rig_row(ctx, exe, path: Path, folder: Path, repeats: int) -> Row | None:
     meshes = _import(path)
     if not meshes:
         return None
-    export = ctx.vb.operators.export
+    export = ctx.vb.operators.verbs.export
     per_limit = []
     vblend_total = blender_total = 0.0
     for obj in meshes:

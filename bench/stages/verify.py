@@ -1,4 +1,4 @@
-"""Verify throughput: `operators.verify.verify_object` over N frames against
+"""Verify throughput: `operators.verbs.verify.verify_object` over N frames against
 Blender evaluating the same frames alone.
 
 The rig is the kernel stage's 500k-vertex tube with 64 bones (coherent
@@ -42,8 +42,8 @@ def run(ctx) -> list[Row]:
     tube = shared_tube(ctx, VERTICES, BONES, "coherent")
     tube.modifier.use_deform_preserve_volume = False
     frames = _animate(tube, frame_count, ctx.seed)
-    verify_object = ctx.vb.operators.verify.verify_object
-    read_rig = ctx.vb.operators.rig.read_rig
+    verify_object = ctx.vb.operators.verbs.verify.verify_object
+    read_rig = ctx.vb.operators.scene.reading.read_rig
     buffer = np.empty(tube.vertex_count * 3, np.float32)
     reports = []
 

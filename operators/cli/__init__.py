@@ -55,8 +55,9 @@ import time
 
 import bpy
 
-from .. import demo, verbs
 from ..common import command_line_run
+from ..verbs import demo
+from ..verbs import registry as verbs
 from . import jobs
 from .grammar import DEMO, Request, parse, vblend_version
 from .inputs import INPUT_SUFFIXES, blend_file_version, expand_inputs, load_input

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from ...vblend_addon import parallel
 from ...vblend_addon.errors import VBlendError
 from ...vblend_addon.reports import vblend_version
-from .. import verbs
-from ..export import FORMATS
+from ..verbs import registry as verbs
+from ..verbs.export import FORMATS
 from .output import Exit, UsageError
 
 __all__ = ["Request", "parse", "vblend_version", "OUTPUT_PLACEHOLDERS", "SAVE_AS_PLACEHOLDERS", "DEMO"]

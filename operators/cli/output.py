@@ -22,7 +22,8 @@ import sys
 import threading
 from collections.abc import Iterator
 
-from .. import files, verbs
+from .. import files
+from ..verbs import registry as verbs
 
 __all__ = [
     "write_stderr_line",

@@ -21,8 +21,9 @@ import bpy
 
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from ...vblend_addon.reports import stamped_report
-from .. import files, verbs
-from ..rig import drivers_not_run
+from .. import files
+from ..scene.reading import drivers_not_run
+from ..verbs import registry as verbs
 from . import inputs
 from .grammar import Request, output_format, vblend_version
 from .output import Interrupted, raise_if_interrupted, same_file, say
@@ -154,7 +155,7 @@ def _clips(values: argparse.Namespace, format: str, filled: str, obj) -> list[tu
     OutputPathError when several files would result and the template has no {clip} (the grammar allows
     {clip} only with --clip-frames and a GLB output).
     """
-    from ..export import glb_clips  # (operators/export.py imports nothing of the CLI)
+    from ..verbs.export import glb_clips  # (operators/verbs/export.py imports nothing of the CLI)
 
     clip_frames = getattr(values, "clip_frames", 0)
     if not clip_frames or format != "GLB":

@@ -30,14 +30,14 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
-from ..vblend_addon.bbone import BBoneRig, bbone_pose, curved_mapping
-from ..vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose, in_mesh_space
-from ..vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
-from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.influences import MAX_WEIGHT, Influences, influences_from_entries, influences_from_group_weights
-from . import bridge, compat
-from .common import action_frame_range, frame_range, restored_frame
-from .names import is_baked_key_name
+from ...vblend_addon.bbone import BBoneRig, bbone_pose, curved_mapping
+from ...vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPose, in_mesh_space
+from ...vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
+from ...vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
+from ...vblend_addon.influences import MAX_WEIGHT, Influences, influences_from_entries, influences_from_group_weights
+from .. import bridge, compat
+from ..common import action_frame_range, frame_range, restored_frame
+from ..names import is_baked_key_name
 
 __all__ = [
     "MeshRig",

@@ -40,17 +40,19 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..vblend_addon.errors import VBlendError
-from ..vblend_addon.facts import subsets_per_profile, weight_facts, weight_facts_from_entries
-from ..vblend_addon.profiles import CUSTOM_ID
-from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bake, bridge, verbs, verify
-from .common import in_command_line_run
-from .jobs import ModalJobOperator, Offload, StepJob, run_steps
-from .names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE
-from .polls import mesh_poll
-from .rig import deforming_armatures, require_finite_positions, require_mesh
-from .verbs import operator_available
+from ...vblend_addon.errors import VBlendError
+from ...vblend_addon.facts import subsets_per_profile, weight_facts, weight_facts_from_entries
+from ...vblend_addon.profiles import CUSTOM_ID
+from ...vblend_addon.provenance import fingerprint_from_rows
+from .. import bridge
+from ..common import in_command_line_run
+from ..jobs import ModalJobOperator, Offload, StepJob, run_steps
+from ..names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE
+from ..scene.polls import mesh_poll
+from ..scene.reading import deforming_armatures, require_finite_positions, require_mesh
+from ..verbs import bake, verify
+from ..verbs import registry as verbs
+from ..verbs.registry import operator_available
 
 __all__ = [
     "MeshFacts",

@@ -10,9 +10,9 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty
 
-from ..vblend_addon.profiles import MAX_INDEXED_PALETTE, list_profiles
-from ..vblend_addon.verification import DEFAULT_TOLERANCE
-from .common import FrameRangeProperties
+from ...vblend_addon.profiles import MAX_INDEXED_PALETTE, list_profiles
+from ...vblend_addon.verification import DEFAULT_TOLERANCE
+from ..common import FrameRangeProperties
 
 __all__ = [
     "VBLEND_PG_settings",

@@ -68,14 +68,14 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty
 
-from ..vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
-from ..vblend_addon.parallel import Background, blas_threads
-from ..vblend_addon.provenance import fingerprint_from_rows
-from ..vblend_addon.skinning import FRAME_BLOCK
-from . import bridge, compat, verbs
-from .common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
-from .jobs import Heartbeat, ModalJobOperator, StepJob
-from .names import (
+from ...vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
+from ...vblend_addon.parallel import Background, blas_threads
+from ...vblend_addon.provenance import fingerprint_from_rows
+from ...vblend_addon.skinning import FRAME_BLOCK
+from .. import bridge, compat
+from ..common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
+from ..jobs import Heartbeat, ModalJobOperator, StepJob
+from ..names import (
     BAKED_ARMATURES_PROPERTY,
     BAKED_BASIS_PROPERTY,
     BAKED_BONES_PROPERTY,
@@ -89,8 +89,8 @@ from .names import (
     baked_frame,
     baked_key_name,
 )
-from .polls import mesh_poll
-from .rig import (
+from ..scene.polls import mesh_poll
+from ..scene.reading import (
     MeshRig,
     armatures_in_rest_position,
     deform_group_names,
@@ -104,7 +104,8 @@ from .rig import (
     resolve_frames,
     rest_matrices,
 )
-from .transaction import Transaction
+from ..transaction import Transaction
+from . import registry as verbs
 
 __all__ = [
     "BakeRecord",

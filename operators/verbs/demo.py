@@ -17,12 +17,12 @@ import os
 import bpy
 import numpy as np
 
-from ..vblend_addon.errors import InvalidRigError, OutputPathError
-from ..vblend_addon.palette import subset_colors
-from . import bridge, files
-from .common import restored_frame
-from .names import CAPPING_HEATMAP, PICTURE_DATABLOCK, SUBSET_ATTRIBUTE, SUBSET_COLOR_ATTRIBUTE
-from .rig import require_mesh, resolve_frames
+from ...vblend_addon.errors import InvalidRigError, OutputPathError
+from ...vblend_addon.palette import subset_colors
+from .. import bridge, files
+from ..common import restored_frame
+from ..names import CAPPING_HEATMAP, PICTURE_DATABLOCK, SUBSET_ATTRIBUTE, SUBSET_COLOR_ATTRIBUTE
+from ..scene.reading import require_mesh, resolve_frames
 
 __all__ = ["build_tube_rig", "tube_arrays", "chain_weights", "add_chain_armature", "render_pictures", "picture_paths"]
 
@@ -318,7 +318,7 @@ def demo_export_names() -> list[str]:
 
 def _demo_steps(obj, scene, folder: str, say) -> list[dict]:
     """The pipeline on one demo mesh through the verbs' plan/apply; each step's report with ``step`` and ``passed``."""
-    from . import verbs
+    from . import registry as verbs
 
     steps = []
 
@@ -376,8 +376,8 @@ def demo_lines(folder: str, say, pictures: str | None = None) -> list[dict]:
     pictures : a folder for each mesh's pictures (`render_pictures`), or None
                (no pictures; the paths are then None)
     """
-    from ..vblend_addon.errors import VBlendError
-    from .rig import deformed_meshes
+    from ...vblend_addon.errors import VBlendError
+    from ..scene.reading import deformed_meshes
 
     results = []
     for name, bones, influences, falloff in DEMO_RIGS:

@@ -30,20 +30,12 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, require_max_targets, weighted_at_once
-from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
-from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
-from ..vblend_addon.frames import BakedFrames, save_frames
-from . import bridge, compat, export_skinned, files, verbs
-from .bake import (
-    BakeRecord,
-    baked_keys,
-    basis_fingerprint,
-    frame_bones_digest,
-    stored_record,
-    weights_fingerprint,
-)
-from .common import (
+from ...vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, require_max_targets, weighted_at_once
+from ...vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
+from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
+from ...vblend_addon.frames import BakedFrames, save_frames
+from .. import bridge, compat, files
+from ..common import (
     guarded,
     require_no_time_remapping,
     restored_frame,
@@ -51,9 +43,8 @@ from .common import (
     traceback_error_line,
     ui_message,
 )
-from .export_skinned import has_stream
-from .jobs import beating_while
-from .names import (
+from ..jobs import beating_while
+from ..names import (
     BAKED_PREFIX,
     BAKED_REST_ATTRIBUTE,
     BAKED_VERTICES_PROPERTY,
@@ -66,9 +57,8 @@ from .names import (
     STREAM_WEIGHTS,
     SUBSET_ATTRIBUTE,
 )
-from .polls import poll_with_message, refusal
-from .properties import QUANTIZE
-from .rig import (
+from ..scene.polls import poll_with_message, refusal
+from ..scene.reading import (
     deforming_armatures,
     mesh_space_bone_matrices,
     require_armatures_present,
@@ -76,6 +66,18 @@ from .rig import (
     rest_matrices,
     topology_modifiers_after_armature,
 )
+from ..ui.properties import QUANTIZE
+from . import export_skinned
+from . import registry as verbs
+from .bake import (
+    BakeRecord,
+    baked_keys,
+    basis_fingerprint,
+    frame_bones_digest,
+    stored_record,
+    weights_fingerprint,
+)
+from .export_skinned import has_stream
 
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
 

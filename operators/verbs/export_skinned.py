@@ -39,9 +39,9 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..vblend_addon.capping import QUANTIZE_LEVELS, unpack_d3dcolor_indices
-from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
-from ..vblend_addon.gltf_skin import (
+from ...vblend_addon.capping import QUANTIZE_LEVELS, unpack_d3dcolor_indices
+from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
+from ...vblend_addon.gltf_skin import (
     MAX_VERTEX_ID,
     SUBSET_ATTRIBUTE,
     VERTEX_ATTRIBUTE,
@@ -52,13 +52,13 @@ from ..vblend_addon.gltf_skin import (
     split_draw_calls,
     write_glb,
 )
-from ..vblend_addon.influences import Influences, sort_slots
-from ..vblend_addon.metrics import bounding_diagonal, finite_or_none, relative_error
-from ..vblend_addon.palette import FittingErrorMeter, partition_palette
-from ..vblend_addon.provenance import fingerprint_from_rows
-from . import bridge, compat, files
-from .common import require_no_time_remapping, restored_frame, stderr_kept_on_success
-from .names import (
+from ...vblend_addon.influences import Influences, sort_slots
+from ...vblend_addon.metrics import bounding_diagonal, finite_or_none, relative_error
+from ...vblend_addon.palette import FittingErrorMeter, partition_palette
+from ...vblend_addon.provenance import fingerprint_from_rows
+from .. import bridge, compat, files
+from ..common import require_no_time_remapping, restored_frame, stderr_kept_on_success
+from ..names import (
     PALETTE_FIT_FACES_PROPERTY,
     PALETTE_SIZE_PROPERTY,
     PALETTE_SOURCE_PROPERTY,
@@ -71,8 +71,15 @@ from .names import (
     TEMP_PREFIX,
     is_baked_key_name,
 )
-from .names import SUBSET_ATTRIBUTE as PALETTE_SUBSET_ATTRIBUTE
-from .rig import MeshRig, action_frames, deform_group_names, read_rig, require_mesh, require_one_weighted_armature
+from ..names import SUBSET_ATTRIBUTE as PALETTE_SUBSET_ATTRIBUTE
+from ..scene.reading import (
+    MeshRig,
+    action_frames,
+    deform_group_names,
+    read_rig,
+    require_mesh,
+    require_one_weighted_armature,
+)
 
 __all__ = ["SKINNED", "TOLERANCE", "export_skinned", "has_stream", "summary"]
 

@@ -33,14 +33,14 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
-from ..vblend_addon.capping import CappedInfluences, cap_influences, pack_d3dcolor_indices, sample_bone_rotations
-from ..vblend_addon.deform_stack import in_mesh_space
-from ..vblend_addon.errors import InvalidRigError
-from ..vblend_addon.influences import Influences, influences_from_dense
-from ..vblend_addon.metrics import bounding_diagonal, error_within_tolerance
-from ..vblend_addon.provenance import fingerprint_from_influences
-from . import bridge, compat, verbs
-from .common import (
+from ...vblend_addon.capping import CappedInfluences, cap_influences, pack_d3dcolor_indices, sample_bone_rotations
+from ...vblend_addon.deform_stack import in_mesh_space
+from ...vblend_addon.errors import InvalidRigError
+from ...vblend_addon.influences import Influences, influences_from_dense
+from ...vblend_addon.metrics import bounding_diagonal, error_within_tolerance
+from ...vblend_addon.provenance import fingerprint_from_influences
+from .. import bridge, compat
+from ..common import (
     FrameRangeProperties,
     frame_range,
     guarded,
@@ -52,8 +52,8 @@ from .common import (
     uses_action_range,
     write_json_report,
 )
-from .jobs import ModalJobOperator, Offload, StepJob, run_steps
-from .names import (
+from ..jobs import ModalJobOperator, Offload, StepJob, run_steps
+from ..names import (
     BACKUP_EDITED,
     BACKUP_GROUP_ATTR,
     BACKUP_GROUPS,
@@ -68,11 +68,10 @@ from .names import (
     STREAM_WEIGHTS,
     is_baked_key_name,
 )
-from .names import CAPPING_HEATMAP as HEATMAP
-from .names import LIMIT_PROPERTIES as _PROPERTIES
-from .polls import mesh_poll, poll_with_message, refusal
-from .properties import MAX_INFLUENCES, METHOD, QUANTIZE
-from .rig import (
+from ..names import CAPPING_HEATMAP as HEATMAP
+from ..names import LIMIT_PROPERTIES as _PROPERTIES
+from ..scene.polls import mesh_poll, poll_with_message, refusal
+from ..scene.reading import (
     action_frames,
     deforming_armatures,
     envelope_weights,
@@ -83,8 +82,10 @@ from .rig import (
     require_one_weighted_armature,
     selection_report,
 )
+from ..transaction import Transaction
+from ..ui.properties import MAX_INFLUENCES, METHOD, QUANTIZE
+from . import registry as verbs
 from .selection import select_found, select_vertices
-from .transaction import Transaction
 
 __all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 

@@ -35,10 +35,10 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
-from ..vblend_addon.errors import InvalidRigError, PaletteFitError
-from ..vblend_addon.influences import Influences, sort_slots
-from ..vblend_addon.metrics import bounding_diagonal
-from ..vblend_addon.palette import (
+from ...vblend_addon.errors import InvalidRigError, PaletteFitError
+from ...vblend_addon.influences import Influences, sort_slots
+from ...vblend_addon.metrics import bounding_diagonal
+from ...vblend_addon.palette import (
     FittingError,
     FittingErrorMeter,
     PalettePartition,
@@ -48,33 +48,32 @@ from ..vblend_addon.palette import (
     require_drawn_influences_fit,
     subset_colors,
 )
-from ..vblend_addon.profiles import (
+from ...vblend_addon.profiles import (
     CUSTOM_ID,
     HardwareProfile,
     effective_palette_size,
     resolve_profile,
 )
-from ..vblend_addon.provenance import fingerprint_from_influences
-from . import bridge, compat, verbs
-from .common import (
+from ...vblend_addon.provenance import fingerprint_from_influences
+from .. import bridge, compat
+from ..common import (
     guarded,
     require_free_attribute_names,
     restored_frame,
     show_color_attribute,
     write_json_report,
 )
-from .jobs import ModalJobOperator, Offload, StepJob, run_steps
-from .names import PALETTE_FIT_FACES_PROPERTY as FIT_FACES_PROPERTY
-from .names import PALETTE_INFLUENCES_PROPERTY as INFLUENCES_PROPERTY
-from .names import PALETTE_PROFILE_PROPERTY as PROFILE_PROPERTY
-from .names import PALETTE_PROPERTIES as _PROPERTIES
-from .names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
-from .names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
-from .names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
-from .names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
-from .polls import mesh_poll
-from .properties import FIT_FACES, PROFILE
-from .rig import (
+from ..jobs import ModalJobOperator, Offload, StepJob, run_steps
+from ..names import PALETTE_FIT_FACES_PROPERTY as FIT_FACES_PROPERTY
+from ..names import PALETTE_INFLUENCES_PROPERTY as INFLUENCES_PROPERTY
+from ..names import PALETTE_PROFILE_PROPERTY as PROFILE_PROPERTY
+from ..names import PALETTE_PROPERTIES as _PROPERTIES
+from ..names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
+from ..names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
+from ..names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
+from ..names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
+from ..scene.polls import mesh_poll
+from ..scene.reading import (
     MeshRig,
     other_users,
     read_rig,
@@ -85,8 +84,10 @@ from .rig import (
     resolve_frames,
     selection_report,
 )
+from ..transaction import Transaction, set_active_names
+from ..ui.properties import FIT_FACES, PROFILE
+from . import registry as verbs
 from .selection import select_faces, select_found
-from .transaction import Transaction, set_active_names
 
 __all__ = [
     "PalettePlan",

@@ -17,8 +17,8 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
-from . import bridge
-from .rig import require_editable
+from .. import bridge
+from ..scene.reading import require_editable
 
 __all__ = ["select_vertices", "select_faces", "select_found"]
 

@@ -8,11 +8,11 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 
-from ..vblend_addon.errors import InvalidRigError
-from ..vblend_addon.metrics import bounding_diagonal
-from ..vblend_addon.parallel import Background, blas_threads
-from ..vblend_addon.skinning import FRAME_BLOCK
-from ..vblend_addon.verification import (
+from ...vblend_addon.errors import InvalidRigError
+from ...vblend_addon.metrics import bounding_diagonal
+from ...vblend_addon.parallel import Background, blas_threads
+from ...vblend_addon.skinning import FRAME_BLOCK
+from ...vblend_addon.verification import (
     DEFAULT_TOLERANCE,
     VerifyReport,
     build_report,
@@ -20,8 +20,8 @@ from ..vblend_addon.verification import (
     frame_error,
     require_tolerance,
 )
-from . import bridge, compat, verbs
-from .common import (
+from .. import bridge, compat
+from ..common import (
     FrameRangeProperties,
     heat_colors,
     require_free_attribute_names,
@@ -31,12 +31,20 @@ from .common import (
     viewport_disabled,
     write_json_report,
 )
-from .jobs import ModalJobOperator, StepJob, run_steps
-from .names import VERIFY_HEATMAP
-from .polls import mesh_poll
-from .properties import TOLERANCE
-from .rig import armatures_in_rest_position, other_users, read_rig, require_editable, require_mesh, resolve_frames
-from .transaction import Transaction
+from ..jobs import ModalJobOperator, StepJob, run_steps
+from ..names import VERIFY_HEATMAP
+from ..scene.polls import mesh_poll
+from ..scene.reading import (
+    armatures_in_rest_position,
+    other_users,
+    read_rig,
+    require_editable,
+    require_mesh,
+    resolve_frames,
+)
+from ..transaction import Transaction
+from ..ui.properties import TOLERANCE
+from . import registry as verbs
 
 __all__ = ["verify_object", "verify_steps", "plan_verify", "plan_verify_job", "apply_verify", "VerifyPlan", "VBLEND_OT_verify"]
 

@@ -52,7 +52,7 @@ def tube(vb, empty_scene, request):
     A test module changes the rig with ``TUBE_RIG = {"bone_count": ..., "max_influences": ..., ...}``.
     """
     options = getattr(request.module, "TUBE_RIG", {"bone_count": 3, "max_influences": 2})
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, **options)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, **options)
     bpy.context.view_layer.objects.active = obj
     return obj, arm
 

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def build(vb, scene, **options):
-    return vb.operators.demo.build_tube_rig(scene, **options)
+    return vb.operators.verbs.demo.build_tube_rig(scene, **options)
 
 
 TUBE_RIG = {"bone_count": 3, "max_influences": 2}
@@ -174,7 +174,7 @@ def test_more_than_256_bones(vb, empty_scene, tmp_path):
     # Each read of 257 groups costs seconds (one Geometry Nodes pass per group), so few reads here.
     obj, arm = build(vb, empty_scene, bone_count=257, max_influences=3, rings=258, sides=3, length=25.7, falloff=0.6)
     make_active(obj)
-    influences = vb.operators.influences
+    influences = vb.operators.verbs.influences
     plan = influences.plan_capping(obj, empty_scene, 2, "DROP_LOWEST", "NONE", [1, 24])
     assert len(plan.bone_names) == 257
     # The 8-bit packed stream cannot index 257 bones: skipped with a warning, everything else written.
@@ -244,14 +244,14 @@ def test_several_armatures_are_one_refusal_of_one_type(vb, two_armatures, empty_
     obj, _, _ = two_armatures
     errors = vb.vblend_addon.errors
     with pytest.raises(errors.UnsupportedFeatureError, match="vblend can cap influences for exactly one skeleton"):
-        vb.operators.influences.plan_capping(obj, empty_scene, 1, "OPTIMAL", "NONE", None)
+        vb.operators.verbs.influences.plan_capping(obj, empty_scene, 1, "OPTIMAL", "NONE", None)
     with pytest.raises(errors.UnsupportedFeatureError, match="a palette indexes one skeleton"):
-        vb.operators.palette.plan_palette(obj, empty_scene, vb.vblend_addon.profiles.PROFILES[0])
+        vb.operators.verbs.palette.plan_palette(obj, empty_scene, vb.vblend_addon.profiles.PROFILES[0])
 
 
 def test_deforming_armatures_in_stack_order_with_or_without_disabled_modifiers(vb, two_armatures, empty_scene):
     obj, arm, second = two_armatures
-    rig = vb.operators.rig
+    rig = vb.operators.scene.reading
     obj.parent_type = "ARMATURE"
     empty = obj.modifiers.new("NoObject", "ARMATURE")
     second.show_viewport = False
@@ -686,7 +686,7 @@ def test_palette_fault_at_the_last_step_changes_nothing(vb, tube, tmp_path, monk
         "FINISHED"
     }
     before = state(vb, obj)
-    module = vb.operators.palette if step == "set_active_names" else vb.operators.bridge
+    module = vb.operators.verbs.palette if step == "set_active_names" else vb.operators.bridge
     # write_attribute: its second call is the colours, the last attribute written.
     _fail_once(monkeypatch, module, step, 1 if step == "set_active_names" else 2)
     report = tmp_path / "palette.json"
@@ -732,6 +732,11 @@ def test_extension_source_imports_no_network_module():
     assert len(_extension_sources()) > 10
 
 
+def _operator_modules() -> list[Path]:
+    """The modules under operators/ in every layer folder, the command line (operators/cli/) aside."""
+    return sorted(p for p in (REPO / "operators").rglob("*.py") if "cli" not in p.relative_to(REPO / "operators").parts)
+
+
 def _docstrings(tree) -> set[int]:
     kinds = (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)
     return {
@@ -746,7 +751,7 @@ def test_names_written_on_meshes_are_spelled_only_in_names_py():
     """operators/names.py owns every name vblend writes on a mesh or object (attributes, properties, keys)."""
     written = re.compile(r"(^|[^-\w])\.?vblend_|^Basis$")
     offenders = []
-    for path in sorted((REPO / "operators").glob("*.py")):
+    for path in _operator_modules():
         if path.name == "names.py":
             continue
         tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
@@ -765,7 +770,7 @@ def test_names_written_on_meshes_are_spelled_only_in_names_py():
 def test_one_transaction_mechanism_and_public_selection():
     """operators/transaction.py alone puts back what a failed write changed; only compat.py names the selection layers."""
     rollbacks, internal = [], []
-    for path in sorted((REPO / "operators").glob("*.py")):
+    for path in _operator_modules():
         tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
         for node in ast.walk(tree):
             if isinstance(node, ast.ClassDef) and path.name != "transaction.py":
@@ -782,10 +787,10 @@ def test_one_transaction_mechanism_and_public_selection():
 
 
 def test_bone_matrices_are_read_in_rig_py_alone():
-    """The Limit pose set, Fit Faces' error and the NPZ export take their bone matrices from rig.py's one helper."""
+    """The Limit pose set, Fit Faces' error and the NPZ export take their bone matrices from scene/reading.py's one helper."""
     readers = []
-    for path in sorted((REPO / "operators").glob("*.py")):
-        if path.name in ("rig.py", "bridge.py"):
+    for path in _operator_modules():
+        if path.relative_to(REPO).as_posix() in ("operators/scene/reading.py", "operators/bridge.py"):
             continue
         text = path.read_text(encoding="utf-8")
         readers += [f"{path.name}: {what}" for what in ("read_matrices(", "postmat @", "pose.deform_matrices") if what in text]

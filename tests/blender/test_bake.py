@@ -143,7 +143,7 @@ def blender_frames(vb, obj, frames) -> dict[int, np.ndarray]:
 
 
 def assert_keys_match(vb, obj, reference: dict[int, np.ndarray]) -> None:
-    bake = vb.operators.bake
+    bake = vb.operators.verbs.bake
     keys = bake.baked_keys(obj)
     assert [f for f, _ in keys] == sorted(reference)
     diagonal = diagonal_of(vb.operators.bridge.read_positions(obj.data))
@@ -305,10 +305,10 @@ def test_a_users_key_named_like_a_baked_frame_is_never_replaced(vb, tube, when):
     obj, _arm = tube
     if when != "before_any_bake":
         assert bake(obj, frame_start=1, frame_end=4) == {"FINISHED"}
-        assert vb.operators.bake.baked_keys(obj)
+        assert vb.operators.verbs.bake.baked_keys(obj)
     if when == "in_a_file_baked_before_the_record":
         del obj.data.shape_keys["vblend_baked_keys"]  # its keys count as baked: their values are keyed
-        assert [f for f, _kb in vb.operators.bake.baked_keys(obj)] == [1, 2, 3, 4]
+        assert [f for f, _kb in vb.operators.verbs.bake.baked_keys(obj)] == [1, 2, 3, 4]
     if obj.data.shape_keys is None:
         obj.shape_key_add(name="Basis", from_mix=False)
     own = obj.shape_key_add(name="vblend_0003" if when == "before_any_bake" else "vblend_0030", from_mix=False)
@@ -322,7 +322,7 @@ def test_a_users_key_named_like_a_baked_frame_is_never_replaced(vb, tube, when):
         "vblend's last bake wrote (1 such key): a bake replaces only its own keys, so rename or delete it before baking."
     )
     assert data_snapshot(obj) == before
-    assert own.name not in [kb.name for _f, kb in vb.operators.bake.baked_keys(obj)]  # nor is it exported as a frame
+    assert own.name not in [kb.name for _f, kb in vb.operators.verbs.bake.baked_keys(obj)]  # nor is it exported as a frame
     own.name = "Mine"
     assert bake(obj, frame_start=1, frame_end=4) == {"FINISHED"}
     assert obj.data.shape_keys.key_blocks["Mine"].data[0].co.z == moved
@@ -342,7 +342,7 @@ def test_a_damaged_record_of_the_baked_keys_is_refused_by_name(vb, tube, damage)
     )
     assert data_snapshot(obj) == before
     # Read elsewhere (the panel, export), a damaged record falls back on the keyed values: the 4 keys.
-    assert [f for f, _kb in vb.operators.bake.baked_keys(obj)] == [1, 2, 3, 4]
+    assert [f for f, _kb in vb.operators.verbs.bake.baked_keys(obj)] == [1, 2, 3, 4]
 
 
 def test_rebake_is_idempotent(vb, tube):
@@ -383,7 +383,7 @@ def test_write_fault_changes_nothing(vb, tube, monkeypatch, function, scenario, 
     bridge = vb.operators.bridge
     monkeypatch.setattr(bridge, function, _failing_after(getattr(bridge, function), 5))
     with pytest.raises(Fault):
-        vb.operators.bake.bake_shape_keys(
+        vb.operators.verbs.bake.bake_shape_keys(
             obj, bpy.context.scene, list(range(1, 25)), disable_modifier=True, chunk=chunk
         )
     assert data_snapshot(obj) == before
@@ -432,7 +432,7 @@ def test_evaluate_fault_restores_frame_mutes_and_modifiers(vb, tube, monkeypatch
     assert bake(obj, frame_start=1, frame_end=6) == {"FINISHED"}
     bpy.context.scene.frame_set(9)
     before = data_snapshot(obj)
-    bake_module = vb.operators.bake
+    bake_module = vb.operators.verbs.bake
     original = bake_module._frame_inputs
 
     def failing(rig, rest):
@@ -471,7 +471,7 @@ def test_cancel_rolls_back_bit_for_bit(vb, tube, scenario, steps):
     obj, _arm = tube
     _cancel_scenario(vb, obj, scenario)
     before, before_scene = data_snapshot(obj), snapshot(vb, obj)
-    job = vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True, chunk=4)
+    job = vb.operators.verbs.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True, chunk=4)
     assert job.total == 2 * len(FRAMES)
     for _ in range(steps):
         assert not job.step()
@@ -489,19 +489,19 @@ def test_cancel_rolls_back_bit_for_bit(vb, tube, scenario, steps):
         job.step()
     assert data_snapshot(obj) == before
     # The same bake run to the end afterwards still works (Blender's reference without the earlier bake).
-    earlier = [block for _frame, block in vb.operators.bake.baked_keys(obj)]
+    earlier = [block for _frame, block in vb.operators.verbs.bake.baked_keys(obj)]
     for block in earlier:
         block.mute = True
     reference = blender_frames(vb, obj, FRAMES)
     for block in earlier:
         block.mute = False
-    vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, chunk=4).run()
+    vb.operators.verbs.bake.BakeJob(obj, bpy.context.scene, FRAMES, chunk=4).run()
     assert_keys_match(vb, obj, reference)
 
 
 def test_cancel_after_commit_changes_nothing(vb, tube):
     obj, _arm = tube
-    job = vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, chunk=5)
+    job = vb.operators.verbs.bake.BakeJob(obj, bpy.context.scene, FRAMES, chunk=5)
     result = job.run()
     assert job.finished and job.done == job.total and result.frames == tuple(FRAMES)
     after = data_snapshot(obj)
@@ -515,7 +515,7 @@ def test_chunked_bake_equals_one_chunk(vb, tube, user_keys):
     if user_keys:
         add_user_keys(obj)
     reference = blender_frames(vb, obj, range(1, 25))
-    bake_module = vb.operators.bake
+    bake_module = vb.operators.verbs.bake
     bake_module.bake_shape_keys(obj, bpy.context.scene, list(range(1, 25)))
     assert_keys_match(vb, obj, reference)
     whole, whole_points = data_snapshot(obj), key_points(obj)
@@ -549,7 +549,7 @@ def without_key_points(snapshot: dict) -> dict:
 
 
 def test_chunk_size_follows_memory(vb):
-    chunk_frames = vb.operators.bake.chunk_frames
+    chunk_frames = vb.operators.verbs.bake.chunk_frames
     assert chunk_frames(1_000, 50) == 50
     assert chunk_frames(2_000_000, 100) == 22  # 512 MB of (V, 3) float32 frames
     assert chunk_frames(500_000, 50) == 50
@@ -568,15 +568,15 @@ def test_invoke_without_a_window_runs_synchronously(vb, tube):
 
 
 def test_non_finite_deformation_is_refused_naming_the_frame(vb, empty_scene):
-    obj, _ = vb.operators.demo.build_tube_rig(empty_scene)
+    obj, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene)
     positions = np.zeros((3, len(obj.data.vertices), 3), np.float32)
-    vb.operators.bake._require_finite(obj, [4, 5, 6], positions)  # finite: silent
+    vb.operators.verbs.bake._require_finite(obj, [4, 5, 6], positions)  # finite: silent
     positions[1, 7, 2] = np.nan
     with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="deformation at frame 5 is not finite"):
-        vb.operators.bake._require_finite(obj, [4, 5, 6], positions)
+        vb.operators.verbs.bake._require_finite(obj, [4, 5, 6], positions)
     positions[1, 7, 2] = 3e38  # finite values whose sum overflows still pass
     positions[2] = 3e38
-    vb.operators.bake._require_finite(obj, [4, 5, 6], positions)
+    vb.operators.verbs.bake._require_finite(obj, [4, 5, 6], positions)
 
 
 def _give_key_an_action(obj, with_slot_and_strip: bool):
@@ -604,7 +604,7 @@ def test_bake_into_a_users_empty_action(vb, tube, monkeypatch, with_slot_and_str
     with monkeypatch.context() as patch:
         patch.setattr(bridge, "write_keyframes", _failing_after(bridge.write_keyframes, 2))
         with pytest.raises(Fault):
-            vb.operators.bake.bake_shape_keys(obj, bpy.context.scene, list(range(1, 6)))
+            vb.operators.verbs.bake.bake_shape_keys(obj, bpy.context.scene, list(range(1, 6)))
     assert data_snapshot(obj) == before
     assert bake(obj, frame_start=1, frame_end=5) == {"FINISHED"}
     anim = obj.data.shape_keys.animation_data

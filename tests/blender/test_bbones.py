@@ -44,7 +44,7 @@ def make_bbones(arm, settings=SETTINGS, frames=(1, 12, 24)):
 
 @pytest.fixture
 def bbone_tube(vb, empty_scene):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
     make_bbones(arm)
     return obj, arm
 
@@ -60,7 +60,7 @@ def test_bbones_match_blender_on_every_frame(bbone_tube, tmp_path, preserve_volu
 
 @pytest.mark.parametrize("segments", [4, 5, 7, 8])
 def test_segment_counts(vb, empty_scene, tmp_path, segments):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
     settings = {name: dict(s, segments=segments) for name, s in SETTINGS.items()}
     make_bbones(arm, settings)
     assert_passes(run_verify(obj, tmp_path, use_action_range=False, frame_start=1, frame_end=24, frame_step=3))
@@ -71,7 +71,7 @@ def test_treating_bbones_as_plain_bones_would_fail(vb, bbone_tube, tmp_path):
     obj, arm = bbone_tube
     scene = bpy.context.scene
     scene.frame_set(12)
-    with vb.operators.rig.read_rig(obj, scene) as rig:
+    with vb.operators.scene.reading.read_rig(obj, scene) as rig:
         depsgraph = bpy.context.evaluated_depsgraph_get()
         ours = rig.evaluate(depsgraph)
         poses = [vb.vblend_addon.deform_stack.ModifierPose(p.deform_matrices, p.postmat, p.rest_matrices) for p in rig.poses(depsgraph)]
@@ -198,7 +198,7 @@ def test_curved_segment_index_matches_blender(vb, bbone_tube):
     arm.data.update_tag()
     scene = bpy.context.scene
     scene.frame_set(12)
-    with vb.operators.rig.read_rig(obj, scene) as rig:
+    with vb.operators.scene.reading.read_rig(obj, scene) as rig:
         rig_bbones = rig.stack.modifiers[0].bbones
         names = [rig.stack.modifiers[0].bone_names[b] for b in rig_bbones.bones]
     assert rig_bbones.curved is not None and rig_bbones.curved.is_curved.all()
@@ -229,7 +229,7 @@ def test_curved_segment_index_matches_blender(vb, bbone_tube):
 @pytest.mark.parametrize("preserve_volume", [False, True], ids=["linear", "preserve_volume"])
 @pytest.mark.parametrize("segments", [2, 4, 7, 16])
 def test_curved_bbones_match_blender_on_every_frame(vb, empty_scene, tmp_path, segments, preserve_volume):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
     make_bbones(arm, {name: dict(s, segments=segments) for name, s in SETTINGS.items()})
     curve_mapping(arm, ["Bone.000", "Bone.001"])  # Bone.002 stays Straight: both in one rig
     arm.data.bones["Bone.001"].bbone_curveinx = 0.4

@@ -61,7 +61,7 @@ def reopen(path: Path):
 
 
 def max_influences_in(vb, obj) -> int:
-    return vb.operators.panels.compute_facts(obj, bpy.context.scene).max_influences
+    return vb.operators.ui.panels.compute_facts(obj, bpy.context.scene).max_influences
 
 
 def require_operator(cli, verb, tmp_path, capsys, *argv):
@@ -101,13 +101,13 @@ def test_verify_runs_on_the_open_file_like_blender_b(cli, rigs_dir, tmp_path):
 
 
 def test_verify_over_tolerance_exits_1_and_worst_code_wins(vb, cli, rigs_dir, tmp_path, monkeypatch):
-    real = vb.operators.verify.verify_steps
+    real = vb.operators.verbs.verify.verify_steps
 
     def strict(*args, **kwargs):
         report = yield from real(*args, **kwargs)
         return dataclasses.replace(report, allowed_error=0.0)
 
-    monkeypatch.setattr(vb.operators.verify, "verify_steps", strict)
+    monkeypatch.setattr(vb.operators.verbs.verify, "verify_steps", strict)
     code, lines = run(cli, tmp_path, "verify", str(rigs_dir / SIMPLE))
     assert code == 1
     assert lines[0]["exit_code"] == 1 and lines[0]["passed"] is False and lines[0]["error"] is None
@@ -203,7 +203,7 @@ def test_unknown_object_and_no_deformed_mesh_exit_2(cli, rigs_dir, tmp_path):
 
 
 def test_a_verb_whose_operator_is_not_registered_exits_2(vb, cli, rigs_dir, tmp_path, monkeypatch, capsys):
-    registry = vb.operators.verbs.VERBS
+    registry = vb.operators.verbs.registry.VERBS
     missing = dataclasses.replace(registry["bake_shape_keys"], idname="bake_with_a_missing_operator")
     monkeypatch.setitem(registry, "bake_shape_keys", missing)
     code, lines = run(cli, tmp_path, "bake", str(rigs_dir / SIMPLE))

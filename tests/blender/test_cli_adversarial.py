@@ -39,7 +39,7 @@ def cli(vb):
 
 def _saved_tube(vb, path: Path) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
     return path
@@ -108,7 +108,7 @@ def test_a_bone_with_a_nan_rest_matrix_and_an_importers_own_error_are_one_line_e
 def test_blend_relative_paths_of_a_never_saved_file_are_refused(vb, cli, empty_scene, rigs_dir, tmp_path, monkeypatch):
     """``//`` in an unsaved file: Blender would make it relative to the working folder, silently."""
     monkeypatch.chdir(tmp_path)
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
     with pytest.raises(RuntimeError, match=r"'//report.json' is relative to the .blend's folder \('//'\), but the open file"):
@@ -187,7 +187,7 @@ def test_a_folder_given_as_an_input_is_named_as_a_folder(vb, cli, tmp_path):
 
 def _saved_baked_tube(vb, path: Path) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
-    obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=4) == {"FINISHED"}
@@ -217,7 +217,7 @@ INTERRUPTED_EXPORT = """
 import os, signal, sys
 sys.path.insert(0, sys.argv[1])
 import vblend
-export = vblend.installed_vblend().operators.export
+export = vblend.installed_vblend().operators.verbs.export
 signum = getattr(signal, sys.argv[2])
 
 def half_written_then_signalled(filepath, clip=False):
@@ -347,7 +347,7 @@ def test_demo_replaces_no_file_in_the_users_output_folder(cli, tmp_path, capsys)
 
 
 def test_a_report_or_export_path_that_is_a_fifo_is_not_replaced(vb, empty_scene, tmp_path):
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
     report = tmp_path / "report.json"
@@ -423,7 +423,7 @@ def test_save_refuses_a_blend_written_by_a_newer_blender(vb, cli, tmp_path, comp
     import gzip
 
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     plain = tmp_path / "plain.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(plain), compress=False)
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -524,7 +524,7 @@ def test_a_signal_after_a_files_line_gives_no_second_line_for_it(vb, cli, tmp_pa
 def test_a_signal_on_the_unsaved_open_file_gives_its_stopped_line(vb, cli, tmp_path, monkeypatch):
     # blender -b --command vblend on a scene never saved: the file name is "", and no line was written.
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     assert bpy.data.filepath == ""
 
     def signalled(*_args):
@@ -566,7 +566,7 @@ SLOW_ROLLBACK = """
 import os, signal, sys, time
 sys.path.insert(0, sys.argv[1])
 import vblend
-bake = vblend.installed_vblend().operators.bake
+bake = vblend.installed_vblend().operators.verbs.bake
 rollback, stage = bake._Staging.rollback, bake._stage_key
 
 def slow_rollback(self):  # as a roll-back of 100k staged shape keys
@@ -659,7 +659,7 @@ class _FailingExporter(bpy.types.Operator):
 @pytest.fixture
 def failing_exporter(vb, monkeypatch):
     bpy.utils.register_class(_FailingExporter)
-    monkeypatch.setattr(vb.operators.export, "_gltf_export", lambda path, clip=False: bpy.ops.vblend_test.failing_exporter(filepath=path))
+    monkeypatch.setattr(vb.operators.verbs.export, "_gltf_export", lambda path, clip=False: bpy.ops.vblend_test.failing_exporter(filepath=path))
     yield
     bpy.utils.unregister_class(_FailingExporter)
 
@@ -687,7 +687,7 @@ def test_save_through_a_symlink_in_another_folder_keeps_relative_paths_as_writte
     (real_folder / "tex").mkdir(parents=True)
     link_folder.mkdir()
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     image = bpy.data.images.new("tex", 4, 4)
     image.filepath_raw = str(real_folder / "tex" / "x.png")
     image.file_format = "PNG"

@@ -44,7 +44,7 @@ def run(cli, tmp_path, *argv):
 
 def saved_tube(vb, path: Path, **rig) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, **({"bone_count": 3, "max_influences": 3} | rig))
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, **({"bone_count": 3, "max_influences": 3} | rig))
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
     return path
@@ -308,7 +308,7 @@ def test_help_gives_every_option_a_help_text_and_its_default(vb, cli, verb, caps
     out = capsys.readouterr().out
     assert out.startswith(f"usage: vblend {verb}")
     helps = _option_help(out)
-    names = {v.cli: v for v in vb.operators.verbs.cli_verbs().values()}
+    names = {v.cli: v for v in vb.operators.verbs.registry.cli_verbs().values()}
     declared = {option.flag for part in verb.split(",") for option in names[part].options}
     assert declared | {"--object", "--json", "--save-as", "--jobs"} <= set(helps)
     assert all(text.strip() for text in helps.values()), helps
@@ -328,7 +328,7 @@ def test_version_names_vblend_and_blender(vb, cli, capsys):
 def test_top_level_help_lists_every_verb_of_the_registry(vb, cli, capsys):
     assert cli.main(["--help"]) == 0
     out = capsys.readouterr().out
-    for name in [*vb.operators.verbs.cli_verbs(), "demo"]:
+    for name in [*vb.operators.verbs.registry.cli_verbs(), "demo"]:
         assert re.search(rf"^  {name} ", out, re.M), name
     assert cli.main([]) == 2
     assert capsys.readouterr().err.startswith("usage: vblend VERB[,VERB...]")
@@ -353,7 +353,7 @@ def test_without_json_blenders_messages_stay_off_stdout(rigs_dir, tmp_path):
 
 
 def test_a_verb_declared_in_the_registry_gets_its_grammar_and_button(vb, cli, monkeypatch, capsys):
-    verbs = vb.operators.verbs
+    verbs = vb.operators.verbs.registry
     bake = verbs.VERBS["bake_shape_keys"]
     extra = verbs.switch_option("--extra-thing", "a new option, only declared")
     monkeypatch.setitem(
@@ -368,7 +368,7 @@ def test_a_verb_declared_in_the_registry_gets_its_grammar_and_button(vb, cli, mo
 
 def test_every_registered_verb_is_in_the_object_menu_for_f3(vb, empty_scene):
     """F3 searches the menus: the Object menu's 'Vertex Blending' lists every verb of the registry."""
-    verbs, panels = vb.operators.verbs, vb.operators.panels
+    verbs, panels = vb.operators.verbs.registry, vb.operators.ui.panels
     assert panels.draw_vertex_blending_menu in bpy.types.VIEW3D_MT_object._dyn_ui_initialize()
 
     class Layout:
@@ -388,7 +388,7 @@ def test_every_registered_verb_is_in_the_object_menu_for_f3(vb, empty_scene):
 
 
 def test_operators_and_the_command_line_call_the_same_plan_and_apply(vb, cli, tmp_path, monkeypatch):
-    influences = vb.operators.influences
+    influences = vb.operators.verbs.influences
     calls = []
     real = influences.apply_limit
 
@@ -398,8 +398,8 @@ def test_operators_and_the_command_line_call_the_same_plan_and_apply(vb, cli, tm
 
     monkeypatch.setattr(influences, "apply_limit", recorded)  # the operator's execute looks it up here
     monkeypatch.setitem(
-        vb.operators.verbs.VERBS, "limit_influences",
-        dataclasses.replace(vb.operators.verbs.VERBS["limit_influences"], apply=recorded),
+        vb.operators.verbs.registry.VERBS, "limit_influences",
+        dataclasses.replace(vb.operators.verbs.registry.VERBS["limit_influences"], apply=recorded),
     )
     tube = saved_tube(vb, tmp_path / "tube.blend")
     assert cli.main(["limit", "--max-influences", "2", str(tube)]) == 0
@@ -412,7 +412,7 @@ def test_operators_and_the_command_line_call_the_same_plan_and_apply(vb, cli, tm
 def test_the_command_line_does_not_import_the_panels():
     root = Path(__file__).resolve().parents[2] / "operators" / "cli"
     for path in root.glob("*.py"):
-        assert not re.search(r"^from \.\.panels|^from \.\. import .*\bpanels\b", path.read_text(), re.M), path
+        assert not re.search(r"^from \.\.ui\b|^from \.\. import .*\bui\b|\bpanels\b", path.read_text(), re.M), path
 
 
 def test_the_line_schema_refuses_what_it_should(vb, cli, tmp_path):
@@ -442,9 +442,9 @@ def _without_times(value):
 def _demo_blends(vb, folder: Path) -> list[Path]:
     """The built-in demo rigs, each saved as a .blend."""
     paths = []
-    for name, bones, influences, falloff in vb.operators.demo.DEMO_RIGS:
+    for name, bones, influences, falloff in vb.operators.verbs.demo.DEMO_RIGS:
         bpy.ops.wm.read_homefile(use_empty=True)
-        vb.operators.demo.build_tube_rig(
+        vb.operators.verbs.demo.build_tube_rig(
             bpy.context.scene, name=name, bone_count=bones, max_influences=influences, falloff=falloff
         )
         path = folder / f"{name}.blend"
@@ -641,7 +641,7 @@ def test_frame_work_beside_blender_neither_crashes_nor_changes_the_lines(vb, emp
     again (``depsgraph.update()``) beside the thread. Under PYTHONMALLOC=debug a Python allocation
     without the GIL aborts the run; the lines must be those of the run without the thread.
     """
-    obj, _arm = vb.operators.demo.build_tube_rig(
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(
         empty_scene, bone_count=8, max_influences=4, rings=400, sides=240, frames=(1, 20)
     )
     obj.shape_key_add(name="Basis", from_mix=False)

@@ -32,7 +32,7 @@ def cli(vb):
 
 def saved_tube(vb, path: Path, name: str = "Tube", compress: bool = True) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=3)
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=compress)
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -116,7 +116,7 @@ def test_an_input_in_a_folder_with_a_colon_is_never_an_output(vb, tmp_path):
     folder = tmp_path / "d:1"
     saved_tube(vb, folder / "b.blend", name="X")
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, name="Y", bone_count=2, max_influences=2)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name="Y", bone_count=2, max_influences=2)
     bpy.ops.export_scene.gltf(filepath=str(folder / "X_b.glb"), export_format="GLB")
     bpy.ops.wm.read_homefile(use_empty=True)
     glb = (folder / "X_b.glb").read_bytes()

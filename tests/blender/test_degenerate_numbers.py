@@ -73,7 +73,7 @@ def test_zero_diagonal_verify_report_is_strict_and_judged_by_the_float32_floor(v
     assert report["allowed_error_basis"] == "float32 floor" and report["allowed_error"] > 0
     assert report["passed"] is (report["max_error"] <= report["allowed_error"])
     assert report["passed"], report  # the kernel agrees with Blender to a few ulps on a point too
-    summary = vb.operators.verify.verify_object(obj, bpy.context.scene, list(range(1, 25))).summary()
+    summary = vb.operators.verbs.verify.verify_object(obj, bpy.context.scene, list(range(1, 25))).summary()
     assert "inf" not in summary and "of the diagonal" not in summary
     assert re.fullmatch(
         r"verify passed on 'Tube': 24 frames, max error \S+ \(frame -?\d+, vertex \d+\); the bounding-box diagonal "
@@ -90,8 +90,8 @@ def test_zero_diagonal_verify_result_draws_in_the_panel(vb, tube):
     to_one_point(vb, obj, 3)
     assert bpy.ops.vblend.verify() == {"FINISHED"}
     layout = RecordingLayout()
-    vb.operators.panels.draw_vblend(layout, obj, bpy.context.scene)  # old: "Verify passed: inf of the diagonal"
-    result = vb.operators.verify._LAST_RESULTS[obj.name_full]
+    vb.operators.ui.panels.draw_vblend(layout, obj, bpy.context.scene)  # old: "Verify passed: inf of the diagonal"
+    result = vb.operators.verbs.verify._LAST_RESULTS[obj.name_full]
     assert f"Verify passed: max error {result.max_error:.3g} (bounding-box diagonal is 0)" in layout.labels()
 
 
@@ -116,12 +116,12 @@ def test_coincident_vertices_palette_fitting_error_names_the_undefined_relative_
     assert fitting["fitted_faces"] > 0 and fitting["max_error"] > 0  # old code: max_error_relative 0.0, a perfect fit
     assert fitting["max_error_relative"] is None and fitting["relative_error_undefined"] == "bounding-box diagonal is 0"
     profile = vb.vblend_addon.profiles.get_profile("D3D8_NONINDEXED_2")
-    summary = vb.operators.palette.plan_palette(obj, bpy.context.scene, profile, fit_faces=True).summary("Tube")
+    summary = vb.operators.verbs.palette.plan_palette(obj, bpy.context.scene, profile, fit_faces=True).summary("Tube")
     assert summary.endswith(f"faces fitted (max error {fitting['max_error']:.3g}; bounding-box diagonal is 0)")
 
 
 def _one_point_blend(vb, empty_scene, tmp_path):
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
     to_one_point(vb, obj, 5)
     path = tmp_path / "point.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
@@ -206,7 +206,7 @@ def test_restore_is_not_refused_for_non_finite_coordinates(vb, tube):
 def test_fitting_error_is_never_minus_one_nor_a_perfect_fit_on_nan_positions(vb, tube, tmp_path, monkeypatch):
     """Fit Faces' error on NaN deformed positions (past the coordinate check: a driver, a modifier input) is not finite."""
     obj, _arm = tube
-    rig_module = vb.operators.rig
+    rig_module = vb.operators.scene.reading
     real = rig_module.MeshRig.input_positions
 
     def nan_input(self, depsgraph):
@@ -216,7 +216,7 @@ def test_fitting_error_is_never_minus_one_nor_a_perfect_fit_on_nan_positions(vb,
 
     monkeypatch.setattr(rig_module.MeshRig, "input_positions", nan_input)
     profile = vb.vblend_addon.profiles.get_profile("D3D8_NONINDEXED_2")
-    plan = vb.operators.palette.plan_palette(obj, bpy.context.scene, profile, fit_faces=True)
+    plan = vb.operators.verbs.palette.plan_palette(obj, bpy.context.scene, profile, fit_faces=True)
     fitting = strict_json(json.dumps(plan.report, allow_nan=False))["fitting"]
     assert fitting["fitted_faces"] > 0
     assert fitting["max_error"] is None and fitting["max_error_relative"] is None  # old code: -1.0 and 0.0
@@ -294,7 +294,7 @@ def test_blenders_own_last_frames_still_bake(vb, tube):
 
 
 def test_a_bake_larger_than_memory_is_refused_before_it_starts(vb, empty_scene):
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, rings=200, sides=100, bone_count=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, rings=200, sides=100, bone_count=3)
     make_active(obj)
     total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     frames = 2 * 1048574 + 1
@@ -313,7 +313,7 @@ def test_a_bake_larger_than_memory_is_refused_before_it_starts(vb, empty_scene):
 
 def test_a_limit_pose_set_larger_than_memory_is_refused_before_it_starts(vb, empty_scene):
     bones = 64
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, rings=65, sides=4, bone_count=bones, max_influences=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, rings=65, sides=4, bone_count=bones, max_influences=3)
     make_active(obj)
     total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     frames = 2 * 1048574 + 1

@@ -13,7 +13,7 @@ from scene_tools import make_active
 
 @pytest.fixture
 def baked_tube(vb, empty_scene):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
     make_active(obj)
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=24, frame_step=2) == {"FINISHED"}
     return obj, arm
@@ -26,7 +26,7 @@ def export(obj, path, **options):
 
 def test_glb_validates_with_one_morph_target_per_frame(vb, baked_tube, tmp_path):
     obj, _arm = baked_tube
-    frames = [f for f, _ in vb.operators.bake.baked_keys(obj)]
+    frames = [f for f, _ in vb.operators.verbs.bake.baked_keys(obj)]
     selected_before = [o.name for o in bpy.context.view_layer.objects if o.select_get()]
     path = tmp_path / "tube.glb"
     assert export(obj, path) == {"FINISHED"}
@@ -48,7 +48,7 @@ def test_glb_validates_with_one_morph_target_per_frame(vb, baked_tube, tmp_path)
     by_position = {tuple(p): i for i, p in enumerate(np.round(basis @ to_gltf.T, 4).tolist())}
     base = accessor(document, binary, primitive["attributes"]["POSITION"])
     source = np.array([by_position[tuple(p)] for p in np.round(base, 4).tolist()])
-    for i, (_frame, block) in enumerate(vb.operators.bake.baked_keys(obj)):
+    for i, (_frame, block) in enumerate(vb.operators.verbs.bake.baked_keys(obj)):
         delta = accessor(document, binary, primitive["targets"][i]["POSITION"])
         expected = (vb.operators.bridge.read_shape_key_positions(block) - basis) @ to_gltf.T
         np.testing.assert_allclose(delta, expected[source], atol=1e-5)
@@ -86,7 +86,7 @@ def test_npz_round_trip(vb, baked_tube, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tube.npz"]
 
     baked = frames_module.load_frames(path)
-    keys = vb.operators.bake.baked_keys(obj)
+    keys = vb.operators.verbs.bake.baked_keys(obj)
     np.testing.assert_array_equal(baked.frames, np.array([f for f, _ in keys], np.int32))
     assert baked.positions.dtype == np.float32 and baked.positions.shape == (len(keys), len(obj.data.vertices), 3)
     for i, (_frame, block) in enumerate(keys):
@@ -97,7 +97,7 @@ def test_npz_round_trip(vb, baked_tube, tmp_path):
     assert baked.optional == {}
 
     # The bone matrices reproduce the frames by linear blending of the demo's weights.
-    weights = vb.operators.demo.chain_weights(rest[:, 2].astype(np.float64), 3, 4.0, 3, 0.35)
+    weights = vb.operators.verbs.demo.chain_weights(rest[:, 2].astype(np.float64), 3, 4.0, 3, 0.35)
     homogeneous = np.concatenate([rest, np.ones((len(rest), 1), np.float32)], axis=1).astype(np.float64)
     for i in range(baked.frame_count):
         per_bone = np.einsum("bij,vj->vbi", baked.bone_matrices[i].astype(np.float64), homogeneous)[..., :3]
@@ -130,7 +130,7 @@ def test_bad_paths_and_missing_bake(vb, baked_tube, tmp_path, empty_scene):
         export(obj, "")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dir.glb"]
 
-    fresh, _ = vb.operators.demo.build_tube_rig(empty_scene, name="Unbaked")
+    fresh, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene, name="Unbaked")
     for fmt in ("GLB", "NPZ"):
         with pytest.raises(RuntimeError, match="'Unbaked' has no baked frames"):
             export(fresh, tmp_path / f"u.{fmt.lower()}", format=fmt)
@@ -159,7 +159,7 @@ def test_unwritable_paths(baked_tube, tmp_path):
 def test_npz_carries_the_capped_stream_and_palette(vb, empty_scene, tmp_path):
     # After limit_influences and build_palette, the NPZ's stream re-skins every
     # baked frame from its own bone matrices, and its palette table is the mesh's.
-    obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
+    obj, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
     make_active(obj)
     assert bpy.ops.vblend.limit_influences(max_influences=3, method="OPTIMAL") == {"FINISHED"}
     assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4", fit_faces=True) == {"FINISHED"}
@@ -205,7 +205,7 @@ def _preserve_volume(obj) -> None:
     [("vertex_group", _half_mask, "vertex group 'Half'"), ("use_deform_preserve_volume", _preserve_volume, "Preserve Volume")],
 )
 def test_limit_names_what_the_stream_cannot_hold_and_the_stream_really_differs(vb, empty_scene, tmp_path, capfd, setting, make, named):
-    obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
+    obj, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
     make(obj)
     make_active(obj)
     report_path = tmp_path / "limit.json"
@@ -247,7 +247,7 @@ def _stale_message(what: str, operator: str, remedy: str) -> str:
 
 @pytest.mark.parametrize("change", ["repaint", "delete_face"])
 def test_npz_refuses_a_stream_or_palette_the_mesh_no_longer_matches(vb, empty_scene, tmp_path, change):
-    obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
+    obj, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=5, falloff=1.0)
     make_active(obj)
     assert bpy.ops.vblend.limit_influences(max_influences=3, method="OPTIMAL") == {"FINISHED"}
     assert bpy.ops.vblend.build_palette(profile="D3D8_NONINDEXED_4", fit_faces=True) == {"FINISHED"}
@@ -282,7 +282,7 @@ def test_glb_of_a_mesh_without_faces_is_refused(vb, empty_scene, tmp_path):
     # The glTF exporter silently leaves such a mesh out: the file would hold no morph target.
     import bmesh
 
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
     editable = bmesh.new()
     editable.from_mesh(obj.data)
     bmesh.ops.delete(editable, geom=list(editable.faces), context="FACES_ONLY")
@@ -316,5 +316,5 @@ def test_glb_of_a_hidden_or_unselectable_mesh_still_holds_its_frames(vb, baked_t
         assert bpy.ops.vblend.export_frames(filepath=str(path)) == {"FINISHED"}
     document, _binary = read_glb(path)
     (mesh,) = document["meshes"]
-    assert [len(p["targets"]) for p in mesh["primitives"]] == [len(vb.operators.bake.baked_keys(obj))]
+    assert [len(p["targets"]) for p in mesh["primitives"]] == [len(vb.operators.verbs.bake.baked_keys(obj))]
     assert (obj.hide_get(), obj.hide_viewport, obj.hide_select) == flags

@@ -24,7 +24,7 @@ from scene_tools import make_active, refusal_of, subprocess_env, vblend_command
 
 def small_tube(vb, scene, frames: int, name: str = "Tube"):
     """A 4 x 4 tube baked on frames 1..frames: one morph target per frame, quick to bake and export."""
-    obj, _arm = vb.operators.demo.build_tube_rig(scene, name=name, bone_count=2, rings=4, sides=4, frames=(1, 24))
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(scene, name=name, bone_count=2, rings=4, sides=4, frames=(1, 24))
     make_active(obj)
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=frames, frame_step=1) == {"FINISHED"}
     return obj
@@ -33,7 +33,7 @@ def small_tube(vb, scene, frames: int, name: str = "Tube"):
 def export_glb(vb, obj, path, **options) -> dict:
     """The export through the verb's plan/apply (what the operator and the CLI run); its report, schema-checked."""
     values = SimpleNamespace(filepath=str(path), format="GLB", overwrite=False, **options)
-    export = vb.operators.export
+    export = vb.operators.verbs.export
     report = export.apply_export(export.plan_export(obj, bpy.context.scene, values))
     validate_report(vb.vblend_addon.reports.stamped_report("export", {"object": obj.name, "passed": True, **report}))
     return report
@@ -115,7 +115,7 @@ def test_the_operator_warns_and_max_targets_refuses_with_nothing_written(vb, emp
 
 def saved_tube(vb, path: Path, name: str) -> None:
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=2, rings=4, sides=4, frames=(1, 24))
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=2, rings=4, sides=4, frames=(1, 24))
     bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = 24, 1.0
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
@@ -244,7 +244,7 @@ def test_a_clip_export_puts_the_scene_range_and_the_keys_mutes_back(vb, empty_sc
 
 
 def test_a_clip_from_frame_0_plays_from_time_0_too(vb, empty_scene, tmp_path):
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(0, 24))
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(0, 24))
     make_active(obj)
     assert bpy.ops.vblend.bake_shape_keys(frame_start=0, frame_end=5, frame_step=1) == {"FINISHED"}
     for clip, frames in (((0, 2), [0, 1, 2]), ((3, 5), [3, 4, 5])):

@@ -35,14 +35,14 @@ def palette(obj, profile, fit_faces=False, palette_size=0):
 def export_skinned(vb, obj, path, quantize="UNORM8", overwrite=False) -> dict:
     """The export through the verb's plan/apply (what the operator and the CLI run); its report, schema-checked."""
     values = SimpleNamespace(filepath=str(path), format="SKINNED", overwrite=overwrite, quantize=quantize)
-    export = vb.operators.export
+    export = vb.operators.verbs.export
     report = export.apply_export(export.plan_export(obj, bpy.context.scene, values))
     validate_report(vb.vblend_addon.reports.stamped_report("export", {"object": obj.name, "passed": True, **report}))
     return report
 
 
 def tube(vb, scene, bones=6, influences=5, name="Tube"):
-    obj, arm = vb.operators.demo.build_tube_rig(scene, name=name, bone_count=bones, max_influences=influences, falloff=1.0)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(scene, name=name, bone_count=bones, max_influences=influences, falloff=1.0)
     return obj, arm
 
 
@@ -273,7 +273,7 @@ def test_fit_faces_on_a_rig_of_three_influences(vb, empty_scene, tmp_path):
 
 def test_more_than_256_bones_split_by_the_palette(vb, empty_scene, tmp_path):
     """Limit writes no 8-bit indices over 256 bones: the capped groups give the bones; one draw call is refused."""
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=300, max_influences=5, rings=60, falloff=1.0)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=300, max_influences=5, rings=60, falloff=1.0)
     limit(obj)
     assert "vblend_blend_indices" not in obj.data.attributes
     with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="300 deform bones, more than the 256"):
@@ -594,7 +594,7 @@ def test_real_rigs_at_three_palettes(vb, empty_scene, tmp_path, rigs_dir, rig):
     checked = 0
     for obj in meshes:
         limit(obj)
-        frames = vb.operators.rig.action_frames(obj, 1, "test") or [bpy.context.scene.frame_current]
+        frames = vb.operators.scene.reading.action_frames(obj, 1, "test") or [bpy.context.scene.frame_current]
         for profile, size, fit in _PROFILES:
             palette(obj, profile, fit_faces=fit, palette_size=size if profile == "CUSTOM" else 0)
             path = tmp_path / f"{bpy.path.clean_name(obj.name)}_{size}.glb"

@@ -20,7 +20,7 @@ from scene_tools import make_active, refusal_of, subprocess_env, vblend_command
 
 
 def _tube(vb, scene, **rig):
-    obj, arm = vb.operators.demo.build_tube_rig(scene, **({"bone_count": 6, "max_influences": 5, "falloff": 1.0} | rig))
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(scene, **({"bone_count": 6, "max_influences": 5, "falloff": 1.0} | rig))
     make_active(obj)
     return obj, arm
 
@@ -97,7 +97,7 @@ def test_load_frames_refuses_an_npz_whose_stream_and_frames_disagree(vb, empty_s
 
 def _saved_tube(vb, path):
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=6, max_influences=5, falloff=1.0)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=6, max_influences=5, falloff=1.0)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
     return path
@@ -209,7 +209,7 @@ def test_npz_names_what_moves_the_armature_input_differently_per_frame(vb, empty
 def test_npz_carries_the_stream_with_a_second_armature_modifier_turned_off(vb, empty_scene, tmp_path):
     obj, arm = _tube(vb, empty_scene)
     # A second armature, its modifier turned off as Limit's refusal says ("disable all but one in the viewport").
-    other = vb.operators.demo.add_chain_armature("OtherRig", empty_scene, 2, 4.0)
+    other = vb.operators.verbs.demo.add_chain_armature("OtherRig", empty_scene, 2, 4.0)
     spare = obj.modifiers.new("Spare", "ARMATURE")
     spare.object = other
     spare.show_viewport = False

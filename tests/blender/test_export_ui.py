@@ -10,7 +10,7 @@ def _properties():
 
 
 def test_export_is_an_export_helper_with_its_hidden_settings(vb):
-    cls = vb.operators.export.VBLEND_OT_export_frames
+    cls = vb.operators.verbs.export.VBLEND_OT_export_frames
     assert issubclass(cls, ExportHelper)  # its invoke opens the file browser on every click
     props = _properties()
     assert props["check_existing"].default is True and props["check_existing"].is_hidden
@@ -21,16 +21,16 @@ def test_export_is_an_export_helper_with_its_hidden_settings(vb):
 
 @pytest.mark.parametrize(("fmt", "suffix"), [("GLB", ".glb"), ("NPZ", ".npz")])
 def test_the_file_name_suffix_follows_the_format(vb, fmt, suffix):
-    cls = vb.operators.export.VBLEND_OT_export_frames
+    cls = vb.operators.verbs.export.VBLEND_OT_export_frames
 
     class Chosen:  # the one attribute the suffix reads
         format = fmt
 
-    assert cls.filename_ext.fget(Chosen()) == suffix == vb.operators.export.FORMATS[fmt]
+    assert cls.filename_ext.fget(Chosen()) == suffix == vb.operators.verbs.export.FORMATS[fmt]
 
 
 def test_file_export_menu_lists_pre_skinned_frames(vb):
-    entry = vb.operators.export._export_menu_entry
+    entry = vb.operators.verbs.export._export_menu_entry
     assert entry in bpy.types.TOPBAR_MT_file_export._dyn_ui_initialize()
 
 
@@ -38,7 +38,7 @@ def test_file_export_menu_lists_pre_skinned_frames(vb):
 def test_invoke_opens_the_file_browser_even_when_a_path_is_set(vb, last_path):
     # Headless there is no window: the window manager is a stand-in that records what invoke asks of it.
     # A path restored from the last export must not make a click re-export to it without asking.
-    cls = vb.operators.export.VBLEND_OT_export_frames
+    cls = vb.operators.verbs.export.VBLEND_OT_export_frames
     browsers = []
     operator = type("Invoked", (), {"filepath": last_path, "format": "GLB", "filename_ext": ".glb"})()
     context = type("Context", (), {"window_manager": type("WM", (), {"fileselect_add": staticmethod(browsers.append)})(),

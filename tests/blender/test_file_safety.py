@@ -187,7 +187,7 @@ def test_a_file_appearing_during_the_export_wins_over_it(vb, baked, tmp_path, mo
     # Another writer creates the target after the path check: without overwrite it is kept, not replaced.
     obj, _arm = baked
     path = tmp_path / f"frames.{fmt.lower()}"
-    export_module = vb.operators.export
+    export_module = vb.operators.verbs.export
     if fmt == "GLB":
         real = export_module._gltf_export
 
@@ -210,7 +210,7 @@ def test_a_file_appearing_during_the_export_wins_over_it(vb, baked, tmp_path, mo
 
 
 def _user_key_tube(vb, scene, mute_user_key=False):
-    obj, arm = vb.operators.demo.build_tube_rig(scene, bone_count=3, max_influences=3)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(scene, bone_count=3, max_influences=3)
     obj.shape_key_add(name="Basis")
     smile = obj.shape_key_add(name="Smile", from_mix=False)
     co = np.empty(len(smile.points) * 3, np.float32)
@@ -225,7 +225,7 @@ def _user_key_tube(vb, scene, mute_user_key=False):
 
 def test_glb_exports_the_users_own_shape_keys_as_extra_targets(vb, empty_scene, tmp_path):
     obj = _user_key_tube(vb, empty_scene)
-    baked_names = [kb.name for _f, kb in vb.operators.bake.baked_keys(obj)]
+    baked_names = [kb.name for _f, kb in vb.operators.verbs.bake.baked_keys(obj)]
     assert len(baked_names) == 24
     path = tmp_path / "smile.glb"
     path.write_bytes(b"previous export")
@@ -245,7 +245,7 @@ def test_glb_of_a_muted_user_key_leaves_it_out_and_a_muted_baked_key_is_refused(
     document, _binary = read_glb(path)
     assert "Smile" not in document["meshes"][0]["extras"]["targetNames"]
     previous = path.read_bytes()
-    _frame, block = vb.operators.bake.baked_keys(obj)[3]
+    _frame, block = vb.operators.verbs.bake.baked_keys(obj)[3]
     block.mute = True
     with pytest.raises(RuntimeError) as caught:
         export(obj, path, overwrite=True)
@@ -260,7 +260,7 @@ def test_glb_check_that_fails_keeps_the_previous_file(vb, baked, tmp_path, monke
     obj, _arm = baked
     path = tmp_path / "frames.glb"
     path.write_bytes(b"previous export")
-    monkeypatch.setattr(vb.operators.export, "exported_key_names", lambda o: ["not", "what", "was", "exported"])
+    monkeypatch.setattr(vb.operators.verbs.export, "exported_key_names", lambda o: ["not", "what", "was", "exported"])
     with pytest.raises(RuntimeError, match="left mesh 'Tube' or some of its 12 baked frames out"):
         export(obj, path, overwrite=True)
     assert path.read_bytes() == b"previous export" and temp_files(tmp_path) == []
@@ -282,7 +282,7 @@ def test_robot_expressive_with_its_own_morph_targets_exports_and_validates(vb, r
     head.modifiers.new("Armature", "ARMATURE").object = armature
     make_active(head)
     assert bpy.ops.vblend.bake_shape_keys(use_action_range=False, frame_start=1, frame_end=6) == {"FINISHED"}
-    baked_names = [kb.name for _f, kb in vb.operators.bake.baked_keys(head)]
+    baked_names = [kb.name for _f, kb in vb.operators.verbs.bake.baked_keys(head)]
     assert len(baked_names) == 6
     path = tmp_path / "robot_head.glb"
     assert export(head, path) == {"FINISHED"}
@@ -298,7 +298,7 @@ def test_robot_expressive_with_its_own_morph_targets_exports_and_validates(vb, r
 
 
 def _saved_tube(vb, scene, path: Path, compress: bool = True) -> Path:
-    vb.operators.demo.build_tube_rig(scene, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(scene, bone_count=3, max_influences=3)
     bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=compress)
     bpy.ops.wm.read_homefile(use_empty=True)
     return path
@@ -376,7 +376,7 @@ def _tubes(vb, folder: Path, count: int) -> list[str]:
     paths = []
     for index in range(count):
         bpy.ops.wm.read_homefile(use_empty=True)
-        vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+        vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
         paths.append(str(folder / f"tube{index}.blend"))
         bpy.ops.wm.save_as_mainfile(filepath=paths[-1])
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -474,7 +474,7 @@ def test_a_line_another_run_is_writing_is_not_read_half_written(vb, tmp_path):
 
 
 def test_racing_exports_without_overwrite_one_wins(vb, cli, empty_scene, tmp_path):
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=3)
     make_active(obj)
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=24) == {"FINISHED"}
     blend = tmp_path / "baked.blend"
@@ -522,7 +522,7 @@ def test_save_that_cannot_complete_leaves_the_blend_untouched(vb, cli, empty_sce
     assert (tmp_path / "hero.blend1").read_bytes() == before
     assert blend.read_bytes()[:7] == b"BLENDER"  # saved uncompressed, as the file was
     bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False, use_scripts=False)
-    assert vb.operators.panels.compute_facts(bpy.data.objects["Tube"], bpy.context.scene).max_influences == 2
+    assert vb.operators.ui.panels.compute_facts(bpy.data.objects["Tube"], bpy.context.scene).max_influences == 2
     assert temp_files(tmp_path) == []
 
 

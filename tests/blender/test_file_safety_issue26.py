@@ -30,7 +30,7 @@ def cli(vb):
 
 def _saved_tube(vb, path: Path, compress: bool = False) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=compress)
     bpy.ops.wm.read_homefile(use_empty=True)
     return path
@@ -328,7 +328,7 @@ def _blend_with_linked_data(vb, src: Path, name: str) -> Path:
         image.file_format = "PNG"
         image.save()
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     with bpy.data.libraries.load(str(src / "lib.blend"), link=True, relative=True) as (_data_from, data_to):
         data_to.objects = ["LibCube"]
     bpy.context.scene.collection.objects.link(data_to.objects[0])

@@ -40,7 +40,7 @@ def verify(obj, tmp_path) -> dict:
 
 @pytest.fixture
 def chain(vb, empty_scene):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=8, max_influences=7, falloff=1.2)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=8, max_influences=7, falloff=1.2)
     return obj, arm
 
 

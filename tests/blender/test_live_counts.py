@@ -20,11 +20,11 @@ from test_panels import both_panels
 
 @pytest.fixture
 def panels(vb):
-    return vb.operators.panels
+    return vb.operators.ui.panels
 
 
 def _tube(vb, scene, **options):
-    obj, _arm = vb.operators.demo.build_tube_rig(scene, **options)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(scene, **options)
     make_active(obj)
     obj.select_set(True)  # Blender's vertex-group operators act on the selected objects
     return obj
@@ -191,10 +191,10 @@ import bpy
 
 def ours():
     return sorted(f"{kind}:{h.__name__}" for kind in ("depsgraph_update_post", "undo_post", "redo_post", "load_post")
-                  for h in getattr(bpy.app.handlers, kind) if h.__module__ == vb.operators.panels.__name__)
+                  for h in getattr(bpy.app.handlers, kind) if h.__module__ == vb.operators.ui.panels.__name__)
 
 enabled = ours()
-obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=2)
+obj, _arm = vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=2)
 bpy.context.view_layer.objects.active = obj
 bpy.ops.preferences.addon_disable(module=vb.__name__)
 disabled = ours()

@@ -157,7 +157,7 @@ def test_missing_library_report_puts_what_to_do_first_and_shortens_both_paths(vb
     """A click on a mesh whose library file is gone: the report names the fix first, then the paths shortened."""
     folder = long_path(tmp_path, LETTERS["cyrillic"], name="main.blend", total=PATH_CHARACTERS).parent
     library = folder / "lib.blend"
-    build = vb.operators.demo.build_tube_rig
+    build = vb.operators.verbs.demo.build_tube_rig
     build(bpy.context.scene, bone_count=3, max_influences=2)
     bpy.ops.wm.save_as_mainfile(filepath=str(library))
     bpy.ops.wm.read_homefile(use_empty=True)

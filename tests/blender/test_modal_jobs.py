@@ -46,16 +46,16 @@ def assert_same_file(tmp_path, before: str | None) -> None:
 
 def jobs(vb, obj, scene):
     """verb -> a function making the job the operator runs, on the tube."""
-    palette = vb.operators.palette
+    palette = vb.operators.verbs.palette
     return {
-        "verify": lambda: vb.operators.verify.verify_job(obj, scene, FRAMES),
-        "limit_influences": lambda: vb.operators.influences.capping_job(
+        "verify": lambda: vb.operators.verbs.verify.verify_job(obj, scene, FRAMES),
+        "limit_influences": lambda: vb.operators.verbs.influences.capping_job(
             obj, scene, 2, "OPTIMAL", "NONE", FRAMES, "DROP_LOWEST"
         ),
         "build_palette": lambda: palette.palette_job(
             obj, scene, palette.resolve_profile("CUSTOM", 3, 4), fit_faces=True, show_colors=True
         ),
-        "refresh_facts": lambda: vb.operators.panels.facts_job(obj, scene),
+        "refresh_facts": lambda: vb.operators.ui.panels.facts_job(obj, scene),
     }
 
 
@@ -89,14 +89,14 @@ def test_the_job_steps_to_its_total_and_gives_what_the_synchronous_call_gives(vb
     assert job.finished and job.done == job.total
     assert seen == list(range(1, job.total))  # the bar moves one step at a time to the end, never past it
     synchronous = {
-        "verify": lambda: vb.operators.verify.verify_object(obj, scene, FRAMES),
-        "limit_influences": lambda: vb.operators.influences.plan_capping(
+        "verify": lambda: vb.operators.verbs.verify.verify_object(obj, scene, FRAMES),
+        "limit_influences": lambda: vb.operators.verbs.influences.plan_capping(
             obj, scene, 2, "OPTIMAL", "NONE", FRAMES, "DROP_LOWEST"
         ),
-        "build_palette": lambda: vb.operators.palette.plan_palette(
-            obj, scene, vb.operators.palette.resolve_profile("CUSTOM", 3, 4), fit_faces=True, show_colors=True
+        "build_palette": lambda: vb.operators.verbs.palette.plan_palette(
+            obj, scene, vb.operators.verbs.palette.resolve_profile("CUSTOM", 3, 4), fit_faces=True, show_colors=True
         ),
-        "refresh_facts": lambda: vb.operators.panels.compute_facts(obj, scene),
+        "refresh_facts": lambda: vb.operators.ui.panels.compute_facts(obj, scene),
     }[verb]()
     assert result_dict(verb, result) == result_dict(verb, synchronous)
 
@@ -146,7 +146,7 @@ def test_headless_a_long_job_says_how_far_it_is_on_stderr(vb, rig, verb, monkeyp
 def test_verify_steps_frame_by_frame(vb, rig):
     # One step per frame: Esc is answered between two frames, whatever the mesh's size.
     obj, scene = rig
-    job = vb.operators.verify.verify_job(obj, scene, FRAMES)
+    job = vb.operators.verbs.verify.verify_job(obj, scene, FRAMES)
     assert job.total == len(FRAMES) + 1  # and the report
     for k in range(1, len(FRAMES) + 1):
         assert not job.step() and job.done == k
@@ -156,7 +156,7 @@ def test_verify_steps_frame_by_frame(vb, rig):
 def test_an_error_during_the_job_unwinds_it(vb, rig, tmp_path, monkeypatch):
     obj, scene = rig
     before, before_file = snapshot(vb, obj), saved_bytes(tmp_path, "before")
-    job = vb.operators.verify.verify_job(obj, scene, FRAMES)
+    job = vb.operators.verbs.verify.verify_job(obj, scene, FRAMES)
     assert not job.step()
 
     class Fault(Exception):

@@ -158,7 +158,7 @@ def _input_moved(vb, obj, frame: int) -> float:
     """How far the modifiers before the armature move the armature's input at ``frame`` (largest distance)."""
     scene = bpy.context.scene
     scene.frame_set(frame)
-    with vb.operators.rig.read_rig(obj, scene) as rig:
+    with vb.operators.scene.reading.read_rig(obj, scene) as rig:
         moved = rig.input_positions(bpy.context.evaluated_depsgraph_get())
     return float(np.linalg.norm(moved - vb.operators.bridge.read_positions(obj.data), axis=1).max())
 

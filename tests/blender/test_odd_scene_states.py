@@ -24,7 +24,7 @@ ALL_OPERATORS = [
 
 
 def build(vb, scene, **options):
-    return vb.operators.demo.build_tube_rig(scene, **options)
+    return vb.operators.verbs.demo.build_tube_rig(scene, **options)
 
 
 TUBE_RIG = {"bone_count": 3, "max_influences": 3}
@@ -543,7 +543,7 @@ def test_a_reference_key_named_like_a_baked_frame_is_refused_not_replaced(vb, tu
         "frame: rename it (Basis) before baking."
     )
     assert state(vb, obj) == before
-    assert vb.operators.bake.baked_keys(obj) == []  # nor is it exported as a frame
+    assert vb.operators.verbs.bake.baked_keys(obj) == []  # nor is it exported as a frame
 
 
 def test_a_failed_limit_writes_no_report_where_there_was_none(vb, tube, tmp_path, monkeypatch):
@@ -747,9 +747,9 @@ def test_select_operators_leave_hidden_elements_unselected(vb, tube, capfd, oper
     assert not (hidden & selected).any()
     assert not (_flags(mesh.vertices, "hide") & _flags(mesh.vertices, "select")).any()
     if elements == "vertices":
-        found = vb.operators.influences.over_limit_mask(obj, bpy.context.scene, 1)
+        found = vb.operators.verbs.influences.over_limit_mask(obj, bpy.context.scene, 1)
     else:
-        found = vb.operators.palette.over_palette_mask(obj, bpy.context.scene, 2)
+        found = vb.operators.verbs.palette.over_palette_mask(obj, bpy.context.scene, 2)
     assert (found & hidden).any() and (found & ~hidden).any()
     assert np.array_equal(selected, found & ~hidden)
     (line,) = [m for m in messages(capfd) if "Tube" in m]

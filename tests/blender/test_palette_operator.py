@@ -65,7 +65,7 @@ def cap_to_four(vb, obj) -> None:
     capping = engine(vb, "capping")
     scene = bpy.context.scene
     names = [g.name for g in obj.vertex_groups]
-    with vb.operators.rig.read_rig(obj, scene) as rig:
+    with vb.operators.scene.reading.read_rig(obj, scene) as rig:
         mod = rig.stack.modifiers[0]
         if mod.influences.counts().max(initial=0) <= 4:
             return
@@ -107,7 +107,7 @@ def check_written(vb, obj, report, frame):
         assert sub["remap"] == {name: slot for slot, name in enumerate(sub["palette"])}
     face_starts, corner_verts = bridge.read_face_corners(mesh)
     scene = bpy.context.scene
-    with vb.operators.rig.read_rig(obj, scene) as rig:
+    with vb.operators.scene.reading.read_rig(obj, scene) as rig:
         mod = rig.stack.modifiers[0]
         names = list(mod.bone_names)
         infl = vb.vblend_addon.influences.Influences(
@@ -223,7 +223,7 @@ def test_real_rigs_every_profile(vb, rigs_dir, tmp_path, rig):
 
 
 def test_large_procedural_mesh_every_profile(vb, empty_scene, tmp_path):
-    obj, _ = vb.operators.demo.build_tube_rig(
+    obj, _ = vb.operators.verbs.demo.build_tube_rig(
         empty_scene, name="BigTube", bone_count=64, max_influences=4, rings=400, sides=250, falloff=0.6
     )
     assert len(obj.data.vertices) == 100_000
@@ -287,7 +287,7 @@ def test_blend_normals_halves_the_indexed_palette(tube_mesh, tmp_path):
 
 def test_face_over_the_palette_without_fitting_names_face_and_bones(vb, empty_scene, tmp_path):
     # Two influences per vertex fit the profile; faces across a joint touch three bones.
-    tube_mesh, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
+    tube_mesh, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
     make_active(tube_mesh)
     before = full_state(vb, tube_mesh)
     with pytest.raises(
@@ -308,7 +308,7 @@ def _selection(mesh, collection, size) -> np.ndarray:
 
 @pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
 def test_select_over_palette_selects_the_faces_build_palette_refuses(vb, empty_scene, tmp_path, mode):
-    tube_mesh, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
+    tube_mesh, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=2, falloff=0.6)
     make_active(tube_mesh)
     mesh = tube_mesh.data
     # Expected from Blender's own stored groups: a face's bones are its vertices' non-zero groups.
@@ -348,7 +348,7 @@ def test_select_over_palette_selects_the_faces_build_palette_refuses(vb, empty_s
 
 
 def test_too_many_influences_per_vertex_is_refused(vb, empty_scene, tmp_path):
-    obj, _ = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=6, falloff=2.0)
+    obj, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=6, falloff=2.0)
     make_active(obj)
     before = full_state(vb, obj)
     with pytest.raises(

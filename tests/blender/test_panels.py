@@ -90,7 +90,7 @@ class RecordingLayout:
 
 @pytest.fixture
 def panels(vb):
-    return vb.operators.panels
+    return vb.operators.ui.panels
 
 
 def draw(panel_class, obj, scene, mode="OBJECT") -> RecordingLayout:
@@ -106,7 +106,7 @@ def draw(panel_class, obj, scene, mode="OBJECT") -> RecordingLayout:
 
 
 def tube(vb, scene, **kwargs):
-    obj, arm = vb.operators.demo.build_tube_rig(scene, **kwargs)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(scene, **kwargs)
     bpy.context.view_layer.objects.active = obj
     return obj
 
@@ -129,7 +129,7 @@ def both_panels(panels, obj, scene):
 
 def test_settings_are_one_pointer_on_the_scene_and_saved_with_the_file(vb, empty_scene, tmp_path):
     settings = empty_scene.vblend
-    assert isinstance(settings, vb.operators.properties.VBLEND_PG_settings)
+    assert isinstance(settings, vb.operators.ui.properties.VBLEND_PG_settings)
     assert (settings.max_influences, settings.method, settings.quantize) == (4, "OPTIMAL", "NONE")
     settings.max_influences = 3
     settings.profile = "CUSTOM"
@@ -213,7 +213,7 @@ def test_verify_result_shows_failure(vb, panels, empty_scene, monkeypatch):
 
     obj = tube(vb, empty_scene)
     bpy.ops.vblend.verify()
-    results = vb.operators.verify._LAST_RESULTS
+    results = vb.operators.verbs.verify._LAST_RESULTS
     failed = dataclasses.replace(results[obj.name_full], allowed_error=0.0)
     monkeypatch.setitem(results, obj.name_full, failed)
     layout = both_panels(panels, obj, empty_scene)

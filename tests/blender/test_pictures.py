@@ -29,7 +29,7 @@ def pixels_of(path) -> np.ndarray:
 
 def assert_not_blank(vb, path, min_colours: int) -> np.ndarray:
     pixels = pixels_of(path)
-    assert pixels.shape[:2] == tuple(reversed(vb.operators.demo.PICTURE_SIZE))
+    assert pixels.shape[:2] == tuple(reversed(vb.operators.verbs.demo.PICTURE_SIZE))
     rgb = pixels[..., :3]
     background = np.asarray(rgb[0, 0])
     mesh = np.abs(rgb - background).max(axis=-1) > 0.02
@@ -56,7 +56,7 @@ def test_render_draws_the_heatmap_and_the_subsets_and_leaves_the_file_as_it_was(
     scene.frame_set(3)
     before = snapshot(vb, obj)
     counts = {kind: len(getattr(bpy.data, kind)) for kind in ("scenes", "objects", "meshes", "cameras", "worlds", "materials", "images")}
-    paths = vb.operators.demo.render_pictures(obj, scene, str(tmp_path), engine=engine)
+    paths = vb.operators.verbs.demo.render_pictures(obj, scene, str(tmp_path), engine=engine)
     assert paths == [str(tmp_path / "Tube_capping_error.png"), str(tmp_path / "Tube_palette.png")]
     heat = assert_not_blank(vb, paths[0], min_colours=3)
     # The heatmap runs blue (no error) to red: most of the tube is blue, some of it is not.
@@ -73,14 +73,14 @@ def test_render_replaces_no_file_and_needs_what_it_shows(vb, prepared, tmp_path)
     target = tmp_path / "Tube_capping_error.png"
     target.write_bytes(b"mine")
     with pytest.raises(errors.OutputPathError, match="already exists"):
-        vb.operators.demo.render_pictures(obj, bpy.context.scene, str(tmp_path))
+        vb.operators.verbs.demo.render_pictures(obj, bpy.context.scene, str(tmp_path))
     assert target.read_bytes() == b"mine"
     with pytest.raises(errors.OutputPathError, match="does not exist"):
-        vb.operators.demo.render_pictures(obj, bpy.context.scene, str(tmp_path / "missing"))
+        vb.operators.verbs.demo.render_pictures(obj, bpy.context.scene, str(tmp_path / "missing"))
     vb.operators.bridge.remove_attribute(obj.data, "vblend_capping_error")
     (tmp_path / "new").mkdir()
     with pytest.raises(errors.InvalidRigError, match="has no capping-error heatmap .*run Limit Influences"):
-        vb.operators.demo.render_pictures(obj, bpy.context.scene, str(tmp_path / "new"))
+        vb.operators.verbs.demo.render_pictures(obj, bpy.context.scene, str(tmp_path / "new"))
     assert list((tmp_path / "new").iterdir()) == []
 
 
@@ -92,7 +92,7 @@ def test_demo_render_writes_every_rig_s_pictures(vb, tmp_path):
     code = vb.operators.cli.main(["demo", "--render", str(pictures), "--output", str(exports), "--json", str(lines)])
     assert code == 0
     written = [p for line in map(json.loads, lines.read_text().splitlines()) for o in line["objects"] for p in o["pictures"]]
-    rigs = [name for name, *_rig in vb.operators.demo.DEMO_RIGS]
+    rigs = [name for name, *_rig in vb.operators.verbs.demo.DEMO_RIGS]
     assert sorted(written) == sorted(str(pictures / f"{r}_{kind}.png") for r in rigs for kind in ("capping_error", "palette"))
     for path in written:
         assert_not_blank(vb, path, min_colours=2)

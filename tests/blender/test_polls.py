@@ -1,6 +1,6 @@
 """Buttons that say why they are grey: every operator's poll refuses what it cannot run, with a message.
 
-The message is the one the operator would have raised (operators/polls.py),
+The message is the one the operator would have raised (operators/scene/polls.py),
 so a script calling bpy.ops gets it too: 'Operator bpy.ops.vblend.<verb>.poll() <message>'.
 """
 
@@ -85,7 +85,7 @@ def test_edit_mode(vb, tube, verb):
 
 @pytest.mark.parametrize("verb", EVERY_OPERATOR)
 def test_a_mesh_without_armature(vb, empty_scene, verb):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, **TUBE_RIG)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, **TUBE_RIG)
     capped_and_baked(obj)
     obj.modifiers.remove(obj.modifiers["Armature"])
     obj.parent = None

@@ -23,7 +23,7 @@ def opposed_chain(vb, scene, degrees: float):
     by the running sum, so at 150 degrees it does for a vertex weighted mostly to bones 0 and 1). Further up its
     bones turn at most two ways, and the order cannot matter.
     """
-    obj, arm = vb.operators.demo.build_tube_rig(scene, bone_count=6, max_influences=3, falloff=1.5)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(scene, bone_count=6, max_influences=3, falloff=1.5)
     arm.animation_data_clear()
     bones = arm.pose.bones
     for frame, angle in ((1, 0.0), (10, np.radians(degrees))):
@@ -59,7 +59,7 @@ def blender_positions(vb, obj, frame: int) -> np.ndarray:
 
 def order_sensitive(vb, obj, frames) -> np.ndarray:
     scene = bpy.context.scene
-    with vb.operators.rig.read_rig(obj, scene) as rig:
+    with vb.operators.scene.reading.read_rig(obj, scene) as rig:
         rig.stack.track_order = True
         for frame in frames:
             scene.frame_set(frame)
@@ -117,7 +117,7 @@ def test_linked_data_names_the_vertices_the_order_could_matter_for(vb, empty_sce
     report = run_verify(linked, tmp_path)
     (entry,) = report["preserve_volume_order"]
     assert not entry["order_read"] and entry["vertices"] > 0
-    summary = vb.operators.verify.verify_object(linked, bpy.context.scene, list(range(1, 11))).summary()
+    summary = vb.operators.verbs.verify.verify_object(linked, bpy.context.scene, list(range(1, 11))).summary()
     assert f"with Preserve Volume, {entry['vertices']} vertices of modifier 'Armature'" in summary
     assert "could not read from the mesh" in summary
 

@@ -24,7 +24,7 @@ def cli(vb):
 
 def _saved_tube(vb, path: Path, name: str = "Tube") -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=3)
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=False)
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -187,7 +187,7 @@ def test_input_names_not_utf8_or_with_line_separators_give_strict_lines(vb, tmp_
 def _patched_tube(vb, path: Path, add, marker: bytes) -> Path:
     """A tube saved with ``add(mesh)`` run, then ``marker``'s last two bytes patched to b'\\xff\\xfe' in the file."""
     bpy.ops.wm.read_homefile(use_empty=True)
-    obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     add(obj.data)
     bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=False)
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -285,7 +285,7 @@ def test_limit_of_a_mesh_disabled_in_viewports_rewrites_its_groups(vb, tmp_path,
     """A batch limits every deformed mesh; one disabled in viewports (its monitor icon, or its collection's) ended
     in exit 3: Sort Vertex Groups refused it mid-rewrite, and the rollback failed the same way."""
     bpy.ops.wm.read_homefile(use_empty=True)
-    obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
     obj.vertex_groups.new(name="Extra")  # last, and not rewritten: the rewritten groups must be sorted back before it
     order, name = [g.name for g in obj.vertex_groups], obj.name
     assert _max_influences(obj) == 3

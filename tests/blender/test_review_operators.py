@@ -13,7 +13,7 @@ from scene_tools import make_active, refusal_of
 
 
 def _tube(vb, scene, name="Tube", **rig):
-    obj, arm = vb.operators.demo.build_tube_rig(scene, name=name, **({"bone_count": 6, "max_influences": 3, "falloff": 1.0} | rig))
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(scene, name=name, **({"bone_count": 6, "max_influences": 3, "falloff": 1.0} | rig))
     make_active(obj)
     return obj, arm
 
@@ -84,7 +84,7 @@ def test_export_refusal_of_a_triangulate_after_the_armature_says_what_it_changes
 
 
 def _live_counts(vb, obj):
-    panels = vb.operators.panels
+    panels = vb.operators.ui.panels
     counts, not_live = panels.shown_weight_counts(obj)
     assert not_live is None and isinstance(counts, panels.LiveCounts), (counts, not_live)
     return counts
@@ -100,7 +100,7 @@ def test_live_counts_follow_a_deleted_vertex_group(vb, empty_scene):
     counts = _live_counts(vb, obj)
     assert counts.group_names == tuple(g.name for g in obj.vertex_groups)
     assert bpy.ops.vblend.refresh_facts() == {"FINISHED"}
-    facts = vb.operators.panels.cached_facts(obj)
+    facts = vb.operators.ui.panels.cached_facts(obj)
     assert (counts.influence_histogram, counts.unnormalized) == (facts.influence_histogram, facts.unnormalized)
 
 
@@ -130,7 +130,7 @@ def test_a_long_glb_export_says_how_far_it_is_headless(vb, empty_scene, tmp_path
     obj, _arm = _tube(vb, empty_scene, bone_count=3, max_influences=2, rings=4, sides=4)
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=200) == {"FINISHED"}
     monkeypatch.setattr(vb.operators.jobs, "HEADLESS_PROGRESS_SECONDS", 0.02)
-    export = vb.operators.export
+    export = vb.operators.verbs.export
     exporter, inside = export._gltf_export, []
 
     def exporting(filepath, clip=False):

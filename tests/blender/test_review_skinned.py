@@ -272,12 +272,12 @@ def test_a_clip_of_one_frame(vb, empty_scene, tmp_path):
 
 
 def test_clips_of_frames_baked_at_a_step(vb, empty_scene, tmp_path):
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(1, 24))
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(1, 24))
     from scene_tools import make_active
 
     make_active(obj)
     assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=10, frame_step=3) == {"FINISHED"}
-    assert vb.operators.export.glb_clips(obj, 2) == [(1, 4), (7, 10)]
+    assert vb.operators.verbs.export.glb_clips(obj, 2) == [(1, 4), (7, 10)]
     fps = empty_scene.render.fps / empty_scene.render.fps_base
     for clip in ((1, 4), (7, 10)):
         path = tmp_path / f"c{clip[0]}.glb"
@@ -290,7 +290,7 @@ def test_clips_of_frames_baked_at_a_step(vb, empty_scene, tmp_path):
 
 
 def test_budget_with_the_users_own_shape_keys(vb, empty_scene, tmp_path):
-    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(1, 24))
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=2, rings=4, sides=4, frames=(1, 24))
     obj.shape_key_add(name="Basis")
     for name in ("A", "B", "C"):
         key = obj.shape_key_add(name=name)
@@ -493,7 +493,7 @@ def test_fit_faces_with_shape_keys_and_materials(vb, empty_scene, tmp_path, quan
 def test_a_failure_or_ctrl_c_inside_the_export_leaves_nothing(vb, empty_scene, tmp_path, monkeypatch, failure):
     """No temporary copy, action, selection change or half file is left when the exporter fails or Ctrl-C
     arrives right after it (vblend's seam replaced, Blender's exporter real)."""
-    skinned = vb.operators.export_skinned
+    skinned = vb.operators.verbs.export_skinned
     real = skinned._gltf_export_skinned
 
     def failing(filepath):

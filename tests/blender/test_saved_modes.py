@@ -23,7 +23,7 @@ from scene_tools import make_active, subprocess_env, vblend_command
 
 
 def _rig(vb, name: str = "Tube"):
-    return vb.operators.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=2)
+    return vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=2)
 
 
 def _mode(obj, mode: str) -> None:

@@ -51,7 +51,7 @@ def _progress_lines(lines: list[str], obj) -> list[str]:
 
 def test_every_phase_of_a_bake_says_how_far_it_is(vb, tube, monkeypatch, capsys):
     obj, _arm = tube
-    bake = vb.operators.bake
+    bake = vb.operators.verbs.bake
     monkeypatch.setattr(vb.operators.jobs, "HEADLESS_PROGRESS_SECONDS", 0.0)
     said: dict[str, list[str]] = {}
     for name in ("_write_playback", "_commit"):
@@ -71,7 +71,7 @@ def test_every_phase_of_a_bake_says_how_far_it_is(vb, tube, monkeypatch, capsys)
 
 def test_a_bakes_roll_back_says_how_far_it_is(vb, tube, monkeypatch, capsys):
     obj, _arm = tube
-    bake = vb.operators.bake
+    bake = vb.operators.verbs.bake
     bake.BakeJob(obj, bpy.context.scene, FRAMES[:2]).run()  # a Basis exists: the roll-back removes key by key
     keys_before = [kb.name for kb in obj.data.shape_keys.key_blocks]
     monkeypatch.setattr(vb.operators.jobs, "HEADLESS_PROGRESS_SECONDS", 0.0)
@@ -160,7 +160,7 @@ def test_turn_off_armature_refuses_a_stack_the_render_shows_otherwise(vb, tube, 
     before = stack_state(obj)
     render_before = render_positions(obj, 7)
     with pytest.raises(vb.vblend_addon.errors.UnsupportedFeatureError) as refused:
-        vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True)
+        vb.operators.verbs.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True)
     assert f"Mesh '{obj.name}': {what} is shown in the {shown}." in str(refused.value)
     assert stack_state(obj) == before
     # The operator refuses the same way (CANCELLED, nothing written).
@@ -169,7 +169,7 @@ def test_turn_off_armature_refuses_a_stack_the_render_shows_otherwise(vb, tube, 
     assert stack_state(obj) == before
     np.testing.assert_array_equal(render_positions(obj, 7), render_before)
     # Without Turn Off Armature nothing is switched off, and the bake runs.
-    vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES).run()
+    vb.operators.verbs.bake.BakeJob(obj, bpy.context.scene, FRAMES).run()
 
 
 def test_turn_off_armature_keeps_what_the_render_shows(vb, tube):
@@ -178,14 +178,14 @@ def test_turn_off_armature_keeps_what_the_render_shows(vb, tube):
     displace_first(obj, True, True)
     obj.modifiers.new("Subdivision", "SUBSURF").show_viewport = False  # after the armature: it acts on both sides
     before = {frame: render_positions(obj, frame) for frame in (1, 9, 17, 24)}
-    vb.operators.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True).run()
+    vb.operators.verbs.bake.BakeJob(obj, bpy.context.scene, FRAMES, disable_modifier=True).run()
     for frame, positions in before.items():
         np.testing.assert_allclose(render_positions(obj, frame), positions, atol=2e-5, err_msg=f"frame {frame}")
 
 
 def _saved_displaced_tube(vb, path, viewport: bool, render: bool):
     bpy.ops.wm.read_homefile(use_empty=True)
-    obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=2)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=2)
     displace_first(obj, viewport, render)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     return obj.name
@@ -225,7 +225,7 @@ def saved_pydriver_tube(vb, path, registered: bool = True, expression: str = BEN
     Returns (mesh name, armature name). With ``registered`` False the text block does not register it (a broken rig).
     """
     bpy.ops.wm.read_homefile(use_empty=True)
-    obj, arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=2)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=2)
     text = bpy.data.texts.new("rig_ui.py")
     text.write("import bpy\n\ndef vb_bend(x):\n    return 0.5 * x + 0.2\n\n")
     if registered:

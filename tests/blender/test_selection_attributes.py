@@ -28,7 +28,7 @@ DOMAINS = (("vertices", "POINT", ".select_vert"), ("edges", "EDGE", ".select_edg
 
 
 def _tube(vb, scene):
-    obj, _arm = vb.operators.demo.build_tube_rig(scene, bone_count=6, max_influences=2, falloff=0.6)
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(scene, bone_count=6, max_influences=2, falloff=0.6)
     make_active(obj)
     for group in obj.vertex_groups[1:]:
         group.remove(list(range(100)))  # the first 100 vertices: at most one influence, under the limit of 1
@@ -163,7 +163,7 @@ import numpy as np
 
 name, data_type, domain, verb, options = sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5], json.loads(sys.argv[6])
 bpy.ops.wm.read_homefile(use_empty=True)
-obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=6, max_influences=2, falloff=0.6)
+obj, _arm = vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=6, max_influences=2, falloff=0.6)
 bpy.context.view_layer.objects.active = obj
 for group in obj.vertex_groups[1:]:
     group.remove(list(range(100)))  # as the parent's _tube

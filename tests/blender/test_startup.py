@@ -33,7 +33,7 @@ def checkout(tmp_path, vb):
         (copy / relative).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(REPO / relative, copy / relative)
     blend = tmp_path / "tube.blend"
-    vb.operators.demo.build_tube_rig(bpy.context.scene, frames=(1, 3))
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, frames=(1, 3))
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     return copy, tmp_path / "cache", blend
 

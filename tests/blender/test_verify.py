@@ -43,7 +43,7 @@ TUBE_RIG = {"bone_count": 4, "max_influences": 3}
 
 def test_demo_rigs(vb, empty_scene, tmp_path):
     for bones, influences in ((2, 2), (6, 6)):
-        obj, _ = vb.operators.demo.build_tube_rig(empty_scene, name=f"T{bones}", bone_count=bones, max_influences=influences)
+        obj, _ = vb.operators.verbs.demo.build_tube_rig(empty_scene, name=f"T{bones}", bone_count=bones, max_influences=influences)
         assert_passes(run_verify(obj, tmp_path))
 
 
@@ -127,9 +127,9 @@ def test_modifier_vertex_group_mask(tube, tmp_path, invert, preserve_volume):
 
 @pytest.mark.parametrize("with_mask", [False, True])
 def test_two_modifiers_and_multi_modifier(vb, empty_scene, tmp_path, with_mask):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=3, max_influences=2)
     # A second armature with its own action, bending the other way.
-    _, arm2 = vb.operators.demo.build_tube_rig(empty_scene, name="Other", bone_count=3, max_influences=2)
+    _, arm2 = vb.operators.verbs.demo.build_tube_rig(empty_scene, name="Other", bone_count=3, max_influences=2)
     for pose_bone in arm2.pose.bones:
         pose_bone.rotation_euler = (-0.5, 0.2, 0.0)
         pose_bone.keyframe_insert("rotation_euler", frame=12)
@@ -216,7 +216,7 @@ def test_over_tolerance_is_a_warning_not_a_pass(tube, tmp_path):
 def test_preserve_volume_with_large_rotations_between_bones(vb, empty_scene, tmp_path):
     # Neighbouring bones more than 90 degrees apart: Blender's dual-quaternion
     # sign flips then depend on the order the weights are added.
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=5, max_influences=4, falloff=0.9)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=5, max_influences=4, falloff=0.9)
     for i, pose_bone in enumerate(arm.pose.bones):
         pose_bone.rotation_euler = (1.9 * (-1) ** i, 0.4 * i, 1.2)
         pose_bone.keyframe_insert("rotation_euler", frame=12)

@@ -124,7 +124,7 @@ def test_disabled_modifiers_are_skipped(vb, tube):
 
 
 def test_empty_mesh(vb, empty_scene):
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene)
     empty = bpy.data.objects.new("Empty", bpy.data.meshes.new("EmptyMesh"))
     empty_scene.collection.objects.link(empty)
     empty.modifiers.new("Armature", "ARMATURE").object = arm

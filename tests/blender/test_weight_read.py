@@ -199,7 +199,7 @@ def test_the_rig_reads_the_same_from_weight_entries_as_from_dense_weights(vb, em
     and vertices in no group (Bone Envelopes count membership), a bone with Deform off, an inverted
     mask group. Both routes must give the same influences, join order, mask and envelope vertices.
     """
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=4)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=6, max_influences=4)
     rng = np.random.default_rng(3)
     vertex_count = len(obj.data.vertices)
     groups = list(obj.vertex_groups)
@@ -222,7 +222,7 @@ def test_the_rig_reads_the_same_from_weight_entries_as_from_dense_weights(vb, em
     mod.use_bone_envelopes, mod.use_deform_preserve_volume = True, True
 
     def read():
-        with vb.operators.rig.read_rig(obj, empty_scene) as rig:
+        with vb.operators.scene.reading.read_rig(obj, empty_scene) as rig:
             return rig.stack.modifiers[0], rig.ignored_groups
 
     (by_entry, ignored), reader = read(), vb.operators.bridge.DeformInputReader

@@ -1,0 +1,1 @@
+"""What Blender's UI draws: the scene settings (``properties``) and the panel, its subpanels and menus (``panels``)."""

@@ -1,0 +1,1 @@
+"""The verbs: one module per verb (its operators, plan and apply), plus the registry (``registry``)."""
