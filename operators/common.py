@@ -17,7 +17,7 @@ from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedF
 from ..vblend_addon.reports import stamped_report
 from . import files
 
-__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "report", "ui_message", "short_path", "MESSAGE_BYTES", "PATH_BYTES", "NAME_BYTES", "frame_range", "MINAFRAME", "MAXFRAME", "require_memory", "restored_frame", "require_free_attribute_names", "action_frame_range", "write_json_report", "command_line_run", "in_command_line_run"]
+__all__ = ["viewport_disabled", "FrameRangeProperties", "uses_action_range", "heat_colors", "show_color_attribute", "guarded", "report", "ui_message", "short_path", "MESSAGE_BYTES", "PATH_BYTES", "NAME_BYTES", "require_memory", "restored_frame", "require_free_attribute_names", "write_json_report", "command_line_run", "in_command_line_run"]
 
 
 class FrameRangeProperties:
@@ -163,46 +163,6 @@ def report(operator: bpy.types.Operator, level: set[str], message: str) -> None:
     Not cut: the Info editor shows a report whole.
     """
     operator.report(level, ui_message(message))
-
-
-def action_frame_range(obj: bpy.types.Object) -> tuple[int, int] | None:
-    """The (start, end) frames of the object's active action, or None."""
-    anim = obj.animation_data if obj is not None else None
-    if anim is None or anim.action is None:
-        return None
-    start, end = anim.action.frame_range
-    return int(round(start)), int(round(end))
-
-
-# Blender's frame limits (DNA_scene_types.h: MINAFRAME, MAXFRAME; the scene's
-# frame_current range): scene.frame_set clamps beyond them, so a frame past
-# MAXFRAME would evaluate as a silent copy of MAXFRAME.
-MINAFRAME = -1048574
-MAXFRAME = 1048574
-
-
-def frame_range(start: int, end: int, step: int, operator: str = "vblend", source: str = "frame range") -> list[int]:
-    """The frames from start to end inclusive; VBlendError for an empty or backwards range, InvalidRigError past Blender's limits.
-
-    operator : the operator's name for the message; source : where the range
-    came from ('frame range', "the action range of 'Rig'", ...). The limits
-    are checked before the list exists.
-    """
-    if step < 1:
-        raise VBlendError(f"Frame step must be at least 1, got {step}.")
-    if end < start:
-        raise VBlendError(f"Frame range is backwards: start {start} is after end {end}.")
-    if start < MINAFRAME:
-        raise InvalidRigError(
-            f"{operator}: {source} ({start}..{end}) starts at frame {start}, before Blender's first frame {MINAFRAME}; "
-            "Blender clamps frames there, so those frames would all be copies of that one."
-        )
-    if end > MAXFRAME:
-        raise InvalidRigError(
-            f"{operator}: {source} ({start}..{end}) ends at frame {end}, past Blender's last frame {MAXFRAME}; "
-            "Blender clamps frames there, so those frames would all be copies of that one."
-        )
-    return list(range(start, end + 1, step))
 
 
 def require_no_time_remapping(scene: bpy.types.Scene, operator: str) -> None:

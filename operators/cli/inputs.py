@@ -19,7 +19,8 @@ from ...vblend_addon.blend_file import BlendFileLayoutError, read_blend_header
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from .. import files
 from ..common import stderr_kept_on_success, traceback_error_line
-from ..scene.reading import deformed_meshes, driver_label, require_present
+from ..scene.discovery import deformed_meshes, driver_label
+from ..scene.refusals import require_present
 
 __all__ = [
     "INPUT_SUFFIXES",

@@ -22,7 +22,7 @@ import bpy
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from ...vblend_addon.reports import stamped_report
 from .. import files
-from ..scene.reading import drivers_not_run
+from ..scene.discovery import drivers_not_run
 from ..verbs import registry as verbs
 from . import inputs
 from .grammar import Request, output_format, vblend_version

@@ -12,7 +12,8 @@ import bpy
 
 from ...vblend_addon.errors import InvalidRigError, VBlendError
 from ..common import ui_message
-from .reading import deforming_armatures, no_armature_error, require_editable, require_mesh, require_present
+from .discovery import deforming_armatures
+from .refusals import no_armature_error, require_editable, require_mesh, require_present
 
 __all__ = ["refusal", "poll_with_message", "mesh_poll"]
 

@@ -48,8 +48,9 @@ from .. import bridge
 from ..common import in_command_line_run
 from ..jobs import ModalJobOperator, Offload, StepJob, run_steps
 from ..names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE
+from ..scene.discovery import deforming_armatures
 from ..scene.polls import mesh_poll
-from ..scene.reading import deforming_armatures, require_finite_positions, require_mesh
+from ..scene.refusals import require_finite_positions, require_mesh
 from ..verbs import bake, verify
 from ..verbs import registry as verbs
 from ..verbs.registry import operator_available

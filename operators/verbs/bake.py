@@ -89,21 +89,10 @@ from ..names import (
     baked_frame,
     baked_key_name,
 )
+from ..scene.discovery import armatures_in_rest_position, deforming_armatures, other_users, resolve_frames
 from ..scene.polls import mesh_poll
-from ..scene.reading import (
-    MeshRig,
-    armatures_in_rest_position,
-    deform_group_names,
-    deforming_armatures,
-    mesh_space_bone_matrices,
-    other_users,
-    read_rig,
-    require_editable,
-    require_mesh,
-    require_render_as_viewport,
-    resolve_frames,
-    rest_matrices,
-)
+from ..scene.reading import MeshRig, deform_group_names, mesh_space_bone_matrices, read_rig, rest_matrices
+from ..scene.refusals import require_editable, require_mesh, require_render_as_viewport
 from ..transaction import Transaction
 from . import registry as verbs
 

@@ -22,7 +22,8 @@ from ...vblend_addon.palette import subset_colors
 from .. import bridge, files
 from ..common import restored_frame
 from ..names import CAPPING_HEATMAP, PICTURE_DATABLOCK, SUBSET_ATTRIBUTE, SUBSET_COLOR_ATTRIBUTE
-from ..scene.reading import require_mesh, resolve_frames
+from ..scene.discovery import resolve_frames
+from ..scene.refusals import require_mesh
 
 __all__ = ["build_tube_rig", "tube_arrays", "chain_weights", "add_chain_armature", "render_pictures", "picture_paths"]
 
@@ -377,7 +378,7 @@ def demo_lines(folder: str, say, pictures: str | None = None) -> list[dict]:
                (no pictures; the paths are then None)
     """
     from ...vblend_addon.errors import VBlendError
-    from ..scene.reading import deformed_meshes
+    from ..scene.discovery import deformed_meshes
 
     results = []
     for name, bones, influences, falloff in DEMO_RIGS:

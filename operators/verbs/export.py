@@ -57,15 +57,10 @@ from ..names import (
     STREAM_WEIGHTS,
     SUBSET_ATTRIBUTE,
 )
+from ..scene.discovery import deforming_armatures
 from ..scene.polls import poll_with_message, refusal
-from ..scene.reading import (
-    deforming_armatures,
-    mesh_space_bone_matrices,
-    require_armatures_present,
-    require_mesh,
-    rest_matrices,
-    topology_modifiers_after_armature,
-)
+from ..scene.reading import mesh_space_bone_matrices, rest_matrices
+from ..scene.refusals import require_armatures_present, require_mesh, topology_modifiers_after_armature
 from ..ui.properties import QUANTIZE
 from . import export_skinned
 from . import registry as verbs

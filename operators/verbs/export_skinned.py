@@ -72,14 +72,9 @@ from ..names import (
     is_baked_key_name,
 )
 from ..names import SUBSET_ATTRIBUTE as PALETTE_SUBSET_ATTRIBUTE
-from ..scene.reading import (
-    MeshRig,
-    action_frames,
-    deform_group_names,
-    read_rig,
-    require_mesh,
-    require_one_weighted_armature,
-)
+from ..scene.discovery import action_frames
+from ..scene.reading import MeshRig, deform_group_names, read_rig
+from ..scene.refusals import require_mesh, require_one_weighted_armature
 
 __all__ = ["SKINNED", "TOLERANCE", "export_skinned", "has_stream", "summary"]
 

@@ -42,7 +42,6 @@ from ...vblend_addon.provenance import fingerprint_from_influences
 from .. import bridge, compat
 from ..common import (
     FrameRangeProperties,
-    frame_range,
     guarded,
     heat_colors,
     require_free_attribute_names,
@@ -70,22 +69,14 @@ from ..names import (
 )
 from ..names import CAPPING_HEATMAP as HEATMAP
 from ..names import LIMIT_PROPERTIES as _PROPERTIES
+from ..scene.discovery import action_frames, deforming_armatures, frame_range, other_users
 from ..scene.polls import mesh_poll, poll_with_message, refusal
-from ..scene.reading import (
-    action_frames,
-    deforming_armatures,
-    envelope_weights,
-    other_users,
-    read_rig,
-    require_editable,
-    require_mesh,
-    require_one_weighted_armature,
-    selection_report,
-)
+from ..scene.reading import envelope_weights, read_rig
+from ..scene.refusals import require_editable, require_mesh, require_one_weighted_armature
 from ..transaction import Transaction
 from ..ui.properties import MAX_INFLUENCES, METHOD, QUANTIZE
 from . import registry as verbs
-from .selection import select_found, select_vertices
+from .selection import select_found, select_vertices, selection_report
 
 __all__ = ["plan_capping", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
 

@@ -72,22 +72,14 @@ from ..names import PALETTE_SIZE_PROPERTY as SIZE_PROPERTY
 from ..names import PALETTE_SOURCE_PROPERTY as SOURCE_PROPERTY
 from ..names import PALETTES_PROPERTY, SUBSET_ATTRIBUTE
 from ..names import SUBSET_COLOR_ATTRIBUTE as COLOR_ATTRIBUTE
+from ..scene.discovery import other_users, resolve_frames
 from ..scene.polls import mesh_poll
-from ..scene.reading import (
-    MeshRig,
-    other_users,
-    read_rig,
-    require_editable,
-    require_mesh,
-    require_one_skeleton,
-    require_one_weighted_armature,
-    resolve_frames,
-    selection_report,
-)
+from ..scene.reading import MeshRig, read_rig
+from ..scene.refusals import require_editable, require_mesh, require_one_skeleton, require_one_weighted_armature
 from ..transaction import Transaction, set_active_names
 from ..ui.properties import FIT_FACES, PROFILE
 from . import registry as verbs
-from .selection import select_faces, select_found
+from .selection import select_faces, select_found, selection_report
 
 __all__ = [
     "PalettePlan",

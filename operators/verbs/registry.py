@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import bpy
 
-from ..common import MAXFRAME, MINAFRAME
+from ..scene.discovery import MAXFRAME, MINAFRAME
 
 __all__ = [
     "Option",

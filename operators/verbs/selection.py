@@ -18,7 +18,8 @@ import bpy
 import numpy as np
 
 from .. import bridge
-from ..scene.reading import require_editable
+from ..scene.discovery import other_users
+from ..scene.refusals import require_editable
 
 __all__ = ["select_vertices", "select_faces", "select_found"]
 
@@ -98,3 +99,18 @@ def select_found(
         mask = find()
         hidden = select(obj.data, mask)
     return mask, hidden
+
+
+def selection_report(obj: bpy.types.Object, summary: str, hidden: int = 0, what: str = "vertices") -> tuple[set[str], str]:
+    """The report of a Select operator: a warning naming the linked duplicates, which share the selection,
+    and saying how many of the elements found are hidden (left unselected)."""
+    warnings = []
+    if hidden:
+        warnings.append(f"{hidden} of those {what} are hidden and not selected (Alt+H reveals them)")
+    shared_with = other_users(obj)
+    if shared_with:
+        names = ", ".join(f"'{name}'" for name in shared_with)
+        warnings.append(f"the mesh is shared: {names} get the same selection")
+    if not warnings:
+        return {"INFO"}, summary
+    return {"WARNING"}, "; ".join([summary, *warnings])

@@ -33,15 +33,10 @@ from ..common import (
 )
 from ..jobs import ModalJobOperator, StepJob, run_steps
 from ..names import VERIFY_HEATMAP
+from ..scene.discovery import armatures_in_rest_position, other_users, resolve_frames
 from ..scene.polls import mesh_poll
-from ..scene.reading import (
-    armatures_in_rest_position,
-    other_users,
-    read_rig,
-    require_editable,
-    require_mesh,
-    resolve_frames,
-)
+from ..scene.reading import read_rig
+from ..scene.refusals import require_editable, require_mesh
 from ..transaction import Transaction
 from ..ui.properties import TOLERANCE
 from . import registry as verbs

@@ -251,7 +251,7 @@ def test_several_armatures_are_one_refusal_of_one_type(vb, two_armatures, empty_
 
 def test_deforming_armatures_in_stack_order_with_or_without_disabled_modifiers(vb, two_armatures, empty_scene):
     obj, arm, second = two_armatures
-    rig = vb.operators.scene.reading
+    rig = vb.operators.scene.discovery
     obj.parent_type = "ARMATURE"
     empty = obj.modifiers.new("NoObject", "ARMATURE")
     second.show_viewport = False

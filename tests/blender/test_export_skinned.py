@@ -594,7 +594,7 @@ def test_real_rigs_at_three_palettes(vb, empty_scene, tmp_path, rigs_dir, rig):
     checked = 0
     for obj in meshes:
         limit(obj)
-        frames = vb.operators.scene.reading.action_frames(obj, 1, "test") or [bpy.context.scene.frame_current]
+        frames = vb.operators.scene.discovery.action_frames(obj, 1, "test") or [bpy.context.scene.frame_current]
         for profile, size, fit in _PROFILES:
             palette(obj, profile, fit_faces=fit, palette_size=size if profile == "CUSTOM" else 0)
             path = tmp_path / f"{bpy.path.clean_name(obj.name)}_{size}.glb"
