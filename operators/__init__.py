@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import bpy
 
-from . import cli
+from . import cli, results
 from .ui import panels, properties
 from .verbs import bake, export, influences, palette, registry, verify
 
 # Order matters: properties before the panels and menus that draw them.
-_modules = (properties, verify, influences, palette, bake, export, registry, panels, cli)
+_modules = (results, properties, verify, influences, palette, bake, export, registry, panels, cli)
 
 _classes = tuple(cls for module in _modules for cls in module.classes)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(_classes)

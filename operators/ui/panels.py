@@ -44,14 +44,14 @@ from ...vblend_addon.errors import VBlendError
 from ...vblend_addon.facts import subsets_per_profile, weight_facts, weight_facts_from_entries
 from ...vblend_addon.profiles import CUSTOM_ID
 from ...vblend_addon.provenance import fingerprint_from_rows
-from .. import bridge
+from .. import bridge, results
 from ..common import in_command_line_run
 from ..jobs import ModalJobOperator, Offload, StepJob, run_steps
 from ..names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE
+from ..scene.baked import baked_keys
 from ..scene.discovery import deforming_armatures
 from ..scene.polls import mesh_poll
 from ..scene.refusals import require_finite_positions, require_mesh
-from ..verbs import bake, verify
 from ..verbs import registry as verbs
 from ..verbs.registry import operator_available
 
@@ -530,7 +530,7 @@ def draw_palette(layout, obj, scene) -> None:
 def draw_bake_and_export(layout, obj, scene) -> None:
     keys = obj.data.shape_keys
     names = keys.key_blocks.keys() if keys is not None else []
-    baked = len(bake.baked_keys(obj))
+    baked = len(baked_keys(obj))
     if not names:
         layout.label(text="No shape keys", icon="SHAPEKEY_DATA")
     else:
@@ -544,7 +544,7 @@ def draw_verify(layout, obj, scene) -> None:
     settings = scene.vblend
     col = _scene_settings(layout, scene)
     col.prop(settings, "tolerance")
-    result = getattr(verify, "_LAST_RESULTS", {}).get(obj.name_full)
+    result = results.last_verify(obj)
     if result is None:
         layout.label(text="Not verified yet", icon="QUESTION")
     else:

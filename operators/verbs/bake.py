@@ -89,6 +89,10 @@ from ..names import (
     baked_frame,
     baked_key_name,
 )
+from ..scene.baked import baked_keys
+from ..scene.baked import baked_record as _baked_record
+from ..scene.baked import foreign_baked_names as _foreign_baked_names
+from ..scene.baked import key_path as _key_paths
 from ..scene.discovery import armatures_in_rest_position, deforming_armatures, other_users, resolve_frames
 from ..scene.polls import mesh_poll
 from ..scene.reading import MeshRig, deform_group_names, mesh_space_bone_matrices, read_rig, rest_matrices
@@ -103,7 +107,6 @@ __all__ = [
     "frame_bones_digest",
     "stored_record",
     "weights_fingerprint",
-    "baked_keys",
     "chunk_frames",
     "BakeJob",
     "bake_shape_keys",
@@ -111,42 +114,6 @@ __all__ = [
 ]
 
 Progress = Callable[[int], None]
-
-
-def baked_keys(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:
-    """(frame, key block) of every baked key on the mesh, by ascending frame."""
-    key = obj.data.shape_keys if obj.type == "MESH" else None
-    if key is None:
-        return []
-    # The reference key is never a baked frame, whatever its name; nor is a user's key named like one.
-    foreign = _foreign_baked_names(key)
-    found = [(baked_frame(kb.name), kb) for kb in key.key_blocks if kb != key.reference_key and kb.name not in foreign]
-    return sorted(((f, kb) for f, kb in found if f is not None), key=lambda item: item[0])
-
-
-def _foreign_baked_names(key: bpy.types.Key) -> set[str]:
-    """Keys with a baked frame's name (``vblend_0003``) that vblend did not bake: the user's own.
-
-    The latest bake stores its keys' names on the Key. For a file baked before that record, a key
-    counts as vblend's when something animates its value: every bake keys its keys for playback.
-    """
-    named = {kb.name for kb in key.key_blocks if kb != key.reference_key and baked_frame(kb.name) is not None}
-    if not named:
-        return set()
-    record = _baked_record(key)
-    if record is not None:
-        return named - set(record)
-    animated = compat.animated_data_paths(key)
-    return {name for name in named if f"{_key_paths(name)}.value" not in animated}
-
-
-def _baked_record(key: bpy.types.Key) -> list[str] | None:
-    """The latest bake's key names as stored on the Key; None when absent or not a list of names (edited by hand)."""
-    value = key.get(BAKED_KEYS_PROPERTY)
-    items = value.to_list() if hasattr(value, "to_list") else value
-    if isinstance(items, (list, tuple)) and all(isinstance(name, str) for name in items):
-        return list(items)
-    return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -465,10 +432,6 @@ def chunk_frames(vertex_count: int, frame_count: int, requested: int | None = No
 
 def _value_path(name: str) -> str:
     return f'key_blocks["{bpy.utils.escape_identifier(name)}"].value'
-
-
-def _key_paths(name: str) -> str:
-    return f'key_blocks["{bpy.utils.escape_identifier(name)}"]'
 
 
 class _Staging(Transaction):

@@ -57,6 +57,7 @@ from ..names import (
     STREAM_WEIGHTS,
     SUBSET_ATTRIBUTE,
 )
+from ..scene.baked import baked_keys
 from ..scene.discovery import deforming_armatures
 from ..scene.polls import poll_with_message, refusal
 from ..scene.reading import mesh_space_bone_matrices, rest_matrices
@@ -66,7 +67,6 @@ from . import export_skinned
 from . import registry as verbs
 from .bake import (
     BakeRecord,
-    baked_keys,
     basis_fingerprint,
     frame_bones_digest,
     stored_record,

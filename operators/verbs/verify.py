@@ -20,7 +20,7 @@ from ...vblend_addon.verification import (
     frame_error,
     require_tolerance,
 )
-from .. import bridge, compat
+from .. import bridge, compat, results
 from ..common import (
     FrameRangeProperties,
     heat_colors,
@@ -270,26 +270,8 @@ def write_heatmap(obj, vertex_error: np.ndarray, allowed: float) -> None:
 
 
 def _remember(obj, report: VerifyReport) -> None:
-    """Keep the last result for the panel (runtime only, not saved)."""
-    _LAST_RESULTS[obj.name_full] = report
-
-
-_LAST_RESULTS: dict[str, VerifyReport] = {}
-
-
-@bpy.app.handlers.persistent
-def _forget_results(*_args) -> None:
-    # Results belong to the file they were computed in.
-    _LAST_RESULTS.clear()
-
-
-def register() -> None:
-    bpy.app.handlers.load_post.append(_forget_results)
-
-
-def unregister() -> None:
-    if _forget_results in bpy.app.handlers.load_post:
-        bpy.app.handlers.load_post.remove(_forget_results)
+    """Keep the last result for the panel (runtime only, not saved: operators/results.py)."""
+    results.remember_verify(obj, report)
 
 
 verbs.declare(

@@ -143,8 +143,8 @@ def blender_frames(vb, obj, frames) -> dict[int, np.ndarray]:
 
 
 def assert_keys_match(vb, obj, reference: dict[int, np.ndarray]) -> None:
-    bake = vb.operators.verbs.bake
-    keys = bake.baked_keys(obj)
+    baked_keys = vb.operators.scene.baked.baked_keys
+    keys = baked_keys(obj)
     assert [f for f, _ in keys] == sorted(reference)
     diagonal = diagonal_of(vb.operators.bridge.read_positions(obj.data))
     basis = obj.data.shape_keys.reference_key
@@ -305,10 +305,10 @@ def test_a_users_key_named_like_a_baked_frame_is_never_replaced(vb, tube, when):
     obj, _arm = tube
     if when != "before_any_bake":
         assert bake(obj, frame_start=1, frame_end=4) == {"FINISHED"}
-        assert vb.operators.verbs.bake.baked_keys(obj)
+        assert vb.operators.scene.baked.baked_keys(obj)
     if when == "in_a_file_baked_before_the_record":
         del obj.data.shape_keys["vblend_baked_keys"]  # its keys count as baked: their values are keyed
-        assert [f for f, _kb in vb.operators.verbs.bake.baked_keys(obj)] == [1, 2, 3, 4]
+        assert [f for f, _kb in vb.operators.scene.baked.baked_keys(obj)] == [1, 2, 3, 4]
     if obj.data.shape_keys is None:
         obj.shape_key_add(name="Basis", from_mix=False)
     own = obj.shape_key_add(name="vblend_0003" if when == "before_any_bake" else "vblend_0030", from_mix=False)
@@ -322,7 +322,7 @@ def test_a_users_key_named_like_a_baked_frame_is_never_replaced(vb, tube, when):
         "vblend's last bake wrote (1 such key): a bake replaces only its own keys, so rename or delete it before baking."
     )
     assert data_snapshot(obj) == before
-    assert own.name not in [kb.name for _f, kb in vb.operators.verbs.bake.baked_keys(obj)]  # nor is it exported as a frame
+    assert own.name not in [kb.name for _f, kb in vb.operators.scene.baked.baked_keys(obj)]  # nor is it exported as a frame
     own.name = "Mine"
     assert bake(obj, frame_start=1, frame_end=4) == {"FINISHED"}
     assert obj.data.shape_keys.key_blocks["Mine"].data[0].co.z == moved
@@ -342,7 +342,7 @@ def test_a_damaged_record_of_the_baked_keys_is_refused_by_name(vb, tube, damage)
     )
     assert data_snapshot(obj) == before
     # Read elsewhere (the panel, export), a damaged record falls back on the keyed values: the 4 keys.
-    assert [f for f, _kb in vb.operators.verbs.bake.baked_keys(obj)] == [1, 2, 3, 4]
+    assert [f for f, _kb in vb.operators.scene.baked.baked_keys(obj)] == [1, 2, 3, 4]
 
 
 def test_rebake_is_idempotent(vb, tube):
@@ -489,7 +489,7 @@ def test_cancel_rolls_back_bit_for_bit(vb, tube, scenario, steps):
         job.step()
     assert data_snapshot(obj) == before
     # The same bake run to the end afterwards still works (Blender's reference without the earlier bake).
-    earlier = [block for _frame, block in vb.operators.verbs.bake.baked_keys(obj)]
+    earlier = [block for _frame, block in vb.operators.scene.baked.baked_keys(obj)]
     for block in earlier:
         block.mute = True
     reference = blender_frames(vb, obj, FRAMES)

@@ -91,7 +91,7 @@ def test_zero_diagonal_verify_result_draws_in_the_panel(vb, tube):
     assert bpy.ops.vblend.verify() == {"FINISHED"}
     layout = RecordingLayout()
     vb.operators.ui.panels.draw_vblend(layout, obj, bpy.context.scene)  # old: "Verify passed: inf of the diagonal"
-    result = vb.operators.verbs.verify._LAST_RESULTS[obj.name_full]
+    result = vb.operators.results.VERIFY_RESULTS[obj.name_full]
     assert f"Verify passed: max error {result.max_error:.3g} (bounding-box diagonal is 0)" in layout.labels()
 
 

@@ -26,7 +26,7 @@ def export(obj, path, **options):
 
 def test_glb_validates_with_one_morph_target_per_frame(vb, baked_tube, tmp_path):
     obj, _arm = baked_tube
-    frames = [f for f, _ in vb.operators.verbs.bake.baked_keys(obj)]
+    frames = [f for f, _ in vb.operators.scene.baked.baked_keys(obj)]
     selected_before = [o.name for o in bpy.context.view_layer.objects if o.select_get()]
     path = tmp_path / "tube.glb"
     assert export(obj, path) == {"FINISHED"}
@@ -48,7 +48,7 @@ def test_glb_validates_with_one_morph_target_per_frame(vb, baked_tube, tmp_path)
     by_position = {tuple(p): i for i, p in enumerate(np.round(basis @ to_gltf.T, 4).tolist())}
     base = accessor(document, binary, primitive["attributes"]["POSITION"])
     source = np.array([by_position[tuple(p)] for p in np.round(base, 4).tolist()])
-    for i, (_frame, block) in enumerate(vb.operators.verbs.bake.baked_keys(obj)):
+    for i, (_frame, block) in enumerate(vb.operators.scene.baked.baked_keys(obj)):
         delta = accessor(document, binary, primitive["targets"][i]["POSITION"])
         expected = (vb.operators.bridge.read_shape_key_positions(block) - basis) @ to_gltf.T
         np.testing.assert_allclose(delta, expected[source], atol=1e-5)
@@ -86,7 +86,7 @@ def test_npz_round_trip(vb, baked_tube, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tube.npz"]
 
     baked = frames_module.load_frames(path)
-    keys = vb.operators.verbs.bake.baked_keys(obj)
+    keys = vb.operators.scene.baked.baked_keys(obj)
     np.testing.assert_array_equal(baked.frames, np.array([f for f, _ in keys], np.int32))
     assert baked.positions.dtype == np.float32 and baked.positions.shape == (len(keys), len(obj.data.vertices), 3)
     for i, (_frame, block) in enumerate(keys):
@@ -316,5 +316,5 @@ def test_glb_of_a_hidden_or_unselectable_mesh_still_holds_its_frames(vb, baked_t
         assert bpy.ops.vblend.export_frames(filepath=str(path)) == {"FINISHED"}
     document, _binary = read_glb(path)
     (mesh,) = document["meshes"]
-    assert [len(p["targets"]) for p in mesh["primitives"]] == [len(vb.operators.verbs.bake.baked_keys(obj))]
+    assert [len(p["targets"]) for p in mesh["primitives"]] == [len(vb.operators.scene.baked.baked_keys(obj))]
     assert (obj.hide_get(), obj.hide_viewport, obj.hide_select) == flags

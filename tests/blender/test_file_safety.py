@@ -225,7 +225,7 @@ def _user_key_tube(vb, scene, mute_user_key=False):
 
 def test_glb_exports_the_users_own_shape_keys_as_extra_targets(vb, empty_scene, tmp_path):
     obj = _user_key_tube(vb, empty_scene)
-    baked_names = [kb.name for _f, kb in vb.operators.verbs.bake.baked_keys(obj)]
+    baked_names = [kb.name for _f, kb in vb.operators.scene.baked.baked_keys(obj)]
     assert len(baked_names) == 24
     path = tmp_path / "smile.glb"
     path.write_bytes(b"previous export")
@@ -245,7 +245,7 @@ def test_glb_of_a_muted_user_key_leaves_it_out_and_a_muted_baked_key_is_refused(
     document, _binary = read_glb(path)
     assert "Smile" not in document["meshes"][0]["extras"]["targetNames"]
     previous = path.read_bytes()
-    _frame, block = vb.operators.verbs.bake.baked_keys(obj)[3]
+    _frame, block = vb.operators.scene.baked.baked_keys(obj)[3]
     block.mute = True
     with pytest.raises(RuntimeError) as caught:
         export(obj, path, overwrite=True)
@@ -282,7 +282,7 @@ def test_robot_expressive_with_its_own_morph_targets_exports_and_validates(vb, r
     head.modifiers.new("Armature", "ARMATURE").object = armature
     make_active(head)
     assert bpy.ops.vblend.bake_shape_keys(use_action_range=False, frame_start=1, frame_end=6) == {"FINISHED"}
-    baked_names = [kb.name for _f, kb in vb.operators.verbs.bake.baked_keys(head)]
+    baked_names = [kb.name for _f, kb in vb.operators.scene.baked.baked_keys(head)]
     assert len(baked_names) == 6
     path = tmp_path / "robot_head.glb"
     assert export(head, path) == {"FINISHED"}

@@ -28,7 +28,7 @@ def limit_poses(tmp_path, **options) -> str:
 
 def baked_frames(vb, obj, **options) -> list[int]:
     assert bpy.ops.vblend.bake_shape_keys(**options) == {"FINISHED"}
-    return [frame for frame, _key in vb.operators.verbs.bake.baked_keys(obj)]
+    return [frame for frame, _key in vb.operators.scene.baked.baked_keys(obj)]
 
 
 @pytest.mark.parametrize(

@@ -543,7 +543,7 @@ def test_a_reference_key_named_like_a_baked_frame_is_refused_not_replaced(vb, tu
         "frame: rename it (Basis) before baking."
     )
     assert state(vb, obj) == before
-    assert vb.operators.verbs.bake.baked_keys(obj) == []  # nor is it exported as a frame
+    assert vb.operators.scene.baked.baked_keys(obj) == []  # nor is it exported as a frame
 
 
 def test_a_failed_limit_writes_no_report_where_there_was_none(vb, tube, tmp_path, monkeypatch):

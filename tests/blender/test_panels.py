@@ -213,7 +213,7 @@ def test_verify_result_shows_failure(vb, panels, empty_scene, monkeypatch):
 
     obj = tube(vb, empty_scene)
     bpy.ops.vblend.verify()
-    results = vb.operators.verbs.verify._LAST_RESULTS
+    results = vb.operators.results.VERIFY_RESULTS
     failed = dataclasses.replace(results[obj.name_full], allowed_error=0.0)
     monkeypatch.setitem(results, obj.name_full, failed)
     layout = both_panels(panels, obj, empty_scene)
