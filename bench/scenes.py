@@ -156,6 +156,7 @@ def build_skinned_tube(
                 (4 random bones per vertex)
     """
     bridge = vb.operators.bridge
+    vertex_groups = vb.operators.vertex_groups
     rng = np.random.default_rng(seed)
     timings = {}
     t0 = time.perf_counter()
@@ -188,7 +189,7 @@ def build_skinned_tube(
     dense = np.zeros((v, bone_count), np.float32)
     dense[np.arange(v)[:, None], idx] = w
     # Unlinked on purpose (see the module docstring).
-    bridge.write_vertex_groups(obj, dense, [b.name for b in arm.data.bones])
+    vertex_groups.write_vertex_groups(obj, dense, [b.name for b in arm.data.bones])
     del dense
     timings["write_vertex_groups"] = time.perf_counter() - t0
 

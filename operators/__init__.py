@@ -20,6 +20,8 @@ from .verbs import bake, export, influences, palette, registry, verify
 
 # Order matters: properties before the panels and menus that draw them.
 _modules = (results, properties, verify, influences, palette, bake, export, registry, panels, cli)
+# Each module is reached through its layer (operators.verbs.bake, operators.ui.panels), not from here.
+del bake, export, influences, palette, panels, properties, registry, verify
 
 _classes = tuple(cls for module in _modules for cls in module.classes)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(_classes)

@@ -23,7 +23,7 @@ import bpy
 import numpy as np
 
 from ..vblend_addon.errors import InvalidRigError
-from . import bridge
+from . import bridge, vertex_groups
 from .names import GROUP_REWRITE_NAME, GROUP_SORT_PREFIX
 
 __all__ = ["Transaction", "set_active_names"]
@@ -53,7 +53,7 @@ def set_active_names(
 
 
 def _repair_partial_replace(obj: bpy.types.Object, names: list[str], rewritten: list[str]) -> bool:
-    """Undo what a `bridge.replace_vertex_groups` stopped part way left behind; True if only ``rewritten`` groups differ.
+    """Undo what a `vertex_groups.replace_vertex_groups` stopped part way left behind; True if only ``rewritten`` groups differ.
 
     names : the groups before the write, in order. A stop can leave groups under
     their sort names, the temporary group or its attribute, and some of
@@ -89,10 +89,10 @@ class Transaction:
     properties   : mesh custom-property keys the write may set
     rewritten    : the groups the write may rewrite (None: any); when the
                    groups are still all there, in order, only these are put back
-                   (`bridge.replace_vertex_groups`), so the others keep even
+                   (`vertex_groups.replace_vertex_groups`), so the others keep even
                    their zero-weight members
     zero_members : (V, len(rewritten)) bool, their members of weight 0 now
-                   (None: read here, `bridge.read_zero_weight_members`)
+                   (None: read here, `vertex_groups.read_zero_weight_members`)
 
     InvalidRigError, before anything is written, for an attribute to be
     replaced whose type vblend cannot read back (vblend writes none of those).
@@ -116,7 +116,7 @@ class Transaction:
         self._rewritten = list(rewritten) if rewritten is not None else None
         self._zero_members = zero_members
         if self._zero_members is None and self._groups is not None and self._rewritten:
-            self._zero_members = bridge.read_zero_weight_members(obj, self._rewritten)
+            self._zero_members = vertex_groups.read_zero_weight_members(obj, self._rewritten)
         self._locks = {g.name: g.lock_weight for g in obj.vertex_groups}
         active_group = obj.vertex_groups.active
         self._active_group = active_group.name if active_group is not None else None
@@ -180,9 +180,9 @@ class Transaction:
         if self._rewritten is not None and _repair_partial_replace(obj, names, self._rewritten):
             columns = [names.index(name) for name in self._rewritten]
             zero_members = self._zero_members if self._zero_members is not None else np.zeros((len(weights), 0), bool)
-            bridge.replace_vertex_groups(obj, weights[:, columns], self._rewritten, order=names, zero_members=zero_members)
+            vertex_groups.replace_vertex_groups(obj, weights[:, columns], self._rewritten, order=names, zero_members=zero_members)
         else:
-            bridge.write_vertex_groups(obj, weights, names)
+            vertex_groups.write_vertex_groups(obj, weights, names)
         for group in obj.vertex_groups:
             group.lock_weight = self._locks.get(group.name, False)
         active = obj.vertex_groups.get(self._active_group) if self._active_group is not None else None

@@ -38,10 +38,10 @@ def _measure(ctx, vertex_count: int, group_count: int, repeats: int, walk: bool)
     tube = shared_tube(ctx, vertex_count, group_count, "incoherent")
     scene = bpy.context.scene
     names = [g.name for g in tube.obj.vertex_groups]
-    bridge = ctx.vb.operators.bridge
+    vertex_groups = ctx.vb.operators.vertex_groups
 
     def bridge_read():
-        with bridge.DeformInputReader(tube.obj, scene) as reader:
+        with vertex_groups.DeformInputReader(tube.obj, scene) as reader:
             return reader.read_weights(names)
 
     sides = {"bridge": bridge_read}

@@ -34,7 +34,7 @@ from ...vblend_addon.deform_stack import ArmatureDeform, DeformStack, ModifierPo
 from ...vblend_addon.envelope import BoneEnvelopes, EnvelopeRig
 from ...vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ...vblend_addon.influences import MAX_WEIGHT, Influences, influences_from_entries, influences_from_group_weights
-from .. import bridge
+from .. import bridge, vertex_groups
 from ..common import restored_frame
 from .discovery import deforming_armatures
 from .refusals import (
@@ -74,7 +74,7 @@ class MeshRig:
     obj: bpy.types.Object
     stack: DeformStack
     sources: tuple[_ModifierSource, ...]
-    reader: bridge.DeformInputReader
+    reader: vertex_groups.DeformInputReader
     group_names: tuple[str, ...]
     ignored_groups: list[dict] = field(default_factory=list)
     # Enabled modifiers after the last Armature modifier: not part of what vblend computes.
@@ -360,17 +360,17 @@ class _GroupWeights:
     """The used groups' weights as read: entry by entry from the .blend route, else a (G', V) array.
 
     names   : the groups, in row order
-    entries : `bridge.GroupWeightEntries` (costs per weight), or None
+    entries : `vertex_groups.GroupWeightEntries` (costs per weight), or None
     dense   : (G', V) float32 (Geometry Nodes' read), when there are no entries
     """
 
     obj: bpy.types.Object
     names: list[str]
-    entries: bridge.GroupWeightEntries | None
+    entries: vertex_groups.GroupWeightEntries | None
     dense: np.ndarray | None
 
     @classmethod
-    def read(cls, obj: bpy.types.Object, reader: bridge.DeformInputReader, names: list[str]) -> _GroupWeights:
+    def read(cls, obj: bpy.types.Object, reader: vertex_groups.DeformInputReader, names: list[str]) -> _GroupWeights:
         entries = reader.read_weight_entries(names)
         if entries is not None:
             return cls(obj, names, entries, None)
@@ -533,7 +533,7 @@ def _influences_in_join_order(obj, deform_groups: list[int], influences: Influen
     influences : (V, K) in group order, from the weights read; the lists read
                  from the .blend must hold exactly the same weights, else None
     """
-    lists = bridge.read_weight_lists(obj)
+    lists = vertex_groups.read_weight_lists(obj)
     if lists is None:
         return None
     counts, groups, weights = lists.counts, lists.groups, lists.weights
@@ -586,7 +586,7 @@ def _envelope_rig(
         if zero_members is not None:
             member |= zero_members
         elif plan.deform_groups:
-            zero = bridge.read_zero_weight_members(obj, [group_names[g] for g in plan.deform_groups])
+            zero = vertex_groups.read_zero_weight_members(obj, [group_names[g] for g in plan.deform_groups])
             member |= zero.any(axis=1)
         by_envelope = ~member
     if not multiply and not by_envelope.any():
@@ -626,7 +626,7 @@ def read_rig(obj: bpy.types.Object, scene: bpy.types.Scene) -> MeshRig:
     group_names = [g.name for g in obj.vertex_groups]
     plans, needed = _plan_sources(sources, group_names)
     ignored = _ignored_groups(sources, group_names, needed)
-    reader = bridge.DeformInputReader(obj, scene)
+    reader = vertex_groups.DeformInputReader(obj, scene)
     try:
         weights = _GroupWeights.read(obj, reader, [group_names[i] for i in needed])
         weights.check()

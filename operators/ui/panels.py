@@ -44,7 +44,7 @@ from ...vblend_addon.errors import VBlendError
 from ...vblend_addon.facts import subsets_per_profile, weight_facts, weight_facts_from_entries
 from ...vblend_addon.profiles import CUSTOM_ID
 from ...vblend_addon.provenance import fingerprint_from_rows
-from .. import bridge, results
+from .. import bridge, results, vertex_groups
 from ..common import in_command_line_run
 from ..jobs import ModalJobOperator, Offload, StepJob, run_steps
 from ..names import PALETTE_SOURCE_PROPERTY, STREAM_SOURCE
@@ -147,7 +147,7 @@ def facts_steps(obj: bpy.types.Object, scene: bpy.types.Scene):
     require_mesh(obj)
     require_finite_positions(obj)
     names = _deform_group_names(obj)
-    with bridge.DeformInputReader(obj, scene) as reader:
+    with vertex_groups.DeformInputReader(obj, scene) as reader:
         weights = reader.read_weights(names)
     yield
     histogram, unnormalized, undeformed, invalid = weight_facts(weights)
@@ -244,7 +244,7 @@ def count_live(obj: bpy.types.Object, scene: bpy.types.Scene, max_vertices: int 
         return "Live counts off in Edit Mode: press Refresh"
     started = time.perf_counter()
     names = _deform_group_names(obj)
-    with bridge.DeformInputReader(obj, scene) as reader:
+    with vertex_groups.DeformInputReader(obj, scene) as reader:
         entries = reader.read_weight_entries(names) if names else None
     if entries is None and names:
         return "Live counts off for this mesh (linked, no temporary folder, or a group listed twice): press Refresh"

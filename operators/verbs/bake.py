@@ -72,7 +72,7 @@ from ...vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ...vblend_addon.parallel import Background, blas_threads
 from ...vblend_addon.provenance import fingerprint_from_rows
 from ...vblend_addon.skinning import FRAME_BLOCK
-from .. import bridge, compat
+from .. import bridge, compat, vertex_groups
 from ..common import FrameRangeProperties, require_memory, require_no_time_remapping, restored_frame, uses_action_range
 from ..jobs import Heartbeat, ModalJobOperator, StepJob
 from ..names import (
@@ -143,7 +143,7 @@ class BakeRecord:
     bones: dict[int, tuple[int, int]] = field(default_factory=dict)
 
 
-def weights_fingerprint(obj: bpy.types.Object, reader: bridge.DeformInputReader, armature: bpy.types.Object) -> str:
+def weights_fingerprint(obj: bpy.types.Object, reader: vertex_groups.DeformInputReader, armature: bpy.types.Object) -> str:
     """The fingerprint of the groups ``armature`` deforms ``obj`` with and of its faces (vblend_addon.provenance).
 
     The same value Limit Influences and Build Palette store beside what they write, for the same weights.

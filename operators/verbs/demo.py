@@ -19,7 +19,7 @@ import numpy as np
 
 from ...vblend_addon.errors import InvalidRigError, OutputPathError
 from ...vblend_addon.palette import subset_colors
-from .. import bridge, files
+from .. import bridge, files, vertex_groups
 from ..common import restored_frame
 from ..names import CAPPING_HEATMAP, PICTURE_DATABLOCK, SUBSET_ATTRIBUTE, SUBSET_COLOR_ATTRIBUTE
 from ..scene.discovery import resolve_frames
@@ -129,7 +129,7 @@ def build_tube_rig(
     scene.collection.objects.link(obj)
     arm = add_chain_armature(f"{name}Rig", scene, bone_count, length)
     weights = chain_weights(positions[:, 2].astype(np.float64), bone_count, length, max_influences, falloff)
-    bridge.write_vertex_groups(obj, weights, [b.name for b in arm.data.bones])
+    vertex_groups.write_vertex_groups(obj, weights, [b.name for b in arm.data.bones])
     modifier = obj.modifiers.new("Armature", "ARMATURE")
     modifier.object = arm
     obj.parent = arm

@@ -34,7 +34,7 @@ from ...vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, 
 from ...vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ...vblend_addon.frames import BakedFrames, save_frames
-from .. import bridge, compat, files
+from .. import bridge, compat, files, vertex_groups
 from ..common import (
     guarded,
     require_no_time_remapping,
@@ -368,7 +368,7 @@ class _CurrentSources:
 
     def __call__(self, armature: bpy.types.Object) -> str:
         if armature.name_full not in self._found:
-            with bridge.DeformInputReader(self._obj, self._scene) as reader:
+            with vertex_groups.DeformInputReader(self._obj, self._scene) as reader:
                 self._found[armature.name_full] = weights_fingerprint(self._obj, reader, armature)
         return self._found[armature.name_full]
 

@@ -56,7 +56,7 @@ from ...vblend_addon.influences import Influences, sort_slots
 from ...vblend_addon.metrics import bounding_diagonal, finite_or_none, relative_error
 from ...vblend_addon.palette import FittingErrorMeter, partition_palette
 from ...vblend_addon.provenance import fingerprint_from_rows
-from .. import bridge, compat, files
+from .. import bridge, compat, files, vertex_groups
 from ..common import require_no_time_remapping, restored_frame, stderr_kept_on_success
 from ..names import (
     PALETTE_FIT_FACES_PROPERTY,
@@ -145,7 +145,7 @@ def _weights_fingerprint(obj, scene, armature) -> str:
     The NPZ export computes the same (vblend_addon.provenance): rows of the groups ``armature`` deforms with.
     """
     names = deform_group_names(obj, armature)
-    with bridge.DeformInputReader(obj, scene) as reader:
+    with vertex_groups.DeformInputReader(obj, scene) as reader:
         return fingerprint_from_rows(
             reader.group_weight_blocks(names), names, len(obj.data.vertices), bridge.read_face_corners(obj.data)
         )

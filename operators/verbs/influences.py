@@ -39,7 +39,7 @@ from ...vblend_addon.errors import InvalidRigError
 from ...vblend_addon.influences import Influences, influences_from_dense
 from ...vblend_addon.metrics import bounding_diagonal, error_within_tolerance
 from ...vblend_addon.provenance import fingerprint_from_influences
-from .. import bridge, compat
+from .. import bridge, compat, vertex_groups
 from ..common import (
     FrameRangeProperties,
     guarded,
@@ -524,7 +524,7 @@ def _backup_attribute_names(slot_count: int) -> list[str]:
 def zero_members(plan) -> np.ndarray:
     """(V, len(rewritten)) bool: the members of weight 0 of the groups a plan rewrites, read once, before any write."""
     if plan.changed_zero_members is None:
-        plan.changed_zero_members = bridge.read_zero_weight_members(plan.obj, list(_rewritten(plan)))
+        plan.changed_zero_members = vertex_groups.read_zero_weight_members(plan.obj, list(_rewritten(plan)))
     return plan.changed_zero_members
 
 
@@ -560,7 +560,7 @@ def apply_capping(plan: CappingPlan, write_heatmap: bool) -> list[str]:
         if change_groups:
             plan.backup.write(mesh, old_slots)
             columns = [plan.group_names.index(name) for name in plan.changed]
-            bridge.replace_vertex_groups(
+            vertex_groups.replace_vertex_groups(
                 plan.obj, plan.new_weights[:, columns], plan.changed, zero_members=zero_members(plan)
             )
         warnings += _write_stream(mesh, plan)
@@ -653,7 +653,7 @@ def plan_restore(obj) -> RestorePlan:
     if backup is None:
         raise InvalidRigError(f"Mesh '{obj.name}' has no weights saved by vblend.limit_influences to restore.")
     current_names = [g.name for g in obj.vertex_groups]
-    with bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         current = reader.read_weights(current_names)
     column = {name: g for g, name in enumerate(current_names)}
     fingerprints = [weight_fingerprint(current[:, g]) for g in range(len(current_names))]
@@ -713,7 +713,7 @@ def apply_restore(plan: RestorePlan) -> None:
     """Put the planned groups back and remove what Limit stored; everything is put back if a step fails."""
     obj, mesh = plan.obj, plan.obj.data
     with _restore_rollback(plan):
-        bridge.replace_vertex_groups(obj, plan.weights, plan.targets, zero_members=zero_members(plan))
+        vertex_groups.replace_vertex_groups(obj, plan.weights, plan.targets, zero_members=zero_members(plan))
         for k in range(plan.slots):
             bridge.remove_attribute(mesh, BACKUP_GROUP_ATTR.format(k))
             bridge.remove_attribute(mesh, BACKUP_WEIGHT_ATTR.format(k))

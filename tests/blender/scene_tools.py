@@ -60,6 +60,7 @@ def _digest(array: np.ndarray) -> str:
 def snapshot(vb, obj) -> dict:
     """Everything about a mesh object that a vblend operator might touch, as comparable values."""
     bridge = vb.operators.bridge
+    vertex_groups = vb.operators.vertex_groups
     mesh = obj.data
     state = {
         "objects": sorted(o.name for o in bpy.data.objects),
@@ -74,7 +75,7 @@ def snapshot(vb, obj) -> dict:
     }
     names = [g.name for g in obj.vertex_groups]
     if names and len(mesh.vertices):
-        with bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+        with vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
             state["weights"] = _digest(reader.read_weights(names))
     keys = mesh.shape_keys
     if keys is not None:

@@ -52,7 +52,7 @@ def refused(vb, obj, operator, message: str, **options) -> None:
 
 def group_weights(vb, obj) -> np.ndarray:
     names = [g.name for g in obj.vertex_groups]
-    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vb.operators.vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         return reader.read_weights(names)
 
 
@@ -662,12 +662,12 @@ def test_restore_fault_changes_nothing(vb, empty_scene, monkeypatch, step, on_ca
     assert bpy.ops.vblend.limit_influences(max_influences=2) == {"FINISHED"}
     before = state(vb, obj)
     weights = group_weights(vb, obj)
-    bridge = vb.operators.bridge
+    module = vb.operators.vertex_groups if step == "replace_vertex_groups" else vb.operators.bridge
 
     def clear_groups(target, *args, **kwargs):
         target.vertex_groups.clear()
 
-    calls = _fail_once(monkeypatch, bridge, step, on_call, clear_groups if partial else None)
+    calls = _fail_once(monkeypatch, module, step, on_call, clear_groups if partial else None)
     with pytest.raises(RuntimeError, match=f"injected fault in {step}"):
         bpy.ops.vblend.restore_influences()
     # The fault struck, then the rollback wrote back (groups through write_vertex_groups).

@@ -46,8 +46,9 @@ def set_positions(vb, obj, positions: np.ndarray) -> None:
 def to_one_point(vb, obj, vertices: int) -> None:
     """Replace the tube by ``vertices`` vertices at one point (a vertex in the middle, weighted by 2 bones)."""
     bridge = vb.operators.bridge
+    vertex_groups = vb.operators.vertex_groups
     names = [g.name for g in obj.vertex_groups]
-    with bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         weights = reader.read_weights(names)
     middle = len(weights) // 2
     point = bridge.read_positions(obj.data)[middle]
@@ -56,7 +57,7 @@ def to_one_point(vb, obj, vertices: int) -> None:
     obj.data = mesh
     bpy.data.meshes.remove(old)
     obj.vertex_groups.clear()
-    bridge.write_vertex_groups(obj, np.repeat(weights[middle][None], vertices, axis=0), names)
+    vertex_groups.write_vertex_groups(obj, np.repeat(weights[middle][None], vertices, axis=0), names)
 
 
 # 1. Zero diagonal --------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ FIVE_PLUS_RIGS = ["quaternius_male_casual_fbx/Male_Casual.fbx"]
 
 def group_weights(vb, obj, names=None) -> np.ndarray:
     names = [g.name for g in obj.vertex_groups] if names is None else names
-    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vb.operators.vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         return reader.read_weights(names)
 
 

@@ -211,9 +211,9 @@ def test_threaded_the_job_gives_the_same_result(vb, rig, verb):
 @pytest.mark.parametrize(
     ("verb", "module", "engine_function"),
     [
-        ("limit_influences", "influences", "cap_influences"),
-        ("build_palette", "palette", "partition_palette"),
-        ("refresh_facts", "panels", "subsets_per_profile"),
+        ("limit_influences", "verbs.influences", "cap_influences"),
+        ("build_palette", "verbs.palette", "partition_palette"),
+        ("refresh_facts", "ui.panels", "subsets_per_profile"),
     ],
 )
 def test_esc_while_the_worker_runs_stops_it_and_unwinds(vb, rig, tmp_path, monkeypatch, verb, module, engine_function):
@@ -222,7 +222,9 @@ def test_esc_while_the_worker_runs_stops_it_and_unwinds(vb, rig, tmp_path, monke
     obj, scene = rig
     before, before_file = snapshot(vb, obj), saved_bytes(tmp_path, "before")
     release = threading.Event()
-    original = getattr(getattr(vb.operators, module), engine_function)
+    layer, name = module.split(".")
+    module = getattr(getattr(vb.operators, layer), name)
+    original = getattr(module, engine_function)
 
     def held(*args, **kwargs):
         # Long engine work: it checks for a stop between chunks, as run_chunks and the partition do.
@@ -230,7 +232,7 @@ def test_esc_while_the_worker_runs_stops_it_and_unwinds(vb, rig, tmp_path, monke
             vb.vblend_addon.parallel.stop_point()
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(getattr(vb.operators, module), engine_function, held)
+    monkeypatch.setattr(module, engine_function, held)
     job = jobs(vb, obj, scene)[verb]()
     job.threaded = True
     while not job.waiting:

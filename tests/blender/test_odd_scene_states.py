@@ -32,7 +32,7 @@ TUBE_RIG = {"bone_count": 3, "max_influences": 3}
 
 def group_weights(vb, obj, names=None) -> np.ndarray:
     names = [g.name for g in obj.vertex_groups] if names is None else names
-    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vb.operators.vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         return reader.read_weights(names)
 
 
@@ -300,10 +300,18 @@ def _fail_once(monkeypatch, module, name, on_call: int):
     return calls
 
 
+def _module(vb, dotted: str):
+    """The operators module at ``dotted`` ('bridge', 'verbs.palette')."""
+    module = vb.operators
+    for part in dotted.split("."):
+        module = getattr(module, part)
+    return module
+
+
 @pytest.mark.parametrize(
     "module, step, on_call",
     [
-        ("bridge", "replace_vertex_groups", 1),  # the first write: the capped groups
+        ("vertex_groups", "replace_vertex_groups", 1),  # the first write: the capped groups
         ("bridge", "write_point_colors", 1),  # the last: the heatmap
     ],
 )
@@ -312,7 +320,7 @@ def test_a_failed_limit_leaves_the_earlier_report_untouched(vb, tube, tmp_path, 
     path = tmp_path / "limit.json"
     path.write_bytes(EARLIER)
     before = state(vb, obj)
-    calls = _fail_once(monkeypatch, getattr(vb.operators, module), step, on_call)
+    calls = _fail_once(monkeypatch, _module(vb, module), step, on_call)
     with pytest.raises(RuntimeError, match=f"injected fault in {step}"):
         bpy.ops.vblend.limit_influences(max_influences=1, report_path=str(path))
     assert calls["n"] >= on_call
@@ -325,7 +333,7 @@ def test_a_failed_limit_leaves_the_earlier_report_untouched(vb, tube, tmp_path, 
     "module, step, on_call",
     [
         ("bridge", "write_attribute", 1),  # the first write: the subsets
-        ("palette", "set_active_names", 1),  # the last
+        ("verbs.palette", "set_active_names", 1),  # the last
     ],
 )
 def test_a_failed_palette_leaves_the_earlier_report_untouched(vb, tube, tmp_path, monkeypatch, module, step, on_call):
@@ -336,7 +344,7 @@ def test_a_failed_palette_leaves_the_earlier_report_untouched(vb, tube, tmp_path
     }
     earlier = path.read_bytes()
     before = state(vb, obj)
-    _fail_once(monkeypatch, getattr(vb.operators, module), step, on_call)
+    _fail_once(monkeypatch, _module(vb, module), step, on_call)
     with pytest.raises(RuntimeError, match="injected fault"):
         bpy.ops.vblend.build_palette(profile="CUSTOM", palette_size=3, show_colors=True, report_path=str(path))
     monkeypatch.undo()
@@ -344,14 +352,16 @@ def test_a_failed_palette_leaves_the_earlier_report_untouched(vb, tube, tmp_path
     assert state(vb, obj) == before
 
 
-@pytest.mark.parametrize(("step", "on_call"), [("replace_vertex_groups", 1), ("remove_attribute", 7)])
-def test_a_failed_restore_leaves_the_earlier_report_untouched(vb, tube, tmp_path, monkeypatch, step, on_call):
+@pytest.mark.parametrize(
+    ("module", "step", "on_call"), [("vertex_groups", "replace_vertex_groups", 1), ("bridge", "remove_attribute", 7)]
+)
+def test_a_failed_restore_leaves_the_earlier_report_untouched(vb, tube, tmp_path, monkeypatch, module, step, on_call):
     obj, _arm = tube
     assert bpy.ops.vblend.limit_influences(max_influences=1) == {"FINISHED"}
     path = tmp_path / "restore.json"
     path.write_bytes(EARLIER)
     before = state(vb, obj)
-    _fail_once(monkeypatch, vb.operators.bridge, step, on_call)
+    _fail_once(monkeypatch, _module(vb, module), step, on_call)
     with pytest.raises(RuntimeError, match=f"injected fault in {step}"):
         bpy.ops.vblend.restore_influences(report_path=str(path))
     monkeypatch.undo()
@@ -651,8 +661,7 @@ def test_verify_writes_its_report_after_the_heatmap(vb, tube, tmp_path, monkeypa
 
 def _fail_on_temporary_group(monkeypatch, vb, on_call: int):
     """Make replace_vertex_groups stop part way: its on_call-th temporary group attribute fails."""
-    bridge = vb.operators.bridge
-    real = bridge._set_point_attribute
+    real = vb.operators.vertex_groups._set_point_attribute
     calls = {"n": 0}
 
     def faulty(mesh, name, values, data_type):
@@ -662,7 +671,7 @@ def _fail_on_temporary_group(monkeypatch, vb, on_call: int):
                 raise MemoryError("injected fault in replace_vertex_groups")
         return real(mesh, name, values, data_type)
 
-    monkeypatch.setattr(bridge, "_set_point_attribute", faulty)
+    monkeypatch.setattr(vb.operators.vertex_groups, "_set_point_attribute", faulty)
     return calls
 
 

@@ -70,11 +70,11 @@ def cap_to_four(vb, obj) -> None:
         if mod.influences.counts().max(initial=0) <= 4:
             return
         capped = capping.cap_influences(mod.influences, 4, "DROP_LOWEST").influences
-        with vb.operators.bridge.DeformInputReader(obj, scene) as reader:
+        with vb.operators.vertex_groups.DeformInputReader(obj, scene) as reader:
             dense = reader.read_weights(names)
         columns = [names.index(n) for n in mod.bone_names]
         dense[:, columns] = capped.to_dense(len(mod.bone_names))
-    vb.operators.bridge.write_vertex_groups(obj, dense, names)
+    vb.operators.vertex_groups.write_vertex_groups(obj, dense, names)
 
 
 def profile_options(profile_id):
@@ -313,7 +313,7 @@ def test_select_over_palette_selects_the_faces_build_palette_refuses(vb, empty_s
     mesh = tube_mesh.data
     # Expected from Blender's own stored groups: a face's bones are its vertices' non-zero groups.
     names = [g.name for g in tube_mesh.vertex_groups]
-    with vb.operators.bridge.DeformInputReader(tube_mesh, empty_scene) as reader:
+    with vb.operators.vertex_groups.DeformInputReader(tube_mesh, empty_scene) as reader:
         weighted = reader.read_weights(names) != 0  # (V, G)
     corner_verts = np.empty(len(mesh.loops), np.int32)
     mesh.loops.foreach_get("vertex_index", corner_verts)

@@ -197,7 +197,7 @@ def test_draw_never_reads_weights(vb, panels, empty_scene, monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("draw() must not read vertex weights")
 
-    monkeypatch.setattr(vb.operators.bridge, "DeformInputReader", forbidden)
+    monkeypatch.setattr(vb.operators.vertex_groups, "DeformInputReader", forbidden)
     assert "Max influences found: 2" in both_panels(panels, obj, empty_scene).labels()
 
 

@@ -53,7 +53,7 @@ def _expected_selection(vb, obj, case: str) -> dict[str, np.ndarray]:
     """From Blender's stored groups and topology: the vertices (or faces) over the limit, with what they select."""
     mesh = obj.data
     names = [g.name for g in obj.vertex_groups]
-    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vb.operators.vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         weighted = reader.read_weights(names) != 0  # (V, G)
     corner_verts = np.empty(len(mesh.loops), np.int32)
     mesh.loops.foreach_get("vertex_index", corner_verts)

@@ -79,14 +79,14 @@ def test_negative_object_scale(tube, tmp_path):
 
 def test_unnormalized_and_tiny_weights(vb, tube, tmp_path):
     obj, arm = tube
-    bridge = vb.operators.bridge
+    vertex_groups = vb.operators.vertex_groups
     names = [g.name for g in obj.vertex_groups]
-    with bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         weights = reader.read_weights(names)
     rows = np.arange(len(weights))
     weights *= np.where(rows % 3 == 0, 0.3, 1.0)[:, None].astype(np.float32)  # sums 0.3
     weights[rows % 7 == 0] *= np.float32(5e-5)  # totals below Blender's 1e-4: undeformed
-    bridge.write_vertex_groups(obj, weights, names)
+    vertex_groups.write_vertex_groups(obj, weights, names)
     report = run_verify(obj, tmp_path)
     assert_passes(report)
 

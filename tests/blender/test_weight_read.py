@@ -51,8 +51,8 @@ def _untidy_groups(obj, group_count=40, seed=5):
 
 
 def _read_all(vb, obj, names):
-    bridge = vb.operators.bridge
-    with bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    vertex_groups = vb.operators.vertex_groups
+    with vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         dense = reader.read_weights(names)
         by_group = reader.read_group_weights(names)
         blocks = np.concatenate(list(reader.group_weight_blocks(names)), axis=0)
@@ -64,7 +64,7 @@ def test_file_route_reads_what_blender_lists(vb, empty_scene):
     _untidy_groups(obj)
     # Asked in another order than the mesh's, plus a name no group has.
     names = [g.name for g in obj.vertex_groups][::-1] + ["missing"]
-    found = vb.operators.bridge.read_weights_from_blend_file(obj)
+    found = vb.operators.vertex_groups.read_weights_from_blend_file(obj)
     assert found is not None, "the .blend route must apply to a plain local mesh"
     assert found.vertex_count == len(obj.data.vertices)
     # Per weight, in Blender's own dvert order, zero weights included.
@@ -88,7 +88,7 @@ def test_file_route_with_shape_keys_and_many_groups(vb, empty_scene):
     obj.shape_key_add(name="Basis")
     obj.shape_key_add(name="Key 1").data[0].co.z += 1.0
     names = [g.name for g in obj.vertex_groups]
-    assert vb.operators.bridge.read_weights_from_blend_file(obj) is not None
+    assert vb.operators.vertex_groups.read_weights_from_blend_file(obj) is not None
     dense, by_group, blocks = _read_all(vb, obj, names)
     expected = _walk(obj, names)
     np.testing.assert_array_equal(dense, expected)
@@ -102,7 +102,7 @@ def test_file_route_leaves_no_file_and_changes_nothing(vb, empty_scene, tmp_path
     # A temporary folder of its own: other vblend processes (a parallel test run) use the shared one with the same names.
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     before_ids = {(type(i).__name__, i.name) for c in (bpy.data.meshes, bpy.data.objects, bpy.data.libraries) for i in c}
-    assert vb.operators.bridge.read_weights_from_blend_file(obj) is not None
+    assert vb.operators.vertex_groups.read_weights_from_blend_file(obj) is not None
     assert os.listdir(tmp_path) == []
     assert {(type(i).__name__, i.name) for c in (bpy.data.meshes, bpy.data.objects, bpy.data.libraries) for i in c} == before_ids
 
@@ -113,19 +113,19 @@ def test_edit_mode_is_not_read_from_a_file(vb, empty_scene):
     _untidy_groups(obj, group_count=4)
     bpy.ops.object.mode_set(mode="EDIT")
     try:
-        assert vb.operators.bridge.read_weights_from_blend_file(obj) is None
+        assert vb.operators.vertex_groups.read_weights_from_blend_file(obj) is None
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
-    assert vb.operators.bridge.read_weights_from_blend_file(obj) is not None
+    assert vb.operators.vertex_groups.read_weights_from_blend_file(obj) is not None
 
 
 def test_linked_mesh_is_not_read_from_a_file(vb, tube, tmp_path):
     """A linked mesh would be written as a reference: the file route declines and Geometry Nodes reads it."""
     obj = link_tube_from_a_library(tmp_path / "library.blend")
     assert obj.data.library is not None
-    assert vb.operators.bridge.read_weights_from_blend_file(obj) is None
+    assert vb.operators.vertex_groups.read_weights_from_blend_file(obj) is None
     names = [g.name for g in obj.vertex_groups]
-    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vb.operators.vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         np.testing.assert_array_equal(reader.read_weights(names), _walk(obj, names))
 
 
@@ -135,11 +135,11 @@ def test_single_vertex_and_no_groups(vb, empty_scene, vertex_count):
     mesh.from_pydata([(0.0, 0.0, 0.0)], [], [])
     obj = bpy.data.objects.new("one", mesh)
     empty_scene.collection.objects.link(obj)
-    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vb.operators.vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         assert reader.read_weights([]).shape == (vertex_count, 0)
     group = obj.vertex_groups.new(name="a")
     group.add([0], 0.5, "REPLACE")
-    with vb.operators.bridge.DeformInputReader(obj, bpy.context.scene) as reader:
+    with vb.operators.vertex_groups.DeformInputReader(obj, bpy.context.scene) as reader:
         np.testing.assert_array_equal(reader.read_weights(["a"]), [[0.5]])
 
 
@@ -168,7 +168,7 @@ def test_file_route_reads_the_mesh_not_another_the_file_holds(vb, empty_scene, l
     decoy.data.name = "A decoy"
     decoy.vertex_groups.new(name="a").add(list(range(40)), 0.875, "REPLACE")
     link(target, decoy)
-    found = vb.operators.bridge.read_weights_from_blend_file(target)
+    found = vb.operators.vertex_groups.read_weights_from_blend_file(target)
     assert found is not None
     assert found.counts.tolist() == [1 if v in (1, 2, 3) else 0 for v in range(len(target.data.vertices))]
     dense, by_group, blocks = _read_all(vb, target, ["a"])
@@ -185,7 +185,7 @@ def test_an_unusable_temporary_folder_falls_back_to_geometry_nodes(vb, empty_sce
     if folder == "not a folder":
         target.write_text("")
     monkeypatch.setattr(tempfile, "tempdir", str(target))
-    assert vb.operators.bridge.read_weights_from_blend_file(obj) is None
+    assert vb.operators.vertex_groups.read_weights_from_blend_file(obj) is None
     names = [g.name for g in obj.vertex_groups]
     dense, by_group, blocks = _read_all(vb, obj, names)
     np.testing.assert_array_equal(dense, _walk(obj, names))
@@ -225,7 +225,7 @@ def test_the_rig_reads_the_same_from_weight_entries_as_from_dense_weights(vb, em
         with vb.operators.scene.reading.read_rig(obj, empty_scene) as rig:
             return rig.stack.modifiers[0], rig.ignored_groups
 
-    (by_entry, ignored), reader = read(), vb.operators.bridge.DeformInputReader
+    (by_entry, ignored), reader = read(), vb.operators.vertex_groups.DeformInputReader
     monkeypatch.setattr(reader, "read_weight_entries", lambda self, names: None)
     dense, dense_ignored = read()
     assert by_entry.weight_order == dense.weight_order == "JOINED"
