@@ -1,4 +1,4 @@
-"""Everything that touches bpy, in layers (each imports only the ones below it; tests/blender/test_layers.py):
+"""Everything that touches bpy, in layers (each imports only the ones below it; tests/blender/extension/test_layers.py):
 
 - ``cli/``: the command line;
 - ``ui/``: the scene settings, the panel, its subpanels and menus;

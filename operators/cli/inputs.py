@@ -131,7 +131,7 @@ _PERCENT_ESCAPE = re.compile(rb"%([0-9A-Fa-f]{2})")
 def _percent_decoded(uri: str) -> str:
     """``uri`` with its %XX escapes decoded once as UTF-8 (bad bytes become U+FFFD), as urllib.parse.unquote does.
 
-    Written here because the extension imports no urllib module at all (tests/blender/test_bad_input.py
+    Written here because the extension imports no urllib module at all (tests/blender/across/test_bad_input.py
     checks that it imports no network module).
     """
     raw = _PERCENT_ESCAPE.sub(lambda match: bytes([int(match.group(1), 16)]), uri.encode("utf-8", "surrogatepass"))

@@ -87,3 +87,17 @@ def read_lines(path) -> list[dict]:
     """The JSON lines of a --json file, each validated."""
     text = Path(path).read_text() if Path(path).exists() else ""
     return [validate_cli_line(json.loads(row)) for row in text.splitlines() if row.strip()]
+
+
+def run(cli, tmp_path, *argv, json_name="lines.jsonl"):
+    """(exit code, JSON lines) of one command run in this process, with --json into tmp_path.
+
+    cli  : the ``cli`` fixture (operators.cli); argv starts with the verb or chain, --json goes right after it
+    each line read back is checked against docs/schemas/cli-line.schema.json (`read_lines`)
+    """
+    target = tmp_path / json_name
+    if target.exists():
+        target.unlink()
+    verb, *rest = argv
+    code = cli.main([verb, "--json", str(target), *rest])
+    return code, read_lines(target)

@@ -13,6 +13,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # scene_tools and other test helpers
+# Tests grouped by what they test (verify/, cli/, ...) import each other's helpers by module name.
+for _folder in sorted(p for p in Path(__file__).resolve().parent.iterdir() if p.is_dir() and not p.name.startswith((".", "_"))):
+    sys.path.append(str(_folder))
 import extension  # noqa: E402, I001  (sets BLENDER_USER_RESOURCES before bpy is imported)
 
 import bpy  # noqa: E402
@@ -36,6 +39,12 @@ def pytest_unconfigure(config):
 def vb():
     """The installed add-on module (``bl_ext.<repo>.vblend``)."""
     return _VBLEND
+
+
+@pytest.fixture
+def cli(vb):
+    """The command line's package (``operators.cli``): ``cli.main(argv)`` runs a command in this process."""
+    return vb.operators.cli
 
 
 @pytest.fixture(autouse=True)

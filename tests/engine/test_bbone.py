@@ -1,6 +1,6 @@
 """B-Bone segment choice and expansion into virtual bones: Blender's rule stated directly.
 
-numpy only. The comparison with real Blender lives in tests/blender/test_bbones.py.
+numpy only. The comparison with real Blender lives in tests/blender/scene/test_bbones.py.
 """
 
 import numpy as np

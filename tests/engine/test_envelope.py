@@ -1,6 +1,6 @@
 """Envelope falloff and the per-frame influences: Blender's rule stated directly.
 
-numpy only. The comparison with real Blender lives in tests/blender/test_envelopes.py.
+numpy only. The comparison with real Blender lives in tests/blender/scene/test_envelopes.py.
 """
 
 import numpy as np

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scene_tools import link_tube_from_a_library, make_active, refusal_of, set_raw_weight, snapshot
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def build(vb, scene, **options):
@@ -304,7 +304,7 @@ def test_multi_modifier_on_the_only_armature_modifier_is_handled(vb, empty_scene
 
 
 def test_bbones_with_curved_mapping_are_verified_and_refused_for_hardware_by_name(vb, tube, tmp_path):
-    # Reproduced by verify and bake (tests/blender/test_bbones.py); Limit and Palette need one matrix per bone.
+    # Reproduced by verify and bake (tests/blender/scene/test_bbones.py); Limit and Palette need one matrix per bone.
     obj, arm = tube
     bone = arm.data.bones["Bone.001"]
     bone.bbone_segments = 4

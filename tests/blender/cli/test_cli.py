@@ -15,30 +15,15 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-from cli_lines import read_lines, validate_cli_line
+from cli_lines import run, validate_cli_line
 from gltf_validator import error_messages, validate
 from scene_tools import subprocess_env, vblend_command
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 SIMPLE = "khronos_simpleskin/SimpleSkin.gltf"
 FIGURE = "khronos_riggedfigure/RiggedFigure.glb"
 ROBOT = "threejs_robotexpressive/RobotExpressive.glb"
 FBX = "quaternius_male_casual_fbx/Male_Casual.fbx"
-
-
-@pytest.fixture
-def cli(vb):
-    return vb.operators.cli
-
-
-def run(cli, tmp_path, *argv, json_name="lines.jsonl"):
-    """(exit code, JSON lines) of one command, with --json into tmp_path."""
-    target = tmp_path / json_name
-    if target.exists():
-        target.unlink()
-    verb, *rest = argv
-    code = cli.main([verb, "--json", str(target), *rest])
-    return code, read_lines(target)  # each line checked against docs/schemas/cli-line.schema.json
 
 
 def as_blend(rigs_dir, rig, tmp_path, name=None) -> Path:

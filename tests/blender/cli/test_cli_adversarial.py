@@ -32,11 +32,6 @@ def strict_lines(path) -> list[dict]:
     return [validate_cli_line(line) for line in lines]
 
 
-@pytest.fixture
-def cli(vb):
-    return vb.operators.cli
-
-
 def _saved_tube(vb, path: Path) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
     vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)
@@ -244,7 +239,7 @@ def test_a_signal_during_an_export_removes_the_temporary_file_and_stops_the_batc
     env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
     if os.environ.get("VBLEND_TEST_LINKED") == "1":
         env["VBLEND_LINKED"] = "1"
-    tools = Path(__file__).resolve().parents[2] / "tools"
+    tools = Path(__file__).resolve().parents[3] / "tools"
     argv = [sys.executable, str(script), str(tools), signal_name, str(out / "{stem}.glb"), str(first), str(second)]
     run = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False)
     signum = getattr(signal, signal_name)
@@ -298,7 +293,7 @@ def _run_with_closed(stream: str, *argv: str, cwd: Path) -> subprocess.Completed
     env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
     if os.environ.get("VBLEND_TEST_LINKED") == "1":
         env["VBLEND_LINKED"] = "1"
-    tools = Path(__file__).resolve().parents[2] / "tools"
+    tools = Path(__file__).resolve().parents[3] / "tools"
     closing = {"stdout": ">&-", "stderr": "2>&-"}[stream]
     command = f'exec "$@" {closing}'
     return subprocess.run(
@@ -376,7 +371,7 @@ def test_a_full_temp_folder_while_installing_is_one_line_and_exit_2(vb, tmp_path
     tube = _saved_tube(vb, tmp_path / "tube.blend")
     env = {k: v for k, v in os.environ.items() if k not in ("BLENDER_USER_RESOURCES", "VBLEND_LINKED")}
     env["VBLEND_CACHE_DIR"] = str(tmp_path / "cache")  # empty: the run builds (a cached extension writes nothing)
-    tools = Path(__file__).resolve().parents[2] / "tools"
+    tools = Path(__file__).resolve().parents[3] / "tools"
     run = subprocess.run(
         [sys.executable, str(tools / "vblend.py"), "verify", "--json", "-", str(tube)],
         capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False,
@@ -393,7 +388,7 @@ def test_json_to_stdout_redirected_to_a_file_on_a_full_disk_leaves_no_partial_li
     other = _saved_tube(vb, tmp_path / "other.blend")  # one file named twice is refused (issue 26)
     env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
     env["VBLEND_LINKED"] = "1"  # the zip build would hit the limit first (tested above)
-    tools = Path(__file__).resolve().parents[2] / "tools"
+    tools = Path(__file__).resolve().parents[3] / "tools"
     redirected = tmp_path / "stdout.jsonl"
     with open(redirected, "wb") as stdout:  # vblend.py ... --json - > stdout.jsonl
         run = subprocess.run(
@@ -470,7 +465,7 @@ def _child_script(tmp_path, name: str, text: str, linked: bool = False) -> tuple
     env = {k: v for k, v in os.environ.items() if k != "BLENDER_USER_RESOURCES"}
     if linked:
         env["VBLEND_LINKED"] = "1"
-    return script, env, Path(__file__).resolve().parents[2] / "tools"
+    return script, env, Path(__file__).resolve().parents[3] / "tools"
 
 
 BETWEEN_FILES = """

@@ -20,26 +20,12 @@ from types import SimpleNamespace
 import bpy
 import numpy as np
 import pytest
-from cli_lines import cli_line_errors, read_lines, validate_cli_line
+from cli_lines import cli_line_errors, read_lines, run, validate_cli_line
 from gltf_validator import error_messages, validate
 from scene_tools import subprocess_env, vblend_command
 
 SIMPLE = "khronos_simpleskin/SimpleSkin.gltf"
 FIGURE = "khronos_riggedfigure/RiggedFigure.glb"
-
-
-@pytest.fixture
-def cli(vb):
-    return vb.operators.cli
-
-
-def run(cli, tmp_path, *argv):
-    """(exit code, validated JSON lines) of one command, with --json into tmp_path."""
-    target = tmp_path / "lines.jsonl"
-    if target.exists():
-        target.unlink()
-    code = cli.main([*argv, "--json", str(target)])
-    return code, read_lines(target)
 
 
 def saved_tube(vb, path: Path, **rig) -> Path:
@@ -410,7 +396,7 @@ def test_operators_and_the_command_line_call_the_same_plan_and_apply(vb, cli, tm
 
 
 def test_the_command_line_does_not_import_the_panels():
-    root = Path(__file__).resolve().parents[2] / "operators" / "cli"
+    root = Path(__file__).resolve().parents[3] / "operators" / "cli"
     for path in root.glob("*.py"):
         assert not re.search(r"^from \.\.ui\b|^from \.\. import .*\bui\b|\bpanels\b", path.read_text(), re.M), path
 
@@ -591,7 +577,7 @@ def test_jobs_refuses_an_output_every_file_would_write(vb, cli, tmp_path, capsys
     assert "has no {stem}" in capsys.readouterr().err
     assert not lines.exists()
     # Inputs of one name: no longer refused before the run (issue 26): the workers claim each path through the
-    # parent, and the second file gets the refusal one process gives (tests/blender/test_cli_jobs_parity.py).
+    # parent, and the second file gets the refusal one process gives (tests/blender/cli/test_cli_jobs_parity.py).
     assert cli.main(["verify", "--jobs", "2", str(first), str(second)]) == 2  # in-process: no worker command
     assert "--jobs needs" in capsys.readouterr().err
     assert list(tmp_path.glob("*.glb")) == []

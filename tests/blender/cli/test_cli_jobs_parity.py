@@ -25,11 +25,6 @@ from scene_tools import subprocess_env, vblend_command
 NEVER = ["/nonexistent/vblend-worker"]  # a refusal before any worker starts never needs one
 
 
-@pytest.fixture
-def cli(vb):
-    return vb.operators.cli
-
-
 def saved_tube(vb, path: Path, name: str = "Tube", compress: bool = True) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
     vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=3)

@@ -25,11 +25,6 @@ from scene_tools import subprocess_env, vblend_command
 SIMPLE = "khronos_simpleskin/SimpleSkin.gltf"
 
 
-@pytest.fixture
-def cli(vb):
-    return vb.operators.cli
-
-
 def png_bytes(rgb: tuple[int, int, int]) -> bytes:
     """A valid 1x1 RGB PNG (Blender loads it)."""
 

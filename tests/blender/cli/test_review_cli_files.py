@@ -17,11 +17,6 @@ from cli_lines import validate_cli_line
 from scene_tools import subprocess_env, vblend_command
 
 
-@pytest.fixture
-def cli(vb):
-    return vb.operators.cli
-
-
 def _saved_tube(vb, path: Path, name: str = "Tube") -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
     vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=3, max_influences=3)

@@ -11,7 +11,7 @@ from pathlib import Path
 import bpy
 import extension
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def test_zip_holds_the_extension_and_nothing_else(tmp_path):

@@ -15,7 +15,7 @@ from pathlib import Path
 import extension
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 LAYERS = ("engine", "kit", "scene", "verbs", "ui", "cli")
 BLENDER_MODULES = {"bpy", "bpy_extras", "mathutils", "bmesh", "gpu", "blf", "addon_utils", "_bpy"}
 

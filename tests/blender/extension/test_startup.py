@@ -18,7 +18,7 @@ import bpy
 import extension
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(REPO / "tests"))
 from report_schemas import validate_report  # noqa: E402
 

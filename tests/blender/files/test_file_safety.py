@@ -25,7 +25,7 @@ from gltf_validator import error_messages, read_glb, validate
 from report_schemas import validate_reports_in
 from scene_tools import make_active, subprocess_env, vblend_command
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 SIMPLE = "khronos_simpleskin/SimpleSkin.gltf"
 ROBOT = "threejs_robotexpressive/RobotExpressive.glb"
 TEMP_PREFIX = ".vblend-tmp-"
@@ -61,11 +61,6 @@ def disk_full_after(size: int):
 
 def temp_files(folder) -> list[str]:
     return sorted(p.name for p in Path(folder).iterdir() if p.name.startswith(TEMP_PREFIX) or p.name.endswith("@"))
-
-
-@pytest.fixture
-def cli(vb):
-    return vb.operators.cli
 
 
 TUBE_RIG = {"bone_count": 3, "max_influences": 3}

@@ -23,11 +23,6 @@ from scene_tools import make_active, subprocess_env, vblend_command
 TEMP_PREFIX = ".vblend-tmp-"
 
 
-@pytest.fixture
-def cli(vb):
-    return vb.operators.cli
-
-
 def _saved_tube(vb, path: Path, compress: bool = False) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
     vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=3, max_influences=3)

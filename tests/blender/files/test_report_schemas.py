@@ -8,7 +8,7 @@ from pathlib import Path
 import bpy
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(REPO_ROOT / "tests"))
 from report_schemas import SCHEMA_DIR, validate_report  # noqa: E402
 

@@ -30,7 +30,7 @@ PROFILE_IDS = [
     "CUSTOM",
 ]
 CUSTOM_SIZE = 12
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def engine(vb, name):

@@ -80,7 +80,7 @@ def test_bad_weights_name_vertex_and_group(vb, tube, value, problem):
 
 
 def test_curved_bbones_are_verified(vb, tube):
-    # Reproduced (tests/blender/test_bbones.py), on a weighted bone and on an unweighted one.
+    # Reproduced (tests/blender/scene/test_bbones.py), on a weighted bone and on an unweighted one.
     obj, arm = tube
     for name in ("Bone.001", "Bone.002"):
         arm.data.bones[name].bbone_segments = 4
@@ -91,7 +91,7 @@ def test_curved_bbones_are_verified(vb, tube):
 
 
 def test_envelopes_where_they_act_are_verified(vb, tube):
-    # Reproduced (tests/blender/test_envelopes.py); Limit and Palette refuse them by name.
+    # Reproduced (tests/blender/scene/test_envelopes.py); Limit and Palette refuse them by name.
     obj, _ = tube
     obj.modifiers[0].use_bone_envelopes = True
     obj.vertex_groups["Bone.000"].remove([0, 1, 2])
@@ -108,7 +108,7 @@ def test_envelopes_on_but_every_vertex_weighted_is_fine(vb, tube):
 
 
 def test_topology_changing_modifiers_before_are_named(vb, tube):
-    # Modifiers that keep the vertices are reproduced (tests/blender/test_modifier_stack.py).
+    # Modifiers that keep the vertices are reproduced (tests/blender/scene/test_modifier_stack.py).
     obj, _ = tube
     obj.modifiers.new("Mirror", "MIRROR")
     make_active(obj)
