@@ -17,6 +17,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[3]
 LAYERS = ("engine", "kit", "scene", "verbs", "ui", "cli")
+FOLDERS = {"scene": "scene", "verbs": "verbs", "ui": "ui", "cli": "cli"}  # operators/<folder>/ -> its layer
 BLENDER_MODULES = {"bpy", "bpy_extras", "mathutils", "bmesh", "gpu", "blf", "addon_utils", "_bpy"}
 
 # Upward imports other parts of issue 28 remove (their helpers' branches): each pair must be gone
@@ -43,7 +44,8 @@ def layer_of(relative: str) -> str | None:
         return None  # the extension's and the operators' __init__.py register every layer
     if len(parts) == 2:
         return "kit"
-    return {"scene": "scene", "verbs": "verbs", "ui": "ui", "cli": "cli"}[parts[1]]
+    assert parts[1] in FOLDERS, f"{relative}: operators/{parts[1]}/ is in no layer (FOLDERS here, docs/ARCHITECTURE.md)"
+    return FOLDERS[parts[1]]
 
 
 def sources() -> list[str]:
@@ -107,7 +109,7 @@ def upward_imports() -> set[tuple[str, str]]:
 def test_every_source_has_a_layer_and_the_layer_folders_exist():
     layers = {layer_of(relative) for relative in sources()}
     assert layers == {None, *LAYERS}
-    for folder in ("scene", "verbs", "ui", "cli"):
+    for folder in FOLDERS:
         assert (REPO / "operators" / folder / "__init__.py").is_file(), folder
 
 
