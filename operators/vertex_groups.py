@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..vblend_addon.blend_file import BlendFileLayoutError, DeformWeights, read_deform_weights
+from ..vblend_addon.blend_file import BlendFileLayoutError, DeformWeights, read_deform_weights, scatter_weights
 from ..vblend_addon.errors import InvalidRigError
 from . import bridge
 
@@ -155,34 +155,6 @@ def read_weights_from_blend_file(obj: bpy.types.Object) -> DeformWeights | None:
     return weights
 
 
-def _scatter_weights(found: DeformWeights, group_rows: np.ndarray, out: np.ndarray, by_group: bool) -> bool:
-    """Write each weight of a wanted group into ``out``; False when a vertex lists a group twice.
-
-    group_rows : (groups,) int32, the row (or column) of ``out`` for each
-                 vertex-group index, -1 for a group not wanted
-    out        : (G, V) float32 when ``by_group``, else (V, G), zeros, C-contiguous
-    """
-    rows = group_rows[found.groups]
-    vertices = found.vertices()
-    values = found.weights
-    keep = rows >= 0
-    if not keep.all():
-        rows, vertices, values = rows[keep], vertices[keep], values[keep]
-    del keep
-    # One int64 flat index: a tuple index would convert both arrays to intp.
-    if by_group:
-        flat = np.multiply(rows, out.shape[1], dtype=np.int64)
-        flat += vertices
-    else:
-        flat = np.multiply(vertices, out.shape[1], dtype=np.int64)
-        flat += rows
-    del rows, vertices
-    target = out.reshape(-1)
-    target[flat] = values
-    # Blender reads the first of duplicate entries; a duplicate is the only way a value can be overwritten.
-    return bool((target[flat].view(np.uint32) == values.view(np.uint32)).all())
-
-
 @dataclass(frozen=True, eq=False)
 class GroupWeightEntries:
     """Some groups' stored weights, entry by entry, each vertex's in the order Blender lists them.
@@ -277,7 +249,7 @@ class DeformInputReader:
         vertex_count = len(self._source.data.vertices)
         shape = (len(group_names), vertex_count) if by_group else (vertex_count, len(group_names))
         out = np.zeros(shape, np.float32)
-        return out if _scatter_weights(found, rows, out, by_group) else None
+        return out if scatter_weights(found, rows, out, by_group) else None
 
     def read_weight_entries(self, group_names: list[str]) -> GroupWeightEntries | None:
         """The named groups' weights as entries (`GroupWeightEntries`), from the file route; None where it does not apply.
@@ -340,7 +312,7 @@ class DeformInputReader:
                 count = min(_GROUPS_PER_EVALUATION, len(group_names) - first)
                 block = np.zeros((count, vertex_count), np.float32)  # contiguous, for the flat scatter
                 batch_rows = np.where((rows >= first) & (rows < first + count), rows - first, -1)
-                if not _scatter_weights(found, batch_rows, block, by_group=True):
+                if not scatter_weights(found, batch_rows, block, by_group=True):
                     break  # a vertex lists a group twice: Geometry Nodes reads these groups as Blender does
                 if out is not None:
                     out[first : first + count] = block

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BlendFileLayoutError", "BlendHeader", "DeformWeights", "read_blend_header", "read_deform_weights"]
+__all__ = ["BlendFileLayoutError", "BlendHeader", "DeformWeights", "read_blend_header", "read_deform_weights", "scatter_weights"]
 
 
 _DATA = np.uint64(int.from_bytes(b"DATA", "little"))
@@ -58,6 +58,36 @@ class DeformWeights:
     def vertices(self) -> np.ndarray:
         """(N,) int32: each weight's vertex."""
         return np.repeat(np.arange(self.vertex_count, dtype=np.int32), self.counts)
+
+
+def scatter_weights(found: DeformWeights, group_rows: np.ndarray, out: np.ndarray, by_group: bool) -> bool:
+    """Write each weight of a wanted group into ``out``; False when a vertex lists a group twice.
+
+    found      : the mesh's weights (`read_deform_weights`)
+
+    group_rows : (groups,) int32, the row (or column) of ``out`` for each
+                 vertex-group index, -1 for a group not wanted
+    out        : (G, V) float32 when ``by_group``, else (V, G), zeros, C-contiguous
+    """
+    rows = group_rows[found.groups]
+    vertices = found.vertices()
+    values = found.weights
+    keep = rows >= 0
+    if not keep.all():
+        rows, vertices, values = rows[keep], vertices[keep], values[keep]
+    del keep
+    # One int64 flat index: a tuple index would convert both arrays to intp.
+    if by_group:
+        flat = np.multiply(rows, out.shape[1], dtype=np.int64)
+        flat += vertices
+    else:
+        flat = np.multiply(vertices, out.shape[1], dtype=np.int64)
+        flat += rows
+    del rows, vertices
+    target = out.reshape(-1)
+    target[flat] = values
+    # Blender reads the first of duplicate entries; a duplicate is the only way a value can be overwritten.
+    return bool((target[flat].view(np.uint32) == values.view(np.uint32)).all())
 
 
 @dataclass(frozen=True)

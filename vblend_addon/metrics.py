@@ -30,6 +30,7 @@ __all__ = [
     "ErrorStats",
     "ErrorAccumulator",
     "bounding_diagonal",
+    "first_non_finite",
     "worst_distance",
     "displacement_error",
     "vertex_distances",
@@ -269,3 +270,16 @@ def displacement_error(reference: np.ndarray, candidate: np.ndarray, diagonal: f
     for pose in range(r.shape[0]):
         acc.add(r[pose], c[pose])
     return acc.stats(diagonal)
+
+
+def first_non_finite(positions: np.ndarray) -> tuple[int, int]:
+    """(first vertex, count) of the vertices with a NaN or infinite coordinate, (-1, 0) for none.
+
+    positions : (V, 3) float32
+    """
+    # A finite sum (one pass, no (V, 3) bool array) means every value is finite.
+    with np.errstate(invalid="ignore"):  # inf + -inf is NaN: not finite either way
+        if positions.size == 0 or np.isfinite(positions.sum(dtype=np.float64)):
+            return -1, 0
+    bad = ~np.isfinite(positions).all(axis=1)
+    return (int(np.argmax(bad)), int(bad.sum())) if bad.any() else (-1, 0)

@@ -15,6 +15,7 @@ import bpy
 import numpy as np
 
 from ...vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
+from ...vblend_addon.metrics import first_non_finite
 from .. import bridge, compat
 from ..names import is_baked_key_name
 from .discovery import deforming_armatures
@@ -301,19 +302,6 @@ def no_armature_error(obj: bpy.types.Object) -> InvalidRigError:
     )
 
 
-def _first_non_finite(positions: np.ndarray) -> tuple[int, int]:
-    """(first vertex, count) of the vertices with a NaN or infinite coordinate, (-1, 0) for none.
-
-    positions : (V, 3) float32
-    """
-    # A finite sum (one pass, no (V, 3) bool array) means every value is finite.
-    with np.errstate(invalid="ignore"):  # inf + -inf is NaN: not finite either way
-        if positions.size == 0 or np.isfinite(positions.sum(dtype=np.float64)):
-            return -1, 0
-    bad = ~np.isfinite(positions).all(axis=1)
-    return (int(np.argmax(bad)), int(bad.sum())) if bad.any() else (-1, 0)
-
-
 def require_finite_positions(obj: bpy.types.Object) -> None:
     """InvalidRigError naming the mesh, the first vertex and the count when a coordinate is NaN or infinite.
 
@@ -326,7 +314,7 @@ def require_finite_positions(obj: bpy.types.Object) -> None:
     for block in keys.key_blocks if keys is not None else ():
         sources.append((f" in shape key '{block.name}'", bridge.read_shape_key_positions(block)))
     for where, positions in sources:
-        vertex, count = _first_non_finite(positions)
+        vertex, count = first_non_finite(positions)
         if count:
             coordinate = ", ".join(f"{c:g}" for c in positions[vertex])
             raise InvalidRigError(
