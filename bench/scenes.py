@@ -143,7 +143,7 @@ def _tube_geometry(vb, vertex_count: int):
     if vertex_count not in _GEOMETRY_CACHE:
         _GEOMETRY_CACHE.clear()  # keep one size at a time
         rings, sides = tube_shape(vertex_count)
-        _GEOMETRY_CACHE[vertex_count] = vb.operators.demo.tube_arrays(rings, sides, TUBE_LENGTH, TUBE_RADIUS)
+        _GEOMETRY_CACHE[vertex_count] = vb.operators.verbs.demo.tube_arrays(rings, sides, TUBE_LENGTH, TUBE_RADIUS)
     return _GEOMETRY_CACHE[vertex_count]
 
 
@@ -156,6 +156,7 @@ def build_skinned_tube(
                 (4 random bones per vertex)
     """
     bridge = vb.operators.bridge
+    vertex_groups = vb.operators.vertex_groups
     rng = np.random.default_rng(seed)
     timings = {}
     t0 = time.perf_counter()
@@ -173,7 +174,7 @@ def build_skinned_tube(
         raise ValueError(f"unknown weighting {weighting!r}")
 
     t0 = time.perf_counter()
-    arm = vb.operators.demo.add_chain_armature(name + "Rig", scene, bone_count, TUBE_LENGTH)
+    arm = vb.operators.verbs.demo.add_chain_armature(name + "Rig", scene, bone_count, TUBE_LENGTH)
     for pose_bone in arm.pose.bones:
         pose_bone.rotation_mode = "QUATERNION"
     # The twin needs its own armature data: tagging shared data for the pose
@@ -188,7 +189,7 @@ def build_skinned_tube(
     dense = np.zeros((v, bone_count), np.float32)
     dense[np.arange(v)[:, None], idx] = w
     # Unlinked on purpose (see the module docstring).
-    bridge.write_vertex_groups(obj, dense, [b.name for b in arm.data.bones])
+    vertex_groups.write_vertex_groups(obj, dense, [b.name for b in arm.data.bones])
     del dense
     timings["write_vertex_groups"] = time.perf_counter() - t0
 

@@ -79,7 +79,7 @@ def _table(options, cli: bool) -> list[str]:
 
 def render_options_md(vb) -> str:
     """The text of docs/options.md, from the registry of the installed add-on ``vb``."""
-    verbs, options = vb.operators.verbs, vb.operators.options
+    verbs, options = vb.operators.verbs.registry, vb.operators.verbs.options
     lines = [_HEADER]
     # The pipeline's verbs in their order, then the panel's own operators by name: the order the
     # modules are imported in does not matter.
@@ -145,7 +145,7 @@ def settings_schema(verb) -> dict:
 def render_schemas(vb) -> dict[Path, str]:
     """{schema path: its text with the generated ``settings``} for every verb with a report schema."""
     texts = {}
-    for verb in vb.operators.verbs.cli_verbs().values():
+    for verb in vb.operators.verbs.registry.cli_verbs().values():
         path = SCHEMA_DIR / f"{verb.cli}.schema.json"
         if not path.is_file():
             continue

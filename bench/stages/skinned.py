@@ -64,7 +64,7 @@ def _rig_row(ctx, exe, path: Path, folder: Path, repeats: int) -> Row | None:
     meshes = _import(path)
     if not meshes:
         return None
-    verbs = ctx.vb.operators.verbs
+    verbs = ctx.vb.operators.verbs.registry
     per_limit = []
     vblend_total = blender_total = 0.0
     for obj in meshes:

@@ -54,8 +54,8 @@ import time
 
 import bpy
 
-from .. import verbs
 from ..common import command_line_run
+from ..verbs import registry as verbs
 from . import jobs
 from .grammar import Request, parse
 from .inputs import INPUT_SUFFIXES, blend_file_version, expand_inputs, load_input

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from ...vblend_addon import parallel
 from ...vblend_addon.errors import VBlendError
 from ...vblend_addon.reports import vblend_version
-from .. import verbs
+from ..verbs import registry as verbs
 from .output import Exit, UsageError
 
 __all__ = ["Request", "parse", "vblend_version", "SAVE_AS_PLACEHOLDERS"]

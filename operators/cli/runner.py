@@ -23,8 +23,9 @@ import bpy
 
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, VBlendError
 from ...vblend_addon.reports import stamped_report
-from .. import files, verbs
-from ..rig import drivers_not_run
+from .. import files
+from ..scene.discovery import drivers_not_run
+from ..verbs import registry as verbs
 from . import inputs
 from .grammar import Request, vblend_version
 from .output import Interrupted, raise_if_interrupted, same_file, say

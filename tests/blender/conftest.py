@@ -13,6 +13,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # scene_tools and other test helpers
+# Tests grouped by what they test (verify/, cli/, ...) import each other's helpers by module name.
+for _folder in sorted(p for p in Path(__file__).resolve().parent.iterdir() if p.is_dir() and not p.name.startswith((".", "_"))):
+    sys.path.append(str(_folder))
 import extension  # noqa: E402, I001  (sets BLENDER_USER_RESOURCES before bpy is imported)
 
 import bpy  # noqa: E402
@@ -38,6 +41,12 @@ def vb():
     return _VBLEND
 
 
+@pytest.fixture
+def cli(vb):
+    """The command line's package (``operators.cli``): ``cli.main(argv)`` runs a command in this process."""
+    return vb.operators.cli
+
+
 @pytest.fixture(autouse=True)
 def empty_scene():
     """Each test starts from an empty file; extensions stay enabled."""
@@ -52,7 +61,7 @@ def tube(vb, empty_scene, request):
     A test module changes the rig with ``TUBE_RIG = {"bone_count": ..., "max_influences": ..., ...}``.
     """
     options = getattr(request.module, "TUBE_RIG", {"bone_count": 3, "max_influences": 2})
-    obj, arm = vb.operators.demo.build_tube_rig(empty_scene, **options)
+    obj, arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, **options)
     bpy.context.view_layer.objects.active = obj
     return obj, arm
 
