@@ -16,13 +16,13 @@ import bpy
 
 from . import cli, results
 from .ui import panels, properties
-from .verbs import bake, export, influences, palette, registry, verify
+from .verbs import bake, demo, export, influences, palette, registry, verify  # demo: its CLI command (verbs.COMMANDS)
 from .verbs.registry import add_option_properties
 
 # Order matters: properties before the panels and menus that draw them.
 _modules = (results, properties, verify, influences, palette, bake, export, registry, panels, cli)
 # Each module is reached through its layer (operators.verbs.bake, operators.ui.panels), not from here.
-del bake, export, influences, palette, panels, properties, registry, verify
+del bake, demo, export, influences, palette, panels, properties, registry, verify
 
 _classes = tuple(cls for module in _modules for cls in module.classes)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(_classes)

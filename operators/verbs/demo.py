@@ -467,7 +467,7 @@ def _steps_by_label(entries: list[dict]) -> list[dict]:
 
 
 def _declare() -> None:
-    from . import verbs
+    from . import registry as verbs
 
     verbs.declare_command(
         verbs.Command("demo", "build the demo rigs and run the whole pipeline on them", _arguments, run_demo)

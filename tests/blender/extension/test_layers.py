@@ -20,21 +20,6 @@ LAYERS = ("engine", "kit", "scene", "verbs", "ui", "cli")
 FOLDERS = {"scene": "scene", "verbs": "verbs", "ui": "ui", "cli": "cli"}  # operators/<folder>/ -> its layer
 BLENDER_MODULES = {"bpy", "bpy_extras", "mathutils", "bmesh", "gpu", "blf", "addon_utils", "_bpy"}
 
-# Upward imports other parts of issue 28 remove (their helpers' branches): each pair must be gone
-# once those land; until then these, and only these, are tolerated.
-PENDING_OPTIONS = {  # the verbs take their enum tables and property dicts from the settings
-    ("operators/verbs/verify.py", "operators/ui/properties.py"),
-    ("operators/verbs/influences.py", "operators/ui/properties.py"),
-    ("operators/verbs/palette.py", "operators/ui/properties.py"),
-    ("operators/verbs/export.py", "operators/ui/properties.py"),
-}
-PENDING_PLUG_INS = {  # the command line names the demo and export's FORMATS
-    ("operators/cli/__init__.py", "operators/verbs/demo.py"),
-    ("operators/cli/grammar.py", "operators/verbs/export.py"),
-    ("operators/cli/runner.py", "operators/verbs/export.py"),
-}
-
-
 def layer_of(relative: str) -> str | None:
     """The layer of a source file, by its path from the repository root; None for the roots."""
     parts = Path(relative).parts
@@ -128,18 +113,9 @@ def test_the_engine_imports_no_blender_module_and_nothing_of_operators():
 
 
 def test_imports_point_down_the_layers():
-    """Every import but the pending ones of the other parts of issue 28 points down (or stays in its layer)."""
-    assert sorted(upward_imports() - PENDING_OPTIONS - PENDING_PLUG_INS) == []
-
-
-@pytest.mark.xfail(strict=False, reason="until the options land: the verbs take their settings from properties.py")
-def test_the_verbs_import_nothing_of_the_ui():
-    assert sorted(upward_imports() & PENDING_OPTIONS) == []
-
-
-@pytest.mark.xfail(strict=False, reason="until the verb plug-ins land: the CLI imports demo and export's FORMATS")
-def test_the_command_line_reaches_the_verbs_through_the_registry_alone():
-    assert sorted(upward_imports() & PENDING_PLUG_INS) == []
+    """Every import points down (or stays in its layer); the verbs import nothing of the UI, and the
+    command line reaches the verbs through the registry alone."""
+    assert sorted(upward_imports()) == []
 
 
 def test_no_module_takes_another_modules_private_name():
