@@ -4,15 +4,27 @@ Letters in shapes: N frames, V vertices, B bones, K influences per vertex,
 S palette subsets, L palette slots. Matrix convention (as mathutils): column
 vectors, a point p maps to ``M @ p``; matrices are stored row-major.
 
-NPZ schema (``vblend-frames``, version 1), one array per key, readable with
-``numpy.load(path, allow_pickle=False)``:
+NPZ schema (``vblend-frames``, version 1, or 2 when ``positions`` is encoded),
+one array per key, readable with ``numpy.load(path, allow_pickle=False)``:
 
 Always present
-    schema          () str, ``"vblend-frames/1"``
+    schema          () str, ``"vblend-frames/1"``: positions float32 (the
+                    default, byte for byte what earlier versions wrote);
+                    ``"vblend-frames/2"``: positions encoded as
+                    ``positions_encoding`` says (a version-1 reader refuses it
+                    by its schema instead of misreading it)
     object_name     () str, the mesh object the frames were baked from
     frames          (N,) int32, the scene frame of each baked frame, ascending
     positions       (N, V, 3) float32, mesh-local vertex positions at each
-                    frame (Blender's deformation, shape keys and armature)
+                    frame (Blender's deformation, shape keys and armature);
+                    version 2: float16 or int16 (`load_frames` decodes them
+                    to float32)
+
+Version 2 only (vblend_addon/frame_precision.py: the formulas and bounds)
+    positions_encoding  () str, ``"FLOAT16"`` or ``"INT16"``
+    positions_min   (N, 3) float64, INT16: each frame's per-axis minimum
+    positions_max   (N, 3) float64, INT16: each frame's per-axis maximum; a
+                    value decodes as ``min + (q + 32768) * (max - min) / 65535``
     rest_positions  (V, 3) float32, the armature's input the frames were
                     skinned from: the Basis (reference) shape key, or, when
                     modifiers before the armature or the user's shape keys
@@ -62,10 +74,12 @@ from typing import BinaryIO
 import numpy as np
 
 from .errors import InvalidRigError, UnsupportedFeatureError
+from .frame_precision import ENCODING_KEYS, PRECISIONS, Precision, decode_positions, encode_positions
 
-__all__ = ["SCHEMA", "OPTIONAL_KEYS", "PROVENANCE_KEYS", "BakedFrames", "save_frames", "load_frames"]
+__all__ = ["SCHEMA", "SCHEMA_ENCODED", "OPTIONAL_KEYS", "PROVENANCE_KEYS", "BakedFrames", "save_frames", "load_frames"]
 
 SCHEMA = "vblend-frames/1"
+SCHEMA_ENCODED = "vblend-frames/2"  # positions as FLOAT16 or INT16 (positions_encoding)
 
 # Optional arrays: key -> (ndim, dtype).
 OPTIONAL_KEYS: dict[str, tuple[int, type]] = {
@@ -92,8 +106,11 @@ class BakedFrames:
     bone_matrices: np.ndarray
     optional: dict[str, np.ndarray] = field(default_factory=dict)
     provenance: dict[str, np.ndarray] = field(default_factory=dict)
+    precision: str = "FLOAT32"  # how the archive it was loaded from stored positions (frame_precision.PRECISIONS)
 
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got '{self.precision}'.")
         n = self.frames.shape[0] if self.frames.ndim == 1 else -1
         if self.frames.ndim != 1 or self.frames.dtype != np.int32:
             raise ValueError(f"frames must be (N,) int32, got {self.frames.shape} {self.frames.dtype}.")
@@ -137,17 +154,19 @@ class BakedFrames:
         return int(self.positions.shape[1])
 
 
-def save_frames(handle: BinaryIO, baked: BakedFrames) -> None:
-    """Write the archive to an open binary file.
+def save_frames(handle: BinaryIO, baked: BakedFrames, precision: str = "FLOAT32") -> Precision:
+    """Write the archive to an open binary file, its positions in ``precision``; what that precision cost.
 
     The caller chose and opened the path; vblend's export hands in a temporary
     file that replaces the target only once complete (operators/files.py).
+    UnsupportedFeatureError for positions the precision cannot hold (frame_precision.py).
     """
+    encoded, cost = encode_positions(baked.positions, precision, baked.object_name, baked.frames)
     arrays = {
-        "schema": np.array(SCHEMA),
+        "schema": np.array(SCHEMA if precision == "FLOAT32" else SCHEMA_ENCODED),
         "object_name": np.array(baked.object_name),
         "frames": baked.frames,
-        "positions": baked.positions,
+        **encoded,
         "rest_positions": baked.rest_positions,
         "bone_names": np.array(baked.bone_names, dtype=str) if baked.bone_names else np.zeros(0, "<U1"),
         "bone_matrices": baked.bone_matrices,
@@ -160,6 +179,7 @@ def save_frames(handle: BinaryIO, baked: BakedFrames) -> None:
         for key, array in arrays.items():
             with archive.open(f"{key}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+    return cost
 
 
 def load_frames(source) -> BakedFrames:
@@ -190,19 +210,25 @@ def load_frames(source) -> BakedFrames:
                 raise InvalidRigError(f"vblend frames archive: member '{key}' cannot be read: {error}") from error
 
         schema = str(member("schema"))
-        if schema != SCHEMA:
-            raise UnsupportedFeatureError(f"unsupported schema '{schema}', expected '{SCHEMA}'.")
+        if schema not in (SCHEMA, SCHEMA_ENCODED):
+            raise UnsupportedFeatureError(f"unsupported schema '{schema}', expected '{SCHEMA}' or '{SCHEMA_ENCODED}'.")
         names = member("bone_names")
         try:
+            # Version 1 has no encoding members: its positions are float32 (whatever else a file adds is not read).
+            encoding_keys = [key for key in ENCODING_KEYS if key in keys] if schema == SCHEMA_ENCODED else []
+            if schema == SCHEMA_ENCODED and "positions_encoding" not in keys:
+                raise ValueError(f"schema '{SCHEMA_ENCODED}' needs positions_encoding, which is missing.")
+            positions, precision = decode_positions({key: member(key) for key in ("positions", *encoding_keys)})
             return BakedFrames(
                 object_name=str(member("object_name")),
                 frames=member("frames"),
-                positions=member("positions"),
+                positions=positions,
                 rest_positions=member("rest_positions"),
                 bone_names=tuple(str(n) for n in np.atleast_1d(names)),
                 bone_matrices=member("bone_matrices"),
                 optional={key: member(key) for key in OPTIONAL_KEYS if key in keys},
                 provenance={key: member(key) for key in PROVENANCE_KEYS if key in keys},
+                precision=precision,
             )
         except ValueError as error:  # BakedFrames' own checks of shapes and dtypes
             raise InvalidRigError(f"vblend frames archive: {error}") from error
