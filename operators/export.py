@@ -91,6 +91,18 @@ MAX_TARGETS = {
     "min": 0,
     "max": 1_000_000,
 }
+# The operator's NPZ Precision and the CLI's --npz-precision: how the NPZ stores positions (vblend_addon/frame_precision.py).
+NPZ_PRECISION = {
+    "name": "NPZ Precision",
+    "items": (
+        ("FLOAT32", "Float32", "The baked positions exactly (schema vblend-frames/1, as before)"),
+        ("FLOAT16", "Float16", "Half the bytes; error up to 2^-11 of each value's distance from the origin"),
+        ("INT16", "Int16", "Half the bytes; quantized within each frame's per-axis bounds, error up to half a step "
+                           "(1/131070 of the frame's extent)"),
+    ),
+    "default": "FLOAT32",
+    "description": "NPZ: how the positions are stored; the report gives the worst decode error and its bound",
+}
 # The CLI's --clip-frames (GLB): at most N baked frames per file, each file playing its own from time 0.
 CLIP_FRAMES = {
     "name": "Clip Frames",
@@ -447,18 +459,21 @@ def _stream_and_palette(obj, armatures, bone_names: tuple[str, ...], provenance:
     return optional
 
 
-def export_npz(obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool) -> tuple[str, int, int, dict]:
-    """Write the NPZ atomically (operators/files.py); returns (path, frames, vertices, rest).
+def export_npz(
+    obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool, precision: str = "FLOAT32"
+) -> tuple[str, int, int, dict]:
+    """Write the NPZ atomically (operators/files.py), its positions in ``precision``; returns (path, frames, vertices, rest).
 
     rest : ``rest_moved_by`` and ``rest_varies_by``, the NPZ's lists of what moved the armature's
-           input (empty when nothing did), for the report
+           input (empty when nothing did), and ``npz_precision`` (the encoding's worst error and bound), for the report
     """
     target = check_output_path(filepath, "NPZ", overwrite)
     baked = collect_frames(obj, scene)
     # Without overwrite the name is claimed exclusively: of two racing exports one wins.
     with files.atomic_writer(target, overwrite=overwrite, suffix=".npz") as handle:
-        save_frames(handle, baked)  # np.savez on a handle adds no suffix
+        cost = save_frames(handle, baked, precision)  # np.savez on a handle adds no suffix
     rest = {key: [str(name) for name in baked.provenance.get(key, ())] for key in ("rest_moved_by", "rest_varies_by")}
+    rest["npz_precision"] = cost.report()
     return target, baked.frame_count, baked.vertex_count, rest
 
 
@@ -759,6 +774,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         **QUANTIZE, description="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)"
     )
     max_targets: IntProperty(**MAX_TARGETS)
+    npz_precision: EnumProperty(**NPZ_PRECISION)
     overwrite: BoolProperty(
         name="Overwrite",
         default=False,
@@ -806,6 +822,7 @@ class ExportPlan:
     max_targets: int = 0
     clip: tuple[int, int] | None = None  # --clip-frames: this file's first and last Blender frame
     clip_number: int = 0  # 1, 2, ... in frame order (0: not clipped)
+    npz_precision: str = "FLOAT32"
 
 
 def plan_export(obj, scene, values) -> ExportPlan:
@@ -814,6 +831,7 @@ def plan_export(obj, scene, values) -> ExportPlan:
     return ExportPlan(
         obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"),
         int(getattr(values, "max_targets", 0)), getattr(values, "clip", None), int(getattr(values, "clip_number", 0)),
+        getattr(values, "npz_precision", "FLOAT32"),
     )
 
 
@@ -835,7 +853,7 @@ def apply_export(plan: ExportPlan) -> dict:
         if budget["warnings"]:
             rest["warnings"] = budget["warnings"]
     else:
-        path, frames, vertices, rest = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite)
+        path, frames, vertices, rest = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite, plan.npz_precision)
     report = {"output": path, "format": plan.format, "bytes": os.path.getsize(path), "frames": frames, "vertices": vertices}
     return report | rest
 
@@ -857,6 +875,10 @@ def _summary(obj, report: dict) -> str:
             f"; {', '.join(report['rest_varies_by'])} moved the armature's input differently per frame, so no "
             "single rest reproduces the frames: rest_positions is the Basis"
         )
+    if report.get("npz_precision", {}).get("encoding", "FLOAT32") != "FLOAT32":
+        cost = report["npz_precision"]
+        relative = "" if cost["worst_error_relative"] is None else f", {cost['worst_error_relative']:.2g} of the diagonal"
+        text += f"; positions {cost['encoding']}, worst error {cost['worst_error']:.3g}{relative} (bound {cost['bound']:.3g})"
     if "budget" in report:
         budget = report["budget"]
         text += f"; {budget['morph_targets']} morph targets, about {budget['gpu_bytes'] / 1e6:.1f} MB of GPU memory in three.js"
@@ -908,6 +930,8 @@ verbs.declare(
             ),
             verbs.int_option("--max-targets", MAX_TARGETS, "GLB: refuse (nothing written) a file with more than N morph "
                              "targets instead of warning (0: no maximum)"),
+            verbs.enum_option("--npz-precision", NPZ_PRECISION, "NPZ: the positions as FLOAT32 (exact, the default), "
+                              "FLOAT16 or INT16 (half the bytes; the report gives the worst decode error and its bound)"),
             verbs.int_option("--clip-frames", CLIP_FRAMES, "GLB: write at most N baked frames per file, each playing its "
                              "own from time 0; {clip} in --output (1, 2, ...) is required when more than one file results"),
             verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),

@@ -92,7 +92,7 @@ def encode_positions(
         worst = 0.0
         for f in range(positions.shape[0]):  # a frame at a time: no (N, V, 3) temporary
             encoded[f] = positions[f]
-            worst = max(worst, float(np.abs(encoded[f].astype(np.float32) - positions[f]).max(initial=0.0)))
+            worst = max(worst, float(np.abs(encoded[f].astype(np.float64) - positions[f]).max(initial=0.0)))
         bound = max(largest * 2.0**-11, 2.0**-25) if positions.size else 0.0
         members = {"positions": encoded, "positions_encoding": np.array("FLOAT16")}
         return members, Precision("FLOAT16", worst, bound, diagonal)
@@ -110,7 +110,7 @@ def encode_positions(
         steps = np.rint((frame - low[f]) * scale)
         encoded[f] = (np.clip(steps, 0, _INT16_STEPS) - 32768).astype(np.int16)
         decoded = _decode_frame(encoded[f], low[f], high[f])
-        worst = max(worst, float(np.abs(decoded - positions[f]).max(initial=0.0)))
+        worst = max(worst, float(np.abs(decoded.astype(np.float64) - positions[f]).max(initial=0.0)))  # exact
         magnitude = np.maximum(np.abs(low[f]), np.abs(high[f]))
         bound = max(bound, float((span / (2 * _INT16_STEPS) + magnitude * 2.0**-24).max()))
     members = {
