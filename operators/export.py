@@ -33,7 +33,7 @@ from bpy_extras.io_utils import ExportHelper
 from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, require_max_targets, weighted_at_once
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
-from ..vblend_addon.frames import BakedFrames, save_frames
+from ..vblend_addon.frames import BakedFrames, only_frames, save_frames
 from . import bridge, compat, export_skinned, files, verbs
 from .bake import (
     BakeRecord,
@@ -460,7 +460,12 @@ def _stream_and_palette(obj, armatures, bone_names: tuple[str, ...], provenance:
 
 
 def export_npz(
-    obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool, precision: str = "FLOAT32"
+    obj: bpy.types.Object,
+    scene: bpy.types.Scene,
+    filepath: str,
+    overwrite: bool,
+    precision: str = "FLOAT32",
+    clip: tuple[int, int] | None = None,
 ) -> tuple[str, int, int, dict]:
     """Write the NPZ atomically (operators/files.py), its positions in ``precision``; returns (path, frames, vertices, rest).
 
@@ -469,6 +474,8 @@ def export_npz(
     """
     target = check_output_path(filepath, "NPZ", overwrite)
     baked = collect_frames(obj, scene)
+    if clip is not None:  # {action}: only the baked frames of one action or NLA strip (operators/action_clips.py)
+        baked = only_frames(baked, clip)
     # Without overwrite the name is claimed exclusively: of two racing exports one wins.
     with files.atomic_writer(target, overwrite=overwrite, suffix=".npz") as handle:
         cost = save_frames(handle, baked, precision)  # np.savez on a handle adds no suffix
@@ -823,6 +830,7 @@ class ExportPlan:
     clip: tuple[int, int] | None = None  # --clip-frames: this file's first and last Blender frame
     clip_number: int = 0  # 1, 2, ... in frame order (0: not clipped)
     npz_precision: str = "FLOAT32"
+    clip_source: dict | None = None  # {action} in --output: {"action", "strip", "warnings"} (operators/action_clips.py)
 
 
 def plan_export(obj, scene, values) -> ExportPlan:
@@ -831,7 +839,7 @@ def plan_export(obj, scene, values) -> ExportPlan:
     return ExportPlan(
         obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"),
         int(getattr(values, "max_targets", 0)), getattr(values, "clip", None), int(getattr(values, "clip_number", 0)),
-        getattr(values, "npz_precision", "FLOAT32"),
+        getattr(values, "npz_precision", "FLOAT32"), getattr(values, "clip_source", None),
     )
 
 
@@ -847,13 +855,20 @@ def apply_export(plan: ExportPlan) -> dict:
         )
         budget = glb_budget(path)
         rest = {"budget": {k: v for k, v in budget.items() if k != "warnings"}}
-        if plan.clip is not None:
-            held = [frame for frame, _block in baked_keys(plan.obj) if plan.clip[0] <= frame <= plan.clip[1]]
-            rest["clip"] = {"number": plan.clip_number, "frames": held, "first_frame": plan.clip[0]}
         if budget["warnings"]:
             rest["warnings"] = budget["warnings"]
     else:
-        path, frames, vertices, rest = export_npz(plan.obj, plan.scene, plan.filepath, plan.overwrite, plan.npz_precision)
+        path, frames, vertices, rest = export_npz(
+            plan.obj, plan.scene, plan.filepath, plan.overwrite, plan.npz_precision, plan.clip
+        )
+    if plan.clip is not None:
+        held = [frame for frame, _block in baked_keys(plan.obj) if plan.clip[0] <= frame <= plan.clip[1]]
+        rest["clip"] = {"number": plan.clip_number, "frames": held, "first_frame": plan.clip[0]}
+        if plan.clip_source is not None:
+            rest["clip"] |= {"action": plan.clip_source["action"], "strip": plan.clip_source["strip"]}
+            rest["warnings"] = plan.clip_source["warnings"] + rest.get("warnings", [])
+            if not rest["warnings"]:
+                del rest["warnings"]
     report = {"output": path, "format": plan.format, "bytes": os.path.getsize(path), "frames": frames, "vertices": vertices}
     return report | rest
 
@@ -867,7 +882,9 @@ def _summary(obj, report: dict) -> str:
     )
     if report.get("clip"):
         clip = report["clip"]
-        text += f", clip {clip['number']}: frames {clip['frames'][0]} to {clip['frames'][-1]} played from time 0"
+        text += f", clip {clip['number']}: frames {clip['frames'][0]} to {clip['frames'][-1]}"
+        text += f" of action '{clip['action']}'" if "action" in clip else ""
+        text += " played from time 0" if report["format"] == "GLB" else ""
     if report.get("rest_moved_by"):
         text += f"; rest_positions is the armature's input as {', '.join(report['rest_moved_by'])} moved it"
     if report.get("rest_varies_by"):
@@ -882,8 +899,12 @@ def _summary(obj, report: dict) -> str:
     if "budget" in report:
         budget = report["budget"]
         text += f"; {budget['morph_targets']} morph targets, about {budget['gpu_bytes'] / 1e6:.1f} MB of GPU memory in three.js"
-    if report.get("warnings"):
-        text += "; over engine limits: " + ", ".join(w.split(":", 1)[0] for w in report["warnings"])
+    broken = [limit["name"] for limit in report.get("budget", {}).get("limits", []) if not limit["passed"]]
+    if broken:
+        text += "; over engine limits: " + ", ".join(broken)
+    others = [w.split(":", 1)[0] for w in report.get("warnings", []) if w.split(":", 1)[0] not in broken]
+    if others:
+        text += "; warnings: " + ", ".join(others)
     return text + "."
 
 

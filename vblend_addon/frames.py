@@ -68,7 +68,7 @@ their absence)
 from __future__ import annotations
 
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import BinaryIO
 
 import numpy as np
@@ -76,7 +76,7 @@ import numpy as np
 from .errors import InvalidRigError, UnsupportedFeatureError
 from .frame_precision import ENCODING_KEYS, PRECISIONS, Precision, decode_positions, encode_positions
 
-__all__ = ["SCHEMA", "SCHEMA_ENCODED", "OPTIONAL_KEYS", "PROVENANCE_KEYS", "BakedFrames", "save_frames", "load_frames"]
+__all__ = ["SCHEMA", "SCHEMA_ENCODED", "OPTIONAL_KEYS", "PROVENANCE_KEYS", "BakedFrames", "only_frames", "save_frames", "load_frames"]
 
 SCHEMA = "vblend-frames/1"
 SCHEMA_ENCODED = "vblend-frames/2"  # positions as FLOAT16 or INT16 (positions_encoding)
@@ -152,6 +152,12 @@ class BakedFrames:
     @property
     def vertex_count(self) -> int:
         return int(self.positions.shape[1])
+
+
+def only_frames(baked: BakedFrames, clip: tuple[int, int]) -> BakedFrames:
+    """The frames of ``baked`` from ``clip``'s first to its last Blender frame (both included), all else as it is."""
+    keep = (baked.frames >= clip[0]) & (baked.frames <= clip[1])
+    return replace(baked, frames=baked.frames[keep], positions=baked.positions[keep], bone_matrices=baked.bone_matrices[keep])
 
 
 def save_frames(handle: BinaryIO, baked: BakedFrames, precision: str = "FLOAT32") -> Precision:

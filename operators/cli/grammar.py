@@ -246,7 +246,9 @@ def _check_values(parser: _Parser, chain: list[verbs.Verb], args: argparse.Names
             fmt = output_format(template, args.format)
             # {clip} numbers the files --clip-frames makes of a GLB's baked frames (operators/cli/runner.py).
             clipped = bool(getattr(args, "clip_frames", 0)) and fmt == "GLB"
-            _check_template(parser, "--output", template, OUTPUT_PLACEHOLDERS + (("{clip}",) if clipped else ()))
+            # {action}: one file per action or NLA strip, GLB or NPZ (operators/action_clips.py).
+            per_action = ("{action}",) if fmt in ("GLB", "NPZ") else ()
+            _check_template(parser, "--output", template, OUTPUT_PLACEHOLDERS + (("{clip}",) if clipped else ()) + per_action)
             if not template.lower().endswith(FORMATS[fmt]):
                 parser.error(f"--output '{template}' does not end in {FORMATS[fmt]}, the suffix of {fmt}")
         if len(set(args.output)) != len(args.output):

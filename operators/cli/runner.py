@@ -139,12 +139,19 @@ def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> li
     for template in run.args.output:
         filled = template.replace("{stem}", _stem(run.input_path)).replace("{object}", bpy.path.clean_name(obj.name))
         format = output_format(template, run.args.format)
-        for clip, number, name in _clips(values, format, filled, obj):
+        if "{action}" in filled:  # one file per action or NLA strip (operators/action_clips.py)
+            from ..action_clips import action_outputs
+
+            files_made = action_outputs(obj, filled, format, getattr(values, "clip_frames", 0))
+        else:
+            files_made = [(*made, None) for made in _clips(values, format, filled, obj)]
+        for clip, number, name, source in files_made:
             path = files.absolute_path(name)
             _claim(run, path, "--output", f"'{obj.name}' of '{run.input_path}'")
-            variants.append(argparse.Namespace(
-                **{**vars(values), "filepath": path, "format": format, "clip": clip, "clip_number": number}
-            ))
+            variants.append(argparse.Namespace(**{
+                **vars(values), "filepath": path, "format": format, "clip": clip, "clip_number": number,
+                "clip_source": source,
+            }))
     return variants
 
 
