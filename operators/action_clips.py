@@ -19,7 +19,7 @@ Which frames go to which file (docs/cli.md says the same):
   holding every baked frame. Neither strips nor an action: refused.
 - Overlapping strips: a baked frame inside two strips is in both files (each
   file holds its strip's whole range: Blender blends the strips there).
-- Baked frames inside no strip are in no file: the first file's report warns
+- Baked frames inside no strip are in no file: the report of the first file of each --output warns
   (``frames_in_no_strip``, also said on stderr), naming them. A strip with no
   baked frame writes no file (``strip_without_frames`` warns).
 - ``{action}`` is the action's name as Blender's ``bpy.path.clean_name``
