@@ -933,7 +933,8 @@ verbs.declare(
         options=(
             verbs.Option(
                 "--output",
-                "file to write, repeat for several; may contain {stem} (the input's name) and {object}; "
+                "file to write, repeat for several; may contain {stem} (the input's name), {object} and {action} (a file per "
+                "action or NLA strip, GLB and NPZ); "
                 "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED writes .glb too)",
                 {"action": "append", "metavar": "PATH"},
                 None,

@@ -221,7 +221,8 @@ def _check_template(parser: _Parser, flag: str, template: str, known: tuple[str,
     unknown = sorted(set(re.findall(r"\{[^{}]*\}", template)) - set(known))
     if unknown:
         parser.error(
-            f"{flag} '{template}' has unknown placeholder(s) {', '.join(unknown)}; it knows {' and '.join(known)}"
+            f"{flag} '{template}' has unknown placeholder(s) {', '.join(unknown)}; it knows "
+            + (f"{', '.join(known[:-1])} and {known[-1]}" if len(known) > 1 else known[0])
         )
 
 

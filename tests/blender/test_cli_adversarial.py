@@ -330,7 +330,7 @@ def test_an_unknown_output_placeholder_is_a_usage_error(vb, cli, tmp_path, capsy
     err = capsys.readouterr().err.strip()
     assert err.startswith("usage: vblend export")  # usage errors show the usage line
     assert err.splitlines()[-1] == (
-        f"vblend export: error: --output '{template}' has unknown placeholder(s) {{obj}}; it knows {{stem}} and {{object}}"
+        f"vblend export: error: --output '{template}' has unknown placeholder(s) {{obj}}; it knows {{stem}}, {{object}} and {{action}}"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["hero.blend"]
 
