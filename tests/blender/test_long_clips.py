@@ -60,6 +60,8 @@ def long_export(vb, tmp_path_factory):
     assert code == 0, stderr[-3000:]
     (line,) = lines
     export_step = line["steps"][1]
+    # The measured times, for the lead (issue 30's speed target): seen with pytest -s.
+    print(f"30k/800: bake {line['steps'][0]['seconds']} s, export of {LONG_FRAMES // CLIP} clips {export_step['seconds']} s")
     return SimpleNamespace(folder=folder, reports=export_step["objects"], seconds=export_step["seconds"],
                            baked=folder / "out" / "baked.blend", fps=24, stderr=stderr)
 
