@@ -34,7 +34,7 @@ from bpy_extras.io_utils import ExportHelper
 from ...vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, require_max_targets, weighted_at_once
 from ...vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ...vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
-from ...vblend_addon.frames import BakedFrames, save_frames
+from ...vblend_addon.frames import BakedFrames, only_frames, save_frames
 from .. import bridge, compat, files, vertex_groups
 from ..common import (
     guarded,
@@ -65,6 +65,7 @@ from ..scene.reading import mesh_space_bone_matrices, rest_matrices
 from ..scene.refusals import require_armatures_present, require_mesh, topology_modifiers_after_armature
 from . import formats
 from . import registry as verbs
+from .action_clips import action_outputs
 from .bake import (
     BakeRecord,
     basis_fingerprint,
@@ -113,6 +114,22 @@ MAX_TARGETS = Option(
     max=1_000_000,
     units="morph targets per file",
     cli_help="GLB: refuse (nothing written) a file with more than N morph targets instead of warning (0: no maximum)",
+)
+# The operator's NPZ Precision and the CLI's --npz-precision: how the NPZ stores positions (vblend_addon/frame_precision.py).
+NPZ_PRECISION = Option(
+    "npz_precision",
+    "enum",
+    "NPZ Precision",
+    "NPZ: how the positions are stored; the report gives the worst decode error and its bound",
+    default="FLOAT32",
+    items=(
+        ("FLOAT32", "Float32", "The baked positions exactly (schema vblend-frames/1, as before)"),
+        ("FLOAT16", "Float16", "Half the bytes; error up to 2^-11 of each value's distance from the origin"),
+        ("INT16", "Int16", "Half the bytes; quantized within each frame's per-axis bounds, error up to half a step "
+                           "(1/131070 of the frame's extent)"),
+    ),
+    cli_help="NPZ: the positions as FLOAT32 (exact, the default), FLOAT16 or INT16 (half the bytes; the report gives "
+    "the worst decode error and its bound)",
 )
 # The CLI's --clip-frames (GLB): at most N baked frames per file, each file playing its own from time 0.
 CLIP_FRAMES = Option(
@@ -477,18 +494,28 @@ def _stream_and_palette(obj, armatures, bone_names: tuple[str, ...], provenance:
     return optional
 
 
-def export_npz(obj: bpy.types.Object, scene: bpy.types.Scene, filepath: str, overwrite: bool) -> tuple[str, int, int, dict]:
-    """Write the NPZ atomically (operators/files.py); returns (path, frames, vertices, rest).
+def export_npz(
+    obj: bpy.types.Object,
+    scene: bpy.types.Scene,
+    filepath: str,
+    overwrite: bool,
+    precision: str = "FLOAT32",
+    clip: tuple[int, int] | None = None,
+) -> tuple[str, int, int, dict]:
+    """Write the NPZ atomically (operators/files.py), its positions in ``precision``; returns (path, frames, vertices, rest).
 
     rest : ``rest_moved_by`` and ``rest_varies_by``, the NPZ's lists of what moved the armature's
-           input (empty when nothing did), for the report
+           input (empty when nothing did), and ``npz_precision`` (the encoding's worst error and bound), for the report
     """
     target = check_output_path(filepath, "NPZ", overwrite)
     baked = collect_frames(obj, scene)
+    if clip is not None:  # {action}: only the baked frames of one action or NLA strip (operators/action_clips.py)
+        baked = only_frames(baked, clip)
     # Without overwrite the name is claimed exclusively: of two racing exports one wins.
     with files.atomic_writer(target, overwrite=overwrite, suffix=".npz") as handle:
-        save_frames(handle, baked)  # np.savez on a handle adds no suffix
+        cost = save_frames(handle, baked, precision)  # np.savez on a handle adds no suffix
     rest = {key: [str(name) for name in baked.provenance.get(key, ())] for key in ("rest_moved_by", "rest_varies_by")}
+    rest["npz_precision"] = cost.report()
     return target, baked.frame_count, baked.vertex_count, rest
 
 
@@ -845,12 +872,22 @@ def plan_export(obj, scene, values) -> StepJob:
 
 
 def apply_export(plan: ExportPlan) -> dict:
-    """Write the file through its format's writer (operators/formats); the report dict (output, format,
+    """Write the file through its format's writer (operators/verbs/formats); the report dict (output, format,
     bytes, then the format's own fields)."""
     target = formats.ExportTarget(
         plan.obj, plan.scene, bpy.context, plan.filepath, plan.overwrite, plan.values, plan.clip, plan.clip_number
     )
     fields = formats.get(plan.format).write(target)
+    if plan.clip is not None and "clip" not in fields:
+        held = [frame for frame, _block in baked_keys(plan.obj) if plan.clip[0] <= frame <= plan.clip[1]]
+        fields["clip"] = {"number": plan.clip_number, "frames": held, "first_frame": plan.clip[0]}
+    source = getattr(plan.values, "clip_source", None)  # {action} in --output (operators/action_clips.py)
+    if plan.clip is not None and source is not None:
+        fields["clip"] |= {"action": source["action"], "strip": source["strip"]}
+        warnings = source["warnings"] + fields.get("warnings", [])
+        fields.pop("warnings", None)
+        if warnings:
+            fields["warnings"] = warnings
     return {
         "output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields,
         "settings": plan.settings,
@@ -872,7 +909,9 @@ def frames_summary(obj, report: dict) -> str:
     )
     if report.get("clip"):
         clip = report["clip"]
-        text += f", clip {clip['number']}: frames {clip['frames'][0]} to {clip['frames'][-1]} played from time 0"
+        text += f", clip {clip['number']}: frames {clip['frames'][0]} to {clip['frames'][-1]}"
+        text += f" of action '{clip['action']}'" if "action" in clip else ""
+        text += " played from time 0" if report["format"] == "GLB" else ""
     if report.get("rest_moved_by"):
         text += f"; rest_positions is the armature's input as {', '.join(report['rest_moved_by'])} moved it"
     if report.get("rest_varies_by"):
@@ -880,11 +919,19 @@ def frames_summary(obj, report: dict) -> str:
             f"; {', '.join(report['rest_varies_by'])} moved the armature's input differently per frame, so no "
             "single rest reproduces the frames: rest_positions is the Basis"
         )
+    if report.get("npz_precision", {}).get("encoding", "FLOAT32") != "FLOAT32":
+        cost = report["npz_precision"]
+        relative = "" if cost["worst_error_relative"] is None else f", {cost['worst_error_relative']:.2g} of the diagonal"
+        text += f"; positions {cost['encoding']}, worst error {cost['worst_error']:.3g}{relative} (bound {cost['bound']:.3g})"
     if "budget" in report:
         budget = report["budget"]
         text += f"; {budget['morph_targets']} morph targets, about {budget['gpu_bytes'] / 1e6:.1f} MB of GPU memory in three.js"
-    if report.get("warnings"):
-        text += "; over engine limits: " + ", ".join(w.split(":", 1)[0] for w in report["warnings"])
+    broken = [limit["name"] for limit in report.get("budget", {}).get("limits", []) if not limit["passed"]]
+    if broken:
+        text += "; over engine limits: " + ", ".join(broken)
+    others = [w.split(":", 1)[0] for w in report.get("warnings", []) if w.split(":", 1)[0] not in broken]
+    if others:
+        text += "; warnings: " + ", ".join(others)
     return text + "."
 
 
@@ -900,7 +947,9 @@ def _check_outputs(values) -> None:
         fmt = formats.for_output(template, values.format)
         # {clip} numbers the files a format writes in parts (`_outputs`).
         parted = fmt.split_asked(values)
-        verbs.check_template("--output", template, OUTPUT_PLACEHOLDERS + (("{clip}",) if parted else ()))
+        # {action}: one file per action or NLA strip, for the formats of baked frames (operators/verbs/action_clips.py).
+        per_action = ("{action}",) if fmt.by_action else ()
+        verbs.check_template("--output", template, OUTPUT_PLACEHOLDERS + (("{clip}",) if parted else ()) + per_action)
         if not fmt.accepts(template):
             raise OutputPathError(
                 f"--output '{template}' does not end in {formats.suffix_text(fmt)}, the suffix of {fmt.name}"
@@ -917,6 +966,15 @@ def _outputs(values, obj, stem: str) -> Iterator[argparse.Namespace]:
     for template in values.output:
         filled = template.replace("{stem}", stem).replace("{object}", bpy.path.clean_name(obj.name))
         fmt = formats.for_output(template, values.format)
+        if "{action}" in filled:  # one file per action or NLA strip (operators/verbs/action_clips.py)
+            clip_frames = int(getattr(values, "clip_frames", 0) or 0) if fmt.parts is not None else 0
+            for part, number, name, source in action_outputs(obj, filled, fmt.name, clip_frames):
+                given = {
+                    "filepath": files.absolute_path(name), "format": fmt.name, "clip": part, "clip_number": number,
+                    "clip_source": source,
+                }
+                yield argparse.Namespace(**{**vars(values), **given})
+            continue
         parts = fmt.parts(obj, values) if fmt.parts is not None else []
         if len(parts) > 1 and "{clip}" not in filled:
             raise OutputPathError(
@@ -972,7 +1030,8 @@ verbs.declare(
                 "output",
                 "path",
                 "Output",
-                "file to write, repeat for several; may contain {stem} (the input's name) and {object}; "
+                "file to write, repeat for several; may contain {stem} (the input's name), {object} and {action} (a file per "
+                "action or NLA strip, GLB and NPZ); "
                 "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED writes .glb too)",
                 repeat=True,
                 prop=False,
@@ -1002,6 +1061,7 @@ verbs.declare(
                 default=False,
                 cli_help="replace an existing output file (and an existing --save-as file)",
             ),
+            NPZ_PRECISION,
         ),
         plan=plan_export,
         apply=apply_export,

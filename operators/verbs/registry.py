@@ -184,7 +184,8 @@ def check_template(flag: str, template: str, known: tuple[str, ...]) -> None:
     unknown = sorted(set(re.findall(r"\{[^{}]*\}", template)) - set(known))
     if unknown:
         raise OutputPathError(
-            f"{flag} '{template}' has unknown placeholder(s) {', '.join(unknown)}; it knows {' and '.join(known)}"
+            f"{flag} '{template}' has unknown placeholder(s) {', '.join(unknown)}; it knows "
+            + (f"{', '.join(known[:-1])} and {known[-1]}" if len(known) > 1 else known[0])
         )
 
 

@@ -41,6 +41,8 @@ What the module must define (the fields of `ExportFormat`):
   ``--clip-frames``), the parts in order, each handed to ``write`` as ``target.part`` and numbered
   into ``{clip}`` of the path; an empty list: one file (None: the format never splits).
   ``splits(values) -> bool``: whether the values ask for parts, so ``{clip}`` is allowed in ``--output``.
+- ``by_action``: whether ``{action}`` in ``--output`` may split its files by action or NLA strip
+  (operators/verbs/action_clips.py); ``write`` then gets that strip's frames as ``target.part``.
 
 Options: a format reads its settings from ``target.values`` by the operator property name
 (``getattr(target.values, "max_targets", 0)``); the property and its CLI flag are declared once,
@@ -114,6 +116,7 @@ class ExportFormat:
     summary: Callable[[object, dict], str] | None = None
     parts: Callable[[object, object], list] | None = None
     splits: Callable[[object], bool] | None = None
+    by_action: bool = False  # {action} in --output: one file per action or NLA strip (the baked frames' formats)
 
     @property
     def suffix(self) -> str:

@@ -44,6 +44,7 @@ FORMAT = ExportFormat(
     suffixes=(".glb",),
     write=write,
     needs=("bake",),
+    by_action=True,
     menu="Pre-skinned Frames (vblend)",
     summary=summary,
     parts=parts,

@@ -9,7 +9,10 @@ from .glb import summary  # the summary of the baked frames, GLB's and NPZ's ali
 def write(target: ExportTarget) -> dict:
     from .. import export  # (export.py dispatches to the formats: imported when one writes)
 
-    _path, frames, vertices, rest = export.export_npz(target.obj, target.scene, target.filepath, target.overwrite)
+    precision = getattr(target.values, "npz_precision", "FLOAT32")
+    _path, frames, vertices, rest = export.export_npz(
+        target.obj, target.scene, target.filepath, target.overwrite, precision, target.part
+    )
     return {"frames": frames, "vertices": vertices, **rest}
 
 
@@ -20,5 +23,6 @@ FORMAT = ExportFormat(
     suffixes=(".npz",),
     write=write,
     needs=("bake",),
+    by_action=True,
     summary=summary,
 )

@@ -13,7 +13,6 @@ import zipfile
 from pathlib import Path
 
 import extension
-import pytest
 
 REPO = Path(__file__).resolve().parents[3]
 LAYERS = ("engine", "kit", "scene", "verbs", "ui", "cli")
