@@ -29,11 +29,11 @@ def baked(vb, empty_scene):
 
 
 def export_npz(vb, obj, path, precision: str) -> dict:
-    from types import SimpleNamespace
 
-    values = SimpleNamespace(filepath=str(path), format="NPZ", overwrite=False, npz_precision=precision)
-    export = vb.operators.verbs.export
-    report = export.apply_export(export.plan_export(obj, bpy.context.scene, values))
+    registry = vb.operators.verbs.registry
+    export = registry.VERBS["export_frames"]
+    values = registry.operator_values(export, filepath=str(path), format="NPZ", npz_precision=precision)
+    _plan, report = export.run(obj, bpy.context.scene, values)
     validate_report(vb.vblend_addon.reports.stamped_report("export", {"object": obj.name, "passed": True, **report}))
     return report
 

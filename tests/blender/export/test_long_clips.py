@@ -154,9 +154,9 @@ def small_tube(vb, scene, frames: int, name: str = "Tube"):
 
 
 def export_glb(vb, obj, path) -> dict:
-    values = SimpleNamespace(filepath=str(path), format="GLB", overwrite=False)
-    export = vb.operators.verbs.export
-    report = export.apply_export(export.plan_export(obj, bpy.context.scene, values))
+    registry = vb.operators.verbs.registry
+    export = registry.VERBS["export_frames"]
+    _plan, report = export.run(obj, bpy.context.scene, registry.operator_values(export, filepath=str(path), format="GLB"))
     validate_report(vb.vblend_addon.reports.stamped_report("export", {"object": obj.name, "passed": True, **report}))
     return report
 
