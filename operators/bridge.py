@@ -79,6 +79,14 @@ def read_evaluated_positions(obj: bpy.types.Object, depsgraph: bpy.types.Depsgra
     return read_positions(evaluated.data)
 
 
+def read_evaluated_normals(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> np.ndarray:
+    """(V, 3) float32: the vertex normals of the object's evaluated mesh (custom normals the stack deforms included)."""
+    vertices = obj.evaluated_get(depsgraph).data.vertices
+    out = np.empty(len(vertices) * 3, np.float32)
+    vertices.foreach_get("normal", out)
+    return out.reshape(-1, 3)
+
+
 def read_matrices(collection, attribute: str) -> np.ndarray:
     """(N, 4, 4) float64, row-major: a matrix property of every item of a bpy collection.
 

@@ -70,6 +70,7 @@ __all__ = [
     "hidden_attribute",
     "topology_attribute",
     "blend_relative_path_options",
+    "save_image_linear",
 ]
 
 
@@ -366,3 +367,30 @@ def blend_relative_path_options() -> set[str]:
     if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties:
         return {"PATH_SUPPORTS_BLEND_RELATIVE"}
     return set()
+
+
+def save_image_linear(image: bpy.types.Image, filepath: str, file_format: str) -> None:
+    """Save ``image`` (a Non-Color float image) as a 16-bit RGB PNG or a half-float RGB OpenEXR, values unchanged.
+
+    ``Image.save_render`` with a temporary scene's image settings (the user's render settings stay
+    as they are). Measured on 4.2, 5.0 and 5.2: a Non-Color image's k / 65535 is stored as exactly k
+    in the PNG and a half value as itself in the EXR, whatever the view transform; 4.5 and later
+    also have ``image_settings.color_management``, set to follow the (temporary) scene.
+    """
+    scene = bpy.data.scenes.new(".vblend_tmp_image")
+    try:
+        settings = scene.render.image_settings
+        if hasattr(settings, "media_type"):  # 5.0 and later: the file format is chosen within a media type
+            settings.media_type = "IMAGE"
+        settings.file_format = file_format
+        settings.color_mode = "RGB"
+        settings.color_depth = "16"
+        if file_format == "OPEN_EXR":
+            settings.exr_codec = "ZIP"
+        else:
+            settings.compression = 15
+        if hasattr(settings, "color_management"):
+            settings.color_management = "FOLLOW_SCENE"
+        image.save_render(filepath, scene=scene)
+    finally:
+        bpy.data.scenes.remove(scene)

@@ -34,7 +34,7 @@ from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, r
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
-from . import bridge, compat, export_skinned, files, verbs
+from . import bridge, compat, export_skinned, export_vat, files, verbs
 from .bake import (
     BakeRecord,
     baked_keys,
@@ -80,7 +80,8 @@ from .rig import (
 __all__ = ["FORMATS", "check_output_path", "collect_frames", "export_glb", "export_npz", "VBLEND_OT_export_frames"]
 
 # SKINNED: operators/export_skinned.py (a skinned glTF split by palette; no bake needed).
-FORMATS = {"GLB": ".glb", "NPZ": ".npz", "SKINNED": ".glb"}
+# VAT: operators/export_vat.py (vertex animation textures beside a GLB at rest).
+FORMATS = {"GLB": ".glb", "NPZ": ".npz", "SKINNED": ".glb", "VAT": ".glb"}
 
 # The operator's Max Targets and the CLI's --max-targets (GLB): refuse instead of warning (vblend_addon/budgets.py).
 MAX_TARGETS = {
@@ -751,6 +752,11 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
                 "Skinned glTF (.glb)",
                 "A glTF skin per palette subset (draw call) with Limit Influences' capped weights; needs no bake",
             ),
+            (
+                "VAT",
+                "Vertex animation textures (.glb + textures)",
+                "The mesh at rest as GLB, each baked frame's positions and normals in textures beside it",
+            ),
         ),
         default="GLB",
         update=_format_changed,
@@ -759,6 +765,8 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         **QUANTIZE, description="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)"
     )
     max_targets: IntProperty(**MAX_TARGETS)
+    vat_max_size: IntProperty(**export_vat.VAT_MAX_SIZE)
+    vat_precision: EnumProperty(**export_vat.VAT_PRECISION)
     overwrite: BoolProperty(
         name="Overwrite",
         default=False,
@@ -806,14 +814,21 @@ class ExportPlan:
     max_targets: int = 0
     clip: tuple[int, int] | None = None  # --clip-frames: this file's first and last Blender frame
     clip_number: int = 0  # 1, 2, ... in frame order (0: not clipped)
+    vat_max_size: int = export_vat.VAT_MAX_SIZE["default"]
+    vat_precision: str = export_vat.VAT_PRECISION["default"]
 
 
 def plan_export(obj, scene, values) -> ExportPlan:
     """Check the target (values: filepath, format, overwrite); the frames are checked by the export itself."""
     target = check_output_path(values.filepath, values.format, values.overwrite)
+    vat_max_size = int(getattr(values, "vat_max_size", export_vat.VAT_MAX_SIZE["default"]))
+    vat_precision = getattr(values, "vat_precision", export_vat.VAT_PRECISION["default"])
+    if values.format == export_vat.VAT:  # every file of the set, before any is written
+        export_vat.require_set_writable(export_vat.set_paths(target, vat_precision), bool(values.overwrite))
     return ExportPlan(
         obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"),
         int(getattr(values, "max_targets", 0)), getattr(values, "clip", None), int(getattr(values, "clip_number", 0)),
+        vat_max_size, vat_precision,
     )
 
 
@@ -821,6 +836,11 @@ def apply_export(plan: ExportPlan) -> dict:
     """Write the file atomically; the report dict (output, format, bytes, frames, vertices)."""
     if plan.format == export_skinned.SKINNED:
         fields = export_skinned.export_skinned(bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.quantize)
+        return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
+    if plan.format == export_vat.VAT:
+        fields = export_vat.export_vat(
+            bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.vat_max_size, plan.vat_precision
+        )
         return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
     rest = {}
     if plan.format == "GLB":
@@ -843,6 +863,8 @@ def apply_export(plan: ExportPlan) -> dict:
 def _summary(obj, report: dict) -> str:
     if report["format"] == export_skinned.SKINNED:
         return export_skinned.summary(obj, report)
+    if report["format"] == export_vat.VAT:
+        return export_vat.summary(obj, report)
     text = (
         f"Exported {report['frames']} baked frames of '{obj.name}' ({report['vertices']} vertices) to "
         f"'{report['output']}' ({report['format']}, {report['bytes'] / 1e6:.2f} MB)"
@@ -868,6 +890,7 @@ def _summary(obj, report: dict) -> str:
 def _export_menu_entry(self, context) -> None:
     self.layout.operator(VBLEND_OT_export_frames.bl_idname, text="Pre-skinned Frames (vblend)")
     self.layout.operator(VBLEND_OT_export_frames.bl_idname, text="Skinned glTF by Palette (vblend)").format = "SKINNED"
+    self.layout.operator(VBLEND_OT_export_frames.bl_idname, text="Vertex Animation Textures (vblend)").format = "VAT"
 
 
 def register() -> None:
@@ -910,6 +933,10 @@ verbs.declare(
                              "targets instead of warning (0: no maximum)"),
             verbs.int_option("--clip-frames", CLIP_FRAMES, "GLB: write at most N baked frames per file, each playing its "
                              "own from time 0; {clip} in --output (1, 2, ...) is required when more than one file results"),
+            verbs.int_option("--vat-max-size", export_vat.VAT_MAX_SIZE, "VAT: the largest texture side in texels "
+                             "(default 8192); vertices wrap onto more rows per frame past it"),
+            verbs.enum_option("--vat-precision", export_vat.VAT_PRECISION, "VAT: UINT16 (16-bit PNG, the default) or "
+                              "FLOAT16 (OpenEXR half)"),
             verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),
         ),
         plan=plan_export,

@@ -57,6 +57,7 @@ __all__ = [
     "write_text",
     "write_json",
     "write_via",
+    "write_set",
     "TEMP_PREFIX",
 ]
 
@@ -570,3 +571,50 @@ def _produce_beside(private: _Private, produce: Callable[[str], None], name: str
         for leftover in (beside, beside + "@"):  # "@": Blender's save writes that name first
             with contextlib.suppress(OSError):
                 os.unlink(leftover)
+
+
+def write_set(
+    items: list[tuple[str, Callable[[str], None], str, Callable[[str], None] | None]], *, overwrite: bool = True
+) -> list[str]:
+    """Write several files as one: each ``(path, produce, suffix, check)`` as in `write_via`; all of them or none.
+
+    Every file is produced and checked in its private folder before the first takes its name; a
+    failure while they take their names (one of the set already exists, a full disk) puts back
+    those already renamed: the previous file (kept as a link while the set commits) or nothing.
+    Returns the absolute target paths.
+    """
+    targets = [resolve_path(path) for path, *_rest in items]
+    if len(set(targets)) != len(targets):
+        raise OutputPathError(f"Cannot write {targets}: two files of one set have one name.")
+    for target in targets:
+        _require_regular_or_new(target)
+        require_replaceable(target)
+    with contextlib.ExitStack() as stack:
+        staged = []
+        for target, (_path, produce, suffix, check) in zip(targets, items, strict=True):
+            private = stack.enter_context(_staged(target))
+            name = _STAGED + suffix
+            produce(private.file(name))
+            private.finished(name)
+            if check is not None:
+                check(private.file(name))
+            staged.append((private, name))
+        committed: list[tuple[_Private, bool]] = []
+        with _signals_held():
+            try:
+                for private, name in staged:
+                    kept = overwrite and os.path.isfile(private.target)
+                    if kept:
+                        _keep_previous(private)
+                    private.commit(name, overwrite)
+                    committed.append((private, kept))
+            except BaseException:
+                for private, kept in reversed(committed):
+                    into = private.in_folder(private.target)
+                    with contextlib.suppress(OSError):
+                        if kept:
+                            private._move(private.file(_BACKUP), None, private.target)
+                        else:
+                            os.unlink(into["path"], dir_fd=into.get("dir_fd"))
+                raise
+    return targets
