@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -20,7 +21,7 @@ import numpy as np
 import pytest
 from gltf_validator import accessor, error_messages, read_glb, validate
 from report_schemas import validate_report
-from scene_tools import import_rig, make_active
+from scene_tools import import_rig, make_active, subprocess_env, vblend_command
 
 png = pytest.importorskip("png", reason="pypng (tools/requirements.txt) reads 16-bit PNGs exactly")
 
@@ -331,6 +332,13 @@ def test_never_over_a_file_the_blend_reads(vb, empty_scene, tmp_path):
 # --- the command line ----------------------------------------------------------------------------------
 
 
+def run_cli(vb, argv) -> int:
+    """One process in-process; with --jobs through tools/vblend.py (workers need the real entry point)."""
+    if "--jobs" not in argv:
+        return vb.operators.cli.main(argv)
+    return subprocess.run(vblend_command(*argv), env=subprocess_env(), capture_output=True, check=False).returncode
+
+
 @pytest.mark.parametrize(
     "option", [["--vat-max-size", "0"], ["--vat-max-size", "abc"], ["--vat-max-size", "70000"], ["--vat-precision", "FLOAT32"]]
 )
@@ -349,15 +357,37 @@ def test_cli_bake_and_export_vat(vb, empty_scene, tmp_path, jobs):
     out = tmp_path / "out"
     out.mkdir()
     lines = tmp_path / "lines.jsonl"
-    argv = ["bake,export", "--json", str(lines), "--format", "VAT", "--vat-max-size", "64",
+    argv = ["bake,export", "--json", str(lines), "--format", "VAT", "--vat-max-size", "128",
             "--output", str(out / "{stem}_{object}.glb"), *jobs, str(blend)]
-    assert vb.operators.cli.main(argv) == 0
+    assert run_cli(vb, argv) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["in_Tube.glb", "in_Tube.vat-position.png", "in_Tube.vat-normal.png", "in_Tube.vat.json"]
     )
     meta = json.loads((out / "in_Tube.vat.json").read_text())
-    assert meta["width"] <= 64
+    assert meta["width"] <= 128 and meta["rows_per_frame"] == 3  # 288 vertices wrapped
     # Again without --overwrite: refused (exit 2), the set as it was.
     stamps = {p.name: os.stat(p).st_mtime_ns for p in out.iterdir()}
-    assert vb.operators.cli.main(argv) == 2
+    assert run_cli(vb, argv) == 2
     assert {p.name: os.stat(p).st_mtime_ns for p in out.iterdir()} == stamps
+
+
+def test_cli_layout_refusal_is_the_same_with_jobs(vb, empty_scene, tmp_path):
+    """A layout that does not fit: exit 2, the message naming the counts and the limit, nothing written; --jobs 2 alike."""
+    tube(vb, empty_scene)
+    blend = tmp_path / "in.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    errors = []
+    for jobs in ([], ["--jobs", "2"]):
+        out = tmp_path / f"out{len(jobs)}"
+        out.mkdir()
+        lines = tmp_path / f"lines{len(jobs)}.jsonl"
+        bpy.ops.wm.read_homefile(use_empty=True)
+        argv = ["bake,export", "--json", str(lines), "--format", "VAT", "--vat-max-size", "64",
+                "--output", str(out / "{object}.glb"), *jobs, str(blend)]
+        assert run_cli(vb, argv) == 2
+        assert list(out.iterdir()) == []
+        steps = [json.loads(line)["steps"] for line in lines.read_text().splitlines()]
+        export = [step for entry in steps for step in entry if step["verb"] == "export"]
+        errors.append(export[0]["error"].replace(str(out), "OUT"))
+    assert errors[0] == errors[1]
+    assert "288 vertices by 24 baked frames" in errors[0] and "64 x 64" in errors[0]
