@@ -37,6 +37,7 @@ from ..vblend_addon import vat
 from ..vblend_addon.errors import InvalidRigError, OutputPathError
 from ..vblend_addon.gltf_skin import MAX_VERTEX_ID, VERTEX_ATTRIBUTE, accessor_floats, read_glb
 from ..vblend_addon.metrics import relative_error
+from ..vblend_addon.reports import stamped_report
 from . import bridge, compat, files
 from .common import require_no_time_remapping, restored_frame, stderr_kept_on_success
 from .names import TEMP_PREFIX
@@ -44,7 +45,7 @@ from .names import TEMP_PREFIX
 __all__ = ["VAT", "VAT_MAX_SIZE", "VAT_PRECISION", "VAT_SCHEMA", "export_vat", "set_paths", "summary"]
 
 VAT = "VAT"
-VAT_SCHEMA = "vblend.vat/1"
+VAT_SCHEMA = "vblend.vat/1"  # the metadata file's (vblend_addon/reports.py, docs/schemas/vat.schema.json)
 VAT_MAX_SIZE = {
     "name": "VAT Max Size",
     "description": "VAT: the largest texture side, in texels (vertices wrap onto more rows per frame past it)",
@@ -253,8 +254,7 @@ def _save_texture(rows: np.ndarray, path: str, precision: str) -> None:
 def _metadata(obj, layout: vat.VatLayout, frames: list[int], fps: float, paths: dict, precision: str, bounds) -> dict:
     levels = "t = texel value in [0, 1] (a UNORM16 texel k reads as k / 65535)" if precision == "UINT16" else (
         "t = texel value (half float)")
-    return {
-        "schema": VAT_SCHEMA,
+    return stamped_report("vat", {
         "object": obj.name,
         "vertex_count": layout.vertex_count,
         "frame_count": layout.frame_count,
@@ -283,7 +283,7 @@ def _metadata(obj, layout: vat.VatLayout, frames: list[int], fps: float, paths: 
                 "n.x -= s * sign(n.x); n.y -= s * sign(n.y) (sign(0) = 1); normal = normalize(n)"
             ),
         },
-    }
+    })
 
 
 def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precision: str) -> dict:

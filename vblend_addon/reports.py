@@ -16,7 +16,7 @@ from pathlib import Path
 __all__ = ["REPORT_SCHEMAS", "STAMP_FIELDS", "schema_name", "stamped_report", "unstamped", "vblend_version"]
 
 # Each report's schema major version.
-REPORT_SCHEMAS = {"verify": 1, "limit": 1, "restore": 1, "palette": 1, "bake": 1, "export": 1}
+REPORT_SCHEMAS = {"verify": 1, "limit": 1, "restore": 1, "palette": 1, "bake": 1, "export": 1, "vat": 1}
 
 # The fields stamped_report puts first.
 STAMP_FIELDS = ("schema", "vblend_version")

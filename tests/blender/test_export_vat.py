@@ -110,6 +110,7 @@ def decode_and_compare(obj, glb_path) -> dict:
     glb_path = Path(glb_path)
     meta = json.loads(glb_path.with_suffix(".vat.json").read_text())
     assert meta["schema"] == "vblend.vat/1"
+    validate_report(meta)
     validated = validate(glb_path)
     assert validated["issues"]["numErrors"] == 0, error_messages(validated)
     document, binary = read_glb(glb_path)
