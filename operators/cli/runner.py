@@ -142,6 +142,12 @@ def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> li
         for clip, number, name in _clips(values, format, filled, obj):
             path = files.absolute_path(name)
             _claim(run, path, "--output", f"'{obj.name}' of '{run.input_path}'")
+            if format == "VAT":  # its textures and metadata beside the GLB: never an input or the --json file either
+                from ..export_vat import set_paths
+
+                for role, beside in set_paths(path, values.vat_precision).items():
+                    if role != "glb":
+                        _claim(run, beside, "--output", f"'{obj.name}' of '{run.input_path}' (VAT {role})")
             variants.append(argparse.Namespace(
                 **{**vars(values), "filepath": path, "format": format, "clip": clip, "clip_number": number}
             ))

@@ -392,3 +392,18 @@ def test_cli_layout_refusal_is_the_same_with_jobs(vb, empty_scene, tmp_path):
         errors.append(export[0]["error"].replace(str(out), "OUT"))
     assert errors[0] == errors[1]
     assert "288 vertices by 24 baked frames" in errors[0] and "64 x 64" in errors[0]
+
+
+def test_cli_never_writes_the_set_over_the_json_file(vb, empty_scene, tmp_path):
+    """--json named like a file of the set (its metadata), with --overwrite: refused, the JSON lines kept."""
+    tube(vb, empty_scene)
+    blend = tmp_path / "in.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    lines = tmp_path / "a.vat.json"
+    argv = ["bake,export", "--json", str(lines), "--format", "VAT", "--overwrite", "--output", str(tmp_path / "a.glb"), str(blend)]
+    assert vb.operators.cli.main(argv) == 2
+    steps = [step for line in lines.read_text().splitlines() for step in json.loads(line)["steps"]]
+    export = [step for step in steps if step["verb"] == "export"][0]
+    assert "--json" in export["error"] and "a.vat.json" in export["error"]
+    assert not (tmp_path / "a.glb").exists() and not (tmp_path / "a.vat-position.png").exists()
