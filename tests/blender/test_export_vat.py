@@ -407,3 +407,33 @@ def test_cli_never_writes_the_set_over_the_json_file(vb, empty_scene, tmp_path):
     export = [step for step in steps if step["verb"] == "export"][0]
     assert "--json" in export["error"] and "a.vat.json" in export["error"]
     assert not (tmp_path / "a.glb").exists() and not (tmp_path / "a.vat-position.png").exists()
+
+
+# --- the operator and File > Export ---------------------------------------------------------------------
+
+
+def test_operator_writes_the_set_and_file_export_lists_vat(vb, empty_scene, tmp_path):
+    obj = tube(vb, empty_scene)
+    bake(obj, use_action_range=True)
+    make_active(obj)
+    path = tmp_path / "op.glb"
+    assert bpy.ops.vblend.export_frames(filepath=str(path), format="VAT", vat_precision="FLOAT16", vat_max_size=100) == {"FINISHED"}
+    assert all(p.exists() for p in set_files(path, ".exr"))
+    assert json.loads((tmp_path / "op.vat.json").read_text())["rows_per_frame"] == 3
+    with pytest.raises(RuntimeError, match="do not fit"):
+        bpy.ops.vblend.export_frames(filepath=str(tmp_path / "no.glb"), format="VAT", vat_max_size=10)
+    assert not (tmp_path / "no.glb").exists()
+
+    class Layout:  # what the menu function asks of the menu's layout
+        def __init__(self):
+            self.entries = []
+
+        def operator(self, idname, text):
+            properties = SimpleNamespace()
+            self.entries.append((idname, text, properties))
+            return properties
+
+    menu = SimpleNamespace(layout=Layout())
+    vb.operators.export._export_menu_entry(menu, bpy.context)
+    assert [(text, getattr(p, "format", None)) for _i, text, p in menu.layout.entries][-1] == (
+        "Vertex Animation Textures (vblend)", "VAT")
