@@ -374,8 +374,10 @@ def save_image_linear(image: bpy.types.Image, filepath: str, file_format: str) -
 
     ``Image.save_render`` with a temporary scene's image settings (the user's render settings stay
     as they are). Measured on 4.2, 5.0 and 5.2: a Non-Color image's k / 65535 is stored as exactly k
-    in the PNG and a half value as itself in the EXR, whatever the view transform; 4.5 and later
-    also have ``image_settings.color_management``, set to follow the (temporary) scene.
+    in the PNG (all 65536 levels) and a half value as itself in the EXR, whatever the scene's view
+    transform (Standard, Filmic, AgX, Raw), exposure and gamma (a Linear Rec.709 image is not: up to
+    34402 levels off). 5.0 and later choose the file format within ``media_type``; every supported
+    version has ``image_settings.color_management``, set to follow the (temporary) scene.
     """
     scene = bpy.data.scenes.new(".vblend_tmp_image")
     try:
