@@ -129,13 +129,19 @@ def position_bounds(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def encode_positions(positions: np.ndarray, bounds_min: np.ndarray, bounds_max: np.ndarray) -> np.ndarray:
-    """(F, V, 3) float64 t in [0, 1]: each coordinate remapped over its axis's bounds (0 where min == max).
+    """(F, V, 3) float32 t in [0, 1]: each coordinate remapped over its axis's bounds (0 where min == max).
 
-    positions : (F, V, 3) float32; bounds_min, bounds_max : (3,) float64
+    In float32 (a third of float64's time and memory at 500k vertices x 100 frames): ``p - min`` is
+    exact or within an ulp of the difference, the scale within an ulp, so t is off by ~1e-7, a
+    hundredth of a 16-bit step (inside `quantization_bound`'s float32 floor).
+
+    positions : (F, V, 3) float32; bounds_min, bounds_max : (3,) float64, float32 values (`position_bounds`)
     """
     extent = bounds_max - bounds_min
-    scale = np.divide(1.0, extent, out=np.zeros(3), where=extent > 0)
-    return np.clip((positions - bounds_min) * scale, 0.0, 1.0)
+    scale = np.divide(1.0, extent, out=np.zeros(3), where=extent > 0).astype(np.float32)
+    t = np.subtract(positions, bounds_min.astype(np.float32), dtype=np.float32)
+    t *= scale
+    return np.clip(t, 0.0, 1.0, out=t)
 
 
 def decode_positions(texels: np.ndarray, bounds_min: np.ndarray, bounds_max: np.ndarray) -> np.ndarray:
@@ -144,20 +150,20 @@ def decode_positions(texels: np.ndarray, bounds_min: np.ndarray, bounds_max: np.
 
 
 def encode_octahedral(normals: np.ndarray) -> np.ndarray:
-    """(..., 2) float64 in [0, 1]: unit normals (..., 3) float on the octahedron, folded, mapped to [0, 1].
+    """(..., 2) float32 in [0, 1]: unit normals (..., 3) float on the octahedron, folded, mapped to [0, 1].
 
-    A zero normal (a vertex without faces) is stored as +Z.
+    A zero normal (a vertex without faces) is stored as +Z. float32 is ample: a 16-bit step is 1.5e-5.
     """
-    n = np.asarray(normals, np.float64)
+    n = np.asarray(normals, np.float32)
     norm = np.abs(n).sum(axis=-1, keepdims=True)
     zero = norm[..., 0] == 0
     p = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
     p[zero] = (0.0, 0.0, 1.0)
     xy = p[..., :2]
-    sign = np.where(xy >= 0, 1.0, -1.0)
-    folded = (1.0 - np.abs(xy[..., ::-1])) * sign
+    sign = np.where(xy >= 0, np.float32(1), np.float32(-1))
+    folded = (1 - np.abs(xy[..., ::-1])) * sign
     xy = np.where((p[..., 2] < 0)[..., None], folded, xy)
-    return xy * 0.5 + 0.5
+    return xy * np.float32(0.5) + np.float32(0.5)
 
 
 def decode_octahedral(texels: np.ndarray) -> np.ndarray:
@@ -179,8 +185,9 @@ def store(texels: np.ndarray, precision: str) -> np.ndarray:
     EXR (measured on 4.2, 5.0 and 5.2 with a Non-Color image), so what this returns is what decodes.
     """
     if precision == "UINT16":
-        return (np.rint(np.asarray(texels, np.float64) * UNORM16_LEVELS) / UNORM16_LEVELS).astype(np.float32)
-    return np.asarray(texels, np.float64).astype(np.float16).astype(np.float32)
+        levels = np.rint(np.multiply(texels, np.float32(UNORM16_LEVELS), dtype=np.float32))
+        return np.divide(levels, np.float32(UNORM16_LEVELS), out=levels)  # correctly rounded k / 65535
+    return np.asarray(texels).astype(np.float16).astype(np.float32)
 
 
 def texture_rows(values: np.ndarray, layout: VatLayout) -> np.ndarray:
@@ -234,11 +241,18 @@ def decode_errors(
     positions : (F, V, 3) float32, glTF axes; normals : (F, V, 3) float32 unit (or zero) normals, glTF axes
     stored_positions : (F, V, 3) float32 t as stored (`store`); stored_normals : (F, V, 2) float32 as stored
     """
-    distance = np.linalg.norm(decode_positions(stored_positions, bounds_min, bounds_max) - positions, axis=-1)
-    f, v = np.unravel_index(int(np.argmax(distance)), distance.shape)
-    source = np.asarray(normals, np.float64)
-    length = np.linalg.norm(source, axis=-1)
-    cosine = (decode_octahedral(stored_normals) * source).sum(axis=-1) / np.where(length > 0, length, 1.0)
-    angle = np.where(length > 0, np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))), 0.0)
-    nf, nv = np.unravel_index(int(np.argmax(angle)), angle.shape)
-    return DecodeErrors(float(distance[f, v]), int(f), int(v), float(angle[nf, nv]), int(nf), int(nv))
+    worst = [0.0, 0, 0, 0.0, 0, 0]
+    for f in range(positions.shape[0]):  # a frame at a time: float64 (V, 3) arrays, not (F, V, 3)
+        decoded = decode_positions(stored_positions[f], bounds_min, bounds_max)
+        distance = np.linalg.norm(decoded - positions[f], axis=-1)
+        v = int(np.argmax(distance))
+        if distance[v] > worst[0] or f == 0:
+            worst[:3] = float(distance[v]), f, v
+        source = np.asarray(normals[f], np.float64)
+        length = np.linalg.norm(source, axis=-1)
+        cosine = (decode_octahedral(stored_normals[f]) * source).sum(axis=-1) / np.where(length > 0, length, 1.0)
+        angle = np.where(length > 0, np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))), 0.0)
+        v = int(np.argmax(angle))
+        if angle[v] > worst[3] or f == 0:
+            worst[3:] = float(angle[v]), f, v
+    return DecodeErrors(*worst)

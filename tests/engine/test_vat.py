@@ -40,6 +40,13 @@ def test_positions_decode_within_the_bound(size):
         decoded = vat.decode_positions(stored, lo, hi)
         bound = vat.quantization_bound(lo, hi, precision)
         assert np.linalg.norm(decoded - positions, axis=-1).max() <= bound
+        normals = np.zeros_like(positions)
+        normals[..., 2] = 1
+        errors = vat.decode_errors(positions, normals, stored, vat.store(vat.encode_octahedral(normals), precision), lo, hi)
+        worst = np.linalg.norm(decoded - positions, axis=-1)
+        assert errors.position == pytest.approx(worst.max(), rel=1e-6)
+        assert worst[errors.position_frame, errors.position_vertex] == worst.max()
+        assert errors.normal_degrees < 0.01
     assert vat.quantization_bound(lo, hi, "UINT16") / np.linalg.norm(hi - lo) < 1e-5
 
 
