@@ -99,6 +99,12 @@ def require_set_writable(paths: dict[str, str], overwrite: bool) -> None:
             raise OutputPathError(f"'{path}' (the VAT {role} file) is a file the open .blend reads; vblend never writes over it.")
         if role == "glb":
             continue
+        suffix = os.path.splitext(path)[1]
+        if not resolved.lower().endswith(suffix):
+            raise OutputPathError(
+                f"'{path}' (the VAT {role} file) is a symlink to '{resolved}', which does not end in {suffix}: vblend "
+                "does not write over it."
+            )
         if os.path.isdir(path):
             raise OutputPathError(f"'{path}' (the VAT {role} file) is a folder, not a file.")
         if os.path.lexists(path) and not overwrite:
@@ -182,9 +188,11 @@ def _rest_copy(obj: bpy.types.Object, scene: bpy.types.Scene, uv: np.ndarray) ->
     finally:
         bpy.data.objects.remove(copy)
         bpy.data.meshes.remove(mesh)
-        for key in set(bpy.data.shape_keys) - keys_before:
-            if key.users == 0 and key.user is None:
-                bpy.data.batch_remove([key])
+        # The copy's Key (mesh.copy() copies it) keeps a user after shape_key_clear and the mesh's removal
+        # (measured on 5.0: users 1, user None): remove every new Key that no mesh owns.
+        orphans = [key for key in set(bpy.data.shape_keys) - keys_before if key.user is None]
+        if orphans:
+            bpy.data.batch_remove(orphans)
 
 
 def _gltf_export_rest(filepath: str) -> set[str]:

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from gltf_validator import accessor, error_messages, read_glb, validate
 from report_schemas import validate_report
-from scene_tools import import_rig, make_active, subprocess_env, vblend_command
+from scene_tools import import_rig, link_tube_from_a_library, make_active, subprocess_env, vblend_command
 
 png = pytest.importorskip("png", reason="pypng (tools/requirements.txt) reads 16-bit PNGs exactly")
 
@@ -437,3 +437,65 @@ def test_operator_writes_the_set_and_file_export_lists_vat(vb, empty_scene, tmp_
     vb.operators.export._export_menu_entry(menu, bpy.context)
     assert [(text, getattr(p, "format", None)) for _i, text, p in menu.layout.entries][-1] == (
         "Vertex Animation Textures (vblend)", "VAT")
+
+
+# --- probes beyond the issue's list -----------------------------------------------------------------------
+
+
+def test_scene_is_left_as_it_was(vb, empty_scene, tmp_path):
+    """No temporary object, mesh, image, scene or key left; frame, mute flags, selection and active object kept."""
+    obj = tube(vb, empty_scene)
+    bake(obj, use_action_range=True)
+    empty_scene.frame_set(7)
+    obj.data.shape_keys.key_blocks[3].mute = True
+    obj.select_set(False)
+    arm = next(m.object for m in obj.modifiers if m.type == "ARMATURE")
+    arm.select_set(True)
+    make_active(arm)
+
+    def state():
+        return (
+            sorted(o.name for o in bpy.data.objects), sorted(m.name for m in bpy.data.meshes),
+            sorted(i.name for i in bpy.data.images), sorted(s.name for s in bpy.data.scenes),
+            len(bpy.data.shape_keys), empty_scene.frame_current, [b.mute for b in obj.data.shape_keys.key_blocks],
+            [o.name for o in bpy.context.view_layer.objects if o.select_get()], bpy.context.view_layer.objects.active.name,
+            empty_scene.render.image_settings.file_format, empty_scene.render.image_settings.color_depth,
+        )
+
+    before = state()
+    export_vat(vb, obj, tmp_path / "s.glb")
+    assert state() == before
+
+
+def test_armature_turned_off_for_playback_uses_the_keys_normals(vb, empty_scene, tmp_path):
+    """Playing the baked keys with the Armature modifier off: Blender's evaluation is not the frame with the keys
+    muted, so the normals are the baked key shape's own, and the report says so."""
+    obj = tube(vb, empty_scene)
+    bake(obj, use_action_range=True)
+    modifier = next(m for m in obj.modifiers if m.type == "ARMATURE")
+    modifier.show_viewport = False
+    report = export_vat(vb, obj, tmp_path / "off.glb")
+    # Every frame but the tube's rest (frame 1: the armature off gives the same positions there).
+    assert report["frames"] - 1 <= report["vat"]["normals_from_keys"] < report["frames"]
+    modifier.show_viewport = True
+    decode_and_compare(obj, tmp_path / "off.glb")  # the tube has no custom normals: the key's are Blender's
+
+
+def test_linked_mesh_exports(vb, empty_scene, tmp_path):
+    obj = tube(vb, empty_scene)
+    bake(obj, use_action_range=True)
+    linked = link_tube_from_a_library(tmp_path / "lib.blend")
+    export_vat(vb, linked, tmp_path / "linked.glb")
+    decode_and_compare(linked, tmp_path / "linked.glb")
+    assert linked.library is not None and len(bpy.data.objects) == 2
+
+
+def test_symlinked_texture_to_another_file_is_refused(vb, empty_scene, tmp_path):
+    obj = tube(vb, empty_scene)
+    bake(obj, use_action_range=True)
+    other = tmp_path / "notes.txt"
+    other.write_text("mine")
+    (tmp_path / "l.vat-normal.png").symlink_to(other)
+    with pytest.raises(vb.vblend_addon.errors.OutputPathError, match="symlink"):
+        export_vat(vb, obj, tmp_path / "l.glb", overwrite=True)
+    assert other.read_text() == "mine" and not (tmp_path / "l.glb").exists()
