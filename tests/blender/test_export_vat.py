@@ -142,6 +142,10 @@ def decode_and_compare(obj, glb_path) -> dict:
     for k, (frame, (blender, blender_normal)) in enumerate(blender_frames(obj, meta["frames"]).items()):
         texel = positions[rows + k * rows_per_frame, columns]
         decoded = lo + texel * (hi - lo)
+        # Each axis within half a step of its own range plus the floor; the distance within their norm.
+        off = np.abs(decoded - blender[vertices])
+        over = np.argwhere(off > (hi - lo) * step + floor)
+        assert over.size == 0, f"frame {frame} vertex {vertices[over[0][0]]} axis {over[0][1]}: {off[tuple(over[0])]}"
         distance = np.linalg.norm(decoded - blender[vertices], axis=1)
         g = int(np.argmax(distance))
         assert distance[g] <= bound, f"frame {frame} vertex {vertices[g]}: {distance[g]} > {bound}"
