@@ -117,24 +117,20 @@ def require_set_writable(paths: dict[str, str], overwrite: bool) -> None:
 
 
 def _read_frames(obj, scene, keys) -> tuple[np.ndarray, np.ndarray, int]:
-    """(F, V, 3) float32 positions of the baked keys, (F, V, 3) float32 normals, Blender's axes, and how many
-    frames' normals are the baked key's own.
+    """(F, V, 3) float32 positions of the baked keys and (F, V, 3) float32 normals, both in glTF's axes, and how
+    many frames' normals are the baked key's own.
 
     The normals are Blender's evaluated ones at each baked frame, with the baked keys muted (what the
     Armature modifier shows: custom normals it rotates included, up to 28 degrees from the key
     shape's own on RiggedFigure). Where the evaluated positions are not the baked ones (the armature
     turned off for playback, the pose changed since the bake), the key's own vertex normals
-    (``ShapeKey.normals_vertex_get``) instead.
+    (``ShapeKey.normals_vertex_get``) instead. One frame at a time: (V, 3) arrays stay in cache.
     """
     from .export import _baked_key_curves_muted
 
     count = len(obj.data.vertices)
     positions = np.empty((len(keys), count, 3), np.float32)
     normals = np.empty((len(keys), count, 3), np.float32)
-    for i, (_frame, block) in enumerate(keys):
-        positions[i] = bridge.read_shape_key_positions(block)
-    extent = positions.reshape(-1, 3).max(axis=0) - positions.reshape(-1, 3).min(axis=0)
-    tolerance = 1e-5 * float(np.linalg.norm(extent)) + 1e-6
     blocks = [block for _frame, block in keys]
     muted = [block.mute for block in blocks]
     from_keys = 0
@@ -143,14 +139,18 @@ def _read_frames(obj, scene, keys) -> tuple[np.ndarray, np.ndarray, int]:
             for block in blocks:
                 block.mute = True
             for i, (frame, block) in enumerate(keys):
+                baked = bridge.read_shape_key_positions(block)
+                tolerance = 1e-5 * float(np.linalg.norm(baked.max(axis=0) - baked.min(axis=0))) + 1e-6
                 scene.frame_set(frame)
                 depsgraph = bpy.context.evaluated_depsgraph_get()
                 evaluated = bridge.read_evaluated_positions(obj, depsgraph)
-                if evaluated.shape == positions[i].shape and np.abs(evaluated - positions[i]).max() <= tolerance:
-                    normals[i] = bridge.read_evaluated_normals(obj, depsgraph)
+                if evaluated.shape == baked.shape and np.abs(evaluated - baked).max() <= tolerance:
+                    normal = bridge.read_evaluated_normals(obj, depsgraph)
                 else:
-                    normals[i] = np.asarray(block.normals_vertex_get(), np.float32).reshape(-1, 3)
+                    normal = np.asarray(block.normals_vertex_get(), np.float32).reshape(-1, 3)
                     from_keys += 1
+                positions[i] = vat.to_gltf_axes(baked)
+                normals[i] = vat.to_gltf_axes(normal)
     finally:
         for block, was in zip(blocks, muted, strict=True):
             block.mute = was
@@ -313,10 +313,12 @@ def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precis
     require_set_writable(paths, overwrite)
     layout = vat.plan_layout(len(obj.data.vertices), len(keys), max_size, obj.name)  # before anything is read or written
     positions, normals, normals_from_keys = _read_frames(obj, scene, keys)
-    positions, normals = vat.to_gltf_axes(positions), vat.to_gltf_axes(normals)
     bounds = vat.position_bounds(positions)
-    stored_positions = vat.store(vat.encode_positions(positions, *bounds), precision)
-    stored_normals = vat.store(vat.encode_octahedral(normals), precision)
+    stored_positions = np.empty_like(positions)
+    stored_normals = np.empty(normals.shape[:2] + (2,), np.float32)
+    for f in range(layout.frame_count):  # a frame at a time: the temporaries stay in cache
+        stored_positions[f] = vat.store(vat.encode_positions(positions[f], *bounds), precision)
+        stored_normals[f] = vat.store(vat.encode_octahedral(normals[f]), precision)
     errors = vat.decode_errors(positions, normals, stored_positions, stored_normals, *bounds)
     frames = [int(frame) for frame, _block in keys]
     fps = scene.render.fps / scene.render.fps_base
