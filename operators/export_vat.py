@@ -40,6 +40,7 @@ from ..vblend_addon.metrics import relative_error
 from ..vblend_addon.reports import stamped_report
 from . import bridge, compat, files
 from .common import require_no_time_remapping, restored_frame, stderr_kept_on_success
+from .export_skinned import _only_these_selected
 from .names import TEMP_PREFIX
 
 __all__ = ["VAT", "VAT_MAX_SIZE", "VAT_PRECISION", "VAT_SCHEMA", "export_vat", "set_paths", "summary"]
@@ -327,8 +328,6 @@ def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precis
 
     def produce_glb(temp: str) -> None:
         with restored_frame(scene), _rest_copy(obj, scene, vat.texel_uv(layout)) as copy:
-            from .export_skinned import _only_these_selected
-
             with _only_these_selected(context, [copy]):
                 try:
                     with stderr_kept_on_success():

@@ -105,6 +105,25 @@ def blender_frames(obj, frames) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def node_matrix(document) -> np.ndarray:
+    """(4, 4) float64: the matrix of the GLB's one mesh node (glTF's TRS or column-major matrix)."""
+    nodes = [n for n in document["nodes"] if "mesh" in n]
+    assert len(nodes) == 1 and not any(n.get("children") for n in document["nodes"])
+    node = nodes[0]
+    if "matrix" in node:
+        return np.array(node["matrix"], np.float64).reshape(4, 4).T
+    x, y, z, w = node.get("rotation", (0, 0, 0, 1))
+    rotation = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    out = np.eye(4)
+    out[:3, :3] = rotation * np.array(node.get("scale", (1, 1, 1)))
+    out[:3, 3] = node.get("translation", (0, 0, 0))
+    return out
+
+
 def decode_and_compare(obj, glb_path) -> dict:
     """Decode the set as an engine would and compare with Blender at every baked frame; the worst errors."""
     glb_path = Path(glb_path)
@@ -139,6 +158,10 @@ def decode_and_compare(obj, glb_path) -> dict:
     assert set(vertices) == set(range(len(obj.data.vertices))), "a Blender vertex is missing from the GLB"
     assert (rows < rows_per_frame).all() and (columns < width).all()
     worst = {"position": 0.0, "position_relative": 0.0, "normal_degrees": 0.0, "bound_relative": bound / diagonal}
+    node = node_matrix(document)  # what an engine places the decoded mesh-local positions with
+    y_up = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
+    world = y_up @ np.array(obj.matrix_world) @ y_up.T  # Blender's object matrix in glTF axes
+    assert np.allclose(node, world, atol=1e-5 * max(1.0, np.abs(world).max())), (node, world)
     for k, (frame, (blender, blender_normal)) in enumerate(blender_frames(obj, meta["frames"]).items()):
         texel = positions[rows + k * rows_per_frame, columns]
         decoded = lo + texel * (hi - lo)
