@@ -249,7 +249,7 @@ def decode_errors(
         v = int(np.argmax(distance))
         if distance[v] > worst[0] or f == 0:
             worst[:3] = float(distance[v]), f, v
-        source = np.asarray(normals[f], np.float32)
+        source = np.asarray(normals[f], np.float64)  # (float32 arccos near 1 reads 0.02 degrees of noise)
         length = np.linalg.norm(source, axis=-1)
         cosine = (decode_octahedral(stored_normals[f]) * source).sum(axis=-1) / np.where(length > 0, length, 1.0)
         angle = np.where(length > 0, np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))), 0.0)
