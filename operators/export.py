@@ -934,8 +934,8 @@ verbs.declare(
             verbs.int_option("--clip-frames", CLIP_FRAMES, "GLB: write at most N baked frames per file, each playing its "
                              "own from time 0; {clip} in --output (1, 2, ...) is required when more than one file results"),
             verbs.int_option("--vat-max-size", export_vat.VAT_MAX_SIZE, "VAT: the largest texture side in texels "
-                             "(default 8192); vertices wrap onto more rows per frame past it"),
-            verbs.enum_option("--vat-precision", export_vat.VAT_PRECISION, "VAT: UINT16 (16-bit PNG, the default) or "
+                             "(default: 8192); vertices wrap onto more rows per frame past it"),
+            verbs.enum_option("--vat-precision", export_vat.VAT_PRECISION, "VAT: UINT16 (16-bit PNG) or "
                               "FLOAT16 (OpenEXR half)"),
             verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),
         ),
