@@ -914,7 +914,7 @@ verbs.declare(
             verbs.Option(
                 "--output",
                 "file to write, repeat for several; may contain {stem} (the input's name) and {object}; "
-                "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED writes .glb too)",
+                "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED and VAT write .glb too)",
                 {"action": "append", "metavar": "PATH"},
                 None,
                 lambda _v: {},
