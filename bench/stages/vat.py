@@ -7,10 +7,9 @@ pose on each of 100 frames: 10k, 100k and 500k vertices (10k and 100k in
 adds to it); then the VAT export (`export.apply_export`, format VAT, 16-bit
 PNGs: reading the baked keys, Blender's evaluated normals at each baked frame,
 the encoding, the GLB at rest, the two textures through Blender's image API,
-the JSON, all as one set), median of 3 repeats at 10k (one run above: about a
-minute an export at 500k here), and its peak extra memory
-(tracemalloc over one more export: numpy's allocations, not Blender's image
-buffers). The report's decode errors are kept in the notes.
+the JSON, all as one set), median of 3 repeats at 10k (one run above: minutes
+an export at 500k here), and its peak extra memory (tracemalloc over the first
+run: numpy's allocations, not Blender's image buffers). The report's decode errors are kept in the notes.
 """
 
 from __future__ import annotations
@@ -51,8 +50,19 @@ def _case(ctx, vertex_count: int, folder: Path, repeats: int) -> Row:
             values = SimpleNamespace(filepath=str(folder / "vat.glb"), format="VAT", overwrite=True)
             reports.append(export.apply_export(export.plan_export(obj, bpy.context.scene, values)))
 
-        timing = interleaved({"vat": vat}, repeats=repeats, warmup=0)
-        peak = traced_peak_bytes(vat)
+        seconds = []
+
+        def timed_vat() -> None:
+            started = time.perf_counter()
+            vat()
+            seconds.append(time.perf_counter() - started)
+
+        # One run timed and traced at once (tracemalloc sees a few hundred numpy arrays: no measurable cost),
+        # then the other repeats timed alone.
+        peak = traced_peak_bytes(timed_vat)
+        timing = interleaved({"vat": vat}, repeats=repeats - 1, warmup=0) if repeats > 1 else None
+        times = seconds + (timing["vat"].totals if timing is not None else [])
+        median = float(np.median(times))
     finally:
         if obj.data.shape_keys is not None:
             key = obj.data.shape_keys
@@ -68,17 +78,17 @@ def _case(ctx, vertex_count: int, folder: Path, repeats: int) -> Row:
     return Row(
         stage="vat",
         case=f"{FRAMES} frames · {size_label(tube_nominal(v))} · {info['width']}x{info['height']}",
-        vblend_s=timing["vat"].median,
+        vblend_s=median,
         competitor="the bake of the same frames (vblend)",
         competitor_s=bake_s,
         peak_bytes_per_vertex={"vblend": peak / v, "competitor": None},
         notes=(
-            f"export {timing['vat'].median:.2f} s beside the bake's {bake_s:.2f} s; {total / 1e6:.1f} MB in 4 files; "
+            f"export {median:.2f} s beside the bake's {bake_s:.2f} s; {total / 1e6:.1f} MB in 4 files; "
             f"peak {peak / 1e6:.0f} MB ({peak / v / FRAMES:.0f} B per vertex and frame); decoded worst "
             f"{info['position_error_relative']:.2e} of the diagonal, normals {info['normal_error_degrees']:.4f} deg; "
             f"{repeats} repeats"
         ),
-        details={"vertex_count": v, "frames": FRAMES, "bake_s": bake_s, "vat": timing["vat"].summary(),
+        details={"vertex_count": v, "frames": FRAMES, "bake_s": bake_s, "vat_samples_s": times,
                  "traced_peak_bytes": peak, "report": info},
     )
 
@@ -90,7 +100,7 @@ def run(ctx) -> list[Row]:
     rows = []
     try:
         for vertex_count in sizes:
-            # A minute an export at 500k on this 2-core machine: one timed run beyond 10k.
+            # Minutes an export at 500k on this 2-core machine: one run (timed and traced) beyond 10k.
             repeats = 3 if vertex_count <= 10_000 and not ctx.quick else 1
             row = _case(ctx, vertex_count, folder, repeats)
             ctx.log(f"    {row.case}: {row.notes}")
