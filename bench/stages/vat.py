@@ -1,8 +1,8 @@
 """The VAT export (issue 31): its time beside the bake's own, and its peak memory.
 
 On the kernel stage's tube (64 bones, coherent weights), keyed with a random
-pose on each of 100 frames: 10k, 100k and 500k vertices (10k and 100k in
---quick). The bake runs once (`operators.bake.bake_shape_keys`, timed: the
+pose on each of 100 frames: 10k, 100k and 500k vertices (10k only in
+--quick: 10k only). The bake runs once (`operators.bake.bake_shape_keys`, timed: the
 "competitor" column is the bake's own time, so the ratio is what the export
 adds to it); then the VAT export (`export.apply_export`, format VAT, 16-bit
 PNGs: reading the baked keys, Blender's evaluated normals at each baked frame,
@@ -95,7 +95,7 @@ def _case(ctx, vertex_count: int, folder: Path, repeats: int) -> Row:
 
 @stage("vat", order=75, title="VAT export (100 frames) beside the bake's own time, and its peak memory")
 def run(ctx) -> list[Row]:
-    sizes = (10_000, 100_000) if ctx.quick else (10_000, 100_000, 500_000)
+    sizes = (10_000,) if ctx.quick else (10_000, 100_000, 500_000)  # --quick: about 10 s
     folder = Path(tempfile.mkdtemp(prefix="vblend_bench_vat_"))
     rows = []
     try:
