@@ -2,7 +2,7 @@
 
 On the kernel stage's tube (64 bones, coherent weights), keyed with a random
 pose on each of 100 frames: 10k, 100k and 500k vertices (10k only in
---quick: 10k only). The bake runs once (`operators.bake.bake_shape_keys`, timed: the
+--quick). The bake runs once (`operators.bake.bake_shape_keys`, timed: the
 "competitor" column is the bake's own time, so the ratio is what the export
 adds to it); then the VAT export (`export.apply_export`, format VAT, 16-bit
 PNGs: reading the baked keys, Blender's evaluated normals at each baked frame,
