@@ -141,6 +141,8 @@ def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> li
     variants = []
     for variant in verb.outputs(values, obj, _stem(run.input_path)):
         _claim(run, variant.filepath, "--output", f"'{obj.name}' of '{run.input_path}'")
+        for beside in getattr(variant, "companion_paths", ()):  # written beside it as one set (VAT's textures)
+            _claim(run, beside, "--output", f"'{obj.name}' of '{run.input_path}' (beside '{variant.filepath}')")
         variants.append(variant)
     return variants
 

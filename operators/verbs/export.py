@@ -63,7 +63,7 @@ from ..scene.discovery import deforming_armatures
 from ..scene.polls import poll_with_message, refusal
 from ..scene.reading import mesh_space_bone_matrices, rest_matrices
 from ..scene.refusals import require_armatures_present, require_mesh, topology_modifiers_after_armature
-from . import formats
+from . import export_vat, formats
 from . import registry as verbs
 from .action_clips import action_outputs
 from .bake import (
@@ -175,7 +175,7 @@ def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
     return target
 
 
-def _require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:
+def require_bake(obj: bpy.types.Object) -> list[tuple[int, bpy.types.ShapeKey]]:
     require_mesh(obj)
     require_armatures_present(obj, enabled_only=False)
     keys = baked_keys(obj)
@@ -351,7 +351,7 @@ def _deform_bones(armatures: list[bpy.types.Object]) -> list[tuple[bpy.types.Obj
 
 
 @contextmanager
-def _baked_key_curves_muted(obj: bpy.types.Object, blocks: list[bpy.types.ShapeKey]) -> Iterator[None]:
+def baked_key_curves_muted(obj: bpy.types.Object, blocks: list[bpy.types.ShapeKey]) -> Iterator[None]:
     """The baked keys' own value F-Curves muted while `collect_frames` sets frames, unmuted after.
 
     A frame change evaluates every one of them (the bake keys each key's value), so reading
@@ -374,7 +374,7 @@ def _baked_key_curves_muted(obj: bpy.types.Object, blocks: list[bpy.types.ShapeK
 
 def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames:
     """The baked keys as arrays, with each frame's bone matrices; the scene frame is restored."""
-    keys = _require_bake(obj)
+    keys = require_bake(obj)
     require_no_time_remapping(scene, "Export Frames")
     frames = np.array([f for f, _kb in keys], np.int32)
     vertex_count = len(obj.data.vertices)
@@ -392,7 +392,7 @@ def collect_frames(obj: bpy.types.Object, scene: bpy.types.Scene) -> BakedFrames
     if record is not None:
         _require_frames_current(obj, record, armatures, current)
     matrices = np.empty((len(keys), len(bone_names), 4, 4), np.float32)
-    with restored_frame(scene), _baked_key_curves_muted(obj, [block for _frame, block in keys]):
+    with restored_frame(scene), baked_key_curves_muted(obj, [block for _frame, block in keys]):
         for i, frame in enumerate(frames):
             scene.frame_set(int(frame))
             matrices[i] = _bone_matrices(obj, rigs, bpy.context.evaluated_depsgraph_get())
@@ -721,7 +721,7 @@ def export_glb(
     only the baked frames in it, played from time 0. Returns (path, frames, vertices).
     """
     target = check_output_path(filepath, "GLB", overwrite)
-    keys = _require_bake(obj)
+    keys = require_bake(obj)
     outside = [] if clip is None else [block for frame, block in keys if not clip[0] <= frame <= clip[1]]
     require_no_time_remapping(context.scene, "Export Frames")
     if len(obj.data.polygons) == 0:
@@ -985,7 +985,10 @@ def _outputs(values, obj, stem: str) -> Iterator[argparse.Namespace]:
         width = len(str(len(parts)))
         numbered = [(part, n, filled.replace("{clip}", f"{n:0{width}d}")) for n, part in enumerate(parts, start=1)]
         for part, number, name in numbered or [(None, 0, filled)]:
-            given = {"filepath": files.absolute_path(name), "format": fmt.name, "clip": part, "clip_number": number}
+            path = files.absolute_path(name)
+            given = {"filepath": path, "format": fmt.name, "clip": part, "clip_number": number}
+            # The files a format writes beside its target, for the command line to claim too.
+            given["companion_paths"] = fmt.companions(path, values) if fmt.companions is not None else []
             yield argparse.Namespace(**{**vars(values), **given})
 
 
@@ -1032,7 +1035,7 @@ verbs.declare(
                 "Output",
                 "file to write, repeat for several; may contain {stem} (the input's name), {object} and {action} (a file per "
                 "action or NLA strip, GLB and NPZ); "
-                "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED writes .glb too)",
+                "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED and VAT write .glb too)",
                 repeat=True,
                 prop=False,
                 echo_in_report=False,  # the report's own "output"
@@ -1062,6 +1065,8 @@ verbs.declare(
                 cli_help="replace an existing output file (and an existing --save-as file)",
             ),
             NPZ_PRECISION,
+            export_vat.VAT_MAX_SIZE,
+            export_vat.VAT_PRECISION,
         ),
         plan=plan_export,
         apply=apply_export,

@@ -412,7 +412,7 @@ def _disabled_collections(obj: bpy.types.Object, scene: bpy.types.Scene) -> list
 
 
 @contextmanager
-def _only_these_selected(context, objects: list[bpy.types.Object]) -> Iterator[None]:
+def only_these_selected(context, objects: list[bpy.types.Object]) -> Iterator[None]:
     """Select just ``objects``, visible and selectable (the exporter skips others); put everything back afterwards."""
     view_layer = context.view_layer
     selected = [o for o in view_layer.objects if o.select_get()]
@@ -712,7 +712,7 @@ def export_skinned(context, obj, target: str, overwrite: bool, quantize: str) ->
 
         def produce(temp: str) -> None:
             with restored_frame(scene), _temporary_copy(obj, scene, source.face_subset) as copy:
-                with _only_these_selected(context, [copy, source.armature]), _pose_kept(source.armature):
+                with only_these_selected(context, [copy, source.armature]), _pose_kept(source.armature):
                     try:
                         with stderr_kept_on_success():
                             result = _gltf_export_skinned(temp)

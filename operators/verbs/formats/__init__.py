@@ -41,6 +41,9 @@ What the module must define (the fields of `ExportFormat`):
   ``--clip-frames``), the parts in order, each handed to ``write`` as ``target.part`` and numbered
   into ``{clip}`` of the path; an empty list: one file (None: the format never splits).
   ``splits(values) -> bool``: whether the values ask for parts, so ``{clip}`` is allowed in ``--output``.
+- ``companions(filepath, values) -> list[str]``: the other files one write makes beside ``filepath``
+  (VAT's textures and metadata): the command line claims them too, so no other output, input or
+  ``--json`` file is among them. ``write`` must write them as one set (`operators.files.write_set`).
 - ``by_action``: whether ``{action}`` in ``--output`` may split its files by action or NLA strip
   (operators/verbs/action_clips.py); ``write`` then gets that strip's frames as ``target.part``.
 
@@ -78,6 +81,7 @@ BUILT_IN = (
     "glb",
     "npz",
     "skinned",
+    "vat",
 )
 
 
@@ -117,6 +121,7 @@ class ExportFormat:
     parts: Callable[[object, object], list] | None = None
     splits: Callable[[object], bool] | None = None
     by_action: bool = False  # {action} in --output: one file per action or NLA strip (the baked frames' formats)
+    companions: Callable[[str, object], list[str]] | None = None
 
     @property
     def suffix(self) -> str:
