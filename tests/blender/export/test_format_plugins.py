@@ -74,15 +74,19 @@ def saved_tube(vb, path: Path) -> Path:
 
 def test_the_built_in_formats_are_the_registry_s(vb):
     formats = vb.operators.verbs.formats
-    assert formats.names() == ["GLB", "NPZ", "SKINNED"]
+    assert formats.names() == ["GLB", "NPZ", "SKINNED", "VAT"]
     items = bpy.ops.vblend.export_frames.get_rna_type().properties["format"].enum_items
     assert [(i.identifier, i.name) for i in items] == [
-        ("GLB", "glTF Binary (.glb)"), ("NPZ", "NumPy archive (.npz)"), ("SKINNED", "Skinned glTF (.glb)")
+        ("GLB", "glTF Binary (.glb)"), ("NPZ", "NumPy archive (.npz)"), ("SKINNED", "Skinned glTF (.glb)"),
+        ("VAT", "Vertex animation textures (.glb + textures)"),
     ]
     # .glb is GLB's by suffix; SKINNED only by name; no suffix: the first format.
     assert [formats.for_output(p, None).name for p in ("a.glb", "a.NPZ", "a.bin")] == ["GLB", "NPZ", "GLB"]
     assert formats.for_output("a.glb", "SKINNED").name == "SKINNED"
-    assert formats.menu_entries() == [("Pre-skinned Frames (vblend)", None), ("Skinned glTF by Palette (vblend)", "SKINNED")]
+    assert formats.menu_entries() == [
+        ("Pre-skinned Frames (vblend)", None), ("Skinned glTF by Palette (vblend)", "SKINNED"),
+        ("Vertex Animation Textures (vblend)", "VAT"),
+    ]
 
 
 def test_a_format_from_one_module_exports_from_python(vb, plugin, tube, tmp_path):
@@ -132,6 +136,7 @@ def test_a_format_from_one_module_is_in_file_export(vb, plugin):
     assert texts == [
         ("Pre-skinned Frames (vblend)", None),
         ("Skinned glTF by Palette (vblend)", "SKINNED"),
+        ("Vertex Animation Textures (vblend)", "VAT"),
         ("Vertex Count (test plug-in)", "VBTXT"),
     ]
 
@@ -140,7 +145,7 @@ def test_a_format_from_one_module_exports_from_the_cli(vb, plugin, tmp_path, cap
     cli = vb.operators.cli
     blend = saved_tube(vb, tmp_path / "tube.blend")
     assert cli.main(["export", "--help"]) == 0
-    assert "--format {GLB,NPZ,SKINNED,VBTXT}" in capsys.readouterr().out
+    assert "--format {GLB,NPZ,SKINNED,VAT,VBTXT}" in capsys.readouterr().out
     lines_path = tmp_path / "lines.jsonl"
     # By its suffix, and by --format.
     for extra, name in (([], "{stem}.vbtxt"), (["--format", "VBTXT"], "{stem}_named.vbtxt")):
@@ -187,7 +192,7 @@ def test_a_malformed_format_is_refused_at_registration(vb, fields, message):
     declared = {"name": "PROBE", "label": "Probe", "description": "", "suffixes": (".probe",), "write": lambda t: {}}
     with pytest.raises(ValueError, match=message):
         formats.register(formats.ExportFormat(**(declared | fields)))
-    assert formats.names() == ["GLB", "NPZ", "SKINNED"]
+    assert formats.names() == ["GLB", "NPZ", "SKINNED", "VAT"]
 
 
 def test_a_format_s_prerequisites_grey_the_button_with_what_to_run(vb, tube):
