@@ -57,7 +57,7 @@ import bpy
 
 from .. import demo, verbs
 from ..common import command_line_run
-from . import jobs
+from . import cluster, jobs
 from .grammar import DEMO, Request, parse, vblend_version
 from .inputs import INPUT_SUFFIXES, blend_file_version, expand_inputs, load_input
 from .output import (
@@ -154,6 +154,8 @@ def main(
             worker_command = worker_command or _default_worker_command()
             if worker_command is None:
                 raise UsageError(f"vblend {request.name}: --jobs needs tools/vblend.py or the Blender binary to start workers")
+        if request.chain and getattr(args, "scheduler", None) is not None and not args.worker:
+            cluster.require_usable(request)
         paths: list[str | None] = [None]
         if request.chain and not args.worker:
             # Refused before the --json file is opened (created): a usage error leaves no file behind.
@@ -223,7 +225,10 @@ def _run_batch(
 
     with interruptible():  # the whole batch: a signal between two files stops it too
         try:
-            if args.jobs > 1 and len(paths) > 1:
+            if getattr(args, "scheduler", None) is not None:
+                code = cluster.run_batch(run, argv, paths, record, _progress)  # (operators/cli/cluster.py)
+                worst = max(worst, code)
+            elif args.jobs > 1 and len(paths) > 1:
                 _run_jobs(run, argv, paths, worker_command, worker_env, record)
             else:
                 for path in paths:

@@ -184,6 +184,11 @@ def _chain_parser(name: str, chain: list[verbs.Verb]) -> _Parser:
         "only for files you trust",
     )
     common.add_argument("--jobs", type=_jobs_value, default=1, metavar="N", help="files run in N worker processes")
+    common.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run each file as a task on the Dask cluster of this scheduler (tcp://HOST:8786; docs/cluster.md)",
+    )
     common.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # read FILEs from stdin (--jobs)
     common.add_argument(
         "files",

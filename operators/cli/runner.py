@@ -50,6 +50,7 @@ class Run:
     drivers_not_run: list[dict] = field(default_factory=list)  # this file's Python drivers that failed (rig.drivers_not_run)
     # --jobs worker: asks the parent for a path (who wrote it in an earlier file, or None: it is this file's now)
     reserve: Callable[[str, str], str | None] | None = None
+    claiming: str = ""  # the path ``reserve`` is asked for (--scheduler removes what a killed worker left there)
 
     @property
     def args(self) -> argparse.Namespace:
@@ -113,6 +114,7 @@ def _claim(run: Run, path: str, flag: str, by: str) -> None:
     for protected in run.protected:
         if protected and same_file(path, protected):
             raise OutputPathError(f"{flag} '{path}' is '{protected}', an input or the --json file of this run.")
+    run.claiming = path
     earlier = run.reserve(key, by) if run.reserve is not None else None
     if earlier is not None:
         raise written_twice(earlier)

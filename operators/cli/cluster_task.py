@@ -1,0 +1,99 @@
+"""What a Dask worker runs for --scheduler: shipped by value (cloudpickle), so it imports only the standard library.
+
+On the client vblend is ``bl_ext.<repo>.vblend``, a module a fresh worker
+cannot import by that name (Blender makes ``bl_ext`` when it enables an
+extension). So these functions travel as code (``cluster.py`` registers this
+module with ``cloudpickle.register_pickle_by_value``), find vblend on the
+worker (an extension already enabled in its bpy, else the checkout on
+``PYTHONPATH``, installed as ``tools/vblend.py`` installs it) and hand over to
+``operators/cli/cluster.py``'s ``run_on_worker``. Nothing here may name a
+vblend module at import: the worker would have to import it to unpickle.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import os
+import sys
+
+# The checkout on PYTHONPATH: the folder that holds the manifest and tools/extension.py.
+_MANIFEST = "blender_manifest.toml"
+
+
+def _enabled_vblend():
+    """The vblend module an enabled extension gave this process (``bl_ext.<repo>.vblend``), or None."""
+    for name, module in list(sys.modules.items()):
+        if name.startswith("bl_ext.") and name.endswith(".vblend") and hasattr(module, "operators"):
+            return module
+    return None
+
+
+def _checkout() -> str | None:
+    for entry in sys.path:
+        root = os.path.abspath(entry or ".")
+        if os.path.isfile(os.path.join(root, _MANIFEST)) and os.path.isfile(os.path.join(root, "tools", "extension.py")):
+            return root
+    return None
+
+
+def vblend_module(linked: bool):
+    """vblend in this worker, installed on first use (once per worker process: bpy stays imported).
+
+    RuntimeError saying what to do when neither an enabled extension nor a checkout is found.
+    """
+    found = _enabled_vblend()
+    if found is not None:
+        return found
+    root = _checkout()
+    if root is None:
+        raise RuntimeError(
+            "vblend is not importable on this worker: start it with the vblend checkout on PYTHONPATH "
+            "(PYTHONPATH=/path/to/vblend dask worker ADDRESS --nthreads 1), see docs/cluster.md"
+        )
+    tools = os.path.join(root, "tools")
+    if tools not in sys.path:
+        sys.path.insert(0, tools)
+    extension = importlib.import_module("extension")  # before bpy: it gives Blender a private profile
+    with contextlib.redirect_stdout(sys.stderr):
+        return extension.install(linked=linked, cached=True)
+
+
+def run_file(payload: dict) -> dict:
+    """One input file of the batch (a Dask task): its result dict (``cluster.run_on_worker``)."""
+    return vblend_module(payload["linked"]).operators.cli.cluster.run_on_worker(payload)
+
+
+def warm_up(linked: bool) -> str:
+    """Import vblend on this worker (bpy with it) before any file is submitted; vblend's version."""
+    vblend = vblend_module(linked)
+    return vblend.operators.cli.cluster.worker_version()
+
+
+def check_paths(cwd: str, inputs: list[str], folders: list[str]) -> list[str]:
+    """What this worker cannot do of the batch: each a path and why (empty: it can run every file).
+
+    cwd     : the client's working folder (relative paths are resolved there, as on the client)
+    inputs  : files the client can read; each must open here
+    folders : output folders; a file must be creatable in each (tried: root reads and writes past chmod)
+    """
+    import tempfile
+
+    problems = []
+    if not os.path.isdir(cwd):
+        return [f"'{cwd}' (the working folder of the command) does not exist"]
+    for path in inputs:
+        full = os.path.join(cwd, path)
+        try:
+            with open(full, "rb") as handle:
+                handle.read(1)
+        except OSError as error:
+            problems.append(f"cannot read the input '{path}': {error.strerror or error}")
+    for folder in folders:
+        full = os.path.join(cwd, folder)
+        try:
+            made = tempfile.mkdtemp(dir=full, prefix=".vblend-tmp-check.")
+            os.rmdir(made)
+        except OSError as error:
+            problems.append(f"cannot write to the output folder '{folder}': {error.strerror or error}")
+    return problems
