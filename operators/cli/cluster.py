@@ -42,7 +42,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import importlib
-import importlib.util
 import os
 import shutil
 import signal
@@ -78,12 +77,14 @@ class ClusterError(Exception):
 
 def require_distributed() -> None:
     """UsageError saying how to install ``distributed`` when it is missing (it is optional: the zip has no copy)."""
-    if importlib.util.find_spec("distributed") is None:
+    try:
+        importlib.import_module("distributed")
+    except ImportError:
         raise UsageError(
             "--scheduler needs the Dask 'distributed' package in vblend's Python, which does not have it; "
-            f"install it with: {os.path.basename(_python())} -m pip install '{PINS[0]}' '{PINS[1]}' "
+            f"install it with: {_python()} -m pip install '{PINS[0]}' '{PINS[1]}' "
             "(docs/cluster.md)"
-        )
+        ) from None
 
 
 def require_usable(request) -> None:
@@ -382,18 +383,11 @@ class _Batch:
         client = self.client
         self.messages = distributed.Queue(f"vblend-{self.id}-messages", client=client)
         self.stop = distributed.Event(f"vblend-{self.id}-stop", client=client)
-        count = len(self.paths)
-        task = _shipped(cluster_task.run_file)
-        self.futures = [
-            client.submit(
-                task, self._payload(index, path), key=f"vblend-{self.id}-{index}",
-                priority=count - index, pure=False,  # earlier files first: a later file's claim waits for them
-            )
-            for index, path in enumerate(self.paths)
-        ]
+        self.task = _shipped(cluster_task.run_file)
+        self.futures = []
         self.handled: set[int] = set()
         try:
-            while self.next_index < count:
+            while self.next_index < len(self.paths):
                 self._step(distributed)
         except BaseException as error:
             self._stop(distributed, error)
@@ -404,9 +398,24 @@ class _Batch:
             with contextlib.suppress(Exception):
                 self.messages.close()
 
+    def _submit(self) -> None:
+        """Files in input order, no more at once than the cluster has threads: so every earlier file a claim
+        waits for is running or finished, never queued behind the waiting file on its busy worker."""
+        threads = sum(w.get("nthreads", 1) for w in self.client.scheduler_info(n_workers=-1)["workers"].values())
+        in_flight = len(self.futures) - len(self.handled)
+        count = len(self.paths)
+        while in_flight < max(1, threads) and len(self.futures) < count:
+            index = len(self.futures)
+            self.futures.append(self.client.submit(
+                self.task, self._payload(index, self.paths[index]), key=f"vblend-{self.id}-{index}",
+                priority=count - index, pure=False,
+            ))
+            in_flight += 1
+
     def _step(self, distributed) -> None:
         """One round: the tasks' messages, the files that finished, the lines now in order, the claims now answerable."""
         try:
+            self._submit()
             for message in self.messages.get(batch=True):
                 self._take(message)
             for index, future in enumerate(self.futures):

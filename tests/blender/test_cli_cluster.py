@@ -1,0 +1,200 @@
+"""--scheduler ADDRESS (issue 32): the batch on a Dask cluster gives the lines and bytes of --jobs 1.
+
+One cluster per module, as users run it: a ``dask scheduler`` and two
+``dask worker --nthreads 1`` processes started with this venv's Python and the
+checkout on PYTHONPATH (tools/local_cluster.py). The second worker runs in its
+own mount namespace where the folder ``CLIENT_ONLY`` is an empty tmpfs: a
+path the client sees and that worker does not, as on a cluster whose share is
+missing on one machine. Every run has a timeout, so a hung cluster fails the
+test instead of stalling CI.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import bpy
+import pytest
+from cli_lines import validate_cli_line
+from scene_tools import subprocess_env, vblend_command
+
+distributed = pytest.importorskip("distributed", reason="tools/requirements.txt pins distributed for these tests")
+local_cluster = pytest.importorskip("local_cluster")  # tools/ (tests/blender/conftest.py puts it on sys.path)
+
+RUN_SECONDS = 600  # any one command line; a cluster that hangs fails the test
+CHAIN = ("limit,palette,bake,export", "--frames", "1:3")
+
+
+@pytest.fixture(scope="module")
+def client_only():
+    folder = Path(tempfile.mkdtemp(prefix="vblend-client-only-"))
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def cluster(client_only, tmp_path_factory):
+    if shutil.which("unshare") is None:
+        pytest.fail("unshare (util-linux) is needed to give one worker a folder the client sees and it does not")
+    log = open(tmp_path_factory.mktemp("cluster") / "cluster.log", "w")  # noqa: SIM115 (closed below)
+    hide = ("unshare", "-m", "sh", "-c", 'mount -t tmpfs tmpfs "$0" && exec "$@"', str(client_only))
+    started = local_cluster.start(2, log=log, prefixes={1: hide})
+    try:
+        yield started
+    finally:
+        started.stop()
+        log.close()
+
+
+@pytest.fixture
+def address(cluster):
+    """The scheduler's address, once both workers are there (a killed one is restarted by its nanny)."""
+    local_cluster.wait_for_workers(cluster.address, 2)
+    return cluster.address
+
+
+def saved_tube(vb, path: Path, name: str = "Tube", bone_count: int = 3) -> Path:
+    bpy.ops.wm.read_homefile(use_empty=True)
+    vb.operators.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=bone_count, max_influences=3)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return path
+
+
+def without_times(value):
+    if isinstance(value, dict):
+        return {k: without_times(v) for k, v in value.items() if k != "seconds" and not k.endswith("_seconds")}
+    if isinstance(value, list):
+        return [without_times(v) for v in value]
+    return value
+
+
+def vblend(cwd: Path, *argv: str, env: dict | None = None) -> tuple[int, list[dict], str]:
+    """(exit code, strict JSON lines, stderr) of one command line in ``cwd`` with --json -."""
+    result = subprocess.run(
+        vblend_command(*argv, "--json", "-"), capture_output=True, env=env or subprocess_env(), cwd=cwd,
+        timeout=RUN_SECONDS, check=False,
+    )
+    stderr = result.stderr.decode("utf-8", "replace")
+    assert "Traceback" not in stderr, stderr[-3000:]
+    lines = [validate_cli_line(json.loads(row)) for row in result.stdout.decode("utf-8").splitlines() if row.strip()]
+    return result.returncode, lines, stderr
+
+
+def outputs(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_a_chain_on_the_cluster_gives_the_lines_refusals_and_bytes_of_one_process(vb, tmp_path, address):
+    # 'a_b.blend' (object 'c') and 'a.blend' (object 'b_c') both fill out/{stem}_{object}.npz: the second file
+    # in input order is refused, whichever worker asks first, as one process refuses it.
+    saved_tube(vb, tmp_path / "in" / "a_b.blend", name="c")
+    saved_tube(vb, tmp_path / "in" / "a.blend", name="b_c", bone_count=4)
+    saved_tube(vb, tmp_path / "in" / "z.blend", name="Body", bone_count=2)
+    out = tmp_path / "out"
+    out.mkdir()
+    files = ["in/a_b.blend", "in/a.blend", "in/z.blend"]  # relative: resolved in the client's folder on each worker
+    argv = [*CHAIN, "--output", "out/{stem}_{object}.npz", *files]
+
+    one_code, one_lines, _ = vblend(tmp_path, *argv, "--jobs", "1")
+    one_bytes = outputs(out)
+    shutil.rmtree(out)
+    out.mkdir()
+    code, lines, err = vblend(tmp_path, *argv, "--scheduler", address)
+
+    assert (code, [line["exit_code"] for line in lines]) == (one_code, [0, 2, 0]), err[-3000:]
+    assert without_times(lines) == without_times(one_lines)
+    assert "would be written twice in one run (already by 'c' of 'in/a_b.blend')" in lines[1]["error"]
+    assert outputs(out) == one_bytes and sorted(one_bytes) == ["a_b_c.npz", "z_Body.npz"]
+    for path, verdict in zip(files, ["passed", "FAILED (exit 2)", "passed"], strict=True):
+        assert f"vblend: {path}: {verdict} in " in err  # each file's progress line, as with --jobs
+    assert "vblend: 3 files: 2 passed, 1 failed, in " in err
+
+
+def _worker_pids(address: str) -> dict[str, int]:
+    with distributed.Client(address, timeout="10s", set_as_default=False) as client:
+        return client.run(os.getpid)
+
+
+def _kill_the_worker_writing(address: str, folder: Path, killed: list, stop: threading.Event) -> None:
+    """SIGKILL the worker running the batch's one file as soon as a write's temporary folder appears in ``folder``."""
+    pids = _worker_pids(address)
+    with distributed.Client(address, timeout="10s", set_as_default=False) as client:
+        while not stop.is_set():
+            if any(name.startswith(".vblend-tmp-") for name in os.listdir(folder)):
+                running = [worker for worker, keys in client.processing().items() if keys]
+                if len(running) == 1:
+                    os.kill(pids[running[0]], signal.SIGKILL)
+                    killed.append(running[0])
+                    return
+            time.sleep(0.002)
+
+
+def test_a_worker_killed_during_a_write_has_its_file_run_again_and_leaves_no_partial_output(vb, tmp_path, address):
+    saved_tube(vb, tmp_path / "hero.blend", name="Body", bone_count=4)
+    out = tmp_path / "out"
+    out.mkdir()
+    argv = ["bake,export", "--frames", "1:12", "--output", "out/{stem}.glb", "--output", "out/{stem}.npz", "hero.blend"]
+    one_code, one_lines, _ = vblend(tmp_path, *argv, "--jobs", "1")
+    one_npz = (out / "hero.npz").read_bytes()
+    shutil.rmtree(out)
+    out.mkdir()
+
+    killed: list = []
+    stop = threading.Event()
+    killer = threading.Thread(target=_kill_the_worker_writing, args=(address, out, killed, stop), daemon=True)
+    killer.start()
+    try:
+        code, lines, err = vblend(tmp_path, *argv, "--scheduler", address)
+    finally:
+        stop.set()
+        killer.join(timeout=30)
+    assert killed, "the worker writing the file was not caught during its write"
+    assert code == one_code == 0, err[-3000:]
+    assert without_times(lines) == without_times(one_lines)
+    assert (out / "hero.npz").read_bytes() == one_npz
+    assert sorted(p.name for p in out.iterdir()) == ["hero.glb", "hero.npz"]  # no .vblend-tmp-* left
+
+
+def test_an_unreachable_scheduler_is_a_clear_error(vb, tmp_path):
+    saved_tube(vb, tmp_path / "a.blend")
+    code, lines, err = vblend(tmp_path, "verify", "--scheduler", "tcp://127.0.0.1:9", "a.blend")
+    assert code == 2 and lines == []
+    assert "vblend: --scheduler tcp://127.0.0.1:9: cannot reach the Dask scheduler" in err, err[-3000:]
+    assert "no file was run" in err
+
+
+def test_an_input_a_worker_cannot_see_is_named_with_the_worker_and_nothing_is_submitted(vb, tmp_path, address, client_only):
+    hidden = saved_tube(vb, client_only / "hidden.blend")
+    out = tmp_path / "out"
+    out.mkdir()
+    code, lines, err = vblend(tmp_path, "bake,export", "--frames", "1:2", "--output", str(out / "{stem}.npz"),
+                              "--scheduler", address, str(hidden))
+    assert code == 2 and lines == [], err[-3000:]
+    assert "(name vblend-1, host 127.0.0.1): cannot read the input " f"'{hidden}': No such file or directory" in err
+    assert "vblend-0" not in err  # the worker that sees it is not named
+    assert "no file was submitted" in err
+    assert list(out.iterdir()) == []
+
+
+def test_without_distributed_the_scheduler_option_says_how_to_install_it(vb, tmp_path):
+    blocker = tmp_path / "site"
+    blocker.mkdir()
+    (blocker / "sitecustomize.py").write_text("import sys\nsys.modules['distributed'] = None  # import fails\n")
+    env = subprocess_env()
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(blocker), env.get("PYTHONPATH")) if p)
+    saved_tube(vb, tmp_path / "a.blend")
+    code, lines, err = vblend(tmp_path, "verify", "--scheduler", "tcp://127.0.0.1:9", "a.blend", env=env)
+    assert code == 2 and lines == []
+    assert "--scheduler needs the Dask 'distributed' package" in err, err[-3000:]
+    assert f"install it with: {sys.executable} -m pip install 'distributed==" in err
