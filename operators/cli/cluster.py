@@ -389,6 +389,10 @@ class _Batch:
         try:
             while self.next_index < len(self.paths):
                 self._step(distributed)
+        except ClusterError:
+            for index in sorted(self.finished):  # the files that finished keep their lines, in input order
+                self.on_line(self.finished[index])
+            raise
         except BaseException as error:
             self._stop(distributed, error)
             raise
@@ -421,18 +425,18 @@ class _Batch:
             for index, future in enumerate(self.futures):
                 if index not in self.handled and future.done():
                     self._finish(index, future, distributed)
-        except (OSError, distributed.comm.CommClosedError, distributed.TimeoutError) as error:
+            while self.next_index in self.finished:
+                self.on_line(self.finished.pop(self.next_index))
+                self.next_index += 1
+            self._answer()
+        except OSError as error:  # (distributed's CommClosedError and TimeoutError are OSErrors)
             self._lost(error)
-        while self.next_index in self.finished:
-            self.on_line(self.finished.pop(self.next_index))
-            self.next_index += 1
-        self._answer()
         if self.client.status != "running":
             self._lost(None)
         time.sleep(POLL_SECONDS)
 
     def _lost(self, error) -> None:
-        why = f" ({type(error).__name__}: {error})" if error is not None else ""
+        why = f" ({error})" if error is not None else ""
         names = self._finished_names()
         raise ClusterError(
             f"lost the Dask scheduler{why}; "

@@ -198,3 +198,36 @@ def test_without_distributed_the_scheduler_option_says_how_to_install_it(vb, tmp
     assert code == 2 and lines == []
     assert "--scheduler needs the Dask 'distributed' package" in err, err[-3000:]
     assert f"install it with: {sys.executable} -m pip install 'distributed==" in err
+
+
+def test_ctrl_c_cancels_the_pending_files_and_writes_the_stopped_lines(vb, tmp_path, address):
+    for index in range(6):
+        saved_tube(vb, tmp_path / "in" / f"t{index}.blend", name=f"Tube{index}", bone_count=4)
+    out = tmp_path / "out"
+    out.mkdir()
+    command = vblend_command("bake,export", "--frames", "1:40", "--output", "out/{stem}.glb", "--json", "-",
+                             "--scheduler", address, "in")
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=subprocess_env(), cwd=tmp_path)
+    err = b""
+    try:
+        while b": passed in " not in err:  # the first file finished: the next ones are running or pending
+            chunk = process.stderr.readline()
+            assert chunk, err.decode("utf-8", "replace")[-3000:]
+            err += chunk
+        process.send_signal(signal.SIGINT)
+        stdout, rest = process.communicate(timeout=RUN_SECONDS)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    err = (err + rest).decode("utf-8", "replace")
+    assert process.returncode == 128 + signal.SIGINT, err[-3000:]
+    assert "Traceback" not in err
+    lines = [validate_cli_line(json.loads(row)) for row in stdout.decode("utf-8").splitlines()]
+    passed = [line for line in lines if line["exit_code"] == 0]
+    stopped = [line for line in lines if line["exit_code"] == 130]
+    assert passed and stopped and len(passed) + len(stopped) == len(lines) < 6, lines
+    assert all(line["error"] == "interrupted by SIGINT" for line in stopped)
+    assert [line["file"] for line in lines] == [f"in/t{index}.blend" for index in range(len(lines))]  # input order
+    # No temporary file, and an output for each passed file only (a stopped file's write cleaned up after itself).
+    assert sorted(p.name for p in out.iterdir()) == sorted(f"{Path(line['file']).stem}.glb" for line in passed)
