@@ -49,6 +49,17 @@ class LocalCluster:
                 process.wait(timeout=20)
 
 
+def _end_with_parent() -> None:
+    """In the child before exec: SIGTERM when the process that started it dies (a killed test run leaves no
+    cluster behind). Linux only; elsewhere ``stop`` alone ends them."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def worker_env(python_path: str = str(REPO_ROOT)) -> dict:
     """A worker's environment: the checkout importable, its own private Blender profile (tools/extension.py)."""
     env = dict(os.environ)
@@ -65,7 +76,7 @@ def worker_command(address: str, name: str) -> list[str]:
 def start_worker(address: str, name: str, prefix: tuple[str, ...] = (), log=None) -> subprocess.Popen:
     """One ``dask worker``; ``prefix`` goes before the command (a test's ``unshare``)."""
     return subprocess.Popen([*prefix, *worker_command(address, name)], env=worker_env(), stdout=log, stderr=log,
-                            stdin=subprocess.DEVNULL)
+                            stdin=subprocess.DEVNULL, preexec_fn=_end_with_parent)
 
 
 def wait_for_workers(address: str, count: int, timeout: float = 120) -> None:
@@ -84,7 +95,7 @@ def start(count: int, log=None, prefixes: dict[int, tuple[str, ...]] | None = No
     scheduler = subprocess.Popen(
         [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
          "--scheduler-file", str(scheduler_file), "--no-dashboard"],
-        env=env, stdout=log, stderr=log, stdin=subprocess.DEVNULL,
+        env=env, stdout=log, stderr=log, stdin=subprocess.DEVNULL, preexec_fn=_end_with_parent,
     )
     cluster = LocalCluster("", scheduler, folder=folder)
     try:
