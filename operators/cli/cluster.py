@@ -315,19 +315,19 @@ class _Batch:
         import cloudpickle
 
         cloudpickle.register_pickle_by_value(cluster_task)
-        try:
-            with _quiet_dask_logs():
+        with _quiet_dask_logs():
+            try:
                 self.client = distributed.Client(self.address, timeout=f"{CONNECT_SECONDS}s", set_as_default=False)
-        except Exception as error:  # (OSError, TimeoutError, ValueError for a malformed address)
-            raise ClusterError(
-                f"cannot reach the Dask scheduler ({type(error).__name__}: {error}); no file was run"
-            ) from None
-        try:
-            self._check_workers(distributed)
-            self._submit_and_follow(distributed)
-        finally:
-            with contextlib.suppress(Exception), _quiet_dask_logs():
-                self.client.close(timeout=CONNECT_SECONDS)
+            except Exception as error:  # (OSError, TimeoutError, ValueError for a malformed address)
+                raise ClusterError(
+                    f"cannot reach the Dask scheduler ({type(error).__name__}: {error}); no file was run"
+                ) from None
+            try:
+                self._check_workers(distributed)
+                self._submit_and_follow(distributed)
+            finally:
+                with contextlib.suppress(Exception):
+                    self.client.close(timeout=CONNECT_SECONDS)
 
     def _check_workers(self, distributed) -> None:
         """ClusterError naming the worker and the path when a worker cannot read an input or write an output
@@ -399,6 +399,10 @@ class _Batch:
         finally:
             for claimed in self.claimed:
                 claimed.remove_leftovers(output_too=False)
+            with contextlib.suppress(Exception):
+                # A task still waiting for an answer (an attempt the scheduler gave up on while its worker
+                # lived on) stops instead of waiting for ever.
+                self.stop.set()
             with contextlib.suppress(Exception):
                 self.messages.close()
 
@@ -542,12 +546,13 @@ class _Batch:
 
 @contextlib.contextmanager
 def _quiet_dask_logs():
-    """distributed logs a failed connection's retries as warnings on stderr; the one clear error says it instead."""
+    """distributed logs a failed connection's retries, a lost scheduler and the like on stderr, with tracebacks;
+    the batch's one clear error says it instead."""
     import logging
 
     logger = logging.getLogger("distributed")
     level = logger.level
-    logger.setLevel(logging.ERROR)
+    logger.setLevel(logging.CRITICAL)
     try:
         yield
     finally:

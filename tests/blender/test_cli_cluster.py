@@ -27,8 +27,11 @@ import pytest
 from cli_lines import validate_cli_line
 from scene_tools import subprocess_env, vblend_command
 
-distributed = pytest.importorskip("distributed", reason="tools/requirements.txt pins distributed for these tests")
-local_cluster = pytest.importorskip("local_cluster")  # tools/ (tests/blender/conftest.py puts it on sys.path)
+if os.environ.get("VBLEND_REQUIRE_TOOLS") == "1":  # CI (.ci/run): tools/requirements.txt installs it, never a skip
+    import distributed
+else:
+    distributed = pytest.importorskip("distributed", reason="tools/requirements.txt pins distributed for these tests")
+import local_cluster  # noqa: E402 (tools/; tests/blender/conftest.py puts it on sys.path)
 
 RUN_SECONDS = 600  # any one command line; a cluster that hangs fails the test
 CHAIN = ("limit,palette,bake,export", "--frames", "1:3")
