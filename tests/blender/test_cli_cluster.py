@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import shutil
 import signal
 import subprocess
@@ -177,15 +178,20 @@ def test_an_unreachable_scheduler_is_a_clear_error(vb, tmp_path):
     assert "no file was run" in err
 
 
-def test_an_input_a_worker_cannot_see_is_named_with_the_worker_and_nothing_is_submitted(vb, tmp_path, address, client_only):
+def test_an_input_or_output_folder_a_worker_cannot_see_is_named_with_the_worker_and_nothing_is_submitted(
+    vb, tmp_path, address, client_only
+):
     hidden = saved_tube(vb, client_only / "hidden.blend")
-    out = tmp_path / "out"
+    visible = saved_tube(vb, tmp_path / "visible.blend")
+    out = client_only / "out"  # the client sees it; worker vblend-1 sees an empty tmpfs there
     out.mkdir()
     code, lines, err = vblend(tmp_path, "bake,export", "--frames", "1:2", "--output", str(out / "{stem}.npz"),
-                              "--scheduler", address, str(hidden))
+                              "--scheduler", address, str(visible), str(hidden))
     assert code == 2 and lines == [], err[-3000:]
-    assert "(name vblend-1, host 127.0.0.1): cannot read the input " f"'{hidden}': No such file or directory" in err
-    assert "vblend-0" not in err  # the worker that sees it is not named
+    worker = "(name vblend-1, host 127.0.0.1)"
+    assert f"{worker}: cannot read the input '{hidden}': No such file or directory" in err
+    assert f"{worker}: cannot write to the output folder '{out}': No such file or directory" in err
+    assert "vblend-0" not in err and str(visible) not in err  # what every worker sees is not named
     assert "no file was submitted" in err
     assert list(out.iterdir()) == []
 
@@ -212,10 +218,12 @@ def test_ctrl_c_cancels_the_pending_files_and_writes_the_stopped_lines(vb, tmp_p
                              "--scheduler", address, "in")
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=subprocess_env(), cwd=tmp_path)
     err = b""
+    deadline = time.monotonic() + RUN_SECONDS
     try:
         while b": passed in " not in err:  # the first file finished: the next ones are running or pending
-            chunk = process.stderr.readline()
-            assert chunk, err.decode("utf-8", "replace")[-3000:]
+            ready, _, _ = select.select([process.stderr], [], [], max(0.0, deadline - time.monotonic()))
+            chunk = os.read(process.stderr.fileno(), 65536) if ready else b""
+            assert chunk, err.decode("utf-8", "replace")[-3000:]  # ended, or nothing within RUN_SECONDS
             err += chunk
         process.send_signal(signal.SIGINT)
         stdout, rest = process.communicate(timeout=RUN_SECONDS)
