@@ -516,11 +516,11 @@ class _Batch:
         with contextlib.suppress(Exception):
             self.stop.set()
         pending = [f for i, f in enumerate(self.futures) if i not in self.handled]
-        with contextlib.suppress(Exception):
-            self.client.cancel([f for i, f in enumerate(self.futures) if i not in self.begun and i not in self.handled])
-        with contextlib.suppress(Exception):
+        with contextlib.suppress(Exception):  # the files under way said so: they get stopped lines
             for message in self.messages.get(batch=True):
                 self._take(message)
+        with contextlib.suppress(Exception):
+            self.client.cancel([f for i, f in enumerate(self.futures) if i not in self.begun and i not in self.handled])
         for claim in self.claims:
             with contextlib.suppress(Exception):
                 self._queue(claim["attempt"]).put({"stop": getattr(error, "signum", signal.SIGINT)})

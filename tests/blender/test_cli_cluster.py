@@ -242,3 +242,45 @@ def test_ctrl_c_cancels_the_pending_files_and_writes_the_stopped_lines(vb, tmp_p
     assert [line["file"] for line in lines] == [f"in/t{index}.blend" for index in range(len(lines))]  # input order
     # No temporary file, and an output for each passed file only (a stopped file's write cleaned up after itself).
     assert sorted(p.name for p in out.iterdir()) == sorted(f"{Path(line['file']).stem}.glb" for line in passed)
+
+
+def test_a_file_that_kills_its_workers_past_the_retries_gets_a_failed_line_and_the_batch_goes_on(vb, tmp_path, address):
+    # tools/local_cluster.py's scheduler allows 2 failures: the third worker to die running the file fails it.
+    saved_tube(vb, tmp_path / "a.blend", name="Doomed")
+    saved_tube(vb, tmp_path / "b.blend", name="Fine")
+    out = tmp_path / "out"
+    out.mkdir()
+    command = vblend_command("bake,export", "--frames", "1:20", "--output", "out/{stem}.glb", "--json", "-",
+                             "--scheduler", address, "a.blend", "b.blend")
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=subprocess_env(), cwd=tmp_path)
+    deaths = local_cluster.ALLOWED_FAILURES + 1
+    killed = []
+    try:
+        with distributed.Client(address, timeout="10s", set_as_default=False) as client:
+            deadline = time.monotonic() + RUN_SECONDS
+            while process.poll() is None and len(killed) < deaths and time.monotonic() < deadline:
+                for worker, keys in client.processing().items():
+                    if any(key.endswith("-0") and "warm-up" not in key for key in keys):  # a.blend's task
+                        try:
+                            pid = client.run(os.getpid, workers=[worker], on_error="return").get(worker)
+                        except OSError:  # the worker is going (the scheduler has not noticed yet)
+                            continue
+                        if isinstance(pid, int) and pid not in killed:
+                            os.kill(pid, signal.SIGKILL)
+                            killed.append(pid)
+                time.sleep(0.01)
+        stdout, err = process.communicate(timeout=RUN_SECONDS)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    err = err.decode("utf-8", "replace")
+    assert len(killed) == deaths and process.returncode == 3, err[-3000:]
+    first, second = [validate_cli_line(json.loads(row)) for row in stdout.decode("utf-8").splitlines()]
+    assert first["file"] == "a.blend" and first["exit_code"] == 3
+    assert first["error"] == (
+        f"the file was run {deaths} times and each time its worker died (killed, or out of memory); "
+        f"the scheduler's distributed.scheduler.allowed-failures is {deaths - 1}"
+    )
+    assert second["file"] == "b.blend" and second["exit_code"] == 0
+    assert sorted(p.name for p in out.iterdir()) == ["b.glb"]  # nothing of a.blend's, no temporary file
