@@ -6,10 +6,10 @@ The assets: the four real rigs of ../shared/rigs (read in place) and 16 demo
 tube rigs saved as .blend files (the demo's two rig sizes, alternating, each a
 file of its own: a file named twice is refused). The chain is
 ``limit,palette,bake,export --frames 1:24 --output out/{stem}_{object}.npz``.
-Each run is the command line a user types (tools/vblend.py, a fresh process);
-the cluster is started before its run (tools/local_cluster.py) and its
-workers warmed with one file, so the cluster's own start-up is not counted
-(it is reported apart). Reported per run: wall time, files per minute, the
+Each run is the command line a user types (tools/vblend.py, a fresh process).
+``--scheduler`` runs on one worker, then on two (the second added to the same
+cluster, tools/local_cluster.py), each warmed with a file first, so the
+cluster's own start-up is not counted (it is reported apart). Reported per run: wall time, files per minute, the
 files' own time (the lines' ``seconds``, summed) and the wall time per file
 beyond it: per-file overhead = (wall x workers - sum of file seconds) / files.
 """
@@ -88,15 +88,21 @@ def main() -> int:
             results[name] = run(work, files, *extra)
             results[name]["workers"] = workers
         started = time.perf_counter()
-        cluster = local_cluster.start(2, log=subprocess.DEVNULL)
+        cluster = local_cluster.start(1, log=subprocess.DEVNULL)
         try:
-            results["cluster start seconds"] = round(time.perf_counter() - started, 2)
-            run(work, files[:2], "--scheduler", cluster.address)  # each worker imports bpy and vblend once
+            results["cluster start seconds (scheduler and 1 worker)"] = round(time.perf_counter() - started, 2)
+            # One worker against one process: what the cluster adds per file, with no second Blender competing.
+            run(work, files[:1], "--scheduler", cluster.address)  # the worker imports bpy and vblend once
+            results["scheduler (1 worker)"] = run(work, files, "--scheduler", cluster.address)
+            results["scheduler (1 worker)"]["workers"] = 1
+            cluster.workers.append(local_cluster.start_worker(cluster.address, "vblend-1", log=subprocess.DEVNULL))
+            local_cluster.wait_for_workers(cluster.address, 2)
+            run(work, files[:2], "--scheduler", cluster.address)
             results["scheduler (2 workers)"] = run(work, files, "--scheduler", cluster.address)
             results["scheduler (2 workers)"]["workers"] = 2
         finally:
             cluster.stop()
-        for name in ("jobs 1", "jobs 2", "scheduler (2 workers)"):
+        for name in ("jobs 1", "jobs 2", "scheduler (1 worker)", "scheduler (2 workers)"):
             row = results[name]
             row["overhead_per_file_seconds"] = round(
                 (row["wall_seconds"] * row["workers"] - row["file_seconds"]) / len(files), 2
