@@ -34,7 +34,10 @@ tasks not started, stops the running ones (their writes clean up after
 themselves, as on a signal), writes the finished lines and a stopped line for
 each file under way, as ``--jobs`` does. A scheduler that cannot be reached
 (``CONNECT_SECONDS``) or goes away is ``ClusterError``: exit 2, naming the
-files that finished.
+files that finished. A client killed without a word (SIGKILL, its machine
+gone) sets no stop: a task waiting for its answer stops once the client's
+heartbeat (a Dask variable it bumps about once a second) has not moved for
+``CLIENT_SILENT_SECONDS``, so no worker waits for ever.
 """
 
 from __future__ import annotations
@@ -69,6 +72,8 @@ WARM_UP_SECONDS = 600
 STOP_SECONDS = 60
 # How often the client looks for messages and finished files.
 POLL_SECONDS = 0.1
+# A task waiting for a claim's answer stops when the client's heartbeat has not moved for this long.
+CLIENT_SILENT_SECONDS = 120
 
 
 class ClusterError(Exception):
@@ -132,7 +137,7 @@ def run_on_worker(payload: dict) -> dict:
 
     payload : argv (the user's command line), index, path, protected, cwd (the client's), run, linked, version
     """
-    from distributed import Event, Queue, get_worker
+    from distributed import Event, Queue, Variable, get_worker
 
     run_id, index = payload["run"], payload["index"]
     if payload["version"] != vblend_version():
@@ -148,14 +153,27 @@ def run_on_worker(payload: dict) -> dict:
     run.protected = [path for path in payload["protected"] if path]
     task_thread = threading.get_ident()
     done = threading.Event()
+    # Held while the watcher raises in the task and while the task says it is done: the exception never
+    # lands after run_on_worker returned (in Dask's own code), only inside the try that catches it.
+    raising = threading.Lock()
+
+    alive = Variable(f"vblend-{run_id}-alive")
 
     def reserve(key: str, by: str) -> str | None:
         messages.put({"claim": key, "path": run.claiming, "by": by, "index": index, "attempt": attempt})
+        beat, since = None, time.monotonic()
         while True:
             try:
                 answer = answers.get(timeout=1)
             except TimeoutError:
                 if stop.is_set():
+                    raise _Stopped() from None
+                # A client that died without a word (killed, its machine gone) answers nothing: stop then.
+                with contextlib.suppress(Exception):
+                    now = alive.get(timeout=1)
+                    if now != beat:
+                        beat, since = now, time.monotonic()
+                if time.monotonic() - since > CLIENT_SILENT_SECONDS:
                     raise _Stopped() from None
                 continue
             if "stop" in answer:
@@ -168,8 +186,9 @@ def run_on_worker(payload: dict) -> dict:
             with contextlib.suppress(Exception):
                 if stop.wait(timeout=1):
                     _SIGNALS_RECEIVED.append(signal.SIGINT)
-                    if not done.is_set():
-                        _raise_in(task_thread, _Stopped)
+                    with raising:
+                        if not done.is_set():
+                            _raise_in(task_thread, _Stopped)
                     return
 
     run.reserve = reserve
@@ -183,16 +202,18 @@ def run_on_worker(payload: dict) -> dict:
             with human_output(to_stderr=True), command_line_run():
                 line = process_file(run, payload["path"])
         finally:
-            done.set()
-        return {"line": sanitize(line), "attempt": attempt, "worker": worker}
+            with raising:
+                done.set()
+        result = {"line": sanitize(line), "attempt": attempt, "worker": worker}
     except Interrupted:
-        return {"stopped": True, "attempt": attempt, "worker": worker}
+        result = {"stopped": True, "attempt": attempt, "worker": worker}
     finally:
         done.set()
         os.chdir(previous)
         _SIGNALS_RECEIVED.clear()
         with contextlib.suppress(Exception):
             answers.close()
+    return result
 
 
 # --- On the client -------------------------------------------------------------------------------
@@ -383,6 +404,8 @@ class _Batch:
         client = self.client
         self.messages = distributed.Queue(f"vblend-{self.id}-messages", client=client)
         self.stop = distributed.Event(f"vblend-{self.id}-stop", client=client)
+        self.alive = distributed.Variable(f"vblend-{self.id}-alive", client=client)
+        self.beats = 0
         self.task = _shipped(cluster_task.run_file)
         self.futures = []
         self.handled: set[int] = set()
@@ -405,6 +428,8 @@ class _Batch:
                 self.stop.set()
             with contextlib.suppress(Exception):
                 self.messages.close()
+            with contextlib.suppress(Exception):
+                self.alive.delete()
 
     def _submit(self) -> None:
         """Files in input order, no more at once than the cluster has threads: so every earlier file a claim
@@ -423,6 +448,9 @@ class _Batch:
     def _step(self, distributed) -> None:
         """One round: the tasks' messages, the files that finished, the lines now in order, the claims now answerable."""
         try:
+            self.beats += 1
+            if self.beats % 10 == 1:  # about once a second: the waiting tasks know the client is there
+                self.alive.set(self.beats)
             self._submit()
             for message in self.messages.get(batch=True):
                 self._take(message)
