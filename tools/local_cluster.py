@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -47,6 +48,8 @@ class LocalCluster:
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait(timeout=20)
+        if self.folder:
+            shutil.rmtree(self.folder, ignore_errors=True)  # the scheduler file
 
 
 def _end_with_parent() -> None:
