@@ -99,7 +99,7 @@ def _require_regular_or_new(target: str) -> None:
         raise OutputPathError(f"Cannot write '{target}': it is {kind}; vblend writes only regular files.")
 
 
-def _temp_prefix(target: str) -> str:
+def temp_prefix(target: str) -> str:
     return TEMP_PREFIX + os.path.basename(target)[:40] + "."
 
 
@@ -160,7 +160,7 @@ class _Private:
         self.target = target
         folder = os.path.dirname(target)
         try:
-            self.path = tempfile.mkdtemp(dir=folder, prefix=_temp_prefix(target))
+            self.path = tempfile.mkdtemp(dir=folder, prefix=temp_prefix(target))
         except OSError as error:
             raise OutputPathError(
                 f"Cannot write '{target}': {_reason(error)} (every write goes to a new temporary file in "
@@ -554,7 +554,7 @@ def _signals_held() -> Iterator[None]:
 def _produce_beside(private: _Private, produce: Callable[[str], None], name: str, suffix: str, folder: str) -> None:
     """``produce`` at a random name in the target's ``folder`` that nobody could know before it wrote there, then
     that file moved into the private folder as ``name`` (only a plain file this user wrote is moved)."""
-    beside = os.path.join(folder, _temp_prefix(private.target) + secrets.token_hex(16) + suffix)
+    beside = os.path.join(folder, temp_prefix(private.target) + secrets.token_hex(16) + suffix)
     try:
         produce(beside)
         try:

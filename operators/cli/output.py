@@ -64,7 +64,7 @@ class Interrupted(BaseException):
         self.signum = signum
 
 
-_SIGNALS_RECEIVED: list[int] = []
+SIGNALS_RECEIVED: list[int] = []
 
 
 # Signals after which the run ends at once, clean-up or not: a user pressing Ctrl-C again and again.
@@ -72,11 +72,11 @@ FORCE_EXIT_SIGNALS = 3
 
 
 def _on_signal(signum, _frame) -> None:
-    first = not _SIGNALS_RECEIVED
-    _SIGNALS_RECEIVED.append(signum)
+    first = not SIGNALS_RECEIVED
+    SIGNALS_RECEIVED.append(signum)
     if first:  # later ones must not break the clean-up the first one started
         raise Interrupted(signum)
-    if len(_SIGNALS_RECEIVED) >= FORCE_EXIT_SIGNALS:
+    if len(SIGNALS_RECEIVED) >= FORCE_EXIT_SIGNALS:
         # A long roll-back (thousands of staged shape keys) must not hold a user who insists. Inputs
         # are only ever replaced by an atomic rename, so none is half-written; a temporary file may stay.
         write_stderr_line(
@@ -93,7 +93,7 @@ def interruptible() -> Iterator[None]:
     Without this a SIGTERM (a pipeline's timeout) killed the process in the
     middle of a write and left the ``.vblend-tmp-*`` file beside the target.
     """
-    _SIGNALS_RECEIVED.clear()
+    SIGNALS_RECEIVED.clear()
     previous = {}
     for name in ("SIGINT", "SIGTERM", "SIGHUP"):
         number = getattr(signal, name, None)
@@ -109,8 +109,8 @@ def interruptible() -> Iterator[None]:
 
 def raise_if_interrupted() -> None:
     """An operator turns an exception in its execute into a RuntimeError: re-raise a signal that arrived there."""
-    if _SIGNALS_RECEIVED:
-        raise Interrupted(_SIGNALS_RECEIVED[0])
+    if SIGNALS_RECEIVED:
+        raise Interrupted(SIGNALS_RECEIVED[0])
 
 
 def _same_file(a: str, b: str) -> bool:

@@ -53,6 +53,7 @@ class Run:
     drivers_not_run: list[dict] = field(default_factory=list)  # this file's Python drivers that failed (rig.drivers_not_run)
     # --jobs worker: asks the parent for a path (who wrote it in an earlier file, or None: it is this file's now)
     reserve: Callable[[str, str], str | None] | None = None
+    claiming: str = ""  # the path ``reserve`` is asked for (--scheduler removes what a killed worker left there)
 
     @property
     def args(self) -> argparse.Namespace:
@@ -88,7 +89,7 @@ def _active(obj) -> Iterator[None]:
         view_layer.objects.active = previous
 
 
-def _stem(input_path: str) -> str:
+def input_stem(input_path: str) -> str:
     stem = os.path.splitext(os.path.basename(input_path))[0] if input_path else "untitled"
     return bpy.path.clean_name(stem)
 
@@ -116,6 +117,7 @@ def _claim(run: Run, path: str, flag: str, by: str) -> None:
     for protected in run.protected:
         if protected and same_file(path, protected):
             raise OutputPathError(f"{flag} '{path}' is '{protected}', an input or the --json file of this run.")
+    run.claiming = path
     earlier = run.reserve(key, by) if run.reserve is not None else None
     if earlier is not None:
         raise written_twice(earlier)
@@ -139,7 +141,7 @@ def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> li
     if verb.outputs is None:
         return [values]
     variants = []
-    for variant in verb.outputs(values, obj, _stem(run.input_path)):
+    for variant in verb.outputs(values, obj, input_stem(run.input_path)):
         _claim(run, variant.filepath, "--output", f"'{obj.name}' of '{run.input_path}'")
         for beside in getattr(variant, "companion_paths", ()):  # written beside it as one set (VAT's textures)
             _claim(run, beside, "--output", f"'{obj.name}' of '{run.input_path}' (beside '{variant.filepath}')")
@@ -297,7 +299,7 @@ def _save(run: Run, line: dict) -> None:
         inputs.save_blend(bpy.data.filepath)
         line["saved"] = True
     if run.args.save_as is not None:
-        path = files.absolute_path(run.args.save_as.replace("{stem}", _stem(run.input_path)))
+        path = files.absolute_path(run.args.save_as.replace("{stem}", input_stem(run.input_path)))
         _claim(run, path, "--save-as", f"'{run.input_path}'")
         inputs.save_blend(path, overwrite=bool(run.args.overwrite), backup=False, remap_relative=True)
         line["saved_as"] = path
