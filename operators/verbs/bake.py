@@ -858,12 +858,14 @@ def plan_bake(obj: bpy.types.Object, scene: bpy.types.Scene, values) -> BakeJob:
     frames = resolve_frames(
         obj, scene, uses_action_range(values), values.frame_start, values.frame_end, values.frame_step, "Bake Shape Keys"
     )
-    before = _shape_key_count(obj)
     settings = verbs.settings_echo("bake_shape_keys", values)
-    return BakeJob(
+    job = BakeJob(
         obj, scene, frames, values.frame_step, values.disable_modifier,
         result_of=lambda result: BakePlan(obj, result, before, settings),
     )
+    # Counted after the job's checks (a mesh whose data is missing is refused by them); read when the job ends.
+    before = _shape_key_count(obj)
+    return job
 
 
 def apply_bake(plan: BakePlan) -> dict:
