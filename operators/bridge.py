@@ -60,6 +60,8 @@ __all__ = [
     "attribute_supported",
     "read_attribute",
     "write_attribute",
+    "write_positions",
+    "read_corner_normals",
 ]
 
 _GROUPS_PER_EVALUATION = 32
@@ -70,6 +72,22 @@ def read_positions(mesh: bpy.types.Mesh) -> np.ndarray:
     out = np.empty(len(mesh.vertices) * 3, np.float32)
     if out.size:
         mesh.attributes["position"].data.foreach_get("vector", out)
+    return out.reshape(-1, 3)
+
+
+def write_positions(mesh: bpy.types.Mesh, positions: np.ndarray) -> None:
+    """Set the mesh's stored vertex positions, its normals recomputed. positions : (V, 3) float32."""
+    buffer = np.ascontiguousarray(positions, np.float32).ravel()
+    if buffer.size:
+        mesh.attributes["position"].data.foreach_set("vector", buffer)
+    mesh.update()  # foreach_set tags nothing: the normals would stay those of the old positions
+
+
+def read_corner_normals(mesh: bpy.types.Mesh) -> np.ndarray:
+    """(C, 3) float32: Blender's normal of each face corner (sharp edges, flat faces, custom normals applied)."""
+    out = np.empty(len(mesh.loops) * 3, np.float32)
+    if out.size:
+        mesh.corner_normals.foreach_get("vector", out)
     return out.reshape(-1, 3)
 
 

@@ -64,6 +64,7 @@ __all__ = [
     "remove_created_animation",
     "GltfOptions",
     "gltf_export_options",
+    "assign_action",
     "remove_attribute",
     "edge_selection_writable",
     "selection_attribute",
@@ -231,6 +232,13 @@ class GltfOptions(dict):
     """Keyword arguments for ``bpy.ops.export_scene.gltf``; ``missing`` names the wanted ones left out."""
 
     missing: tuple[str, ...] = ()
+
+
+def assign_action(anim: bpy.types.AnimData, action: bpy.types.Action, slot) -> None:
+    """Play ``action`` (and, on 4.4 and later, its ``slot``, as `assigned_slot` gives it) on another ID's animation."""
+    anim.action = action
+    if slot is not None and has_slotted_actions():
+        anim.action_slot = slot
 
 
 def gltf_export_options(**wanted) -> GltfOptions:

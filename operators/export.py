@@ -34,7 +34,7 @@ from ..vblend_addon.budgets import PrimitiveCounts, clip_ranges, morph_budget, r
 from ..vblend_addon.capping import pack_d3dcolor_indices, unpack_d3dcolor_indices
 from ..vblend_addon.errors import InvalidRigError, OutputPathError, UnsupportedFeatureError
 from ..vblend_addon.frames import BakedFrames, save_frames
-from . import bridge, compat, export_skinned, files, verbs
+from . import bridge, compat, export_morphs, export_skinned, files, verbs
 from .bake import (
     BakeRecord,
     baked_keys,
@@ -612,6 +612,7 @@ def _gltf_export(filepath: str, clip: bool = False) -> set[str]:
         export_morph_normal=True,
         export_animations=True,
         export_morph_animation=True,
+        export_attributes=True,  # _VBLEND_VERTEX (operators/export_morphs.py); the file keeps no "_" attribute
         export_animation_mode="ACTIONS",
         export_frame_range=clip,
         export_anim_slide_to_zero=clip,
@@ -620,6 +621,9 @@ def _gltf_export(filepath: str, clip: bool = False) -> set[str]:
         export_negative_frame="CROP",
         export_force_sampling=True,
         export_optimize_animation_size=False,
+        # Shape-key weights sampled with F-Curve evaluation, not a frame change per frame: 65 s -> 1.9 s at 838
+        # keys x 838 frames, the same file (operators/export_morphs.py's stand-in has no drivers).
+        export_optimize_disable_viewport=True,
         export_sampling_interpolation_fallback="STEP",
     ))
 
@@ -656,12 +660,16 @@ def export_glb(
     overwrite: bool,
     max_targets: int = 0,
     clip: tuple[int, int] | None = None,
+    quantize_morphs: str = "NONE",
+    details: dict | None = None,
 ) -> tuple[str, int, int]:
     """Write the GLB: exported to a temporary file beside the target, checked, then renamed (operators/files.py).
 
     A failed export or check leaves the previous file as it was; more morph targets than
     ``max_targets`` (0: no maximum) are refused before the exporter runs. ``clip`` (first, last):
-    only the baked frames in it, played from time 0. Returns (path, frames, vertices).
+    only the baked frames in it, played from time 0. Blender's exporter writes the mesh once and vblend the
+    morph targets (operators/export_morphs.py); ``quantize_morphs`` "SHORT": KHR_mesh_quantization deltas.
+    ``details`` gets the report's ``morphs`` fields. Returns (path, frames, vertices).
     """
     target = check_output_path(filepath, "GLB", overwrite)
     keys = _require_bake(obj)
@@ -696,12 +704,16 @@ def export_glb(
     require_max_targets(obj.name, len(expected), max_targets)
     scene = context.scene
 
+    written = {}
+
     def produce(temp: str) -> None:
-        with restored_frame(scene), _only_selected(context, obj), _only_clip(scene, outside, clip):
+        with restored_frame(scene), _only_clip(scene, outside, clip):
             try:
                 # The heartbeat first: it writes to stderr as it is before the exporter's output is held back.
                 with beating_while(f"Export Frames '{obj.name}'", "Blender's glTF exporter"), stderr_kept_on_success():
-                    result = _gltf_export(temp, clip is not None)
+                    result, written["morphs"] = export_morphs.export_morph_glb(
+                        context, obj, temp, quantize_morphs, lambda path: _gltf_export(path, clip is not None)
+                    )
             except RuntimeError as error:
                 raise OutputPathError(
                     f"Blender's glTF exporter failed on '{target}' ({exporter_reason(error)}); the previous file, "
@@ -713,6 +725,8 @@ def export_glb(
     files.write_via(
         target, produce, suffix=".glb", overwrite=overwrite, check=lambda temp: _check_glb(temp, obj, baked_names, expected)
     )
+    if details is not None:
+        details["morphs"] = export_morphs.report_fields(written["morphs"], quantize_morphs)
     return target, len(baked_names), len(obj.data.vertices)
 
 
@@ -759,6 +773,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         **QUANTIZE, description="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)"
     )
     max_targets: IntProperty(**MAX_TARGETS)
+    quantize_morphs: EnumProperty(**export_morphs.QUANTIZE_MORPHS_PROPERTY)
     overwrite: BoolProperty(
         name="Overwrite",
         default=False,
@@ -806,6 +821,7 @@ class ExportPlan:
     max_targets: int = 0
     clip: tuple[int, int] | None = None  # --clip-frames: this file's first and last Blender frame
     clip_number: int = 0  # 1, 2, ... in frame order (0: not clipped)
+    quantize_morphs: str = "NONE"  # GLB: the morph deltas' encoding (export_morphs.QUANTIZE_MORPHS_PROPERTY)
 
 
 def plan_export(obj, scene, values) -> ExportPlan:
@@ -814,6 +830,7 @@ def plan_export(obj, scene, values) -> ExportPlan:
     return ExportPlan(
         obj, scene, target, values.format, bool(values.overwrite), getattr(values, "quantize", "NONE"),
         int(getattr(values, "max_targets", 0)), getattr(values, "clip", None), int(getattr(values, "clip_number", 0)),
+        getattr(values, "quantize_morphs", None) or "NONE",
     )
 
 
@@ -824,11 +841,13 @@ def apply_export(plan: ExportPlan) -> dict:
         return {"output": plan.filepath, "format": plan.format, "bytes": os.path.getsize(plan.filepath), **fields}
     rest = {}
     if plan.format == "GLB":
+        details: dict = {}
         path, frames, vertices = export_glb(
-            bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.max_targets, plan.clip
+            bpy.context, plan.obj, plan.filepath, plan.overwrite, plan.max_targets, plan.clip, plan.quantize_morphs,
+            details,
         )
         budget = glb_budget(path)
-        rest = {"budget": {k: v for k, v in budget.items() if k != "warnings"}}
+        rest = {"budget": {k: v for k, v in budget.items() if k != "warnings"}, **details}
         if plan.clip is not None:
             held = [frame for frame, _block in baked_keys(plan.obj) if plan.clip[0] <= frame <= plan.clip[1]]
             rest["clip"] = {"number": plan.clip_number, "frames": held, "first_frame": plan.clip[0]}
@@ -908,6 +927,9 @@ verbs.declare(
             ),
             verbs.int_option("--max-targets", MAX_TARGETS, "GLB: refuse (nothing written) a file with more than N morph "
                              "targets instead of warning (0: no maximum)"),
+            verbs.enum_option("--quantize-morphs", export_morphs.QUANTIZE_MORPHS_PROPERTY, "GLB: SHORT writes the "
+                              "morph deltas as KHR_mesh_quantization normalized SHORT with a per-target scale in the "
+                              "weights (NONE: FLOAT)"),
             verbs.int_option("--clip-frames", CLIP_FRAMES, "GLB: write at most N baked frames per file, each playing its "
                              "own from time 0; {clip} in --output (1, 2, ...) is required when more than one file results"),
             verbs.switch_option("--overwrite", "replace an existing output file (and an existing --save-as file)"),
