@@ -548,11 +548,23 @@ def glb_budget(path: str) -> dict:
             position = primitive.get("attributes", {}).get("POSITION")
             vertices = accessors[position]["count"] if position is not None else 0
             attributes = tuple(sorted(set().union(*targets))) if targets else ()
-            counts.append(PrimitiveCounts(m, p, vertices, len(targets), attributes, active.get(m)))
+            stored = sum(_accessor_bytes(document, index) for target in targets for index in target.values())
+            counts.append(PrimitiveCounts(m, p, vertices, len(targets), attributes, active.get(m), stored))
     return morph_budget(counts)
 
 
 _GLTF_FLOAT = 5126  # accessor componentType FLOAT
+_COMPONENT_BYTES = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}
+_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+
+
+def _accessor_bytes(document: dict, index: int) -> int:
+    """The bytes one accessor's elements take in its bufferView (its stride, as KHR_mesh_quantization pads them)."""
+    accessor = document["accessors"][index]
+    element = _COMPONENT_BYTES[accessor["componentType"]] * _COMPONENTS.get(accessor["type"], 1)
+    if "bufferView" in accessor:
+        element = document["bufferViews"][accessor["bufferView"]].get("byteStride", element)
+    return accessor["count"] * element
 
 
 def _targets_weighted_at_once(path: str, document: dict) -> dict[int, int]:

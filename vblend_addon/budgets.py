@@ -94,6 +94,8 @@ class PrimitiveCounts:
     attributes: tuple[str, ...]  # per target, e.g. ("NORMAL", "POSITION")
     # The most targets with a non-zero weight at one time (weighted_at_once); None: not known, all of them.
     active_targets: int | None = None
+    # The bytes of its targets' accessors as stored (KHR_mesh_quantization: 8 per SHORT VEC3); None: FLOAT VEC3's 12.
+    morph_bytes: int | None = None
 
 
 def morph_budget(primitives: list[PrimitiveCounts]) -> dict:
@@ -115,7 +117,7 @@ def morph_budget(primitives: list[PrimitiveCounts]) -> dict:
             "morphed_attributes": p.targets * len(p.attributes),
             "active_targets": active,
             "active_morphed_attributes": active * len(p.attributes),
-            "morph_bytes": values * FILE_BYTES_PER_VALUE,
+            "morph_bytes": values * FILE_BYTES_PER_VALUE if p.morph_bytes is None else p.morph_bytes,
             "gpu_bytes": values * GPU_BYTES_PER_VALUE,
         })
     limits, warnings = [], []
