@@ -22,10 +22,11 @@ final file: POSITION = key minus base, NORMAL = the key's corner normals
 (Blender's, computed on the copy's mesh with the key's positions) minus the
 base's, both as the exporter prepared them.
 
-One difference from the exporter's own targets: it splits vertices by their
-morph normals too, so two corners of a vertex whose base normals are equal
-but whose normals in some key differ were two glTF vertices; here they are
-one, carrying the first such corner's normals.
+Blender's exporter writing morph normals also split a vertex whose corners
+have one normal in the base but different ones in some key (flat faces,
+sharp edges, custom normals): for such meshes (normals not per vertex) a
+pass over the keys' corner normals gives the copy a corner attribute
+``_VBLEND_SPLIT`` that makes the same splits, and is dropped from the file.
 """
 
 from __future__ import annotations
@@ -39,8 +40,12 @@ import numpy as np
 
 from ..vblend_addon.errors import OutputPathError
 from ..vblend_addon.gltf_morphs import (
+    SPLIT_ATTRIBUTE,
     MorphResult,
+    exporter_normals,
+    hash_normals,
     morph_primitives,
+    normal_split_ids,
     weights_animation,
     write_morph_glb,
 )
@@ -141,6 +146,25 @@ def _off_in_viewports(obj: bpy.types.Object) -> Iterator[None]:
         obj.hide_viewport = was
 
 
+def _normal_splits(mesh: bpy.types.Mesh, blocks: list[bpy.types.ShapeKey], corner_vertices: np.ndarray,
+                   base: np.ndarray) -> np.ndarray:
+    """(C,) int32 `normal_split_ids` of the keys' corner normals, written on ``mesh`` as ``_VBLEND_SPLIT`` (CORNER).
+
+    Only for meshes whose normals are not per vertex (flat faces, sharp edges, custom normals): there a
+    key can give two corners of a vertex different normals where the base gave them one, and Blender's
+    exporter writing morph normals split them. One pass over the keys' normals before the export;
+    ``mesh`` is left at the ``base`` positions (V, 3) float32.
+    """
+    hashes = np.zeros(len(corner_vertices), np.uint64)
+    for block in blocks:
+        bridge.write_positions(mesh, bridge.read_shape_key_positions(block))
+        hashes = hash_normals(hashes, exporter_normals(bridge.read_corner_normals(mesh), base=False))
+    bridge.write_positions(mesh, base)
+    splits = normal_split_ids(corner_vertices, hashes)
+    bridge.write_attribute(mesh, SPLIT_ATTRIBUTE, "CORNER", "INT", splits)
+    return splits
+
+
 def _finished(result: set[str], path: str) -> None:
     if result != {"FINISHED"}:
         raise _NotFinished(result)
@@ -170,6 +194,9 @@ def export_morph_glb(
     corner_vertices = bridge.read_corner_vertices(obj.data).astype(np.int64)
     try:
         with _mesh_copy(obj, scene, base) as copy:
+            splits = None
+            if obj.data.normals_domain != "POINT":
+                splits = _normal_splits(copy.data, blocks, corner_vertices, base)
             with _only_these_selected(context, [copy]):
                 _finished(exporter(mesh_path), mesh_path)
             scene.collection.objects.unlink(copy)  # out of the depsgraph while the stand-in's frames are set
@@ -188,7 +215,9 @@ def export_morph_glb(
             mesh = copy.data
             base_normals = bridge.read_corner_normals(mesh)
             mesh_index = next(n["mesh"] for n in glb.document.get("nodes", []) if "mesh" in n)
-            primitives = morph_primitives(glb, mesh_index, len(base), corner_vertices, base_normals, f"mesh '{obj.name}'")
+            primitives = morph_primitives(
+                glb, mesh_index, len(base), corner_vertices, base_normals, f"mesh '{obj.name}'", splits
+            )
             with_normals = all(p.corners is not None for p in primitives)
 
             def targets():

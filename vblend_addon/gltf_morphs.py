@@ -30,7 +30,8 @@ FLOAT, as the spec says for large displacements); three.js decodes normalized
 morph attributes (BufferAttribute.getX denormalizes) and takes any weight.
 A target whose half step s / 65534 would exceed ``max_relative_error`` x the
 diagonal stays FLOAT (allowed by the extension too), named in the result.
-The base positions stay FLOAT (allowed). ``extensionsUsed`` and
+The scales are also in the mesh's ``extras.vblend_target_scales`` (1 for a FLOAT
+target). The base positions stay FLOAT (allowed). ``extensionsUsed`` and
 ``extensionsRequired`` name the extension when any accessor is quantized.
 
 Letters: V mesh vertices, C face corners, G glTF vertices of a primitive, T targets.
@@ -54,7 +55,10 @@ __all__ = [
     "MorphPrimitive",
     "MorphResult",
     "WeightsAnimation",
+    "SPLIT_ATTRIBUTE",
     "exporter_normals",
+    "hash_normals",
+    "normal_split_ids",
     "morph_primitives",
     "to_y_up",
     "weights_animation",
@@ -62,6 +66,8 @@ __all__ = [
 ]
 
 QUANTIZE_MORPHS = ("NONE", "SHORT")
+# A corner attribute that splits vertices where some key's corner normals differ (`normal_split_ids`).
+SPLIT_ATTRIBUTE = "_VBLEND_SPLIT"
 QUANTIZATION_EXTENSION = "KHR_mesh_quantization"
 _FLOAT, _SHORT = 5126, 5122
 _SHORT_MAX = 32767.0
@@ -133,6 +139,34 @@ def exporter_normals(normals: np.ndarray, base: bool) -> np.ndarray:
     return out
 
 
+def hash_normals(hashes: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(C,) uint64 ``hashes`` folded with one key's corner normals (C, 3) float32 as `exporter_normals` made them."""
+    # + 0 turns -0.0 into 0.0: equal values, which the exporter's unique rows do not tell apart.
+    bits = np.ascontiguousarray(normals + np.float32(0), np.float32).view(np.uint32).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        mixed = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15) ^ bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+        mixed ^= bits[:, 2] * np.uint64(0x165667B19E3779F9)
+        return hashes * np.uint64(0x100000001B3) ^ mixed
+
+
+def normal_split_ids(corner_vertices: np.ndarray, hashes: np.ndarray) -> np.ndarray:
+    """(C,) int32: for each corner, which of its vertex's distinct key-normal sequences it has (0, 1, ...).
+
+    Blender's exporter, writing morph normals, made one glTF vertex per distinct (vertex, base attributes,
+    every key's corner normal); this corner attribute gives the exporter of the mesh alone the same splits.
+    corner_vertices : (C,) int64; hashes : (C,) uint64 from `hash_normals` over every exported key
+    """
+    order = np.lexsort((hashes, corner_vertices))
+    vertex, value = corner_vertices[order], hashes[order]
+    new_vertex = np.concatenate(([True], vertex[1:] != vertex[:-1]))
+    new_value = new_vertex | np.concatenate(([True], value[1:] != value[:-1]))
+    group = np.cumsum(new_value) - 1
+    first_group = np.maximum.accumulate(np.where(new_vertex, group, 0))
+    out = np.empty(len(order), np.int32)
+    out[order] = group - first_group
+    return out
+
+
 def _column_bounds(values: np.ndarray) -> tuple[list, list]:
     """Per-column min and max of (N, 3) values, one column at a time (numpy's axis-0 reductions are slow)."""
     return [values[:, i].min() for i in range(values.shape[1])], [values[:, i].max() for i in range(values.shape[1])]
@@ -150,11 +184,13 @@ def _vertex_ids(glb: Glb, primitive: dict, vertex_count: int, where: str) -> np.
 
 
 def _matching_corners(vertices: np.ndarray, normals: np.ndarray, corner_vertices: np.ndarray,
-                      corner_normals: np.ndarray) -> np.ndarray:
+                      corner_normals: np.ndarray, splits: np.ndarray | None = None,
+                      corner_splits: np.ndarray | None = None) -> np.ndarray:
     """(G,) int64: for each glTF vertex, the corner of its Blender vertex whose base normal is nearest its NORMAL.
 
     vertices : (G,) int64; normals : (G, 3) float32, the file's NORMAL (Y-up)
     corner_vertices : (C,) int64; corner_normals : (C, 3) float32, Y-up, as `exporter_normals` (base) made them
+    splits, corner_splits : (G,) and (C,) int, `normal_split_ids` as the file and the mesh have them, or None
     One pass per corner slot of the busiest vertex (a few), vectorized over the glTF vertices.
     """
     order = np.argsort(corner_vertices, kind="stable")
@@ -167,6 +203,8 @@ def _matching_corners(vertices: np.ndarray, normals: np.ndarray, corner_vertices
         rows = np.nonzero(have > slot)[0]
         corners = order[first[rows] + slot]
         distance = np.abs(corner_normals[corners] - normals[rows]).max(axis=1)
+        if splits is not None:
+            distance[corner_splits[corners] != splits[rows]] = np.inf
         better = distance < best_distance[rows]
         best[rows[better]] = corners[better]
         best_distance[rows[better]] = distance[better]
@@ -176,12 +214,14 @@ def _matching_corners(vertices: np.ndarray, normals: np.ndarray, corner_vertices
 
 
 def morph_primitives(glb: Glb, mesh_index: int, vertex_count: int, corner_vertices: np.ndarray,
-                     base_corner_normals: np.ndarray | None, where: str) -> list[MorphPrimitive]:
+                     base_corner_normals: np.ndarray | None, where: str,
+                     corner_splits: np.ndarray | None = None) -> list[MorphPrimitive]:
     """Each primitive of the exporter's mesh ``mesh_index`` with its Blender vertices and the corners its normals are.
 
     corner_vertices     : (C,) int64, the vertex of each Blender face corner
     base_corner_normals : (C, 3) float32, Blender's corner normals of the base (Z-up, as read);
                           None when no target carries NORMAL
+    corner_splits       : (C,) int32, the ``_VBLEND_SPLIT`` values the mesh was exported with, or None
     """
     if base_corner_normals is not None:
         base_corner_normals = exporter_normals(base_corner_normals, base=True)
@@ -194,8 +234,14 @@ def morph_primitives(glb: Glb, mesh_index: int, vertex_count: int, corner_vertic
         normal = primitive.get("attributes", {}).get("NORMAL")
         corners = None
         if normal is not None and base_y_up is not None:
+            split = primitive["attributes"].get(SPLIT_ATTRIBUTE)
+            splits = None
+            if corner_splits is not None:
+                if split is None:
+                    raise OutputPathError(f"Blender's glTF exporter left the {SPLIT_ATTRIBUTE} attribute out of {where}.")
+                splits = np.rint(accessor_floats(glb, split)[:, 0]).astype(np.int64)
             corners = _matching_corners(vertices, accessor_floats(glb, normal).astype(np.float32),
-                                        corner_vertices.astype(np.int64), base_y_up)
+                                        corner_vertices.astype(np.int64), base_y_up, splits, corner_splits)
         base_normals = None if corners is None else base_corner_normals[corners]
         found.append(MorphPrimitive(mesh_index, p, vertices, corners, base_normals))
     return found
@@ -468,6 +514,9 @@ def write_morph_glb(
         mesh.setdefault("extras", {})["targetNames"] = names
         if animation.defaults is not None:
             mesh["weights"] = [float(w) * float(s) for w, s in zip(animation.defaults, result.scales, strict=True)]
+    if quantize == "SHORT" and names:
+        # Each target's scale, for readers that decode a target without its animation (the weights carry it).
+        mesh.setdefault("extras", {})["vblend_target_scales"] = [float(x) for x in result.scales]
     if quantize == "SHORT" and len(result.float_targets) < len(names):
         for key in ("extensionsUsed", "extensionsRequired"):
             doc[key] = sorted(set(doc.get(key, [])) | {QUANTIZATION_EXTENSION})
