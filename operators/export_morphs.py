@@ -99,9 +99,11 @@ def _mesh_copy(obj: bpy.types.Object, scene: bpy.types.Scene, base: np.ndarray) 
     finally:
         bpy.data.objects.remove(copy)
         bpy.data.meshes.remove(mesh)
-        for key in set(bpy.data.shape_keys) - keys_before:
-            if key.users == 0 and key.user is None:
-                bpy.data.batch_remove([key])
+        # shape_key_clear leaves the copied Key datablock behind without an owner (measured: 'Key.001', one
+        # user, no mesh), and a .blend saved afterwards reports it invalid: every new Key without an owner goes.
+        leftover = [key for key in set(bpy.data.shape_keys) - keys_before if key.user is None]
+        if leftover:
+            bpy.data.batch_remove(leftover)
 
 
 @contextmanager
@@ -130,9 +132,9 @@ def _stand_in(obj: bpy.types.Object, scene: bpy.types.Scene) -> Iterator[bpy.typ
     finally:
         bpy.data.objects.remove(proxy)
         bpy.data.meshes.remove(mesh)
-        for made in set(bpy.data.shape_keys) - keys_before:
-            if made.users == 0 and made.user is None:
-                bpy.data.batch_remove([made])
+        leftover = [made for made in set(bpy.data.shape_keys) - keys_before if made.user is None]
+        if leftover:
+            bpy.data.batch_remove(leftover)
 
 
 @contextmanager

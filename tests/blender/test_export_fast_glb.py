@@ -337,3 +337,20 @@ def test_cli_quantize_morphs_gives_the_same_lines_with_jobs_2(vb, tmp_path):
     assert _without_times(runs[0]) == _without_times(runs[1])
     for name in ("a.glb", "b.glb"):
         assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+
+
+def test_the_export_leaves_the_file_as_it_was(vb, empty_scene, tmp_path):
+    """No temporary object, mesh or Key is left (a Key without owner made a later save report it invalid), and
+    the selection, the mesh's hide flags and the frame are put back."""
+    (obj,) = demo_tube(vb, empty_scene)
+    obj.hide_viewport = True
+    obj.hide_select = True
+    empty_scene.frame_set(3)
+    before = {name: sorted(i.name for i in getattr(bpy.data, name)) for name in ("objects", "meshes", "shape_keys", "actions")}
+    selected = [o.name for o in bpy.context.view_layer.objects if o.select_get()]
+    export(vb, obj, tmp_path / "a.glb", quantize_morphs="SHORT")
+    after = {name: sorted(i.name for i in getattr(bpy.data, name)) for name in ("objects", "meshes", "shape_keys", "actions")}
+    assert after == before
+    assert all(key.user is not None for key in bpy.data.shape_keys)
+    assert [o.name for o in bpy.context.view_layer.objects if o.select_get()] == selected
+    assert (obj.hide_viewport, obj.hide_select, empty_scene.frame_current) == (True, True, 3)
