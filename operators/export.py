@@ -3,10 +3,11 @@
 The frames come from the ``vblend_<frame>`` shape keys that `vblend.bake_shape_keys`
 wrote; nothing is re-evaluated except the bone matrices stored in the NPZ.
 
-- GLB goes through Blender's bundled glTF exporter with only the mesh
-  selected, no skin (the frames are already deformed), every shape key as a
-  morph target and the Key's action as the weights animation. The user's own
-  shape keys are exported too, as Blender's exporter always does.
+- GLB: Blender's bundled glTF exporter writes the mesh once (no skin: the
+  frames are already deformed) and the Key's action as the weights animation
+  (on a stand-in); vblend writes every exported shape key as a morph target
+  into that file (operators/export_morphs.py). The user's own shape keys are
+  exported too, as Blender's exporter always does.
 - NPZ follows the schema in ``vblend_addon/frames.py``.
 
 Paths: the file the user names and nothing else. Its suffix must match the
