@@ -432,9 +432,10 @@ def write_morph_glb(
     mesh = doc["meshes"][mesh_index]
     mesh["name"] = mesh_name
     with_normals = all(p.corners is not None for p in primitives)
-    # Room for the JSON chunk: what the document holds now, the animations, and each target's accessors.
+    # Room for the JSON chunk: the document now, the names with their default weights and scales (at most 64
+    # characters each), the animations, and each target's accessors and bufferViews.
     reserve = (
-        len(json.dumps(doc)) + 4096 + len(json.dumps(names)) + 32 * len(names) + 1024 * len(animation.animations)
+        len(json.dumps(doc)) + 4096 + len(json.dumps(names)) + 64 * len(names) + 1024 * len(animation.animations)
         + len(names) * len(primitives) * _JSON_PER_TARGET_PRIMITIVE
     )
     reserve += -reserve % 4
