@@ -4,7 +4,7 @@
     python bench/morph_glb_route.py vblend BLEND OUT [SHORT]      # Export Frames (GLB): the fast route
     python bench/morph_glb_route.py blender BLEND OUT             # Blender's exporter, every key a morph target
 
-Prints one JSON line: seconds (the export alone), maxrss_bytes (the process's resident high-water mark,
+Prints one JSON line: seconds (the export alone, wall), cpu_seconds (its user + system time), maxrss_bytes (the process's resident high-water mark,
 ru_maxrss), bytes (the file written) and, for vblend, the report's ``morphs``.
 """
 
@@ -33,6 +33,12 @@ OLD_OPTIONS = {
 }
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process, all threads: on a shared machine steadier than wall time."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def main(argv: list[str]) -> dict:
     vb = extension.install(linked=True)
     route, blend = argv[0], argv[1]
@@ -50,7 +56,7 @@ def main(argv: list[str]) -> dict:
     obj = bpy.data.objects["Tube"]
     out = argv[2]
     fields = {}
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cpu_seconds()
     if route == "vblend":
         export = vb.operators.export
         values = SimpleNamespace(filepath=out, format="GLB", overwrite=True,
@@ -61,8 +67,8 @@ def main(argv: list[str]) -> dict:
             o.select_set(o == obj)
         options = vb.operators.compat.gltf_export_options(filepath=out, **OLD_OPTIONS)
         assert bpy.ops.export_scene.gltf(**options) == {"FINISHED"}
-    seconds = time.perf_counter() - start
-    return {"seconds": seconds, "maxrss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+    seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu
+    return {"seconds": seconds, "cpu_seconds": cpu, "maxrss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
             "bytes": Path(out).stat().st_size, **fields}
 
 

@@ -134,7 +134,8 @@ def run(ctx) -> list[Row]:
         fast = _route("vblend", str(blend), str(folder / "vblend.glb"))
         short = _route("vblend", str(blend), str(folder / "vblend_short.glb"), "SHORT")
         old = _route("blender", str(blend), str(folder / "blender.glb"))
-        ctx.log(f"    vblend {fast['seconds']:.1f} s, Blender's exporter {old['seconds']:.1f} s")
+        ctx.log(f"    vblend {fast['seconds']:.1f} s ({fast['cpu_seconds']:.1f} s CPU), Blender's exporter "
+                f"{old['seconds']:.1f} s ({old['cpu_seconds']:.1f} s CPU)")
         packed = _gltfpack(folder / "blender.glb", folder / "gltfpack.glb")
         compressed = _gltfpack(folder / "blender.glb", folder / "gltfpack_cc.glb", "-cc")
         errors = {
@@ -148,9 +149,9 @@ def run(ctx) -> list[Row]:
             sizes |= {"gltfpack": packed["bytes"], "gltfpack_cc": compressed["bytes"]}
         mb = {k: v / 1e6 for k, v in sizes.items()}
         notes = (
-            f"vblend {fast['seconds']:.1f} s, peak {fast['maxrss_bytes'] / 1e9:.2f} GB "
+            f"vblend {fast['seconds']:.1f} s ({fast['cpu_seconds']:.1f} s CPU), peak {fast['maxrss_bytes'] / 1e9:.2f} GB "
             f"({fast['maxrss_bytes'] / fast['bytes']:.2f}x its {mb['vblend']:.0f} MB file); Blender's exporter "
-            f"{old['seconds']:.1f} s, peak {old['maxrss_bytes'] / 1e9:.2f} GB; SHORT {short['seconds']:.1f} s, "
+            f"{old['seconds']:.1f} s ({old['cpu_seconds']:.1f} s CPU), peak {old['maxrss_bytes'] / 1e9:.2f} GB; SHORT {short['seconds']:.1f} s, "
             f"{mb['vblend_short']:.0f} MB, worst {errors['vblend_short']:.2e} of the diagonal "
             f"({len(short['morphs']['float_targets'])} targets kept FLOAT)"
         )
@@ -172,6 +173,7 @@ def run(ctx) -> list[Row]:
                 # (at 200 frames Blender's own baseline, about 0.4 GB, outweighs the file).
                 checks=[
                     Check("ratio", fast["seconds"] / old["seconds"], 0.1),
+                    Check("CPU ratio", fast["cpu_seconds"] / old["cpu_seconds"], 0.1),
                     *([] if ctx.quick else [Check("peak / file", fast["maxrss_bytes"] / fast["bytes"], 2.0)]),
                     Check("float error", errors["vblend"], 1e-7),
                     Check("SHORT error", errors["vblend_short"], 1e-5),
