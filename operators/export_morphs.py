@@ -85,22 +85,23 @@ def exported_blocks(obj: bpy.types.Object) -> list[bpy.types.ShapeKey]:
 def _mesh_copy(obj: bpy.types.Object, scene: bpy.types.Scene, base: np.ndarray) -> Iterator[bpy.types.Object]:
     """A copy of the object without shape keys, positions ``base`` (V, 3) float32, with ``_VBLEND_VERTEX``; removed after."""
     keys_before = set(bpy.data.shape_keys)
-    mesh = obj.data.copy()
+    # The original object's mesh as stored, without its Key: Mesh.copy() would copy every baked key first
+    # (343 MB at 838 keys of 34k vertices, measured as the export's peak), to be cleared at once.
+    mesh = bpy.data.meshes.new_from_object(obj, preserve_all_data_layers=True)
     mesh.name = TEMP_PREFIX + "_morphs"
     copy = obj.copy()
     copy.data = mesh
     copy.name = TEMP_PREFIX + "_morphs"
     try:
         scene.collection.objects.link(copy)
-        copy.shape_key_clear()
         bridge.write_positions(mesh, base)
         bridge.write_attribute(mesh, VERTEX_ATTRIBUTE, "POINT", "INT", np.arange(len(mesh.vertices), dtype=np.int32))
         yield copy
     finally:
         bpy.data.objects.remove(copy)
         bpy.data.meshes.remove(mesh)
-        # shape_key_clear leaves the copied Key datablock behind without an owner (measured: 'Key.001', one
-        # user, no mesh), and a .blend saved afterwards reports it invalid: every new Key without an owner goes.
+        # A Key left without an owner (shape_key_clear on a copied mesh left one: 'Key.001', one user, no mesh)
+        # makes a .blend saved afterwards report it invalid: every new Key without an owner goes.
         leftover = [key for key in set(bpy.data.shape_keys) - keys_before if key.user is None]
         if leftover:
             bpy.data.batch_remove(leftover)
