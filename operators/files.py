@@ -41,6 +41,7 @@ import stat
 import struct
 import sys
 import tempfile
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import BinaryIO
@@ -540,14 +541,29 @@ def _signals_held() -> Iterator[None]:
     """SIGINT, SIGTERM and SIGHUP wait until the block ends, then arrive: the new file taking the target's name
     and the previous one becoming ``target1`` are one step (else Ctrl-C between them removed the previous one
     with the private folder)."""
+    held = [getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)]
+    if threading.current_thread() is threading.main_thread():
+        # Python-level handlers that only note the signal: a thread mask (pthread_sigmask) holds nothing once
+        # Blender has native worker threads (TBB, after a mesh's normals are computed, say), which then take a
+        # process-directed signal, and Python runs its handler in this thread at once.
+        arrived: list[int] = []
+        previous = {signum: signal.signal(signum, lambda signum, _frame: arrived.append(signum)) for signum in held}
+        try:
+            yield
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+            for signum in dict.fromkeys(arrived):
+                signal.raise_signal(signum)  # now, to its own handler
+        return
     if not hasattr(signal, "pthread_sigmask"):  # Windows
         yield
         return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM, signal.SIGHUP})
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(held))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
 
 
 def _produce_beside(private: _Private, produce: Callable[[str], None], name: str, suffix: str, folder: str) -> None:
