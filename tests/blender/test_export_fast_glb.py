@@ -354,3 +354,35 @@ def test_the_export_leaves_the_file_as_it_was(vb, empty_scene, tmp_path):
     assert all(key.user is not None for key in bpy.data.shape_keys)
     assert [o.name for o in bpy.context.view_layer.objects if o.select_get()] == selected
     assert (obj.hide_viewport, obj.hide_select, empty_scene.frame_current) == (True, True, 3)
+
+
+def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(vb, empty_scene, tmp_path, monkeypatch):
+    """The GLB route's normal computations start Blender's native worker threads (TBB), which stay; a thread mask
+    on the main thread alone then held nothing (a worker took the SIGINT), and Ctrl-C between the new file and
+    its backup lost the previous version (tests/blender/test_review_cli_files.py failed after an export)."""
+    import os
+    import signal
+
+    obj, _arm = vb.operators.demo.build_tube_rig(empty_scene, bone_count=2, rings=400, sides=250, frames=(1, 24))
+    bridge = vb.operators.bridge
+    for _ in range(3):  # Blender's multithreaded normals: its worker threads start
+        bridge.write_positions(obj.data, bridge.read_positions(obj.data) * 1.01)
+        bridge.read_corner_normals(obj.data)
+    files = vb.operators.files
+    target = tmp_path / "hero.blend"
+    target.write_bytes(b"previous")
+    (tmp_path / "hero.blend1").write_bytes(b"older")
+    real_rotate = files._rotate_backups
+
+    def interrupted_rotate(private, versions):
+        os.kill(os.getpid(), signal.SIGINT)
+        real_rotate(private, versions)
+
+    monkeypatch.setattr(files, "_rotate_backups", interrupted_rotate)
+    for _ in range(20):  # the kernel picks the thread: often enough a worker
+        target.write_bytes(b"previous")
+        (tmp_path / "hero.blend1").write_bytes(b"older")
+        with pytest.raises(KeyboardInterrupt):
+            files.write_via(str(target), lambda temp: Path(temp).write_bytes(b"new"), backup=1)
+        assert target.read_bytes() == b"new"
+        assert (tmp_path / "hero.blend1").read_bytes() == b"previous"
