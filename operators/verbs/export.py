@@ -3,10 +3,11 @@
 The frames come from the ``vblend_<frame>`` shape keys that `vblend.bake_shape_keys`
 wrote; nothing is re-evaluated except the bone matrices stored in the NPZ.
 
-- GLB goes through Blender's bundled glTF exporter with only the mesh
-  selected, no skin (the frames are already deformed), every shape key as a
-  morph target and the Key's action as the weights animation. The user's own
-  shape keys are exported too, as Blender's exporter always does.
+- GLB: Blender's bundled glTF exporter writes the mesh once (no skin: the
+  frames are already deformed) and the Key's action as the weights animation
+  (on a stand-in); vblend writes every exported shape key as a morph target
+  into that file (operators/verbs/export_morphs.py). The user's own shape keys are
+  exported too, as Blender's exporter always does.
 - NPZ follows the schema in ``vblend_addon/frames.py``.
 
 Paths: the file the user names and nothing else. Its suffix must match the
@@ -63,7 +64,7 @@ from ..scene.discovery import deforming_armatures
 from ..scene.polls import poll_with_message, refusal
 from ..scene.reading import mesh_space_bone_matrices, rest_matrices
 from ..scene.refusals import require_armatures_present, require_mesh, topology_modifiers_after_armature
-from . import export_vat, formats
+from . import export_morphs, export_vat, formats
 from . import registry as verbs
 from .action_clips import action_outputs
 from .bake import (
@@ -509,7 +510,7 @@ def export_npz(
     """
     target = check_output_path(filepath, "NPZ", overwrite)
     baked = collect_frames(obj, scene)
-    if clip is not None:  # {action}: only the baked frames of one action or NLA strip (operators/action_clips.py)
+    if clip is not None:  # {action}: only the baked frames of one action or NLA strip (operators/verbs/action_clips.py)
         baked = only_frames(baked, clip)
     # Without overwrite the name is claimed exclusively: of two racing exports one wins.
     with files.atomic_writer(target, overwrite=overwrite, suffix=".npz") as handle:
@@ -605,11 +606,23 @@ def glb_budget(path: str) -> dict:
             position = primitive.get("attributes", {}).get("POSITION")
             vertices = accessors[position]["count"] if position is not None else 0
             attributes = tuple(sorted(set().union(*targets))) if targets else ()
-            counts.append(PrimitiveCounts(m, p, vertices, len(targets), attributes, active.get(m)))
+            stored = sum(_accessor_bytes(document, index) for target in targets for index in target.values())
+            counts.append(PrimitiveCounts(m, p, vertices, len(targets), attributes, active.get(m), stored))
     return morph_budget(counts)
 
 
 _GLTF_FLOAT = 5126  # accessor componentType FLOAT
+_COMPONENT_BYTES = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}
+_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+
+
+def _accessor_bytes(document: dict, index: int) -> int:
+    """The bytes one accessor's elements take in its bufferView (its stride, as KHR_mesh_quantization pads them)."""
+    accessor = document["accessors"][index]
+    element = _COMPONENT_BYTES[accessor["componentType"]] * _COMPONENTS.get(accessor["type"], 1)
+    if "bufferView" in accessor:
+        element = document["bufferViews"][accessor["bufferView"]].get("byteStride", element)
+    return accessor["count"] * element
 
 
 def _targets_weighted_at_once(path: str, document: dict) -> dict[int, int]:
@@ -669,6 +682,7 @@ def _gltf_export(filepath: str, clip: bool = False) -> set[str]:
         export_morph_normal=True,
         export_animations=True,
         export_morph_animation=True,
+        export_attributes=True,  # _VBLEND_VERTEX (operators/verbs/export_morphs.py); the file keeps no "_" attribute
         export_animation_mode="ACTIONS",
         export_frame_range=clip,
         export_anim_slide_to_zero=clip,
@@ -677,6 +691,9 @@ def _gltf_export(filepath: str, clip: bool = False) -> set[str]:
         export_negative_frame="CROP",
         export_force_sampling=True,
         export_optimize_animation_size=False,
+        # Shape-key weights sampled with F-Curve evaluation, not a frame change per frame: 65 s -> 1.9 s at 838
+        # keys x 838 frames, the same file (operators/verbs/export_morphs.py's stand-in has no drivers).
+        export_optimize_disable_viewport=True,
         export_sampling_interpolation_fallback="STEP",
     ))
 
@@ -713,12 +730,16 @@ def export_glb(
     overwrite: bool,
     max_targets: int = 0,
     clip: tuple[int, int] | None = None,
+    quantize_morphs: str = "NONE",
+    details: dict | None = None,
 ) -> tuple[str, int, int]:
     """Write the GLB: exported to a temporary file beside the target, checked, then renamed (operators/files.py).
 
     A failed export or check leaves the previous file as it was; more morph targets than
     ``max_targets`` (0: no maximum) are refused before the exporter runs. ``clip`` (first, last):
-    only the baked frames in it, played from time 0. Returns (path, frames, vertices).
+    only the baked frames in it, played from time 0. Blender's exporter writes the mesh once and vblend the
+    morph targets (operators/verbs/export_morphs.py); ``quantize_morphs`` "SHORT": KHR_mesh_quantization deltas.
+    ``details`` gets the report's ``morphs`` fields. Returns (path, frames, vertices).
     """
     target = check_output_path(filepath, "GLB", overwrite)
     keys = require_bake(obj)
@@ -753,12 +774,16 @@ def export_glb(
     require_max_targets(obj.name, len(expected), max_targets)
     scene = context.scene
 
+    written = {}
+
     def produce(temp: str) -> None:
-        with restored_frame(scene), _only_selected(context, obj), _only_clip(scene, outside, clip):
+        with restored_frame(scene), _only_clip(scene, outside, clip):
             try:
                 # The heartbeat first: it writes to stderr as it is before the exporter's output is held back.
                 with beating_while(f"Export Frames '{obj.name}'", "Blender's glTF exporter"), stderr_kept_on_success():
-                    result = _gltf_export(temp, clip is not None)
+                    result, written["morphs"] = export_morphs.export_morph_glb(
+                        context, obj, temp, quantize_morphs, lambda path: _gltf_export(path, clip is not None)
+                    )
             except RuntimeError as error:
                 raise OutputPathError(
                     f"Blender's glTF exporter failed on '{target}' ({exporter_reason(error)}); the previous file, "
@@ -770,6 +795,8 @@ def export_glb(
     files.write_via(
         target, produce, suffix=".glb", overwrite=overwrite, check=lambda temp: _check_glb(temp, obj, baked_names, expected)
     )
+    if details is not None:
+        details["morphs"] = export_morphs.report_fields(written["morphs"], quantize_morphs)
     return target, len(baked_names), len(obj.data.vertices)
 
 
@@ -881,7 +908,7 @@ def apply_export(plan: ExportPlan) -> dict:
     if plan.clip is not None and "clip" not in fields:
         held = [frame for frame, _block in baked_keys(plan.obj) if plan.clip[0] <= frame <= plan.clip[1]]
         fields["clip"] = {"number": plan.clip_number, "frames": held, "first_frame": plan.clip[0]}
-    source = getattr(plan.values, "clip_source", None)  # {action} in --output (operators/action_clips.py)
+    source = getattr(plan.values, "clip_source", None)  # {action} in --output (operators/verbs/action_clips.py)
     if plan.clip is not None and source is not None:
         fields["clip"] |= {"action": source["action"], "strip": source["strip"]}
         warnings = source["warnings"] + fields.get("warnings", [])
@@ -1055,6 +1082,7 @@ verbs.declare(
                 list_items=False,
             ),
             MAX_TARGETS,
+            export_morphs.QUANTIZE_MORPHS,
             CLIP_FRAMES,
             Option(
                 "overwrite",

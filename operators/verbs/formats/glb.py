@@ -9,11 +9,14 @@ def write(target: ExportTarget) -> dict:
     from .. import export  # (export.py dispatches to the formats: imported when one writes)
 
     values = target.values
+    details: dict = {}  # the morph targets' encoding and decode error (export_morphs.report_fields)
     path, frames, vertices = export.export_glb(
-        target.context, target.obj, target.filepath, target.overwrite, int(getattr(values, "max_targets", 0)), target.part
+        target.context, target.obj, target.filepath, target.overwrite, int(getattr(values, "max_targets", 0)), target.part,
+        getattr(values, "quantize_morphs", None) or "NONE", details,
     )
     budget = export.glb_budget(path)
     fields = {"frames": frames, "vertices": vertices, "budget": {k: v for k, v in budget.items() if k != "warnings"}}
+    fields |= details
     if target.part is not None:
         first, last = target.part
         held = [frame for frame, _block in export.baked_keys(target.obj) if first <= frame <= last]
