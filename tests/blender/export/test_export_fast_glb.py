@@ -74,7 +74,7 @@ def old_route(vb, obj, path) -> None:
         export_negative_frame="CROP", export_force_sampling=True, export_optimize_animation_size=False,
         export_optimize_disable_viewport=True, export_sampling_interpolation_fallback="STEP",
     )
-    with vb.operators.verbs.export_skinned._only_these_selected(bpy.context, [obj]):
+    with vb.operators.verbs.export_skinned.only_these_selected(bpy.context, [obj]):
         assert bpy.ops.export_scene.gltf(**options) == {"FINISHED"}
 
 
@@ -189,7 +189,7 @@ def demo_tube(vb, scene):
 def rig_meshes(vb, rigs_dir, rig):
     meshes = import_rig(rigs_dir / rig)
     assert meshes
-    frames = vb.operators.scene.reading.action_frames(meshes[0], 1, "test") or [bpy.context.scene.frame_current]
+    frames = vb.operators.scene.discovery.action_frames(meshes[0], 1, "test") or [bpy.context.scene.frame_current]
     first = max(frames[0], 0)
     for obj in meshes:
         bake(obj, first + 1, 6)
