@@ -904,10 +904,11 @@ def plan_bake(obj: bpy.types.Object, scene: bpy.types.Scene, values) -> BakeJob:
     frames = resolve_frames(
         obj, scene, uses_action_range(values), values.frame_start, values.frame_end, values.frame_step, "Bake Shape Keys"
     )
-    before = _shape_key_count(obj)
-    return BakeJob(
+    job = BakeJob(  # (its checks first: a missing mesh is refused by name)
         obj, scene, frames, values.frame_step, values.disable_modifier, result_of=lambda result: BakePlan(obj, result, before)
     )
+    before = _shape_key_count(obj)
+    return job
 
 
 def apply_bake(plan: BakePlan) -> dict:
