@@ -344,7 +344,7 @@ def _demo_steps(obj, scene, folder: str, run_verb) -> list[dict]:
     ]
     for label, idname, given in chain:
         verb = verbs.VERBS[idname]
-        entry = run_verb(verb, obj, scene, verbs.operator_values(verb, **given))
+        entry = run_verb(verb, obj, scene, verbs.operator_values(verb, **given), f"  {label}: ")
         # The report with its step's label in place of the object (the rig's entry names it) and of the stamp.
         steps.append({"step": label, **{key: value for key, value in unstamped(entry).items() if key != "object"}})
     return steps
@@ -355,7 +355,8 @@ def demo_lines(folder: str, say, run_verb, pictures: str | None = None) -> list[
 
     say      : ``say(text, error=False)`` prints a human line. A VBlendError of
                a step ends that rig; the error is returned for its line.
-    run_verb : ``run_verb(verb, obj, scene, values) -> entry``, the command line's runner for one verb on one mesh
+    run_verb : ``run_verb(verb, obj, scene, values, prefix) -> entry``, the command line's runner for one verb on
+               one mesh (its summary line after ``prefix``)
     pictures : a folder for each mesh's pictures (`render_pictures`), or None
                (no pictures; the paths are then None)
     """

@@ -185,8 +185,8 @@ class Command:
     arguments : ``arguments(parser)`` adds its options to its argparse parser
     run       : ``run(args, io) -> exit code``; ``io`` is what the command line gives it: ``io.say(text,
                 error=False)``, ``io.write(line)`` (a JSON line), ``io.new_line(file)`` (a line's common
-                fields), ``io.run_verb(verb, obj, scene, values) -> entry`` (the runner's own route for one
-                verb on one mesh), ``io.quiet()`` (Blender's messages held back)
+                fields), ``io.run_verb(verb, obj, scene, values, prefix="") -> entry`` (the runner's own route
+                for one verb on one mesh; its summary line after ``prefix``), ``io.quiet()`` (Blender's messages held back)
     """
 
     name: str

@@ -375,8 +375,8 @@ class _CommandIO:
     def new_line(self, file: str) -> dict:
         return new_line(Run(self._request), file)
 
-    def run_verb(self, verb: verbs.Verb, obj, scene, values) -> dict:
-        (entry,) = run_variants(verb, obj, scene, [values])
+    def run_verb(self, verb: verbs.Verb, obj, scene, values, prefix: str = "") -> dict:
+        (entry,) = run_variants(verb, obj, scene, [values], prefix)
         return entry
 
 

@@ -144,11 +144,11 @@ def _variants(run: Run, verb: verbs.Verb, values: argparse.Namespace, obj) -> li
     return variants
 
 
-def run_variants(verb: verbs.Verb, obj, scene, variants: list[argparse.Namespace]) -> list[dict]:
+def run_variants(verb: verbs.Verb, obj, scene, variants: list[argparse.Namespace], prefix: str = "") -> list[dict]:
     """``verb`` on ``obj`` once per set of values: each run's report entry (stamped, with ``passed``).
 
     Every run's plan (the target's refusals: exists, permission) before the first is applied, so a refused
-    second file leaves no first file behind. Says each summary, and the report's warnings on stderr.
+    second file leaves no first file behind. Says each summary (after ``prefix``), and the report's warnings on stderr.
     """
     entries = []
     with _active(obj):
@@ -159,7 +159,7 @@ def run_variants(verb: verbs.Verb, obj, scene, variants: list[argparse.Namespace
         entry = stamped_report(verb.cli, {"object": obj.name, **report})
         entry.update(verb.verdict(report, variant))
         entries.append(entry)
-        say(verb.summary_line(obj, plan, report))
+        say(prefix + verb.summary_line(obj, plan, report))
         for warning in report.get("warnings", ()):  # engine limits the export breaks (vblend_addon/budgets.py)
             say(f"vblend: warning: '{obj.name}': {warning}", error=True)
     return entries

@@ -162,9 +162,9 @@ def test_the_demo_runs_each_verb_through_the_runner(vb, tmp_path, monkeypatch):
     ran = []
     real = cli.run_variants
 
-    def recorded(verb, obj, scene, variants):
+    def recorded(verb, obj, scene, variants, prefix=""):
         ran.append((verb.cli, obj.name))
-        return real(verb, obj, scene, variants)
+        return real(verb, obj, scene, variants, prefix)
 
     monkeypatch.setattr(cli, "run_variants", recorded)
     out = tmp_path / "out"
