@@ -523,36 +523,6 @@ def export_npz(
 # GLB -------------------------------------------------------------------------------------------------
 
 
-@contextmanager
-def _only_selected(context, obj: bpy.types.Object) -> Iterator[None]:
-    """Select just ``obj`` (and make it active); put the selection back afterwards.
-
-    The glTF exporter silently leaves out an object that is hidden, disabled
-    in viewports or unselectable (measured: a GLB without meshes), so those
-    flags are lifted for the export and put back.
-    """
-    view_layer = context.view_layer
-    selected = [o for o in view_layer.objects if o.select_get()]
-    active = view_layer.objects.active
-    flags = (obj.hide_get(), obj.hide_viewport, obj.hide_select)
-    try:
-        obj.hide_viewport = False
-        obj.hide_set(False)
-        obj.hide_select = False
-        for o in selected:
-            o.select_set(False)
-        obj.select_set(True)
-        view_layer.objects.active = obj
-        yield
-    finally:
-        obj.select_set(False)
-        obj.hide_set(flags[0])
-        obj.hide_viewport, obj.hide_select = flags[1], flags[2]
-        for o in selected:
-            o.select_set(True)
-        view_layer.objects.active = active
-
-
 def exported_key_names(obj: bpy.types.Object) -> list[str]:
     """The shape keys Blender's glTF exporter turns into morph targets, in order.
 
