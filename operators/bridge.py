@@ -15,9 +15,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..vblend_addon.errors import InvalidRigError
 from . import compat
-from .names import TEMP_PREFIX
 
 __all__ = [
     "read_positions",
@@ -136,24 +134,6 @@ def read_point_attribute(mesh: bpy.types.Mesh, name: str, dtype=np.float32) -> n
     out = np.empty(len(mesh.vertices), dtype)
     mesh.attributes[name].data.foreach_get("value", out)
     return out
-
-
-# A refusal, kept here until the verbs that call it as bridge.require_no_temporary_names (Limit's and
-# Restore's plans, rewritten by issue 28's other parts) land; its home then is vertex_groups.py.
-def require_no_temporary_names(obj: bpy.types.Object) -> None:
-    """InvalidRigError naming a vertex group or attribute of the user's that has the prefix of vblend's temporary ones.
-
-    vblend's group rewrite makes, renames and removes groups and attributes
-    with that prefix: it would take the user's for its own.
-    """
-    taken = [("vertex group", g.name) for g in obj.vertex_groups if g.name.startswith(TEMP_PREFIX)]
-    taken += [("attribute", a.name) for a in obj.data.attributes if a.name.startswith(TEMP_PREFIX)]
-    if taken:
-        what, name = taken[0]
-        raise InvalidRigError(
-            f"Mesh '{obj.name}' has a {what} named '{name}': vblend uses names starting with '{TEMP_PREFIX}' "
-            "for its temporary groups and attributes while it rewrites groups; rename it first."
-        )
 
 
 # Shape keys and keyframes (bake, export) --------------------------------------------------------

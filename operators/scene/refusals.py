@@ -17,7 +17,7 @@ import numpy as np
 from ...vblend_addon.errors import InvalidRigError, UnsupportedFeatureError
 from ...vblend_addon.metrics import first_non_finite
 from .. import bridge, compat
-from ..names import is_baked_key_name
+from ..names import TEMP_PREFIX, is_baked_key_name
 from .discovery import deforming_armatures
 
 if TYPE_CHECKING:
@@ -26,6 +26,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "require_mesh",
+    "require_no_temporary_names",
     "require_editable",
     "require_present",
     "no_armature_error",
@@ -408,3 +409,19 @@ def require_one_weighted_armature(
             "bones (one matrix per bone); set its segments to 1."
         )
     return deform
+
+
+def require_no_temporary_names(obj: bpy.types.Object) -> None:
+    """InvalidRigError naming a vertex group or attribute of the user's that has the prefix of vblend's temporary ones.
+
+    vblend's group rewrite makes, renames and removes groups and attributes
+    with that prefix: it would take the user's for its own.
+    """
+    taken = [("vertex group", g.name) for g in obj.vertex_groups if g.name.startswith(TEMP_PREFIX)]
+    taken += [("attribute", a.name) for a in obj.data.attributes if a.name.startswith(TEMP_PREFIX)]
+    if taken:
+        what, name = taken[0]
+        raise InvalidRigError(
+            f"Mesh '{obj.name}' has a {what} named '{name}': vblend uses names starting with '{TEMP_PREFIX}' "
+            "for its temporary groups and attributes while it rewrites groups; rename it first."
+        )

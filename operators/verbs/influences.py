@@ -70,7 +70,7 @@ from ..names import LIMIT_PROPERTIES as _PROPERTIES
 from ..scene.discovery import action_frames, deforming_armatures, frame_range, other_users
 from ..scene.polls import mesh_poll, poll_with_message, refusal
 from ..scene.reading import envelope_weights, read_rig
-from ..scene.refusals import require_editable, require_mesh, require_one_weighted_armature
+from ..scene.refusals import require_editable, require_mesh, require_no_temporary_names, require_one_weighted_armature
 from ..transaction import Transaction
 from . import registry as verbs
 from .options import FRAMES, MAX_COUNTED_INFLUENCES, MAX_INFLUENCES, METHOD, QUANTIZE, REPORT_PATH, TOLERANCE, Option
@@ -363,7 +363,7 @@ def capping_steps(
     """
     require_mesh(obj)
     require_editable(obj)
-    bridge.require_no_temporary_names(obj)
+    require_no_temporary_names(obj)
     MAX_INFLUENCES.validate(max_influences)  # the one range check, for a Python caller too (bpy clamps the operator's)
     with read_rig(obj, scene) as rig:
         deform = require_one_weighted_armature(rig, "cap influences", envelopes_as_weights=envelopes_as_weights)
@@ -612,7 +612,7 @@ def plan_restore(obj) -> RestorePlan:
     """Decide which groups Restore puts back (see the module docstring); nothing is written."""
     require_mesh(obj)
     require_editable(obj)
-    bridge.require_no_temporary_names(obj)
+    require_no_temporary_names(obj)
     mesh = obj.data
     backup = WeightBackup.read(mesh)
     if backup is None:
