@@ -1,6 +1,6 @@
 """What a morph-target GLB costs an engine, and which engine limits it passes or breaks.
 
-Pure logic on counts read from the file written (operators/export.py): per glTF
+Pure logic on counts read from the file written (operators/verbs/export.py): per glTF
 primitive its vertices, its morph targets and the attributes each target
 morphs (POSITION, NORMAL). The limits are data with their sources
 (../shared/REFERENCE.md, "Engines, skins and vertex animation textures"):

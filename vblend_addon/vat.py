@@ -1,6 +1,6 @@
 """Vertex animation textures (the VAT export format): layout, quantization, normal encoding, decoding.
 
-Pure numpy; operators/export_vat.py reads the baked frames and writes the files.
+Pure numpy; operators/verbs/export_vat.py reads the baked frames and writes the files.
 
 Layout (docs/vat.md)
     One texel per vertex and frame. Vertex ``v`` of frame ``k`` is at column

@@ -4,7 +4,7 @@
     blender -b --command vblend VERB[,VERB...] [options] FILE...        # each FILE in turn
     python tools/vblend.py VERB[,VERB...] [options] FILE...             # bpy module, no Blender binary
 
-The verbs and their options come from the verb registry (operators/verbs.py;
+The verbs and their options come from the verb registry (operators/verbs/registry.py;
 ``vblend VERB --help`` lists them with their defaults). Verbs joined by commas
 run in order on each file, each on the state the previous one left:
 

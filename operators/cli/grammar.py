@@ -1,4 +1,4 @@
-"""The command line's grammar, derived from the verb registry (operators/verbs.py).
+"""The command line's grammar, derived from the verb registry (operators/verbs/registry.py).
 
     vblend VERB[,VERB...] [options] FILE...     options and files in any order; after -- only files
     vblend COMMAND [options]                    a command of the registry that is not a verb (the demo)

@@ -1,7 +1,7 @@
 """Running a request on one file: load it, run each verb of the chain on its meshes, save; one JSON line.
 
 Each verb runs through the plan/apply pair its operator module declared
-(operators/verbs.py), the same functions the operator's ``execute`` calls;
+(operators/verbs/registry.py), the same functions the operator's ``execute`` calls;
 what a verb writes besides the scene (its ``outputs``) and whether it changes
 the file are properties of the verb: no verb is named here.
 A step that fails stops the file's chain; the steps after it are listed as

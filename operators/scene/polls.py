@@ -1,6 +1,6 @@
 """Why a vblend button is grey: each operator's ``poll``, with the refusal its execute would raise.
 
-A poll runs the same checks as the operator (operators/rig.py), so the
+A poll runs the same checks as the operator (operators/scene/refusals.py), so the
 message under a grey button (``poll_message_set``, as pose_library does) is
 word for word the error a click would have given. Each check is cheap:
 object type, mode, library flags and the modifier list, never the weights.

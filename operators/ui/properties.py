@@ -4,7 +4,7 @@ The settings live on ``bpy.types.Scene.vblend`` (not on each object) because
 they describe the target (hardware profile, influence cap, tolerance) that a
 whole file is prepared for; the panels and the operators' buttons read them.
 Each setting's property is made from the declaration the verbs use
-(`operators/options.py` `SETTINGS`), so its range, default and help are the
+(`operators/verbs/options.py` `SETTINGS`), so its range, default and help are the
 operators' and the command line's.
 """
 

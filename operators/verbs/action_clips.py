@@ -3,7 +3,7 @@
 Which frames go to which file (docs/cli.md says the same):
 
 - The animation is the armature's that gives the bake its frames: the first
-  armature of the mesh's modifier stack (operators/rig.py, the action range's
+  armature of the mesh's modifier stack (operators/scene/discovery.py, the action range's
   armature).
 - With NLA on (``use_nla``) and at least one strip that plays (an action
   strip, not muted, on a track not muted; only the solo track when one is
@@ -29,7 +29,7 @@ Which frames go to which file (docs/cli.md says the same):
   and ``run`` on a case-insensitive disk), are refused, naming both, before
   anything is written.
 - Each file plays its own frames from time 0 (the ``--clip-frames``
-  machinery: operators/export.py ``_only_clip``); with ``--clip-frames N`` too,
+  machinery: operators/verbs/export.py ``_only_clip``); with ``--clip-frames N`` too,
   each action's frames are split again into files of at most N, ``{clip}``
   numbering them within the action.
 """

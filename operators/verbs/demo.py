@@ -385,7 +385,7 @@ def demo_lines(folder: str, say, run_verb, pictures: str | None = None) -> list[
     return results
 
 
-# --- vblend demo: the command (operators/verbs.py `Command`) ----------------------------------------
+# --- vblend demo: the command (operators/verbs/registry.py `Command`) ----------------------------------------
 
 _EXIT_PASSED, _EXIT_FAILED, _EXIT_BAD_INPUT = 0, 1, 2
 

@@ -88,7 +88,7 @@ __all__ = [
 
 
 class _Suffixes(Mapping):
-    """format name -> the suffix it writes, read from the format registry (operators/formats) when asked."""
+    """format name -> the suffix it writes, read from the format registry (operators/verbs/formats/) when asked."""
 
     def __getitem__(self, name: str) -> str:
         return formats.get(name).suffix
@@ -509,7 +509,7 @@ def export_npz(
     """
     target = check_output_path(filepath, "NPZ", overwrite)
     baked = collect_frames(obj, scene)
-    if clip is not None:  # {action}: only the baked frames of one action or NLA strip (operators/action_clips.py)
+    if clip is not None:  # {action}: only the baked frames of one action or NLA strip (operators/verbs/action_clips.py)
         baked = only_frames(baked, clip)
     # Without overwrite the name is claimed exclusively: of two racing exports one wins.
     with files.atomic_writer(target, overwrite=overwrite, suffix=".npz") as handle:
@@ -804,7 +804,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         name="File Path", subtype="FILE_PATH", maxlen=1024, default="", options=compat.blend_relative_path_options()
     )
     filter_glob: StringProperty(default="*.glb;*.npz", options={"HIDDEN"})
-    # The formats of the registry (operators/formats); a format registered later registers the
+    # The formats of the registry (operators/verbs/formats/); a format registered later registers the
     # operator again with it (`_refresh_formats`).
     format: _format_property()
     # quantize, max_targets, overwrite: from the verb's options (below; `verbs.add_option_properties`).
@@ -881,7 +881,7 @@ def apply_export(plan: ExportPlan) -> dict:
     if plan.clip is not None and "clip" not in fields:
         held = [frame for frame, _block in baked_keys(plan.obj) if plan.clip[0] <= frame <= plan.clip[1]]
         fields["clip"] = {"number": plan.clip_number, "frames": held, "first_frame": plan.clip[0]}
-    source = getattr(plan.values, "clip_source", None)  # {action} in --output (operators/action_clips.py)
+    source = getattr(plan.values, "clip_source", None)  # {action} in --output (operators/verbs/action_clips.py)
     if plan.clip is not None and source is not None:
         fields["clip"] |= {"action": source["action"], "strip": source["strip"]}
         warnings = source["warnings"] + fields.get("warnings", [])

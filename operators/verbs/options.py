@@ -5,7 +5,7 @@ CLI's dest), kind, label, help, default, range and units. From it come
 
 - the Blender property on the operator (`add_properties`, at registration) and,
   for the settings the panel shares, on the scene settings
-  (`operators/properties.py` builds its PropertyGroup from `SETTINGS`);
+  (`operators/ui/properties.py` builds its PropertyGroup from `SETTINGS`);
 - the CLI flag, its argparse type and its check (`Option.argparse`,
   `operators/cli/grammar.py`);
 - the report's echo of the settings (`echo`, the ``settings`` object of each
@@ -494,5 +494,5 @@ REPORT_PATH = Option(
     bpy={"options": {"SKIP_SAVE"}},
 )
 
-# The scene settings (operators/properties.py), in the panel's order.
+# The scene settings (operators/ui/properties.py), in the panel's order.
 SETTINGS = (PROFILE, PALETTE_SIZE, FIT_FACES, MAX_INFLUENCES, METHOD, QUANTIZE, FRAMES, TOLERANCE)

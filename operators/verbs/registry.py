@@ -2,7 +2,7 @@
 
 A `Verb` says what the operator is called everywhere: its idname, its button
 (label, icon, the scene settings that fill it in), the menus it appears in,
-its options (each declared once, `operators/options.py`: the operator's
+its options (each declared once, `operators/verbs/options.py`: the operator's
 properties, the CLI flags and the report's ``settings`` are made from them),
 and, for the verbs the command line knows, the CLI name and its one entry
 point, the plan/apply pair that the operator (its execute and its modal job),
@@ -68,7 +68,7 @@ class Verb:
     settings : {operator property: scene settings property, or ``f(settings) -> value``} filled in on its button
     menus    : {menu: position}; menus are "panel", "facts", "vertex_group", "shape_key"
     cli      : the command-line verb ("limit"), or None for a UI-only operator
-    options  : the verb's settings (`operators/options.py`), each declared once: the operator's properties
+    options  : the verb's settings (`operators/verbs/options.py`), each declared once: the operator's properties
                (`add_option_properties`), its CLI flags (those with one) and its report's ``settings``
     passed   : ``passed(report, values) -> dict`` with ``passed`` (and what it judged by) for the command
                line's exit code (None: passed)

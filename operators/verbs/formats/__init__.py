@@ -7,10 +7,10 @@ enum (`enum_items`; the operator is registered again when a format is added or r
 `LISTENERS`), the file browser's filter and suffix, the CLI's ``--format``
 choices and the format a ``--output`` suffix picks (`for_output`), the File > Export menu
 (`menu_entries`), the export's poll (`missing_prerequisites`), the plan/apply dispatch and the
-summary (operators/export.py), and the demo. A format from outside the package (a test, another
+summary (operators/verbs/export.py), and the demo. A format from outside the package (a test, another
 add-on) is added with `register(FORMAT)`.
 
-Adding a format: write ``operators/formats/<name>.py`` defining ``FORMAT = ExportFormat(...)`` and
+Adding a format: write ``operators/verbs/formats/<name>.py`` defining ``FORMAT = ExportFormat(...)`` and
 add ``"<name>"`` to `BUILT_IN`. Nothing in the CLI, the panel or the other formats changes.
 What the module must define (the fields of `ExportFormat`):
 
@@ -49,7 +49,7 @@ What the module must define (the fields of `ExportFormat`):
 
 Options: a format reads its settings from ``target.values`` by the operator property name
 (``getattr(target.values, "max_targets", 0)``); the property and its CLI flag are declared once,
-in the export verb's options (operators/export.py). A format without settings needs nothing there.
+in the export verb's options (operators/verbs/export.py). A format without settings needs nothing there.
 """
 
 from __future__ import annotations
@@ -173,7 +173,7 @@ _loaded = False
 # Each name's enum number, fixed once given: a removed format leaves a gap, never another format's number.
 _NUMBERS: dict[str, int] = {}
 # Called after a format is added or removed: the export operator registers itself again with the new
-# Format items (operators/export.py). A static enum, not a dynamic one (an ``items`` callback): Blender
+# Format items (operators/verbs/export.py). A static enum, not a dynamic one (an ``items`` callback): Blender
 # calls a callback only with a context, so without one (the command line reading the operator's defaults,
 # ``bl_rna.properties['format'].enum_items``) the enum had no items and Blender printed a warning to stdout.
 LISTENERS: list[Callable[[], None]] = []

@@ -1,4 +1,4 @@
-"""GLB: the baked frames as glTF morph targets, the Key's action as the weights animation (operators/export.py)."""
+"""GLB: the baked frames as glTF morph targets, the Key's action as the weights animation (operators/verbs/export.py)."""
 
 from __future__ import annotations
 

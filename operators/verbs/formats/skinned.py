@@ -1,4 +1,4 @@
-"""SKINNED: a skinned glTF split by palette into draw calls; needs Limit Influences, no bake (operators/export_skinned.py)."""
+"""SKINNED: a skinned glTF split by palette into draw calls; needs Limit Influences, no bake (operators/verbs/export_skinned.py)."""
 
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
 A real armature with two actions in NLA strips (Walk on frames 1-10, Run on 11-20): each
 file holds its strip's baked frames, played from time 0, its morph targets (and the NPZ's
 positions) equal to the baked keys; overlapping strips, frames in no strip, unsafe and
-colliding names, no NLA and no action at all, each as operators/action_clips.py decides,
+colliding names, no NLA and no action at all, each as operators/verbs/action_clips.py decides,
 the same with one process and with --jobs 2.
 """
 
@@ -27,7 +27,7 @@ TO_GLTF = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
 
 
 def action_clips(vb, obj):
-    """operators/action_clips.py's clips of ``obj`` (the module is imported by the CLI's runner, not at startup)."""
+    """operators/verbs/action_clips.py's clips of ``obj`` (the module is imported by the CLI's runner, not at startup)."""
     return importlib.import_module(f"{vb.__name__}.operators.verbs.action_clips").action_clips(obj)
 
 

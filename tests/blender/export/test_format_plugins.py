@@ -1,4 +1,4 @@
-"""Export formats as plug-ins (operators/formats): one module and one registration make a format.
+"""Export formats as plug-ins (operators/verbs/formats/): one module and one registration make a format.
 
 A throwaway format is written as ONE module in a temporary folder, imported, and registered
 through `formats.register`; nothing else changes. It must then be a choice of the operator's
@@ -105,7 +105,7 @@ def test_a_format_from_one_module_exports_from_python(vb, plugin, tube, tmp_path
     export = verbs.VERBS["export_frames"]
     second = tmp_path / "second.vbtxt"
     _plan, report = export.run(obj, bpy.context.scene, verbs.operator_values(export, filepath=str(second), format="VBTXT"))
-    settings = report.pop("settings")  # the export verb's options as given (operators/options.py)
+    settings = report.pop("settings")  # the export verb's options as given (operators/verbs/options.py)
     assert settings["overwrite"] is False
     assert report == {"output": str(second), "format": "VBTXT", "bytes": second.stat().st_size, "vertices": count}
     assert vb.operators.verbs.export._summary(obj, report) == (

@@ -1,4 +1,4 @@
-"""Each verb option is declared once (operators/options.py, a verb's ``options=(...)``), and everything comes from it.
+"""Each verb option is declared once (operators/verbs/options.py, a verb's ``options=(...)``), and everything comes from it.
 
 A throwaway option on a throwaway verb, declared in one place, becomes the
 operator's property, a CLI flag with its help and its range check, and an
@@ -55,7 +55,7 @@ def throwaway(vb, monkeypatch):
 
     def plan(obj, scene, values):
         # The settings echo checks each value by its declaration (a script's namespace skips bpy and argparse).
-        # A verb's plan is a StepJob whose result is the plan (operators/verbs.py).
+        # A verb's plan is a StepJob whose result is the plan (operators/verbs/registry.py).
         planned = SimpleNamespace(obj=obj, settings=verbs.settings_echo("throwaway_wobble", values))
         return vb.operators.jobs.StepJob.of_result(planned)
 
@@ -195,7 +195,7 @@ def test_no_use_of_a_declaration_restates_its_range():
 
 
 def test_no_verb_imports_the_ui_for_its_options():
-    """The shared declarations live below the UI (operators/options.py): no verb module imports properties.py."""
+    """The shared declarations live below the UI (operators/verbs/options.py): no verb module imports properties.py."""
     importers = []
     for path in sorted(OPERATORS.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):

@@ -1,4 +1,4 @@
-"""One entry point per verb (operators/verbs.py): the operator, its modal job, the CLI and the demo all run
+"""One entry point per verb (operators/verbs/registry.py): the operator, its modal job, the CLI and the demo all run
 the verb's plan and apply from the registry, and the command line names no verb.
 """
 

@@ -55,7 +55,7 @@ VALUES = {
 
 
 def verb_job(vb, obj, scene, verb):
-    """The job the operator runs: the verb's, from the registry (operators/verbs.py)."""
+    """The job the operator runs: the verb's, from the registry (operators/verbs/registry.py)."""
     verbs = vb.operators.verbs.registry
     entry = verbs.VERBS[verb]
     return entry.job(obj, scene, verbs.operator_values(entry, **VALUES[verb]))
