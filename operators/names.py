@@ -23,7 +23,6 @@ __all__ = [
     "BAKED_VERTICES_PROPERTY",
     "BAKED_MOVED_BY_PROPERTY",
     "BAKED_PREFIX",
-    "BAKED_RECORD_PROPERTIES",
     "BAKED_REST_ATTRIBUTE",
     "BAKED_WEIGHTS_PROPERTY",
     "CAPPING_HEATMAP",
@@ -117,10 +116,6 @@ BAKED_VERTICES_PROPERTY = "vblend_baked_vertices"  # the mesh's vertex count at 
 BAKED_BONES_PROPERTY = "vblend_baked_bones"  # SHA-256 of the deform bones' matrices on each baked frame
 # POINT FLOAT_VECTOR: the armature's input when the bake found it the same on every frame and something moved it.
 BAKED_REST_ATTRIBUTE = ".vblend_baked_rest"
-BAKED_RECORD_PROPERTIES = (
-    BAKED_ARMATURES_PROPERTY, BAKED_WEIGHTS_PROPERTY, BAKED_BASIS_PROPERTY, BAKED_MOVED_BY_PROPERTY, BAKED_BONES_PROPERTY,
-    BAKED_VERTICES_PROPERTY,
-)  # fmt: skip
 _BAKED_NAME = re.compile(rf"^{BAKED_PREFIX}(-?\d+)$")
 
 # Temporary names while reading (bridge.py): objects, node groups, modifiers, groups and attributes.

@@ -419,10 +419,6 @@ class VBLEND_OT_refresh_facts(verbs.VerbJobOperator, bpy.types.Operator):
 
 # --- Buttons ---------------------------------------------------------------
 
-# (button text, icon, {operator property: settings property}) per operator, from the verb registry.
-_BUTTONS = verbs.BUTTONS
-
-
 def _operator_button(layout, verb: str, settings) -> None:
     """A button for ``vblend.<verb>`` with the scene's settings filled in; nothing if it is not registered."""
     verbs.operator_button(layout, verb, settings)

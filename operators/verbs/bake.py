@@ -113,8 +113,6 @@ __all__ = [
     "VBLEND_OT_bake_shape_keys",
 ]
 
-Progress = Callable[[int], None]
-
 
 @dataclass(frozen=True, eq=False)
 class BakeRecord:

@@ -44,10 +44,9 @@ from ..names import TEMP_PREFIX
 from .export_skinned import only_these_selected
 from .options import Option
 
-__all__ = ["VAT", "VAT_MAX_SIZE", "VAT_PRECISION", "VAT_SCHEMA", "export_vat", "set_paths", "summary"]
+__all__ = ["VAT", "VAT_MAX_SIZE", "VAT_PRECISION", "export_vat", "set_paths", "summary"]
 
 VAT = "VAT"
-VAT_SCHEMA = "vblend.vat/1"  # the metadata file's (vblend_addon/reports.py, docs/schemas/vat.schema.json)
 # The export verb's VAT options (its options block in operators/verbs/export.py lists them).
 VAT_MAX_SIZE = Option(
     "vat_max_size",

@@ -76,7 +76,7 @@ from . import registry as verbs
 from .options import FRAMES, MAX_COUNTED_INFLUENCES, MAX_INFLUENCES, METHOD, QUANTIZE, REPORT_PATH, TOLERANCE, Option
 from .selection import select_found, select_vertices, selection_report
 
-__all__ = ["capping_steps", "plan_limit", "apply_limit", "apply_capping", "plan_restore", "apply_restore", "restore_original_weights", "over_limit_mask"]
+__all__ = ["capping_steps", "plan_limit", "apply_limit", "apply_capping", "plan_restore", "apply_restore", "over_limit_mask"]
 
 
 SAMPLED_POSES = 24
@@ -687,12 +687,6 @@ def apply_restore(plan: RestorePlan) -> None:
         for key in _PROPERTIES:
             if key in mesh:
                 del mesh[key]
-
-
-def restore_original_weights(obj) -> int:
-    """Put back the groups Limit changed (see the module docstring); returns the vertex count."""
-    apply_restore(plan_restore(obj))
-    return len(obj.data.vertices)
 
 
 def over_limit_mask(obj, scene, max_influences: int) -> np.ndarray:

@@ -247,7 +247,7 @@ def test_custom_profile_shows_palette_size(vb, panels, empty_scene):
 def test_buttons_only_for_registered_operators(vb, panels, empty_scene):
     obj = tube(vb, empty_scene)
     drawn = set(both_panels(panels, obj, empty_scene).operators())
-    for verb in panels._BUTTONS:
+    for verb in vb.operators.verbs.registry.BUTTONS:
         assert (f"vblend.{verb}" in drawn) == hasattr(bpy.types, f"VBLEND_OT_{verb}")
 
 
