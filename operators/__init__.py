@@ -4,7 +4,7 @@
 - ``ui/``: the scene settings, the panel, its subpanels and menus;
 - ``verbs/``: one module per verb (its operators, plan and apply) and the registry;
 - ``scene/``: reading a rig from the scene, and the refusals;
-- the kit at this level: bridge, files, compat, names, transaction, jobs, common, results.
+- the kit at this level: bridge, vertex_groups, files, compat, names, transaction, jobs, common, results.
 
 Each module lists its Blender classes in ``classes`` and may define its own
 ``register``/``unregister`` for anything else (properties, menus, the CLI).

@@ -1,7 +1,7 @@
 """The layers of docs/ARCHITECTURE.md, held against every import in the extension's sources.
 
 From the bottom: the engine (vblend_addon/, pure numpy), the operators' kit (operators/*.py:
-bridge, files, compat, names, transaction, jobs, common, results), the scene (operators/scene/:
+bridge, vertex_groups, files, compat, names, transaction, jobs, common, results), the scene (operators/scene/:
 reading a rig, the refusals), the verbs (operators/verbs/: one module per verb and the registry),
 the UI (operators/ui/: settings, panels), the command line (operators/cli/). A module imports
 only from its own layer and the ones below it; the command line reaches the verbs through the
