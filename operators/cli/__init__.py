@@ -84,6 +84,7 @@ from .runner import (
     process_file,
     run_variants,
     stopped_line,
+    worker_failed_line,
 )
 
 __all__ = [
@@ -310,13 +311,7 @@ def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worke
     command = [*worker_command, *jobs.worker_argv(argv)]
 
     def failed_line(path: str, reason: str) -> dict:
-        line = new_line(run, path)
-        line.update(exit_code=EXIT_INTERNAL, passed=False, saved=False, saved_as=None, error=reason, objects=[])
-        line["steps"] = [
-            {"verb": v.cli, "status": "not run", "exit_code": None, "objects": [], "error": None, "reason": reason}
-            for v in run.request.chain
-        ]
-        return line
+        return worker_failed_line(run, path, reason)
 
     def interrupted_line(path: str, error: BaseException) -> dict | None:
         if not isinstance(error, Interrupted):

@@ -58,7 +58,7 @@ from ..common import command_line_run
 from . import cluster_task
 from .grammar import parse, vblend_version
 from .output import SIGNALS_RECEIVED, Interrupted, UsageError, human_output, sanitize, say
-from .runner import EXIT_INTERNAL, Run, new_line, process_file, stopped_line
+from .runner import Run, process_file, stopped_line, worker_failed_line
 
 __all__ = ["PINS", "require_distributed", "require_usable", "ClusterError", "run_batch", "run_on_worker", "worker_version"]
 
@@ -229,16 +229,6 @@ def _shipped(function):
     )
     copy.__qualname__, copy.__module__ = function.__qualname__, function.__module__
     return copy
-
-
-def _failed_line(run: Run, path: str, reason: str) -> dict:
-    line = new_line(run, path)
-    line.update(exit_code=EXIT_INTERNAL, passed=False, saved=False, saved_as=None, error=reason, objects=[])
-    line["steps"] = [
-        {"verb": v.cli, "status": "not run", "exit_code": None, "objects": [], "error": None, "reason": reason}
-        for v in run.request.chain
-    ]
-    return line
 
 
 def _worker_name(address: str, info: dict) -> str:
@@ -535,7 +525,7 @@ class _Batch:
             else:
                 reason = f"the task failed on the cluster: {type(error).__name__}: {error}"
             self._forget(index, None)
-            line = _failed_line(self.run_state, path, reason)
+            line = worker_failed_line(self.run_state, path, reason)
         self.finished[index] = line
         self.on_finish(path, line, line.get("seconds", 0.0))
 

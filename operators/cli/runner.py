@@ -30,7 +30,7 @@ from . import inputs
 from .grammar import Request, vblend_version
 from .output import Interrupted, raise_if_interrupted, same_file, say
 
-__all__ = ["Run", "process_file", "run_variants", "LINE_SCHEMA", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL"]
+__all__ = ["Run", "process_file", "run_variants", "LINE_SCHEMA", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL", "worker_failed_line"]
 
 EXIT_PASSED = 0
 EXIT_FAILED = 1
@@ -398,6 +398,17 @@ def process_file(run: Run, path: str | None) -> dict:
     line["objects"] = steps[0]["objects"] if len(chain) == 1 else _objects_summary(steps)
     line["steps"] = steps
     line["seconds"] = round(time.perf_counter() - started, 3)
+    return line
+
+
+def worker_failed_line(run: Run, path: str, reason: str) -> dict:
+    """The line of a file whose worker (a --jobs process, a --scheduler task) ended without one: every step not run."""
+    line = new_line(run, path)
+    line.update(exit_code=EXIT_INTERNAL, passed=False, saved=False, saved_as=None, error=reason, objects=[])
+    line["steps"] = [
+        {"verb": v.cli, "status": "not run", "exit_code": None, "objects": [], "error": None, "reason": reason}
+        for v in run.request.chain
+    ]
     return line
 
 
