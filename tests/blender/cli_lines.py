@@ -101,3 +101,22 @@ def run(cli, tmp_path, *argv, json_name="lines.jsonl"):
     verb, *rest = argv
     code = cli.main([verb, "--json", str(target), *rest])
     return code, read_lines(target)
+
+
+def run_vblend(cwd, *argv, env: dict | None = None, timeout: float = 900) -> tuple[int, list[dict], str]:
+    """(exit code, JSON lines, stderr) of one command line run as a subprocess in ``cwd`` with --json -.
+
+    Each line is checked against the line schema (`validate_cli_line`); a traceback on stderr fails the test.
+    """
+    import subprocess
+
+    from scene_tools import subprocess_env, vblend_command
+
+    result = subprocess.run(
+        vblend_command(*argv, "--json", "-"), capture_output=True, env=env or subprocess_env(), cwd=cwd,
+        timeout=timeout, check=False,
+    )
+    stderr = result.stderr.decode("utf-8", "replace")
+    assert "Traceback" not in stderr, stderr[-3000:]
+    lines = [validate_cli_line(json.loads(row)) for row in result.stdout.decode("utf-8").splitlines() if row.strip()]
+    return result.returncode, lines, stderr

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import bpy
 import pytest
-from cli_lines import validate_cli_line
+from cli_lines import run_vblend, validate_cli_line
 from scene_tools import subprocess_env, vblend_command
 
 if os.environ.get("VBLEND_REQUIRE_TOOLS") == "1":  # CI (.ci/run): tools/requirements.txt installs it, never a skip
@@ -84,15 +84,7 @@ def without_times(value):
 
 
 def vblend(cwd: Path, *argv: str, env: dict | None = None) -> tuple[int, list[dict], str]:
-    """(exit code, strict JSON lines, stderr) of one command line in ``cwd`` with --json -."""
-    result = subprocess.run(
-        vblend_command(*argv, "--json", "-"), capture_output=True, env=env or subprocess_env(), cwd=cwd,
-        timeout=RUN_SECONDS, check=False,
-    )
-    stderr = result.stderr.decode("utf-8", "replace")
-    assert "Traceback" not in stderr, stderr[-3000:]
-    lines = [validate_cli_line(json.loads(row)) for row in result.stdout.decode("utf-8").splitlines() if row.strip()]
-    return result.returncode, lines, stderr
+    return run_vblend(cwd, *argv, env=env, timeout=RUN_SECONDS)
 
 
 def outputs(folder: Path) -> dict[str, bytes]:

@@ -11,16 +11,14 @@ from __future__ import annotations
 
 import importlib
 import json
-import subprocess
 from pathlib import Path
 
 import bpy
 import numpy as np
 import pytest
-from cli_lines import validate_cli_line
+from cli_lines import run_vblend as vblend
 from gltf_validator import accessor, error_messages, read_glb, validate
 from report_schemas import validate_report
-from scene_tools import subprocess_env, vblend_command
 
 FPS = 24
 TO_GLTF = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
@@ -77,15 +75,6 @@ def saved(vb, path: Path, build) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
-
-
-def vblend(cwd: Path, *argv: str) -> tuple[int, list[dict], str]:
-    result = subprocess.run(
-        vblend_command(*argv, "--json", "-"), capture_output=True, env=subprocess_env(), cwd=cwd, timeout=900, check=False
-    )
-    stderr = result.stderr.decode("utf-8", "replace")
-    assert "Traceback" not in stderr, stderr[-3000:]
-    return result.returncode, [validate_cli_line(json.loads(r)) for r in result.stdout.decode().splitlines() if r.strip()], stderr
 
 
 def _blender_vertex_of(blender_positions: np.ndarray, gltf_positions: np.ndarray) -> np.ndarray:

@@ -8,18 +8,16 @@ same with one process and with --jobs 2.
 
 from __future__ import annotations
 
-import json
-import subprocess
 from pathlib import Path
 from types import SimpleNamespace
 
 import bpy
 import numpy as np
 import pytest
-from cli_lines import validate_cli_line
+from cli_lines import run_vblend as vblend
 from gltf_validator import accessor, error_messages, read_glb, validate
 from report_schemas import validate_report
-from scene_tools import make_active, refusal_of, subprocess_env, vblend_command
+from scene_tools import make_active, refusal_of
 
 
 def small_tube(vb, scene, frames: int, name: str = "Tube"):
@@ -119,16 +117,6 @@ def saved_tube(vb, path: Path, name: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
-
-
-def vblend(cwd: Path, *argv: str) -> tuple[int, list[dict], str]:
-    result = subprocess.run(
-        vblend_command(*argv, "--json", "-"), capture_output=True, env=subprocess_env(), cwd=cwd, timeout=900, check=False
-    )
-    stderr = result.stderr.decode("utf-8", "replace")
-    assert "Traceback" not in stderr, stderr[-3000:]
-    lines = [validate_cli_line(json.loads(row)) for row in result.stdout.decode().splitlines() if row.strip()]
-    return result.returncode, lines, stderr
 
 
 @pytest.mark.parametrize("jobs", ["1", "2"])

@@ -8,15 +8,14 @@ precision writes nothing; the CLI gives the same with one process and with --job
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import bpy
 import numpy as np
 import pytest
-from cli_lines import validate_cli_line
+from cli_lines import run_vblend as vblend
 from report_schemas import validate_report
-from scene_tools import make_active, refusal_of, subprocess_env, vblend_command
+from scene_tools import make_active, refusal_of
 
 
 @pytest.fixture
@@ -106,15 +105,6 @@ def saved_tube(vb, path: Path, name: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
-
-
-def vblend(cwd: Path, *argv: str) -> tuple[int, list[dict], str]:
-    result = subprocess.run(
-        vblend_command(*argv, "--json", "-"), capture_output=True, env=subprocess_env(), cwd=cwd, timeout=900, check=False
-    )
-    stderr = result.stderr.decode("utf-8", "replace")
-    assert "Traceback" not in stderr, stderr[-3000:]
-    return result.returncode, [validate_cli_line(json.loads(r)) for r in result.stdout.decode().splitlines() if r.strip()], stderr
 
 
 def _comparable(lines: list[dict]) -> list:

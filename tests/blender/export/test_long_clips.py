@@ -9,18 +9,16 @@ shares that one run. Do not add another 30k/800 export anywhere: add assertions 
 
 from __future__ import annotations
 
-import json
-import subprocess
 from pathlib import Path
 from types import SimpleNamespace
 
 import bpy
 import numpy as np
 import pytest
-from cli_lines import validate_cli_line
+from cli_lines import run_vblend
 from gltf_validator import accessor, error_messages, read_glb, validate
 from report_schemas import validate_report
-from scene_tools import make_active, subprocess_env, vblend_command
+from scene_tools import make_active
 
 LONG_RINGS, LONG_SIDES = 150, 200  # 30,000 vertices
 LONG_FRAMES = 800
@@ -29,13 +27,7 @@ TO_GLTF = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)  # Blender Z 
 
 
 def vblend(cwd: Path, *argv: str) -> tuple[int, list[dict], str]:
-    result = subprocess.run(
-        vblend_command(*argv, "--json", "-"), capture_output=True, env=subprocess_env(), cwd=cwd, timeout=3000, check=False
-    )
-    stderr = result.stderr.decode("utf-8", "replace")
-    assert "Traceback" not in stderr, stderr[-3000:]
-    lines = [validate_cli_line(json.loads(row)) for row in result.stdout.decode().splitlines() if row.strip()]
-    return result.returncode, lines, stderr
+    return run_vblend(cwd, *argv, timeout=3000)
 
 
 @pytest.fixture(scope="module")
