@@ -192,7 +192,7 @@ def require_uris_inside(path: str) -> None:
 def require_drivers_ran(drivers: list[dict], path: str | None, enable_autoexec: bool) -> str | None:
     """InvalidRigError naming the Python drivers that could not run because scripts were off; else a warning or None.
 
-    drivers : `rig.drivers_not_run` of the file just loaded (``path``; None: the file Blender opened)
+    drivers : `discovery.drivers_not_run` of the file just loaded (``path``; None: the file Blender opened)
 
     Verify would pass such a rig (Blender and vblend both see the stuck pose),
     but the pose is not the one the artist made, so every verb refuses it.

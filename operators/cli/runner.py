@@ -50,7 +50,7 @@ class Run:
     input_path: str = ""  # the file being processed, for {stem} ("" for an unsaved open file)
     under_way: bool = False  # a file is being processed and its line is not written yet
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an output
-    drivers_not_run: list[dict] = field(default_factory=list)  # this file's Python drivers that failed (rig.drivers_not_run)
+    drivers_not_run: list[dict] = field(default_factory=list)  # this file's Python drivers that failed (discovery.drivers_not_run)
     # --jobs worker: asks the parent for a path (who wrote it in an earlier file, or None: it is this file's now)
     reserve: Callable[[str, str], str | None] | None = None
     claiming: str = ""  # the path ``reserve`` is asked for (--scheduler removes what a killed worker left there)

@@ -139,7 +139,7 @@ def test_linear_blend_keeps_non_finite_weights_to_their_own_vertices(data):
     positions = np.random.default_rng(0).normal(size=(dense.shape[0], 3)).astype(np.float32)
     with np.errstate(all="ignore"):
         out = LinearBlendPlan(influences_from_dense(dense), bone_count).deform(positions, matrices)
-    # The operators refuse such weights (rig.read_rig); here a bad vertex never spoils another.
+    # The operators refuse such weights (reading.read_rig); here a bad vertex never spoils another.
     clean = np.isfinite(dense).all(axis=1) & (dense >= 0).all(axis=1)
     assert np.isfinite(out[clean]).all()
 
