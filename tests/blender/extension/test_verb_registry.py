@@ -13,7 +13,10 @@ from scene_tools import make_active
 
 OPERATORS = Path(__file__).resolve().parents[3] / "operators"
 # The modules that hold verbs (operators/verbs/ after issue 28's move), the format plug-ins, the demo.
-VERB_MODULES = {"verify", "influences", "palette", "bake", "export", "export_skinned", "demo", "formats"}
+VERB_MODULES = {
+    "verify", "influences", "palette", "bake", "export", "export_skinned", "export_vat", "action_clips", "selection",
+    "demo", "formats",
+}
 
 
 def _docstrings(tree) -> set[int]:
@@ -50,7 +53,7 @@ def _verb_names_in(path: Path, verb_words: set[str]) -> list[str]:
 
 def test_the_command_line_names_no_verb(vb):
     verbs = vb.operators.verbs.registry
-    names = set(verbs.cli_verbs()) | {"verify", "limit", "palette", "bake", "export"}
+    names = set(verbs.cli_verbs()) | set(verbs.COMMANDS) | {"verify", "limit", "palette", "bake", "export", "demo"}
     files = sorted((OPERATORS / "cli").glob("*.py"))
     assert files
     found = [hit for path in files for hit in _verb_names_in(path, names)]
@@ -66,7 +69,7 @@ def test_no_twin_entry_points_remain():
             if isinstance(node, ast.FunctionDef) and re.fullmatch(r"plan_\w+_job|\w+_job|plan_\w+_steps", node.name):
                 found.append(f"{path.relative_to(OPERATORS)}:{node.lineno} {node.name}")
             # make_job is the modal operator's hook: only the kit (jobs) and the registry's mixin define it.
-            if isinstance(node, ast.ClassDef) and path.name not in ("jobs.py", "verbs.py", "registry.py"):
+            if isinstance(node, ast.ClassDef) and path.name not in ("jobs.py", "registry.py"):
                 for item in node.body:
                     if isinstance(item, ast.FunctionDef) and item.name in ("make_job", "finish"):
                         found.append(f"{path.relative_to(OPERATORS)}:{item.lineno} {node.name}.{item.name}")
