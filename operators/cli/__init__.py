@@ -4,7 +4,7 @@
     blender -b --command vblend VERB[,VERB...] [options] FILE...        # each FILE in turn
     python tools/vblend.py VERB[,VERB...] [options] FILE...             # bpy module, no Blender binary
 
-The verbs and their options come from the verb registry (operators/verbs.py;
+The verbs and their options come from the verb registry (operators/verbs/registry.py;
 ``vblend VERB --help`` lists them with their defaults). Verbs joined by commas
 run in order on each file, each on the state the previous one left:
 
@@ -84,6 +84,7 @@ from .runner import (
     process_file,
     run_variants,
     stopped_line,
+    worker_failed_line,
 )
 
 __all__ = [
@@ -310,13 +311,7 @@ def _run_jobs(run: Run, argv: list[str], paths: list[str], worker_command, worke
     command = [*worker_command, *jobs.worker_argv(argv)]
 
     def failed_line(path: str, reason: str) -> dict:
-        line = new_line(run, path)
-        line.update(exit_code=EXIT_INTERNAL, passed=False, saved=False, saved_as=None, error=reason, objects=[])
-        line["steps"] = [
-            {"verb": v.cli, "status": "not run", "exit_code": None, "objects": [], "error": None, "reason": reason}
-            for v in run.request.chain
-        ]
-        return line
+        return worker_failed_line(run, path, reason)
 
     def interrupted_line(path: str, error: BaseException) -> dict | None:
         if not isinstance(error, Interrupted):

@@ -1,7 +1,7 @@
 """Running a request on one file: load it, run each verb of the chain on its meshes, save; one JSON line.
 
 Each verb runs through the plan/apply pair its operator module declared
-(operators/verbs.py), the same functions the operator's ``execute`` calls;
+(operators/verbs/registry.py), the same functions the operator's ``execute`` calls;
 what a verb writes besides the scene (its ``outputs``) and whether it changes
 the file are properties of the verb: no verb is named here.
 A step that fails stops the file's chain; the steps after it are listed as
@@ -30,7 +30,7 @@ from . import inputs
 from .grammar import Request, vblend_version
 from .output import Interrupted, raise_if_interrupted, same_file, say
 
-__all__ = ["Run", "process_file", "run_variants", "LINE_SCHEMA", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL"]
+__all__ = ["Run", "process_file", "run_variants", "LINE_SCHEMA", "EXIT_PASSED", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERNAL", "worker_failed_line"]
 
 EXIT_PASSED = 0
 EXIT_FAILED = 1
@@ -50,7 +50,7 @@ class Run:
     input_path: str = ""  # the file being processed, for {stem} ("" for an unsaved open file)
     under_way: bool = False  # a file is being processed and its line is not written yet
     protected: list[str] = field(default_factory=list)  # inputs and the --json file: never an output
-    drivers_not_run: list[dict] = field(default_factory=list)  # this file's Python drivers that failed (rig.drivers_not_run)
+    drivers_not_run: list[dict] = field(default_factory=list)  # this file's Python drivers that failed (discovery.drivers_not_run)
     # --jobs worker: asks the parent for a path (who wrote it in an earlier file, or None: it is this file's now)
     reserve: Callable[[str, str], str | None] | None = None
     claiming: str = ""  # the path ``reserve`` is asked for (--scheduler removes what a killed worker left there)
@@ -398,6 +398,17 @@ def process_file(run: Run, path: str | None) -> dict:
     line["objects"] = steps[0]["objects"] if len(chain) == 1 else _objects_summary(steps)
     line["steps"] = steps
     line["seconds"] = round(time.perf_counter() - started, 3)
+    return line
+
+
+def worker_failed_line(run: Run, path: str, reason: str) -> dict:
+    """The line of a file whose worker (a --jobs process, a --scheduler task) ended without one: every step not run."""
+    line = new_line(run, path)
+    line.update(exit_code=EXIT_INTERNAL, passed=False, saved=False, saved_as=None, error=reason, objects=[])
+    line["steps"] = [
+        {"verb": v.cli, "status": "not run", "exit_code": None, "objects": [], "error": None, "reason": reason}
+        for v in run.request.chain
+    ]
     return line
 
 

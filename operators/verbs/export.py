@@ -89,7 +89,7 @@ __all__ = [
 
 
 class _Suffixes(Mapping):
-    """format name -> the suffix it writes, read from the format registry (operators/formats) when asked."""
+    """format name -> the suffix it writes, read from the format registry (operators/verbs/formats/) when asked."""
 
     def __getitem__(self, name: str) -> str:
         return formats.get(name).suffix
@@ -801,7 +801,7 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
         name="File Path", subtype="FILE_PATH", maxlen=1024, default="", options=compat.blend_relative_path_options()
     )
     filter_glob: StringProperty(default="*.glb;*.npz", options={"HIDDEN"})
-    # The formats of the registry (operators/formats); a format registered later registers the
+    # The formats of the registry (operators/verbs/formats/); a format registered later registers the
     # operator again with it (`_refresh_formats`).
     format: _format_property()
     # quantize, max_targets, overwrite: from the verb's options (below; `verbs.add_option_properties`).
