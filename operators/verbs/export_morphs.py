@@ -54,6 +54,7 @@ from ...vblend_addon.metrics import bounding_diagonal
 from .. import bridge, compat
 from ..names import TEMP_PREFIX
 from .export_skinned import only_these_selected
+from .mesh_copy import temporary_object
 from .options import Option
 
 __all__ = ["QUANTIZE_MORPHS", "MAX_RELATIVE_ERROR", "export_morph_glb", "exported_blocks", "report_fields"]
@@ -90,27 +91,15 @@ def exported_blocks(obj: bpy.types.Object) -> list[bpy.types.ShapeKey]:
 @contextmanager
 def _mesh_copy(obj: bpy.types.Object, scene: bpy.types.Scene, base: np.ndarray) -> Iterator[bpy.types.Object]:
     """A copy of the object without shape keys, positions ``base`` (V, 3) float32, with ``_VBLEND_VERTEX``; removed after."""
-    keys_before = set(bpy.data.shape_keys)
     # The original object's mesh as stored, without its Key: Mesh.copy() would copy every baked key first
     # (343 MB at 838 keys of 34k vertices, measured as the export's peak), to be cleared at once.
-    mesh = bpy.data.meshes.new_from_object(obj, preserve_all_data_layers=True)
-    mesh.name = TEMP_PREFIX + "_morphs"
-    copy = obj.copy()
-    copy.data = mesh
-    copy.name = TEMP_PREFIX + "_morphs"
-    try:
-        scene.collection.objects.link(copy)
+    with temporary_object(
+        obj, scene, "morphs", lambda: bpy.data.meshes.new_from_object(obj, preserve_all_data_layers=True)
+    ) as copy:
+        mesh = copy.data
         bridge.write_positions(mesh, base)
         bridge.write_attribute(mesh, VERTEX_ATTRIBUTE, "POINT", "INT", np.arange(len(mesh.vertices), dtype=np.int32))
         yield copy
-    finally:
-        bpy.data.objects.remove(copy)
-        bpy.data.meshes.remove(mesh)
-        # A Key left without an owner (shape_key_clear on a copied mesh left one: 'Key.001', one user, no mesh)
-        # makes a .blend saved afterwards report it invalid: every new Key without an owner goes.
-        leftover = [key for key in set(bpy.data.shape_keys) - keys_before if key.user is None]
-        if leftover:
-            bpy.data.batch_remove(leftover)
 
 
 @contextmanager

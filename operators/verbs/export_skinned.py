@@ -68,13 +68,13 @@ from ..names import (
     STREAM_MAX_INFLUENCES,
     STREAM_SOURCE,
     STREAM_WEIGHTS,
-    TEMP_PREFIX,
     is_baked_key_name,
 )
 from ..names import SUBSET_ATTRIBUTE as PALETTE_SUBSET_ATTRIBUTE
 from ..scene.discovery import action_frames
 from ..scene.reading import MeshRig, deform_group_names, read_rig
 from ..scene.refusals import require_mesh, require_one_weighted_armature
+from .mesh_copy import temporary_object
 
 __all__ = ["SKINNED", "TOLERANCE", "export_skinned", "has_stream", "summary"]
 
@@ -369,28 +369,16 @@ def read_skinned_source(obj, scene, rig: MeshRig, quantize: str) -> SkinnedSourc
 def _temporary_copy(obj: bpy.types.Object, scene: bpy.types.Scene, face_subset: np.ndarray) -> Iterator[bpy.types.Object]:
     """A copy of the mesh object for the exporter: without baked keys, with ``_VBLEND_VERTEX`` and ``_VBLEND_SUBSET``.
 
-    The copy (object, mesh and shape-key datablocks) is removed afterwards, whatever happens.
+    The copy (object, mesh and shape-key datablocks) is removed afterwards, whatever happens (`mesh_copy`).
     """
-    keys_before = set(bpy.data.shape_keys)
-    mesh = obj.data.copy()
-    mesh.name = TEMP_PREFIX + "_skinned"
-    copy = obj.copy()
-    copy.data = mesh
-    copy.name = TEMP_PREFIX + "_skinned"
-    try:
-        scene.collection.objects.link(copy)
+    with temporary_object(obj, scene, "skinned", obj.data.copy) as copy:
+        mesh = copy.data
         if mesh.shape_keys is not None:
             for block in [b for b in mesh.shape_keys.key_blocks if is_baked_key_name(b.name)]:
                 copy.shape_key_remove(block)
         bridge.write_attribute(mesh, VERTEX_ATTRIBUTE, "POINT", "INT", np.arange(len(mesh.vertices), dtype=np.int32))
         bridge.write_attribute(mesh, SUBSET_ATTRIBUTE, "FACE", "INT", face_subset.astype(np.int32))
         yield copy
-    finally:
-        bpy.data.objects.remove(copy)
-        bpy.data.meshes.remove(mesh)
-        for key in set(bpy.data.shape_keys) - keys_before:
-            if key.users == 0 and key.user is None:
-                bpy.data.batch_remove([key])
 
 
 def _disabled_collections(obj: bpy.types.Object, scene: bpy.types.Scene) -> list[str]:

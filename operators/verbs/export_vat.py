@@ -42,6 +42,7 @@ from .. import bridge, compat, files
 from ..common import require_no_time_remapping, restored_frame, stderr_kept_on_success
 from ..names import TEMP_PREFIX
 from .export_skinned import only_these_selected
+from .mesh_copy import temporary_object
 from .options import Option
 
 __all__ = ["VAT", "VAT_MAX_SIZE", "VAT_PRECISION", "export_vat", "set_paths", "summary"]
@@ -171,14 +172,8 @@ def _read_frames(obj, scene, keys) -> tuple[np.ndarray, np.ndarray, int]:
 def _rest_copy(obj: bpy.types.Object, scene: bpy.types.Scene, uv: np.ndarray) -> Iterator[bpy.types.Object]:
     """A copy of the mesh object without shape keys, its second UV map ``uv`` per vertex (V, 2) float64 in glTF's
     convention, and ``_VBLEND_VERTEX``; removed afterwards, whatever happens."""
-    keys_before = set(bpy.data.shape_keys)
-    mesh = obj.data.copy()
-    mesh.name = TEMP_PREFIX + "_vat"
-    copy = obj.copy()
-    copy.data = mesh
-    copy.name = TEMP_PREFIX + "_vat"
-    try:
-        scene.collection.objects.link(copy)
+    with temporary_object(obj, scene, "vat", obj.data.copy) as copy:
+        mesh = copy.data
         if mesh.shape_keys is not None:
             copy.shape_key_clear()
         layers = mesh.uv_layers
@@ -195,14 +190,6 @@ def _rest_copy(obj: bpy.types.Object, scene: bpy.types.Scene, uv: np.ndarray) ->
         layer.data.foreach_set("uv", per_corner.ravel())
         bridge.write_attribute(mesh, VERTEX_ATTRIBUTE, "POINT", "INT", np.arange(len(mesh.vertices), dtype=np.int32))
         yield copy
-    finally:
-        bpy.data.objects.remove(copy)
-        bpy.data.meshes.remove(mesh)
-        # The copy's Key (mesh.copy() copies it) keeps a user after shape_key_clear and the mesh's removal
-        # (measured on 5.0: users 1, user None): remove every new Key that no mesh owns.
-        orphans = [key for key in set(bpy.data.shape_keys) - keys_before if key.user is None]
-        if orphans:
-            bpy.data.batch_remove(orphans)
 
 
 def _gltf_export_rest(filepath: str) -> set[str]:
