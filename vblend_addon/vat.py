@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InvalidRigError
+from .errors import InvalidRigError, UnsupportedFeatureError
 
 __all__ = [
     "UNORM16_LEVELS",
@@ -46,6 +46,7 @@ __all__ = [
     "vertex_of_uv",
     "to_gltf_axes",
     "position_bounds",
+    "require_finite",
     "encode_positions",
     "decode_positions",
     "encode_octahedral",
@@ -120,6 +121,20 @@ def to_gltf_axes(vectors: np.ndarray) -> np.ndarray:
     out = np.empty_like(vectors)
     out[..., 0], out[..., 1], out[..., 2] = vectors[..., 0], vectors[..., 2], -vectors[..., 1]
     return out
+
+
+def require_finite(positions: np.ndarray, frames: list[int], object_name: str) -> None:
+    """UnsupportedFeatureError naming the first baked frame of ``positions`` (F, V, 3) float32 with a NaN or inf.
+
+    Its bounds would be NaN or infinite: no texel decodes to it, and the metadata file is strict JSON.
+    """
+    for i, frame in enumerate(positions):  # a frame at a time, as `position_bounds`
+        if not np.isfinite(frame).all():
+            vertex = int(np.flatnonzero(~np.isfinite(frame).all(axis=1))[0])
+            raise UnsupportedFeatureError(
+                f"Mesh '{object_name}': baked frame {frames[i]} has a position that is not a finite number (vertex "
+                f"{vertex}), which a vertex animation texture cannot hold; bake again; nothing was written."
+            )
 
 
 def position_bounds(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

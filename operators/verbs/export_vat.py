@@ -324,6 +324,8 @@ def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precis
     require_set_writable(paths, overwrite)
     layout = vat.plan_layout(len(obj.data.vertices), len(keys), max_size, obj.name)  # before anything is read or written
     positions, normals, normals_from_keys = _read_frames(obj, scene, keys)
+    frames = [int(frame) for frame, _block in keys]
+    vat.require_finite(positions, frames, obj.name)
     bounds = vat.position_bounds(positions)
     stored_positions = np.empty_like(positions)
     stored_normals = np.empty(normals.shape[:2] + (2,), np.float32)
@@ -331,7 +333,6 @@ def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precis
         stored_positions[f] = vat.store(vat.encode_positions(positions[f], *bounds), precision)
         stored_normals[f] = vat.store(vat.encode_octahedral(normals[f]), precision)
     errors = vat.decode_errors(positions, normals, stored_positions, stored_normals, *bounds)
-    frames = [int(frame) for frame, _block in keys]
     fps = scene.render.fps / scene.render.fps_base
     metadata = _metadata(obj, layout, frames, fps, paths, precision, bounds)
     outcome: dict = {}
