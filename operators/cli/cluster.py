@@ -57,7 +57,7 @@ from .. import files
 from ..common import command_line_run
 from . import cluster_task
 from .grammar import parse, vblend_version
-from .output import SIGNALS_RECEIVED, Interrupted, UsageError, human_output, sanitize, say
+from .output import SIGNALS_RECEIVED, Interrupted, UsageError, human_output, said_recorded, sanitize, say
 from .runner import EXIT_INTERNAL, Run, new_line, process_file, stopped_line
 
 __all__ = ["PINS", "require_distributed", "require_usable", "ClusterError", "run_batch", "run_on_worker", "worker_version"]
@@ -199,12 +199,12 @@ def run_on_worker(payload: dict) -> dict:
         os.chdir(payload["cwd"])  # relative inputs and outputs mean what they mean on the client
         watcher.start()
         try:
-            with human_output(to_stderr=True), command_line_run():
+            with human_output(to_stderr=True), command_line_run(), said_recorded() as said:
                 line = process_file(run, payload["path"])
         finally:
             with raising:
                 done.set()
-        result = {"line": sanitize(line), "attempt": attempt, "worker": worker}
+        result = {"line": sanitize(line), "attempt": attempt, "worker": worker, "said": said}
     except Interrupted:
         result = {"stopped": True, "attempt": attempt, "worker": worker}
     finally:
@@ -522,6 +522,8 @@ class _Batch:
             if "line" not in result:  # stopped: only the client stops a file, and then it writes the line
                 return
             line = result["line"]
+            for error, text in result.get("said", []):  # vblend's own messages of the file, as --jobs shows them
+                say(text, error=error)
         elif future.status == "cancelled":
             self._lost(None)
         else:

@@ -36,6 +36,7 @@ __all__ = [
     "sanitize",
     "is_vblend_json_lines",
     "human_output",
+    "said_recorded",
     "quiet",
     "output_failed",
     "OUTPUT_ERRORS",
@@ -195,7 +196,25 @@ def write_stderr_line(text: str) -> None:
             pass  # a closed stderr must not stop the batch
 
 
+# What `say` wrote while a --scheduler task ran a file (operators/cli/cluster.py): (error, text) in order,
+# for the client to say again where the user reads them (a worker's own stderr is its log).
+_SAID: list[list[tuple[bool, str]]] = []
+
+
+@contextlib.contextmanager
+def said_recorded() -> Iterator[list[tuple[bool, str]]]:
+    """Record every line `say` writes for the duration (it is written as well); the list of (error, text)."""
+    record: list[tuple[bool, str]] = []
+    _SAID.append(record)
+    try:
+        yield record
+    finally:
+        _SAID.remove(record)
+
+
 def say(text: str, error: bool = False) -> None:
+    for record in _SAID:
+        record.append((error, text))
     stream = sys.stderr if error else _HUMAN[0]
     try:
         with _LINE_LOCK:
