@@ -23,8 +23,9 @@ Which frames go to which file (docs/cli.md says the same):
   (``frames_in_no_strip``, also said on stderr), naming them. A strip with no
   baked frame writes no file (``strip_without_frames`` warns).
 - ``{action}`` is the action's name as Blender's ``bpy.path.clean_name``
-  makes it safe for a file name (every character but ASCII letters, digits,
-  ``_`` and ``-`` becomes ``_``: ``Walk.L`` is ``Walk_L``). Two strips whose names come out the same,
+  makes it safe for a file name (ASCII punctuation and spaces but ``_`` and
+  ``-``, and the characters 128 to 255, become ``_``; letters past 255 are
+  kept: ``Walk.L`` is ``Walk_L``, ``Café`` is ``Caf_``, ``走る`` stays). Two strips whose names come out the same,
   ignoring case (one action in two strips; ``Walk.L`` and ``Walk_L``; ``Run``
   and ``run`` on a case-insensitive disk), are refused, naming both, before
   anything is written.

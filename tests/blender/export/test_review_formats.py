@@ -296,3 +296,25 @@ def test_old_v1_archive_still_loads(vb, empty_scene, tmp_path):
         assert str(archive["schema"]) == "vblend-frames/1" and "positions_encoding" not in archive.files
     baked = vb.vblend_addon.frames.load_frames(str(tmp_path / "v1.npz"))
     assert baked.precision == "FLOAT32" and baked.positions.dtype == np.float32
+
+
+# --- {action} ------------------------------------------------------------------------------------------
+
+
+def test_action_names_of_only_unsafe_or_non_ascii_characters(vb, empty_scene):
+    """'...' names the file '___', '走る' keeps its letters (bpy.path.clean_name keeps those past 255); 'Café' and
+    'Cafè' both come out 'Caf_' and are refused, naming both."""
+    from test_export_action_clips import action_clips, nla_rig
+
+    obj, _arm = nla_rig(vb, empty_scene, strips=(("...", 1), ("走る", 11)))
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=20, frame_step=1) == {"FINISHED"}
+    clips, _warnings = action_clips(vb, obj)
+    assert [(c.action, c.file_name) for c in clips] == [("...", "___"), ("走る", "走る")]
+    bpy.ops.wm.read_homefile(use_empty=True)
+    obj, _arm = nla_rig(vb, bpy.context.scene, strips=(("Café", 1), ("Cafè", 11)))
+    make_active(obj)
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=20, frame_step=1) == {"FINISHED"}
+    with pytest.raises(vb.vblend_addon.errors.OutputPathError) as refused:
+        action_clips(vb, obj)
+    assert "'Café'" in str(refused.value) and "'Cafè'" in str(refused.value) and "'Caf_'" in str(refused.value)
