@@ -318,3 +318,49 @@ def test_action_names_of_only_unsafe_or_non_ascii_characters(vb, empty_scene):
     with pytest.raises(vb.vblend_addon.errors.OutputPathError) as refused:
         action_clips(vb, obj)
     assert "'Café'" in str(refused.value) and "'Cafè'" in str(refused.value) and "'Caf_'" in str(refused.value)
+
+
+def test_vat_every_frame_at_one_point(vb, empty_scene, tmp_path):
+    """Every baked vertex at one point (zero extent on every axis, a diagonal of 0): the textures decode to it
+    and the report says the relative error is undefined rather than dividing by 0."""
+    obj = tube(vb, empty_scene)
+    bake(obj, frame_start=1, frame_end=2)
+    point = np.tile(np.array([0.5, 1.0, -2.0], np.float32), len(obj.data.vertices))
+    for block in obj.data.shape_keys.key_blocks:
+        if block.name.startswith("vblend_"):
+            block.data.foreach_set("co", point)
+    report = export_vat(vb, obj, tmp_path / "p.glb")
+    info = report["vat"]
+    assert info["diagonal"] == 0.0 and info["position_error"] == 0.0
+    meta = json.loads((tmp_path / "p.vat.json").read_text())
+    assert meta["position"]["bounds_min"] == meta["position"]["bounds_max"] == [0.5, -2.0, -1.0]
+    _assert_decodes_to_the_keys(vb, obj, tmp_path / "p.glb", report)
+
+
+@pytest.mark.parametrize("name", ["x", "x.npz", "x.png"])
+def test_operator_vat_to_a_path_that_is_no_glb_is_refused(vb, empty_scene, tmp_path, name):
+    obj = tube(vb, empty_scene)
+    bake(obj, frame_start=1, frame_end=2)
+    make_active(obj)
+    with pytest.raises(RuntimeError, match=r"\.glb"):
+        bpy.ops.vblend.export_frames(filepath=str(tmp_path / name), format="VAT")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("hidden", ["hide_viewport", "hide_select", "hide_set", "hide_render"])
+def test_vat_of_a_hidden_or_unselectable_mesh(vb, empty_scene, tmp_path, hidden):
+    """The mesh hidden in the viewport, unselectable, hidden in the view layer or in renders: the set is written
+    (the exporter's copy must be selectable), or refused by name; never an empty or partial set."""
+    obj = tube(vb, empty_scene)
+    bake(obj, frame_start=1, frame_end=2)
+    if hidden == "hide_set":
+        obj.hide_set(True)
+    else:
+        setattr(obj, hidden, True)
+    counts = _data_counts()
+    report = export_vat(vb, obj, tmp_path / "h.glb")
+    # (Blender does not evaluate a mesh hidden in the viewport: the keys are the reference then.)
+    _assert_decodes_to_the_keys(vb, obj, tmp_path / "h.glb", report)
+    if hidden != "hide_viewport":
+        decode_and_compare(obj, tmp_path / "h.glb")
+    assert _data_counts() == counts
