@@ -364,3 +364,32 @@ def test_vat_of_a_hidden_or_unselectable_mesh(vb, empty_scene, tmp_path, hidden)
     if hidden != "hide_viewport":
         decode_and_compare(obj, tmp_path / "h.glb")
     assert _data_counts() == counts
+
+
+def test_operator_then_undo_and_redo_leave_the_scene_as_it_was(vb, empty_scene, tmp_path):
+    """Export Frames (VAT) from the UI, then Undo and Redo: no temporary copy, image, scene, UV map or key comes
+    back (the export adds no undo step of its own and leaves nothing for one to hold)."""
+    obj = tube(vb, empty_scene)
+    bake(obj, frame_start=1, frame_end=3)
+    make_active(obj)
+    name = obj.name
+
+    def state():
+        mesh = bpy.data.objects[name].data
+        return (_data_counts(), sorted(o.name for o in bpy.data.objects), sorted(i.name for i in bpy.data.images),
+                [layer.name for layer in mesh.uv_layers], sorted(a.name for a in mesh.attributes),
+                [b.name for b in mesh.shape_keys.key_blocks])
+
+    before = state()
+    bpy.ops.ed.undo_push(message="before the export")
+    assert bpy.ops.vblend.export_frames(filepath=str(tmp_path / "u.glb"), format="VAT") == {"FINISHED"}
+    assert state() == before
+    window = bpy.context.window_manager.windows[0]
+    with bpy.context.temp_override(window=window, screen=window.screen):
+        if not bpy.ops.ed.undo.poll():
+            pytest.skip(f"no undo headless in Blender {bpy.app.version_string}")
+        assert bpy.ops.ed.undo() == {"FINISHED"}
+        assert state() == before
+        bpy.ops.ed.redo()
+    assert state() == before
+    assert all(p.exists() for p in set_files(tmp_path / "u.glb"))
