@@ -393,3 +393,37 @@ def test_operator_then_undo_and_redo_leave_the_scene_as_it_was(vb, empty_scene, 
         bpy.ops.ed.redo()
     assert state() == before
     assert all(p.exists() for p in set_files(tmp_path / "u.glb"))
+
+
+def test_npz_float32_with_a_non_finite_baked_key_reports_strict_json(vb, empty_scene, tmp_path):
+    """FLOAT32 writes the keys as baked (a NaN included, as before version 2); its report stays strict JSON."""
+    from test_export_npz_precision import export_npz
+
+    obj = tube(vb, empty_scene)
+    bake(obj, frame_start=1, frame_end=3)
+    _poison(obj, float("nan"))
+    report = export_npz(vb, obj, tmp_path / "nan.npz", "FLOAT32")
+    json.dumps(report, allow_nan=False)
+
+
+@pytest.mark.parametrize("quantize", ["NONE", "UNORM16"])
+def test_glb_with_a_non_finite_baked_key(vb, empty_scene, tmp_path, quantize):
+    """A NaN in a baked key, morph GLB (float, or --quantize UNORM16): refused by name, or a file the
+    validator accepts; never a vblend error."""
+    from gltf_validator import error_messages, validate
+
+    obj = tube(vb, empty_scene)
+    bake(obj, frame_start=1, frame_end=3)
+    frame = _poison(obj, float("nan"))
+    registry = vb.operators.verbs.registry
+    export = registry.VERBS["export_frames"]
+    values = registry.operator_values(export, filepath=str(tmp_path / "g.glb"), format="GLB", quantize=quantize)
+    try:
+        _plan, report = export.run(obj, bpy.context.scene, values)
+    except vb.vblend_addon.errors.VBlendError as error:
+        assert "'Tube'" in str(error) and str(frame) in str(error), str(error)
+        assert list(tmp_path.iterdir()) == []
+        return
+    json.dumps(report, allow_nan=False)
+    validated = validate(tmp_path / "g.glb")
+    assert validated["issues"]["numErrors"] == 0, error_messages(validated)
