@@ -17,11 +17,9 @@ def _data_counts() -> dict[str, int]:
     return {name: len(getattr(bpy.data, name)) for name in names}
 
 
-def _plane(scene, name="Plane", size=2.0):
+def _plane(scene, name="Plane", size=2.0, subdivisions=3):
     """A flat 2 x 2 grid in Blender's XY (z == 0 everywhere: glTF's y axis has min == max), on a one-bone armature."""
-    from test_export_vat import tube as _tube  # noqa: F401  (same helpers)
-
-    bpy.ops.mesh.primitive_grid_add(x_subdivisions=3, y_subdivisions=3, size=size)
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=subdivisions, y_subdivisions=subdivisions, size=size)
     obj = bpy.context.active_object
     obj.name = name
     arm_data = bpy.data.armatures.new(name + "Arm")
@@ -427,3 +425,17 @@ def test_glb_with_a_non_finite_baked_key(vb, empty_scene, tmp_path, quantize):
     json.dumps(report, allow_nan=False)
     validated = validate(tmp_path / "g.glb")
     assert validated["issues"]["numErrors"] == 0, error_messages(validated)
+
+
+def test_vat_65536_vertices_in_one_row_of_the_largest_side(vb, empty_scene, tmp_path):
+    """--vat-max-size 65536 with 256 x 256 vertices: one row of 65536 texels (the widest texture), decoded from the
+    docs alone; one vertex more than a side allows wraps (65535: two rows)."""
+    obj = _plane(empty_scene, subdivisions=255)
+    assert len(obj.data.vertices) == 65536
+    bake(obj, frame_start=1, frame_end=1)
+    report = export_vat(vb, obj, tmp_path / "wide.glb", vat_max_size=65536)
+    assert (report["vat"]["width"], report["vat"]["height"]) == (65536, 1)
+    _assert_decodes_to_the_keys(vb, obj, tmp_path / "wide.glb", report)
+    report = export_vat(vb, obj, tmp_path / "wrapped.glb", vat_max_size=65535)
+    assert (report["vat"]["width"], report["vat"]["height"], report["vat"]["rows_per_frame"]) == (32768, 2, 2)
+    _assert_decodes_to_the_keys(vb, obj, tmp_path / "wrapped.glb", report)
