@@ -60,6 +60,7 @@ __all__ = [
     "write_via",
     "write_set",
     "TEMP_PREFIX",
+    "signals_held",
 ]
 
 # Temporary files start with this, so a reader (and a test) can tell them apart.
@@ -530,7 +531,7 @@ def write_via(
         keep = backup > 0 and overwrite and os.path.isfile(target)
         if keep:
             _keep_previous(private)
-        with _signals_held() if keep else contextlib.nullcontext():
+        with signals_held() if keep else contextlib.nullcontext():
             private.commit(name, overwrite)
             if keep:
                 _rotate_backups(private, backup)
@@ -538,7 +539,7 @@ def write_via(
 
 
 @contextmanager
-def _signals_held() -> Iterator[None]:
+def signals_held() -> Iterator[None]:
     """SIGINT, SIGTERM and SIGHUP wait until the block ends, then arrive: the new file taking the target's name
     and the previous one becoming ``target1`` are one step (else Ctrl-C between them removed the previous one
     with the private folder)."""
@@ -616,7 +617,7 @@ def write_set(
                 check(private.file(name))
             staged.append((private, name))
         committed: list[tuple[_Private, bool]] = []
-        with _signals_held():
+        with signals_held():
             try:
                 for private, name in staged:
                     kept = overwrite and os.path.isfile(private.target)

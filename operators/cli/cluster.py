@@ -448,8 +448,10 @@ class _Batch:
                 if index not in self.handled and future.done():
                     self._finish(index, future, distributed)
             while self.next_index in self.finished:
-                self.on_line(self.finished.pop(self.next_index))
-                self.next_index += 1
+                # Written and forgotten as one step: a Ctrl-C in between gave a finished file a stopped line.
+                with files.signals_held():
+                    self.on_line(self.finished.pop(self.next_index))
+                    self.next_index += 1
             self._answer()
         except OSError as error:  # (distributed's CommClosedError and TimeoutError are OSErrors)
             self._lost(error)

@@ -231,7 +231,8 @@ def test_ctrl_c_cancels_the_pending_files_and_writes_the_stopped_lines(vb, tmp_p
     stopped = [line for line in lines if line["exit_code"] == 130]
     # The files not started get no line; one that finished meanwhile keeps its own (under load the file
     # running beside the first may finish before the signal arrives: then no file is under way).
-    assert passed and len(passed) + len(stopped) == len(lines) < 6, lines
+    shown = [(line["file"], line["exit_code"], line["error"]) for line in lines]
+    assert passed and len(passed) + len(stopped) == len(lines) < 6, (shown, err[-3000:])
     assert all(line["error"] == "interrupted by SIGINT" for line in stopped)
     assert [line["file"] for line in lines] == [f"in/t{index}.blend" for index in range(len(lines))]  # input order
     # No temporary file, and an output for each passed file only (a stopped file's write cleaned up after itself).
