@@ -54,6 +54,8 @@ from dataclasses import dataclass, field
 
 import bpy
 
+from .names import TEMP_PREFIX
+
 __all__ = [
     "has_slotted_actions",
     "CreatedAnimation",
@@ -387,7 +389,7 @@ def save_image_linear(image: bpy.types.Image, filepath: str, file_format: str) -
     34402 levels off). 5.0 and later choose the file format within ``media_type``; every supported
     version has ``image_settings.color_management``, set to follow the (temporary) scene.
     """
-    scene = bpy.data.scenes.new(".vblend_tmp_image")
+    scene = bpy.data.scenes.new(TEMP_PREFIX + "_image")
     try:
         settings = scene.render.image_settings
         if hasattr(settings, "media_type"):  # 5.0 and later: the file format is chosen within a media type

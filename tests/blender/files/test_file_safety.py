@@ -194,9 +194,9 @@ def test_a_file_appearing_during_the_export_wins_over_it(vb, baked, tmp_path, mo
     else:
         real = export_module.save_frames
 
-        def racing(handle, frames):
+        def racing(handle, frames, *precision):
             path.write_bytes(b"the other writer")
-            real(handle, frames)
+            return real(handle, frames, *precision)
 
         monkeypatch.setattr(export_module, "save_frames", racing)
     with pytest.raises(RuntimeError, match="already exists: turn on Overwrite"):
