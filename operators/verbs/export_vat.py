@@ -56,7 +56,9 @@ VAT_MAX_SIZE = Option(
     "VAT: the largest texture side, in texels (vertices wrap onto more rows per frame past it)",
     default=8192,
     min=1,
-    max=65536,
+    # Blender 4.2's PNG writer refuses a 65536-texel row ("Could not write image", measured 4.2.23; 4.5 to 5.2
+    # write it): the largest side every supported Blender writes.
+    max=65535,
     units="texels",
     cli_help="VAT: the largest texture side in texels (default: 8192); vertices wrap onto more rows per frame past it",
 )
@@ -251,7 +253,14 @@ def _save_texture(rows: np.ndarray, path: str, precision: str) -> None:
         rgba[..., :3] = rows[::-1]  # Blender's pixel rows start at the bottom
         image.pixels.foreach_set(rgba.ravel())
         del rgba
-        compat.save_image_linear(image, path, "PNG" if precision == "UINT16" else "OPEN_EXR")
+        try:
+            compat.save_image_linear(image, path, "PNG" if precision == "UINT16" else "OPEN_EXR")
+        except RuntimeError as error:  # Blender's image writer: a refusal of ours, not a traceback
+            reason = str(error).splitlines()[0].removeprefix("Error: ")
+            raise OutputPathError(
+                f"Blender {bpy.app.version_string} could not write a {width} x {height} texture ({reason}); "
+                "no file of the VAT set was written."
+            ) from error
     finally:
         bpy.data.images.remove(image)
 

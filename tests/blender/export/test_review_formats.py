@@ -71,14 +71,16 @@ def test_width_exactly_at_the_limit_and_one_past(vb, empty_scene, tmp_path, delt
     decode_and_compare(obj, tmp_path / "w.glb")
 
 
-def test_max_size_one_and_65536(vb, empty_scene, tmp_path):
+def test_max_size_one_and_65535(vb, empty_scene, tmp_path):
     obj = tube(vb, empty_scene)
     bake(obj, frame_start=1, frame_end=2)
     with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="at most 1 x 1"):
         export_vat(vb, obj, tmp_path / "one.glb", vat_max_size=1)
     assert list(tmp_path.iterdir()) == []
-    export_vat(vb, obj, tmp_path / "big.glb", vat_max_size=65536)
+    export_vat(vb, obj, tmp_path / "big.glb", vat_max_size=65535)
     decode_and_compare(obj, tmp_path / "big.glb")
+    with pytest.raises(vb.operators.verbs.options.OptionValueError, match=r"65536 is outside 1\.\.65535"):
+        export_vat(vb, obj, tmp_path / "bigger.glb", vat_max_size=65536)
 
 
 def test_existing_position_texture_without_glb(vb, empty_scene, tmp_path):
@@ -427,15 +429,27 @@ def test_glb_with_a_non_finite_baked_key(vb, empty_scene, tmp_path, quantize):
     assert validated["issues"]["numErrors"] == 0, error_messages(validated)
 
 
-def test_vat_65536_vertices_in_one_row_of_the_largest_side(vb, empty_scene, tmp_path):
-    """--vat-max-size 65536 with 256 x 256 vertices: one row of 65536 texels (the widest texture), decoded from the
-    docs alone; one vertex more than a side allows wraps (65535: two rows)."""
+def test_vat_65536_vertices_wrap_past_the_largest_side(vb, empty_scene, tmp_path):
+    """256 x 256 vertices, one more than the largest side (65535, what Blender 4.2's PNG writer still writes):
+    they wrap onto two rows, decoded from the docs alone."""
     obj = _plane(empty_scene, subdivisions=255)
     assert len(obj.data.vertices) == 65536
     bake(obj, frame_start=1, frame_end=1)
-    report = export_vat(vb, obj, tmp_path / "wide.glb", vat_max_size=65536)
-    assert (report["vat"]["width"], report["vat"]["height"]) == (65536, 1)
-    _assert_decodes_to_the_keys(vb, obj, tmp_path / "wide.glb", report)
     report = export_vat(vb, obj, tmp_path / "wrapped.glb", vat_max_size=65535)
     assert (report["vat"]["width"], report["vat"]["height"], report["vat"]["rows_per_frame"]) == (32768, 2, 2)
     _assert_decodes_to_the_keys(vb, obj, tmp_path / "wrapped.glb", report)
+
+
+def test_a_texture_blender_cannot_write_is_a_refusal_and_leaves_no_file(vb, empty_scene, tmp_path, monkeypatch):
+    """Blender's image writer failing (4.2 refused a 65536-texel PNG row: 'Could not write image') is an
+    OutputPathError naming the size, not a traceback, and no file of the set is left."""
+    obj = tube(vb, empty_scene)
+    bake(obj, frame_start=1, frame_end=2)
+
+    def refusing(image, filepath, file_format):
+        raise RuntimeError("Error: Could not write image: Invalid argument")
+
+    monkeypatch.setattr(vb.operators.compat, "save_image_linear", refusing)
+    with pytest.raises(vb.vblend_addon.errors.OutputPathError, match=r"could not write a \d+ x \d+ texture \(Could not"):
+        export_vat(vb, obj, tmp_path / "t.glb")
+    assert list(tmp_path.iterdir()) == []
