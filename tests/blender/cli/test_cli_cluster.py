@@ -66,9 +66,10 @@ def address(cluster):
     return cluster.address
 
 
-def saved_tube(vb, path: Path, name: str = "Tube", bone_count: int = 3) -> Path:
+def saved_tube(vb, path: Path, name: str = "Tube", bone_count: int = 3, rings: int = 24, sides: int = 12) -> Path:
     bpy.ops.wm.read_homefile(use_empty=True)
-    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=bone_count, max_influences=3)
+    vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, name=name, bone_count=bone_count, max_influences=3,
+                                           rings=rings, sides=sides)
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -117,15 +118,20 @@ def test_a_chain_on_the_cluster_gives_the_lines_refusals_and_bytes_of_one_proces
     assert "vblend: 3 files: 2 passed, 1 failed, in " in err
 
 
-def _worker_pids(address: str) -> dict[str, int]:
-    with distributed.Client(address, timeout="10s", set_as_default=False) as client:
-        return client.run(os.getpid)
+def _worker_pids(client) -> dict[str, int]:
+    """Each worker's address and pid, from the scheduler: a worker running bpy code holds the GIL, so asking the
+    worker itself (client.run) can get its answer only once the file is done."""
+
+    def pids(dask_scheduler) -> dict[str, int]:  # nested, so Dask pickles it by value: the scheduler cannot import tests
+        return {address: state.pid for address, state in dask_scheduler.workers.items()}
+
+    return client.run_on_scheduler(pids)
 
 
 def _kill_the_worker_writing(address: str, folder: Path, killed: list, stop: threading.Event) -> None:
     """SIGKILL the worker running the batch's one file as soon as a write's temporary folder appears in ``folder``."""
-    pids = _worker_pids(address)
     with distributed.Client(address, timeout="10s", set_as_default=False) as client:
+        pids = _worker_pids(client)
         while not stop.is_set():
             if any(name.startswith(".vblend-tmp-") for name in os.listdir(folder)):
                 running = [worker for worker, keys in client.processing().items() if keys]
@@ -241,7 +247,9 @@ def test_ctrl_c_cancels_the_pending_files_and_writes_the_stopped_lines(vb, tmp_p
 
 def test_a_file_that_kills_its_workers_past_the_retries_gets_a_failed_line_and_the_batch_goes_on(vb, tmp_path, address):
     # tools/local_cluster.py's scheduler allows 2 failures: the third worker to die running the file fails it.
-    saved_tube(vb, tmp_path / "a.blend", name="Doomed")
+    # The doomed file has 40k vertices, so each run of it lasts about 0.7 s: a 288-vertex file ran in 0.1 s, and under
+    # CI's load its third run once finished before the polling below saw it.
+    saved_tube(vb, tmp_path / "a.blend", name="Doomed", rings=400, sides=100)
     saved_tube(vb, tmp_path / "b.blend", name="Fine")
     out = tmp_path / "out"
     out.mkdir()
@@ -256,10 +264,7 @@ def test_a_file_that_kills_its_workers_past_the_retries_gets_a_failed_line_and_t
             while process.poll() is None and len(killed) < deaths and time.monotonic() < deadline:
                 for worker, keys in client.processing().items():
                     if any(key.endswith("-0") and "warm-up" not in key for key in keys):  # a.blend's task
-                        try:
-                            pid = client.run(os.getpid, workers=[worker], on_error="return").get(worker)
-                        except OSError:  # the worker is going (the scheduler has not noticed yet)
-                            continue
+                        pid = _worker_pids(client).get(worker)
                         if isinstance(pid, int) and pid not in killed:
                             os.kill(pid, signal.SIGKILL)
                             killed.append(pid)
