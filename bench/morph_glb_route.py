@@ -15,7 +15,6 @@ import resource
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import extension  # noqa: E402, I001  (before bpy)
@@ -46,8 +45,8 @@ def main(argv: list[str]) -> dict:
         frames, vertices = int(argv[2]), int(argv[3])
         bpy.ops.wm.read_homefile(use_empty=True)
         rings, sides = tube_shape(vertices)
-        obj, _arm = vb.operators.demo.build_tube_rig(bpy.context.scene, bone_count=4, rings=rings, sides=sides,
-                                                    frames=(1, frames))
+        obj, _arm = vb.operators.verbs.demo.build_tube_rig(bpy.context.scene, bone_count=4, rings=rings, sides=sides,
+                                                          frames=(1, frames))
         bpy.context.view_layer.objects.active = obj
         assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=frames, frame_step=1) == {"FINISHED"}
         bpy.ops.wm.save_as_mainfile(filepath=blend)
@@ -58,10 +57,11 @@ def main(argv: list[str]) -> dict:
     fields = {}
     start, cpu = time.perf_counter(), _cpu_seconds()
     if route == "vblend":
-        export = vb.operators.export
-        values = SimpleNamespace(filepath=out, format="GLB", overwrite=True,
-                                 quantize_morphs=argv[3] if len(argv) > 3 else "NONE")
-        fields["morphs"] = export.apply_export(export.plan_export(obj, bpy.context.scene, values))["morphs"]
+        registry = vb.operators.verbs.registry
+        export = registry.VERBS["export_frames"]
+        values = registry.operator_values(export, filepath=out, format="GLB", overwrite=True,
+                                          quantize_morphs=argv[3] if len(argv) > 3 else "NONE")
+        fields["morphs"] = export.run(obj, bpy.context.scene, values)[1]["morphs"]
     else:
         for o in bpy.context.view_layer.objects:
             o.select_set(o == obj)

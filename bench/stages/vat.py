@@ -2,7 +2,7 @@
 
 On the kernel stage's tube (64 bones, coherent weights), keyed with a random
 pose on each of 100 frames: 10k, 100k and 500k vertices (10k only in
---quick). The bake runs once (`operators.bake.bake_shape_keys`, timed: the
+--quick). The bake runs once (`operators.verbs.bake.bake_shape_keys`, timed: the
 "competitor" column is the bake's own time, so the ratio is what the export
 adds to it); then the VAT export (`export.apply_export`, format VAT, 16-bit
 PNGs: reading the baked keys, Blender's evaluated normals at each baked frame,
@@ -18,7 +18,6 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import bpy
 import numpy as np
@@ -39,16 +38,17 @@ def _case(ctx, vertex_count: int, folder: Path, repeats: int) -> Row:
     poses = scenes.random_pose_quaternions(FRAMES, BONES, np.random.default_rng(ctx.seed + 31))
     scenes.keyframe_poses(tube.armature, poses, frames)
     bpy.context.view_layer.objects.active = obj
-    export = ctx.vb.operators.export
+    registry = ctx.vb.operators.verbs.registry
+    export = registry.VERBS["export_frames"]
     try:
         started = time.perf_counter()
-        ctx.vb.operators.bake.bake_shape_keys(obj, bpy.context.scene, frames)
+        ctx.vb.operators.verbs.bake.bake_shape_keys(obj, bpy.context.scene, frames)
         bake_s = time.perf_counter() - started
         reports = []
 
         def vat() -> None:
-            values = SimpleNamespace(filepath=str(folder / "vat.glb"), format="VAT", overwrite=True)
-            reports.append(export.apply_export(export.plan_export(obj, bpy.context.scene, values)))
+            values = registry.operator_values(export, filepath=str(folder / "vat.glb"), format="VAT", overwrite=True)
+            reports.append(export.run(obj, bpy.context.scene, values)[1])
 
         seconds = []
 
