@@ -9,7 +9,7 @@ venv's Python (the bpy module) and the checkout on PYTHONPATH:
     PYTHONPATH=CHECKOUT python -m distributed.cli.dask_worker ADDRESS --nthreads 1 --name vblend-I --no-dashboard
 
 ``dask scheduler`` and ``dask worker`` are the same commands. The tests start
-one with ``start`` (tests/blender/test_cli_cluster.py).
+one with ``start`` (tests/blender/cli/test_cli_cluster.py).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ docs/options.md has one table per verb (and one for the scene settings):
 each option's CLI flag, operator property, type, range, default, units and
 help. Each verb report's schema gets its ``settings`` object (the report's
 echo of the options, `options.echo`) with one entry per option. The test
-tests/blender/test_options_declared_once.py checks both are up to date.
+tests/blender/extension/test_options_declared_once.py checks both are up to date.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ for 838 frames of a 34k-vertex mesh (issue 30). Here it writes the mesh once,
 without shape keys, carrying the custom attribute ``_VBLEND_VERTEX`` (the
 Blender vertex of each glTF vertex after its splits), and, separately, the
 weights animation of a one-triangle stand-in with the same shape keys and
-action (operators/export_morphs.py). `write_morph_glb` then streams the
+action (operators/verbs/export_morphs.py). `write_morph_glb` then streams the
 targets into one GLB: the exporter's mesh (normals, UVs, materials, vertex
 splits all Blender's, ``_`` attributes dropped), one target per exported key
 with the exporter's own content (POSITION: key minus the base, NORMAL: the

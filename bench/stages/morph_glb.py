@@ -1,7 +1,7 @@
 """The GLB export of long clips (issue 30): vblend's route against Blender's exporter writing every morph target,
 and gltfpack (meshoptimizer, npm, dev-only: tools/package.json) for size and worst error on the same file.
 
-A tube of about 34k vertices (bench/scenes.py's shape, operators/demo.py's rig) is baked on 838 frames
+A tube of about 34k vertices (bench/scenes.py's shape, operators/verbs/demo.py's rig) is baked on 838 frames
 (200 in --quick), like issue 30's 34,159-vertex, 838-frame character, and saved. Each route then runs in
 its own process (bench/morph_glb_route.py), so its time is the export alone and its peak memory
 (ru_maxrss of that process) its own: vblend's Export Frames (GLB), once with FLOAT targets and once with

@@ -1,6 +1,6 @@
 """The GLB morph writer's pure parts: the vertex splits by key normals, the exporter's normal preparation, SHORT bounds.
 
-numpy only. The files themselves are compared with Blender's exporter in tests/blender/test_export_fast_glb.py.
+numpy only. The files themselves are compared with Blender's exporter in tests/blender/export/test_export_fast_glb.py.
 """
 
 import numpy as np

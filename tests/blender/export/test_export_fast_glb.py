@@ -358,7 +358,7 @@ def test_the_export_leaves_the_file_as_it_was(vb, empty_scene, tmp_path):
 def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(vb, empty_scene, tmp_path, monkeypatch):
     """The GLB route's normal computations start Blender's native worker threads (TBB), which stay; a thread mask
     on the main thread alone then held nothing (a worker took the SIGINT), and Ctrl-C between the new file and
-    its backup lost the previous version (tests/blender/test_review_cli_files.py failed after an export)."""
+    its backup lost the previous version (tests/blender/cli/test_review_cli_files.py failed after an export)."""
     import os
     import signal
 
