@@ -9,6 +9,7 @@ import ast
 import json
 import re
 import socket
+import tomllib
 from pathlib import Path
 
 import bpy
@@ -702,7 +703,10 @@ def test_palette_fault_at_the_last_step_changes_nothing(vb, tube, tmp_path, monk
 NETWORK_MODULES = {
     "socket", "ssl", "http", "urllib", "urllib3", "requests", "ftplib", "smtplib", "poplib", "imaplib",
     "telnetlib", "xmlrpc", "webbrowser", "asyncio", "socketserver", "selectors", "aiohttp", "httpx",
+    "distributed", "dask", "tornado",
 }
+# The one module that may: the command line's --scheduler, which connects to the address the user names.
+NETWORK_ALLOWED = {"operators/cli/cluster.py": {"distributed"}}
 
 
 def _extension_sources() -> list[Path]:
@@ -727,7 +731,12 @@ def test_extension_source_imports_no_network_module():
                 "import_module",
             ):
                 names = [a.value for a in node.args if isinstance(a, ast.Constant) and isinstance(a.value, str)]
-            offenders += [f"{path.relative_to(REPO)}:{node.lineno} {n}" for n in names if n.split(".")[0] in NETWORK_MODULES]
+            allowed = NETWORK_ALLOWED.get(path.relative_to(REPO).as_posix(), set())
+            offenders += [
+                f"{path.relative_to(REPO)}:{node.lineno} {n}"
+                for n in names
+                if n.split(".")[0] in NETWORK_MODULES and n.split(".")[0] not in allowed
+            ]
     assert offenders == []
     assert len(_extension_sources()) > 10
 
@@ -797,11 +806,11 @@ def test_bone_matrices_are_read_in_rig_py_alone():
     assert readers == []
 
 
-def test_manifest_asks_for_files_permission_only():
-    text = (REPO / "blender_manifest.toml").read_text(encoding="utf-8")
-    section = re.search(r"^\[permissions\]\n(.*?)(?=^\[|\Z)", text, re.M | re.S).group(1)
-    keys = [line.split("=")[0].strip() for line in section.splitlines() if "=" in line]
-    assert keys == ["files"]
+def test_manifest_asks_for_files_and_for_network_for_the_scheduler_only():
+    permissions = tomllib.loads((REPO / "blender_manifest.toml").read_text(encoding="utf-8"))["permissions"]
+    assert sorted(permissions) == ["files", "network"]
+    assert "--scheduler" in permissions["network"]  # the reason says which option connects
+    assert all(not reason.endswith(".") for reason in permissions.values())  # Blender's rule for the reasons
 
 
 def test_operators_open_no_connection_and_write_only_the_named_report(vb, tube, tmp_path, monkeypatch):
