@@ -38,7 +38,7 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
-from ...vblend_addon.errors import OutputPathError
+from ...vblend_addon.errors import OutputPathError, UnsupportedFeatureError
 from ...vblend_addon.gltf_morphs import (
     SPLIT_ATTRIBUTE,
     MorphResult,
@@ -163,6 +163,22 @@ def _normal_splits(mesh: bpy.types.Mesh, blocks: list[bpy.types.ShapeKey], corne
     return splits
 
 
+def _require_finite(obj: bpy.types.Object, block: bpy.types.ShapeKey, positions: np.ndarray) -> None:
+    """UnsupportedFeatureError naming the shape key and the first vertex of ``positions`` (V, 3) float32 that is NaN.
+
+    No morph target holds it: the writer's nan_to_num made it a zero delta, the vertex silently at its rest
+    position on that frame (a script's key, an importer's; Blender clamps an inf to float32's largest).
+    """
+    finite = np.isfinite(positions).all(axis=1)
+    if not finite.all():
+        vertex = int(np.flatnonzero(~finite)[0])
+        raise UnsupportedFeatureError(
+            f"Mesh '{obj.name}': shape key '{block.name}' has a position that is not a finite number (vertex {vertex}, "
+            f"{int(np.count_nonzero(~finite))} vertices in all), which a GLB morph target cannot hold: bake again (or "
+            "fix or delete the key); nothing was written."
+        )
+
+
 def _finished(result: set[str], path: str) -> None:
     if result != {"FINISHED"}:
         raise _NotFinished(result)
@@ -189,6 +205,7 @@ def export_morph_glb(
     mesh_path, weights_path = os.path.join(folder, "mesh.glb"), os.path.join(folder, "weights.glb")
     blocks = exported_blocks(obj)
     base = bridge.read_shape_key_positions(blocks[0].relative_key)
+    _require_finite(obj, blocks[0].relative_key, base)
     corner_vertices = bridge.read_corner_vertices(obj.data).astype(np.int64)
     try:
         with _mesh_copy(obj, scene, base) as copy:
@@ -221,6 +238,7 @@ def export_morph_glb(
             def targets():
                 for block in blocks:
                     positions = bridge.read_shape_key_positions(block)
+                    _require_finite(obj, block, positions)
                     normals = None
                     if with_normals:
                         bridge.write_positions(mesh, positions)
