@@ -158,9 +158,18 @@ def run_variants(verb: verbs.Verb, obj, scene, variants: list[argparse.Namespace
     entries = []
     with _active(obj):
         plans = [verb.planned(obj, scene, variant) for variant in variants]
+    # The files of this mesh's runs that exist before any is applied: only the others are removed on a failure.
+    existed = {path: os.path.lexists(path) for variant in variants for path in _written_by(variant)}
+    written: list[str] = []
     for variant, plan in zip(variants, plans, strict=True):
-        with _active(obj):
-            report = verb.apply(plan)
+        try:
+            with _active(obj):
+                report = verb.apply(plan)
+        except VBlendError as error:
+            if not written:
+                raise
+            raise type(error)(f"{error} {_undo_written(obj, written, existed)}") from error
+        written += _written_by(variant)
         entry = stamped_report(verb.cli, {"object": obj.name, **report})
         entry.update(verb.verdict(report, variant))
         entries.append(entry)
@@ -168,6 +177,30 @@ def run_variants(verb: verbs.Verb, obj, scene, variants: list[argparse.Namespace
         for warning in report.get("warnings", ()):  # engine limits the export breaks (vblend_addon/budgets.py)
             say(f"vblend: warning: '{obj.name}': {warning}", error=True)
     return entries
+
+
+def _written_by(variant: argparse.Namespace) -> list[str]:
+    """The files one run writes: its ``filepath`` (an export's) and the set written beside it (VAT's textures)."""
+    path = getattr(variant, "filepath", None)
+    return [path, *getattr(variant, "companion_paths", ())] if path else []
+
+
+def _undo_written(obj, written: list[str], existed: dict[str, bool]) -> str:
+    """Remove the files a failed run's earlier runs on ``obj`` created (its other --clip-frames parts, {action}
+    files, --output formats): a mesh's files are all written or none. One it replaced (--overwrite) cannot be
+    put back and stays, named. Returns the sentence saying so."""
+    removed, kept = [], []
+    for path in written:
+        if existed.get(path):
+            kept.append(path)
+            continue
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        (kept if os.path.lexists(path) else removed).append(path)
+    said = f"The {len(removed)} file(s) already written for mesh '{obj.name}' were removed: {removed}." if removed else ""
+    if kept:
+        said += f" Written for mesh '{obj.name}' and kept (replaced with --overwrite, or not removable): {kept}."
+    return said.strip()
 
 
 def _run_step(run: Run, verb: verbs.Verb, objects: list, scene) -> dict:

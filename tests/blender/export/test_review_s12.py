@@ -1,0 +1,119 @@
+"""Review S12 of the export formats (GLB fast route, NPZ precision, {action}, --clip-frames, VAT): inputs nobody listed.
+
+- a NaN in a baked key: the GLB writer made it a zero delta (the vertex at rest on that frame), silently;
+- a mesh's later file refused or failing (a full disk, a FLOAT16 NPZ past 65504) left its earlier files
+  (other --output formats, --clip-frames parts, {action} files) on disk, named in no report;
+- Blender's PNG writer reports no error on a full disk and leaves a truncated PNG.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+from cli_lines import run_vblend
+from test_export_action_clips import nla_rig, saved
+
+
+def _tube(vb, scene, name="Tube"):
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(scene, name=name, bone_count=3, rings=6, sides=6, frames=(1, 10))
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=10) == {"FINISHED"}
+    return obj
+
+
+def _set_coordinate(obj, key_name: str, value: float) -> None:
+    """Vertex 0's x in the shape key ``key_name`` set to ``value`` (as a script or an importer might)."""
+    block = obj.data.shape_keys.key_blocks[key_name]
+    co = np.empty(len(obj.data.vertices) * 3, np.float32)
+    block.data.foreach_get("co", co)
+    co[0] = value
+    block.data.foreach_set("co", co)
+
+
+def _export(vb, obj, path, **options) -> dict:
+    registry = vb.operators.verbs.registry
+    verb = registry.VERBS["export_frames"]
+    values = registry.operator_values(verb, filepath=str(path), **options)
+    return verb.run(obj, bpy.context.scene, values)[1]
+
+
+def _left(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+@pytest.mark.parametrize("quantize", ["NONE", "SHORT"])
+def test_glb_refuses_a_nan_baked_key_by_name(vb, empty_scene, tmp_path, quantize):
+    obj = _tube(vb, empty_scene)
+    _set_coordinate(obj, "vblend_0007", float("nan"))
+    errors = vb.vblend_addon.errors
+    with pytest.raises(errors.UnsupportedFeatureError, match=r"'Tube'.*'vblend_0007'.*vertex 0"):
+        _export(vb, obj, tmp_path / "n.glb", format="GLB", quantize_morphs=quantize)
+    assert _left(tmp_path) == []
+
+
+@contextlib.contextmanager
+def _full_disk(size: str):
+    """A tmpfs of ``size`` (root only: skips otherwise), unmounted after."""
+    folder = Path("/tmp") / f"vblend-full-{os.getpid()}"
+    folder.mkdir(exist_ok=True)
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+                                           capture_output=True, check=False).returncode != 0:
+        folder.rmdir()
+        pytest.skip("mounting a small tmpfs (a full disk) needs root")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], check=True)
+        folder.rmdir()
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_a_later_output_refused_removes_the_meshs_earlier_files(vb, tmp_path, jobs):
+    """The GLB is written, then the FLOAT16 NPZ is refused (70000 is past float16's 65504): neither is left."""
+
+    def build(scene):
+        _set_coordinate(_tube(vb, scene), "vblend_0010", 7e4)
+
+    saved(vb, tmp_path / "in" / "a.blend", build)
+    out = tmp_path / "out"
+    out.mkdir()
+    code, lines, stderr = run_vblend(
+        tmp_path, "export", "--output", "out/{stem}.glb", "--output", "out/{stem}.npz", "--npz-precision", "FLOAT16",
+        "--jobs", jobs, "in/a.blend",
+    )
+    assert code == 2, stderr[-2000:]
+    (line,) = lines
+    assert "70000" in line["error"] and f"removed: ['{out / 'a.glb'}']" in line["error"], line["error"]
+    assert _left(out) == []
+
+
+def test_clip_parts_on_a_full_disk_leave_no_part(vb, tmp_path):
+    saved(vb, tmp_path / "a.blend", lambda scene: _tube(vb, scene))
+    with _full_disk("60k") as full:
+        code, lines, stderr = run_vblend(
+            tmp_path, "export", "--clip-frames", "3", "--output", f"{full}/a{{clip}}.glb", "a.blend",
+        )
+        assert code == 2, stderr[-2000:]
+        (line,) = lines
+        assert "No space left on device" in line["error"] and "were removed" in line["error"], line["error"]
+        assert _left(full) == []
+
+
+def test_action_files_on_a_full_disk_leave_no_file(vb, tmp_path):
+    def build(scene):
+        obj, _arm = nla_rig(vb, scene)
+        bpy.context.view_layer.objects.active = obj
+        assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=20) == {"FINISHED"}
+
+    saved(vb, tmp_path / "nla.blend", build)
+    with _full_disk("12k") as full:
+        code, lines, stderr = run_vblend(tmp_path, "export", "--output", f"{full}/{{action}}.npz", "nla.blend")
+        assert code == 2, stderr[-2000:]
+        assert "Walk.npz" in lines[0]["error"] and "were removed" in lines[0]["error"], lines[0]["error"]
+        assert _left(full) == []
