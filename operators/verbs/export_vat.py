@@ -243,8 +243,9 @@ def check_glb(path: str, layout: vat.VatLayout, obj_name: str) -> int:
     return written
 
 
-def _save_texture(rows: np.ndarray, path: str, precision: str) -> None:
-    """Write ``rows`` (H, W, 3) float32, rows from the top, as a Non-Color float image through Blender's image API."""
+def _save_texture(rows: np.ndarray, path: str, precision: str, target: str) -> None:
+    """Write ``rows`` (H, W, 3) float32, rows from the top, as a Non-Color float image through Blender's image API
+    at ``path`` (the temporary file of ``target``, which the errors name)."""
     height, width, _ = rows.shape
     image = bpy.data.images.new(TEMP_PREFIX + "_vat", width, height, alpha=False, float_buffer=True)
     try:
@@ -258,11 +259,35 @@ def _save_texture(rows: np.ndarray, path: str, precision: str) -> None:
         except RuntimeError as error:  # Blender's image writer: a refusal of ours, not a traceback
             reason = str(error).splitlines()[0].removeprefix("Error: ")
             raise OutputPathError(
-                f"Blender {bpy.app.version_string} could not write a {width} x {height} texture ({reason}); "
+                f"Blender {bpy.app.version_string} could not write a {width} x {height} texture ({reason}) for '{target}'; "
                 "no file of the VAT set was written."
             ) from error
+        if precision == "UINT16":
+            _require_whole_png(path, width, height, target)
     finally:
         bpy.data.images.remove(image)
+
+
+# A PNG's last 12 bytes: the IEND chunk (length 0, type, CRC).
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def _require_whole_png(path: str, width: int, height: int, target: str) -> None:
+    """OutputPathError naming ``target`` unless the PNG at ``path`` (its temporary file) ends in its IEND chunk.
+
+    Blender's PNG writer reports no error when a write fails part way: on a full disk or past a file-size
+    limit (``ulimit -f``) it left a truncated texture, and the set passed with it.
+    """
+    with open(path, "rb") as handle:
+        handle.seek(0, os.SEEK_END)
+        size = handle.tell()
+        handle.seek(max(size - len(_PNG_END), 0))
+        whole = handle.read() == _PNG_END
+    if not whole:
+        raise OutputPathError(
+            f"Blender {bpy.app.version_string} wrote '{target}', a {width} x {height} texture, only in part ({size} bytes, no PNG "
+            "end: a full disk or a file-size limit); no file of the VAT set was written."
+        )
 
 
 def _metadata(obj, layout: vat.VatLayout, frames: list[int], fps: float, paths: dict, precision: str, bounds) -> dict:
@@ -348,8 +373,8 @@ def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precis
     def check_rest(temp: str) -> None:
         outcome["gltf_vertices"] = check_glb(temp, layout, obj.name)
 
-    def texture(values: np.ndarray):
-        return lambda temp: _save_texture(vat.texture_rows(values, layout), temp, precision)
+    def texture(values: np.ndarray, target: str):
+        return lambda temp: _save_texture(vat.texture_rows(values, layout), temp, precision, target)
 
     def produce_metadata(temp: str) -> None:
         with open(temp, "w", encoding="utf-8") as handle:
@@ -359,8 +384,8 @@ def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precis
     files.write_set(
         [
             (paths["glb"], produce_glb, ".glb", check_rest),
-            (paths["position"], texture(stored_positions), suffix, None),
-            (paths["normal"], texture(stored_normals), suffix, None),
+            (paths["position"], texture(stored_positions, paths["position"]), suffix, None),
+            (paths["normal"], texture(stored_normals, paths["normal"]), suffix, None),
             (paths["metadata"], produce_metadata, ".json", None),
         ],
         overwrite=overwrite,

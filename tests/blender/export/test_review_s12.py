@@ -117,3 +117,34 @@ def test_action_files_on_a_full_disk_leave_no_file(vb, tmp_path):
         assert code == 2, stderr[-2000:]
         assert "Walk.npz" in lines[0]["error"] and "were removed" in lines[0]["error"], lines[0]["error"]
         assert _left(full) == []
+
+
+@contextlib.contextmanager
+def _file_size_limit(size: int):
+    """This process's file-size limit (``ulimit -f``) at ``size`` bytes: a write past it fails with EFBIG
+    (Python ignores SIGXFSZ); the previous limit put back after."""
+    import resource
+
+    previous = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (size, previous[1]))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, previous)
+
+
+def test_vat_texture_cut_by_a_file_size_limit_is_refused(vb, empty_scene, tmp_path):
+    """300 frames of 36 vertices: the GLB (7 kB) and the metadata fit 16 kB, each 16-bit PNG (about 40 kB) does not.
+
+    Blender's PNG writer said nothing and the set passed with two truncated textures.
+    """
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, name="Tube", bone_count=3, rings=6, sides=6,
+                                                       frames=(1, 300))
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=300) == {"FINISHED"}
+    errors = vb.vblend_addon.errors
+    with _file_size_limit(16384), pytest.raises(errors.OutputPathError, match=r"v\.vat-position\.png.*only in part"):
+        _export(vb, obj, tmp_path / "v.glb", format="VAT")
+    assert _left(tmp_path) == []
+    report = _export(vb, obj, tmp_path / "v.glb", format="VAT")  # without the limit: the whole set
+    assert report["vat"]["files"]["position"]["bytes"] > 16384
