@@ -255,7 +255,13 @@ def _baked_armatures(obj: bpy.types.Object, record: BakeRecord | None) -> list[b
         if deform.armature is not None and deform.armature.type == "ARMATURE" and deform.armature not in candidates:
             candidates.append(deform.armature)
     if record is not None:
-        by_name = {armature.name_full: armature for armature in candidates}
+        # The record names them as the bake's file did: a Key linked from a library was baked there, where
+        # that library's own armatures had no " [library]" suffix (a linked rig's NPZ was refused).
+        library = obj.data.shape_keys.library
+        by_name = {
+            armature.name if library is not None and armature.library == library else armature.name_full: armature
+            for armature in candidates
+        }
         missing = [name for name in record.armatures if name not in by_name]
         if missing:
             raise InvalidRigError(

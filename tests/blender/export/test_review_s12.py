@@ -148,3 +148,28 @@ def test_vat_texture_cut_by_a_file_size_limit_is_refused(vb, empty_scene, tmp_pa
     assert _left(tmp_path) == []
     report = _export(vb, obj, tmp_path / "v.glb", format="VAT")  # without the limit: the whole set
     assert report["vat"]["files"]["position"]["bytes"] > 16384
+
+
+def test_npz_of_a_mesh_linked_from_the_file_that_baked_it(vb, empty_scene, tmp_path):
+    """The bake's record names its armature 'TubeRig' as the library file saw it; linked, it is 'TubeRig [lib.blend]'.
+
+    The NPZ was refused ("armature 'TubeRig' ... no longer deforms it"); it is the library's own NPZ.
+    """
+    _tube(vb, empty_scene)
+    library = tmp_path / "lib.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(library))
+    _export(vb, bpy.data.objects["Tube"], tmp_path / "own.npz", format="NPZ")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    with bpy.data.libraries.load(str(library), link=True) as (source, linked):
+        linked.objects = list(source.objects)
+    for obj in linked.objects:
+        scene.collection.objects.link(obj)
+    obj = bpy.data.objects["Tube", bpy.data.libraries[0].filepath]
+    assert obj.library is not None and obj.data.shape_keys.library is not None
+    _export(vb, obj, tmp_path / "linked.npz", format="NPZ")
+    frames = vb.vblend_addon.frames
+    own, from_link = frames.load_frames(str(tmp_path / "own.npz")), frames.load_frames(str(tmp_path / "linked.npz"))
+    assert from_link.bone_names == own.bone_names
+    for member in ("frames", "positions", "rest_positions", "bone_matrices"):
+        assert np.array_equal(getattr(from_link, member), getattr(own, member)), member
