@@ -462,10 +462,10 @@ def write_morph_glb(
         quantized = quantize == "SHORT" and scale / (2 * _SHORT_MAX) <= max_error
         if quantize == "SHORT" and not quantized:
             result.float_targets.append(names[t])
+        if quantized:  # its own half step: 0 for a target that moves nothing (stored with scale 1, all codes 0)
+            result.max_half_step = max(result.max_half_step, scale / (2 * _SHORT_MAX))
         scale = scale if quantized and scale > 0 else 1.0
         result.scales[t] = scale
-        if quantized:
-            result.max_half_step = max(result.max_half_step, scale / (2 * _SHORT_MAX))
         for p, values in zip(primitives, gathered, strict=True):
             target = {}
             if quantized:

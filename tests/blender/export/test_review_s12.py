@@ -173,3 +173,19 @@ def test_npz_of_a_mesh_linked_from_the_file_that_baked_it(vb, empty_scene, tmp_p
     assert from_link.bone_names == own.bone_names
     for member in ("frames", "positions", "rest_positions", "bone_matrices"):
         assert np.array_equal(getattr(from_link, member), getattr(own, member)), member
+
+
+def test_quantized_target_that_moves_nothing_has_no_half_step(vb, empty_scene, tmp_path):
+    """A baked frame at rest (a zero delta) is stored with scale 1 and codes 0, exactly: on a mesh under 1.5 units its
+    reported half step was 1/65534, over the 1e-5-of-the-diagonal bound the report states."""
+    obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, name="Tube", bone_count=3, rings=6, sides=6,
+                                                       length=0.5, frames=(1, 10))
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.vblend.bake_shape_keys(frame_start=1, frame_end=10) == {"FINISHED"}
+    bridge = vb.operators.bridge
+    basis = bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
+    obj.data.shape_keys.key_blocks["vblend_0001"].data.foreach_set("co", basis.ravel())
+    morphs = _export(vb, obj, tmp_path / "q.glb", format="GLB", quantize_morphs="SHORT")["morphs"]
+    diagonal = vb.vblend_addon.metrics.bounding_diagonal(basis)
+    assert diagonal < 1.0 and "vblend_0001" not in morphs["float_targets"]
+    assert morphs["max_error"] <= morphs["max_half_step"] <= morphs["bound_relative"] * diagonal
