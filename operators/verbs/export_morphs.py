@@ -31,6 +31,7 @@ pass over the keys' corner normals gives the copy a corner attribute
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -42,6 +43,7 @@ from ...vblend_addon.errors import OutputPathError, UnsupportedFeatureError
 from ...vblend_addon.gltf_morphs import (
     SPLIT_ATTRIBUTE,
     MorphResult,
+    WeightsAnimation,
     exporter_normals,
     hash_normals,
     morph_primitives,
@@ -179,6 +181,20 @@ def _require_finite(obj: bpy.types.Object, block: bpy.types.ShapeKey, positions:
         )
 
 
+def _blender_timed(animation: WeightsAnimation, scene: bpy.types.Scene) -> WeightsAnimation:
+    """The weights animation with frame f at f * fps_base / fps seconds, when Blender plays it.
+
+    Blender's exporter (4.2 to 5.2, io_scene_gltf2 sampled/shapekeys) times it at f / (fps * fps_base): at
+    30 fps with base 1.001 (29.97) the file ran 0.2% fast, at 24 with base 2 (12 fps) four times too fast.
+    """
+    base = scene.render.fps_base
+    if base == 1.0:
+        return animation  # the exporter's times exactly
+    timed = [(name, kind, (times.astype(np.float64) * base * base).astype(np.float32), weights)
+             for name, kind, times, weights in animation.animations]
+    return dataclasses.replace(animation, animations=timed)
+
+
 def _finished(result: set[str], path: str) -> None:
     if result != {"FINISHED"}:
         raise _NotFinished(result)
@@ -220,7 +236,7 @@ def export_morph_glb(
             with open(mesh_path, "rb") as handle:
                 glb = read_glb(handle.read(), "Blender's glTF export of the mesh")
             with open(weights_path, "rb") as handle:
-                animation = weights_animation(read_glb(handle.read(), "Blender's glTF export of the weights"))
+                animation = _blender_timed(weights_animation(read_glb(handle.read(), "Blender's glTF export of the weights")), scene)
             names = [block.name for block in blocks]
             if animation.names != names:
                 raise OutputPathError(

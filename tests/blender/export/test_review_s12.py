@@ -189,3 +189,29 @@ def test_quantized_target_that_moves_nothing_has_no_half_step(vb, empty_scene, t
     diagonal = vb.vblend_addon.metrics.bounding_diagonal(basis)
     assert diagonal < 1.0 and "vblend_0001" not in morphs["float_targets"]
     assert morphs["max_error"] <= morphs["max_half_step"] <= morphs["bound_relative"] * diagonal
+
+
+@pytest.mark.parametrize("clip", [None, (4, 10)])
+def test_glb_plays_frames_at_blenders_rate_with_a_frame_rate_base(vb, empty_scene, tmp_path, clip):
+    """24 fps with base 2 plays 12 frames a second in Blender: frame f at f * 2 / 24 s. Blender's exporter timed it at
+    f / (24 * 2) s (four times too fast); the weights are the same as at base 1, each at twice the time."""
+    from gltf_validator import accessor, read_glb
+
+    obj = _tube(vb, empty_scene)
+    registry = vb.operators.verbs.registry
+    verb = registry.VERBS["export_frames"]
+    found = {}
+    for base in (1.0, 2.0):
+        empty_scene.render.fps, empty_scene.render.fps_base = 24, base
+        path = tmp_path / f"base{base:g}.glb"
+        values = registry.operator_values(verb, filepath=str(path), format="GLB")
+        if clip is not None:
+            values.clip, values.clip_number = clip, 1
+        verb.run(obj, empty_scene, values)
+        document, binary = read_glb(path)
+        (sampler,) = document["animations"][0]["samplers"]
+        found[base] = (np.asarray(accessor(document, binary, sampler["input"])).ravel(),
+                       np.asarray(accessor(document, binary, sampler["output"])))
+    assert found[2.0][1].tobytes() == found[1.0][1].tobytes()
+    assert found[1.0][0][-1] > 0
+    np.testing.assert_allclose(found[2.0][0], found[1.0][0] * 2, rtol=1e-6)
