@@ -278,11 +278,14 @@ def _require_whole_png(path: str, width: int, height: int, target: str) -> None:
     Blender's PNG writer reports no error when a write fails part way: on a full disk or past a file-size
     limit (``ulimit -f``) it left a truncated texture, and the set passed with it.
     """
-    with open(path, "rb") as handle:
-        handle.seek(0, os.SEEK_END)
-        size = handle.tell()
-        handle.seek(max(size - len(_PNG_END), 0))
-        whole = handle.read() == _PNG_END
+    try:
+        with open(path, "rb") as handle:
+            handle.seek(0, os.SEEK_END)
+            size = handle.tell()
+            handle.seek(max(size - len(_PNG_END), 0))
+            whole = handle.read() == _PNG_END
+    except FileNotFoundError:
+        return  # no file at all: the set's writer says nothing was written for it
     if not whole:
         raise OutputPathError(
             f"Blender {bpy.app.version_string} wrote '{target}', a {width} x {height} texture, only in part ({size} bytes, no PNG "
