@@ -168,7 +168,9 @@ def run_variants(verb: verbs.Verb, obj, scene, variants: list[argparse.Namespace
         except VBlendError as error:
             if not written:
                 raise
-            raise type(error)(f"{error} {_undo_written(obj, written, existed)}") from error
+            # The error's own class from vblend_addon/errors.py (a subclass may take other arguments).
+            kind = next(k for k in type(error).__mro__ if k.__module__ == VBlendError.__module__)
+            raise kind(f"{error} {_undo_written(obj, written, existed)}") from error
         written += _written_by(variant)
         entry = stamped_report(verb.cli, {"object": obj.name, **report})
         entry.update(verb.verdict(report, variant))
