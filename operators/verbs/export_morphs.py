@@ -31,6 +31,7 @@ pass over the keys' corner normals gives the copy a corner attribute
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -38,10 +39,11 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
-from ...vblend_addon.errors import OutputPathError
+from ...vblend_addon.errors import OutputPathError, UnsupportedFeatureError
 from ...vblend_addon.gltf_morphs import (
     SPLIT_ATTRIBUTE,
     MorphResult,
+    WeightsAnimation,
     exporter_normals,
     hash_normals,
     morph_primitives,
@@ -163,6 +165,36 @@ def _normal_splits(mesh: bpy.types.Mesh, blocks: list[bpy.types.ShapeKey], corne
     return splits
 
 
+def _require_finite(obj: bpy.types.Object, block: bpy.types.ShapeKey, positions: np.ndarray) -> None:
+    """UnsupportedFeatureError naming the shape key and the first vertex of ``positions`` (V, 3) float32 that is NaN.
+
+    No morph target holds it: the writer's nan_to_num made it a zero delta, the vertex silently at its rest
+    position on that frame (a script's key, an importer's; Blender clamps an inf to float32's largest).
+    """
+    finite = np.isfinite(positions).all(axis=1)
+    if not finite.all():
+        vertex = int(np.flatnonzero(~finite)[0])
+        raise UnsupportedFeatureError(
+            f"Mesh '{obj.name}': shape key '{block.name}' has a position that is not a finite number (vertex {vertex}, "
+            f"{int(np.count_nonzero(~finite))} vertices in all), which a GLB morph target cannot hold: bake again (or "
+            "fix or delete the key); nothing was written."
+        )
+
+
+def _blender_timed(animation: WeightsAnimation, scene: bpy.types.Scene) -> WeightsAnimation:
+    """The weights animation with frame f at f * fps_base / fps seconds, when Blender plays it.
+
+    Blender's exporter (4.2 to 5.2, io_scene_gltf2 sampled/shapekeys) times it at f / (fps * fps_base): at
+    30 fps with base 1.001 (29.97) the file ran 0.2% fast, at 24 with base 2 (12 fps) four times too fast.
+    """
+    base = scene.render.fps_base
+    if base == 1.0:
+        return animation  # the exporter's times exactly
+    timed = [(name, kind, (times.astype(np.float64) * base * base).astype(np.float32), weights)
+             for name, kind, times, weights in animation.animations]
+    return dataclasses.replace(animation, animations=timed)
+
+
 def _finished(result: set[str], path: str) -> None:
     if result != {"FINISHED"}:
         raise _NotFinished(result)
@@ -189,6 +221,7 @@ def export_morph_glb(
     mesh_path, weights_path = os.path.join(folder, "mesh.glb"), os.path.join(folder, "weights.glb")
     blocks = exported_blocks(obj)
     base = bridge.read_shape_key_positions(blocks[0].relative_key)
+    _require_finite(obj, blocks[0].relative_key, base)
     corner_vertices = bridge.read_corner_vertices(obj.data).astype(np.int64)
     try:
         with _mesh_copy(obj, scene, base) as copy:
@@ -203,7 +236,7 @@ def export_morph_glb(
             with open(mesh_path, "rb") as handle:
                 glb = read_glb(handle.read(), "Blender's glTF export of the mesh")
             with open(weights_path, "rb") as handle:
-                animation = weights_animation(read_glb(handle.read(), "Blender's glTF export of the weights"))
+                animation = _blender_timed(weights_animation(read_glb(handle.read(), "Blender's glTF export of the weights")), scene)
             names = [block.name for block in blocks]
             if animation.names != names:
                 raise OutputPathError(
@@ -221,6 +254,7 @@ def export_morph_glb(
             def targets():
                 for block in blocks:
                     positions = bridge.read_shape_key_positions(block)
+                    _require_finite(obj, block, positions)
                     normals = None
                     if with_normals:
                         bridge.write_positions(mesh, positions)
