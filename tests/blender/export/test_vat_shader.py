@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from gltf_validator import accessor, read_glb
 from scene_tools import import_rig
-from test_export_vat import bake, bake_action, blender_frames, export_vat, read_png16, read_texels, tube
+from test_export_vat import RIGS, bake, bake_action, blender_frames, export_vat, read_png16, read_texels, tube
 
 REQUIRE_TOOLS = os.environ.get("VBLEND_REQUIRE_TOOLS") == "1"  # CI (.ci/run): tools/dev installs them, never a skip
 DOCS = Path(__file__).resolve().parents[3] / "docs" / "vat.md"
@@ -258,13 +258,15 @@ def test_gpu_decodes_a_wrapped_layout(vb, empty_scene, tmp_path, gl):
     print(shown(gl, "tube wrapped", report, worst))
 
 
-def test_gpu_decodes_a_real_rig(vb, rigs_dir, tmp_path, gl):
-    """A real rig (RiggedFigure: a skinned figure from the Khronos samples, split at seams by the exporter)."""
-    meshes = import_rig(rigs_dir / "khronos_riggedfigure/RiggedFigure.glb")
+@pytest.mark.parametrize("rig", RIGS)
+def test_gpu_decodes_every_real_rig(vb, rigs_dir, tmp_path, gl, rig):
+    """Every rig in ../shared/rigs, split at seams and hard edges by Blender's exporter; wrapped where it fits."""
+    meshes = import_rig(rigs_dir / rig)
     assert meshes
     for i, obj in enumerate(meshes):
         bake_action(obj)
-        path = tmp_path / f"figure{i}.glb"
-        report = export_vat(vb, obj, path, vat_max_size=256)  # wraps as well
+        path = tmp_path / f"mesh{i}.glb"
+        # 512 wide at most: the larger meshes (RobotExpressive's hands, Male_Casual) wrap onto two rows a frame.
+        report = export_vat(vb, obj, path, vat_max_size=512)
         worst = compare_with_blender(gl, obj, path, report)
-        print(shown(gl, f"RiggedFigure '{obj.name}'", report, worst))
+        print(shown(gl, f"{rig} '{obj.name}'", report, worst))
