@@ -57,6 +57,24 @@ def vertex_shader() -> str:
     return docs_shader() + MAIN
 
 
+def webgl2_integer_shader() -> str:
+    """The docs' plain-WebGL-2 route (no EXT_texture_norm16): the PNGs as RGB16UI, read through a usampler2D,
+    with the line the docs give in their prose for the position and "the same for the normals' .rg"."""
+    prose = " ".join(DOCS.read_text().split())  # the docs wrap the line across two
+    line = re.search(r"`(vec3 t = vec3\(texelFetch\(vatPosition, texel, 0\)\.rgb\) / 65535\.0)`", prose)
+    assert line, "docs/vat.md no longer gives the RGB16UI line"
+    source = docs_shader()
+    for old, new in (
+        ("uniform highp sampler2D vatPosition;", "uniform highp usampler2D vatPosition;"),
+        ("uniform highp sampler2D vatNormal;", "uniform highp usampler2D vatNormal;"),
+        ("vec3 t = texelFetch(vatPosition, texel, 0).rgb;", line.group(1) + ";"),
+        ("vatOctahedral(texelFetch(vatNormal, texel, 0).rg)", "vatOctahedral(vec2(texelFetch(vatNormal, texel, 0).rg) / 65535.0)"),
+    ):
+        assert source.count(old) == 1, old
+        source = source.replace(old, new)
+    return source + MAIN
+
+
 def glslang() -> str:
     found = shutil.which("glslangValidator")
     if found is None:
@@ -84,6 +102,11 @@ def test_docs_shader_is_glsl_es_300():
 
 def test_docs_shader_compiles_as_an_es_vertex_shader(tmp_path):
     done = compile_es_vertex_shader(tmp_path, vertex_shader())
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_webgl2_integer_route_compiles(tmp_path):
+    done = compile_es_vertex_shader(tmp_path, webgl2_integer_shader())
     assert done.returncode == 0, done.stdout + done.stderr
 
 
@@ -136,12 +159,12 @@ class HeadlessGL:
         self.moderngl, self.ctx = moderngl, ctx
         self.renderer = f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"
 
-    def texture(self, path: Path):
+    def texture(self, path: Path, integer: bool = False):
         """The texture as the docs say to load it: the PNG's rows top first, RGB16 UNORM (pypng's exact values);
         the EXR as RGB16F. NEAREST, no mipmaps."""
         if path.suffix == ".png":
             texels = read_png16(path)  # (H, W, 3) uint16
-            dtype = "nu2"  # normalized unsigned 16-bit: GL_RGB16
+            dtype = "u2" if integer else "nu2"  # GL_RGB16UI, or normalized unsigned 16-bit: GL_RGB16
         else:
             texels = read_texels(path).astype(np.float16)  # exact: the EXR's halves
             dtype = "f2"  # GL_RGB16F
@@ -150,8 +173,8 @@ class HeadlessGL:
         texture.filter = (self.moderngl.NEAREST, self.moderngl.NEAREST)
         return texture
 
-    def decode(self, glb_path: Path) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
-        """Run the docs' shader on every glTF vertex at every frame of the set.
+    def decode(self, glb_path: Path, integer: bool = False) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+        """Run the docs' shader on every glTF vertex at every frame of the set (``integer``: the RGB16UI route).
 
         Returns the glTF vertices' Blender vertices (N,) int, their TEXCOORD_1 (N, 2) float32, and per frame
         the decoded mesh-local positions and normals, (N, 3) float32 each, as the GPU computed them.
@@ -162,9 +185,10 @@ class HeadlessGL:
         uv = np.concatenate([accessor(document, binary, a["TEXCOORD_1"]) for a in primitives]).astype(np.float32)
         vertices = np.concatenate([accessor(document, binary, a["_VBLEND_VERTEX"])[:, 0] for a in primitives]).astype(int)
         ctx = self.ctx
-        program = ctx.program(vertex_shader=vertex_shader(), varyings=["decodedPosition", "decodedNormal"])
-        position = self.texture(glb_path.parent / meta["position"]["file"])
-        normal = self.texture(glb_path.parent / meta["normal"]["file"])
+        source = webgl2_integer_shader() if integer else vertex_shader()
+        program = ctx.program(vertex_shader=source, varyings=["decodedPosition", "decodedNormal"])
+        position = self.texture(glb_path.parent / meta["position"]["file"], integer)
+        normal = self.texture(glb_path.parent / meta["normal"]["file"], integer)
         assert position.size == (meta["width"], meta["height"])
         position.use(0)
         normal.use(1)
@@ -190,10 +214,10 @@ class HeadlessGL:
         return vertices, uv, frames
 
 
-def compare_with_blender(gl, obj, glb_path, report) -> dict:
+def compare_with_blender(gl, obj, glb_path, report, integer=False) -> dict:
     """The GPU's decoded set against Blender at every baked frame; the worst errors."""
     meta = json.loads(glb_path.with_suffix(".vat.json").read_text())
-    vertices, _uv, decoded = gl.decode(glb_path)
+    vertices, _uv, decoded = gl.decode(glb_path, integer)
     assert set(vertices) == set(range(len(obj.data.vertices)))
     lo, hi = np.array(meta["position"]["bounds_min"]), np.array(meta["position"]["bounds_max"])
     diagonal = float(np.linalg.norm(hi - lo))
@@ -256,6 +280,17 @@ def test_gpu_decodes_a_wrapped_layout(vb, empty_scene, tmp_path, gl):
     assert info["rows_per_frame"] == 5 and info["width"] * 4 < count < info["width"] * 5 and info["height"] == 50
     worst = compare_with_blender(gl, obj, path, report)
     print(shown(gl, "tube wrapped", report, worst))
+
+
+def test_gpu_decodes_the_webgl2_integer_route(vb, empty_scene, tmp_path, gl):
+    """The docs' route for WebGL 2 without EXT_texture_norm16: RGB16UI textures, a usampler2D, t = texel / 65535."""
+    obj = tube(vb, empty_scene)
+    bake(obj, frame_start=1, frame_end=10)
+    path = tmp_path / "uint.glb"
+    report = export_vat(vb, obj, path, vat_max_size=100)  # 3 rows a frame
+    assert report["vat"]["rows_per_frame"] == 3
+    worst = compare_with_blender(gl, obj, path, report, integer=True)
+    print(shown(gl, "tube RGB16UI", report, worst))
 
 
 @pytest.mark.parametrize("rig", RIGS)
