@@ -1,0 +1,129 @@
+"""Issue 30: "The files will be played by a client nobody here wrote": three.js plays vblend's morph GLBs.
+
+three.js (npm ``three``, pinned in tools/package.json) loads each GLB with its GLTFLoader, plays the
+weights clip with its AnimationMixer and evaluates every vertex on the CPU (``Mesh.getVertexPosition``:
+morph influences, relative targets, KHR_mesh_quantization's normalized SHORT deltas):
+tests/blender/three_player.mjs. At the time of each baked frame, (frame - first) / fps, every vertex
+three.js shows is the frame's baked shape key (Y-up) at that vertex: within 1e-5 of the diagonal for
+FLOAT targets, within the report's decode error plus float rounding for ``--quantize-morphs SHORT``.
+On the demo tube (a user shape key beside the baked ones) and the shared rigs (../shared/rigs), and on
+``--clip-frames`` files, each playing its own first frame at time 0.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+from cli_lines import run_vblend
+from gltf_validator import read_glb
+from test_export_fast_glb import _RIGS, _saved_tube, demo_tube, export, rig_meshes, triangle_corners, y_up
+from three_player import play
+
+_FLOAT_TOLERANCE = 1e-5  # of the bounding diagonal: float32 rounding and the animation's sampling
+
+
+def fps() -> float:
+    render = bpy.context.scene.render
+    return render.fps / render.fps_base
+
+
+def frame_times(frames: list[int], first: int, rate: float, *, as_file: bool) -> np.ndarray:
+    """(F,) float64 seconds at which each frame plays: (frame - first) / rate, ``first`` the frame at time 0.
+
+    as_file: each time rounded to float32 as the file's keyframe times are (see `test_exact_frame_times`).
+    """
+    times = (np.array(frames, np.float64) - first) / rate
+    return times.astype(np.float32).astype(np.float64) if as_file else times
+
+
+def blender_shape(vb, obj, frame: int) -> np.ndarray:
+    """(V, 3) float64, Z-up: what Blender plays at a baked frame: its key, plus each exported user key at its value
+    (relative keys add; the bake warns that a non-zero user key is in the baked frames too)."""
+    read = vb.operators.bridge.read_shape_key_positions
+    keys = dict(vb.operators.scene.baked.baked_keys(obj))
+    shape = read(keys[frame]).astype(np.float64)
+    baked = {block.name for block in keys.values()}
+    for block in vb.operators.verbs.export_morphs.exported_blocks(obj):
+        if block.name not in baked and block.value:
+            shape += block.value * (read(block) - read(block.relative_key))
+    return shape
+
+
+def worst_error(vb, obj, path: Path, frames: list[int], first: int, *, as_file: bool = True) -> tuple[float, float]:
+    """(worst distance of three.js's vertex from Blender's shape over ``frames``, the mesh's bounding diagonal)."""
+    played = play(path, frame_times(frames, first, fps(), as_file=as_file))
+    document, binary = read_glb(path)
+    corners = triangle_corners(obj, document, binary)
+    assert played.morph_targets == len(document["meshes"][0]["primitives"][0]["targets"])
+    assert len(played.primitives) == len(corners)
+    worst = 0.0
+    for row, frame in enumerate(frames):
+        shape = blender_shape(vb, obj, frame)
+        for primitive, (at, vertices) in zip(played.primitives, corners, strict=True):
+            worst = max(worst, float(np.abs(primitive.positions[row][at] - y_up(shape[vertices])).max()))
+    base = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
+    return worst, vb.vblend_addon.metrics.bounding_diagonal(base)
+
+
+def some_frames(vb, obj) -> tuple[list[int], int]:
+    """(the first, a middle and the last baked frame, the frame at time 0: 0, Blender's exporter keeps frame / fps)."""
+    baked = [frame for frame, _block in vb.operators.scene.baked.baked_keys(obj)]
+    return sorted({baked[0], baked[len(baked) // 2], baked[-1]}), 0
+
+
+def meshes_for(vb, scene, request, which):
+    if which == "demo":
+        return demo_tube(vb, scene)
+    return rig_meshes(vb, request.getfixturevalue("rigs_dir"), which)
+
+
+@pytest.mark.parametrize("which", ["demo", *_RIGS])
+def test_three_js_plays_the_float_glb_as_the_baked_keys(vb, empty_scene, tmp_path, request, which):
+    for n, obj in enumerate(meshes_for(vb, empty_scene, request, which)):
+        path = tmp_path / f"float{n}.glb"
+        export(vb, obj, path)
+        frames, first = some_frames(vb, obj)
+        worst, diagonal = worst_error(vb, obj, path, frames, first)
+        assert worst <= _FLOAT_TOLERANCE * diagonal, (obj.name, worst, diagonal)
+
+
+@pytest.mark.parametrize("which", ["demo", *_RIGS])
+def test_three_js_plays_the_quantized_glb_within_its_decode_error(vb, empty_scene, tmp_path, request, which):
+    for n, obj in enumerate(meshes_for(vb, empty_scene, request, which)):
+        path = tmp_path / f"short{n}.glb"
+        morphs = export(vb, obj, path, quantize_morphs="SHORT")["morphs"]
+        document, _binary = read_glb(path)
+        assert "KHR_mesh_quantization" in document.get("extensionsRequired", []) or morphs["float_targets"]
+        frames, first = some_frames(vb, obj)
+        worst, diagonal = worst_error(vb, obj, path, frames, first)
+        # The decode error the report states, plus float32 rounding of the base and the scaled weight.
+        rounding = 4 * float(np.spacing(np.float32(diagonal)))
+        assert worst <= morphs.get("max_error", 0.0) + rounding, (obj.name, worst, morphs)
+
+
+@pytest.mark.parametrize("quantize", ["NONE", "SHORT"])
+def test_three_js_plays_each_clip_file_from_its_own_first_frame(vb, tmp_path, quantize):
+    """``--clip-frames 4`` on 10 baked frames: three files; three.js plays each one's own frames from time 0."""
+    _saved_tube(vb, tmp_path / "in" / "a.blend", "A")
+    (tmp_path / "out").mkdir()
+    code, lines, stderr = run_vblend(
+        tmp_path, "bake,export", "--frames", "1:10", "--clip-frames", "4", "--quantize-morphs", quantize,
+        "--output", "out/{stem}_{clip}.glb", "--save-as", "out/baked.blend", "in/a.blend",
+    )
+    assert code == 0, stderr[-3000:]
+    (line,) = lines
+    clips = line["steps"][1]["objects"]
+    assert [entry["clip"]["frames"] for entry in clips] == [[1, 2, 3, 4], [5, 6, 7, 8], [9, 10]]
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "out" / "baked.blend"))
+    obj = bpy.data.objects["A"]
+    for entry in clips:
+        frames = entry["clip"]["frames"]
+        assert entry["clip"]["first_frame"] == frames[0]
+        played = play(entry["output"], [0.0])
+        assert played.duration == pytest.approx((frames[-1] - frames[0]) / fps(), abs=1e-6)
+        worst, diagonal = worst_error(vb, obj, Path(entry["output"]), frames, frames[0])
+        bound = _FLOAT_TOLERANCE * diagonal if quantize == "NONE" else entry["morphs"]["max_error"] + 4 * float(np.spacing(np.float32(diagonal)))
+        assert worst <= bound, (entry["output"], worst, bound)
