@@ -58,6 +58,7 @@ __all__ = [
     "SPLIT_ATTRIBUTE",
     "exporter_normals",
     "hash_normals",
+    "key_times_below_frames",
     "normal_split_ids",
     "morph_primitives",
     "to_y_up",
@@ -373,8 +374,27 @@ class WeightsAnimation:
     defaults: list[float] | None
 
 
-def weights_animation(glb: Glb) -> WeightsAnimation:
-    """The weights animations and target names of the stand-in's GLB (one mesh node with morph targets)."""
+def key_times_below_frames(times: np.ndarray, fps: float) -> np.ndarray:
+    """(K,) float32: each key time at a whole frame, frame / fps, as the largest float32 strictly below it (0 stays 0).
+
+    times : (K,) float32 seconds, Blender's exporter's frame / fps rounded to the nearest float32: above the
+    frame's time for about half the frames (1/24, 2/24, 4/24 ...), where a player seeking to frame / fps (three.js's
+    ``mixer.setTime``, a fixed-step loop) found the STEP key not yet started and showed the frame before. A time
+    that is no whole frame of ``fps`` is kept.
+    """
+    times = np.asarray(times, np.float32)
+    exact = np.round(times.astype(np.float64) * fps) / fps
+    whole = (np.abs(times - exact) <= np.spacing(times)) & (exact > 0)  # rounded to nearest: within half a step
+    nearest = exact.astype(np.float32)
+    below = np.where(nearest < exact, nearest, np.nextafter(nearest, np.float32(-np.inf)))
+    return np.where(whole, below, times).astype(np.float32)
+
+
+def weights_animation(glb: Glb, fps: float | None = None) -> WeightsAnimation:
+    """The weights animations and target names of the stand-in's GLB (one mesh node with morph targets).
+
+    fps: the scene's frame rate: the key times become `key_times_below_frames` (None: kept as the file has them).
+    """
     doc = glb.document
     nodes = [i for i, n in enumerate(doc.get("nodes", [])) if "mesh" in n]
     if len(nodes) != 1:
@@ -388,6 +408,8 @@ def weights_animation(glb: Glb) -> WeightsAnimation:
                 continue
             sampler = animation["samplers"][channel["sampler"]]
             times = read_accessor(glb, sampler["input"])[:, 0].astype(np.float32)
+            if fps is not None:
+                times = key_times_below_frames(times, fps)
             weights = accessor_floats(glb, sampler["output"]).astype(np.float32).reshape(-1, max(len(names), 1))
             found.append((animation.get("name"), sampler.get("interpolation", "LINEAR"), times, weights))
     return WeightsAnimation(found, names, mesh.get("weights"))

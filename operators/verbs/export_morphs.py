@@ -203,7 +203,10 @@ def export_morph_glb(
             with open(mesh_path, "rb") as handle:
                 glb = read_glb(handle.read(), "Blender's glTF export of the mesh")
             with open(weights_path, "rb") as handle:
-                animation = weights_animation(read_glb(handle.read(), "Blender's glTF export of the weights"))
+                # glTF time = frame / fps, each key just below it (not the nearest float32) so a player at a
+                # frame's own time shows that frame (tests/blender/export/test_three_playback.py).
+                fps = scene.render.fps / scene.render.fps_base
+                animation = weights_animation(read_glb(handle.read(), "Blender's glTF export of the weights"), fps)
             names = [block.name for block in blocks]
             if animation.names != names:
                 raise OutputPathError(

@@ -155,8 +155,11 @@ def check_against_old_route(document, binary, old_document, old_binary) -> None:
         assert animation.get("name") == old_animation.get("name")
         (sampler,), (old_sampler,) = animation["samplers"], old_animation["samplers"]
         assert sampler["interpolation"] == old_sampler["interpolation"]
-        for part in ("input", "output"):
-            np.testing.assert_array_equal(decoded(document, binary, sampler[part]), old_values(old_document, old_binary, old_sampler[part]))
+        np.testing.assert_array_equal(decoded(document, binary, sampler["output"]), old_values(old_document, old_binary, old_sampler["output"]))
+        # The times: Blender's frame / fps as the float32 just below it, not the nearest (key_times_below_frames).
+        times, old_times = decoded(document, binary, sampler["input"]), old_values(old_document, old_binary, old_sampler["input"])
+        one_below = np.nextafter(old_times.astype(np.float32), np.float32(-np.inf))
+        assert np.all((times == old_times) | (times == one_below))
 
 
 def old_values(document, binary, index) -> np.ndarray:

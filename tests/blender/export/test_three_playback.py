@@ -18,7 +18,7 @@ import bpy
 import numpy as np
 import pytest
 from cli_lines import run_vblend
-from gltf_validator import read_glb
+from gltf_validator import accessor, read_glb
 from test_export_fast_glb import _RIGS, _saved_tube, demo_tube, export, rig_meshes, triangle_corners, y_up
 from three_player import play
 
@@ -30,13 +30,9 @@ def fps() -> float:
     return render.fps / render.fps_base
 
 
-def frame_times(frames: list[int], first: int, rate: float, *, as_file: bool) -> np.ndarray:
-    """(F,) float64 seconds at which each frame plays: (frame - first) / rate, ``first`` the frame at time 0.
-
-    as_file: each time rounded to float32 as the file's keyframe times are (see `test_exact_frame_times`).
-    """
-    times = (np.array(frames, np.float64) - first) / rate
-    return times.astype(np.float32).astype(np.float64) if as_file else times
+def frame_times(frames: list[int], first: int, rate: float) -> np.ndarray:
+    """(F,) float64 seconds at which each frame plays, exactly: (frame - first) / rate, ``first`` the frame at 0."""
+    return (np.array(frames, np.float64) - first) / rate
 
 
 def blender_shape(vb, obj, frame: int) -> np.ndarray:
@@ -52,9 +48,9 @@ def blender_shape(vb, obj, frame: int) -> np.ndarray:
     return shape
 
 
-def worst_error(vb, obj, path: Path, frames: list[int], first: int, *, as_file: bool = True) -> tuple[float, float]:
+def worst_error(vb, obj, path: Path, frames: list[int], first: int) -> tuple[float, float]:
     """(worst distance of three.js's vertex from Blender's shape over ``frames``, the mesh's bounding diagonal)."""
-    played = play(path, frame_times(frames, first, fps(), as_file=as_file))
+    played = play(path, frame_times(frames, first, fps()))
     document, binary = read_glb(path)
     corners = triangle_corners(obj, document, binary)
     assert played.morph_targets == len(document["meshes"][0]["primitives"][0]["targets"])
@@ -127,3 +123,22 @@ def test_three_js_plays_each_clip_file_from_its_own_first_frame(vb, tmp_path, qu
         worst, diagonal = worst_error(vb, obj, Path(entry["output"]), frames, frames[0])
         bound = _FLOAT_TOLERANCE * diagonal if quantize == "NONE" else entry["morphs"]["max_error"] + 4 * float(np.spacing(np.float32(diagonal)))
         assert worst <= bound, (entry["output"], worst, bound)
+
+
+def test_each_frame_plays_at_its_own_time_not_a_hair_after(vb, empty_scene, tmp_path):
+    """three.js seeking to a frame's own time, frame / fps in double (``mixer.setTime``, a fixed-step loop), shows
+    that frame. Blender's exporter rounds frame / fps to the nearest float32, above it for 1/24, 2/24, 4/24 ...:
+    a STEP key there starts a hair after the frame's time, and three.js showed the frame before (0.13 to 0.6
+    off on this tube). vblend writes each key time as the float32 just below its frame's time."""
+    (obj,) = demo_tube(vb, empty_scene)
+    baked = [frame for frame, _block in vb.operators.scene.baked.baked_keys(obj)]
+    path = tmp_path / "exact.glb"
+    export(vb, obj, path)
+    worst, diagonal = worst_error(vb, obj, path, baked, 0)
+    assert worst <= _FLOAT_TOLERANCE * diagonal, (worst, diagonal)
+    document, binary = read_glb(path)
+    sampler = document["animations"][0]["samplers"][0]
+    times = accessor(document, binary, sampler["input"])[:, 0]
+    exact = np.round(times.astype(np.float64) * fps()) / fps()
+    assert times[0] == 0
+    assert np.all(times[1:] < exact[1:]) and np.all(np.nextafter(times[1:], np.float32(np.inf)) >= exact[1:])
