@@ -142,3 +142,35 @@ def test_each_frame_plays_at_its_own_time_not_a_hair_after(vb, empty_scene, tmp_
     exact = np.round(times.astype(np.float64) * fps()) / fps()
     assert times[0] == 0
     assert np.all(times[1:] < exact[1:]) and np.all(np.nextafter(times[1:], np.float32(np.inf)) >= exact[1:])
+
+
+def perturbed(path: Path, out: Path, target: int, vertex: int, by: float) -> None:
+    """A copy of the GLB with one vertex of one morph target (POSITION, first primitive) moved: +``by`` in x,
+    in the accessor's own units (a FLOAT's value, a normalized SHORT's integer steps)."""
+    document, _binary = read_glb(path)
+    data = bytearray(path.read_bytes())
+    json_length = int.from_bytes(data[12:16], "little")
+    binary_start = 12 + 8 + json_length + 8
+    acc = document["accessors"][document["meshes"][0]["primitives"][0]["targets"][target]["POSITION"]]
+    view = document["bufferViews"][acc["bufferView"]]
+    dtype = np.dtype(np.float32 if acc["componentType"] == 5126 else np.int16)
+    stride = view.get("byteStride", 3 * dtype.itemsize)
+    at = binary_start + view.get("byteOffset", 0) + acc.get("byteOffset", 0) + vertex * stride
+    value = np.frombuffer(bytes(data[at : at + dtype.itemsize]), dtype)[0]
+    data[at : at + dtype.itemsize] = np.array([value + by], dtype).tobytes()
+    out.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(("quantize", "by"), [("NONE", 1e-3), ("SHORT", 40)])
+def test_a_target_moved_a_little_is_seen(vb, empty_scene, tmp_path, quantize, by):
+    """The check can fail: one vertex of the middle frame's target moved 1e-3 (FLOAT) or 40 steps (SHORT)."""
+    (obj,) = demo_tube(vb, empty_scene)
+    path = tmp_path / "good.glb"
+    morphs = export(vb, obj, path, quantize_morphs=quantize)["morphs"]
+    frames, first = some_frames(vb, obj)
+    names = read_glb(path)[0]["meshes"][0]["extras"]["targetNames"]
+    perturbed(path, tmp_path / "bad.glb", names.index(f"vblend_{frames[1]:04d}"), vertex=5, by=by)
+    good, diagonal = worst_error(vb, obj, path, frames, first)
+    bad, _diagonal = worst_error(vb, obj, tmp_path / "bad.glb", frames, first)
+    bound = _FLOAT_TOLERANCE * diagonal if quantize == "NONE" else morphs["max_error"] + 4 * float(np.spacing(np.float32(diagonal)))
+    assert good <= bound < bad, (good, bound, bad)
