@@ -48,20 +48,31 @@ def blender_shape(vb, obj, frame: int) -> np.ndarray:
     return shape
 
 
-def worst_error(vb, obj, path: Path, frames: list[int], first: int) -> tuple[float, float]:
-    """(worst distance of three.js's vertex from Blender's shape over ``frames``, the mesh's bounding diagonal)."""
-    played = play(path, frame_times(frames, first, fps()))
+def worst_error(vb, obj, path: Path, frames: list[int], first: int) -> tuple[float, float, float]:
+    """(worst distance of three.js's vertex from Blender's shape over ``frames``, the mesh's bounding diagonal, the
+    float slack: a few float32 steps of the largest coordinate, plus, for LINEAR weights (Blender 4.2), the next
+    frame's share at a key a float32 time step before the frame's time: that fraction of a frame's move)."""
+    times = frame_times(frames, first, fps())
+    played = play(path, times)
     document, binary = read_glb(path)
     corners = triangle_corners(obj, document, binary)
     assert played.morph_targets == len(document["meshes"][0]["primitives"][0]["targets"])
     assert len(played.primitives) == len(corners)
-    worst = 0.0
+    worst = extent = 0.0
     for row, frame in enumerate(frames):
         shape = blender_shape(vb, obj, frame)
+        extent = max(extent, float(np.abs(shape).max()))
         for primitive, (at, vertices) in zip(played.primitives, corners, strict=True):
             worst = max(worst, float(np.abs(primitive.positions[row][at] - y_up(shape[vertices])).max()))
     base = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
-    return worst, vb.vblend_addon.metrics.bounding_diagonal(base)
+    share = fps() * float(np.spacing(np.float32(max(times.max(), 1.0))))
+    slack = 4 * float(np.spacing(np.float32(extent))) + 2 * extent * share
+    return worst, vb.vblend_addon.metrics.bounding_diagonal(base), slack
+
+
+def allowed(quantize: str, morphs: dict, diagonal: float, slack: float) -> float:
+    """FLOAT targets: 1e-5 of the diagonal; SHORT: the report's worst decode error plus the float slack."""
+    return _FLOAT_TOLERANCE * diagonal if quantize == "NONE" else morphs.get("max_error", 0.0) + slack
 
 
 def some_frames(vb, obj) -> tuple[list[int], int]:
@@ -82,8 +93,8 @@ def test_three_js_plays_the_float_glb_as_the_baked_keys(vb, empty_scene, tmp_pat
         path = tmp_path / f"float{n}.glb"
         export(vb, obj, path)
         frames, first = some_frames(vb, obj)
-        worst, diagonal = worst_error(vb, obj, path, frames, first)
-        assert worst <= _FLOAT_TOLERANCE * diagonal, (obj.name, worst, diagonal)
+        worst, diagonal, slack = worst_error(vb, obj, path, frames, first)
+        assert worst <= allowed("NONE", {}, diagonal, slack), (obj.name, worst, diagonal)
 
 
 @pytest.mark.parametrize("which", ["demo", *_RIGS])
@@ -94,10 +105,8 @@ def test_three_js_plays_the_quantized_glb_within_its_decode_error(vb, empty_scen
         document, _binary = read_glb(path)
         assert "KHR_mesh_quantization" in document.get("extensionsRequired", []) or morphs["float_targets"]
         frames, first = some_frames(vb, obj)
-        worst, diagonal = worst_error(vb, obj, path, frames, first)
-        # The decode error the report states, plus float32 rounding of the base and the scaled weight.
-        rounding = 4 * float(np.spacing(np.float32(diagonal)))
-        assert worst <= morphs.get("max_error", 0.0) + rounding, (obj.name, worst, morphs)
+        worst, diagonal, slack = worst_error(vb, obj, path, frames, first)
+        assert worst <= allowed("SHORT", morphs, diagonal, slack), (obj.name, worst, slack, morphs)
 
 
 @pytest.mark.parametrize("quantize", ["NONE", "SHORT"])
@@ -120,8 +129,8 @@ def test_three_js_plays_each_clip_file_from_its_own_first_frame(vb, tmp_path, qu
         assert entry["clip"]["first_frame"] == frames[0]
         played = play(entry["output"], [0.0])
         assert played.duration == pytest.approx((frames[-1] - frames[0]) / fps(), abs=1e-6)
-        worst, diagonal = worst_error(vb, obj, Path(entry["output"]), frames, frames[0])
-        bound = _FLOAT_TOLERANCE * diagonal if quantize == "NONE" else entry["morphs"]["max_error"] + 4 * float(np.spacing(np.float32(diagonal)))
+        worst, diagonal, slack = worst_error(vb, obj, Path(entry["output"]), frames, frames[0])
+        bound = allowed(quantize, entry["morphs"], diagonal, slack)
         assert worst <= bound, (entry["output"], worst, bound)
 
 
@@ -134,7 +143,7 @@ def test_each_frame_plays_at_its_own_time_not_a_hair_after(vb, empty_scene, tmp_
     baked = [frame for frame, _block in vb.operators.scene.baked.baked_keys(obj)]
     path = tmp_path / "exact.glb"
     export(vb, obj, path)
-    worst, diagonal = worst_error(vb, obj, path, baked, 0)
+    worst, diagonal, _slack = worst_error(vb, obj, path, baked, 0)
     assert worst <= _FLOAT_TOLERANCE * diagonal, (worst, diagonal)
     document, binary = read_glb(path)
     sampler = document["animations"][0]["samplers"][0]
@@ -170,7 +179,7 @@ def test_a_target_moved_a_little_is_seen(vb, empty_scene, tmp_path, quantize, by
     frames, first = some_frames(vb, obj)
     names = read_glb(path)[0]["meshes"][0]["extras"]["targetNames"]
     perturbed(path, tmp_path / "bad.glb", names.index(f"vblend_{frames[1]:04d}"), vertex=5, by=by)
-    good, diagonal = worst_error(vb, obj, path, frames, first)
-    bad, _diagonal = worst_error(vb, obj, tmp_path / "bad.glb", frames, first)
-    bound = _FLOAT_TOLERANCE * diagonal if quantize == "NONE" else morphs["max_error"] + 4 * float(np.spacing(np.float32(diagonal)))
+    good, diagonal, slack = worst_error(vb, obj, path, frames, first)
+    bad, _diagonal, _slack = worst_error(vb, obj, tmp_path / "bad.glb", frames, first)
+    bound = allowed(quantize, morphs, diagonal, slack)
     assert good <= bound < bad, (good, bound, bad)
