@@ -3,8 +3,9 @@
 three.js (npm ``three``, pinned in tools/package.json) loads each GLB with its GLTFLoader, plays the
 weights clip with its AnimationMixer and evaluates every vertex on the CPU (``Mesh.getVertexPosition``:
 morph influences, relative targets, KHR_mesh_quantization's normalized SHORT deltas):
-tests/blender/three_player.mjs. At the time of each baked frame, (frame - first) / fps, every vertex
-three.js shows is the frame's baked shape key (Y-up) at that vertex: within 1e-5 of the diagonal for
+tests/blender/three_player.mjs. At the time of each baked frame, exactly (frame / fps in a whole action's
+file, as Blender's exporter times it; (frame - first) / fps in a ``--clip-frames`` file), every vertex
+three.js shows is the frame's baked shape key (Y-up, plus any user key at its value) at that vertex: within 1e-5 of the diagonal for
 FLOAT targets, within the report's decode error plus float rounding for ``--quantize-morphs SHORT``.
 On the demo tube (a user shape key beside the baked ones) and the shared rigs (../shared/rigs), and on
 ``--clip-frames`` files, each playing its own first frame at time 0.
@@ -65,8 +66,12 @@ def worst_error(vb, obj, path: Path, frames: list[int], first: int) -> tuple[flo
         for primitive, (at, vertices) in zip(played.primitives, corners, strict=True):
             worst = max(worst, float(np.abs(primitive.positions[row][at] - y_up(shape[vertices])).max()))
     base = vb.operators.bridge.read_shape_key_positions(obj.data.shape_keys.reference_key)
-    share = fps() * float(np.spacing(np.float32(max(times.max(), 1.0))))
-    slack = 4 * float(np.spacing(np.float32(extent))) + 2 * extent * share
+    slack = 4 * float(np.spacing(np.float32(extent)))
+    sampler = document["animations"][0]["samplers"][0]
+    if sampler.get("interpolation", "LINEAR") == "LINEAR":
+        keys = accessor(document, binary, sampler["input"])[:, 0].astype(np.float64)
+        early = max(float((times - keys[np.abs(keys[None, :] - times[:, None]).argmin(axis=1)]).max()), 0.0)
+        slack += 2 * extent * fps() * early  # the next frame's share: at most a move of 2 x extent
     return worst, vb.vblend_addon.metrics.bounding_diagonal(base), slack
 
 
