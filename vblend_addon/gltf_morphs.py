@@ -58,6 +58,7 @@ __all__ = [
     "SPLIT_ATTRIBUTE",
     "exporter_normals",
     "hash_normals",
+    "key_times_below_frames",
     "normal_split_ids",
     "morph_primitives",
     "to_y_up",
@@ -373,8 +374,36 @@ class WeightsAnimation:
     defaults: list[float] | None
 
 
-def weights_animation(glb: Glb) -> WeightsAnimation:
-    """The weights animations and target names of the stand-in's GLB (one mesh node with morph targets)."""
+def key_times_below_frames(times: np.ndarray, fps: float, written_fps: float | None = None) -> np.ndarray:
+    """(K,) float32: each key time at a whole frame as frame / fps, the largest float32 strictly below it (0 stays 0).
+
+    times       : (K,) float32 seconds as written, frame / written_fps rounded to the nearest float32: above the
+                  frame's time for about half the frames (1/24, 2/24, 4/24 ...), where a player seeking to
+                  frame / fps (three.js's ``mixer.setTime``, a fixed-step loop) found the STEP key not yet
+                  started and showed the frame before
+    fps         : the rate the frames play at (Blender's: render.fps / render.fps_base)
+    written_fps : the rate the times were written at (None: ``fps``). Blender's exporter writes frame /
+                  (fps * fps_base), not frame * fps_base / fps: at 29.97 (30 / 1.001) 0.2% fast, at 24 with base 2
+                  four times too fast
+    A time at no whole frame is scaled by written_fps / fps (kept when they are equal).
+    """
+    written = fps if written_fps is None else written_fps
+    times = np.asarray(times, np.float32)
+    frames = np.round(times.astype(np.float64) * written)
+    whole = (np.abs(times - frames / written) <= np.spacing(times)) & (frames > 0)  # rounded to nearest: half a step
+    exact = frames / fps
+    nearest = exact.astype(np.float32)
+    below = np.where(nearest < exact, nearest, np.nextafter(nearest, np.float32(-np.inf)))
+    other = times if written == fps else (times.astype(np.float64) * (written / fps)).astype(np.float32)
+    return np.where(whole, below, other).astype(np.float32)
+
+
+def weights_animation(glb: Glb, fps: float | None = None, written_fps: float | None = None) -> WeightsAnimation:
+    """The weights animations and target names of the stand-in's GLB (one mesh node with morph targets).
+
+    fps, written_fps: the scene's frame rate and the one the exporter timed the keys by: the key times become
+    `key_times_below_frames` (fps None: kept as the file has them).
+    """
     doc = glb.document
     nodes = [i for i, n in enumerate(doc.get("nodes", [])) if "mesh" in n]
     if len(nodes) != 1:
@@ -388,6 +417,8 @@ def weights_animation(glb: Glb) -> WeightsAnimation:
                 continue
             sampler = animation["samplers"][channel["sampler"]]
             times = read_accessor(glb, sampler["input"])[:, 0].astype(np.float32)
+            if fps is not None:
+                times = key_times_below_frames(times, fps, written_fps)
             weights = accessor_floats(glb, sampler["output"]).astype(np.float32).reshape(-1, max(len(names), 1))
             found.append((animation.get("name"), sampler.get("interpolation", "LINEAR"), times, weights))
     return WeightsAnimation(found, names, mesh.get("weights"))
