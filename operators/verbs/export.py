@@ -21,6 +21,7 @@ racing exports to one new path wins.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 from collections.abc import Iterator, Mapping
@@ -64,7 +65,7 @@ from ..scene.discovery import deforming_armatures
 from ..scene.polls import poll_with_message, refusal
 from ..scene.reading import mesh_space_bone_matrices, rest_matrices
 from ..scene.refusals import require_armatures_present, require_mesh, topology_modifiers_after_armature
-from . import export_morphs, export_vat, formats
+from . import export_morphs, formats
 from . import registry as verbs
 from .action_clips import action_outputs
 from .bake import (
@@ -74,7 +75,7 @@ from .bake import (
     stored_record,
     weights_fingerprint,
 )
-from .options import QUANTIZE, Option
+from .options import Option, OptionGroups
 
 __all__ = [
     "FORMATS",
@@ -102,52 +103,6 @@ class _Suffixes(Mapping):
 
 
 FORMATS = _Suffixes()
-
-# The operator's Max Targets and the CLI's --max-targets (GLB): refuse instead of warning (vblend_addon/budgets.py).
-MAX_TARGETS = Option(
-    "max_targets",
-    "int",
-    "Max Targets",
-    "GLB: refuse to write a file with more morph targets than this (0: no maximum; the report warns "
-    "past the engine limits either way)",
-    default=0,
-    min=0,
-    max=1_000_000,
-    units="morph targets per file",
-    cli_help="GLB: refuse (nothing written) a file with more than N morph targets instead of warning (0: no maximum)",
-)
-# The operator's NPZ Precision and the CLI's --npz-precision: how the NPZ stores positions (vblend_addon/frame_precision.py).
-NPZ_PRECISION = Option(
-    "npz_precision",
-    "enum",
-    "NPZ Precision",
-    "NPZ: how the positions are stored; the report gives the worst decode error and its bound",
-    default="FLOAT32",
-    items=(
-        ("FLOAT32", "Float32", "The baked positions exactly (schema vblend-frames/1, as before)"),
-        ("FLOAT16", "Float16", "Half the bytes; error up to 2^-11 of each value's distance from the origin"),
-        ("INT16", "Int16", "Half the bytes; quantized within each frame's per-axis bounds, error up to half a step "
-                           "(1/131070 of the frame's extent)"),
-    ),
-    cli_help="NPZ: the positions as FLOAT32 (exact, the default), FLOAT16 or INT16 (half the bytes; the report gives "
-    "the worst decode error and its bound)",
-)
-# The CLI's --clip-frames (GLB): at most N baked frames per file, each file playing its own from time 0.
-CLIP_FRAMES = Option(
-    "clip_frames",
-    "int",
-    "Clip Frames",
-    "GLB: write the baked frames as files of at most N frames each, {clip} in --output numbering them "
-    "(0: one file)",
-    default=0,
-    min=0,
-    max=1_000_000,
-    units="baked frames per file",
-    prop=False,  # the command line's: it runs one export per clip (operators/cli/runner.py)
-    cli_help="GLB: write at most N baked frames per file, each playing its own from time 0; {clip} in --output "
-    "(1, 2, ...) is required when more than one file results",
-)
-
 
 def check_output_path(filepath: str, format: str, overwrite: bool) -> str:
     """The absolute target path, or OutputPathError saying why it cannot be written."""
@@ -804,7 +759,8 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
     # The formats of the registry (operators/verbs/formats/); a format registered later registers the
     # operator again with it (`_refresh_formats`).
     format: _format_property()
-    # quantize, max_targets, overwrite: from the verb's options (below; `verbs.add_option_properties`).
+    # overwrite and each format's options (quantize, max_targets, ...): from the verb's options (below;
+    # `verbs.add_option_properties`).
 
     @property
     def filename_ext(self) -> str:
@@ -834,6 +790,10 @@ class VBLEND_OT_export_frames(bpy.types.Operator, ExportHelper):
             return {"FINISHED"}
 
         return guarded(self, work)
+
+
+# The class's own properties (filepath, filter_glob, format), before the options' are added.
+_OWN_ANNOTATIONS = dict(inspect.get_annotations(VBLEND_OT_export_frames))
 
 
 @dataclass(frozen=True)
@@ -997,8 +957,10 @@ def _export_menu_entry(self, context) -> None:
 
 
 def _refresh_formats() -> None:
-    """A format was added or removed: register the operator again, its Format enum holding the registry's formats."""
-    VBLEND_OT_export_frames.__annotations__["format"] = _format_property()
+    """A format was added or removed: register the operator again, its Format enum holding the registry's formats
+    and its properties the registered formats' options (a removed format's go)."""
+    VBLEND_OT_export_frames.__annotations__ = {**_OWN_ANNOTATIONS, "format": _format_property()}
+    verbs.add_option_properties([VBLEND_OT_export_frames])
     if getattr(VBLEND_OT_export_frames, "is_registered", False):
         bpy.utils.unregister_class(VBLEND_OT_export_frames)
         bpy.utils.register_class(VBLEND_OT_export_frames)
@@ -1015,6 +977,44 @@ def unregister() -> None:
     bpy.types.TOPBAR_MT_file_export.remove(_export_menu_entry)
 
 
+# The export verb's own options; each format brings its own (`ExportFormat.options`, added after these).
+_OWN_OPTIONS = (
+    # The command line's: the operator's file browser gives filepath and format.
+    Option(
+        "output",
+        "path",
+        "Output",
+        "file to write, repeat for several; may contain {stem} (the input's name), {object} and {action} (a file per "
+        "action or NLA strip, GLB and NPZ); "
+        "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED and VAT write .glb too)",
+        repeat=True,
+        prop=False,
+        echo_in_report=False,  # the report's own "output"
+    ),
+    Option(
+        "format",
+        "enum",
+        "Format",
+        "the export format (default: from each --output's suffix)",
+        items=lambda: tuple((name, name, "") for name in FORMATS),  # the registry's, read when asked
+        prop=False,
+        echo_in_report=False,  # the report's own "format"
+    ),
+    Option(
+        "overwrite",
+        "bool",
+        "Overwrite",
+        "Replace the file if it exists (vblend never replaces a file without this)",
+        default=False,
+        cli_help="replace an existing output file (and an existing --save-as file)",
+    ),
+)
+# No format's option may take these names or flags: the operator's own properties and the verb's options.
+formats.reserve(
+    {*inspect.get_annotations(ExportHelper), *_OWN_ANNOTATIONS}
+    | {key for option in _OWN_OPTIONS for key in (option.name, option.flag) if key}
+)
+
 verbs.declare(
     verbs.Verb(
         "export_frames",
@@ -1024,48 +1024,7 @@ verbs.declare(
         menus={"panel": 60, "shape_key": 20},
         cli="export",
         help="export the baked frames of each mesh (vblend.export_frames)",
-        options=(
-            # The command line's: the operator's file browser gives filepath and format.
-            Option(
-                "output",
-                "path",
-                "Output",
-                "file to write, repeat for several; may contain {stem} (the input's name), {object} and {action} (a file per "
-                "action or NLA strip, GLB and NPZ); "
-                "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED and VAT write .glb too)",
-                repeat=True,
-                prop=False,
-                echo_in_report=False,  # the report's own "output"
-            ),
-            Option(
-                "format",
-                "enum",
-                "Format",
-                "the export format (default: from each --output's suffix)",
-                items=lambda: tuple((name, name, "") for name in FORMATS),  # the registry's, read when asked
-                prop=False,
-                echo_in_report=False,  # the report's own "format"
-            ),
-            QUANTIZE.variant(
-                help="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)",
-                cli_help="SKINNED: the WEIGHTS_0 encoding, which must be the blend stream's own",
-                list_items=False,
-            ),
-            MAX_TARGETS,
-            export_morphs.QUANTIZE_MORPHS,
-            CLIP_FRAMES,
-            Option(
-                "overwrite",
-                "bool",
-                "Overwrite",
-                "Replace the file if it exists (vblend never replaces a file without this)",
-                default=False,
-                cli_help="replace an existing output file (and an existing --save-as file)",
-            ),
-            NPZ_PRECISION,
-            export_vat.VAT_MAX_SIZE,
-            export_vat.VAT_PRECISION,
-        ),
+        options=OptionGroups(_OWN_OPTIONS, formats.option_groups),  # its own, then each format's
         plan=plan_export,
         apply=apply_export,
         summary=lambda plan, report: _summary(plan.obj, report),

@@ -60,7 +60,7 @@ from .options import Option
 __all__ = ["QUANTIZE_MORPHS", "MAX_RELATIVE_ERROR", "export_morph_glb", "exported_blocks", "report_fields"]
 
 # The operator's Quantize Morphs and the CLI's --quantize-morphs (GLB).
-# The export verb's option (its options block in operators/verbs/export.py lists it).
+# The GLB format's option (operators/verbs/formats/glb.py declares it among its options).
 QUANTIZE_MORPHS = Option(
     "quantize_morphs",
     "enum",

@@ -48,7 +48,7 @@ from .options import Option
 __all__ = ["VAT", "VAT_MAX_SIZE", "VAT_PRECISION", "export_vat", "set_paths", "summary"]
 
 VAT = "VAT"
-# The export verb's VAT options (its options block in operators/verbs/export.py lists them).
+# The VAT format's options (operators/verbs/formats/vat.py declares them among its options).
 VAT_MAX_SIZE = Option(
     "vat_max_size",
     "int",

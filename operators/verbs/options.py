@@ -27,7 +27,7 @@ import dataclasses
 import inspect
 import math
 import re
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
@@ -42,6 +42,7 @@ from ..scene.discovery import MAXFRAME, MINAFRAME
 
 __all__ = [
     "Option",
+    "OptionGroups",
     "OptionValueError",
     "KINDS",
     "PROFILES_OWN",
@@ -330,6 +331,48 @@ class Option:
         if isinstance(value, float):
             return value if math.isfinite(value) else None
         return value
+
+
+class OptionGroups(Sequence):
+    """A verb's options made of groups read when asked: its own, then each group's (the export's formats,
+    operators/verbs/formats/, whose options come and go with the formats). Iterated like the tuple a verb
+    usually declares; an Option two groups share (the same object) is listed once, in the first.
+
+    own    : the verb's own options, or a function returning them (read each time)
+    groups : ``groups() -> [(heading, options)]``, in their order (the docs' per-group tables)
+    """
+
+    def __init__(self, own: tuple[Option, ...] | Callable[[], tuple[Option, ...]], groups: Callable[[], list]):
+        self._own, self._groups = own, groups
+
+    @property
+    def own(self) -> tuple[Option, ...]:
+        return tuple(self._own()) if callable(self._own) else tuple(self._own)
+
+    def groups(self) -> list[tuple[str, tuple[Option, ...]]]:
+        """[(heading, options)] after the own options, each Option in the first group that has it."""
+        seen = {id(option) for option in self.own}
+        result = []
+        for heading, options in self._groups():
+            fresh = []
+            for option in options:
+                if id(option) not in seen:
+                    seen.add(id(option))
+                    fresh.append(option)
+            result.append((heading, tuple(fresh)))
+        return result
+
+    def _all(self) -> tuple[Option, ...]:
+        return self.own + tuple(option for _heading, options in self.groups() for option in options)
+
+    def __getitem__(self, index):
+        return self._all()[index]
+
+    def __iter__(self) -> Iterator[Option]:
+        return iter(self._all())
+
+    def __len__(self) -> int:
+        return len(self._all())
 
 
 def _frames_value(option: Option, text: str) -> tuple[bool, int, int, int]:

@@ -47,9 +47,19 @@ What the module must define (the fields of `ExportFormat`):
 - ``by_action``: whether ``{action}`` in ``--output`` may split its files by action or NLA strip
   (operators/verbs/action_clips.py); ``write`` then gets that strip's frames as ``target.part``.
 
-Options: a format reads its settings from ``target.values`` by the operator property name
-(``getattr(target.values, "max_targets", 0)``); the property and its CLI flag are declared once,
-in the export verb's options (operators/verbs/export.py). A format without settings needs nothing there.
+- ``options``: its settings, `operators.verbs.options.Option` declarations (GLB's ``--max-targets``,
+  VAT's ``--vat-max-size``). The export verb's options are its own (``--output``, ``--format``,
+  ``--overwrite``) then every registered format's, in the registry's order
+  (`option_groups`): each becomes the export operator's property (the operator is registered again
+  when a format comes or goes, so a removed format's properties go with it), a CLI flag with its
+  check and ``--help`` line, an entry of the report's ``settings``, and a row under the format's
+  heading in docs/options.md (``tools/options_doc.py``; its ``settings`` in the export schema).
+  An option's name and flag are the format's alone: `register` refuses one another format, or the
+  export verb itself, already declares, except the very same `Option` object, shared on purpose by
+  formats that take the same setting (listed once, under the first format that declares it, and
+  kept while any format declaring it is registered). ``write`` reads the values from
+  ``target.values`` by the option's name (``getattr(target.values, "max_targets", 0)``: the
+  default where a caller's namespace lacks it).
 """
 
 from __future__ import annotations
@@ -67,6 +77,8 @@ __all__ = [
     "BUILT_IN",
     "register",
     "unregister",
+    "reserve",
+    "option_groups",
     "registered",
     "get",
     "names",
@@ -122,6 +134,7 @@ class ExportFormat:
     splits: Callable[[object], bool] | None = None
     by_action: bool = False  # {action} in --output: one file per action or NLA strip (the baked frames' formats)
     companions: Callable[[str, object], list[str]] | None = None
+    options: tuple = ()  # its settings: operators.verbs.options.Option declarations (the module docstring)
 
     @property
     def suffix(self) -> str:
@@ -169,6 +182,7 @@ PREREQUISITES = {
 }
 
 _FORMATS: dict[str, ExportFormat] = {}
+_RESERVED: set[str] = set()  # the export verb's own option names and flags (`reserve`)
 _loaded = False
 # Each name's enum number, fixed once given: a removed format leaves a gap, never another format's number.
 _NUMBERS: dict[str, int] = {}
@@ -204,11 +218,47 @@ def register(fmt: ExportFormat) -> ExportFormat:
     unknown = [need for need in fmt.needs if need not in PREREQUISITES]
     if unknown:
         raise ValueError(f"export format '{fmt.name}': unknown prerequisite(s) {unknown} (known: {list(PREREQUISITES)})")
+    _require_own_options(fmt)
     _FORMATS[fmt.name] = fmt
     _NUMBERS.setdefault(fmt.name, max(_NUMBERS.values(), default=-1) + 1)
     if _loaded_all:
         _changed()
     return fmt
+
+
+def _require_own_options(fmt: ExportFormat) -> None:
+    """ValueError when one of ``fmt``'s options takes a name or CLI flag already taken: by another of its own, by
+    the export verb (`reserve`), or by another format's option that is not the very same Option object."""
+    taken: dict[str, tuple[object, str]] = {}  # a name or flag -> (the Option holding it, who declares it)
+    for key in _RESERVED:
+        taken[key] = (None, "the export verb")
+    for other in _FORMATS.values():
+        for option in other.options:
+            for key in (option.name, option.flag):
+                if key:
+                    taken.setdefault(key, (option, f"the {other.name} format"))
+    for option in fmt.options:
+        for key in (option.name, option.flag):
+            holder, by = taken.get(key, (option, ""))
+            if key and holder is not option:
+                raise ValueError(
+                    f"export format '{fmt.name}': option '{option.name}' takes '{key}', which {by} declares already "
+                    "(share the same Option object, or give it a name and flag of its own)"
+                )
+            if key and by == "":
+                taken[key] = (option, f"the {fmt.name} format's own options")
+
+
+def reserve(names) -> None:
+    """The option names and CLI flags the export verb takes itself (its own options, its operator's properties):
+    no format's option may take one (operators/verbs/export.py calls this before the formats load)."""
+    _RESERVED.update(names)
+
+
+def option_groups() -> list[tuple[str, tuple]]:
+    """[(heading, a format's options)] in the registry's order: what the export verb adds to its own options
+    (the heading titles the format's table in docs/options.md: "format `GLB`")."""
+    return [(f"format `{fmt.name}`", tuple(fmt.options)) for fmt in registered().values()]
 
 
 def unregister(name: str) -> None:

@@ -2,7 +2,38 @@
 
 from __future__ import annotations
 
+from ..export_morphs import QUANTIZE_MORPHS
+from ..options import Option
 from . import ExportFormat, ExportTarget
+
+# The operator's Max Targets and the CLI's --max-targets (GLB): refuse instead of warning (vblend_addon/budgets.py).
+MAX_TARGETS = Option(
+    "max_targets",
+    "int",
+    "Max Targets",
+    "GLB: refuse to write a file with more morph targets than this (0: no maximum; the report warns "
+    "past the engine limits either way)",
+    default=0,
+    min=0,
+    max=1_000_000,
+    units="morph targets per file",
+    cli_help="GLB: refuse (nothing written) a file with more than N morph targets instead of warning (0: no maximum)",
+)
+# The CLI's --clip-frames (GLB): at most N baked frames per file, each file playing its own from time 0.
+CLIP_FRAMES = Option(
+    "clip_frames",
+    "int",
+    "Clip Frames",
+    "GLB: write the baked frames as files of at most N frames each, {clip} in --output numbering them "
+    "(0: one file)",
+    default=0,
+    min=0,
+    max=1_000_000,
+    units="baked frames per file",
+    prop=False,  # the command line's: it runs one export per clip (operators/cli/runner.py)
+    cli_help="GLB: write at most N baked frames per file, each playing its own from time 0; {clip} in --output "
+    "(1, 2, ...) is required when more than one file results",
+)
 
 
 def write(target: ExportTarget) -> dict:
@@ -52,4 +83,5 @@ FORMAT = ExportFormat(
     summary=summary,
     parts=parts,
     splits=lambda values: bool(getattr(values, "clip_frames", 0)),
+    options=(MAX_TARGETS, QUANTIZE_MORPHS, CLIP_FRAMES),
 )

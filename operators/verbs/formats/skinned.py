@@ -3,7 +3,15 @@
 from __future__ import annotations
 
 from .. import export_skinned
+from ..options import QUANTIZE
 from . import ExportFormat, ExportTarget
+
+# The scene settings' Quantize as SKINNED takes it (the panel's button fills it in from the settings).
+QUANTIZE_WEIGHTS = QUANTIZE.variant(
+    help="SKINNED: the WEIGHTS_0 encoding, the blend stream's own (Limit Influences' Quantize)",
+    cli_help="SKINNED: the WEIGHTS_0 encoding, which must be the blend stream's own",
+    list_items=False,
+)
 
 
 def write(target: ExportTarget) -> dict:
@@ -21,4 +29,5 @@ FORMAT = ExportFormat(
     by_suffix=False,  # .glb is GLB's unless --format SKINNED says it
     menu="Skinned glTF by Palette (vblend)",
     summary=export_skinned.summary,
+    options=(QUANTIZE_WEIGHTS,),
 )

@@ -35,4 +35,5 @@ FORMAT = ExportFormat(
     menu="Vertex Animation Textures (vblend)",
     summary=export_vat.summary,
     companions=companions,
+    options=(export_vat.VAT_MAX_SIZE, export_vat.VAT_PRECISION),
 )
