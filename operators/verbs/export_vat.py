@@ -306,6 +306,9 @@ def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precis
 
     if precision not in vat.PRECISIONS:
         raise InvalidRigError(f"VAT precision '{precision}' is not one of {', '.join(vat.PRECISIONS)}.")
+    # Every file of the set is checked first (before the mesh's refusals) and before any is written.
+    paths = set_paths(target, precision)
+    require_set_writable(paths, overwrite)
     keys = require_bake(obj)
     scene = context.scene
     require_no_time_remapping(scene, "Export Frames")
@@ -315,8 +318,6 @@ def export_vat(context, obj, target: str, overwrite: bool, max_size: int, precis
         raise InvalidRigError(f"Mesh '{obj.name}' is not in the current view layer, so the glTF exporter cannot see it.")
     if len(obj.data.vertices) >= MAX_VERTEX_ID:
         raise InvalidRigError(f"Mesh '{obj.name}' has {len(obj.data.vertices)} vertices; the VAT format holds fewer than {MAX_VERTEX_ID}.")
-    paths = set_paths(target, precision)
-    require_set_writable(paths, overwrite)
     layout = vat.plan_layout(len(obj.data.vertices), len(keys), max_size, obj.name)  # before anything is read or written
     positions, normals, normals_from_keys = _read_frames(obj, scene, keys)
     frames = [int(frame) for frame, _block in keys]

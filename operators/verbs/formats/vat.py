@@ -13,8 +13,6 @@ def _settings(values) -> tuple[int, str]:
 
 def write(target: ExportTarget) -> dict:
     max_size, precision = _settings(target.values)
-    # Every file of the set is checked before any is written.
-    export_vat.require_set_writable(export_vat.set_paths(target.filepath, precision), target.overwrite)
     return export_vat.export_vat(target.context, target.obj, target.filepath, target.overwrite, max_size, precision)
 
 

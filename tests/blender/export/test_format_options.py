@@ -293,3 +293,23 @@ def test_the_built_in_formats_declare_their_options(vb):
     assert [option.name for option in export.options] == [
         "output", "format", "overwrite", *(name for names in declared.values() for name in names)
     ]
+
+
+def test_a_vat_set_file_in_the_way_is_refused_before_the_mesh_s_refusals(vb, tube, tmp_path):
+    """VAT's writer checks the set's files once (export_vat.require_set_writable), still before the bake is asked for."""
+    obj, _arm = tube  # not baked
+    verbs = vb.operators.verbs.registry
+    export = verbs.VERBS["export_frames"]
+    target = tmp_path / "tube.glb"
+    normal = tmp_path / "tube.vat-normal.png"
+    normal.write_bytes(b"not vblend's")
+    values = verbs.operator_values(export, filepath=str(target), format="VAT")
+    with pytest.raises(vb.vblend_addon.errors.OutputPathError, match=r"\(the VAT normal file of '.*tube\.glb'\) already exists"):
+        export.run(obj, bpy.context.scene, values)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tube.vat-normal.png"]
+    assert normal.read_bytes() == b"not vblend's"
+    # Out of the way, the mesh's own refusal comes next.
+    normal.unlink()
+    with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="has no baked frames"):
+        export.run(obj, bpy.context.scene, values)
+    assert list(tmp_path.iterdir()) == []
