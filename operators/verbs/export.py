@@ -978,42 +978,75 @@ def unregister() -> None:
 
 
 # The export verb's own options; each format brings its own (`ExportFormat.options`, added after these).
-_OWN_OPTIONS = (
-    # The command line's: the operator's file browser gives filepath and format.
-    Option(
-        "output",
-        "path",
-        "Output",
-        "file to write, repeat for several; may contain {stem} (the input's name), {object} and {action} (a file per "
-        "action or NLA strip, GLB and NPZ); "
-        "the format follows the suffix (.glb: GLB, .npz: NPZ) unless --format says it (SKINNED and VAT write .glb too)",
-        repeat=True,
-        prop=False,
-        echo_in_report=False,  # the report's own "output"
-    ),
-    Option(
-        "format",
-        "enum",
-        "Format",
-        "the export format (default: from each --output's suffix)",
-        items=lambda: tuple((name, name, "") for name in FORMATS),  # the registry's, read when asked
-        prop=False,
-        echo_in_report=False,  # the report's own "format"
-    ),
-    Option(
-        "overwrite",
-        "bool",
-        "Overwrite",
-        "Replace the file if it exists (vblend never replaces a file without this)",
-        default=False,
-        cli_help="replace an existing output file (and an existing --save-as file)",
-    ),
+# The command line's --output and --format: the operator's file browser gives filepath and format.
+_OUTPUT = Option(
+    "output",
+    "path",
+    "Output",
+    "",  # `_output_help`, from the registry
+    repeat=True,
+    prop=False,
+    echo_in_report=False,  # the report's own "output"
+)
+_FORMAT = Option(
+    "format",
+    "enum",
+    "Format",
+    "the export format (default: from each --output's suffix)",
+    items=lambda: tuple((name, name, "") for name in FORMATS),  # the registry's, read when asked
+    prop=False,
+    echo_in_report=False,  # the report's own "format"
+)
+_OVERWRITE = Option(
+    "overwrite",
+    "bool",
+    "Overwrite",
+    "Replace the file if it exists (vblend never replaces a file without this)",
+    default=False,
+    cli_help="replace an existing output file (and an existing --save-as file)",
 )
 # No format's option may take these names or flags: the operator's own properties and the verb's options.
 formats.reserve(
     {*inspect.get_annotations(ExportHelper), *_OWN_ANNOTATIONS}
-    | {key for option in _OWN_OPTIONS for key in (option.name, option.flag) if key}
+    | {key for option in (_OUTPUT, _FORMAT, _OVERWRITE) for key in (option.name, option.flag) if key}
 )
+
+
+def _names(names: list[str]) -> str:
+    """'A', 'A and B', 'A, B and C'."""
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} and {names[-1]}"
+
+
+def _output_help() -> str:
+    """--output's help, from the registry: the formats {action} splits, each suffix's format, the others by name."""
+    registered = list(formats.registered().values())
+    by_action = [fmt.name for fmt in registered if fmt.by_action]
+    placeholders = "{stem} (the input's name) and {object}"
+    if by_action:
+        placeholders = f"{{stem}} (the input's name), {{object}} and {{action}} (a file per action or NLA strip, {_names(by_action)})"
+    picked: dict[str, str] = {}  # suffix -> the format it picks (the first by_suffix format with it, `for_output`)
+    for fmt in registered:
+        for suffix in fmt.suffixes if fmt.by_suffix else ():
+            picked.setdefault(suffix, fmt.name)
+    by_name: dict[str, list[str]] = {}  # suffix text -> the formats --format alone chooses
+    for fmt in registered:
+        if not fmt.by_suffix:
+            by_name.setdefault(formats.suffix_text(fmt), []).append(fmt.name)
+    named = "; ".join(
+        f"{_names(names)} write{'s' if len(names) == 1 else ''} {text}{' too' if any(s in picked for s in text.split(' or ')) else ''}"
+        for text, names in by_name.items()
+    )
+    return (
+        f"file to write, repeat for several; may contain {placeholders}; "
+        f"the format follows the suffix ({', '.join(f'{s}: {n}' for s, n in picked.items())}) unless --format says it"
+        + (f" ({named})" if named else "")
+    )
+
+
+def _own_options() -> tuple[Option, ...]:
+    """The verb's own options as the registry stands now (--output's help names its formats)."""
+    return _OUTPUT.variant(help=_output_help()), _FORMAT, _OVERWRITE
+
 
 verbs.declare(
     verbs.Verb(
@@ -1024,7 +1057,7 @@ verbs.declare(
         menus={"panel": 60, "shape_key": 20},
         cli="export",
         help="export the baked frames of each mesh (vblend.export_frames)",
-        options=OptionGroups(_OWN_OPTIONS, formats.option_groups),  # its own, then each format's
+        options=OptionGroups(_own_options, formats.option_groups),  # its own, then each format's
         plan=plan_export,
         apply=apply_export,
         summary=lambda plan, report: _summary(plan.obj, report),

@@ -313,3 +313,31 @@ def test_a_vat_set_file_in_the_way_is_refused_before_the_mesh_s_refusals(vb, tub
     with pytest.raises(vb.vblend_addon.errors.InvalidRigError, match="has no baked frames"):
         export.run(obj, bpy.context.scene, values)
     assert list(tmp_path.iterdir()) == []
+
+
+def _output_help(verbs) -> str:
+    (output,) = [option for option in verbs.VERBS["export_frames"].options if option.name == "output"]
+    return output.help
+
+
+def test_the_output_help_names_the_registry_s_formats(vb, plugin):
+    """--output's help says which suffix picks which format and which formats --format alone chooses, from the registry."""
+    formats, verbs = vb.operators.verbs.formats, vb.operators.verbs.registry
+    assert _output_help(verbs) == (
+        "file to write, repeat for several; may contain {stem} (the input's name), {object} and {action} (a file per "
+        "action or NLA strip, GLB and NPZ); the format follows the suffix (.glb: GLB, .npz: NPZ, .vbpad: VBPAD) unless "
+        "--format says it (SKINNED and VAT write .glb too)"
+    )
+    formats.register(_probe(formats, name="PROBE", by_suffix=False, by_action=True, suffixes=(".probe", ".glb")))
+    try:
+        assert _output_help(verbs).endswith(
+            "(a file per action or NLA strip, GLB, NPZ and PROBE); the format follows the suffix (.glb: GLB, .npz: NPZ, "
+            ".vbpad: VBPAD) unless --format says it (SKINNED and VAT write .glb too; PROBE writes .probe or .glb too)"
+        )
+    finally:
+        formats.unregister("PROBE")
+    formats.register(_probe(formats, name="PROBE", by_suffix=False))
+    try:
+        assert _output_help(verbs).endswith("(SKINNED and VAT write .glb too; PROBE writes .probe)")
+    finally:
+        formats.unregister("PROBE")
