@@ -234,11 +234,11 @@ def _require_own_options(fmt: ExportFormat) -> None:
         taken[key] = (None, "the export verb")
     for other in _FORMATS.values():
         for option in other.options:
-            for key in (option.name, option.flag):
+            for key in _keys(option):
                 if key:
                     taken.setdefault(key, (option, f"the {other.name} format"))
     for option in fmt.options:
-        for key in (option.name, option.flag):
+        for key in _keys(option):
             holder, by = taken.get(key, (option, ""))
             if key and holder is not option:
                 raise ValueError(
@@ -247,6 +247,11 @@ def _require_own_options(fmt: ExportFormat) -> None:
                 )
             if key and by == "":
                 taken[key] = (option, f"the {fmt.name} format's own options")
+
+
+def _keys(option) -> tuple:
+    """What an option takes on the operator and the command line: its name, its properties, its flag."""
+    return tuple(dict.fromkeys((option.name, *option.property_names, option.flag)))
 
 
 def reserve(names) -> None:

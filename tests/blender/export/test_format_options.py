@@ -341,3 +341,18 @@ def test_the_output_help_names_the_registry_s_formats(vb, plugin):
         assert _output_help(verbs).endswith("(SKINNED and VAT write .glb too; PROBE writes .probe)")
     finally:
         formats.unregister("PROBE")
+
+
+def test_an_option_s_properties_are_taken_too(vb):
+    """A START:END[:STEP] option makes four properties (use_action_range, frame_start, ...): no other format's option takes one."""
+    formats, options = vb.operators.verbs.formats, vb.operators.verbs.options
+    frames = options.Option("probe_frames", "frames", "Probe Frames", "the frames to write")
+    formats.register(_probe(formats, options=(frames,)))
+    try:
+        assert "frame_start" in _export_properties()
+        start = options.Option("frame_start", "int", "Start", "a start", default=1)
+        with pytest.raises(ValueError, match="option 'frame_start' takes 'frame_start', which the PROBE format declares"):
+            formats.register(_probe(formats, name="PROBE_TWO", options=(start,)))
+    finally:
+        formats.unregister("PROBE")
+    assert "frame_start" not in _export_properties()
