@@ -313,7 +313,7 @@ def test_limit_of_a_mesh_disabled_in_viewports_rewrites_its_groups(vb, tmp_path,
 def test_ctrl_c_between_the_new_file_and_its_backup_keeps_the_previous_version(vb, tmp_path, monkeypatch):
     """--save's previous file becomes .blend1 after the new one took the name; a SIGINT between the two
     renames removed it with the private folder (the file then had neither the previous version nor its backup)."""
-    import signal
+    from held_signals import interrupt_now
 
     files = vb.operators.files
     target = tmp_path / "hero.blend"
@@ -322,7 +322,7 @@ def test_ctrl_c_between_the_new_file_and_its_backup_keeps_the_previous_version(v
     real_rotate = files._rotate_backups
 
     def interrupted_rotate(private, versions):
-        os.kill(os.getpid(), signal.SIGINT)  # arrives at once, unless held
+        interrupt_now()  # raises at once, unless held (held_signals.py waits for a late thread)
         real_rotate(private, versions)
 
     monkeypatch.setattr(files, "_rotate_backups", interrupted_rotate)

@@ -362,10 +362,7 @@ def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(
     """The GLB route's normal computations start Blender's native worker threads (TBB), which stay; a thread mask
     on the main thread alone then held nothing (a worker took the SIGINT), and Ctrl-C between the new file and
     its backup lost the previous version (tests/blender/cli/test_review_cli_files.py failed after an export)."""
-    import os
-    import signal
-    import threading
-    import time
+    from held_signals import interrupt_now
 
     obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=2, rings=400, sides=250, frames=(1, 24))
     bridge = vb.operators.bridge
@@ -379,23 +376,7 @@ def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(
     real_rotate = files._rotate_backups
 
     def interrupted_rotate(private, versions):
-        # The handler signals_held installed, made to tell when it ran: the kernel hands a process-directed signal
-        # to any thread (often one of Blender's), which under load may run late, after the block; a Ctrl-C inside
-        # the block is what this test is about, so it waits (in the main thread, where Python runs handlers).
-        holding = signal.getsignal(signal.SIGINT)
-        noted = threading.Event()
-
-        def noting(signum, frame):
-            holding(signum, frame)
-            noted.set()
-
-        signal.signal(signal.SIGINT, noting)
-        os.kill(os.getpid(), signal.SIGINT)
-        deadline = time.monotonic() + 30
-        while not noted.is_set() and time.monotonic() < deadline:
-            time.sleep(0.001)
-        signal.signal(signal.SIGINT, holding)
-        assert noted.is_set(), "the SIGINT never reached its handler"
+        interrupt_now()  # inside the held block, whichever thread the kernel hands it to (held_signals.py)
         real_rotate(private, versions)
 
     monkeypatch.setattr(files, "_rotate_backups", interrupted_rotate)
