@@ -919,6 +919,23 @@ def _check_outputs(values) -> None:
             )
     if len(set(values.output)) != len(values.output):
         raise OutputPathError("--output: the same path is given twice")
+    _require_format_options_used(values)
+
+
+def _require_format_options_used(values) -> None:
+    """A format's option set away from its default while no --output is of that format did nothing: refused
+    (``--npz-precision INT16 --output a.glb`` would write a float GLB and pass)."""
+    written = {formats.for_output(template, values.format).name for template in values.output}
+    used = {id(option) for name in written for option in formats.get(name).options}  # an Option shared by formats
+    for fmt in formats.registered().values():
+        for option in fmt.options:
+            if option.flag is None or id(option) in used:
+                continue
+            if getattr(values, option.name, option.cli_default) != option.cli_default:
+                raise OutputPathError(
+                    f"{option.flag} is a setting of the {fmt.name} format, and no --output here is {fmt.name} "
+                    f"({', '.join(sorted(written))}): it would change nothing"
+                )
 
 
 def _outputs(values, obj, stem: str) -> Iterator[argparse.Namespace]:
