@@ -260,7 +260,10 @@ def parse(argv: list[str]) -> Request:
             _top_parser().error(f"'{alone}' runs alone: it takes no other verbs and no files")
         _top_parser().error(f"unknown verb {', '.join(repr(u) for u in unknown)} (choose from {choices})")
     chain = [known[part] for part in parts]
-    parser = _chain_parser(",".join(parts), chain)
+    try:
+        parser = _chain_parser(",".join(parts), chain)
+    except argparse.ArgumentError as error:  # an option declared (by a verb, or a plug-in format) with a taken flag
+        _top_parser().error(f"'{name}' cannot run: {error} (two declarations take one flag: rename one of them)")
     # Everything after "--" is a FILE, even "-x.blend" (argparse's own "--" fails there when it comes first).
     options, after = (rest[: rest.index("--")], rest[rest.index("--") + 1 :]) if "--" in rest else (rest, [])
     try:

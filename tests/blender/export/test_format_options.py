@@ -9,6 +9,7 @@ unregistering the format takes all of it away again. The built-in formats' optio
 declarations as before, now in their formats' modules.
 """
 
+import dataclasses
 import importlib.util
 import re
 from pathlib import Path
@@ -356,3 +357,22 @@ def test_an_option_s_properties_are_taken_too(vb):
     finally:
         formats.unregister("PROBE")
     assert "frame_start" not in _export_properties()
+
+
+def test_a_format_option_taking_a_flag_of_the_command_line_is_a_clear_error(vb, tmp_path, capsys):
+    """The formats cannot see the command line's own flags (the CLI is the layer above): a plug-in's option
+    spelled ``--jobs`` is registered, and the command line names the clash instead of argparse's traceback."""
+    options = vb.operators.verbs.options
+    formats = vb.operators.verbs.formats
+    module = _load_plugin(vb, tmp_path / "plugin")
+    clashing = options.Option("vbpad_jobs", "int", "Jobs", "A flag the command line has", default=1, min=1, max=4,
+                              flag="--jobs")
+    formats.register(dataclasses.replace(module.FORMAT, options=(clashing,)))
+    try:
+        code = vb.operators.cli.main(["export", "--output", str(tmp_path / "x.vbpad"), "x.blend"])
+    finally:
+        formats.unregister("VBPAD")
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert "'export' cannot run: argument --jobs: conflicting option string: --jobs" in err
+    assert vb.operators.cli.main(["export", "--help"]) == 0  # unregistered: the command line is whole again
