@@ -129,21 +129,36 @@ def _worker_pids(client) -> dict[str, int]:
 
 
 def _kill_the_worker_writing(address: str, folder: Path, killed: list, stop: threading.Event) -> None:
-    """SIGKILL the worker running the batch's one file as soon as a write's temporary folder appears in ``folder``."""
+    """SIGKILL the worker running the batch's one file as soon as a write's temporary folder appears in ``folder``.
+
+    The worker is found first (the one whose processing holds the file's task, which stays there until it
+    dies), so that the kill follows the folder's appearance at once: asking the scheduler only once the folder
+    was seen gave the write time to end under load, and then no kill came."""
     with distributed.Client(address, timeout="10s", set_as_default=False) as client:
-        pids = _worker_pids(client)
+        running: list = []
+        while not running and not stop.is_set():
+            running = [w for w, keys in client.processing().items() if any(_is_file_task(k, 0) for k in keys)]
+            time.sleep(0.01)
+        if stop.is_set():
+            return
+        pid = _worker_pids(client)[running[0]]
         while not stop.is_set():
-            if any(name.startswith(".vblend-tmp-") for name in os.listdir(folder)):
-                running = [worker for worker, keys in client.processing().items() if keys]
-                if len(running) == 1:
-                    os.kill(pids[running[0]], signal.SIGKILL)
-                    killed.append(running[0])
-                    return
-            time.sleep(0.002)
+            # (.vblend-tmp-check.* is a worker's check that it can write the folder, not an output's write)
+            if any(n.startswith(".vblend-tmp-") and not n.startswith(".vblend-tmp-check.") for n in os.listdir(folder)):
+                os.kill(pid, signal.SIGKILL)
+                killed.append(running[0])
+                return
+            time.sleep(0.001)
+
+
+def _is_file_task(key, index: int) -> bool:
+    """Whether a Dask key is the task of the batch's file ``index`` (not a start-up check's warm-up)."""
+    return isinstance(key, str) and key.endswith(f"-{index}") and "warm-up" not in key
 
 
 def test_a_worker_killed_during_a_write_has_its_file_run_again_and_leaves_no_partial_output(vb, tmp_path, address):
-    saved_tube(vb, tmp_path / "hero.blend", name="Body", bone_count=4)
+    # 40k vertices: each output's write lasts tens of milliseconds, so the killer below sees its temporary folder.
+    saved_tube(vb, tmp_path / "hero.blend", name="Body", bone_count=4, rings=400, sides=100)
     out = tmp_path / "out"
     out.mkdir()
     argv = ["bake,export", "--frames", "1:12", "--output", "out/{stem}.glb", "--output", "out/{stem}.npz", "hero.blend"]
@@ -247,13 +262,13 @@ def test_ctrl_c_cancels_the_pending_files_and_writes_the_stopped_lines(vb, tmp_p
 
 def test_a_file_that_kills_its_workers_past_the_retries_gets_a_failed_line_and_the_batch_goes_on(vb, tmp_path, address):
     # tools/local_cluster.py's scheduler allows 2 failures: the third worker to die running the file fails it.
-    # The doomed file has 40k vertices, so each run of it lasts about 0.7 s: a 288-vertex file ran in 0.1 s, and under
-    # CI's load its third run once finished before the polling below saw it.
+    # The doomed file has 40k vertices and 80 frames, so each run of it lasts seconds, against the 10 ms polling
+    # below: a 288-vertex file ran in 0.1 s, and under CI's load its third run once finished before it was seen.
     saved_tube(vb, tmp_path / "a.blend", name="Doomed", rings=400, sides=100)
     saved_tube(vb, tmp_path / "b.blend", name="Fine")
     out = tmp_path / "out"
     out.mkdir()
-    command = vblend_command("bake,export", "--frames", "1:20", "--output", "out/{stem}.glb", "--json", "-",
+    command = vblend_command("bake,export", "--frames", "1:80", "--output", "out/{stem}.glb", "--json", "-",
                              "--scheduler", address, "a.blend", "b.blend")
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=subprocess_env(), cwd=tmp_path)
     deaths = local_cluster.ALLOWED_FAILURES + 1
@@ -263,7 +278,7 @@ def test_a_file_that_kills_its_workers_past_the_retries_gets_a_failed_line_and_t
             deadline = time.monotonic() + RUN_SECONDS
             while process.poll() is None and len(killed) < deaths and time.monotonic() < deadline:
                 for worker, keys in client.processing().items():
-                    if any(key.endswith("-0") and "warm-up" not in key for key in keys):  # a.blend's task
+                    if any(_is_file_task(key, 0) for key in keys):  # a.blend's task
                         pid = _worker_pids(client).get(worker)
                         if isinstance(pid, int) and pid not in killed:
                             os.kill(pid, signal.SIGKILL)
