@@ -228,7 +228,8 @@ def _run_batch(
         try:
             if getattr(args, "scheduler", None) is not None:
                 code = cluster.run_batch(run, argv, paths, record, _progress)  # (operators/cli/cluster.py)
-                worst = max(worst, code)
+                if code:  # the cluster refused the batch and said which files ran: no summary, as for --jobs's refusals
+                    return max(worst, code)
             elif args.jobs > 1 and len(paths) > 1:
                 _run_jobs(run, argv, paths, worker_command, worker_env, record)
             else:

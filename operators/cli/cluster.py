@@ -315,6 +315,7 @@ class _Batch:
         self.owner: dict[str, int] = {}  # claim key -> the file that claimed it
         self.claims: list[dict] = []  # claims waiting for every earlier file's line
         self.claimed: list[_Claimed] = []
+        self.refused: list[tuple[int, dict]] = []  # (index, result) of files a worker could not run
         self.client = None
 
     # The lines of the files that finished, in input order (those held back for an earlier file too).
@@ -354,6 +355,8 @@ class _Batch:
         for address, result in sorted(found.items()):
             name = _worker_name(address, workers.get(address, {}))
             if isinstance(result, BaseException):
+                if address not in self._worker_addresses():
+                    continue  # it left meanwhile (killed, say): a worker that replaces it checks each file itself
                 problems.append(f"{name}: cannot check the paths: {result}")
             else:
                 problems += [f"{name}: {problem}" for problem in result]
@@ -371,20 +374,41 @@ class _Batch:
             for n, address in enumerate(sorted(workers))
         }
         version = vblend_version()
-        for address, future in warm.items():
-            name = _worker_name(address, workers.get(address, {}))
-            try:
-                theirs = future.result(timeout=WARM_UP_SECONDS)
-            except Exception as error:
-                raise ClusterError(f"{name} cannot run vblend: {error}; no file was submitted") from None
-            if theirs != version:
-                raise ClusterError(
-                    f"{name} runs vblend {theirs}, this computer {version}: give every worker the same checkout; "
-                    "no file was submitted"
-                )
+        deadline = time.monotonic() + WARM_UP_SECONDS
+        while warm:
+            for address, future in list(warm.items()):
+                name = _worker_name(address, workers.get(address, {}))
+                if future.done():
+                    del warm[address]
+                    try:
+                        theirs = future.result()
+                    except Exception as error:
+                        raise ClusterError(f"{name} cannot run vblend: {error}; no file was submitted") from None
+                    if theirs != version:
+                        raise ClusterError(
+                            f"{name} runs vblend {theirs}, this computer {version}: give every worker the same "
+                            "checkout; no file was submitted"
+                        )
+                elif address not in self._worker_addresses():
+                    # It left (killed, say): its warm-up, bound to its address, would wait for ever. A nanny's
+                    # restart of it has another address; like any worker not seen here, it checks each file.
+                    future.cancel()
+                    del warm[address]
+            if warm and time.monotonic() > deadline:
+                names = ", ".join(_worker_name(a, workers.get(a, {})) for a in sorted(warm))
+                raise ClusterError(f"{names}: vblend did not start in {WARM_UP_SECONDS} s; no file was submitted")
+            time.sleep(POLL_SECONDS if warm else 0)
+
+    def _worker_addresses(self) -> set[str]:
+        return set(self.client.scheduler_info(n_workers=-1)["workers"])
 
     def _payload(self, index: int, path: str) -> dict:
+        # What the worker the file lands on checks first, as the start checked the workers it saw: the input
+        # (if this computer reads it: a missing one gets its line), the file's output folders known now.
+        check_input = os.path.isfile(path) and os.access(path, os.R_OK)
+        folders = [f for f in output_folders(self.run_state, [path]) if os.path.isdir(f)]
         return {
+            "check_input": check_input, "folders": folders,
             "argv": self.argv, "index": index, "path": path, "cwd": os.getcwd(), "run": self.id,
             "protected": [p for p in self.run_state.protected if p],
             "linked": os.environ.get("VBLEND_LINKED") == "1", "version": vblend_version(),
@@ -447,6 +471,8 @@ class _Batch:
             for index, future in enumerate(self.futures):
                 if index not in self.handled and future.done():
                     self._finish(index, future, distributed)
+            if self.refused:
+                self._refuse(distributed)
             while self.next_index in self.finished:
                 # Written and forgotten as one step: a Ctrl-C in between gave a finished file a stopped line.
                 with files.signals_held():
@@ -511,6 +537,9 @@ class _Batch:
         path = self.paths[index]
         if future.status == "finished":
             result = future.result()
+            if "refused" in result:  # the worker it landed on cannot run it: the batch stops, as at the start
+                self.refused.append((index, result))
+                return
             if "line" not in result:  # stopped: only the client stops a file, and then it writes the line
                 return
             line = result["line"]
@@ -533,8 +562,27 @@ class _Batch:
         self.finished[index] = line
         self.on_finish(path, line, line.get("seconds", 0.0))
 
-    def _stop(self, distributed, error: BaseException) -> None:
-        """Stopped (a signal): no task starts, the running ones stop; the finished lines and the stopped ones."""
+    def _refuse(self, distributed) -> None:
+        """ClusterError naming the worker a file landed on that cannot run it (it was not there at the start
+        check, or lost the share since), after the other files under way stopped and cleaned up after
+        themselves; the files that finished meanwhile keep their lines."""
+        workers = self.client.scheduler_info(n_workers=-1)["workers"]
+        problems = []
+        for index, result in self.refused:
+            name = _worker_name(result["worker"], workers.get(result["worker"], {}))
+            problems += [f"{name} (given '{self.paths[index]}'): {problem}" for problem in result["refused"]]
+        self._halt(distributed, signal.SIGINT)
+        names = self._finished_names()
+        raise ClusterError(
+            "every worker must see the inputs and output folders at the same paths as this computer, and run "
+            "its vblend:\n  " + "\n  ".join(dict.fromkeys(problems)) + "\nthe batch was stopped; "
+            + (f"the files that finished: {', '.join(repr(n) for n in names)}" if names else "no file had finished")
+            + f"; not finished: {', '.join(repr(p) for p in self.paths if p not in names)}"
+        )
+
+    def _halt(self, distributed, signum: int) -> None:
+        """No task starts, the running ones stop (their writes remove their temporary files) and are waited
+        for; the lines of those that finished meanwhile join ``finished``."""
         with contextlib.suppress(Exception):
             self.stop.set()
         pending = [f for i, f in enumerate(self.futures) if i not in self.handled]
@@ -545,7 +593,7 @@ class _Batch:
             self.client.cancel([f for i, f in enumerate(self.futures) if i not in self.begun and i not in self.handled])
         for claim in self.claims:
             with contextlib.suppress(Exception):
-                self._queue(claim["attempt"]).put({"stop": getattr(error, "signum", signal.SIGINT)})
+                self._queue(claim["attempt"]).put({"stop": signum})
         self.claims.clear()
         deadline = time.monotonic() + STOP_SECONDS
         for future in pending:  # a running file removes its temporary files as it stops
@@ -556,6 +604,10 @@ class _Batch:
                 with contextlib.suppress(Exception):
                     if future.status == "finished" and "line" in future.result(timeout=1):
                         self.finished[index] = future.result()["line"]
+
+    def _stop(self, distributed, error: BaseException) -> None:
+        """Stopped (a signal): no task starts, the running ones stop; the finished lines and the stopped ones."""
+        self._halt(distributed, getattr(error, "signum", signal.SIGINT))
         for index in range(self.next_index, len(self.paths)):
             if index in self.finished:
                 line = self.finished[index]

@@ -60,8 +60,25 @@ def vblend_module(linked: bool):
 
 
 def run_file(payload: dict) -> dict:
-    """One input file of the batch (a Dask task): its result dict (``cluster.run_on_worker``)."""
-    return vblend_module(payload["linked"]).operators.cli.cluster.run_on_worker(payload)
+    """One input file of the batch (a Dask task): its result dict (``cluster.run_on_worker``), or
+    {"refused": [PROBLEM, ...], "worker": ADDRESS} when this worker cannot run it: it cannot read the input or
+    write an output folder, or runs another vblend version. The client checked the workers it saw at the start;
+    this checks the one the file landed on (one that joined later, or a nanny's restart of a checked one)."""
+    from distributed import get_worker
+
+    worker = get_worker().address
+    inputs = [payload["path"]] if payload["check_input"] else []
+    problems = check_paths(payload["cwd"], inputs, payload["folders"])
+    if problems:
+        return {"refused": problems, "worker": worker}
+    try:
+        vblend = vblend_module(payload["linked"])
+    except Exception as error:  # (RuntimeError: no checkout on PYTHONPATH; ImportError: no bpy)
+        return {"refused": [f"cannot run vblend: {error}"], "worker": worker}
+    theirs = vblend.operators.cli.cluster.worker_version()
+    if theirs != payload["version"]:
+        return {"refused": [f"runs vblend {theirs}, this computer {payload['version']}"], "worker": worker}
+    return vblend.operators.cli.cluster.run_on_worker(payload)
 
 
 def warm_up(linked: bool) -> str:
