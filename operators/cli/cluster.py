@@ -148,6 +148,10 @@ def run_on_worker(payload: dict) -> dict:
     answers = Queue(f"vblend-{run_id}-{attempt}")
     stop = Event(f"vblend-{run_id}-stop")
     messages.put({"begun": index, "attempt": attempt, "worker": worker})
+    if stop.is_set():
+        # Stopped before it began: the client, which sets the stop and then reads the "begun" messages, waits only
+        # for the files it knows began (it cancels the rest, and Dask's cancel does not stop a task that started).
+        return {"stopped": True, "attempt": attempt, "worker": worker}
 
     run = Run(parse(payload["argv"]))
     run.protected = [path for path in payload["protected"] if path]

@@ -94,8 +94,6 @@ def check_paths(cwd: str, inputs: list[str], folders: list[str]) -> list[str]:
     inputs  : files the client can read; each must open here
     folders : output folders; a file must be creatable in each (tried: root reads and writes past chmod)
     """
-    import tempfile
-
     problems = []
     if not os.path.isdir(cwd):
         return [f"'{cwd}' (the working folder of the command) does not exist"]
@@ -109,8 +107,21 @@ def check_paths(cwd: str, inputs: list[str], folders: list[str]) -> list[str]:
     for folder in folders:
         full = os.path.join(cwd, folder)
         try:
-            made = tempfile.mkdtemp(dir=full, prefix=".vblend-tmp-check.")
-            os.rmdir(made)
+            _try_writing(full)
         except OSError as error:
             problems.append(f"cannot write to the output folder '{folder}': {error.strerror or error}")
     return problems
+
+
+def _try_writing(folder: str) -> None:
+    """OSError unless a file can be made in ``folder``. An unnamed file (O_TMPFILE, Linux) where the file system
+    has them: a worker killed during the check leaves nothing; elsewhere a folder made and removed at once."""
+    import tempfile
+
+    if hasattr(os, "O_TMPFILE"):
+        try:
+            os.close(os.open(folder, os.O_TMPFILE | os.O_WRONLY, 0o600))
+            return
+        except OSError:
+            pass  # not supported there (NFS, /proc say ENOENT or EOPNOTSUPP), or refused: the folder's own error below
+    os.rmdir(tempfile.mkdtemp(dir=folder, prefix=".vblend-tmp-check."))
