@@ -15,7 +15,6 @@ import stat
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import bpy
@@ -561,8 +560,15 @@ SLOW_ROLLBACK = """
 import os, signal, sys, time
 sys.path.insert(0, sys.argv[1])
 import vblend
-bake = vblend.installed_vblend().operators.verbs.bake
-rollback, stage = bake._Staging.rollback, bake._stage_key
+operators = vblend.installed_vblend().operators
+bake, output = operators.verbs.bake, operators.cli.output
+rollback, stage, on_signal = bake._Staging.rollback, bake._stage_key, output._on_signal
+
+def said_on_signal(signum, frame):  # the test sends the next signal once the last one was handled
+    try:
+        on_signal(signum, frame)
+    finally:
+        print(f"handled signal {len(output.SIGNALS_RECEIVED)}", file=sys.stderr, flush=True)
 
 def slow_rollback(self):  # as a roll-back of 100k staged shape keys
     print("rolling back", file=sys.stderr, flush=True)
@@ -574,7 +580,7 @@ def stage_then_signal(*args):
     os.kill(os.getpid(), signal.SIGTERM)
     return block
 
-bake._Staging.rollback, bake._stage_key = slow_rollback, stage_then_signal
+bake._Staging.rollback, bake._stage_key, output._on_signal = slow_rollback, stage_then_signal, said_on_signal
 sys.exit(vblend.main(["bake", "--frames", "1:5", sys.argv[2]]))
 """
 
@@ -592,7 +598,11 @@ def test_a_third_signal_ends_a_long_clean_up_at_once(vb, tmp_path):
             if line.strip() == "rolling back":
                 break
         child.send_signal(signal.SIGTERM)  # the second: still cleaning up
-        time.sleep(0.5)
+        # Sent only once the second was handled: a third sent while the second was still pending (after a fixed
+        # half second under load) merged with it, and the child, seeing two signals, kept cleaning up.
+        for line in child.stderr:
+            if line.strip() == "handled signal 2":
+                break
         assert child.poll() is None
         child.send_signal(signal.SIGTERM)  # the third: now
         assert child.wait(timeout=30) == 128 + signal.SIGTERM
