@@ -16,6 +16,11 @@ queues, held by the scheduler:
                                                 {"claim": KEY, "path": PATH, "by": BY, "index": INDEX, "attempt": A}
     client -> task   ``vblend-<run>-<A>``       {"taken_by": BY | null} | {"stop": SIGNUM}
 
+Before anything is submitted the client checks every worker it sees (the paths, vblend's version); a worker
+not seen then (one that joined later, a nanny's restart at a new address) is checked by each file that lands
+on it (``cluster_task.run_file``), and one that fails stops the batch with the same error. Dask's worker
+restrictions would not do: a task bound to workers that all died waits in ``no-worker`` for ever.
+
 A claim of the i-th file is answered once every earlier file has its line, so
 a path two files fill is refused in the very file, and with the very message,
 that one process refuses. Lines are written in input order as files finish;
