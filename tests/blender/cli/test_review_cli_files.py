@@ -326,8 +326,14 @@ def test_ctrl_c_between_the_new_file_and_its_backup_keeps_the_previous_version(v
         real_rotate(private, versions)
 
     monkeypatch.setattr(files, "_rotate_backups", interrupted_rotate)
-    with pytest.raises(KeyboardInterrupt):
-        files.write_via(str(target), lambda temp: Path(temp).write_bytes(b"new"), backup=1)
+    # Python's own Ctrl-C handler: a run started in the background (a shell's "&") inherits SIGINT ignored, and
+    # the held signal, let go, was then ignored too.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            files.write_via(str(target), lambda temp: Path(temp).write_bytes(b"new"), backup=1)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert target.read_bytes() == b"new"
     assert (tmp_path / "hero.blend1").read_bytes() == b"previous"
     assert _ours(tmp_path) == []

@@ -355,7 +355,9 @@ def test_the_export_leaves_the_file_as_it_was(vb, empty_scene, tmp_path):
     assert (obj.hide_viewport, obj.hide_select, empty_scene.frame_current) == (True, True, 3)
 
 
-def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(vb, empty_scene, tmp_path, monkeypatch):
+def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(
+    vb, empty_scene, tmp_path, monkeypatch, request
+):
     """The GLB route's normal computations start Blender's native worker threads (TBB), which stay; a thread mask
     on the main thread alone then held nothing (a worker took the SIGINT), and Ctrl-C between the new file and
     its backup lost the previous version (tests/blender/test_review_cli_files.py failed after an export)."""
@@ -378,6 +380,10 @@ def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(
         real_rotate(private, versions)
 
     monkeypatch.setattr(files, "_rotate_backups", interrupted_rotate)
+    # Python's own Ctrl-C handler: a run started in the background (a shell's "&") inherits SIGINT ignored, and
+    # the held signal, let go, was then ignored too.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request.addfinalizer(lambda: signal.signal(signal.SIGINT, previous))
     for _ in range(20):  # the kernel picks the thread: often enough a worker
         target.write_bytes(b"previous")
         (tmp_path / "hero.blend1").write_bytes(b"older")
