@@ -60,8 +60,25 @@ def vblend_module(linked: bool):
 
 
 def run_file(payload: dict) -> dict:
-    """One input file of the batch (a Dask task): its result dict (``cluster.run_on_worker``)."""
-    return vblend_module(payload["linked"]).operators.cli.cluster.run_on_worker(payload)
+    """One input file of the batch (a Dask task): its result dict (``cluster.run_on_worker``), or
+    {"refused": [PROBLEM, ...], "worker": ADDRESS} when this worker cannot run it: it cannot read the input or
+    write an output folder, or runs another vblend version. The client checked the workers it saw at the start;
+    this checks the one the file landed on (one that joined later, or a nanny's restart of a checked one)."""
+    from distributed import get_worker
+
+    worker = get_worker().address
+    inputs = [payload["path"]] if payload["check_input"] else []
+    problems = check_paths(payload["cwd"], inputs, payload["folders"])
+    if problems:
+        return {"refused": problems, "worker": worker}
+    try:
+        vblend = vblend_module(payload["linked"])
+    except Exception as error:  # (RuntimeError: no checkout on PYTHONPATH; ImportError: no bpy)
+        return {"refused": [f"cannot run vblend: {error}"], "worker": worker}
+    theirs = vblend.operators.cli.cluster.worker_version()
+    if theirs != payload["version"]:
+        return {"refused": [f"runs vblend {theirs}, this computer {payload['version']}"], "worker": worker}
+    return vblend.operators.cli.cluster.run_on_worker(payload)
 
 
 def warm_up(linked: bool) -> str:
@@ -77,8 +94,6 @@ def check_paths(cwd: str, inputs: list[str], folders: list[str]) -> list[str]:
     inputs  : files the client can read; each must open here
     folders : output folders; a file must be creatable in each (tried: root reads and writes past chmod)
     """
-    import tempfile
-
     problems = []
     if not os.path.isdir(cwd):
         return [f"'{cwd}' (the working folder of the command) does not exist"]
@@ -92,8 +107,21 @@ def check_paths(cwd: str, inputs: list[str], folders: list[str]) -> list[str]:
     for folder in folders:
         full = os.path.join(cwd, folder)
         try:
-            made = tempfile.mkdtemp(dir=full, prefix=".vblend-tmp-check.")
-            os.rmdir(made)
+            _try_writing(full)
         except OSError as error:
             problems.append(f"cannot write to the output folder '{folder}': {error.strerror or error}")
     return problems
+
+
+def _try_writing(folder: str) -> None:
+    """OSError unless a file can be made in ``folder``. An unnamed file (O_TMPFILE, Linux) where the file system
+    has them: a worker killed during the check leaves nothing; elsewhere a folder made and removed at once."""
+    import tempfile
+
+    if hasattr(os, "O_TMPFILE"):
+        try:
+            os.close(os.open(folder, os.O_TMPFILE | os.O_WRONLY, 0o600))
+            return
+        except OSError:
+            pass  # not supported there (NFS, /proc say ENOENT or EOPNOTSUPP), or refused: the folder's own error below
+    os.rmdir(tempfile.mkdtemp(dir=folder, prefix=".vblend-tmp-check."))
