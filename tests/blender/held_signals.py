@@ -33,3 +33,10 @@ def interrupt_now(timeout: float = 30.0) -> None:
     finally:
         signal.signal(signal.SIGINT, handler)
     assert ran.is_set(), f"the SIGINT did not reach its handler within {timeout} s"
+
+
+def ctrl_c_raises_until_the_end_of(request) -> None:
+    """Python's own SIGINT handler (KeyboardInterrupt) until the test ends: a run started in the background
+    (a shell's "&") inherits SIGINT ignored, and a signal let go by signals_held was then ignored too."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request.addfinalizer(lambda: signal.signal(signal.SIGINT, previous))

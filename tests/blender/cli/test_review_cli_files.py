@@ -310,10 +310,10 @@ def test_limit_of_a_mesh_disabled_in_viewports_rewrites_its_groups(vb, tmp_path,
         assert saved.hide_viewport == (hidden_by == "object")
 
 
-def test_ctrl_c_between_the_new_file_and_its_backup_keeps_the_previous_version(vb, tmp_path, monkeypatch):
+def test_ctrl_c_between_the_new_file_and_its_backup_keeps_the_previous_version(vb, tmp_path, monkeypatch, request):
     """--save's previous file becomes .blend1 after the new one took the name; a SIGINT between the two
     renames removed it with the private folder (the file then had neither the previous version nor its backup)."""
-    from held_signals import interrupt_now
+    from held_signals import ctrl_c_raises_until_the_end_of, interrupt_now
 
     files = vb.operators.files
     target = tmp_path / "hero.blend"
@@ -326,14 +326,9 @@ def test_ctrl_c_between_the_new_file_and_its_backup_keeps_the_previous_version(v
         real_rotate(private, versions)
 
     monkeypatch.setattr(files, "_rotate_backups", interrupted_rotate)
-    # Python's own Ctrl-C handler: a run started in the background (a shell's "&") inherits SIGINT ignored, and
-    # the held signal, let go, was then ignored too.
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            files.write_via(str(target), lambda temp: Path(temp).write_bytes(b"new"), backup=1)
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    ctrl_c_raises_until_the_end_of(request)
+    with pytest.raises(KeyboardInterrupt):
+        files.write_via(str(target), lambda temp: Path(temp).write_bytes(b"new"), backup=1)
     assert target.read_bytes() == b"new"
     assert (tmp_path / "hero.blend1").read_bytes() == b"previous"
     assert _ours(tmp_path) == []

@@ -364,7 +364,7 @@ def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(
     """The GLB route's normal computations start Blender's native worker threads (TBB), which stay; a thread mask
     on the main thread alone then held nothing (a worker took the SIGINT), and Ctrl-C between the new file and
     its backup lost the previous version (tests/blender/cli/test_review_cli_files.py failed after an export)."""
-    from held_signals import interrupt_now
+    from held_signals import ctrl_c_raises_until_the_end_of, interrupt_now
 
     obj, _arm = vb.operators.verbs.demo.build_tube_rig(empty_scene, bone_count=2, rings=400, sides=250, frames=(1, 24))
     bridge = vb.operators.bridge
@@ -382,10 +382,7 @@ def test_a_signal_is_held_through_the_backup_rotation_after_blender_ran_threads(
         real_rotate(private, versions)
 
     monkeypatch.setattr(files, "_rotate_backups", interrupted_rotate)
-    # Python's own Ctrl-C handler: a run started in the background (a shell's "&") inherits SIGINT ignored, and
-    # the held signal, let go, was then ignored too.
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    request.addfinalizer(lambda: signal.signal(signal.SIGINT, previous))
+    ctrl_c_raises_until_the_end_of(request)
     for _ in range(20):  # the kernel picks the thread: often enough a worker
         target.write_bytes(b"previous")
         (tmp_path / "hero.blend1").write_bytes(b"older")
