@@ -705,8 +705,9 @@ NETWORK_MODULES = {
     "telnetlib", "xmlrpc", "webbrowser", "asyncio", "socketserver", "selectors", "aiohttp", "httpx",
     "distributed", "dask", "tornado",
 }
-# The one module that may: the command line's --scheduler, which connects to the address the user names.
-NETWORK_ALLOWED = {"operators/cli/cluster.py": {"distributed"}}
+# The command line's --scheduler, which connects to the address the user names (cluster.py), and the task it
+# ships to the workers, which asks Dask which worker it runs on (cluster_task.py).
+NETWORK_ALLOWED = {"operators/cli/cluster.py": {"distributed"}, "operators/cli/cluster_task.py": {"distributed"}}
 
 
 def _extension_sources() -> list[Path]:
