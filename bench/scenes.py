@@ -125,8 +125,20 @@ class SkinnedTube:
     def modifier(self) -> bpy.types.ArmatureModifier:
         return self.obj.modifiers["Armature"]
 
+    @property
+    def alive(self) -> bool:
+        """Whether its objects still exist: a stage that loads a file (skinned) frees every datablock."""
+        try:
+            self.obj.name  # noqa: B018 (the access is the check)
+        except ReferenceError:
+            return False
+        return True
+
     def remove(self) -> None:
-        """Delete the objects and their data (frees the memory before the next size)."""
+        """Delete the objects and their data (frees the memory before the next size); nothing when Blender freed
+        them already."""
+        if not self.alive:
+            return
         mesh = self.obj.data
         arm_data = (self.armature.data, self.twin.data)
         for ob in (self.obj, self.twin, self.armature):

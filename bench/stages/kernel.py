@@ -56,7 +56,7 @@ def shared_tube(ctx, vertex_count: int, bone_count: int, weighting: str) -> scen
     """A skinned tube, built once and kept for later stages; building another frees the last."""
     key = ("tube", vertex_count, bone_count, weighting)
     cached = ctx.cache.get("tube")
-    if cached is not None and cached[0] == key:
+    if cached is not None and cached[0] == key and cached[1].alive:
         return cached[1]
     if cached is not None:
         cached[1].remove()
