@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from cli_lines import run_vblend
 from gltf_validator import accessor, read_glb
-from test_export_fast_glb import _RIGS, _saved_tube, demo_tube, export, rig_meshes, triangle_corners, y_up
+from test_export_fast_glb import _RIGS, _saved_tube, demo_tube, export, meshes_for, triangle_corners, y_up
 from three_player import play
 
 _FLOAT_TOLERANCE = 1e-5  # of the bounding diagonal: float32 rounding and the animation's sampling
@@ -84,12 +84,6 @@ def some_frames(vb, obj) -> tuple[list[int], int]:
     """(the first, a middle and the last baked frame, the frame at time 0: 0, Blender's exporter keeps frame / fps)."""
     baked = [frame for frame, _block in vb.operators.scene.baked.baked_keys(obj)]
     return sorted({baked[0], baked[len(baked) // 2], baked[-1]}), 0
-
-
-def meshes_for(vb, scene, request, which):
-    if which == "demo":
-        return demo_tube(vb, scene)
-    return rig_meshes(vb, request.getfixturevalue("rigs_dir"), which)
 
 
 @pytest.mark.parametrize("which", ["demo", *_RIGS])
